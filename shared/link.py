@@ -1,0 +1,360 @@
+"""Receiver bookkeeping for the peer's state stream (sans-I/O: no clock reads, no sockets).
+
+* :class:`LinkReceiver` decides which decoded :class:`~shared.wire.StateMsg` is the newest
+  usable sample and counts loss, duplicates, reordering, stale sessions and decode failures.
+* :class:`StreamDerivative` estimates the time derivative of the peer's position from the
+  received samples (the delayed-position law needs d/dt of the delayed position, and the
+  paper's stations exchange positions only).
+
+Both take times as arguments (seconds, on whichever clock the caller uses) and use plain
+floats: they run once per received message in the control tick.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from operator import mul as _mul
+from typing import Any
+
+from shared.wire import StateMsg
+
+SEQ_WINDOW = 1024
+"""How many sequence numbers below the newest are remembered to tell late from duplicate."""
+
+EPOCH_MEMORY = 16
+"""How many past epochs are remembered as stale (older ones would count as new sessions)."""
+
+
+class LinkReceiver:
+    """Newest-by-sequence selection and link statistics for one incoming stream.
+
+    Rules, per offered (already decoded and validated) message:
+
+    * The first message establishes the current *session* (its ``epoch``).
+    * Same epoch, ``seq`` above the newest: accepted, becomes :attr:`newest`; a gap
+      (``seq > newest + 1``) adds the gap size to ``lost``.
+    * Same epoch, ``seq`` equal to the newest or already seen: ``duplicates``.
+    * Same epoch, ``seq`` below the newest and not seen before: ``reordered``; never used
+      (it is older than what we have). If it fills a gap counted as lost, ``lost`` is
+      decremented, so that ``lost`` is the number of sequence numbers in
+      ``[lowest seen, newest]`` of the session that never arrived. A late message from before
+      the session's first one (within the window) extends that range downwards. Sequence
+      numbers are remembered for the last ``window`` (1024) values below the newest; a
+      message older than that is counted in ``reordered`` and ``too_old`` and leaves ``lost``
+      unchanged (it can then overstate loss by such very late arrivals).
+    * An epoch seen before but not current (a previous incarnation of the peer, up to
+      ``epoch_memory`` of them remembered): ``stale_epoch``, never used.
+    * An unseen epoch while another is current: a new session (the peer restarted). It is
+      counted in ``new_sessions``, becomes current and accepted, and the sequence
+      bookkeeping restarts from it; loss in the old session stays counted. Messages of the
+      old epoch are stale from then on. (An unknown epoch therefore always wins: the CRC
+      guards against corruption, not forgery; authenticity is the transport's job.)
+
+    After each :meth:`offer`, :attr:`session_changed` says whether that message started a
+    session (the first one, or a new epoch): the caller should then re-arm whatever
+    depends on the peer's history (derivative filter, clock offset, watchdog).
+
+    Counters (:meth:`stats`) are cumulative over all sessions; ``received`` counts every
+    offered message (valid by construction), ``rejected`` the buffers that failed to decode
+    (:meth:`reject`).
+    """
+
+    __slots__ = (
+        "_window", "_wmask", "_epoch_memory", "_epochs", "_epoch", "_top", "_base", "_mask",
+        "_newest", "_newest_t", "_lost_closed", "_lost", "session_changed", "sessions",
+        "received", "duplicates", "reordered", "too_old", "stale_epoch", "new_sessions",
+        "rejected", "rejected_by_reason",
+    )
+
+    def __init__(self, *, window: int = SEQ_WINDOW, epoch_memory: int = EPOCH_MEMORY) -> None:
+        """
+        Args:
+            window: number of sequence numbers below the newest remembered (>= 1).
+            epoch_memory: number of past epochs remembered as stale (>= 1).
+        """
+        if window < 1 or epoch_memory < 1:
+            raise ValueError("window and epoch_memory must be >= 1")
+        self._window = window
+        self._wmask = (1 << window) - 1  # bit i set <=> seq (newest - i) was received
+        self._epoch_memory = epoch_memory
+        self._epochs: dict[int, None] = {}  # insertion-ordered set of epochs seen
+        self._epoch: int | None = None
+        self._top = 0  # newest seq of the current session
+        self._base = 0  # lowest seq seen in the current session
+        self._mask = 0
+        self._newest: StateMsg | None = None
+        self._newest_t = math.nan
+        self._lost_closed = 0  # loss of finished sessions
+        self._lost = 0  # loss of the current session
+        self.session_changed = False
+        self.sessions = 0
+        self.received = 0
+        self.duplicates = 0
+        self.reordered = 0
+        self.too_old = 0
+        self.stale_epoch = 0
+        self.new_sessions = 0
+        self.rejected = 0
+        self.rejected_by_reason: dict[str, int] = {}
+
+    # -- input ------------------------------------------------------------------------------
+
+    def offer(self, msg: StateMsg, t_recv: float) -> bool:
+        """Account for one decoded message received at ``t_recv`` [s, receiver clock].
+
+        Returns:
+            True if ``msg`` is now :attr:`newest` (the sample to use), False if it was
+            counted and dropped (duplicate, reordered, stale epoch).
+        """
+        self.received += 1
+        seq = msg.seq
+        if msg.epoch == self._epoch:
+            self.session_changed = False
+            top = self._top
+            if seq > top:
+                d = seq - top
+                self._lost += d - 1
+                self._mask = ((self._mask << d) | 1) & self._wmask if d < self._window else 1
+                self._top = seq
+                self._newest = msg
+                self._newest_t = t_recv
+                return True
+            d = top - seq
+            if d >= self._window:
+                self.reordered += 1
+                self.too_old += 1
+                return False
+            bit = 1 << d
+            if self._mask & bit:
+                self.duplicates += 1
+                return False
+            self._mask |= bit
+            self.reordered += 1
+            if seq >= self._base:
+                self._lost -= 1
+            else:
+                self._lost += self._base - seq - 1
+                self._base = seq
+            return False
+        return self._other_epoch(msg, t_recv)
+
+    def _other_epoch(self, msg: StateMsg, t_recv: float) -> bool:
+        epoch = msg.epoch
+        if epoch in self._epochs:
+            self.session_changed = False
+            self.stale_epoch += 1
+            return False
+        if self._epoch is not None:
+            self.new_sessions += 1
+        self.sessions += 1
+        self.session_changed = True
+        self._epochs[epoch] = None
+        while len(self._epochs) > self._epoch_memory + 1:  # + 1: the current one
+            del self._epochs[next(iter(self._epochs))]
+        self._epoch = epoch
+        self._lost_closed += self._lost
+        self._lost = 0
+        self._top = self._base = msg.seq
+        self._mask = 1
+        self._newest = msg
+        self._newest_t = t_recv
+        return True
+
+    def reject(self, reason: str) -> None:
+        """Count a buffer that failed to decode (``reason``: a DecodeError reason code)."""
+        self.rejected += 1
+        self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
+
+    # -- output -----------------------------------------------------------------------------
+
+    @property
+    def newest(self) -> StateMsg | None:
+        """The newest accepted message of the current session, or None before the first."""
+        return self._newest
+
+    @property
+    def newest_recv_time(self) -> float:
+        """Receive time of :attr:`newest` [s, receiver clock]; NaN before the first."""
+        return self._newest_t
+
+    @property
+    def epoch(self) -> int | None:
+        """The current session's epoch, or None before the first message."""
+        return self._epoch
+
+    @property
+    def lost(self) -> int:
+        """Sequence numbers never received (so far), summed over all sessions."""
+        return self._lost_closed + self._lost
+
+    def age(self, t: float) -> float:
+        """Time since :attr:`newest` was received, ``t - newest_recv_time`` [s].
+
+        ``math.inf`` before the first message (so a watchdog ``age(t) > limit`` trips).
+        """
+        if self._newest is None:
+            return math.inf
+        return t - self._newest_t
+
+    def stats(self) -> dict[str, Any]:
+        """Counters: received, lost, duplicates, reordered, too_old, rejected, stale_epoch,
+        new_sessions, sessions, rejected_by_reason (a copy)."""
+        return {
+            "received": self.received,
+            "lost": self.lost,
+            "duplicates": self.duplicates,
+            "reordered": self.reordered,
+            "too_old": self.too_old,
+            "rejected": self.rejected,
+            "stale_epoch": self.stale_epoch,
+            "new_sessions": self.new_sessions,
+            "sessions": self.sessions,
+            "rejected_by_reason": dict(self.rejected_by_reason),
+        }
+
+
+class StreamDerivative:
+    """Derivative of the peer's position estimated from the received sample stream.
+
+    Estimator: the least-squares slope of ``q_j(t)`` over the samples whose sender time lies
+    within ``window_s`` of the newest one (both ends included), per joint. Compared to a
+    two-point difference this averages out quantisation and timing noise; it is exact for a
+    ramp; for a smooth signal it is (to second order) the derivative at the window's centroid
+    time, i.e. it lags the newest sample by :attr:`lag_s` (about ``window_s / 2``, 2.5 ms by
+    default), a delay that adds to the network's. The last two samples are always kept, so a
+    stream gap wider than the window falls back to the two-point difference across the gap;
+    a single sample gives zero.
+
+    Optionally the slope is low-passed by a first-order filter with time constant ``tau_s``
+    over sender time: ``y += (1 - exp(-dt / tau_s)) * (slope - y)`` (``tau_s = 0``: off).
+
+    Times are the *sender's* ``t_sample`` [s], so this is d/dt with respect to sender time:
+    the delayed position is ``q(t - T(t))`` and its true derivative is
+    ``q'(t - T) * (1 - dT/dt)``; the ``dT/dt`` factor (delay variation) is neglected.
+
+    Feed only accepted samples (:meth:`LinkReceiver.offer` returned True), in sender-time
+    order. A sample with the same time as the previous one replaces it; an older one, or a
+    change in the number of joints, resets the history (call :meth:`reset` on a new session).
+    """
+
+    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "_value", "_lag", "_span",
+                 "_filtered")
+
+    def __init__(self, window_s: float = 0.005, tau_s: float = 0.0, *,
+                 max_samples: int = 64) -> None:
+        """
+        Args:
+            window_s: fit window over sender time [s], >= 0.
+            tau_s: low-pass time constant [s], >= 0 (0: no filter).
+            max_samples: most samples kept in the window (bounds the cost), >= 2.
+        """
+        if not (window_s >= 0.0 and tau_s >= 0.0 and math.isfinite(window_s + tau_s)):
+            raise ValueError("window_s and tau_s must be finite and >= 0")
+        if max_samples < 2:
+            raise ValueError("max_samples must be >= 2")
+        self.window_s = float(window_s)
+        self.tau_s = float(tau_s)
+        self.max_samples = max_samples
+        # Tolerance so that samples exactly window_s apart on a float grid are kept.
+        self._span = self.window_s * (1.0 + 1e-9) + 1e-12
+        self._ts: deque[float] = deque()
+        self._qs: deque[tuple[float, ...]] = deque()
+        self._value: tuple[float, ...] = ()
+        self._lag = 0.0
+        self._filtered = False  # the low-pass holds a slope estimate (not the initial zeros)
+
+    def reset(self) -> None:
+        """Forget the history (e.g. on a new session)."""
+        self._ts.clear()
+        self._qs.clear()
+        self._value = ()
+        self._lag = 0.0
+        self._filtered = False
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        """The latest estimate [rad/s per joint]; ``()`` before the first sample."""
+        return self._value
+
+    @property
+    def lag_s(self) -> float:
+        """Newest sample time minus the fit's centroid time [s] (the estimator's lag)."""
+        return self._lag
+
+    def update(self, t_sample: float, q: tuple[float, ...]) -> tuple[float, ...]:
+        """Add the sample ``q`` [rad] taken at sender time ``t_sample`` [s].
+
+        Returns:
+            The derivative estimate [rad/s], one float per joint (zeros for the first
+            sample of a history; the low-pass, if any, starts at the first slope).
+        """
+        ts = self._ts
+        qs = self._qs
+        if ts:
+            last = ts[-1]
+            if t_sample <= last or len(q) != len(qs[-1]):
+                if t_sample == last and len(q) == len(qs[-1]):
+                    ts.pop()
+                    qs.pop()
+                else:
+                    self.reset()
+        ts.append(t_sample)
+        qs.append(q)
+        n = len(ts)
+        if n == 1:
+            self._lag = 0.0
+            self._value = (0.0,) * len(q)
+            return self._value
+        lo = t_sample - self._span
+        while n > 2 and (ts[0] < lo or n > self.max_samples):
+            ts.popleft()
+            qs.popleft()
+            n -= 1
+        if n == 2:
+            t0 = ts[0]
+            inv = 1.0 / (t_sample - t0)
+            raw = tuple([(b - a) * inv for a, b in zip(qs[0], q, strict=True)])
+            self._lag = 0.5 * (t_sample - t0)
+        else:
+            raw, self._lag = _slope2(ts, qs) if len(q) == 2 else _slope(ts, qs)
+        if self.tau_s > 0.0:
+            if self._filtered:  # else: the filter starts at the first slope estimate
+                a = 1.0 - math.exp((ts[-2] - t_sample) / self.tau_s)
+                raw = tuple([y + a * (x - y) for x, y in zip(raw, self._value, strict=True)])
+            self._filtered = True
+        self._value = raw
+        return raw
+
+
+def _slope(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[tuple[float, ...], float]:
+    """Least-squares slope of each joint over the samples (>= 2 distinct times).
+
+    Returns:
+        (slopes [rad/s per joint], newest time minus centroid time [s]).
+    """
+    t_new = ts[-1]
+    us = [t - t_new for t in ts]  # relative to the newest: small, no cancellation
+    su = sum(us)
+    mu = su / len(us)
+    inv = 1.0 / (sum(map(_mul, us, us)) - su * mu)
+    # sum((u - mu) * q) = sum(u * q) - mu * sum(q)
+    cols = zip(*qs, strict=True)
+    return tuple([(sum(map(_mul, us, col)) - mu * sum(col)) * inv for col in cols]), -mu
+
+
+def _slope2(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[tuple[float, ...], float]:
+    """:func:`_slope` unrolled for two joints (the project's arms), ~2x faster."""
+    t_new = ts[-1]
+    su = suu = sa = sb = sua = sub = 0.0
+    for t, (a, b) in zip(ts, qs, strict=True):
+        u = t - t_new
+        su += u
+        suu += u * u
+        sa += a
+        sb += b
+        sua += u * a
+        sub += u * b
+    mu = su / len(ts)
+    inv = 1.0 / (suu - su * mu)
+    return ((sua - mu * sa) * inv, (sub - mu * sb) * inv), -mu
