@@ -16,7 +16,7 @@ Everything here is pure: functions of parameters and state, no I/O, no mutable g
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 Vec2 = tuple[float, float]
 Mat2 = tuple[tuple[float, float], tuple[float, float]]
@@ -47,6 +47,8 @@ class ArmParams:
     lc1: float
     lc2: float
     gravity: float = GRAVITY
+    theta: Theta = field(init=False, repr=False, compare=False)
+    """The true parameter vector Theta (PAPER_NOTES, section 3.1), derived at construction."""
 
     def __post_init__(self) -> None:
         for name in ("m1", "m2", "I1", "I2", "l1", "l2"):
@@ -59,21 +61,22 @@ class ArmParams:
                 raise ValueError(f"ArmParams.{name} must lie in [0, l], got {value}")
         if not (math.isfinite(self.gravity) and self.gravity >= 0.0):
             raise ValueError(f"ArmParams.gravity must be finite and >= 0, got {self.gravity}")
+        object.__setattr__(self, "theta", theta_from_physical(self))
 
     @classmethod
-    def uniform_links(
-        cls, *, m: Vec2, inertia: Vec2, length: Vec2, gravity: float = GRAVITY
-    ) -> ArmParams:
+    def uniform_links(cls, *, m: Vec2, inertia: Vec2, length: Vec2, gravity: float = GRAVITY) -> ArmParams:
         """Arm whose centres of mass sit at mid-link (the paper's assumption, lc = l / 2)."""
         return cls(
-            m1=m[0], m2=m[1], I1=inertia[0], I2=inertia[1], l1=length[0], l2=length[1],
-            lc1=length[0] / 2.0, lc2=length[1] / 2.0, gravity=gravity,
+            m1=m[0],
+            m2=m[1],
+            I1=inertia[0],
+            I2=inertia[1],
+            l1=length[0],
+            l2=length[1],
+            lc1=length[0] / 2.0,
+            lc2=length[1] / 2.0,
+            gravity=gravity,
         )
-
-    @property
-    def theta(self) -> Theta:
-        """The true parameter vector Theta (PAPER_NOTES, section 3.1)."""
-        return theta_from_physical(self)
 
     @property
     def reach(self) -> float:

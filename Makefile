@@ -1,0 +1,43 @@
+# The README's commands. `make demo` runs the main job, `make test` the tests; both set up
+# .venv on first use (Python >= 3.11), so a fresh clone needs nothing else.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+DURATION ?= 20
+SCENARIO ?= paper-law2
+OUT ?= out/demo
+
+.PHONY: demo sim test test-fast check bench soak clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/teleop-demo --scenario $(SCENARIO) --duration $(DURATION) --out $(OUT) --viewer save
+
+sim: $(STAMP)
+	$(VENV)/bin/teleop-sim --scenario $(SCENARIO) --out out/sim
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not multiprocess and not soak and not netns and not fuzz"
+
+check: $(STAMP)
+	$(VENV)/bin/ruff check shared local_station remote_station tools tests
+	$(VENV)/bin/mypy
+
+bench: $(STAMP)
+	$(PY) -m tools.bench --out docs/BENCHMARKS.md
+
+soak: $(STAMP)
+	$(VENV)/bin/teleop-soak --duration $(DURATION) --profile jitter-loss --out out/soak
+
+clean:
+	rm -rf out .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,159 @@
+"""The local (master) station as a sans-I/O object: simulated haptic arm, operator, law.
+
+``LocalStation.step(t, inbox) -> outbox`` advances the master arm one tick: it books
+the remote states that arrived, runs the control law on the coordination error
+e_l = q_r(t - T_r) - q_l, adds the simulated operator's torque and the disturbance, and
+integrates the Euler-Lagrange model (eq. 1: M q'' + C q' + g = tau_l + tau_h + w_l).
+No clock, no sockets: the daemon and the offline simulator drive it the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+from shared.arm import Vec2, integrate
+from shared.control import LawOutput, hold_torque, saturate
+from shared.coupling import CouplingParams, PeerCoupling, coupling_from_scenario
+from shared.scenario import OperatorParams, Scenario
+from shared.trace import Schema
+from shared.wire import StateMsg
+
+LOCAL_SCHEMA: Schema = (
+    ("t", 1),
+    ("q_l", 2),
+    ("dq_l", 2),
+    ("e_l", 2),
+    ("tau_l", 2),
+    ("tau_h", 2),
+    ("w_l", 2),
+    ("s_l", 2),
+    ("q_r_seen", 2),
+    ("delay_l", 1),
+    ("mode_l", 1),
+    ("alpha_l", 1),
+    ("setpoint", 2),
+)
+MAX_CATCH_UP = 200  # plant sub-steps per call when ticks were missed (0.2 s at 1 kHz)
+
+
+def operator_torque(op: OperatorParams, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
+    """The simulated human's torque tau_h (N m) and the set-point in force (rad, or None).
+
+    tau_h = sat(K (q_set - q) - B q' + alpha_h - k_h s_l): a spring-damper toward the
+    scripted set-point (passive), with the non-passive terms of eq. 3 when configured.
+    """
+    target = op.script(t)
+    if target is None:
+        return (0.0, 0.0), None
+    k, b = op.stiffness, op.damping
+    tau = (
+        k * (target[0] - q[0]) - b * dq[0] + op.alpha[0] - op.k_h * s[0],
+        k * (target[1] - q[1]) - b * dq[1] + op.alpha[1] - op.k_h * s[1],
+    )
+    return saturate(tau, op.torque_limit), target
+
+
+def blend(alpha: float, law: Vec2, hold: Vec2) -> Vec2:
+    """alpha * law + (1 - alpha) * hold, per joint (N m)."""
+    if alpha >= 1.0:
+        return law
+    return (alpha * law[0] + (1.0 - alpha) * hold[0], alpha * law[1] + (1.0 - alpha) * hold[1])
+
+
+def finite2(v: Vec2) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1])
+
+
+class LocalStation:
+    """Master arm + simulated operator + control law, advanced by :meth:`step`.
+
+    Args:
+        scenario: the parsed scenario (arms, law, operator, disturbance, channel).
+        coupling: the shared receive/egress/state-machine object (egress = local_to_remote).
+        dt: plant integration step (s), the tick period.
+    """
+
+    schema = LOCAL_SCHEMA
+
+    def __init__(self, scenario: Scenario, coupling: PeerCoupling, *, dt: float) -> None:
+        self.scenario = scenario
+        self.side = scenario.local
+        self.law = scenario.make_law("local")
+        self.coupling = coupling
+        self.dt = dt
+        self.q: Vec2 = self.side.q0
+        self.dq: Vec2 = self.side.dq0
+        self.t_last: float | None = None
+        self.row: tuple[float, ...] = ()
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, *, epoch: int, dt: float | None = None) -> LocalStation:
+        """The station of a scenario, its egress line seeded from the scenario seed."""
+        step = scenario.dt if dt is None else dt
+        return cls(scenario, coupling_from_scenario(scenario, "local", epoch=epoch, dt=step), dt=step)
+
+    @property
+    def params(self) -> CouplingParams:
+        return self.coupling.params
+
+    def step(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[StateMsg]:
+        """One tick at time t (s): returns the states to publish now."""
+        c = self.coupling
+        c.receive(t, inbox)
+        alpha = c.update(t)
+        q, dq = self.q, self.dq
+        sc = self.scenario
+        side = self.side
+        e: Vec2 = (0.0, 0.0)
+        hold = hold_torque(side.theta0, q, dq, damping=self.params.hold_damping, gravity=side.arm.gravity)
+        if alpha > 0.0:
+            e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
+            de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
+            out = self.law.step(q, dq, e, de, sc.disturbance.nominal("local", t))
+            tau = saturate(blend(alpha, out.tau, hold), side.torque_limit)
+        else:
+            out = LawOutput(hold, dq, False)
+            tau = saturate(hold, side.torque_limit)
+        if not finite2(tau):
+            c.fault()
+            tau = saturate(hold, side.torque_limit) if finite2(hold) else (0.0, 0.0)
+        tau_h, target = operator_torque(sc.operator, t, q, dq, out.s)
+        w = sc.disturbance.on("local", t)
+        steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
+        self.t_last = t
+        total = (tau[0] + tau_h[0] + w[0], tau[1] + tau_h[1] + w[1])
+        qn, dqn = q, dq
+        for _ in range(steps):
+            qn, dqn = integrate(side.arm, qn, dqn, total, self.dt)
+        if finite2(qn) and finite2(dqn):
+            self.q, self.dq = qn, dqn
+        else:  # the model blew up: keep the last good state, hold
+            c.fault()
+            self.dq = (0.0, 0.0)
+        setpoint = target if target is not None else (math.nan, math.nan)
+        self.row = (
+            t,
+            q[0],
+            q[1],
+            dq[0],
+            dq[1],
+            e[0],
+            e[1],
+            tau[0],
+            tau[1],
+            tau_h[0],
+            tau_h[1],
+            w[0],
+            w[1],
+            out.s[0],
+            out.s[1],
+            c.peer_q[0],
+            c.peer_q[1],
+            c.peer_delay,
+            float(c.mode),
+            alpha,
+            setpoint[0],
+            setpoint[1],
+        )
+        return c.send(t, q, dq)

@@ -1,0 +1,130 @@
+"""Traces: one row per tick, column groups of fixed width, written in chunks.
+
+A station describes its row with a :data:`Schema` (column name, width). The recorder
+appends plain tuples (cheap on the tick) and turns them into numpy arrays on demand.
+
+On disk a trace is either one ``.npz`` (``name.npz``), or, while a daemon runs, a chunk
+directory ``name.chunks/`` of ``000000.npz, 000001.npz, ...``, each written to a temporary
+file and renamed, so a station killed mid-run leaves every finished chunk readable.
+:func:`load_trace` reads both and skips an unreadable last chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+Schema = tuple[tuple[str, int], ...]
+
+
+def flat_width(schema: Schema) -> int:
+    """Number of floats in one row."""
+    return sum(width for _, width in schema)
+
+
+def rows_to_arrays(schema: Schema, rows: Sequence[Sequence[float]]) -> dict[str, np.ndarray]:
+    """Column arrays from rows: width-1 columns become (N,), wider ones (N, width)."""
+    width = flat_width(schema)
+    block = np.asarray(rows, dtype=np.float64).reshape(len(rows), width)
+    out: dict[str, np.ndarray] = {}
+    col = 0
+    for name, w in schema:
+        out[name] = block[:, col].copy() if w == 1 else block[:, col : col + w].copy()
+        col += w
+    return out
+
+
+class TraceRecorder:
+    """In-memory rows of one schema; ``take()`` hands over the rows recorded so far."""
+
+    __slots__ = ("schema", "_rows")
+
+    def __init__(self, schema: Schema) -> None:
+        self.schema = schema
+        self._rows: list[tuple[float, ...]] = []
+
+    def append(self, row: tuple[float, ...]) -> None:
+        self._rows.append(row)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def take(self) -> list[tuple[float, ...]]:
+        rows, self._rows = self._rows, []
+        return rows
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """All rows recorded so far (not consumed) as column arrays."""
+        return rows_to_arrays(self.schema, self._rows)
+
+
+def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class ChunkedTraceWriter:
+    """Writes a trace as numbered chunk files under ``<base>.chunks/``; finalise to ``<base>.npz``.
+
+    Not thread-safe by itself: one writer thread (or the main loop) calls ``write_chunk``.
+    """
+
+    def __init__(self, base: str | os.PathLike[str], schema: Schema, meta: dict[str, Any] | None = None) -> None:
+        self.base = Path(base)
+        self.schema = schema
+        self.dir = self.base.with_suffix(".chunks")
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for old in self.dir.glob("*.npz"):
+            old.unlink()
+        (self.dir / "schema.json").write_text(json.dumps({"schema": schema, "meta": meta or {}}))
+        self.index = 0
+
+    def write_chunk(self, rows: Sequence[Sequence[float]]) -> None:
+        if not rows:
+            return
+        _atomic_savez(self.dir / f"{self.index:06d}.npz", rows_to_arrays(self.schema, rows))
+        self.index += 1
+
+    def finalise(self, extra: dict[str, np.ndarray] | None = None) -> Path:
+        """Join all chunks into ``<base>.npz`` (atomic); the chunks stay as a record."""
+        arrays = load_chunks(self.dir)
+        if extra:
+            arrays.update(extra)
+        path = self.base.with_suffix(".npz")
+        _atomic_savez(path, arrays)
+        return path
+
+
+def load_chunks(directory: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Concatenate the chunks of a chunk directory, skipping a truncated or unreadable chunk."""
+    parts: list[dict[str, np.ndarray]] = []
+    for path in sorted(Path(directory).glob("[0-9]*.npz")):
+        try:
+            with np.load(path) as data:
+                parts.append({k: data[k] for k in data.files})
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError):
+            continue  # a chunk being written when the station died
+    if not parts:
+        return {}
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def load_trace(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """A trace from ``x.npz``, or from its chunk directory ``x.chunks`` when no npz exists."""
+    p = Path(path)
+    if p.is_dir() and p.suffix != ".chunks":
+        raise ValueError(f"{p} is a directory; pass a trace file (e.g. {p}/trace.npz)")
+    if p.suffix == ".chunks" or (not p.exists() and p.with_suffix(".chunks").is_dir()):
+        return load_chunks(p.with_suffix(".chunks"))
+    with np.load(p) as data:
+        return {k: data[k] for k in data.files}

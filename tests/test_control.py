@@ -1,0 +1,95 @@
+"""The laws as functions: identities, regularisation, robust terms, saturation, conditions."""
+
+import math
+
+import pytest
+
+from shared.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL, coriolis_matrix, gravity_torque, mass_matrix
+from shared.control import (
+    DelayedFiniteTimeLaw,
+    FiniteTimeLaw,
+    PDdLaw,
+    law2_stability,
+    regularised_power,
+    robust_disturbance,
+    robust_theta,
+    saturate,
+    signed_power,
+)
+
+
+def test_regularised_power_continuous_and_bounded_slope():
+    a, x0 = 0.5, 1e-3
+    inside, _ = regularised_power(x0 * (1 - 1e-12), 1.0, a, x0)
+    outside, _ = regularised_power(x0 * (1 + 1e-12), 1.0, a, x0)
+    assert inside == pytest.approx(outside, rel=1e-9)
+    assert inside == pytest.approx(x0**a, rel=1e-9)
+    _, slope0 = regularised_power(0.0, 1.0, a, x0)
+    assert slope0 == pytest.approx(x0 ** (a - 1))  # finite at e = 0
+    phi, dphi = regularised_power(-0.04, 2.0, a, x0)
+    assert phi == pytest.approx(-signed_power(0.04, a))
+    assert dphi == pytest.approx(a * 0.04 ** (a - 1) * 2.0)
+
+
+def test_robust_terms_bounded_by_their_gains():
+    big = robust_theta((3.0, -4.0, 0.0, 0.0, 0.0), 0.6, 0.1)
+    assert math.sqrt(sum(v * v for v in big)) == pytest.approx(0.6)
+    small = robust_theta((0.03, -0.04, 0.0, 0.0, 0.0), 0.6, 0.1)
+    assert small[0] == pytest.approx(-0.6 / 0.1 * 0.03)
+    assert math.hypot(*robust_disturbance((3.0, 4.0), 2.0, 0.05)) == pytest.approx(2.0)
+
+
+def test_law2_reduces_to_closed_loop_identity_with_exact_model():
+    """With Theta0 = Theta and no robust term, tau = M lam e' + C lam e + g - k_t s + k_d e' - k_s psi(s)^beta."""
+    th = REMOTE_ARM.theta
+    law = DelayedFiniteTimeLaw(th, gamma=0.0)
+    q, dq, e, de = (0.8, 0.4), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2)
+    out = law.step(q, dq, e, de, (0.0, 0.0))
+    m, c, g = mass_matrix(th, q), coriolis_matrix(th, q, dq), gravity_torque(th, q)
+    lam = law.lam
+    s = (dq[0] - lam * e[0], dq[1] - lam * e[1])
+    for i in range(2):
+        expected = (
+            lam * (m[i][0] * de[0] + m[i][1] * de[1])
+            + lam * (c[i][0] * e[0] + c[i][1] * e[1])
+            + g[i]
+            - law.k_t * s[i]
+            + law.k_d * de[i]
+            - law.k_s * signed_power(s[i], law.beta)
+        )
+        assert out.tau[i] == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    assert out.s == pytest.approx(s)
+
+
+def test_law1_sliding_variable_and_disturbance_estimate():
+    th = REMOTE_ARM.theta
+    law = FiniteTimeLaw(th, gamma=0.0, d=0.0)
+    w0 = (0.3, -0.1)
+    base = law.step((0.5, 0.5), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+    shifted = law.step((0.5, 0.5), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), w0)
+    # at rest with e = 0: s = 0, so tau = g(q) - w0 exactly
+    assert base.tau == pytest.approx(gravity_torque(th, (0.5, 0.5)))
+    assert shifted.tau == pytest.approx((base.tau[0] - w0[0], base.tau[1] - w0[1]))
+
+
+def test_pdd_is_gravity_compensated_coupling():
+    law = PDdLaw(REMOTE_THETA_NOMINAL, k_p=40.0, b=20.0)
+    q = (1.0, 0.2)
+    g = gravity_torque(REMOTE_THETA_NOMINAL, q)
+    out = law.step(q, (0.1, 0.0), (0.01, -0.02), (0.0, 0.0), (0.0, 0.0))
+    assert out.tau == pytest.approx((40 * 0.01 - 20 * 0.1 + g[0], 40 * -0.02 + g[1]))
+
+
+def test_saturation_per_joint_and_flag():
+    assert saturate((300.0, -300.0), (200.0, 100.0)) == (200.0, -100.0)
+    law = PDdLaw(REMOTE_THETA_NOMINAL, k_p=1e4, torque_limit=(50.0, 50.0))
+    out = law.step((0.0, 0.0), (0.0, 0.0), (1.0, -1.0), (0.0, 0.0), (0.0, 0.0))
+    assert out.saturated and max(abs(out.tau[0]), abs(out.tau[1])) <= 50.0
+
+
+def test_law2_stability_conditions():
+    law = DelayedFiniteTimeLaw(REMOTE_THETA_NOMINAL, lam=0.1, k_t=15.0, k_d=5.0)
+    ok = law2_stability(law, round_trip_bound=0.2, t_d_local=0.1, t_d_remote=0.1)
+    assert ok.satisfied and ok.bound == pytest.approx(0.1 * 15 * 0.2)
+    paper = law2_stability(DelayedFiniteTimeLaw(REMOTE_THETA_NOMINAL), round_trip_bound=1.16, t_d_local=0.55, t_d_remote=0.61)
+    assert not paper.satisfied  # sufficient only: the paper's own gains do not meet them
