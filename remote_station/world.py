@@ -390,7 +390,14 @@ class ArmWorld:
 
     @property
     def tau_e(self) -> Vec2:
-        """Torque the arm exerts on the environment (N m): ``tau_e = -J(q)^T F`` (eq. 1)."""
+        """Torque the arm exerts on the environment (N m): ``tau_e = -J(q)^T F`` (eq. 1).
+
+        ``J`` is the Jacobian of the end-effector point (the circle's centre) and ``F`` is
+        :attr:`contact_force`. The friction part of ``F`` acts on the circle's rim, ``ee_radius``
+        from that point, so the true joint load also holds its moment ``ee_radius * F_t`` on
+        both joints, which this (the paper's) definition leaves out: 0.06 N m for 3 N of
+        friction at the default 2 cm radius, zero on a frictionless or purely normal contact.
+        """
         fx, fy = self._force
         if fx == 0.0 and fy == 0.0:
             return (0.0, 0.0)

@@ -1,0 +1,336 @@
+"""Tests for remote_station/world.py: the pymunk arm against the Euler-Lagrange arm, and contact."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from remote_station.world import (
+    ArmWorld,
+    WallParams,
+    WorldParams,
+    from_config,
+    wall_params_from_config,
+    world_params_from_config,
+)
+from shared.arm import (
+    REMOTE_ARM,
+    ArmParams,
+    Vec2,
+    energy,
+    forward_kinematics,
+    gravity_torque,
+    integrate_rk4,
+    jacobian,
+    joint_torque_from_force,
+)
+from shared.config import ConfigError
+
+ARM = REMOTE_ARM
+DT = 1e-3  # s, the stations' control period
+WALL_X = 0.25  # m, the scenarios' wall (PAPER_NOTES)
+
+Policy = Callable[[Vec2, Vec2], Vec2]
+
+
+def _gravity(q: Vec2) -> Vec2:
+    return gravity_torque(ARM.theta, q, ARM.gravity)
+
+
+def _reference(q: Vec2, dq: Vec2, policy: Policy, steps: int, sub: int = 4) -> list[Vec2]:
+    """Euler-Lagrange arm by RK4 at DT / sub, torque held over each DT (as the world does)."""
+    out = []
+    h = DT / sub
+    for _ in range(steps):
+        tau = policy(q, dq)
+        for _ in range(sub):
+            q, dq = integrate_rk4(ARM, q, dq, tau, h)
+        out.append(q)
+    return out
+
+
+def _simulate(world: ArmWorld, policy: Policy, steps: int) -> list[Vec2]:
+    out = []
+    for _ in range(steps):
+        world.step(policy(world.q, world.dq), DT)
+        out.append(world.q)
+    return out
+
+
+def _push(force: Vec2, damping: float) -> Policy:
+    """Gravity compensation + J^T force at the end effector + joint damping (N m)."""
+
+    def policy(q: Vec2, dq: Vec2) -> Vec2:
+        g = _gravity(q)
+        f = joint_torque_from_force(ARM, q, force)
+        return (g[0] + f[0] - damping * dq[0], g[1] + f[1] - damping * dq[1])
+
+    return policy
+
+
+def _joint_gaps(world: ArmWorld) -> tuple[float, float]:
+    """Distance (m) between the two anchors of the base joint and of the elbow joint."""
+    b1, b2 = world.link1, world.link2
+    base = b1.local_to_world((-ARM.lc1, 0.0)).length
+    elbow = (b1.local_to_world((ARM.l1 - ARM.lc1, 0.0)) - b2.local_to_world((-ARM.lc2, 0.0)))
+    return base, elbow.length
+
+
+# -- construction and read-back ------------------------------------------------------------
+
+
+def test_initial_state_reads_back_in_model_convention() -> None:
+    q0, dq0 = (4.0, -2.5), (1.5, -0.7)  # q1 beyond pi: read back unwrapped
+    world = ArmWorld(ARM, q0, dq0, params=WorldParams())
+    assert world.q == pytest.approx(q0, abs=1e-12)
+    assert world.dq == pytest.approx(dq0, abs=1e-12)
+    _, ee = forward_kinematics(ARM, q0)
+    assert world.ee_position == pytest.approx(ee, abs=1e-12)
+    # centre-of-mass velocities consistent with dq0: the tip moves with J(q) dq
+    (j11, j12), (j21, j22) = jacobian(ARM, q0)
+    tip_v = world.link2.velocity_at_local_point((ARM.l2 - ARM.lc2, 0.0))
+    assert (tip_v.x, tip_v.y) == pytest.approx(
+        (j11 * dq0[0] + j12 * dq0[1], j21 * dq0[0] + j22 * dq0[1]), abs=1e-12
+    )
+    assert world.link1.mass == ARM.m1 and world.link2.moment == ARM.I2
+    assert world.contact_force == (0.0, 0.0) and not world.in_contact
+
+
+def test_angles_are_not_wrapped_over_full_turns() -> None:
+    world = ArmWorld(ARM, (0.0, 0.0), (0.0, 0.0), params=WorldParams(wall=None))
+    for _ in range(1500):  # spin link 1 with a large torque: several turns
+        world.step((60.0, 0.0), DT)
+    q1, _ = world.q
+    assert q1 > 2.0 * math.pi  # continuous, not folded back into [-pi, pi)
+
+
+# -- cross-validation against the Euler-Lagrange model -------------------------------------
+
+STARTS = [
+    ((1.0, 1.2), (0.0, 0.0)),  # the paper's q_r(0)
+    ((0.3, -0.5), (2.0, -1.0)),
+    ((-1.2, 0.8), (-1.0, 3.0)),
+]
+POLICIES: dict[str, Policy] = {
+    "gravity only": lambda q, dq: (0.0, 0.0),
+    "constant (5, -2) N m": lambda q, dq: (5.0, -2.0),
+    "95 % gravity compensation": lambda q, dq: (0.95 * _gravity(q)[0], 0.95 * _gravity(q)[1]),
+}
+
+
+@pytest.mark.parametrize("start", STARTS, ids=[str(s[0]) for s in STARTS])
+@pytest.mark.parametrize("name", list(POLICIES))
+@pytest.mark.parametrize("wall", [None, WallParams(x=5.0)], ids=["no wall", "wall out of reach"])
+def test_pymunk_arm_follows_euler_lagrange_arm(
+    start: tuple[Vec2, Vec2], name: str, wall: WallParams | None
+) -> None:
+    q0, dq0 = start
+    policy = POLICIES[name]
+    steps = 500  # 0.5 s at 1 kHz
+    world = ArmWorld(ARM, q0, dq0, params=WorldParams(wall=wall))
+    ref = _reference(q0, dq0, policy, steps)
+    sim = []
+    for _ in range(steps):
+        world.step(policy(world.q, world.dq), DT)
+        sim.append(world.q)
+        assert world.contact_force == (0.0, 0.0)  # exactly zero in free motion
+        assert world.tau_e == (0.0, 0.0)
+        assert not world.in_contact and world.contact_point is None
+        assert world.penetration == 0.0
+    worst = max(max(abs(a[0] - b[0]), abs(a[1] - b[1])) for a, b in zip(ref, sim, strict=True))
+    assert worst < 0.01, f"{name} from {q0}: max |q_pymunk - q_model| = {worst:.4f} rad"
+
+
+def test_free_swing_conserves_energy_and_keeps_joints_together() -> None:
+    world = ArmWorld(ARM, (1.0, 1.2), (3.0, -4.0), params=WorldParams())
+    e0 = energy(ARM, world.q, world.dq)
+    worst_e = worst_gap = 0.0
+    for _ in range(2000):  # 2 s, fast swings through q2 = 0
+        world.step((0.0, 0.0), DT)
+        worst_e = max(worst_e, abs(energy(ARM, world.q, world.dq) - e0))
+        worst_gap = max(worst_gap, *_joint_gaps(world))
+    assert worst_e < 0.01 * abs(e0)
+    assert worst_gap < 2e-4  # m
+
+
+def test_more_substeps_track_the_model_more_closely() -> None:
+    q0, dq0 = (1.0, 1.2), (0.0, 0.0)
+    policy = POLICIES["gravity only"]
+    ref = _reference(q0, dq0, policy, 500)
+    errors = []
+    for n in (1, 2, 4):
+        sim = _simulate(ArmWorld(ARM, q0, dq0, params=WorldParams(substeps=n)), policy, 500)
+        errors.append(max(abs(a[0] - b[0]) + abs(a[1] - b[1]) for a, b in zip(ref, sim, strict=True)))
+    assert errors[0] > errors[1] > errors[2]
+
+
+# -- contact ---------------------------------------------------------------------------------
+
+
+def _pressed_world(force: Vec2, *, friction: float = 0.3, seconds: float = 2.0,
+                   substeps: int = 2) -> tuple[ArmWorld, Vec2, float]:
+    """Arm pushed into the wall at WALL_X; returns the world, the last torque, max penetration."""
+    q0 = (0.9, 1.2)
+    _, ee = forward_kinematics(ARM, q0)
+    params = WorldParams(substeps=substeps, wall=WallParams(x=WALL_X, friction=friction))
+    assert ee[0] + params.ee_radius < WALL_X  # starts clear of the wall
+    world = ArmWorld(ARM, q0, params=params)
+    policy = _push(force, damping=3.0)
+    tau: Vec2 = (0.0, 0.0)
+    worst_pen = 0.0
+    for _ in range(round(seconds / DT)):
+        tau = policy(world.q, world.dq)
+        world.step(tau, DT)
+        worst_pen = max(worst_pen, world.penetration)
+    return world, tau, worst_pen
+
+
+@pytest.mark.parametrize("force", [(20.0, 0.0), (20.0, 3.0), (150.0, 0.0)])
+def test_static_contact_balances_the_applied_torque(force: Vec2) -> None:
+    world, tau, worst_pen = _pressed_world(force)
+    assert world.in_contact
+    assert max(abs(v) for v in world.dq) < 1e-6  # settled
+    assert 0.0 <= world.penetration < 5e-3 and worst_pen < 5e-3
+    # At rest M q'' + C q' = 0, so eq. 1 gives tau_e = tau - g(q). (With a tangential push the
+    # friction acts on the rim of the end-effector circle; its moment, left out of
+    # tau_e = -J^T F, makes the (20, 3) N case agree to ~0.3 % rather than to rounding.)
+    g = _gravity(world.q)
+    net = (tau[0] - g[0], tau[1] - g[1])
+    te = world.tau_e
+    assert math.hypot(te[0] - net[0], te[1] - net[1]) <= 0.05 * math.hypot(*net)
+    assert te == pytest.approx(joint_torque_from_force(ARM, world.q, force), rel=0.05)
+    # the wall pushes back along -x with the normal load; friction holds the tangential part
+    fx, fy = world.contact_force
+    assert fx < 0.0
+    assert (fx, fy) == pytest.approx((-force[0], -force[1]), rel=0.05, abs=0.05)
+    assert te == pytest.approx(
+        tuple(-v for v in joint_torque_from_force(ARM, world.q, world.contact_force))
+    )
+    # geometry: end effector resting on the face, contact point on the face
+    assert world.ee_position[0] == pytest.approx(WALL_X - world.params.ee_radius, abs=5e-3)
+    point = world.contact_point
+    assert point is not None
+    assert point == pytest.approx((WALL_X, world.ee_position[1]), abs=1e-9)
+
+
+def test_contact_starts_and_ends_with_the_push() -> None:
+    wall = WallParams(x=WALL_X)
+    world = ArmWorld(ARM, (0.9, 1.2), params=WorldParams(wall=wall))
+    touched_at = None
+    for k in range(1000):
+        world.step(_push((20.0, 0.0), 3.0)(world.q, world.dq), DT)
+        if touched_at is None:
+            if world.in_contact:
+                touched_at = k
+            else:
+                assert world.contact_force == (0.0, 0.0)  # exactly zero before the impact
+    assert touched_at is not None and world.contact_force[0] < 0.0
+    for _ in range(300):  # pull away: the contact must end and the force be exactly zero again
+        world.step(_push((-20.0, 0.0), 3.0)(world.q, world.dq), DT)
+    assert not world.in_contact
+    assert world.contact_force == (0.0, 0.0) and world.tau_e == (0.0, 0.0)
+    assert world.contact_point is None and world.penetration == 0.0
+    assert world.ee_position[0] < WALL_X - world.params.ee_radius
+
+
+def test_friction_too_small_lets_the_end_effector_slide() -> None:
+    stuck, _, _ = _pressed_world((20.0, 8.0), friction=0.6, seconds=1.0)
+    slid, _, _ = _pressed_world((20.0, 8.0), friction=0.2, seconds=1.0)
+    assert max(abs(v) for v in stuck.dq) < 1e-6
+    assert abs(slid.contact_force[1]) == pytest.approx(0.2 * abs(slid.contact_force[0]), rel=0.05)
+    assert slid.ee_position[1] > stuck.ee_position[1] + 0.01  # moved up along the wall
+
+
+def test_same_inputs_give_identical_trajectories() -> None:
+    def run() -> list[tuple[Vec2, Vec2, Vec2]]:
+        world = ArmWorld(ARM, (0.9, 1.2), (0.5, -0.2),
+                         params=WorldParams(wall=WallParams(x=WALL_X)))
+        out = []
+        for k in range(800):
+            force = (60.0, 5.0 * math.sin(0.02 * k))
+            world.step(_push(force, 1.0)(world.q, world.dq), DT)
+            out.append((world.q, world.dq, world.contact_force))
+        return out
+
+    first, second = run(), run()
+    assert first == second
+    assert any(f != (0.0, 0.0) for _, _, f in first)  # the run did include contact
+
+
+# -- parameters and configuration ------------------------------------------------------------
+
+
+def test_defaults_and_validation() -> None:
+    p = WorldParams()
+    assert p.substeps >= 1 and p.ee_radius == 0.02 and p.wall is None
+    w = WallParams(x=0.25)
+    assert (w.friction, w.elasticity, w.y_min, w.y_max) == (0.3, 0.0, -2.0, 2.0)
+    for bad in ({"substeps": 0}, {"ee_radius": 0.0}, {"iterations": 0},
+                {"collision_slop": -1.0}, {"joint_error_rate": 0.0},
+                {"collision_error_rate": math.inf}, {"joint_max_bias": 0.0}):
+        with pytest.raises(ValueError):
+            WorldParams(**bad)  # type: ignore[arg-type]
+    for bad_wall in ({"friction": -0.1}, {"elasticity": 1.5}, {"y_min": 1.0, "y_max": 1.0},
+                     {"x": math.nan}):
+        with pytest.raises(ValueError):
+            WallParams(**{"x": 0.25, **bad_wall})  # type: ignore[arg-type]
+    world = ArmWorld(ARM, (1.0, 1.2), params=p)
+    for dt in (0.0, -1e-3, math.nan, math.inf):
+        with pytest.raises(ValueError):
+            world.step((0.0, 0.0), dt)
+    with pytest.raises(ValueError):
+        ArmWorld(ARM, (math.nan, 0.0), params=p)
+
+
+def test_gravity_comes_from_the_arm_parameters() -> None:
+    arm = ArmParams.uniform_links(m=(1.8, 1.6), inertia=(0.35, 0.33), length=(0.8, 0.6),
+                                  gravity=0.0)
+    world = ArmWorld(arm, (1.0, 1.2), params=WorldParams())
+    for _ in range(200):
+        world.step((0.0, 0.0), DT)
+    assert world.q == pytest.approx((1.0, 1.2), abs=1e-9)
+
+
+def test_from_config_nested_and_separate_wall() -> None:
+    doc: dict[str, Any] = {"remote": {"world": {"substeps": 3, "ee_radius": 0.03,
+                                "wall": {"x": 0.3, "friction": 0.5}}},
+           "wall": {"x": 0.25, "elasticity": 0.2}}
+    world = from_config(doc["remote"]["world"], "remote.world", ARM, (1.0, 1.2))
+    assert world.params.substeps == 3 and world.params.ee_radius == 0.03
+    assert world.params.wall == WallParams(x=0.3, friction=0.5)
+    params = world_params_from_config({}, "remote.world", wall_table=doc["wall"])
+    assert params.wall == WallParams(x=0.25, elasticity=0.2)
+    assert params.substeps == WorldParams().substeps
+    assert world_params_from_config({}, "remote.world").wall is None
+    assert wall_params_from_config({"x": 0.1}, "wall") == WallParams(x=0.1)
+    world = ArmWorld.from_config({"joint_max_bias": math.inf}, "w", ARM, (0.0, 0.0))
+    assert world.params.joint_max_bias == math.inf
+
+
+@pytest.mark.parametrize(
+    ("table", "wall", "field"),
+    [
+        ({"substeps": 0}, None, "remote.world.substeps"),
+        ({"substeps": 1.5}, None, "remote.world.substeps"),
+        ({"ee_radius": 0.0}, None, "remote.world.ee_radius"),
+        ({"stiffness": 1.0}, None, "remote.world.stiffness"),
+        ({"joint_error_rate": -1.0}, None, "remote.world.joint_error_rate"),
+        ({"wall": {"friction": 0.3}}, None, "remote.world.wall.x"),
+        ({"wall": {"x": "far"}}, None, "remote.world.wall.x"),
+        ({"wall": 0.25}, None, "remote.world.wall"),
+        ({}, {"x": 0.25, "friction": -1.0}, "wall.friction"),
+        ({}, {"x": 0.25, "elasticity": 2.0}, "wall.elasticity"),
+        ({}, {"x": 0.25, "y_min": 1.0, "y_max": 0.0}, "wall.y_max"),
+        ({}, {"x": 0.25, "height": 1.0}, "wall.height"),
+        ({"wall": {"x": 0.25}}, {"x": 0.25}, "remote.world.wall"),
+    ],
+)
+def test_config_errors_name_the_field(
+    table: dict[str, Any], wall: dict[str, Any] | None, field: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        from_config(table, "remote.world", ARM, (1.0, 1.2), wall_table=wall)
+    assert info.value.field == field
