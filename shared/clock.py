@@ -1,0 +1,121 @@
+"""Clock-offset estimation from NTP-style ping-pong samples (pure math, no I/O).
+
+The client sends a PING at ``t0`` (its clock); the server receives it at ``t1`` and answers
+at ``t2`` (server clock); the client receives the PONG at ``t3`` (its clock). With a true
+offset ``theta`` (``server = client + theta``) and one-way delays ``d_fwd``, ``d_back`` >= 0:
+
+    offset = ((t1 - t0) + (t2 - t3)) / 2 = theta + (d_fwd - d_back) / 2
+    delay  = (t3 - t0) - (t2 - t1)       = d_fwd + d_back
+
+so every sample satisfies ``|offset - theta| <= delay / 2``: low-delay samples are the
+trustworthy ones. Positive offset: the server's clock is ahead of the client's.
+
+The clocks are the stations' monotonic clocks (seconds). The estimator assumes the offset is
+constant over its window; two hosts' monotonic clocks drift by some ppm, which over a window
+of 64 samples at a few Hz is tens of microseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from shared.wire import ClockMsg
+
+
+@dataclass(frozen=True, slots=True)
+class ClockSample:
+    """One ping-pong exchange.
+
+    Attributes:
+        t0: client send time, client clock [s].
+        t1: server receive time, server clock [s].
+        t2: server send time, server clock [s].
+        t3: client receive time, client clock [s].
+    """
+
+    t0: float
+    t1: float
+    t2: float
+    t3: float
+
+    @property
+    def offset(self) -> float:
+        """Estimated ``server - client`` clock offset [s]: ``((t1 - t0) + (t2 - t3)) / 2``."""
+        return ((self.t1 - self.t0) + (self.t2 - self.t3)) * 0.5
+
+    @property
+    def delay(self) -> float:
+        """Round-trip network delay [s], server processing excluded: ``(t3-t0) - (t2-t1)``."""
+        return (self.t3 - self.t0) - (self.t2 - self.t1)
+
+    @classmethod
+    def from_pong(cls, pong: ClockMsg, t3: float) -> ClockSample:
+        """The sample from a received PONG (which echoes ``t0``) and its arrival time ``t3``
+        [s, client clock]."""
+        return cls(pong.t0, pong.t1, pong.t2, t3)
+
+
+class OffsetEstimator:
+    """Clock offset from the best of the recent ping-pong samples.
+
+    Keeps the last ``window`` valid samples. The estimate is the median offset of the
+    ``keep`` samples with the lowest round-trip delay (the median resists the odd sample
+    whose low delay hides a strong asymmetry).
+
+    Uncertainty: every sample ``i`` in the window bounds the true offset to
+    ``|offset_i - theta| <= delay_i / 2``, so for the estimate ``m``
+    ``|m - theta| <= |m - offset_i| + delay_i / 2`` for every ``i``; the uncertainty is the
+    smallest of these bounds. This is a guaranteed bound (given non-negative one-way delays
+    and a constant offset over the window), never looser than ``min_delay / 2 + spread`` of
+    the kept offsets, and often much tighter. (The heuristic ``min_delay / 2 + spread / 2``
+    is not a bound: kept samples with delays 0, D, D and offsets theta, theta + D/2,
+    theta + D/2 give a median D/2 off but a heuristic of D/4.)
+    """
+
+    __slots__ = ("window", "keep", "_samples")
+
+    def __init__(self, window: int = 64, keep: int = 8) -> None:
+        """
+        Args:
+            window: number of most recent samples considered (>= 1).
+            keep: number of lowest-delay samples whose offsets are averaged by median
+                (1 <= keep <= window).
+        """
+        if window < 1 or not 1 <= keep <= window:
+            raise ValueError(f"need window >= 1 and 1 <= keep <= window, got {window}, {keep}")
+        self.window = window
+        self.keep = keep
+        self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (delay, offset)
+
+    def __len__(self) -> int:
+        return len(self._samples)
+
+    def reset(self) -> None:
+        """Forget all samples (e.g. when the peer restarted: new epoch, new clock)."""
+        self._samples.clear()
+
+    def add(self, sample: ClockSample) -> bool:
+        """Add one exchange. Returns False (and ignores it) if its times are not finite or
+        its delay is negative (inconsistent times)."""
+        delay = sample.delay
+        offset = sample.offset
+        if not (math.isfinite(delay) and math.isfinite(offset) and delay >= 0.0):
+            return False
+        self._samples.append((delay, offset))
+        return True
+
+    def estimate(self) -> tuple[float, float] | None:
+        """``(offset_s, uncertainty_s)``: ``server = client + offset_s``, with the true offset
+        within ``offset_s +- uncertainty_s``; None before the first sample."""
+        samples = self._samples
+        if not samples:
+            return None
+        kept = sorted(samples)[: self.keep]
+        offsets = sorted(o for _, o in kept)
+        n = len(offsets)
+        mid = n // 2
+        m = offsets[mid] if n % 2 else 0.5 * (offsets[mid - 1] + offsets[mid])
+        uncertainty = min(abs(m - o) + 0.5 * d for d, o in samples)
+        return m, uncertainty
