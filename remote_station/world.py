@@ -44,7 +44,7 @@ contact tests in ``tests/test_world.py`` and the costs from ``tools/bench_world.
   error left after one second). pymunk's default, ``0.9**60``, i.e. a rate of 6.3/s, let the
   joints stretch by ~1-2 mm in fast swings and the stretched joints lost 4-12 % of the
   energy in 10 s of free swing. ``joint_error_rate = 500`` /s (22 % of the error per 0.5 ms
-  substep) keeps the joint gaps below ~0.05 mm and the energy within 0.25 %; rates above
+  substep) keeps the joint gaps to a few hundredths of a mm and the energy within 0.25 %; rates above
   ~745 /s underflow ``exp`` and mean full correction in every substep (still stable here).
   ``joint_max_bias`` (m/s) caps the correction speed; unbounded as in pymunk.
 * Contact: ``collision_slop = 2e-4`` m is the overlap pymunk tolerates without pushing the
