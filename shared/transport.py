@@ -82,8 +82,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: All of a session's runtime pools handed over to one ``app`` worker thread (FIELD_NOTES:
 #: loopback RTT p50 ~300 -> ~250 us, p99 ~3-4 ms -> ~0.8 ms on a 2-vCPU VM).
 LOW_LATENCY_RUNTIME = (
-    "(rx:(handover:app),tx:(handover:app),acc:(handover:app),"
-    "net:(handover:app),app:(worker_threads:1))"
+    "(rx:(handover:app),tx:(handover:app),acc:(handover:app),net:(handover:app),app:(worker_threads:1))"
 )
 
 _PRIORITIES: dict[str, zenoh.Priority] = {
@@ -223,9 +222,7 @@ def validate_endpoint(endpoint: str, *, field_name: str, listen: bool) -> str:
         raise ConfigError(field_name, f"endpoint must be a string, got {type(endpoint).__name__}")
     m = _ENDPOINT_RE.match(endpoint)
     if m is None:
-        raise ConfigError(
-            field_name, f"endpoint {endpoint!r} is not of the form proto/address:port"
-        )
+        raise ConfigError(field_name, f"endpoint {endpoint!r} is not of the form proto/address:port")
     proto, rest = m.group("proto"), m.group("rest")
     if proto not in _IP_PROTOCOLS:
         return endpoint
@@ -233,8 +230,7 @@ def validate_endpoint(endpoint: str, *, field_name: str, listen: bool) -> str:
     if hp is None:
         raise ConfigError(
             field_name,
-            f"endpoint {endpoint!r}: expected {proto}/address:port "
-            "(IPv6 addresses in brackets, e.g. tcp/[::1]:7447)",
+            f"endpoint {endpoint!r}: expected {proto}/address:port (IPv6 addresses in brackets, e.g. tcp/[::1]:7447)",
         )
     port = int(hp.group("port"))
     if port > 65535 or (port == 0 and not listen):
@@ -268,6 +264,13 @@ class TransportConfig:
     """``connect/retry/period_max_ms``: longest wait between reconnect attempts [ms]."""
     lease_ms: int | None = None
     """``transport/link/tx/lease`` [ms]: how soon a frozen peer is declared dead (10 s default)."""
+    tx_queue_real_time: int | None = None
+    """``transport/link/tx/queue/size/real_time`` [batches, 1-16; zenoh: 2]. With
+    ``express=True`` every put is one batch, so a transmit stall longer than this many
+    messages (plus ``wait_before_drop_us``) drops the newest puts."""
+    wait_before_drop_us: int | None = None
+    """``.../congestion_control/drop/wait_before_drop`` [us; zenoh: 1000]: how long a put
+    may wait for queue space before its message is dropped (bounds the time ``put`` takes)."""
     low_latency_runtime: bool = False
     """Merge Zenoh's runtime pools into one thread (:data:`LOW_LATENCY_RUNTIME`)."""
     root_ca: str | None = None
@@ -303,12 +306,7 @@ def validate_transport_config(cfg: TransportConfig) -> None:
         validate_endpoint(ep, field_name=f"transport.connect[{i}]", listen=False)
     for i, ep in enumerate(cfg.listen):
         validate_endpoint(ep, field_name=f"transport.listen[{i}]", listen=True)
-    if (
-        cfg.mode == "client"
-        and not cfg.connect
-        and not cfg.config_file
-        and not (cfg.multicast_scouting)
-    ):
+    if cfg.mode == "client" and not cfg.connect and not cfg.config_file and not (cfg.multicast_scouting):
         raise ConfigError("transport.connect", "client mode needs a router endpoint to connect to")
     for name in ("retry_period_init_ms", "retry_period_max_ms"):
         value = getattr(cfg, name)
@@ -318,6 +316,14 @@ def validate_transport_config(cfg: TransportConfig) -> None:
         raise ConfigError("transport.retry_period_max_ms", "must be >= retry_period_init_ms")
     if cfg.lease_ms is not None and (isinstance(cfg.lease_ms, bool) or cfg.lease_ms <= 0):
         raise ConfigError("transport.lease_ms", f"must be a positive integer, got {cfg.lease_ms}")
+    if cfg.tx_queue_real_time is not None and not (
+        isinstance(cfg.tx_queue_real_time, int) and 1 <= cfg.tx_queue_real_time <= 16
+    ):
+        raise ConfigError("transport.tx_queue_real_time", "must be an integer in 1..16")
+    if cfg.wait_before_drop_us is not None and not (
+        isinstance(cfg.wait_before_drop_us, int) and cfg.wait_before_drop_us >= 0
+    ):
+        raise ConfigError("transport.wait_before_drop_us", "must be a non-negative integer")
     if (cfg.cert is None) != (cfg.key is None):
         raise ConfigError("transport.tls", "cert and key must be given together")
     if cfg.enable_mtls and (cfg.cert is None or cfg.root_ca is None):
@@ -380,6 +386,14 @@ def build_zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     _insert(config, "scouting/multicast/enabled", cfg.multicast_scouting)
     if cfg.lease_ms is not None:
         _insert(config, "transport/link/tx/lease", cfg.lease_ms)
+    if cfg.tx_queue_real_time is not None:
+        _insert(config, "transport/link/tx/queue/size/real_time", cfg.tx_queue_real_time)
+    if cfg.wait_before_drop_us is not None:
+        _insert(
+            config,
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+            cfg.wait_before_drop_us,
+        )
     for key, value in tls_section(cfg).items():
         _insert(config, f"transport/link/tls/{key}", value)
     if cfg.access_control is not None:
@@ -549,9 +563,7 @@ class TransportLike(Protocol):
     @property
     def is_open(self) -> bool: ...
 
-    def publisher(
-        self, key: str, *, priority: str = "real_time", express: bool = True
-    ) -> Publisher: ...
+    def publisher(self, key: str, *, priority: str = "real_time", express: bool = True) -> Publisher: ...
 
     def subscribe(self, key: str, capacity: int = 256) -> Inbox: ...
 
@@ -762,9 +774,7 @@ class Transport:
         return self._session
 
     # data -----------------------------------------------------------------------------------
-    def publisher(
-        self, key: str, *, priority: str = "real_time", express: bool = True
-    ) -> _ZenohPublisher:
+    def publisher(self, key: str, *, priority: str = "real_time", express: bool = True) -> _ZenohPublisher:
         """A non-blocking publisher: ``CongestionControl.DROP``, ``priority``, ``express``."""
         _check_priority(priority)
         pub = self.session.declare_publisher(
@@ -795,9 +805,7 @@ class Transport:
     def watch_liveliness(self, key: str, *, capacity: int = 256) -> _ZenohLivelinessWatch:
         """Watch tokens matching ``key`` (existing ones included: ``history=True``)."""
         _check_capacity(capacity)
-        sub = self.session.liveliness().declare_subscriber(
-            key, zenoh.handlers.RingChannel(capacity), history=True
-        )
+        sub = self.session.liveliness().declare_subscriber(key, zenoh.handlers.RingChannel(capacity), history=True)
         watch = _ZenohLivelinessWatch(key, sub)
         self._owned.append(watch)
         return watch
@@ -1001,9 +1009,7 @@ class MemoryTransport:
         if not self._open:
             raise TransportClosedError("transport is not open")
 
-    def publisher(
-        self, key: str, *, priority: str = "real_time", express: bool = True
-    ) -> _MemoryPublisher:
+    def publisher(self, key: str, *, priority: str = "real_time", express: bool = True) -> _MemoryPublisher:
         _check_priority(priority)
         self._require_open()
         pub = _MemoryPublisher(key, self)
