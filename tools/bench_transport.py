@@ -1,0 +1,383 @@
+"""``teleop-bench-transport``: loopback round trip, raw UDP vs Zenoh, paced like the control tick.
+
+For each variant a pair of fresh processes is started (Zenoh reads ``ZENOH_RUNTIME`` once per
+process, so the runtime variants cannot share one): an echo server and a pinger. The pinger
+sends one message every tick (default 1 kHz, sleep until ~100 us before the deadline, then
+spin) and a receiver thread, blocked in the transport's receive call, stamps each echo::
+
+    udp           raw UDP datagrams, blocking recv
+    zenoh         shared.transport.Transport, peer over tcp/127.0.0.1, default runtime
+    zenoh-lowlat  the same with the merged runtime (ZENOH_RUNTIME=LOW_LATENCY_RUNTIME)
+
+Variants run back to back within one invocation (``--rounds`` repeats the cycle, so the
+figures interleave over time), beside an idle pacing probe run by this process before each
+round: on a VM whose vCPUs stall, compare the probe's p99 with the round trips' p99.
+
+Usage::
+
+    python -m tools.bench_transport [--seconds 5] [--rate 1000] [--rounds 1] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+VARIANTS = ("udp", "zenoh", "zenoh-lowlat")
+PING_KEY = "bench/transport/ping"
+PONG_KEY = "bench/transport/pong"
+_HEADER = struct.Struct("<QQ")  # sequence, send time [ns, perf_counter_ns]
+SPIN_S = 100e-6
+
+
+# --------------------------------------------------------------------------------------------
+# Pacing and statistics
+# --------------------------------------------------------------------------------------------
+
+
+def wait_until(deadline: float) -> float:
+    """Sleep until ~100 us before ``deadline`` (perf_counter s), spin the rest; return lateness."""
+    remaining = deadline - time.perf_counter() - SPIN_S
+    if remaining > 0:
+        time.sleep(remaining)
+    # Pure spin (holds the GIL for <= ~100 us; time.sleep(0) would cost the 50 us timer slack)
+    while (now := time.perf_counter()) < deadline:
+        pass
+    return now - deadline
+
+
+def percentiles_us(samples_ns: Sequence[int] | Sequence[float], scale: float = 1e-3) -> dict:
+    """p50 / p99 / p99.9 / max of ``samples`` in microseconds (``scale`` converts to us)."""
+    if not samples_ns:
+        return {"n": 0, "p50": None, "p99": None, "p999": None, "max": None}
+    s = sorted(samples_ns)
+    n = len(s)
+
+    def q(p: float) -> float:
+        return round(s[min(n - 1, int(p * n))] * scale, 1)
+
+    return {"n": n, "p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": round(s[-1] * scale, 1)}
+
+
+def idle_probe(seconds: float, rate: float) -> dict:
+    """The pinger's pacing loop with no I/O: lateness of each wake-up [us]."""
+    period = 1.0 / rate
+    n = max(1, int(seconds * rate))
+    late: list[float] = []
+    t0 = time.perf_counter() + period
+    for k in range(n):
+        late.append(wait_until(t0 + k * period))
+    return percentiles_us(late, scale=1e6)
+
+
+# --------------------------------------------------------------------------------------------
+# Echo servers (child processes)
+# --------------------------------------------------------------------------------------------
+
+
+def echo_udp(port: int) -> None:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    print(f"ready {sock.getsockname()[1]}", flush=True)
+    while True:
+        data, addr = sock.recvfrom(65535)
+        sock.sendto(data, addr)
+
+
+def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None):
+    from shared.transport import Transport, TransportConfig
+
+    cfg = TransportConfig(
+        listen=(listen,) if listen else (),
+        connect=(connect,) if connect else (),
+        session="bench",
+        low_latency_runtime=variant == "zenoh-lowlat",
+    )
+    return Transport(cfg)
+
+
+def echo_zenoh(variant: str, port: int) -> None:
+    import zenoh
+
+    t = _zenoh_transport(variant, listen=f"tcp/127.0.0.1:{port}")
+    t.open()
+    pub = t.publisher(PONG_KEY)
+    sub = t.session.declare_subscriber(PING_KEY, zenoh.handlers.FifoChannel(4096))
+    print(f"ready {port}", flush=True)
+    while True:
+        sample = sub.recv()  # blocks with the GIL released
+        pub.put(sample.payload.to_bytes())
+
+
+# --------------------------------------------------------------------------------------------
+# Pinger (child process)
+# --------------------------------------------------------------------------------------------
+
+
+def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, warmup: float) -> dict:
+    period = 1.0 / rate
+    n_warm = int(warmup * rate)
+    n = n_warm + int(seconds * rate)
+    recv_ns = [0] * n
+    sent_ns = [0] * n
+    pad = b"\0" * max(0, size - _HEADER.size)
+
+    def record(payload: bytes) -> None:
+        now = time.perf_counter_ns()
+        seq, _t = _HEADER.unpack_from(payload)
+        if 0 <= seq < n and recv_ns[seq] == 0:
+            recv_ns[seq] = now
+
+    if variant == "udp":
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.connect(("127.0.0.1", port))
+
+        def rx_udp() -> None:
+            try:
+                while True:
+                    record(sock.recv(65535))
+            except OSError:
+                return
+
+        send = sock.send
+        rx = threading.Thread(target=rx_udp, daemon=True)
+        closer = sock.close
+    else:
+        import zenoh
+
+        t = _zenoh_transport(variant, connect=f"tcp/127.0.0.1:{port}")
+        t.open()
+        pub = t.publisher(PING_KEY)
+        sub = t.session.declare_subscriber(PONG_KEY, zenoh.handlers.FifoChannel(4096))
+        end = time.monotonic() + 5.0
+        while not pub.matching and time.monotonic() < end:
+            time.sleep(0.001)
+        if not pub.matching:
+            raise RuntimeError("echo server never matched")
+
+        def rx_zenoh() -> None:
+            try:
+                while True:
+                    record(sub.recv().payload.to_bytes())
+            except Exception:  # zenoh.ZError once the session closes
+                return
+
+        send = pub.put
+        rx = threading.Thread(target=rx_zenoh, daemon=True)
+        closer = t.close
+    rx.start()
+
+    late: list[float] = []
+    t0 = time.perf_counter() + 0.01
+    for k in range(n):
+        late.append(wait_until(t0 + k * period))
+        now = time.perf_counter_ns()
+        sent_ns[k] = now
+        send(_HEADER.pack(k, now) + pad)
+    time.sleep(0.2)  # grace for the last replies
+    closer()
+
+    rtt = [recv_ns[k] - sent_ns[k] for k in range(n_warm, n) if recv_ns[k]]
+    lost = (n - n_warm) - len(rtt)
+    return {
+        "variant": variant,
+        "rtt_ns": rtt,
+        "lost": lost,
+        "sent": n - n_warm,
+        "pacing_late_us": percentiles_us(late[n_warm:], scale=1e6),
+        "runtime": os.environ.get("ZENOH_RUNTIME", ""),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Orchestration
+# --------------------------------------------------------------------------------------------
+
+
+def _free_tcp_port(start: int) -> int:
+    for port in range(start, start + 200):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free TCP port from {start}")
+
+
+def _child(args: list[str]) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "tools.bench_transport", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+
+
+def run_variant(variant: str, *, seconds: float, rate: float, size: int, port_base: int) -> dict:
+    port = 0 if variant == "udp" else _free_tcp_port(port_base)
+    echo = _child(["--role", "echo", "--variant", variant, "--port", str(port)])
+    try:
+        assert echo.stdout is not None
+        line = echo.stdout.readline().split()
+        if not line or line[0] != "ready":
+            raise RuntimeError(f"{variant} echo server did not start")
+        port = int(line[1])
+        pinger = _child(
+            [
+                "--role", "ping", "--variant", variant, "--port", str(port),
+                "--seconds", str(seconds), "--rate", str(rate), "--size", str(size),
+            ]
+        )  # fmt: skip
+        out, _ = pinger.communicate(timeout=seconds + 30)
+        if pinger.returncode != 0:
+            raise RuntimeError(f"{variant} pinger failed (exit {pinger.returncode})")
+        return json.loads(out.strip().splitlines()[-1])
+    finally:
+        echo.terminate()
+        try:
+            echo.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            echo.kill()
+            echo.wait()
+
+
+def summarise(results: dict[str, list[dict]], probes: list[dict]) -> dict:
+    summary: dict[str, Any] = {"variants": {}, "idle_probe_late_us": probes}
+    for variant, runs in results.items():
+        rtt = [x for r in runs for x in r["rtt_ns"]]
+        stats = percentiles_us(rtt)
+        summary["variants"][variant] = {
+            "rtt_us": stats,
+            "one_way_us": {k: (round(v / 2, 1) if isinstance(v, float) else v) for k, v in stats.items()},
+            "lost": sum(r["lost"] for r in runs),
+            "sent": sum(r["sent"] for r in runs),
+            "pacing_late_us": [r["pacing_late_us"] for r in runs],
+        }
+    udp = summary["variants"].get("udp")
+    ratios = {}
+    for variant, v in summary["variants"].items():
+        if variant == "udp" or udp is None or not udp["rtt_us"]["n"] or not v["rtt_us"]["n"]:
+            continue
+        ratios[variant] = {q: round(v["rtt_us"][q] / udp["rtt_us"][q], 1) for q in ("p50", "p99", "p999", "max")}
+    summary["ratio_to_udp"] = ratios
+    return summary
+
+
+def print_table(summary: dict, *, seconds: float, rate: float, size: int, rounds: int) -> None:
+    load = summary.get("params", {}).get("loadavg_before")
+    print(f"loopback round trip, {rate:g} Hz, {size} B, {seconds:g} s x {rounds} round(s)")
+    if load:
+        print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    for i, p in enumerate(summary["idle_probe_late_us"]):
+        print(f"idle probe before round {i + 1}: late p50 {p['p50']} p99 {p['p99']} max {p['max']} us")
+    head = (
+        f"{'variant':<13} {'n':>6} {'lost':>5} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}"
+        f" {'1-way p50':>9} {'1-way p99':>9} {'pace p99':>8}"
+    )
+    print(head)
+    print("-" * len(head))
+    for variant, v in summary["variants"].items():
+        r = {k: ("-" if x is None else x) for k, x in v["rtt_us"].items()}
+        o = {k: ("-" if x is None else x) for k, x in v["one_way_us"].items()}
+        pace = max((p["p99"] or 0.0) for p in v["pacing_late_us"])
+        print(
+            f"{variant:<13} {r['n']:>6} {v['lost']:>5} {r['p50']:>8} {r['p99']:>8} {r['p999']:>8}"
+            f" {r['max']:>8} {o['p50']:>9} {o['p99']:>9} {pace:>8}"
+        )
+    print("(round trip and one-way = RTT/2 in us; 'pace p99' = pinger's own wake-up lateness)")
+    for variant, q in summary["ratio_to_udp"].items():
+        print(f"{variant}/udp: p50 x{q['p50']}  p99 x{q['p99']}  p99.9 x{q['p999']}  max x{q['max']}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleop-bench-transport", description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=5.0, help="measured time per variant [s]")
+    p.add_argument("--rate", type=float, default=1000.0, help="ping rate [Hz]")
+    p.add_argument("--size", type=int, default=96, help="payload size [bytes] (>= 16)")
+    p.add_argument("--rounds", type=int, default=1, help="repeat the variant cycle N times")
+    p.add_argument("--warmup", type=float, default=0.5, help="discarded start of each run [s]")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+    p.add_argument("--port-base", type=int, default=7460, help="first TCP port for Zenoh")
+    p.add_argument("--probe-seconds", type=float, default=1.0, help="idle probe per round [s]")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--role", choices=("echo", "ping"), help=argparse.SUPPRESS)
+    p.add_argument("--variant", choices=VARIANTS, help=argparse.SUPPRESS)
+    p.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.role == "echo":
+        try:
+            echo_udp(args.port) if args.variant == "udp" else echo_zenoh(args.variant, args.port)
+        except KeyboardInterrupt:
+            pass
+        return 0
+    if args.role == "ping":
+        res = ping(
+            args.variant,
+            args.port,
+            seconds=args.seconds,
+            rate=args.rate,
+            size=args.size,
+            warmup=args.warmup,
+        )
+        print(json.dumps(res), flush=True)
+        return 0
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown or args.size < _HEADER.size or args.rate <= 0 or args.seconds <= 0:
+        print(f"bad arguments (unknown variants {unknown}?)", file=sys.stderr)
+        return 2
+    results: dict[str, list[dict]] = {v: [] for v in variants}
+    load_before = [round(x, 2) for x in os.getloadavg()]
+    probes = []
+    for r in range(args.rounds):
+        probes.append(idle_probe(args.probe_seconds, args.rate))
+        for i, variant in enumerate(variants):
+            if not args.json:
+                print(f"round {r + 1}: {variant} ...", file=sys.stderr, flush=True)
+            results[variant].append(
+                run_variant(
+                    variant,
+                    seconds=args.seconds,
+                    rate=args.rate,
+                    size=args.size,
+                    port_base=args.port_base + i,
+                )
+            )
+    summary = summarise(results, probes)
+    summary["params"] = {
+        "seconds": args.seconds,
+        "rate": args.rate,
+        "size": args.size,
+        "rounds": args.rounds,
+        "cpus": os.cpu_count(),
+        "loadavg_before": load_before,
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print_table(summary, seconds=args.seconds, rate=args.rate, size=args.size, rounds=args.rounds)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
