@@ -157,9 +157,11 @@ def test_thread_with_fake_clock_is_deterministic() -> None:
 
 def test_thread_reports_step_error() -> None:
     stop = threading.Event()
+    calls = [0]
 
     def step(k: int, t: float) -> None:
-        if k == 3:
+        calls[0] += 1  # not k == 3: on a real clock tick 3 may be skipped
+        if calls[0] == 3:
             raise RuntimeError("boom")
 
     old_hook = threading.excepthook
