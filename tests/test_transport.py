@@ -448,3 +448,18 @@ def test_router_relays_between_clients() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.multiprocess
+def test_bench_transport_smoke(capsys: pytest.CaptureFixture[str]) -> None:
+    from tools import bench_transport
+
+    argv = ["--seconds", "0.2", "--warmup", "0.1", "--probe-seconds", "0.1"]
+    argv += ["--variants", "udp,zenoh", "--port-base", str(free_port()), "--json"]
+    assert bench_transport.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for variant in ("udp", "zenoh"):
+        v = summary["variants"][variant]
+        assert v["sent"] == 200 and v["rtt_us"]["n"] + v["lost"] == 200
+        assert v["rtt_us"]["n"] >= 190 and 0 < v["rtt_us"]["p50"] < 1e5
+    assert "zenoh" in summary["ratio_to_udp"]

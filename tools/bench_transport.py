@@ -98,7 +98,9 @@ def echo_udp(port: int) -> None:
 def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None):
     from shared.transport import Transport, TransportConfig
 
+    tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
     cfg = TransportConfig(
+        tx_queue_real_time=int(tx_queue) if tx_queue else None,
         listen=(listen,) if listen else (),
         connect=(connect,) if connect else (),
         session="bench",
@@ -217,8 +219,10 @@ def _free_tcp_port(start: int) -> int:
     raise RuntimeError(f"no free TCP port from {start}")
 
 
-def _child(args: list[str]) -> subprocess.Popen:
+def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if tx_queue is not None:
+        env["TELEOP_BENCH_TX_QUEUE"] = str(tx_queue)
     return subprocess.Popen(
         [sys.executable, "-m", "tools.bench_transport", *args],
         cwd=ROOT,
@@ -228,9 +232,17 @@ def _child(args: list[str]) -> subprocess.Popen:
     )
 
 
-def run_variant(variant: str, *, seconds: float, rate: float, size: int, port_base: int) -> dict:
+def run_variant(
+    variant: str,
+    *,
+    seconds: float,
+    rate: float,
+    size: int,
+    port_base: int,
+    tx_queue: int | None = None,
+) -> dict:
     port = 0 if variant == "udp" else _free_tcp_port(port_base)
-    echo = _child(["--role", "echo", "--variant", variant, "--port", str(port)])
+    echo = _child(["--role", "echo", "--variant", variant, "--port", str(port)], tx_queue)
     try:
         assert echo.stdout is not None
         line = echo.stdout.readline().split()
@@ -241,7 +253,8 @@ def run_variant(variant: str, *, seconds: float, rate: float, size: int, port_ba
             [
                 "--role", "ping", "--variant", variant, "--port", str(port),
                 "--seconds", str(seconds), "--rate", str(rate), "--size", str(size),
-            ]
+            ],
+            tx_queue,
         )  # fmt: skip
         out, _ = pinger.communicate(timeout=seconds + 30)
         if pinger.returncode != 0:
@@ -314,6 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     p.add_argument("--port-base", type=int, default=7460, help="first TCP port for Zenoh")
     p.add_argument("--probe-seconds", type=float, default=1.0, help="idle probe per round [s]")
+    p.add_argument(
+        "--tx-queue", type=int, default=None,
+        help="Zenoh REAL_TIME tx queue size [batches, 1-16] (default: zenoh's 2)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--role", choices=("echo", "ping"), help=argparse.SUPPRESS)
     p.add_argument("--variant", choices=VARIANTS, help=argparse.SUPPRESS)
@@ -361,6 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     rate=args.rate,
                     size=args.size,
                     port_base=args.port_base + i,
+                    tx_queue=args.tx_queue,
                 )
             )
     summary = summarise(results, probes)
@@ -370,6 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "size": args.size,
         "rounds": args.rounds,
         "cpus": os.cpu_count(),
+        "tx_queue": args.tx_queue,
         "loadavg_before": load_before,
     }
     if args.json:
