@@ -123,6 +123,7 @@ class PeerCoupling:
         self.peer_t_sample = math.nan
         self.faults = 0
         self.holds = 0
+        self.last_configured_delays: list[float] = []  # delays drawn for the last released batch (s)
 
     def receive(self, t: float, inbox: Iterable[bytes | StateMsg]) -> int:
         """Validate and book what arrived at time t (s); returns how many became newest.
@@ -223,6 +224,7 @@ class PeerCoupling:
         released = self.egress.pop_ready(t + 0.5 * self.dt)
         if not released:
             return []
+        self.last_configured_delays = [r.applied_delay for r in released]
         side, epoch = self.side_code, self.epoch
         return [
             StateMsg(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s)

@@ -95,6 +95,11 @@ class ChunkedTraceWriter:
         _atomic_savez(self.dir / f"{self.index:06d}.npz", rows_to_arrays(self.schema, rows))
         self.index += 1
 
+    def write_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Write one chunk given as column arrays (a caller may add derived columns)."""
+        _atomic_savez(self.dir / f"{self.index:06d}.npz", arrays)
+        self.index += 1
+
     def finalise(self, extra: dict[str, np.ndarray] | None = None) -> Path:
         """Join all chunks into ``<base>.npz`` (atomic); the chunks stay as a record."""
         arrays = load_chunks(self.dir)

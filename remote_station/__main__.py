@@ -1,0 +1,11 @@
+"""``python -m remote_station``: the remote station daemon, same as ``teleop-remote``."""
+
+from shared.daemon import main_for
+
+
+def main(argv: list[str] | None = None) -> int:
+    return main_for("remote", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+"""A fixed-memory histogram for long runs: percentiles without keeping every sample.
+
+Bins are logarithmic, 100 per decade from 0.01 to 1e9 (so a percentile is exact to ~2.3 %),
+plus one bin for zero; ``signed=True`` adds the mirror image for negative values. Memory is
+fixed at construction (a soak of hours does not grow), ``add`` costs ~1 us.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+PER_DECADE = 100
+LOW, HIGH = 1e-2, 1e9
+DECADES = int(round(math.log10(HIGH / LOW)))
+NBINS = DECADES * PER_DECADE
+
+
+class Histogram:
+    """Counts of values (any unit; the project uses microseconds) in log-spaced bins.
+
+    Attributes:
+        count: values added. ``max``/``min``: exact extremes (None before any).
+    """
+
+    __slots__ = ("signed", "_pos", "_neg", "_zero", "count", "max", "min", "_log_low", "_scale")
+
+    def __init__(self, *, signed: bool = False) -> None:
+        self.signed = signed
+        self._pos = np.zeros(NBINS + 1, dtype=np.int64)
+        self._neg = np.zeros(NBINS + 1, dtype=np.int64) if signed else None
+        self._zero = 0
+        self.count = 0
+        self.max: float | None = None
+        self.min: float | None = None
+        self._log_low = math.log10(LOW)
+        self._scale = PER_DECADE
+
+    def _index(self, magnitude: float) -> int:
+        if magnitude < LOW:
+            return 0
+        i = int((math.log10(magnitude) - self._log_low) * self._scale) + 1
+        return i if i <= NBINS else NBINS
+
+    def add(self, value: float) -> None:
+        """Count one value (non-finite values are ignored; negatives need ``signed``)."""
+        if value != value or value in (math.inf, -math.inf):
+            return
+        self.count += 1
+        if self.max is None or value > self.max:
+            self.max = value
+        if self.min is None or value < self.min:
+            self.min = value
+        if value > 0.0:
+            self._pos[self._index(value)] += 1
+        elif value < 0.0 and self._neg is not None:
+            self._neg[self._index(-value)] += 1
+        else:
+            self._zero += 1
+
+    def _value(self, index: int) -> float:
+        """Geometric centre of a bin (bin 0 holds 0 < x < LOW: reported as LOW / 2)."""
+        if index == 0:
+            return LOW / 2
+        lo = self._log_low + (index - 1) / self._scale
+        return 10 ** (lo + 0.5 / self._scale)
+
+    def percentile(self, p: float) -> float | None:
+        """The p-th percentile (0-100), clamped to the exact min/max; None when empty."""
+        if self.count == 0:
+            return None
+        rank = p / 100.0 * (self.count - 1)
+        seen = 0
+        order: list[tuple[int, float]] = []
+        if self._neg is not None:
+            nz = np.nonzero(self._neg)[0][::-1]
+            order += [(int(self._neg[i]), -self._value(int(i))) for i in nz]
+        if self._zero:
+            order.append((self._zero, 0.0))
+        nz = np.nonzero(self._pos)[0]
+        order += [(int(self._pos[i]), self._value(int(i))) for i in nz]
+        for n, v in order:
+            seen += n
+            if seen > rank:
+                assert self.min is not None and self.max is not None
+                return min(max(v, self.min), self.max)
+        return self.max
+
+    def merge(self, other: Histogram) -> None:
+        """Add another histogram's counts into this one (same signedness)."""
+        self._pos += other._pos
+        if self._neg is not None and other._neg is not None:
+            self._neg += other._neg
+        self._zero += other._zero
+        self.count += other.count
+        for attr, pick in (("max", max), ("min", min)):
+            a, b = getattr(self, attr), getattr(other, attr)
+            setattr(self, attr, b if a is None else a if b is None else pick(a, b))

@@ -1,0 +1,183 @@
+"""``teleop-demo``: both daemons as real processes on this host, over Zenoh on loopback.
+
+Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
+time, lets them run for the duration, stops them cleanly (SIGTERM if they overrun), and
+leaves in DIR: ``local.npz``, ``remote.npz`` (each station's own view, absolute station
+time in ``t``), ``summary.json`` and, with ``--viewer save``, ``recording.rrd``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+SUMMARY_KEYS = (
+    "ticks",
+    "rate_hz",
+    "missed_ticks",
+    "lateness_us",
+    "step_cost_us",
+    "link",
+    "transport_latency_us",
+    "added_latency_us",
+    "emulated_delay_error_us",
+    "clock_offset_us",
+)
+
+
+def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: list[str]) -> list[str]:
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    net = ["--listen", endpoint] if side == "remote" else ["--connect", endpoint]
+    viewer = args.viewer
+    if viewer == "save" or viewer.startswith("save"):
+        viewer = f"save={Path(args.out) / f'{side}.rrd'}"
+    return [
+        sys.executable, "-m", f"{side}_station",
+        "--scenario", args.scenario,
+        "--duration", str(args.duration),
+        "--out", str(args.out),
+        "--session", args.session,
+        "--start-at", repr(start_at),
+        "--viewer", viewer,
+        *net,
+        *extra,
+    ]  # fmt: skip
+
+
+def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None, extra_remote: list[str] | None = None,
+               lead_time: float = 2.5) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
+    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic)."""
+    start_at = time.perf_counter() + lead_time
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
+    logs = {side: open(out / f"{side}.log", "wb") for side in ("local", "remote")}
+    remote = subprocess.Popen(daemon_command("remote", args, start_at, extra_remote or []), stdout=logs["remote"],
+                              stderr=subprocess.STDOUT, env=env)
+    local = subprocess.Popen(daemon_command("local", args, start_at, extra_local or []), stdout=logs["local"],
+                             stderr=subprocess.STDOUT, env=env)
+    return local, remote, start_at
+
+
+def stop_process(proc: subprocess.Popen[bytes], deadline: float) -> int:
+    """Wait until ``deadline`` (monotonic), then SIGTERM, then SIGKILL; returns the exit code."""
+    try:
+        return proc.wait(timeout=max(0.0, deadline - time.perf_counter()))
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=10.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+def collect_summary(out: Path) -> dict[str, Any]:
+    summary: dict[str, Any] = {}
+    for side in ("local", "remote"):
+        path = out / f"{side}.summary.json"
+        if path.exists():
+            full = json.loads(path.read_text())
+            summary[side] = {k: full.get(k) for k in SUMMARY_KEYS} | {
+                k: full.get(k) for k in ("exit_reason", "coupling", "cpu_percent", "memory_mb")
+            }
+        else:
+            summary[side] = {"error": f"{side} wrote no summary (see {side}.log)"}
+    return summary
+
+
+def _fmt(value: Any, digits: int = 0) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    rows = [
+        ("ticks", lambda s: _fmt(s["ticks"])),
+        ("rate (Hz)", lambda s: _fmt(s["rate_hz"], 1)),
+        ("missed ticks", lambda s: _fmt(s["missed_ticks"])),
+        ("lateness p50 / p99 / max (us)", lambda s: " / ".join(_fmt(s["lateness_us"][k], 0) for k in ("p50", "p99", "max"))),
+        ("step cost p50 / p99 (us)", lambda s: " / ".join(_fmt(s["step_cost_us"][k], 0) for k in ("p50", "p99"))),
+        ("received / lost / dup / reord / rej", lambda s: " / ".join(_fmt(s["link"][k]) for k in ("received", "lost", "duplicates", "reordered", "rejected"))),
+        ("transport latency p50 / p99 (us)", lambda s: " / ".join(_fmt(s["transport_latency_us"][k], 0) for k in ("p50", "p99"))),
+        ("emulated delay error p99 (us)", lambda s: _fmt(s["emulated_delay_error_us"]["p99"], 0)),
+        ("clock offset (us, peer - own)", lambda s: f"{_fmt(s['clock_offset_us']['estimate'], 0)} +- {_fmt(s['clock_offset_us']['uncertainty'], 0)}"),
+    ]  # fmt: skip
+    lines = [f"{'':38} {'local':>24} {'remote':>24}"]
+    for label, get in rows:
+        cells = []
+        for side in ("local", "remote"):
+            s = summary.get(side, {})
+            try:
+                cells.append(get(s))
+            except (KeyError, TypeError):
+                cells.append("-")
+        lines.append(f"{label:38} {cells[0]:>24} {cells[1]:>24}")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleop-demo", description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of station time (default 20)")
+    p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
+    p.add_argument("--session", default="default", help="Zenoh key prefix teleop/NAME/... (default default)")
+    p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    p.add_argument("--port", type=int, default=7447, help="loopback TCP port the remote listens on (default 7447)")
+    return p
+
+
+def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
+             extra_remote: list[str] | None = None) -> tuple[int, dict[str, Any]]:
+    """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed."""
+    out = Path(args.out)
+    for old in ("local.summary.json", "remote.summary.json", "summary.json"):
+        (out / old).unlink(missing_ok=True)
+    local, remote, start_at = start_pair(args, extra_local=extra_local, extra_remote=extra_remote)
+    deadline = start_at + args.duration + 15.0
+    try:
+        codes = {"local": stop_process(local, deadline), "remote": stop_process(remote, deadline)}
+    except KeyboardInterrupt:
+        for proc in (local, remote):
+            proc.send_signal(signal.SIGINT)
+        codes = {"local": stop_process(local, time.perf_counter() + 5), "remote": stop_process(remote, time.perf_counter() + 5)}
+    summary = collect_summary(out)
+    summary["exit_codes"] = codes
+    summary["scenario"] = args.scenario
+    summary["duration_s"] = args.duration
+    if args.viewer.startswith("save"):
+        parts = [out / f"{side}.rrd" for side in ("local", "remote") if (out / f"{side}.rrd").exists()]
+        if parts:
+            from shared.telemetry import merge_recordings
+
+            target = Path(args.viewer.split("=", 1)[1]) if "=" in args.viewer else out / "recording.rrd"
+            merge_recordings(parts, target)
+            summary["recording"] = str(target)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    ok = all(code == 0 for code in codes.values()) and all("error" not in summary[s] for s in ("local", "remote"))
+    return (0 if ok else 1), summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    code, summary = run_demo(args)
+    print(f"teleop-demo: {args.scenario} for {args.duration:g} s, both daemons on this host (loopback)")
+    print(format_table(summary))
+    print(f"wrote {args.out}/local.npz, remote.npz, summary.json" + (", recording.rrd" if "recording" in summary else ""))
+    if code:
+        print(f"teleop-demo: a daemon failed (exit codes {summary['exit_codes']}); see {args.out}/*.log", file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
