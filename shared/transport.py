@@ -264,10 +264,11 @@ class TransportConfig:
     """``connect/retry/period_max_ms``: longest wait between reconnect attempts [ms]."""
     lease_ms: int | None = None
     """``transport/link/tx/lease`` [ms]: how soon a frozen peer is declared dead (10 s default)."""
-    tx_queue_real_time: int | None = None
-    """``transport/link/tx/queue/size/real_time`` [batches, 1-16; zenoh: 2]. With
+    tx_queue_real_time: int | None = 16
+    """``transport/link/tx/queue/size/real_time`` [batches, 1-16; None: zenoh's 2]. With
     ``express=True`` every put is one batch, so a transmit stall longer than this many
-    messages (plus ``wait_before_drop_us``) drops the newest puts."""
+    messages (plus ``wait_before_drop_us``) drops the newest puts: at 1 kHz on a loaded
+    2-vCPU VM zenoh's 2 lost 0.3-1.1 % of the messages, 16 lost none (bench_transport)."""
     wait_before_drop_us: int | None = None
     """``.../congestion_control/drop/wait_before_drop`` [us; zenoh: 1000]: how long a put
     may wait for queue space before its message is dropped (bounds the time ``put`` takes)."""
@@ -444,6 +445,13 @@ def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
         help="merge zenoh's runtime threads into one (ZENOH_RUNTIME)",
     )
     g.add_argument("--lease-ms", type=int, default=None, help="link lease [ms] (zenoh: 10000)")
+    g.add_argument(
+        "--tx-queue",
+        dest="tx_queue_real_time",
+        type=int,
+        default=None,
+        help="REAL_TIME transmit queue [batches, 1-16] (default 16; zenoh's own: 2)",
+    )
     g.add_argument("--tls-root-ca", default=None, metavar="PEM", help="CA certificate")
     g.add_argument("--tls-cert", default=None, metavar="PEM", help="this process's certificate")
     g.add_argument("--tls-key", default=None, metavar="PEM", help="this process's private key")
@@ -480,6 +488,7 @@ def transport_config_from_args(
         "multicast_scouting": "multicast_scouting",
         "low_latency_runtime": "low_latency_runtime",
         "lease_ms": "lease_ms",
+        "tx_queue_real_time": "tx_queue_real_time",
         "tls_root_ca": "root_ca",
         "tls_cert": "cert",
         "tls_key": "key",

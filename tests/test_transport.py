@@ -67,7 +67,7 @@ def zenoh_pair() -> Iterator[tuple[Transport, Transport]]:
     """(remote listening, local connected) peers on a fresh loopback port."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     remote = Transport(default_for_side("remote", listen=(ep,), session="t"))
-    local = Transport(default_for_side("local", connect=(ep,), session="t", tx_queue_real_time=16))
+    local = Transport(default_for_side("local", connect=(ep,), session="t"))
     remote.open()
     local.open()
     try:
@@ -134,8 +134,10 @@ def test_endpoint_validation(bad: str) -> None:
 
 
 def test_queue_options() -> None:
-    zc = build_zenoh_config(TransportConfig(tx_queue_real_time=16, wait_before_drop_us=100))
-    assert json.loads(zc.get_json("transport/link/tx/queue/size/real_time")) == 16
+    zc = build_zenoh_config(TransportConfig(wait_before_drop_us=100))
+    assert json.loads(zc.get_json("transport/link/tx/queue/size/real_time")) == 16  # default
+    zc2 = build_zenoh_config(TransportConfig(tx_queue_real_time=None))
+    assert json.loads(zc2.get_json("transport/link/tx/queue/size/real_time")) == 2  # zenoh's
     drop = json.loads(zc.get_json("transport/link/tx/queue/congestion_control/drop"))
     assert drop["wait_before_drop"] == 100
     with pytest.raises(ConfigError):
@@ -219,6 +221,8 @@ def test_cli_flags() -> None:
     assert cfg == default_for_side("remote")
     cfg = transport_config_from_args(parser.parse_args(["--multicast-scouting"]), "remote")
     assert cfg.multicast_scouting is True and cfg.listen == ("tcp/127.0.0.1:7447",)
+    cfg = transport_config_from_args(parser.parse_args(["--tx-queue", "4"]), "local")
+    assert cfg.tx_queue_real_time == 4
     with pytest.raises(ConfigError):
         transport_config_from_args(parser.parse_args(["--listen", "nonsense"]), "remote")
 
@@ -238,11 +242,11 @@ def test_config_file_is_the_base(tmp_path: Path) -> None:
 
 
 def test_two_sessions_exchange_200_in_order() -> None:
-    # A 16-batch REAL_TIME queue (zenoh's default is 2) rides out vCPU stalls of several ms:
+    # The default 16-batch REAL_TIME queue (zenoh's is 2) rides out vCPU stalls of several ms:
     # with express=True and DROP, a stalled transmit thread otherwise drops the newest puts.
     ep = f"tcp/127.0.0.1:{free_port()}"
     remote = Transport(default_for_side("remote", listen=(ep,), session="t"))
-    local = Transport(default_for_side("local", connect=(ep,), session="t", tx_queue_real_time=16))
+    local = Transport(default_for_side("local", connect=(ep,), session="t"))
     with remote, local:
         _exchange_200(remote, local)
 
@@ -338,10 +342,9 @@ def _exchange(a: TransportLike, b: TransportLike) -> dict[str, object]:
 
 def test_memory_transport_matches_zenoh() -> None:
     port = free_port()
-    queue = {"tx_queue_real_time": 16}
     zen = _exchange(
-        Transport(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), session="m", **queue)),
-        Transport(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",), session="m", **queue)),
+        Transport(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), session="m")),
+        Transport(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",), session="m")),
     )
     mem = _exchange(*MemoryTransport.pair())
     assert mem == zen
@@ -426,7 +429,7 @@ def test_router_relays_between_clients() -> None:
         assert lines[-1:] == ["ready"], (lines, proc.stderr.read() if proc.stderr else "")
         assert any(line == f"listening {ep}" for line in lines)
         zid = next(line.split()[1] for line in lines if line.startswith("zid "))
-        a = Transport(TransportConfig(mode="client", connect=(ep,), session="r", tx_queue_real_time=16))
+        a = Transport(TransportConfig(mode="client", connect=(ep,), session="r"))
         b = Transport(TransportConfig(mode="client", connect=(ep,), session="r"))
         with a, b:
             assert a.routers() == [zid] and b.routers() == [zid]

@@ -100,7 +100,7 @@ def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | 
 
     tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
     cfg = TransportConfig(
-        tx_queue_real_time=int(tx_queue) if tx_queue else None,
+        tx_queue_real_time=int(tx_queue) if tx_queue else TransportConfig.tx_queue_real_time,
         listen=(listen,) if listen else (),
         connect=(connect,) if connect else (),
         session="bench",
@@ -329,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--probe-seconds", type=float, default=1.0, help="idle probe per round [s]")
     p.add_argument(
         "--tx-queue", type=int, default=None,
-        help="Zenoh REAL_TIME tx queue size [batches, 1-16] (default: zenoh's 2)",
+        help="Zenoh REAL_TIME tx queue size [batches, 1-16] (default: TransportConfig's; zenoh's is 2)",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--role", choices=("echo", "ping"), help=argparse.SUPPRESS)
