@@ -15,6 +15,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,13 +35,29 @@ SUMMARY_KEYS = (
 )
 
 
-def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: list[str]) -> list[str]:
-    endpoint = f"tcp/127.0.0.1:{args.port}"
-    net = ["--listen", endpoint] if side == "remote" else ["--connect", endpoint]
+@dataclass(frozen=True)
+class Placement:
+    """Where each daemon runs and how it reaches the other (one host, two namespaces, a router)."""
+
+    prefix: dict[str, list[str]] = field(default_factory=lambda: {"local": [], "remote": []})
+    net: dict[str, list[str]] = field(default_factory=dict)
+
+
+def loopback_placement(port: int, router: str | None = None) -> Placement:
+    """Both daemons on this host: the remote listens on loopback, or both join a router."""
+    if router:
+        client = ["--mode", "client", "--connect", router]
+        return Placement(net={"local": client, "remote": client})
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return Placement(net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
+
+
+def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: list[str], placement: Placement) -> list[str]:
     viewer = args.viewer
     if viewer == "save" or viewer.startswith("save"):
         viewer = f"save={Path(args.out) / f'{side}.rrd'}"
     return [
+        *placement.prefix[side],
         sys.executable, "-m", f"{side}_station",
         "--scenario", args.scenario,
         "--duration", str(args.duration),
@@ -46,24 +65,25 @@ def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: 
         "--session", args.session,
         "--start-at", repr(start_at),
         "--viewer", viewer,
-        *net,
+        *placement.net[side],
         *extra,
     ]  # fmt: skip
 
 
 def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None, extra_remote: list[str] | None = None,
-               lead_time: float = 2.5) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
+               lead_time: float = 2.5, placement: Placement | None = None) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
     """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic)."""
+    placement = placement or loopback_placement(args.port)
     start_at = time.perf_counter() + lead_time
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     logs = {side: open(out / f"{side}.log", "wb") for side in ("local", "remote")}
-    remote = subprocess.Popen(daemon_command("remote", args, start_at, extra_remote or []), stdout=logs["remote"],
-                              stderr=subprocess.STDOUT, env=env)
-    local = subprocess.Popen(daemon_command("local", args, start_at, extra_local or []), stdout=logs["local"],
-                             stderr=subprocess.STDOUT, env=env)
-    return local, remote, start_at
+    procs = {}
+    for side, extra in (("remote", extra_remote), ("local", extra_local)):
+        cmd = daemon_command(side, args, start_at, extra or [], placement)
+        procs[side] = subprocess.Popen(cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
+    return procs["local"], procs["remote"], start_at
 
 
 def stop_process(proc: subprocess.Popen[bytes], deadline: float) -> int:
@@ -133,8 +153,60 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
     p.add_argument("--session", default="default", help="Zenoh key prefix teleop/NAME/... (default default)")
     p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
-    p.add_argument("--port", type=int, default=7447, help="loopback TCP port the remote listens on (default 7447)")
+    p.add_argument("--port", type=int, default=7447, help="TCP port the remote (or the router) listens on (default 7447)")
+    p.add_argument("--hosts", choices=("one", "two"), default="one",
+                   help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns)")
+    p.add_argument("--router", action="store_true", help="go through a teleop-router (in a third namespace with --hosts two)")
     return p
+
+
+@contextmanager
+def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
+    """The placement of ``--hosts`` / ``--router``; starts and stops a router and namespaces as needed."""
+    router_proc = None
+    lab = None
+    try:
+        if args.hosts == "two":
+            from tools.netns import NetnsLab
+
+            hosts = ["remote", "local"] + (["router"] if args.router else [])
+            lab = NetnsLab(f"tl{args.port % 100000}"[:8], hosts).__enter__()
+            prefix = {side: lab.exec_prefix(side) for side in ("local", "remote")}
+            if args.router:
+                endpoint = f"tcp/{lab.address('router')}:{args.port}"
+                router_proc = start_router(endpoint, lab.exec_prefix("router"))
+                client = ["--mode", "client", "--connect", endpoint]
+                yield Placement(prefix=prefix, net={"local": client, "remote": client})
+            else:
+                endpoint = f"tcp/{lab.address('remote')}:{args.port}"
+                yield Placement(prefix=prefix, net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
+        elif args.router:
+            endpoint = f"tcp/127.0.0.1:{args.port + 1}"
+            router_proc = start_router(endpoint, [])
+            yield loopback_placement(args.port, router=endpoint)
+        else:
+            yield loopback_placement(args.port)
+    finally:
+        if router_proc is not None:
+            router_proc.send_signal(signal.SIGTERM)
+            try:
+                router_proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                router_proc.kill()
+        if lab is not None:
+            lab.cleanup()
+
+
+def start_router(endpoint: str, prefix: list[str]) -> subprocess.Popen[bytes]:
+    """``teleop-router --listen ENDPOINT`` (inside a namespace when ``prefix`` says so); waits until it listens."""
+    proc = subprocess.Popen([*prefix, sys.executable, "-m", "tools.router", "--listen", endpoint],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    assert proc.stdout is not None
+    deadline = time.perf_counter() + 15.0
+    for line in proc.stdout:
+        if b"listening" in line or time.perf_counter() > deadline:
+            break
+    return proc
 
 
 def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
@@ -143,18 +215,21 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     out = Path(args.out)
     for old in ("local.summary.json", "remote.summary.json", "summary.json"):
         (out / old).unlink(missing_ok=True)
-    local, remote, start_at = start_pair(args, extra_local=extra_local, extra_remote=extra_remote)
-    deadline = start_at + args.duration + 15.0
-    try:
-        codes = {"local": stop_process(local, deadline), "remote": stop_process(remote, deadline)}
-    except KeyboardInterrupt:
-        for proc in (local, remote):
-            proc.send_signal(signal.SIGINT)
-        codes = {"local": stop_process(local, time.perf_counter() + 5), "remote": stop_process(remote, time.perf_counter() + 5)}
+    with placement_for(args) as placement:
+        local, remote, start_at = start_pair(args, extra_local=extra_local, extra_remote=extra_remote, placement=placement)
+        deadline = start_at + args.duration + 15.0
+        try:
+            codes = {"local": stop_process(local, deadline), "remote": stop_process(remote, deadline)}
+        except KeyboardInterrupt:
+            for proc in (local, remote):
+                proc.send_signal(signal.SIGINT)
+            codes = {"local": stop_process(local, time.perf_counter() + 5), "remote": stop_process(remote, time.perf_counter() + 5)}
     summary = collect_summary(out)
     summary["exit_codes"] = codes
     summary["scenario"] = args.scenario
     summary["duration_s"] = args.duration
+    summary["hosts"] = args.hosts
+    summary["router"] = bool(args.router)
     if args.viewer.startswith("save"):
         parts = [out / f"{side}.rrd" for side in ("local", "remote") if (out / f"{side}.rrd").exists()]
         if parts:
