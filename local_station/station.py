@@ -106,7 +106,7 @@ class LocalStation:
         sc = self.scenario
         side = self.side
         e: Vec2 = (0.0, 0.0)
-        hold = hold_torque(side.theta0, q, dq, damping=self.params.hold_damping, gravity=side.arm.gravity)
+        hold = (0.0, 0.0) if alpha >= 1.0 else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
         if alpha > 0.0:
             e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
             de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
@@ -117,6 +117,7 @@ class LocalStation:
             tau = saturate(hold, side.torque_limit)
         if not finite2(tau):
             c.fault()
+            hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
             tau = saturate(hold, side.torque_limit) if finite2(hold) else (0.0, 0.0)
         tau_h, target = operator_torque(sc.operator, t, q, dq, out.s)
         w = sc.disturbance.on("local", t)

@@ -118,7 +118,7 @@ class RemoteStation:
         q, dq = plant.q, plant.dq
         side = self.side
         e: Vec2 = (0.0, 0.0)
-        hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
+        hold = (0.0, 0.0) if alpha >= 1.0 else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
         if alpha > 0.0:
             e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
             de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
@@ -129,6 +129,7 @@ class RemoteStation:
             tau = saturate(hold, side.torque_limit)
         if not finite2(tau):
             c.fault()
+            hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
             tau = saturate(hold, side.torque_limit) if finite2(hold) else (0.0, 0.0)
         w = self.scenario.disturbance.on("remote", t)
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from shared.arm import (
     GRAVITY,
@@ -91,9 +91,8 @@ def saturate(tau: Vec2, limit: Vec2 | None) -> Vec2:
     )
 
 
-@dataclass(frozen=True, slots=True)
-class LawOutput:
-    """What a law computed in one step.
+class LawOutput(NamedTuple):
+    """What a law computed in one step (a NamedTuple: cheap to build on the tick).
 
     Attributes:
         tau: joint torque (N m), after saturation.

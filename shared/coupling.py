@@ -27,7 +27,7 @@ from shared.arm import Vec2
 from shared.channel import ConstantDelay, DelayLine, channel_from_config
 from shared.config import check_keys, get_float, get_str, get_table
 from shared.link import LinkReceiver, StreamDerivative
-from shared.wire import DecodeError, StateMsg, decode
+from shared.wire import DecodeError, StateMsg, decode, make_state
 
 WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
 MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
@@ -227,7 +227,7 @@ class PeerCoupling:
         self.last_configured_delays = [r.applied_delay for r in released]
         side, epoch = self.side_code, self.epoch
         return [
-            StateMsg(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s)
+            make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s)
             for seq, t_sample, q_s, dq_s in (r.message for r in released)
         ]
 

@@ -429,3 +429,13 @@ def decode_state(data: Any) -> StateMsg:
     if type(msg) is not StateMsg:
         raise DecodeError("kind", "expected a STATE message, got a clock message")
     return msg
+
+
+def make_state(side: int, epoch: int, seq: int, t_sample: float, t_release: float,
+               q: tuple[float, ...], dq: tuple[float, ...]) -> StateMsg:
+    """A :class:`StateMsg` built without the dataclass ``__init__`` (~0.4 us instead of ~1.2 us).
+
+    For trusted, in-process producers (a station's egress); :func:`encode_state` still
+    validates every field before anything reaches the wire.
+    """
+    return _make_state(side, epoch, seq, t_sample, t_release, q, dq)
