@@ -28,6 +28,7 @@ import collections
 import gc
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -546,5 +547,9 @@ def main_for(side: str, argv: list[str] | None = None) -> int:
     daemon = StationDaemon(side, scenario, settings, transport, start_at=args.start_at, telemetry=telemetry)
     summary = asyncio.run(daemon.run())
     print(json.dumps({"side": side, "exit_reason": summary["exit_reason"], "ticks": summary["ticks"]}), flush=True)
-    return 0
+    sys.stderr.flush()
+    # Everything is written and the session closed. Leave without interpreter finalisation:
+    # a receiver thread still blocked inside Zenoh's recv() at that point aborts the process
+    # ("FATAL: exception not rethrown"), which would turn a clean stop into exit code -6.
+    os._exit(0)
 
