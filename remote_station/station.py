@@ -40,10 +40,14 @@ REMOTE_SCHEMA: Schema = (
 class RemotePlant(Protocol):
     """The remote arm's physics: joint state, one step under a joint torque, contact."""
 
-    q: Vec2
-    dq: Vec2
-    contact_force: Vec2
-    tau_e: Vec2
+    @property
+    def q(self) -> Vec2: ...
+    @property
+    def dq(self) -> Vec2: ...
+    @property
+    def contact_force(self) -> Vec2: ...
+    @property
+    def tau_e(self) -> Vec2: ...
 
     def step(self, tau: Vec2, dt: float) -> None: ...
 

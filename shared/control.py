@@ -108,7 +108,8 @@ class LawOutput(NamedTuple):
 class Law(Protocol):
     """A control law: torque from own state and coordination error."""
 
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def step(self, q: Vec2, dq: Vec2, e: Vec2, de: Vec2, w0: Vec2) -> LawOutput:
         """One evaluation; ``w0`` is the nominal disturbance w_i0(t) (N m)."""

@@ -202,10 +202,10 @@ def build_law(name: str, gains: Mapping[str, Any], side: SideParams) -> Law:
             )
     common = {"theta0": side.theta0, "torque_limit": side.torque_limit, "gravity": side.arm.gravity}
     if name == "law1":
-        return FiniteTimeLaw(**common, **kwargs)  # type: ignore[arg-type]
+        return FiniteTimeLaw(**common, **kwargs)  # type: ignore[arg-type,unused-ignore]
     if name == "law2":
-        return DelayedFiniteTimeLaw(**common, **kwargs)  # type: ignore[arg-type]
-    return PDdLaw(**common, **kwargs)  # type: ignore[arg-type]
+        return DelayedFiniteTimeLaw(**common, **kwargs)  # type: ignore[arg-type,unused-ignore]
+    return PDdLaw(**common, **kwargs)  # type: ignore[arg-type,unused-ignore]
 
 
 def _disturbance(doc: Mapping[str, Any]) -> DisturbanceParams:
