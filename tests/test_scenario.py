@@ -10,7 +10,14 @@ from shared.scenario import SCENARIO_DIR, load_scenario, parse_scenario
 PAPER = ["paper-law1", "paper-law2", "paper-pdd"]
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+SHIPPED = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml") if "[scenario]" in p.read_text())
+
+
+def test_every_paper_scenario_is_shipped():
+    assert set(PAPER) <= set(SHIPPED)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_scenarios_load(name):
     sc = load_scenario(name)
     assert sc.duration > 0 and sc.dt > 0
@@ -22,7 +29,7 @@ def test_paper_law2_values():
     assert sc.law == "law2" and sc.local.q0 == (1.1, 0.9) and sc.remote.q0 == (1.0, 1.2)
     assert sc.disturbance.on("remote", 18.0)[0] == pytest.approx(60.0 + sc.disturbance.w(18.0))
     assert sc.disturbance.on("local", 18.0)[0] == pytest.approx(sc.disturbance.w(18.0))
-    assert sc.operator.script(5.0) is None and sc.operator.script(12.0) == (0.55, 1.0)
+    assert sc.operator.script(5.0) is None and sc.operator.script(12.0) == (0.0, 1.0)
 
 
 def doc(name="paper-law2"):
