@@ -13,9 +13,9 @@ import math
 from collections.abc import Iterable
 
 from shared.arm import Vec2, integrate
-from shared.control import LawOutput, hold_torque, saturate
+from shared.control import Law, LawOutput, hold_torque, saturate
 from shared.coupling import CouplingParams, PeerCoupling, coupling_from_scenario
-from shared.scenario import OperatorParams, Scenario
+from shared.scenario import OperatorParams, Scenario, SideParams
 from shared.trace import Schema
 from shared.wire import StateMsg
 
@@ -65,6 +65,36 @@ def finite2(v: Vec2) -> bool:
     return math.isfinite(v[0]) and math.isfinite(v[1])
 
 
+def coupled_torque(
+    c: PeerCoupling, law: Law, side: SideParams, q: Vec2, dq: Vec2, alpha: float, w0: Vec2
+) -> tuple[Vec2, LawOutput, Vec2, float]:
+    """This tick's joint torque (N m) from the law blended with the safe hold by ``alpha``.
+
+    Returns ``(tau, law output, e, alpha)``: ``tau`` saturated at the side's torque limit;
+    ``e = q_peer - q`` (rad, zero when the law is not used). A non-finite law input (e, de,
+    nominal disturbance w0) or output counts a fault (:meth:`PeerCoupling.fault`, which drops
+    to hold) and the tick uses the hold torque, with ``alpha`` returned as 0.
+    """
+    e: Vec2 = (0.0, 0.0)
+    if alpha > 0.0:
+        e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
+        de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
+        if finite2(e) and finite2(de) and finite2(w0):
+            hold = (0.0, 0.0) if alpha >= 1.0 else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
+            out = law.step(q, dq, e, de, w0)
+            tau = saturate(blend(alpha, out.tau, hold), side.torque_limit)
+            if finite2(tau):
+                return tau, out, e, alpha
+        c.fault()  # never feed a non-finite value on: hold
+        e = (0.0, 0.0)
+    hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
+    if not finite2(hold):  # the own state itself is not finite
+        if alpha <= 0.0:
+            c.fault()
+        hold = (0.0, 0.0)
+    return saturate(hold, side.torque_limit), LawOutput(hold, dq, False), e, 0.0
+
+
 class LocalStation:
     """Master arm + simulated operator + control law, advanced by :meth:`step`.
 
@@ -101,26 +131,17 @@ class LocalStation:
         """One tick at time t (s): returns the states to publish now."""
         c = self.coupling
         c.receive(t, inbox)
-        alpha = c.update(t)
         q, dq = self.q, self.dq
+        alpha = c.update(t, q, dq)
         sc = self.scenario
         side = self.side
-        e: Vec2 = (0.0, 0.0)
-        hold = (0.0, 0.0) if alpha >= 1.0 else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
-        if alpha > 0.0:
-            e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
-            de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
-            out = self.law.step(q, dq, e, de, sc.disturbance.nominal("local", t))
-            tau = saturate(blend(alpha, out.tau, hold), side.torque_limit)
-        else:
-            out = LawOutput(hold, dq, False)
-            tau = saturate(hold, side.torque_limit)
-        if not finite2(tau):
-            c.fault()
-            hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
-            tau = saturate(hold, side.torque_limit) if finite2(hold) else (0.0, 0.0)
+        tau, out, e, alpha = coupled_torque(c, self.law, side, q, dq, alpha, sc.disturbance.nominal("local", t))
         tau_h, target = operator_torque(sc.operator, t, q, dq, out.s)
         w = sc.disturbance.on("local", t)
+        if not (finite2(tau_h) and finite2(w)):  # operator model or disturbance: count, leave it out
+            c.fault()
+            tau_h = tau_h if finite2(tau_h) else (0.0, 0.0)
+            w = w if finite2(w) else (0.0, 0.0)
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
         self.t_last = t
         total = (tau[0] + tau_h[0] + w[0], tau[1] + tau_h[1] + w[1])

@@ -12,9 +12,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Protocol
 
-from local_station.station import MAX_CATCH_UP, blend, finite2
+from local_station.station import MAX_CATCH_UP, coupled_torque, finite2
 from shared.arm import ArmParams, Vec2, integrate
-from shared.control import LawOutput, hold_torque, saturate
 from shared.coupling import PeerCoupling, coupling_from_scenario
 from shared.scenario import Scenario
 from shared.trace import Schema
@@ -117,25 +116,15 @@ class RemoteStation:
         """One tick at time t (s): returns the states to publish now."""
         c = self.coupling
         c.receive(t, inbox)
-        alpha = c.update(t)
         plant = self.plant
         q, dq = plant.q, plant.dq
+        alpha = c.update(t, q, dq)
         side = self.side
-        e: Vec2 = (0.0, 0.0)
-        hold = (0.0, 0.0) if alpha >= 1.0 else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
-        if alpha > 0.0:
-            e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
-            de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
-            out = self.law.step(q, dq, e, de, self.scenario.disturbance.nominal("remote", t))
-            tau = saturate(blend(alpha, out.tau, hold), side.torque_limit)
-        else:
-            out = LawOutput(hold, dq, False)
-            tau = saturate(hold, side.torque_limit)
-        if not finite2(tau):
-            c.fault()
-            hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
-            tau = saturate(hold, side.torque_limit) if finite2(hold) else (0.0, 0.0)
+        tau, out, e, alpha = coupled_torque(c, self.law, side, q, dq, alpha, self.scenario.disturbance.nominal("remote", t))
         w = self.scenario.disturbance.on("remote", t)
+        if not finite2(w):
+            c.fault()
+            w = (0.0, 0.0)
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
         self.t_last = t
         total = (tau[0] + w[0], tau[1] + w[1])

@@ -10,9 +10,28 @@ Coupling modes (the trace stores the integer code):
 * ``RAMPING`` (1): fresh samples for ``rearm_after``; the law's torque is blended in over
   ``ramp_time`` (blend weight ``alpha`` from 0 to 1) so nothing jumps.
 * ``COUPLED`` (2): the law runs at full weight.
-* ``HOLDING`` (3): no fresh valid sample for ``link_timeout``, a new peer session (restart),
-  or a non-finite value in a step: safe hold (gravity compensation plus damping) until
-  samples have been fresh again for ``rearm_after``.
+* ``HOLDING`` (3): safe hold (gravity compensation plus damping, nothing from the peer)
+  until samples have been fresh again, and every check below has passed, for
+  ``rearm_after``; then ``RAMPING`` again.
+
+What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it ends a
+``RAMPING`` / ``COUPLED`` phase, and in its own counter whenever it happens):
+
+* ``timeout``: no fresh valid sample for ``link_timeout`` (the watchdog, first signal);
+* ``peer_dead``: the daemon saw the peer's liveliness token vanish (:attr:`PeerCoupling.peer_alive`
+  set to False; the second signal, immediate on a killed peer, useless on a frozen one);
+* ``new_session``: a message with an unseen epoch (the peer restarted): re-arm from scratch;
+* ``stall``: this station itself did not run for longer than ``link_timeout`` (it was frozen
+  or starved): what is in the inbox after such a gap may be old, so re-arm;
+* ``velocity``: own or peer joint speed above ``velocity_limit`` (``velocity_trips``);
+* ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`.
+
+Start-up / re-arm guard (``startup_tolerance``, optional): while the coordination error
+``max_i |q_peer,i - q_i|`` exceeds the tolerance, the ramp advances more slowly, at
+``tolerance / |e|`` of its normal rate (never below ``1 / max_ramp_stretch``), so a pair
+that starts or resumes far apart blends the law in over a longer time and the law's pull
+toward the peer grows gently. **Choice**: slowing rather than refusing to ramp, because in
+hold nothing brings the arms together, so "wait until |e| < tolerance" could wait forever.
 """
 
 from __future__ import annotations
@@ -25,13 +44,14 @@ from typing import Any
 
 from shared.arm import Vec2
 from shared.channel import ConstantDelay, DelayLine, channel_from_config
-from shared.config import check_keys, get_float, get_str, get_table
+from shared.config import ConfigError, check_keys, get_float, get_str, get_table, get_vector, join
 from shared.link import LinkReceiver, StreamDerivative
 from shared.wire import DecodeError, StateMsg, decode, make_state
 
 WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
 MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
 SIDE_CODES = {"local": 0, "remote": 1}
+HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "fault")
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +69,13 @@ class CouplingParams:
         derivative_tau: first-order low-pass of that estimate (s), 0 for none.
         peer_velocity: ``"estimated"`` (from received positions, the paper's setting) or
             ``"sent"`` (use the velocity carried in the message).
+        velocity_limit: per-joint speed limit (rad/s) on this station's arm and on the peer
+            velocity the law uses; above it the station holds (``velocity_trips``) and
+            re-arms once both are back under it. None: no limit. Default 10 rad/s, about
+            4x the fastest joint of the paper scenarios (2.2 rad/s, PD+d master).
+        startup_tolerance: ramp-slowing threshold on ``max_i |e_i|`` (rad), None: off
+            (the default: the paper's start, |e| = 0.3 rad, ramps at the normal rate).
+        max_ramp_stretch: the slowest ramp is this many times ``ramp_time`` (>= 1).
     """
 
     link_timeout: float = 0.05
@@ -58,6 +85,9 @@ class CouplingParams:
     derivative_window: float = 0.005
     derivative_tau: float = 0.0
     peer_velocity: str = "estimated"
+    velocity_limit: Vec2 | None = (10.0, 10.0)
+    startup_tolerance: float | None = None
+    max_ramp_stretch: float = 10.0
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
@@ -70,6 +100,9 @@ class CouplingParams:
             "derivative_window",
             "derivative_tau",
             "peer_velocity",
+            "velocity_limit",
+            "startup_tolerance",
+            "max_ramp_stretch",
         }
         check_keys(table, names, where)
         d = cls()
@@ -87,7 +120,34 @@ class CouplingParams:
             peer_velocity=get_str(
                 table, "peer_velocity", where, default=d.peer_velocity, choices=("estimated", "sent")
             ),
+            velocity_limit=_optional_vector(table, "velocity_limit", where, d.velocity_limit),
+            startup_tolerance=_optional_positive(table, "startup_tolerance", where, d.startup_tolerance),
+            max_ramp_stretch=get_float(table, "max_ramp_stretch", where, default=d.max_ramp_stretch, min_value=1.0),
         )
+
+
+def _optional_vector(table: Mapping[str, Any], name: str, where: str, default: Vec2 | None) -> Vec2 | None:
+    """A per-joint limit: ``[a, b]``, one number for both joints, or ``"none"`` (no limit)."""
+    if name not in table:
+        return default
+    value = table[name]
+    if value == "none":
+        return None
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        value = [value, value]
+    v = get_vector({name: value}, name, where, length=2, min_value=0.0)
+    if v[0] <= 0.0 or v[1] <= 0.0:
+        raise ConfigError(join(where, name), "limits must be > 0 (use \"none\" for no limit)")
+    return (v[0], v[1])
+
+
+def _optional_positive(table: Mapping[str, Any], name: str, where: str, default: float | None) -> float | None:
+    """A positive number, or ``"none"`` (off)."""
+    if name not in table:
+        return default
+    if table[name] == "none":
+        return None
+    return get_float(table, name, where, min_value=0.0, min_exclusive=True)
 
 
 class PeerCoupling:
@@ -123,6 +183,17 @@ class PeerCoupling:
         self.peer_t_sample = math.nan
         self.faults = 0
         self.holds = 0
+        self.velocity_trips = 0
+        self.stalls = 0
+        self.peer_deaths = 0
+        self.hold_reasons: dict[str, int] = dict.fromkeys(HOLD_REASONS, 0)
+        self.last_hold_reason = ""
+        self.peer_alive = True
+        """Set by the daemon from the peer's liveliness token (False: hold at once)."""
+        self._peer_was_alive = True
+        self._over_speed = False
+        self._t_prev: float | None = None
+        self._ramp = 0.0  # ramp progress in [0, 1]
         self.last_configured_delays: list[float] = []  # delays drawn for the last released batch (s)
 
     def receive(self, t: float, inbox: Iterable[bytes | StateMsg]) -> int:
@@ -152,6 +223,8 @@ class PeerCoupling:
                 continue
             if link.offer(msg, t):
                 accepted += 1
+                if link.session_changed:  # a new peer session: no velocity estimate across it
+                    self.derivative.reset()
                 if self.params.peer_velocity == "sent":
                     self.peer_dq = (msg.dq[0], msg.dq[1])
                 else:
@@ -169,42 +242,86 @@ class PeerCoupling:
     def fault(self) -> None:
         """A non-finite value appeared in a step: drop to hold and count it."""
         self.faults += 1
-        self._enter_hold()
+        self._enter_hold("fault")
 
-    def _enter_hold(self) -> None:
+    def _enter_hold(self, reason: str) -> None:
         if self.mode in (RAMPING, COUPLED):
             self.holds += 1
+            self.hold_reasons[reason] += 1
+            self.last_hold_reason = reason
         self.mode = HOLDING if self.mode != WAITING else WAITING
         self.alpha = 0.0
         self._fresh_since = None
 
-    def update(self, t: float) -> float:
-        """Advance the state machine to time t (s); returns the law's blend weight in [0, 1]."""
+    def _velocity_ok(self, dq: Vec2 | None) -> bool:
+        """Own (``dq``) and peer speeds within ``velocity_limit``; counts a trip on its rising edge."""
+        limit = self.params.velocity_limit
+        if limit is None:
+            return True
+        pdq = self.peer_dq
+        over = abs(pdq[0]) > limit[0] or abs(pdq[1]) > limit[1]
+        if dq is not None:
+            over = over or abs(dq[0]) > limit[0] or abs(dq[1]) > limit[1]
+        if over and not self._over_speed:
+            self.velocity_trips += 1
+        self._over_speed = over
+        return not over
+
+    def _ramp_rate(self, q: Vec2 | None) -> float:
+        """Ramp speed factor in [1 / max_ramp_stretch, 1] from the coordination error."""
+        tol = self.params.startup_tolerance
+        if tol is None or q is None:
+            return 1.0
+        err = max(abs(self.peer_q[0] - q[0]), abs(self.peer_q[1] - q[1]))
+        if not err > tol:  # also when err is NaN: the fault path handles non-finite values
+            return 1.0
+        return max(1.0 / self.params.max_ramp_stretch, tol / err)
+
+    def update(self, t: float, q: Vec2 | None = None, dq: Vec2 | None = None) -> float:
+        """Advance the state machine to time t (s); returns the law's blend weight in [0, 1].
+
+        ``q`` / ``dq``: this station's joint positions (rad) and velocities (rad/s) at t,
+        for the velocity limit and the start-up tolerance (both skipped when None).
+        """
         link = self.link
         p = self.params
+        t_prev, self._t_prev = self._t_prev, t
+        if t_prev is not None and t - t_prev > p.link_timeout:  # we did not run: the inbox may be old
+            self.stalls += 1
+            self._enter_hold("stall")
         sessions = link.new_sessions
-        if sessions != self._sessions_seen:  # the peer restarted: re-arm from hold
+        if sessions != self._sessions_seen:  # the peer restarted (receive reset the estimate): re-arm
             self._sessions_seen = sessions
-            self.derivative = StreamDerivative(p.derivative_window, p.derivative_tau)
-            if link.newest is not None:
-                self.derivative.update(link.newest.t_sample, link.newest.q)
-            self._enter_hold()
-        fresh = link.age(t) <= p.link_timeout
-        if not fresh:
+            self._enter_hold("new_session")
+        if not self.peer_alive:
+            if self._peer_was_alive:
+                self.peer_deaths += 1
+            self._peer_was_alive = False
+            self._enter_hold("peer_dead")
+            return 0.0
+        self._peer_was_alive = True
+        if link.age(t) > p.link_timeout:
             if self.mode != WAITING:
-                self._enter_hold()
+                self._enter_hold("timeout")
             self._fresh_since = None
+            return 0.0
+        if not self._velocity_ok(dq):
+            self._enter_hold("velocity")
             return 0.0
         if self._fresh_since is None:
             self._fresh_since = t
         if self.mode in (WAITING, HOLDING):
             if t - self._fresh_since >= p.rearm_after:
                 self.mode = RAMPING
+                self._ramp = 0.0
                 self._ramp_start = t
             else:
                 return 0.0
+        elif self.mode == RAMPING and t_prev is not None:
+            step = (t - t_prev) / p.ramp_time if p.ramp_time > 0.0 else 1.0
+            self._ramp += step * self._ramp_rate(q)
         if self.mode == RAMPING:
-            ramp = (t - self._ramp_start) / p.ramp_time if p.ramp_time > 0.0 else 1.0
+            ramp = self._ramp if p.ramp_time > 0.0 else 1.0
             if ramp >= 1.0:
                 self.mode = COUPLED
                 self.alpha = 1.0
@@ -237,7 +354,12 @@ class PeerCoupling:
             "link": self.link.stats(),
             "mode": MODE_NAMES[self.mode],
             "holds": self.holds,
+            "hold_reasons": dict(self.hold_reasons),
+            "last_hold_reason": self.last_hold_reason,
             "faults": self.faults,
+            "velocity_trips": self.velocity_trips,
+            "stalls": self.stalls,
+            "peer_deaths": self.peer_deaths,
             "egress": self.egress.stats.as_dict(),
         }
 

@@ -1,0 +1,86 @@
+"""Zenoh access control for a station pair: only the paired station may publish its keys.
+
+:func:`station_access_control` builds the ``access_control`` section of a station's Zenoh
+configuration (eclipse-zenoh 1.10 schema: ``enabled``, ``default_permission``, ``rules``,
+``subjects``, ``policies``). With ``default_permission = "deny"`` every message that no
+rule allows is dropped, in both directions, so the rules list exactly what a station pair
+exchanges on ``teleop/{session}/...``:
+
+=========  ======================================  =========================================
+flow       what the peer (certificate CN = peer)   keys
+=========  ======================================  =========================================
+ingress    ``put``                                 ``{peer}/state``, ``{peer}/clock``
+ingress    ``declare_subscriber``                  ``{own}/state``, ``{own}/clock``
+ingress    ``liveliness_token``                    ``{peer}/alive``
+ingress    ``declare_liveliness_subscriber``,      ``{own}/alive``
+           ``liveliness_query``
+egress     ``put``                                 ``{own}/state``, ``{own}/clock``
+egress     ``declare_subscriber``                  ``{peer}/state``, ``{peer}/clock``
+egress     ``liveliness_token``                    ``{own}/alive``
+egress     ``declare_liveliness_subscriber``,      ``{peer}/alive``
+           ``liveliness_query``
+=========  ======================================  =========================================
+
+The subject is the peer's certificate common name (``cert_common_names``), which Zenoh
+only knows on a TLS link with mutual authentication (``enable_mtls``): with plain TCP no
+subject matches and everything is denied. Egress ``declare_subscriber`` is needed in peer
+mode (FIELD_NOTES): a publisher only sends to peers whose subscriptions it has heard of.
+Zenoh ids are not authenticated and are never used as identities here.
+
+A certificate from another CA, or none, is refused at the TLS handshake (``open()`` still
+succeeds in peer mode: the session simply has no peer). A certificate from the right CA
+with another common name connects, but no rule names it, so its puts are dropped on
+ingress and nothing is sent to it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from shared.transport import clock_key, liveliness_key, state_key
+
+DEFAULT_COMMON_NAMES = {"local": "teleop-local", "remote": "teleop-remote"}
+"""The certificate common names ``teleop-certs`` gives the two stations."""
+
+
+def _rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+    return {"id": rule_id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys}
+
+
+def station_access_control(side: str, session: str, peer_common_name: str | None = None) -> dict[str, Any]:
+    """The ``access_control`` section of ``side``'s Zenoh config for experiment ``session``.
+
+    Args:
+        side: ``"local"`` or ``"remote"`` (this station).
+        session: the experiment name (second key chunk).
+        peer_common_name: the paired station's certificate CN (default: the ``teleop-certs``
+            name of the other side).
+
+    Returns:
+        A JSON-ready dict for :attr:`shared.transport.TransportConfig.access_control`.
+    """
+    if side not in DEFAULT_COMMON_NAMES:
+        raise ValueError(f"side must be local or remote, got {side!r}")
+    peer = "remote" if side == "local" else "local"
+    cn = peer_common_name or DEFAULT_COMMON_NAMES[peer]
+    own_data = [state_key(session, side), clock_key(session, side)]
+    peer_data = [state_key(session, peer), clock_key(session, peer)]
+    own_alive, peer_alive = [liveliness_key(session, side)], [liveliness_key(session, peer)]
+    live_sub = ["declare_liveliness_subscriber", "liveliness_query"]
+    rules = [
+        _rule("peer-puts-in", "ingress", ["put"], peer_data),
+        _rule("peer-subscribes-in", "ingress", ["declare_subscriber"], own_data),
+        _rule("peer-token-in", "ingress", ["liveliness_token"], peer_alive),
+        _rule("peer-watches-in", "ingress", live_sub, own_alive),
+        _rule("own-puts-out", "egress", ["put"], own_data),
+        _rule("own-subscribes-out", "egress", ["declare_subscriber"], peer_data),
+        _rule("own-token-out", "egress", ["liveliness_token"], own_alive),
+        _rule("own-watches-out", "egress", live_sub, peer_alive),
+    ]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": "paired-station", "cert_common_names": [cn]}],
+        "policies": [{"id": "pair", "rules": [r["id"] for r in rules], "subjects": ["paired-station"]}],
+    }

@@ -1,0 +1,234 @@
+"""``teleop-certs DIR``: a development CA and one TLS certificate per station.
+
+Writes, in DIR::
+
+    ca.pem, ca.key                     the CA (self-signed, ECDSA P-256)
+    teleop-local.pem, teleop-local.key     certificate (CN teleop-local) and its key
+    teleop-remote.pem, teleop-remote.key   certificate (CN teleop-remote) and its key
+    NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
+                                       wrong-name peer)
+
+Each station certificate carries the common name the peer's access-control rules name
+(see :mod:`shared.security`), ``serverAuth`` and ``clientAuth`` usages (a Zenoh peer both
+listens and connects with the same certificate) and subject alternative names:
+``localhost``, ``127.0.0.1``, ``::1`` and whatever ``--san`` adds (the remote host's name
+or address when the local connects to ``tls/HOST:PORT`` with name verification on).
+
+The CA key stays in DIR: keep it off the stations in a real deployment (copy only
+``ca.pem`` and the station's own pair). ``--ca-from DIR2`` signs with an existing CA
+instead of making a new one. Keys are written with mode 0600.
+
+This is for development and tests: real deployments should use their own PKI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import ipaddress
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+STATION_NAMES = ("teleop-local", "teleop-remote")
+DEFAULT_SANS = ("localhost", "127.0.0.1", "::1")
+
+
+def _require_cryptography() -> None:
+    try:
+        import cryptography  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - the dependency is declared
+        raise SystemExit("teleop-certs needs the 'cryptography' package (pip install cryptography)") from exc
+
+
+def _write(path: Path, data: bytes, *, private: bool = False) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def _san_entries(names: Sequence[str]) -> list:
+    from cryptography import x509
+
+    out: list = []
+    for name in dict.fromkeys(names):  # de-duplicate, keep order
+        try:
+            out.append(x509.IPAddress(ipaddress.ip_address(name)))
+        except ValueError:
+            out.append(x509.DNSName(name))
+    return out
+
+
+def make_ca(directory: Path, *, common_name: str = "teleop development CA", days: int = 3650) -> tuple[Path, Path]:
+    """Create ``ca.pem`` / ``ca.key`` in ``directory``; returns their paths."""
+    _require_cryptography()
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    now = dt.datetime.now(dt.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True, content_commitment=False, key_encipherment=False, data_encipherment=False,
+                key_agreement=False, key_cert_sign=True, crl_sign=True, encipher_only=False, decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )  # fmt: skip
+    directory.mkdir(parents=True, exist_ok=True)
+    cert_path, key_path = directory / "ca.pem", directory / "ca.key"
+    _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
+    _write(
+        key_path,
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
+        private=True,
+    )
+    return cert_path, key_path
+
+
+def make_cert(
+    directory: Path,
+    common_name: str,
+    *,
+    ca_dir: Path | None = None,
+    sans: Sequence[str] = DEFAULT_SANS,
+    days: int = 825,
+) -> tuple[Path, Path]:
+    """Create ``<common_name>.pem`` / ``.key`` in ``directory`` signed by the CA of ``ca_dir``.
+
+    ``ca_dir`` defaults to ``directory`` (``ca.pem`` and ``ca.key`` must exist there).
+    """
+    _require_cryptography()
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    src = directory if ca_dir is None else ca_dir
+    ca_cert = x509.load_pem_x509_certificate((src / "ca.pem").read_bytes())
+    ca_key = serialization.load_pem_private_key((src / "ca.key").read_bytes(), password=None)
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = dt.datetime.now(dt.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True, content_commitment=False, key_encipherment=False, data_encipherment=False,
+                key_agreement=False, key_cert_sign=False, crl_sign=False, encipher_only=False, decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
+        )
+        .add_extension(x509.SubjectAlternativeName(_san_entries([*sans])), critical=False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_cert.public_key()),  # type: ignore[arg-type]
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())  # type: ignore[arg-type]
+    )  # fmt: skip
+    directory.mkdir(parents=True, exist_ok=True)
+    cert_path, key_path = directory / f"{common_name}.pem", directory / f"{common_name}.key"
+    _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
+    _write(
+        key_path,
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
+        private=True,
+    )
+    return cert_path, key_path
+
+
+def common_name_of(cert_path: str | os.PathLike[str]) -> str:
+    """The subject common name of a PEM certificate."""
+    _require_cryptography()
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    cert = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
+    attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    if not attrs:
+        raise ValueError(f"{cert_path}: certificate has no common name")
+    return str(attrs[0].value)
+
+
+def make_dev_pki(
+    directory: str | os.PathLike[str],
+    *,
+    extra: Sequence[str] = (),
+    sans: Sequence[str] = (),
+    ca_from: str | os.PathLike[str] | None = None,
+) -> dict[str, tuple[Path, Path]]:
+    """The whole development set: CA (new, or ``ca_from``'s), both stations and ``extra`` names.
+
+    Returns ``{name: (cert, key)}`` including ``"ca"``.
+    """
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    if ca_from is None:
+        ca = make_ca(d)
+        ca_dir = d
+    else:
+        ca_dir = Path(ca_from)
+        ca = (ca_dir / "ca.pem", ca_dir / "ca.key")
+        if ca_dir.resolve() != d.resolve():
+            _write(d / "ca.pem", ca[0].read_bytes())
+            ca = (d / "ca.pem", ca[1])
+    out = {"ca": ca}
+    all_sans = [*DEFAULT_SANS, *sans]
+    for name in (*STATION_NAMES, *extra):
+        out[name] = make_cert(d, name, ca_dir=ca_dir, sans=all_sans)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleop-certs", description=__doc__.splitlines()[0])
+    p.add_argument("dir", help="output directory")
+    p.add_argument("--extra", action="append", default=[], metavar="NAME",
+                   help="one more certificate with common name NAME (repeatable)")
+    p.add_argument("--san", action="append", default=[], metavar="HOST",
+                   help="extra subject alternative name (DNS name or IP) on every certificate (repeatable)")
+    p.add_argument("--ca-from", default=None, metavar="DIR",
+                   help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one")
+    return p  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for name in args.extra:
+        if not name or "/" in name or name in ("ca",):
+            print(f"teleop-certs: bad --extra name {name!r}", file=sys.stderr)
+            return 2
+    made = make_dev_pki(args.dir, extra=args.extra, sans=args.san, ca_from=args.ca_from)
+    for name, (cert, key) in made.items():
+        print(f"{name:16} {cert}  {key}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
