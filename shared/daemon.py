@@ -46,6 +46,7 @@ from shared.config import ConfigError, check_keys, get_float, get_int, get_str, 
 from shared.histogram import Histogram
 from shared.pacing import Ticker, TickerThread, TickStats
 from shared.scenario import Scenario, load_scenario
+from shared.security import add_security_args, security_from_args
 from shared.trace import ChunkedTraceWriter, rows_to_arrays
 from shared.transport import (
     Transport,
@@ -359,6 +360,7 @@ class StationDaemon:
         self.inbox = StampedInbox(session, state_key(name, self.peer), self.clock, s.inbox_capacity)
         self.token = self.transport.declare_token(liveliness_key(name, self.side))
         self.peer_alive = self.transport.watch_liveliness(liveliness_key(name, self.peer))
+        watch_task = asyncio.create_task(self._watch_peer())  # liveliness -> coupling (2nd dead-peer signal)
         self.clock_sync = ClockSync(session, self.side, name, self.clock, epoch=self.epoch, rate_hz=s.clock_sync_hz)
         self._have_offset = False
         writer = None
@@ -407,6 +409,7 @@ class StationDaemon:
                         self.telemetry.append_stats(now, self._live_stats())
         finally:
             self.stop_event.set()
+            watch_task.cancel()
             thread.join(timeout=2.0)
             cpu_end = self.proc.cpu_times()
             wall = time.perf_counter() - wall_start
@@ -424,6 +427,21 @@ class StationDaemon:
                 self.telemetry.close()
             self.transport.close()
         return summary
+
+    async def _watch_peer(self, period: float = 0.005) -> None:
+        """Poll the peer's liveliness token (asyncio loop, not the tick) into ``coupling.peer_alive``.
+
+        Only a token that was seen and then vanished counts as a dead peer: before the first
+        sighting the watchdog on message arrival decides alone (a network or access rule that
+        hides tokens must not keep the stations from coupling).
+        """
+        coupling = self.station.coupling
+        seen = False
+        while not self.stop_event.is_set():
+            alive = self.peer_alive.alive
+            seen = seen or alive
+            coupling.peer_alive = alive or not seen
+            await asyncio.sleep(period)
 
     def _promote_raw_latency(self, offset: float) -> None:
         for lat in self._raw_latency:
@@ -504,6 +522,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace")
     add_transport_args(parser)
+    add_security_args(parser)
     return parser
 
 
@@ -535,7 +554,7 @@ def main_for(side: str, argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(args.scenario)
         settings = settings_from_args(args, scenario)
-        transport = transport_config_from_args(args, side)
+        transport = security_from_args(args, side, transport_config_from_args(args, side))
         telemetry = None
         if settings.viewer != "none":
             from shared.telemetry import make_sink

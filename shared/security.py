@@ -84,3 +84,79 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
         "subjects": [{"id": "paired-station", "cert_common_names": [cn]}],
         "policies": [{"id": "pair", "rules": [r["id"] for r in rules], "subjects": ["paired-station"]}],
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Daemon flags: --tls-dir, --peer-cn, --access-control
+# --------------------------------------------------------------------------------------------
+
+
+def add_security_args(parser: Any) -> Any:
+    """Add ``--tls-dir``, ``--peer-cn`` and ``--[no-]access-control`` to a daemon's parser."""
+    g = parser.add_argument_group("authentication (mTLS + access control)")
+    g.add_argument(
+        "--tls-dir",
+        default=None,
+        metavar="DIR",
+        help="teleop-certs directory: ca.pem and teleop-<side>.pem/.key, mutual TLS, and access "
+        "control allowing only the paired station (use tls/ endpoints)",
+    )
+    g.add_argument(
+        "--peer-cn",
+        default=None,
+        metavar="NAME",
+        help="certificate common name of the paired station (default teleop-<peer>); implies --access-control",
+    )
+    g.add_argument(
+        "--access-control",
+        dest="access_control",
+        action="store_true",
+        default=None,
+        help="only the paired station's certificate may publish its keys or receive ours",
+    )
+    g.add_argument("--no-access-control", dest="access_control", action="store_false", help="no access rules")
+    return parser
+
+
+def security_from_args(args: Any, side: str, cfg: Any) -> Any:
+    """Apply the :func:`add_security_args` flags to a :class:`~shared.transport.TransportConfig`.
+
+    Explicit ``--tls-root-ca/--tls-cert/--tls-key`` win over ``--tls-dir``. Access control
+    needs mutual TLS and ``tls/`` endpoints (on another link no certificate names the peer,
+    so every message would be denied): otherwise :class:`~shared.config.ConfigError`.
+    """
+    from dataclasses import replace
+    from pathlib import Path
+
+    from shared.config import ConfigError
+
+    peer = "remote" if side == "local" else "local"
+    changes: dict[str, Any] = {}
+    tls_dir = getattr(args, "tls_dir", None)
+    acl = getattr(args, "access_control", None)
+    peer_cn = getattr(args, "peer_cn", None)
+    if tls_dir is not None:
+        d = Path(tls_dir)
+        own = DEFAULT_COMMON_NAMES[side]
+        for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
+            if not (d / name).is_file():
+                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d})")
+        changes["root_ca"] = cfg.root_ca if getattr(args, "tls_root_ca", None) else str(d / "ca.pem")
+        if not getattr(args, "tls_cert", None):
+            changes["cert"] = str(d / f"{own}.pem")
+            changes["key"] = str(d / f"{own}.key")
+        changes["enable_mtls"] = True
+        if acl is None:
+            acl = True
+    if peer_cn is not None and acl is None:
+        acl = True
+    if acl:
+        changes["access_control"] = station_access_control(side, cfg.session, peer_cn or DEFAULT_COMMON_NAMES[peer])
+    out = replace(cfg, **changes) if changes else cfg
+    if acl:
+        if not out.enable_mtls:
+            raise ConfigError("access_control", "needs mutual TLS (--tls-dir, or --tls-mtls with CA, cert and key)")
+        plain = [ep for ep in (*out.connect, *out.listen) if not ep.startswith(("tls/", "quic/"))]
+        if plain:
+            raise ConfigError("access_control", f"needs tls/ endpoints; plain ones would deny everything: {plain}")
+    return out

@@ -1,0 +1,267 @@
+"""The coupling state machine and the stations' limits, sans-I/O (no clock, no network).
+
+Watchdog and safe hold, re-arm and ramp, the start-up tolerance, the velocity limit, the
+liveliness input, a stalled station, non-finite values, and link hygiene at the station
+level: stale epochs, replays, duplicates and reordered samples are never used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from local_station.station import coupled_torque
+from remote_station.station import RemoteStation
+from shared.channel import ConstantDelay, DelayLine
+from shared.config import ConfigError
+from shared.control import hold_torque
+from shared.coupling import COUPLED, HOLDING, RAMPING, WAITING, CouplingParams, PeerCoupling
+from shared.scenario import load_scenario
+from shared.wire import LOCAL, REMOTE, StateMsg, encode_state
+
+DT = 0.001
+
+
+def coupling(**params: object) -> PeerCoupling:
+    return PeerCoupling("remote", CouplingParams(**params), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT)  # type: ignore[arg-type]
+
+
+def msg(seq: int, t: float, q: tuple[float, float] = (1.0, 1.0), *, epoch: int = 5, side: int = LOCAL) -> StateMsg:
+    return StateMsg(side, epoch, seq, t, t, q, (0.0, 0.0))
+
+
+def run(c: PeerCoupling, t0: float, t1: float, *, feed: bool = True, seq0: int = 0, epoch: int = 5,
+        q: tuple[float, float] | None = None, dq: tuple[float, float] | None = None) -> tuple[float, list[tuple[float, int, float]]]:
+    """Tick from t0 to t1 (excluded), one fresh peer sample a tick when ``feed``."""
+    log = []
+    k = 0
+    t = t0
+    while t < t1 - 1e-12:
+        if feed:
+            c.receive(t, [msg(seq0 + k + 1, t, epoch=epoch)])
+        alpha = c.update(t, q, dq)
+        log.append((t, c.mode, alpha))
+        k += 1
+        t = t0 + k * DT
+    return t, log
+
+
+def first(log: list[tuple[float, int, float]], mode: int) -> float:
+    return next(t for t, m, _ in log if m == mode)
+
+
+# -- watchdog, re-arm, ramp -----------------------------------------------------------------
+
+
+def test_waits_then_rearms_then_ramps_smoothly() -> None:
+    c = coupling(rearm_after=0.05, ramp_time=0.3)
+    assert c.update(0.0) == 0.0 and c.mode == WAITING  # nothing received yet
+    _, log = run(c, 0.0, 0.5)
+    t_ramp, t_coupled = first(log, RAMPING), first(log, COUPLED)
+    assert t_ramp == pytest.approx(0.05, abs=1.5 * DT)
+    assert t_coupled - t_ramp == pytest.approx(0.3, abs=1.5 * DT)
+    alphas = [a for _, m, a in log if m == RAMPING]
+    assert alphas == sorted(alphas) and alphas[0] == 0.0 and alphas[-1] <= 1.0
+    assert max(b - a for a, b in zip(alphas, alphas[1:], strict=False)) < 1.6 * DT / 0.3  # smoothstep slope <= 1.5
+
+
+def test_watchdog_holds_within_link_timeout_and_needs_rearm_after() -> None:
+    c = coupling(link_timeout=0.05, rearm_after=0.05, ramp_time=0.1)
+    t, _ = run(c, 0.0, 0.5)
+    assert c.mode == COUPLED
+    last_rx = t - DT
+    t, log = run(c, t, t + 0.2, feed=False)  # the peer goes silent
+    t_hold = first(log, HOLDING)
+    assert 0.05 <= t_hold - last_rx <= 0.05 + 2 * DT
+    assert all(a == 0.0 for tt, _, a in log if tt >= t_hold)
+    assert c.holds == 1 and c.hold_reasons["timeout"] == 1 and c.last_hold_reason == "timeout"
+    t_back = t
+    _, log = run(c, t, t + 0.5, seq0=1000)  # samples again: hold for rearm_after, then ramp
+    assert first(log, RAMPING) - t_back == pytest.approx(0.05, abs=1.5 * DT)
+    assert c.mode == COUPLED
+
+
+def test_new_session_holds_and_rearms() -> None:
+    c = coupling()
+    t, _ = run(c, 0.0, 0.5)
+    assert c.mode == COUPLED
+    _, log = run(c, t, t + 0.5, epoch=77)  # the peer restarted: a new epoch
+    assert log[0][1] == HOLDING and c.hold_reasons["new_session"] == 1
+    assert c.link.new_sessions == 1 and c.mode == COUPLED
+
+
+def test_peer_liveliness_lost_holds_at_once() -> None:
+    c = coupling()
+    t, _ = run(c, 0.0, 0.5)
+    c.peer_alive = False
+    _, log = run(c, t, t + 0.1)  # samples still arrive (in flight), the token is gone
+    assert log[0][1] == HOLDING and all(m == HOLDING for _, m, _ in log)
+    assert c.peer_deaths == 1 and c.hold_reasons["peer_dead"] == 1
+    c.peer_alive = True
+    run(c, t + 0.1, t + 0.6, seq0=10_000)
+    assert c.mode == COUPLED and c.peer_deaths == 1
+
+
+def test_a_stalled_station_holds_and_rearms() -> None:
+    c = coupling(link_timeout=0.05)
+    t, _ = run(c, 0.0, 0.5)
+    t += 3.0  # this process was frozen for 3 s; its inbox now holds a backlog
+    c.receive(t, [msg(5000 + i, t - 3.0 + i * DT) for i in range(100)])
+    assert c.update(t) == 0.0 and c.mode == HOLDING
+    assert c.stalls == 1 and c.hold_reasons["stall"] == 1
+
+
+def test_velocity_limit_holds_counts_and_rearms_when_slow_again() -> None:
+    c = coupling(velocity_limit=(2.0, 3.0), rearm_after=0.05, ramp_time=0.1)
+    t, _ = run(c, 0.0, 0.3, dq=(0.5, 0.5))
+    assert c.mode == COUPLED
+    t, log = run(c, t, t + 0.1, seq0=300, dq=(0.5, 3.5))  # joint 2 too fast
+    assert log[0][1] == HOLDING and c.velocity_trips == 1 and c.hold_reasons["velocity"] == 1
+    t_slow = t
+    _, log = run(c, t, t + 0.3, seq0=400, dq=(0.5, 0.5))
+    assert first(log, RAMPING) - t_slow == pytest.approx(0.05, abs=1.5 * DT)
+    assert c.velocity_trips == 1  # one trip per excursion, not per tick
+
+
+def test_velocity_limit_also_applies_to_the_peer_velocity() -> None:
+    c = coupling(velocity_limit=(2.0, 2.0), peer_velocity="sent")
+    t, _ = run(c, 0.0, 0.5)
+    c.receive(t, [StateMsg(LOCAL, 5, 10_000, t, t, (1.0, 1.0), (9.0, 0.0))])
+    assert c.update(t, (1.0, 1.0), (0.0, 0.0)) == 0.0 and c.hold_reasons["velocity"] == 1
+
+
+def test_startup_tolerance_stretches_the_ramp() -> None:
+    def ramp_duration(q: tuple[float, float], **kw: object) -> float:
+        c = coupling(ramp_time=0.2, **kw)
+        _, log = run(c, 0.0, 5.0, q=q)  # the peer sits at (1, 1)
+        return first(log, COUPLED) - first(log, RAMPING)
+
+    assert ramp_duration((1.5, 1.0)) == pytest.approx(0.2, abs=2 * DT)  # off by default
+    assert ramp_duration((1.05, 1.0), startup_tolerance=0.1) == pytest.approx(0.2, abs=2 * DT)  # within
+    assert ramp_duration((1.5, 1.0), startup_tolerance=0.1) == pytest.approx(0.2 * 5, abs=2 * DT)  # |e| = 5 tol
+    assert ramp_duration((4.0, 1.0), startup_tolerance=0.1, max_ramp_stretch=4.0) == pytest.approx(0.8, abs=2 * DT)
+
+
+def test_fault_holds_and_counts() -> None:
+    c = coupling()
+    run(c, 0.0, 0.5)
+    c.fault()
+    assert c.mode == HOLDING and c.faults == 1 and c.hold_reasons["fault"] == 1
+    stats = c.stats()
+    for key in ("mode", "holds", "hold_reasons", "faults", "velocity_trips", "stalls", "peer_deaths"):
+        assert key in stats
+
+
+def test_params_from_config() -> None:
+    p = CouplingParams.from_config({"velocity_limit": [3.0, 4.0], "startup_tolerance": 0.2}, "station.coupling")
+    assert p.velocity_limit == (3.0, 4.0) and p.startup_tolerance == 0.2
+    assert CouplingParams.from_config({"velocity_limit": 5}, "c").velocity_limit == (5.0, 5.0)
+    assert CouplingParams.from_config({"velocity_limit": "none"}, "c").velocity_limit is None
+    assert CouplingParams.from_config({}, "c").velocity_limit == (10.0, 10.0)
+    assert CouplingParams.from_config({}, "c").startup_tolerance is None
+    for bad in ({"velocity_limit": [0.0, 1.0]}, {"velocity_limit": [1.0]}, {"startup_tolerance": -1.0},
+                {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}):  # fmt: skip
+        with pytest.raises(ConfigError):
+            CouplingParams.from_config(bad, "station.coupling")
+
+
+# -- the station: limits, non-finite values, link hygiene ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("paper-law2")
+
+
+def remote_station(scenario) -> RemoteStation:  # noqa: ANN001
+    return RemoteStation.from_scenario(scenario, epoch=42)
+
+
+def couple(station: RemoteStation, steps: int = 600, *, epoch: int = 5) -> int:
+    """Feed a smooth genuine stream until coupled; returns the next seq."""
+    for k in range(steps):
+        t = k * DT
+        station.step(t, [msg(k + 1, t, (1.0 + 0.1 * math.sin(t), 1.2), epoch=epoch)])
+    assert station.coupling.mode == COUPLED
+    return steps + 1
+
+
+def test_station_never_uses_stale_replayed_duplicate_or_reordered_samples(scenario) -> None:  # noqa: ANN001
+    st_ = remote_station(scenario)
+    c = st_.coupling
+    seq = couple(st_)
+    t = (seq - 1) * DT
+    genuine = [msg(seq + i, t + i * DT, (1.0 + 0.001 * i, 1.2), epoch=5) for i in range(10)]
+    st_.step(t, [genuine[0], genuine[1], genuine[3], genuine[4]])  # 2 is late
+    assert c.peer_q == genuine[4].q
+    used = c.peer_q
+    hostile = [
+        encode_state(genuine[4]),  # replay of the newest (bytes): duplicate
+        encode_state(genuine[1]),  # replay of an older one: duplicate
+        genuine[0],  # duplicate, decoded
+        genuine[2],  # never seen but older than the newest: reordered, not used
+    ]
+    st_.step(t + DT, hostile)
+    assert c.peer_q == used and c.mode == COUPLED
+    assert c.link.duplicates == 3 and c.link.reordered == 1
+    # reordered arrival: 9 before 6..8; 6..8 arrive late and are not used
+    st_.step(t + 2 * DT, [genuine[9], genuine[6], genuine[7], genuine[8]])
+    assert c.peer_q == genuine[9].q and c.link.reordered == 4
+    # the peer restarts (epoch 6): a new session, hold, re-arm
+    st_.step(t + 3 * DT, [msg(1, t + 3 * DT, (1.1, 1.1), epoch=6)])
+    assert c.mode == HOLDING and c.link.new_sessions == 1 and c.peer_q == (1.1, 1.1)
+    # the old incarnation's messages still in flight: stale, never used, even with higher seqs
+    st_.step(t + 4 * DT, [msg(seq + 500, t + 4 * DT, (7.0, 7.0), epoch=5)])
+    assert c.peer_q == (1.1, 1.1) and c.link.stale_epoch == 1 and c.link.new_sessions == 1
+    # garbage and a state of the wrong side are rejected and counted
+    own = StateMsg(REMOTE, 6, 2, t, t, (3.0, 3.0), (0.0, 0.0))
+    st_.step(t + 5 * DT, [b"\x00" * 76, encode_state(own)[:-1], encode_state(own)])
+    assert c.link.rejected == 3 and c.peer_q == (1.1, 1.1)
+
+
+def test_station_peer_position_jump_trips_the_velocity_limit(scenario) -> None:  # noqa: ANN001
+    st_ = remote_station(scenario)
+    c = st_.coupling
+    seq = couple(st_)
+    t = (seq - 1) * DT
+    st_.step(t, [msg(seq, t, (2.0, 1.2))])  # 1 rad in 1 ms: tens of rad/s
+    assert abs(c.peer_dq[0]) > 10.0
+    assert c.mode == HOLDING and c.hold_reasons["velocity"] == 1
+    tau = st_.row[7:9]
+    assert all(math.isfinite(x) and abs(x) <= 200.0 for x in tau)
+
+
+@pytest.mark.parametrize("bad", ["e", "de", "w0"])
+def test_non_finite_law_input_is_a_fault_and_the_hold_is_used(scenario, bad: str) -> None:  # noqa: ANN001
+    st_ = remote_station(scenario)
+    c = st_.coupling
+    couple(st_)
+    q, dq = st_.q, st_.dq
+    w0 = (math.nan, 0.0) if bad == "w0" else (0.0, 0.0)
+    if bad == "e":
+        c.peer_q = (math.inf, 1.0)
+    elif bad == "de":
+        c.peer_dq = (0.0, -math.inf)
+    tau, out, e, alpha = coupled_torque(c, st_.law, st_.side, q, dq, 1.0, w0)
+    hold = hold_torque(st_.side.theta0, q, dq, damping=c.params.hold_damping, gravity=st_.side.arm.gravity)
+    assert tau == hold and alpha == 0.0 and e == (0.0, 0.0)
+    assert c.faults == 1 and c.mode == HOLDING and c.hold_reasons["fault"] == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)), min_size=5, max_size=60))
+def test_station_torque_always_within_limits(peer_qs: list[tuple[float, float]]) -> None:
+    sc = load_scenario("paper-law2")
+    station = RemoteStation.from_scenario(sc, epoch=42)
+    limit = sc.remote.torque_limit
+    assert limit is not None
+    k = 0
+    for q in peer_qs:
+        for _ in range(10):
+            k += 1
+            station.step(k * DT, [msg(k, k * DT, q)])
+            tau = station.row[7:9]
+            assert abs(tau[0]) <= limit[0] and abs(tau[1]) <= limit[1]
