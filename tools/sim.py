@@ -25,7 +25,12 @@ from shared.trace import TraceRecorder
 
 PACKAGE_VERSION = "0.1.0"
 # Phases of the paper's scenario (s): free motion, contact set-point, after contact.
-PHASES = (("free motion", 0.0, 10.0), ("contact", 10.0, 25.0), ("release", 25.0, float("inf")))
+PHASES = (
+    ("free motion", 0.0, 10.0),
+    ("settled", 5.0, 10.0),
+    ("contact", 10.0, 25.0),
+    ("release", 25.0, float("inf")),
+)
 
 
 def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict[str, np.ndarray], float]:
@@ -134,13 +139,44 @@ def print_summary(name: str, summary: Mapping[str, Any], factor: float) -> None:
     )
 
 
+COMPARE = ("paper-law1", "paper-law2", "paper-pdd")
+
+
+def compare(out: Path) -> dict[str, Any]:
+    """Run the three paper scenarios and set their phase figures side by side (PD+d vs the finite-time laws)."""
+    rows: dict[str, Any] = {}
+    for name in COMPARE:
+        trace, factor = simulate(load_scenario(name))
+        summary = phase_summary(trace)
+        contact = (trace["t"] >= 10.0) & (trace["t"] < 25.0)
+        summary["mean_abs_tau_h_contact_Nm"] = float(np.abs(trace["tau_h"][contact]).mean()) if contact.any() else None
+        summary["realtime_factor"] = factor
+        rows[name] = summary
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(rows, indent=2))
+    print(f"{'':14} {'converge<1e-2 (s)':>18} {'5-10 s max|dq|':>15} {'contact max|dq|':>16} {'release max|dq|':>16} {'contact >1N (s)':>16}")
+    for name, row in rows.items():
+        ph = row["phases"]
+        conv = row["converge_below_1e-2_s"]
+        cells = [f"{conv:.2f}" if conv is not None else "never"] + [
+            f"{ph[p]['max_abs_q_l_minus_q_r']:.4f}" if p in ph else "-" for p in ("settled", "contact", "release")
+        ]
+        print(f"{name:14} {cells[0]:>18} {cells[1]:>15} {cells[2]:>16} {cells[3]:>16} {row['contact_time_above_1N_s']:>16.2f}")
+    print("(|dq| = |q_l - q_r|, rad; PD+d needs no model but coordinates more loosely under load and in contact)")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teleop-sim", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument("--out", default="out/sim", help="output directory")
     parser.add_argument("--duration", type=float, default=None, help="override the scenario's duration (s)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--compare", action="store_true", help="run the three paper scenarios and compare them")
     args = parser.parse_args(argv)
+    if args.compare:
+        compare(Path(args.out))
+        return 0
     try:
         scenario = load_scenario(args.scenario)
     except ConfigError as exc:
