@@ -1,0 +1,578 @@
+"""``make bench``: the project's micro and macro benchmarks in one command, written to a markdown file.
+
+Usage::
+
+    python -m tools.bench [--out docs/BENCHMARKS.md] [--quick] [--soak-report out/soak-600/report.json]
+
+Each figure is a median and a tail (p99) from repeated runs (the median over the runs of each
+run's median and p99; the spread of the runs' p99 is shown beside it):
+
+* micro: the three laws' ``step`` (``shared.control``), the two stations' ``step`` in lockstep
+  (as ``teleop-sim`` drives them), the pymunk world step (:mod:`tools.bench_world`), the wire
+  codec (``shared.wire`` encode / decode with validation);
+* macro: ``teleop-sim --scenario paper-law2 --no-plots`` as a subprocess (real-time factor
+  including process start), telemetry overhead (:mod:`tools.bench_telemetry`, when present),
+  Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`tools.bench_transport`,
+  all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
+  process (daemon lateness and missed ticks relative to the probe, transport latency).
+
+The vCPUs of this kind of VM stall now and then (FIELD_NOTES.md), so timing tails are only
+meaningful beside the idle probe figures printed with them. The ``## Soak`` section of the
+output file is kept as it is (it is written from a soak report with ``--soak-report``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import gc
+import importlib.metadata
+import json
+import os
+import platform
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
+SOAK_HEADING = "## Soak"
+SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor
+
+
+# ------------------------------------------------------------------------------------------
+# Timing helpers
+# ------------------------------------------------------------------------------------------
+
+
+def _pct(sorted_vals: Sequence[float], p: float) -> float:
+    k = min(len(sorted_vals) - 1, max(0, round(p / 100.0 * (len(sorted_vals) - 1))))
+    return float(sorted_vals[k])
+
+
+def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[str, Any]:
+    """Median and p99 of each run, then the median over runs; the spread of the runs' p99."""
+    meds, p99s = [], []
+    for r in runs:
+        s = sorted(r)
+        meds.append(statistics.median(s))
+        p99s.append(_pct(s, 99.0))
+    return {
+        "median": statistics.median(meds),
+        "p99": statistics.median(p99s),
+        "p99_range": [min(p99s), max(p99s)],
+        "runs": len(runs),
+        "samples_per_run": len(runs[0]) if runs else 0,
+        "unit": unit,
+    }
+
+
+def _timer_overhead_ns(calls: int = 20000) -> float:
+    clock = time.perf_counter_ns
+
+    def nothing() -> None:
+        return None
+
+    d = []
+    for _ in range(calls):
+        t0 = clock()
+        nothing()
+        d.append(clock() - t0)
+    return float(statistics.median(d))
+
+
+def time_calls(fn: Callable[[], Any], *, calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
+    """Each call timed on its own (perf_counter_ns), minus the timer-and-call overhead; us."""
+    clock = time.perf_counter_ns
+    out = []
+    for _ in range(runs):
+        d = []
+        append = d.append
+        for _ in range(calls):
+            t0 = clock()
+            fn()
+            append(clock() - t0)
+        out.append([max(0.0, (x - overhead_ns) / 1e3) for x in d])
+    return summarise_runs(out)
+
+
+def _quiet_gc() -> None:
+    gc.collect()
+    gc.freeze()
+
+
+# ------------------------------------------------------------------------------------------
+# Micro benchmarks
+# ------------------------------------------------------------------------------------------
+
+
+def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
+    from shared.scenario import load_scenario
+
+    q, dq, e, de, w0 = (1.0, 1.2), (0.1, -0.2), (0.05, -0.03), (0.01, 0.02), (0.2, 0.2)
+    out = {}
+    for scenario, label in (("paper-law1", "FiniteTimeLaw (law 1)"), ("paper-law2", "DelayedFiniteTimeLaw (law 2)"),
+                            ("paper-pdd", "PDdLaw (PD+d)")):
+        law = load_scenario(scenario).make_law("local")
+        step = law.step
+        out[label] = time_calls(lambda step=step: step(q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns)
+    return out
+
+
+def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
+    """LocalStation.step and RemoteStation.step of paper-law2 in lockstep (as tools.sim), timed apart."""
+    from local_station.station import LocalStation
+    from remote_station.station import RemoteStation
+    from shared.scenario import load_scenario
+
+    sc = load_scenario("paper-law2")
+    local = LocalStation.from_scenario(sc, epoch=1)
+    remote = RemoteStation.from_scenario(sc, epoch=2)
+    dt = sc.dt
+    clock = time.perf_counter_ns
+    to_local: list[Any] = []
+    to_remote: list[Any] = []
+    k = 0
+    warm = int(round(1.0 / dt))  # past the start-up hold (the paper's 0.5 s delay), untimed
+    for _ in range(warm):
+        t = k * dt
+        out_l = local.step(t, to_local)
+        to_local = remote.step(t, to_remote)
+        to_remote = out_l
+        k += 1
+    runs_l, runs_r = [], []
+    for _ in range(runs):
+        dl, dr = [], []
+        for _ in range(steps):
+            t = k * dt
+            t0 = clock()
+            out_l = local.step(t, to_local)
+            t1 = clock()
+            to_local = remote.step(t, to_remote)
+            t2 = clock()
+            to_remote = out_l
+            dl.append(max(0.0, (t1 - t0 - overhead_ns) / 1e3))
+            dr.append(max(0.0, (t2 - t1 - overhead_ns) / 1e3))
+            k += 1
+        runs_l.append(dl)
+        runs_r.append(dr)
+    span = f"t = {warm * dt:g}-{k * dt:g} s of paper-law2 (wall contact from ~11 s)"
+    return {"LocalStation.step": summarise_runs(runs_l) | {"note": span},
+            "RemoteStation.step (pymunk)": summarise_runs(runs_r) | {"note": span}}
+
+
+def bench_world(steps: int, runs: int) -> dict[str, Any]:
+    from remote_station.world import WorldParams
+    from tools.bench_world import bench
+
+    substeps = WorldParams().substeps
+    per_case: dict[str, list[tuple[float, float]]] = {}
+    for _ in range(runs):
+        for case, median, p99, _contacts in bench(substeps, steps, 1e-3):
+            per_case.setdefault(case, []).append((median, p99))
+    out = {}
+    for case, vals in per_case.items():
+        p99s = [v[1] for v in vals]
+        out[f"ArmWorld.step, {case} ({substeps} substeps)"] = {
+            "median": statistics.median(v[0] for v in vals), "p99": statistics.median(p99s),
+            "p99_range": [min(p99s), max(p99s)], "runs": runs, "samples_per_run": steps, "unit": "us",
+        }
+    return out
+
+
+def bench_wire(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
+    from shared.wire import StateMsg, decode, encode_state
+
+    msg = StateMsg(0, 0x1234_5678_9ABC_DEF0, 123456, 12.345, 12.845, (1.0, 1.2), (0.1, -0.2))
+    data = encode_state(msg)
+    return {
+        "wire encode_state": time_calls(lambda: encode_state(msg), calls=calls, runs=runs, overhead_ns=overhead_ns),
+        "wire decode (validating)": time_calls(lambda: decode(data), calls=calls, runs=runs, overhead_ns=overhead_ns),
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# Macro benchmarks
+# ------------------------------------------------------------------------------------------
+
+
+def _script(name: str) -> list[str] | None:
+    exe = Path(sys.executable).with_name(name)
+    return [str(exe)] if exe.exists() else None
+
+
+def bench_sim(runs: int) -> dict[str, Any]:
+    """teleop-sim paper-law2 --no-plots as a subprocess: wall time including interpreter start and imports."""
+    from shared.scenario import load_scenario
+
+    duration = load_scenario("paper-law2").duration
+    cmd = _script("teleop-sim") or [sys.executable, "-m", "tools.sim"]
+    walls, inproc = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(runs):
+            t0 = time.perf_counter()
+            proc = subprocess.run([*cmd, "--scenario", "paper-law2", "--no-plots", "--out", f"{tmp}/{i}"],
+                                  capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+            walls.append(time.perf_counter() - t0)
+            if proc.returncode != 0:
+                return {"error": f"teleop-sim failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+            m = re.search(r"real-time factor\s+([0-9.]+)x", proc.stdout)
+            if m:
+                inproc.append(float(m.group(1)))
+    factors = sorted(duration / w for w in walls)
+    return {
+        "command": " ".join(Path(cmd[0]).name if j == 0 else c for j, c in enumerate(cmd)) + " --scenario paper-law2 --no-plots",
+        "scenario_s": duration,
+        "wall_s": walls,
+        "rtf_median": statistics.median(factors),
+        "rtf_worst": factors[0],
+        "rtf_best": factors[-1],
+        "rtf_stepping_only_median": statistics.median(inproc) if inproc else None,
+        "goal": SIM_GOAL,
+        "runs": runs,
+    }
+
+
+def bench_telemetry(seconds: float) -> dict[str, Any]:
+    if not (ROOT / "tools" / "bench_telemetry.py").exists():
+        return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
+    cmd = [sys.executable, "-m", "tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
+    except subprocess.TimeoutExpired:
+        return {"error": "tools.bench_telemetry timed out (120 s)"}
+    if proc.returncode != 0:
+        return {"error": f"tools.bench_telemetry failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+    rows: dict[str, list[list[float]]] = {}
+    for line in proc.stdout.splitlines():
+        parts = line.split()
+        if parts and parts[0] in ("on", "off"):
+            try:
+                rows.setdefault(parts[0], []).append([float(x) for x in parts[1:7]])
+            except ValueError:
+                continue
+    out: dict[str, Any] = {"command": "python -m " + " ".join(cmd[2:]), "output": proc.stdout.strip()}
+    if rows.get("on") and rows.get("off"):
+        def med(mode: str, i: int) -> float:
+            return statistics.median(r[i] for r in rows[mode])
+
+        out["step_us"] = {m: {"p50": med(m, 0), "p99": med(m, 1)} for m in ("off", "on")}
+        out["late_us"] = {m: {"p50": med(m, 3), "p99": med(m, 4)} for m in ("off", "on")}
+    return out
+
+
+def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
+    from tools.bench_transport import VARIANTS, idle_probe, run_variant, summarise
+
+    results: dict[str, list[dict[str, Any]]] = {v: [] for v in VARIANTS}
+    probes = [idle_probe(1.0, 1000.0)]
+    for i, variant in enumerate(VARIANTS):
+        try:
+            results[variant].append(run_variant(variant, seconds=seconds, rate=1000.0, size=96, port_base=port_base + i))
+        except Exception as exc:  # noqa: BLE001 - a failed variant is reported, not fatal
+            results.pop(variant)
+            probes.append({"error": f"{variant}: {exc}"})
+    summary = summarise(results, [p for p in probes if "error" not in p])
+    summary["errors"] = [p["error"] for p in probes if "error" in p]
+    summary["seconds"] = seconds
+    for v in summary["variants"].values():
+        v.pop("pacing_late_us", None)
+    return summary
+
+
+def bench_demo(duration: float, port: int) -> dict[str, Any]:
+    """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
+    from tools.demo import build_parser, run_demo
+
+    with tempfile.TemporaryDirectory() as tmp:
+        args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
+                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}"])  # fmt: skip
+        # tools.demo.start_pair agrees a start 2.5 s from its call: probe exactly that window
+        start_at = time.perf_counter() + 2.5
+        probe = subprocess.Popen([sys.executable, "-m", "tools.soak", "--probe-worker", str(duration),
+                                  "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],
+                                 cwd=ROOT, stdout=subprocess.DEVNULL)  # fmt: skip
+        code, summary = run_demo(args)
+        try:
+            probe.wait(timeout=duration + 30)
+        except subprocess.TimeoutExpired:
+            probe.kill()
+        probe_summary = json.loads(Path(f"{tmp}/probe.json").read_text()) if Path(f"{tmp}/probe.json").exists() else {}
+    out: dict[str, Any] = {"exit_code": code, "duration_s": duration, "probe": probe_summary, "stations": {}}
+    for side in ("local", "remote"):
+        s = summary.get(side) or {}
+        if "error" in s:
+            out["stations"][side] = {"error": s["error"]}
+            continue
+        out["stations"][side] = {
+            "lateness_us": s.get("lateness_us"),
+            "missed_ticks": s.get("missed_ticks"),
+            "ticks": s.get("ticks"),
+            "transport_latency_us": s.get("transport_latency_us"),
+            "step_cost_us": s.get("step_cost_us"),
+        }
+    ok = [v for v in out["stations"].values() if "error" not in v]
+    p99 = (probe_summary.get("lateness_us") or {}).get("p99")
+    worst = max((v["lateness_us"]["p99"] for v in ok if v.get("lateness_us", {}).get("p99") is not None), default=None)
+    out["lateness_p99_us"] = worst
+    out["lateness_p99_ratio_to_probe"] = None if not p99 or worst is None else worst / p99
+    out["missed_ticks"] = max((v["missed_ticks"] or 0 for v in ok), default=None)
+    out["probe_missed_ticks"] = probe_summary.get("missed_ticks")
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------
+
+
+def machine() -> dict[str, Any]:
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    versions = {}
+    for pkg in PACKAGES:
+        try:
+            versions[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            versions[pkg] = "-"
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "kernel": f"{platform.system()} {platform.release()}",
+        "packages": versions,
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def _n(v: Any, digits: int = 1) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def micro_rows(results: dict[str, Any]) -> list[str]:
+    rows = ["| benchmark | median (us) | p99 (us) | p99 over runs (us) | runs x samples |", "|---|---:|---:|---:|---:|"]
+    for group in ("laws", "stations", "world", "wire"):
+        for name, r in (results.get(group) or {}).items():
+            if not isinstance(r, dict) or "median" not in r:
+                continue
+            lo, hi = r["p99_range"]
+            rows.append(f"| {name} | {r['median']:.2f} | {r['p99']:.2f} | {lo:.2f}-{hi:.2f} | "
+                        f"{r['runs']} x {r['samples_per_run']} |")
+    return rows
+
+
+def macro_rows(results: dict[str, Any]) -> list[str]:
+    rows = ["| benchmark | median | tail | note |", "|---|---:|---:|---|"]
+    sim = results.get("sim") or {}
+    if "error" in sim:
+        rows.append(f"| teleop-sim paper-law2, real-time factor | - | - | {sim['error']} |")
+    elif sim:
+        verdict = "meets" if sim["rtf_median"] >= sim["goal"] else "below"
+        rows.append(
+            f"| teleop-sim paper-law2 (35 s), real-time factor incl. process start | {sim['rtf_median']:.1f}x | "
+            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']}) | {verdict} the goal of >= {sim['goal']:g}x; "
+            f"stepping alone (in-process) {_n(sim['rtf_stepping_only_median'], 0)}x; wall "
+            f"{', '.join(f'{w:.2f}' for w in sim['wall_s'])} s |"
+        )
+    tel = results.get("telemetry") or {}
+    if "skipped" in tel or "error" in tel:
+        rows.append(f"| telemetry overhead (rerun sink) | - | - | {tel.get('skipped') or tel.get('error')} |")
+    elif "step_us" in tel:
+        s = tel["step_us"]
+        rows.append(
+            f"| telemetry: local step + sink.append, on vs off (us) | {s['on']['p50']:.1f} vs {s['off']['p50']:.1f} | "
+            f"{s['on']['p99']:.1f} vs {s['off']['p99']:.1f} | p50 and p99 of the tick's step cost, "
+            f"`{tel['command']}` (full output below) |"
+        )
+    elif tel:
+        rows.append("| telemetry overhead (rerun sink) | - | - | see the output below |")
+    tr = results.get("transport") or {}
+    variants = tr.get("variants") or {}
+    udp = (variants.get("udp") or {}).get("rtt_us") or {}
+    for name, v in variants.items():
+        r = v["rtt_us"]
+        ratio = (tr.get("ratio_to_udp") or {}).get(name)
+        note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
+        rows.append(f"| loopback round trip at 1 kHz, {name} (us) | {_n(r['p50'])} | {_n(r['p99'])} (p99) | "
+                    f"{note}; {v['sent']} sent, {v['lost']} lost |")
+    if variants and not udp:
+        rows.append("| loopback round trip, udp | - | - | the UDP variant failed |")
+    for err in tr.get("errors") or []:
+        rows.append(f"| transport variant failed | - | - | {err} |")
+    demo = results.get("demo") or {}
+    if demo:
+        probe = demo.get("probe") or {}
+        pl = probe.get("lateness_us") or {}
+        ratio = demo.get("lateness_p99_ratio_to_probe")
+        rows.append(
+            f"| teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99 | "
+            f"{_n(demo.get('lateness_p99_us'), 0)} / {_n(pl.get('p99'), 0)} us | ratio {_n(ratio, 2)} | "
+            f"worse station vs an idle probe process over the same window; probe p50 {_n(pl.get('p50'), 1)} us |"
+        )
+        rows.append(f"| teleop-demo: missed ticks, worse station vs probe | {_n(demo.get('missed_ticks'))} | "
+                    f"{_n(demo.get('probe_missed_ticks'))} (probe) | of ~{int(demo['duration_s'] * 1000)} ticks |")
+        for side, peer in (("local", "remote"), ("remote", "local")):
+            s = (demo.get("stations") or {}).get(side) or {}
+            tl = s.get("transport_latency_us") or {}
+            if tl:
+                rows.append(f"| teleop-demo: transport latency {peer} -> {side} (us) | {_n(tl.get('p50'), 0)} | "
+                            f"{_n(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
+        if demo.get("exit_code"):
+            rows.append(f"| teleop-demo exit code | {demo['exit_code']} | - | a daemon failed |")
+    return rows
+
+
+def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None) -> str:
+    m = results["machine"]
+    pk = ", ".join(f"{k} {v}" for k, v in m["packages"].items())
+    probe = results.get("probe_before") or {}
+    pl = probe.get("lateness_us") or {}
+    lines = [
+        "# Benchmarks",
+        "",
+        f"Generated by `make bench` (`{command}`) on {date}, {elapsed_s:.0f} s in all.",
+        "",
+        f"- machine: {m['cpu']}, {m['cores']} cores, {m['kernel']}; load average at the start {m['loadavg']}",
+        f"- Python {m['python']}; {pk}",
+        f"- idle probe (5 s sleep-spin at 1 kHz, before the micro benchmarks): lateness p50 {_n(pl.get('p50'))} us, "
+        f"p99 {_n(pl.get('p99'))} us, max {_n(pl.get('max'))} us, missed {probe.get('missed_ticks')} ticks",
+        "",
+        "The vCPUs of this VM stall now and then (FIELD_NOTES.md): read every tail beside the idle probe. "
+        "Micro figures are per call, timed one call at a time with `perf_counter_ns` "
+        f"(timer and call overhead {results.get('overhead_ns', 0):.0f} ns subtracted); median = the median over "
+        "runs of each run's median, p99 likewise.",
+        "",
+        "## Micro",
+        "",
+        *micro_rows(results),
+        "",
+        "## Macro",
+        "",
+        *macro_rows(results),
+        "",
+    ]
+    tel = results.get("telemetry") or {}
+    if tel.get("output"):
+        lines += ["### Telemetry overhead (tools.bench_telemetry output)", "", "```", tel["output"], "```", ""]
+    tr = results.get("transport") or {}
+    if tr.get("variants"):
+        lines += [
+            "### Transport (tools.bench_transport, same run)",
+            "",
+            f"Round trip over loopback, two processes per variant, {tr.get('seconds', 0):g} s each at 1 kHz, 96 B. "
+            "zenoh = the project's Transport with the default runtime (as the daemons run it); zenoh-lowlat = with "
+            "the merged runtime (ZENOH_RUNTIME).",
+            "",
+            "| variant | n | lost | p50 | p99 | p99.9 | max (us) |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for name, v in tr["variants"].items():
+            r = v["rtt_us"]
+            lines.append(f"| {name} | {r['n']} | {v['lost']} | {_n(r['p50'])} | {_n(r['p99'])} | {_n(r['p999'])} | "
+                         f"{_n(r['max'])} |")
+        lines.append("")
+    lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
+              "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
+              "`python -m tools.bench --soak-report out/soak-600/report.json`.", ""]
+    return "\n".join(lines)
+
+
+def existing_soak_section(path: Path) -> str | None:
+    """The body of the ``## Soak`` section of an existing file (to the next ``## `` heading or the end)."""
+    if not path.exists():
+        return None
+    text = path.read_text()
+    i = text.find("\n" + SOAK_HEADING + "\n")
+    if i < 0:
+        return None
+    body = text[i + len(SOAK_HEADING) + 2:]
+    j = body.find("\n## ")
+    return body[:j] if j >= 0 else body
+
+
+def soak_section_from_report(path: Path) -> str:
+    from tools.soak import soak_section
+
+    report = json.loads(path.read_text())
+    return soak_section(report)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="docs/BENCHMARKS.md", help="markdown file to write (default docs/BENCHMARKS.md)")
+    p.add_argument("--quick", action="store_true", help="fewer and shorter runs (a smoke test, ~1 min)")
+    p.add_argument("--soak-report", default=None, metavar="JSON",
+                   help="write the Soak section from this teleop-soak report.json (default: keep the file's section)")
+    p.add_argument("--port", type=int, default=17480, help="first TCP port for the transport and demo runs")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    argv_used = sys.argv[1:] if argv is None else argv
+    command = "python -m tools.bench " + " ".join(argv_used)
+    t_start = time.perf_counter()
+    date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    quick = args.quick
+    runs = 3 if quick else 5
+    out_path = Path(args.out)
+    soak = soak_section_from_report(Path(args.soak_report)) if args.soak_report else existing_soak_section(out_path)
+
+    from shared.pacing import idle_probe
+
+    def stage(name: str) -> None:
+        print(f"[{time.perf_counter() - t_start:5.0f} s] {name} ...", file=sys.stderr, flush=True)
+
+    results: dict[str, Any] = {"machine": machine()}
+    stage("idle probe")
+    results["probe_before"] = idle_probe(2.0 if quick else 5.0)
+    _quiet_gc()
+    overhead = _timer_overhead_ns()
+    results["overhead_ns"] = overhead
+    stage("laws")
+    results["laws"] = bench_laws(5000 if quick else 20000, runs, overhead)
+    stage("stations")
+    results["stations"] = bench_stations(2000 if quick else 4000, runs, overhead)
+    stage("world")
+    results["world"] = bench_world(5000 if quick else 10000, runs)
+    stage("wire")
+    results["wire"] = bench_wire(5000 if quick else 20000, runs, overhead)
+    gc.unfreeze()
+    stage("teleop-sim")
+    results["sim"] = bench_sim(2 if quick else 3)
+    stage("telemetry")
+    results["telemetry"] = bench_telemetry(2.0 if quick else 3.0)
+    stage("transport")
+    results["transport"] = bench_transport(2.0 if quick else 4.0, args.port)
+    stage("demo")
+    results["demo"] = bench_demo(5.0 if quick else 10.0, args.port + 10)
+    elapsed = time.perf_counter() - t_start
+    text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2, default=str))
+    print(text)
+    print(f"wrote {out_path} ({elapsed:.0f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
