@@ -34,7 +34,7 @@ LOCAL_SCHEMA: Schema = (
     ("alpha_l", 1),
     ("setpoint", 2),
 )
-MAX_CATCH_UP = 200  # plant sub-steps per call when ticks were missed (0.2 s at 1 kHz)
+MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
 
 
 def operator_torque(op: OperatorParams, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
@@ -115,6 +115,7 @@ class LocalStation:
         self.q: Vec2 = self.side.q0
         self.dq: Vec2 = self.side.dq0
         self.t_last: float | None = None
+        self._total: Vec2 = (0.0, 0.0)  # the joint torque applied by the last step (N m)
         self.row: tuple[float, ...] = ()
 
     @classmethod
@@ -127,14 +128,41 @@ class LocalStation:
     def params(self) -> CouplingParams:
         return self.coupling.params
 
+    def _catch_up(self, n: int, *, stalled: bool) -> None:
+        """Integrate ``n`` plant steps over missed ticks, before this tick samples the arm.
+
+        The torque of the last step is held (zero-order hold: what an actuator does between
+        commands), or, after a gap longer than ``link_timeout`` (this station stalled), the
+        safe hold torque, re-evaluated per sub-step, as a hardware watchdog would apply.
+        """
+        side, q, dq = self.side, self.q, self.dq
+        damping = self.params.hold_damping
+        for _ in range(n):
+            tau = hold_torque(side.theta0, q, dq, damping=damping, gravity=side.arm.gravity) if stalled else self._total
+            q, dq = integrate(side.arm, q, dq, tau, self.dt)
+        if finite2(q) and finite2(dq):
+            self.q, self.dq = q, dq
+        else:
+            self.coupling.fault()
+            self.dq = (0.0, 0.0)
+
     def step(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[StateMsg]:
-        """One tick at time t (s): returns the states to publish now."""
+        """One tick at time t (s): returns the states to publish now.
+
+        After missed ticks (``t`` more than one period after the last call) the arm is first
+        brought to time ``t`` (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps), so the
+        state sampled, traced and sent at ``t`` is the arm's state at ``t``.
+        """
         c = self.coupling
         c.receive(t, inbox)
-        q, dq = self.q, self.dq
-        alpha = c.update(t, q, dq)
         sc = self.scenario
         side = self.side
+        steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
+        if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)
+            self._catch_up(steps - 1, stalled=t - self.t_last > c.params.link_timeout)  # type: ignore[operator]
+        self.t_last = t
+        q, dq = self.q, self.dq
+        alpha = c.update(t, q, dq)
         tau, out, e, alpha = coupled_torque(c, self.law, side, q, dq, alpha, sc.disturbance.nominal("local", t))
         tau_h, target = operator_torque(sc.operator, t, q, dq, out.s)
         w = sc.disturbance.on("local", t)
@@ -142,12 +170,9 @@ class LocalStation:
             c.fault()
             tau_h = tau_h if finite2(tau_h) else (0.0, 0.0)
             w = w if finite2(w) else (0.0, 0.0)
-        steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
-        self.t_last = t
         total = (tau[0] + tau_h[0] + w[0], tau[1] + tau_h[1] + w[1])
-        qn, dqn = q, dq
-        for _ in range(steps):
-            qn, dqn = integrate(side.arm, qn, dqn, total, self.dt)
+        self._total = total
+        qn, dqn = integrate(side.arm, q, dq, total, self.dt)
         if finite2(qn) and finite2(dqn):
             self.q, self.dq = qn, dqn
         else:  # the model blew up: keep the last good state, hold

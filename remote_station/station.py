@@ -14,6 +14,7 @@ from typing import Protocol
 
 from local_station.station import MAX_CATCH_UP, coupled_torque, finite2
 from shared.arm import ArmParams, Vec2, integrate
+from shared.control import hold_torque
 from shared.coupling import PeerCoupling, coupling_from_scenario
 from shared.scenario import Scenario
 from shared.trace import Schema
@@ -96,6 +97,7 @@ class RemoteStation:
         self.dt = dt
         self.plant = make_plant(scenario)
         self.t_last: float | None = None
+        self._total: Vec2 = (0.0, 0.0)  # the joint torque applied by the last step (N m)
         self.row: tuple[float, ...] = ()
 
     @classmethod
@@ -112,11 +114,31 @@ class RemoteStation:
     def dq(self) -> Vec2:
         return self.plant.dq
 
+    def _catch_up(self, n: int, *, stalled: bool) -> None:
+        """Step the plant ``n`` times over missed ticks, before this tick samples the arm.
+
+        The last step's torque is held (zero-order hold), or after a gap longer than
+        ``link_timeout`` (a stall) the safe hold torque, re-evaluated per step (see
+        :meth:`local_station.station.LocalStation._catch_up`).
+        """
+        plant, side = self.plant, self.side
+        damping = self.coupling.params.hold_damping
+        for _ in range(n):
+            if stalled:
+                tau = hold_torque(side.theta0, plant.q, plant.dq, damping=damping, gravity=side.arm.gravity)
+                plant.step(tau if finite2(tau) else (0.0, 0.0), self.dt)
+            else:
+                plant.step(self._total, self.dt)
+
     def step(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[StateMsg]:
-        """One tick at time t (s): returns the states to publish now."""
+        """One tick at time t (s): returns the states to publish now (catch-up as for the local)."""
         c = self.coupling
         c.receive(t, inbox)
         plant = self.plant
+        steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
+        if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)
+            self._catch_up(steps - 1, stalled=t - self.t_last > c.params.link_timeout)  # type: ignore[operator]
+        self.t_last = t
         q, dq = plant.q, plant.dq
         alpha = c.update(t, q, dq)
         side = self.side
@@ -125,11 +147,9 @@ class RemoteStation:
         if not finite2(w):
             c.fault()
             w = (0.0, 0.0)
-        steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
-        self.t_last = t
         total = (tau[0] + w[0], tau[1] + w[1])
-        for _ in range(steps):
-            plant.step(total, self.dt)
+        self._total = total
+        plant.step(total, self.dt)
         if not (finite2(plant.q) and finite2(plant.dq)):
             c.fault()
         f, tau_e = plant.contact_force, plant.tau_e

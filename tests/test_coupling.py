@@ -265,3 +265,26 @@ def test_station_torque_always_within_limits(peer_qs: list[tuple[float, float]])
             station.step(k * DT, [msg(k, k * DT, q)])
             tau = station.row[7:9]
             assert abs(tau[0]) <= limit[0] and abs(tau[1]) <= limit[1]
+
+
+def test_after_missed_ticks_the_sampled_state_is_the_state_at_t(scenario) -> None:  # noqa: ANN001
+    """A late tick first brings the arm to time t: sent positions stay consistent with their
+    times (no spurious speed for the peer's velocity estimate, no velocity trip)."""
+    from local_station.station import LocalStation
+
+    station = LocalStation.from_scenario(scenario, epoch=3)
+    rows, sent = [], []
+    ticks = [*range(0, 10_400), *range(10_410, 10_500)]  # 10 missed ticks at t = 10.4 s (operator active)
+    for k in ticks:
+        out = station.step(k * DT, [])
+        rows.append(station.row)
+        sent.extend(out)
+    t = [r[0] for r in rows]
+    q = [r[1] for r in rows]
+    dq = [r[3] for r in rows]
+    i = t.index(10.41)
+    speed_across_gap = (q[i] - q[i - 1]) / (t[i] - t[i - 1])
+    assert speed_across_gap == pytest.approx(dq[i - 1], rel=0.2, abs=0.01)
+    speed_after = (q[i + 1] - q[i]) / DT
+    assert speed_after == pytest.approx(dq[i], rel=0.2, abs=0.01)
+    assert abs(dq[i]) > 0.05  # the master is moving
