@@ -46,7 +46,7 @@ from shared.config import ConfigError, check_keys, get_float, get_int, get_str, 
 from shared.histogram import Histogram
 from shared.pacing import Ticker, TickerThread, TickStats
 from shared.scenario import Scenario, load_scenario
-from shared.security import add_security_args, security_from_args
+from shared.security import add_security_args, transport_from_args
 from shared.trace import ChunkedTraceWriter, rows_to_arrays
 from shared.transport import (
     Transport,
@@ -55,7 +55,6 @@ from shared.transport import (
     clock_key,
     liveliness_key,
     state_key,
-    transport_config_from_args,
 )
 from shared.wire import PING, PONG, ClockMsg, DecodeError, StateMsg, decode, encode_clock, encode_state, new_epoch
 
@@ -554,7 +553,7 @@ def main_for(side: str, argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(args.scenario)
         settings = settings_from_args(args, scenario)
-        transport = security_from_args(args, side, transport_config_from_args(args, side))
+        transport = transport_from_args(args, side)
         telemetry = None
         if settings.viewer != "none":
             from shared.telemetry import make_sink

@@ -118,45 +118,62 @@ def add_security_args(parser: Any) -> Any:
     return parser
 
 
-def security_from_args(args: Any, side: str, cfg: Any) -> Any:
-    """Apply the :func:`add_security_args` flags to a :class:`~shared.transport.TransportConfig`.
-
-    Explicit ``--tls-root-ca/--tls-cert/--tls-key`` win over ``--tls-dir``. Access control
-    needs mutual TLS and ``tls/`` endpoints (on another link no certificate names the peer,
-    so every message would be denied): otherwise :class:`~shared.config.ConfigError`.
-    """
-    from dataclasses import replace
+def tls_files_from_args(args: Any, side: str) -> dict[str, Any]:
+    """The TLS fields ``--tls-dir`` implies (CA, this side's certificate and key, mutual TLS)."""
     from pathlib import Path
 
     from shared.config import ConfigError
 
-    peer = "remote" if side == "local" else "local"
-    changes: dict[str, Any] = {}
     tls_dir = getattr(args, "tls_dir", None)
+    if tls_dir is None:
+        return {}
+    d = Path(tls_dir)
+    own = DEFAULT_COMMON_NAMES[side]
+    for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
+        if not (d / name).is_file():
+            raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d})")
+    return {"root_ca": str(d / "ca.pem"), "cert": str(d / f"{own}.pem"), "key": str(d / f"{own}.key"), "enable_mtls": True}
+
+
+def security_from_args(args: Any, side: str, cfg: Any) -> Any:
+    """Add the access rules the flags ask for to a built :class:`~shared.transport.TransportConfig`.
+
+    Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
+    ``--no-access-control``). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints: on
+    another link no certificate names the peer, so every message would be denied; both are
+    refused with :class:`~shared.config.ConfigError`.
+    """
+    from dataclasses import replace
+
+    from shared.config import ConfigError
+
+    peer = "remote" if side == "local" else "local"
     acl = getattr(args, "access_control", None)
     peer_cn = getattr(args, "peer_cn", None)
-    if tls_dir is not None:
-        d = Path(tls_dir)
-        own = DEFAULT_COMMON_NAMES[side]
-        for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
-            if not (d / name).is_file():
-                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d})")
-        changes["root_ca"] = cfg.root_ca if getattr(args, "tls_root_ca", None) else str(d / "ca.pem")
-        if not getattr(args, "tls_cert", None):
-            changes["cert"] = str(d / f"{own}.pem")
-            changes["key"] = str(d / f"{own}.key")
-        changes["enable_mtls"] = True
-        if acl is None:
-            acl = True
-    if peer_cn is not None and acl is None:
-        acl = True
-    if acl:
-        changes["access_control"] = station_access_control(side, cfg.session, peer_cn or DEFAULT_COMMON_NAMES[peer])
-    out = replace(cfg, **changes) if changes else cfg
-    if acl:
-        if not out.enable_mtls:
-            raise ConfigError("access_control", "needs mutual TLS (--tls-dir, or --tls-mtls with CA, cert and key)")
-        plain = [ep for ep in (*out.connect, *out.listen) if not ep.startswith(("tls/", "quic/"))]
-        if plain:
-            raise ConfigError("access_control", f"needs tls/ endpoints; plain ones would deny everything: {plain}")
+    if acl is None:
+        acl = getattr(args, "tls_dir", None) is not None or peer_cn is not None
+    if not acl:
+        return cfg
+    out = replace(cfg, access_control=station_access_control(side, cfg.session, peer_cn or DEFAULT_COMMON_NAMES[peer]))
+    if not out.enable_mtls:
+        raise ConfigError("access_control", "needs mutual TLS (--tls-dir, or --tls-mtls with CA, cert and key)")
+    plain = [ep for ep in (*out.connect, *out.listen) if not ep.startswith(("tls/", "quic/"))]
+    if plain:
+        raise ConfigError("access_control", f"needs tls/ endpoints; plain ones would deny everything: {plain}")
     return out
+
+
+def transport_from_args(args: Any, side: str) -> Any:
+    """A daemon's :class:`~shared.transport.TransportConfig` from its flags, security included.
+
+    ``--tls-dir`` fills in the TLS files first, so explicit ``--tls-*`` flags override them;
+    then the access rules (:func:`security_from_args`).
+    """
+    from dataclasses import replace
+
+    from shared.transport import default_for_side, transport_config_from_args
+
+    base = default_for_side(side)
+    files = tls_files_from_args(args, side)
+    base = replace(base, **files) if files else base
+    return security_from_args(args, side, transport_config_from_args(args, side, base=base))

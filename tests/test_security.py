@@ -1,0 +1,297 @@
+"""Security: development certificates, access-control rules, and the TLS matrix on loopback.
+
+The matrix uses real Zenoh sessions with mutual TLS: the remote station's session listens
+with the access rules of :func:`shared.security.station_access_control`; the genuine local
+station and three attackers (a certificate from another CA, no certificate, the right CA but
+the wrong common name) publish valid-looking state messages on the local station's state
+key. Only the genuine local's messages reach the remote's subscriber, and so only they can
+be used by its coupling.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from shared.channel import ConstantDelay, DelayLine
+from shared.config import ConfigError
+from shared.coupling import CouplingParams, PeerCoupling
+from shared.daemon import build_parser as daemon_parser
+from shared.security import DEFAULT_COMMON_NAMES, station_access_control, transport_from_args
+from shared.trace import load_trace
+from shared.transport import (
+    Transport,
+    TransportConfig,
+    build_zenoh_config,
+    clock_key,
+    liveliness_key,
+    state_key,
+)
+from shared.wire import LOCAL, StateMsg, decode, encode_state, new_epoch
+from tools.certs import common_name_of, make_dev_pki
+from tools.certs import main as certs_main
+
+INTRUDER = "teleop-intruder"
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Our CA with both stations and an intruder (right CA, wrong name), and a foreign CA."""
+    ours = tmp_path_factory.mktemp("pki")
+    foreign = tmp_path_factory.mktemp("foreign")
+    make_dev_pki(ours, extra=[INTRUDER])
+    make_dev_pki(foreign)
+    return {"ours": ours, "foreign": foreign}
+
+
+# -- teleop-certs ---------------------------------------------------------------------------
+
+
+def test_teleop_certs_makes_a_ca_and_one_certificate_per_station(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cryptography import x509
+
+    assert certs_main([str(tmp_path), "--extra", "tester", "--san", "station-b.lan", "--san", "10.0.0.2"]) == 0
+    assert "teleop-remote" in capsys.readouterr().out
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
+    for name in ("teleop-local", "teleop-remote", "tester"):
+        cert = x509.load_pem_x509_certificate((tmp_path / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert common_name_of(tmp_path / f"{name}.pem") == name
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert {"localhost", "station-b.lan"} <= set(san.get_values_for_type(x509.DNSName))
+        assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} >= {"127.0.0.1", "10.0.0.2"}
+        assert stat.S_IMODE(os.stat(tmp_path / f"{name}.key").st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(tmp_path / "ca.key").st_mode) == 0o600
+    # another station signed later by the same CA
+    other = tmp_path / "more"
+    assert certs_main([str(other), "--ca-from", str(tmp_path)]) == 0
+    cert = x509.load_pem_x509_certificate((other / "teleop-local.pem").read_bytes())
+    cert.verify_directly_issued_by(ca)
+    assert not (other / "ca.key").exists()  # the CA key stays where it was
+    assert certs_main([str(tmp_path / "bad"), "--extra", "a/b"]) == 2
+
+
+# -- access-control rules and daemon flags ----------------------------------------------------
+
+
+def test_access_control_rules_name_only_the_pair_and_its_keys() -> None:
+    acl = station_access_control("remote", "lab")
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert acl["subjects"] == [{"id": "paired-station", "cert_common_names": ["teleop-local"]}]
+    by_id = {r["id"]: r for r in acl["rules"]}
+    assert by_id["peer-puts-in"]["key_exprs"] == [state_key("lab", "local"), clock_key("lab", "local")]
+    assert by_id["peer-puts-in"]["flows"] == ["ingress"] and by_id["peer-puts-in"]["messages"] == ["put"]
+    assert by_id["own-puts-out"]["key_exprs"] == [state_key("lab", "remote"), clock_key("lab", "remote")]
+    assert by_id["own-subscribes-out"]["messages"] == ["declare_subscriber"]  # peer mode needs it (FIELD_NOTES)
+    assert by_id["peer-token-in"]["key_exprs"] == [liveliness_key("lab", "local")]
+    keys = {k for r in acl["rules"] for k in r["key_exprs"]}
+    assert all(k.startswith("teleop/lab/") and "*" not in k for k in keys)  # no wildcards
+    assert acl["policies"][0]["rules"] == list(by_id)
+    assert station_access_control("local", "lab", "bob")["subjects"][0]["cert_common_names"] == ["bob"]
+    # zenoh 1.10 accepts the section
+    cfg = TransportConfig(listen=("tls/127.0.0.1:7447",), root_ca="/c/ca.pem", cert="/c/r.pem", key="/c/r.key",
+                          enable_mtls=True, access_control=acl)  # fmt: skip
+    assert json.loads(build_zenoh_config(cfg).get_json("access_control"))["rules"][0]["id"] == "peer-puts-in"
+
+
+def parse(side: str, argv: list[str]) -> TransportConfig:
+    return transport_from_args(daemon_parser(side).parse_args(argv), side)
+
+
+def test_tls_dir_flag_sets_mtls_and_access_control(pki: dict[str, Path]) -> None:
+    d = pki["ours"]
+    cfg = parse("remote", ["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "lab"])
+    assert cfg.root_ca == str(d / "ca.pem") and cfg.cert == str(d / "teleop-remote.pem") and cfg.enable_mtls
+    assert cfg.key == str(d / "teleop-remote.key")
+    assert cfg.access_control == station_access_control("remote", "lab")
+    cfg = parse("local", ["--connect", "tls/host:7447", "--tls-dir", str(d), "--peer-cn", "robot-7"])
+    assert cfg.access_control["subjects"][0]["cert_common_names"] == ["robot-7"]  # type: ignore[index]
+    cfg = parse("local", ["--connect", "tls/host:7447", "--tls-dir", str(d), "--no-access-control"])
+    assert cfg.access_control is None and cfg.enable_mtls
+    assert parse("local", []).access_control is None and parse("local", []).root_ca is None  # default: plain
+    with pytest.raises(ConfigError, match="tls/ endpoints"):
+        parse("remote", ["--tls-dir", str(d)])  # default tcp/ endpoint: every message would be denied
+    with pytest.raises(ConfigError, match="mutual TLS"):
+        parse("local", ["--connect", "tls/127.0.0.1:7447", "--access-control"])
+    with pytest.raises(ConfigError, match="not found"):
+        parse("remote", ["--listen", "tls/127.0.0.1:7447", "--tls-dir", str(d / "nowhere")])
+    cfg = parse("local", ["--connect", "tls/h:1", "--tls-dir", str(d), "--tls-cert", "/x.pem", "--tls-key", "/x.key"])
+    assert cfg.cert == "/x.pem" and cfg.key == "/x.key" and cfg.root_ca == str(d / "ca.pem")  # explicit flags win
+
+
+# -- the matrix on loopback -------------------------------------------------------------------
+
+
+def tls_config(pki_dir: Path, name: str | None, endpoint: str, *, listen: bool, acl: dict[str, Any] | None,
+               session: str) -> TransportConfig:  # fmt: skip
+    kw: dict[str, Any] = {"session": session, "root_ca": str(pki_dir / "ca.pem"), "access_control": acl}
+    kw["listen" if listen else "connect"] = (endpoint,)
+    if name is not None:
+        kw.update(cert=str(pki_dir / f"{name}.pem"), key=str(pki_dir / f"{name}.key"), enable_mtls=True)
+    return TransportConfig(**kw)
+
+
+def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, Any]:
+    session = f"sec{port}"
+    ep = f"tls/127.0.0.1:{port}"
+    ours, foreign = pki["ours"], pki["foreign"]
+    remote = Transport(tls_config(ours, "teleop-remote", ep, listen=True, session=session,
+                                  acl=station_access_control("remote", session) if with_acl else None))  # fmt: skip
+    remote.open()
+    opened: list[Transport] = [remote]
+    try:
+        inbox = remote.subscribe(state_key(session, "local"), capacity=4096)
+        remote_pub = remote.publisher(state_key(session, "remote"))
+        peers = {
+            "genuine": tls_config(ours, "teleop-local", ep, listen=False, session=session,
+                                  acl=station_access_control("local", session) if with_acl else None),
+            "other_ca": tls_config(foreign, "teleop-local", ep, listen=False, session=session, acl=None),
+            "no_cert": tls_config(ours, None, ep, listen=False, session=session, acl=None),
+            "wrong_cn": tls_config(ours, INTRUDER, ep, listen=False, session=session, acl=None),
+        }  # fmt: skip
+        sessions = {}
+        for name, cfg in peers.items():
+            t = Transport(cfg)
+            t.open()  # succeeds in peer mode even when the handshake is refused
+            opened.append(t)
+            sessions[name] = t
+        pubs = {name: t.publisher(state_key(session, "local")) for name, t in sessions.items()}
+        subs = {name: t.subscribe(state_key(session, "remote"), capacity=4096) for name, t in sessions.items()}
+        deadline = time.perf_counter() + 3.0
+        while len(remote.peers()) < 2 and time.perf_counter() < deadline:  # genuine and wrong_cn connect
+            time.sleep(0.02)
+        time.sleep(0.3)  # declarations propagate
+        epochs = {name: new_epoch() for name in sessions}
+        for k in range(1, 101):
+            for name, pub in pubs.items():
+                pub.put(encode_state(StateMsg(LOCAL, epochs[name], k, 1.0 + k * 1e-3, 1.0 + k * 1e-3, (0.5, 0.5), (0.0, 0.0))))
+            remote_pub.put(b"remote-state")
+            time.sleep(0.002)
+        time.sleep(0.3)
+        received = inbox.drain()
+        # what the remote's coupling makes of it
+        coupling = PeerCoupling("remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=1, dt=1e-3)
+        coupling.receive(2.0, received)
+        by_epoch = dict.fromkeys(sessions, 0)
+        for raw in received:
+            e = decode(raw).epoch
+            for name, ep_ in epochs.items():
+                if e == ep_:
+                    by_epoch[name] += 1
+        return {
+            "delivered": by_epoch,
+            "peers": {name: len(t.peers()) for name, t in sessions.items()},
+            "leaked": {name: len(s.drain()) for name, s in subs.items()},
+            "used_epoch": coupling.link.epoch,
+            "epochs": epochs,
+            "sessions_seen": coupling.link.sessions,
+        }
+    finally:
+        for t in reversed(opened):
+            t.close()
+
+
+def test_only_the_paired_station_can_deliver(pki: dict[str, Path]) -> None:
+    r = run_matrix(pki, 17821, with_acl=True)
+    assert r["delivered"] == {"genuine": 100, "other_ca": 0, "no_cert": 0, "wrong_cn": 0}, r
+    assert r["used_epoch"] == r["epochs"]["genuine"] and r["sessions_seen"] == 1
+    # another CA or no certificate: refused at the handshake (open() succeeded all the same)
+    assert r["peers"]["other_ca"] == 0 and r["peers"]["no_cert"] == 0
+    # right CA, wrong name: connected, but its puts are dropped and it hears nothing
+    assert r["peers"]["wrong_cn"] == 1 and r["leaked"]["wrong_cn"] == 0
+    assert r["leaked"]["genuine"] == 100
+
+
+def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path]) -> None:
+    """The control experiment: mTLS alone authenticates the CA, not the station."""
+    r = run_matrix(pki, 17823, with_acl=False)
+    assert r["delivered"]["genuine"] == 100 and r["delivered"]["wrong_cn"] == 100
+    assert r["delivered"]["other_ca"] == r["delivered"]["no_cert"] == 0
+    assert r["leaked"]["wrong_cn"] == 100
+
+
+# -- both daemons, authenticated, with an intruder forging new sessions -----------------------
+
+
+@pytest.mark.multiprocess
+def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Path], tmp_path: Path) -> None:
+    from tools.demo import Placement, build_parser, start_pair, stop_process
+
+    port, duration = 17825, 5.0
+    ep = f"tls/127.0.0.1:{port}"
+    d = str(pki["ours"])
+    args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
+                                      "--out", str(tmp_path), "--port", str(port), "--session", f"mtls{port}"])  # fmt: skip
+    placement = Placement(net={"local": ["--connect", ep, "--tls-dir", d], "remote": ["--listen", ep, "--tls-dir", d]})
+    local, remote, start_at = start_pair(args, placement=placement)
+    intruder = None
+    forged = 0
+    try:
+        time.sleep(max(0.0, start_at - time.perf_counter()))
+        intruder = Transport(tls_config(pki["ours"], INTRUDER, ep, listen=False, session=args.session, acl=None))
+        intruder.open()
+        pub = intruder.publisher(state_key(args.session, "local"))
+        stop = start_at + duration - 1.0
+        while time.perf_counter() < stop:  # valid messages, CRC and all, each a "new session"
+            forged += 1
+            t = time.perf_counter() - start_at
+            pub.put(encode_state(StateMsg(LOCAL, new_epoch(), 1, max(t, 0.0), max(t, 0.0), (0.0, 0.0), (0.0, 0.0))))
+            time.sleep(0.002)
+        intruder_peers = len(intruder.peers())
+        codes = {"local": stop_process(local, start_at + duration + 15), "remote": stop_process(remote, start_at + duration + 15)}
+    finally:
+        if intruder is not None:
+            intruder.close()
+        for p in (local, remote):
+            if p.poll() is None:
+                p.kill()
+    assert codes == {"local": 0, "remote": 0}, (tmp_path / "remote.log").read_text()[-2000:]
+    assert forged > 500 and intruder_peers >= 1  # it was connected and sending
+    for side in ("local", "remote"):
+        s = json.loads((tmp_path / f"{side}.summary.json").read_text())
+        link, c = s["link"], s["coupling"]
+        assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["rejected"] == 0, link
+        assert link["received"] > 0.8 * 1000 * (duration - 1.0)
+        assert c["holds"] == 0 and c["mode"] == "coupled", c
+        assert s["clock_offset_us"]["samples"] > 0  # the clock keys pass the rules too
+    remote_trace = load_trace(tmp_path / "remote.npz")
+    assert np.all(remote_trace["q_l_seen"][remote_trace["t_scenario"] > 1.0] != 0.0)  # never the forged (0, 0)
+    assert DEFAULT_COMMON_NAMES == {"local": "teleop-local", "remote": "teleop-remote"}
+
+
+# -- coverage-guided fuzzing of the decoder (atheris) -----------------------------------------
+
+
+@pytest.mark.fuzz
+def test_atheris_fuzz_target_runs_clean(tmp_path: Path) -> None:
+    """~10 s of libFuzzer on ``tests/fuzz_wire.py``, seeded with genuine messages."""
+    import subprocess
+    import sys
+
+    try:
+        import atheris  # noqa: F401
+    except ImportError:
+        pytest.skip("atheris is not installed (pip install atheris)")
+    from shared.wire import PING, ClockMsg, encode_clock
+
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    seeds = [encode_state(StateMsg(LOCAL, 7, k, 1.0, 1.5, (0.1 * k, -0.2), (0.0, 3.0))) for k in range(1, 4)]
+    seeds.append(encode_clock(ClockMsg(PING, 1, 9, 2, 1.0, 0.0, 0.0)))
+    for i, raw in enumerate(seeds):
+        (corpus / f"seed{i}").write_bytes(raw)
+    target = Path(__file__).with_name("fuzz_wire.py")
+    proc = subprocess.run(
+        [sys.executable, str(target), str(corpus), "-max_total_time=10", "-timeout=5", "-rss_limit_mb=1024"],
+        capture_output=True, text=True, timeout=120, cwd=tmp_path,
+    )  # fmt: skip
+    tail = proc.stderr[-3000:]
+    assert proc.returncode == 0, tail
+    assert "Done" in proc.stderr and "crash-" not in proc.stderr, tail
