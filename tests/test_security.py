@@ -295,3 +295,41 @@ def test_atheris_fuzz_target_runs_clean(tmp_path: Path) -> None:
     tail = proc.stderr[-3000:]
     assert proc.returncode == 0, tail
     assert "Done" in proc.stderr and "crash-" not in proc.stderr, tail
+
+
+# -- two hosts (network namespaces), authenticated ---------------------------------------------
+
+
+def _netns_reason() -> str | None:
+    from tools.netns import netns_unavailable_reason
+
+    return netns_unavailable_reason()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.netns
+@pytest.mark.skipif(_netns_reason() is not None, reason=str(_netns_reason()))
+def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
+    """docs/SECURITY.md's two-host commands, in two namespaces: certificates with the remote
+    host's address as a name, the remote listening on tls/ADDR, the local verifying it."""
+    from tools.demo import Placement, build_parser, start_pair, stop_process
+    from tools.netns import NetnsLab
+
+    port, duration = 17827, 4.0
+    with NetnsLab("tlsec", ["remote", "local"], net=79) as lab:
+        addr = lab.address("remote")
+        certs = tmp_path / "certs"
+        assert certs_main([str(certs), "--san", addr]) == 0
+        ep = f"tls/{addr}:{port}"
+        args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
+                                          "--out", str(tmp_path), "--port", str(port), "--session", "lab2"])  # fmt: skip
+        placement = Placement(
+            prefix={side: lab.exec_prefix(side) for side in ("local", "remote")},
+            net={"remote": ["--listen", ep, "--tls-dir", str(certs)], "local": ["--connect", ep, "--tls-dir", str(certs)]},
+        )
+        local, remote, start_at = start_pair(args, placement=placement)
+        codes = {"local": stop_process(local, start_at + duration + 15), "remote": stop_process(remote, start_at + duration + 15)}
+    assert codes == {"local": 0, "remote": 0}, (tmp_path / "local.log").read_text()[-2000:]
+    for side in ("local", "remote"):
+        s = json.loads((tmp_path / f"{side}.summary.json").read_text())
+        assert s["link"]["received"] > 2000 and s["coupling"]["mode"] == "coupled", s["link"]
