@@ -140,7 +140,7 @@ def test_build_report_combines_the_stations_as_the_worse_one():
     assert "coordination_error_max" in {c["name"] for c in report["checks"]}
     assert not report["passed"]  # no traces: the coordination check fails, and says so
     growth = report["stations"]["local"]["memory"]
-    assert growth["rss_growth_after_warmup_mb"] == pytest.approx(0.024)
+    assert growth["rss_growth_after_warmup_mb"] == pytest.approx(0.014)  # t = 5 ... 19 (the last tick at 20 s)
     assert growth["rss_slope_mb_per_h"] == pytest.approx(3.6)
 
 

@@ -63,7 +63,7 @@ DIRECTIONS = {"local_to_remote": ("local", "remote"), "remote_to_local": ("remot
 DEFAULT_THRESHOLDS = SCENARIO_DIR / "soak-thresholds.toml"
 LEAD_TIME_S = 3.0  # s between starting the processes and the agreed first tick
 GRACE_S = 20.0  # s a daemon may overrun its duration before it is signalled
-COUPLED = 2  # shared.coupling.COUPLED (the trace's mode code)
+COUPLED, HOLDING = 2, 3  # shared.coupling's mode codes (the trace's mode columns)
 #: Bytes the daemon's TickStats commits per tick until its rings are full (two float64 rings).
 TICK_RING_BYTES = 16
 MB = 2**20
@@ -271,13 +271,18 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
 
     # coordination error
     profile = str(report.get("profile", ""))
-    ce = (report.get("coordination_error_rad") or {}).get("max")
+    coord = report.get("coordination_error_rad") or {}
+    ce, ce_all = coord.get("max_settled", coord.get("max")), coord.get("max")
     bound = th.coordination_bound(profile)
     if ce is None:
         _check(checks, "coordination_error_max", "fail", None, bound, "no coordination error (traces missing?)")
     else:
+        extra = ""
+        if "max_settled" in coord:
+            extra = (f" (while coupled, {coord.get('settle_s', 2.0):g} s clear of holds; over all rows {ce_all:.3f} rad, "
+                     f"{coord.get('holds', 0)} hold(s))")
         _check(checks, "coordination_error_max", "pass" if ce <= bound else "fail", ce, bound,
-               f"max |e| {ce:.3f} rad after {th.warmup_s:g} s vs bound {bound:g} rad for profile {profile!r}")
+               f"max |e| {ce:.3f} rad after {th.warmup_s:g} s{extra} vs bound {bound:g} rad for profile {profile!r}")
 
     failures = [f"{c['name']}: {c['note']}" for c in checks if c["status"] == "fail"]
     return {"checks": checks, "failures": failures, "passed": not failures, "machine_quiet": quiet}
@@ -309,15 +314,29 @@ def _receiver_loss(link: Mapping[str, Any]) -> float | None:
     return lost / (distinct + lost) if distinct + lost > 0 else None
 
 
-def coordination_error(traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s: float) -> dict[str, Any]:
+def coordination_error(traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s: float,
+                       settle_s: float = 2.0) -> dict[str, Any]:
     """RMS and max of |e_l| (local trace) and |e_r| (remote trace) after ``warmup_s``.
 
-    RMS is over every joint and kept row; max over joints and rows; ``coupled_fraction`` is the
-    share of kept rows in the COUPLED mode (the error is 0 while a station holds).
+    RMS is over every joint and kept row; max over joints and rows. ``max_settled`` is the max
+    over rows at least ``settle_s`` after either station last was not coupled (holding after a
+    link timeout, e.g. when a vCPU stall froze the peer, or ramping back): while one side holds,
+    the operator keeps moving the master alone, and the error that piles up then is the hold's,
+    not the coupled law's. ``holds`` counts entries into HOLDING after
+    the warm-up; ``coupled_fraction`` is the share of kept rows in COUPLED.
     """
-    out: dict[str, Any] = {"warmup_s": warmup_s, "stations": {}}
+    out: dict[str, Any] = {"warmup_s": warmup_s, "settle_s": settle_s, "stations": {}}
     squares: list[np.ndarray] = []
     maxima = []
+    settled_maxima = []
+    holds_total = 0
+    off_times = []  # scenario times at which a station was not coupled (both stations share the origin)
+    for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
+        tr = traces.get(side) or {}
+        if mode in tr and len(tr[mode]):
+            t = tr["t_scenario"] if "t_scenario" in tr else tr["t"] - tr["t"][0]
+            off_times.append(np.asarray(t)[np.asarray(tr[mode]) != COUPLED])
+    off = np.sort(np.concatenate(off_times)) if off_times else np.zeros(0)
     for side, key, mode in (("local", "e_l", "mode_l"), ("remote", "e_r", "mode_r")):
         tr = traces.get(side) or {}
         if key not in tr or len(tr[key]) == 0:
@@ -328,9 +347,24 @@ def coordination_error(traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s:
         if e.size == 0:
             continue
         rms = float(np.sqrt(np.mean(e**2)))
-        mx = float(np.max(np.abs(e)))
-        coupled = float(np.mean(np.asarray(tr[mode])[keep] == COUPLED)) if mode in tr else None
-        out["stations"][side] = {"rms": rms, "max": mx, "coupled_fraction": coupled, "rows": int(e.shape[0])}
+        mag = np.max(np.abs(e), axis=1) if e.ndim == 2 else np.abs(e)
+        mx = float(np.max(mag))
+        coupled = holds = mx_settled = None
+        if mode in tr:
+            m = np.asarray(tr[mode])
+            not_coupled = m != COUPLED
+            i = np.searchsorted(off, t, side="right")  # off-coupled rows of either station up to t
+            last_off = np.where(i > 0, off[np.maximum(i - 1, 0)], -np.inf)
+            settled = (~not_coupled & (t - last_off >= settle_s))[keep]
+            mx_settled = float(np.max(mag[settled])) if settled.any() else None
+            coupled = float(np.mean(~not_coupled[keep]))
+            holding = m == HOLDING
+            holds = int(np.sum(holding[1:] & ~holding[:-1] & keep[1:]))
+            holds_total += holds
+            if mx_settled is not None:
+                settled_maxima.append(mx_settled)
+        out["stations"][side] = {"rms": rms, "max": mx, "max_settled": mx_settled, "coupled_fraction": coupled,
+                                 "holds": holds, "rows": int(e.shape[0])}
         squares.append((e**2).ravel())
         maxima.append(mx)
     if squares:
@@ -338,6 +372,8 @@ def coordination_error(traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s:
         out["max"] = max(maxima)
     else:
         out["rms"] = out["max"] = None
+    out["max_settled"] = max(settled_maxima) if settled_maxima else None
+    out["holds"] = holds_total
     return out
 
 
@@ -398,8 +434,11 @@ def build_report(
             "cpu_percent": s.get("cpu_percent"),
             "clock_offset_us": s.get("clock_offset_us"),
         }
-        stations[side]["memory"] |= sampled_growth(resources, side, warmup_s=th.rss_warmup_s, end_s=duration_s,
-                                                   rate_hz=s.get("rate_hz") or 1000.0)
+        rate = float((s.get("settings") or {}).get("rate_hz") or 1000.0)  # nominal tick rate
+        ticked_s = (ticks + (s.get("missed_ticks") or 0)) / rate  # deadlines passed
+        # up to the daemon's last tick (a daemon that died early, or the trace finalised at the end, is not growth)
+        stations[side]["memory"] |= sampled_growth(resources, side, warmup_s=th.rss_warmup_s,
+                                                   end_s=min(duration_s, ticked_s), rate_hz=rate)
     ok = [stations[side] for side in SIDES if "error" not in stations[side]]
 
     def worse(path: tuple[str, ...]) -> float | None:
@@ -671,6 +710,13 @@ def plot_all(report: Mapping[str, Any], traces: Mapping[str, Mapping[str, np.nda
             e = np.max(np.abs(np.asarray(tr[key])), axis=1)
             x, y = _windowed(t, e, 1.0, np.maximum)
             ax.plot(x, y, color=color, lw=0.8, label=f"max |{key}| per 1 s")
+            mode = tr.get("mode_l" if side == "local" else "mode_r")
+            if mode is not None:
+                off = np.asarray(mode) == HOLDING
+                xs, ys = _windowed(t, off.astype(float), 1.0, np.maximum)
+                if ys.any():
+                    ax.plot(xs[ys > 0], np.zeros(int((ys > 0).sum())), "v", color=color, ms=6,
+                            label=f"{side} held (link timeout) in this second")
     bound = (report.get("thresholds") or {}).get("coordination_bound_rad")
     if bound:
         ax.axhline(bound, color="red", ls="--", lw=1, label=f"bound {bound:g} rad")
@@ -760,7 +806,9 @@ def figures_table(report: Mapping[str, Any]) -> str:
          f"- / - / {report.get('duplicates')} / {report.get('reordered')} / {report.get('rejected')}", ""),
         ("loss measured by this receiver", lambda s: _f(s["receiver_loss"], 4), "", ""),
         ("loss of this sender's egress line", lambda s: _f(s["egress"]["loss_rate"], 4), "", ""),
-        ("coordination error rms / max (rad)", lambda s: "", f"{_f(coord.get('rms'), 4)} / {_f(coord.get('max'), 4)}", ""),
+        ("coordination error rms / max / max settled (rad), holds", lambda s: "",
+         f"{_f(coord.get('rms'), 4)} / {_f(coord.get('max'), 4)} / {_f(coord.get('max_settled'), 4)}, "
+         f"{coord.get('holds')}", ""),
         ("RSS start / end / growth / net (MiB)",
          lambda s: " / ".join(_f(s["memory"][k], 1) for k in ("rss_start_mb", "rss_end_mb", "rss_growth_mb", "rss_growth_net_mb")),
          f"- / - / {_f(mem.get('rss_growth_mb'), 1)} / {_f(mem.get('rss_growth_net_mb'), 1)}", ""),
@@ -776,8 +824,9 @@ def figures_table(report: Mapping[str, Any]) -> str:
     for side, key in (("local", "e_l"), ("remote", "e_r")):
         c = (coord.get("stations") or {}).get(side)
         if c:
-            rows.append((f"|{key}| rms / max (rad), coupled share", lambda s, c=c, side=side: (
-                f"{c['rms']:.4f} / {c['max']:.4f}, {_f((c.get('coupled_fraction') or 0) * 100, 1)}%") if s is st.get(side) else "",
+            rows.append((f"|{key}| rms / max (rad), coupled share, holds", lambda s, c=c, side=side: (
+                f"{c['rms']:.4f} / {c['max']:.4f}, {_f((c.get('coupled_fraction') or 0) * 100, 1)}%, "
+                f"{c.get('holds')} hold(s)") if s is st.get(side) else "",
                 "", ""))  # fmt: skip
     lines = ["| figure | local | remote | combined (worse) | idle probe |", "|---|---|---|---|---|"]
     for label, fn, combined, pr in rows:
@@ -973,6 +1022,8 @@ def run_soak(args: argparse.Namespace) -> int:
     codes: dict[str, int] = {}
     probe_proc = None
     started = time.time()
+    start_at = None
+    stopped_at = None
     try:
         with placement_for(demo_args) as placement:
             local, remote, start_at = start_pair(demo_args, extra_local=extra, extra_remote=extra,
@@ -1010,7 +1061,8 @@ def run_soak(args: argparse.Namespace) -> int:
                         p.send_signal(signal.SIGINT)
             finally:
                 progress.close()
-            end = time.perf_counter() + (10.0 if interrupted else 0.0)
+            stopped_at = time.perf_counter()
+            end = stopped_at + (10.0 if interrupted else 0.0)
             codes = {"local": stop_process(local, end), "remote": stop_process(remote, end)}
             probe_code = stop_process(probe_proc, time.perf_counter() + (5.0 if interrupted else 30.0))
             if probe_code != 0:
@@ -1020,6 +1072,10 @@ def run_soak(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old_term)
     wall = time.time() - started
+    if interrupted:  # judge what ran, not what was asked for
+        ran = 0.0 if start_at is None else max(0.0, (stopped_at or time.perf_counter()) - start_at)
+        args.requested_duration = args.duration
+        args.duration = round(min(args.duration, ran), 3)
     run = {"args": {k: v for k, v in vars(args).items() if not k.startswith("probe")}, "exit_codes": codes,
            "decimation": decimation, "interrupted": interrupted, "started": started, "wall_s": wall}
     (out / "run.json").write_text(json.dumps(run, indent=2))
@@ -1105,6 +1161,7 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "trace_decimation": decimation,
         "wall_s": wall_s,
         "interrupted": interrupted,
+        "requested_duration_s": getattr(args, "requested_duration", args.duration),
         "scenario": str(profile_path(args.profile)),
     }
     report = build_report(profile=args.profile, duration_s=args.duration, summaries=summaries, traces=traces,
@@ -1121,7 +1178,8 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "tick, 9.2 MiB in the first 10 minutes). The raw figures are reported beside it.",
     ]
     if interrupted:
-        notes.append("The run was interrupted: figures cover only what ran.")
+        notes.append(f"The run was interrupted after {args.duration:g} s of the {meta['requested_duration_s']:g} s asked "
+                     "for: figures cover only what ran.")
     if not report.get("machine_quiet"):
         notes.append("The machine was not quiet (probe p99 above the quiet limit): transport latency p99 is reported, "
                      "not judged.")
