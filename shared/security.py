@@ -139,7 +139,9 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
     """Add the access rules the flags ask for to a built :class:`~shared.transport.TransportConfig`.
 
     Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
-    ``--no-access-control``). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints: on
+    ``--no-access-control``). The subject is ``--peer-cn``, by default the other station's
+    ``teleop-certs`` name, or ``teleop-router`` in client mode (the router then enforces which
+    station may publish what: :func:`router_access_control`). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints: on
     another link no certificate names the peer, so every message would be denied; both are
     refused with :class:`~shared.config.ConfigError`.
     """
@@ -154,10 +156,13 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
         acl = getattr(args, "tls_dir", None) is not None or peer_cn is not None
     if not acl:
         return cfg
-    out = replace(cfg, access_control=station_access_control(side, cfg.session, peer_cn or DEFAULT_COMMON_NAMES[peer]))
+    if peer_cn is None:  # through a router, the station's only link is to the router
+        peer_cn = ROUTER_COMMON_NAME if cfg.mode == "client" else DEFAULT_COMMON_NAMES[peer]
+    out = replace(cfg, access_control=station_access_control(side, cfg.session, peer_cn))
     if not out.enable_mtls:
         raise ConfigError("access_control", "needs mutual TLS (--tls-dir, or --tls-mtls with CA, cert and key)")
-    plain = [ep for ep in (*out.connect, *out.listen) if not ep.startswith(("tls/", "quic/"))]
+    used = (*out.connect, *(() if out.mode == "client" else out.listen))  # a client does not listen
+    plain = [ep for ep in used if not ep.startswith(("tls/", "quic/"))]
     if plain:
         raise ConfigError("access_control", f"needs tls/ endpoints; plain ones would deny everything: {plain}")
     return out
@@ -177,3 +182,56 @@ def transport_from_args(args: Any, side: str) -> Any:
     files = tls_files_from_args(args, side)
     base = replace(base, **files) if files else base
     return security_from_args(args, side, transport_config_from_args(args, side, base=base))
+
+
+ROUTER_COMMON_NAME = "teleop-router"
+"""The certificate common name ``teleop-certs --router`` gives a router."""
+
+
+def router_access_control(session: str, local_cn: str = "teleop-local", remote_cn: str = "teleop-remote") -> dict[str, Any]:
+    """The ``access_control`` section of a router between the two stations (client mode).
+
+    Each station's certificate may put only its own ``state`` / ``clock`` keys and declare
+    its own liveliness token, and subscribe only to the other's; the router forwards only
+    those (egress rules per destination station). Anyone else is denied everything.
+    """
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    subjects = []
+    for side, cn in (("local", local_cn), ("remote", remote_cn)):
+        peer = "remote" if side == "local" else "local"
+        own = [state_key(session, side), clock_key(session, side)]
+        other = [state_key(session, peer), clock_key(session, peer)]
+        live_sub = ["declare_liveliness_subscriber", "liveliness_query"]
+        mine = [
+            _rule(f"{side}-puts-in", "ingress", ["put"], own),
+            _rule(f"{side}-subscribes-in", "ingress", ["declare_subscriber"], other),
+            _rule(f"{side}-token-in", "ingress", ["liveliness_token"], [liveliness_key(session, side)]),
+            _rule(f"{side}-watches-in", "ingress", live_sub, [liveliness_key(session, peer)]),
+            _rule(f"{side}-gets-out", "egress", ["put"], other),
+            _rule(f"{side}-interest-out", "egress", ["declare_subscriber"], own),
+            _rule(f"{side}-peer-token-out", "egress", ["liveliness_token"], [liveliness_key(session, peer)]),
+            _rule(f"{side}-watchers-out", "egress", live_sub, [liveliness_key(session, side)]),
+        ]
+        rules += mine
+        subjects.append({"id": f"{side}-station", "cert_common_names": [cn]})
+        policies.append({"id": f"{side}-policy", "rules": [r["id"] for r in mine], "subjects": [f"{side}-station"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def router_config(directory: str, session: str) -> dict[str, Any]:
+    """A zenoh JSON config for ``teleop-router --config``: mutual TLS with the ``teleop-certs``
+    files in ``directory`` and :func:`router_access_control` for ``session``."""
+    from pathlib import Path
+
+    d = Path(directory).resolve()
+    cert, key = str(d / f"{ROUTER_COMMON_NAME}.pem"), str(d / f"{ROUTER_COMMON_NAME}.key")
+    return {
+        "mode": "router",
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(d / "ca.pem"), "enable_mtls": True,
+            "listen_certificate": cert, "listen_private_key": key,
+            "connect_certificate": cert, "connect_private_key": key,
+        }}},
+        "access_control": router_access_control(session),
+    }  # fmt: skip

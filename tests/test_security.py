@@ -333,3 +333,57 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
     for side in ("local", "remote"):
         s = json.loads((tmp_path / f"{side}.summary.json").read_text())
         assert s["link"]["received"] > 2000 and s["coupling"]["mode"] == "coupled", s["link"]
+
+
+# -- through a router: the router enforces the pair's rules ----------------------------------
+
+
+def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path) -> None:
+    """``teleop-certs --router`` config on a router; stations in client mode with ``--tls-dir``
+    (their own rules then name the router); an intruder with a right-CA certificate."""
+    from collections import Counter
+
+    from tools.certs import make_cert
+
+    d = tmp_path / "certs"
+    assert certs_main([str(d), "--router", "--session", "lab3"]) == 0
+    make_cert(d, INTRUDER)
+    port = 17829
+    ep = f"tls/127.0.0.1:{port}"
+    router = Transport(TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session="lab3"))
+    router.open()
+    opened = [router]
+    try:
+        def station(side: str) -> Transport:
+            t = Transport(parse(side, ["--mode", "client", "--connect", ep, "--tls-dir", str(d), "--session", "lab3"]))
+            t.open()
+            opened.append(t)
+            return t
+
+        local, remote = station("local"), station("remote")
+        assert local.config.access_control["subjects"][0]["cert_common_names"] == ["teleop-router"]  # type: ignore[index]
+        intruder = Transport(TransportConfig(mode="client", connect=(ep,), session="lab3", root_ca=str(d / "ca.pem"),
+                                             cert=str(d / f"{INTRUDER}.pem"), key=str(d / f"{INTRUDER}.key"),
+                                             enable_mtls=True))  # fmt: skip
+        intruder.open()
+        opened.append(intruder)
+        at_remote = remote.subscribe(state_key("lab3", "local"))
+        at_local = local.subscribe(state_key("lab3", "remote"))
+        spy = intruder.subscribe(state_key("lab3", "remote"))
+        token = local.declare_token(liveliness_key("lab3", "local"))
+        watch = remote.watch_liveliness(liveliness_key("lab3", "local"))
+        time.sleep(0.5)
+        pubs = {b"L": local.publisher(state_key("lab3", "local")), b"R": remote.publisher(state_key("lab3", "remote")),
+                b"I": intruder.publisher(state_key("lab3", "local")), b"X": intruder.publisher(state_key("lab3", "remote"))}  # fmt: skip
+        for _ in range(50):
+            for tag, pub in pubs.items():
+                pub.put(tag)
+            time.sleep(0.005)
+        time.sleep(0.3)
+        assert Counter(at_remote.drain()) == {b"L": 50}
+        assert Counter(at_local.drain()) == {b"R": 50}
+        assert b"R" not in spy.drain() and watch.alive  # (it hears only its own puts, delivered in-session)
+        token.undeclare()
+    finally:
+        for t in reversed(opened):
+            t.close()

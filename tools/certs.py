@@ -7,6 +7,8 @@ Writes, in DIR::
     teleop-remote.pem, teleop-remote.key   certificate (CN teleop-remote) and its key
     NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
                                        wrong-name peer)
+    teleop-router.pem/.key, router.json  with ``--router [--session NAME]``: a router's
+                                       certificate and its zenoh config (mTLS, access rules)
 
 Each station certificate carries the common name the peer's access-control rules name
 (see :mod:`shared.security`), ``serverAuth`` and ``clientAuth`` usages (a Zenoh peer both
@@ -215,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra subject alternative name (DNS name or IP) on every certificate (repeatable)")
     p.add_argument("--ca-from", default=None, metavar="DIR",
                    help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one")
+    p.add_argument("--router", action="store_true",
+                   help="also a teleop-router certificate and DIR/router.json (mTLS + access rules) for teleop-router --config")
+    p.add_argument("--session", default="default", help="experiment name the router's access rules are for (default default)")
     return p  # fmt: skip
 
 
@@ -224,9 +229,18 @@ def main(argv: list[str] | None = None) -> int:
         if not name or "/" in name or name in ("ca",):
             print(f"teleop-certs: bad --extra name {name!r}", file=sys.stderr)
             return 2
-    made = make_dev_pki(args.dir, extra=args.extra, sans=args.san, ca_from=args.ca_from)
+    extra = [*args.extra, *(["teleop-router"] if args.router else [])]
+    made = make_dev_pki(args.dir, extra=extra, sans=args.san, ca_from=args.ca_from)
     for name, (cert, key) in made.items():
         print(f"{name:16} {cert}  {key}")
+    if args.router:
+        import json
+
+        from shared.security import router_config
+
+        path = Path(args.dir) / "router.json"
+        path.write_text(json.dumps(router_config(args.dir, args.session), indent=2))
+        print(f"{'router config':16} {path}  (teleop-router --config {path} --listen tls/0.0.0.0:7447)")
     return 0
 
 
