@@ -177,6 +177,7 @@ class ClockSync:
         self.clock = clock
         self.period = 1.0 / rate_hz
         self.estimator = OffsetEstimator(window=64, keep=8)
+        self._estimator_lock = threading.Lock()  # added to by the receiver thread, read by the main loop
         self.samples = 0
         self.rejected = 0
         self._pub = session.declare_publisher(
@@ -226,12 +227,14 @@ class ClockSync:
                 except Exception:
                     return
             elif msg.kind == PONG and msg.epoch != self.epoch:
-                self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
+                with self._estimator_lock:
+                    self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
                 self.samples += 1
 
     def estimate(self) -> tuple[float, float] | None:
         """(offset peer - own, uncertainty) in seconds, or None before any sample."""
-        return self.estimator.estimate()
+        with self._estimator_lock:  # iterating the deque while the receiver appends raises RuntimeError
+            return self.estimator.estimate()
 
     def close(self) -> None:
         self._stop.set()
