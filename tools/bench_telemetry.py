@@ -1,0 +1,127 @@
+"""Cost of rerun telemetry on a 1 kHz tick: step cost and lateness with the sink on vs off.
+
+``python -m tools.bench_telemetry [--seconds 5] [--repeat 2] [--viewer save] [--switch-interval-us 200]``
+
+Each run drives the local station of ``paper-law2`` (fed by the remote station, stepped
+outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`shared.pacing.Ticker`)
+and times, per tick, ``local.step`` plus ``sink.append(local.row)``. Modes:
+
+* ``off``: no sink;
+* ``thread``: :class:`shared.telemetry.RerunSink`, rerun in this process, its flusher
+  thread sending every 30 ms (to a temporary ``.rrd`` by default);
+* ``process``: :class:`shared.telemetry.ProcessSink`, the flusher thread only writes packed
+  rows to a worker process that runs rerun (what ``make_sink`` gives the daemons).
+
+Columns: the timed step (p50/p99/max), the tick's wake-up lateness, the ``append`` call
+alone (timed by itself, so the ~0.1 us of two ``perf_counter`` calls is included), missed
+ticks, and the flusher's time per flush (wall time, GIL hand-overs included). The modes
+alternate so that a vCPU stall or another process's load does not hit one mode only; judge
+the figures against the ``off`` rows of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from local_station.station import LocalStation
+from remote_station.station import RemoteStation
+from shared.pacing import Ticker
+from shared.scenario import load_scenario
+from shared.telemetry import ProcessSink, RerunSink, parse_viewer
+
+MODES = ("off", "thread", "process")
+
+
+def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[str, Any]:
+    sc = load_scenario("paper-law2")
+    local = LocalStation.from_scenario(sc, epoch=1)
+    remote = RemoteStation.from_scenario(sc, epoch=2)
+    sink: RerunSink | ProcessSink | None = None
+    if mode != "off":
+        cls = RerunSink if mode == "thread" else ProcessSink
+        sink = cls.for_scenario("local", "bench-telemetry", sc, viewer=parse_viewer(viewer), out_dir=out_dir)
+        time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
+    n = int(seconds * 1000)
+    cost = np.empty(n)
+    late = np.empty(n)
+    app = np.empty(n)
+    ticker = Ticker(0.001)
+    clock = time.perf_counter
+    to_local: list[Any] = []
+    to_remote: list[Any] = []
+    for i in range(n):
+        k, deadline, wake = ticker.wait_next()
+        t = k * 0.001
+        t0 = clock()
+        out_l = local.step(t, to_local)
+        if sink is not None:
+            t1 = clock()
+            sink.append(local.row)
+            app[i] = clock() - t1
+        else:
+            app[i] = 0.0
+        cost[i] = clock() - t0
+        late[i] = wake - deadline
+        to_local = remote.step(t, to_remote)  # untimed: the peer
+        to_remote = out_l
+    flush = {}
+    if sink is not None:
+        sink.close()
+        flush = {
+            "flushes": sink.flushes,
+            "flush_mean_us": 1e6 * sink.flush_s_total / max(sink.flushes, 1),
+            "flush_max_us": 1e6 * sink.flush_s_max,
+            "rows_sent": sink.rows_sent,
+        }
+
+    def pct(a: np.ndarray) -> tuple[float, float, float]:
+        return (float(np.percentile(a, 50) * 1e6), float(np.percentile(a, 99) * 1e6), float(a.max() * 1e6))
+
+    return {"cost": pct(cost), "late": pct(late), "append": pct(app), "missed": ticker.missed_ticks, **flush}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench_telemetry", description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="seconds per run (s)")
+    parser.add_argument("--repeat", type=int, default=2, help="runs per mode, alternating")
+    parser.add_argument("--viewer", default="save", help="sink target for the 'on' runs (default: a temporary .rrd)")
+    parser.add_argument(
+        "--switch-interval-us", type=float, default=200.0, help="GIL switch interval (us), as the daemons"
+    )
+    args = parser.parse_args(argv)
+    sys.setswitchinterval(args.switch_interval_us * 1e-6)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.repeat):
+            for mode in MODES:
+                res = run_mode(args.seconds, mode=mode, viewer=args.viewer, out_dir=Path(tmp) / f"{mode}{r}")
+                rows.append((mode, res))
+    print(
+        f"telemetry cost on a 1 kHz tick (local station of paper-law2, {args.seconds:g} s a run, "
+        f"GIL switch interval {args.switch_interval_us:g} us, sink -> {args.viewer})"
+    )
+    print(
+        f"{'telemetry':<10} {'step p50':>9} {'p99':>8} {'max':>9} {'late p50':>9} {'p99':>8} {'max':>9}"
+        f" {'append p50':>11} {'p99':>6} {'missed':>7} {'flush mean':>11} {'max':>8}  (us)"
+    )
+    for mode, res in rows:
+        c, la, a = res["cost"], res["late"], res["append"]
+        on = mode != "off"
+        ap = f"{a[0]:>11.2f} {a[1]:>6.2f}" if on else f"{'-':>11} {'-':>6}"
+        fl = f"{res['flush_mean_us']:>11.0f} {res['flush_max_us']:>8.0f}" if on else f"{'-':>11} {'-':>8}"
+        print(
+            f"{mode:<10} {c[0]:>9.1f} {c[1]:>8.1f} {c[2]:>9.1f} {la[0]:>9.1f} {la[1]:>8.1f} {la[2]:>9.1f} "
+            f"{ap} {res['missed']:>7d} {fl}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,131 @@
+"""``teleop-replay``: turn saved traces into a rerun recording after the fact.
+
+``teleop-replay DIR [--out FILE.rrd] [--viewer save|spawn[=LIMIT]|connect[=URL]|none]``
+
+``DIR`` is a ``teleop-sim`` output (``trace.npz``, the merged trace) or a ``teleop-demo`` /
+``teleop-soak`` run directory (``local.npz`` + ``remote.npz``, or their chunk directories
+from a station that was killed); a ``trace.npz`` file works too. The recording has the live
+sinks' entity layout (:mod:`shared.telemetry`) and is written to ``DIR/replay.rrd`` by
+default (not ``recording.rrd``, which a demo's live telemetry may have written). With
+``--viewer spawn`` or ``connect=URL`` it is also streamed to a viewer.
+
+The scenario (arm geometry, wall) comes from ``--scenario``, else from the run's
+``meta.json`` (teleop-sim) or ``summary.json`` (teleop-demo), else ``paper-law2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.config import ConfigError
+from shared.scenario import load_scenario
+from shared.telemetry import (
+    disable_analytics,
+    parse_viewer,
+    record_trace,
+    recording_id_for,
+    summarize_recording,
+)
+from shared.trace import load_trace
+
+DEFAULT_SCENARIO = "paper-law2"
+
+
+def load_traces(path: Path) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The merged trace of a sim (``trace.npz``) or the (local, remote) pair of a demo directory."""
+    if path.is_file():
+        return load_trace(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such file or directory")
+    if (path / "trace.npz").exists():
+        return load_trace(path / "trace.npz")
+    views = []
+    for side in ("local", "remote"):
+        npz, chunks = path / f"{side}.npz", path / f"{side}.chunks"
+        if not npz.exists() and not chunks.is_dir():
+            raise FileNotFoundError(f"{path}: neither trace.npz nor {side}.npz (or {side}.chunks) found")
+        arrays = load_trace(npz)
+        if "t" not in arrays or len(arrays["t"]) == 0:
+            raise ValueError(f"{npz}: empty trace")
+        views.append(arrays)
+    return views[0], views[1]
+
+
+def scenario_name(path: Path, explicit: str | None) -> tuple[str, str]:
+    """(scenario name or path, where it came from)."""
+    if explicit:
+        return explicit, "--scenario"
+    directory = path if path.is_dir() else path.parent
+    for name in ("meta.json", "summary.json"):
+        try:
+            doc: Any = json.loads((directory / name).read_text())
+        except (OSError, ValueError):
+            continue
+        for key in ("scenario_path", "scenario"):
+            value = doc.get(key) if isinstance(doc, dict) else None
+            if isinstance(value, str) and value:
+                if key == "scenario_path" and not Path(value).exists():
+                    continue
+                return value, str(directory / name)
+    return DEFAULT_SCENARIO, "default"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="teleop-replay", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "trace", type=Path, help="a run directory (trace.npz, or local.npz + remote.npz) or a trace.npz"
+    )
+    parser.add_argument("--out", type=Path, default=None, help="the .rrd to write (default DIR/replay.rrd)")
+    parser.add_argument(
+        "--viewer", default="save", help="save (file only, default) | spawn[=MEMORY_LIMIT] | connect[=URL] | none"
+    )
+    parser.add_argument("--scenario", default=None, help="scenario name or path (default: from meta/summary.json)")
+    parser.add_argument(
+        "--session", default=None, help="session name, which fixes the recording id (default: DIR name)"
+    )
+    parser.add_argument("--draw-hz", type=float, default=30.0, help="scene frames per second of trace time")
+    args = parser.parse_args(argv)
+    try:
+        viewer = parse_viewer(args.viewer)
+    except ValueError as exc:
+        print(f"teleop-replay: {exc}", file=sys.stderr)
+        return 2
+    disable_analytics()
+    directory = args.trace if args.trace.is_dir() else args.trace.parent
+    name, source = scenario_name(args.trace, args.scenario)
+    try:
+        scenario = load_scenario(name)
+    except ConfigError as exc:
+        print(f"teleop-replay: bad scenario {name!r} (from {source}): {exc}", file=sys.stderr)
+        return 2
+    try:
+        trace = load_traces(args.trace)
+    except (OSError, ValueError) as exc:
+        print(f"teleop-replay: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or directory / "replay.rrd"
+    session = args.session or directory.resolve().name
+    record_trace(trace, out, session=session, scenario=scenario, viewer=viewer, draw_hz=args.draw_hz)
+    summary = summarize_recording(out)
+    entities = summary["entities"]
+    local = sum(1 for k in entities if k.startswith("/local/"))
+    remote = sum(1 for k in entities if k.startswith("/remote/"))
+    times = [e.t_last for e in entities.values()]
+    span = max(times) if times else 0.0
+    print(
+        f"teleop-replay: wrote {out} (scenario {scenario.name} from {source}, session {session!r}, "
+        f"recording id {recording_id_for(session)}): {local} local + {remote} remote entities, "
+        f"station_time up to {span:.3f} s"
+    )
+    print(f"  open it with: rerun {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,120 @@
+"""Make ``docs/screenshot.png``: the rerun viewer showing a recording of the paper-law2 scenario.
+
+``python -m tools.screenshot [--out docs/screenshot.png] [--time 19] [--size 1600x1000]``
+
+What it does (the same by hand, on a machine without a display or GPU):
+
+1. Once: ``apt-get install -y mesa-vulkan-drivers`` (lavapipe, a software Vulkan device; the
+   viewer's wgpu finds only llvmpipe-GL without it and the headless viewer fails with
+   "Failed to get render context").
+2. ``teleop-sim --scenario paper-law2 --no-plots --out out/screenshot`` (here:
+   ``tools.sim.simulate`` in-process), then
+   ``shared.telemetry.record_trace(trace, "out/screenshot/paper-law2.rrd", session="paper-law2-sim",
+   scenario=...)``: the 35 s run with the live sinks' entity layout and blueprint.
+3. The native viewer, headless (no window), rendering in software::
+
+       CI=1 WGPU_BACKEND=vulkan rerun --headless --window-size 1600x1000 --port 9877 \\
+           --memory-limit 25% --hide-welcome-screen
+
+4. Through its control API (``rerun.experimental.ViewerClient("rerun+http://127.0.0.1:9877/proxy")``):
+   ``open(rrd)``, ``set_time("station_time", duration=19.0, play_state="paused")`` (the arm
+   pressing on the wall during the 60 N m pulse), ``save_screenshot(png)``, ``quit()``.
+5. The PNG is checked not to be blank, and palette-quantised if it is over 600 KB.
+
+``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
+``rerun analytics disable``, is what :func:`shared.telemetry.disable_analytics` runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from shared.scenario import load_scenario
+from shared.telemetry import disable_analytics, record_trace, rerun_executable
+
+MAX_BYTES = 600_000
+
+
+def make_recording(path: Path, scenario_name: str) -> Path:
+    from tools.sim import simulate
+
+    scenario = load_scenario(scenario_name)
+    trace, _ = simulate(scenario)
+    return record_trace(trace, path, session=f"{scenario_name}-sim", scenario=scenario)
+
+
+def capture(rrd: Path, png: Path, *, at: float, size: str, port: int, settle: float) -> None:
+    """Open ``rrd`` in a headless viewer, pause at ``at`` s of station time, save ``png``."""
+    from rerun.experimental import ViewerClient
+
+    cli = rerun_executable()
+    if cli is None:
+        raise SystemExit("screenshot: the `rerun` executable is not installed")
+    env = dict(os.environ, CI="1", WGPU_BACKEND=os.environ.get("WGPU_BACKEND", "vulkan"), RERUN_APP_ONLY="true")
+    cmd = [cli, "--headless", "--window-size", size, "--port", str(port), "--memory-limit", "25%"]
+    viewer = subprocess.Popen([*cmd, "--hide-welcome-screen"], env=env, stdout=subprocess.DEVNULL)
+    try:
+        client = None
+        for _ in range(60):  # the gRPC server comes up in well under a second; software GPU init takes longer
+            try:
+                client = ViewerClient(f"rerun+http://127.0.0.1:{port}/proxy")
+                break
+            except ConnectionError:
+                if viewer.poll() is not None:
+                    raise SystemExit(f"screenshot: the headless viewer exited ({viewer.returncode})") from None
+                time.sleep(0.5)
+        if client is None:
+            raise SystemExit("screenshot: the headless viewer did not come up")
+        client.open(str(rrd.resolve()))
+        time.sleep(settle)
+        client.set_time("station_time", duration=at, play_state="paused")
+        time.sleep(settle)
+        png.parent.mkdir(parents=True, exist_ok=True)
+        client.save_screenshot(str(png.resolve()))
+        client.quit()
+    finally:
+        try:
+            viewer.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+
+
+def check_and_shrink(png: Path) -> None:
+    from PIL import Image, ImageStat
+
+    with Image.open(png) as im:
+        rgb = im.convert("RGB")
+        spread = max(ImageStat.Stat(rgb).stddev)
+        if spread < 10.0:
+            raise SystemExit(f"screenshot: {png} looks blank (pixel stddev {spread:.1f})")
+        if png.stat().st_size > MAX_BYTES:
+            rgb.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(png, optimize=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="screenshot", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
+    parser.add_argument("--rrd", type=Path, default=Path("out/screenshot/paper-law2.rrd"))
+    parser.add_argument("--scenario", default="paper-law2")
+    parser.add_argument("--time", type=float, default=19.0, help="station time shown (s)")
+    parser.add_argument("--size", default="1600x1000", help="viewer size in logical points")
+    parser.add_argument("--port", type=int, default=9877)
+    parser.add_argument("--settle", type=float, default=4.0, help="seconds to let the viewer load and paint")
+    parser.add_argument("--reuse", action="store_true", help="use an existing --rrd instead of simulating")
+    args = parser.parse_args(argv)
+    disable_analytics()
+    if not (args.reuse and args.rrd.exists()):
+        make_recording(args.rrd, args.scenario)
+    capture(args.rrd, args.out, at=args.time, size=args.size, port=args.port, settle=args.settle)
+    check_and_shrink(args.out)
+    print(f"screenshot: wrote {args.out} ({args.out.stat().st_size // 1000} KB) from {args.rrd}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
