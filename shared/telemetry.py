@@ -1349,7 +1349,9 @@ TraceLike = Mapping[str, np.ndarray] | tuple[Mapping[str, np.ndarray], Mapping[s
 
 def split_trace(trace: TraceLike) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """The (local, remote) station views of a merged trace (``tools.sim.simulate``), or the
-    pair itself (``local.npz``, ``remote.npz`` of a demo), keyed by each station's schema."""
+    pair itself (``local.npz``, ``remote.npz`` of a demo), keyed by each station's schema.
+    A daemon's trace has ``t_scenario`` (station time from the agreed start, what its live
+    sink logged) beside ``t`` (its monotonic clock); ``t_scenario`` is used when present."""
     local_schema, remote_schema = station_schemas()
     if isinstance(trace, tuple):
         local, remote = trace
@@ -1359,7 +1361,10 @@ def split_trace(trace: TraceLike) -> tuple[dict[str, np.ndarray], dict[str, np.n
     for view, schema in ((local, local_schema), (remote, remote_schema)):
         if "t" not in view:
             raise ValueError("trace has no 't' column")
-        views.append({name: np.asarray(view[name]) for name, _ in schema if name in view})
+        arrays = {name: np.asarray(view[name]) for name, _ in schema if name in view}
+        if "t_scenario" in view:  # a daemon's trace: t is its monotonic clock, t_scenario the live sinks' time
+            arrays["t"] = np.asarray(view["t_scenario"])
+        views.append(arrays)
     return views[0], views[1]
 
 

@@ -214,6 +214,9 @@ def test_record_trace_of_a_sim_trace(sim_trace, tmp_path):
 def test_record_trace_of_station_pair_and_replay(sim_trace, tmp_path):
     local, remote = split_trace(sim_trace)
     remote = {k: v[::2] for k, v in remote.items()}  # another time grid, as two real-time stations
+    for view in (local, remote):  # a daemon's trace: t on its monotonic clock, t_scenario from the start
+        view["t_scenario"] = view["t"]
+        view["t"] = view["t"] + 1000.0
     np.savez(tmp_path / "local.npz", **local)
     np.savez(tmp_path / "remote.npz", **remote)
     from tools.replay import main
@@ -223,6 +226,7 @@ def test_record_trace_of_station_pair_and_replay(sim_trace, tmp_path):
     verify_recording(out)
     entities = summarize_recording(out)["entities"]
     assert entities["/remote/q/j1"].rows == len(remote["t"]) and entities["/local/q/j1"].rows == len(local["t"])
+    assert entities["/local/q/j1"].t_last == pytest.approx(local["t_scenario"][-1], abs=1e-6)
     assert main([str(tmp_path / "nothing-here")]) == 2
     assert main([str(tmp_path), "--viewer", "bogus"]) == 2
 
