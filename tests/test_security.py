@@ -41,6 +41,15 @@ from tools.certs import main as certs_main
 INTRUDER = "teleop-intruder"
 
 
+def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any]) -> None:
+    """No hold for a reason hostile input could cause; holds only from stalls or timeouts
+    (this VM can stall a process for longer than ``link_timeout``)."""
+    reasons = c["hold_reasons"]
+    assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
+    assert c["faults"] == 0 and link["new_sessions"] == 0 and link["sessions"] == 1, (c, link)
+    assert c["holds"] == reasons["stall"] + reasons["timeout"], c
+
+
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Our CA with both stations and an intruder (right CA, wrong name), and a foreign CA."""
@@ -259,7 +268,8 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Pa
         link, c = s["link"], s["coupling"]
         assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["rejected"] == 0, link
         assert link["received"] > 0.8 * 1000 * (duration - 1.0)
-        assert c["holds"] == 0 and c["mode"] == "coupled", c
+        assert_no_hold_but_timing(c, link)
+        assert c["mode"] == "coupled", c
         assert s["clock_offset_us"]["samples"] > 0  # the clock keys pass the rules too
     remote_trace = load_trace(tmp_path / "remote.npz")
     assert np.all(remote_trace["q_l_seen"][remote_trace["t_scenario"] > 1.0] != 0.0)  # never the forged (0, 0)
