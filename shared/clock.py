@@ -57,6 +57,9 @@ class ClockSample:
         return cls(pong.t0, pong.t1, pong.t2, t3)
 
 
+DELAY_ROUNDING_S = 1e-9  # round-trip delays down to -1 ns are float rounding of a zero delay
+
+
 class OffsetEstimator:
     """Clock offset from the best of the recent ping-pong samples.
 
@@ -98,11 +101,12 @@ class OffsetEstimator:
 
     def add(self, sample: ClockSample) -> bool:
         """Add one exchange. Returns False (and ignores it) if its times are not finite or
-        its delay is negative (inconsistent times)."""
+        its delay is negative beyond float rounding (inconsistent times)."""
         delay = sample.delay
         offset = sample.offset
-        if not (math.isfinite(delay) and math.isfinite(offset) and delay >= 0.0):
+        if not (math.isfinite(delay) and math.isfinite(offset) and delay >= -DELAY_ROUNDING_S):
             return False
+        delay = max(delay, 0.0)  # a zero-delay exchange can come out at -1e-17 s
         self._samples.append((delay, offset))
         return True
 
