@@ -502,6 +502,8 @@ def transport_config_from_args(
         value = getattr(args, name, None)
         if value is not None:
             changes[name] = tuple(value)
+    if changes.get("mode", base.mode) == "client" and getattr(args, "listen", None) is None:
+        changes["listen"] = ()  # a client reaches the others through its router: no default listener
     cfg = replace(base, **changes)
     validate_transport_config(cfg)
     return cfg
