@@ -275,3 +275,15 @@ def test_a_soak_report_can_be_rebuilt_with_other_thresholds(short_soak, tmp_path
     report = json.loads((out / "report.json").read_text())
     assert any("coordination" in f for f in report["failures"])
     assert report["loss"]["configured"] == {"local_to_remote": 0.05, "remote_to_local": 0.05}
+
+
+def test_loss_estimate_spread_grows_with_bursts():
+    from tools.soak import loss_estimate_sd, loss_models
+
+    bern = loss_models(profile_path("jitter-loss"))["local_to_remote"]
+    assert loss_estimate_sd(bern, 20000) == pytest.approx((0.05 * 0.95 / 20000) ** 0.5)
+    ge = loss_models(profile_path("bursty"))["local_to_remote"]
+    r = 1 - 0.01 - 0.2
+    assert loss_estimate_sd(ge, 20000) == pytest.approx((0.0476 * 0.9524 / 20000 * (1 + r) / (1 - r)) ** 0.5, rel=1e-2)
+    assert loss_estimate_sd(loss_models(profile_path("ideal"))["remote_to_local"], 1000) == 0.0
+    assert loss_estimate_sd(bern, 0) is None

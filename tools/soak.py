@@ -156,20 +156,45 @@ def load_thresholds(path: str | os.PathLike[str] | None = None) -> Thresholds:
     return th
 
 
-def configured_loss(scenario_path: str | os.PathLike[str]) -> dict[str, float]:
-    """Expected loss fraction of each direction's loss model (0 when a direction has none)."""
+def loss_models(scenario_path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """Each direction's loss model as described by the channel (``kind``, parameters, ...)."""
     from shared.channel import channel_from_config
 
     scenario = load_scenario(str(scenario_path))
-    out = {}
+    out: dict[str, dict[str, Any]] = {}
     for name in DIRECTIONS:
         table = scenario.channel.get(name)
         if table is None:
-            out[name] = 0.0
+            out[name] = {"kind": "none", "expected_loss": 0.0}
             continue
         line = channel_from_config(table, f"channel.{name}", seed=0, base_dir=str(Path(scenario.path).parent))
-        out[name] = float(line.loss.expected_loss)
+        out[name] = dict(line.loss.describe()) | {"expected_loss": float(line.loss.expected_loss)}
     return out
+
+
+def configured_loss(scenario_path: str | os.PathLike[str]) -> dict[str, float]:
+    """Expected loss fraction of each direction's loss model (0 when a direction has none)."""
+    return {name: float(m["expected_loss"]) for name, m in loss_models(scenario_path).items()}
+
+
+def loss_estimate_sd(model: Mapping[str, Any], n: int | None) -> float | None:
+    """Standard deviation of a loss fraction measured over ``n`` messages of ``model``.
+
+    Bernoulli: sqrt(p (1 - p) / n). Gilbert-Elliott: the same inflated by (1 + r) / (1 - r),
+    r = 1 - p_good_to_bad - p_bad_to_good the lag-one correlation of its state chain (exact for
+    loss_good = 0, loss_bad = 1): bursts make a short run's estimate much noisier.
+    """
+    if not n or n <= 0:
+        return None
+    kind = model.get("kind")
+    p = float(model.get("expected_loss", 0.0))
+    if kind == "none" or p <= 0.0:
+        return 0.0
+    factor = 1.0
+    if kind == "gilbert_elliott":
+        r = 1.0 - float(model["p_good_to_bad"]) - float(model["p_bad_to_good"])
+        factor = (1.0 + r) / (1.0 - r) if r < 1.0 else math.inf
+    return math.sqrt(p * (1.0 - p) / n * factor)
 
 
 # ------------------------------------------------------------------------------------------
@@ -235,8 +260,11 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
             _check(checks, f"loss.{direction}", "fail", meas, conf, f"{direction}: no loss figure")
             continue
         err = abs(meas - conf)
+        sd = (loss.get("estimate_sd") or {}).get(direction)
+        sd_note = "" if sd is None else f"; sd of the estimate ~{sd:.4f}"
         _check(checks, f"loss.{direction}", "pass" if err <= th.loss_abs_error else "fail", meas, conf,
-               f"{direction}: receiver-measured {meas:.4f} vs configured {conf:.4f} (|diff| {err:.4f} <= {th.loss_abs_error:g})")
+               f"{direction}: receiver-measured {meas:.4f} vs configured {conf:.4f} "
+               f"(|diff| {err:.4f} <= {th.loss_abs_error:g}{sd_note})")
 
     # transport latency p99: only judged on a quiet machine
     tl = (report.get("transport_latency_us") or {}).get("p99")
@@ -389,13 +417,15 @@ def build_report(
     exit_codes: Mapping[str, int] | None = None,
     meta: Mapping[str, Any] | None = None,
     resources: Sequence[Mapping[str, float]] = (),
+    models: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Every figure of ``report.json`` (see the module docstring), then the verdict of :func:`evaluate`.
 
     ``summaries``: the daemons' ``<side>.summary.json`` contents (a dict with ``error`` when one
     is missing); ``traces``: ``load_trace`` of ``<side>.npz``; ``probe``: the probe process's
     :meth:`TickStats.summary`; ``configured``: :func:`configured_loss`; ``resources``: the soak's
-    per-second samples (``t`` since the agreed start, ``<name>_rss_mb``, ``<name>_cpu``).
+    per-second samples (``t`` since the agreed start, ``<name>_rss_mb``, ``<name>_cpu``);
+    ``models``: :func:`loss_models` (for the statistical spread of the measured loss).
     """
     stations: dict[str, Any] = {}
     for side in SIDES:
@@ -482,6 +512,12 @@ def build_report(
                 "receiver": measured_receiver,
                 "meaning": "egress: the sender's delay line's drop fraction; receiver: lost / (received - duplicates + lost)",
             },
+            "model": dict(models or {}),
+            "estimate_sd": {
+                d: loss_estimate_sd((models or {}).get(d) or {"kind": "none"},
+                                    ((stations[snd].get("egress") or {}).get("pushed") if "error" not in stations[snd] else None))
+                for d, (snd, _) in DIRECTIONS.items()
+            } if models else {},
         },
         "reordered": sum((st["link"].get("reordered") or 0) for st in ok),
         "duplicates": sum((st["link"].get("duplicates") or 0) for st in ok),
@@ -946,7 +982,8 @@ class Progress:
             rss = sample.get(f"{name}_rss_mb")
             if rss is not None and math.isfinite(rss):
                 parts.append(f"{name} {rss:.0f} MiB {sample.get(f'{name}_cpu', 0):.0f}%")
-        line = f"\r{self.label} [{bar}] {max(0.0, elapsed):6.0f}/{self.total:g} s  " + "  ".join(parts)
+        when = f"{max(0.0, elapsed):6.0f}/{self.total:g} s" if elapsed <= self.total else "stopping"
+        line = f"\r{self.label} [{bar}] {when}  " + "  ".join(parts)
         sys.stdout.write(line[:160].ljust(100))
         sys.stdout.flush()
         self._shown = True
@@ -1164,8 +1201,13 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "requested_duration_s": getattr(args, "requested_duration", args.duration),
         "scenario": str(profile_path(args.profile)),
     }
+    try:
+        models = loss_models(profile_path(args.profile))
+    except ConfigError:
+        models = None
     report = build_report(profile=args.profile, duration_s=args.duration, summaries=summaries, traces=traces,
-                          probe=probe, configured=conf, th=th, exit_codes=codes, meta=meta, resources=resources)
+                          probe=probe, configured=conf, th=th, exit_codes=codes, meta=meta, resources=resources,
+                          models=models)
     notes = [
         "Lateness and missed ticks are judged against the idle probe run in its own process over the same window.",
         "The daemons' tick-lateness percentiles cover their last 600 000 ticks (the TickStats ring, 10 minutes at "
