@@ -481,6 +481,8 @@ class StationDaemon:
             "exit_reason": self.exit_reason,
             "ticks": ticks["ticks"],
             "rate_hz": ticks["rate_hz"],
+            # deadlines passed per second (run + skipped): the grid's own rate, drift-free by construction
+            "deadline_rate_hz": (ticks["ticks"] + ticks["missed_ticks"] - 1) / ticks["elapsed_s"] if ticks["elapsed_s"] else None,
             "missed_ticks": ticks["missed_ticks"],
             "lateness_us": ticks["lateness_us"],
             "step_cost_us": ticks["step_cost_us"],

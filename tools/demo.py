@@ -24,6 +24,7 @@ from typing import Any
 SUMMARY_KEYS = (
     "ticks",
     "rate_hz",
+    "deadline_rate_hz",
     "missed_ticks",
     "lateness_us",
     "step_cost_us",
