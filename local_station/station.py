@@ -115,7 +115,6 @@ class LocalStation:
         self.q: Vec2 = self.side.q0
         self.dq: Vec2 = self.side.dq0
         self.t_last: float | None = None
-        self._total: Vec2 = (0.0, 0.0)  # the joint torque applied by the last step (N m)
         self.row: tuple[float, ...] = ()
 
     @classmethod
@@ -128,18 +127,33 @@ class LocalStation:
     def params(self) -> CouplingParams:
         return self.coupling.params
 
-    def _catch_up(self, n: int, *, stalled: bool) -> None:
-        """Integrate ``n`` plant steps over missed ticks, before this tick samples the arm.
+    def _forces(self, t: float, q: Vec2, dq: Vec2, alpha: float) -> tuple[Vec2, LawOutput, Vec2, float, Vec2, Vec2 | None, Vec2]:
+        """The torques of one step at time t: ``(tau, law output, e, alpha, tau_h, set-point, w)``."""
+        c, sc = self.coupling, self.scenario
+        tau, out, e, alpha = coupled_torque(c, self.law, self.side, q, dq, alpha, sc.disturbance.nominal("local", t))
+        tau_h, target = operator_torque(sc.operator, t, q, dq, out.s)
+        w = sc.disturbance.on("local", t)
+        if not (finite2(tau_h) and finite2(w)):  # operator model or disturbance: count, leave it out
+            c.fault()
+            tau_h = tau_h if finite2(tau_h) else (0.0, 0.0)
+            w = w if finite2(w) else (0.0, 0.0)
+        return tau, out, e, alpha, tau_h, target, w
 
-        The torque of the last step is held (zero-order hold: what an actuator does between
-        commands), or, after a gap longer than ``link_timeout`` (this station stalled), the
-        safe hold torque, re-evaluated per sub-step, as a hardware watchdog would apply.
+    def _catch_up(self, t_last: float, n: int, *, stalled: bool) -> None:
+        """Integrate the ``n`` plant steps of missed ticks, before this tick samples the arm.
+
+        The arm's own servo loop is taken to have kept running: each missed tick's torque is
+        evaluated at its own time and state, with the coupling frozen as it was (same blend
+        weight, the last peer sample), as a station whose controller runs on its own real-time
+        hardware would do while the network side is late. (Holding one torque over a gap of
+        tens of milliseconds makes the stiff finite-time laws diverge.) After a gap longer than
+        ``link_timeout`` (this station stalled) the missed steps use the safe hold instead.
         """
         side, q, dq = self.side, self.q, self.dq
-        damping = self.params.hold_damping
-        for _ in range(n):
-            tau = hold_torque(side.theta0, q, dq, damping=damping, gravity=side.arm.gravity) if stalled else self._total
-            q, dq = integrate(side.arm, q, dq, tau, self.dt)
+        alpha = 0.0 if stalled else self.coupling.alpha
+        for j in range(1, n + 1):
+            tau, _, _, alpha, tau_h, _, w = self._forces(t_last + j * self.dt, q, dq, alpha)
+            q, dq = integrate(side.arm, q, dq, (tau[0] + tau_h[0] + w[0], tau[1] + tau_h[1] + w[1]), self.dt)
         if finite2(q) and finite2(dq):
             self.q, self.dq = q, dq
         else:
@@ -150,28 +164,22 @@ class LocalStation:
         """One tick at time t (s): returns the states to publish now.
 
         After missed ticks (``t`` more than one period after the last call) the arm is first
-        brought to time ``t`` (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps), so the
+        brought to time ``t`` (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps in all), so the
         state sampled, traced and sent at ``t`` is the arm's state at ``t``.
         """
         c = self.coupling
         c.receive(t, inbox)
-        sc = self.scenario
         side = self.side
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
         if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)
-            self._catch_up(steps - 1, stalled=t - self.t_last > c.params.link_timeout)  # type: ignore[operator]
+            t_last = self.t_last
+            assert t_last is not None
+            self._catch_up(t - steps * self.dt, steps - 1, stalled=t - t_last > c.params.link_timeout)
         self.t_last = t
         q, dq = self.q, self.dq
         alpha = c.update(t, q, dq)
-        tau, out, e, alpha = coupled_torque(c, self.law, side, q, dq, alpha, sc.disturbance.nominal("local", t))
-        tau_h, target = operator_torque(sc.operator, t, q, dq, out.s)
-        w = sc.disturbance.on("local", t)
-        if not (finite2(tau_h) and finite2(w)):  # operator model or disturbance: count, leave it out
-            c.fault()
-            tau_h = tau_h if finite2(tau_h) else (0.0, 0.0)
-            w = w if finite2(w) else (0.0, 0.0)
+        tau, out, e, alpha, tau_h, target, w = self._forces(t, q, dq, alpha)
         total = (tau[0] + tau_h[0] + w[0], tau[1] + tau_h[1] + w[1])
-        self._total = total
         qn, dqn = integrate(side.arm, q, dq, total, self.dt)
         if finite2(qn) and finite2(dqn):
             self.q, self.dq = qn, dqn

@@ -14,7 +14,7 @@ from typing import Protocol
 
 from local_station.station import MAX_CATCH_UP, coupled_torque, finite2
 from shared.arm import ArmParams, Vec2, integrate
-from shared.control import hold_torque
+from shared.control import LawOutput
 from shared.coupling import PeerCoupling, coupling_from_scenario
 from shared.scenario import Scenario
 from shared.trace import Schema
@@ -97,7 +97,6 @@ class RemoteStation:
         self.dt = dt
         self.plant = make_plant(scenario)
         self.t_last: float | None = None
-        self._total: Vec2 = (0.0, 0.0)  # the joint torque applied by the last step (N m)
         self.row: tuple[float, ...] = ()
 
     @classmethod
@@ -114,21 +113,25 @@ class RemoteStation:
     def dq(self) -> Vec2:
         return self.plant.dq
 
-    def _catch_up(self, n: int, *, stalled: bool) -> None:
-        """Step the plant ``n`` times over missed ticks, before this tick samples the arm.
+    def _forces(self, t: float, q: Vec2, dq: Vec2, alpha: float) -> tuple[Vec2, LawOutput, Vec2, float, Vec2]:
+        """The torques of one step at time t: ``(tau, law output, e, alpha, w)``."""
+        c, sc = self.coupling, self.scenario
+        tau, out, e, alpha = coupled_torque(c, self.law, self.side, q, dq, alpha, sc.disturbance.nominal("remote", t))
+        w = sc.disturbance.on("remote", t)
+        if not finite2(w):
+            c.fault()
+            w = (0.0, 0.0)
+        return tau, out, e, alpha, w
 
-        The last step's torque is held (zero-order hold), or after a gap longer than
-        ``link_timeout`` (a stall) the safe hold torque, re-evaluated per step (see
-        :meth:`local_station.station.LocalStation._catch_up`).
-        """
-        plant, side = self.plant, self.side
-        damping = self.coupling.params.hold_damping
-        for _ in range(n):
-            if stalled:
-                tau = hold_torque(side.theta0, plant.q, plant.dq, damping=damping, gravity=side.arm.gravity)
-                plant.step(tau if finite2(tau) else (0.0, 0.0), self.dt)
-            else:
-                plant.step(self._total, self.dt)
+    def _catch_up(self, t_last: float, n: int, *, stalled: bool) -> None:
+        """Step the plant over the ``n`` missed ticks, before this tick samples the arm: each
+        with its own torque, the coupling frozen as it was, or the safe hold after a stall
+        (see :meth:`local_station.station.LocalStation._catch_up`)."""
+        plant = self.plant
+        alpha = 0.0 if stalled else self.coupling.alpha
+        for j in range(1, n + 1):
+            tau, _, _, alpha, w = self._forces(t_last + j * self.dt, plant.q, plant.dq, alpha)
+            plant.step((tau[0] + w[0], tau[1] + w[1]), self.dt)
 
     def step(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[StateMsg]:
         """One tick at time t (s): returns the states to publish now (catch-up as for the local)."""
@@ -137,19 +140,14 @@ class RemoteStation:
         plant = self.plant
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
         if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)
-            self._catch_up(steps - 1, stalled=t - self.t_last > c.params.link_timeout)  # type: ignore[operator]
+            t_last = self.t_last
+            assert t_last is not None
+            self._catch_up(t - steps * self.dt, steps - 1, stalled=t - t_last > c.params.link_timeout)
         self.t_last = t
         q, dq = plant.q, plant.dq
         alpha = c.update(t, q, dq)
-        side = self.side
-        tau, out, e, alpha = coupled_torque(c, self.law, side, q, dq, alpha, self.scenario.disturbance.nominal("remote", t))
-        w = self.scenario.disturbance.on("remote", t)
-        if not finite2(w):
-            c.fault()
-            w = (0.0, 0.0)
-        total = (tau[0] + w[0], tau[1] + w[1])
-        self._total = total
-        plant.step(total, self.dt)
+        tau, out, e, alpha, w = self._forces(t, q, dq, alpha)
+        plant.step((tau[0] + w[0], tau[1] + w[1]), self.dt)
         if not (finite2(plant.q) and finite2(plant.dq)):
             c.fault()
         f, tau_e = plant.contact_force, plant.tau_e

@@ -192,6 +192,7 @@ class PeerCoupling:
         """Set by the daemon from the peer's liveliness token (False: hold at once)."""
         self._peer_was_alive = True
         self._over_speed = False
+        self.last_velocity_trip: dict[str, Any] | None = None  # own and peer velocity at the last trip (rad/s)
         self._t_prev: float | None = None
         self._ramp = 0.0  # ramp progress in [0, 1]
         self.last_configured_delays: list[float] = []  # delays drawn for the last released batch (s)
@@ -264,6 +265,7 @@ class PeerCoupling:
             over = over or abs(dq[0]) > limit[0] or abs(dq[1]) > limit[1]
         if over and not self._over_speed:
             self.velocity_trips += 1
+            self.last_velocity_trip = {"own": list(dq) if dq is not None else None, "peer": list(pdq)}
         self._over_speed = over
         return not over
 
@@ -358,6 +360,7 @@ class PeerCoupling:
             "last_hold_reason": self.last_hold_reason,
             "faults": self.faults,
             "velocity_trips": self.velocity_trips,
+            "last_velocity_trip": self.last_velocity_trip,
             "stalls": self.stalls,
             "peer_deaths": self.peer_deaths,
             "egress": self.egress.stats.as_dict(),

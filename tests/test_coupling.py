@@ -288,3 +288,20 @@ def test_after_missed_ticks_the_sampled_state_is_the_state_at_t(scenario) -> Non
     speed_after = (q[i + 1] - q[i]) / DT
     assert speed_after == pytest.approx(dq[i], rel=0.2, abs=0.01)
     assert abs(dq[i]) > 0.05  # the master is moving
+
+
+def test_a_starved_station_stays_stable(scenario) -> None:  # noqa: ANN001
+    """Ticks only every 30 ms (a starved process) while coupled: the missed steps run the law
+    at their own times (the arm's servo loop kept running), so the stiff law stays stable and
+    the velocity limit never trips; only the network side (the peer sample) is late."""
+    station = remote_station(scenario)
+    c = station.coupling
+    k = couple(station)  # coupled at 1 kHz, peer sinusoid around (1.0, 1.2)
+    t0 = (k - 1) * DT
+    speeds = []
+    for i in range(1, 80):  # 2.4 s at ~33 Hz
+        t = t0 + i * 0.030
+        station.step(t, [msg(k + i, t, (1.0 + 0.1 * math.sin(t), 1.2))])
+        speeds.append(max(abs(station.dq[0]), abs(station.dq[1])))
+    assert c.velocity_trips == 0 and c.holds == 0 and c.mode == COUPLED
+    assert max(speeds) < 1.0
