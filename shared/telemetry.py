@@ -101,7 +101,7 @@ SIDES = ("local", "remote")
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_MEMORY_LIMIT = "25%"
 DEFAULT_REMOTE_ORIGIN = (2.6, 0.0)  # m; local reach + remote reach + 0.2 m for the paper's arms
-FORCE_SCALE = 0.004  # m of arrow per N of contact force (100 N -> 0.4 m)
+FORCE_SCALE = 0.01  # m of arrow per N of contact force (30 N in contact -> 0.3 m, half a link)
 _NAMESPACE = uuid.UUID("5b0f1c1e-7a35-4c1e-9d55-0e1e0b7e1e0a")  # fixed: session -> recording id
 
 ViewerKind = Literal["spawn", "connect", "save", "none"]
@@ -600,8 +600,12 @@ class SideEncoder:
     def log_static(self, rec: rr.RecordingStream) -> None:
         """Series names and colours, scene styles, the base marker and the wall (static)."""
         r = _rr()
-        for path, name, _, _ in self.series:
-            rec.log(path, r.SeriesLines(names=name, colors=[_series_color(self.side, name)], widths=1.5), static=True)
+        for path, name, _, j in self.series:
+            label = f"{name} {'xy'[j]}" if name in _VECTOR_COLUMNS else name
+            color = _series_color(self.side, name)
+            if name in _VECTOR_COLUMNS and j == 1:
+                color = tuple(int(0.55 * v) for v in color)  # type: ignore[assignment]
+            rec.log(path, r.SeriesLines(names=label, colors=[color], widths=1.5), static=True)
         c = COLORS[self.side]
         pre = f"/{self.side}/scene"
         ox, oy = self.origin

@@ -17,8 +17,9 @@ What it does (the same by hand, on a machine without a display or GPU):
            --memory-limit 25% --hide-welcome-screen
 
 4. Through its control API (``rerun.experimental.ViewerClient("rerun+http://127.0.0.1:9877/proxy")``):
-   ``open(rrd)``, ``set_time("station_time", duration=19.0, play_state="paused")`` (the arm
-   pressing on the wall during the 60 N m pulse), ``save_screenshot(png)``, ``quit()``.
+   ``open(rrd)``, ``set_time("station_time", duration=14.0, play_state="paused")`` (the
+   remote arm pressing on the wall), ``save_screenshot(png)``; then the viewer is terminated
+   (``ViewerClient.quit()`` did not return here).
 5. The PNG is checked not to be blank, and palette-quantised if it is over 600 KB.
 
 ``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
@@ -28,7 +29,9 @@ What it does (the same by hand, on a machine without a display or GPU):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -57,7 +60,9 @@ def capture(rrd: Path, png: Path, *, at: float, size: str, port: int, settle: fl
         raise SystemExit("screenshot: the `rerun` executable is not installed")
     env = dict(os.environ, CI="1", WGPU_BACKEND=os.environ.get("WGPU_BACKEND", "vulkan"), RERUN_APP_ONLY="true")
     cmd = [cli, "--headless", "--window-size", size, "--port", str(port), "--memory-limit", "25%"]
-    viewer = subprocess.Popen([*cmd, "--hide-welcome-screen"], env=env, stdout=subprocess.DEVNULL)
+    log = open(rrd.parent / "viewer.log", "wb")  # noqa: SIM115 - closed in the finally below
+    # own process group: the venv's `rerun` is a wrapper that starts the real binary as a child
+    viewer = subprocess.Popen([*cmd, "--hide-welcome-screen"], env=env, stdout=log, stderr=log, start_new_session=True)
     try:
         client = None
         for _ in range(60):  # the gRPC server comes up in well under a second; software GPU init takes longer
@@ -76,12 +81,16 @@ def capture(rrd: Path, png: Path, *, at: float, size: str, port: int, settle: fl
         time.sleep(settle)
         png.parent.mkdir(parents=True, exist_ok=True)
         client.save_screenshot(str(png.resolve()))
-        client.quit()
     finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(viewer.pid, signal.SIGTERM)
         try:
             viewer.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            viewer.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(viewer.pid, signal.SIGKILL)
+            viewer.wait()
+        log.close()
 
 
 def check_and_shrink(png: Path) -> None:
@@ -101,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
     parser.add_argument("--rrd", type=Path, default=Path("out/screenshot/paper-law2.rrd"))
     parser.add_argument("--scenario", default="paper-law2")
-    parser.add_argument("--time", type=float, default=19.0, help="station time shown (s)")
+    parser.add_argument("--time", type=float, default=14.0, help="station time shown (s)")
     parser.add_argument("--size", default="1600x1000", help="viewer size in logical points")
     parser.add_argument("--port", type=int, default=9877)
     parser.add_argument("--settle", type=float, default=4.0, help="seconds to let the viewer load and paint")
