@@ -1483,6 +1483,7 @@ def merge_recordings(paths: Sequence[str | os.PathLike[str]], out: str | os.Path
 
 def verify_recording(path: str | os.PathLike[str]) -> None:
     """``rerun rrd verify``: raises RuntimeError when the file cannot be loaded."""
+    disable_analytics()
     cli = rerun_executable()
     if cli is None:
         raise FileNotFoundError("the `rerun` executable (from rerun-sdk) is not installed")

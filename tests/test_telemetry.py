@@ -247,3 +247,57 @@ def test_a_dead_worker_never_reaches_the_tick(tmp_path):
     sink.append((0.0,) * 22)  # a no-op now
     sink.close()
     assert any("worker" in m for m in said), said
+
+
+def test_connect_streams_both_stations_into_one_recording(tmp_path):
+    """--viewer connect=HOST:PORT, with `rerun --port P --save FILE` standing in for a viewer."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import time
+    import warnings
+
+    from shared.telemetry import rerun_executable
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "served.rrd"
+    server = subprocess.Popen(
+        [rerun_executable(), "--port", str(port), "--save", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # the venv's `rerun` is a wrapper around the binary: signal the group
+    )
+    try:
+        for _ in range(200):
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.1).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+        sc = load_scenario("paper-law2")
+        viewer = parse_viewer(f"connect=127.0.0.1:{port}")
+        sinks = [RerunSink.for_scenario("local", "served", sc, viewer=viewer)]
+        sinks.append(ProcessSink.for_scenario("remote", "served", sc, viewer=viewer))
+        local = LocalStation.from_scenario(sc, epoch=1)
+        remote = RemoteStation.from_scenario(sc, epoch=2)
+        to_local, to_remote = [], []
+        for k in range(500):
+            t = k * sc.dt
+            out_l, out_r = local.step(t, to_local), remote.step(t, to_remote)
+            to_remote, to_local = out_l, out_r
+            sinks[0].append(local.row)
+            sinks[1].append(remote.row)
+        for sink in sinks:
+            sink.close()
+        time.sleep(0.5)
+    finally:
+        os.killpg(server.pid, signal.SIGINT)
+        server.wait(timeout=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a streamed file has no footer
+        summary = summarize_recording(out)
+    assert summary["recordings"] == [("teleop", recording_id_for("served"))]
+    assert summary["entities"]["/local/q/j1"].rows == 500 == summary["entities"]["/remote/q/j1"].rows
