@@ -530,6 +530,7 @@ def build_report(
             "rss_growth_net_mb": worse(("memory", "rss_growth_net_mb")),
             "rss_growth_after_warmup_mb": worse(("memory", "rss_growth_after_warmup_mb")),
             "rss_growth_after_warmup_net_mb": worse(("memory", "rss_growth_after_warmup_net_mb")),
+            "rss_growth_after_warmup_net_of_probe_mb": worse(("memory", "rss_growth_after_warmup_net_of_probe_mb")),
             "rss_slope_mb_per_h": worse(("memory", "rss_slope_mb_per_h")),
             "warmup_s": th.rss_warmup_s,
             "meaning": "worst station; start/end from the daemons' summaries, after_warmup from the soak's per-second "
@@ -558,7 +559,12 @@ def sampled_growth(resources: Sequence[Mapping[str, float]], side: str, *, warmu
     """RSS growth of ``side`` from its first sample at or after ``warmup_s`` to its last before ``end_s``.
 
     Also the least-squares slope over that span (MiB/h) and the growth net of the tick-statistics
-    ring pages committed in it (the daemon ticks at ``rate_hz``).
+    ring pages committed in it, modelled as 16 B a tick (the daemon ticks at ``rate_hz``) up to the
+    ring's 600 000 ticks. numpy asks for transparent huge pages on large arrays, so the ring really
+    grows in 2 MiB steps: over a span that ends before the ring is full the model is off by up to
+    a huge page per array. As a cross-check, ``rss_growth_after_warmup_net_of_probe_mb`` subtracts
+    the idle probe's own growth over the same span instead (it holds the same ring, filled at the
+    same rate, but its steps fall at other times: the arrays' alignment differs).
     """
     key = f"{side}_rss_mb"
     pts = [(r["t"], r[key]) for r in resources
@@ -570,8 +576,12 @@ def sampled_growth(resources: Sequence[Mapping[str, float]], side: str, *, warmu
     growth = float(rss[-1] - rss[0])
     cap = _tick_capacity()
     ring = (min(t[-1] * rate_hz, cap) - min(t[0] * rate_hz, cap)) * TICK_RING_BYTES / MB
+    probe = {r["t"]: r["probe_rss_mb"] for r in resources
+             if math.isfinite(r.get("probe_rss_mb", math.nan)) and r["t"] in (t[0], t[-1])}
+    net_of_probe = growth - (probe[t[-1]] - probe[t[0]]) if len(probe) == 2 else None
     slope = float(np.polyfit(t, rss, 1)[0] * 3600.0) if t[-1] > t[0] else None
     return {"rss_growth_after_warmup_mb": growth, "rss_growth_after_warmup_net_mb": growth - ring,
+            "rss_ring_model_mb": ring, "rss_growth_after_warmup_net_of_probe_mb": net_of_probe,
             "rss_slope_mb_per_h": slope, "rss_after_warmup_span_s": float(t[-1] - t[0])}
 
 
@@ -752,7 +762,7 @@ def plot_all(report: Mapping[str, Any], traces: Mapping[str, Mapping[str, np.nda
                 xs, ys = _windowed(t, off.astype(float), 1.0, np.maximum)
                 if ys.any():
                     ax.plot(xs[ys > 0], np.zeros(int((ys > 0).sum())), "v", color=color, ms=6,
-                            label=f"{side} held (link timeout) in this second")
+                            label=f"{side} holding in this second (timeout, stall, velocity...)")
     bound = (report.get("thresholds") or {}).get("coordination_bound_rad")
     if bound:
         ax.axhline(bound, color="red", ls="--", lw=1, label=f"bound {bound:g} rad")
@@ -850,6 +860,7 @@ def figures_table(report: Mapping[str, Any]) -> str:
          f"- / - / {_f(mem.get('rss_growth_mb'), 1)} / {_f(mem.get('rss_growth_net_mb'), 1)}", ""),
         (f"RSS growth after {_f(mem.get('warmup_s'), 0)} s: raw / net (MiB), slope (MiB/h)",
          lambda s: f"{_f(s['memory']['rss_growth_after_warmup_mb'], 2)} / {_f(s['memory']['rss_growth_after_warmup_net_mb'], 2)}"
+                   f" (net of probe {_f(s['memory'].get('rss_growth_after_warmup_net_of_probe_mb'), 2)})"
                    f", {_f(s['memory']['rss_slope_mb_per_h'], 1)}",
          f"{_f(mem.get('rss_growth_after_warmup_mb'), 2)} / {_f(mem.get('rss_growth_after_warmup_net_mb'), 2)}, "
          f"{_f(mem.get('rss_slope_mb_per_h'), 1)}", ""),
@@ -939,8 +950,8 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
         delay = start_at - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
-    capacity = int(seconds * 1000) + 1000
-    probe = ProbeThread(capacity=capacity)
+    # the daemons' TickStats ring (600 000 ticks): the same percentile window and the same RSS growth
+    probe = ProbeThread(capacity=_tick_capacity())
     stop = {"now": False}
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -1210,14 +1221,16 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
                           models=models)
     notes = [
         "Lateness and missed ticks are judged against the idle probe run in its own process over the same window.",
-        "The daemons' tick-lateness percentiles cover their last 600 000 ticks (the TickStats ring, 10 minutes at "
-        "1 kHz); missed ticks count the whole run; the probe's percentiles cover its whole run.",
+        "Tick-lateness percentiles of the daemons and of the probe cover their last 600 000 ticks (the TickStats "
+        "ring, 10 minutes at 1 kHz; the probe uses the same ring); missed ticks count the whole run.",
         "Daemon lateness and transport latency CDFs are drawn from the daemons' percentiles (p50, p99, p99.9, max): "
         "the daemons keep histograms, not per-tick samples; the probe's CDF is per tick.",
-        "RSS growth is judged from the soak's per-second samples between the memory warm-up and the end of the "
-        "duration, net of the tick-statistics ring pages committed meanwhile (shared.pacing.TickStats preallocates "
-        f"2 x 600 000 float64 with np.zeros; the kernel commits the pages as ticks fill them, {TICK_RING_BYTES} B a "
-        "tick, 9.2 MiB in the first 10 minutes). The raw figures are reported beside it.",
+        "RSS growth is judged from the soak's per-second samples between the memory warm-up and the daemon's last "
+        "tick, net of the tick-statistics ring pages committed meanwhile (shared.pacing.TickStats preallocates "
+        "2 x 600 000 float64 with np.zeros; the kernel commits the pages, in 2 MiB huge pages, as the first 10 "
+        "minutes of ticks fill them, 9.2 MiB), modelled as 16 B a tick; the huge pages make that model exact only "
+        "when the ring is empty or full at the ends of the span (else off by up to 2 MiB per array). Cross-check: "
+        "the growth net of the idle probe's own growth (it holds the same ring). The raw figures are beside them.",
     ]
     if interrupted:
         notes.append(f"The run was interrupted after {args.duration:g} s of the {meta['requested_duration_s']:g} s asked "
