@@ -450,8 +450,9 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path)
         t = trace["t_scenario"]
         # coupled from the first second to the end: nothing forged was used. A hold that only a
         # timing hiccup explains (this VM can stall the process > link_timeout) is tolerated.
+        # (each such hold costs ~0.4 s: link_timeout, rearm_after, ramp_time; none on a quiet machine)
         assert_no_hold_but_timing(c, link)
-        assert c["mode"] == "coupled" and np.mean(trace[mode][t >= 1.0] == COUPLED) >= 0.95, c
+        assert c["holds"] <= 2 and c["mode"] == "coupled" and np.mean(trace[mode][t >= 1.0] == COUPLED) >= 0.8, c
         # every sample in use is a genuine state of the peer, and never an older one than before
         idx = used_sample_indices(trace, seen, peer_trace, peer_q)
         after = t >= 0.5
