@@ -249,21 +249,23 @@ def bench_telemetry(seconds: float) -> dict[str, Any]:
         return {"error": "tools.bench_telemetry timed out (120 s)"}
     if proc.returncode != 0:
         return {"error": f"tools.bench_telemetry failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+    # rows "<mode> step_p50 p99 max late_p50 p99 max ..." (modes: off and one or more sink kinds)
     rows: dict[str, list[list[float]]] = {}
     for line in proc.stdout.splitlines():
         parts = line.split()
-        if parts and parts[0] in ("on", "off"):
+        if len(parts) >= 7 and re.fullmatch(r"[a-z][a-z_-]*", parts[0]):
             try:
-                rows.setdefault(parts[0], []).append([float(x) for x in parts[1:7]])
+                values = [float(x) for x in parts[1:7]]
             except ValueError:
                 continue
+            rows.setdefault(parts[0], []).append(values)
     out: dict[str, Any] = {"command": "python -m " + " ".join(cmd[2:]), "output": proc.stdout.strip()}
-    if rows.get("on") and rows.get("off"):
+    if rows.get("off") and len(rows) > 1:
         def med(mode: str, i: int) -> float:
             return statistics.median(r[i] for r in rows[mode])
 
-        out["step_us"] = {m: {"p50": med(m, 0), "p99": med(m, 1)} for m in ("off", "on")}
-        out["late_us"] = {m: {"p50": med(m, 3), "p99": med(m, 4)} for m in ("off", "on")}
+        out["step_us"] = {m: {"p50": med(m, 0), "p99": med(m, 1)} for m in rows}
+        out["late_us"] = {m: {"p50": med(m, 3), "p99": med(m, 4)} for m in rows}
     return out
 
 
@@ -394,15 +396,18 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
     if "skipped" in tel or "error" in tel:
         rows.append(f"| telemetry overhead (rerun sink) | - | - | {tel.get('skipped') or tel.get('error')} |")
     elif "step_us" in tel:
-        s = tel["step_us"]
-        rows.append(
-            f"| telemetry: local step + sink.append, on vs off (us) | {s['on']['p50']:.1f} vs {s['off']['p50']:.1f} | "
-            f"{s['on']['p99']:.1f} vs {s['off']['p99']:.1f} | p50 and p99 of the tick's step cost, "
-            f"`{tel['command']}` (full output below) |"
-        )
+        s, la = tel["step_us"], tel["late_us"]
+        for mode in (m for m in s if m != "off"):
+            rows.append(
+                f"| telemetry sink `{mode}`: local step + sink.append vs off (us) | {s[mode]['p50']:.1f} vs "
+                f"{s['off']['p50']:.1f} | {s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99) | tick lateness p99 "
+                f"{la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below) |"
+            )
     elif tel:
         rows.append("| telemetry overhead (rerun sink) | - | - | see the output below |")
     tr = results.get("transport") or {}
+    if "error" in tr:
+        rows.append(f"| loopback round trip, udp vs zenoh | - | - | {tr['error']} |")
     variants = tr.get("variants") or {}
     udp = (variants.get("udp") or {}).get("rtt_us") or {}
     for name, v in variants.items():
@@ -416,7 +421,9 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
     for err in tr.get("errors") or []:
         rows.append(f"| transport variant failed | - | - | {err} |")
     demo = results.get("demo") or {}
-    if demo:
+    if "error" in demo:
+        rows.append(f"| teleop-demo beside an idle probe | - | - | {demo['error']} |")
+    elif demo:
         probe = demo.get("probe") or {}
         pl = probe.get("lateness_us") or {}
         ratio = demo.get("lateness_p99_ratio_to_probe")
@@ -540,6 +547,14 @@ def main(argv: list[str] | None = None) -> int:
     def stage(name: str) -> None:
         print(f"[{time.perf_counter() - t_start:5.0f} s] {name} ...", file=sys.stderr, flush=True)
 
+    def guarded(fn: Callable[..., dict[str, Any]], *a: Any) -> dict[str, Any]:
+        """A failing benchmark is reported in the table, not fatal to the others."""
+        try:
+            return fn(*a)
+        except Exception as exc:  # noqa: BLE001
+            print(f"  {fn.__name__} failed: {exc!r}", file=sys.stderr)
+            return {"error": f"{fn.__name__} failed: {exc!r}"}
+
     results: dict[str, Any] = {"machine": machine()}
     stage("idle probe")
     results["probe_before"] = idle_probe(2.0 if quick else 5.0)
@@ -556,13 +571,13 @@ def main(argv: list[str] | None = None) -> int:
     results["wire"] = bench_wire(5000 if quick else 20000, runs, overhead)
     gc.unfreeze()
     stage("teleop-sim")
-    results["sim"] = bench_sim(2 if quick else 3)
+    results["sim"] = guarded(bench_sim, 2 if quick else 3)
     stage("telemetry")
-    results["telemetry"] = bench_telemetry(2.0 if quick else 3.0)
+    results["telemetry"] = guarded(bench_telemetry, 2.0 if quick else 3.0)
     stage("transport")
-    results["transport"] = bench_transport(2.0 if quick else 4.0, args.port)
+    results["transport"] = guarded(bench_transport, 2.0 if quick else 4.0, args.port)
     stage("demo")
-    results["demo"] = bench_demo(5.0 if quick else 10.0, args.port + 10)
+    results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
     elapsed = time.perf_counter() - t_start
     text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak)
     out_path.parent.mkdir(parents=True, exist_ok=True)

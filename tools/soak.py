@@ -897,7 +897,8 @@ def report_markdown(report: Mapping[str, Any]) -> str:
         f"# Soak report: profile `{report.get('profile')}`, {report.get('duration_s'):g} s - {verdict}",
         "",
         f"- command: `{meta.get('command', '')}`",
-        f"- date: {meta.get('date', '')}; hosts: {meta.get('hosts', 'one')}; trace decimation {meta.get('trace_decimation', 1)}",
+        f"- date: {meta.get('date', '')}; code: {meta.get('commit') or '-'}; hosts: {meta.get('hosts', 'one')}; "
+        f"trace decimation {meta.get('trace_decimation', 1)}",
         f"- machine: {meta.get('machine', '')}",
         f"- configured loss: local->remote {conf.get('local_to_remote', 0):.4f}, "
         f"remote->local {conf.get('remote_to_local', 0):.4f}",
@@ -928,6 +929,16 @@ def report_markdown(report: Mapping[str, Any]) -> str:
 # ------------------------------------------------------------------------------------------
 # Running
 # ------------------------------------------------------------------------------------------
+
+
+def git_commit() -> str | None:
+    """``git describe --always --dirty`` of the code that runs (None outside a git checkout)."""
+    try:
+        proc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parents[1],
+                              capture_output=True, text=True, timeout=10)  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return proc.stdout.strip() or None if proc.returncode == 0 else None
 
 
 def machine_description() -> str:
@@ -1125,10 +1136,11 @@ def run_soak(args: argparse.Namespace) -> int:
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
     run = {"args": {k: v for k, v in vars(args).items() if not k.startswith("probe")}, "exit_codes": codes,
-           "decimation": decimation, "interrupted": interrupted, "started": started, "wall_s": wall}
+           "decimation": decimation, "interrupted": interrupted, "started": started, "wall_s": wall,
+           "commit": git_commit(), "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
     (out / "run.json").write_text(json.dumps(run, indent=2))
     report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall)
+                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"])
     return finish(args, out, report, interrupted)
 
 
@@ -1153,7 +1165,8 @@ def report_from(directory: Path, thresholds: str | None) -> int:
             resources = [{k: float(v) if v not in ("", None) else math.nan for k, v in row.items()}
                          for row in csv.DictReader(fh)]
     report = assemble(args, th, conf, directory, run["exit_codes"], resources, decimation=run["decimation"],
-                      interrupted=run["interrupted"], started=run["started"], wall_s=run["wall_s"])
+                      interrupted=run["interrupted"], started=run["started"], wall_s=run["wall_s"],
+                      commit=run.get("commit"), loadavg_end=run.get("loadavg_end"))
     return finish(args, directory, report, run["interrupted"])
 
 
@@ -1178,7 +1191,7 @@ def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], inter
 
 def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float], out: Path, codes: Mapping[str, int],
              resources: list[dict[str, float]], *, decimation: int, interrupted: bool, started: float,
-             wall_s: float) -> dict[str, Any]:
+             wall_s: float, commit: str | None = None, loadavg_end: list[float] | None = None) -> dict[str, Any]:
     """Read what the run left in ``out``, build, plot and write the report."""
     from shared.trace import load_trace
 
@@ -1202,7 +1215,8 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "command": command,
         "date": _dt.datetime.fromtimestamp(started, _dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
         "machine": machine_description(),
-        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+        "commit": commit,
+        "loadavg_end": loadavg_end,
         "hosts": args.hosts,
         "port": args.port,
         "session": args.session,
@@ -1275,8 +1289,9 @@ def soak_section(report: Mapping[str, Any]) -> str:
     meta = report.get("meta") or {}
     verdict = "passed" if report.get("passed") else "failed: " + "; ".join(report.get("failures", []))
     return "\n".join([
-        f"Command: `{meta.get('command', '')}` ({meta.get('date', '')}, {meta.get('hosts', 'one')} host(s), "
-        f"trace decimation {meta.get('trace_decimation', 1)}). Verdict: {verdict}.",
+        f"Command: `{meta.get('command', '')}` ({meta.get('date', '')}, code {meta.get('commit') or '-'}, "
+        f"hosts: {meta.get('hosts', 'one')}, trace decimation {meta.get('trace_decimation', 1)}, load average at "
+        f"the end {meta.get('loadavg_end')}). Verdict: {verdict}.",
         "",
         checks_table(report),
         "",
