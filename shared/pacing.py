@@ -4,8 +4,9 @@
   computed from ``k``, never by adding periods, so there is no drift. It sleeps until
   ``spin_s`` before the deadline (``time.sleep`` overshoots by ~0.1 ms) and busy-spins the
   rest (sub-microsecond p50 on an idle machine).
-* :class:`TickStats` records per-tick lateness and step cost in a preallocated ring and
-  summarises them in percentiles.
+* :class:`TickStats` records per-tick lateness and step cost: percentiles over the whole run
+  from fixed-memory histograms (:mod:`shared.histogram`, ~2 % bins), and the most recent
+  ticks, exactly, in a preallocated ring (for CDF plots).
 * :func:`run_ticker_thread` runs a ``step(k, t)`` callback on a dedicated thread.
 * :func:`idle_probe` / :class:`ProbeThread` / ``python -m shared.pacing --probe SECONDS``:
   the same loop with nothing to do. This VM's vCPUs stall (p99 lateness from 0.2 ms to
@@ -36,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from shared.histogram import Histogram
+
 DEFAULT_CAPACITY = 600_000
 """Samples kept for percentiles: 10 minutes at 1 kHz (2 x 4.8 MB of float64)."""
 
@@ -48,7 +51,7 @@ class TickStats:
     by the tick thread; :meth:`summary` may be called from another thread (it copies).
     """
 
-    __slots__ = ("capacity", "_late", "_cost", "_n", "missed_ticks", "_t_first", "_t_last")
+    __slots__ = ("capacity", "_late", "_cost", "_n", "missed_ticks", "_t_first", "_t_last", "_late_h", "_cost_h")
 
     def __init__(self, capacity: int = DEFAULT_CAPACITY) -> None:
         """
@@ -60,6 +63,8 @@ class TickStats:
         self.capacity = capacity
         self._late = np.zeros(capacity, dtype=np.float64)
         self._cost = np.zeros(capacity, dtype=np.float64)
+        self._late_h = Histogram()  # whole run, microseconds
+        self._cost_h = Histogram()
         self._n = 0
         self.missed_ticks = 0
         self._t_first = 0.0
@@ -74,6 +79,8 @@ class TickStats:
         """Forget all samples and counters."""
         self._n = 0
         self.missed_ticks = 0
+        self._late_h = Histogram()
+        self._cost_h = Histogram()
 
     def record(self, lateness_s: float, step_cost_s: float, t_wake: float) -> None:
         """Record one tick.
@@ -87,6 +94,8 @@ class TickStats:
         i = n % self.capacity
         self._late[i] = lateness_s
         self._cost[i] = step_cost_s
+        self._late_h.add(lateness_s * 1e6)
+        self._cost_h.add(step_cost_s * 1e6)
         if n == 0:
             self._t_first = t_wake
         self._t_last = t_wake
@@ -102,32 +111,31 @@ class TickStats:
         Returns:
             ``ticks``, ``missed_ticks``, ``elapsed_s`` (first to last tick),
             ``rate_hz`` (``(ticks - 1) / elapsed_s``: ticks actually run per second),
-            ``samples`` (ticks in the percentiles), ``lateness_us`` {p50, p99, p999, max},
-            ``step_cost_us`` {p50, p99, max}. Statistics are None before any tick.
+            ``samples`` (ticks in the ring, see :meth:`recent`), ``lateness_us`` {p50, p99,
+            p999, max}, ``step_cost_us`` {p50, p99, max}: percentiles over every tick of the
+            run (histogram bins, ~2 %; the max is exact). Statistics are None before any tick.
         """
         n = self._n
-        m = min(n, self.capacity)
-        late = self._late[:m].copy()
-        cost = self._cost[:m].copy()
         elapsed = self._t_last - self._t_first if n else 0.0
-        out: dict[str, Any] = {
+        late, cost = self._late_h, self._cost_h
+        return {
             "ticks": n,
             "missed_ticks": self.missed_ticks,
             "elapsed_s": elapsed,
             "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
-            "samples": m,
+            "samples": min(n, self.capacity),
+            "lateness_us": {"p50": late.percentile(50.0), "p99": late.percentile(99.0),
+                            "p999": late.percentile(99.9), "max": late.max},
+            "step_cost_us": {"p50": cost.percentile(50.0), "p99": cost.percentile(99.0), "max": cost.max},
         }
-        if m:
-            lp = np.percentile(late, [50.0, 99.0, 99.9]) * 1e6
-            cp = np.percentile(cost, [50.0, 99.0]) * 1e6
-            out["lateness_us"] = {"p50": float(lp[0]), "p99": float(lp[1]),
-                                  "p999": float(lp[2]), "max": float(late.max() * 1e6)}
-            out["step_cost_us"] = {"p50": float(cp[0]), "p99": float(cp[1]),
-                                   "max": float(cost.max() * 1e6)}
-        else:
-            out["lateness_us"] = {"p50": None, "p99": None, "p999": None, "max": None}
-            out["step_cost_us"] = {"p50": None, "p99": None, "max": None}
-        return out
+
+    def recent(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last ``capacity`` ticks' lateness and step cost (s), oldest first (copies)."""
+        n, cap = self._n, self.capacity
+        if n <= cap:
+            return self._late[:n].copy(), self._cost[:n].copy()
+        i = n % cap
+        return np.roll(self._late, -i).copy(), np.roll(self._cost, -i).copy()
 
 
 class Ticker:

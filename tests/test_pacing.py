@@ -117,11 +117,14 @@ def test_tick_stats_summary_and_ring() -> None:
     assert s["ticks"] == 250 and s["missed_ticks"] == 4 and s["samples"] == 100
     assert s["rate_hz"] == pytest.approx(1000.0)
     assert s["elapsed_s"] == pytest.approx(0.249)
-    # Percentiles cover the last 100 ticks: lateness 150..249 us.
+    # Percentiles cover the whole run (histogram bins of ~2.3 %): lateness 0..249 us.
     assert s["lateness_us"]["max"] == pytest.approx(249.0)
-    assert s["lateness_us"]["p50"] == pytest.approx(199.5)
+    assert s["lateness_us"]["p50"] == pytest.approx(124.5, rel=0.03)
     assert 240.0 < s["lateness_us"]["p99"] <= s["lateness_us"]["p999"] <= 249.0
-    assert s["step_cost_us"] == pytest.approx({"p50": 2.0, "p99": 2.0, "max": 2.0})
+    assert s["step_cost_us"] == pytest.approx({"p50": 2.0, "p99": 2.0, "max": 2.0}, rel=0.03)
+    # the ring keeps the last 100 ticks exactly, oldest first
+    late, cost = stats.recent()
+    assert late.tolist() == pytest.approx([i * 1e-6 for i in range(150, 250)])
     json.dumps(s)
     stats.reset()
     assert stats.summary()["ticks"] == 0

@@ -961,7 +961,7 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
         delay = start_at - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
-    # the daemons' TickStats ring (600 000 ticks): the same percentile window and the same RSS growth
+    # the daemons' TickStats ring (600 000 ticks): the same RSS growth as the daemons' rings
     probe = ProbeThread(capacity=_tick_capacity())
     stop = {"now": False}
 
@@ -975,9 +975,7 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
     while not stop["now"] and time.perf_counter() < end:
         time.sleep(min(0.2, max(0.0, end - time.perf_counter())))
     summary = probe.stop()
-    n = min(probe.stats.ticks, probe.stats.capacity)
-    # TickStats keeps its samples in a private ring; with capacity >= ticks it is in tick order
-    late = probe.stats._late[:n] * 1e6  # noqa: SLF001
+    late = probe.stats.recent()[0] * 1e6  # the last ``capacity`` ticks, oldest first
     np.savez(out.with_suffix(".npz"), lateness_us=late.astype(np.float32))
     summary["duration_s"] = seconds
     out.with_suffix(".json").write_text(json.dumps(summary, indent=2))
@@ -1235,8 +1233,8 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
                           models=models)
     notes = [
         "Lateness and missed ticks are judged against the idle probe run in its own process over the same window.",
-        "Tick-lateness percentiles of the daemons and of the probe cover their last 600 000 ticks (the TickStats "
-        "ring, 10 minutes at 1 kHz; the probe uses the same ring); missed ticks count the whole run.",
+        "Tick-lateness percentiles of the daemons and of the probe cover the whole run (TickStats histograms, "
+        "bins of ~2 %); the probe's CDF plot uses its last 600 000 ticks (its ring); missed ticks count the whole run.",
         "Daemon lateness and transport latency CDFs are drawn from the daemons' percentiles (p50, p99, p99.9, max): "
         "the daemons keep histograms, not per-tick samples; the probe's CDF is per tick.",
         "RSS growth is judged from the soak's per-second samples between the memory warm-up and the daemon's last "
