@@ -290,13 +290,12 @@ class StationDaemon:
         self.added = Histogram()  # added latency: tick use - release - emulated delay... see _tick (us)
         self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
         self.rows: list[tuple[float, ...]] = []
-        self.rows_lock = threading.Lock()
         self.stop_event = threading.Event()
         self.rejected_rx = 0
         self.telemetry = telemetry
         self._offset_now = 0.0  # latest peer-minus-own clock offset estimate (s)
         self._raw_latency: list[float] = []  # before the first clock estimate (s)
-        self.memory: list[tuple[float, float]] = []
+        self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.proc = psutil.Process()
         self.exit_reason = "running"
 
@@ -380,7 +379,7 @@ class StationDaemon:
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
         thread = TickerThread(ticker, self._tick, self.stop_event, self.tick_stats, name="tick", daemon=True)
         rss_start = self.proc.memory_info().rss / 2**20
-        self.memory.append((self.clock(), rss_start))
+        self.rss_mb = {"rss_start": rss_start, "rss_end": rss_start, "rss_max": rss_start}
         thread.start()
         cpu_start = self.proc.cpu_times()
         wall_start = time.perf_counter()
@@ -401,7 +400,7 @@ class StationDaemon:
                     self.request_stop(f"tick thread ended: {thread.error!r}")
                 if time.perf_counter() - last_chunk >= s.chunk_s:
                     last_chunk = time.perf_counter()
-                    self.memory.append((now, self.proc.memory_info().rss / 2**20))
+                    self._sample_rss()
                     if writer is not None:
                         rows, self.rows = self.rows, []
                         await loop.run_in_executor(None, self._write_chunk, writer, rows)
@@ -415,7 +414,7 @@ class StationDaemon:
             thread.join(timeout=2.0)
             cpu_end = self.proc.cpu_times()
             wall = time.perf_counter() - wall_start
-            self.memory.append((self.clock(), self.proc.memory_info().rss / 2**20))
+            self._sample_rss()
             summary = self.summary(cpu_percent=100.0 * ((cpu_end.user + cpu_end.system) - (cpu_start.user + cpu_start.system)) / max(wall, 1e-9))
             if writer is not None:
                 self._write_chunk(writer, self.rows)
@@ -444,6 +443,11 @@ class StationDaemon:
             seen = seen or alive
             coupling.peer_alive = alive or not seen
             await asyncio.sleep(period)
+
+    def _sample_rss(self) -> None:
+        rss = self.proc.memory_info().rss / 2**20
+        self.rss_mb["rss_end"] = rss
+        self.rss_mb["rss_max"] = max(self.rss_mb["rss_max"], rss)
 
     def _promote_raw_latency(self, offset: float) -> None:
         for lat in self._raw_latency:
@@ -474,7 +478,6 @@ class StationDaemon:
         ticks = self.tick_stats.summary()
         link = self.station.coupling.link.stats()
         est = self.clock_sync.estimate()
-        rss = [m for _, m in self.memory]
         coupling = self.station.coupling.stats()
         return {
             "side": self.side,
@@ -498,7 +501,7 @@ class StationDaemon:
             },
             "coupling": {k: v for k, v in coupling.items() if k != "link"},
             "egress": coupling["egress"],
-            "memory_mb": {"rss_start": rss[0], "rss_end": rss[-1], "rss_max": max(rss)},
+            "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
             "epoch": self.epoch,

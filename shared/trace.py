@@ -3,7 +3,8 @@
 A station describes its row with a :data:`Schema` (column name, width). The recorder
 appends plain tuples (cheap on the tick) and turns them into numpy arrays on demand.
 
-On disk a trace is either one ``.npz`` (``name.npz``), or, while a daemon runs, a chunk
+On disk a trace is either one ``.npz`` (``name.npz``), or, while a daemon runs (and for very
+long runs, after it), a chunk
 directory ``name.chunks/`` of ``000000.npz, 000001.npz, ...``, each written to a temporary
 file and renamed, so a station killed mid-run leaves every finished chunk readable.
 :func:`load_trace` reads both and skips an unreadable last chunk.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -88,25 +90,34 @@ class ChunkedTraceWriter:
             old.unlink()
         (self.dir / "schema.json").write_text(json.dumps({"schema": schema, "meta": meta or {}}))
         self.index = 0
+        self.rows = 0
 
     def write_chunk(self, rows: Sequence[Sequence[float]]) -> None:
         if not rows:
             return
-        _atomic_savez(self.dir / f"{self.index:06d}.npz", rows_to_arrays(self.schema, rows))
-        self.index += 1
+        self.write_arrays(rows_to_arrays(self.schema, rows))
 
     def write_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Write one chunk given as column arrays (a caller may add derived columns)."""
         _atomic_savez(self.dir / f"{self.index:06d}.npz", arrays)
         self.index += 1
+        self.rows += len(next(iter(arrays.values()))) if arrays else 0
 
-    def finalise(self, extra: dict[str, np.ndarray] | None = None) -> Path:
-        """Join all chunks into ``<base>.npz`` (atomic); the chunks stay as a record."""
+    def finalise(self, extra: dict[str, np.ndarray] | None = None, *, max_rows: int = 1_000_000) -> Path:
+        """Join the chunks into ``<base>.npz`` (atomic) and remove the chunk directory.
+
+        Joining holds the whole trace in memory, so a trace of more than ``max_rows`` rows
+        (over 16 minutes at 1 kHz undecimated) stays as its chunk directory, which
+        :func:`load_trace` reads the same way. Returns the path that holds the trace.
+        """
+        if self.rows > max_rows:
+            return self.dir
         arrays = load_chunks(self.dir)
         if extra:
             arrays.update(extra)
         path = self.base.with_suffix(".npz")
         _atomic_savez(path, arrays)
+        shutil.rmtree(self.dir, ignore_errors=True)
         return path
 
 
