@@ -46,16 +46,17 @@ Scene placement
     base frame (x right, y up) plus the base offset, because rerun's 2-D view points y down.
 
 Cost on the tick
-    ``append`` is the row deque's own ``append`` (~0.05-0.1 us). A flusher thread takes the
+    ``append`` is the row deque's own ``append`` (~20 ns). A flusher thread takes the
     buffered rows every ``flush_interval``. :class:`RerunSink` then encodes them in this
     process: each group (scalars, scene, stats) becomes Arrow record batches built straight
     in pyarrow and sent with ``rr.send_record_batch`` (0.6 ms for 21 series of 33 rows,
     against 3.4-5 ms for one ``rr.send_columns`` per series), yielding the GIL between native
-    calls. Even so, any ~1 ms of Python or rerun work on another thread delays a waking tick
-    thread by about that much (measured), so the daemons use :class:`ProcessSink`
-    (:func:`make_sink`): its flusher only packs the rows and writes them to a worker process
-    (``python -m shared.telemetry --worker``) that owns the rerun recording; rerun is never
-    imported in the station's process. ``tools/bench_telemetry.py`` measures both.
+    calls. Even so, ~1 ms of Python or rerun work on another thread delays a waking tick
+    thread by about that much (measured: tick lateness p99 ~720 us against ~120 us), so the
+    daemons use :class:`ProcessSink` (:func:`make_sink`): its flusher only packs the rows
+    and writes them to a worker process (``python -m shared.telemetry --worker``, under
+    SCHED_IDLE) that owns the rerun recording (lateness p99 ~180 us); neither rerun nor
+    pyarrow is imported in the station's process. ``tools/bench_telemetry.py`` measures all.
 
 Analytics
     rerun's viewer reports anonymous usage unless its config says otherwise. There is no
@@ -1163,12 +1164,24 @@ _FRAME = struct.Struct("<cI")  # kind, payload length
 class ProcessSink(_BufferedSink):
     """:class:`RerunSink` in a worker process, so rerun never runs in the station's process.
 
-    The tick thread's side is the same (``append`` is a deque append); the flusher thread
-    only packs the rows (float64) and writes them to the worker's stdin (~0.1 ms a flush,
-    the write releases the GIL). The worker (``python -m shared.telemetry --worker``) runs a
-    :class:`RerunSink` without its own thread and sends each block as it arrives; it ignores
-    SIGINT and finishes the recording when its stdin closes (:meth:`close`, or this process
-    dying). Arguments as :class:`RerunSink`, plus ``python`` (the interpreter of the worker).
+    The worker (``python -m shared.telemetry --worker``) runs a :class:`RerunSink` without
+    its own thread and sends each block of rows as it arrives on its stdin; it ignores SIGINT
+    and finishes the recording when its stdin closes (:meth:`close`, or this process dying).
+
+    The tick's side is the same as :class:`RerunSink` (``append`` is the deque's append,
+    ~20 ns); the flusher thread only packs the rows (``struct``, ~7 us for 30 rows) and
+    writes them to the worker's stdin (the write releases the GIL). The worker runs under
+    SCHED_IDLE, so waking it never preempts the tick. Measured on this 2-vCPU VM at 1 kHz
+    (``tools/bench_telemetry.py``): tick lateness p99 ~180 us against ~120 us without
+    telemetry and ~720 us with :class:`RerunSink` in the station's process.
+
+    ``inline=True``: no thread at all; ``append`` queues the row and, once
+    ``flush_interval`` of station time (the row's ``t``) has passed, packs the queued rows
+    and writes them without blocking (a stalled worker fills a backlog of at most
+    ``max_backlog`` bytes, beyond which rows are dropped and counted in ``dropped_rows``).
+    Lateness is about the same, but one tick per flush interval pays ~70-100 us, so it is
+    not the default. Other arguments as :class:`RerunSink`, plus ``python`` (the
+    interpreter of the worker).
     """
 
     def __init__(
@@ -1187,6 +1200,8 @@ class ProcessSink(_BufferedSink):
         bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
         max_buffer: int = 60_000,
         series: Collection[str] | None = LIVE_SERIES,
+        inline: bool = False,
+        max_backlog: int = 16 << 20,
         python: str | None = None,
         warn: Callable[[str], None] | None = None,
     ) -> None:
@@ -1194,6 +1209,11 @@ class ProcessSink(_BufferedSink):
         self.viewer = viewer.resolve(side=side, out_dir=out_dir, warn=self._warn)
         self.proc: subprocess.Popen[bytes] | None = None
         self._row_struct = struct.Struct("<" + "d" * self.width)
+        self.inline = inline
+        self.max_backlog = max_backlog
+        self.dropped_rows = 0
+        self._backlog = bytearray()
+        self._t_pump = -math.inf
         if self.viewer.kind == "none":
             return
         if not (draw_hz > 0.0 and math.isfinite(draw_hz)):  # fail here, not in the worker
@@ -1232,7 +1252,23 @@ class ProcessSink(_BufferedSink):
             self._warn(f"teleop: could not start the {side} telemetry worker ({exc}); telemetry is off")
             self._finish()
             return
-        self._start()
+        if inline:
+            os.set_blocking(self._fd, False)
+            self._open = True
+            self.append = self._append_inline
+        else:
+            self._start()
+
+    def _append_inline(self, row: tuple[float, ...]) -> None:
+        """The tick's ``append`` in inline mode: queue, and every flush interval, pack and write."""
+        self._rows.append(row)
+        try:
+            t = row[0]
+        except IndexError:  # an empty row (a station before its first step): dropped by flush
+            return
+        if t - self._t_pump >= self.flush_interval or t < self._t_pump:
+            self._t_pump = t
+            self.flush()
 
     @classmethod
     def for_scenario(
@@ -1268,17 +1304,41 @@ class ProcessSink(_BufferedSink):
             payload = json.dumps([[t, _flatten(d)] for t, d in stats]).encode()
             parts += [_FRAME.pack(b"S", len(payload)), payload]
         try:
-            self._write(b"".join(parts))
+            if self.inline:
+                self._push(b"".join(parts), len(rows))
+            else:
+                self._write(b"".join(parts))
         except OSError as exc:  # the worker died: stop feeding it
             self._open = False
             self.append = _discard
             code = self.proc.poll() if self.proc is not None else None
             raise RuntimeError(f"the telemetry worker is gone (exit code {code}): {exc}") from exc
 
+    def _push(self, data: bytes, n_rows: int) -> None:
+        """Non-blocking: queue ``data`` behind the backlog (or drop it when the backlog is full)
+        and write as much of the backlog as the pipe takes now."""
+        backlog = self._backlog
+        if len(backlog) + len(data) > self.max_backlog:
+            self.dropped_rows += n_rows
+            self.rows_sent -= n_rows
+        else:
+            backlog += data
+        if backlog:
+            try:
+                written = os.write(self._fd, backlog)
+            except BlockingIOError:
+                return
+            del backlog[:written]
+
     def _finish(self) -> None:
         proc, self.proc = self.proc, None
         if proc is None:
             return
+        if self._backlog:  # the rows the pipe did not take yet: now blocking
+            with contextlib.suppress(OSError):
+                os.set_blocking(self._fd, True)
+                self._write(bytes(self._backlog))
+            self._backlog.clear()
         with contextlib.suppress(OSError):
             assert proc.stdin is not None
             proc.stdin.close()
@@ -1301,11 +1361,25 @@ def _read_exact(stream: Any, n: int) -> bytes:
     return bytes(out)
 
 
+def _lower_priority() -> None:
+    """Run the worker on spare CPU only: SCHED_IDLE on Linux (it never preempts the station's
+    tick when the station's write wakes it; measured: without it a tick that writes waited
+    ~0.1-0.5 ms for the CPU), else the lowest nice level."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
+        return
+    except (AttributeError, OSError):
+        pass
+    with contextlib.suppress(AttributeError, OSError):
+        os.nice(19)
+
+
 def _worker_main() -> int:
     """The :class:`ProcessSink` worker: a header line, then frames on stdin, until EOF."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes us
+    _lower_priority()
     stream = sys.stdin.buffer
     h = json.loads(stream.readline())
     schema: Schema = tuple((str(name), int(width)) for name, width in h["schema"])

@@ -301,3 +301,24 @@ def test_connect_streams_both_stations_into_one_recording(tmp_path):
         summary = summarize_recording(out)
     assert summary["recordings"] == [("teleop", recording_id_for("served"))]
     assert summary["entities"]["/local/q/j1"].rows == 500 == summary["entities"]["/remote/q/j1"].rows
+
+
+def test_inline_process_sink_and_its_backlog_limit(tmp_path):
+    """ProcessSink(inline=True): no thread, append writes (non-blocking) once per flush interval;
+    beyond max_backlog bytes rows are dropped and counted, never blocking the tick."""
+    sc = load_scenario("paper-law2")
+    row = (0.0,) * 22
+    ok = ProcessSink.for_scenario("local", "inline", sc, viewer=parse_viewer(f"save={tmp_path}/a"), inline=True)
+    full = ProcessSink.for_scenario(
+        "local", "inline", sc, viewer=parse_viewer(f"save={tmp_path}/b"), inline=True, max_backlog=1
+    )
+    assert ok._thread is None and full._thread is None
+    for k in range(1000):
+        r = (k * 1e-3,) + row[1:]
+        ok.append(r)
+        full.append(r)
+    ok.close()
+    full.close()
+    assert ok.dropped_rows == 0 and ok.flushes >= 30
+    assert full.dropped_rows > 900
+    assert summarize_recording(ok.path)["entities"]["/local/q/j1"].rows == 1000

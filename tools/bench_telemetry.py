@@ -9,8 +9,10 @@ and times, per tick, ``local.step`` plus ``sink.append(local.row)``. Modes:
 * ``off``: no sink;
 * ``thread``: :class:`shared.telemetry.RerunSink`, rerun in this process, its flusher
   thread sending every 30 ms (to a temporary ``.rrd`` by default);
-* ``process``: :class:`shared.telemetry.ProcessSink`, the flusher thread only writes packed
-  rows to a worker process that runs rerun (what ``make_sink`` gives the daemons).
+* ``process``: :class:`shared.telemetry.ProcessSink` with ``inline=False``: a flusher
+  thread only packs the rows and writes them to a worker process that runs rerun;
+* ``inline``: :class:`shared.telemetry.ProcessSink` (default, what ``make_sink`` gives the
+  daemons): no thread; ``append`` packs and writes (non-blocking) once per flush interval.
 
 Columns: the timed step (p50/p99/max), the tick's wake-up lateness, the ``append`` call
 alone (timed by itself, so the ~0.1 us of two ``perf_counter`` calls is included), missed
@@ -36,7 +38,7 @@ from shared.pacing import Ticker
 from shared.scenario import load_scenario
 from shared.telemetry import ProcessSink, RerunSink, parse_viewer
 
-MODES = ("off", "thread", "process")
+MODES = ("off", "thread", "process", "inline")
 
 
 def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[str, Any]:
@@ -45,8 +47,12 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
     remote = RemoteStation.from_scenario(sc, epoch=2)
     sink: RerunSink | ProcessSink | None = None
     if mode != "off":
-        cls = RerunSink if mode == "thread" else ProcessSink
-        sink = cls.for_scenario("local", "bench-telemetry", sc, viewer=parse_viewer(viewer), out_dir=out_dir)
+        spec = parse_viewer(viewer)
+        if mode == "thread":
+            sink = RerunSink.for_scenario("local", "bench-telemetry", sc, viewer=spec, out_dir=out_dir)
+        else:
+            inline = mode == "inline"
+            sink = ProcessSink.for_scenario("local", "bench-telemetry", sc, viewer=spec, out_dir=out_dir, inline=inline)
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
     n = int(seconds * 1000)
     cost = np.empty(n)
@@ -87,6 +93,22 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
     return {"cost": pct(cost), "late": pct(late), "append": pct(app), "missed": ticker.missed_ticks, **flush}
 
 
+def time_append(out_dir: Path) -> float:
+    """ns per ``sink.append(row)`` (the bound deque append), by timeit, flusher idle."""
+    import timeit
+
+    sc = load_scenario("paper-law2")
+    viewer = parse_viewer("save")
+    sink = RerunSink.for_scenario("local", "bench-append", sc, viewer=viewer, out_dir=out_dir, flush_interval=1e9)
+    row = tuple(float(i) for i in range(22))
+    n = 100_000
+    best = min(timeit.repeat(lambda: sink.append(row), number=n, repeat=5)) / n
+    empty = min(timeit.repeat(lambda: None, number=n, repeat=5)) / n
+    sink._rows.clear()
+    sink.close()
+    return (best - empty) * 1e9
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench_telemetry", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per run (s)")
@@ -99,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(args.switch_interval_us * 1e-6)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        append_ns = time_append(Path(tmp) / "timeit")
         for r in range(args.repeat):
             for mode in MODES:
                 res = run_mode(args.seconds, mode=mode, viewer=args.viewer, out_dir=Path(tmp) / f"{mode}{r}")
@@ -107,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         f"telemetry cost on a 1 kHz tick (local station of paper-law2, {args.seconds:g} s a run, "
         f"GIL switch interval {args.switch_interval_us:g} us, sink -> {args.viewer})"
     )
+    print(f"sink.append alone (timeit, no timer around it): {append_ns:.0f} ns a call")
     print(
         f"{'telemetry':<10} {'step p50':>9} {'p99':>8} {'max':>9} {'late p50':>9} {'p99':>8} {'max':>9}"
         f" {'append p50':>11} {'p99':>6} {'missed':>7} {'flush mean':>11} {'max':>8}  (us)"
@@ -120,6 +144,19 @@ def main(argv: list[str] | None = None) -> int:
             f"{mode:<10} {c[0]:>9.1f} {c[1]:>8.1f} {c[2]:>9.1f} {la[0]:>9.1f} {la[1]:>8.1f} {la[2]:>9.1f} "
             f"{ap} {res['missed']:>7d} {fl}"
         )
+    if args.repeat > 1:
+        print("median over the runs of each mode:")
+        for mode in MODES:
+            runs = [res for m, res in rows if m == mode]
+            cost = np.median([[r["cost"][0], r["cost"][1]] for r in runs], axis=0)
+            late = np.median([[r["late"][0], r["late"][1]] for r in runs], axis=0)
+            app = np.median([[r["append"][0], r["append"][1]] for r in runs], axis=0)
+            missed = np.median([r["missed"] for r in runs])
+            extra = f", append p50 {app[0]:.2f} / p99 {app[1]:.2f} us" if mode != "off" else ""
+            print(
+                f"  {mode:<8} step p50 {cost[0]:.1f} / p99 {cost[1]:.1f} us, lateness p50 {late[0]:.1f} / "
+                f"p99 {late[1]:.1f} us, missed {missed:.0f}{extra}"
+            )
     return 0
 
 
