@@ -1,6 +1,6 @@
 """Make ``docs/screenshot.png``: the rerun viewer showing a recording of the paper-law2 scenario.
 
-``python -m tools.screenshot [--out docs/screenshot.png] [--time 19] [--size 1600x1000]``
+``python -m tools.screenshot [--out docs/screenshot.png] [--time 14] [--size 1600x1000] [--reuse]``
 
 What it does (the same by hand, on a machine without a display or GPU):
 
@@ -21,6 +21,11 @@ What it does (the same by hand, on a machine without a display or GPU):
    remote arm pressing on the wall), ``save_screenshot(png)``; then the viewer is terminated
    (``ViewerClient.quit()`` did not return here).
 5. The PNG is checked not to be blank, and palette-quantised if it is over 600 KB.
+
+(Chromium on ``rerun --web-viewer`` or the windowed viewer under Xvfb would do as well; the
+headless native viewer needs neither a browser nor an X server.) The viewer is started in its
+own process group and terminated with it: the venv's ``rerun`` is a Python wrapper around
+the real binary.
 
 ``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
 ``rerun analytics disable``, is what :func:`shared.telemetry.disable_analytics` runs).
