@@ -243,7 +243,11 @@ def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
     s = summary(out, "remote")
     c = s["coupling"]
     assert c["holds"] >= 1 and c["hold_reasons"]["peer_dead"] + c["hold_reasons"]["timeout"] >= 1
-    assert s["link"]["new_sessions"] == 1 and c["faults"] == 0 and c["mode"] == "coupled"
+    assert s["link"]["new_sessions"] == 1 and c["faults"] == 0
+    # coupled from the recovery on (the final mode is a race: whichever station stops first
+    # leaves the other holding for its last ticks, so judge the span before the end)
+    span = (t >= t_r) & (t < KILL_RUN - 0.2)
+    assert np.mean(remote["mode_r"][span] == COUPLED) >= 0.95
     print(json.dumps({"hold_latency_ms": 1e3 * latency, "recovery_remote_s": t_r - t_first,
                       "recovery_local_s": t_l - t_first, "max_speed_remote": step, "hold_drift_rad": sag,
                       "hold_reason": c["last_hold_reason"], "restart_first_tick_after_kill_s": t_first - t_kill}))  # fmt: skip
