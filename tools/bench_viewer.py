@@ -1,0 +1,111 @@
+"""Viewer memory over a long run: both daemons stream live into one headless rerun viewer.
+
+``python -m tools.bench_viewer --duration 600 --memory-limit 500MB`` starts the native viewer
+headless (software rendering, as in :mod:`tools.screenshot`) with a memory limit, runs
+``teleop-demo --viewer connect=...`` for the duration, samples the viewer's RSS (its whole
+process group) every few seconds, and prints the figures as JSON: the viewer's memory must
+level off at its limit instead of growing with the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+from shared.telemetry import disable_analytics, rerun_executable
+from tools.demo import build_parser, run_demo
+
+
+def group_rss_mb(pid: int) -> float:
+    """RSS (MiB) of a process and all its children (the venv's rerun is a wrapper)."""
+    try:
+        root = psutil.Process(pid)
+        procs = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return float("nan")
+    total = 0
+    for p in procs:
+        try:
+            total += p.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total / 2**20
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench-viewer", description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=600.0, help="seconds of live streaming (default 600)")
+    parser.add_argument("--memory-limit", default="500MB", help="the viewer's --memory-limit (default 500MB)")
+    parser.add_argument("--port", type=int, default=9879, help="the viewer's gRPC port")
+    parser.add_argument("--out", default="out/bench-viewer", help="run directory")
+    parser.add_argument("--every", type=float, default=5.0, help="RSS sampling period (s)")
+    args = parser.parse_args(argv)
+    cli = rerun_executable()
+    if cli is None:
+        print("bench-viewer: the rerun CLI is not installed", file=sys.stderr)
+        return 2
+    disable_analytics()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, CI="1", WGPU_BACKEND=os.environ.get("WGPU_BACKEND", "vulkan"))
+    log = open(out / "viewer.log", "wb")
+    viewer = subprocess.Popen(
+        [cli, "--headless", "--port", str(args.port), "--memory-limit", args.memory_limit, "--hide-welcome-screen"],
+        env=env, stdout=log, stderr=log, start_new_session=True,
+    )  # fmt: skip
+    samples: list[tuple[float, float]] = []
+    stop = threading.Event()
+    t0 = time.perf_counter()
+
+    def sample() -> None:
+        while not stop.wait(args.every):
+            samples.append((time.perf_counter() - t0, group_rss_mb(viewer.pid)))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    try:
+        time.sleep(3.0)
+        if viewer.poll() is not None:
+            print(f"bench-viewer: the headless viewer exited ({viewer.returncode}); see {out}/viewer.log", file=sys.stderr)
+            return 1
+        sampler.start()
+        url = f"rerun+http://127.0.0.1:{args.port}/proxy"
+        demo = build_parser().parse_args(
+            ["--duration", str(args.duration), "--viewer", f"connect={url}", "--out", str(out), "--port", "17670",
+             "--session", "bench-viewer"]
+        )  # fmt: skip
+        code, summary = run_demo(demo)
+    finally:
+        stop.set()
+        os.killpg(viewer.pid, signal.SIGKILL)
+        viewer.wait()
+    rss = [m for _, m in samples]
+    half = [m for t, m in samples if t >= args.duration / 2]
+    result = {
+        "duration_s": args.duration,
+        "memory_limit": args.memory_limit,
+        "demo_exit": code,
+        "viewer_rss_mb": {
+            "first": rss[0] if rss else None,
+            "max": max(rss) if rss else None,
+            "last": rss[-1] if rss else None,
+            "growth_second_half": (half[-1] - half[0]) if len(half) >= 2 else None,
+        },
+        "samples": samples,
+        "daemons": {side: {k: summary[side].get(k) for k in ("lateness_us", "missed_ticks")} for side in ("local", "remote")},
+    }
+    (out / "viewer_memory.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
+    return 0 if code == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
