@@ -197,6 +197,28 @@ class PeerCoupling:
         self._ramp = 0.0  # ramp progress in [0, 1]
         self.last_configured_delays: list[float] = []  # delays drawn for the last released batch (s)
 
+    def admit(self, item: bytes | StateMsg) -> StateMsg | None:
+        """A payload decoded (if bytes) and checked: a state, of the peer's side, two joints.
+
+        What fails is counted in the link's ``rejected`` (by reason) and dropped: None.
+        """
+        if isinstance(item, StateMsg):
+            msg = item
+        else:
+            try:
+                decoded = decode(item)
+            except DecodeError as exc:
+                self.link.reject(exc.reason)
+                return None
+            if not isinstance(decoded, StateMsg):
+                self.link.reject("kind")
+                return None
+            msg = decoded
+        if msg.side != self.peer_code or len(msg.q) != 2:
+            self.link.reject("side" if msg.side != self.peer_code else "dof")
+            return None
+        return msg
+
     def receive(self, t: float, inbox: Iterable[bytes | StateMsg]) -> int:
         """Validate and book what arrived at time t (s); returns how many became newest.
 
@@ -207,20 +229,8 @@ class PeerCoupling:
         link = self.link
         accepted = 0
         for item in inbox:
-            if isinstance(item, StateMsg):
-                msg = item
-            else:
-                try:
-                    decoded = decode(item)
-                except DecodeError as exc:
-                    link.reject(exc.reason)
-                    continue
-                if not isinstance(decoded, StateMsg):
-                    link.reject("kind")
-                    continue
-                msg = decoded
-            if msg.side != self.peer_code or len(msg.q) != 2:
-                link.reject("side" if msg.side != self.peer_code else "dof")
+            msg = self.admit(item)
+            if msg is None:
                 continue
             if link.offer(msg, t):
                 accepted += 1

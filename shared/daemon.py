@@ -309,16 +309,11 @@ class StationDaemon:
         t = deadline  # the ticker runs on station time already
         station = self.station
         msgs: list[StateMsg] = []
-        link = station.coupling.link
+        admit = station.coupling.admit
         offset = self._offset_now
         for t_arr, payload in self.inbox.drain():
-            try:
-                msg = decode(payload)
-            except DecodeError as exc:
-                link.reject(exc.reason)
-                continue
-            if not isinstance(msg, StateMsg):
-                link.reject("kind")
+            msg = admit(payload)  # decoded and checked; rejections counted
+            if msg is None:
                 continue
             lat = t_arr - (msg.t_release - offset)
             if self._have_offset:
