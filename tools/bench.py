@@ -40,6 +40,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tools.demo import fmt_number
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
 SOAK_HEADING = "## Soak"
@@ -359,14 +361,6 @@ def machine() -> dict[str, Any]:
     }
 
 
-def _n(v: Any, digits: int = 1) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.{digits}f}"
-    return str(v)
-
-
 def micro_rows(results: dict[str, Any]) -> list[str]:
     rows = ["| benchmark | median (us) | p99 (us) | p99 over runs (us) | runs x samples |", "|---|---:|---:|---:|---:|"]
     for group in ("laws", "stations", "world", "wire"):
@@ -389,7 +383,7 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
         rows.append(
             f"| teleop-sim paper-law2 (35 s), real-time factor incl. process start | {sim['rtf_median']:.1f}x | "
             f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']}) | {verdict} the goal of >= {sim['goal']:g}x; "
-            f"stepping alone (in-process) {_n(sim['rtf_stepping_only_median'], 0)}x; wall "
+            f"stepping alone (in-process) {fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall "
             f"{', '.join(f'{w:.2f}' for w in sim['wall_s'])} s |"
         )
     tel = results.get("telemetry") or {}
@@ -414,7 +408,7 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
         r = v["rtt_us"]
         ratio = (tr.get("ratio_to_udp") or {}).get(name)
         note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
-        rows.append(f"| loopback round trip at 1 kHz, {name} (us) | {_n(r['p50'])} | {_n(r['p99'])} (p99) | "
+        rows.append(f"| loopback round trip at 1 kHz, {name} (us) | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} (p99) | "
                     f"{note}; {v['sent']} sent, {v['lost']} lost |")
     if variants and not udp:
         rows.append("| loopback round trip, udp | - | - | the UDP variant failed |")
@@ -429,17 +423,17 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
         ratio = demo.get("lateness_p99_ratio_to_probe")
         rows.append(
             f"| teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99 | "
-            f"{_n(demo.get('lateness_p99_us'), 0)} / {_n(pl.get('p99'), 0)} us | ratio {_n(ratio, 2)} | "
-            f"worse station vs an idle probe process over the same window; probe p50 {_n(pl.get('p50'), 1)} us |"
+            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us | ratio {fmt_number(ratio, 2)} | "
+            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us |"
         )
-        rows.append(f"| teleop-demo: missed ticks, worse station vs probe | {_n(demo.get('missed_ticks'))} | "
-                    f"{_n(demo.get('probe_missed_ticks'))} (probe) | of ~{int(demo['duration_s'] * 1000)} ticks |")
+        rows.append(f"| teleop-demo: missed ticks, worse station vs probe | {fmt_number(demo.get('missed_ticks'))} | "
+                    f"{fmt_number(demo.get('probe_missed_ticks'))} (probe) | of ~{int(demo['duration_s'] * 1000)} ticks |")
         for side, peer in (("local", "remote"), ("remote", "local")):
             s = (demo.get("stations") or {}).get(side) or {}
             tl = s.get("transport_latency_us") or {}
             if tl:
-                rows.append(f"| teleop-demo: transport latency {peer} -> {side} (us) | {_n(tl.get('p50'), 0)} | "
-                            f"{_n(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
+                rows.append(f"| teleop-demo: transport latency {peer} -> {side} (us) | {fmt_number(tl.get('p50'), 0)} | "
+                            f"{fmt_number(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
         if demo.get("exit_code"):
             rows.append(f"| teleop-demo exit code | {demo['exit_code']} | - | a daemon failed |")
     return rows
@@ -457,8 +451,8 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
         "",
         f"- machine: {m['cpu']}, {m['cores']} cores, {m['kernel']}; load average at the start {m['loadavg']}",
         f"- Python {m['python']}; {pk}",
-        f"- idle probe (5 s sleep-spin at 1 kHz, before the micro benchmarks): lateness p50 {_n(pl.get('p50'))} us, "
-        f"p99 {_n(pl.get('p99'))} us, max {_n(pl.get('max'))} us, missed {probe.get('missed_ticks')} ticks",
+        f"- idle probe (5 s sleep-spin at 1 kHz, before the micro benchmarks): lateness p50 {fmt_number(pl.get('p50'))} us, "
+        f"p99 {fmt_number(pl.get('p99'))} us, max {fmt_number(pl.get('max'))} us, missed {probe.get('missed_ticks')} ticks",
         "",
         "The vCPUs of this VM stall now and then (FIELD_NOTES.md): read every tail beside the idle probe. "
         "Micro figures are per call, timed one call at a time with `perf_counter_ns` "
@@ -491,8 +485,8 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
         ]
         for name, v in tr["variants"].items():
             r = v["rtt_us"]
-            lines.append(f"| {name} | {r['n']} | {v['lost']} | {_n(r['p50'])} | {_n(r['p99'])} | {_n(r['p999'])} | "
-                         f"{_n(r['max'])} |")
+            lines.append(f"| {name} | {r['n']} | {v['lost']} | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} | {fmt_number(r['p999'])} | "
+                         f"{fmt_number(r['max'])} |")
         lines.append("")
     lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
               "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "

@@ -114,7 +114,8 @@ def collect_summary(out: Path) -> dict[str, Any]:
     return summary
 
 
-def _fmt(value: Any, digits: int = 0) -> str:
+def fmt_number(value: Any, digits: int = 1) -> str:
+    """A table cell: ``-`` for None, floats with ``digits`` decimals, the rest as str."""
     if value is None:
         return "-"
     if isinstance(value, float):
@@ -124,15 +125,15 @@ def _fmt(value: Any, digits: int = 0) -> str:
 
 def format_table(summary: dict[str, Any]) -> str:
     rows = [
-        ("ticks", lambda s: _fmt(s["ticks"])),
-        ("rate (Hz)", lambda s: _fmt(s["rate_hz"], 1)),
-        ("missed ticks", lambda s: _fmt(s["missed_ticks"])),
-        ("lateness p50 / p99 / max (us)", lambda s: " / ".join(_fmt(s["lateness_us"][k], 0) for k in ("p50", "p99", "max"))),
-        ("step cost p50 / p99 (us)", lambda s: " / ".join(_fmt(s["step_cost_us"][k], 0) for k in ("p50", "p99"))),
-        ("received / lost / dup / reord / rej", lambda s: " / ".join(_fmt(s["link"][k]) for k in ("received", "lost", "duplicates", "reordered", "rejected"))),
-        ("transport latency p50 / p99 (us)", lambda s: " / ".join(_fmt(s["transport_latency_us"][k], 0) for k in ("p50", "p99"))),
-        ("emulated delay error p99 (us)", lambda s: _fmt(s["emulated_delay_error_us"]["p99"], 0)),
-        ("clock offset (us, peer - own)", lambda s: f"{_fmt(s['clock_offset_us']['estimate'], 0)} +- {_fmt(s['clock_offset_us']['uncertainty'], 0)}"),
+        ("ticks", lambda s: fmt_number(s["ticks"])),
+        ("rate (Hz)", lambda s: fmt_number(s["rate_hz"], 1)),
+        ("missed ticks", lambda s: fmt_number(s["missed_ticks"])),
+        ("lateness p50 / p99 / max (us)", lambda s: " / ".join(fmt_number(s["lateness_us"][k], 0) for k in ("p50", "p99", "max"))),
+        ("step cost p50 / p99 (us)", lambda s: " / ".join(fmt_number(s["step_cost_us"][k], 0) for k in ("p50", "p99"))),
+        ("received / lost / dup / reord / rej", lambda s: " / ".join(fmt_number(s["link"][k]) for k in ("received", "lost", "duplicates", "reordered", "rejected"))),
+        ("transport latency p50 / p99 (us)", lambda s: " / ".join(fmt_number(s["transport_latency_us"][k], 0) for k in ("p50", "p99"))),
+        ("emulated delay error p99 (us)", lambda s: fmt_number(s["emulated_delay_error_us"]["p99"], 0)),
+        ("clock offset (us, peer - own)", lambda s: f"{fmt_number(s['clock_offset_us']['estimate'], 0)} +- {fmt_number(s['clock_offset_us']['uncertainty'], 0)}"),
     ]  # fmt: skip
     lines = [f"{'':38} {'local':>24} {'remote':>24}"]
     for label, get in rows:

@@ -39,7 +39,6 @@ import datetime as _dt
 import json
 import math
 import os
-import platform
 import shlex
 import signal
 import subprocess
@@ -942,15 +941,10 @@ def git_commit() -> str | None:
 
 
 def machine_description() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} CPUs, Python {platform.python_version()}, {platform.system()} {platform.release()}"
+    from tools.bench import machine
+
+    m = machine()
+    return f"{m['cpu']}, {m['cores']} CPUs, Python {m['python']}, {m['kernel']}"
 
 
 def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
