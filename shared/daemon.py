@@ -56,7 +56,18 @@ from shared.transport import (
     liveliness_key,
     state_key,
 )
-from shared.wire import PING, PONG, ClockMsg, DecodeError, StateMsg, decode, encode_clock, encode_state, new_epoch
+from shared.wire import (
+    PING,
+    PONG,
+    ClockMsg,
+    DecodeError,
+    StateMsg,
+    decode,
+    encode_clock,
+    encode_state,
+    make_state,
+    new_epoch,
+)
 
 SIDE_CODES = {"local": 0, "remote": 1}
 
@@ -323,14 +334,17 @@ class StationDaemon:
                 self._raw_latency.append(lat)
             msgs.append(msg)
         out = station.step(t, msgs)
-        put = self.publisher.put
-        for m in out:
-            # applied (release stamp - sample) minus configured (the line's draw) delay
-            put(encode_state(m))
         if out:
+            # Stamp the release when the sample really goes to the network (after this tick's
+            # step), so one-way latency is the network's and the emulated delay error includes
+            # what the sender's own tick adds.
+            put = self.publisher.put
+            now = self.clock()
             configured = station.coupling.last_configured_delays
-            for m, d in zip(out, configured, strict=False):
-                self.delay_error.add(((m.t_release - m.t_sample) - d) * 1e6)
+            for m, d in zip(out, configured, strict=True):
+                released = max(now, m.t_sample)
+                put(encode_state(make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq)))
+                self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
         if k % self.settings.trace_decimation == 0:
             self.rows.append(station.row)
             if self.telemetry is not None:
