@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench-viewer", description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=600.0, help="seconds of live streaming (default 600)")
     parser.add_argument("--memory-limit", default="500MB", help="the viewer's --memory-limit (default 500MB)")
+    parser.add_argument("--server-memory-limit", default="100MB",
+                        help="the buffer of the viewer's embedded gRPC server (--server-memory-limit, default 100MB)")
     parser.add_argument("--port", type=int, default=9879, help="the viewer's gRPC port")
     parser.add_argument("--out", default="out/bench-viewer", help="run directory")
     parser.add_argument("--every", type=float, default=5.0, help="RSS sampling period (s)")
@@ -59,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ, CI="1", WGPU_BACKEND=os.environ.get("WGPU_BACKEND", "vulkan"))
     log = open(out / "viewer.log", "wb")
     viewer = subprocess.Popen(
-        [cli, "--headless", "--port", str(args.port), "--memory-limit", args.memory_limit, "--hide-welcome-screen"],
+        [cli, "--headless", "--port", str(args.port), "--memory-limit", args.memory_limit,
+         "--server-memory-limit", args.server_memory_limit, "--hide-welcome-screen"],
         env=env, stdout=log, stderr=log, start_new_session=True,
     )  # fmt: skip
     samples: list[tuple[float, float]] = []
@@ -92,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "duration_s": args.duration,
         "memory_limit": args.memory_limit,
+        "server_memory_limit": args.server_memory_limit,
         "demo_exit": code,
         "viewer_rss_mb": {
             "first": rss[0] if rss else None,
