@@ -130,6 +130,11 @@ class Scenario(Protocol):
     def wall(self) -> _WallLike | None: ...
 
 
+
+#: Buffer of a spawned viewer's embedded gRPC server (rerun's default is 1 GiB; the viewer's
+#: own store is bounded by ``--viewer spawn=LIMIT``). tools/bench_viewer.py measures both.
+SPAWN_SERVER_MEMORY_LIMIT = "200MB"
+
 def station_schemas() -> tuple[Schema, Schema]:
     """(LOCAL_SCHEMA, REMOTE_SCHEMA) of the two stations (imported lazily: the stations import
     the core, not the other way round)."""
@@ -888,6 +893,7 @@ def _attach(
         try:
             _rr().spawn(
                 memory_limit=spec.memory_limit,
+                server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT,
                 executable_path=rerun_executable(),
                 default_blueprint=blueprint,
                 recording=rec,
@@ -1495,7 +1501,8 @@ def record_trace(
     sinks: list[Any] = [r.FileSink(str(out))]
     if viewer is not None and viewer.kind == "spawn":
         if has_display():
-            r.spawn(memory_limit=viewer.memory_limit, connect=False, executable_path=rerun_executable(), recording=rec)
+            r.spawn(memory_limit=viewer.memory_limit, server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT, connect=False,
+                    executable_path=rerun_executable(), recording=rec)
             sinks.append(r.GrpcSink(DEFAULT_CONNECT_URL))
         else:
             _stderr(f"teleop: --viewer spawn needs a display (DISPLAY/WAYLAND_DISPLAY unset); wrote {out} only")
