@@ -8,7 +8,7 @@ DURATION ?= 20
 SCENARIO ?= paper-law2
 OUT ?= out/demo
 
-.PHONY: demo sim test test-fast check bench soak clean
+.PHONY: demo sim test test-fast test-fuzz check bench soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,9 @@ sim: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+test-fuzz: $(STAMP)
+	$(PY) -m pytest -q -m fuzz
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not multiprocess and not soak and not netns and not fuzz"

@@ -45,6 +45,7 @@ from tools.demo import fmt_number
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
 SOAK_HEADING = "## Soak"
+LONG_HEADING = "## Long runs and notes"  # kept across `make bench` like the Soak section (written by hand)
 SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor
 
 
@@ -439,7 +440,8 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
     return rows
 
 
-def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None) -> str:
+def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None,
+           long_section: str | None = None) -> str:
     m = results["machine"]
     pk = ", ".join(f"{k} {v}" for k, v in m["packages"].items())
     probe = results.get("probe_before") or {}
@@ -491,20 +493,26 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
     lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
               "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
               "`python -m tools.bench --soak-report out/soak-600/report.json`.", ""]
+    if long_section:
+        lines += [LONG_HEADING, "", long_section.strip(), ""]
     return "\n".join(lines)
 
 
-def existing_soak_section(path: Path) -> str | None:
-    """The body of the ``## Soak`` section of an existing file (to the next ``## `` heading or the end)."""
+def existing_section(path: Path, heading: str) -> str | None:
+    """The body of the ``heading`` section of an existing file (to the next ``## `` heading or the end)."""
     if not path.exists():
         return None
     text = path.read_text()
-    i = text.find("\n" + SOAK_HEADING + "\n")
+    i = text.find("\n" + heading + "\n")
     if i < 0:
         return None
-    body = text[i + len(SOAK_HEADING) + 2:]
+    body = text[i + len(heading) + 2:]
     j = body.find("\n## ")
     return body[:j] if j >= 0 else body
+
+
+def existing_soak_section(path: Path) -> str | None:
+    return existing_section(path, SOAK_HEADING)
 
 
 def soak_section_from_report(path: Path) -> str:
@@ -573,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
     stage("demo")
     results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
     elapsed = time.perf_counter() - t_start
-    text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak)
+    text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak, long_section=existing_section(out_path, LONG_HEADING))
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(text)
     if args.json:
