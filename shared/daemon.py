@@ -318,6 +318,11 @@ class StationDaemon:
     # tick ---------------------------------------------------------------------------------
     def _tick(self, k: int, deadline: float) -> None:
         t = deadline  # the ticker runs on station time already
+        if self.settings.duration and t >= self.settings.duration:
+            # Stop on the grid, at the same station time as the peer: neither side then ticks
+            # on after the other has gone (which would record a spurious peer_dead hold).
+            self.request_stop("duration")
+            return
         station = self.station
         msgs: list[StateMsg] = []
         admit = station.coupling.admit
