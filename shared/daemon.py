@@ -298,11 +298,10 @@ class StationDaemon:
         self.station = make_station(side, scenario, epoch=self.epoch, dt=self.period)
         self.tick_stats = TickStats()
         self.latency = Histogram()  # transport latency, arrival - release, offset-corrected (us)
-        self.added = Histogram()  # added latency: tick use - release - emulated delay... see _tick (us)
+        self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
         self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
         self.rows: list[tuple[float, ...]] = []
         self.stop_event = threading.Event()
-        self.rejected_rx = 0
         self.telemetry = telemetry
         self._offset_now = 0.0  # latest peer-minus-own clock offset estimate (s)
         self._raw_latency: list[float] = []  # before the first clock estimate (s)
