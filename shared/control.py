@@ -121,6 +121,25 @@ def _finish(tau: Vec2, s: Vec2, limit: Vec2 | None) -> LawOutput:
     return LawOutput(clipped, s, clipped != tau)
 
 
+def sliding_model_term(
+    q: Vec2, dq: Vec2, xi: Vec2, dxi: Vec2, theta0: Theta, gamma: float, threshold: float, gravity: float
+) -> tuple[Vec2, Vec2]:
+    """What both finite-time laws share: s = q' - xi and Y(q, q', xi, xi') Theta_hat.
+
+    Theta_hat = Theta0 + delta Theta (eq. 18, from Y^T s). ``xi`` is the reference velocity:
+    lambda phi(e) for Law 1, lambda e for Law 2 (rad/s), ``dxi`` its derivative (rad/s^2).
+
+    Returns:
+        (s in rad/s, the model torque Y Theta_hat in N m).
+    """
+    s = (dq[0] - xi[0], dq[1] - xi[1])
+    y = regressor(q, dq, xi, dxi, gravity)
+    dth = robust_theta(regressor_transpose_times(y, s), gamma, threshold)
+    th = theta0
+    theta_hat = (th[0] + dth[0], th[1] + dth[1], th[2] + dth[2], th[3] + dth[3], th[4] + dth[4])
+    return s, regressor_times(y, theta_hat)
+
+
 @dataclass(frozen=True, slots=True)
 class FiniteTimeLaw:
     """Law 1: finite-time, delay-free (eqs. 11, 16-19).
@@ -162,14 +181,10 @@ class FiniteTimeLaw:
         phi1, dphi1 = regularised_power(e[0], de[0], self.sigma, self.e0)
         phi2, dphi2 = regularised_power(e[1], de[1], self.sigma, self.e0)
         lam = self.lam
-        xi = (lam * phi1, lam * phi2)
-        dxi = (lam * dphi1, lam * dphi2)
-        s = (dq[0] - xi[0], dq[1] - xi[1])
-        y = regressor(q, dq, xi, dxi, self.gravity)
-        dth = robust_theta(regressor_transpose_times(y, s), self.gamma, self.theta_threshold)
-        th = self.theta0
-        theta_hat = (th[0] + dth[0], th[1] + dth[1], th[2] + dth[2], th[3] + dth[3], th[4] + dth[4])
-        model = regressor_times(y, theta_hat)
+        s, model = sliding_model_term(
+            q, dq, (lam * phi1, lam * phi2), (lam * dphi1, lam * dphi2), self.theta0, self.gamma,
+            self.theta_threshold, self.gravity,
+        )  # fmt: skip
         dw = robust_disturbance(s, self.d, self.eps)
         tau = (
             model[0] - self.k_t * s[0] - self.k_s * signed_power(s[0], self.rho) - w0[0] - dw[0],
@@ -211,14 +226,10 @@ class DelayedFiniteTimeLaw:
     def step(self, q: Vec2, dq: Vec2, e: Vec2, de: Vec2, w0: Vec2) -> LawOutput:
         """Torque of eq. 41 (N m); ``w0`` is unused (Law 2 has no disturbance estimate)."""
         lam = self.lam
-        xi = (lam * e[0], lam * e[1])
-        dxi = (lam * de[0], lam * de[1])
-        s = (dq[0] - xi[0], dq[1] - xi[1])
-        y = regressor(q, dq, xi, dxi, self.gravity)
-        dth = robust_theta(regressor_transpose_times(y, s), self.gamma, self.theta_threshold)
-        th = self.theta0
-        theta_hat = (th[0] + dth[0], th[1] + dth[1], th[2] + dth[2], th[3] + dth[3], th[4] + dth[4])
-        model = regressor_times(y, theta_hat)
+        s, model = sliding_model_term(
+            q, dq, (lam * e[0], lam * e[1]), (lam * de[0], lam * de[1]), self.theta0, self.gamma,
+            self.theta_threshold, self.gravity,
+        )  # fmt: skip
         tau = (
             model[0] - self.k_t * s[0] + self.k_d * de[0] - self.k_s * signed_power(s[0], self.beta),
             model[1] - self.k_t * s[1] + self.k_d * de[1] - self.k_s * signed_power(s[1], self.beta),

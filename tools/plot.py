@@ -30,6 +30,22 @@ def _pairs(ax_row, t, series: list[tuple[str, np.ndarray]], ylabel: str) -> None
     ax_row[0].legend(loc="upper right", fontsize=8)
 
 
+def _single_axis(path: Path, t: np.ndarray, series: list[tuple[str, np.ndarray]], ylabel: str, title: str) -> Path:
+    """One time-series figure on a single axis, written to ``path``."""
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    for label, value in series:
+        ax.plot(t, value, label=label, lw=1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_trace(trace: Mapping[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
     """Write joints.png, errors.png, torques.png, delays.png, contact.png into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -54,36 +70,15 @@ def plot_trace(trace: Mapping[str, np.ndarray], out: Path, *, title: str = "") -
         fig.savefig(out / name, dpi=110)
         plt.close(fig)
         files.append(out / name)
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    for key, label in (
+    delays = [(label, trace[key]) for key, label in (
         ("delay_l", "delay of the remote sample used by the local side"),
         ("delay_r", "delay of the local sample used by the remote side"),
-    ):
-        if key in trace:
-            ax.plot(t, trace[key], label=label, lw=1)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("emulated delay (s)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.suptitle(f"{title}: delays")
-    fig.tight_layout()
-    fig.savefig(out / "delays.png", dpi=110)
-    plt.close(fig)
-    files.append(out / "delays.png")
+    ) if key in trace]  # fmt: skip
+    files.append(_single_axis(out / "delays.png", t, delays, "emulated delay (s)", f"{title}: delays"))
     if "f_contact" in trace:
-        fig, ax = plt.subplots(figsize=(9, 3.5))
         f = trace["f_contact"]
-        ax.plot(t, f[:, 0], label="F_x", lw=1)
-        ax.plot(t, f[:, 1], label="F_y", lw=1)
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("contact force on the end effector (N)")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fig.suptitle(f"{title}: contact force (world frame)")
-        fig.tight_layout()
-        fig.savefig(out / "contact.png", dpi=110)
-        plt.close(fig)
-        files.append(out / "contact.png")
+        files.append(_single_axis(out / "contact.png", t, [("F_x", f[:, 0]), ("F_y", f[:, 1])],
+                                  "contact force on the end effector (N)", f"{title}: contact force (world frame)"))  # fmt: skip
     return files
 
 
