@@ -1,10 +1,11 @@
-"""``python -m local_station``: the local (master) station daemon, same as ``teleop-local``."""
+"""``python -m local_station``: the local station daemon, same as ``teleop-local``."""
 
+from local_station.station import LocalStation
 from shared.daemon import main_for
 
 
 def main(argv: list[str] | None = None) -> int:
-    return main_for("local", argv)
+    return main_for("local", LocalStation, argv)
 
 
 if __name__ == "__main__":

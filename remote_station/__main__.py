@@ -1,10 +1,11 @@
 """``python -m remote_station``: the remote station daemon, same as ``teleop-remote``."""
 
+from remote_station.station import RemoteStation
 from shared.daemon import main_for
 
 
 def main(argv: list[str] | None = None) -> int:
-    return main_for("remote", argv)
+    return main_for("remote", RemoteStation, argv)
 
 
 if __name__ == "__main__":

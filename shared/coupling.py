@@ -18,8 +18,9 @@ What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it
 ``RAMPING`` / ``COUPLED`` phase, and in its own counter whenever it happens):
 
 * ``timeout``: no fresh valid sample for ``link_timeout`` (the watchdog, first signal);
-* ``peer_dead``: the daemon saw the peer's liveliness token vanish (:attr:`PeerCoupling.peer_alive`
-  set to False; the second signal, immediate on a killed peer, useless on a frozen one);
+* ``peer_dead``: the daemon saw the peer's liveliness token vanish (``peer_alive=False`` passed
+  to :meth:`PeerCoupling.update`; the second signal, immediate on a killed peer, useless on a
+  frozen one);
 * ``new_session``: a message with an unseen epoch (the peer restarted): re-arm from scratch;
 * ``stall``: this station itself did not run for longer than ``link_timeout`` (it was frozen
   or starved): what is in the inbox after such a gap may be old, so re-arm;
@@ -175,12 +176,10 @@ class PeerCoupling:
         self.mode = WAITING
         self.alpha = 0.0
         self._fresh_since: float | None = None
-        self._ramp_start = 0.0
         self._sessions_seen = 0
         self.peer_q: Vec2 = (0.0, 0.0)
         self.peer_dq: Vec2 = (0.0, 0.0)
         self.peer_delay = math.nan  # emulated delay (t_release - t_sample) of the sample in use
-        self.peer_t_sample = math.nan
         self.faults = 0
         self.holds = 0
         self.velocity_trips = 0
@@ -188,14 +187,11 @@ class PeerCoupling:
         self.peer_deaths = 0
         self.hold_reasons: dict[str, int] = dict.fromkeys(HOLD_REASONS, 0)
         self.last_hold_reason = ""
-        self.peer_alive = True
-        """Set by the daemon from the peer's liveliness token (False: hold at once)."""
         self._peer_was_alive = True
         self._over_speed = False
         self.last_velocity_trip: dict[str, Any] | None = None  # own and peer velocity at the last trip (rad/s)
         self._t_prev: float | None = None
         self._ramp = 0.0  # ramp progress in [0, 1]
-        self.last_configured_delays: list[float] = []  # delays drawn for the last released batch (s)
 
     def admit(self, item: bytes | StateMsg) -> StateMsg | None:
         """A payload decoded (if bytes) and checked: a state, of the peer's side, two joints.
@@ -219,21 +215,26 @@ class PeerCoupling:
             return None
         return msg
 
-    def receive(self, t: float, inbox: Iterable[bytes | StateMsg]) -> int:
-        """Validate and book what arrived at time t (s); returns how many became newest.
+    def receive(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[tuple[int, float]]:
+        """Validate and book what arrived at time t (s).
 
         ``inbox`` holds wire payloads (bytes, from a transport) or already-decoded
         :class:`StateMsg` (the offline simulator's in-memory channel). A payload that fails
-        to decode, or that is not a state of the peer's side, is counted and dropped.
+        to decode, or that is not a state of the peer's side, is counted and dropped; so is a
+        replay, duplicate or stale sample (the link counts it).
+
+        Returns:
+            ``(index in inbox, t_release)`` of each message the link accepted as newest, in
+            order: only these may be timed.
         """
         link = self.link
-        accepted = 0
-        for item in inbox:
+        accepted: list[tuple[int, float]] = []
+        for index, item in enumerate(inbox):
             msg = self.admit(item)
             if msg is None:
                 continue
             if link.offer(msg, t):
-                accepted += 1
+                accepted.append((index, msg.t_release))
                 if link.session_changed:  # a new peer session: no velocity estimate across it
                     self.derivative.reset()
                 if self.params.peer_velocity == "sent":
@@ -243,12 +244,7 @@ class PeerCoupling:
                     self.peer_dq = (dq[0], dq[1])
                 self.peer_q = (msg.q[0], msg.q[1])
                 self.peer_delay = msg.t_release - msg.t_sample
-                self.peer_t_sample = msg.t_sample
         return accepted
-
-    @property
-    def has_peer(self) -> bool:
-        return self.link.newest is not None
 
     def fault(self) -> None:
         """A non-finite value appeared in a step: drop to hold and count it."""
@@ -289,11 +285,12 @@ class PeerCoupling:
             return 1.0
         return max(1.0 / self.params.max_ramp_stretch, tol / err)
 
-    def update(self, t: float, q: Vec2 | None = None, dq: Vec2 | None = None) -> float:
+    def update(self, t: float, q: Vec2 | None = None, dq: Vec2 | None = None, *, peer_alive: bool = True) -> float:
         """Advance the state machine to time t (s); returns the law's blend weight in [0, 1].
 
         ``q`` / ``dq``: this station's joint positions (rad) and velocities (rad/s) at t,
         for the velocity limit and the start-up tolerance (both skipped when None).
+        ``peer_alive``: False when the peer's liveliness token vanished (hold at once).
         """
         link = self.link
         p = self.params
@@ -305,7 +302,7 @@ class PeerCoupling:
         if sessions != self._sessions_seen:  # the peer restarted (receive reset the estimate): re-arm
             self._sessions_seen = sessions
             self._enter_hold("new_session")
-        if not self.peer_alive:
+        if not peer_alive:
             if self._peer_was_alive:
                 self.peer_deaths += 1
             self._peer_was_alive = False
@@ -326,7 +323,6 @@ class PeerCoupling:
             if t - self._fresh_since >= p.rearm_after:
                 self.mode = RAMPING
                 self._ramp = 0.0
-                self._ramp_start = t
             else:
                 return 0.0
         elif self.mode == RAMPING and t_prev is not None:
@@ -342,23 +338,27 @@ class PeerCoupling:
                 self.alpha = ramp * ramp * (3.0 - 2.0 * ramp)
         return self.alpha
 
-    def send(self, t: float, q: Vec2, dq: Vec2) -> list[StateMsg]:
+    def send(self, t: float, q: Vec2, dq: Vec2) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:
         """Push this tick's own state (sampled at t) into the egress line; return what leaves now.
 
         Messages leave at the tick nearest their scheduled release (half a period early at
         most), stamped with ``t_release = t``: emulated delays are quantised to the tick.
+
+        Returns:
+            ``(messages, configured delays)``: the released states and, for each, the delay
+            (s) the channel model drew for it.
         """
         self.seq += 1
         self.egress.push(t, (self.seq, t, q, dq))
         released = self.egress.pop_ready(t + 0.5 * self.dt)
         if not released:
-            return []
-        self.last_configured_delays = [r.applied_delay for r in released]
+            return (), ()
         side, epoch = self.side_code, self.epoch
-        return [
+        msgs = tuple(
             make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s)
             for seq, t_sample, q_s, dq_s in (r.message for r in released)
-        ]
+        )
+        return msgs, tuple(r.applied_delay for r in released)
 
     def stats(self) -> dict[str, Any]:
         """Link counters, coupling mode and the egress line's own counters (JSON-ready)."""

@@ -1,18 +1,25 @@
-"""The station daemon: a sans-I/O station under a real clock, over Zenoh, with traces.
+"""The station daemon: a sans-I/O station under a real clock, over an injected transport.
 
-Both ``teleop-local`` and ``teleop-remote`` are this runner with a different side. Threads:
+Both ``teleop-local`` and ``teleop-remote`` are this runner, handed their station class by
+their ``__main__`` (nothing in ``shared/`` imports a station). Threads (who owns what:
+:class:`StationDaemon`, :mod:`shared.station_transport`):
 
 * **tick thread** (:mod:`shared.pacing`): absolute deadlines on the monotonic clock, sleep
-  then spin; per tick it drains the peer-state inbox, calls ``station.step``, publishes what
-  the egress delay line releases, and appends the trace row. Nothing else.
-* **receiver thread**: blocks on the Zenoh subscriber, stamps each sample's arrival time and
-  hands ``(t_arrival, bytes)`` to a bounded deque the tick drains (the Zenoh callback itself
-  runs no Python). The arrival stamp gives the transport latency; the tick's use gives the
-  added latency.
-* **clock thread**: NTP-style ping-pong with the peer on its own key, outside the delay
+  then spin; per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
+  station's only door: it returns a :class:`~shared.station.TickRecord`), times the samples
+  the record says were accepted as new, publishes the record's outbox, keeps the row.
+* **receiver thread**: blocks on the subscriber, stamps each sample's arrival time and
+  hands ``(t_arrival, bytes)`` to a bounded deque the tick drains.
+* **clock threads**: NTP-style ping-pong with the peer on its own key, outside the delay
   emulation (:mod:`shared.clock`), so one-way figures can be corrected across hosts.
-* **asyncio main loop**: supervision, signals (SIGINT/SIGTERM -> graceful stop), trace chunks
-  written every second, status, telemetry stats.
+* **asyncio main loop**: the lifecycle (start-up, supervision, shutdown, in the manner of
+  uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks handed over by
+  the tick and written every ``chunk_s``, telemetry stats from the tick's snapshots.
+
+Lifecycle: everything is opened inside one ``ExitStack`` and closed in reverse on every path.
+Exit codes (:mod:`shared.cli`): 0 clean stop, 1 a failure while running (the tick thread
+died, the transport was lost, a trace write failed: the run goes on controlling where it
+can and says so at the end), 2 bad configuration or a start-up error, one line each.
 
 Station time ``t`` (s) is the scenario's time: ``clock() - t_origin`` where ``clock`` is
 ``time.perf_counter`` (CLOCK_MONOTONIC, shared by processes on one host) plus an injectable
@@ -24,52 +31,35 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import collections
+import contextlib
 import gc
 import json
 import math
 import os
+import queue
 import signal
 import sys
 import threading
 import time
 import tomllib
-from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import psutil
 
-from shared.clock import ClockSample, OffsetEstimator
+from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
 from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table
+from shared.coupling import MODE_NAMES
 from shared.histogram import Histogram
-from shared.pacing import Ticker, TickerThread, TickStats
+from shared.pacing import Ticker, TickerThread, TickSnapshot, TickStats
 from shared.scenario import Scenario, load_scenario
 from shared.security import add_security_args, transport_from_args
+from shared.station_transport import StationTransport
 from shared.trace import ChunkedTraceWriter, rows_to_arrays
-from shared.transport import (
-    Transport,
-    TransportConfig,
-    add_transport_args,
-    clock_key,
-    liveliness_key,
-    state_key,
-)
-from shared.wire import (
-    PING,
-    PONG,
-    ClockMsg,
-    DecodeError,
-    StateMsg,
-    decode,
-    encode_clock,
-    encode_state,
-    make_state,
-    new_epoch,
-)
-
-SIDE_CODES = {"local": 0, "remote": 1}
+from shared.transport import Transport, TransportLike, add_transport_args
+from shared.wire import encode_state, make_state, new_epoch
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,7 +67,7 @@ class StationSettings:
     """Run-time settings of one daemon (``[station]`` of the scenario or ``--station-config``).
 
     Attributes:
-        rate_hz: tick rate (Hz); the plant step is 1 / rate_hz.
+        rate_hz: tick rate (Hz, 10-10000); the plant step is 1 / rate_hz.
         spin_us: busy-wait before each deadline (us).
         duration: stop after this many seconds of station time (s); 0 runs until signalled.
         out: directory for ``<side>.npz``, its chunks and ``<side>.summary.json`` ("" = none).
@@ -110,7 +100,7 @@ class StationSettings:
         names = {f for f in cls.__dataclass_fields__}
         check_keys(table, names | {"coupling"}, where)
         return cls(
-            rate_hz=get_float(table, "rate_hz", where, default=b.rate_hz, min_value=1.0, max_value=10000.0),
+            rate_hz=get_float(table, "rate_hz", where, default=b.rate_hz, min_value=10.0, max_value=10000.0),
             spin_us=get_float(table, "spin_us", where, default=b.spin_us, min_value=0.0, max_value=10000.0),
             duration=get_float(table, "duration", where, default=b.duration, min_value=0.0),
             out=get_str(table, "out", where, default=b.out),
@@ -124,197 +114,121 @@ class StationSettings:
         )
 
 
-class StampedInbox:
-    """A receiver thread blocking on a Zenoh subscriber; the tick drains ``(t_arrival, bytes)``.
-
-    The deque is bounded (``capacity``): when the tick falls behind, the oldest samples go,
-    and are counted in ``overflow``.
-    """
-
-    def __init__(self, session: Any, key: str, clock: Callable[[], float], capacity: int) -> None:
-        import zenoh
-
-        self._queue: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=capacity)
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(4 * capacity))
-        self._clock = clock
-        self.received = 0
-        self.overflow = 0
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, name=f"rx:{key}", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        recv, clock, queue = self._sub.recv, self._clock, self._queue
-        cap = queue.maxlen or 0
-        while not self._stop:
-            try:
-                sample = recv()
-            except Exception:  # the subscriber was undeclared or the session closed
-                return
-            t = clock()
-            if len(queue) >= cap:
-                self.overflow += 1
-            queue.append((t, sample.payload.to_bytes()))
-            self.received += 1
-
-    def drain(self) -> list[tuple[float, bytes]]:
-        queue = self._queue
-        out = []
-        while queue:
-            out.append(queue.popleft())
-        return out
-
-    def close(self) -> None:
-        self._stop = True
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
-        self._thread.join(timeout=1.0)
-
-
-class ClockSync:
-    """Both sides ping each other and answer the other's pings (symmetric NTP exchange).
-
-    ``estimator`` holds offset samples ``peer_clock - own_clock`` (s).
-    """
-
-    def __init__(self, session: Any, side: str, session_name: str, clock: Callable[[], float], *, epoch: int, rate_hz: float) -> None:
-        import zenoh
-
-        peer = "remote" if side == "local" else "local"
-        self.side_code = SIDE_CODES[side]
-        self.epoch = epoch
-        self.clock = clock
-        self.period = 1.0 / rate_hz
-        self.estimator = OffsetEstimator(window=64, keep=8)
-        self._estimator_lock = threading.Lock()  # added to by the receiver thread, read by the main loop
-        self.samples = 0
-        self.rejected = 0
-        self._pub = session.declare_publisher(
-            clock_key(session_name, side), congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.REAL_TIME, express=True,
-        )
-        self._sub = session.declare_subscriber(clock_key(session_name, peer), zenoh.handlers.FifoChannel(256))
-        self._seq = 0
-        self._stop = threading.Event()
-        self._rx = threading.Thread(target=self._receive, name="clock-rx", daemon=True)
-        self._tx = threading.Thread(target=self._ping, name="clock-tx", daemon=True)
-        self._rx.start()
-        self._tx.start()
-
-    def _ping(self) -> None:
-        while not self._stop.wait(self.period):
-            t0 = self.clock()
-            if t0 < 0.0:  # station time starts at the agreed origin; the wire refuses t < 0
-                continue
-            self._seq += 1
-            msg = ClockMsg(PING, self.side_code, self.epoch, self._seq, t0, 0.0, 0.0)
-            try:
-                self._pub.put(encode_clock(msg))
-            except Exception:  # the session closed under us
-                return
-
-    def _receive(self) -> None:
-        recv = self._sub.recv
-        while not self._stop.is_set():
-            try:
-                sample = recv()
-            except Exception:
-                return
-            t_arrival = self.clock()
-            try:
-                msg = decode(sample.payload.to_bytes())
-            except DecodeError:
-                self.rejected += 1
-                continue
-            if not isinstance(msg, ClockMsg) or msg.side == self.side_code:
-                self.rejected += 1
-                continue
-            if msg.kind == PING and t_arrival >= 0.0:
-                pong = ClockMsg(PONG, self.side_code, self.epoch, msg.seq, msg.t0, t_arrival, self.clock())
-                try:
-                    self._pub.put(encode_clock(pong))
-                except Exception:
-                    return
-            elif msg.kind == PONG and msg.epoch != self.epoch:
-                with self._estimator_lock:
-                    self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
-                self.samples += 1
-
-    def estimate(self) -> tuple[float, float] | None:
-        """(offset peer - own, uncertainty) in seconds, or None before any sample."""
-        with self._estimator_lock:  # iterating the deque while the receiver appends raises RuntimeError
-            return self.estimator.estimate()
-
-    def close(self) -> None:
-        self._stop.set()
-        for obj in (self._sub, self._pub):
-            try:
-                obj.undeclare()
-            except Exception:
-                pass
-        self._rx.join(timeout=1.0)
-        self._tx.join(timeout=1.0)
-
-
-def make_station(side: str, scenario: Scenario, *, epoch: int, dt: float) -> Any:
-    """The sans-I/O station of ``side`` (imported here so shared/ does not import the stations at load)."""
-    if side == "local":
-        from local_station.station import LocalStation
-
-        return LocalStation.from_scenario(scenario, epoch=epoch, dt=dt)
-    from remote_station.station import RemoteStation
-
-    return RemoteStation.from_scenario(scenario, epoch=epoch, dt=dt)
-
-
 def percentiles_us(values: Histogram) -> dict[str, float | None]:
     return {k: values.percentile(p) for k, p in (("p50", 50.0), ("p99", 99.0), ("p999", 99.9))} | {"max": values.max}
 
 
+@dataclass(frozen=True)
+class LiveSnapshot:
+    """What the tick thread publishes for the supervisor: copies, never written again.
+
+    Attributes:
+        t: station time of the snapshot (s).
+        ticks: the tick statistics (:class:`~shared.pacing.TickSnapshot`).
+        link: the link counters (a fresh dict, see :meth:`shared.link.LinkReceiver.stats`).
+        mode: the coupling mode's name.
+    """
+
+    t: float
+    ticks: TickSnapshot
+    link: Mapping[str, Any]
+    mode: str
+
+    def as_stats(self) -> dict[str, float]:
+        """The flat numeric figures telemetry plots."""
+        return {
+            "lateness_p99_us": float(self.ticks.summary()["lateness_us"]["p99"] or 0.0),
+            "missed_ticks": float(self.ticks.missed_ticks),
+            "received": float(self.link["received"]),
+            "lost": float(self.link["lost"]),
+            "rejected": float(self.link["rejected"]),
+            "reordered": float(self.link["reordered"]),
+        }
+
+
 class StationDaemon:
-    """One station process: tick thread, receiver, clock sync, trace, supervision."""
+    """One station process: the station under a real clock, its transport, trace and telemetry.
+
+    Args:
+        station_cls: the side's station class (``LocalStation`` / ``RemoteStation``), handed
+            over by the side's ``__main__``; the daemon builds it with its own epoch and period.
+        scenario: the parsed scenario.
+        settings: run-time settings (validated).
+        transport: an unopened :class:`~shared.transport.TransportLike` (Zenoh, or the
+            in-memory hub of the tests); the daemon opens and closes it.
+        session: the session name (the second chunk of every key).
+        start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
+        telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
+
+    Thread ownership (nothing else is shared; see also :mod:`shared.station_transport`):
+
+    * **tick thread**: the station (and through it the coupling, link, law, plant), the
+      :class:`~shared.pacing.TickStats`, the latency histograms, the rows of the trace chunk
+      being filled, the raw latencies kept before the first clock estimate. It hands full
+      chunks to ``_chunks`` (a queue) and, when the supervisor asks (``_snapshot_wanted``),
+      publishes a :class:`LiveSnapshot` by one reference assignment.
+    * **asyncio main loop** (the supervisor): the lifecycle, the trace writer, the summary,
+      ``failures``; it publishes the clock offset for the tick as one immutable float
+      (``_offset``, None before the first estimate). It reads the tick thread's objects only
+      after that thread has ended.
+    * ``exit_reason`` is set once, by whoever stops the run first, under ``_stop_lock``.
+    """
 
     def __init__(
         self,
-        side: str,
+        station_cls: Any,
         scenario: Scenario,
         settings: StationSettings,
-        transport: TransportConfig,
+        transport: TransportLike,
         *,
+        session: str,
         start_at: float | None = None,
         telemetry: Any = None,
     ) -> None:
-        self.side = side
-        self.peer = "remote" if side == "local" else "local"
+        self.side: str = station_cls.side_name
+        self.peer = "remote" if self.side == "local" else "local"
         self.scenario = scenario
         self.settings = settings
-        self.transport_config = transport
+        self.transport = transport
+        self.session = session
         self.offset = settings.clock_offset
         self.t_origin = time.perf_counter() + 0.5 if start_at is None else start_at
         self.period = 1.0 / settings.rate_hz
         self.epoch = new_epoch()
-        self.station = make_station(side, scenario, epoch=self.epoch, dt=self.period)
+        self.station = station_cls.from_scenario(scenario, epoch=self.epoch, dt=self.period)
+        self.schema = station_cls.schema
+        self.telemetry = telemetry
+        self.stop_event = threading.Event()
+        self._stop_lock = threading.Lock()
+        self.exit_reason = "running"
+        self.failures: list[str] = []  # runtime failures (exit 1), one line each; main loop only
+        self.tracebacks: list[str] = []
+        # tick thread's
         self.tick_stats = TickStats()
         self.latency = Histogram()  # transport latency, arrival - release, offset-corrected (us)
         self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
         self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
-        self.rows: list[tuple[float, ...]] = []
-        self.stop_event = threading.Event()
-        self.telemetry = telemetry
-        self._offset_now = 0.0  # latest peer-minus-own clock offset estimate (s)
-        self._raw_latency: list[float] = []  # before the first clock estimate (s)
+        self._rows: list[tuple[float, ...]] = []
+        self._raw_latency: list[float] = []  # arrival - release (s), before the first clock estimate
+        self._chunk_rows = max(1, round(settings.chunk_s * settings.rate_hz / settings.trace_decimation))
+        # hand-over points
+        self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
+        self._snapshot_wanted = threading.Event()
+        self._snapshot: LiveSnapshot | None = None
+        self._offset: float | None = None
+        # supervisor's
+        self.net: StationTransport | None = None
+        self.writer: ChunkedTraceWriter | None = None
+        self.trace_write_errors = 0
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.proc = psutil.Process()
-        self.exit_reason = "running"
 
     # time ---------------------------------------------------------------------------------
     def clock(self) -> float:
         """Station time (s): monotonic clock plus injected offset, minus the agreed origin."""
         return time.perf_counter() + self.offset - self.t_origin
 
-    # tick ---------------------------------------------------------------------------------
+    # tick thread --------------------------------------------------------------------------
     def _tick(self, k: int, deadline: float) -> None:
         t = deadline  # the ticker runs on station time already
         if self.settings.duration and t >= self.settings.duration:
@@ -322,68 +236,90 @@ class StationDaemon:
             # on after the other has gone (which would record a spurious peer_dead hold).
             self.request_stop("duration")
             return
-        station = self.station
-        msgs: list[StateMsg] = []
-        admit = station.coupling.admit
-        offset = self._offset_now
-        for t_arr, payload in self.inbox.drain():
-            msg = admit(payload)  # decoded and checked; rejections counted
-            if msg is None:
-                continue
-            lat = t_arr - (msg.t_release - offset)
-            if self._have_offset:
-                self.latency.add(lat * 1e6)
-                self.added.add((t - (msg.t_release - offset)) * 1e6)
-            elif len(self._raw_latency) < 100_000:
-                self._raw_latency.append(lat)
-            msgs.append(msg)
-        out = station.step(t, msgs)
-        if out:
+        net = self.net
+        assert net is not None
+        arrived = net.drain()
+        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+        offset = self._offset
+        if offset is not None and self._raw_latency:
+            self._promote_raw_latency(offset)
+        for index, t_release in record.accepted:  # only samples the link took as new are timed
+            lat = arrived[index][0] - t_release
+            if offset is None:
+                if len(self._raw_latency) < 100_000:
+                    self._raw_latency.append(lat)
+            else:
+                self.latency.add((lat + offset) * 1e6)
+                self.added.add((t - (t_release - offset)) * 1e6)
+        if record.outbox:
             # Stamp the release when the sample really goes to the network (after this tick's
             # step), so one-way latency is the network's and the emulated delay error includes
             # what the sender's own tick adds.
-            put = self.publisher.put
+            publish = net.publish
             now = self.clock()
-            configured = station.coupling.last_configured_delays
-            for m, d in zip(out, configured, strict=True):
+            for m, d in zip(record.outbox, record.configured_delays, strict=True):
                 released = max(now, m.t_sample)
-                put(encode_state(make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq)))
+                publish(encode_state(make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq)))
                 self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
         if k % self.settings.trace_decimation == 0:
-            self.rows.append(station.row)
+            rows = self._rows
+            rows.append(record.row)
             if self.telemetry is not None:
-                self.telemetry.append(station.row)
+                self.telemetry.append(record.row)
+            if len(rows) >= self._chunk_rows:
+                self._chunks.put(rows)
+                self._rows = []
+        if self._snapshot_wanted.is_set():
+            self._snapshot_wanted.clear()
+            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), self.station.coupling.link.stats(),
+                                          MODE_NAMES[self.station.coupling.mode])  # fmt: skip
+
+    def _promote_raw_latency(self, offset: float) -> None:
+        for lat in self._raw_latency:
+            self.latency.add((lat + offset) * 1e6)
+        self._raw_latency = []
 
     # lifecycle ----------------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
-        if not self.stop_event.is_set():
-            self.exit_reason = reason
-            self.stop_event.set()
+        """Stop the run (any thread); the first reason given is the one reported."""
+        with self._stop_lock:
+            if not self.stop_event.is_set():
+                self.exit_reason = reason
+                self.stop_event.set()
 
-    async def run(self) -> dict[str, Any]:
+    def live_snapshot(self) -> LiveSnapshot | None:
+        """The tick thread's latest snapshot (any thread), and ask it for a fresh one."""
+        self._snapshot_wanted.set()
+        return self._snapshot
+
+    @property
+    def exit_code(self) -> int:
+        """0 for a clean stop (duration or a signal), 1 when anything failed on the way."""
+        clean = self.exit_reason in ("duration", "SIGINT", "SIGTERM")
+        return EXIT_OK if clean and not self.failures else EXIT_FAILED
+
+    def _startup(self, stack: contextlib.ExitStack) -> TickerThread:
+        """Open everything (each registered on ``stack``, closed in reverse) and start the tick.
+
+        Raises :class:`StartupError` (or ``OSError``) when something cannot be opened.
+        """
         s = self.settings
         sys.setswitchinterval(s.switch_interval_us * 1e-6)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, sig.name)
-        self.transport = Transport(self.transport_config)
-        self.transport.open()
-        session = self.transport.session
-        name = self.transport_config.session
-        self.publisher = self.transport.publisher(state_key(name, self.side))
-        self.inbox = StampedInbox(session, state_key(name, self.peer), self.clock, s.inbox_capacity)
-        self.token = self.transport.declare_token(liveliness_key(name, self.side))
-        self.peer_alive = self.transport.watch_liveliness(liveliness_key(name, self.peer))
-        watch_task = asyncio.create_task(self._watch_peer())  # liveliness -> coupling (2nd dead-peer signal)
-        self.clock_sync = ClockSync(session, self.side, name, self.clock, epoch=self.epoch, rate_hz=s.clock_sync_hz)
-        self._have_offset = False
-        writer = None
+            stack.callback(loop.remove_signal_handler, sig)
+        if self.telemetry is not None:
+            stack.callback(self.telemetry.close)
         if s.out:
-            out = Path(s.out)
-            out.mkdir(parents=True, exist_ok=True)
-            writer = ChunkedTraceWriter(out / f"{self.side}.npz", self.station.schema, meta={"t_origin": self.t_origin})
+            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema, meta={"t_origin": self.t_origin})
+        net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
+                               epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity)  # fmt: skip
+        stack.callback(net.close)
+        net.open()
+        self.net = net
         gc.collect()
-        gc.freeze()  # FIELD_NOTES: a full collection costs 9-15 ms with zenoh/rerun/numpy loaded
+        gc.freeze()  # a full collection costs 9-15 ms with zenoh/rerun/numpy loaded (docs/BENCHMARKS.md)
         ticker = Ticker(self.period, spin_s=s.spin_us * 1e-6, clock=self.clock)
         # The remote's grid is shifted by half a period: a sample published at a tick arrives
         # ~0.3 ms later and is used at the peer's next tick, half a period on, not a whole one.
@@ -391,110 +327,120 @@ class StationDaemon:
         now = self.clock()  # negative until the agreed origin: tick 0 is due at t = phase
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
         thread = TickerThread(ticker, self._tick, self.stop_event, self.tick_stats, name="tick", daemon=True)
-        rss_start = self.proc.memory_info().rss / 2**20
-        self.rss_mb = {"rss_start": rss_start, "rss_end": rss_start, "rss_max": rss_start}
+        rss = self.proc.memory_info().rss / 2**20
+        self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
         thread.start()
+        stack.callback(self._stop_tick, thread)
+        return thread
+
+    def _stop_tick(self, thread: TickerThread) -> None:
+        self.stop_event.set()
+        thread.join(timeout=5.0)
+        if thread.is_alive():
+            self.failures.append("the tick thread did not stop within 5 s")
+
+    async def _main_loop(self, thread: TickerThread) -> None:
+        """Supervise until the run stops: clock offset for the tick, trace chunks, telemetry."""
+        s = self.settings
+        loop = asyncio.get_running_loop()
+        net = self.net
+        assert net is not None
+        next_stats = time.perf_counter() + s.chunk_s
+        while not self.stop_event.is_set():
+            await asyncio.sleep(0.05)
+            est = net.clock_estimate()
+            if est is not None:
+                self._offset = est[0]
+            if s.duration and self.clock() >= s.duration + 1.0:  # the tick should have stopped it
+                self.request_stop("duration")
+            if not thread.is_alive():
+                break
+            while not self._chunks.empty():
+                await loop.run_in_executor(None, self._write_rows, self._chunks.get())
+            if time.perf_counter() >= next_stats:
+                next_stats += s.chunk_s
+                self._sample_rss()
+                snap = self.live_snapshot()
+                if self.telemetry is not None and snap is not None:
+                    self.telemetry.append_stats(snap.t, snap.as_stats())
+
+    def _shutdown(self, thread: TickerThread) -> None:
+        """After the tick thread ended: its error, the last rows, the trace file."""
+        self._stop_tick(thread)
+        if thread.error is not None:
+            self.failures.append(f"the tick thread died: {type(thread.error).__name__}: {thread.error}")
+            self.tracebacks.append(thread.traceback)
+            if self.exit_reason in ("running", "duration"):
+                self.exit_reason = "tick thread died"
+        while not self._chunks.empty():
+            self._write_rows(self._chunks.get())
+        self._write_rows(self._rows)
+        self._rows = []
+        if self.writer is not None:
+            try:
+                self.writer.finalise()
+            except OSError as exc:
+                self.failures.append(f"cannot finish the trace {self.writer.base}: {exc.strerror or exc}")
+
+    async def run(self) -> dict[str, Any]:
+        """Start, supervise, stop; returns the summary (``exit_code`` inside).
+
+        Raises :class:`StartupError` or ``OSError`` when it cannot start (nothing is left
+        open). Runtime failures do not raise: they are in ``failures`` and the exit code.
+        """
         cpu_start = self.proc.cpu_times()
         wall_start = time.perf_counter()
-        last_chunk = time.perf_counter()
-        try:
-            while not self.stop_event.is_set():
-                await asyncio.sleep(0.05)
-                now = self.clock()
-                est = self.clock_sync.estimate()
-                if est is not None:
-                    self._offset_now = est[0]
-                    if not self._have_offset:
-                        self._promote_raw_latency(est[0])
-                        self._have_offset = True
-                if s.duration and now >= s.duration:
-                    self.request_stop("duration")
-                if not thread.is_alive():
-                    self.request_stop(f"tick thread ended: {thread.error!r}")
-                if time.perf_counter() - last_chunk >= s.chunk_s:
-                    last_chunk = time.perf_counter()
-                    self._sample_rss()
-                    if writer is not None:
-                        rows, self.rows = self.rows, []
-                        await loop.run_in_executor(None, self._write_chunk, writer, rows)
-                    else:
-                        self.rows = self.rows[-10_000:]
-                    if self.telemetry is not None:
-                        self.telemetry.append_stats(now, self._live_stats())
-        finally:
-            self.stop_event.set()
-            watch_task.cancel()
-            thread.join(timeout=2.0)
-            cpu_end = self.proc.cpu_times()
-            wall = time.perf_counter() - wall_start
-            self._sample_rss()
-            summary = self.summary(cpu_percent=100.0 * ((cpu_end.user + cpu_end.system) - (cpu_start.user + cpu_start.system)) / max(wall, 1e-9))
-            if writer is not None:
-                self._write_chunk(writer, self.rows)
-                self.rows = []
-                writer.finalise()
-                (Path(s.out) / f"{self.side}.summary.json").write_text(json.dumps(summary, indent=2))
-            self.clock_sync.close()
-            self.inbox.close()
-            self.token.undeclare()
-            if self.telemetry is not None:
-                self.telemetry.close()
-            self.transport.close()
+        with contextlib.ExitStack() as stack:
+            thread = self._startup(stack)
+            try:
+                await self._main_loop(thread)
+            finally:
+                self._shutdown(thread)
+        cpu_end = self.proc.cpu_times()
+        wall = time.perf_counter() - wall_start
+        self._sample_rss()
+        cpu = 100.0 * ((cpu_end.user + cpu_end.system) - (cpu_start.user + cpu_start.system)) / max(wall, 1e-9)
+        summary = self.summary(cpu_percent=cpu)
+        if self.settings.out:
+            path = Path(self.settings.out) / f"{self.side}.summary.json"
+            try:
+                path.write_text(json.dumps(summary, indent=2))
+            except OSError as exc:
+                self.failures.append(f"cannot write {path}: {exc.strerror or exc}")
+                summary = summary | {"exit_code": self.exit_code, "failures": list(self.failures)}
         return summary
-
-    async def _watch_peer(self, period: float = 0.005) -> None:
-        """Poll the peer's liveliness token (asyncio loop, not the tick) into ``coupling.peer_alive``.
-
-        Only a token that was seen and then vanished counts as a dead peer: before the first
-        sighting the watchdog on message arrival decides alone (a network or access rule that
-        hides tokens must not keep the stations from coupling).
-        """
-        coupling = self.station.coupling
-        seen = False
-        while not self.stop_event.is_set():
-            alive = self.peer_alive.alive
-            seen = seen or alive
-            coupling.peer_alive = alive or not seen
-            await asyncio.sleep(period)
 
     def _sample_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20
         self.rss_mb["rss_end"] = rss
         self.rss_mb["rss_max"] = max(self.rss_mb["rss_max"], rss)
 
-    def _promote_raw_latency(self, offset: float) -> None:
-        for lat in self._raw_latency:
-            self.latency.add((lat + offset) * 1e6)
-        self._raw_latency = []
-
-    def _write_chunk(self, writer: ChunkedTraceWriter, rows: list[tuple[float, ...]]) -> None:
-        if not rows:
+    def _write_rows(self, rows: list[tuple[float, ...]]) -> None:
+        """One trace chunk (main loop or its executor); a failed write is counted, control goes on."""
+        if not rows or self.writer is None:
             return
-        arrays = rows_to_arrays(self.station.schema, rows)
+        arrays = rows_to_arrays(self.schema, rows)
         arrays["t_scenario"] = arrays["t"].copy()
         arrays["t"] = arrays["t"] + self.t_origin
-        writer.write_arrays(arrays)
-
-    def _live_stats(self) -> dict[str, float]:
-        link = self.station.coupling.link
-        return {
-            "lateness_p99_us": float(self.tick_stats.summary()["lateness_us"]["p99"] or 0.0),
-            "missed_ticks": float(self.tick_stats.missed_ticks),
-            "received": float(link.received),
-            "lost": float(link.lost),
-            "rejected": float(link.rejected),
-            "reordered": float(link.reordered),
-        }
+        try:
+            self.writer.write_arrays(arrays)
+        except OSError as exc:
+            self.trace_write_errors += 1
+            if self.trace_write_errors == 1:
+                self.failures.append(f"cannot write the trace under {self.writer.dir}: {exc.strerror or exc}")
 
     def summary(self, *, cpu_percent: float) -> dict[str, Any]:
-        """The per-station figures of ``summary.json`` (see tools/demo.py for the schema)."""
+        """The per-station figures of ``summary.json`` (after the tick thread ended)."""
         ticks = self.tick_stats.summary()
-        link = self.station.coupling.link.stats()
-        est = self.clock_sync.estimate()
         coupling = self.station.coupling.stats()
+        net = self.net
+        est = net.clock_estimate() if net is not None else None
+        counters = net.counters() if net is not None else {}
         return {
             "side": self.side,
             "exit_reason": self.exit_reason,
+            "exit_code": self.exit_code,
+            "failures": list(self.failures),
             "ticks": ticks["ticks"],
             "rate_hz": ticks["rate_hz"],
             # deadlines passed per second (run + skipped): the grid's own rate, drift-free by construction
@@ -502,22 +448,25 @@ class StationDaemon:
             "missed_ticks": ticks["missed_ticks"],
             "lateness_us": ticks["lateness_us"],
             "step_cost_us": ticks["step_cost_us"],
-            "link": link | {"inbox_overflow": self.inbox.overflow},
+            "link": coupling["link"] | {"inbox_overflow": counters.get("inbox_overflow", 0)},
             "transport_latency_us": percentiles_us(self.latency),
             "added_latency_us": percentiles_us(self.added),
             "emulated_delay_error_us": percentiles_us(self.delay_error),
             "clock_offset_us": {
                 "estimate": None if est is None else est[0] * 1e6,
                 "uncertainty": None if est is None else est[1] * 1e6,
-                "samples": self.clock_sync.samples,
+                "samples": counters.get("clock_samples", 0),
                 "meaning": "peer clock minus own clock",
             },
             "coupling": {k: v for k, v in coupling.items() if k != "link"},
             "egress": coupling["egress"],
+            "trace_write_errors": self.trace_write_errors,
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
             "epoch": self.epoch,
+            "session": self.session,
+            "scenario": self.scenario.name,
             "settings": asdict(self.settings),
         }
 
@@ -526,28 +475,48 @@ class StationDaemon:
 # Command line
 # ------------------------------------------------------------------------------------------
 
+#: Flags that set a :class:`StationSettings` field: (flag, field).
+SETTINGS_FLAGS = (
+    ("--rate", "rate_hz"),
+    ("--duration", "duration"),
+    ("--out", "out"),
+    ("--clock-offset", "clock_offset"),
+    ("--viewer", "viewer"),
+    ("--trace-decimation", "trace_decimation"),
+)
+
 
 def build_parser(side: str) -> argparse.ArgumentParser:
+    peer = "remote" if side == "local" else "local"
     parser = argparse.ArgumentParser(
         prog=f"teleop-{side}",
-        description=f"The {side} station daemon: runs its station at a fixed rate over Zenoh.",
+        description=f"The {side} station daemon: runs its station at a fixed rate over Zenoh, "
+        f"coupled to teleop-{peer}.",
+        epilog="Exit status: 0 clean stop, 1 a failure while running, 2 bad configuration or a "
+        "start-up error (one line on stderr; --debug adds the traceback). "
+        f"Example: teleop-{side} --scenario paper-law2 --duration 20 --out out/{side}",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument("--station-config", default=None, help="TOML file with a [station] table (overrides the scenario's)")
-    parser.add_argument("--rate", type=float, default=None, help="tick rate (Hz)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after S seconds of station time (0: until signalled)")
-    parser.add_argument("--out", default=None, help="directory for the trace and summary")
+    parser.add_argument("--rate", type=float, default=None, help="tick rate, 10-10000 Hz (scenario's [station], else 1000)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after S > 0 seconds of station time (default: until signalled)")
+    parser.add_argument("--out", default=None, help="directory for the trace and summary (created; must be writable)")
     parser.add_argument("--start-at", type=float, default=None, help="agreed start on the monotonic clock (s), set by teleop-demo")
     parser.add_argument("--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)")
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
-    parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace")
+    parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(parser)
     add_security_args(parser)
     return parser
 
 
 def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
-    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last)."""
+    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last).
+
+    Every value is validated (a flag's error names the flag); ``--out`` must be writable.
+    """
     settings = StationSettings.from_config(scenario.station, "station")
     if args.station_config:
         try:
@@ -556,39 +525,62 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
             raise ConfigError("", f"{args.station_config}: {exc}") from exc
         check_keys(doc, {"station"}, "")
         settings = StationSettings.from_config(get_table(doc, "station", ""), "station", settings)
-    flags = {
-        "rate_hz": args.rate,
-        "duration": args.duration,
-        "out": args.out,
-        "clock_offset": args.clock_offset,
-        "viewer": args.viewer,
-        "trace_decimation": args.trace_decimation,
-    }
-    return replace(settings, **{k: v for k, v in flags.items() if v is not None})
+    for flag, name in SETTINGS_FLAGS:
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is None:
+            continue
+        if name == "duration" and value <= 0:
+            raise UsageError(f"--duration must be > 0 s, got {value:g} (leave it out to run until signalled)")
+        try:
+            settings = StationSettings.from_config({name: value}, "", settings)
+        except ConfigError as exc:
+            raise UsageError(f"{flag} {exc.reason}") from exc
+    if settings.out:
+        writable_dir(settings.out, "--out")
+    return settings
 
 
-def main_for(side: str, argv: list[str] | None = None) -> int:
-    """Entry point of ``teleop-<side>``: exit 0 on a clean stop, 2 on a bad configuration."""
-    parser = build_parser(side)
-    args = parser.parse_args(argv)
-    try:
+def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
+    """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class).
+
+    Exit 0 on a clean stop, 1 on a failure while running, 2 on a bad configuration or a
+    start-up error (:mod:`shared.cli`).
+    """
+    prog = f"teleop-{side}"
+    debug = wants_debug(argv)
+    args = build_parser(side).parse_args(argv)
+    result: dict[str, Any] = {}
+
+    def body() -> int:
         scenario = load_scenario(args.scenario)
         settings = settings_from_args(args, scenario)
-        transport = transport_from_args(args, side)
+        config = transport_from_args(args, side)
         telemetry = None
         if settings.viewer != "none":
             from shared.telemetry import make_sink
 
-            telemetry = make_sink(side, transport.session, scenario, settings)
-    except (ConfigError, ValueError) as exc:
-        print(f"teleop-{side}: bad configuration: {exc}", file=sys.stderr)
-        return 2
-    daemon = StationDaemon(side, scenario, settings, transport, start_at=args.start_at, telemetry=telemetry)
-    summary = asyncio.run(daemon.run())
-    print(json.dumps({"side": side, "exit_reason": summary["exit_reason"], "ticks": summary["ticks"]}), flush=True)
+            try:
+                telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
+            except ValueError as exc:  # a bad --viewer value, named in the message
+                raise UsageError(str(exc)) from exc
+        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
+                               start_at=args.start_at, telemetry=telemetry)  # fmt: skip
+        summary = asyncio.run(daemon.run())
+        result.update(summary)
+        for line in daemon.failures:
+            fail_line(prog, line)
+        if debug:
+            for tb in daemon.tracebacks:
+                sys.stderr.write(tb)
+        return daemon.exit_code
+
+    code = run_command(prog, body, debug=debug)
+    if result:
+        print(json.dumps({"side": side, "exit_reason": result["exit_reason"], "ticks": result["ticks"],
+                          "exit_code": code}), flush=True)  # fmt: skip
+    sys.stdout.flush()
     sys.stderr.flush()
     # Everything is written and the session closed. Leave without interpreter finalisation:
     # a receiver thread still blocked inside Zenoh's recv() at that point aborts the process
     # ("FATAL: exception not rethrown"), which would turn a clean stop into exit code -6.
-    os._exit(0)
-
+    os._exit(code)

@@ -87,13 +87,12 @@ class Histogram:
                 return min(max(v, self.min), self.max)
         return self.max
 
-    def merge(self, other: Histogram) -> None:
-        """Add another histogram's counts into this one (same signedness)."""
-        self._pos += other._pos
-        if self._neg is not None and other._neg is not None:
-            self._neg += other._neg
-        self._zero += other._zero
-        self.count += other.count
-        for attr, pick in (("max", max), ("min", min)):
-            a, b = getattr(self, attr), getattr(other, attr)
-            setattr(self, attr, b if a is None else a if b is None else pick(a, b))
+    def copy(self) -> Histogram:
+        """An independent copy (the counts are copied): a snapshot another thread may read."""
+        out = Histogram.__new__(Histogram)
+        out.signed = self.signed
+        out._pos = self._pos.copy()
+        out._neg = None if self._neg is None else self._neg.copy()
+        out._zero, out.count, out.max, out.min = self._zero, self.count, self.max, self.min
+        out._log_low, out._scale = self._log_low, self._scale
+        return out

@@ -33,6 +33,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -47,8 +48,13 @@ class TickStats:
     """Per-tick lateness and step cost, and missed-tick counts.
 
     Samples go into two preallocated float64 rings of ``capacity`` entries (the most recent
-    ``capacity`` ticks are summarised); counters cover every tick. :meth:`record` is called
-    by the tick thread; :meth:`summary` may be called from another thread (it copies).
+    ``capacity`` ticks are kept for :meth:`recent`); percentiles come from whole-run
+    histograms; counters cover every tick.
+
+    Thread ownership: the thread that calls :meth:`record` (the tick thread) owns this object.
+    Another thread never reads it while that thread runs: the owner hands out
+    :meth:`snapshot` (an immutable copy) and anyone may summarise that. :meth:`summary` is for
+    the owner, or for anyone after the owner has ended.
     """
 
     __slots__ = ("capacity", "_late", "_cost", "_n", "missed_ticks", "_t_first", "_t_last", "_late_h", "_cost_h")
@@ -105,8 +111,13 @@ class TickStats:
         """Count ``n`` skipped deadlines."""
         self.missed_ticks += n
 
+    def snapshot(self) -> TickSnapshot:
+        """An immutable copy of the counters and histograms (owner thread only; ~5 us)."""
+        return TickSnapshot(self._n, self.missed_ticks, self._t_first, self._t_last, self.capacity,
+                            self._late_h.copy(), self._cost_h.copy())
+
     def summary(self) -> dict[str, Any]:
-        """Statistics so far, JSON-serialisable.
+        """Statistics so far, JSON-serialisable (owner thread, or after it ended).
 
         Returns:
             ``ticks``, ``missed_ticks``, ``elapsed_s`` (first to last tick),
@@ -115,19 +126,8 @@ class TickStats:
             p999, max}, ``step_cost_us`` {p50, p99, max}: percentiles over every tick of the
             run (histogram bins, ~2 %; the max is exact). Statistics are None before any tick.
         """
-        n = self._n
-        elapsed = self._t_last - self._t_first if n else 0.0
-        late, cost = self._late_h, self._cost_h
-        return {
-            "ticks": n,
-            "missed_ticks": self.missed_ticks,
-            "elapsed_s": elapsed,
-            "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
-            "samples": min(n, self.capacity),
-            "lateness_us": {"p50": late.percentile(50.0), "p99": late.percentile(99.0),
-                            "p999": late.percentile(99.9), "max": late.max},
-            "step_cost_us": {"p50": cost.percentile(50.0), "p99": cost.percentile(99.0), "max": cost.max},
-        }
+        return _summary(self._n, self.missed_ticks, self._t_first, self._t_last, self.capacity,
+                        self._late_h, self._cost_h)
 
     def recent(self) -> tuple[np.ndarray, np.ndarray]:
         """The last ``capacity`` ticks' lateness and step cost (s), oldest first (copies)."""
@@ -136,6 +136,42 @@ class TickStats:
             return self._late[:n].copy(), self._cost[:n].copy()
         i = n % cap
         return np.roll(self._late, -i).copy(), np.roll(self._cost, -i).copy()
+
+
+def _summary(n: int, missed: int, t_first: float, t_last: float, capacity: int,
+             late: Histogram, cost: Histogram) -> dict[str, Any]:
+    elapsed = t_last - t_first if n else 0.0
+    return {
+        "ticks": n,
+        "missed_ticks": missed,
+        "elapsed_s": elapsed,
+        "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
+        "samples": min(n, capacity),
+        "lateness_us": {"p50": late.percentile(50.0), "p99": late.percentile(99.0),
+                        "p999": late.percentile(99.9), "max": late.max},
+        "step_cost_us": {"p50": cost.percentile(50.0), "p99": cost.percentile(99.0), "max": cost.max},
+    }
+
+
+@dataclass(frozen=True)
+class TickSnapshot:
+    """:class:`TickStats` at one instant, owned by nobody: safe to read from any thread.
+
+    The histograms are private copies; nothing here changes after construction.
+    """
+
+    ticks: int
+    missed_ticks: int
+    t_first: float
+    t_last: float
+    capacity: int
+    lateness_hist: Histogram
+    step_cost_hist: Histogram
+
+    def summary(self) -> dict[str, Any]:
+        """The same figures as :meth:`TickStats.summary`, at the snapshot's instant."""
+        return _summary(self.ticks, self.missed_ticks, self.t_first, self.t_last, self.capacity,
+                        self.lateness_hist, self.step_cost_hist)
 
 
 class Ticker:
@@ -223,9 +259,9 @@ class TickerThread(threading.Thread):
 
     Attributes:
         ticker: its :class:`Ticker` (read ``t_start`` to map ``k`` to time).
-        error: the exception that ended the loop (the step raised), or None. The exception is
-            also re-raised in the thread (reported by ``threading.excepthook``) and ``stop``
-            is set.
+        error: the exception that ended the loop (the step raised), or None; ``stop`` is
+            then set. It is kept, not re-raised (no traceback on stderr): whoever joins the
+            thread reports it (``traceback`` holds the formatted traceback).
     """
 
     def __init__(self, ticker: Ticker, step: Callable[[int, float], None],
@@ -233,6 +269,7 @@ class TickerThread(threading.Thread):
         super().__init__(name=name, daemon=daemon)
         self.ticker = ticker
         self.error: BaseException | None = None
+        self.traceback = ""
         self._step = step
         self._stop_event = stop
         self._stats = stats
@@ -241,9 +278,11 @@ class TickerThread(threading.Thread):
         try:
             _tick_loop(self.ticker, self._step, self._stop_event, self._stats)
         except BaseException as exc:
+            import traceback
+
             self.error = exc
+            self.traceback = traceback.format_exc()
             self._stop_event.set()
-            raise
 
 
 def _tick_loop(ticker: Ticker, step: Callable[[int, float], None], stop: threading.Event,
@@ -369,7 +408,9 @@ class ProbeThread:
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
-        """The summary so far (may be called while running)."""
+        """The summary, after :meth:`stop` (the probe thread owns its stats while it runs)."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("the probe is running: call stop() first")
         out = self.stats.summary()
         out.update(period_s=self.period_s, spin_s=self.spin_s)
         return out

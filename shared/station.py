@@ -3,8 +3,12 @@
 A station owns a plant (its arm's physics), a law and a :class:`PeerCoupling`. Per tick,
 :meth:`Station.step` books what arrived, brings the plant to time ``t`` after missed ticks,
 advances the coupling state machine, computes the torques (law blended with the safe hold,
-plus the side's own extra torque: the operator on the local side), steps the plant, records
-the trace row and returns what the egress line releases. Subclasses say what differs:
+plus the side's own extra torque: the operator on the local side), steps the plant and
+returns one immutable :class:`TickRecord`: what the egress line releases (with the delay
+drawn for each), the trace row, and which received samples were accepted as new. That
+record is the station's only door: a daemon or simulator reads nothing else of it while it
+runs (the counters, :meth:`PeerCoupling.stats`, belong to whoever calls ``step``).
+Subclasses say what differs:
 their side, plant, extra torque and trace row (:mod:`local_station.station`,
 :mod:`remote_station.station`).
 """
@@ -12,8 +16,8 @@ their side, plant, extra torque and trace row (:mod:`local_station.station`,
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
-from typing import Any, ClassVar, Protocol
+from collections.abc import Sequence
+from typing import Any, ClassVar, NamedTuple, Protocol
 
 from shared.arm import ArmParams, Vec2, integrate
 from shared.control import Law, LawOutput, hold_torque, saturate
@@ -24,6 +28,25 @@ from shared.wire import StateMsg
 
 MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
 ZERO: Vec2 = (0.0, 0.0)
+
+
+class TickRecord(NamedTuple):
+    """What one :meth:`Station.step` did, for the caller to act on (immutable; a named tuple
+    because one is built every tick and costs a third of a frozen dataclass).
+
+    Attributes:
+        outbox: the states to publish now (released by the egress delay line).
+        configured_delays: for each of ``outbox``, the emulated delay the channel drew (s).
+        row: this tick's trace row, laid out by the station's ``schema``.
+        accepted: ``(index into the inbox, t_release)`` of each received sample the link
+            accepted as new (a replay, duplicate, stale or rejected message is not here: it
+            was counted, and must not be timed).
+    """
+
+    outbox: tuple[StateMsg, ...]
+    configured_delays: tuple[float, ...]
+    row: tuple[float, ...]
+    accepted: tuple[tuple[int, float], ...]
 
 
 def blend(alpha: float, law: Vec2, hold: Vec2) -> Vec2:
@@ -130,7 +153,6 @@ class Station:
         self.dt = dt
         self.plant: Plant = self._make_plant()
         self.t_last: float | None = None
-        self.row: tuple[float, ...] = ()
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, *, epoch: int, dt: float | None = None) -> Any:
@@ -191,15 +213,20 @@ class Station:
                 self.coupling.fault()
                 break
 
-    def step(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[StateMsg]:
-        """One tick at time t (s): returns the states to publish now.
+    def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True) -> TickRecord:
+        """One tick at time t (s).
+
+        Args:
+            t: station time (s).
+            inbox: what arrived since the last tick: wire payloads (bytes) or decoded states.
+            peer_alive: False once the peer's liveliness token has vanished (hold at once).
 
         After missed ticks (``t`` more than one period after the last call) the arm is first
         brought to time ``t`` (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps in all), so the
         state sampled, traced and sent at ``t`` is the arm's state at ``t``.
         """
         c = self.coupling
-        c.receive(t, inbox)
+        accepted = c.receive(t, inbox)
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
         if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)
             t_last = self.t_last
@@ -208,10 +235,11 @@ class Station:
         self.t_last = t
         plant = self.plant
         q, dq = plant.q, plant.dq
-        alpha = c.update(t, q, dq)
+        alpha = c.update(t, q, dq, peer_alive=peer_alive)
         tau, out, e, alpha, extra, target, w = self._forces(t, q, dq, alpha)
         plant.step((tau[0] + extra[0] + w[0], tau[1] + extra[1] + w[1]), self.dt)
         if plant_failed(plant):  # the plant blew up: hold
             c.fault()
-        self.row = self._row(t, q, dq, e, tau, out, extra, target, w, alpha)
-        return c.send(t, q, dq)
+        row = self._row(t, q, dq, e, tau, out, extra, target, w, alpha)
+        outbox, delays = c.send(t, q, dq)
+        return TickRecord(outbox, delays, row, tuple(accepted))

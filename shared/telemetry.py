@@ -135,16 +135,6 @@ class Scenario(Protocol):
 #: own store is bounded by ``--viewer spawn=LIMIT``). tools/bench_viewer.py measures both.
 SPAWN_SERVER_MEMORY_LIMIT = "200MB"
 
-def station_schemas() -> tuple[Schema, Schema]:
-    """(LOCAL_SCHEMA, REMOTE_SCHEMA) of the two stations (imported lazily: the stations import
-    the core, not the other way round)."""
-    import importlib
-
-    local = importlib.import_module("local_station.station").LOCAL_SCHEMA
-    remote = importlib.import_module("remote_station.station").REMOTE_SCHEMA
-    return local, remote
-
-
 # Colours (RGB): the paper's figures use one colour per station.
 COLORS: dict[str, tuple[int, int, int]] = {
     "local": (31, 119, 180),
@@ -1107,12 +1097,13 @@ class RerunSink(_BufferedSink):
         session: str,
         scenario: Scenario,
         *,
+        schema: Schema,
         viewer: ViewerSpec,
         out_dir: str | os.PathLike[str] | None = None,
         **kwargs: Any,
     ) -> RerunSink:
-        """The sink of one station of a scenario: its schema, arm, wall, scene origin, blueprint."""
-        return cls(side, session, viewer=viewer, out_dir=out_dir, **_scenario_kwargs(side, scenario), **kwargs)
+        """The sink of one station of a scenario (``schema``: the station's row schema)."""
+        return cls(side, session, viewer=viewer, out_dir=out_dir, **_scenario_kwargs(side, scenario, schema), **kwargs)
 
     @property
     def path(self) -> Path | None:
@@ -1151,11 +1142,11 @@ class RerunSink(_BufferedSink):
             rec.disconnect()
 
 
-def _scenario_kwargs(side: str, scenario: Scenario) -> dict[str, Any]:
+def _scenario_kwargs(side: str, scenario: Scenario, schema: Schema) -> dict[str, Any]:
     _check_side(side)
     params = scenario.local if side == "local" else scenario.remote
     return {
-        "schema": station_schemas()[0 if side == "local" else 1],
+        "schema": schema,
         "arm": params.arm,
         "wall_x": scenario.wall.x if scenario.wall is not None and side == "remote" else None,
         "origin": scene_origin(side, scenario.local.arm, scenario.remote.arm),
@@ -1283,12 +1274,13 @@ class ProcessSink(_BufferedSink):
         session: str,
         scenario: Scenario,
         *,
+        schema: Schema,
         viewer: ViewerSpec,
         out_dir: str | os.PathLike[str] | None = None,
         **kwargs: Any,
     ) -> ProcessSink:
-        """The sink of one station of a scenario: its schema, arm, wall, scene origin, bounds."""
-        return cls(side, session, viewer=viewer, out_dir=out_dir, **_scenario_kwargs(side, scenario), **kwargs)
+        """The sink of one station of a scenario (``schema``: the station's row schema)."""
+        return cls(side, session, viewer=viewer, out_dir=out_dir, **_scenario_kwargs(side, scenario, schema), **kwargs)
 
     @property
     def path(self) -> Path | None:
@@ -1431,12 +1423,13 @@ def _worker_main() -> int:
 TraceLike = Mapping[str, np.ndarray] | tuple[Mapping[str, np.ndarray], Mapping[str, np.ndarray]]
 
 
-def split_trace(trace: TraceLike) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def split_trace(trace: TraceLike, schemas: tuple[Schema, Schema]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """The (local, remote) station views of a merged trace (``tools.sim.simulate``), or the
-    pair itself (``local.npz``, ``remote.npz`` of a demo), keyed by each station's schema.
+    pair itself (``local.npz``, ``remote.npz`` of a demo), keyed by each station's schema
+    (``schemas``: the local and remote row schemas).
     A daemon's trace has ``t_scenario`` (station time from the agreed start, what its live
     sink logged) beside ``t`` (its monotonic clock); ``t_scenario`` is used when present."""
-    local_schema, remote_schema = station_schemas()
+    local_schema, remote_schema = schemas
     if isinstance(trace, tuple):
         local, remote = trace
     else:
@@ -1470,6 +1463,7 @@ def record_trace(
     *,
     session: str,
     scenario: Scenario,
+    schemas: tuple[Schema, Schema],
     viewer: ViewerSpec | None = None,
     draw_hz: float = 30.0,
     chunk_rows: int = 5000,
@@ -1483,6 +1477,7 @@ def record_trace(
         path: the ``.rrd`` file to write (parents created).
         session: session name (recording id, :func:`recording_id_for`).
         scenario: for the arms, the wall and the scene layout.
+        schemas: the (local, remote) stations' row schemas.
         viewer: also stream to a viewer (``spawn`` or ``connect``); ``save``/``none``/None: file only.
         draw_hz: scene frames per second.
         chunk_rows: rows per record batch.
@@ -1490,12 +1485,12 @@ def record_trace(
     Returns:
         The path written.
     """
-    local_schema, remote_schema = station_schemas()
+    local_schema, remote_schema = schemas
     disable_analytics()
     r = _rr()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    local, remote = split_trace(trace)
+    local, remote = split_trace(trace, schemas)
     blueprint = scenario_blueprint(scenario)
     rec = r.RecordingStream(APPLICATION_ID, recording_id=recording_id_for(session), send_properties=True)
     sinks: list[Any] = [r.FileSink(str(out))]
@@ -1611,10 +1606,11 @@ def summarize_recording(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def make_sink(
-    side: str, session: str, scenario: Scenario, settings: Any, *, isolate: bool = True
+    side: str, session: str, scenario: Scenario, settings: Any, *, schema: Schema, isolate: bool = True
 ) -> RerunSink | ProcessSink | None:
     """The daemon's sink: ``settings.viewer`` (a ``--viewer`` string) and ``settings.out`` (the
-    run directory, "" for none) of a station's settings; None when telemetry is off.
+    run directory, "" for none) of a station's settings, for rows of ``schema`` (the
+    station's, handed over by the daemon); None when telemetry is off.
     ``isolate`` (default): a :class:`ProcessSink`, rerun in a worker process; else in-process.
 
     Raises:
@@ -1625,7 +1621,7 @@ def make_sink(
         return None
     out = getattr(settings, "out", "") or None
     cls: type[RerunSink] | type[ProcessSink] = ProcessSink if isolate else RerunSink
-    sink = cls.for_scenario(side, session, scenario, viewer=spec, out_dir=out)
+    sink = cls.for_scenario(side, session, scenario, schema=schema, viewer=spec, out_dir=out)
     return sink if sink.enabled else None
 
 

@@ -54,6 +54,7 @@ __all__ = [
     "MemoryHub",
     "MemoryTransport",
     "Publisher",
+    "Subscriber",
     "Transport",
     "TransportClosedError",
     "TransportConfig",
@@ -540,6 +541,19 @@ class Inbox(Protocol):
 
 
 @runtime_checkable
+class Subscriber(Protocol):
+    """A blocking subscription, for a receiver thread of its own."""
+
+    key: str
+
+    def recv(self) -> bytes:
+        """The next payload; blocks. Raises :class:`TransportClosedError` once closed."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
 class LivelinessWatch(Protocol):
     """Tracks the liveliness tokens matching a key expression (polled, no callbacks)."""
 
@@ -577,6 +591,8 @@ class TransportLike(Protocol):
     def publisher(self, key: str, *, priority: str = "real_time", express: bool = True) -> Publisher: ...
 
     def subscribe(self, key: str, capacity: int = 256) -> Inbox: ...
+
+    def subscriber(self, key: str, capacity: int = 256) -> Subscriber: ...
 
     def declare_token(self, key: str) -> Token: ...
 
@@ -661,6 +677,35 @@ class _ZenohInbox:
                 self._sub.undeclare()
             except zenoh.ZError:
                 pass
+
+
+class _ZenohSubscriber:
+    """A FIFO subscriber whose ``recv`` blocks (with the GIL released) until a sample comes."""
+
+    __slots__ = ("key", "_sub", "_closed")
+
+    def __init__(self, key: str, sub: Any) -> None:
+        self.key = key
+        self._sub = sub
+        self._closed = False
+
+    def recv(self) -> bytes:
+        put = zenoh.SampleKind.PUT
+        while True:
+            try:
+                sample = self._sub.recv()
+            except Exception as exc:  # undeclared, or the session closed: nothing more will come
+                raise TransportClosedError(f"recv on {self.key}: {exc}") from exc
+            if sample.kind == put:
+                return sample.payload.to_bytes()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self._sub.undeclare()
+            except Exception:  # a receiver blocked in recv() holds the handler ("Already borrowed"):
+                pass  # closing the session ends that recv; the process leaves with os._exit
 
 
 class _ZenohToken:
@@ -806,6 +851,13 @@ class Transport:
         self._owned.append(inbox)
         return inbox
 
+    def subscriber(self, key: str, capacity: int = 256) -> _ZenohSubscriber:
+        """Subscribe into a ``FifoChannel(capacity)`` read by a blocking ``recv`` (a receiver thread)."""
+        _check_capacity(capacity)
+        sub = _ZenohSubscriber(key, self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)))
+        self._owned.append(sub)
+        return sub
+
     # liveliness -----------------------------------------------------------------------------
     def declare_token(self, key: str) -> _ZenohToken:
         """Declare a liveliness token; it vanishes when undeclared or when the session dies."""
@@ -868,7 +920,7 @@ class MemoryHub:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._inboxes: list[_MemoryInbox] = []
+        self._inboxes: list[_MemoryInbox | _MemorySubscriber] = []
         self._tokens: dict[str, int] = {}
         self._members: dict[str, MemoryTransport] = {}
         self._ids = itertools.count(1)
@@ -877,7 +929,7 @@ class MemoryHub:
         with self._lock:
             targets = [ib for ib in self._inboxes if key_matches(ib.key, key)]
         for ib in targets:
-            ib._buf.append(payload)
+            ib._push(payload)
 
     def _alive_keys(self, pattern: str) -> frozenset[str]:
         with self._lock:
@@ -912,6 +964,9 @@ class _MemoryInbox:
         self._hub = hub
         self._closed = False
 
+    def _push(self, payload: bytes) -> None:
+        self._buf.append(payload)
+
     def drain(self) -> list[bytes]:
         out: list[bytes] = []
         buf = self._buf
@@ -926,6 +981,40 @@ class _MemoryInbox:
                 if self in self._hub._inboxes:
                     self._hub._inboxes.remove(self)
             self._buf.clear()
+
+
+class _MemorySubscriber:
+    """A bounded in-memory queue with a blocking ``recv`` (the oldest payload drops when full)."""
+
+    def __init__(self, key: str, capacity: int, hub: MemoryHub) -> None:
+        self.key = key
+        self.capacity = capacity
+        self._buf: deque[bytes] = deque(maxlen=capacity)
+        self._cond = threading.Condition()
+        self._hub = hub
+        self._closed = False
+
+    def _push(self, payload: bytes) -> None:
+        with self._cond:
+            self._buf.append(payload)
+            self._cond.notify()
+
+    def recv(self) -> bytes:
+        with self._cond:
+            while not self._buf:
+                if self._closed:
+                    raise TransportClosedError(f"recv on {self.key}: closed")
+                self._cond.wait()
+            return self._buf.popleft()
+
+    def close(self) -> None:
+        with self._hub._lock:
+            if self in self._hub._inboxes:
+                self._hub._inboxes.remove(self)
+        with self._cond:
+            self._closed = True
+            self._buf.clear()
+            self._cond.notify_all()
 
 
 class _MemoryToken:
@@ -1035,6 +1124,15 @@ class MemoryTransport:
             self._hub._inboxes.append(inbox)
         self._owned.append(inbox)
         return inbox
+
+    def subscriber(self, key: str, capacity: int = 256) -> _MemorySubscriber:
+        _check_capacity(capacity)
+        self._require_open()
+        sub = _MemorySubscriber(key, capacity, self._hub)
+        with self._hub._lock:
+            self._hub._inboxes.append(sub)
+        self._owned.append(sub)
+        return sub
 
     def declare_token(self, key: str) -> _MemoryToken:
         self._require_open()

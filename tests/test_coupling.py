@@ -34,7 +34,8 @@ def msg(seq: int, t: float, q: tuple[float, float] = (1.0, 1.0), *, epoch: int =
 
 
 def run(c: PeerCoupling, t0: float, t1: float, *, feed: bool = True, seq0: int = 0, epoch: int = 5,
-        q: tuple[float, float] | None = None, dq: tuple[float, float] | None = None) -> tuple[float, list[tuple[float, int, float]]]:
+        q: tuple[float, float] | None = None, dq: tuple[float, float] | None = None,
+        peer_alive: bool = True) -> tuple[float, list[tuple[float, int, float]]]:
     """Tick from t0 to t1 (excluded), one fresh peer sample a tick when ``feed``."""
     log = []
     k = 0
@@ -42,7 +43,7 @@ def run(c: PeerCoupling, t0: float, t1: float, *, feed: bool = True, seq0: int =
     while t < t1 - 1e-12:
         if feed:
             c.receive(t, [msg(seq0 + k + 1, t, epoch=epoch)])
-        alpha = c.update(t, q, dq)
+        alpha = c.update(t, q, dq, peer_alive=peer_alive)
         log.append((t, c.mode, alpha))
         k += 1
         t = t0 + k * DT
@@ -96,11 +97,9 @@ def test_new_session_holds_and_rearms() -> None:
 def test_peer_liveliness_lost_holds_at_once() -> None:
     c = coupling()
     t, _ = run(c, 0.0, 0.5)
-    c.peer_alive = False
-    _, log = run(c, t, t + 0.1)  # samples still arrive (in flight), the token is gone
+    _, log = run(c, t, t + 0.1, peer_alive=False)  # samples still arrive (in flight), the token is gone
     assert log[0][1] == HOLDING and all(m == HOLDING for _, m, _ in log)
     assert c.peer_deaths == 1 and c.hold_reasons["peer_dead"] == 1
-    c.peer_alive = True
     run(c, t + 0.1, t + 0.6, seq0=10_000)
     assert c.mode == COUPLED and c.peer_deaths == 1
 
@@ -222,15 +221,32 @@ def test_station_never_uses_stale_replayed_duplicate_or_reordered_samples(scenar
     assert c.link.rejected == 3 and c.peer_q == (1.1, 1.1)
 
 
+def test_tick_record_names_only_the_samples_accepted_as_new(scenario) -> None:  # noqa: ANN001
+    """The record's ``accepted`` lists (inbox index, t_release) of new samples only: a replay,
+    a duplicate, a late one, garbage are counted by the link and never listed (never timed)."""
+    st_ = remote_station(scenario)
+    seq = couple(st_)
+    t = (seq - 1) * DT
+    new = [msg(seq + i, t, (1.0, 1.2)) for i in range(3)]
+    inbox = [encode_state(new[0]), b"garbage", encode_state(new[0]), new[2], new[1]]
+    tick = st_.step(t, inbox)
+    assert tick.accepted == ((0, new[0].t_release), (3, new[2].t_release))
+    assert st_.coupling.link.duplicates == 1 and st_.coupling.link.reordered == 1
+    assert st_.coupling.link.rejected == 1
+    replayed = st_.step(t + DT, [encode_state(new[2]), encode_state(new[0])])
+    assert replayed.accepted == ()
+    assert isinstance(tick.outbox, tuple) and len(tick.configured_delays) == len(tick.outbox)
+
+
 def test_station_peer_position_jump_trips_the_velocity_limit(scenario) -> None:  # noqa: ANN001
     st_ = remote_station(scenario)
     c = st_.coupling
     seq = couple(st_)
     t = (seq - 1) * DT
-    st_.step(t, [msg(seq, t, (2.0, 1.2))])  # 1 rad in 1 ms: tens of rad/s
+    tick = st_.step(t, [msg(seq, t, (2.0, 1.2))])  # 1 rad in 1 ms: tens of rad/s
     assert abs(c.peer_dq[0]) > 10.0
     assert c.mode == HOLDING and c.hold_reasons["velocity"] == 1
-    tau = st_.row[7:9]
+    tau = tick.row[7:9]
     assert all(math.isfinite(x) and abs(x) <= 200.0 for x in tau)
 
 
@@ -262,8 +278,7 @@ def test_station_torque_always_within_limits(peer_qs: list[tuple[float, float]])
     for q in peer_qs:
         for _ in range(10):
             k += 1
-            station.step(k * DT, [msg(k, k * DT, q)])
-            tau = station.row[7:9]
+            tau = station.step(k * DT, [msg(k, k * DT, q)]).row[7:9]
             assert abs(tau[0]) <= limit[0] and abs(tau[1]) <= limit[1]
 
 
@@ -276,9 +291,9 @@ def test_after_missed_ticks_the_sampled_state_is_the_state_at_t(scenario) -> Non
     rows, sent = [], []
     ticks = [*range(0, 10_400), *range(10_410, 10_500)]  # 10 missed ticks at t = 10.4 s (operator active)
     for k in ticks:
-        out = station.step(k * DT, [])
-        rows.append(station.row)
-        sent.extend(out)
+        tick = station.step(k * DT, [])
+        rows.append(tick.row)
+        sent.extend(tick.outbox)
     t = [r[0] for r in rows]
     q = [r[1] for r in rows]
     dq = [r[3] for r in rows]

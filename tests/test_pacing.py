@@ -167,14 +167,16 @@ def test_thread_reports_step_error() -> None:
         if calls[0] == 3:
             raise RuntimeError("boom")
 
+    hooked: list[object] = []
     old_hook = threading.excepthook
-    threading.excepthook = lambda args: None  # keep the test output quiet
+    threading.excepthook = hooked.append  # the thread keeps its error: nothing reaches the hook
     try:
         th = run_ticker_thread(0.001, step, stop, TickStats(16), name="failing")
         th.join(timeout=5.0)
     finally:
         threading.excepthook = old_hook
     assert isinstance(th.error, RuntimeError) and stop.is_set()
+    assert "boom" in th.traceback and not hooked
 
 
 def test_real_thread_short_run() -> None:
@@ -205,9 +207,10 @@ def test_idle_probe_and_probe_thread() -> None:
     assert r["lateness_us"]["max"] < 1000.0  # missed deadlines are skipped, never queued
     with ProbeThread(0.001) as probe:
         threading.Event().wait(0.1)
-        running = probe.summary()
+        with pytest.raises(RuntimeError):  # the probe thread owns its stats while it runs
+            probe.summary()
     final = probe.summary()
-    assert final["ticks"] >= running["ticks"] >= 1
+    assert final["ticks"] >= 1
     assert 50 <= final["ticks"] + final["missed_ticks"] <= 200
     with pytest.raises(ValueError):
         idle_probe(-1.0)

@@ -26,6 +26,8 @@ from shared.telemetry import (
     verify_recording,
 )
 
+SCHEMAS = (LOCAL_SCHEMA, REMOTE_SCHEMA)
+
 FLUSH = 0.03
 
 
@@ -121,17 +123,16 @@ def live_run(tmp_path_factory):
     local = LocalStation.from_scenario(sc, epoch=1)
     remote = RemoteStation.from_scenario(sc, epoch=2)
     viewer = parse_viewer(f"save={out}")
-    sink_l = RerunSink.for_scenario("local", "test-live", sc, viewer=viewer, flush_interval=FLUSH)
-    sink_r = ProcessSink.for_scenario("remote", "test-live", sc, viewer=viewer, flush_interval=FLUSH)
+    sink_l = RerunSink.for_scenario("local", "test-live", sc, schema=LOCAL_SCHEMA, viewer=viewer, flush_interval=FLUSH)
+    sink_r = ProcessSink.for_scenario("remote", "test-live", sc, schema=REMOTE_SCHEMA, viewer=viewer, flush_interval=FLUSH)
     to_local, to_remote = [], []
     steps = int(round(2.0 / sc.dt))
     for k in range(steps):
         t = k * sc.dt
-        out_l = local.step(t, to_local)
-        out_r = remote.step(t, to_remote)
-        to_remote, to_local = out_l, out_r
-        sink_l.append(local.row)
-        sink_r.append(remote.row)
+        tick_l, tick_r = local.step(t, to_local), remote.step(t, to_remote)
+        to_remote, to_local = tick_l.outbox, tick_r.outbox
+        sink_l.append(tick_l.row)
+        sink_r.append(tick_r.row)
         if k % 100 == 0:
             stats = {"lateness_p99_us": 12.0, "received": float(k), "link": local.coupling.stats()["link"]}
             sink_l.append_stats(t, stats)
@@ -145,7 +146,7 @@ def live_run(tmp_path_factory):
     sink_r.close()
     sink_l.close()  # idempotent
     sink_r.close()
-    sink_l.append(local.row)  # after close: dropped, no error
+    sink_l.append(tick_l.row)  # after close: dropped, no error
     merged = merge_recordings([sink_l.path, sink_r.path], out / "recording.rrd")
     return {
         "out": out,
@@ -201,7 +202,7 @@ def sim_trace():
 
 def test_record_trace_of_a_sim_trace(sim_trace, tmp_path):
     sc = load_scenario("paper-law2")
-    path = record_trace(sim_trace, tmp_path / "sim.rrd", session="sim", scenario=sc)
+    path = record_trace(sim_trace, tmp_path / "sim.rrd", session="sim", scenario=sc, schemas=SCHEMAS)
     verify_recording(path)
     summary = summarize_recording(path)
     assert summary["recordings"] == [("teleop", recording_id_for("sim"))]
@@ -212,7 +213,7 @@ def test_record_trace_of_a_sim_trace(sim_trace, tmp_path):
 
 
 def test_record_trace_of_station_pair_and_replay(sim_trace, tmp_path):
-    local, remote = split_trace(sim_trace)
+    local, remote = split_trace(sim_trace, SCHEMAS)
     remote = {k: v[::2] for k, v in remote.items()}  # another time grid, as two real-time stations
     for view in (local, remote):  # a daemon's trace: t on its monotonic clock, t_scenario from the start
         view["t_scenario"] = view["t"]
@@ -236,7 +237,7 @@ def test_a_dead_worker_never_reaches_the_tick(tmp_path):
     said = []
     sc = load_scenario("paper-law2")
     viewer = parse_viewer(f"save={tmp_path}")
-    sink = ProcessSink.for_scenario("local", "dead", sc, viewer=viewer, python="/bin/false", warn=said.append)
+    sink = ProcessSink.for_scenario("local", "dead", sc, schema=LOCAL_SCHEMA, viewer=viewer, python="/bin/false", warn=said.append)
     import time
 
     time.sleep(0.2)  # the "worker" has exited
@@ -279,17 +280,17 @@ def test_connect_streams_both_stations_into_one_recording(tmp_path):
                 time.sleep(0.05)
         sc = load_scenario("paper-law2")
         viewer = parse_viewer(f"connect=127.0.0.1:{port}")
-        sinks = [RerunSink.for_scenario("local", "served", sc, viewer=viewer)]
-        sinks.append(ProcessSink.for_scenario("remote", "served", sc, viewer=viewer))
+        sinks = [RerunSink.for_scenario("local", "served", sc, schema=LOCAL_SCHEMA, viewer=viewer)]
+        sinks.append(ProcessSink.for_scenario("remote", "served", sc, schema=REMOTE_SCHEMA, viewer=viewer))
         local = LocalStation.from_scenario(sc, epoch=1)
         remote = RemoteStation.from_scenario(sc, epoch=2)
         to_local, to_remote = [], []
         for k in range(500):
             t = k * sc.dt
-            out_l, out_r = local.step(t, to_local), remote.step(t, to_remote)
-            to_remote, to_local = out_l, out_r
-            sinks[0].append(local.row)
-            sinks[1].append(remote.row)
+            tick_l, tick_r = local.step(t, to_local), remote.step(t, to_remote)
+            to_remote, to_local = tick_l.outbox, tick_r.outbox
+            sinks[0].append(tick_l.row)
+            sinks[1].append(tick_r.row)
         for sink in sinks:
             sink.close()
         time.sleep(0.5)
@@ -308,9 +309,9 @@ def test_inline_process_sink_and_its_backlog_limit(tmp_path):
     beyond max_backlog bytes rows are dropped and counted, never blocking the tick."""
     sc = load_scenario("paper-law2")
     row = (0.0,) * 22
-    ok = ProcessSink.for_scenario("local", "inline", sc, viewer=parse_viewer(f"save={tmp_path}/a"), inline=True)
+    ok = ProcessSink.for_scenario("local", "inline", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}/a"), inline=True)
     full = ProcessSink.for_scenario(
-        "local", "inline", sc, viewer=parse_viewer(f"save={tmp_path}/b"), inline=True, max_backlog=1
+        "local", "inline", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}/b"), inline=True, max_backlog=1
     )
     assert ok._thread is None and full._thread is None
     for k in range(1000):

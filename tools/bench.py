@@ -139,14 +139,14 @@ def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
     remote = RemoteStation.from_scenario(sc, epoch=2)
     dt = sc.dt
     clock = time.perf_counter_ns
-    to_local: list[Any] = []
-    to_remote: list[Any] = []
+    to_local: Any = ()
+    to_remote: Any = ()
     k = 0
     warm = int(round(1.0 / dt))  # past the start-up hold (the paper's 0.5 s delay), untimed
     for _ in range(warm):
         t = k * dt
-        out_l = local.step(t, to_local)
-        to_local = remote.step(t, to_remote)
+        out_l = local.step(t, to_local).outbox
+        to_local = remote.step(t, to_remote).outbox
         to_remote = out_l
         k += 1
     runs_l, runs_r = [], []
@@ -155,9 +155,9 @@ def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
         for _ in range(steps):
             t = k * dt
             t0 = clock()
-            out_l = local.step(t, to_local)
+            out_l = local.step(t, to_local).outbox
             t1 = clock()
-            to_local = remote.step(t, to_remote)
+            to_local = remote.step(t, to_remote).outbox
             t2 = clock()
             to_remote = out_l
             dl.append(max(0.0, (t1 - t0 - overhead_ns) / 1e3))

@@ -4,7 +4,7 @@
 
 Each run drives the local station of ``paper-law2`` (fed by the remote station, stepped
 outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`shared.pacing.Ticker`)
-and times, per tick, ``local.step`` plus ``sink.append(local.row)``. Modes:
+and times, per tick, ``local.step`` plus ``sink.append(tick.row)``. Modes:
 
 * ``off``: no sink;
 * ``thread``: :class:`shared.telemetry.RerunSink`, rerun in this process, its flusher
@@ -49,10 +49,10 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
     if mode != "off":
         spec = parse_viewer(viewer)
         if mode == "thread":
-            sink = RerunSink.for_scenario("local", "bench-telemetry", sc, viewer=spec, out_dir=out_dir)
+            sink = RerunSink.for_scenario("local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir)
         else:
             inline = mode == "inline"
-            sink = ProcessSink.for_scenario("local", "bench-telemetry", sc, viewer=spec, out_dir=out_dir, inline=inline)
+            sink = ProcessSink.for_scenario("local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir, inline=inline)
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
     n = int(seconds * 1000)
     cost = np.empty(n)
@@ -60,23 +60,23 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
     app = np.empty(n)
     ticker = Ticker(0.001)
     clock = time.perf_counter
-    to_local: list[Any] = []
-    to_remote: list[Any] = []
+    to_local: Any = ()
+    to_remote: Any = ()
     for i in range(n):
         k, deadline, wake = ticker.wait_next()
         t = k * 0.001
         t0 = clock()
-        out_l = local.step(t, to_local)
+        tick = local.step(t, to_local)
         if sink is not None:
             t1 = clock()
-            sink.append(local.row)
+            sink.append(tick.row)
             app[i] = clock() - t1
         else:
             app[i] = 0.0
         cost[i] = clock() - t0
         late[i] = wake - deadline
-        to_local = remote.step(t, to_remote)  # untimed: the peer
-        to_remote = out_l
+        to_local = remote.step(t, to_remote).outbox  # untimed: the peer
+        to_remote = tick.outbox
     flush = {}
     if sink is not None:
         sink.close()
@@ -99,7 +99,7 @@ def time_append(out_dir: Path) -> float:
 
     sc = load_scenario("paper-law2")
     viewer = parse_viewer("save")
-    sink = RerunSink.for_scenario("local", "bench-append", sc, viewer=viewer, out_dir=out_dir, flush_interval=1e9)
+    sink = RerunSink.for_scenario("local", "bench-append", sc, schema=LocalStation.schema, viewer=viewer, out_dir=out_dir, flush_interval=1e9)
     row = tuple(float(i) for i in range(22))
     n = 100_000
     best = min(timeit.repeat(lambda: sink.append(row), number=n, repeat=5)) / n

@@ -1,9 +1,15 @@
 """``teleop-demo``: both daemons as real processes on this host, over Zenoh on loopback.
 
 Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
-time, lets them run for the duration, stops them cleanly (SIGTERM if they overrun), and
-leaves in DIR: ``local.npz``, ``remote.npz`` (each station's own view, absolute station
-time in ``t``), ``summary.json`` and, with ``--viewer save``, ``recording.rrd``.
+time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in DIR:
+``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
+``summary.json``, the daemons' logs and, with ``--viewer save``, ``recording.rrd``.
+
+It fails fast and never mixes runs: when one daemon exits early (or with an error) the other
+is stopped at once and the demo exits 1 naming the daemon and its last error line; the
+output folder is emptied first (only one an earlier run made, or with ``--force``); each run
+has a session name of its own, and moves off the default port when it is taken, so it never
+couples with a stray daemon.
 """
 
 from __future__ import annotations
@@ -11,7 +17,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -20,6 +28,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, prepare_run_dir, run_command, wants_debug
+
+DEFAULT_PORT = 7447
+SIDES = ("local", "remote")
 
 SUMMARY_KEYS = (
     "ticks",
@@ -107,7 +120,7 @@ def collect_summary(out: Path) -> dict[str, Any]:
         if path.exists():
             full = json.loads(path.read_text())
             summary[side] = {k: full.get(k) for k in SUMMARY_KEYS} | {
-                k: full.get(k) for k in ("exit_reason", "coupling", "cpu_percent", "memory_mb")
+                k: full.get(k) for k in ("exit_reason", "exit_code", "failures", "coupling", "cpu_percent", "memory_mb")
             }
         else:
             summary[side] = {"error": f"{side} wrote no summary (see {side}.log)"}
@@ -153,9 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of station time (default 20)")
     p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
-    p.add_argument("--session", default="default", help="Zenoh key prefix teleop/NAME/... (default default)")
-    p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
-    p.add_argument("--port", type=int, default=7447, help="TCP port the remote (or the router) listens on (default 7447)")
+    p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
+    p.add_argument("--out", default="out/demo", help="output directory, emptied first if an earlier run made it (default out/demo)")
+    p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
+    p.add_argument("--port", type=int, default=None,
+                   help=f"TCP port the remote (or the router, on PORT+1) listens on (default {DEFAULT_PORT}, or a free one when taken)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     p.add_argument("--hosts", choices=("one", "two"), default="one",
                    help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns)")
     p.add_argument("--router", action="store_true", help="go through a teleop-router (in a third namespace with --hosts two)")
@@ -211,29 +227,161 @@ def start_router(endpoint: str, prefix: list[str]) -> subprocess.Popen[bytes]:
     return proc
 
 
+def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a listener could bind ``host:port`` now (SO_REUSEADDR, as Zenoh's listener)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    """A TCP port the kernel says is free on loopback now (and the next one too, for a router)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = int(sock.getsockname()[1])
+        if port < 65535 and port_is_free(port + 1):
+            return port
+    raise UsageError("no free TCP port on loopback")
+
+
+def resolve_network(args: argparse.Namespace, say: Any = None, *, default_port: int = DEFAULT_PORT,
+                    prog: str = "teleop-demo") -> None:
+    """Fill in ``args.session`` (a fresh name per run) and ``args.port`` (free, or refused).
+
+    An explicit ``--port`` that is taken is refused; the default one, when taken, is replaced
+    by a free port (said through ``say``). Namespaced runs (``--hosts two``) keep the port:
+    their listeners live in their own network namespaces.
+    """
+    if not getattr(args, "session", None):
+        args.session = f"{prog.removeprefix('teleop-')}-{secrets.token_hex(4)}"
+    explicit = getattr(args, "port", None) is not None
+    port = args.port if explicit else default_port
+    check_number(port, "--port", low=1, high=65534)
+    if args.hosts == "one":
+        needed = [port + 1] if args.router else [port]
+        if not all(port_is_free(p) for p in needed):
+            if explicit:
+                raise UsageError(f"--port {port}: address already in use on 127.0.0.1 (is another teleop-demo or "
+                                 "teleop-remote running? pick another --port, or leave it out to get a free one)")  # fmt: skip
+            port = free_port()
+            if say is not None:
+                say(f"{prog}: port {default_port} is in use (another teleop daemon?); using {port + 1 if args.router else port}")
+    args.port = port
+
+
+def last_error_line(log: Path) -> str:
+    """The last line of a daemon's log that says something (not its JSON result line)."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    for line in reversed(lines):
+        text = line.strip()
+        if text and not text.startswith("{"):
+            return text
+    return ""
+
+
+class PairWatch:
+    """Watches the daemons of a run and fails fast: one that ends early stops the others.
+
+    ``procs``: the processes by name; ``expected_end``: when they should stop by themselves
+    (monotonic s). Call :meth:`check` while waiting; :meth:`finish` at the end.
+    """
+
+    def __init__(self, procs: dict[str, subprocess.Popen[bytes]], expected_end: float, logs: dict[str, Path]) -> None:
+        self.procs = procs
+        self.expected_end = expected_end
+        self.logs = logs
+        self.failed: str | None = None
+        self.reason = ""
+
+    def check(self) -> bool:
+        """True while every daemon is running; on the first early or failed exit, stop the rest."""
+        if self.failed is not None:
+            return False
+        for name, proc in self.procs.items():
+            code = proc.poll()
+            if code is None:
+                continue
+            early = time.perf_counter() < self.expected_end - 1.0
+            if code != 0 or early:
+                self.failed = name
+                line = last_error_line(self.logs[name]) if name in self.logs else ""
+                what = f"exited with {code}" if code != 0 else "stopped early"
+                self.reason = f"the {name} daemon {what}" + (f": {line}" if line else "")
+                for other, p in self.procs.items():
+                    if other != name and p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                return False
+        return any(p.poll() is None for p in self.procs.values())
+
+    def wait(self, deadline: float, poll_s: float = 0.1) -> None:
+        """Wait until every daemon exited, one failed, or ``deadline`` (monotonic s) passed."""
+        while time.perf_counter() < deadline and self.check():
+            time.sleep(poll_s)
+
+    def finish(self, deadline: float) -> dict[str, int]:
+        """Stop what still runs (SIGTERM after ``deadline``, then SIGKILL); the exit codes."""
+        if self.failed is not None:
+            deadline = min(deadline, time.perf_counter())
+        return {name: stop_process(p, deadline) for name, p in self.procs.items()}
+
+
 def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
-             extra_remote: list[str] | None = None) -> tuple[int, dict[str, Any]]:
-    """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed."""
-    out = Path(args.out)
-    for old in ("local.summary.json", "remote.summary.json", "summary.json"):
-        (out / old).unlink(missing_ok=True)
+             extra_remote: list[str] | None = None, say: Any = None) -> tuple[int, dict[str, Any]]:
+    """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed.
+
+    Raises :class:`~shared.cli.UsageError` (or ``ConfigError``) before anything starts when
+    an argument is wrong.
+    """
+    check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
+    from shared.scenario import load_scenario
+    from shared.telemetry import parse_viewer
+
+    try:
+        parse_viewer(args.viewer)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
+    resolve_network(args, say)
+    out = prepare_run_dir(args.out, force=getattr(args, "force", False))
     with placement_for(args) as placement:
         local, remote, start_at = start_pair(args, extra_local=extra_local, extra_remote=extra_remote, placement=placement)
+        watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
+                          {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
         deadline = start_at + args.duration + 15.0
         try:
-            codes = {"local": stop_process(local, deadline), "remote": stop_process(remote, deadline)}
+            watch.wait(deadline)
+            codes = watch.finish(deadline)
         except KeyboardInterrupt:
             for proc in (local, remote):
                 proc.send_signal(signal.SIGINT)
-            codes = {"local": stop_process(local, time.perf_counter() + 5), "remote": stop_process(remote, time.perf_counter() + 5)}
+            codes = watch.finish(time.perf_counter() + 5)
+            watch.failed, watch.reason = watch.failed or "demo", watch.reason or "interrupted"
     summary = collect_summary(out)
-    summary["exit_codes"] = codes
-    summary["scenario"] = args.scenario
+    summary["exit_codes"] = {side: codes[side] for side in SIDES}
+    summary["scenario"] = scenario.name
+    summary["session"] = args.session
+    summary["port"] = args.port
     summary["duration_s"] = args.duration
     summary["hosts"] = args.hosts
     summary["router"] = bool(args.router)
+    ok = watch.failed is None and all(code == 0 for code in codes.values()) and all("error" not in summary[s] for s in SIDES)
+    if not ok and watch.failed is None:
+        bad = next(s for s in SIDES if codes[s] != 0 or "error" in summary[s])
+        line = last_error_line(out / f"{bad}.log")
+        watch.failed, watch.reason = bad, f"the {bad} daemon exited with {codes[bad]}" + (f": {line}" if line else "")
+    summary["ok"] = ok
+    if not ok:
+        summary["failed"] = {"daemon": watch.failed, "reason": watch.reason}
     if args.viewer.startswith("save"):
-        parts = [out / f"{side}.rrd" for side in ("local", "remote") if (out / f"{side}.rrd").exists()]
+        parts = [out / f"{side}.rrd" for side in SIDES if (out / f"{side}.rrd").exists()]
         if parts:
             from shared.telemetry import merge_recordings
 
@@ -241,19 +389,35 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
             merge_recordings(parts, target)
             summary["recording"] = str(target)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    ok = all(code == 0 for code in codes.values()) and all("error" not in summary[s] for s in ("local", "remote"))
-    return (0 if ok else 1), summary
+    return (EXIT_OK if ok else EXIT_FAILED), summary
+
+
+def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
+    """The files of a run that exist, for the closing line (only what is really there)."""
+    names = ["local.npz", "remote.npz", "local.chunks", "remote.chunks", "summary.json", "local.log", "remote.log"]
+    found = [n for n in names if (out / n).exists()]
+    if "recording" in summary and Path(summary["recording"]).exists():
+        found.append(str(Path(summary["recording"]).relative_to(out)) if Path(summary["recording"]).is_relative_to(out) else summary["recording"])
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    code, summary = run_demo(args)
-    print(f"teleop-demo: {args.scenario} for {args.duration:g} s, both daemons on this host (loopback)")
-    print(format_table(summary))
-    print(f"wrote {args.out}/local.npz, remote.npz, summary.json" + (", recording.rrd" if "recording" in summary else ""))
-    if code:
-        print(f"teleop-demo: a daemon failed (exit codes {summary['exit_codes']}); see {args.out}/*.log", file=sys.stderr)
-    return code
+
+    def body() -> int:
+        code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True))
+        where = {"one": "both daemons on this host (loopback)", "two": "the daemons in two network namespaces"}[args.hosts]
+        route = " through a router" if args.router else ""
+        print(f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {where}{route}, session {args.session}")
+        print(format_table(summary))
+        out = Path(args.out)
+        print(f"wrote in {out}/: " + ", ".join(written_files(out, summary)))
+        if code:
+            print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
+                  file=sys.stderr)  # fmt: skip
+        return code
+
+    return run_command("teleop-demo", body, debug=wants_debug(argv))
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from local_station.station import LOCAL_SCHEMA
+from remote_station.station import REMOTE_SCHEMA
 from shared.config import ConfigError
 from shared.scenario import load_scenario
 from shared.telemetry import (
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or directory / "replay.rrd"
     session = args.session or directory.resolve().name
-    record_trace(trace, out, session=session, scenario=scenario, viewer=viewer, draw_hz=args.draw_hz)
+    record_trace(trace, out, session=session, scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA), viewer=viewer, draw_hz=args.draw_hz)
     summary = summarize_recording(out)
     entities = summary["entities"]
     local = sum(1 for k in entities if k.startswith("/local/"))

@@ -42,6 +42,8 @@ import sys
 import time
 from pathlib import Path
 
+from local_station.station import LOCAL_SCHEMA
+from remote_station.station import REMOTE_SCHEMA
 from shared.scenario import load_scenario
 from shared.telemetry import disable_analytics, record_trace, rerun_executable
 
@@ -53,7 +55,7 @@ def make_recording(path: Path, scenario_name: str) -> Path:
 
     scenario = load_scenario(scenario_name)
     trace, _ = simulate(scenario)
-    return record_trace(trace, path, session=f"{scenario_name}-sim", scenario=scenario)
+    return record_trace(trace, path, session=f"{scenario_name}-sim", scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA))
 
 
 def capture(rrd: Path, png: Path, *, at: float, size: str, port: int, settle: float) -> None:

@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,16 +44,16 @@ def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict
     remote = RemoteStation.from_scenario(scenario, epoch=2)
     steps = int(round((duration if duration is not None else scenario.duration) / dt))
     rec_l, rec_r = TraceRecorder(local.schema), TraceRecorder(remote.schema)
-    to_remote: list[Any] = []
-    to_local: list[Any] = []
+    to_remote: Sequence[Any] = ()
+    to_local: Sequence[Any] = ()
     start = time.perf_counter()
     for k in range(steps):
         t = k * dt
-        out_l = local.step(t, to_local)
-        out_r = remote.step(t, to_remote)
-        to_remote, to_local = out_l, out_r
-        rec_l.append(local.row)
-        rec_r.append(remote.row)
+        tick_l = local.step(t, to_local)
+        tick_r = remote.step(t, to_remote)
+        to_remote, to_local = tick_l.outbox, tick_r.outbox
+        rec_l.append(tick_l.row)
+        rec_r.append(tick_r.row)
     elapsed = time.perf_counter() - start
     trace = merge_views(rec_l.arrays(), rec_r.arrays())
     factor = steps * dt / elapsed if elapsed > 0 else float("inf")

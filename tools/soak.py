@@ -54,7 +54,10 @@ import numpy as np
 
 from shared.config import ConfigError, check_keys, get_float, get_table
 from shared.scenario import SCENARIO_DIR, load_scenario
-from tools.demo import collect_summary, format_table, placement_for, start_pair, stop_process
+from shared.cli import UsageError, check_number, prepare_run_dir, run_command, wants_debug
+from tools.demo import PairWatch, collect_summary, format_table, placement_for, resolve_network, start_pair, stop_process
+
+DEFAULT_SOAK_PORT = 7650
 
 SIDES = ("local", "remote")
 PEER = {"local": "remote", "remote": "local"}
@@ -1055,15 +1058,13 @@ def run_soak(args: argparse.Namespace) -> int:
             print(f"teleop-soak: --hosts two unavailable: {reason}", file=sys.stderr)
             return 2
     decimation = args.trace_decimation or (1 if args.duration <= 120 else 10)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for old in ("local.summary.json", "remote.summary.json", "summary.json", "report.json", "report.md",
-                "probe.json", "probe.npz", "resources.csv"):
-        (out / old).unlink(missing_ok=True)
     demo_args = argparse.Namespace(
-        scenario=str(path), duration=args.duration, out=str(out), session=args.session, viewer="none",
+        scenario=str(path), duration=args.duration, out=args.out, session=args.session, viewer="none",
         port=args.port, hosts=args.hosts, router=False,
     )
+    resolve_network(demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak")
+    args.session, args.port = demo_args.session, demo_args.port
+    out = prepare_run_dir(args.out, force=args.force)
     extra = ["--trace-decimation", str(decimation)]
     import psutil
 
@@ -1071,6 +1072,7 @@ def run_soak(args: argparse.Namespace) -> int:
     interrupted = False
     resources: list[dict[str, float]] = []
     codes: dict[str, int] = {}
+    watch: PairWatch | None = None
     probe_proc = None
     started = time.time()
     start_at = None
@@ -1095,8 +1097,10 @@ def run_soak(args: argparse.Namespace) -> int:
             progress = Progress(args.duration, f"soak {profile}", sys.stdout.isatty())
             deadline = start_at + args.duration + GRACE_S
             next_sample = time.perf_counter() + 1.0
+            watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
+                              {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
             try:
-                while time.perf_counter() < deadline and (local.poll() is None or remote.poll() is None):
+                while time.perf_counter() < deadline and watch.check():
                     time.sleep(max(0.0, min(0.25, next_sample - time.perf_counter())))
                     now = time.perf_counter()
                     if now >= next_sample:
@@ -1115,6 +1119,10 @@ def run_soak(args: argparse.Namespace) -> int:
             stopped_at = time.perf_counter()
             end = stopped_at + (10.0 if interrupted else 0.0)
             codes = {"local": stop_process(local, end), "remote": stop_process(remote, end)}
+            if watch.failed is not None:  # fail fast: one daemon ended early, the other was stopped
+                print(f"teleop-soak: FAILED: {watch.reason} (see {out}/{watch.failed}.log)", file=sys.stderr)
+                if probe_proc.poll() is None:
+                    probe_proc.send_signal(signal.SIGTERM)
             probe_code = stop_process(probe_proc, time.perf_counter() + (5.0 if interrupted else 30.0))
             if probe_code != 0:
                 print(f"teleop-soak: probe process exited with {probe_code} (see {out}/probe.log)", file=sys.stderr)
@@ -1128,6 +1136,7 @@ def run_soak(args: argparse.Namespace) -> int:
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
     run = {"args": {k: v for k, v in vars(args).items() if not k.startswith("probe")}, "exit_codes": codes,
+           "failed": None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason},
            "decimation": decimation, "interrupted": interrupted, "started": started, "wall_s": wall,
            "commit": git_commit(), "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
     (out / "run.json").write_text(json.dumps(run, indent=2))
@@ -1300,8 +1309,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns)")
     p.add_argument("--out", default="out/soak", help="output directory (default out/soak)")
     p.add_argument("--thresholds", default=None, help="TOML file overriding scenarios/soak-thresholds.toml")
-    p.add_argument("--port", type=int, default=7650, help="TCP port the remote listens on (default 7650)")
-    p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default soak<PORT>)")
+    p.add_argument("--port", type=int, default=None,
+                   help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)")
+    p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
+    p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
+    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     p.add_argument("--trace-decimation", type=int, default=None,
                    help="keep every n-th tick in the traces (default 1 up to 120 s, else 10)")
     p.add_argument("--report-from", default=None, metavar="DIR",
@@ -1319,13 +1331,17 @@ def main(argv: list[str] | None = None) -> int:
         return probe_worker(args.probe_worker, args.probe_start_at, Path(args.probe_out))
     if args.report_from:
         return report_from(Path(args.report_from), args.thresholds)
-    if args.duration is None or args.duration <= 0:
-        parser.error("--duration S (> 0) is required")
-    if args.trace_decimation is not None and args.trace_decimation < 1:
-        parser.error("--trace-decimation must be >= 1")
-    args.session = args.session or f"soak{args.port}"
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    return run_soak(args)
+
+    def body() -> int:
+        if args.duration is None:
+            raise UsageError("--duration S (> 0) is required")
+        check_number(args.duration, "--duration", low=0.0, low_open=True)
+        if args.trace_decimation is not None:
+            check_number(args.trace_decimation, "--trace-decimation", low=1)
+        return run_soak(args)
+
+    return run_command("teleop-soak", body, debug=wants_debug(argv))
 
 
 if __name__ == "__main__":

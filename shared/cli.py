@@ -1,0 +1,124 @@
+"""What every command line of the project shares: one-line errors, exit codes, output folders.
+
+Exit codes (every ``teleop-*`` command):
+
+* 0: it did what was asked;
+* 1: it started and then failed (a daemon's tick thread died, a trace could not be written,
+  a station of the demo stopped early, a soak threshold broke);
+* 2: bad configuration or usage, or an operational error at start-up (a port in use, an
+  output folder that cannot be written): nothing was started;
+* 130: interrupted before it could finish.
+
+Errors are one line on stderr, ``PROG: what is wrong (what to do)``; ``--debug`` adds the
+traceback.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import sys
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+from shared.config import ConfigError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+RUN_MARKER = ".teleop-run"
+"""A file in every output folder a run prepared: the folder is the project's to clear."""
+
+
+class UsageError(Exception):
+    """A bad flag, a missing input or an operational start-up error: exit 2, one line."""
+
+
+def fail_line(prog: str, message: str) -> None:
+    """Print ``PROG: message`` on stderr (one line)."""
+    print(f"{prog}: {' '.join(str(message).split())}", file=sys.stderr, flush=True)
+
+
+def run_command(prog: str, body: Callable[[], int], *, debug: bool = False) -> int:
+    """Run a command's body and turn what it raises into one line and an exit code.
+
+    ``ConfigError`` -> "bad configuration", :class:`UsageError` and start-up errors -> their
+    line (both 2); ``OSError`` -> its text (2); ``KeyboardInterrupt`` -> 130; anything else
+    is a failure of the run (1) with a hint to use ``--debug``.
+    """
+    from shared.station_transport import StartupError
+
+    try:
+        return body()
+    except KeyboardInterrupt:
+        fail_line(prog, "interrupted")
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        if isinstance(exc, ConfigError):
+            message, code = f"bad configuration: {exc}", EXIT_USAGE
+        elif isinstance(exc, UsageError | StartupError):
+            message, code = str(exc), EXIT_USAGE
+        elif isinstance(exc, OSError):
+            where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+            message, code = f"{exc.strerror or exc}{where}", EXIT_USAGE
+        else:
+            message = f"failed: {type(exc).__name__}: {exc}" + ("" if debug else " (--debug shows the traceback)")
+            code = EXIT_FAILED
+        if debug:
+            traceback.print_exc()
+    fail_line(prog, message)
+    return code
+
+
+def wants_debug(argv: list[str] | None) -> bool:
+    """Whether ``--debug`` is among the arguments (read before parsing, for parse-time errors)."""
+    return "--debug" in (sys.argv[1:] if argv is None else argv)
+
+
+def check_number(value: float | int, flag: str, *, low: float | None = None, high: float | None = None,
+                 low_open: bool = False) -> float | int:  # fmt: skip
+    """``value`` if finite and within [low, high] (``low_open``: strictly above low), else :class:`UsageError`."""
+    if not math.isfinite(value):
+        raise UsageError(f"{flag} must be a finite number, got {value}")
+    if low is not None and (value <= low if low_open else value < low):
+        raise UsageError(f"{flag} must be {'>' if low_open else '>='} {low:g}, got {value:g}")
+    if high is not None and value > high:
+        raise UsageError(f"{flag} must be <= {high:g}, got {value:g}")
+    return value
+
+
+def writable_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:
+    """Create ``path`` (and parents) and check a file can be written there, else :class:`UsageError`."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot write there ({exc.strerror or exc}); pick a writable directory") from exc
+    return p
+
+
+def prepare_run_dir(path: str | os.PathLike[str], *, force: bool = False, flag: str = "--out") -> Path:
+    """An output folder for a new run, holding nothing of an earlier one.
+
+    A missing or empty folder is created; a folder an earlier run prepared (it holds
+    :data:`RUN_MARKER`) is emptied; any other non-empty folder is refused unless ``force``
+    (then emptied too). A folder holding ``.git`` is never emptied.
+    """
+    p = writable_dir(path, flag)
+    entries = [e for e in p.iterdir()]
+    if entries:
+        if (p / ".git").exists():
+            raise UsageError(f"{flag} {path} holds a git repository; pick an output folder of its own")
+        if not force and not (p / RUN_MARKER).exists():
+            raise UsageError(f"{flag} {path} is not empty and no earlier run made it; pick another folder, or pass --force to empty it")
+        for e in entries:
+            if e.is_dir() and not e.is_symlink():
+                shutil.rmtree(e)
+            else:
+                e.unlink()
+    (p / RUN_MARKER).write_text("made by a teleop run; the next run in this folder empties it\n")
+    return p
