@@ -220,6 +220,7 @@ class StationDaemon:
         self.net: StationTransport | None = None
         self.writer: ChunkedTraceWriter | None = None
         self.trace_write_errors = 0
+        self._net_final: tuple[tuple[float, float] | None, dict[str, int]] = (None, {})
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.proc = psutil.Process()
 
@@ -231,11 +232,6 @@ class StationDaemon:
     # tick thread --------------------------------------------------------------------------
     def _tick(self, k: int, deadline: float) -> None:
         t = deadline  # the ticker runs on station time already
-        if self.settings.duration and t >= self.settings.duration:
-            # Stop on the grid, at the same station time as the peer: neither side then ticks
-            # on after the other has gone (which would record a spurious peer_dead hold).
-            self.request_stop("duration")
-            return
         net = self.net
         assert net is not None
         arrived = net.drain()
@@ -326,7 +322,10 @@ class StationDaemon:
         phase = 0.5 * self.period if self.side == "remote" else 0.0
         now = self.clock()  # negative until the agreed origin: tick 0 is due at t = phase
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
-        thread = TickerThread(ticker, self._tick, self.stop_event, self.tick_stats, name="tick", daemon=True)
+        # The tick stops on the grid at the duration, at the same station time as the peer:
+        # neither side then ticks on after the other has gone (a spurious peer_dead hold).
+        thread = TickerThread(ticker, self._tick, self.stop_event, self.tick_stats, name="tick", daemon=True,
+                              until=s.duration or None)  # fmt: skip
         rss = self.proc.memory_info().rss / 2**20
         self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
         thread.start()
@@ -351,9 +350,9 @@ class StationDaemon:
             est = net.clock_estimate()
             if est is not None:
                 self._offset = est[0]
-            if s.duration and self.clock() >= s.duration + 1.0:  # the tick should have stopped it
-                self.request_stop("duration")
             if not thread.is_alive():
+                if thread.reached_until:
+                    self.request_stop("duration")
                 break
             while not self._chunks.empty():
                 await loop.run_in_executor(None, self._write_rows, self._chunks.get())
@@ -367,11 +366,15 @@ class StationDaemon:
     def _shutdown(self, thread: TickerThread) -> None:
         """After the tick thread ended: its error, the last rows, the trace file."""
         self._stop_tick(thread)
+        if thread.reached_until:
+            self.request_stop("duration")
         if thread.error is not None:
             self.failures.append(f"the tick thread died: {type(thread.error).__name__}: {thread.error}")
             self.tracebacks.append(thread.traceback)
             if self.exit_reason in ("running", "duration"):
                 self.exit_reason = "tick thread died"
+        if self.net is not None:  # the last figures of the link, before it closes
+            self._net_final = (self.net.clock_estimate(), self.net.counters())
         while not self._chunks.empty():
             self._write_rows(self._chunks.get())
         self._write_rows(self._rows)
@@ -433,9 +436,7 @@ class StationDaemon:
         """The per-station figures of ``summary.json`` (after the tick thread ended)."""
         ticks = self.tick_stats.summary()
         coupling = self.station.coupling.stats()
-        net = self.net
-        est = net.clock_estimate() if net is not None else None
-        counters = net.counters() if net is not None else {}
+        est, counters = self._net_final
         return {
             "side": self.side,
             "exit_reason": self.exit_reason,

@@ -262,12 +262,17 @@ class TickerThread(threading.Thread):
         error: the exception that ended the loop (the step raised), or None; ``stop`` is
             then set. It is kept, not re-raised (no traceback on stderr): whoever joins the
             thread reports it (``traceback`` holds the formatted traceback).
+        until: the loop ends before the first deadline at or after this time (ticker clock),
+            or None; ``reached_until`` says whether it ended so.
     """
 
     def __init__(self, ticker: Ticker, step: Callable[[int, float], None],
-                 stop: threading.Event, stats: TickStats, *, name: str, daemon: bool) -> None:
+                 stop: threading.Event, stats: TickStats, *, name: str, daemon: bool,
+                 until: float | None = None) -> None:  # fmt: skip
         super().__init__(name=name, daemon=daemon)
         self.ticker = ticker
+        self.until = until
+        self.reached_until = False
         self.error: BaseException | None = None
         self.traceback = ""
         self._step = step
@@ -276,7 +281,7 @@ class TickerThread(threading.Thread):
 
     def run(self) -> None:
         try:
-            _tick_loop(self.ticker, self._step, self._stop_event, self._stats)
+            self.reached_until = _tick_loop(self.ticker, self._step, self._stop_event, self._stats, self.until)
         except BaseException as exc:
             import traceback
 
@@ -286,20 +291,26 @@ class TickerThread(threading.Thread):
 
 
 def _tick_loop(ticker: Ticker, step: Callable[[int, float], None], stop: threading.Event,
-               stats: TickStats, until: float | None = None) -> None:
-    """Tick until ``stop`` is set (checked after each wait) or the deadline passes ``until``."""
+               stats: TickStats, until: float | None = None) -> bool:
+    """Tick until ``stop`` is set (checked after each wait) or a deadline reaches ``until``.
+
+    Returns True when it ended at ``until`` (that deadline is neither stepped nor recorded).
+    """
     clock = ticker.clock
     record = stats.record
     is_set = stop.is_set
     while not is_set():
         missed = ticker.missed_ticks
         k, deadline, wake = ticker.wait_next()
-        if is_set() or (until is not None and deadline >= until):
+        if is_set():
             break
+        if until is not None and deadline >= until:
+            return True
         step(k, deadline)
         record(wake - deadline, clock() - wake, wake)
         if ticker.missed_ticks != missed:
             stats.add_missed(ticker.missed_ticks - missed)
+    return False
 
 
 def run_ticker_thread(

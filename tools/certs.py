@@ -33,6 +33,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from shared.cli import run_command, wants_debug, writable_dir
+
 STATION_NAMES = ("teleop-local", "teleop-remote")
 DEFAULT_SANS = ("localhost", "127.0.0.1", "::1")
 
@@ -225,6 +227,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_command("teleop-certs", lambda: _run(args), debug=wants_debug(argv))
+
+
+def _run(args: argparse.Namespace) -> int:
+    writable_dir(args.dir, "DIR")
     for name in args.extra:
         if not name or "/" in name or name in ("ca",):
             print(f"teleop-certs: bad --extra name {name!r}", file=sys.stderr)

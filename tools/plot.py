@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from shared.cli import UsageError, run_command, wants_debug, writable_dir  # noqa: E402
 from shared.trace import load_trace  # noqa: E402
 
 
@@ -100,11 +101,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("trace", type=Path, help="trace.npz, or a directory of local.npz + remote.npz")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: beside the trace)")
     args = parser.parse_args(argv)
-    trace = load_any(args.trace)
-    out = args.out or (args.trace if args.trace.is_dir() else args.trace.parent)
-    for f in plot_trace(trace, out, title=args.trace.name):
-        print(f)
-    return 0
+
+    def body() -> int:
+        if not args.trace.exists():
+            raise UsageError(f"{args.trace}: no such trace or directory (give a trace.npz, or a run directory with local.npz and remote.npz)")
+        trace = load_any(args.trace)
+        out = args.out or (args.trace if args.trace.is_dir() else args.trace.parent)
+        writable_dir(out)
+        for f in plot_trace(trace, out, title=args.trace.name):
+            print(f)
+        return 0
+
+    return run_command("teleop-plot", body, debug=wants_debug(argv))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import numpy as np
 
 from local_station.station import LocalStation
 from remote_station.station import RemoteStation
+from shared.cli import UsageError, check_number, fail_line, writable_dir
 from shared.config import ConfigError
 from shared.scenario import Scenario, load_scenario
 from shared.trace import TraceRecorder
@@ -174,6 +175,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--compare", action="store_true", help="run the three paper scenarios and compare them")
     args = parser.parse_args(argv)
+    try:
+        if args.duration is not None:
+            check_number(args.duration, "--duration", low=0.0, low_open=True)
+        writable_dir(args.out)
+    except UsageError as exc:
+        fail_line("teleop-sim", str(exc))
+        return 2
     if args.compare:
         compare(Path(args.out))
         return 0

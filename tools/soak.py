@@ -52,10 +52,18 @@ from typing import Any
 
 import numpy as np
 
+from shared.cli import UsageError, check_number, prepare_run_dir, run_command, wants_debug
 from shared.config import ConfigError, check_keys, get_float, get_table
 from shared.scenario import SCENARIO_DIR, load_scenario
-from shared.cli import UsageError, check_number, prepare_run_dir, run_command, wants_debug
-from tools.demo import PairWatch, collect_summary, format_table, placement_for, resolve_network, start_pair, stop_process
+from tools.demo import (
+    PairWatch,
+    collect_summary,
+    format_table,
+    placement_for,
+    resolve_network,
+    start_pair,
+    stop_process,
+)
 
 DEFAULT_SOAK_PORT = 7650
 

@@ -1,0 +1,205 @@
+"""The daemon's lifecycle and its one door, in one process over the in-memory transport.
+
+Two whole :class:`StationDaemon` (tick threads, receiver threads, clock exchange,
+supervision, traces) run in one asyncio loop on a :class:`MemoryTransport` hub: no sockets.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from local_station.station import LocalStation
+from remote_station.station import RemoteStation
+from shared.daemon import StationDaemon, StationSettings
+from shared.scenario import load_scenario
+from shared.trace import load_trace
+from shared.transport import MemoryHub, MemoryTransport, state_key
+
+SESSION = "mem"
+
+
+def daemon(station_cls: Any, hub: MemoryHub, out: Path, *, duration: float, start_at: float) -> StationDaemon:
+    sc = load_scenario("paper-law2")
+    settings = StationSettings(duration=duration, out=str(out), chunk_s=0.25)
+    return StationDaemon(station_cls, sc, settings, MemoryTransport(hub, name=station_cls.side_name),
+                         session=SESSION, start_at=start_at)  # fmt: skip
+
+
+def run_pair(local: StationDaemon, remote: StationDaemon, *extra: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    async def both() -> list[Any]:
+        return await asyncio.gather(local.run(), remote.run(), *extra)
+
+    results = asyncio.run(both())
+    return results[0], results[1]
+
+
+@pytest.fixture(scope="module")
+def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """A 3.5 s paper-law2 pair; a third party on the hub replays captured genuine local states
+    to the remote from 2 s on, while another thread hammers both daemons' live snapshots."""
+    out = tmp_path_factory.mktemp("memory-pair")
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    local = daemon(LocalStation, hub, out, duration=3.5, start_at=start_at)
+    remote = daemon(RemoteStation, hub, out, duration=3.5, start_at=start_at)
+    spy = MemoryTransport(hub, name="replayer")
+    spy.open()
+    captured = spy.subscriber(state_key(SESSION, "local"), capacity=100_000)
+    replayer = spy.publisher(state_key(SESSION, "local"))
+    stats = {"replayed": 0, "snapshots": 0, "errors": []}
+    stop = threading.Event()
+
+    def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
+        time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
+        kept = []
+        while time.perf_counter() < start_at + 1.5:
+            kept.append(captured.recv())
+        captured.close()
+        time.sleep(max(0.0, start_at + 2.0 - time.perf_counter()))
+        while time.perf_counter() < start_at + 3.0:
+            for payload in kept[:50]:
+                replayer.put(payload)
+                stats["replayed"] += 1
+            time.sleep(0.002)
+
+    def hammer() -> None:  # the supervisor's view, taken far more often than it does
+        while not stop.is_set():
+            for d in (local, remote):
+                try:
+                    snap = d.live_snapshot()
+                    if snap is not None:
+                        snap.ticks.summary()
+                        snap.as_stats()
+                        stats["snapshots"] += 1
+                except Exception as exc:  # noqa: BLE001 - the test reports any error
+                    stats["errors"].append(repr(exc))
+            time.sleep(0.0005)
+
+    threads = [threading.Thread(target=replay, daemon=True), threading.Thread(target=hammer, daemon=True)]
+    for th in threads:
+        th.start()
+    try:
+        s_local, s_remote = run_pair(local, remote)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(timeout=5.0)
+        spy.close()
+    return {"out": out, "local": s_local, "remote": s_remote, "daemons": (local, remote), "stats": stats}
+
+
+def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any]) -> None:
+    out = memory_pair["out"]
+    for side in ("local", "remote"):
+        s = memory_pair[side]
+        assert s["exit_code"] == 0 and s["exit_reason"] == "duration" and s["failures"] == [], s
+        assert s["coupling"]["mode"] == "coupled", s["coupling"]
+        assert s["link"]["received"] > 1500 and s["link"]["rejected"] == 0
+        assert s["clock_offset_us"]["samples"] > 10 and abs(s["clock_offset_us"]["estimate"]) < 2000.0
+        trace = load_trace(out / f"{side}.npz")
+        assert len(trace["t"]) == s["ticks"] and np.all(np.diff(trace["t_scenario"]) > 0)  # every tick run
+        assert 3490 <= s["ticks"] + s["missed_ticks"] <= 3501  # the grid: 3.5 s at 1 kHz
+        assert abs(trace["t_scenario"][0]) < 0.01 and trace["t_scenario"][-1] > 3.4
+    local = load_trace(out / "local.npz")
+    late = local["t_scenario"] > 2.0
+    assert np.abs(local["e_l"][late]).max() < 0.1  # coordinated, replays or not
+
+
+def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[str, Any]) -> None:
+    """The replayer sent thousands of captured genuine messages seconds old: the link counts
+    them (duplicates, or reordered: older than the newest), never uses them, and the transport latency (booked only for samples accepted as new)
+    stays at an in-process level, not the seconds a replay's old stamps would give."""
+    remote, stats = memory_pair["remote"], memory_pair["stats"]
+    assert stats["replayed"] > 5000
+    link = remote["link"]
+    assert link["duplicates"] + link["reordered"] >= 0.9 * stats["replayed"], (link, stats["replayed"])
+    p99 = remote["transport_latency_us"]["p99"]
+    assert p99 is not None and p99 < 20_000.0, remote["transport_latency_us"]  # a replay would read > 1e6
+    assert remote["transport_latency_us"]["max"] < 100_000.0
+    assert remote["coupling"]["holds"] == 0
+
+
+def test_live_snapshots_can_be_read_from_any_thread(memory_pair: dict[str, Any]) -> None:
+    """Another thread read both daemons' snapshots ~thousands of times while the ticks ran."""
+    stats = memory_pair["stats"]
+    assert stats["errors"] == [] and stats["snapshots"] > 100
+
+
+def test_snapshots_are_copies(memory_pair: dict[str, Any]) -> None:
+    local, _ = memory_pair["daemons"]
+    snap = local.live_snapshot()
+    assert snap is not None
+    before = snap.ticks.lateness_hist.count
+    local.tick_stats.record(0.001, 0.0001, 100.0)
+    assert snap.ticks.lateness_hist.count == before  # a later tick never changes an old snapshot
+
+
+class ExplodingLocal(LocalStation):
+    """A local station whose step raises after 0.5 s (a bug in a law, say)."""
+
+    def step(self, t: float, inbox: Any, *, peer_alive: bool = True) -> Any:
+        if t > 0.5:
+            raise RuntimeError("boom in the law")
+        return super().step(t, inbox, peer_alive=peer_alive)
+
+
+def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    local = daemon(ExplodingLocal, hub, tmp_path, duration=1.5, start_at=start_at)
+    remote = daemon(RemoteStation, hub, tmp_path, duration=1.5, start_at=start_at)
+    s_local, s_remote = run_pair(local, remote)
+    assert local.exit_code == 1 and s_local["exit_code"] == 1
+    assert s_local["exit_reason"] == "tick thread died"
+    assert any("boom in the law" in f for f in s_local["failures"]), s_local["failures"]
+    assert "RuntimeError" in local.tracebacks[0]
+    assert s_remote["exit_code"] == 0  # the peer stopped at its duration, holding
+    trace = load_trace(tmp_path / "local.npz")  # what ran is on disk
+    assert 400 <= len(trace["t"]) <= 520
+
+
+def test_a_failed_start_leaks_nothing(tmp_path: Path) -> None:
+    """A transport that cannot open: StartupError, and the tick thread never started."""
+    from shared.station_transport import StartupError
+
+    class Broken(MemoryTransport):
+        def open(self) -> None:
+            raise OSError("Address already in use (os error 98)")
+
+    sc = load_scenario("paper-law2")
+    d = StationDaemon(RemoteStation, sc, StationSettings(duration=1.0, out=str(tmp_path)), Broken(), session=SESSION)
+    before = threading.active_count()
+    with pytest.raises(StartupError, match="cannot"):
+        asyncio.run(d.run())
+    assert threading.active_count() <= before and d.tick_stats.ticks == 0
+
+
+def test_memory_subscriber_blocks_until_data_or_close() -> None:
+    hub = MemoryHub()
+    a, b = MemoryTransport(hub), MemoryTransport(hub)
+    a.open()
+    b.open()
+    sub = b.subscriber("teleop/x/local/state")
+    a.publisher("teleop/x/local/state").put(b"one")
+    assert sub.recv() == b"one"
+    got: list[Any] = []
+
+    def reader() -> None:
+        try:
+            got.append(sub.recv())
+        except Exception as exc:  # noqa: BLE001
+            got.append(type(exc).__name__)
+
+    th = threading.Thread(target=reader)
+    th.start()
+    time.sleep(0.05)
+    sub.close()
+    th.join(timeout=2.0)
+    assert got == ["TransportClosedError"]
