@@ -19,9 +19,10 @@ from tools.sim import simulate
 pytestmark = pytest.mark.multiprocess
 
 
-def demo_args(tmp_path, port: int, duration: float, scenario: str = "paper-law2", session: str | None = None) -> argparse.Namespace:
+def demo_args(tmp_path, port: int, duration: float, scenario: str = "paper-law2", session: str | None = None,
+              viewer: str = "none") -> argparse.Namespace:  # fmt: skip
     return build_parser().parse_args(
-        ["--scenario", scenario, "--duration", str(duration), "--viewer", "none", "--out", str(tmp_path),
+        ["--scenario", scenario, "--duration", str(duration), "--viewer", viewer, "--out", str(tmp_path),
          "--port", str(port), "--session", session or f"test{port}"]
     )  # fmt: skip
 
@@ -35,7 +36,7 @@ def max_error(trace: dict, key: str, start: float, stop: float) -> float:
 @pytest.fixture(scope="module")
 def law2_demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo-law2")
-    code, summary = run_demo(demo_args(out, 17611, 12.0))
+    code, summary = run_demo(demo_args(out, 17611, 12.0, viewer="save"))  # as `make demo`: the viewer saving
     return out, code, summary
 
 
@@ -61,6 +62,19 @@ def test_demo_law2_coordinates_in_real_time(law2_demo):
     for trace, key in ((local, "e_l"), (remote, "e_r")):
         real, ideal = rms_error(trace, key, 5, 10), rms_error(sim, key, 5, 10)
         assert real <= max(10.0 * ideal, ideal + 0.01), (key, real, ideal)
+
+
+def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
+    """The default demo path: both daemons' telemetry workers save, the demo merges them."""
+    from shared.telemetry import summarize_recording
+
+    out, code, summary = law2_demo
+    assert code == 0 and summary["ok"], summary.get("failed")
+    for side in ("local", "remote"):
+        assert summary[side]["exit_code"] == 0 and summary[side]["failures"] == []
+    info = summarize_recording(out / "recording.rrd")
+    for side in ("local", "remote"):
+        assert sum(1 for k in info["entities"] if k.startswith(f"/{side}/")) >= 5
 
 
 def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
@@ -129,3 +143,99 @@ def test_two_hosts_in_network_namespaces(tmp_path, router):
     local = load_trace(tmp_path / "local.npz")
     assert max_error(local, "e_l", 3.5, 5.0) < 0.1
     assert subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.count("tl1762") == 0
+
+
+# -- fail fast, never mix runs, never couple with a stray -------------------------------------
+
+
+def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path):
+    """The local refuses its flags at start-up: the demo stops the remote at once, exits 1
+    within seconds (not after the 20 s run), names the daemon and its error line, and its
+    summary does not claim success."""
+    import time
+
+    t0 = time.perf_counter()
+    code, summary = run_demo(demo_args(tmp_path, 17617, 20.0), extra_local=["--rate", "0"])
+    took = time.perf_counter() - t0
+    assert code == 1 and took < 12.0, (code, took)
+    assert summary["ok"] is False and summary["failed"]["daemon"] == "local"
+    assert "--rate must be >= 10" in summary["failed"]["reason"], summary["failed"]
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["ok"] is False and on_disk["exit_codes"]["local"] == 2
+
+
+def test_demo_stops_the_other_daemon_when_one_dies(tmp_path):
+    """SIGKILL the demo's remote daemon mid-run: the demo stops the local at once and exits 1."""
+    import signal
+    import time
+
+    import psutil
+
+    proc = subprocess.Popen([sys.executable, "-m", "tools.demo", "--duration", "30", "--viewer", "none",
+                             "--out", str(tmp_path), "--port", "17619"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.perf_counter() + 30.0
+        victim = None
+        while victim is None and time.perf_counter() < deadline:
+            time.sleep(0.2)
+            for child in psutil.Process(proc.pid).children(recursive=True):
+                if "remote_station" in " ".join(child.cmdline()):
+                    victim = child
+        assert victim is not None, "the demo started no remote daemon"
+        time.sleep(4.0)  # running and coupled
+        victim.send_signal(signal.SIGKILL)
+        t_kill = time.perf_counter()
+        out, err = proc.communicate(timeout=30)
+        took = time.perf_counter() - t_kill
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1 and took < 12.0, (proc.returncode, took, err)
+    assert "FAILED" in err and "remote daemon exited with -9" in err, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ok"] is False and summary["failed"]["daemon"] == "remote"
+    assert summary["exit_codes"]["local"] == 0  # stopped cleanly by the demo (SIGTERM)
+    assert summary["local"]["exit_reason"] == "SIGTERM"
+
+
+def test_demo_never_couples_with_a_stray_daemon(tmp_path):
+    """A stray teleop-remote holds the default port on the default session: the demo moves to
+    a free port and a session of its own, says so, and the stray never hears from it."""
+    from tools.demo import DEFAULT_PORT, port_is_free
+
+    if not port_is_free(DEFAULT_PORT):
+        pytest.skip(f"port {DEFAULT_PORT} is busy on this machine")
+    stray = subprocess.Popen([sys.executable, "-m", "remote_station", "--duration", "25", "--session", "default",
+                              "--out", str(tmp_path / "stray")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        import time
+
+        deadline = time.perf_counter() + 20.0
+        while port_is_free(DEFAULT_PORT) and time.perf_counter() < deadline:
+            time.sleep(0.2)
+        proc = subprocess.run([sys.executable, "-m", "tools.demo", "--duration", "3", "--viewer", "none",
+                               "--out", str(tmp_path / "demo")], capture_output=True, text=True, timeout=90)  # fmt: skip
+    finally:
+        stray.send_signal(15)
+        stray.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert f"port {DEFAULT_PORT} is in use" in proc.stderr
+    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    assert summary["ok"] and summary["port"] != DEFAULT_PORT and summary["session"].startswith("demo-")
+    assert summary["local"]["link"]["received"] > 1000
+    stray_summary = json.loads((tmp_path / "stray" / "remote.summary.json").read_text())
+    assert stray_summary["link"]["received"] == 0, stray_summary["link"]
+
+
+def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path):
+    """A second run in the same folder starts from an empty one: nothing of the first is left."""
+    first = tmp_path / "run"
+    code, _ = run_demo(demo_args(first, 17625, 1.5))
+    assert code == 0
+    (first / "local.chunks").mkdir(exist_ok=True)
+    (first / "local.chunks" / "999999.npz").write_bytes(b"left over")
+    code, summary = run_demo(demo_args(first, 17625, 1.5, scenario="paper-law1"))
+    assert code == 0 and summary["scenario"] == "paper-law1"
+    assert not (first / "local.chunks").exists()
+    assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law1"

@@ -203,3 +203,23 @@ def test_memory_subscriber_blocks_until_data_or_close() -> None:
     sub.close()
     th.join(timeout=2.0)
     assert got == ["TransportClosedError"]
+
+
+def test_shared_imports_no_station_and_no_tool() -> None:
+    """The core never reaches up: no module of shared/ imports a station or tools/, by name or by importlib."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1] / "shared"
+    upward = ("local_station", "remote_station", "tools")
+    for path in sorted(root.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names: list[str] = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+                names = [node.value] if node.value.split(".")[0] in upward and "." in node.value else []
+            for name in names:
+                assert name.split(".")[0] not in upward, f"{path.name}:{node.lineno} imports {name}"

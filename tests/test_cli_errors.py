@@ -1,0 +1,120 @@
+"""Every command, given a wrong value, says one line and exits non-zero: no traceback, no silent success."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from shared.cli import RUN_MARKER, UsageError, prepare_run_dir
+
+
+def run(*argv: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=timeout)
+
+
+def one_line_error(proc: subprocess.CompletedProcess[str], code: int, *needles: str) -> str:
+    err = proc.stderr.strip()
+    assert proc.returncode == code, (proc.returncode, proc.stdout[-500:], err[-2000:])
+    assert "Traceback" not in err and "Traceback" not in proc.stdout, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        (["--rate", "0"], ["--rate", ">= 10"]),
+        (["--rate", "-5"], ["--rate", ">= 10"]),
+        (["--rate", "1e6"], ["--rate", "<= 10000"]),
+        (["--trace-decimation", "0"], ["--trace-decimation", ">= 1"]),
+        (["--duration", "-1"], ["--duration", "> 0"]),
+        (["--duration", "0"], ["--duration", "> 0"]),
+        (["--out", "/proc/x"], ["--out /proc/x", "cannot write"]),
+        (["--scenario", "nope"], ["scenario 'nope' not found"]),
+        (["--viewer", "bogus"], ["--viewer 'bogus'"]),
+    ],
+    ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("--") else None,
+)
+def test_daemon_flags_refused_with_one_line(argv: list[str], needles: list[str]) -> None:
+    proc = run("local_station", *argv, timeout=60)
+    line = one_line_error(proc, 2, *needles)
+    assert line.startswith("teleop-local: ")
+
+
+def test_daemon_debug_shows_the_traceback() -> None:
+    proc = run("remote_station", "--rate", "0", "--debug", timeout=60)
+    assert proc.returncode == 2 and "Traceback" in proc.stderr and "--rate must be >= 10" in proc.stderr
+
+
+@pytest.mark.multiprocess
+def test_a_port_in_use_is_named_with_the_fix() -> None:
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        proc = run("remote_station", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1", timeout=60)
+    line = one_line_error(proc, 2, f"cannot listen on tcp/127.0.0.1:{port}", "address already in use", "--listen")
+    assert line.startswith("teleop-remote: ")
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        (["tools.sim", "--duration", "-1"], ["teleop-sim", "--duration must be > 0"]),
+        (["tools.sim", "--out", "/proc/x", "--duration", "0.1"], ["teleop-sim", "--out /proc/x"]),
+        (["tools.sim", "--scenario", "nope"], ["teleop-sim", "not found"]),
+        (["tools.demo", "--duration", "-1"], ["teleop-demo", "--duration must be > 0"]),
+        (["tools.demo", "--out", "/proc/x", "--duration", "1"], ["teleop-demo", "--out /proc/x"]),
+        (["tools.demo", "--scenario", "nope", "--duration", "1"], ["teleop-demo", "not found"]),
+        (["tools.demo", "--viewer", "bogus", "--duration", "1"], ["teleop-demo", "--viewer 'bogus'"]),
+        (["tools.soak", "--duration", "-1"], ["teleop-soak", "--duration must be > 0"]),
+        (["tools.soak", "--duration", "1", "--out", "/proc/x"], ["teleop-soak", "--out /proc/x"]),
+        (["tools.plot", "out/nothere"], ["teleop-plot", "out/nothere", "no such trace"]),
+        (["tools.certs", "/proc/x"], ["teleop-certs", "/proc/x", "cannot write"]),
+    ],
+    ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("tools") else None,
+)
+def test_tools_refuse_bad_arguments_with_one_line(argv: list[str], needles: list[str], tmp_path: Path) -> None:
+    proc = run(*argv)
+    one_line_error(proc, 2, *needles)
+
+
+def test_plot_out_unwritable(tmp_path: Path) -> None:
+    trace = tmp_path / "trace.npz"
+    import numpy as np
+
+    np.savez(trace, t=np.zeros(3))
+    one_line_error(run("tools.plot", str(trace), "--out", "/proc/x"), 2, "teleop-plot", "--out /proc/x")
+
+
+def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path) -> None:
+    (tmp_path / "thesis.tex").write_text("mine")
+    line = one_line_error(run("tools.demo", "--out", str(tmp_path), "--duration", "1"), 2, "teleop-demo", "not empty")
+    assert "--force" in line
+    assert (tmp_path / "thesis.tex").read_text() == "mine"
+
+
+def test_prepare_run_dir_clears_only_what_a_run_made(tmp_path: Path) -> None:
+    run_dir = prepare_run_dir(tmp_path / "run")
+    (run_dir / "local.npz").write_bytes(b"old")
+    (run_dir / "local.chunks").mkdir()
+    (run_dir / "local.chunks" / "000000.npz").write_bytes(b"old")
+    again = prepare_run_dir(run_dir)
+    assert sorted(p.name for p in again.iterdir()) == [RUN_MARKER]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "keep.txt").write_text("x")
+    with pytest.raises(UsageError, match="not empty"):
+        prepare_run_dir(foreign)
+    assert prepare_run_dir(foreign, force=True) == foreign and not (foreign / "keep.txt").exists()
+    repo = tmp_path / "repo"
+    (repo / ".git").mkdir(parents=True)
+    with pytest.raises(UsageError, match="git"):
+        prepare_run_dir(repo, force=True)
