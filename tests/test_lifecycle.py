@@ -223,3 +223,50 @@ def test_shared_imports_no_station_and_no_tool() -> None:
                 names = [node.value] if node.value.split(".")[0] in upward and "." in node.value else []
             for name in names:
                 assert name.split(".")[0] not in upward, f"{path.name}:{node.lineno} imports {name}"
+
+
+def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:
+    """The local's transport closes under it mid-run: its tick cannot publish, it stops, exit 1."""
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    local = daemon(LocalStation, hub, tmp_path, duration=2.0, start_at=start_at)
+    remote = daemon(RemoteStation, hub, tmp_path, duration=2.0, start_at=start_at)
+
+    async def cut() -> None:
+        await asyncio.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
+        local.transport.close()
+
+    s_local, s_remote = run_pair(local, remote, cut())
+    assert s_local["exit_code"] == 1 and any("TransportClosedError" in f for f in s_local["failures"]), s_local["failures"]
+    assert s_remote["exit_code"] == 0 and s_remote["coupling"]["hold_reasons"]["peer_dead"] + s_remote["coupling"]["hold_reasons"]["timeout"] >= 1
+
+
+@pytest.fixture
+def full_disk(tmp_path: Path) -> Any:
+    """A 256 KiB tmpfs (root only): a trace of a few seconds does not fit."""
+    import subprocess
+
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], capture_output=True)
+
+
+def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: Path) -> None:
+    """The local's trace goes to a full disk: writes fail and are counted, the pair stays
+    coupled to the end, the local exits 1 naming the cause; the remote's trace is whole."""
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    local = daemon(LocalStation, hub, full_disk, duration=3.0, start_at=start_at)
+    remote = daemon(RemoteStation, hub, tmp_path, duration=3.0, start_at=start_at)
+    s_local, s_remote = run_pair(local, remote)
+    assert local.exit_code == 1 and local.trace_write_errors >= 1
+    assert any("No space left" in f for f in local.failures), local.failures
+    for s in (s_local, s_remote):
+        assert s["exit_reason"] == "duration" and s["coupling"]["mode"] == "coupled" and s["coupling"]["holds"] == 0
+    trace = load_trace(tmp_path / "remote.npz")
+    assert len(trace["t"]) == s_remote["ticks"]
