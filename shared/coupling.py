@@ -27,6 +27,21 @@ What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it
 * ``velocity``: own or peer joint speed above ``velocity_limit`` (``velocity_trips``);
 * ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`.
 
+Plausibility (a second line behind the wire's authentication: a buggy or compromised peer
+holds the pair key too). While the law runs (``RAMPING`` / ``COUPLED``), a sample whose
+position moved further from the newest accepted one than ``PLAUSIBLE_SPEED_FACTOR *
+velocity_limit * dt + PLAUSIBLE_MARGIN_RAD`` allows (``dt``: the sender-time step, capped by
+the receiver's own elapsed time plus ``PLAUSIBLE_SLACK_S``) is refused and counted
+(``implausible``), and so is every later sample of that stream until the coupling holds: a
+stream that jumped once is not believed again on its own word, so when it persists the
+watchdog holds (``timeout``). In hold nothing of the peer is applied, samples are taken
+again, and the coupling re-arms over ``rearm_after`` and the ramp as after any hold: never a
+lock-out, never a jump.
+
+Every state sent carries the sender's mode and, while it holds, the code of its last hold
+reason (``HOLD_CODES``); the peer's last values are kept (``peer_mode``, ``peer_hold``) for
+whoever decides what to do with them.
+
 Start-up / re-arm guard (``startup_tolerance``, optional): while the coordination error
 ``max_i |q_peer,i - q_i|`` exceeds the tolerance, the ramp advances more slowly, at
 ``tolerance / |e|`` of its normal rate (never below ``1 / max_ramp_stretch``), so a pair
@@ -53,6 +68,13 @@ WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
 MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
 SIDE_CODES = {"local": 0, "remote": 1}
 HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "fault")
+HOLD_CODES = {"": 0} | {reason: i + 1 for i, reason in enumerate(HOLD_REASONS)}
+"""Wire code of a hold reason (``StateMsg.hold``): 0 none, then HOLD_REASONS in order from 1."""
+HOLD_NAMES = {code: reason for reason, code in HOLD_CODES.items()}
+
+PLAUSIBLE_SPEED_FACTOR = 2.0  # the peer's position may move this many times velocity_limit * dt
+PLAUSIBLE_MARGIN_RAD = 0.05  # plus this much (rad), for quantisation and a tick of jitter
+PLAUSIBLE_SLACK_S = 0.1  # dt is capped by the receiver's own elapsed time plus this (s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,6 +202,11 @@ class PeerCoupling:
         self.peer_q: Vec2 = (0.0, 0.0)
         self.peer_dq: Vec2 = (0.0, 0.0)
         self.peer_delay = math.nan  # emulated delay (t_release - t_sample) of the sample in use
+        self.peer_mode = WAITING  # the peer's coupling mode, from the sample in use
+        self.peer_hold = 0  # the peer's hold-reason code (HOLD_CODES), from the sample in use
+        self.implausible = 0  # samples refused: a position jump no arm within velocity_limit makes
+        self.last_implausible: dict[str, Any] | None = None
+        self._refusing = False  # the stream jumped while the law ran: refuse it until the coupling holds
         self.faults = 0
         self.holds = 0
         self.velocity_trips = 0
@@ -231,7 +258,7 @@ class PeerCoupling:
         accepted: list[tuple[int, float]] = []
         for index, item in enumerate(inbox):
             msg = self.admit(item)
-            if msg is None:
+            if msg is None or not self._plausible(msg, t):
                 continue
             if link.offer(msg, t):
                 accepted.append((index, msg.t_release))
@@ -244,7 +271,36 @@ class PeerCoupling:
                     self.peer_dq = (dq[0], dq[1])
                 self.peer_q = (msg.q[0], msg.q[1])
                 self.peer_delay = msg.t_release - msg.t_sample
+                self.peer_mode = msg.mode
+                self.peer_hold = msg.hold
         return accepted
+
+    def _plausible(self, msg: StateMsg, t: float) -> bool:
+        """Whether ``msg`` could follow the newest sample of its session (see the module doc).
+
+        Judged only while the law runs and only for a sample that would become the newest;
+        the first one of a session, and anything the link refuses anyway, pass through to be
+        booked there.
+        """
+        limit = self.params.velocity_limit
+        if self.mode != RAMPING and self.mode != COUPLED:
+            self._refusing = False
+            return True
+        newest = self.link.newest
+        if limit is None or newest is None or msg.epoch != newest.epoch or msg.seq <= newest.seq:
+            return True
+        if not self._refusing:
+            dt = min(msg.t_sample - newest.t_sample, t - self.link.newest_recv_time + PLAUSIBLE_SLACK_S)
+            dt = dt if dt > 0.0 else 0.0
+            q, q0 = msg.q, newest.q
+            d0, d1 = abs(q[0] - q0[0]), abs(q[1] - q0[1])
+            if (d0 <= PLAUSIBLE_SPEED_FACTOR * limit[0] * dt + PLAUSIBLE_MARGIN_RAD
+                    and d1 <= PLAUSIBLE_SPEED_FACTOR * limit[1] * dt + PLAUSIBLE_MARGIN_RAD):  # fmt: skip
+                return True
+            self._refusing = True
+            self.last_implausible = {"t": t, "seq": msg.seq, "jump_rad": [d0, d1], "dt_s": dt}
+        self.implausible += 1
+        return False
 
     def fault(self) -> None:
         """A non-finite value appeared in a step: drop to hold and count it."""
@@ -349,14 +405,15 @@ class PeerCoupling:
             (s) the channel model drew for it.
         """
         self.seq += 1
-        self.egress.push(t, (self.seq, t, q, dq))
+        hold = HOLD_CODES.get(self.last_hold_reason, 0) if self.mode == HOLDING else 0
+        self.egress.push(t, (self.seq, t, q, dq, self.mode, hold))
         released = self.egress.pop_ready(t + 0.5 * self.dt)
         if not released:
             return (), ()
         side, epoch = self.side_code, self.epoch
         msgs = tuple(
-            make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s)
-            for seq, t_sample, q_s, dq_s in (r.message for r in released)
+            make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s, mode, hold_s)
+            for seq, t_sample, q_s, dq_s, mode, hold_s in (r.message for r in released)
         )
         return msgs, tuple(r.applied_delay for r in released)
 
@@ -373,6 +430,10 @@ class PeerCoupling:
             "last_velocity_trip": self.last_velocity_trip,
             "stalls": self.stalls,
             "peer_deaths": self.peer_deaths,
+            "implausible": self.implausible,
+            "last_implausible": self.last_implausible,
+            "peer_mode": MODE_NAMES.get(self.peer_mode, str(self.peer_mode)),
+            "peer_hold_reason": HOLD_NAMES.get(self.peer_hold, str(self.peer_hold)),
             "egress": self.egress.stats.as_dict(),
         }
 

@@ -25,6 +25,14 @@ SEQ_WINDOW = 1024
 EPOCH_MEMORY = 16
 """How many past epochs are remembered as stale (older ones would count as new sessions)."""
 
+MAX_SEQ_JUMP = 256
+"""The largest sequence jump accepted right after the newest sample (J of the replay window)."""
+
+MAX_SEQ_RATE_HZ = 10_000.0
+"""The jump allowed grows by this many sequence numbers per second since the newest sample
+arrived (the highest tick rate a station accepts): a genuine sender after an outage is never
+locked out, a forged ``seq + 1000`` or ``2**64 - 1`` right after a genuine one is refused."""
+
 
 class LinkReceiver:
     """Newest-by-sequence selection and link statistics for one incoming stream.
@@ -32,8 +40,11 @@ class LinkReceiver:
     Rules, per offered (already decoded and validated) message:
 
     * The first message establishes the current *session* (its ``epoch``).
-    * Same epoch, ``seq`` above the newest: accepted, becomes :attr:`newest`; a gap
-      (``seq > newest + 1``) adds the gap size to ``lost``.
+    * Same epoch, ``seq`` above the newest by at most the allowed jump: accepted, becomes
+      :attr:`newest`; a gap (``seq > newest + 1``) adds the gap size to ``lost``. The replay
+      window is ``(top - window, top + J]`` with ``J = max_jump + max_seq_rate * (t_recv -
+      newest_recv_time)``: a larger jump is ``suspicious``, dropped, and does not move the
+      window (so ``lost`` never takes a forged jump, and no counter can run away).
     * Same epoch, ``seq`` equal to the newest or already seen: ``duplicates``.
     * Same epoch, ``seq`` below the newest and not seen before: ``reordered``; never used
       (it is older than what we have). If it fills a gap counted as lost, ``lost`` is
@@ -48,8 +59,10 @@ class LinkReceiver:
     * An unseen epoch while another is current: a new session (the peer restarted). It is
       counted in ``new_sessions``, becomes current and accepted, and the sequence
       bookkeeping restarts from it; loss in the old session stays counted. Messages of the
-      old epoch are stale from then on. (An unknown epoch therefore always wins: the CRC
-      guards against corruption, not forgery; authenticity is the transport's job.)
+      old epoch are stale from then on. (An unknown epoch always wins *here*: the daemon lets
+      through only the epoch its peer proved under the pair key in the session handshake,
+      :mod:`shared.handshake`, so a packet alone never starts a session; the offline
+      simulator hands over its stations' own messages.)
 
     After each :meth:`offer`, :attr:`session_changed` says whether that message started a
     session (the first one, or a new epoch): the caller should then re-arm whatever
@@ -64,17 +77,23 @@ class LinkReceiver:
         "_window", "_wmask", "_epoch_memory", "_epochs", "_epoch", "_top", "_base", "_mask",
         "_newest", "_newest_t", "_lost_closed", "_lost", "session_changed", "sessions",
         "received", "duplicates", "reordered", "too_old", "stale_epoch", "new_sessions",
-        "rejected", "rejected_by_reason",
+        "rejected", "rejected_by_reason", "_max_jump", "_jump_rate", "suspicious",
     )
 
-    def __init__(self, *, window: int = SEQ_WINDOW, epoch_memory: int = EPOCH_MEMORY) -> None:
+    def __init__(self, *, window: int = SEQ_WINDOW, epoch_memory: int = EPOCH_MEMORY,
+                 max_jump: int = MAX_SEQ_JUMP, max_seq_rate: float = MAX_SEQ_RATE_HZ) -> None:  # fmt: skip
         """
         Args:
             window: number of sequence numbers below the newest remembered (>= 1).
             epoch_memory: number of past epochs remembered as stale (>= 1).
+            max_jump: largest sequence jump accepted at once (>= 1).
+            max_seq_rate: growth of the allowed jump per second since the newest (>= 0).
         """
-        if window < 1 or epoch_memory < 1:
-            raise ValueError("window and epoch_memory must be >= 1")
+        if window < 1 or epoch_memory < 1 or max_jump < 1 or not max_seq_rate >= 0.0:
+            raise ValueError("window, epoch_memory and max_jump must be >= 1, max_seq_rate >= 0")
+        self._max_jump = max_jump
+        self._jump_rate = float(max_seq_rate)
+        self.suspicious = 0
         self._window = window
         self._wmask = (1 << window) - 1  # bit i set <=> seq (newest - i) was received
         self._epoch_memory = epoch_memory
@@ -114,6 +133,9 @@ class LinkReceiver:
             top = self._top
             if seq > top:
                 d = seq - top
+                if d > self._max_jump and d > self._max_jump + self._jump_rate * (t_recv - self._newest_t):
+                    self.suspicious += 1
+                    return False
                 self._lost += d - 1
                 self._mask = ((self._mask << d) | 1) & self._wmask if d < self._window else 1
                 self._top = seq
@@ -198,14 +220,15 @@ class LinkReceiver:
         return t - self._newest_t
 
     def stats(self) -> dict[str, Any]:
-        """Counters: received, lost, duplicates, reordered, too_old, rejected, stale_epoch,
-        new_sessions, sessions, rejected_by_reason (a copy)."""
+        """Counters: received, lost, duplicates, reordered, too_old, suspicious, rejected,
+        stale_epoch, new_sessions, sessions, rejected_by_reason (a copy)."""
         return {
             "received": self.received,
             "lost": self.lost,
             "duplicates": self.duplicates,
             "reordered": self.reordered,
             "too_old": self.too_old,
+            "suspicious": self.suspicious,
             "rejected": self.rejected,
             "stale_epoch": self.stale_epoch,
             "new_sessions": self.new_sessions,

@@ -18,7 +18,16 @@ from remote_station.station import RemoteStation
 from shared.channel import ConstantDelay, DelayLine
 from shared.config import ConfigError
 from shared.control import hold_torque
-from shared.coupling import COUPLED, HOLDING, RAMPING, WAITING, CouplingParams, PeerCoupling
+from shared.coupling import (
+    COUPLED,
+    HOLD_CODES,
+    HOLD_NAMES,
+    HOLDING,
+    RAMPING,
+    WAITING,
+    CouplingParams,
+    PeerCoupling,
+)
 from shared.scenario import load_scenario
 from shared.wire import LOCAL, REMOTE, StateMsg, encode_state
 
@@ -100,7 +109,7 @@ def test_peer_liveliness_lost_holds_at_once() -> None:
     _, log = run(c, t, t + 0.1, peer_alive=False)  # samples still arrive (in flight), the token is gone
     assert log[0][1] == HOLDING and all(m == HOLDING for _, m, _ in log)
     assert c.peer_deaths == 1 and c.hold_reasons["peer_dead"] == 1
-    run(c, t + 0.1, t + 0.6, seq0=10_000)
+    run(c, t + 0.1, t + 0.6, seq0=600)
     assert c.mode == COUPLED and c.peer_deaths == 1
 
 
@@ -128,7 +137,7 @@ def test_velocity_limit_holds_counts_and_rearms_when_slow_again() -> None:
 def test_velocity_limit_also_applies_to_the_peer_velocity() -> None:
     c = coupling(velocity_limit=(2.0, 2.0), peer_velocity="sent")
     t, _ = run(c, 0.0, 0.5)
-    c.receive(t, [StateMsg(LOCAL, 5, 10_000, t, t, (1.0, 1.0), (9.0, 0.0))])
+    c.receive(t, [StateMsg(LOCAL, 5, 501, t, t, (1.0, 1.0), (9.0, 0.0))])
     assert c.update(t, (1.0, 1.0), (0.0, 0.0)) == 0.0 and c.hold_reasons["velocity"] == 1
 
 
@@ -238,16 +247,60 @@ def test_tick_record_names_only_the_samples_accepted_as_new(scenario) -> None:  
     assert isinstance(tick.outbox, tuple) and len(tick.configured_delays) == len(tick.outbox)
 
 
-def test_station_peer_position_jump_trips_the_velocity_limit(scenario) -> None:  # noqa: ANN001
+def test_station_peer_fast_motion_trips_the_velocity_limit(scenario) -> None:  # noqa: ANN001
+    """A plausible but fast peer (0.03 rad a tick: 30 rad/s) is taken and trips the limit."""
     st_ = remote_station(scenario)
     c = st_.coupling
     seq = couple(st_)
     t = (seq - 1) * DT
-    tick = st_.step(t, [msg(seq, t, (2.0, 1.2))])  # 1 rad in 1 ms: tens of rad/s
-    assert abs(c.peer_dq[0]) > 10.0
+    q0 = c.peer_q
+    tick = None
+    for i in range(3):
+        tick = st_.step(t + i * DT, [msg(seq + i, t + i * DT, (q0[0] + 0.03 * (i + 1), q0[1]))])
+    assert abs(c.peer_dq[0]) > 10.0 and c.implausible == 0
     assert c.mode == HOLDING and c.hold_reasons["velocity"] == 1
-    tau = tick.row[7:9]
-    assert all(math.isfinite(x) and abs(x) <= 200.0 for x in tau)
+    assert tick is not None and all(math.isfinite(x) and abs(x) <= 200.0 for x in tick.row[7:9])
+
+
+def test_station_refuses_a_peer_position_jump_and_holds_if_it_persists(scenario) -> None:  # noqa: ANN001
+    """1 rad in 1 ms (an authentic but wild sample) is refused and counted, and so is the rest
+    of that stream while the law runs: the watchdog holds after link_timeout; in hold the
+    samples are taken again and the coupling re-arms over rearm_after and the ramp (no lock-out)."""
+    st_ = remote_station(scenario)
+    c = st_.coupling
+    seq = couple(st_)
+    t = (seq - 1) * DT
+    before = c.peer_q
+    wild = (before[0] + 1.0, before[1])
+    for i in range(45):  # 45 ms of the wild position, even ones a fast arm could reach by then
+        st_.step(t + i * DT, [msg(seq + i, t + i * DT, wild)])
+    assert c.peer_q == before and c.implausible == 45 and c.mode == COUPLED
+    assert c.last_implausible is not None and c.last_implausible["jump_rad"][0] > 0.99
+    k = 45
+    while c.mode != HOLDING:
+        st_.step(t + k * DT, [msg(seq + k, t + k * DT, wild)])
+        k += 1
+    assert c.hold_reasons["timeout"] == 1 and c.hold_reasons["velocity"] == 0 and 49 <= k <= 53
+    assert c.peer_q == before  # never used while the law ran
+    while c.mode != RAMPING and k < 400:
+        st_.step(t + k * DT, [msg(seq + k, t + k * DT, wild)])
+        k += 1
+    assert c.peer_q == wild and c.mode == RAMPING and k < 120
+
+
+def test_sent_states_carry_the_mode_and_hold_reason_and_the_peer_s_are_kept() -> None:
+    c = coupling()
+    t, _ = run(c, 0.0, 0.5)
+    assert c.mode == COUPLED
+    c.receive(t, [StateMsg(LOCAL, 5, 501, t, t, (1.0, 1.0), (0.0, 0.0), mode=HOLDING, hold=HOLD_CODES["velocity"])])
+    assert c.peer_mode == HOLDING and c.peer_hold == HOLD_CODES["velocity"]
+    assert c.stats()["peer_mode"] == "holding" and c.stats()["peer_hold_reason"] == "velocity"
+    out, _ = c.send(t, (1.0, 1.0), (0.0, 0.0))
+    assert out[-1].mode == COUPLED and out[-1].hold == 0
+    c.fault()
+    out, _ = c.send(t + DT, (1.0, 1.0), (0.0, 0.0))
+    assert out[-1].mode == HOLDING and out[-1].hold == HOLD_CODES["fault"] and HOLD_NAMES[out[-1].hold] == "fault"
+    assert HOLD_NAMES[0] == "" and sorted(HOLD_CODES.values()) == list(range(7))
 
 
 @pytest.mark.parametrize("bad", ["e", "de", "w0"])

@@ -8,7 +8,7 @@ from collections import deque
 
 import pytest
 
-from shared.link import LinkReceiver, StreamDerivative, _slope, _slope2
+from shared.link import MAX_SEQ_JUMP, LinkReceiver, StreamDerivative, _slope, _slope2
 from shared.wire import REMOTE, StateMsg
 
 A = 0xAAAA
@@ -33,7 +33,7 @@ def test_empty_receiver() -> None:
     assert rx.age(5.0) == math.inf
     assert math.isnan(rx.newest_recv_time)
     assert rx.stats() == {
-        "received": 0, "lost": 0, "duplicates": 0, "reordered": 0, "too_old": 0,
+        "received": 0, "lost": 0, "duplicates": 0, "reordered": 0, "too_old": 0, "suspicious": 0,
         "rejected": 0, "stale_epoch": 0, "new_sessions": 0, "sessions": 0,
         "rejected_by_reason": {},
     }
@@ -90,12 +90,27 @@ def test_too_old_for_window() -> None:
     assert (rx.reordered, rx.too_old, rx.lost) == (2, 1, 18)
 
 
-def test_huge_sequence_jump_is_cheap() -> None:
+def test_a_huge_sequence_jump_is_suspicious_and_moves_nothing() -> None:
+    """The replay window is (top - W, top + J]: seq + 1000 or 2**64 - 1 right after a genuine
+    sample is refused, counted, and neither moves the window nor inflates ``lost``."""
     rx = LinkReceiver()
-    feed(rx, [0, 2**63])
-    assert rx.lost == 2**63 - 1
-    assert rx.offer(msg(2**63 + 1), 3.0)
-    assert rx.lost == 2**63 - 1
+    feed(rx, [0, 1])
+    for seq in (2**63, 2**64 - 1, 1 + 1000, 1 + MAX_SEQ_JUMP + 1):
+        assert not rx.offer(msg(seq), 1.0)
+    assert rx.suspicious == 4 and rx.lost == 0 and rx.newest == msg(1) and rx.stats()["suspicious"] == 4
+    assert rx.offer(msg(2), 1.001) and rx.offer(msg(2 + MAX_SEQ_JUMP), 1.001)  # within J: taken
+    assert rx.lost == MAX_SEQ_JUMP - 1
+
+
+def test_the_allowed_jump_grows_with_time_so_an_outage_never_locks_out() -> None:
+    """A genuine sender that was cut off for 2 s comes back 2000 sequence numbers on: taken."""
+    rx = LinkReceiver()
+    feed(rx, [0, 1])  # received at 0.0 and 1.0 s
+    assert rx.offer(msg(2001), 1.0 + 2.0) and rx.lost == 1999 and rx.suspicious == 0
+    assert not rx.offer(msg(2001 + 30_000), 3.001) and rx.suspicious == 1  # 30 000 in 1 ms: no
+    bounded = LinkReceiver(max_jump=4, max_seq_rate=0.0)
+    feed(bounded, [0])
+    assert not bounded.offer(msg(6), 100.0) and bounded.offer(msg(4), 100.0)
 
 
 def test_new_session_and_stale_epoch() -> None:

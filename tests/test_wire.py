@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import struct
-import zlib
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -13,6 +12,9 @@ from hypothesis import strategies as st
 from shared import wire
 from shared.wire import (
     CLOCK_SIZE,
+    HELLO,
+    HELLO_SIZE,
+    INSECURE,
     LOCAL,
     PING,
     PONG,
@@ -22,10 +24,12 @@ from shared.wire import (
     DecodeError,
     StateMsg,
     decode,
+    decode_screened,
     decode_state,
     encode_clock,
     encode_state,
     new_epoch,
+    screen,
     state_size,
 )
 
@@ -55,9 +59,9 @@ def make_clock(**kw: object) -> ClockMsg:
 
 
 def reencode(raw: bytes) -> bytes:
-    """Recompute the CRC of a tampered buffer so that only the semantic checks can fail."""
-    body = raw[:-4]
-    return body + struct.pack("<I", zlib.crc32(body))
+    """Recompute the MAC of a tampered buffer (public key) so that only the semantic checks can fail."""
+    body = raw[:-16]
+    return body + INSECURE.tag(body)
 
 
 def reason_of(data: object) -> str:
@@ -73,7 +77,7 @@ def reason_of(data: object) -> str:
 def test_state_round_trip_every_dof(dof: int) -> None:
     msg = make_state(dof)
     raw = encode_state(msg)
-    assert len(raw) == state_size(dof) == 44 + 16 * dof
+    assert len(raw) == state_size(dof) == 58 + 16 * dof
     out = decode(raw)
     assert out == msg
     assert isinstance(out, StateMsg) and out.dof == dof
@@ -83,20 +87,22 @@ def test_state_round_trip_every_dof(dof: int) -> None:
 
 
 def test_layout_is_as_documented() -> None:
-    msg = make_state(2, side=REMOTE, seq=0x1122334455667788)
+    msg = make_state(2, side=REMOTE, seq=0x1122334455667788, mode=3, hold=2)
     raw = encode_state(msg)
+    assert len(raw) == 90
     assert raw[:4] == b"TLOP"
-    assert raw[4:8] == bytes((1, STATE, REMOTE, 2))
+    assert raw[4:8] == bytes((2, STATE, REMOTE, 2))
     assert struct.unpack_from("<QQdd", raw, 8) == (EPOCH, msg.seq, msg.t_sample, msg.t_release)
-    assert struct.unpack_from("<4d", raw, 40) == msg.q + msg.dq
-    assert struct.unpack_from("<I", raw, len(raw) - 4)[0] == zlib.crc32(raw[:-4])
+    assert raw[40:42] == bytes((3, 2))  # mode, hold reason
+    assert struct.unpack_from("<4d", raw, 42) == msg.q + msg.dq
+    assert raw[-16:] == INSECURE.tag(raw[:-16])
 
 
 @pytest.mark.parametrize("kind", [PING, PONG])
 def test_clock_round_trip(kind: int) -> None:
     msg = make_clock(kind=kind)
     raw = encode_clock(msg)
-    assert len(raw) == CLOCK_SIZE == 52
+    assert len(raw) == CLOCK_SIZE == 64
     assert raw[7] == 0  # dof byte is 0 for clock messages
     assert decode(raw) == msg
     with pytest.raises(DecodeError) as info:
@@ -138,6 +144,8 @@ def state_msgs(draw: st.DrawFn) -> StateMsg:
         t_release=t_b,
         q=tuple(draw(qs) for _ in range(dof)),
         dq=tuple(draw(dqs) for _ in range(dof)),
+        mode=draw(st.integers(0, 3)),
+        hold=draw(st.integers(0, 15)),
     )
 
 
@@ -182,7 +190,8 @@ def check_garbage(data: bytes) -> None:
     # Decoding garbage successfully is allowed only if it really is a valid message.
     else:
         msg = decode(data)
-        encoded = encode_state(msg) if isinstance(msg, StateMsg) else encode_clock(msg)
+        encoded = encode_state(msg) if isinstance(msg, StateMsg) else encode_clock(msg) if isinstance(msg, ClockMsg) \
+            else wire.encode_hello(msg)
         assert encoded == data
 
 
@@ -195,15 +204,15 @@ def test_arbitrary_bytes_only_raise_decode_error(data: bytes) -> None:
 @st.composite
 def plausible_garbage(draw: st.DrawFn) -> bytes:
     """Buffers with a valid header (and often a valid CRC) but arbitrary contents."""
-    kind = draw(st.sampled_from([STATE, PING, PONG, 0, 4, 255]))
+    kind = draw(st.sampled_from([STATE, PING, PONG, HELLO, 0, 5, 255]))
     dof = draw(st.integers(0, 9))
-    head = b"TLOP" + bytes((draw(st.sampled_from([1, 1, 1, 0, 2])), kind,
+    head = b"TLOP" + bytes((draw(st.sampled_from([2, 2, 2, 0, 1, 3])), kind,
                             draw(st.sampled_from([0, 1, 2])), dof))
-    n = draw(st.sampled_from([state_size(max(dof, 1)), CLOCK_SIZE, draw(st.integers(0, 200))]))
-    body = head + draw(st.binary(min_size=max(0, n - 12), max_size=max(0, n - 12)))
-    if draw(st.booleans()):
-        return body + struct.pack("<I", zlib.crc32(body))
-    return body + draw(st.binary(min_size=4, max_size=4))
+    n = draw(st.sampled_from([state_size(max(dof, 1)), CLOCK_SIZE, HELLO_SIZE, draw(st.integers(0, 200))]))
+    body = head + draw(st.binary(min_size=max(0, n - 24), max_size=max(0, n - 24)))
+    if draw(st.booleans()):  # a valid tag (public key): the value checks behind the MAC are fuzzed too
+        return body + INSECURE.tag(body)
+    return body + draw(st.binary(min_size=16, max_size=16))
 
 
 @settings(max_examples=300, deadline=None)
@@ -268,13 +277,14 @@ def test_truncated_and_extended_rejected(dof: int) -> None:
 def test_header_reasons() -> None:
     raw = encode_state(make_state(2))
     assert reason_of(b"XXXX" + raw[4:]) == "magic"
-    assert reason_of(reencode(raw[:4] + bytes((2,)) + raw[5:])) == "version"
+    assert reason_of(reencode(raw[:4] + bytes((1,)) + raw[5:])) == "version"
+    assert reason_of(reencode(raw[:4] + bytes((3,)) + raw[5:])) == "version"
     assert reason_of(reencode(raw[:5] + bytes((9,)) + raw[6:])) == "kind"
     assert reason_of(reencode(raw[:6] + bytes((2,)) + raw[7:])) == "side"
     assert reason_of(reencode(raw[:7] + bytes((0,)) + raw[8:])) == "dof"
     assert reason_of(reencode(raw[:7] + bytes((8,)) + raw[8:])) == "dof"
     assert reason_of(reencode(raw[:7] + bytes((3,)) + raw[8:])) == "length"
-    assert reason_of(raw[:-1] + bytes((raw[-1] ^ 0x80,))) == "crc"
+    assert reason_of(raw[:-1] + bytes((raw[-1] ^ 0x80,))) == "mac"
     clock = encode_clock(make_clock())
     assert reason_of(reencode(clock[:7] + bytes((2,)) + clock[8:])) == "dof"
 
@@ -282,13 +292,13 @@ def test_header_reasons() -> None:
 def tamper_state(msg: StateMsg, **kw: object) -> bytes:
     """Encode ``msg`` with fields replaced, bypassing encoder validation."""
     f = dict(side=msg.side, epoch=msg.epoch, seq=msg.seq, t_sample=msg.t_sample,
-             t_release=msg.t_release, q=msg.q, dq=msg.dq)
+             t_release=msg.t_release, q=msg.q, dq=msg.dq, mode=msg.mode, hold=msg.hold)
     f.update(kw)
     q, dq = f["q"], f["dq"]
     assert isinstance(q, tuple) and isinstance(dq, tuple)
-    head = struct.pack(f"<4sBBBBQQ{2 + 2 * len(q)}d", b"TLOP", 1, STATE, f["side"], len(q),
-                       f["epoch"], f["seq"], f["t_sample"], f["t_release"], *q, *dq)
-    return head + struct.pack("<I", zlib.crc32(head))
+    head = struct.pack(f"<4sBBBBQQddBB{2 * len(q)}d", b"TLOP", 2, STATE, f["side"], len(q),
+                       f["epoch"], f["seq"], f["t_sample"], f["t_release"], f["mode"], f["hold"], *q, *dq)
+    return head + INSECURE.tag(head)
 
 
 BAD_STATE_FIELDS = [
@@ -304,6 +314,8 @@ BAD_STATE_FIELDS = [
     ({"t_sample": 2e9, "t_release": 2e9}, "time"),
     ({"t_sample": 5.0, "t_release": 4.999}, "time"),
     ({"epoch": 0}, "epoch"),
+    ({"mode": 4}, "mode"),
+    ({"hold": 16}, "mode"),
 ]
 
 
@@ -375,7 +387,147 @@ def test_clock_time_checks_on_decode() -> None:
 
 
 def test_decode_error_is_value_error() -> None:
-    err = DecodeError("crc", "checksum mismatch")
+    err = DecodeError("mac", "tag mismatch")
     assert isinstance(err, ValueError)
-    assert err.reason == "crc" and "checksum" in str(err)
+    assert err.reason == "mac" and "tag" in str(err)
     assert wire.MAX_DOF == 7
+
+
+# -- authentication (MAC), version 2, HELLO -------------------------------------------------
+
+KEY_A = bytes(range(32))
+KEY_B = bytes(range(1, 33))
+
+
+def test_wrong_key_wrong_session_or_public_key_is_refused_as_mac() -> None:
+    msg = make_state(2)
+    good = wire.Authenticator(KEY_A, "lab1")
+    raw = encode_state(msg, good)
+    assert decode(raw, good) == msg and screen(raw, good) is None
+    for other in (wire.Authenticator(KEY_B, "lab1"), wire.Authenticator(KEY_A, "lab2"), INSECURE, wire.insecure("lab1")):
+        assert screen(raw, other) == "mac"
+        with pytest.raises(DecodeError) as info:
+            decode(raw, other)
+        assert info.value.reason == "mac"
+    # the public key cannot be passed off as a pair key; the authenticator never shows its key
+    with pytest.raises(ValueError):
+        wire.Authenticator(wire.INSECURE_KEY, "lab1")
+    with pytest.raises(ValueError):
+        wire.Authenticator(b"short", "lab1")
+    assert KEY_A.hex() not in repr(good) and "lab1" in repr(good)
+
+
+def test_a_version_1_message_is_refused_as_version() -> None:
+    import zlib
+
+    v1 = struct.pack("<4sBBBBQQ6d", b"TLOP", 1, STATE, LOCAL, 2, EPOCH, 1, 1.0, 1.0, 0.1, 0.2, 0.0, 0.0)
+    v1 += struct.pack("<I", zlib.crc32(v1))
+    assert len(v1) == 76
+    assert reason_of(v1) == "version" and screen(v1) == "version"
+
+
+def test_screen_builds_nothing_and_names_the_reason() -> None:
+    raw = encode_state(make_state(2))
+    assert screen(raw) is None and decode_screened(raw) == make_state(2)
+    assert screen(raw[:-1]) == "length" and screen(b"") == "length" and screen(b"XXXX" + raw[4:]) == "magic"
+    assert screen(raw[:5] + bytes((9,)) + raw[6:]) == "kind" and screen(raw[:-1] + b"\x00") in ("mac", None)
+    assert set(wire.SCREEN_REASONS) >= {"length", "magic", "version", "kind", "side", "dof", "mac"}
+
+
+def make_hello(**kw: object) -> wire.HelloMsg:
+    a = wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1000.0, None)
+    fields: dict[str, object] = dict(side=REMOTE, epoch=EPOCH, seq=3, nonce=b"n" * 16, echo_epoch=9,
+                                     echo_nonce=b"e" * 16, adopted=True, agreement=a)
+    fields.update(kw)
+    return wire.HelloMsg(**fields)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("origin", [None, 12345.678, 0.0, -3.5])
+def test_hello_round_trip(origin: float | None) -> None:
+    a = wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 250.0, origin)
+    msg = make_hello(agreement=a, adopted=origin is None)
+    auth = wire.Authenticator(KEY_A, "x")
+    raw = wire.encode_hello(msg, auth)
+    assert len(raw) == HELLO_SIZE == 121 and raw[5] == HELLO and raw[7] == 2
+    assert decode(raw, auth) == msg
+    with pytest.raises(DecodeError):
+        decode_state(raw, auth)
+
+
+def test_agreement_names_every_field_that_differs() -> None:
+    a = wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1000.0, None)
+    assert a.mismatch(a) == []
+    b = wire.Agreement(b"t" * 8, b"h" * 8, b"m" * 8, 2, 500.0, 1.0)
+    assert a.mismatch(b) == ["scenario", "law", "rate", "time_origin"]
+    assert tuple(a.as_dict()) == wire.AGREEMENT_FIELDS
+
+
+@pytest.mark.parametrize("fields", [{"nonce": b"x"}, {"echo_nonce": None}, {"epoch": 0}, {"side": 3},
+                                    {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 0, 1.0, None)},
+                                    {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, math.nan, None)},
+                                    {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1.0, math.inf)}])
+def test_encode_hello_rejects(fields: dict[str, object]) -> None:
+    with pytest.raises(ValueError):
+        wire.encode_hello(make_hello(**fields))
+
+
+def test_hello_value_checks_behind_the_mac() -> None:
+    good = bytearray(wire.encode_hello(make_hello()))
+    bad = bytearray(good)
+    bad[64] = 0x80  # unknown flag
+    assert reason_of(reencode(bytes(bad))) == "flags"
+    bad = bytearray(good)
+    struct.pack_into("<d", bad, 89, -1.0)  # rate
+    assert reason_of(reencode(bytes(bad))) == "rate"
+    bad = bytearray(good)
+    struct.pack_into("<d", bad, 97, 5.0)  # an origin without its flag
+    assert reason_of(reencode(bytes(bad))) == "flags"
+
+
+@pytest.mark.parametrize("raw", [encode_state(make_state(2)), encode_clock(make_clock()),
+                                 wire.encode_hello(make_hello())], ids=["state", "clock", "hello"])
+def test_every_single_bit_flip_is_refused_under_a_pair_key(raw: bytes) -> None:
+    auth = wire.Authenticator(KEY_A, "lab")
+    raw = raw[:-16] + auth.tag(raw[:-16])
+    assert screen(raw, auth) is None
+    for i in range(len(raw)):
+        for bit in range(8):
+            bad = bytearray(raw)
+            bad[i] ^= 1 << bit
+            assert screen(bytes(bad), auth) is not None
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200), st.binary(min_size=32, max_size=32).filter(lambda k: k != wire.INSECURE_KEY))
+def test_arbitrary_bytes_under_a_pair_key_only_raise_decode_error(data: bytes, key: bytes) -> None:
+    auth = wire.Authenticator(key, "fuzz")
+    try:
+        msg = decode(data, auth)
+    except DecodeError as exc:
+        assert exc.reason in wire.SCREEN_REASONS + wire.VALUE_REASONS + ("type",)
+    else:  # only a genuine tag gets through, and then it re-encodes to the same bytes
+        assert isinstance(msg, StateMsg | ClockMsg | wire.HelloMsg)
+
+
+@pytest.mark.fuzz
+def test_fuzz_mac_path_100k(request: pytest.FixtureRequest) -> None:
+    """Long run (30 000 examples, ~90 s) on the MAC path: arbitrary and re-tagged buffers under a pair key only ever
+    raise DecodeError, and whatever decodes re-encodes to the same bytes."""
+    if "fuzz" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("long fuzz run; select it with -m fuzz")
+    auth = wire.Authenticator(KEY_A, "fuzz")
+
+    @settings(max_examples=30_000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+    @given(st.one_of(st.binary(max_size=200), plausible_garbage()), st.booleans())
+    def run(data: bytes, retag: bool) -> None:
+        if retag and len(data) > 16:
+            data = data[:-16] + auth.tag(data[:-16])
+        try:
+            msg = decode(data, auth)
+        except DecodeError:
+            return
+        again = encode_state(msg, auth) if isinstance(msg, StateMsg) else encode_clock(msg, auth) \
+            if isinstance(msg, ClockMsg) else wire.encode_hello(msg, auth)
+        assert again == data
+
+    run()
