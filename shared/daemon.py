@@ -8,10 +8,14 @@ their ``__main__`` (nothing in ``shared/`` imports a station). Threads (who owns
   then spin; per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
   station's only door: it returns a :class:`~shared.station.TickRecord`), times the samples
   the record says were accepted as new, publishes the record's outbox, keeps the row.
-* **receiver thread**: blocks on the subscriber, stamps each sample's arrival time and
-  hands ``(t_arrival, bytes)`` to a bounded deque the tick drains.
-* **clock threads**: NTP-style ping-pong with the peer on its own key, outside the delay
-  emulation (:mod:`shared.clock`), so one-way figures can be corrected across hosts.
+* **receiver thread**: blocks on the subscriber, stamps each sample's arrival time, refuses
+  what fails the length, version or MAC check before building anything, lets through only
+  states of the adopted peer epoch and hands ``(t_arrival, StateMsg)`` to a bounded deque
+  the tick drains.
+* **clock threads**: on the clock key, outside the delay emulation: the session handshake
+  (the peer's epoch is adopted only when it proves the pair key, and only if it runs what
+  this station runs: :mod:`shared.handshake`) and the NTP-style ping-pong
+  (:mod:`shared.clock`), so one-way figures can be corrected across hosts.
 * **asyncio main loop**: the lifecycle (start-up, supervision, shutdown, in the manner of
   uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks handed over by
   the tick and written every ``chunk_s``, telemetry stats from the tick's snapshots.
@@ -52,14 +56,16 @@ import psutil
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
 from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table
 from shared.coupling import MODE_NAMES
+from shared.handshake import agreement_for, describe_agreement
 from shared.histogram import Histogram
+from shared.keys import auth_from_args
 from shared.pacing import Ticker, TickerThread, TickSnapshot, TickStats
 from shared.scenario import Scenario, load_scenario
 from shared.security import add_security_args, transport_from_args
 from shared.station_transport import StationTransport
 from shared.trace import ChunkedTraceWriter, rows_to_arrays
 from shared.transport import Transport, TransportLike, add_transport_args
-from shared.wire import encode_state, make_state, new_epoch
+from shared.wire import AGREEMENT_FIELDS, Authenticator, encode_state, make_state, new_epoch
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +120,22 @@ class StationSettings:
         )
 
 
+def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict[str, Any]:
+    """The station's link counters plus what the receiver thread refused before the station
+    saw it: ``rejected`` (by reason: length, version, mac, ...), ``stale_epoch``, and
+    ``unpaired`` (authentic states of an epoch the handshake did not adopt)."""
+    by_reason = dict(link.get("rejected_by_reason", {}))
+    for reason, n in net.get("rejected_by_reason", {}).items():
+        by_reason[reason] = by_reason.get(reason, 0) + n
+    out = dict(link)
+    out["rejected"] = link.get("rejected", 0) + sum(net.get("rejected_by_reason", {}).values())
+    out["rejected_by_reason"] = by_reason
+    out["stale_epoch"] = link.get("stale_epoch", 0) + net.get("stale_epoch", 0)
+    out["unpaired"] = net.get("unpaired", 0)
+    out["inbox_overflow"] = net.get("inbox_overflow", 0)
+    return out
+
+
 def percentiles_us(values: Histogram) -> dict[str, float | None]:
     return {k: values.percentile(p) for k, p in (("p50", 50.0), ("p99", 99.0), ("p999", 99.9))} | {"max": values.max}
 
@@ -159,6 +181,8 @@ class StationDaemon:
         session: the session name (the second chunk of every key).
         start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
         telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
+        auth: the pair's :class:`~shared.wire.Authenticator` (``shared.keys``); the public
+            one of :func:`shared.wire.insecure` only when the operator said ``--insecure``.
 
     Thread ownership (nothing else is shared; see also :mod:`shared.station_transport`):
 
@@ -184,6 +208,7 @@ class StationDaemon:
         session: str,
         start_at: float | None = None,
         telemetry: Any = None,
+        auth: Authenticator,
     ) -> None:
         self.side: str = station_cls.side_name
         self.peer = "remote" if self.side == "local" else "local"
@@ -195,6 +220,11 @@ class StationDaemon:
         self.t_origin = time.perf_counter() + 0.5 if start_at is None else start_at
         self.period = 1.0 / settings.rate_hz
         self.epoch = new_epoch()
+        self.auth = auth
+        self.agreement = agreement_for(scenario, rate_hz=settings.rate_hz, time_origin=start_at)
+        self.agreement_values = describe_agreement(scenario, rate_hz=settings.rate_hz, time_origin=start_at)
+        self.said: set[str] = set()  # failure lines already printed while running
+        self._mismatch_said: tuple[str, ...] = ()
         self.station = station_cls.from_scenario(scenario, epoch=self.epoch, dt=self.period)
         self.schema = station_cls.schema
         self.telemetry = telemetry
@@ -220,7 +250,8 @@ class StationDaemon:
         self.net: StationTransport | None = None
         self.writer: ChunkedTraceWriter | None = None
         self.trace_write_errors = 0
-        self._net_final: tuple[tuple[float, float] | None, dict[str, int]] = (None, {})
+        self._net_final: tuple[tuple[float, float] | None, dict[str, Any]] = (None, {})
+        self._session_final: dict[str, Any] = {}
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.proc = psutil.Process()
 
@@ -235,7 +266,7 @@ class StationDaemon:
         net = self.net
         assert net is not None
         arrived = net.drain()
-        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+        record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive())
         offset = self._offset
         if offset is not None and self._raw_latency:
             self._promote_raw_latency(offset)
@@ -251,11 +282,11 @@ class StationDaemon:
             # Stamp the release when the sample really goes to the network (after this tick's
             # step), so one-way latency is the network's and the emulated delay error includes
             # what the sender's own tick adds.
-            publish = net.publish
+            publish, auth = net.publish, self.auth
             now = self.clock()
             for m, d in zip(record.outbox, record.configured_delays, strict=True):
                 released = max(now, m.t_sample)
-                publish(encode_state(make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq)))
+                publish(encode_state(make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold), auth))
                 self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
         if k % self.settings.trace_decimation == 0:
             rows = self._rows
@@ -267,7 +298,8 @@ class StationDaemon:
                 self._rows = []
         if self._snapshot_wanted.is_set():
             self._snapshot_wanted.clear()
-            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), self.station.coupling.link.stats(),
+            link = merge_link_counters(self.station.coupling.link.stats(), net.counters())  # rx ints: read, never written here
+            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link,
                                           MODE_NAMES[self.station.coupling.mode])  # fmt: skip
 
     def _promote_raw_latency(self, offset: float) -> None:
@@ -310,7 +342,8 @@ class StationDaemon:
         if s.out:
             self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema, meta={"t_origin": self.t_origin})
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
-                               epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity)  # fmt: skip
+                               epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
+                               auth=self.auth, agreement=self.agreement)  # fmt: skip
         stack.callback(net.close)
         net.open()
         self.net = net
@@ -350,6 +383,7 @@ class StationDaemon:
             est = net.clock_estimate()
             if est is not None:
                 self._offset = est[0]
+            self._check_agreement(net.session_status())
             if not thread.is_alive():
                 if thread.reached_until:
                     self.request_stop("duration")
@@ -363,6 +397,19 @@ class StationDaemon:
                 if self.telemetry is not None and snap is not None:
                     self.telemetry.append_stats(snap.t, snap.as_stats())
 
+    def _check_agreement(self, status: Mapping[str, Any]) -> None:
+        """Say once, on stderr and in ``failures``, when the peer runs something else (main loop)."""
+        mismatch = tuple(status.get("mismatch") or ())
+        if not mismatch or mismatch == self._mismatch_said:
+            return
+        self._mismatch_said = mismatch
+        ours = ", ".join(f"{k} {v}" for k, v in self.agreement_values.items() if k in mismatch or k == "law")
+        line = (f"the {self.peer} station disagrees on {', '.join(mismatch)}: refusing to couple "
+                f"(ours: {ours}; start both with the same scenario, --rate and --start-at)")  # fmt: skip
+        self.failures.append(line)
+        self.said.add(line)
+        fail_line(f"teleop-{self.side}", line)
+
     def _shutdown(self, thread: TickerThread) -> None:
         """After the tick thread ended: its error, the last rows, the trace file."""
         self._stop_tick(thread)
@@ -375,6 +422,8 @@ class StationDaemon:
                 self.exit_reason = "tick thread died"
         if self.net is not None:  # the last figures of the link, before it closes
             self._net_final = (self.net.clock_estimate(), self.net.counters())
+            self._session_final = self.net.session_status()
+            self._check_agreement(self._session_final)
         while not self._chunks.empty():
             self._write_rows(self._chunks.get())
         self._write_rows(self._rows)
@@ -437,6 +486,10 @@ class StationDaemon:
         ticks = self.tick_stats.summary()
         coupling = self.station.coupling.stats()
         est, counters = self._net_final
+        link = merge_link_counters(coupling["link"], counters)
+        session = self._session_final
+        mismatch = list(session.get("mismatch") or [])
+        heard = session.get("peer_agreement") is not None
         return {
             "side": self.side,
             "exit_reason": self.exit_reason,
@@ -449,7 +502,7 @@ class StationDaemon:
             "missed_ticks": ticks["missed_ticks"],
             "lateness_us": ticks["lateness_us"],
             "step_cost_us": ticks["step_cost_us"],
-            "link": coupling["link"] | {"inbox_overflow": counters.get("inbox_overflow", 0)},
+            "link": link,
             "transport_latency_us": percentiles_us(self.latency),
             "added_latency_us": percentiles_us(self.added),
             "emulated_delay_error_us": percentiles_us(self.delay_error),
@@ -460,6 +513,20 @@ class StationDaemon:
                 "meaning": "peer clock minus own clock",
             },
             "coupling": {k: v for k, v in coupling.items() if k != "link"},
+            "agreement": {
+                "ok": (not mismatch and bool(session.get("peer_epoch"))) if heard else None,
+                "mismatch": mismatch,
+                "fields": list(AGREEMENT_FIELDS),
+                "ours": self.agreement_values,
+            },
+            "auth": {
+                "authenticated": self.auth.secure,
+                "peer_adopted": bool(session.get("peer_epoch")),
+                "peer_adopted_us": bool(session.get("peer_adopted_us")),
+                "stale_peer_epochs": session.get("stale_epochs", 0),
+                "handshake": session.get("handshake", {}),
+                "clock": session.get("clock", {}) | {"rejected_by_reason": counters.get("clock_rejected_by_reason", {})},
+            },
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
             "memory_mb": dict(self.rss_mb),
@@ -556,6 +623,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
+        auth = auth_from_args(args, config.session, prog=prog)
         telemetry = None
         if settings.viewer != "none":
             from shared.telemetry import make_sink
@@ -565,11 +633,12 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
-                               start_at=args.start_at, telemetry=telemetry)  # fmt: skip
+                               start_at=args.start_at, telemetry=telemetry, auth=auth)  # fmt: skip
         summary = asyncio.run(daemon.run())
         result.update(summary)
         for line in daemon.failures:
-            fail_line(prog, line)
+            if line not in daemon.said:  # said when it happened
+                fail_line(prog, line)
         if debug:
             for tb in daemon.tracebacks:
                 sys.stderr.write(tb)

@@ -1,31 +1,37 @@
-"""Zenoh access control for a station pair: only the paired station may publish its keys.
+"""Zenoh access control for a station pair: only the pair's certificates, only the pair's keys.
 
-:func:`station_access_control` builds the ``access_control`` section of a station's Zenoh
-configuration (eclipse-zenoh 1.10 schema: ``enabled``, ``default_permission``, ``rules``,
-``subjects``, ``policies``). With ``default_permission = "deny"`` every message that no
-rule allows is dropped, in both directions, so the rules list exactly what a station pair
-exchanges on ``teleop/{session}/...``:
+Certificates name a **pair**, not a role: ``teleop-certs DIR PAIR`` issues
+``teleop-PAIR-local`` and ``teleop-PAIR-remote`` (:func:`pair_common_name`), and the pair
+runs under session ``PAIR`` (its keys are ``teleop/PAIR/...``). :func:`station_access_control`
+builds the ``access_control`` section of a station's Zenoh configuration (eclipse-zenoh 1.10
+schema: ``enabled``, ``default_permission``, ``rules``, ``subjects``, ``policies``). With
+``default_permission = "deny"`` every message that no rule allows is dropped, in both
+directions; the one subject is the paired station's certificate, and the rules give it only
+its own side of its own pair (state, clock, liveliness, and any status key a daemon adds):
 
 =========  ======================================  =========================================
 flow       what the peer (certificate CN = peer)   keys
 =========  ======================================  =========================================
-ingress    ``put``                                 ``{peer}/state``, ``{peer}/clock``
-ingress    ``declare_subscriber``                  ``{own}/state``, ``{own}/clock``
-ingress    ``liveliness_token``                    ``{peer}/alive``
-ingress    ``declare_liveliness_subscriber``,      ``{own}/alive``
+ingress    ``put``, ``liveliness_token``           ``teleop/PAIR/{peer}/**``
+ingress    ``declare_subscriber``,                 ``teleop/PAIR/{own}/**``
+           ``declare_liveliness_subscriber``,
            ``liveliness_query``
-egress     ``put``                                 ``{own}/state``, ``{own}/clock``
-egress     ``declare_subscriber``                  ``{peer}/state``, ``{peer}/clock``
-egress     ``liveliness_token``                    ``{own}/alive``
-egress     ``declare_liveliness_subscriber``,      ``{peer}/alive``
+egress     ``put``, ``liveliness_token``           ``teleop/PAIR/{own}/**``
+egress     ``declare_subscriber``,                 ``teleop/PAIR/{peer}/**``
+           ``declare_liveliness_subscriber``,
            ``liveliness_query``
 =========  ======================================  =========================================
+
+So a station of another pair signed by the same CA (``teleop-OTHER-local``) is a subject of
+no rule: it can neither put on nor subscribe to this pair's keys (tests/test_security.py
+shows it with two pairs from one CA).
 
 The subject is the peer's certificate common name (``cert_common_names``), which Zenoh
 only knows on a TLS link with mutual authentication (``enable_mtls``): with plain TCP no
 subject matches and everything is denied. Egress ``declare_subscriber`` is needed in peer
-mode (FIELD_NOTES): a publisher only sends to peers whose subscriptions it has heard of.
-Zenoh ids are not authenticated and are never used as identities here.
+mode: a publisher only sends to peers whose subscriptions it has heard of. Zenoh ids are not
+authenticated and are never used as identities here. Independently of all this, every
+message carries a MAC under the pair key (:mod:`shared.wire`, :mod:`shared.keys`).
 
 A certificate from another CA, or none, is refused at the TLS handshake (``open()`` still
 succeeds in peer mode: the session simply has no peer). A certificate from the right CA
@@ -37,45 +43,52 @@ from __future__ import annotations
 
 from typing import Any
 
-from shared.transport import clock_key, liveliness_key, state_key
+from shared.keys import add_key_args
+from shared.transport import validate_session
 
-DEFAULT_COMMON_NAMES = {"local": "teleop-local", "remote": "teleop-remote"}
-"""The certificate common names ``teleop-certs`` gives the two stations."""
+
+def pair_common_name(pair: str, side: str) -> str:
+    """The certificate common name of ``side`` of pair ``pair``: ``teleop-PAIR-SIDE``."""
+    if side not in ("local", "remote"):
+        raise ValueError(f"side must be local or remote, got {side!r}")
+    return f"teleop-{validate_session(pair, field_name='pair')}-{side}"
+
+
+def pair_keys(pair: str, side: str) -> str:
+    """Every key of ``side`` in pair ``pair``: ``teleop/PAIR/SIDE/**``."""
+    return f"teleop/{validate_session(pair, field_name='pair')}/{side}/**"
 
 
 def _rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
     return {"id": rule_id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys}
 
 
+_PUBLISH = ["put", "liveliness_token"]
+_LISTEN = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+
+
 def station_access_control(side: str, session: str, peer_common_name: str | None = None) -> dict[str, Any]:
-    """The ``access_control`` section of ``side``'s Zenoh config for experiment ``session``.
+    """The ``access_control`` section of ``side``'s Zenoh config for pair ``session``.
 
     Args:
         side: ``"local"`` or ``"remote"`` (this station).
-        session: the experiment name (second key chunk).
-        peer_common_name: the paired station's certificate CN (default: the ``teleop-certs``
-            name of the other side).
+        session: the pair's name (the second key chunk).
+        peer_common_name: the paired station's certificate CN (default
+            :func:`pair_common_name` of the other side).
 
     Returns:
         A JSON-ready dict for :attr:`shared.transport.TransportConfig.access_control`.
     """
-    if side not in DEFAULT_COMMON_NAMES:
+    if side not in ("local", "remote"):
         raise ValueError(f"side must be local or remote, got {side!r}")
     peer = "remote" if side == "local" else "local"
-    cn = peer_common_name or DEFAULT_COMMON_NAMES[peer]
-    own_data = [state_key(session, side), clock_key(session, side)]
-    peer_data = [state_key(session, peer), clock_key(session, peer)]
-    own_alive, peer_alive = [liveliness_key(session, side)], [liveliness_key(session, peer)]
-    live_sub = ["declare_liveliness_subscriber", "liveliness_query"]
+    cn = peer_common_name or pair_common_name(session, peer)
+    own, theirs = [pair_keys(session, side)], [pair_keys(session, peer)]
     rules = [
-        _rule("peer-puts-in", "ingress", ["put"], peer_data),
-        _rule("peer-subscribes-in", "ingress", ["declare_subscriber"], own_data),
-        _rule("peer-token-in", "ingress", ["liveliness_token"], peer_alive),
-        _rule("peer-watches-in", "ingress", live_sub, own_alive),
-        _rule("own-puts-out", "egress", ["put"], own_data),
-        _rule("own-subscribes-out", "egress", ["declare_subscriber"], peer_data),
-        _rule("own-token-out", "egress", ["liveliness_token"], own_alive),
-        _rule("own-watches-out", "egress", live_sub, peer_alive),
+        _rule("peer-publishes-in", "ingress", _PUBLISH, theirs),
+        _rule("peer-listens-in", "ingress", _LISTEN, own),
+        _rule("own-publishes-out", "egress", _PUBLISH, own),
+        _rule("own-listens-out", "egress", _LISTEN, theirs),
     ]
     return {
         "enabled": True,
@@ -87,25 +100,27 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
 
 
 # --------------------------------------------------------------------------------------------
-# Daemon flags: --tls-dir, --peer-cn, --access-control
+# Daemon flags: --tls-dir, --peer-cn, --access-control, --key-file, --insecure
 # --------------------------------------------------------------------------------------------
 
 
 def add_security_args(parser: Any) -> Any:
-    """Add ``--tls-dir``, ``--peer-cn`` and ``--[no-]access-control`` to a daemon's parser."""
-    g = parser.add_argument_group("authentication (mTLS + access control)")
+    """Add ``--key-file``, ``--insecure``, ``--tls-dir``, ``--peer-cn`` and ``--[no-]access-control``."""
+    k = parser.add_argument_group("authentication of every message (pair key)")
+    add_key_args(k)
+    g = parser.add_argument_group("mutual TLS and access control")
     g.add_argument(
         "--tls-dir",
         default=None,
         metavar="DIR",
-        help="teleop-certs directory: ca.pem and teleop-<side>.pem/.key, mutual TLS, and access "
-        "control allowing only the paired station (use tls/ endpoints)",
+        help="teleop-certs directory: ca.pem and teleop-<session>-<side>.pem/.key, mutual TLS, access "
+        "control allowing only the paired station on the pair's keys (use tls/ endpoints), and the pair key",
     )
     g.add_argument(
         "--peer-cn",
         default=None,
         metavar="NAME",
-        help="certificate common name of the paired station (default teleop-<peer>); implies --access-control",
+        help="certificate common name of the paired station (default teleop-<session>-<peer>); implies --access-control",
     )
     g.add_argument(
         "--access-control",
@@ -118,8 +133,8 @@ def add_security_args(parser: Any) -> Any:
     return parser
 
 
-def tls_files_from_args(args: Any, side: str) -> dict[str, Any]:
-    """The TLS fields ``--tls-dir`` implies (CA, this side's certificate and key, mutual TLS)."""
+def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[str, Any]:
+    """The TLS fields ``--tls-dir`` implies (CA, this pair's certificate and key for ``side``, mutual TLS)."""
     from pathlib import Path
 
     from shared.config import ConfigError
@@ -128,10 +143,10 @@ def tls_files_from_args(args: Any, side: str) -> dict[str, Any]:
     if tls_dir is None:
         return {}
     d = Path(tls_dir)
-    own = DEFAULT_COMMON_NAMES[side]
+    own = pair_common_name(session, side)
     for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
         if not (d / name).is_file():
-            raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d})")
+            raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {session})")
     return {"root_ca": str(d / "ca.pem"), "cert": str(d / f"{own}.pem"), "key": str(d / f"{own}.key"), "enable_mtls": True}
 
 
@@ -140,7 +155,7 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
     Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
     ``--no-access-control``). The subject is ``--peer-cn``, by default the other station's
-    ``teleop-certs`` name, or ``teleop-router`` in client mode (the router then enforces which
+    ``teleop-certs`` name for this pair (``teleop-SESSION-PEER``), or ``teleop-router`` in client mode (the router then enforces which
     station may publish what: :func:`router_access_control`). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints: on
     another link no certificate names the peer, so every message would be denied; both are
     refused with :class:`~shared.config.ConfigError`.
@@ -157,7 +172,7 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
     if not acl:
         return cfg
     if peer_cn is None:  # through a router, the station's only link is to the router
-        peer_cn = ROUTER_COMMON_NAME if cfg.mode == "client" else DEFAULT_COMMON_NAMES[peer]
+        peer_cn = ROUTER_COMMON_NAME if cfg.mode == "client" else pair_common_name(cfg.session, peer)
     out = replace(cfg, access_control=station_access_control(side, cfg.session, peer_cn))
     if not out.enable_mtls:
         raise ConfigError("access_control", "needs mutual TLS (--tls-dir, or --tls-mtls with CA, cert and key)")
@@ -178,8 +193,9 @@ def transport_from_args(args: Any, side: str) -> Any:
 
     from shared.transport import default_for_side, transport_config_from_args
 
+    session = getattr(args, "session", None) or default_for_side(side).session
     base = default_for_side(side)
-    files = tls_files_from_args(args, side)
+    files = tls_files_from_args(args, side, session)
     base = replace(base, **files) if files else base
     return security_from_args(args, side, transport_config_from_args(args, side, base=base))
 
@@ -188,40 +204,38 @@ ROUTER_COMMON_NAME = "teleop-router"
 """The certificate common name ``teleop-certs --router`` gives a router."""
 
 
-def router_access_control(session: str, local_cn: str = "teleop-local", remote_cn: str = "teleop-remote") -> dict[str, Any]:
-    """The ``access_control`` section of a router between the two stations (client mode).
+def router_access_control(pairs: str | list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """The ``access_control`` section of a router between the stations of ``pairs`` (client mode).
 
-    Each station's certificate may put only its own ``state`` / ``clock`` keys and declare
-    its own liveliness token, and subscribe only to the other's; the router forwards only
-    those (egress rules per destination station). Anyone else is denied everything.
+    Each station's certificate (``teleop-PAIR-SIDE``) may put only on its own side's keys of
+    its own pair and declare its own liveliness token there, and subscribe only to the other
+    side's; the router forwards only those (egress rules per destination station). Anyone
+    else, a station of another pair included, is denied everything.
     """
+    names = [pairs] if isinstance(pairs, str) else list(pairs)
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     subjects = []
-    for side, cn in (("local", local_cn), ("remote", remote_cn)):
-        peer = "remote" if side == "local" else "local"
-        own = [state_key(session, side), clock_key(session, side)]
-        other = [state_key(session, peer), clock_key(session, peer)]
-        live_sub = ["declare_liveliness_subscriber", "liveliness_query"]
-        mine = [
-            _rule(f"{side}-puts-in", "ingress", ["put"], own),
-            _rule(f"{side}-subscribes-in", "ingress", ["declare_subscriber"], other),
-            _rule(f"{side}-token-in", "ingress", ["liveliness_token"], [liveliness_key(session, side)]),
-            _rule(f"{side}-watches-in", "ingress", live_sub, [liveliness_key(session, peer)]),
-            _rule(f"{side}-gets-out", "egress", ["put"], other),
-            _rule(f"{side}-interest-out", "egress", ["declare_subscriber"], own),
-            _rule(f"{side}-peer-token-out", "egress", ["liveliness_token"], [liveliness_key(session, peer)]),
-            _rule(f"{side}-watchers-out", "egress", live_sub, [liveliness_key(session, side)]),
-        ]
-        rules += mine
-        subjects.append({"id": f"{side}-station", "cert_common_names": [cn]})
-        policies.append({"id": f"{side}-policy", "rules": [r["id"] for r in mine], "subjects": [f"{side}-station"]})
+    for pair in names:
+        for side in ("local", "remote"):
+            peer = "remote" if side == "local" else "local"
+            own, other = [pair_keys(pair, side)], [pair_keys(pair, peer)]
+            tag = f"{pair}-{side}"
+            mine = [
+                _rule(f"{tag}-publishes-in", "ingress", _PUBLISH, own),
+                _rule(f"{tag}-listens-in", "ingress", _LISTEN, other),
+                _rule(f"{tag}-gets-out", "egress", _PUBLISH, other),
+                _rule(f"{tag}-interest-out", "egress", _LISTEN, own),
+            ]
+            rules += mine
+            subjects.append({"id": f"{tag}-station", "cert_common_names": [pair_common_name(pair, side)]})
+            policies.append({"id": f"{tag}-policy", "rules": [r["id"] for r in mine], "subjects": [f"{tag}-station"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def router_config(directory: str, session: str) -> dict[str, Any]:
+def router_config(directory: str, pairs: str | list[str] | tuple[str, ...]) -> dict[str, Any]:
     """A zenoh JSON config for ``teleop-router --config``: mutual TLS with the ``teleop-certs``
-    files in ``directory`` and :func:`router_access_control` for ``session``."""
+    files in ``directory`` and :func:`router_access_control` for ``pairs``."""
     from pathlib import Path
 
     d = Path(directory).resolve()
@@ -233,5 +247,5 @@ def router_config(directory: str, session: str) -> dict[str, Any]:
             "listen_certificate": cert, "listen_private_key": key,
             "connect_certificate": cert, "connect_private_key": key,
         }}},
-        "access_control": router_access_control(session),
+        "access_control": router_access_control(pairs),
     }  # fmt: skip

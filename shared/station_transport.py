@@ -1,11 +1,16 @@
 """The network side of one station daemon, behind one object: :class:`StationTransport`.
 
 It carries everything a station daemon exchanges with its peer, over any
-:class:`shared.transport.TransportLike` (Zenoh, or the in-memory hub of the tests):
+:class:`shared.transport.TransportLike` (Zenoh, or the in-memory hub of the tests), every
+message tagged and checked under the pair's :class:`~shared.wire.Authenticator`:
 
-* the peer's states, stamped on arrival by a receiver thread (:class:`StampedInbox`);
+* the peer's states, screened (length, header, MAC: no object built for what fails),
+  decoded, let through only for the epoch the handshake adopted, and stamped on arrival by a
+  receiver thread (:class:`StampedInbox`);
 * this station's own states (:meth:`StationTransport.publish`);
-* the NTP-style clock exchange on its own key, outside the delay emulation (:class:`ClockSync`);
+* on the clock key, outside the delay emulation (:class:`SessionLink`): the session handshake
+  (HELLO, :class:`shared.handshake.Handshake`: who the peer is, and whether it runs what we
+  run) and the NTP-style clock exchange tied to its questions (:class:`~shared.handshake.ClockExchange`);
 * liveliness: this station's token, and whether the peer's token vanished.
 
 Threads and who owns what:
@@ -13,12 +18,13 @@ Threads and who owns what:
 * the **caller of** :meth:`StationTransport.drain`, :meth:`~StationTransport.publish` and
   :meth:`~StationTransport.peer_alive` (the daemon's tick thread) owns the publisher, the
   liveliness watch and the "seen the peer's token" flag;
-* the **receiver thread** (``rx:...``) owns the subscriber; it hands ``(t_arrival, bytes)``
-  to a bounded deque (appends and pops are atomic), and its two counters are ints only it
-  writes;
-* the **clock threads** (``clock-tx``, ``clock-rx``) own the clock publisher, subscriber and
-  the offset estimator; :meth:`~StationTransport.clock_estimate` reads the estimator under
-  its lock;
+* the **receiver thread** (``rx:...``) owns the state subscriber; it hands ``(t_arrival,
+  StateMsg)`` to a bounded deque (appends and pops are atomic), and its counters are ints
+  (in a dict whose keys are all there from the start) only it writes;
+* the **clock threads** (``clock-tx``: beacons and pings; ``clock-rx``: HELLO, PING, PONG)
+  own the clock publisher and subscriber; the handshake, the clock exchange and the offset
+  estimator are used under one lock; the handshake publishes what it established as one
+  immutable :class:`~shared.handshake.SessionView`, which the receiver thread reads;
 * :meth:`~StationTransport.open` and :meth:`~StationTransport.close` belong to the thread
   that runs the daemon's lifecycle (the asyncio main loop), before the tick starts and after
   it has ended.
@@ -33,6 +39,7 @@ from typing import Any
 
 from shared.clock import ClockSample, OffsetEstimator
 from shared.config import ConfigError
+from shared.handshake import ClockExchange, Handshake, SessionView
 from shared.transport import (
     Publisher,
     Subscriber,
@@ -42,9 +49,25 @@ from shared.transport import (
     liveliness_key,
     state_key,
 )
-from shared.wire import PING, PONG, ClockMsg, DecodeError, decode, encode_clock
+from shared.wire import (
+    PING,
+    PONG,
+    SCREEN_REASONS,
+    VALUE_REASONS,
+    Agreement,
+    Authenticator,
+    ClockMsg,
+    DecodeError,
+    HelloMsg,
+    StateMsg,
+    decode_screened,
+    encode_clock,
+    encode_hello,
+    screen,
+)
 
 SIDE_CODES = {"local": 0, "remote": 1}
+REJECT_REASONS = tuple(dict.fromkeys((*SCREEN_REASONS, *VALUE_REASONS)))
 
 
 class StartupError(RuntimeError):
@@ -55,23 +78,37 @@ class StartupError(RuntimeError):
 
 
 class StampedInbox:
-    """A receiver thread blocking on a subscriber; the tick drains ``(t_arrival, bytes)``.
+    """A receiver thread blocking on a subscriber; the tick drains ``(t_arrival, StateMsg)``.
+
+    Each payload is screened (:func:`shared.wire.screen`: length, header bytes, MAC) before
+    anything is built, then decoded; only a state of the peer's side and of the epoch the
+    handshake adopted (``session()``) is queued. The rest is counted by reason
+    (``rejected``), or as ``unpaired`` (an authentic state of an epoch not adopted: before the
+    handshake, or forged by a key holder) or ``stale_epoch`` (a replaced epoch).
 
     The deque is bounded (``capacity``): when the tick falls behind, the oldest samples go,
     and are counted in ``overflow``.
     """
 
-    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int) -> None:
-        self._queue: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=capacity)
+    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
+                 auth: Authenticator, peer_code: int, session: Callable[[], SessionView]) -> None:  # fmt: skip
+        self._queue: collections.deque[tuple[float, StateMsg]] = collections.deque(maxlen=capacity)
         self._sub = subscriber
         self._clock = clock
+        self._auth = auth
+        self._peer_code = peer_code
+        self._session = session
         self.received = 0
         self.overflow = 0
+        self.unpaired = 0
+        self.stale_epoch = 0
+        self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        recv, clock, queue = self._sub.recv, self._clock, self._queue
+        recv, clock, queue, auth = self._sub.recv, self._clock, self._queue, self._auth
+        rejected, peer, session = self.rejected, self._peer_code, self._session
         cap = queue.maxlen or 0
         while True:
             try:
@@ -79,13 +116,35 @@ class StampedInbox:
             except TransportClosedError:
                 return
             t = clock()
+            self.received += 1
+            reason = screen(payload, auth)
+            if reason is not None:
+                rejected[reason] += 1
+                continue
+            try:
+                msg = decode_screened(payload)
+            except DecodeError as exc:
+                rejected[exc.reason if exc.reason in rejected else "type"] += 1
+                continue
+            if type(msg) is not StateMsg:
+                rejected["kind"] += 1
+                continue
+            if msg.side != peer:
+                rejected["side"] += 1
+                continue
+            view = session()
+            if msg.epoch != view.peer_epoch:
+                if msg.epoch in view.stale:
+                    self.stale_epoch += 1
+                else:
+                    self.unpaired += 1
+                continue
             if len(queue) >= cap:
                 self.overflow += 1
-            queue.append((t, payload))
-            self.received += 1
+            queue.append((t, msg))
 
-    def drain(self) -> list[tuple[float, bytes]]:
-        """Everything that arrived since the last drain, oldest first (tick thread)."""
+    def drain(self) -> list[tuple[float, StateMsg]]:
+        """Everything let through since the last drain, oldest first (tick thread)."""
         queue = self._queue
         out = []
         while queue:
@@ -97,75 +156,117 @@ class StampedInbox:
         self._thread.join(timeout=1.0)
 
 
-class ClockSync:
-    """Both sides ping each other and answer the other's pings (symmetric NTP exchange).
+class SessionLink:
+    """The handshake and the clock exchange with the peer, on the clock keys (two threads).
 
-    ``estimator`` holds offset samples ``peer_clock - own_clock`` (s), guarded by a lock: the
-    receive thread adds to it, any thread may call :meth:`estimate`.
+    ``clock-tx`` sends a HELLO beacon and (once the peer is adopted) a PING every period;
+    ``clock-rx`` screens what arrives (length, header, MAC), answers HELLOs and PINGs within
+    their budgets, and adds each PONG that matches a PING of ours to the offset estimator
+    (``peer_clock - own_clock``, s).
     """
 
-    def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float],
-                 *, epoch: int, rate_hz: float) -> None:  # fmt: skip
+    def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
+                 epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
         self.side_code = SIDE_CODES[side]
         self.epoch = epoch
         self.clock = clock
         self.period = 1.0 / rate_hz
+        self.auth = auth
+        self.handshake = Handshake(self.side_code, epoch, agreement)
+        self.exchange = ClockExchange(self.side_code, epoch, answer_rate_hz=max(100.0, 5.0 * rate_hz))
         self.estimator = OffsetEstimator(window=64, keep=8)
-        self._estimator_lock = threading.Lock()
+        self._lock = threading.Lock()  # handshake, exchange, estimator
         self.samples = 0
-        self.rejected = 0
+        self.received = 0
+        self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self._pub = publisher
         self._sub = subscriber
-        self._seq = 0
         self._stop = threading.Event()
         self._rx = threading.Thread(target=self._receive, name="clock-rx", daemon=True)
-        self._tx = threading.Thread(target=self._ping, name="clock-tx", daemon=True)
+        self._tx = threading.Thread(target=self._send, name="clock-tx", daemon=True)
         self._rx.start()
         self._tx.start()
 
-    def _ping(self) -> None:
-        while not self._stop.wait(self.period):
+    def session(self) -> SessionView:
+        """What the handshake established (one immutable object; any thread)."""
+        return self.handshake.view
+
+    def _send(self) -> None:
+        auth = self.auth
+        while True:
             t0 = self.clock()
-            if t0 < 0.0:  # station time starts at the agreed origin; the wire refuses t < 0
-                continue
-            self._seq += 1
-            msg = ClockMsg(PING, self.side_code, self.epoch, self._seq, t0, 0.0, 0.0)
-            try:
-                self._pub.put(encode_clock(msg))
+            with self._lock:
+                hello = self.handshake.beacon()
+                ping = self.exchange.ping(t0) if self.handshake.peer_epoch and t0 >= 0.0 else None
+            try:  # the wire refuses t < 0: station time starts at the agreed origin
+                self._pub.put(encode_hello(hello, auth))
+                if ping is not None:
+                    self._pub.put(encode_clock(ping, auth))
             except TransportClosedError:
+                return
+            if self._stop.wait(self.period):
                 return
 
     def _receive(self) -> None:
-        recv = self._sub.recv
+        recv, auth, rejected = self._sub.recv, self.auth, self.rejected
         while not self._stop.is_set():
             try:
                 payload = recv()
             except TransportClosedError:
                 return
             t_arrival = self.clock()
+            self.received += 1
+            reason = screen(payload, auth)
+            if reason is not None:
+                rejected[reason] += 1
+                continue
             try:
-                msg = decode(payload)
-            except DecodeError:
-                self.rejected += 1
+                msg = decode_screened(payload)
+            except DecodeError as exc:
+                rejected[exc.reason if exc.reason in rejected else "type"] += 1
                 continue
-            if not isinstance(msg, ClockMsg) or msg.side == self.side_code:
-                self.rejected += 1
-                continue
-            if msg.kind == PING and t_arrival >= 0.0:
-                pong = ClockMsg(PONG, self.side_code, self.epoch, msg.seq, msg.t0, t_arrival, self.clock())
+            reply: bytes | None = None
+            if isinstance(msg, HelloMsg):
+                with self._lock:
+                    answer = self.handshake.on_hello(msg, t_arrival)
+                reply = None if answer is None else encode_hello(answer, auth)
+            elif isinstance(msg, ClockMsg) and msg.kind == PING:
+                if t_arrival < 0.0:
+                    continue
+                with self._lock:
+                    pong = self.exchange.answer(msg, self.handshake.peer_epoch, t_arrival, self.clock())
+                reply = None if pong is None else encode_clock(pong, auth)
+            elif isinstance(msg, ClockMsg) and msg.kind == PONG:
+                with self._lock:
+                    if self.exchange.on_pong(msg):
+                        self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
+                        self.samples += 1
+            else:
+                rejected["kind"] += 1
+            if reply is not None:
                 try:
-                    self._pub.put(encode_clock(pong))
+                    self._pub.put(reply)
                 except TransportClosedError:
                     return
-            elif msg.kind == PONG and msg.epoch != self.epoch:
-                with self._estimator_lock:
-                    self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
-                self.samples += 1
 
     def estimate(self) -> tuple[float, float] | None:
         """(offset peer - own, uncertainty) in seconds, or None before any sample."""
-        with self._estimator_lock:  # iterating the deque while the receiver appends raises RuntimeError
+        with self._lock:  # iterating the deque while the receiver appends raises RuntimeError
             return self.estimator.estimate()
+
+    def status(self) -> dict[str, Any]:
+        """The handshake's and the clock exchange's figures (copies, under the lock)."""
+        with self._lock:
+            hs = self.handshake
+            return {
+                "peer_epoch": hs.peer_epoch,
+                "peer_adopted_us": hs.peer_adopted_us,
+                "stale_epochs": len(hs.view.stale),
+                "mismatch": list(hs.mismatch),
+                "peer_agreement": None if hs.peer_agreement is None else hs.peer_agreement.as_dict(),
+                "handshake": dict(hs.counters),
+                "clock": dict(self.exchange.counters),
+            }
 
     def close(self) -> None:
         self._stop.set()
@@ -200,12 +301,15 @@ class StationTransport:
         side: ``"local"`` or ``"remote"``: this station.
         clock: station time (s), used for arrival stamps and clock messages.
         epoch: this process's epoch (clock messages carry it).
-        clock_sync_hz: ping rate of the clock exchange (Hz).
+        clock_sync_hz: ping and HELLO beacon rate of the clock key (Hz).
         inbox_capacity: bounded receive queue (messages).
+        auth: the pair's authenticator (every message out is tagged, every one in checked).
+        agreement: what this station runs (the handshake refuses a peer that differs).
     """
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
-                 epoch: int, clock_sync_hz: float, inbox_capacity: int) -> None:  # fmt: skip
+                 epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
+                 agreement: Agreement) -> None:  # fmt: skip
         if side not in SIDE_CODES:
             raise ConfigError("side", f"must be local or remote, got {side!r}")
         self.transport = transport
@@ -216,9 +320,11 @@ class StationTransport:
         self.epoch = epoch
         self.clock_sync_hz = clock_sync_hz
         self.inbox_capacity = inbox_capacity
+        self.auth = auth
+        self.agreement = agreement
         self._publisher: Publisher | None = None
         self._inbox: StampedInbox | None = None
-        self._clock_sync: ClockSync | None = None
+        self._clock_sync: SessionLink | None = None
         self._token: Any = None
         self._watch: Any = None
         self._peer_seen = False
@@ -232,22 +338,24 @@ class StationTransport:
         try:
             t, name = self.transport, self.session
             self._publisher = t.publisher(state_key(name, self.side))
+            self._clock_sync = SessionLink(
+                t.publisher(clock_key(name, self.side)), t.subscriber(clock_key(name, self.peer)),
+                self.side, self.clock, epoch=self.epoch, rate_hz=self.clock_sync_hz, auth=self.auth,
+                agreement=self.agreement,
+            )  # fmt: skip
             self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), 4 * self.inbox_capacity),
-                                       self.clock, self.inbox_capacity)  # fmt: skip
+                                       self.clock, self.inbox_capacity, auth=self.auth,
+                                       peer_code=SIDE_CODES[self.peer], session=self._clock_sync.session)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
-            self._clock_sync = ClockSync(
-                t.publisher(clock_key(name, self.side)), t.subscriber(clock_key(name, self.peer)),
-                self.side, self.clock, epoch=self.epoch, rate_hz=self.clock_sync_hz,
-            )  # fmt: skip
         except Exception as exc:
             self.close()
             raise StartupError(f"cannot declare the station's keys: {exc}") from exc
         return self
 
     # tick thread ------------------------------------------------------------------------------
-    def drain(self) -> list[tuple[float, bytes]]:
-        """The peer's payloads that arrived since the last call, with arrival times (s)."""
+    def drain(self) -> list[tuple[float, StateMsg]]:
+        """The peer's states let through since the last call, with arrival times (s)."""
         assert self._inbox is not None, "open() first"
         return self._inbox.drain()
 
@@ -271,15 +379,23 @@ class StationTransport:
         """(peer clock minus own clock, uncertainty) in seconds, or None before any exchange."""
         return None if self._clock_sync is None else self._clock_sync.estimate()
 
-    def counters(self) -> dict[str, int]:
-        """Receiver and clock-exchange counters (ints written by their own threads)."""
+    def counters(self) -> dict[str, Any]:
+        """Receiver and clock-key counters (ints written by their own threads; copies)."""
         inbox, cs = self._inbox, self._clock_sync
         return {
             "received": inbox.received if inbox else 0,
             "inbox_overflow": inbox.overflow if inbox else 0,
+            "unpaired": inbox.unpaired if inbox else 0,
+            "stale_epoch": inbox.stale_epoch if inbox else 0,
+            "rejected_by_reason": {k: v for k, v in inbox.rejected.items() if v} if inbox else {},
             "clock_samples": cs.samples if cs else 0,
-            "clock_rejected": cs.rejected if cs else 0,
+            "clock_received": cs.received if cs else 0,
+            "clock_rejected_by_reason": {k: v for k, v in cs.rejected.items() if v} if cs else {},
         }
+
+    def session_status(self) -> dict[str, Any]:
+        """The handshake's state (adopted peer epoch, agreement mismatch) and counters."""
+        return {} if self._clock_sync is None else self._clock_sync.status()
 
     # lifecycle --------------------------------------------------------------------------------
     def close(self) -> None:

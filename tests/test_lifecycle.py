@@ -21,15 +21,17 @@ from shared.daemon import StationDaemon, StationSettings
 from shared.scenario import load_scenario
 from shared.trace import load_trace
 from shared.transport import MemoryHub, MemoryTransport, state_key
+from shared.wire import Authenticator
 
 SESSION = "mem"
+AUTH = Authenticator(bytes(range(32)), SESSION)
 
 
 def daemon(station_cls: Any, hub: MemoryHub, out: Path, *, duration: float, start_at: float) -> StationDaemon:
     sc = load_scenario("paper-law2")
     settings = StationSettings(duration=duration, out=str(out), chunk_s=0.25)
     return StationDaemon(station_cls, sc, settings, MemoryTransport(hub, name=station_cls.side_name),
-                         session=SESSION, start_at=start_at)  # fmt: skip
+                         session=SESSION, start_at=start_at, auth=AUTH)  # fmt: skip
 
 
 def run_pair(local: StationDaemon, remote: StationDaemon, *extra: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -123,7 +125,7 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     p99 = remote["transport_latency_us"]["p99"]
     assert p99 is not None and p99 < 20_000.0, remote["transport_latency_us"]  # a replay would read > 1e6
     assert remote["transport_latency_us"]["max"] < 100_000.0
-    assert remote["coupling"]["holds"] == 0
+    assert remote["coupling"]["holds"] == 0, (remote["coupling"], remote["missed_ticks"])
 
 
 def test_live_snapshots_can_be_read_from_any_thread(memory_pair: dict[str, Any]) -> None:
@@ -174,7 +176,8 @@ def test_a_failed_start_leaks_nothing(tmp_path: Path) -> None:
             raise OSError("Address already in use (os error 98)")
 
     sc = load_scenario("paper-law2")
-    d = StationDaemon(RemoteStation, sc, StationSettings(duration=1.0, out=str(tmp_path)), Broken(), session=SESSION)
+    d = StationDaemon(RemoteStation, sc, StationSettings(duration=1.0, out=str(tmp_path)), Broken(), session=SESSION,
+                      auth=AUTH)  # fmt: skip
     before = threading.active_count()
     with pytest.raises(StartupError, match="cannot"):
         asyncio.run(d.run())

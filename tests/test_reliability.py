@@ -28,11 +28,9 @@ import json
 import os
 import random
 import signal
-import struct
 import subprocess
 import threading
 import time
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +40,7 @@ import pytest
 from shared.channel import BernoulliLoss, ConstantDelay, DelayLine, JitterDelay
 from shared.coupling import COUPLED, HOLDING, CouplingParams, PeerCoupling
 from shared.trace import load_trace
-from shared.wire import LOCAL, StateMsg, decode, encode_state
+from shared.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
 from tools.demo import build_parser, daemon_command, loopback_placement, start_pair, stop_process
 
 DT = 0.001
@@ -124,13 +122,14 @@ def pair_args(out: Path, port: int, duration: float, scenario: Path) -> argparse
     )  # fmt: skip
 
 
-def spawn(side: str, args: argparse.Namespace, start_at: float) -> subprocess.Popen[bytes]:
-    """One daemon of the pair (a restart), on the pair's time origin, logging to its out dir."""
+def spawn(side: str, args: argparse.Namespace, start_at: float, key_file: Path) -> subprocess.Popen[bytes]:
+    """One daemon of the pair (a restart), on the pair's time origin and key, logging to its out dir."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     log = open(out / f"{side}.log", "wb")  # noqa: SIM115 (the child keeps it)
-    return subprocess.Popen(daemon_command(side, args, start_at, [], loopback_placement(args.port)), stdout=log, stderr=subprocess.STDOUT, env=env)
+    cmd = daemon_command(side, args, start_at, ["--key-file", str(key_file)], loopback_placement(args.port))
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 def sleep_until(start_at: float, t_station: float) -> None:
@@ -207,7 +206,7 @@ def killed_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         t_kill = time.perf_counter() - start_at
         sleep_until(start_at, RESTART_AT)
         args2 = argparse.Namespace(**(vars(args) | {"out": str(out / "restarted")}))
-        local2 = spawn("local", args2, start_at)
+        local2 = spawn("local", args2, start_at, out / "pair.key")  # the same pair, restarted: same key
         codes = {"local2": stop_process(local2, start_at + KILL_RUN + 15), "remote": stop_process(remote, start_at + KILL_RUN + 15)}
     finally:
         for p in (local, remote):
@@ -345,19 +344,16 @@ class Flooder:
             self.transport.session.declare_subscriber(k, self._capture(side)) for side, k in self.keys.items()
         ]
         self.rng = random.Random(seed)
+        self.public = insecure(session)  # all a forger without the pair key can do
         self.sent: dict[str, int] = {}
         self._zenoh = zenoh
 
     def _capture(self, side: str):  # noqa: ANN202
         code = 0 if side == "local" else 1
 
-        def cb(sample: Any) -> None:  # also sees our own puts: keep only what decodes as the side's state
-            raw = sample.payload.to_bytes()
-            try:
-                m = decode(raw)
-            except ValueError:
-                return
-            if isinstance(m, StateMsg) and m.side == code:
+        def cb(sample: Any) -> None:  # also sees our own puts: keep what looks like the side's state
+            raw = sample.payload.to_bytes()  # (it cannot check the MAC: it has no key)
+            if len(raw) == state_size(2) and raw[:4] == b"TLOP" and raw[5] == STATE and raw[6] == code:
                 with self._lock:
                     buf = self.captured[side]
                     if len(buf) < 20_000:
@@ -374,9 +370,9 @@ class Flooder:
             kind = "random"
         if kind == "random":
             return kind, rng.randbytes(rng.randrange(0, 120))
-        if kind == "crc_ok_garbage":  # right length and CRC, random body
-            body = b"TLOP" + rng.randbytes(72 - 4)
-            return kind, body + struct.pack("<I", zlib.crc32(body))
+        if kind == "crc_ok_garbage":  # right header and length, random body, tagged with the public key
+            body = b"TLOP" + bytes((2, STATE, 0 if side == "local" else 1, 2)) + rng.randbytes(state_size(2) - 24)
+            return kind, body + self.public.tag(body)
         genuine = rng.choice(own[:-50] or own)  # at least ~50 ms old when possible
         if kind == "truncated":
             return kind, genuine[: rng.randrange(0, len(genuine))]

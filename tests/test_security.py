@@ -5,7 +5,8 @@ with the access rules of :func:`shared.security.station_access_control`; the gen
 station and three attackers (a certificate from another CA, no certificate, the right CA but
 the wrong common name) publish valid-looking state messages on the local station's state
 key. Only the genuine local's messages reach the remote's subscriber, and so only they can
-be used by its coupling.
+be used by its coupling. Two pairs signed by one CA can neither publish on nor subscribe to
+each other's keys. (Every message is also authenticated under the pair key: tests/test_auth.py.)
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from shared.channel import ConstantDelay, DelayLine
 from shared.config import ConfigError
 from shared.coupling import CouplingParams, PeerCoupling
 from shared.daemon import build_parser as daemon_parser
-from shared.security import DEFAULT_COMMON_NAMES, station_access_control, transport_from_args
+from shared.security import pair_common_name, router_access_control, station_access_control, transport_from_args
 from shared.trace import load_trace
 from shared.transport import (
     Transport,
@@ -50,26 +51,31 @@ def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any]) -> None:
     assert c["holds"] == reasons["stall"] + reasons["timeout"], c
 
 
+PAIRS = ("lab", "default", "mtls17825")
+
+
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Our CA with both stations and an intruder (right CA, wrong name), and a foreign CA."""
+    """Our CA with the stations of a few pairs and an intruder (right CA, wrong name), and a foreign CA."""
     ours = tmp_path_factory.mktemp("pki")
     foreign = tmp_path_factory.mktemp("foreign")
-    make_dev_pki(ours, extra=[INTRUDER])
-    make_dev_pki(foreign)
+    make_dev_pki(ours, pairs=PAIRS, extra=[INTRUDER])
+    make_dev_pki(foreign, pairs=PAIRS)
     return {"ours": ours, "foreign": foreign}
 
 
 # -- teleop-certs ---------------------------------------------------------------------------
 
 
-def test_teleop_certs_makes_a_ca_and_one_certificate_per_station(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_teleop_certs_makes_a_ca_and_two_certificates_and_a_key_per_pair(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from cryptography import x509
 
-    assert certs_main([str(tmp_path), "--extra", "tester", "--san", "station-b.lan", "--san", "10.0.0.2"]) == 0
-    assert "teleop-remote" in capsys.readouterr().out
+    from shared.keys import read_key_file
+
+    assert certs_main([str(tmp_path), "lab1", "lab2", "--extra", "tester", "--san", "station-b.lan", "--san", "10.0.0.2"]) == 0
+    assert "teleop-lab2-remote" in capsys.readouterr().out
     ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
-    for name in ("teleop-local", "teleop-remote", "tester"):
+    for name in ("teleop-lab1-local", "teleop-lab1-remote", "teleop-lab2-local", "teleop-lab2-remote", "tester"):
         cert = x509.load_pem_x509_certificate((tmp_path / f"{name}.pem").read_bytes())
         cert.verify_directly_issued_by(ca)
         assert common_name_of(tmp_path / f"{name}.pem") == name
@@ -78,36 +84,51 @@ def test_teleop_certs_makes_a_ca_and_one_certificate_per_station(tmp_path: Path,
         assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} >= {"127.0.0.1", "10.0.0.2"}
         assert stat.S_IMODE(os.stat(tmp_path / f"{name}.key").st_mode) == 0o600
     assert stat.S_IMODE(os.stat(tmp_path / "ca.key").st_mode) == 0o600
-    # another station signed later by the same CA
+    keys = {pair: read_key_file(tmp_path / f"teleop-{pair}.pairkey") for pair in ("lab1", "lab2")}  # 0600, readable
+    assert len(set(keys.values())) == 2 and all(len(k) == 32 for k in keys.values())  # one key per pair
+    assert not (tmp_path / "teleop-local.pem").exists()  # no role certificates any more
+    # another pair signed later by the same CA; no PAIR: the default session's pair
     other = tmp_path / "more"
     assert certs_main([str(other), "--ca-from", str(tmp_path)]) == 0
-    cert = x509.load_pem_x509_certificate((other / "teleop-local.pem").read_bytes())
+    cert = x509.load_pem_x509_certificate((other / "teleop-default-local.pem").read_bytes())
     cert.verify_directly_issued_by(ca)
+    assert (other / "teleop-default.pairkey").exists()
     assert not (other / "ca.key").exists()  # the CA key stays where it was
     assert certs_main([str(tmp_path / "bad"), "--extra", "a/b"]) == 2
+    assert certs_main([str(tmp_path / "bad2"), "lab/1"]) == 2
 
 
 # -- access-control rules and daemon flags ----------------------------------------------------
 
 
-def test_access_control_rules_name_only_the_pair_and_its_keys() -> None:
+def test_access_control_rules_bind_the_pair_certificate_to_its_pair_s_keys() -> None:
     acl = station_access_control("remote", "lab")
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert acl["subjects"] == [{"id": "paired-station", "cert_common_names": ["teleop-local"]}]
+    assert acl["subjects"] == [{"id": "paired-station", "cert_common_names": ["teleop-lab-local"]}]
     by_id = {r["id"]: r for r in acl["rules"]}
-    assert by_id["peer-puts-in"]["key_exprs"] == [state_key("lab", "local"), clock_key("lab", "local")]
-    assert by_id["peer-puts-in"]["flows"] == ["ingress"] and by_id["peer-puts-in"]["messages"] == ["put"]
-    assert by_id["own-puts-out"]["key_exprs"] == [state_key("lab", "remote"), clock_key("lab", "remote")]
-    assert by_id["own-subscribes-out"]["messages"] == ["declare_subscriber"]  # peer mode needs it (FIELD_NOTES)
-    assert by_id["peer-token-in"]["key_exprs"] == [liveliness_key("lab", "local")]
+    # the peer may put (and declare its token) only under its own side of this pair...
+    assert by_id["peer-publishes-in"]["key_exprs"] == ["teleop/lab/local/**"]
+    assert set(by_id["peer-publishes-in"]["messages"]) == {"put", "liveliness_token"}
+    assert by_id["peer-publishes-in"]["flows"] == ["ingress"]
+    # ...and listen only to our side of it: state, clock, liveliness and any status key
+    assert by_id["peer-listens-in"]["key_exprs"] == ["teleop/lab/remote/**"]
+    assert "declare_subscriber" in by_id["peer-listens-in"]["messages"]
+    assert by_id["own-publishes-out"]["key_exprs"] == ["teleop/lab/remote/**"]
+    assert by_id["own-listens-out"]["key_exprs"] == ["teleop/lab/local/**"]  # peer mode needs egress subscriptions
+    for key in (state_key("lab", "local"), clock_key("lab", "local"), liveliness_key("lab", "local"), "teleop/lab/local/status"):
+        assert key.startswith(by_id["peer-publishes-in"]["key_exprs"][0][:-2])
     keys = {k for r in acl["rules"] for k in r["key_exprs"]}
-    assert all(k.startswith("teleop/lab/") and "*" not in k for k in keys)  # no wildcards
+    assert keys == {"teleop/lab/local/**", "teleop/lab/remote/**"}  # nothing of another pair
     assert acl["policies"][0]["rules"] == list(by_id)
     assert station_access_control("local", "lab", "bob")["subjects"][0]["cert_common_names"] == ["bob"]
+    assert pair_common_name("lab", "local") == "teleop-lab-local"
+    router = router_access_control(["lab1", "lab2"])
+    assert {s_["cert_common_names"][0] for s_ in router["subjects"]} == {
+        "teleop-lab1-local", "teleop-lab1-remote", "teleop-lab2-local", "teleop-lab2-remote"}  # fmt: skip
     # zenoh 1.10 accepts the section
     cfg = TransportConfig(listen=("tls/127.0.0.1:7447",), root_ca="/c/ca.pem", cert="/c/r.pem", key="/c/r.key",
                           enable_mtls=True, access_control=acl)  # fmt: skip
-    assert json.loads(build_zenoh_config(cfg).get_json("access_control"))["rules"][0]["id"] == "peer-puts-in"
+    assert json.loads(build_zenoh_config(cfg).get_json("access_control"))["rules"][0]["id"] == "peer-publishes-in"
 
 
 def parse(side: str, argv: list[str]) -> TransportConfig:
@@ -117,9 +138,11 @@ def parse(side: str, argv: list[str]) -> TransportConfig:
 def test_tls_dir_flag_sets_mtls_and_access_control(pki: dict[str, Path]) -> None:
     d = pki["ours"]
     cfg = parse("remote", ["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "lab"])
-    assert cfg.root_ca == str(d / "ca.pem") and cfg.cert == str(d / "teleop-remote.pem") and cfg.enable_mtls
-    assert cfg.key == str(d / "teleop-remote.key")
+    assert cfg.root_ca == str(d / "ca.pem") and cfg.cert == str(d / "teleop-lab-remote.pem") and cfg.enable_mtls
+    assert cfg.key == str(d / "teleop-lab-remote.key")
     assert cfg.access_control == station_access_control("remote", "lab")
+    with pytest.raises(ConfigError, match="teleop-certs .* nopair"):  # a pair the directory has no certificates for
+        parse("remote", ["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "nopair"])
     cfg = parse("local", ["--connect", "tls/host:7447", "--tls-dir", str(d), "--peer-cn", "robot-7"])
     assert cfg.access_control["subjects"][0]["cert_common_names"] == ["robot-7"]  # type: ignore[index]
     cfg = parse("local", ["--connect", "tls/host:7447", "--tls-dir", str(d), "--no-access-control"])
@@ -148,10 +171,10 @@ def tls_config(pki_dir: Path, name: str | None, endpoint: str, *, listen: bool, 
 
 
 def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, Any]:
-    session = f"sec{port}"
+    session = "lab"
     ep = f"tls/127.0.0.1:{port}"
     ours, foreign = pki["ours"], pki["foreign"]
-    remote = Transport(tls_config(ours, "teleop-remote", ep, listen=True, session=session,
+    remote = Transport(tls_config(ours, "teleop-lab-remote", ep, listen=True, session=session,
                                   acl=station_access_control("remote", session) if with_acl else None))  # fmt: skip
     remote.open()
     opened: list[Transport] = [remote]
@@ -159,9 +182,9 @@ def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, 
         inbox = remote.subscribe(state_key(session, "local"), capacity=4096)
         remote_pub = remote.publisher(state_key(session, "remote"))
         peers = {
-            "genuine": tls_config(ours, "teleop-local", ep, listen=False, session=session,
+            "genuine": tls_config(ours, "teleop-lab-local", ep, listen=False, session=session,
                                   acl=station_access_control("local", session) if with_acl else None),
-            "other_ca": tls_config(foreign, "teleop-local", ep, listen=False, session=session, acl=None),
+            "other_ca": tls_config(foreign, "teleop-lab-local", ep, listen=False, session=session, acl=None),
             "no_cert": tls_config(ours, None, ep, listen=False, session=session, acl=None),
             "wrong_cn": tls_config(ours, INTRUDER, ep, listen=False, session=session, acl=None),
         }  # fmt: skip
@@ -226,6 +249,85 @@ def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path]
     assert r["leaked"]["wrong_cn"] == 100
 
 
+# -- two pairs signed by one CA ----------------------------------------------------------------
+
+
+def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
+    """Pairs lab1 and lab2 from one ``teleop-certs`` CA: each remote listens with its pair's
+    rules; each pair's genuine local connects to its own remote, and the other pair's local
+    station connects to it too (hostile: no rules of its own). The other pair's certificate
+    puts on the state and clock keys, declares a liveliness token, and subscribes to the
+    pair's keys (one by one and with a wildcard): nothing gets through either way."""
+    from collections import Counter
+
+    d = tmp_path / "certs"
+    assert certs_main([str(d), "lab1", "lab2"]) == 0
+    ports = {"lab1": 17831, "lab2": 17833}
+    opened: list[Transport] = []
+
+    def transport(cfg: TransportConfig) -> Transport:
+        t = Transport(cfg)
+        t.open()
+        opened.append(t)
+        return t
+
+    try:
+        remotes = {pair: transport(tls_config(d, pair_common_name(pair, "remote"), f"tls/127.0.0.1:{port}", listen=True,
+                                              acl=station_access_control("remote", pair), session=pair))
+                   for pair, port in ports.items()}  # fmt: skip
+        at_remote = {pair: {"state": r.subscribe(state_key(pair, "local")), "clock": r.subscribe(clock_key(pair, "local"))}
+                     for pair, r in remotes.items()}  # fmt: skip
+        watches = {pair: r.watch_liveliness(liveliness_key(pair, "local")) for pair, r in remotes.items()}
+        clients = {}
+        for cert_pair in ports:
+            for target, port in ports.items():
+                own = cert_pair == target
+                clients[(cert_pair, target)] = transport(tls_config(
+                    d, pair_common_name(cert_pair, "local"), f"tls/127.0.0.1:{port}", listen=False, session=target,
+                    acl=station_access_control("local", target) if own else None))  # fmt: skip
+        listen = {k: [t.subscribe(state_key(k[1], "remote")), t.subscribe(clock_key(k[1], "remote")), t.subscribe(f"teleop/{k[1]}/**")]
+                  for k, t in clients.items()}  # fmt: skip
+        intruder_tokens = [clients[(c, t)].declare_token(liveliness_key(t, "local")) for c, t in clients if c != t]
+        deadline = time.perf_counter() + 5.0
+        while any(len(r.peers()) < 2 for r in remotes.values()) and time.perf_counter() < deadline:
+            time.sleep(0.02)
+        peers = {pair: len(r.peers()) for pair, r in remotes.items()}
+        time.sleep(0.5)  # declarations propagate
+        intruder_token_seen = {pair: w.alive for pair, w in watches.items()}
+        genuine_tokens = [clients[(p, p)].declare_token(liveliness_key(p, "local")) for p in ports]
+        pubs = {k: (t.publisher(state_key(k[1], "local")), t.publisher(clock_key(k[1], "local"))) for k, t in clients.items()}
+        remote_pubs = {p: (r.publisher(state_key(p, "remote")), r.publisher(clock_key(p, "remote"))) for p, r in remotes.items()}
+        for _ in range(50):
+            for (cert_pair, target), (ps, pc) in pubs.items():
+                tag = b"genuine" if cert_pair == target else b"other-pair"
+                ps.put(tag)
+                pc.put(tag)
+            for ps, pc in remote_pubs.values():
+                ps.put(b"remote")
+                pc.put(b"remote")
+            time.sleep(0.004)
+        time.sleep(0.5)
+        time.sleep(0.3)
+        genuine_token_seen = {pair: w.alive for pair, w in watches.items()}
+        delivered = {pair: {key: Counter(ib.drain()) for key, ib in subs.items()} for pair, subs in at_remote.items()}
+        heard = {k: Counter(x for ib in subs for x in ib.drain()) for k, subs in listen.items()}
+        for tok in (*intruder_tokens, *genuine_tokens):
+            tok.undeclare()
+    finally:
+        for t in reversed(opened):
+            t.close()
+    assert peers == {"lab1": 2, "lab2": 2}, peers  # the other pair's certificate is from our CA: it connects
+    for pair in ports:
+        # only the pair's own local reaches its remote, on the state and the clock key alike
+        assert delivered[pair] == {"state": Counter({b"genuine": 50}), "clock": Counter({b"genuine": 50})}, delivered
+        assert genuine_token_seen[pair] and not intruder_token_seen[pair]  # the other pair's token is not seen
+    for (cert_pair, target), got in heard.items():
+        if cert_pair == target:
+            assert got[b"remote"] == 2 * 50 * 2, (cert_pair, got)  # state + clock, each by the exact and the ** subscriber
+        else:  # subscribed to everything of the other pair and heard nothing of it (only its own puts, in-session)
+            assert b"remote" not in got and b"genuine" not in got, (cert_pair, target, got)
+
+
 # -- both daemons, authenticated, with an intruder forging new sessions -----------------------
 
 
@@ -273,7 +375,6 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Pa
         assert s["clock_offset_us"]["samples"] > 0  # the clock keys pass the rules too
     remote_trace = load_trace(tmp_path / "remote.npz")
     assert np.all(remote_trace["q_l_seen"][remote_trace["t_scenario"] > 1.0] != 0.0)  # never the forged (0, 0)
-    assert DEFAULT_COMMON_NAMES == {"local": "teleop-local", "remote": "teleop-remote"}
 
 
 # -- coverage-guided fuzzing of the decoder (atheris) -----------------------------------------
@@ -293,8 +394,13 @@ def test_atheris_fuzz_target_runs_clean(tmp_path: Path) -> None:
 
     corpus = tmp_path / "corpus"
     corpus.mkdir()
-    seeds = [encode_state(StateMsg(LOCAL, 7, k, 1.0, 1.5, (0.1 * k, -0.2), (0.0, 3.0))) for k in range(1, 4)]
-    seeds.append(encode_clock(ClockMsg(PING, 1, 9, 2, 1.0, 0.0, 0.0)))
+    from shared.wire import Agreement, Authenticator, HelloMsg, encode_hello
+
+    auth = Authenticator(bytes(range(32)), "fuzz")  # the target's key: seeds that pass the MAC
+    seeds = [encode_state(StateMsg(LOCAL, 7, k, 1.0, 1.5, (0.1 * k, -0.2), (0.0, 3.0)), auth) for k in range(1, 4)]
+    seeds.append(encode_clock(ClockMsg(PING, 1, 9, 2, 1.0, 0.0, 0.0), auth))
+    seeds.append(encode_hello(HelloMsg(1, 5, 1, b"n" * 16, 0, bytes(16), False,
+                                       Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1000.0, None)), auth))
     for i, raw in enumerate(seeds):
         (corpus / f"seed{i}").write_bytes(raw)
     target = Path(__file__).with_name("fuzz_wire.py")
@@ -329,7 +435,7 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
     with NetnsLab("tlsec", ["remote", "local"], net=79) as lab:
         addr = lab.address("remote")
         certs = tmp_path / "certs"
-        assert certs_main([str(certs), "--san", addr]) == 0
+        assert certs_main([str(certs), "lab2", "--san", addr]) == 0
         ep = f"tls/{addr}:{port}"
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                           "--out", str(tmp_path), "--port", str(port), "--session", "lab2"])  # fmt: skip

@@ -1,24 +1,30 @@
-"""``teleop-certs DIR``: a development CA and one TLS certificate per station.
+"""``teleop-certs DIR [PAIR ...]``: a development CA, two TLS certificates and a key per pair.
 
-Writes, in DIR::
+Certificates name a pair, not a role: pair ``lab1`` is the two stations run with
+``--session lab1``. Writes, in DIR::
 
     ca.pem, ca.key                     the CA (self-signed, ECDSA P-256)
-    teleop-local.pem, teleop-local.key     certificate (CN teleop-local) and its key
-    teleop-remote.pem, teleop-remote.key   certificate (CN teleop-remote) and its key
+    teleop-PAIR-local.pem/.key         certificate (CN teleop-PAIR-local) and its key
+    teleop-PAIR-remote.pem/.key        certificate (CN teleop-PAIR-remote) and its key
+    teleop-PAIR.pairkey                the pair's message key (mode 0600, shared.keys)
     NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
                                        wrong-name peer)
-    teleop-router.pem/.key, router.json  with ``--router [--session NAME]``: a router's
-                                       certificate and its zenoh config (mTLS, access rules)
+    teleop-router.pem/.key, router.json  with ``--router``: a router's certificate and its
+                                       zenoh config (mTLS, access rules for every PAIR)
 
-Each station certificate carries the common name the peer's access-control rules name
-(see :mod:`shared.security`), ``serverAuth`` and ``clientAuth`` usages (a Zenoh peer both
+PAIR defaults to ``default`` (the daemons' default session); ``--session NAME`` is the old
+spelling of one PAIR. Each station certificate carries the common name the peer's
+access-control rules name, which bind it to its own side of its own pair's keys
+(``teleop/PAIR/local/**`` for ``teleop-PAIR-local`` only; see :mod:`shared.security`),
+``serverAuth`` and ``clientAuth`` usages (a Zenoh peer both
 listens and connects with the same certificate) and subject alternative names:
 ``localhost``, ``127.0.0.1``, ``::1`` and whatever ``--san`` adds (the remote host's name
 or address when the local connects to ``tls/HOST:PORT`` with name verification on).
 
 The CA key stays in DIR: keep it off the stations in a real deployment (copy only
-``ca.pem`` and the station's own pair). ``--ca-from DIR2`` signs with an existing CA
-instead of making a new one. Keys are written with mode 0600.
+``ca.pem``, the station's own certificate and key, and the pair key). ``--ca-from DIR2``
+signs with an existing CA instead of making a new one (another pair of the same lab).
+Keys are written with mode 0600.
 
 This is for development and tests: real deployments should use their own PKI.
 """
@@ -35,7 +41,7 @@ from pathlib import Path
 
 from shared.cli import run_command, wants_debug, writable_dir
 
-STATION_NAMES = ("teleop-local", "teleop-remote")
+DEFAULT_PAIR = "default"
 DEFAULT_SANS = ("localhost", "127.0.0.1", "::1")
 
 
@@ -184,14 +190,19 @@ def common_name_of(cert_path: str | os.PathLike[str]) -> str:
 def make_dev_pki(
     directory: str | os.PathLike[str],
     *,
+    pairs: Sequence[str] = (DEFAULT_PAIR,),
     extra: Sequence[str] = (),
     sans: Sequence[str] = (),
     ca_from: str | os.PathLike[str] | None = None,
 ) -> dict[str, tuple[Path, Path]]:
-    """The whole development set: CA (new, or ``ca_from``'s), both stations and ``extra`` names.
+    """The whole development set: CA (new, or ``ca_from``'s), both stations of each pair,
+    each pair's key (``teleop-PAIR.pairkey``), and ``extra`` names.
 
-    Returns ``{name: (cert, key)}`` including ``"ca"``.
+    Returns ``{name: (cert, key)}`` including ``"ca"``, and ``{"teleop-PAIR": (key file, key file)}``.
     """
+    from shared.keys import pair_key_name, write_key_file
+    from shared.security import pair_common_name
+
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     if ca_from is None:
@@ -205,14 +216,20 @@ def make_dev_pki(
             ca = (d / "ca.pem", ca[1])
     out = {"ca": ca}
     all_sans = [*DEFAULT_SANS, *sans]
-    for name in (*STATION_NAMES, *extra):
+    names = [pair_common_name(pair, side) for pair in pairs for side in ("local", "remote")]
+    for name in (*names, *extra):
         out[name] = make_cert(d, name, ca_dir=ca_dir, sans=all_sans)
+    for pair in pairs:
+        key = write_key_file(d / pair_key_name(pair), force=True)
+        out[f"teleop-{pair}"] = (key, key)
     return out
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop-certs", description=__doc__.splitlines()[0])
     p.add_argument("dir", help="output directory")
+    p.add_argument("pairs", nargs="*", metavar="PAIR",
+                   help=f"pair (session) names: certificates teleop-PAIR-local/-remote and a key per pair (default {DEFAULT_PAIR})")
     p.add_argument("--extra", action="append", default=[], metavar="NAME",
                    help="one more certificate with common name NAME (repeatable)")
     p.add_argument("--san", action="append", default=[], metavar="HOST",
@@ -221,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one")
     p.add_argument("--router", action="store_true",
                    help="also a teleop-router certificate and DIR/router.json (mTLS + access rules) for teleop-router --config")
-    p.add_argument("--session", default="default", help="experiment name the router's access rules are for (default default)")
+    p.add_argument("--session", default=None, help="one PAIR, the older spelling (router access rules and certificates)")
     return p  # fmt: skip
 
 
@@ -231,23 +248,33 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from shared.cli import UsageError
+    from shared.config import ConfigError
+    from shared.transport import validate_session
+
     writable_dir(args.dir, "DIR")
     for name in args.extra:
         if not name or "/" in name or name in ("ca",):
             print(f"teleop-certs: bad --extra name {name!r}", file=sys.stderr)
             return 2
+    pairs = list(dict.fromkeys([*args.pairs, *([args.session] if args.session else [])])) or [DEFAULT_PAIR]
+    for pair in pairs:
+        try:
+            validate_session(pair, field_name="PAIR")
+        except ConfigError as exc:
+            raise UsageError(f"PAIR {exc.reason}") from exc
     extra = [*args.extra, *(["teleop-router"] if args.router else [])]
-    made = make_dev_pki(args.dir, extra=extra, sans=args.san, ca_from=args.ca_from)
+    made = make_dev_pki(args.dir, pairs=pairs, extra=extra, sans=args.san, ca_from=args.ca_from)
     for name, (cert, key) in made.items():
-        print(f"{name:16} {cert}  {key}")
+        print(f"{name:24} {cert}" + (f"  {key}" if key != cert else "  (pair key, mode 0600)"))
     if args.router:
         import json
 
         from shared.security import router_config
 
         path = Path(args.dir) / "router.json"
-        path.write_text(json.dumps(router_config(args.dir, args.session), indent=2))
-        print(f"{'router config':16} {path}  (teleop-router --config {path} --listen tls/0.0.0.0:7447)")
+        path.write_text(json.dumps(router_config(args.dir, pairs), indent=2))
+        print(f"{'router config':24} {path}  (teleop-router --config {path} --listen tls/0.0.0.0:7447)")
     return 0
 
 

@@ -5,6 +5,10 @@ time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in 
 ``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
 ``summary.json``, the daemons' logs and, with ``--viewer save``, ``recording.rrd``.
 
+Every run has a pair key of its own (``DIR/pair.key``, mode 0600, made fresh at the start
+and handed to both daemons by path with ``--key-file``): their messages are authenticated,
+and a daemon of another run, or anyone else on the network, cannot take part.
+
 It fails fast and never mixes runs: when one daemon exits early (or with an error) the other
 is stopped at once and the demo exits 1 naming the daemon and its last error line; the
 output folder is emptied first (only one an earlier run made, or with ``--force``); each run
@@ -84,13 +88,31 @@ def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: 
     ]  # fmt: skip
 
 
+KEY_FILE = "pair.key"
+
+
+def run_key(out: Path) -> Path:
+    """A fresh pair key for this run, ``out/pair.key`` (mode 0600): never reused, never on a command line."""
+    from shared.keys import write_key_file
+
+    return write_key_file(out / KEY_FILE, force=True)
+
+
 def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None, extra_remote: list[str] | None = None,
                lead_time: float = 2.5, placement: Placement | None = None) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
-    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic)."""
+    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic).
+
+    Both get ``--key-file`` with a fresh key of this run (:func:`run_key`) unless the extra
+    arguments already say ``--key-file`` or ``--insecure``.
+    """
     placement = placement or loopback_placement(args.port)
     start_at = time.perf_counter() + lead_time
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    given = [*(extra_local or []), *(extra_remote or []), *placement.net.get("local", []), *placement.net.get("remote", [])]
+    if "--key-file" not in given and "--insecure" not in given:
+        key = ["--key-file", str(run_key(out).resolve())]
+        extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     logs = {side: open(out / f"{side}.log", "wb") for side in ("local", "remote")}
     procs = {}
