@@ -48,18 +48,85 @@ def test_daemon_flags_refused_with_one_line(argv: list[str], needles: list[str])
     assert line.startswith("teleop-local: ")
 
 
+@pytest.fixture
+def key_files(tmp_path: Path) -> dict[str, Path]:
+    """A good key, one others can read, one of the wrong length, a directory."""
+    import os
+
+    from shared.keys import write_key_file
+
+    good = write_key_file(tmp_path / "good.key")
+    open_ = write_key_file(tmp_path / "open.key")
+    os.chmod(open_, 0o644)
+    short = tmp_path / "short.key"
+    short.write_text("abcd\n")
+    os.chmod(short, 0o600)
+    return {"good": good, "open": open_, "short": short, "dir": tmp_path}
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        ([], ["no pair key", "--key-file FILE", "--insecure"]),
+        (["--key-file", "{open}"], ["open.key is open to others (mode 0644)", "chmod 600"]),
+        (["--key-file", "{short}"], ["short.key", "64 hexadecimal digits"]),
+        (["--key-file", "{dir}/missing.key"], ["missing.key not found", "teleop-keys"]),
+        (["--key-file", "{dir}"], ["is not a regular file"]),
+        (["--key-file", "{good}", "--insecure"], ["--key-file and --insecure exclude each other"]),
+    ],
+    ids=["no-key", "mode-0644", "short", "missing", "directory", "both"],
+)
+def test_a_daemon_without_a_usable_key_is_refused_with_one_line(argv: list[str], needles: list[str],
+                                                                key_files: dict[str, Path]) -> None:  # fmt: skip
+    args = [a.format(**{k: str(v) for k, v in key_files.items()}) for a in argv]
+    line = one_line_error(run("remote_station", *args, timeout=60), 2, *needles)
+    assert line.startswith("teleop-remote: ")
+
+
+@pytest.mark.multiprocess
+def test_insecure_runs_and_says_so(tmp_path: Path) -> None:
+    """--insecure is the only way to run without a key, and it prints a warning first."""
+    proc = run("local_station", "--insecure", "--connect", "tcp/127.0.0.1:1", "--duration", "0.3",
+               "--session", "insecure-test", "--out", str(tmp_path), timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.splitlines()[0].startswith("teleop-local: WARNING: --insecure: messages are not authenticated")
+    import json
+
+    assert json.loads((tmp_path / "local.summary.json").read_text())["auth"]["authenticated"] is False
+
+
+def test_teleop_keys_writes_an_owner_only_key_and_never_overwrites_silently(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    from shared.keys import read_key_file
+
+    path = tmp_path / "lab.key"
+    proc = run("tools.keys", str(path))
+    assert proc.returncode == 0 and "--key-file" in proc.stdout, proc.stderr
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600 and len(read_key_file(path)) == 32
+    first = path.read_text()
+    one_line_error(run("tools.keys", str(path)), 2, "teleop-keys", "exists", "--force")
+    assert path.read_text() == first
+    assert run("tools.keys", str(path), "--force").returncode == 0 and path.read_text() != first
+    one_line_error(run("tools.keys", "/proc/x/y.key"), 2, "teleop-keys")
+
+
 def test_daemon_debug_shows_the_traceback() -> None:
     proc = run("remote_station", "--rate", "0", "--debug", timeout=60)
     assert proc.returncode == 2 and "Traceback" in proc.stderr and "--rate must be >= 10" in proc.stderr
 
 
 @pytest.mark.multiprocess
-def test_a_port_in_use_is_named_with_the_fix() -> None:
+def test_a_port_in_use_is_named_with_the_fix(tmp_path: Path) -> None:
+    from shared.keys import write_key_file
+
+    key = write_key_file(tmp_path / "pair.key")
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", 0))
         holder.listen()
         port = holder.getsockname()[1]
-        proc = run("remote_station", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1", timeout=60)
+        proc = run("remote_station", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1", "--key-file", str(key), timeout=60)
     line = one_line_error(proc, 2, f"cannot listen on tcp/127.0.0.1:{port}", "address already in use", "--listen")
     assert line.startswith("teleop-remote: ")
 
@@ -78,6 +145,7 @@ def test_a_port_in_use_is_named_with_the_fix() -> None:
         (["tools.soak", "--duration", "1", "--out", "/proc/x"], ["teleop-soak", "--out /proc/x"]),
         (["tools.plot", "out/nothere"], ["teleop-plot", "out/nothere", "no such trace"]),
         (["tools.certs", "/proc/x"], ["teleop-certs", "/proc/x", "cannot write"]),
+        (["tools.certs", "/tmp/teleop-certs-bad-pair", "a*b"], ["teleop-certs", "PAIR", "must not contain *"]),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("tools") else None,
 )

@@ -206,7 +206,7 @@ def test_demo_never_couples_with_a_stray_daemon(tmp_path):
 
     if not port_is_free(DEFAULT_PORT):
         pytest.skip(f"port {DEFAULT_PORT} is busy on this machine")
-    stray = subprocess.Popen([sys.executable, "-m", "remote_station", "--duration", "25", "--session", "default",
+    stray = subprocess.Popen([sys.executable, "-m", "remote_station", "--duration", "25", "--session", "default", "--insecure",
                               "--out", str(tmp_path / "stray")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     try:
         import time

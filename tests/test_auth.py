@@ -1,0 +1,324 @@
+"""Authenticated by default: a hostile peer that knows the format and the code, and the pair
+agreement, with two whole daemons in one process over the in-memory hub (no sockets).
+
+The hostile peer sits on the hub from the start: it reads everything (states, HELLOs with
+their nonces, PINGs and PONGs: the format is public) and, for two seconds of coupled motion,
+sends all it can make without the pair key, together with every genuine message it captured:
+forged fresh-epoch states, same-epoch states with ``seq + 1000`` and ``2**64 - 1``, wild
+positions, forged HELLOs echoing the genuine nonces, forged PONGs 5 s off, reflected and
+replayed PINGs and PONGs, replayed states and HELLOs, the other side's states, version-1
+messages and garbage. The daemons are the real ones (tick, receiver and clock threads,
+handshake, supervision, traces).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import struct
+import threading
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from local_station.station import LocalStation
+from remote_station.station import RemoteStation
+from shared.coupling import COUPLED
+from shared.daemon import StationDaemon, StationSettings
+from shared.scenario import load_scenario
+from shared.trace import load_trace
+from shared.transport import MemoryHub, MemoryTransport, clock_key, state_key
+from shared.wire import (
+    HELLO,
+    LOCAL,
+    PING,
+    PONG,
+    REMOTE,
+    STATE,
+    U64_MAX,
+    Agreement,
+    Authenticator,
+    ClockMsg,
+    HelloMsg,
+    StateMsg,
+    encode_clock,
+    encode_hello,
+    encode_state,
+    insecure,
+    new_epoch,
+    state_size,
+)
+
+SESSION = "auth"
+KEY = bytes(range(7, 39))
+AUTH = Authenticator(KEY, SESSION)
+ATTACK_FROM, ATTACK_TO, RUN = 1.5, 3.5, 5.0
+SIDES = ("local", "remote")
+
+
+def daemon(station_cls: Any, hub: MemoryHub, out: Path, *, duration: float, start_at: float, scenario: str = "paper-law2",
+           rate_hz: float = 1000.0, auth: Authenticator = AUTH) -> StationDaemon:  # fmt: skip
+    settings = StationSettings(duration=duration, out=str(out), chunk_s=0.25, rate_hz=rate_hz)
+    return StationDaemon(station_cls, load_scenario(scenario), settings, MemoryTransport(hub, name=station_cls.side_name),
+                         session=SESSION, start_at=start_at, auth=auth)  # fmt: skip
+
+
+def run_all(*coros: Any) -> list[Any]:
+    async def gather() -> list[Any]:
+        return await asyncio.gather(*coros)
+
+    return asyncio.run(gather())
+
+
+class Hostile:
+    """A third party on the hub: captures everything, then sends what it can make without the key."""
+
+    def __init__(self, hub: MemoryHub, seed: int = 12) -> None:
+        self.t = MemoryTransport(hub, name="hostile")
+        self.t.open()
+        self.keys = {(side, kind): (state_key if kind == "state" else clock_key)(SESSION, side)
+                     for side in SIDES for kind in ("state", "clock")}  # fmt: skip
+        self.subs = {k: self.t.subscribe(key, capacity=200_000) for k, key in self.keys.items()}
+        self.pubs = {k: self.t.publisher(key) for k, key in self.keys.items()}
+        self.captured: dict[tuple[str, str], list[bytes]] = {k: [] for k in self.keys}
+        self.public = insecure(SESSION)
+        self.guess = Authenticator(bytes(32), SESSION)  # a wrong key
+        self.rng = random.Random(seed)
+        self.sent: dict[str, int] = {}
+        self.mine: set[bytes] = set()
+        self.forged_q: set[tuple[float, float]] = set()
+
+    def capture(self) -> None:
+        """What the stations sent (the hub also hands back our own puts: those are left out)."""
+        for k, sub in self.subs.items():
+            self.captured[k].extend(p for p in sub.drain() if p[:4] == b"TLOP" and p not in self.mine)
+
+    def latest(self, side: str, kind: str, msg_kind: int) -> bytes | None:
+        for raw in reversed(self.captured[(side, kind)][-400:]):
+            if raw[5] == msg_kind and raw[6] == (LOCAL if side == "local" else REMOTE):
+                return raw
+        return None
+
+    def put(self, kind: str, to: str, payload: bytes) -> None:
+        """Send on the key station ``to`` listens to (its peer's): the clock key for HELLO, PING, PONG."""
+        side = "remote" if to == "local" else "local"
+        self.mine.add(payload)
+        self.pubs[(side, "clock" if kind.startswith(("hello", "ping", "pong", "clock")) else "state")].put(payload)
+        self.sent[kind] = self.sent.get(kind, 0) + 1
+
+    def forged_state(self, side: int, epoch: int, seq: int, t: float, q: tuple[float, float], auth: Authenticator) -> bytes:
+        self.forged_q.add(q)
+        return encode_state(StateMsg(side, epoch, seq, t, t, q, (0.0, 0.0), mode=COUPLED), auth)
+
+    def round(self, t: float) -> None:
+        """One of everything, to both stations."""
+        rng = self.rng
+        self.capture()
+        for to in SIDES:
+            sender = "remote" if to == "local" else "local"
+            code = LOCAL if sender == "local" else REMOTE
+            genuine = self.latest(sender, "state", STATE)
+            wild = (round(rng.uniform(2.0, 2.5), 3), round(rng.uniform(-1.5, -1.0), 3))
+            auth = rng.choice((self.public, self.guess))
+            self.put("fresh_epoch", to, self.forged_state(code, new_epoch(), 1, max(t, 0.0), wild, auth))
+            self.put("wild_50", to, self.forged_state(code, new_epoch(), 1, max(t, 0.0), (50.0, -50.0), auth))
+            if genuine is not None:
+                epoch, seq = struct.unpack_from("<QQ", genuine, 8)
+                self.put("seq_jump", to, self.forged_state(code, epoch, seq + 1000, max(t, 0.0), wild, auth))
+                self.put("max_seq", to, self.forged_state(code, epoch, U64_MAX, max(t, 0.0), wild, auth))
+                retagged = bytearray(genuine)  # a genuine message with its q changed, tag kept
+                struct.pack_into("<d", retagged, 42, 2.0)
+                self.put("tampered", to, bytes(retagged))
+                old = self.captured[(sender, "state")]
+                self.put("replay_state", to, old[rng.randrange(max(1, len(old) - 300))])
+                own = self.latest(to, "state", STATE)  # the receiver's own state, reflected to it
+                if own is not None:
+                    self.put("reflected_state", to, own)
+            hello = self.latest(sender, "clock", HELLO)
+            own_hello = self.latest(to, "clock", HELLO)
+            if hello is not None and own_hello is not None:
+                # a fresh epoch echoing the receiver's real epoch and nonce, as if it had answered
+                epoch_to, = struct.unpack_from("<Q", own_hello, 8)
+                nonce_to = own_hello[24:40]
+                agree = Agreement(hello[65:73], hello[73:81], hello[81:89], hello[7], *struct.unpack_from("<d", hello, 89),
+                                  struct.unpack_from("<d", hello, 97)[0] if hello[64] & 2 else None)  # fmt: skip
+                forged = HelloMsg(code, new_epoch(), 1, rng.randbytes(16), epoch_to, nonce_to, True, agree)
+                self.put("hello_forged", to, encode_hello(forged, auth))
+                self.put("hello_replay", to, hello)
+                self.put("hello_reflected", to, own_hello)
+            ping = self.latest(to, "clock", PING)  # the receiver's own PING: forge the PONG it waits for
+            if ping is not None:
+                epoch, seq, t0 = struct.unpack_from("<QQd", ping, 8)
+                pong = ClockMsg(PONG, code, epoch, seq, t0, t0 + 5.0, t0 + 5.0)
+                self.put("pong_forged", to, encode_clock(pong, auth))
+                self.put("ping_reflected", to, ping)
+            their_pong = self.latest(sender, "clock", PONG)
+            if their_pong is not None:
+                self.put("pong_replay", to, their_pong)  # already used once: matches nothing now
+            own_pong = self.latest(to, "clock", PONG)
+            if own_pong is not None:
+                self.put("pong_reflected", to, own_pong)
+            their_ping = self.latest(sender, "clock", PING)
+            if their_ping is not None:
+                self.put("ping_replay", to, their_ping)
+            self.put("ping_forged", to, encode_clock(ClockMsg(PING, code, new_epoch(), 1, max(t, 0.0), 0.0, 0.0), auth))
+            v1 = struct.pack("<4sBBBBQQ6d", b"TLOP", 1, STATE, code, 2, new_epoch(), 1, 1.0, 1.0, *wild, 0.0, 0.0)
+            self.put("version1", to, v1 + struct.pack("<I", zlib.crc32(v1)))
+            self.put("garbage", to, rng.randbytes(rng.randrange(0, 130)))
+            self.put("clock_garbage", to, rng.randbytes(rng.randrange(0, 130)))
+            self.put("right_length_garbage", to, b"TLOP" + bytes((2, STATE, code, 2)) + rng.randbytes(state_size(2) - 8))
+
+    def close(self) -> None:
+        self.t.close()
+
+
+def used_sample_indices(receiver: dict[str, np.ndarray], seen: str, sender: dict[str, np.ndarray], q: str) -> np.ndarray:
+    """For each receiver tick, the sender tick whose state it used (exact float match), or -1."""
+    index = {row.tobytes(): i for i, row in enumerate(np.ascontiguousarray(sender[q]))}
+    return np.array([index.get(row.tobytes(), -1) for row in np.ascontiguousarray(receiver[seen])])
+
+
+@pytest.fixture(scope="module")
+def attacked(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("attacked")
+    hub = MemoryHub()
+    hostile = Hostile(hub)
+    start_at = time.perf_counter() + 0.4
+    local = daemon(LocalStation, hub, out, duration=RUN, start_at=start_at)
+    remote = daemon(RemoteStation, hub, out, duration=RUN, start_at=start_at)
+    stop = threading.Event()
+    errors: list[str] = []
+
+    def attack() -> None:
+        try:
+            time.sleep(max(0.0, start_at + ATTACK_FROM - time.perf_counter()))
+            while time.perf_counter() < start_at + ATTACK_TO and not stop.is_set():
+                hostile.round(time.perf_counter() - start_at)
+                time.sleep(0.004)
+        except Exception as exc:  # noqa: BLE001 - reported by the test
+            errors.append(repr(exc))
+
+    th = threading.Thread(target=attack, daemon=True)
+    th.start()
+    try:
+        s_local, s_remote = run_all(local.run(), remote.run())
+    finally:
+        stop.set()
+        th.join(timeout=5.0)
+        hostile.close()
+    return {"out": out, "local": s_local, "remote": s_remote, "hostile": hostile, "errors": errors}
+
+
+def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[str, Any]) -> None:
+    hostile = attacked["hostile"]
+    assert attacked["errors"] == []
+    assert min(hostile.sent.values()) >= 100 and len(hostile.sent) == 20, hostile.sent
+    for side in SIDES:
+        s = attacked[side]
+        by_reason, hs, clock = s["link"]["rejected_by_reason"], s["auth"]["handshake"], s["auth"]["clock"]
+        assert by_reason["mac"] >= 5 * 100 and by_reason["version"] >= 100 and by_reason["side"] >= 100, by_reason
+        assert by_reason.get("length", 0) + by_reason.get("magic", 0) >= 100, by_reason
+        assert s["link"]["duplicates"] + s["link"]["reordered"] + s["link"]["too_old"] >= 100  # replays: booked, not used
+        assert hs["replayed"] + hs["stale"] >= 100 and hs["side"] >= 100, hs  # replayed and reflected HELLOs
+        assert clock["unmatched"] >= 100 and clock["side"] >= 100 and clock["replayed"] >= 100, clock
+        assert clock["rejected_by_reason"]["mac"] >= 300, clock  # forged HELLOs, PONGs, PINGs
+
+
+def test_no_forged_sample_was_ever_used_and_the_session_never_changed(attacked: dict[str, Any]) -> None:
+    out = attacked["out"]
+    ltr, rtr = load_trace(out / "local.npz"), load_trace(out / "remote.npz")
+    for side, trace, seen, peer, q in (("remote", rtr, "q_l_seen", ltr, "q_l"), ("local", ltr, "q_r_seen", rtr, "q_r")):
+        s = attacked[side]
+        t = trace["t_scenario"]
+        idx = used_sample_indices(trace, seen, peer, q)
+        after = t >= 0.7  # the first samples arrive after the 0.5 s emulated delay
+        assert np.all(idx[after] >= 0), f"{side} used a sample its peer never sent"
+        assert np.all(np.diff(idx[after]) >= 0), f"{side} used an older (replayed) sample"
+        assert not any(tuple(row) in attacked["hostile"].forged_q for row in trace[seen])
+        link, c, auth = s["link"], s["coupling"], s["auth"]
+        assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["suspicious"] == 0, link
+        assert link["unpaired"] == 0 and link["stale_epoch"] == 0, link  # nothing authentic but the peer
+        assert auth["handshake"]["adopted"] == 1 and auth["handshake"]["replaced"] == 0 and auth["peer_adopted"], auth
+        reasons = c["hold_reasons"]
+        assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
+        assert c["implausible"] == 0 and c["faults"] == 0
+
+
+def test_the_pair_is_never_locked_out(attacked: dict[str, Any]) -> None:
+    """Coupled within a second of the attack's end (here: throughout, bar a hold that only a
+    stall of this loaded VM explains), and at the end."""
+    out = attacked["out"]
+    for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
+        trace = load_trace(out / f"{side}.npz")
+        t = trace["t_scenario"]
+        assert np.all(trace[mode][(t >= ATTACK_TO + 1.0)] == COUPLED), side
+        assert np.mean(trace[mode][(t >= 1.2)] == COUPLED) >= 0.8, side
+        c = attacked[side]["coupling"]
+        assert c["mode"] == "coupled" and c["holds"] == c["hold_reasons"]["stall"] + c["hold_reasons"]["timeout"] <= 2, c
+
+
+def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
+    """Forged PONGs 5 s off never reached the offset estimate; replays were never timed."""
+    for side in SIDES:
+        s = attacked[side]
+        offset = s["clock_offset_us"]
+        assert offset["samples"] > 20 and abs(offset["estimate"]) < 2000.0, offset  # one clock: the offset is 0
+        lat = s["transport_latency_us"]
+        assert lat["p99"] is not None and lat["p99"] < 30_000.0 and lat["max"] < 200_000.0, lat  # a replay would read > 1e6
+
+
+# -- the pair agreement -------------------------------------------------------------------------
+
+
+def test_peers_that_disagree_refuse_to_couple_and_name_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Two pairs at once on two hubs: Law 1 against Law 2, and 500 Hz against 1 kHz. Each
+    station says it on one line of stderr, in its summary, and exits 1; none couples."""
+    start_at = time.perf_counter() + 0.4
+    law_hub, rate_hub = MemoryHub(), MemoryHub()
+    (tmp_path / "law").mkdir()
+    (tmp_path / "rate").mkdir()
+    daemons = [
+        daemon(LocalStation, law_hub, tmp_path / "law", duration=1.5, start_at=start_at, scenario="paper-law1"),
+        daemon(RemoteStation, law_hub, tmp_path / "law", duration=1.5, start_at=start_at, scenario="paper-law2"),
+        daemon(LocalStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at, rate_hz=500.0),
+        daemon(RemoteStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at),
+    ]
+    summaries = run_all(*(d.run() for d in daemons))
+    law_l, law_r, rate_l, rate_r = summaries
+    for s in (law_l, law_r):
+        assert s["agreement"]["ok"] is False and "law" in s["agreement"]["mismatch"], s["agreement"]
+        assert {"scenario", "scenario_hash"} <= set(s["agreement"]["mismatch"])
+    for s in (rate_l, rate_r):
+        assert s["agreement"]["ok"] is False and s["agreement"]["mismatch"] == ["rate"], s["agreement"]
+    for s in summaries:
+        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and s["link"]["unpaired"] > 100, s["link"]
+        assert not s["auth"]["peer_adopted"] and s["exit_code"] == 1
+        assert any("disagrees on" in f and "refusing to couple" in f for f in s["failures"]), s["failures"]
+    err = capsys.readouterr().err.splitlines()
+    lines = [line for line in err if "disagrees on" in line]
+    assert len(lines) == 4, err  # one line on each station's stderr
+    assert sum("teleop-local: the remote station disagrees on rate" in line for line in lines) == 1, lines
+    assert sum(line.startswith("teleop-remote: the local station disagrees on scenario, scenario_hash, law:")
+               for line in lines) == 1, lines  # fmt: skip
+
+
+def test_matching_peers_agree_and_couple(attacked: dict[str, Any]) -> None:
+    for side in SIDES:
+        a = attacked[side]["agreement"]
+        assert a["ok"] is True and a["mismatch"] == [] and a["ours"]["law"] == "law2" and a["ours"]["rate"] == 1000.0
+
+
+def test_the_wrong_pair_key_never_couples(tmp_path: Path) -> None:
+    """Same scenario, another pair's key: nothing verifies, nothing is adopted, both wait."""
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    local = daemon(LocalStation, hub, tmp_path, duration=1.0, start_at=start_at)
+    remote = daemon(RemoteStation, hub, tmp_path, duration=1.0, start_at=start_at, auth=Authenticator(bytes(32), SESSION))
+    s_local, s_remote = run_all(local.run(), remote.run())
+    for s in (s_local, s_remote):
+        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
+        assert s["link"]["rejected_by_reason"]["mac"] > 200 and s["agreement"]["ok"] is None
