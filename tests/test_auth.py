@@ -75,18 +75,20 @@ def run_all(*coros: Any) -> list[Any]:
 
 
 class Hostile:
-    """A third party on the hub: captures everything, then sends what it can make without the key."""
+    """A third party on the hub (or a Zenoh network): captures everything, then sends what it
+    can make without the key. ``where``: a :class:`MemoryHub`, or an unopened Zenoh transport."""
 
-    def __init__(self, hub: MemoryHub, seed: int = 12) -> None:
-        self.t = MemoryTransport(hub, name="hostile")
+    def __init__(self, where: Any, seed: int = 12, session: str = SESSION) -> None:
+        self.t = MemoryTransport(where, name="hostile") if isinstance(where, MemoryHub) else where
         self.t.open()
-        self.keys = {(side, kind): (state_key if kind == "state" else clock_key)(SESSION, side)
+        self.session = session
+        self.keys = {(side, kind): (state_key if kind == "state" else clock_key)(session, side)
                      for side in SIDES for kind in ("state", "clock")}  # fmt: skip
         self.subs = {k: self.t.subscribe(key, capacity=200_000) for k, key in self.keys.items()}
         self.pubs = {k: self.t.publisher(key) for k, key in self.keys.items()}
         self.captured: dict[tuple[str, str], list[bytes]] = {k: [] for k in self.keys}
-        self.public = insecure(SESSION)
-        self.guess = Authenticator(bytes(32), SESSION)  # a wrong key
+        self.public = insecure(session)
+        self.guess = Authenticator(bytes(32), session)  # a wrong key
         self.rng = random.Random(seed)
         self.sent: dict[str, int] = {}
         self.mine: set[bytes] = set()
@@ -176,6 +178,29 @@ class Hostile:
         self.t.close()
 
 
+def assert_never_fooled(out: Path, summaries: dict[str, Any], hostile: Hostile, attack_to: float) -> None:
+    """No forged or replayed sample used, one session, coupled from a second after the attack."""
+    ltr, rtr = load_trace(out / "local.npz"), load_trace(out / "remote.npz")
+    for side, trace, seen, peer, q, mode in (("remote", rtr, "q_l_seen", ltr, "q_l", "mode_r"),
+                                            ("local", ltr, "q_r_seen", rtr, "q_r", "mode_l")):  # fmt: skip
+        s = summaries[side]
+        t = trace["t_scenario"]
+        idx = used_sample_indices(trace, seen, peer, q)
+        used = trace[mode] != 0  # from the first sample on (waiting: nothing received yet)
+        assert np.all(idx[used] >= 0), f"{side} used a sample its peer never sent"
+        assert np.all(np.diff(idx[used]) >= 0), f"{side} used an older (replayed) sample"
+        assert not any(tuple(row) in hostile.forged_q for row in trace[seen])
+        assert np.all(trace[mode][t >= attack_to + 1.0] == COUPLED), f"{side} not coupled a second after the attack"
+        link, c, auth = s["link"], s["coupling"], s["auth"]
+        assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["suspicious"] == 0, link
+        assert link["unpaired"] == 0 and link["stale_epoch"] == 0, link  # nothing authentic but the peer
+        assert auth["handshake"]["adopted"] == 1 and auth["handshake"]["replaced"] == 0 and auth["peer_adopted"], auth
+        reasons = c["hold_reasons"]
+        assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
+        assert c["implausible"] == 0 and c["faults"] == 0
+        assert c["mode"] == "coupled" and c["holds"] == reasons["stall"] + reasons["timeout"] <= 2, c
+
+
 def used_sample_indices(receiver: dict[str, np.ndarray], seen: str, sender: dict[str, np.ndarray], q: str) -> np.ndarray:
     """For each receiver tick, the sender tick whose state it used (exact float match), or -1."""
     index = {row.tobytes(): i for i, row in enumerate(np.ascontiguousarray(sender[q]))}
@@ -228,37 +253,14 @@ def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[st
         assert clock["rejected_by_reason"]["mac"] >= 300, clock  # forged HELLOs, PONGs, PINGs
 
 
-def test_no_forged_sample_was_ever_used_and_the_session_never_changed(attacked: dict[str, Any]) -> None:
-    out = attacked["out"]
-    ltr, rtr = load_trace(out / "local.npz"), load_trace(out / "remote.npz")
-    for side, trace, seen, peer, q in (("remote", rtr, "q_l_seen", ltr, "q_l"), ("local", ltr, "q_r_seen", rtr, "q_r")):
-        s = attacked[side]
-        t = trace["t_scenario"]
-        idx = used_sample_indices(trace, seen, peer, q)
-        after = t >= 0.7  # the first samples arrive after the 0.5 s emulated delay
-        assert np.all(idx[after] >= 0), f"{side} used a sample its peer never sent"
-        assert np.all(np.diff(idx[after]) >= 0), f"{side} used an older (replayed) sample"
-        assert not any(tuple(row) in attacked["hostile"].forged_q for row in trace[seen])
-        link, c, auth = s["link"], s["coupling"], s["auth"]
-        assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["suspicious"] == 0, link
-        assert link["unpaired"] == 0 and link["stale_epoch"] == 0, link  # nothing authentic but the peer
-        assert auth["handshake"]["adopted"] == 1 and auth["handshake"]["replaced"] == 0 and auth["peer_adopted"], auth
-        reasons = c["hold_reasons"]
-        assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
-        assert c["implausible"] == 0 and c["faults"] == 0
-
-
-def test_the_pair_is_never_locked_out(attacked: dict[str, Any]) -> None:
-    """Coupled within a second of the attack's end (here: throughout, bar a hold that only a
-    stall of this loaded VM explains), and at the end."""
-    out = attacked["out"]
+def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacked: dict[str, Any]) -> None:
+    """Every sample in use is a genuine state of the peer, never an older one; one session;
+    coupled within a second of the attack's end (here: throughout, bar a hold that only a
+    stall of this loaded VM explains)."""
+    assert_never_fooled(attacked["out"], attacked, attacked["hostile"], ATTACK_TO)
     for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
-        trace = load_trace(out / f"{side}.npz")
-        t = trace["t_scenario"]
-        assert np.all(trace[mode][(t >= ATTACK_TO + 1.0)] == COUPLED), side
-        assert np.mean(trace[mode][(t >= 1.2)] == COUPLED) >= 0.8, side
-        c = attacked[side]["coupling"]
-        assert c["mode"] == "coupled" and c["holds"] == c["hold_reasons"]["stall"] + c["hold_reasons"]["timeout"] <= 2, c
+        trace = load_trace(attacked["out"] / f"{side}.npz")
+        assert np.mean(trace[mode][trace["t_scenario"] >= 1.2] == COUPLED) >= 0.8, side
 
 
 def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
@@ -322,3 +324,70 @@ def test_the_wrong_pair_key_never_couples(tmp_path: Path) -> None:
     for s in (s_local, s_remote):
         assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
         assert s["link"]["rejected_by_reason"]["mac"] > 200 and s["agreement"]["ok"] is None
+
+
+def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path) -> None:
+    """The local stops at 1.2 s; a new local process (new epoch, same key) starts at 1.6 s:
+    the remote holds, adopts the new epoch by the redone handshake (the old one is stale
+    from then on), and both couple again."""
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.4
+    first = daemon(LocalStation, hub, tmp_path / "first", duration=1.2, start_at=start_at)
+    remote = daemon(RemoteStation, hub, tmp_path, duration=3.5, start_at=start_at)
+    second = daemon(LocalStation, hub, tmp_path / "second", duration=3.5, start_at=start_at)
+
+    async def later() -> Any:
+        await asyncio.sleep(max(0.0, start_at + 1.6 - time.perf_counter()))
+        return await second.run()
+
+    _, s_remote, s_second = run_all(first.run(), remote.run(), later())
+    hs = s_remote["auth"]["handshake"]
+    assert hs["adopted"] == 2 and hs["replaced"] == 1 and s_remote["auth"]["stale_peer_epochs"] == 1, hs
+    assert s_remote["link"]["new_sessions"] == 1 and s_remote["link"]["sessions"] == 2
+    assert s_remote["coupling"]["hold_reasons"]["peer_dead"] + s_remote["coupling"]["hold_reasons"]["timeout"] >= 1
+    assert s_remote["coupling"]["mode"] == "coupled" and s_second["coupling"]["mode"] == "coupled"
+    assert s_second["auth"]["handshake"]["adopted"] == 1
+
+
+@pytest.mark.multiprocess
+def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> None:
+    """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
+    run, plain TCP on loopback: no TLS, no access rules) and the hostile peer as a third Zenoh
+    peer on the remote's endpoint, for 2 s of coupled motion."""
+    from shared.transport import Transport, TransportConfig
+    from tools.demo import build_parser, start_pair, stop_process
+
+    port, run_s, attack_from, attack_to = 17841, 6.0, 2.0, 4.0
+    session = f"hostile{port}"
+    args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(run_s), "--viewer", "none",
+                                      "--out", str(tmp_path), "--port", str(port), "--session", session])  # fmt: skip
+    local, remote, start_at = start_pair(args)
+    hostile = None
+    try:
+        time.sleep(max(0.0, start_at - 1.0 - time.perf_counter()))
+        hostile = Hostile(Transport(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",), listen=(f"tcp/127.0.0.1:{port + 1}",),
+                                                    session=session)), session=session)  # fmt: skip
+        time.sleep(max(0.0, start_at + attack_from - time.perf_counter()))
+        peers = len(hostile.t.peers())
+        while time.perf_counter() < start_at + attack_to:
+            hostile.round(time.perf_counter() - start_at)
+            time.sleep(0.004)
+        codes = {"local": stop_process(local, start_at + run_s + 15), "remote": stop_process(remote, start_at + run_s + 15)}
+    finally:
+        if hostile is not None:
+            hostile.close()
+        for p in (local, remote):
+            if p.poll() is None:
+                p.kill()
+    assert codes == {"local": 0, "remote": 0}, (tmp_path / "remote.log").read_text()[-2000:]
+    assert peers >= 1 and min(hostile.sent.values()) >= 50 and len(hostile.sent) == 20, (peers, hostile.sent)
+    import json
+
+    summaries = {side: json.loads((tmp_path / f"{side}.summary.json").read_text()) for side in SIDES}
+    assert_never_fooled(tmp_path, summaries, hostile, attack_to)
+    remote_s = summaries["remote"]  # the hostile peer is connected to the remote: it got all of it
+    assert remote_s["link"]["rejected_by_reason"]["mac"] >= 250 and remote_s["auth"]["clock"]["unmatched"] >= 50, remote_s
+    for side in SIDES:
+        offset = summaries[side]["clock_offset_us"]
+        assert offset["samples"] > 20 and abs(offset["estimate"]) < 2000.0, offset  # forged PONGs were 5 s off
+        assert summaries[side]["transport_latency_us"]["p99"] < 50_000.0, summaries[side]["transport_latency_us"]
