@@ -623,11 +623,16 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
-        auth = auth_from_args(args, config.session, prog=prog)
         telemetry = None
         if settings.viewer != "none":
-            from shared.telemetry import make_sink
+            from shared.telemetry import make_sink, parse_viewer
 
+            try:
+                parse_viewer(settings.viewer)  # a bad --viewer is named before the key is looked at
+            except ValueError as exc:
+                raise UsageError(str(exc)) from exc
+        auth = auth_from_args(args, config.session, prog=prog)
+        if settings.viewer != "none":
             try:
                 telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
             except ValueError as exc:  # a bad --viewer value, named in the message
