@@ -190,13 +190,17 @@ def bench_world(steps: int, runs: int) -> dict[str, Any]:
 
 
 def bench_wire(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    from shared.wire import StateMsg, decode, encode_state
+    from shared.wire import Authenticator, StateMsg, decode, encode_state, screen
 
+    auth = Authenticator(bytes(range(32)), "bench")
     msg = StateMsg(0, 0x1234_5678_9ABC_DEF0, 123456, 12.345, 12.845, (1.0, 1.2), (0.1, -0.2))
-    data = encode_state(msg)
+    data = encode_state(msg, auth)
+    forged = data[:-16] + bytes(16)
     return {
-        "wire encode_state": time_calls(lambda: encode_state(msg), calls=calls, runs=runs, overhead_ns=overhead_ns),
-        "wire decode (validating)": time_calls(lambda: decode(data), calls=calls, runs=runs, overhead_ns=overhead_ns),
+        "wire encode_state (MAC)": time_calls(lambda: encode_state(msg, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
+        "wire decode (MAC, validating)": time_calls(lambda: decode(data, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
+        "wire screen, forged (MAC refused)": time_calls(lambda: screen(forged, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
+        "wire screen, garbage (length refused)": time_calls(lambda: screen(b"x" * 40, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
     }
 
 
