@@ -133,6 +133,7 @@ def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict
     out["stale_epoch"] = link.get("stale_epoch", 0) + net.get("stale_epoch", 0)
     out["unpaired"] = net.get("unpaired", 0)
     out["inbox_overflow"] = net.get("inbox_overflow", 0)
+    out["receiver_throttled_s"] = net.get("throttled_s", 0.0)  # a flood beyond the receivers' budget
     return out
 
 
@@ -523,6 +524,7 @@ class StationDaemon:
                 "authenticated": self.auth.secure,
                 "peer_adopted": bool(session.get("peer_epoch")),
                 "peer_adopted_us": bool(session.get("peer_adopted_us")),
+                "adopted_at_s": session.get("adopted_at_s"),  # station time (negative: before the start)
                 "stale_peer_epochs": session.get("stale_epochs", 0),
                 "handshake": session.get("handshake", {}),
                 "clock": session.get("clock", {}) | {"rejected_by_reason": counters.get("clock_rejected_by_reason", {})},

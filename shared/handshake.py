@@ -156,6 +156,7 @@ class Handshake:
         self.mismatch: tuple[str, ...] = ()  # fields the latest peer HELLO disagreed on
         self.peer_agreement: Agreement | None = None  # the latest peer HELLO's
         self.peer_adopted_us = False
+        self.adopted_at: float | None = None  # when the current peer epoch was adopted [s]
         self._seq = 0
         self._candidates: OrderedDict[int, tuple[int, bytes]] = OrderedDict()  # epoch -> (HELLO seq, nonce)
         self._last_reply: OrderedDict[int, float] = OrderedDict()
@@ -210,6 +211,7 @@ class Handshake:
         if proven and msg.epoch != self.view.peer_epoch:
             old = self.view.peer_epoch
             self.view = SessionView(msg.epoch, self.view.stale | {old} if old else self.view.stale)
+            self.adopted_at = t
             c["adopted"] += 1
             if old:
                 c["replaced"] += 1

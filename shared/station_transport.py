@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -69,6 +70,43 @@ from shared.wire import (
 SIDE_CODES = {"local": 0, "remote": 1}
 REJECT_REASONS = tuple(dict.fromkeys((*SCREEN_REASONS, *VALUE_REASONS)))
 
+STATE_BUDGET_HZ = 10_000.0
+"""Most state-key messages a receiver thread handles per second (the peer sends 1000)."""
+CLOCK_BUDGET_HZ = 2_000.0
+"""Most clock-key messages (HELLO, PING, PONG) handled per second (the peer sends ~60)."""
+
+
+class RxBudget:
+    """Caps the messages a receiver thread handles: ``rate_hz``, counted per 1 ms slot.
+
+    A flood costs the process at most that many screenings a second (~1-5 us each: a few
+    per cent of a core, and so a bounded share of the tick's GIL time); beyond it the thread
+    sleeps out the slot and the transport's bounded buffer drops the oldest messages, genuine
+    ones included (loss the link counts), never ticks. ``throttled_s``: time spent so.
+    """
+
+    __slots__ = ("per_slot", "slot_s", "_start", "_count", "throttled_s")
+
+    def __init__(self, rate_hz: float, slot_s: float = 0.001) -> None:
+        self.per_slot = max(1, round(rate_hz * slot_s))
+        self.slot_s = slot_s
+        self._start = -1e18
+        self._count = 0
+        self.throttled_s = 0.0
+
+    def spend(self) -> None:
+        """Book one message; sleep out the slot when it is used up."""
+        now = time.perf_counter()
+        if now - self._start >= self.slot_s:
+            self._start = now
+            self._count = 0
+        self._count += 1
+        if self._count >= self.per_slot:
+            pause = self._start + self.slot_s - now
+            if pause > 0.0:
+                self.throttled_s += pause
+                time.sleep(pause)
+
 
 class StartupError(RuntimeError):
     """The daemon could not start (a port in use, a certificate that does not load, ...).
@@ -87,11 +125,13 @@ class StampedInbox:
     handshake, or forged by a key holder) or ``stale_epoch`` (a replaced epoch).
 
     The deque is bounded (``capacity``): when the tick falls behind, the oldest samples go,
-    and are counted in ``overflow``.
+    and are counted in ``overflow``. At most ``budget_hz`` messages a second are handled
+    (:class:`RxBudget`).
     """
 
     def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
-                 auth: Authenticator, peer_code: int, session: Callable[[], SessionView]) -> None:  # fmt: skip
+                 auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
+                 budget_hz: float = STATE_BUDGET_HZ) -> None:  # fmt: skip
         self._queue: collections.deque[tuple[float, StateMsg]] = collections.deque(maxlen=capacity)
         self._sub = subscriber
         self._clock = clock
@@ -103,12 +143,13 @@ class StampedInbox:
         self.unpaired = 0
         self.stale_epoch = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
+        self.budget = RxBudget(budget_hz)
         self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         recv, clock, queue, auth = self._sub.recv, self._clock, self._queue, self._auth
-        rejected, peer, session = self.rejected, self._peer_code, self._session
+        rejected, peer, session, spend = self.rejected, self._peer_code, self._session, self.budget.spend
         cap = queue.maxlen or 0
         while True:
             try:
@@ -117,6 +158,7 @@ class StampedInbox:
                 return
             t = clock()
             self.received += 1
+            spend()
             reason = screen(payload, auth)
             if reason is not None:
                 rejected[reason] += 1
@@ -179,6 +221,7 @@ class SessionLink:
         self.samples = 0
         self.received = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
+        self.budget = RxBudget(CLOCK_BUDGET_HZ)
         self._pub = publisher
         self._sub = subscriber
         self._stop = threading.Event()
@@ -208,7 +251,7 @@ class SessionLink:
                 return
 
     def _receive(self) -> None:
-        recv, auth, rejected = self._sub.recv, self.auth, self.rejected
+        recv, auth, rejected, spend = self._sub.recv, self.auth, self.rejected, self.budget.spend
         while not self._stop.is_set():
             try:
                 payload = recv()
@@ -216,6 +259,7 @@ class SessionLink:
                 return
             t_arrival = self.clock()
             self.received += 1
+            spend()
             reason = screen(payload, auth)
             if reason is not None:
                 rejected[reason] += 1
@@ -261,6 +305,7 @@ class SessionLink:
             return {
                 "peer_epoch": hs.peer_epoch,
                 "peer_adopted_us": hs.peer_adopted_us,
+                "adopted_at_s": hs.adopted_at,
                 "stale_epochs": len(hs.view.stale),
                 "mismatch": list(hs.mismatch),
                 "peer_agreement": None if hs.peer_agreement is None else hs.peer_agreement.as_dict(),
@@ -391,6 +436,7 @@ class StationTransport:
             "clock_samples": cs.samples if cs else 0,
             "clock_received": cs.received if cs else 0,
             "clock_rejected_by_reason": {k: v for k, v in cs.rejected.items() if v} if cs else {},
+            "throttled_s": (inbox.budget.throttled_s if inbox else 0.0) + (cs.budget.throttled_s if cs else 0.0),
         }
 
     def session_status(self) -> dict[str, Any]:

@@ -391,3 +391,36 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> 
         offset = summaries[side]["clock_offset_us"]
         assert offset["samples"] > 20 and abs(offset["estimate"]) < 2000.0, offset  # forged PONGs were 5 s off
         assert summaries[side]["transport_latency_us"]["p99"] < 50_000.0, summaries[side]["transport_latency_us"]
+
+
+def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -> None:
+    """1000 forged states pushed at once into a receiver allowed 2000 a second: all screened
+    (refused on the MAC) and never faster than the budget; the thread sleeps the rest out."""
+    from shared.handshake import SessionView
+    from shared.station_transport import StampedInbox
+
+    hub = MemoryHub()
+    sender, receiver = MemoryTransport(hub), MemoryTransport(hub)
+    sender.open()
+    receiver.open()
+    key = state_key(SESSION, "local")
+    inbox = StampedInbox(receiver.subscriber(key, capacity=2000), time.perf_counter, 256, auth=AUTH, peer_code=LOCAL,
+                         session=lambda: SessionView(5, frozenset()), budget_hz=2000.0)  # fmt: skip
+    pub = sender.publisher(key)
+    forged = [encode_state(StateMsg(LOCAL, 5, k + 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0)), insecure(SESSION)) for k in range(1000)]
+    genuine = encode_state(StateMsg(LOCAL, 5, 5000, 1.0, 1.0, (0.1, 0.2), (0.0, 0.0)), AUTH)
+    t0 = time.perf_counter()
+    for raw in forged:
+        pub.put(raw)
+    pub.put(genuine)
+    while inbox.received < 1001 and time.perf_counter() - t0 < 5.0:
+        time.sleep(0.005)
+    elapsed = time.perf_counter() - t0
+    try:
+        assert inbox.rejected["mac"] == 1000 and inbox.received == 1001
+        assert [m.seq for _, m in inbox.drain()] == [5000]  # the genuine one got through, once
+        assert elapsed >= 0.4 and inbox.budget.throttled_s >= 0.3, (elapsed, inbox.budget.throttled_s)
+    finally:
+        inbox.close()
+        sender.close()
+        receiver.close()

@@ -59,6 +59,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     stop = threading.Event()
 
     def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
+        # (at most 8000/s: within what the receiver handles, 10 000/s; beyond, it sheds the oldest)
         time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
         kept = []
         while time.perf_counter() < start_at + 1.5:
@@ -66,7 +67,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         captured.close()
         time.sleep(max(0.0, start_at + 2.0 - time.perf_counter()))
         while time.perf_counter() < start_at + 3.0:
-            for payload in kept[:50]:
+            for payload in kept[:16]:
                 replayer.put(payload)
                 stats["replayed"] += 1
             time.sleep(0.002)
@@ -119,7 +120,7 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     them (duplicates, or reordered: older than the newest), never uses them, and the transport latency (booked only for samples accepted as new)
     stays at an in-process level, not the seconds a replay's old stamps would give."""
     remote, stats = memory_pair["remote"], memory_pair["stats"]
-    assert stats["replayed"] > 5000
+    assert stats["replayed"] > 3000
     link = remote["link"]
     assert link["duplicates"] + link["reordered"] >= 0.9 * stats["replayed"], (link, stats["replayed"])
     p99 = remote["transport_latency_us"]["p99"]

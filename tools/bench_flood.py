@@ -141,7 +141,7 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
     probe_s = json.loads((run_dir / "probe.json").read_text()) if (run_dir / "probe.json").exists() else {}
     link, clock = s["link"], s["auth"]["clock"]
     refused = link["rejected"] + sum(clock.get("rejected_by_reason", {}).values()) + clock.get("replayed", 0)
-    refused += link["duplicates"] + link["too_old"] + link["reordered"]
+    refused += link["duplicates"] + link["reordered"]  # (too_old is a part of reordered)
     window = TO - FROM
     return {
         "kind": kind or "none",
@@ -150,7 +150,8 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
         "refused_per_s": refused / window,
         "rejected_by_reason": link["rejected_by_reason"],
         "clock_rejected_by_reason": clock.get("rejected_by_reason", {}),
-        "genuine_received": link["received"] - link["duplicates"] - link["too_old"] - link["reordered"],
+        "genuine_received": link["received"] - link["duplicates"] - link["reordered"],
+        "throttled_s": link.get("receiver_throttled_s"),
         "inbox_overflow": link["inbox_overflow"],
         "missed_in_flood": missed_in_window(trace, FROM, TO, 1e-3),
         "deadlines_in_flood": int(round(window / 1e-3)),
