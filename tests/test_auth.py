@@ -391,6 +391,11 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> 
         offset = summaries[side]["clock_offset_us"]
         assert offset["samples"] > 20 and abs(offset["estimate"]) < 2000.0, offset  # forged PONGs were 5 s off
         assert summaries[side]["transport_latency_us"]["p99"] < 50_000.0, summaries[side]["transport_latency_us"]
+    print(json.dumps({"sent": hostile.sent, **{side: {
+        "rejected": s["link"]["rejected_by_reason"], "replays": [s["link"]["duplicates"], s["link"]["reordered"]],
+        "handshake": s["auth"]["handshake"], "clock": s["auth"]["clock"], "adopted_at_s": s["auth"]["adopted_at_s"],
+        "holds": s["coupling"]["holds"], "missed_ticks": s["missed_ticks"], "latency_p99_us": s["transport_latency_us"]["p99"],
+        "offset_us": s["clock_offset_us"]["estimate"]} for side, s in summaries.items()}}))  # fmt: skip
 
 
 def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -> None:
