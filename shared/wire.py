@@ -442,6 +442,7 @@ _HELLO_DEC: Final = struct.Struct("<QQ16sQ16sB8s8s8sdd")
 assert _HELLO_ENC.size + MAC_SIZE == HELLO_SIZE and _CLOCK_ENC.size + MAC_SIZE == CLOCK_SIZE
 # The first 8 bytes of every well-formed STATE message -> its dof (decoder fast path).
 _STATE_HEAD: Final = {MAGIC + bytes((VERSION, STATE, side, n)): n for n in _STATE_LEN for side in SIDES}
+_ZERO8: Final = bytes(8)
 
 
 def encode_state(msg: StateMsg, auth: Authenticator = INSECURE) -> bytes:
@@ -706,8 +707,10 @@ def _hello_body(data: bytes, side: int, dof: int) -> HelloMsg:
         raise DecodeError("flags", f"unknown flags {flags:#x}")
     if not 0.0 < rate <= MAX_RATE_HZ:
         raise DecodeError("rate" if math.isfinite(rate) else "nonfinite", f"rate {rate!r} not in (0, {MAX_RATE_HZ:g}] Hz")
-    if not math.isfinite(origin) or (not flags & FLAG_ORIGIN and origin != 0.0):
-        raise DecodeError("nonfinite" if not math.isfinite(origin) else "flags", f"time origin {origin!r}")
+    if not math.isfinite(origin):
+        raise DecodeError("nonfinite", f"time origin {origin!r}")
+    if not flags & FLAG_ORIGIN and data[97:105] != _ZERO8:  # absent: exactly +0.0 (so it re-encodes the same)
+        raise DecodeError("flags", f"time origin {origin!r} without its flag")
     agreement = Agreement(scen, scen_hash, law, dof, rate, origin if flags & FLAG_ORIGIN else None)
     return HelloMsg(side, epoch, seq, nonce, echo_epoch, echo_nonce, bool(flags & FLAG_ADOPTED), agreement)
 

@@ -482,6 +482,8 @@ def test_hello_value_checks_behind_the_mac() -> None:
     bad = bytearray(good)
     struct.pack_into("<d", bad, 97, 5.0)  # an origin without its flag
     assert reason_of(reencode(bytes(bad))) == "flags"
+    struct.pack_into("<d", bad, 97, -0.0)  # found by atheris: -0.0 == 0.0, but it would not re-encode the same
+    assert reason_of(reencode(bytes(bad))) == "flags"
 
 
 @pytest.mark.parametrize("raw", [encode_state(make_state(2)), encode_clock(make_clock()),
