@@ -512,7 +512,7 @@ def test_arbitrary_bytes_under_a_pair_key_only_raise_decode_error(data: bytes, k
 
 
 @pytest.mark.fuzz
-def test_fuzz_mac_path_100k(request: pytest.FixtureRequest) -> None:
+def test_fuzz_mac_path_30k(request: pytest.FixtureRequest) -> None:
     """Long run (30 000 examples, ~90 s) on the MAC path: arbitrary and re-tagged buffers under a pair key only ever
     raise DecodeError, and whatever decodes re-encodes to the same bytes."""
     if "fuzz" not in (request.config.getoption("markexpr") or ""):
