@@ -25,7 +25,15 @@ What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it
 * ``stall``: this station itself did not run for longer than ``link_timeout`` (it was frozen
   or starved): what is in the inbox after such a gap may be old, so re-arm;
 * ``velocity``: own or peer joint speed above ``velocity_limit`` (``velocity_trips``);
+* ``position``: a joint of this arm beyond its hard limit (:mod:`shared.safety`);
+* ``coordination``: ``max_i |q_peer,i - q_i|`` beyond the safety layer's bound while coupled;
 * ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`.
+
+The last four are **reflexes** (:class:`shared.safety.ReflexLatch`): they latch. The station
+stays held until :meth:`PeerCoupling.rearm` (an operator's decision: SIGUSR1 to the daemon,
+``teleop-<side> --rearm``), or, with ``recovery = "auto"``, after a back-off that doubles with
+each trip, a bounded number of times. The others are communication holds: they re-arm by
+themselves once samples are fresh again for ``rearm_after``.
 
 Start-up / re-arm guard (``startup_tolerance``, optional): while the coordination error
 ``max_i |q_peer,i - q_i|`` exceeds the tolerance, the ramp advances more slowly, at
@@ -47,12 +55,13 @@ from shared.arm import Vec2
 from shared.channel import ConstantDelay, DelayLine, channel_from_config
 from shared.config import ConfigError, check_keys, get_float, get_str, get_table, get_vector, join
 from shared.link import LinkReceiver, StreamDerivative
+from shared.safety import ReflexLatch, SafetyParams, check_velocity_limit, position_violation
 from shared.wire import DecodeError, StateMsg, decode, make_state
 
 WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
 MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
 SIDE_CODES = {"local": 0, "remote": 1}
-HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "fault")
+HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "position", "coordination", "fault")
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,9 +69,9 @@ class CouplingParams:
     """Watchdog, re-arm and derivative settings of one station.
 
     Attributes:
-        link_timeout: hold when the newest valid sample arrived longer ago than this (s).
-            Default 0.05 s: fifty inter-arrival times at 1 kHz, beyond the emulated jitter
-            of the shipped profiles; raise it for lossy profiles with long bursts.
+        link_timeout: hold when the newest valid sample arrived longer ago than this (s,
+            1 ms-1 s). Default 0.05 s: fifty inter-arrival times at 1 kHz, beyond the emulated
+            jitter of the shipped profiles; raise it for lossy profiles with long bursts.
         rearm_after: samples must have been fresh this long before the coupling returns (s).
         ramp_time: blend time from hold to full coupling (s).
         hold_damping: damping of the safe hold (N m s/rad).
@@ -70,12 +79,13 @@ class CouplingParams:
         derivative_tau: first-order low-pass of that estimate (s), 0 for none.
         peer_velocity: ``"estimated"`` (from received positions, the paper's setting) or
             ``"sent"`` (use the velocity carried in the message).
-        velocity_limit: per-joint speed limit (rad/s) on this station's arm and on the peer
-            velocity the law uses; above it the station holds (``velocity_trips``) and
-            re-arms once both are back under it. None: no limit. Default 10 rad/s, about
-            4x the fastest joint of the paper scenarios (2.2 rad/s, PD+d master).
-        startup_tolerance: ramp-slowing threshold on ``max_i |e_i|`` (rad), None: off
-            (the default: the paper's start, |e| = 0.3 rad, ramps at the normal rate).
+        velocity_limit: per-joint speed limit (rad/s, in (0, 30]) on this station's arm and
+            on the peer velocity the law uses; above it the station trips (a latching reflex,
+            ``velocity_trips``). Default 10 rad/s, about 4x the fastest joint of the paper
+            scenarios (2.2 rad/s, PD+d master).
+        startup_tolerance: ramp-slowing threshold on ``max_i |e_i|`` (rad, in (0, pi]).
+            Default 0.35 rad: the paper's start (|e| = 0.3 rad) ramps at the normal rate, a
+            pair 1.2 rad apart blends the law in over ~1 s instead of snapping shut.
         max_ramp_stretch: the slowest ramp is this many times ``ramp_time`` (>= 1).
     """
 
@@ -86,8 +96,8 @@ class CouplingParams:
     derivative_window: float = 0.005
     derivative_tau: float = 0.0
     peer_velocity: str = "estimated"
-    velocity_limit: Vec2 | None = (10.0, 10.0)
-    startup_tolerance: float | None = None
+    velocity_limit: Vec2 = (10.0, 10.0)
+    startup_tolerance: float = 0.35
     max_ramp_stretch: float = 10.0
 
     @classmethod
@@ -108,9 +118,7 @@ class CouplingParams:
         check_keys(table, names, where)
         d = cls()
         return cls(
-            link_timeout=get_float(
-                table, "link_timeout", where, default=d.link_timeout, min_value=0.0, min_exclusive=True
-            ),
+            link_timeout=get_float(table, "link_timeout", where, default=d.link_timeout, min_value=0.001, max_value=1.0),
             rearm_after=get_float(table, "rearm_after", where, default=d.rearm_after, min_value=0.0),
             ramp_time=get_float(table, "ramp_time", where, default=d.ramp_time, min_value=0.0),
             hold_damping=get_float(table, "hold_damping", where, default=d.hold_damping, min_value=0.0),
@@ -121,34 +129,25 @@ class CouplingParams:
             peer_velocity=get_str(
                 table, "peer_velocity", where, default=d.peer_velocity, choices=("estimated", "sent")
             ),
-            velocity_limit=_optional_vector(table, "velocity_limit", where, d.velocity_limit),
-            startup_tolerance=_optional_positive(table, "startup_tolerance", where, d.startup_tolerance),
+            velocity_limit=_velocity_limit(table, where, d.velocity_limit),
+            startup_tolerance=get_float(table, "startup_tolerance", where, default=d.startup_tolerance,
+                                        min_value=0.0, min_exclusive=True, max_value=math.pi),  # fmt: skip
             max_ramp_stretch=get_float(table, "max_ramp_stretch", where, default=d.max_ramp_stretch, min_value=1.0),
         )
 
 
-def _optional_vector(table: Mapping[str, Any], name: str, where: str, default: Vec2 | None) -> Vec2 | None:
-    """A per-joint limit: ``[a, b]``, one number for both joints, or ``"none"`` (no limit)."""
-    if name not in table:
+def _velocity_limit(table: Mapping[str, Any], where: str, default: Vec2) -> Vec2:
+    """A per-joint limit: ``[a, b]`` or one number for both joints, within (0, 30] rad/s."""
+    if "velocity_limit" not in table:
         return default
-    value = table[name]
-    if value == "none":
-        return None
+    value = table["velocity_limit"]
     if isinstance(value, int | float) and not isinstance(value, bool):
         value = [value, value]
-    v = get_vector({name: value}, name, where, length=2, min_value=0.0)
-    if v[0] <= 0.0 or v[1] <= 0.0:
-        raise ConfigError(join(where, name), "limits must be > 0 (use \"none\" for no limit)")
+    if not isinstance(value, list):
+        raise ConfigError(join(where, "velocity_limit"), f"expected a number or 2 numbers (rad/s), got {value!r}")
+    v = get_vector({"velocity_limit": value}, "velocity_limit", where, length=2)
+    check_velocity_limit((v[0], v[1]), where)
     return (v[0], v[1])
-
-
-def _optional_positive(table: Mapping[str, Any], name: str, where: str, default: float | None) -> float | None:
-    """A positive number, or ``"none"`` (off)."""
-    if name not in table:
-        return default
-    if table[name] == "none":
-        return None
-    return get_float(table, name, where, min_value=0.0, min_exclusive=True)
 
 
 class PeerCoupling:
@@ -160,9 +159,11 @@ class PeerCoupling:
         egress: the delay line of this station's outgoing direction.
         epoch: this process's random epoch (see :func:`shared.wire.new_epoch`).
         dt: the tick period (s); messages are released at the nearest tick.
+        safety: the reflexes' limits and recovery (:mod:`shared.safety`; defaults when None).
     """
 
-    def __init__(self, side: str, params: CouplingParams, egress: DelayLine, *, epoch: int, dt: float) -> None:
+    def __init__(self, side: str, params: CouplingParams, egress: DelayLine, *, epoch: int, dt: float,
+                 safety: SafetyParams | None = None) -> None:  # fmt: skip
         self.side = side
         self.side_code = SIDE_CODES[side]
         self.peer_code = 1 - self.side_code
@@ -170,6 +171,8 @@ class PeerCoupling:
         self.egress = egress
         self.epoch = epoch
         self.dt = dt
+        self.safety = safety if safety is not None else SafetyParams()
+        self.latch = ReflexLatch(self.safety)
         self.link = LinkReceiver()
         self.derivative = StreamDerivative(params.derivative_window, params.derivative_tau)
         self.seq = 0
@@ -189,6 +192,7 @@ class PeerCoupling:
         self.last_hold_reason = ""
         self._peer_was_alive = True
         self._over_speed = False
+        self._latched_cause = ""
         self.last_velocity_trip: dict[str, Any] | None = None  # own and peer velocity at the last trip (rad/s)
         self._t_prev: float | None = None
         self._ramp = 0.0  # ramp progress in [0, 1]
@@ -247,9 +251,22 @@ class PeerCoupling:
         return accepted
 
     def fault(self) -> None:
-        """A non-finite value appeared in a step: drop to hold and count it."""
+        """A non-finite value appeared in a step: a reflex (hold, latched), counted."""
         self.faults += 1
-        self._enter_hold("fault")
+        self._reflex(self._t_prev if self._t_prev is not None else 0.0, "fault")
+
+    def _reflex(self, t: float, cause: str, **values: Any) -> None:
+        """A limit broke at time t (s): latch and hold (the trip is recorded with its values)."""
+        self.latch.trip(t, cause, **values)
+        self._latched_cause = cause
+        self._enter_hold(cause)
+
+    def rearm(self) -> bool:
+        """Explicit re-arm after a reflex (an operator's decision); True if a latch was released.
+
+        The coupling then re-arms as after any hold: fresh samples for ``rearm_after``, the ramp.
+        """
+        return self.latch.rearm()
 
     def _enter_hold(self, reason: str) -> None:
         if self.mode in (RAMPING, COUPLED):
@@ -263,8 +280,6 @@ class PeerCoupling:
     def _velocity_ok(self, dq: Vec2 | None) -> bool:
         """Own (``dq``) and peer speeds within ``velocity_limit``; counts a trip on its rising edge."""
         limit = self.params.velocity_limit
-        if limit is None:
-            return True
         pdq = self.peer_dq
         over = abs(pdq[0]) > limit[0] or abs(pdq[1]) > limit[1]
         if dq is not None:
@@ -274,6 +289,13 @@ class PeerCoupling:
             self.last_velocity_trip = {"own": list(dq) if dq is not None else None, "peer": list(pdq)}
         self._over_speed = over
         return not over
+
+    def _coordination_ok(self, q: Vec2 | None) -> bool:
+        """While coupled, ``max_i |q_peer,i - q_i|`` within the safety layer's bound."""
+        if q is None or self.mode != COUPLED:
+            return True
+        err = max(abs(self.peer_q[0] - q[0]), abs(self.peer_q[1] - q[1]))
+        return not err > self.safety.coordination_error
 
     def _ramp_rate(self, q: Vec2 | None) -> float:
         """Ramp speed factor in [1 / max_ramp_stretch, 1] from the coordination error."""
@@ -302,6 +324,15 @@ class PeerCoupling:
         if sessions != self._sessions_seen:  # the peer restarted (receive reset the estimate): re-arm
             self._sessions_seen = sessions
             self._enter_hold("new_session")
+        latch = self.latch
+        if latch.latched and not latch.auto_rearm_due(t):  # a reflex holds until re-armed
+            self._enter_hold(self._latched_cause)
+            return 0.0
+        if q is not None:
+            bad = position_violation(q, self.safety)
+            if bad is not None:
+                self._reflex(t, "position", joint=bad[0] + 1, q=bad[1], limit=bad[2])
+                return 0.0
         if not peer_alive:
             if self._peer_was_alive:
                 self.peer_deaths += 1
@@ -315,7 +346,13 @@ class PeerCoupling:
             self._fresh_since = None
             return 0.0
         if not self._velocity_ok(dq):
-            self._enter_hold("velocity")
+            self._reflex(t, "velocity", own=None if dq is None else list(dq), peer=list(self.peer_dq),
+                         limit=list(p.velocity_limit))  # fmt: skip
+            return 0.0
+        if not self._coordination_ok(q):
+            assert q is not None
+            self._reflex(t, "coordination", e=[self.peer_q[0] - q[0], self.peer_q[1] - q[1]],
+                         limit=self.safety.coordination_error)  # fmt: skip
             return 0.0
         if self._fresh_since is None:
             self._fresh_since = t
@@ -370,6 +407,7 @@ class PeerCoupling:
             "last_hold_reason": self.last_hold_reason,
             "faults": self.faults,
             "velocity_trips": self.velocity_trips,
+            "safety": self.latch.stats(),
             "last_velocity_trip": self.last_velocity_trip,
             "stalls": self.stalls,
             "peer_deaths": self.peer_deaths,
@@ -392,4 +430,5 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
     else:
         egress = DelayLine(ConstantDelay(0.0), seed=seed)
     params = CouplingParams.from_config(get_table(scenario.station, "coupling", "station"), "station.coupling")
-    return PeerCoupling(side, params, egress, epoch=epoch, dt=dt)
+    safety = SafetyParams.from_config(get_table(scenario.station, "safety", "station"), "station.safety")
+    return PeerCoupling(side, params, egress, epoch=epoch, dt=dt, safety=safety)

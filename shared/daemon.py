@@ -95,10 +95,11 @@ class StationSettings:
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
-        """Parse a ``[station]`` table over ``base`` (defaults when None); ``coupling`` is skipped."""
+        """Parse a ``[station]`` table over ``base`` (defaults when None); the ``coupling`` and
+        ``safety`` sub-tables are the station's own (:func:`station_tables`)."""
         b = base or cls()
         names = {f for f in cls.__dataclass_fields__}
-        check_keys(table, names | {"coupling"}, where)
+        check_keys(table, names | set(STATION_SUBTABLES), where)
         return cls(
             rate_hz=get_float(table, "rate_hz", where, default=b.rate_hz, min_value=10.0, max_value=10000.0),
             spin_us=get_float(table, "spin_us", where, default=b.spin_us, min_value=0.0, max_value=10000.0),
@@ -214,6 +215,7 @@ class StationDaemon:
         # hand-over points
         self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
         self._snapshot_wanted = threading.Event()
+        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) -> tick thread
         self._snapshot: LiveSnapshot | None = None
         self._offset: float | None = None
         # supervisor's
@@ -235,7 +237,10 @@ class StationDaemon:
         net = self.net
         assert net is not None
         arrived = net.drain()
-        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+        rearm = False
+        while not self._commands.empty():
+            rearm = self._commands.get_nowait() == "rearm" or rearm
+        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive(), rearm=rearm)
         offset = self._offset
         if offset is not None and self._raw_latency:
             self._promote_raw_latency(offset)
@@ -283,6 +288,10 @@ class StationDaemon:
                 self.exit_reason = reason
                 self.stop_event.set()
 
+    def request_rearm(self) -> None:
+        """Re-arm after a reflex (any thread; SIGUSR1): the next tick releases the latch."""
+        self._commands.put("rearm")
+
     def live_snapshot(self) -> LiveSnapshot | None:
         """The tick thread's latest snapshot (any thread), and ask it for a fresh one."""
         self._snapshot_wanted.set()
@@ -305,6 +314,8 @@ class StationDaemon:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, sig.name)
             stack.callback(loop.remove_signal_handler, sig)
+        loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)  # an operator's explicit re-arm
+        stack.callback(loop.remove_signal_handler, signal.SIGUSR1)
         if self.telemetry is not None:
             stack.callback(self.telemetry.close)
         if s.out:
@@ -508,9 +519,44 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    parser.add_argument("--rearm", action="store_true",
+                        help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "
+                        "after a safety reflex latched them (sends SIGUSR1), then exit")  # fmt: skip
     add_transport_args(parser)
     add_security_args(parser)
     return parser
+
+
+STATION_SUBTABLES = ("coupling", "safety")
+
+
+def station_config_doc(path: str | None) -> Mapping[str, Any]:
+    """The ``[station]`` table of a ``--station-config`` file (empty without one)."""
+    if not path:
+        return {}
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError("", f"{path}: {exc}") from exc
+    check_keys(doc, {"station"}, "")
+    return get_table(doc, "station", "")
+
+
+def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scenario:
+    """The scenario with a ``--station-config``'s ``[station.coupling]`` / ``[station.safety]``
+    applied over its own, key by key, and checked (an unknown key is refused)."""
+    from dataclasses import replace
+
+    from shared.coupling import CouplingParams
+    from shared.safety import SafetyParams
+
+    merged = dict(scenario.station)
+    for name in STATION_SUBTABLES:
+        if name in station:
+            merged[name] = dict(get_table(scenario.station, name, "station")) | dict(get_table(station, name, "station"))
+    CouplingParams.from_config(get_table(merged, "coupling", "station"), "station.coupling")
+    SafetyParams.from_config(get_table(merged, "safety", "station"), "station.safety")
+    return replace(scenario, station=merged)
 
 
 def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
@@ -520,12 +566,7 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
     """
     settings = StationSettings.from_config(scenario.station, "station")
     if args.station_config:
-        try:
-            doc = tomllib.loads(Path(args.station_config).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError("", f"{args.station_config}: {exc}") from exc
-        check_keys(doc, {"station"}, "")
-        settings = StationSettings.from_config(get_table(doc, "station", ""), "station", settings)
+        settings = StationSettings.from_config(station_config_doc(args.station_config), "station", settings)
     for flag, name in SETTINGS_FLAGS:
         value = getattr(args, flag[2:].replace("-", "_"))
         if value is None:
@@ -541,6 +582,32 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
     return settings
 
 
+def rearm_running(side: str, session: str | None) -> int:
+    """SIGUSR1 to every running ``teleop-<side>`` daemon of this host (of ``session``, if given)."""
+    me = os.getpid()
+    found = []
+    for proc in psutil.process_iter(["pid", "cmdline"]):
+        cmd = proc.info.get("cmdline") or []
+        if proc.info["pid"] == me or "--rearm" in cmd:
+            continue
+        is_side = f"{side}_station" in cmd or any(Path(c).name == f"teleop-{side}" for c in cmd[:2])
+        if not is_side or (session is not None and not _has_session(cmd, session)):
+            continue
+        try:
+            proc.send_signal(signal.SIGUSR1)
+            found.append(proc.info["pid"])
+        except psutil.Error:
+            continue
+    if not found:
+        raise UsageError(f"no running teleop-{side} daemon" + (f" of session {session}" if session else "") + " on this host")
+    print(f"teleop-{side}: re-arm sent to pid {', '.join(map(str, found))}", flush=True)
+    return EXIT_OK
+
+
+def _has_session(cmd: list[str], session: str) -> bool:
+    return any(a == "--session" and b == session for a, b in zip(cmd, cmd[1:], strict=False)) or f"--session={session}" in cmd
+
+
 def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class).
 
@@ -553,7 +620,9 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {}
 
     def body() -> int:
-        scenario = load_scenario(args.scenario)
+        if args.rearm:
+            return rearm_running(side, args.session)
+        scenario = with_station_config(load_scenario(args.scenario), station_config_doc(args.station_config))
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
         telemetry = None

@@ -26,9 +26,13 @@ from shared.config import (
     join,
 )
 from shared.control import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
+from shared.safety import check_torque_limit
 from shared.signals import Pulse, SetpointScript, Sinusoids
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+DEFAULT_TORQUE_LIMIT = (200.0, 200.0)
+"""N m per joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
+hold could not carry gravity with is refused (:func:`shared.safety.check_torque_limit`)."""
 LAWS = ("law1", "law2", "pdd")
 SIDES = ("local", "remote")
 
@@ -98,7 +102,7 @@ class SideParams:
     theta0: Theta
     q0: Vec2
     dq0: Vec2
-    torque_limit: Vec2 | None
+    torque_limit: Vec2
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,18 +167,12 @@ def _side(doc: Mapping[str, Any], side: str) -> SideParams:
     allowed = {"arm", "theta0", "q0", "dq0", "torque_limit", "physics"}
     check_keys(table, allowed, side)
     preset = f"paper_{side}"
-    limit = None
-    if "torque_limit" in table:
-        limit = get_vector(table, "torque_limit", side, length=2, min_value=1e-6)
+    arm = _arm(table, side, preset)
+    limit = get_vector(table, "torque_limit", side, length=2, default=DEFAULT_TORQUE_LIMIT, min_value=1e-6)
+    check_torque_limit((limit[0], limit[1]), arm, side)
     q0 = get_vector(table, "q0", side, length=2)
     dq0 = get_vector(table, "dq0", side, length=2, default=(0.0, 0.0))
-    return SideParams(
-        _arm(table, side, preset),
-        _theta(table, side, preset),
-        (q0[0], q0[1]),
-        (dq0[0], dq0[1]),
-        None if limit is None else (limit[0], limit[1]),
-    )
+    return SideParams(arm, _theta(table, side, preset), (q0[0], q0[1]), (dq0[0], dq0[1]), (limit[0], limit[1]))
 
 
 LAW_FIELDS: dict[str, set[str]] = {

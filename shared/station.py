@@ -22,6 +22,7 @@ from typing import Any, ClassVar, NamedTuple, Protocol
 from shared.arm import ArmParams, Vec2, integrate
 from shared.control import Law, LawOutput, hold_torque, saturate
 from shared.coupling import PeerCoupling, coupling_from_scenario
+from shared.safety import rate_limit, soft_limit_torque
 from shared.scenario import Scenario, SideParams
 from shared.trace import Schema
 from shared.wire import StateMsg
@@ -153,6 +154,8 @@ class Station:
         self.dt = dt
         self.plant: Plant = self._make_plant()
         self.t_last: float | None = None
+        self._tau_prev: Vec2 | None = None  # the last applied torque, for the rate limit
+        self._max_step = coupling.safety.torque_rate * dt  # N m per step
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, *, epoch: int, dt: float | None = None) -> Any:
@@ -186,6 +189,11 @@ class Station:
         """The torques of one step at time t: ``(tau, law output, e, alpha, extra, set-point, w)``."""
         c, sc, side = self.coupling, self.scenario, self.side_name
         tau, out, e, alpha = coupled_torque(c, self.law, self.side, q, dq, alpha, sc.disturbance.nominal(side, t))
+        soft = soft_limit_torque(q, dq, c.safety)  # None inside the soft limits (the usual case)
+        if soft is not None:
+            tau = (tau[0] + soft[0], tau[1] + soft[1])
+        tau = saturate(rate_limit(tau, self._tau_prev, self._max_step), self.side.torque_limit)
+        self._tau_prev = tau
         extra, target = self._extra(t, q, dq, out.s)
         w = sc.disturbance.on(side, t)
         if not (finite2(extra) and finite2(w)):  # operator model or disturbance: count, leave it out
@@ -213,19 +221,23 @@ class Station:
                 self.coupling.fault()
                 break
 
-    def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True) -> TickRecord:
+    def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True,
+             rearm: bool = False) -> TickRecord:  # fmt: skip
         """One tick at time t (s).
 
         Args:
             t: station time (s).
             inbox: what arrived since the last tick: wire payloads (bytes) or decoded states.
             peer_alive: False once the peer's liveliness token has vanished (hold at once).
+            rearm: an operator's explicit re-arm after a reflex (:meth:`PeerCoupling.rearm`).
 
         After missed ticks (``t`` more than one period after the last call) the arm is first
         brought to time ``t`` (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps in all), so the
         state sampled, traced and sent at ``t`` is the arm's state at ``t``.
         """
         c = self.coupling
+        if rearm:
+            c.rearm()
         accepted = c.receive(t, inbox)
         steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
         if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)

@@ -113,16 +113,21 @@ def test_a_stalled_station_holds_and_rearms() -> None:
     assert c.stalls == 1 and c.hold_reasons["stall"] == 1
 
 
-def test_velocity_limit_holds_counts_and_rearms_when_slow_again() -> None:
+def test_velocity_limit_trips_latches_and_rearms_only_when_told() -> None:
     c = coupling(velocity_limit=(2.0, 3.0), rearm_after=0.05, ramp_time=0.1)
     t, _ = run(c, 0.0, 0.3, dq=(0.5, 0.5))
     assert c.mode == COUPLED
     t, log = run(c, t, t + 0.1, seq0=300, dq=(0.5, 3.5))  # joint 2 too fast
     assert log[0][1] == HOLDING and c.velocity_trips == 1 and c.hold_reasons["velocity"] == 1
-    t_slow = t
-    _, log = run(c, t, t + 0.3, seq0=400, dq=(0.5, 0.5))
-    assert first(log, RAMPING) - t_slow == pytest.approx(0.05, abs=1.5 * DT)
-    assert c.velocity_trips == 1  # one trip per excursion, not per tick
+    t, log = run(c, t, t + 1.0, seq0=400, dq=(0.5, 0.5))  # slow again: still held (latched)
+    assert all(m == HOLDING for _, m, _ in log) and c.latch.latched
+    trip = c.stats()["safety"]["last_trips"][-1]
+    assert trip["cause"] == "velocity" and trip["own"] == [0.5, 3.5] and trip["limit"] == [2.0, 3.0]
+    assert c.rearm() and not c.latch.latched
+    t_rearm = t
+    _, log = run(c, t, t + 0.3, seq0=1400, dq=(0.5, 0.5))
+    assert first(log, RAMPING) - t_rearm == pytest.approx(0.05, abs=1.5 * DT)
+    assert c.velocity_trips == 1 and c.latch.explicit_rearms == 1  # one trip per excursion
 
 
 def test_velocity_limit_also_applies_to_the_peer_velocity() -> None:
@@ -138,17 +143,20 @@ def test_startup_tolerance_stretches_the_ramp() -> None:
         _, log = run(c, 0.0, 5.0, q=q)  # the peer sits at (1, 1)
         return first(log, COUPLED) - first(log, RAMPING)
 
-    assert ramp_duration((1.5, 1.0)) == pytest.approx(0.2, abs=2 * DT)  # off by default
+    assert ramp_duration((1.3, 1.0)) == pytest.approx(0.2, abs=2 * DT)  # default 0.35 rad: |e| = 0.3 within
+    assert ramp_duration((1.7, 1.0)) == pytest.approx(0.2 * 0.7 / 0.35, abs=2 * DT)  # default, |e| = 2 tol
     assert ramp_duration((1.05, 1.0), startup_tolerance=0.1) == pytest.approx(0.2, abs=2 * DT)  # within
     assert ramp_duration((1.5, 1.0), startup_tolerance=0.1) == pytest.approx(0.2 * 5, abs=2 * DT)  # |e| = 5 tol
-    assert ramp_duration((4.0, 1.0), startup_tolerance=0.1, max_ramp_stretch=4.0) == pytest.approx(0.8, abs=2 * DT)
+    assert ramp_duration((3.0, 1.0), startup_tolerance=0.1, max_ramp_stretch=4.0) == pytest.approx(0.8, abs=2 * DT)
 
 
-def test_fault_holds_and_counts() -> None:
+def test_fault_holds_latched_and_counts() -> None:
     c = coupling()
-    run(c, 0.0, 0.5)
+    t, _ = run(c, 0.0, 0.5)
     c.fault()
     assert c.mode == HOLDING and c.faults == 1 and c.hold_reasons["fault"] == 1
+    _, log = run(c, t, t + 0.5, seq0=1000)
+    assert all(m == HOLDING for _, m, _ in log) and c.stats()["safety"]["trips"]["fault"] == 1
     stats = c.stats()
     for key in ("mode", "holds", "hold_reasons", "faults", "velocity_trips", "stalls", "peer_deaths"):
         assert key in stats
@@ -158,11 +166,12 @@ def test_params_from_config() -> None:
     p = CouplingParams.from_config({"velocity_limit": [3.0, 4.0], "startup_tolerance": 0.2}, "station.coupling")
     assert p.velocity_limit == (3.0, 4.0) and p.startup_tolerance == 0.2
     assert CouplingParams.from_config({"velocity_limit": 5}, "c").velocity_limit == (5.0, 5.0)
-    assert CouplingParams.from_config({"velocity_limit": "none"}, "c").velocity_limit is None
     assert CouplingParams.from_config({}, "c").velocity_limit == (10.0, 10.0)
-    assert CouplingParams.from_config({}, "c").startup_tolerance is None
+    assert CouplingParams.from_config({}, "c").startup_tolerance == 0.35
     for bad in ({"velocity_limit": [0.0, 1.0]}, {"velocity_limit": [1.0]}, {"startup_tolerance": -1.0},
-                {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}):  # fmt: skip
+                {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}, {"velocity_limit": "none"},
+                {"velocity_limit": 1e9}, {"link_timeout": 100.0}, {"link_timeout": 0.0},
+                {"startup_tolerance": "none"}):  # fmt: skip
         with pytest.raises(ConfigError):
             CouplingParams.from_config(bad, "station.coupling")
 
