@@ -27,7 +27,11 @@ What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it
 * ``velocity``: own or peer joint speed above ``velocity_limit`` (``velocity_trips``);
 * ``position``: a joint of this arm beyond its hard limit (:mod:`shared.safety`);
 * ``coordination``: ``max_i |q_peer,i - q_i|`` beyond the safety layer's bound while coupled;
-* ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`.
+* ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`;
+* ``peer_hold``: the peer's samples say it holds for a reason of its own (both sides hold
+  together: every state message carries the sender's mode and hold code, :attr:`hold_code`).
+  A holding station whose own conditions are met says "ready" (code 0); a station re-arms
+  only when the peer is not holding or is ready, so a pair that held together re-arms together.
 
 The last four are **reflexes** (:class:`shared.safety.ReflexLatch`): they latch. The station
 stays held until :meth:`PeerCoupling.rearm` (an operator's decision: SIGUSR1 to the daemon,
@@ -61,7 +65,10 @@ from shared.wire import DecodeError, StateMsg, decode, make_state
 WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
 MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
 SIDE_CODES = {"local": 0, "remote": 1}
-HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "position", "coordination", "fault")
+HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "position", "coordination", "fault",
+                "peer_hold")
+HOLD_CODES = {"": 0, **{reason: i + 1 for i, reason in enumerate(HOLD_REASONS)}}
+"""The hold reason a station sends its peer in every state message (0: not holding, or ready)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,6 +200,9 @@ class PeerCoupling:
         self._peer_was_alive = True
         self._over_speed = False
         self._latched_cause = ""
+        self.blocking = ""  # what of this station's own keeps it from coupling now
+        self.peer_mode: int | None = None  # the peer's coupling mode, from its last accepted sample
+        self.peer_hold_code = 0  # the peer's hold reason code (HOLD_CODES)
         self.last_velocity_trip: dict[str, Any] | None = None  # own and peer velocity at the last trip (rad/s)
         self._t_prev: float | None = None
         self._ramp = 0.0  # ramp progress in [0, 1]
@@ -248,6 +258,8 @@ class PeerCoupling:
                     self.peer_dq = (dq[0], dq[1])
                 self.peer_q = (msg.q[0], msg.q[1])
                 self.peer_delay = msg.t_release - msg.t_sample
+                self.peer_mode = getattr(msg, "mode", None)
+                self.peer_hold_code = getattr(msg, "hold", 0)
         return accepted
 
     def fault(self) -> None:
@@ -324,38 +336,17 @@ class PeerCoupling:
         if sessions != self._sessions_seen:  # the peer restarted (receive reset the estimate): re-arm
             self._sessions_seen = sessions
             self._enter_hold("new_session")
-        latch = self.latch
-        if latch.latched and not latch.auto_rearm_due(t):  # a reflex holds until re-armed
-            self._enter_hold(self._latched_cause)
-            return 0.0
-        if q is not None:
-            bad = position_violation(q, self.safety)
-            if bad is not None:
-                self._reflex(t, "position", joint=bad[0] + 1, q=bad[1], limit=bad[2])
-                return 0.0
-        if not peer_alive:
-            if self._peer_was_alive:
-                self.peer_deaths += 1
-            self._peer_was_alive = False
-            self._enter_hold("peer_dead")
-            return 0.0
-        self._peer_was_alive = True
-        if link.age(t) > p.link_timeout:
-            if self.mode != WAITING:
-                self._enter_hold("timeout")
-            self._fresh_since = None
-            return 0.0
-        if not self._velocity_ok(dq):
-            self._reflex(t, "velocity", own=None if dq is None else list(dq), peer=list(self.peer_dq),
-                         limit=list(p.velocity_limit))  # fmt: skip
-            return 0.0
-        if not self._coordination_ok(q):
-            assert q is not None
-            self._reflex(t, "coordination", e=[self.peer_q[0] - q[0], self.peer_q[1] - q[1]],
-                         limit=self.safety.coordination_error)  # fmt: skip
+        blocking = self._blocking(t, q, dq, peer_alive)
+        self.blocking = blocking
+        if blocking:
             return 0.0
         if self._fresh_since is None:
             self._fresh_since = t
+        if self.peer_holds():  # both sides hold together: the peer holds for a reason of its own
+            if self.mode in (RAMPING, COUPLED):
+                self._enter_hold("peer_hold")
+                self._fresh_since = t  # this side is ready: it re-arms once the peer is
+            return 0.0
         if self.mode in (WAITING, HOLDING):
             if t - self._fresh_since >= p.rearm_after:
                 self.mode = RAMPING
@@ -374,6 +365,58 @@ class PeerCoupling:
                 # smoothstep: zero slope at both ends, so the torque has no kink
                 self.alpha = ramp * ramp * (3.0 - 2.0 * ramp)
         return self.alpha
+
+    def _blocking(self, t: float, q: Vec2 | None, dq: Vec2 | None, peer_alive: bool) -> str:
+        """What of this station's own keeps it from coupling now ("" when nothing): a latched
+        reflex, a limit broken now (which trips), a dead peer, a stale link."""
+        p = self.params
+        latch = self.latch
+        if latch.latched and not latch.auto_rearm_due(t):  # a reflex holds until re-armed
+            self._enter_hold(self._latched_cause)
+            return self._latched_cause
+        if q is not None:
+            bad = position_violation(q, self.safety)
+            if bad is not None:
+                self._reflex(t, "position", joint=bad[0] + 1, q=bad[1], limit=bad[2])
+                return "position"
+        if not peer_alive:
+            if self._peer_was_alive:
+                self.peer_deaths += 1
+            self._peer_was_alive = False
+            self._enter_hold("peer_dead")
+            return "peer_dead"
+        self._peer_was_alive = True
+        if self.link.age(t) > p.link_timeout:
+            if self.mode != WAITING:
+                self._enter_hold("timeout")
+            self._fresh_since = None
+            return "timeout"
+        if not self._velocity_ok(dq):
+            self._reflex(t, "velocity", own=None if dq is None else list(dq), peer=list(self.peer_dq),
+                         limit=list(p.velocity_limit))  # fmt: skip
+            return "velocity"
+        if not self._coordination_ok(q):
+            assert q is not None
+            self._reflex(t, "coordination", e=[self.peer_q[0] - q[0], self.peer_q[1] - q[1]],
+                         limit=self.safety.coordination_error)  # fmt: skip
+            return "coordination"
+        return ""
+
+    def peer_holds(self) -> bool:
+        """The peer's last sample says it is holding for a reason of its own (not only ready).
+
+        A peer that sends no mode (the offline simulator's decoded messages before it, an
+        older sender) never counts as holding.
+        """
+        return self.peer_mode == HOLDING and self.peer_hold_code != 0
+
+    @property
+    def hold_code(self) -> int:
+        """What this station tells its peer about its hold (:data:`HOLD_CODES`): 0 when it is not
+        holding, or holds only for the peer or for the re-arm wait (ready); else its reason."""
+        if self.mode != HOLDING:
+            return 0
+        return HOLD_CODES.get(self.blocking, 0)
 
     def send(self, t: float, q: Vec2, dq: Vec2) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:
         """Push this tick's own state (sampled at t) into the egress line; return what leaves now.
@@ -413,6 +456,21 @@ class PeerCoupling:
             "peer_deaths": self.peer_deaths,
             "egress": self.egress.stats.as_dict(),
         }
+
+
+def effective_limits(scenario: Any) -> dict[str, Any]:
+    """Every limit in force for a scenario (defaults filled in), for ``meta.json`` and summaries."""
+    from dataclasses import asdict
+
+    params = CouplingParams.from_config(get_table(scenario.station, "coupling", "station"), "station.coupling")
+    safety = SafetyParams.from_config(get_table(scenario.station, "safety", "station"), "station.safety")
+    return {
+        "torque_limit_Nm": {"local": list(scenario.local.torque_limit), "remote": list(scenario.remote.torque_limit)},
+        "velocity_limit_rad_s": list(params.velocity_limit),
+        "link_timeout_s": params.link_timeout,
+        "startup_tolerance_rad": params.startup_tolerance,
+        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(safety).items()},
+    }
 
 
 def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -> PeerCoupling:

@@ -51,7 +51,7 @@ import psutil
 
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
 from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table
-from shared.coupling import MODE_NAMES
+from shared.coupling import MODE_NAMES, effective_limits
 from shared.histogram import Histogram
 from shared.pacing import Ticker, TickerThread, TickSnapshot, TickStats
 from shared.scenario import Scenario, load_scenario
@@ -471,6 +471,7 @@ class StationDaemon:
                 "meaning": "peer clock minus own clock",
             },
             "coupling": {k: v for k, v in coupling.items() if k != "link"},
+            "safety_limits": effective_limits(self.scenario),
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
             "memory_mb": dict(self.rss_mb),

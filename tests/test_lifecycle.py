@@ -144,10 +144,10 @@ def test_snapshots_are_copies(memory_pair: dict[str, Any]) -> None:
 class ExplodingLocal(LocalStation):
     """A local station whose step raises after 0.5 s (a bug in a law, say)."""
 
-    def step(self, t: float, inbox: Any, *, peer_alive: bool = True) -> Any:
+    def step(self, t: float, inbox: Any, **kwargs: Any) -> Any:
         if t > 0.5:
             raise RuntimeError("boom in the law")
-        return super().step(t, inbox, peer_alive=peer_alive)
+        return super().step(t, inbox, **kwargs)
 
 
 def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:

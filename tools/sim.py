@@ -21,6 +21,7 @@ from local_station.station import LocalStation
 from remote_station.station import RemoteStation
 from shared.cli import UsageError, check_number, fail_line, writable_dir
 from shared.config import ConfigError
+from shared.coupling import effective_limits
 from shared.scenario import Scenario, load_scenario
 from shared.trace import TraceRecorder
 
@@ -205,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         "version": PACKAGE_VERSION,
         "remote_physics": scenario.remote_physics,
         "realtime_factor": factor,
+        "safety": effective_limits(scenario),
         "summary": summary,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
