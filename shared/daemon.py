@@ -79,6 +79,8 @@ class StationSettings:
         viewer: rerun viewer spec (``none``, ``save[=PATH]``, ``spawn``, ``connect=URL``).
         switch_interval_us: the interpreter's GIL switch interval (us); small so the tick
             thread gets the GIL soon after waking.
+        max_disk_mb: disk budget (MiB) of this station's trace chunks, and separately of its
+            saved recording segments; beyond it the oldest are deleted (said in the summary).
     """
 
     rate_hz: float = 1000.0
@@ -92,6 +94,7 @@ class StationSettings:
     inbox_capacity: int = 256
     viewer: str = "none"
     switch_interval_us: float = 200.0
+    max_disk_mb: float = 2048.0
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
@@ -112,6 +115,7 @@ class StationSettings:
             inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
             viewer=get_str(table, "viewer", where, default=b.viewer),
             switch_interval_us=get_float(table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0),
+            max_disk_mb=get_float(table, "max_disk_mb", where, default=b.max_disk_mb, min_value=1.0, max_value=1e7),
         )
 
 
@@ -319,7 +323,8 @@ class StationDaemon:
         if self.telemetry is not None:
             stack.callback(self.telemetry.close)
         if s.out:
-            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema, meta={"t_origin": self.t_origin})
+            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema,
+                                             meta={"t_origin": self.t_origin}, max_mb=s.max_disk_mb)  # fmt: skip
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity)  # fmt: skip
         stack.callback(net.close)
@@ -424,6 +429,10 @@ class StationDaemon:
                 summary = summary | {"exit_code": self.exit_code, "failures": list(self.failures)}
         return summary
 
+    def _telemetry_stats(self) -> dict[str, Any] | None:
+        stats = getattr(self.telemetry, "stats", None)
+        return stats() if callable(stats) else None
+
     def _sample_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20
         self.rss_mb["rss_end"] = rss
@@ -474,6 +483,11 @@ class StationDaemon:
             "safety_limits": effective_limits(self.scenario),
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
+            "trace": None if self.writer is None else {
+                "rows": self.writer.rows, "dropped_chunks": self.writer.dropped_chunks,
+                "dropped_rows": self.writer.dropped_rows, "budget_mb": self.writer.max_mb,
+            },
+            "telemetry": self._telemetry_stats(),
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
@@ -496,6 +510,7 @@ SETTINGS_FLAGS = (
     ("--clock-offset", "clock_offset"),
     ("--viewer", "viewer"),
     ("--trace-decimation", "trace_decimation"),
+    ("--max-disk", "max_disk_mb"),
 )
 
 
@@ -519,6 +534,8 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)")
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
+    parser.add_argument("--max-disk", type=float, default=None, metavar="MB",
+                        help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     parser.add_argument("--rearm", action="store_true",
                         help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "

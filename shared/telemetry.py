@@ -131,6 +131,14 @@ class Scenario(Protocol):
 
 
 
+DEFAULT_SEGMENT_MB = 256.0
+"""A save file is closed and a new segment begun beyond this size (MiB)."""
+DEFAULT_WORKER_MB = 400.0
+"""A telemetry worker whose memory passes this (MiB) is replaced by a fresh one."""
+DEFAULT_MAX_DISK_MB = 1024.0
+"""Save files of one station beyond this (MiB, all segments) lose their oldest segments."""
+ROTATION_CHECK_S = 2.0
+
 #: Buffer of a spawned viewer's embedded gRPC server (rerun's default is 1 GiB; the viewer's
 #: own store is bounded by ``--viewer spawn=LIMIT``). tools/bench_viewer.py measures both.
 SPAWN_SERVER_MEMORY_LIMIT = "200MB"
@@ -1201,10 +1209,20 @@ class ProcessSink(_BufferedSink):
         max_backlog: int = 16 << 20,
         python: str | None = None,
         warn: Callable[[str], None] | None = None,
+        segment_mb: float = DEFAULT_SEGMENT_MB,
+        worker_mb: float = DEFAULT_WORKER_MB,
+        max_disk_mb: float = DEFAULT_MAX_DISK_MB,
     ) -> None:
         super().__init__(side, session, schema, flush_interval=flush_interval, max_buffer=max_buffer, warn=warn)
         self.viewer = viewer.resolve(side=side, out_dir=out_dir, warn=self._warn)
         self.proc: subprocess.Popen[bytes] | None = None
+        self._python = python
+        self.segment_mb, self.worker_mb, self.max_disk_mb = segment_mb, worker_mb, max_disk_mb
+        self.segments: list[Path] = []  # the save files written, oldest first (kept ones)
+        self.dropped_segments = 0
+        self.rotations = 0
+        self.worker_rss_max_mb = 0.0
+        self._next_check = time.perf_counter() + ROTATION_CHECK_S
         self._row_struct = struct.Struct("<" + "d" * self.width)
         self.inline = inline
         self.max_backlog = max_backlog
@@ -1216,7 +1234,7 @@ class ProcessSink(_BufferedSink):
         if not (draw_hz > 0.0 and math.isfinite(draw_hz)):  # fail here, not in the worker
             raise ValueError(f"draw_hz must be finite and > 0, got {draw_hz}")
         disable_analytics()
-        header = {
+        self._header = {
             "side": side,
             "session": session,
             "schema": [[name, width] for name, width in schema],
@@ -1228,23 +1246,8 @@ class ProcessSink(_BufferedSink):
             "draw_hz": draw_hz,
             "series": sorted(series) if series is not None else None,
         }
-        root = str(Path(__file__).resolve().parents[1])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
-            self.proc = subprocess.Popen(
-                [python or sys.executable, "-m", "shared.telemetry", "--worker"],
-                stdin=subprocess.PIPE,
-                env=env,
-                cwd=root,
-            )
-            assert self.proc.stdin is not None
-            self._fd = self.proc.stdin.fileno()
-            with contextlib.suppress(OSError, AttributeError):  # a 1 MiB pipe: ~6 s of rows at 1 kHz
-                import fcntl
-
-                fcntl.fcntl(self._fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
-            self._write(json.dumps(header).encode() + b"\n")
+            self._spawn(self.viewer)
         except OSError as exc:
             self._warn(f"teleop: could not start the {side} telemetry worker ({exc}); telemetry is off")
             self._finish()
@@ -1255,6 +1258,80 @@ class ProcessSink(_BufferedSink):
             self.append = self._append_inline
         else:
             self._start()
+
+    def _spawn(self, viewer: ViewerSpec) -> None:
+        """Start a worker writing to ``viewer`` (the header names it); raises ``OSError``."""
+        root = str(Path(__file__).resolve().parents[1])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.proc = subprocess.Popen(
+            [self._python or sys.executable, "-m", "shared.telemetry", "--worker"],
+            stdin=subprocess.PIPE,
+            env=env,
+            cwd=root,
+        )
+        assert self.proc.stdin is not None
+        self._fd = self.proc.stdin.fileno()
+        with contextlib.suppress(OSError, AttributeError):  # a 1 MiB pipe: ~6 s of rows at 1 kHz
+            import fcntl
+
+            fcntl.fcntl(self._fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
+        self._write(json.dumps(self._header | {"viewer": str(viewer)}).encode() + b"\n")
+        if viewer.kind == "save" and viewer.path is not None:
+            self.segments.append(viewer.path)
+
+    def _maybe_rotate(self) -> None:
+        """Flusher thread, every few seconds: a worker over ``worker_mb`` of memory, or a save
+        file over ``segment_mb``, is closed and a fresh worker continues in a new segment
+        (``<side>.001.rrd``, ...); beyond ``max_disk_mb`` the oldest segments are deleted.
+
+        Rerun's SDK grows with what it has written (~30 MB/min here, see docs/BENCHMARKS.md):
+        a new process is the only reliable bound. Not in inline mode (the tick writes there).
+        """
+        now = time.perf_counter()
+        if self.inline or now < self._next_check or self.proc is None:
+            return
+        self._next_check = now + ROTATION_CHECK_S
+        import psutil
+
+        try:
+            rss = psutil.Process(self.proc.pid).memory_info().rss / 2**20
+        except psutil.Error:
+            return
+        self.worker_rss_max_mb = max(self.worker_rss_max_mb, rss)
+        size = _file_mb(self.segments[-1]) if self.segments else 0.0
+        if rss < self.worker_mb and size < self.segment_mb:
+            return
+        viewer = self.viewer
+        if viewer.kind == "save" and viewer.path is not None:
+            base = self.segments[0]
+            viewer = ViewerSpec("save", path=base.with_name(f"{base.stem}.{self.rotations + 1:03d}.rrd"))
+        self._finish()
+        try:
+            self._spawn(viewer)
+        except OSError as exc:
+            self._warn(f"teleop: could not restart the {self.side} telemetry worker ({exc}); telemetry is off")
+            self._open = False
+            self.append = _discard
+            return
+        self.rotations += 1
+        while len(self.segments) > 1 and sum(_file_mb(p) for p in self.segments) > self.max_disk_mb:
+            oldest = self.segments.pop(0)
+            with contextlib.suppress(OSError):
+                oldest.unlink()
+            self.dropped_segments += 1
+
+    def stats(self) -> dict[str, Any]:
+        """What the sink did (JSON-ready): rows, files, rotations, the worker's peak memory."""
+        return {
+            "rows_sent": self.rows_sent,
+            "dropped_rows": self.dropped_rows,
+            "segments": [str(p) for p in self.segments],
+            "rotations": self.rotations,
+            "dropped_segments": self.dropped_segments,
+            "worker_rss_max_mb": self.worker_rss_max_mb,
+            "budget_mb": {"segment": self.segment_mb, "worker": self.worker_mb, "disk": self.max_disk_mb},
+        }
 
     def _append_inline(self, row: tuple[float, ...]) -> None:
         """The tick's ``append`` in inline mode: queue, and every flush interval, pack and write."""
@@ -1306,6 +1383,7 @@ class ProcessSink(_BufferedSink):
                 self._push(b"".join(parts), len(rows))
             else:
                 self._write(b"".join(parts))
+                self._maybe_rotate()
         except OSError as exc:  # the worker died: stop feeding it
             self._open = False
             self.append = _discard
@@ -1347,6 +1425,13 @@ class ProcessSink(_BufferedSink):
             code = proc.wait()
         if code != 0:
             self._warn(f"teleop: the {self.side} telemetry worker exited with code {code}")
+
+
+def _file_mb(path: Path) -> float:
+    try:
+        return path.stat().st_size / 2**20
+    except OSError:
+        return 0.0
 
 
 def _read_exact(stream: Any, n: int) -> bytes:
@@ -1621,7 +1706,8 @@ def make_sink(
         return None
     out = getattr(settings, "out", "") or None
     cls: type[RerunSink] | type[ProcessSink] = ProcessSink if isolate else RerunSink
-    sink = cls.for_scenario(side, session, scenario, schema=schema, viewer=spec, out_dir=out)
+    budget = {"max_disk_mb": float(settings.max_disk_mb)} if isolate and hasattr(settings, "max_disk_mb") else {}
+    sink = cls.for_scenario(side, session, scenario, schema=schema, viewer=spec, out_dir=out, **budget)
     return sink if sink.enabled else None
 
 

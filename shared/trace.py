@@ -81,8 +81,16 @@ class ChunkedTraceWriter:
     Not thread-safe by itself: one writer thread (or the main loop) calls ``write_chunk``.
     """
 
-    def __init__(self, base: str | os.PathLike[str], schema: Schema, meta: dict[str, Any] | None = None) -> None:
+    def __init__(self, base: str | os.PathLike[str], schema: Schema, meta: dict[str, Any] | None = None,
+                 *, max_mb: float | None = None) -> None:  # fmt: skip
+        """``max_mb``: disk budget of the chunks (MiB); beyond it the oldest chunks are deleted
+        (counted in ``dropped_chunks``), None for no budget."""
         self.base = Path(base)
+        self.max_mb = max_mb
+        self._sizes: list[tuple[Path, int, int]] = []  # chunk, rows, bytes (oldest first)
+        self._bytes = 0
+        self.dropped_chunks = 0
+        self.dropped_rows = 0
         self.schema = schema
         self.dir = self.base.with_suffix(".chunks")
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -99,9 +107,22 @@ class ChunkedTraceWriter:
 
     def write_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Write one chunk given as column arrays (a caller may add derived columns)."""
-        _atomic_savez(self.dir / f"{self.index:06d}.npz", arrays)
+        path = self.dir / f"{self.index:06d}.npz"
+        _atomic_savez(path, arrays)
         self.index += 1
-        self.rows += len(next(iter(arrays.values()))) if arrays else 0
+        n = len(next(iter(arrays.values()))) if arrays else 0
+        self.rows += n
+        if self.max_mb is not None:
+            size = path.stat().st_size
+            self._sizes.append((path, n, size))
+            self._bytes += size
+            while len(self._sizes) > 1 and self._bytes > self.max_mb * 2**20:
+                oldest, rows, nbytes = self._sizes.pop(0)
+                oldest.unlink(missing_ok=True)
+                self._bytes -= nbytes
+                self.dropped_chunks += 1
+                self.dropped_rows += rows
+                self.rows -= rows
 
     def finalise(self, extra: dict[str, np.ndarray] | None = None, *, max_rows: int = 1_000_000) -> Path:
         """Join the chunks into ``<base>.npz`` (atomic) and remove the chunk directory.

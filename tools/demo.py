@@ -381,15 +381,26 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     if not ok:
         summary["failed"] = {"daemon": watch.failed, "reason": watch.reason}
     if args.viewer.startswith("save"):
-        parts = [out / f"{side}.rrd" for side in SIDES if (out / f"{side}.rrd").exists()]
+        # each side's segments (<side>.rrd, <side>.001.rrd, ...) become one recording, written once
+        parts = [p for side in SIDES for p in sorted(out.glob(f"{side}.*rrd"), key=_segment_index)
+                 if p.name.split(".")[0] == side]  # fmt: skip
         if parts:
             from shared.telemetry import merge_recordings
 
             target = Path(args.viewer.split("=", 1)[1]) if "=" in args.viewer else out / "recording.rrd"
             merge_recordings(parts, target)
             summary["recording"] = str(target)
+            for part in parts:
+                if part.resolve() != target.resolve():
+                    part.unlink()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return (EXIT_OK if ok else EXIT_FAILED), summary
+
+
+def _segment_index(path: Path) -> int:
+    """0 for ``local.rrd``, n for ``local.00n.rrd`` (a telemetry worker's later segments)."""
+    middle = path.name.split(".")[1:-1]
+    return int(middle[0]) if middle and middle[0].isdigit() else 0
 
 
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:

@@ -1,0 +1,62 @@
+"""Logging never outgrows its budget: trace chunks and recording segments drop their oldest,
+telemetry workers are replaced before their memory grows without bound (short CI versions;
+the 10-minute slope is a benchmark figure in docs/BENCHMARKS.md)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from local_station.station import LOCAL_SCHEMA
+from shared.scenario import load_scenario
+from shared.telemetry import ProcessSink, parse_viewer, summarize_recording
+from shared.trace import ChunkedTraceWriter, load_trace
+
+
+def test_trace_chunks_beyond_the_budget_drop_the_oldest(tmp_path: Path) -> None:
+    schema = (("t", 1), ("x", 2))
+    writer = ChunkedTraceWriter(tmp_path / "local.npz", schema, max_mb=0.05)  # ~50 kB
+    for k in range(20):
+        t = np.arange(k * 1000, (k + 1) * 1000) * 1e-3
+        writer.write_arrays({"t": t, "x": np.zeros((1000, 2))})  # ~24 kB a chunk
+    assert writer.dropped_chunks >= 17 and writer.dropped_rows == 1000 * writer.dropped_chunks
+    kept = sum(p.stat().st_size for p in writer.dir.glob("0*.npz"))
+    assert kept <= 0.05 * 2**20
+    trace = load_trace(writer.finalise())
+    assert len(trace["t"]) == writer.rows and trace["t"][-1] == pytest.approx(19.999)  # the newest kept
+    assert np.all(np.diff(trace["t"]) > 0)
+
+
+@pytest.mark.multiprocess
+def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: Path) -> None:
+    """Tiny budgets so it happens within seconds: segments rotate, the oldest are deleted, the
+    kept ones are readable recordings, and the rows keep flowing across rotations."""
+    sc = load_scenario("paper-law2")
+    sink = ProcessSink.for_scenario("local", "budget", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}"),
+                                    segment_mb=0.5, max_disk_mb=1.2, flush_interval=0.03)  # fmt: skip
+    import shared.telemetry as telemetry
+
+    telemetry_check = telemetry.ROTATION_CHECK_S
+    try:
+        telemetry.ROTATION_CHECK_S = 0.2
+        row = [0.1] * 22
+        start = time.perf_counter()
+        k = 0
+        while time.perf_counter() - start < 8.0:
+            for _ in range(50):
+                k += 1
+                sink.append((k * 1e-3, *row[1:]))
+            time.sleep(0.01)
+    finally:
+        telemetry.ROTATION_CHECK_S = telemetry_check
+        sink.close()
+    stats = sink.stats()
+    assert stats["rotations"] >= 2 and stats["dropped_segments"] >= 1, stats
+    files = sorted(tmp_path.glob("local*.rrd"))
+    assert [str(p) for p in files] == sorted(stats["segments"])
+    assert sum(p.stat().st_size for p in files) <= (1.2 + 0.5 + 0.5) * 2**20  # budget + the open segment's overshoot
+    for p in files:
+        assert summarize_recording(p)["entities"], p
