@@ -643,16 +643,15 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         scenario = with_station_config(load_scenario(args.scenario), station_config_doc(args.station_config))
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
-        telemetry = None
-        if settings.viewer != "none":
+        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
+                               start_at=args.start_at)  # fmt: skip
+        if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
             from shared.telemetry import make_sink
 
             try:
-                telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
+                daemon.telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
-        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
-                               start_at=args.start_at, telemetry=telemetry)  # fmt: skip
         summary = asyncio.run(daemon.run())
         result.update(summary)
         for line in daemon.failures:
