@@ -4,7 +4,7 @@ Every law maps the arm's own state and the coordination error to a joint torque:
 
 * ``q, dq``: own joint positions (rad) and velocities (rad/s), shape (2,).
 * ``e``: coordination error ``q_peer(t - T(t)) - q`` (rad), shape (2,), where ``q_peer`` is
-  the newest sample received from the other side (``e_l``, ``e_r`` of PAPER_NOTES).
+  the newest sample received from the other side (``e_l``, ``e_r`` of docs/PAPER.md).
 * ``de``: its time derivative (rad/s): the receiver's estimate of d/dt of the delayed
   peer position minus ``dq`` (see :class:`shared.link.StreamDerivative` for the estimate).
 
@@ -36,6 +36,20 @@ def signed_power(x: float, a: float) -> float:
     if x < 0.0:
         return -((-x) ** a)
     return 0.0
+
+
+def smooth_signed_power(x: float, a: float, x0: float) -> float:
+    """psi(x)^a regularised inside a boundary layer of width ``x0``: x (x^2 + x0^2)^((a - 1) / 2).
+
+    **Choice** (the paper's k_s psi(s)^beta has an infinite slope at s = 0, and stepped at a
+    fixed rate it makes the torque chatter at half the tick rate): smooth everywhere, odd,
+    monotone, equal to psi(x)^a up to a factor (1 + x0^2 / x^2)^((a - 1) / 2) -> 1 for
+    |x| >> x0, and linear with the bounded slope x0^(a - 1) (its largest) at x = 0.
+    ``x0 = 0`` gives the paper's psi(x)^a exactly. ``x0`` is ``s0`` in the gains (rad/s).
+    """
+    if x0 <= 0.0:
+        return signed_power(x, a)
+    return x * (x * x + x0 * x0) ** (0.5 * (a - 1.0))
 
 
 def regularised_power(x: float, dx: float, a: float, x0: float) -> tuple[float, float]:
@@ -145,7 +159,8 @@ class FiniteTimeLaw:
     """Law 1: finite-time, delay-free (eqs. 11, 16-19).
 
     phi = psi(e)^sigma, s = q' - lambda phi,
-    tau = Y(q, q', lambda phi, lambda phi') Theta_hat - k_t s - k_s psi(s)^rho - w_hat,
+    tau = Y(q, q', lambda phi, lambda phi') Theta_hat - k_t s - k_s psi(s)^rho - w_hat (psi(s)^rho smoothed
+    inside |s| < s0, :func:`smooth_signed_power`),
     Theta_hat = Theta0 + delta Theta (eq. 18), w_hat = w0 + delta w (eq. 19).
 
     Attributes:
@@ -157,6 +172,8 @@ class FiniteTimeLaw:
         d: robust disturbance gain, must exceed max |w - w0| (N m, **choice**).
         eps: boundary layer eps_i of eq. 19 (rad/s, **choice**).
         e0: linear region of phi near e = 0 (rad), see :func:`regularised_power`.
+        s0: boundary layer of the k_s psi(s)^rho term (rad/s), see :func:`smooth_signed_power`
+            (**choice** by measurement, 0.2: docs/PAPER.md; 0 is the paper's term, which chatters).
         torque_limit: per-joint saturation (N m) or None.
         gravity: gravitational acceleration used in the regressor (m/s^2).
     """
@@ -172,6 +189,7 @@ class FiniteTimeLaw:
     d: float = 2.0
     eps: float = 0.05
     e0: float = 1e-3
+    s0: float = 0.2
     torque_limit: Vec2 | None = None
     gravity: float = GRAVITY
     name: str = "law1"
@@ -187,18 +205,19 @@ class FiniteTimeLaw:
         )  # fmt: skip
         dw = robust_disturbance(s, self.d, self.eps)
         tau = (
-            model[0] - self.k_t * s[0] - self.k_s * signed_power(s[0], self.rho) - w0[0] - dw[0],
-            model[1] - self.k_t * s[1] - self.k_s * signed_power(s[1], self.rho) - w0[1] - dw[1],
+            model[0] - self.k_t * s[0] - self.k_s * smooth_signed_power(s[0], self.rho, self.s0) - w0[0] - dw[0],
+            model[1] - self.k_t * s[1] - self.k_s * smooth_signed_power(s[1], self.rho, self.s0) - w0[1] - dw[1],
         )
         return _finish(tau, s, self.torque_limit)
 
 
 @dataclass(frozen=True, slots=True)
 class DelayedFiniteTimeLaw:
-    """Law 2: finite-time with time-varying delay (eqs. 40-41, read as in PAPER_NOTES).
+    """Law 2: finite-time with time-varying delay (eqs. 40-41, read as in docs/PAPER.md).
 
     s = q' - lambda e,
-    tau = Y(q, q', lambda e, lambda e') Theta_hat - k_t s + k_d e' - k_s psi(s)^beta,
+    tau = Y(q, q', lambda e, lambda e') Theta_hat - k_t s + k_d e' - k_s psi(s)^beta (psi(s)^beta smoothed
+    inside |s| < s0, :func:`smooth_signed_power`),
     Theta_hat = Theta0 + delta Theta of eq. 18. The printed eq. 41 has "M_hat lambda q'";
     only M_hat lambda e' gives the closed loop of eq. 42, so that is the reading.
 
@@ -207,6 +226,8 @@ class DelayedFiniteTimeLaw:
         lam, k_t, k_s, k_d: the paper's simulation gains 3, 15, 45, 5.
         beta: exponent of psi(s) (paper: 0.5).
         gamma, theta_threshold: robust parameter term of eq. 18 (**choice**).
+        s0: boundary layer of the k_s psi(s)^beta term (rad/s), see :func:`smooth_signed_power`
+            (**choice** by measurement, 0.2: docs/PAPER.md; 0 is the paper's term, which chatters).
         torque_limit: per-joint saturation (N m) or None.
         gravity: m/s^2.
     """
@@ -219,6 +240,7 @@ class DelayedFiniteTimeLaw:
     beta: float = 0.5
     gamma: float = 0.6
     theta_threshold: float = 0.1
+    s0: float = 0.2
     torque_limit: Vec2 | None = None
     gravity: float = GRAVITY
     name: str = "law2"
@@ -231,8 +253,8 @@ class DelayedFiniteTimeLaw:
             self.theta_threshold, self.gravity,
         )  # fmt: skip
         tau = (
-            model[0] - self.k_t * s[0] + self.k_d * de[0] - self.k_s * signed_power(s[0], self.beta),
-            model[1] - self.k_t * s[1] + self.k_d * de[1] - self.k_s * signed_power(s[1], self.beta),
+            model[0] - self.k_t * s[0] + self.k_d * de[0] - self.k_s * smooth_signed_power(s[0], self.beta, self.s0),
+            model[1] - self.k_t * s[1] + self.k_d * de[1] - self.k_s * smooth_signed_power(s[1], self.beta, self.s0),
         )
         return _finish(tau, s, self.torque_limit)
 

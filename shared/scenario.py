@@ -176,8 +176,8 @@ def _side(doc: Mapping[str, Any], side: str) -> SideParams:
 
 
 LAW_FIELDS: dict[str, set[str]] = {
-    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0"},
-    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold"},
+    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0", "s0"},
+    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold", "s0"},
     "pdd": {"k_p", "b"},
 }
 EXPONENTS = {"sigma", "rho", "beta"}

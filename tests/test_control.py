@@ -15,6 +15,7 @@ from shared.control import (
     robust_theta,
     saturate,
     signed_power,
+    smooth_signed_power,
 )
 
 
@@ -31,6 +32,24 @@ def test_regularised_power_continuous_and_bounded_slope():
     assert dphi == pytest.approx(a * 0.04 ** (a - 1) * 2.0)
 
 
+def test_smooth_signed_power_continuous_bounded_slope_and_close_to_psi():
+    a, x0 = 0.5, 0.2
+    xs = [k * 1e-4 for k in range(-20000, 20001)]  # -2 .. 2 rad/s
+    ys = [smooth_signed_power(x, a, x0) for x in xs]
+    slopes = [(y1 - y0) / 1e-4 for y0, y1 in zip(ys, ys[1:], strict=False)]
+    assert max(slopes) <= x0 ** (a - 1) * (1 + 1e-6)  # bounded slope: x0^(a-1) at 0, its largest
+    assert min(slopes) > 0.0  # monotone
+    assert max(abs(y1 - y0) for y0, y1 in zip(ys, ys[1:], strict=False)) < 1e-3  # continuous (no jump)
+    assert smooth_signed_power(0.0, a, x0) == 0.0
+    assert smooth_signed_power(-0.7, a, x0) == -smooth_signed_power(0.7, a, x0)  # odd
+    for x in (2.0, 5.0):  # far outside the layer it is psi(x)^a: ratio (1 + x0^2/x^2)^((a-1)/2)
+        assert smooth_signed_power(x, a, x0) / signed_power(x, a) == pytest.approx((1 + x0**2 / x**2) ** ((a - 1) / 2))
+        assert smooth_signed_power(x, a, x0) == pytest.approx(signed_power(x, a), rel=0.01)
+    assert smooth_signed_power(0.3, a, 0.0) == signed_power(0.3, a)  # s0 = 0: the paper's term
+    # the paper's psi(s)^a has an unbounded slope at 0: the chord over 1e-8 is 1e4
+    assert signed_power(1e-8, a) / 1e-8 == pytest.approx(1e4)
+
+
 def test_robust_terms_bounded_by_their_gains():
     big = robust_theta((3.0, -4.0, 0.0, 0.0, 0.0), 0.6, 0.1)
     assert math.sqrt(sum(v * v for v in big)) == pytest.approx(0.6)
@@ -39,10 +58,12 @@ def test_robust_terms_bounded_by_their_gains():
     assert math.hypot(*robust_disturbance((3.0, 4.0), 2.0, 0.05)) == pytest.approx(2.0)
 
 
-def test_law2_reduces_to_closed_loop_identity_with_exact_model():
-    """With Theta0 = Theta and no robust term, tau = M lam e' + C lam e + g - k_t s + k_d e' - k_s psi(s)^beta."""
+@pytest.mark.parametrize("s0", [0.0, 0.2])
+def test_law2_reduces_to_closed_loop_identity_with_exact_model(s0):
+    """With Theta0 = Theta and no robust term, tau = M lam e' + C lam e + g - k_t s + k_d e' - k_s psi(s)^beta
+    (s0 = 0: the paper's term; s0 > 0: the smoothed one)."""
     th = REMOTE_ARM.theta
-    law = DelayedFiniteTimeLaw(th, gamma=0.0)
+    law = DelayedFiniteTimeLaw(th, gamma=0.0, s0=s0)
     q, dq, e, de = (0.8, 0.4), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2)
     out = law.step(q, dq, e, de, (0.0, 0.0))
     m, c, g = mass_matrix(th, q), coriolis_matrix(th, q, dq), gravity_torque(th, q)
@@ -55,7 +76,7 @@ def test_law2_reduces_to_closed_loop_identity_with_exact_model():
             + g[i]
             - law.k_t * s[i]
             + law.k_d * de[i]
-            - law.k_s * signed_power(s[i], law.beta)
+            - law.k_s * smooth_signed_power(s[i], law.beta, s0)
         )
         assert out.tau[i] == pytest.approx(expected, rel=1e-12, abs=1e-12)
     assert out.s == pytest.approx(s)
