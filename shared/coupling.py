@@ -45,6 +45,18 @@ Start-up / re-arm guard (``startup_tolerance``, optional): while the coordinatio
 that starts or resumes far apart blends the law in over a longer time and the law's pull
 toward the peer grows gently. **Choice**: slowing rather than refusing to ramp, because in
 hold nothing brings the arms together, so "wait until |e| < tolerance" could wait forever.
+
+Start (``start``): ``"ramp"`` (the default) waits for the first sample and ramps in as above;
+``"history"`` is Theorem 2's initial history x(phi) = eta(phi): the law runs at full weight
+from t = 0 (``COUPLED``) on the peer's initial state (the scenario's q0, dq0) as the delayed
+peer sample, until the first real one arrives; if none has arrived by ``history_horizon`` the
+watchdog holds as usual.
+
+Peer velocity over receiver time (``derivative_time = "receiver"``): the slope of the received
+positions is taken over the peer's sample times, d/dt_s q(t_s); the law wants d/dt of
+q(t - T(t)), which is that times 1 - T'(t) = dt_s/dt. With this option the slope is multiplied
+by dt_s/dt, the least-squares slope of the samples' sender times against their arrival times
+over ``rate_window`` (a :class:`StreamDerivative` of t_sample over receiver time).
 """
 
 from __future__ import annotations
@@ -94,6 +106,11 @@ class CouplingParams:
             Default 0.35 rad: the paper's start (|e| = 0.3 rad) ramps at the normal rate, a
             pair 1.2 rad apart blends the law in over ~1 s instead of snapping shut.
         max_ramp_stretch: the slowest ramp is this many times ``ramp_time`` (>= 1).
+        start: ``"ramp"`` or ``"history"`` (Theorem 2's initial history, no ramp; see above).
+        history_horizon: with ``"history"``, how long the initial history may stand in for a
+            first sample (s); default 1 s, beyond the paper's longest delay (0.61 s).
+        derivative_time: ``"sender"`` (d/dt_s, the default) or ``"receiver"`` (keeps 1 - T').
+        rate_window: receiver-time window of the dt_s/dt estimate (s).
     """
 
     link_timeout: float = 0.05
@@ -106,6 +123,10 @@ class CouplingParams:
     velocity_limit: Vec2 = (10.0, 10.0)
     startup_tolerance: float = 0.35
     max_ramp_stretch: float = 10.0
+    start: str = "ramp"
+    history_horizon: float = 1.0
+    derivative_time: str = "sender"
+    rate_window: float = 0.05
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
@@ -121,6 +142,10 @@ class CouplingParams:
             "velocity_limit",
             "startup_tolerance",
             "max_ramp_stretch",
+            "start",
+            "history_horizon",
+            "derivative_time",
+            "rate_window",
         }
         check_keys(table, names, where)
         d = cls()
@@ -140,6 +165,10 @@ class CouplingParams:
             startup_tolerance=get_float(table, "startup_tolerance", where, default=d.startup_tolerance,
                                         min_value=0.0, min_exclusive=True, max_value=math.pi),  # fmt: skip
             max_ramp_stretch=get_float(table, "max_ramp_stretch", where, default=d.max_ramp_stretch, min_value=1.0),
+            start=get_str(table, "start", where, default=d.start, choices=("ramp", "history")),
+            history_horizon=get_float(table, "history_horizon", where, default=d.history_horizon, min_value=0.0),
+            derivative_time=get_str(table, "derivative_time", where, default=d.derivative_time, choices=("sender", "receiver")),
+            rate_window=get_float(table, "rate_window", where, default=d.rate_window, min_value=0.0, min_exclusive=True),
         )
 
 
@@ -167,10 +196,11 @@ class PeerCoupling:
         epoch: this process's random epoch (see :func:`shared.wire.new_epoch`).
         dt: the tick period (s); messages are released at the nearest tick.
         safety: the reflexes' limits and recovery (:mod:`shared.safety`; defaults when None).
+        history: the peer's initial (q, dq) for ``start = "history"`` (ignored otherwise).
     """
 
     def __init__(self, side: str, params: CouplingParams, egress: DelayLine, *, epoch: int, dt: float,
-                 safety: SafetyParams | None = None) -> None:  # fmt: skip
+                 safety: SafetyParams | None = None, history: tuple[Vec2, Vec2] | None = None) -> None:  # fmt: skip
         self.side = side
         self.side_code = SIDE_CODES[side]
         self.peer_code = 1 - self.side_code
@@ -206,6 +236,11 @@ class PeerCoupling:
         self.last_velocity_trip: dict[str, Any] | None = None  # own and peer velocity at the last trip (rad/s)
         self._t_prev: float | None = None
         self._ramp = 0.0  # ramp progress in [0, 1]
+        self.rate = StreamDerivative(params.rate_window) if params.derivative_time == "receiver" else None
+        self._history = params.start == "history" and history is not None
+        if self._history and history is not None:  # Theorem 2's x(phi) = eta(phi): coupled from t = 0
+            self.peer_q, self.peer_dq = history
+            self.mode, self.alpha = COUPLED, 1.0
 
     def admit(self, item: bytes | StateMsg) -> StateMsg | None:
         """A payload decoded (if bytes) and checked: a state, of the peer's side, two joints.
@@ -251,10 +286,16 @@ class PeerCoupling:
                 accepted.append((index, msg.t_release))
                 if link.session_changed:  # a new peer session: no velocity estimate across it
                     self.derivative.reset()
+                    if self.rate is not None:
+                        self.rate.reset()
                 if self.params.peer_velocity == "sent":
                     self.peer_dq = (msg.dq[0], msg.dq[1])
                 else:
                     dq = self.derivative.update(msg.t_sample, msg.q)
+                    if self.rate is not None:  # d/dt = d/dt_s * dt_s/dt = d/dt_s * (1 - T')
+                        f = self.rate.update(t, (msg.t_sample,))[0]
+                        f = f if f > 0.0 else 1.0  # 0 until two arrival times differ (1 - T' > 0 always)
+                        dq = (dq[0] * f, dq[1] * f)
                     self.peer_dq = (dq[0], dq[1])
                 self.peer_q = (msg.q[0], msg.q[1])
                 self.peer_delay = msg.t_release - msg.t_sample
@@ -288,6 +329,7 @@ class PeerCoupling:
         self.mode = HOLDING if self.mode != WAITING else WAITING
         self.alpha = 0.0
         self._fresh_since = None
+        self._history = False
 
     def _velocity_ok(self, dq: Vec2 | None) -> bool:
         """Own (``dq``) and peer speeds within ``velocity_limit``; counts a trip on its rising edge."""
@@ -336,10 +378,14 @@ class PeerCoupling:
         if sessions != self._sessions_seen:  # the peer restarted (receive reset the estimate): re-arm
             self._sessions_seen = sessions
             self._enter_hold("new_session")
+        # on the initial history until the first sample (or the horizon): no watchdog yet
+        self._history = self._history and link.newest is None and t <= p.history_horizon
         blocking = self._blocking(t, q, dq, peer_alive)
         self.blocking = blocking
         if blocking:
             return 0.0
+        if self._history:
+            return self.alpha
         if self._fresh_since is None:
             self._fresh_since = t
         if self.peer_holds():  # both sides hold together: the peer holds for a reason of its own
@@ -386,7 +432,7 @@ class PeerCoupling:
             self._enter_hold("peer_dead")
             return "peer_dead"
         self._peer_was_alive = True
-        if self.link.age(t) > p.link_timeout:
+        if not self._history and self.link.age(t) > p.link_timeout:
             if self.mode != WAITING:
                 self._enter_hold("timeout")
             self._fresh_since = None
@@ -489,4 +535,5 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
         egress = DelayLine(ConstantDelay(0.0), seed=seed)
     params = CouplingParams.from_config(get_table(scenario.station, "coupling", "station"), "station.coupling")
     safety = SafetyParams.from_config(get_table(scenario.station, "safety", "station"), "station.safety")
-    return PeerCoupling(side, params, egress, epoch=epoch, dt=dt, safety=safety)
+    peer_side = scenario.remote if side == "local" else scenario.local
+    return PeerCoupling(side, params, egress, epoch=epoch, dt=dt, safety=safety, history=(peer_side.q0, peer_side.dq0))

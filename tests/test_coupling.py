@@ -176,6 +176,51 @@ def test_params_from_config() -> None:
             CouplingParams.from_config(bad, "station.coupling")
 
 
+def test_history_start_couples_from_zero_on_the_peers_initial_state() -> None:
+    """Theorem 2's initial history: full weight from t = 0 on the peer's q0, then the real samples."""
+    q0, dq0 = (1.1, 0.9), (0.0, 0.0)
+    c = PeerCoupling("remote", CouplingParams(start="history"), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT,
+                     history=(q0, dq0))  # fmt: skip
+    assert c.mode == COUPLED and c.alpha == 1.0 and c.peer_q == q0
+    _, log = run(c, 0.0, 0.5, feed=False)  # no sample yet (a 0.5 s delay): coupled on the history
+    assert all(m == COUPLED and a == 1.0 for _, m, a in log) and c.peer_q == q0 and c.holds == 0
+    _, log = run(c, 0.5, 0.6, seq0=0)  # the first real samples: stays coupled, uses them
+    assert all(m == COUPLED for _, m, _ in log) and c.peer_q == (1.0, 1.0) and c.holds == 0
+    # the default waits for a sample and ramps, and the history is ignored without start = "history"
+    d = PeerCoupling("remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT, history=(q0, dq0))
+    assert d.mode == WAITING and d.update(0.0) == 0.0
+
+
+def test_history_start_holds_when_no_sample_comes_by_the_horizon() -> None:
+    c = PeerCoupling("remote", CouplingParams(start="history", history_horizon=0.2), DelayLine(ConstantDelay(0.0), seed=0),
+                     epoch=9, dt=DT, history=((1.0, 1.0), (0.0, 0.0)))  # fmt: skip
+    _, log = run(c, 0.0, 0.3, feed=False)
+    assert first(log, HOLDING) == pytest.approx(0.201) and c.hold_reasons["timeout"] == 1
+    c2 = PeerCoupling("remote", CouplingParams(start="history"), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT,
+                      history=((1.0, 1.0), (0.0, 0.0)))  # fmt: skip
+    assert c2.update(0.0, (0.0, 0.0), (50.0, 0.0)) == 0.0 and c2.mode == HOLDING  # the velocity limit still applies
+
+
+def test_receiver_time_derivative_keeps_one_minus_the_delay_rate() -> None:
+    """q_peer = v t_s through a delay growing at T' = 0.2: d/dt q(t - T(t)) = v (1 - T') = 0.8 v."""
+    v = 0.5
+    sender, receiver = (PeerCoupling("local", CouplingParams(derivative_time=mode), DelayLine(ConstantDelay(0.0), seed=0),
+                                     epoch=9, dt=DT) for mode in ("sender", "receiver"))  # fmt: skip
+    for k in range(400):
+        t_s = k * 0.8 * DT  # arrivals every tick carry samples 0.8 ms apart: dt_s/dt = 1 - T' = 0.8
+        t = k * DT
+        m = StateMsg(REMOTE, 5, k + 1, t_s, t_s, (v * t_s, 0.0), (0.0, 0.0))
+        sender.receive(t, [m])
+        receiver.receive(t, [m])
+    assert sender.peer_dq[0] == pytest.approx(v)  # d/dt_s
+    assert receiver.peer_dq[0] == pytest.approx(0.8 * v)  # d/dt = d/dt_s * (1 - T')
+    assert CouplingParams.from_config({"derivative_time": "receiver", "start": "history"}, "c").start == "history"
+    with pytest.raises(ConfigError, match="start"):
+        CouplingParams.from_config({"start": "now"}, "station.coupling")
+    with pytest.raises(ConfigError, match="derivative_time"):
+        CouplingParams.from_config({"derivative_time": "peer"}, "station.coupling")
+
+
 # -- the station: limits, non-finite values, link hygiene ------------------------------------
 
 
