@@ -9,7 +9,6 @@ from shared.control import (
     DelayedFiniteTimeLaw,
     FiniteTimeLaw,
     PDdLaw,
-    law2_stability,
     regularised_power,
     robust_disturbance,
     robust_theta,
@@ -106,11 +105,3 @@ def test_saturation_per_joint_and_flag():
     law = PDdLaw(REMOTE_THETA_NOMINAL, k_p=1e4, torque_limit=(50.0, 50.0))
     out = law.step((0.0, 0.0), (0.0, 0.0), (1.0, -1.0), (0.0, 0.0), (0.0, 0.0))
     assert out.saturated and max(abs(out.tau[0]), abs(out.tau[1])) <= 50.0
-
-
-def test_law2_stability_conditions():
-    law = DelayedFiniteTimeLaw(REMOTE_THETA_NOMINAL, lam=0.1, k_t=15.0, k_d=5.0)
-    ok = law2_stability(law, round_trip_bound=0.2, t_d_local=0.1, t_d_remote=0.1)
-    assert ok.satisfied and ok.bound == pytest.approx(0.1 * 15 * 0.2)
-    paper = law2_stability(DelayedFiniteTimeLaw(REMOTE_THETA_NOMINAL), round_trip_bound=1.16, t_d_local=0.55, t_d_remote=0.61)
-    assert not paper.satisfied  # sufficient only: the paper's own gains do not meet them

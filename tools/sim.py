@@ -22,8 +22,12 @@ from remote_station.station import RemoteStation
 from shared.cli import UsageError, check_number, fail_line, writable_dir
 from shared.config import ConfigError
 from shared.coupling import effective_limits
+from shared.metrics import convergence_time, merge_views, quality, settling, verdict
 from shared.scenario import Scenario, load_scenario
+from shared.stability import stability_report
 from shared.trace import TraceRecorder
+
+__all__ = ["merge_views", "phase_summary", "simulate", "main"]
 
 PACKAGE_VERSION = "0.1.0"
 # Phases of the paper's scenario (s): free motion, contact set-point, after contact.
@@ -62,27 +66,6 @@ def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict
     return trace, factor
 
 
-def merge_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """One trace from the two stations' views (same ``t``); remote values are resampled to
-    local times by linear interpolation when the grids differ (real-time runs)."""
-    out = dict(local)
-    t_l, t_r = local["t"], remote["t"]
-    same = len(t_l) == len(t_r) and np.array_equal(t_l, t_r)
-    for key, value in remote.items():
-        if key == "t":
-            continue
-        if same:
-            out[key] = value
-        elif len(t_r) == 0:
-            out[key] = np.full((len(t_l),) + value.shape[1:], np.nan)
-        elif value.ndim == 1:
-            out[key] = np.interp(t_l, t_r, value)
-        else:
-            out[key] = np.stack([np.interp(t_l, t_r, value[:, j]) for j in range(value.shape[1])], axis=1)
-    out["tau_h"] = out.get("tau_h", np.zeros((len(t_l), 2)))
-    return out
-
-
 def phase_summary(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
     """Largest coordination error per phase and the time |q_l - q_r| first stays below 1e-2 rad."""
     t = trace["t"]
@@ -98,13 +81,7 @@ def phase_summary(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
                 "max_abs_e_l": float(e_l[mask].max()),
                 "max_abs_e_r": float(e_r[mask].max()),
             }
-    free = t < 10.0
-    below = gap[free] < 1e-2
-    converge = None
-    if below.any() and below[-1]:
-        # first index after which it stays below
-        last_above = np.nonzero(~below)[0]
-        converge = float(t[free][last_above[-1] + 1]) if len(last_above) else float(t[0])
+    converge = convergence_time(t, gap, stop=10.0)
     contact = trace.get("f_contact")
     contact_s = 0.0
     peak = 0.0
@@ -141,30 +118,121 @@ def print_summary(name: str, summary: Mapping[str, Any], factor: float) -> None:
     )
 
 
+def run_report(scenario: Scenario, trace: Mapping[str, np.ndarray]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(quality figures, stability section) of a run (:mod:`shared.metrics`, :mod:`shared.stability`)."""
+    report = stability_report(scenario)
+    if scenario.law == "law1":
+        report["finite_time"] = settling(trace, scenario)
+    return quality(trace, scenario), report
+
+
+def _vec(v: Any, digits: int = 3) -> str:
+    return "-" if v is None else " / ".join(f"{x:.{digits}g}" for x in v)
+
+
+def quality_lines(q: Mapping[str, Any]) -> list[str]:
+    """The quality figures as printed lines (one figure a line, units given)."""
+    ch = q.get("chatter") or {}
+    cpe = q.get("contact_position_error") or {}
+    ft = q.get("force_tracking") or {}
+    damping = q.get("free_space_damping_Nms_per_rad")
+    lines = [
+        f"chatter (torque - {ch.get('smoothing_samples', '-')}-sample centred mean, RMS, {_vec(ch.get('window_s'), 2)} s): "
+        f"tau_l {_vec(ch.get('tau_l_Nm'), 2)}, tau_r {_vec(ch.get('tau_r_Nm'), 2)} N m",
+        f"settled max |e| (5-10 s): {_vec([q['settled_max_abs_e_rad']] if q.get('settled_max_abs_e_rad') is not None else None)} rad; "
+        f"max |e| stays below 1e-2 rad from t = {_vec([q['converge_below_1e-2_s']] if q.get('converge_below_1e-2_s') is not None else None)} s",
+        f"free-space apparent damping felt by the operator: {'-' if damping is None else f'{damping:.1f}'} N m s/rad",
+        f"contact position error max_j |q_l - q_r|: mean {_vec([cpe['mean_rad']] if cpe else None)}, max {_vec([cpe['max_rad']] if cpe else None)} rad",
+        f"force tracking RMS (tau_h - reflected tau_e) per joint: {_vec(ft.get('rms_Nm'))} N m",
+    ]
+    for p in q.get("pulse_felt") or []:
+        lines.append(f"torque felt from the pulse at {_vec(p['window_s'], 3)} s (peak change of tau_h): {_vec(p['peak_change_Nm'])} N m")
+    for sp in q.get("setpoint_errors") or []:
+        lines.append(f"set-point error at t = {sp['at_s']:.1f} s (set-point from {sp['from_s']:g} s): {_vec(sp['error_rad'])} rad, "
+                     f"tau_h {_vec(sp['tau_h_Nm'])} N m")  # fmt: skip
+    return lines
+
+
+def stability_lines(st: Mapping[str, Any]) -> list[str]:
+    """The stability section as printed lines: the running law's conditions or bound."""
+    lines = []
+    if st["law"] == "law2":
+        c = st["law2_conditions"]
+        for side in ("local", "remote"):
+            r = c[side]
+            verdict_text = "holds" if r["holds"] else (
+                f"VIOLATED ({r['ratio']:.1f}x)" if r["ratio"] is not None else "VIOLATED (kappa <= 0)")
+            lines.append(f"(44)-(45) {side}: kappa = k_t - k_d T_dil/2 = {r['kappa']:.2f} vs lambda k_t T_bar = {r['bound']:.2f} "
+                         f"(T_dil {r['T_dil']:.3g}, T_bar {r['T_bar']:.3g} s): {verdict_text}")  # fmt: skip
+        if not c["holds"]:
+            lines.append("this scenario violates conditions (44)-(45) of Theorem 2: it runs, but the theorem does not cover it")
+    if st.get("pdd_condition"):
+        p = st["pdd_condition"]
+        lines.append(f"PD+d delay condition 4 b^2 = {p['lhs']:.0f} > (T_l^2 + T_r^2) k_p^2 = {p['rhs']:.0f}: "
+                     f"{'holds' if p['holds'] else 'VIOLATED'}")  # fmt: skip
+    ft = st.get("finite_time")
+    if ft:
+        meas = ft["measured_settling_s"]
+        lines.append(f"Lemma 3 bound {ft['finite_time_bound_s']:.2f} s (sliding {ft['sliding_stage_s']:.2f} + error "
+                     f"{ft['error_stage_s']:.2f}) from the state at engagement t = {ft['engaged_at_s']:.3f} s; measured "
+                     f"settling below {ft['tolerance_rad']:g} rad: {'never' if meas is None else f'{meas:.3f} s'}: "
+                     f"{'holds' if ft['bound_holds'] else 'NOT within the bound'}")  # fmt: skip
+        if st.get("delay_free") is False:
+            lines.append("Law 1 assumes no delay: this scenario has one, so Theorem 1 does not cover it")
+    return lines
+
+
 COMPARE = ("paper-law1", "paper-law2", "paper-pdd")
+COMPARE_ROWS: tuple[tuple[str, Any], ...] = (
+    ("time to converge, max|e| < 1e-2 (s)", lambda q: q.get("converge_below_1e-2_s")),
+    ("settled max|e|, 5-10 s (rad)", lambda q: q.get("settled_max_abs_e_rad")),
+    ("chatter, worst joint RMS (N m)", lambda q: (q.get("chatter") or {}).get("max_Nm")),
+    ("free-space damping felt (N m s/rad)", lambda q: q.get("free_space_damping_Nms_per_rad")),
+    ("contact position error, mean (rad)", lambda q: (q.get("contact_position_error") or {}).get("mean_rad")),
+    ("contact time above 1 N (s)", lambda q: q.get("contact_time_s")),
+    ("force tracking RMS joint 1 (N m)", lambda q: ((q.get("force_tracking") or {}).get("rms_Nm") or [None])[0]),
+    ("force tracking RMS joint 2 (N m)", lambda q: ((q.get("force_tracking") or {}).get("rms_Nm") or [None, None])[1]),
+    ("pulse felt, peak joint 1 (N m)", lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None])[0]),
+    ("pulse felt, peak joint 2 (N m)", lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None, None])[1]),
+    ("set-point error end of contact phase (rad)", lambda q: _phase_error(q, 0)),
+    ("set-point error end of release phase (rad)", lambda q: _phase_error(q, 1)),
+)
+
+
+def _phase_error(q: Mapping[str, Any], k: int) -> float | None:
+    sps = q.get("setpoint_errors") or []
+    return max(sps[k]["error_rad"]) if len(sps) > k else None
+
+
+def compare_table(rows: Mapping[str, Any]) -> str:
+    """The quality figures of several runs side by side (one metric a row)."""
+    names = list(rows)
+    lines = [f"{'':44}" + "".join(f"{n:>14}" for n in names)]
+    for label, get in COMPARE_ROWS:
+        cells = []
+        for n in names:
+            v = get(rows[n]["quality"])
+            cells.append("-" if v is None else f"{v:.4g}")
+        lines.append(f"{label:44}" + "".join(f"{c:>14}" for c in cells))
+    return "\n".join(lines)
 
 
 def compare(out: Path) -> dict[str, Any]:
-    """Run the three paper scenarios and set their phase figures side by side (PD+d vs the finite-time laws)."""
+    """Run the three paper scenarios and set their figures side by side (PD+d vs the finite-time laws)."""
     rows: dict[str, Any] = {}
     for name in COMPARE:
-        trace, factor = simulate(load_scenario(name))
+        scenario = load_scenario(name)
+        trace, factor = simulate(scenario)
         summary = phase_summary(trace)
         contact = (trace["t"] >= 10.0) & (trace["t"] < 25.0)
         summary["mean_abs_tau_h_contact_Nm"] = float(np.abs(trace["tau_h"][contact]).mean()) if contact.any() else None
         summary["realtime_factor"] = factor
+        summary["quality"], summary["stability"] = run_report(scenario, trace)
         rows[name] = summary
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(rows, indent=2))
-    print(f"{'':14} {'converge<1e-2 (s)':>18} {'5-10 s max|dq|':>15} {'contact max|dq|':>16} {'release max|dq|':>16} {'contact >1N (s)':>16}")
-    for name, row in rows.items():
-        ph = row["phases"]
-        conv = row["converge_below_1e-2_s"]
-        cells = [f"{conv:.2f}" if conv is not None else "never"] + [
-            f"{ph[p]['max_abs_q_l_minus_q_r']:.4f}" if p in ph else "-" for p in ("settled", "contact", "release")
-        ]
-        print(f"{name:14} {cells[0]:>18} {cells[1]:>15} {cells[2]:>16} {cells[3]:>16} {row['contact_time_above_1N_s']:>16.2f}")
-    print("(|dq| = |q_l - q_r|, rad; PD+d needs no model but coordinates more loosely under load and in contact)")
+    print(compare_table(rows))
+    print("(|e| = max over joints and sides of |e_l|, |e_r|; definitions in docs/PAPER.md)")
     return rows
 
 
@@ -209,12 +277,16 @@ def main(argv: list[str] | None = None) -> int:
         "safety": effective_limits(scenario),
         "summary": summary,
     }
+    meta["summary"]["quality"], meta["stability"] = run_report(scenario, trace)
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
     if not args.no_plots:
         from tools.plot import plot_trace
 
         plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
     print_summary(scenario.name, summary, factor)
+    for line in stability_lines(meta["stability"]) + quality_lines(summary["quality"]):
+        print(f"  {line}")
+    print(f"  {verdict(summary['quality'])[1]}")
     print(f"  wrote {out}/trace.npz, meta.json" + ("" if args.no_plots else " and PNG figures"))
     return 0
 

@@ -1,0 +1,364 @@
+"""How well a run worked, from its trace: chatter, transparency, settling, a verdict. Pure.
+
+Every function takes the merged trace of a run (column arrays, one row per tick, as
+``teleop-sim`` writes it or :func:`merge_views` builds from the two daemons' traces) and,
+where it needs one, the parsed scenario; none reads a file or a clock. ``teleop-sim`` and
+``teleop-demo`` call the same functions, so a figure means the same in both.
+
+Trace columns used (rad, rad/s, N m, N, s): ``t`` (or ``t_scenario`` for a daemon's trace),
+``q_l, q_r, dq_l, dq_r, e_l, e_r, tau_l, tau_r, tau_h, tau_e, f_contact, setpoint,
+delay_l, mode_l, mode_r, alpha_l, alpha_r``. Definitions are in docs/PAPER.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from shared.coupling import COUPLED, HOLDING
+
+SMOOTH_WINDOW_S = 0.010
+"""Centred moving average whose residual is the high-frequency torque content (s; 11 samples at 1 kHz)."""
+CONTACT_N = 1.0
+"""A contact force above this (N) counts as contact."""
+CONTACT_GUARD_S = 1.0
+"""Free space is this far (s) from any contact (beyond the paper's round trip, so no reflected force)."""
+SETTLED = (5.0, 10.0)
+"""The settled part of free motion (s): the paper's laws have converged, the operator is not yet acting."""
+CONVERGED_RAD = 1e-2
+"""|e| below this counts as converged (rad)."""
+SETTLED_E_MAX_RAD = 0.05
+"""The verdict's bound on the settled |e| (rad): what the tests ask of Law 2 under the paper's delays."""
+COUPLED_SHARE_MIN = 0.9
+"""The verdict's least share of ticks with both stations coupled."""
+
+
+def merge_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """One trace from the two stations' views (same ``t``); remote values are resampled to
+    local times by linear interpolation when the grids differ (real-time runs)."""
+    out = dict(local)
+    t_l, t_r = local["t"], remote["t"]
+    same = len(t_l) == len(t_r) and np.array_equal(t_l, t_r)
+    for key, value in remote.items():
+        if key == "t" or (key in local and key.startswith("t_")):
+            continue
+        if same:
+            out[key] = value
+        elif len(t_r) == 0:
+            out[key] = np.full((len(t_l),) + value.shape[1:], np.nan)
+        elif value.ndim == 1:
+            out[key] = np.interp(t_l, t_r, value)
+        else:
+            out[key] = np.stack([np.interp(t_l, t_r, value[:, j]) for j in range(value.shape[1])], axis=1)
+    out["tau_h"] = out.get("tau_h", np.zeros((len(t_l), 2)))
+    return out
+
+
+def scenario_time(trace: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Scenario time of each row (s): ``t_scenario`` of a daemon's trace, else ``t``."""
+    return np.asarray(trace["t_scenario"] if "t_scenario" in trace else trace["t"], dtype=float)
+
+
+def _dt(t: np.ndarray) -> float:
+    return float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+
+
+def high_frequency(x: np.ndarray, n: int) -> np.ndarray:
+    """``x`` minus its ``n``-sample centred moving average (``n`` odd), on the rows where it is defined."""
+    if len(x) < n:
+        return np.zeros(0)
+    h = n // 2
+    return x[h : len(x) - h] - np.convolve(x, np.ones(n) / n, mode="valid")
+
+
+def chatter(trace: Mapping[str, np.ndarray], window: tuple[float, float] = SETTLED, *,
+            smooth_s: float = SMOOTH_WINDOW_S) -> dict[str, Any] | None:  # fmt: skip
+    """RMS of the high-frequency torque content per joint (N m) over ``window`` (s).
+
+    High-frequency content: torque minus its centred moving average over ``smooth_s``
+    (an odd number of ticks, 11 at 1 kHz). None when the window holds too few rows.
+    """
+    t = scenario_time(trace)
+    mask = (t >= window[0]) & (t < window[1])
+    n = int(round(smooth_s / _dt(t))) + 1 if len(t) > 1 else 0
+    n += 1 - n % 2
+    if n < 3 or mask.sum() < 2 * n:
+        return None
+    out: dict[str, Any] = {"window_s": list(window), "smoothing_samples": n}
+    worst = 0.0
+    for key in ("tau_l", "tau_r"):
+        if key not in trace:
+            continue
+        rms = [float(np.sqrt(np.mean(high_frequency(trace[key][mask, j], n) ** 2))) for j in range(2)]
+        out[f"{key}_Nm"] = rms
+        worst = max(worst, *rms)
+    out["max_Nm"] = worst
+    return out
+
+
+def contact(trace: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Rows in contact (|f_contact| > CONTACT_N), bool (N,)."""
+    f = trace.get("f_contact")
+    if f is None:
+        return np.zeros(len(trace["t"]), dtype=bool)
+    return np.asarray(np.hypot(f[:, 0], f[:, 1]) > CONTACT_N)
+
+
+def _dilate(mask: np.ndarray, n: int) -> np.ndarray:
+    if n <= 0 or not mask.any():
+        return mask
+    return np.convolve(mask.astype(float), np.ones(2 * n + 1), mode="same") > 0.5
+
+
+def operator_active(trace: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Rows where the operator holds a set-point (bool)."""
+    sp = trace.get("setpoint")
+    if sp is None:
+        return np.zeros(len(trace["t"]), dtype=bool)
+    return np.asarray(np.isfinite(sp[:, 0]))
+
+
+def free_space_damping(trace: Mapping[str, np.ndarray]) -> float | None:
+    """Apparent damping the operator feels in free space (N m s/rad).
+
+    The operator's work per squared master speed, sum(tau_h . dq_l) / sum(|dq_l|^2), over the
+    free-space motion after the last contact: the rows where the operator acts, from
+    CONTACT_GUARD_S after the last contact (all of them if there was none). Over a motion from
+    rest to rest with gravity compensated, inertia and springs give back what they take, so
+    this is exactly the viscous part (b_l + b_r for a PD+d pair with damping b on each side
+    that moves as one); a master that the operator's push barely moves reads as very viscous.
+    None when there is no such motion.
+    """
+    t = scenario_time(trace)
+    mask = operator_active(trace)
+    touching = np.nonzero(contact(trace))[0]
+    if len(touching):
+        mask &= t >= t[touching[-1]] + CONTACT_GUARD_S
+    dq, tau = trace["dq_l"][mask], trace["tau_h"][mask]
+    speed2 = float((dq * dq).sum())
+    if not mask.any() or speed2 <= 1e-12:
+        return None
+    return float((tau * dq).sum()) / speed2
+
+
+def _within(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None) -> np.ndarray:
+    t = scenario_time(trace)
+    return np.ones(len(t), dtype=bool) if window is None else (t >= window[0]) & (t < window[1])
+
+
+def contact_position_error(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None = None) -> dict[str, float] | None:
+    """Master-to-remote position gap in contact, max over joints of |q_l - q_r| (rad): mean and max.
+
+    ``window`` (s) restricts it to part of the run (None: all contact rows).
+    """
+    mask = contact(trace) & _within(trace, window)
+    if not mask.any():
+        return None
+    gap = np.abs(trace["q_l"][mask] - trace["q_r"][mask]).max(axis=1)
+    return {"mean_rad": float(gap.mean()), "max_rad": float(gap.max())}
+
+
+def reflected(trace: Mapping[str, np.ndarray], key: str, t: np.ndarray) -> np.ndarray:
+    """``trace[key]`` (remote side) as the local side sees it: at t - delay_l(t) (NaN where unknown)."""
+    value = np.asarray(trace[key], dtype=float)
+    delay = np.asarray(trace.get("delay_l", np.zeros(len(t))), dtype=float)
+    when = t - np.where(np.isfinite(delay), delay, np.nan)
+    ok = np.isfinite(when)
+    out = np.full(value.shape, np.nan)
+    if value.ndim == 1:
+        out[ok] = np.interp(when[ok], t, value)
+    else:
+        for j in range(value.shape[1]):
+            out[ok, j] = np.interp(when[ok], t, value[:, j])
+    return out
+
+
+def force_tracking(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None = None) -> dict[str, Any] | None:
+    """How well the operator's torque matches the reflected contact torque, per joint (N m).
+
+    RMS of tau_h(t) - tau_e(t - T_r(t)) over the rows where the remote sample the local side
+    uses (sent at t - T_r) was in contact: perfect force feedback gives 0. In static contact
+    with an exact model and no disturbance, both arms' balances give tau_h = tau_e. ``window``
+    (s) restricts it to part of the run (None: all such rows, impacts included).
+    """
+    t = scenario_time(trace)
+    if "tau_e" not in trace or "f_contact" not in trace:
+        return None
+    f_seen = reflected(trace, "f_contact", t)
+    mask = (np.hypot(f_seen[:, 0], f_seen[:, 1]) > CONTACT_N) & _within(trace, window)
+    if not mask.any():
+        return None
+    err = trace["tau_h"][mask] - reflected(trace, "tau_e", t)[mask]
+    return {"rms_Nm": [float(np.sqrt(np.mean(err[:, j] ** 2))) for j in range(2)], "rows": int(mask.sum())}
+
+
+def pulse_felt(trace: Mapping[str, np.ndarray], pulses: list[tuple[float, float]]) -> list[dict[str, Any]]:
+    """Torque the operator feels from each disturbance pulse on the remote arm, per joint (N m).
+
+    Largest |tau_h - its mean over the second before the pulse| from the pulse's start to
+    1 s after its end (the reflection arrives a delay late).
+    """
+    t = scenario_time(trace)
+    out = []
+    for start, stop in pulses:
+        before = (t >= start - 1.0) & (t < start)
+        during = (t >= start) & (t < stop + 1.0)
+        if not before.any() or not during.any():
+            continue
+        base = trace["tau_h"][before].mean(axis=0)
+        dev = np.abs(trace["tau_h"][during] - base).max(axis=0)
+        out.append({"window_s": [start, stop], "peak_change_Nm": [float(dev[0]), float(dev[1])]})
+    return out
+
+
+def setpoint_errors(trace: Mapping[str, np.ndarray], times: list[float]) -> list[dict[str, Any]]:
+    """Where the operator got: |q_set - q_l| and tau_h at the end of each set-point phase.
+
+    ``times``: the scripted set-point times (s); phase k ends at the next one or the trace's end.
+    """
+    t = scenario_time(trace)
+    sp = trace.get("setpoint")
+    out: list[dict[str, Any]] = []
+    if sp is None or not len(t):
+        return out
+    ends = [*times[1:], float("inf")]
+    for start, stop in zip(times, ends, strict=True):
+        rows = np.nonzero((t >= start) & (t < stop))[0]
+        if not len(rows):
+            continue
+        i = rows[-1]
+        err = np.abs(sp[i] - trace["q_l"][i])
+        out.append({
+            "from_s": start, "at_s": float(t[i]), "setpoint_rad": [float(v) for v in sp[i]],
+            "q_l_rad": [float(v) for v in trace["q_l"][i]], "error_rad": [float(v) for v in err],
+            "tau_h_Nm": [float(v) for v in trace["tau_h"][i]],
+        })  # fmt: skip
+    return out
+
+
+def max_error(trace: Mapping[str, np.ndarray]) -> np.ndarray:
+    """max over joints and sides of |e_l|, |e_r| per row (rad)."""
+    return np.maximum(np.abs(trace["e_l"]).max(axis=1), np.abs(trace["e_r"]).max(axis=1))
+
+
+def convergence_time(t: np.ndarray, err: np.ndarray, *, start: float = 0.0, stop: float = 10.0,
+                     tol: float = CONVERGED_RAD) -> float | None:  # fmt: skip
+    """First time in [start, stop) after which ``err`` stays below ``tol`` until ``stop`` (s), or None."""
+    mask = (t >= start) & (t < stop)
+    if not mask.any():
+        return None
+    below = err[mask] < tol
+    if not below[-1]:
+        return None
+    above = np.nonzero(~below)[0]
+    return float(t[mask][above[-1] + 1]) if len(above) else float(t[mask][0])
+
+
+def free_motion_end(scenario: Any) -> float:
+    """End of free motion (s): the first set-point, or the scenario's end."""
+    points = scenario.operator.script.points
+    return float(points[0][0]) if points else float(scenario.duration)
+
+
+def engage_time(trace: Mapping[str, np.ndarray]) -> float | None:
+    """When the law starts acting on both sides (first row with alpha > 0 on each, the later), s."""
+    t = scenario_time(trace)
+    firsts = []
+    for key in ("alpha_l", "alpha_r"):
+        if key not in trace:
+            return None
+        on = np.nonzero(np.asarray(trace[key]) > 0.0)[0]
+        if not len(on):
+            return None
+        firsts.append(t[on[0]])
+    return float(max(firsts))
+
+
+def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CONVERGED_RAD) -> dict[str, Any] | None:
+    """Law 1: Lemma 3's bound from the state at engagement beside the measured settling.
+
+    Measured: from when the law engages (:func:`engage_time`) until max |e| stays below
+    ``tol`` (rad) to the end of free motion. ``bound_holds``: measured <= bound. The bound is
+    a theorem for a law at full weight from t0: with the default ramp the law is blended in
+    over ``ramp_time`` after engaging; with ``start = "history"`` it runs at full weight from 0.
+    """
+    from shared.control import FiniteTimeLaw
+    from shared.stability import lemma3_bound
+
+    law = scenario.make_law("local")
+    t0 = engage_time(trace)
+    if not isinstance(law, FiniteTimeLaw) or t0 is None:
+        return None
+    t = scenario_time(trace)
+    i = int(np.searchsorted(t, t0))
+    row = {k: tuple(float(v) for v in trace[k][i]) for k in ("q_l", "q_r", "dq_l", "dq_r")}
+    bound = lemma3_bound(law, (scenario.local.arm, scenario.remote.arm), (row["q_l"], row["q_r"]), (row["dq_l"], row["dq_r"]))  # type: ignore[arg-type]
+    done = convergence_time(t, max_error(trace), start=t0, stop=free_motion_end(scenario), tol=tol)
+    measured = None if done is None else done - t0
+    return {
+        **bound,
+        "engaged_at_s": t0,
+        "tolerance_rad": tol,
+        "measured_settling_s": measured,
+        "bound_holds": measured is not None and measured <= bound["finite_time_bound_s"],
+    }
+
+
+def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Share of ticks coupled and number of holds (entries into HOLDING), per side."""
+    out: dict[str, Any] = {}
+    for side in ("l", "r"):
+        mode = trace.get(f"mode_{side}")
+        if mode is None or not len(mode):
+            continue
+        m = np.asarray(mode)
+        out[f"coupled_share_{side}"] = float(np.mean(m == COUPLED))
+        out[f"holds_{side}"] = int(np.sum((m[1:] == HOLDING) & (m[:-1] != HOLDING)))
+    return out
+
+
+def quality(trace: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
+    """Every figure of a run: chatter, transparency, settling, convergence (JSON-ready)."""
+    t = scenario_time(trace)
+    end_free = free_motion_end(scenario)
+    settled = (t >= SETTLED[0]) & (t < min(SETTLED[1], end_free))
+    err = max_error(trace)
+    f = trace.get("f_contact")
+    in_contact = contact(trace)
+    force = np.hypot(f[:, 0], f[:, 1]) if f is not None else np.zeros(len(t))
+    pulses = [(p.start, p.stop) for side, p in scenario.disturbance.pulses if side == "remote"]
+    return {
+        "chatter": chatter(trace, (SETTLED[0], min(SETTLED[1], end_free))),
+        "settled_max_abs_e_rad": float(err[settled].max()) if settled.any() else None,
+        "converge_below_1e-2_s": convergence_time(t, err, stop=end_free),
+        "free_space_damping_Nms_per_rad": free_space_damping(trace),
+        "contact_position_error": contact_position_error(trace),
+        "contact_time_s": float(in_contact.sum() * _dt(t)),
+        "contact_force_N": {"median": float(np.median(force[in_contact])), "peak": float(force.max())} if in_contact.any() else None,
+        "force_tracking": force_tracking(trace),
+        "pulse_felt": pulse_felt(trace, pulses),
+        "setpoint_errors": setpoint_errors(trace, [p[0] for p in scenario.operator.script.points]),
+        **mode_figures(trace),
+    }
+
+
+def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
+    """One line on whether control worked, from :func:`quality`'s figures."""
+    share = min(q.get("coupled_share_l", 0.0), q.get("coupled_share_r", 0.0))
+    e = q.get("settled_max_abs_e_rad")
+    holds = q.get("holds_l", 0) + q.get("holds_r", 0)
+    problems = []
+    if share < COUPLED_SHARE_MIN:
+        problems.append(f"coupled only {share:.0%}")
+    if e is None or not e <= SETTLED_E_MAX_RAD:
+        problems.append("no settled window" if e is None else f"settled |e| above {SETTLED_E_MAX_RAD} rad")
+    force = q.get("contact_force_N") or {}
+    contact = f"contact {q.get('contact_time_s', 0.0):.1f} s" + (
+        f" (median {force['median']:.0f} N, peak {force['peak']:.0f} N)" if force else "")
+    e_text = f"{e:.2g} rad" if e is not None else "-"
+    ok = not problems
+    line = (f"verdict: {'control worked' if ok else 'control did not work: ' + ', '.join(problems)}; "
+            f"coupled {share:.1%} of ticks, max settled |e| {e_text}, {contact}, {holds} hold(s)")  # fmt: skip
+    return ok, line

@@ -1,0 +1,231 @@
+"""What the paper's theorems promise for a scenario: Law 2's conditions (44)-(45), Law 1's
+finite-time bound (Lemma 3 applied to eqs. 29-38), PD+d's delay condition. Pure functions.
+
+* :func:`delay_bounds`: the bound ``T_bar_i`` of a delay profile and ``T_dil``, the bound on
+  its **negative rate** (the paper assumes ``-T_dil <= T_i'(t) < 1``), analytically for the
+  constant and sinusoidal profiles, sampled otherwise.
+* :func:`law2_conditions`: ``kappa_i = k_t - k_d T_dil / 2 > lambda k_t T_bar`` per side
+  (eqs. 44-45), with ``T_bar = T_bar_l + T_bar_r`` the round-trip bound.
+* :func:`lemma3_bound`: Lemma 3's settling-time bound for Law 1 from a state and the gains.
+* :func:`stability_report`: all of it for a parsed scenario (the ``stability`` section of
+  ``meta.json``; the measured settling is added by :func:`shared.metrics.settling`).
+
+Side indexing follows the paper: ``T_l`` is the delay of what the local side sends
+(``channel.local_to_remote``), and condition (44) for the local side uses its ``T_dil``.
+See docs/PAPER.md for the readings.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from shared.arm import ArmParams, Theta, Vec2, mass_matrix
+from shared.channel import ConstantDelay, DelayProfile, SinusoidDelay, channel_from_config
+from shared.control import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw, regularised_power
+
+UPSILON = 0.5
+"""Lemma 3's free constant 0 < upsilon < 1 (**choice**): it trades the time bound (1 / upsilon)
+against the size of the neighbourhood reached (1 / (1 - upsilon)); 0.5 balances them."""
+
+
+SAMPLED_SPAN_S = 600.0
+"""Longest span (s) a non-analytic delay profile is sampled over (a soak's hour would be 3.6 M draws)."""
+
+
+@dataclass(frozen=True, slots=True)
+class DelayBounds:
+    """What the theorems need of one delay profile (s, and s/s for the rates).
+
+    Attributes:
+        bound: T_bar_i, an upper bound of the delay (s).
+        t_dil: T_dil, an upper bound of the delay's negative rate, -T_i' <= T_dil (s/s).
+        max_rate: an upper bound of T_i' (the paper needs T_i' < 1: no overtaking).
+        method: ``"analytic"`` (exact bounds of the formula) or ``"sampled"`` (over the run).
+    """
+
+    bound: float
+    t_dil: float
+    max_rate: float
+    method: str
+
+    @property
+    def t_dil_receiver(self) -> float:
+        """T_dil of the delay as the receiver sees it (s/s).
+
+        The channel applies a profile d at send time; the delay seen at receive time t,
+        T(t) = d(t_s) with t = t_s + d(t_s), has the rate T' = d' / (1 + d'), so its negative
+        rate is bounded by t_dil / (1 - t_dil) (0.22 and 0.25 for the paper's formulas).
+        """
+        return self.t_dil / (1.0 - self.t_dil) if self.t_dil < 1.0 else math.inf
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready (an unbounded figure is None)."""
+        return {"T_bar_s": self.bound, "T_dil": self.t_dil, "T_dil_receiver_time": _finite_or_none(self.t_dil_receiver),
+                "max_rate": self.max_rate, "method": self.method}  # fmt: skip
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def delay_bounds(profile: DelayProfile, *, duration: float, dt: float, seed: int = 0) -> DelayBounds:
+    """Bounds of ``profile`` over [0, duration] (analytic for constant and sinusoid profiles).
+
+    A sinusoid ``offset + sum a_k sin(w_k t + p_k)`` has the bound ``offset + sum |a_k|`` and
+    the rate bound ``sum |a_k w_k|`` (attained when the phases line up; for the paper's
+    T_l = 0.5 + 0.02 sin 3t + 0.03 sin 4t that is 0.18, its sampled worst case 0.166). Other
+    profiles (jitter, recorded traces) are sampled every ``dt`` (over at most ``SAMPLED_SPAN_S``)
+    with a seeded generator: the
+    rate of a jitter redrawn per message is of order spread / dt, far beyond T' < 1.
+    """
+    if isinstance(profile, ConstantDelay):
+        return DelayBounds(profile.seconds, 0.0, 0.0, "analytic")
+    if isinstance(profile, SinusoidDelay):
+        rate = sum(abs(a * w) for a, w, _ in profile.terms)
+        return DelayBounds(max(0.0, profile.offset + sum(abs(a) for a, _, _ in profile.terms)), rate, rate, "analytic")
+    rng = random.Random(seed)
+    n = max(2, int(round(min(duration, SAMPLED_SPAN_S) / dt)) + 1)
+    values = [profile.delay(k * dt, rng) for k in range(n)]
+    rates = [(b - a) / dt for a, b in zip(values, values[1:], strict=False)]
+    return DelayBounds(max(values), max(0.0, -min(rates)), max(rates), "sampled")
+
+
+def law2_conditions(law: DelayedFiniteTimeLaw, local: DelayBounds, remote: DelayBounds) -> dict[str, Any]:
+    """Conditions (44)-(45) of Theorem 2, per side: kappa_i = k_t - k_d T_dil,i / 2 > lambda k_t T_bar.
+
+    ``local`` are the bounds of T_l (what the local side sends), ``remote`` of T_r. ``margin``
+    is kappa - bound (N m s/rad, > 0 when the condition holds), ``ratio`` bound / kappa (how many
+    times too small kappa is when > 1). The conditions are sufficient, not necessary.
+    """
+    t_bar = local.bound + remote.bound
+    bound = law.lam * law.k_t * t_bar
+    out: dict[str, Any] = {}
+    for side, b in (("local", local), ("remote", remote)):
+        kappa = law.k_t - law.k_d * b.t_dil / 2.0
+        out[side] = {
+            "T_dil": b.t_dil,
+            "T_bar": t_bar,
+            "kappa": kappa,
+            "bound": bound,
+            "margin": kappa - bound,
+            "ratio": bound / kappa if kappa > 0 else None,  # None: kappa <= 0, no gain can meet it
+            "holds": kappa > bound and b.max_rate < 1.0,
+        }
+    out["holds"] = out["local"]["holds"] and out["remote"]["holds"]
+    return out
+
+
+def pdd_condition(law: PDdLaw, local: DelayBounds, remote: DelayBounds) -> dict[str, Any]:
+    """PD+d's delay-robustness condition 4 b_l b_r > (T_bar_l^2 + T_bar_r^2) k_p^2 (Nuno et al.)."""
+    lhs = 4.0 * law.b * law.b
+    rhs = (local.bound**2 + remote.bound**2) * law.k_p**2
+    return {"lhs": lhs, "rhs": rhs, "holds": lhs > rhs}
+
+
+def max_inertia_eigenvalue(theta: Theta, samples: int = 721) -> float:
+    """lambda_max of M(q) over all configurations (kg m^2): M depends on q2 only, sampled over a turn."""
+    best = 0.0
+    for k in range(samples):
+        (a, b), (_, d) = mass_matrix(theta, (0.0, 2.0 * math.pi * k / (samples - 1)))
+        best = max(best, 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b))
+    return best
+
+
+def lemma3_time(v0: float, mu: float, exponent: float, upsilon: float = UPSILON) -> float:
+    """Lemma 3: V' <= -mu V^a + delta reaches its neighbourhood within V(0)^(1-a) / (mu upsilon (1-a)) s."""
+    return v0 ** (1.0 - exponent) / (mu * upsilon * (1.0 - exponent))
+
+
+def lemma3_bound(
+    law: FiniteTimeLaw,
+    arms: tuple[ArmParams, ArmParams],
+    q: tuple[Vec2, Vec2],
+    dq: tuple[Vec2, Vec2],
+    *,
+    upsilon: float = UPSILON,
+) -> dict[str, Any]:
+    """Law 1's settling-time bound from the state (q_l, q_r), (dq_l, dq_r) at which it engages.
+
+    Two stages, as in the proof of Theorem 1 (delay-free, tau_h = tau_e = 0):
+
+    1. Sliding variables (eq. 29 with V = sum s_i^T M_i s_i / 2): sum |s_j|^(1+rho) >=
+       (s^T s)^rho' (Lemma 4, rho' = (1 + rho) / 2) and s^T s >= 2 V / lambda_bar (Lemma 5,
+       lambda_bar the largest eigenvalue of either M over all q) give
+       V' <= -k_ts c (2 / lambda_bar)^rho' V^rho' + Omega, k_ts = min(k_t, k_s); c = 2^((rho-1)/2)
+       with the smoothing of :func:`shared.control.smooth_signed_power` (valid outside
+       |s| < s0), else 1. Lemma 3 bounds the time T_s.
+    2. Coordination errors (eqs. 34-38 with Lemma 3, not the printed eq. 38, which has
+       (1 - upsilon) in place of upsilon and lacks the (1 - sigma) / 2 factor): V_i = e_i^T e_i / 2,
+       V_i' <= -2^((sigma+1)/2) lambda V_i^((sigma+1)/2) + ..., so
+       T_e = V_i(t0)^((1-sigma)/2) / (2^((sigma+1)/2) lambda upsilon (1 - sigma) / 2), the larger side.
+
+    The bound is T_s + T_e (the proof's sequence; stage 2 starts from the error at t0, which
+    assumes it does not grow while s converges: the measurement checks that).
+    """
+    (q_l, q_r), (dq_l, dq_r) = q, dq
+    e_l = (q_r[0] - q_l[0], q_r[1] - q_l[1])
+    e_r = (-e_l[0], -e_l[1])
+    v_s = 0.0
+    for arm, qi, dqi, ei in ((arms[0], q_l, dq_l, e_l), (arms[1], q_r, dq_r, e_r)):
+        phi = [regularised_power(ei[j], 0.0, law.sigma, law.e0)[0] for j in range(2)]
+        s = (dqi[0] - law.lam * phi[0], dqi[1] - law.lam * phi[1])
+        (m11, m12), (_, m22) = mass_matrix(arm.theta, qi)
+        v_s += 0.5 * (m11 * s[0] * s[0] + 2.0 * m12 * s[0] * s[1] + m22 * s[1] * s[1])
+    lam_bar = max(max_inertia_eigenvalue(arms[0].theta), max_inertia_eigenvalue(arms[1].theta))
+    rho_p = 0.5 * (1.0 + law.rho)
+    c = 2.0 ** (0.5 * (law.rho - 1.0)) if law.s0 > 0.0 else 1.0
+    mu_s = min(law.k_t, law.k_s * c) * (2.0 / lam_bar) ** rho_p
+    t_s = lemma3_time(v_s, mu_s, rho_p, upsilon) if v_s > 0.0 else 0.0
+    sig_p = 0.5 * (1.0 + law.sigma)
+    mu_e = 2.0**sig_p * law.lam
+    v_e = 0.5 * (e_l[0] ** 2 + e_l[1] ** 2)  # the same on both sides when delay-free
+    t_e = lemma3_time(v_e, mu_e, sig_p, upsilon) if v_e > 0.0 else 0.0
+    return {
+        "finite_time_bound_s": t_s + t_e,
+        "sliding_stage_s": t_s,
+        "error_stage_s": t_e,
+        "V_s0": v_s,
+        "V_e0": v_e,
+        "lambda_bar_kg_m2": lam_bar,
+        "mu_s": mu_s,
+        "mu_e": mu_e,
+        "upsilon": upsilon,
+    }
+
+
+def stability_report(scenario: Any) -> dict[str, Any]:
+    """The ``stability`` section of a scenario (delays, the law's conditions); JSON-ready.
+
+    Law 1's finite-time bound needs the state at which the law engages, so it is added by
+    the simulator (:func:`shared.metrics.settling`); here only the delay figures, (44)-(45)
+    for Law 2 (with the scenario's Law 2 gains, or the paper's when it has none) and PD+d's
+    condition for PD+d.
+    """
+    bounds = {}
+    base_dir = str(Path(scenario.path).parent)
+    for side, name in (("local", "local_to_remote"), ("remote", "remote_to_local")):
+        profile: DelayProfile = ConstantDelay(0.0)
+        if name in scenario.channel:
+            line = channel_from_config(scenario.channel[name], f"channel.{name}", seed=scenario.seed, base_dir=base_dir)
+            profile = line.profile
+        bounds[side] = delay_bounds(profile, duration=scenario.duration, dt=scenario.dt, seed=scenario.seed)
+    report: dict[str, Any] = {
+        "law": scenario.law,
+        "delays": {"T_l (local_to_remote)": bounds["local"].as_dict(), "T_r (remote_to_local)": bounds["remote"].as_dict()},
+    }
+    law2 = scenario.make_law("local") if scenario.law == "law2" else DelayedFiniteTimeLaw(scenario.local.theta0)
+    assert isinstance(law2, DelayedFiniteTimeLaw)
+    report["law2_conditions"] = law2_conditions(law2, bounds["local"], bounds["remote"])
+    if scenario.law != "law2":
+        report["law2_conditions"]["note"] = "evaluated with the paper's Law 2 gains; this scenario runs " + scenario.law
+    if scenario.law == "pdd":
+        pdd = scenario.make_law("local")
+        assert isinstance(pdd, PDdLaw)
+        report["pdd_condition"] = pdd_condition(pdd, bounds["local"], bounds["remote"])
+    if scenario.law == "law1":
+        report["delay_free"] = bounds["local"].bound == 0.0 and bounds["remote"].bound == 0.0
+    return report
