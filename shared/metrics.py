@@ -362,3 +362,18 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
     line = (f"verdict: {'control worked' if ok else 'control did not work: ' + ', '.join(problems)}; "
             f"coupled {share:.1%} of ticks, max settled |e| {e_text}, {contact}, {holds} hold(s)")  # fmt: skip
     return ok, line
+
+
+def quality_of_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
+    """:func:`quality` of a real-time run from the two daemons' own traces, with its ``verdict`` line.
+
+    The remote view is resampled onto the local ticks (:func:`merge_views`) and the rows are
+    put on scenario time. Raises ValueError when either trace is empty.
+    """
+    if not len(local.get("t", ())) or not len(remote.get("t", ())):
+        raise ValueError("a station's trace is empty")
+    trace = merge_views(local, remote)
+    trace["t"] = scenario_time(local)
+    q = quality(trace, scenario)
+    q["verdict"] = verdict(q)[1]
+    return q

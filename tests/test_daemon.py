@@ -97,6 +97,19 @@ def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
         assert trace["t"][0] > 0 and np.all(np.diff(trace["t"]) > 0)
 
 
+def test_demo_summary_says_whether_control_worked(law2_demo):
+    """The verdict and quality figures come from the two traces (shared.metrics, as in teleop-sim)."""
+    out, _, summary = law2_demo
+    control = json.loads((out / "summary.json").read_text())["control"]
+    assert control["verdict"].startswith("verdict: control worked; coupled"), control["verdict"]
+    local, remote = load_trace(out / "local.npz"), load_trace(out / "remote.npz")
+    settled = max(max_error(local, "e_l", 5, 10), max_error(remote, "e_r", 5, 10))
+    # the remote view is resampled onto the local ticks: within a few % of the raw maximum
+    assert control["settled_max_abs_e_rad"] == pytest.approx(settled, rel=0.05)
+    assert control["chatter"]["max_Nm"] < 0.5 and min(control["coupled_share_l"], control["coupled_share_r"]) > 0.9
+    assert control["holds_l"] + control["holds_r"] == summary["local"]["coupling"]["holds"] + summary["remote"]["coupling"]["holds"]
+
+
 def test_clock_offset_of_a_shifted_station_is_measured(tmp_path):
     shift = 0.2375  # s, added to the remote station's clock
     code, summary = run_demo(demo_args(tmp_path, 17613, 3.0), extra_remote=["--clock-offset", str(shift)])

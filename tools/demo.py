@@ -393,6 +393,7 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
             for part in parts:
                 if part.resolve() != target.resolve():
                     part.unlink()
+    summary["control"] = judge_control(out, scenario)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return (EXIT_OK if ok else EXIT_FAILED), summary
 
@@ -401,6 +402,17 @@ def _segment_index(path: Path) -> int:
     """0 for ``local.rrd``, n for ``local.00n.rrd`` (a telemetry worker's later segments)."""
     middle = path.name.split(".")[1:-1]
     return int(middle[0]) if middle and middle[0].isdigit() else 0
+
+
+def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
+    """Whether control worked, from both daemons' traces (:func:`shared.metrics.quality_of_views`)."""
+    from shared.metrics import quality_of_views
+    from shared.trace import load_trace
+
+    try:
+        return quality_of_views(load_trace(out / "local.npz"), load_trace(out / "remote.npz"), scenario)
+    except (OSError, ValueError, KeyError) as exc:
+        return {"verdict": f"verdict: not judged ({exc})"}
 
 
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
@@ -423,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(summary))
         out = Path(args.out)
         print(f"wrote in {out}/: " + ", ".join(written_files(out, summary)))
+        print(summary["control"]["verdict"])
         if code:
             print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
                   file=sys.stderr)  # fmt: skip
