@@ -242,6 +242,20 @@ def bench_sim(runs: int) -> dict[str, Any]:
     }
 
 
+def bench_control_quality() -> dict[str, Any]:
+    """Chatter and settled coordination of each paper law (teleop-sim, 10 s of free motion, in-process)."""
+    from shared.metrics import quality
+    from shared.scenario import load_scenario
+    from tools.sim import simulate
+
+    out = {}
+    for name in ("paper-law1", "paper-law2", "paper-pdd"):
+        sc = load_scenario(name)
+        q = quality(simulate(sc, duration=10.0)[0], sc)
+        out[name] = {"chatter_max_Nm": (q["chatter"] or {}).get("max_Nm"), "settled_max_abs_e_rad": q["settled_max_abs_e_rad"]}
+    return out
+
+
 def bench_telemetry(seconds: float) -> dict[str, Any]:
     if not (ROOT / "tools" / "bench_telemetry.py").exists():
         return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
@@ -387,6 +401,13 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
             f"stepping alone (in-process) {fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall "
             f"{', '.join(f'{w:.2f}' for w in sim['wall_s'])} s |"
         )
+    cq = results.get("control") or {}
+    if "error" in cq:
+        rows.append(f"| control quality of the paper laws | - | - | {cq['error']} |")
+    for name, r in cq.items() if "error" not in cq else ():
+        rows.append(f"| {name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean) | "
+                    f"{fmt_number(r['chatter_max_Nm'], 4)} | settled max abs(e) {r['settled_max_abs_e_rad']:.2g} rad | "
+                    "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint |")  # fmt: skip
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
         rows.append(f"| telemetry overhead (rerun sink) | - | - | {tel.get('skipped') or tel.get('error')} |")
@@ -574,6 +595,8 @@ def main(argv: list[str] | None = None) -> int:
     gc.unfreeze()
     stage("teleop-sim")
     results["sim"] = guarded(bench_sim, 2 if quick else 3)
+    stage("control quality")
+    results["control"] = guarded(bench_control_quality)
     stage("telemetry")
     results["telemetry"] = guarded(bench_telemetry, 2.0 if quick else 3.0)
     stage("transport")
