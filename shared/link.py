@@ -231,7 +231,8 @@ class StreamDerivative:
 
     Times are the *sender's* ``t_sample`` [s], so this is d/dt with respect to sender time:
     the delayed position is ``q(t - T(t))`` and its true derivative is
-    ``q'(t - T) * (1 - dT/dt)``; the ``dT/dt`` factor (delay variation) is neglected.
+    ``q'(t - T) * (1 - dT/dt)``; the ``dT/dt`` factor (delay variation) is neglected here
+    (``derivative_time = "receiver"`` in :mod:`shared.coupling` multiplies it back in).
 
     Feed only accepted samples (:meth:`LinkReceiver.offer` returned True), in sender-time
     order. A sample with the same time as the previous one replaces it; an older one, or a

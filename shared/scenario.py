@@ -39,7 +39,7 @@ SIDES = ("local", "remote")
 
 @dataclass(frozen=True, slots=True)
 class OperatorParams:
-    """The simulated human on the local arm (PAPER_NOTES, section 3.1 and eq. 3).
+    """The simulated human on the local arm (docs/PAPER.md; the paper's section 3.1 and eq. 3).
 
     tau_h = sat(K (q_set - q) - B q' + alpha - k_h s_l) once a set-point exists, else 0.
 
