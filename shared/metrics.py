@@ -32,7 +32,7 @@ CONVERGED_RAD = 1e-2
 SETTLED_E_MAX_RAD = 0.05
 """The verdict's bound on the settled |e| (rad): what the tests ask of Law 2 under the paper's delays."""
 COUPLED_SHARE_MIN = 0.9
-"""The verdict's least share of ticks with both stations coupled."""
+"""The verdict's least share of ticks coupled on each side, from when it first coupled."""
 
 
 def merge_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -307,14 +307,19 @@ def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CON
 
 
 def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Share of ticks coupled and number of holds (entries into HOLDING), per side."""
+    """Per side: when the coupling first reached full weight (s), the share of ticks coupled
+    from then on (the start-up wait and ramp are not counted against it), the number of holds
+    (entries into HOLDING)."""
+    t = scenario_time(trace)
     out: dict[str, Any] = {}
     for side in ("l", "r"):
         mode = trace.get(f"mode_{side}")
         if mode is None or not len(mode):
             continue
         m = np.asarray(mode)
-        out[f"coupled_share_{side}"] = float(np.mean(m == COUPLED))
+        on = np.nonzero(m == COUPLED)[0]
+        out[f"coupled_from_s_{side}"] = float(t[on[0]]) if len(on) else None
+        out[f"coupled_share_{side}"] = float(np.mean(m[on[0]:] == COUPLED)) if len(on) else 0.0
         out[f"holds_{side}"] = int(np.sum((m[1:] == HOLDING) & (m[:-1] != HOLDING)))
     return out
 
@@ -352,15 +357,21 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
     problems = []
     if share < COUPLED_SHARE_MIN:
         problems.append(f"coupled only {share:.0%}")
-    if e is None or not e <= SETTLED_E_MAX_RAD:
-        problems.append("no settled window" if e is None else f"settled |e| above {SETTLED_E_MAX_RAD} rad")
+    if e is not None and not e <= SETTLED_E_MAX_RAD:
+        problems.append(f"settled |e| above {SETTLED_E_MAX_RAD} rad")
     force = q.get("contact_force_N") or {}
     contact = f"contact {q.get('contact_time_s', 0.0):.1f} s" + (
         f" (median {force['median']:.0f} N, peak {force['peak']:.0f} N)" if force else "")
     e_text = f"{e:.2g} rad" if e is not None else "-"
-    ok = not problems
-    line = (f"verdict: {'control worked' if ok else 'control did not work: ' + ', '.join(problems)}; "
-            f"coupled {share:.1%} of ticks, max settled |e| {e_text}, {contact}, {holds} hold(s)")  # fmt: skip
+    ok = not problems and e is not None
+    if problems:
+        head = "control did not work: " + ", ".join(problems)
+    else:
+        head = "control worked" if ok else f"not judged (no settled window: the run ends before {SETTLED[0]:g} s)"
+    starts = [v for v in (q.get("coupled_from_s_l"), q.get("coupled_from_s_r")) if v is not None]
+    since = f"from {max(starts):.2f} s " if len(starts) == 2 else ""
+    line = (f"verdict: {head}; coupled {since}{share:.1%} of ticks, max settled |e| {e_text}, {contact}, "
+            f"{holds} hold(s)")  # fmt: skip
     return ok, line
 
 

@@ -101,13 +101,19 @@ def test_pulse_set_point_errors_and_verdict():
     sc = load_scenario("paper-law2")
     q = quality(tr, sc)
     ok, line = verdict(q)
-    assert ok and line.startswith("verdict: control worked; coupled 100.0% of ticks") and "0 hold(s)" in line
-    tr["mode_r"][20_000:20_500] = HOLDING  # a hold of 0.5 s, and half the run waiting
-    tr["mode_l"][:15_000] = 0.0
+    assert ok and line.startswith("verdict: control worked; coupled from 0.00 s 100.0% of ticks") and "0 hold(s)" in line
+    tr["mode_l"][:1000] = tr["mode_r"][:1000] = 0.0  # waiting for 1 s: not counted against the share
+    tr["mode_r"][20_000:20_500] = HOLDING  # a hold of 0.5 s
     q = quality(tr, sc)
-    assert q["holds_r"] == 1 and q["coupled_share_l"] == pytest.approx(0.5)
+    assert q["coupled_from_s_l"] == 1.0 and q["coupled_share_r"] == pytest.approx(1 - 500 / 29_000) and q["holds_r"] == 1
+    assert verdict(q)[0] and "coupled from 1.00 s 98.3% of ticks" in verdict(q)[1]
+    tr["mode_l"][15_000:30_000] = HOLDING  # the local side holds for the second half
+    q = quality(tr, sc)
+    assert q["holds_l"] == 1 and q["coupled_share_l"] == pytest.approx(14_000 / 29_000)
     ok, line = verdict(q)
-    assert not ok and "coupled only 50%" in line and "1 hold(s)" in line
+    assert not ok and "control did not work: coupled only 48%" in line and "2 hold(s)" in line
+    ok, line = verdict(quality(synthetic(3000), sc))  # 3 s: nothing settled to judge
+    assert not ok and line.startswith("verdict: not judged (no settled window")
 
 
 def _exact_pdd(k_p: float, *, wall: bool) -> dict[str, np.ndarray]:
