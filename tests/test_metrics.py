@@ -193,7 +193,7 @@ def test_quality_of_the_paper_scenarios(paper_runs):
     assert q["paper-law1"]["settled_max_abs_e_rad"] < 1e-4 and q["paper-law2"]["settled_max_abs_e_rad"] < 4.7e-3
     # in contact Law 2 tracks position ~4x better than PD+d (0.11 vs 0.42 rad)...
     assert 3 * q["paper-law2"]["contact_position_error"]["mean_rad"] < q["paper-pdd"]["contact_position_error"]["mean_rad"]
-    # ...and its master feels far more viscous in free space (680 vs 74 N m s/rad)
+    # ...and its master feels far more viscous in free space (680 vs 73 N m s/rad)
     assert q["paper-law2"]["free_space_damping_Nms_per_rad"] > 5 * q["paper-pdd"]["free_space_damping_Nms_per_rad"]
     # the pulse reaches the operator under both laws that get it; Law 1's scenario has none
     assert q["paper-law1"]["pulse_felt"] == []
