@@ -101,7 +101,9 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
         s = memory_pair[side]
         assert s["exit_code"] == 0 and s["exit_reason"] == "duration" and s["failures"] == [], s
         assert s["coupling"]["mode"] == "coupled", s["coupling"]
-        assert s["link"]["received"] > 1500 and s["link"]["rejected"] == 0
+        peer = memory_pair["remote" if side == "local" else "local"]
+        sent = peer["egress"]["released"]  # the peer published these (fewer when this VM stalls)
+        assert sent > 500 and s["link"]["received"] >= sent - 5 and s["link"]["rejected"] == 0, (sent, s["link"])
         assert s["clock_offset_us"]["samples"] > 10 and abs(s["clock_offset_us"]["estimate"]) < 2000.0
         trace = load_trace(out / f"{side}.npz")
         assert len(trace["t"]) == s["ticks"] and np.all(np.diff(trace["t_scenario"]) > 0)  # every tick run
