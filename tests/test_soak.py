@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from mdtables import table_problems, tables
 
 from shared.config import ConfigError
 from shared.scenario import load_scenario
@@ -260,7 +261,13 @@ def test_short_soak_writes_a_complete_report(short_soak):
     assert report["passed"] == (not report["failures"])
     for name in ("report.md", "latency.png", "loss.png", "coordination.png", "memory.png", "resources.csv"):
         assert (out / name).exists(), name
-    assert ("PASSED" if report["passed"] else "FAILED") in (out / "report.md").read_text()
+    markdown = (out / "report.md").read_text()
+    assert ("PASSED" if report["passed"] else "FAILED") in markdown
+    # the generated report renders as written: every table row keeps its header's cells (max |e|, |e_l|, ...)
+    assert len(tables(markdown)) == 2 and table_problems(markdown) == []
+    # the console names every file the soak wrote
+    for name in ("report.json", "report.md", "resources.csv", "probe.json", "local.npz", "remote.npz"):
+        assert name in proc.stdout, name
 
 
 @pytest.mark.soak

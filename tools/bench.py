@@ -40,7 +40,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tools.demo import fmt_number
+from tools.tables import fmt_number, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
@@ -362,82 +362,82 @@ def machine() -> dict[str, Any]:
     }
 
 
-def micro_rows(results: dict[str, Any]) -> list[str]:
-    rows = ["| benchmark | median (us) | p99 (us) | p99 over runs (us) | runs x samples |", "|---|---:|---:|---:|---:|"]
+def micro_table(results: dict[str, Any]) -> str:
+    rows: list[list[str]] = []
     for group in ("laws", "stations", "world", "wire"):
         for name, r in (results.get(group) or {}).items():
             if not isinstance(r, dict) or "median" not in r:
                 continue
             lo, hi = r["p99_range"]
-            rows.append(f"| {name} | {r['median']:.2f} | {r['p99']:.2f} | {lo:.2f}-{hi:.2f} | "
-                        f"{r['runs']} x {r['samples_per_run']} |")
-    return rows
+            rows.append([name, f"{r['median']:.2f}", f"{r['p99']:.2f}", f"{lo:.2f}-{hi:.2f}",
+                         f"{r['runs']} x {r['samples_per_run']}"])
+    return markdown_table(["benchmark", "median (us)", "p99 (us)", "p99 over runs (us)", "runs x samples"], rows)
 
 
-def macro_rows(results: dict[str, Any]) -> list[str]:
-    rows = ["| benchmark | median | tail | note |", "|---|---:|---:|---|"]
+def macro_table(results: dict[str, Any]) -> str:
+    rows: list[list[str]] = []
     sim = results.get("sim") or {}
     if "error" in sim:
-        rows.append(f"| teleop-sim paper-law2, real-time factor | - | - | {sim['error']} |")
+        rows.append(["teleop-sim paper-law2, real-time factor", "-", "-", sim["error"]])
     elif sim:
         verdict = "meets" if sim["rtf_median"] >= sim["goal"] else "below"
-        rows.append(
-            f"| teleop-sim paper-law2 (35 s), real-time factor incl. process start | {sim['rtf_median']:.1f}x | "
-            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']}) | {verdict} the goal of >= {sim['goal']:g}x; "
-            f"stepping alone (in-process) {fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall "
-            f"{', '.join(f'{w:.2f}' for w in sim['wall_s'])} s |"
-        )
+        rows.append([
+            "teleop-sim paper-law2 (35 s), real-time factor incl. process start", f"{sim['rtf_median']:.1f}x",
+            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']})",
+            f"{verdict} the goal of >= {sim['goal']:g}x; stepping alone (in-process) "
+            f"{fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall {', '.join(f'{w:.2f}' for w in sim['wall_s'])} s",
+        ])
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
-        rows.append(f"| telemetry overhead (rerun sink) | - | - | {tel.get('skipped') or tel.get('error')} |")
+        rows.append(["telemetry overhead (rerun sink)", "-", "-", str(tel.get("skipped") or tel.get("error"))])
     elif "step_us" in tel:
         s, la = tel["step_us"], tel["late_us"]
         for mode in (m for m in s if m != "off"):
-            rows.append(
-                f"| telemetry sink `{mode}`: local step + sink.append vs off (us) | {s[mode]['p50']:.1f} vs "
-                f"{s['off']['p50']:.1f} | {s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99) | tick lateness p99 "
-                f"{la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below) |"
-            )
+            rows.append([
+                f"telemetry sink `{mode}`: local step + sink.append vs off (us)",
+                f"{s[mode]['p50']:.1f} vs {s['off']['p50']:.1f}", f"{s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99)",
+                f"tick lateness p99 {la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below)",
+            ])
     elif tel:
-        rows.append("| telemetry overhead (rerun sink) | - | - | see the output below |")
+        rows.append(["telemetry overhead (rerun sink)", "-", "-", "see the output below"])
     tr = results.get("transport") or {}
     if "error" in tr:
-        rows.append(f"| loopback round trip, udp vs zenoh | - | - | {tr['error']} |")
+        rows.append(["loopback round trip, udp vs zenoh", "-", "-", tr["error"]])
     variants = tr.get("variants") or {}
     udp = (variants.get("udp") or {}).get("rtt_us") or {}
     for name, v in variants.items():
         r = v["rtt_us"]
         ratio = (tr.get("ratio_to_udp") or {}).get(name)
         note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
-        rows.append(f"| loopback round trip at 1 kHz, {name} (us) | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} (p99) | "
-                    f"{note}; {v['sent']} sent, {v['lost']} lost |")
+        rows.append([f"loopback round trip at 1 kHz, {name} (us)", fmt_number(r["p50"]), f"{fmt_number(r['p99'])} (p99)",
+                     f"{note}; {v['sent']} sent, {v['lost']} lost"])
     if variants and not udp:
-        rows.append("| loopback round trip, udp | - | - | the UDP variant failed |")
+        rows.append(["loopback round trip, udp", "-", "-", "the UDP variant failed"])
     for err in tr.get("errors") or []:
-        rows.append(f"| transport variant failed | - | - | {err} |")
+        rows.append(["transport variant failed", "-", "-", str(err)])
     demo = results.get("demo") or {}
     if "error" in demo:
-        rows.append(f"| teleop-demo beside an idle probe | - | - | {demo['error']} |")
+        rows.append(["teleop-demo beside an idle probe", "-", "-", demo["error"]])
     elif demo:
         probe = demo.get("probe") or {}
         pl = probe.get("lateness_us") or {}
         ratio = demo.get("lateness_p99_ratio_to_probe")
-        rows.append(
-            f"| teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99 | "
-            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us | ratio {fmt_number(ratio, 2)} | "
-            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us |"
-        )
-        rows.append(f"| teleop-demo: missed ticks, worse station vs probe | {fmt_number(demo.get('missed_ticks'))} | "
-                    f"{fmt_number(demo.get('probe_missed_ticks'))} (probe) | of ~{int(demo['duration_s'] * 1000)} ticks |")
+        rows.append([
+            f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99",
+            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us", f"ratio {fmt_number(ratio, 2)}",
+            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us",
+        ])
+        rows.append(["teleop-demo: missed ticks, worse station vs probe", fmt_number(demo.get("missed_ticks")),
+                     f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)", f"of ~{int(demo['duration_s'] * 1000)} ticks"])
         for side, peer in (("local", "remote"), ("remote", "local")):
             s = (demo.get("stations") or {}).get(side) or {}
             tl = s.get("transport_latency_us") or {}
             if tl:
-                rows.append(f"| teleop-demo: transport latency {peer} -> {side} (us) | {fmt_number(tl.get('p50'), 0)} | "
-                            f"{fmt_number(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
+                rows.append([f"teleop-demo: transport latency {peer} -> {side} (us)", fmt_number(tl.get("p50"), 0),
+                             f"{fmt_number(tl.get('p99'), 0)} (p99)", "arrival - release, clock-offset corrected"])
         if demo.get("exit_code"):
-            rows.append(f"| teleop-demo exit code | {demo['exit_code']} | - | a daemon failed |")
-    return rows
+            rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
+    return markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl")
 
 
 def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None,
@@ -463,11 +463,11 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
         "",
         "## Micro",
         "",
-        *micro_rows(results),
+        micro_table(results),
         "",
         "## Macro",
         "",
-        *macro_rows(results),
+        macro_table(results),
         "",
     ]
     tel = results.get("telemetry") or {}
@@ -482,14 +482,11 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
             "zenoh = the project's Transport with the default runtime (as the daemons run it); zenoh-lowlat = with "
             "the merged runtime (ZENOH_RUNTIME).",
             "",
-            "| variant | n | lost | p50 | p99 | p99.9 | max (us) |",
-            "|---|---:|---:|---:|---:|---:|---:|",
+            markdown_table(["variant", "n", "lost", "p50", "p99", "p99.9", "max (us)"],
+                           [[name, v["rtt_us"]["n"], v["lost"], *(fmt_number(v["rtt_us"][k]) for k in ("p50", "p99", "p999", "max"))]
+                            for name, v in tr["variants"].items()]),
+            "",
         ]
-        for name, v in tr["variants"].items():
-            r = v["rtt_us"]
-            lines.append(f"| {name} | {r['n']} | {v['lost']} | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} | {fmt_number(r['p999'])} | "
-                         f"{fmt_number(r['max'])} |")
-        lines.append("")
     lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
               "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
               "`python -m tools.bench --soak-report out/soak-600/report.json`.", ""]

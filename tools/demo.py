@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tools.tables import fmt_number, text_table
+
 SUMMARY_KEYS = (
     "ticks",
     "rate_hz",
@@ -114,15 +116,6 @@ def collect_summary(out: Path) -> dict[str, Any]:
     return summary
 
 
-def fmt_number(value: Any, digits: int = 1) -> str:
-    """A table cell: ``-`` for None, floats with ``digits`` decimals, the rest as str."""
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
 def format_table(summary: dict[str, Any]) -> str:
     rows = [
         ("ticks", lambda s: fmt_number(s["ticks"])),
@@ -135,17 +128,17 @@ def format_table(summary: dict[str, Any]) -> str:
         ("emulated delay error p99 (us)", lambda s: fmt_number(s["emulated_delay_error_us"]["p99"], 0)),
         ("clock offset (us, peer - own)", lambda s: f"{fmt_number(s['clock_offset_us']['estimate'], 0)} +- {fmt_number(s['clock_offset_us']['uncertainty'], 0)}"),
     ]  # fmt: skip
-    lines = [f"{'':38} {'local':>24} {'remote':>24}"]
+    table = []
     for label, get in rows:
-        cells = []
+        cells = [label]
         for side in ("local", "remote"):
             s = summary.get(side, {})
             try:
                 cells.append(get(s))
             except (KeyError, TypeError):
                 cells.append("-")
-        lines.append(f"{label:38} {cells[0]:>24} {cells[1]:>24}")
-    return "\n".join(lines)
+        table.append(cells)
+    return text_table(["", "local", "remote"], table)
 
 
 def build_parser() -> argparse.ArgumentParser:

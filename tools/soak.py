@@ -55,6 +55,7 @@ import numpy as np
 from shared.config import ConfigError, check_keys, get_float, get_table
 from shared.scenario import SCENARIO_DIR, load_scenario
 from tools.demo import collect_summary, format_table, placement_for, start_pair, stop_process
+from tools.tables import file_listing, markdown_table, text_table
 
 SIDES = ("local", "remote")
 PEER = {"local": "remote", "remote": "local"}
@@ -874,18 +875,16 @@ def figures_table(report: Mapping[str, Any]) -> str:
                 f"{c['rms']:.4f} / {c['max']:.4f}, {_f((c.get('coupled_fraction') or 0) * 100, 1)}%, "
                 f"{c.get('holds')} hold(s)") if s is st.get(side) else "",
                 "", ""))  # fmt: skip
-    lines = ["| figure | local | remote | combined (worse) | idle probe |", "|---|---|---|---|---|"]
-    for label, fn, combined, pr in rows:
-        lines.append(f"| {label} | {cell('local', fn)} | {cell('remote', fn)} | {combined} | {pr} |")
-    return "\n".join(lines)
+    return markdown_table(["figure", "local", "remote", "combined (worse)", "idle probe"],
+                          [[label, cell("local", fn), cell("remote", fn), combined, pr] for label, fn, combined, pr in rows],
+                          align="lrrrr")  # fmt: skip
 
 
 def checks_table(report: Mapping[str, Any]) -> str:
-    lines = ["| check | result | note |", "|---|---|---|"]
-    for c in report.get("checks", []):
-        mark = {"pass": "pass", "fail": "**FAIL**", "skipped": "not judged"}[c["status"]]
-        lines.append(f"| {c['name']} | {mark} | {c['note']} |")
-    return "\n".join(lines)
+    """The checks as a markdown table (cells escaped: notes such as ``max |e| ...`` stay one cell)."""
+    marks = {"pass": "pass", "fail": "**FAIL**", "skipped": "not judged"}
+    return markdown_table(["check", "result", "note"],
+                          [[c["name"], marks[c["status"]], c["note"]] for c in report.get("checks", [])], align="lll")
 
 
 def report_markdown(report: Mapping[str, Any]) -> str:
@@ -1159,22 +1158,26 @@ def report_from(directory: Path, thresholds: str | None) -> int:
     report = assemble(args, th, conf, directory, run["exit_codes"], resources, decimation=run["decimation"],
                       interrupted=run["interrupted"], started=run["started"], wall_s=run["wall_s"],
                       commit=run.get("commit"), loadavg_end=run.get("loadavg_end"))
-    return finish(args, directory, report, run["interrupted"])
+    return finish(args, directory, report, run["interrupted"], rebuilt=True)
 
 
-def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool) -> int:
-    """Print the summary table and the verdict; the exit status."""
+def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool, *, rebuilt: bool = False) -> int:
+    """Print the summary table, the verdict and the files written (``rebuilt``: only the report's); the exit status."""
     profile = args.profile
     print(format_table(collect_summary(out)))
     probe = report.get("probe") or {}
     pl = probe.get("lateness_us") or {}
     print(f"idle probe: lateness p50 / p99 / max {_f(pl.get('p50'))} / {_f(pl.get('p99'))} / {_f(pl.get('max'))} us, "
           f"missed {probe.get('missed_ticks')}")
-    for c in report["checks"]:
-        print(f"  [{c['status']:>7}] {c['name']}: {c['note']}")
+    print(text_table(["check", "result", "note"], [[c["name"], c["status"], c["note"]] for c in report["checks"]],
+                     align="lll", indent="  "))
     verdict = "PASSED" if report["passed"] else f"FAILED ({len(report['failures'])} check(s))"
-    print(f"teleop-soak: {profile} for {args.duration:g} s {verdict}; wrote {out}/report.json, report.md, "
-          + ", ".join(report.get("plots", [])))
+    names = ["report.json", "report.md", *report.get("plots", [])]
+    if not rebuilt:  # a run also leaves the probe's, the sampler's and the daemons' files
+        names += ["resources.csv", "run.json", "probe.json", "probe.npz", "probe.log"] + [
+            f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log")]
+    print(f"teleop-soak: {profile} for {args.duration:g} s {verdict}; wrote {file_listing(out, names)}")
+    print(f"teleop-soak: read {out}/report.md first (its Checks table says what held)")
     if interrupted:
         print("teleop-soak: interrupted; the report covers what ran", file=sys.stderr)
         return 130
