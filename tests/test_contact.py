@@ -175,18 +175,17 @@ def test_model_physics_runs_without_contact(tmp_path):
 
 
 def test_contact_figure(runs, tmp_path):
-    """contact.png shows the force: a real figure, and heavier than the flat no-wall one.
+    """contact.png shows the force: a real figure with the wall, left out without contact.
 
-    Law 2 only (each call draws all five figures, ~2 s): its contact is the shortest.
+    Law 2 only (each call draws all the figures, ~2 s): its contact is the shortest.
     """
     flat = plot_trace(runs.free("paper-law2"), tmp_path / "free")
-    flat_png = tmp_path / "free" / "contact.png"
-    assert flat_png in flat
+    assert "contact.png" not in {f.name for f in flat} and not (tmp_path / "free" / "contact.png").exists()
+    assert "joints.png" in {f.name for f in flat}
     files = plot_trace(runs.wall("paper-law2"), tmp_path / "wall")
     png = tmp_path / "wall" / "contact.png"
     assert png in files
-    size = png.stat().st_size
-    assert size > 10_000 and size > flat_png.stat().st_size, size
+    assert png.stat().st_size > 10_000
 
 
 def test_scenario_files_mark_choices():

@@ -53,8 +53,10 @@ def test_same_seed_identical_trace():
         np.testing.assert_array_equal(a[key], b[key])
 
 
-def test_cli_writes_trace_meta_and_figures(tmp_path):
+def test_cli_writes_trace_meta_and_figures(tmp_path, capsys):
     assert main(["--scenario", "paper-law2", "--out", str(tmp_path), "--duration", "1.0"]) == 0
+    wrote = capsys.readouterr().out.strip().splitlines()[-1]
+    assert wrote.endswith("trace.npz, meta.json, joints.png, errors.png, torques.png, delays.png"), wrote
     meta = json.loads((tmp_path / "meta.json").read_text())
     assert meta["remote_physics"] == "pymunk" and meta["seed"] == 1 and meta["realtime_factor"] > 0
     trace = np.load(tmp_path / "trace.npz")
@@ -64,8 +66,9 @@ def test_cli_writes_trace_meta_and_figures(tmp_path):
         assert trace[key].shape == (n, 2), key
     for key in ("delay_l", "delay_r"):
         assert trace[key].shape == (n,)
-    for png in ("joints.png", "errors.png", "torques.png", "delays.png", "contact.png"):
+    for png in ("joints.png", "errors.png", "torques.png", "delays.png"):
         assert (tmp_path / png).stat().st_size > 10_000
+    assert not (tmp_path / "contact.png").exists()  # the arm meets the wall at ~10.5 s: no contact in 1 s
 
 
 def test_cli_bad_scenario_exit_code(tmp_path, capsys):

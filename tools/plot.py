@@ -2,13 +2,27 @@
 
 ``teleop-plot TRACE_OR_DIR`` accepts a ``trace.npz`` of ``teleop-sim``, or a directory of
 ``teleop-demo`` / ``teleop-soak`` holding ``local.npz`` and ``remote.npz`` (or their chunk
-directories from a station that was killed), and writes the figures beside it.
+directories from a station that was killed), and writes the figures beside it;
+:func:`plot_run` does the same as a function (``teleop-demo`` calls it at its end).
+
+The figures: ``joints.png`` (q1, q2 of master and remote arm), ``errors.png`` (e1, e2 of both
+stations), ``torques.png`` (control, operator and environment torques), ``delays.png`` (the
+emulated delay of the peer sample each station uses) and ``contact.png`` (contact force on the
+remote end effector). A figure with nothing to show is left out (``delays.png`` under Law 1,
+whose channel has no delay; ``contact.png`` when the arm never touched the wall), and so is a
+series that is zero throughout. Legends sit outside the axes, below them. A panel where a
+few samples (an impact on the wall) reach far beyond the rest is clipped to the bulk of the
+data, and each clipped peak is marked at the edge with its value and time. Titles carry the
+scenario's name and law, from the run's ``meta.json`` / ``summary.json`` / ``report.json``.
+Time is the scenario's time (s), so 10 s is the contact set-point in every run.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Mapping
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -16,69 +30,170 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from shared.trace import load_trace  # noqa: E402
 
-
-def _pairs(ax_row, t, series: list[tuple[str, np.ndarray]], ylabel: str) -> None:
-    for j, ax in enumerate(ax_row):
-        for label, value in series:
-            if value is not None and value.ndim == 2:
-                ax.plot(t, value[:, j], label=label, lw=1)
-        ax.set_ylabel(f"{ylabel} joint {j + 1}")
-        ax.grid(alpha=0.3)
-    ax_row[0].legend(loc="upper right", fontsize=8)
+DPI = 110
+#: Quantiles of a panel's samples that bound its axis when clipping (the bulk of the data).
+BULK_QUANTILES = (0.005, 0.995)
+#: Clip when a sample lies further than this many bulk spans beyond the bulk.
+CLIP_BEYOND_SPANS = 1.0
 
 
-def _single_axis(path: Path, t: np.ndarray, series: list[tuple[str, np.ndarray]], ylabel: str, title: str) -> Path:
-    """One time-series figure on a single axis, written to ``path``."""
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    for label, value in series:
-        ax.plot(t, value, label=label, lw=1)
-    ax.set_xlabel("time (s)")
+@dataclass(frozen=True)
+class Series:
+    """One plotted quantity: trace key, legend label, values ((N,) or (N, 2) for per-joint)."""
+
+    key: str
+    label: str
+    values: np.ndarray
+
+
+def time_axis(trace: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Scenario time (s): ``t_scenario`` of a daemon trace, else ``t`` from its first row."""
+    if "t_scenario" in trace:
+        return np.asarray(trace["t_scenario"])
+    t = np.asarray(trace["t"])
+    return t - t[0] if len(t) else t
+
+
+def has_signal(values: np.ndarray | None) -> bool:
+    """Whether a series has a finite, non-zero sample (an all-zero or all-NaN one shows nothing)."""
+    if values is None or len(values) == 0:
+        return False
+    v = np.asarray(values, dtype=float)
+    finite = np.isfinite(v)
+    return bool(finite.any() and np.any(v[finite] != 0.0))
+
+
+def bulk_limits(columns: Sequence[np.ndarray]) -> tuple[float, float] | None:
+    """y-limits that leave out a few far-out samples, or None when the full range reads well.
+
+    The bulk is the ``BULK_QUANTILES`` range of all samples of the panel; a sample further than
+    ``CLIP_BEYOND_SPANS`` bulk spans beyond it is far out. With far-out samples the limits hold
+    every other sample, padded by 5 % of their range; without, None (matplotlib's own limits).
+    """
+    finite = [c[np.isfinite(c)] for c in columns]
+    values = np.concatenate(finite) if finite else np.zeros(0)
+    if len(values) < 10:
+        return None
+    lo, hi = np.quantile(values, BULK_QUANTILES)
+    span = float(hi - lo) or max(abs(float(lo)), abs(float(hi)), 1e-9)
+    near = values[(values >= lo - CLIP_BEYOND_SPANS * span) & (values <= hi + CLIP_BEYOND_SPANS * span)]
+    if len(near) == len(values):
+        return None
+    pad = 0.05 * float(near.max() - near.min() or span)
+    return float(near.min() - pad), float(near.max() + pad)
+
+
+def _annotate_clipped(ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str]],
+                      limits: tuple[float, float], unit: str) -> None:
+    """Mark each series' farthest sample beyond ``limits`` at the axis edge, with its value and time."""
+    lo, hi = limits
+    stacked = {"top": 0, "bottom": 0}
+    for name, y, color in named:
+        for edge, beyond in (("bottom", lo - y), ("top", y - hi)):
+            beyond = np.where(np.isfinite(beyond), beyond, -np.inf)
+            i = int(np.argmax(beyond))
+            if beyond[i] <= 0:
+                continue
+            y_edge = lo if edge == "bottom" else hi
+            ax.plot([t[i]], [y_edge], "v" if edge == "bottom" else "^", color=color, ms=8, clip_on=False, zorder=5)
+            offset = 12 + 14 * stacked[edge]
+            stacked[edge] += 1
+            ax.annotate(
+                f"{name} peak {y[i]:.0f} {unit} at {t[i]:.2f} s (off scale)",
+                xy=(t[i], y_edge), xytext=(8, offset if edge == "bottom" else -offset), textcoords="offset points",
+                va="bottom" if edge == "bottom" else "top", fontsize=8, color=color,
+                bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": color, "alpha": 0.85},
+            )  # fmt: skip
+
+
+def _panel(ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str, str]], ylabel: str, unit: str) -> None:
+    """Plot ``(short name, values, color, legend label)`` on ``ax``; clip and annotate far-out peaks."""
+    for _, y, color, label in named:
+        ax.plot(t, y, label=label, lw=1, color=color)
+    limits = bulk_limits([y for _, y, _, _ in named])
+    if limits is not None:
+        ax.set_ylim(*limits)
+        _annotate_clipped(ax, t, [(n, y, c) for n, y, c, _ in named], limits, unit)
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
+
+
+def _figure(rows: int, height: float) -> tuple[Figure, list[Axes]]:
+    fig, axes = plt.subplots(rows, 1, sharex=True, figsize=(10, height), layout="constrained", squeeze=False)
+    return fig, list(axes[:, 0])
+
+
+def _finish(fig: Figure, axes: Sequence[Axes], title: str) -> None:
+    axes[-1].set_xlabel("time (s)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 4), fontsize=8, frameon=False)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+
+
+# (file, what it shows, joint symbol, unit, [(trace key, legend label)])
+JOINT_FIGURES = (
+    ("joints.png", "joint angles", "q", "rad", [("q_l", "q_l master (local)"), ("q_r", "q_r remote arm")]),
+    ("errors.png", "coordination errors", "e", "rad", [("e_l", "e_l local station"), ("e_r", "e_r remote station")]),
+    ("torques.png", "torques", "\N{GREEK SMALL LETTER TAU}", "N m", [
+        ("tau_l", "tau_l local control"), ("tau_r", "tau_r remote control"),
+        ("tau_h", "tau_h operator on the master"), ("tau_e", "tau_e environment (wall) on the remote"),
+    ]),
+)  # fmt: skip
+
+
+def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[tuple[str, Figure]]:
+    """The figures of a merged trace as (file name, open figure); the caller saves and closes them."""
+    t = time_axis(trace)
+    prefix = f"{title}: " if title else ""
+    out: list[tuple[str, Figure]] = []
+    for name, what, symbol, unit, keys in JOINT_FIGURES:
+        series = [Series(k, label, np.asarray(trace[k])) for k, label in keys if k in trace and has_signal(trace[k])]
+        series = [s for s in series if s.values.ndim == 2]
+        if not series:
+            continue
+        fig, axes = _figure(2, 5.5)
+        for j, ax in enumerate(axes):
+            named = [(f"{s.key}{j + 1}", s.values[:, j], f"C{i}", s.label) for i, s in enumerate(series)]
+            _panel(ax, t, named, f"{symbol}{j + 1} ({unit})", unit)
+        _finish(fig, axes, prefix + what)
+        out.append((name, fig))
+    delays = [Series(k, label, np.asarray(trace[k])) for k, label in (
+        ("delay_l", "delay_l: remote sample used by the local station"),
+        ("delay_r", "delay_r: local sample used by the remote station"),
+    ) if k in trace and has_signal(trace[k])]  # fmt: skip
+    if delays:
+        fig, axes = _figure(1, 3.5)
+        _panel(axes[0], t, [(s.key, s.values, f"C{i}", s.label) for i, s in enumerate(delays)], "emulated delay (s)", "s")
+        _finish(fig, axes, prefix + "delay of the peer sample in use")
+        out.append(("delays.png", fig))
+    if "f_contact" in trace and has_signal(trace["f_contact"]):
+        f = np.asarray(trace["f_contact"])
+        fig, axes = _figure(1, 3.5)
+        _panel(axes[0], t, [("F_x", f[:, 0], "C0", "F_x"), ("F_y", f[:, 1], "C1", "F_y")], "contact force (N)", "N")
+        _finish(fig, axes, prefix + "contact force on the remote end effector (world frame)")
+        out.append(("contact.png", fig))
+    return out
 
 
 def plot_trace(trace: Mapping[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
-    """Write joints.png, errors.png, torques.png, delays.png, contact.png into ``out``."""
+    """Write the figures of :func:`build_figures` into ``out``; returns their paths.
+
+    Figures left out this time are also removed from ``out``, so no stale PNG of an earlier run
+    sits beside the new ones.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    t = trace["t"] - trace["t"][0] if len(trace["t"]) else trace["t"]
-    g = trace.get
     files = []
-    figures = [
-        ("joints.png", "joint angle (rad)", [("q_l", g("q_l")), ("q_r", g("q_r"))]),
-        ("errors.png", "coordination error (rad)", [("e_l", g("e_l")), ("e_r", g("e_r"))]),
-        (
-            "torques.png",
-            "torque (N m)",
-            [("tau_l", g("tau_l")), ("tau_r", g("tau_r")), ("tau_h", g("tau_h")), ("tau_e", g("tau_e"))],
-        ),
-    ]
-    for name, ylabel, series in figures:
-        fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 5.5))
-        _pairs(axes, t, [(label, v) for label, v in series if v is not None], ylabel)
-        axes[-1].set_xlabel("time (s)")
-        fig.suptitle(f"{title}: {ylabel}")
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=110)
+    for name, fig in build_figures(trace, title=title):
+        fig.savefig(out / name, dpi=DPI)
         plt.close(fig)
         files.append(out / name)
-    delays = [(label, trace[key]) for key, label in (
-        ("delay_l", "delay of the remote sample used by the local side"),
-        ("delay_r", "delay of the local sample used by the remote side"),
-    ) if key in trace]  # fmt: skip
-    files.append(_single_axis(out / "delays.png", t, delays, "emulated delay (s)", f"{title}: delays"))
-    if "f_contact" in trace:
-        f = trace["f_contact"]
-        files.append(_single_axis(out / "contact.png", t, [("F_x", f[:, 0]), ("F_y", f[:, 1])],
-                                  "contact force on the end effector (N)", f"{title}: contact force (world frame)"))  # fmt: skip
+    for name in {"joints.png", "errors.png", "torques.png", "delays.png", "contact.png"} - {f.name for f in files}:
+        (out / name).unlink(missing_ok=True)
     return files
 
 
@@ -95,14 +210,42 @@ def load_any(path: Path) -> dict[str, np.ndarray]:
     return load_trace(path)
 
 
+def run_title(path: Path) -> str:
+    """``NAME (LAW)`` of the scenario a run used (its meta.json / summary.json / report.json),
+    else the file's or directory's name."""
+    from shared.config import ConfigError
+    from shared.scenario import load_scenario
+    from tools.replay import scenario_name
+
+    name, source = scenario_name(path, None)
+    if source == "default":
+        return path.stem if path.is_file() else path.resolve().name
+    try:
+        scenario = load_scenario(name)
+    except ConfigError:
+        return Path(name).stem
+    return f"{scenario.name} ({scenario.law})"
+
+
+def plot_run(path: Path, out: Path | None = None) -> list[Path]:
+    """The figures of a run (a trace file or a sim / demo / soak directory), titled with its
+    scenario, written to ``out`` (default: beside the trace); returns their paths."""
+    trace = load_any(path)
+    target = out or (path if path.is_dir() else path.parent)
+    return plot_trace(trace, target, title=run_title(path))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teleop-plot", description=__doc__.splitlines()[0])
     parser.add_argument("trace", type=Path, help="trace.npz, or a directory of local.npz + remote.npz")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: beside the trace)")
     args = parser.parse_args(argv)
-    trace = load_any(args.trace)
-    out = args.out or (args.trace if args.trace.is_dir() else args.trace.parent)
-    for f in plot_trace(trace, out, title=args.trace.name):
+    try:
+        files = plot_run(args.trace, args.out)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"teleop-plot: {args.trace}: cannot read a trace ({exc})", file=sys.stderr)
+        return 2
+    for f in files:
         print(f)
     return 0
 

@@ -10,7 +10,8 @@ default (not ``recording.rrd``, which a demo's live telemetry may have written).
 ``--viewer spawn`` or ``connect=URL`` it is also streamed to a viewer.
 
 The scenario (arm geometry, wall) comes from ``--scenario``, else from the run's
-``meta.json`` (teleop-sim) or ``summary.json`` (teleop-demo), else ``paper-law2``.
+``meta.json`` (teleop-sim), ``summary.json`` (teleop-demo) or ``report.json`` (teleop-soak),
+else ``paper-law2``.
 """
 
 from __future__ import annotations
@@ -62,11 +63,13 @@ def scenario_name(path: Path, explicit: str | None) -> tuple[str, str]:
     if explicit:
         return explicit, "--scenario"
     directory = path if path.is_dir() else path.parent
-    for name in ("meta.json", "summary.json"):
+    for name in ("meta.json", "summary.json", "report.json"):
         try:
             doc: Any = json.loads((directory / name).read_text())
         except (OSError, ValueError):
             continue
+        if name == "report.json" and isinstance(doc, dict):  # teleop-soak: the profile's scenario file
+            doc = doc.get("meta")
         for key in ("scenario_path", "scenario"):
             value = doc.get(key) if isinstance(doc, dict) else None
             if isinstance(value, str) and value:

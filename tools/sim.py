@@ -163,6 +163,7 @@ def compare(out: Path) -> dict[str, Any]:
         ]
         print(f"{name:14} {cells[0]:>18} {cells[1]:>15} {cells[2]:>16} {cells[3]:>16} {row['contact_time_above_1N_s']:>16.2f}")
     print("(|dq| = |q_l - q_r|, rad; PD+d needs no model but coordinates more loosely under load and in contact)")
+    print(f"wrote {out / 'compare.json'} (every figure of the three runs)")
     return rows
 
 
@@ -200,12 +201,13 @@ def main(argv: list[str] | None = None) -> int:
         "summary": summary,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    figures = []
     if not args.no_plots:
         from tools.plot import plot_trace
 
-        plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
+        figures = plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
     print_summary(scenario.name, summary, factor)
-    print(f"  wrote {out}/trace.npz, meta.json" + ("" if args.no_plots else " and PNG figures"))
+    print(f"  wrote {out}/trace.npz, meta.json" + "".join(f", {f.name}" for f in figures))
     return 0
 
 

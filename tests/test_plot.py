@@ -1,0 +1,111 @@
+"""teleop-plot's figures: written where asked, titled with the scenario, legends clear of the data,
+far-out peaks clipped and annotated, empty figures left out.
+
+One short teleop-sim run (paper-law1, 12 s: through the impact on the wall at ~10.5 s, whose
+-550 N m spike in tau_e would squash the rest of torques.png) serves every test.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from matplotlib.transforms import Bbox
+
+from shared.scenario import SCENARIO_DIR
+from tools.plot import build_figures, bulk_limits, main, plot_run, run_title
+from tools.sim import main as sim_main
+
+SECONDS = 12.0
+
+
+@pytest.fixture(scope="module")
+def law1_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("law1")
+    assert sim_main(["--scenario", "paper-law1", "--duration", str(SECONDS), "--out", str(out), "--no-plots"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def figures(law1_run):
+    from tools.plot import load_any
+
+    figs = dict(build_figures(load_any(law1_run), title=run_title(law1_run)))
+    for fig in figs.values():
+        fig.canvas.draw()
+    yield figs
+    for fig in figs.values():
+        plt.close(fig)
+
+
+def test_pngs_are_written_beside_the_trace_and_stale_ones_removed(law1_run):
+    (law1_run / "delays.png").write_bytes(b"stale")  # as if from an earlier Law 2 run in the same directory
+    files = plot_run(law1_run)
+    assert [f.name for f in files] == ["joints.png", "errors.png", "torques.png", "contact.png"]
+    for f in files:
+        assert f.parent == law1_run and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 20_000
+    assert not (law1_run / "delays.png").exists()  # Law 1 has no delay: no flat-zero figure
+
+
+def test_legends_do_not_overlap_the_plotted_data(figures):
+    assert set(figures) == {"joints.png", "errors.png", "torques.png", "contact.png"}
+    for name, fig in figures.items():
+        renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+        legends = list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+        assert legends, name
+        for ax in fig.axes:
+            lines = [line for line in ax.get_lines() if len(line.get_xdata()) > 1]
+            assert lines, name
+            # the data as drawn: each line's extent, within the axes it is clipped to
+            drawn = [Bbox.intersection(line.get_window_extent(renderer), ax.bbox) for line in lines]
+            data = Bbox.union([b for b in drawn if b is not None])
+            for legend in legends:
+                box = legend.get_window_extent(renderer)
+                assert not box.overlaps(data), (name, ax.get_ylabel(), box, data)
+
+
+def test_labels_titles_and_the_clipped_impact_peak(figures):
+    joints = figures["joints.png"]
+    assert [ax.get_ylabel() for ax in joints.axes] == ["q1 (rad)", "q2 (rad)"]
+    assert [ax.get_ylabel() for ax in figures["errors.png"].axes] == ["e1 (rad)", "e2 (rad)"]
+    for fig in figures.values():
+        assert fig.get_suptitle().startswith("paper-law1 (law1): ")
+    torques = figures["torques.png"]
+    assert [ax.get_ylabel() for ax in torques.axes] == ["\N{GREEK SMALL LETTER TAU}1 (N m)", "\N{GREEK SMALL LETTER TAU}2 (N m)"]
+    top = torques.axes[0]
+    lo, hi = top.get_ylim()
+    tau_e = next(line for line in top.get_lines() if line.get_label().startswith("tau_e"))
+    peak = float(np.min(tau_e.get_ydata()))
+    assert peak < -400.0 and lo > -120.0  # the spike is clipped, the contact plateau (~-40 N m) stays readable
+    notes = [t.get_text() for t in top.texts]
+    assert any(n.startswith(f"tau_e1 peak {peak:.0f} N m at 10.") and "off scale" in n for n in notes), notes
+
+
+def test_bulk_limits_leave_a_well_spread_panel_alone():
+    t = np.linspace(0.0, 10.0, 1000)
+    assert bulk_limits([np.sin(t), np.cos(t)]) is None
+    spiky = np.sin(t)
+    spiky[500] = -50.0
+    lo, hi = bulk_limits([spiky])
+    assert -1.2 < lo < -1.0 and 1.0 < hi < 1.2
+
+
+def test_titles_name_the_scenario_of_a_demo_or_soak_directory(tmp_path):
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    (demo / "summary.json").write_text(json.dumps({"scenario": "paper-pdd"}))
+    assert run_title(demo) == "paper-pdd (pdd)"
+    soak = tmp_path / "soak"
+    soak.mkdir()
+    (soak / "report.json").write_text(json.dumps({"meta": {"scenario": str(SCENARIO_DIR / "soak-jitter-loss.toml")}}))
+    assert run_title(soak) == "soak-jitter-loss (law2)"
+    assert run_title(tmp_path / "plain") == "plain"
+
+
+def test_teleop_plot_on_a_directory_without_traces_is_one_clear_line(tmp_path, capsys):
+    assert main([str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop-plot: ") and "missing" in err[0]
