@@ -74,6 +74,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import struct
 import subprocess
@@ -180,6 +181,35 @@ def rerun_executable() -> str | None:
     return shutil.which("rerun")
 
 
+def rerun_command(*args: str | os.PathLike[str]) -> str:
+    """The rerun CLI with ``args`` as a shell command that works as printed from this directory.
+
+    This environment's ``rerun`` (relative to the working directory when below it, e.g.
+    ``.venv/bin/rerun``: a venv's bin is often not on PATH), else ``rerun`` on PATH, else
+    ``python -m rerun`` with this interpreter.
+    """
+    here = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
+    if here.exists():
+        rel = os.path.relpath(here)
+        exe = [rel if not rel.startswith("..") and os.sep in rel else str(here.absolute())]
+    elif shutil.which("rerun"):
+        exe = ["rerun"]
+    else:
+        exe = [sys.executable, "-m", "rerun"]
+    return shlex.join([*exe, *(os.fspath(a) for a in args)])
+
+
+def viewer_hints(path: str | os.PathLike[str]) -> list[str]:
+    """How to look at the recording ``path``: in the native viewer, or, on a machine without a
+    display, in a browser through the viewer's own web server (forward ports 9090 and 9876 over
+    ssh to view it from another machine)."""
+    return [
+        f"open it with: {rerun_command(path)}",
+        f"without a display: {rerun_command('--serve-web', path)}, then browse to the 'connect at' address it logs",
+        "  (http://127.0.0.1:9090/?url=...; from another machine: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 HOST)",
+    ]
+
+
 def _analytics_config_path() -> Path:
     base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
     return Path(base) / "rerun" / "analytics.json"
@@ -273,7 +303,7 @@ class ViewerSpec:
                 path = Path(out_dir) / f"{side}.rrd"
                 say(
                     f"teleop: --viewer spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
-                    f"saving the {side} recording to {path} instead (open it with `rerun {path}`, "
+                    f"saving the {side} recording to {path} instead (open it with `{rerun_command(path)}`, "
                     f"or use --viewer connect=URL with a viewer elsewhere)"
                 )
                 return ViewerSpec("save", path=path)

@@ -322,3 +322,23 @@ def test_inline_process_sink_and_its_backlog_limit(tmp_path):
     assert ok.dropped_rows == 0 and ok.flushes >= 30
     assert full.dropped_rows > 900
     assert summarize_recording(ok.path)["entities"]["/local/q/j1"].rows == 1000
+
+
+@pytest.mark.parametrize("where", ["project", "elsewhere"])
+def test_the_printed_rerun_command_runs_as_printed(where, tmp_path, monkeypatch):
+    """The next step teleop-replay / teleop-demo print runs from the directory they ran in
+    (the venv's bin is not on PATH here: `rerun` alone would not be found)."""
+    import shlex
+    import subprocess
+
+    from shared.telemetry import rerun_command, viewer_hints
+
+    cwd = Path(__file__).resolve().parents[1] if where == "project" else tmp_path
+    monkeypatch.chdir(cwd)
+    command = rerun_command("--version")
+    proc = subprocess.run(shlex.split(command), cwd=cwd, capture_output=True, text=True, timeout=60,
+                          env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)})  # fmt: skip
+    assert proc.returncode == 0 and "rerun" in proc.stdout, (command, proc.stderr)
+    hints = viewer_hints("out/demo/recording.rrd")
+    assert hints[0] == f"open it with: {rerun_command('out/demo/recording.rrd')}"
+    assert f"{rerun_command('--serve-web', 'out/demo/recording.rrd')}," in hints[1]

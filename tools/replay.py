@@ -32,6 +32,7 @@ from shared.telemetry import (
     record_trace,
     recording_id_for,
     summarize_recording,
+    viewer_hints,
 )
 from shared.trace import load_trace
 
@@ -126,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         f"recording id {recording_id_for(session)}): {local} local + {remote} remote entities, "
         f"station_time up to {span:.3f} s"
     )
-    print(f"  open it with: rerun {out}")
+    for hint in viewer_hints(out):
+        print(f"  {hint}")
     return 0
 
 
