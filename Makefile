@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-DURATION ?= 20
+DURATION ?= 35   # s: the whole paper scenario (contact from 10 s, release from the wall at 25 s)
 SCENARIO ?= paper-law2
 OUT ?= out/demo
 

@@ -16,7 +16,7 @@ import pytest
 from matplotlib.transforms import Bbox
 
 from shared.scenario import SCENARIO_DIR
-from tools.plot import build_figures, bulk_limits, main, plot_run, run_title
+from tools.plot import build_figures, bulk_limits, hold_spans, main, plot_run, run_title
 from tools.sim import main as sim_main
 
 SECONDS = 12.0
@@ -93,6 +93,15 @@ def test_bulk_limits_leave_a_well_spread_panel_alone():
     assert -1.2 < lo < -1.0 and 1.0 < hi < 1.2
 
 
+def test_hold_spans_join_a_flickering_hold():
+    t = np.arange(0.0, 1.0, 0.001)
+    holding = np.zeros(len(t), dtype=bool)
+    holding[100:110] = holding[130:140] = True  # 20 ms apart: one span
+    holding[500:600] = True
+    assert hold_spans(t, holding) == [(0.1, pytest.approx(0.139)), (0.5, pytest.approx(0.599))]
+    assert hold_spans(t, np.zeros(len(t), dtype=bool)) == []
+
+
 def test_titles_name_the_scenario_of_a_demo_or_soak_directory(tmp_path):
     demo = tmp_path / "demo"
     demo.mkdir()
@@ -109,3 +118,31 @@ def test_teleop_plot_on_a_directory_without_traces_is_one_clear_line(tmp_path, c
     assert main([str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("teleop-plot: ") and "missing" in err[0]
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(120)
+def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path):
+    """teleop-demo as a user runs it: the PNGs beside the traces, every file it wrote named in
+    what it prints, and the viewer commands it prints runnable as printed."""
+    import shlex
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-m", "tools.demo", "--duration", "3", "--viewer", "save", "--out", str(out),
+                           "--port", "17631", "--session", "testplot17631"],
+                          cwd=root, capture_output=True, text=True, timeout=110)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    wrote = next(line for line in proc.stdout.splitlines() if line.startswith("wrote "))
+    written = set(wrote.split(": ", 1)[1].split(", "))
+    assert {"joints.png", "errors.png", "torques.png", "delays.png", "recording.rrd", "summary.json",
+            "local.npz", "remote.npz"} <= written, wrote  # fmt: skip
+    assert written == {p.name for p in out.iterdir()}, wrote  # every file it left, and only those
+    assert "paper-law2 (law2)" in json.dumps(run_title(out))
+    opener = next(line for line in proc.stdout.splitlines() if line.startswith("open it with: "))
+    command = shlex.split(opener.removeprefix("open it with: "))
+    assert command[-1] == str(out / "recording.rrd")
+    version = subprocess.run([*command[:-1], "--version"], cwd=root, capture_output=True, text=True, timeout=60)
+    assert version.returncode == 0 and "rerun" in version.stdout, opener

@@ -3,7 +3,9 @@
 Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
 time, lets them run for the duration, stops them cleanly (SIGTERM if they overrun), and
 leaves in DIR: ``local.npz``, ``remote.npz`` (each station's own view, absolute station
-time in ``t``), ``summary.json`` and, with ``--viewer save``, ``recording.rrd``.
+time in ``t``), ``summary.json``, the paper-style figures of :mod:`tools.plot` (``joints.png``,
+``errors.png``, ``torques.png``, ``delays.png``, ``contact.png``) and, with ``--viewer save``,
+``recording.rrd`` (merged from the stations' ``local.rrd`` / ``remote.rrd``).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tools.tables import fmt_number, text_table
+from tools.tables import file_listing, fmt_number, text_table
 
 SUMMARY_KEYS = (
     "ticks",
@@ -238,12 +240,43 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     return (0 if ok else 1), summary
 
 
+def demo_figures(out: Path) -> list[str]:
+    """The paper-style PNGs of the run in ``out`` (tools.plot.plot_run); their names, [] (and a
+    line on stderr) when the traces cannot be read."""
+    from tools.plot import plot_run
+
+    try:
+        return [f.name for f in plot_run(out)]
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"teleop-demo: no figures: cannot read the traces in {out} ({exc})", file=sys.stderr)
+        return []
+
+
+def written_files(args: argparse.Namespace, summary: dict[str, Any], figures: list[str]) -> str:
+    """``DIR/: summary.json, local.npz, ...``: what this run left in ``args.out`` (the daemons'
+    traces, summaries, logs and, with ``--viewer save``, recordings; the figures), and the merged
+    recording when it went elsewhere."""
+    sides = ("local", "remote")
+    suffixes = (".npz", ".chunks", ".summary.json", ".log") + ((".rrd",) if args.viewer.startswith("save") else ())
+    names = ["summary.json", *(f"{side}{suffix}" for side in sides for suffix in suffixes)]
+    recording = Path(summary["recording"]) if "recording" in summary else None
+    if recording is not None and recording.parent == Path(args.out):
+        names.append(recording.name)
+    listing = file_listing(args.out, [*names, *figures])
+    return listing + (f"; {recording}" if recording is not None and recording.parent != Path(args.out) else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     code, summary = run_demo(args)
     print(f"teleop-demo: {args.scenario} for {args.duration:g} s, both daemons on this host (loopback)")
     print(format_table(summary))
-    print(f"wrote {args.out}/local.npz, remote.npz, summary.json" + (", recording.rrd" if "recording" in summary else ""))
+    figures = demo_figures(Path(args.out))
+    print(f"wrote {written_files(args, summary, figures)}")
+    if "recording" in summary:
+        from shared.telemetry import viewer_hints
+
+        print("\n".join(viewer_hints(summary["recording"])))
     if code:
         print(f"teleop-demo: a daemon failed (exit codes {summary['exit_codes']}); see {args.out}/*.log", file=sys.stderr)
     return code

@@ -6,7 +6,7 @@ directories from a station that was killed), and writes the figures beside it;
 :func:`plot_run` does the same as a function (``teleop-demo`` calls it at its end).
 
 The figures: ``joints.png`` (q1, q2 of master and remote arm), ``errors.png`` (e1, e2 of both
-stations), ``torques.png`` (control, operator and environment torques), ``delays.png`` (the
+stations, grey where a station holds and the coupling is off), ``torques.png`` (control, operator and environment torques), ``delays.png`` (the
 emulated delay of the peer sample each station uses) and ``contact.png`` (contact force on the
 remote end effector). A figure with nothing to show is left out (``delays.png`` under Law 1,
 whose channel has no delay; ``contact.png`` when the arm never touched the wall), and so is a
@@ -123,6 +123,38 @@ def _panel(ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str, 
     ax.grid(alpha=0.3)
 
 
+def hold_spans(t: np.ndarray, holding: np.ndarray, *, merge_gap: float = 0.05) -> list[tuple[float, float]]:
+    """(start, stop) times (s) of the runs where ``holding`` is true; runs less than
+    ``merge_gap`` seconds apart are joined (a flickering hold is one span)."""
+    h = np.asarray(holding, dtype=bool)
+    if len(h) == 0 or not h.any():
+        return []
+    edges = np.diff(np.concatenate([[0], h.astype(np.int8), [0]]))
+    starts, stops = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0] - 1
+    spans: list[tuple[float, float]] = []
+    for a, b in zip(t[starts], t[stops], strict=True):
+        if spans and a - spans[-1][1] <= merge_gap:
+            spans[-1] = (spans[-1][0], float(b))
+        else:
+            spans.append((float(a), float(b)))
+    return spans
+
+
+def _shade_holds(axes: Sequence[Axes], t: np.ndarray, trace: Mapping[str, np.ndarray]) -> None:
+    """Grey spans where either station holds (link timeout, stall, velocity limit...): the
+    coupling is off there, which is why an error drops to zero or jumps."""
+    from shared.coupling import HOLDING
+
+    holding = np.zeros(len(t), dtype=bool)
+    for key in ("mode_l", "mode_r"):
+        if key in trace and len(trace[key]) == len(t):
+            holding |= np.asarray(trace[key]) == HOLDING
+    for ax in axes:
+        for i, (a, b) in enumerate(hold_spans(t, holding)):
+            ax.axvspan(a, max(b, a + 0.01), color="0.6", alpha=0.3, lw=0,
+                       label="a station holds (coupling off)" if i == 0 else None)  # fmt: skip
+
+
 def _figure(rows: int, height: float) -> tuple[Figure, list[Axes]]:
     fig, axes = plt.subplots(rows, 1, sharex=True, figsize=(10, height), layout="constrained", squeeze=False)
     return fig, list(axes[:, 0])
@@ -160,6 +192,8 @@ def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[t
         for j, ax in enumerate(axes):
             named = [(f"{s.key}{j + 1}", s.values[:, j], f"C{i}", s.label) for i, s in enumerate(series)]
             _panel(ax, t, named, f"{symbol}{j + 1} ({unit})", unit)
+        if name == "errors.png":
+            _shade_holds(axes, t, trace)
         _finish(fig, axes, prefix + what)
         out.append((name, fig))
     delays = [Series(k, label, np.asarray(trace[k])) for k, label in (
