@@ -189,6 +189,26 @@ def test_default_thresholds_and_an_override_file(tmp_path):
         thresholds_from_doc({"lateness": {"p99_ratio": 2.0}})
 
 
+def test_help_shows_what_is_required_and_every_default(capsys):
+    from tools.soak import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "teleop-soak [-h] (--duration S | --report-from DIR)" in text  # one of them is required
+    assert "(required)" not in text and "--probe" not in text
+    for default in ("(default jitter-loss)", "(default one)", "(default out/soak)", "(default 7650)",
+                    "(default soak<PORT>)", "(default 1 up to 120 s, else 10)", "(default: that file alone)"):
+        assert default in text, default  # fmt: skip
+    for argv in ([], ["--duration", "0"], ["--duration", "nan"], ["--duration", "5", "--report-from", "x"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.startswith("teleop-soak: error: ") and "--duration" in err, (argv, err)
+
+
 def test_unknown_profile_is_a_usage_error(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "tools.soak", "--duration", "1", "--profile", "nope", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip

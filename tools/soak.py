@@ -2,8 +2,9 @@
 
 Usage::
 
-    teleop-soak --duration S --profile NAME [--hosts one|two] [--out DIR] [--thresholds FILE]
+    teleop-soak --duration S [--profile NAME] [--hosts one|two] [--out DIR] [--thresholds FILE]
                 [--port P] [--session NAME] [--trace-decimation N]
+    teleop-soak --report-from DIR [--thresholds FILE]
 
 What it does:
 
@@ -1294,40 +1295,61 @@ def soak_section(report: Mapping[str, Any]) -> str:
     ])
 
 
+EXIT_STATUS = ("exit status: 0 every threshold held; 1 one broke (report.md names it); 2 a usage or configuration "
+               "error; 130 interrupted (a partial report is still written)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-soak", description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=None, help="seconds of station time (required)")
-    p.add_argument("--profile", default="jitter-loss",
-                   help="network profile: scenarios/soak-NAME.toml (ideal, paper, jitter-loss, bursty, heavy)")
+    p = argparse.ArgumentParser(
+        prog="teleop-soak", epilog=EXIT_STATUS,
+        description="Both daemons for a long run under a network profile, beside an idle probe; writes "
+                    "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
+    )  # fmt: skip
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)")
+    what.add_argument("--report-from", default=None, metavar="DIR",
+                      help="instead of running, rebuild the report of a finished soak in DIR (its run.json) with "
+                           "the current thresholds")  # fmt: skip
+    p.add_argument("--profile", default="jitter-loss", metavar="NAME",
+                   help=f"network profile: scenarios/soak-NAME.toml ({', '.join(known_profiles())}) or a .toml path "
+                        "(default jitter-loss)")  # fmt: skip
     p.add_argument("--hosts", choices=("one", "two"), default="one",
-                   help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns)")
-    p.add_argument("--out", default="out/soak", help="output directory (default out/soak)")
-    p.add_argument("--thresholds", default=None, help="TOML file overriding scenarios/soak-thresholds.toml")
-    p.add_argument("--port", type=int, default=7650, help="TCP port the remote listens on (default 7650)")
-    p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default soak<PORT>)")
-    p.add_argument("--trace-decimation", type=int, default=None,
-                   help="keep every n-th tick in the traces (default 1 up to 120 s, else 10)")
-    p.add_argument("--report-from", default=None, metavar="DIR",
-                   help="rebuild the report of a finished soak in DIR (its run.json) with the current thresholds")
-    p.add_argument("--probe-worker", type=float, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--probe-start-at", type=float, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--probe-out", default=None, help=argparse.SUPPRESS)
+                   help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns) "
+                        "(default one)")  # fmt: skip
+    p.add_argument("--out", default="out/soak", metavar="DIR", help="output directory (default out/soak)")
+    p.add_argument("--thresholds", default=None, metavar="FILE",
+                   help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)")
+    p.add_argument("--port", type=int, default=7650, metavar="P", help="TCP port the remote listens on (default 7650)")
+    p.add_argument("--session", default=None, metavar="NAME", help="Zenoh key prefix teleop/NAME/... (default soak<PORT>)")
+    p.add_argument("--trace-decimation", type=int, default=None, metavar="N",
+                   help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)")
+    return p
+
+
+def probe_parser() -> argparse.ArgumentParser:
+    """The probe child's own command line (``run_soak`` starts it; not for users)."""
+    p = argparse.ArgumentParser(prog="teleop-soak --probe-worker")
+    p.add_argument("--probe-worker", type=float, required=True, metavar="S")
+    p.add_argument("--probe-start-at", type=float, default=None)
+    p.add_argument("--probe-out", required=True)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    raw = list(sys.argv[1:] if argv is None else argv)
+    if "--probe-worker" in raw:
+        probe = probe_parser().parse_args(raw)
+        return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out))
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.probe_worker is not None:
-        return probe_worker(args.probe_worker, args.probe_start_at, Path(args.probe_out))
+    args = parser.parse_args(raw)
     if args.report_from:
         return report_from(Path(args.report_from), args.thresholds)
-    if args.duration is None or args.duration <= 0:
-        parser.error("--duration S (> 0) is required")
+    if not args.duration > 0 or not math.isfinite(args.duration):
+        parser.error(f"--duration must be a number of seconds > 0, got {args.duration:g}")
     if args.trace_decimation is not None and args.trace_decimation < 1:
         parser.error("--trace-decimation must be >= 1")
     args.session = args.session or f"soak{args.port}"
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.argv = raw
     return run_soak(args)
 
 
