@@ -533,7 +533,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         description=f"The {side} station daemon: runs its station at a fixed rate over Zenoh.",
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
-    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table (overrides the scenario's)")
+    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml)")
     parser.add_argument("--rate", type=float, default=None, help="tick rate (Hz)")
     parser.add_argument("--duration", type=float, default=None, help="stop after S seconds of station time (0: until signalled)")
     parser.add_argument("--out", default=None, help="directory for the trace and summary")
@@ -546,16 +546,34 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     return parser
 
 
-def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
-    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last)."""
-    settings = StationSettings.from_config(scenario.station, "station")
-    if args.station_config:
-        try:
-            doc = tomllib.loads(Path(args.station_config).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError("", f"{args.station_config}: {exc}") from exc
+def apply_station_config(scenario: Scenario, path: str | os.PathLike[str] | None) -> Scenario:
+    """The scenario with the ``[station]`` table of ``path`` (``--station-config``) over its own,
+    key by key, ``[station.coupling]`` included; both are validated here (errors name the
+    field and the file). See ``scenarios/station-example.toml`` for every field."""
+    if not path:
+        return scenario
+    from shared.coupling import CouplingParams
+
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError("", f"{path}: {exc}") from exc
+    try:
         check_keys(doc, {"station"}, "")
-        settings = StationSettings.from_config(get_table(doc, "station", ""), "station", settings)
+        table = get_table(doc, "station", "")
+        coupling = dict(get_table(scenario.station, "coupling", "station")) | dict(get_table(table, "coupling", "station"))
+        merged = dict(scenario.station) | dict(table) | ({"coupling": coupling} if coupling else {})
+        StationSettings.from_config(merged, "station")
+        CouplingParams.from_config(coupling, "station.coupling")
+    except ConfigError as exc:
+        raise ConfigError(exc.field, f"{exc.reason} (in {path})") from exc
+    return replace(scenario, station=merged)
+
+
+def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
+    """Scenario ``[station]`` (with ``--station-config`` applied by :func:`apply_station_config`),
+    then flags (each overrides the last)."""
+    settings = StationSettings.from_config(scenario.station, "station")
     flags = {
         "rate_hz": args.rate,
         "duration": args.duration,
@@ -572,7 +590,7 @@ def main_for(side: str, argv: list[str] | None = None) -> int:
     parser = build_parser(side)
     args = parser.parse_args(argv)
     try:
-        scenario = load_scenario(args.scenario)
+        scenario = apply_station_config(load_scenario(args.scenario), args.station_config)
         settings = settings_from_args(args, scenario)
         transport = transport_from_args(args, side)
         telemetry = None

@@ -332,7 +332,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     """Read and validate a scenario by name (``paper-law2``) or path."""
     path = resolve_scenario_path(name_or_path)
     if not path.exists():
-        known = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+        known = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml") if "[scenario]" in p.read_text()))
         raise ConfigError("", f"scenario {name_or_path!r} not found (known: {known})")
     try:
         doc = tomllib.loads(path.read_text())
