@@ -83,10 +83,14 @@ def test_soak_report_md_renders_every_table_row_with_its_header_cells(soak_like_
     assert table_problems(soak_section(soak_like_report)) == []
 
 
-def test_benchmarks_md_renders_every_table_row_with_its_header_cells():
-    committed = (ROOT / "docs" / "BENCHMARKS.md").read_text()
-    assert len(tables(committed)) >= 4
+@pytest.mark.parametrize(("name", "at_least"), [("docs/BENCHMARKS.md", 5), ("README.md", 1), ("docs/SECURITY.md", 1)])
+def test_committed_markdown_renders_every_table_row_with_its_header_cells(name, at_least):
+    committed = (ROOT / name).read_text()
+    assert len(tables(committed)) >= at_least
     assert table_problems(committed) == []
+
+
+def test_benchmarks_md_renders_every_table_row_with_its_header_cells():
     results = {
         "machine": {"cpu": "x86", "cores": 2, "kernel": "6.1", "loadavg": [0.1, 0.2, 0.3], "python": "3.11",
                     "packages": {"numpy": "2.0"}},
