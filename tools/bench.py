@@ -584,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, default=str))
     print(text)
-    print(f"wrote {out_path} ({elapsed:.0f} s)", file=sys.stderr)
+    print(f"wrote {out_path}" + (f" and {args.json}" if args.json else "") + f" ({elapsed:.0f} s)", file=sys.stderr)
     return 0
 
 

@@ -122,11 +122,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reuse", action="store_true", help="use an existing --rrd instead of simulating")
     args = parser.parse_args(argv)
     disable_analytics()
-    if not (args.reuse and args.rrd.exists()):
+    made_rrd = not (args.reuse and args.rrd.exists())
+    if made_rrd:
         make_recording(args.rrd, args.scenario)
     capture(args.rrd, args.out, at=args.time, size=args.size, port=args.port, settle=args.settle)
     check_and_shrink(args.out)
-    print(f"screenshot: wrote {args.out} ({args.out.stat().st_size // 1000} KB) from {args.rrd}", file=sys.stderr)
+    made = f"wrote {args.rrd}, " if made_rrd else ""
+    print(f"screenshot: {made}wrote {args.out} ({args.out.stat().st_size // 1000} KB) from {args.rrd} "
+          f"(the viewer's log: {args.rrd.parent / 'viewer.log'})", file=sys.stderr)
     return 0
 
 
