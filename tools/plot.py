@@ -88,6 +88,11 @@ def bulk_limits(columns: Sequence[np.ndarray]) -> tuple[float, float] | None:
     return float(near.min() - pad), float(near.max() + pad)
 
 
+def _peak_value(v: float) -> str:
+    """-550, 1316, 0.0123: whole numbers from 100 up, else three significant digits."""
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+
+
 def _annotate_clipped(ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str]],
                       limits: tuple[float, float], unit: str) -> None:
     """Mark each series' farthest sample beyond ``limits`` at the axis edge, with its value and time."""
@@ -104,7 +109,7 @@ def _annotate_clipped(ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.nda
             offset = 12 + 14 * stacked[edge]
             stacked[edge] += 1
             ax.annotate(
-                f"{name} peak {y[i]:.0f} {unit} at {t[i]:.2f} s (off scale)",
+                f"{name} peak {_peak_value(y[i])} {unit} at {t[i]:.2f} s (off scale)",
                 xy=(t[i], y_edge), xytext=(8, offset if edge == "bottom" else -offset), textcoords="offset points",
                 va="bottom" if edge == "bottom" else "top", fontsize=8, color=color,
                 bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": color, "alpha": 0.85},
