@@ -139,7 +139,8 @@ def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path
     written = set(wrote.split(": ", 1)[1].split(", "))
     assert {"joints.png", "errors.png", "torques.png", "delays.png", "recording.rrd", "summary.json",
             "local.npz", "remote.npz"} <= written, wrote  # fmt: skip
-    assert written == {p.name for p in out.iterdir()}, wrote  # every file it left, and only those
+    # every file it left, and only those (but the hidden marker that lets the next run empty the folder)
+    assert written == {p.name for p in out.iterdir() if p.name != ".teleop-run"}, wrote
     assert "paper-law2 (law2)" in json.dumps(run_title(out))
     opener = next(line for line in proc.stdout.splitlines() if line.startswith("open it with: "))
     command = shlex.split(opener.removeprefix("open it with: "))

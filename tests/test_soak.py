@@ -198,15 +198,19 @@ def test_help_shows_what_is_required_and_every_default(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "teleop-soak [-h] (--duration S | --report-from DIR)" in text  # one of them is required
     assert "(required)" not in text and "--probe" not in text
-    for default in ("(default jitter-loss)", "(default one)", "(default out/soak)", "(default 7650)",
-                    "(default soak<PORT>)", "(default 1 up to 120 s, else 10)", "(default: that file alone)"):
+    for default in ("(default jitter-loss)", "(default one)", "(default out/soak)", "(default 7650, or a free one",
+                    "(default: a fresh name per run)", "(default 1 up to 120 s, else 10)", "(default: that file alone)"):
         assert default in text, default  # fmt: skip
-    for argv in ([], ["--duration", "0"], ["--duration", "nan"], ["--duration", "5", "--report-from", "x"]):
+    for argv in ([], ["--duration", "5", "--report-from", "x"]):  # argparse: the usage, then one line
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2, argv
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert err.startswith("teleop-soak: error: ") and "--duration" in err, (argv, err)
+    for argv in (["--duration", "0"], ["--duration", "nan"]):  # a bad value: one line
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("teleop-soak: ") and "--duration" in err[0], (argv, err)
 
 
 def test_unknown_profile_is_a_usage_error(tmp_path):

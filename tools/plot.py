@@ -20,7 +20,6 @@ Time is the scenario's time (s), so 10 s is the contact set-point in every run.
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +32,7 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from shared.cli import UsageError, run_command, wants_debug, writable_dir  # noqa: E402
 from shared.trace import load_trace  # noqa: E402
 
 DPI = 110
@@ -279,14 +279,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("trace", type=Path, help="trace.npz, or a directory of local.npz + remote.npz")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: beside the trace)")
     args = parser.parse_args(argv)
-    try:
-        files = plot_run(args.trace, args.out)
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"teleop-plot: {args.trace}: cannot read a trace ({exc})", file=sys.stderr)
-        return 2
-    for f in files:
-        print(f)
-    return 0
+
+    def body() -> int:
+        if not args.trace.exists():
+            raise UsageError(f"{args.trace}: no such trace or directory (give a trace.npz, or a run directory with local.npz and remote.npz)")
+        out = args.out or (args.trace if args.trace.is_dir() else args.trace.parent)
+        writable_dir(out)
+        try:
+            files = plot_run(args.trace, out)
+        except (ValueError, KeyError) as exc:
+            raise UsageError(f"{args.trace}: cannot read a trace ({exc})") from exc
+        for f in files:
+            print(f)
+        return 0
+
+    return run_command("teleop-plot", body, debug=wants_debug(argv))
 
 
 if __name__ == "__main__":
