@@ -43,7 +43,7 @@ import threading
 import time
 import tomllib
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,7 @@ import psutil
 
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
 from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table
-from shared.coupling import MODE_NAMES
+from shared.coupling import MODE_NAMES, effective_limits
 from shared.histogram import Histogram
 from shared.pacing import Ticker, TickerThread, TickSnapshot, TickStats
 from shared.scenario import Scenario, load_scenario
@@ -79,6 +79,8 @@ class StationSettings:
         viewer: rerun viewer spec (``none``, ``save[=PATH]``, ``spawn``, ``connect=URL``).
         switch_interval_us: the interpreter's GIL switch interval (us); small so the tick
             thread gets the GIL soon after waking.
+        max_disk_mb: disk budget (MiB) of this station's trace chunks, and separately of its
+            saved recording segments; beyond it the oldest are deleted (said in the summary).
     """
 
     rate_hz: float = 1000.0
@@ -92,13 +94,15 @@ class StationSettings:
     inbox_capacity: int = 256
     viewer: str = "none"
     switch_interval_us: float = 200.0
+    max_disk_mb: float = 2048.0
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
-        """Parse a ``[station]`` table over ``base`` (defaults when None); ``coupling`` is skipped."""
+        """Parse a ``[station]`` table over ``base`` (defaults when None); the ``coupling`` and
+        ``safety`` sub-tables are the station's own (:func:`station_tables`)."""
         b = base or cls()
         names = {f for f in cls.__dataclass_fields__}
-        check_keys(table, names | {"coupling"}, where)
+        check_keys(table, names | set(STATION_SUBTABLES), where)
         return cls(
             rate_hz=get_float(table, "rate_hz", where, default=b.rate_hz, min_value=10.0, max_value=10000.0),
             spin_us=get_float(table, "spin_us", where, default=b.spin_us, min_value=0.0, max_value=10000.0),
@@ -111,6 +115,7 @@ class StationSettings:
             inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
             viewer=get_str(table, "viewer", where, default=b.viewer),
             switch_interval_us=get_float(table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0),
+            max_disk_mb=get_float(table, "max_disk_mb", where, default=b.max_disk_mb, min_value=1.0, max_value=1e7),
         )
 
 
@@ -214,6 +219,7 @@ class StationDaemon:
         # hand-over points
         self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
         self._snapshot_wanted = threading.Event()
+        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) -> tick thread
         self._snapshot: LiveSnapshot | None = None
         self._offset: float | None = None
         # supervisor's
@@ -235,7 +241,10 @@ class StationDaemon:
         net = self.net
         assert net is not None
         arrived = net.drain()
-        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+        rearm = False
+        while not self._commands.empty():
+            rearm = self._commands.get_nowait() == "rearm" or rearm
+        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive(), rearm=rearm)
         offset = self._offset
         if offset is not None and self._raw_latency:
             self._promote_raw_latency(offset)
@@ -283,6 +292,10 @@ class StationDaemon:
                 self.exit_reason = reason
                 self.stop_event.set()
 
+    def request_rearm(self) -> None:
+        """Re-arm after a reflex (any thread; SIGUSR1): the next tick releases the latch."""
+        self._commands.put("rearm")
+
     def live_snapshot(self) -> LiveSnapshot | None:
         """The tick thread's latest snapshot (any thread), and ask it for a fresh one."""
         self._snapshot_wanted.set()
@@ -305,10 +318,13 @@ class StationDaemon:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, sig.name)
             stack.callback(loop.remove_signal_handler, sig)
+        loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)  # an operator's explicit re-arm
+        stack.callback(loop.remove_signal_handler, signal.SIGUSR1)
         if self.telemetry is not None:
             stack.callback(self.telemetry.close)
         if s.out:
-            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema, meta={"t_origin": self.t_origin})
+            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema,
+                                             meta={"t_origin": self.t_origin}, max_mb=s.max_disk_mb)  # fmt: skip
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity)  # fmt: skip
         stack.callback(net.close)
@@ -413,6 +429,10 @@ class StationDaemon:
                 summary = summary | {"exit_code": self.exit_code, "failures": list(self.failures)}
         return summary
 
+    def _telemetry_stats(self) -> dict[str, Any] | None:
+        stats = getattr(self.telemetry, "stats", None)
+        return stats() if callable(stats) else None
+
     def _sample_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20
         self.rss_mb["rss_end"] = rss
@@ -460,8 +480,14 @@ class StationDaemon:
                 "meaning": "peer clock minus own clock",
             },
             "coupling": {k: v for k, v in coupling.items() if k != "link"},
+            "safety_limits": effective_limits(self.scenario),
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
+            "trace": None if self.writer is None else {
+                "rows": self.writer.rows, "dropped_chunks": self.writer.dropped_chunks,
+                "dropped_rows": self.writer.dropped_rows, "budget_mb": self.writer.max_mb,
+            },
+            "telemetry": self._telemetry_stats(),
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
@@ -484,6 +510,7 @@ SETTINGS_FLAGS = (
     ("--clock-offset", "clock_offset"),
     ("--viewer", "viewer"),
     ("--trace-decimation", "trace_decimation"),
+    ("--max-disk", "max_disk_mb"),
 )
 
 
@@ -507,43 +534,57 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)")
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
+    parser.add_argument("--max-disk", type=float, default=None, metavar="MB",
+                        help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    parser.add_argument("--rearm", action="store_true",
+                        help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "
+                        "after a safety reflex latched them (sends SIGUSR1), then exit")  # fmt: skip
     add_transport_args(parser)
     add_security_args(parser)
     return parser
 
 
-def apply_station_config(scenario: Scenario, path: str | os.PathLike[str] | None) -> Scenario:
-    """The scenario with the ``[station]`` table of ``path`` (``--station-config``) over its own,
-    key by key, ``[station.coupling]`` included; both are validated here (errors name the
-    field and the file). See ``scenarios/station-example.toml`` for every field."""
-    if not path:
-        return scenario
-    from shared.coupling import CouplingParams
+STATION_SUBTABLES = ("coupling", "safety")
 
+
+def station_config_doc(path: str | None) -> Mapping[str, Any]:
+    """The ``[station]`` table of a ``--station-config`` file (empty without one)."""
+    if not path:
+        return {}
     try:
         doc = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError("", f"{path}: {exc}") from exc
-    try:
-        check_keys(doc, {"station"}, "")
-        table = get_table(doc, "station", "")
-        coupling = dict(get_table(scenario.station, "coupling", "station")) | dict(get_table(table, "coupling", "station"))
-        merged = dict(scenario.station) | dict(table) | ({"coupling": coupling} if coupling else {})
-        StationSettings.from_config(merged, "station")
-        CouplingParams.from_config(coupling, "station.coupling")
-    except ConfigError as exc:
-        raise ConfigError(exc.field, f"{exc.reason} (in {path})") from exc
+    check_keys(doc, {"station"}, "")
+    return get_table(doc, "station", "")
+
+
+def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scenario:
+    """The scenario with a ``--station-config``'s ``[station.coupling]`` / ``[station.safety]``
+    applied over its own, key by key, and checked (an unknown key is refused)."""
+    from dataclasses import replace
+
+    from shared.coupling import CouplingParams
+    from shared.safety import SafetyParams
+
+    merged = dict(scenario.station)
+    for name in STATION_SUBTABLES:
+        if name in station:
+            merged[name] = dict(get_table(scenario.station, name, "station")) | dict(get_table(station, name, "station"))
+    CouplingParams.from_config(get_table(merged, "coupling", "station"), "station.coupling")
+    SafetyParams.from_config(get_table(merged, "safety", "station"), "station.safety")
     return replace(scenario, station=merged)
 
 
 def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
-    """Scenario ``[station]`` (with ``--station-config`` applied by :func:`apply_station_config`),
-    then flags (each overrides the last).
+    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last).
 
     Every value is validated (a flag's error names the flag); ``--out`` must be writable.
     """
     settings = StationSettings.from_config(scenario.station, "station")
+    if args.station_config:
+        settings = StationSettings.from_config(station_config_doc(args.station_config), "station", settings)
     for flag, name in SETTINGS_FLAGS:
         value = getattr(args, flag[2:].replace("-", "_"))
         if value is None:
@@ -559,6 +600,32 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
     return settings
 
 
+def rearm_running(side: str, session: str | None) -> int:
+    """SIGUSR1 to every running ``teleop-<side>`` daemon of this host (of ``session``, if given)."""
+    me = os.getpid()
+    found = []
+    for proc in psutil.process_iter(["pid", "cmdline"]):
+        cmd = proc.info.get("cmdline") or []
+        if proc.info["pid"] == me or "--rearm" in cmd:
+            continue
+        is_side = f"{side}_station" in cmd or any(Path(c).name == f"teleop-{side}" for c in cmd[:2])
+        if not is_side or (session is not None and not _has_session(cmd, session)):
+            continue
+        try:
+            proc.send_signal(signal.SIGUSR1)
+            found.append(proc.info["pid"])
+        except psutil.Error:
+            continue
+    if not found:
+        raise UsageError(f"no running teleop-{side} daemon" + (f" of session {session}" if session else "") + " on this host")
+    print(f"teleop-{side}: re-arm sent to pid {', '.join(map(str, found))}", flush=True)
+    return EXIT_OK
+
+
+def _has_session(cmd: list[str], session: str) -> bool:
+    return any(a == "--session" and b == session for a, b in zip(cmd, cmd[1:], strict=False)) or f"--session={session}" in cmd
+
+
 def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class).
 
@@ -571,19 +638,20 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {}
 
     def body() -> int:
-        scenario = apply_station_config(load_scenario(args.scenario), args.station_config)
+        if args.rearm:
+            return rearm_running(side, args.session)
+        scenario = with_station_config(load_scenario(args.scenario), station_config_doc(args.station_config))
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
-        telemetry = None
-        if settings.viewer != "none":
+        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
+                               start_at=args.start_at)  # fmt: skip
+        if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
             from shared.telemetry import make_sink
 
             try:
-                telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
+                daemon.telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
-        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
-                               start_at=args.start_at, telemetry=telemetry)  # fmt: skip
         summary = asyncio.run(daemon.run())
         result.update(summary)
         for line in daemon.failures:
