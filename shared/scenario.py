@@ -39,7 +39,7 @@ SIDES = ("local", "remote")
 
 @dataclass(frozen=True, slots=True)
 class OperatorParams:
-    """The simulated human on the local arm (PAPER_NOTES, section 3.1 and eq. 3).
+    """The simulated human on the local arm (docs/PAPER.md; the paper's section 3.1 and eq. 3).
 
     tau_h = sat(K (q_set - q) - B q' + alpha - k_h s_l) once a set-point exists, else 0.
 
@@ -176,8 +176,8 @@ def _side(doc: Mapping[str, Any], side: str) -> SideParams:
 
 
 LAW_FIELDS: dict[str, set[str]] = {
-    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0"},
-    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold"},
+    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0", "s0"},
+    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold", "s0"},
     "pdd": {"k_p", "b"},
 }
 EXPONENTS = {"sigma", "rho", "beta"}

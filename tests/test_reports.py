@@ -100,6 +100,7 @@ def test_benchmarks_md_renders_every_table_row_with_its_header_cells():
                 "wall_s": [3.0, 3.1]},
         "telemetry": {"step_us": {"off": {"p50": 1.0, "p99": 2.0}, "process": {"p50": 1.5, "p99": 3.0}},
                       "late_us": {"off": {"p99": 100.0}, "process": {"p99": 120.0}}, "command": "bench | grep p99"},
+        "control": {"paper-law2": {"chatter_max_Nm": 0.31, "settled_max_abs_e_rad": 0.004}},
         "transport": {"seconds": 4, "ratio_to_udp": {"zenoh": {"p50": 2.1, "p99": 1.7}},
                       "variants": {name: {"rtt_us": {"n": 4000, "p50": 50.0, "p99": 90.0, "p999": 200.0, "max": 900.0},
                                           "sent": 4000, "lost": 0} for name in ("udp", "zenoh")}},

@@ -387,6 +387,7 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
             for part in parts:
                 if part.resolve() != target.resolve():
                     part.unlink()
+    summary["control"] = judge_control(out, scenario)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return (EXIT_OK if ok else EXIT_FAILED), summary
 
@@ -395,6 +396,17 @@ def _segment_index(path: Path) -> int:
     """0 for ``local.rrd``, n for ``local.00n.rrd`` (a telemetry worker's later segments)."""
     middle = path.name.split(".")[1:-1]
     return int(middle[0]) if middle and middle[0].isdigit() else 0
+
+
+def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
+    """Whether control worked, from both daemons' traces (:func:`shared.metrics.quality_of_views`)."""
+    from shared.metrics import quality_of_views
+    from shared.trace import load_trace
+
+    try:
+        return quality_of_views(load_trace(out / "local.npz"), load_trace(out / "remote.npz"), scenario)
+    except (OSError, ValueError, KeyError) as exc:
+        return {"verdict": f"verdict: not judged ({exc})"}
 
 
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
@@ -430,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         figures = demo_figures(out)
         print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
+        print(summary["control"]["verdict"])
         if "recording" in summary:
             from shared.telemetry import viewer_hints
 
