@@ -12,7 +12,7 @@ remote end effector). A figure with nothing to show is left out (``delays.png`` 
 whose channel has no delay; ``contact.png`` when the arm never touched the wall), and so is a
 series that is zero throughout. Legends sit outside the axes, below them. A panel where a
 few samples (an impact on the wall) reach far beyond the rest is clipped to the bulk of the
-data, and each clipped peak is marked at the edge with its value and time. Titles carry the
+data, and the farthest clipped sample of each series is marked at the edge with its value and time. Titles carry the
 scenario's name and law, from the run's ``meta.json`` / ``summary.json`` / ``report.json``.
 Time is the scenario's time (s), so 10 s is the contact set-point in every run.
 """
