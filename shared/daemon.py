@@ -526,7 +526,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
-    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table (overrides the scenario's)")
+    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml)")
     parser.add_argument("--rate", type=float, default=None, help="tick rate, 10-10000 Hz (scenario's [station], else 1000)")
     parser.add_argument("--duration", type=float, default=None, help="stop after S > 0 seconds of station time (default: until signalled)")
     parser.add_argument("--out", default=None, help="directory for the trace and summary (created; must be writable)")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from mdtables import table_problems, tables
 
 from shared.config import ConfigError
 from shared.scenario import load_scenario
@@ -188,6 +189,30 @@ def test_default_thresholds_and_an_override_file(tmp_path):
         thresholds_from_doc({"lateness": {"p99_ratio": 2.0}})
 
 
+def test_help_shows_what_is_required_and_every_default(capsys):
+    from tools.soak import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "teleop-soak [-h] (--duration S | --report-from DIR)" in text  # one of them is required
+    assert "(required)" not in text and "--probe" not in text
+    for default in ("(default jitter-loss)", "(default one)", "(default out/soak)", "(default 7650, or a free one",
+                    "(default: a fresh name per run)", "(default 1 up to 120 s, else 10)", "(default: that file alone)"):
+        assert default in text, default  # fmt: skip
+    for argv in ([], ["--duration", "5", "--report-from", "x"]):  # argparse: the usage, then one line
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.startswith("teleop-soak: error: ") and "--duration" in err, (argv, err)
+    for argv in (["--duration", "0"], ["--duration", "nan"]):  # a bad value: one line
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("teleop-soak: ") and "--duration" in err[0], (argv, err)
+
+
 def test_unknown_profile_is_a_usage_error(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "tools.soak", "--duration", "1", "--profile", "nope", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
@@ -260,7 +285,13 @@ def test_short_soak_writes_a_complete_report(short_soak):
     assert report["passed"] == (not report["failures"])
     for name in ("report.md", "latency.png", "loss.png", "coordination.png", "memory.png", "resources.csv"):
         assert (out / name).exists(), name
-    assert ("PASSED" if report["passed"] else "FAILED") in (out / "report.md").read_text()
+    markdown = (out / "report.md").read_text()
+    assert ("PASSED" if report["passed"] else "FAILED") in markdown
+    # the generated report renders as written: every table row keeps its header's cells (max |e|, |e_l|, ...)
+    assert len(tables(markdown)) == 2 and table_problems(markdown) == []
+    # the console names every file the soak wrote
+    for name in ("report.json", "report.md", "resources.csv", "probe.json", "local.npz", "remote.npz"):
+        assert name in proc.stdout, name
 
 
 @pytest.mark.soak

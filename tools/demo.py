@@ -3,7 +3,9 @@
 Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
 time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in DIR:
 ``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
-``summary.json``, the daemons' logs and, with ``--viewer save``, ``recording.rrd``.
+``summary.json``, the daemons' summaries and logs, the paper-style figures of :mod:`tools.plot`
+(``joints.png``, ``errors.png``, ``torques.png``, ``delays.png``, ``contact.png``) and, with
+``--viewer save``, ``recording.rrd`` (merged from both stations' recordings).
 
 It fails fast and never mixes runs: when one daemon exits early (or with an error) the other
 is stopped at once and the demo exits 1 naming the daemon and its last error line; the
@@ -30,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, prepare_run_dir, run_command, wants_debug
+from tools.tables import file_listing, fmt_number, text_table
 
 DEFAULT_PORT = 7447
 SIDES = ("local", "remote")
@@ -127,15 +130,6 @@ def collect_summary(out: Path) -> dict[str, Any]:
     return summary
 
 
-def fmt_number(value: Any, digits: int = 1) -> str:
-    """A table cell: ``-`` for None, floats with ``digits`` decimals, the rest as str."""
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
 def format_table(summary: dict[str, Any]) -> str:
     rows = [
         ("ticks", lambda s: fmt_number(s["ticks"])),
@@ -148,17 +142,17 @@ def format_table(summary: dict[str, Any]) -> str:
         ("emulated delay error p99 (us)", lambda s: fmt_number(s["emulated_delay_error_us"]["p99"], 0)),
         ("clock offset (us, peer - own)", lambda s: f"{fmt_number(s['clock_offset_us']['estimate'], 0)} +- {fmt_number(s['clock_offset_us']['uncertainty'], 0)}"),
     ]  # fmt: skip
-    lines = [f"{'':38} {'local':>24} {'remote':>24}"]
+    table = []
     for label, get in rows:
-        cells = []
+        cells = [label]
         for side in ("local", "remote"):
             s = summary.get(side, {})
             try:
                 cells.append(get(s))
             except (KeyError, TypeError):
                 cells.append("-")
-        lines.append(f"{label:38} {cells[0]:>24} {cells[1]:>24}")
-    return "\n".join(lines)
+        table.append(cells)
+    return text_table(["", "local", "remote"], table)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -417,11 +411,23 @@ def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
 
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
     """The files of a run that exist, for the closing line (only what is really there)."""
-    names = ["local.npz", "remote.npz", "local.chunks", "remote.chunks", "summary.json", "local.log", "remote.log"]
+    names = ["summary.json", *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd"))]
     found = [n for n in names if (out / n).exists()]
     if "recording" in summary and Path(summary["recording"]).exists():
         found.append(str(Path(summary["recording"]).relative_to(out)) if Path(summary["recording"]).is_relative_to(out) else summary["recording"])
     return found
+
+
+def demo_figures(out: Path) -> list[str]:
+    """The paper-style PNGs of the run in ``out`` (tools.plot.plot_run); their names, [] (and a
+    line on stderr) when the traces cannot be read."""
+    from tools.plot import plot_run
+
+    try:
+        return [f.name for f in plot_run(out)]
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"teleop-demo: no figures: cannot read the traces in {out} ({exc})", file=sys.stderr)
+        return []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,8 +440,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {where}{route}, session {args.session}")
         print(format_table(summary))
         out = Path(args.out)
-        print(f"wrote in {out}/: " + ", ".join(written_files(out, summary)))
+        figures = demo_figures(out)
+        print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
         print(summary["control"]["verdict"])
+        if "recording" in summary:
+            from shared.telemetry import viewer_hints
+
+            print("\n".join(viewer_hints(summary["recording"])))
         if code:
             print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
                   file=sys.stderr)  # fmt: skip

@@ -233,6 +233,7 @@ def compare(out: Path) -> dict[str, Any]:
     (out / "compare.json").write_text(json.dumps(rows, indent=2))
     print(compare_table(rows))
     print("(|e| = max over joints and sides of |e_l|, |e_r|; definitions in docs/PAPER.md)")
+    print(f"wrote {out / 'compare.json'} (every figure of the three runs)")
     return rows
 
 
@@ -279,15 +280,16 @@ def main(argv: list[str] | None = None) -> int:
     }
     meta["summary"]["quality"], meta["stability"] = run_report(scenario, trace)
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    figures = []
     if not args.no_plots:
         from tools.plot import plot_trace
 
-        plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
+        figures = plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
     print_summary(scenario.name, summary, factor)
     for line in stability_lines(meta["stability"]) + quality_lines(summary["quality"]):
         print(f"  {line}")
     print(f"  {verdict(summary['quality'])[1]}")
-    print(f"  wrote {out}/trace.npz, meta.json" + ("" if args.no_plots else " and PNG figures"))
+    print(f"  wrote {out}/trace.npz, meta.json" + "".join(f", {f.name}" for f in figures))
     return 0
 
 
