@@ -158,7 +158,7 @@ def format_table(summary: dict[str, Any]) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop-demo", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of station time (default 20)")
+    p.add_argument("--duration", type=float, default=None, help="seconds of station time (default: the scenario's, 35 s for the paper's)")
     p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
     p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
     p.add_argument("--out", default="out/demo", help="output directory, emptied first if an earlier run made it (default out/demo)")
@@ -334,7 +334,8 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     Raises :class:`~shared.cli.UsageError` (or ``ConfigError``) before anything starts when
     an argument is wrong.
     """
-    check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
+    if args.duration is not None:
+        check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
     from shared.scenario import load_scenario
     from shared.telemetry import parse_viewer
 
@@ -343,6 +344,8 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
+    if args.duration is None:
+        args.duration = scenario.duration
     resolve_network(args, say)
     out = prepare_run_dir(args.out, force=getattr(args, "force", False))
     with placement_for(args) as placement:
