@@ -12,7 +12,7 @@ physics engine rather than by the model its controller believes. Conventions are
   wrapped), so ``q`` read back here is continuous too.
 * Joint torques ``tau`` (N m) act between adjacent bodies: ``tau1`` on link 1 against the
   fixed base, ``tau2`` on link 2 against link 1 (so link 1 receives ``tau1 - tau2``).
-* Plant (PAPER_NOTES eq. 1): ``M q'' + C q' + g = tau_r - tau_e`` with
+* Plant (docs/PAPER.md, eq. 1): ``M q'' + C q' + g = tau_r - tau_e`` with
   ``tau_e = -J(q)^T F``, where ``F`` is the force of the wall ON the end effector (N, world
   frame). :attr:`ArmWorld.tau_e` is that torque.
 

@@ -1,11 +1,11 @@
 """The 2-DoF planar arm of the paper (Dao, Nguyen, Liu 2021, section 3.1): Euler-Lagrange model.
 
-Conventions (see ``../shared/PAPER_NOTES.md``, eq. 1):
+Conventions (see ``docs/PAPER.md``, eq. 1):
 
 * Vertical plane, x horizontal, y up, base at the origin; gravity ``-gravity`` along y.
 * ``q1`` is the angle of link 1 from the horizontal (rad), ``q2`` the angle of link 2
   relative to link 1 (rad). Joint vectors are plain ``(float, float)`` tuples: for two joints
-  plain floats are 5-25x faster than numpy (see ``FIELD_NOTES.md``).
+  plain floats are 5-25x faster than numpy (see ``docs/FACTS.md``).
 * Model: ``M(q) q'' + C(q, q') q' + g(q) = tau`` with the parameter vector
   ``Theta = [T1, T2, T3, T4, T5]`` (kg m^2, kg m^2, kg m^2, kg m, kg m) so that
   ``M xi' + C xi + g = Y(q, q', xi, xi') Theta`` (linear in the parameters).
@@ -48,7 +48,7 @@ class ArmParams:
     lc2: float
     gravity: float = GRAVITY
     theta: Theta = field(init=False, repr=False, compare=False)
-    """The true parameter vector Theta (PAPER_NOTES, section 3.1), derived at construction."""
+    """The true parameter vector Theta (docs/PAPER.md, section 3.1), derived at construction."""
 
     def __post_init__(self) -> None:
         for name in ("m1", "m2", "I1", "I2", "l1", "l2"):

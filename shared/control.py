@@ -9,7 +9,7 @@ Every law maps the arm's own state and the coordination error to a joint torque:
   peer position minus ``dq`` (see :class:`shared.link.StreamDerivative` for the estimate).
 
 The laws hold no state: the robust terms of eq. 18-19 are algebraic in ``s`` and ``Y``.
-All vectors are plain float tuples (fast for two joints, see ``FIELD_NOTES.md``).
+All vectors are plain float tuples (fast for two joints, see ``docs/FACTS.md``).
 """
 
 from __future__ import annotations

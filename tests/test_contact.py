@@ -25,7 +25,7 @@ Trace = dict[str, np.ndarray]
 
 CONTACT = (10.0, 25.0)  # s, the phase whose set-point presses into the wall
 CLEAR_FROM = 28.0  # s, by then every law has left the wall (they all leave within 1 s of 25 s)
-# Largest disturbance mismatch |w - w0| per joint (PAPER_NOTES: ~1.6 N m, the same on both
+# Largest disturbance mismatch |w - w0| per joint (docs/PAPER.md: ~1.6 N m, the same on both
 # joints), as a norm over the two joints: the torque level the laws reject as disturbance.
 DISTURBANCE_MISMATCH = np.sqrt(2.0) * 1.6  # N m
 

@@ -31,7 +31,7 @@ from shared.config import ConfigError
 
 ARM = REMOTE_ARM
 DT = 1e-3  # s, the stations' control period
-WALL_X = 0.25  # m, the scenarios' wall (PAPER_NOTES)
+WALL_X = 0.25  # m, the scenarios' wall (docs/PAPER.md)
 
 Policy = Callable[[Vec2, Vec2], Vec2]
 

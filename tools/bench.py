@@ -16,7 +16,7 @@ run's median and p99; the spread of the runs' p99 is shown beside it):
   all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
   process (daemon lateness and missed ticks relative to the probe, transport latency).
 
-The vCPUs of this kind of VM stall now and then (FIELD_NOTES.md), so timing tails are only
+The vCPUs of this kind of VM stall now and then (docs/FACTS.md), so timing tails are only
 meaningful beside the idle probe figures printed with them. The ``## Soak`` section of the
 output file is kept as it is (it is written from a soak report with ``--soak-report``).
 """
@@ -477,7 +477,7 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
         f"- idle probe (5 s sleep-spin at 1 kHz, before the micro benchmarks): lateness p50 {fmt_number(pl.get('p50'))} us, "
         f"p99 {fmt_number(pl.get('p99'))} us, max {fmt_number(pl.get('max'))} us, missed {probe.get('missed_ticks')} ticks",
         "",
-        "The vCPUs of this VM stall now and then (FIELD_NOTES.md): read every tail beside the idle probe. "
+        "The vCPUs of this VM stall now and then (docs/FACTS.md): read every tail beside the idle probe. "
         "Micro figures are per call, timed one call at a time with `perf_counter_ns` "
         f"(timer and call overhead {results.get('overhead_ns', 0):.0f} ns subtracted); median = the median over "
         "runs of each run's median, p99 likewise.",

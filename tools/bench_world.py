@@ -12,7 +12,7 @@ in two situations and prints the median and the 99th percentile per step (us):
   compensation (the contact exists in every substep, so the post-solve callback runs each time).
 
 The target is <= 15 us per 1 ms world step. Run on a quiet machine; the vCPUs of a small VM stall
-now and then, which shows in p99 (see FIELD_NOTES.md).
+now and then, which shows in p99 (see docs/FACTS.md).
 """
 
 from __future__ import annotations
