@@ -15,6 +15,7 @@ traceback.
 
 from __future__ import annotations
 
+import fnmatch
 import math
 import os
 import shutil
@@ -101,24 +102,34 @@ def writable_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:
     return p
 
 
+#: What a run writes in its output folder (top-level names): only these are ever deleted.
+RUN_FILES = ("local.*", "remote.*", "summary.json", "recording*.rrd", "*.png", "*.log", "report.*", "probe.*",
+             "run.json", "resources.csv", "trace.npz", "meta.json", "compare.json", "pair.key", "*.key")
+
+
 def prepare_run_dir(path: str | os.PathLike[str], *, force: bool = False, flag: str = "--out") -> Path:
     """An output folder for a new run, holding nothing of an earlier one.
 
-    A missing or empty folder is created; a folder an earlier run prepared (it holds
-    :data:`RUN_MARKER`) is emptied; any other non-empty folder is refused unless ``force``
-    (then emptied too). A folder holding ``.git`` is never emptied.
+    A missing or empty folder is created. In a folder an earlier run prepared (it holds
+    :data:`RUN_MARKER`), or any folder with ``force``, what a run writes (:data:`RUN_FILES`) is
+    deleted and everything else left alone; any other non-empty folder is refused. The root,
+    the home folder, the working directory and its parents are never prepared.
     """
+    p = Path(path)
+    resolved = p.resolve()
+    cwd = Path.cwd().resolve()
+    if resolved == Path(resolved.anchor) or resolved == Path.home().resolve() or resolved in (cwd, *cwd.parents):
+        raise UsageError(f"{flag} {path}: refusing to use this folder for a run's output (pick a folder of its own)")
     p = writable_dir(path, flag)
-    entries = [e for e in p.iterdir()]
-    if entries:
-        if (p / ".git").exists():
-            raise UsageError(f"{flag} {path} holds a git repository; pick an output folder of its own")
-        if not force and not (p / RUN_MARKER).exists():
-            raise UsageError(f"{flag} {path} is not empty and no earlier run made it; pick another folder, or pass --force to empty it")
-        for e in entries:
-            if e.is_dir() and not e.is_symlink():
-                shutil.rmtree(e)
-            else:
-                e.unlink()
-    (p / RUN_MARKER).write_text("made by a teleop run; the next run in this folder empties it\n")
+    entries = list(p.iterdir())
+    if entries and not force and not (p / RUN_MARKER).exists():
+        raise UsageError(f"{flag} {path} is not empty and no earlier run made it; pick another folder, or pass --force to clear a run's files from it")
+    for e in entries:
+        if e.name == RUN_MARKER or not any(fnmatch.fnmatch(e.name, pattern) for pattern in RUN_FILES):
+            continue
+        if e.is_dir() and not e.is_symlink():
+            shutil.rmtree(e)
+        else:
+            e.unlink()
+    (p / RUN_MARKER).write_text("made by a teleop run; the next run in this folder deletes the files a run writes\n")
     return p

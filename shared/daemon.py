@@ -110,7 +110,7 @@ class StationSettings:
             out=get_str(table, "out", where, default=b.out),
             trace_decimation=get_int(table, "trace_decimation", where, default=b.trace_decimation, min_value=1),
             chunk_s=get_float(table, "chunk_s", where, default=b.chunk_s, min_value=0.05),
-            clock_offset=get_float(table, "clock_offset", where, default=b.clock_offset),
+            clock_offset=get_float(table, "clock_offset", where, default=b.clock_offset, min_value=-60.0, max_value=60.0),
             clock_sync_hz=get_float(table, "clock_sync_hz", where, default=b.clock_sync_hz, min_value=0.1, max_value=1000.0),
             inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
             viewer=get_str(table, "viewer", where, default=b.viewer),
@@ -226,6 +226,7 @@ class StationDaemon:
         self.net: StationTransport | None = None
         self.writer: ChunkedTraceWriter | None = None
         self.trace_write_errors = 0
+        self.rearm_requests = 0
         self._net_final: tuple[tuple[float, float] | None, dict[str, int]] = (None, {})
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.proc = psutil.Process()
@@ -294,6 +295,7 @@ class StationDaemon:
 
     def request_rearm(self) -> None:
         """Re-arm after a reflex (any thread; SIGUSR1): the next tick releases the latch."""
+        self.rearm_requests += 1
         self._commands.put("rearm")
 
     def live_snapshot(self) -> LiveSnapshot | None:
@@ -318,6 +320,7 @@ class StationDaemon:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, sig.name)
             stack.callback(loop.remove_signal_handler, sig)
+        stack.callback(signal.signal, signal.SIGUSR1, signal.SIG_IGN)  # after the handler goes: still ignored
         loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)  # an operator's explicit re-arm
         stack.callback(loop.remove_signal_handler, signal.SIGUSR1)
         if self.telemetry is not None:
@@ -332,7 +335,7 @@ class StationDaemon:
         self.net = net
         gc.collect()
         gc.freeze()  # a full collection costs 9-15 ms with zenoh/rerun/numpy loaded (docs/BENCHMARKS.md)
-        ticker = Ticker(self.period, spin_s=s.spin_us * 1e-6, clock=self.clock)
+        ticker = Ticker(self.period, spin_s=s.spin_us * 1e-6, clock=self.clock, sleep=self._sleep)
         # The remote's grid is shifted by half a period: a sample published at a tick arrives
         # ~0.3 ms later and is used at the peer's next tick, half a period on, not a whole one.
         phase = 0.5 * self.period if self.side == "remote" else 0.0
@@ -348,10 +351,22 @@ class StationDaemon:
         stack.callback(self._stop_tick, thread)
         return thread
 
+    def _sleep(self, seconds: float) -> None:
+        """The ticker's sleep: a long wait (before the agreed start) ends early on a stop."""
+        if seconds > 0.05:
+            self.stop_event.wait(seconds - 0.01)
+            if self.stop_event.is_set():
+                return
+            seconds = 0.01
+        time.sleep(seconds)
+
     def _stop_tick(self, thread: TickerThread) -> None:
+        """Stop and join the tick thread (idempotent: the shutdown and the exit stack both call it)."""
         self.stop_event.set()
+        if not thread.is_alive():
+            return
         thread.join(timeout=5.0)
-        if thread.is_alive():
+        if thread.is_alive() and "the tick thread did not stop within 5 s" not in self.failures:
             self.failures.append("the tick thread did not stop within 5 s")
 
     async def _main_loop(self, thread: TickerThread) -> None:
@@ -366,6 +381,10 @@ class StationDaemon:
             est = net.clock_estimate()
             if est is not None:
                 self._offset = est[0]
+            if net.lost:
+                self.failures.append("the transport was lost (its subscriptions closed under the station)")
+                self.request_stop("transport lost")
+                break
             if not thread.is_alive():
                 if thread.reached_until:
                     self.request_stop("duration")
@@ -384,6 +403,8 @@ class StationDaemon:
         self._stop_tick(thread)
         if thread.reached_until:
             self.request_stop("duration")
+            if self.tick_stats.ticks == 0:
+                self.failures.append("the run ended before its first tick (the agreed start is past the duration)")
         if thread.error is not None:
             self.failures.append(f"the tick thread died: {type(thread.error).__name__}: {thread.error}")
             self.tracebacks.append(thread.traceback)
@@ -415,6 +436,8 @@ class StationDaemon:
                 await self._main_loop(thread)
             finally:
                 self._shutdown(thread)
+        for problem in getattr(self.telemetry, "problems", ()):  # closed by now: its failures are final
+            self.failures.append(problem)
         cpu_end = self.proc.cpu_times()
         wall = time.perf_counter() - wall_start
         self._sample_rss()
@@ -483,6 +506,7 @@ class StationDaemon:
             "safety_limits": effective_limits(self.scenario),
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
+            "rearm_requests": self.rearm_requests,
             "trace": None if self.writer is None else {
                 "rows": self.writer.rows, "dropped_chunks": self.writer.dropped_chunks,
                 "dropped_rows": self.writer.dropped_rows, "budget_mb": self.writer.max_mb,
@@ -597,7 +621,23 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
             raise UsageError(f"{flag} {exc.reason}") from exc
     if settings.out:
         writable_dir(settings.out, "--out")
+    kind, _, target = settings.viewer.partition("=")
+    if kind.strip() == "save" and target.strip():
+        path = Path(target.strip())
+        writable_dir(path.parent if path.suffix == ".rrd" else path, "--viewer save")
     return settings
+
+
+def check_start_at(start_at: float, duration: float, *, lead_max: float = 60.0) -> None:
+    """``--start-at`` (monotonic s) must be finite, at most ``lead_max`` ahead, and leave a run."""
+    now = time.perf_counter()
+    if not math.isfinite(start_at):
+        raise UsageError(f"--start-at must be a finite time on the monotonic clock, got {start_at}")
+    if start_at > now + lead_max:
+        raise UsageError(f"--start-at {start_at:.3f} is {start_at - now:.0f} s ahead (at most {lead_max:g} s; "
+                         "it is on the monotonic clock, time.perf_counter(), not wall-clock time)")  # fmt: skip
+    if duration and start_at + duration <= now:
+        raise UsageError(f"--start-at {start_at:.3f} with --duration {duration:g} ended {now - start_at - duration:.1f} s ago")
 
 
 def rearm_running(side: str, session: str | None) -> int:
@@ -633,6 +673,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     start-up error (:mod:`shared.cli`).
     """
     prog = f"teleop-{side}"
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a re-arm before the handler is up must not kill the station
     debug = wants_debug(argv)
     args = build_parser(side).parse_args(argv)
     result: dict[str, Any] = {}
@@ -643,6 +684,8 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         scenario = with_station_config(load_scenario(args.scenario), station_config_doc(args.station_config))
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
+        if args.start_at is not None:
+            check_start_at(args.start_at, settings.duration)
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
                                start_at=args.start_at)  # fmt: skip
         if settings.viewer != "none":  # last: nothing after it can fail before run() owns it

@@ -154,7 +154,12 @@ class Station:
         self.dt = dt
         self.plant: Plant = self._make_plant()
         self.t_last: float | None = None
-        self._tau_prev: Vec2 | None = None  # the last applied torque, for the rate limit
+        side = self.side
+        # the last applied torque, for the rate limit: before the first step, the hold at q0
+        self._tau_prev: Vec2 | None = saturate(
+            hold_torque(side.theta0, side.q0, side.dq0, damping=coupling.params.hold_damping, gravity=side.arm.gravity),
+            side.torque_limit,
+        )
         self._max_step = coupling.safety.torque_rate * dt  # N m per step
 
     @classmethod

@@ -67,6 +67,8 @@ class StampedInbox:
         self._clock = clock
         self.received = 0
         self.overflow = 0
+        self.closing = False  # set by close(): an end of the subscription after it is not a loss
+        self.lost = False  # the subscription ended while nobody was closing it
         self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
@@ -77,6 +79,7 @@ class StampedInbox:
             try:
                 payload = recv()
             except TransportClosedError:
+                self.lost = not self.closing
                 return
             t = clock()
             if len(queue) >= cap:
@@ -93,6 +96,7 @@ class StampedInbox:
         return out
 
     def close(self) -> None:
+        self.closing = True
         self._sub.close()
         self._thread.join(timeout=1.0)
 
@@ -114,6 +118,7 @@ class ClockSync:
         self._estimator_lock = threading.Lock()
         self.samples = 0
         self.rejected = 0
+        self.lost = False  # the exchange's subscription ended while nobody was closing it
         self._pub = publisher
         self._sub = subscriber
         self._seq = 0
@@ -141,6 +146,7 @@ class ClockSync:
             try:
                 payload = recv()
             except TransportClosedError:
+                self.lost = not self._stop.is_set()
                 return
             t_arrival = self.clock()
             try:
@@ -267,6 +273,11 @@ class StationTransport:
         return alive or not self._peer_seen
 
     # any thread -------------------------------------------------------------------------------
+    @property
+    def lost(self) -> bool:
+        """The transport ended under the station (a receive thread's subscription closed)."""
+        return bool((self._inbox is not None and self._inbox.lost) or (self._clock_sync is not None and self._clock_sync.lost))
+
     def clock_estimate(self) -> tuple[float, float] | None:
         """(peer clock minus own clock, uncertainty) in seconds, or None before any exchange."""
         return None if self._clock_sync is None else self._clock_sync.estimate()

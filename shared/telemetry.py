@@ -973,6 +973,7 @@ class _BufferedSink:
         self._thread: threading.Thread | None = None
         self._open = False
         self._errors = 0
+        self.problems: list[str] = []  # what went wrong, one line each (the daemon reports them)
         self.append: Callable[[tuple[float, ...]], None] = _discard
         self.rows_sent = 0
         self.flushes = 0
@@ -1018,6 +1019,8 @@ class _BufferedSink:
                 self._send(rows, stats)
             except Exception as exc:  # telemetry must never take the station down
                 self._errors += 1
+                if self._errors == 1:
+                    self.problems.append(f"telemetry ({self.side}) failed to send: {exc}")
                 if self._errors <= 3:
                     self._warn(f"teleop: rerun telemetry ({self.side}) failed to send: {exc!r}")
                 return 0
@@ -1332,6 +1335,8 @@ class ProcessSink(_BufferedSink):
         size = _file_mb(self.segments[-1]) if self.segments else 0.0
         if rss < self.worker_mb and size < self.segment_mb:
             return
+        if self.segments and size == 0.0:  # the worker has written nothing yet: let it start first
+            return
         viewer = self.viewer
         if viewer.kind == "save" and viewer.path is not None:
             base = self.segments[0]
@@ -1455,6 +1460,7 @@ class ProcessSink(_BufferedSink):
             code = proc.wait()
         if code != 0:
             self._warn(f"teleop: the {self.side} telemetry worker exited with code {code}")
+            self.problems.append(f"the {self.side} telemetry worker exited with code {code} (see its lines above)")
 
 
 def _file_mb(path: Path) -> float:

@@ -60,3 +60,28 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: 
     assert sum(p.stat().st_size for p in files) <= (1.2 + 0.5 + 0.5) * 2**20  # budget + the open segment's overshoot
     for p in files:
         assert summarize_recording(p)["entities"], p
+
+
+@pytest.mark.multiprocess
+def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path) -> None:
+    """worker_mb below what a rerun worker needs at all: each check replaces it, rows keep coming."""
+    import shared.telemetry as telemetry
+
+    sc = load_scenario("paper-law2")
+    old = telemetry.ROTATION_CHECK_S
+    telemetry.ROTATION_CHECK_S = 0.5
+    try:
+        sink = ProcessSink.for_scenario("local", "budget-mem", sc, schema=LOCAL_SCHEMA,
+                                        viewer=parse_viewer(f"save={tmp_path}"), worker_mb=1.0)  # fmt: skip
+        start = time.perf_counter()
+        k = 0
+        while time.perf_counter() - start < 4.0:
+            k += 1
+            sink.append((k * 1e-3, *([0.2] * 21)))
+            time.sleep(0.001)
+    finally:
+        telemetry.ROTATION_CHECK_S = old
+        sink.close()
+    stats = sink.stats()
+    assert stats["rotations"] >= 2 and stats["worker_rss_max_mb"] > 1.0, stats
+    assert all(summarize_recording(p)["entities"] for p in tmp_path.glob("local*.rrd"))

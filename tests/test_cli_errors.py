@@ -103,18 +103,21 @@ def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path) -> None:
 
 def test_prepare_run_dir_clears_only_what_a_run_made(tmp_path: Path) -> None:
     run_dir = prepare_run_dir(tmp_path / "run")
-    (run_dir / "local.npz").write_bytes(b"old")
+    for name in ("local.npz", "recording.rrd", "remote.001.rrd", "joints.png", "summary.json"):
+        (run_dir / name).write_bytes(b"old")
     (run_dir / "local.chunks").mkdir()
     (run_dir / "local.chunks" / "000000.npz").write_bytes(b"old")
+    (run_dir / "notes.txt").write_text("mine")
     again = prepare_run_dir(run_dir)
-    assert sorted(p.name for p in again.iterdir()) == [RUN_MARKER]
+    assert sorted(p.name for p in again.iterdir()) == sorted([RUN_MARKER, "notes.txt"])  # only a run's files go
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "keep.txt").write_text("x")
+    (foreign / "local.npz").write_text("x")
     with pytest.raises(UsageError, match="not empty"):
         prepare_run_dir(foreign)
-    assert prepare_run_dir(foreign, force=True) == foreign and not (foreign / "keep.txt").exists()
-    repo = tmp_path / "repo"
-    (repo / ".git").mkdir(parents=True)
-    with pytest.raises(UsageError, match="git"):
-        prepare_run_dir(repo, force=True)
+    assert prepare_run_dir(foreign, force=True) == foreign
+    assert (foreign / "keep.txt").exists() and not (foreign / "local.npz").exists()
+    for unsafe in (Path.home(), Path("/"), Path.cwd()):
+        with pytest.raises(UsageError, match="refusing"):
+            prepare_run_dir(unsafe, force=True)

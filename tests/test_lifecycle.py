@@ -80,7 +80,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                         stats["snapshots"] += 1
                 except Exception as exc:  # noqa: BLE001 - the test reports any error
                     stats["errors"].append(repr(exc))
-            time.sleep(0.0005)
+            time.sleep(0.005)  # 200 Hz, far above the supervisor's 1 Hz, without starving the ticks it reads
 
     threads = [threading.Thread(target=replay, daemon=True), threading.Thread(target=hammer, daemon=True)]
     for th in threads:
@@ -123,7 +123,7 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     link = remote["link"]
     assert link["duplicates"] + link["reordered"] >= 0.9 * stats["replayed"], (link, stats["replayed"])
     p99 = remote["transport_latency_us"]["p99"]
-    assert p99 is not None and p99 < 20_000.0, remote["transport_latency_us"]  # a replay would read > 1e6
+    assert p99 is not None and p99 < 10_000.0, remote["transport_latency_us"]  # a replay would read > 1e6
     assert remote["transport_latency_us"]["max"] < 100_000.0
     assert remote["coupling"]["holds"] == 0
 
@@ -239,7 +239,8 @@ def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:
         local.transport.close()
 
     s_local, s_remote = run_pair(local, remote, cut())
-    assert s_local["exit_code"] == 1 and any("TransportClosedError" in f for f in s_local["failures"]), s_local["failures"]
+    assert s_local["exit_code"] == 1, s_local["failures"]
+    assert any("TransportClosedError" in f or "transport was lost" in f for f in s_local["failures"]), s_local["failures"]
     assert s_remote["exit_code"] == 0 and s_remote["coupling"]["hold_reasons"]["peer_dead"] + s_remote["coupling"]["hold_reasons"]["timeout"] >= 1
 
 
@@ -272,3 +273,43 @@ def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: 
         assert s["exit_reason"] == "duration" and s["coupling"]["mode"] == "coupled" and s["coupling"]["holds"] == 0
     trace = load_trace(tmp_path / "remote.npz")
     assert len(trace["t"]) == s_remote["ticks"]
+
+
+def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
+    """The real entry point (``main_for``, its ``os._exit``): a trace that cannot be written
+    is one line on stderr and exit 1, after a run that controlled to the end."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "local_station", "--duration", "2", "--out", str(full_disk),
+                           "--session", "fulldisk", "--listen", "tcp/127.0.0.1:0"],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    assert "No space left" in proc.stderr and "Traceback" not in proc.stderr
+    assert '"exit_reason": "duration"' in proc.stdout
+
+
+def test_rearm_reaches_the_running_daemon(tmp_path: Path) -> None:
+    """``teleop-local --rearm --session S`` finds the running daemon and signals it (SIGUSR1):
+    the daemon survives, counts the request, and exits 0; with nothing running: one line, 2."""
+    import json
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "local_station", "--session", "rearmtest", "--listen", "tcp/127.0.0.1:0"]
+    daemon_proc = subprocess.Popen([*cmd, "--duration", "5", "--out", str(tmp_path)],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        time.sleep(3.0)  # started, handler installed
+        sent = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "rearmtest"],
+                              capture_output=True, text=True, timeout=30)  # fmt: skip
+        out, err = daemon_proc.communicate(timeout=30)
+    finally:
+        if daemon_proc.poll() is None:
+            daemon_proc.kill()
+    assert sent.returncode == 0 and f"pid {daemon_proc.pid}" in sent.stdout, sent.stderr
+    assert daemon_proc.returncode == 0, err
+    assert json.loads((tmp_path / "local.summary.json").read_text())["rearm_requests"] == 1
+    none = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "nobody-runs-this"],
+                          capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert none.returncode == 2 and "no running teleop-local" in none.stderr and "Traceback" not in none.stderr

@@ -172,6 +172,18 @@ def test_a_coordination_error_trips_while_coupled_and_the_torque_moves_gently() 
     assert all(abs(b[j] - a[j]) <= step + 1e-9 for a, b in zip(taus, taus[1:], strict=False) for j in range(2))
 
 
+def test_the_torque_rate_limit_binds() -> None:
+    """A slow torque_rate (100 N m/s = 0.1 N m a step) while the law is blended in and pulls the
+    arm 0.2-0.3 rad over: every step moves the torque by at most the limit, and it binds."""
+    sc = with_station_config(load_scenario("paper-law2"), {"safety": {"torque_rate": 100.0}})
+    station = RemoteStation.from_scenario(sc, epoch=42)
+    taus = [station.step(k * DT, [StateMsg(LOCAL, 5, k + 1, k * DT, k * DT, (1.0, 1.5), (0.0, 0.0))]).row[7:9]
+            for k in range(800)]  # fmt: skip
+    steps = [abs(b[j] - a[j]) for a, b in zip(taus, taus[1:], strict=False) for j in range(2)]
+    assert max(steps) <= 0.1 + 1e-9
+    assert sum(1 for d in steps if d > 0.1 - 1e-9) >= 20  # the limit binds, step after step
+
+
 def test_a_joint_beyond_its_hard_limit_trips_and_stays_held() -> None:
     station = coupled_remote(q_max=[1.05, math.pi])  # the arm sits at ~1.0 rad: push it past 1.05
     c = station.coupling

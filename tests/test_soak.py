@@ -223,7 +223,6 @@ def test_unknown_profile_is_a_usage_error(tmp_path):
 # A short real soak (two daemons + probe process), through the CLI
 # ------------------------------------------------------------------------------------------
 
-SOAK_PORT = 17701
 SOAK_SECONDS = 20.0
 
 
@@ -232,7 +231,7 @@ def short_soak(tmp_path_factory):
     out = tmp_path_factory.mktemp("soak")
     proc = subprocess.run(
         [sys.executable, "-m", "tools.soak", "--duration", str(SOAK_SECONDS), "--profile", "jitter-loss",
-         "--out", str(out), "--port", str(SOAK_PORT), "--session", f"testsoak{SOAK_PORT}"],
+         "--out", str(out)],  # its own session; its default port, or a free one when that is taken
         cwd=ROOT, capture_output=True, text=True, timeout=SOAK_SECONDS + 90,
     )  # fmt: skip
     return out, proc

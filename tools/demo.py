@@ -31,7 +31,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, prepare_run_dir, run_command, wants_debug
+from shared.cli import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    UsageError,
+    check_number,
+    prepare_run_dir,
+    run_command,
+    wants_debug,
+)
 from tools.tables import file_listing, fmt_number, text_table
 
 DEFAULT_PORT = 7447
@@ -390,9 +399,13 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
             for part in parts:
                 if part.resolve() != target.resolve():
                     part.unlink()
-    summary["control"] = judge_control(out, scenario)
+    if ok:
+        summary["control"] = judge_control(out, scenario)
+    else:  # a failed run's traces are partial: no verdict that could read as success
+        summary["control"] = {"verdict": f"verdict: not judged: the run failed ({watch.reason})"}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return (EXIT_OK if ok else EXIT_FAILED), summary
+    code = EXIT_INTERRUPTED if watch.failed == "demo" else EXIT_OK if ok else EXIT_FAILED
+    return code, summary
 
 
 def _segment_index(path: Path) -> int:

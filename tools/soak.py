@@ -232,6 +232,9 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
     quiet = None if probe_p99 is None else probe_p99 <= th.quiet_probe_p99_us
 
     # daemons running at all
+    failed = (report.get("meta") or {}).get("failed")
+    if failed:
+        _check(checks, f"daemon.{failed['daemon']}", "fail", None, None, failed["reason"])
     for side, code in (report.get("exit_codes") or {}).items():
         if code != 0:
             _check(checks, f"daemon.{side}", "fail", code, 0, f"{side} daemon exited with code {code} (see {side}.log)")
@@ -1149,7 +1152,8 @@ def run_soak(args: argparse.Namespace) -> int:
            "commit": git_commit(), "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
     (out / "run.json").write_text(json.dumps(run, indent=2))
     report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"])
+                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"],
+                      failed=run["failed"])  # fmt: skip
     return finish(args, out, report, interrupted)
 
 
@@ -1175,7 +1179,7 @@ def report_from(directory: Path, thresholds: str | None) -> int:
                          for row in csv.DictReader(fh)]
     report = assemble(args, th, conf, directory, run["exit_codes"], resources, decimation=run["decimation"],
                       interrupted=run["interrupted"], started=run["started"], wall_s=run["wall_s"],
-                      commit=run.get("commit"), loadavg_end=run.get("loadavg_end"))
+                      commit=run.get("commit"), loadavg_end=run.get("loadavg_end"), failed=run.get("failed"))
     return finish(args, directory, report, run["interrupted"], rebuilt=True)
 
 
@@ -1204,8 +1208,10 @@ def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], inter
 
 def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float], out: Path, codes: Mapping[str, int],
              resources: list[dict[str, float]], *, decimation: int, interrupted: bool, started: float,
-             wall_s: float, commit: str | None = None, loadavg_end: list[float] | None = None) -> dict[str, Any]:
-    """Read what the run left in ``out``, build, plot and write the report."""
+             wall_s: float, commit: str | None = None, loadavg_end: list[float] | None = None,
+             failed: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Read what the run left in ``out``, build, plot and write the report (``failed``: the
+    daemon the run's watch saw end early, and why)."""
     from shared.trace import load_trace
 
     summaries: dict[str, Any] = {}
@@ -1238,6 +1244,7 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "interrupted": interrupted,
         "requested_duration_s": getattr(args, "requested_duration", args.duration),
         "scenario": str(profile_path(args.profile)),
+        "failed": dict(failed) if failed else None,
     }
     try:
         models = loss_models(profile_path(args.profile))
