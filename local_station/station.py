@@ -6,20 +6,28 @@ e_l = q_r(t - T_r) - q_l, adds the simulated operator's torque and the disturban
 integrates the Euler-Lagrange model (eq. 1: M q'' + C q' + g = tau_l + tau_h + w_l).
 No clock, no sockets: the daemon and the offline simulator drive it the same way. The tick
 itself is :class:`shared.station.Station`'s.
+
+The operator is the scenario's scripted model by default; :meth:`LocalStation.use_external_operator`
+puts an :class:`~shared.operator_input.ExternalOperator` in its place, whose set-points come
+in as an input of :meth:`LocalStation.step` (``operator_inbox``), not from a socket.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 from shared.arm import Vec2
 from shared.control import LawOutput, saturate
 from shared.coupling import CouplingParams
+from shared.operator_input import ExternalOperator
 from shared.scenario import OperatorParams
-from shared.station import MAX_CATCH_UP, Station, blend, coupled_torque, finite2
+from shared.station import MAX_CATCH_UP, Station, TickRecord, blend, coupled_torque, finite2
 from shared.trace import Schema
+from shared.wire import StateMsg
 
-__all__ = ["LOCAL_SCHEMA", "MAX_CATCH_UP", "LocalStation", "blend", "coupled_torque", "finite2", "operator_torque"]
+__all__ = ["LOCAL_SCHEMA", "MAX_CATCH_UP", "LocalStation", "blend", "coupled_torque", "finite2", "operator_torque",
+           "spring_torque"]
 
 LOCAL_SCHEMA: Schema = (
     ("t", 1),
@@ -47,12 +55,17 @@ def operator_torque(op: OperatorParams, t: float, q: Vec2, dq: Vec2, s: Vec2) ->
     target = op.script(t)
     if target is None:
         return (0.0, 0.0), None
+    return spring_torque(op, target, q, dq, s), target
+
+
+def spring_torque(op: OperatorParams, target: Vec2, q: Vec2, dq: Vec2, s: Vec2) -> Vec2:
+    """The operator's spring-damper toward ``target`` (rad): sat(K (target - q) - B q' + alpha_h - k_h s_l) (N m)."""
     k, b = op.stiffness, op.damping
     tau = (
         k * (target[0] - q[0]) - b * dq[0] + op.alpha[0] - op.k_h * s[0],
         k * (target[1] - q[1]) - b * dq[1] + op.alpha[1] - op.k_h * s[1],
     )
-    return saturate(tau, op.torque_limit), target
+    return saturate(tau, op.torque_limit)
 
 
 class LocalStation(Station):
@@ -60,14 +73,34 @@ class LocalStation(Station):
 
     side_name = "local"
     schema = LOCAL_SCHEMA
+    operator_input: ExternalOperator | None = None
 
     @property
     def params(self) -> CouplingParams:
         return self.coupling.params
 
+    def use_external_operator(self, operator: ExternalOperator) -> None:
+        """Take the operator's set-points from ``operator`` instead of the scenario's script
+        (its spring, damping and torque limit stay the scenario's ``[operator]``)."""
+        self.operator_input = operator
+
+    def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True,
+             operator_inbox: Sequence[tuple[float, bytes]] = ()) -> TickRecord:  # fmt: skip
+        """:meth:`shared.station.Station.step`, with the operator's set-points that arrived
+        (``(t_arrival, payload)``, station time) booked first when the operator is external."""
+        if operator_inbox and self.operator_input is not None:
+            self.operator_input.receive(operator_inbox, self.plant.q)
+        return super().step(t, inbox, peer_alive=peer_alive)
+
     def _extra(self, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
         """The operator's torque tau_h on the master."""
-        return operator_torque(self.scenario.operator, t, q, dq, s)
+        external = self.operator_input
+        if external is None:
+            return operator_torque(self.scenario.operator, t, q, dq, s)
+        target = external.target(t)
+        if target is None:  # released: a hand off the handle
+            return (0.0, 0.0), None
+        return spring_torque(self.scenario.operator, target, q, dq, s), target
 
     def _row(self, t: float, q: Vec2, dq: Vec2, e: Vec2, tau: Vec2, out: LawOutput, extra: Vec2,
              target: Vec2 | None, w: Vec2, alpha: float) -> tuple[float, ...]:  # fmt: skip

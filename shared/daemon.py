@@ -14,7 +14,13 @@ their ``__main__`` (nothing in ``shared/`` imports a station). Threads (who owns
   emulation (:mod:`shared.clock`), so one-way figures can be corrected across hosts.
 * **asyncio main loop**: the lifecycle (start-up, supervision, shutdown, in the manner of
   uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks handed over by
-  the tick and written every ``chunk_s``, telemetry stats from the tick's snapshots.
+  the tick and written every ``chunk_s``, telemetry stats from the tick's snapshots; the
+  live status (:mod:`shared.status`): one line per coupling mode change (events the tick
+  pushes on a queue), a status line on a terminal or every ``--status-every`` seconds, the
+  status record on ``teleop/<session>/<side>/status`` once a second, the operator's
+  feedback; the real-time settings (:mod:`shared.realtime`), applied once the tick started.
+* **operator receiver thread** (local station with ``--operator zenoh``): stamps the
+  external set-points' arrivals; the tick hands them to the station's ``step``.
 
 Lifecycle: everything is opened inside one ``ExitStack`` and closed in reverse on every path.
 Exit codes (:mod:`shared.cli`): 0 clean stop, 1 a failure while running (the tick thread
@@ -38,6 +44,7 @@ import math
 import os
 import queue
 import signal
+import socket
 import sys
 import threading
 import time
@@ -49,16 +56,31 @@ from typing import Any
 
 import psutil
 
+from shared import realtime
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
-from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table
+from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table, join
 from shared.coupling import MODE_NAMES
 from shared.histogram import Histogram
+from shared.operator_input import SOURCES as OPERATOR_SOURCES
+from shared.operator_input import ExternalOperator, OperatorInputParams
 from shared.pacing import Ticker, TickerThread, TickSnapshot, TickStats
+from shared.realtime import RealtimeSettings
 from shared.scenario import Scenario, load_scenario
 from shared.security import add_security_args, transport_from_args
 from shared.station_transport import StationTransport
+from shared.status import (
+    Console,
+    ModeChange,
+    NullConsole,
+    encode_status,
+    mode_change_line,
+    mode_reason,
+    status_figures,
+    status_line,
+    status_record,
+)
 from shared.trace import ChunkedTraceWriter, rows_to_arrays
-from shared.transport import Transport, TransportLike, add_transport_args
+from shared.transport import Transport, TransportClosedError, TransportLike, add_transport_args
 from shared.wire import encode_state, make_state, new_epoch
 
 
@@ -79,6 +101,12 @@ class StationSettings:
         viewer: rerun viewer spec (``none``, ``save[=PATH]``, ``spawn``, ``connect=URL``).
         switch_interval_us: the interpreter's GIL switch interval (us); small so the tick
             thread gets the GIL soon after waking.
+        status_every: print a status line every this many seconds (0: every second on a
+            terminal, never otherwise).
+        realtime: ``[station.realtime]``: SCHED_FIFO priority, CPU affinity, memory locking
+            (:class:`~shared.realtime.RealtimeSettings`; nothing by default).
+        operator: ``[station.operator]``: where the local station's operator comes from
+            (:class:`~shared.operator_input.OperatorInputParams`; the scenario's script by default).
     """
 
     rate_hz: float = 1000.0
@@ -92,10 +120,14 @@ class StationSettings:
     inbox_capacity: int = 256
     viewer: str = "none"
     switch_interval_us: float = 200.0
+    status_every: float = 0.0
+    realtime: RealtimeSettings = RealtimeSettings()
+    operator: OperatorInputParams = OperatorInputParams()
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
-        """Parse a ``[station]`` table over ``base`` (defaults when None); ``coupling`` is skipped."""
+        """Parse a ``[station]`` table over ``base`` (defaults when None); ``coupling`` is skipped
+        (the station's own), ``realtime`` and ``operator`` are parsed as sub-tables."""
         b = base or cls()
         names = {f for f in cls.__dataclass_fields__}
         check_keys(table, names | {"coupling"}, where)
@@ -111,6 +143,9 @@ class StationSettings:
             inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
             viewer=get_str(table, "viewer", where, default=b.viewer),
             switch_interval_us=get_float(table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0),
+            status_every=get_float(table, "status_every", where, default=b.status_every, min_value=0.0, max_value=3600.0),
+            realtime=RealtimeSettings.from_config(get_table(table, "realtime", where), join(where, "realtime"), b.realtime),
+            operator=OperatorInputParams.from_config(get_table(table, "operator", where), join(where, "operator"), b.operator),
         )
 
 
@@ -127,12 +162,22 @@ class LiveSnapshot:
         ticks: the tick statistics (:class:`~shared.pacing.TickSnapshot`).
         link: the link counters (a fresh dict, see :meth:`shared.link.LinkReceiver.stats`).
         mode: the coupling mode's name.
+        latency: a copy of the transport latency histogram (us), None if not taken.
+        error_rad: max |e| of the tick's coordination error (rad), NaN if unknown.
+        holds: holds so far.
+        peer_epoch: the peer session's epoch, None before its first sample.
+        operator_state: the external operator's state (``live``, ``holding``, ...), or None.
     """
 
     t: float
     ticks: TickSnapshot
     link: Mapping[str, Any]
     mode: str
+    latency: Histogram | None = None
+    error_rad: float = math.nan
+    holds: int = 0
+    peer_epoch: int | None = None
+    operator_state: str | None = None
 
     def as_stats(self) -> dict[str, float]:
         """The flat numeric figures telemetry plots."""
@@ -159,6 +204,8 @@ class StationDaemon:
         session: the session name (the second chunk of every key).
         start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
         telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
+        console: where the live lines go (:class:`~shared.status.Console`); None: nowhere
+            (they are still kept in ``console.lines``).
 
     Thread ownership (nothing else is shared; see also :mod:`shared.station_transport`):
 
@@ -166,11 +213,15 @@ class StationDaemon:
       :class:`~shared.pacing.TickStats`, the latency histograms, the rows of the trace chunk
       being filled, the raw latencies kept before the first clock estimate. It hands full
       chunks to ``_chunks`` (a queue) and, when the supervisor asks (``_snapshot_wanted``),
-      publishes a :class:`LiveSnapshot` by one reference assignment.
+      publishes a :class:`LiveSnapshot` by one reference assignment. It pushes a
+      :class:`~shared.status.ModeChange` on ``_mode_events`` (a queue) when the coupling
+      changes mode (or the external operator's input its state), and leaves each tick's row
+      (an immutable tuple) in ``_last_row`` by one reference assignment (the operator's feedback).
     * **asyncio main loop** (the supervisor): the lifecycle, the trace writer, the summary,
       ``failures``; it publishes the clock offset for the tick as one immutable float
       (``_offset``, None before the first estimate). It reads the tick thread's objects only
-      after that thread has ended.
+      after that thread has ended. It owns the console, ``mode_changes``, the status and
+      feedback publishing and ``realtime_report``.
     * ``exit_reason`` is set once, by whoever stops the run first, under ``_stop_lock``.
     """
 
@@ -184,6 +235,7 @@ class StationDaemon:
         session: str,
         start_at: float | None = None,
         telemetry: Any = None,
+        console: Console | None = None,
     ) -> None:
         self.side: str = station_cls.side_name
         self.peer = "remote" if self.side == "local" else "local"
@@ -223,6 +275,37 @@ class StationDaemon:
         self._net_final: tuple[tuple[float, float] | None, dict[str, int]] = (None, {})
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.proc = psutil.Process()
+        self._init_live(console)
+
+    def _init_live(self, console: Console | None) -> None:
+        """The live-status, real-time and external-operator parts (see the class doc for owners)."""
+        s = self.settings
+        self.prog = f"teleop-{self.side}"
+        self.console = console if console is not None else NullConsole()
+        self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
+        self._mode_seen: int | None = None  # tick thread's
+        self._operator_seen: str | None = None  # tick thread's
+        self._last_row: tuple[float, ...] | None = None  # written by the tick, one reference
+        self.mode_changes: list[dict[str, Any]] = []  # supervisor's
+        self.status_published = 0
+        self.realtime_report: dict[str, Any] | None = None
+        self._wall_start = time.perf_counter()
+        names = [name for name, _ in self.schema]
+        offsets = {}
+        i = 0
+        for name, width in self.schema:
+            offsets[name] = i
+            i += width
+        self._row_at = offsets
+        err = f"e_{self.side[0]}"
+        self._err_index = offsets[err] if err in names else None
+        self.operator: ExternalOperator | None = None
+        if s.operator.source == "zenoh":
+            if not hasattr(self.station, "use_external_operator"):
+                raise ConfigError("station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one")
+            sc = self.scenario
+            self.operator = ExternalOperator(s.operator, {"remote": sc.remote.arm, "local": sc.local.arm})
+            self.station.use_external_operator(self.operator)
 
     # time ---------------------------------------------------------------------------------
     def clock(self) -> float:
@@ -235,7 +318,11 @@ class StationDaemon:
         net = self.net
         assert net is not None
         arrived = net.drain()
-        record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+        if self.operator is None:
+            record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+        else:
+            record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive(),
+                                       operator_inbox=net.drain_operator())  # fmt: skip
         offset = self._offset
         if offset is not None and self._raw_latency:
             self._promote_raw_latency(offset)
@@ -265,10 +352,39 @@ class StationDaemon:
             if len(rows) >= self._chunk_rows:
                 self._chunks.put(rows)
                 self._rows = []
+        self._last_row = record.row
+        coupling = self.station.coupling
+        if coupling.mode != self._mode_seen:
+            self._mode_changed(t, coupling)
+        if self.operator is not None and self.operator.state != self._operator_seen:
+            self._operator_changed(t)
         if self._snapshot_wanted.is_set():
             self._snapshot_wanted.clear()
-            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), self.station.coupling.link.stats(),
-                                          MODE_NAMES[self.station.coupling.mode])  # fmt: skip
+            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), coupling.link.stats(), MODE_NAMES[coupling.mode],
+                                          self.latency.copy(), self._error_of(record.row), coupling.holds,
+                                          coupling.link.epoch, None if self.operator is None else self.operator.state)  # fmt: skip
+
+    def _mode_changed(self, t: float, coupling: Any) -> None:
+        """Tick thread: push the coupling's new mode on the event queue."""
+        old = None if self._mode_seen is None else MODE_NAMES[self._mode_seen]
+        new = MODE_NAMES[coupling.mode]
+        self._mode_seen = coupling.mode
+        self._mode_events.put(ModeChange(t, old, new, mode_reason(old, new, coupling.last_hold_reason), coupling.link.epoch))
+
+    def _operator_changed(self, t: float) -> None:
+        """Tick thread: push the external operator input's new state on the event queue."""
+        op = self.operator
+        assert op is not None
+        old, self._operator_seen = self._operator_seen, op.state
+        why = {"missing": "no set-point received yet: no operator torque",
+               "live": "set-points arriving: the spring tracks them",
+               "holding": f"no set-point for {op.params.stale_after:g} s: holding the last one",
+               "released": f"no set-point for {op.params.release_after:g} s: spring released"}[op.state]  # fmt: skip
+        self._mode_events.put(ModeChange(t, old, f"operator:{op.state}", why, None))
+
+    def _error_of(self, row: tuple[float, ...]) -> float:
+        i = self._err_index
+        return math.nan if i is None else max(abs(row[i]), abs(row[i + 1]))
 
     def _promote_raw_latency(self, offset: float) -> None:
         for lat in self._raw_latency:
@@ -310,7 +426,8 @@ class StationDaemon:
         if s.out:
             self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema, meta={"t_origin": self.t_origin})
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
-                               epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity)  # fmt: skip
+                               epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
+                               operator=self.operator is not None)  # fmt: skip
         stack.callback(net.close)
         net.open()
         self.net = net
@@ -330,7 +447,21 @@ class StationDaemon:
         self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
         thread.start()
         stack.callback(self._stop_tick, thread)
+        stack.callback(self.console.close)
+        if s.realtime.requested:  # after start-up: the tick runs, the transport is open
+            self._apply_realtime(thread)
         return thread
+
+    def _apply_realtime(self, thread: TickerThread) -> None:
+        """Supervisor: apply ``[station.realtime]`` to the tick and receiver threads, then lock
+        memory; warn (one line each) where not allowed; report what took effect."""
+        net = self.net
+        report = realtime.apply(self.settings.realtime, tick_tid=thread.native_id,
+                                receiver_tids=net.receiver_thread_ids() if net is not None else [])  # fmt: skip
+        self.realtime_report = report
+        for line in report["warnings"]:
+            self.console.warning(f"{self.prog}: warning: {line}")
+        self.console.event(f"{self.prog}: realtime {realtime.describe(report)}")
 
     def _stop_tick(self, thread: TickerThread) -> None:
         self.stop_event.set()
@@ -345,8 +476,10 @@ class StationDaemon:
         net = self.net
         assert net is not None
         next_stats = time.perf_counter() + s.chunk_s
+        live = _LiveSchedule(time.perf_counter(), self.status_every_s, feedback=self.operator is not None)
         while not self.stop_event.is_set():
             await asyncio.sleep(0.05)
+            self._live(live, time.perf_counter())
             est = net.clock_estimate()
             if est is not None:
                 self._offset = est[0]
@@ -363,9 +496,85 @@ class StationDaemon:
                 if self.telemetry is not None and snap is not None:
                     self.telemetry.append_stats(snap.t, snap.as_stats())
 
+    @property
+    def status_every_s(self) -> float:
+        """Seconds between status lines: ``status_every``, or 1 s on a terminal, else 0 (none)."""
+        return self.settings.status_every or (1.0 if self.console.tty else 0.0)
+
+    def _say_events(self) -> None:
+        """Supervisor: print the mode changes the tick pushed (one line each), keep them."""
+        while not self._mode_events.empty():
+            ev = self._mode_events.get()
+            if len(self.mode_changes) < 1000:
+                self.mode_changes.append({"t": ev.t, "old": ev.old, "new": ev.new, "reason": ev.reason,
+                                          "peer_epoch": ev.peer_epoch})  # fmt: skip
+            if ev.new.startswith("operator:"):
+                was = f" (was {ev.old})" if ev.old else ""
+                self.console.event(f"{self.prog}: operator {ev.new.split(':', 1)[1]}{was} at {ev.t:.3f} s: {ev.reason}")
+            else:
+                self.console.event(mode_change_line(self.prog, ev, self.peer))
+
+    def _live(self, live: _LiveSchedule, now: float) -> None:
+        """Supervisor, every loop turn: events, status record and line, operator feedback."""
+        self._say_events()
+        if live.snapshot_soon(now):
+            self._snapshot_wanted.set()  # fresh by the time it is due
+        snap = self._snapshot
+        fresh = snap is not None and self.clock() - snap.t < 2.0 * _LiveSchedule.LEAD_S
+        if fresh and snap is not live.prev_record and live.record_due(now):
+            assert snap is not None
+            figures = status_figures(live.prev_record, snap)
+            live.prev_record = snap
+            self._publish_status(figures, snap)
+        if fresh and snap is not live.prev_line and live.line_due(now):
+            assert snap is not None
+            figures = status_figures(live.prev_line, snap)
+            live.prev_line = snap
+            self.console.status(status_line(self.prog, figures))
+        if live.feedback_due(now):
+            self._publish_feedback()
+
+    def _publish_status(self, figures: Mapping[str, Any], snap: LiveSnapshot) -> None:
+        net = self.net
+        if net is None:
+            return
+        rt = self.realtime_report
+        tick = (rt or {}).get("tick") or {}
+        rec = status_record(figures, side=self.side, session=self.session, epoch=self.epoch,
+                            scenario=self.scenario.name, dof=2, uptime_s=time.perf_counter() - self._wall_start,
+                            extra={"operator": self.settings.operator.source if self.side == "local" else None,
+                                   "operator_state": snap.operator_state,
+                                   "peer_epoch": None if snap.peer_epoch is None else f"{snap.peer_epoch:016x}",
+                                   "scheduling": f"{tick.get('policy')} {tick.get('priority')}" if tick else "default",
+                                   "pid": os.getpid(), "host": _HOST})  # fmt: skip
+        try:
+            net.publish_status(encode_status(rec))
+            self.status_published += 1
+        except (TransportClosedError, ValueError):
+            pass  # a lost transport is the tick's to report
+
+    def _publish_feedback(self) -> None:
+        """Supervisor: the operator's feedback from the tick's last row (felt torque tau_l, mode)."""
+        row, net, at = self._last_row, self.net, self._row_at
+        if row is None or net is None or "tau_l" not in at:
+            return
+        def pair(name: str) -> list[float] | None:
+            i = at[name]
+            a, b = row[i], row[i + 1]
+            return [a, b] if math.isfinite(a) and math.isfinite(b) else None
+
+        doc = {"t": row[0], "mode": MODE_NAMES.get(int(row[at["mode_l"]]), "?"), "q": pair("q_l"),
+               "tau": pair("tau_l"), "tau_h": pair("tau_h"), "setpoint": pair("setpoint"),
+               "operator": None if self.operator is None else self.operator.state}  # fmt: skip
+        try:
+            net.publish_feedback(json.dumps(doc, separators=(",", ":")).encode())
+        except TransportClosedError:
+            pass
+
     def _shutdown(self, thread: TickerThread) -> None:
         """After the tick thread ended: its error, the last rows, the trace file."""
         self._stop_tick(thread)
+        self._say_events()
         if thread.reached_until:
             self.request_stop("duration")
         if thread.error is not None:
@@ -469,7 +678,52 @@ class StationDaemon:
             "session": self.session,
             "scenario": self.scenario.name,
             "settings": asdict(self.settings),
+            "realtime": self.realtime_report or {"requested": None, "warnings": []},
+            "mode_changes": list(self.mode_changes),
+            "operator": self.operator.stats() if self.operator is not None else {"source": "scripted"},
+            "status_published": self.status_published,
         }
+
+
+_HOST = socket.gethostname()
+
+
+class _LiveSchedule:
+    """When the supervisor next publishes the status record (every second), prints a status
+    line (every ``line_every`` s, 0: never) and sends the operator feedback (20 Hz)."""
+
+    RECORD_S = 1.0
+    FEEDBACK_S = 0.05
+    LEAD_S = 0.06  # ask the tick for a snapshot this long before it is due (the loop turns every 50 ms)
+
+    def __init__(self, now: float, line_every: float, *, feedback: bool) -> None:
+        self.next_record = now + self.RECORD_S
+        self.line_every = line_every
+        self.next_line = now + line_every if line_every > 0 else math.inf
+        self.next_feedback = now if feedback else math.inf
+        self.prev_record: LiveSnapshot | None = None
+        self.prev_line: LiveSnapshot | None = None
+
+    def snapshot_soon(self, now: float) -> bool:
+        return now >= min(self.next_record, self.next_line) - self.LEAD_S
+
+    def record_due(self, now: float) -> bool:
+        if now < self.next_record:
+            return False
+        self.next_record = max(self.next_record + self.RECORD_S, now)
+        return True
+
+    def line_due(self, now: float) -> bool:
+        if now < self.next_line:
+            return False
+        self.next_line = max(self.next_line + self.line_every, now)
+        return True
+
+    def feedback_due(self, now: float) -> bool:
+        if now < self.next_feedback:
+            return False
+        self.next_feedback = max(self.next_feedback + self.FEEDBACK_S, now)
+        return True
 
 
 # ------------------------------------------------------------------------------------------
@@ -508,9 +762,75 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    add_live_args(parser, side)
     add_transport_args(parser)
     add_security_args(parser)
     return parser
+
+
+def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
+    """Real-time scheduling, status lines and (local side) the operator's source."""
+    g = parser.add_argument_group("real-time scheduling and live status")
+    g.add_argument("--rt-priority", default=None, metavar="N",
+                   help="run the tick thread SCHED_FIFO at priority N (1-99), the receiver at N-1 "
+                   "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority")
+    g.add_argument("--cpu", default=None, metavar="LIST",
+                   help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus")
+    g.add_argument("--lock-memory", action="store_true", default=None,
+                   help="mlockall after start-up (needs root or CAP_IPC_LOCK) [station.realtime] lock_memory")
+    g.add_argument("--status-every", default=None, metavar="S",
+                   help="print a status line every S seconds (default: every second on a terminal, else only mode changes)")
+    if side == "local":
+        g.add_argument("--operator", default=None, metavar="SOURCE",
+                       help="scripted (the scenario's set-points) or zenoh (set-points on "
+                       "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source")
+
+
+def _int_flag(value: str, flag: str) -> int:
+    try:
+        return int(value)
+    except ValueError:
+        raise UsageError(f"{flag} must be an integer, got {value!r}") from None
+
+
+def _float_flag(value: str, flag: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise UsageError(f"{flag} must be a number, got {value!r}") from None
+
+
+def live_settings_from_args(args: argparse.Namespace, settings: StationSettings) -> StationSettings:
+    """``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every``, ``--operator`` over ``settings``."""
+    from dataclasses import replace
+
+    from shared.cli import check_number
+
+    rt = settings.realtime
+    if getattr(args, "rt_priority", None) is not None:
+        n = _int_flag(args.rt_priority, "--rt-priority")
+        lo, hi = realtime.PRIORITY_RANGE
+        if not lo <= n <= hi:
+            raise UsageError(f"--rt-priority must be {lo}-{hi} (a SCHED_FIFO priority), got {n}")
+        rt = replace(rt, priority=n)
+    if getattr(args, "cpu", None) is not None:
+        try:
+            rt = replace(rt, cpus=realtime.parse_cpu_list(args.cpu, "--cpu"))
+        except ConfigError as exc:
+            raise UsageError(f"--cpu {args.cpu}: {exc.reason}") from exc
+    if getattr(args, "lock_memory", None):
+        rt = replace(rt, lock_memory=True)
+    settings = replace(settings, realtime=rt)
+    if getattr(args, "status_every", None) is not None:
+        every = _float_flag(args.status_every, "--status-every")
+        check_number(every, "--status-every", low=0.0, low_open=True, high=3600.0)
+        settings = replace(settings, status_every=every)
+    source = getattr(args, "operator", None)
+    if source is not None:
+        if source not in OPERATOR_SOURCES:
+            raise UsageError(f"--operator must be one of {', '.join(OPERATOR_SOURCES)}, got {source!r}")
+        settings = replace(settings, operator=replace(settings.operator, source=source))
+    return settings
 
 
 def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
@@ -536,6 +856,7 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
             settings = StationSettings.from_config({name: value}, "", settings)
         except ConfigError as exc:
             raise UsageError(f"{flag} {exc.reason}") from exc
+    settings = live_settings_from_args(args, settings)
     if settings.out:
         writable_dir(settings.out, "--out")
     return settings
@@ -565,7 +886,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
-                               start_at=args.start_at, telemetry=telemetry)  # fmt: skip
+                               start_at=args.start_at, telemetry=telemetry, console=Console())  # fmt: skip
         summary = asyncio.run(daemon.run())
         result.update(summary)
         for line in daemon.failures:

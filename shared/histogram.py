@@ -96,3 +96,17 @@ class Histogram:
         out._zero, out.count, out.max, out.min = self._zero, self.count, self.max, self.min
         out._log_low, out._scale = self._log_low, self._scale
         return out
+
+    def since(self, earlier: Histogram) -> Histogram:
+        """The values added after ``earlier`` (a copy of this histogram taken before): a new
+        histogram of the count differences. Its ``min`` / ``max`` are this one's (whole-run
+        bounds, not the interval's), so percentiles are exact to the bin as ever."""
+        out = self.copy()
+        out._pos = self._pos - earlier._pos
+        if out._neg is not None and earlier._neg is not None:
+            out._neg = out._neg - earlier._neg
+        out._zero = self._zero - earlier._zero
+        out.count = self.count - earlier.count
+        if out.count == 0:
+            out.max = out.min = None
+        return out

@@ -6,7 +6,10 @@ It carries everything a station daemon exchanges with its peer, over any
 * the peer's states, stamped on arrival by a receiver thread (:class:`StampedInbox`);
 * this station's own states (:meth:`StationTransport.publish`);
 * the NTP-style clock exchange on its own key, outside the delay emulation (:class:`ClockSync`);
-* liveliness: this station's token, and whether the peer's token vanished.
+* liveliness: this station's token, and whether the peer's token vanished;
+* this station's status record (:meth:`StationTransport.publish_status`, once a second) and,
+  on a local station driven from outside, the operator's set-points (a second stamped inbox,
+  :meth:`~StationTransport.drain_operator`) and the feedback sent back to the operator.
 
 Threads and who owns what:
 
@@ -19,6 +22,11 @@ Threads and who owns what:
 * the **clock threads** (``clock-tx``, ``clock-rx``) own the clock publisher, subscriber and
   the offset estimator; :meth:`~StationTransport.clock_estimate` reads the estimator under
   its lock;
+* the **operator receiver thread** (``rx:.../operator/setpoint``, only with
+  ``operator=True``) owns that subscriber, as the receiver thread owns the state's; the tick
+  thread drains it (:meth:`~StationTransport.drain_operator`);
+* the **supervisor** (the asyncio main loop) owns the status and feedback publishers
+  (:meth:`~StationTransport.publish_status`, :meth:`~StationTransport.publish_feedback`);
 * :meth:`~StationTransport.open` and :meth:`~StationTransport.close` belong to the thread
   that runs the daemon's lifecycle (the asyncio main loop), before the tick starts and after
   it has ended.
@@ -40,7 +48,9 @@ from shared.transport import (
     TransportLike,
     clock_key,
     liveliness_key,
+    operator_key,
     state_key,
+    status_key,
 )
 from shared.wire import PING, PONG, ClockMsg, DecodeError, decode, encode_clock
 
@@ -83,6 +93,11 @@ class StampedInbox:
                 self.overflow += 1
             queue.append((t, payload))
             self.received += 1
+
+    @property
+    def native_id(self) -> int | None:
+        """The receiver thread's kernel thread id (for its scheduling policy)."""
+        return self._thread.native_id
 
     def drain(self) -> list[tuple[float, bytes]]:
         """Everything that arrived since the last drain, oldest first (tick thread)."""
@@ -202,10 +217,12 @@ class StationTransport:
         epoch: this process's epoch (clock messages carry it).
         clock_sync_hz: ping rate of the clock exchange (Hz).
         inbox_capacity: bounded receive queue (messages).
+        operator: also subscribe to the external operator's set-points (a local station
+            with ``--operator zenoh``) and declare the feedback publisher.
     """
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
-                 epoch: int, clock_sync_hz: float, inbox_capacity: int) -> None:  # fmt: skip
+                 epoch: int, clock_sync_hz: float, inbox_capacity: int, operator: bool = False) -> None:  # fmt: skip
         if side not in SIDE_CODES:
             raise ConfigError("side", f"must be local or remote, got {side!r}")
         self.transport = transport
@@ -222,6 +239,10 @@ class StationTransport:
         self._token: Any = None
         self._watch: Any = None
         self._peer_seen = False
+        self.operator = operator
+        self._status_pub: Publisher | None = None
+        self._operator_inbox: StampedInbox | None = None
+        self._feedback_pub: Publisher | None = None
 
     def open(self) -> StationTransport:
         """Open the transport and declare everything; raises :class:`StartupError`."""
@@ -240,6 +261,10 @@ class StationTransport:
                 t.publisher(clock_key(name, self.side)), t.subscriber(clock_key(name, self.peer)),
                 self.side, self.clock, epoch=self.epoch, rate_hz=self.clock_sync_hz,
             )  # fmt: skip
+            self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
+            if self.operator:
+                self._operator_inbox = StampedInbox(t.subscriber(operator_key(name, "setpoint"), 256), self.clock, 64)
+                self._feedback_pub = t.publisher(operator_key(name, "feedback"), priority="interactive_low")
         except Exception as exc:
             self.close()
             raise StartupError(f"cannot declare the station's keys: {exc}") from exc
@@ -266,6 +291,26 @@ class StationTransport:
         self._peer_seen = self._peer_seen or alive
         return alive or not self._peer_seen
 
+    def drain_operator(self) -> list[tuple[float, bytes]]:
+        """The operator's set-point payloads since the last call, with arrival times (s)."""
+        return [] if self._operator_inbox is None else self._operator_inbox.drain()
+
+    # supervisor ---------------------------------------------------------------------------------
+    def publish_status(self, payload: bytes) -> None:
+        """Publish this station's status record (never blocks; dropped under congestion)."""
+        if self._status_pub is not None:
+            self._status_pub.put(payload)
+
+    def publish_feedback(self, payload: bytes) -> None:
+        """Send the operator its feedback (felt torque, mode); no-op without ``operator``."""
+        if self._feedback_pub is not None:
+            self._feedback_pub.put(payload)
+
+    def receiver_thread_ids(self) -> list[int]:
+        """Kernel thread ids of the state receiver thread (for its scheduling policy)."""
+        tid = None if self._inbox is None else self._inbox.native_id
+        return [] if tid is None else [tid]
+
     # any thread -------------------------------------------------------------------------------
     def clock_estimate(self) -> tuple[float, float] | None:
         """(peer clock minus own clock, uncertainty) in seconds, or None before any exchange."""
@@ -279,15 +324,18 @@ class StationTransport:
             "inbox_overflow": inbox.overflow if inbox else 0,
             "clock_samples": cs.samples if cs else 0,
             "clock_rejected": cs.rejected if cs else 0,
+            "operator_received": self._operator_inbox.received if self._operator_inbox else 0,
+            "operator_overflow": self._operator_inbox.overflow if self._operator_inbox else 0,
         }
 
     # lifecycle --------------------------------------------------------------------------------
     def close(self) -> None:
         """Undeclare everything and close the transport (idempotent, after the tick ended)."""
-        for part in (self._clock_sync, self._inbox):
+        for part in (self._clock_sync, self._inbox, self._operator_inbox):
             if part is not None:
                 part.close()
-        self._clock_sync = self._inbox = None
+        self._clock_sync = self._inbox = self._operator_inbox = None
+        self._status_pub = self._feedback_pub = None
         if self._token is not None:
             self._token.undeclare()
             self._token = None

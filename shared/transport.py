@@ -14,6 +14,9 @@ Key expressions (one session name per experiment)::
     teleop/{session}/{side}/state    joint state, published by ``side`` (1 kHz)
     teleop/{session}/{side}/clock    clock ping-pong messages sent by ``side``
     teleop/{session}/{side}/alive    liveliness token of ``side``'s daemon
+    teleop/{session}/{side}/status   ``side``'s status record, once a second (JSON, shared/status.py)
+    teleop/{session}/operator/setpoint   an external operator's set-points (JSON, shared/operator_input.py)
+    teleop/{session}/operator/feedback   what the local station sends back to it (felt torque, mode)
 
 Payloads are plain ``bytes``; the wire format (shared/wire.py) is not this module's business.
 Each message carries its own send time: ``sample.timestamp`` is no use for one-way delay.
@@ -67,7 +70,9 @@ __all__ = [
     "clock_key",
     "default_for_side",
     "liveliness_key",
+    "operator_key",
     "state_key",
+    "status_key",
     "transport_config_from_args",
     "validate_endpoint",
     "validate_session",
@@ -201,6 +206,22 @@ def clock_key(session: str, side: str) -> str:
 def liveliness_key(session: str, side: str) -> str:
     """Key of the liveliness token declared by ``side``'s daemon."""
     return f"teleop/{validate_session(session)}/{_check_side(side)}/alive"
+
+
+def status_key(session: str, side: str) -> str:
+    """Key on which ``side``'s daemon publishes its status record once a second."""
+    return f"teleop/{validate_session(session)}/{_check_side(side)}/status"
+
+
+OPERATOR_CHANNELS = ("setpoint", "feedback")
+
+
+def operator_key(session: str, channel: str = "setpoint") -> str:
+    """``teleop/{session}/operator/setpoint`` (an external operator's set-points, read by the
+    local station) or ``.../operator/feedback`` (what the local station sends back)."""
+    if channel not in OPERATOR_CHANNELS:
+        raise ConfigError("operator", f"channel must be one of {', '.join(OPERATOR_CHANNELS)}, got {channel!r}")
+    return f"teleop/{validate_session(session)}/operator/{channel}"
 
 
 # --------------------------------------------------------------------------------------------

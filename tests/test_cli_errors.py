@@ -39,6 +39,8 @@ def one_line_error(proc: subprocess.CompletedProcess[str], code: int, *needles: 
         (["--out", "/proc/x"], ["--out /proc/x", "cannot write"]),
         (["--scenario", "nope"], ["scenario 'nope' not found"]),
         (["--viewer", "bogus"], ["--viewer 'bogus'"]),
+        (["--rt-priority", "0"], ["--rt-priority must be 1-99"]),
+        (["--cpu", "99"], ["--cpu 99", "not available here"]),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("--") else None,
 )

@@ -1,0 +1,275 @@
+"""An operator from outside the process: set-points on ``teleop/<session>/operator/setpoint``.
+
+Sans-I/O, like the stations: the daemon's operator receiver thread stamps arrivals, the tick
+thread hands them to :meth:`ExternalOperator.receive` through the local station's ``step``,
+and the station's operator spring pulls toward :meth:`ExternalOperator.target`.
+
+The message (:func:`encode_setpoint` / :func:`parse_setpoint`) is one JSON object (UTF-8, at
+most :data:`MAX_SETPOINT_BYTES`), so a device driver in any language is a few lines::
+
+    {"t": 1718000000.125, "q": [0.2, 1.0]}            joint set-point (rad)
+    {"t": 1718000000.125, "x": [0.35, 0.60]}          end-effector target (m)
+    {"t": ..., "x": [0.35, 0.60], "frame": "local"}   ... of the master arm instead
+
+* ``t``: the sender's timestamp (s, any clock that increases: ``time.time()`` will do); a
+  set-point not newer than the last one taken is counted (``out_of_order``) and dropped.
+* exactly one of ``q`` (two joint angles, rad, |q_i| <= 2 pi) or ``x`` (the end-effector
+  position, m); ``x`` is in the **remote** arm's base frame by default (where the wall is;
+  the stations' joints follow each other, so the remote arm's inverse kinematics gives the
+  joint set-point), or the master's with ``"frame": "local"``. A target out of reach is
+  refused. Of the two elbow solutions the one nearer the master's joints is taken.
+* optional ``seq`` (int), ignored beyond being checked.
+
+Anything else is refused with a reason (``size``, ``json``, ``object``, ``field``, ``t``,
+``target``, ``q``, ``x``, ``frame``, ``unreachable``), counted in ``rejected_by_reason`` and
+dropped, never used.
+
+Staleness (:class:`OperatorInputParams`), judged on the local station's clock from the
+arrival stamps (so it needs no common clock with the sender):
+
+* ``live``: the last set-point arrived less than ``stale_after`` ago: the spring tracks it;
+* ``holding``: no new set-point for ``stale_after``: the spring holds the last one;
+* ``released``: nothing for ``release_after`` (or never anything: ``missing``): the spring
+  lets go (no operator torque), as a hand taken off the handle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from shared.arm import ArmParams, Vec2
+from shared.config import ConfigError, check_keys, get_float, get_str
+
+MAX_SETPOINT_BYTES = 1024
+SOURCES = ("scripted", "zenoh")
+FRAMES = ("remote", "local")
+STATES = ("missing", "live", "holding", "released")
+REJECT_REASONS = ("size", "json", "object", "field", "t", "target", "q", "x", "frame", "unreachable")
+Q_LIMIT = 2.0 * math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorInputParams:
+    """Where the local station's operator comes from (``[station.operator]``, ``--operator``).
+
+    Attributes:
+        source: ``scripted`` (the scenario's set-point script, the default) or ``zenoh``
+            (set-points on ``teleop/<session>/operator/setpoint``).
+        stale_after: no new set-point for this long: hold the last one (s).
+        release_after: no new set-point for this long: release the spring (s, > stale_after).
+    """
+
+    source: str = "scripted"
+    stale_after: float = 0.2
+    release_after: float = 1.0
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str, base: OperatorInputParams | None = None) -> OperatorInputParams:
+        b = base or cls()
+        check_keys(table, {"source", "stale_after", "release_after"}, where)
+        out = cls(
+            source=get_str(table, "source", where, default=b.source, choices=SOURCES),
+            stale_after=get_float(table, "stale_after", where, default=b.stale_after, min_value=0.0, min_exclusive=True),
+            release_after=get_float(table, "release_after", where, default=b.release_after, min_value=0.0, min_exclusive=True),
+        )
+        if out.release_after <= out.stale_after:
+            raise ConfigError(f"{where}.release_after" if where else "release_after",
+                              f"must be > stale_after ({out.stale_after:g} s), got {out.release_after:g}")  # fmt: skip
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """A decoded set-point: sender time ``t`` (s) and either joints ``q`` (rad) or a target ``x`` (m)."""
+
+    t: float
+    q: Vec2 | None
+    x: Vec2 | None
+    frame: str = "remote"
+    seq: int | None = None
+
+
+class SetpointError(ValueError):
+    """A set-point payload refused; ``reason`` is one of :data:`REJECT_REASONS`."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+def _pair(value: Any, name: str) -> Vec2:
+    if not isinstance(value, list) or len(value) != 2:
+        raise SetpointError(name, f"{name} must be a list of 2 numbers")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise SetpointError(name, f"{name} must hold finite numbers, got {v!r}")
+        out.append(float(v))
+    return (out[0], out[1])
+
+
+def parse_setpoint(payload: bytes) -> Setpoint:
+    """Decode and check one set-point message; raises :class:`SetpointError` with the reason."""
+    if len(payload) > MAX_SETPOINT_BYTES:
+        raise SetpointError("size", f"{len(payload)} bytes > {MAX_SETPOINT_BYTES}")
+    try:
+        doc = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise SetpointError("json", str(exc)) from None
+    if not isinstance(doc, dict):
+        raise SetpointError("object", "not a JSON object")
+    unknown = set(doc) - {"t", "q", "x", "frame", "seq"}
+    if unknown:
+        raise SetpointError("field", f"unknown field(s) {', '.join(sorted(unknown))}")
+    t = doc.get("t")
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        raise SetpointError("t", f"t must be a finite number (s), got {t!r}")
+    if ("q" in doc) == ("x" in doc):
+        raise SetpointError("target", "give exactly one of q (rad) or x (m)")
+    frame = doc.get("frame", "remote")
+    if frame not in FRAMES:
+        raise SetpointError("frame", f"frame must be remote or local, got {frame!r}")
+    seq = doc.get("seq")
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
+        raise SetpointError("field", f"seq must be an integer, got {seq!r}")
+    if "q" in doc:
+        q = _pair(doc["q"], "q")
+        if abs(q[0]) > Q_LIMIT or abs(q[1]) > Q_LIMIT:
+            raise SetpointError("q", f"|q| must be <= 2 pi, got {list(q)}")
+        return Setpoint(float(t), q, None, frame, seq)
+    return Setpoint(float(t), None, _pair(doc["x"], "x"), frame, seq)
+
+
+def encode_setpoint(t: float, *, q: Vec2 | None = None, x: Vec2 | None = None, frame: str | None = None,
+                    seq: int | None = None) -> bytes:  # fmt: skip
+    """The JSON payload of a set-point (exactly one of ``q`` or ``x``)."""
+    if (q is None) == (x is None):
+        raise ValueError("give exactly one of q or x")
+    doc: dict[str, Any] = {"t": t}
+    if q is not None:
+        doc["q"] = [float(q[0]), float(q[1])]
+    else:
+        assert x is not None
+        doc["x"] = [float(x[0]), float(x[1])]
+    if frame is not None:
+        doc["frame"] = frame
+    if seq is not None:
+        doc["seq"] = seq
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def inverse_kinematics(arm: ArmParams, x: Vec2, near: Vec2) -> Vec2 | None:
+    """Joint angles (rad) putting the end effector at ``x`` (m), the elbow solution nearer
+    ``near``; None when ``x`` is out of reach (or too close to the base)."""
+    l1, l2 = arm.l1, arm.l2
+    r2 = x[0] * x[0] + x[1] * x[1]
+    c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    if not -1.0 <= c2 <= 1.0:
+        return None
+    best: Vec2 | None = None
+    best_d = math.inf
+    for sign in (1.0, -1.0):
+        q2 = sign * math.acos(c2)
+        q1 = math.atan2(x[1], x[0]) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+        # the representative of q1 nearest the current joint angle (no 2 pi jump)
+        q1 = near[0] + _wrap(q1 - near[0])
+        d = abs(q1 - near[0]) + abs(_wrap(q2 - near[1]))
+        if d < best_d:
+            best, best_d = (q1, q2), d
+    return best
+
+
+class ExternalOperator:
+    """The set-point an outside operator asks for, with its staleness (sans-I/O; see the module doc).
+
+    Owned by whoever calls the station's ``step`` (the daemon's tick thread). Times are the
+    station's clock (s): arrival stamps and tick times.
+
+    Args:
+        params: staleness settings.
+        arms: ``{"remote": ArmParams, "local": ArmParams}`` for end-effector targets.
+    """
+
+    def __init__(self, params: OperatorInputParams, arms: Mapping[str, ArmParams]) -> None:
+        self.params = params
+        self.arms = dict(arms)
+        self.setpoint: Vec2 | None = None
+        self.last_arrival: float | None = None
+        self.last_sender_t: float | None = None
+        self.received = 0
+        self.accepted = 0
+        self.out_of_order = 0
+        self.rejected = 0
+        self.rejected_by_reason: dict[str, int] = {}
+        self.state = "missing"
+        self.transitions: dict[str, int] = dict.fromkeys(STATES, 0)
+
+    def _reject(self, reason: str) -> None:
+        self.rejected += 1
+        self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
+
+    def receive(self, items: Iterable[tuple[float, bytes]], q_now: Vec2) -> int:
+        """Book what arrived: ``(t_arrival, payload)`` pairs, oldest first; ``q_now``: the
+        master's joints (rad), to choose the elbow solution. Returns the number accepted."""
+        taken = 0
+        for t_arrival, payload in items:
+            self.received += 1
+            try:
+                sp = parse_setpoint(payload)
+            except SetpointError as exc:
+                self._reject(exc.reason)
+                continue
+            if self.last_sender_t is not None and sp.t <= self.last_sender_t:
+                self.out_of_order += 1
+                continue
+            if sp.q is not None:
+                q = sp.q
+            else:
+                assert sp.x is not None
+                solved = inverse_kinematics(self.arms[sp.frame], sp.x, self.setpoint or q_now)
+                if solved is None:
+                    self._reject("unreachable")
+                    continue
+                q = solved
+            self.setpoint = q
+            self.last_sender_t = sp.t
+            self.last_arrival = t_arrival
+            self.accepted += 1
+            taken += 1
+        return taken
+
+    def target(self, t: float) -> Vec2 | None:
+        """The set-point the spring pulls toward at time t (s), or None (released)."""
+        last = self.last_arrival
+        if last is None:
+            state = "missing"
+        else:
+            age = t - last
+            state = "live" if age < self.params.stale_after else "holding" if age < self.params.release_after else "released"
+        if state != self.state:
+            self.state = state
+            self.transitions[state] += 1
+        return self.setpoint if state in ("live", "holding") else None
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "source": self.params.source,
+            "state": self.state,
+            "received": self.received,
+            "accepted": self.accepted,
+            "out_of_order": self.out_of_order,
+            "rejected": self.rejected,
+            "rejected_by_reason": dict(self.rejected_by_reason),
+            "transitions": dict(self.transitions),
+            "setpoint": None if self.setpoint is None else list(self.setpoint),
+            "stale_after_s": self.params.stale_after,
+            "release_after_s": self.params.release_after,
+        }

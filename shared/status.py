@@ -1,0 +1,435 @@
+"""Live status of a station daemon: mode-change lines, status lines, the status record.
+
+Pure formatting and bookkeeping (no threads, no sockets), used by the daemon's supervisor,
+``teleop-demo`` / ``teleop-soak`` (which read their daemons' logs) and ``teleop-status``:
+
+* :class:`ModeChange`: what the tick thread pushes on a queue when the coupling changes
+  mode; :func:`mode_change_line` is the one line the daemon prints for it.
+* :func:`status_figures`: the figures of the last interval from two consecutive
+  :class:`~shared.daemon.LiveSnapshot` (rate, lateness p99, transport p50/p99, loss, |e|);
+  :func:`status_line` prints them compactly, :func:`parse_status_line` reads one back.
+* :func:`status_record` / :func:`encode_status` / :func:`decode_status`: the small JSON
+  record each daemon publishes once a second on ``teleop/<session>/<side>/status``; a record
+  that does not decode or lacks a field is refused with the reason (:class:`StatusError`).
+* :class:`StatusBoard`: what ``teleop-status`` knows: records by station, liveliness, ages.
+* :class:`Console`: where a daemon's lines go (events on stdout, warnings on stderr, and on
+  a terminal one status line redrawn in place).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+STATUS_VERSION = 1
+MAX_STATUS_BYTES = 4096
+SIDES = ("local", "remote")
+
+#: Fields every status record carries (``teleop-status --json`` prints them as they came).
+STATUS_FIELDS: tuple[str, ...] = (
+    "v", "side", "session", "epoch", "mode", "t", "uptime_s", "rate_hz", "lateness_p99_us", "missed_ticks",
+    "latency_p50_us", "latency_p99_us", "loss", "holds", "error_rad", "scenario", "dof",
+)  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class ModeChange:
+    """The coupling changed mode at station time ``t`` (s).
+
+    Attributes:
+        t: station time of the tick that saw the change (s).
+        old: the previous mode's name, None for the first tick.
+        new: the mode now (``waiting``, ``ramping``, ``coupled``, ``holding``).
+        reason: why (``fresh samples``, ``ramp done``, or the hold reason: ``timeout``,
+            ``peer_dead``, ``new_session``, ``stall``, ``velocity``, ``fault``).
+        peer_epoch: the epoch of the peer session in use, None before the first sample.
+    """
+
+    t: float
+    old: str | None
+    new: str
+    reason: str
+    peer_epoch: int | None
+
+
+HOLD_WHY = {
+    "timeout": "no fresh sample within link_timeout",
+    "peer_dead": "the peer's liveliness token vanished",
+    "new_session": "the peer restarted (new epoch)",
+    "stall": "this station did not run for longer than link_timeout",
+    "velocity": "a joint speed beyond velocity_limit",
+    "fault": "a non-finite value",
+}
+
+
+def mode_reason(old: str | None, new: str, hold_reason: str) -> str:
+    """The reason shown for a change from ``old`` to ``new`` (``hold_reason``: the coupling's last)."""
+    if new == "waiting":
+        return "no sample from the peer yet"
+    if new == "ramping":
+        return "fresh samples, blending the law in"
+    if new == "coupled":
+        return "ramp done"
+    return hold_reason or "hold"
+
+
+def epoch_text(epoch: int | None) -> str:
+    return "-" if epoch is None else f"{epoch:016x}"
+
+
+def mode_change_line(prog: str, ev: ModeChange, peer: str) -> str:
+    """``teleop-local: mode holding (was coupled) at 12.345 s: timeout, no fresh sample ...; remote epoch 5c1e...``."""
+    was = f" (was {ev.old})" if ev.old is not None else ""
+    why = ev.reason
+    if ev.new == "holding" and why in HOLD_WHY:
+        why = f"{why}, {HOLD_WHY[why]}"
+    return f"{prog}: mode {ev.new}{was} at {ev.t:.3f} s: {why}; {peer} epoch {epoch_text(ev.peer_epoch)}"
+
+
+_MODE_LINE = re.compile(r"^(?P<prog>teleop-\w+): mode (?P<new>\w+)(?: \(was (?P<old>\w+)\))? at (?P<t>-?[0-9.]+) s: "
+                        r"(?P<reason>.*); (?P<peer>\w+) epoch (?P<epoch>[0-9a-f]+|-)$")  # fmt: skip
+
+
+def parse_mode_change_line(line: str) -> dict[str, Any] | None:
+    """The fields of a :func:`mode_change_line`, or None when ``line`` is not one."""
+    m = _MODE_LINE.match(line.strip())
+    if m is None:
+        return None
+    d = m.groupdict()
+    return {"prog": d["prog"], "new": d["new"], "old": d["old"], "t": float(d["t"]), "reason": d["reason"],
+            "peer": d["peer"], "peer_epoch": None if d["epoch"] == "-" else int(d["epoch"], 16)}  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------
+# Interval figures and the status line
+# ------------------------------------------------------------------------------------------
+
+
+def _pct(h: Any, p: float) -> float | None:
+    return None if h is None or h.count == 0 else h.percentile(p)
+
+
+def status_figures(prev: Any, snap: Any) -> dict[str, Any]:
+    """The figures of the interval between two live snapshots (``prev`` may be None: the whole run).
+
+    Returns ``mode``, ``t`` (s), ``rate_hz`` (ticks run per second of station time),
+    ``missed_ticks`` (in the interval), ``lateness_p99_us``, ``latency_p50_us`` /
+    ``latency_p99_us`` (transport, arrival - release), ``loss`` (lost / (distinct received
+    + lost) in the interval), ``error_rad`` (max |e| now), ``holds`` (whole run).
+    """
+    ticks, late = snap.ticks.ticks, snap.ticks.lateness_hist
+    missed = snap.ticks.missed_ticks
+    lat = getattr(snap, "latency", None)
+    link = snap.link
+    rate = None
+    if prev is not None:
+        dt = snap.t - prev.t
+        rate = (ticks - prev.ticks.ticks) / dt if dt > 0 else None
+        late = late.since(prev.ticks.lateness_hist)
+        missed -= prev.ticks.missed_ticks
+        prev_lat = getattr(prev, "latency", None)
+        if lat is not None and prev_lat is not None:
+            lat = lat.since(prev_lat)
+        d = {k: link.get(k, 0) - prev.link.get(k, 0) for k in ("received", "lost", "duplicates")}
+    else:
+        d = {k: link.get(k, 0) for k in ("received", "lost", "duplicates")}
+    distinct = d["received"] - d["duplicates"]
+    loss = d["lost"] / (distinct + d["lost"]) if distinct + d["lost"] > 0 else None
+    err = getattr(snap, "error_rad", math.nan)
+    return {
+        "mode": snap.mode,
+        "t": snap.t,
+        "rate_hz": rate,
+        "missed_ticks": missed,
+        "lateness_p99_us": _pct(late, 99.0),
+        "latency_p50_us": _pct(lat, 50.0),
+        "latency_p99_us": _pct(lat, 99.0),
+        "loss": loss,
+        "error_rad": err if math.isfinite(err) else None,
+        "holds": getattr(snap, "holds", 0),
+    }
+
+
+def _num(v: Any, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def status_line(prog: str, f: Mapping[str, Any]) -> str:
+    """``teleop-local: status 12.0 s coupled 1000 Hz late p99 95 us net 210/880 us loss 0.00% |e| 0.0040 rad holds 0``."""
+    loss = "-" if f.get("loss") is None else f"{100.0 * f['loss']:.2f}%"
+    return (f"{prog}: status {f['t']:.1f} s {f['mode']} {_num(f.get('rate_hz'), '.0f')} Hz "
+            f"late p99 {_num(f.get('lateness_p99_us'), '.0f')} us "
+            f"net {_num(f.get('latency_p50_us'), '.0f')}/{_num(f.get('latency_p99_us'), '.0f')} us "
+            f"loss {loss} |e| {_num(f.get('error_rad'), '.4f')} rad holds {f.get('holds', 0)}")  # fmt: skip
+
+
+_STATUS_LINE = re.compile(
+    r"^(?P<prog>teleop-\w+): status (?P<t>-?[0-9.]+) s (?P<mode>\w+) (?P<rate>[0-9.]+|-) Hz late p99 (?P<late>[0-9.]+|-) us "
+    r"net (?P<p50>[0-9.]+|-)/(?P<p99>[0-9.]+|-) us loss (?P<loss>[0-9.]+%|-) \|e\| (?P<e>[0-9.]+|-) rad holds (?P<holds>\d+)$"
+)
+
+
+def parse_status_line(line: str) -> dict[str, Any] | None:
+    """The figures of a :func:`status_line` (None where shown as ``-``), or None when it is not one."""
+    m = _STATUS_LINE.match(line.strip().split("\r")[-1])
+    if m is None:
+        return None
+    d = m.groupdict()
+
+    def num(s: str) -> float | None:
+        return None if s == "-" else float(s)
+
+    return {"prog": d["prog"], "t": float(d["t"]), "mode": d["mode"], "rate_hz": num(d["rate"]),
+            "lateness_p99_us": num(d["late"]), "latency_p50_us": num(d["p50"]), "latency_p99_us": num(d["p99"]),
+            "loss": None if d["loss"] == "-" else float(d["loss"][:-1]) / 100.0, "error_rad": num(d["e"]),
+            "holds": int(d["holds"])}  # fmt: skip
+
+
+def is_status_line(line: str) -> bool:
+    """Whether a log line is one of the daemon's mode or status lines (not an error)."""
+    text = line.strip().split("\r")[-1]
+    return bool(re.match(r"^teleop-\w+: (mode|status|realtime) ", text))
+
+
+# ------------------------------------------------------------------------------------------
+# The status record (teleop/<session>/<side>/status)
+# ------------------------------------------------------------------------------------------
+
+
+class StatusError(ValueError):
+    """A status payload that cannot be used; ``reason`` names what is wrong."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def status_record(figures: Mapping[str, Any], *, side: str, session: str, epoch: int, scenario: str, dof: int,
+                  uptime_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The JSON-ready record a daemon publishes once a second (every :data:`STATUS_FIELDS`)."""
+    rec = {
+        "v": STATUS_VERSION,
+        "side": side,
+        "session": session,
+        "epoch": epoch_text(epoch),
+        "mode": figures["mode"],
+        "t": round(float(figures["t"]), 3),
+        "uptime_s": round(uptime_s, 3),
+        "rate_hz": figures.get("rate_hz"),
+        "lateness_p99_us": figures.get("lateness_p99_us"),
+        "missed_ticks": figures.get("missed_ticks"),
+        "latency_p50_us": figures.get("latency_p50_us"),
+        "latency_p99_us": figures.get("latency_p99_us"),
+        "loss": figures.get("loss"),
+        "holds": figures.get("holds", 0),
+        "error_rad": figures.get("error_rad"),
+        "scenario": scenario,
+        "dof": dof,
+    }
+    if extra:
+        rec.update({k: v for k, v in extra.items() if k not in rec})
+    return rec
+
+
+def encode_status(record: Mapping[str, Any]) -> bytes:
+    return json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
+
+
+def decode_status(payload: bytes) -> dict[str, Any]:
+    """A status record from its payload; raises :class:`StatusError` (the reason) when unusable."""
+    if len(payload) > MAX_STATUS_BYTES:
+        raise StatusError(f"too long ({len(payload)} bytes > {MAX_STATUS_BYTES})")
+    try:
+        rec = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise StatusError(f"not JSON: {exc}") from None
+    if not isinstance(rec, dict):
+        raise StatusError("not a JSON object")
+    missing = [k for k in STATUS_FIELDS if k not in rec]
+    if missing:
+        raise StatusError(f"missing {', '.join(missing)}")
+    if rec["v"] != STATUS_VERSION:
+        raise StatusError(f"version {rec['v']!r}, expected {STATUS_VERSION}")
+    if rec["side"] not in SIDES:
+        raise StatusError(f"side {rec['side']!r}")
+    if not isinstance(rec["session"], str) or not isinstance(rec["mode"], str):
+        raise StatusError("session and mode must be strings")
+    return rec
+
+
+def status_key_parts(key: str) -> tuple[str, str] | None:
+    """``teleop/<session>/<side>/status`` (or ``.../alive``) -> (session, side), else None."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != "teleop" or parts[2] not in SIDES:
+        return None
+    return parts[1], parts[2]
+
+
+@dataclass
+class StatusBoard:
+    """What ``teleop-status`` has seen: the newest record per station, and which are alive.
+
+    Owned by one thread (the caller). ``offer`` books a payload received at ``t`` (s, any
+    monotonic clock); ``set_alive`` the liveliness keys seen now; :meth:`rows` the table.
+    A record whose key and content disagree (a station publishing for another) is refused.
+    """
+
+    records: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
+    received_at: dict[tuple[str, str], float] = field(default_factory=dict)
+    alive: set[tuple[str, str]] = field(default_factory=set)
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def offer(self, key: str, payload: bytes, t: float) -> bool:
+        where = status_key_parts(key)
+        try:
+            if where is None:
+                raise StatusError(f"unexpected key {key}")
+            rec = decode_status(payload)
+            if (rec["session"], rec["side"]) != where:
+                raise StatusError(f"record for {rec['session']}/{rec['side']} on {key}")
+        except StatusError as exc:
+            reason = exc.reason.split(":")[0].split(" ")[0]
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            return False
+        self.records[where] = rec
+        self.received_at[where] = t
+        return True
+
+    def set_alive(self, keys: Iterable[str]) -> None:
+        self.alive = {p for p in (status_key_parts(k) for k in keys) if p is not None}
+
+    def rows(self, now: float, *, session: str | None = None, stale_s: float = 3.0) -> list[dict[str, Any]]:
+        """One row per station (alive, or with a record), sorted by session and side.
+
+        Each row is the record (or only ``session`` / ``side``), plus ``alive`` (its liveliness
+        token is declared), ``age_s`` (since its last record, None if none) and ``stale``.
+        """
+        out = []
+        for where in sorted(set(self.records) | self.alive):
+            if session is not None and where[0] != session:
+                continue
+            rec = dict(self.records.get(where) or {"session": where[0], "side": where[1]})
+            t = self.received_at.get(where)
+            age = None if t is None else now - t
+            rec |= {"alive": where in self.alive, "age_s": age, "stale": age is None or age > stale_s}
+            out.append(rec)
+        return out
+
+
+def _cell(v: Any, fmt: str = "") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and fmt:
+        return format(v, fmt)
+    return str(v)
+
+
+def status_table(rows: list[dict[str, Any]]) -> str:
+    """The table ``teleop-status`` prints."""
+    head = ("SESSION", "SIDE", "MODE", "EPOCH", "RATE", "LATE99", "NET50", "NET99", "LOSS", "HOLDS", "|E|",
+            "SCENARIO", "DOF", "UPTIME", "SEEN")  # fmt: skip
+    table = [head]
+    for r in rows:
+        loss = r.get("loss")
+        state = "alive" if r.get("alive") else "gone"
+        age = r.get("age_s")
+        seen = f"{state} {age:.1f}s ago" if age is not None else f"{state}, no status"
+        table.append((
+            r["session"], r["side"], r.get("mode", "-") + ("?" if r.get("stale") and "mode" in r else ""),
+            (r.get("epoch") or "-")[:8], _cell(r.get("rate_hz"), ".0f"), _cell(r.get("lateness_p99_us"), ".0f"),
+            _cell(r.get("latency_p50_us"), ".0f"), _cell(r.get("latency_p99_us"), ".0f"),
+            "-" if loss is None else f"{100 * loss:.2f}%", _cell(r.get("holds")), _cell(r.get("error_rad"), ".4f"),
+            _cell(r.get("scenario")), _cell(r.get("dof")), _cell(r.get("uptime_s"), ".0f"), seen,
+        ))  # fmt: skip
+    widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
+    lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in table]
+    if len(table) == 1:
+        lines.append("(no station found)")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------
+# Console
+# ------------------------------------------------------------------------------------------
+
+
+class Writer(Protocol):
+    def write(self, s: str, /) -> int: ...
+
+    def flush(self) -> None: ...
+
+
+class Console:
+    """Where a daemon's lines go (one thread writes: the supervisor).
+
+    ``event`` (mode changes, start-up notes) and ``status`` lines go to ``out``; warnings to
+    ``err``. On a terminal (``tty``) the status line is redrawn in place and events are
+    printed above it; otherwise each status line is a line of its own.
+    """
+
+    def __init__(self, out: Writer | None = None, err: Writer | None = None, *, tty: bool | None = None) -> None:
+        self.out: Writer = out if out is not None else sys.stdout
+        self.err: Writer = err if err is not None else sys.stderr
+        self.tty = bool(tty if tty is not None else getattr(self.out, "isatty", lambda: False)())
+        self._status_shown = False
+        self.lines: list[str] = []  # everything said, for tests and summaries (bounded)
+
+    def _keep(self, line: str) -> None:
+        if len(self.lines) < 10_000:
+            self.lines.append(line)
+
+    def _clear(self) -> None:
+        if self._status_shown:
+            self.out.write("\r\x1b[K")
+            self._status_shown = False
+
+    def event(self, line: str) -> None:
+        self._keep(line)
+        self._clear()
+        self.out.write(line + "\n")
+        self.out.flush()
+
+    def warning(self, line: str) -> None:
+        self._keep(line)
+        self._clear()
+        self.out.flush()
+        self.err.write(line + "\n")
+        self.err.flush()
+
+    def status(self, line: str) -> None:
+        self._keep(line)
+        if self.tty:
+            self.out.write("\r\x1b[K" + line)
+            self._status_shown = True
+        else:
+            self.out.write(line + "\n")
+        self.out.flush()
+
+    def close(self) -> None:
+        if self._status_shown:
+            self.out.write("\n")
+            self.out.flush()
+            self._status_shown = False
+
+
+class NullConsole(Console):
+    """Says nothing (keeps the lines): the daemon's default when embedded, e.g. in tests."""
+
+    def __init__(self) -> None:
+        super().__init__(out=_Null(), err=_Null(), tty=False)
+
+
+class _Null:
+    def write(self, _s: str) -> int:
+        return 0
+
+    def flush(self) -> None:
+        return None
+
+    def isatty(self) -> bool:
+        return False
