@@ -93,7 +93,8 @@ def test_teleop_certs_makes_a_ca_and_one_certificate_per_station(tmp_path: Path,
 def test_access_control_rules_name_only_the_pair_and_its_keys() -> None:
     acl = station_access_control("remote", "lab")
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert acl["subjects"] == [{"id": "paired-station", "cert_common_names": ["teleop-local"]}]
+    assert acl["subjects"][0] == {"id": "paired-station", "cert_common_names": ["teleop-local"]}
+    assert acl["subjects"][1:] == [{"id": "status-monitor", "cert_common_names": ["teleop-status"]}]  # reads own status only
     by_id = {r["id"]: r for r in acl["rules"]}
     assert by_id["peer-puts-in"]["key_exprs"] == [state_key("lab", "local"), clock_key("lab", "local")]
     assert by_id["peer-puts-in"]["flows"] == ["ingress"] and by_id["peer-puts-in"]["messages"] == ["put"]
@@ -102,7 +103,7 @@ def test_access_control_rules_name_only_the_pair_and_its_keys() -> None:
     assert by_id["peer-token-in"]["key_exprs"] == [liveliness_key("lab", "local")]
     keys = {k for r in acl["rules"] for k in r["key_exprs"]}
     assert all(k.startswith("teleop/lab/") and "*" not in k for k in keys)  # no wildcards
-    assert acl["policies"][0]["rules"] == list(by_id)
+    assert acl["policies"][0]["rules"] == list(by_id)[:8]  # the pair; the status monitor's rules follow
     assert station_access_control("local", "lab", "bob")["subjects"][0]["cert_common_names"] == ["bob"]
     # zenoh 1.10 accepts the section
     cfg = TransportConfig(listen=("tls/127.0.0.1:7447",), root_ca="/c/ca.pem", cert="/c/r.pem", key="/c/r.key",

@@ -5,6 +5,8 @@ Writes, in DIR::
     ca.pem, ca.key                     the CA (self-signed, ECDSA P-256)
     teleop-local.pem, teleop-local.key     certificate (CN teleop-local) and its key
     teleop-remote.pem, teleop-remote.key   certificate (CN teleop-remote) and its key
+    teleop-status.pem/.key, teleop-operator.pem/.key   for ``teleop-status`` and
+                                       ``teleop-operator`` (the access rules name them)
     NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
                                        wrong-name peer)
     teleop-router.pem/.key, router.json  with ``--router [--session NAME]``: a router's
@@ -36,6 +38,7 @@ from pathlib import Path
 from shared.cli import run_command, wants_debug, writable_dir
 
 STATION_NAMES = ("teleop-local", "teleop-remote")
+CLIENT_NAMES = ("teleop-status", "teleop-operator")
 DEFAULT_SANS = ("localhost", "127.0.0.1", "::1")
 
 
@@ -205,7 +208,7 @@ def make_dev_pki(
             ca = (d / "ca.pem", ca[1])
     out = {"ca": ca}
     all_sans = [*DEFAULT_SANS, *sans]
-    for name in (*STATION_NAMES, *extra):
+    for name in dict.fromkeys((*STATION_NAMES, *CLIENT_NAMES, *extra)):
         out[name] = make_cert(d, name, ca_dir=ca_dir, sans=all_sans)
     return out
 

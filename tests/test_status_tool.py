@@ -1,0 +1,192 @@
+"""``teleop-status``: two running pairs (one through a router) listed; mTLS rules for the status key."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from shared.security import station_access_control, transport_from_args
+from shared.status import STATUS_FIELDS, encode_status
+from shared.transport import Transport, TransportConfig, liveliness_key, status_key
+from tools.certs import main as certs_main
+from tools.certs import make_cert
+from tools.status import Listener, build_parser, config_from_args
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def status_cmd(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "tools.status", *argv]
+
+
+@pytest.mark.multiprocess
+def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> None:
+    """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
+    teleop-status connected to A's remote and to the router finds all four stations."""
+    from tools.demo import build_parser as demo_parser
+    from tools.demo import loopback_placement, start_pair, start_router, stop_process
+
+    port_a, port_router, duration = 17951, 17953, 7.0
+
+    def args(session: str, out: Path) -> Any:
+        return demo_parser().parse_args(["--duration", str(duration), "--viewer", "none", "--out", str(out),
+                                          "--port", str(port_a), "--session", session])  # fmt: skip
+
+    router = start_router(f"tcp/127.0.0.1:{port_router}", [])
+    procs = []
+    try:
+        a = start_pair(args("pairA", tmp_path / "a"), placement=loopback_placement(port_a))
+        b = start_pair(args("pairB", tmp_path / "b"), placement=loopback_placement(0, router=f"tcp/127.0.0.1:{port_router}"))
+        procs = [a[0], a[1], b[0], b[1]]
+        time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
+        listed = subprocess.run(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
+                                           "--json", "--wait", "2.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        table = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
+                                          "--count", "2", "--every", "0.5", "--session", "pairB"),
+                               capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        nothing = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--session",
+                                            "nosuch", "--wait", "1.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        codes = [stop_process(p, a[2] + duration + 15) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        router.terminate()
+        router.wait(timeout=10)
+    assert codes == [0, 0, 0, 0]
+    assert listed.returncode == 0, listed.stderr
+    rows = json.loads(listed.stdout)["stations"]
+    found = {(r["session"], r["side"]): r for r in rows}
+    assert set(found) == {("pairA", "local"), ("pairA", "remote"), ("pairB", "local"), ("pairB", "remote")}, rows
+    for (session, side), r in found.items():
+        assert r["alive"] and not r["stale"] and set(STATUS_FIELDS) <= set(r), r
+        assert r["mode"] in ("ramping", "coupled", "holding") and r["scenario"] == "paper-law2" and r["dof"] == 2
+        assert r["rate_hz"] is None or r["rate_hz"] > 300
+        summary = json.loads((tmp_path / ("a" if session == "pairA" else "b") / f"{side}.summary.json").read_text())
+        assert r["epoch"] == f"{summary['epoch']:016x}"  # the very daemons that ran
+    assert table.returncode == 0, table.stderr
+    blocks = [b for b in table.stdout.strip().split("\n\n") if b.strip()]
+    assert len(blocks) == 2 and all(b.startswith("SESSION") for b in blocks), table.stdout
+    assert all("pairB" in b and "pairA" not in b and b.count("alive") == 2 for b in blocks), table.stdout
+    assert nothing.returncode == 1 and "no station found" in nothing.stderr and "(session nosuch)" in nothing.stderr
+
+
+def test_teleop_status_flags_are_checked() -> None:
+    proc = subprocess.run(status_cmd("--wait", "-1"), capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2 and proc.stderr.strip() == "teleop-status: --wait must be > 0, got -1"
+    args = build_parser().parse_args(["--connect", "tcp/10.0.0.2:7447"])
+    cfg = config_from_args(args)
+    assert cfg.mode == "peer" and cfg.connect == ("tcp/10.0.0.2:7447",) and cfg.listen == ("tcp/127.0.0.1:0",)
+    assert config_from_args(build_parser().parse_args(["--mode", "client", "--connect", "tcp/r:7447"])).listen == ()
+
+
+def record(side: str, session: str, mode: str) -> bytes:
+    rec: dict[str, Any] = dict.fromkeys(STATUS_FIELDS)
+    return encode_status(rec | {"v": 1, "side": side, "session": session, "mode": mode, "epoch": "00"})
+
+
+def poll_until(listener: Listener, pubs: list[tuple[Any, bytes]], seconds: float = 1.5) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        for pub, payload in pubs:
+            pub.put(payload)
+        listener.poll()
+        time.sleep(0.05)
+
+
+def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_path: Path) -> None:
+    """Real Zenoh sessions with mutual TLS: the router (teleop-certs --router config), the two
+    stations in client mode (their --tls-dir rules), teleop-status with its certificate.
+    Forgeries: the local's certificate putting the remote's status, an intruder (right CA,
+    another name) putting the local's: neither reaches teleop-status."""
+    d = tmp_path / "certs"
+    session = "lab5"
+    assert certs_main([str(d), "--router", "--session", session]) == 0
+    make_cert(d, "teleop-intruder")
+    ep = "tls/127.0.0.1:17957"
+    router = Transport(TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session=session))
+    router.open()
+    opened = [router]
+    try:
+        def station(side: str) -> Transport:
+            from shared.daemon import build_parser as daemon_parser
+
+            a = daemon_parser(side).parse_args(["--mode", "client", "--connect", ep, "--tls-dir", str(d), "--session", session])
+            t = Transport(transport_from_args(a, side))
+            t.open()
+            opened.append(t)
+            return t
+
+        local, remote = station("local"), station("remote")
+        intruder = Transport(TransportConfig(mode="client", connect=(ep,), session=session, root_ca=str(d / "ca.pem"),
+                                             cert=str(d / "teleop-intruder.pem"), key=str(d / "teleop-intruder.key"),
+                                             enable_mtls=True))  # fmt: skip
+        intruder.open()
+        opened.append(intruder)
+        monitor = Transport(config_from_args(build_parser().parse_args(["--mode", "client", "--connect", ep, "--tls-dir",
+                                                                        str(d), "--session", session])))  # fmt: skip
+        monitor.open()
+        opened.append(monitor)
+        listener = Listener(monitor, session)
+        tokens = [local.declare_token(liveliness_key(session, "local")), remote.declare_token(liveliness_key(session, "remote"))]
+        time.sleep(0.5)
+        pubs = [
+            (local.publisher(status_key(session, "local")), record("local", session, "coupled")),
+            (remote.publisher(status_key(session, "remote")), record("remote", session, "coupled")),
+            (local.publisher(status_key(session, "remote")), record("remote", session, "FORGED")),
+            (intruder.publisher(status_key(session, "local")), record("local", session, "FORGED")),
+        ]
+        poll_until(listener, pubs)
+        rows = listener.rows(session, 3.0)
+        for tok in tokens:
+            tok.undeclare()
+    finally:
+        for t in reversed(opened):
+            t.close()
+    assert [(r["side"], r["mode"], r["alive"]) for r in rows] == [("local", "coupled", True), ("remote", "coupled", True)]
+    assert listener.board.rejected == {}  # the forgeries never arrived: the router dropped them
+
+
+def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_path: Path) -> None:
+    """A remote station listening with its station rules; teleop-status (its certificate,
+    its own rules) connects; an intruder connected to the remote puts a forged remote
+    status: teleop-status shows only the genuine one."""
+    d = tmp_path / "certs"
+    session = "lab6"
+    assert certs_main([str(d), "--extra", "teleop-intruder"]) == 0
+    ep = "tls/127.0.0.1:17959"
+    tls = {"root_ca": str(d / "ca.pem"), "enable_mtls": True, "session": session}
+
+    def files(name: str) -> dict[str, str]:
+        return {"cert": str(d / f"{name}.pem"), "key": str(d / f"{name}.key")}
+
+    remote = Transport(TransportConfig(listen=(ep,), access_control=station_access_control("remote", session),
+                                       **tls, **files("teleop-remote")))  # fmt: skip
+    remote.open()
+    opened = [remote]
+    try:
+        intruder = Transport(TransportConfig(connect=(ep,), **tls, **files("teleop-intruder")))
+        intruder.open()
+        opened.append(intruder)
+        monitor = Transport(config_from_args(build_parser().parse_args(["--connect", ep, "--tls-dir", str(d), "--session",
+                                                                        session])))  # fmt: skip
+        monitor.open()
+        opened.append(monitor)
+        listener = Listener(monitor, session)
+        token = remote.declare_token(liveliness_key(session, "remote"))
+        time.sleep(0.5)
+        pubs = [(remote.publisher(status_key(session, "remote")), record("remote", session, "coupled")),
+                (intruder.publisher(status_key(session, "remote")), record("remote", session, "FORGED"))]
+        poll_until(listener, pubs)
+        rows = listener.rows(session, 3.0)
+        token.undeclare()
+    finally:
+        for t in reversed(opened):
+            t.close()
+    assert [(r["side"], r["mode"], r["alive"]) for r in rows] == [("remote", "coupled", True)]

@@ -1,0 +1,203 @@
+"""``teleop-status``: every station on a Zenoh network, found by liveliness, with its status.
+
+Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and
+publishes a small JSON status record on ``teleop/<session>/<side>/status`` once a second
+(:mod:`shared.status`). This command joins the network, watches the tokens and the records
+for ``--wait`` seconds and prints one row per station::
+
+    teleop-status                                   # stations reachable from tcp/127.0.0.1:7447
+    teleop-status --connect tcp/10.0.0.2:7447 --session lab1
+    teleop-status --mode client --connect tcp/ROUTER:7447 --watch
+    teleop-status --json                            # for scripts
+    teleop-status --connect tls/10.0.0.2:7447 --tls-dir certs/ --session lab1   # mutual TLS
+
+In peer mode it connects to the given endpoints and also listens on an ephemeral port of the
+same protocol on loopback (``--listen`` to choose), so the stations it hears of by gossip
+(a local station connected to the remote it reached) connect to it in turn. Through a router
+(``--mode client``) it sees every station the router carries.
+
+Exit status: 0 stations were found (or ``--watch`` ended), 1 none was found within
+``--wait``, 2 bad usage or the session could not be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, run_command, wants_debug
+from shared.config import ConfigError
+from shared.status import StatusBoard, status_table
+from shared.transport import (
+    DEFAULT_ENDPOINT,
+    SIDES,
+    Transport,
+    TransportConfig,
+    add_transport_args,
+    liveliness_key,
+    status_key,
+    transport_config_from_args,
+    validate_session,
+)
+
+PROG = "teleop-status"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
+                                epilog="Exit status: 0 stations found, 1 none found, 2 bad usage.")  # fmt: skip
+    p.add_argument("--wait", default="2.5", metavar="S", help="listen this long before printing (s, default 2.5)")
+    p.add_argument("--watch", action="store_true", help="refresh the table every --every seconds until Ctrl-C")
+    p.add_argument("--every", default="1", metavar="S", help="refresh period with --watch (s, default 1)")
+    p.add_argument("--count", default=None, metavar="N", help="with --watch: stop after N tables")
+    p.add_argument("--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table")
+    p.add_argument("--stale", default="3", metavar="S", help="a record older than this is marked stale (s, default 3)")
+    p.add_argument("--tls-dir", default=None, metavar="DIR",
+                   help="teleop-certs directory: mutual TLS with teleop-status.pem and access rules that take each "
+                   "station's status from its own certificate only")
+    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    add_transport_args(p)
+    return p
+
+
+def _number(text: str, flag: str, *, low: float, high: float) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"{flag} must be a number, got {text!r}") from None
+    return float(check_number(value, flag, low=low, low_open=True, high=high))
+
+
+def config_from_args(args: argparse.Namespace) -> TransportConfig:
+    """Peer mode connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback
+    port (so gossip brings the other stations); client mode connects only."""
+    if args.session is not None:
+        validate_session(args.session, field_name="--session")
+    base = TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
+    cfg = transport_config_from_args(args, None, base=base)
+    if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
+        proto = (cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp")
+        cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
+    if args.tls_dir:
+        if not args.session:
+            raise UsageError("--tls-dir needs --session NAME (the access rules name each session's keys exactly)")
+        from shared.security import MONITOR_COMMON_NAME, monitor_access_control
+
+        d = Path(args.tls_dir)
+        for name in ("ca.pem", f"{MONITOR_COMMON_NAME}.pem", f"{MONITOR_COMMON_NAME}.key"):
+            if not (d / name).is_file():
+                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d})")
+        cfg = replace(cfg, root_ca=str(d / "ca.pem"), cert=str(d / f"{MONITOR_COMMON_NAME}.pem"),
+                      key=str(d / f"{MONITOR_COMMON_NAME}.key"), enable_mtls=True,
+                      access_control=monitor_access_control(args.session, relay=cfg.mode == "client"))  # fmt: skip
+        plain = [e for e in (*cfg.connect, *cfg.listen) if not e.startswith(("tls/", "quic/"))]
+        if plain:
+            raise UsageError(f"--tls-dir needs tls/ endpoints; plain ones would be denied: {plain}")
+    return cfg
+
+
+class Listener:
+    """The Zenoh side: a status subscriber (keys kept) and a liveliness watch, read by polling."""
+
+    def __init__(self, transport: Transport, session: str | None) -> None:
+        import zenoh
+
+        self.board = StatusBoard()
+        self._zenoh = zenoh
+        # One session: the exact keys (access rules name exact keys; a wildcard would be denied).
+        if session:
+            status = [status_key(session, side) for side in SIDES]
+            alive = [liveliness_key(session, side) for side in SIDES]
+        else:
+            status, alive = ["teleop/*/*/status"], ["teleop/*/*/alive"]
+        self._subs = [transport.session.declare_subscriber(k, zenoh.handlers.RingChannel(4096)) for k in status]
+        self._watches = [transport.watch_liveliness(k) for k in alive]
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        for sub in self._subs:
+            while (sample := sub.try_recv()) is not None:
+                if sample.kind == self._zenoh.SampleKind.PUT:
+                    self.board.offer(str(sample.key_expr), sample.payload.to_bytes(), now)
+        self.board.set_alive(k for w in self._watches for k in w.alive_keys)
+
+    def rows(self, session: str | None, stale_s: float) -> list[dict[str, Any]]:
+        self.poll()
+        return self.board.rows(time.monotonic(), session=session, stale_s=stale_s)
+
+
+def show(rows: list[dict[str, Any]], board: StatusBoard, *, as_json: bool, clear: bool) -> None:
+    if as_json:
+        print(json.dumps({"stations": rows, "rejected": dict(board.rejected)}, default=str), flush=True)
+        return
+    if clear:
+        sys.stdout.write("\x1b[H\x1b[J")
+    print(status_table(rows), flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    wait = _number(args.wait, "--wait", low=0.0, high=600.0)
+    every = _number(args.every, "--every", low=0.0, high=3600.0)
+    stale = _number(args.stale, "--stale", low=0.0, high=3600.0)
+    count = None
+    if args.count is not None:
+        try:
+            count = int(args.count)
+        except ValueError:
+            raise UsageError(f"--count must be an integer, got {args.count!r}") from None
+        check_number(count, "--count", low=1)
+    cfg = config_from_args(args)
+    transport = Transport(cfg)
+    try:
+        transport.open()
+    except Exception as exc:  # zenoh.ZError: a bad endpoint, a port in use
+        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        listener = Listener(transport, args.session)
+        deadline = time.monotonic() + wait
+        while not stop.is_set() and time.monotonic() < deadline:
+            listener.poll()
+            stop.wait(0.05)
+        rows = listener.rows(args.session, stale)
+        if not args.watch:
+            show(rows, listener.board, as_json=args.json, clear=False)
+            if not rows:
+                where = ", ".join(cfg.connect) or "the network"
+                print(f"{PROG}: no station found via {where} within {wait:g} s"
+                      + (f" (session {args.session})" if args.session else ""), file=sys.stderr)  # fmt: skip
+                return EXIT_FAILED
+            return EXIT_OK
+        tty = sys.stdout.isatty()
+        shown = 0
+        while not stop.is_set():
+            show(rows, listener.board, as_json=args.json, clear=tty)
+            shown += 1
+            if count is not None and shown >= count:
+                break
+            if not tty and not args.json:
+                print(flush=True)
+            stop.wait(every)
+            rows = listener.rows(args.session, stale)
+        return EXIT_OK
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        transport.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_command(PROG, lambda: run(args), debug=wants_debug(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
