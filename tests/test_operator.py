@@ -1,0 +1,231 @@
+"""An operator from outside: set-points checked, inverse kinematics, staleness, the daemon driven into the wall."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from local_station.station import LocalStation
+from remote_station.station import RemoteStation
+from shared.arm import REMOTE_ARM, forward_kinematics
+from shared.config import ConfigError
+from shared.daemon import StationDaemon, StationSettings
+from shared.operator_input import (
+    ExternalOperator,
+    OperatorInputParams,
+    SetpointError,
+    encode_setpoint,
+    inverse_kinematics,
+    parse_setpoint,
+)
+from shared.scenario import load_scenario
+from shared.status import Console
+from shared.trace import load_trace
+from shared.transport import MemoryHub, MemoryTransport, operator_key
+
+WALL_SCENARIO = """
+[scenario]
+name = "operator-wall"
+description = "Law 2, 10 ms each way, no scripted operator: an external one drives the master (tests)"
+law = "law2"
+duration = 60.0
+dt = 0.001
+seed = 3
+
+[local]
+q0 = [1.1, 0.9]
+torque_limit = [200.0, 200.0]
+
+[remote]
+q0 = [1.1, 0.9]
+torque_limit = [200.0, 200.0]
+physics = "pymunk"
+
+[gains.law2]
+lam = 3.0
+k_t = 15.0
+k_s = 45.0
+k_d = 5.0
+beta = 0.5
+gamma = 0.6
+theta_threshold = 0.1
+
+[disturbance]
+w = { offset = 0.0, terms = [] }
+w0 = { offset = 0.0, terms = [] }
+sides = ["local", "remote"]
+
+[operator]
+stiffness = 50.0
+damping = 2.0
+torque_limit = [100.0, 100.0]
+
+[wall]
+x = 0.25
+
+[channel.local_to_remote]
+delay = { kind = "constant", seconds = 0.01 }
+
+[channel.remote_to_local]
+delay = { kind = "constant", seconds = 0.01 }
+"""
+
+
+def test_setpoints_are_checked_and_refused_with_a_reason() -> None:
+    sp = parse_setpoint(encode_setpoint(12.5, q=(0.1, 1.0), seq=3))
+    assert sp.t == 12.5 and sp.q == (0.1, 1.0) and sp.x is None and sp.seq == 3
+    sp = parse_setpoint(b'{"t": 1, "x": [0.4, 0.6], "frame": "local"}')
+    assert sp.x == (0.4, 0.6) and sp.frame == "local"
+    for payload, reason in ((b"x" * 2000, "size"), (b"\xff", "json"), (b"[1, 2]", "object"), (b'{"t": 1, "q": [0, 0], "z": 1}', "field"),
+                            (b'{"q": [0, 0]}', "t"), (b'{"t": NaN, "q": [0, 0]}', "t"), (b'{"t": 1}', "target"),
+                            (b'{"t": 1, "q": [0, 0], "x": [0, 0]}', "target"), (b'{"t": 1, "q": [0]}', "q"),
+                            (b'{"t": 1, "q": [0, "a"]}', "q"), (b'{"t": 1, "q": [0, 9]}', "q"), (b'{"t": 1, "x": [0, Infinity]}', "x"),
+                            (b'{"t": 1, "x": [0, 0], "frame": "moon"}', "frame"), (b'{"t": true, "q": [0, 0]}', "t")):  # fmt: skip
+        with pytest.raises(SetpointError) as info:
+            parse_setpoint(payload)
+        assert info.value.reason == reason, (payload, info.value)
+
+
+def test_inverse_kinematics_reaches_the_target_on_the_nearer_elbow() -> None:
+    for q in ((1.0, 1.2), (0.3, -0.8), (-2.0, 2.5)):
+        _, tip = forward_kinematics(REMOTE_ARM, q)
+        back = inverse_kinematics(REMOTE_ARM, tip, near=q)
+        assert back is not None and np.allclose(back, q, atol=1e-9)
+        _, again = forward_kinematics(REMOTE_ARM, back)
+        assert np.allclose(again, tip, atol=1e-12)
+    assert inverse_kinematics(REMOTE_ARM, (1.5, 0.0), near=(0.0, 0.0)) is None  # beyond 0.8 + 0.6 m
+    assert inverse_kinematics(REMOTE_ARM, (0.1, 0.0), near=(0.0, 0.0)) is None  # inside 0.8 - 0.6 m
+
+
+def test_staleness_holds_the_last_setpoint_then_releases() -> None:
+    op = ExternalOperator(OperatorInputParams("zenoh", stale_after=0.2, release_after=1.0), {"remote": REMOTE_ARM})
+    assert op.target(0.0) is None and op.state == "missing"
+    assert op.receive([(1.0, encode_setpoint(100.0, q=(0.5, 1.0))), (1.0, b"junk"),
+                       (1.0, encode_setpoint(99.0, q=(3.0, 3.0)))], (1.1, 0.9)) == 1  # fmt: skip
+    assert op.rejected_by_reason == {"json": 1} and op.out_of_order == 1
+    assert op.target(1.1) == (0.5, 1.0) and op.state == "live"
+    assert op.target(1.25) == (0.5, 1.0) and op.state == "holding"
+    assert op.target(2.05) is None and op.state == "released"
+    op.receive([(2.1, encode_setpoint(101.0, x=(1.2, 0.3)))], (1.1, 0.9))
+    assert op.state == "released" and op.target(2.1) is not None and op.state == "live"
+    assert op.transitions == {"missing": 0, "live": 2, "holding": 1, "released": 1}
+    with pytest.raises(ConfigError, match="release_after: must be > stale_after"):
+        OperatorInputParams.from_config({"stale_after": 1.0, "release_after": 0.5}, "station.operator")
+    with pytest.raises(ConfigError, match="must be one of scripted, zenoh"):
+        OperatorInputParams.from_config({"source": "mouse"}, "station.operator")
+
+
+def test_the_station_takes_setpoints_as_an_input_of_its_step(tmp_path: Path) -> None:
+    """Sans-I/O: the set-point arrives as ``operator_inbox`` of ``step``; the spring pulls the
+    master toward it; 1 s without input the spring lets go (tau_h = 0, no set-point)."""
+    sc_path = tmp_path / "wall.toml"
+    sc_path.write_text(WALL_SCENARIO)
+    sc = load_scenario(str(sc_path))
+    station = LocalStation.from_scenario(sc, epoch=5)
+    station.use_external_operator(ExternalOperator(OperatorInputParams("zenoh"), {"remote": sc.remote.arm, "local": sc.local.arm}))
+    target_q = (0.5, 1.3)
+    rows = []
+    for k in range(1500):
+        t = k * sc.dt
+        inbox = [(t, encode_setpoint(t, q=target_q))] if k < 300 else []
+        rows.append(station.step(t, [], operator_inbox=inbox).row)
+    names = [n for n, w in station.schema for _ in range(w)]
+    at = {name: names.index(name) for name in names}
+    live, holding, released = rows[100], rows[400], rows[1400]
+    assert (live[at["setpoint"]], live[at["setpoint"] + 1]) == target_q and live[at["tau_h"]] != 0.0
+    assert (holding[at["setpoint"]], holding[at["setpoint"] + 1]) == target_q  # held after 0.2 s of silence
+    assert math.isnan(released[at["setpoint"]]) and released[at["tau_h"]] == 0.0 and released[at["tau_h"] + 1] == 0.0
+    assert station.operator_input is not None and station.operator_input.state == "released"
+
+
+def wall_pair(tmp_path: Path, publish: Any, *, duration: float) -> dict[str, Any]:
+    sc_path = tmp_path / "wall.toml"
+    sc_path.write_text(WALL_SCENARIO)
+    sc = load_scenario(str(sc_path))
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    out_l = io.StringIO()
+    local = StationDaemon(LocalStation, sc, StationSettings(duration=duration, out=str(tmp_path), chunk_s=0.25,
+                                                            operator=OperatorInputParams("zenoh")),
+                          MemoryTransport(hub, name="local"), session="op", start_at=start_at,
+                          console=Console(out_l, io.StringIO(), tty=False))  # fmt: skip
+    remote = StationDaemon(RemoteStation, sc, StationSettings(duration=duration, out=str(tmp_path), chunk_s=0.25),
+                           MemoryTransport(hub, name="remote"), session="op", start_at=start_at)  # fmt: skip
+    operator = MemoryTransport(hub, name="operator")
+    operator.open()
+    pub = operator.publisher(operator_key("op", "setpoint"))
+    feedback = operator.subscribe(operator_key("op", "feedback"), capacity=1000)
+    thread = threading.Thread(target=publish, args=(pub, start_at), daemon=True)
+    thread.start()
+
+    async def both() -> list[Any]:
+        return await asyncio.gather(local.run(), remote.run())
+
+    s_local, s_remote = asyncio.run(both())
+    thread.join(timeout=5)
+    fb = feedback.drain()
+    operator.close()
+    return {"local": s_local, "remote": s_remote, "lines": out_l.getvalue(), "feedback": fb, "scenario": sc,
+            "local_trace": load_trace(tmp_path / "local.npz"), "remote_trace": load_trace(tmp_path / "remote.npz")}
+
+
+def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(tmp_path: Path) -> None:
+    """Two whole daemons on the memory hub; a third party publishes end-effector targets beyond
+    the wall (x = 0.25 m) from 0.3 s to 2.3 s, with junk and stale messages mixed in, then
+    goes silent: the remote presses on the wall (pymunk contact force), the local holds the
+    last set-point for 0.2 s, then releases the spring."""
+    target = (0.55, 0.9)  # m, remote base frame: 0.3 m beyond the wall, within reach (|x| = 1.05 m)
+
+    def publish(pub: Any, start_at: float) -> None:
+        time.sleep(max(0.0, start_at + 0.3 - time.perf_counter()))
+        k = 0
+        while time.perf_counter() < start_at + 2.3:
+            k += 1
+            now = time.time()
+            pub.put(encode_setpoint(now, x=target, seq=k))
+            if k % 10 == 0:
+                pub.put(b"{not json")
+                pub.put(encode_setpoint(now - 5.0, q=(3.0, 3.0)))  # older than the last: out of order, dropped
+                pub.put(encode_setpoint(now + 1e-6, x=(3.0, 3.0)))  # out of reach: refused
+            time.sleep(0.02)
+
+    r = wall_pair(tmp_path, publish, duration=3.6)
+    s_local, s_remote = r["local"], r["remote"]
+    assert s_local["exit_code"] == 0 and s_remote["exit_code"] == 0, (s_local["failures"], s_remote["failures"])
+    op = s_local["operator"]
+    assert op["source"] == "zenoh" and op["accepted"] > 50 and op["state"] == "released"
+    assert op["rejected_by_reason"].get("json", 0) >= 5 and op["rejected_by_reason"].get("unreachable", 0) >= 5
+    assert op["out_of_order"] >= 5 and op["transitions"]["holding"] == 1 and op["transitions"]["released"] == 1
+    lt, rt = r["local_trace"], r["remote_trace"]
+    t_l, t_r = lt["t_scenario"], rt["t_scenario"]
+    # the master was pulled toward the target's joints
+    q_target = inverse_kinematics(r["scenario"].remote.arm, target, near=(1.1, 0.9))
+    sp = lt["setpoint"][(t_l > 1.0) & (t_l < 2.2)]
+    assert np.allclose(sp, q_target, atol=1e-9)
+    # contact at the remote: the force appears there, from pymunk's arbiters
+    force = np.linalg.norm(rt["f_contact"], axis=1)
+    pressing = (t_r > 1.5) & (t_r < 2.3)
+    assert force[pressing].max() > 5.0 and np.mean(force[pressing] > 0.5) > 0.5, force[pressing].max()
+    assert force[t_r < 0.3].max() == 0.0  # no contact before the operator came
+    # fallback: the last set-point is held for stale_after (0.2 s), then the spring is released
+    silent = 2.3 + 0.05
+    held = (t_l > silent) & (t_l < silent + 0.1)
+    assert np.allclose(lt["setpoint"][held], q_target, atol=1e-9)
+    released = t_l > silent + 1.2
+    assert np.all(np.isnan(lt["setpoint"][released])) and np.all(lt["tau_h"][released] == 0.0)
+    lines = r["lines"]
+    assert "teleop-local: operator live (was missing)" in lines and "teleop-local: operator holding (was live)" in lines
+    assert "teleop-local: operator released (was holding)" in lines and "spring released" in lines
+    # the operator heard back: the felt torque (tau_l), the mode, its own state
+    import json
+
+    fb = [json.loads(p) for p in r["feedback"]]
+    assert len(fb) > 30 and any(f["operator"] == "live" and f["tau"] is not None and f["mode"] == "coupled" for f in fb)
