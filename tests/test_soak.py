@@ -287,3 +287,20 @@ def test_loss_estimate_spread_grows_with_bursts():
     assert loss_estimate_sd(ge, 20000) == pytest.approx((0.0476 * 0.9524 / 20000 * (1 + r) / (1 - r)) ** 0.5, rel=1e-2)
     assert loss_estimate_sd(loss_models(profile_path("ideal"))["remote_to_local"], 1000) == 0.0
     assert loss_estimate_sd(bern, 0) is None
+
+
+@pytest.mark.soak
+@pytest.mark.multiprocess
+@pytest.mark.timeout(180)
+def test_the_soak_logs_progress_lines_when_stdout_is_not_a_terminal(short_soak):
+    """Every --progress-every (10 s) a line with both stations' mode and rate, read from their status lines."""
+    from tools.demo import SIDES
+
+    out, proc = short_soak
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("teleop-soak [")]
+    assert len(lines) >= 1, proc.stdout[-2000:]
+    assert all(f"| {side} " in lines[0] for side in SIDES) and " Hz" in lines[0] and "MiB" in lines[0], lines[0]
+    for side in SIDES:
+        summary = json.loads((out / f"{side}.summary.json").read_text())
+        assert summary["realtime"]["requested"] is None  # not asked for: nothing applied
+        assert summary["status_published"] >= SOAK_SECONDS - 2

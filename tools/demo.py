@@ -5,6 +5,13 @@ time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in 
 ``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
 ``summary.json``, the daemons' logs and, with ``--viewer save``, ``recording.rrd``.
 
+While it runs it shows a progress line for both stations (their mode, rate, lateness and
+|e|, read from the status lines the daemons write to their logs every ``--status-every``
+seconds) and ends with a verdict line. ``--rt-priority N``, ``--cpu LIST`` (``L:R`` for
+different CPUs), ``--lock-memory`` and ``--operator`` are passed to the daemons
+(:mod:`shared.realtime`); ``--realtime`` turns on the defaults: both tick threads SCHED_FIFO
+80, memory locked, and the two daemons' ticks on different CPUs when there are two.
+
 It fails fast and never mixes runs: when one daemon exits early (or with an error) the other
 is stopped at once and the demo exits 1 naming the daemon and its last error line; the
 output folder is emptied first (only one an earlier run made, or with ``--force``); each run
@@ -80,8 +87,133 @@ def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: 
         "--start-at", repr(start_at),
         "--viewer", viewer,
         *placement.net[side],
+        *live_flags(args, side),
         *extra,
     ]  # fmt: skip
+
+
+def live_flags(args: argparse.Namespace, side: str) -> list[str]:
+    """The real-time, status and operator flags of ``args`` for one daemon (``--realtime``:
+    SCHED_FIFO :data:`~shared.realtime.DEFAULT_PRIORITY`, memory locked, the two ticks on the
+    first two available CPUs, local first). Fields absent from ``args`` add nothing."""
+    from shared.realtime import DEFAULT_PRIORITY, available_cpus
+
+    out: list[str] = []
+    rt = bool(getattr(args, "realtime", False))
+    priority = getattr(args, "rt_priority", None) or (DEFAULT_PRIORITY if rt else None)
+    if priority:
+        out += ["--rt-priority", str(priority)]
+    spec = getattr(args, "cpu", None)
+    if spec:
+        parts = str(spec).split(":")
+        cpu = parts[0] if side == "local" or len(parts) == 1 else parts[1]
+        out += ["--cpu", cpu]
+    elif rt:
+        cpus = sorted(available_cpus())
+        if len(cpus) >= 2:
+            out += ["--cpu", str(cpus[0] if side == "local" else cpus[1])]
+    if getattr(args, "lock_memory", False) or rt:
+        out += ["--lock-memory"]
+    every = getattr(args, "status_every", None)
+    if every:
+        out += ["--status-every", f"{float(every):g}"]
+    operator = getattr(args, "operator", None)
+    if operator and side == "local":
+        out += ["--operator", operator]
+    return out
+
+
+def check_live_args(args: argparse.Namespace) -> None:
+    """One-line :class:`UsageError` for a bad ``--rt-priority``, ``--cpu``, ``--status-every`` or
+    ``--operator`` (before anything starts)."""
+    from shared.config import ConfigError
+    from shared.realtime import PRIORITY_RANGE, parse_cpu_list
+
+    prio = getattr(args, "rt_priority", None)
+    if prio is not None:
+        try:
+            n = int(prio)
+        except ValueError:
+            raise UsageError(f"--rt-priority must be an integer, got {prio!r}") from None
+        if not PRIORITY_RANGE[0] <= n <= PRIORITY_RANGE[1]:
+            raise UsageError(f"--rt-priority must be {PRIORITY_RANGE[0]}-{PRIORITY_RANGE[1]} (a SCHED_FIFO priority), got {n}")
+        args.rt_priority = n
+    spec = getattr(args, "cpu", None)
+    if spec is not None:
+        parts = str(spec).split(":")
+        if len(parts) > 2:
+            raise UsageError(f"--cpu {spec}: give LIST for both daemons or LOCAL:REMOTE, e.g. 0:1")
+        for part in parts:
+            try:
+                parse_cpu_list(part, "--cpu")
+            except ConfigError as exc:
+                raise UsageError(f"--cpu {spec}: {exc.reason}") from exc
+    every = getattr(args, "status_every", None)
+    if every is not None:
+        try:
+            value = float(every)
+        except ValueError:
+            raise UsageError(f"--status-every must be a number, got {every!r}") from None
+        check_number(value, "--status-every", low=0.0, low_open=True, high=3600.0)
+    operator = getattr(args, "operator", None)
+    if operator is not None and operator not in ("scripted", "zenoh"):
+        raise UsageError(f"--operator must be one of scripted, zenoh, got {operator!r}")
+
+
+def station_progress(out: Path) -> dict[str, dict[str, Any]]:
+    """Each daemon's latest status line (parsed) and mode line from its log in ``out``."""
+    from shared.status import parse_mode_change_line, parse_status_line
+
+    found: dict[str, dict[str, Any]] = {}
+    for side in SIDES:
+        try:
+            with open(out / f"{side}.log", "rb") as fh:
+                fh.seek(0, 2)
+                fh.seek(max(0, fh.tell() - 8192))
+                tail = fh.read().decode(errors="replace").splitlines()
+        except OSError:
+            continue
+        for line in reversed(tail):
+            status = parse_status_line(line)
+            if status is not None:
+                found[side] = status
+                break
+            mode = parse_mode_change_line(line)
+            if mode is not None:
+                found[side] = {"mode": mode["new"], "t": mode["t"]}
+                break
+    return found
+
+
+def progress_line(label: str, elapsed: float, total: float, stations: dict[str, dict[str, Any]]) -> str:
+    """``demo [########....] 7/20 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ...``."""
+    frac = min(1.0, max(0.0, elapsed / total)) if total > 0 else 1.0
+    bar = "#" * int(frac * 20) + "." * (20 - int(frac * 20))
+    parts = [f"{label} [{bar}] {max(0.0, elapsed):4.0f}/{total:g} s"]
+    for side in SIDES:
+        st = stations.get(side)
+        if st is None:
+            parts.append(f"{side} starting")
+            continue
+        rate, late, err = st.get("rate_hz"), st.get("lateness_p99_us"), st.get("error_rad")
+        parts.append(f"{side} {st.get('mode', '?')}" + (f" {rate:.0f} Hz" if rate is not None else "")
+                     + (f" late {late:.0f} us" if late is not None else "") + (f" |e| {err:.4f}" if err is not None else ""))  # fmt: skip
+    return " | ".join(parts)
+
+
+def verdict_line(summary: dict[str, Any]) -> str:
+    """The demo's last line: OK with what both stations did, or FAILED with why."""
+    if not summary.get("ok"):
+        failed = summary.get("failed") or {}
+        return f"teleop-demo: FAILED: {failed.get('reason', 'a daemon failed')}"
+    parts = []
+    for side in SIDES:
+        s = summary.get(side) or {}
+        c = s.get("coupling") or {}
+        ticks, missed = s.get("ticks") or 0, s.get("missed_ticks") or 0
+        frac = missed / (ticks + missed) if ticks + missed else 0.0
+        parts.append(f"{side} {c.get('mode', '?')} at the end, {c.get('holds', 0)} hold(s), {frac:.2%} ticks missed")
+    return "teleop-demo: OK: " + "; ".join(parts)
 
 
 def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None, extra_remote: list[str] | None = None,
@@ -175,7 +307,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hosts", choices=("one", "two"), default="one",
                    help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns)")
     p.add_argument("--router", action="store_true", help="go through a teleop-router (in a third namespace with --hosts two)")
+    add_live_args(p)
     return p
+
+
+def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
+    """``--realtime``, ``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every`` and (``operator``)
+    ``--operator`` (teleop-demo, teleop-soak)."""
+    g = p.add_argument_group("real-time scheduling, status and operator (passed to both daemons)")
+    g.add_argument("--realtime", action="store_true",
+                   help="tick threads SCHED_FIFO 80, memory locked, the two ticks on different CPUs when there are two")
+    g.add_argument("--rt-priority", default=None, metavar="N", help="tick threads SCHED_FIFO at N (1-99), receivers at N-1")
+    g.add_argument("--cpu", default=None, metavar="LIST[:LIST]", help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1)")
+    g.add_argument("--lock-memory", action="store_true", default=False, help="mlockall in both daemons after start-up")
+    g.add_argument("--status-every", default="1", metavar="S", help="status line period in the daemons' logs (s, default 1)")
+    if operator:
+        g.add_argument("--operator", default=None, metavar="SOURCE",
+                       help="the local station's operator: scripted (default) or zenoh (teleop-operator --session NAME ...)")
 
 
 @contextmanager
@@ -280,9 +428,11 @@ def last_error_line(log: Path) -> str:
         lines = log.read_text(errors="replace").splitlines()
     except OSError:
         return ""
+    from shared.status import is_status_line
+
     for line in reversed(lines):
         text = line.strip()
-        if text and not text.startswith("{"):
+        if text and not text.startswith("{") and not is_status_line(text):
             return text
     return ""
 
@@ -334,13 +484,17 @@ class PairWatch:
 
 
 def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
-             extra_remote: list[str] | None = None, say: Any = None) -> tuple[int, dict[str, Any]]:
+             extra_remote: list[str] | None = None, say: Any = None, progress: Any = None) -> tuple[int, dict[str, Any]]:
     """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed.
+
+    ``progress``: called with a progress line (:func:`progress_line`) about every second while
+    the daemons run (None: no progress).
 
     Raises :class:`~shared.cli.UsageError` (or ``ConfigError``) before anything starts when
     an argument is wrong.
     """
     check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
+    check_live_args(args)
     from shared.scenario import load_scenario
     from shared.telemetry import parse_viewer
 
@@ -357,6 +511,10 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
                           {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
         deadline = start_at + args.duration + 15.0
         try:
+            if progress is not None:
+                while time.perf_counter() < deadline and watch.check():
+                    progress(progress_line("teleop-demo", time.perf_counter() - start_at, args.duration, station_progress(out)))
+                    watch.wait(min(deadline, time.perf_counter() + 1.0))
             watch.wait(deadline)
             codes = watch.finish(deadline)
         except KeyboardInterrupt:
@@ -405,7 +563,20 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True))
+        tty = sys.stdout.isatty()
+        shown = {"last": 0.0}
+
+        def show(line: str) -> None:  # in place on a terminal, a line every 5 s otherwise
+            if tty:
+                sys.stdout.write("\r\x1b[K" + line[:220])
+                sys.stdout.flush()
+            elif time.perf_counter() - shown["last"] >= 5.0:
+                shown["last"] = time.perf_counter()
+                print(line, flush=True)
+
+        code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True), progress=show)
+        if tty:
+            sys.stdout.write("\n")
         where = {"one": "both daemons on this host (loopback)", "two": "the daemons in two network namespaces"}[args.hosts]
         route = " through a router" if args.router else ""
         print(f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {where}{route}, session {args.session}")
@@ -415,6 +586,8 @@ def main(argv: list[str] | None = None) -> int:
         if code:
             print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
                   file=sys.stderr)  # fmt: skip
+        else:
+            print(verdict_line(summary))
         return code
 
     return run_command("teleop-demo", body, debug=wants_debug(argv))

@@ -14,7 +14,9 @@ What it does:
 2. Runs an idle sleep-spin probe (:class:`shared.pacing.ProbeThread`) in a process of its own
    (so it shares no GIL with anything) over exactly the daemons' ticking window, and samples
    the RSS and CPU of the two daemons and the probe every second (psutil).
-3. Shows a progress line while stdout is a terminal.
+3. Shows a progress line while stdout is a terminal, and otherwise logs one every
+   ``--progress-every`` seconds (both stations' mode, rate, lateness and |e| from the status
+   lines in their logs, and the RSS and CPU of the daemons and the probe).
 4. Writes into DIR: ``report.json`` (every figure below), ``report.md``, ``resources.csv``
    (the per-second samples), ``probe.json``/``probe.npz`` and the plots ``latency.png``
    (tick lateness and transport latency), ``loss.png`` (peer-sample staleness and emulated
@@ -57,11 +59,15 @@ from shared.config import ConfigError, check_keys, get_float, get_table
 from shared.scenario import SCENARIO_DIR, load_scenario
 from tools.demo import (
     PairWatch,
+    add_live_args,
+    check_live_args,
     collect_summary,
     format_table,
     placement_for,
+    progress_line,
     resolve_network,
     start_pair,
+    station_progress,
     stop_process,
 )
 
@@ -473,6 +479,7 @@ def build_report(
             },
             "cpu_percent": s.get("cpu_percent"),
             "clock_offset_us": s.get("clock_offset_us"),
+            "realtime": s.get("realtime"),
         }
         rate = float((s.get("settings") or {}).get("rate_hz") or 1000.0)  # nominal tick rate
         ticked_s = (ticks + (s.get("missed_ticks") or 0)) / rate  # deadlines passed
@@ -988,16 +995,31 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
 
 
 class Progress:
-    """A one-line progress display on a terminal (nothing otherwise)."""
+    """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
+    every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
 
-    def __init__(self, total: float, label: str, enabled: bool) -> None:
+    def __init__(self, total: float, label: str, enabled: bool, *, log_every: float = 0.0, out: Path | None = None) -> None:
         self.total = total
         self.label = label
         self.enabled = enabled
+        self.log_every = log_every
+        self.out = out
+        self._next_log = log_every
         self._shown = False
+
+    def log_line(self, elapsed: float, sample: Mapping[str, float]) -> str:
+        """``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
+        stations = station_progress(self.out) if self.out is not None else {}
+        line = progress_line("teleop-soak", elapsed, self.total, stations)
+        rss = [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in ("local", "remote", "probe")
+               if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]  # fmt: skip
+        return line + (" | " + ", ".join(rss) if rss else "")
 
     def update(self, elapsed: float, sample: Mapping[str, float]) -> None:
         if not self.enabled:
+            if self.log_every > 0 and elapsed >= self._next_log:
+                self._next_log += self.log_every * max(1, math.floor((elapsed - self._next_log) / self.log_every) + 1)
+                print(self.log_line(elapsed, sample), flush=True)
             return
         frac = min(1.0, max(0.0, elapsed / self.total)) if self.total > 0 else 1.0
         width = 28
@@ -1069,6 +1091,8 @@ def run_soak(args: argparse.Namespace) -> int:
     demo_args = argparse.Namespace(
         scenario=str(path), duration=args.duration, out=args.out, session=args.session, viewer="none",
         port=args.port, hosts=args.hosts, router=False,
+        realtime=args.realtime, rt_priority=args.rt_priority, cpu=args.cpu, lock_memory=args.lock_memory,
+        status_every=args.status_every,
     )
     resolve_network(demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak")
     args.session, args.port = demo_args.session, demo_args.port
@@ -1102,7 +1126,8 @@ def run_soak(args: argparse.Namespace) -> int:
                     procs[name].cpu_percent(interval=None)
                 except psutil.NoSuchProcess:
                     pass
-            progress = Progress(args.duration, f"soak {profile}", sys.stdout.isatty())
+            progress = Progress(args.duration, f"soak {profile}", sys.stdout.isatty(),
+                                log_every=args.progress_every, out=out)  # fmt: skip
             deadline = start_at + args.duration + GRACE_S
             next_sample = time.perf_counter() + 1.0
             watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
@@ -1234,6 +1259,7 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "interrupted": interrupted,
         "requested_duration_s": getattr(args, "requested_duration", args.duration),
         "scenario": str(profile_path(args.profile)),
+        "realtime": {k: getattr(args, k, None) for k in ("realtime", "rt_priority", "cpu", "lock_memory")},
     }
     try:
         models = loss_models(profile_path(args.profile))
@@ -1326,6 +1352,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep every n-th tick in the traces (default 1 up to 120 s, else 10)")
     p.add_argument("--report-from", default=None, metavar="DIR",
                    help="rebuild the report of a finished soak in DIR (its run.json) with the current thresholds")
+    p.add_argument("--progress-every", type=float, default=10.0, metavar="S",
+                   help="when stdout is not a terminal, log a progress line every S seconds (default 10; 0: none)")
+    add_live_args(p, operator=False)
     p.add_argument("--probe-worker", type=float, default=None, help=argparse.SUPPRESS)
     p.add_argument("--probe-start-at", type=float, default=None, help=argparse.SUPPRESS)
     p.add_argument("--probe-out", default=None, help=argparse.SUPPRESS)
@@ -1347,6 +1376,8 @@ def main(argv: list[str] | None = None) -> int:
         check_number(args.duration, "--duration", low=0.0, low_open=True)
         if args.trace_decimation is not None:
             check_number(args.trace_decimation, "--trace-decimation", low=1)
+        check_number(args.progress_every, "--progress-every", low=0.0)
+        check_live_args(args)
         return run_soak(args)
 
     return run_command("teleop-soak", body, debug=wants_debug(argv))

@@ -1,0 +1,71 @@
+"""teleop-demo / teleop-soak pass the real-time, status and operator flags through; progress and verdict lines."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from shared.cli import UsageError
+from shared.realtime import DEFAULT_PRIORITY, available_cpus
+from tools.demo import build_parser, check_live_args, live_flags, progress_line, station_progress, verdict_line
+
+
+def demo(*argv: str):
+    args = build_parser().parse_args(list(argv))
+    check_live_args(args)
+    return args
+
+
+def test_realtime_defaults_put_the_two_ticks_on_different_cpus() -> None:
+    args = demo("--realtime")
+    local, remote = live_flags(args, "local"), live_flags(args, "remote")
+    assert local[:2] == ["--rt-priority", str(DEFAULT_PRIORITY)] and "--lock-memory" in local and "--lock-memory" in remote
+    cpus = sorted(available_cpus())
+    if len(cpus) >= 2:
+        assert local[local.index("--cpu") + 1] == str(cpus[0]) and remote[remote.index("--cpu") + 1] == str(cpus[1])
+    assert "--operator" not in local
+
+
+def test_explicit_flags_win_and_split_the_cpus() -> None:
+    args = demo("--rt-priority", "60", "--cpu", "1:0", "--status-every", "2", "--operator", "zenoh")
+    assert live_flags(args, "local") == ["--rt-priority", "60", "--cpu", "1", "--status-every", "2", "--operator", "zenoh"]
+    assert live_flags(args, "remote") == ["--rt-priority", "60", "--cpu", "0", "--status-every", "2"]
+    assert live_flags(demo("--cpu", "0"), "remote")[:2] == ["--cpu", "0"]
+    assert live_flags(demo(), "local") == ["--status-every", "1"]  # nothing real-time unless asked
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--rt-priority", "0"], "--rt-priority must be 1-99"),
+    (["--rt-priority", "x"], "--rt-priority must be an integer"),
+    (["--cpu", "0:1:2"], "LOCAL:REMOTE"),
+    (["--cpu", "0:77"], "--cpu 0:77: CPU 77 not available here"),
+    (["--status-every", "0"], "--status-every must be > 0"),
+    (["--operator", "mouse"], "--operator must be one of scripted, zenoh"),
+])  # fmt: skip
+def test_bad_flags_are_refused_before_anything_starts(argv: list[str], message: str) -> None:
+    with pytest.raises(UsageError, match=message):
+        demo(*argv)
+
+
+def test_progress_is_read_from_the_daemons_status_lines(tmp_path: Path) -> None:
+    (tmp_path / "local.log").write_text(
+        "teleop-local: mode coupled (was ramping) at 0.862 s: ramp done; remote epoch 00000000000000ff\n"
+        "teleop-local: status 3.0 s coupled 1000 Hz late p99 95 us net 210/880 us loss 0.00% |e| 0.0041 rad holds 0\n"
+        '{"side": "local"}\n')  # fmt: skip
+    (tmp_path / "remote.log").write_text("teleop-remote: mode ramping (was waiting) at 0.551 s: fresh samples; local epoch -\n")
+    found = station_progress(tmp_path)
+    assert found["local"]["rate_hz"] == 1000 and found["remote"] == {"mode": "ramping", "t": 0.551}
+    line = progress_line("teleop-demo", 7.2, 20.0, found)
+    assert line == ("teleop-demo [#######.............]    7/20 s | local coupled 1000 Hz late 95 us |e| 0.0041 "
+                    "| remote ramping")  # fmt: skip
+    assert "local starting" in progress_line("teleop-demo", 0.0, 20.0, {})
+
+
+def test_the_verdict_says_what_both_stations_did() -> None:
+    ok = {"ok": True, "local": {"coupling": {"mode": "coupled", "holds": 0}, "ticks": 999, "missed_ticks": 1},
+          "remote": {"coupling": {"mode": "coupled", "holds": 2}, "ticks": 1000, "missed_ticks": 0}}  # fmt: skip
+    assert verdict_line(ok) == ("teleop-demo: OK: local coupled at the end, 0 hold(s), 0.10% ticks missed; "
+                                "remote coupled at the end, 2 hold(s), 0.00% ticks missed")  # fmt: skip
+    bad = {"ok": False, "failed": {"daemon": "local", "reason": "the local daemon exited with 1: boom"}}
+    assert verdict_line(bad) == "teleop-demo: FAILED: the local daemon exited with 1: boom"

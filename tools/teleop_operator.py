@@ -1,0 +1,572 @@
+"""``teleop-operator``: drive the local station from outside (``teleop-local --operator zenoh``).
+
+It publishes set-points on ``teleop/<session>/operator/setpoint`` (the JSON of
+:mod:`shared.operator_input`) at ``--rate`` and shows what comes back on
+``.../operator/feedback`` (the torque the coupling puts on the master, i.e. what the
+operator's hand would feel, the coupling mode, the input's state). Three sources::
+
+    teleop-operator --keyboard                  # arrow keys move the end-effector target
+    teleop-operator --replay track.csv          # a recorded set-point track (CSV or JSON lines)
+    teleop-operator --device /dev/input/event5  # an evdev joystick / gamepad (left stick)
+
+Keyboard: the arrows move the target by ``--step`` metres (in the remote arm's base frame,
+where the wall is), ``+`` / ``-`` change the step, ``r`` goes back to the start, space
+pauses publishing (the station holds the last set-point, then releases the spring), ``q``
+quits. The target starts where the master is (from the first feedback), else at the
+scenario's start pose.
+
+Replay files: CSV with a header ``t,q1,q2`` (joint set-points, rad) or ``t,x,y`` (targets,
+m), ``t`` in seconds from the start; or JSON lines ``{"t": 0.5, "q": [..]}`` /
+``{"t": 0.5, "x": [..]}``. Between rows the last one is repeated at ``--rate`` (so a few
+waypoints make a track); after the last row it stops (``--loop`` starts over).
+
+Device: absolute axes ``ABS_X`` / ``ABS_Y`` set the target's velocity (``--speed`` m/s at
+full deflection, ``--deadzone``); the axis range is read from the device (``EVIOCGABS``),
+or ``--axis-range MIN:MAX``.
+
+Networking as ``teleop-status``: peer mode connects to ``--connect`` (default the remote's
+tcp/127.0.0.1:7447) and listens on an ephemeral loopback port so the local station, hearing
+of it by gossip, connects to it; ``--mode client --connect ROUTER`` through a router;
+``--tls-dir DIR`` for mutual TLS with the ``teleop-operator`` certificate.
+
+Exit status: 0 done (``q``, end of the track, Ctrl-C), 2 bad usage, a bad file or device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import select
+import signal
+import struct
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from shared.arm import ArmParams, Vec2, forward_kinematics
+from shared.cli import EXIT_OK, UsageError, check_number, run_command, wants_debug
+from shared.config import ConfigError
+from shared.operator_input import encode_setpoint, inverse_kinematics
+from shared.transport import (
+    DEFAULT_ENDPOINT,
+    Transport,
+    TransportConfig,
+    add_transport_args,
+    operator_key,
+    transport_config_from_args,
+    validate_session,
+)
+
+PROG = "teleop-operator"
+
+# ------------------------------------------------------------------------------------------
+# Keyboard: keys to set-points (pure)
+# ------------------------------------------------------------------------------------------
+
+KEYS = {b"\x1b[A": "up", b"\x1b[B": "down", b"\x1b[C": "right", b"\x1b[D": "left",
+        b"\x1bOA": "up", b"\x1bOB": "down", b"\x1bOC": "right", b"\x1bOD": "left",
+        b"q": "quit", b"Q": "quit", b"\x03": "quit", b" ": "pause", b"r": "reset",
+        b"+": "faster", b"=": "faster", b"-": "slower"}  # fmt: skip
+MOVES = {"up": (0.0, 1.0), "down": (0.0, -1.0), "right": (1.0, 0.0), "left": (-1.0, 0.0)}
+
+
+def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
+    """The keys in ``buf`` (terminal bytes) and what is left of an incomplete escape sequence.
+
+    Unknown bytes and sequences are skipped.
+    """
+    keys: list[str] = []
+    i = 0
+    while i < len(buf):
+        if buf[i:i + 1] == b"\x1b":
+            seq = buf[i:i + 3]
+            if len(seq) < 3:
+                if seq in (b"\x1b", b"\x1b[", b"\x1bO"):
+                    return keys, buf[i:]  # wait for the rest
+                i += 1
+                continue
+            if seq in KEYS:
+                keys.append(KEYS[seq])
+            i += 3
+            continue
+        key = KEYS.get(buf[i:i + 1])
+        if key is not None:
+            keys.append(key)
+        i += 1
+    return keys, b""
+
+
+def clamp_to_reach(arm: ArmParams, x: Vec2, margin: float = 0.02) -> Vec2:
+    """``x`` moved radially into the arm's workspace annulus [|l1 - l2| + margin, l1 + l2 - margin] (m)."""
+    r = math.hypot(x[0], x[1])
+    lo, hi = abs(arm.l1 - arm.l2) + margin, arm.l1 + arm.l2 - margin
+    if r < 1e-9:
+        return (lo, 0.0)
+    k = min(max(r, lo), hi) / r
+    return (x[0] * k, x[1] * k)
+
+
+@dataclass(frozen=True)
+class KeyboardState:
+    """The keyboard operator: target (m), step (m), paused, quit; changed only by :func:`apply_key`."""
+
+    target: Vec2
+    start: Vec2
+    step: float = 0.02
+    paused: bool = False
+    quit: bool = False
+
+
+def apply_key(state: KeyboardState, key: str, arm: ArmParams) -> KeyboardState:
+    """One key press: arrows move the target by ``step`` (kept within reach), ``faster`` /
+    ``slower`` double / halve the step (1 mm to 0.2 m), ``reset`` returns to the start,
+    ``pause`` toggles publishing, ``quit`` ends."""
+    if key in MOVES:
+        dx, dy = MOVES[key]
+        moved = (state.target[0] + dx * state.step, state.target[1] + dy * state.step)
+        return replace(state, target=clamp_to_reach(arm, moved))
+    if key == "faster":
+        return replace(state, step=min(0.2, state.step * 2.0))
+    if key == "slower":
+        return replace(state, step=max(0.001, state.step / 2.0))
+    if key == "reset":
+        return replace(state, target=state.start)
+    if key == "pause":
+        return replace(state, paused=not state.paused)
+    if key == "quit":
+        return replace(state, quit=True)
+    return state
+
+
+def feedback_line(target: Vec2 | None, fb: dict[str, Any] | None, *, note: str = "") -> str:
+    """``target x 0.550 y 0.900 m | felt torque 12.3 -4.5 N m | coupled, input live``."""
+    parts = ["target -" if target is None else f"target x {target[0]:.3f} y {target[1]:.3f} m"]
+    if fb is None:
+        parts.append("no feedback yet (is teleop-local --operator zenoh running?)")
+    else:
+        tau = fb.get("tau")
+        parts.append("felt torque -" if tau is None else f"felt torque {tau[0]:7.2f} {tau[1]:7.2f} N m")
+        parts.append(f"{fb.get('mode', '?')}, input {fb.get('operator') or '?'}")
+    if note:
+        parts.append(note)
+    return " | ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------
+# Replay files (pure parsing)
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrackPoint:
+    t: float
+    q: Vec2 | None
+    x: Vec2 | None
+
+
+def load_track(path: str | os.PathLike[str]) -> list[TrackPoint]:
+    """A set-point track from CSV (``t,q1,q2`` or ``t,x,y``) or JSON lines; :class:`UsageError` names the line."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise UsageError(f"--replay {path}: {exc.strerror or exc}") from exc
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise UsageError(f"--replay {path}: empty track")
+    points: list[TrackPoint] = []
+    if lines[0].lstrip().startswith("{"):
+        for n, line in enumerate(lines, 1):
+            try:
+                doc = json.loads(line)
+                t = float(doc["t"])
+                q = tuple(float(v) for v in doc["q"]) if "q" in doc else None
+                x = tuple(float(v) for v in doc["x"]) if "x" in doc else None
+            except (ValueError, KeyError, TypeError) as exc:
+                raise UsageError(f"--replay {path} line {n}: {exc} (expected {{\"t\": s, \"q\": [a, b]}} or \"x\")") from None
+            points.append(_point(path, n, t, q, x))
+    else:
+        reader = csv.reader(lines)
+        header = [h.strip() for h in next(reader)]
+        if header not in (["t", "q1", "q2"], ["t", "x", "y"]):
+            raise UsageError(f"--replay {path}: header must be t,q1,q2 or t,x,y, got {','.join(header)}")
+        for n, row in enumerate(reader, 2):
+            try:
+                t, a, b = (float(v) for v in row)
+            except ValueError:
+                raise UsageError(f"--replay {path} line {n}: expected 3 numbers, got {','.join(row)}") from None
+            pair = (a, b)
+            points.append(_point(path, n, t, pair if header[1] == "q1" else None, pair if header[1] == "x" else None))
+    for i in range(1, len(points)):
+        if points[i].t <= points[i - 1].t:
+            raise UsageError(f"--replay {path}: times must increase (row {i + 1}: {points[i].t:g} after {points[i - 1].t:g})")
+    return points
+
+
+def _point(path: Any, n: int, t: float, q: Any, x: Any) -> TrackPoint:
+    pair = q if q is not None else x
+    if (q is None) == (x is None) or pair is None or len(pair) != 2:
+        raise UsageError(f"--replay {path} line {n}: give exactly one of q (2 numbers) or x (2 numbers)")
+    if not all(math.isfinite(v) for v in (t, *pair)) or t < 0:
+        raise UsageError(f"--replay {path} line {n}: t must be >= 0 and every value finite")
+    return TrackPoint(t, tuple(q) if q is not None else None, tuple(x) if x is not None else None)  # type: ignore[arg-type]
+
+
+def track_at(points: Sequence[TrackPoint], t: float) -> TrackPoint | None:
+    """The last point at or before ``t`` (s from the start), None before the first."""
+    current = None
+    for p in points:
+        if p.t > t:
+            break
+        current = p
+    return current
+
+
+# ------------------------------------------------------------------------------------------
+# evdev (Linux input events), no dependency
+# ------------------------------------------------------------------------------------------
+
+EV_KEY, EV_ABS = 0x01, 0x03
+ABS_X, ABS_Y = 0x00, 0x01
+EVENT = struct.Struct("llHHi")  # struct input_event on 64-bit Linux: timeval, type, code, value
+ABSINFO = struct.Struct("iiiiii")  # value, minimum, maximum, fuzz, flat, resolution
+
+
+def _ioc(direction: int, kind: str, nr: int, size: int) -> int:
+    return (direction << 30) | (size << 16) | (ord(kind) << 8) | nr
+
+
+def eviocgabs(axis: int) -> int:
+    return _ioc(2, "E", 0x40 + axis, ABSINFO.size)
+
+
+def axis_ranges(fd: int, fallback: tuple[int, int]) -> dict[int, tuple[int, int]]:
+    """(min, max) of ABS_X and ABS_Y from the device, else ``fallback`` (a pipe, a file)."""
+    import fcntl
+
+    out = {}
+    for axis in (ABS_X, ABS_Y):
+        try:
+            buf = fcntl.ioctl(fd, eviocgabs(axis), bytes(ABSINFO.size))
+            _, lo, hi, *_ = ABSINFO.unpack(buf)
+            out[axis] = (lo, hi) if hi > lo else fallback
+        except OSError:
+            out[axis] = fallback
+    return out
+
+
+def normalise(value: int, rng: tuple[int, int], deadzone: float) -> float:
+    """An axis reading to [-1, 1] (centre 0), with a dead zone (fraction of full scale) rescaled away."""
+    lo, hi = rng
+    v = (2.0 * (value - lo) / (hi - lo)) - 1.0
+    v = max(-1.0, min(1.0, v))
+    if abs(v) <= deadzone:
+        return 0.0
+    return math.copysign((abs(v) - deadzone) / (1.0 - deadzone), v)
+
+
+def stick_velocity(axes: dict[int, int], ranges: dict[int, tuple[int, int]], speed: float, deadzone: float) -> Vec2:
+    """Target velocity (m/s) from the stick: right = +x, up (negative ABS_Y) = +y."""
+    vx = normalise(axes.get(ABS_X, (ranges[ABS_X][0] + ranges[ABS_X][1]) // 2), ranges[ABS_X], deadzone)
+    vy = -normalise(axes.get(ABS_Y, (ranges[ABS_Y][0] + ranges[ABS_Y][1]) // 2), ranges[ABS_Y], deadzone)
+    return (speed * vx, speed * vy)
+
+
+def read_events(fd: int, pending: bytes) -> tuple[list[tuple[int, int, int]], bytes]:
+    """Whatever input events can be read now: ``(type, code, value)`` list and the partial rest."""
+    try:
+        chunk = os.read(fd, EVENT.size * 64)
+    except BlockingIOError:
+        return [], pending
+    data = pending + chunk
+    n = len(data) // EVENT.size
+    events = [EVENT.unpack_from(data, i * EVENT.size)[2:] for i in range(n)]
+    return events, data[n * EVENT.size:]
+
+
+# ------------------------------------------------------------------------------------------
+# The session: publisher, feedback, pacing
+# ------------------------------------------------------------------------------------------
+
+
+class OperatorLink:
+    """The Zenoh side: the set-point publisher and the feedback subscriber (one thread uses it)."""
+
+    def __init__(self, transport: Transport, session: str, frame: str) -> None:
+        self.transport = transport
+        self.frame = frame
+        self.pub = transport.publisher(operator_key(session, "setpoint"), priority="interactive_high")
+        self.feedback_inbox = transport.subscribe(operator_key(session, "feedback"), capacity=64)
+        self.feedback: dict[str, Any] | None = None
+        self.seq = 0
+        self.sent = 0
+
+    def poll_feedback(self) -> dict[str, Any] | None:
+        for payload in self.feedback_inbox.drain():
+            try:
+                self.feedback = json.loads(payload)
+            except ValueError:
+                pass
+        return self.feedback
+
+    def send(self, *, q: Vec2 | None = None, x: Vec2 | None = None) -> None:
+        self.seq += 1
+        self.pub.put(encode_setpoint(time.time(), q=q, x=x, frame=self.frame if x is not None else None, seq=self.seq))
+        self.sent += 1
+
+
+class Display:
+    """One line, redrawn in place on a terminal, every ``every`` s otherwise."""
+
+    def __init__(self, tty: bool, every: float = 1.0) -> None:
+        self.tty = tty
+        self.every = every
+        self._next = 0.0
+
+    def show(self, line: str, *, force: bool = False) -> None:
+        now = time.monotonic()
+        if self.tty:
+            sys.stdout.write("\r\x1b[K" + line[:200])
+            sys.stdout.flush()
+        elif force or now >= self._next:
+            self._next = now + self.every
+            print(line, flush=True)
+
+    def close(self) -> None:
+        if self.tty:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+
+
+def paced(rate: float, stop: threading.Event) -> Iterator[float]:
+    """Yield the time (monotonic s) at each tick of ``rate`` Hz until ``stop`` is set."""
+    period = 1.0 / rate
+    t0 = time.monotonic()
+    k = 0
+    while not stop.is_set():
+        yield time.monotonic()
+        k += 1
+        delay = t0 + k * period - time.monotonic()
+        if delay > 0:
+            stop.wait(delay)
+        elif delay < -1.0:  # far behind (a stall): re-anchor
+            t0, k = time.monotonic(), 0
+
+
+def start_target(link: OperatorLink, arm: ArmParams, fallback_q: Vec2, wait_s: float, stop: threading.Event) -> Vec2:
+    """Where the master is (first feedback), else the scenario's start pose, as an end-effector target (m)."""
+    end = time.monotonic() + wait_s
+    while time.monotonic() < end and not stop.is_set():
+        fb = link.poll_feedback()
+        if fb and fb.get("q"):
+            q = fb["q"]
+            return forward_kinematics(arm, (q[0], q[1]))[1]
+        stop.wait(0.05)
+    return forward_kinematics(arm, fallback_q)[1]
+
+
+def run_keyboard(link: OperatorLink, arm: ArmParams, q0: Vec2, rate: float, step: float, stop: threading.Event) -> int:
+    import termios
+    import tty as tty_mod
+
+    fd = sys.stdin.fileno()
+    if not os.isatty(fd):
+        raise UsageError("--keyboard needs a terminal on stdin (use --replay FILE for scripts)")
+    display = Display(sys.stdout.isatty())
+    saved = termios.tcgetattr(fd)
+    try:
+        tty_mod.setcbreak(fd)
+        display.show("waiting for the station's feedback ... (arrows move, q quits)", force=True)
+        target = start_target(link, arm, q0, 1.5, stop)
+        state = KeyboardState(target=target, start=target, step=step)
+        pending = b""
+        for _ in paced(rate, stop):
+            while select.select([fd], [], [], 0)[0]:
+                keys, pending = decode_keys(pending + os.read(fd, 64))
+                for key in keys:
+                    state = apply_key(state, key, arm)
+            if state.quit:
+                break
+            if not state.paused:
+                link.send(x=state.target)
+            note = "PAUSED (space resumes)" if state.paused else f"step {state.step * 1000:.0f} mm"
+            display.show(feedback_line(state.target, link.poll_feedback(), note=note))
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+        display.close()
+    return EXIT_OK
+
+
+def run_replay(link: OperatorLink, points: list[TrackPoint], rate: float, loop: bool, stop: threading.Event) -> int:
+    display = Display(sys.stdout.isatty())
+    t0 = time.monotonic()
+    end = points[-1].t
+    try:
+        for now in paced(rate, stop):
+            t = now - t0
+            if t > end + 1.0 / rate:
+                if not loop:
+                    break
+                t0, t = now, 0.0
+            p = track_at(points, t)
+            if p is None:
+                continue
+            link.send(q=p.q, x=p.x)
+            shown = p.x if p.x is not None else None
+            display.show(feedback_line(shown, link.poll_feedback(), note=f"replay {t:6.2f}/{end:g} s"))
+    finally:
+        display.close()
+    print(f"{PROG}: replay done, {link.sent} set-points sent", flush=True)
+    return EXIT_OK
+
+
+def run_device(link: OperatorLink, path: str, arm: ArmParams, q0: Vec2, rate: float, speed: float, deadzone: float,
+               fallback: tuple[int, int], stop: threading.Event) -> int:  # fmt: skip
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise UsageError(f"--device {path}: {exc.strerror or exc} (an evdev node such as /dev/input/event5; "
+                         "readable by this user?)") from exc  # fmt: skip
+    display = Display(sys.stdout.isatty())
+    try:
+        ranges = axis_ranges(fd, fallback)
+        target = start_target(link, arm, q0, 1.5, stop)
+        axes: dict[int, int] = {}
+        pending = b""
+        last = time.monotonic()
+        for now in paced(rate, stop):
+            events, pending = read_events(fd, pending)
+            for etype, code, value in events:
+                if etype == EV_ABS and code in (ABS_X, ABS_Y):
+                    axes[code] = value
+            v = stick_velocity(axes, ranges, speed, deadzone)
+            dt, last = now - last, now
+            target = clamp_to_reach(arm, (target[0] + v[0] * dt, target[1] + v[1] * dt))
+            link.send(x=target)
+            display.show(feedback_line(target, link.poll_feedback(), note=f"stick {v[0]:+.2f} {v[1]:+.2f} m/s"))
+    finally:
+        os.close(fd)
+        display.close()
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------------------
+# Command line
+# ------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
+                                epilog="Exit status: 0 done, 2 bad usage, file or device.")  # fmt: skip
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--keyboard", action="store_true", help="arrow keys move the end-effector target")
+    src.add_argument("--replay", default=None, metavar="FILE", help="publish a recorded set-point track (CSV or JSON lines)")
+    src.add_argument("--device", default=None, metavar="PATH", help="an evdev joystick, e.g. /dev/input/event5")
+    p.add_argument("--scenario", default="paper-law2", help="for the arms' lengths and start pose (default paper-law2)")
+    p.add_argument("--frame", default="remote", help="end-effector targets in the remote (default) or local arm's base frame")
+    p.add_argument("--rate", default="50", metavar="HZ", help="set-points per second (default 50)")
+    p.add_argument("--step", default="0.02", metavar="M", help="keyboard: metres per arrow press (default 0.02)")
+    p.add_argument("--speed", default="0.3", metavar="M/S", help="device: target speed at full deflection (default 0.3)")
+    p.add_argument("--deadzone", default="0.1", metavar="F", help="device: dead zone, fraction of full scale (default 0.1)")
+    p.add_argument("--axis-range", default="-32768:32767", metavar="MIN:MAX",
+                   help="device: axis range when the device does not say (default -32768:32767)")
+    p.add_argument("--loop", action="store_true", help="replay: start over at the end")
+    p.add_argument("--tls-dir", default=None, metavar="DIR", help="teleop-certs directory: mutual TLS as teleop-operator")
+    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    add_transport_args(p)
+    return p
+
+
+def _num(text: str, flag: str, low: float, high: float) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"{flag} must be a number, got {text!r}") from None
+    return float(check_number(value, flag, low=low, low_open=True, high=high))
+
+
+def config_from_args(args: argparse.Namespace) -> TransportConfig:
+    if args.session is not None:
+        validate_session(args.session, field_name="--session")
+    cfg = transport_config_from_args(args, None, base=TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default"))
+    if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
+        proto = cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp"
+        cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
+    if args.tls_dir:
+        from shared.security import OPERATOR_COMMON_NAME
+
+        d = Path(args.tls_dir)
+        for name in ("ca.pem", f"{OPERATOR_COMMON_NAME}.pem", f"{OPERATOR_COMMON_NAME}.key"):
+            if not (d / name).is_file():
+                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d})")
+        cfg = replace(cfg, root_ca=str(d / "ca.pem"), cert=str(d / f"{OPERATOR_COMMON_NAME}.pem"),
+                      key=str(d / f"{OPERATOR_COMMON_NAME}.key"), enable_mtls=True)  # fmt: skip
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    from shared.scenario import load_scenario
+
+    if not (args.keyboard or args.replay or args.device):
+        raise UsageError("give one of --keyboard, --replay FILE or --device PATH")
+    if args.frame not in ("remote", "local"):
+        raise UsageError(f"--frame must be remote or local, got {args.frame!r}")
+    rate = _num(args.rate, "--rate", 0.0, 1000.0)
+    step = _num(args.step, "--step", 0.0, 0.5)
+    speed = _num(args.speed, "--speed", 0.0, 10.0)
+    try:
+        deadzone = float(args.deadzone)
+    except ValueError:
+        raise UsageError(f"--deadzone must be a number, got {args.deadzone!r}") from None
+    check_number(deadzone, "--deadzone", low=0.0, high=0.9)
+    try:
+        lo_s, hi_s = args.axis_range.split(":")
+        fallback = (int(lo_s), int(hi_s))
+        if fallback[1] <= fallback[0]:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"--axis-range must be MIN:MAX integers with MIN < MAX, got {args.axis_range!r}") from None
+    points = load_track(args.replay) if args.replay else []
+    scenario = load_scenario(args.scenario)
+    side = scenario.remote if args.frame == "remote" else scenario.local
+    if points and any(p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None for p in points):
+        bad = next(p for p in points if p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None)
+        raise UsageError(f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach")
+    cfg = config_from_args(args)
+    transport = Transport(cfg)
+    try:
+        transport.open()
+    except Exception as exc:
+        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
+    stop = threading.Event()
+    handlers: dict[signal.Signals, Callable[..., Any] | int | None] = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        handlers[signum] = signal.signal(signum, lambda *_: stop.set())
+    try:
+        link = OperatorLink(transport, cfg.session, args.frame)
+        print(f"{PROG}: publishing on {operator_key(cfg.session, 'setpoint')} at {rate:g} Hz", flush=True)
+        if args.keyboard:
+            return run_keyboard(link, side.arm, side.q0, rate, step, stop)
+        if args.replay:
+            return run_replay(link, points, rate, args.loop, stop)
+        return run_device(link, args.device, side.arm, side.q0, rate, speed, deadzone, fallback, stop)
+    finally:
+        for signum, h in handlers.items():
+            signal.signal(signum, h)  # type: ignore[arg-type]
+        transport.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_command(PROG, lambda: run(args), debug=wants_debug(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
