@@ -14,7 +14,10 @@ run's median and p99; the spread of the runs' p99 is shown beside it):
   including process start), telemetry overhead (:mod:`tools.bench_telemetry`, when present),
   Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`tools.bench_transport`,
   all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
-  process (daemon lateness and missed ticks relative to the probe, transport latency).
+  process (daemon lateness and missed ticks relative to the probe, transport latency);
+* real-time scheduling: the same demo at normal priority and with ``--realtime`` (SCHED_FIFO
+  ticks on different CPUs, memory locked), alternating, each beside its own idle probe, in
+  the same run (``--only realtime`` runs this stage alone and prints its rows).
 
 The vCPUs of this kind of VM stall now and then (FIELD_NOTES.md), so timing tails are only
 meaningful beside the idle probe figures printed with them. The ``## Soak`` section of the
@@ -291,13 +294,13 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
     return summary
 
 
-def bench_demo(duration: float, port: int) -> dict[str, Any]:
+def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> dict[str, Any]:
     """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
     from tools.demo import build_parser, run_demo
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
-                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}"])  # fmt: skip
+                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
         # tools.demo.start_pair agrees a start 2.5 s from its call: probe exactly that window
         start_at = time.perf_counter() + 2.5
         probe = subprocess.Popen([sys.executable, "-m", "tools.soak", "--probe-worker", str(duration),
@@ -321,6 +324,7 @@ def bench_demo(duration: float, port: int) -> dict[str, Any]:
             "ticks": s.get("ticks"),
             "transport_latency_us": s.get("transport_latency_us"),
             "step_cost_us": s.get("step_cost_us"),
+            "holds": (s.get("coupling") or {}).get("holds"),
         }
     ok = [v for v in out["stations"].values() if "error" not in v]
     p99 = (probe_summary.get("lateness_us") or {}).get("p99")
@@ -330,6 +334,71 @@ def bench_demo(duration: float, port: int) -> dict[str, Any]:
     out["missed_ticks"] = max((v["missed_ticks"] or 0 for v in ok), default=None)
     out["probe_missed_ticks"] = probe_summary.get("missed_ticks")
     return out
+
+
+def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
+    """The demo at normal priority and with ``--realtime``, alternating (``rounds`` of each),
+    each beside an idle probe process over its own window: per mode, the median over the
+    runs of the worse station's lateness p99 and missed ticks, and of the probe's."""
+    from shared.realtime import DEFAULT_PRIORITY
+
+    modes = {"normal": (), "realtime": ("--realtime",)}
+    runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
+    for r in range(rounds):
+        order = list(modes) if r % 2 == 0 else list(modes)[::-1]
+        for i, mode in enumerate(order):
+            runs[mode].append(bench_demo(duration, port + 2 * (2 * r + i), modes[mode]))
+    out: dict[str, Any] = {"duration_s": duration, "rounds": rounds, "priority": DEFAULT_PRIORITY, "modes": {}}
+    for mode, results in runs.items():
+        ok = [x for x in results if not x.get("exit_code") and x.get("lateness_p99_us") is not None]
+
+        def med(values: list[float | None]) -> float | None:
+            vals = [v for v in values if v is not None]
+            return statistics.median(vals) if vals else None
+
+        ticks = med([max(st.get("ticks") or 0 for st in x["stations"].values()) for x in ok])
+        ticks = None if ticks is None else int(ticks)
+        out["modes"][mode] = {
+            "runs": len(results), "ok": len(ok),
+            "lateness_p99_us": med([x["lateness_p99_us"] for x in ok]),
+            "lateness_p99_each_us": [round(x["lateness_p99_us"]) for x in ok],
+            "missed_ticks": med([x["missed_ticks"] for x in ok]),
+            "missed_each": [x["missed_ticks"] for x in ok],
+            "probe_lateness_p99_us": med([((x.get("probe") or {}).get("lateness_us") or {}).get("p99") for x in ok]),
+            "probe_missed_ticks": med([x.get("probe_missed_ticks") for x in ok]),
+            "probe_missed_each": [x.get("probe_missed_ticks") for x in ok],
+            "holds": med([max((st.get("holds") or 0) for st in x["stations"].values()) for x in ok]),
+            "transport_p99_us": med([max(((st.get("transport_latency_us") or {}).get("p99") or 0.0)
+                                         for st in x["stations"].values()) for x in ok]),
+            "ticks": ticks,
+            "errors": [x.get("error") or f"exit {x.get('exit_code')}" for x in results if x not in ok],
+        }  # fmt: skip
+    return out
+
+
+def realtime_rows(rt: dict[str, Any]) -> list[str]:
+    """Markdown rows: normal vs --realtime, beside their probes."""
+    if not rt or "modes" not in rt:
+        return [f"| real-time scheduling, normal vs --realtime | - | - | {rt.get('error', 'not run')} |"] if rt else []
+    rows = []
+    n, r = rt["modes"].get("normal") or {}, rt["modes"].get("realtime") or {}
+    what = (f"teleop-demo {rt['duration_s']:g} s x {rt['rounds']} each, alternating; worse station, median over runs; "
+            f"realtime = tick SCHED_FIFO {rt['priority']}, ticks on CPUs 0 / 1, memory locked")  # fmt: skip
+    rows.append(f"| tick lateness p99 (us), normal vs --realtime | {fmt_number(n.get('lateness_p99_us'), 0)} vs "
+                f"{fmt_number(r.get('lateness_p99_us'), 0)} | probe {fmt_number(n.get('probe_lateness_p99_us'), 0)} vs "
+                f"{fmt_number(r.get('probe_lateness_p99_us'), 0)} | {what}; runs {n.get('lateness_p99_each_us')} vs "
+                f"{r.get('lateness_p99_each_us')} |")  # fmt: skip
+    rows.append(f"| missed ticks, normal vs --realtime | {fmt_number(n.get('missed_ticks'))} vs {fmt_number(r.get('missed_ticks'))} | "
+                f"probe {fmt_number(n.get('probe_missed_ticks'))} vs {fmt_number(r.get('probe_missed_ticks'))} | "
+                f"of ~{fmt_number(n.get('ticks'))} ticks a run; runs {n.get('missed_each')} vs {r.get('missed_each')}, probe "
+                f"{n.get('probe_missed_each')} vs {r.get('probe_missed_each')} |")  # fmt: skip
+    rows.append(f"| holds / transport p99 (us), normal vs --realtime | {fmt_number(n.get('holds'))} vs {fmt_number(r.get('holds'))} | "
+                f"{fmt_number(n.get('transport_p99_us'), 0)} vs {fmt_number(r.get('transport_p99_us'), 0)} | "
+                "worse station, median over runs |")  # fmt: skip
+    for mode in ("normal", "realtime"):
+        for err in (rt["modes"].get(mode) or {}).get("errors") or []:
+            rows.append(f"| real-time stage, {mode} run failed | - | - | {err} |")
+    return rows
 
 
 # ------------------------------------------------------------------------------------------
@@ -437,6 +506,7 @@ def macro_rows(results: dict[str, Any]) -> list[str]:
                             f"{fmt_number(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
         if demo.get("exit_code"):
             rows.append(f"| teleop-demo exit code | {demo['exit_code']} | - | a daemon failed |")
+    rows += realtime_rows(results.get("realtime") or {})
     return rows
 
 
@@ -530,6 +600,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the Soak section from this teleop-soak report.json (default: keep the file's section)")
     p.add_argument("--port", type=int, default=17480, help="first TCP port for the transport and demo runs")
     p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON")
+    p.add_argument("--only", default=None, metavar="STAGE", choices=("realtime",),
+                   help="run only this stage (realtime) and print its rows; --out is then not written")
     return p
 
 
@@ -558,6 +630,13 @@ def main(argv: list[str] | None = None) -> int:
             return {"error": f"{fn.__name__} failed: {exc!r}"}
 
     results: dict[str, Any] = {"machine": machine()}
+    if args.only == "realtime":
+        stage("real-time scheduling (normal vs --realtime)")
+        results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
+        print("\n".join(["| benchmark | median | tail | note |", "|---|---:|---:|---|", *realtime_rows(results["realtime"])]))
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2, default=str))
+        return 0
     stage("idle probe")
     results["probe_before"] = idle_probe(2.0 if quick else 5.0)
     _quiet_gc()
@@ -580,6 +659,8 @@ def main(argv: list[str] | None = None) -> int:
     results["transport"] = guarded(bench_transport, 2.0 if quick else 4.0, args.port)
     stage("demo")
     results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
+    stage("real-time scheduling (normal vs --realtime)")
+    results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
     elapsed = time.perf_counter() - t_start
     text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak, long_section=existing_section(out_path, LONG_HEADING))
     out_path.parent.mkdir(parents=True, exist_ok=True)
