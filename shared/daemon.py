@@ -459,6 +459,9 @@ class StationDaemon:
         report = realtime.apply(self.settings.realtime, tick_tid=thread.native_id,
                                 receiver_tids=net.receiver_thread_ids() if net is not None else [])  # fmt: skip
         self.realtime_report = report
+        if report["memory_locked"]:  # every mapped page is resident now: the run's RSS starts here
+            rss = self.proc.memory_info().rss / 2**20
+            self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
         for line in report["warnings"]:
             self.console.warning(f"{self.prog}: warning: {line}")
         self.console.event(f"{self.prog}: realtime {realtime.describe(report)}")
@@ -707,22 +710,28 @@ class _LiveSchedule:
     def snapshot_soon(self, now: float) -> bool:
         return now >= min(self.next_record, self.next_line) - self.LEAD_S
 
+    @staticmethod
+    def _advance(due: float, period: float, now: float) -> float:
+        """The next due time after one at ``due``: a period on, or a period from now when late by more."""
+        nxt = due + period
+        return nxt if nxt > now else now + period
+
     def record_due(self, now: float) -> bool:
         if now < self.next_record:
             return False
-        self.next_record = max(self.next_record + self.RECORD_S, now)
+        self.next_record = self._advance(self.next_record, self.RECORD_S, now)
         return True
 
     def line_due(self, now: float) -> bool:
         if now < self.next_line:
             return False
-        self.next_line = max(self.next_line + self.line_every, now)
+        self.next_line = self._advance(self.next_line, self.line_every, now)
         return True
 
     def feedback_due(self, now: float) -> bool:
         if now < self.next_feedback:
             return False
-        self.next_feedback = max(self.next_feedback + self.FEEDBACK_S, now)
+        self.next_feedback = self._advance(self.next_feedback, self.FEEDBACK_S, now)
         return True
 
 
