@@ -215,8 +215,9 @@ class StationDaemon:
       chunks to ``_chunks`` (a queue) and, when the supervisor asks (``_snapshot_wanted``),
       publishes a :class:`LiveSnapshot` by one reference assignment. It pushes a
       :class:`~shared.status.ModeChange` on ``_mode_events`` (a queue) when the coupling
-      changes mode (or the external operator's input its state), and leaves each tick's row
-      (an immutable tuple) in ``_last_row`` by one reference assignment (the operator's feedback).
+      changes mode (or the external operator's input its state), and, with an external
+      operator, leaves each tick's ``(row, input state)`` (an immutable tuple) in ``_feedback``
+      by one reference assignment, for the supervisor to send back to the operator.
     * **asyncio main loop** (the supervisor): the lifecycle, the trace writer, the summary,
       ``failures``; it publishes the clock offset for the tick as one immutable float
       (``_offset``, None before the first estimate). It reads the tick thread's objects only
@@ -285,7 +286,7 @@ class StationDaemon:
         self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
         self._mode_seen: int | None = None  # tick thread's
         self._operator_seen: str | None = None  # tick thread's
-        self._last_row: tuple[float, ...] | None = None  # written by the tick, one reference
+        self._feedback: tuple[tuple[float, ...], str] | None = None  # written by the tick, one reference
         self.mode_changes: list[dict[str, Any]] = []  # supervisor's
         self.status_published = 0
         self.realtime_report: dict[str, Any] | None = None
@@ -352,12 +353,13 @@ class StationDaemon:
             if len(rows) >= self._chunk_rows:
                 self._chunks.put(rows)
                 self._rows = []
-        self._last_row = record.row
         coupling = self.station.coupling
         if coupling.mode != self._mode_seen:
             self._mode_changed(t, coupling)
-        if self.operator is not None and self.operator.state != self._operator_seen:
-            self._operator_changed(t)
+        if self.operator is not None:
+            self._feedback = (record.row, self.operator.state)
+            if self.operator.state != self._operator_seen:
+                self._operator_changed(t)
         if self._snapshot_wanted.is_set():
             self._snapshot_wanted.clear()
             self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), coupling.link.stats(), MODE_NAMES[coupling.mode],
@@ -558,17 +560,17 @@ class StationDaemon:
 
     def _publish_feedback(self) -> None:
         """Supervisor: the operator's feedback from the tick's last row (felt torque tau_l, mode)."""
-        row, net, at = self._last_row, self.net, self._row_at
-        if row is None or net is None or "tau_l" not in at:
+        feedback, net, at = self._feedback, self.net, self._row_at
+        if feedback is None or net is None or "tau_l" not in at:
             return
+        row, state = feedback
         def pair(name: str) -> list[float] | None:
             i = at[name]
             a, b = row[i], row[i + 1]
             return [a, b] if math.isfinite(a) and math.isfinite(b) else None
 
         doc = {"t": row[0], "mode": MODE_NAMES.get(int(row[at["mode_l"]]), "?"), "q": pair("q_l"),
-               "tau": pair("tau_l"), "tau_h": pair("tau_h"), "setpoint": pair("setpoint"),
-               "operator": None if self.operator is None else self.operator.state}  # fmt: skip
+               "tau": pair("tau_l"), "tau_h": pair("tau_h"), "setpoint": pair("setpoint"), "operator": state}  # fmt: skip
         try:
             net.publish_feedback(json.dumps(doc, separators=(",", ":")).encode())
         except TransportClosedError:
