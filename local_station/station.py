@@ -84,13 +84,13 @@ class LocalStation(Station):
         (its spring, damping and torque limit stay the scenario's ``[operator]``)."""
         self.operator_input = operator
 
-    def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True,
+    def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True, rearm: bool = False,
              operator_inbox: Sequence[tuple[float, bytes]] = ()) -> TickRecord:  # fmt: skip
         """:meth:`shared.station.Station.step`, with the operator's set-points that arrived
         (``(t_arrival, payload)``, station time) booked first when the operator is external."""
         if operator_inbox and self.operator_input is not None:
             self.operator_input.receive(operator_inbox, self.plant.q)
-        return super().step(t, inbox, peer_alive=peer_alive)
+        return super().step(t, inbox, peer_alive=peer_alive, rearm=rearm)
 
     def _extra(self, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
         """The operator's torque tau_h on the master."""

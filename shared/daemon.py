@@ -59,7 +59,7 @@ import psutil
 from shared import realtime
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
 from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table, join
-from shared.coupling import MODE_NAMES
+from shared.coupling import MODE_NAMES, effective_limits
 from shared.histogram import Histogram
 from shared.operator_input import SOURCES as OPERATOR_SOURCES
 from shared.operator_input import ExternalOperator, OperatorInputParams
@@ -101,6 +101,8 @@ class StationSettings:
         viewer: rerun viewer spec (``none``, ``save[=PATH]``, ``spawn``, ``connect=URL``).
         switch_interval_us: the interpreter's GIL switch interval (us); small so the tick
             thread gets the GIL soon after waking.
+        max_disk_mb: disk budget (MiB) of this station's trace chunks, and separately of its
+            saved recording segments; beyond it the oldest are deleted (said in the summary).
         status_every: print a status line every this many seconds (0: every second on a
             terminal, never otherwise).
         realtime: ``[station.realtime]``: SCHED_FIFO priority, CPU affinity, memory locking
@@ -120,17 +122,19 @@ class StationSettings:
     inbox_capacity: int = 256
     viewer: str = "none"
     switch_interval_us: float = 200.0
+    max_disk_mb: float = 2048.0
     status_every: float = 0.0
     realtime: RealtimeSettings = RealtimeSettings()
     operator: OperatorInputParams = OperatorInputParams()
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
-        """Parse a ``[station]`` table over ``base`` (defaults when None); ``coupling`` is skipped
-        (the station's own), ``realtime`` and ``operator`` are parsed as sub-tables."""
+        """Parse a ``[station]`` table over ``base`` (defaults when None); the ``coupling`` and
+        ``safety`` sub-tables are the station's own (:func:`station_tables`); ``realtime`` and
+        ``operator`` are parsed here as sub-tables."""
         b = base or cls()
         names = {f for f in cls.__dataclass_fields__}
-        check_keys(table, names | {"coupling"}, where)
+        check_keys(table, names | set(STATION_SUBTABLES), where)
         return cls(
             rate_hz=get_float(table, "rate_hz", where, default=b.rate_hz, min_value=10.0, max_value=10000.0),
             spin_us=get_float(table, "spin_us", where, default=b.spin_us, min_value=0.0, max_value=10000.0),
@@ -143,6 +147,7 @@ class StationSettings:
             inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
             viewer=get_str(table, "viewer", where, default=b.viewer),
             switch_interval_us=get_float(table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0),
+            max_disk_mb=get_float(table, "max_disk_mb", where, default=b.max_disk_mb, min_value=1.0, max_value=1e7),
             status_every=get_float(table, "status_every", where, default=b.status_every, min_value=0.0, max_value=3600.0),
             realtime=RealtimeSettings.from_config(get_table(table, "realtime", where), join(where, "realtime"), b.realtime),
             operator=OperatorInputParams.from_config(get_table(table, "operator", where), join(where, "operator"), b.operator),
@@ -267,6 +272,7 @@ class StationDaemon:
         # hand-over points
         self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
         self._snapshot_wanted = threading.Event()
+        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) -> tick thread
         self._snapshot: LiveSnapshot | None = None
         self._offset: float | None = None
         # supervisor's
@@ -319,10 +325,13 @@ class StationDaemon:
         net = self.net
         assert net is not None
         arrived = net.drain()
+        rearm = False
+        while not self._commands.empty():
+            rearm = self._commands.get_nowait() == "rearm" or rearm
         if self.operator is None:
-            record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive())
+            record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive(), rearm=rearm)
         else:
-            record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive(),
+            record = self.station.step(t, [payload for _, payload in arrived], peer_alive=net.peer_alive(), rearm=rearm,
                                        operator_inbox=net.drain_operator())  # fmt: skip
         offset = self._offset
         if offset is not None and self._raw_latency:
@@ -371,7 +380,11 @@ class StationDaemon:
         old = None if self._mode_seen is None else MODE_NAMES[self._mode_seen]
         new = MODE_NAMES[coupling.mode]
         self._mode_seen = coupling.mode
-        self._mode_events.put(ModeChange(t, old, new, mode_reason(old, new, coupling.last_hold_reason), coupling.link.epoch))
+        reason = mode_reason(old, new, coupling.last_hold_reason)
+        latch = getattr(coupling, "latch", None)
+        if new == "holding" and latch is not None and latch.latched:
+            reason += f" (latched: re-arm with teleop-{self.side} --rearm)"
+        self._mode_events.put(ModeChange(t, old, new, reason, coupling.link.epoch))
 
     def _operator_changed(self, t: float) -> None:
         """Tick thread: push the external operator input's new state on the event queue."""
@@ -401,6 +414,10 @@ class StationDaemon:
                 self.exit_reason = reason
                 self.stop_event.set()
 
+    def request_rearm(self) -> None:
+        """Re-arm after a reflex (any thread; SIGUSR1): the next tick releases the latch."""
+        self._commands.put("rearm")
+
     def live_snapshot(self) -> LiveSnapshot | None:
         """The tick thread's latest snapshot (any thread), and ask it for a fresh one."""
         self._snapshot_wanted.set()
@@ -423,10 +440,13 @@ class StationDaemon:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, sig.name)
             stack.callback(loop.remove_signal_handler, sig)
+        loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)  # an operator's explicit re-arm
+        stack.callback(loop.remove_signal_handler, signal.SIGUSR1)
         if self.telemetry is not None:
             stack.callback(self.telemetry.close)
         if s.out:
-            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema, meta={"t_origin": self.t_origin})
+            self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema,
+                                             meta={"t_origin": self.t_origin}, max_mb=s.max_disk_mb)  # fmt: skip
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
                                operator=self.operator is not None)  # fmt: skip
@@ -627,6 +647,10 @@ class StationDaemon:
                 summary = summary | {"exit_code": self.exit_code, "failures": list(self.failures)}
         return summary
 
+    def _telemetry_stats(self) -> dict[str, Any] | None:
+        stats = getattr(self.telemetry, "stats", None)
+        return stats() if callable(stats) else None
+
     def _sample_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20
         self.rss_mb["rss_end"] = rss
@@ -674,8 +698,14 @@ class StationDaemon:
                 "meaning": "peer clock minus own clock",
             },
             "coupling": {k: v for k, v in coupling.items() if k != "link"},
+            "safety_limits": effective_limits(self.scenario),
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
+            "trace": None if self.writer is None else {
+                "rows": self.writer.rows, "dropped_chunks": self.writer.dropped_chunks,
+                "dropped_rows": self.writer.dropped_rows, "budget_mb": self.writer.max_mb,
+            },
+            "telemetry": self._telemetry_stats(),
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
@@ -749,6 +779,7 @@ SETTINGS_FLAGS = (
     ("--clock-offset", "clock_offset"),
     ("--viewer", "viewer"),
     ("--trace-decimation", "trace_decimation"),
+    ("--max-disk", "max_disk_mb"),
 )
 
 
@@ -764,7 +795,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
-    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table (overrides the scenario's)")
+    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml)")
     parser.add_argument("--rate", type=float, default=None, help="tick rate, 10-10000 Hz (scenario's [station], else 1000)")
     parser.add_argument("--duration", type=float, default=None, help="stop after S > 0 seconds of station time (default: until signalled)")
     parser.add_argument("--out", default=None, help="directory for the trace and summary (created; must be writable)")
@@ -772,11 +803,48 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)")
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
+    parser.add_argument("--max-disk", type=float, default=None, metavar="MB",
+                        help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    parser.add_argument("--rearm", action="store_true",
+                        help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "
+                        "after a safety reflex latched them (sends SIGUSR1), then exit")  # fmt: skip
     add_live_args(parser, side)
     add_transport_args(parser)
     add_security_args(parser)
     return parser
+
+
+STATION_SUBTABLES = ("coupling", "safety")
+
+
+def station_config_doc(path: str | None) -> Mapping[str, Any]:
+    """The ``[station]`` table of a ``--station-config`` file (empty without one)."""
+    if not path:
+        return {}
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError("", f"{path}: {exc}") from exc
+    check_keys(doc, {"station"}, "")
+    return get_table(doc, "station", "")
+
+
+def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scenario:
+    """The scenario with a ``--station-config``'s ``[station.coupling]`` / ``[station.safety]``
+    applied over its own, key by key, and checked (an unknown key is refused)."""
+    from dataclasses import replace
+
+    from shared.coupling import CouplingParams
+    from shared.safety import SafetyParams
+
+    merged = dict(scenario.station)
+    for name in STATION_SUBTABLES:
+        if name in station:
+            merged[name] = dict(get_table(scenario.station, name, "station")) | dict(get_table(station, name, "station"))
+    CouplingParams.from_config(get_table(merged, "coupling", "station"), "station.coupling")
+    SafetyParams.from_config(get_table(merged, "safety", "station"), "station.safety")
+    return replace(scenario, station=merged)
 
 
 def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
@@ -851,12 +919,7 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
     """
     settings = StationSettings.from_config(scenario.station, "station")
     if args.station_config:
-        try:
-            doc = tomllib.loads(Path(args.station_config).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError("", f"{args.station_config}: {exc}") from exc
-        check_keys(doc, {"station"}, "")
-        settings = StationSettings.from_config(get_table(doc, "station", ""), "station", settings)
+        settings = StationSettings.from_config(station_config_doc(args.station_config), "station", settings)
     for flag, name in SETTINGS_FLAGS:
         value = getattr(args, flag[2:].replace("-", "_"))
         if value is None:
@@ -873,6 +936,32 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
     return settings
 
 
+def rearm_running(side: str, session: str | None) -> int:
+    """SIGUSR1 to every running ``teleop-<side>`` daemon of this host (of ``session``, if given)."""
+    me = os.getpid()
+    found = []
+    for proc in psutil.process_iter(["pid", "cmdline"]):
+        cmd = proc.info.get("cmdline") or []
+        if proc.info["pid"] == me or "--rearm" in cmd:
+            continue
+        is_side = f"{side}_station" in cmd or any(Path(c).name == f"teleop-{side}" for c in cmd[:2])
+        if not is_side or (session is not None and not _has_session(cmd, session)):
+            continue
+        try:
+            proc.send_signal(signal.SIGUSR1)
+            found.append(proc.info["pid"])
+        except psutil.Error:
+            continue
+    if not found:
+        raise UsageError(f"no running teleop-{side} daemon" + (f" of session {session}" if session else "") + " on this host")
+    print(f"teleop-{side}: re-arm sent to pid {', '.join(map(str, found))}", flush=True)
+    return EXIT_OK
+
+
+def _has_session(cmd: list[str], session: str) -> bool:
+    return any(a == "--session" and b == session for a, b in zip(cmd, cmd[1:], strict=False)) or f"--session={session}" in cmd
+
+
 def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class).
 
@@ -885,19 +974,20 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {}
 
     def body() -> int:
-        scenario = load_scenario(args.scenario)
+        if args.rearm:
+            return rearm_running(side, args.session)
+        scenario = with_station_config(load_scenario(args.scenario), station_config_doc(args.station_config))
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
-        telemetry = None
-        if settings.viewer != "none":
+        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
+                               start_at=args.start_at, console=Console())  # fmt: skip
+        if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
             from shared.telemetry import make_sink
 
             try:
-                telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
+                daemon.telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
-        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
-                               start_at=args.start_at, telemetry=telemetry, console=Console())  # fmt: skip
         summary = asyncio.run(daemon.run())
         result.update(summary)
         for line in daemon.failures:

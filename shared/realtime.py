@@ -128,7 +128,7 @@ class RealtimeSettings:
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: RealtimeSettings | None = None) -> RealtimeSettings:
         """Parse a ``[station.realtime]`` table over ``base``: ``priority`` (0 or 1-99),
-        ``cpus`` (a list or ``"0,2-3"``), ``lock_memory`` (bool)."""
+        ``cpus`` (a list or ``"0,2-3"``; ``[]``: any CPU), ``lock_memory`` (bool)."""
         b = base or cls()
         check_keys(table, {"priority", "cpus", "lock_memory"}, where)
         priority = b.priority
@@ -141,7 +141,7 @@ class RealtimeSettings:
                 raw = [raw]
             if not isinstance(raw, str | list | tuple):
                 raise ConfigError(join(where, "cpus"), f"expected a list of CPU numbers or a string like \"0,2-3\", got {raw!r}")
-            cpus = parse_cpu_list(raw, join(where, "cpus"))
+            cpus = () if isinstance(raw, list | tuple) and not raw else parse_cpu_list(raw, join(where, "cpus"))  # []: any
         lock = b.lock_memory
         if "lock_memory" in table:
             lock = table["lock_memory"]

@@ -26,16 +26,20 @@ from shared.config import (
     join,
 )
 from shared.control import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
+from shared.safety import check_torque_limit
 from shared.signals import Pulse, SetpointScript, Sinusoids
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+DEFAULT_TORQUE_LIMIT = (200.0, 200.0)
+"""N m per joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
+hold could not carry gravity with is refused (:func:`shared.safety.check_torque_limit`)."""
 LAWS = ("law1", "law2", "pdd")
 SIDES = ("local", "remote")
 
 
 @dataclass(frozen=True, slots=True)
 class OperatorParams:
-    """The simulated human on the local arm (PAPER_NOTES, section 3.1 and eq. 3).
+    """The simulated human on the local arm (docs/PAPER.md; the paper's section 3.1 and eq. 3).
 
     tau_h = sat(K (q_set - q) - B q' + alpha - k_h s_l) once a set-point exists, else 0.
 
@@ -98,7 +102,7 @@ class SideParams:
     theta0: Theta
     q0: Vec2
     dq0: Vec2
-    torque_limit: Vec2 | None
+    torque_limit: Vec2
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,23 +167,17 @@ def _side(doc: Mapping[str, Any], side: str) -> SideParams:
     allowed = {"arm", "theta0", "q0", "dq0", "torque_limit", "physics"}
     check_keys(table, allowed, side)
     preset = f"paper_{side}"
-    limit = None
-    if "torque_limit" in table:
-        limit = get_vector(table, "torque_limit", side, length=2, min_value=1e-6)
+    arm = _arm(table, side, preset)
+    limit = get_vector(table, "torque_limit", side, length=2, default=DEFAULT_TORQUE_LIMIT, min_value=1e-6)
+    check_torque_limit((limit[0], limit[1]), arm, side)
     q0 = get_vector(table, "q0", side, length=2)
     dq0 = get_vector(table, "dq0", side, length=2, default=(0.0, 0.0))
-    return SideParams(
-        _arm(table, side, preset),
-        _theta(table, side, preset),
-        (q0[0], q0[1]),
-        (dq0[0], dq0[1]),
-        None if limit is None else (limit[0], limit[1]),
-    )
+    return SideParams(arm, _theta(table, side, preset), (q0[0], q0[1]), (dq0[0], dq0[1]), (limit[0], limit[1]))
 
 
 LAW_FIELDS: dict[str, set[str]] = {
-    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0"},
-    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold"},
+    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0", "s0"},
+    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold", "s0"},
     "pdd": {"k_p", "b"},
 }
 EXPONENTS = {"sigma", "rho", "beta"}
@@ -332,7 +330,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     """Read and validate a scenario by name (``paper-law2``) or path."""
     path = resolve_scenario_path(name_or_path)
     if not path.exists():
-        known = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+        known = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml") if "[scenario]" in p.read_text()))
         raise ConfigError("", f"scenario {name_or_path!r} not found (known: {known})")
     try:
         doc = tomllib.loads(path.read_text())

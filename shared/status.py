@@ -63,7 +63,10 @@ HOLD_WHY = {
     "new_session": "the peer restarted (new epoch)",
     "stall": "this station did not run for longer than link_timeout",
     "velocity": "a joint speed beyond velocity_limit",
+    "position": "a joint beyond its hard limit",
+    "coordination": "the coordination error beyond its trip",
     "fault": "a non-finite value",
+    "peer_hold": "the peer is holding",
 }
 
 
@@ -86,8 +89,9 @@ def mode_change_line(prog: str, ev: ModeChange, peer: str) -> str:
     """``teleop-local: mode holding (was coupled) at 12.345 s: timeout, no fresh sample ...; remote epoch 5c1e...``."""
     was = f" (was {ev.old})" if ev.old is not None else ""
     why = ev.reason
-    if ev.new == "holding" and why in HOLD_WHY:
-        why = f"{why}, {HOLD_WHY[why]}"
+    head, _, rest = why.partition(" (")
+    if ev.new == "holding" and head in HOLD_WHY:
+        why = f"{head}, {HOLD_WHY[head]}" + (f" ({rest}" if rest else "")
     return f"{prog}: mode {ev.new}{was} at {ev.t:.3f} s: {why}; {peer} epoch {epoch_text(ev.peer_epoch)}"
 
 

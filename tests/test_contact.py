@@ -25,7 +25,7 @@ Trace = dict[str, np.ndarray]
 
 CONTACT = (10.0, 25.0)  # s, the phase whose set-point presses into the wall
 CLEAR_FROM = 28.0  # s, by then every law has left the wall (they all leave within 1 s of 25 s)
-# Largest disturbance mismatch |w - w0| per joint (PAPER_NOTES: ~1.6 N m, the same on both
+# Largest disturbance mismatch |w - w0| per joint (docs/PAPER.md: ~1.6 N m, the same on both
 # joints), as a norm over the two joints: the torque level the laws reject as disturbance.
 DISTURBANCE_MISMATCH = np.sqrt(2.0) * 1.6  # N m
 
@@ -175,18 +175,17 @@ def test_model_physics_runs_without_contact(tmp_path):
 
 
 def test_contact_figure(runs, tmp_path):
-    """contact.png shows the force: a real figure, and heavier than the flat no-wall one.
+    """contact.png shows the force: a real figure with the wall, left out without contact.
 
-    Law 2 only (each call draws all five figures, ~2 s): its contact is the shortest.
+    Law 2 only (each call draws all the figures, ~2 s): its contact is the shortest.
     """
     flat = plot_trace(runs.free("paper-law2"), tmp_path / "free")
-    flat_png = tmp_path / "free" / "contact.png"
-    assert flat_png in flat
+    assert "contact.png" not in {f.name for f in flat} and not (tmp_path / "free" / "contact.png").exists()
+    assert "joints.png" in {f.name for f in flat}
     files = plot_trace(runs.wall("paper-law2"), tmp_path / "wall")
     png = tmp_path / "wall" / "contact.png"
     assert png in files
-    size = png.stat().st_size
-    assert size > 10_000 and size > flat_png.stat().st_size, size
+    assert png.stat().st_size > 10_000
 
 
 def test_scenario_files_mark_choices():

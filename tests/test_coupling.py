@@ -113,16 +113,21 @@ def test_a_stalled_station_holds_and_rearms() -> None:
     assert c.stalls == 1 and c.hold_reasons["stall"] == 1
 
 
-def test_velocity_limit_holds_counts_and_rearms_when_slow_again() -> None:
+def test_velocity_limit_trips_latches_and_rearms_only_when_told() -> None:
     c = coupling(velocity_limit=(2.0, 3.0), rearm_after=0.05, ramp_time=0.1)
     t, _ = run(c, 0.0, 0.3, dq=(0.5, 0.5))
     assert c.mode == COUPLED
     t, log = run(c, t, t + 0.1, seq0=300, dq=(0.5, 3.5))  # joint 2 too fast
     assert log[0][1] == HOLDING and c.velocity_trips == 1 and c.hold_reasons["velocity"] == 1
-    t_slow = t
-    _, log = run(c, t, t + 0.3, seq0=400, dq=(0.5, 0.5))
-    assert first(log, RAMPING) - t_slow == pytest.approx(0.05, abs=1.5 * DT)
-    assert c.velocity_trips == 1  # one trip per excursion, not per tick
+    t, log = run(c, t, t + 1.0, seq0=400, dq=(0.5, 0.5))  # slow again: still held (latched)
+    assert all(m == HOLDING for _, m, _ in log) and c.latch.latched
+    trip = c.stats()["safety"]["last_trips"][-1]
+    assert trip["cause"] == "velocity" and trip["own"] == [0.5, 3.5] and trip["limit"] == [2.0, 3.0]
+    assert c.rearm() and not c.latch.latched
+    t_rearm = t
+    _, log = run(c, t, t + 0.3, seq0=1400, dq=(0.5, 0.5))
+    assert first(log, RAMPING) - t_rearm == pytest.approx(0.05, abs=1.5 * DT)
+    assert c.velocity_trips == 1 and c.latch.explicit_rearms == 1  # one trip per excursion
 
 
 def test_velocity_limit_also_applies_to_the_peer_velocity() -> None:
@@ -138,17 +143,20 @@ def test_startup_tolerance_stretches_the_ramp() -> None:
         _, log = run(c, 0.0, 5.0, q=q)  # the peer sits at (1, 1)
         return first(log, COUPLED) - first(log, RAMPING)
 
-    assert ramp_duration((1.5, 1.0)) == pytest.approx(0.2, abs=2 * DT)  # off by default
+    assert ramp_duration((1.3, 1.0)) == pytest.approx(0.2, abs=2 * DT)  # default 0.35 rad: |e| = 0.3 within
+    assert ramp_duration((1.7, 1.0)) == pytest.approx(0.2 * 0.7 / 0.35, abs=2 * DT)  # default, |e| = 2 tol
     assert ramp_duration((1.05, 1.0), startup_tolerance=0.1) == pytest.approx(0.2, abs=2 * DT)  # within
     assert ramp_duration((1.5, 1.0), startup_tolerance=0.1) == pytest.approx(0.2 * 5, abs=2 * DT)  # |e| = 5 tol
-    assert ramp_duration((4.0, 1.0), startup_tolerance=0.1, max_ramp_stretch=4.0) == pytest.approx(0.8, abs=2 * DT)
+    assert ramp_duration((3.0, 1.0), startup_tolerance=0.1, max_ramp_stretch=4.0) == pytest.approx(0.8, abs=2 * DT)
 
 
-def test_fault_holds_and_counts() -> None:
+def test_fault_holds_latched_and_counts() -> None:
     c = coupling()
-    run(c, 0.0, 0.5)
+    t, _ = run(c, 0.0, 0.5)
     c.fault()
     assert c.mode == HOLDING and c.faults == 1 and c.hold_reasons["fault"] == 1
+    _, log = run(c, t, t + 0.5, seq0=1000)
+    assert all(m == HOLDING for _, m, _ in log) and c.stats()["safety"]["trips"]["fault"] == 1
     stats = c.stats()
     for key in ("mode", "holds", "hold_reasons", "faults", "velocity_trips", "stalls", "peer_deaths"):
         assert key in stats
@@ -158,13 +166,59 @@ def test_params_from_config() -> None:
     p = CouplingParams.from_config({"velocity_limit": [3.0, 4.0], "startup_tolerance": 0.2}, "station.coupling")
     assert p.velocity_limit == (3.0, 4.0) and p.startup_tolerance == 0.2
     assert CouplingParams.from_config({"velocity_limit": 5}, "c").velocity_limit == (5.0, 5.0)
-    assert CouplingParams.from_config({"velocity_limit": "none"}, "c").velocity_limit is None
     assert CouplingParams.from_config({}, "c").velocity_limit == (10.0, 10.0)
-    assert CouplingParams.from_config({}, "c").startup_tolerance is None
+    assert CouplingParams.from_config({}, "c").startup_tolerance == 0.35
     for bad in ({"velocity_limit": [0.0, 1.0]}, {"velocity_limit": [1.0]}, {"startup_tolerance": -1.0},
-                {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}):  # fmt: skip
+                {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}, {"velocity_limit": "none"},
+                {"velocity_limit": 1e9}, {"link_timeout": 100.0}, {"link_timeout": 0.0},
+                {"startup_tolerance": "none"}):  # fmt: skip
         with pytest.raises(ConfigError):
             CouplingParams.from_config(bad, "station.coupling")
+
+
+def test_history_start_couples_from_zero_on_the_peers_initial_state() -> None:
+    """Theorem 2's initial history: full weight from t = 0 on the peer's q0, then the real samples."""
+    q0, dq0 = (1.1, 0.9), (0.0, 0.0)
+    c = PeerCoupling("remote", CouplingParams(start="history"), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT,
+                     history=(q0, dq0))  # fmt: skip
+    assert c.mode == COUPLED and c.alpha == 1.0 and c.peer_q == q0
+    _, log = run(c, 0.0, 0.5, feed=False)  # no sample yet (a 0.5 s delay): coupled on the history
+    assert all(m == COUPLED and a == 1.0 for _, m, a in log) and c.peer_q == q0 and c.holds == 0
+    _, log = run(c, 0.5, 0.6, seq0=0)  # the first real samples: stays coupled, uses them
+    assert all(m == COUPLED for _, m, _ in log) and c.peer_q == (1.0, 1.0) and c.holds == 0
+    # the default waits for a sample and ramps, and the history is ignored without start = "history"
+    d = PeerCoupling("remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT, history=(q0, dq0))
+    assert d.mode == WAITING and d.update(0.0) == 0.0
+
+
+def test_history_start_holds_when_no_sample_comes_by_the_horizon() -> None:
+    c = PeerCoupling("remote", CouplingParams(start="history", history_horizon=0.2), DelayLine(ConstantDelay(0.0), seed=0),
+                     epoch=9, dt=DT, history=((1.0, 1.0), (0.0, 0.0)))  # fmt: skip
+    _, log = run(c, 0.0, 0.3, feed=False)
+    assert first(log, HOLDING) == pytest.approx(0.201) and c.hold_reasons["timeout"] == 1
+    c2 = PeerCoupling("remote", CouplingParams(start="history"), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT,
+                      history=((1.0, 1.0), (0.0, 0.0)))  # fmt: skip
+    assert c2.update(0.0, (0.0, 0.0), (50.0, 0.0)) == 0.0 and c2.mode == HOLDING  # the velocity limit still applies
+
+
+def test_receiver_time_derivative_keeps_one_minus_the_delay_rate() -> None:
+    """q_peer = v t_s through a delay growing at T' = 0.2: d/dt q(t - T(t)) = v (1 - T') = 0.8 v."""
+    v = 0.5
+    sender, receiver = (PeerCoupling("local", CouplingParams(derivative_time=mode), DelayLine(ConstantDelay(0.0), seed=0),
+                                     epoch=9, dt=DT) for mode in ("sender", "receiver"))  # fmt: skip
+    for k in range(400):
+        t_s = k * 0.8 * DT  # arrivals every tick carry samples 0.8 ms apart: dt_s/dt = 1 - T' = 0.8
+        t = k * DT
+        m = StateMsg(REMOTE, 5, k + 1, t_s, t_s, (v * t_s, 0.0), (0.0, 0.0))
+        sender.receive(t, [m])
+        receiver.receive(t, [m])
+    assert sender.peer_dq[0] == pytest.approx(v)  # d/dt_s
+    assert receiver.peer_dq[0] == pytest.approx(0.8 * v)  # d/dt = d/dt_s * (1 - T')
+    assert CouplingParams.from_config({"derivative_time": "receiver", "start": "history"}, "c").start == "history"
+    with pytest.raises(ConfigError, match="start"):
+        CouplingParams.from_config({"start": "now"}, "station.coupling")
+    with pytest.raises(ConfigError, match="derivative_time"):
+        CouplingParams.from_config({"derivative_time": "peer"}, "station.coupling")
 
 
 # -- the station: limits, non-finite values, link hygiene ------------------------------------

@@ -19,7 +19,7 @@ run's median and p99; the spread of the runs' p99 is shown beside it):
   ticks on different CPUs, memory locked), alternating, each beside its own idle probe, in
   the same run (``--only realtime`` runs this stage alone and prints its rows).
 
-The vCPUs of this kind of VM stall now and then (FIELD_NOTES.md), so timing tails are only
+The vCPUs of this kind of VM stall now and then (docs/FACTS.md), so timing tails are only
 meaningful beside the idle probe figures printed with them. The ``## Soak`` section of the
 output file is kept as it is (it is written from a soak report with ``--soak-report``).
 """
@@ -43,7 +43,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tools.demo import fmt_number
+from tools.tables import fmt_number, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
@@ -245,6 +245,20 @@ def bench_sim(runs: int) -> dict[str, Any]:
     }
 
 
+def bench_control_quality() -> dict[str, Any]:
+    """Chatter and settled coordination of each paper law (teleop-sim, 10 s of free motion, in-process)."""
+    from shared.metrics import quality
+    from shared.scenario import load_scenario
+    from tools.sim import simulate
+
+    out = {}
+    for name in ("paper-law1", "paper-law2", "paper-pdd"):
+        sc = load_scenario(name)
+        q = quality(simulate(sc, duration=10.0)[0], sc)
+        out[name] = {"chatter_max_Nm": (q["chatter"] or {}).get("max_Nm"), "settled_max_abs_e_rad": q["settled_max_abs_e_rad"]}
+    return out
+
+
 def bench_telemetry(seconds: float) -> dict[str, Any]:
     if not (ROOT / "tools" / "bench_telemetry.py").exists():
         return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
@@ -376,28 +390,29 @@ def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
     return out
 
 
-def realtime_rows(rt: dict[str, Any]) -> list[str]:
-    """Markdown rows: normal vs --realtime, beside their probes."""
+def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
+    """Table rows (benchmark, median, tail, note): normal vs --realtime, beside their probes."""
     if not rt or "modes" not in rt:
-        return [f"| real-time scheduling, normal vs --realtime | - | - | {rt.get('error', 'not run')} |"] if rt else []
-    rows = []
+        return [["real-time scheduling, normal vs --realtime", "-", "-", str(rt.get("error", "not run"))]] if rt else []
     n, r = rt["modes"].get("normal") or {}, rt["modes"].get("realtime") or {}
     what = (f"teleop-demo {rt['duration_s']:g} s x {rt['rounds']} each, alternating; worse station, median over runs; "
             f"realtime = tick SCHED_FIFO {rt['priority']}, ticks on CPUs 0 / 1, memory locked")  # fmt: skip
-    rows.append(f"| tick lateness p99 (us), normal vs --realtime | {fmt_number(n.get('lateness_p99_us'), 0)} vs "
-                f"{fmt_number(r.get('lateness_p99_us'), 0)} | probe {fmt_number(n.get('probe_lateness_p99_us'), 0)} vs "
-                f"{fmt_number(r.get('probe_lateness_p99_us'), 0)} | {what}; runs {n.get('lateness_p99_each_us')} vs "
-                f"{r.get('lateness_p99_each_us')} |")  # fmt: skip
-    rows.append(f"| missed ticks, normal vs --realtime | {fmt_number(n.get('missed_ticks'))} vs {fmt_number(r.get('missed_ticks'))} | "
-                f"probe {fmt_number(n.get('probe_missed_ticks'))} vs {fmt_number(r.get('probe_missed_ticks'))} | "
-                f"of ~{fmt_number(n.get('ticks'))} ticks a run; runs {n.get('missed_each')} vs {r.get('missed_each')}, probe "
-                f"{n.get('probe_missed_each')} vs {r.get('probe_missed_each')} |")  # fmt: skip
-    rows.append(f"| holds / transport p99 (us), normal vs --realtime | {fmt_number(n.get('holds'))} vs {fmt_number(r.get('holds'))} | "
-                f"{fmt_number(n.get('transport_p99_us'), 0)} vs {fmt_number(r.get('transport_p99_us'), 0)} | "
-                "worse station, median over runs |")  # fmt: skip
+    rows = [
+        ["tick lateness p99 (us), normal vs --realtime",
+         f"{fmt_number(n.get('lateness_p99_us'), 0)} vs {fmt_number(r.get('lateness_p99_us'), 0)}",
+         f"probe {fmt_number(n.get('probe_lateness_p99_us'), 0)} vs {fmt_number(r.get('probe_lateness_p99_us'), 0)}",
+         f"{what}; runs {n.get('lateness_p99_each_us')} vs {r.get('lateness_p99_each_us')}"],
+        ["missed ticks, normal vs --realtime", f"{fmt_number(n.get('missed_ticks'))} vs {fmt_number(r.get('missed_ticks'))}",
+         f"probe {fmt_number(n.get('probe_missed_ticks'))} vs {fmt_number(r.get('probe_missed_ticks'))}",
+         f"of ~{fmt_number(n.get('ticks'))} ticks a run; runs {n.get('missed_each')} vs {r.get('missed_each')}, probe "
+         f"{n.get('probe_missed_each')} vs {r.get('probe_missed_each')}"],
+        ["holds / transport p99 (us), normal vs --realtime", f"{fmt_number(n.get('holds'))} vs {fmt_number(r.get('holds'))}",
+         f"{fmt_number(n.get('transport_p99_us'), 0)} vs {fmt_number(r.get('transport_p99_us'), 0)}",
+         "worse station, median over runs"],
+    ]  # fmt: skip
     for mode in ("normal", "realtime"):
         for err in (rt["modes"].get(mode) or {}).get("errors") or []:
-            rows.append(f"| real-time stage, {mode} run failed | - | - | {err} |")
+            rows.append([f"real-time stage, {mode} run failed", "-", "-", str(err)])
     return rows
 
 
@@ -431,83 +446,90 @@ def machine() -> dict[str, Any]:
     }
 
 
-def micro_rows(results: dict[str, Any]) -> list[str]:
-    rows = ["| benchmark | median (us) | p99 (us) | p99 over runs (us) | runs x samples |", "|---|---:|---:|---:|---:|"]
+def micro_table(results: dict[str, Any]) -> str:
+    rows: list[list[str]] = []
     for group in ("laws", "stations", "world", "wire"):
         for name, r in (results.get(group) or {}).items():
             if not isinstance(r, dict) or "median" not in r:
                 continue
             lo, hi = r["p99_range"]
-            rows.append(f"| {name} | {r['median']:.2f} | {r['p99']:.2f} | {lo:.2f}-{hi:.2f} | "
-                        f"{r['runs']} x {r['samples_per_run']} |")
-    return rows
+            rows.append([name, f"{r['median']:.2f}", f"{r['p99']:.2f}", f"{lo:.2f}-{hi:.2f}",
+                         f"{r['runs']} x {r['samples_per_run']}"])
+    return markdown_table(["benchmark", "median (us)", "p99 (us)", "p99 over runs (us)", "runs x samples"], rows)
 
 
-def macro_rows(results: dict[str, Any]) -> list[str]:
-    rows = ["| benchmark | median | tail | note |", "|---|---:|---:|---|"]
+def macro_table(results: dict[str, Any]) -> str:
+    rows: list[list[str]] = []
     sim = results.get("sim") or {}
     if "error" in sim:
-        rows.append(f"| teleop-sim paper-law2, real-time factor | - | - | {sim['error']} |")
+        rows.append(["teleop-sim paper-law2, real-time factor", "-", "-", sim["error"]])
     elif sim:
         verdict = "meets" if sim["rtf_median"] >= sim["goal"] else "below"
-        rows.append(
-            f"| teleop-sim paper-law2 (35 s), real-time factor incl. process start | {sim['rtf_median']:.1f}x | "
-            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']}) | {verdict} the goal of >= {sim['goal']:g}x; "
-            f"stepping alone (in-process) {fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall "
-            f"{', '.join(f'{w:.2f}' for w in sim['wall_s'])} s |"
-        )
+        rows.append([
+            "teleop-sim paper-law2 (35 s), real-time factor incl. process start", f"{sim['rtf_median']:.1f}x",
+            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']})",
+            f"{verdict} the goal of >= {sim['goal']:g}x; stepping alone (in-process) "
+            f"{fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall {', '.join(f'{w:.2f}' for w in sim['wall_s'])} s",
+        ])
+    cq = results.get("control") or {}
+    if "error" in cq:
+        rows.append(["control quality of the paper laws", "-", "-", cq["error"]])
+    for name, r in cq.items() if "error" not in cq else ():
+        rows.append([f"{name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean)",
+                     fmt_number(r["chatter_max_Nm"], 4), f"settled max |e| {r['settled_max_abs_e_rad']:.2g} rad",
+                     "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint"])
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
-        rows.append(f"| telemetry overhead (rerun sink) | - | - | {tel.get('skipped') or tel.get('error')} |")
+        rows.append(["telemetry overhead (rerun sink)", "-", "-", str(tel.get("skipped") or tel.get("error"))])
     elif "step_us" in tel:
         s, la = tel["step_us"], tel["late_us"]
         for mode in (m for m in s if m != "off"):
-            rows.append(
-                f"| telemetry sink `{mode}`: local step + sink.append vs off (us) | {s[mode]['p50']:.1f} vs "
-                f"{s['off']['p50']:.1f} | {s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99) | tick lateness p99 "
-                f"{la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below) |"
-            )
+            rows.append([
+                f"telemetry sink `{mode}`: local step + sink.append vs off (us)",
+                f"{s[mode]['p50']:.1f} vs {s['off']['p50']:.1f}", f"{s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99)",
+                f"tick lateness p99 {la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below)",
+            ])
     elif tel:
-        rows.append("| telemetry overhead (rerun sink) | - | - | see the output below |")
+        rows.append(["telemetry overhead (rerun sink)", "-", "-", "see the output below"])
     tr = results.get("transport") or {}
     if "error" in tr:
-        rows.append(f"| loopback round trip, udp vs zenoh | - | - | {tr['error']} |")
+        rows.append(["loopback round trip, udp vs zenoh", "-", "-", tr["error"]])
     variants = tr.get("variants") or {}
     udp = (variants.get("udp") or {}).get("rtt_us") or {}
     for name, v in variants.items():
         r = v["rtt_us"]
         ratio = (tr.get("ratio_to_udp") or {}).get(name)
         note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
-        rows.append(f"| loopback round trip at 1 kHz, {name} (us) | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} (p99) | "
-                    f"{note}; {v['sent']} sent, {v['lost']} lost |")
+        rows.append([f"loopback round trip at 1 kHz, {name} (us)", fmt_number(r["p50"]), f"{fmt_number(r['p99'])} (p99)",
+                     f"{note}; {v['sent']} sent, {v['lost']} lost"])
     if variants and not udp:
-        rows.append("| loopback round trip, udp | - | - | the UDP variant failed |")
+        rows.append(["loopback round trip, udp", "-", "-", "the UDP variant failed"])
     for err in tr.get("errors") or []:
-        rows.append(f"| transport variant failed | - | - | {err} |")
+        rows.append(["transport variant failed", "-", "-", str(err)])
     demo = results.get("demo") or {}
     if "error" in demo:
-        rows.append(f"| teleop-demo beside an idle probe | - | - | {demo['error']} |")
+        rows.append(["teleop-demo beside an idle probe", "-", "-", demo["error"]])
     elif demo:
         probe = demo.get("probe") or {}
         pl = probe.get("lateness_us") or {}
         ratio = demo.get("lateness_p99_ratio_to_probe")
-        rows.append(
-            f"| teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99 | "
-            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us | ratio {fmt_number(ratio, 2)} | "
-            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us |"
-        )
-        rows.append(f"| teleop-demo: missed ticks, worse station vs probe | {fmt_number(demo.get('missed_ticks'))} | "
-                    f"{fmt_number(demo.get('probe_missed_ticks'))} (probe) | of ~{int(demo['duration_s'] * 1000)} ticks |")
+        rows.append([
+            f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99",
+            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us", f"ratio {fmt_number(ratio, 2)}",
+            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us",
+        ])
+        rows.append(["teleop-demo: missed ticks, worse station vs probe", fmt_number(demo.get("missed_ticks")),
+                     f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)", f"of ~{int(demo['duration_s'] * 1000)} ticks"])
         for side, peer in (("local", "remote"), ("remote", "local")):
             s = (demo.get("stations") or {}).get(side) or {}
             tl = s.get("transport_latency_us") or {}
             if tl:
-                rows.append(f"| teleop-demo: transport latency {peer} -> {side} (us) | {fmt_number(tl.get('p50'), 0)} | "
-                            f"{fmt_number(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
+                rows.append([f"teleop-demo: transport latency {peer} -> {side} (us)", fmt_number(tl.get("p50"), 0),
+                             f"{fmt_number(tl.get('p99'), 0)} (p99)", "arrival - release, clock-offset corrected"])
         if demo.get("exit_code"):
-            rows.append(f"| teleop-demo exit code | {demo['exit_code']} | - | a daemon failed |")
+            rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
     rows += realtime_rows(results.get("realtime") or {})
-    return rows
+    return markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl")
 
 
 def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None,
@@ -526,18 +548,18 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
         f"- idle probe (5 s sleep-spin at 1 kHz, before the micro benchmarks): lateness p50 {fmt_number(pl.get('p50'))} us, "
         f"p99 {fmt_number(pl.get('p99'))} us, max {fmt_number(pl.get('max'))} us, missed {probe.get('missed_ticks')} ticks",
         "",
-        "The vCPUs of this VM stall now and then (FIELD_NOTES.md): read every tail beside the idle probe. "
+        "The vCPUs of this VM stall now and then (docs/FACTS.md): read every tail beside the idle probe. "
         "Micro figures are per call, timed one call at a time with `perf_counter_ns` "
         f"(timer and call overhead {results.get('overhead_ns', 0):.0f} ns subtracted); median = the median over "
         "runs of each run's median, p99 likewise.",
         "",
         "## Micro",
         "",
-        *micro_rows(results),
+        micro_table(results),
         "",
         "## Macro",
         "",
-        *macro_rows(results),
+        macro_table(results),
         "",
     ]
     tel = results.get("telemetry") or {}
@@ -552,14 +574,11 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
             "zenoh = the project's Transport with the default runtime (as the daemons run it); zenoh-lowlat = with "
             "the merged runtime (ZENOH_RUNTIME).",
             "",
-            "| variant | n | lost | p50 | p99 | p99.9 | max (us) |",
-            "|---|---:|---:|---:|---:|---:|---:|",
+            markdown_table(["variant", "n", "lost", "p50", "p99", "p99.9", "max (us)"],
+                           [[name, v["rtt_us"]["n"], v["lost"], *(fmt_number(v["rtt_us"][k]) for k in ("p50", "p99", "p999", "max"))]
+                            for name, v in tr["variants"].items()]),
+            "",
         ]
-        for name, v in tr["variants"].items():
-            r = v["rtt_us"]
-            lines.append(f"| {name} | {r['n']} | {v['lost']} | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} | {fmt_number(r['p999'])} | "
-                         f"{fmt_number(r['max'])} |")
-        lines.append("")
     lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
               "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
               "`python -m tools.bench --soak-report out/soak-600/report.json`.", ""]
@@ -633,7 +652,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only == "realtime":
         stage("real-time scheduling (normal vs --realtime)")
         results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
-        print("\n".join(["| benchmark | median | tail | note |", "|---|---:|---:|---|", *realtime_rows(results["realtime"])]))
+        print(markdown_table(["benchmark", "median", "tail", "note"], realtime_rows(results["realtime"]), align="lrrl"))
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2, default=str))
         return 0
@@ -653,6 +672,8 @@ def main(argv: list[str] | None = None) -> int:
     gc.unfreeze()
     stage("teleop-sim")
     results["sim"] = guarded(bench_sim, 2 if quick else 3)
+    stage("control quality")
+    results["control"] = guarded(bench_control_quality)
     stage("telemetry")
     results["telemetry"] = guarded(bench_telemetry, 2.0 if quick else 3.0)
     stage("transport")
@@ -668,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, default=str))
     print(text)
-    print(f"wrote {out_path} ({elapsed:.0f} s)", file=sys.stderr)
+    print(f"wrote {out_path}" + (f" and {args.json}" if args.json else "") + f" ({elapsed:.0f} s)", file=sys.stderr)
     return 0
 
 

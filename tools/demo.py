@@ -3,7 +3,9 @@
 Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
 time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in DIR:
 ``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
-``summary.json``, the daemons' logs and, with ``--viewer save``, ``recording.rrd``.
+``summary.json``, the daemons' summaries and logs, the paper-style figures of :mod:`tools.plot`
+(``joints.png``, ``errors.png``, ``torques.png``, ``delays.png``, ``contact.png``) and, with
+``--viewer save``, ``recording.rrd`` (merged from both stations' recordings).
 
 While it runs it shows a progress line for both stations (their mode, rate, lateness and
 |e|, read from the status lines the daemons write to their logs every ``--status-every``
@@ -37,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, prepare_run_dir, run_command, wants_debug
+from tools.tables import file_listing, fmt_number, text_table
 
 DEFAULT_PORT = 7447
 SIDES = ("local", "remote")
@@ -259,15 +262,6 @@ def collect_summary(out: Path) -> dict[str, Any]:
     return summary
 
 
-def fmt_number(value: Any, digits: int = 1) -> str:
-    """A table cell: ``-`` for None, floats with ``digits`` decimals, the rest as str."""
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
 def format_table(summary: dict[str, Any]) -> str:
     rows = [
         ("ticks", lambda s: fmt_number(s["ticks"])),
@@ -280,23 +274,23 @@ def format_table(summary: dict[str, Any]) -> str:
         ("emulated delay error p99 (us)", lambda s: fmt_number(s["emulated_delay_error_us"]["p99"], 0)),
         ("clock offset (us, peer - own)", lambda s: f"{fmt_number(s['clock_offset_us']['estimate'], 0)} +- {fmt_number(s['clock_offset_us']['uncertainty'], 0)}"),
     ]  # fmt: skip
-    lines = [f"{'':38} {'local':>24} {'remote':>24}"]
+    table = []
     for label, get in rows:
-        cells = []
+        cells = [label]
         for side in ("local", "remote"):
             s = summary.get(side, {})
             try:
                 cells.append(get(s))
             except (KeyError, TypeError):
                 cells.append("-")
-        lines.append(f"{label:38} {cells[0]:>24} {cells[1]:>24}")
-    return "\n".join(lines)
+        table.append(cells)
+    return text_table(["", "local", "remote"], table)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop-demo", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of station time (default 20)")
+    p.add_argument("--duration", type=float, default=None, help="seconds of station time (default: the scenario's, 35 s for the paper's)")
     p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
     p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
     p.add_argument("--out", default="out/demo", help="output directory, emptied first if an earlier run made it (default out/demo)")
@@ -493,7 +487,8 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     Raises :class:`~shared.cli.UsageError` (or ``ConfigError``) before anything starts when
     an argument is wrong.
     """
-    check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
+    if args.duration is not None:
+        check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
     check_live_args(args)
     from shared.scenario import load_scenario
     from shared.telemetry import parse_viewer
@@ -503,6 +498,8 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
+    if args.duration is None:
+        args.duration = scenario.duration
     resolve_network(args, say)
     out = prepare_run_dir(args.out, force=getattr(args, "force", False))
     with placement_for(args) as placement:
@@ -539,24 +536,59 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     if not ok:
         summary["failed"] = {"daemon": watch.failed, "reason": watch.reason}
     if args.viewer.startswith("save"):
-        parts = [out / f"{side}.rrd" for side in SIDES if (out / f"{side}.rrd").exists()]
+        # each side's segments (<side>.rrd, <side>.001.rrd, ...) become one recording, written once
+        parts = [p for side in SIDES for p in sorted(out.glob(f"{side}.*rrd"), key=_segment_index)
+                 if p.name.split(".")[0] == side]  # fmt: skip
         if parts:
             from shared.telemetry import merge_recordings
 
             target = Path(args.viewer.split("=", 1)[1]) if "=" in args.viewer else out / "recording.rrd"
             merge_recordings(parts, target)
             summary["recording"] = str(target)
+            for part in parts:
+                if part.resolve() != target.resolve():
+                    part.unlink()
+    summary["control"] = judge_control(out, scenario)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return (EXIT_OK if ok else EXIT_FAILED), summary
 
 
+def _segment_index(path: Path) -> int:
+    """0 for ``local.rrd``, n for ``local.00n.rrd`` (a telemetry worker's later segments)."""
+    middle = path.name.split(".")[1:-1]
+    return int(middle[0]) if middle and middle[0].isdigit() else 0
+
+
+def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
+    """Whether control worked, from both daemons' traces (:func:`shared.metrics.quality_of_views`)."""
+    from shared.metrics import quality_of_views
+    from shared.trace import load_trace
+
+    try:
+        return quality_of_views(load_trace(out / "local.npz"), load_trace(out / "remote.npz"), scenario)
+    except (OSError, ValueError, KeyError) as exc:
+        return {"verdict": f"verdict: not judged ({exc})"}
+
+
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
     """The files of a run that exist, for the closing line (only what is really there)."""
-    names = ["local.npz", "remote.npz", "local.chunks", "remote.chunks", "summary.json", "local.log", "remote.log"]
+    names = ["summary.json", *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd"))]
     found = [n for n in names if (out / n).exists()]
     if "recording" in summary and Path(summary["recording"]).exists():
         found.append(str(Path(summary["recording"]).relative_to(out)) if Path(summary["recording"]).is_relative_to(out) else summary["recording"])
     return found
+
+
+def demo_figures(out: Path) -> list[str]:
+    """The paper-style PNGs of the run in ``out`` (tools.plot.plot_run); their names, [] (and a
+    line on stderr) when the traces cannot be read."""
+    from tools.plot import plot_run
+
+    try:
+        return [f.name for f in plot_run(out)]
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"teleop-demo: no figures: cannot read the traces in {out} ({exc})", file=sys.stderr)
+        return []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -582,7 +614,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {where}{route}, session {args.session}")
         print(format_table(summary))
         out = Path(args.out)
-        print(f"wrote in {out}/: " + ", ".join(written_files(out, summary)))
+        figures = demo_figures(out)
+        print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
+        print(summary["control"]["verdict"])
+        if "recording" in summary:
+            from shared.telemetry import viewer_hints
+
+            print("\n".join(viewer_hints(summary["recording"])))
         if code:
             print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
                   file=sys.stderr)  # fmt: skip
