@@ -8,7 +8,7 @@ import pytest
 
 from shared.cli import UsageError
 from shared.realtime import DEFAULT_PRIORITY, available_cpus
-from tools.demo import build_parser, check_live_args, live_flags, progress_line, station_progress, verdict_line
+from tools.demo import build_parser, check_live_args, live_flags, progress_line, station_progress
 
 
 def demo(*argv: str):
@@ -60,12 +60,3 @@ def test_progress_is_read_from_the_daemons_status_lines(tmp_path: Path) -> None:
     assert line == ("teleop-demo [#######.............]    7/20 s | local coupled 1000 Hz late 95 us |e| 0.0041 "
                     "| remote ramping")  # fmt: skip
     assert "local starting" in progress_line("teleop-demo", 0.0, 20.0, {})
-
-
-def test_the_verdict_says_what_both_stations_did() -> None:
-    ok = {"ok": True, "local": {"coupling": {"mode": "coupled", "holds": 0}, "ticks": 999, "missed_ticks": 1},
-          "remote": {"coupling": {"mode": "coupled", "holds": 2}, "ticks": 1000, "missed_ticks": 0}}  # fmt: skip
-    assert verdict_line(ok) == ("teleop-demo: OK: local coupled at the end, 0 hold(s), 0.10% ticks missed; "
-                                "remote coupled at the end, 2 hold(s), 0.00% ticks missed")  # fmt: skip
-    bad = {"ok": False, "failed": {"daemon": "local", "reason": "the local daemon exited with 1: boom"}}
-    assert verdict_line(bad) == "teleop-demo: FAILED: the local daemon exited with 1: boom"

@@ -9,7 +9,7 @@ time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in 
 
 While it runs it shows a progress line for both stations (their mode, rate, lateness and
 |e|, read from the status lines the daemons write to their logs every ``--status-every``
-seconds) and ends with a verdict line. ``--rt-priority N``, ``--cpu LIST`` (``L:R`` for
+seconds) before its verdict. ``--rt-priority N``, ``--cpu LIST`` (``L:R`` for
 different CPUs), ``--lock-memory`` and ``--operator`` are passed to the daemons
 (:mod:`shared.realtime`); ``--realtime`` turns on the defaults: both tick threads SCHED_FIFO
 80, memory locked, and the two daemons' ticks on different CPUs when there are two.
@@ -202,21 +202,6 @@ def progress_line(label: str, elapsed: float, total: float, stations: dict[str, 
         parts.append(f"{side} {st.get('mode', '?')}" + (f" {rate:.0f} Hz" if rate is not None else "")
                      + (f" late {late:.0f} us" if late is not None else "") + (f" |e| {err:.4f}" if err is not None else ""))  # fmt: skip
     return " | ".join(parts)
-
-
-def verdict_line(summary: dict[str, Any]) -> str:
-    """The demo's last line: OK with what both stations did, or FAILED with why."""
-    if not summary.get("ok"):
-        failed = summary.get("failed") or {}
-        return f"teleop-demo: FAILED: {failed.get('reason', 'a daemon failed')}"
-    parts = []
-    for side in SIDES:
-        s = summary.get(side) or {}
-        c = s.get("coupling") or {}
-        ticks, missed = s.get("ticks") or 0, s.get("missed_ticks") or 0
-        frac = missed / (ticks + missed) if ticks + missed else 0.0
-        parts.append(f"{side} {c.get('mode', '?')} at the end, {c.get('holds', 0)} hold(s), {frac:.2%} ticks missed")
-    return "teleop-demo: OK: " + "; ".join(parts)
 
 
 def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None, extra_remote: list[str] | None = None,
@@ -624,8 +609,6 @@ def main(argv: list[str] | None = None) -> int:
         if code:
             print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
                   file=sys.stderr)  # fmt: skip
-        else:
-            print(verdict_line(summary))
         return code
 
     return run_command("teleop-demo", body, debug=wants_debug(argv))
