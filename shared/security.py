@@ -26,6 +26,15 @@ So a station of another pair signed by the same CA (``teleop-OTHER-local``) is a
 no rule: it can neither put on nor subscribe to this pair's keys (tests/test_security.py
 shows it with two pairs from one CA).
 
+Beside the pair, a station's status record (``{own}/status``, :mod:`shared.status`) may go
+to a monitor (``teleop-status``, certificate CN ``teleop-status``, lab-wide: it may subscribe
+to that key and watch the station's liveliness, nothing else), and a local station's
+external operator (CN ``teleop-PAIR-operator``: the pair's, like its stations) may put on
+``teleop/PAIR/operator/setpoint`` and hear ``.../operator/feedback``. Only the station's own
+certificate publishes its status key: the monitor may put nothing, and through a router the
+router's rules (:func:`router_access_control`) take ``{side}/**`` from ``{side}``'s
+certificate only.
+
 The subject is the peer's certificate common name (``cert_common_names``), which Zenoh
 only knows on a TLS link with mutual authentication (``enable_mtls``): with plain TCP no
 subject matches and everything is denied. Egress ``declare_subscriber`` is needed in peer
@@ -44,13 +53,19 @@ from __future__ import annotations
 from typing import Any
 
 from shared.keys import add_key_args
-from shared.transport import validate_session
+from shared.transport import liveliness_key, operator_key, status_key, validate_session
+
+MONITOR_COMMON_NAME = "teleop-status"
+"""The certificate common name of ``teleop-status`` (``teleop-certs`` makes one; lab-wide, read-only)."""
+
+PAIR_ROLES = ("local", "remote", "operator")
 
 
 def pair_common_name(pair: str, side: str) -> str:
-    """The certificate common name of ``side`` of pair ``pair``: ``teleop-PAIR-SIDE``."""
-    if side not in ("local", "remote"):
-        raise ValueError(f"side must be local or remote, got {side!r}")
+    """The certificate common name of ``side`` (``local``, ``remote`` or ``operator``) of
+    pair ``pair``: ``teleop-PAIR-SIDE``."""
+    if side not in PAIR_ROLES:
+        raise ValueError(f"side must be one of {', '.join(PAIR_ROLES)}, got {side!r}")
     return f"teleop-{validate_session(pair, field_name='pair')}-{side}"
 
 
@@ -67,7 +82,10 @@ _PUBLISH = ["put", "liveliness_token"]
 _LISTEN = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
 
 
-def station_access_control(side: str, session: str, peer_common_name: str | None = None) -> dict[str, Any]:
+def station_access_control(side: str, session: str, peer_common_name: str | None = None, *,
+                           monitor_common_name: str | None = MONITOR_COMMON_NAME,
+                           operator_common_name: str | None = "",
+                           relay: bool = False) -> dict[str, Any]:  # fmt: skip
     """The ``access_control`` section of ``side``'s Zenoh config for pair ``session``.
 
     Args:
@@ -75,6 +93,12 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
         session: the pair's name (the second key chunk).
         peer_common_name: the paired station's certificate CN (default
             :func:`pair_common_name` of the other side).
+        monitor_common_name: the CN of a ``teleop-status`` that may read this station's status
+            (None: none).
+        operator_common_name: the CN of an external operator that may drive a local station
+            (default ``teleop-PAIR-operator``; None: none; the remote has no operator).
+        relay: the peer subject is a router (client mode): it relays the monitor's and the
+            operator's traffic too, so it gets their rules (the router checks who sends).
 
     Returns:
         A JSON-ready dict for :attr:`shared.transport.TransportConfig.access_control`.
@@ -83,6 +107,8 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
         raise ValueError(f"side must be local or remote, got {side!r}")
     peer = "remote" if side == "local" else "local"
     cn = peer_common_name or pair_common_name(session, peer)
+    if operator_common_name == "":
+        operator_common_name = pair_common_name(session, "operator")
     own, theirs = [pair_keys(session, side)], [pair_keys(session, peer)]
     rules = [
         _rule("peer-publishes-in", "ingress", _PUBLISH, theirs),
@@ -90,13 +116,33 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
         _rule("own-publishes-out", "egress", _PUBLISH, own),
         _rule("own-listens-out", "egress", _LISTEN, theirs),
     ]
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": [{"id": "paired-station", "cert_common_names": [cn]}],
-        "policies": [{"id": "pair", "rules": [r["id"] for r in rules], "subjects": ["paired-station"]}],
-    }
+    pair = [r["id"] for r in rules]
+    own_status, own_alive = [status_key(session, side)], [liveliness_key(session, side)]
+    status_rules = [  # exact keys: the monitor reads the status and watches the token, nothing else
+        _rule("status-interest-in", "ingress", ["declare_subscriber"], own_status),
+        _rule("status-watch-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], own_alive),
+        _rule("own-status-out", "egress", ["put"], own_status),
+        _rule("own-token-to-monitor", "egress", ["liveliness_token"], own_alive),
+    ]
+    setpoint, feedback = [operator_key(session, "setpoint")], [operator_key(session, "feedback")]
+    operator_rules = [
+        _rule("operator-puts-in", "ingress", ["put"], setpoint),
+        _rule("operator-interest-out", "egress", ["declare_subscriber"], setpoint),
+        _rule("feedback-interest-in", "ingress", ["declare_subscriber"], feedback),
+        _rule("own-feedback-out", "egress", ["put"], feedback),
+    ] if side == "local" else []  # fmt: skip
+    rules += status_rules + operator_rules
+    subjects = [{"id": "paired-station", "cert_common_names": [cn]}]
+    policies = [{"id": "pair", "rules": pair, "subjects": ["paired-station"]}]
+    if relay:  # a router in between: it relays the status and the operator (it checks who sends what)
+        policies[0]["rules"] = pair + [r["id"] for r in status_rules + operator_rules]
+    if monitor_common_name:
+        subjects.append({"id": "status-monitor", "cert_common_names": [monitor_common_name]})
+        policies.append({"id": "monitor", "rules": [r["id"] for r in status_rules], "subjects": ["status-monitor"]})
+    if operator_rules and operator_common_name:
+        subjects.append({"id": "operator", "cert_common_names": [operator_common_name]})
+        policies.append({"id": "operator", "rules": [r["id"] for r in operator_rules], "subjects": ["operator"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 # --------------------------------------------------------------------------------------------
@@ -173,7 +219,7 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
         return cfg
     if peer_cn is None:  # through a router, the station's only link is to the router
         peer_cn = ROUTER_COMMON_NAME if cfg.mode == "client" else pair_common_name(cfg.session, peer)
-    out = replace(cfg, access_control=station_access_control(side, cfg.session, peer_cn))
+    out = replace(cfg, access_control=station_access_control(side, cfg.session, peer_cn, relay=cfg.mode == "client"))
     if not out.enable_mtls:
         raise ConfigError("access_control", "needs mutual TLS (--tls-dir, or --tls-mtls with CA, cert and key)")
     used = (*out.connect, *(() if out.mode == "client" else out.listen))  # a client does not listen
@@ -204,19 +250,30 @@ ROUTER_COMMON_NAME = "teleop-router"
 """The certificate common name ``teleop-certs --router`` gives a router."""
 
 
-def router_access_control(pairs: str | list[str] | tuple[str, ...]) -> dict[str, Any]:
+def router_access_control(pairs: str | list[str] | tuple[str, ...], *, monitor_cn: str = MONITOR_COMMON_NAME) -> dict[str, Any]:
     """The ``access_control`` section of a router between the stations of ``pairs`` (client mode).
 
     Each station's certificate (``teleop-PAIR-SIDE``) may put only on its own side's keys of
     its own pair and declare its own liveliness token there, and subscribe only to the other
-    side's; the router forwards only those (egress rules per destination station). Anyone
-    else, a station of another pair included, is denied everything.
+    side's; the router forwards only those (egress rules per destination station). The pair's
+    operator (``teleop-PAIR-operator``) may put set-points for that pair's local station and
+    hear its feedback; the monitor (``teleop-status``) may subscribe to every status key and
+    watch every token. Anyone else, a station of another pair included, is denied everything.
     """
     names = [pairs] if isinstance(pairs, str) else list(pairs)
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    subjects = []
+    subjects: list[dict[str, Any]] = []
+
+    def grant(who: str, cn: str, mine: list[dict[str, Any]]) -> None:
+        rules.extend(mine)
+        subjects.append({"id": who, "cert_common_names": [cn]})
+        policies.append({"id": f"{who}-policy", "rules": [r["id"] for r in mine], "subjects": [who]})
+
+    statuses: list[str] = []
+    tokens: list[str] = []
     for pair in names:
+        setpoint, feedback = [operator_key(pair, "setpoint")], [operator_key(pair, "feedback")]
         for side in ("local", "remote"):
             peer = "remote" if side == "local" else "local"
             own, other = [pair_keys(pair, side)], [pair_keys(pair, peer)]
@@ -227,9 +284,57 @@ def router_access_control(pairs: str | list[str] | tuple[str, ...]) -> dict[str,
                 _rule(f"{tag}-gets-out", "egress", _PUBLISH, other),
                 _rule(f"{tag}-interest-out", "egress", _LISTEN, own),
             ]
-            rules += mine
-            subjects.append({"id": f"{tag}-station", "cert_common_names": [pair_common_name(pair, side)]})
-            policies.append({"id": f"{tag}-policy", "rules": [r["id"] for r in mine], "subjects": [f"{tag}-station"]})
+            if side == "local":  # the pair's operator, relayed to and from its local station
+                mine += [
+                    _rule(f"{tag}-setpoint-interest-in", "ingress", ["declare_subscriber"], setpoint),
+                    _rule(f"{tag}-setpoint-out", "egress", ["put"], setpoint),
+                    _rule(f"{tag}-feedback-in", "ingress", ["put"], feedback),
+                    _rule(f"{tag}-feedback-interest-out", "egress", ["declare_subscriber"], feedback),
+                ]
+            grant(f"{tag}-station", pair_common_name(pair, side), mine)
+            statuses.append(status_key(pair, side))
+            tokens.append(liveliness_key(pair, side))
+        grant(f"{pair}-operator", pair_common_name(pair, "operator"), [
+            _rule(f"{pair}-operator-setpoint-in", "ingress", ["put"], setpoint),
+            _rule(f"{pair}-operator-setpoint-interest-out", "egress", ["declare_subscriber"], setpoint),
+            _rule(f"{pair}-operator-feedback-interest-in", "ingress", ["declare_subscriber"], feedback),
+            _rule(f"{pair}-operator-feedback-out", "egress", ["put"], feedback),
+        ])  # fmt: skip
+    grant("monitor", monitor_cn, [
+        _rule("monitor-interest-in", "ingress", ["declare_subscriber"], statuses),
+        _rule("monitor-watches-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
+        _rule("monitor-status-out", "egress", ["put"], statuses),
+        _rule("monitor-tokens-out", "egress", ["liveliness_token"], tokens),
+    ])  # fmt: skip
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def monitor_access_control(session: str, *, relay: bool = False,
+                           station_cns: dict[str, str] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The ``access_control`` section of ``teleop-status`` over mutual TLS.
+
+    It takes ``{side}/status`` only from ``{side}``'s certificate of pair ``session``
+    (``teleop-SESSION-SIDE``) and their liveliness tokens; with ``relay`` (client mode) from
+    the router's certificate, which enforces the same itself (:func:`router_access_control`).
+    """
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    stations = station_cns or {side: pair_common_name(session, side) for side in ("local", "remote")}
+    names = {"router": ROUTER_COMMON_NAME} if relay else stations
+    for who, cn in names.items():
+        sides = ("local", "remote") if who == "router" else (who,)
+        statuses = [status_key(session, side) for side in sides]
+        tokens = [liveliness_key(session, side) for side in sides]
+        mine = [
+            _rule(f"{who}-status-in", "ingress", ["put"], statuses),
+            _rule(f"{who}-token-in", "ingress", ["liveliness_token"], tokens),
+            _rule(f"{who}-interest-out", "egress", ["declare_subscriber"], statuses),
+            _rule(f"{who}-watch-out", "egress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
+        ]
+        rules += mine
+        subjects.append({"id": who, "cert_common_names": [cn]})
+        policies.append({"id": f"{who}-policy", "rules": [r["id"] for r in mine], "subjects": [who]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

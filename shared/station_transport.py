@@ -11,7 +11,11 @@ message tagged and checked under the pair's :class:`~shared.wire.Authenticator`:
 * on the clock key, outside the delay emulation (:class:`SessionLink`): the session handshake
   (HELLO, :class:`shared.handshake.Handshake`: who the peer is, and whether it runs what we
   run) and the NTP-style clock exchange tied to its questions (:class:`~shared.handshake.ClockExchange`);
-* liveliness: this station's token, and whether the peer's token vanished.
+* liveliness: this station's token, and whether the peer's token vanished;
+* this station's status record (:meth:`StationTransport.publish_status`, once a second) and,
+  on a local station driven from outside, the operator's set-points (a raw stamped inbox,
+  :class:`RawInbox`, :meth:`~StationTransport.drain_operator`; that key is the operator
+  certificate's under the access rules) and the feedback sent back to the operator.
 
 Threads and who owns what:
 
@@ -25,6 +29,11 @@ Threads and who owns what:
   own the clock publisher and subscriber; the handshake, the clock exchange and the offset
   estimator are used under one lock; the handshake publishes what it established as one
   immutable :class:`~shared.handshake.SessionView`, which the receiver thread reads;
+* the **operator receiver thread** (``rx:.../operator/setpoint``, only with
+  ``operator=True``) owns that subscriber, as the receiver thread owns the state's; the tick
+  thread drains it (:meth:`~StationTransport.drain_operator`);
+* the **supervisor** (the asyncio main loop) owns the status and feedback publishers
+  (:meth:`~StationTransport.publish_status`, :meth:`~StationTransport.publish_feedback`);
 * :meth:`~StationTransport.open` and :meth:`~StationTransport.close` belong to the thread
   that runs the daemon's lifecycle (the asyncio main loop), before the tick starts and after
   it has ended.
@@ -48,7 +57,9 @@ from shared.transport import (
     TransportLike,
     clock_key,
     liveliness_key,
+    operator_key,
     state_key,
+    status_key,
 )
 from shared.wire import (
     PING,
@@ -144,6 +155,8 @@ class StampedInbox:
         self.stale_epoch = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.budget = RxBudget(budget_hz)
+        self.closing = False  # set by close(): an end of the subscription after it is not a loss
+        self.lost = False  # the subscription ended while nobody was closing it
         self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
@@ -155,6 +168,7 @@ class StampedInbox:
             try:
                 payload = recv()
             except TransportClosedError:
+                self.lost = not self.closing
                 return
             t = clock()
             self.received += 1
@@ -185,6 +199,11 @@ class StampedInbox:
                 self.overflow += 1
             queue.append((t, msg))
 
+    @property
+    def native_id(self) -> int | None:
+        """The receiver thread's kernel thread id (for its scheduling policy)."""
+        return self._thread.native_id
+
     def drain(self) -> list[tuple[float, StateMsg]]:
         """Everything let through since the last drain, oldest first (tick thread)."""
         queue = self._queue
@@ -194,6 +213,52 @@ class StampedInbox:
         return out
 
     def close(self) -> None:
+        self.closing = True
+        self._sub.close()
+        self._thread.join(timeout=1.0)
+
+
+class RawInbox:
+    """A receiver thread handing ``(t_arrival, bytes)`` as received to a bounded deque (the
+    operator's set-points, not wire messages: their key is the operator certificate's)."""
+
+    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int) -> None:
+        self._queue: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=capacity)
+        self._sub = subscriber
+        self._clock = clock
+        self.received = 0
+        self.overflow = 0
+        self.closing = False
+        self.lost = False
+        self.budget = RxBudget(STATE_BUDGET_HZ)
+        self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        recv, clock, queue, spend = self._sub.recv, self._clock, self._queue, self.budget.spend
+        cap = queue.maxlen or 0
+        while True:
+            try:
+                payload = recv()
+            except TransportClosedError:
+                self.lost = not self.closing
+                return
+            t = clock()
+            spend()
+            if len(queue) >= cap:
+                self.overflow += 1
+            queue.append((t, payload))
+            self.received += 1
+
+    def drain(self) -> list[tuple[float, bytes]]:
+        queue = self._queue
+        out = []
+        while queue:
+            out.append(queue.popleft())
+        return out
+
+    def close(self) -> None:
+        self.closing = True
         self._sub.close()
         self._thread.join(timeout=1.0)
 
@@ -222,6 +287,7 @@ class SessionLink:
         self.received = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.budget = RxBudget(CLOCK_BUDGET_HZ)
+        self.lost = False  # the exchange's subscription ended while nobody was closing it
         self._pub = publisher
         self._sub = subscriber
         self._stop = threading.Event()
@@ -256,6 +322,7 @@ class SessionLink:
             try:
                 payload = recv()
             except TransportClosedError:
+                self.lost = not self._stop.is_set()
                 return
             t_arrival = self.clock()
             self.received += 1
@@ -350,11 +417,13 @@ class StationTransport:
         inbox_capacity: bounded receive queue (messages).
         auth: the pair's authenticator (every message out is tagged, every one in checked).
         agreement: what this station runs (the handshake refuses a peer that differs).
+        operator: also subscribe to the external operator's set-points (a local station
+            with ``--operator zenoh``) and declare the feedback publisher.
     """
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
-                 agreement: Agreement) -> None:  # fmt: skip
+                 agreement: Agreement, operator: bool = False) -> None:  # fmt: skip
         if side not in SIDE_CODES:
             raise ConfigError("side", f"must be local or remote, got {side!r}")
         self.transport = transport
@@ -373,6 +442,10 @@ class StationTransport:
         self._token: Any = None
         self._watch: Any = None
         self._peer_seen = False
+        self.operator = operator
+        self._status_pub: Publisher | None = None
+        self._operator_inbox: RawInbox | None = None
+        self._feedback_pub: Publisher | None = None
 
     def open(self) -> StationTransport:
         """Open the transport and declare everything; raises :class:`StartupError`."""
@@ -393,6 +466,10 @@ class StationTransport:
                                        peer_code=SIDE_CODES[self.peer], session=self._clock_sync.session)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
+            self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
+            if self.operator:
+                self._operator_inbox = RawInbox(t.subscriber(operator_key(name, "setpoint"), 256), self.clock, 64)
+                self._feedback_pub = t.publisher(operator_key(name, "feedback"), priority="interactive_low")
         except Exception as exc:
             self.close()
             raise StartupError(f"cannot declare the station's keys: {exc}") from exc
@@ -419,7 +496,32 @@ class StationTransport:
         self._peer_seen = self._peer_seen or alive
         return alive or not self._peer_seen
 
+    def drain_operator(self) -> list[tuple[float, bytes]]:
+        """The operator's set-point payloads since the last call, with arrival times (s)."""
+        return [] if self._operator_inbox is None else self._operator_inbox.drain()
+
+    # supervisor ---------------------------------------------------------------------------------
+    def publish_status(self, payload: bytes) -> None:
+        """Publish this station's status record (never blocks; dropped under congestion)."""
+        if self._status_pub is not None:
+            self._status_pub.put(payload)
+
+    def publish_feedback(self, payload: bytes) -> None:
+        """Send the operator its feedback (felt torque, mode); no-op without ``operator``."""
+        if self._feedback_pub is not None:
+            self._feedback_pub.put(payload)
+
+    def receiver_thread_ids(self) -> list[int]:
+        """Kernel thread ids of the state receiver thread (for its scheduling policy)."""
+        tid = None if self._inbox is None else self._inbox.native_id
+        return [] if tid is None else [tid]
+
     # any thread -------------------------------------------------------------------------------
+    @property
+    def lost(self) -> bool:
+        """The transport ended under the station (a receive thread's subscription closed)."""
+        return bool((self._inbox is not None and self._inbox.lost) or (self._clock_sync is not None and self._clock_sync.lost))
+
     def clock_estimate(self) -> tuple[float, float] | None:
         """(peer clock minus own clock, uncertainty) in seconds, or None before any exchange."""
         return None if self._clock_sync is None else self._clock_sync.estimate()
@@ -435,8 +537,11 @@ class StationTransport:
             "rejected_by_reason": {k: v for k, v in inbox.rejected.items() if v} if inbox else {},
             "clock_samples": cs.samples if cs else 0,
             "clock_received": cs.received if cs else 0,
+            "clock_rejected": sum(cs.rejected.values()) if cs else 0,
             "clock_rejected_by_reason": {k: v for k, v in cs.rejected.items() if v} if cs else {},
             "throttled_s": (inbox.budget.throttled_s if inbox else 0.0) + (cs.budget.throttled_s if cs else 0.0),
+            "operator_received": self._operator_inbox.received if self._operator_inbox else 0,
+            "operator_overflow": self._operator_inbox.overflow if self._operator_inbox else 0,
         }
 
     def session_status(self) -> dict[str, Any]:
@@ -446,10 +551,11 @@ class StationTransport:
     # lifecycle --------------------------------------------------------------------------------
     def close(self) -> None:
         """Undeclare everything and close the transport (idempotent, after the tick ended)."""
-        for part in (self._clock_sync, self._inbox):
+        for part in (self._clock_sync, self._inbox, self._operator_inbox):
             if part is not None:
                 part.close()
-        self._clock_sync = self._inbox = None
+        self._clock_sync = self._inbox = self._operator_inbox = None
+        self._status_pub = self._feedback_pub = None
         if self._token is not None:
             self._token.undeclare()
             self._token = None

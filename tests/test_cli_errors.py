@@ -39,6 +39,8 @@ def one_line_error(proc: subprocess.CompletedProcess[str], code: int, *needles: 
         (["--out", "/proc/x"], ["--out /proc/x", "cannot write"]),
         (["--scenario", "nope"], ["scenario 'nope' not found"]),
         (["--viewer", "bogus"], ["--viewer 'bogus'"]),
+        (["--rt-priority", "0"], ["--rt-priority must be 1-99"]),
+        (["--cpu", "99"], ["--cpu 99", "not available here"]),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("--") else None,
 )
@@ -141,6 +143,11 @@ def test_a_port_in_use_is_named_with_the_fix(tmp_path: Path) -> None:
         (["tools.demo", "--out", "/proc/x", "--duration", "1"], ["teleop-demo", "--out /proc/x"]),
         (["tools.demo", "--scenario", "nope", "--duration", "1"], ["teleop-demo", "not found"]),
         (["tools.demo", "--viewer", "bogus", "--duration", "1"], ["teleop-demo", "--viewer 'bogus'"]),
+        (["tools.demo", "--cpu", "0:99", "--duration", "1"], ["teleop-demo", "--cpu 0:99", "not available here"]),
+        (["tools.soak", "--duration", "1", "--rt-priority", "100"], ["teleop-soak", "--rt-priority must be 1-99"]),
+        (["tools.status", "--every", "0"], ["teleop-status", "--every must be > 0"]),
+        (["tools.teleop_operator", "--replay", "/nonexistent.csv"], ["teleop-operator", "--replay /nonexistent.csv"]),
+        (["tools.teleop_operator", "--keyboard", "--rate", "0"], ["teleop-operator", "--rate must be > 0"]),
         (["tools.soak", "--duration", "-1"], ["teleop-soak", "--duration must be > 0"]),
         (["tools.soak", "--duration", "1", "--out", "/proc/x"], ["teleop-soak", "--out /proc/x"]),
         (["tools.plot", "out/nothere"], ["teleop-plot", "out/nothere", "no such trace"]),
@@ -171,18 +178,21 @@ def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path) -> None:
 
 def test_prepare_run_dir_clears_only_what_a_run_made(tmp_path: Path) -> None:
     run_dir = prepare_run_dir(tmp_path / "run")
-    (run_dir / "local.npz").write_bytes(b"old")
+    for name in ("local.npz", "recording.rrd", "remote.001.rrd", "joints.png", "summary.json"):
+        (run_dir / name).write_bytes(b"old")
     (run_dir / "local.chunks").mkdir()
     (run_dir / "local.chunks" / "000000.npz").write_bytes(b"old")
+    (run_dir / "notes.txt").write_text("mine")
     again = prepare_run_dir(run_dir)
-    assert sorted(p.name for p in again.iterdir()) == [RUN_MARKER]
+    assert sorted(p.name for p in again.iterdir()) == sorted([RUN_MARKER, "notes.txt"])  # only a run's files go
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "keep.txt").write_text("x")
+    (foreign / "local.npz").write_text("x")
     with pytest.raises(UsageError, match="not empty"):
         prepare_run_dir(foreign)
-    assert prepare_run_dir(foreign, force=True) == foreign and not (foreign / "keep.txt").exists()
-    repo = tmp_path / "repo"
-    (repo / ".git").mkdir(parents=True)
-    with pytest.raises(UsageError, match="git"):
-        prepare_run_dir(repo, force=True)
+    assert prepare_run_dir(foreign, force=True) == foreign
+    assert (foreign / "keep.txt").exists() and not (foreign / "local.npz").exists()
+    for unsafe in (Path.home(), Path("/"), Path.cwd()):
+        with pytest.raises(UsageError, match="refusing"):
+            prepare_run_dir(unsafe, force=True)

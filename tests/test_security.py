@@ -104,7 +104,10 @@ def test_teleop_certs_makes_a_ca_and_two_certificates_and_a_key_per_pair(tmp_pat
 def test_access_control_rules_bind_the_pair_certificate_to_its_pair_s_keys() -> None:
     acl = station_access_control("remote", "lab")
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert acl["subjects"] == [{"id": "paired-station", "cert_common_names": ["teleop-lab-local"]}]
+    assert acl["subjects"][0] == {"id": "paired-station", "cert_common_names": ["teleop-lab-local"]}
+    assert acl["subjects"][1:] == [{"id": "status-monitor", "cert_common_names": ["teleop-status"]}]  # reads own status only
+    local_acl = station_access_control("local", "lab")  # the pair's operator, not any operator
+    assert local_acl["subjects"][2] == {"id": "operator", "cert_common_names": ["teleop-lab-operator"]}
     by_id = {r["id"]: r for r in acl["rules"]}
     # the peer may put (and declare its token) only under its own side of this pair...
     assert by_id["peer-publishes-in"]["key_exprs"] == ["teleop/lab/local/**"]
@@ -118,13 +121,16 @@ def test_access_control_rules_bind_the_pair_certificate_to_its_pair_s_keys() -> 
     for key in (state_key("lab", "local"), clock_key("lab", "local"), liveliness_key("lab", "local"), "teleop/lab/local/status"):
         assert key.startswith(by_id["peer-publishes-in"]["key_exprs"][0][:-2])
     keys = {k for r in acl["rules"] for k in r["key_exprs"]}
-    assert keys == {"teleop/lab/local/**", "teleop/lab/remote/**"}  # nothing of another pair
-    assert acl["policies"][0]["rules"] == list(by_id)
+    assert keys == {"teleop/lab/local/**", "teleop/lab/remote/**", "teleop/lab/remote/status", "teleop/lab/remote/alive"}
+    assert acl["policies"][0]["rules"] == list(by_id)[:4]  # the pair; the status monitor's (exact keys) follow
+    monitor = {r["id"]: r for r in acl["rules"] if r["id"] in acl["policies"][1]["rules"]}
+    assert {k for r in monitor.values() for k in r["key_exprs"]} == {"teleop/lab/remote/status", "teleop/lab/remote/alive"}
     assert station_access_control("local", "lab", "bob")["subjects"][0]["cert_common_names"] == ["bob"]
     assert pair_common_name("lab", "local") == "teleop-lab-local"
     router = router_access_control(["lab1", "lab2"])
     assert {s_["cert_common_names"][0] for s_ in router["subjects"]} == {
-        "teleop-lab1-local", "teleop-lab1-remote", "teleop-lab2-local", "teleop-lab2-remote"}  # fmt: skip
+        "teleop-lab1-local", "teleop-lab1-remote", "teleop-lab1-operator", "teleop-lab2-local", "teleop-lab2-remote",
+        "teleop-lab2-operator", "teleop-status"}  # fmt: skip
     # zenoh 1.10 accepts the section
     cfg = TransportConfig(listen=("tls/127.0.0.1:7447",), root_ca="/c/ca.pem", cert="/c/r.pem", key="/c/r.key",
                           enable_mtls=True, access_control=acl)  # fmt: skip

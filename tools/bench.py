@@ -14,9 +14,12 @@ run's median and p99; the spread of the runs' p99 is shown beside it):
   including process start), telemetry overhead (:mod:`tools.bench_telemetry`, when present),
   Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`tools.bench_transport`,
   all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
-  process (daemon lateness and missed ticks relative to the probe, transport latency).
+  process (daemon lateness and missed ticks relative to the probe, transport latency);
+* real-time scheduling: the same demo at normal priority and with ``--realtime`` (SCHED_FIFO
+  ticks on different CPUs, memory locked), alternating, each beside its own idle probe, in
+  the same run (``--only realtime`` runs this stage alone and prints its rows).
 
-The vCPUs of this kind of VM stall now and then (FIELD_NOTES.md), so timing tails are only
+The vCPUs of this kind of VM stall now and then (docs/FACTS.md), so timing tails are only
 meaningful beside the idle probe figures printed with them. The ``## Soak`` section of the
 output file is kept as it is (it is written from a soak report with ``--soak-report``).
 """
@@ -40,7 +43,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tools.demo import fmt_number
+from tools.tables import fmt_number, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
@@ -246,6 +249,20 @@ def bench_sim(runs: int) -> dict[str, Any]:
     }
 
 
+def bench_control_quality() -> dict[str, Any]:
+    """Chatter and settled coordination of each paper law (teleop-sim, 10 s of free motion, in-process)."""
+    from shared.metrics import quality
+    from shared.scenario import load_scenario
+    from tools.sim import simulate
+
+    out = {}
+    for name in ("paper-law1", "paper-law2", "paper-pdd"):
+        sc = load_scenario(name)
+        q = quality(simulate(sc, duration=10.0)[0], sc)
+        out[name] = {"chatter_max_Nm": (q["chatter"] or {}).get("max_Nm"), "settled_max_abs_e_rad": q["settled_max_abs_e_rad"]}
+    return out
+
+
 def bench_telemetry(seconds: float) -> dict[str, Any]:
     if not (ROOT / "tools" / "bench_telemetry.py").exists():
         return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
@@ -295,13 +312,13 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
     return summary
 
 
-def bench_demo(duration: float, port: int) -> dict[str, Any]:
+def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> dict[str, Any]:
     """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
     from tools.demo import build_parser, run_demo
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
-                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}"])  # fmt: skip
+                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
         # tools.demo.start_pair agrees a start 2.5 s from its call: probe exactly that window
         start_at = time.perf_counter() + 2.5
         probe = subprocess.Popen([sys.executable, "-m", "tools.soak", "--probe-worker", str(duration),
@@ -325,6 +342,7 @@ def bench_demo(duration: float, port: int) -> dict[str, Any]:
             "ticks": s.get("ticks"),
             "transport_latency_us": s.get("transport_latency_us"),
             "step_cost_us": s.get("step_cost_us"),
+            "holds": (s.get("coupling") or {}).get("holds"),
         }
     ok = [v for v in out["stations"].values() if "error" not in v]
     p99 = (probe_summary.get("lateness_us") or {}).get("p99")
@@ -334,6 +352,72 @@ def bench_demo(duration: float, port: int) -> dict[str, Any]:
     out["missed_ticks"] = max((v["missed_ticks"] or 0 for v in ok), default=None)
     out["probe_missed_ticks"] = probe_summary.get("missed_ticks")
     return out
+
+
+def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
+    """The demo at normal priority and with ``--realtime``, alternating (``rounds`` of each),
+    each beside an idle probe process over its own window: per mode, the median over the
+    runs of the worse station's lateness p99 and missed ticks, and of the probe's."""
+    from shared.realtime import DEFAULT_PRIORITY
+
+    modes = {"normal": (), "realtime": ("--realtime",)}
+    runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
+    for r in range(rounds):
+        order = list(modes) if r % 2 == 0 else list(modes)[::-1]
+        for i, mode in enumerate(order):
+            runs[mode].append(bench_demo(duration, port + 2 * (2 * r + i), modes[mode]))
+    out: dict[str, Any] = {"duration_s": duration, "rounds": rounds, "priority": DEFAULT_PRIORITY, "modes": {}}
+    for mode, results in runs.items():
+        ok = [x for x in results if not x.get("exit_code") and x.get("lateness_p99_us") is not None]
+
+        def med(values: list[float | None]) -> float | None:
+            vals = [v for v in values if v is not None]
+            return statistics.median(vals) if vals else None
+
+        ticks = med([max(st.get("ticks") or 0 for st in x["stations"].values()) for x in ok])
+        ticks = None if ticks is None else int(ticks)
+        out["modes"][mode] = {
+            "runs": len(results), "ok": len(ok),
+            "lateness_p99_us": med([x["lateness_p99_us"] for x in ok]),
+            "lateness_p99_each_us": [round(x["lateness_p99_us"]) for x in ok],
+            "missed_ticks": med([x["missed_ticks"] for x in ok]),
+            "missed_each": [x["missed_ticks"] for x in ok],
+            "probe_lateness_p99_us": med([((x.get("probe") or {}).get("lateness_us") or {}).get("p99") for x in ok]),
+            "probe_missed_ticks": med([x.get("probe_missed_ticks") for x in ok]),
+            "probe_missed_each": [x.get("probe_missed_ticks") for x in ok],
+            "holds": med([max((st.get("holds") or 0) for st in x["stations"].values()) for x in ok]),
+            "transport_p99_us": med([max(((st.get("transport_latency_us") or {}).get("p99") or 0.0)
+                                         for st in x["stations"].values()) for x in ok]),
+            "ticks": ticks,
+            "errors": [x.get("error") or f"exit {x.get('exit_code')}" for x in results if x not in ok],
+        }  # fmt: skip
+    return out
+
+
+def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
+    """Table rows (benchmark, median, tail, note): normal vs --realtime, beside their probes."""
+    if not rt or "modes" not in rt:
+        return [["real-time scheduling, normal vs --realtime", "-", "-", str(rt.get("error", "not run"))]] if rt else []
+    n, r = rt["modes"].get("normal") or {}, rt["modes"].get("realtime") or {}
+    what = (f"teleop-demo {rt['duration_s']:g} s x {rt['rounds']} each, alternating; worse station, median over runs; "
+            f"realtime = tick SCHED_FIFO {rt['priority']}, ticks on CPUs 0 / 1, memory locked")  # fmt: skip
+    rows = [
+        ["tick lateness p99 (us), normal vs --realtime",
+         f"{fmt_number(n.get('lateness_p99_us'), 0)} vs {fmt_number(r.get('lateness_p99_us'), 0)}",
+         f"probe {fmt_number(n.get('probe_lateness_p99_us'), 0)} vs {fmt_number(r.get('probe_lateness_p99_us'), 0)}",
+         f"{what}; runs {n.get('lateness_p99_each_us')} vs {r.get('lateness_p99_each_us')}"],
+        ["missed ticks, normal vs --realtime", f"{fmt_number(n.get('missed_ticks'))} vs {fmt_number(r.get('missed_ticks'))}",
+         f"probe {fmt_number(n.get('probe_missed_ticks'))} vs {fmt_number(r.get('probe_missed_ticks'))}",
+         f"of ~{fmt_number(n.get('ticks'))} ticks a run; runs {n.get('missed_each')} vs {r.get('missed_each')}, probe "
+         f"{n.get('probe_missed_each')} vs {r.get('probe_missed_each')}"],
+        ["holds / transport p99 (us), normal vs --realtime", f"{fmt_number(n.get('holds'))} vs {fmt_number(r.get('holds'))}",
+         f"{fmt_number(n.get('transport_p99_us'), 0)} vs {fmt_number(r.get('transport_p99_us'), 0)}",
+         "worse station, median over runs"],
+    ]  # fmt: skip
+    for mode in ("normal", "realtime"):
+        for err in (rt["modes"].get(mode) or {}).get("errors") or []:
+            rows.append([f"real-time stage, {mode} run failed", "-", "-", str(err)])
+    return rows
 
 
 # ------------------------------------------------------------------------------------------
@@ -366,82 +450,90 @@ def machine() -> dict[str, Any]:
     }
 
 
-def micro_rows(results: dict[str, Any]) -> list[str]:
-    rows = ["| benchmark | median (us) | p99 (us) | p99 over runs (us) | runs x samples |", "|---|---:|---:|---:|---:|"]
+def micro_table(results: dict[str, Any]) -> str:
+    rows: list[list[str]] = []
     for group in ("laws", "stations", "world", "wire"):
         for name, r in (results.get(group) or {}).items():
             if not isinstance(r, dict) or "median" not in r:
                 continue
             lo, hi = r["p99_range"]
-            rows.append(f"| {name} | {r['median']:.2f} | {r['p99']:.2f} | {lo:.2f}-{hi:.2f} | "
-                        f"{r['runs']} x {r['samples_per_run']} |")
-    return rows
+            rows.append([name, f"{r['median']:.2f}", f"{r['p99']:.2f}", f"{lo:.2f}-{hi:.2f}",
+                         f"{r['runs']} x {r['samples_per_run']}"])
+    return markdown_table(["benchmark", "median (us)", "p99 (us)", "p99 over runs (us)", "runs x samples"], rows)
 
 
-def macro_rows(results: dict[str, Any]) -> list[str]:
-    rows = ["| benchmark | median | tail | note |", "|---|---:|---:|---|"]
+def macro_table(results: dict[str, Any]) -> str:
+    rows: list[list[str]] = []
     sim = results.get("sim") or {}
     if "error" in sim:
-        rows.append(f"| teleop-sim paper-law2, real-time factor | - | - | {sim['error']} |")
+        rows.append(["teleop-sim paper-law2, real-time factor", "-", "-", sim["error"]])
     elif sim:
         verdict = "meets" if sim["rtf_median"] >= sim["goal"] else "below"
-        rows.append(
-            f"| teleop-sim paper-law2 (35 s), real-time factor incl. process start | {sim['rtf_median']:.1f}x | "
-            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']}) | {verdict} the goal of >= {sim['goal']:g}x; "
-            f"stepping alone (in-process) {fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall "
-            f"{', '.join(f'{w:.2f}' for w in sim['wall_s'])} s |"
-        )
+        rows.append([
+            "teleop-sim paper-law2 (35 s), real-time factor incl. process start", f"{sim['rtf_median']:.1f}x",
+            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']})",
+            f"{verdict} the goal of >= {sim['goal']:g}x; stepping alone (in-process) "
+            f"{fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall {', '.join(f'{w:.2f}' for w in sim['wall_s'])} s",
+        ])
+    cq = results.get("control") or {}
+    if "error" in cq:
+        rows.append(["control quality of the paper laws", "-", "-", cq["error"]])
+    for name, r in cq.items() if "error" not in cq else ():
+        rows.append([f"{name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean)",
+                     fmt_number(r["chatter_max_Nm"], 4), f"settled max |e| {r['settled_max_abs_e_rad']:.2g} rad",
+                     "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint"])
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
-        rows.append(f"| telemetry overhead (rerun sink) | - | - | {tel.get('skipped') or tel.get('error')} |")
+        rows.append(["telemetry overhead (rerun sink)", "-", "-", str(tel.get("skipped") or tel.get("error"))])
     elif "step_us" in tel:
         s, la = tel["step_us"], tel["late_us"]
         for mode in (m for m in s if m != "off"):
-            rows.append(
-                f"| telemetry sink `{mode}`: local step + sink.append vs off (us) | {s[mode]['p50']:.1f} vs "
-                f"{s['off']['p50']:.1f} | {s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99) | tick lateness p99 "
-                f"{la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below) |"
-            )
+            rows.append([
+                f"telemetry sink `{mode}`: local step + sink.append vs off (us)",
+                f"{s[mode]['p50']:.1f} vs {s['off']['p50']:.1f}", f"{s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99)",
+                f"tick lateness p99 {la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below)",
+            ])
     elif tel:
-        rows.append("| telemetry overhead (rerun sink) | - | - | see the output below |")
+        rows.append(["telemetry overhead (rerun sink)", "-", "-", "see the output below"])
     tr = results.get("transport") or {}
     if "error" in tr:
-        rows.append(f"| loopback round trip, udp vs zenoh | - | - | {tr['error']} |")
+        rows.append(["loopback round trip, udp vs zenoh", "-", "-", tr["error"]])
     variants = tr.get("variants") or {}
     udp = (variants.get("udp") or {}).get("rtt_us") or {}
     for name, v in variants.items():
         r = v["rtt_us"]
         ratio = (tr.get("ratio_to_udp") or {}).get(name)
         note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
-        rows.append(f"| loopback round trip at 1 kHz, {name} (us) | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} (p99) | "
-                    f"{note}; {v['sent']} sent, {v['lost']} lost |")
+        rows.append([f"loopback round trip at 1 kHz, {name} (us)", fmt_number(r["p50"]), f"{fmt_number(r['p99'])} (p99)",
+                     f"{note}; {v['sent']} sent, {v['lost']} lost"])
     if variants and not udp:
-        rows.append("| loopback round trip, udp | - | - | the UDP variant failed |")
+        rows.append(["loopback round trip, udp", "-", "-", "the UDP variant failed"])
     for err in tr.get("errors") or []:
-        rows.append(f"| transport variant failed | - | - | {err} |")
+        rows.append(["transport variant failed", "-", "-", str(err)])
     demo = results.get("demo") or {}
     if "error" in demo:
-        rows.append(f"| teleop-demo beside an idle probe | - | - | {demo['error']} |")
+        rows.append(["teleop-demo beside an idle probe", "-", "-", demo["error"]])
     elif demo:
         probe = demo.get("probe") or {}
         pl = probe.get("lateness_us") or {}
         ratio = demo.get("lateness_p99_ratio_to_probe")
-        rows.append(
-            f"| teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99 | "
-            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us | ratio {fmt_number(ratio, 2)} | "
-            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us |"
-        )
-        rows.append(f"| teleop-demo: missed ticks, worse station vs probe | {fmt_number(demo.get('missed_ticks'))} | "
-                    f"{fmt_number(demo.get('probe_missed_ticks'))} (probe) | of ~{int(demo['duration_s'] * 1000)} ticks |")
+        rows.append([
+            f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99",
+            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us", f"ratio {fmt_number(ratio, 2)}",
+            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us",
+        ])
+        rows.append(["teleop-demo: missed ticks, worse station vs probe", fmt_number(demo.get("missed_ticks")),
+                     f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)", f"of ~{int(demo['duration_s'] * 1000)} ticks"])
         for side, peer in (("local", "remote"), ("remote", "local")):
             s = (demo.get("stations") or {}).get(side) or {}
             tl = s.get("transport_latency_us") or {}
             if tl:
-                rows.append(f"| teleop-demo: transport latency {peer} -> {side} (us) | {fmt_number(tl.get('p50'), 0)} | "
-                            f"{fmt_number(tl.get('p99'), 0)} (p99) | arrival - release, clock-offset corrected |")
+                rows.append([f"teleop-demo: transport latency {peer} -> {side} (us)", fmt_number(tl.get("p50"), 0),
+                             f"{fmt_number(tl.get('p99'), 0)} (p99)", "arrival - release, clock-offset corrected"])
         if demo.get("exit_code"):
-            rows.append(f"| teleop-demo exit code | {demo['exit_code']} | - | a daemon failed |")
-    return rows
+            rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
+    rows += realtime_rows(results.get("realtime") or {})
+    return markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl")
 
 
 def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None,
@@ -460,18 +552,18 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
         f"- idle probe (5 s sleep-spin at 1 kHz, before the micro benchmarks): lateness p50 {fmt_number(pl.get('p50'))} us, "
         f"p99 {fmt_number(pl.get('p99'))} us, max {fmt_number(pl.get('max'))} us, missed {probe.get('missed_ticks')} ticks",
         "",
-        "The vCPUs of this VM stall now and then (FIELD_NOTES.md): read every tail beside the idle probe. "
+        "The vCPUs of this VM stall now and then (docs/FACTS.md): read every tail beside the idle probe. "
         "Micro figures are per call, timed one call at a time with `perf_counter_ns` "
         f"(timer and call overhead {results.get('overhead_ns', 0):.0f} ns subtracted); median = the median over "
         "runs of each run's median, p99 likewise.",
         "",
         "## Micro",
         "",
-        *micro_rows(results),
+        micro_table(results),
         "",
         "## Macro",
         "",
-        *macro_rows(results),
+        macro_table(results),
         "",
     ]
     tel = results.get("telemetry") or {}
@@ -486,14 +578,11 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
             "zenoh = the project's Transport with the default runtime (as the daemons run it); zenoh-lowlat = with "
             "the merged runtime (ZENOH_RUNTIME).",
             "",
-            "| variant | n | lost | p50 | p99 | p99.9 | max (us) |",
-            "|---|---:|---:|---:|---:|---:|---:|",
+            markdown_table(["variant", "n", "lost", "p50", "p99", "p99.9", "max (us)"],
+                           [[name, v["rtt_us"]["n"], v["lost"], *(fmt_number(v["rtt_us"][k]) for k in ("p50", "p99", "p999", "max"))]
+                            for name, v in tr["variants"].items()]),
+            "",
         ]
-        for name, v in tr["variants"].items():
-            r = v["rtt_us"]
-            lines.append(f"| {name} | {r['n']} | {v['lost']} | {fmt_number(r['p50'])} | {fmt_number(r['p99'])} | {fmt_number(r['p999'])} | "
-                         f"{fmt_number(r['max'])} |")
-        lines.append("")
     lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
               "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
               "`python -m tools.bench --soak-report out/soak-600/report.json`.", ""]
@@ -534,6 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the Soak section from this teleop-soak report.json (default: keep the file's section)")
     p.add_argument("--port", type=int, default=17480, help="first TCP port for the transport and demo runs")
     p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON")
+    p.add_argument("--only", default=None, metavar="STAGE", choices=("realtime",),
+                   help="run only this stage (realtime) and print its rows; --out is then not written")
     return p
 
 
@@ -562,6 +653,13 @@ def main(argv: list[str] | None = None) -> int:
             return {"error": f"{fn.__name__} failed: {exc!r}"}
 
     results: dict[str, Any] = {"machine": machine()}
+    if args.only == "realtime":
+        stage("real-time scheduling (normal vs --realtime)")
+        results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
+        print(markdown_table(["benchmark", "median", "tail", "note"], realtime_rows(results["realtime"]), align="lrrl"))
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2, default=str))
+        return 0
     stage("idle probe")
     results["probe_before"] = idle_probe(2.0 if quick else 5.0)
     _quiet_gc()
@@ -578,12 +676,16 @@ def main(argv: list[str] | None = None) -> int:
     gc.unfreeze()
     stage("teleop-sim")
     results["sim"] = guarded(bench_sim, 2 if quick else 3)
+    stage("control quality")
+    results["control"] = guarded(bench_control_quality)
     stage("telemetry")
     results["telemetry"] = guarded(bench_telemetry, 2.0 if quick else 3.0)
     stage("transport")
     results["transport"] = guarded(bench_transport, 2.0 if quick else 4.0, args.port)
     stage("demo")
     results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
+    stage("real-time scheduling (normal vs --realtime)")
+    results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
     elapsed = time.perf_counter() - t_start
     text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak, long_section=existing_section(out_path, LONG_HEADING))
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -591,7 +693,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, default=str))
     print(text)
-    print(f"wrote {out_path} ({elapsed:.0f} s)", file=sys.stderr)
+    print(f"wrote {out_path}" + (f" and {args.json}" if args.json else "") + f" ({elapsed:.0f} s)", file=sys.stderr)
     return 0
 
 

@@ -1,4 +1,4 @@
-"""``teleop-certs DIR [PAIR ...]``: a development CA, two TLS certificates and a key per pair.
+"""``teleop-certs DIR [PAIR ...]``: a development CA, the pair's certificates and a key per pair.
 
 Certificates name a pair, not a role: pair ``lab1`` is the two stations run with
 ``--session lab1``. Writes, in DIR::
@@ -6,7 +6,9 @@ Certificates name a pair, not a role: pair ``lab1`` is the two stations run with
     ca.pem, ca.key                     the CA (self-signed, ECDSA P-256)
     teleop-PAIR-local.pem/.key         certificate (CN teleop-PAIR-local) and its key
     teleop-PAIR-remote.pem/.key        certificate (CN teleop-PAIR-remote) and its key
+    teleop-PAIR-operator.pem/.key      for ``teleop-operator --session PAIR`` (drives that pair's local)
     teleop-PAIR.pairkey                the pair's message key (mode 0600, shared.keys)
+    teleop-status.pem/.key             for ``teleop-status`` (reads every station's status)
     NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
                                        wrong-name peer)
     teleop-router.pem/.key, router.json  with ``--router``: a router's certificate and its
@@ -42,6 +44,7 @@ from pathlib import Path
 from shared.cli import run_command, wants_debug, writable_dir
 
 DEFAULT_PAIR = "default"
+CLIENT_NAMES = ("teleop-status",)
 DEFAULT_SANS = ("localhost", "127.0.0.1", "::1")
 
 
@@ -216,8 +219,8 @@ def make_dev_pki(
             ca = (d / "ca.pem", ca[1])
     out = {"ca": ca}
     all_sans = [*DEFAULT_SANS, *sans]
-    names = [pair_common_name(pair, side) for pair in pairs for side in ("local", "remote")]
-    for name in (*names, *extra):
+    names = [pair_common_name(pair, side) for pair in pairs for side in ("local", "remote", "operator")]
+    for name in dict.fromkeys((*names, *CLIENT_NAMES, *extra)):
         out[name] = make_cert(d, name, ca_dir=ca_dir, sans=all_sans)
     for pair in pairs:
         key = write_key_file(d / pair_key_name(pair), force=True)

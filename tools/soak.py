@@ -2,8 +2,9 @@
 
 Usage::
 
-    teleop-soak --duration S --profile NAME [--hosts one|two] [--out DIR] [--thresholds FILE]
+    teleop-soak --duration S [--profile NAME] [--hosts one|two] [--out DIR] [--thresholds FILE]
                 [--port P] [--session NAME] [--trace-decimation N]
+    teleop-soak --report-from DIR [--thresholds FILE]
 
 What it does:
 
@@ -14,7 +15,9 @@ What it does:
 2. Runs an idle sleep-spin probe (:class:`shared.pacing.ProbeThread`) in a process of its own
    (so it shares no GIL with anything) over exactly the daemons' ticking window, and samples
    the RSS and CPU of the two daemons and the probe every second (psutil).
-3. Shows a progress line while stdout is a terminal.
+3. Shows a progress line while stdout is a terminal, and otherwise logs one every
+   ``--progress-every`` seconds (both stations' mode, rate, lateness and |e| from the status
+   lines in their logs, and the RSS and CPU of the daemons and the probe).
 4. Writes into DIR: ``report.json`` (every figure below), ``report.md``, ``resources.csv``
    (the per-second samples), ``probe.json``/``probe.npz`` and the plots ``latency.png``
    (tick lateness and transport latency), ``loss.png`` (peer-sample staleness and emulated
@@ -52,18 +55,23 @@ from typing import Any
 
 import numpy as np
 
-from shared.cli import UsageError, check_number, prepare_run_dir, run_command, wants_debug
+from shared.cli import check_number, prepare_run_dir, run_command, wants_debug
 from shared.config import ConfigError, check_keys, get_float, get_table
 from shared.scenario import SCENARIO_DIR, load_scenario
 from tools.demo import (
     PairWatch,
+    add_live_args,
+    check_live_args,
     collect_summary,
     format_table,
     placement_for,
+    progress_line,
     resolve_network,
     start_pair,
+    station_progress,
     stop_process,
 )
+from tools.tables import file_listing, markdown_table, text_table
 
 DEFAULT_SOAK_PORT = 7650
 
@@ -230,6 +238,9 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
     quiet = None if probe_p99 is None else probe_p99 <= th.quiet_probe_p99_us
 
     # daemons running at all
+    failed = (report.get("meta") or {}).get("failed")
+    if failed:
+        _check(checks, f"daemon.{failed['daemon']}", "fail", None, None, failed["reason"])
     for side, code in (report.get("exit_codes") or {}).items():
         if code != 0:
             _check(checks, f"daemon.{side}", "fail", code, 0, f"{side} daemon exited with code {code} (see {side}.log)")
@@ -473,6 +484,7 @@ def build_report(
             },
             "cpu_percent": s.get("cpu_percent"),
             "clock_offset_us": s.get("clock_offset_us"),
+            "realtime": s.get("realtime"),
         }
         rate = float((s.get("settings") or {}).get("rate_hz") or 1000.0)  # nominal tick rate
         ticked_s = (ticks + (s.get("missed_ticks") or 0)) / rate  # deadlines passed
@@ -885,18 +897,16 @@ def figures_table(report: Mapping[str, Any]) -> str:
                 f"{c['rms']:.4f} / {c['max']:.4f}, {_f((c.get('coupled_fraction') or 0) * 100, 1)}%, "
                 f"{c.get('holds')} hold(s)") if s is st.get(side) else "",
                 "", ""))  # fmt: skip
-    lines = ["| figure | local | remote | combined (worse) | idle probe |", "|---|---|---|---|---|"]
-    for label, fn, combined, pr in rows:
-        lines.append(f"| {label} | {cell('local', fn)} | {cell('remote', fn)} | {combined} | {pr} |")
-    return "\n".join(lines)
+    return markdown_table(["figure", "local", "remote", "combined (worse)", "idle probe"],
+                          [[label, cell("local", fn), cell("remote", fn), combined, pr] for label, fn, combined, pr in rows],
+                          align="lrrrr")  # fmt: skip
 
 
 def checks_table(report: Mapping[str, Any]) -> str:
-    lines = ["| check | result | note |", "|---|---|---|"]
-    for c in report.get("checks", []):
-        mark = {"pass": "pass", "fail": "**FAIL**", "skipped": "not judged"}[c["status"]]
-        lines.append(f"| {c['name']} | {mark} | {c['note']} |")
-    return "\n".join(lines)
+    """The checks as a markdown table (cells escaped: notes such as ``max |e| ...`` stay one cell)."""
+    marks = {"pass": "pass", "fail": "**FAIL**", "skipped": "not judged"}
+    return markdown_table(["check", "result", "note"],
+                          [[c["name"], marks[c["status"]], c["note"]] for c in report.get("checks", [])], align="lll")
 
 
 def report_markdown(report: Mapping[str, Any]) -> str:
@@ -988,16 +998,31 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
 
 
 class Progress:
-    """A one-line progress display on a terminal (nothing otherwise)."""
+    """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
+    every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
 
-    def __init__(self, total: float, label: str, enabled: bool) -> None:
+    def __init__(self, total: float, label: str, enabled: bool, *, log_every: float = 0.0, out: Path | None = None) -> None:
         self.total = total
         self.label = label
         self.enabled = enabled
+        self.log_every = log_every
+        self.out = out
+        self._next_log = log_every
         self._shown = False
+
+    def log_line(self, elapsed: float, sample: Mapping[str, float]) -> str:
+        """``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
+        stations = station_progress(self.out) if self.out is not None else {}
+        line = progress_line("teleop-soak", elapsed, self.total, stations)
+        rss = [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in ("local", "remote", "probe")
+               if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]  # fmt: skip
+        return line + (" | " + ", ".join(rss) if rss else "")
 
     def update(self, elapsed: float, sample: Mapping[str, float]) -> None:
         if not self.enabled:
+            if self.log_every > 0 and elapsed >= self._next_log:
+                self._next_log += self.log_every * max(1, math.floor((elapsed - self._next_log) / self.log_every) + 1)
+                print(self.log_line(elapsed, sample), flush=True)
             return
         frac = min(1.0, max(0.0, elapsed / self.total)) if self.total > 0 else 1.0
         width = 28
@@ -1069,6 +1094,8 @@ def run_soak(args: argparse.Namespace) -> int:
     demo_args = argparse.Namespace(
         scenario=str(path), duration=args.duration, out=args.out, session=args.session, viewer="none",
         port=args.port, hosts=args.hosts, router=False,
+        realtime=args.realtime, rt_priority=args.rt_priority, cpu=args.cpu, lock_memory=args.lock_memory,
+        status_every=args.status_every,
     )
     resolve_network(demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak")
     args.session, args.port = demo_args.session, demo_args.port
@@ -1102,7 +1129,8 @@ def run_soak(args: argparse.Namespace) -> int:
                     procs[name].cpu_percent(interval=None)
                 except psutil.NoSuchProcess:
                     pass
-            progress = Progress(args.duration, f"soak {profile}", sys.stdout.isatty())
+            progress = Progress(args.duration, f"soak {profile}", sys.stdout.isatty(),
+                                log_every=args.progress_every, out=out)  # fmt: skip
             deadline = start_at + args.duration + GRACE_S
             next_sample = time.perf_counter() + 1.0
             watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
@@ -1149,7 +1177,8 @@ def run_soak(args: argparse.Namespace) -> int:
            "commit": git_commit(), "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
     (out / "run.json").write_text(json.dumps(run, indent=2))
     report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"])
+                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"],
+                      failed=run["failed"])  # fmt: skip
     return finish(args, out, report, interrupted)
 
 
@@ -1175,23 +1204,27 @@ def report_from(directory: Path, thresholds: str | None) -> int:
                          for row in csv.DictReader(fh)]
     report = assemble(args, th, conf, directory, run["exit_codes"], resources, decimation=run["decimation"],
                       interrupted=run["interrupted"], started=run["started"], wall_s=run["wall_s"],
-                      commit=run.get("commit"), loadavg_end=run.get("loadavg_end"))
-    return finish(args, directory, report, run["interrupted"])
+                      commit=run.get("commit"), loadavg_end=run.get("loadavg_end"), failed=run.get("failed"))
+    return finish(args, directory, report, run["interrupted"], rebuilt=True)
 
 
-def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool) -> int:
-    """Print the summary table and the verdict; the exit status."""
+def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool, *, rebuilt: bool = False) -> int:
+    """Print the summary table, the verdict and the files written (``rebuilt``: only the report's); the exit status."""
     profile = args.profile
     print(format_table(collect_summary(out)))
     probe = report.get("probe") or {}
     pl = probe.get("lateness_us") or {}
     print(f"idle probe: lateness p50 / p99 / max {_f(pl.get('p50'))} / {_f(pl.get('p99'))} / {_f(pl.get('max'))} us, "
           f"missed {probe.get('missed_ticks')}")
-    for c in report["checks"]:
-        print(f"  [{c['status']:>7}] {c['name']}: {c['note']}")
+    print(text_table(["check", "result", "note"], [[c["name"], c["status"], c["note"]] for c in report["checks"]],
+                     align="lll", indent="  "))
     verdict = "PASSED" if report["passed"] else f"FAILED ({len(report['failures'])} check(s))"
-    print(f"teleop-soak: {profile} for {args.duration:g} s {verdict}; wrote {out}/report.json, report.md, "
-          + ", ".join(report.get("plots", [])))
+    names = ["report.json", "report.md", *report.get("plots", [])]
+    if not rebuilt:  # a run also leaves the probe's, the sampler's and the daemons' files
+        names += ["resources.csv", "run.json", "probe.json", "probe.npz", "probe.log"] + [
+            f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log")]
+    print(f"teleop-soak: {profile} for {args.duration:g} s {verdict}; wrote {file_listing(out, names)}")
+    print(f"teleop-soak: read {out}/report.md first (its Checks table says what held)")
     if interrupted:
         print("teleop-soak: interrupted; the report covers what ran", file=sys.stderr)
         return 130
@@ -1200,8 +1233,10 @@ def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], inter
 
 def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float], out: Path, codes: Mapping[str, int],
              resources: list[dict[str, float]], *, decimation: int, interrupted: bool, started: float,
-             wall_s: float, commit: str | None = None, loadavg_end: list[float] | None = None) -> dict[str, Any]:
-    """Read what the run left in ``out``, build, plot and write the report."""
+             wall_s: float, commit: str | None = None, loadavg_end: list[float] | None = None,
+             failed: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Read what the run left in ``out``, build, plot and write the report (``failed``: the
+    daemon the run's watch saw end early, and why)."""
     from shared.trace import load_trace
 
     summaries: dict[str, Any] = {}
@@ -1234,6 +1269,8 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "interrupted": interrupted,
         "requested_duration_s": getattr(args, "requested_duration", args.duration),
         "scenario": str(profile_path(args.profile)),
+        "failed": dict(failed) if failed else None,
+        "realtime": {k: getattr(args, k, None) for k in ("realtime", "rt_priority", "cpu", "lock_memory")},
     }
     try:
         models = loss_models(profile_path(args.profile))
@@ -1308,48 +1345,73 @@ def soak_section(report: Mapping[str, Any]) -> str:
     ])
 
 
+EXIT_STATUS = ("exit status: 0 every threshold held; 1 one broke (report.md names it); 2 a usage or configuration "
+               "error; 130 interrupted (a partial report is still written)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-soak", description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=None, help="seconds of station time (required)")
-    p.add_argument("--profile", default="jitter-loss",
-                   help="network profile: scenarios/soak-NAME.toml (ideal, paper, jitter-loss, bursty, heavy)")
+    p = argparse.ArgumentParser(
+        prog="teleop-soak", epilog=EXIT_STATUS,
+        description="Both daemons for a long run under a network profile, beside an idle probe; writes "
+                    "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
+    )  # fmt: skip
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)")
+    what.add_argument("--report-from", default=None, metavar="DIR",
+                      help="instead of running, rebuild the report of a finished soak in DIR (its run.json) with "
+                           "the current thresholds")  # fmt: skip
+    p.add_argument("--profile", default="jitter-loss", metavar="NAME",
+                   help=f"network profile: scenarios/soak-NAME.toml ({', '.join(known_profiles())}) or a .toml path "
+                        "(default jitter-loss)")  # fmt: skip
     p.add_argument("--hosts", choices=("one", "two"), default="one",
-                   help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns)")
-    p.add_argument("--out", default="out/soak", help="output directory (default out/soak)")
-    p.add_argument("--thresholds", default=None, help="TOML file overriding scenarios/soak-thresholds.toml")
-    p.add_argument("--port", type=int, default=None,
-                   help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)")
-    p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
+                   help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns) "
+                        "(default one)")  # fmt: skip
+    p.add_argument("--out", default="out/soak", metavar="DIR",
+                   help="output directory, emptied first if an earlier run made it (default out/soak)")
     p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
+    p.add_argument("--thresholds", default=None, metavar="FILE",
+                   help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)")
+    p.add_argument("--port", type=int, default=None, metavar="P",
+                   help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)")
+    p.add_argument("--session", default=None, metavar="NAME", help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
+    p.add_argument("--trace-decimation", type=int, default=None, metavar="N",
+                   help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)")
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    p.add_argument("--trace-decimation", type=int, default=None,
-                   help="keep every n-th tick in the traces (default 1 up to 120 s, else 10)")
-    p.add_argument("--report-from", default=None, metavar="DIR",
-                   help="rebuild the report of a finished soak in DIR (its run.json) with the current thresholds")
-    p.add_argument("--probe-worker", type=float, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--probe-start-at", type=float, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--probe-out", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--progress-every", type=float, default=10.0, metavar="S",
+                   help="when stdout is not a terminal, log a progress line every S seconds (default 10; 0: none)")
+    add_live_args(p, operator=False)
+    return p
+
+
+def probe_parser() -> argparse.ArgumentParser:
+    """The probe child's own command line (``run_soak`` starts it; not for users)."""
+    p = argparse.ArgumentParser(prog="teleop-soak --probe-worker")
+    p.add_argument("--probe-worker", type=float, required=True, metavar="S")
+    p.add_argument("--probe-start-at", type=float, default=None)
+    p.add_argument("--probe-out", required=True)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    raw = list(sys.argv[1:] if argv is None else argv)
+    if "--probe-worker" in raw:
+        probe = probe_parser().parse_args(raw)
+        return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out))
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.probe_worker is not None:
-        return probe_worker(args.probe_worker, args.probe_start_at, Path(args.probe_out))
+    args = parser.parse_args(raw)
     if args.report_from:
         return report_from(Path(args.report_from), args.thresholds)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.argv = raw
 
     def body() -> int:
-        if args.duration is None:
-            raise UsageError("--duration S (> 0) is required")
         check_number(args.duration, "--duration", low=0.0, low_open=True)
         if args.trace_decimation is not None:
             check_number(args.trace_decimation, "--trace-decimation", low=1)
+        check_number(args.progress_every, "--progress-every", low=0.0)
+        check_live_args(args)
         return run_soak(args)
 
-    return run_command("teleop-soak", body, debug=wants_debug(argv))
+    return run_command("teleop-soak", body, debug=wants_debug(raw))
 
 
 if __name__ == "__main__":
