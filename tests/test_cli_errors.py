@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import socket
 import subprocess
 import sys
@@ -71,18 +72,39 @@ def key_files(tmp_path: Path) -> dict[str, Path]:
     [
         ([], ["no pair key", "--key-file FILE", "--insecure"]),
         (["--key-file", "{open}"], ["open.key is open to others (mode 0644)", "chmod 600"]),
-        (["--key-file", "{short}"], ["short.key", "64 hexadecimal digits"]),
-        (["--key-file", "{dir}/missing.key"], ["missing.key not found", "teleop-keys"]),
-        (["--key-file", "{dir}"], ["is not a regular file"]),
-        (["--key-file", "{good}", "--insecure"], ["--key-file and --insecure exclude each other"]),
     ],
-    ids=["no-key", "mode-0644", "short", "missing", "directory", "both"],
+    ids=["no-key", "mode-0644"],
 )
 def test_a_daemon_without_a_usable_key_is_refused_with_one_line(argv: list[str], needles: list[str],
                                                                 key_files: dict[str, Path]) -> None:  # fmt: skip
     args = [a.format(**{k: str(v) for k, v in key_files.items()}) for a in argv]
     line = one_line_error(run("remote_station", *args, timeout=60), 2, *needles)
     assert line.startswith("teleop-remote: ")
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--key-file", "{short}"], "64 hexadecimal digits"),
+        (["--key-file", "{dir}/missing.key"], "missing.key not found (make one with: teleop-keys"),
+        (["--key-file", "{dir}"], "is not a regular file"),
+        (["--key-file", "{good}", "--insecure"], "--key-file and --insecure exclude each other"),
+        (["--tls-dir", "{dir}"], "no pair key"),  # a tls dir without teleop-SESSION.pairkey
+    ],
+    ids=["short", "missing", "directory", "both", "tls-dir-without-key"],
+)
+def test_every_unusable_key_is_named(argv: list[str], needle: str, key_files: dict[str, Path]) -> None:
+    """The same refusals in-process (the command line turns a KeyFileError into one line, exit 2)."""
+    from shared.cli import UsageError
+    from shared.daemon import build_parser
+    from shared.keys import KeyFileError, auth_from_args
+
+    args = build_parser("remote").parse_args([a.format(**{k: str(v) for k, v in key_files.items()}) for a in argv])
+    with pytest.raises(KeyFileError, match=re.escape(needle)) as info:
+        auth_from_args(args, "lab", prog="teleop-remote")
+    assert isinstance(info.value, UsageError)
+    good = build_parser("remote").parse_args(["--key-file", str(key_files["good"])])
+    assert auth_from_args(good, "lab", prog="teleop-remote").secure
 
 
 @pytest.mark.multiprocess

@@ -150,9 +150,18 @@ def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path
     os.chmod(as_nobody, 0o777)
     env = os.environ | {"PYTHONPATH": str(ROOT), "HOME": "/tmp"}
     drop = ["setpriv", "--reuid", "nobody", "--regid", "nogroup", "--clear-groups", "--inh-caps=-all"]
-    procs = [subprocess.Popen(daemon_cmd(as_root, *flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT),
-             subprocess.Popen([*drop, *daemon_cmd(as_nobody, *flags)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, cwd="/tmp", env=env)]  # fmt: skip
+    import pwd
+
+    from shared.keys import write_key_file
+
+    key_root = write_key_file(tmp_path / "pair.key")
+    key_nobody = write_key_file(as_nobody / "pair.key", bytes.fromhex(key_root.read_text().strip()))
+    nobody = pwd.getpwnam("nobody")
+    os.chown(key_nobody, nobody.pw_uid, nobody.pw_gid)  # owner-only, and the owner is the user who runs it
+    procs = [subprocess.Popen(daemon_cmd(as_root, *flags, "--key-file", str(key_root)), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=ROOT),
+             subprocess.Popen([*drop, *daemon_cmd(as_nobody, *flags, "--key-file", str(key_nobody))], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd="/tmp", env=env)]  # fmt: skip
     (out_r, err_r), (out_n, err_n) = (p.communicate(timeout=90) for p in procs)
     assert procs[0].returncode == 0 and err_r == "", err_r
     assert "teleop-local: realtime tick SCHED_FIFO 80 on CPU 0, receiver SCHED_FIFO 79, memory locked" in out_r

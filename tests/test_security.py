@@ -147,6 +147,13 @@ def test_tls_dir_flag_sets_mtls_and_access_control(pki: dict[str, Path]) -> None
     assert cfg.root_ca == str(d / "ca.pem") and cfg.cert == str(d / "teleop-lab-remote.pem") and cfg.enable_mtls
     assert cfg.key == str(d / "teleop-lab-remote.key")
     assert cfg.access_control == station_access_control("remote", "lab")
+    from shared.keys import auth_from_args, read_key_file
+    from shared.wire import Authenticator, encode_state
+
+    a = daemon_parser("remote").parse_args(["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "lab"])
+    auth = auth_from_args(a, "lab", prog="teleop-remote")  # the pair key beside the certificates
+    probe = StateMsg(LOCAL, 1, 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0))
+    assert auth.secure and encode_state(probe, auth) == encode_state(probe, Authenticator(read_key_file(d / "teleop-lab.pairkey"), "lab"))
     with pytest.raises(ConfigError, match="teleop-certs .* nopair"):  # a pair the directory has no certificates for
         parse("remote", ["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "nopair"])
     cfg = parse("local", ["--connect", "tls/host:7447", "--tls-dir", str(d), "--peer-cn", "robot-7"])

@@ -14,9 +14,10 @@ different CPUs), ``--lock-memory`` and ``--operator`` are passed to the daemons
 (:mod:`shared.realtime`); ``--realtime`` turns on the defaults: both tick threads SCHED_FIFO
 80, memory locked, and the two daemons' ticks on different CPUs when there are two.
 
-Every run has a pair key of its own (``DIR/pair.key``, mode 0600, made fresh at the start
-and handed to both daemons by path with ``--key-file``): their messages are authenticated,
-and a daemon of another run, or anyone else on the network, cannot take part.
+Every run has a pair key of its own (``DIR/pair.key``, mode 0600, made fresh at the start,
+handed to both daemons by path with ``--key-file`` and deleted when they have stopped): their
+messages are authenticated, and a daemon of another run, or anyone else on the network,
+cannot take part.
 
 It fails fast and never mixes runs: when one daemon exits early (or with an error) the other
 is stopped at once and the demo exits 1 naming the daemon and its last error line; the
@@ -535,6 +536,7 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
                 proc.send_signal(signal.SIGINT)
             codes = watch.finish(time.perf_counter() + 5)
             watch.failed, watch.reason = watch.failed or "demo", watch.reason or "interrupted"
+    (out / KEY_FILE).unlink(missing_ok=True)  # the run's key is of no use after it: not left behind
     summary = collect_summary(out)
     summary["exit_codes"] = {side: codes[side] for side in SIDES}
     summary["scenario"] = scenario.name
