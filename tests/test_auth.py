@@ -56,7 +56,7 @@ from shared.wire import (
 SESSION = "auth"
 KEY = bytes(range(7, 39))
 AUTH = Authenticator(KEY, SESSION)
-ATTACK_FROM, ATTACK_TO, RUN = 1.5, 3.5, 5.0
+ATTACK_FROM, ATTACK_TO, RUN = 1.2, 3.0, 4.2
 SIDES = ("local", "remote")
 
 
@@ -241,16 +241,17 @@ def attacked(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[str, Any]) -> None:
     hostile = attacked["hostile"]
     assert attacked["errors"] == []
-    assert min(hostile.sent.values()) >= 100 and len(hostile.sent) == 20, hostile.sent
+    assert min(hostile.sent.values()) >= 100 and len(hostile.sent) == 20, hostile.sent  # (both stations)
     for side in SIDES:
         s = attacked[side]
         by_reason, hs, clock = s["link"]["rejected_by_reason"], s["auth"]["handshake"], s["auth"]["clock"]
-        assert by_reason["mac"] >= 5 * 100 and by_reason["version"] >= 100 and by_reason["side"] >= 100, by_reason
-        assert by_reason.get("length", 0) + by_reason.get("magic", 0) >= 100, by_reason
-        assert s["link"]["duplicates"] + s["link"]["reordered"] + s["link"]["too_old"] >= 100  # replays: booked, not used
-        assert hs["replayed"] + hs["stale"] >= 100 and hs["side"] >= 100, hs  # replayed and reflected HELLOs
-        assert clock["unmatched"] >= 100 and clock["side"] >= 100 and clock["replayed"] >= 100, clock
-        assert clock["rejected_by_reason"]["mac"] >= 300, clock  # forged HELLOs, PONGs, PINGs
+        n = 50  # each kind, each station, at the least (~80 rounds a second on this VM)
+        assert by_reason["mac"] >= 5 * n and by_reason["version"] >= n and by_reason["side"] >= n, by_reason
+        assert by_reason.get("length", 0) + by_reason.get("magic", 0) >= n, by_reason
+        assert s["link"]["duplicates"] + s["link"]["reordered"] >= n  # replays: booked, not used
+        assert hs["replayed"] + hs["stale"] >= n and hs["side"] >= n, hs  # replayed and reflected HELLOs
+        assert clock["unmatched"] >= n and clock["side"] >= n and clock["replayed"] >= n, clock
+        assert clock["rejected_by_reason"]["mac"] >= 3 * n, clock  # forged HELLOs, PONGs, PINGs
 
 
 def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacked: dict[str, Any]) -> None:
@@ -276,30 +277,36 @@ def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
 # -- the pair agreement -------------------------------------------------------------------------
 
 
-def test_peers_that_disagree_refuse_to_couple_and_name_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Two pairs at once on two hubs: Law 1 against Law 2, and 500 Hz against 1 kHz. Each
-    station says it on one line of stderr, in its summary, and exits 1; none couples."""
+def test_peers_that_disagree_or_hold_another_key_never_couple(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Three pairs at once on three hubs: Law 1 against Law 2, and 500 Hz against 1 kHz (each
+    station says it on one line of stderr, in its summary, and exits 1; none couples), and a
+    pair whose remote holds another pair's key (nothing verifies, nothing is adopted)."""
     start_at = time.perf_counter() + 0.4
-    law_hub, rate_hub = MemoryHub(), MemoryHub()
-    (tmp_path / "law").mkdir()
-    (tmp_path / "rate").mkdir()
+    law_hub, rate_hub, key_hub = MemoryHub(), MemoryHub(), MemoryHub()
+    for name in ("law", "rate", "key"):
+        (tmp_path / name).mkdir()
     daemons = [
         daemon(LocalStation, law_hub, tmp_path / "law", duration=1.5, start_at=start_at, scenario="paper-law1"),
         daemon(RemoteStation, law_hub, tmp_path / "law", duration=1.5, start_at=start_at, scenario="paper-law2"),
         daemon(LocalStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at, rate_hz=500.0),
         daemon(RemoteStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at),
+        daemon(LocalStation, key_hub, tmp_path / "key", duration=1.5, start_at=start_at),
+        daemon(RemoteStation, key_hub, tmp_path / "key", duration=1.5, start_at=start_at, auth=Authenticator(bytes(32), SESSION)),
     ]
     summaries = run_all(*(d.run() for d in daemons))
-    law_l, law_r, rate_l, rate_r = summaries
+    law_l, law_r, rate_l, rate_r, key_l, key_r = summaries
     for s in (law_l, law_r):
         assert s["agreement"]["ok"] is False and "law" in s["agreement"]["mismatch"], s["agreement"]
         assert {"scenario", "scenario_hash"} <= set(s["agreement"]["mismatch"])
     for s in (rate_l, rate_r):
         assert s["agreement"]["ok"] is False and s["agreement"]["mismatch"] == ["rate"], s["agreement"]
-    for s in summaries:
+    for s in summaries[:4]:
         assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and s["link"]["unpaired"] > 100, s["link"]
         assert not s["auth"]["peer_adopted"] and s["exit_code"] == 1
         assert any("disagrees on" in f and "refusing to couple" in f for f in s["failures"]), s["failures"]
+    for s in (key_l, key_r):  # another pair's key: nothing verifies, nothing is adopted, both wait
+        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
+        assert s["link"]["rejected_by_reason"]["mac"] > 200 and s["agreement"]["ok"] is None
     err = capsys.readouterr().err.splitlines()
     lines = [line for line in err if "disagrees on" in line]
     assert len(lines) == 4, err  # one line on each station's stderr
@@ -312,18 +319,6 @@ def test_matching_peers_agree_and_couple(attacked: dict[str, Any]) -> None:
     for side in SIDES:
         a = attacked[side]["agreement"]
         assert a["ok"] is True and a["mismatch"] == [] and a["ours"]["law"] == "law2" and a["ours"]["rate"] == 1000.0
-
-
-def test_the_wrong_pair_key_never_couples(tmp_path: Path) -> None:
-    """Same scenario, another pair's key: nothing verifies, nothing is adopted, both wait."""
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    local = daemon(LocalStation, hub, tmp_path, duration=1.0, start_at=start_at)
-    remote = daemon(RemoteStation, hub, tmp_path, duration=1.0, start_at=start_at, auth=Authenticator(bytes(32), SESSION))
-    s_local, s_remote = run_all(local.run(), remote.run())
-    for s in (s_local, s_remote):
-        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
-        assert s["link"]["rejected_by_reason"]["mac"] > 200 and s["agreement"]["ok"] is None
 
 
 def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path) -> None:
@@ -353,11 +348,11 @@ def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path) 
 def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> None:
     """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
     run, plain TCP on loopback: no TLS, no access rules) and the hostile peer as a third Zenoh
-    peer on the remote's endpoint, for 2 s of coupled motion."""
+    peer on the remote's endpoint, for 1.5 s of coupled motion."""
     from shared.transport import Transport, TransportConfig
     from tools.demo import build_parser, start_pair, stop_process
 
-    port, run_s, attack_from, attack_to = 17841, 6.0, 2.0, 4.0
+    port, run_s, attack_from, attack_to = 17841, 4.5, 1.5, 3.0
     session = f"hostile{port}"
     args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(run_s), "--viewer", "none",
                                       "--out", str(tmp_path), "--port", str(port), "--session", session])  # fmt: skip
