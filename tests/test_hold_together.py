@@ -1,0 +1,67 @@
+"""Both sides hold together, and re-arm together (two whole daemons over the memory hub)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Any
+
+from local_station.station import LocalStation
+from remote_station.station import RemoteStation
+from shared.coupling import COUPLED, HOLDING
+from shared.daemon import StationDaemon, StationSettings
+from shared.scenario import load_scenario
+from shared.trace import load_trace
+from shared.transport import MemoryHub, MemoryTransport
+from shared.wire import Authenticator
+
+TRIP_AT, REARM_AT, DURATION = 1.5, 2.6, 5.0
+AUTH = Authenticator(bytes(range(32)), "hold")
+
+
+class TrippingRemote(RemoteStation):
+    """A remote whose reflex trips once at TRIP_AT (a fault: latched until re-armed)."""
+
+    tripped = False
+
+    def step(self, t: float, inbox: Any, **kwargs: Any) -> Any:
+        if t >= TRIP_AT and not self.tripped:
+            self.tripped = True
+            self.coupling.fault()
+        return super().step(t, inbox, **kwargs)
+
+
+def test_one_side_trips_both_hold_both_rearm(tmp_path: Path) -> None:
+    sc = load_scenario("paper-law2")
+    hub = MemoryHub()
+    start_at = time.perf_counter() + 0.3
+    daemons = [
+        StationDaemon(cls, sc, StationSettings(duration=DURATION, out=str(tmp_path)),
+                      MemoryTransport(hub, name=cls.side_name), session="hold", start_at=start_at, auth=AUTH)  # fmt: skip
+        for cls in (LocalStation, TrippingRemote)
+    ]
+    local, remote = daemons
+
+    async def rearm_later() -> None:
+        await asyncio.sleep(max(0.0, start_at + REARM_AT - time.perf_counter()))
+        remote.request_rearm()
+
+    async def run() -> list[Any]:
+        return await asyncio.gather(local.run(), remote.run(), rearm_later())
+
+    s_local, s_remote, _ = asyncio.run(run())
+    assert s_remote["coupling"]["safety"]["trips"]["fault"] == 1 and s_remote["coupling"]["safety"]["explicit_rearms"] == 1
+    assert s_local["coupling"]["hold_reasons"]["peer_hold"] == 1, s_local["coupling"]
+    lt, rt = load_trace(tmp_path / "local.npz"), load_trace(tmp_path / "remote.npz")
+    t_l, m_l = lt["t_scenario"], lt["mode_l"]
+    t_r, m_r = rt["t_scenario"], rt["mode_r"]
+    # the remote holds from the trip to the re-arm; the local follows once the remote's word arrives
+    held_r = (t_r > TRIP_AT + 0.01) & (t_r < REARM_AT)
+    assert (m_r[held_r] == HOLDING).all()
+    t_local_hold = t_l[(t_l > TRIP_AT) & (m_l == HOLDING)][0]
+    assert t_local_hold - TRIP_AT < 0.8  # T_r ~ 0.5 s plus ticks: the remote's hold reaches the local
+    assert (m_l[(t_l > t_local_hold) & (t_l < REARM_AT)] == HOLDING).all()  # held while the remote is
+    # both re-armed after the explicit re-arm, and both coupled at the end
+    assert m_r[-1] == COUPLED and m_l[-1] == COUPLED
+    assert t_l[(t_l > REARM_AT) & (m_l == COUPLED)][0] > t_r[(t_r > REARM_AT) & (m_r == COUPLED)][0] - 0.2
