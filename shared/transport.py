@@ -85,7 +85,7 @@ SIDES: tuple[str, ...] = ("local", "remote")
 #: The remote station listens here by default; the local station connects to it.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
-#: All of a session's runtime pools handed over to one ``app`` worker thread (FIELD_NOTES:
+#: All of a session's runtime pools handed over to one ``app`` worker thread (docs/FACTS.md:
 #: loopback RTT p50 ~300 -> ~250 us, p99 ~3-4 ms -> ~0.8 ms on a 2-vCPU VM).
 LOW_LATENCY_RUNTIME = (
     "(rx:(handover:app),tx:(handover:app),acc:(handover:app),net:(handover:app),app:(worker_threads:1))"

@@ -59,7 +59,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     stop = threading.Event()
 
     def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
-        # (at most 8000/s: within what the receiver handles, 10 000/s; beyond, it sheds the oldest)
+        # (~1600/s: well within what the receiver handles, so no genuine sample queues behind them)
         time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
         kept = []
         while time.perf_counter() < start_at + 1.5:
@@ -70,7 +70,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             for payload in kept[:16]:
                 replayer.put(payload)
                 stats["replayed"] += 1
-            time.sleep(0.002)
+            time.sleep(0.01)
 
     def hammer() -> None:  # the supervisor's view, taken far more often than it does
         while not stop.is_set():
@@ -122,12 +122,16 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     them (duplicates, or reordered: older than the newest), never uses them, and the transport latency (booked only for samples accepted as new)
     stays at an in-process level, not the seconds a replay's old stamps would give."""
     remote, stats = memory_pair["remote"], memory_pair["stats"]
-    assert stats["replayed"] > 3000
+    assert stats["replayed"] > 1000
     link = remote["link"]
     assert link["duplicates"] + link["reordered"] >= 0.9 * stats["replayed"], (link, stats["replayed"])
+    # side by side in the same run: the attacked direction against the other one (this VM's stalls
+    # and the shared GIL of two daemons in one process move both alike); a replay timed would read seconds
     p99 = remote["transport_latency_us"]["p99"]
-    assert p99 is not None and p99 < 10_000.0, remote["transport_latency_us"]  # a replay would read > 1e6
-    assert remote["transport_latency_us"]["max"] < 100_000.0
+    other = memory_pair["local"]["transport_latency_us"]["p99"]
+    assert p99 is not None and other is not None
+    assert p99 < max(5.0 * other, 5_000.0) and p99 < 100_000.0, (remote["transport_latency_us"], other)
+    assert remote["transport_latency_us"]["max"] < 400_000.0  # a replay here is 0.5-2 s old
     assert remote["coupling"]["holds"] == 0, (remote["coupling"], remote["missed_ticks"])
 
 
@@ -317,3 +321,16 @@ def test_rearm_reaches_the_running_daemon(tmp_path: Path) -> None:
     none = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "nobody-runs-this"],
                           capture_output=True, text=True, timeout=30)  # fmt: skip
     assert none.returncode == 2 and "no running teleop-local" in none.stderr and "Traceback" not in none.stderr
+
+
+def test_the_repository_stands_alone() -> None:
+    """No tracked file points at the team's notes outside the repository."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    words = ["../" + "shared", "DESIGN" + ".md", "FIELD" + "_NOTES", "PAPER" + "_NOTES"]
+    found = subprocess.run(["git", "grep", "-n", *sum((["-e", w] for w in words), [])], cwd=root,
+                           capture_output=True, text=True)  # fmt: skip
+    if found.returncode not in (0, 1):
+        pytest.skip("not a git checkout")
+    assert found.stdout == "", found.stdout

@@ -394,10 +394,14 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Pa
 
 
 @pytest.mark.fuzz
-def test_atheris_fuzz_target_runs_clean(tmp_path: Path) -> None:
-    """~10 s of libFuzzer on ``tests/fuzz_wire.py``, seeded with genuine messages."""
+def test_atheris_fuzz_target_runs_clean(tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    """~10 s of libFuzzer on ``tests/fuzz_wire.py``, seeded with genuine messages (``make test-fuzz``:
+    skipped unless the fuzz marker is selected, like the long hypothesis run)."""
     import subprocess
     import sys
+
+    if "fuzz" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("fuzz run; select it with -m fuzz")
 
     try:
         import atheris  # noqa: F401

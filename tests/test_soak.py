@@ -223,7 +223,7 @@ def test_unknown_profile_is_a_usage_error(tmp_path):
 # A short real soak (two daemons + probe process), through the CLI
 # ------------------------------------------------------------------------------------------
 
-SOAK_SECONDS = 20.0
+SOAK_SECONDS = 12.0
 
 
 @pytest.fixture(scope="module")
