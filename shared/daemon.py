@@ -479,14 +479,14 @@ class StationDaemon:
         loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)  # an operator's explicit re-arm
         stack.callback(loop.remove_signal_handler, signal.SIGUSR1)
         if self.telemetry is not None:
-            stack.callback(self.telemetry.close)
+            stack.callback(self._close_quietly, self.telemetry.close, "the telemetry sink")
         if s.out:
             self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema,
                                              meta={"t_origin": self.t_origin}, max_mb=s.max_disk_mb)  # fmt: skip
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
                                auth=self.auth, agreement=self.agreement, operator=self.operator is not None)  # fmt: skip
-        stack.callback(net.close)
+        stack.callback(self._close_quietly, net.close, "the transport")
         net.open()
         self.net = net
         gc.collect()
@@ -532,6 +532,13 @@ class StationDaemon:
         for line in report["warnings"]:
             self.console.warning(f"{self.prog}: warning: {line}")
         self.console.event(f"{self.prog}: realtime {realtime.describe(report)}")
+
+    def _close_quietly(self, close: Any, what: str) -> None:
+        """Close a part on the way out; a failure is recorded (exit 1), never lets the summary go."""
+        try:
+            close()
+        except Exception as exc:
+            self.failures.append(f"closing {what} failed: {type(exc).__name__}: {exc}")
 
     def _stop_tick(self, thread: TickerThread) -> None:
         """Stop and join the tick thread (idempotent: the shutdown and the exit stack both call it)."""

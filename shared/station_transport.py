@@ -382,10 +382,10 @@ class SessionLink:
 
     def close(self) -> None:
         self._stop.set()
-        self._sub.close()
+        self._tx.join(timeout=1.0)  # the sender first: undeclaring a publisher inside its put() fails
         self._pub.close()
+        self._sub.close()
         self._rx.join(timeout=1.0)
-        self._tx.join(timeout=1.0)
 
 
 def explain_open_error(exc: BaseException, transport: TransportLike, side: str) -> str:

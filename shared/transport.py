@@ -663,7 +663,7 @@ class _ZenohPublisher:
     def close(self) -> None:
         try:
             self._pub.undeclare()
-        except zenoh.ZError:
+        except Exception:  # zenoh.ZError, or "Already borrowed" from a put in another thread
             pass
 
 
@@ -696,7 +696,7 @@ class _ZenohInbox:
             self._closed = True
             try:
                 self._sub.undeclare()
-            except zenoh.ZError:
+            except Exception:  # ZError, or "Already borrowed" from another thread
                 pass
 
 
@@ -739,7 +739,7 @@ class _ZenohToken:
     def undeclare(self) -> None:
         try:
             self._token.undeclare()
-        except zenoh.ZError:
+        except Exception:  # zenoh.ZError, or "Already borrowed" while another thread uses it
             pass
 
     def close(self) -> None:
@@ -787,7 +787,7 @@ class _ZenohLivelinessWatch:
             self._alive.clear()
             try:
                 self._sub.undeclare()
-            except zenoh.ZError:
+            except Exception:  # ZError, or "Already borrowed" from another thread
                 pass
 
 
@@ -829,7 +829,7 @@ class Transport:
         if session is not None:
             try:
                 session.close()
-            except zenoh.ZError:
+            except Exception:  # ZError, or "Already borrowed" from another thread
                 pass
 
     def __enter__(self) -> Transport:
