@@ -126,7 +126,49 @@ class StartupError(RuntimeError):
     """
 
 
-class StampedInbox:
+class _Receiver:
+    """What both receiver threads share: a bounded deque the tick drains, the counters the
+    thread alone writes, the budget, and a close that is not taken for a loss.
+
+    Subclasses set up their own fields, then call :meth:`_start`, and implement ``_run``.
+    """
+
+    _queue: collections.deque[Any]
+
+    def _init_receiver(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, budget_hz: float) -> None:
+        self._queue = collections.deque(maxlen=capacity)
+        self._sub = subscriber
+        self._clock = clock
+        self.received = 0
+        self.overflow = 0
+        self.budget = RxBudget(budget_hz)
+        self.closing = False  # set by close(): an end of the subscription after it is not a loss
+        self.lost = False  # the subscription ended while nobody was closing it
+        self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    @property
+    def native_id(self) -> int | None:
+        """The receiver thread's kernel thread id (for its scheduling policy)."""
+        return self._thread.native_id
+
+    def drain(self) -> list[Any]:
+        """Everything let through since the last drain, oldest first (tick thread)."""
+        queue = self._queue
+        out = []
+        while queue:
+            out.append(queue.popleft())
+        return out
+
+    def close(self) -> None:
+        self.closing = True
+        self._sub.close()
+        self._thread.join(timeout=1.0)
+
+
+class StampedInbox(_Receiver):
     """A receiver thread blocking on a subscriber; the tick drains ``(t_arrival, StateMsg)``.
 
     Each payload is screened (:func:`shared.wire.screen`: length, header bytes, MAC) before
@@ -143,21 +185,13 @@ class StampedInbox:
     def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
                  auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
                  budget_hz: float = STATE_BUDGET_HZ) -> None:  # fmt: skip
-        self._queue: collections.deque[tuple[float, StateMsg]] = collections.deque(maxlen=capacity)
-        self._sub = subscriber
-        self._clock = clock
+        self._init_receiver(subscriber, clock, capacity, budget_hz)
         self._auth = auth
         self._peer_code = peer_code
         self._session = session
-        self.received = 0
-        self.overflow = 0
         self.unpaired = 0
         self.stale_epoch = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
-        self.budget = RxBudget(budget_hz)
-        self.closing = False  # set by close(): an end of the subscription after it is not a loss
-        self.lost = False  # the subscription ended while nobody was closing it
-        self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
@@ -199,39 +233,13 @@ class StampedInbox:
                 self.overflow += 1
             queue.append((t, msg))
 
-    @property
-    def native_id(self) -> int | None:
-        """The receiver thread's kernel thread id (for its scheduling policy)."""
-        return self._thread.native_id
 
-    def drain(self) -> list[tuple[float, StateMsg]]:
-        """Everything let through since the last drain, oldest first (tick thread)."""
-        queue = self._queue
-        out = []
-        while queue:
-            out.append(queue.popleft())
-        return out
-
-    def close(self) -> None:
-        self.closing = True
-        self._sub.close()
-        self._thread.join(timeout=1.0)
-
-
-class RawInbox:
+class RawInbox(_Receiver):
     """A receiver thread handing ``(t_arrival, bytes)`` as received to a bounded deque (the
     operator's set-points, not wire messages: their key is the operator certificate's)."""
 
     def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int) -> None:
-        self._queue: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=capacity)
-        self._sub = subscriber
-        self._clock = clock
-        self.received = 0
-        self.overflow = 0
-        self.closing = False
-        self.lost = False
-        self.budget = RxBudget(STATE_BUDGET_HZ)
-        self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
+        self._init_receiver(subscriber, clock, capacity, STATE_BUDGET_HZ)
         self._thread.start()
 
     def _run(self) -> None:
@@ -249,18 +257,6 @@ class RawInbox:
                 self.overflow += 1
             queue.append((t, payload))
             self.received += 1
-
-    def drain(self) -> list[tuple[float, bytes]]:
-        queue = self._queue
-        out = []
-        while queue:
-            out.append(queue.popleft())
-        return out
-
-    def close(self) -> None:
-        self.closing = True
-        self._sub.close()
-        self._thread.join(timeout=1.0)
 
 
 class SessionLink:
