@@ -126,6 +126,20 @@ class StartupError(RuntimeError):
     """
 
 
+def screen_and_decode(payload: bytes, auth: Authenticator, rejected: dict[str, int]) -> Any:
+    """The message in ``payload``, screened first (length, header, MAC: nothing built before),
+    then decoded; None when refused, the reason counted in ``rejected``."""
+    reason = screen(payload, auth)
+    if reason is not None:
+        rejected[reason] += 1
+        return None
+    try:
+        return decode_screened(payload)
+    except DecodeError as exc:
+        rejected[exc.reason if exc.reason in rejected else "type"] += 1
+        return None
+
+
 class _Receiver:
     """What both receiver threads share: a bounded deque the tick drains, the counters the
     thread alone writes, the budget, and a close that is not taken for a loss.
@@ -207,14 +221,8 @@ class StampedInbox(_Receiver):
             t = clock()
             self.received += 1
             spend()
-            reason = screen(payload, auth)
-            if reason is not None:
-                rejected[reason] += 1
-                continue
-            try:
-                msg = decode_screened(payload)
-            except DecodeError as exc:
-                rejected[exc.reason if exc.reason in rejected else "type"] += 1
+            msg = screen_and_decode(payload, auth, rejected)
+            if msg is None:
                 continue
             if type(msg) is not StateMsg:
                 rejected["kind"] += 1
@@ -323,14 +331,8 @@ class SessionLink:
             t_arrival = self.clock()
             self.received += 1
             spend()
-            reason = screen(payload, auth)
-            if reason is not None:
-                rejected[reason] += 1
-                continue
-            try:
-                msg = decode_screened(payload)
-            except DecodeError as exc:
-                rejected[exc.reason if exc.reason in rejected else "type"] += 1
+            msg = screen_and_decode(payload, auth, rejected)
+            if msg is None:
                 continue
             reply: bytes | None = None
             if isinstance(msg, HelloMsg):
