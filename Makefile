@@ -37,7 +37,7 @@ check: $(STAMP)
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)
-	$(PY) -m tools.bench --out docs/BENCHMARKS.md
+	$(PY) -m teleop.tools.bench --out docs/BENCHMARKS.md
 
 soak: $(STAMP)
 	$(VENV)/bin/teleop-soak --duration $(DURATION) --profile jitter-loss --out out/soak

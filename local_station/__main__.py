@@ -1,7 +1,7 @@
 """``python -m local_station``: the local station daemon, same as ``teleop-local``."""
 
-from local_station.station import LocalStation
-from shared.daemon import main_for
+from teleop.local_station.station import LocalStation
+from teleop.shared.runtime.daemon import main_for
 
 
 def main(argv: list[str] | None = None) -> int:

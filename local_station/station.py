@@ -5,10 +5,10 @@ the remote states that arrived, runs the control law on the coordination error
 e_l = q_r(t - T_r) - q_l, adds the simulated operator's torque and the disturbance, and
 integrates the Euler-Lagrange model (eq. 1: M q'' + C q' + g = tau_l + tau_h + w_l).
 No clock, no sockets: the daemon and the offline simulator drive it the same way. The tick
-itself is :class:`shared.station.Station`'s.
+itself is :class:`teleop.shared.core.station.Station`'s.
 
 The operator is the scenario's scripted model by default; :meth:`LocalStation.use_external_operator`
-puts an :class:`~shared.operator_input.ExternalOperator` in its place, whose set-points come
+puts an :class:`~teleop.shared.core.operator_input.ExternalOperator` in its place, whose set-points come
 in as an input of :meth:`LocalStation.step` (``operator_inbox``), not from a socket.
 """
 
@@ -17,17 +17,25 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from shared.arm import Vec2
-from shared.control import LawOutput, saturate
-from shared.coupling import CouplingParams
-from shared.operator_input import ExternalOperator
-from shared.scenario import OperatorParams
-from shared.station import MAX_CATCH_UP, Station, TickRecord, blend, coupled_torque, finite2
-from shared.trace import Schema
-from shared.wire import StateMsg
+from teleop.shared.core.coupling import CouplingParams
+from teleop.shared.core.operator_input import ExternalOperator
+from teleop.shared.core.scenario import OperatorParams
+from teleop.shared.core.station import MAX_CATCH_UP, Station, TickRecord, blend, coupled_torque, finite2
+from teleop.shared.core.trace import Schema
+from teleop.shared.model.arm import Vec2
+from teleop.shared.model.laws import LawOutput, saturate
+from teleop.shared.protocol.wire import StateMsg
 
-__all__ = ["LOCAL_SCHEMA", "MAX_CATCH_UP", "LocalStation", "blend", "coupled_torque", "finite2", "operator_torque",
-           "spring_torque"]
+__all__ = [
+    "LOCAL_SCHEMA",
+    "MAX_CATCH_UP",
+    "LocalStation",
+    "blend",
+    "coupled_torque",
+    "finite2",
+    "operator_torque",
+    "spring_torque",
+]
 
 LOCAL_SCHEMA: Schema = (
     ("t", 1),
@@ -86,7 +94,7 @@ class LocalStation(Station):
 
     def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True, rearm: bool = False,
              operator_inbox: Sequence[tuple[float, bytes]] = ()) -> TickRecord:  # fmt: skip
-        """:meth:`shared.station.Station.step`, with the operator's set-points that arrived
+        """:meth:`teleop.shared.core.station.Station.step`, with the operator's set-points that arrived
         (``(t_arrival, payload)``, station time) booked first when the operator is external."""
         if operator_inbox and self.operator_input is not None:
             self.operator_input.receive(operator_inbox, self.plant.q)

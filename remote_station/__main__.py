@@ -1,7 +1,7 @@
 """``python -m remote_station``: the remote station daemon, same as ``teleop-remote``."""
 
-from remote_station.station import RemoteStation
-from shared.daemon import main_for
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.runtime.daemon import main_for
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,18 +3,18 @@
 ``RemoteStation.step(t, inbox) -> outbox`` books the local states that arrived, runs the
 law on e_r = q_l(t - T_l) - q_r, and advances the remote arm under
 M q'' + C q' + g = tau_r - tau_e + w_r (eq. 1). By default the arm lives in a pymunk
-world with a wall (:mod:`remote_station.world`), where tau_e comes from real contact;
+world with a wall (:mod:`teleop.remote_station.world`), where tau_e comes from real contact;
 ``remote_physics = "model"`` integrates the Euler-Lagrange model instead (no wall).
-The tick itself is :class:`shared.station.Station`'s.
+The tick itself is :class:`teleop.shared.core.station.Station`'s.
 """
 
 from __future__ import annotations
 
-from shared.arm import Vec2
-from shared.control import LawOutput
-from shared.scenario import Scenario
-from shared.station import ModelPlant, Plant, Station
-from shared.trace import Schema
+from teleop.shared.core.scenario import Scenario
+from teleop.shared.core.station import ModelPlant, Plant, Station
+from teleop.shared.core.trace import Schema
+from teleop.shared.model.arm import Vec2
+from teleop.shared.model.laws import LawOutput
 
 __all__ = ["REMOTE_SCHEMA", "ModelPlant", "RemoteStation", "make_plant"]
 
@@ -40,7 +40,7 @@ def make_plant(scenario: Scenario) -> Plant:
     side = scenario.remote
     if scenario.remote_physics == "model":
         return ModelPlant(side.arm, side.q0, side.dq0)
-    from remote_station.world import ArmWorld, WallParams, WorldParams
+    from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
 
     wall = None
     if scenario.wall is not None:

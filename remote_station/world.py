@@ -1,9 +1,9 @@
 """The remote arm as a pymunk rigid-body world, with a wall for its end effector to meet.
 
-The arm is the same two-link planar arm as :mod:`shared.arm` (Euler-Lagrange model), built from
+The arm is the same two-link planar arm as :mod:`teleop.shared.model.arm` (Euler-Lagrange model), built from
 two pymunk bodies and two pivot joints, so the remote side is simulated by an independent
 physics engine rather than by the model its controller believes. Conventions are those of
-:mod:`shared.arm`:
+:mod:`teleop.shared.model.arm`:
 
 * Vertical plane, base frame = pymunk world frame: x horizontal, y up, base at the origin,
   gravity ``(0, -arm.gravity)`` (m/s^2).
@@ -68,9 +68,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import pymunk
-
-from shared.arm import ArmParams, Vec2, jacobian
-from shared.config import ConfigError, check_keys, get_float, get_int, get_table, join
+from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_table, join
+from teleop.shared.model.arm import ArmParams, Vec2, jacobian
 
 __all__ = [
     "ArmWorld",
@@ -115,9 +114,7 @@ class WallParams:
         if not (math.isfinite(self.y_min) and math.isfinite(self.y_max)):
             raise ValueError("WallParams.y_min and y_max must be finite")
         if not self.y_min < self.y_max:
-            raise ValueError(
-                f"WallParams.y_min must be < y_max, got {self.y_min} >= {self.y_max}"
-            )
+            raise ValueError(f"WallParams.y_min must be < y_max, got {self.y_min} >= {self.y_max}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,9 +155,7 @@ class WorldParams:
         if not (math.isfinite(self.ee_radius) and self.ee_radius > 0.0):
             raise ValueError(f"WorldParams.ee_radius must be finite and > 0, got {self.ee_radius}")
         if not (math.isfinite(self.collision_slop) and self.collision_slop >= 0.0):
-            raise ValueError(
-                f"WorldParams.collision_slop must be finite and >= 0, got {self.collision_slop}"
-            )
+            raise ValueError(f"WorldParams.collision_slop must be finite and >= 0, got {self.collision_slop}")
         for name in ("collision_error_rate", "joint_error_rate"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -188,9 +183,22 @@ class ArmWorld:
     """
 
     __slots__ = (
-        "arm", "params", "space", "link1", "link2", "ee_shape", "wall_shape", "time",
-        "_tip", "_imp_x", "_imp_y", "_touched",
-        "_force", "_in_contact", "_substeps", "_bodies",
+        "arm",
+        "params",
+        "space",
+        "link1",
+        "link2",
+        "ee_shape",
+        "wall_shape",
+        "time",
+        "_tip",
+        "_imp_x",
+        "_imp_y",
+        "_touched",
+        "_force",
+        "_in_contact",
+        "_substeps",
+        "_bodies",
     )
 
     def __init__(
@@ -265,9 +273,7 @@ class ArmWorld:
             shape.collision_type = _WALL_COLLISION_TYPE
             space.add(shape)
             self.wall_shape = shape
-            space.on_collision(
-                _EE_COLLISION_TYPE, _WALL_COLLISION_TYPE, post_solve=self._on_post_solve
-            )
+            space.on_collision(_EE_COLLISION_TYPE, _WALL_COLLISION_TYPE, post_solve=self._on_post_solve)
 
         self._substeps = params.substeps
         self._imp_x = 0.0
@@ -417,15 +423,19 @@ class ArmWorld:
         wall_where: str = "wall",
     ) -> ArmWorld:
         """Same as the module-level :func:`from_config`."""
-        params = world_params_from_config(
-            table, where, wall_table=wall_table, wall_where=wall_where
-        )
+        params = world_params_from_config(table, where, wall_table=wall_table, wall_where=wall_where)
         return cls(arm, q0, dq0, params=params)
 
 
 _WORLD_KEYS = {
-    "substeps", "ee_radius", "iterations", "collision_slop", "collision_error_rate",
-    "joint_error_rate", "joint_max_bias", "wall",
+    "substeps",
+    "ee_radius",
+    "iterations",
+    "collision_slop",
+    "collision_error_rate",
+    "joint_error_rate",
+    "joint_max_bias",
+    "wall",
 }
 _WALL_KEYS = {"x", "friction", "elasticity", "y_min", "y_max"}
 
@@ -451,9 +461,7 @@ def wall_params_from_config(table: Mapping[str, Any], where: str) -> WallParams:
     return WallParams(
         x=get_float(table, "x", where),
         friction=get_float(table, "friction", where, default=d.friction, min_value=0.0),
-        elasticity=get_float(
-            table, "elasticity", where, default=d.elasticity, min_value=0.0, max_value=1.0
-        ),
+        elasticity=get_float(table, "elasticity", where, default=d.elasticity, min_value=0.0, max_value=1.0),
         y_min=y_min,
         y_max=y_max,
     )
@@ -497,21 +505,25 @@ def world_params_from_config(
         max_bias = get_float(table, "joint_max_bias", where, min_value=0.0, min_exclusive=True)
     return WorldParams(
         substeps=get_int(table, "substeps", where, default=d.substeps, min_value=1),
-        ee_radius=get_float(
-            table, "ee_radius", where, default=d.ee_radius, min_value=0.0, min_exclusive=True
-        ),
+        ee_radius=get_float(table, "ee_radius", where, default=d.ee_radius, min_value=0.0, min_exclusive=True),
         wall=wall,
         iterations=get_int(table, "iterations", where, default=d.iterations, min_value=1),
-        collision_slop=get_float(
-            table, "collision_slop", where, default=d.collision_slop, min_value=0.0
-        ),
+        collision_slop=get_float(table, "collision_slop", where, default=d.collision_slop, min_value=0.0),
         collision_error_rate=get_float(
-            table, "collision_error_rate", where, default=d.collision_error_rate,
-            min_value=0.0, min_exclusive=True,
+            table,
+            "collision_error_rate",
+            where,
+            default=d.collision_error_rate,
+            min_value=0.0,
+            min_exclusive=True,
         ),
         joint_error_rate=get_float(
-            table, "joint_error_rate", where, default=d.joint_error_rate,
-            min_value=0.0, min_exclusive=True,
+            table,
+            "joint_error_rate",
+            where,
+            default=d.joint_error_rate,
+            min_value=0.0,
+            min_exclusive=True,
         ),
         joint_max_bias=max_bias,
     )

@@ -1,4 +1,4 @@
-"""Coverage-guided fuzz target for :func:`shared.wire.decode` (atheris / libFuzzer).
+"""Coverage-guided fuzz target for :func:`teleop.shared.protocol.wire.decode` (atheris / libFuzzer).
 
 Not collected by pytest (the name does not start with ``test_``). Run with::
 
@@ -8,7 +8,7 @@ Not collected by pytest (the name does not start with ``test_``). Run with::
 Each input is decoded twice under a pair key: as it is (the screen and the MAC path: almost
 everything ends at ``length``, ``version`` or ``mac``), and with its last 16 bytes replaced
 by the right tag (so the value checks behind the MAC are reached too). The only exception
-decode may raise is :class:`shared.wire.DecodeError`; anything else (and a successful
+decode may raise is :class:`teleop.shared.protocol.wire.DecodeError`; anything else (and a successful
 decode that does not re-encode to the same bytes) is a crash.
 """
 
@@ -22,7 +22,7 @@ import atheris
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 with atheris.instrument_imports():
-    from shared.wire import (
+    from teleop.shared.protocol.wire import (
         Authenticator,
         ClockMsg,
         DecodeError,

@@ -4,8 +4,7 @@ import math
 import random
 
 import pytest
-
-from shared.arm import (
+from teleop.shared.model.arm import (
     LOCAL_ARM,
     LOCAL_THETA_PRINTED,
     REMOTE_ARM,
@@ -103,7 +102,7 @@ def test_jacobian_matches_kinematics(arm):
 
 
 def test_bad_physical_values_refused():
-    from shared.arm import ArmParams
+    from teleop.shared.model.arm import ArmParams
 
     with pytest.raises(ValueError, match="m1"):
         ArmParams(m1=-1, m2=1, I1=1, I2=1, l1=1, l2=1, lc1=0.5, lc2=0.5)

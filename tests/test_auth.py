@@ -24,15 +24,12 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.coupling import COUPLED
-from shared.daemon import StationDaemon, StationSettings
-from shared.scenario import load_scenario
-from shared.trace import load_trace
-from shared.transport import MemoryHub, MemoryTransport, clock_key, state_key
-from shared.wire import (
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.core.coupling import COUPLED
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import load_trace
+from teleop.shared.protocol.wire import (
     HELLO,
     LOCAL,
     PING,
@@ -52,6 +49,8 @@ from shared.wire import (
     new_epoch,
     state_size,
 )
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, clock_key, state_key
 
 SESSION = "auth"
 KEY = bytes(range(7, 39))
@@ -112,7 +111,9 @@ class Hostile:
         self.pubs[(side, "clock" if kind.startswith(("hello", "ping", "pong", "clock")) else "state")].put(payload)
         self.sent[kind] = self.sent.get(kind, 0) + 1
 
-    def forged_state(self, side: int, epoch: int, seq: int, t: float, q: tuple[float, float], auth: Authenticator) -> bytes:
+    def forged_state(
+        self, side: int, epoch: int, seq: int, t: float, q: tuple[float, float], auth: Authenticator
+    ) -> bytes:
         self.forged_q.add(q)
         return encode_state(StateMsg(side, epoch, seq, t, t, q, (0.0, 0.0), mode=COUPLED), auth)
 
@@ -144,7 +145,7 @@ class Hostile:
             own_hello = self.latest(to, "clock", HELLO)
             if hello is not None and own_hello is not None:
                 # a fresh epoch echoing the receiver's real epoch and nonce, as if it had answered
-                epoch_to, = struct.unpack_from("<Q", own_hello, 8)
+                (epoch_to,) = struct.unpack_from("<Q", own_hello, 8)
                 nonce_to = own_hello[24:40]
                 agree = Agreement(hello[65:73], hello[73:81], hello[81:89], hello[7], *struct.unpack_from("<d", hello, 89),
                                   struct.unpack_from("<d", hello, 97)[0] if hello[64] & 2 else None)  # fmt: skip
@@ -172,7 +173,9 @@ class Hostile:
             self.put("version1", to, v1 + struct.pack("<I", zlib.crc32(v1)))
             self.put("garbage", to, rng.randbytes(rng.randrange(0, 130)))
             self.put("clock_garbage", to, rng.randbytes(rng.randrange(0, 130)))
-            self.put("right_length_garbage", to, b"TLOP" + bytes((2, STATE, code, 2)) + rng.randbytes(state_size(2) - 8))
+            self.put(
+                "right_length_garbage", to, b"TLOP" + bytes((2, STATE, code, 2)) + rng.randbytes(state_size(2) - 8)
+            )
 
     def close(self) -> None:
         self.t.close()
@@ -201,7 +204,9 @@ def assert_never_fooled(out: Path, summaries: dict[str, Any], hostile: Hostile, 
         assert c["mode"] == "coupled" and c["holds"] == reasons["stall"] + reasons["timeout"] <= 2, c
 
 
-def used_sample_indices(receiver: dict[str, np.ndarray], seen: str, sender: dict[str, np.ndarray], q: str) -> np.ndarray:
+def used_sample_indices(
+    receiver: dict[str, np.ndarray], seen: str, sender: dict[str, np.ndarray], q: str
+) -> np.ndarray:
     """For each receiver tick, the sender tick whose state it used (exact float match), or -1."""
     index = {row.tobytes(): i for i, row in enumerate(np.ascontiguousarray(sender[q]))}
     return np.array([index.get(row.tobytes(), -1) for row in np.ascontiguousarray(receiver[seen])])
@@ -271,13 +276,17 @@ def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
         offset = s["clock_offset_us"]
         assert offset["samples"] > 20 and abs(offset["estimate"]) < 2000.0, offset  # one clock: the offset is 0
         lat = s["transport_latency_us"]
-        assert lat["p99"] is not None and lat["p99"] < 30_000.0 and lat["max"] < 200_000.0, lat  # a replay would read > 1e6
+        assert lat["p99"] is not None and lat["p99"] < 30_000.0 and lat["max"] < 200_000.0, (
+            lat
+        )  # a replay would read > 1e6
 
 
 # -- the pair agreement -------------------------------------------------------------------------
 
 
-def test_peers_that_disagree_or_hold_another_key_never_couple(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_peers_that_disagree_or_hold_another_key_never_couple(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Three pairs at once on three hubs: Law 1 against Law 2, and 500 Hz against 1 kHz (each
     station says it on one line of stderr, in its summary, and exits 1; none couples), and a
     pair whose remote holds another pair's key (nothing verifies, nothing is adopted)."""
@@ -291,7 +300,14 @@ def test_peers_that_disagree_or_hold_another_key_never_couple(tmp_path: Path, ca
         daemon(LocalStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at, rate_hz=500.0),
         daemon(RemoteStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at),
         daemon(LocalStation, key_hub, tmp_path / "key", duration=1.5, start_at=start_at),
-        daemon(RemoteStation, key_hub, tmp_path / "key", duration=1.5, start_at=start_at, auth=Authenticator(bytes(32), SESSION)),
+        daemon(
+            RemoteStation,
+            key_hub,
+            tmp_path / "key",
+            duration=1.5,
+            start_at=start_at,
+            auth=Authenticator(bytes(32), SESSION),
+        ),
     ]
     summaries = run_all(*(d.run() for d in daemons))
     law_l, law_r, rate_l, rate_r, key_l, key_r = summaries
@@ -301,7 +317,9 @@ def test_peers_that_disagree_or_hold_another_key_never_couple(tmp_path: Path, ca
     for s in (rate_l, rate_r):
         assert s["agreement"]["ok"] is False and s["agreement"]["mismatch"] == ["rate"], s["agreement"]
     for s in summaries[:4]:
-        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and s["link"]["unpaired"] > 100, s["link"]
+        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and s["link"]["unpaired"] > 100, s[
+            "link"
+        ]
         assert not s["auth"]["peer_adopted"] and s["exit_code"] == 1
         assert any("disagrees on" in f and "refusing to couple" in f for f in s["failures"]), s["failures"]
     for s in (key_l, key_r):  # another pair's key: nothing verifies, nothing is adopted, both wait
@@ -349,8 +367,8 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> 
     """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
     run, plain TCP on loopback: no TLS, no access rules) and the hostile peer as a third Zenoh
     peer on the remote's endpoint, for 1.5 s of coupled motion."""
-    from shared.transport import Transport, TransportConfig
-    from tools.demo import build_parser, start_pair, stop_process
+    from teleop.shared.runtime.transport import Transport, TransportConfig
+    from teleop.tools.demo import build_parser, start_pair, stop_process
 
     port, run_s, attack_from, attack_to = 17841, 4.5, 1.5, 3.0
     session = f"hostile{port}"
@@ -367,7 +385,10 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> 
         while time.perf_counter() < start_at + attack_to:
             hostile.round(time.perf_counter() - start_at)
             time.sleep(0.004)
-        codes = {"local": stop_process(local, start_at + run_s + 15), "remote": stop_process(remote, start_at + run_s + 15)}
+        codes = {
+            "local": stop_process(local, start_at + run_s + 15),
+            "remote": stop_process(remote, start_at + run_s + 15),
+        }
     finally:
         if hostile is not None:
             hostile.close()
@@ -381,7 +402,9 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> 
     summaries = {side: json.loads((tmp_path / f"{side}.summary.json").read_text()) for side in SIDES}
     assert_never_fooled(tmp_path, summaries, hostile, attack_to)
     remote_s = summaries["remote"]  # the hostile peer is connected to the remote: it got all of it
-    assert remote_s["link"]["rejected_by_reason"]["mac"] >= 250 and remote_s["auth"]["clock"]["unmatched"] >= 50, remote_s
+    assert remote_s["link"]["rejected_by_reason"]["mac"] >= 250 and remote_s["auth"]["clock"]["unmatched"] >= 50, (
+        remote_s
+    )
     for side in SIDES:
         offset = summaries[side]["clock_offset_us"]
         assert offset["samples"] > 20 and abs(offset["estimate"]) < 2000.0, offset  # forged PONGs were 5 s off
@@ -396,8 +419,8 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> 
 def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -> None:
     """1000 forged states pushed at once into a receiver allowed 2000 a second: all screened
     (refused on the MAC) and never faster than the budget; the thread sleeps the rest out."""
-    from shared.handshake import SessionView
-    from shared.station_transport import StampedInbox
+    from teleop.shared.protocol.handshake import SessionView
+    from teleop.shared.runtime.station_transport import StampedInbox
 
     hub = MemoryHub()
     sender, receiver = MemoryTransport(hub), MemoryTransport(hub)
@@ -407,7 +430,10 @@ def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -
     inbox = StampedInbox(receiver.subscriber(key, capacity=2000), time.perf_counter, 256, auth=AUTH, peer_code=LOCAL,
                          session=lambda: SessionView(5, frozenset()), budget_hz=2000.0)  # fmt: skip
     pub = sender.publisher(key)
-    forged = [encode_state(StateMsg(LOCAL, 5, k + 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0)), insecure(SESSION)) for k in range(1000)]
+    forged = [
+        encode_state(StateMsg(LOCAL, 5, k + 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0)), insecure(SESSION))
+        for k in range(1000)
+    ]
     genuine = encode_state(StateMsg(LOCAL, 5, 5000, 1.0, 1.0, (0.1, 0.2), (0.0, 0.0)), AUTH)
     t0 = time.perf_counter()
     for raw in forged:

@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from local_station.station import LOCAL_SCHEMA
-from shared.scenario import load_scenario
-from shared.telemetry import ProcessSink, parse_viewer, summarize_recording
-from shared.trace import ChunkedTraceWriter, load_trace
+from teleop.local_station.station import LOCAL_SCHEMA
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import ChunkedTraceWriter, load_trace
+from teleop.shared.runtime.telemetry import ProcessSink, parse_viewer, summarize_recording
 
 
 def test_trace_chunks_beyond_the_budget_drop_the_oldest(tmp_path: Path) -> None:
@@ -37,7 +36,7 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: 
     sc = load_scenario("paper-law2")
     sink = ProcessSink.for_scenario("local", "budget", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}"),
                                     segment_mb=0.5, max_disk_mb=1.2, flush_interval=0.03)  # fmt: skip
-    import shared.telemetry as telemetry
+    import teleop.shared.runtime.telemetry as telemetry
 
     telemetry_check = telemetry.ROTATION_CHECK_S
     try:
@@ -65,7 +64,7 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: 
 @pytest.mark.multiprocess
 def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path) -> None:
     """worker_mb below what a rerun worker needs at all: each check replaces it, rows keep coming."""
-    import shared.telemetry as telemetry
+    import teleop.shared.runtime.telemetry as telemetry
 
     sc = load_scenario("paper-law2")
     old = telemetry.ROTATION_CHECK_S

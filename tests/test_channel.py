@@ -1,4 +1,4 @@
-"""Tests for shared/channel.py: delay profiles, loss models, the delay line, config parsing."""
+"""Tests for shared/protocol/channel.py: delay profiles, loss models, the delay line, config parsing."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from shared.channel import (
+from teleop.shared.config import ConfigError
+from teleop.shared.protocol.channel import (
     BernoulliLoss,
     ConstantDelay,
     DelayLine,
@@ -27,7 +27,6 @@ from shared.channel import (
     paper_T_l,
     paper_T_r,
 )
-from shared.config import ConfigError
 
 RNG = random.Random(0)
 
@@ -411,15 +410,11 @@ def test_config_kinds() -> None:
 
 def test_config_trace_relative_to_base_dir(tmp_path: Path) -> None:
     (tmp_path / "x.csv").write_text("0,0.1\n1,0.2\n")
-    line = channel_from_config(
-        {"delay": {"kind": "trace", "path": "x.csv"}}, W, seed=0, base_dir=tmp_path
-    )
+    line = channel_from_config({"delay": {"kind": "trace", "path": "x.csv"}}, W, seed=0, base_dir=tmp_path)
     assert line.profile.delay(0.5, RNG) == pytest.approx(0.15)
     (tmp_path / "bad.csv").write_text("0,0.1\n1,-0.2\n")
     with pytest.raises(ConfigError) as err:
-        channel_from_config(
-            {"delay": {"kind": "trace", "path": "bad.csv"}}, W, seed=0, base_dir=tmp_path
-        )
+        channel_from_config({"delay": {"kind": "trace", "path": "bad.csv"}}, W, seed=0, base_dir=tmp_path)
     assert err.value.field == f"{W}.delay.path"
     assert "bad.csv:2" in err.value.reason
 

@@ -9,8 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from shared.cli import RUN_MARKER, UsageError, prepare_run_dir
+from teleop.shared.runtime.cli import RUN_MARKER, UsageError, prepare_run_dir
 
 
 def run(*argv: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
@@ -56,7 +55,7 @@ def key_files(tmp_path: Path) -> dict[str, Path]:
     """A good key, one others can read, one of the wrong length, a directory."""
     import os
 
-    from shared.keys import write_key_file
+    from teleop.shared.runtime.keys import write_key_file
 
     good = write_key_file(tmp_path / "good.key")
     open_ = write_key_file(tmp_path / "open.key")
@@ -95,9 +94,9 @@ def test_a_daemon_without_a_usable_key_is_refused_with_one_line(argv: list[str],
 )
 def test_every_unusable_key_is_named(argv: list[str], needle: str, key_files: dict[str, Path]) -> None:
     """The same refusals in-process (the command line turns a KeyFileError into one line, exit 2)."""
-    from shared.cli import UsageError
-    from shared.daemon import build_parser
-    from shared.keys import KeyFileError, auth_from_args
+    from teleop.shared.runtime.cli import UsageError
+    from teleop.shared.runtime.daemon import build_parser
+    from teleop.shared.runtime.keys import KeyFileError, auth_from_args
 
     args = build_parser("remote").parse_args([a.format(**{k: str(v) for k, v in key_files.items()}) for a in argv])
     with pytest.raises(KeyFileError, match=re.escape(needle)) as info:
@@ -123,17 +122,17 @@ def test_teleop_keys_writes_an_owner_only_key_and_never_overwrites_silently(tmp_
     import os
     import stat
 
-    from shared.keys import read_key_file
+    from teleop.shared.runtime.keys import read_key_file
 
     path = tmp_path / "lab.key"
-    proc = run("tools.keys", str(path))
+    proc = run("teleop.tools.keys", str(path))
     assert proc.returncode == 0 and "--key-file" in proc.stdout, proc.stderr
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o600 and len(read_key_file(path)) == 32
     first = path.read_text()
-    one_line_error(run("tools.keys", str(path)), 2, "teleop-keys", "exists", "--force")
+    one_line_error(run("teleop.tools.keys", str(path)), 2, "teleop-keys", "exists", "--force")
     assert path.read_text() == first
-    assert run("tools.keys", str(path), "--force").returncode == 0 and path.read_text() != first
-    one_line_error(run("tools.keys", "/proc/x/y.key"), 2, "teleop-keys")
+    assert run("teleop.tools.keys", str(path), "--force").returncode == 0 and path.read_text() != first
+    one_line_error(run("teleop.tools.keys", "/proc/x/y.key"), 2, "teleop-keys")
 
 
 def test_daemon_debug_shows_the_traceback() -> None:
@@ -143,14 +142,16 @@ def test_daemon_debug_shows_the_traceback() -> None:
 
 @pytest.mark.multiprocess
 def test_a_port_in_use_is_named_with_the_fix(tmp_path: Path) -> None:
-    from shared.keys import write_key_file
+    from teleop.shared.runtime.keys import write_key_file
 
     key = write_key_file(tmp_path / "pair.key")
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", 0))
         holder.listen()
         port = holder.getsockname()[1]
-        proc = run("remote_station", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1", "--key-file", str(key), timeout=60)
+        proc = run(
+            "remote_station", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1", "--key-file", str(key), timeout=60
+        )
     line = one_line_error(proc, 2, f"cannot listen on tcp/127.0.0.1:{port}", "address already in use", "--listen")
     assert line.startswith("teleop-remote: ")
 
@@ -158,23 +159,32 @@ def test_a_port_in_use_is_named_with_the_fix(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("argv", "needles"),
     [
-        (["tools.sim", "--duration", "-1"], ["teleop-sim", "--duration must be > 0"]),
-        (["tools.sim", "--out", "/proc/x", "--duration", "0.1"], ["teleop-sim", "--out /proc/x"]),
-        (["tools.sim", "--scenario", "nope"], ["teleop-sim", "not found"]),
-        (["tools.demo", "--duration", "-1"], ["teleop-demo", "--duration must be > 0"]),
-        (["tools.demo", "--out", "/proc/x", "--duration", "1"], ["teleop-demo", "--out /proc/x"]),
-        (["tools.demo", "--scenario", "nope", "--duration", "1"], ["teleop-demo", "not found"]),
-        (["tools.demo", "--viewer", "bogus", "--duration", "1"], ["teleop-demo", "--viewer 'bogus'"]),
-        (["tools.demo", "--cpu", "0:99", "--duration", "1"], ["teleop-demo", "--cpu 0:99", "not available here"]),
-        (["tools.soak", "--duration", "1", "--rt-priority", "100"], ["teleop-soak", "--rt-priority must be 1-99"]),
-        (["tools.status", "--every", "0"], ["teleop-status", "--every must be > 0"]),
-        (["tools.teleop_operator", "--replay", "/nonexistent.csv"], ["teleop-operator", "--replay /nonexistent.csv"]),
-        (["tools.teleop_operator", "--keyboard", "--rate", "0"], ["teleop-operator", "--rate must be > 0"]),
-        (["tools.soak", "--duration", "-1"], ["teleop-soak", "--duration must be > 0"]),
-        (["tools.soak", "--duration", "1", "--out", "/proc/x"], ["teleop-soak", "--out /proc/x"]),
-        (["tools.plot", "out/nothere"], ["teleop-plot", "out/nothere", "no such trace"]),
-        (["tools.certs", "/proc/x"], ["teleop-certs", "/proc/x", "cannot write"]),
-        (["tools.certs", "/tmp/teleop-certs-bad-pair", "a*b"], ["teleop-certs", "PAIR", "must not contain *"]),
+        (["teleop.tools.sim", "--duration", "-1"], ["teleop-sim", "--duration must be > 0"]),
+        (["teleop.tools.sim", "--out", "/proc/x", "--duration", "0.1"], ["teleop-sim", "--out /proc/x"]),
+        (["teleop.tools.sim", "--scenario", "nope"], ["teleop-sim", "not found"]),
+        (["teleop.tools.demo", "--duration", "-1"], ["teleop-demo", "--duration must be > 0"]),
+        (["teleop.tools.demo", "--out", "/proc/x", "--duration", "1"], ["teleop-demo", "--out /proc/x"]),
+        (["teleop.tools.demo", "--scenario", "nope", "--duration", "1"], ["teleop-demo", "not found"]),
+        (["teleop.tools.demo", "--viewer", "bogus", "--duration", "1"], ["teleop-demo", "--viewer 'bogus'"]),
+        (
+            ["teleop.tools.demo", "--cpu", "0:99", "--duration", "1"],
+            ["teleop-demo", "--cpu 0:99", "not available here"],
+        ),
+        (
+            ["teleop.tools.soak", "--duration", "1", "--rt-priority", "100"],
+            ["teleop-soak", "--rt-priority must be 1-99"],
+        ),
+        (["teleop.tools.status", "--every", "0"], ["teleop-status", "--every must be > 0"]),
+        (
+            ["teleop.tools.teleop_operator", "--replay", "/nonexistent.csv"],
+            ["teleop-operator", "--replay /nonexistent.csv"],
+        ),
+        (["teleop.tools.teleop_operator", "--keyboard", "--rate", "0"], ["teleop-operator", "--rate must be > 0"]),
+        (["teleop.tools.soak", "--duration", "-1"], ["teleop-soak", "--duration must be > 0"]),
+        (["teleop.tools.soak", "--duration", "1", "--out", "/proc/x"], ["teleop-soak", "--out /proc/x"]),
+        (["teleop.tools.plot", "out/nothere"], ["teleop-plot", "out/nothere", "no such trace"]),
+        (["teleop.tools.certs", "/proc/x"], ["teleop-certs", "/proc/x", "cannot write"]),
+        (["teleop.tools.certs", "/tmp/teleop-certs-bad-pair", "a*b"], ["teleop-certs", "PAIR", "must not contain *"]),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("tools") else None,
 )
@@ -188,12 +198,14 @@ def test_plot_out_unwritable(tmp_path: Path) -> None:
     import numpy as np
 
     np.savez(trace, t=np.zeros(3))
-    one_line_error(run("tools.plot", str(trace), "--out", "/proc/x"), 2, "teleop-plot", "--out /proc/x")
+    one_line_error(run("teleop.tools.plot", str(trace), "--out", "/proc/x"), 2, "teleop-plot", "--out /proc/x")
 
 
 def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path) -> None:
     (tmp_path / "thesis.tex").write_text("mine")
-    line = one_line_error(run("tools.demo", "--out", str(tmp_path), "--duration", "1"), 2, "teleop-demo", "not empty")
+    line = one_line_error(
+        run("teleop.tools.demo", "--out", str(tmp_path), "--duration", "1"), 2, "teleop-demo", "not empty"
+    )
     assert "--force" in line
     assert (tmp_path / "thesis.tex").read_text() == "mine"
 

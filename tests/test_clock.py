@@ -1,4 +1,4 @@
-"""Tests for shared.clock: NTP-style offset estimation on synthetic clocks."""
+"""Tests for teleop.shared.protocol.clock: NTP-style offset estimation on synthetic clocks."""
 
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ import random
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from shared.clock import ClockSample, OffsetEstimator
-from shared.wire import PONG, REMOTE, ClockMsg
+from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
+from teleop.shared.protocol.wire import PONG, REMOTE, ClockMsg
 
 
 def exchange(t: float, theta: float, d_fwd: float, d_back: float, proc: float) -> ClockSample:
@@ -119,9 +118,7 @@ delays = st.floats(min_value=0.0, max_value=0.1)
     legs=st.lists(st.tuples(delays, delays, st.floats(0.0, 0.01)), min_size=1, max_size=80),
     keep=st.integers(1, 8),
 )
-def test_true_offset_always_within_uncertainty(
-    theta: float, legs: list[tuple[float, float, float]], keep: int
-) -> None:
+def test_true_offset_always_within_uncertainty(theta: float, legs: list[tuple[float, float, float]], keep: int) -> None:
     est = OffsetEstimator(window=32, keep=keep)
     for i, (d_fwd, d_back, proc) in enumerate(legs):
         est.add(exchange(100.0 + i, theta, d_fwd, d_back, proc))

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from shared.scenario import SCENARIO_DIR, Scenario, parse_scenario
-from tools.plot import plot_trace
-from tools.sim import main, phase_summary, simulate
+from teleop.shared.core.scenario import SCENARIO_DIR, Scenario, parse_scenario
+from teleop.tools.plot import plot_trace
+from teleop.tools.sim import main, phase_summary, simulate
 
 PAPER = ("paper-law1", "paper-law2", "paper-pdd")
 Trace = dict[str, np.ndarray]
@@ -168,7 +167,7 @@ def test_model_physics_runs_without_contact(tmp_path):
     assert np.all(trace["f_contact"] == 0.0) and np.all(trace["tau_e"] == 0.0)
     assert np.isfinite(trace["q_r"]).all()
     # and the remote arm really moved toward the operator's set-point (no wall stops it)
-    from shared.arm import REMOTE_ARM, forward_kinematics
+    from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
 
     x = forward_kinematics(REMOTE_ARM, tuple(trace["q_r"][-1]))[1][0]
     assert x > 0.25

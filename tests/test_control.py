@@ -3,9 +3,8 @@
 import math
 
 import pytest
-
-from shared.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL, coriolis_matrix, gravity_torque, mass_matrix
-from shared.control import (
+from teleop.shared.model.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL, coriolis_matrix, gravity_torque, mass_matrix
+from teleop.shared.model.laws import (
     DelayedFiniteTimeLaw,
     FiniteTimeLaw,
     PDdLaw,

@@ -12,13 +12,10 @@ import math
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from local_station.station import coupled_torque
-from remote_station.station import RemoteStation
-from shared.channel import ConstantDelay, DelayLine
-from shared.config import ConfigError
-from shared.control import hold_torque
-from shared.coupling import (
+from teleop.local_station.station import coupled_torque
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.config import ConfigError
+from teleop.shared.core.coupling import (
     COUPLED,
     HOLD_CODES,
     HOLD_NAMES,
@@ -28,8 +25,10 @@ from shared.coupling import (
     CouplingParams,
     PeerCoupling,
 )
-from shared.scenario import load_scenario
-from shared.wire import LOCAL, REMOTE, StateMsg, encode_state
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.model.laws import hold_torque
+from teleop.shared.protocol.channel import ConstantDelay, DelayLine
+from teleop.shared.protocol.wire import LOCAL, REMOTE, StateMsg, encode_state
 
 DT = 0.001
 
@@ -42,9 +41,18 @@ def msg(seq: int, t: float, q: tuple[float, float] = (1.0, 1.0), *, epoch: int =
     return StateMsg(side, epoch, seq, t, t, q, (0.0, 0.0))
 
 
-def run(c: PeerCoupling, t0: float, t1: float, *, feed: bool = True, seq0: int = 0, epoch: int = 5,
-        q: tuple[float, float] | None = None, dq: tuple[float, float] | None = None,
-        peer_alive: bool = True) -> tuple[float, list[tuple[float, int, float]]]:
+def run(
+    c: PeerCoupling,
+    t0: float,
+    t1: float,
+    *,
+    feed: bool = True,
+    seq0: int = 0,
+    epoch: int = 5,
+    q: tuple[float, float] | None = None,
+    dq: tuple[float, float] | None = None,
+    peer_alive: bool = True,
+) -> tuple[float, list[tuple[float, int, float]]]:
     """Tick from t0 to t1 (excluded), one fresh peer sample a tick when ``feed``."""
     log = []
     k = 0
@@ -196,7 +204,9 @@ def test_history_start_couples_from_zero_on_the_peers_initial_state() -> None:
     _, log = run(c, 0.5, 0.6, seq0=0)  # the first real samples: stays coupled, uses them
     assert all(m == COUPLED for _, m, _ in log) and c.peer_q == (1.0, 1.0) and c.holds == 0
     # the default waits for a sample and ramps, and the history is ignored without start = "history"
-    d = PeerCoupling("remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT, history=(q0, dq0))
+    d = PeerCoupling(
+        "remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT, history=(q0, dq0)
+    )
     assert d.mode == WAITING and d.update(0.0) == 0.0
 
 
@@ -396,7 +406,7 @@ def test_station_torque_always_within_limits(peer_qs: list[tuple[float, float]])
 def test_after_missed_ticks_the_sampled_state_is_the_state_at_t(scenario) -> None:  # noqa: ANN001
     """A late tick first brings the arm to time t: sent positions stay consistent with their
     times (no spurious speed for the peer's velocity estimate, no velocity trip)."""
-    from local_station.station import LocalStation
+    from teleop.local_station.station import LocalStation
 
     station = LocalStation.from_scenario(scenario, epoch=3)
     rows, sent = [], []

@@ -9,12 +9,11 @@ import sys
 
 import numpy as np
 import pytest
-
-from shared.scenario import load_scenario
-from shared.trace import load_trace
-from tools.demo import build_parser, run_demo
-from tools.netns import netns_unavailable_reason
-from tools.sim import simulate
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import load_trace
+from teleop.tools.demo import build_parser, run_demo
+from teleop.tools.netns import netns_unavailable_reason
+from teleop.tools.sim import simulate
 
 pytestmark = pytest.mark.multiprocess
 
@@ -66,7 +65,7 @@ def test_demo_law2_coordinates_in_real_time(law2_demo):
 
 def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
     """The default demo path: both daemons' telemetry workers save, the demo merges them."""
-    from shared.telemetry import summarize_recording
+    from teleop.shared.runtime.telemetry import summarize_recording
 
     out, code, summary = law2_demo
     assert code == 0 and summary["ok"], summary.get("failed")
@@ -98,7 +97,7 @@ def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
 
 
 def test_demo_summary_says_whether_control_worked(law2_demo):
-    """The verdict and quality figures come from the two traces (shared.metrics, as in teleop-sim)."""
+    """The verdict and quality figures come from the two traces (teleop.shared.core.metrics, as in teleop-sim)."""
     out, _, summary = law2_demo
     control = json.loads((out / "summary.json").read_text())["control"]
     assert control["verdict"].startswith("verdict: control worked; coupled"), control["verdict"]
@@ -107,7 +106,10 @@ def test_demo_summary_says_whether_control_worked(law2_demo):
     # the remote view is resampled onto the local ticks: within a few % of the raw maximum
     assert control["settled_max_abs_e_rad"] == pytest.approx(settled, rel=0.05)
     assert control["chatter"]["max_Nm"] < 0.5 and min(control["coupled_share_l"], control["coupled_share_r"]) > 0.9
-    assert control["holds_l"] + control["holds_r"] == summary["local"]["coupling"]["holds"] + summary["remote"]["coupling"]["holds"]
+    assert (
+        control["holds_l"] + control["holds_r"]
+        == summary["local"]["coupling"]["holds"] + summary["remote"]["coupling"]["holds"]
+    )
 
 
 def test_clock_offset_of_a_shifted_station_is_measured(tmp_path):
@@ -184,7 +186,7 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path):
 
     import psutil
 
-    proc = subprocess.Popen([sys.executable, "-m", "tools.demo", "--duration", "30", "--viewer", "none",
+    proc = subprocess.Popen([sys.executable, "-m", "teleop.tools.demo", "--duration", "30", "--viewer", "none",
                              "--out", str(tmp_path), "--port", "17619"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
@@ -215,7 +217,7 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path):
 def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     """A stray teleop-remote holds the default port on the default session: the demo moves to
     a free port and a session of its own, says so, and the stray never hears from it."""
-    from tools.demo import DEFAULT_PORT, port_is_free
+    from teleop.tools.demo import DEFAULT_PORT, port_is_free
 
     if not port_is_free(DEFAULT_PORT):
         pytest.skip(f"port {DEFAULT_PORT} is busy on this machine")
@@ -227,7 +229,7 @@ def test_demo_never_couples_with_a_stray_daemon(tmp_path):
         deadline = time.perf_counter() + 20.0
         while port_is_free(DEFAULT_PORT) and time.perf_counter() < deadline:
             time.sleep(0.2)
-        proc = subprocess.run([sys.executable, "-m", "tools.demo", "--duration", "3", "--viewer", "none",
+        proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--duration", "3", "--viewer", "none",
                                "--out", str(tmp_path / "demo")], capture_output=True, text=True, timeout=90)  # fmt: skip
     finally:
         stray.send_signal(15)

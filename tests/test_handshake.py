@@ -1,4 +1,4 @@
-"""The session handshake, the agreement and the clock exchange, sans-I/O (shared.handshake).
+"""The session handshake, the agreement and the clock exchange, sans-I/O (teleop.shared.protocol.handshake).
 
 Messages go through the real wire (encode, screen, decode under a pair key) between two
 :class:`Handshake` objects, and a hostile third party replays, reflects and forges them.
@@ -7,10 +7,9 @@ Messages go through the real wire (encode, screen, decode under a pair key) betw
 from __future__ import annotations
 
 import pytest
-
-from shared.handshake import ClockExchange, Handshake, TokenBucket, agreement_for
-from shared.scenario import load_scenario
-from shared.wire import (
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.protocol.handshake import ClockExchange, Handshake, TokenBucket, agreement_for
+from teleop.shared.protocol.wire import (
     LOCAL,
     PING,
     PONG,
@@ -155,7 +154,11 @@ def test_agreement_of_the_paper_scenarios() -> None:
     law1, law2 = load_scenario("paper-law1"), load_scenario("paper-law2")
     a = agreement_for(law2, rate_hz=1000.0, time_origin=None)
     assert a == agreement_for(load_scenario("paper-law2"), rate_hz=1000.0, time_origin=None)
-    assert set(a.mismatch(agreement_for(law1, rate_hz=1000.0, time_origin=None))) >= {"scenario", "scenario_hash", "law"}
+    assert set(a.mismatch(agreement_for(law1, rate_hz=1000.0, time_origin=None))) >= {
+        "scenario",
+        "scenario_hash",
+        "law",
+    }
     assert a.mismatch(agreement_for(law2, rate_hz=500.0, time_origin=None)) == ["rate"]
     assert a.mismatch(agreement_for(law2, rate_hz=1000.0, time_origin=3.0)) == ["time_origin"]
 

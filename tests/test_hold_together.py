@@ -7,14 +7,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.coupling import COUPLED, HOLDING
-from shared.daemon import StationDaemon, StationSettings
-from shared.scenario import load_scenario
-from shared.trace import load_trace
-from shared.transport import MemoryHub, MemoryTransport
-from shared.wire import Authenticator
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.core.coupling import COUPLED, HOLDING
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import load_trace
+from teleop.shared.protocol.wire import Authenticator
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport
 
 TRIP_AT, REARM_AT, DURATION = 1.5, 2.6, 5.0
 AUTH = Authenticator(bytes(range(32)), "hold")
@@ -37,8 +37,15 @@ def test_one_side_trips_both_hold_both_rearm(tmp_path: Path) -> None:
     hub = MemoryHub()
     start_at = time.perf_counter() + 0.3
     daemons = [
-        StationDaemon(cls, sc, StationSettings(duration=DURATION, out=str(tmp_path)),
-                      MemoryTransport(hub, name=cls.side_name), session="hold", start_at=start_at, auth=AUTH)  # fmt: skip
+        StationDaemon(
+            cls,
+            sc,
+            StationSettings(duration=DURATION, out=str(tmp_path)),
+            MemoryTransport(hub, name=cls.side_name),
+            session="hold",
+            start_at=start_at,
+            auth=AUTH,
+        )  # fmt: skip
         for cls in (LocalStation, TrippingRemote)
     ]
     local, remote = daemons
@@ -51,7 +58,9 @@ def test_one_side_trips_both_hold_both_rearm(tmp_path: Path) -> None:
         return await asyncio.gather(local.run(), remote.run(), rearm_later())
 
     s_local, s_remote, _ = asyncio.run(run())
-    assert s_remote["coupling"]["safety"]["trips"]["fault"] == 1 and s_remote["coupling"]["safety"]["explicit_rearms"] == 1
+    assert (
+        s_remote["coupling"]["safety"]["trips"]["fault"] == 1 and s_remote["coupling"]["safety"]["explicit_rearms"] == 1
+    )
     assert s_local["coupling"]["hold_reasons"]["peer_hold"] == 1, s_local["coupling"]
     lt, rt = load_trace(tmp_path / "local.npz"), load_trace(tmp_path / "remote.npz")
     t_l, m_l = lt["t_scenario"], lt["mode_l"]

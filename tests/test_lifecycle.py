@@ -14,14 +14,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.daemon import StationDaemon, StationSettings
-from shared.scenario import load_scenario
-from shared.trace import load_trace
-from shared.transport import MemoryHub, MemoryTransport, state_key
-from shared.wire import Authenticator
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import load_trace
+from teleop.shared.protocol.wire import Authenticator
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, state_key
 
 SESSION = "mem"
 AUTH = Authenticator(bytes(range(32)), SESSION)
@@ -176,7 +175,7 @@ def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path) -
 
 def test_a_failed_start_leaks_nothing(tmp_path: Path) -> None:
     """A transport that cannot open: StartupError, and the tick thread never started."""
-    from shared.station_transport import StartupError
+    from teleop.shared.runtime.station_transport import StartupError
 
     class Broken(MemoryTransport):
         def open(self) -> None:
@@ -248,8 +247,13 @@ def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:
 
     s_local, s_remote = run_pair(local, remote, cut())
     assert s_local["exit_code"] == 1, s_local["failures"]
-    assert any("TransportClosedError" in f or "transport was lost" in f for f in s_local["failures"]), s_local["failures"]
-    assert s_remote["exit_code"] == 0 and s_remote["coupling"]["hold_reasons"]["peer_dead"] + s_remote["coupling"]["hold_reasons"]["timeout"] >= 1
+    assert any("TransportClosedError" in f or "transport was lost" in f for f in s_local["failures"]), s_local[
+        "failures"
+    ]
+    assert (
+        s_remote["exit_code"] == 0
+        and s_remote["coupling"]["hold_reasons"]["peer_dead"] + s_remote["coupling"]["hold_reasons"]["timeout"] >= 1
+    )
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Tests for shared.link: receiver bookkeeping and the stream derivative."""
+"""Tests for teleop.shared.protocol.link: receiver bookkeeping and the stream derivative."""
 
 from __future__ import annotations
 
@@ -7,9 +7,8 @@ import random
 from collections import deque
 
 import pytest
-
-from shared.link import MAX_SEQ_JUMP, LinkReceiver, StreamDerivative, _slope, _slope2
-from shared.wire import REMOTE, StateMsg
+from teleop.shared.protocol.link import MAX_SEQ_JUMP, LinkReceiver, StreamDerivative, _slope, _slope2
+from teleop.shared.protocol.wire import REMOTE, StateMsg
 
 A = 0xAAAA
 B = 0xBBBB
@@ -33,8 +32,16 @@ def test_empty_receiver() -> None:
     assert rx.age(5.0) == math.inf
     assert math.isnan(rx.newest_recv_time)
     assert rx.stats() == {
-        "received": 0, "lost": 0, "duplicates": 0, "reordered": 0, "too_old": 0, "suspicious": 0,
-        "rejected": 0, "stale_epoch": 0, "new_sessions": 0, "sessions": 0,
+        "received": 0,
+        "lost": 0,
+        "duplicates": 0,
+        "reordered": 0,
+        "too_old": 0,
+        "suspicious": 0,
+        "rejected": 0,
+        "stale_epoch": 0,
+        "new_sessions": 0,
+        "sessions": 0,
         "rejected_by_reason": {},
     }
 
@@ -240,8 +247,7 @@ def test_sine_with_jittered_sample_times() -> None:
         worst = max(worst, *(abs(e - x) for e, x in zip(est, true, strict=True)))
         tc = t - d.lag_s
         at_centroid = (amp * w * math.cos(w * tc), amp * w * math.sin(w * tc))
-        worst_centroid = max(worst_centroid,
-                             *(abs(e - x) for e, x in zip(est, at_centroid, strict=True)))
+        worst_centroid = max(worst_centroid, *(abs(e - x) for e, x in zip(est, at_centroid, strict=True)))
     assert worst <= 0.02 * amp * w  # within 2% of the derivative's amplitude
     # The estimate is the derivative at the centroid time, up to a term from the skew of the
     # jittered sample times (q'' * skew, ~0.2% here).
@@ -307,7 +313,6 @@ def test_unrolled_slope_matches_generic() -> None:
 
 
 def test_derivative_bad_arguments() -> None:
-    for kw in ({"window_s": -1.0}, {"tau_s": -0.1}, {"window_s": math.nan},
-               {"tau_s": math.inf}, {"max_samples": 1}):
+    for kw in ({"window_s": -1.0}, {"tau_s": -0.1}, {"window_s": math.nan}, {"tau_s": math.inf}, {"max_samples": 1}):
         with pytest.raises(ValueError):
             StreamDerivative(**kw)  # type: ignore[arg-type]

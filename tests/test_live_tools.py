@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from shared.cli import UsageError
-from shared.realtime import DEFAULT_PRIORITY, available_cpus
-from tools.demo import build_parser, check_live_args, live_flags, progress_line, station_progress
+from teleop.shared.runtime.cli import UsageError
+from teleop.shared.runtime.realtime import DEFAULT_PRIORITY, available_cpus
+from teleop.tools.demo import build_parser, check_live_args, live_flags, progress_line, station_progress
 
 
 def demo(*argv: str):
@@ -20,7 +19,9 @@ def demo(*argv: str):
 def test_realtime_defaults_put_the_two_ticks_on_different_cpus() -> None:
     args = demo("--realtime")
     local, remote = live_flags(args, "local"), live_flags(args, "remote")
-    assert local[:2] == ["--rt-priority", str(DEFAULT_PRIORITY)] and "--lock-memory" in local and "--lock-memory" in remote
+    assert (
+        local[:2] == ["--rt-priority", str(DEFAULT_PRIORITY)] and "--lock-memory" in local and "--lock-memory" in remote
+    )
     cpus = sorted(available_cpus())
     if len(cpus) >= 2:
         assert local[local.index("--cpu") + 1] == str(cpus[0]) and remote[remote.index("--cpu") + 1] == str(cpus[1])
@@ -29,7 +30,16 @@ def test_realtime_defaults_put_the_two_ticks_on_different_cpus() -> None:
 
 def test_explicit_flags_win_and_split_the_cpus() -> None:
     args = demo("--rt-priority", "60", "--cpu", "1:0", "--status-every", "2", "--operator", "zenoh")
-    assert live_flags(args, "local") == ["--rt-priority", "60", "--cpu", "1", "--status-every", "2", "--operator", "zenoh"]
+    assert live_flags(args, "local") == [
+        "--rt-priority",
+        "60",
+        "--cpu",
+        "1",
+        "--status-every",
+        "2",
+        "--operator",
+        "zenoh",
+    ]
     assert live_flags(args, "remote") == ["--rt-priority", "60", "--cpu", "0", "--status-every", "2"]
     assert live_flags(demo("--cpu", "0"), "remote")[:2] == ["--cpu", "0"]
     assert live_flags(demo(), "local") == ["--status-every", "1"]  # nothing real-time unless asked
@@ -53,7 +63,9 @@ def test_progress_is_read_from_the_daemons_status_lines(tmp_path: Path) -> None:
         "teleop-local: mode coupled (was ramping) at 0.862 s: ramp done; remote epoch 00000000000000ff\n"
         "teleop-local: status 3.0 s coupled 1000 Hz late p99 95 us net 210/880 us loss 0.00% |e| 0.0041 rad holds 0\n"
         '{"side": "local"}\n')  # fmt: skip
-    (tmp_path / "remote.log").write_text("teleop-remote: mode ramping (was waiting) at 0.551 s: fresh samples; local epoch -\n")
+    (tmp_path / "remote.log").write_text(
+        "teleop-remote: mode ramping (was waiting) at 0.551 s: fresh samples; local epoch -\n"
+    )
     found = station_progress(tmp_path)
     assert found["local"]["rate_hz"] == 1000 and found["remote"] == {"mode": "ramping", "t": 0.551}
     line = progress_line("teleop-demo", 7.2, 20.0, found)

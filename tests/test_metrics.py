@@ -5,10 +5,8 @@ import tomllib
 
 import numpy as np
 import pytest
-
-from shared.arm import LOCAL_ARM, REMOTE_ARM
-from shared.coupling import COUPLED, HOLDING
-from shared.metrics import (
+from teleop.shared.core.coupling import COUPLED, HOLDING
+from teleop.shared.core.metrics import (
     chatter,
     contact_position_error,
     force_tracking,
@@ -19,8 +17,9 @@ from shared.metrics import (
     setpoint_errors,
     verdict,
 )
-from shared.scenario import SCENARIO_DIR, load_scenario, parse_scenario
-from tools.sim import compare_table, main, simulate
+from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scenario
+from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM
+from teleop.tools.sim import compare_table, main, simulate
 
 DT = 0.001
 
@@ -79,7 +78,7 @@ def test_rigid_coupling_and_a_wall_of_known_stiffness():
     tr["q_l"] = tr["q_r"] + tr["tau_h"] / k  # the master sinks in by tau / k
     ft = force_tracking(tr)
     assert ft["rms_Nm"] == pytest.approx([0.0, 0.0], abs=1e-9)  # reflected tau_e = tau_h
-    assert ft["rows"] == int(((t - delay >= 2.0)).sum())  # only rows whose remote sample was in contact
+    assert ft["rows"] == int((t - delay >= 2.0).sum())  # only rows whose remote sample was in contact
     cpe = contact_position_error(tr, window=(3.0, 10.0))
     expected = np.abs(tr["tau_h"][(t >= 3.0)] / k).max(axis=1)
     assert cpe["mean_rad"] == pytest.approx(expected.mean()) and cpe["max_rad"] == pytest.approx(25.0 / k, rel=1e-3)
@@ -101,11 +100,15 @@ def test_pulse_set_point_errors_and_verdict():
     sc = load_scenario("paper-law2")
     q = quality(tr, sc)
     ok, line = verdict(q)
-    assert ok and line.startswith("verdict: control worked; coupled from 0.00 s 100.0% of ticks") and "0 hold(s)" in line
+    assert (
+        ok and line.startswith("verdict: control worked; coupled from 0.00 s 100.0% of ticks") and "0 hold(s)" in line
+    )
     tr["mode_l"][:1000] = tr["mode_r"][:1000] = 0.0  # waiting for 1 s: not counted against the share
     tr["mode_r"][20_000:20_500] = HOLDING  # a hold of 0.5 s
     q = quality(tr, sc)
-    assert q["coupled_from_s_l"] == 1.0 and q["coupled_share_r"] == pytest.approx(1 - 500 / 29_000) and q["holds_r"] == 1
+    assert (
+        q["coupled_from_s_l"] == 1.0 and q["coupled_share_r"] == pytest.approx(1 - 500 / 29_000) and q["holds_r"] == 1
+    )
     assert verdict(q)[0] and "coupled from 1.00 s 98.3% of ticks" in verdict(q)[1]
     tr["mode_l"][15_000:30_000] = HOLDING  # the local side holds for the second half
     q = quality(tr, sc)
@@ -164,7 +167,10 @@ def test_static_contact_force_and_position_error_through_the_coupling_spring():
 
 @pytest.fixture(scope="module")
 def paper_runs():
-    return {name: (load_scenario(name), simulate(load_scenario(name))[0]) for name in ("paper-law1", "paper-law2", "paper-pdd")}
+    return {
+        name: (load_scenario(name), simulate(load_scenario(name))[0])
+        for name in ("paper-law1", "paper-law2", "paper-pdd")
+    }
 
 
 def test_chatter_on_the_paper_scenarios(paper_runs):
@@ -192,7 +198,9 @@ def test_quality_of_the_paper_scenarios(paper_runs):
     # settled coordination: Law 1 7.4e-6 rad (6e-5 unsmoothed), Law 2 3.1e-3, PD+d 1.2e-2
     assert q["paper-law1"]["settled_max_abs_e_rad"] < 1e-4 and q["paper-law2"]["settled_max_abs_e_rad"] < 4.7e-3
     # in contact Law 2 tracks position ~4x better than PD+d (0.11 vs 0.42 rad)...
-    assert 3 * q["paper-law2"]["contact_position_error"]["mean_rad"] < q["paper-pdd"]["contact_position_error"]["mean_rad"]
+    assert (
+        3 * q["paper-law2"]["contact_position_error"]["mean_rad"] < q["paper-pdd"]["contact_position_error"]["mean_rad"]
+    )
     # ...and its master feels far more viscous in free space (680 vs 73 N m s/rad)
     assert q["paper-law2"]["free_space_damping_Nms_per_rad"] > 5 * q["paper-pdd"]["free_space_damping_Nms_per_rad"]
     # the pulse reaches the operator under both laws that get it; Law 1's scenario has none
@@ -201,7 +209,11 @@ def test_quality_of_the_paper_scenarios(paper_runs):
         assert max(q[name]["pulse_felt"][0]["peak_change_Nm"]) > 5.0
         assert len(q[name]["setpoint_errors"]) == 2
     # PD+d reaches the release set-point, Law 2 stays short of it (the sticky master)
-    assert max(q["paper-pdd"]["setpoint_errors"][1]["error_rad"]) < 0.05 < max(q["paper-law2"]["setpoint_errors"][1]["error_rad"])
+    assert (
+        max(q["paper-pdd"]["setpoint_errors"][1]["error_rad"])
+        < 0.05
+        < max(q["paper-law2"]["setpoint_errors"][1]["error_rad"])
+    )
     for name in q:
         assert verdict(q[name])[0], name
     table = compare_table({name: {"quality": v} for name, v in q.items()})
@@ -231,7 +243,11 @@ def test_sim_meta_has_stability_and_quality_and_says_when_44_45_fail(tmp_path, c
 
 
 def test_merge_views_keeps_the_local_scenario_time():
-    local = {"t": np.array([10.0, 10.001, 10.002]), "t_scenario": np.array([0.0, 0.001, 0.002]), "q_l": np.zeros((3, 2))}
+    local = {
+        "t": np.array([10.0, 10.001, 10.002]),
+        "t_scenario": np.array([0.0, 0.001, 0.002]),
+        "q_l": np.zeros((3, 2)),
+    }
     remote = {"t": np.array([10.0005, 10.0015, 10.0025]), "t_scenario": np.array([0.0005, 0.0015, 0.0025]),
               "q_r": np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])}  # fmt: skip
     m = merge_views(local, remote)

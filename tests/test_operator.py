@@ -12,13 +12,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.arm import REMOTE_ARM, forward_kinematics
-from shared.config import ConfigError
-from shared.daemon import StationDaemon, StationSettings
-from shared.operator_input import (
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.config import ConfigError
+from teleop.shared.core.operator_input import (
     ExternalOperator,
     OperatorInputParams,
     SetpointError,
@@ -26,11 +23,13 @@ from shared.operator_input import (
     inverse_kinematics,
     parse_setpoint,
 )
-from shared.scenario import load_scenario
-from shared.status import Console
-from shared.trace import load_trace
-from shared.transport import MemoryHub, MemoryTransport, operator_key
-from shared.wire import Authenticator
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import load_trace
+from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
+from teleop.shared.protocol.wire import Authenticator
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.status import Console
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, operator_key
 
 WALL_SCENARIO = """
 [scenario]
@@ -131,7 +130,9 @@ def test_the_station_takes_setpoints_as_an_input_of_its_step(tmp_path: Path) -> 
     sc_path.write_text(WALL_SCENARIO)
     sc = load_scenario(str(sc_path))
     station = LocalStation.from_scenario(sc, epoch=5)
-    station.use_external_operator(ExternalOperator(OperatorInputParams("zenoh"), {"remote": sc.remote.arm, "local": sc.local.arm}))
+    station.use_external_operator(
+        ExternalOperator(OperatorInputParams("zenoh"), {"remote": sc.remote.arm, "local": sc.local.arm})
+    )
     target_q = (0.5, 1.3)
     rows = []
     for k in range(1500):
@@ -175,8 +176,15 @@ def wall_pair(tmp_path: Path, publish: Any, *, duration: float) -> dict[str, Any
     thread.join(timeout=5)
     fb = feedback.drain()
     operator.close()
-    return {"local": s_local, "remote": s_remote, "lines": out_l.getvalue(), "feedback": fb, "scenario": sc,
-            "local_trace": load_trace(tmp_path / "local.npz"), "remote_trace": load_trace(tmp_path / "remote.npz")}
+    return {
+        "local": s_local,
+        "remote": s_remote,
+        "lines": out_l.getvalue(),
+        "feedback": fb,
+        "scenario": sc,
+        "local_trace": load_trace(tmp_path / "local.npz"),
+        "remote_trace": load_trace(tmp_path / "remote.npz"),
+    }
 
 
 def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(tmp_path: Path) -> None:

@@ -15,12 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from shared.arm import REMOTE_ARM, forward_kinematics
-from shared.cli import UsageError
-from shared.operator_input import parse_setpoint
-from shared.transport import Transport, TransportConfig, operator_key
-from tools.teleop_operator import (
+from teleop.shared.core.operator_input import parse_setpoint
+from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
+from teleop.shared.runtime.cli import UsageError
+from teleop.shared.runtime.transport import Transport, TransportConfig, operator_key
+from teleop.tools.teleop_operator import (
     ABS_X,
     ABS_Y,
     EV_ABS,
@@ -120,7 +119,7 @@ class Listener:
 
 
 def operator_cmd(port: int, session: str, *argv: str) -> list[str]:
-    return [sys.executable, "-m", "tools.teleop_operator", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+    return [sys.executable, "-m", "teleop.tools.teleop_operator", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
             "--session", session, *argv]  # fmt: skip
 
 
@@ -143,7 +142,9 @@ def test_replay_publishes_the_track_then_stops(tmp_path: Path) -> None:
     assert 40 <= len(got) <= 80, len(got)  # 1.2 s at 50 Hz (the first ones may go before the link is up)
     assert set(qs) == {(0.5, 1.0), (0.7, 1.1), (0.9, 1.2)} and qs[-1] == (0.9, 1.2)
     assert qs == sorted(qs)  # in order: each row held until the next
-    assert all(b.t > a.t for a, b in zip(got, got[1:], strict=False)) and [sp.seq for sp in got] == sorted(sp.seq for sp in got)
+    assert all(b.t > a.t for a, b in zip(got, got[1:], strict=False)) and [sp.seq for sp in got] == sorted(
+        sp.seq for sp in got
+    )
 
 
 @pytest.mark.multiprocess
@@ -182,7 +183,10 @@ def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_p
         shown = screen()
         subprocess.run(["tmux", "send-keys", "-t", name, "q"], check=True)
         deadline = time.perf_counter() + 10
-        while subprocess.run(["tmux", "has-session", "-t", name], capture_output=True).returncode == 0 and time.perf_counter() < deadline:
+        while (
+            subprocess.run(["tmux", "has-session", "-t", name], capture_output=True).returncode == 0
+            and time.perf_counter() < deadline
+        ):
             time.sleep(0.2)
         got = [sp for _, sp in listener.collect()]
     finally:
@@ -197,7 +201,9 @@ def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_p
     assert all(sp.frame == "remote" for sp in got)
 
 
-def device_run(path: Path, port: int, session: str, write: Any) -> tuple[list[Any], subprocess.CompletedProcess[str] | None]:
+def device_run(
+    path: Path, port: int, session: str, write: Any
+) -> tuple[list[Any], subprocess.CompletedProcess[str] | None]:
     listener = Listener(port, session)
     proc = subprocess.Popen(operator_cmd(port, session, "--device", str(path), "--rate", "50", "--speed", "0.4"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
@@ -262,7 +268,9 @@ def test_a_virtual_uinput_joystick_drives_the_target() -> None:  # pragma: no co
         name = f"teleop-test-stick-{os.getpid()}".encode()
         absmax, absmin = [0] * 64, [0] * 64
         absmax[ABS_X] = absmax[ABS_Y] = 1023
-        dev = struct.pack("80sHHHHi" + "i" * 256, name, 0x03, 0x1234, 0x5678, 1, 0, *absmax, *absmin, *([0] * 64), *([0] * 64))
+        dev = struct.pack(
+            "80sHHHHi" + "i" * 256, name, 0x03, 0x1234, 0x5678, 1, 0, *absmax, *absmin, *([0] * 64), *([0] * 64)
+        )
         os.write(fd, dev)
         fcntl.ioctl(fd, UI_DEV_CREATE)
         time.sleep(0.5)

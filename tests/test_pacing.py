@@ -1,4 +1,4 @@
-"""Tests for shared.pacing: deterministic fake-clock pacing, missed ticks, a short real run."""
+"""Tests for teleop.shared.runtime.pacing: deterministic fake-clock pacing, missed ticks, a short real run."""
 
 from __future__ import annotations
 
@@ -7,16 +7,14 @@ import random
 import threading
 
 import pytest
-
-from shared import pacing
-from shared.pacing import ProbeThread, Ticker, TickStats, idle_probe, run_ticker_thread
+from teleop.shared.runtime import pacing
+from teleop.shared.runtime.pacing import ProbeThread, Ticker, TickStats, idle_probe, run_ticker_thread
 
 
 class FakeClock:
     """Virtual time: each read costs ``read_cost`` s, each sleep oversleeps by ``overshoot``."""
 
-    def __init__(self, t: float = 5000.0, *, read_cost: float = 1e-6,
-                 overshoot: float = 5e-5) -> None:
+    def __init__(self, t: float = 5000.0, *, read_cost: float = 1e-6, overshoot: float = 5e-5) -> None:
         self.t = t
         self.read_cost = read_cost
         self.overshoot = overshoot

@@ -14,10 +14,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from matplotlib.transforms import Bbox
-
-from shared.scenario import SCENARIO_DIR
-from tools.plot import build_figures, bulk_limits, hold_spans, main, plot_run, run_title
-from tools.sim import main as sim_main
+from teleop.shared.core.scenario import SCENARIO_DIR
+from teleop.tools.plot import build_figures, bulk_limits, hold_spans, main, plot_run, run_title
+from teleop.tools.sim import main as sim_main
 
 SECONDS = 12.0
 
@@ -31,7 +30,7 @@ def law1_run(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def figures(law1_run):
-    from tools.plot import load_any
+    from teleop.tools.plot import load_any
 
     figs = dict(build_figures(load_any(law1_run), title=run_title(law1_run)))
     for fig in figs.values():
@@ -74,7 +73,10 @@ def test_labels_titles_and_the_clipped_impact_peak(figures):
     for fig in figures.values():
         assert fig.get_suptitle().startswith("paper-law1 (law1): ")
     torques = figures["torques.png"]
-    assert [ax.get_ylabel() for ax in torques.axes] == ["\N{GREEK SMALL LETTER TAU}1 (N m)", "\N{GREEK SMALL LETTER TAU}2 (N m)"]
+    assert [ax.get_ylabel() for ax in torques.axes] == [
+        "\N{GREEK SMALL LETTER TAU}1 (N m)",
+        "\N{GREEK SMALL LETTER TAU}2 (N m)",
+    ]
     top = torques.axes[0]
     lo, hi = top.get_ylim()
     tau_e = next(line for line in top.get_lines() if line.get_label().startswith("tau_e"))
@@ -131,7 +133,7 @@ def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path
 
     out = tmp_path / "demo"
     root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-m", "tools.demo", "--duration", "3", "--viewer", "save", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--duration", "3", "--viewer", "save", "--out", str(out),
                            "--port", "17631", "--session", "testplot17631"],
                           cwd=root, capture_output=True, text=True, timeout=110)  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr

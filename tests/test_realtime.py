@@ -17,17 +17,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from local_station.station import LocalStation
-from shared import realtime
-from shared.cli import UsageError
-from shared.config import ConfigError
-from shared.daemon import StationDaemon, StationSettings, build_parser, settings_from_args
-from shared.realtime import RealtimeSettings, format_cpus, parse_cpu_list
-from shared.scenario import load_scenario
-from shared.status import Console
-from shared.transport import MemoryHub, MemoryTransport
-from shared.wire import Authenticator
+from teleop.local_station.station import LocalStation
+from teleop.shared.config import ConfigError
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.protocol.wire import Authenticator
+from teleop.shared.runtime import realtime
+from teleop.shared.runtime.cli import UsageError
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings, build_parser, settings_from_args
+from teleop.shared.runtime.realtime import RealtimeSettings, format_cpus, parse_cpu_list
+from teleop.shared.runtime.status import Console
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport
 
 ROOT = Path(__file__).resolve().parents[1]
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
@@ -39,8 +38,13 @@ def test_cpu_lists_parse_and_name_what_is_wrong() -> None:
     assert parse_cpu_list("3,0-1", "--cpu", available=avail) == (0, 1, 3)
     assert parse_cpu_list([2, 1], "cpus", available=avail) == (1, 2)
     assert format_cpus([0, 1, 2, 5]) == "0-2,5"
-    for bad, why in (("", "empty"), ("a", "not a CPU number"), ("3-1", "not a valid CPU range"), ("-1", "not a CPU number"),
-                     ("7", "CPU 7 not available here (this process may use CPUs 0-3)")):
+    for bad, why in (
+        ("", "empty"),
+        ("a", "not a CPU number"),
+        ("3-1", "not a valid CPU range"),
+        ("-1", "not a CPU number"),
+        ("7", "CPU 7 not available here (this process may use CPUs 0-3)"),
+    ):
         with pytest.raises(ConfigError, match=re.escape(why)):
             parse_cpu_list(bad, "--cpu", available=avail)
     with pytest.raises(ConfigError, match=r"cpus\[0\]"):
@@ -107,7 +111,10 @@ def test_realtime_settings_are_applied_and_read_back() -> None:
     assert rt["tick"] == {"policy": "SCHED_FIFO", "priority": 70, "cpus": "0"}
     assert rt["receiver"]["policy"] == "SCHED_FIFO" and rt["receiver"]["priority"] == 69
     assert rt["requested"] == {"priority": 70, "cpus": "0", "lock_memory": False}
-    assert "teleop-local: realtime tick SCHED_FIFO 70 on CPU 0, receiver SCHED_FIFO 69, memory not locked" in out.getvalue()
+    assert (
+        "teleop-local: realtime tick SCHED_FIFO 70 on CPU 0, receiver SCHED_FIFO 69, memory not locked"
+        in out.getvalue()
+    )
     assert summary["settings"]["realtime"]["priority"] == 70
 
 
@@ -127,10 +134,15 @@ def test_a_refused_syscall_is_one_warning_and_the_run_goes_on(monkeypatch: pytes
     warnings = err.getvalue().splitlines()
     assert summary["exit_code"] == 0 and summary["exit_reason"] == "duration" and summary["ticks"] > 300
     assert len(warnings) == 3, warnings
-    assert warnings[0].startswith("teleop-local: warning: cannot run the tick thread at SCHED_FIFO 80: Operation not permitted")
+    assert warnings[0].startswith(
+        "teleop-local: warning: cannot run the tick thread at SCHED_FIFO 80: Operation not permitted"
+    )
     assert "it runs at normal priority" in warnings[0]
     assert warnings[1].startswith("teleop-local: warning: cannot pin the tick thread to CPU 0")
-    assert warnings[2] == "teleop-local: warning: cannot lock memory: mlockall failed: Operation not permitted; memory stays pageable"
+    assert (
+        warnings[2]
+        == "teleop-local: warning: cannot lock memory: mlockall failed: Operation not permitted; memory stays pageable"
+    )
     rt = summary["realtime"]
     assert rt["tick"]["policy"] == "SCHED_OTHER" and rt["memory_locked"] is False and len(rt["warnings"]) == 3
 
@@ -152,7 +164,7 @@ def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path
     drop = ["setpriv", "--reuid", "nobody", "--regid", "nogroup", "--clear-groups", "--inh-caps=-all"]
     import pwd
 
-    from shared.keys import write_key_file
+    from teleop.shared.runtime.keys import write_key_file
 
     key_root = write_key_file(tmp_path / "pair.key")
     key_nobody = write_key_file(as_nobody / "pair.key", bytes.fromhex(key_root.read_text().strip()))

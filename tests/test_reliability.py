@@ -1,7 +1,7 @@
 """Reliability: a killed, frozen or restarted peer; reordering, duplication and loss; floods.
 
 Multi-process tests (marked ``multiprocess``) run both daemons on loopback through
-``tools.demo`` with a short test scenario (Law 2, 10 ms each way, an operator swinging the
+``teleop.tools.demo`` with a short test scenario (Law 2, 10 ms each way, an operator swinging the
 master between two poses every 1.5 s) and check each station's own trace:
 
 * hold latency: from the last sample received from the peer (a change in ``q_*_seen``) to
@@ -18,7 +18,7 @@ master between two poses every 1.5 s) and check each station's own trace:
   gravity compensation).
 
 The sans-I/O tests (not marked) push 100 000 messages through a jittered, duplicating, lossy
-:class:`~shared.channel.DelayLine` into a station's receive path.
+:class:`~teleop.shared.protocol.channel.DelayLine` into a station's receive path.
 """
 
 from __future__ import annotations
@@ -36,12 +36,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from shared.channel import BernoulliLoss, ConstantDelay, DelayLine, JitterDelay
-from shared.coupling import COUPLED, HOLDING, CouplingParams, PeerCoupling
-from shared.trace import load_trace
-from shared.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
-from tools.demo import build_parser, daemon_command, loopback_placement, start_pair, stop_process
+from teleop.shared.core.coupling import COUPLED, HOLDING, CouplingParams, PeerCoupling
+from teleop.shared.core.trace import load_trace
+from teleop.shared.protocol.channel import BernoulliLoss, ConstantDelay, DelayLine, JitterDelay
+from teleop.shared.protocol.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
+from teleop.tools.demo import build_parser, daemon_command, loopback_placement, start_pair, stop_process
 
 DT = 0.001
 LINK_TIMEOUT = 0.05  # s, CouplingParams default
@@ -207,7 +206,10 @@ def killed_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         sleep_until(start_at, RESTART_AT)
         args2 = argparse.Namespace(**(vars(args) | {"out": str(out / "restarted")}))
         local2 = spawn("local", args2, start_at, out / "pair.key")  # the same pair, restarted: same key
-        codes = {"local2": stop_process(local2, start_at + KILL_RUN + 15), "remote": stop_process(remote, start_at + KILL_RUN + 15)}
+        codes = {
+            "local2": stop_process(local2, start_at + KILL_RUN + 15),
+            "remote": stop_process(remote, start_at + KILL_RUN + 15),
+        }
     finally:
         for p in (local, remote):
             if p.poll() is None:
@@ -288,7 +290,10 @@ def test_frozen_peer_hold_then_recovery(tmp_path: Path) -> None:
         t_stop = time.perf_counter() - start_at
         time.sleep(FREEZE_S)
         remote.send_signal(signal.SIGCONT)
-        codes = {"local": stop_process(local, start_at + FREEZE_RUN + 15), "remote": stop_process(remote, start_at + FREEZE_RUN + 15)}
+        codes = {
+            "local": stop_process(local, start_at + FREEZE_RUN + 15),
+            "remote": stop_process(remote, start_at + FREEZE_RUN + 15),
+        }
     finally:
         for p in (local, remote):
             if p.poll() is None:
@@ -330,8 +335,7 @@ class Flooder:
 
     def __init__(self, endpoint: str, listen: str, session: str, seed: int = 3) -> None:
         import zenoh
-
-        from shared.transport import Transport, TransportConfig, state_key
+        from teleop.shared.runtime.transport import Transport, TransportConfig, state_key
 
         self.keys = {side: state_key(session, side) for side in ("local", "remote")}
         # it also listens: peers learn its locator by gossip and connect to it too
@@ -340,9 +344,7 @@ class Flooder:
         self.pubs = {side: self.transport.publisher(k) for side, k in self.keys.items()}
         self.captured: dict[str, list[bytes]] = {"local": [], "remote": []}
         self._lock = threading.Lock()
-        self.subs = [
-            self.transport.session.declare_subscriber(k, self._capture(side)) for side, k in self.keys.items()
-        ]
+        self.subs = [self.transport.session.declare_subscriber(k, self._capture(side)) for side, k in self.keys.items()]
         self.rng = random.Random(seed)
         self.public = insecure(session)  # all a forger without the pair key can do
         self.sent: dict[str, int] = {}
@@ -410,7 +412,9 @@ def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any]) -> None:
     assert c["holds"] == reasons["stall"] + reasons["timeout"], c
 
 
-def used_sample_indices(receiver: dict[str, np.ndarray], seen: str, sender: dict[str, np.ndarray], q: str) -> np.ndarray:
+def used_sample_indices(
+    receiver: dict[str, np.ndarray], seen: str, sender: dict[str, np.ndarray], q: str
+) -> np.ndarray:
     """For each receiver tick, the sender tick whose state it used (exact float match), or -1."""
     index = {row.tobytes(): i for i, row in enumerate(np.ascontiguousarray(sender[q]))}
     return np.array([index.get(row.tobytes(), -1) for row in np.ascontiguousarray(receiver[seen])])
@@ -428,7 +432,10 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path)
         sleep_until(start_at, FLOOD_FROM)
         peers = len(flooder.transport.peers())
         flooder.flood(start_at + FLOOD_TO, FLOOD_HZ)
-        codes = {"local": stop_process(local, start_at + FLOOD_RUN + 15), "remote": stop_process(remote, start_at + FLOOD_RUN + 15)}
+        codes = {
+            "local": stop_process(local, start_at + FLOOD_RUN + 15),
+            "remote": stop_process(remote, start_at + FLOOD_RUN + 15),
+        }
     finally:
         if flooder is not None:
             flooder.close()
@@ -439,8 +446,11 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path)
     sent = sum(flooder.sent.values())
     assert sent >= 0.8 * 2 * FLOOD_HZ * (FLOOD_TO - FLOOD_FROM), flooder.sent
     ltr, rtr = load_trace(tmp_path / "local.npz"), load_trace(tmp_path / "remote.npz")
-    report: dict[str, Any] = {"sent": flooder.sent, "flooder_peers": peers,
-                              "captured": {k: len(v) for k, v in flooder.captured.items()}}
+    report: dict[str, Any] = {
+        "sent": flooder.sent,
+        "flooder_peers": peers,
+        "captured": {k: len(v) for k, v in flooder.captured.items()},
+    }
     for side, trace, seen, peer_trace, peer_q, mode, e in (
         ("remote", rtr, "q_l_seen", ltr, "q_l", "mode_r", "e_r"),
         ("local", ltr, "q_r_seen", rtr, "q_r", "mode_l", "e_l"),
@@ -477,7 +487,9 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path)
 
 def test_reordered_duplicated_lossy_stream_only_newer_samples_are_used() -> None:
     n, loss_p, dup_p = 100_000, 0.03, 0.05
-    line = DelayLine(JitterDelay(ConstantDelay(0.02), "uniform", 0.0013), BernoulliLoss(loss_p), seed=11, duplicate=dup_p)
+    line = DelayLine(
+        JitterDelay(ConstantDelay(0.02), "uniform", 0.0013), BernoulliLoss(loss_p), seed=11, duplicate=dup_p
+    )
     rx = PeerCoupling("remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=1, dt=DT)
     last_seq, accepted, offered = 0, 0, 0
     for k in range(n + 100):

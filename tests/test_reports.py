@@ -1,5 +1,5 @@
 """Reports and console tables: every generated Markdown table renders with its header's number
-of cells (markdown-it-py), and console tables line their columns up (tools.tables)."""
+of cells (markdown-it-py), and console tables line their columns up (teleop.tools.tables)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,11 @@ from pathlib import Path
 
 import pytest
 from mdtables import source_cells, table_problems, tables
-
-from shared.scenario import load_scenario
-from tools.bench import render
-from tools.demo import format_table
-from tools.soak import Thresholds, build_report, report_markdown, soak_section
-from tools.tables import markdown_escape, markdown_table, text_table
+from teleop.shared.core.scenario import load_scenario
+from teleop.tools.bench import render
+from teleop.tools.demo import format_table
+from teleop.tools.soak import Thresholds, build_report, report_markdown, soak_section
+from teleop.tools.tables import markdown_escape, markdown_table, text_table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,7 +47,7 @@ def test_markdown_table_escapes_pipes_and_renders_as_written():
 def soak_like_report() -> dict:
     """A soak report built from real station traces (8 s of teleop-sim on the jitter-loss profile)
     and daemon-like summaries: its notes hold ``max |e|``, ``|diff|`` and ``|e_l|`` rows."""
-    from tools.sim import simulate
+    from teleop.tools.sim import simulate
 
     trace, _ = simulate(load_scenario("soak-jitter-loss"), duration=8.0)
 
@@ -108,7 +107,7 @@ def test_benchmarks_md_renders_every_table_row_with_its_header_cells():
                  "lateness_p99_us": 60.0, "missed_ticks": 0, "probe_missed_ticks": 0,
                  "stations": {"local": {"transport_latency_us": {"p50": 100.0, "p99": 300.0}}}},
     }  # fmt: skip
-    text = render(results, command="python -m tools.bench", date="today", elapsed_s=10.0, soak_section=None)
+    text = render(results, command="python -m teleop.tools.bench", date="today", elapsed_s=10.0, soak_section=None)
     assert [t["header"][0] for t in tables(text)] == ["benchmark", "benchmark", "variant"]
     assert table_problems(text) == []
     assert "`bench | grep p99`" in " ".join(c[3] for _, c in tables(text)[1]["rows"])

@@ -9,13 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from remote_station.station import RemoteStation
-from shared.arm import ARM_PRESETS
-from shared.config import ConfigError
-from shared.coupling import COUPLED, HOLDING, CouplingParams
-from shared.daemon import with_station_config
-from shared.safety import (
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.config import ConfigError
+from teleop.shared.core.coupling import COUPLED, HOLDING, CouplingParams
+from teleop.shared.core.safety import (
     ReflexLatch,
     SafetyParams,
     check_torque_limit,
@@ -24,8 +21,10 @@ from shared.safety import (
     rate_limit,
     soft_limit_torque,
 )
-from shared.scenario import SCENARIO_DIR, load_scenario, parse_scenario
-from shared.wire import LOCAL, StateMsg
+from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scenario
+from teleop.shared.model.arm import ARM_PRESETS
+from teleop.shared.protocol.wire import LOCAL, StateMsg
+from teleop.shared.runtime.daemon import with_station_config
 
 DT = 0.001
 
@@ -164,7 +163,10 @@ def test_a_coordination_error_trips_while_coupled_and_the_torque_moves_gently() 
     taus = []
     for i in range(50):
         t = (k0 + i) * DT
-        q_peer = (1.0 + min(0.5, 0.01 * (i + 1)), 1.2)  # 0.5 rad away in 50 ms (a jump at once is refused as implausible)
+        q_peer = (
+            1.0 + min(0.5, 0.01 * (i + 1)),
+            1.2,
+        )  # 0.5 rad away in 50 ms (a jump at once is refused as implausible)
         taus.append(station.step(t, [StateMsg(LOCAL, 5, k0 + i, t, t, q_peer, (0.0, 0.0))]).row[7:9])
     assert c.mode == HOLDING and c.latch.latched
     assert c.stats()["safety"]["trips"]["coordination"] == 1
@@ -196,7 +198,9 @@ def test_a_joint_beyond_its_hard_limit_trips_and_stays_held() -> None:
 
 
 def test_station_config_sections_are_applied_or_refused(tmp_path: Path) -> None:
-    sc = with_station_config(load_scenario("paper-law2"), {"coupling": {"velocity_limit": 1e-4}, "safety": {"recovery": "auto"}})
+    sc = with_station_config(
+        load_scenario("paper-law2"), {"coupling": {"velocity_limit": 1e-4}, "safety": {"recovery": "auto"}}
+    )
     station = RemoteStation.from_scenario(sc, epoch=1)
     assert station.coupling.params.velocity_limit == (1e-4, 1e-4) and station.coupling.safety.recovery == "auto"
     cfg = tmp_path / "station.toml"

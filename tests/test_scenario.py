@@ -3,9 +3,8 @@
 import tomllib
 
 import pytest
-
-from shared.config import ConfigError
-from shared.scenario import SCENARIO_DIR, load_scenario, parse_scenario
+from teleop.shared.config import ConfigError
+from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scenario
 
 PAPER = ["paper-law1", "paper-law2", "paper-pdd"]
 
@@ -49,10 +48,22 @@ def doc(name="paper-law2"):
         (lambda d: d["gains"]["law2"].update(kt=1.0), "gains.law2.kt", "unknown field"),
         (lambda d: d["gains"]["law2"].update(s0=-0.1), "gains.law2.s0", "must be >= 0.0"),
         (lambda d: d.update(station={"coupling": {"start": "later"}}), "station.coupling.start", "must be one of"),
-        (lambda d: d.update(station={"coupling": {"history_horizon": -1.0}}), "station.coupling.history_horizon", ">= 0.0"),
-        (lambda d: d.update(station={"coupling": {"derivative_time": "peer"}}), "station.coupling.derivative_time", "must be one of"),
+        (
+            lambda d: d.update(station={"coupling": {"history_horizon": -1.0}}),
+            "station.coupling.history_horizon",
+            ">= 0.0",
+        ),
+        (
+            lambda d: d.update(station={"coupling": {"derivative_time": "peer"}}),
+            "station.coupling.derivative_time",
+            "must be one of",
+        ),
         (lambda d: d["operator"]["setpoints"][1].update(t=5.0), "operator.setpoints[1].t", "must increase"),
-        (lambda d: d["channel"]["local_to_remote"].update(loss={"kind": "bernoulli", "p": 2.0}), "channel.local_to_remote.loss.p", ""),
+        (
+            lambda d: d["channel"]["local_to_remote"].update(loss={"kind": "bernoulli", "p": 2.0}),
+            "channel.local_to_remote.loss.p",
+            "",
+        ),
         (lambda d: d.update(extra={}), "extra", "unknown field"),
         (lambda d: d["remote"].update(physics="bullet"), "remote.physics", "must be one of"),
     ],
@@ -63,7 +74,7 @@ def test_bad_scenarios_name_the_field(edit, field, reason):
     with pytest.raises(ConfigError) as info:
         sc = parse_scenario(d)
         # channel tables are parsed when the stations are built
-        from shared.coupling import coupling_from_scenario
+        from teleop.shared.core.coupling import coupling_from_scenario
 
         coupling_from_scenario(sc, "local", epoch=1, dt=sc.dt)
     assert info.value.field == field

@@ -1,7 +1,7 @@
 """Security: development certificates, access-control rules, and the TLS matrix on loopback.
 
 The matrix uses real Zenoh sessions with mutual TLS: the remote station's session listens
-with the access rules of :func:`shared.security.station_access_control`; the genuine local
+with the access rules of :func:`teleop.shared.runtime.security.station_access_control`; the genuine local
 station and three attackers (a certificate from another CA, no certificate, the right CA but
 the wrong common name) publish valid-looking state messages on the local station's state
 key. Only the genuine local's messages reach the remote's subscriber, and so only they can
@@ -20,14 +20,19 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from shared.channel import ConstantDelay, DelayLine
-from shared.config import ConfigError
-from shared.coupling import CouplingParams, PeerCoupling
-from shared.daemon import build_parser as daemon_parser
-from shared.security import pair_common_name, router_access_control, station_access_control, transport_from_args
-from shared.trace import load_trace
-from shared.transport import (
+from teleop.shared.config import ConfigError
+from teleop.shared.core.coupling import CouplingParams, PeerCoupling
+from teleop.shared.core.trace import load_trace
+from teleop.shared.protocol.channel import ConstantDelay, DelayLine
+from teleop.shared.protocol.wire import LOCAL, StateMsg, decode, encode_state, new_epoch
+from teleop.shared.runtime.daemon import build_parser as daemon_parser
+from teleop.shared.runtime.security import (
+    pair_common_name,
+    router_access_control,
+    station_access_control,
+    transport_from_args,
+)
+from teleop.shared.runtime.transport import (
     Transport,
     TransportConfig,
     build_zenoh_config,
@@ -35,9 +40,8 @@ from shared.transport import (
     liveliness_key,
     state_key,
 )
-from shared.wire import LOCAL, StateMsg, decode, encode_state, new_epoch
-from tools.certs import common_name_of, make_dev_pki
-from tools.certs import main as certs_main
+from teleop.tools.certs import common_name_of, make_dev_pki
+from teleop.tools.certs import main as certs_main
 
 INTRUDER = "teleop-intruder"
 
@@ -67,12 +71,16 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 # -- teleop-certs ---------------------------------------------------------------------------
 
 
-def test_teleop_certs_makes_a_ca_and_two_certificates_and_a_key_per_pair(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_teleop_certs_makes_a_ca_and_two_certificates_and_a_key_per_pair(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from cryptography import x509
+    from teleop.shared.runtime.keys import read_key_file
 
-    from shared.keys import read_key_file
-
-    assert certs_main([str(tmp_path), "lab1", "lab2", "--extra", "tester", "--san", "station-b.lan", "--san", "10.0.0.2"]) == 0
+    assert (
+        certs_main([str(tmp_path), "lab1", "lab2", "--extra", "tester", "--san", "station-b.lan", "--san", "10.0.0.2"])
+        == 0
+    )
     assert "teleop-lab2-remote" in capsys.readouterr().out
     ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
     for name in ("teleop-lab1-local", "teleop-lab1-remote", "teleop-lab2-local", "teleop-lab2-remote", "tester"):
@@ -105,7 +113,9 @@ def test_access_control_rules_bind_the_pair_certificate_to_its_pair_s_keys() -> 
     acl = station_access_control("remote", "lab")
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert acl["subjects"][0] == {"id": "paired-station", "cert_common_names": ["teleop-lab-local"]}
-    assert acl["subjects"][1:] == [{"id": "status-monitor", "cert_common_names": ["teleop-status"]}]  # reads own status only
+    assert acl["subjects"][1:] == [
+        {"id": "status-monitor", "cert_common_names": ["teleop-status"]}
+    ]  # reads own status only
     local_acl = station_access_control("local", "lab")  # the pair's operator, not any operator
     assert local_acl["subjects"][2] == {"id": "operator", "cert_common_names": ["teleop-lab-operator"]}
     by_id = {r["id"]: r for r in acl["rules"]}
@@ -118,13 +128,26 @@ def test_access_control_rules_bind_the_pair_certificate_to_its_pair_s_keys() -> 
     assert "declare_subscriber" in by_id["peer-listens-in"]["messages"]
     assert by_id["own-publishes-out"]["key_exprs"] == ["teleop/lab/remote/**"]
     assert by_id["own-listens-out"]["key_exprs"] == ["teleop/lab/local/**"]  # peer mode needs egress subscriptions
-    for key in (state_key("lab", "local"), clock_key("lab", "local"), liveliness_key("lab", "local"), "teleop/lab/local/status"):
+    for key in (
+        state_key("lab", "local"),
+        clock_key("lab", "local"),
+        liveliness_key("lab", "local"),
+        "teleop/lab/local/status",
+    ):
         assert key.startswith(by_id["peer-publishes-in"]["key_exprs"][0][:-2])
     keys = {k for r in acl["rules"] for k in r["key_exprs"]}
-    assert keys == {"teleop/lab/local/**", "teleop/lab/remote/**", "teleop/lab/remote/status", "teleop/lab/remote/alive"}
+    assert keys == {
+        "teleop/lab/local/**",
+        "teleop/lab/remote/**",
+        "teleop/lab/remote/status",
+        "teleop/lab/remote/alive",
+    }
     assert acl["policies"][0]["rules"] == list(by_id)[:4]  # the pair; the status monitor's (exact keys) follow
     monitor = {r["id"]: r for r in acl["rules"] if r["id"] in acl["policies"][1]["rules"]}
-    assert {k for r in monitor.values() for k in r["key_exprs"]} == {"teleop/lab/remote/status", "teleop/lab/remote/alive"}
+    assert {k for r in monitor.values() for k in r["key_exprs"]} == {
+        "teleop/lab/remote/status",
+        "teleop/lab/remote/alive",
+    }
     assert station_access_control("local", "lab", "bob")["subjects"][0]["cert_common_names"] == ["bob"]
     assert pair_common_name("lab", "local") == "teleop-lab-local"
     router = router_access_control(["lab1", "lab2"])
@@ -147,13 +170,15 @@ def test_tls_dir_flag_sets_mtls_and_access_control(pki: dict[str, Path]) -> None
     assert cfg.root_ca == str(d / "ca.pem") and cfg.cert == str(d / "teleop-lab-remote.pem") and cfg.enable_mtls
     assert cfg.key == str(d / "teleop-lab-remote.key")
     assert cfg.access_control == station_access_control("remote", "lab")
-    from shared.keys import auth_from_args, read_key_file
-    from shared.wire import Authenticator, encode_state
+    from teleop.shared.protocol.wire import Authenticator, encode_state
+    from teleop.shared.runtime.keys import auth_from_args, read_key_file
 
     a = daemon_parser("remote").parse_args(["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "lab"])
     auth = auth_from_args(a, "lab", prog="teleop-remote")  # the pair key beside the certificates
     probe = StateMsg(LOCAL, 1, 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0))
-    assert auth.secure and encode_state(probe, auth) == encode_state(probe, Authenticator(read_key_file(d / "teleop-lab.pairkey"), "lab"))
+    assert auth.secure and encode_state(probe, auth) == encode_state(
+        probe, Authenticator(read_key_file(d / "teleop-lab.pairkey"), "lab")
+    )
     with pytest.raises(ConfigError, match="teleop-certs .* nopair"):  # a pair the directory has no certificates for
         parse("remote", ["--listen", "tls/0.0.0.0:7447", "--tls-dir", str(d), "--session", "nopair"])
     cfg = parse("local", ["--connect", "tls/host:7447", "--tls-dir", str(d), "--peer-cn", "robot-7"])
@@ -216,7 +241,11 @@ def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, 
         epochs = {name: new_epoch() for name in sessions}
         for k in range(1, 101):
             for name, pub in pubs.items():
-                pub.put(encode_state(StateMsg(LOCAL, epochs[name], k, 1.0 + k * 1e-3, 1.0 + k * 1e-3, (0.5, 0.5), (0.0, 0.0))))
+                pub.put(
+                    encode_state(
+                        StateMsg(LOCAL, epochs[name], k, 1.0 + k * 1e-3, 1.0 + k * 1e-3, (0.5, 0.5), (0.0, 0.0))
+                    )
+                )
             remote_pub.put(b"remote-state")
             time.sleep(0.002)
         time.sleep(0.3)
@@ -308,8 +337,13 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
         time.sleep(0.5)  # declarations propagate
         intruder_token_seen = {pair: w.alive for pair, w in watches.items()}
         genuine_tokens = [clients[(p, p)].declare_token(liveliness_key(p, "local")) for p in ports]
-        pubs = {k: (t.publisher(state_key(k[1], "local")), t.publisher(clock_key(k[1], "local"))) for k, t in clients.items()}
-        remote_pubs = {p: (r.publisher(state_key(p, "remote")), r.publisher(clock_key(p, "remote"))) for p, r in remotes.items()}
+        pubs = {
+            k: (t.publisher(state_key(k[1], "local")), t.publisher(clock_key(k[1], "local")))
+            for k, t in clients.items()
+        }
+        remote_pubs = {
+            p: (r.publisher(state_key(p, "remote")), r.publisher(clock_key(p, "remote"))) for p, r in remotes.items()
+        }
         for _ in range(50):
             for (cert_pair, target), (ps, pc) in pubs.items():
                 tag = b"genuine" if cert_pair == target else b"other-pair"
@@ -336,7 +370,10 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
         assert genuine_token_seen[pair] and not intruder_token_seen[pair]  # the other pair's token is not seen
     for (cert_pair, target), got in heard.items():
         if cert_pair == target:
-            assert got[b"remote"] == 2 * 50 * 2, (cert_pair, got)  # state + clock, each by the exact and the ** subscriber
+            assert got[b"remote"] == 2 * 50 * 2, (
+                cert_pair,
+                got,
+            )  # state + clock, each by the exact and the ** subscriber
         else:  # subscribed to everything of the other pair and heard nothing of it (only its own puts, in-session)
             assert b"remote" not in got and b"genuine" not in got, (cert_pair, target, got)
 
@@ -346,7 +383,7 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
 
 @pytest.mark.multiprocess
 def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Path], tmp_path: Path) -> None:
-    from tools.demo import Placement, build_parser, start_pair, stop_process
+    from teleop.tools.demo import Placement, build_parser, start_pair, stop_process
 
     port, duration = 17825, 5.0
     ep = f"tls/127.0.0.1:{port}"
@@ -369,7 +406,10 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Pa
             pub.put(encode_state(StateMsg(LOCAL, new_epoch(), 1, max(t, 0.0), max(t, 0.0), (0.0, 0.0), (0.0, 0.0))))
             time.sleep(0.002)
         intruder_peers = len(intruder.peers())
-        codes = {"local": stop_process(local, start_at + duration + 15), "remote": stop_process(remote, start_at + duration + 15)}
+        codes = {
+            "local": stop_process(local, start_at + duration + 15),
+            "remote": stop_process(remote, start_at + duration + 15),
+        }
     finally:
         if intruder is not None:
             intruder.close()
@@ -407,17 +447,21 @@ def test_atheris_fuzz_target_runs_clean(tmp_path: Path, request: pytest.FixtureR
         import atheris  # noqa: F401
     except ImportError:
         pytest.skip("atheris is not installed (pip install atheris)")
-    from shared.wire import PING, ClockMsg, encode_clock
+    from teleop.shared.protocol.wire import PING, ClockMsg, encode_clock
 
     corpus = tmp_path / "corpus"
     corpus.mkdir()
-    from shared.wire import Agreement, Authenticator, HelloMsg, encode_hello
+    from teleop.shared.protocol.wire import Agreement, Authenticator, HelloMsg, encode_hello
 
     auth = Authenticator(bytes(range(32)), "fuzz")  # the target's key: seeds that pass the MAC
     seeds = [encode_state(StateMsg(LOCAL, 7, k, 1.0, 1.5, (0.1 * k, -0.2), (0.0, 3.0)), auth) for k in range(1, 4)]
     seeds.append(encode_clock(ClockMsg(PING, 1, 9, 2, 1.0, 0.0, 0.0), auth))
-    seeds.append(encode_hello(HelloMsg(1, 5, 1, b"n" * 16, 0, bytes(16), False,
-                                       Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1000.0, None)), auth))
+    seeds.append(
+        encode_hello(
+            HelloMsg(1, 5, 1, b"n" * 16, 0, bytes(16), False, Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1000.0, None)),
+            auth,
+        )
+    )
     for i, raw in enumerate(seeds):
         (corpus / f"seed{i}").write_bytes(raw)
     target = Path(__file__).with_name("fuzz_wire.py")
@@ -434,7 +478,7 @@ def test_atheris_fuzz_target_runs_clean(tmp_path: Path, request: pytest.FixtureR
 
 
 def _netns_reason() -> str | None:
-    from tools.netns import netns_unavailable_reason
+    from teleop.tools.netns import netns_unavailable_reason
 
     return netns_unavailable_reason()
 
@@ -445,8 +489,8 @@ def _netns_reason() -> str | None:
 def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
     """docs/SECURITY.md's two-host commands, in two namespaces: certificates with the remote
     host's address as a name, the remote listening on tls/ADDR, the local verifying it."""
-    from tools.demo import Placement, build_parser, start_pair, stop_process
-    from tools.netns import NetnsLab
+    from teleop.tools.demo import Placement, build_parser, start_pair, stop_process
+    from teleop.tools.netns import NetnsLab
 
     port, duration = 17827, 4.0
     with NetnsLab("tlsec", ["remote", "local"], net=79) as lab:
@@ -458,10 +502,16 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
                                           "--out", str(tmp_path), "--port", str(port), "--session", "lab2"])  # fmt: skip
         placement = Placement(
             prefix={side: lab.exec_prefix(side) for side in ("local", "remote")},
-            net={"remote": ["--listen", ep, "--tls-dir", str(certs)], "local": ["--connect", ep, "--tls-dir", str(certs)]},
+            net={
+                "remote": ["--listen", ep, "--tls-dir", str(certs)],
+                "local": ["--connect", ep, "--tls-dir", str(certs)],
+            },
         )
         local, remote, start_at = start_pair(args, placement=placement)
-        codes = {"local": stop_process(local, start_at + duration + 15), "remote": stop_process(remote, start_at + duration + 15)}
+        codes = {
+            "local": stop_process(local, start_at + duration + 15),
+            "remote": stop_process(remote, start_at + duration + 15),
+        }
     assert codes == {"local": 0, "remote": 0}, (tmp_path / "local.log").read_text()[-2000:]
     for side in ("local", "remote"):
         s = json.loads((tmp_path / f"{side}.summary.json").read_text())
@@ -476,7 +526,7 @@ def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path) -> None
     (their own rules then name the router); an intruder with a right-CA certificate."""
     from collections import Counter
 
-    from tools.certs import make_cert
+    from teleop.tools.certs import make_cert
 
     d = tmp_path / "certs"
     assert certs_main([str(d), "--router", "--session", "lab3"]) == 0
@@ -487,6 +537,7 @@ def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path) -> None
     router.open()
     opened = [router]
     try:
+
         def station(side: str) -> Transport:
             t = Transport(parse(side, ["--mode", "client", "--connect", ep, "--tls-dir", str(d), "--session", "lab3"]))
             t.open()

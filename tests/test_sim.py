@@ -4,9 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
-from shared.scenario import load_scenario
-from tools.sim import main, simulate
+from teleop.shared.core.scenario import load_scenario
+from teleop.tools.sim import main, simulate
 
 
 def window(trace, key, start, stop):

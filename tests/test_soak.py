@@ -9,10 +9,9 @@ from pathlib import Path
 
 import pytest
 from mdtables import table_problems, tables
-
-from shared.config import ConfigError
-from shared.scenario import load_scenario
-from tools.soak import (
+from teleop.shared.config import ConfigError
+from teleop.shared.core.scenario import load_scenario
+from teleop.tools.soak import (
     Thresholds,
     build_report,
     configured_loss,
@@ -82,7 +81,9 @@ def test_lateness_is_judged_relative_to_the_probe_on_a_busy_machine():
 
 def test_transport_latency_fails_only_on_a_quiet_machine():
     slow = {"p50": 400.0, "p99": 1500.0}
-    assert statuses(evaluate(synthetic_report(transport_latency_us=slow), Thresholds()))["transport_latency_p99"] == "fail"
+    assert (
+        statuses(evaluate(synthetic_report(transport_latency_us=slow), Thresholds()))["transport_latency_p99"] == "fail"
+    )
     busy = {"lateness_us": {"p99": 900.0}, "missed_fraction": 0.001}
     v = evaluate(synthetic_report(transport_latency_us=slow, probe=busy, lateness_us={"p99": 1000.0}), Thresholds())
     assert statuses(v)["transport_latency_p99"] == "skipped" and "not quiet" in " ".join(c["note"] for c in v["checks"])
@@ -181,7 +182,7 @@ def test_default_thresholds_and_an_override_file(tmp_path):
     assert th.lateness_p99_ratio == 1.5 and th.loss_abs_error == 0.01 and th.rss_growth_mb == 5.0
     assert set(PROFILES) <= set(th.coordination_max_rad)
     override = tmp_path / "t.toml"
-    override.write_text('[loss]\nmax_abs_error = 0.02\n[coordination_error.max_rad]\nheavy = 0.9\n')
+    override.write_text("[loss]\nmax_abs_error = 0.02\n[coordination_error.max_rad]\nheavy = 0.9\n")
     th2 = load_thresholds(override)
     assert th2.loss_abs_error == 0.02 and th2.coordination_bound("heavy") == 0.9
     assert th2.coordination_bound("ideal") == th.coordination_bound("ideal") and th2.lateness_p99_ratio == 1.5
@@ -190,7 +191,7 @@ def test_default_thresholds_and_an_override_file(tmp_path):
 
 
 def test_help_shows_what_is_required_and_every_default(capsys):
-    from tools.soak import main
+    from teleop.tools.soak import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--help"])
@@ -198,8 +199,15 @@ def test_help_shows_what_is_required_and_every_default(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "teleop-soak [-h] (--duration S | --report-from DIR)" in text  # one of them is required
     assert "(required)" not in text and "--probe" not in text
-    for default in ("(default jitter-loss)", "(default one)", "(default out/soak)", "(default 7650, or a free one",
-                    "(default: a fresh name per run)", "(default 1 up to 120 s, else 10)", "(default: that file alone)"):
+    for default in (
+        "(default jitter-loss)",
+        "(default one)",
+        "(default out/soak)",
+        "(default 7650, or a free one",
+        "(default: a fresh name per run)",
+        "(default 1 up to 120 s, else 10)",
+        "(default: that file alone)",
+    ):
         assert default in text, default  # fmt: skip
     for argv in ([], ["--duration", "5", "--report-from", "x"]):  # argparse: the usage, then one line
         with pytest.raises(SystemExit) as exc:
@@ -214,7 +222,7 @@ def test_help_shows_what_is_required_and_every_default(capsys):
 
 
 def test_unknown_profile_is_a_usage_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "tools.soak", "--duration", "1", "--profile", "nope", "--out",
+    proc = subprocess.run([sys.executable, "-m", "teleop.tools.soak", "--duration", "1", "--profile", "nope", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 2 and "unknown profile" in proc.stderr and "jitter-loss" in proc.stderr
 
@@ -230,7 +238,7 @@ SOAK_SECONDS = 12.0
 def short_soak(tmp_path_factory):
     out = tmp_path_factory.mktemp("soak")
     proc = subprocess.run(
-        [sys.executable, "-m", "tools.soak", "--duration", str(SOAK_SECONDS), "--profile", "jitter-loss",
+        [sys.executable, "-m", "teleop.tools.soak", "--duration", str(SOAK_SECONDS), "--profile", "jitter-loss",
          "--out", str(out)],  # its own session; its default port, or a free one when that is taken
         cwd=ROOT, capture_output=True, text=True, timeout=SOAK_SECONDS + 90,
     )  # fmt: skip
@@ -244,9 +252,28 @@ def test_short_soak_writes_a_complete_report(short_soak):
     out, proc = short_soak
     assert (out / "report.json").exists(), proc.stdout + proc.stderr
     report = json.loads((out / "report.json").read_text())
-    for key in ("duration_s", "profile", "lateness_us", "missed_ticks", "transport_latency_us", "added_latency_us",
-                "loss", "reordered", "duplicates", "rejected", "coordination_error_rad", "memory", "cpu_percent",
-                "clock_offset_us", "probe", "thresholds", "failures", "passed", "stations", "checks"):
+    for key in (
+        "duration_s",
+        "profile",
+        "lateness_us",
+        "missed_ticks",
+        "transport_latency_us",
+        "added_latency_us",
+        "loss",
+        "reordered",
+        "duplicates",
+        "rejected",
+        "coordination_error_rad",
+        "memory",
+        "cpu_percent",
+        "clock_offset_us",
+        "probe",
+        "thresholds",
+        "failures",
+        "passed",
+        "stations",
+        "checks",
+    ):
         assert key in report, key  # fmt: skip
     assert report["profile"] == "jitter-loss" and report["duration_s"] == SOAK_SECONDS
     for key in ("p50", "p99", "p999", "max"):
@@ -299,7 +326,7 @@ def test_a_soak_report_can_be_rebuilt_with_other_thresholds(short_soak, tmp_path
     out, _ = short_soak
     strict = tmp_path / "strict.toml"
     strict.write_text("[coordination_error.max_rad]\njitter-loss = 0.001\n")
-    proc = subprocess.run([sys.executable, "-m", "tools.soak", "--report-from", str(out), "--thresholds", str(strict)],
+    proc = subprocess.run([sys.executable, "-m", "teleop.tools.soak", "--report-from", str(out), "--thresholds", str(strict)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 1, proc.stdout + proc.stderr
     report = json.loads((out / "report.json").read_text())
@@ -308,7 +335,7 @@ def test_a_soak_report_can_be_rebuilt_with_other_thresholds(short_soak, tmp_path
 
 
 def test_loss_estimate_spread_grows_with_bursts():
-    from tools.soak import loss_estimate_sd, loss_models
+    from teleop.tools.soak import loss_estimate_sd, loss_models
 
     bern = loss_models(profile_path("jitter-loss"))["local_to_remote"]
     assert loss_estimate_sd(bern, 20000) == pytest.approx((0.05 * 0.95 / 20000) ** 0.5)
@@ -324,7 +351,7 @@ def test_loss_estimate_spread_grows_with_bursts():
 @pytest.mark.timeout(180)
 def test_the_soak_logs_progress_lines_when_stdout_is_not_a_terminal(short_soak):
     """Every --progress-every (10 s) a line with both stations' mode and rate, read from their status lines."""
-    from tools.demo import SIDES
+    from teleop.tools.demo import SIDES
 
     out, proc = short_soak
     lines = [line for line in proc.stdout.splitlines() if line.startswith("teleop-soak [")]

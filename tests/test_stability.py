@@ -5,14 +5,13 @@ import random
 import tomllib
 
 import pytest
-
-from shared.arm import LOCAL_ARM, REMOTE_ARM, REMOTE_THETA_NOMINAL
-from shared.channel import ConstantDelay, JitterDelay, SinusoidDelay, paper_T_l, paper_T_r
-from shared.control import DelayedFiniteTimeLaw, FiniteTimeLaw
-from shared.metrics import settling
-from shared.scenario import SCENARIO_DIR, load_scenario, parse_scenario
-from shared.stability import delay_bounds, law2_conditions, lemma3_bound, stability_report
-from tools.sim import simulate
+from teleop.shared.core.metrics import settling
+from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scenario
+from teleop.shared.core.stability import delay_bounds, law2_conditions, lemma3_bound, stability_report
+from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM, REMOTE_THETA_NOMINAL
+from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw
+from teleop.shared.protocol.channel import ConstantDelay, JitterDelay, SinusoidDelay, paper_T_l, paper_T_r
+from teleop.tools.sim import simulate
 
 
 class _Sampled:
@@ -45,7 +44,9 @@ def test_delay_bounds_of_the_papers_delays_by_hand():
 
 def test_law2_conditions_for_the_papers_gains_and_delays_by_hand():
     law = DelayedFiniteTimeLaw(REMOTE_THETA_NOMINAL)  # k_t 15, k_d 5, lambda 3
-    c = law2_conditions(law, delay_bounds(paper_T_l(), duration=35, dt=1e-3), delay_bounds(paper_T_r(), duration=35, dt=1e-3))
+    c = law2_conditions(
+        law, delay_bounds(paper_T_l(), duration=35, dt=1e-3), delay_bounds(paper_T_r(), duration=35, dt=1e-3)
+    )
     # kappa_l = 15 - 5 * 0.18 / 2 = 14.55, kappa_r = 15 - 5 * 0.2 / 2 = 14.5; lambda k_t T_bar = 3 * 15 * 1.16 = 52.2
     assert c["local"]["kappa"] == pytest.approx(14.55) and c["remote"]["kappa"] == pytest.approx(14.5)
     assert c["local"]["T_dil"] == pytest.approx(0.18) and c["remote"]["T_dil"] == pytest.approx(0.2)
@@ -64,7 +65,9 @@ def test_stability_report_of_the_paper_scenarios():
     law2 = stability_report(load_scenario("paper-law2"))
     assert law2["law2_conditions"]["local"]["T_dil"] == pytest.approx(0.18) and not law2["law2_conditions"]["holds"]
     pdd = stability_report(load_scenario("paper-pdd"))
-    assert pdd["pdd_condition"]["lhs"] == 1600.0 and pdd["pdd_condition"]["rhs"] == pytest.approx((0.55**2 + 0.61**2) * 1600)
+    assert pdd["pdd_condition"]["lhs"] == 1600.0 and pdd["pdd_condition"]["rhs"] == pytest.approx(
+        (0.55**2 + 0.61**2) * 1600
+    )
     law1 = stability_report(load_scenario("paper-law1"))
     assert law1["delay_free"] and law1["law2_conditions"]["holds"]  # no delay: kappa > 0 = bound
 
@@ -77,7 +80,12 @@ def test_lemma3_bound_by_hand():
     # error stage: V_e = |e|^2 / 2 = (0.1^2 + 0.3^2) / 2 = 0.05; exponent (sigma + 1) / 2 = 0.75,
     # mu = 2^0.75 * lambda; T_e = V_e^0.25 / (mu * 0.5 * 0.25)
     t_e = 0.05**0.25 / (2**0.75 * 2.0 * 0.5 * 0.25)
-    assert b["V_e0"] == pytest.approx(0.05) and b["error_stage_s"] == pytest.approx(t_e) and t_e == pytest.approx(1.1247, abs=1e-4)
+    assert (
+        b["V_e0"] == pytest.approx(0.05)
+        and b["error_stage_s"] == pytest.approx(t_e)
+        and t_e == pytest.approx(1.1247, abs=1e-4)
+    )
+
     # sliding stage: s_i = -lambda psi(e_i)^0.5 at rest; V_s = sum s^T M s / 2 with the true M
     def quad(th, q, s):
         c = math.cos(q[1])

@@ -13,12 +13,17 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
-from shared.config import ConfigError
-from shared.coupling import CouplingParams, coupling_from_scenario
-from shared.daemon import StationSettings, build_parser, settings_from_args, station_config_doc, with_station_config
-from shared.safety import SafetyParams
-from shared.scenario import SCENARIO_DIR, load_scenario
+from teleop.shared.config import ConfigError
+from teleop.shared.core.coupling import CouplingParams, coupling_from_scenario
+from teleop.shared.core.safety import SafetyParams
+from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario
+from teleop.shared.runtime.daemon import (
+    StationSettings,
+    build_parser,
+    settings_from_args,
+    station_config_doc,
+    with_station_config,
+)
 
 EXAMPLE = SCENARIO_DIR / "station-example.toml"
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,9 +58,13 @@ def test_the_example_loads_through_station_config_and_holds_the_defaults(side):
 
 
 def test_station_config_coupling_reaches_the_coupling_and_flags_win(tmp_path):
-    edited = EXAMPLE.read_text().replace("rate_hz = 1000.0", "rate_hz = 500.0").replace(
-        "link_timeout = 0.05", "link_timeout = 0.2").replace("startup_tolerance = 0.35", "startup_tolerance = 0.2").replace(
-    'recovery = "latch"', 'recovery = "auto"')
+    edited = (
+        EXAMPLE.read_text()
+        .replace("rate_hz = 1000.0", "rate_hz = 500.0")
+        .replace("link_timeout = 0.05", "link_timeout = 0.2")
+        .replace("startup_tolerance = 0.35", "startup_tolerance = 0.2")
+        .replace('recovery = "latch"', 'recovery = "auto"')
+    )
     cfg = tmp_path / "station.toml"
     cfg.write_text(edited)
     settings, scenario = parse("local", "paper-law2", "--station-config", str(cfg), "--duration", "3")
@@ -89,7 +98,7 @@ def test_a_bad_station_config_names_the_field(tmp_path, text, field):
 def test_a_daemon_runs_with_the_example(tmp_path):
     cfg = tmp_path / "station.toml"
     cfg.write_text(EXAMPLE.read_text().replace("rate_hz = 1000.0", "rate_hz = 500.0"))
-    from shared.keys import write_key_file
+    from teleop.shared.runtime.keys import write_key_file
 
     key = write_key_file(tmp_path / "pair.key")
     proc = subprocess.run([sys.executable, "-m", "local_station", "--station-config", str(cfg), "--duration", "0.5",

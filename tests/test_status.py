@@ -9,12 +9,12 @@ import time
 from typing import Any
 
 import pytest
-
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.daemon import StationDaemon, StationSettings
-from shared.scenario import load_scenario
-from shared.status import (
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.protocol.wire import Authenticator
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.status import (
     STATUS_FIELDS,
     Console,
     ModeChange,
@@ -29,8 +29,7 @@ from shared.status import (
     status_line,
     status_table,
 )
-from shared.transport import MemoryHub, MemoryTransport, status_key
-from shared.wire import Authenticator
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, status_key
 
 SESSION = "live"
 
@@ -41,13 +40,23 @@ def test_mode_and_status_lines_read_back() -> None:
     assert line == ("teleop-local: mode holding (was coupled) at 12.346 s: timeout, no fresh sample within "
                     "link_timeout; remote epoch 5c1e9a20deadbeef")  # fmt: skip
     back = parse_mode_change_line(line)
-    assert back is not None and back["new"] == "holding" and back["old"] == "coupled" and back["peer_epoch"] == ev.peer_epoch
-    first = mode_change_line("teleop-remote", ModeChange(0.0, None, "waiting", "no sample from the peer yet", None), "local")
+    assert (
+        back is not None
+        and back["new"] == "holding"
+        and back["old"] == "coupled"
+        and back["peer_epoch"] == ev.peer_epoch
+    )
+    first = mode_change_line(
+        "teleop-remote", ModeChange(0.0, None, "waiting", "no sample from the peer yet", None), "local"
+    )
     assert parse_mode_change_line(first)["old"] is None and first.endswith("local epoch -")
     figures = {"mode": "coupled", "t": 3.04, "rate_hz": 999.7, "lateness_p99_us": 95.2, "latency_p50_us": 210.0,
                "latency_p99_us": 880.4, "loss": 0.05, "error_rad": 0.00412, "holds": 1}  # fmt: skip
     sl = status_line("teleop-local", figures)
-    assert sl == "teleop-local: status 3.0 s coupled 1000 Hz late p99 95 us net 210/880 us loss 5.00% |e| 0.0041 rad holds 1"
+    assert (
+        sl
+        == "teleop-local: status 3.0 s coupled 1000 Hz late p99 95 us net 210/880 us loss 5.00% |e| 0.0041 rad holds 1"
+    )
     parsed = parse_status_line(sl)
     assert parsed is not None and parsed["mode"] == "coupled" and parsed["loss"] == pytest.approx(0.05)
     blank = status_line("teleop-local", {"mode": "waiting", "t": 0.5, "holds": 0})
@@ -70,7 +79,9 @@ def test_status_records_are_checked_and_the_board_refuses_impostors() -> None:
             decode_status(payload)
     board = StatusBoard()
     assert board.offer(status_key("a", "local"), encode_status(record()), 10.0)
-    assert not board.offer(status_key("a", "remote"), encode_status(record()), 10.0)  # a local's record on the remote's key
+    assert not board.offer(
+        status_key("a", "remote"), encode_status(record()), 10.0
+    )  # a local's record on the remote's key
     assert not board.offer(status_key("a", "remote"), b"garbage", 10.0)
     assert board.rejected == {"record": 1, "not": 1}
     board.set_alive(["teleop/a/local/alive", "teleop/b/remote/alive"])
@@ -110,7 +121,11 @@ def pair_then_remote_stops() -> dict[str, Any]:
     s_local, s_remote = asyncio.run(both())
     records = [json.loads(p) for p in inbox.drain()]
     spy.close()
-    return {"local": (local, s_local, out_l.getvalue()), "remote": (remote, s_remote, out_r.getvalue()), "records": records}
+    return {
+        "local": (local, s_local, out_l.getvalue()),
+        "remote": (remote, s_remote, out_r.getvalue()),
+        "records": records,
+    }
 
 
 def test_each_mode_change_is_one_line_with_reason_and_peer_epoch(pair_then_remote_stops: dict[str, Any]) -> None:
@@ -123,7 +138,9 @@ def test_each_mode_change_is_one_line_with_reason_and_peer_epoch(pair_then_remot
     assert modes[3] == "holding" and changes[3]["reason"].split(",")[0] in ("peer_dead", "timeout"), text
     assert all(c["peer_epoch"] == remote.epoch for c in changes[1:])  # the remote's epoch, read from its samples
     assert changes[0]["peer_epoch"] is None and changes[2]["reason"] == "ramp done"
-    assert 0.5 < changes[2]["t"] < 1.5 and 2.1 < changes[3]["t"] < 2.5  # coupled after the 0.5 s delay; held when it went
+    assert (
+        0.5 < changes[2]["t"] < 1.5 and 2.1 < changes[3]["t"] < 2.5
+    )  # coupled after the 0.5 s delay; held when it went
     assert [m["new"] for m in s_local["mode_changes"]] == modes  # the summary keeps them too
     status = [p for p in (parse_status_line(line) for line in text.splitlines()) if p is not None]
     assert len(status) >= 4 and {"coupled", "holding"} <= {p["mode"] for p in status}

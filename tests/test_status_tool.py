@@ -10,27 +10,26 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from shared.security import station_access_control, transport_from_args
-from shared.status import STATUS_FIELDS, encode_status
-from shared.transport import Transport, TransportConfig, liveliness_key, status_key
-from tools.certs import main as certs_main
-from tools.certs import make_cert
-from tools.status import Listener, build_parser, config_from_args
+from teleop.shared.runtime.security import station_access_control, transport_from_args
+from teleop.shared.runtime.status import STATUS_FIELDS, encode_status
+from teleop.shared.runtime.transport import Transport, TransportConfig, liveliness_key, status_key
+from teleop.tools.certs import main as certs_main
+from teleop.tools.certs import make_cert
+from teleop.tools.status import Listener, build_parser, config_from_args
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def status_cmd(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "tools.status", *argv]
+    return [sys.executable, "-m", "teleop.tools.status", *argv]
 
 
 @pytest.mark.multiprocess
 def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> None:
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
     teleop-status connected to A's remote and to the router finds all four stations."""
-    from tools.demo import build_parser as demo_parser
-    from tools.demo import loopback_placement, start_pair, start_router, stop_process
+    from teleop.tools.demo import build_parser as demo_parser
+    from teleop.tools.demo import loopback_placement, start_pair, start_router, stop_process
 
     port_a, port_router, duration = 17951, 17953, 7.0
 
@@ -42,7 +41,9 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> N
     procs = []
     try:
         a = start_pair(args("pairA", tmp_path / "a"), placement=loopback_placement(port_a))
-        b = start_pair(args("pairB", tmp_path / "b"), placement=loopback_placement(0, router=f"tcp/127.0.0.1:{port_router}"))
+        b = start_pair(
+            args("pairB", tmp_path / "b"), placement=loopback_placement(0, router=f"tcp/127.0.0.1:{port_router}")
+        )
         procs = [a[0], a[1], b[0], b[1]]
         time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
         listed = subprocess.run(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
@@ -110,14 +111,19 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     assert certs_main([str(d), "--router", "--session", session]) == 0
     make_cert(d, "teleop-intruder")
     ep = "tls/127.0.0.1:17957"
-    router = Transport(TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session=session))
+    router = Transport(
+        TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session=session)
+    )
     router.open()
     opened = [router]
     try:
-        def station(side: str) -> Transport:
-            from shared.daemon import build_parser as daemon_parser
 
-            a = daemon_parser(side).parse_args(["--mode", "client", "--connect", ep, "--tls-dir", str(d), "--session", session])
+        def station(side: str) -> Transport:
+            from teleop.shared.runtime.daemon import build_parser as daemon_parser
+
+            a = daemon_parser(side).parse_args(
+                ["--mode", "client", "--connect", ep, "--tls-dir", str(d), "--session", session]
+            )
             t = Transport(transport_from_args(a, side))
             t.open()
             opened.append(t)
@@ -134,7 +140,10 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
         monitor.open()
         opened.append(monitor)
         listener = Listener(monitor, session)
-        tokens = [local.declare_token(liveliness_key(session, "local")), remote.declare_token(liveliness_key(session, "remote"))]
+        tokens = [
+            local.declare_token(liveliness_key(session, "local")),
+            remote.declare_token(liveliness_key(session, "remote")),
+        ]
         time.sleep(0.5)
         pubs = [
             (local.publisher(status_key(session, "local")), record("local", session, "coupled")),
@@ -149,7 +158,10 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     finally:
         for t in reversed(opened):
             t.close()
-    assert [(r["side"], r["mode"], r["alive"]) for r in rows] == [("local", "coupled", True), ("remote", "coupled", True)]
+    assert [(r["side"], r["mode"], r["alive"]) for r in rows] == [
+        ("local", "coupled", True),
+        ("remote", "coupled", True),
+    ]
     assert listener.board.rejected == {}  # the forgeries never arrived: the router dropped them
 
 
@@ -181,8 +193,10 @@ def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_pa
         listener = Listener(monitor, session)
         token = remote.declare_token(liveliness_key(session, "remote"))
         time.sleep(0.5)
-        pubs = [(remote.publisher(status_key(session, "remote")), record("remote", session, "coupled")),
-                (intruder.publisher(status_key(session, "remote")), record("remote", session, "FORGED"))]
+        pubs = [
+            (remote.publisher(status_key(session, "remote")), record("remote", session, "coupled")),
+            (intruder.publisher(status_key(session, "remote")), record("remote", session, "FORGED")),
+        ]
         poll_until(listener, pubs)
         rows = listener.rows(session, 3.0)
         token.undeclare()

@@ -6,11 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from local_station.station import LOCAL_SCHEMA, LocalStation
-from remote_station.station import REMOTE_SCHEMA, RemoteStation
-from shared.scenario import load_scenario
-from shared.telemetry import (
+from teleop.local_station.station import LOCAL_SCHEMA, LocalStation
+from teleop.remote_station.station import REMOTE_SCHEMA, RemoteStation
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.telemetry import (
     DEFAULT_CONNECT_URL,
     ProcessSink,
     RerunSink,
@@ -124,7 +123,9 @@ def live_run(tmp_path_factory):
     remote = RemoteStation.from_scenario(sc, epoch=2)
     viewer = parse_viewer(f"save={out}")
     sink_l = RerunSink.for_scenario("local", "test-live", sc, schema=LOCAL_SCHEMA, viewer=viewer, flush_interval=FLUSH)
-    sink_r = ProcessSink.for_scenario("remote", "test-live", sc, schema=REMOTE_SCHEMA, viewer=viewer, flush_interval=FLUSH)
+    sink_r = ProcessSink.for_scenario(
+        "remote", "test-live", sc, schema=REMOTE_SCHEMA, viewer=viewer, flush_interval=FLUSH
+    )
     to_local, to_remote = [], []
     steps = int(round(2.0 / sc.dt))
     for k in range(steps):
@@ -194,7 +195,7 @@ def test_merged_recording_holds_both_stations_over_the_run(live_run):
 
 @pytest.fixture(scope="module")
 def sim_trace():
-    from tools.sim import simulate
+    from teleop.tools.sim import simulate
 
     trace, _ = simulate(load_scenario("paper-law2"), duration=2.0)
     return trace
@@ -220,7 +221,7 @@ def test_record_trace_of_station_pair_and_replay(sim_trace, tmp_path):
         view["t"] = view["t"] + 1000.0
     np.savez(tmp_path / "local.npz", **local)
     np.savez(tmp_path / "remote.npz", **remote)
-    from tools.replay import main
+    from teleop.tools.replay import main
 
     assert main([str(tmp_path), "--scenario", "paper-law2", "--session", "pair"]) == 0
     out = tmp_path / "replay.rrd"
@@ -237,7 +238,9 @@ def test_a_dead_worker_never_reaches_the_tick(tmp_path):
     said = []
     sc = load_scenario("paper-law2")
     viewer = parse_viewer(f"save={tmp_path}")
-    sink = ProcessSink.for_scenario("local", "dead", sc, schema=LOCAL_SCHEMA, viewer=viewer, python="/bin/false", warn=said.append)
+    sink = ProcessSink.for_scenario(
+        "local", "dead", sc, schema=LOCAL_SCHEMA, viewer=viewer, python="/bin/false", warn=said.append
+    )
     import time
 
     time.sleep(0.2)  # the "worker" has exited
@@ -259,7 +262,7 @@ def test_connect_streams_both_stations_into_one_recording(tmp_path):
     import time
     import warnings
 
-    from shared.telemetry import rerun_executable
+    from teleop.shared.runtime.telemetry import rerun_executable
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -309,9 +312,17 @@ def test_inline_process_sink_and_its_backlog_limit(tmp_path):
     beyond max_backlog bytes rows are dropped and counted, never blocking the tick."""
     sc = load_scenario("paper-law2")
     row = (0.0,) * 22
-    ok = ProcessSink.for_scenario("local", "inline", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}/a"), inline=True)
+    ok = ProcessSink.for_scenario(
+        "local", "inline", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}/a"), inline=True
+    )
     full = ProcessSink.for_scenario(
-        "local", "inline", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}/b"), inline=True, max_backlog=1
+        "local",
+        "inline",
+        sc,
+        schema=LOCAL_SCHEMA,
+        viewer=parse_viewer(f"save={tmp_path}/b"),
+        inline=True,
+        max_backlog=1,
     )
     assert ok._thread is None and full._thread is None
     for k in range(1000):
@@ -332,7 +343,7 @@ def test_the_printed_rerun_command_runs_as_printed(where, tmp_path, monkeypatch)
     import shlex
     import subprocess
 
-    from shared.telemetry import rerun_command, viewer_hints
+    from teleop.shared.runtime.telemetry import rerun_command, viewer_hints
 
     cwd = Path(__file__).resolve().parents[1] if where == "project" else tmp_path
     monkeypatch.chdir(cwd)

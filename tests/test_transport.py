@@ -14,9 +14,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-from shared.config import ConfigError
-from shared.transport import (
+from teleop.shared.config import ConfigError
+from teleop.shared.runtime.transport import (
     LOW_LATENCY_RUNTIME,
     Inbox,
     LivelinessWatch,
@@ -373,7 +372,7 @@ def test_memory_transport_interface() -> None:
 
 _THREADS_SCRIPT = """
 import os, subprocess, sys
-from shared.transport import Transport, TransportConfig
+from teleop.shared.runtime.transport import Transport, TransportConfig
 t = Transport(TransportConfig(low_latency_runtime=sys.argv[1] == "1"))
 t.open()
 names = subprocess.run(["ps", "-T", "-p", str(os.getpid()), "-o", "comm="],
@@ -413,7 +412,7 @@ def test_router_relays_between_clients() -> None:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.router", "--listen", ep],
+        [sys.executable, "-m", "teleop.tools.router", "--listen", ep],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -455,7 +454,7 @@ def test_router_relays_between_clients() -> None:
 
 @pytest.mark.multiprocess
 def test_bench_transport_smoke(capsys: pytest.CaptureFixture[str]) -> None:
-    from tools import bench_transport
+    from teleop.tools import bench_transport
 
     argv = ["--seconds", "0.2", "--warmup", "0.1", "--probe-seconds", "0.1"]
     argv += ["--variants", "udp,zenoh", "--port-base", str(free_port()), "--json"]

@@ -1,4 +1,4 @@
-"""Tests for shared.wire: round trips, validation, corruption detection, garbage input."""
+"""Tests for teleop.shared.protocol.wire: round trips, validation, corruption detection, garbage input."""
 
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ import struct
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from shared import wire
-from shared.wire import (
+from teleop.shared.protocol import wire
+from teleop.shared.protocol.wire import (
     CLOCK_SIZE,
     HELLO,
     HELLO_SIZE,
@@ -51,9 +50,7 @@ def make_state(dof: int = 2, **kw: object) -> StateMsg:
 
 
 def make_clock(**kw: object) -> ClockMsg:
-    fields: dict[str, object] = dict(
-        kind=PONG, side=REMOTE, epoch=EPOCH, seq=7, t0=10.0, t1=20.25, t2=20.2501
-    )
+    fields: dict[str, object] = dict(kind=PONG, side=REMOTE, epoch=EPOCH, seq=7, t0=10.0, t1=20.25, t2=20.2501)
     fields.update(kw)
     return ClockMsg(**fields)  # type: ignore[arg-type]
 
@@ -167,9 +164,7 @@ def test_state_round_trip_property(msg: StateMsg) -> None:
     out = decode_state(encode_state(msg))
     assert out == msg
     # -0.0 == 0.0, so compare bit patterns too: the float bits survive exactly.
-    assert struct.pack(f"<{2 * msg.dof}d", *out.q, *out.dq) == struct.pack(
-        f"<{2 * msg.dof}d", *msg.q, *msg.dq
-    )
+    assert struct.pack(f"<{2 * msg.dof}d", *out.q, *out.dq) == struct.pack(f"<{2 * msg.dof}d", *msg.q, *msg.dq)
 
 
 @settings(max_examples=200, deadline=None)
@@ -190,8 +185,13 @@ def check_garbage(data: bytes) -> None:
     # Decoding garbage successfully is allowed only if it really is a valid message.
     else:
         msg = decode(data)
-        encoded = encode_state(msg) if isinstance(msg, StateMsg) else encode_clock(msg) if isinstance(msg, ClockMsg) \
+        encoded = (
+            encode_state(msg)
+            if isinstance(msg, StateMsg)
+            else encode_clock(msg)
+            if isinstance(msg, ClockMsg)
             else wire.encode_hello(msg)
+        )
         assert encoded == data
 
 
@@ -206,8 +206,7 @@ def plausible_garbage(draw: st.DrawFn) -> bytes:
     """Buffers with a valid header (and often a valid CRC) but arbitrary contents."""
     kind = draw(st.sampled_from([STATE, PING, PONG, HELLO, 0, 5, 255]))
     dof = draw(st.integers(0, 9))
-    head = b"TLOP" + bytes((draw(st.sampled_from([2, 2, 2, 0, 1, 3])), kind,
-                            draw(st.sampled_from([0, 1, 2])), dof))
+    head = b"TLOP" + bytes((draw(st.sampled_from([2, 2, 2, 0, 1, 3])), kind, draw(st.sampled_from([0, 1, 2])), dof))
     n = draw(st.sampled_from([state_size(max(dof, 1)), CLOCK_SIZE, HELLO_SIZE, draw(st.integers(0, 200))]))
     body = head + draw(st.binary(min_size=max(0, n - 24), max_size=max(0, n - 24)))
     if draw(st.booleans()):  # a valid tag (public key): the value checks behind the MAC are fuzzed too
@@ -239,8 +238,7 @@ def test_fuzz_decode_100k(request: pytest.FixtureRequest) -> None:
     if "fuzz" not in (request.config.getoption("markexpr") or ""):
         pytest.skip("long fuzz run; select it with -m fuzz")
 
-    @settings(max_examples=100_000, deadline=None, database=None,
-              suppress_health_check=list(HealthCheck))
+    @settings(max_examples=100_000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
     @given(st.one_of(st.binary(max_size=200), plausible_garbage()))
     def run(data: bytes) -> None:
         check_garbage(data)
@@ -251,8 +249,7 @@ def test_fuzz_decode_100k(request: pytest.FixtureRequest) -> None:
 # -- corruption ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("raw", [encode_state(make_state(2)), encode_clock(make_clock())],
-                         ids=["state", "clock"])
+@pytest.mark.parametrize("raw", [encode_state(make_state(2)), encode_clock(make_clock())], ids=["state", "clock"])
 def test_every_single_bit_flip_is_detected(raw: bytes) -> None:
     for i in range(len(raw)):
         for bit in range(8):
@@ -291,13 +288,36 @@ def test_header_reasons() -> None:
 
 def tamper_state(msg: StateMsg, **kw: object) -> bytes:
     """Encode ``msg`` with fields replaced, bypassing encoder validation."""
-    f = dict(side=msg.side, epoch=msg.epoch, seq=msg.seq, t_sample=msg.t_sample,
-             t_release=msg.t_release, q=msg.q, dq=msg.dq, mode=msg.mode, hold=msg.hold)
+    f = dict(
+        side=msg.side,
+        epoch=msg.epoch,
+        seq=msg.seq,
+        t_sample=msg.t_sample,
+        t_release=msg.t_release,
+        q=msg.q,
+        dq=msg.dq,
+        mode=msg.mode,
+        hold=msg.hold,
+    )
     f.update(kw)
     q, dq = f["q"], f["dq"]
     assert isinstance(q, tuple) and isinstance(dq, tuple)
-    head = struct.pack(f"<4sBBBBQQddBB{2 * len(q)}d", b"TLOP", 2, STATE, f["side"], len(q),
-                       f["epoch"], f["seq"], f["t_sample"], f["t_release"], f["mode"], f["hold"], *q, *dq)
+    head = struct.pack(
+        f"<4sBBBBQQddBB{2 * len(q)}d",
+        b"TLOP",
+        2,
+        STATE,
+        f["side"],
+        len(q),
+        f["epoch"],
+        f["seq"],
+        f["t_sample"],
+        f["t_release"],
+        f["mode"],
+        f["hold"],
+        *q,
+        *dq,
+    )
     return head + INSECURE.tag(head)
 
 
@@ -376,8 +396,7 @@ def test_encode_clock_rejects(fields: dict[str, object]) -> None:
 
 def test_clock_time_checks_on_decode() -> None:
     good = encode_clock(make_clock())
-    for off, value, reason in [(24, math.nan, "nonfinite"), (32, -1.0, "time"),
-                               (40, math.inf, "nonfinite")]:
+    for off, value, reason in [(24, math.nan, "nonfinite"), (32, -1.0, "time"), (40, math.inf, "nonfinite")]:
         bad = bytearray(good)
         struct.pack_into("<d", bad, off, value)
         assert reason_of(reencode(bytes(bad))) == reason
@@ -404,7 +423,12 @@ def test_wrong_key_wrong_session_or_public_key_is_refused_as_mac() -> None:
     good = wire.Authenticator(KEY_A, "lab1")
     raw = encode_state(msg, good)
     assert decode(raw, good) == msg and screen(raw, good) is None
-    for other in (wire.Authenticator(KEY_B, "lab1"), wire.Authenticator(KEY_A, "lab2"), INSECURE, wire.insecure("lab1")):
+    for other in (
+        wire.Authenticator(KEY_B, "lab1"),
+        wire.Authenticator(KEY_A, "lab2"),
+        INSECURE,
+        wire.insecure("lab1"),
+    ):
         assert screen(raw, other) == "mac"
         with pytest.raises(DecodeError) as info:
             decode(raw, other)
@@ -436,8 +460,9 @@ def test_screen_builds_nothing_and_names_the_reason() -> None:
 
 def make_hello(**kw: object) -> wire.HelloMsg:
     a = wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1000.0, None)
-    fields: dict[str, object] = dict(side=REMOTE, epoch=EPOCH, seq=3, nonce=b"n" * 16, echo_epoch=9,
-                                     echo_nonce=b"e" * 16, adopted=True, agreement=a)
+    fields: dict[str, object] = dict(
+        side=REMOTE, epoch=EPOCH, seq=3, nonce=b"n" * 16, echo_epoch=9, echo_nonce=b"e" * 16, adopted=True, agreement=a
+    )
     fields.update(kw)
     return wire.HelloMsg(**fields)  # type: ignore[arg-type]
 
@@ -462,10 +487,18 @@ def test_agreement_names_every_field_that_differs() -> None:
     assert tuple(a.as_dict()) == wire.AGREEMENT_FIELDS
 
 
-@pytest.mark.parametrize("fields", [{"nonce": b"x"}, {"echo_nonce": None}, {"epoch": 0}, {"side": 3},
-                                    {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 0, 1.0, None)},
-                                    {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, math.nan, None)},
-                                    {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1.0, math.inf)}])
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"nonce": b"x"},
+        {"echo_nonce": None},
+        {"epoch": 0},
+        {"side": 3},
+        {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 0, 1.0, None)},
+        {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, math.nan, None)},
+        {"agreement": wire.Agreement(b"s" * 8, b"h" * 8, b"l" * 8, 2, 1.0, math.inf)},
+    ],
+)
 def test_encode_hello_rejects(fields: dict[str, object]) -> None:
     with pytest.raises(ValueError):
         wire.encode_hello(make_hello(**fields))
@@ -486,8 +519,11 @@ def test_hello_value_checks_behind_the_mac() -> None:
     assert reason_of(reencode(bytes(bad))) == "flags"
 
 
-@pytest.mark.parametrize("raw", [encode_state(make_state(2)), encode_clock(make_clock()),
-                                 wire.encode_hello(make_hello())], ids=["state", "clock", "hello"])
+@pytest.mark.parametrize(
+    "raw",
+    [encode_state(make_state(2)), encode_clock(make_clock()), wire.encode_hello(make_hello())],
+    ids=["state", "clock", "hello"],
+)
 def test_every_single_bit_flip_is_refused_under_a_pair_key(raw: bytes) -> None:
     auth = wire.Authenticator(KEY_A, "lab")
     raw = raw[:-16] + auth.tag(raw[:-16])
@@ -528,8 +564,13 @@ def test_fuzz_mac_path_30k(request: pytest.FixtureRequest) -> None:
             msg = decode(data, auth)
         except DecodeError:
             return
-        again = encode_state(msg, auth) if isinstance(msg, StateMsg) else encode_clock(msg, auth) \
-            if isinstance(msg, ClockMsg) else wire.encode_hello(msg, auth)
+        again = (
+            encode_state(msg, auth)
+            if isinstance(msg, StateMsg)
+            else encode_clock(msg, auth)
+            if isinstance(msg, ClockMsg)
+            else wire.encode_hello(msg, auth)
+        )
         assert again == data
 
     run()

@@ -7,8 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-
-from remote_station.world import (
+from teleop.remote_station.world import (
     ArmWorld,
     WallParams,
     WorldParams,
@@ -16,7 +15,8 @@ from remote_station.world import (
     wall_params_from_config,
     world_params_from_config,
 )
-from shared.arm import (
+from teleop.shared.config import ConfigError
+from teleop.shared.model.arm import (
     REMOTE_ARM,
     ArmParams,
     Vec2,
@@ -27,7 +27,6 @@ from shared.arm import (
     jacobian,
     joint_torque_from_force,
 )
-from shared.config import ConfigError
 
 ARM = REMOTE_ARM
 DT = 1e-3  # s, the stations' control period
@@ -75,7 +74,7 @@ def _joint_gaps(world: ArmWorld) -> tuple[float, float]:
     """Distance (m) between the two anchors of the base joint and of the elbow joint."""
     b1, b2 = world.link1, world.link2
     base = b1.local_to_world((-ARM.lc1, 0.0)).length
-    elbow = (b1.local_to_world((ARM.l1 - ARM.lc1, 0.0)) - b2.local_to_world((-ARM.lc2, 0.0)))
+    elbow = b1.local_to_world((ARM.l1 - ARM.lc1, 0.0)) - b2.local_to_world((-ARM.lc2, 0.0))
     return base, elbow.length
 
 
@@ -92,9 +91,7 @@ def test_initial_state_reads_back_in_model_convention() -> None:
     # centre-of-mass velocities consistent with dq0: the tip moves with J(q) dq
     (j11, j12), (j21, j22) = jacobian(ARM, q0)
     tip_v = world.link2.velocity_at_local_point((ARM.l2 - ARM.lc2, 0.0))
-    assert (tip_v.x, tip_v.y) == pytest.approx(
-        (j11 * dq0[0] + j12 * dq0[1], j21 * dq0[0] + j22 * dq0[1]), abs=1e-12
-    )
+    assert (tip_v.x, tip_v.y) == pytest.approx((j11 * dq0[0] + j12 * dq0[1], j21 * dq0[0] + j22 * dq0[1]), abs=1e-12)
     assert world.link1.mass == ARM.m1 and world.link2.moment == ARM.I2
     assert world.contact_force == (0.0, 0.0) and not world.in_contact
 
@@ -124,9 +121,7 @@ POLICIES: dict[str, Policy] = {
 @pytest.mark.parametrize("start", STARTS, ids=[str(s[0]) for s in STARTS])
 @pytest.mark.parametrize("name", list(POLICIES))
 @pytest.mark.parametrize("wall", [None, WallParams(x=5.0)], ids=["no wall", "wall out of reach"])
-def test_pymunk_arm_follows_euler_lagrange_arm(
-    start: tuple[Vec2, Vec2], name: str, wall: WallParams | None
-) -> None:
+def test_pymunk_arm_follows_euler_lagrange_arm(start: tuple[Vec2, Vec2], name: str, wall: WallParams | None) -> None:
     q0, dq0 = start
     policy = POLICIES[name]
     steps = 500  # 0.5 s at 1 kHz
@@ -170,8 +165,9 @@ def test_more_substeps_track_the_model_more_closely() -> None:
 # -- contact ---------------------------------------------------------------------------------
 
 
-def _pressed_world(force: Vec2, *, friction: float = 0.3, seconds: float = 2.0,
-                   substeps: int = 2) -> tuple[ArmWorld, Vec2, float]:
+def _pressed_world(
+    force: Vec2, *, friction: float = 0.3, seconds: float = 2.0, substeps: int = 2
+) -> tuple[ArmWorld, Vec2, float]:
     """Arm pushed into the wall at WALL_X; returns the world, the last torque, max penetration."""
     q0 = (0.9, 1.2)
     _, ee = forward_kinematics(ARM, q0)
@@ -206,9 +202,7 @@ def test_static_contact_balances_the_applied_torque(force: Vec2) -> None:
     fx, fy = world.contact_force
     assert fx < 0.0
     assert (fx, fy) == pytest.approx((-force[0], -force[1]), rel=0.05, abs=0.05)
-    assert te == pytest.approx(
-        tuple(-v for v in joint_torque_from_force(ARM, world.q, world.contact_force))
-    )
+    assert te == pytest.approx(tuple(-v for v in joint_torque_from_force(ARM, world.q, world.contact_force)))
     # geometry: end effector resting on the face, contact point on the face
     assert world.ee_position[0] == pytest.approx(WALL_X - world.params.ee_radius, abs=5e-3)
     point = world.contact_point
@@ -246,8 +240,7 @@ def test_friction_too_small_lets_the_end_effector_slide() -> None:
 
 def test_same_inputs_give_identical_trajectories() -> None:
     def run() -> list[tuple[Vec2, Vec2, Vec2]]:
-        world = ArmWorld(ARM, (0.9, 1.2), (0.5, -0.2),
-                         params=WorldParams(wall=WallParams(x=WALL_X)))
+        world = ArmWorld(ARM, (0.9, 1.2), (0.5, -0.2), params=WorldParams(wall=WallParams(x=WALL_X)))
         out = []
         for k in range(800):
             force = (60.0, 5.0 * math.sin(0.02 * k))
@@ -268,13 +261,18 @@ def test_defaults_and_validation() -> None:
     assert p.substeps >= 1 and p.ee_radius == 0.02 and p.wall is None
     w = WallParams(x=0.25)
     assert (w.friction, w.elasticity, w.y_min, w.y_max) == (0.3, 0.0, -2.0, 2.0)
-    for bad in ({"substeps": 0}, {"ee_radius": 0.0}, {"iterations": 0},
-                {"collision_slop": -1.0}, {"joint_error_rate": 0.0},
-                {"collision_error_rate": math.inf}, {"joint_max_bias": 0.0}):
+    for bad in (
+        {"substeps": 0},
+        {"ee_radius": 0.0},
+        {"iterations": 0},
+        {"collision_slop": -1.0},
+        {"joint_error_rate": 0.0},
+        {"collision_error_rate": math.inf},
+        {"joint_max_bias": 0.0},
+    ):
         with pytest.raises(ValueError):
             WorldParams(**bad)  # type: ignore[arg-type]
-    for bad_wall in ({"friction": -0.1}, {"elasticity": 1.5}, {"y_min": 1.0, "y_max": 1.0},
-                     {"x": math.nan}):
+    for bad_wall in ({"friction": -0.1}, {"elasticity": 1.5}, {"y_min": 1.0, "y_max": 1.0}, {"x": math.nan}):
         with pytest.raises(ValueError):
             WallParams(**{"x": 0.25, **bad_wall})  # type: ignore[arg-type]
     world = ArmWorld(ARM, (1.0, 1.2), params=p)
@@ -286,8 +284,7 @@ def test_defaults_and_validation() -> None:
 
 
 def test_gravity_comes_from_the_arm_parameters() -> None:
-    arm = ArmParams.uniform_links(m=(1.8, 1.6), inertia=(0.35, 0.33), length=(0.8, 0.6),
-                                  gravity=0.0)
+    arm = ArmParams.uniform_links(m=(1.8, 1.6), inertia=(0.35, 0.33), length=(0.8, 0.6), gravity=0.0)
     world = ArmWorld(arm, (1.0, 1.2), params=WorldParams())
     for _ in range(200):
         world.step((0.0, 0.0), DT)
@@ -295,9 +292,10 @@ def test_gravity_comes_from_the_arm_parameters() -> None:
 
 
 def test_from_config_nested_and_separate_wall() -> None:
-    doc: dict[str, Any] = {"remote": {"world": {"substeps": 3, "ee_radius": 0.03,
-                                "wall": {"x": 0.3, "friction": 0.5}}},
-           "wall": {"x": 0.25, "elasticity": 0.2}}
+    doc: dict[str, Any] = {
+        "remote": {"world": {"substeps": 3, "ee_radius": 0.03, "wall": {"x": 0.3, "friction": 0.5}}},
+        "wall": {"x": 0.25, "elasticity": 0.2},
+    }
     world = from_config(doc["remote"]["world"], "remote.world", ARM, (1.0, 1.2))
     assert world.params.substeps == 3 and world.params.ee_radius == 0.03
     assert world.params.wall == WallParams(x=0.3, friction=0.5)
@@ -328,9 +326,7 @@ def test_from_config_nested_and_separate_wall() -> None:
         ({"wall": {"x": 0.25}}, {"x": 0.25}, "remote.world.wall"),
     ],
 )
-def test_config_errors_name_the_field(
-    table: dict[str, Any], wall: dict[str, Any] | None, field: str
-) -> None:
+def test_config_errors_name_the_field(table: dict[str, Any], wall: dict[str, Any] | None, field: str) -> None:
     with pytest.raises(ConfigError) as info:
         from_config(table, "remote.world", ARM, (1.0, 1.2), wall_table=wall)
     assert info.value.field == field

@@ -2,17 +2,17 @@
 
 Usage::
 
-    python -m tools.bench [--out docs/BENCHMARKS.md] [--quick] [--soak-report out/soak-600/report.json]
+    python -m teleop.tools.bench [--out docs/BENCHMARKS.md] [--quick] [--soak-report out/soak-600/report.json]
 
 Each figure is a median and a tail (p99) from repeated runs (the median over the runs of each
 run's median and p99; the spread of the runs' p99 is shown beside it):
 
-* micro: the three laws' ``step`` (``shared.control``), the two stations' ``step`` in lockstep
-  (as ``teleop-sim`` drives them), the pymunk world step (:mod:`tools.bench_world`), the wire
-  codec (``shared.wire`` encode / decode with validation);
+* micro: the three laws' ``step`` (``teleop.shared.model.laws``), the two stations' ``step`` in lockstep
+  (as ``teleop-sim`` drives them), the pymunk world step (:mod:`teleop.tools.bench_world`), the wire
+  codec (``teleop.shared.protocol.wire`` encode / decode with validation);
 * macro: ``teleop-sim --scenario paper-law2 --no-plots`` as a subprocess (real-time factor
-  including process start), telemetry overhead (:mod:`tools.bench_telemetry`, when present),
-  Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`tools.bench_transport`,
+  including process start), telemetry overhead (:mod:`teleop.tools.bench_telemetry`, when present),
+  Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`teleop.tools.bench_transport`,
   all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
   process (daemon lateness and missed ticks relative to the probe, transport latency);
 * real-time scheduling: the same demo at normal priority and with ``--realtime`` (SCHED_FIFO
@@ -43,7 +43,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tools.tables import fmt_number, markdown_table
+from teleop.tools.tables import fmt_number, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
@@ -119,23 +119,28 @@ def _quiet_gc() -> None:
 
 
 def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    from shared.scenario import load_scenario
+    from teleop.shared.core.scenario import load_scenario
 
     q, dq, e, de, w0 = (1.0, 1.2), (0.1, -0.2), (0.05, -0.03), (0.01, 0.02), (0.2, 0.2)
     out = {}
-    for scenario, label in (("paper-law1", "FiniteTimeLaw (law 1)"), ("paper-law2", "DelayedFiniteTimeLaw (law 2)"),
-                            ("paper-pdd", "PDdLaw (PD+d)")):
+    for scenario, label in (
+        ("paper-law1", "FiniteTimeLaw (law 1)"),
+        ("paper-law2", "DelayedFiniteTimeLaw (law 2)"),
+        ("paper-pdd", "PDdLaw (PD+d)"),
+    ):
         law = load_scenario(scenario).make_law("local")
         step = law.step
-        out[label] = time_calls(lambda step=step: step(q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns)
+        out[label] = time_calls(
+            lambda step=step: step(q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns
+        )
     return out
 
 
 def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    """LocalStation.step and RemoteStation.step of paper-law2 in lockstep (as tools.sim), timed apart."""
-    from local_station.station import LocalStation
-    from remote_station.station import RemoteStation
-    from shared.scenario import load_scenario
+    """LocalStation.step and RemoteStation.step of paper-law2 in lockstep (as teleop.tools.sim), timed apart."""
+    from teleop.local_station.station import LocalStation
+    from teleop.remote_station.station import RemoteStation
+    from teleop.shared.core.scenario import load_scenario
 
     sc = load_scenario("paper-law2")
     local = LocalStation.from_scenario(sc, epoch=1)
@@ -169,13 +174,15 @@ def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
         runs_l.append(dl)
         runs_r.append(dr)
     span = f"t = {warm * dt:g}-{k * dt:g} s of paper-law2 (wall contact from ~11 s)"
-    return {"LocalStation.step": summarise_runs(runs_l) | {"note": span},
-            "RemoteStation.step (pymunk)": summarise_runs(runs_r) | {"note": span}}
+    return {
+        "LocalStation.step": summarise_runs(runs_l) | {"note": span},
+        "RemoteStation.step (pymunk)": summarise_runs(runs_r) | {"note": span},
+    }
 
 
 def bench_world(steps: int, runs: int) -> dict[str, Any]:
-    from remote_station.world import WorldParams
-    from tools.bench_world import bench
+    from teleop.remote_station.world import WorldParams
+    from teleop.tools.bench_world import bench
 
     substeps = WorldParams().substeps
     per_case: dict[str, list[tuple[float, float]]] = {}
@@ -186,24 +193,36 @@ def bench_world(steps: int, runs: int) -> dict[str, Any]:
     for case, vals in per_case.items():
         p99s = [v[1] for v in vals]
         out[f"ArmWorld.step, {case} ({substeps} substeps)"] = {
-            "median": statistics.median(v[0] for v in vals), "p99": statistics.median(p99s),
-            "p99_range": [min(p99s), max(p99s)], "runs": runs, "samples_per_run": steps, "unit": "us",
+            "median": statistics.median(v[0] for v in vals),
+            "p99": statistics.median(p99s),
+            "p99_range": [min(p99s), max(p99s)],
+            "runs": runs,
+            "samples_per_run": steps,
+            "unit": "us",
         }
     return out
 
 
 def bench_wire(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    from shared.wire import Authenticator, StateMsg, decode, encode_state, screen
+    from teleop.shared.protocol.wire import Authenticator, StateMsg, decode, encode_state, screen
 
     auth = Authenticator(bytes(range(32)), "bench")
     msg = StateMsg(0, 0x1234_5678_9ABC_DEF0, 123456, 12.345, 12.845, (1.0, 1.2), (0.1, -0.2))
     data = encode_state(msg, auth)
     forged = data[:-16] + bytes(16)
     return {
-        "wire encode_state (MAC)": time_calls(lambda: encode_state(msg, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
-        "wire decode (MAC, validating)": time_calls(lambda: decode(data, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
-        "wire screen, forged (MAC refused)": time_calls(lambda: screen(forged, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
-        "wire screen, garbage (length refused)": time_calls(lambda: screen(b"x" * 40, auth), calls=calls, runs=runs, overhead_ns=overhead_ns),
+        "wire encode_state (MAC)": time_calls(
+            lambda: encode_state(msg, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
+        ),
+        "wire decode (MAC, validating)": time_calls(
+            lambda: decode(data, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
+        ),
+        "wire screen, forged (MAC refused)": time_calls(
+            lambda: screen(forged, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
+        ),
+        "wire screen, garbage (length refused)": time_calls(
+            lambda: screen(b"x" * 40, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
+        ),
     }
 
 
@@ -219,10 +238,10 @@ def _script(name: str) -> list[str] | None:
 
 def bench_sim(runs: int) -> dict[str, Any]:
     """teleop-sim paper-law2 --no-plots as a subprocess: wall time including interpreter start and imports."""
-    from shared.scenario import load_scenario
+    from teleop.shared.core.scenario import load_scenario
 
     duration = load_scenario("paper-law2").duration
-    cmd = _script("teleop-sim") or [sys.executable, "-m", "tools.sim"]
+    cmd = _script("teleop-sim") or [sys.executable, "-m", "teleop.tools.sim"]
     walls, inproc = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(runs):
@@ -237,7 +256,8 @@ def bench_sim(runs: int) -> dict[str, Any]:
                 inproc.append(float(m.group(1)))
     factors = sorted(duration / w for w in walls)
     return {
-        "command": " ".join(Path(cmd[0]).name if j == 0 else c for j, c in enumerate(cmd)) + " --scenario paper-law2 --no-plots",
+        "command": " ".join(Path(cmd[0]).name if j == 0 else c for j, c in enumerate(cmd))
+        + " --scenario paper-law2 --no-plots",
         "scenario_s": duration,
         "wall_s": walls,
         "rtf_median": statistics.median(factors),
@@ -251,28 +271,31 @@ def bench_sim(runs: int) -> dict[str, Any]:
 
 def bench_control_quality() -> dict[str, Any]:
     """Chatter and settled coordination of each paper law (teleop-sim, 10 s of free motion, in-process)."""
-    from shared.metrics import quality
-    from shared.scenario import load_scenario
-    from tools.sim import simulate
+    from teleop.shared.core.metrics import quality
+    from teleop.shared.core.scenario import load_scenario
+    from teleop.tools.sim import simulate
 
     out = {}
     for name in ("paper-law1", "paper-law2", "paper-pdd"):
         sc = load_scenario(name)
         q = quality(simulate(sc, duration=10.0)[0], sc)
-        out[name] = {"chatter_max_Nm": (q["chatter"] or {}).get("max_Nm"), "settled_max_abs_e_rad": q["settled_max_abs_e_rad"]}
+        out[name] = {
+            "chatter_max_Nm": (q["chatter"] or {}).get("max_Nm"),
+            "settled_max_abs_e_rad": q["settled_max_abs_e_rad"],
+        }
     return out
 
 
 def bench_telemetry(seconds: float) -> dict[str, Any]:
     if not (ROOT / "tools" / "bench_telemetry.py").exists():
         return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
-    cmd = [sys.executable, "-m", "tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
+    cmd = [sys.executable, "-m", "teleop.tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     except subprocess.TimeoutExpired:
-        return {"error": "tools.bench_telemetry timed out (120 s)"}
+        return {"error": "teleop.tools.bench_telemetry timed out (120 s)"}
     if proc.returncode != 0:
-        return {"error": f"tools.bench_telemetry failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+        return {"error": f"teleop.tools.bench_telemetry failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
     # rows "<mode> step_p50 p99 max late_p50 p99 max ..." (modes: off and one or more sink kinds)
     rows: dict[str, list[list[float]]] = {}
     for line in proc.stdout.splitlines():
@@ -285,6 +308,7 @@ def bench_telemetry(seconds: float) -> dict[str, Any]:
             rows.setdefault(parts[0], []).append(values)
     out: dict[str, Any] = {"command": "python -m " + " ".join(cmd[2:]), "output": proc.stdout.strip()}
     if rows.get("off") and len(rows) > 1:
+
         def med(mode: str, i: int) -> float:
             return statistics.median(r[i] for r in rows[mode])
 
@@ -294,13 +318,15 @@ def bench_telemetry(seconds: float) -> dict[str, Any]:
 
 
 def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
-    from tools.bench_transport import VARIANTS, idle_probe, run_variant, summarise
+    from teleop.tools.bench_transport import VARIANTS, idle_probe, run_variant, summarise
 
     results: dict[str, list[dict[str, Any]]] = {v: [] for v in VARIANTS}
     probes = [idle_probe(1.0, 1000.0)]
     for i, variant in enumerate(VARIANTS):
         try:
-            results[variant].append(run_variant(variant, seconds=seconds, rate=1000.0, size=96, port_base=port_base + i))
+            results[variant].append(
+                run_variant(variant, seconds=seconds, rate=1000.0, size=96, port_base=port_base + i)
+            )
         except Exception as exc:  # noqa: BLE001 - a failed variant is reported, not fatal
             results.pop(variant)
             probes.append({"error": f"{variant}: {exc}"})
@@ -314,14 +340,14 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
 
 def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> dict[str, Any]:
     """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
-    from tools.demo import build_parser, run_demo
+    from teleop.tools.demo import build_parser, run_demo
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                           "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
-        # tools.demo.start_pair agrees a start 2.5 s from its call: probe exactly that window
+        # teleop.tools.demo.start_pair agrees a start 2.5 s from its call: probe exactly that window
         start_at = time.perf_counter() + 2.5
-        probe = subprocess.Popen([sys.executable, "-m", "tools.soak", "--probe-worker", str(duration),
+        probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                                   "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],
                                  cwd=ROOT, stdout=subprocess.DEVNULL)  # fmt: skip
         code, summary = run_demo(args)
@@ -358,7 +384,7 @@ def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
     """The demo at normal priority and with ``--realtime``, alternating (``rounds`` of each),
     each beside an idle probe process over its own window: per mode, the median over the
     runs of the worse station's lateness p99 and missed ticks, and of the probe's."""
-    from shared.realtime import DEFAULT_PRIORITY
+    from teleop.shared.runtime.realtime import DEFAULT_PRIORITY
 
     modes = {"normal": (), "realtime": ("--realtime",)}
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
@@ -457,8 +483,15 @@ def micro_table(results: dict[str, Any]) -> str:
             if not isinstance(r, dict) or "median" not in r:
                 continue
             lo, hi = r["p99_range"]
-            rows.append([name, f"{r['median']:.2f}", f"{r['p99']:.2f}", f"{lo:.2f}-{hi:.2f}",
-                         f"{r['runs']} x {r['samples_per_run']}"])
+            rows.append(
+                [
+                    name,
+                    f"{r['median']:.2f}",
+                    f"{r['p99']:.2f}",
+                    f"{lo:.2f}-{hi:.2f}",
+                    f"{r['runs']} x {r['samples_per_run']}",
+                ]
+            )
     return markdown_table(["benchmark", "median (us)", "p99 (us)", "p99 over runs (us)", "runs x samples"], rows)
 
 
@@ -469,30 +502,41 @@ def macro_table(results: dict[str, Any]) -> str:
         rows.append(["teleop-sim paper-law2, real-time factor", "-", "-", sim["error"]])
     elif sim:
         verdict = "meets" if sim["rtf_median"] >= sim["goal"] else "below"
-        rows.append([
-            "teleop-sim paper-law2 (35 s), real-time factor incl. process start", f"{sim['rtf_median']:.1f}x",
-            f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']})",
-            f"{verdict} the goal of >= {sim['goal']:g}x; stepping alone (in-process) "
-            f"{fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall {', '.join(f'{w:.2f}' for w in sim['wall_s'])} s",
-        ])
+        rows.append(
+            [
+                "teleop-sim paper-law2 (35 s), real-time factor incl. process start",
+                f"{sim['rtf_median']:.1f}x",
+                f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']})",
+                f"{verdict} the goal of >= {sim['goal']:g}x; stepping alone (in-process) "
+                f"{fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall {', '.join(f'{w:.2f}' for w in sim['wall_s'])} s",
+            ]
+        )
     cq = results.get("control") or {}
     if "error" in cq:
         rows.append(["control quality of the paper laws", "-", "-", cq["error"]])
     for name, r in cq.items() if "error" not in cq else ():
-        rows.append([f"{name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean)",
-                     fmt_number(r["chatter_max_Nm"], 4), f"settled max |e| {r['settled_max_abs_e_rad']:.2g} rad",
-                     "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint"])
+        rows.append(
+            [
+                f"{name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean)",
+                fmt_number(r["chatter_max_Nm"], 4),
+                f"settled max |e| {r['settled_max_abs_e_rad']:.2g} rad",
+                "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint",
+            ]
+        )
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
         rows.append(["telemetry overhead (rerun sink)", "-", "-", str(tel.get("skipped") or tel.get("error"))])
     elif "step_us" in tel:
         s, la = tel["step_us"], tel["late_us"]
         for mode in (m for m in s if m != "off"):
-            rows.append([
-                f"telemetry sink `{mode}`: local step + sink.append vs off (us)",
-                f"{s[mode]['p50']:.1f} vs {s['off']['p50']:.1f}", f"{s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99)",
-                f"tick lateness p99 {la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below)",
-            ])
+            rows.append(
+                [
+                    f"telemetry sink `{mode}`: local step + sink.append vs off (us)",
+                    f"{s[mode]['p50']:.1f} vs {s['off']['p50']:.1f}",
+                    f"{s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99)",
+                    f"tick lateness p99 {la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below)",
+                ]
+            )
     elif tel:
         rows.append(["telemetry overhead (rerun sink)", "-", "-", "see the output below"])
     tr = results.get("transport") or {}
@@ -504,8 +548,14 @@ def macro_table(results: dict[str, Any]) -> str:
         r = v["rtt_us"]
         ratio = (tr.get("ratio_to_udp") or {}).get(name)
         note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
-        rows.append([f"loopback round trip at 1 kHz, {name} (us)", fmt_number(r["p50"]), f"{fmt_number(r['p99'])} (p99)",
-                     f"{note}; {v['sent']} sent, {v['lost']} lost"])
+        rows.append(
+            [
+                f"loopback round trip at 1 kHz, {name} (us)",
+                fmt_number(r["p50"]),
+                f"{fmt_number(r['p99'])} (p99)",
+                f"{note}; {v['sent']} sent, {v['lost']} lost",
+            ]
+        )
     if variants and not udp:
         rows.append(["loopback round trip, udp", "-", "-", "the UDP variant failed"])
     for err in tr.get("errors") or []:
@@ -517,27 +567,49 @@ def macro_table(results: dict[str, Any]) -> str:
         probe = demo.get("probe") or {}
         pl = probe.get("lateness_us") or {}
         ratio = demo.get("lateness_p99_ratio_to_probe")
-        rows.append([
-            f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99",
-            f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us", f"ratio {fmt_number(ratio, 2)}",
-            f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us",
-        ])
-        rows.append(["teleop-demo: missed ticks, worse station vs probe", fmt_number(demo.get("missed_ticks")),
-                     f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)", f"of ~{int(demo['duration_s'] * 1000)} ticks"])
+        rows.append(
+            [
+                f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99",
+                f"{fmt_number(demo.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us",
+                f"ratio {fmt_number(ratio, 2)}",
+                f"worse station vs an idle probe process over the same window; probe p50 {fmt_number(pl.get('p50'), 1)} us",
+            ]
+        )
+        rows.append(
+            [
+                "teleop-demo: missed ticks, worse station vs probe",
+                fmt_number(demo.get("missed_ticks")),
+                f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)",
+                f"of ~{int(demo['duration_s'] * 1000)} ticks",
+            ]
+        )
         for side, peer in (("local", "remote"), ("remote", "local")):
             s = (demo.get("stations") or {}).get(side) or {}
             tl = s.get("transport_latency_us") or {}
             if tl:
-                rows.append([f"teleop-demo: transport latency {peer} -> {side} (us)", fmt_number(tl.get("p50"), 0),
-                             f"{fmt_number(tl.get('p99'), 0)} (p99)", "arrival - release, clock-offset corrected"])
+                rows.append(
+                    [
+                        f"teleop-demo: transport latency {peer} -> {side} (us)",
+                        fmt_number(tl.get("p50"), 0),
+                        f"{fmt_number(tl.get('p99'), 0)} (p99)",
+                        "arrival - release, clock-offset corrected",
+                    ]
+                )
         if demo.get("exit_code"):
             rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
     rows += realtime_rows(results.get("realtime") or {})
     return markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl")
 
 
-def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float, soak_section: str | None,
-           long_section: str | None = None) -> str:
+def render(
+    results: dict[str, Any],
+    *,
+    command: str,
+    date: str,
+    elapsed_s: float,
+    soak_section: str | None,
+    long_section: str | None = None,
+) -> str:
     m = results["machine"]
     pk = ", ".join(f"{k} {v}" for k, v in m["packages"].items())
     probe = results.get("probe_before") or {}
@@ -568,24 +640,39 @@ def render(results: dict[str, Any], *, command: str, date: str, elapsed_s: float
     ]
     tel = results.get("telemetry") or {}
     if tel.get("output"):
-        lines += ["### Telemetry overhead (tools.bench_telemetry output)", "", "```", tel["output"], "```", ""]
+        lines += ["### Telemetry overhead (teleop.tools.bench_telemetry output)", "", "```", tel["output"], "```", ""]
     tr = results.get("transport") or {}
     if tr.get("variants"):
         lines += [
-            "### Transport (tools.bench_transport, same run)",
+            "### Transport (teleop.tools.bench_transport, same run)",
             "",
             f"Round trip over loopback, two processes per variant, {tr.get('seconds', 0):g} s each at 1 kHz, 96 B. "
             "zenoh = the project's Transport with the default runtime (as the daemons run it); zenoh-lowlat = with "
             "the merged runtime (ZENOH_RUNTIME).",
             "",
-            markdown_table(["variant", "n", "lost", "p50", "p99", "p99.9", "max (us)"],
-                           [[name, v["rtt_us"]["n"], v["lost"], *(fmt_number(v["rtt_us"][k]) for k in ("p50", "p99", "p999", "max"))]
-                            for name, v in tr["variants"].items()]),
+            markdown_table(
+                ["variant", "n", "lost", "p50", "p99", "p99.9", "max (us)"],
+                [
+                    [
+                        name,
+                        v["rtt_us"]["n"],
+                        v["lost"],
+                        *(fmt_number(v["rtt_us"][k]) for k in ("p50", "p99", "p999", "max")),
+                    ]
+                    for name, v in tr["variants"].items()
+                ],
+            ),
             "",
         ]
-    lines += [SOAK_HEADING, "", soak_section.strip() if soak_section else
-              "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
-              "`python -m tools.bench --soak-report out/soak-600/report.json`.", ""]
+    lines += [
+        SOAK_HEADING,
+        "",
+        soak_section.strip()
+        if soak_section
+        else "No soak recorded yet: run `teleop-soak --duration 600 --profile jitter-loss --out out/soak-600`, then "
+        "`python -m teleop.tools.bench --soak-report out/soak-600/report.json`.",
+        "",
+    ]
     if long_section:
         lines += [LONG_HEADING, "", long_section.strip(), ""]
     return "\n".join(lines)
@@ -599,7 +686,7 @@ def existing_section(path: Path, heading: str) -> str | None:
     i = text.find("\n" + heading + "\n")
     if i < 0:
         return None
-    body = text[i + len(heading) + 2:]
+    body = text[i + len(heading) + 2 :]
     j = body.find("\n## ")
     return body[:j] if j >= 0 else body
 
@@ -609,29 +696,38 @@ def existing_soak_section(path: Path) -> str | None:
 
 
 def soak_section_from_report(path: Path) -> str:
-    from tools.soak import soak_section
+    from teleop.tools.soak import soak_section
 
     report = json.loads(path.read_text())
     return soak_section(report)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m teleop.tools.bench", description=__doc__.splitlines()[0])
     p.add_argument("--out", default="docs/BENCHMARKS.md", help="markdown file to write (default docs/BENCHMARKS.md)")
     p.add_argument("--quick", action="store_true", help="fewer and shorter runs (a smoke test, ~1 min)")
-    p.add_argument("--soak-report", default=None, metavar="JSON",
-                   help="write the Soak section from this teleop-soak report.json (default: keep the file's section)")
+    p.add_argument(
+        "--soak-report",
+        default=None,
+        metavar="JSON",
+        help="write the Soak section from this teleop-soak report.json (default: keep the file's section)",
+    )
     p.add_argument("--port", type=int, default=17480, help="first TCP port for the transport and demo runs")
     p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON")
-    p.add_argument("--only", default=None, metavar="STAGE", choices=("realtime",),
-                   help="run only this stage (realtime) and print its rows; --out is then not written")
+    p.add_argument(
+        "--only",
+        default=None,
+        metavar="STAGE",
+        choices=("realtime",),
+        help="run only this stage (realtime) and print its rows; --out is then not written",
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     argv_used = sys.argv[1:] if argv is None else argv
-    command = "python -m tools.bench " + " ".join(argv_used)
+    command = "python -m teleop.tools.bench " + " ".join(argv_used)
     t_start = time.perf_counter()
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     quick = args.quick
@@ -639,7 +735,7 @@ def main(argv: list[str] | None = None) -> int:
     out_path = Path(args.out)
     soak = soak_section_from_report(Path(args.soak_report)) if args.soak_report else existing_soak_section(out_path)
 
-    from shared.pacing import idle_probe
+    from teleop.shared.runtime.pacing import idle_probe
 
     def stage(name: str) -> None:
         print(f"[{time.perf_counter() - t_start:5.0f} s] {name} ...", file=sys.stderr, flush=True)
@@ -687,7 +783,14 @@ def main(argv: list[str] | None = None) -> int:
     stage("real-time scheduling (normal vs --realtime)")
     results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
     elapsed = time.perf_counter() - t_start
-    text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak, long_section=existing_section(out_path, LONG_HEADING))
+    text = render(
+        results,
+        command=command,
+        date=date,
+        elapsed_s=elapsed,
+        soak_section=soak,
+        long_section=existing_section(out_path, LONG_HEADING),
+    )
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(text)
     if args.json:

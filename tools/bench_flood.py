@@ -1,4 +1,4 @@
-"""``python -m tools.bench_flood``: what a flood of refused messages costs a station daemon.
+"""``python -m teleop.tools.bench_flood``: what a flood of refused messages costs a station daemon.
 
 Both daemons run as processes (``teleop-demo``'s start, a fresh pair key, loopback TCP); this
 process is a third Zenoh peer on the remote's endpoint that, during ``[FROM, TO)`` s of the
@@ -16,10 +16,10 @@ run, sends one kind of message at a target rate to the key the remote listens on
 Per run it reads the remote's summary and trace: deadlines missed inside the flood window,
 tick lateness, what the receiver refused (per second of flood), the genuine samples received,
 inbox overflows, holds; an idle sleep-spin probe process runs over the same window
-(``tools.soak --probe-worker``) so each figure can be read beside what the machine did
+(``teleop.tools.soak --probe-worker``) so each figure can be read beside what the machine did
 anyway, and a run without flood comes first. Prints a Markdown table and writes JSON.
 
-    python -m tools.bench_flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
+    python -m teleop.tools.bench_flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
 """
 
 from __future__ import annotations
@@ -37,18 +37,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from shared.trace import load_trace
-from shared.wire import STATE, insecure, state_size
-from tools.demo import build_parser as demo_parser
-from tools.demo import start_pair, stop_process
+from teleop.shared.core.trace import load_trace
+from teleop.shared.protocol.wire import STATE, insecure, state_size
+from teleop.tools.demo import build_parser as demo_parser
+from teleop.tools.demo import start_pair, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("garbage", "forged", "version1", "replay", "ping-forged", "ping-replay")
 FROM, TO = 1.5, 5.0
 
 
-def payloads(kind: str, session: str, captured: dict[str, list[bytes]], rng: random.Random, n: int = 2000) -> list[bytes]:
+def payloads(
+    kind: str, session: str, captured: dict[str, list[bytes]], rng: random.Random, n: int = 2000
+) -> list[bytes]:
     """A pool of flood messages of one kind (built before the flood, so generation costs nothing)."""
     public = insecure(session)
     out: list[bytes] = []
@@ -63,7 +64,9 @@ def payloads(kind: str, session: str, captured: dict[str, list[bytes]], rng: ran
                              rng.uniform(-3, 3), rng.uniform(-3, 3), 0.0, 0.0)  # fmt: skip
             out.append(v1 + struct.pack("<I", zlib.crc32(v1)))
         elif kind == "ping-forged":
-            body = struct.pack("<4sBBBBQQ3d", b"TLOP", 2, 2, 0, 0, rng.getrandbits(64) | 1, rng.getrandbits(32), 1.0, 0.0, 0.0)
+            body = struct.pack(
+                "<4sBBBBQQ3d", b"TLOP", 2, 2, 0, 0, rng.getrandbits(64) | 1, rng.getrandbits(32), 1.0, 0.0, 0.0
+            )
             out.append(body + public.tag(body))
         elif kind in ("replay", "ping-replay"):
             pool = captured["state" if kind == "replay" else "ping"]
@@ -82,14 +85,14 @@ def missed_in_window(trace: dict[str, np.ndarray], t0: float, t1: float, dt: flo
 
 def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: Path, seed: int = 5) -> dict[str, Any]:
     """Both daemons, the probe and (unless ``kind`` is None) the flood; the remote's figures."""
-    from shared.transport import Transport, TransportConfig, clock_key, state_key
+    from teleop.shared.runtime.transport import Transport, TransportConfig, clock_key, state_key
 
     session = f"flood{port}"
     run_dir = out / f"{kind or 'none'}-{int(rate)}"
     args = demo_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                      "--out", str(run_dir), "--port", str(port), "--session", session])  # fmt: skip
     local, remote, start_at = start_pair(args)
-    probe = subprocess.Popen([sys.executable, "-m", "tools.soak", "--probe-worker", str(duration),
+    probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                               "--probe-start-at", repr(start_at), "--probe-out", str(run_dir / "probe")],
                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     sent = 0
@@ -125,7 +128,10 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
                 if pause > 0:
                     time.sleep(pause)
         flood_s = time.perf_counter() - begin
-        codes = {"local": stop_process(local, start_at + duration + 15), "remote": stop_process(remote, start_at + duration + 15)}
+        codes = {
+            "local": stop_process(local, start_at + duration + 15),
+            "remote": stop_process(remote, start_at + duration + 15),
+        }
     finally:
         if flooder is not None:
             flooder.close()
@@ -196,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     rates = [float(r) for r in args.rates.split(",") if r]
     plan: list[tuple[str | None, float]] = [(None, 0.0)]
     for kind in args.kinds.split(","):
-        for rate in (rates if kind in ("garbage", "forged") else rates[-1:]):
+        for rate in rates if kind in ("garbage", "forged") else rates[-1:]:
             plan.append((kind, rate))
     rows = []
     for i, (kind, rate) in enumerate(plan):

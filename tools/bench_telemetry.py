@@ -1,17 +1,17 @@
 """Cost of rerun telemetry on a 1 kHz tick: step cost and lateness with the sink on vs off.
 
-``python -m tools.bench_telemetry [--seconds 5] [--repeat 2] [--viewer save] [--switch-interval-us 200]``
+``python -m teleop.tools.bench_telemetry [--seconds 5] [--repeat 2] [--viewer save] [--switch-interval-us 200]``
 
 Each run drives the local station of ``paper-law2`` (fed by the remote station, stepped
-outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`shared.pacing.Ticker`)
+outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`teleop.shared.runtime.pacing.Ticker`)
 and times, per tick, ``local.step`` plus ``sink.append(tick.row)``. Modes:
 
 * ``off``: no sink;
-* ``thread``: :class:`shared.telemetry.RerunSink`, rerun in this process, its flusher
+* ``thread``: :class:`teleop.shared.runtime.telemetry.RerunSink`, rerun in this process, its flusher
   thread sending every 30 ms (to a temporary ``.rrd`` by default);
-* ``process``: :class:`shared.telemetry.ProcessSink` with ``inline=False``: a flusher
+* ``process``: :class:`teleop.shared.runtime.telemetry.ProcessSink` with ``inline=False``: a flusher
   thread only packs the rows and writes them to a worker process that runs rerun;
-* ``inline``: :class:`shared.telemetry.ProcessSink` (default, what ``make_sink`` gives the
+* ``inline``: :class:`teleop.shared.runtime.telemetry.ProcessSink` (default, what ``make_sink`` gives the
   daemons): no thread; ``append`` packs and writes (non-blocking) once per flush interval.
 
 Columns: the timed step (p50/p99/max), the tick's wake-up lateness, the ``append`` call
@@ -31,12 +31,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.pacing import Ticker
-from shared.scenario import load_scenario
-from shared.telemetry import ProcessSink, RerunSink, parse_viewer
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.pacing import Ticker
+from teleop.shared.runtime.telemetry import ProcessSink, RerunSink, parse_viewer
 
 MODES = ("off", "thread", "process", "inline")
 
@@ -49,10 +48,14 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
     if mode != "off":
         spec = parse_viewer(viewer)
         if mode == "thread":
-            sink = RerunSink.for_scenario("local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir)
+            sink = RerunSink.for_scenario(
+                "local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir
+            )
         else:
             inline = mode == "inline"
-            sink = ProcessSink.for_scenario("local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir, inline=inline)
+            sink = ProcessSink.for_scenario(
+                "local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir, inline=inline
+            )
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
     n = int(seconds * 1000)
     cost = np.empty(n)
@@ -99,7 +102,9 @@ def time_append(out_dir: Path) -> float:
 
     sc = load_scenario("paper-law2")
     viewer = parse_viewer("save")
-    sink = RerunSink.for_scenario("local", "bench-append", sc, schema=LocalStation.schema, viewer=viewer, out_dir=out_dir, flush_interval=1e9)
+    sink = RerunSink.for_scenario(
+        "local", "bench-append", sc, schema=LocalStation.schema, viewer=viewer, out_dir=out_dir, flush_interval=1e9
+    )
     row = tuple(float(i) for i in range(22))
     n = 100_000
     best = min(timeit.repeat(lambda: sink.append(row), number=n, repeat=5)) / n

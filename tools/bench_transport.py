@@ -6,7 +6,7 @@ sends one message every tick (default 1 kHz, sleep until ~100 us before the dead
 spin) and a receiver thread, blocked in the transport's receive call, stamps each echo::
 
     udp           raw UDP datagrams, blocking recv
-    zenoh         shared.transport.Transport, peer over tcp/127.0.0.1, default runtime
+    zenoh         teleop.shared.runtime.transport.Transport, peer over tcp/127.0.0.1, default runtime
     zenoh-lowlat  the same with the merged runtime (ZENOH_RUNTIME=LOW_LATENCY_RUNTIME)
 
 Variants run back to back within one invocation (``--rounds`` repeats the cycle, so the
@@ -15,7 +15,7 @@ round: on a VM whose vCPUs stall, compare the probe's p99 with the round trips' 
 
 Usage::
 
-    python -m tools.bench_transport [--seconds 5] [--rate 1000] [--rounds 1] [--json]
+    python -m teleop.tools.bench_transport [--seconds 5] [--rate 1000] [--rounds 1] [--json]
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def echo_udp(port: int) -> None:
 
 
 def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None):
-    from shared.transport import Transport, TransportConfig
+    from teleop.shared.runtime.transport import Transport, TransportConfig
 
     tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
     cfg = TransportConfig(
@@ -224,7 +224,7 @@ def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
     if tx_queue is not None:
         env["TELEOP_BENCH_TX_QUEUE"] = str(tx_queue)
     return subprocess.Popen(
-        [sys.executable, "-m", "tools.bench_transport", *args],
+        [sys.executable, "-m", "teleop.tools.bench_transport", *args],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,

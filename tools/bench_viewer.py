@@ -1,7 +1,7 @@
 """Viewer memory over a long run: both daemons stream live into one headless rerun viewer.
 
-``python -m tools.bench_viewer --duration 600 --memory-limit 500MB`` starts the native viewer
-headless (software rendering, as in :mod:`tools.screenshot`) with a memory limit, runs
+``python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB`` starts the native viewer
+headless (software rendering, as in :mod:`teleop.tools.screenshot`) with a memory limit, runs
 ``teleop-demo --viewer connect=...`` for the duration, samples the viewer's RSS (its whole
 process group) every few seconds, and prints the figures as JSON: the viewer's memory must
 level off at its limit instead of growing with the run.
@@ -20,9 +20,8 @@ import time
 from pathlib import Path
 
 import psutil
-
-from shared.telemetry import disable_analytics, rerun_executable
-from tools.demo import build_parser, run_demo
+from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
+from teleop.tools.demo import build_parser, run_demo
 
 
 def group_rss_mb(pid: int) -> float:
@@ -45,8 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench-viewer", description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=600.0, help="seconds of live streaming (default 600)")
     parser.add_argument("--memory-limit", default="500MB", help="the viewer's --memory-limit (default 500MB)")
-    parser.add_argument("--server-memory-limit", default="100MB",
-                        help="the buffer of the viewer's embedded gRPC server (--server-memory-limit, default 100MB)")
+    parser.add_argument(
+        "--server-memory-limit",
+        default="100MB",
+        help="the buffer of the viewer's embedded gRPC server (--server-memory-limit, default 100MB)",
+    )
     parser.add_argument("--port", type=int, default=9879, help="the viewer's gRPC port")
     parser.add_argument("--out", default="out/bench-viewer", help="run directory")
     parser.add_argument("--every", type=float, default=5.0, help="RSS sampling period (s)")
@@ -77,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         time.sleep(3.0)
         if viewer.poll() is not None:
-            print(f"bench-viewer: the headless viewer exited ({viewer.returncode}); see {out}/viewer.log", file=sys.stderr)
+            print(
+                f"bench-viewer: the headless viewer exited ({viewer.returncode}); see {out}/viewer.log", file=sys.stderr
+            )
             return 1
         sampler.start()
         url = f"rerun+http://127.0.0.1:{args.port}/proxy"
@@ -104,7 +108,9 @@ def main(argv: list[str] | None = None) -> int:
             "growth_second_half": (half[-1] - half[0]) if len(half) >= 2 else None,
         },
         "samples": samples,
-        "daemons": {side: {k: summary[side].get(k) for k in ("lateness_us", "missed_ticks")} for side in ("local", "remote")},
+        "daemons": {
+            side: {k: summary[side].get(k) for k in ("lateness_us", "missed_ticks")} for side in ("local", "remote")
+        },
     }
     (out / "viewer_memory.json").write_text(json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))

@@ -1,6 +1,6 @@
-"""``python -m tools.bench_worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
+"""``python -m teleop.tools.bench_worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
 
-Feeds a :class:`shared.telemetry.ProcessSink` (``--viewer save``, the daemons' default sink)
+Feeds a :class:`teleop.shared.runtime.telemetry.ProcessSink` (``--viewer save``, the daemons' default sink)
 with one station's rows at 1 kHz for ``--seconds`` and samples, every 10 s, the worker's
 resident memory (its current process: workers are replaced when they pass their memory or
 segment budget) and the disk its segments take. Prints one JSON document: the samples, the
@@ -17,10 +17,15 @@ from pathlib import Path
 
 import numpy as np
 import psutil
-
-from local_station.station import LOCAL_SCHEMA
-from shared.scenario import load_scenario
-from shared.telemetry import DEFAULT_MAX_DISK_MB, DEFAULT_SEGMENT_MB, DEFAULT_WORKER_MB, ProcessSink, parse_viewer
+from teleop.local_station.station import LOCAL_SCHEMA
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.telemetry import (
+    DEFAULT_MAX_DISK_MB,
+    DEFAULT_SEGMENT_MB,
+    DEFAULT_WORKER_MB,
+    ProcessSink,
+    parse_viewer,
+)
 
 
 def run(seconds: float, out: Path, *, segment_mb: float, worker_mb: float, max_disk_mb: float) -> dict:
@@ -64,7 +69,7 @@ def run(seconds: float, out: Path, *, segment_mb: float, worker_mb: float, max_d
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.bench_worker_memory", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m teleop.tools.bench_worker_memory", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=600.0, help="length of the run (s)")
     p.add_argument("--segment-mb", type=float, default=DEFAULT_SEGMENT_MB)
     p.add_argument("--worker-mb", type=float, default=DEFAULT_WORKER_MB)

@@ -1,8 +1,8 @@
-"""Cost of one :meth:`remote_station.world.ArmWorld.step` (all its substeps), free and in contact.
+"""Cost of one :meth:`teleop.remote_station.world.ArmWorld.step` (all its substeps), free and in contact.
 
 Usage::
 
-    python -m tools.bench_world [--steps 20000] [--dt 0.001] [--substeps 1 2 4]
+    python -m teleop.tools.bench_world [--steps 20000] [--dt 0.001] [--substeps 1 2 4]
 
 For each substep count it times ``steps`` control steps of ``dt`` with ``time.perf_counter_ns``
 in two situations and prints the median and the 99th percentile per step (us):
@@ -23,8 +23,8 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 
-from remote_station.world import ArmWorld, WallParams, WorldParams
-from shared.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
+from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
+from teleop.shared.model.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
 
 TARGET_US = 15.0
 
@@ -34,8 +34,7 @@ def _percentile(sorted_ns: list[int], p: float) -> float:
     return sorted_ns[k] / 1e3
 
 
-def _time_steps(world: ArmWorld, policy: Callable[[ArmWorld], Vec2], steps: int,
-                dt: float) -> tuple[float, float, int]:
+def _time_steps(world: ArmWorld, policy: Callable[[ArmWorld], Vec2], steps: int, dt: float) -> tuple[float, float, int]:
     """Median and p99 (us) of ``world.step`` alone, and how many steps were in contact."""
     durations: list[int] = []
     append = durations.append
@@ -81,16 +80,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20000, help="timed steps per case")
     parser.add_argument("--dt", type=float, default=1e-3, help="world step length (s)")
-    parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4],
-                        help="substep counts to compare")
+    parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4], help="substep counts to compare")
     args = parser.parse_args(argv)
 
     default = WorldParams()
-    print(f"ArmWorld.step cost, {args.steps} steps of {args.dt * 1e3:g} ms "
-          f"(default substeps = {default.substeps}, iterations = {default.iterations}; "
-          f"target <= {TARGET_US:g} us)")
-    print(f"{'substeps':>8} {'case':>8} {'median us':>10} {'p99 us':>8} "
-          f"{'us/substep':>10} {'contact':>8} {'target':>6}")
+    print(
+        f"ArmWorld.step cost, {args.steps} steps of {args.dt * 1e3:g} ms "
+        f"(default substeps = {default.substeps}, iterations = {default.iterations}; "
+        f"target <= {TARGET_US:g} us)"
+    )
+    print(
+        f"{'substeps':>8} {'case':>8} {'median us':>10} {'p99 us':>8} {'us/substep':>10} {'contact':>8} {'target':>6}"
+    )
     gc.collect()
     gc.freeze()
     gc.disable()
@@ -98,8 +99,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for n in args.substeps:
             for case, median, p99, contacts in bench(n, args.steps, args.dt):
                 ok = "ok" if median <= TARGET_US else "OVER"
-                print(f"{n:>8} {case:>8} {median:>10.2f} {p99:>8.2f} {median / n:>10.2f} "
-                      f"{contacts / args.steps:>8.0%} {ok:>6}")
+                print(
+                    f"{n:>8} {case:>8} {median:>10.2f} {p99:>8.2f} {median / n:>10.2f} "
+                    f"{contacts / args.steps:>8.0%} {ok:>6}"
+                )
     finally:
         gc.enable()
         gc.unfreeze()

@@ -7,7 +7,7 @@ Certificates name a pair, not a role: pair ``lab1`` is the two stations run with
     teleop-PAIR-local.pem/.key         certificate (CN teleop-PAIR-local) and its key
     teleop-PAIR-remote.pem/.key        certificate (CN teleop-PAIR-remote) and its key
     teleop-PAIR-operator.pem/.key      for ``teleop-operator --session PAIR`` (drives that pair's local)
-    teleop-PAIR.pairkey                the pair's message key (mode 0600, shared.keys)
+    teleop-PAIR.pairkey                the pair's message key (mode 0600, teleop.shared.runtime.keys)
     teleop-status.pem/.key             for ``teleop-status`` (reads every station's status)
     NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
                                        wrong-name peer)
@@ -17,7 +17,7 @@ Certificates name a pair, not a role: pair ``lab1`` is the two stations run with
 PAIR defaults to ``default`` (the daemons' default session); ``--session NAME`` is the old
 spelling of one PAIR. Each station certificate carries the common name the peer's
 access-control rules name, which bind it to its own side of its own pair's keys
-(``teleop/PAIR/local/**`` for ``teleop-PAIR-local`` only; see :mod:`shared.security`),
+(``teleop/PAIR/local/**`` for ``teleop-PAIR-local`` only; see :mod:`teleop.shared.runtime.security`),
 ``serverAuth`` and ``clientAuth`` usages (a Zenoh peer both
 listens and connects with the same certificate) and subject alternative names:
 ``localhost``, ``127.0.0.1``, ``::1`` and whatever ``--san`` adds (the remote host's name
@@ -41,7 +41,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from shared.cli import run_command, wants_debug, writable_dir
+from teleop.shared.runtime.cli import run_command, wants_debug, writable_dir
 
 DEFAULT_PAIR = "default"
 CLIENT_NAMES = ("teleop-status",)
@@ -203,8 +203,8 @@ def make_dev_pki(
 
     Returns ``{name: (cert, key)}`` including ``"ca"``, and ``{"teleop-PAIR": (key file, key file)}``.
     """
-    from shared.keys import pair_key_name, write_key_file
-    from shared.security import pair_common_name
+    from teleop.shared.runtime.keys import pair_key_name, write_key_file
+    from teleop.shared.runtime.security import pair_common_name
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -231,17 +231,40 @@ def make_dev_pki(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop-certs", description=__doc__.splitlines()[0])
     p.add_argument("dir", help="output directory")
-    p.add_argument("pairs", nargs="*", metavar="PAIR",
-                   help=f"pair (session) names: certificates teleop-PAIR-local/-remote and a key per pair (default {DEFAULT_PAIR})")
-    p.add_argument("--extra", action="append", default=[], metavar="NAME",
-                   help="one more certificate with common name NAME (repeatable)")
-    p.add_argument("--san", action="append", default=[], metavar="HOST",
-                   help="extra subject alternative name (DNS name or IP) on every certificate (repeatable)")
-    p.add_argument("--ca-from", default=None, metavar="DIR",
-                   help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one")
-    p.add_argument("--router", action="store_true",
-                   help="also a teleop-router certificate and DIR/router.json (mTLS + access rules) for teleop-router --config")
-    p.add_argument("--session", default=None, help="one PAIR, the older spelling (router access rules and certificates)")
+    p.add_argument(
+        "pairs",
+        nargs="*",
+        metavar="PAIR",
+        help=f"pair (session) names: certificates teleop-PAIR-local/-remote and a key per pair (default {DEFAULT_PAIR})",
+    )
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="one more certificate with common name NAME (repeatable)",
+    )
+    p.add_argument(
+        "--san",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="extra subject alternative name (DNS name or IP) on every certificate (repeatable)",
+    )
+    p.add_argument(
+        "--ca-from",
+        default=None,
+        metavar="DIR",
+        help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one",
+    )
+    p.add_argument(
+        "--router",
+        action="store_true",
+        help="also a teleop-router certificate and DIR/router.json (mTLS + access rules) for teleop-router --config",
+    )
+    p.add_argument(
+        "--session", default=None, help="one PAIR, the older spelling (router access rules and certificates)"
+    )
     return p  # fmt: skip
 
 
@@ -251,9 +274,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from shared.cli import UsageError
-    from shared.config import ConfigError
-    from shared.transport import validate_session
+    from teleop.shared.config import ConfigError
+    from teleop.shared.runtime.cli import UsageError
+    from teleop.shared.runtime.transport import validate_session
 
     writable_dir(args.dir, "DIR")
     for name in args.extra:
@@ -273,7 +296,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.router:
         import json
 
-        from shared.security import router_config
+        from teleop.shared.runtime.security import router_config
 
         path = Path(args.dir) / "router.json"
         path.write_text(json.dumps(router_config(args.dir, pairs), indent=2))

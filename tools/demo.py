@@ -3,7 +3,7 @@
 Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
 time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in DIR:
 ``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
-``summary.json``, the daemons' summaries and logs, the paper-style figures of :mod:`tools.plot`
+``summary.json``, the daemons' summaries and logs, the paper-style figures of :mod:`teleop.tools.plot`
 (``joints.png``, ``errors.png``, ``torques.png``, ``delays.png``, ``contact.png``) and, with
 ``--viewer save``, ``recording.rrd`` (merged from both stations' recordings).
 
@@ -11,7 +11,7 @@ While it runs it shows a progress line for both stations (their mode, rate, late
 |e|, read from the status lines the daemons write to their logs every ``--status-every``
 seconds) before its verdict. ``--rt-priority N``, ``--cpu LIST`` (``L:R`` for
 different CPUs), ``--lock-memory`` and ``--operator`` are passed to the daemons
-(:mod:`shared.realtime`); ``--realtime`` turns on the defaults: both tick threads SCHED_FIFO
+(:mod:`teleop.shared.runtime.realtime`); ``--realtime`` turns on the defaults: both tick threads SCHED_FIFO
 80, memory locked, and the two daemons' ticks on different CPUs when there are two.
 
 Every run has a pair key of its own (``DIR/pair.key``, mode 0600, made fresh at the start,
@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.cli import (
+from teleop.shared.runtime.cli import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
@@ -53,7 +53,7 @@ from shared.cli import (
     run_command,
     wants_debug,
 )
-from tools.tables import file_listing, fmt_number, text_table
+from teleop.tools.tables import file_listing, fmt_number, text_table
 
 DEFAULT_PORT = 7447
 SIDES = ("local", "remote")
@@ -90,7 +90,9 @@ def loopback_placement(port: int, router: str | None = None) -> Placement:
     return Placement(net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
 
 
-def daemon_command(side: str, args: argparse.Namespace, start_at: float, extra: list[str], placement: Placement) -> list[str]:
+def daemon_command(
+    side: str, args: argparse.Namespace, start_at: float, extra: list[str], placement: Placement
+) -> list[str]:
     viewer = args.viewer
     if viewer == "save" or viewer.startswith("save"):
         viewer = f"save={Path(args.out) / f'{side}.rrd'}"
@@ -114,16 +116,16 @@ KEY_FILE = "pair.key"
 
 def run_key(out: Path) -> Path:
     """A fresh pair key for this run, ``out/pair.key`` (mode 0600): never reused, never on a command line."""
-    from shared.keys import write_key_file
+    from teleop.shared.runtime.keys import write_key_file
 
     return write_key_file(out / KEY_FILE, force=True)
 
 
 def live_flags(args: argparse.Namespace, side: str) -> list[str]:
     """The real-time, status and operator flags of ``args`` for one daemon (``--realtime``:
-    SCHED_FIFO :data:`~shared.realtime.DEFAULT_PRIORITY`, memory locked, the two ticks on the
+    SCHED_FIFO :data:`~teleop.shared.runtime.realtime.DEFAULT_PRIORITY`, memory locked, the two ticks on the
     first two available CPUs, local first). Fields absent from ``args`` add nothing."""
-    from shared.realtime import DEFAULT_PRIORITY, available_cpus
+    from teleop.shared.runtime.realtime import DEFAULT_PRIORITY, available_cpus
 
     out: list[str] = []
     rt = bool(getattr(args, "realtime", False))
@@ -153,8 +155,8 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
 def check_live_args(args: argparse.Namespace) -> None:
     """One-line :class:`UsageError` for a bad ``--rt-priority``, ``--cpu``, ``--status-every`` or
     ``--operator`` (before anything starts)."""
-    from shared.config import ConfigError
-    from shared.realtime import PRIORITY_RANGE, parse_cpu_list
+    from teleop.shared.config import ConfigError
+    from teleop.shared.runtime.realtime import PRIORITY_RANGE, parse_cpu_list
 
     prio = getattr(args, "rt_priority", None)
     if prio is not None:
@@ -163,7 +165,9 @@ def check_live_args(args: argparse.Namespace) -> None:
         except ValueError:
             raise UsageError(f"--rt-priority must be an integer, got {prio!r}") from None
         if not PRIORITY_RANGE[0] <= n <= PRIORITY_RANGE[1]:
-            raise UsageError(f"--rt-priority must be {PRIORITY_RANGE[0]}-{PRIORITY_RANGE[1]} (a SCHED_FIFO priority), got {n}")
+            raise UsageError(
+                f"--rt-priority must be {PRIORITY_RANGE[0]}-{PRIORITY_RANGE[1]} (a SCHED_FIFO priority), got {n}"
+            )
         args.rt_priority = n
     spec = getattr(args, "cpu", None)
     if spec is not None:
@@ -189,7 +193,7 @@ def check_live_args(args: argparse.Namespace) -> None:
 
 def station_progress(out: Path) -> dict[str, dict[str, Any]]:
     """Each daemon's latest status line (parsed) and mode line from its log in ``out``."""
-    from shared.status import parse_mode_change_line, parse_status_line
+    from teleop.shared.runtime.status import parse_mode_change_line, parse_status_line
 
     found: dict[str, dict[str, Any]] = {}
     for side in SIDES:
@@ -228,8 +232,14 @@ def progress_line(label: str, elapsed: float, total: float, stations: dict[str, 
     return " | ".join(parts)
 
 
-def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None, extra_remote: list[str] | None = None,
-               lead_time: float = 2.5, placement: Placement | None = None) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
+def start_pair(
+    args: argparse.Namespace,
+    *,
+    extra_local: list[str] | None = None,
+    extra_remote: list[str] | None = None,
+    lead_time: float = 2.5,
+    placement: Placement | None = None,
+) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
     """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic).
 
     Both get ``--key-file`` with a fresh key of this run (:func:`run_key`) unless the extra
@@ -239,7 +249,12 @@ def start_pair(args: argparse.Namespace, *, extra_local: list[str] | None = None
     start_at = time.perf_counter() + lead_time
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    given = [*(extra_local or []), *(extra_remote or []), *placement.net.get("local", []), *placement.net.get("remote", [])]
+    given = [
+        *(extra_local or []),
+        *(extra_remote or []),
+        *placement.net.get("local", []),
+        *placement.net.get("remote", []),
+    ]
     if "--key-file" not in given and "--insecure" not in given:
         key = ["--key-file", str(run_key(out).resolve())]
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
@@ -307,17 +322,34 @@ def format_table(summary: dict[str, Any]) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop-demo", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
-    p.add_argument("--duration", type=float, default=None, help="seconds of station time (default: the scenario's, 35 s for the paper's)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="seconds of station time (default: the scenario's, 35 s for the paper's)",
+    )
     p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
     p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
-    p.add_argument("--out", default="out/demo", help="output directory, emptied first if an earlier run made it (default out/demo)")
+    p.add_argument(
+        "--out", default="out/demo", help="output directory, emptied first if an earlier run made it (default out/demo)"
+    )
     p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
-    p.add_argument("--port", type=int, default=None,
-                   help=f"TCP port the remote (or the router, on PORT+1) listens on (default {DEFAULT_PORT}, or a free one when taken)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help=f"TCP port the remote (or the router, on PORT+1) listens on (default {DEFAULT_PORT}, or a free one when taken)",
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    p.add_argument("--hosts", choices=("one", "two"), default="one",
-                   help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns)")
-    p.add_argument("--router", action="store_true", help="go through a teleop-router (in a third namespace with --hosts two)")
+    p.add_argument(
+        "--hosts",
+        choices=("one", "two"),
+        default="one",
+        help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns)",
+    )
+    p.add_argument(
+        "--router", action="store_true", help="go through a teleop-router (in a third namespace with --hosts two)"
+    )
     add_live_args(p)
     return p
 
@@ -326,15 +358,28 @@ def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
     """``--realtime``, ``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every`` and (``operator``)
     ``--operator`` (teleop-demo, teleop-soak)."""
     g = p.add_argument_group("real-time scheduling, status and operator (passed to both daemons)")
-    g.add_argument("--realtime", action="store_true",
-                   help="tick threads SCHED_FIFO 80, memory locked, the two ticks on different CPUs when there are two")
-    g.add_argument("--rt-priority", default=None, metavar="N", help="tick threads SCHED_FIFO at N (1-99), receivers at N-1")
-    g.add_argument("--cpu", default=None, metavar="LIST[:LIST]", help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1)")
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="tick threads SCHED_FIFO 80, memory locked, the two ticks on different CPUs when there are two",
+    )
+    g.add_argument(
+        "--rt-priority", default=None, metavar="N", help="tick threads SCHED_FIFO at N (1-99), receivers at N-1"
+    )
+    g.add_argument(
+        "--cpu", default=None, metavar="LIST[:LIST]", help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1)"
+    )
     g.add_argument("--lock-memory", action="store_true", default=False, help="mlockall in both daemons after start-up")
-    g.add_argument("--status-every", default="1", metavar="S", help="status line period in the daemons' logs (s, default 1)")
+    g.add_argument(
+        "--status-every", default="1", metavar="S", help="status line period in the daemons' logs (s, default 1)"
+    )
     if operator:
-        g.add_argument("--operator", default=None, metavar="SOURCE",
-                       help="the local station's operator: scripted (default) or zenoh (teleop-operator --session NAME ...)")
+        g.add_argument(
+            "--operator",
+            default=None,
+            metavar="SOURCE",
+            help="the local station's operator: scripted (default) or zenoh (teleop-operator --session NAME ...)",
+        )
 
 
 @contextmanager
@@ -344,7 +389,7 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
     lab = None
     try:
         if args.hosts == "two":
-            from tools.netns import NetnsLab
+            from teleop.tools.netns import NetnsLab
 
             hosts = ["remote", "local"] + (["router"] if args.router else [])
             lab = NetnsLab(f"tl{args.port % 100000}"[:8], hosts).__enter__()
@@ -376,7 +421,7 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
 
 def start_router(endpoint: str, prefix: list[str]) -> subprocess.Popen[bytes]:
     """``teleop-router --listen ENDPOINT`` (inside a namespace when ``prefix`` says so); waits until it listens."""
-    proc = subprocess.Popen([*prefix, sys.executable, "-m", "tools.router", "--listen", endpoint],
+    proc = subprocess.Popen([*prefix, sys.executable, "-m", "teleop.tools.router", "--listen", endpoint],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
     assert proc.stdout is not None
     deadline = time.perf_counter() + 15.0
@@ -408,8 +453,9 @@ def free_port() -> int:
     raise UsageError("no free TCP port on loopback")
 
 
-def resolve_network(args: argparse.Namespace, say: Any = None, *, default_port: int = DEFAULT_PORT,
-                    prog: str = "teleop-demo") -> None:
+def resolve_network(
+    args: argparse.Namespace, say: Any = None, *, default_port: int = DEFAULT_PORT, prog: str = "teleop-demo"
+) -> None:
     """Fill in ``args.session`` (a fresh name per run) and ``args.port`` (free, or refused).
 
     An explicit ``--port`` that is taken is refused; the default one, when taken, is replaced
@@ -429,7 +475,9 @@ def resolve_network(args: argparse.Namespace, say: Any = None, *, default_port: 
                                  "teleop-remote running? pick another --port, or leave it out to get a free one)")  # fmt: skip
             port = free_port()
             if say is not None:
-                say(f"{prog}: port {default_port} is in use (another teleop daemon?); using {port + 1 if args.router else port}")
+                say(
+                    f"{prog}: port {default_port} is in use (another teleop daemon?); using {port + 1 if args.router else port}"
+                )
     args.port = port
 
 
@@ -439,7 +487,7 @@ def last_error_line(log: Path) -> str:
         lines = log.read_text(errors="replace").splitlines()
     except OSError:
         return ""
-    from shared.status import is_status_line
+    from teleop.shared.runtime.status import is_status_line
 
     for line in reversed(lines):
         text = line.strip()
@@ -494,21 +542,27 @@ class PairWatch:
         return {name: stop_process(p, deadline) for name, p in self.procs.items()}
 
 
-def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
-             extra_remote: list[str] | None = None, say: Any = None, progress: Any = None) -> tuple[int, dict[str, Any]]:
+def run_demo(
+    args: argparse.Namespace,
+    *,
+    extra_local: list[str] | None = None,
+    extra_remote: list[str] | None = None,
+    say: Any = None,
+    progress: Any = None,
+) -> tuple[int, dict[str, Any]]:
     """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed.
 
     ``progress``: called with a progress line (:func:`progress_line`) about every second while
     the daemons run (None: no progress).
 
-    Raises :class:`~shared.cli.UsageError` (or ``ConfigError``) before anything starts when
+    Raises :class:`~teleop.shared.runtime.cli.UsageError` (or ``ConfigError``) before anything starts when
     an argument is wrong.
     """
     if args.duration is not None:
         check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
     check_live_args(args)
-    from shared.scenario import load_scenario
-    from shared.telemetry import parse_viewer
+    from teleop.shared.core.scenario import load_scenario
+    from teleop.shared.runtime.telemetry import parse_viewer
 
     try:
         parse_viewer(args.viewer)
@@ -520,14 +574,20 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     resolve_network(args, say)
     out = prepare_run_dir(args.out, force=getattr(args, "force", False))
     with placement_for(args) as placement:
-        local, remote, start_at = start_pair(args, extra_local=extra_local, extra_remote=extra_remote, placement=placement)
+        local, remote, start_at = start_pair(
+            args, extra_local=extra_local, extra_remote=extra_remote, placement=placement
+        )
         watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
                           {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
         deadline = start_at + args.duration + 15.0
         try:
             if progress is not None:
                 while time.perf_counter() < deadline and watch.check():
-                    progress(progress_line("teleop-demo", time.perf_counter() - start_at, args.duration, station_progress(out)))
+                    progress(
+                        progress_line(
+                            "teleop-demo", time.perf_counter() - start_at, args.duration, station_progress(out)
+                        )
+                    )
                     watch.wait(min(deadline, time.perf_counter() + 1.0))
             watch.wait(deadline)
             codes = watch.finish(deadline)
@@ -545,7 +605,11 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
     summary["duration_s"] = args.duration
     summary["hosts"] = args.hosts
     summary["router"] = bool(args.router)
-    ok = watch.failed is None and all(code == 0 for code in codes.values()) and all("error" not in summary[s] for s in SIDES)
+    ok = (
+        watch.failed is None
+        and all(code == 0 for code in codes.values())
+        and all("error" not in summary[s] for s in SIDES)
+    )
     if not ok and watch.failed is None:
         bad = next(s for s in SIDES if codes[s] != 0 or "error" in summary[s])
         line = last_error_line(out / f"{bad}.log")
@@ -558,7 +622,7 @@ def run_demo(args: argparse.Namespace, *, extra_local: list[str] | None = None,
         parts = [p for side in SIDES for p in sorted(out.glob(f"{side}.*rrd"), key=_segment_index)
                  if p.name.split(".")[0] == side]  # fmt: skip
         if parts:
-            from shared.telemetry import merge_recordings
+            from teleop.shared.runtime.telemetry import merge_recordings
 
             target = Path(args.viewer.split("=", 1)[1]) if "=" in args.viewer else out / "recording.rrd"
             merge_recordings(parts, target)
@@ -582,9 +646,9 @@ def _segment_index(path: Path) -> int:
 
 
 def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
-    """Whether control worked, from both daemons' traces (:func:`shared.metrics.quality_of_views`)."""
-    from shared.metrics import quality_of_views
-    from shared.trace import load_trace
+    """Whether control worked, from both daemons' traces (:func:`teleop.shared.core.metrics.quality_of_views`)."""
+    from teleop.shared.core.metrics import quality_of_views
+    from teleop.shared.core.trace import load_trace
 
     try:
         return quality_of_views(load_trace(out / "local.npz"), load_trace(out / "remote.npz"), scenario)
@@ -594,17 +658,24 @@ def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
 
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
     """The files of a run that exist, for the closing line (only what is really there)."""
-    names = ["summary.json", *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd"))]
+    names = [
+        "summary.json",
+        *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd")),
+    ]
     found = [n for n in names if (out / n).exists()]
     if "recording" in summary and Path(summary["recording"]).exists():
-        found.append(str(Path(summary["recording"]).relative_to(out)) if Path(summary["recording"]).is_relative_to(out) else summary["recording"])
+        found.append(
+            str(Path(summary["recording"]).relative_to(out))
+            if Path(summary["recording"]).is_relative_to(out)
+            else summary["recording"]
+        )
     return found
 
 
 def demo_figures(out: Path) -> list[str]:
-    """The paper-style PNGs of the run in ``out`` (tools.plot.plot_run); their names, [] (and a
+    """The paper-style PNGs of the run in ``out`` (teleop.tools.plot.plot_run); their names, [] (and a
     line on stderr) when the traces cannot be read."""
-    from tools.plot import plot_run
+    from teleop.tools.plot import plot_run
 
     try:
         return [f.name for f in plot_run(out)]
@@ -631,7 +702,9 @@ def main(argv: list[str] | None = None) -> int:
         code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True), progress=show)
         if tty:
             sys.stdout.write("\n")
-        where = {"one": "both daemons on this host (loopback)", "two": "the daemons in two network namespaces"}[args.hosts]
+        where = {"one": "both daemons on this host (loopback)", "two": "the daemons in two network namespaces"}[
+            args.hosts
+        ]
         route = " through a router" if args.router else ""
         print(f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {where}{route}, session {args.session}")
         print(format_table(summary))
@@ -640,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
         print(summary["control"]["verdict"])
         if "recording" in summary:
-            from shared.telemetry import viewer_hints
+            from teleop.shared.runtime.telemetry import viewer_hints
 
             print("\n".join(viewer_hints(summary["recording"])))
         if code:

@@ -2,7 +2,7 @@
 
 Writes 32 random bytes as one line of hexadecimal digits with mode 0600. Copy the file to
 both hosts (owner-only there too) and start each daemon with ``--key-file FILE``; every
-message between them is then authenticated (shared/wire.py, docs/SECURITY.md).
+message between them is then authenticated (shared/protocol/wire.py, docs/SECURITY.md).
 ``teleop-certs DIR PAIR`` writes one beside the certificates, and ``teleop-demo`` makes a
 new one for every run.
 """
@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import argparse
 
-from shared.cli import run_command, wants_debug
+from teleop.shared.runtime.cli import run_command, wants_debug
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop-keys", description=__doc__.splitlines()[0])
     p.add_argument("file", help="where to write the key (mode 0600)")
-    p.add_argument("--force", action="store_true", help="replace an existing file (both stations then need the new key)")
+    p.add_argument(
+        "--force", action="store_true", help="replace an existing file (both stations then need the new key)"
+    )
     return p
 
 
@@ -25,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        from shared.keys import write_key_file
+        from teleop.shared.runtime.keys import write_key_file
 
         path = write_key_file(args.file, force=args.force)
         print(f"teleop-keys: wrote a pair key to {path} (mode 0600); start both daemons with --key-file {path}")

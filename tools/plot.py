@@ -31,9 +31,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-
-from shared.cli import UsageError, run_command, wants_debug, writable_dir  # noqa: E402
-from shared.trace import load_trace  # noqa: E402
+from teleop.shared.core.trace import load_trace  # noqa: E402
+from teleop.shared.runtime.cli import UsageError, run_command, wants_debug, writable_dir  # noqa: E402
 
 DPI = 110
 #: Quantiles of a panel's samples that bound its axis when clipping (the bulk of the data).
@@ -93,8 +92,9 @@ def _peak_value(v: float) -> str:
     return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
 
 
-def _annotate_clipped(ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str]],
-                      limits: tuple[float, float], unit: str) -> None:
+def _annotate_clipped(
+    ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str]], limits: tuple[float, float], unit: str
+) -> None:
     """Mark each series' farthest sample beyond ``limits`` at the axis edge, with its value and time."""
     lo, hi = limits
     stacked = {"top": 0, "bottom": 0}
@@ -148,7 +148,7 @@ def hold_spans(t: np.ndarray, holding: np.ndarray, *, merge_gap: float = 0.05) -
 def _shade_holds(axes: Sequence[Axes], t: np.ndarray, trace: Mapping[str, np.ndarray]) -> None:
     """Grey spans where either station holds (link timeout, stall, velocity limit...): the
     coupling is off there, which is why an error drops to zero or jumps."""
-    from shared.coupling import HOLDING
+    from teleop.shared.core.coupling import HOLDING
 
     holding = np.zeros(len(t), dtype=bool)
     for key in ("mode_l", "mode_r"):
@@ -207,7 +207,9 @@ def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[t
     ) if k in trace and has_signal(trace[k])]  # fmt: skip
     if delays:
         fig, axes = _figure(1, 3.5)
-        _panel(axes[0], t, [(s.key, s.values, f"C{i}", s.label) for i, s in enumerate(delays)], "emulated delay (s)", "s")
+        _panel(
+            axes[0], t, [(s.key, s.values, f"C{i}", s.label) for i, s in enumerate(delays)], "emulated delay (s)", "s"
+        )
         _finish(fig, axes, prefix + "delay of the peer sample in use")
         out.append(("delays.png", fig))
     if "f_contact" in trace and has_signal(trace["f_contact"]):
@@ -241,7 +243,7 @@ def load_any(path: Path) -> dict[str, np.ndarray]:
     if path.is_dir():
         if (path / "trace.npz").exists():
             return load_trace(path / "trace.npz")
-        from tools.sim import merge_views
+        from teleop.tools.sim import merge_views
 
         local = load_trace(path / "local.npz")
         remote = load_trace(path / "remote.npz")
@@ -252,9 +254,9 @@ def load_any(path: Path) -> dict[str, np.ndarray]:
 def run_title(path: Path) -> str:
     """``NAME (LAW)`` of the scenario a run used (its meta.json / summary.json / report.json),
     else the file's or directory's name."""
-    from shared.config import ConfigError
-    from shared.scenario import load_scenario
-    from tools.replay import scenario_name
+    from teleop.shared.config import ConfigError
+    from teleop.shared.core.scenario import load_scenario
+    from teleop.tools.replay import scenario_name
 
     name, source = scenario_name(path, None)
     if source == "default":
@@ -282,7 +284,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         if not args.trace.exists():
-            raise UsageError(f"{args.trace}: no such trace or directory (give a trace.npz, or a run directory with local.npz and remote.npz)")
+            raise UsageError(
+                f"{args.trace}: no such trace or directory (give a trace.npz, or a run directory with local.npz and remote.npz)"
+            )
         out = args.out or (args.trace if args.trace.is_dir() else args.trace.parent)
         writable_dir(out)
         try:

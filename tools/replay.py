@@ -5,7 +5,7 @@
 ``DIR`` is a ``teleop-sim`` output (``trace.npz``, the merged trace) or a ``teleop-demo`` /
 ``teleop-soak`` run directory (``local.npz`` + ``remote.npz``, or their chunk directories
 from a station that was killed); a ``trace.npz`` file works too. The recording has the live
-sinks' entity layout (:mod:`shared.telemetry`) and is written to ``DIR/replay.rrd`` by
+sinks' entity layout (:mod:`teleop.shared.runtime.telemetry`) and is written to ``DIR/replay.rrd`` by
 default (not ``recording.rrd``, which a demo's live telemetry may have written). With
 ``--viewer spawn`` or ``connect=URL`` it is also streamed to a viewer.
 
@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from local_station.station import LOCAL_SCHEMA
-from remote_station.station import REMOTE_SCHEMA
-from shared.config import ConfigError
-from shared.scenario import load_scenario
-from shared.telemetry import (
+from teleop.local_station.station import LOCAL_SCHEMA
+from teleop.remote_station.station import REMOTE_SCHEMA
+from teleop.shared.config import ConfigError
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import load_trace
+from teleop.shared.runtime.telemetry import (
     disable_analytics,
     parse_viewer,
     record_trace,
@@ -36,7 +36,6 @@ from shared.telemetry import (
     summarize_recording,
     viewer_hints,
 )
-from shared.trace import load_trace
 
 DEFAULT_SCENARIO = "paper-law2"
 
@@ -117,7 +116,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or directory / "replay.rrd"
     session = args.session or directory.resolve().name
-    record_trace(trace, out, session=session, scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA), viewer=viewer, draw_hz=args.draw_hz)
+    record_trace(
+        trace,
+        out,
+        session=session,
+        scenario=scenario,
+        schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA),
+        viewer=viewer,
+        draw_hz=args.draw_hz,
+    )
     summary = summarize_recording(out)
     entities = summary["entities"]
     local = sum(1 for k in entities if k.startswith("/local/"))

@@ -19,8 +19,8 @@ import threading
 from collections.abc import Sequence
 from types import FrameType
 
-from shared.config import ConfigError
-from shared.transport import (
+from teleop.shared.config import ConfigError
+from teleop.shared.runtime.transport import (
     Transport,
     TransportConfig,
     add_transport_args,

@@ -1,6 +1,6 @@
 """Make ``docs/screenshot.png``: the rerun viewer showing a recording of the paper-law2 scenario.
 
-``python -m tools.screenshot [--out docs/screenshot.png] [--time 14] [--size 1600x1000] [--reuse]``
+``python -m teleop.tools.screenshot [--out docs/screenshot.png] [--time 14] [--size 1600x1000] [--reuse]``
 
 What it does (the same by hand, on a machine without a display or GPU):
 
@@ -8,8 +8,8 @@ What it does (the same by hand, on a machine without a display or GPU):
    viewer's wgpu finds only llvmpipe-GL without it and the headless viewer fails with
    "Failed to get render context").
 2. ``teleop-sim --scenario paper-law2 --no-plots --out out/screenshot`` (here:
-   ``tools.sim.simulate`` in-process), then
-   ``shared.telemetry.record_trace(trace, "out/screenshot/paper-law2.rrd", session="paper-law2-sim",
+   ``teleop.tools.sim.simulate`` in-process), then
+   ``teleop.shared.runtime.telemetry.record_trace(trace, "out/screenshot/paper-law2.rrd", session="paper-law2-sim",
    scenario=...)``: the 35 s run with the live sinks' entity layout and blueprint.
 3. The native viewer, headless (no window), rendering in software::
 
@@ -28,7 +28,7 @@ own process group and terminated with it: the venv's ``rerun`` is a Python wrapp
 the real binary.
 
 ``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
-``rerun analytics disable``, is what :func:`shared.telemetry.disable_analytics` runs).
+``rerun analytics disable``, is what :func:`teleop.shared.runtime.telemetry.disable_analytics` runs).
 """
 
 from __future__ import annotations
@@ -42,20 +42,22 @@ import sys
 import time
 from pathlib import Path
 
-from local_station.station import LOCAL_SCHEMA
-from remote_station.station import REMOTE_SCHEMA
-from shared.scenario import load_scenario
-from shared.telemetry import disable_analytics, record_trace, rerun_executable
+from teleop.local_station.station import LOCAL_SCHEMA
+from teleop.remote_station.station import REMOTE_SCHEMA
+from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.telemetry import disable_analytics, record_trace, rerun_executable
 
 MAX_BYTES = 600_000
 
 
 def make_recording(path: Path, scenario_name: str) -> Path:
-    from tools.sim import simulate
+    from teleop.tools.sim import simulate
 
     scenario = load_scenario(scenario_name)
     trace, _ = simulate(scenario)
-    return record_trace(trace, path, session=f"{scenario_name}-sim", scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA))
+    return record_trace(
+        trace, path, session=f"{scenario_name}-sim", scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA)
+    )
 
 
 def capture(rrd: Path, png: Path, *, at: float, size: str, port: int, settle: float) -> None:
@@ -130,8 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     capture(args.rrd, args.out, at=args.time, size=args.size, port=args.port, settle=args.settle)
     check_and_shrink(args.out)
     made = f"wrote {args.rrd}, " if made_rrd else ""
-    print(f"screenshot: {made}wrote {args.out} ({args.out.stat().st_size // 1000} KB) from {args.rrd} "
-          f"(the viewer's log: {args.rrd.parent / 'viewer.log'})", file=sys.stderr)
+    print(
+        f"screenshot: {made}wrote {args.out} ({args.out.stat().st_size // 1000} KB) from {args.rrd} "
+        f"(the viewer's log: {args.rrd.parent / 'viewer.log'})",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -16,16 +16,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from local_station.station import LocalStation
-from remote_station.station import RemoteStation
-from shared.cli import UsageError, check_number, fail_line, writable_dir
-from shared.config import ConfigError
-from shared.coupling import effective_limits
-from shared.metrics import convergence_time, merge_views, quality, settling, verdict
-from shared.scenario import Scenario, load_scenario
-from shared.stability import stability_report
-from shared.trace import TraceRecorder
+from teleop.local_station.station import LocalStation
+from teleop.remote_station.station import RemoteStation
+from teleop.shared.config import ConfigError
+from teleop.shared.core.coupling import effective_limits
+from teleop.shared.core.metrics import convergence_time, merge_views, quality, settling, verdict
+from teleop.shared.core.scenario import Scenario, load_scenario
+from teleop.shared.core.stability import stability_report
+from teleop.shared.core.trace import TraceRecorder
+from teleop.shared.runtime.cli import UsageError, check_number, fail_line, writable_dir
 
 __all__ = ["merge_views", "phase_summary", "simulate", "main"]
 
@@ -119,7 +118,7 @@ def print_summary(name: str, summary: Mapping[str, Any], factor: float) -> None:
 
 
 def run_report(scenario: Scenario, trace: Mapping[str, np.ndarray]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(quality figures, stability section) of a run (:mod:`shared.metrics`, :mod:`shared.stability`)."""
+    """(quality figures, stability section) of a run (:mod:`teleop.shared.core.metrics`, :mod:`teleop.shared.core.stability`)."""
     report = stability_report(scenario)
     if scenario.law == "law1":
         report["finite_time"] = settling(trace, scenario)
@@ -146,7 +145,9 @@ def quality_lines(q: Mapping[str, Any]) -> list[str]:
         f"force tracking RMS (tau_h - reflected tau_e) per joint: {_vec(ft.get('rms_Nm'))} N m",
     ]
     for p in q.get("pulse_felt") or []:
-        lines.append(f"torque felt from the pulse at {_vec(p['window_s'], 3)} s (peak change of tau_h): {_vec(p['peak_change_Nm'])} N m")
+        lines.append(
+            f"torque felt from the pulse at {_vec(p['window_s'], 3)} s (peak change of tau_h): {_vec(p['peak_change_Nm'])} N m"
+        )
     for sp in q.get("setpoint_errors") or []:
         lines.append(f"set-point error at t = {sp['at_s']:.1f} s (set-point from {sp['from_s']:g} s): {_vec(sp['error_rad'])} rad, "
                      f"tau_h {_vec(sp['tau_h_Nm'])} N m")  # fmt: skip
@@ -160,12 +161,17 @@ def stability_lines(st: Mapping[str, Any]) -> list[str]:
         c = st["law2_conditions"]
         for side in ("local", "remote"):
             r = c[side]
-            verdict_text = "holds" if r["holds"] else (
-                f"VIOLATED ({r['ratio']:.1f}x)" if r["ratio"] is not None else "VIOLATED (kappa <= 0)")
+            verdict_text = (
+                "holds"
+                if r["holds"]
+                else (f"VIOLATED ({r['ratio']:.1f}x)" if r["ratio"] is not None else "VIOLATED (kappa <= 0)")
+            )
             lines.append(f"(44)-(45) {side}: kappa = k_t - k_d T_dil/2 = {r['kappa']:.2f} vs lambda k_t T_bar = {r['bound']:.2f} "
                          f"(T_dil {r['T_dil']:.3g}, T_bar {r['T_bar']:.3g} s): {verdict_text}")  # fmt: skip
         if not c["holds"]:
-            lines.append("this scenario violates conditions (44)-(45) of Theorem 2: it runs, but the theorem does not cover it")
+            lines.append(
+                "this scenario violates conditions (44)-(45) of Theorem 2: it runs, but the theorem does not cover it"
+            )
     if st.get("pdd_condition"):
         p = st["pdd_condition"]
         lines.append(f"PD+d delay condition 4 b^2 = {p['lhs']:.0f} > (T_l^2 + T_r^2) k_p^2 = {p['rhs']:.0f}: "
@@ -193,7 +199,10 @@ COMPARE_ROWS: tuple[tuple[str, Any], ...] = (
     ("force tracking RMS joint 1 (N m)", lambda q: ((q.get("force_tracking") or {}).get("rms_Nm") or [None])[0]),
     ("force tracking RMS joint 2 (N m)", lambda q: ((q.get("force_tracking") or {}).get("rms_Nm") or [None, None])[1]),
     ("pulse felt, peak joint 1 (N m)", lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None])[0]),
-    ("pulse felt, peak joint 2 (N m)", lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None, None])[1]),
+    (
+        "pulse felt, peak joint 2 (N m)",
+        lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None, None])[1],
+    ),
     ("set-point error end of contact phase (rad)", lambda q: _phase_error(q, 0)),
     ("set-point error end of release phase (rad)", lambda q: _phase_error(q, 1)),
 )
@@ -282,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
     figures = []
     if not args.no_plots:
-        from tools.plot import plot_trace
+        from teleop.tools.plot import plot_trace
 
         figures = plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
     print_summary(scenario.name, summary, factor)

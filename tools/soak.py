@@ -9,10 +9,10 @@ Usage::
 What it does:
 
 1. Starts ``teleop-remote`` and ``teleop-local`` with the profile's scenario
-   (``scenarios/soak-NAME.toml``) through :func:`tools.demo.start_pair`: on loopback
+   (``scenarios/soak-NAME.toml``) through :func:`teleop.tools.demo.start_pair`: on loopback
    (``--hosts one``), or each in its own network namespace joined by a veth bridge
-   (``--hosts two``, root only; :mod:`tools.netns`, removed on exit, Ctrl-C included).
-2. Runs an idle sleep-spin probe (:class:`shared.pacing.ProbeThread`) in a process of its own
+   (``--hosts two``, root only; :mod:`teleop.tools.netns`, removed on exit, Ctrl-C included).
+2. Runs an idle sleep-spin probe (:class:`teleop.shared.runtime.pacing.ProbeThread`) in a process of its own
    (so it shares no GIL with anything) over exactly the daemons' ticking window, and samples
    the RSS and CPU of the two daemons and the probe every second (psutil).
 3. Shows a progress line while stdout is a terminal, and otherwise logs one every
@@ -54,11 +54,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from shared.cli import check_number, prepare_run_dir, run_command, wants_debug
-from shared.config import ConfigError, check_keys, get_float, get_table
-from shared.scenario import SCENARIO_DIR, load_scenario
-from tools.demo import (
+from teleop.shared.config import ConfigError, check_keys, get_float, get_table
+from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario
+from teleop.shared.runtime.cli import check_number, prepare_run_dir, run_command, wants_debug
+from teleop.tools.demo import (
     PairWatch,
     add_live_args,
     check_live_args,
@@ -71,7 +70,7 @@ from tools.demo import (
     station_progress,
     stop_process,
 )
-from tools.tables import file_listing, markdown_table, text_table
+from teleop.tools.tables import file_listing, markdown_table, text_table
 
 DEFAULT_SOAK_PORT = 7650
 
@@ -81,7 +80,7 @@ DIRECTIONS = {"local_to_remote": ("local", "remote"), "remote_to_local": ("remot
 DEFAULT_THRESHOLDS = SCENARIO_DIR / "soak-thresholds.toml"
 LEAD_TIME_S = 3.0  # s between starting the processes and the agreed first tick
 GRACE_S = 20.0  # s a daemon may overrun its duration before it is signalled
-COUPLED, HOLDING = 2, 3  # shared.coupling's mode codes (the trace's mode columns)
+COUPLED, HOLDING = 2, 3  # teleop.shared.core.coupling's mode codes (the trace's mode columns)
 #: Bytes the daemon's TickStats commits per tick until its rings are full (two float64 rings).
 TICK_RING_BYTES = 16
 MB = 2**20
@@ -100,7 +99,7 @@ def profile_path(name: str) -> Path:
 
 
 def known_profiles() -> list[str]:
-    return sorted(p.stem[len("soak-"):] for p in SCENARIO_DIR.glob("soak-*.toml") if p.stem != "soak-thresholds")
+    return sorted(p.stem[len("soak-") :] for p in SCENARIO_DIR.glob("soak-*.toml") if p.stem != "soak-thresholds")
 
 
 @dataclass(frozen=True)
@@ -176,7 +175,7 @@ def load_thresholds(path: str | os.PathLike[str] | None = None) -> Thresholds:
 
 def loss_models(scenario_path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     """Each direction's loss model as described by the channel (``kind``, parameters, ...)."""
-    from shared.channel import channel_from_config
+    from teleop.shared.protocol.channel import channel_from_config
 
     scenario = load_scenario(str(scenario_path))
     out: dict[str, dict[str, Any]] = {}
@@ -259,8 +258,14 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
             limit = th.quiet_lateness_p99_us
             how = f"{th.quiet_lateness_p99_us:g} us (probe p99 {probe_p99:.0f} <= {th.quiet_probe_p99_us:g} us: quiet machine)"
         ok = late_p99 <= limit
-        _check(checks, "lateness_p99", "pass" if ok else "fail", late_p99, limit,
-               f"tick lateness p99 {late_p99:.0f} us (worse station) vs limit {how}")
+        _check(
+            checks,
+            "lateness_p99",
+            "pass" if ok else "fail",
+            late_p99,
+            limit,
+            f"tick lateness p99 {late_p99:.0f} us (worse station) vs limit {how}",
+        )
 
     # missed ticks vs the probe
     missed = report.get("missed_fraction")
@@ -269,8 +274,14 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
         _check(checks, "missed_ticks", "fail", missed, None, "no missed-tick figure from the daemons or the probe")
     else:
         limit = probe_missed + th.missed_excess_fraction
-        _check(checks, "missed_ticks", "pass" if missed <= limit else "fail", missed, limit,
-               f"missed fraction {missed:.4%} (worse station) vs probe {probe_missed:.4%} + {th.missed_excess_fraction:.2%}")
+        _check(
+            checks,
+            "missed_ticks",
+            "pass" if missed <= limit else "fail",
+            missed,
+            limit,
+            f"missed fraction {missed:.4%} (worse station) vs probe {probe_missed:.4%} + {th.missed_excess_fraction:.2%}",
+        )
 
     # loss: receiver-measured vs configured, per direction
     loss = report.get("loss") or {}
@@ -283,9 +294,15 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
         err = abs(meas - conf)
         sd = (loss.get("estimate_sd") or {}).get(direction)
         sd_note = "" if sd is None else f"; sd of the estimate ~{sd:.4f}"
-        _check(checks, f"loss.{direction}", "pass" if err <= th.loss_abs_error else "fail", meas, conf,
-               f"{direction}: receiver-measured {meas:.4f} vs configured {conf:.4f} "
-               f"(|diff| {err:.4f} <= {th.loss_abs_error:g}{sd_note})")
+        _check(
+            checks,
+            f"loss.{direction}",
+            "pass" if err <= th.loss_abs_error else "fail",
+            meas,
+            conf,
+            f"{direction}: receiver-measured {meas:.4f} vs configured {conf:.4f} "
+            f"(|diff| {err:.4f} <= {th.loss_abs_error:g}{sd_note})",
+        )
 
     # transport latency p99: only judged on a quiet machine
     tl = (report.get("transport_latency_us") or {}).get("p99")
@@ -293,12 +310,24 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
         _check(checks, "transport_latency_p99", "fail", None, th.transport_p99_us, "no transport latency figure")
     elif quiet:
         ok = tl <= th.transport_p99_us
-        _check(checks, "transport_latency_p99", "pass" if ok else "fail", tl, th.transport_p99_us,
-               f"transport latency p99 {tl:.0f} us (worse direction), machine quiet (probe p99 {probe_p99:.0f} us)")
+        _check(
+            checks,
+            "transport_latency_p99",
+            "pass" if ok else "fail",
+            tl,
+            th.transport_p99_us,
+            f"transport latency p99 {tl:.0f} us (worse direction), machine quiet (probe p99 {probe_p99:.0f} us)",
+        )
     else:
         why = "no probe" if probe_p99 is None else f"probe p99 {probe_p99:.0f} us > {th.quiet_probe_p99_us:g} us"
-        _check(checks, "transport_latency_p99", "skipped", tl, th.transport_p99_us,
-               f"transport latency p99 {tl:.0f} us reported, not judged: machine not quiet ({why})")
+        _check(
+            checks,
+            "transport_latency_p99",
+            "skipped",
+            tl,
+            th.transport_p99_us,
+            f"transport latency p99 {tl:.0f} us reported, not judged: machine not quiet ({why})",
+        )
 
     # memory growth: judged for runs of at least rss_min_duration_s
     duration = float(report.get("duration_s") or 0.0)
@@ -311,12 +340,24 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
     if growth is None:
         _check(checks, "rss_growth", "fail", None, th.rss_growth_mb, "no memory figure")
     elif duration < th.rss_min_duration_s:
-        _check(checks, "rss_growth", "skipped", growth, th.rss_growth_mb,
-               f"RSS growth {growth:.1f} MiB ({what}) reported, not judged: run of {duration:g} s < {th.rss_min_duration_s:g} s")
+        _check(
+            checks,
+            "rss_growth",
+            "skipped",
+            growth,
+            th.rss_growth_mb,
+            f"RSS growth {growth:.1f} MiB ({what}) reported, not judged: run of {duration:g} s < {th.rss_min_duration_s:g} s",
+        )
     else:
         ok = growth < th.rss_growth_mb
-        _check(checks, "rss_growth", "pass" if ok else "fail", growth, th.rss_growth_mb,
-               f"RSS growth {growth:.2f} MiB (worse station, {what}) < {th.rss_growth_mb:g} MiB")
+        _check(
+            checks,
+            "rss_growth",
+            "pass" if ok else "fail",
+            growth,
+            th.rss_growth_mb,
+            f"RSS growth {growth:.2f} MiB (worse station, {what}) < {th.rss_growth_mb:g} MiB",
+        )
 
     # coordination error
     profile = str(report.get("profile", ""))
@@ -328,10 +369,18 @@ def evaluate(report: Mapping[str, Any], th: Thresholds) -> dict[str, Any]:
     else:
         extra = ""
         if "max_settled" in coord:
-            extra = (f" (while coupled, {coord.get('settle_s', 2.0):g} s clear of holds; over all rows {ce_all:.3f} rad, "
-                     f"{coord.get('holds', 0)} hold(s))")
-        _check(checks, "coordination_error_max", "pass" if ce <= bound else "fail", ce, bound,
-               f"max |e| {ce:.3f} rad after {th.warmup_s:g} s{extra} vs bound {bound:g} rad for profile {profile!r}")
+            extra = (
+                f" (while coupled, {coord.get('settle_s', 2.0):g} s clear of holds; over all rows {ce_all:.3f} rad, "
+                f"{coord.get('holds', 0)} hold(s))"
+            )
+        _check(
+            checks,
+            "coordination_error_max",
+            "pass" if ce <= bound else "fail",
+            ce,
+            bound,
+            f"max |e| {ce:.3f} rad after {th.warmup_s:g} s{extra} vs bound {bound:g} rad for profile {profile!r}",
+        )
 
     failures = [f"{c['name']}: {c['note']}" for c in checks if c["status"] == "fail"]
     return {"checks": checks, "failures": failures, "passed": not failures, "machine_quiet": quiet}
@@ -363,8 +412,9 @@ def _receiver_loss(link: Mapping[str, Any]) -> float | None:
     return lost / (distinct + lost) if distinct + lost > 0 else None
 
 
-def coordination_error(traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s: float,
-                       settle_s: float = 2.0) -> dict[str, Any]:
+def coordination_error(
+    traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s: float, settle_s: float = 2.0
+) -> dict[str, Any]:
     """RMS and max of |e_l| (local trace) and |e_r| (remote trace) after ``warmup_s``.
 
     RMS is over every joint and kept row; max over joints and rows. ``max_settled`` is the max
@@ -412,8 +462,14 @@ def coordination_error(traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s:
             holds_total += holds
             if mx_settled is not None:
                 settled_maxima.append(mx_settled)
-        out["stations"][side] = {"rms": rms, "max": mx, "max_settled": mx_settled, "coupled_fraction": coupled,
-                                 "holds": holds, "rows": int(e.shape[0])}
+        out["stations"][side] = {
+            "rms": rms,
+            "max": mx,
+            "max_settled": mx_settled,
+            "coupled_fraction": coupled,
+            "holds": holds,
+            "rows": int(e.shape[0]),
+        }
         squares.append((e**2).ravel())
         maxima.append(mx)
     if squares:
@@ -489,8 +545,9 @@ def build_report(
         rate = float((s.get("settings") or {}).get("rate_hz") or 1000.0)  # nominal tick rate
         ticked_s = (ticks + (s.get("missed_ticks") or 0)) / rate  # deadlines passed
         # up to the daemon's last tick (a daemon that died early, or the trace finalised at the end, is not growth)
-        stations[side]["memory"] |= sampled_growth(resources, side, warmup_s=th.rss_warmup_s,
-                                                   end_s=min(duration_s, ticked_s), rate_hz=rate)
+        stations[side]["memory"] |= sampled_growth(
+            resources, side, warmup_s=th.rss_warmup_s, end_s=min(duration_s, ticked_s), rate_hz=rate
+        )
     ok = [stations[side] for side in SIDES if "error" not in stations[side]]
 
     def worse(path: tuple[str, ...]) -> float | None:
@@ -508,7 +565,9 @@ def build_report(
     for direction, (sender, receiver) in DIRECTIONS.items():
         eg = (stations[sender].get("egress") or {}) if "error" not in stations[sender] else {}
         measured_egress[direction] = eg.get("loss_rate")
-        measured_receiver[direction] = stations[receiver].get("receiver_loss") if "error" not in stations[receiver] else None
+        measured_receiver[direction] = (
+            stations[receiver].get("receiver_loss") if "error" not in stations[receiver] else None
+        )
     probe_fig = None
     if probe:
         probe_fig = {
@@ -536,10 +595,14 @@ def build_report(
             },
             "model": dict(models or {}),
             "estimate_sd": {
-                d: loss_estimate_sd((models or {}).get(d) or {"kind": "none"},
-                                    ((stations[snd].get("egress") or {}).get("pushed") if "error" not in stations[snd] else None))
+                d: loss_estimate_sd(
+                    (models or {}).get(d) or {"kind": "none"},
+                    ((stations[snd].get("egress") or {}).get("pushed") if "error" not in stations[snd] else None),
+                )
                 for d, (snd, _) in DIRECTIONS.items()
-            } if models else {},
+            }
+            if models
+            else {},
         },
         "reordered": sum((st["link"].get("reordered") or 0) for st in ok),
         "duplicates": sum((st["link"].get("duplicates") or 0) for st in ok),
@@ -556,8 +619,8 @@ def build_report(
             "rss_slope_mb_per_h": worse(("memory", "rss_slope_mb_per_h")),
             "warmup_s": th.rss_warmup_s,
             "meaning": "worst station; start/end from the daemons' summaries, after_warmup from the soak's per-second "
-                       "samples between warmup_s and the end of the duration; net = minus the pages the "
-                       "tick-statistics rings commit as they fill (16 B a tick for the first 600 000 ticks)",
+            "samples between warmup_s and the end of the duration; net = minus the pages the "
+            "tick-statistics rings commit as they fill (16 B a tick for the first 600 000 ticks)",
         },
         "cpu_percent": {side: stations[side].get("cpu_percent") for side in SIDES},
         "clock_offset_us": {side: stations[side].get("clock_offset_us") for side in SIDES},
@@ -576,8 +639,9 @@ def build_report(
     return report
 
 
-def sampled_growth(resources: Sequence[Mapping[str, float]], side: str, *, warmup_s: float, end_s: float,
-                   rate_hz: float) -> dict[str, float | None]:
+def sampled_growth(
+    resources: Sequence[Mapping[str, float]], side: str, *, warmup_s: float, end_s: float, rate_hz: float
+) -> dict[str, float | None]:
     """RSS growth of ``side`` from its first sample at or after ``warmup_s`` to its last before ``end_s``.
 
     Also the least-squares slope over that span (MiB/h) and the growth net of the tick-statistics
@@ -589,8 +653,9 @@ def sampled_growth(resources: Sequence[Mapping[str, float]], side: str, *, warmu
     same rate, but its steps fall at other times: the arrays' alignment differs).
     """
     key = f"{side}_rss_mb"
-    pts = [(r["t"], r[key]) for r in resources
-           if key in r and math.isfinite(r[key]) and warmup_s <= r["t"] <= end_s - 1.0]
+    pts = [
+        (r["t"], r[key]) for r in resources if key in r and math.isfinite(r[key]) and warmup_s <= r["t"] <= end_s - 1.0
+    ]
     if len(pts) < 2:
         return {"rss_growth_after_warmup_mb": None, "rss_growth_after_warmup_net_mb": None, "rss_slope_mb_per_h": None}
     t = np.array([p[0] for p in pts])
@@ -598,17 +663,25 @@ def sampled_growth(resources: Sequence[Mapping[str, float]], side: str, *, warmu
     growth = float(rss[-1] - rss[0])
     cap = _tick_capacity()
     ring = (min(t[-1] * rate_hz, cap) - min(t[0] * rate_hz, cap)) * TICK_RING_BYTES / MB
-    probe = {r["t"]: r["probe_rss_mb"] for r in resources
-             if math.isfinite(r.get("probe_rss_mb", math.nan)) and r["t"] in (t[0], t[-1])}
+    probe = {
+        r["t"]: r["probe_rss_mb"]
+        for r in resources
+        if math.isfinite(r.get("probe_rss_mb", math.nan)) and r["t"] in (t[0], t[-1])
+    }
     net_of_probe = growth - (probe[t[-1]] - probe[t[0]]) if len(probe) == 2 else None
     slope = float(np.polyfit(t, rss, 1)[0] * 3600.0) if t[-1] > t[0] else None
-    return {"rss_growth_after_warmup_mb": growth, "rss_growth_after_warmup_net_mb": growth - ring,
-            "rss_ring_model_mb": ring, "rss_growth_after_warmup_net_of_probe_mb": net_of_probe,
-            "rss_slope_mb_per_h": slope, "rss_after_warmup_span_s": float(t[-1] - t[0])}
+    return {
+        "rss_growth_after_warmup_mb": growth,
+        "rss_growth_after_warmup_net_mb": growth - ring,
+        "rss_ring_model_mb": ring,
+        "rss_growth_after_warmup_net_of_probe_mb": net_of_probe,
+        "rss_slope_mb_per_h": slope,
+        "rss_after_warmup_span_s": float(t[-1] - t[0]),
+    }
 
 
 def _tick_capacity() -> int:
-    from shared.pacing import DEFAULT_CAPACITY
+    from teleop.shared.runtime.pacing import DEFAULT_CAPACITY
 
     return DEFAULT_CAPACITY
 
@@ -672,8 +745,13 @@ def _legend(ax: Any) -> None:
         ax.legend(fontsize=8)
 
 
-def plot_all(report: Mapping[str, Any], traces: Mapping[str, Mapping[str, np.ndarray]],
-             probe_late_us: np.ndarray | None, resources: Sequence[Mapping[str, float]], out: Path) -> list[str]:
+def plot_all(
+    report: Mapping[str, Any],
+    traces: Mapping[str, Mapping[str, np.ndarray]],
+    probe_late_us: np.ndarray | None,
+    resources: Sequence[Mapping[str, float]],
+    out: Path,
+) -> list[str]:
     """Write latency.png, loss.png, coordination.png, memory.png into ``out``; returns the file names."""
     import matplotlib
 
@@ -745,18 +823,28 @@ def plot_all(report: Mapping[str, Any], traces: Mapping[str, Mapping[str, np.nda
             axes[0].axhline(conf.get(direction, 0.0), color=color, ls=":", lw=1, label=f"{direction}: configured loss")
             measured = (((report.get("loss") or {}).get("measured") or {}).get("receiver") or {}).get(direction)
             if measured is not None:
-                axes[0].axhline(measured, color=color, ls="--", lw=1,
-                                label=f"{direction}: receiver-measured loss, whole run ({measured:.4f})")
+                axes[0].axhline(
+                    measured,
+                    color=color,
+                    ls="--",
+                    lw=1,
+                    label=f"{direction}: receiver-measured loss, whole run ({measured:.4f})",
+                )
         if delay in tr and len(tr[delay]) > 1:
             t = tr["t_scenario"] if "t_scenario" in tr else tr["t"]
             d = np.nan_to_num(np.asarray(tr[delay]) * 1e3, nan=0.0)
             x, lo = _windowed(t, d, 1.0, np.minimum)
             _, hi = _windowed(t, d, 1.0, np.maximum)
-            axes[1].fill_between(x, lo, hi, color=color, alpha=0.4, label=f"{direction}: emulated delay in use (min-max per s)")
+            axes[1].fill_between(
+                x, lo, hi, color=color, alpha=0.4, label=f"{direction}: emulated delay in use (min-max per s)"
+            )
     axes[0].set_ylabel("fraction per 1 s")
-    axes[0].set_title("share of trace rows whose peer sample in use is unchanged (decimation "
-                      f"{(report.get('meta') or {}).get('trace_decimation', 1)}): loss bursts and stalls; with "
-                      "reordering only a new highest sequence number counts", fontsize=9)
+    axes[0].set_title(
+        "share of trace rows whose peer sample in use is unchanged (decimation "
+        f"{(report.get('meta') or {}).get('trace_decimation', 1)}): loss bursts and stalls; with "
+        "reordering only a new highest sequence number counts",
+        fontsize=9,
+    )
     _legend(axes[0])
     axes[0].grid(True, alpha=0.3)
     axes[1].set_ylabel("ms")
@@ -783,8 +871,14 @@ def plot_all(report: Mapping[str, Any], traces: Mapping[str, Mapping[str, np.nda
                 off = np.asarray(mode) == HOLDING
                 xs, ys = _windowed(t, off.astype(float), 1.0, np.maximum)
                 if ys.any():
-                    ax.plot(xs[ys > 0], np.zeros(int((ys > 0).sum())), "v", color=color, ms=6,
-                            label=f"{side} holding in this second (timeout, stall, velocity...)")
+                    ax.plot(
+                        xs[ys > 0],
+                        np.zeros(int((ys > 0).sum())),
+                        "v",
+                        color=color,
+                        ms=6,
+                        label=f"{side} holding in this second (timeout, stall, velocity...)",
+                    )
     bound = (report.get("thresholds") or {}).get("coordination_bound_rad")
     if bound:
         ax.axhline(bound, color="red", ls="--", lw=1, label=f"bound {bound:g} rad")
@@ -859,36 +953,74 @@ def figures_table(report: Mapping[str, Any]) -> str:
     coord = report.get("coordination_error_rad") or {}
     rows = [
         ("ticks", lambda s: _f(s["ticks"]), "", _f(probe.get("ticks"))),
-        ("missed ticks (fraction)", lambda s: f"{s['missed_ticks']} ({s['missed_fraction']:.4%})",
-         f"{report.get('missed_ticks')} ({_f((report.get('missed_fraction') or 0) * 100, 4)}%)",
-         f"{probe.get('missed_ticks')} ({_f((probe.get('missed_fraction') or 0) * 100, 4)}%)"),
-        ("tick lateness p50 / p99 / p99.9 / max (us)", lambda s: pcts(s["lateness_us"]), pcts(report.get("lateness_us")),
-         pcts(probe.get("lateness_us"))),
+        (
+            "missed ticks (fraction)",
+            lambda s: f"{s['missed_ticks']} ({s['missed_fraction']:.4%})",
+            f"{report.get('missed_ticks')} ({_f((report.get('missed_fraction') or 0) * 100, 4)}%)",
+            f"{probe.get('missed_ticks')} ({_f((probe.get('missed_fraction') or 0) * 100, 4)}%)",
+        ),
+        (
+            "tick lateness p50 / p99 / p99.9 / max (us)",
+            lambda s: pcts(s["lateness_us"]),
+            pcts(report.get("lateness_us")),
+            pcts(probe.get("lateness_us")),
+        ),
         ("step cost p50 / p99 (us)", lambda s: pcts(s["step_cost_us"], ("p50", "p99")), "", ""),
-        ("transport latency p50 / p99 / p99.9 / max (us), received", lambda s: pcts(s["transport_latency_us"]),
-         pcts(report.get("transport_latency_us")), ""),
-        ("added latency p50 / p99 (us)", lambda s: pcts(s["added_latency_us"], ("p50", "p99")),
-         pcts(report.get("added_latency_us"), ("p50", "p99")), ""),
-        ("received / lost / dup / reordered / rejected",
-         lambda s: " / ".join(str(s["link"].get(k)) for k in ("received", "lost", "duplicates", "reordered", "rejected")),
-         f"- / - / {report.get('duplicates')} / {report.get('reordered')} / {report.get('rejected')}", ""),
+        (
+            "transport latency p50 / p99 / p99.9 / max (us), received",
+            lambda s: pcts(s["transport_latency_us"]),
+            pcts(report.get("transport_latency_us")),
+            "",
+        ),
+        (
+            "added latency p50 / p99 (us)",
+            lambda s: pcts(s["added_latency_us"], ("p50", "p99")),
+            pcts(report.get("added_latency_us"), ("p50", "p99")),
+            "",
+        ),
+        (
+            "received / lost / dup / reordered / rejected",
+            lambda s: " / ".join(
+                str(s["link"].get(k)) for k in ("received", "lost", "duplicates", "reordered", "rejected")
+            ),
+            f"- / - / {report.get('duplicates')} / {report.get('reordered')} / {report.get('rejected')}",
+            "",
+        ),
         ("loss measured by this receiver", lambda s: _f(s["receiver_loss"], 4), "", ""),
         ("loss of this sender's egress line", lambda s: _f(s["egress"]["loss_rate"], 4), "", ""),
-        ("coordination error rms / max / max settled (rad), holds", lambda s: "",
-         f"{_f(coord.get('rms'), 4)} / {_f(coord.get('max'), 4)} / {_f(coord.get('max_settled'), 4)}, "
-         f"{coord.get('holds')}", ""),
-        ("RSS start / end / growth / net (MiB)",
-         lambda s: " / ".join(_f(s["memory"][k], 1) for k in ("rss_start_mb", "rss_end_mb", "rss_growth_mb", "rss_growth_net_mb")),
-         f"- / - / {_f(mem.get('rss_growth_mb'), 1)} / {_f(mem.get('rss_growth_net_mb'), 1)}", ""),
-        (f"RSS growth after {_f(mem.get('warmup_s'), 0)} s: raw / net (MiB), slope (MiB/h)",
-         lambda s: f"{_f(s['memory']['rss_growth_after_warmup_mb'], 2)} / {_f(s['memory']['rss_growth_after_warmup_net_mb'], 2)}"
-                   f" (net of probe {_f(s['memory'].get('rss_growth_after_warmup_net_of_probe_mb'), 2)})"
-                   f", {_f(s['memory']['rss_slope_mb_per_h'], 1)}",
-         f"{_f(mem.get('rss_growth_after_warmup_mb'), 2)} / {_f(mem.get('rss_growth_after_warmup_net_mb'), 2)}, "
-         f"{_f(mem.get('rss_slope_mb_per_h'), 1)}", ""),
+        (
+            "coordination error rms / max / max settled (rad), holds",
+            lambda s: "",
+            f"{_f(coord.get('rms'), 4)} / {_f(coord.get('max'), 4)} / {_f(coord.get('max_settled'), 4)}, "
+            f"{coord.get('holds')}",
+            "",
+        ),
+        (
+            "RSS start / end / growth / net (MiB)",
+            lambda s: " / ".join(
+                _f(s["memory"][k], 1) for k in ("rss_start_mb", "rss_end_mb", "rss_growth_mb", "rss_growth_net_mb")
+            ),
+            f"- / - / {_f(mem.get('rss_growth_mb'), 1)} / {_f(mem.get('rss_growth_net_mb'), 1)}",
+            "",
+        ),
+        (
+            f"RSS growth after {_f(mem.get('warmup_s'), 0)} s: raw / net (MiB), slope (MiB/h)",
+            lambda s: (
+                f"{_f(s['memory']['rss_growth_after_warmup_mb'], 2)} / {_f(s['memory']['rss_growth_after_warmup_net_mb'], 2)}"
+                f" (net of probe {_f(s['memory'].get('rss_growth_after_warmup_net_of_probe_mb'), 2)})"
+                f", {_f(s['memory']['rss_slope_mb_per_h'], 1)}"
+            ),
+            f"{_f(mem.get('rss_growth_after_warmup_mb'), 2)} / {_f(mem.get('rss_growth_after_warmup_net_mb'), 2)}, "
+            f"{_f(mem.get('rss_slope_mb_per_h'), 1)}",
+            "",
+        ),
         ("CPU (% of one core)", lambda s: _f(s["cpu_percent"], 0), "", ""),
-        ("clock offset (us, peer - own)",
-         lambda s: f"{_f(s['clock_offset_us']['estimate'], 0)} +- {_f(s['clock_offset_us']['uncertainty'], 0)}", "", ""),
+        (
+            "clock offset (us, peer - own)",
+            lambda s: f"{_f(s['clock_offset_us']['estimate'], 0)} +- {_f(s['clock_offset_us']['uncertainty'], 0)}",
+            "",
+            "",
+        ),
     ]
     for side, key in (("local", "e_l"), ("remote", "e_r")):
         c = (coord.get("stations") or {}).get(side)
@@ -905,8 +1037,11 @@ def figures_table(report: Mapping[str, Any]) -> str:
 def checks_table(report: Mapping[str, Any]) -> str:
     """The checks as a markdown table (cells escaped: notes such as ``max |e| ...`` stay one cell)."""
     marks = {"pass": "pass", "fail": "**FAIL**", "skipped": "not judged"}
-    return markdown_table(["check", "result", "note"],
-                          [[c["name"], marks[c["status"]], c["note"]] for c in report.get("checks", [])], align="lll")
+    return markdown_table(
+        ["check", "result", "note"],
+        [[c["name"], marks[c["status"]], c["note"]] for c in report.get("checks", [])],
+        align="lll",
+    )
 
 
 def report_markdown(report: Mapping[str, Any]) -> str:
@@ -953,8 +1088,11 @@ def report_markdown(report: Mapping[str, Any]) -> str:
 
 def git_commit() -> str | None:
     """``git describe --always --dirty`` of the code that runs (None outside a git checkout)."""
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():  # an installed package: its version says what runs
+        return None
     try:
-        proc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parents[1],
+        proc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root,
                               capture_output=True, text=True, timeout=10)  # fmt: skip
     except (OSError, subprocess.TimeoutExpired):
         return None
@@ -962,7 +1100,7 @@ def git_commit() -> str | None:
 
 
 def machine_description() -> str:
-    from tools.bench import machine
+    from teleop.tools.bench import machine
 
     m = machine()
     return f"{m['cpu']}, {m['cores']} CPUs, Python {m['python']}, {m['kernel']}"
@@ -970,7 +1108,7 @@ def machine_description() -> str:
 
 def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
     """Child process: wait for ``start_at`` (monotonic), probe for ``seconds``, write probe.json / probe.npz."""
-    from shared.pacing import ProbeThread
+    from teleop.shared.runtime.pacing import ProbeThread
 
     if start_at is not None:
         delay = start_at - time.perf_counter()
@@ -1001,7 +1139,9 @@ class Progress:
     """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
     every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
 
-    def __init__(self, total: float, label: str, enabled: bool, *, log_every: float = 0.0, out: Path | None = None) -> None:
+    def __init__(
+        self, total: float, label: str, enabled: bool, *, log_every: float = 0.0, out: Path | None = None
+    ) -> None:
         self.total = total
         self.label = label
         self.enabled = enabled
@@ -1081,7 +1221,7 @@ def run_soak(args: argparse.Namespace) -> int:
         print(f"teleop-soak: bad configuration: {exc}", file=sys.stderr)
         return 2
     if args.hosts == "two":
-        from tools.netns import netns_unavailable_reason
+        from teleop.tools.netns import netns_unavailable_reason
 
         if hasattr(os, "geteuid") and os.geteuid() != 0:
             print("teleop-soak: --hosts two needs root (it creates network namespaces with ip netns)", file=sys.stderr)
@@ -1092,12 +1232,23 @@ def run_soak(args: argparse.Namespace) -> int:
             return 2
     decimation = args.trace_decimation or (1 if args.duration <= 120 else 10)
     demo_args = argparse.Namespace(
-        scenario=str(path), duration=args.duration, out=args.out, session=args.session, viewer="none",
-        port=args.port, hosts=args.hosts, router=False,
-        realtime=args.realtime, rt_priority=args.rt_priority, cpu=args.cpu, lock_memory=args.lock_memory,
+        scenario=str(path),
+        duration=args.duration,
+        out=args.out,
+        session=args.session,
+        viewer="none",
+        port=args.port,
+        hosts=args.hosts,
+        router=False,
+        realtime=args.realtime,
+        rt_priority=args.rt_priority,
+        cpu=args.cpu,
+        lock_memory=args.lock_memory,
         status_every=args.status_every,
     )
-    resolve_network(demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak")
+    resolve_network(
+        demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak"
+    )
     args.session, args.port = demo_args.session, demo_args.port
     out = prepare_run_dir(args.out, force=args.force)
     extra = ["--trace-decimation", str(decimation)]
@@ -1114,10 +1265,11 @@ def run_soak(args: argparse.Namespace) -> int:
     stopped_at = None
     try:
         with placement_for(demo_args) as placement:
-            local, remote, start_at = start_pair(demo_args, extra_local=extra, extra_remote=extra,
-                                                 lead_time=LEAD_TIME_S, placement=placement)
+            local, remote, start_at = start_pair(
+                demo_args, extra_local=extra, extra_remote=extra, lead_time=LEAD_TIME_S, placement=placement
+            )
             probe_proc = subprocess.Popen(
-                [sys.executable, "-m", "tools.soak", "--probe-worker", str(args.duration),
+                [sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(args.duration),
                  "--probe-start-at", repr(start_at), "--probe-out", str(out / "probe")],
                 stdout=subprocess.DEVNULL, stderr=open(out / "probe.log", "wb"),
             )  # fmt: skip
@@ -1171,10 +1323,17 @@ def run_soak(args: argparse.Namespace) -> int:
         ran = 0.0 if start_at is None else max(0.0, (stopped_at or time.perf_counter()) - start_at)
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
-    run = {"args": {k: v for k, v in vars(args).items() if not k.startswith("probe")}, "exit_codes": codes,
-           "failed": None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason},
-           "decimation": decimation, "interrupted": interrupted, "started": started, "wall_s": wall,
-           "commit": git_commit(), "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
+    run = {
+        "args": {k: v for k, v in vars(args).items() if not k.startswith("probe")},
+        "exit_codes": codes,
+        "failed": None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason},
+        "decimation": decimation,
+        "interrupted": interrupted,
+        "started": started,
+        "wall_s": wall,
+        "commit": git_commit(),
+        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+    }
     (out / "run.json").write_text(json.dumps(run, indent=2))
     report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
                       started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"],
@@ -1200,29 +1359,53 @@ def report_from(directory: Path, thresholds: str | None) -> int:
     resources: list[dict[str, float]] = []
     if (directory / "resources.csv").exists():
         with open(directory / "resources.csv", newline="") as fh:
-            resources = [{k: float(v) if v not in ("", None) else math.nan for k, v in row.items()}
-                         for row in csv.DictReader(fh)]
-    report = assemble(args, th, conf, directory, run["exit_codes"], resources, decimation=run["decimation"],
-                      interrupted=run["interrupted"], started=run["started"], wall_s=run["wall_s"],
-                      commit=run.get("commit"), loadavg_end=run.get("loadavg_end"), failed=run.get("failed"))
+            resources = [
+                {k: float(v) if v not in ("", None) else math.nan for k, v in row.items()} for row in csv.DictReader(fh)
+            ]
+    report = assemble(
+        args,
+        th,
+        conf,
+        directory,
+        run["exit_codes"],
+        resources,
+        decimation=run["decimation"],
+        interrupted=run["interrupted"],
+        started=run["started"],
+        wall_s=run["wall_s"],
+        commit=run.get("commit"),
+        loadavg_end=run.get("loadavg_end"),
+        failed=run.get("failed"),
+    )
     return finish(args, directory, report, run["interrupted"], rebuilt=True)
 
 
-def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool, *, rebuilt: bool = False) -> int:
+def finish(
+    args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool, *, rebuilt: bool = False
+) -> int:
     """Print the summary table, the verdict and the files written (``rebuilt``: only the report's); the exit status."""
     profile = args.profile
     print(format_table(collect_summary(out)))
     probe = report.get("probe") or {}
     pl = probe.get("lateness_us") or {}
-    print(f"idle probe: lateness p50 / p99 / max {_f(pl.get('p50'))} / {_f(pl.get('p99'))} / {_f(pl.get('max'))} us, "
-          f"missed {probe.get('missed_ticks')}")
-    print(text_table(["check", "result", "note"], [[c["name"], c["status"], c["note"]] for c in report["checks"]],
-                     align="lll", indent="  "))
+    print(
+        f"idle probe: lateness p50 / p99 / max {_f(pl.get('p50'))} / {_f(pl.get('p99'))} / {_f(pl.get('max'))} us, "
+        f"missed {probe.get('missed_ticks')}"
+    )
+    print(
+        text_table(
+            ["check", "result", "note"],
+            [[c["name"], c["status"], c["note"]] for c in report["checks"]],
+            align="lll",
+            indent="  ",
+        )
+    )
     verdict = "PASSED" if report["passed"] else f"FAILED ({len(report['failures'])} check(s))"
     names = ["report.json", "report.md", *report.get("plots", [])]
     if not rebuilt:  # a run also leaves the probe's, the sampler's and the daemons' files
         names += ["resources.csv", "run.json", "probe.json", "probe.npz", "probe.log"] + [
-            f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log")]
+            f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log")
+        ]
     print(f"teleop-soak: {profile} for {args.duration:g} s {verdict}; wrote {file_listing(out, names)}")
     print(f"teleop-soak: read {out}/report.md first (its Checks table says what held)")
     if interrupted:
@@ -1231,19 +1414,33 @@ def finish(args: argparse.Namespace, out: Path, report: Mapping[str, Any], inter
     return 0 if report["passed"] else 1
 
 
-def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float], out: Path, codes: Mapping[str, int],
-             resources: list[dict[str, float]], *, decimation: int, interrupted: bool, started: float,
-             wall_s: float, commit: str | None = None, loadavg_end: list[float] | None = None,
-             failed: Mapping[str, str] | None = None) -> dict[str, Any]:
+def assemble(
+    args: argparse.Namespace,
+    th: Thresholds,
+    conf: Mapping[str, float],
+    out: Path,
+    codes: Mapping[str, int],
+    resources: list[dict[str, float]],
+    *,
+    decimation: int,
+    interrupted: bool,
+    started: float,
+    wall_s: float,
+    commit: str | None = None,
+    loadavg_end: list[float] | None = None,
+    failed: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
     """Read what the run left in ``out``, build, plot and write the report (``failed``: the
     daemon the run's watch saw end early, and why)."""
-    from shared.trace import load_trace
+    from teleop.shared.core.trace import load_trace
 
     summaries: dict[str, Any] = {}
     traces: dict[str, Any] = {}
     for side in SIDES:
         p = out / f"{side}.summary.json"
-        summaries[side] = json.loads(p.read_text()) if p.exists() else {"error": f"{side} wrote no summary (see {side}.log)"}
+        summaries[side] = (
+            json.loads(p.read_text()) if p.exists() else {"error": f"{side} wrote no summary (see {side}.log)"}
+        )
         try:
             traces[side] = load_trace(out / f"{side}.npz")
         except (OSError, ValueError):
@@ -1276,9 +1473,19 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         models = loss_models(profile_path(args.profile))
     except ConfigError:
         models = None
-    report = build_report(profile=args.profile, duration_s=args.duration, summaries=summaries, traces=traces,
-                          probe=probe, configured=conf, th=th, exit_codes=codes, meta=meta, resources=resources,
-                          models=models)
+    report = build_report(
+        profile=args.profile,
+        duration_s=args.duration,
+        summaries=summaries,
+        traces=traces,
+        probe=probe,
+        configured=conf,
+        th=th,
+        exit_codes=codes,
+        meta=meta,
+        resources=resources,
+        models=models,
+    )
     notes = [
         "Lateness and missed ticks are judged against the idle probe run in its own process over the same window.",
         "Tick-lateness percentiles of the daemons and of the probe cover the whole run (TickStats histograms, "
@@ -1286,18 +1493,22 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
         "Daemon lateness and transport latency CDFs are drawn from the daemons' percentiles (p50, p99, p99.9, max): "
         "the daemons keep histograms, not per-tick samples; the probe's CDF is per tick.",
         "RSS growth is judged from the soak's per-second samples between the memory warm-up and the daemon's last "
-        "tick, net of the tick-statistics ring pages committed meanwhile (shared.pacing.TickStats preallocates "
+        "tick, net of the tick-statistics ring pages committed meanwhile (teleop.shared.runtime.pacing.TickStats preallocates "
         "2 x 600 000 float64 with np.zeros; the kernel commits the pages, in 2 MiB huge pages, as the first 10 "
         "minutes of ticks fill them, 9.2 MiB), modelled as 16 B a tick; the huge pages make that model exact only "
         "when the ring is empty or full at the ends of the span (else off by up to 2 MiB per array). Cross-check: "
         "the growth net of the idle probe's own growth (it holds the same ring). The raw figures are beside them.",
     ]
     if interrupted:
-        notes.append(f"The run was interrupted after {args.duration:g} s of the {meta['requested_duration_s']:g} s asked "
-                     "for: figures cover only what ran.")
+        notes.append(
+            f"The run was interrupted after {args.duration:g} s of the {meta['requested_duration_s']:g} s asked "
+            "for: figures cover only what ran."
+        )
     if not report.get("machine_quiet"):
-        notes.append("The machine was not quiet (probe p99 above the quiet limit): transport latency p99 is reported, "
-                     "not judged.")
+        notes.append(
+            "The machine was not quiet (probe p99 above the quiet limit): transport latency p99 is reported, "
+            "not judged."
+        )
     report["notes"] = notes
     report["plots"] = []
     try:
@@ -1310,8 +1521,11 @@ def assemble(args: argparse.Namespace, th: Thresholds, conf: Mapping[str, float]
             w = csv.DictWriter(fh, fieldnames=keys)
             w.writeheader()
             w.writerows(resources)
-        report["resources"] = {"samples": len(resources), "file": "resources.csv",
-                               "rss_max_mb": {n: _series_max(resources, f"{n}_rss_mb") for n in ("local", "remote", "probe")}}
+        report["resources"] = {
+            "samples": len(resources),
+            "file": "resources.csv",
+            "rss_max_mb": {n: _series_max(resources, f"{n}_rss_mb") for n in ("local", "remote", "probe")},
+        }
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     (out / "report.md").write_text(report_markdown(report))
     return report
@@ -1334,19 +1548,23 @@ def soak_section(report: Mapping[str, Any]) -> str:
     """A markdown section of a soak report for docs/BENCHMARKS.md."""
     meta = report.get("meta") or {}
     verdict = "passed" if report.get("passed") else "failed: " + "; ".join(report.get("failures", []))
-    return "\n".join([
-        f"Command: `{meta.get('command', '')}` ({meta.get('date', '')}, code {meta.get('commit') or '-'}, "
-        f"hosts: {meta.get('hosts', 'one')}, trace decimation {meta.get('trace_decimation', 1)}, load average at "
-        f"the end {meta.get('loadavg_end')}). Verdict: {verdict}.",
-        "",
-        checks_table(report),
-        "",
-        figures_table(report),
-    ])
+    return "\n".join(
+        [
+            f"Command: `{meta.get('command', '')}` ({meta.get('date', '')}, code {meta.get('commit') or '-'}, "
+            f"hosts: {meta.get('hosts', 'one')}, trace decimation {meta.get('trace_decimation', 1)}, load average at "
+            f"the end {meta.get('loadavg_end')}). Verdict: {verdict}.",
+            "",
+            checks_table(report),
+            "",
+            figures_table(report),
+        ]
+    )
 
 
-EXIT_STATUS = ("exit status: 0 every threshold held; 1 one broke (report.md names it); 2 a usage or configuration "
-               "error; 130 interrupted (a partial report is still written)")
+EXIT_STATUS = (
+    "exit status: 0 every threshold held; 1 one broke (report.md names it); 2 a usage or configuration "
+    "error; 130 interrupted (a partial report is still written)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1356,7 +1574,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
     )  # fmt: skip
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)")
+    what.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)"
+    )
     what.add_argument("--report-from", default=None, metavar="DIR",
                       help="instead of running, rebuild the report of a finished soak in DIR (its run.json) with "
                            "the current thresholds")  # fmt: skip
@@ -1366,19 +1586,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hosts", choices=("one", "two"), default="one",
                    help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns) "
                         "(default one)")  # fmt: skip
-    p.add_argument("--out", default="out/soak", metavar="DIR",
-                   help="output directory, emptied first if an earlier run made it (default out/soak)")
+    p.add_argument(
+        "--out",
+        default="out/soak",
+        metavar="DIR",
+        help="output directory, emptied first if an earlier run made it (default out/soak)",
+    )
     p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
-    p.add_argument("--thresholds", default=None, metavar="FILE",
-                   help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)")
-    p.add_argument("--port", type=int, default=None, metavar="P",
-                   help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)")
-    p.add_argument("--session", default=None, metavar="NAME", help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
-    p.add_argument("--trace-decimation", type=int, default=None, metavar="N",
-                   help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)")
+    p.add_argument(
+        "--thresholds",
+        default=None,
+        metavar="FILE",
+        help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        metavar="P",
+        help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)",
+    )
+    p.add_argument(
+        "--session",
+        default=None,
+        metavar="NAME",
+        help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)",
+    )
+    p.add_argument(
+        "--trace-decimation",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)",
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    p.add_argument("--progress-every", type=float, default=10.0, metavar="S",
-                   help="when stdout is not a terminal, log a progress line every S seconds (default 10; 0: none)")
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="when stdout is not a terminal, log a progress line every S seconds (default 10; 0: none)",
+    )
     add_live_args(p, operator=False)
     return p
 

@@ -2,7 +2,7 @@
 
 Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and
 publishes a small JSON status record on ``teleop/<session>/<side>/status`` once a second
-(:mod:`shared.status`). This command joins the network, watches the tokens and the records
+(:mod:`teleop.shared.runtime.status`). This command joins the network, watches the tokens and the records
 for ``--wait`` seconds and prints one row per station::
 
     teleop-status                                   # stations reachable from tcp/127.0.0.1:7447
@@ -32,10 +32,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, run_command, wants_debug
-from shared.config import ConfigError
-from shared.status import StatusBoard, status_table
-from shared.transport import (
+from teleop.shared.config import ConfigError
+from teleop.shared.runtime.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, run_command, wants_debug
+from teleop.shared.runtime.status import StatusBoard, status_table
+from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
     SIDES,
     Transport,
@@ -57,11 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true", help="refresh the table every --every seconds until Ctrl-C")
     p.add_argument("--every", default="1", metavar="S", help="refresh period with --watch (s, default 1)")
     p.add_argument("--count", default=None, metavar="N", help="with --watch: stop after N tables")
-    p.add_argument("--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table")
+    p.add_argument(
+        "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
+    )
     p.add_argument("--stale", default="3", metavar="S", help="a record older than this is marked stale (s, default 3)")
-    p.add_argument("--tls-dir", default=None, metavar="DIR",
-                   help="teleop-certs directory: mutual TLS with teleop-status.pem and access rules that take each "
-                   "station's status from its own certificate only")
+    p.add_argument(
+        "--tls-dir",
+        default=None,
+        metavar="DIR",
+        help="teleop-certs directory: mutual TLS with teleop-status.pem and access rules that take each "
+        "station's status from its own certificate only",
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(p)
     return p
@@ -83,12 +89,12 @@ def config_from_args(args: argparse.Namespace) -> TransportConfig:
     base = TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
     cfg = transport_config_from_args(args, None, base=base)
     if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
-        proto = (cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp")
+        proto = cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp"
         cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
     if args.tls_dir:
         if not args.session:
             raise UsageError("--tls-dir needs --session NAME (the access rules name each session's keys exactly)")
-        from shared.security import MONITOR_COMMON_NAME, monitor_access_control
+        from teleop.shared.runtime.security import MONITOR_COMMON_NAME, monitor_access_control
 
         d = Path(args.tls_dir)
         for name in ("ca.pem", f"{MONITOR_COMMON_NAME}.pem", f"{MONITOR_COMMON_NAME}.key"):

@@ -1,4 +1,4 @@
-"""Tables for the console and for Markdown: one formatter for teleop-demo, teleop-soak and tools.bench.
+"""Tables for the console and for Markdown: one formatter for teleop-demo, teleop-soak and teleop.tools.bench.
 
 :func:`fmt_number` formats one cell; :func:`text_table` lines columns up for a terminal (each
 column as wide as its widest cell, so long cells never run into the next column);
@@ -46,8 +46,9 @@ def _pad(cell: str, width: int, how: str) -> str:
     return cell.ljust(width) if how == "l" else cell.rjust(width)
 
 
-def text_table(header: Sequence[Any], rows: Iterable[Sequence[Any]], *, align: str = "", indent: str = "",
-               gap: int = 2) -> str:
+def text_table(
+    header: Sequence[Any], rows: Iterable[Sequence[Any]], *, align: str = "", indent: str = "", gap: int = 2
+) -> str:
     """Aligned plain-text columns, ``gap`` spaces apart, each line starting with ``indent``.
 
     ``align``: one ``l`` or ``r`` per column (default: first left, the rest right). Trailing

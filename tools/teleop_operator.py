@@ -1,7 +1,7 @@
 """``teleop-operator``: drive the local station from outside (``teleop-local --operator zenoh``).
 
 It publishes set-points on ``teleop/<session>/operator/setpoint`` (the JSON of
-:mod:`shared.operator_input`) at ``--rate`` and shows what comes back on
+:mod:`teleop.shared.core.operator_input`) at ``--rate`` and shows what comes back on
 ``.../operator/feedback`` (the torque the coupling puts on the master, i.e. what the
 operator's hand would feel, the coupling mode, the input's state). Three sources::
 
@@ -50,11 +50,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from shared.arm import ArmParams, Vec2, forward_kinematics
-from shared.cli import EXIT_OK, UsageError, check_number, run_command, wants_debug
-from shared.config import ConfigError
-from shared.operator_input import encode_setpoint, inverse_kinematics
-from shared.transport import (
+from teleop.shared.config import ConfigError
+from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
+from teleop.shared.model.arm import ArmParams, Vec2, forward_kinematics
+from teleop.shared.runtime.cli import EXIT_OK, UsageError, check_number, run_command, wants_debug
+from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
     Transport,
     TransportConfig,
@@ -85,8 +85,8 @@ def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
     keys: list[str] = []
     i = 0
     while i < len(buf):
-        if buf[i:i + 1] == b"\x1b":
-            seq = buf[i:i + 3]
+        if buf[i : i + 1] == b"\x1b":
+            seq = buf[i : i + 3]
             if len(seq) < 3:
                 if seq in (b"\x1b", b"\x1b[", b"\x1bO"):
                     return keys, buf[i:]  # wait for the rest
@@ -96,7 +96,7 @@ def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
                 keys.append(KEYS[seq])
             i += 3
             continue
-        key = KEYS.get(buf[i:i + 1])
+        key = KEYS.get(buf[i : i + 1])
         if key is not None:
             keys.append(key)
         i += 1
@@ -190,7 +190,7 @@ def load_track(path: str | os.PathLike[str]) -> list[TrackPoint]:
                 q = tuple(float(v) for v in doc["q"]) if "q" in doc else None
                 x = tuple(float(v) for v in doc["x"]) if "x" in doc else None
             except (ValueError, KeyError, TypeError) as exc:
-                raise UsageError(f"--replay {path} line {n}: {exc} (expected {{\"t\": s, \"q\": [a, b]}} or \"x\")") from None
+                raise UsageError(f'--replay {path} line {n}: {exc} (expected {{"t": s, "q": [a, b]}} or "x")') from None
             points.append(_point(path, n, t, q, x))
     else:
         reader = csv.reader(lines)
@@ -206,7 +206,9 @@ def load_track(path: str | os.PathLike[str]) -> list[TrackPoint]:
             points.append(_point(path, n, t, pair if header[1] == "q1" else None, pair if header[1] == "x" else None))
     for i in range(1, len(points)):
         if points[i].t <= points[i - 1].t:
-            raise UsageError(f"--replay {path}: times must increase (row {i + 1}: {points[i].t:g} after {points[i - 1].t:g})")
+            raise UsageError(
+                f"--replay {path}: times must increase (row {i + 1}: {points[i].t:g} after {points[i - 1].t:g})"
+            )
     return points
 
 
@@ -288,7 +290,7 @@ def read_events(fd: int, pending: bytes) -> tuple[list[tuple[int, int, int]], by
     data = pending + chunk
     n = len(data) // EVENT.size
     events = [EVENT.unpack_from(data, i * EVENT.size)[2:] for i in range(n)]
-    return events, data[n * EVENT.size:]
+    return events, data[n * EVENT.size :]
 
 
 # ------------------------------------------------------------------------------------------
@@ -467,18 +469,32 @@ def build_parser() -> argparse.ArgumentParser:
                                 epilog="Exit status: 0 done, 2 bad usage, file or device.")  # fmt: skip
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keyboard", action="store_true", help="arrow keys move the end-effector target")
-    src.add_argument("--replay", default=None, metavar="FILE", help="publish a recorded set-point track (CSV or JSON lines)")
+    src.add_argument(
+        "--replay", default=None, metavar="FILE", help="publish a recorded set-point track (CSV or JSON lines)"
+    )
     src.add_argument("--device", default=None, metavar="PATH", help="an evdev joystick, e.g. /dev/input/event5")
     p.add_argument("--scenario", default="paper-law2", help="for the arms' lengths and start pose (default paper-law2)")
-    p.add_argument("--frame", default="remote", help="end-effector targets in the remote (default) or local arm's base frame")
+    p.add_argument(
+        "--frame", default="remote", help="end-effector targets in the remote (default) or local arm's base frame"
+    )
     p.add_argument("--rate", default="50", metavar="HZ", help="set-points per second (default 50)")
     p.add_argument("--step", default="0.02", metavar="M", help="keyboard: metres per arrow press (default 0.02)")
-    p.add_argument("--speed", default="0.3", metavar="M/S", help="device: target speed at full deflection (default 0.3)")
-    p.add_argument("--deadzone", default="0.1", metavar="F", help="device: dead zone, fraction of full scale (default 0.1)")
-    p.add_argument("--axis-range", default="-32768:32767", metavar="MIN:MAX",
-                   help="device: axis range when the device does not say (default -32768:32767)")
+    p.add_argument(
+        "--speed", default="0.3", metavar="M/S", help="device: target speed at full deflection (default 0.3)"
+    )
+    p.add_argument(
+        "--deadzone", default="0.1", metavar="F", help="device: dead zone, fraction of full scale (default 0.1)"
+    )
+    p.add_argument(
+        "--axis-range",
+        default="-32768:32767",
+        metavar="MIN:MAX",
+        help="device: axis range when the device does not say (default -32768:32767)",
+    )
     p.add_argument("--loop", action="store_true", help="replay: start over at the end")
-    p.add_argument("--tls-dir", default=None, metavar="DIR", help="teleop-certs directory: mutual TLS as teleop-SESSION-operator")
+    p.add_argument(
+        "--tls-dir", default=None, metavar="DIR", help="teleop-certs directory: mutual TLS as teleop-SESSION-operator"
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(p)
     return p
@@ -495,12 +511,14 @@ def _num(text: str, flag: str, low: float, high: float) -> float:
 def config_from_args(args: argparse.Namespace) -> TransportConfig:
     if args.session is not None:
         validate_session(args.session, field_name="--session")
-    cfg = transport_config_from_args(args, None, base=TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default"))
+    cfg = transport_config_from_args(
+        args, None, base=TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
+    )
     if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
         proto = cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp"
         cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
     if args.tls_dir:
-        from shared.security import pair_common_name
+        from teleop.shared.runtime.security import pair_common_name
 
         d = Path(args.tls_dir)
         cn = pair_common_name(cfg.session, "operator")  # the pair's operator: it drives this pair's local only
@@ -513,7 +531,7 @@ def config_from_args(args: argparse.Namespace) -> TransportConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shared.scenario import load_scenario
+    from teleop.shared.core.scenario import load_scenario
 
     if not (args.keyboard or args.replay or args.device):
         raise UsageError("give one of --keyboard, --replay FILE or --device PATH")
@@ -539,7 +557,9 @@ def run(args: argparse.Namespace) -> int:
     side = scenario.remote if args.frame == "remote" else scenario.local
     if points and any(p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None for p in points):
         bad = next(p for p in points if p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None)
-        raise UsageError(f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach")
+        raise UsageError(
+            f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach"
+        )
     cfg = config_from_args(args)
     transport = Transport(cfg)
     try:

@@ -21,7 +21,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from shared.wire import ClockMsg
+from teleop.shared.protocol.wire import ClockMsg
 
 
 @dataclass(frozen=True, slots=True)

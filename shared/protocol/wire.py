@@ -14,14 +14,14 @@ Layout (all little-endian, no padding)::
     24     8     t_sample   f64, sender clock when q/dq were sampled [s]
     32     8     t_release  f64, sender clock when the message left the sender [s]
     40     1     mode       u8, the sender's coupling mode (0 waiting, 1 ramping, 2 coupled, 3 holding)
-    41     1     hold       u8, why the sender holds (0: it does not; codes in shared.coupling)
+    41     1     hold       u8, why the sender holds (0: it does not; codes in teleop.shared.core.coupling)
     42     8*dof q          f64 joint positions [rad]
     ..     8*dof dq         f64 joint velocities [rad/s]
     PING / PONG (total 64 bytes), NTP-style clock sync, 0.0 where not yet known:
     24     8     t0         f64, asker's send time, asker's clock [s]
     32     8     t1         f64, answerer's receive time, its clock [s]
     40     8     t2         f64, answerer's send time, its clock [s]
-    HELLO (total 121 bytes), the session handshake (shared.handshake):
+    HELLO (total 121 bytes), the session handshake (teleop.shared.protocol.handshake):
     24     16    nonce      the sender's random challenge
     40     8     echo_epoch u64, the epoch of the HELLO this one answers (0: none)
     48     16    echo_nonce that HELLO's nonce
@@ -79,7 +79,7 @@ MAX_DOF: Final = 7
 MAX_ABS_Q: Final = 100.0  # rad
 MAX_ABS_DQ: Final = 1000.0  # rad/s
 MAX_TIME_S: Final = 1e9  # s
-MAX_MODE: Final = 3  # coupling modes 0..3 (shared.coupling)
+MAX_MODE: Final = 3  # coupling modes 0..3 (teleop.shared.core.coupling)
 MAX_HOLD: Final = 15  # hold-reason codes 0..15 (0: none)
 MAX_RATE_HZ: Final = 1e6
 U64_MAX: Final = 2**64 - 1
@@ -201,7 +201,7 @@ class StateMsg:
             ``>= t_sample`` (the difference is the emulated egress delay plus queueing).
         q: joint positions, ``dof`` floats [rad], ``|q_i| <= 100``.
         dq: joint velocities, ``dof`` floats [rad/s], ``|dq_i| <= 1000``.
-        mode: the sender's coupling mode when it sampled (0-3, :mod:`shared.coupling`).
+        mode: the sender's coupling mode when it sampled (0-3, :mod:`teleop.shared.core.coupling`).
         hold: why the sender holds (a hold-reason code, 0: it does not hold).
     """
 
@@ -223,7 +223,7 @@ class StateMsg:
 
 @dataclass(frozen=True, slots=True)
 class ClockMsg:
-    """A clock-synchronisation probe (NTP-style); see :mod:`shared.clock`.
+    """A clock-synchronisation probe (NTP-style); see :mod:`teleop.shared.protocol.clock`.
 
     The asker sends ``PING`` with its own ``epoch``, a fresh ``seq`` and ``t0`` (``t1 = t2 =
     0``); the answerer sends ``PONG`` echoing ``epoch``, ``seq`` and ``t0`` and setting ``t1``
@@ -254,7 +254,7 @@ AGREEMENT_FIELDS: Final = ("scenario", "scenario_hash", "law", "dof", "rate", "t
 
 @dataclass(frozen=True, slots=True)
 class Agreement:
-    """What two stations must share before they couple, field by field (see shared.handshake).
+    """What two stations must share before they couple, field by field (see teleop.shared.protocol.handshake).
 
     Attributes:
         scenario: 8-byte digest of the scenario name.
@@ -297,7 +297,7 @@ class Agreement:
 
 @dataclass(frozen=True, slots=True)
 class HelloMsg:
-    """One step of the session handshake (:mod:`shared.handshake`).
+    """One step of the session handshake (:mod:`teleop.shared.protocol.handshake`).
 
     Attributes:
         side: sender, ``LOCAL`` or ``REMOTE``.
@@ -601,8 +601,7 @@ def _make_state(side: int, epoch: int, seq: int, ts: float, tr: float,
     return m
 
 
-def _make_clock(kind: int, side: int, epoch: int, seq: int,
-                t0: float, t1: float, t2: float) -> ClockMsg:
+def _make_clock(kind: int, side: int, epoch: int, seq: int, t0: float, t1: float, t2: float) -> ClockMsg:
     m: ClockMsg = _new(ClockMsg)
     for setter, value in zip(_C_SET, (kind, side, epoch, seq, t0, t1, t2), strict=True):
         setter(m, value)
@@ -678,14 +677,15 @@ def _state_body(data: bytes, side: int, dof: int) -> StateMsg:
     tr = vals[3]
     mode = vals[4]
     hold = vals[5]
-    q = vals[6:6 + dof]
-    dq = vals[6 + dof:]
+    q = vals[6 : 6 + dof]
+    dq = vals[6 + dof :]
     if epoch == 0:
         raise DecodeError("epoch", "epoch 0")
     if not 0.0 <= ts <= tr <= MAX_TIME_S:
         r = _bad_time(ts) or _bad_time(tr) or "time"
-        raise DecodeError(r, f"t_sample {ts!r}, t_release {tr!r}: need 0 <= t_sample <= "
-                             f"t_release <= {MAX_TIME_S:g} s, finite")
+        raise DecodeError(
+            r, f"t_sample {ts!r}, t_release {tr!r}: need 0 <= t_sample <= t_release <= {MAX_TIME_S:g} s, finite"
+        )
     if mode > MAX_MODE or hold > MAX_HOLD:
         raise DecodeError("mode", f"mode {mode} / hold {hold} out of range")
     for x in q:
@@ -700,13 +700,17 @@ def _state_body(data: bytes, side: int, dof: int) -> StateMsg:
 
 
 def _hello_body(data: bytes, side: int, dof: int) -> HelloMsg:
-    epoch, seq, nonce, echo_epoch, echo_nonce, flags, scen, scen_hash, law, rate, origin = _HELLO_DEC.unpack_from(data, 8)
+    epoch, seq, nonce, echo_epoch, echo_nonce, flags, scen, scen_hash, law, rate, origin = _HELLO_DEC.unpack_from(
+        data, 8
+    )
     if epoch == 0:
         raise DecodeError("epoch", "epoch 0")
     if flags & ~(FLAG_ADOPTED | FLAG_ORIGIN):
         raise DecodeError("flags", f"unknown flags {flags:#x}")
     if not 0.0 < rate <= MAX_RATE_HZ:
-        raise DecodeError("rate" if math.isfinite(rate) else "nonfinite", f"rate {rate!r} not in (0, {MAX_RATE_HZ:g}] Hz")
+        raise DecodeError(
+            "rate" if math.isfinite(rate) else "nonfinite", f"rate {rate!r} not in (0, {MAX_RATE_HZ:g}] Hz"
+        )
     if not math.isfinite(origin):
         raise DecodeError("nonfinite", f"time origin {origin!r}")
     if not flags & FLAG_ORIGIN and data[97:105] != _ZERO8:  # absent: exactly +0.0 (so it re-encodes the same)

@@ -41,8 +41,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from shared.arm import ArmParams, Vec2
-from shared.config import ConfigError, check_keys, get_float, get_str
+from teleop.shared.config import ConfigError, check_keys, get_float, get_str
+from teleop.shared.model.arm import ArmParams, Vec2
 
 MAX_SETPOINT_BYTES = 1024
 SOURCES = ("scripted", "zenoh")
@@ -68,13 +68,19 @@ class OperatorInputParams:
     release_after: float = 1.0
 
     @classmethod
-    def from_config(cls, table: Mapping[str, Any], where: str, base: OperatorInputParams | None = None) -> OperatorInputParams:
+    def from_config(
+        cls, table: Mapping[str, Any], where: str, base: OperatorInputParams | None = None
+    ) -> OperatorInputParams:
         b = base or cls()
         check_keys(table, {"source", "stale_after", "release_after"}, where)
         out = cls(
             source=get_str(table, "source", where, default=b.source, choices=SOURCES),
-            stale_after=get_float(table, "stale_after", where, default=b.stale_after, min_value=0.0, min_exclusive=True),
-            release_after=get_float(table, "release_after", where, default=b.release_after, min_value=0.0, min_exclusive=True),
+            stale_after=get_float(
+                table, "stale_after", where, default=b.stale_after, min_value=0.0, min_exclusive=True
+            ),
+            release_after=get_float(
+                table, "release_after", where, default=b.release_after, min_value=0.0, min_exclusive=True
+            ),
         )
         if out.release_after <= out.stale_after:
             raise ConfigError(f"{where}.release_after" if where else "release_after",
@@ -253,7 +259,13 @@ class ExternalOperator:
             state = "missing"
         else:
             age = t - last
-            state = "live" if age < self.params.stale_after else "holding" if age < self.params.release_after else "released"
+            state = (
+                "live"
+                if age < self.params.stale_after
+                else "holding"
+                if age < self.params.release_after
+                else "released"
+            )
         if state != self.state:
             self.state = state
             self.transitions[state] += 1

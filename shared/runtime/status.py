@@ -6,7 +6,7 @@ Pure formatting and bookkeeping (no threads, no sockets), used by the daemon's s
 * :class:`ModeChange`: what the tick thread pushes on a queue when the coupling changes
   mode; :func:`mode_change_line` is the one line the daemon prints for it.
 * :func:`status_figures`: the figures of the last interval from two consecutive
-  :class:`~shared.daemon.LiveSnapshot` (rate, lateness p99, transport p50/p99, loss, |e|);
+  :class:`~teleop.shared.runtime.daemon.LiveSnapshot` (rate, lateness p99, transport p50/p99, loss, |e|);
   :func:`status_line` prints them compactly, :func:`parse_status_line` reads one back.
 * :func:`status_record` / :func:`encode_status` / :func:`decode_status`: the small JSON
   record each daemon publishes once a second on ``teleop/<session>/<side>/status``; a record

@@ -1,6 +1,6 @@
 """Receiver bookkeeping for the peer's state stream (sans-I/O: no clock reads, no sockets).
 
-* :class:`LinkReceiver` decides which decoded :class:`~shared.wire.StateMsg` is the newest
+* :class:`LinkReceiver` decides which decoded :class:`~teleop.shared.protocol.wire.StateMsg` is the newest
   usable sample and counts loss, duplicates, reordering, stale sessions and decode failures.
 * :class:`StreamDerivative` estimates the time derivative of the peer's position from the
   received samples (the delayed-position law needs d/dt of the delayed position, and the
@@ -17,7 +17,7 @@ from collections import deque
 from operator import mul as _mul
 from typing import Any
 
-from shared.wire import StateMsg
+from teleop.shared.protocol.wire import StateMsg
 
 SEQ_WINDOW = 1024
 """How many sequence numbers below the newest are remembered to tell late from duplicate."""
@@ -61,7 +61,7 @@ class LinkReceiver:
       bookkeeping restarts from it; loss in the old session stays counted. Messages of the
       old epoch are stale from then on. (An unknown epoch always wins *here*: the daemon lets
       through only the epoch its peer proved under the pair key in the session handshake,
-      :mod:`shared.handshake`, so a packet alone never starts a session; the offline
+      :mod:`teleop.shared.protocol.handshake`, so a packet alone never starts a session; the offline
       simulator hands over its stations' own messages.)
 
     After each :meth:`offer`, :attr:`session_changed` says whether that message started a
@@ -74,10 +74,31 @@ class LinkReceiver:
     """
 
     __slots__ = (
-        "_window", "_wmask", "_epoch_memory", "_epochs", "_epoch", "_top", "_base", "_mask",
-        "_newest", "_newest_t", "_lost_closed", "_lost", "session_changed", "sessions",
-        "received", "duplicates", "reordered", "too_old", "stale_epoch", "new_sessions",
-        "rejected", "rejected_by_reason", "_max_jump", "_jump_rate", "suspicious",
+        "_window",
+        "_wmask",
+        "_epoch_memory",
+        "_epochs",
+        "_epoch",
+        "_top",
+        "_base",
+        "_mask",
+        "_newest",
+        "_newest_t",
+        "_lost_closed",
+        "_lost",
+        "session_changed",
+        "sessions",
+        "received",
+        "duplicates",
+        "reordered",
+        "too_old",
+        "stale_epoch",
+        "new_sessions",
+        "rejected",
+        "rejected_by_reason",
+        "_max_jump",
+        "_jump_rate",
+        "suspicious",
     )
 
     def __init__(self, *, window: int = SEQ_WINDOW, epoch_memory: int = EPOCH_MEMORY,
@@ -255,18 +276,16 @@ class StreamDerivative:
     Times are the *sender's* ``t_sample`` [s], so this is d/dt with respect to sender time:
     the delayed position is ``q(t - T(t))`` and its true derivative is
     ``q'(t - T) * (1 - dT/dt)``; the ``dT/dt`` factor (delay variation) is neglected here
-    (``derivative_time = "receiver"`` in :mod:`shared.coupling` multiplies it back in).
+    (``derivative_time = "receiver"`` in :mod:`teleop.shared.core.coupling` multiplies it back in).
 
     Feed only accepted samples (:meth:`LinkReceiver.offer` returned True), in sender-time
     order. A sample with the same time as the previous one replaces it; an older one, or a
     change in the number of joints, resets the history (call :meth:`reset` on a new session).
     """
 
-    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "_value", "_lag", "_span",
-                 "_filtered")
+    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "_value", "_lag", "_span", "_filtered")
 
-    def __init__(self, window_s: float = 0.005, tau_s: float = 0.0, *,
-                 max_samples: int = 64) -> None:
+    def __init__(self, window_s: float = 0.005, tau_s: float = 0.0, *, max_samples: int = 64) -> None:
         """
         Args:
             window_s: fit window over sender time [s], >= 0.

@@ -6,7 +6,7 @@ Every law maps the arm's own state and the coordination error to a joint torque:
 * ``e``: coordination error ``q_peer(t - T(t)) - q`` (rad), shape (2,), where ``q_peer`` is
   the newest sample received from the other side (``e_l``, ``e_r`` of docs/PAPER.md).
 * ``de``: its time derivative (rad/s): the receiver's estimate of d/dt of the delayed
-  peer position minus ``dq`` (see :class:`shared.link.StreamDerivative` for the estimate).
+  peer position minus ``dq`` (see :class:`teleop.shared.protocol.link.StreamDerivative` for the estimate).
 
 The laws hold no state: the robust terms of eq. 18-19 are algebraic in ``s`` and ``Y``.
 All vectors are plain float tuples (fast for two joints, see ``docs/FACTS.md``).
@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
-from shared.arm import (
+from teleop.shared.model.arm import (
     GRAVITY,
     Theta,
     Vec2,

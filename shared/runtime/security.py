@@ -26,7 +26,7 @@ So a station of another pair signed by the same CA (``teleop-OTHER-local``) is a
 no rule: it can neither put on nor subscribe to this pair's keys (tests/test_security.py
 shows it with two pairs from one CA).
 
-Beside the pair, a station's status record (``{own}/status``, :mod:`shared.status`) may go
+Beside the pair, a station's status record (``{own}/status``, :mod:`teleop.shared.runtime.status`) may go
 to a monitor (``teleop-status``, certificate CN ``teleop-status``, lab-wide: it may subscribe
 to that key and watch the station's liveliness, nothing else), and a local station's
 external operator (CN ``teleop-PAIR-operator``: the pair's, like its stations) may put on
@@ -40,7 +40,7 @@ only knows on a TLS link with mutual authentication (``enable_mtls``): with plai
 subject matches and everything is denied. Egress ``declare_subscriber`` is needed in peer
 mode: a publisher only sends to peers whose subscriptions it has heard of. Zenoh ids are not
 authenticated and are never used as identities here. Independently of all this, every
-message carries a MAC under the pair key (:mod:`shared.wire`, :mod:`shared.keys`).
+message carries a MAC under the pair key (:mod:`teleop.shared.protocol.wire`, :mod:`teleop.shared.runtime.keys`).
 
 A certificate from another CA, or none, is refused at the TLS handshake (``open()`` still
 succeeds in peer mode: the session simply has no peer). A certificate from the right CA
@@ -52,8 +52,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from shared.keys import add_key_args
-from shared.transport import liveliness_key, operator_key, status_key, validate_session
+from teleop.shared.runtime.keys import add_key_args
+from teleop.shared.runtime.transport import liveliness_key, operator_key, status_key, validate_session
 
 MONITOR_COMMON_NAME = "teleop-status"
 """The certificate common name of ``teleop-status`` (``teleop-certs`` makes one; lab-wide, read-only)."""
@@ -101,7 +101,7 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
             operator's traffic too, so it gets their rules (the router checks who sends).
 
     Returns:
-        A JSON-ready dict for :attr:`shared.transport.TransportConfig.access_control`.
+        A JSON-ready dict for :attr:`teleop.shared.runtime.transport.TransportConfig.access_control`.
     """
     if side not in ("local", "remote"):
         raise ValueError(f"side must be local or remote, got {side!r}")
@@ -183,7 +183,7 @@ def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[
     """The TLS fields ``--tls-dir`` implies (CA, this pair's certificate and key for ``side``, mutual TLS)."""
     from pathlib import Path
 
-    from shared.config import ConfigError
+    from teleop.shared.config import ConfigError
 
     tls_dir = getattr(args, "tls_dir", None)
     if tls_dir is None:
@@ -193,22 +193,27 @@ def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[
     for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
         if not (d / name).is_file():
             raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {session})")
-    return {"root_ca": str(d / "ca.pem"), "cert": str(d / f"{own}.pem"), "key": str(d / f"{own}.key"), "enable_mtls": True}
+    return {
+        "root_ca": str(d / "ca.pem"),
+        "cert": str(d / f"{own}.pem"),
+        "key": str(d / f"{own}.key"),
+        "enable_mtls": True,
+    }
 
 
 def security_from_args(args: Any, side: str, cfg: Any) -> Any:
-    """Add the access rules the flags ask for to a built :class:`~shared.transport.TransportConfig`.
+    """Add the access rules the flags ask for to a built :class:`~teleop.shared.runtime.transport.TransportConfig`.
 
     Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
     ``--no-access-control``). The subject is ``--peer-cn``, by default the other station's
     ``teleop-certs`` name for this pair (``teleop-SESSION-PEER``), or ``teleop-router`` in client mode (the router then enforces which
     station may publish what: :func:`router_access_control`). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints: on
     another link no certificate names the peer, so every message would be denied; both are
-    refused with :class:`~shared.config.ConfigError`.
+    refused with :class:`~teleop.shared.config.ConfigError`.
     """
     from dataclasses import replace
 
-    from shared.config import ConfigError
+    from teleop.shared.config import ConfigError
 
     peer = "remote" if side == "local" else "local"
     acl = getattr(args, "access_control", None)
@@ -230,14 +235,14 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
 
 def transport_from_args(args: Any, side: str) -> Any:
-    """A daemon's :class:`~shared.transport.TransportConfig` from its flags, security included.
+    """A daemon's :class:`~teleop.shared.runtime.transport.TransportConfig` from its flags, security included.
 
     ``--tls-dir`` fills in the TLS files first, so explicit ``--tls-*`` flags override them;
     then the access rules (:func:`security_from_args`).
     """
     from dataclasses import replace
 
-    from shared.transport import default_for_side, transport_config_from_args
+    from teleop.shared.runtime.transport import default_for_side, transport_config_from_args
 
     session = getattr(args, "session", None) or default_for_side(side).session
     base = default_for_side(side)
@@ -250,7 +255,9 @@ ROUTER_COMMON_NAME = "teleop-router"
 """The certificate common name ``teleop-certs --router`` gives a router."""
 
 
-def router_access_control(pairs: str | list[str] | tuple[str, ...], *, monitor_cn: str = MONITOR_COMMON_NAME) -> dict[str, Any]:
+def router_access_control(
+    pairs: str | list[str] | tuple[str, ...], *, monitor_cn: str = MONITOR_COMMON_NAME
+) -> dict[str, Any]:
     """The ``access_control`` section of a router between the stations of ``pairs`` (client mode).
 
     Each station's certificate (``teleop-PAIR-SIDE``) may put only on its own side's keys of

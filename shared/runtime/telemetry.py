@@ -54,7 +54,7 @@ Cost on the tick
     calls. Even so, ~1 ms of Python or rerun work on another thread delays a waking tick
     thread by about that much (measured: tick lateness p99 ~720 us against ~120 us), so the
     daemons use :class:`ProcessSink` (:func:`make_sink`): its flusher only packs the rows
-    and writes them to a worker process (``python -m shared.telemetry --worker``, under
+    and writes them to a worker process (``python -m teleop.shared.runtime.telemetry --worker``, under
     SCHED_IDLE) that owns the rerun recording (lateness p99 ~180 us); neither rerun nor
     pyarrow is imported in the station's process. ``tools/bench_telemetry.py`` measures all.
 
@@ -89,9 +89,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
-
-from shared.arm import ArmParams, forward_kinematics
-from shared.trace import Schema, flat_width
+from teleop.shared.core.trace import Schema, flat_width
+from teleop.shared.model.arm import ArmParams, forward_kinematics
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -120,7 +119,7 @@ class _WallLike(Protocol):
 
 
 class Scenario(Protocol):
-    """What this module reads of a :class:`shared.scenario.Scenario` (typed structurally, so
+    """What this module reads of a :class:`teleop.shared.core.scenario.Scenario` (typed structurally, so
     the core does not import the scenario loader)."""
 
     @property
@@ -129,7 +128,6 @@ class Scenario(Protocol):
     def remote(self) -> _SideLike: ...
     @property
     def wall(self) -> _WallLike | None: ...
-
 
 
 DEFAULT_SEGMENT_MB = 256.0
@@ -854,7 +852,7 @@ def default_blueprint(
     import rerun.blueprint as rrb
 
     if bounds is None:
-        from shared.arm import LOCAL_ARM, REMOTE_ARM
+        from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM
 
         bounds = scene_bounds(LOCAL_ARM, REMOTE_ARM, DEFAULT_REMOTE_ORIGIN)
     (x0, x1), (y0, y1) = bounds
@@ -1202,7 +1200,7 @@ _FRAME = struct.Struct("<cI")  # kind, payload length
 class ProcessSink(_BufferedSink):
     """:class:`RerunSink` in a worker process, so rerun never runs in the station's process.
 
-    The worker (``python -m shared.telemetry --worker``) runs a :class:`RerunSink` without
+    The worker (``python -m teleop.shared.runtime.telemetry --worker``) runs a :class:`RerunSink` without
     its own thread and sends each block of rows as it arrives on its stdin; it ignores SIGINT
     and finishes the recording when its stdin closes (:meth:`close`, or this process dying).
 
@@ -1294,14 +1292,9 @@ class ProcessSink(_BufferedSink):
 
     def _spawn(self, viewer: ViewerSpec) -> None:
         """Start a worker writing to ``viewer`` (the header names it); raises ``OSError``."""
-        root = str(Path(__file__).resolve().parents[1])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.proc = subprocess.Popen(
-            [self._python or sys.executable, "-m", "shared.telemetry", "--worker"],
+        self.proc = subprocess.Popen(  # the installed package: no PYTHONPATH, no working directory assumed
+            [self._python or sys.executable, "-m", "teleop.shared.runtime.telemetry", "--worker"],
             stdin=subprocess.PIPE,
-            env=env,
-            cwd=root,
         )
         assert self.proc.stdin is not None
         self._fd = self.proc.stdin.fileno()
@@ -1544,8 +1537,10 @@ def _worker_main() -> int:
 TraceLike = Mapping[str, np.ndarray] | tuple[Mapping[str, np.ndarray], Mapping[str, np.ndarray]]
 
 
-def split_trace(trace: TraceLike, schemas: tuple[Schema, Schema]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """The (local, remote) station views of a merged trace (``tools.sim.simulate``), or the
+def split_trace(
+    trace: TraceLike, schemas: tuple[Schema, Schema]
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The (local, remote) station views of a merged trace (``teleop.tools.sim.simulate``), or the
     pair itself (``local.npz``, ``remote.npz`` of a demo), keyed by each station's schema
     (``schemas``: the local and remote row schemas).
     A daemon's trace has ``t_scenario`` (station time from the agreed start, what its live
@@ -1592,7 +1587,7 @@ def record_trace(
     """Write a trace as a rerun recording (the same entity layout as the live sinks).
 
     Args:
-        trace: the merged arrays of ``tools.sim.simulate`` (t, q_l, q_r, e_l, ..., f_contact,
+        trace: the merged arrays of ``teleop.tools.sim.simulate`` (t, q_l, q_r, e_l, ..., f_contact,
             delay_l, delay_r...), or a (local, remote) pair of station traces keyed by
             ``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA`` (each with its own ``t``).
         path: the ``.rrd`` file to write (parents created).
@@ -1617,8 +1612,13 @@ def record_trace(
     sinks: list[Any] = [r.FileSink(str(out))]
     if viewer is not None and viewer.kind == "spawn":
         if has_display():
-            r.spawn(memory_limit=viewer.memory_limit, server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT, connect=False,
-                    executable_path=rerun_executable(), recording=rec)
+            r.spawn(
+                memory_limit=viewer.memory_limit,
+                server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT,
+                connect=False,
+                executable_path=rerun_executable(),
+                recording=rec,
+            )
             sinks.append(r.GrpcSink(DEFAULT_CONNECT_URL))
         else:
             _stderr(f"teleop: --viewer spawn needs a display (DISPLAY/WAYLAND_DISPLAY unset); wrote {out} only")
@@ -1750,5 +1750,8 @@ def make_sink(
 if __name__ == "__main__":
     if sys.argv[1:] == ["--worker"]:
         raise SystemExit(_worker_main())
-    print("usage: python -m shared.telemetry --worker  (the ProcessSink worker; reads stdin)", file=sys.stderr)
+    print(
+        "usage: python -m teleop.shared.runtime.telemetry --worker  (the ProcessSink worker; reads stdin)",
+        file=sys.stderr,
+    )
     raise SystemExit(2)

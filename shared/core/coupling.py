@@ -25,7 +25,7 @@ What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it
 * ``stall``: this station itself did not run for longer than ``link_timeout`` (it was frozen
   or starved): what is in the inbox after such a gap may be old, so re-arm;
 * ``velocity``: own or peer joint speed above ``velocity_limit`` (``velocity_trips``);
-* ``position``: a joint of this arm beyond its hard limit (:mod:`shared.safety`);
+* ``position``: a joint of this arm beyond its hard limit (:mod:`teleop.shared.core.safety`);
 * ``coordination``: ``max_i |q_peer,i - q_i|`` beyond the safety layer's bound while coupled;
 * ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`;
 * ``peer_hold``: the peer's samples say it holds for a reason of its own (both sides hold
@@ -33,7 +33,7 @@ What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it
   A holding station whose own conditions are met says "ready" (code 0); a station re-arms
   only when the peer is not holding or is ready, so a pair that held together re-arms together.
 
-The last four are **reflexes** (:class:`shared.safety.ReflexLatch`): they latch. The station
+The last four are **reflexes** (:class:`teleop.shared.core.safety.ReflexLatch`): they latch. The station
 stays held until :meth:`PeerCoupling.rearm` (an operator's decision: SIGUSR1 to the daemon,
 ``teleop-<side> --rearm``), or, with ``recovery = "auto"``, after a back-off that doubles with
 each trip, a bounded number of times. The others are communication holds: they re-arm by
@@ -78,18 +78,27 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from shared.arm import Vec2
-from shared.channel import ConstantDelay, DelayLine, channel_from_config
-from shared.config import ConfigError, check_keys, get_float, get_str, get_table, get_vector, join
-from shared.link import LinkReceiver, StreamDerivative
-from shared.safety import ReflexLatch, SafetyParams, check_velocity_limit, position_violation
-from shared.wire import DecodeError, StateMsg, decode, make_state
+from teleop.shared.config import ConfigError, check_keys, get_float, get_str, get_table, get_vector, join
+from teleop.shared.core.safety import ReflexLatch, SafetyParams, check_velocity_limit, position_violation
+from teleop.shared.model.arm import Vec2
+from teleop.shared.protocol.channel import ConstantDelay, DelayLine, channel_from_config
+from teleop.shared.protocol.link import LinkReceiver, StreamDerivative
+from teleop.shared.protocol.wire import DecodeError, StateMsg, decode, make_state
 
 WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
 MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
 SIDE_CODES = {"local": 0, "remote": 1}
-HOLD_REASONS = ("timeout", "peer_dead", "new_session", "stall", "velocity", "position", "coordination", "fault",
-                "peer_hold")
+HOLD_REASONS = (
+    "timeout",
+    "peer_dead",
+    "new_session",
+    "stall",
+    "velocity",
+    "position",
+    "coordination",
+    "fault",
+    "peer_hold",
+)
 HOLD_CODES = {"": 0, **{reason: i + 1 for i, reason in enumerate(HOLD_REASONS)}}
 """The hold reason a station sends its peer in every state message (0: not holding, or ready)."""
 HOLD_NAMES = {code: reason for reason, code in HOLD_CODES.items()}
@@ -166,7 +175,9 @@ class CouplingParams:
         check_keys(table, names, where)
         d = cls()
         return cls(
-            link_timeout=get_float(table, "link_timeout", where, default=d.link_timeout, min_value=0.001, max_value=1.0),
+            link_timeout=get_float(
+                table, "link_timeout", where, default=d.link_timeout, min_value=0.001, max_value=1.0
+            ),
             rearm_after=get_float(table, "rearm_after", where, default=d.rearm_after, min_value=0.0),
             ramp_time=get_float(table, "ramp_time", where, default=d.ramp_time, min_value=0.0),
             hold_damping=get_float(table, "hold_damping", where, default=d.hold_damping, min_value=0.0),
@@ -178,13 +189,24 @@ class CouplingParams:
                 table, "peer_velocity", where, default=d.peer_velocity, choices=("estimated", "sent")
             ),
             velocity_limit=_velocity_limit(table, where, d.velocity_limit),
-            startup_tolerance=get_float(table, "startup_tolerance", where, default=d.startup_tolerance,
-                                        min_value=0.0, min_exclusive=True, max_value=math.pi),  # fmt: skip
+            startup_tolerance=get_float(
+                table,
+                "startup_tolerance",
+                where,
+                default=d.startup_tolerance,
+                min_value=0.0,
+                min_exclusive=True,
+                max_value=math.pi,
+            ),  # fmt: skip
             max_ramp_stretch=get_float(table, "max_ramp_stretch", where, default=d.max_ramp_stretch, min_value=1.0),
             start=get_str(table, "start", where, default=d.start, choices=("ramp", "history")),
             history_horizon=get_float(table, "history_horizon", where, default=d.history_horizon, min_value=0.0),
-            derivative_time=get_str(table, "derivative_time", where, default=d.derivative_time, choices=("sender", "receiver")),
-            rate_window=get_float(table, "rate_window", where, default=d.rate_window, min_value=0.0, min_exclusive=True),
+            derivative_time=get_str(
+                table, "derivative_time", where, default=d.derivative_time, choices=("sender", "receiver")
+            ),
+            rate_window=get_float(
+                table, "rate_window", where, default=d.rate_window, min_value=0.0, min_exclusive=True
+            ),
         )
 
 
@@ -209,9 +231,9 @@ class PeerCoupling:
         side: ``"local"`` or ``"remote"`` (this station).
         params: watchdog and estimator settings.
         egress: the delay line of this station's outgoing direction.
-        epoch: this process's random epoch (see :func:`shared.wire.new_epoch`).
+        epoch: this process's random epoch (see :func:`teleop.shared.protocol.wire.new_epoch`).
         dt: the tick period (s); messages are released at the nearest tick.
-        safety: the reflexes' limits and recovery (:mod:`shared.safety`; defaults when None).
+        safety: the reflexes' limits and recovery (:mod:`teleop.shared.core.safety`; defaults when None).
         history: the peer's initial (q, dq) for ``start = "history"`` (ignored otherwise).
     """
 
@@ -574,7 +596,7 @@ def effective_limits(scenario: Any) -> dict[str, Any]:
 
 
 def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -> PeerCoupling:
-    """The coupling of ``side`` for a parsed :class:`shared.scenario.Scenario`.
+    """The coupling of ``side`` for a parsed :class:`teleop.shared.core.scenario.Scenario`.
 
     The egress line is the scenario's ``[channel.<side>_to_<peer>]`` (no delay, no loss when
     absent), seeded from the scenario seed and the side so both directions differ.

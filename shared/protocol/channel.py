@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, Protocol
 
-from shared.config import (
+from teleop.shared.config import (
     ConfigError,
     check_keys,
     get_bool,
@@ -204,9 +204,7 @@ class JitterDelay:
 
     def __post_init__(self) -> None:
         if self.distribution not in ("uniform", "normal"):
-            raise ConfigError(
-                "distribution", f"must be one of uniform, normal; got {self.distribution!r}"
-            )
+            raise ConfigError("distribution", f"must be one of uniform, normal; got {self.distribution!r}")
         s = _finite(self.spread, "spread")
         if s < 0.0:
             raise ConfigError("spread", f"must be >= 0, got {s}")
@@ -255,9 +253,7 @@ class TraceDelay:
         times = tuple(float(v) for v in self.times)
         delays = tuple(float(v) for v in self.delays)
         if len(times) != len(delays):
-            raise ConfigError(
-                "delays", f"expected {len(times)} values (one per time), got {len(delays)}"
-            )
+            raise ConfigError("delays", f"expected {len(times)} values (one per time), got {len(delays)}")
         if not times:
             raise ConfigError("times", "a trace needs at least one point")
         for i, (t, d) in enumerate(zip(times, delays, strict=True)):
@@ -319,9 +315,7 @@ class TraceDelay:
             with np.load(p, allow_pickle=False) as data:
                 missing = [k for k in ("t", "delay") if k not in data.files]
                 if missing:
-                    raise ConfigError(
-                        str(p), f"missing array(s) {', '.join(missing)} (have {data.files})"
-                    )
+                    raise ConfigError(str(p), f"missing array(s) {', '.join(missing)} (have {data.files})")
                 t_arr = np.asarray(data["t"], dtype=float)
                 d_arr = np.asarray(data["delay"], dtype=float)
         except ConfigError:
@@ -329,9 +323,7 @@ class TraceDelay:
         except (OSError, ValueError) as exc:
             raise ConfigError(str(p), f"cannot read trace file: {exc}") from exc
         if t_arr.ndim != 1 or d_arr.ndim != 1 or t_arr.shape != d_arr.shape:
-            raise ConfigError(
-                str(p), f"t and delay must be 1-D of equal length, got {t_arr.shape}, {d_arr.shape}"
-            )
+            raise ConfigError(str(p), f"t and delay must be 1-D of equal length, got {t_arr.shape}, {d_arr.shape}")
         if t_arr.size == 0:
             raise ConfigError(str(p), "trace file has no data rows")
         times = [float(v) for v in t_arr]
@@ -788,9 +780,7 @@ def _parse_terms(table: Mapping[str, Any], where: str) -> tuple[tuple[float, flo
     for i, term in enumerate(value):
         tpath = join(path, i)
         if not isinstance(term, list) or len(term) != 3:
-            raise ConfigError(
-                tpath, f"expected [amplitude_s, omega_rad_s, phase_rad], got {term!r}"
-            )
+            raise ConfigError(tpath, f"expected [amplitude_s, omega_rad_s, phase_rad], got {term!r}")
         cells = dict(zip(("amplitude", "omega", "phase"), term, strict=True))
         terms.append(
             (

@@ -5,7 +5,7 @@ flags ``--rt-priority N``, ``--cpu LIST``, ``--lock-memory``):
 
 * ``priority`` (1-99): the tick thread runs under ``SCHED_FIFO`` at this priority, the
   receiver thread (which stamps arrivals) one below it; every other thread keeps the normal
-  policy, and the telemetry worker process stays ``SCHED_IDLE`` (:mod:`shared.telemetry`).
+  policy, and the telemetry worker process stays ``SCHED_IDLE`` (:mod:`teleop.shared.runtime.telemetry`).
   0 (the default) leaves scheduling alone.
 * ``cpus``: the CPUs the tick thread may run on (its affinity), e.g. ``[0]`` or ``"0,2-3"``;
   empty: any. The rest of the process is not pinned (Zenoh's and the receiver's threads
@@ -35,7 +35,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from shared.config import ConfigError, check_keys, get_int, join
+from teleop.shared.config import ConfigError, check_keys, get_int, join
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 CAP_SYS_NICE, CAP_IPC_LOCK = 23, 14
@@ -72,7 +72,9 @@ def format_cpus(cpus: Iterable[int]) -> str:
     return ",".join(out)
 
 
-def parse_cpu_list(text: str | Iterable[int], where: str, *, available: frozenset[int] | None = None) -> tuple[int, ...]:
+def parse_cpu_list(
+    text: str | Iterable[int], where: str, *, available: frozenset[int] | None = None
+) -> tuple[int, ...]:
     """A CPU list (``"0"``, ``"0,2-3"``, or a list of ints) checked against the CPUs available.
 
     Raises :class:`ConfigError` naming ``where`` and the reason (not a number, a reversed
@@ -103,7 +105,9 @@ def parse_cpu_list(text: str | Iterable[int], where: str, *, available: frozense
     avail = available_cpus() if available is None else available
     missing = sorted(cpus - avail)
     if missing:
-        raise ConfigError(where, f"CPU {format_cpus(missing)} not available here (this process may use CPUs {format_cpus(avail)})")
+        raise ConfigError(
+            where, f"CPU {format_cpus(missing)} not available here (this process may use CPUs {format_cpus(avail)})"
+        )
     return tuple(sorted(cpus))
 
 
@@ -126,7 +130,9 @@ class RealtimeSettings:
         return bool(self.priority or self.cpus or self.lock_memory)
 
     @classmethod
-    def from_config(cls, table: Mapping[str, Any], where: str, base: RealtimeSettings | None = None) -> RealtimeSettings:
+    def from_config(
+        cls, table: Mapping[str, Any], where: str, base: RealtimeSettings | None = None
+    ) -> RealtimeSettings:
         """Parse a ``[station.realtime]`` table over ``base``: ``priority`` (0 or 1-99),
         ``cpus`` (a list or ``"0,2-3"``; ``[]``: any CPU), ``lock_memory`` (bool)."""
         b = base or cls()
@@ -140,8 +146,12 @@ class RealtimeSettings:
             if isinstance(raw, int) and not isinstance(raw, bool):
                 raw = [raw]
             if not isinstance(raw, str | list | tuple):
-                raise ConfigError(join(where, "cpus"), f"expected a list of CPU numbers or a string like \"0,2-3\", got {raw!r}")
-            cpus = () if isinstance(raw, list | tuple) and not raw else parse_cpu_list(raw, join(where, "cpus"))  # []: any
+                raise ConfigError(
+                    join(where, "cpus"), f'expected a list of CPU numbers or a string like "0,2-3", got {raw!r}'
+                )
+            cpus = (
+                () if isinstance(raw, list | tuple) and not raw else parse_cpu_list(raw, join(where, "cpus"))
+            )  # []: any
         lock = b.lock_memory
         if "lock_memory" in table:
             lock = table["lock_memory"]

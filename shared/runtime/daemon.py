@@ -2,11 +2,11 @@
 
 Both ``teleop-local`` and ``teleop-remote`` are this runner, handed their station class by
 their ``__main__`` (nothing in ``shared/`` imports a station). Threads (who owns what:
-:class:`StationDaemon`, :mod:`shared.station_transport`):
+:class:`StationDaemon`, :mod:`teleop.shared.runtime.station_transport`):
 
-* **tick thread** (:mod:`shared.pacing`): absolute deadlines on the monotonic clock, sleep
+* **tick thread** (:mod:`teleop.shared.runtime.pacing`): absolute deadlines on the monotonic clock, sleep
   then spin; per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
-  station's only door: it returns a :class:`~shared.station.TickRecord`), times the samples
+  station's only door: it returns a :class:`~teleop.shared.core.station.TickRecord`), times the samples
   the record says were accepted as new, publishes the record's outbox, keeps the row.
 * **receiver thread**: blocks on the subscriber, stamps each sample's arrival time, refuses
   what fails the length, version or MAC check before building anything, lets through only
@@ -14,20 +14,20 @@ their ``__main__`` (nothing in ``shared/`` imports a station). Threads (who owns
   the tick drains.
 * **clock threads**: on the clock key, outside the delay emulation: the session handshake
   (the peer's epoch is adopted only when it proves the pair key, and only if it runs what
-  this station runs: :mod:`shared.handshake`) and the NTP-style ping-pong
-  (:mod:`shared.clock`), so one-way figures can be corrected across hosts.
+  this station runs: :mod:`teleop.shared.protocol.handshake`) and the NTP-style ping-pong
+  (:mod:`teleop.shared.protocol.clock`), so one-way figures can be corrected across hosts.
 * **asyncio main loop**: the lifecycle (start-up, supervision, shutdown, in the manner of
   uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks handed over by
   the tick and written every ``chunk_s``, telemetry stats from the tick's snapshots; the
-  live status (:mod:`shared.status`): one line per coupling mode change (events the tick
+  live status (:mod:`teleop.shared.runtime.status`): one line per coupling mode change (events the tick
   pushes on a queue), a status line on a terminal or every ``--status-every`` seconds, the
   status record on ``teleop/<session>/<side>/status`` once a second, the operator's
-  feedback; the real-time settings (:mod:`shared.realtime`), applied once the tick started.
+  feedback; the real-time settings (:mod:`teleop.shared.runtime.realtime`), applied once the tick started.
 * **operator receiver thread** (local station with ``--operator zenoh``): stamps the
   external set-points' arrivals; the tick hands them to the station's ``step``.
 
 Lifecycle: everything is opened inside one ``ExitStack`` and closed in reverse on every path.
-Exit codes (:mod:`shared.cli`): 0 clean stop, 1 a failure while running (the tick thread
+Exit codes (:mod:`teleop.shared.runtime.cli`): 0 clean stop, 1 a failure while running (the tick thread
 died, the transport was lost, a trace write failed: the run goes on controlling where it
 can and says so at the end), 2 bad configuration or a start-up error, one line each.
 
@@ -59,22 +59,31 @@ from pathlib import Path
 from typing import Any
 
 import psutil
-
-from shared import realtime
-from shared.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug, writable_dir
-from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table, join
-from shared.coupling import MODE_NAMES, effective_limits
-from shared.handshake import agreement_for, describe_agreement
-from shared.histogram import Histogram
-from shared.keys import auth_from_args
-from shared.operator_input import SOURCES as OPERATOR_SOURCES
-from shared.operator_input import ExternalOperator, OperatorInputParams
-from shared.pacing import Ticker, TickerThread, TickSnapshot, TickStats
-from shared.realtime import RealtimeSettings
-from shared.scenario import Scenario, load_scenario
-from shared.security import add_security_args, transport_from_args
-from shared.station_transport import StationTransport
-from shared.status import (
+from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table, join
+from teleop.shared.core.coupling import MODE_NAMES, effective_limits
+from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
+from teleop.shared.core.operator_input import ExternalOperator, OperatorInputParams
+from teleop.shared.core.scenario import Scenario, load_scenario
+from teleop.shared.core.trace import ChunkedTraceWriter, rows_to_arrays
+from teleop.shared.histogram import Histogram
+from teleop.shared.protocol.handshake import agreement_for, describe_agreement
+from teleop.shared.protocol.wire import AGREEMENT_FIELDS, Authenticator, encode_state, make_state, new_epoch
+from teleop.shared.runtime import realtime
+from teleop.shared.runtime.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    UsageError,
+    fail_line,
+    run_command,
+    wants_debug,
+    writable_dir,
+)
+from teleop.shared.runtime.keys import auth_from_args
+from teleop.shared.runtime.pacing import Ticker, TickerThread, TickSnapshot, TickStats
+from teleop.shared.runtime.realtime import RealtimeSettings
+from teleop.shared.runtime.security import add_security_args, transport_from_args
+from teleop.shared.runtime.station_transport import StationTransport
+from teleop.shared.runtime.status import (
     Console,
     ModeChange,
     NullConsole,
@@ -85,9 +94,7 @@ from shared.status import (
     status_line,
     status_record,
 )
-from shared.trace import ChunkedTraceWriter, rows_to_arrays
-from shared.transport import Transport, TransportClosedError, TransportLike, add_transport_args
-from shared.wire import AGREEMENT_FIELDS, Authenticator, encode_state, make_state, new_epoch
+from teleop.shared.runtime.transport import Transport, TransportClosedError, TransportLike, add_transport_args
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,9 +119,9 @@ class StationSettings:
         status_every: print a status line every this many seconds (0: every second on a
             terminal, never otherwise).
         realtime: ``[station.realtime]``: SCHED_FIFO priority, CPU affinity, memory locking
-            (:class:`~shared.realtime.RealtimeSettings`; nothing by default).
+            (:class:`~teleop.shared.runtime.realtime.RealtimeSettings`; nothing by default).
         operator: ``[station.operator]``: where the local station's operator comes from
-            (:class:`~shared.operator_input.OperatorInputParams`; the scenario's script by default).
+            (:class:`~teleop.shared.core.operator_input.OperatorInputParams`; the scenario's script by default).
     """
 
     rate_hz: float = 1000.0
@@ -148,15 +155,27 @@ class StationSettings:
             out=get_str(table, "out", where, default=b.out),
             trace_decimation=get_int(table, "trace_decimation", where, default=b.trace_decimation, min_value=1),
             chunk_s=get_float(table, "chunk_s", where, default=b.chunk_s, min_value=0.05),
-            clock_offset=get_float(table, "clock_offset", where, default=b.clock_offset, min_value=-60.0, max_value=60.0),
-            clock_sync_hz=get_float(table, "clock_sync_hz", where, default=b.clock_sync_hz, min_value=0.1, max_value=1000.0),
+            clock_offset=get_float(
+                table, "clock_offset", where, default=b.clock_offset, min_value=-60.0, max_value=60.0
+            ),
+            clock_sync_hz=get_float(
+                table, "clock_sync_hz", where, default=b.clock_sync_hz, min_value=0.1, max_value=1000.0
+            ),
             inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
             viewer=get_str(table, "viewer", where, default=b.viewer),
-            switch_interval_us=get_float(table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0),
+            switch_interval_us=get_float(
+                table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0
+            ),
             max_disk_mb=get_float(table, "max_disk_mb", where, default=b.max_disk_mb, min_value=1.0, max_value=1e7),
-            status_every=get_float(table, "status_every", where, default=b.status_every, min_value=0.0, max_value=3600.0),
-            realtime=RealtimeSettings.from_config(get_table(table, "realtime", where), join(where, "realtime"), b.realtime),
-            operator=OperatorInputParams.from_config(get_table(table, "operator", where), join(where, "operator"), b.operator),
+            status_every=get_float(
+                table, "status_every", where, default=b.status_every, min_value=0.0, max_value=3600.0
+            ),
+            realtime=RealtimeSettings.from_config(
+                get_table(table, "realtime", where), join(where, "realtime"), b.realtime
+            ),
+            operator=OperatorInputParams.from_config(
+                get_table(table, "operator", where), join(where, "operator"), b.operator
+            ),
         )
 
 
@@ -187,8 +206,8 @@ class LiveSnapshot:
 
     Attributes:
         t: station time of the snapshot (s).
-        ticks: the tick statistics (:class:`~shared.pacing.TickSnapshot`).
-        link: the link counters (a fresh dict, see :meth:`shared.link.LinkReceiver.stats`).
+        ticks: the tick statistics (:class:`~teleop.shared.runtime.pacing.TickSnapshot`).
+        link: the link counters (a fresh dict, see :meth:`teleop.shared.protocol.link.LinkReceiver.stats`).
         mode: the coupling mode's name.
         latency: a copy of the transport latency histogram (us), None if not taken.
         error_rad: max |e| of the tick's coordination error (rad), NaN if unknown.
@@ -227,24 +246,24 @@ class StationDaemon:
             over by the side's ``__main__``; the daemon builds it with its own epoch and period.
         scenario: the parsed scenario.
         settings: run-time settings (validated).
-        transport: an unopened :class:`~shared.transport.TransportLike` (Zenoh, or the
+        transport: an unopened :class:`~teleop.shared.runtime.transport.TransportLike` (Zenoh, or the
             in-memory hub of the tests); the daemon opens and closes it.
         session: the session name (the second chunk of every key).
         start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
         telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
-        auth: the pair's :class:`~shared.wire.Authenticator` (``shared.keys``); the public
-            one of :func:`shared.wire.insecure` only when the operator said ``--insecure``.
-        console: where the live lines go (:class:`~shared.status.Console`); None: nowhere
+        auth: the pair's :class:`~teleop.shared.protocol.wire.Authenticator` (``teleop.shared.runtime.keys``); the public
+            one of :func:`teleop.shared.protocol.wire.insecure` only when the operator said ``--insecure``.
+        console: where the live lines go (:class:`~teleop.shared.runtime.status.Console`); None: nowhere
             (they are still kept in ``console.lines``).
 
-    Thread ownership (nothing else is shared; see also :mod:`shared.station_transport`):
+    Thread ownership (nothing else is shared; see also :mod:`teleop.shared.runtime.station_transport`):
 
     * **tick thread**: the station (and through it the coupling, link, law, plant), the
-      :class:`~shared.pacing.TickStats`, the latency histograms, the rows of the trace chunk
+      :class:`~teleop.shared.runtime.pacing.TickStats`, the latency histograms, the rows of the trace chunk
       being filled, the raw latencies kept before the first clock estimate. It hands full
       chunks to ``_chunks`` (a queue) and, when the supervisor asks (``_snapshot_wanted``),
       publishes a :class:`LiveSnapshot` by one reference assignment. It pushes a
-      :class:`~shared.status.ModeChange` on ``_mode_events`` (a queue) when the coupling
+      :class:`~teleop.shared.runtime.status.ModeChange` on ``_mode_events`` (a queue) when the coupling
       changes mode (or the external operator's input its state), and, with an external
       operator, leaves each tick's ``(row, input state)`` (an immutable tuple) in ``_feedback``
       by one reference assignment, for the supervisor to send back to the operator.
@@ -342,7 +361,9 @@ class StationDaemon:
         self.operator: ExternalOperator | None = None
         if s.operator.source == "zenoh":
             if not hasattr(self.station, "use_external_operator"):
-                raise ConfigError("station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one")
+                raise ConfigError(
+                    "station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one"
+                )
             sc = self.scenario
             self.operator = ExternalOperator(s.operator, {"remote": sc.remote.arm, "local": sc.local.arm})
             self.station.use_external_operator(self.operator)
@@ -385,7 +406,11 @@ class StationDaemon:
             now = self.clock()
             for m, d in zip(record.outbox, record.configured_delays, strict=True):
                 released = max(now, m.t_sample)
-                publish(encode_state(make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold), auth))
+                publish(
+                    encode_state(
+                        make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold), auth
+                    )
+                )
                 self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
         if k % self.settings.trace_decimation == 0:
             rows = self._rows
@@ -657,6 +682,7 @@ class StationDaemon:
         if feedback is None or net is None or "tau_l" not in at:
             return
         row, state = feedback
+
         def pair(name: str) -> list[float] | None:
             i = at[name]
             a, b = row[i], row[i + 1]
@@ -766,7 +792,9 @@ class StationDaemon:
             "ticks": ticks["ticks"],
             "rate_hz": ticks["rate_hz"],
             # deadlines passed per second (run + skipped): the grid's own rate, drift-free by construction
-            "deadline_rate_hz": (ticks["ticks"] + ticks["missed_ticks"] - 1) / ticks["elapsed_s"] if ticks["elapsed_s"] else None,
+            "deadline_rate_hz": (ticks["ticks"] + ticks["missed_ticks"] - 1) / ticks["elapsed_s"]
+            if ticks["elapsed_s"]
+            else None,
             "missed_ticks": ticks["missed_ticks"],
             "lateness_us": ticks["lateness_us"],
             "step_cost_us": ticks["step_cost_us"],
@@ -794,15 +822,20 @@ class StationDaemon:
                 "adopted_at_s": session.get("adopted_at_s"),  # station time (negative: before the start)
                 "stale_peer_epochs": session.get("stale_epochs", 0),
                 "handshake": session.get("handshake", {}),
-                "clock": session.get("clock", {}) | {"rejected_by_reason": counters.get("clock_rejected_by_reason", {})},
+                "clock": session.get("clock", {})
+                | {"rejected_by_reason": counters.get("clock_rejected_by_reason", {})},
             },
             "safety_limits": effective_limits(self.scenario),
             "egress": coupling["egress"],
             "trace_write_errors": self.trace_write_errors,
             "rearm_requests": self.rearm_requests,
-            "trace": None if self.writer is None else {
-                "rows": self.writer.rows, "dropped_chunks": self.writer.dropped_chunks,
-                "dropped_rows": self.writer.dropped_rows, "budget_mb": self.writer.max_mb,
+            "trace": None
+            if self.writer is None
+            else {
+                "rows": self.writer.rows,
+                "dropped_chunks": self.writer.dropped_chunks,
+                "dropped_rows": self.writer.dropped_rows,
+                "budget_mb": self.writer.max_mb,
             },
             "telemetry": self._telemetry_stats(),
             "memory_mb": dict(self.rss_mb),
@@ -894,16 +927,36 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
-    parser.add_argument("--station-config", default=None, help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml)")
-    parser.add_argument("--rate", type=float, default=None, help="tick rate, 10-10000 Hz (scenario's [station], else 1000)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after S > 0 seconds of station time (default: until signalled)")
+    parser.add_argument(
+        "--station-config",
+        default=None,
+        help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml)",
+    )
+    parser.add_argument(
+        "--rate", type=float, default=None, help="tick rate, 10-10000 Hz (scenario's [station], else 1000)"
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after S > 0 seconds of station time (default: until signalled)",
+    )
     parser.add_argument("--out", default=None, help="directory for the trace and summary (created; must be writable)")
-    parser.add_argument("--start-at", type=float, default=None, help="agreed start on the monotonic clock (s), set by teleop-demo")
-    parser.add_argument("--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)")
+    parser.add_argument(
+        "--start-at", type=float, default=None, help="agreed start on the monotonic clock (s), set by teleop-demo"
+    )
+    parser.add_argument(
+        "--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)"
+    )
     parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
     parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
-    parser.add_argument("--max-disk", type=float, default=None, metavar="MB",
-                        help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)")
+    parser.add_argument(
+        "--max-disk",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)",
+    )
     parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     parser.add_argument("--rearm", action="store_true",
                         help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "
@@ -934,13 +987,15 @@ def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scena
     applied over its own, key by key, and checked (an unknown key is refused)."""
     from dataclasses import replace
 
-    from shared.coupling import CouplingParams
-    from shared.safety import SafetyParams
+    from teleop.shared.core.coupling import CouplingParams
+    from teleop.shared.core.safety import SafetyParams
 
     merged = dict(scenario.station)
     for name in STATION_SUBTABLES:
         if name in station:
-            merged[name] = dict(get_table(scenario.station, name, "station")) | dict(get_table(station, name, "station"))
+            merged[name] = dict(get_table(scenario.station, name, "station")) | dict(
+                get_table(station, name, "station")
+            )
     CouplingParams.from_config(get_table(merged, "coupling", "station"), "station.coupling")
     SafetyParams.from_config(get_table(merged, "safety", "station"), "station.safety")
     return replace(scenario, station=merged)
@@ -949,19 +1004,39 @@ def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scena
 def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
     """Real-time scheduling, status lines and (local side) the operator's source."""
     g = parser.add_argument_group("real-time scheduling and live status")
-    g.add_argument("--rt-priority", default=None, metavar="N",
-                   help="run the tick thread SCHED_FIFO at priority N (1-99), the receiver at N-1 "
-                   "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority")
-    g.add_argument("--cpu", default=None, metavar="LIST",
-                   help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus")
-    g.add_argument("--lock-memory", action="store_true", default=None,
-                   help="mlockall after start-up (needs root or CAP_IPC_LOCK) [station.realtime] lock_memory")
-    g.add_argument("--status-every", default=None, metavar="S",
-                   help="print a status line every S seconds (default: every second on a terminal, else only mode changes)")
+    g.add_argument(
+        "--rt-priority",
+        default=None,
+        metavar="N",
+        help="run the tick thread SCHED_FIFO at priority N (1-99), the receiver at N-1 "
+        "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority",
+    )
+    g.add_argument(
+        "--cpu",
+        default=None,
+        metavar="LIST",
+        help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus",
+    )
+    g.add_argument(
+        "--lock-memory",
+        action="store_true",
+        default=None,
+        help="mlockall after start-up (needs root or CAP_IPC_LOCK) [station.realtime] lock_memory",
+    )
+    g.add_argument(
+        "--status-every",
+        default=None,
+        metavar="S",
+        help="print a status line every S seconds (default: every second on a terminal, else only mode changes)",
+    )
     if side == "local":
-        g.add_argument("--operator", default=None, metavar="SOURCE",
-                       help="scripted (the scenario's set-points) or zenoh (set-points on "
-                       "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source")
+        g.add_argument(
+            "--operator",
+            default=None,
+            metavar="SOURCE",
+            help="scripted (the scenario's set-points) or zenoh (set-points on "
+            "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source",
+        )
 
 
 def _int_flag(value: str, flag: str) -> int:
@@ -982,7 +1057,7 @@ def live_settings_from_args(args: argparse.Namespace, settings: StationSettings)
     """``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every``, ``--operator`` over ``settings``."""
     from dataclasses import replace
 
-    from shared.cli import check_number
+    from teleop.shared.runtime.cli import check_number
 
     rt = settings.realtime
     if getattr(args, "rt_priority", None) is not None:
@@ -1048,7 +1123,9 @@ def check_start_at(start_at: float, duration: float, *, lead_max: float = 60.0) 
         raise UsageError(f"--start-at {start_at:.3f} is {start_at - now:.0f} s ahead (at most {lead_max:g} s; "
                          "it is on the monotonic clock, time.perf_counter(), not wall-clock time)")  # fmt: skip
     if duration and start_at + duration <= now:
-        raise UsageError(f"--start-at {start_at:.3f} with --duration {duration:g} ended {now - start_at - duration:.1f} s ago")
+        raise UsageError(
+            f"--start-at {start_at:.3f} with --duration {duration:g} ended {now - start_at - duration:.1f} s ago"
+        )
 
 
 def rearm_running(side: str, session: str | None) -> int:
@@ -1068,20 +1145,25 @@ def rearm_running(side: str, session: str | None) -> int:
         except psutil.Error:
             continue
     if not found:
-        raise UsageError(f"no running teleop-{side} daemon" + (f" of session {session}" if session else "") + " on this host")
+        raise UsageError(
+            f"no running teleop-{side} daemon" + (f" of session {session}" if session else "") + " on this host"
+        )
     print(f"teleop-{side}: re-arm sent to pid {', '.join(map(str, found))}", flush=True)
     return EXIT_OK
 
 
 def _has_session(cmd: list[str], session: str) -> bool:
-    return any(a == "--session" and b == session for a, b in zip(cmd, cmd[1:], strict=False)) or f"--session={session}" in cmd
+    return (
+        any(a == "--session" and b == session for a, b in zip(cmd, cmd[1:], strict=False))
+        or f"--session={session}" in cmd
+    )
 
 
 def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class).
 
     Exit 0 on a clean stop, 1 on a failure while running, 2 on a bad configuration or a
-    start-up error (:mod:`shared.cli`).
+    start-up error (:mod:`teleop.shared.runtime.cli`).
     """
     prog = f"teleop-{side}"
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a re-arm before the handler is up must not kill the station
@@ -1098,7 +1180,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         if args.start_at is not None:
             check_start_at(args.start_at, settings.duration)
         if settings.viewer != "none":
-            from shared.telemetry import parse_viewer
+            from teleop.shared.runtime.telemetry import parse_viewer
 
             try:
                 parse_viewer(settings.viewer)  # a bad --viewer is named before the key is looked at
@@ -1108,7 +1190,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
                                start_at=args.start_at, console=Console(), auth=auth)  # fmt: skip
         if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
-            from shared.telemetry import make_sink
+            from teleop.shared.runtime.telemetry import make_sink
 
             try:
                 daemon.telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)

@@ -9,8 +9,8 @@ drawn for each), the trace row, and which received samples were accepted as new.
 record is the station's only door: a daemon or simulator reads nothing else of it while it
 runs (the counters, :meth:`PeerCoupling.stats`, belong to whoever calls ``step``).
 Subclasses say what differs:
-their side, plant, extra torque and trace row (:mod:`local_station.station`,
-:mod:`remote_station.station`).
+their side, plant, extra torque and trace row (:mod:`teleop.local_station.station`,
+:mod:`teleop.remote_station.station`).
 """
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ import math
 from collections.abc import Sequence
 from typing import Any, ClassVar, NamedTuple, Protocol
 
-from shared.arm import ArmParams, Vec2, integrate
-from shared.control import Law, LawOutput, hold_torque, saturate
-from shared.coupling import PeerCoupling, coupling_from_scenario
-from shared.safety import rate_limit, soft_limit_torque
-from shared.scenario import Scenario, SideParams
-from shared.trace import Schema
-from shared.wire import StateMsg
+from teleop.shared.core.coupling import PeerCoupling, coupling_from_scenario
+from teleop.shared.core.safety import rate_limit, soft_limit_torque
+from teleop.shared.core.scenario import Scenario, SideParams
+from teleop.shared.core.trace import Schema
+from teleop.shared.model.arm import ArmParams, Vec2, integrate
+from teleop.shared.model.laws import Law, LawOutput, hold_torque, saturate
+from teleop.shared.protocol.wire import StateMsg
 
 MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
 ZERO: Vec2 = (0.0, 0.0)
@@ -76,7 +76,11 @@ def coupled_torque(
         e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
         de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
         if finite2(e) and finite2(de) and finite2(w0):
-            hold = ZERO if alpha >= 1.0 else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
+            hold = (
+                ZERO
+                if alpha >= 1.0
+                else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
+            )
             out = law.step(q, dq, e, de, w0)
             tau = saturate(blend(alpha, out.tau, hold), side.torque_limit)
             if finite2(tau):
@@ -190,7 +194,9 @@ class Station:
         raise NotImplementedError
 
     # the tick ---------------------------------------------------------------------------------
-    def _forces(self, t: float, q: Vec2, dq: Vec2, alpha: float) -> tuple[Vec2, LawOutput, Vec2, float, Vec2, Vec2 | None, Vec2]:
+    def _forces(
+        self, t: float, q: Vec2, dq: Vec2, alpha: float
+    ) -> tuple[Vec2, LawOutput, Vec2, float, Vec2, Vec2 | None, Vec2]:
         """The torques of one step at time t: ``(tau, law output, e, alpha, extra, set-point, w)``."""
         c, sc, side = self.coupling, self.scenario, self.side_name
         tau, out, e, alpha = coupled_torque(c, self.law, self.side, q, dq, alpha, sc.disturbance.nominal(side, t))

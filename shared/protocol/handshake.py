@@ -2,15 +2,15 @@
 to its questions. Sans-I/O: no clock reads, no sockets, times passed in (seconds).
 
 **The session handshake** (:class:`Handshake`). Each station sends HELLO messages
-(:class:`shared.wire.HelloMsg`, authenticated like every message) carrying its epoch, a
+(:class:`teleop.shared.protocol.wire.HelloMsg`, authenticated like every message) carrying its epoch, a
 random nonce of its own, the epoch and nonce of the peer HELLO it answers, and the fields
-both must share (:class:`shared.wire.Agreement`). A station **adopts** the peer's epoch, and
+both must share (:class:`teleop.shared.protocol.wire.Agreement`). A station **adopts** the peer's epoch, and
 from then on accepts that epoch's states and clock probes, only when a HELLO of that epoch
 
 * verifies under the pair key (done before it gets here),
 * echoes this station's own epoch and nonce (so its sender held the key *now*: a replay of
   an old HELLO echoes an old nonce, or comes from an epoch already replaced), and
-* agrees on every field of the :class:`~shared.wire.Agreement` (else it is refused and the
+* agrees on every field of the :class:`~teleop.shared.protocol.wire.Agreement` (else it is refused and the
   differing fields are named in :attr:`Handshake.mismatch`).
 
 A packet never starts a session by saying so. A new epoch of the peer (a restart) is adopted
@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.wire import (
+from teleop.shared.protocol.wire import (
     NONCE_SIZE,
     PING,
     PONG,
@@ -57,10 +57,10 @@ def _digest(data: bytes) -> bytes:
 
 
 def agreement_for(scenario: Any, *, rate_hz: float, time_origin: float | None) -> Agreement:
-    """The :class:`~shared.wire.Agreement` of a station running ``scenario``.
+    """The :class:`~teleop.shared.protocol.wire.Agreement` of a station running ``scenario``.
 
     Args:
-        scenario: a parsed :class:`shared.scenario.Scenario`.
+        scenario: a parsed :class:`teleop.shared.core.scenario.Scenario`.
         rate_hz: the tick rate [Hz] (after ``--rate`` / ``--station-config``).
         time_origin: the agreed start ``--start-at`` [s, monotonic clock], or None.
     """
@@ -122,7 +122,17 @@ class SessionView:
     stale: frozenset[int] = field(default_factory=frozenset)
 
 
-HANDSHAKE_COUNTERS = ("received", "adopted", "replaced", "stale", "replayed", "side", "disagree", "replies", "rate_limited")
+HANDSHAKE_COUNTERS = (
+    "received",
+    "adopted",
+    "replaced",
+    "stale",
+    "replayed",
+    "side",
+    "disagree",
+    "replies",
+    "rate_limited",
+)
 
 
 class Handshake:
@@ -132,7 +142,7 @@ class Handshake:
     :attr:`view` may be read from any thread (one reference, replaced on adoption).
 
     Args:
-        side_code: this station's side (``shared.wire.LOCAL`` / ``REMOTE``).
+        side_code: this station's side (``teleop.shared.protocol.wire.LOCAL`` / ``REMOTE``).
         epoch: this process's epoch.
         agreement: what this station runs.
         nonce: this process's challenge (random by default).
@@ -171,7 +181,9 @@ class Handshake:
     def _hello(self, echo_epoch: int, echo_nonce: bytes) -> HelloMsg:
         self._seq += 1
         adopted = echo_epoch != 0 and echo_epoch == self.view.peer_epoch
-        return HelloMsg(self.side_code, self.epoch, self._seq, self.nonce, echo_epoch, echo_nonce, adopted, self.agreement)
+        return HelloMsg(
+            self.side_code, self.epoch, self._seq, self.nonce, echo_epoch, echo_nonce, adopted, self.agreement
+        )
 
     def beacon(self) -> HelloMsg:
         """The periodic HELLO: it answers the adopted peer (or the latest agreeing candidate)."""

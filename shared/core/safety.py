@@ -1,6 +1,6 @@
 """The safety layer under every law: limits, reflexes that latch, a hold that is safe.
 
-Pure and I/O-free; :class:`shared.coupling.PeerCoupling` and :class:`shared.station.Station`
+Pure and I/O-free; :class:`teleop.shared.core.coupling.PeerCoupling` and :class:`teleop.shared.core.station.Station`
 use it. The model is a robot arm's reflexes (Franka-style, ros2_control joint limits,
 IEC 60204-1 stop category 2): a limit that is broken drops the station to its safe hold, and
 it **stays** there until an explicit re-arm, or, where the scenario allows automatic recovery,
@@ -19,7 +19,7 @@ What is limited without tripping, on every torque the station applies (law, blen
 * soft position limits, ``soft_margin`` inside the hard ones: a spring-damper pushes back on a
   joint that enters the margin, so the hard limit is reached only when something pushes hard.
 
-The hold is nominal gravity compensation plus damping (:func:`shared.control.hold_torque`),
+The hold is nominal gravity compensation plus damping (:func:`teleop.shared.model.laws.hold_torque`),
 through the same torque and rate limits. Every trip is recorded with its cause and values.
 ``docs/SAFETY.md`` says how to re-arm.
 """
@@ -31,8 +31,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from shared.arm import ArmParams, Vec2, gravity_torque
-from shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_vector, join
+from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_vector, join
+from teleop.shared.model.arm import ArmParams, Vec2, gravity_torque
 
 REFLEXES = ("position", "velocity", "coordination", "fault")
 RECOVERY = ("latch", "auto")
@@ -94,12 +94,17 @@ class SafetyParams:
             soft_stiffness=get_float(table, "soft_stiffness", where, default=d.soft_stiffness, min_value=0.0),
             soft_damping=get_float(table, "soft_damping", where, default=d.soft_damping, min_value=0.0),
             torque_rate=get_float(table, "torque_rate", where, default=d.torque_rate, min_value=1.0, max_value=1e7),
-            coordination_error=get_float(table, "coordination_error", where, default=d.coordination_error,
-                                         min_value=1e-3, max_value=math.pi),  # fmt: skip
+            coordination_error=get_float(
+                table, "coordination_error", where, default=d.coordination_error, min_value=1e-3, max_value=math.pi
+            ),  # fmt: skip
             recovery=get_str(table, "recovery", where, default=d.recovery, choices=RECOVERY),
             backoff_s=get_float(table, "backoff_s", where, default=d.backoff_s, min_value=0.01, max_value=600.0),
-            backoff_factor=get_float(table, "backoff_factor", where, default=d.backoff_factor, min_value=1.0, max_value=10.0),
-            max_auto_rearms=get_int(table, "max_auto_rearms", where, default=d.max_auto_rearms, min_value=0, max_value=100),
+            backoff_factor=get_float(
+                table, "backoff_factor", where, default=d.backoff_factor, min_value=1.0, max_value=10.0
+            ),
+            max_auto_rearms=get_int(
+                table, "max_auto_rearms", where, default=d.max_auto_rearms, min_value=0, max_value=100
+            ),
         )
 
 

@@ -10,8 +10,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from shared.arm import Vec2
-from shared.config import ConfigError, check_keys, get_float, get_vector, join
+from teleop.shared.config import ConfigError, check_keys, get_float, get_vector, join
+from teleop.shared.model.arm import Vec2
 
 
 @dataclass(frozen=True, slots=True)

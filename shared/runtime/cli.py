@@ -24,7 +24,7 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-from shared.config import ConfigError
+from teleop.shared.config import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -48,7 +48,7 @@ def run_command(prog: str, body: Callable[[], int], *, debug: bool = False) -> i
     line (both 2); ``OSError`` -> its text (2); ``KeyboardInterrupt`` -> 130; anything else
     is a failure of the run (1) with a hint to use ``--debug``.
     """
-    from shared.station_transport import StartupError
+    from teleop.shared.runtime.station_transport import StartupError
 
     try:
         return body()
@@ -98,13 +98,30 @@ def writable_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        raise UsageError(f"{flag} {path}: cannot write there ({exc.strerror or exc}); pick a writable directory") from exc
+        raise UsageError(
+            f"{flag} {path}: cannot write there ({exc.strerror or exc}); pick a writable directory"
+        ) from exc
     return p
 
 
 #: What a run writes in its output folder (top-level names): only these are ever deleted.
-RUN_FILES = ("local.*", "remote.*", "summary.json", "recording*.rrd", "*.png", "*.log", "report.*", "probe.*",
-             "run.json", "resources.csv", "trace.npz", "meta.json", "compare.json", "pair.key", "*.key")
+RUN_FILES = (
+    "local.*",
+    "remote.*",
+    "summary.json",
+    "recording*.rrd",
+    "*.png",
+    "*.log",
+    "report.*",
+    "probe.*",
+    "run.json",
+    "resources.csv",
+    "trace.npz",
+    "meta.json",
+    "compare.json",
+    "pair.key",
+    "*.key",
+)
 
 
 def prepare_run_dir(path: str | os.PathLike[str], *, force: bool = False, flag: str = "--out") -> Path:
@@ -123,7 +140,9 @@ def prepare_run_dir(path: str | os.PathLike[str], *, force: bool = False, flag: 
     p = writable_dir(path, flag)
     entries = list(p.iterdir())
     if entries and not force and not (p / RUN_MARKER).exists():
-        raise UsageError(f"{flag} {path} is not empty and no earlier run made it; pick another folder, or pass --force to clear a run's files from it")
+        raise UsageError(
+            f"{flag} {path} is not empty and no earlier run made it; pick another folder, or pass --force to clear a run's files from it"
+        )
     for e in entries:
         if e.name == RUN_MARKER or not any(fnmatch.fnmatch(e.name, pattern) for pattern in RUN_FILES):
             continue

@@ -1,16 +1,16 @@
 """The network side of one station daemon, behind one object: :class:`StationTransport`.
 
 It carries everything a station daemon exchanges with its peer, over any
-:class:`shared.transport.TransportLike` (Zenoh, or the in-memory hub of the tests), every
-message tagged and checked under the pair's :class:`~shared.wire.Authenticator`:
+:class:`teleop.shared.runtime.transport.TransportLike` (Zenoh, or the in-memory hub of the tests), every
+message tagged and checked under the pair's :class:`~teleop.shared.protocol.wire.Authenticator`:
 
 * the peer's states, screened (length, header, MAC: no object built for what fails),
   decoded, let through only for the epoch the handshake adopted, and stamped on arrival by a
   receiver thread (:class:`StampedInbox`);
 * this station's own states (:meth:`StationTransport.publish`);
 * on the clock key, outside the delay emulation (:class:`SessionLink`): the session handshake
-  (HELLO, :class:`shared.handshake.Handshake`: who the peer is, and whether it runs what we
-  run) and the NTP-style clock exchange tied to its questions (:class:`~shared.handshake.ClockExchange`);
+  (HELLO, :class:`teleop.shared.protocol.handshake.Handshake`: who the peer is, and whether it runs what we
+  run) and the NTP-style clock exchange tied to its questions (:class:`~teleop.shared.protocol.handshake.ClockExchange`);
 * liveliness: this station's token, and whether the peer's token vanished;
 * this station's status record (:meth:`StationTransport.publish_status`, once a second) and,
   on a local station driven from outside, the operator's set-points (a raw stamped inbox,
@@ -28,7 +28,7 @@ Threads and who owns what:
 * the **clock threads** (``clock-tx``: beacons and pings; ``clock-rx``: HELLO, PING, PONG)
   own the clock publisher and subscriber; the handshake, the clock exchange and the offset
   estimator are used under one lock; the handshake publishes what it established as one
-  immutable :class:`~shared.handshake.SessionView`, which the receiver thread reads;
+  immutable :class:`~teleop.shared.protocol.handshake.SessionView`, which the receiver thread reads;
 * the **operator receiver thread** (``rx:.../operator/setpoint``, only with
   ``operator=True``) owns that subscriber, as the receiver thread owns the state's; the tick
   thread drains it (:meth:`~StationTransport.drain_operator`);
@@ -47,21 +47,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from shared.clock import ClockSample, OffsetEstimator
-from shared.config import ConfigError
-from shared.handshake import ClockExchange, Handshake, SessionView
-from shared.transport import (
-    Publisher,
-    Subscriber,
-    TransportClosedError,
-    TransportLike,
-    clock_key,
-    liveliness_key,
-    operator_key,
-    state_key,
-    status_key,
-)
-from shared.wire import (
+from teleop.shared.config import ConfigError
+from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
+from teleop.shared.protocol.handshake import ClockExchange, Handshake, SessionView
+from teleop.shared.protocol.wire import (
     PING,
     PONG,
     SCREEN_REASONS,
@@ -76,6 +65,17 @@ from shared.wire import (
     encode_clock,
     encode_hello,
     screen,
+)
+from teleop.shared.runtime.transport import (
+    Publisher,
+    Subscriber,
+    TransportClosedError,
+    TransportLike,
+    clock_key,
+    liveliness_key,
+    operator_key,
+    state_key,
+    status_key,
 )
 
 SIDE_CODES = {"local": 0, "remote": 1}
@@ -149,7 +149,9 @@ class _Receiver:
 
     _queue: collections.deque[Any]
 
-    def _init_receiver(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, budget_hz: float) -> None:
+    def _init_receiver(
+        self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, budget_hz: float
+    ) -> None:
         self._queue = collections.deque(maxlen=capacity)
         self._sub = subscriber
         self._clock = clock
@@ -185,7 +187,7 @@ class _Receiver:
 class StampedInbox(_Receiver):
     """A receiver thread blocking on a subscriber; the tick drains ``(t_arrival, StateMsg)``.
 
-    Each payload is screened (:func:`shared.wire.screen`: length, header bytes, MAC) before
+    Each payload is screened (:func:`teleop.shared.protocol.wire.screen`: length, header bytes, MAC) before
     anything is built, then decoded; only a state of the peer's side and of the epoch the
     handshake adopted (``session()``) is queued. The rest is counted by reason
     (``rejected``), or as ``unpaired`` (an authentic state of an epoch not adopted: before the
@@ -405,7 +407,7 @@ class StationTransport:
     """The peer link of one station daemon over an injected transport (see the module doc).
 
     Args:
-        transport: a closed :class:`~shared.transport.TransportLike`; :meth:`open` opens it
+        transport: a closed :class:`~teleop.shared.runtime.transport.TransportLike`; :meth:`open` opens it
             and :meth:`close` closes it.
         session: the experiment's session name (the second chunk of every key).
         side: ``"local"`` or ``"remote"``: this station.
@@ -518,7 +520,9 @@ class StationTransport:
     @property
     def lost(self) -> bool:
         """The transport ended under the station (a receive thread's subscription closed)."""
-        return bool((self._inbox is not None and self._inbox.lost) or (self._clock_sync is not None and self._clock_sync.lost))
+        return bool(
+            (self._inbox is not None and self._inbox.lost) or (self._clock_sync is not None and self._clock_sync.lost)
+        )
 
     def clock_estimate(self) -> tuple[float, float] | None:
         """(peer clock minus own clock, uncertainty) in seconds, or None before any exchange."""

@@ -5,10 +5,10 @@
   ``spin_s`` before the deadline (``time.sleep`` overshoots by ~0.1 ms) and busy-spins the
   rest (sub-microsecond p50 on an idle machine).
 * :class:`TickStats` records per-tick lateness and step cost: percentiles over the whole run
-  from fixed-memory histograms (:mod:`shared.histogram`, ~2 % bins), and the most recent
+  from fixed-memory histograms (:mod:`teleop.shared.histogram`, ~2 % bins), and the most recent
   ticks, exactly, in a preallocated ring (for CDF plots).
 * :func:`run_ticker_thread` runs a ``step(k, t)`` callback on a dedicated thread.
-* :func:`idle_probe` / :class:`ProbeThread` / ``python -m shared.pacing --probe SECONDS``:
+* :func:`idle_probe` / :class:`ProbeThread` / ``python -m teleop.shared.runtime.pacing --probe SECONDS``:
   the same loop with nothing to do. This VM's vCPUs stall (p99 lateness from 0.2 ms to
   40 ms within an hour), so every timing measurement should be judged against a probe run
   at the same time.
@@ -37,8 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from shared.histogram import Histogram
+from teleop.shared.histogram import Histogram
 
 DEFAULT_CAPACITY = 600_000
 """Samples kept for percentiles: 10 minutes at 1 kHz (2 x 4.8 MB of float64)."""
@@ -113,8 +112,15 @@ class TickStats:
 
     def snapshot(self) -> TickSnapshot:
         """An immutable copy of the counters and histograms (owner thread only; ~5 us)."""
-        return TickSnapshot(self._n, self.missed_ticks, self._t_first, self._t_last, self.capacity,
-                            self._late_h.copy(), self._cost_h.copy())
+        return TickSnapshot(
+            self._n,
+            self.missed_ticks,
+            self._t_first,
+            self._t_last,
+            self.capacity,
+            self._late_h.copy(),
+            self._cost_h.copy(),
+        )
 
     def summary(self) -> dict[str, Any]:
         """Statistics so far, JSON-serialisable (owner thread, or after it ended).
@@ -126,8 +132,9 @@ class TickStats:
             p999, max}, ``step_cost_us`` {p50, p99, max}: percentiles over every tick of the
             run (histogram bins, ~2 %; the max is exact). Statistics are None before any tick.
         """
-        return _summary(self._n, self.missed_ticks, self._t_first, self._t_last, self.capacity,
-                        self._late_h, self._cost_h)
+        return _summary(
+            self._n, self.missed_ticks, self._t_first, self._t_last, self.capacity, self._late_h, self._cost_h
+        )
 
     def recent(self) -> tuple[np.ndarray, np.ndarray]:
         """The last ``capacity`` ticks' lateness and step cost (s), oldest first (copies)."""
@@ -138,8 +145,9 @@ class TickStats:
         return np.roll(self._late, -i).copy(), np.roll(self._cost, -i).copy()
 
 
-def _summary(n: int, missed: int, t_first: float, t_last: float, capacity: int,
-             late: Histogram, cost: Histogram) -> dict[str, Any]:
+def _summary(
+    n: int, missed: int, t_first: float, t_last: float, capacity: int, late: Histogram, cost: Histogram
+) -> dict[str, Any]:
     elapsed = t_last - t_first if n else 0.0
     return {
         "ticks": n,
@@ -147,8 +155,12 @@ def _summary(n: int, missed: int, t_first: float, t_last: float, capacity: int,
         "elapsed_s": elapsed,
         "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
         "samples": min(n, capacity),
-        "lateness_us": {"p50": late.percentile(50.0), "p99": late.percentile(99.0),
-                        "p999": late.percentile(99.9), "max": late.max},
+        "lateness_us": {
+            "p50": late.percentile(50.0),
+            "p99": late.percentile(99.0),
+            "p999": late.percentile(99.9),
+            "max": late.max,
+        },
         "step_cost_us": {"p50": cost.percentile(50.0), "p99": cost.percentile(99.0), "max": cost.max},
     }
 
@@ -170,8 +182,15 @@ class TickSnapshot:
 
     def summary(self) -> dict[str, Any]:
         """The same figures as :meth:`TickStats.summary`, at the snapshot's instant."""
-        return _summary(self.ticks, self.missed_ticks, self.t_first, self.t_last, self.capacity,
-                        self.lateness_hist, self.step_cost_hist)
+        return _summary(
+            self.ticks,
+            self.missed_ticks,
+            self.t_first,
+            self.t_last,
+            self.capacity,
+            self.lateness_hist,
+            self.step_cost_hist,
+        )
 
 
 class Ticker:
@@ -290,8 +309,13 @@ class TickerThread(threading.Thread):
             self._stop_event.set()
 
 
-def _tick_loop(ticker: Ticker, step: Callable[[int, float], None], stop: threading.Event,
-               stats: TickStats, until: float | None = None) -> bool:
+def _tick_loop(
+    ticker: Ticker,
+    step: Callable[[int, float], None],
+    stop: threading.Event,
+    stats: TickStats,
+    until: float | None = None,
+) -> bool:
     """Tick until ``stop`` is set (checked after each wait) or a deadline reaches ``until``.
 
     Returns True when it ended at ``until`` (that deadline is neither stepped nor recorded).
@@ -366,8 +390,7 @@ def _probe_capacity(duration_s: float | None, period_s: float) -> int:
     return max(1, min(DEFAULT_CAPACITY, int(duration_s / period_s) + 16))
 
 
-def idle_probe(duration_s: float, period_s: float = 0.001, *,
-               spin_s: float = 0.0001) -> dict[str, Any]:
+def idle_probe(duration_s: float, period_s: float = 0.001, *, spin_s: float = 0.0001) -> dict[str, Any]:
     """Run a bare sleep-spin tick loop (nothing to do) in this thread for ``duration_s``.
 
     Returns:
@@ -390,12 +413,18 @@ class ProbeThread:
     """An idle probe on its own thread, to run beside something else.
 
     In the same process it competes for the GIL and so measures what any thread of that
-    process gets; to measure the machine alone run ``python -m shared.pacing --probe S`` in
+    process gets; to measure the machine alone run ``python -m teleop.shared.runtime.pacing --probe S`` in
     another process. Use as a context manager or ``start()`` / ``stop()``.
     """
 
-    def __init__(self, period_s: float = 0.001, *, spin_s: float = 0.0001,
-                 capacity: int = DEFAULT_CAPACITY, name: str = "idle-probe") -> None:
+    def __init__(
+        self,
+        period_s: float = 0.001,
+        *,
+        spin_s: float = 0.0001,
+        capacity: int = DEFAULT_CAPACITY,
+        name: str = "idle-probe",
+    ) -> None:
         self.period_s = period_s
         self.spin_s = spin_s
         self.stats = TickStats(capacity)
@@ -407,8 +436,9 @@ class ProbeThread:
         """Start probing (once)."""
         if self._thread is not None:
             raise RuntimeError("probe already started")
-        self._thread = run_ticker_thread(self.period_s, _nothing, self._stop, self.stats,
-                                         spin_s=self.spin_s, name=self._name)
+        self._thread = run_ticker_thread(
+            self.period_s, _nothing, self._stop, self.stats, spin_s=self.spin_s, name=self._name
+        )
         return self
 
     def stop(self) -> dict[str, Any]:
@@ -434,12 +464,12 @@ class ProbeThread:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m shared.pacing --probe SECONDS [--period S] [--spin S]``: print JSON."""
-    parser = argparse.ArgumentParser(prog="python -m shared.pacing",
-                                     description="Idle sleep-spin probe: the machine's own "
-                                                 "tick lateness and missed ticks.")
-    parser.add_argument("--probe", type=float, required=True, metavar="SECONDS",
-                        help="probe duration [s]")
+    """``python -m teleop.shared.runtime.pacing --probe SECONDS [--period S] [--spin S]``: print JSON."""
+    parser = argparse.ArgumentParser(
+        prog="python -m teleop.shared.runtime.pacing",
+        description="Idle sleep-spin probe: the machine's own tick lateness and missed ticks.",
+    )
+    parser.add_argument("--probe", type=float, required=True, metavar="SECONDS", help="probe duration [s]")
     parser.add_argument("--period", type=float, default=0.001, help="tick period [s]")
     parser.add_argument("--spin", type=float, default=0.0001, help="spin before deadline [s]")
     args = parser.parse_args(argv)

@@ -2,7 +2,7 @@
 
 A scenario fixes the arms, initial states, the law and its gains, disturbances, the
 operator's script, the wall and the channel of each direction. :func:`load_scenario`
-parses and validates it; every error is a :class:`shared.config.ConfigError` that names
+parses and validates it; every error is a :class:`teleop.shared.config.ConfigError` that names
 the field. The parsed :class:`Scenario` is frozen; stations are built from it.
 """
 
@@ -11,11 +11,11 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
-from shared.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS, ArmParams, Theta, Vec2
-from shared.config import (
+from teleop.shared.config import (
     ConfigError,
     check_keys,
     get_float,
@@ -25,14 +25,16 @@ from shared.config import (
     get_vector,
     join,
 )
-from shared.control import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
-from shared.safety import check_torque_limit
-from shared.signals import Pulse, SetpointScript, Sinusoids
+from teleop.shared.core.safety import check_torque_limit
+from teleop.shared.model.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS, ArmParams, Theta, Vec2
+from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
+from teleop.shared.model.signals import Pulse, SetpointScript, Sinusoids
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = Path(str(files("teleop").joinpath("scenarios")))
+"""The shipped scenario files (package data of ``teleop``; the repository's ``scenarios/`` in a checkout)."""
 DEFAULT_TORQUE_LIMIT = (200.0, 200.0)
 """N m per joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
-hold could not carry gravity with is refused (:func:`shared.safety.check_torque_limit`)."""
+hold could not carry gravity with is refused (:func:`teleop.shared.core.safety.check_torque_limit`)."""
 LAWS = ("law1", "law2", "pdd")
 SIDES = ("local", "remote")
 

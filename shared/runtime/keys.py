@@ -16,8 +16,8 @@ import stat
 from pathlib import Path
 from typing import Any
 
-from shared.cli import UsageError, fail_line
-from shared.wire import KEY_SIZE, Authenticator, insecure, new_key
+from teleop.shared.protocol.wire import KEY_SIZE, Authenticator, insecure, new_key
+from teleop.shared.runtime.cli import UsageError, fail_line
 
 
 class KeyFileError(UsageError):
@@ -77,15 +77,21 @@ def read_key_file(path: str | os.PathLike[str]) -> bytes:
     except ValueError:
         key = b""
     if len(key) != KEY_SIZE:
-        raise KeyFileError(f"key file {p}: expected {2 * KEY_SIZE} hexadecimal digits on one line (teleop-keys writes one)")
+        raise KeyFileError(
+            f"key file {p}: expected {2 * KEY_SIZE} hexadecimal digits on one line (teleop-keys writes one)"
+        )
     return key
 
 
 def add_key_args(group: Any) -> None:
     """``--key-file`` and ``--insecure`` on a daemon's parser (an argparse group)."""
-    group.add_argument("--key-file", default=None, metavar="FILE",
-                       help="the pair's key (mode 0600; teleop-keys or teleop-certs writes one, teleop-demo one per run); "
-                            "every message is authenticated with it. Default with --tls-dir: DIR/teleop-SESSION.pairkey")
+    group.add_argument(
+        "--key-file",
+        default=None,
+        metavar="FILE",
+        help="the pair's key (mode 0600; teleop-keys or teleop-certs writes one, teleop-demo one per run); "
+        "every message is authenticated with it. Default with --tls-dir: DIR/teleop-SESSION.pairkey",
+    )
     group.add_argument("--insecure", action="store_true",
                        help="run without a pair key: messages are not authenticated (anyone on the network can move the arm)")  # fmt: skip
 

@@ -14,11 +14,11 @@ Key expressions (one session name per experiment)::
     teleop/{session}/{side}/state    joint state, published by ``side`` (1 kHz)
     teleop/{session}/{side}/clock    clock ping-pong messages sent by ``side``
     teleop/{session}/{side}/alive    liveliness token of ``side``'s daemon
-    teleop/{session}/{side}/status   ``side``'s status record, once a second (JSON, shared/status.py)
-    teleop/{session}/operator/setpoint   an external operator's set-points (JSON, shared/operator_input.py)
+    teleop/{session}/{side}/status   ``side``'s status record, once a second (JSON, shared/runtime/status.py)
+    teleop/{session}/operator/setpoint   an external operator's set-points (JSON, shared/core/operator_input.py)
     teleop/{session}/operator/feedback   what the local station sends back to it (felt torque, mode)
 
-Payloads are plain ``bytes``; the wire format (shared/wire.py) is not this module's business.
+Payloads are plain ``bytes``; the wire format (shared/protocol/wire.py) is not this module's business.
 Each message carries its own send time: ``sample.timestamp`` is no use for one-way delay.
 
 Runtime threads: setting ``low_latency_runtime=True`` exports :data:`LOW_LATENCY_RUNTIME` as
@@ -43,8 +43,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import zenoh
-
-from shared.config import ConfigError
+from teleop.shared.config import ConfigError
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -1081,7 +1080,7 @@ class MemoryTransport:
 
     Two stations share one :class:`MemoryHub` (``MemoryTransport.pair()``). Delivery is
     synchronous and in order; inboxes drop their oldest payloads beyond ``capacity``. Delay
-    and loss are not emulated here (shared/channel.py does that).
+    and loss are not emulated here (shared/protocol/channel.py does that).
     """
 
     def __init__(self, hub: MemoryHub | None = None, *, name: str | None = None) -> None:

@@ -16,8 +16,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-
-from shared.coupling import COUPLED, HOLDING
+from teleop.shared.core.coupling import COUPLED, HOLDING
 
 SMOOTH_WINDOW_S = 0.010
 """Centred moving average whose residual is the high-frequency torque content (s; 11 samples at 1 kHz)."""
@@ -148,7 +147,9 @@ def _within(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None)
     return np.ones(len(t), dtype=bool) if window is None else (t >= window[0]) & (t < window[1])
 
 
-def contact_position_error(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None = None) -> dict[str, float] | None:
+def contact_position_error(
+    trace: Mapping[str, np.ndarray], window: tuple[float, float] | None = None
+) -> dict[str, float] | None:
     """Master-to-remote position gap in contact, max over joints of |q_l - q_r| (rad): mean and max.
 
     ``window`` (s) restricts it to part of the run (None: all contact rows).
@@ -284,8 +285,8 @@ def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CON
     a theorem for a law at full weight from t0: with the default ramp the law is blended in
     over ``ramp_time`` after engaging; with ``start = "history"`` it runs at full weight from 0.
     """
-    from shared.control import FiniteTimeLaw
-    from shared.stability import lemma3_bound
+    from teleop.shared.core.stability import lemma3_bound
+    from teleop.shared.model.laws import FiniteTimeLaw
 
     law = scenario.make_law("local")
     t0 = engage_time(trace)
@@ -294,7 +295,9 @@ def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CON
     t = scenario_time(trace)
     i = int(np.searchsorted(t, t0))
     row = {k: tuple(float(v) for v in trace[k][i]) for k in ("q_l", "q_r", "dq_l", "dq_r")}
-    bound = lemma3_bound(law, (scenario.local.arm, scenario.remote.arm), (row["q_l"], row["q_r"]), (row["dq_l"], row["dq_r"]))  # type: ignore[arg-type]
+    bound = lemma3_bound(
+        law, (scenario.local.arm, scenario.remote.arm), (row["q_l"], row["q_r"]), (row["dq_l"], row["dq_r"])
+    )  # type: ignore[arg-type]
     done = convergence_time(t, max_error(trace), start=t0, stop=free_motion_end(scenario), tol=tol)
     measured = None if done is None else done - t0
     return {
@@ -319,7 +322,7 @@ def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
         m = np.asarray(mode)
         on = np.nonzero(m == COUPLED)[0]
         out[f"coupled_from_s_{side}"] = float(t[on[0]]) if len(on) else None
-        out[f"coupled_share_{side}"] = float(np.mean(m[on[0]:] == COUPLED)) if len(on) else 0.0
+        out[f"coupled_share_{side}"] = float(np.mean(m[on[0] :] == COUPLED)) if len(on) else 0.0
         out[f"holds_{side}"] = int(np.sum((m[1:] == HOLDING) & (m[:-1] != HOLDING)))
     return out
 
@@ -341,7 +344,9 @@ def quality(trace: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
         "free_space_damping_Nms_per_rad": free_space_damping(trace),
         "contact_position_error": contact_position_error(trace),
         "contact_time_s": float(in_contact.sum() * _dt(t)),
-        "contact_force_N": {"median": float(np.median(force[in_contact])), "peak": float(force.max())} if in_contact.any() else None,
+        "contact_force_N": {"median": float(np.median(force[in_contact])), "peak": float(force.max())}
+        if in_contact.any()
+        else None,
         "force_tracking": force_tracking(trace),
         "pulse_felt": pulse_felt(trace, pulses),
         "setpoint_errors": setpoint_errors(trace, [p[0] for p in scenario.operator.script.points]),
@@ -361,7 +366,8 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
         problems.append(f"settled |e| above {SETTLED_E_MAX_RAD} rad")
     force = q.get("contact_force_N") or {}
     contact = f"contact {q.get('contact_time_s', 0.0):.1f} s" + (
-        f" (median {force['median']:.0f} N, peak {force['peak']:.0f} N)" if force else "")
+        f" (median {force['median']:.0f} N, peak {force['peak']:.0f} N)" if force else ""
+    )
     e_text = f"{e:.2g} rad" if e is not None else "-"
     ok = not problems and e is not None
     if problems:
@@ -375,7 +381,9 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
     return ok, line
 
 
-def quality_of_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
+def quality_of_views(
+    local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray], scenario: Any
+) -> dict[str, Any]:
     """:func:`quality` of a real-time run from the two daemons' own traces, with its ``verdict`` line.
 
     The remote view is resampled onto the local ticks (:func:`merge_views`) and the rows are

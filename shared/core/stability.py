@@ -8,7 +8,7 @@ finite-time bound (Lemma 3 applied to eqs. 29-38), PD+d's delay condition. Pure 
   (eqs. 44-45), with ``T_bar = T_bar_l + T_bar_r`` the round-trip bound.
 * :func:`lemma3_bound`: Lemma 3's settling-time bound for Law 1 from a state and the gains.
 * :func:`stability_report`: all of it for a parsed scenario (the ``stability`` section of
-  ``meta.json``; the measured settling is added by :func:`shared.metrics.settling`).
+  ``meta.json``; the measured settling is added by :func:`teleop.shared.core.metrics.settling`).
 
 Side indexing follows the paper: ``T_l`` is the delay of what the local side sends
 (``channel.local_to_remote``), and condition (44) for the local side uses its ``T_dil``.
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from shared.arm import ArmParams, Theta, Vec2, mass_matrix
-from shared.channel import ConstantDelay, DelayProfile, SinusoidDelay, channel_from_config
-from shared.control import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw, regularised_power
+from teleop.shared.model.arm import ArmParams, Theta, Vec2, mass_matrix
+from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw, regularised_power
+from teleop.shared.protocol.channel import ConstantDelay, DelayProfile, SinusoidDelay, channel_from_config
 
 UPSILON = 0.5
 """Lemma 3's free constant 0 < upsilon < 1 (**choice**): it trades the time bound (1 / upsilon)
@@ -156,7 +156,7 @@ def lemma3_bound(
        (s^T s)^rho' (Lemma 4, rho' = (1 + rho) / 2) and s^T s >= 2 V / lambda_bar (Lemma 5,
        lambda_bar the largest eigenvalue of either M over all q) give
        V' <= -k_ts c (2 / lambda_bar)^rho' V^rho' + Omega, k_ts = min(k_t, k_s); c = 2^((rho-1)/2)
-       with the smoothing of :func:`shared.control.smooth_signed_power` (valid outside
+       with the smoothing of :func:`teleop.shared.model.laws.smooth_signed_power` (valid outside
        |s| < s0), else 1. Lemma 3 bounds the time T_s.
     2. Coordination errors (eqs. 34-38 with Lemma 3, not the printed eq. 38, which has
        (1 - upsilon) in place of upsilon and lacks the (1 - sigma) / 2 factor): V_i = e_i^T e_i / 2,
@@ -201,7 +201,7 @@ def stability_report(scenario: Any) -> dict[str, Any]:
     """The ``stability`` section of a scenario (delays, the law's conditions); JSON-ready.
 
     Law 1's finite-time bound needs the state at which the law engages, so it is added by
-    the simulator (:func:`shared.metrics.settling`); here only the delay figures, (44)-(45)
+    the simulator (:func:`teleop.shared.core.metrics.settling`); here only the delay figures, (44)-(45)
     for Law 2 (with the scenario's Law 2 gains, or the paper's when it has none) and PD+d's
     condition for PD+d.
     """
@@ -215,7 +215,10 @@ def stability_report(scenario: Any) -> dict[str, Any]:
         bounds[side] = delay_bounds(profile, duration=scenario.duration, dt=scenario.dt, seed=scenario.seed)
     report: dict[str, Any] = {
         "law": scenario.law,
-        "delays": {"T_l (local_to_remote)": bounds["local"].as_dict(), "T_r (remote_to_local)": bounds["remote"].as_dict()},
+        "delays": {
+            "T_l (local_to_remote)": bounds["local"].as_dict(),
+            "T_r (remote_to_local)": bounds["remote"].as_dict(),
+        },
     }
     law2 = scenario.make_law("local") if scenario.law == "law2" else DelayedFiniteTimeLaw(scenario.local.theta0)
     assert isinstance(law2, DelayedFiniteTimeLaw)
