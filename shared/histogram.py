@@ -1,13 +1,17 @@
-"""A fixed-memory histogram for long runs: percentiles without keeping every sample.
+"""Percentiles, the project's one helper for them: of a fixed-memory histogram or of samples.
 
-Bins are logarithmic, 100 per decade from 0.01 to 1e9 (so a percentile is exact to ~2.3 %),
-plus one bin for zero; ``signed=True`` adds the mirror image for negative values. Memory is
-fixed at construction (a soak of hours does not grow), ``add`` costs ~1 us.
+:class:`Histogram`: bins are logarithmic, 100 per decade from 0.01 to 1e9 (so a percentile is
+exact to ~2.3 %), plus one bin for zero; ``signed=True`` adds the mirror image for negative
+values. Memory is fixed at construction (a soak of hours does not grow), ``add`` costs ~1 us.
+
+:func:`percentiles`: the ``{p50, p99, p999, max}`` summary every report uses, from a histogram or
+from a sequence of samples (nearest rank, exact).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -110,3 +114,24 @@ class Histogram:
         if out.count == 0:
             out.max = out.min = None
         return out
+
+
+POINTS = {"p50": 50.0, "p99": 99.0, "p999": 99.9}
+"""The percentiles reports name, by key."""
+
+
+def percentiles(
+    values: Histogram | Sequence[float] | np.ndarray, keys: Sequence[str] = ("p50", "p99", "p999")
+) -> dict[str, float | None]:
+    """``{key: percentile for key in keys} | {"max": ...}`` of a histogram or of samples (any order).
+
+    Samples: the nearest-rank percentile (the sample at index ``round(p / 100 * (n - 1))`` of the
+    sorted samples, exact). A histogram: :meth:`Histogram.percentile`. All None when empty.
+    """
+    if isinstance(values, Histogram):
+        return {k: values.percentile(POINTS[k]) for k in keys} | {"max": values.max}
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return dict.fromkeys((*keys, "max"))
+    got = np.percentile(a, [POINTS[k] for k in keys], method="nearest")
+    return {k: float(v) for k, v in zip(keys, got, strict=True)} | {"max": float(a.max())}

@@ -37,7 +37,6 @@ from teleop.shared.runtime.cli import EXIT_FAILED, EXIT_OK, UsageError, check_nu
 from teleop.shared.runtime.status import StatusBoard, status_table
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
-    SIDES,
     Transport,
     TransportConfig,
     add_transport_args,
@@ -46,6 +45,7 @@ from teleop.shared.runtime.transport import (
     transport_config_from_args,
     validate_session,
 )
+from teleop.shared.side import SIDES
 
 PROG = "teleop-status"
 

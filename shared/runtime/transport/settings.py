@@ -1,0 +1,324 @@
+"""How a daemon (or the router) joins the Zenoh network: :class:`TransportConfig`, its checks,
+its command-line flags and its translation into a ``zenoh.Config``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import zenoh
+from teleop.shared.config import ConfigError
+from teleop.shared.runtime.transport.interface import _check_side, validate_session
+
+Mode = Literal["peer", "client", "router"]
+MODES: tuple[str, ...] = ("peer", "client", "router")
+
+#: The remote station listens here by default; the local station connects to it.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+_IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws", "wss"})
+_ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z][a-z0-9-]*)/(?P<rest>[^?#]+)(?P<tail>[?#].*)?$")
+_HOSTPORT_RE = re.compile(r"^(?P<host>\[[0-9A-Fa-f:.%a-zA-Z0-9]+\]|[^:\[\]/\s]+):(?P<port>\d+)$")
+
+
+def validate_endpoint(endpoint: str, *, field_name: str, listen: bool) -> str:
+    """Check a Zenoh locator ``proto/address:port[?metadata][#config]``.
+
+    ``address`` is a host name, an IPv4 address or a bracketed IPv6 address. Port 0 is only
+    accepted on listen endpoints (ephemeral port). ``unixsock-stream/PATH`` and other
+    non-IP protocols only need a non-empty address. Raises :class:`ConfigError`.
+    """
+    if not isinstance(endpoint, str):
+        raise ConfigError(field_name, f"endpoint must be a string, got {type(endpoint).__name__}")
+    m = _ENDPOINT_RE.match(endpoint)
+    if m is None:
+        raise ConfigError(field_name, f"endpoint {endpoint!r} is not of the form proto/address:port")
+    proto, rest = m.group("proto"), m.group("rest")
+    if proto not in _IP_PROTOCOLS:
+        return endpoint
+    hp = _HOSTPORT_RE.match(rest)
+    if hp is None:
+        raise ConfigError(
+            field_name,
+            f"endpoint {endpoint!r}: expected {proto}/address:port (IPv6 addresses in brackets, e.g. tcp/[::1]:7447)",
+        )
+    port = int(hp.group("port"))
+    if port > 65535 or (port == 0 and not listen):
+        raise ConfigError(field_name, f"endpoint {endpoint!r}: port {port} out of range")
+    return endpoint
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How one daemon (or the router) joins the Zenoh network.
+
+    Fields that are left empty fall back to the ``config_file`` (if any), then to the
+    defaults below; explicit fields always win over the file.
+    """
+
+    mode: Mode = "peer"
+    """Zenoh mode: "peer" (direct link), "client" (through a router) or "router"."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to, e.g. ``("tcp/127.0.0.1:7447",)``."""
+    listen: tuple[str, ...] = ()
+    """Endpoints to listen on. Empty and no ``config_file``: do not listen at all."""
+    config_file: str | None = None
+    """A Zenoh JSON5 configuration to start from (https://zenoh.io/docs/manual/configuration)."""
+    session: str = "default"
+    """Experiment name, the second chunk of every key (no ``/ * $ ? #``)."""
+    multicast_scouting: bool = False
+    """Discover peers by UDP multicast. Off by default: endpoints are explicit."""
+    retry_period_init_ms: int = 50
+    """``connect/retry/period_init_ms``: first reconnect attempt after a link loss [ms]."""
+    retry_period_max_ms: int = 200
+    """``connect/retry/period_max_ms``: longest wait between reconnect attempts [ms]."""
+    lease_ms: int | None = None
+    """``transport/link/tx/lease`` [ms]: how soon a frozen peer is declared dead (10 s default)."""
+    tx_queue_real_time: int | None = 16
+    """``transport/link/tx/queue/size/real_time`` [batches, 1-16; None: zenoh's 2]. With
+    ``express=True`` every put is one batch, so a transmit stall longer than this many
+    messages (plus ``wait_before_drop_us``) drops the newest puts: at 1 kHz on a loaded
+    2-vCPU VM zenoh's 2 lost 0.3-1.1 % of the messages, 16 lost none (bench_transport)."""
+    wait_before_drop_us: int | None = None
+    """``.../congestion_control/drop/wait_before_drop`` [us; zenoh: 1000]: how long a put
+    may wait for queue space before its message is dropped (bounds the time ``put`` takes)."""
+    low_latency_runtime: bool = False
+    """Merge Zenoh's runtime pools into one thread (:data:`LOW_LATENCY_RUNTIME`)."""
+    root_ca: str | None = None
+    """PEM file of the CA that signs the peers' certificates (``tls/`` endpoints)."""
+    cert: str | None = None
+    """PEM certificate of this process, used both to listen and to connect."""
+    key: str | None = None
+    """PEM private key matching ``cert``."""
+    enable_mtls: bool = False
+    """Require and present client certificates (mutual TLS)."""
+    verify_name_on_connect: bool | None = None
+    """Check the server certificate's name against the endpoint address (Zenoh default: on)."""
+    access_control: Mapping[str, Any] | None = field(default=None, hash=False, compare=False)
+    """Zenoh ``access_control`` section passed through verbatim (rules, subjects, policies)."""
+
+
+def default_for_side(side: str, **overrides: Any) -> TransportConfig:
+    """Default configuration: the remote listens on :data:`DEFAULT_ENDPOINT`, the local connects."""
+    _check_side(side)
+    if side == "remote":
+        base = TransportConfig(listen=(DEFAULT_ENDPOINT,))
+    else:
+        base = TransportConfig(connect=(DEFAULT_ENDPOINT,))
+    return replace(base, **overrides) if overrides else base
+
+
+def validate_transport_config(cfg: TransportConfig) -> None:
+    """Raise :class:`ConfigError` on a configuration that cannot work."""
+    if cfg.mode not in MODES:
+        raise ConfigError("transport.mode", f"must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    validate_session(cfg.session)
+    for i, ep in enumerate(cfg.connect):
+        validate_endpoint(ep, field_name=f"transport.connect[{i}]", listen=False)
+    for i, ep in enumerate(cfg.listen):
+        validate_endpoint(ep, field_name=f"transport.listen[{i}]", listen=True)
+    if cfg.mode == "client" and not cfg.connect and not cfg.config_file and not (cfg.multicast_scouting):
+        raise ConfigError("transport.connect", "client mode needs a router endpoint to connect to")
+    for name in ("retry_period_init_ms", "retry_period_max_ms"):
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ConfigError(f"transport.{name}", f"must be a positive integer, got {value!r}")
+    if cfg.retry_period_max_ms < cfg.retry_period_init_ms:
+        raise ConfigError("transport.retry_period_max_ms", "must be >= retry_period_init_ms")
+    if cfg.lease_ms is not None and (isinstance(cfg.lease_ms, bool) or cfg.lease_ms <= 0):
+        raise ConfigError("transport.lease_ms", f"must be a positive integer, got {cfg.lease_ms}")
+    if cfg.tx_queue_real_time is not None and not (
+        isinstance(cfg.tx_queue_real_time, int) and 1 <= cfg.tx_queue_real_time <= 16
+    ):
+        raise ConfigError("transport.tx_queue_real_time", "must be an integer in 1..16")
+    if cfg.wait_before_drop_us is not None and not (
+        isinstance(cfg.wait_before_drop_us, int) and cfg.wait_before_drop_us >= 0
+    ):
+        raise ConfigError("transport.wait_before_drop_us", "must be a non-negative integer")
+    if (cfg.cert is None) != (cfg.key is None):
+        raise ConfigError("transport.tls", "cert and key must be given together")
+    if cfg.enable_mtls and (cfg.cert is None or cfg.root_ca is None):
+        raise ConfigError("transport.tls", "enable_mtls needs root_ca, cert and key")
+    if any(ep.startswith("tls/") for ep in cfg.listen) and cfg.cert is None and not cfg.config_file:
+        raise ConfigError("transport.listen", "a tls/ listen endpoint needs cert and key")
+    if cfg.access_control is not None:
+        if not isinstance(cfg.access_control, Mapping):
+            raise ConfigError("transport.access_control", "must be a table")
+        try:
+            json.dumps(cfg.access_control)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError("transport.access_control", f"not JSON-serialisable: {exc}") from exc
+
+
+def tls_section(cfg: TransportConfig) -> dict[str, Any]:
+    """The ``transport/link/tls`` keys implied by ``cfg`` (empty when no TLS field is set)."""
+    tls: dict[str, Any] = {}
+    if cfg.root_ca is not None:
+        tls["root_ca_certificate"] = cfg.root_ca
+    if cfg.cert is not None and cfg.key is not None:
+        tls["listen_private_key"] = cfg.key
+        tls["listen_certificate"] = cfg.cert
+        tls["connect_private_key"] = cfg.key
+        tls["connect_certificate"] = cfg.cert
+    if cfg.enable_mtls:
+        tls["enable_mtls"] = True
+    if cfg.verify_name_on_connect is not None:
+        tls["verify_name_on_connect"] = cfg.verify_name_on_connect
+    return tls
+
+
+def _insert(config: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh.{key.replace('/', '.')}", str(exc).split(" at /")[0]) from exc
+
+
+def build_zenoh_config(cfg: TransportConfig) -> zenoh.Config:
+    """Translate ``cfg`` into a ``zenoh.Config`` (via ``insert_json5``); raises ConfigError."""
+    validate_transport_config(cfg)
+    if cfg.config_file:
+        try:
+            config = zenoh.Config.from_file(cfg.config_file)
+        except (zenoh.ZError, OSError) as exc:
+            raise ConfigError("transport.config_file", f"{cfg.config_file}: {exc}") from exc
+    else:
+        config = zenoh.Config()
+    _insert(config, "mode", cfg.mode)
+    if cfg.connect or not cfg.config_file:
+        _insert(config, "connect/endpoints", list(cfg.connect))
+    if cfg.listen or not cfg.config_file:
+        _insert(config, "listen/endpoints", list(cfg.listen))
+    _insert(
+        config,
+        "connect/retry",
+        {"period_init_ms": cfg.retry_period_init_ms, "period_max_ms": cfg.retry_period_max_ms},
+    )
+    _insert(config, "scouting/multicast/enabled", cfg.multicast_scouting)
+    if cfg.lease_ms is not None:
+        _insert(config, "transport/link/tx/lease", cfg.lease_ms)
+    if cfg.tx_queue_real_time is not None:
+        _insert(config, "transport/link/tx/queue/size/real_time", cfg.tx_queue_real_time)
+    if cfg.wait_before_drop_us is not None:
+        _insert(
+            config,
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+            cfg.wait_before_drop_us,
+        )
+    for key, value in tls_section(cfg).items():
+        _insert(config, f"transport/link/tls/{key}", value)
+    if cfg.access_control is not None:
+        _insert(config, "access_control", dict(cfg.access_control))
+    return config
+
+
+def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the zenoh-python example style flags (all default to None = "not given")."""
+    g = parser.add_argument_group("transport (Zenoh)")
+    g.add_argument("--mode", "-m", choices=MODES, default=None, help="zenoh mode (default peer)")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    g.add_argument("--config", "-c", default=None, metavar="FILE", help="zenoh JSON5 config file")
+    g.add_argument("--session", default=None, metavar="NAME", help="key prefix teleop/NAME/...")
+    g.add_argument(
+        "--multicast-scouting",
+        dest="multicast_scouting",
+        action="store_true",
+        default=None,
+        help="discover peers by UDP multicast (off by default)",
+    )
+    g.add_argument(
+        "--no-multicast-scouting",
+        dest="multicast_scouting",
+        action="store_false",
+        help="disable multicast scouting (the default)",
+    )
+    g.add_argument(
+        "--low-latency-runtime",
+        dest="low_latency_runtime",
+        action="store_true",
+        default=None,
+        help="merge zenoh's runtime threads into one (ZENOH_RUNTIME)",
+    )
+    g.add_argument("--lease-ms", type=int, default=None, help="link lease [ms] (zenoh: 10000)")
+    g.add_argument(
+        "--tx-queue",
+        dest="tx_queue_real_time",
+        type=int,
+        default=None,
+        help="REAL_TIME transmit queue [batches, 1-16] (default 16; zenoh's own: 2)",
+    )
+    g.add_argument("--tls-root-ca", default=None, metavar="PEM", help="CA certificate")
+    g.add_argument("--tls-cert", default=None, metavar="PEM", help="this process's certificate")
+    g.add_argument("--tls-key", default=None, metavar="PEM", help="this process's private key")
+    g.add_argument(
+        "--tls-mtls",
+        dest="enable_mtls",
+        action="store_true",
+        default=None,
+        help="mutual TLS (require client certificates)",
+    )
+    return parser
+
+
+def transport_config_from_args(
+    args: argparse.Namespace, side: str | None, *, base: TransportConfig | None = None
+) -> TransportConfig:
+    """Apply the flags of :func:`add_transport_args` over ``base`` (or the side's default).
+
+    ``side`` is "local" | "remote", or None for a process that is neither (the router).
+    ``--config`` without ``--connect``/``--listen`` clears the side's default endpoints so
+    that the file's endpoints apply.
+    """
+    if base is None:
+        base = default_for_side(side) if side is not None else TransportConfig()
+    changes: dict[str, Any] = {}
+    config_file = getattr(args, "config", None)
+    if config_file is not None:
+        changes["config_file"] = config_file
+        changes["connect"] = ()
+        changes["listen"] = ()
+    simple = {
+        "mode": "mode",
+        "session": "session",
+        "multicast_scouting": "multicast_scouting",
+        "low_latency_runtime": "low_latency_runtime",
+        "lease_ms": "lease_ms",
+        "tx_queue_real_time": "tx_queue_real_time",
+        "tls_root_ca": "root_ca",
+        "tls_cert": "cert",
+        "tls_key": "key",
+        "enable_mtls": "enable_mtls",
+    }
+    for arg_name, field_name in simple.items():
+        value = getattr(args, arg_name, None)
+        if value is not None:
+            changes[field_name] = value
+    for name in ("connect", "listen"):
+        value = getattr(args, name, None)
+        if value is not None:
+            changes[name] = tuple(value)
+    if changes.get("mode", base.mode) == "client" and getattr(args, "listen", None) is None:
+        changes["listen"] = ()  # a client reaches the others through its router: no default listener
+    cfg = replace(base, **changes)
+    validate_transport_config(cfg)
+    return cfg
