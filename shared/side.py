@@ -15,6 +15,9 @@ class Side(StrEnum):
     LOCAL = "local"
     REMOTE = "remote"
 
+    def __repr__(self) -> str:  # as the plain name: messages read ('local', 'remote'), not <Side.LOCAL: ...>
+        return repr(self.value)
+
     @property
     def code(self) -> int:
         """The side's byte on the wire: 0 local, 1 remote."""

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
-from teleop.shared.core.coupling import COUPLED
+from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import (
@@ -51,12 +51,12 @@ from teleop.shared.protocol.wire import (
 )
 from teleop.shared.runtime.daemon import StationDaemon, StationSettings
 from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, clock_key, state_key
+from teleop.shared.side import SIDES
 
 SESSION = "auth"
 KEY = bytes(range(7, 39))
 AUTH = Authenticator(KEY, SESSION)
 ATTACK_FROM, ATTACK_TO, RUN = 1.2, 3.0, 4.2
-SIDES = ("local", "remote")
 
 
 def daemon(station_cls: Any, hub: MemoryHub, out: Path, *, duration: float, start_at: float, scenario: str = "paper-law2",
@@ -115,7 +115,7 @@ class Hostile:
         self, side: int, epoch: int, seq: int, t: float, q: tuple[float, float], auth: Authenticator
     ) -> bytes:
         self.forged_q.add(q)
-        return encode_state(StateMsg(side, epoch, seq, t, t, q, (0.0, 0.0), mode=COUPLED), auth)
+        return encode_state(StateMsg(side, epoch, seq, t, t, q, (0.0, 0.0), mode=CouplingMode.COUPLED), auth)
 
     def round(self, t: float) -> None:
         """One of everything, to both stations."""
@@ -193,7 +193,9 @@ def assert_never_fooled(out: Path, summaries: dict[str, Any], hostile: Hostile, 
         assert np.all(idx[used] >= 0), f"{side} used a sample its peer never sent"
         assert np.all(np.diff(idx[used]) >= 0), f"{side} used an older (replayed) sample"
         assert not any(tuple(row) in hostile.forged_q for row in trace[seen])
-        assert np.all(trace[mode][t >= attack_to + 1.0] == COUPLED), f"{side} not coupled a second after the attack"
+        assert np.all(trace[mode][t >= attack_to + 1.0] == CouplingMode.COUPLED), (
+            f"{side} not coupled a second after the attack"
+        )
         link, c, auth = s["link"], s["coupling"], s["auth"]
         assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["suspicious"] == 0, link
         assert link["unpaired"] == 0 and link["stale_epoch"] == 0, link  # nothing authentic but the peer
@@ -266,7 +268,7 @@ def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacke
     assert_never_fooled(attacked["out"], attacked, attacked["hostile"], ATTACK_TO)
     for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
         trace = load_trace(attacked["out"] / f"{side}.npz")
-        assert np.mean(trace[mode][trace["t_scenario"] >= 1.2] == COUPLED) >= 0.8, side
+        assert np.mean(trace[mode][trace["t_scenario"] >= 1.2] == CouplingMode.COUPLED) >= 0.8, side
 
 
 def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:

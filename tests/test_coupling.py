@@ -15,16 +15,7 @@ from hypothesis import strategies as st
 from teleop.local_station.station import coupled_torque
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
-from teleop.shared.core.coupling import (
-    COUPLED,
-    HOLD_CODES,
-    HOLD_NAMES,
-    HOLDING,
-    RAMPING,
-    WAITING,
-    CouplingParams,
-    PeerCoupling,
-)
+from teleop.shared.core.coupling import HOLD_CODES, HOLD_NAMES, CouplingMode, CouplingParams, PeerCoupling
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.model.laws import hold_torque
 from teleop.shared.protocol.channel import ConstantDelay, DelayLine
@@ -76,12 +67,12 @@ def first(log: list[tuple[float, int, float]], mode: int) -> float:
 
 def test_waits_then_rearms_then_ramps_smoothly() -> None:
     c = coupling(rearm_after=0.05, ramp_time=0.3)
-    assert c.update(0.0) == 0.0 and c.mode == WAITING  # nothing received yet
+    assert c.update(0.0) == 0.0 and c.mode == CouplingMode.WAITING  # nothing received yet
     _, log = run(c, 0.0, 0.5)
-    t_ramp, t_coupled = first(log, RAMPING), first(log, COUPLED)
+    t_ramp, t_coupled = first(log, CouplingMode.RAMPING), first(log, CouplingMode.COUPLED)
     assert t_ramp == pytest.approx(0.05, abs=1.5 * DT)
     assert t_coupled - t_ramp == pytest.approx(0.3, abs=1.5 * DT)
-    alphas = [a for _, m, a in log if m == RAMPING]
+    alphas = [a for _, m, a in log if m == CouplingMode.RAMPING]
     assert alphas == sorted(alphas) and alphas[0] == 0.0 and alphas[-1] <= 1.0
     assert max(b - a for a, b in zip(alphas, alphas[1:], strict=False)) < 1.6 * DT / 0.3  # smoothstep slope <= 1.5
 
@@ -89,36 +80,36 @@ def test_waits_then_rearms_then_ramps_smoothly() -> None:
 def test_watchdog_holds_within_link_timeout_and_needs_rearm_after() -> None:
     c = coupling(link_timeout=0.05, rearm_after=0.05, ramp_time=0.1)
     t, _ = run(c, 0.0, 0.5)
-    assert c.mode == COUPLED
+    assert c.mode == CouplingMode.COUPLED
     last_rx = t - DT
     t, log = run(c, t, t + 0.2, feed=False)  # the peer goes silent
-    t_hold = first(log, HOLDING)
+    t_hold = first(log, CouplingMode.HOLDING)
     assert 0.05 <= t_hold - last_rx <= 0.05 + 2 * DT
     assert all(a == 0.0 for tt, _, a in log if tt >= t_hold)
     assert c.holds == 1 and c.hold_reasons["timeout"] == 1 and c.last_hold_reason == "timeout"
     t_back = t
     _, log = run(c, t, t + 0.5, seq0=1000)  # samples again: hold for rearm_after, then ramp
-    assert first(log, RAMPING) - t_back == pytest.approx(0.05, abs=1.5 * DT)
-    assert c.mode == COUPLED
+    assert first(log, CouplingMode.RAMPING) - t_back == pytest.approx(0.05, abs=1.5 * DT)
+    assert c.mode == CouplingMode.COUPLED
 
 
 def test_new_session_holds_and_rearms() -> None:
     c = coupling()
     t, _ = run(c, 0.0, 0.5)
-    assert c.mode == COUPLED
+    assert c.mode == CouplingMode.COUPLED
     _, log = run(c, t, t + 0.5, epoch=77)  # the peer restarted: a new epoch
-    assert log[0][1] == HOLDING and c.hold_reasons["new_session"] == 1
-    assert c.link.new_sessions == 1 and c.mode == COUPLED
+    assert log[0][1] == CouplingMode.HOLDING and c.hold_reasons["new_session"] == 1
+    assert c.link.new_sessions == 1 and c.mode == CouplingMode.COUPLED
 
 
 def test_peer_liveliness_lost_holds_at_once() -> None:
     c = coupling()
     t, _ = run(c, 0.0, 0.5)
     _, log = run(c, t, t + 0.1, peer_alive=False)  # samples still arrive (in flight), the token is gone
-    assert log[0][1] == HOLDING and all(m == HOLDING for _, m, _ in log)
+    assert log[0][1] == CouplingMode.HOLDING and all(m == CouplingMode.HOLDING for _, m, _ in log)
     assert c.peer_deaths == 1 and c.hold_reasons["peer_dead"] == 1
     run(c, t + 0.1, t + 0.6, seq0=600)
-    assert c.mode == COUPLED and c.peer_deaths == 1
+    assert c.mode == CouplingMode.COUPLED and c.peer_deaths == 1
 
 
 def test_a_stalled_station_holds_and_rearms() -> None:
@@ -126,24 +117,24 @@ def test_a_stalled_station_holds_and_rearms() -> None:
     t, _ = run(c, 0.0, 0.5)
     t += 3.0  # this process was frozen for 3 s; its inbox now holds a backlog
     c.receive(t, [msg(5000 + i, t - 3.0 + i * DT) for i in range(100)])
-    assert c.update(t) == 0.0 and c.mode == HOLDING
+    assert c.update(t) == 0.0 and c.mode == CouplingMode.HOLDING
     assert c.stalls == 1 and c.hold_reasons["stall"] == 1
 
 
 def test_velocity_limit_trips_latches_and_rearms_only_when_told() -> None:
     c = coupling(velocity_limit=(2.0, 3.0), rearm_after=0.05, ramp_time=0.1)
     t, _ = run(c, 0.0, 0.3, dq=(0.5, 0.5))
-    assert c.mode == COUPLED
+    assert c.mode == CouplingMode.COUPLED
     t, log = run(c, t, t + 0.1, seq0=300, dq=(0.5, 3.5))  # joint 2 too fast
-    assert log[0][1] == HOLDING and c.velocity_trips == 1 and c.hold_reasons["velocity"] == 1
+    assert log[0][1] == CouplingMode.HOLDING and c.velocity_trips == 1 and c.hold_reasons["velocity"] == 1
     t, log = run(c, t, t + 1.0, seq0=400, dq=(0.5, 0.5))  # slow again: still held (latched)
-    assert all(m == HOLDING for _, m, _ in log) and c.latch.latched
+    assert all(m == CouplingMode.HOLDING for _, m, _ in log) and c.latch.latched
     trip = c.stats()["safety"]["last_trips"][-1]
     assert trip["cause"] == "velocity" and trip["own"] == [0.5, 3.5] and trip["limit"] == [2.0, 3.0]
     assert c.rearm() and not c.latch.latched
     t_rearm = t
     _, log = run(c, t, t + 0.3, seq0=1400, dq=(0.5, 0.5))
-    assert first(log, RAMPING) - t_rearm == pytest.approx(0.05, abs=1.5 * DT)
+    assert first(log, CouplingMode.RAMPING) - t_rearm == pytest.approx(0.05, abs=1.5 * DT)
     assert c.velocity_trips == 1 and c.latch.explicit_rearms == 1  # one trip per excursion
 
 
@@ -158,7 +149,7 @@ def test_startup_tolerance_stretches_the_ramp() -> None:
     def ramp_duration(q: tuple[float, float], **kw: object) -> float:
         c = coupling(ramp_time=0.2, **kw)
         _, log = run(c, 0.0, 5.0, q=q)  # the peer sits at (1, 1)
-        return first(log, COUPLED) - first(log, RAMPING)
+        return first(log, CouplingMode.COUPLED) - first(log, CouplingMode.RAMPING)
 
     assert ramp_duration((1.3, 1.0)) == pytest.approx(0.2, abs=2 * DT)  # default 0.35 rad: |e| = 0.3 within
     assert ramp_duration((1.7, 1.0)) == pytest.approx(0.2 * 0.7 / 0.35, abs=2 * DT)  # default, |e| = 2 tol
@@ -171,9 +162,9 @@ def test_fault_holds_latched_and_counts() -> None:
     c = coupling()
     t, _ = run(c, 0.0, 0.5)
     c.fault()
-    assert c.mode == HOLDING and c.faults == 1 and c.hold_reasons["fault"] == 1
+    assert c.mode == CouplingMode.HOLDING and c.faults == 1 and c.hold_reasons["fault"] == 1
     _, log = run(c, t, t + 0.5, seq0=1000)
-    assert all(m == HOLDING for _, m, _ in log) and c.stats()["safety"]["trips"]["fault"] == 1
+    assert all(m == CouplingMode.HOLDING for _, m, _ in log) and c.stats()["safety"]["trips"]["fault"] == 1
     stats = c.stats()
     for key in ("mode", "holds", "hold_reasons", "faults", "velocity_trips", "stalls", "peer_deaths"):
         assert key in stats
@@ -198,26 +189,28 @@ def test_history_start_couples_from_zero_on_the_peers_initial_state() -> None:
     q0, dq0 = (1.1, 0.9), (0.0, 0.0)
     c = PeerCoupling("remote", CouplingParams(start="history"), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT,
                      history=(q0, dq0))  # fmt: skip
-    assert c.mode == COUPLED and c.alpha == 1.0 and c.peer_q == q0
+    assert c.mode == CouplingMode.COUPLED and c.alpha == 1.0 and c.peer_q == q0
     _, log = run(c, 0.0, 0.5, feed=False)  # no sample yet (a 0.5 s delay): coupled on the history
-    assert all(m == COUPLED and a == 1.0 for _, m, a in log) and c.peer_q == q0 and c.holds == 0
+    assert all(m == CouplingMode.COUPLED and a == 1.0 for _, m, a in log) and c.peer_q == q0 and c.holds == 0
     _, log = run(c, 0.5, 0.6, seq0=0)  # the first real samples: stays coupled, uses them
-    assert all(m == COUPLED for _, m, _ in log) and c.peer_q == (1.0, 1.0) and c.holds == 0
+    assert all(m == CouplingMode.COUPLED for _, m, _ in log) and c.peer_q == (1.0, 1.0) and c.holds == 0
     # the default waits for a sample and ramps, and the history is ignored without start = "history"
     d = PeerCoupling(
         "remote", CouplingParams(), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT, history=(q0, dq0)
     )
-    assert d.mode == WAITING and d.update(0.0) == 0.0
+    assert d.mode == CouplingMode.WAITING and d.update(0.0) == 0.0
 
 
 def test_history_start_holds_when_no_sample_comes_by_the_horizon() -> None:
     c = PeerCoupling("remote", CouplingParams(start="history", history_horizon=0.2), DelayLine(ConstantDelay(0.0), seed=0),
                      epoch=9, dt=DT, history=((1.0, 1.0), (0.0, 0.0)))  # fmt: skip
     _, log = run(c, 0.0, 0.3, feed=False)
-    assert first(log, HOLDING) == pytest.approx(0.201) and c.hold_reasons["timeout"] == 1
+    assert first(log, CouplingMode.HOLDING) == pytest.approx(0.201) and c.hold_reasons["timeout"] == 1
     c2 = PeerCoupling("remote", CouplingParams(start="history"), DelayLine(ConstantDelay(0.0), seed=0), epoch=9, dt=DT,
                       history=((1.0, 1.0), (0.0, 0.0)))  # fmt: skip
-    assert c2.update(0.0, (0.0, 0.0), (50.0, 0.0)) == 0.0 and c2.mode == HOLDING  # the velocity limit still applies
+    assert (
+        c2.update(0.0, (0.0, 0.0), (50.0, 0.0)) == 0.0 and c2.mode == CouplingMode.HOLDING
+    )  # the velocity limit still applies
 
 
 def test_receiver_time_derivative_keeps_one_minus_the_delay_rate() -> None:
@@ -257,7 +250,7 @@ def couple(station: RemoteStation, steps: int = 600, *, epoch: int = 5) -> int:
     for k in range(steps):
         t = k * DT
         station.step(t, [msg(k + 1, t, (1.0 + 0.1 * math.sin(t), 1.2), epoch=epoch)])
-    assert station.coupling.mode == COUPLED
+    assert station.coupling.mode == CouplingMode.COUPLED
     return steps + 1
 
 
@@ -277,14 +270,14 @@ def test_station_never_uses_stale_replayed_duplicate_or_reordered_samples(scenar
         genuine[2],  # never seen but older than the newest: reordered, not used
     ]
     st_.step(t + DT, hostile)
-    assert c.peer_q == used and c.mode == COUPLED
+    assert c.peer_q == used and c.mode == CouplingMode.COUPLED
     assert c.link.duplicates == 3 and c.link.reordered == 1
     # reordered arrival: 9 before 6..8; 6..8 arrive late and are not used
     st_.step(t + 2 * DT, [genuine[9], genuine[6], genuine[7], genuine[8]])
     assert c.peer_q == genuine[9].q and c.link.reordered == 4
     # the peer restarts (epoch 6): a new session, hold, re-arm
     st_.step(t + 3 * DT, [msg(1, t + 3 * DT, (1.1, 1.1), epoch=6)])
-    assert c.mode == HOLDING and c.link.new_sessions == 1 and c.peer_q == (1.1, 1.1)
+    assert c.mode == CouplingMode.HOLDING and c.link.new_sessions == 1 and c.peer_q == (1.1, 1.1)
     # the old incarnation's messages still in flight: stale, never used, even with higher seqs
     st_.step(t + 4 * DT, [msg(seq + 500, t + 4 * DT, (7.0, 7.0), epoch=5)])
     assert c.peer_q == (1.1, 1.1) and c.link.stale_epoch == 1 and c.link.new_sessions == 1
@@ -322,7 +315,7 @@ def test_station_peer_fast_motion_trips_the_velocity_limit(scenario) -> None:  #
     for i in range(3):
         tick = st_.step(t + i * DT, [msg(seq + i, t + i * DT, (q0[0] + 0.03 * (i + 1), q0[1]))])
     assert abs(c.peer_dq[0]) > 10.0 and c.implausible == 0
-    assert c.mode == HOLDING and c.hold_reasons["velocity"] == 1
+    assert c.mode == CouplingMode.HOLDING and c.hold_reasons["velocity"] == 1
     assert tick is not None and all(math.isfinite(x) and abs(x) <= 200.0 for x in tick.row[7:9])
 
 
@@ -341,33 +334,38 @@ def test_station_refuses_a_peer_position_jump_and_holds_if_it_persists(scenario,
     wild = (before[0] + jump, before[1])
     for i in range(45):  # 45 ms of the wild position, even ones a fast arm could reach by then
         st_.step(t + i * DT, [msg(seq + i, t + i * DT, wild)])
-    assert c.peer_q == before and c.implausible == 45 and c.mode == COUPLED
+    assert c.peer_q == before and c.implausible == 45 and c.mode == CouplingMode.COUPLED
     assert c.last_implausible is not None and c.last_implausible["jump_rad"][0] > jump - 0.01
     k = 45
-    while c.mode != HOLDING:
+    while c.mode != CouplingMode.HOLDING:
         st_.step(t + k * DT, [msg(seq + k, t + k * DT, wild)])
         k += 1
     assert c.hold_reasons["timeout"] == 1 and 49 <= k <= 53
     assert c.peer_q == before  # never used while the law ran
-    while c.mode not in (RAMPING, COUPLED) and k < 1000:
+    while c.mode not in (CouplingMode.RAMPING, CouplingMode.COUPLED) and k < 1000:
         st_.step(t + k * DT, [msg(seq + k, t + k * DT, wild)])
         k += 1
     assert c.peer_q == wild and c.hold_reasons["velocity"] == 0, c.stats()["safety"]
-    assert c.mode in (RAMPING, COUPLED) and k < 150, (k, c.blocking, c.stats()["safety"])
+    assert c.mode in (CouplingMode.RAMPING, CouplingMode.COUPLED) and k < 150, (k, c.blocking, c.stats()["safety"])
 
 
 def test_sent_states_carry_the_mode_and_hold_code_and_the_peer_s_are_kept() -> None:
     c = coupling()
     t, _ = run(c, 0.0, 0.5)
-    assert c.mode == COUPLED
-    c.receive(t, [StateMsg(LOCAL, 5, 501, t, t, (1.0, 1.0), (0.0, 0.0), mode=HOLDING, hold=HOLD_CODES["velocity"])])
-    assert c.peer_mode == HOLDING and c.peer_hold_code == HOLD_CODES["velocity"]
+    assert c.mode == CouplingMode.COUPLED
+    c.receive(
+        t,
+        [StateMsg(LOCAL, 5, 501, t, t, (1.0, 1.0), (0.0, 0.0), mode=CouplingMode.HOLDING, hold=HOLD_CODES["velocity"])],
+    )
+    assert c.peer_mode == CouplingMode.HOLDING and c.peer_hold_code == HOLD_CODES["velocity"]
     assert c.stats()["peer_mode"] == "holding" and c.stats()["peer_hold_reason"] == "velocity"
     out, _ = c.send(t, (1.0, 1.0), (0.0, 0.0))
-    assert out[-1].mode == COUPLED and out[-1].hold == 0
+    assert out[-1].mode == CouplingMode.COUPLED and out[-1].hold == 0
     c.fault()  # a latching reflex: the station holds and says why, as when sampled
     out, _ = c.send(t + DT, (1.0, 1.0), (0.0, 0.0))
-    assert out[-1].mode == HOLDING and out[-1].hold == c.hold_code and HOLD_NAMES[out[-1].hold] == c.blocking
+    assert (
+        out[-1].mode == CouplingMode.HOLDING and out[-1].hold == c.hold_code and HOLD_NAMES[out[-1].hold] == c.blocking
+    )
     assert HOLD_NAMES[0] == "" and sorted(HOLD_CODES.values()) == list(range(len(HOLD_CODES)))
 
 
@@ -385,7 +383,7 @@ def test_non_finite_law_input_is_a_fault_and_the_hold_is_used(scenario, bad: str
     tau, out, e, alpha = coupled_torque(c, st_.law, st_.side, q, dq, 1.0, w0)
     hold = hold_torque(st_.side.theta0, q, dq, damping=c.params.hold_damping, gravity=st_.side.arm.gravity)
     assert tau == hold and alpha == 0.0 and e == (0.0, 0.0)
-    assert c.faults == 1 and c.mode == HOLDING and c.hold_reasons["fault"] == 1
+    assert c.faults == 1 and c.mode == CouplingMode.HOLDING and c.hold_reasons["fault"] == 1
 
 
 @settings(max_examples=40, deadline=None)
@@ -439,5 +437,5 @@ def test_a_starved_station_stays_stable(scenario) -> None:  # noqa: ANN001
         t = t0 + i * 0.030
         station.step(t, [msg(k + i, t, (1.0 + 0.1 * math.sin(t), 1.2))])
         speeds.append(max(abs(station.dq[0]), abs(station.dq[1])))
-    assert c.velocity_trips == 0 and c.holds == 0 and c.mode == COUPLED
+    assert c.velocity_trips == 0 and c.holds == 0 and c.mode == CouplingMode.COUPLED
     assert max(speeds) < 1.0

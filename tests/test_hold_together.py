@@ -9,7 +9,7 @@ from typing import Any
 
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
-from teleop.shared.core.coupling import COUPLED, HOLDING
+from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import Authenticator
@@ -67,10 +67,13 @@ def test_one_side_trips_both_hold_both_rearm(tmp_path: Path) -> None:
     t_r, m_r = rt["t_scenario"], rt["mode_r"]
     # the remote holds from the trip to the re-arm; the local follows once the remote's word arrives
     held_r = (t_r > TRIP_AT + 0.01) & (t_r < REARM_AT)
-    assert (m_r[held_r] == HOLDING).all()
-    t_local_hold = t_l[(t_l > TRIP_AT) & (m_l == HOLDING)][0]
+    assert (m_r[held_r] == CouplingMode.HOLDING).all()
+    t_local_hold = t_l[(t_l > TRIP_AT) & (m_l == CouplingMode.HOLDING)][0]
     assert t_local_hold - TRIP_AT < 0.8  # T_r ~ 0.5 s plus ticks: the remote's hold reaches the local
-    assert (m_l[(t_l > t_local_hold) & (t_l < REARM_AT)] == HOLDING).all()  # held while the remote is
+    assert (m_l[(t_l > t_local_hold) & (t_l < REARM_AT)] == CouplingMode.HOLDING).all()  # held while the remote is
     # both re-armed after the explicit re-arm, and both coupled at the end
-    assert m_r[-1] == COUPLED and m_l[-1] == COUPLED
-    assert t_l[(t_l > REARM_AT) & (m_l == COUPLED)][0] > t_r[(t_r > REARM_AT) & (m_r == COUPLED)][0] - 0.2
+    assert m_r[-1] == CouplingMode.COUPLED and m_l[-1] == CouplingMode.COUPLED
+    assert (
+        t_l[(t_l > REARM_AT) & (m_l == CouplingMode.COUPLED)][0]
+        > t_r[(t_r > REARM_AT) & (m_r == CouplingMode.COUPLED)][0] - 0.2
+    )

@@ -5,7 +5,7 @@ import tomllib
 
 import numpy as np
 import pytest
-from teleop.shared.core.coupling import COUPLED, HOLDING
+from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.metrics import (
     chatter,
     contact_position_error,
@@ -31,8 +31,8 @@ def synthetic(n: int = 10_000) -> dict[str, np.ndarray]:
     return {
         "t": t, "q_l": z + 1.0, "q_r": z + 1.0, "dq_l": z.copy(), "dq_r": z.copy(), "e_l": z.copy(), "e_r": z.copy(),
         "tau_l": z.copy(), "tau_r": z.copy(), "tau_h": z.copy(), "tau_e": z.copy(), "f_contact": z.copy(),
-        "setpoint": np.full((n, 2), np.nan), "delay_l": np.zeros(n), "mode_l": np.full(n, float(COUPLED)),
-        "mode_r": np.full(n, float(COUPLED)), "alpha_l": np.ones(n), "alpha_r": np.ones(n),
+        "setpoint": np.full((n, 2), np.nan), "delay_l": np.zeros(n), "mode_l": np.full(n, float(CouplingMode.COUPLED)),
+        "mode_r": np.full(n, float(CouplingMode.COUPLED)), "alpha_l": np.ones(n), "alpha_r": np.ones(n),
     }  # fmt: skip
 
 
@@ -104,13 +104,13 @@ def test_pulse_set_point_errors_and_verdict():
         ok and line.startswith("verdict: control worked; coupled from 0.00 s 100.0% of ticks") and "0 hold(s)" in line
     )
     tr["mode_l"][:1000] = tr["mode_r"][:1000] = 0.0  # waiting for 1 s: not counted against the share
-    tr["mode_r"][20_000:20_500] = HOLDING  # a hold of 0.5 s
+    tr["mode_r"][20_000:20_500] = CouplingMode.HOLDING  # a hold of 0.5 s
     q = quality(tr, sc)
     assert (
         q["coupled_from_s_l"] == 1.0 and q["coupled_share_r"] == pytest.approx(1 - 500 / 29_000) and q["holds_r"] == 1
     )
     assert verdict(q)[0] and "coupled from 1.00 s 98.3% of ticks" in verdict(q)[1]
-    tr["mode_l"][15_000:30_000] = HOLDING  # the local side holds for the second half
+    tr["mode_l"][15_000:30_000] = CouplingMode.HOLDING  # the local side holds for the second half
     q = quality(tr, sc)
     assert q["holds_l"] == 1 and q["coupled_share_l"] == pytest.approx(14_000 / 29_000)
     ok, line = verdict(q)

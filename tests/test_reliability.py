@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from teleop.shared.core.coupling import COUPLED, HOLDING, CouplingParams, PeerCoupling
+from teleop.shared.core.coupling import CouplingMode, CouplingParams, PeerCoupling
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.channel import BernoulliLoss, ConstantDelay, DelayLine, JitterDelay
 from teleop.shared.protocol.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
@@ -143,20 +143,20 @@ def arrivals(trace: dict[str, np.ndarray], seen: str) -> np.ndarray:
 
 
 def hold_latency(trace: dict[str, np.ndarray], seen: str, mode: str, before: float) -> tuple[float, float, float]:
-    """(last arrival before ``before``, first HOLDING after it, latency) in station time (s)."""
+    """(last arrival before ``before``, first CouplingMode.HOLDING after it, latency) in station time (s)."""
     t = trace["t_scenario"]
     arr = arrivals(trace, seen)
     last = float(arr[arr < before].max())
     i_last = int(np.searchsorted(t, last))
-    assert trace[mode][i_last] == COUPLED, "the pair was not coupled when the peer went away"
-    held = np.nonzero((t > last) & (trace[mode] == HOLDING))[0]
+    assert trace[mode][i_last] == CouplingMode.COUPLED, "the pair was not coupled when the peer went away"
+    held = np.nonzero((t > last) & (trace[mode] == CouplingMode.HOLDING))[0]
     t_hold = float(t[held[0]])
     return last, t_hold, t_hold - last
 
 
 def first_coupled_after(trace: dict[str, np.ndarray], mode: str, after: float) -> float:
     t = trace["t_scenario"]
-    idx = np.nonzero((t >= after) & (trace[mode] == COUPLED))[0]
+    idx = np.nonzero((t >= after) & (trace[mode] == CouplingMode.COUPLED))[0]
     assert len(idx), f"{mode} never coupled again after t = {after:.3f} s"
     return float(t[idx[0]])
 
@@ -231,7 +231,7 @@ def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
     assert np.abs(remote["tau_r"]).max() <= TORQUE_LIMIT + 1e-9
     t = remote["t_scenario"]
     gone = (t >= t_hold) & (t < t_first)
-    assert np.all(remote["mode_r"][gone] == HOLDING) and np.all(remote["alpha_r"][gone] == 0.0)
+    assert np.all(remote["mode_r"][gone] == CouplingMode.HOLDING) and np.all(remote["alpha_r"][gone] == 0.0)
     # recovery within 1 s of the restarted peer's first tick, on both sides
     t_r = first_coupled_after(remote, "mode_r", t_first)
     t_l = first_coupled_after(local2, "mode_l", t_first)
@@ -248,7 +248,7 @@ def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
     # coupled from the recovery on (the final mode is a race: whichever station stops first
     # leaves the other holding for its last ticks, so judge the span before the end)
     span = (t >= t_r) & (t < KILL_RUN - 0.2)
-    assert np.mean(remote["mode_r"][span] == COUPLED) >= 0.95
+    assert np.mean(remote["mode_r"][span] == CouplingMode.COUPLED) >= 0.95
     print(json.dumps({"hold_latency_ms": 1e3 * latency, "recovery_remote_s": t_r - t_first,
                       "recovery_local_s": t_l - t_first, "max_speed_remote": step, "hold_drift_rad": sag,
                       "hold_reason": c["last_hold_reason"], "restart_first_tick_after_kill_s": t_first - t_kill}))  # fmt: skip
@@ -309,7 +309,7 @@ def test_frozen_peer_hold_then_recovery(tmp_path: Path) -> None:
     assert last <= t_stop + 0.005 and latency <= LINK_TIMEOUT + 2 * DT, latency
     assert np.abs(ltr["tau_l"]).max() <= TORQUE_LIMIT + 1e-9 and np.abs(rtr["tau_r"]).max() <= TORQUE_LIMIT + 1e-9
     # the resumed station knows it stalled: it holds at once, does not use its backlog
-    assert rtr["mode_r"][gap + 1] == HOLDING
+    assert rtr["mode_r"][gap + 1] == CouplingMode.HOLDING
     t_l = first_coupled_after(ltr, "mode_l", t_resume)
     t_r = first_coupled_after(rtr, "mode_r", t_resume)
     assert t_l - t_resume <= RECOVERY and t_r - t_resume <= RECOVERY, (t_l - t_resume, t_r - t_resume)
@@ -462,7 +462,9 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path)
         # timing hiccup explains (this VM can stall the process > link_timeout) is tolerated.
         # (each such hold costs ~0.4 s: link_timeout, rearm_after, ramp_time; none on a quiet machine)
         assert_no_hold_but_timing(c, link)
-        assert c["holds"] <= 2 and c["mode"] == "coupled" and np.mean(trace[mode][t >= 1.0] == COUPLED) >= 0.8, c
+        assert (
+            c["holds"] <= 2 and c["mode"] == "coupled" and np.mean(trace[mode][t >= 1.0] == CouplingMode.COUPLED) >= 0.8
+        ), c
         # every sample in use is a genuine state of the peer, and never an older one than before
         idx = used_sample_indices(trace, seen, peer_trace, peer_q)
         after = t >= 0.5

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
-from teleop.shared.core.coupling import COUPLED, HOLDING, CouplingParams
+from teleop.shared.core.coupling import CouplingMode, CouplingParams
 from teleop.shared.core.safety import (
     ReflexLatch,
     SafetyParams,
@@ -151,7 +151,7 @@ def coupled_remote(coupling: dict | None = None, **safety: object) -> RemoteStat
     for k in range(700):
         t = k * DT
         station.step(t, [StateMsg(LOCAL, 5, k + 1, t, t, (1.0, 1.2), (0.0, 0.0))])
-    assert station.coupling.mode == COUPLED
+    assert station.coupling.mode == CouplingMode.COUPLED
     return station
 
 
@@ -168,7 +168,7 @@ def test_a_coordination_error_trips_while_coupled_and_the_torque_moves_gently() 
             1.2,
         )  # 0.5 rad away in 50 ms (a jump at once is refused as implausible)
         taus.append(station.step(t, [StateMsg(LOCAL, 5, k0 + i, t, t, q_peer, (0.0, 0.0))]).row[7:9])
-    assert c.mode == HOLDING and c.latch.latched
+    assert c.mode == CouplingMode.HOLDING and c.latch.latched
     assert c.stats()["safety"]["trips"]["coordination"] == 1
     step = c.safety.torque_rate * DT
     assert all(abs(b[j] - a[j]) <= step + 1e-9 for a, b in zip(taus, taus[1:], strict=False) for j in range(2))
@@ -192,7 +192,7 @@ def test_a_joint_beyond_its_hard_limit_trips_and_stays_held() -> None:
     for i in range(400):
         t = (701 + i) * DT
         station.step(t, [StateMsg(LOCAL, 5, 701 + i, t, t, (1.0 + min(0.3, 0.002 * i), 1.2), (0.0, 0.0))])
-    assert c.latch.latched and c.stats()["safety"]["trips"]["position"] == 1 and c.mode == HOLDING
+    assert c.latch.latched and c.stats()["safety"]["trips"]["position"] == 1 and c.mode == CouplingMode.HOLDING
     trip = c.stats()["safety"]["last_trips"][0]
     assert trip["cause"] == "position" and trip["joint"] == 1 and trip["q"] > 1.05
 

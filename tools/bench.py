@@ -29,10 +29,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import gc
-import importlib.metadata
 import json
-import os
-import platform
 import re
 import statistics
 import subprocess
@@ -43,10 +40,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from teleop.shared.side import SIDES
+from teleop.tools.machine import machine
 from teleop.tools.tables import fmt_number, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
 SOAK_HEADING = "## Soak"
 LONG_HEADING = "## Long runs and notes"  # kept across `make bench` like the Soak section (written by hand)
 SIM_GOAL = 50.0  # the goal for teleop-sim's real-time factor
@@ -357,7 +355,7 @@ def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> di
             probe.kill()
         probe_summary = json.loads(Path(f"{tmp}/probe.json").read_text()) if Path(f"{tmp}/probe.json").exists() else {}
     out: dict[str, Any] = {"exit_code": code, "duration_s": duration, "probe": probe_summary, "stations": {}}
-    for side in ("local", "remote"):
+    for side in SIDES:
         s = summary.get(side) or {}
         if "error" in s:
             out["stations"][side] = {"error": s["error"]}
@@ -449,31 +447,6 @@ def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
 # ------------------------------------------------------------------------------------------
 # Report
 # ------------------------------------------------------------------------------------------
-
-
-def machine() -> dict[str, Any]:
-    model = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    versions = {}
-    for pkg in PACKAGES:
-        try:
-            versions[pkg] = importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            versions[pkg] = "-"
-    return {
-        "cpu": model,
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "kernel": f"{platform.system()} {platform.release()}",
-        "packages": versions,
-        "loadavg": [round(x, 2) for x in os.getloadavg()],
-    }
 
 
 def micro_table(results: dict[str, Any]) -> str:
@@ -583,7 +556,7 @@ def macro_table(results: dict[str, Any]) -> str:
                 f"of ~{int(demo['duration_s'] * 1000)} ticks",
             ]
         )
-        for side, peer in (("local", "remote"), ("remote", "local")):
+        for side, peer in ((s, s.peer) for s in SIDES):
             s = (demo.get("stations") or {}).get(side) or {}
             tl = s.get("transport_latency_us") or {}
             if tl:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import psutil
 from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
+from teleop.shared.side import SIDES
 from teleop.tools.demo import build_parser, run_demo
 
 
@@ -108,9 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             "growth_second_half": (half[-1] - half[0]) if len(half) >= 2 else None,
         },
         "samples": samples,
-        "daemons": {
-            side: {k: summary[side].get(k) for k in ("lateness_us", "missed_ticks")} for side in ("local", "remote")
-        },
+        "daemons": {side: {k: summary[side].get(k) for k in ("lateness_us", "missed_ticks")} for side in SIDES},
     }
     (out / "viewer_memory.json").write_text(json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))

@@ -53,10 +53,10 @@ from teleop.shared.runtime.cli import (
     run_command,
     wants_debug,
 )
+from teleop.shared.side import SIDES
 from teleop.tools.tables import file_listing, fmt_number, text_table
 
 DEFAULT_PORT = 7447
-SIDES = ("local", "remote")
 
 SUMMARY_KEYS = (
     "ticks",
@@ -259,7 +259,7 @@ def start_pair(
         key = ["--key-file", str(run_key(out).resolve())]
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
-    logs = {side: open(out / f"{side}.log", "wb") for side in ("local", "remote")}
+    logs = {side: open(out / f"{side}.log", "wb") for side in SIDES}
     procs = {}
     for side, extra in (("remote", extra_remote), ("local", extra_local)):
         cmd = daemon_command(side, args, start_at, extra or [], placement)
@@ -282,7 +282,7 @@ def stop_process(proc: subprocess.Popen[bytes], deadline: float) -> int:
 
 def collect_summary(out: Path) -> dict[str, Any]:
     summary: dict[str, Any] = {}
-    for side in ("local", "remote"):
+    for side in SIDES:
         path = out / f"{side}.summary.json"
         if path.exists():
             full = json.loads(path.read_text())
@@ -309,7 +309,7 @@ def format_table(summary: dict[str, Any]) -> str:
     table = []
     for label, get in rows:
         cells = [label]
-        for side in ("local", "remote"):
+        for side in SIDES:
             s = summary.get(side, {})
             try:
                 cells.append(get(s))
@@ -393,7 +393,7 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
 
             hosts = ["remote", "local"] + (["router"] if args.router else [])
             lab = NetnsLab(f"tl{args.port % 100000}"[:8], hosts).__enter__()
-            prefix = {side: lab.exec_prefix(side) for side in ("local", "remote")}
+            prefix = {side: lab.exec_prefix(side) for side in SIDES}
             if args.router:
                 endpoint = f"tcp/{lab.address('router')}:{args.port}"
                 router_proc = start_router(endpoint, lab.exec_prefix("router"))

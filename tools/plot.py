@@ -148,12 +148,12 @@ def hold_spans(t: np.ndarray, holding: np.ndarray, *, merge_gap: float = 0.05) -
 def _shade_holds(axes: Sequence[Axes], t: np.ndarray, trace: Mapping[str, np.ndarray]) -> None:
     """Grey spans where either station holds (link timeout, stall, velocity limit...): the
     coupling is off there, which is why an error drops to zero or jumps."""
-    from teleop.shared.core.coupling import HOLDING
+    from teleop.shared.core.coupling import CouplingMode
 
     holding = np.zeros(len(t), dtype=bool)
     for key in ("mode_l", "mode_r"):
         if key in trace and len(trace[key]) == len(t):
-            holding |= np.asarray(trace[key]) == HOLDING
+            holding |= np.asarray(trace[key]) == CouplingMode.HOLDING
     for ax in axes:
         for i, (a, b) in enumerate(hold_spans(t, holding)):
             ax.axvspan(a, max(b, a + 0.01), color="0.6", alpha=0.3, lw=0,

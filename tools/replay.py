@@ -36,6 +36,7 @@ from teleop.shared.runtime.telemetry import (
     summarize_recording,
     viewer_hints,
 )
+from teleop.shared.side import SIDES
 
 DEFAULT_SCENARIO = "paper-law2"
 
@@ -49,7 +50,7 @@ def load_traces(path: Path) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarra
     if (path / "trace.npz").exists():
         return load_trace(path / "trace.npz")
     views = []
-    for side in ("local", "remote"):
+    for side in SIDES:
         npz, chunks = path / f"{side}.npz", path / f"{side}.chunks"
         if not npz.exists() and not chunks.is_dir():
             raise FileNotFoundError(f"{path}: neither trace.npz nor {side}.npz (or {side}.chunks) found")

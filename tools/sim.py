@@ -25,6 +25,7 @@ from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
 from teleop.shared.core.trace import TraceRecorder
 from teleop.shared.runtime.cli import UsageError, check_number, fail_line, writable_dir
+from teleop.shared.side import SIDES
 
 __all__ = ["merge_views", "phase_summary", "simulate", "main"]
 
@@ -159,7 +160,7 @@ def stability_lines(st: Mapping[str, Any]) -> list[str]:
     lines = []
     if st["law"] == "law2":
         c = st["law2_conditions"]
-        for side in ("local", "remote"):
+        for side in SIDES:
             r = c[side]
             verdict_text = (
                 "holds"

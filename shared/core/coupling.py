@@ -75,6 +75,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
@@ -84,10 +85,24 @@ from teleop.shared.model.arm import Vec2
 from teleop.shared.protocol.channel import ConstantDelay, DelayLine, channel_from_config
 from teleop.shared.protocol.link import LinkReceiver, StreamDerivative
 from teleop.shared.protocol.wire import DecodeError, StateMsg, decode, make_state
+from teleop.shared.side import Side
 
-WAITING, RAMPING, COUPLED, HOLDING = 0, 1, 2, 3
-MODE_NAMES = {WAITING: "waiting", RAMPING: "ramping", COUPLED: "coupled", HOLDING: "holding"}
-SIDE_CODES = {"local": 0, "remote": 1}
+
+class CouplingMode(IntEnum):
+    """The coupling state machine's modes (see the module docstring). An int on the wire (a u8) and
+    in the trace's mode columns: the values are part of both formats."""
+
+    WAITING = 0
+    RAMPING = 1
+    COUPLED = 2
+    HOLDING = 3
+
+    @property
+    def label(self) -> str:
+        """The lowercase name reports and status lines use ("coupled", ...)."""
+        return self.name.lower()
+
+
 HOLD_REASONS = (
     "timeout",
     "peer_dead",
@@ -240,7 +255,7 @@ class PeerCoupling:
     def __init__(self, side: str, params: CouplingParams, egress: DelayLine, *, epoch: int, dt: float,
                  safety: SafetyParams | None = None, history: tuple[Vec2, Vec2] | None = None) -> None:  # fmt: skip
         self.side = side
-        self.side_code = SIDE_CODES[side]
+        self.side_code = Side(side).code
         self.peer_code = 1 - self.side_code
         self.params = params
         self.egress = egress
@@ -251,7 +266,7 @@ class PeerCoupling:
         self.link = LinkReceiver()
         self.derivative = StreamDerivative(params.derivative_window, params.derivative_tau)
         self.seq = 0
-        self.mode = WAITING
+        self.mode = CouplingMode.WAITING
         self.alpha = 0.0
         self._fresh_since: float | None = None
         self._sessions_seen = 0
@@ -281,7 +296,7 @@ class PeerCoupling:
         self._history = params.start == "history" and history is not None
         if self._history and history is not None:  # Theorem 2's x(phi) = eta(phi): coupled from t = 0
             self.peer_q, self.peer_dq = history
-            self.mode, self.alpha = COUPLED, 1.0
+            self.mode, self.alpha = CouplingMode.COUPLED, 1.0
 
     def admit(self, item: bytes | StateMsg) -> StateMsg | None:
         """A payload decoded (if bytes) and checked: a state, of the peer's side, two joints.
@@ -352,7 +367,7 @@ class PeerCoupling:
         booked there.
         """
         limit = self.params.velocity_limit
-        if self.mode != RAMPING and self.mode != COUPLED:
+        if self.mode != CouplingMode.RAMPING and self.mode != CouplingMode.COUPLED:
             if self._refusing:  # the stream is taken again after a hold: no slope across the refused gap
                 self._refusing = False
                 self.derivative.reset()
@@ -394,11 +409,11 @@ class PeerCoupling:
         return self.latch.rearm()
 
     def _enter_hold(self, reason: str) -> None:
-        if self.mode in (RAMPING, COUPLED):
+        if self.mode in (CouplingMode.RAMPING, CouplingMode.COUPLED):
             self.holds += 1
             self.hold_reasons[reason] += 1
             self.last_hold_reason = reason
-        self.mode = HOLDING if self.mode != WAITING else WAITING
+        self.mode = CouplingMode.HOLDING if self.mode != CouplingMode.WAITING else CouplingMode.WAITING
         self.alpha = 0.0
         self._fresh_since = None
         self._history = False
@@ -418,7 +433,7 @@ class PeerCoupling:
 
     def _coordination_ok(self, q: Vec2 | None) -> bool:
         """While coupled, ``max_i |q_peer,i - q_i|`` within the safety layer's bound."""
-        if q is None or self.mode != COUPLED:
+        if q is None or self.mode != CouplingMode.COUPLED:
             return True
         err = max(abs(self.peer_q[0] - q[0]), abs(self.peer_q[1] - q[1]))
         return not err > self.safety.coordination_error
@@ -461,23 +476,23 @@ class PeerCoupling:
         if self._fresh_since is None:
             self._fresh_since = t
         if self.peer_holds():  # both sides hold together: the peer holds for a reason of its own
-            if self.mode in (RAMPING, COUPLED):
+            if self.mode in (CouplingMode.RAMPING, CouplingMode.COUPLED):
                 self._enter_hold("peer_hold")
                 self._fresh_since = t  # this side is ready: it re-arms once the peer is
             return 0.0
-        if self.mode in (WAITING, HOLDING):
+        if self.mode in (CouplingMode.WAITING, CouplingMode.HOLDING):
             if t - self._fresh_since >= p.rearm_after:
-                self.mode = RAMPING
+                self.mode = CouplingMode.RAMPING
                 self._ramp = 0.0
             else:
                 return 0.0
-        elif self.mode == RAMPING and t_prev is not None:
+        elif self.mode == CouplingMode.RAMPING and t_prev is not None:
             step = (t - t_prev) / p.ramp_time if p.ramp_time > 0.0 else 1.0
             self._ramp += step * self._ramp_rate(q)
-        if self.mode == RAMPING:
+        if self.mode == CouplingMode.RAMPING:
             ramp = self._ramp if p.ramp_time > 0.0 else 1.0
             if ramp >= 1.0:
-                self.mode = COUPLED
+                self.mode = CouplingMode.COUPLED
                 self.alpha = 1.0
             else:
                 # smoothstep: zero slope at both ends, so the torque has no kink
@@ -505,7 +520,7 @@ class PeerCoupling:
             return "peer_dead"
         self._peer_was_alive = True
         if not self._history and self.link.age(t) > p.link_timeout:
-            if self.mode != WAITING:
+            if self.mode != CouplingMode.WAITING:
                 self._enter_hold("timeout")
             self._fresh_since = None
             return "timeout"
@@ -526,13 +541,13 @@ class PeerCoupling:
         A peer that sends no mode (the offline simulator's decoded messages before it, an
         older sender) never counts as holding.
         """
-        return self.peer_mode == HOLDING and self.peer_hold_code != 0
+        return self.peer_mode == CouplingMode.HOLDING and self.peer_hold_code != 0
 
     @property
     def hold_code(self) -> int:
         """What this station tells its peer about its hold (:data:`HOLD_CODES`): 0 when it is not
         holding, or holds only for the peer or for the re-arm wait (ready); else its reason."""
-        if self.mode != HOLDING:
+        if self.mode != CouplingMode.HOLDING:
             return 0
         return HOLD_CODES.get(self.blocking, 0)
 
@@ -547,7 +562,7 @@ class PeerCoupling:
             (s) the channel model drew for it.
         """
         self.seq += 1
-        self.egress.push(t, (self.seq, t, q, dq, self.mode, self.hold_code))  # both as when sampled
+        self.egress.push(t, (self.seq, t, q, dq, int(self.mode), self.hold_code))  # both as when sampled
         released = self.egress.pop_ready(t + 0.5 * self.dt)
         if not released:
             return (), ()
@@ -562,7 +577,7 @@ class PeerCoupling:
         """Link counters, coupling mode and the egress line's own counters (JSON-ready)."""
         return {
             "link": self.link.stats(),
-            "mode": MODE_NAMES[self.mode],
+            "mode": self.mode.label,
             "holds": self.holds,
             "hold_reasons": dict(self.hold_reasons),
             "last_hold_reason": self.last_hold_reason,
@@ -574,7 +589,7 @@ class PeerCoupling:
             "peer_deaths": self.peer_deaths,
             "implausible": self.implausible,
             "last_implausible": self.last_implausible,
-            "peer_mode": None if self.peer_mode is None else MODE_NAMES.get(self.peer_mode, str(self.peer_mode)),
+            "peer_mode": None if self.peer_mode is None else CouplingMode(self.peer_mode).label,
             "peer_hold_reason": HOLD_NAMES.get(self.peer_hold_code, str(self.peer_hold_code)),
             "egress": self.egress.stats.as_dict(),
         }
@@ -603,7 +618,7 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
     """
     peer = "remote" if side == "local" else "local"
     name = f"{side}_to_{peer}"
-    seed = 2 * scenario.seed + SIDE_CODES[side]
+    seed = 2 * scenario.seed + Side(side).code
     base_dir = str(Path(scenario.path).parent)
     if name in scenario.channel:
         egress = channel_from_config(scenario.channel[name], f"channel.{name}", seed=seed, base_dir=base_dir)

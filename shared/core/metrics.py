@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from teleop.shared.core.coupling import COUPLED, HOLDING
+from teleop.shared.core.coupling import CouplingMode
 
 SMOOTH_WINDOW_S = 0.010
 """Centred moving average whose residual is the high-frequency torque content (s; 11 samples at 1 kHz)."""
@@ -312,7 +312,7 @@ def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CON
 def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
     """Per side: when the coupling first reached full weight (s), the share of ticks coupled
     from then on (the start-up wait and ramp are not counted against it), the number of holds
-    (entries into HOLDING)."""
+    (entries into CouplingMode.HOLDING)."""
     t = scenario_time(trace)
     out: dict[str, Any] = {}
     for side in ("l", "r"):
@@ -320,10 +320,10 @@ def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
         if mode is None or not len(mode):
             continue
         m = np.asarray(mode)
-        on = np.nonzero(m == COUPLED)[0]
+        on = np.nonzero(m == CouplingMode.COUPLED)[0]
         out[f"coupled_from_s_{side}"] = float(t[on[0]]) if len(on) else None
-        out[f"coupled_share_{side}"] = float(np.mean(m[on[0] :] == COUPLED)) if len(on) else 0.0
-        out[f"holds_{side}"] = int(np.sum((m[1:] == HOLDING) & (m[:-1] != HOLDING)))
+        out[f"coupled_share_{side}"] = float(np.mean(m[on[0] :] == CouplingMode.COUPLED)) if len(on) else 0.0
+        out[f"holds_{side}"] = int(np.sum((m[1:] == CouplingMode.HOLDING) & (m[:-1] != CouplingMode.HOLDING)))
     return out
 
 

@@ -29,6 +29,7 @@ from teleop.shared.core.safety import check_torque_limit
 from teleop.shared.model.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS, ArmParams, Theta, Vec2
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
 from teleop.shared.model.signals import Pulse, SetpointScript, Sinusoids
+from teleop.shared.side import SIDES
 
 SCENARIO_DIR = Path(str(files("teleop").joinpath("scenarios")))
 """The shipped scenario files (package data of ``teleop``; the repository's ``scenarios/`` in a checkout)."""
@@ -36,7 +37,6 @@ DEFAULT_TORQUE_LIMIT = (200.0, 200.0)
 """N m per joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
 hold could not carry gravity with is refused (:func:`teleop.shared.core.safety.check_torque_limit`)."""
 LAWS = ("law1", "law2", "pdd")
-SIDES = ("local", "remote")
 
 
 @dataclass(frozen=True, slots=True)

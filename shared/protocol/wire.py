@@ -61,6 +61,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Final, NoReturn
 
+from teleop.shared.side import Side
+
 MAGIC: Final = b"TLOP"
 VERSION: Final = 2
 
@@ -70,8 +72,8 @@ PONG: Final = 3
 HELLO: Final = 4
 KINDS: Final = frozenset((STATE, PING, PONG, HELLO))
 
-LOCAL: Final = 0
-REMOTE: Final = 1
+LOCAL: Final = Side.LOCAL.code  # 0
+REMOTE: Final = Side.REMOTE.code  # 1
 SIDES: Final = frozenset((LOCAL, REMOTE))
 
 MIN_DOF: Final = 1

@@ -60,7 +60,7 @@ from typing import Any
 
 import psutil
 from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table, join
-from teleop.shared.core.coupling import MODE_NAMES, effective_limits
+from teleop.shared.core.coupling import CouplingMode, effective_limits
 from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
 from teleop.shared.core.operator_input import ExternalOperator, OperatorInputParams
 from teleop.shared.core.scenario import Scenario, load_scenario
@@ -342,7 +342,7 @@ class StationDaemon:
         self.prog = f"teleop-{self.side}"
         self.console = console if console is not None else NullConsole()
         self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
-        self._mode_seen: int | None = None  # tick thread's
+        self._mode_seen: CouplingMode | None = None  # tick thread's
         self._operator_seen: str | None = None  # tick thread's
         self._feedback: tuple[tuple[float, ...], str] | None = None  # written by the tick, one reference
         self.mode_changes: list[dict[str, Any]] = []  # supervisor's
@@ -430,14 +430,14 @@ class StationDaemon:
         if self._snapshot_wanted.is_set():
             self._snapshot_wanted.clear()
             link = merge_link_counters(coupling.link.stats(), net.counters())  # rx ints: read, never written here
-            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link, MODE_NAMES[coupling.mode],
+            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link, coupling.mode.label,
                                           self.latency.copy(), self._error_of(record.row), coupling.holds,
                                           coupling.link.epoch, None if self.operator is None else self.operator.state)  # fmt: skip
 
     def _mode_changed(self, t: float, coupling: Any) -> None:
         """Tick thread: push the coupling's new mode on the event queue."""
-        old = None if self._mode_seen is None else MODE_NAMES[self._mode_seen]
-        new = MODE_NAMES[coupling.mode]
+        old = None if self._mode_seen is None else self._mode_seen.label
+        new = coupling.mode.label
         self._mode_seen = coupling.mode
         reason = mode_reason(old, new, coupling.last_hold_reason)
         latch = getattr(coupling, "latch", None)
@@ -688,7 +688,7 @@ class StationDaemon:
             a, b = row[i], row[i + 1]
             return [a, b] if math.isfinite(a) and math.isfinite(b) else None
 
-        doc = {"t": row[0], "mode": MODE_NAMES.get(int(row[at["mode_l"]]), "?"), "q": pair("q_l"),
+        doc = {"t": row[0], "mode": CouplingMode(int(row[at["mode_l"]])).label, "q": pair("q_l"),
                "tau": pair("tau_l"), "tau_h": pair("tau_h"), "setpoint": pair("setpoint"), "operator": state}  # fmt: skip
         try:
             net.publish_feedback(json.dumps(doc, separators=(",", ":")).encode())

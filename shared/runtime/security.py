@@ -54,6 +54,7 @@ from typing import Any
 
 from teleop.shared.runtime.keys import add_key_args
 from teleop.shared.runtime.transport import liveliness_key, operator_key, status_key, validate_session
+from teleop.shared.side import SIDES
 
 MONITOR_COMMON_NAME = "teleop-status"
 """The certificate common name of ``teleop-status`` (``teleop-certs`` makes one; lab-wide, read-only)."""
@@ -103,7 +104,7 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
     Returns:
         A JSON-ready dict for :attr:`teleop.shared.runtime.transport.TransportConfig.access_control`.
     """
-    if side not in ("local", "remote"):
+    if side not in SIDES:
         raise ValueError(f"side must be local or remote, got {side!r}")
     peer = "remote" if side == "local" else "local"
     cn = peer_common_name or pair_common_name(session, peer)
@@ -281,7 +282,7 @@ def router_access_control(
     tokens: list[str] = []
     for pair in names:
         setpoint, feedback = [operator_key(pair, "setpoint")], [operator_key(pair, "feedback")]
-        for side in ("local", "remote"):
+        for side in SIDES:
             peer = "remote" if side == "local" else "local"
             own, other = [pair_keys(pair, side)], [pair_keys(pair, peer)]
             tag = f"{pair}-{side}"
@@ -327,10 +328,10 @@ def monitor_access_control(session: str, *, relay: bool = False,
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    stations = station_cns or {side: pair_common_name(session, side) for side in ("local", "remote")}
+    stations = station_cns or {side: pair_common_name(session, side) for side in SIDES}
     names = {"router": ROUTER_COMMON_NAME} if relay else stations
     for who, cn in names.items():
-        sides = ("local", "remote") if who == "router" else (who,)
+        sides = SIDES if who == "router" else (who,)
         statuses = [status_key(session, side) for side in sides]
         tokens = [liveliness_key(session, side) for side in sides]
         mine = [

@@ -77,8 +77,8 @@ from teleop.shared.runtime.transport import (
     state_key,
     status_key,
 )
+from teleop.shared.side import SIDES, Side
 
-SIDE_CODES = {"local": 0, "remote": 1}
 REJECT_REASONS = tuple(dict.fromkeys((*SCREEN_REASONS, *VALUE_REASONS)))
 
 STATE_BUDGET_HZ = 10_000.0
@@ -280,7 +280,7 @@ class SessionLink:
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
-        self.side_code = SIDE_CODES[side]
+        self.side_code = Side(side).code
         self.epoch = epoch
         self.clock = clock
         self.period = 1.0 / rate_hz
@@ -424,7 +424,7 @@ class StationTransport:
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
                  agreement: Agreement, operator: bool = False) -> None:  # fmt: skip
-        if side not in SIDE_CODES:
+        if side not in SIDES:
             raise ConfigError("side", f"must be local or remote, got {side!r}")
         self.transport = transport
         self.session = session
@@ -463,7 +463,7 @@ class StationTransport:
             )  # fmt: skip
             self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), 4 * self.inbox_capacity),
                                        self.clock, self.inbox_capacity, auth=self.auth,
-                                       peer_code=SIDE_CODES[self.peer], session=self._clock_sync.session)  # fmt: skip
+                                       peer_code=Side(self.peer).code, session=self._clock_sync.session)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)

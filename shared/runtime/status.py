@@ -26,9 +26,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from teleop.shared.side import SIDES
+
 STATUS_VERSION = 1
 MAX_STATUS_BYTES = 4096
-SIDES = ("local", "remote")
 
 #: Fields every status record carries (``teleop-status --json`` prints them as they came).
 STATUS_FIELDS: tuple[str, ...] = (

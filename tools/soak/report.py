@@ -1,0 +1,522 @@
+"""The figures of a soak (``report.json``) from the daemons' summaries, traces and the soak's
+per-second samples, and their markdown (``report.md``, the section of docs/BENCHMARKS.md)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+from teleop.shared.core.coupling import CouplingMode
+from teleop.shared.side import SIDES
+from teleop.tools.soak.judging import evaluate
+from teleop.tools.soak.thresholds import DIRECTIONS, Thresholds, loss_estimate_sd
+from teleop.tools.tables import markdown_table
+
+#: Bytes the daemon's TickStats commits per tick until its rings are full (two float64 rings).
+TICK_RING_BYTES = 16
+MB = 2**20
+
+
+def _worse(values: Sequence[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return max(vals) if vals else None
+
+
+def _missed_fraction(s: Mapping[str, Any]) -> float | None:
+    ticks, missed = s.get("ticks"), s.get("missed_ticks")
+    if ticks is None or missed is None or ticks + missed == 0:
+        return None
+    return missed / (ticks + missed)
+
+
+def _receiver_loss(link: Mapping[str, Any]) -> float | None:
+    """lost / (received - duplicates + lost): the fraction of the sender's sequence numbers never seen."""
+    received, lost, dup = link.get("received"), link.get("lost"), link.get("duplicates", 0)
+    if received is None or lost is None:
+        return None
+    distinct = received - (dup or 0)
+    return lost / (distinct + lost) if distinct + lost > 0 else None
+
+
+def coordination_error(
+    traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s: float, settle_s: float = 2.0
+) -> dict[str, Any]:
+    """RMS and max of |e_l| (local trace) and |e_r| (remote trace) after ``warmup_s``.
+
+    RMS is over every joint and kept row; max over joints and rows. ``max_settled`` is the max
+    over rows at least ``settle_s`` after either station last was not coupled (holding after a
+    link timeout, e.g. when a vCPU stall froze the peer, or ramping back): while one side holds,
+    the operator keeps moving the master alone, and the error that piles up then is the hold's,
+    not the coupled law's. ``holds`` counts entries into HOLDING after
+    the warm-up; ``coupled_fraction`` is the share of kept rows in COUPLED.
+    """
+    out: dict[str, Any] = {"warmup_s": warmup_s, "settle_s": settle_s, "stations": {}}
+    squares: list[np.ndarray] = []
+    maxima = []
+    settled_maxima = []
+    holds_total = 0
+    off_times = []  # scenario times at which a station was not coupled (both stations share the origin)
+    for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
+        tr = traces.get(side) or {}
+        if mode in tr and len(tr[mode]):
+            t = tr["t_scenario"] if "t_scenario" in tr else tr["t"] - tr["t"][0]
+            off_times.append(np.asarray(t)[np.asarray(tr[mode]) != CouplingMode.COUPLED])
+    off = np.sort(np.concatenate(off_times)) if off_times else np.zeros(0)
+    for side, key, mode in (("local", "e_l", "mode_l"), ("remote", "e_r", "mode_r")):
+        tr = traces.get(side) or {}
+        if key not in tr or len(tr[key]) == 0:
+            continue
+        t = tr["t_scenario"] if "t_scenario" in tr else tr["t"] - tr["t"][0]
+        keep = t >= warmup_s
+        e = np.asarray(tr[key])[keep]
+        if e.size == 0:
+            continue
+        rms = float(np.sqrt(np.mean(e**2)))
+        mag = np.max(np.abs(e), axis=1) if e.ndim == 2 else np.abs(e)
+        mx = float(np.max(mag))
+        coupled = holds = mx_settled = None
+        if mode in tr:
+            m = np.asarray(tr[mode])
+            not_coupled = m != CouplingMode.COUPLED
+            i = np.searchsorted(off, t, side="right")  # off-coupled rows of either station up to t
+            last_off = np.where(i > 0, off[np.maximum(i - 1, 0)], -np.inf)
+            settled = (~not_coupled & (t - last_off >= settle_s))[keep]
+            mx_settled = float(np.max(mag[settled])) if settled.any() else None
+            coupled = float(np.mean(~not_coupled[keep]))
+            holding = m == CouplingMode.HOLDING
+            holds = int(np.sum(holding[1:] & ~holding[:-1] & keep[1:]))
+            holds_total += holds
+            if mx_settled is not None:
+                settled_maxima.append(mx_settled)
+        out["stations"][side] = {
+            "rms": rms,
+            "max": mx,
+            "max_settled": mx_settled,
+            "coupled_fraction": coupled,
+            "holds": holds,
+            "rows": int(e.shape[0]),
+        }
+        squares.append((e**2).ravel())
+        maxima.append(mx)
+    if squares:
+        out["rms"] = float(np.sqrt(np.mean(np.concatenate(squares))))
+        out["max"] = max(maxima)
+    else:
+        out["rms"] = out["max"] = None
+    out["max_settled"] = max(settled_maxima) if settled_maxima else None
+    out["holds"] = holds_total
+    return out
+
+
+def build_report(
+    *,
+    profile: str,
+    duration_s: float,
+    summaries: Mapping[str, Mapping[str, Any]],
+    traces: Mapping[str, Mapping[str, np.ndarray]],
+    probe: Mapping[str, Any] | None,
+    configured: Mapping[str, float],
+    th: Thresholds,
+    exit_codes: Mapping[str, int] | None = None,
+    meta: Mapping[str, Any] | None = None,
+    resources: Sequence[Mapping[str, float]] = (),
+    models: Mapping[str, Mapping[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Every figure of ``report.json`` (see the module docstring), then the verdict of :func:`evaluate`.
+
+    ``summaries``: the daemons' ``<side>.summary.json`` contents (a dict with ``error`` when one
+    is missing); ``traces``: ``load_trace`` of ``<side>.npz``; ``probe``: the probe process's
+    :meth:`TickStats.summary`; ``configured``: :func:`configured_loss`; ``resources``: the soak's
+    per-second samples (``t`` since the agreed start, ``<name>_rss_mb``, ``<name>_cpu``);
+    ``models``: :func:`loss_models` (for the statistical spread of the measured loss).
+    """
+    stations: dict[str, Any] = {}
+    for side in SIDES:
+        s = summaries.get(side) or {"error": f"{side} wrote no summary"}
+        if "error" in s:
+            stations[side] = {"error": s["error"]}
+            continue
+        mem = s.get("memory_mb") or {}
+        ticks = s.get("ticks") or 0
+        ring_mb = min(ticks + (s.get("missed_ticks") or 0), _tick_capacity()) * TICK_RING_BYTES / MB
+        growth = None if mem.get("rss_end") is None else mem["rss_end"] - mem["rss_start"]
+        link = s.get("link") or {}
+        stations[side] = {
+            "exit_reason": s.get("exit_reason"),
+            "ticks": ticks,
+            "rate_hz": s.get("rate_hz"),
+            "missed_ticks": s.get("missed_ticks"),
+            "missed_fraction": _missed_fraction(s),
+            "lateness_us": s.get("lateness_us"),
+            "step_cost_us": s.get("step_cost_us"),
+            "transport_latency_us": s.get("transport_latency_us"),
+            "added_latency_us": s.get("added_latency_us"),
+            "emulated_delay_error_us": s.get("emulated_delay_error_us"),
+            "link": link,
+            "receiver_loss": _receiver_loss(link),
+            "egress": s.get("egress"),
+            "coupling": s.get("coupling"),
+            "memory": {
+                "rss_start_mb": mem.get("rss_start"),
+                "rss_end_mb": mem.get("rss_end"),
+                "rss_max_mb": mem.get("rss_max"),
+                "rss_growth_mb": growth,
+                "tick_ring_mb": ring_mb,
+                "rss_growth_net_mb": None if growth is None else growth - ring_mb,
+            },
+            "cpu_percent": s.get("cpu_percent"),
+            "clock_offset_us": s.get("clock_offset_us"),
+            "realtime": s.get("realtime"),
+        }
+        rate = float((s.get("settings") or {}).get("rate_hz") or 1000.0)  # nominal tick rate
+        ticked_s = (ticks + (s.get("missed_ticks") or 0)) / rate  # deadlines passed
+        # up to the daemon's last tick (a daemon that died early, or the trace finalised at the end, is not growth)
+        stations[side]["memory"] |= sampled_growth(
+            resources, side, warmup_s=th.rss_warmup_s, end_s=min(duration_s, ticked_s), rate_hz=rate
+        )
+    ok = [stations[side] for side in SIDES if "error" not in stations[side]]
+
+    def worse(path: tuple[str, ...]) -> float | None:
+        vals = []
+        for st in ok:
+            v: Any = st
+            for k in path:
+                v = (v or {}).get(k)
+            vals.append(v)
+        return _worse(vals)
+
+    pct = ("p50", "p99", "p999", "max")
+    measured_egress = {}
+    measured_receiver = {}
+    for direction, (sender, receiver) in DIRECTIONS.items():
+        eg = (stations[sender].get("egress") or {}) if "error" not in stations[sender] else {}
+        measured_egress[direction] = eg.get("loss_rate")
+        measured_receiver[direction] = (
+            stations[receiver].get("receiver_loss") if "error" not in stations[receiver] else None
+        )
+    probe_fig = None
+    if probe:
+        probe_fig = {
+            "lateness_us": probe.get("lateness_us"),
+            "ticks": probe.get("ticks"),
+            "missed_ticks": probe.get("missed_ticks"),
+            "missed_fraction": _missed_fraction(probe),
+            "samples": probe.get("samples"),
+        }
+    report: dict[str, Any] = {
+        "profile": profile,
+        "duration_s": duration_s,
+        "combine": "top-level timing figures are the worse of the two stations (maximum per figure)",
+        "lateness_us": {k: worse(("lateness_us", k)) for k in pct},
+        "missed_ticks": worse(("missed_ticks",)),
+        "missed_fraction": worse(("missed_fraction",)),
+        "transport_latency_us": {k: worse(("transport_latency_us", k)) for k in pct},
+        "added_latency_us": {k: worse(("added_latency_us", k)) for k in ("p50", "p99")},
+        "loss": {
+            "configured": dict(configured),
+            "measured": {
+                "egress": measured_egress,
+                "receiver": measured_receiver,
+                "meaning": "egress: the sender's delay line's drop fraction; receiver: lost / (received - duplicates + lost)",
+            },
+            "model": dict(models or {}),
+            "estimate_sd": {
+                d: loss_estimate_sd(
+                    (models or {}).get(d) or {"kind": "none"},
+                    ((stations[snd].get("egress") or {}).get("pushed") if "error" not in stations[snd] else None),
+                )
+                for d, (snd, _) in DIRECTIONS.items()
+            }
+            if models
+            else {},
+        },
+        "reordered": sum((st["link"].get("reordered") or 0) for st in ok),
+        "duplicates": sum((st["link"].get("duplicates") or 0) for st in ok),
+        "rejected": sum((st["link"].get("rejected") or 0) for st in ok),
+        "coordination_error_rad": coordination_error(traces, th.warmup_s),
+        "memory": {
+            "rss_start_mb": worse(("memory", "rss_start_mb")),
+            "rss_end_mb": worse(("memory", "rss_end_mb")),
+            "rss_growth_mb": worse(("memory", "rss_growth_mb")),
+            "rss_growth_net_mb": worse(("memory", "rss_growth_net_mb")),
+            "rss_growth_after_warmup_mb": worse(("memory", "rss_growth_after_warmup_mb")),
+            "rss_growth_after_warmup_net_mb": worse(("memory", "rss_growth_after_warmup_net_mb")),
+            "rss_growth_after_warmup_net_of_probe_mb": worse(("memory", "rss_growth_after_warmup_net_of_probe_mb")),
+            "rss_slope_mb_per_h": worse(("memory", "rss_slope_mb_per_h")),
+            "warmup_s": th.rss_warmup_s,
+            "meaning": "worst station; start/end from the daemons' summaries, after_warmup from the soak's per-second "
+            "samples between warmup_s and the end of the duration; net = minus the pages the "
+            "tick-statistics rings commit as they fill (16 B a tick for the first 600 000 ticks)",
+        },
+        "cpu_percent": {side: stations[side].get("cpu_percent") for side in SIDES},
+        "clock_offset_us": {side: stations[side].get("clock_offset_us") for side in SIDES},
+        "probe": probe_fig,
+        "stations": stations,
+        "exit_codes": dict(exit_codes or {}),
+    }
+    if meta:
+        report["meta"] = dict(meta)
+    verdict = evaluate(report, th)
+    report["thresholds"] = asdict(th) | {"coordination_bound_rad": th.coordination_bound(profile)}
+    report["checks"] = verdict["checks"]
+    report["failures"] = verdict["failures"]
+    report["passed"] = verdict["passed"]
+    report["machine_quiet"] = verdict["machine_quiet"]
+    return report
+
+
+def sampled_growth(
+    resources: Sequence[Mapping[str, float]], side: str, *, warmup_s: float, end_s: float, rate_hz: float
+) -> dict[str, float | None]:
+    """RSS growth of ``side`` from its first sample at or after ``warmup_s`` to its last before ``end_s``.
+
+    Also the least-squares slope over that span (MiB/h) and the growth net of the tick-statistics
+    ring pages committed in it, modelled as 16 B a tick (the daemon ticks at ``rate_hz``) up to the
+    ring's 600 000 ticks. numpy asks for transparent huge pages on large arrays, so the ring really
+    grows in 2 MiB steps: over a span that ends before the ring is full the model is off by up to
+    a huge page per array. As a cross-check, ``rss_growth_after_warmup_net_of_probe_mb`` subtracts
+    the idle probe's own growth over the same span instead (it holds the same ring, filled at the
+    same rate, but its steps fall at other times: the arrays' alignment differs).
+    """
+    key = f"{side}_rss_mb"
+    pts = [
+        (r["t"], r[key]) for r in resources if key in r and math.isfinite(r[key]) and warmup_s <= r["t"] <= end_s - 1.0
+    ]
+    if len(pts) < 2:
+        return {"rss_growth_after_warmup_mb": None, "rss_growth_after_warmup_net_mb": None, "rss_slope_mb_per_h": None}
+    t = np.array([p[0] for p in pts])
+    rss = np.array([p[1] for p in pts])
+    growth = float(rss[-1] - rss[0])
+    cap = _tick_capacity()
+    ring = (min(t[-1] * rate_hz, cap) - min(t[0] * rate_hz, cap)) * TICK_RING_BYTES / MB
+    probe = {
+        r["t"]: r["probe_rss_mb"]
+        for r in resources
+        if math.isfinite(r.get("probe_rss_mb", math.nan)) and r["t"] in (t[0], t[-1])
+    }
+    net_of_probe = growth - (probe[t[-1]] - probe[t[0]]) if len(probe) == 2 else None
+    slope = float(np.polyfit(t, rss, 1)[0] * 3600.0) if t[-1] > t[0] else None
+    return {
+        "rss_growth_after_warmup_mb": growth,
+        "rss_growth_after_warmup_net_mb": growth - ring,
+        "rss_ring_model_mb": ring,
+        "rss_growth_after_warmup_net_of_probe_mb": net_of_probe,
+        "rss_slope_mb_per_h": slope,
+        "rss_after_warmup_span_s": float(t[-1] - t[0]),
+    }
+
+
+def _tick_capacity() -> int:
+    from teleop.shared.runtime.pacing import DEFAULT_CAPACITY
+
+    return DEFAULT_CAPACITY
+
+
+def _windows(t: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Start indices of consecutive ``width``-second windows of sorted times, and their centres."""
+    if len(t) == 0:
+        return np.zeros(0, dtype=int), np.zeros(0)
+    edges = np.arange(t[0], t[-1] + width, width)
+    starts = np.unique(np.searchsorted(t, edges[:-1]))
+    starts = starts[starts < len(t)]
+    return starts, t[starts] + 0.5 * width
+
+
+def stale_fraction(trace: Mapping[str, np.ndarray], seen_key: str, width: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per window, the share of trace rows whose peer sample in use did not change since the previous row.
+
+    At trace decimation 1 that is the share of ticks without a new (newest-by-sequence) peer
+    sample: it rises with loss bursts and stalls. At decimation N a row counts as stale only
+    when no new sample came within N ticks.
+    """
+    t = trace["t_scenario"] if "t_scenario" in trace else trace["t"]
+    seen = np.asarray(trace[seen_key])
+    if len(t) < 2:
+        return np.zeros(0), np.zeros(0)
+    same = np.all(seen[1:] == seen[:-1], axis=1).astype(float)
+    starts, centres = _windows(t[1:], width)
+    return centres, np.add.reduceat(same, starts) / np.diff(np.append(starts, len(same)))
+
+
+def _windowed(t: np.ndarray, values: np.ndarray, width: float, fn: Any) -> tuple[np.ndarray, np.ndarray]:
+    starts, centres = _windows(t, width)
+    if len(starts) == 0:
+        return centres, np.zeros(0)
+    return centres, fn.reduceat(values, starts)
+
+
+def _f(v: Any, digits: int = 0, unit: str = "") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}{unit}"
+    return f"{v}{unit}"
+
+
+def figures_table(report: Mapping[str, Any]) -> str:
+    """The main figures as a markdown table (local, remote, combined, probe)."""
+    st = report.get("stations", {})
+    probe = report.get("probe") or {}
+
+    def cell(side: str, fn: Any) -> str:
+        s = st.get(side) or {}
+        if "error" in s:
+            return "-"
+        try:
+            return fn(s)
+        except (KeyError, TypeError, AttributeError):
+            return "-"
+
+    def pcts(d: Mapping[str, Any] | None, keys: Sequence[str] = ("p50", "p99", "p999", "max")) -> str:
+        return " / ".join(_f((d or {}).get(k)) for k in keys)
+
+    mem = report.get("memory") or {}
+    coord = report.get("coordination_error_rad") or {}
+    rows = [
+        ("ticks", lambda s: _f(s["ticks"]), "", _f(probe.get("ticks"))),
+        (
+            "missed ticks (fraction)",
+            lambda s: f"{s['missed_ticks']} ({s['missed_fraction']:.4%})",
+            f"{report.get('missed_ticks')} ({_f((report.get('missed_fraction') or 0) * 100, 4)}%)",
+            f"{probe.get('missed_ticks')} ({_f((probe.get('missed_fraction') or 0) * 100, 4)}%)",
+        ),
+        (
+            "tick lateness p50 / p99 / p99.9 / max (us)",
+            lambda s: pcts(s["lateness_us"]),
+            pcts(report.get("lateness_us")),
+            pcts(probe.get("lateness_us")),
+        ),
+        ("step cost p50 / p99 (us)", lambda s: pcts(s["step_cost_us"], ("p50", "p99")), "", ""),
+        (
+            "transport latency p50 / p99 / p99.9 / max (us), received",
+            lambda s: pcts(s["transport_latency_us"]),
+            pcts(report.get("transport_latency_us")),
+            "",
+        ),
+        (
+            "added latency p50 / p99 (us)",
+            lambda s: pcts(s["added_latency_us"], ("p50", "p99")),
+            pcts(report.get("added_latency_us"), ("p50", "p99")),
+            "",
+        ),
+        (
+            "received / lost / dup / reordered / rejected",
+            lambda s: " / ".join(
+                str(s["link"].get(k)) for k in ("received", "lost", "duplicates", "reordered", "rejected")
+            ),
+            f"- / - / {report.get('duplicates')} / {report.get('reordered')} / {report.get('rejected')}",
+            "",
+        ),
+        ("loss measured by this receiver", lambda s: _f(s["receiver_loss"], 4), "", ""),
+        ("loss of this sender's egress line", lambda s: _f(s["egress"]["loss_rate"], 4), "", ""),
+        (
+            "coordination error rms / max / max settled (rad), holds",
+            lambda s: "",
+            f"{_f(coord.get('rms'), 4)} / {_f(coord.get('max'), 4)} / {_f(coord.get('max_settled'), 4)}, "
+            f"{coord.get('holds')}",
+            "",
+        ),
+        (
+            "RSS start / end / growth / net (MiB)",
+            lambda s: " / ".join(
+                _f(s["memory"][k], 1) for k in ("rss_start_mb", "rss_end_mb", "rss_growth_mb", "rss_growth_net_mb")
+            ),
+            f"- / - / {_f(mem.get('rss_growth_mb'), 1)} / {_f(mem.get('rss_growth_net_mb'), 1)}",
+            "",
+        ),
+        (
+            f"RSS growth after {_f(mem.get('warmup_s'), 0)} s: raw / net (MiB), slope (MiB/h)",
+            lambda s: (
+                f"{_f(s['memory']['rss_growth_after_warmup_mb'], 2)} / {_f(s['memory']['rss_growth_after_warmup_net_mb'], 2)}"
+                f" (net of probe {_f(s['memory'].get('rss_growth_after_warmup_net_of_probe_mb'), 2)})"
+                f", {_f(s['memory']['rss_slope_mb_per_h'], 1)}"
+            ),
+            f"{_f(mem.get('rss_growth_after_warmup_mb'), 2)} / {_f(mem.get('rss_growth_after_warmup_net_mb'), 2)}, "
+            f"{_f(mem.get('rss_slope_mb_per_h'), 1)}",
+            "",
+        ),
+        ("CPU (% of one core)", lambda s: _f(s["cpu_percent"], 0), "", ""),
+        (
+            "clock offset (us, peer - own)",
+            lambda s: f"{_f(s['clock_offset_us']['estimate'], 0)} +- {_f(s['clock_offset_us']['uncertainty'], 0)}",
+            "",
+            "",
+        ),
+    ]
+    for side, key in (("local", "e_l"), ("remote", "e_r")):
+        c = (coord.get("stations") or {}).get(side)
+        if c:
+            rows.append((f"|{key}| rms / max (rad), coupled share, holds", lambda s, c=c, side=side: (
+                f"{c['rms']:.4f} / {c['max']:.4f}, {_f((c.get('coupled_fraction') or 0) * 100, 1)}%, "
+                f"{c.get('holds')} hold(s)") if s is st.get(side) else "",
+                "", ""))  # fmt: skip
+    return markdown_table(["figure", "local", "remote", "combined (worse)", "idle probe"],
+                          [[label, cell("local", fn), cell("remote", fn), combined, pr] for label, fn, combined, pr in rows],
+                          align="lrrrr")  # fmt: skip
+
+
+def checks_table(report: Mapping[str, Any]) -> str:
+    """The checks as a markdown table (cells escaped: notes such as ``max |e| ...`` stay one cell)."""
+    marks = {"pass": "pass", "fail": "**FAIL**", "skipped": "not judged"}
+    return markdown_table(
+        ["check", "result", "note"],
+        [[c["name"], marks[c["status"]], c["note"]] for c in report.get("checks", [])],
+        align="lll",
+    )
+
+
+def report_markdown(report: Mapping[str, Any]) -> str:
+    meta = report.get("meta") or {}
+    verdict = "PASSED" if report.get("passed") else "FAILED"
+    conf = (report.get("loss") or {}).get("configured") or {}
+    lines = [
+        f"# Soak report: profile `{report.get('profile')}`, {report.get('duration_s'):g} s - {verdict}",
+        "",
+        f"- command: `{meta.get('command', '')}`",
+        f"- date: {meta.get('date', '')}; code: {meta.get('commit') or '-'}; hosts: {meta.get('hosts', 'one')}; "
+        f"trace decimation {meta.get('trace_decimation', 1)}",
+        f"- machine: {meta.get('machine', '')}",
+        f"- configured loss: local->remote {conf.get('local_to_remote', 0):.4f}, "
+        f"remote->local {conf.get('remote_to_local', 0):.4f}",
+        f"- machine quiet (probe p99 <= {report.get('thresholds', {}).get('quiet_probe_p99_us', 200):g} us): "
+        f"{report.get('machine_quiet')}",
+        "",
+        "## Checks",
+        "",
+        checks_table(report),
+        "",
+        "## Figures",
+        "",
+        "Top-level figures are the worse of the two stations; each station's transport latency is "
+        "that of the messages it received (so local = remote-to-local).",
+        "",
+        figures_table(report),
+        "",
+        "## Plots",
+        "",
+    ]
+    for name in report.get("plots", []):
+        lines.append(f"![{name}]({name})")
+    if report.get("notes"):
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in report["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def soak_section(report: Mapping[str, Any]) -> str:
+    """A markdown section of a soak report for docs/BENCHMARKS.md."""
+    meta = report.get("meta") or {}
+    verdict = "passed" if report.get("passed") else "failed: " + "; ".join(report.get("failures", []))
+    return "\n".join(
+        [
+            f"Command: `{meta.get('command', '')}` ({meta.get('date', '')}, code {meta.get('commit') or '-'}, "
+            f"hosts: {meta.get('hosts', 'one')}, trace decimation {meta.get('trace_decimation', 1)}, load average at "
+            f"the end {meta.get('loadavg_end')}). Verdict: {verdict}.",
+            "",
+            checks_table(report),
+            "",
+            figures_table(report),
+        ]
+    )

@@ -1,0 +1,605 @@
+"""Running a soak: the daemons, the idle probe process, the samples, the progress line, and the
+command line (``teleop-soak``; see :mod:`teleop.tools.soak`)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from teleop.shared.config import ConfigError
+from teleop.shared.runtime.cli import check_number, prepare_run_dir, run_command, wants_debug
+from teleop.shared.side import SIDES
+from teleop.tools.demo import (
+    PairWatch,
+    add_live_args,
+    check_live_args,
+    collect_summary,
+    format_table,
+    placement_for,
+    progress_line,
+    resolve_network,
+    start_pair,
+    station_progress,
+    stop_process,
+)
+from teleop.tools.machine import machine_description
+from teleop.tools.soak.plots import plot_all
+from teleop.tools.soak.report import MB, _f, _tick_capacity, build_report, report_markdown
+from teleop.tools.soak.thresholds import (
+    Thresholds,
+    configured_loss,
+    known_profiles,
+    load_thresholds,
+    loss_models,
+    profile_path,
+)
+from teleop.tools.tables import file_listing, text_table
+
+DEFAULT_SOAK_PORT = 7650
+LEAD_TIME_S = 3.0  # s between starting the processes and the agreed first tick
+GRACE_S = 20.0  # s a daemon may overrun its duration before it is signalled
+
+
+def git_commit() -> str | None:
+    """``git describe --always --dirty`` of the code that runs (None outside a git checkout)."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():  # an installed package: its version says what runs
+        return None
+    try:
+        proc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root,
+                              capture_output=True, text=True, timeout=10)  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return proc.stdout.strip() or None if proc.returncode == 0 else None
+
+
+def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
+    """Child process: wait for ``start_at`` (monotonic), probe for ``seconds``, write probe.json / probe.npz."""
+    from teleop.shared.runtime.pacing import ProbeThread
+
+    if start_at is not None:
+        delay = start_at - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+    # the daemons' TickStats ring (600 000 ticks): the same RSS growth as the daemons' rings
+    probe = ProbeThread(capacity=_tick_capacity())
+    stop = {"now": False}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    probe.start()
+    end = time.perf_counter() + seconds
+    while not stop["now"] and time.perf_counter() < end:
+        time.sleep(min(0.2, max(0.0, end - time.perf_counter())))
+    summary = probe.stop()
+    late = probe.stats.recent()[0] * 1e6  # the last ``capacity`` ticks, oldest first
+    np.savez(out.with_suffix(".npz"), lateness_us=late.astype(np.float32))
+    summary["duration_s"] = seconds
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+class Progress:
+    """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
+    every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
+
+    def __init__(
+        self, total: float, label: str, enabled: bool, *, log_every: float = 0.0, out: Path | None = None
+    ) -> None:
+        self.total = total
+        self.label = label
+        self.enabled = enabled
+        self.log_every = log_every
+        self.out = out
+        self._next_log = log_every
+        self._shown = False
+
+    def log_line(self, elapsed: float, sample: Mapping[str, float]) -> str:
+        """``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
+        stations = station_progress(self.out) if self.out is not None else {}
+        line = progress_line("teleop-soak", elapsed, self.total, stations)
+        rss = [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in ("local", "remote", "probe")
+               if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]  # fmt: skip
+        return line + (" | " + ", ".join(rss) if rss else "")
+
+    def update(self, elapsed: float, sample: Mapping[str, float]) -> None:
+        if not self.enabled:
+            if self.log_every > 0 and elapsed >= self._next_log:
+                self._next_log += self.log_every * max(1, math.floor((elapsed - self._next_log) / self.log_every) + 1)
+                print(self.log_line(elapsed, sample), flush=True)
+            return
+        frac = min(1.0, max(0.0, elapsed / self.total)) if self.total > 0 else 1.0
+        width = 28
+        bar = "#" * int(frac * width) + "." * (width - int(frac * width))
+        parts = []
+        for name in ("local", "remote", "probe"):
+            rss = sample.get(f"{name}_rss_mb")
+            if rss is not None and math.isfinite(rss):
+                parts.append(f"{name} {rss:.0f} MiB {sample.get(f'{name}_cpu', 0):.0f}%")
+        when = f"{max(0.0, elapsed):6.0f}/{self.total:g} s" if elapsed <= self.total else "stopping"
+        line = f"\r{self.label} [{bar}] {when}  " + "  ".join(parts)
+        sys.stdout.write(line[:160].ljust(100))
+        sys.stdout.flush()
+        self._shown = True
+
+    def close(self) -> None:
+        if self._shown:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+
+
+def _sample(procs: Mapping[str, Any], popens: Mapping[str, subprocess.Popen[bytes]], t: float) -> dict[str, float]:
+    import psutil
+
+    row: dict[str, float] = {"t": t}
+    for name, p in procs.items():
+        try:
+            if popens[name].poll() is not None:  # exited (a zombie until waited for)
+                raise psutil.NoSuchProcess(p.pid)
+            row[f"{name}_rss_mb"] = p.memory_info().rss / MB
+            row[f"{name}_cpu"] = p.cpu_percent(interval=None)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            row[f"{name}_rss_mb"] = math.nan
+            row[f"{name}_cpu"] = math.nan
+    return row
+
+
+class _Terminated(Exception):
+    pass
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated()
+
+
+def run_soak(args: argparse.Namespace) -> int:
+    profile = args.profile
+    path = profile_path(profile)
+    if not path.exists():
+        print(f"teleop-soak: unknown profile {profile!r} (known: {', '.join(known_profiles())})", file=sys.stderr)
+        return 2
+    try:
+        th = load_thresholds(args.thresholds)
+        conf = configured_loss(path)
+    except ConfigError as exc:
+        print(f"teleop-soak: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    if args.hosts == "two":
+        from teleop.tools.netns import netns_unavailable_reason
+
+        if hasattr(os, "geteuid") and os.geteuid() != 0:
+            print("teleop-soak: --hosts two needs root (it creates network namespaces with ip netns)", file=sys.stderr)
+            return 2
+        reason = netns_unavailable_reason()
+        if reason:
+            print(f"teleop-soak: --hosts two unavailable: {reason}", file=sys.stderr)
+            return 2
+    decimation = args.trace_decimation or (1 if args.duration <= 120 else 10)
+    demo_args = argparse.Namespace(
+        scenario=str(path),
+        duration=args.duration,
+        out=args.out,
+        session=args.session,
+        viewer="none",
+        port=args.port,
+        hosts=args.hosts,
+        router=False,
+        realtime=args.realtime,
+        rt_priority=args.rt_priority,
+        cpu=args.cpu,
+        lock_memory=args.lock_memory,
+        status_every=args.status_every,
+    )
+    resolve_network(
+        demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak"
+    )
+    args.session, args.port = demo_args.session, demo_args.port
+    out = prepare_run_dir(args.out, force=args.force)
+    extra = ["--trace-decimation", str(decimation)]
+    import psutil
+
+    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    interrupted = False
+    resources: list[dict[str, float]] = []
+    codes: dict[str, int] = {}
+    watch: PairWatch | None = None
+    probe_proc = None
+    started = time.time()
+    start_at = None
+    stopped_at = None
+    try:
+        with placement_for(demo_args) as placement:
+            local, remote, start_at = start_pair(
+                demo_args, extra_local=extra, extra_remote=extra, lead_time=LEAD_TIME_S, placement=placement
+            )
+            probe_proc = subprocess.Popen(
+                [sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(args.duration),
+                 "--probe-start-at", repr(start_at), "--probe-out", str(out / "probe")],
+                stdout=subprocess.DEVNULL, stderr=open(out / "probe.log", "wb"),
+            )  # fmt: skip
+            procs = {}
+            popens = {"local": local, "remote": remote, "probe": probe_proc}
+            for name, p in popens.items():
+                try:
+                    procs[name] = psutil.Process(p.pid)
+                    procs[name].cpu_percent(interval=None)
+                except psutil.NoSuchProcess:
+                    pass
+            progress = Progress(args.duration, f"soak {profile}", sys.stdout.isatty(),
+                                log_every=args.progress_every, out=out)  # fmt: skip
+            deadline = start_at + args.duration + GRACE_S
+            next_sample = time.perf_counter() + 1.0
+            watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
+                              {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
+            try:
+                while time.perf_counter() < deadline and watch.check():
+                    time.sleep(max(0.0, min(0.25, next_sample - time.perf_counter())))
+                    now = time.perf_counter()
+                    if now >= next_sample:
+                        next_sample += 1.0
+                        if now >= start_at:
+                            row = _sample(procs, popens, now - start_at)
+                            resources.append(row)
+                            progress.update(now - start_at, row)
+            except (KeyboardInterrupt, _Terminated):
+                interrupted = True
+                for p in (local, remote, probe_proc):
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGINT)
+            finally:
+                progress.close()
+            stopped_at = time.perf_counter()
+            end = stopped_at + (10.0 if interrupted else 0.0)
+            codes = {"local": stop_process(local, end), "remote": stop_process(remote, end)}
+            if watch.failed is not None:  # fail fast: one daemon ended early, the other was stopped
+                print(f"teleop-soak: FAILED: {watch.reason} (see {out}/{watch.failed}.log)", file=sys.stderr)
+                if probe_proc.poll() is None:
+                    probe_proc.send_signal(signal.SIGTERM)
+            probe_code = stop_process(probe_proc, time.perf_counter() + (5.0 if interrupted else 30.0))
+            if probe_code != 0:
+                print(f"teleop-soak: probe process exited with {probe_code} (see {out}/probe.log)", file=sys.stderr)
+    except (KeyboardInterrupt, _Terminated):
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+    wall = time.time() - started
+    if interrupted:  # judge what ran, not what was asked for
+        ran = 0.0 if start_at is None else max(0.0, (stopped_at or time.perf_counter()) - start_at)
+        args.requested_duration = args.duration
+        args.duration = round(min(args.duration, ran), 3)
+    run = {
+        "args": {k: v for k, v in vars(args).items() if not k.startswith("probe")},
+        "exit_codes": codes,
+        "failed": None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason},
+        "decimation": decimation,
+        "interrupted": interrupted,
+        "started": started,
+        "wall_s": wall,
+        "commit": git_commit(),
+        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+    }
+    (out / "run.json").write_text(json.dumps(run, indent=2))
+    report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
+                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"],
+                      failed=run["failed"])  # fmt: skip
+    return finish(args, out, report, interrupted)
+
+
+def report_from(directory: Path, thresholds: str | None) -> int:
+    """Rebuild report.json / report.md / plots of a finished soak from what it left in ``directory``."""
+    try:
+        run = json.loads((directory / "run.json").read_text())
+    except (OSError, ValueError) as exc:
+        print(f"teleop-soak: {directory}: no run.json ({exc})", file=sys.stderr)
+        return 2
+    args = argparse.Namespace(**run["args"])
+    args.out = str(directory)
+    try:
+        th = load_thresholds(thresholds if thresholds is not None else args.thresholds)
+        conf = configured_loss(profile_path(args.profile))
+    except ConfigError as exc:
+        print(f"teleop-soak: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    resources: list[dict[str, float]] = []
+    if (directory / "resources.csv").exists():
+        with open(directory / "resources.csv", newline="") as fh:
+            resources = [
+                {k: float(v) if v not in ("", None) else math.nan for k, v in row.items()} for row in csv.DictReader(fh)
+            ]
+    report = assemble(
+        args,
+        th,
+        conf,
+        directory,
+        run["exit_codes"],
+        resources,
+        decimation=run["decimation"],
+        interrupted=run["interrupted"],
+        started=run["started"],
+        wall_s=run["wall_s"],
+        commit=run.get("commit"),
+        loadavg_end=run.get("loadavg_end"),
+        failed=run.get("failed"),
+    )
+    return finish(args, directory, report, run["interrupted"], rebuilt=True)
+
+
+def finish(
+    args: argparse.Namespace, out: Path, report: Mapping[str, Any], interrupted: bool, *, rebuilt: bool = False
+) -> int:
+    """Print the summary table, the verdict and the files written (``rebuilt``: only the report's); the exit status."""
+    profile = args.profile
+    print(format_table(collect_summary(out)))
+    probe = report.get("probe") or {}
+    pl = probe.get("lateness_us") or {}
+    print(
+        f"idle probe: lateness p50 / p99 / max {_f(pl.get('p50'))} / {_f(pl.get('p99'))} / {_f(pl.get('max'))} us, "
+        f"missed {probe.get('missed_ticks')}"
+    )
+    print(
+        text_table(
+            ["check", "result", "note"],
+            [[c["name"], c["status"], c["note"]] for c in report["checks"]],
+            align="lll",
+            indent="  ",
+        )
+    )
+    verdict = "PASSED" if report["passed"] else f"FAILED ({len(report['failures'])} check(s))"
+    names = ["report.json", "report.md", *report.get("plots", [])]
+    if not rebuilt:  # a run also leaves the probe's, the sampler's and the daemons' files
+        names += ["resources.csv", "run.json", "probe.json", "probe.npz", "probe.log"] + [
+            f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log")
+        ]
+    print(f"teleop-soak: {profile} for {args.duration:g} s {verdict}; wrote {file_listing(out, names)}")
+    print(f"teleop-soak: read {out}/report.md first (its Checks table says what held)")
+    if interrupted:
+        print("teleop-soak: interrupted; the report covers what ran", file=sys.stderr)
+        return 130
+    return 0 if report["passed"] else 1
+
+
+def assemble(
+    args: argparse.Namespace,
+    th: Thresholds,
+    conf: Mapping[str, float],
+    out: Path,
+    codes: Mapping[str, int],
+    resources: list[dict[str, float]],
+    *,
+    decimation: int,
+    interrupted: bool,
+    started: float,
+    wall_s: float,
+    commit: str | None = None,
+    loadavg_end: list[float] | None = None,
+    failed: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
+    """Read what the run left in ``out``, build, plot and write the report (``failed``: the
+    daemon the run's watch saw end early, and why)."""
+    from teleop.shared.core.trace import load_trace
+
+    summaries: dict[str, Any] = {}
+    traces: dict[str, Any] = {}
+    for side in SIDES:
+        p = out / f"{side}.summary.json"
+        summaries[side] = (
+            json.loads(p.read_text()) if p.exists() else {"error": f"{side} wrote no summary (see {side}.log)"}
+        )
+        try:
+            traces[side] = load_trace(out / f"{side}.npz")
+        except (OSError, ValueError):
+            traces[side] = {}
+    probe = None
+    probe_late = None
+    if (out / "probe.json").exists():
+        probe = json.loads((out / "probe.json").read_text())
+        with np.load(out / "probe.npz") as data:
+            probe_late = np.asarray(data["lateness_us"], dtype=np.float64)
+    command = "teleop-soak " + shlex.join(getattr(args, "argv", None) or [])
+    meta = {
+        "command": command,
+        "date": _dt.datetime.fromtimestamp(started, _dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        "machine": machine_description(),
+        "commit": commit,
+        "loadavg_end": loadavg_end,
+        "hosts": args.hosts,
+        "port": args.port,
+        "session": args.session,
+        "trace_decimation": decimation,
+        "wall_s": wall_s,
+        "interrupted": interrupted,
+        "requested_duration_s": getattr(args, "requested_duration", args.duration),
+        "scenario": str(profile_path(args.profile)),
+        "failed": dict(failed) if failed else None,
+        "realtime": {k: getattr(args, k, None) for k in ("realtime", "rt_priority", "cpu", "lock_memory")},
+    }
+    try:
+        models = loss_models(profile_path(args.profile))
+    except ConfigError:
+        models = None
+    report = build_report(
+        profile=args.profile,
+        duration_s=args.duration,
+        summaries=summaries,
+        traces=traces,
+        probe=probe,
+        configured=conf,
+        th=th,
+        exit_codes=codes,
+        meta=meta,
+        resources=resources,
+        models=models,
+    )
+    notes = [
+        "Lateness and missed ticks are judged against the idle probe run in its own process over the same window.",
+        "Tick-lateness percentiles of the daemons and of the probe cover the whole run (TickStats histograms, "
+        "bins of ~2 %); the probe's CDF plot uses its last 600 000 ticks (its ring); missed ticks count the whole run.",
+        "Daemon lateness and transport latency CDFs are drawn from the daemons' percentiles (p50, p99, p99.9, max): "
+        "the daemons keep histograms, not per-tick samples; the probe's CDF is per tick.",
+        "RSS growth is judged from the soak's per-second samples between the memory warm-up and the daemon's last "
+        "tick, net of the tick-statistics ring pages committed meanwhile (teleop.shared.runtime.pacing.TickStats preallocates "
+        "2 x 600 000 float64 with np.zeros; the kernel commits the pages, in 2 MiB huge pages, as the first 10 "
+        "minutes of ticks fill them, 9.2 MiB), modelled as 16 B a tick; the huge pages make that model exact only "
+        "when the ring is empty or full at the ends of the span (else off by up to 2 MiB per array). Cross-check: "
+        "the growth net of the idle probe's own growth (it holds the same ring). The raw figures are beside them.",
+    ]
+    if interrupted:
+        notes.append(
+            f"The run was interrupted after {args.duration:g} s of the {meta['requested_duration_s']:g} s asked "
+            "for: figures cover only what ran."
+        )
+    if not report.get("machine_quiet"):
+        notes.append(
+            "The machine was not quiet (probe p99 above the quiet limit): transport latency p99 is reported, "
+            "not judged."
+        )
+    report["notes"] = notes
+    report["plots"] = []
+    try:
+        report["plots"] = plot_all(report, traces, probe_late, resources, out)
+    except Exception as exc:  # a plot must never hide the report
+        report["notes"].append(f"plotting failed: {exc!r}")
+    if resources:
+        keys = sorted({k for r in resources for k in r}, key=lambda k: (k != "t", k))
+        with open(out / "resources.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=keys)
+            w.writeheader()
+            w.writerows(resources)
+        report["resources"] = {
+            "samples": len(resources),
+            "file": "resources.csv",
+            "rss_max_mb": {n: _series_max(resources, f"{n}_rss_mb") for n in ("local", "remote", "probe")},
+        }
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
+    (out / "report.md").write_text(report_markdown(report))
+    return report
+
+
+def _series_max(rows: Sequence[Mapping[str, float]], key: str) -> float | None:
+    vals = [r[key] for r in rows if key in r and math.isfinite(r[key])]
+    return max(vals) if vals else None
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+EXIT_STATUS = (
+    "exit status: 0 every threshold held; 1 one broke (report.md names it); 2 a usage or configuration "
+    "error; 130 interrupted (a partial report is still written)"
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="teleop-soak", epilog=EXIT_STATUS,
+        description="Both daemons for a long run under a network profile, beside an idle probe; writes "
+                    "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
+    )  # fmt: skip
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)"
+    )
+    what.add_argument("--report-from", default=None, metavar="DIR",
+                      help="instead of running, rebuild the report of a finished soak in DIR (its run.json) with "
+                           "the current thresholds")  # fmt: skip
+    p.add_argument("--profile", default="jitter-loss", metavar="NAME",
+                   help=f"network profile: scenarios/soak-NAME.toml ({', '.join(known_profiles())}) or a .toml path "
+                        "(default jitter-loss)")  # fmt: skip
+    p.add_argument("--hosts", choices=("one", "two"), default="one",
+                   help="one: both daemons on loopback; two: two network namespaces joined by veth (root, ip netns) "
+                        "(default one)")  # fmt: skip
+    p.add_argument(
+        "--out",
+        default="out/soak",
+        metavar="DIR",
+        help="output directory, emptied first if an earlier run made it (default out/soak)",
+    )
+    p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
+    p.add_argument(
+        "--thresholds",
+        default=None,
+        metavar="FILE",
+        help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        metavar="P",
+        help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)",
+    )
+    p.add_argument(
+        "--session",
+        default=None,
+        metavar="NAME",
+        help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)",
+    )
+    p.add_argument(
+        "--trace-decimation",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)",
+    )
+    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="when stdout is not a terminal, log a progress line every S seconds (default 10; 0: none)",
+    )
+    add_live_args(p, operator=False)
+    return p
+
+
+def probe_parser() -> argparse.ArgumentParser:
+    """The probe child's own command line (``run_soak`` starts it; not for users)."""
+    p = argparse.ArgumentParser(prog="teleop-soak --probe-worker")
+    p.add_argument("--probe-worker", type=float, required=True, metavar="S")
+    p.add_argument("--probe-start-at", type=float, default=None)
+    p.add_argument("--probe-out", required=True)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    raw = list(sys.argv[1:] if argv is None else argv)
+    if "--probe-worker" in raw:
+        probe = probe_parser().parse_args(raw)
+        return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out))
+    parser = build_parser()
+    args = parser.parse_args(raw)
+    if args.report_from:
+        return report_from(Path(args.report_from), args.thresholds)
+    args.argv = raw
+
+    def body() -> int:
+        check_number(args.duration, "--duration", low=0.0, low_open=True)
+        if args.trace_decimation is not None:
+            check_number(args.trace_decimation, "--trace-decimation", low=1)
+        check_number(args.progress_every, "--progress-every", low=0.0)
+        check_live_args(args)
+        return run_soak(args)
+
+    return run_command("teleop-soak", body, debug=wants_debug(raw))
