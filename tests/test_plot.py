@@ -30,9 +30,9 @@ def law1_run(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def figures(law1_run):
-    from teleop.tools.plot import load_any
+    from teleop.shared.core.trace import load_merged
 
-    figs = dict(build_figures(load_any(law1_run), title=run_title(law1_run)))
+    figs = dict(build_figures(load_merged(law1_run), title=run_title(law1_run)))
     for fig in figs.values():
         fig.canvas.draw()
     yield figs
@@ -120,6 +120,30 @@ def test_teleop_plot_on_a_directory_without_traces_is_one_clear_line(tmp_path, c
     assert main([str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("teleop-plot: ") and "missing" in err[0]
+
+
+def test_one_loader_reads_a_sim_trace_and_a_daemon_pair_with_chunks(law1_run, tmp_path):
+    """load_run: the simulator's trace.npz as it is; the daemons' local.npz + remote.chunks as a
+    pair (load_merged joins it; the sim trace's columns come back from the pair unchanged)."""
+    from teleop.local_station.station import LOCAL_SCHEMA
+    from teleop.shared.core.trace import ChunkedTraceWriter, load_merged, load_run
+
+    sim = load_run(law1_run)
+    assert isinstance(sim, dict) and len(sim["t"]) > 1000
+    local = {name: sim[name] for name, _ in LOCAL_SCHEMA if name in sim}
+    remote = {k: v for k, v in sim.items() if k not in local or k == "t"}
+    np.savez(tmp_path / "local.npz", **local)
+    writer = ChunkedTraceWriter(tmp_path / "remote", (("t", 1),))
+    half = len(sim["t"]) // 2
+    writer.write_arrays({k: v[:half] for k, v in remote.items()})
+    writer.write_arrays({k: v[half:] for k, v in remote.items()})
+    pair = load_run(tmp_path)
+    assert isinstance(pair, tuple) and np.array_equal(pair[1]["t"], sim["t"])
+    merged = load_merged(tmp_path)
+    assert all(np.array_equal(merged[k], sim[k], equal_nan=True) for k in sim)
+    (tmp_path / "local.npz").unlink()
+    with pytest.raises(FileNotFoundError, match="local.npz"):
+        load_run(tmp_path)
 
 
 @pytest.mark.multiprocess

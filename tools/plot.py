@@ -31,7 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from teleop.shared.core.trace import load_trace  # noqa: E402
+from teleop.shared.core.trace import load_merged  # noqa: E402
 from teleop.shared.runtime.cli import UsageError, run_command, wants_debug, writable_dir  # noqa: E402
 
 DPI = 110
@@ -238,19 +238,6 @@ def plot_trace(trace: Mapping[str, np.ndarray], out: Path, *, title: str = "") -
     return files
 
 
-def load_any(path: Path) -> dict[str, np.ndarray]:
-    """A merged trace from a trace file or a demo/soak directory (local + remote views)."""
-    if path.is_dir():
-        if (path / "trace.npz").exists():
-            return load_trace(path / "trace.npz")
-        from teleop.tools.sim import merge_views
-
-        local = load_trace(path / "local.npz")
-        remote = load_trace(path / "remote.npz")
-        return merge_views(local, remote)
-    return load_trace(path)
-
-
 def run_title(path: Path) -> str:
     """``NAME (LAW)`` of the scenario a run used (its meta.json / summary.json / report.json),
     else the file's or directory's name."""
@@ -271,7 +258,7 @@ def run_title(path: Path) -> str:
 def plot_run(path: Path, out: Path | None = None) -> list[Path]:
     """The figures of a run (a trace file or a sim / demo / soak directory), titled with its
     scenario, written to ``out`` (default: beside the trace); returns their paths."""
-    trace = load_any(path)
+    trace = load_merged(path)
     target = out or (path if path.is_dir() else path.parent)
     return plot_trace(trace, target, title=run_title(path))
 
@@ -291,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         writable_dir(out)
         try:
             files = plot_run(args.trace, out)
-        except (ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError) as exc:
             raise UsageError(f"{args.trace}: cannot read a trace ({exc})") from exc
         for f in files:
             print(f)

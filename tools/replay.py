@@ -22,12 +22,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
-from teleop.shared.core.trace import load_trace
+from teleop.shared.core.trace import load_run
 from teleop.shared.runtime.telemetry import (
     disable_analytics,
     parse_viewer,
@@ -36,29 +35,8 @@ from teleop.shared.runtime.telemetry import (
     summarize_recording,
     viewer_hints,
 )
-from teleop.shared.side import SIDES
 
 DEFAULT_SCENARIO = "paper-law2"
-
-
-def load_traces(path: Path) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """The merged trace of a sim (``trace.npz``) or the (local, remote) pair of a demo directory."""
-    if path.is_file():
-        return load_trace(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"{path}: no such file or directory")
-    if (path / "trace.npz").exists():
-        return load_trace(path / "trace.npz")
-    views = []
-    for side in SIDES:
-        npz, chunks = path / f"{side}.npz", path / f"{side}.chunks"
-        if not npz.exists() and not chunks.is_dir():
-            raise FileNotFoundError(f"{path}: neither trace.npz nor {side}.npz (or {side}.chunks) found")
-        arrays = load_trace(npz)
-        if "t" not in arrays or len(arrays["t"]) == 0:
-            raise ValueError(f"{npz}: empty trace")
-        views.append(arrays)
-    return views[0], views[1]
 
 
 def scenario_name(path: Path, explicit: str | None) -> tuple[str, str]:
@@ -111,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop-replay: bad scenario {name!r} (from {source}): {exc}", file=sys.stderr)
         return 2
     try:
-        trace = load_traces(args.trace)
+        trace = load_run(args.trace)
     except (OSError, ValueError) as exc:
         print(f"teleop-replay: {exc}", file=sys.stderr)
         return 2

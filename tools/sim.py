@@ -20,14 +20,14 @@ from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import effective_limits
-from teleop.shared.core.metrics import convergence_time, merge_views, quality, settling, verdict
+from teleop.shared.core.metrics import convergence_time, quality, settling, verdict
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
-from teleop.shared.core.trace import TraceRecorder
+from teleop.shared.core.trace import TraceRecorder, merge_views
 from teleop.shared.runtime.cli import UsageError, check_number, fail_line, writable_dir
 from teleop.shared.side import SIDES
 
-__all__ = ["merge_views", "phase_summary", "simulate", "main"]
+__all__ = ["phase_summary", "simulate", "main"]
 
 PACKAGE_VERSION = "0.1.0"
 # Phases of the paper's scenario (s): free motion, contact set-point, after contact.

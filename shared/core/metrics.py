@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.coupling import CouplingMode
+from teleop.shared.core.trace import merge_views
 
 SMOOTH_WINDOW_S = 0.010
 """Centred moving average whose residual is the high-frequency torque content (s; 11 samples at 1 kHz)."""
@@ -32,27 +33,6 @@ SETTLED_E_MAX_RAD = 0.05
 """The verdict's bound on the settled |e| (rad): what the tests ask of Law 2 under the paper's delays."""
 COUPLED_SHARE_MIN = 0.9
 """The verdict's least share of ticks coupled on each side, from when it first coupled."""
-
-
-def merge_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """One trace from the two stations' views (same ``t``); remote values are resampled to
-    local times by linear interpolation when the grids differ (real-time runs)."""
-    out = dict(local)
-    t_l, t_r = local["t"], remote["t"]
-    same = len(t_l) == len(t_r) and np.array_equal(t_l, t_r)
-    for key, value in remote.items():
-        if key == "t" or (key in local and key.startswith("t_")):
-            continue
-        if same:
-            out[key] = value
-        elif len(t_r) == 0:
-            out[key] = np.full((len(t_l),) + value.shape[1:], np.nan)
-        elif value.ndim == 1:
-            out[key] = np.interp(t_l, t_r, value)
-        else:
-            out[key] = np.stack([np.interp(t_l, t_r, value[:, j]) for j in range(value.shape[1])], axis=1)
-    out["tau_h"] = out.get("tau_h", np.zeros((len(t_l), 2)))
-    return out
 
 
 def scenario_time(trace: Mapping[str, np.ndarray]) -> np.ndarray:

@@ -7,7 +7,9 @@ On disk a trace is either one ``.npz`` (``name.npz``), or, while a daemon runs (
 long runs, after it), a chunk
 directory ``name.chunks/`` of ``000000.npz, 000001.npz, ...``, each written to a temporary
 file and renamed, so a station killed mid-run leaves every finished chunk readable.
-:func:`load_trace` reads both and skips an unreadable last chunk.
+:func:`load_trace` reads both and skips an unreadable last chunk. :func:`load_run` reads what a
+run left in its directory: the simulator's merged ``trace.npz``, or the two daemons' traces
+(``local.npz`` + ``remote.npz``, or their chunk directories), which :func:`merge_views` joins.
 """
 
 from __future__ import annotations
@@ -16,13 +18,14 @@ import json
 import os
 import shutil
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 Schema = tuple[tuple[str, int], ...]
+Trace = dict[str, np.ndarray]
 
 
 def flat_width(schema: Schema) -> int:
@@ -43,7 +46,7 @@ def rows_to_arrays(schema: Schema, rows: Sequence[Sequence[float]]) -> dict[str,
 
 
 class TraceRecorder:
-    """In-memory rows of one schema; ``take()`` hands over the rows recorded so far."""
+    """In-memory rows of one schema (the offline simulator's trace)."""
 
     __slots__ = ("schema", "_rows")
 
@@ -56,10 +59,6 @@ class TraceRecorder:
 
     def __len__(self) -> int:
         return len(self._rows)
-
-    def take(self) -> list[tuple[float, ...]]:
-        rows, self._rows = self._rows, []
-        return rows
 
     def arrays(self) -> dict[str, np.ndarray]:
         """All rows recorded so far (not consumed) as column arrays."""
@@ -78,7 +77,7 @@ def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
 class ChunkedTraceWriter:
     """Writes a trace as numbered chunk files under ``<base>.chunks/``; finalise to ``<base>.npz``.
 
-    Not thread-safe by itself: one writer thread (or the main loop) calls ``write_chunk``.
+    Not thread-safe by itself: one writer thread (or the main loop) calls ``write_arrays``.
     """
 
     def __init__(self, base: str | os.PathLike[str], schema: Schema, meta: dict[str, Any] | None = None,
@@ -99,11 +98,6 @@ class ChunkedTraceWriter:
         (self.dir / "schema.json").write_text(json.dumps({"schema": schema, "meta": meta or {}}))
         self.index = 0
         self.rows = 0
-
-    def write_chunk(self, rows: Sequence[Sequence[float]]) -> None:
-        if not rows:
-            return
-        self.write_arrays(rows_to_arrays(self.schema, rows))
 
     def write_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Write one chunk given as column arrays (a caller may add derived columns)."""
@@ -165,3 +159,56 @@ def load_trace(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         return load_chunks(p.with_suffix(".chunks"))
     with np.load(p) as data:
         return {k: data[k] for k in data.files}
+
+
+def load_run(path: str | os.PathLike[str]) -> Trace | tuple[Trace, Trace]:
+    """The traces of a run: the merged trace of ``teleop-sim`` (``DIR/trace.npz``, or a trace file
+    given as such), else the ``(local, remote)`` pair the daemons of ``teleop-demo`` / ``teleop-soak``
+    left in ``DIR`` (``<side>.npz``, or ``<side>.chunks`` of a station that was killed).
+
+    Raises FileNotFoundError (nothing to read) or ValueError (an empty daemon trace).
+    """
+    p = Path(path)
+    if p.is_file():
+        return load_trace(p)
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such file or directory")
+    if (p / "trace.npz").exists():
+        return load_trace(p / "trace.npz")
+    views = []
+    for side in ("local", "remote"):
+        npz, chunks = p / f"{side}.npz", p / f"{side}.chunks"
+        if not npz.exists() and not chunks.is_dir():
+            raise FileNotFoundError(f"{p}: neither trace.npz nor {side}.npz (or {side}.chunks) found")
+        arrays = load_trace(npz)
+        if "t" not in arrays or len(arrays["t"]) == 0:
+            raise ValueError(f"{npz}: empty trace")
+        views.append(arrays)
+    return views[0], views[1]
+
+
+def merge_views(local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray]) -> Trace:
+    """One trace from the two stations' views (same ``t``); remote values are resampled to
+    local times by linear interpolation when the grids differ (real-time runs)."""
+    out = dict(local)
+    t_l, t_r = local["t"], remote["t"]
+    same = len(t_l) == len(t_r) and np.array_equal(t_l, t_r)
+    for key, value in remote.items():
+        if key == "t" or (key in local and key.startswith("t_")):
+            continue
+        if same:
+            out[key] = value
+        elif len(t_r) == 0:
+            out[key] = np.full((len(t_l),) + value.shape[1:], np.nan)
+        elif value.ndim == 1:
+            out[key] = np.interp(t_l, t_r, value)
+        else:
+            out[key] = np.stack([np.interp(t_l, t_r, value[:, j]) for j in range(value.shape[1])], axis=1)
+    out["tau_h"] = out.get("tau_h", np.zeros((len(t_l), 2)))
+    return out
+
+
+def load_merged(path: str | os.PathLike[str]) -> Trace:
+    """:func:`load_run` as one trace (a daemon pair joined by :func:`merge_views`)."""
+    run = load_run(path)
+    return run if isinstance(run, dict) else merge_views(*run)
