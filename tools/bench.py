@@ -40,6 +40,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from teleop.shared.histogram import percentiles
 from teleop.shared.side import SIDES
 from teleop.tools.machine import machine
 from teleop.tools.tables import fmt_number, markdown_table
@@ -55,18 +56,12 @@ SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor
 # ------------------------------------------------------------------------------------------
 
 
-def _pct(sorted_vals: Sequence[float], p: float) -> float:
-    k = min(len(sorted_vals) - 1, max(0, round(p / 100.0 * (len(sorted_vals) - 1))))
-    return float(sorted_vals[k])
-
-
 def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[str, Any]:
     """Median and p99 of each run, then the median over runs; the spread of the runs' p99."""
     meds, p99s = [], []
     for r in runs:
-        s = sorted(r)
-        meds.append(statistics.median(s))
-        p99s.append(_pct(s, 99.0))
+        meds.append(statistics.median(r))
+        p99s.append(percentiles(r, ("p99",))["p99"])
     return {
         "median": statistics.median(meds),
         "p99": statistics.median(p99s),

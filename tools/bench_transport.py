@@ -33,6 +33,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from teleop.shared.histogram import percentiles
+
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("udp", "zenoh", "zenoh-lowlat")
 PING_KEY = "bench/transport/ping"
@@ -57,28 +59,21 @@ def wait_until(deadline: float) -> float:
     return now - deadline
 
 
-def percentiles_us(samples_ns: Sequence[int] | Sequence[float], scale: float = 1e-3) -> dict:
-    """p50 / p99 / p99.9 / max of ``samples`` in microseconds (``scale`` converts to us)."""
-    if not samples_ns:
-        return {"n": 0, "p50": None, "p99": None, "p999": None, "max": None}
-    s = sorted(samples_ns)
-    n = len(s)
-
-    def q(p: float) -> float:
-        return round(s[min(n - 1, int(p * n))] * scale, 1)
-
-    return {"n": n, "p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": round(s[-1] * scale, 1)}
+def percentiles_us(samples: Sequence[int] | Sequence[float], scale: float = 1e-3) -> dict:
+    """``n`` and p50 / p99 / p99.9 / max of ``samples`` in microseconds, to 0.1 us (``scale`` converts to us)."""
+    p = percentiles(samples)
+    return {"n": len(samples)} | {k: None if v is None else round(v * scale, 1) for k, v in p.items()}
 
 
 def idle_probe(seconds: float, rate: float) -> dict:
-    """The pinger's pacing loop with no I/O: lateness of each wake-up [us]."""
-    period = 1.0 / rate
-    n = max(1, int(seconds * rate))
-    late: list[float] = []
-    t0 = time.perf_counter() + period
-    for k in range(n):
-        late.append(wait_until(t0 + k * period))
-    return percentiles_us(late, scale=1e6)
+    """The shared idle probe (:func:`teleop.shared.runtime.pacing.idle_probe`) at ``rate``: its
+    wake-up lateness p50 / p99 / p99.9 / max [us] and ``missed_ticks``."""
+    from teleop.shared.runtime.pacing import idle_probe as probe
+
+    s = probe(seconds, 1.0 / rate, spin_s=SPIN_S)
+    return {k: None if v is None else round(v, 1) for k, v in s["lateness_us"].items()} | {
+        "missed_ticks": s["missed_ticks"]
+    }
 
 
 # --------------------------------------------------------------------------------------------

@@ -24,14 +24,10 @@ import time
 from collections.abc import Callable, Sequence
 
 from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
+from teleop.shared.histogram import percentiles
 from teleop.shared.model.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
 
 TARGET_US = 15.0
-
-
-def _percentile(sorted_ns: list[int], p: float) -> float:
-    k = min(len(sorted_ns) - 1, max(0, round(p / 100.0 * (len(sorted_ns) - 1))))
-    return sorted_ns[k] / 1e3
 
 
 def _time_steps(world: ArmWorld, policy: Callable[[ArmWorld], Vec2], steps: int, dt: float) -> tuple[float, float, int]:
@@ -46,8 +42,7 @@ def _time_steps(world: ArmWorld, policy: Callable[[ArmWorld], Vec2], steps: int,
         world.step(tau, dt)
         append(clock() - t0)
         contacts += world.in_contact
-    durations.sort()
-    return statistics.median(durations) / 1e3, _percentile(durations, 99.0), contacts
+    return statistics.median(durations) / 1e3, percentiles(durations, ("p99",))["p99"] / 1e3, contacts
 
 
 def _free_policy(world: ArmWorld) -> Vec2:

@@ -65,7 +65,7 @@ from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
 from teleop.shared.core.operator_input import ExternalOperator, OperatorInputParams
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.trace import ChunkedTraceWriter, rows_to_arrays
-from teleop.shared.histogram import Histogram
+from teleop.shared.histogram import Histogram, percentiles
 from teleop.shared.protocol.handshake import agreement_for, describe_agreement
 from teleop.shared.protocol.wire import AGREEMENT_FIELDS, Authenticator, encode_state, make_state, new_epoch
 from teleop.shared.runtime import realtime
@@ -194,10 +194,6 @@ def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict
     out["inbox_overflow"] = net.get("inbox_overflow", 0)
     out["receiver_throttled_s"] = net.get("throttled_s", 0.0)  # a flood beyond the receivers' budget
     return out
-
-
-def percentiles_us(values: Histogram) -> dict[str, float | None]:
-    return {k: values.percentile(p) for k, p in (("p50", 50.0), ("p99", 99.0), ("p999", 99.9))} | {"max": values.max}
 
 
 @dataclass(frozen=True)
@@ -799,9 +795,9 @@ class StationDaemon:
             "lateness_us": ticks["lateness_us"],
             "step_cost_us": ticks["step_cost_us"],
             "link": link,
-            "transport_latency_us": percentiles_us(self.latency),
-            "added_latency_us": percentiles_us(self.added),
-            "emulated_delay_error_us": percentiles_us(self.delay_error),
+            "transport_latency_us": percentiles(self.latency),
+            "added_latency_us": percentiles(self.added),
+            "emulated_delay_error_us": percentiles(self.delay_error),
             "clock_offset_us": {
                 "estimate": None if est is None else est[0] * 1e6,
                 "uncertainty": None if est is None else est[1] * 1e6,

@@ -37,10 +37,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from teleop.shared.histogram import Histogram
+from teleop.shared.histogram import Histogram, percentiles
 
 DEFAULT_CAPACITY = 600_000
-"""Samples kept for percentiles: 10 minutes at 1 kHz (2 x 4.8 MB of float64)."""
+"""Ticks kept in the rings of :meth:`TickStats.recent` (for CDF plots): 10 minutes at 1 kHz (2 x 4.8 MB of
+float64). Percentiles do not come from the rings: they cover the whole run, from histograms."""
 
 
 class TickStats:
@@ -61,7 +62,7 @@ class TickStats:
     def __init__(self, capacity: int = DEFAULT_CAPACITY) -> None:
         """
         Args:
-            capacity: ticks kept for percentiles (>= 1).
+            capacity: ticks kept in the rings for :meth:`recent` (>= 1); percentiles cover every tick.
         """
         if capacity < 1:
             raise ValueError("capacity must be >= 1")
@@ -155,13 +156,8 @@ def _summary(
         "elapsed_s": elapsed,
         "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
         "samples": min(n, capacity),
-        "lateness_us": {
-            "p50": late.percentile(50.0),
-            "p99": late.percentile(99.0),
-            "p999": late.percentile(99.9),
-            "max": late.max,
-        },
-        "step_cost_us": {"p50": cost.percentile(50.0), "p99": cost.percentile(99.0), "max": cost.max},
+        "lateness_us": percentiles(late),
+        "step_cost_us": percentiles(cost, ("p50", "p99")),
     }
 
 

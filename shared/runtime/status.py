@@ -26,6 +26,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from teleop.shared.histogram import percentiles
 from teleop.shared.side import SIDES
 
 STATUS_VERSION = 1
@@ -115,10 +116,6 @@ def parse_mode_change_line(line: str) -> dict[str, Any] | None:
 # ------------------------------------------------------------------------------------------
 
 
-def _pct(h: Any, p: float) -> float | None:
-    return None if h is None or h.count == 0 else h.percentile(p)
-
-
 def status_figures(prev: Any, snap: Any) -> dict[str, Any]:
     """The figures of the interval between two live snapshots (``prev`` may be None: the whole run).
 
@@ -146,14 +143,16 @@ def status_figures(prev: Any, snap: Any) -> dict[str, Any]:
     distinct = d["received"] - d["duplicates"]
     loss = d["lost"] / (distinct + d["lost"]) if distinct + d["lost"] > 0 else None
     err = getattr(snap, "error_rad", math.nan)
+    late_p = percentiles(late, ("p99",))
+    lat_p = percentiles(lat, ("p50", "p99")) if lat is not None else {}
     return {
         "mode": snap.mode,
         "t": snap.t,
         "rate_hz": rate,
         "missed_ticks": missed,
-        "lateness_p99_us": _pct(late, 99.0),
-        "latency_p50_us": _pct(lat, 50.0),
-        "latency_p99_us": _pct(lat, 99.0),
+        "lateness_p99_us": late_p["p99"],
+        "latency_p50_us": lat_p.get("p50"),
+        "latency_p99_us": lat_p.get("p99"),
         "loss": loss,
         "error_rad": err if math.isfinite(err) else None,
         "holds": getattr(snap, "holds", 0),
