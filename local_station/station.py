@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from teleop.shared.core.coupling import CouplingParams
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import OperatorParams
-from teleop.shared.core.station import MAX_CATCH_UP, Station, TickRecord, blend, coupled_torque, finite2
+from teleop.shared.core.station import MAX_CATCH_UP, Station, StepResult, blend, coupled_torque, finite2
 from teleop.shared.core.trace import Schema
 from teleop.shared.model.arm import Vec2
 from teleop.shared.model.laws import LawOutput, saturate
@@ -93,7 +93,7 @@ class LocalStation(Station):
         self.operator_input = operator
 
     def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True, rearm: bool = False,
-             operator_inbox: Sequence[tuple[float, bytes]] = ()) -> TickRecord:  # fmt: skip
+             operator_inbox: Sequence[tuple[float, bytes]] = ()) -> StepResult:  # fmt: skip
         """:meth:`teleop.shared.core.station.Station.step`, with the operator's set-points that arrived
         (``(t_arrival, payload)``, station time) booked first when the operator is external."""
         if operator_inbox and self.operator_input is not None:

@@ -214,24 +214,90 @@ def test_memory_subscriber_blocks_until_data_or_close() -> None:
     assert got == ["TransportClosedError"]
 
 
-def test_shared_imports_no_station_and_no_tool() -> None:
-    """The core never reaches up: no module of shared/ imports a station or tools/, by name or by importlib."""
+SHARED_LAYERS = {"config": 0, "histogram": 0, "side": 0, "model": 1, "protocol": 2, "core": 3, "runtime": 4}
+"""shared/'s layers, lowest first: a module may import its own layer or a lower one (shared/__init__.py)."""
+
+
+def _module_imports(*, strings: bool = False) -> dict[str, set[str]]:
+    """Every module of shared/, the stations and tools/ (dotted, under ``teleop``) and the ``teleop``
+    modules it imports anywhere in its body (function-level imports included), parsed, not run.
+
+    ``strings``: also count a string constant naming a module (``importlib.import_module(...)``, a
+    ``python -m ...`` child): a dependency, though not an import that can close a cycle.
+    """
     import ast
 
-    root = Path(__file__).resolve().parents[1] / "shared"
-    upward = ("local_station", "remote_station", "tools")
-    for path in sorted(root.glob("*.py")):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            names: list[str] = []
+    root = Path(__file__).resolve().parents[1]
+    modules: dict[str, Path] = {}
+    for top in ("shared", "local_station", "remote_station", "tools"):
+        for path in sorted((root / top).rglob("*.py")):
+            parts = path.relative_to(root).with_suffix("").parts
+            name = ".".join(("teleop",) + (parts[:-1] if parts[-1] == "__init__" else parts))
+            modules[name] = path
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets: list[str] = []
             if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                names = [node.module]
-            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
-                names = [node.value] if node.value.split(".")[0] in upward and "." in node.value else []
-            for name in names:
-                assert name.split(".")[0] not in upward, f"{path.name}:{node.lineno} imports {name}"
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: resolve against the package
+                    up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(up + ([base] if base else []))
+                targets = [base] + [f"{base}.{a.name}" for a in node.names]
+            elif strings and isinstance(node, ast.Constant) and isinstance(node.value, str):
+                targets = [node.value] if node.value.startswith("teleop.") else []
+            for target in targets:
+                while target and target not in modules:  # "pkg.mod.Name" -> "pkg.mod"
+                    target = target.rpartition(".")[0]
+                if target and target != name:
+                    found.add(target)
+        graph[name] = found
+    return graph
+
+
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    return SHARED_LAYERS.get(parts[2]) if len(parts) > 2 and parts[1] == "shared" else None
+
+
+def test_import_layers_and_no_cycles() -> None:
+    """The rule of shared/__init__.py: a lower layer of shared/ never imports a higher one, shared/
+    imports no station and no tool; and no import cycle between modules anywhere, tools included."""
+    graph = _module_imports()
+    assert "teleop.shared.runtime.transport.interface" in graph and "teleop.tools.soak.run" in graph
+    for module, targets in _module_imports(strings=True).items():
+        for target in targets:
+            if module.startswith("teleop.shared."):
+                assert target.startswith("teleop.shared."), (
+                    f"{module} imports {target} (shared imports no station, no tool)"
+                )
+                low, high = _layer(module), _layer(target)
+                assert low is not None and high is not None and high <= low, (
+                    f"{module} (layer {low}) imports {target} (layer {high})"
+                )
+    # cycles: depth-first search; a back edge closes a loop
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                loop = stack[stack.index(nxt) :] + [nxt]
+                raise AssertionError("import cycle: " + " -> ".join(loop))
+            if nxt not in state:
+                visit(nxt)
+        stack.pop()
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node)
 
 
 def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:

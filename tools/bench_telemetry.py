@@ -4,7 +4,7 @@
 
 Each run drives the local station of ``paper-law2`` (fed by the remote station, stepped
 outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`teleop.shared.runtime.pacing.Ticker`)
-and times, per tick, ``local.step`` plus ``sink.append(tick.row)``. Modes:
+and times, per tick, ``local.step`` plus ``sink.append(step.row)``. Modes:
 
 * ``off``: no sink;
 * ``thread``: :class:`teleop.shared.runtime.telemetry.RerunSink`, rerun in this process, its flusher
@@ -70,17 +70,17 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
         k, deadline, wake = ticker.wait_next()
         t = k * 0.001
         t0 = clock()
-        tick = local.step(t, to_local)
+        step = local.step(t, to_local)
         if sink is not None:
             t1 = clock()
-            sink.append(tick.row)
+            sink.append(step.row)
             app[i] = clock() - t1
         else:
             app[i] = 0.0
         cost[i] = clock() - t0
         late[i] = wake - deadline
         to_local = remote.step(t, to_remote).outbox  # untimed: the peer
-        to_remote = tick.outbox
+        to_remote = step.outbox
     flush = {}
     if sink is not None:
         sink.close()

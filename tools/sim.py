@@ -55,11 +55,11 @@ def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict
     start = time.perf_counter()
     for k in range(steps):
         t = k * dt
-        tick_l = local.step(t, to_local)
-        tick_r = remote.step(t, to_remote)
-        to_remote, to_local = tick_l.outbox, tick_r.outbox
-        rec_l.append(tick_l.row)
-        rec_r.append(tick_r.row)
+        step_l = local.step(t, to_local)
+        step_r = remote.step(t, to_remote)
+        to_remote, to_local = step_l.outbox, step_r.outbox
+        rec_l.append(step_l.row)
+        rec_r.append(step_r.row)
     elapsed = time.perf_counter() - start
     trace = merge_views(rec_l.arrays(), rec_r.arrays())
     factor = steps * dt / elapsed if elapsed > 0 else float("inf")

@@ -1,10 +1,10 @@
-"""What both sans-I/O stations share: the tick skeleton, the coupled torque, the model plant.
+"""What both sans-I/O stations share: the step skeleton, the coupled torque, the model plant.
 
 A station owns a plant (its arm's physics), a law and a :class:`PeerCoupling`. Per tick,
 :meth:`Station.step` books what arrived, brings the plant to time ``t`` after missed ticks,
 advances the coupling state machine, computes the torques (law blended with the safe hold,
 plus the side's own extra torque: the operator on the local side), steps the plant and
-returns one immutable :class:`TickRecord`: what the egress line releases (with the delay
+returns one immutable :class:`StepResult`: what the egress line releases (with the delay
 drawn for each), the trace row, and which received samples were accepted as new. That
 record is the station's only door: a daemon or simulator reads nothing else of it while it
 runs (the counters, :meth:`PeerCoupling.stats`, belong to whoever calls ``step``).
@@ -31,7 +31,7 @@ MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kH
 ZERO: Vec2 = (0.0, 0.0)
 
 
-class TickRecord(NamedTuple):
+class StepResult(NamedTuple):
     """What one :meth:`Station.step` did, for the caller to act on (immutable; a named tuple
     because one is built every tick and costs a third of a frozen dataclass).
 
@@ -233,7 +233,7 @@ class Station:
                 break
 
     def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True,
-             rearm: bool = False) -> TickRecord:  # fmt: skip
+             rearm: bool = False) -> StepResult:  # fmt: skip
         """One tick at time t (s).
 
         Args:
@@ -265,4 +265,4 @@ class Station:
             c.fault()
         row = self._row(t, q, dq, e, tau, out, extra, target, w, alpha)
         outbox, delays = c.send(t, q, dq)
-        return TickRecord(outbox, delays, row, tuple(accepted))
+        return StepResult(outbox, delays, row, tuple(accepted))

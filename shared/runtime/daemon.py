@@ -6,7 +6,7 @@ their ``__main__`` (nothing in ``shared/`` imports a station). Threads (who owns
 
 * **tick thread** (:mod:`teleop.shared.runtime.pacing`): absolute deadlines on the monotonic clock, sleep
   then spin; per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
-  station's only door: it returns a :class:`~teleop.shared.core.station.TickRecord`), times the samples
+  station's only door: it returns a :class:`~teleop.shared.core.station.StepResult`), times the samples
   the record says were accepted as new, publishes the record's outbox, keeps the row.
 * **receiver thread**: blocks on the subscriber, stamps each sample's arrival time, refuses
   what fails the length, version or MAC check before building anything, lets through only
@@ -370,7 +370,8 @@ class StationDaemon:
         return time.perf_counter() + self.offset - self.t_origin
 
     # tick thread --------------------------------------------------------------------------
-    def _tick(self, k: int, deadline: float) -> None:
+    def _on_tick(self, k: int, deadline: float) -> None:
+        """The work of one tick (the ticker calls it each period): drain, step the station, publish, trace."""
         t = deadline  # the ticker runs on station time already
         net = self.net
         assert net is not None
@@ -520,12 +521,12 @@ class StationDaemon:
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
         # The tick stops on the grid at the duration, at the same station time as the peer:
         # neither side then ticks on after the other has gone (a spurious peer_dead hold).
-        thread = TickerThread(ticker, self._tick, self.stop_event, self.tick_stats, name="tick", daemon=True,
+        thread = TickerThread(ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", daemon=True,
                               until=s.duration or None)  # fmt: skip
         rss = self.proc.memory_info().rss / 2**20
         self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
         thread.start()
-        stack.callback(self._stop_tick, thread)
+        stack.callback(self._stop_ticker, thread)
         stack.callback(self.console.close)
         if s.realtime.requested:  # after start-up: the tick runs, the transport is open
             self._apply_realtime(thread)
@@ -561,7 +562,7 @@ class StationDaemon:
         except Exception as exc:
             self.failures.append(f"closing {what} failed: {type(exc).__name__}: {exc}")
 
-    def _stop_tick(self, thread: TickerThread) -> None:
+    def _stop_ticker(self, thread: TickerThread) -> None:
         """Stop and join the tick thread (idempotent: the shutdown and the exit stack both call it)."""
         self.stop_event.set()
         if not thread.is_alive():
@@ -693,7 +694,7 @@ class StationDaemon:
 
     def _shutdown(self, thread: TickerThread) -> None:
         """After the tick thread ended: its error, the last rows, the trace file."""
-        self._stop_tick(thread)
+        self._stop_ticker(thread)
         self._say_events()
         if thread.reached_until:
             self.request_stop("duration")
