@@ -134,4 +134,6 @@ def percentiles(
     if a.size == 0:
         return dict.fromkeys((*keys, "max"))
     got = np.percentile(a, [POINTS[k] for k in keys], method="nearest")
-    return {k: float(v) for k, v in zip(keys, got, strict=True)} | {"max": float(a.max())}
+    out: dict[str, float | None] = {k: float(v) for k, v in zip(keys, got, strict=True)}
+    out["max"] = float(a.max())
+    return out

@@ -351,7 +351,7 @@ def test_loss_estimate_spread_grows_with_bursts():
 @pytest.mark.timeout(180)
 def test_the_soak_logs_progress_lines_when_stdout_is_not_a_terminal(short_soak):
     """Every --progress-every (10 s) a line with both stations' mode and rate, read from their status lines."""
-    from teleop.tools.demo import SIDES
+    from teleop.shared.side import SIDES
 
     out, proc = short_soak
     lines = [line for line in proc.stdout.splitlines() if line.startswith("teleop-soak [")]
