@@ -94,7 +94,7 @@ def test_scenario_torque_limit_defaults_and_refuses_a_weak_one() -> None:
     ("coupling", "field", "why"),
     [
         ({"velocity_limit": "none"}, "station.coupling.velocity_limit", "expected a number"),
-        ({"velocity_limit": 1e9}, "station.coupling.velocity_limit", "(0, 30]"),
+        ({"velocity_limit": 1e9}, "station.coupling.velocity_limit[0]", "must be <= 30.0"),
         ({"link_timeout": 100.0}, "station.coupling.link_timeout", "<= 1"),
         ({"link_timeout": 0.0}, "station.coupling.link_timeout", ">= 0.001"),
         ({"startup_tolerance": "none"}, "station.coupling.startup_tolerance", "number"),

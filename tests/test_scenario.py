@@ -44,7 +44,7 @@ def doc(name="paper-law2"):
         (lambda d: d["local"].update(q0=[1.0]), "local.q0", "expected 2 numbers"),
         (lambda d: d["local"].update(q0=[1.0, "x"]), "local.q0[1]", "expected a number"),
         (lambda d: d["remote"].update(arm="ur5"), "remote.arm", "unknown preset"),
-        (lambda d: d["gains"]["law2"].update(beta=1.5), "gains.law2.beta", "<= 1.0"),
+        (lambda d: d["gains"]["law2"].update(beta=1.5), "gains.law2.beta", "must be < 1.0"),
         (lambda d: d["gains"]["law2"].update(kt=1.0), "gains.law2.kt", "unknown field"),
         (lambda d: d["gains"]["law2"].update(s0=-0.1), "gains.law2.s0", "must be >= 0.0"),
         (lambda d: d.update(station={"coupling": {"start": "later"}}), "station.coupling.start", "must be one of"),

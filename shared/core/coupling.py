@@ -78,8 +78,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.config import ConfigError, check_keys, get_float, get_str, get_table, get_vector, join
-from teleop.shared.core.safety import ReflexLatch, SafetyParams, check_velocity_limit, position_violation
+from teleop.shared.config import check, field_spec, get_table, load
+from teleop.shared.core.safety import MAX_JOINT_SPEED, ReflexLatch, SafetyParams, position_violation
 from teleop.shared.model.arm import Vec2
 from teleop.shared.protocol.channel import ConstantDelay, DelayLine, channel_from_config
 from teleop.shared.protocol.link import LinkReceiver, StreamDerivative
@@ -110,118 +110,41 @@ PLAUSIBLE_SLACK_S = 0.1  # dt is capped by the receiver's own elapsed time plus 
 
 @dataclass(frozen=True, slots=True)
 class CouplingParams:
-    """Watchdog, re-arm and derivative settings of one station.
+    """Watchdog, re-arm and derivative settings of one station (``[station.coupling]``; every
+    field has a default; :func:`teleop.shared.config.describe` prints them)."""
 
-    Attributes:
-        link_timeout: hold when the newest valid sample arrived longer ago than this (s,
-            1 ms-1 s). Default 0.05 s: fifty inter-arrival times at 1 kHz, beyond the emulated
-            jitter of the shipped profiles; raise it for lossy profiles with long bursts.
-        rearm_after: samples must have been fresh this long before the coupling returns (s).
-        ramp_time: blend time from hold to full coupling (s).
-        hold_damping: damping of the safe hold (N m s/rad).
-        derivative_window: sender-time window of the peer-velocity estimate (s).
-        derivative_tau: first-order low-pass of that estimate (s), 0 for none.
-        peer_velocity: ``"estimated"`` (from received positions, the paper's setting) or
-            ``"sent"`` (use the velocity carried in the message).
-        velocity_limit: per-joint speed limit (rad/s, in (0, 30]) on this station's arm and
-            on the peer velocity the law uses; above it the station trips (a latching reflex,
-            ``velocity_trips``). Default 10 rad/s, about 4x the fastest joint of the paper
-            scenarios (2.2 rad/s, PD+d master).
-        startup_tolerance: ramp-slowing threshold on ``max_i |e_i|`` (rad, in (0, pi]).
-            Default 0.35 rad: the paper's start (|e| = 0.3 rad) ramps at the normal rate, a
-            pair 1.2 rad apart blends the law in over ~1 s instead of snapping shut.
-        max_ramp_stretch: the slowest ramp is this many times ``ramp_time`` (>= 1).
-        start: ``"ramp"`` or ``"history"`` (Theorem 2's initial history, no ramp; see above).
-        history_horizon: with ``"history"``, how long the initial history may stand in for a
-            first sample (s); default 1 s, beyond the paper's longest delay (0.61 s).
-        derivative_time: ``"sender"`` (d/dt_s, the default) or ``"receiver"`` (keeps 1 - T').
-        rate_window: receiver-time window of the dt_s/dt estimate (s).
-    """
+    link_timeout: float = field_spec(0.05, unit="s", ge=0.001, le=1.0, help="hold when the newest valid sample "
+        "arrived longer ago than this; 50 inter-arrival times at 1 kHz, beyond the shipped profiles' jitter")  # fmt: skip
+    rearm_after: float = field_spec(0.05, unit="s", ge=0.0, help="samples must have been fresh this long before "
+        "the coupling returns")  # fmt: skip
+    ramp_time: float = field_spec(0.3, unit="s", ge=0.0, help="blend time from hold to full coupling")
+    hold_damping: float = field_spec(5.0, unit="N m s/rad", ge=0.0, help="damping of the safe hold")
+    derivative_window: float = field_spec(0.005, unit="s", gt=0.0, help="sender-time window of the "
+        "peer-velocity estimate")  # fmt: skip
+    derivative_tau: float = field_spec(0.0, unit="s", ge=0.0, help="first-order low-pass of that estimate, 0 for none")
+    peer_velocity: str = field_spec("estimated", choices=("estimated", "sent"), help="from received positions "
+        "(the paper's setting) or the velocity carried in the message")  # fmt: skip
+    velocity_limit: Vec2 = field_spec((10.0, 10.0), unit="rad/s", gt=0.0, le=MAX_JOINT_SPEED, broadcast=True,
+        help="per-joint speed limit on this arm and on the peer velocity the law uses (a latching reflex); "
+        "about 4x the fastest joint of the paper scenarios; one number for both joints")  # fmt: skip
+    startup_tolerance: float = field_spec(0.35, unit="rad", gt=0.0, le=math.pi, help="ramp-slowing threshold on "
+        "max |e_i|: the paper's start ramps at the normal rate, a pair 1.2 rad apart over ~1 s")  # fmt: skip
+    max_ramp_stretch: float = field_spec(10.0, ge=1.0, help="the slowest ramp is this many times ramp_time")
+    start: str = field_spec("ramp", choices=("ramp", "history"), help="wait and ramp in, or Theorem 2's initial "
+        "history (no ramp)")  # fmt: skip
+    history_horizon: float = field_spec(1.0, unit="s", ge=0.0, help="with start = history, how long the initial "
+        "history may stand in for a first sample (beyond the paper's longest delay, 0.61 s)")  # fmt: skip
+    derivative_time: str = field_spec("sender", choices=("sender", "receiver"), help="d/dt_s, or d/dt keeping "
+        "1 - T'")  # fmt: skip
+    rate_window: float = field_spec(0.05, unit="s", gt=0.0, help="receiver-time window of the dt_s/dt estimate")
 
-    link_timeout: float = 0.05
-    rearm_after: float = 0.05
-    ramp_time: float = 0.3
-    hold_damping: float = 5.0
-    derivative_window: float = 0.005
-    derivative_tau: float = 0.0
-    peer_velocity: str = "estimated"
-    velocity_limit: Vec2 = (10.0, 10.0)
-    startup_tolerance: float = 0.35
-    max_ramp_stretch: float = 10.0
-    start: str = "ramp"
-    history_horizon: float = 1.0
-    derivative_time: str = "sender"
-    rate_window: float = 0.05
+    def __post_init__(self) -> None:
+        check(self)
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
         """Parse a ``[station.coupling]`` table; every field optional (defaults above)."""
-        names = {
-            "link_timeout",
-            "rearm_after",
-            "ramp_time",
-            "hold_damping",
-            "derivative_window",
-            "derivative_tau",
-            "peer_velocity",
-            "velocity_limit",
-            "startup_tolerance",
-            "max_ramp_stretch",
-            "start",
-            "history_horizon",
-            "derivative_time",
-            "rate_window",
-        }
-        check_keys(table, names, where)
-        d = cls()
-        return cls(
-            link_timeout=get_float(
-                table, "link_timeout", where, default=d.link_timeout, min_value=0.001, max_value=1.0
-            ),
-            rearm_after=get_float(table, "rearm_after", where, default=d.rearm_after, min_value=0.0),
-            ramp_time=get_float(table, "ramp_time", where, default=d.ramp_time, min_value=0.0),
-            hold_damping=get_float(table, "hold_damping", where, default=d.hold_damping, min_value=0.0),
-            derivative_window=get_float(
-                table, "derivative_window", where, default=d.derivative_window, min_value=0.0, min_exclusive=True
-            ),
-            derivative_tau=get_float(table, "derivative_tau", where, default=d.derivative_tau, min_value=0.0),
-            peer_velocity=get_str(
-                table, "peer_velocity", where, default=d.peer_velocity, choices=("estimated", "sent")
-            ),
-            velocity_limit=_velocity_limit(table, where, d.velocity_limit),
-            startup_tolerance=get_float(
-                table,
-                "startup_tolerance",
-                where,
-                default=d.startup_tolerance,
-                min_value=0.0,
-                min_exclusive=True,
-                max_value=math.pi,
-            ),  # fmt: skip
-            max_ramp_stretch=get_float(table, "max_ramp_stretch", where, default=d.max_ramp_stretch, min_value=1.0),
-            start=get_str(table, "start", where, default=d.start, choices=("ramp", "history")),
-            history_horizon=get_float(table, "history_horizon", where, default=d.history_horizon, min_value=0.0),
-            derivative_time=get_str(
-                table, "derivative_time", where, default=d.derivative_time, choices=("sender", "receiver")
-            ),
-            rate_window=get_float(
-                table, "rate_window", where, default=d.rate_window, min_value=0.0, min_exclusive=True
-            ),
-        )
-
-
-def _velocity_limit(table: Mapping[str, Any], where: str, default: Vec2) -> Vec2:
-    """A per-joint limit: ``[a, b]`` or one number for both joints, within (0, 30] rad/s."""
-    if "velocity_limit" not in table:
-        return default
-    value = table["velocity_limit"]
-    if isinstance(value, int | float) and not isinstance(value, bool):
-        value = [value, value]
-    if not isinstance(value, list):
-        raise ConfigError(join(where, "velocity_limit"), f"expected a number or 2 numbers (rad/s), got {value!r}")
-    v = get_vector({"velocity_limit": value}, "velocity_limit", where, length=2)
-    check_velocity_limit((v[0], v[1]), where)
-    return (v[0], v[1])
+        return load(cls, table, where)  # type: ignore[no-any-return]
 
 
 class PeerCoupling:

@@ -41,7 +41,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from teleop.shared.config import ConfigError, check_keys, get_float, get_str
+from teleop.shared.config import ConfigError, check, field_spec, load
 from teleop.shared.model.arm import ArmParams, Vec2
 
 MAX_SETPOINT_BYTES = 1024
@@ -54,38 +54,25 @@ Q_LIMIT = 2.0 * math.pi
 
 @dataclass(frozen=True, slots=True)
 class OperatorInputParams:
-    """Where the local station's operator comes from (``[station.operator]``, ``--operator``).
+    """Where the local station's operator comes from (``[station.operator]``, ``--operator``)."""
 
-    Attributes:
-        source: ``scripted`` (the scenario's set-point script, the default) or ``zenoh``
-            (set-points on ``teleop/<session>/operator/setpoint``).
-        stale_after: no new set-point for this long: hold the last one (s).
-        release_after: no new set-point for this long: release the spring (s, > stale_after).
-    """
+    source: str = field_spec("scripted", choices=SOURCES, help="the scenario's set-point script, or set-points "
+        "on teleop/<session>/operator/setpoint")  # fmt: skip
+    stale_after: float = field_spec(0.2, unit="s", gt=0.0, help="no new set-point for this long: hold the last one")
+    release_after: float = field_spec(1.0, unit="s", gt=0.0, help="no new set-point for this long: release the "
+        "spring (> stale_after)")  # fmt: skip
 
-    source: str = "scripted"
-    stale_after: float = 0.2
-    release_after: float = 1.0
+    def __post_init__(self) -> None:
+        check(self)
+        if self.release_after <= self.stale_after:
+            raise ConfigError("release_after",
+                              f"must be > stale_after ({self.stale_after:g} s), got {self.release_after:g}")  # fmt: skip
 
     @classmethod
     def from_config(
         cls, table: Mapping[str, Any], where: str, base: OperatorInputParams | None = None
     ) -> OperatorInputParams:
-        b = base or cls()
-        check_keys(table, {"source", "stale_after", "release_after"}, where)
-        out = cls(
-            source=get_str(table, "source", where, default=b.source, choices=SOURCES),
-            stale_after=get_float(
-                table, "stale_after", where, default=b.stale_after, min_value=0.0, min_exclusive=True
-            ),
-            release_after=get_float(
-                table, "release_after", where, default=b.release_after, min_value=0.0, min_exclusive=True
-            ),
-        )
-        if out.release_after <= out.stale_after:
-            raise ConfigError(f"{where}.release_after" if where else "release_after",
-                              f"must be > stale_after ({out.stale_after:g} s), got {out.release_after:g}")  # fmt: skip
-        return out
+        return load(cls, table, where, base=base)  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True, slots=True)

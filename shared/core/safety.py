@@ -31,7 +31,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_vector, join
+from teleop.shared.config import ConfigError, check, field_spec, join, load
 from teleop.shared.model.arm import ArmParams, Vec2, gravity_torque
 
 REFLEXES = ("position", "velocity", "coordination", "fault")
@@ -43,81 +43,40 @@ scenarios moves at 2.2 rad/s); a ``velocity_limit`` above it would never trip.""
 
 @dataclass(frozen=True, slots=True)
 class SafetyParams:
-    """Limits and recovery of one station (``[station.safety]``; every field has a default).
+    """Limits and recovery of one station (``[station.safety]``; every field has a default;
+    :func:`teleop.shared.config.describe` prints them)."""
 
-    Attributes:
-        q_min, q_max: hard joint limits (rad); default +-pi (a planar revolute joint of a
-            cabled arm does not turn over). Beyond them: trip.
-        soft_margin: width of the soft zone inside each hard limit (rad).
-        soft_stiffness: the soft zone's spring (N m/rad) against going further out.
-        soft_damping: its damping (N m s/rad), on outward speed only.
-        torque_rate: largest torque change per second (N m/s) of any applied torque; default
-            60 000 (60 N m per 1 ms step: the paper scenarios change by at most 45 N m a step).
-        coordination_error: trip when ``max |e_i|`` exceeds this while coupled (rad).
-        recovery: ``"latch"`` (stay held until an explicit re-arm) or ``"auto"`` (re-arm after
-            ``backoff_s``, doubling each time, at most ``max_auto_rearms`` times, then latch).
-        backoff_s: the first automatic back-off (s).
-        backoff_factor: each later back-off is this many times the previous one (>= 1).
-        max_auto_rearms: automatic re-arms allowed before the latch holds for good.
-    """
+    q_min: Vec2 = field_spec((-math.pi, -math.pi), unit="rad", broadcast=True, help="hard joint limits (a planar "
+        "revolute joint of a cabled arm does not turn over); beyond them: trip")  # fmt: skip
+    q_max: Vec2 = field_spec((math.pi, math.pi), unit="rad", broadcast=True, help="see q_min")
+    soft_margin: float = field_spec(0.2, unit="rad", ge=0.0, help="width of the soft zone inside each hard limit")
+    soft_stiffness: float = field_spec(200.0, unit="N m/rad", ge=0.0, help="the soft zone's spring against going "
+        "further out")  # fmt: skip
+    soft_damping: float = field_spec(20.0, unit="N m s/rad", ge=0.0, help="its damping, on outward speed only")
+    torque_rate: float = field_spec(60_000.0, unit="N m/s", ge=1.0, le=1e7, help="largest change per second of any "
+        "applied torque (60 N m per 1 ms step: the paper scenarios change by at most 45 N m a step)")  # fmt: skip
+    coordination_error: float = field_spec(1.0, unit="rad", ge=1e-3, le=math.pi, help="trip when max |e_i| exceeds "
+        "this while coupled")  # fmt: skip
+    recovery: str = field_spec("latch", choices=RECOVERY, help="stay held until an explicit re-arm, or re-arm "
+        "after backoff_s, doubling each time, at most max_auto_rearms times, then latch")  # fmt: skip
+    backoff_s: float = field_spec(0.5, unit="s", ge=0.01, le=600.0, help="the first automatic back-off")
+    backoff_factor: float = field_spec(2.0, ge=1.0, le=10.0, help="each later back-off is this many times the "
+        "previous one")  # fmt: skip
+    max_auto_rearms: int = field_spec(3, ge=0, le=100, help="automatic re-arms allowed before the latch holds "
+        "for good")  # fmt: skip
 
-    q_min: Vec2 = (-math.pi, -math.pi)
-    q_max: Vec2 = (math.pi, math.pi)
-    soft_margin: float = 0.2
-    soft_stiffness: float = 200.0
-    soft_damping: float = 20.0
-    torque_rate: float = 60_000.0
-    coordination_error: float = 1.0
-    recovery: str = "latch"
-    backoff_s: float = 0.5
-    backoff_factor: float = 2.0
-    max_auto_rearms: int = 3
+    def __post_init__(self) -> None:
+        check(self)
+        for i in range(2):
+            if not self.q_min[i] < self.q_max[i]:
+                raise ConfigError("q_max", f"joint {i + 1}: q_max must be above q_min ({self.q_min[i]:g})")
+        if any(2.0 * self.soft_margin >= self.q_max[i] - self.q_min[i] for i in range(2)):
+            raise ConfigError("soft_margin", "leaves no room between the soft limits")
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> SafetyParams:
         """Parse a ``[station.safety]`` table; every field optional, every value checked."""
-        names = set(cls.__dataclass_fields__)
-        check_keys(table, names, where)
-        d = cls()
-        q_min = _vector(table, "q_min", where, d.q_min)
-        q_max = _vector(table, "q_max", where, d.q_max)
-        for i in range(2):
-            if not q_min[i] < q_max[i]:
-                raise ConfigError(join(where, "q_max"), f"joint {i + 1}: q_max must be above q_min ({q_min[i]:g})")
-        margin = get_float(table, "soft_margin", where, default=d.soft_margin, min_value=0.0)
-        if any(2.0 * margin >= q_max[i] - q_min[i] for i in range(2)):
-            raise ConfigError(join(where, "soft_margin"), "leaves no room between the soft limits")
-        return cls(
-            q_min=q_min,
-            q_max=q_max,
-            soft_margin=margin,
-            soft_stiffness=get_float(table, "soft_stiffness", where, default=d.soft_stiffness, min_value=0.0),
-            soft_damping=get_float(table, "soft_damping", where, default=d.soft_damping, min_value=0.0),
-            torque_rate=get_float(table, "torque_rate", where, default=d.torque_rate, min_value=1.0, max_value=1e7),
-            coordination_error=get_float(
-                table, "coordination_error", where, default=d.coordination_error, min_value=1e-3, max_value=math.pi
-            ),  # fmt: skip
-            recovery=get_str(table, "recovery", where, default=d.recovery, choices=RECOVERY),
-            backoff_s=get_float(table, "backoff_s", where, default=d.backoff_s, min_value=0.01, max_value=600.0),
-            backoff_factor=get_float(
-                table, "backoff_factor", where, default=d.backoff_factor, min_value=1.0, max_value=10.0
-            ),
-            max_auto_rearms=get_int(
-                table, "max_auto_rearms", where, default=d.max_auto_rearms, min_value=0, max_value=100
-            ),
-        )
-
-
-def _vector(table: Mapping[str, Any], name: str, where: str, default: Vec2) -> Vec2:
-    if name not in table:
-        return default
-    value = table[name]
-    if isinstance(value, int | float) and not isinstance(value, bool):
-        value = [value, value]
-    if not isinstance(value, list) or len(value) != 2:
-        raise ConfigError(join(where, name), "expected 2 numbers (one per joint) or one for both")
-    v = get_vector({name: value}, name, where, length=2)
-    return (v[0], v[1])
+        return load(cls, table, where)  # type: ignore[no-any-return]
 
 
 def max_gravity_torque(arm: ArmParams, steps: int = 72) -> Vec2:
@@ -142,14 +101,6 @@ def check_torque_limit(limit: Vec2, arm: ArmParams, where: str, *, margin: float
                 f"joint {i + 1}: {limit[i]:g} N m cannot hold the arm against gravity "
                 f"(up to {g[i]:.1f} N m; need >= {margin * g[i]:.1f})",
             )
-
-
-def check_velocity_limit(limit: Vec2, where: str) -> None:
-    """Refuse a velocity limit of zero or beyond what the arm can do (:data:`MAX_JOINT_SPEED`)."""
-    for i in range(2):
-        if not 0.0 < limit[i] <= MAX_JOINT_SPEED:
-            raise ConfigError(join(where, "velocity_limit"),
-                              f"joint {i + 1}: must be in (0, {MAX_JOINT_SPEED:g}] rad/s, got {limit[i]:g}")  # fmt: skip
 
 
 def position_violation(q: Vec2, p: SafetyParams) -> tuple[int, float, float] | None:

@@ -10,21 +10,12 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.config import (
-    ConfigError,
-    check_keys,
-    get_float,
-    get_int,
-    get_str,
-    get_table,
-    get_vector,
-    join,
-)
+from teleop.shared.config import ConfigError, Spec, check, check_keys, convert, field_spec, join, load
 from teleop.shared.core.safety import check_torque_limit
 from teleop.shared.model.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS, ArmParams, Theta, Vec2
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
@@ -35,8 +26,40 @@ SCENARIO_DIR = Path(str(files("teleop").joinpath("scenarios")))
 DEFAULT_TORQUE_LIMIT = (200.0, 200.0)
 """N m per joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
 hold could not carry gravity with is refused (:func:`teleop.shared.core.safety.check_torque_limit`)."""
-LAWS = ("law1", "law2", "pdd")
+LAW_CLASSES: dict[str, type] = {"law1": FiniteTimeLaw, "law2": DelayedFiniteTimeLaw, "pdd": PDdLaw}
+LAWS = tuple(LAW_CLASSES)
 SIDES = ("local", "remote")
+
+
+def _table(raw: Any, path: str) -> Mapping[str, Any]:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(path, f"expected a table, got {type(raw).__name__}")
+    return raw
+
+
+def _tables(raw: Any, path: str, what: str) -> list[tuple[str, Mapping[str, Any]]]:
+    """An array of tables ``[[what]]``: (path, table) of each."""
+    if not isinstance(raw, list):
+        raise ConfigError(path, f"expected an array of tables [[{what}]]")
+    return [(join(path, i), _table(item, join(path, i))) for i, item in enumerate(raw)]
+
+
+@dataclass(frozen=True, slots=True)
+class _Setpoint:
+    """One ``[[operator.setpoints]]``: the set-point q holds from t on."""
+
+    t: float = field_spec(unit="s", ge=0.0, help="from when")
+    q: Vec2 = field_spec(unit="rad", help="joint set-point")
+
+
+def _setpoints(raw: Any, path: str, current: Any) -> tuple[tuple[float, Vec2], ...]:
+    points: list[tuple[float, Vec2]] = []
+    for where, table in _tables(raw, path, "operator.setpoints"):
+        point = load(_Setpoint, table, where)
+        if points and point.t <= points[-1][0]:
+            raise ConfigError(join(where, "t"), f"set-point times must increase (previous {points[-1][0]})")
+        points.append((point.t, point.q))
+    return tuple(points)
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,32 +67,62 @@ class OperatorParams:
     """The simulated human on the local arm (docs/PAPER.md; the paper's section 3.1 and eq. 3).
 
     tau_h = sat(K (q_set - q) - B q' + alpha - k_h s_l) once a set-point exists, else 0.
-
-    Attributes:
-        stiffness: K (N m/rad); paper 50.
-        damping: B (N m s/rad); paper 2.
-        alpha: bounded non-passive torque alpha_h of eq. 3 (N m), default zero.
-        k_h: the -k_h s_l term of eq. 3 (N m s/rad), default zero.
-        torque_limit: bound on |tau_h| per joint (N m): a human is not infinitely strong.
-        script: the set-point script.
     """
 
-    stiffness: float
-    damping: float
-    alpha: Vec2
-    k_h: float
-    torque_limit: Vec2
-    script: SetpointScript
+    stiffness: float = field_spec(50.0, unit="N m/rad", ge=0.0, help="K (paper 50)")
+    damping: float = field_spec(2.0, unit="N m s/rad", ge=0.0, help="B (paper 2)")
+    alpha: Vec2 = field_spec((0.0, 0.0), unit="N m", help="bounded non-passive torque alpha_h of eq. 3")
+    k_h: float = field_spec(0.0, unit="N m s/rad", ge=0.0, help="the -k_h s_l term of eq. 3")
+    torque_limit: Vec2 = field_spec((100.0, 100.0), unit="N m", ge=1e-6, help="bound on |tau_h| per joint: "
+        "a human is not infinitely strong")  # fmt: skip
+    setpoints: tuple[tuple[float, Vec2], ...] = field_spec((), parse=_setpoints, help="[[operator.setpoints]] "
+        "t (s), q (rad): the script")  # fmt: skip
+    repeat_period: float = field_spec(0.0, unit="s", ge=0.0, help="repeat the script with this period (0: once; "
+        "more than its span)")  # fmt: skip
+    script: SetpointScript = field(init=False, metadata={"config": False})
+    """The set-point script (from ``setpoints`` and ``repeat_period``)."""
+
+    def __post_init__(self) -> None:
+        check(self)
+        points, repeat = self.setpoints, self.repeat_period
+        if repeat and points and repeat <= points[-1][0] - points[0][0]:
+            raise ConfigError("repeat_period", "must exceed the script's span (last t - first t)")
+        object.__setattr__(self, "script", SetpointScript(points, repeat))
+
+
+@dataclass(frozen=True, slots=True)
+class _Pulse:
+    """One ``[[disturbance.pulses]]``: a constant torque on one side over [start, stop)."""
+
+    side: str = field_spec(choices=SIDES, help="which arm")
+    start: float = field_spec(unit="s", ge=0.0, help="from")
+    stop: float = field_spec(unit="s", help="until (>= start)")
+    torque: Vec2 = field_spec(unit="N m", help="per joint")
+
+    def __post_init__(self) -> None:
+        check(self)
+        if self.stop < self.start:
+            raise ConfigError("stop", f"must be >= {self.start}, got {self.stop}")
+
+
+def _pulses(raw: Any, path: str, current: Any) -> tuple[tuple[str, Pulse], ...]:
+    pulses = [load(_Pulse, table, where) for where, table in _tables(raw, path, "disturbance.pulses")]
+    return tuple((p.side, Pulse(p.start, p.stop, p.torque)) for p in pulses)
+
+
+def _sinusoids(raw: Any, path: str, current: Any) -> Sinusoids:
+    return Sinusoids.from_config(_table(raw, path), path)
 
 
 @dataclass(frozen=True, slots=True)
 class DisturbanceParams:
     """w_i(t) on each joint, its nominal w_i0(t) known to Law 1, and extra pulses per side."""
 
-    w: Sinusoids
-    w0: Sinusoids
-    sides: tuple[str, ...]
-    pulses: tuple[tuple[str, Pulse], ...]
+    w: Sinusoids = field_spec(Sinusoids(), unit="N m", parse=_sinusoids, help="offset, terms [[a, omega, phase]]")
+    w0: Sinusoids = field_spec(Sinusoids(), unit="N m", parse=_sinusoids, help="the nominal w0 Law 1 knows")
+    sides: tuple[str, ...] = field_spec(SIDES, choices=SIDES, help="the sides w acts on")
+    pulses: tuple[tuple[str, Pulse], ...] = field_spec((), parse=_pulses, help="[[disturbance.pulses]] side, "
+        "start, stop (s), torque (N m)")  # fmt: skip
 
     def on(self, side: str, t: float) -> Vec2:
         """Disturbance torque on ``side`` at time t (N m)."""
@@ -88,236 +141,184 @@ class DisturbanceParams:
 
 
 @dataclass(frozen=True, slots=True)
-class WallConfig:
-    """A wall normal to x at ``x`` (m, remote base frame) with Coulomb ``friction``."""
+class WallParams:
+    """A wall normal to x in the remote arm's base frame (``[wall]``; the pymunk world's wall)."""
 
-    x: float
-    friction: float
-    elasticity: float
+    x: float = field_spec(unit="m", help="the wall face; the wall occupies x >= x and faces -x")
+    friction: float = field_spec(0.3, ge=0.0, help="Coulomb friction coefficient of the contact")
+    elasticity: float = field_spec(0.0, ge=0.0, le=1.0, help="restitution coefficient (0: no bounce)")
+    y_min: float = field_spec(-2.0, unit="m", help="extent of the face along y: from")
+    y_max: float = field_spec(2.0, unit="m", help="to (> y_min)")
+
+    def __post_init__(self) -> None:
+        check(self)
+        if not self.y_min < self.y_max:
+            raise ConfigError("y_max", f"must be > y_min ({self.y_min}), got {self.y_max}")
+
+
+@dataclass(frozen=True, slots=True)
+class _ArmTable:
+    """An arm given by its parameters instead of a preset (``[<side>.arm]``)."""
+
+    m: Vec2 = field_spec(unit="kg", ge=1e-6, help="link masses")
+    inertia: Vec2 = field_spec(unit="kg m^2", ge=1e-9, help="link inertias about their centres of mass")
+    length: Vec2 = field_spec(unit="m", ge=1e-3, help="link lengths")
+    com: Vec2 | None = field_spec(None, unit="m", ge=0.0, help="joint to centre of mass (default: mid-link)")
+    gravity: float = field_spec(9.8, unit="m/s^2", ge=0.0, help="gravitational acceleration")
+
+    def __post_init__(self) -> None:
+        check(self)
+        for i in range(2):
+            if self.com is not None and self.com[i] > self.length[i]:
+                raise ConfigError(f"com[{i}]", "centre of mass beyond the link's end")
+
+    def arm(self) -> ArmParams:
+        m, inertia, length = self.m, self.inertia, self.length
+        com = self.com if self.com is not None else (length[0] / 2, length[1] / 2)
+        return ArmParams(m[0], m[1], inertia[0], inertia[1], length[0], length[1], com[0], com[1], self.gravity)
+
+
+def _preset(presets: Mapping[str, Any], raw: str, path: str) -> Any:
+    if raw not in presets:
+        raise ConfigError(path, f"unknown preset {raw!r} (known: {', '.join(presets)})")
+    return presets[raw]
+
+
+def _arm(raw: Any, path: str, current: Any) -> ArmParams:
+    if isinstance(raw, str):
+        return _preset(ARM_PRESETS, raw, path)  # type: ignore[no-any-return]
+    return load(_ArmTable, _table(raw, path), path).arm()  # type: ignore[no-any-return]
+
+
+def _theta(raw: Any, path: str, current: Any) -> Theta:
+    if isinstance(raw, str):
+        return _preset(THETA_NOMINAL_PRESETS, raw, path)  # type: ignore[no-any-return]
+    v = convert(_THETA, tuple, raw, path)
+    return (v[0], v[1], v[2], v[3], v[4])
+
+
+_THETA = Spec(length=5)
 
 
 @dataclass(frozen=True, slots=True)
 class SideParams:
-    """One arm: its true physical parameters, the controller's Theta0, initial state, limits."""
+    """One arm (``[local]`` / ``[remote]``): its true physical parameters, the controller's
+    Theta0, initial state, limits. ``arm`` and ``theta0`` default to the side's paper preset."""
 
-    arm: ArmParams
-    theta0: Theta
-    q0: Vec2
-    dq0: Vec2
-    torque_limit: Vec2
+    arm: ArmParams = field_spec(parse=_arm, help="a preset (paper_local, paper_remote, ...) or a table m, "
+        "inertia, length, com, gravity")  # fmt: skip
+    theta0: Theta = field_spec(parse=_theta, help="the controller's nominal Theta0: a preset or 5 numbers")
+    q0: Vec2 = field_spec(unit="rad", help="initial joint positions")
+    dq0: Vec2 = field_spec((0.0, 0.0), unit="rad/s", help="initial joint velocities")
+    torque_limit: Vec2 = field_spec(DEFAULT_TORQUE_LIMIT, unit="N m", ge=1e-6, help="per joint; must carry gravity")
+    physics: str = field_spec("pymunk", choices=("pymunk", "model"), help="remote side: the pymunk world with "
+        "the wall, or the Euler-Lagrange model (no wall)")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check(self)
+        check_torque_limit(self.torque_limit, self.arm, "")
+
+
+def _side(side: str) -> Any:
+    def parse(raw: Any, path: str, current: Any) -> SideParams:
+        preset = f"paper_{side}"
+        return load(SideParams, {"arm": preset, "theta0": preset, **_table(raw, path)}, path)  # type: ignore[no-any-return]
+
+    return parse
+
+
+def _sub_tables(names: tuple[str, ...]) -> Any:
+    """A table of named sub-tables (``[gains.law2]``, ``[channel.local_to_remote]``), read later."""
+
+    def parse(raw: Any, path: str, current: Any) -> Mapping[str, Any]:
+        table = _table(raw, path)
+        check_keys(table, set(names), path)
+        for name in table:
+            _table(table[name], join(path, name))
+        return table
+
+    return parse
+
+
+def _any_table(raw: Any, path: str, current: Any) -> Mapping[str, Any]:
+    return _table(raw, path)
 
 
 @dataclass(frozen=True, slots=True)
 class Scenario:
-    """A parsed scenario file. ``raw`` keeps the TOML tables for the channel and the world."""
+    """A parsed scenario file (:func:`parse_scenario`; each field's key in the TOML below).
 
-    name: str
-    path: str
-    duration: float
-    dt: float
-    seed: int
-    law: str
-    local: SideParams
-    remote: SideParams
-    remote_physics: str
-    gains: Mapping[str, Any]
-    disturbance: DisturbanceParams
-    operator: OperatorParams
-    wall: WallConfig | None
-    channel: Mapping[str, Any]
-    station: Mapping[str, Any] = field(default_factory=dict)
+    ``gains``, ``channel`` and ``station`` keep their TOML tables: the laws, the channel of each
+    direction and the station settings are built from them (and checked here, at load).
+    """
+
+    path: str = field(metadata={"config": False})
+    duration: float = field_spec(key="scenario.duration", unit="s", gt=0.0, help="how long the run lasts")
+    law: str = field_spec(key="scenario.law", choices=LAWS, help="the control law of both stations")
+    local: SideParams = field_spec(key="local", parse=_side("local"), help="the master arm")
+    remote: SideParams = field_spec(key="remote", parse=_side("remote"), help="the slave arm")
+    name: str = field_spec("", key="scenario.name", help="default: the file's stem")
+    description: str = field_spec("", key="scenario.description", help="one line on what it shows")
+    dt: float = field_spec(0.001, key="scenario.dt", unit="s", ge=1e-5, le=0.05, help="plant and tick step")
+    seed: int = field_spec(0, key="scenario.seed", ge=0, help="seeds the channels' randomness")
+    gains: Mapping[str, Any] = field_spec(default_factory=dict, parse=_sub_tables(LAWS), help="[gains.<law>]: "
+        "the law's gains (missing ones keep the paper's)")  # fmt: skip
+    disturbance: DisturbanceParams = field_spec(DisturbanceParams(), help="w(t), w0(t), pulses")
+    operator: OperatorParams = field_spec(OperatorParams(), help="the simulated human on the local arm")
+    wall: WallParams | None = field_spec(None, help="the wall the remote end effector meets (none when absent)")
+    channel: Mapping[str, Any] = field_spec(default_factory=dict, parse=_sub_tables(("local_to_remote",
+        "remote_to_local")), help="[channel.<direction>]: delay, jitter, loss (teleop.shared.protocol.channel)")  # fmt: skip
+    station: Mapping[str, Any] = field_spec(default_factory=dict, parse=_any_table, help="[station]: the "
+        "daemons' settings (teleop.shared.runtime.daemon)")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check(self)
+        if not self.name:
+            object.__setattr__(self, "name", Path(self.path).stem)
+        for side in SIDES:  # build once so bad gains fail at load time, naming the field
+            self.make_law(side)
+
+    @property
+    def remote_physics(self) -> str:
+        """``"pymunk"`` (the world with the wall) or ``"model"``."""
+        return self.remote.physics
 
     def make_law(self, side: str) -> Law:
         """The control law of ``side`` with this scenario's gains (validated at load)."""
         return build_law(self.law, self.gains, self.local if side == "local" else self.remote)
 
 
-def _theta(table: Mapping[str, Any], where: str, default: str) -> Theta:
-    value = table.get("theta0", default)
-    if isinstance(value, str):
-        if value not in THETA_NOMINAL_PRESETS:
-            raise ConfigError(
-                join(where, "theta0"), f"unknown preset {value!r} (known: {', '.join(THETA_NOMINAL_PRESETS)})"
-            )
-        return THETA_NOMINAL_PRESETS[value]
-    v = get_vector(table, "theta0", where, length=5)
-    return (v[0], v[1], v[2], v[3], v[4])
-
-
-def _arm(table: Mapping[str, Any], where: str, default: str) -> ArmParams:
-    value = table.get("arm", default)
-    if isinstance(value, str):
-        if value not in ARM_PRESETS:
-            raise ConfigError(join(where, "arm"), f"unknown preset {value!r} (known: {', '.join(ARM_PRESETS)})")
-        return ARM_PRESETS[value]
-    sub = get_table(table, "arm", where)
-    path = join(where, "arm")
-    check_keys(sub, {"m", "inertia", "length", "com", "gravity"}, path)
-    m = get_vector(sub, "m", path, length=2, min_value=1e-6)
-    inertia = get_vector(sub, "inertia", path, length=2, min_value=1e-9)
-    length = get_vector(sub, "length", path, length=2, min_value=1e-3)
-    com = get_vector(sub, "com", path, length=2, default=(length[0] / 2, length[1] / 2), min_value=0.0)
-    for i in range(2):
-        if com[i] > length[i]:
-            raise ConfigError(join(join(path, "com"), i), "centre of mass beyond the link's end")
-    gravity = get_float(sub, "gravity", path, default=9.8, min_value=0.0)
-    return ArmParams(m[0], m[1], inertia[0], inertia[1], length[0], length[1], com[0], com[1], gravity)
-
-
-def _side(doc: Mapping[str, Any], side: str) -> SideParams:
-    table = get_table(doc, side, "", required=True)
-    allowed = {"arm", "theta0", "q0", "dq0", "torque_limit", "physics"}
-    check_keys(table, allowed, side)
-    preset = f"paper_{side}"
-    arm = _arm(table, side, preset)
-    limit = get_vector(table, "torque_limit", side, length=2, default=DEFAULT_TORQUE_LIMIT, min_value=1e-6)
-    check_torque_limit((limit[0], limit[1]), arm, side)
-    q0 = get_vector(table, "q0", side, length=2)
-    dq0 = get_vector(table, "dq0", side, length=2, default=(0.0, 0.0))
-    return SideParams(arm, _theta(table, side, preset), (q0[0], q0[1]), (dq0[0], dq0[1]), (limit[0], limit[1]))
-
-
-LAW_FIELDS: dict[str, set[str]] = {
-    "law1": {"lam", "k_t", "k_s", "sigma", "rho", "gamma", "theta_threshold", "d", "eps", "e0", "s0"},
-    "law2": {"lam", "k_t", "k_s", "k_d", "beta", "gamma", "theta_threshold", "s0"},
-    "pdd": {"k_p", "b"},
-}
+SCENARIO_GIVEN = ("theta0", "torque_limit", "gravity", "name")
+"""Fields of a law that come from the scenario's side, not from ``[gains.<law>]``."""
 EXPONENTS = {"sigma", "rho", "beta"}
+POSITIVE = {"e0", "eps", "theta_threshold"}
+_EXPONENT = Spec(gt=0.0, lt=1.0)
+_POSITIVE = Spec(gt=0.0)
+_GAIN = Spec(ge=0.0)
+
+
+def law_gains(name: str) -> tuple[str, ...]:
+    """The gains of law ``name`` a scenario may set: its dataclass fields (the law's defaults apply)."""
+    return tuple(f.name for f in fields(LAW_CLASSES[name]) if f.name not in SCENARIO_GIVEN)
 
 
 def build_law(name: str, gains: Mapping[str, Any], side: SideParams) -> Law:
-    """Law ``name`` with gains from ``[gains.<name>]`` (missing ones keep the paper's defaults)."""
+    """Law ``name`` with gains from ``[gains.<name>]`` (missing ones keep the paper's defaults):
+    each >= 0, ``e0``, ``eps``, ``theta_threshold`` > 0, the exponents in (0, 1)."""
     where = f"gains.{name}"
-    table = get_table(gains, name, "gains")
-    check_keys(table, LAW_FIELDS[name], where)
+    table = _table(gains.get(name, {}), where)
+    check_keys(table, set(law_gains(name)), where)
     kwargs: dict[str, float] = {}
-    for key in table:
-        if key in EXPONENTS:
-            kwargs[key] = get_float(table, key, where, min_value=0.0, max_value=1.0, min_exclusive=True)
-            if kwargs[key] >= 1.0:
-                raise ConfigError(join(where, key), "exponent must be in (0, 1)")
-        else:
-            kwargs[key] = get_float(
-                table, key, where, min_value=0.0, min_exclusive=key in ("e0", "eps", "theta_threshold")
-            )
+    for key, value in table.items():
+        spec = _EXPONENT if key in EXPONENTS else _POSITIVE if key in POSITIVE else _GAIN
+        kwargs[key] = convert(spec, float, value, join(where, key))
     common = {"theta0": side.theta0, "torque_limit": side.torque_limit, "gravity": side.arm.gravity}
-    if name == "law1":
-        return FiniteTimeLaw(**common, **kwargs)  # type: ignore[arg-type,unused-ignore]
-    if name == "law2":
-        return DelayedFiniteTimeLaw(**common, **kwargs)  # type: ignore[arg-type,unused-ignore]
-    return PDdLaw(**common, **kwargs)  # type: ignore[arg-type,unused-ignore]
-
-
-def _disturbance(doc: Mapping[str, Any]) -> DisturbanceParams:
-    where = "disturbance"
-    table = get_table(doc, where, "")
-    check_keys(table, {"w", "w0", "sides", "pulses"}, where)
-    w = Sinusoids.from_config(get_table(table, "w", where), join(where, "w"))
-    w0 = Sinusoids.from_config(get_table(table, "w0", where), join(where, "w0"))
-    sides = table.get("sides", list(SIDES))
-    if not isinstance(sides, list) or any(s not in SIDES for s in sides):
-        raise ConfigError(join(where, "sides"), f"expected a list drawn from {SIDES}")
-    pulses = []
-    raw = table.get("pulses", [])
-    if not isinstance(raw, list):
-        raise ConfigError(join(where, "pulses"), "expected an array of tables [[disturbance.pulses]]")
-    for i, item in enumerate(raw):
-        path = join(join(where, "pulses"), i)
-        if not isinstance(item, Mapping):
-            raise ConfigError(path, "expected a table")
-        check_keys(item, {"side", "start", "stop", "torque"}, path)
-        side = get_str(item, "side", path, choices=SIDES)
-        start = get_float(item, "start", path, min_value=0.0)
-        stop = get_float(item, "stop", path, min_value=start)
-        torque = get_vector(item, "torque", path, length=2)
-        pulses.append((side, Pulse(start, stop, (torque[0], torque[1]))))
-    return DisturbanceParams(w, w0, tuple(sides), tuple(pulses))
-
-
-def _operator(doc: Mapping[str, Any]) -> OperatorParams:
-    where = "operator"
-    table = get_table(doc, where, "")
-    check_keys(table, {"stiffness", "damping", "alpha", "k_h", "torque_limit", "setpoints", "repeat_period"}, where)
-    points = []
-    raw = table.get("setpoints", [])
-    if not isinstance(raw, list):
-        raise ConfigError(join(where, "setpoints"), "expected an array of tables [[operator.setpoints]]")
-    last = -1.0
-    for i, item in enumerate(raw):
-        path = join(join(where, "setpoints"), i)
-        if not isinstance(item, Mapping):
-            raise ConfigError(path, "expected a table with t and q")
-        check_keys(item, {"t", "q"}, path)
-        t = get_float(item, "t", path, min_value=0.0)
-        if t <= last:
-            raise ConfigError(join(path, "t"), f"set-point times must increase (previous {last})")
-        last = t
-        q = get_vector(item, "q", path, length=2)
-        points.append((t, (q[0], q[1])))
-    alpha = get_vector(table, "alpha", where, length=2, default=(0.0, 0.0))
-    limit = get_vector(table, "torque_limit", where, length=2, default=(100.0, 100.0), min_value=1e-6)
-    repeat = get_float(table, "repeat_period", where, default=0.0, min_value=0.0)
-    if repeat and points and repeat <= points[-1][0] - points[0][0]:
-        raise ConfigError(join(where, "repeat_period"), "must exceed the script's span (last t - first t)")
-    return OperatorParams(
-        stiffness=get_float(table, "stiffness", where, default=50.0, min_value=0.0),
-        damping=get_float(table, "damping", where, default=2.0, min_value=0.0),
-        alpha=(alpha[0], alpha[1]),
-        k_h=get_float(table, "k_h", where, default=0.0, min_value=0.0),
-        torque_limit=(limit[0], limit[1]),
-        script=SetpointScript(tuple(points), repeat),
-    )
-
-
-def _wall(doc: Mapping[str, Any]) -> WallConfig | None:
-    if "wall" not in doc:
-        return None
-    table = get_table(doc, "wall", "")
-    check_keys(table, {"x", "friction", "elasticity"}, "wall")
-    return WallConfig(
-        x=get_float(table, "x", "wall"),
-        friction=get_float(table, "friction", "wall", default=0.3, min_value=0.0),
-        elasticity=get_float(table, "elasticity", "wall", default=0.0, min_value=0.0, max_value=1.0),
-    )
-
-
-TOP_LEVEL = {"scenario", "local", "remote", "gains", "disturbance", "operator", "wall", "channel", "station"}
+    return LAW_CLASSES[name](**common, **kwargs)  # type: ignore[no-any-return]
 
 
 def parse_scenario(doc: Mapping[str, Any], *, path: str = "<memory>") -> Scenario:
     """Validate a scenario document (the TOML as a dict) into a :class:`Scenario`."""
-    check_keys(doc, TOP_LEVEL, "")
-    head = get_table(doc, "scenario", "", required=True)
-    check_keys(head, {"name", "duration", "dt", "seed", "law", "description"}, "scenario")
-    law = get_str(head, "law", "scenario", choices=LAWS)
-    local, remote = _side(doc, "local"), _side(doc, "remote")
-    remote_physics = get_str(
-        get_table(doc, "remote", ""), "physics", "remote", default="pymunk", choices=("pymunk", "model")
-    )
-    gains = get_table(doc, "gains", "")
-    check_keys(gains, set(LAWS), "gains")
-    channel = get_table(doc, "channel", "")
-    check_keys(channel, {"local_to_remote", "remote_to_local"}, "channel")
-    scenario = Scenario(
-        name=get_str(head, "name", "scenario", default=Path(path).stem),
-        path=path,
-        duration=get_float(head, "duration", "scenario", min_value=0.0, min_exclusive=True),
-        dt=get_float(head, "dt", "scenario", default=0.001, min_value=1e-5, max_value=0.05),
-        seed=get_int(head, "seed", "scenario", default=0, min_value=0),
-        law=law,
-        local=local,
-        remote=remote,
-        remote_physics=remote_physics,
-        gains=gains,
-        disturbance=_disturbance(doc),
-        operator=_operator(doc),
-        wall=_wall(doc),
-        channel=channel,
-        station=get_table(doc, "station", ""),
-    )
-    for side in SIDES:  # build once so bad gains fail at load time, naming the field
-        scenario.make_law(side)
-    return scenario
+    return load(Scenario, doc, "", given={"path": path})  # type: ignore[no-any-return]
 
 
 def resolve_scenario_path(name_or_path: str) -> Path:

@@ -34,15 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, Protocol
 
-from teleop.shared.config import (
-    ConfigError,
-    check_keys,
-    get_bool,
-    get_float,
-    get_str,
-    get_table,
-    join,
-)
+from teleop.shared.config import ConfigError, Spec, check, check_keys, convert, field_spec, get_table, join, load
 
 __all__ = [
     "DelayProfile",
@@ -88,13 +80,6 @@ class DelayProfile(Protocol):
         ...
 
 
-def _finite(value: float, name: str) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ConfigError(name, f"must be finite, got {value}")
-    return value
-
-
 @dataclass(frozen=True, slots=True)
 class ConstantDelay:
     """A fixed one-way delay.
@@ -103,13 +88,10 @@ class ConstantDelay:
         seconds: the delay (s), >= 0.
     """
 
-    seconds: float
+    seconds: float = field_spec(unit="s", ge=0.0, help="the delay")
 
     def __post_init__(self) -> None:
-        s = _finite(self.seconds, "seconds")
-        if s < 0.0:
-            raise ConfigError("seconds", f"must be >= 0, got {s}")
-        object.__setattr__(self, "seconds", s)
+        check(self)
 
     def delay(self, t: float, rng: random.Random) -> float:
         """The constant delay (s); ``t`` and ``rng`` are ignored."""
@@ -132,18 +114,12 @@ class SinusoidDelay:
     it was sent); choose ``offset >= sum |a_k|`` to avoid clamping.
     """
 
-    offset: float
-    terms: tuple[tuple[float, float, float], ...] = ()
+    offset: float = field_spec(unit="s", ge=0.0, help="constant part")
+    terms: tuple[tuple[float, float, float], ...] = field_spec((), help="[amplitude_s, omega_rad_s, phase_rad] each")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "offset", _finite(self.offset, "offset"))
-        terms: list[tuple[float, float, float]] = []
-        for i, term in enumerate(self.terms):
-            if len(term) != 3:
-                raise ConfigError(f"terms[{i}]", "expected [amplitude_s, omega_rad_s, phase_rad]")
-            a, w, p = (_finite(v, f"terms[{i}]") for v in term)
-            terms.append((a, w, p))
-        object.__setattr__(self, "terms", tuple(terms))
+        check(self)
+        object.__setattr__(self, "terms", _terms(self.terms, "terms"))
 
     @classmethod
     def paper_T_l(cls) -> SinusoidDelay:  # noqa: N802 (the paper's symbol)
@@ -181,6 +157,23 @@ def paper_T_r() -> SinusoidDelay:  # noqa: N802 (the paper's symbol)
     return SinusoidDelay.paper_T_r()
 
 
+def _terms(value: Any, path: str) -> tuple[tuple[float, float, float], ...]:
+    """``[[amplitude_s, omega_rad_s, phase_rad], ...]`` checked (each a finite number)."""
+    if not isinstance(value, list | tuple):
+        raise ConfigError(path, f"expected a list of [amplitude, omega, phase], got {value!r}")
+    terms: list[tuple[float, float, float]] = []
+    for i, term in enumerate(value):
+        tpath = join(path, i)
+        if not isinstance(term, list | tuple) or len(term) != 3:
+            raise ConfigError(tpath, f"expected [amplitude_s, omega_rad_s, phase_rad], got {term!r}")
+        a, w, p = (
+            convert(_ANY, float, v, join(tpath, n)) for v, n in zip(term, ("amplitude", "omega", "phase"), strict=True)
+        )
+        terms.append((a, w, p))
+    return tuple(terms)
+
+
+_ANY = Spec()
 JitterDistribution = Literal["uniform", "normal"]
 
 
@@ -198,17 +191,12 @@ class JitterDelay:
     of zero.
     """
 
-    base: DelayProfile
-    distribution: JitterDistribution
-    spread: float
+    base: DelayProfile = field(metadata={"config": False})
+    distribution: JitterDistribution = field_spec(help="uniform: U(-spread, spread); normal: N(0, spread^2)")
+    spread: float = field_spec(unit="s", ge=0.0, help="half-width (uniform) or standard deviation (normal)")
 
     def __post_init__(self) -> None:
-        if self.distribution not in ("uniform", "normal"):
-            raise ConfigError("distribution", f"must be one of uniform, normal; got {self.distribution!r}")
-        s = _finite(self.spread, "spread")
-        if s < 0.0:
-            raise ConfigError("spread", f"must be >= 0, got {s}")
-        object.__setattr__(self, "spread", s)
+        check(self)
 
     def delay(self, t: float, rng: random.Random) -> float:
         """Base delay at ``t`` plus one jitter draw from ``rng`` (s, >= 0)."""
@@ -262,6 +250,14 @@ class TraceDelay:
         object.__setattr__(self, "delays", delays)
 
     @classmethod
+    def _checked(cls, times: list[float], delays: list[float], source: str, rows: list[str]) -> TraceDelay:
+        """The trace, each point checked once (by the constructor); an error names ``rows[i]``."""
+        try:
+            return cls(tuple(times), tuple(delays), source=source)
+        except ConfigError as exc:
+            raise ConfigError(rows[int(exc.field[1:-1])], exc.reason) from None
+
+    @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> TraceDelay:
         """Load a trace from a text or ``.npz`` file.
 
@@ -283,6 +279,7 @@ class TraceDelay:
             raise ConfigError(str(p), f"cannot read trace file: {exc}") from exc
         times: list[float] = []
         delays: list[float] = []
+        rows: list[str] = []  # where each point came from ("<path>:<line>")
         header_allowed = True
         for lineno, raw in enumerate(text.splitlines(), start=1):
             line = raw.split("#", 1)[0].strip()
@@ -300,12 +297,12 @@ class TraceDelay:
                     continue
                 raise ConfigError(where, f"not a number in {line!r}") from None
             header_allowed = False
-            _check_trace_point(t, d, times[-1] if times else None, where)
             times.append(t)
             delays.append(d)
+            rows.append(where)
         if not times:
             raise ConfigError(str(p), "trace file has no data rows")
-        return cls(tuple(times), tuple(delays), source=str(p))
+        return cls._checked(times, delays, str(p), rows)
 
     @classmethod
     def _from_npz(cls, p: Path) -> TraceDelay:
@@ -326,11 +323,8 @@ class TraceDelay:
             raise ConfigError(str(p), f"t and delay must be 1-D of equal length, got {t_arr.shape}, {d_arr.shape}")
         if t_arr.size == 0:
             raise ConfigError(str(p), "trace file has no data rows")
-        times = [float(v) for v in t_arr]
-        delays = [float(v) for v in d_arr]
-        for i, (t, d) in enumerate(zip(times, delays, strict=True)):
-            _check_trace_point(t, d, times[i - 1] if i else None, f"{p}:[{i}]")
-        return cls(tuple(times), tuple(delays), source=str(p))
+        rows = [f"{p}:[{i}]" for i in range(t_arr.size)]
+        return cls._checked([float(v) for v in t_arr], [float(v) for v in d_arr], str(p), rows)
 
     def delay(self, t: float, rng: random.Random) -> float:
         """Linearly interpolated delay (s) at send time ``t`` (s); held outside the range."""
@@ -396,11 +390,12 @@ class LossModel(Protocol):
         ...
 
 
-def _probability(value: float, name: str) -> float:
-    v = _finite(value, name)
-    if not 0.0 <= v <= 1.0:
-        raise ConfigError(name, f"must be a probability in [0, 1], got {v}")
-    return v
+PROBABILITY = Spec(ge=0.0, le=1.0, help="a probability")
+
+
+def probability(**kw: Any) -> Any:
+    """A probability field (in [0, 1])."""
+    return field_spec(ge=0.0, le=1.0, **kw)
 
 
 @dataclass(frozen=True, slots=True)
@@ -429,10 +424,10 @@ class BernoulliLoss:
         p: loss probability in [0, 1].
     """
 
-    p: float
+    p: float = probability(help="loss probability per message")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "p", _probability(self.p, "p"))
+        check(self)
 
     def drop(self, rng: random.Random) -> bool:
         """One draw: lost with probability ``p``."""
@@ -467,15 +462,14 @@ class GilbertElliottLoss:
     geometric length of mean ``1 / p_bad_to_good`` messages.
     """
 
-    p_good_to_bad: float
-    p_bad_to_good: float
-    loss_good: float = 0.0
-    loss_bad: float = 1.0
-    bad: bool = False
+    p_good_to_bad: float = probability(help="transition probability good -> bad per message")
+    p_bad_to_good: float = probability(help="transition probability bad -> good per message")
+    loss_good: float = probability(default=0.0, help="loss probability in the good state")
+    loss_bad: float = probability(default=1.0, help="loss probability in the bad state")
+    bad: bool = field(default=False, metadata={"config": False})
 
     def __post_init__(self) -> None:
-        for name in ("p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad"):
-            setattr(self, name, _probability(getattr(self, name), name))
+        check(self)
 
     def drop(self, rng: random.Random) -> bool:
         """Advance the state by one message, then draw its loss."""
@@ -640,8 +634,8 @@ class DelayLine:
         self.profile = profile
         self.loss: LossModel = NoLoss() if loss is None else loss
         self.seed = seed
-        self.duplicate = _probability(duplicate, "duplicate")
-        self.fifo = bool(fifo)
+        self.duplicate = convert(PROBABILITY, float, duplicate, "duplicate")
+        self.fifo = convert(_ANY, bool, fifo, "fifo")
         self.stats = ChannelStats()
         self._heap: list[tuple[float, int, float, float, Any]] = []
         self._count = 0
@@ -730,8 +724,20 @@ class DelayLine:
 # Config parsing
 # --------------------------------------------------------------------------------------
 
-_DELAY_KINDS = ("constant", "sinusoid", "paper_T_l", "paper_T_r", "trace")
-_LOSS_KINDS = ("none", "bernoulli", "gilbert_elliott")
+_DELAY_KINDS: dict[str, Any] = {
+    "constant": ConstantDelay,
+    "sinusoid": SinusoidDelay,
+    "paper_T_l": SinusoidDelay.paper_T_l,
+    "paper_T_r": SinusoidDelay.paper_T_r,
+    "trace": TraceDelay,
+}
+_LOSS_KINDS: dict[str, Any] = {"none": NoLoss, "bernoulli": BernoulliLoss, "gilbert_elliott": GilbertElliottLoss}
+
+
+def _kind(table: Mapping[str, Any], where: str, kinds: Mapping[str, Any]) -> str:
+    if "kind" not in table:
+        raise ConfigError(join(where, "kind"), "missing field")
+    return convert(Spec(choices=tuple(kinds)), str, table["kind"], join(where, "kind"))  # type: ignore[no-any-return]
 
 
 def delay_from_config(
@@ -746,20 +752,15 @@ def delay_from_config(
     Raises:
         ConfigError: naming the dotted field (``where.kind``, ``where.terms[1]``, ...).
     """
-    kind = get_str(table, "kind", where, choices=_DELAY_KINDS)
-    if kind == "constant":
-        check_keys(table, {"kind", "seconds"}, where)
-        return ConstantDelay(get_float(table, "seconds", where, min_value=0.0))
+    kind = _kind(table, where, _DELAY_KINDS)
     if kind in ("paper_T_l", "paper_T_r"):
         check_keys(table, {"kind"}, where)
-        return paper_T_l() if kind == "paper_T_l" else paper_T_r()
-    if kind == "sinusoid":
-        check_keys(table, {"kind", "offset", "terms"}, where)
-        offset = get_float(table, "offset", where, min_value=0.0)
-        return SinusoidDelay(offset, _parse_terms(table, where))
+        return _DELAY_KINDS[kind]()  # type: ignore[no-any-return]
+    if kind != "trace":
+        return load(_DELAY_KINDS[kind], table, where, extra=("kind",))  # type: ignore[no-any-return]
     check_keys(table, {"kind", "path"}, where)
     path_field = join(where, "path")
-    raw = get_str(table, "path", where)
+    raw = convert(_ANY, str, table["path"], path_field) if "path" in table else ""
     if not raw:
         raise ConfigError(path_field, "must not be empty")
     path = Path(raw)
@@ -771,27 +772,6 @@ def delay_from_config(
         raise ConfigError(path_field, str(exc)) from exc
 
 
-def _parse_terms(table: Mapping[str, Any], where: str) -> tuple[tuple[float, float, float], ...]:
-    path = join(where, "terms")
-    value = table.get("terms", [])
-    if not isinstance(value, list):
-        raise ConfigError(path, f"expected a list of [amplitude, omega, phase], got {value!r}")
-    terms: list[tuple[float, float, float]] = []
-    for i, term in enumerate(value):
-        tpath = join(path, i)
-        if not isinstance(term, list) or len(term) != 3:
-            raise ConfigError(tpath, f"expected [amplitude_s, omega_rad_s, phase_rad], got {term!r}")
-        cells = dict(zip(("amplitude", "omega", "phase"), term, strict=True))
-        terms.append(
-            (
-                get_float(cells, "amplitude", tpath),
-                get_float(cells, "omega", tpath),
-                get_float(cells, "phase", tpath),
-            )
-        )
-    return tuple(terms)
-
-
 def loss_from_config(table: Mapping[str, Any], where: str) -> LossModel:
     """Parse a loss table (``kind`` = none | bernoulli | gilbert_elliott).
 
@@ -801,24 +781,7 @@ def loss_from_config(table: Mapping[str, Any], where: str) -> LossModel:
     Raises:
         ConfigError: naming the dotted field.
     """
-    kind = get_str(table, "kind", where, choices=_LOSS_KINDS)
-    if kind == "none":
-        check_keys(table, {"kind"}, where)
-        return NoLoss()
-    if kind == "bernoulli":
-        check_keys(table, {"kind", "p"}, where)
-        return BernoulliLoss(get_float(table, "p", where, min_value=0.0, max_value=1.0))
-    check_keys(table, {"kind", "p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad"}, where)
-
-    def prob(name: str, default: float | None = None) -> float:
-        return get_float(table, name, where, default=default, min_value=0.0, max_value=1.0)
-
-    return GilbertElliottLoss(
-        p_good_to_bad=prob("p_good_to_bad"),
-        p_bad_to_good=prob("p_bad_to_good"),
-        loss_good=prob("loss_good", 0.0),
-        loss_bad=prob("loss_bad", 1.0),
-    )
+    return load(_LOSS_KINDS[_kind(table, where, _LOSS_KINDS)], table, where, extra=("kind",))  # type: ignore[no-any-return]
 
 
 def channel_from_config(
@@ -838,6 +801,8 @@ def channel_from_config(
     * ``loss`` (table, optional, default none): see :func:`loss_from_config`.
     * ``duplicate`` (probability, default 0.0); ``fifo`` (bool, default false).
 
+    Each value is checked once, by the class that holds it.
+
     Raises:
         ConfigError: naming the dotted field (e.g. ``channel.local_to_remote.loss.p``).
     """
@@ -847,14 +812,11 @@ def channel_from_config(
     )
     if "jitter" in table:
         jwhere = join(where, "jitter")
-        jtable = get_table(table, "jitter", where)
-        check_keys(jtable, {"distribution", "spread"}, jwhere)
-        dist = get_str(jtable, "distribution", jwhere, choices=("uniform", "normal"))
-        spread = get_float(jtable, "spread", jwhere, min_value=0.0)
-        profile = JitterDelay(profile, "uniform" if dist == "uniform" else "normal", spread)
+        profile = load(JitterDelay, get_table(table, "jitter", where), jwhere, given={"base": profile})
     loss: LossModel = NoLoss()
     if "loss" in table:
         loss = loss_from_config(get_table(table, "loss", where), join(where, "loss"))
-    duplicate = get_float(table, "duplicate", where, default=0.0, min_value=0.0, max_value=1.0)
-    fifo = get_bool(table, "fifo", where, default=False)
-    return DelayLine(profile, loss, seed=seed, duplicate=duplicate, fifo=fifo)
+    try:
+        return DelayLine(profile, loss, seed=seed, duplicate=table.get("duplicate", 0.0), fifo=table.get("fifo", False))
+    except ConfigError as exc:
+        raise ConfigError(join(where, exc.field), exc.reason) from None

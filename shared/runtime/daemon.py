@@ -59,7 +59,7 @@ from pathlib import Path
 from typing import Any
 
 import psutil
-from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_str, get_table, join
+from teleop.shared.config import ConfigError, check_keys, field_spec, get_table, load
 from teleop.shared.core.coupling import MODE_NAMES, effective_limits
 from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
 from teleop.shared.core.operator_input import ExternalOperator, OperatorInputParams
@@ -97,86 +97,46 @@ from teleop.shared.runtime.status import (
 from teleop.shared.runtime.transport import Transport, TransportClosedError, TransportLike, add_transport_args
 
 
+def _realtime(raw: Any, path: str, current: RealtimeSettings) -> RealtimeSettings:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(path, f"expected a table, got {type(raw).__name__}")
+    return RealtimeSettings.from_config(raw, path, current)
+
+
 @dataclass(frozen=True, slots=True)
 class StationSettings:
-    """Run-time settings of one daemon (``[station]`` of the scenario or ``--station-config``).
+    """Run-time settings of one daemon (``[station]`` of the scenario or ``--station-config``;
+    :func:`teleop.shared.config.describe` prints them). The ``coupling`` and ``safety``
+    sub-tables are the station's own (:data:`STATION_SUBTABLES`)."""
 
-    Attributes:
-        rate_hz: tick rate (Hz, 10-10000); the plant step is 1 / rate_hz.
-        spin_us: busy-wait before each deadline (us).
-        duration: stop after this many seconds of station time (s); 0 runs until signalled.
-        out: directory for ``<side>.npz``, its chunks and ``<side>.summary.json`` ("" = none).
-        trace_decimation: keep every n-th tick in the trace (1 = all).
-        chunk_s: seconds of trace per chunk file (s).
-        clock_offset: added to this station's clock (s): an injectable skew for tests.
-        clock_sync_hz: ping rate of the clock-offset exchange (Hz).
-        inbox_capacity: bounded receive queue (messages); the oldest are dropped beyond it.
-        viewer: rerun viewer spec (``none``, ``save[=PATH]``, ``spawn``, ``connect=URL``).
-        switch_interval_us: the interpreter's GIL switch interval (us); small so the tick
-            thread gets the GIL soon after waking.
-        max_disk_mb: disk budget (MiB) of this station's trace chunks, and separately of its
-            saved recording segments; beyond it the oldest are deleted (said in the summary).
-        status_every: print a status line every this many seconds (0: every second on a
-            terminal, never otherwise).
-        realtime: ``[station.realtime]``: SCHED_FIFO priority, CPU affinity, memory locking
-            (:class:`~teleop.shared.runtime.realtime.RealtimeSettings`; nothing by default).
-        operator: ``[station.operator]``: where the local station's operator comes from
-            (:class:`~teleop.shared.core.operator_input.OperatorInputParams`; the scenario's script by default).
-    """
-
-    rate_hz: float = 1000.0
-    spin_us: float = 100.0
-    duration: float = 0.0
-    out: str = ""
-    trace_decimation: int = 1
-    chunk_s: float = 1.0
-    clock_offset: float = 0.0
-    clock_sync_hz: float = 20.0
-    inbox_capacity: int = 256
-    viewer: str = "none"
-    switch_interval_us: float = 200.0
-    max_disk_mb: float = 2048.0
-    status_every: float = 0.0
-    realtime: RealtimeSettings = RealtimeSettings()
-    operator: OperatorInputParams = OperatorInputParams()
+    rate_hz: float = field_spec(1000.0, unit="Hz", ge=10.0, le=10000.0, help="tick rate; the plant step is 1 / rate_hz")
+    spin_us: float = field_spec(100.0, unit="us", ge=0.0, le=10000.0, help="busy-wait before each deadline")
+    duration: float = field_spec(0.0, unit="s", ge=0.0, help="stop after this much station time; 0 runs until "
+        "signalled")  # fmt: skip
+    out: str = field_spec("", help="directory for <side>.npz, its chunks and <side>.summary.json (empty: none)")
+    trace_decimation: int = field_spec(1, ge=1, help="keep every n-th tick in the trace (1: all)")
+    chunk_s: float = field_spec(1.0, unit="s", ge=0.05, help="seconds of trace per chunk file")
+    clock_offset: float = field_spec(0.0, unit="s", ge=-60.0, le=60.0, help="added to this station's clock: an "
+        "injectable skew for tests")  # fmt: skip
+    clock_sync_hz: float = field_spec(20.0, unit="Hz", ge=0.1, le=1000.0, help="ping rate of the clock-offset exchange")
+    inbox_capacity: int = field_spec(256, unit="messages", ge=1, help="bounded receive queue; the oldest are "
+        "dropped beyond it")  # fmt: skip
+    viewer: str = field_spec("none", help="rerun viewer: none, save[=PATH], spawn, connect=URL")
+    switch_interval_us: float = field_spec(200.0, unit="us", ge=10.0, help="the interpreter's GIL switch interval, "
+        "small so the tick thread gets the GIL soon after waking")  # fmt: skip
+    max_disk_mb: float = field_spec(2048.0, unit="MiB", ge=1.0, le=1e7, help="disk budget of the trace chunks, and "
+        "separately of the saved recording segments; beyond it the oldest are deleted")  # fmt: skip
+    status_every: float = field_spec(0.0, unit="s", ge=0.0, le=3600.0, help="print a status line this often (0: "
+        "every second on a terminal, never otherwise)")  # fmt: skip
+    realtime: RealtimeSettings = field_spec(RealtimeSettings(), parse=_realtime, help="[station.realtime]: "
+        "SCHED_FIFO priority, CPU affinity, memory locking (nothing by default)")  # fmt: skip
+    operator: OperatorInputParams = field_spec(OperatorInputParams(), help="[station.operator]: where the local "
+        "station's operator comes from (the scenario's script by default)")  # fmt: skip
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
-        """Parse a ``[station]`` table over ``base`` (defaults when None); the ``coupling`` and
-        ``safety`` sub-tables are the station's own (:func:`station_tables`); ``realtime`` and
-        ``operator`` are parsed here as sub-tables."""
-        b = base or cls()
-        names = {f for f in cls.__dataclass_fields__}
-        check_keys(table, names | set(STATION_SUBTABLES), where)
-        return cls(
-            rate_hz=get_float(table, "rate_hz", where, default=b.rate_hz, min_value=10.0, max_value=10000.0),
-            spin_us=get_float(table, "spin_us", where, default=b.spin_us, min_value=0.0, max_value=10000.0),
-            duration=get_float(table, "duration", where, default=b.duration, min_value=0.0),
-            out=get_str(table, "out", where, default=b.out),
-            trace_decimation=get_int(table, "trace_decimation", where, default=b.trace_decimation, min_value=1),
-            chunk_s=get_float(table, "chunk_s", where, default=b.chunk_s, min_value=0.05),
-            clock_offset=get_float(
-                table, "clock_offset", where, default=b.clock_offset, min_value=-60.0, max_value=60.0
-            ),
-            clock_sync_hz=get_float(
-                table, "clock_sync_hz", where, default=b.clock_sync_hz, min_value=0.1, max_value=1000.0
-            ),
-            inbox_capacity=get_int(table, "inbox_capacity", where, default=b.inbox_capacity, min_value=1),
-            viewer=get_str(table, "viewer", where, default=b.viewer),
-            switch_interval_us=get_float(
-                table, "switch_interval_us", where, default=b.switch_interval_us, min_value=10.0
-            ),
-            max_disk_mb=get_float(table, "max_disk_mb", where, default=b.max_disk_mb, min_value=1.0, max_value=1e7),
-            status_every=get_float(
-                table, "status_every", where, default=b.status_every, min_value=0.0, max_value=3600.0
-            ),
-            realtime=RealtimeSettings.from_config(
-                get_table(table, "realtime", where), join(where, "realtime"), b.realtime
-            ),
-            operator=OperatorInputParams.from_config(
-                get_table(table, "operator", where), join(where, "operator"), b.operator
-            ),
-        )
+        """Parse a ``[station]`` table over ``base`` (defaults when None)."""
+        return load(cls, table, where, base=base, extra=STATION_SUBTABLES)  # type: ignore[no-any-return]
 
 
 def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict[str, Any]:
