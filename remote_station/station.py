@@ -40,12 +40,9 @@ def make_plant(scenario: Scenario) -> Plant:
     side = scenario.remote
     if scenario.remote_physics == "model":
         return ModelPlant(side.arm, side.q0, side.dq0)
-    from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
+    from teleop.remote_station.world import ArmWorld, WorldParams
 
-    wall = None
-    if scenario.wall is not None:
-        wall = WallParams(x=scenario.wall.x, friction=scenario.wall.friction, elasticity=scenario.wall.elasticity)
-    return ArmWorld(side.arm, side.q0, side.dq0, params=WorldParams(wall=wall))
+    return ArmWorld(side.arm, side.q0, side.dq0, params=WorldParams(wall=scenario.wall))
 
 
 class RemoteStation(Station):

@@ -16,7 +16,7 @@ physics engine rather than by the model its controller believes. Conventions are
   ``tau_e = -J(q)^T F``, where ``F`` is the force of the wall ON the end effector (N, world
   frame). :attr:`ArmWorld.tau_e` is that torque.
 
-The wall (:class:`WallParams`) is a plane normal to x: its face is at ``x = wall.x`` and faces
+The wall (:class:`~teleop.shared.core.scenario.WallParams`, a scenario's ``[wall]``) is a plane normal to x: its face is at ``x = wall.x`` and faces
 -x; the wall occupies ``x >= wall.x`` for ``y_min <= y <= y_max``. It is modelled as a static box
 (a solid slab ``_WALL_DEPTH`` deep behind the face) rather than a bare segment, so a fast end
 effector can never tunnel through it and be pushed out on the far side. The end effector is a
@@ -63,22 +63,15 @@ no randomness).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import pymunk
-from teleop.shared.config import ConfigError, check_keys, get_float, get_int, get_table, join
+from teleop.shared.config import check, field_spec
+from teleop.shared.core.scenario import WallParams
 from teleop.shared.model.arm import ArmParams, Vec2, jacobian
 
-__all__ = [
-    "ArmWorld",
-    "WallParams",
-    "WorldParams",
-    "from_config",
-    "wall_params_from_config",
-    "world_params_from_config",
-]
+__all__ = ["ArmWorld", "WallParams", "WorldParams"]
 
 _EE_COLLISION_TYPE = 1
 _WALL_COLLISION_TYPE = 2
@@ -87,81 +80,23 @@ _WALL_DEPTH = 10.0  # m, depth of the solid slab behind the wall face (far beyon
 
 
 @dataclass(frozen=True, slots=True)
-class WallParams:
-    """A wall normal to x in the arm's base frame.
-
-    Attributes:
-        x: position of the wall face (m); the wall occupies ``x >= x`` and its face looks
-            toward -x (toward the base when ``x > 0``).
-        friction: Coulomb friction coefficient of the contact (>= 0).
-        elasticity: restitution coefficient of the contact, in [0, 1] (0: no bounce).
-        y_min, y_max: extent of the wall face along y (m), ``y_min < y_max``.
-    """
-
-    x: float
-    friction: float = 0.3
-    elasticity: float = 0.0
-    y_min: float = -2.0
-    y_max: float = 2.0
-
-    def __post_init__(self) -> None:
-        if not math.isfinite(self.x):
-            raise ValueError(f"WallParams.x must be finite, got {self.x}")
-        if not (math.isfinite(self.friction) and self.friction >= 0.0):
-            raise ValueError(f"WallParams.friction must be finite and >= 0, got {self.friction}")
-        if not (math.isfinite(self.elasticity) and 0.0 <= self.elasticity <= 1.0):
-            raise ValueError(f"WallParams.elasticity must lie in [0, 1], got {self.elasticity}")
-        if not (math.isfinite(self.y_min) and math.isfinite(self.y_max)):
-            raise ValueError("WallParams.y_min and y_max must be finite")
-        if not self.y_min < self.y_max:
-            raise ValueError(f"WallParams.y_min must be < y_max, got {self.y_min} >= {self.y_max}")
-
-
-@dataclass(frozen=True, slots=True)
 class WorldParams:
-    """Settings of the pymunk world (see the module docstring for why these defaults).
+    """Settings of the pymunk world (see the module docstring for why these defaults)."""
 
-    Attributes:
-        substeps: pymunk steps per :meth:`ArmWorld.step` (int >= 1).
-        ee_radius: radius of the end-effector collision circle (m, > 0).
-        wall: the wall, or None for free space.
-        iterations: pymunk solver iterations per substep (int >= 1).
-        collision_slop: contact overlap tolerated without correction (m, >= 0).
-        collision_error_rate: rate at which larger overlap is removed (1/s, > 0); pymunk
-            ``collision_bias = exp(-rate)``.
-        joint_error_rate: rate at which pivot-joint error is removed (1/s, > 0); pymunk
-            ``error_bias = exp(-rate)`` on both joints.
-        joint_max_bias: largest joint error-correction speed (m/s, > 0, may be ``inf``).
-    """
-
-    substeps: int = 2
-    ee_radius: float = 0.02
-    wall: WallParams | None = None
-    iterations: int = 10
-    collision_slop: float = 2e-4
-    collision_error_rate: float = 50.0
-    joint_error_rate: float = 500.0
-    joint_max_bias: float = math.inf
+    substeps: int = field_spec(2, ge=1, help="pymunk steps per ArmWorld.step")
+    ee_radius: float = field_spec(0.02, unit="m", gt=0.0, help="radius of the end-effector collision circle")
+    wall: WallParams | None = field_spec(None, help="the wall, or None for free space")
+    iterations: int = field_spec(10, ge=1, help="pymunk solver iterations per substep")
+    collision_slop: float = field_spec(2e-4, unit="m", ge=0.0, help="contact overlap tolerated without correction")
+    collision_error_rate: float = field_spec(50.0, unit="1/s", gt=0.0, help="rate at which larger overlap is "
+        "removed; pymunk collision_bias = exp(-rate)")  # fmt: skip
+    joint_error_rate: float = field_spec(500.0, unit="1/s", gt=0.0, help="rate at which pivot-joint error is "
+        "removed; pymunk error_bias = exp(-rate) on both joints")  # fmt: skip
+    joint_max_bias: float = field_spec(math.inf, unit="m/s", gt=0.0, allow_inf=True, help="largest joint "
+        "error-correction speed (may be inf)")  # fmt: skip
 
     def __post_init__(self) -> None:
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int):
-            raise ValueError(f"WorldParams.substeps must be an int, got {self.substeps!r}")
-        if self.substeps < 1:
-            raise ValueError(f"WorldParams.substeps must be >= 1, got {self.substeps}")
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int):
-            raise ValueError(f"WorldParams.iterations must be an int, got {self.iterations!r}")
-        if self.iterations < 1:
-            raise ValueError(f"WorldParams.iterations must be >= 1, got {self.iterations}")
-        if not (math.isfinite(self.ee_radius) and self.ee_radius > 0.0):
-            raise ValueError(f"WorldParams.ee_radius must be finite and > 0, got {self.ee_radius}")
-        if not (math.isfinite(self.collision_slop) and self.collision_slop >= 0.0):
-            raise ValueError(f"WorldParams.collision_slop must be finite and >= 0, got {self.collision_slop}")
-        for name in ("collision_error_rate", "joint_error_rate"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"WorldParams.{name} must be finite and > 0, got {value}")
-        if math.isnan(self.joint_max_bias) or self.joint_max_bias <= 0.0:
-            raise ValueError(f"WorldParams.joint_max_bias must be > 0, got {self.joint_max_bias}")
+        check(self)
 
 
 class ArmWorld:
@@ -409,146 +344,3 @@ class ArmWorld:
             return (0.0, 0.0)
         (j11, j12), (j21, j22) = jacobian(self.arm, self.q)
         return (-(j11 * fx + j21 * fy), -(j12 * fx + j22 * fy))
-
-    @classmethod
-    def from_config(
-        cls,
-        table: Mapping[str, Any],
-        where: str,
-        arm: ArmParams,
-        q0: Vec2,
-        dq0: Vec2 = (0.0, 0.0),
-        *,
-        wall_table: Mapping[str, Any] | None = None,
-        wall_where: str = "wall",
-    ) -> ArmWorld:
-        """Same as the module-level :func:`from_config`."""
-        params = world_params_from_config(table, where, wall_table=wall_table, wall_where=wall_where)
-        return cls(arm, q0, dq0, params=params)
-
-
-_WORLD_KEYS = {
-    "substeps",
-    "ee_radius",
-    "iterations",
-    "collision_slop",
-    "collision_error_rate",
-    "joint_error_rate",
-    "joint_max_bias",
-    "wall",
-}
-_WALL_KEYS = {"x", "friction", "elasticity", "y_min", "y_max"}
-
-
-def wall_params_from_config(table: Mapping[str, Any], where: str) -> WallParams:
-    """Parse a wall table (e.g. a scenario's top-level ``[wall]``)::
-
-        x = 0.25          # m, wall face in the remote base frame; the wall occupies x >= x
-        friction = 0.3    # Coulomb coefficient, >= 0
-        elasticity = 0.0  # restitution, in [0, 1]
-        y_min = -2.0      # m, extent of the face along y (y_min < y_max)
-        y_max = 2.0
-
-    Raises:
-        ConfigError: naming the offending field (``where.field``); ``x`` is required.
-    """
-    check_keys(table, _WALL_KEYS, where)
-    d = WallParams(x=0.0)
-    y_min = get_float(table, "y_min", where, default=d.y_min)
-    y_max = get_float(table, "y_max", where, default=d.y_max)
-    if not y_min < y_max:
-        raise ConfigError(join(where, "y_max"), f"must be > y_min ({y_min}), got {y_max}")
-    return WallParams(
-        x=get_float(table, "x", where),
-        friction=get_float(table, "friction", where, default=d.friction, min_value=0.0),
-        elasticity=get_float(table, "elasticity", where, default=d.elasticity, min_value=0.0, max_value=1.0),
-        y_min=y_min,
-        y_max=y_max,
-    )
-
-
-def world_params_from_config(
-    table: Mapping[str, Any],
-    where: str,
-    *,
-    wall_table: Mapping[str, Any] | None = None,
-    wall_where: str = "wall",
-) -> WorldParams:
-    """Parse a world table such as ``[remote.world]`` (every field optional)::
-
-        substeps = 2                # pymunk steps per world step (int >= 1)
-        ee_radius = 0.02            # m, end-effector collision circle (> 0)
-        iterations = 10             # solver passes per substep (int >= 1)
-        collision_slop = 2e-4       # m, contact overlap tolerated without correction (>= 0)
-        collision_error_rate = 50.0 # 1/s, removal rate of larger contact overlap (> 0)
-        joint_error_rate = 500.0    # 1/s, removal rate of pivot-joint error (> 0)
-        joint_max_bias = inf        # m/s, cap on the joint correction speed (> 0)
-        [remote.world.wall]         # optional: see wall_params_from_config; absent = no wall
-
-    The wall may instead live elsewhere in the document (a scenario's top-level ``[wall]``):
-    pass it as ``wall_table`` with its dotted path ``wall_where``. Giving both is refused.
-
-    Raises:
-        ConfigError: naming the offending field (``where.field``).
-    """
-    check_keys(table, _WORLD_KEYS, where)
-    d = WorldParams()
-    wall: WallParams | None = None
-    if "wall" in table:
-        if wall_table is not None:
-            raise ConfigError(join(where, "wall"), f"the wall is already given in {wall_where}")
-        wall = wall_params_from_config(get_table(table, "wall", where), join(where, "wall"))
-    elif wall_table is not None:
-        wall = wall_params_from_config(wall_table, wall_where)
-    max_bias = d.joint_max_bias
-    if "joint_max_bias" in table and table["joint_max_bias"] != math.inf:
-        max_bias = get_float(table, "joint_max_bias", where, min_value=0.0, min_exclusive=True)
-    return WorldParams(
-        substeps=get_int(table, "substeps", where, default=d.substeps, min_value=1),
-        ee_radius=get_float(table, "ee_radius", where, default=d.ee_radius, min_value=0.0, min_exclusive=True),
-        wall=wall,
-        iterations=get_int(table, "iterations", where, default=d.iterations, min_value=1),
-        collision_slop=get_float(table, "collision_slop", where, default=d.collision_slop, min_value=0.0),
-        collision_error_rate=get_float(
-            table,
-            "collision_error_rate",
-            where,
-            default=d.collision_error_rate,
-            min_value=0.0,
-            min_exclusive=True,
-        ),
-        joint_error_rate=get_float(
-            table,
-            "joint_error_rate",
-            where,
-            default=d.joint_error_rate,
-            min_value=0.0,
-            min_exclusive=True,
-        ),
-        joint_max_bias=max_bias,
-    )
-
-
-def from_config(
-    table: Mapping[str, Any],
-    where: str,
-    arm: ArmParams,
-    q0: Vec2,
-    dq0: Vec2 = (0.0, 0.0),
-    *,
-    wall_table: Mapping[str, Any] | None = None,
-    wall_where: str = "wall",
-) -> ArmWorld:
-    """:class:`ArmWorld` from a world table (see :func:`world_params_from_config`).
-
-    Args:
-        table: the world table (``{}`` for all defaults), e.g. ``doc["remote"]["world"]``.
-        where: its dotted path for error messages, e.g. ``"remote.world"``.
-        arm, q0, dq0: as for :class:`ArmWorld`.
-        wall_table, wall_where: a wall table found elsewhere (e.g. ``doc["wall"]``, ``"wall"``).
-
-    Raises:
-        ConfigError: naming the offending field.
-    """
-    params = world_params_from_config(table, where, wall_table=wall_table, wall_where=wall_where)
-    return ArmWorld(arm, q0, dq0, params=params)

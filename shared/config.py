@@ -88,6 +88,7 @@ class Spec:
             a sub-table (``"lateness.p99_ratio_to_probe"``).
         parse: ``parse(raw, path, current) -> value`` for what no annotation describes;
             ``current`` is the base's (or the default) value. The hook does its own checks.
+        allow_inf: a number may be +-inf (NaN never is).
     """
 
     unit: str = ""
@@ -101,6 +102,7 @@ class Spec:
     broadcast: bool = False
     key: str | None = None
     parse: Callable[[Any, str, Any], Any] | None = None
+    allow_inf: bool = False
 
     def bounds_text(self) -> str:
         """The bounds as an interval (``[0.001, 1]``, ``(0, inf)``), or ``""`` when none."""
@@ -127,10 +129,11 @@ def field_spec(
     broadcast: bool = False,
     key: str | None = None,
     parse: Callable[[Any, str, Any], Any] | None = None,
+    allow_inf: bool = False,
     compare: bool = True,
 ) -> Any:
     """A dataclass field with its :class:`Spec`, e.g. ``link_timeout: float = field_spec(0.05, unit="s", ge=0.001, le=1.0, help="...")``."""
-    spec = Spec(unit, help, ge, gt, le, lt, choices, length, broadcast, key, parse)
+    spec = Spec(unit, help, ge, gt, le, lt, choices, length, broadcast, key, parse, allow_inf)
     return dataclasses.field(default=default, default_factory=default_factory, compare=compare, metadata={"spec": spec})  # type: ignore[call-overload]
 
 
@@ -214,7 +217,7 @@ def _fields(cls: type) -> tuple[_Field, ...]:
 def _number(value: Any, path: str, spec: Spec) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(path, f"expected a number, got {type(value).__name__} {value!r}")
-    if not math.isfinite(value):
+    if math.isnan(value) or (math.isinf(value) and not spec.allow_inf):
         raise ConfigError(path, f"must be finite, got {value}")
     _bounds(float(value), path, spec)
     return float(value)

@@ -7,15 +7,9 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from teleop.remote_station.world import (
-    ArmWorld,
-    WallParams,
-    WorldParams,
-    from_config,
-    wall_params_from_config,
-    world_params_from_config,
-)
+from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
 from teleop.shared.config import ConfigError
+from teleop.shared.core.scenario import SCENARIO_DIR, parse_scenario
 from teleop.shared.model.arm import (
     REMOTE_ARM,
     ArmParams,
@@ -291,42 +285,46 @@ def test_gravity_comes_from_the_arm_parameters() -> None:
     assert world.q == pytest.approx((1.0, 1.2), abs=1e-9)
 
 
-def test_from_config_nested_and_separate_wall() -> None:
-    doc: dict[str, Any] = {
-        "remote": {"world": {"substeps": 3, "ee_radius": 0.03, "wall": {"x": 0.3, "friction": 0.5}}},
-        "wall": {"x": 0.25, "elasticity": 0.2},
-    }
-    world = from_config(doc["remote"]["world"], "remote.world", ARM, (1.0, 1.2))
-    assert world.params.substeps == 3 and world.params.ee_radius == 0.03
-    assert world.params.wall == WallParams(x=0.3, friction=0.5)
-    params = world_params_from_config({}, "remote.world", wall_table=doc["wall"])
-    assert params.wall == WallParams(x=0.25, elasticity=0.2)
-    assert params.substeps == WorldParams().substeps
-    assert world_params_from_config({}, "remote.world").wall is None
-    assert wall_params_from_config({"x": 0.1}, "wall") == WallParams(x=0.1)
-    world = ArmWorld.from_config({"joint_max_bias": math.inf}, "w", ARM, (0.0, 0.0))
-    assert world.params.joint_max_bias == math.inf
+def _paper_doc(**tables: Any) -> dict[str, Any]:
+    import tomllib
+
+    doc = tomllib.loads((SCENARIO_DIR / "paper-law2.toml").read_text())
+    doc.update(tables)
+    return doc
+
+
+def test_the_scenario_wall_is_the_world_wall() -> None:
+    """A scenario's ``[wall]`` is the world's wall: one class, defaults filled in."""
+    sc = parse_scenario(_paper_doc(wall={"x": 0.3, "friction": 0.5, "y_max": 1.0}))
+    assert sc.wall == WallParams(x=0.3, friction=0.5, y_max=1.0)
+    assert parse_scenario(_paper_doc(wall={"x": 0.1})).wall == WallParams(x=0.1)
+    world = ArmWorld(ARM, (1.0, 1.2), params=WorldParams(wall=sc.wall))
+    assert world.params.wall is sc.wall and world.wall_shape is not None
+    assert WorldParams(joint_max_bias=math.inf).joint_max_bias == math.inf
+
+
+def test_remote_refuses_a_world_table() -> None:
+    """The world's settings are not configurable from a scenario: ``[remote]`` refuses ``world``."""
+    doc = _paper_doc()
+    doc["remote"]["world"] = {"substeps": 3}
+    with pytest.raises(ConfigError) as info:
+        parse_scenario(doc)
+    assert info.value.field == "remote.world" and "unknown field" in info.value.reason
 
 
 @pytest.mark.parametrize(
-    ("table", "wall", "field"),
+    ("wall", "field", "reason"),
     [
-        ({"substeps": 0}, None, "remote.world.substeps"),
-        ({"substeps": 1.5}, None, "remote.world.substeps"),
-        ({"ee_radius": 0.0}, None, "remote.world.ee_radius"),
-        ({"stiffness": 1.0}, None, "remote.world.stiffness"),
-        ({"joint_error_rate": -1.0}, None, "remote.world.joint_error_rate"),
-        ({"wall": {"friction": 0.3}}, None, "remote.world.wall.x"),
-        ({"wall": {"x": "far"}}, None, "remote.world.wall.x"),
-        ({"wall": 0.25}, None, "remote.world.wall"),
-        ({}, {"x": 0.25, "friction": -1.0}, "wall.friction"),
-        ({}, {"x": 0.25, "elasticity": 2.0}, "wall.elasticity"),
-        ({}, {"x": 0.25, "y_min": 1.0, "y_max": 0.0}, "wall.y_max"),
-        ({}, {"x": 0.25, "height": 1.0}, "wall.height"),
-        ({"wall": {"x": 0.25}}, {"x": 0.25}, "remote.world.wall"),
+        ({"friction": 0.3}, "wall.x", "missing"),
+        ({"x": "far"}, "wall.x", "expected a number, got str 'far'"),
+        ({"x": 0.25, "friction": -1.0}, "wall.friction", "must be >= 0.0"),
+        ({"x": 0.25, "elasticity": 2.0}, "wall.elasticity", "must be <= 1.0"),
+        ({"x": 0.25, "y_min": 1.0, "y_max": 0.0}, "wall.y_max", "must be > y_min"),
+        ({"x": 0.25, "height": 1.0}, "wall.height", "unknown field"),
+        (0.25, "wall", "expected a table"),
     ],
 )
-def test_config_errors_name_the_field(table: dict[str, Any], wall: dict[str, Any] | None, field: str) -> None:
+def test_wall_config_errors_name_the_field(wall: Any, field: str, reason: str) -> None:
     with pytest.raises(ConfigError) as info:
-        from_config(table, "remote.world", ARM, (1.0, 1.2), wall_table=wall)
-    assert info.value.field == field
+        parse_scenario(_paper_doc(wall=wall))
+    assert info.value.field == field and reason in info.value.reason
