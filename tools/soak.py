@@ -49,12 +49,12 @@ import sys
 import time
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from teleop.shared.config import ConfigError, check_keys, get_float, get_table
+from teleop.shared.config import ConfigError, Spec, convert, field_spec, join, load
 from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario
 from teleop.shared.runtime.cli import check_number, prepare_run_dir, run_command, wants_debug
 from teleop.tools.demo import (
@@ -102,22 +102,44 @@ def known_profiles() -> list[str]:
     return sorted(p.stem[len("soak-") :] for p in SCENARIO_DIR.glob("soak-*.toml") if p.stem != "soak-thresholds")
 
 
+def _per_profile(raw: Any, path: str, current: Mapping[str, float]) -> Mapping[str, float]:
+    """``[coordination_error.max_rad]``: a bound (rad, > 0) per profile, over ``current``'s."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(path, f"expected a table, got {type(raw).__name__}")
+    return {**current, **{name: convert(_POSITIVE, float, v, join(path, name)) for name, v in raw.items()}}
+
+
+_POSITIVE = Spec(gt=0.0)
+
+
 @dataclass(frozen=True)
 class Thresholds:
-    """Pass/fail limits of a soak (see ``scenarios/soak-thresholds.toml`` for each field's meaning)."""
+    """Pass/fail limits of a soak (``scenarios/soak-thresholds.toml``; each field's key there below)."""
 
-    lateness_p99_ratio: float = 1.5
-    quiet_probe_p99_us: float = 200.0
-    quiet_lateness_p99_us: float = 300.0
-    missed_excess_fraction: float = 0.001
-    loss_abs_error: float = 0.01
-    transport_p99_us: float = 1000.0
-    rss_growth_mb: float = 5.0
-    rss_min_duration_s: float = 600.0
-    rss_warmup_s: float = 60.0
-    warmup_s: float = 5.0
-    coordination_default_rad: float = 0.5
-    coordination_max_rad: Mapping[str, float] = field(default_factory=dict)
+    lateness_p99_ratio: float = field_spec(1.5, key="lateness.p99_ratio_to_probe", ge=0.0, help="tick lateness "
+        "p99 (worse station) <= this x the probe's p99")  # fmt: skip
+    quiet_probe_p99_us: float = field_spec(200.0, key="lateness.quiet_probe_p99_us", unit="us", ge=0.0,
+        help="a probe p99 at or below this means the machine was quiet")  # fmt: skip
+    quiet_lateness_p99_us: float = field_spec(300.0, key="lateness.quiet_p99_us", unit="us", ge=0.0,
+        help="on a quiet machine the daemons' p99 may reach this in any case")  # fmt: skip
+    missed_excess_fraction: float = field_spec(0.001, key="missed_ticks.max_excess_fraction", ge=0.0, le=1.0,
+        help="missed / (ticks + missed), worse station, <= probe's fraction + this")  # fmt: skip
+    loss_abs_error: float = field_spec(0.01, key="loss.max_abs_error", ge=0.0, le=1.0, help="|receiver-measured "
+        "loss - configured expected loss| per direction")  # fmt: skip
+    transport_p99_us: float = field_spec(1000.0, key="transport_latency.p99_us", unit="us", ge=0.0, help="p99 of "
+        "arrival - release (worse direction); judged only on a quiet machine")  # fmt: skip
+    rss_growth_mb: float = field_spec(5.0, key="memory.max_growth_mb", unit="MiB", ge=0.0, help="RSS growth of "
+        "each daemon from warmup_s to the end, net of the tick-statistics rings")  # fmt: skip
+    rss_min_duration_s: float = field_spec(600.0, key="memory.min_duration_s", unit="s", ge=0.0, help="shorter "
+        "soaks report the growth but do not judge it")  # fmt: skip
+    rss_warmup_s: float = field_spec(60.0, key="memory.warmup_s", unit="s", ge=0.0, help="start-up allocations "
+        "come before this")  # fmt: skip
+    warmup_s: float = field_spec(5.0, key="coordination_error.warmup_s", unit="s", ge=0.0, help="scenario time "
+        "left out at the start (coupling, ramp-in)")  # fmt: skip
+    coordination_default_rad: float = field_spec(0.5, key="coordination_error.default_max_rad", unit="rad", ge=0.0,
+        help="max |e_l|, |e_r| for a profile without its own bound")  # fmt: skip
+    coordination_max_rad: Mapping[str, float] = field_spec(default_factory=dict, key="coordination_error.max_rad",
+        unit="rad", parse=_per_profile, help="per profile: max |e| while both stations are coupled")  # fmt: skip
 
     def coordination_bound(self, profile: str) -> float:
         return float(self.coordination_max_rad.get(profile, self.coordination_default_rad))
@@ -125,40 +147,7 @@ class Thresholds:
 
 def thresholds_from_doc(doc: Mapping[str, Any], base: Thresholds | None = None) -> Thresholds:
     """Parse a thresholds document (the TOML as a dict) over ``base``; errors name the field."""
-    b = base or Thresholds()
-    check_keys(doc, {"lateness", "missed_ticks", "loss", "transport_latency", "memory", "coordination_error"}, "")
-
-    def num(table: str, key: str, default: float, **kw: Any) -> float:
-        return get_float(get_table(doc, table, ""), key, table, default=default, min_value=0.0, **kw)
-
-    for table, keys in (
-        ("lateness", {"p99_ratio_to_probe", "quiet_probe_p99_us", "quiet_p99_us"}),
-        ("missed_ticks", {"max_excess_fraction"}),
-        ("loss", {"max_abs_error"}),
-        ("transport_latency", {"p99_us"}),
-        ("memory", {"max_growth_mb", "min_duration_s", "warmup_s"}),
-        ("coordination_error", {"warmup_s", "default_max_rad", "max_rad"}),
-    ):
-        check_keys(get_table(doc, table, ""), keys, table)
-    coord = get_table(doc, "coordination_error", "")
-    per_profile = dict(b.coordination_max_rad)
-    bounds = get_table(coord, "max_rad", "coordination_error")
-    for name in bounds:
-        per_profile[name] = get_float(bounds, name, "coordination_error.max_rad", min_value=0.0, min_exclusive=True)
-    return Thresholds(
-        lateness_p99_ratio=num("lateness", "p99_ratio_to_probe", b.lateness_p99_ratio),
-        quiet_probe_p99_us=num("lateness", "quiet_probe_p99_us", b.quiet_probe_p99_us),
-        quiet_lateness_p99_us=num("lateness", "quiet_p99_us", b.quiet_lateness_p99_us),
-        missed_excess_fraction=num("missed_ticks", "max_excess_fraction", b.missed_excess_fraction, max_value=1.0),
-        loss_abs_error=num("loss", "max_abs_error", b.loss_abs_error, max_value=1.0),
-        transport_p99_us=num("transport_latency", "p99_us", b.transport_p99_us),
-        rss_growth_mb=num("memory", "max_growth_mb", b.rss_growth_mb),
-        rss_min_duration_s=num("memory", "min_duration_s", b.rss_min_duration_s),
-        rss_warmup_s=num("memory", "warmup_s", b.rss_warmup_s),
-        warmup_s=num("coordination_error", "warmup_s", b.warmup_s),
-        coordination_default_rad=num("coordination_error", "default_max_rad", b.coordination_default_rad),
-        coordination_max_rad=per_profile,
-    )
+    return load(Thresholds, doc, "", base=base)  # type: ignore[no-any-return]
 
 
 def load_thresholds(path: str | os.PathLike[str] | None = None) -> Thresholds:
