@@ -293,7 +293,7 @@ def check(obj: Any, path: str = "") -> None:
             continue
         value = getattr(obj, f.name)
         canonical = _value(f, value, join(path, f.key))
-        if canonical is not value:
+        if type(canonical) is not type(value) or canonical != value:
             object.__setattr__(obj, f.name, canonical)
 
 

@@ -39,11 +39,11 @@ import threading
 import warnings
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import zenoh
-from teleop.shared.config import ConfigError
+from teleop.shared.config import ConfigError, check, field_spec
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -264,49 +264,40 @@ class TransportConfig:
     """How one daemon (or the router) joins the Zenoh network.
 
     Fields that are left empty fall back to the ``config_file`` (if any), then to the
-    defaults below; explicit fields always win over the file.
+    defaults below; explicit fields always win over the file. :func:`validate_transport_config`
+    checks it (each field against its spec, then the rules between fields).
     """
 
-    mode: Mode = "peer"
-    """Zenoh mode: "peer" (direct link), "client" (through a router) or "router"."""
-    connect: tuple[str, ...] = ()
-    """Endpoints to connect to, e.g. ``("tcp/127.0.0.1:7447",)``."""
-    listen: tuple[str, ...] = ()
-    """Endpoints to listen on. Empty and no ``config_file``: do not listen at all."""
-    config_file: str | None = None
-    """A Zenoh JSON5 configuration to start from (https://zenoh.io/docs/manual/configuration)."""
-    session: str = "default"
-    """Experiment name, the second chunk of every key (no ``/ * $ ? #``)."""
-    multicast_scouting: bool = False
-    """Discover peers by UDP multicast. Off by default: endpoints are explicit."""
-    retry_period_init_ms: int = 50
-    """``connect/retry/period_init_ms``: first reconnect attempt after a link loss [ms]."""
-    retry_period_max_ms: int = 200
-    """``connect/retry/period_max_ms``: longest wait between reconnect attempts [ms]."""
-    lease_ms: int | None = None
-    """``transport/link/tx/lease`` [ms]: how soon a frozen peer is declared dead (10 s default)."""
-    tx_queue_real_time: int | None = 16
-    """``transport/link/tx/queue/size/real_time`` [batches, 1-16; None: zenoh's 2]. With
-    ``express=True`` every put is one batch, so a transmit stall longer than this many
-    messages (plus ``wait_before_drop_us``) drops the newest puts: at 1 kHz on a loaded
-    2-vCPU VM zenoh's 2 lost 0.3-1.1 % of the messages, 16 lost none (bench_transport)."""
-    wait_before_drop_us: int | None = None
-    """``.../congestion_control/drop/wait_before_drop`` [us; zenoh: 1000]: how long a put
-    may wait for queue space before its message is dropped (bounds the time ``put`` takes)."""
-    low_latency_runtime: bool = False
-    """Merge Zenoh's runtime pools into one thread (:data:`LOW_LATENCY_RUNTIME`)."""
-    root_ca: str | None = None
-    """PEM file of the CA that signs the peers' certificates (``tls/`` endpoints)."""
-    cert: str | None = None
-    """PEM certificate of this process, used both to listen and to connect."""
-    key: str | None = None
-    """PEM private key matching ``cert``."""
-    enable_mtls: bool = False
-    """Require and present client certificates (mutual TLS)."""
-    verify_name_on_connect: bool | None = None
-    """Check the server certificate's name against the endpoint address (Zenoh default: on)."""
-    access_control: Mapping[str, Any] | None = field(default=None, hash=False, compare=False)
-    """Zenoh ``access_control`` section passed through verbatim (rules, subjects, policies)."""
+    mode: Mode = field_spec("peer", help='Zenoh mode: "peer" (direct link), "client" (through a router) or "router"')
+    connect: tuple[str, ...] = field_spec((), help='endpoints to connect to, e.g. ("tcp/127.0.0.1:7447",)')
+    listen: tuple[str, ...] = field_spec((), help="endpoints to listen on; empty and no config_file: do not listen")
+    config_file: str | None = field_spec(None, help="a Zenoh JSON5 configuration to start from "
+        "(https://zenoh.io/docs/manual/configuration)")  # fmt: skip
+    session: str = field_spec("default", help="experiment name, the second chunk of every key (no / * $ ? #)")
+    multicast_scouting: bool = field_spec(False, help="discover peers by UDP multicast (off: endpoints are explicit)")
+    retry_period_init_ms: int = field_spec(50, unit="ms", gt=0, help="connect/retry/period_init_ms: first "
+        "reconnect attempt after a link loss")  # fmt: skip
+    retry_period_max_ms: int = field_spec(200, unit="ms", gt=0, help="connect/retry/period_max_ms: longest wait "
+        "between reconnect attempts (>= retry_period_init_ms)")  # fmt: skip
+    lease_ms: int | None = field_spec(None, unit="ms", gt=0, help="transport/link/tx/lease: how soon a frozen peer "
+        "is declared dead (None: zenoh's 10 s)")  # fmt: skip
+    tx_queue_real_time: int | None = field_spec(16, unit="batches", ge=1, le=16, help="transport/link/tx/queue/"
+        "size/real_time (None: zenoh's 2). With express=True every put is one batch, so a transmit stall longer "
+        "than this many messages (plus wait_before_drop_us) drops the newest puts: at 1 kHz on a loaded 2-vCPU VM "
+        "zenoh's 2 lost 0.3-1.1 % of the messages, 16 lost none (bench_transport)")  # fmt: skip
+    wait_before_drop_us: int | None = field_spec(None, unit="us", ge=0, help=".../congestion_control/drop/"
+        "wait_before_drop (None: zenoh's 1000): how long a put may wait for queue space before its message is "
+        "dropped (bounds the time put takes)")  # fmt: skip
+    low_latency_runtime: bool = field_spec(False, help="merge Zenoh's runtime pools into one thread "
+        "(LOW_LATENCY_RUNTIME)")  # fmt: skip
+    root_ca: str | None = field_spec(None, help="PEM file of the CA that signs the peers' certificates (tls/)")
+    cert: str | None = field_spec(None, help="PEM certificate of this process, used both to listen and to connect")
+    key: str | None = field_spec(None, help="PEM private key matching cert")
+    enable_mtls: bool = field_spec(False, help="require and present client certificates (mutual TLS)")
+    verify_name_on_connect: bool | None = field_spec(None, help="check the server certificate's name against the "
+        "endpoint address (None: Zenoh's default, on)")  # fmt: skip
+    access_control: Mapping[str, Any] | None = field_spec(None, compare=False, help="Zenoh access_control "
+        "section passed through verbatim (rules, subjects, policies)")  # fmt: skip
 
 
 def default_for_side(side: str, **overrides: Any) -> TransportConfig:
@@ -321,8 +312,7 @@ def default_for_side(side: str, **overrides: Any) -> TransportConfig:
 
 def validate_transport_config(cfg: TransportConfig) -> None:
     """Raise :class:`ConfigError` on a configuration that cannot work."""
-    if cfg.mode not in MODES:
-        raise ConfigError("transport.mode", f"must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    check(cfg, "transport")
     validate_session(cfg.session)
     for i, ep in enumerate(cfg.connect):
         validate_endpoint(ep, field_name=f"transport.connect[{i}]", listen=False)
@@ -330,22 +320,8 @@ def validate_transport_config(cfg: TransportConfig) -> None:
         validate_endpoint(ep, field_name=f"transport.listen[{i}]", listen=True)
     if cfg.mode == "client" and not cfg.connect and not cfg.config_file and not (cfg.multicast_scouting):
         raise ConfigError("transport.connect", "client mode needs a router endpoint to connect to")
-    for name in ("retry_period_init_ms", "retry_period_max_ms"):
-        value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise ConfigError(f"transport.{name}", f"must be a positive integer, got {value!r}")
     if cfg.retry_period_max_ms < cfg.retry_period_init_ms:
         raise ConfigError("transport.retry_period_max_ms", "must be >= retry_period_init_ms")
-    if cfg.lease_ms is not None and (isinstance(cfg.lease_ms, bool) or cfg.lease_ms <= 0):
-        raise ConfigError("transport.lease_ms", f"must be a positive integer, got {cfg.lease_ms}")
-    if cfg.tx_queue_real_time is not None and not (
-        isinstance(cfg.tx_queue_real_time, int) and 1 <= cfg.tx_queue_real_time <= 16
-    ):
-        raise ConfigError("transport.tx_queue_real_time", "must be an integer in 1..16")
-    if cfg.wait_before_drop_us is not None and not (
-        isinstance(cfg.wait_before_drop_us, int) and cfg.wait_before_drop_us >= 0
-    ):
-        raise ConfigError("transport.wait_before_drop_us", "must be a non-negative integer")
     if (cfg.cert is None) != (cfg.key is None):
         raise ConfigError("transport.tls", "cert and key must be given together")
     if cfg.enable_mtls and (cfg.cert is None or cfg.root_ca is None):
