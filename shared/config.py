@@ -415,12 +415,12 @@ def describe(cls: type, prefix: str = "") -> str:
         if f.kind == "vector" and f.length:
             allowed = f"{f.length} x {allowed}" if allowed else f"{f.length} numbers"
         rows.append((name, f.spec.unit, _show(f.default), allowed, f.spec.help))
-        if f.kind == "table" and f.table is not None:
+        if f.table is not None and any("spec" in g.metadata for g in dataclasses.fields(f.table)):
             nested.append(describe(f.table, name))
     head = ("field", "unit", "default", "allowed", "help")
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(4)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r[:4], widths, strict=True)) + "  " + r[4] for r in [head, *rows]]
-    return "\n".join([line.rstrip() for line in lines] + nested)
+    return "\n\n".join(["\n".join(line.rstrip() for line in lines), *nested])
 
 
 # ------------------------------------------------------------------------------------------
