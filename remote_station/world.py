@@ -16,7 +16,8 @@ physics engine rather than by the model its controller believes. Conventions are
   ``tau_e = -J(q)^T F``, where ``F`` is the force of the wall ON the end effector (N, world
   frame). :attr:`ArmWorld.tau_e` is that torque.
 
-The wall (:class:`~teleop.shared.core.scenario.WallParams`, a scenario's ``[wall]``) is a plane normal to x: its face is at ``x = wall.x`` and faces
+The wall (:class:`~teleop.shared.core.scenario.WallParams`, a scenario's ``[wall]``) is a plane
+normal to x: its face is at ``x = wall.x`` and faces
 -x; the wall occupies ``x >= wall.x`` for ``y_min <= y <= y_max``. It is modelled as a static box
 (a solid slab ``_WALL_DEPTH`` deep behind the face) rather than a bare segment, so a fast end
 effector can never tunnel through it and be pushed out on the far side. The end effector is a

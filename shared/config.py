@@ -27,7 +27,7 @@ import types
 import typing
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING
-from typing import Any
+from typing import Any, TypeVar
 
 __all__ = [
     "ConfigError",
@@ -132,9 +132,10 @@ def field_spec(
     allow_inf: bool = False,
     compare: bool = True,
 ) -> Any:
-    """A dataclass field with its :class:`Spec`, e.g. ``link_timeout: float = field_spec(0.05, unit="s", ge=0.001, le=1.0, help="...")``."""
+    """A dataclass field carrying its :class:`Spec`, for instance
+    ``link_timeout: float = field_spec(0.05, unit="s", ge=0.001, le=1.0, help="...")``."""
     spec = Spec(unit, help, ge, gt, le, lt, choices, length, broadcast, key, parse, allow_inf)
-    return dataclasses.field(default=default, default_factory=default_factory, compare=compare, metadata={"spec": spec})  # type: ignore[call-overload]
+    return dataclasses.field(default=default, default_factory=default_factory, compare=compare, metadata={"spec": spec})
 
 
 # ------------------------------------------------------------------------------------------
@@ -158,6 +159,7 @@ class _Field:
         return self.spec.key or self.name
 
 
+T = TypeVar("T")
 _SCALARS = {float: "float", int: "int", bool: "bool", str: "str"}
 _CACHE: dict[type, tuple[_Field, ...]] = {}
 
@@ -167,9 +169,9 @@ def _kind(tp: Any, spec: Spec) -> tuple[str, bool, tuple[str, ...] | None, int |
     nullable = False
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        nullable = len(args) < len(typing.get_args(tp))
-        tp = args[0] if len(args) == 1 else Any
+        members = [a for a in typing.get_args(tp) if a is not type(None)]
+        nullable = len(members) < len(typing.get_args(tp))
+        tp = members[0] if len(members) == 1 else Any
         origin = typing.get_origin(tp)
     if origin is typing.Literal:
         return "str", nullable, tuple(typing.get_args(tp)), None, None
@@ -337,14 +339,14 @@ def _layout(cls: type) -> dict[str, Any]:
 
 
 def load(
-    cls: type,
+    cls: type[T],
     table: Mapping[str, Any],
     path: str = "",
     *,
     base: Any = None,
     extra: tuple[str, ...] = (),
     given: Mapping[str, Any] | None = None,
-) -> Any:
+) -> T:
     """An instance of settings class ``cls`` from a TOML table at dotted ``path``.
 
     Absent keys keep ``base``'s values (the defaults when ``base`` is None); a field without a

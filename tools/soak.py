@@ -147,7 +147,7 @@ class Thresholds:
 
 def thresholds_from_doc(doc: Mapping[str, Any], base: Thresholds | None = None) -> Thresholds:
     """Parse a thresholds document (the TOML as a dict) over ``base``; errors name the field."""
-    return load(Thresholds, doc, "", base=base)  # type: ignore[no-any-return]
+    return load(Thresholds, doc, "", base=base)
 
 
 def load_thresholds(path: str | os.PathLike[str] | None = None) -> Thresholds:

@@ -114,7 +114,8 @@ class CouplingParams:
     field has a default; :func:`teleop.shared.config.describe` prints them)."""
 
     link_timeout: float = field_spec(0.05, unit="s", ge=0.001, le=1.0, help="hold when the newest valid sample "
-        "arrived longer ago than this; 50 inter-arrival times at 1 kHz, beyond the shipped profiles' jitter")  # fmt: skip
+        "arrived longer ago than this; 50 inter-arrival times at 1 kHz, beyond the shipped profiles' "
+        "jitter")  # fmt: skip
     rearm_after: float = field_spec(0.05, unit="s", ge=0.0, help="samples must have been fresh this long before "
         "the coupling returns")  # fmt: skip
     ramp_time: float = field_spec(0.3, unit="s", ge=0.0, help="blend time from hold to full coupling")
@@ -144,7 +145,7 @@ class CouplingParams:
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
         """Parse a ``[station.coupling]`` table; every field optional (defaults above)."""
-        return load(cls, table, where)  # type: ignore[no-any-return]
+        return load(cls, table, where)
 
 
 class PeerCoupling:

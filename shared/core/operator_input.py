@@ -65,14 +65,14 @@ class OperatorInputParams:
     def __post_init__(self) -> None:
         check(self)
         if self.release_after <= self.stale_after:
-            raise ConfigError("release_after",
-                              f"must be > stale_after ({self.stale_after:g} s), got {self.release_after:g}")  # fmt: skip
+            reason = f"must be > stale_after ({self.stale_after:g} s), got {self.release_after:g}"
+            raise ConfigError("release_after", reason)
 
     @classmethod
     def from_config(
         cls, table: Mapping[str, Any], where: str, base: OperatorInputParams | None = None
     ) -> OperatorInputParams:
-        return load(cls, table, where, base=base)  # type: ignore[no-any-return]
+        return load(cls, table, where, base=base)
 
 
 @dataclass(frozen=True, slots=True)

@@ -76,7 +76,7 @@ class SafetyParams:
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> SafetyParams:
         """Parse a ``[station.safety]`` table; every field optional, every value checked."""
-        return load(cls, table, where)  # type: ignore[no-any-return]
+        return load(cls, table, where)
 
 
 def max_gravity_torque(arm: ArmParams, steps: int = 72) -> Vec2:

@@ -29,6 +29,7 @@ hold could not carry gravity with is refused (:func:`teleop.shared.core.safety.c
 LAW_CLASSES: dict[str, type] = {"law1": FiniteTimeLaw, "law2": DelayedFiniteTimeLaw, "pdd": PDdLaw}
 LAWS = tuple(LAW_CLASSES)
 SIDES = ("local", "remote")
+DIRECTIONS = ("local_to_remote", "remote_to_local")
 
 
 def _table(raw: Any, path: str) -> Mapping[str, Any]:
@@ -186,13 +187,13 @@ def _preset(presets: Mapping[str, Any], raw: str, path: str) -> Any:
 
 def _arm(raw: Any, path: str, current: Any) -> ArmParams:
     if isinstance(raw, str):
-        return _preset(ARM_PRESETS, raw, path)  # type: ignore[no-any-return]
-    return load(_ArmTable, _table(raw, path), path).arm()  # type: ignore[no-any-return]
+        return _preset(ARM_PRESETS, raw, path)
+    return load(_ArmTable, _table(raw, path), path).arm()
 
 
 def _theta(raw: Any, path: str, current: Any) -> Theta:
     if isinstance(raw, str):
-        return _preset(THETA_NOMINAL_PRESETS, raw, path)  # type: ignore[no-any-return]
+        return _preset(THETA_NOMINAL_PRESETS, raw, path)
     v = convert(_THETA, tuple, raw, path)
     return (v[0], v[1], v[2], v[3], v[4])
 
@@ -222,7 +223,7 @@ class SideParams:
 def _side(side: str) -> Any:
     def parse(raw: Any, path: str, current: Any) -> SideParams:
         preset = f"paper_{side}"
-        return load(SideParams, {"arm": preset, "theta0": preset, **_table(raw, path)}, path)  # type: ignore[no-any-return]
+        return load(SideParams, {"arm": preset, "theta0": preset, **_table(raw, path)}, path)
 
     return parse
 
@@ -266,8 +267,8 @@ class Scenario:
     disturbance: DisturbanceParams = field_spec(DisturbanceParams(), help="w(t), w0(t), pulses")
     operator: OperatorParams = field_spec(OperatorParams(), help="the simulated human on the local arm")
     wall: WallParams | None = field_spec(None, help="the wall the remote end effector meets (none when absent)")
-    channel: Mapping[str, Any] = field_spec(default_factory=dict, parse=_sub_tables(("local_to_remote",
-        "remote_to_local")), help="[channel.<direction>]: delay, jitter, loss (teleop.shared.protocol.channel)")  # fmt: skip
+    channel: Mapping[str, Any] = field_spec(default_factory=dict, parse=_sub_tables(DIRECTIONS), help="[channel."
+        "<direction>]: delay, jitter, loss (teleop.shared.protocol.channel)")  # fmt: skip
     station: Mapping[str, Any] = field_spec(default_factory=dict, parse=_any_table, help="[station]: the "
         "daemons' settings (teleop.shared.runtime.daemon)")  # fmt: skip
 
@@ -313,12 +314,12 @@ def build_law(name: str, gains: Mapping[str, Any], side: SideParams) -> Law:
         spec = _EXPONENT if key in EXPONENTS else _POSITIVE if key in POSITIVE else _GAIN
         kwargs[key] = convert(spec, float, value, join(where, key))
     common = {"theta0": side.theta0, "torque_limit": side.torque_limit, "gravity": side.arm.gravity}
-    return LAW_CLASSES[name](**common, **kwargs)  # type: ignore[no-any-return]
+    return LAW_CLASSES[name](**common, **kwargs)
 
 
 def parse_scenario(doc: Mapping[str, Any], *, path: str = "<memory>") -> Scenario:
     """Validate a scenario document (the TOML as a dict) into a :class:`Scenario`."""
-    return load(Scenario, doc, "", given={"path": path})  # type: ignore[no-any-return]
+    return load(Scenario, doc, "", given={"path": path})
 
 
 def resolve_scenario_path(name_or_path: str) -> Path:

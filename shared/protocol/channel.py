@@ -737,7 +737,7 @@ _LOSS_KINDS: dict[str, Any] = {"none": NoLoss, "bernoulli": BernoulliLoss, "gilb
 def _kind(table: Mapping[str, Any], where: str, kinds: Mapping[str, Any]) -> str:
     if "kind" not in table:
         raise ConfigError(join(where, "kind"), "missing field")
-    return convert(Spec(choices=tuple(kinds)), str, table["kind"], join(where, "kind"))  # type: ignore[no-any-return]
+    return convert(Spec(choices=tuple(kinds)), str, table["kind"], join(where, "kind"))
 
 
 def delay_from_config(
@@ -755,9 +755,9 @@ def delay_from_config(
     kind = _kind(table, where, _DELAY_KINDS)
     if kind in ("paper_T_l", "paper_T_r"):
         check_keys(table, {"kind"}, where)
-        return _DELAY_KINDS[kind]()  # type: ignore[no-any-return]
+        return _DELAY_KINDS[kind]()
     if kind != "trace":
-        return load(_DELAY_KINDS[kind], table, where, extra=("kind",))  # type: ignore[no-any-return]
+        return load(_DELAY_KINDS[kind], table, where, extra=("kind",))
     check_keys(table, {"kind", "path"}, where)
     path_field = join(where, "path")
     raw = convert(_ANY, str, table["path"], path_field) if "path" in table else ""
@@ -781,7 +781,7 @@ def loss_from_config(table: Mapping[str, Any], where: str) -> LossModel:
     Raises:
         ConfigError: naming the dotted field.
     """
-    return load(_LOSS_KINDS[_kind(table, where, _LOSS_KINDS)], table, where, extra=("kind",))  # type: ignore[no-any-return]
+    return load(_LOSS_KINDS[_kind(table, where, _LOSS_KINDS)], table, where, extra=("kind",))
 
 
 def channel_from_config(

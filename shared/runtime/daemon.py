@@ -136,7 +136,7 @@ class StationSettings:
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
         """Parse a ``[station]`` table over ``base`` (defaults when None)."""
-        return load(cls, table, where, base=base, extra=STATION_SUBTABLES)  # type: ignore[no-any-return]
+        return load(cls, table, where, base=base, extra=STATION_SUBTABLES)
 
 
 def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict[str, Any]:
