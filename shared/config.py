@@ -338,6 +338,11 @@ def _layout(cls: type) -> dict[str, Any]:
     return layout
 
 
+def _required(layout: dict[str, Any]) -> bool:
+    """Whether a (dotted-key) sub-table holds a field without a default."""
+    return any(_required(e) if isinstance(e, dict) else e.default is MISSING for e in layout.values())
+
+
 def load(
     cls: type[T],
     table: Mapping[str, Any],
@@ -363,13 +368,15 @@ def load(
         for key, entry in layout.items():
             here = join(where, key)
             if isinstance(entry, dict):
+                if key not in level and base is None and _required(entry):
+                    raise ConfigError(here, "missing table")
                 walk(_table(level[key], here) if key in level else {}, entry, here, ())
                 continue
             f: _Field = entry
             current = getattr(base, f.name) if base is not None else f.default
             if key not in level:
                 if current is MISSING:
-                    raise ConfigError(here, "missing field")
+                    raise ConfigError(here, "missing table" if f.kind == "table" else "missing field")
                 values[f.name] = current
             elif f.spec.parse is not None:
                 values[f.name] = f.spec.parse(level[key], here, None if current is MISSING else current)
