@@ -16,7 +16,9 @@ and times, per tick, ``local.step`` plus ``sink.append(tick.row)``. Modes:
 
 Columns: the timed step (p50/p99/max), the tick's wake-up lateness, the ``append`` call
 alone (timed by itself, so the ~0.1 us of two ``perf_counter`` calls is included), missed
-ticks, and the flusher's time per flush (wall time, GIL hand-overs included). The modes
+ticks, the flusher's time per flush (wall time, GIL hand-overs included; in ``thread`` mode this
+is the encoding and sending itself, what a worker does per block) and, for the two worker modes,
+the worker's CPU time over the timed run as a percentage of one core (user + system). The modes
 alternate so that a vCPU stall or another process's load does not hit one mode only; judge
 the figures against the ``off`` rows of the same run.
 """
@@ -57,6 +59,7 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
                 "local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir, inline=inline
             )
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
+    worker_cpu0 = _worker_cpu_s(sink)
     n = int(seconds * 1000)
     cost = np.empty(n)
     late = np.empty(n)
@@ -80,7 +83,10 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
         late[i] = wake - deadline
         to_local = remote.step(t, to_remote).outbox  # untimed: the peer
         to_remote = tick.outbox
-    flush = {}
+    flush: dict[str, Any] = {}
+    worker_cpu1 = _worker_cpu_s(sink)
+    if worker_cpu0 is not None and worker_cpu1 is not None:
+        flush["worker_cpu_pct"] = 100.0 * (worker_cpu1 - worker_cpu0) / seconds
     if sink is not None:
         sink.close()
         flush = {
@@ -94,6 +100,20 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
         return (float(np.percentile(a, 50) * 1e6), float(np.percentile(a, 99) * 1e6), float(a.max() * 1e6))
 
     return {"cost": pct(cost), "late": pct(late), "append": pct(app), "missed": ticker.missed_ticks, **flush}
+
+
+def _worker_cpu_s(sink: Any) -> float | None:
+    """CPU time (user + system, s) the sink's worker process has used so far; None without one."""
+    proc = getattr(sink, "proc", None)
+    if proc is None:
+        return None
+    import psutil
+
+    try:
+        times = psutil.Process(proc.pid).cpu_times()
+    except psutil.Error:
+        return None
+    return float(times.user + times.system)
 
 
 def time_append(out_dir: Path) -> float:
@@ -138,16 +158,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sink.append alone (timeit, no timer around it): {append_ns:.0f} ns a call")
     print(
         f"{'telemetry':<10} {'step p50':>9} {'p99':>8} {'max':>9} {'late p50':>9} {'p99':>8} {'max':>9}"
-        f" {'append p50':>11} {'p99':>6} {'missed':>7} {'flush mean':>11} {'max':>8}  (us)"
+        f" {'append p50':>11} {'p99':>6} {'missed':>7} {'flush mean':>11} {'max':>8} {'worker cpu':>11}  (us, %)"
     )
     for mode, res in rows:
         c, la, a = res["cost"], res["late"], res["append"]
         on = mode != "off"
         ap = f"{a[0]:>11.2f} {a[1]:>6.2f}" if on else f"{'-':>11} {'-':>6}"
         fl = f"{res['flush_mean_us']:>11.0f} {res['flush_max_us']:>8.0f}" if on else f"{'-':>11} {'-':>8}"
+        cpu = f"{res['worker_cpu_pct']:>10.1f}%" if "worker_cpu_pct" in res else f"{'-':>11}"
         print(
             f"{mode:<10} {c[0]:>9.1f} {c[1]:>8.1f} {c[2]:>9.1f} {la[0]:>9.1f} {la[1]:>8.1f} {la[2]:>9.1f} "
-            f"{ap} {res['missed']:>7d} {fl}"
+            f"{ap} {res['missed']:>7d} {fl} {cpu}"
         )
     if args.repeat > 1:
         print("median over the runs of each mode:")
@@ -158,6 +179,11 @@ def main(argv: list[str] | None = None) -> int:
             app = np.median([[r["append"][0], r["append"][1]] for r in runs], axis=0)
             missed = np.median([r["missed"] for r in runs])
             extra = f", append p50 {app[0]:.2f} / p99 {app[1]:.2f} us" if mode != "off" else ""
+            if mode == "thread":
+                extra += f", flush mean {np.median([r['flush_mean_us'] for r in runs]):.0f} us (encode + send here)"
+            cpus = [r["worker_cpu_pct"] for r in runs if "worker_cpu_pct" in r]
+            if cpus:
+                extra += f", worker CPU {np.median(cpus):.1f}% of a core"
             print(
                 f"  {mode:<8} step p50 {cost[0]:.1f} / p99 {cost[1]:.1f} us, lateness p50 {late[0]:.1f} / "
                 f"p99 {late[1]:.1f} us, missed {missed:.0f}{extra}"
