@@ -12,7 +12,8 @@ import pytest
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import ChunkedTraceWriter, load_trace
-from teleop.shared.runtime.telemetry import ProcessSink, parse_viewer, summarize_recording
+from teleop.shared.runtime.telemetry import ProcessSink, parse_viewer, worker
+from teleop.tools.recording import summarize_recording
 
 
 def test_trace_chunks_beyond_the_budget_drop_the_oldest(tmp_path: Path) -> None:
@@ -30,17 +31,16 @@ def test_trace_chunks_beyond_the_budget_drop_the_oldest(tmp_path: Path) -> None:
 
 
 @pytest.mark.multiprocess
-def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: Path) -> None:
+def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Tiny budgets so it happens within seconds: segments rotate, the oldest are deleted, the
     kept ones are readable recordings, and the rows keep flowing across rotations."""
     sc = load_scenario("paper-law2")
     sink = ProcessSink.for_scenario("local", "budget", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}"),
                                     segment_mb=0.5, max_disk_mb=1.2, flush_interval=0.03)  # fmt: skip
-    import teleop.shared.runtime.telemetry as telemetry
-
-    telemetry_check = telemetry.ROTATION_CHECK_S
+    monkeypatch.setattr(worker, "ROTATION_CHECK_S", 0.2)
     try:
-        telemetry.ROTATION_CHECK_S = 0.2
         row = [0.1] * 22
         start = time.perf_counter()
         k = 0
@@ -50,7 +50,6 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: 
                 sink.append((k * 1e-3, *row[1:]))
             time.sleep(0.01)
     finally:
-        telemetry.ROTATION_CHECK_S = telemetry_check
         sink.close()
     stats = sink.stats()
     assert stats["rotations"] >= 2 and stats["dropped_segments"] >= 1, stats
@@ -62,13 +61,10 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(tmp_path: 
 
 
 @pytest.mark.multiprocess
-def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path) -> None:
+def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """worker_mb below what a rerun worker needs at all: each check replaces it, rows keep coming."""
-    import teleop.shared.runtime.telemetry as telemetry
-
     sc = load_scenario("paper-law2")
-    old = telemetry.ROTATION_CHECK_S
-    telemetry.ROTATION_CHECK_S = 0.5
+    monkeypatch.setattr(worker, "ROTATION_CHECK_S", 0.5)
     try:
         sink = ProcessSink.for_scenario("local", "budget-mem", sc, schema=LOCAL_SCHEMA,
                                         viewer=parse_viewer(f"save={tmp_path}"), worker_mb=1.0)  # fmt: skip
@@ -79,7 +75,6 @@ def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path) -> None:
             sink.append((k * 1e-3, *([0.2] * 21)))
             time.sleep(0.001)
     finally:
-        telemetry.ROTATION_CHECK_S = old
         sink.close()
     stats = sink.stats()
     assert stats["rotations"] >= 2 and stats["worker_rss_max_mb"] > 1.0, stats

@@ -65,7 +65,7 @@ def test_demo_law2_coordinates_in_real_time(law2_demo):
 
 def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
     """The default demo path: both daemons' telemetry workers save, the demo merges them."""
-    from teleop.shared.runtime.telemetry import summarize_recording
+    from teleop.tools.recording import summarize_recording
 
     out, code, summary = law2_demo
     assert code == 0 and summary["ok"], summary.get("failed")

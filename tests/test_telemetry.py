@@ -1,5 +1,8 @@
 """rerun telemetry: the --viewer option, the live sinks (in-process and worker process), merging
-two stations' files into one recording, recordings of traces, and reading them back."""
+two stations' files into one recording, recordings of traces, and reading them back.
+
+Tests that start a telemetry worker or a rerun server are marked ``multiprocess``; the others
+run at most a one-shot ``rerun`` CLI command (``rrd verify``, ``rrd merge``, ``--version``)."""
 
 import sys
 from pathlib import Path
@@ -15,15 +18,11 @@ from teleop.shared.runtime.telemetry import (
     RerunSink,
     ViewerSpec,
     default_blueprint,
-    merge_recordings,
     parse_viewer,
-    record_trace,
     recording_id_for,
     series_paths,
-    split_trace,
-    summarize_recording,
-    verify_recording,
 )
+from teleop.tools.recording import merge_recordings, record_trace, split_trace, summarize_recording, verify_recording
 
 SCHEMAS = (LOCAL_SCHEMA, REMOTE_SCHEMA)
 
@@ -159,6 +158,7 @@ def live_run(tmp_path_factory):
     }
 
 
+@pytest.mark.multiprocess
 def test_each_station_writes_its_own_file(live_run):
     out = live_run["out"]
     assert live_run["paths"] == (out / "local.rrd", out / "remote.rrd")
@@ -169,6 +169,7 @@ def test_each_station_writes_its_own_file(live_run):
         assert summarize_recording(path)["recordings"] == [("teleop", recording_id_for("test-live"))]
 
 
+@pytest.mark.multiprocess
 def test_merged_recording_holds_both_stations_over_the_run(live_run):
     verify_recording(live_run["merged"])
     summary = summarize_recording(live_run["merged"])
@@ -233,6 +234,7 @@ def test_record_trace_of_station_pair_and_replay(sim_trace, tmp_path):
     assert main([str(tmp_path), "--viewer", "bogus"]) == 2
 
 
+@pytest.mark.multiprocess
 @pytest.mark.skipif(not Path("/bin/false").exists(), reason="needs /bin/false")
 def test_a_dead_worker_never_reaches_the_tick(tmp_path):
     said = []
@@ -253,6 +255,7 @@ def test_a_dead_worker_never_reaches_the_tick(tmp_path):
     assert any("worker" in m for m in said), said
 
 
+@pytest.mark.multiprocess
 def test_connect_streams_both_stations_into_one_recording(tmp_path):
     """--viewer connect=HOST:PORT, with `rerun --port P --save FILE` standing in for a viewer."""
     import os
@@ -307,6 +310,7 @@ def test_connect_streams_both_stations_into_one_recording(tmp_path):
     assert summary["entities"]["/local/q/j1"].rows == 500 == summary["entities"]["/remote/q/j1"].rows
 
 
+@pytest.mark.multiprocess
 def test_inline_process_sink_and_its_backlog_limit(tmp_path):
     """ProcessSink(inline=True): no thread, append writes (non-blocking) once per flush interval;
     beyond max_backlog bytes rows are dropped and counted, never blocking the tick."""

@@ -89,7 +89,7 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
         flush["worker_cpu_pct"] = 100.0 * (worker_cpu1 - worker_cpu0) / seconds
     if sink is not None:
         sink.close()
-        flush = {
+        flush |= {
             "flushes": sink.flushes,
             "flush_mean_us": 1e6 * sink.flush_s_total / max(sink.flushes, 1),
             "flush_max_us": 1e6 * sink.flush_s_max,

@@ -622,7 +622,7 @@ def run_demo(
         parts = [p for side in SIDES for p in sorted(out.glob(f"{side}.*rrd"), key=_segment_index)
                  if p.name.split(".")[0] == side]  # fmt: skip
         if parts:
-            from teleop.shared.runtime.telemetry import merge_recordings
+            from teleop.tools.recording import merge_recordings
 
             target = Path(args.viewer.split("=", 1)[1]) if "=" in args.viewer else out / "recording.rrd"
             merge_recordings(parts, target)

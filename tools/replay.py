@@ -5,7 +5,8 @@
 ``DIR`` is a ``teleop-sim`` output (``trace.npz``, the merged trace) or a ``teleop-demo`` /
 ``teleop-soak`` run directory (``local.npz`` + ``remote.npz``, or their chunk directories
 from a station that was killed); a ``trace.npz`` file works too. The recording has the live
-sinks' entity layout (:mod:`teleop.shared.runtime.telemetry`) and is written to ``DIR/replay.rrd`` by
+sinks' entity layout (:mod:`teleop.shared.runtime.telemetry.layout`, written by
+:func:`teleop.tools.recording.record_trace`) and is written to ``DIR/replay.rrd`` by
 default (not ``recording.rrd``, which a demo's live telemetry may have written). With
 ``--viewer spawn`` or ``connect=URL`` it is also streamed to a viewer.
 
@@ -28,14 +29,8 @@ from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
-from teleop.shared.runtime.telemetry import (
-    disable_analytics,
-    parse_viewer,
-    record_trace,
-    recording_id_for,
-    summarize_recording,
-    viewer_hints,
-)
+from teleop.shared.runtime.telemetry import disable_analytics, parse_viewer, recording_id_for, viewer_hints
+from teleop.tools.recording import record_trace, summarize_recording
 
 DEFAULT_SCENARIO = "paper-law2"
 

@@ -9,7 +9,7 @@ What it does (the same by hand, on a machine without a display or GPU):
    "Failed to get render context").
 2. ``teleop-sim --scenario paper-law2 --no-plots --out out/screenshot`` (here:
    ``teleop.tools.sim.simulate`` in-process), then
-   ``teleop.shared.runtime.telemetry.record_trace(trace, "out/screenshot/paper-law2.rrd", session="paper-law2-sim",
+   ``teleop.tools.recording.record_trace(trace, "out/screenshot/paper-law2.rrd", session="paper-law2-sim",
    scenario=...)``: the 35 s run with the live sinks' entity layout and blueprint.
 3. The native viewer, headless (no window), rendering in software::
 
@@ -45,7 +45,8 @@ from pathlib import Path
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.core.scenario import load_scenario
-from teleop.shared.runtime.telemetry import disable_analytics, record_trace, rerun_executable
+from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
+from teleop.tools.recording import record_trace
 
 MAX_BYTES = 600_000
 

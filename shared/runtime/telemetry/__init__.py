@@ -1,0 +1,97 @@
+"""Live and after-the-fact visualisation with rerun: a batched sink off the tick.
+
+The package, by concern (each module says more at its top):
+
+* :mod:`.viewer`: the ``--viewer`` option (:class:`ViewerSpec`, :func:`parse_viewer`), the
+  rerun executable and the printed hints, rerun's usage analytics (:func:`disable_analytics`);
+* :mod:`.layout`: the recording's identity and entity paths, colours, the 2-D scene's
+  geometry, the blueprint (after the paper's figures);
+* :mod:`.encoder`: a station's rows as rerun columns (:class:`SideEncoder`), through rerun's
+  public columnar API (``rr.send_columns``) only;
+* :mod:`.sinks`: what both live sinks share, and :class:`RerunSink` (rerun in this process);
+* :mod:`.worker`: :class:`ProcessSink` (rerun in a worker process under SCHED_IDLE, the
+  daemons' default through :func:`make_sink`), its pipe protocol, its rotation and budgets,
+  and the worker loop (``python -m teleop.shared.runtime.telemetry --worker``).
+
+Recordings of saved traces, merging the stations' files and reading recordings back are the
+tools' business: ``teleop.tools.recording``.
+
+Importing this package does not import rerun or pyarrow (the station's process imports it
+for the sinks' tick side; only the worker and an in-process :class:`RerunSink` load rerun).
+"""
+
+from teleop.shared.runtime.telemetry.encoder import SideEncoder
+from teleop.shared.runtime.telemetry.layout import (
+    APPLICATION_ID,
+    COLORS,
+    DEFAULT_REMOTE_ORIGIN,
+    FORCE_SCALE,
+    LIVE_SERIES,
+    SIDES,
+    TIMELINE,
+    Scenario,
+    default_blueprint,
+    recording_id_for,
+    scenario_blueprint,
+    scene_bounds,
+    scene_origin,
+    series_paths,
+    side_layout,
+)
+from teleop.shared.runtime.telemetry.sinks import RerunSink
+from teleop.shared.runtime.telemetry.viewer import (
+    DEFAULT_CONNECT_URL,
+    DEFAULT_MEMORY_LIMIT,
+    SPAWN_SERVER_MEMORY_LIMIT,
+    ViewerKind,
+    ViewerSpec,
+    disable_analytics,
+    has_display,
+    parse_viewer,
+    rerun_command,
+    rerun_executable,
+    viewer_hints,
+)
+from teleop.shared.runtime.telemetry.worker import (
+    DEFAULT_MAX_DISK_MB,
+    DEFAULT_SEGMENT_MB,
+    DEFAULT_WORKER_MB,
+    ProcessSink,
+    make_sink,
+)
+
+__all__ = [
+    "APPLICATION_ID",
+    "COLORS",
+    "DEFAULT_CONNECT_URL",
+    "DEFAULT_MAX_DISK_MB",
+    "DEFAULT_MEMORY_LIMIT",
+    "DEFAULT_REMOTE_ORIGIN",
+    "DEFAULT_SEGMENT_MB",
+    "DEFAULT_WORKER_MB",
+    "FORCE_SCALE",
+    "LIVE_SERIES",
+    "SIDES",
+    "SPAWN_SERVER_MEMORY_LIMIT",
+    "TIMELINE",
+    "ProcessSink",
+    "RerunSink",
+    "Scenario",
+    "SideEncoder",
+    "ViewerKind",
+    "ViewerSpec",
+    "default_blueprint",
+    "disable_analytics",
+    "has_display",
+    "make_sink",
+    "parse_viewer",
+    "recording_id_for",
+    "rerun_command",
+    "rerun_executable",
+    "scenario_blueprint",
+    "scene_bounds",
+    "scene_origin",
+    "series_paths",
+    "side_layout",
+    "viewer_hints",
+]

@@ -1,0 +1,277 @@
+"""One station's rows as rerun columns, through rerun's public columnar API only.
+
+:class:`SideEncoder` turns a block of rows (N, row width) into :class:`Columns`: an entity
+path, its ``station_time`` index (``rr.TimeColumn``) and its component columns, built with the
+documented ``rr.ComponentColumn`` / archetype ``.columns(...).partition(lengths)`` helpers;
+:func:`send` hands each to ``rr.send_columns``. No Arrow schema or ``rerun:*`` metadata is
+written here, so nothing depends on rerun's private chunk layout (checked against
+rerun-sdk 0.41.0: ``rr.send_columns``, ``rr.TimeColumn``, ``rr.ComponentColumn``,
+``rr.Scalars.descriptor_scalars``, ``rr.components.ScalarBatch``, ``LineStrips2D`` /
+``Points2D`` / ``Arrows2D.columns``; the same names a newer release must still have before the
+``<0.42`` pin is lifted).
+
+Cost (in the telemetry worker, under SCHED_IDLE; ``tools/bench_telemetry.py`` measures it):
+one ``send_columns`` per series a flush, ~40-50 us each (the scalar columns skip the
+archetype's ``.columns()`` argument checks, ~2x that), the scene at ``draw_hz`` a few more.
+A non-finite value is not logged: that row of the series is an empty batch.
+
+rerun itself is imported only when a method that needs it runs (the station's process
+imports this package for the sinks' tick side and never loads rerun).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from teleop.shared.core.trace import Schema
+from teleop.shared.model.arm import ArmParams, forward_kinematics
+from teleop.shared.runtime.telemetry.layout import (
+    COLORS,
+    DEFAULT_REMOTE_ORIGIN,
+    FORCE_SCALE,
+    TIMELINE,
+    VECTOR_COLUMNS,
+    block_arrays,
+    check_side,
+    flatten_stats,
+    series_color,
+    series_paths,
+    stats_key,
+)
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+
+def rerun_module() -> Any:
+    """``rerun``, imported on first use (a station's process never gets here)."""
+    import rerun
+
+    return rerun
+
+
+@dataclass(frozen=True, slots=True)
+class Columns:
+    """What one ``rr.send_columns`` call sends: an entity, its index, its component columns."""
+
+    path: str
+    index: Any  # rr.TimeColumn on TIMELINE
+    components: Sequence[Any]  # rr.ComponentColumn (or archetype .columns() items)
+
+
+def time_column(t: np.ndarray) -> Any:
+    """``station_time`` (a duration timeline) of times ``t`` (s), rounded to the nanosecond."""
+    ns = np.round(np.asarray(t, dtype=np.float64) * 1e9).astype("timedelta64[ns]")
+    return rerun_module().TimeColumn(TIMELINE, duration=ns)
+
+
+def scalar_column(values: np.ndarray) -> Any:
+    """A ``Scalars:scalars`` column of one value a row (N,), through ``rr.ComponentColumn``
+    (the archetype's ``rr.Scalars.columns`` does the same with ~2x the argument checking);
+    a row whose value is not finite gets an empty batch: no value at that time."""
+    r = rerun_module()
+    values = np.asarray(values, dtype=np.float64)
+    finite = np.isfinite(values)
+    if finite.all():
+        return r.ComponentColumn(r.Scalars.descriptor_scalars(), r.components.ScalarBatch(values))
+    batch = r.components.ScalarBatch(values[finite])
+    return r.ComponentColumn(r.Scalars.descriptor_scalars(), batch, lengths=finite.astype(np.int32))
+
+
+def send(rec: rr.RecordingStream, columns: Iterable[Columns], pause: Callable[[float], None] | None = None) -> int:
+    """``rr.send_columns`` each of ``columns`` into ``rec``; ``pause(0)`` before each (an
+    in-process sink hands the GIL to a waking tick thread between native calls). Returns
+    the number of calls."""
+    r = rerun_module()
+    n = 0
+    for c in columns:
+        if pause is not None:
+            pause(0)
+        r.send_columns(c.path, indexes=[c.index], columns=c.components, recording=rec)
+        n += 1
+    return n
+
+
+class SideEncoder:
+    """Turns one station's rows into rerun columns (the layout of :mod:`.layout`).
+
+    Pure apart from ``_last_frame`` (the draw decimation state), so the live sinks and a
+    recording of a trace draw the same thing.
+    """
+
+    def __init__(
+        self,
+        side: str,
+        schema: Schema,
+        *,
+        arm: ArmParams,
+        wall_x: float | None,
+        origin: tuple[float, float] | None = None,
+        draw_hz: float = 30.0,
+        force_scale: float = FORCE_SCALE,
+        series: Collection[str] | None = None,
+    ) -> None:
+        check_side(side)
+        if not (draw_hz > 0.0 and math.isfinite(draw_hz)):
+            raise ValueError(f"draw_hz must be finite and > 0, got {draw_hz}")
+        self.side = side
+        self.schema = schema
+        self.arm = arm
+        self.wall_x = wall_x
+        self.origin = origin if origin is not None else ((0.0, 0.0) if side == "local" else DEFAULT_REMOTE_ORIGIN)
+        self.draw_hz = draw_hz
+        self.force_scale = force_scale
+        self.series = series_paths(side, schema, series)
+        self._cols = np.array([col for _, _, col, _ in self.series], dtype=np.int64)
+        self.q_col = "q_l" if side == "local" else "q_r"
+        self.ghost_col = "setpoint" if side == "local" else "q_l_seen"
+        self._last_frame: float | None = None
+
+    # -- static part ----------------------------------------------------------------------
+
+    def log_static(self, rec: rr.RecordingStream) -> None:
+        """Series names and colours, scene styles, the base marker and the wall (static)."""
+        r = rerun_module()
+        for path, name, _, j in self.series:
+            label = f"{name} {'xy'[j]}" if name in VECTOR_COLUMNS else name
+            color = series_color(self.side, name)
+            if name in VECTOR_COLUMNS and j == 1:
+                color = (int(0.55 * color[0]), int(0.55 * color[1]), int(0.55 * color[2]))
+            rec.log(path, r.SeriesLines(names=label, colors=[color], widths=1.5), static=True)
+        c = COLORS[self.side]
+        pre = f"/{self.side}/scene"
+        ox, oy = self.origin
+        rec.log(f"{pre}/arm", r.LineStrips2D.from_fields(colors=[c], radii=[0.015], draw_order=[20.0]), static=True)
+        rec.log(f"{pre}/joints", r.Points2D.from_fields(colors=[c], radii=[0.03], draw_order=[30.0]), static=True)
+        label = "local (master)" if self.side == "local" else "remote"
+        rec.log(
+            f"{pre}/base",
+            r.LineStrips2D(
+                [[(ox - 0.15, oy), (ox + 0.15, oy)]],
+                colors=[COLORS["wall"]],
+                radii=[0.01],
+                labels=[label],
+                show_labels=True,
+            ),
+            static=True,
+        )
+        ghost = (*c, 90) if self.side == "remote" else (*COLORS["setpoint"], 110)
+        rec.log(
+            f"{pre}/{'setpoint' if self.side == 'local' else 'target'}",
+            r.LineStrips2D.from_fields(colors=[ghost], radii=[0.012], draw_order=[10.0]),
+            static=True,
+        )
+        if self.side == "remote":
+            if self.wall_x is not None:
+                x = ox + self.wall_x
+                top = oy - self.arm.reach - 0.1
+                rec.log(
+                    f"{pre}/wall",
+                    r.LineStrips2D([[(x, oy + 0.3), (x, top)]], colors=[(*COLORS["wall"], 160)], radii=[0.02]),
+                    r.Points2D(
+                        [(x, top)], radii=[0.001], labels=["wall (collides with the end effector)"], show_labels=True
+                    ),
+                    static=True,
+                )
+            rec.log(f"{pre}/contact", r.Points2D.from_fields(colors=[COLORS["force"]], radii=[0.035]), static=True)
+            rec.log(f"{pre}/force", r.Arrows2D.from_fields(colors=[COLORS["force"]], radii=[0.012]), static=True)
+
+    # -- per block ------------------------------------------------------------------------
+
+    def columns(self, block: np.ndarray) -> list[Columns]:
+        """Everything of a block of rows (N, row width): the scalar series every row, the
+        scene at ``draw_hz``."""
+        if len(block) == 0:
+            return []
+        return self.scalar_columns(block) + self.scene_columns(block_arrays(self.schema, block))
+
+    def scalar_columns(self, block: np.ndarray) -> list[Columns]:
+        """One :class:`Columns` per scalar series of rows ``block`` (N, row width), all on one
+        index; a row where a series is not finite holds no value for it (an empty batch)."""
+        index = time_column(block[:, 0])
+        sub = np.ascontiguousarray(block[:, self._cols].T)  # (series, N): each row contiguous
+        paths = [path for path, *_ in self.series]
+        return [Columns(path, index, [scalar_column(values)]) for path, values in zip(paths, sub, strict=True)]
+
+    def frames(self, t: np.ndarray) -> np.ndarray:
+        """Indices of the rows drawn at ``draw_hz``: the first row of each new 1/draw_hz slot."""
+        if len(t) == 0:
+            return np.zeros(0, dtype=np.int64)
+        slot = np.floor(np.asarray(t) * self.draw_hz)
+        prev = np.empty_like(slot)
+        prev[0] = self._last_frame if self._last_frame is not None else -np.inf
+        prev[1:] = slot[:-1]
+        self._last_frame = float(slot[-1])
+        return np.nonzero(slot != prev)[0]
+
+    def _arm_xy(self, q: np.ndarray) -> np.ndarray:
+        """Scene points (N, 3, 2) base, elbow, tip of joint angles q (N, 2), via forward_kinematics."""
+        ox, oy = self.origin
+        out = np.empty((len(q), 3, 2))
+        for i, (a, b) in enumerate(q):
+            (x1, y1), (x2, y2) = forward_kinematics(self.arm, (float(a), float(b)))
+            out[i] = ((ox, oy), (ox + x1, oy - y1), (ox + x2, oy - y2))
+        return out
+
+    def scene_columns(self, arrays: Mapping[str, np.ndarray]) -> list[Columns]:
+        """The 2-D scene of the rows picked by :meth:`frames` (none when no frame is due).
+        A row without a drawing (non-finite angles, no contact) is an empty list: it clears
+        the entity at that time."""
+        if self.q_col not in arrays:
+            return []
+        t = arrays["t"]
+        idx = self.frames(t)
+        if len(idx) == 0:
+            return []
+        r = rerun_module()
+        pre = f"/{self.side}/scene"
+        index = time_column(t[idx])
+        q = np.asarray(arrays[self.q_col][idx], dtype=np.float64)
+        good = np.isfinite(q).all(axis=1)
+        arm = self._arm_xy(q[good])
+        ones = good.astype(np.int32)
+        out = [
+            Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones)),
+            Columns(f"{pre}/joints", index, r.Points2D.columns(positions=arm.reshape(-1, 2)).partition(3 * ones)),
+        ]
+        if self.ghost_col in arrays:
+            g = np.asarray(arrays[self.ghost_col][idx], dtype=np.float64)
+            ok = np.isfinite(g).all(axis=1)
+            name = "setpoint" if self.side == "local" else "target"
+            strips = r.LineStrips2D.columns(strips=self._arm_xy(g[ok])).partition(ok.astype(np.int32))
+            out.append(Columns(f"{pre}/{name}", index, strips))
+        if self.side == "remote" and "f_contact" in arrays:
+            f = np.asarray(arrays["f_contact"][idx], dtype=np.float64)
+            touch = good & np.isfinite(f).all(axis=1) & ((f[:, 0] != 0.0) | (f[:, 1] != 0.0))
+            where = self._arm_xy(q[touch])[:, 2, :] if touch.any() else np.zeros((0, 2))
+            if self.wall_x is not None:
+                where[:, 0] = self.origin[0] + self.wall_x
+            vectors = f[touch] * np.array([self.force_scale, -self.force_scale])
+            n_touch = touch.astype(np.int32)
+            out.append(Columns(f"{pre}/contact", index, r.Points2D.columns(positions=where).partition(n_touch)))
+            arrows = r.Arrows2D.columns(vectors=vectors, origins=where).partition(n_touch)
+            out.append(Columns(f"{pre}/force", index, arrows))
+        return out
+
+    def stats_columns(self, stats: Sequence[tuple[float, Mapping[str, Any]]]) -> list[Columns]:
+        """``/S/stats/...`` series from (t, nested mapping) samples; a key absent from a sample
+        (or not finite) has no value at that time."""
+        if not stats:
+            return []
+        flat = [(t, {stats_key(k): v for k, v in flatten_stats(d).items()}) for t, d in stats]
+        keys: dict[str, None] = {}
+        for _, d in flat:
+            keys.update(dict.fromkeys(d))
+        if not keys:
+            return []
+        t = np.array([s[0] for s in flat], dtype=np.float64)
+        index = time_column(t)
+        out = []
+        for key in keys:
+            values = np.array([d.get(key, math.nan) for _, d in flat], dtype=np.float64)
+            out.append(Columns(f"/{self.side}/stats/{key}", index, [scalar_column(values)]))
+        return out

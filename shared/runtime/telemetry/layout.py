@@ -1,0 +1,302 @@
+"""What goes where in a recording: ids, entity paths, colours, the 2-D scene's geometry, the blueprint.
+
+Pure and rerun-free except :func:`default_blueprint` (which imports ``rerun.blueprint`` when
+called): the encoder (:mod:`.encoder`), the sinks and ``tools/recording.py`` all read the
+layout from here, so a live run and a recording of a trace look the same.
+
+One recording per session
+    Both stations log into the same rerun recording: application id ``"teleop"`` and a
+    recording id derived from the session name (:func:`recording_id_for`), so one viewer shows
+    both stations on one timeline, ``station_time`` (a duration timeline, seconds, the ``t``
+    column of each station's row). In a two-process run with ``--viewer save`` each process
+    writes its own file (``DIR/local.rrd``, ``DIR/remote.rrd``) with that same recording id;
+    ``teleop.tools.recording.merge_recordings`` joins them into one ``DIR/recording.rrd``.
+
+Entity layout (``S`` is ``local`` or ``remote``)
+    Row columns of the station's schema become scalar series, one per joint (or per
+    component), logged every tick: a live sink plots :data:`LIVE_SERIES` (q, e, tau, tau_h,
+    tau_e, f_contact, setpoint, delay, mode, alpha), a recording of a trace
+    (``teleop.tools.recording.record_trace``) every column. The side suffix of the column
+    (``_l`` / ``_r``) is dropped from the path; the series keeps the paper's name (``q_l``,
+    ``q_r``...) as its legend label:
+
+    * ``/S/q/j1``, ``/S/q/j2``: joint angles q (rad); ``/S/dq/j*`` velocities (rad/s)
+    * ``/S/e/j*``: coordination errors e = q_peer(t - T) - q (rad)
+    * ``/S/tau/j*``: the law's torque tau_l / tau_r (N m); ``/local/tau_h/j*`` the operator's,
+      ``/remote/tau_e/j*`` the environment's (N m)
+    * ``/remote/f_contact/x``, ``/y``: wall force on the end effector (N, world frame)
+    * ``/S/delay``: emulated delay of the peer sample in use (s); ``/S/mode`` coupling mode code
+      (0 waiting, 1 ramping, 2 coupled, 3 holding); ``/S/alpha`` the law's blend weight
+    * ``/S/w/j*`` disturbance (N m), ``/S/s/j*`` sliding variable, ``/S/q_peer/j*`` the peer's
+      delayed joint angles in use (rad), ``/local/setpoint/j*`` the operator's set-point (rad)
+    * ``/S/stats/...``: whatever a sink's ``append_stats`` was given, nested keys joined
+      by ``/``; flat keys go under ``timing/`` (names with late, miss, cost, jitter, overrun,
+      tick, cpu) or ``link/`` (the rest: link counters).
+
+    The 2-D scene (decimated to ``draw_hz``) lives under ``/S/scene``:
+
+    * ``/S/scene/arm`` (LineStrips2D base-elbow-tip), ``/S/scene/joints`` (Points2D),
+      ``/S/scene/base`` (static base marker with the station's label)
+    * ``/local/scene/setpoint``: the operator's set-point drawn as a translucent ghost arm
+    * ``/remote/scene/target``: the master's delayed joint angles (q_l_seen) drawn with the
+      remote's link lengths, a ghost of what the remote is tracking
+    * ``/remote/scene/wall`` (static line), ``/remote/scene/contact`` (Points2D) and
+      ``/remote/scene/force`` (Arrows2D, ``force_scale`` m per N), empty out of contact.
+
+Scene placement
+    The two arms are drawn side by side in one 2-D scene: the local (master) base at the
+    origin, the remote base at ``(local reach + remote reach + 0.2 m, 0)`` (2.6 m for the
+    paper's arms; :func:`scene_origin`), so neither arm nor the wall ever overlaps the other
+    arm, and each is drawn with its own link lengths. The scene stores ``(x, -y)`` of the arm's
+    base frame (x right, y up) plus the base offset, because rerun's 2-D view points y down.
+"""
+
+from __future__ import annotations
+
+import re
+import uuid
+from collections.abc import Collection, Mapping
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+from teleop.shared.core.trace import Schema
+from teleop.shared.model.arm import ArmParams
+
+if TYPE_CHECKING:
+    import rerun.blueprint as rrb
+
+APPLICATION_ID = "teleop"
+TIMELINE = "station_time"
+SIDES = ("local", "remote")
+DEFAULT_REMOTE_ORIGIN = (2.6, 0.0)  # m; local reach + remote reach + 0.2 m for the paper's arms
+FORCE_SCALE = 0.01  # m of arrow per N of contact force (30 N in contact -> 0.3 m, half a link)
+_NAMESPACE = uuid.UUID("5b0f1c1e-7a35-4c1e-9d55-0e1e0b7e1e0a")  # fixed: session -> recording id
+
+
+class _SideLike(Protocol):
+    @property
+    def arm(self) -> ArmParams: ...
+
+
+class _WallLike(Protocol):
+    @property
+    def x(self) -> float: ...
+
+
+class Scenario(Protocol):
+    """What this module reads of a :class:`teleop.shared.core.scenario.Scenario` (typed structurally, so
+    the core does not import the scenario loader)."""
+
+    @property
+    def local(self) -> _SideLike: ...
+    @property
+    def remote(self) -> _SideLike: ...
+    @property
+    def wall(self) -> _WallLike | None: ...
+
+
+# Colours (RGB): the paper's figures use one colour per station.
+COLORS: dict[str, tuple[int, int, int]] = {
+    "local": (31, 119, 180),
+    "remote": (255, 127, 14),
+    "tau_h": (44, 160, 44),
+    "tau_e": (214, 39, 40),
+    "setpoint": (120, 120, 120),
+    "wall": (90, 90, 90),
+    "force": (214, 39, 40),
+}
+_GENERIC = {"q", "dq", "e", "tau", "w", "s", "delay", "mode", "alpha"}
+LIVE_SERIES = frozenset(
+    {"q_l", "q_r", "e_l", "e_r", "tau_l", "tau_r", "tau_h", "tau_e", "f_contact", "setpoint"}
+    | {"delay_l", "delay_r", "mode_l", "mode_r", "alpha_l", "alpha_r"}
+)
+"""Row columns a live sink plots by default (each series is one ``send_columns`` call a flush,
+~40-50 us in the worker); ``series=None`` plots every column (what a recording of a trace does)."""
+VECTOR_COLUMNS = {"f_contact"}  # world-frame vectors: components x, y instead of joints
+
+
+def recording_id_for(session: str) -> str:
+    """The recording id (a UUID string) of a session name; the same in every process."""
+    if not session:
+        raise ValueError("session name must not be empty")
+    return str(uuid.uuid5(_NAMESPACE, session))
+
+
+def scene_origin(side: str, local_arm: ArmParams, remote_arm: ArmParams) -> tuple[float, float]:
+    """Where ``side``'s base sits in the shared 2-D scene (m): local at 0, remote to its right."""
+    check_side(side)
+    if side == "local":
+        return (0.0, 0.0)
+    return (round(local_arm.reach + remote_arm.reach + 0.2, 6), 0.0)
+
+
+def scene_bounds(
+    local_arm: ArmParams, remote_arm: ArmParams, remote_origin: tuple[float, float] | None = None
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Visible x and y ranges of the scene (scene units: y down) holding both arms' workspaces."""
+    ox = (remote_origin or scene_origin("remote", local_arm, remote_arm))[0]
+    reach = max(local_arm.reach, remote_arm.reach)
+    return (-local_arm.reach - 0.1, ox + remote_arm.reach + 0.1), (-reach - 0.15, 0.35)
+
+
+def side_layout(side: str, scenario: Scenario) -> dict[str, Any]:
+    """How ``side`` of a scenario is drawn: its ``arm``, ``wall_x`` (remote only, m in its base
+    frame, or None), ``origin`` in the scene and the scene's ``bounds`` (keyword arguments of
+    the sinks and of :class:`.encoder.SideEncoder`, ``bounds`` aside)."""
+    check_side(side)
+    params = scenario.local if side == "local" else scenario.remote
+    return {
+        "arm": params.arm,
+        "wall_x": scenario.wall.x if scenario.wall is not None and side == "remote" else None,
+        "origin": scene_origin(side, scenario.local.arm, scenario.remote.arm),
+        "bounds": scene_bounds(scenario.local.arm, scenario.remote.arm),
+    }
+
+
+def check_side(side: str) -> None:
+    """Raises ValueError unless ``side`` is ``"local"`` or ``"remote"``."""
+    if side not in SIDES:
+        raise ValueError(f"side must be 'local' or 'remote', got {side!r}")
+
+
+def _entity_base(name: str) -> str:
+    """Path part of a row column: the side suffix dropped (q_l -> q), q_r_seen -> q_peer."""
+    if name.endswith("_seen"):
+        return name[: -len("_seen")].rsplit("_", 1)[0] + "_peer"
+    stem, _, suffix = name.rpartition("_")
+    if suffix in ("l", "r") and stem in _GENERIC:
+        return stem
+    return name
+
+
+def series_paths(side: str, schema: Schema, columns: Collection[str] | None = None) -> list[tuple[str, str, int, int]]:
+    """The scalar series of a schema: (entity path, column name, column index in the row, joint),
+    for the row columns in ``columns`` (all but ``t`` when None)."""
+    out = []
+    col = 0
+    for name, width in schema:
+        if name == "t" or (columns is not None and name not in columns):
+            col += width
+            continue
+        base = f"/{side}/{_entity_base(name)}"
+        if width == 1:
+            out.append((base, name, col, 0))
+        else:
+            labels = ("x", "y") if name in VECTOR_COLUMNS and width == 2 else [f"j{j + 1}" for j in range(width)]
+            for j in range(width):
+                out.append((f"{base}/{labels[j]}", name, col + j, j))
+        col += width
+    return out
+
+
+def series_color(side: str, name: str) -> tuple[int, int, int]:
+    """The RGB colour of row column ``name`` of ``side``: its own, grey for set-points, else the side's."""
+    if name in COLORS:
+        return COLORS[name]
+    if name.startswith("setpoint"):
+        return COLORS["setpoint"]
+    return COLORS[side]
+
+
+_TIMING_RE = re.compile(r"late|miss|cost|jitter|overrun|tick|cpu")
+
+
+def stats_key(key: str) -> str:
+    """Top-level stats keys are grouped: timing-like names (late, missed, cost, jitter,
+    overrun, tick, cpu) under ``timing/``, the rest (link counters) under ``link/``; nested
+    keys keep their own first level."""
+    if "/" in key:
+        return key
+    return ("timing/" if _TIMING_RE.search(key) else "link/") + key
+
+
+def block_arrays(schema: Schema, block: np.ndarray) -> dict[str, np.ndarray]:
+    """Column views of a row block (N, width): width-1 columns (N,), wider ones (N, width)."""
+    out: dict[str, np.ndarray] = {}
+    col = 0
+    for name, w in schema:
+        out[name] = block[:, col] if w == 1 else block[:, col : col + w]
+        col += w
+    return out
+
+
+def flatten_stats(d: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
+    """Numeric leaves of a nested mapping, keys joined by '/' (each part escaped for rerun)."""
+    out: dict[str, float] = {}
+    for k, v in d.items():
+        part = re.sub(r"[^A-Za-z0-9_./\-]", "_", str(k)).strip("/") or "_"
+        key = f"{prefix}/{part}" if prefix else part
+        if isinstance(v, Mapping):
+            out.update(flatten_stats(v, key))
+        elif isinstance(v, bool):
+            out[key] = 1.0 if v else 0.0
+        elif isinstance(v, int | float):
+            out[key] = float(v)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# blueprint
+
+
+def default_blueprint(
+    *,
+    bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
+) -> rrb.Blueprint:
+    """The viewer layout, after the paper's figures.
+
+    Top: the 2-D scene (master left, remote and wall right), delays and contact force, and
+    tabs of coupling mode, tick lateness and link counters. Bottom: the paper's figures as a
+    2 x 3 grid, columns joint angles / coordination errors / torques, rows joint 1 / joint 2,
+    the local and remote series together in each panel.
+    """
+    import rerun.blueprint as rrb
+
+    if bounds is None:
+        from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM
+
+        bounds = scene_bounds(LOCAL_ARM, REMOTE_ARM, DEFAULT_REMOTE_ORIGIN)
+    (x0, x1), (y0, y1) = bounds
+    scene = rrb.Spatial2DView(
+        name="scene: master (left), remote and wall (right)",
+        origin="/",
+        contents=["/local/scene/**", "/remote/scene/**"],
+        visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1]),
+    )
+
+    def ts(name: str, contents: list[str]) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents)
+
+    figures = (
+        ("joint angle {j} (rad)", ["/local/q/j{j}", "/remote/q/j{j}", "/local/setpoint/j{j}"]),
+        ("coordination error {j} (rad)", ["/local/e/j{j}", "/remote/e/j{j}"]),
+        ("torque {j} (N m)", ["/local/tau/j{j}", "/local/tau_h/j{j}", "/remote/tau/j{j}", "/remote/tau_e/j{j}"]),
+    )
+    grid = [ts(title.format(j=j), [p.format(j=j) for p in parts]) for j in (1, 2) for title, parts in figures]
+    top = rrb.Horizontal(
+        scene,
+        rrb.Vertical(
+            ts("delays (s)", ["/local/delay", "/remote/delay"]),
+            ts("contact force on the end effector (N)", ["/remote/f_contact/**"]),
+        ),
+        rrb.Tabs(
+            ts("coupling mode / alpha", ["/local/mode", "/remote/mode", "/local/alpha", "/remote/alpha"]),
+            ts("tick lateness", ["/local/stats/timing/**", "/remote/stats/timing/**"]),
+            ts(
+                "link counters",
+                ["+ /local/stats/**", "+ /remote/stats/**", "- /local/stats/timing/**", "- /remote/stats/timing/**"],
+            ),
+        ),
+        column_shares=[3, 1.4, 1.2],
+    )
+    return rrb.Blueprint(
+        rrb.Vertical(top, rrb.Grid(*grid, grid_columns=3), row_shares=[1, 1.5]),
+        rrb.TimePanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+    )
+
+
+def scenario_blueprint(scenario: Scenario) -> rrb.Blueprint:
+    """:func:`default_blueprint` with the scene bounds of a scenario's arms."""
+    return default_blueprint(bounds=scene_bounds(scenario.local.arm, scenario.remote.arm))

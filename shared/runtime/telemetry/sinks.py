@@ -1,0 +1,329 @@
+"""The live sinks' shared machinery and the in-process sink.
+
+:class:`BufferedSink` is what both sinks share: the tick-side buffers, the flusher thread and
+the close protocol. :class:`RerunSink` encodes and sends in this process
+(:class:`.encoder.SideEncoder`, ``rr.send_columns``); ``ProcessSink`` (:mod:`.worker`) does
+the same in a worker process, which the daemons use.
+
+Threads
+    The tick thread owns nothing here but the call to ``append`` (the row deque's own
+    ``append``, ~20-30 ns, atomic) and ``append_stats``; the flusher thread (``rerun-sink-S``)
+    owns the rerun recording stream and the counters (``rows_sent``, ``flushes``, ...);
+    ``close`` (any thread) joins the flusher first and then flushes under the same lock.
+
+Cost on the tick
+    A flusher thread takes the buffered rows every ``flush_interval``. :class:`RerunSink`
+    encodes them in this process, one ``rr.send_columns`` per series (``time.sleep(0)``
+    between native calls hands the GIL to a waking tick thread). Even so, ~1 ms of Python or
+    rerun work on another thread delays a waking tick thread by about that much (measured:
+    tick lateness p99 ~390 us against ~180 us without telemetry), so the daemons use
+    ``ProcessSink`` (``make_sink``): rerun in a worker process under SCHED_IDLE (lateness
+    p99 about as without telemetry); neither rerun nor pyarrow is imported in the station's
+    process. ``tools/bench_telemetry.py`` measures all three.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Collection, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from teleop.shared.core.trace import Schema, flat_width
+from teleop.shared.model.arm import ArmParams
+from teleop.shared.runtime.telemetry.encoder import SideEncoder, rerun_module, send
+from teleop.shared.runtime.telemetry.layout import (
+    APPLICATION_ID,
+    LIVE_SERIES,
+    Scenario,
+    block_arrays,
+    check_side,
+    default_blueprint,
+    recording_id_for,
+    side_layout,
+)
+from teleop.shared.runtime.telemetry.viewer import (
+    SPAWN_SERVER_MEMORY_LIMIT,
+    ViewerSpec,
+    disable_analytics,
+    rerun_executable,
+    say,
+)
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+
+def _attach(
+    rec: rr.RecordingStream, spec: ViewerSpec, blueprint: rrb.Blueprint, side: str, warn: Callable[[str], None]
+) -> ViewerSpec:
+    """Connect ``rec`` to the viewer of ``spec`` (already resolved); returns what was done."""
+    if spec.kind == "save":
+        assert spec.path is not None
+        spec.path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(spec.path, default_blueprint=blueprint)
+    elif spec.kind == "connect":
+        rec.connect_grpc(spec.url, default_blueprint=blueprint)
+    elif spec.kind == "spawn":
+        try:
+            rerun_module().spawn(
+                memory_limit=spec.memory_limit,
+                server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT,
+                executable_path=rerun_executable(),
+                default_blueprint=blueprint,
+                recording=rec,
+            )
+        except Exception as exc:  # no rerun executable, viewer failed to start
+            warn(f"teleop: --viewer spawn failed for the {side} station ({exc}); telemetry is off")
+            return ViewerSpec("none")
+    return spec
+
+
+def discard(row: tuple[float, ...]) -> None:
+    """The ``append`` of a closed or disabled sink."""
+    return None
+
+
+class BufferedSink:
+    """What both sinks share: the tick-side buffers, the flusher thread, the close protocol.
+
+    ``append`` is bound to the row deque's own ``append`` (~0.05-0.1 us, no lock: deque
+    appends and pops are atomic); the flusher thread drains the deque every
+    ``flush_interval`` and hands the rows to :meth:`_send`.
+    """
+
+    def __init__(
+        self,
+        side: str,
+        session: str,
+        schema: Schema,
+        *,
+        flush_interval: float,
+        max_buffer: int,
+        warn: Callable[[str], None] | None,
+    ) -> None:
+        check_side(side)
+        if not schema or schema[0][0] != "t":
+            raise ValueError("schema must start with the time column 't'")
+        if not (flush_interval > 0.0 and math.isfinite(flush_interval)):
+            raise ValueError(f"flush_interval must be finite and > 0 s, got {flush_interval}")
+        self.side = side
+        self.session = session
+        self.schema = schema
+        self.width = flat_width(schema)
+        self.flush_interval = flush_interval
+        self.recording_id = recording_id_for(session)
+        self._warn = warn if warn is not None else say
+        self._rows: deque[tuple[float, ...]] = deque(maxlen=max_buffer)
+        self._stats: deque[tuple[float, Mapping[str, Any]]] = deque(maxlen=max_buffer)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()  # one flush at a time (thread vs close)
+        self._thread: threading.Thread | None = None
+        self._open = False
+        self._errors = 0
+        self.problems: list[str] = []  # what went wrong, one line each (the daemon reports them)
+        self.append: Callable[[tuple[float, ...]], None] = discard
+        self.rows_sent = 0
+        self.flushes = 0
+        self.flush_s_total = 0.0  # time the flusher spent per flush, summed (s)
+        self.flush_s_max = 0.0
+
+    def _start(self, background: bool = True) -> None:
+        self._open = True
+        self.append = self._rows.append
+        if background:
+            self._thread = threading.Thread(target=self._run, name=f"rerun-sink-{self.side}", daemon=True)
+            self._thread.start()
+
+    @property
+    def enabled(self) -> bool:
+        """Whether data goes anywhere (False for ``none``, a failed spawn, a closed sink)."""
+        return self._open
+
+    def append_stats(self, t: float, stats: Mapping[str, Any]) -> None:
+        """Queue station statistics at station time ``t`` (s): a (nested) mapping whose numeric
+        leaves become ``/S/stats/<key/...>`` series (strings are skipped). Any rate."""
+        if self._open:
+            self._stats.append((t, stats))
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.flush_interval):
+            self.flush()
+
+    def flush(self) -> int:
+        """Send what is buffered now; returns the number of rows sent. Thread-safe."""
+        with self._lock:
+            if not self._open:
+                return 0
+            buf, sbuf = self._rows, self._stats
+            rows = [buf.popleft() for _ in range(len(buf))]
+            stats = [sbuf.popleft() for _ in range(len(sbuf))]
+            width = self.width
+            rows = [r for r in rows if len(r) == width]
+            if not rows and not stats:
+                return 0
+            start = time.perf_counter()
+            try:
+                self._send(rows, stats)
+            except Exception as exc:  # telemetry must never take the station down
+                self._errors += 1
+                if self._errors == 1:
+                    self.problems.append(f"telemetry ({self.side}) failed to send: {exc}")
+                if self._errors <= 3:
+                    self._warn(f"teleop: rerun telemetry ({self.side}) failed to send: {exc!r}")
+                return 0
+            spent = time.perf_counter() - start
+            self.flushes += 1
+            self.flush_s_total += spent
+            self.flush_s_max = max(self.flush_s_max, spent)
+            self.rows_sent += len(rows)
+            return len(rows)
+
+    def _send(self, rows: list[tuple[float, ...]], stats: list[tuple[float, Mapping[str, Any]]]) -> None:
+        raise NotImplementedError
+
+    def _finish(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Flush everything, stop the thread, finish the recording (file footer). Idempotent."""
+        self.append = discard
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=10.0)
+        if self._open:
+            self.flush()
+        with self._lock:
+            self._open = False
+            self._finish()  # idempotent: also reaps a worker that died
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RerunSink(BufferedSink):
+    """Streams one station's rows to rerun from a background thread of this process.
+
+    The tick thread calls :meth:`append` with the station's row tuple (a deque append) and,
+    at any rate, :meth:`append_stats`; every ``flush_interval`` a background thread sends
+    the buffered rows (the scalar series every tick, the scene at ``draw_hz``) into its own
+    ``rr.RecordingStream`` with ``rr.send_columns``, yielding the GIL between calls.
+    :meth:`close` flushes everything and stops the thread (idempotent). For a real-time
+    daemon prefer ``ProcessSink`` (the same, in a worker process): rerun's encoding holds
+    this process's GIL for milliseconds a flush, which a waking tick thread then waits for
+    (see ``tools/bench_telemetry.py``).
+
+    Args:
+        side: ``"local"`` or ``"remote"``; the entity tree root.
+        session: session name; the recording id is derived from it (same in both processes).
+        schema: the station's row schema (``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA``); ``t`` first.
+        viewer: where the data goes (:func:`parse_viewer`); ``save`` without a path writes
+            ``out_dir/<side>.rrd``.
+        arm: the station's arm (link lengths for the drawing).
+        wall_x: the wall's x in the remote base frame (m), or None.
+        flush_interval: seconds between sends (20-50 ms keeps the viewer live).
+        draw_hz: scene frames per second of station time.
+        origin: the base position in the scene (m); default local (0, 0), remote (2.6, 0).
+        out_dir: directory for ``save`` without a path and for the no-display fallback.
+        bounds: the scene's visible (x, y) ranges for the blueprint (:func:`scene_bounds`).
+        blueprint: the layout to send (default :func:`default_blueprint` with ``bounds``);
+            both stations must send the same one.
+        max_buffer: rows kept when the flusher falls behind (older ones are dropped).
+        series: the row columns plotted (default :data:`LIVE_SERIES`; None: every column).
+        background: start the flusher thread (False: the caller calls :meth:`flush` or
+            :meth:`send_block`, as the worker of ``ProcessSink`` does).
+        warn: where messages go (default stderr).
+    """
+
+    def __init__(
+        self,
+        side: str,
+        session: str,
+        schema: Schema,
+        *,
+        viewer: ViewerSpec,
+        arm: ArmParams,
+        wall_x: float | None,
+        flush_interval: float = 0.03,
+        draw_hz: float = 30.0,
+        origin: tuple[float, float] | None = None,
+        out_dir: str | os.PathLike[str] | None = None,
+        bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
+        blueprint: rrb.Blueprint | None = None,
+        max_buffer: int = 60_000,
+        series: Collection[str] | None = LIVE_SERIES,
+        background: bool = True,
+        warn: Callable[[str], None] | None = None,
+    ) -> None:
+        super().__init__(side, session, schema, flush_interval=flush_interval, max_buffer=max_buffer, warn=warn)
+        self._encoder = SideEncoder(side, schema, arm=arm, wall_x=wall_x, origin=origin, draw_hz=draw_hz, series=series)
+        self.viewer = viewer.resolve(side=side, out_dir=out_dir, warn=self._warn)
+        self.rec: rr.RecordingStream | None = None
+        if self.viewer.kind == "none":
+            return
+        disable_analytics()
+        rec = rerun_module().RecordingStream(APPLICATION_ID, recording_id=self.recording_id, send_properties=True)
+        self.viewer = _attach(rec, self.viewer, blueprint or default_blueprint(bounds=bounds), side, self._warn)
+        if self.viewer.kind == "none":
+            return
+        rec.send_recording_name(session)
+        self._encoder.log_static(rec)
+        self.rec = rec
+        self._start(background)
+
+    @classmethod
+    def for_scenario(
+        cls,
+        side: str,
+        session: str,
+        scenario: Scenario,
+        *,
+        schema: Schema,
+        viewer: ViewerSpec,
+        out_dir: str | os.PathLike[str] | None = None,
+        **kwargs: Any,
+    ) -> RerunSink:
+        """The sink of one station of a scenario (``schema``: the station's row schema)."""
+        return cls(side, session, viewer=viewer, out_dir=out_dir, **scenario_kwargs(side, scenario, schema), **kwargs)
+
+    @property
+    def path(self) -> Path | None:
+        """The ``.rrd`` file written (``save``), else None."""
+        return self.viewer.path if self.viewer.kind == "save" else None
+
+    def _send(self, rows: list[tuple[float, ...]], stats: list[tuple[float, Mapping[str, Any]]]) -> None:
+        self.send_block(np.asarray(rows, dtype=np.float64) if rows else None, stats)
+
+    def send_block(self, block: np.ndarray | None, stats: Sequence[tuple[float, Mapping[str, Any]]] = ()) -> None:
+        """Encode and send rows ``block`` (N, row width) and stats samples now (flusher side),
+        handing the GIL over (``time.sleep(0)``) before each native call."""
+        rec = self.rec
+        if rec is None:
+            return
+        enc = self._encoder
+        if block is not None and len(block):
+            send(rec, enc.scalar_columns(block), time.sleep)
+            send(rec, enc.scene_columns(block_arrays(enc.schema, block)), time.sleep)
+        if stats:
+            send(rec, enc.stats_columns(stats), time.sleep)
+
+    def _finish(self) -> None:
+        rec, self.rec = self.rec, None
+        if rec is not None:
+            rec.flush(timeout_sec=10.0)
+            rec.disconnect()
+
+
+def scenario_kwargs(side: str, scenario: Scenario, schema: Schema) -> dict[str, Any]:
+    """The keyword arguments of a sink of ``side`` of a scenario (``for_scenario``)."""
+    return {"schema": schema, **side_layout(side, scenario)}

@@ -1,0 +1,259 @@
+"""Where a recording goes: the ``--viewer`` option, the rerun executable, rerun's usage analytics.
+
+No rerun import here (the station's process parses ``--viewer`` too); the rerun CLI is run as a
+subprocess only by :func:`disable_analytics`.
+
+Analytics
+    rerun's viewer reports anonymous usage unless its config says otherwise. There is no
+    opt-out environment variable in rerun-sdk 0.41 (``FORCE_RERUN_ANALYTICS`` only forces it
+    on; it is also off whenever ``CI`` is set). :func:`disable_analytics` runs
+    ``rerun analytics disable`` once (it writes ``analytics_enabled: false`` to
+    ``~/.config/rerun/analytics.json``) unless that file already says so; every entry point of
+    the telemetry calls it, and ``TELEOP_RERUN_ANALYTICS=keep`` leaves the user's choice alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_MEMORY_LIMIT = "25%"
+
+#: Buffer of a spawned viewer's embedded gRPC server (rerun's default is 1 GiB; the viewer's
+#: own store is bounded by ``--viewer spawn=LIMIT``). tools/bench_viewer.py measures both.
+SPAWN_SERVER_MEMORY_LIMIT = "200MB"
+
+ViewerKind = Literal["spawn", "connect", "save", "none"]
+
+
+def say(message: str) -> None:
+    """The telemetry's default ``warn``: one line on stderr."""
+    print(message, file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------------------------
+# analytics
+
+
+_analytics_done = False
+
+
+def rerun_executable() -> str | None:
+    """The ``rerun`` executable of this interpreter's environment, else the one on PATH."""
+    here = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
+    if here.exists():
+        return str(here)
+    return shutil.which("rerun")
+
+
+def rerun_command(*args: str | os.PathLike[str]) -> str:
+    """The rerun CLI with ``args`` as a shell command that works as printed from this directory.
+
+    This environment's ``rerun`` (relative to the working directory when below it, e.g.
+    ``.venv/bin/rerun``: a venv's bin is often not on PATH), else ``rerun`` on PATH, else
+    ``python -m rerun`` with this interpreter.
+    """
+    here = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
+    if here.exists():
+        rel = os.path.relpath(here)
+        exe = [rel if not rel.startswith("..") and os.sep in rel else str(here.absolute())]
+    elif shutil.which("rerun"):
+        exe = ["rerun"]
+    else:
+        exe = [sys.executable, "-m", "rerun"]
+    return shlex.join([*exe, *(os.fspath(a) for a in args)])
+
+
+def viewer_hints(path: str | os.PathLike[str]) -> list[str]:
+    """How to look at the recording ``path``: in the native viewer, or, on a machine without a
+    display, in a browser through the viewer's own web server (forward ports 9090 and 9876 over
+    ssh to view it from another machine)."""
+    return [
+        f"open it with: {rerun_command(path)}",
+        f"without a display: {rerun_command('--serve-web', path)}, then browse to the 'connect at' address it logs",
+        "  (http://127.0.0.1:9090/?url=...; from another machine: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 HOST)",
+    ]
+
+
+def _analytics_config_path() -> Path:
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "rerun" / "analytics.json"
+
+
+def disable_analytics() -> bool:
+    """Turn rerun's usage reporting off (once per process); True when it is off afterwards.
+
+    Runs ``rerun analytics disable`` unless ``~/.config/rerun/analytics.json`` already has
+    ``analytics_enabled: false``. Set ``TELEOP_RERUN_ANALYTICS=keep`` to skip this.
+    """
+    global _analytics_done
+    if os.environ.get("TELEOP_RERUN_ANALYTICS", "").lower() == "keep":
+        return False
+    if _analytics_done:
+        return True
+    try:
+        if json.loads(_analytics_config_path().read_text()).get("analytics_enabled") is False:
+            _analytics_done = True
+            return True
+    except (OSError, ValueError, AttributeError):
+        pass
+    cli = rerun_executable()
+    if cli is None:
+        return False
+    try:
+        subprocess.run([cli, "analytics", "disable"], capture_output=True, timeout=30, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    _analytics_done = True
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# viewer option
+
+
+_MEMORY_RE = re.compile(r"^\d+(\.\d+)?\s*(%|[kKMGT]i?B|B)?$")
+
+
+@dataclass(frozen=True, slots=True)
+class ViewerSpec:
+    """Where a recording goes (the ``--viewer`` option).
+
+    Attributes:
+        kind: ``"spawn"`` (start the native viewer), ``"connect"`` (a viewer or ``rerun
+            --serve-grpc`` elsewhere), ``"save"`` (an ``.rrd`` file) or ``"none"``.
+        url: the gRPC URL for ``connect`` (``rerun+http://HOST:PORT/proxy``).
+        path: for ``save``: an ``.rrd`` file, or a directory that receives ``<side>.rrd``;
+            None lets the caller choose (:meth:`resolve` with ``out_dir``).
+        memory_limit: the spawned viewer's memory limit (``"25%"`` of RAM, ``"2GB"``...).
+    """
+
+    kind: ViewerKind
+    url: str = DEFAULT_CONNECT_URL
+    path: Path | None = None
+    memory_limit: str = DEFAULT_MEMORY_LIMIT
+
+    def __str__(self) -> str:
+        if self.kind == "spawn":
+            return "spawn" if self.memory_limit == DEFAULT_MEMORY_LIMIT else f"spawn={self.memory_limit}"
+        if self.kind == "connect":
+            return "connect" if self.url == DEFAULT_CONNECT_URL else f"connect={self.url}"
+        if self.kind == "save":
+            return "save" if self.path is None else f"save={self.path}"
+        return "none"
+
+    def save_path(self, side: str, out_dir: str | os.PathLike[str] | None = None) -> Path:
+        """The ``.rrd`` file of ``side`` for a ``save`` spec: the given file, ``DIR/<side>.rrd``
+        for a directory, else ``out_dir/<side>.rrd`` (current directory when None)."""
+        if self.path is not None:
+            return self.path if self.path.suffix == ".rrd" else self.path / f"{side}.rrd"
+        return Path(out_dir if out_dir is not None else ".") / f"{side}.rrd"
+
+    def resolve(
+        self,
+        *,
+        side: str,
+        out_dir: str | os.PathLike[str] | None = None,
+        env: Mapping[str, str] | None = None,
+        warn: Callable[[str], None] | None = None,
+    ) -> ViewerSpec:
+        """The spec to use now: ``save`` gets its file path; ``spawn`` without a display
+        (Linux: neither ``DISPLAY`` nor ``WAYLAND_DISPLAY``) falls back, with a message, to
+        ``save`` into ``out_dir`` when one is given, else to ``none``."""
+        tell = warn if warn is not None else say
+        if self.kind == "save":
+            return replace(self, path=self.save_path(side, out_dir))
+        if self.kind == "spawn" and not has_display(env):
+            if out_dir is not None:
+                path = Path(out_dir) / f"{side}.rrd"
+                tell(
+                    f"teleop: --viewer spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
+                    f"saving the {side} recording to {path} instead (open it with `{rerun_command(path)}`, "
+                    f"or use --viewer connect=URL with a viewer elsewhere)"
+                )
+                return ViewerSpec("save", path=path)
+            tell(
+                "teleop: --viewer spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
+                f"the {side} station's telemetry is off (use --viewer save=DIR or --viewer connect=URL)"
+            )
+            return ViewerSpec("none")
+        return self
+
+
+def has_display(env: Mapping[str, str] | None = None) -> bool:
+    """Whether a native window can open: always off Linux, else DISPLAY or WAYLAND_DISPLAY set."""
+    e = os.environ if env is None else env
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(e.get("DISPLAY") or e.get("WAYLAND_DISPLAY"))
+
+
+_VIEWER_HELP = "expected spawn[=MEMORY_LIMIT], connect[=URL], save[=PATH] or none"
+
+
+def parse_viewer(text: str) -> ViewerSpec:
+    """Parse a ``--viewer`` value.
+
+    * ``spawn`` / ``spawn=25%`` / ``spawn=2GB``: the native viewer with that memory limit
+      (default 25% of RAM);
+    * ``connect`` / ``connect=rerun+http://HOST:9876/proxy`` / ``connect=HOST:PORT``;
+    * ``save`` / ``save=FILE.rrd`` / ``save=DIR`` (``DIR/<side>.rrd``);
+    * ``none`` (also ``off``).
+
+    Raises:
+        ValueError: naming the option and what was wrong.
+    """
+    raw = text.strip()
+    kind, sep, value = raw.partition("=")
+    kind = kind.strip().lower()
+    value = value.strip()
+    if sep and not value:
+        raise ValueError(f"--viewer {raw!r}: empty value after '='; {_VIEWER_HELP}")
+    if kind in ("none", "off"):
+        if sep:
+            raise ValueError(f"--viewer {raw!r}: 'none' takes no value; {_VIEWER_HELP}")
+        return ViewerSpec("none")
+    if kind == "spawn":
+        if not sep:
+            return ViewerSpec("spawn")
+        if not _MEMORY_RE.match(value):
+            raise ValueError(
+                f"--viewer {raw!r}: bad memory limit {value!r} for spawn (use e.g. spawn=25% or spawn=2GB)"
+            )
+        if value.endswith("%") and not 0.0 < float(value[:-1]) <= 100.0:
+            raise ValueError(f"--viewer {raw!r}: memory limit {value!r} must be in (0, 100]%")
+        return ViewerSpec("spawn", memory_limit=value.replace(" ", ""))
+    if kind == "connect":
+        if not sep:
+            return ViewerSpec("connect")
+        return ViewerSpec("connect", url=_grpc_url(value, raw))
+    if kind == "save":
+        if not sep:
+            return ViewerSpec("save")
+        path = Path(value)
+        if path.suffix not in ("", ".rrd"):
+            raise ValueError(f"--viewer {raw!r}: save=PATH must be an .rrd file or a directory, got {value!r}")
+        return ViewerSpec("save", path=path)
+    raise ValueError(f"--viewer {raw!r}: unknown option {kind!r}; {_VIEWER_HELP}")
+
+
+def _grpc_url(value: str, raw: str) -> str:
+    if "://" not in value:  # HOST:PORT or HOST
+        host, _, port = value.partition(":")
+        if not host or (port and not port.isdigit()):
+            raise ValueError(f"--viewer {raw!r}: connect=HOST:PORT needs a host and a numeric port")
+        return f"rerun+http://{host}:{port or 9876}/proxy"
+    scheme, _, rest = value.partition("://")
+    if scheme not in ("rerun", "rerun+http", "rerun+https") or not rest or rest.startswith("/"):
+        raise ValueError(f"--viewer {raw!r}: connect URL must look like rerun+http://HOST:9876/proxy, got {value!r}")
+    return value
