@@ -85,13 +85,14 @@ def scalar_column(values: np.ndarray) -> Any:
 def send(rec: rr.RecordingStream, columns: Iterable[Columns], pause: Callable[[float], None] | None = None) -> int:
     """``rr.send_columns`` each of ``columns`` into ``rec``; ``pause(0)`` before each (an
     in-process sink hands the GIL to a waking tick thread between native calls). Returns
-    the number of calls."""
+    the number of calls. ``strict=True``: a bad column raises (the sink counts and reports
+    it) instead of rerun's default of a logged warning."""
     r = rerun_module()
     n = 0
     for c in columns:
         if pause is not None:
             pause(0)
-        r.send_columns(c.path, indexes=[c.index], columns=c.components, recording=rec)
+        r.send_columns(c.path, indexes=[c.index], columns=c.components, recording=rec, strict=True)
         n += 1
     return n
 
