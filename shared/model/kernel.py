@@ -1,0 +1,686 @@
+"""The compiled kernel: chain dynamics, the control laws and one integrator step on packed float64 arrays.
+
+One implementation of the maths of :mod:`teleop.shared.model.chain` (dynamics) and
+:mod:`teleop.shared.model.laws` (Law 1, Law 2, PD+d, the hold) for n joints, written in the
+subset of Python that numba compiles (scalars, loops, ``math``, flat float64 arrays). With numba
+installed every function is ``numba.njit(cache=True)``; without it (or with
+``TELEOP_NO_NUMBA=1``) the same source runs as plain Python, slower but the same numbers.
+
+Calls from Python pay for unboxing each argument, so everything travels in a few flat arrays
+(the offsets are the ``P_*``, ``G_*`` constants below; build them with the ``pack_*`` functions):
+
+* ``plant`` (:func:`pack_plant`): ``[n, gravity, Theta (p), friction (n)]``, the truth a model
+  plant integrates (p = n (n + 3) / 2, Theta in the layout of :mod:`~teleop.shared.model.chain`).
+* ``gains`` (:func:`pack_law`, :func:`pack_hold`): the law's kind, n, gravity, its gains, a
+  torque-limit flag, the limits (n) and the nominal Theta0 (p).
+* ``x`` (:func:`pack_state`), length 6 n: ``[q, dq, e, de, w0, tau_extra]``: own joint positions
+  (rad) and velocities (rad/s), coordination error and its derivative (rad, rad/s), the nominal
+  disturbance w0 (N m, Law 1 only) and the torque added to the law's before the plant step
+  (N m: the operator's and the disturbance on the local arm, minus tau_e on the remote one).
+* ``out``, length 2 n + 1: ``[tau (n), s (n), saturated]``, written by the law.
+
+Entry points (each writes into its array arguments and returns nothing):
+
+* :func:`law_torque` (gains, x, out): the law's torque and sliding variable.
+* :func:`plant_step` (plant, x, tau, dt): one semi-implicit Euler step of the chain (velocity
+  first, as ``arm.integrate``), updating q and dq in ``x``.
+* :func:`tick` (plant, gains, x, dt, out): law, then the plant step with ``tau + tau_extra``.
+
+Dynamics: in absolute link angles ``phi = S q`` the chain is ``D(phi) phi'' + h(phi, phi') =
+S^-T (tau - F q')`` (``M = S^T D S``); D (n x n, ``D_ii = J_i``, ``D_ij = b_ij cos(phi_i - phi_j)``)
+is factored by one Cholesky decomposition and ``q'' = S^-1 phi''``. The laws' model term
+``Y Theta_hat`` is evaluated in O(n^2) without forming Y: the regressor in absolute angles has at
+most two non-zeros per column, and ``Y^T s = R^T (S s)``.
+
+The first use in a process compiles (about :data:`COLD_COMPILE_S` s) or loads the compiled code
+from numba's cache (``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``); :func:`warm` does
+that up front and says so on stderr when the cache is cold. The ``pack_*`` functions call it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, TextIO
+
+import numpy as np
+from teleop.shared.model.chain import ChainModel, n_params
+from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw
+
+__all__ = [
+    "COMPILED",
+    "COLD_COMPILE_S",
+    "HOLD",
+    "LAW1",
+    "LAW2",
+    "PDD",
+    "law_torque",
+    "pack_hold",
+    "pack_law",
+    "pack_plant",
+    "pack_state",
+    "plant_step",
+    "tick",
+    "warm",
+]
+
+
+def _load_numba() -> Any:
+    if os.environ.get("TELEOP_NO_NUMBA", "") not in ("", "0"):
+        return None
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba
+
+
+_numba = _load_numba()
+COMPILED: bool = _numba is not None
+"""True when the kernel is compiled by numba, False when it runs as plain Python."""
+
+COLD_COMPILE_S = 6.0
+"""A cold compile of the entry points, measured on the project's 2-core VM (s, rounded up)."""
+
+
+def _jit(func: Callable[..., Any]) -> Callable[..., Any]:
+    """``numba.njit(cache=True)`` when numba imports, the function itself otherwise."""
+    if _numba is None:
+        return func
+    return _numba.njit(cache=True)(func)
+
+
+# -- layouts -------------------------------------------------------------------------------
+
+LAW1, LAW2, PDD, HOLD = 1, 2, 3, 4
+"""Kinds of law in ``gains[G_KIND]``: Law 1, Law 2, PD+d, the safe hold."""
+
+P_N, P_GRAVITY, P_THETA = 0, 1, 2  # plant: n, gravity, Theta from P_THETA, then friction
+
+G_KIND = 0
+G_N = 1
+G_GRAVITY = 2
+G_LAM = 3  # lambda (1/s)
+G_KT = 4  # k_t (N m s/rad)
+G_KS = 5  # k_s
+G_KD = 6  # k_d (Law 2)
+G_SIGMA = 7  # sigma, exponent of phi = psi(e)^sigma (Law 1)
+G_S_EXP = 8  # exponent of psi(s): rho (Law 1) or beta (Law 2)
+G_GAMMA = 9  # robust parameter gain (eq. 18)
+G_THRESHOLD = 10  # its boundary layer beta_i
+G_D = 11  # robust disturbance gain (eq. 19, Law 1)
+G_EPS = 12  # its boundary layer
+G_E0 = 13  # linear region of phi (rad, Law 1)
+G_S0 = 14  # boundary layer of psi(s) (rad/s)
+G_KP = 15  # PD+d stiffness (N m/rad)
+G_B = 16  # PD+d damping (N m s/rad)
+G_DAMPING = 17  # hold damping (N m s/rad)
+G_HAS_LIMIT = 18  # 1.0: clip tau to the limits that follow
+G_HEAD = 19  # then torque limits (n), then Theta0 (p)
+
+
+# -- scalar helpers (laws.py, one component) -----------------------------------------------
+
+
+@_jit
+def _signed_power(x: float, a: float) -> float:
+    if x > 0.0:
+        return x**a
+    if x < 0.0:
+        return -((-x) ** a)
+    return 0.0
+
+
+@_jit
+def _smooth_signed_power(x: float, a: float, x0: float) -> float:
+    """laws.smooth_signed_power."""
+    if x0 <= 0.0:
+        return _signed_power(x, a)
+    return x * (x * x + x0 * x0) ** (0.5 * (a - 1.0))
+
+
+@_jit
+def _regularised_power(x: float, dx: float, a: float, x0: float) -> tuple[float, float]:
+    """laws.regularised_power: (phi, dphi)."""
+    ax = abs(x)
+    if ax < x0:
+        slope = x0 ** (a - 1.0)
+        return slope * x, slope * dx
+    return math.copysign(ax**a, x), a * ax ** (a - 1.0) * dx
+
+
+# -- the chain -----------------------------------------------------------------------------
+
+
+@_jit
+def _model_term(
+    theta0: np.ndarray,
+    t0: int,
+    gamma: float,
+    threshold: float,
+    gravity: float,
+    n: int,
+    q: np.ndarray,
+    dq: np.ndarray,
+    xi: np.ndarray,
+    dxi: np.ndarray,
+    s: np.ndarray,
+    model: np.ndarray,
+    ws: np.ndarray,
+) -> None:
+    """laws.sliding_model_term for n joints: s = q' - xi and Y(q, q', xi, xi') Theta_hat into ``model``.
+
+    ``theta0[t0:t0 + p]`` is Theta0; Theta_hat = Theta0 - scale Y^T s (eq. 18). O(n^2).
+    ``ws``: scratch of at least 6 n + 3 p floats.
+    """
+    p = n * (n + 3) // 2
+    phi = ws[:n]
+    w = ws[n : 2 * n]
+    u = ws[2 * n : 3 * n]
+    du = ws[3 * n : 4 * n]
+    ps = ws[4 * n : 5 * n]  # S s
+    r = ws[5 * n : 6 * n]
+    acc_phi = acc_w = acc_u = acc_du = acc_s = 0.0
+    for i in range(n):
+        s[i] = dq[i] - xi[i]
+        acc_phi += q[i]
+        acc_w += dq[i]
+        acc_u += xi[i]
+        acc_du += dxi[i]
+        acc_s += s[i]
+        phi[i] = acc_phi
+        w[i] = acc_w
+        u[i] = acc_u
+        du[i] = acc_du
+        ps[i] = acc_s
+    # R in absolute angles: column c has va[c] in its first row and vb[c] in its second
+    va = ws[6 * n : 6 * n + p]
+    vb = ws[6 * n + p : 6 * n + 2 * p]
+    yts = ws[6 * n + 2 * p : 6 * n + 3 * p]
+    col = 0
+    for i in range(n):
+        va[col] = du[i]  # K_i: du_i in row i, -du_{i-1} in row i-1
+        if i > 0:
+            vb[col] = -du[i - 1]
+            yts[col] = du[i] * ps[i] - du[i - 1] * ps[i - 1]
+        else:
+            vb[col] = 0.0
+            yts[col] = du[i] * ps[i]
+        col += 1
+        for j in range(i + 1, n):  # b_ij: rows i and j
+            d = phi[i] - phi[j]
+            c = math.cos(d)
+            sn = math.sin(d)
+            va[col] = c * du[j] + sn * w[j] * u[j]
+            vb[col] = c * du[i] - sn * w[i] * u[i]
+            yts[col] = va[col] * ps[i] + vb[col] * ps[j]
+            col += 1
+    for i in range(n):  # a_i: row i
+        va[col] = gravity * math.cos(phi[i])
+        vb[col] = 0.0
+        yts[col] = va[col] * ps[i]
+        col += 1
+    norm2 = 0.0
+    for c in range(p):
+        norm2 += yts[c] * yts[c]
+    norm = math.sqrt(norm2)
+    scale = gamma / norm if norm > threshold else gamma / threshold
+    for i in range(n):
+        r[i] = 0.0
+    col = 0
+    for i in range(n):
+        th = theta0[t0 + col] - scale * yts[col]
+        r[i] += th * va[col]
+        if i > 0:
+            r[i - 1] += th * vb[col]
+        col += 1
+        for j in range(i + 1, n):
+            th = theta0[t0 + col] - scale * yts[col]
+            r[i] += th * va[col]
+            r[j] += th * vb[col]
+            col += 1
+    for i in range(n):
+        r[i] += (theta0[t0 + col] - scale * yts[col]) * va[col]
+        col += 1
+    acc = 0.0
+    for k in range(n - 1, -1, -1):  # Y Theta_hat = S^T r
+        acc += r[k]
+        model[k] = acc
+
+
+@_jit
+def _gravity_torque(theta: np.ndarray, t0: int, gravity: float, n: int, q: np.ndarray, out: np.ndarray) -> None:
+    """g(q) = S^T (gravity a_i cos phi_i) into ``out``; Theta at ``theta[t0:]``."""
+    a0 = t0 + n * (n + 1) // 2
+    acc_phi = 0.0
+    for i in range(n):
+        acc_phi += q[i]
+        out[i] = gravity * theta[a0 + i] * math.cos(acc_phi)
+    acc = 0.0
+    for k in range(n - 1, -1, -1):
+        acc += out[k]
+        out[k] = acc
+
+
+@_jit
+def _forward_dynamics(
+    plant: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, ddq: np.ndarray, ws: np.ndarray
+) -> None:
+    """q'' = M^-1 (tau - C q' - g - F q') into ``ddq`` (rad/s^2), via D phi'' = S^-T (tau - F q') - h.
+
+    ``ws``: scratch of at least n^2 + 3 n floats.
+    """
+    n = int(plant[P_N])
+    gravity = plant[P_GRAVITY]
+    p = n * (n + 3) // 2
+    f0 = P_THETA + p
+    phi = ws[:n]
+    w = ws[n : 2 * n]
+    rhs = ws[2 * n : 3 * n]
+    d = ws[3 * n : 3 * n + n * n].reshape((n, n))
+    acc_phi = acc_w = 0.0
+    for i in range(n):
+        acc_phi += q[i]
+        acc_w += dq[i]
+        phi[i] = acc_phi
+        w[i] = acc_w
+    for i in range(n):  # S^-T (tau - F q'), minus gravity in absolute angles
+        y = tau[i] - plant[f0 + i] * dq[i]
+        if i + 1 < n:
+            y -= tau[i + 1] - plant[f0 + i + 1] * dq[i + 1]
+        rhs[i] = y - gravity * plant[P_THETA + n * (n + 1) // 2 + i] * math.cos(phi[i])
+    col = P_THETA
+    for i in range(n):
+        k_next = plant[col + n - i] if i + 1 < n else 0.0  # K_{i+1} starts the next row
+        d[i, i] = plant[col] - k_next  # J_i = K_i - K_{i+1}
+        col += 1
+        for j in range(i + 1, n):
+            b = plant[col]
+            delta = phi[i] - phi[j]
+            c = math.cos(delta)
+            sn = math.sin(delta)
+            d[i, j] = b * c
+            d[j, i] = b * c
+            rhs[i] -= b * sn * w[j] * w[j]  # h_i = sum_j b_ij sin(phi_i - phi_j) w_j^2
+            rhs[j] += b * sn * w[i] * w[i]
+            col += 1
+    for j in range(n):  # Cholesky D = L L^T, L in the lower triangle of d
+        acc = d[j, j]
+        for k in range(j):
+            acc -= d[j, k] * d[j, k]
+        ljj = math.sqrt(acc)
+        d[j, j] = ljj
+        for i in range(j + 1, n):
+            acc = d[i, j]
+            for k in range(j):
+                acc -= d[i, k] * d[j, k]
+            d[i, j] = acc / ljj
+    for i in range(n):  # L z = rhs
+        acc = rhs[i]
+        for k in range(i):
+            acc -= d[i, k] * rhs[k]
+        rhs[i] = acc / d[i, i]
+    for i in range(n - 1, -1, -1):  # L^T phi'' = z
+        acc = rhs[i]
+        for k in range(i + 1, n):
+            acc -= d[k, i] * rhs[k]
+        rhs[i] = acc / d[i, i]
+    prev = 0.0
+    for i in range(n):  # q'' = S^-1 phi''
+        ddq[i] = rhs[i] - prev
+        prev = rhs[i]
+
+
+@_jit
+def _plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, ws: np.ndarray) -> None:
+    n = int(plant[P_N])
+    ddq = ws[:n]
+    _forward_dynamics(plant, x[:n], x[n : 2 * n], tau, ddq, ws[n:])
+    for i in range(n):
+        v = x[n + i] + dt * ddq[i]
+        x[n + i] = v
+        x[i] = x[i] + dt * v
+
+
+@_jit
+def plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float) -> None:
+    """One semi-implicit Euler step of dt (s) under joint torque ``tau`` (N m, (n,)); updates q, dq in ``x``."""
+    n = int(plant[P_N])
+    _plant_step(plant, x, tau, dt, np.empty(n * n + 4 * n))
+
+
+# -- the laws ------------------------------------------------------------------------------
+
+
+@_jit
+def _law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray, ws: np.ndarray) -> None:
+    """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into ``out[2n]``.
+
+    As laws.py: Law 1 (FiniteTimeLaw.step), Law 2 (DelayedFiniteTimeLaw.step), PD+d (PDdLaw.step,
+    s = q'), the hold (hold_torque, s = 0).
+    """
+    kind = int(gains[G_KIND])
+    n = int(gains[G_N])
+    gravity = gains[G_GRAVITY]
+    t0 = G_HEAD + n
+    q = x[:n]
+    dq = x[n : 2 * n]
+    e = x[2 * n : 3 * n]
+    de = x[3 * n : 4 * n]
+    w0 = x[4 * n : 5 * n]
+    tau = ws[:n]
+    s = out[n : 2 * n]
+    if kind == LAW1 or kind == LAW2:
+        lam = gains[G_LAM]
+        xi = ws[n : 2 * n]
+        dxi = ws[2 * n : 3 * n]
+        if kind == LAW1:
+            for i in range(n):
+                phi, dphi = _regularised_power(e[i], de[i], gains[G_SIGMA], gains[G_E0])
+                xi[i] = lam * phi
+                dxi[i] = lam * dphi
+        else:
+            for i in range(n):
+                xi[i] = lam * e[i]
+                dxi[i] = lam * de[i]
+        _model_term(gains, t0, gains[G_GAMMA], gains[G_THRESHOLD], gravity, n, q, dq, xi, dxi, s, tau, ws[3 * n :])
+        k_t = gains[G_KT]
+        k_s = gains[G_KS]
+        a = gains[G_S_EXP]
+        s0 = gains[G_S0]
+        if kind == LAW1:
+            norm2 = 0.0
+            for i in range(n):
+                norm2 += s[i] * s[i]
+            norm = math.sqrt(norm2)
+            dw = gains[G_D] / norm if norm > gains[G_EPS] else gains[G_D] / gains[G_EPS]
+            for i in range(n):
+                tau[i] = tau[i] - k_t * s[i] - k_s * _smooth_signed_power(s[i], a, s0) - w0[i] - dw * s[i]
+        else:
+            k_d = gains[G_KD]
+            for i in range(n):
+                tau[i] = tau[i] - k_t * s[i] + k_d * de[i] - k_s * _smooth_signed_power(s[i], a, s0)
+    else:
+        _gravity_torque(gains, t0, gravity, n, q, tau)
+        if kind == PDD:
+            k_p = gains[G_KP]
+            b = gains[G_B]
+            for i in range(n):
+                tau[i] = k_p * e[i] - b * dq[i] + tau[i]
+                s[i] = dq[i]
+        else:
+            damping = gains[G_DAMPING]
+            for i in range(n):
+                tau[i] = tau[i] - damping * dq[i]
+                s[i] = 0.0
+    saturated = 0.0
+    if gains[G_HAS_LIMIT] != 0.0:
+        for i in range(n):
+            lim = gains[G_HEAD + i]
+            v = tau[i] if tau[i] < lim else lim  # max(-lim, min(lim, tau)) as Python evaluates it
+            v = v if v > -lim else -lim
+            if v != tau[i]:
+                saturated = 1.0
+            out[i] = v
+    else:
+        for i in range(n):
+            out[i] = tau[i]
+    out[2 * n] = saturated
+
+
+@_jit
+def _law_ws(n: int) -> int:
+    return 9 * n + 3 * (n * (n + 3) // 2)
+
+
+@_jit
+def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into ``out[2n]``.
+
+    As laws.py: Law 1 (FiniteTimeLaw.step), Law 2 (DelayedFiniteTimeLaw.step), PD+d (PDdLaw.step,
+    s = q'), the hold (hold_torque, s = 0).
+    """
+    _law_torque(gains, x, out, np.empty(_law_ws(int(gains[G_N]))))
+
+
+@_jit
+def tick(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
+    """The law (into ``out``), then one plant step of dt (s) under its torque plus ``tau_extra``."""
+    n = int(plant[P_N])
+    ws = np.empty(n + max(_law_ws(n), n * n + 4 * n))  # one allocation: the scratch of every stage
+    _law_torque(gains, x, out, ws[n:])
+    tau = ws[:n]
+    for i in range(n):
+        tau[i] = out[i] + x[5 * n + i]
+    _plant_step(plant, x, tau, dt, ws[n:])
+
+
+@_jit
+def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
+    """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
+
+
+# -- packing (Python) ----------------------------------------------------------------------
+
+
+def _n_from_p(p: int) -> int:
+    n = int(round((math.sqrt(9.0 + 8.0 * p) - 3.0) / 2.0))
+    if n < 1 or n_params(n) != p:
+        raise ValueError(f"Theta0 has {p} entries: not n (n + 3) / 2 for any number of joints n")
+    return n
+
+
+def pack_plant(model: ChainModel) -> np.ndarray:
+    """``[n, gravity, Theta (p), friction (n)]`` of a chain, float64 (the model plant's truth)."""
+    warm()
+    return np.concatenate(([float(model.n), model.gravity], model.theta, model.friction)).astype(np.float64)
+
+
+def _gains(
+    kind: int, theta0: Sequence[float], gravity: float, torque_limit: Sequence[float] | None, **values: float
+) -> np.ndarray:
+    th = np.asarray(theta0, dtype=np.float64)
+    n = _n_from_p(th.shape[0])
+    head = np.zeros(G_HEAD + n)
+    head[G_KIND] = kind
+    head[G_N] = n
+    head[G_GRAVITY] = gravity
+    slots = {
+        "lam": G_LAM, "k_t": G_KT, "k_s": G_KS, "k_d": G_KD, "sigma": G_SIGMA, "s_exp": G_S_EXP,
+        "gamma": G_GAMMA, "threshold": G_THRESHOLD, "d": G_D, "eps": G_EPS, "e0": G_E0, "s0": G_S0,
+        "k_p": G_KP, "b": G_B, "damping": G_DAMPING,
+    }  # fmt: skip
+    for name, value in values.items():
+        head[slots[name]] = value
+    if torque_limit is not None:
+        if len(torque_limit) != n:
+            raise ValueError(f"torque_limit must have {n} entries (one per joint), got {len(torque_limit)}")
+        head[G_HAS_LIMIT] = 1.0
+        head[G_HEAD:] = torque_limit
+    return np.concatenate((head, th))
+
+
+def pack_law(law: FiniteTimeLaw | DelayedFiniteTimeLaw | PDdLaw) -> np.ndarray:
+    """The gains array of a laws.py law; n comes from the length of its Theta0 (5 for the paper's arms)."""
+    warm()
+    if isinstance(law, FiniteTimeLaw):
+        return _gains(
+            LAW1, law.theta0, law.gravity, law.torque_limit, lam=law.lam, k_t=law.k_t, k_s=law.k_s,
+            sigma=law.sigma, s_exp=law.rho, gamma=law.gamma, threshold=law.theta_threshold, d=law.d,
+            eps=law.eps, e0=law.e0, s0=law.s0,
+        )  # fmt: skip
+    if isinstance(law, DelayedFiniteTimeLaw):
+        return _gains(
+            LAW2, law.theta0, law.gravity, law.torque_limit, lam=law.lam, k_t=law.k_t, k_s=law.k_s,
+            k_d=law.k_d, s_exp=law.beta, gamma=law.gamma, threshold=law.theta_threshold, s0=law.s0,
+        )  # fmt: skip
+    if isinstance(law, PDdLaw):
+        return _gains(PDD, law.theta0, law.gravity, law.torque_limit, k_p=law.k_p, b=law.b)
+    raise TypeError(f"pack_law: no kernel form for {type(law).__name__}")
+
+
+def pack_hold(theta0: Sequence[float], *, damping: float, gravity: float) -> np.ndarray:
+    """The gains array of laws.hold_torque: nominal gravity compensation plus damping (N m s/rad)."""
+    warm()
+    return _gains(HOLD, theta0, gravity, None, damping=damping)
+
+
+def pack_state(
+    q: Sequence[float],
+    dq: Sequence[float],
+    e: Sequence[float] | None = None,
+    de: Sequence[float] | None = None,
+    w0: Sequence[float] | None = None,
+    tau_extra: Sequence[float] | None = None,
+) -> np.ndarray:
+    """``x = [q, dq, e, de, w0, tau_extra]`` (6 n,), float64; omitted parts are zero."""
+    n = len(q)
+    parts = [q, dq, e, de, w0, tau_extra]
+    x = np.zeros(6 * n)
+    for k, part in enumerate(parts):
+        if part is not None:
+            if len(part) != n:
+                raise ValueError(f"pack_state: every part must have {n} entries, got {len(part)}")
+            x[k * n : (k + 1) * n] = part
+    return x
+
+
+# -- warming the cache ---------------------------------------------------------------------
+
+_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "_probe")
+_warm_lock = threading.Lock()
+_warmed = False
+
+
+def _cache_is_cold() -> bool | None:
+    """Whether numba's cache lacks any entry point (None: cannot tell, numba's internals changed)."""
+    try:
+        return any(not globals()[name]._cache._cache_file._load_index() for name in _ENTRY_POINTS)
+    except Exception:  # noqa: BLE001 - private numba API: any failure means "unknown"
+        return None
+
+
+def warm(stream: TextIO | None = None) -> float:
+    """Compile the entry points (or load them from numba's cache) once per process; seconds taken.
+
+    When the cache is cold it first writes one line to ``stream`` (stderr by default):
+    ``compiling the numba kernel (first run, ~N s)...``. Without numba this returns 0 at once.
+    """
+    global _warmed
+    if _warmed or not COMPILED:
+        return 0.0
+    with _warm_lock:
+        if _warmed:
+            return 0.0
+        stream = sys.stderr if stream is None else stream
+        notice = f"compiling the numba kernel (first run, ~{COLD_COMPILE_S:.0f} s)..."
+        cold = _cache_is_cold()
+        timer = None
+        if cold:
+            print(notice, file=stream, flush=True)
+        elif cold is None:  # cannot tell: say so only if it takes long
+            timer = threading.Timer(0.5, lambda: print(notice, file=stream, flush=True))
+            timer.daemon = True
+            timer.start()
+        start = time.perf_counter()
+        theta = (1.0, 0.1, 0.5, 1.0, 0.5)  # a 2-joint chain: the compiled code serves every n
+        plant = np.array([2.0, 9.8, *theta, 0.0, 0.0])
+        law1 = FiniteTimeLaw(theta0=theta)
+        gains = _gains(
+            LAW1, theta, 9.8, (50.0, 50.0), lam=law1.lam, k_t=law1.k_t, k_s=law1.k_s, sigma=law1.sigma,
+            s_exp=law1.rho, gamma=law1.gamma, threshold=law1.theta_threshold, d=law1.d, eps=law1.eps,
+            e0=law1.e0, s0=law1.s0,
+        )  # fmt: skip
+        x = pack_state((1.0, 0.5), (0.1, 0.0), (0.1, -0.1), (0.0, 0.1))
+        out = np.zeros(5)
+        law_torque(gains, x, out)
+        tick(plant, gains, x, 1e-3, out)
+        plant_step(plant, x, out[:2].copy(), 1e-3)
+        _probe(plant, gains, x, 1e-3, out)
+        if timer is not None:
+            timer.cancel()
+        _warmed = True
+        return time.perf_counter() - start
+
+
+# -- measurement ---------------------------------------------------------------------------
+
+
+def _looped(func: Callable[..., None], args: tuple[Any, ...], calls: int) -> Callable[[], None]:
+    def run() -> None:
+        for _ in range(calls):
+            func(*args)
+
+    return run
+
+
+def _bench(repeats: int) -> None:
+    """Per-call cost of law + dynamics step, kernel vs the tuple path of laws.py + arm.py (same run)."""
+    from teleop.shared.model.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL, integrate
+
+    def best_of(func: Callable[[], None], calls: int) -> float:
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            func()
+            times.append((time.perf_counter() - t) / calls)
+        times.sort()
+        return times[len(times) // 2] * 1e6  # median (us)
+
+    law = DelayedFiniteTimeLaw(theta0=REMOTE_THETA_NOMINAL)
+    calls = 2000
+    q, dq, e, de = (1.0, 1.2), (0.1, -0.2), (0.05, -0.03), (0.2, 0.1)
+
+    def tuple_path() -> None:
+        qq, vv = q, dq
+        for _ in range(calls):
+            tau = law.step(qq, vv, e, de, (0.0, 0.0)).tau
+            qq, vv = integrate(REMOTE_ARM, qq, vv, tau, 1e-3)
+
+    rows = [("tuple path (laws.py + arm.py), n = 2", best_of(tuple_path, calls))]
+    for n in (2, 3, 6):
+        model = (
+            ChainModel.from_arm_params(REMOTE_ARM)
+            if n == 2
+            else ChainModel.uniform_links(
+                length=tuple(np.linspace(0.8, 0.3, n)),
+                mass=tuple(np.linspace(1.8, 0.6, n)),
+                inertia=tuple(np.linspace(0.35, 0.05, n)),
+            )
+        )
+        plant = pack_plant(model)
+        gains = pack_law(DelayedFiniteTimeLaw(theta0=tuple(model.theta)))
+        x = pack_state(np.full(n, 0.5), np.full(n, 0.1), np.full(n, 0.05), np.full(n, 0.1))
+        out = np.zeros(2 * n + 1)
+
+        args = (plant, gains, x, 1e-3, out)
+        label = "numba" if COMPILED else "plain Python"
+        rows.append((f"kernel tick ({label}), n = {n}", best_of(_looped(tick, args, calls), calls)))
+        rows.append((f"  empty call, same arguments, n = {n}", best_of(_looped(_probe, args, calls), calls)))
+    for name, us in rows:
+        print(f"{name:45s} {us:8.2f} us/call (median of {repeats} x {calls})")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m teleop.shared.model.kernel [--bench]``: warm the cache (and measure the tick)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args not in ([], ["--bench"]):
+        print("usage: python -m teleop.shared.model.kernel [--bench]", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    seconds = warm()
+    total = time.perf_counter() - start
+    print(
+        f"kernel: {'numba' if COMPILED else 'plain Python'}, warm {seconds:.3f} s (with the cache probe {total:.3f} s)"
+    )
+    if args:
+        _bench(repeats=15)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

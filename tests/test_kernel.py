@@ -1,0 +1,308 @@
+"""Tests for shared/model/kernel.py: the compiled kernel against laws.py + arm.py (2 joints) and chain.py (n joints).
+
+States come from seeded generators; each law is checked in its boundary layers (|e| < e0,
+|s| < s0, |Y^T s| < beta_i, |s| < eps) as well as outside them. The plain-Python fallback and the
+cold-compile notice run in subprocesses (``TELEOP_NO_NUMBA=1``; an empty ``NUMBA_CACHE_DIR``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from teleop.shared.model import arm, chain, kernel, laws
+from teleop.shared.model.chain import ChainModel
+
+TOL = 1e-12
+
+PAPER_LAWS = {
+    "law1": laws.FiniteTimeLaw(theta0=arm.LOCAL_THETA_NOMINAL),
+    "law1 limited": laws.FiniteTimeLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(6.0, 3.0)),
+    "law1 paper term (s0 = 0)": laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL, s0=0.0, rho=0.7, sigma=0.6),
+    "law2": laws.DelayedFiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL),
+    "law2 limited": laws.DelayedFiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL, torque_limit=(8.0, 2.0)),
+    "law2 paper term (s0 = 0)": laws.DelayedFiniteTimeLaw(theta0=arm.LOCAL_THETA_NOMINAL, s0=0.0),
+    "pdd": laws.PDdLaw(theta0=arm.REMOTE_THETA_NOMINAL),
+    "pdd limited": laws.PDdLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(5.0, 5.0)),
+}
+
+
+def _states(n: int, seed: int, count: int = 40) -> np.ndarray:
+    """Rows (q, dq, e, de, w0), each (n,), shape (count, 5, n); a third of them inside the boundary layers."""
+    rng = np.random.default_rng(seed)
+    out = rng.normal(size=(count, 5, n))
+    out[:, 0] *= 1.5
+    small = rng.random(count) < 1 / 3
+    out[small, 2] *= 5e-4  # |e| < e0 = 1e-3 on most joints
+    out[small, 1] = out[small, 3] * 1e-2  # s = dq - lambda e small: inside s0 and eps
+    out[small, 2] *= rng.choice([0.0, 1.0], size=(int(small.sum()), n))  # e exactly 0 on some joints
+    return out
+
+
+def _kernel_law(gains: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    n = row.shape[1]
+    out = np.zeros(2 * n + 1)
+    kernel.law_torque(gains, kernel.pack_state(*row), out)
+    return out[:n], out[n : 2 * n], bool(out[2 * n])
+
+
+# -- 2 joints: the tuple path of laws.py and arm.py ---------------------------------------
+
+
+@pytest.mark.parametrize("name", list(PAPER_LAWS))
+def test_kernel_law_equals_laws_py_for_two_joints(name: str) -> None:
+    law = PAPER_LAWS[name]
+    gains = kernel.pack_law(law)
+    saturated_seen = False
+    for row in _states(2, seed=len(name)):
+        q, dq, e, de, w0 = (tuple(map(float, v)) for v in row)
+        ref = law.step(q, dq, e, de, w0)
+        tau, s, saturated = _kernel_law(gains, row)
+        np.testing.assert_allclose(tau, ref.tau, rtol=TOL, atol=TOL)
+        np.testing.assert_allclose(s, ref.s, rtol=TOL, atol=TOL)
+        assert saturated == ref.saturated
+        saturated_seen |= saturated
+    assert saturated_seen == (law.torque_limit is not None)  # the limited cases do clip
+
+
+def test_kernel_hold_equals_hold_torque() -> None:
+    gains = kernel.pack_hold(arm.REMOTE_THETA_NOMINAL, damping=3.0, gravity=9.8)
+    for row in _states(2, seed=5, count=10):
+        q, dq = tuple(map(float, row[0])), tuple(map(float, row[1]))
+        tau, s, saturated = _kernel_law(gains, row)
+        np.testing.assert_allclose(
+            tau, laws.hold_torque(arm.REMOTE_THETA_NOMINAL, q, dq, damping=3.0), rtol=TOL, atol=TOL
+        )
+        assert not s.any() and not saturated
+
+
+@pytest.mark.parametrize("p", [arm.LOCAL_ARM, arm.REMOTE_ARM])
+def test_kernel_step_equals_arm_integrate_for_two_joints(p: arm.ArmParams) -> None:
+    plant = kernel.pack_plant(ChainModel.from_arm_params(p))
+    for row in _states(2, seed=11, count=20):
+        q, dq, tau = (tuple(map(float, v)) for v in (row[0], row[1], 10.0 * row[2]))
+        x = kernel.pack_state(q, dq)
+        kernel.plant_step(plant, x, np.array(tau), 1e-3)
+        q_ref, dq_ref = arm.integrate(p, q, dq, tau, 1e-3)
+        np.testing.assert_allclose(x[:2], q_ref, rtol=TOL, atol=TOL)
+        np.testing.assert_allclose(x[2:4], dq_ref, rtol=TOL, atol=TOL)
+
+
+def test_kernel_tick_is_law_then_step_with_the_extra_torque() -> None:
+    law = PAPER_LAWS["law2"]
+    plant = kernel.pack_plant(ChainModel.from_arm_params(arm.REMOTE_ARM))
+    gains = kernel.pack_law(law)
+    out = np.zeros(5)
+    for row in _states(2, seed=3, count=10):
+        q, dq, e, de, w0 = (tuple(map(float, v)) for v in row)
+        extra = (0.7 * e[0], -1.3 * de[1])
+        x = kernel.pack_state(q, dq, e, de, w0, extra)
+        kernel.tick(plant, gains, x, 1e-3, out)
+        tau = law.step(q, dq, e, de, w0).tau
+        q_ref, dq_ref = arm.integrate(arm.REMOTE_ARM, q, dq, (tau[0] + extra[0], tau[1] + extra[1]), 1e-3)
+        np.testing.assert_allclose(out[:2], tau, rtol=TOL, atol=TOL)
+        np.testing.assert_allclose(x[:4], q_ref + dq_ref, rtol=TOL, atol=TOL)
+        np.testing.assert_array_equal(x[4:], [*e, *de, *w0, *extra])  # only q and dq change
+
+
+TRAJECTORY_TOL = 1e-9  # rad over 3 s of a closed loop (measured <= 1.1e-16: rounding only, not bit-identity by design)
+
+
+@pytest.mark.parametrize("name", ["law1", "law2", "pdd"])
+def test_closed_loop_trajectory_follows_the_tuple_path(name: str) -> None:
+    """Law + plant for 3000 ticks toward a fixed target; the kernel stays within TRAJECTORY_TOL of the tuple code."""
+    law = PAPER_LAWS[name]
+    p = arm.REMOTE_ARM
+    plant, gains = kernel.pack_plant(ChainModel.from_arm_params(p)), kernel.pack_law(law)
+    target = (0.6, 0.9)
+    q, dq = (1.0, 1.2), (0.0, 0.0)
+    x = kernel.pack_state(q, dq)
+    out = np.zeros(5)
+    worst = 0.0
+    for _ in range(3000):
+        e = (target[0] - q[0], target[1] - q[1])
+        de = (-dq[0], -dq[1])
+        tau = law.step(q, dq, e, de, (0.0, 0.0)).tau
+        q, dq = arm.integrate(p, q, dq, tau, 1e-3)
+        x[4:6] = (target[0] - x[0], target[1] - x[1])
+        x[6:8] = -x[2:4]
+        kernel.tick(plant, gains, x, 1e-3, out)
+        worst = max(worst, abs(x[0] - q[0]), abs(x[1] - q[1]))
+    assert abs(q[0] - target[0]) < 0.05  # the loop did converge: the comparison saw a real motion
+    assert worst < TRAJECTORY_TOL, f"{name}: max |q_kernel - q_tuple| = {worst:.2e} rad"
+
+
+# -- n joints: chain.py's numpy model ------------------------------------------------------
+
+
+def _chain(n: int, seed: int, friction: bool = True) -> ChainModel:
+    rng = np.random.default_rng(300 + n + seed)
+    length = rng.uniform(0.2, 0.8, n)
+    mass = rng.uniform(0.5, 2.0, n)
+    fr = tuple(rng.uniform(0.0, 0.4, n)) if friction else ()
+    return ChainModel(
+        length=tuple(length),
+        mass=tuple(mass),
+        com=tuple(length * rng.uniform(0.2, 0.8, n)),
+        inertia=tuple(mass * length**2 / 12.0 * rng.uniform(0.5, 2.0, n)),
+        friction=fr,
+    )
+
+
+def _numpy_law(law: laws.FiniteTimeLaw | laws.DelayedFiniteTimeLaw, row: np.ndarray) -> np.ndarray:
+    """The law for n joints written with chain.regressor (dense Y) and laws.py's scalar helpers."""
+    q, dq, e, de, w0 = row
+    th0 = np.asarray(law.theta0)
+    if isinstance(law, laws.FiniteTimeLaw):
+        pairs = [laws.regularised_power(float(a), float(b), law.sigma, law.e0) for a, b in zip(e, de, strict=True)]
+        xi = law.lam * np.array([v for v, _ in pairs])
+        dxi = law.lam * np.array([d for _, d in pairs])
+        exponent = law.rho
+    else:
+        xi, dxi, exponent = law.lam * e, law.lam * de, law.beta
+    s = dq - xi
+    y = chain.regressor(q, dq, xi, dxi, law.gravity)
+    yts = y.T @ s
+    norm = np.linalg.norm(yts)
+    scale = law.gamma / norm if norm > law.theta_threshold else law.gamma / law.theta_threshold
+    tau = y @ (th0 - scale * yts) - law.k_t * s
+    tau -= law.k_s * np.array([laws.smooth_signed_power(float(v), exponent, law.s0) for v in s])
+    if isinstance(law, laws.FiniteTimeLaw):
+        ns = np.linalg.norm(s)
+        tau -= w0 + (law.d / ns if ns > law.eps else law.d / law.eps) * s
+    else:
+        tau += law.k_d * de
+    return tau
+
+
+@pytest.mark.parametrize("n", [1, 3, 6])
+def test_kernel_step_equals_the_numpy_chain(n: int) -> None:
+    model = _chain(n, 0)
+    plant = kernel.pack_plant(model)
+    for row in _states(n, seed=20 + n, count=20):
+        q, dq, tau = row[0], row[1], 5.0 * row[2]
+        x = kernel.pack_state(q, dq)
+        kernel.plant_step(plant, x, tau, 1e-3)
+        q_ref, dq_ref = chain.integrate(model, q, dq, tau, 1e-3)
+        np.testing.assert_allclose(x[:n], q_ref, rtol=TOL, atol=TOL)
+        np.testing.assert_allclose(x[n : 2 * n], dq_ref, rtol=TOL, atol=TOL)
+
+
+@pytest.mark.parametrize("kind", ["law1", "law2", "pdd", "hold"])
+@pytest.mark.parametrize("n", [1, 3, 6])
+def test_kernel_law_equals_the_numpy_chain_law(n: int, kind: str) -> None:
+    model = _chain(n, 1)
+    theta0 = tuple(model.theta * np.random.default_rng(n).uniform(0.7, 1.3, chain.n_params(n)))  # a wrong belief
+    limit = tuple(np.full(n, 4.0))
+    law: laws.FiniteTimeLaw | laws.DelayedFiniteTimeLaw | laws.PDdLaw
+    if kind == "law1":
+        law = laws.FiniteTimeLaw(theta0=theta0, torque_limit=limit)  # type: ignore[arg-type]
+    elif kind == "law2":
+        law = laws.DelayedFiniteTimeLaw(theta0=theta0, torque_limit=limit)  # type: ignore[arg-type]
+    else:
+        law = laws.PDdLaw(theta0=theta0, torque_limit=limit)  # type: ignore[arg-type]
+    gains = kernel.pack_law(law) if kind != "hold" else kernel.pack_hold(theta0, damping=2.0, gravity=model.gravity)
+    th0 = np.array(theta0)
+    for row in _states(n, seed=40 + n):
+        q, dq, e = row[0], row[1], row[2]
+        if kind == "pdd":
+            ref = law.k_p * e - law.b * dq + chain.gravity_torque(th0, q, law.gravity)  # type: ignore[union-attr]
+        elif kind == "hold":
+            ref = chain.gravity_torque(th0, q, model.gravity) - 2.0 * dq
+        else:
+            ref = _numpy_law(law, row)  # type: ignore[arg-type]
+        clipped = np.clip(ref, -4.0, 4.0) if kind != "hold" else ref
+        tau, s, saturated = _kernel_law(gains, row)
+        np.testing.assert_allclose(tau, clipped, rtol=TOL, atol=TOL)
+        assert saturated == bool(np.any(clipped != ref))
+
+
+# -- packing -------------------------------------------------------------------------------
+
+
+def test_packed_layouts() -> None:
+    model = _chain(3, 2)
+    plant = kernel.pack_plant(model)
+    assert plant.dtype == np.float64 and plant.shape == (2 + chain.n_params(3) + 3,)
+    assert plant[kernel.P_N] == 3 and plant[kernel.P_GRAVITY] == model.gravity
+    np.testing.assert_array_equal(plant[kernel.P_THETA : kernel.P_THETA + 9], model.theta)
+    np.testing.assert_array_equal(plant[-3:], model.friction)
+    gains = kernel.pack_law(laws.DelayedFiniteTimeLaw(theta0=tuple(model.theta)))  # type: ignore[arg-type]
+    assert gains[kernel.G_KIND] == kernel.LAW2 and gains[kernel.G_N] == 3 and gains[kernel.G_HAS_LIMIT] == 0.0
+    np.testing.assert_array_equal(gains[kernel.G_HEAD + 3 :], model.theta)
+    x = kernel.pack_state((1.0, 2.0), (3.0, 4.0), tau_extra=(5.0, 6.0))
+    np.testing.assert_array_equal(x, [1, 2, 3, 4, 0, 0, 0, 0, 0, 0, 5, 6])
+
+
+def test_packing_refuses_what_does_not_fit() -> None:
+    with pytest.raises(ValueError, match="Theta0 has 4 entries"):
+        kernel.pack_law(laws.PDdLaw(theta0=(1.0, 2.0, 3.0, 4.0)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="torque_limit must have 2 entries"):
+        kernel.pack_law(laws.PDdLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(1.0, 2.0, 3.0)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="every part must have 2 entries"):
+        kernel.pack_state((1.0, 2.0), (3.0,))
+    with pytest.raises(TypeError, match="no kernel form"):
+        kernel.pack_law(object())  # type: ignore[arg-type]
+
+
+# -- the plain-Python fallback and the cold compile ------------------------------------------
+
+_PROBE = """
+import numpy as np
+from teleop.shared.model import arm, kernel, laws
+from teleop.shared.model.chain import ChainModel
+out = np.zeros(5)
+x = kernel.pack_state((1.0, 1.2), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2), (0.3, 0.1))
+plant = kernel.pack_plant(ChainModel.from_arm_params(arm.REMOTE_ARM))
+for _ in range(50):
+    kernel.tick(plant, kernel.pack_law(laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL)), x, 1e-3, out)
+print(kernel.COMPILED, *(repr(float(v)) for v in np.concatenate((x, out))))
+"""
+
+
+def _run(env_extra: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    env = os.environ | env_extra
+    return subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_plain_python_fallback_gives_the_compiled_numbers() -> None:
+    plain = _run({"TELEOP_NO_NUMBA": "1"})
+    assert plain.returncode == 0, plain.stderr
+    flag, *values = plain.stdout.split()
+    assert flag == "False" and "compiling" not in plain.stderr
+    here = np.zeros(5)
+    x = kernel.pack_state((1.0, 1.2), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2), (0.3, 0.1))
+    plant = kernel.pack_plant(ChainModel.from_arm_params(arm.REMOTE_ARM))
+    for _ in range(50):
+        kernel.tick(plant, kernel.pack_law(laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL)), x, 1e-3, here)
+    np.testing.assert_allclose([float(v) for v in values], np.concatenate((x, here)), rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not kernel.COMPILED, reason="numba is not installed")
+def test_a_cold_compile_says_so_and_a_warm_cache_is_silent(tmp_path: Path) -> None:
+    cache = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    cold = _run(cache)
+    assert cold.returncode == 0, cold.stderr
+    assert cold.stderr.startswith("compiling the numba kernel (first run, ~")
+    assert len(cold.stderr.strip().splitlines()) == 1
+    warm = _run(cache)
+    assert warm.returncode == 0, warm.stderr
+    assert warm.stderr == "" and warm.stdout == cold.stdout
+
+
+def test_warm_is_once_per_process() -> None:
+    kernel.warm()
+    assert kernel.warm() == 0.0
+
+
+def test_main_refuses_unknown_arguments(capsys: pytest.CaptureFixture[str]) -> None:
+    assert kernel.main(["--nope"]) == 2
+    assert "usage:" in capsys.readouterr().err
+    assert kernel.main([]) == 0
+    assert math.isfinite(float(capsys.readouterr().out.split("warm ")[1].split(" s")[0]))
