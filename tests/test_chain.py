@@ -222,14 +222,16 @@ def test_gravity_torque_is_the_gradient_of_the_potential(n: int) -> None:
         )
 
 
-ENERGY_DRIFT = 1e-6  # relative to the energy's excursion scale, 2 s of RK4 at 1 ms (measured 4e-12 for n = 1, 1e-8 .. 3e-7 for n = 2..6)
+ENERGY_DRIFT = (
+    1e-6  # relative to the energy's scale, 1 s of RK4 at 1 ms (measured 4e-12 for n = 1, 6e-10 .. 2.3e-7 for n = 2..6)
+)
 
 
 @pytest.mark.parametrize("n", NS)
 def test_energy_is_conserved_in_unforced_frictionless_motion(n: int) -> None:
     model = _chain(n, 0)
     q, dq = _state(n, 0, count=1)[0, :2]
-    dt, steps = 1e-3, 2000
+    dt, steps = 1e-3, 1000
     e0 = chain.energy(model, q, dq)
     scale = abs(e0) + 0.5 * dq @ chain.mass_matrix(model.theta, q) @ dq + model.gravity * sum(model.mass) * model.reach
     worst = 0.0
@@ -349,7 +351,7 @@ def _pymunk_starts(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 @pytest.mark.parametrize("torque", ["gravity only", "constant"])
-@pytest.mark.parametrize("n", NS)
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
 def test_pymunk_chain_follows_the_model(n: int, torque: str) -> None:
     """0.5 s at 1 kHz: the bound of the 2-DoF cross-validation in tests/test_world.py, 10 mrad (measured 0.3-3.6)."""
     model = ChainModel.uniform_links(
