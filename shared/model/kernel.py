@@ -671,12 +671,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args not in ([], ["--bench"]):
         print("usage: python -m teleop.shared.model.kernel [--bench]", file=sys.stderr)
         return 2
-    start = time.perf_counter()
     seconds = warm()
-    total = time.perf_counter() - start
-    print(
-        f"kernel: {'numba' if COMPILED else 'plain Python'}, warm {seconds:.3f} s (with the cache probe {total:.3f} s)"
-    )
+    print(f"kernel: {'numba' if COMPILED else 'plain Python'}, warm {seconds:.3f} s")
     if args:
         _bench(repeats=15)
     return 0
