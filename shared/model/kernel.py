@@ -35,6 +35,10 @@ most two non-zeros per column, and ``Y^T s = R^T (S s)``.
 The first use in a process compiles (about :data:`COLD_COMPILE_S` s) or loads the compiled code
 from numba's cache (``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``); :func:`warm` does
 that up front and says so on stderr when the cache is cold. The ``pack_*`` functions call it.
+
+Threads: the kernel functions touch nothing but their array arguments (the caller's thread owns
+those); :func:`warm` runs once under a lock, and its only helper thread (a timer, used when the
+cache state cannot be read) does nothing but print the notice.
 """
 
 from __future__ import annotations
