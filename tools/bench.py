@@ -43,6 +43,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from teleop.shared.runtime.cli import command_parser
 from teleop.tools.tables import fmt_number, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -703,7 +704,15 @@ def soak_section_from_report(path: Path) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m teleop.tools.bench", description=__doc__.splitlines()[0])
+    p = command_parser(
+        "python -m teleop.tools.bench",
+        "The project's micro and macro benchmarks in one command (make bench), written to a markdown file: "
+        "medians and tails, ratios side by side in one run, an idle probe beside the timings.",
+        [
+            "python -m teleop.tools.bench --out docs/BENCHMARKS.md",
+            "python -m teleop.tools.bench --quick --out out/bench.md",
+        ],
+    )
     p.add_argument("--out", default="docs/BENCHMARKS.md", help="markdown file to write (default docs/BENCHMARKS.md)")
     p.add_argument("--quick", action="store_true", help="fewer and shorter runs (a smoke test, ~1 min)")
     p.add_argument(
@@ -713,13 +722,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write the Soak section from this teleop-soak report.json (default: keep the file's section)",
     )
     p.add_argument("--port", type=int, default=17480, help="first TCP port for the transport and demo runs")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON (default: none)")
     p.add_argument(
         "--only",
         default=None,
         metavar="STAGE",
         choices=("realtime",),
-        help="run only this stage (realtime) and print its rows; --out is then not written",
+        help="run only this stage (realtime) and print its rows; --out is then not written (default: every stage)",
     )
     return p
 

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import STATE, insecure, state_size
+from teleop.shared.runtime.cli import command_parser
 from teleop.tools.demo import build_parser as demo_parser
 from teleop.tools.demo import start_pair, stop_process
 
@@ -189,14 +190,23 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="bench_flood", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = command_parser(
+        "python -m teleop.tools.bench_flood",
+        "What a flood of refused messages costs a station daemon: both daemons as processes on loopback, "
+        "a third process floods garbage or forged messages, and the lateness is compared with a quiet run.",
+        "python -m teleop.tools.bench_flood --duration 6 --rates 5000,20000 --out out/flood",
+    )
     p.add_argument("--out", default=None, help="keep the runs and flood.json here (default: a temporary folder)")
     p.add_argument("--duration", type=float, default=6.0, help="seconds per run (the flood is 1.5-5 s)")
     p.add_argument("--rates", default="5000,20000", help="flood rates for garbage and forged (msg/s, comma-separated)")
     p.add_argument("--kinds", default=",".join(KINDS), help=f"kinds to run ({', '.join(KINDS)})")
-    p.add_argument("--port", type=int, default=17861)
-    args = p.parse_args(argv)
+    p.add_argument("--port", type=int, default=17861, help="TCP port the remote listens on")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-flood-"))
     out.mkdir(parents=True, exist_ok=True)
     rates = [float(r) for r in args.rates.split(",") if r]

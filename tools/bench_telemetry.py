@@ -34,6 +34,7 @@ import numpy as np
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.pacing import Ticker
 from teleop.shared.runtime.telemetry import ProcessSink, RerunSink, parse_viewer
 
@@ -114,15 +115,24 @@ def time_append(out_dir: Path) -> float:
     return (best - empty) * 1e9
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bench_telemetry", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "python -m teleop.tools.bench_telemetry",
+        "Cost of rerun telemetry on a 1 kHz tick: step cost and lateness with the sink on vs off, the runs "
+        "alternating.",
+        "python -m teleop.tools.bench_telemetry --seconds 5 --repeat 2 --viewer save",
+    )
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per run (s)")
     parser.add_argument("--repeat", type=int, default=2, help="runs per mode, alternating")
     parser.add_argument("--viewer", default="save", help="sink target for the 'on' runs (default: a temporary .rrd)")
     parser.add_argument(
         "--switch-interval-us", type=float, default=200.0, help="GIL switch interval (us), as the daemons"
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     sys.setswitchinterval(args.switch_interval_us * 1e-6)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -33,6 +33,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from teleop.shared.runtime.cli import command_parser
+
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("udp", "zenoh", "zenoh-lowlat")
 PING_KEY = "bench/transport/ping"
@@ -318,7 +320,12 @@ def print_table(summary: dict, *, seconds: float, rate: float, size: int, rounds
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-bench-transport", description=__doc__.split("\n")[0])
+    p = command_parser(
+        "teleop-bench-transport",
+        "Loopback round trip, raw UDP vs Zenoh, paced like the control tick: a fresh pair of processes per "
+        "variant, an idle probe per round, medians and tails side by side.",
+        ["teleop-bench-transport --seconds 5 --rounds 2", "teleop-bench-transport --variants udp,zenoh-peer --json"],
+    )
     p.add_argument("--seconds", type=float, default=5.0, help="measured time per variant [s]")
     p.add_argument("--rate", type=float, default=1000.0, help="ping rate [Hz]")
     p.add_argument("--size", type=int, default=96, help="payload size [bytes] (>= 16)")

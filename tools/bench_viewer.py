@@ -20,8 +20,10 @@ import time
 from pathlib import Path
 
 import psutil
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
-from teleop.tools.demo import build_parser, run_demo
+from teleop.tools.demo import build_parser as demo_parser
+from teleop.tools.demo import run_demo
 
 
 def group_rss_mb(pid: int) -> float:
@@ -40,8 +42,13 @@ def group_rss_mb(pid: int) -> float:
     return total / 2**20
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bench-viewer", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "python -m teleop.tools.bench_viewer",
+        "Viewer memory over a long run: both daemons stream live into one headless rerun viewer, whose "
+        "resident memory is sampled.",
+        "python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB",
+    )
     parser.add_argument("--duration", type=float, default=600.0, help="seconds of live streaming (default 600)")
     parser.add_argument("--memory-limit", default="500MB", help="the viewer's --memory-limit (default 500MB)")
     parser.add_argument(
@@ -52,7 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=9879, help="the viewer's gRPC port")
     parser.add_argument("--out", default="out/bench-viewer", help="run directory")
     parser.add_argument("--every", type=float, default=5.0, help="RSS sampling period (s)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     cli = rerun_executable()
     if cli is None:
         print("bench-viewer: the rerun CLI is not installed", file=sys.stderr)
@@ -85,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         sampler.start()
         url = f"rerun+http://127.0.0.1:{args.port}/proxy"
-        demo = build_parser().parse_args(
+        demo = demo_parser().parse_args(
             ["--duration", str(args.duration), "--viewer", f"connect={url}", "--out", str(out), "--port", "17670",
              "--session", "bench-viewer"]
         )  # fmt: skip

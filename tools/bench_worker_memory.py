@@ -19,6 +19,7 @@ import numpy as np
 import psutil
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.telemetry import (
     DEFAULT_MAX_DISK_MB,
     DEFAULT_SEGMENT_MB,
@@ -68,13 +69,22 @@ def run(seconds: float, out: Path, *, segment_mb: float, worker_mb: float, max_d
             "disk_slope_mb_per_min": slope("disk_mb"), **sink.stats()}  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m teleop.tools.bench_worker_memory", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = command_parser(
+        "python -m teleop.tools.bench_worker_memory",
+        "A save-mode telemetry worker over a long run (the daemons' default sink): its memory and the "
+        "recording's disk use, sampled.",
+        "python -m teleop.tools.bench_worker_memory --seconds 600",
+    )
     p.add_argument("--seconds", type=float, default=600.0, help="length of the run (s)")
-    p.add_argument("--segment-mb", type=float, default=DEFAULT_SEGMENT_MB)
-    p.add_argument("--worker-mb", type=float, default=DEFAULT_WORKER_MB)
-    p.add_argument("--max-disk-mb", type=float, default=DEFAULT_MAX_DISK_MB)
-    args = p.parse_args(argv)
+    p.add_argument("--segment-mb", type=float, default=DEFAULT_SEGMENT_MB, help="recording segment size (MiB)")
+    p.add_argument("--worker-mb", type=float, default=DEFAULT_WORKER_MB, help="the worker's memory budget (MiB)")
+    p.add_argument("--max-disk-mb", type=float, default=DEFAULT_MAX_DISK_MB, help="disk budget of the recording (MiB)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         result = run(args.seconds, Path(tmp), segment_mb=args.segment_mb, worker_mb=args.worker_mb,
                      max_disk_mb=args.max_disk_mb)  # fmt: skip

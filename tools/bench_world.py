@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 
 from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
 from teleop.shared.model.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
+from teleop.shared.runtime.cli import command_parser
 
 TARGET_US = 15.0
 
@@ -76,12 +77,20 @@ def bench(substeps: int, steps: int, dt: float) -> list[tuple[str, float, float,
     return rows
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "python -m teleop.tools.bench_world",
+        "Cost of one step of the remote's pymunk world (all its substeps), free and in contact.",
+        "python -m teleop.tools.bench_world --steps 20000 --substeps 1 2 4",
+    )
     parser.add_argument("--steps", type=int, default=20000, help="timed steps per case")
     parser.add_argument("--dt", type=float, default=1e-3, help="world step length (s)")
     parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4], help="substep counts to compare")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
 
     default = WorldParams()
     print(

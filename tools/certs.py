@@ -41,7 +41,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from teleop.shared.runtime.cli import run_command, wants_debug, writable_dir
+from teleop.shared.runtime.cli import command_parser, run_command, wants_debug, writable_dir
 
 DEFAULT_PAIR = "default"
 CLIENT_NAMES = ("teleop-status",)
@@ -229,7 +229,13 @@ def make_dev_pki(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-certs", description=__doc__.splitlines()[0])
+    p = command_parser(
+        "teleop-certs",
+        "A development CA, each pair's certificates (teleop-PAIR-local, -remote, -operator) and a key per pair "
+        "(teleop-PAIR.pairkey), plus teleop-status's certificate, all written into DIR (keys mode 0600). "
+        "For development and tests: real deployments use their own PKI.",
+        ["teleop-certs out/pki lab1", "teleop-certs out/pki lab1 lab2 --router --san remote.lan"],
+    )
     p.add_argument("dir", help="output directory")
     p.add_argument(
         "pairs",
@@ -242,20 +248,20 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME",
-        help="one more certificate with common name NAME (repeatable)",
+        help="one more certificate with common name NAME (repeatable; default: none)",
     )
     p.add_argument(
         "--san",
         action="append",
         default=[],
         metavar="HOST",
-        help="extra subject alternative name (DNS name or IP) on every certificate (repeatable)",
+        help="extra subject alternative name (DNS name or IP) on every certificate (repeatable; default: none)",
     )
     p.add_argument(
         "--ca-from",
         default=None,
         metavar="DIR",
-        help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one",
+        help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one (default: a new CA)",
     )
     p.add_argument(
         "--router",
@@ -263,7 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="also a teleop-router certificate and DIR/router.json (mTLS + access rules) for teleop-router --config",
     )
     p.add_argument(
-        "--session", default=None, help="one PAIR, the older spelling (router access rules and certificates)"
+        "--session",
+        default=None,
+        help="one PAIR, the older spelling (router access rules and certificates; default: the PAIR arguments)",
     )
     return p  # fmt: skip
 

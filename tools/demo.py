@@ -1,4 +1,4 @@
-"""``teleop-demo``: both daemons as real processes on this host, over Zenoh on loopback.
+"""``teleop-demo``: both daemons as real processes on this host, over Zenoh (loopback, or two network namespaces).
 
 Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
 time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in DIR:
@@ -49,6 +49,7 @@ from teleop.shared.runtime.cli import (
     EXIT_OK,
     UsageError,
     check_number,
+    command_parser,
     prepare_run_dir,
     run_command,
     wants_debug,
@@ -90,6 +91,18 @@ def loopback_placement(port: int, router: str | None = None) -> Placement:
     return Placement(net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
 
 
+def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
+    """Where the daemons of a run were and how they met, from the placement it used: e.g.
+    ``both daemons on this host, the remote listening on tcp/127.0.0.1:7447``."""
+    net = placement.net.get("remote", [])
+    endpoint = next(
+        (value for flag, value in zip(net, net[1:], strict=False) if flag in ("--listen", "--connect")), "?"
+    )
+    where = "both daemons on this host" if hosts == "one" else "the daemons in two network namespaces joined by veth"
+    how = f"through a teleop-router at {endpoint}" if router else f"the remote listening on {endpoint}"
+    return f"{where}, {how}"
+
+
 def daemon_command(
     side: str, args: argparse.Namespace, start_at: float, extra: list[str], placement: Placement
 ) -> list[str]:
@@ -98,7 +111,7 @@ def daemon_command(
         viewer = f"save={Path(args.out) / f'{side}.rrd'}"
     return [
         *placement.prefix[side],
-        sys.executable, "-m", f"{side}_station",
+        sys.executable, "-m", f"teleop.{side}_station",  # the package's name: works from any directory
         "--scenario", args.scenario,
         "--duration", str(args.duration),
         "--out", str(args.out),
@@ -320,7 +333,17 @@ def format_table(summary: dict[str, Any]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-demo", description=__doc__.splitlines()[0])
+    p = command_parser(
+        "teleop-demo",
+        "Both daemons as real processes, over Zenoh: teleop-remote listening, teleop-local connecting, with an "
+        "agreed start, a fresh pair key and session per run. Leaves in --out each station's trace "
+        "(local.npz, remote.npz), summary.json, the daemons' logs, the paper-style figures and, with --viewer "
+        "save, recording.rrd. A daemon that stops early stops the other: exit 1 naming it.",
+        [
+            "teleop-demo --scenario paper-law2 --duration 35 --out out/demo",
+            "teleop-demo --hosts two --router --viewer none   # root: network namespaces",
+        ],
+    )
     p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
     p.add_argument(
         "--duration",
@@ -345,10 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--hosts",
         choices=("one", "two"),
         default="one",
-        help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns)",
+        help="one: both on loopback; two: two network namespaces joined by veth (root, ip netns) (default one)",
     )
     p.add_argument(
-        "--router", action="store_true", help="go through a teleop-router (in a third namespace with --hosts two)"
+        "--router",
+        action="store_true",
+        help="go through a teleop-router (on PORT+1; in a third namespace with --hosts two)",
     )
     add_live_args(p)
     return p
@@ -364,10 +389,16 @@ def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
         help="tick threads SCHED_FIFO 80, memory locked, the two ticks on different CPUs when there are two",
     )
     g.add_argument(
-        "--rt-priority", default=None, metavar="N", help="tick threads SCHED_FIFO at N (1-99), receivers at N-1"
+        "--rt-priority",
+        default=None,
+        metavar="N",
+        help="tick threads SCHED_FIFO at N (1-99), receivers at N-1 (default: normal scheduling, 80 with --realtime)",
     )
     g.add_argument(
-        "--cpu", default=None, metavar="LIST[:LIST]", help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1)"
+        "--cpu",
+        default=None,
+        metavar="LIST[:LIST]",
+        help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1) (default: any CPU; two CPUs with --realtime)",
     )
     g.add_argument("--lock-memory", action="store_true", default=False, help="mlockall in both daemons after start-up")
     g.add_argument(
@@ -574,6 +605,7 @@ def run_demo(
     resolve_network(args, say)
     out = prepare_run_dir(args.out, force=getattr(args, "force", False))
     with placement_for(args) as placement:
+        network = placement_words(placement, hosts=args.hosts, router=bool(args.router))
         local, remote, start_at = start_pair(
             args, extra_local=extra_local, extra_remote=extra_remote, placement=placement
         )
@@ -605,6 +637,7 @@ def run_demo(
     summary["duration_s"] = args.duration
     summary["hosts"] = args.hosts
     summary["router"] = bool(args.router)
+    summary["network"] = network
     ok = (
         watch.failed is None
         and all(code == 0 for code in codes.values())
@@ -702,11 +735,9 @@ def main(argv: list[str] | None = None) -> int:
         code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True), progress=show)
         if tty:
             sys.stdout.write("\n")
-        where = {"one": "both daemons on this host (loopback)", "two": "the daemons in two network namespaces"}[
-            args.hosts
-        ]
-        route = " through a router" if args.router else ""
-        print(f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {where}{route}, session {args.session}")
+        print(
+            f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {summary['network']}, session {args.session}"
+        )
         print(format_table(summary))
         out = Path(args.out)
         figures = demo_figures(out)

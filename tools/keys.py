@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import argparse
 
-from teleop.shared.runtime.cli import run_command, wants_debug
+from teleop.shared.runtime.cli import command_parser, run_command, wants_debug
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-keys", description=__doc__.splitlines()[0])
+    p = command_parser(
+        "teleop-keys",
+        "A fresh pair key for the two stations of one pair: 32 random bytes as one line of hexadecimal "
+        "digits, mode 0600. Copy it to both hosts and start each daemon with --key-file FILE.",
+        "teleop-keys lab1.key",
+    )
     p.add_argument("file", help="where to write the key (mode 0600)")
     p.add_argument(
         "--force", action="store_true", help="replace an existing file (both stations then need the new key)"

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from teleop.shared.core.trace import load_trace  # noqa: E402
-from teleop.shared.runtime.cli import UsageError, run_command, wants_debug, writable_dir  # noqa: E402
+from teleop.shared.runtime.cli import UsageError, command_parser, run_command, wants_debug, writable_dir  # noqa: E402
 
 DPI = 110
 #: Quantiles of a panel's samples that bound its axis when clipping (the bulk of the data).
@@ -276,11 +276,20 @@ def plot_run(path: Path, out: Path | None = None) -> list[Path]:
     return plot_trace(trace, target, title=run_title(path))
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="teleop-plot", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "teleop-plot",
+        "Paper-style PNG figures from a trace: joint angles, coordination errors, torques, delays, contact. "
+        "Reads a trace.npz of teleop-sim, or a directory of a daemon run (local.npz and remote.npz).",
+        ["teleop-plot out/sim/trace.npz", "teleop-plot out/demo --out out/figures"],
+    )
     parser.add_argument("trace", type=Path, help="trace.npz, or a directory of local.npz + remote.npz")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: beside the trace)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
 
     def body() -> int:
         if not args.trace.exists():

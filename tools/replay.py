@@ -28,6 +28,7 @@ from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.telemetry import (
     disable_analytics,
     parse_viewer,
@@ -81,8 +82,14 @@ def scenario_name(path: Path, explicit: str | None) -> tuple[str, str]:
     return DEFAULT_SCENARIO, "default"
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="teleop-replay", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "teleop-replay",
+        "Turn saved traces into a rerun recording after the fact: DIR is a teleop-sim output (trace.npz) or a "
+        "teleop-demo / teleop-soak run directory (local.npz and remote.npz); the recording has the live sinks' "
+        "entity layout.",
+        ["teleop-replay out/demo --out out/demo/replay.rrd", "teleop-replay out/sim --viewer spawn"],
+    )
     parser.add_argument(
         "trace", type=Path, help="a run directory (trace.npz, or local.npz + remote.npz) or a trace.npz"
     )
@@ -95,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         "--session", default=None, help="session name, which fixes the recording id (default: DIR name)"
     )
     parser.add_argument("--draw-hz", type=float, default=30.0, help="scene frames per second of trace time")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         viewer = parse_viewer(args.viewer)
     except ValueError as exc:

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from types import FrameType
 
 from teleop.shared.config import ConfigError
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.transport import (
     Transport,
     TransportConfig,
@@ -33,8 +34,16 @@ DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7448"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="teleop-router", description="Run a Zenoh router for the teleoperation daemons."
+    parser = command_parser(
+        "teleop-router",
+        f"A Zenoh router run from zenoh-python (no separate zenohd needed), listening on "
+        f"{DEFAULT_ROUTER_ENDPOINT} unless --listen or --config says else; both daemons then run in client mode "
+        "and connect to it (teleop-local --mode client --connect tcp/127.0.0.1:7448, the same for teleop-remote). "
+        "Prints its id and endpoints, then 'ready'; runs until SIGINT or SIGTERM.",
+        [
+            "teleop-router --listen tcp/127.0.0.1:7448",
+            "teleop-router --config out/pki/router.json   # teleop-certs --router",
+        ],
     )
     add_transport_args(parser)
     return parser

@@ -45,6 +45,7 @@ from pathlib import Path
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.core.scenario import load_scenario
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.telemetry import disable_analytics, record_trace, rerun_executable
 
 MAX_BYTES = 600_000
@@ -114,17 +115,28 @@ def check_and_shrink(png: Path) -> None:
             rgb.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(png, optimize=True)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="screenshot", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
-    parser.add_argument("--rrd", type=Path, default=Path("out/screenshot/paper-law2.rrd"))
-    parser.add_argument("--scenario", default="paper-law2")
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "python -m teleop.tools.screenshot",
+        "Make docs/screenshot.png: the headless native rerun viewer (software Vulkan, no display) showing a "
+        "simulated recording of the paper-law2 scenario at one instant.",
+        "python -m teleop.tools.screenshot --out docs/screenshot.png --time 14",
+    )
+    parser.add_argument("--out", type=Path, default=Path("docs/screenshot.png"), help="the PNG to write")
+    parser.add_argument(
+        "--rrd", type=Path, default=Path("out/screenshot/paper-law2.rrd"), help="the recording (made unless --reuse)"
+    )
+    parser.add_argument("--scenario", default="paper-law2", help="scenario name or path")
     parser.add_argument("--time", type=float, default=14.0, help="station time shown (s)")
     parser.add_argument("--size", default="1600x1000", help="viewer size in logical points")
-    parser.add_argument("--port", type=int, default=9877)
+    parser.add_argument("--port", type=int, default=9877, help="the viewer's port")
     parser.add_argument("--settle", type=float, default=4.0, help="seconds to let the viewer load and paint")
     parser.add_argument("--reuse", action="store_true", help="use an existing --rrd instead of simulating")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     disable_analytics()
     made_rrd = not (args.reuse and args.rrd.exists())
     if made_rrd:

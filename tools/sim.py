@@ -24,7 +24,7 @@ from teleop.shared.core.metrics import convergence_time, merge_views, quality, s
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
 from teleop.shared.core.trace import TraceRecorder
-from teleop.shared.runtime.cli import UsageError, check_number, fail_line, writable_dir
+from teleop.shared.runtime.cli import UsageError, check_number, command_parser, fail_line, writable_dir
 
 __all__ = ["merge_views", "phase_summary", "simulate", "main"]
 
@@ -246,14 +246,27 @@ def compare(out: Path) -> dict[str, Any]:
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="teleop-sim", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = command_parser(
+        "teleop-sim",
+        "The two stations in lockstep on virtual time through the emulated channel: no processes, no "
+        "network, the same trace on every run. Writes trace.npz, meta.json and the paper-style figures.",
+        ["teleop-sim --scenario paper-law1 --out out/sim", "teleop-sim --compare --out out/compare"],
+    )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument("--out", default="out/sim", help="output directory")
-    parser.add_argument("--duration", type=float, default=None, help="override the scenario's duration (s)")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="override the scenario's duration (s; default: the scenario's)"
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    parser.add_argument("--compare", action="store_true", help="run the three paper scenarios and compare them")
-    args = parser.parse_args(argv)
+    parser.add_argument(
+        "--compare", action="store_true", help="run the three paper scenarios and compare them (writes compare.json)"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         if args.duration is not None:
             check_number(args.duration, "--duration", low=0.0, low_open=True)

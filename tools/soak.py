@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from teleop.shared.config import ConfigError, check_keys, get_float, get_table
 from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario
-from teleop.shared.runtime.cli import check_number, prepare_run_dir, run_command, wants_debug
+from teleop.shared.runtime.cli import check_number, command_parser, prepare_run_dir, run_command, wants_debug
 from teleop.tools.demo import (
     PairWatch,
     add_live_args,
@@ -1568,11 +1568,13 @@ EXIT_STATUS = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="teleop-soak", epilog=EXIT_STATUS,
-        description="Both daemons for a long run under a network profile, beside an idle probe; writes "
-                    "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
-    )  # fmt: skip
+    p = command_parser(
+        "teleop-soak",
+        "Both daemons for a long run under a network profile, beside an idle probe; writes "
+        "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
+        ["teleop-soak --duration 600 --profile jitter-loss --out out/soak", "teleop-soak --report-from out/soak"],
+        epilog=EXIT_STATUS,
+    )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument(
         "--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)"

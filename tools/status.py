@@ -33,7 +33,15 @@ from pathlib import Path
 from typing import Any
 
 from teleop.shared.config import ConfigError
-from teleop.shared.runtime.cli import EXIT_FAILED, EXIT_OK, UsageError, check_number, run_command, wants_debug
+from teleop.shared.runtime.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    UsageError,
+    check_number,
+    command_parser,
+    run_command,
+    wants_debug,
+)
 from teleop.shared.runtime.status import StatusBoard, status_table
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
@@ -51,12 +59,26 @@ PROG = "teleop-status"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
-                                epilog="Exit status: 0 stations found, 1 none found, 2 bad usage.")  # fmt: skip
+    p = command_parser(
+        PROG,
+        "Every station on a Zenoh network, found by liveliness, with its status record: one row per station "
+        "after --wait seconds. In peer mode it connects to --connect (default tcp/127.0.0.1:7447) and listens "
+        "on an ephemeral loopback port, so stations it hears of by gossip connect to it; through a router "
+        "(--mode client) it sees every station the router carries.",
+        [
+            "teleop-status",
+            "teleop-status --connect tcp/10.0.0.2:7447 --session lab1 --watch",
+            "teleop-status --connect tls/10.0.0.2:7447 --tls-dir certs/ --session lab1 --json",
+        ],
+        epilog="Exit status: 0 stations found (or --watch ended), 1 none found within --wait, 2 bad usage or "
+        "the session could not be opened.",
+    )
     p.add_argument("--wait", default="2.5", metavar="S", help="listen this long before printing (s, default 2.5)")
     p.add_argument("--watch", action="store_true", help="refresh the table every --every seconds until Ctrl-C")
     p.add_argument("--every", default="1", metavar="S", help="refresh period with --watch (s, default 1)")
-    p.add_argument("--count", default=None, metavar="N", help="with --watch: stop after N tables")
+    p.add_argument(
+        "--count", default=None, metavar="N", help="with --watch: stop after N tables (default: until Ctrl-C)"
+    )
     p.add_argument(
         "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
     )
@@ -66,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="teleop-certs directory: mutual TLS with teleop-status.pem and access rules that take each "
-        "station's status from its own certificate only",
+        "station's status from its own certificate only (default: no TLS)",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(p)

@@ -53,7 +53,7 @@ from typing import Any
 from teleop.shared.config import ConfigError
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
 from teleop.shared.model.arm import ArmParams, Vec2, forward_kinematics
-from teleop.shared.runtime.cli import EXIT_OK, UsageError, check_number, run_command, wants_debug
+from teleop.shared.runtime.cli import EXIT_OK, UsageError, check_number, command_parser, run_command, wants_debug
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
     Transport,
@@ -465,14 +465,30 @@ def run_device(link: OperatorLink, path: str, arm: ArmParams, q0: Vec2, rate: fl
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
-                                epilog="Exit status: 0 done, 2 bad usage, file or device.")  # fmt: skip
+    p = command_parser(
+        PROG,
+        "Drive the local station from outside (teleop-local --operator zenoh): publishes set-points on "
+        "teleop/SESSION/operator/setpoint at --rate and shows the feedback (the torque the operator's hand "
+        "would feel, the coupling mode). One source: --keyboard (arrows move the end-effector target, +/- the "
+        "step, r back to the start, space pauses, q quits), --replay FILE (CSV t,q1,q2 or t,x,y, or JSON "
+        "lines), or --device PATH (an evdev joystick's left stick sets the target's velocity).",
+        [
+            "teleop-operator --keyboard --session lab1",
+            "teleop-operator --replay track.csv --loop --connect tcp/10.0.0.2:7447",
+        ],
+        epilog="Exit status: 0 done (q, end of the track, Ctrl-C), 2 bad usage, a bad file or device.",
+    )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keyboard", action="store_true", help="arrow keys move the end-effector target")
     src.add_argument(
-        "--replay", default=None, metavar="FILE", help="publish a recorded set-point track (CSV or JSON lines)"
+        "--replay",
+        default=None,
+        metavar="FILE",
+        help="publish a recorded set-point track (CSV or JSON lines; default: none)",
     )
-    src.add_argument("--device", default=None, metavar="PATH", help="an evdev joystick, e.g. /dev/input/event5")
+    src.add_argument(
+        "--device", default=None, metavar="PATH", help="an evdev joystick, e.g. /dev/input/event5 (default: none)"
+    )
     p.add_argument("--scenario", default="paper-law2", help="for the arms' lengths and start pose (default paper-law2)")
     p.add_argument(
         "--frame", default="remote", help="end-effector targets in the remote (default) or local arm's base frame"
@@ -493,7 +509,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--loop", action="store_true", help="replay: start over at the end")
     p.add_argument(
-        "--tls-dir", default=None, metavar="DIR", help="teleop-certs directory: mutual TLS as teleop-SESSION-operator"
+        "--tls-dir",
+        default=None,
+        metavar="DIR",
+        help="teleop-certs directory: mutual TLS as teleop-SESSION-operator (default: no TLS)",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(p)

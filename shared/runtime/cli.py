@@ -10,19 +10,23 @@ Exit codes (every ``teleop-*`` command):
 * 130: interrupted before it could finish.
 
 Errors are one line on stderr, ``PROG: what is wrong (what to do)``; ``--debug`` adds the
-traceback.
+traceback. Every parser comes from :func:`command_parser`: plain-text help that shows each
+default and ends with an example, and ``--version``.
 """
 
 from __future__ import annotations
 
+import argparse
 import fnmatch
 import math
 import os
 import shutil
 import sys
+import textwrap
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from teleop.shared.config import ConfigError
 
@@ -30,6 +34,68 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 RUN_MARKER = ".teleop-run"
 """A file in every output folder a run prepared: the folder is the project's to clear."""
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Plain-text help: paragraphs wrapped one by one, indented lines (examples) kept as written,
+    and ``(default: X)`` after every option whose help does not already name its default."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        paragraphs = []
+        for para in text.strip("\n").split("\n\n"):
+            lines = para.splitlines()
+            if all(line.startswith("  ") for line in lines):  # an example: as written
+                paragraphs.append("\n".join(indent + line for line in lines))
+            else:
+                paragraphs.append(textwrap.fill(" ".join(para.split()), width, initial_indent=indent,
+                                                subsequent_indent=indent))  # fmt: skip
+        return "\n\n".join(paragraphs)
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (
+            not no_default_to_show(action)
+            and "default" not in text.lower()
+            and (action.option_strings or action.nargs in ("?", "*"))
+        ):
+            value = action.default
+            shown = " ".join(map(str, value)) if isinstance(value, list | tuple) else str(value)
+            text = f"{text} (default: {shown.replace('%', '%%')})".lstrip()
+        return text
+
+
+def no_default_to_show(action: argparse.Action) -> bool:
+    """Whether an option has no default worth printing: a switch, a help or version action, an
+    empty or unset default."""
+    return (
+        action.nargs == 0
+        or action.help == argparse.SUPPRESS
+        or action.default in (None, argparse.SUPPRESS)
+        or (isinstance(action.default, list | tuple) and not action.default)
+    )
+
+
+def version_line(prog: str) -> str:
+    """``PROG VERSION``, e.g. ``teleop-sim 0.1.0`` (``python -m`` left out of a module's name)."""
+    from teleop import __version__
+
+    return f"{prog.removeprefix('python -m ')} {__version__}"
+
+
+def command_parser(prog: str, summary: str, example: str | Sequence[str], *, epilog: str | None = None,
+                   **kwargs: Any) -> argparse.ArgumentParser:  # fmt: skip
+    """The parser of a command: ``summary`` (plain text) above the options, each default shown,
+    ``epilog`` (exit status, notes) and then ``example`` (one command line or several) at the end,
+    and ``--version``.
+
+    ``kwargs`` go to :class:`argparse.ArgumentParser` (e.g. ``add_help``).
+    """
+    examples = [example] if isinstance(example, str) else list(example)
+    tail = ("Example:" if len(examples) == 1 else "Examples:") + "\n\n" + "\n".join(f"  {e}" for e in examples)
+    parser = argparse.ArgumentParser(prog=prog, description=summary, formatter_class=HelpFormatter,
+                                     epilog=f"{epilog}\n\n{tail}" if epilog else tail, **kwargs)  # fmt: skip
+    parser.add_argument("--version", action="version", version=version_line(prog), help="print the version and exit")
+    return parser
 
 
 class UsageError(Exception):

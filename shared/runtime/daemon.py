@@ -73,6 +73,7 @@ from teleop.shared.runtime.cli import (
     EXIT_FAILED,
     EXIT_OK,
     UsageError,
+    command_parser,
     fail_line,
     run_command,
     wants_debug,
@@ -917,39 +918,68 @@ SETTINGS_FLAGS = (
 
 def build_parser(side: str) -> argparse.ArgumentParser:
     peer = "remote" if side == "local" else "local"
-    parser = argparse.ArgumentParser(
-        prog=f"teleop-{side}",
-        description=f"The {side} station daemon: runs its station at a fixed rate over Zenoh, "
-        f"coupled to teleop-{peer}.",
+    listen = "--listen tcp/0.0.0.0:7447" if side == "remote" else "--connect tcp/10.0.0.2:7447"
+    parser = command_parser(
+        f"teleop-{side}",
+        f"The {side} station daemon: runs its station at a fixed rate over Zenoh, coupled to teleop-{peer}. "
+        "Flags left out take the scenario's [station] table (and --station-config's), else the defaults shown.",
+        [
+            f"teleop-{side} --scenario paper-law2 --duration 20 --out out/{side} --key-file lab1.key {listen}",
+            f"teleop-{side} --rearm",
+        ],
         epilog="Exit status: 0 clean stop, 1 a failure while running, 2 bad configuration or a "
-        "start-up error (one line on stderr; --debug adds the traceback). "
-        f"Example: teleop-{side} --scenario paper-law2 --duration 20 --out out/{side}",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "start-up error (one line on stderr; --debug adds the traceback).",
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument(
         "--station-config",
         default=None,
-        help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml)",
+        metavar="FILE",
+        help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml; "
+        "default: the scenario's alone)",
     )
     parser.add_argument(
-        "--rate", type=float, default=None, help="tick rate, 10-10000 Hz (scenario's [station], else 1000)"
+        "--rate", type=float, default=None, help="tick rate, 10-10000 Hz (default: the scenario's [station], else 1000)"
     )
     parser.add_argument(
         "--duration",
         type=float,
         default=None,
+        metavar="S",
         help="stop after S > 0 seconds of station time (default: until signalled)",
     )
-    parser.add_argument("--out", default=None, help="directory for the trace and summary (created; must be writable)")
     parser.add_argument(
-        "--start-at", type=float, default=None, help="agreed start on the monotonic clock (s), set by teleop-demo"
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="directory for the trace and summary (created; must be writable; default: none written)",
     )
     parser.add_argument(
-        "--clock-offset", type=float, default=None, help="add S seconds to this station's clock (tests)"
+        "--start-at",
+        type=float,
+        default=None,
+        metavar="T",
+        help="agreed start on the monotonic clock (s), set by teleop-demo (default: 0.5 s after start-up)",
     )
-    parser.add_argument("--viewer", default=None, help="rerun viewer: none | save[=PATH] | spawn | connect=URL")
-    parser.add_argument("--trace-decimation", type=int, default=None, help="keep every n-th tick in the trace (n >= 1)")
+    parser.add_argument(
+        "--clock-offset",
+        type=float,
+        default=None,
+        metavar="S",
+        help="add S seconds to this station's clock (tests; default 0)",
+    )
+    parser.add_argument(
+        "--viewer",
+        default=None,
+        help="rerun viewer: none | save[=PATH] | spawn | connect=URL (default: the scenario's [station], else none)",
+    )
+    parser.add_argument(
+        "--trace-decimation",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep every N-th tick in the trace (N >= 1; default 1)",
+    )
     parser.add_argument(
         "--max-disk",
         type=float,
@@ -1009,13 +1039,13 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
         default=None,
         metavar="N",
         help="run the tick thread SCHED_FIFO at priority N (1-99), the receiver at N-1 "
-        "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority",
+        "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority (default: normal scheduling)",
     )
     g.add_argument(
         "--cpu",
         default=None,
         metavar="LIST",
-        help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus",
+        help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus (default: any CPU)",
     )
     g.add_argument(
         "--lock-memory",
@@ -1035,7 +1065,8 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
             default=None,
             metavar="SOURCE",
             help="scripted (the scenario's set-points) or zenoh (set-points on "
-            "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source",
+            "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source "
+            "(default scripted)",
         )
 
 

@@ -160,7 +160,8 @@ def add_security_args(parser: Any) -> Any:
         default=None,
         metavar="DIR",
         help="teleop-certs directory: ca.pem and teleop-<session>-<side>.pem/.key, mutual TLS, access "
-        "control allowing only the paired station on the pair's keys (use tls/ endpoints), and the pair key",
+        "control allowing only the paired station on the pair's keys (use tls/ endpoints), and the pair key "
+        "(default: no TLS)",
     )
     g.add_argument(
         "--peer-cn",
