@@ -197,7 +197,7 @@ def test_help_shows_what_is_required_and_every_default(capsys):
         main(["--help"])
     assert exc.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "teleop-soak [-h] (--duration S | --report-from DIR)" in text  # one of them is required
+    assert "teleop-soak [-h] [--version] (--duration S | --report-from DIR)" in text  # one of them is required
     assert "(required)" not in text and "--probe" not in text
     for default in (
         "(default jitter-loss)",
