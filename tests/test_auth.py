@@ -27,7 +27,6 @@ import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.coupling import COUPLED
-from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import (
     HELLO,
@@ -49,7 +48,7 @@ from teleop.shared.protocol.wire import (
     new_epoch,
     state_size,
 )
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.daemon import StationDaemon
 from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, clock_key, state_key
 
 SESSION = "auth"
@@ -59,18 +58,11 @@ ATTACK_FROM, ATTACK_TO, RUN = 1.2, 3.0, 4.2
 SIDES = ("local", "remote")
 
 
-def daemon(station_cls: Any, hub: MemoryHub, out: Path, *, duration: float, start_at: float, scenario: str = "paper-law2",
-           rate_hz: float = 1000.0, auth: Authenticator = AUTH) -> StationDaemon:  # fmt: skip
-    settings = StationSettings(duration=duration, out=str(out), chunk_s=0.25, rate_hz=rate_hz)
-    return StationDaemon(station_cls, load_scenario(scenario), settings, MemoryTransport(hub, name=station_cls.side_name),
-                         session=SESSION, start_at=start_at, auth=auth)  # fmt: skip
-
-
-def run_all(*coros: Any) -> list[Any]:
-    async def gather() -> list[Any]:
-        return await asyncio.gather(*coros)
-
-    return asyncio.run(gather())
+def daemon(stations: Any, station_cls: Any, out: Path, *, duration: float, scenario: str = "paper-law2",
+           rate_hz: float = 1000.0, auth: Authenticator | None = None) -> StationDaemon:  # fmt: skip
+    """A daemon on ``stations`` (conftest's ``memory_stations``), with this file's key unless ``auth``."""
+    return stations.daemon(station_cls, scenario=scenario, auth=auth, duration=duration, out=str(out), chunk_s=0.25,
+                           rate_hz=rate_hz)  # fmt: skip
 
 
 class Hostile:
@@ -213,13 +205,13 @@ def used_sample_indices(
 
 
 @pytest.fixture(scope="module")
-def attacked(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def attacked(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> dict[str, Any]:
     out = tmp_path_factory.mktemp("attacked")
-    hub = MemoryHub()
-    hostile = Hostile(hub)
-    start_at = time.perf_counter() + 0.4
-    local = daemon(LocalStation, hub, out, duration=RUN, start_at=start_at)
-    remote = daemon(RemoteStation, hub, out, duration=RUN, start_at=start_at)
+    stations = memory_stations(session=SESSION, key=KEY, lead_s=0.4)
+    hostile = Hostile(stations.hub)
+    start_at = stations.start_at
+    local = daemon(stations, LocalStation, out, duration=RUN)
+    remote = daemon(stations, RemoteStation, out, duration=RUN)
     stop = threading.Event()
     errors: list[str] = []
 
@@ -235,7 +227,7 @@ def attacked(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     th = threading.Thread(target=attack, daemon=True)
     th.start()
     try:
-        s_local, s_remote = run_all(local.run(), remote.run())
+        s_local, s_remote = stations.run(local, remote)
     finally:
         stop.set()
         th.join(timeout=5.0)
@@ -285,31 +277,24 @@ def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
 
 
 def test_peers_that_disagree_or_hold_another_key_never_couple(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], memory_stations: Any
 ) -> None:
     """Three pairs at once on three hubs: Law 1 against Law 2, and 500 Hz against 1 kHz (each
     station says it on one line of stderr, in its summary, and exits 1; none couples), and a
     pair whose remote holds another pair's key (nothing verifies, nothing is adopted)."""
-    start_at = time.perf_counter() + 0.4
-    law_hub, rate_hub, key_hub = MemoryHub(), MemoryHub(), MemoryHub()
+    law = memory_stations(session=SESSION, key=KEY, lead_s=0.4)
+    rate, key = (memory_stations(session=SESSION, key=KEY, start_at=law.start_at) for _ in range(2))
     for name in ("law", "rate", "key"):
         (tmp_path / name).mkdir()
     daemons = [
-        daemon(LocalStation, law_hub, tmp_path / "law", duration=1.5, start_at=start_at, scenario="paper-law1"),
-        daemon(RemoteStation, law_hub, tmp_path / "law", duration=1.5, start_at=start_at, scenario="paper-law2"),
-        daemon(LocalStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at, rate_hz=500.0),
-        daemon(RemoteStation, rate_hub, tmp_path / "rate", duration=1.5, start_at=start_at),
-        daemon(LocalStation, key_hub, tmp_path / "key", duration=1.5, start_at=start_at),
-        daemon(
-            RemoteStation,
-            key_hub,
-            tmp_path / "key",
-            duration=1.5,
-            start_at=start_at,
-            auth=Authenticator(bytes(32), SESSION),
-        ),
+        daemon(law, LocalStation, tmp_path / "law", duration=1.5, scenario="paper-law1"),
+        daemon(law, RemoteStation, tmp_path / "law", duration=1.5, scenario="paper-law2"),
+        daemon(rate, LocalStation, tmp_path / "rate", duration=1.5, rate_hz=500.0),
+        daemon(rate, RemoteStation, tmp_path / "rate", duration=1.5),
+        daemon(key, LocalStation, tmp_path / "key", duration=1.5),
+        daemon(key, RemoteStation, tmp_path / "key", duration=1.5, auth=Authenticator(bytes(32), SESSION)),
     ]
-    summaries = run_all(*(d.run() for d in daemons))
+    summaries = law.run(*daemons)
     law_l, law_r, rate_l, rate_r, key_l, key_r = summaries
     for s in (law_l, law_r):
         assert s["agreement"]["ok"] is False and "law" in s["agreement"]["mismatch"], s["agreement"]
@@ -339,21 +324,20 @@ def test_matching_peers_agree_and_couple(attacked: dict[str, Any]) -> None:
         assert a["ok"] is True and a["mismatch"] == [] and a["ours"]["law"] == "law2" and a["ours"]["rate"] == 1000.0
 
 
-def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path) -> None:
+def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path, memory_stations: Any) -> None:
     """The local stops at 1.2 s; a new local process (new epoch, same key) starts at 1.6 s:
     the remote holds, adopts the new epoch by the redone handshake (the old one is stale
     from then on), and both couple again."""
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.4
-    first = daemon(LocalStation, hub, tmp_path / "first", duration=1.2, start_at=start_at)
-    remote = daemon(RemoteStation, hub, tmp_path, duration=3.5, start_at=start_at)
-    second = daemon(LocalStation, hub, tmp_path / "second", duration=3.5, start_at=start_at)
+    stations = memory_stations(session=SESSION, key=KEY, lead_s=0.4)
+    first = daemon(stations, LocalStation, tmp_path / "first", duration=1.2)
+    remote = daemon(stations, RemoteStation, tmp_path, duration=3.5)
+    second = daemon(stations, LocalStation, tmp_path / "second", duration=3.5)
 
     async def later() -> Any:
-        await asyncio.sleep(max(0.0, start_at + 1.6 - time.perf_counter()))
+        await asyncio.sleep(max(0.0, stations.start_at + 1.6 - time.perf_counter()))
         return await second.run()
 
-    _, s_remote, s_second = run_all(first.run(), remote.run(), later())
+    _, s_remote, s_second = stations.run(first, remote, later())
     hs = s_remote["auth"]["handshake"]
     assert hs["adopted"] == 2 and hs["replaced"] == 1 and s_remote["auth"]["stale_peer_epochs"] == 1, hs
     assert s_remote["link"]["new_sessions"] == 1 and s_remote["link"]["sessions"] == 2
@@ -363,14 +347,14 @@ def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path) 
 
 
 @pytest.mark.multiprocess
-def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path) -> None:
+def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path, free_port: Any) -> None:
     """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
     run, plain TCP on loopback: no TLS, no access rules) and the hostile peer as a third Zenoh
     peer on the remote's endpoint, for 1.5 s of coupled motion."""
     from teleop.shared.runtime.transport import Transport, TransportConfig
     from teleop.tools.demo import build_parser, start_pair, stop_process
 
-    port, run_s, attack_from, attack_to = 17841, 4.5, 1.5, 3.0
+    port, run_s, attack_from, attack_to = free_port(), 4.5, 1.5, 3.0
     session = f"hostile{port}"
     args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(run_s), "--viewer", "none",
                                       "--out", str(tmp_path), "--port", str(port), "--session", session])  # fmt: skip

@@ -10,14 +10,9 @@ from typing import Any
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.coupling import COUPLED, HOLDING
-from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
-from teleop.shared.protocol.wire import Authenticator
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport
 
 TRIP_AT, REARM_AT, DURATION = 1.5, 2.6, 5.0
-AUTH = Authenticator(bytes(range(32)), "hold")
 
 
 class TrippingRemote(RemoteStation):
@@ -32,32 +27,17 @@ class TrippingRemote(RemoteStation):
         return super().step(t, inbox, **kwargs)
 
 
-def test_one_side_trips_both_hold_both_rearm(tmp_path: Path) -> None:
-    sc = load_scenario("paper-law2")
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    daemons = [
-        StationDaemon(
-            cls,
-            sc,
-            StationSettings(duration=DURATION, out=str(tmp_path)),
-            MemoryTransport(hub, name=cls.side_name),
-            session="hold",
-            start_at=start_at,
-            auth=AUTH,
-        )  # fmt: skip
-        for cls in (LocalStation, TrippingRemote)
-    ]
-    local, remote = daemons
+def test_one_side_trips_both_hold_both_rearm(tmp_path: Path, memory_stations: Any) -> None:
+    stations = memory_stations(session="hold")
+    local, remote = (
+        stations.daemon(cls, duration=DURATION, out=str(tmp_path)) for cls in (LocalStation, TrippingRemote)
+    )
 
     async def rearm_later() -> None:
-        await asyncio.sleep(max(0.0, start_at + REARM_AT - time.perf_counter()))
+        await asyncio.sleep(max(0.0, stations.start_at + REARM_AT - time.perf_counter()))
         remote.request_rearm()
 
-    async def run() -> list[Any]:
-        return await asyncio.gather(local.run(), remote.run(), rearm_later())
-
-    s_local, s_remote, _ = asyncio.run(run())
+    s_local, s_remote, _ = stations.run(local, remote, rearm_later())
     assert (
         s_remote["coupling"]["safety"]["trips"]["fault"] == 1 and s_remote["coupling"]["safety"]["explicit_rearms"] == 1
     )

@@ -26,32 +26,22 @@ SESSION = "mem"
 AUTH = Authenticator(bytes(range(32)), SESSION)
 
 
-def daemon(station_cls: Any, hub: MemoryHub, out: Path, *, duration: float, start_at: float) -> StationDaemon:
-    sc = load_scenario("paper-law2")
-    settings = StationSettings(duration=duration, out=str(out), chunk_s=0.25)
-    return StationDaemon(station_cls, sc, settings, MemoryTransport(hub, name=station_cls.side_name),
-                         session=SESSION, start_at=start_at, auth=AUTH)  # fmt: skip
-
-
-def run_pair(local: StationDaemon, remote: StationDaemon, *extra: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    async def both() -> list[Any]:
-        return await asyncio.gather(local.run(), remote.run(), *extra)
-
-    results = asyncio.run(both())
-    return results[0], results[1]
+def pair(stations: Any, local_cls: Any, remote_cls: Any, out: Path, *, duration: float,
+         local_out: Path | None = None) -> tuple[StationDaemon, StationDaemon]:  # fmt: skip
+    """The two daemons of a test, on ``stations`` (conftest's ``memory_stations``)."""
+    local = stations.daemon(local_cls, duration=duration, out=str(local_out or out), chunk_s=0.25)
+    return local, stations.daemon(remote_cls, duration=duration, out=str(out), chunk_s=0.25)
 
 
 @pytest.fixture(scope="module")
-def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def memory_pair(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> dict[str, Any]:
     """A 3.5 s paper-law2 pair; a third party on the hub replays captured genuine local states
     to the remote from 2 s on, while another thread hammers both daemons' live snapshots."""
     out = tmp_path_factory.mktemp("memory-pair")
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    local = daemon(LocalStation, hub, out, duration=3.5, start_at=start_at)
-    remote = daemon(RemoteStation, hub, out, duration=3.5, start_at=start_at)
-    spy = MemoryTransport(hub, name="replayer")
-    spy.open()
+    stations = memory_stations(session=SESSION)
+    start_at = stations.start_at
+    local, remote = pair(stations, LocalStation, RemoteStation, out, duration=3.5)
+    spy = stations.spy("replayer")
     captured = spy.subscriber(state_key(SESSION, "local"), capacity=100_000)
     replayer = spy.publisher(state_key(SESSION, "local"))
     stats = {"replayed": 0, "snapshots": 0, "errors": []}
@@ -88,7 +78,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     for th in threads:
         th.start()
     try:
-        s_local, s_remote = run_pair(local, remote)
+        s_local, s_remote = stations.run(local, remote)
     finally:
         stop.set()
         for th in threads:
@@ -158,12 +148,10 @@ class ExplodingLocal(LocalStation):
         return super().step(t, inbox, **kwargs)
 
 
-def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    local = daemon(ExplodingLocal, hub, tmp_path, duration=1.5, start_at=start_at)
-    remote = daemon(RemoteStation, hub, tmp_path, duration=1.5, start_at=start_at)
-    s_local, s_remote = run_pair(local, remote)
+def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
+    stations = memory_stations(session=SESSION)
+    local, remote = pair(stations, ExplodingLocal, RemoteStation, tmp_path, duration=1.5)
+    s_local, s_remote = stations.run(local, remote)
     assert local.exit_code == 1 and s_local["exit_code"] == 1
     assert s_local["exit_reason"] == "tick thread died"
     assert any("boom in the law" in f for f in s_local["failures"]), s_local["failures"]
@@ -234,18 +222,16 @@ def test_shared_imports_no_station_and_no_tool() -> None:
                 assert name.split(".")[0] not in upward, f"{path.name}:{node.lineno} imports {name}"
 
 
-def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path) -> None:
+def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     """The local's transport closes under it mid-run: its tick cannot publish, it stops, exit 1."""
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    local = daemon(LocalStation, hub, tmp_path, duration=2.0, start_at=start_at)
-    remote = daemon(RemoteStation, hub, tmp_path, duration=2.0, start_at=start_at)
+    stations = memory_stations(session=SESSION)
+    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=2.0)
 
     async def cut() -> None:
-        await asyncio.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
+        await asyncio.sleep(max(0.0, stations.start_at + 1.0 - time.perf_counter()))
         local.transport.close()
 
-    s_local, s_remote = run_pair(local, remote, cut())
+    s_local, s_remote, _ = stations.run(local, remote, cut())
     assert s_local["exit_code"] == 1, s_local["failures"]
     assert any("TransportClosedError" in f or "transport was lost" in f for f in s_local["failures"]), s_local[
         "failures"
@@ -271,14 +257,12 @@ def full_disk(tmp_path: Path) -> Any:
         subprocess.run(["umount", "-l", str(mount)], capture_output=True)
 
 
-def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: Path) -> None:
+def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: Path, memory_stations: Any) -> None:
     """The local's trace goes to a full disk: writes fail and are counted, the pair stays
     coupled to the end, the local exits 1 naming the cause; the remote's trace is whole."""
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    local = daemon(LocalStation, hub, full_disk, duration=3.0, start_at=start_at)
-    remote = daemon(RemoteStation, hub, tmp_path, duration=3.0, start_at=start_at)
-    s_local, s_remote = run_pair(local, remote)
+    stations = memory_stations(session=SESSION)
+    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=3.0, local_out=full_disk)
+    s_local, s_remote = stations.run(local, remote)
     assert local.exit_code == 1 and local.trace_write_errors >= 1
     assert any("No space left" in f for f in local.failures), local.failures
     for s in (s_local, s_remote):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import io
 import math
 import threading
@@ -26,10 +25,8 @@ from teleop.shared.core.operator_input import (
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
-from teleop.shared.protocol.wire import Authenticator
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings
 from teleop.shared.runtime.status import Console
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, operator_key
+from teleop.shared.runtime.transport import operator_key
 
 WALL_SCENARIO = """
 [scenario]
@@ -148,31 +145,22 @@ def test_the_station_takes_setpoints_as_an_input_of_its_step(tmp_path: Path) -> 
     assert station.operator_input is not None and station.operator_input.state == "released"
 
 
-def wall_pair(tmp_path: Path, publish: Any, *, duration: float) -> dict[str, Any]:
+def wall_pair(stations: Any, tmp_path: Path, publish: Any, *, duration: float) -> dict[str, Any]:
+    """Both daemons on ``stations`` (conftest's ``memory_stations``) in the wall scenario, the local's
+    operator on the hub; ``publish(publisher, start_at)`` runs in a thread as the operator."""
     sc_path = tmp_path / "wall.toml"
     sc_path.write_text(WALL_SCENARIO)
     sc = load_scenario(str(sc_path))
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
     out_l = io.StringIO()
-    local = StationDaemon(LocalStation, sc, StationSettings(duration=duration, out=str(tmp_path), chunk_s=0.25,
-                                                            operator=OperatorInputParams("zenoh")),
-                          MemoryTransport(hub, name="local"), session="op", start_at=start_at,
-                          console=Console(out_l, io.StringIO(), tty=False), auth=Authenticator(bytes(range(32)), "op"))  # fmt: skip
-    remote = StationDaemon(RemoteStation, sc, StationSettings(duration=duration, out=str(tmp_path), chunk_s=0.25),
-                           MemoryTransport(hub, name="remote"), session="op", start_at=start_at,
-                           auth=Authenticator(bytes(range(32)), "op"))  # fmt: skip
-    operator = MemoryTransport(hub, name="operator")
-    operator.open()
+    local = stations.daemon(LocalStation, scenario=sc, console=Console(out_l, io.StringIO(), tty=False),
+                            duration=duration, out=str(tmp_path), chunk_s=0.25, operator=OperatorInputParams("zenoh"))  # fmt: skip
+    remote = stations.daemon(RemoteStation, scenario=sc, duration=duration, out=str(tmp_path), chunk_s=0.25)
+    operator = stations.spy("operator")
     pub = operator.publisher(operator_key("op", "setpoint"))
     feedback = operator.subscribe(operator_key("op", "feedback"), capacity=1000)
-    thread = threading.Thread(target=publish, args=(pub, start_at), daemon=True)
+    thread = threading.Thread(target=publish, args=(pub, stations.start_at), daemon=True)
     thread.start()
-
-    async def both() -> list[Any]:
-        return await asyncio.gather(local.run(), remote.run())
-
-    s_local, s_remote = asyncio.run(both())
+    s_local, s_remote = stations.run(local, remote)
     thread.join(timeout=5)
     fb = feedback.drain()
     operator.close()
@@ -187,7 +175,9 @@ def wall_pair(tmp_path: Path, publish: Any, *, duration: float) -> dict[str, Any
     }
 
 
-def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(tmp_path: Path) -> None:
+def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(
+    tmp_path: Path, memory_stations: Any
+) -> None:
     """Two whole daemons on the memory hub; a third party publishes end-effector targets beyond
     the wall (x = 0.25 m) from 0.3 s to 2.3 s, with junk and stale messages mixed in, then
     goes silent: the remote presses on the wall (pymunk contact force), the local holds the
@@ -207,7 +197,7 @@ def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(tmp_p
                 pub.put(encode_setpoint(now + 1e-6, x=(3.0, 3.0)))  # out of reach: refused
             time.sleep(0.02)
 
-    r = wall_pair(tmp_path, publish, duration=3.6)
+    r = wall_pair(memory_stations(session="op"), tmp_path, publish, duration=3.6)
     s_local, s_remote = r["local"], r["remote"]
     assert s_local["exit_code"] == 0 and s_remote["exit_code"] == 0, (s_local["failures"], s_remote["failures"])
     op = s_local["operator"]

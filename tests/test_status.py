@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import asyncio
 import io
 import json
-import time
 from typing import Any
 
 import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
-from teleop.shared.core.scenario import load_scenario
-from teleop.shared.protocol.wire import Authenticator
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.daemon import StationDaemon
 from teleop.shared.runtime.status import (
     STATUS_FIELDS,
     Console,
@@ -29,7 +25,7 @@ from teleop.shared.runtime.status import (
     status_line,
     status_table,
 )
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, status_key
+from teleop.shared.runtime.transport import status_key
 
 SESSION = "live"
 
@@ -94,31 +90,22 @@ def test_status_records_are_checked_and_the_board_refuses_impostors() -> None:
     assert table.splitlines()[0].startswith("SESSION") and "no status" in table and "coupled" in table
 
 
-def station(cls: Any, hub: MemoryHub, *, duration: float, start_at: float) -> tuple[StationDaemon, io.StringIO]:
+def station(stations: Any, cls: Any, *, duration: float) -> tuple[StationDaemon, io.StringIO]:
     out = io.StringIO()
-    settings = StationSettings(duration=duration, status_every=0.5)
-    d = StationDaemon(cls, load_scenario("paper-law2"), settings, MemoryTransport(hub, name=cls.side_name),
-                      session=SESSION, start_at=start_at, console=Console(out, io.StringIO(), tty=False),
-                      auth=Authenticator(bytes(range(32)), SESSION))  # fmt: skip
+    d = stations.daemon(cls, duration=duration, status_every=0.5, console=Console(out, io.StringIO(), tty=False))
     return d, out
 
 
 @pytest.fixture(scope="module")
-def pair_then_remote_stops() -> dict[str, Any]:
+def pair_then_remote_stops(memory_stations: Any) -> dict[str, Any]:
     """paper-law2 over the memory hub: the remote runs 2.2 s, the local 3.2 s (so it sees the
     remote go); a listener on the hub keeps every status record."""
-    hub = MemoryHub()
-    start_at = time.perf_counter() + 0.3
-    local, out_l = station(LocalStation, hub, duration=3.2, start_at=start_at)
-    remote, out_r = station(RemoteStation, hub, duration=2.2, start_at=start_at)
-    spy = MemoryTransport(hub, name="status-listener")
-    spy.open()
+    stations = memory_stations(session=SESSION)
+    local, out_l = station(stations, LocalStation, duration=3.2)
+    remote, out_r = station(stations, RemoteStation, duration=2.2)
+    spy = stations.spy("status-listener")
     inbox = spy.subscribe(f"teleop/{SESSION}/*/status", capacity=1000)
-
-    async def both() -> list[Any]:
-        return await asyncio.gather(local.run(), remote.run())
-
-    s_local, s_remote = asyncio.run(both())
+    s_local, s_remote = stations.run(local, remote)
     records = [json.loads(p) for p in inbox.drain()]
     spy.close()
     return {

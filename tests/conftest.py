@@ -1,0 +1,132 @@
+"""Fixtures every test file may use.
+
+* ``free_port``: TCP ports on 127.0.0.1 that the kernel says are free now, never the same one
+  twice in a session, so tests of two checkouts (or two helpers) running at once do not
+  collide on a hard-coded number.
+* ``memory_stations``: two (or more) whole station daemons in this process over one in-memory
+  hub with an agreed start, run together to the end: the pair many tests drive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from collections.abc import Callable, Coroutine, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+from teleop.shared.core.scenario import Scenario, load_scenario
+from teleop.shared.protocol.wire import Authenticator
+from teleop.shared.runtime.daemon import StationDaemon, StationSettings
+from teleop.shared.runtime.transport import MemoryHub, MemoryTransport
+
+# -- ports ----------------------------------------------------------------------------------
+
+
+def _bindable(port: int) -> bool:
+    """Whether a listener could bind 127.0.0.1:``port`` now (SO_REUSEADDR, as Zenoh's listener)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+class FreePorts:
+    """Hands out ports the kernel picked (bind port 0), each with its ``span - 1`` successors free
+    too (a demo's router listens on PORT+1, a flooder on PORT+1), none handed out twice."""
+
+    def __init__(self) -> None:
+        self.given: set[int] = set()
+
+    def __call__(self, span: int = 2) -> int:
+        for _ in range(200):
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+                sock.bind(("127.0.0.1", 0))
+                port = int(sock.getsockname()[1])
+            block = range(port, port + span)
+            if port + span > 65535 or any(p in self.given for p in block):
+                continue
+            if all(_bindable(p) for p in block[1:]):
+                self.given.update(block)
+                return port
+        raise RuntimeError(f"no {span} consecutive free TCP ports on 127.0.0.1")
+
+
+@pytest.fixture(scope="session")
+def free_port() -> FreePorts:
+    """``free_port()``: a free TCP port on 127.0.0.1 (and the next one free too);
+    ``free_port(n)``: the first of ``n`` consecutive free ports."""
+    return FreePorts()
+
+
+# -- two whole daemons in one process ------------------------------------------------------
+
+
+@dataclass
+class MemoryStations:
+    """Station daemons over one :class:`MemoryHub` that start ticking together at ``start_at``
+    (monotonic s; unless given, ``lead_s`` after this object was made): make them with :meth:`daemon`, watch
+    the hub with :meth:`spy`, run them (and any helper coroutines) with :meth:`run`."""
+
+    session: str = "mem"
+    key: bytes = bytes(range(32))
+    lead_s: float = 0.3
+    start_at: float | None = None
+    hub: MemoryHub = field(default_factory=MemoryHub)
+    opened: list[MemoryTransport] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.start_at is None:  # given: shared with stations on other hubs
+            self.start_at = time.perf_counter() + self.lead_s
+        self.auth = Authenticator(self.key, self.session)
+
+    def daemon(self, station_cls: Any, *, scenario: str | Scenario = "paper-law2", auth: Authenticator | None = None,
+               console: Any = None, **settings: Any) -> StationDaemon:  # fmt: skip
+        """A daemon of ``station_cls`` on the hub (named after its side); ``settings`` are
+        :class:`StationSettings` fields, e.g. ``duration=3.5, out=str(tmp_path), chunk_s=0.25``."""
+        sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+        extra = {} if console is None else {"console": console}
+        return StationDaemon(station_cls, sc, StationSettings(**settings), MemoryTransport(self.hub, name=station_cls.side_name),
+                             session=self.session, start_at=self.start_at, auth=auth or self.auth, **extra)  # fmt: skip
+
+    def spy(self, name: str) -> MemoryTransport:
+        """An opened third party on the hub (closed by the fixture, or by the test)."""
+        transport = MemoryTransport(self.hub, name=name)
+        transport.open()
+        self.opened.append(transport)
+        return transport
+
+    @staticmethod
+    def run(*parts: StationDaemon | Coroutine[Any, Any, Any]) -> list[Any]:
+        """Run daemons (their ``run()``) and coroutines together to the end; their results in order."""
+        coros = [p.run() if isinstance(p, StationDaemon) else p for p in parts]
+
+        async def together() -> list[Any]:
+            return list(await asyncio.gather(*coros))
+
+        return asyncio.run(together())
+
+    def close(self) -> None:
+        for transport in self.opened:
+            transport.close()
+
+
+@pytest.fixture(scope="session")
+def memory_stations() -> Iterator[Callable[..., MemoryStations]]:
+    """``memory_stations(session="mem", key=..., lead_s=0.3, start_at=...)``: a fresh
+    :class:`MemoryStations` (session-scoped factory, so module fixtures can use it too)."""
+    made: list[MemoryStations] = []
+
+    def make(**kwargs: Any) -> MemoryStations:
+        stations = MemoryStations(**kwargs)
+        made.append(stations)
+        return stations
+
+    yield make
+    for stations in made:
+        stations.close()
