@@ -33,9 +33,9 @@ def max_error(trace: dict, key: str, start: float, stop: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def law2_demo(tmp_path_factory):
+def law2_demo(tmp_path_factory, free_port):
     out = tmp_path_factory.mktemp("demo-law2")
-    code, summary = run_demo(demo_args(out, 17611, 12.0, viewer="save"))  # as `make demo`: the viewer saving
+    code, summary = run_demo(demo_args(out, free_port(), 12.0, viewer="save"))  # as `make demo`: the viewer saving
     return out, code, summary
 
 
@@ -112,9 +112,9 @@ def test_demo_summary_says_whether_control_worked(law2_demo):
     )
 
 
-def test_clock_offset_of_a_shifted_station_is_measured(tmp_path):
+def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
     shift = 0.2375  # s, added to the remote station's clock
-    code, summary = run_demo(demo_args(tmp_path, 17613, 3.0), extra_remote=["--clock-offset", str(shift)])
+    code, summary = run_demo(demo_args(tmp_path, free_port(), 3.0), extra_remote=["--clock-offset", str(shift)])
     assert code == 0, summary
     local_sees = summary["local"]["clock_offset_us"]
     remote_sees = summary["remote"]["clock_offset_us"]
@@ -124,8 +124,8 @@ def test_clock_offset_of_a_shifted_station_is_measured(tmp_path):
     assert 0 < summary["local"]["transport_latency_us"]["p50"] < 5000
 
 
-def test_router_carries_the_pair(tmp_path):
-    args = demo_args(tmp_path, 17615, 4.0)
+def test_router_carries_the_pair(tmp_path, free_port):
+    args = demo_args(tmp_path, free_port(), 4.0)
     args.router = True
     code, summary = run_demo(args)
     assert code == 0, summary
@@ -145,8 +145,9 @@ def test_bad_config_exits_2_naming_the_field(tmp_path):
 @pytest.mark.netns
 @pytest.mark.skipif(netns_unavailable_reason() is not None, reason=str(netns_unavailable_reason()))
 @pytest.mark.parametrize("router", [False, True], ids=["veth", "router-in-third-namespace"])
-def test_two_hosts_in_network_namespaces(tmp_path, router):
-    args = demo_args(tmp_path, 17621 if router else 17620, 5.0)
+def test_two_hosts_in_network_namespaces(tmp_path, router, free_port):
+    port = free_port()
+    args = demo_args(tmp_path, port, 5.0)
     args.hosts = "two"
     args.router = router
     code, summary = run_demo(args)
@@ -157,20 +158,20 @@ def test_two_hosts_in_network_namespaces(tmp_path, router):
         assert abs(s["clock_offset_us"]["estimate"]) < 1000.0
     local = load_trace(tmp_path / "local.npz")
     assert max_error(local, "e_l", 3.5, 5.0) < 0.1
-    assert subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.count("tl1762") == 0
+    assert subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.count(f"tl{port}"[:8]) == 0
 
 
 # -- fail fast, never mix runs, never couple with a stray -------------------------------------
 
 
-def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path):
+def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path, free_port):
     """The local refuses its flags at start-up: the demo stops the remote at once, exits 1
     within seconds (not after the 20 s run), names the daemon and its error line, and its
     summary does not claim success."""
     import time
 
     t0 = time.perf_counter()
-    code, summary = run_demo(demo_args(tmp_path, 17617, 20.0), extra_local=["--rate", "0"])
+    code, summary = run_demo(demo_args(tmp_path, free_port(), 20.0), extra_local=["--rate", "0"])
     took = time.perf_counter() - t0
     assert code == 1 and took < 12.0, (code, took)
     assert summary["ok"] is False and summary["failed"]["daemon"] == "local"
@@ -179,7 +180,7 @@ def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path):
     assert on_disk["ok"] is False and on_disk["exit_codes"]["local"] == 2
 
 
-def test_demo_stops_the_other_daemon_when_one_dies(tmp_path):
+def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     """SIGKILL the demo's remote daemon mid-run: the demo stops the local at once and exits 1."""
     import signal
     import time
@@ -187,7 +188,7 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path):
     import psutil
 
     proc = subprocess.Popen([sys.executable, "-m", "teleop.tools.demo", "--duration", "30", "--viewer", "none",
-                             "--out", str(tmp_path), "--port", "17619"],
+                             "--out", str(tmp_path), "--port", str(free_port())],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         deadline = time.perf_counter() + 30.0
@@ -243,14 +244,14 @@ def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     assert stray_summary["link"]["received"] == 0, stray_summary["link"]
 
 
-def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path):
+def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port):
     """A second run in the same folder starts from an empty one: nothing of the first is left."""
-    first = tmp_path / "run"
-    code, _ = run_demo(demo_args(first, 17625, 1.5))
+    first, port = tmp_path / "run", free_port()
+    code, _ = run_demo(demo_args(first, port, 1.5))
     assert code == 0
     (first / "local.chunks").mkdir(exist_ok=True)
     (first / "local.chunks" / "999999.npz").write_bytes(b"left over")
-    code, summary = run_demo(demo_args(first, 17625, 1.5, scenario="paper-law1"))
+    code, summary = run_demo(demo_args(first, port, 1.5, scenario="paper-law1"))
     assert code == 0 and summary["scenario"] == "paper-law1"
     assert not (first / "local.chunks").exists()
     assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law1"

@@ -124,8 +124,8 @@ def operator_cmd(port: int, session: str, *argv: str) -> list[str]:
 
 
 @pytest.mark.multiprocess
-def test_replay_publishes_the_track_then_stops(tmp_path: Path) -> None:
-    port, session = 17963, "replay"
+def test_replay_publishes_the_track_then_stops(tmp_path: Path, free_port: Any) -> None:
+    port, session = free_port(), "replay"
     track = tmp_path / "track.csv"
     track.write_text("t,q1,q2\n0.0,0.5,1.0\n0.6,0.7,1.1\n1.2,0.9,1.2\n")
     listener = Listener(port, session)
@@ -149,9 +149,9 @@ def test_replay_publishes_the_track_then_stops(tmp_path: Path) -> None:
 
 @pytest.mark.multiprocess
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
-def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_path: Path) -> None:
+def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_path: Path, free_port: Any) -> None:
     """The real command in a tmux pane: arrow keys sent with send-keys, the screen read with capture-pane."""
-    port, session, name = 17965, "keys", f"teleop-op-{os.getpid()}"
+    port, session, name = free_port(), "keys", f"teleop-op-{os.getpid()}"
     listener = Listener(port, session)
     q_master = (1.1, 0.9)
     stop = threading.Event()
@@ -221,11 +221,11 @@ def device_run(
 
 
 @pytest.mark.multiprocess
-def test_an_evdev_stream_pushes_the_target(tmp_path: Path) -> None:
+def test_an_evdev_stream_pushes_the_target(tmp_path: Path, free_port: Any) -> None:
     """The --device path fed input_event structs through a FIFO (no ioctl there: --axis-range applies)."""
     fifo = tmp_path / "event0"
     os.mkfifo(fifo)
-    port, session = 17967, "stick"
+    port, session = free_port(), "stick"
 
     def write() -> None:
         fd = os.open(fifo, os.O_WRONLY)  # blocks until the operator opened it
@@ -253,7 +253,7 @@ UI_SET_EVBIT, UI_SET_ABSBIT, UI_SET_KEYBIT = 0x40045564, 0x40045567, 0x40045565
 
 @pytest.mark.multiprocess
 @pytest.mark.skipif(not os.path.exists("/dev/uinput"), reason="no /dev/uinput (kernel without CONFIG_INPUT_UINPUT)")
-def test_a_virtual_uinput_joystick_drives_the_target() -> None:  # pragma: no cover - needs uinput
+def test_a_virtual_uinput_joystick_drives_the_target(free_port) -> None:  # pragma: no cover - needs uinput
     """A real evdev node: a virtual joystick made through uinput (legacy uinput_user_dev set-up)."""
     import fcntl
     import glob
@@ -291,7 +291,7 @@ def test_a_virtual_uinput_joystick_drives_the_target() -> None:  # pragma: no co
             emit(ABS_X, 512)
             time.sleep(0.5)
 
-        got, proc = device_run(node, 17969, "uinput", write)
+        got, proc = device_run(node, free_port(), "uinput", write)
         assert proc is not None and proc.returncode == 0, proc.stderr
         start = forward_kinematics(REMOTE_ARM, Q0)[1]
         assert 0.12 < got[-1].x[0] - start[0] < 0.3

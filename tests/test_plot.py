@@ -8,6 +8,7 @@ One short teleop-sim run (paper-law1, 12 s: through the impact on the wall at ~1
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -124,7 +125,7 @@ def test_teleop_plot_on_a_directory_without_traces_is_one_clear_line(tmp_path, c
 
 @pytest.mark.multiprocess
 @pytest.mark.timeout(120)
-def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path):
+def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path, free_port):
     """teleop-demo as a user runs it: the PNGs beside the traces, every file it wrote named in
     what it prints, and the viewer commands it prints runnable as printed."""
     import shlex
@@ -134,7 +135,7 @@ def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path
     out = tmp_path / "demo"
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--duration", "3", "--viewer", "save", "--out", str(out),
-                           "--port", "17631", "--session", "testplot17631"],
+                           "--port", str(free_port()), "--session", f"testplot{os.getpid()}"],
                           cwd=root, capture_output=True, text=True, timeout=110)  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr
     wrote = next(line for line in proc.stdout.splitlines() if line.startswith("wrote "))

@@ -193,10 +193,10 @@ KILL_AT, RESTART_AT, KILL_RUN = 3.0, 4.0, 7.5  # s of station time
 
 
 @pytest.fixture(scope="module")
-def killed_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def killed_run(tmp_path_factory: pytest.TempPathFactory, free_port: Any) -> dict[str, Any]:
     """The local station is SIGKILLed during coupled motion and restarted 1 s later."""
     out = tmp_path_factory.mktemp("sigkill")
-    args = pair_args(out, 17801, KILL_RUN, motion_scenario(out))
+    args = pair_args(out, free_port(), KILL_RUN, motion_scenario(out))
     local, remote, start_at = start_pair(args)
     try:
         sleep_until(start_at, KILL_AT)
@@ -280,9 +280,9 @@ FREEZE_AT, FREEZE_S, FREEZE_RUN = 3.0, 3.0, 8.0
 
 
 @pytest.mark.multiprocess
-def test_frozen_peer_hold_then_recovery(tmp_path: Path) -> None:
+def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
     """The remote station is frozen (SIGSTOP) for 3 s during coupled motion, then resumed."""
-    args = pair_args(tmp_path, 17803, FREEZE_RUN, motion_scenario(tmp_path))
+    args = pair_args(tmp_path, free_port(), FREEZE_RUN, motion_scenario(tmp_path))
     local, remote, start_at = start_pair(args)
     try:
         sleep_until(start_at, FREEZE_AT)
@@ -421,8 +421,8 @@ def used_sample_indices(
 
 
 @pytest.mark.multiprocess
-def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path) -> None:
-    port = 17805
+def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path, free_port: Any) -> None:
+    port = free_port()
     args = pair_args(tmp_path, port, FLOOD_RUN, motion_scenario(tmp_path))
     local, remote, start_at = start_pair(args)
     flooder = None

@@ -55,7 +55,7 @@ def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any]) -> None:
     assert c["holds"] == reasons["stall"] + reasons["timeout"], c
 
 
-PAIRS = ("lab", "default", "mtls17825")
+PAIRS = ("lab", "default", "mtls")
 
 
 @pytest.fixture(scope="module")
@@ -272,8 +272,8 @@ def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, 
             t.close()
 
 
-def test_only_the_paired_station_can_deliver(pki: dict[str, Path]) -> None:
-    r = run_matrix(pki, 17821, with_acl=True)
+def test_only_the_paired_station_can_deliver(pki: dict[str, Path], free_port: Any) -> None:
+    r = run_matrix(pki, free_port(), with_acl=True)
     assert r["delivered"] == {"genuine": 100, "other_ca": 0, "no_cert": 0, "wrong_cn": 0}, r
     assert r["used_epoch"] == r["epochs"]["genuine"] and r["sessions_seen"] == 1
     # another CA or no certificate: refused at the handshake (open() succeeded all the same)
@@ -283,9 +283,9 @@ def test_only_the_paired_station_can_deliver(pki: dict[str, Path]) -> None:
     assert r["leaked"]["genuine"] == 100
 
 
-def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path]) -> None:
+def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path], free_port: Any) -> None:
     """The control experiment: mTLS alone authenticates the CA, not the station."""
-    r = run_matrix(pki, 17823, with_acl=False)
+    r = run_matrix(pki, free_port(), with_acl=False)
     assert r["delivered"]["genuine"] == 100 and r["delivered"]["wrong_cn"] == 100
     assert r["delivered"]["other_ca"] == r["delivered"]["no_cert"] == 0
     assert r["leaked"]["wrong_cn"] == 100
@@ -294,7 +294,7 @@ def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path]
 # -- two pairs signed by one CA ----------------------------------------------------------------
 
 
-def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
+def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path, free_port: Any) -> None:
     """Pairs lab1 and lab2 from one ``teleop-certs`` CA: each remote listens with its pair's
     rules; each pair's genuine local connects to its own remote, and the other pair's local
     station connects to it too (hostile: no rules of its own). The other pair's certificate
@@ -304,7 +304,7 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
 
     d = tmp_path / "certs"
     assert certs_main([str(d), "lab1", "lab2"]) == 0
-    ports = {"lab1": 17831, "lab2": 17833}
+    ports = {"lab1": free_port(), "lab2": free_port()}
     opened: list[Transport] = []
 
     def transport(cfg: TransportConfig) -> Transport:
@@ -382,14 +382,16 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path) -> None:
 
 
 @pytest.mark.multiprocess
-def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(pki: dict[str, Path], tmp_path: Path) -> None:
+def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
+    pki: dict[str, Path], tmp_path: Path, free_port: Any
+) -> None:
     from teleop.tools.demo import Placement, build_parser, start_pair, stop_process
 
-    port, duration = 17825, 5.0
+    port, duration = free_port(), 5.0
     ep = f"tls/127.0.0.1:{port}"
     d = str(pki["ours"])
     args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
-                                      "--out", str(tmp_path), "--port", str(port), "--session", f"mtls{port}"])  # fmt: skip
+                                      "--out", str(tmp_path), "--port", str(port), "--session", "mtls"])  # fmt: skip
     placement = Placement(net={"local": ["--connect", ep, "--tls-dir", d], "remote": ["--listen", ep, "--tls-dir", d]})
     local, remote, start_at = start_pair(args, placement=placement)
     intruder = None
@@ -486,13 +488,13 @@ def _netns_reason() -> str | None:
 @pytest.mark.multiprocess
 @pytest.mark.netns
 @pytest.mark.skipif(_netns_reason() is not None, reason=str(_netns_reason()))
-def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
+def test_two_hosts_over_mtls_with_access_control(tmp_path: Path, free_port: Any) -> None:
     """docs/SECURITY.md's two-host commands, in two namespaces: certificates with the remote
     host's address as a name, the remote listening on tls/ADDR, the local verifying it."""
     from teleop.tools.demo import Placement, build_parser, start_pair, stop_process
     from teleop.tools.netns import NetnsLab
 
-    port, duration = 17827, 4.0
+    port, duration = free_port(), 4.0
     with NetnsLab("tlsec", ["remote", "local"], net=79) as lab:
         addr = lab.address("remote")
         certs = tmp_path / "certs"
@@ -521,7 +523,7 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path) -> None:
 # -- through a router: the router enforces the pair's rules ----------------------------------
 
 
-def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path) -> None:
+def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path, free_port: Any) -> None:
     """``teleop-certs --router`` config on a router; stations in client mode with ``--tls-dir``
     (their own rules then name the router); an intruder with a right-CA certificate."""
     from collections import Counter
@@ -531,7 +533,7 @@ def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path) -> None
     d = tmp_path / "certs"
     assert certs_main([str(d), "--router", "--session", "lab3"]) == 0
     make_cert(d, INTRUDER)
-    port = 17829
+    port = free_port()
     ep = f"tls/127.0.0.1:{port}"
     router = Transport(TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session="lab3"))
     router.open()

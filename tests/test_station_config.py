@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import subprocess
 import sys
@@ -95,14 +96,14 @@ def test_a_bad_station_config_names_the_field(tmp_path, text, field):
 
 
 @pytest.mark.multiprocess
-def test_a_daemon_runs_with_the_example(tmp_path):
+def test_a_daemon_runs_with_the_example(tmp_path, free_port):
     cfg = tmp_path / "station.toml"
     cfg.write_text(EXAMPLE.read_text().replace("rate_hz = 1000.0", "rate_hz = 500.0"))
     from teleop.shared.runtime.keys import write_key_file
 
     key = write_key_file(tmp_path / "pair.key")
     proc = subprocess.run([sys.executable, "-m", "local_station", "--station-config", str(cfg), "--duration", "0.5",
-                           "--out", str(tmp_path), "--listen", "tcp/127.0.0.1:17659", "--session", "teststation17659",
+                           "--out", str(tmp_path), "--listen", f"tcp/127.0.0.1:{free_port()}", "--session", f"teststation{os.getpid()}",
                            "--key-file", str(key)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr

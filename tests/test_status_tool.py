@@ -25,13 +25,13 @@ def status_cmd(*argv: str) -> list[str]:
 
 
 @pytest.mark.multiprocess
-def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> None:
+def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free_port: Any) -> None:
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
     teleop-status connected to A's remote and to the router finds all four stations."""
     from teleop.tools.demo import build_parser as demo_parser
     from teleop.tools.demo import loopback_placement, start_pair, start_router, stop_process
 
-    port_a, port_router, duration = 17951, 17953, 7.0
+    port_a, port_router, duration = free_port(), free_port(), 7.0
 
     def args(session: str, out: Path) -> Any:
         return demo_parser().parse_args(["--duration", str(duration), "--viewer", "none", "--out", str(out),
@@ -101,7 +101,7 @@ def poll_until(listener: Listener, pubs: list[tuple[Any, bytes]], seconds: float
         time.sleep(0.05)
 
 
-def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_path: Path) -> None:
+def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_path: Path, free_port: Any) -> None:
     """Real Zenoh sessions with mutual TLS: the router (teleop-certs --router config), the two
     stations in client mode (their --tls-dir rules), teleop-status with its certificate.
     Forgeries: the local's certificate putting the remote's status, an intruder (right CA,
@@ -110,7 +110,7 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     session = "lab5"
     assert certs_main([str(d), "--router", "--session", session]) == 0
     make_cert(d, "teleop-intruder")
-    ep = "tls/127.0.0.1:17957"
+    ep = f"tls/127.0.0.1:{free_port()}"
     router = Transport(
         TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session=session)
     )
@@ -165,14 +165,14 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     assert listener.board.rejected == {}  # the forgeries never arrived: the router dropped them
 
 
-def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_path: Path) -> None:
+def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_path: Path, free_port: Any) -> None:
     """A remote station listening with its station rules; teleop-status (its certificate,
     its own rules) connects; an intruder connected to the remote puts a forged remote
     status: teleop-status shows only the genuine one."""
     d = tmp_path / "certs"
     session = "lab6"
     assert certs_main([str(d), session, "--extra", "teleop-intruder"]) == 0
-    ep = "tls/127.0.0.1:17959"
+    ep = f"tls/127.0.0.1:{free_port()}"
     tls = {"root_ca": str(d / "ca.pem"), "enable_mtls": True, "session": session}
 
     def files(name: str) -> dict[str, str]:
