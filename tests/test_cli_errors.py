@@ -27,6 +27,7 @@ def one_line_error(proc: subprocess.CompletedProcess[str], code: int, *needles: 
     return lines[0]
 
 
+@pytest.mark.multiprocess
 @pytest.mark.parametrize(
     ("argv", "needles"),
     [
@@ -66,6 +67,7 @@ def key_files(tmp_path: Path) -> dict[str, Path]:
     return {"good": good, "open": open_, "short": short, "dir": tmp_path}
 
 
+@pytest.mark.multiprocess
 @pytest.mark.parametrize(
     ("argv", "needles"),
     [
@@ -118,6 +120,7 @@ def test_insecure_runs_and_says_so(tmp_path: Path) -> None:
     assert json.loads((tmp_path / "local.summary.json").read_text())["auth"]["authenticated"] is False
 
 
+@pytest.mark.multiprocess
 def test_teleop_keys_writes_an_owner_only_key_and_never_overwrites_silently(tmp_path: Path) -> None:
     import os
     import stat
@@ -135,6 +138,7 @@ def test_teleop_keys_writes_an_owner_only_key_and_never_overwrites_silently(tmp_
     one_line_error(run("teleop.tools.keys", "/proc/x/y.key"), 2, "teleop-keys")
 
 
+@pytest.mark.multiprocess
 def test_daemon_debug_shows_the_traceback() -> None:
     proc = run("remote_station", "--rate", "0", "--debug", timeout=60)
     assert proc.returncode == 2 and "Traceback" in proc.stderr and "--rate must be >= 10" in proc.stderr
@@ -156,6 +160,7 @@ def test_a_port_in_use_is_named_with_the_fix(tmp_path: Path) -> None:
     assert line.startswith("teleop-remote: ")
 
 
+@pytest.mark.multiprocess
 @pytest.mark.parametrize(
     ("argv", "needles"),
     [
@@ -193,6 +198,7 @@ def test_tools_refuse_bad_arguments_with_one_line(argv: list[str], needles: list
     one_line_error(proc, 2, *needles)
 
 
+@pytest.mark.multiprocess
 def test_plot_out_unwritable(tmp_path: Path) -> None:
     trace = tmp_path / "trace.npz"
     import numpy as np
@@ -201,6 +207,7 @@ def test_plot_out_unwritable(tmp_path: Path) -> None:
     one_line_error(run("teleop.tools.plot", str(trace), "--out", "/proc/x"), 2, "teleop-plot", "--out /proc/x")
 
 
+@pytest.mark.multiprocess
 def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path) -> None:
     (tmp_path / "thesis.tex").write_text("mine")
     line = one_line_error(

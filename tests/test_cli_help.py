@@ -111,6 +111,7 @@ def test_version_is_the_package_version() -> None:
     assert __version__ == project["version"]
 
 
+@pytest.mark.multiprocess
 def test_console_script_and_module_reach_the_same_parsers() -> None:
     """Two real processes: the installed ``teleop-sim --version`` and ``python -m teleop.local_station --help``."""
     script = Path(sys.executable).parent / "teleop-sim"

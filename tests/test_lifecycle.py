@@ -271,6 +271,7 @@ def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: 
     assert len(trace["t"]) == s_remote["ticks"]
 
 
+@pytest.mark.multiprocess
 def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     """The real entry point (``main_for``, its ``os._exit``): a trace that cannot be written
     is one line on stderr and exit 1, after a run that controlled to the end."""
@@ -285,6 +286,7 @@ def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     assert '"exit_reason": "duration"' in proc.stdout
 
 
+@pytest.mark.multiprocess
 def test_rearm_reaches_the_running_daemon(tmp_path: Path) -> None:
     """``teleop-local --rearm --session S`` finds the running daemon and signals it (SIGUSR1):
     the daemon survives, counts the request, and exits 0; with nothing running: one line, 2."""

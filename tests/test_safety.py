@@ -197,6 +197,7 @@ def test_a_joint_beyond_its_hard_limit_trips_and_stays_held() -> None:
     assert trip["cause"] == "position" and trip["joint"] == 1 and trip["q"] > 1.05
 
 
+@pytest.mark.multiprocess
 def test_station_config_sections_are_applied_or_refused(tmp_path: Path) -> None:
     sc = with_station_config(
         load_scenario("paper-law2"), {"coupling": {"velocity_limit": 1e-4}, "safety": {"recovery": "auto"}}

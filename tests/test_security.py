@@ -435,6 +435,7 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
 # -- coverage-guided fuzzing of the decoder (atheris) -----------------------------------------
 
 
+@pytest.mark.multiprocess
 @pytest.mark.fuzz
 def test_atheris_fuzz_target_runs_clean(tmp_path: Path, request: pytest.FixtureRequest) -> None:
     """~10 s of libFuzzer on ``tests/fuzz_wire.py``, seeded with genuine messages (``make test-fuzz``:

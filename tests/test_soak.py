@@ -221,6 +221,7 @@ def test_help_shows_what_is_required_and_every_default(capsys):
         assert len(err) == 1 and err[0].startswith("teleop-soak: ") and "--duration" in err[0], (argv, err)
 
 
+@pytest.mark.multiprocess
 def test_unknown_profile_is_a_usage_error(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "teleop.tools.soak", "--duration", "1", "--profile", "nope", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip

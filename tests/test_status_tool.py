@@ -78,6 +78,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     assert nothing.returncode == 1 and "no station found" in nothing.stderr and "(session nosuch)" in nothing.stderr
 
 
+@pytest.mark.multiprocess
 def test_teleop_status_flags_are_checked() -> None:
     proc = subprocess.run(status_cmd("--wait", "-1"), capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2 and proc.stderr.strip() == "teleop-status: --wait must be > 0, got -1"

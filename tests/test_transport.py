@@ -382,6 +382,7 @@ t.close()
 """
 
 
+@pytest.mark.multiprocess
 @pytest.mark.parametrize("low", [False, True])
 def test_low_latency_runtime_merges_threads(low: bool) -> None:
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
