@@ -32,8 +32,12 @@ test-fuzz: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not multiprocess and not soak and not netns and not fuzz"
 
+# lint, format and types; mypy reads the package through .venv/mypy/teleop, a link to this folder
+# (the root is the package teleop: pyproject.toml's [tool.mypy] says why)
 check: $(STAMP)
-	$(VENV)/bin/ruff check shared local_station remote_station tools tests
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	mkdir -p $(VENV)/mypy && ln -sfn ../.. $(VENV)/mypy/teleop
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)

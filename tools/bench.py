@@ -40,6 +40,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -99,7 +100,7 @@ def time_calls(fn: Callable[[], Any], *, calls: int, runs: int, overhead_ns: flo
     clock = time.perf_counter_ns
     out = []
     for _ in range(runs):
-        d = []
+        d: list[int] = []
         append = d.append
         for _ in range(calls):
             t0 = clock()
@@ -130,10 +131,7 @@ def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
         ("paper-pdd", "PDdLaw (PD+d)"),
     ):
         law = load_scenario(scenario).make_law("local")
-        step = law.step
-        out[label] = time_calls(
-            lambda step=step: step(q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns
-        )
+        out[label] = time_calls(partial(law.step, q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns)
     return out
 
 

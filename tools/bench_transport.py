@@ -29,11 +29,14 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from teleop.shared.runtime.cli import command_parser
+
+if TYPE_CHECKING:  # imported where used: Zenoh reads ZENOH_RUNTIME when it is first imported
+    from teleop.shared.runtime.transport import Transport
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("udp", "zenoh", "zenoh-lowlat")
@@ -97,7 +100,7 @@ def echo_udp(port: int) -> None:
         sock.sendto(data, addr)
 
 
-def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None):
+def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None) -> Transport:
     from teleop.shared.runtime.transport import Transport, TransportConfig
 
     tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
@@ -143,6 +146,7 @@ def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, war
         if 0 <= seq < n and recv_ns[seq] == 0:
             recv_ns[seq] = now
 
+    send: Callable[[bytes], object]
     if variant == "udp":
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))

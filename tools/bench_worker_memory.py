@@ -14,6 +14,7 @@ import json
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import psutil
@@ -34,7 +35,7 @@ def run(seconds: float, out: Path, *, segment_mb: float, worker_mb: float, max_d
     sink = ProcessSink.for_scenario("local", "bench-worker-memory", sc, schema=LOCAL_SCHEMA,
                                     viewer=parse_viewer(f"save={out}"), segment_mb=segment_mb,
                                     worker_mb=worker_mb, max_disk_mb=max_disk_mb)  # fmt: skip
-    samples = []
+    samples: list[dict[str, Any]] = []
     start = time.perf_counter()
     next_sample = start
     k = 0

@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "trace.npz", **trace)  # type: ignore[arg-type]
     summary = phase_summary(trace)
-    meta = {
+    meta: dict[str, Any] = {
         "scenario": scenario.name,
         "scenario_path": scenario.path,
         "law": scenario.law,

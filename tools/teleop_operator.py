@@ -218,7 +218,7 @@ def _point(path: Any, n: int, t: float, q: Any, x: Any) -> TrackPoint:
         raise UsageError(f"--replay {path} line {n}: give exactly one of q (2 numbers) or x (2 numbers)")
     if not all(math.isfinite(v) for v in (t, *pair)) or t < 0:
         raise UsageError(f"--replay {path} line {n}: t must be >= 0 and every value finite")
-    return TrackPoint(t, tuple(q) if q is not None else None, tuple(x) if x is not None else None)  # type: ignore[arg-type]
+    return TrackPoint(t, tuple(q) if q is not None else None, tuple(x) if x is not None else None)
 
 
 def track_at(points: Sequence[TrackPoint], t: float) -> TrackPoint | None:
@@ -599,7 +599,7 @@ def run(args: argparse.Namespace) -> int:
         return run_device(link, args.device, side.arm, side.q0, rate, speed, deadzone, fallback, stop)
     finally:
         for signum, h in handlers.items():
-            signal.signal(signum, h)  # type: ignore[arg-type]
+            signal.signal(signum, h)
         transport.close()
 
 
