@@ -47,7 +47,6 @@ from typing import Any
 from teleop.shared.runtime.cli import command_parser
 from teleop.tools.tables import fmt_number, markdown_table
 
-ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
 SOAK_HEADING = "## Soak"
 LONG_HEADING = "## Long runs and notes"  # kept across `make bench` like the Soak section (written by hand)
@@ -246,7 +245,7 @@ def bench_sim(runs: int) -> dict[str, Any]:
         for i in range(runs):
             t0 = time.perf_counter()
             proc = subprocess.run([*cmd, "--scenario", "paper-law2", "--no-plots", "--out", f"{tmp}/{i}"],
-                                  capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+                                  capture_output=True, text=True)  # fmt: skip
             walls.append(time.perf_counter() - t0)
             if proc.returncode != 0:
                 return {"error": f"teleop-sim failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
@@ -286,11 +285,9 @@ def bench_control_quality() -> dict[str, Any]:
 
 
 def bench_telemetry(seconds: float) -> dict[str, Any]:
-    if not (ROOT / "tools" / "bench_telemetry.py").exists():
-        return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
     cmd = [sys.executable, "-m", "teleop.tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     except subprocess.TimeoutExpired:
         return {"error": "teleop.tools.bench_telemetry timed out (120 s)"}
     if proc.returncode != 0:
@@ -348,7 +345,7 @@ def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> di
         start_at = time.perf_counter() + 2.5
         probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                                   "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],
-                                 cwd=ROOT, stdout=subprocess.DEVNULL)  # fmt: skip
+                                 stdout=subprocess.DEVNULL)  # fmt: skip
         code, summary = run_demo(args)
         try:
             probe.wait(timeout=duration + 30)

@@ -43,7 +43,6 @@ from teleop.shared.runtime.cli import command_parser
 from teleop.tools.demo import build_parser as demo_parser
 from teleop.tools.demo import start_pair, stop_process
 
-ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("garbage", "forged", "version1", "replay", "ping-forged", "ping-replay")
 FROM, TO = 1.5, 5.0
 
@@ -95,7 +94,7 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
     local, remote, start_at = start_pair(args)
     probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                               "--probe-start-at", repr(start_at), "--probe-out", str(run_dir / "probe")],
-                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     sent = 0
     flood_s = 0.0
     flooder = None

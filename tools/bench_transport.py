@@ -30,7 +30,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from teleop.shared.runtime.cli import command_parser
@@ -38,7 +37,6 @@ from teleop.shared.runtime.cli import command_parser
 if TYPE_CHECKING:  # imported where used: Zenoh reads ZENOH_RUNTIME when it is first imported
     from teleop.shared.runtime.transport import Transport
 
-ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("udp", "zenoh", "zenoh-lowlat")
 PING_KEY = "bench/transport/ping"
 PONG_KEY = "bench/transport/pong"
@@ -231,7 +229,6 @@ def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
         env["TELEOP_BENCH_TX_QUEUE"] = str(tx_queue)
     return subprocess.Popen(
         [sys.executable, "-m", "teleop.tools.bench_transport", *args],
-        cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
         text=True,
