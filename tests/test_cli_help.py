@@ -135,3 +135,18 @@ def test_demo_says_where_the_daemons_ran() -> None:
     two = Placement(net={"local": ["--connect", "tcp/10.9.0.2:7447"], "remote": ["--listen", "tcp/10.9.0.2:7447"]})
     words = placement_words(two, hosts="two", router=False)
     assert "loopback" not in words and "two network namespaces" in words and "tcp/10.9.0.2:7447" in words
+
+
+def test_readme_lists_every_command_and_make_target() -> None:
+    """README's "Commands" section names every console script, every python -m tool and every make target."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## Commands") : readme.index("\n## ", readme.index("## Commands") + 1)]
+    phony = re.search(r"^\.PHONY:(.*)$", (ROOT / "Makefile").read_text(), re.M)
+    assert phony is not None
+    for name in SCRIPTS:
+        assert f"`{name}" in section, name
+    for module in MODULE_TOOLS:
+        assert module in section, module
+    for target in phony.group(1).split():
+        assert f"`make {target}`" in section, target
+    assert "--compare" in section
