@@ -45,7 +45,7 @@ def test_a_wheel_in_a_fresh_venv_runs_teleop_sim_from_another_directory(tmp_path
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert top == {"teleop"}, top  # no generic top-level `shared` or `tools`
-    assert "teleop/scenarios/paper-law1.toml" in names and "teleop/shared/runtime/cli.py" in names
+    assert "teleop/scenarios/paper-law1.toml" in names and "teleop/local_station/station.py" in names
 
     venv = tmp_path / "venv"
     run([sys.executable, "-m", "venv", "--without-pip", str(venv)], cwd=tmp_path)
