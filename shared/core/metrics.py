@@ -296,8 +296,11 @@ def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CON
     i = int(np.searchsorted(t, t0))
     row = {k: tuple(float(v) for v in trace[k][i]) for k in ("q_l", "q_r", "dq_l", "dq_r")}
     bound = lemma3_bound(
-        law, (scenario.local.arm, scenario.remote.arm), (row["q_l"], row["q_r"]), (row["dq_l"], row["dq_r"])
-    )  # type: ignore[arg-type]
+        law,
+        (scenario.local.arm, scenario.remote.arm),
+        (row["q_l"], row["q_r"]),  # type: ignore[arg-type]
+        (row["dq_l"], row["dq_r"]),  # type: ignore[arg-type]
+    )
     done = convergence_time(t, max_error(trace), start=t0, stop=free_motion_end(scenario), tol=tol)
     measured = None if done is None else done - t0
     return {
