@@ -120,6 +120,14 @@ POINTS = {"p50": 50.0, "p99": 99.0, "p999": 99.9}
 """The percentiles reports name, by key."""
 
 
+def percentile(values: Sequence[float] | np.ndarray, key: str = "p99") -> float:
+    """One percentile (``"p50"``, ``"p99"``, ..., ``"max"``) of samples, which must not be empty."""
+    value = percentiles(values, () if key == "max" else (key,))[key]
+    if value is None:
+        raise ValueError("no samples")
+    return value
+
+
 def percentiles(
     values: Histogram | Sequence[float] | np.ndarray, keys: Sequence[str] = ("p50", "p99", "p999")
 ) -> dict[str, float | None]:

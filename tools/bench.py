@@ -41,7 +41,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.histogram import percentiles
+from teleop.shared.histogram import percentile
 from teleop.shared.runtime.cli import command_parser
 from teleop.shared.side import SIDES
 from teleop.tools.machine import machine
@@ -63,7 +63,7 @@ def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[st
     meds, p99s = [], []
     for r in runs:
         meds.append(statistics.median(r))
-        p99s.append(percentiles(r, ("p99",))["p99"])
+        p99s.append(percentile(r, "p99"))
     return {
         "median": statistics.median(meds),
         "p99": statistics.median(p99s),

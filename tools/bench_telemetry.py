@@ -36,7 +36,7 @@ import numpy as np
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.scenario import load_scenario
-from teleop.shared.histogram import percentiles
+from teleop.shared.histogram import percentile
 from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.pacing import Ticker
 from teleop.shared.runtime.telemetry import ProcessSink, RerunSink, parse_viewer
@@ -99,8 +99,8 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
         }
 
     def pct(a: np.ndarray) -> tuple[float, float, float]:
-        p = percentiles(a * 1e6, ("p50", "p99"))
-        return p["p50"], p["p99"], p["max"]
+        us = a * 1e6
+        return percentile(us, "p50"), percentile(us, "p99"), percentile(us, "max")
 
     return {"cost": pct(cost), "late": pct(late), "append": pct(app), "missed": ticker.missed_ticks, **flush}
 

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
-from teleop.shared.histogram import percentiles
+from teleop.shared.histogram import percentile
 from teleop.shared.model.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
 from teleop.shared.runtime.cli import command_parser
 
@@ -43,7 +43,7 @@ def _time_steps(world: ArmWorld, policy: Callable[[ArmWorld], Vec2], steps: int,
         world.step(tau, dt)
         append(clock() - t0)
         contacts += world.in_contact
-    return statistics.median(durations) / 1e3, percentiles(durations, ("p99",))["p99"] / 1e3, contacts
+    return statistics.median(durations) / 1e3, percentile(durations, "p99") / 1e3, contacts
 
 
 def _free_policy(world: ArmWorld) -> Vec2:

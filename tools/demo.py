@@ -272,7 +272,7 @@ def start_pair(
         key = ["--key-file", str(run_key(out).resolve())]
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
-    logs = {side: open(out / f"{side}.log", "wb") for side in SIDES}
+    logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
     procs = {}
     for side, extra in (("remote", extra_remote), ("local", extra_local)):
         cmd = daemon_command(side, args, start_at, extra or [], placement)
@@ -424,7 +424,7 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
 
             hosts = ["remote", "local"] + (["router"] if args.router else [])
             lab = NetnsLab(f"tl{args.port % 100000}"[:8], hosts).__enter__()
-            prefix = {side: lab.exec_prefix(side) for side in SIDES}
+            prefix = {str(side): lab.exec_prefix(side) for side in SIDES}
             if args.router:
                 endpoint = f"tcp/{lab.address('router')}:{args.port}"
                 router_proc = start_router(endpoint, lab.exec_prefix("router"))

@@ -534,12 +534,12 @@ def pack_hold(theta0: Sequence[float], *, damping: float, gravity: float) -> np.
 
 
 def pack_state(
-    q: Sequence[float],
-    dq: Sequence[float],
-    e: Sequence[float] | None = None,
-    de: Sequence[float] | None = None,
-    w0: Sequence[float] | None = None,
-    tau_extra: Sequence[float] | None = None,
+    q: Sequence[float] | np.ndarray,
+    dq: Sequence[float] | np.ndarray,
+    e: Sequence[float] | np.ndarray | None = None,
+    de: Sequence[float] | np.ndarray | None = None,
+    w0: Sequence[float] | np.ndarray | None = None,
+    tau_extra: Sequence[float] | np.ndarray | None = None,
 ) -> np.ndarray:
     """``x = [q, dq, e, de, w0, tau_extra]`` (6 n,), float64; omitted parts are zero."""
     n = len(q)

@@ -160,11 +160,11 @@ def plot_all(
             mode = tr.get("mode_l" if side == "local" else "mode_r")
             if mode is not None:
                 off = np.asarray(mode) == CouplingMode.HOLDING
-                xs, ys = _windowed(t, off.astype(float), 1.0, np.maximum)
-                if ys.any():
+                hold_t, hold_on = _windowed(t, off.astype(float), 1.0, np.maximum)
+                if hold_on.any():
                     ax.plot(
-                        xs[ys > 0],
-                        np.zeros(int((ys > 0).sum())),
+                        hold_t[hold_on > 0],
+                        np.zeros(int((hold_on > 0).sum())),
                         "v",
                         color=color,
                         ms=6,

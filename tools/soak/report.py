@@ -449,10 +449,14 @@ def figures_table(report: Mapping[str, Any]) -> str:
     for side, key in (("local", "e_l"), ("remote", "e_r")):
         c = (coord.get("stations") or {}).get(side)
         if c:
-            rows.append((f"|{key}| rms / max (rad), coupled share, holds", lambda s, c=c, side=side: (
-                f"{c['rms']:.4f} / {c['max']:.4f}, {_f((c.get('coupled_fraction') or 0) * 100, 1)}%, "
-                f"{c.get('holds')} hold(s)") if s is st.get(side) else "",
-                "", ""))  # fmt: skip
+
+            def coordination(s: Any, c: Mapping[str, Any] = c, side: str = side) -> str:
+                if s is not st.get(side):
+                    return ""
+                share = _f((c.get("coupled_fraction") or 0) * 100, 1)
+                return f"{c['rms']:.4f} / {c['max']:.4f}, {share}%, {c.get('holds')} hold(s)"
+
+            rows.append((f"|{key}| rms / max (rad), coupled share, holds", coordination, "", ""))
     return markdown_table(["figure", "local", "remote", "combined (worse)", "idle probe"],
                           [[label, cell("local", fn), cell("remote", fn), combined, pr] for label, fn, combined, pr in rows],
                           align="lrrrr")  # fmt: skip

@@ -283,21 +283,23 @@ def run_soak(args: argparse.Namespace) -> int:
         ran = 0.0 if start_at is None else max(0.0, (stopped_at or time.perf_counter()) - start_at)
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
+    failed = None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason}
+    commit, loadavg_end = git_commit(), [round(x, 2) for x in os.getloadavg()]
     run = {
         "args": {k: v for k, v in vars(args).items() if not k.startswith("probe")},
         "exit_codes": codes,
-        "failed": None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason},
+        "failed": failed,
         "decimation": decimation,
         "interrupted": interrupted,
         "started": started,
         "wall_s": wall,
-        "commit": git_commit(),
-        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+        "commit": commit,
+        "loadavg_end": loadavg_end,
     }
     (out / "run.json").write_text(json.dumps(run, indent=2))
     report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"],
-                      failed=run["failed"])  # fmt: skip
+                      started=started, wall_s=wall, commit=commit, loadavg_end=loadavg_end,
+                      failed=failed)  # fmt: skip
     return finish(args, out, report, interrupted)
 
 

@@ -398,7 +398,7 @@ def _lower_priority() -> None:
     tick when the station's write wakes it; measured: without it a tick that writes waited
     ~0.1-0.5 ms for the CPU), else the lowest nice level."""
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined, unused-ignore]
         return
     except (AttributeError, OSError):
         pass
