@@ -195,7 +195,10 @@ def assert_never_fooled(out: Path, summaries: dict[str, Any], hostile: Hostile, 
         reasons = c["hold_reasons"]
         assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
         assert c["implausible"] == 0 and c["faults"] == 0
-        assert c["mode"] == "coupled" and c["holds"] == reasons["stall"] + reasons["timeout"] <= 2, c
+        # a starved tick (this loaded VM) may hold on its own (stall, timeout) and then its peer
+        # holds with it (peer_hold): the attack itself never causes a hold
+        starved = reasons["stall"] + reasons["timeout"]
+        assert c["mode"] == "coupled" and c["holds"] == starved + reasons["peer_hold"] and starved <= 2, c
 
 
 def used_sample_indices(
