@@ -18,6 +18,7 @@ from teleop.shared.runtime.telemetry import (
     RerunSink,
     ViewerSpec,
     default_blueprint,
+    link_lengths,
     parse_viewer,
     recording_id_for,
     series_paths,
@@ -101,7 +102,7 @@ def test_recording_ids_and_layout():
 
 def test_none_viewer_is_a_no_op():
     arm = load_scenario("paper-law2").local.arm
-    sink = RerunSink("local", "s", LOCAL_SCHEMA, viewer=parse_viewer("none"), arm=arm, wall_x=None)
+    sink = RerunSink("local", "s", LOCAL_SCHEMA, viewer=parse_viewer("none"), lengths=link_lengths(arm), wall_x=None)
     assert not sink.enabled and sink.path is None
     sink.append((0.0,) * 22)
     sink.append_stats(0.0, {"x": 1.0})

@@ -33,6 +33,7 @@ from teleop.shared.runtime.telemetry import (
     ViewerSpec,
     disable_analytics,
     has_display,
+    joint_count,
     recording_id_for,
     rerun_executable,
     scenario_blueprint,
@@ -67,6 +68,19 @@ def split_trace(
     return views[0], views[1]
 
 
+def fit_schema(schema: Schema, arrays: Mapping[str, np.ndarray]) -> Schema:
+    """``schema`` with each column's width read off ``arrays`` (a 2-D array (N, w): w, else 1),
+    so a trace of an n-joint run (``q_l`` (N, n), ...) is recorded with n joints whatever widths
+    ``schema`` was written with; columns absent from ``arrays`` keep their width."""
+    out = []
+    for name, width in schema:
+        if name in arrays:
+            a = np.asarray(arrays[name])
+            width = int(a.shape[1]) if a.ndim == 2 else 1
+        out.append((name, width))
+    return tuple(out)
+
+
 def _arrays_block(schema: Schema, arrays: Mapping[str, np.ndarray]) -> np.ndarray:
     """Rows (N, width) of a schema from column arrays; absent columns are NaN."""
     n = len(arrays["t"])
@@ -99,22 +113,32 @@ def record_trace(
         path: the ``.rrd`` file to write (parents created).
         session: session name (recording id, :func:`recording_id_for`).
         scenario: for the arms, the wall and the scene layout.
-        schemas: the (local, remote) stations' row schemas.
+        schemas: the (local, remote) stations' row schemas: the column names and their order;
+            the widths are the trace's own (:func:`fit_schema`), so an n-joint trace draws n
+            joints, which must match the number of links of the scenario's arms.
         viewer: also stream to a viewer (``spawn`` or ``connect``); ``save``/``none``/None: file only.
         draw_hz: scene frames per second.
         chunk_rows: rows per ``send_columns`` call.
 
     Returns:
         The path written.
+
+    Raises:
+        ValueError: the trace's joints do not match the scenario's arms (before anything is written).
     """
     import rerun as r
 
-    local_schema, remote_schema = schemas
+    local, remote = split_trace(trace, schemas)
+    local_schema, remote_schema = fit_schema(schemas[0], local), fit_schema(schemas[1], remote)
+    encoders = []
+    for side, schema in (("local", local_schema), ("remote", remote_schema)):
+        layout = side_layout(side, scenario)
+        encoders.append(SideEncoder(side, schema, lengths=layout["lengths"], wall_x=layout["wall_x"],
+                                    origin=layout["origin"], draw_hz=draw_hz))  # fmt: skip
     disable_analytics()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    local, remote = split_trace(trace, schemas)
-    blueprint = scenario_blueprint(scenario)
+    blueprint = scenario_blueprint(scenario, joints=joint_count(local_schema))
     rec = r.RecordingStream(APPLICATION_ID, recording_id=recording_id_for(session), send_properties=True)
     sinks: list[Any] = [r.FileSink(str(out))]
     if viewer is not None and viewer.kind == "spawn":
@@ -134,13 +158,9 @@ def record_trace(
         sinks.append(r.GrpcSink(viewer.url))
     rec.set_sinks(*sinks, default_blueprint=blueprint)
     rec.send_recording_name(session)
-    for side, view, schema in (("local", local, local_schema), ("remote", remote, remote_schema)):
-        layout = side_layout(side, scenario)
-        enc = SideEncoder(
-            side, schema, arm=layout["arm"], wall_x=layout["wall_x"], origin=layout["origin"], draw_hz=draw_hz
-        )
+    for enc, view in zip(encoders, (local, remote), strict=True):
         enc.log_static(rec)
-        block = _arrays_block(schema, view)
+        block = _arrays_block(enc.schema, view)
         for start in range(0, len(block), chunk_rows):
             send(rec, enc.columns(block[start : start + chunk_rows]))
     rec.flush(timeout_sec=60.0)

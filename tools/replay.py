@@ -12,13 +12,15 @@ default (not ``recording.rrd``, which a demo's live telemetry may have written).
 
 The scenario (arm geometry, wall) comes from ``--scenario``, else from the run's
 ``meta.json`` (teleop-sim), ``summary.json`` (teleop-demo) or ``report.json`` (teleop-soak),
-else ``paper-law2``.
+else ``paper-law2``. The number of joints is the trace's own (the width of ``q_l`` / ``q_r``);
+a scenario whose arms have another number of links is refused with one line (exit 2).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -75,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"teleop-replay: {exc}", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.draw_hz) and args.draw_hz > 0.0):
+        print(f"teleop-replay: --draw-hz must be a finite number > 0, got {args.draw_hz:g}", file=sys.stderr)
+        return 2
     disable_analytics()
     directory = args.trace if args.trace.is_dir() else args.trace.parent
     name, source = scenario_name(args.trace, args.scenario)
@@ -90,15 +95,20 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or directory / "replay.rrd"
     session = args.session or directory.resolve().name
-    record_trace(
-        trace,
-        out,
-        session=session,
-        scenario=scenario,
-        schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA),
-        viewer=viewer,
-        draw_hz=args.draw_hz,
-    )
+    try:
+        record_trace(
+            trace,
+            out,
+            session=session,
+            scenario=scenario,
+            schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA),
+            viewer=viewer,
+            draw_hz=args.draw_hz,
+        )
+    except ValueError as exc:  # e.g. a 3-joint trace with a 2-link scenario
+        print(f"teleop-replay: {args.trace} does not fit scenario {scenario.name} (from {source}): {exc}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     summary = summarize_recording(out)
     entities = summary["entities"]
     local = sum(1 for k in entities if k.startswith("/local/"))

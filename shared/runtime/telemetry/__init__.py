@@ -5,7 +5,9 @@ The package, by concern (each module says more at its top):
 * :mod:`.viewer`: the ``--viewer`` option (:class:`ViewerSpec`, :func:`parse_viewer`), the
   rerun executable and the printed hints, rerun's usage analytics (:func:`disable_analytics`);
 * :mod:`.layout`: the recording's identity and entity paths, colours, the 2-D scene's
-  geometry, the blueprint (after the paper's figures);
+  geometry (a planar chain of n links: :func:`link_lengths` is the one place an arm is read,
+  :func:`joint_count` reads n off a schema), the blueprint (after the paper's figures, a row
+  of panels per joint);
 * :mod:`.encoder`: a station's rows as rerun columns (:class:`SideEncoder`), through rerun's
   public columnar API (``rr.send_columns``) only;
 * :mod:`.sinks`: what both live sinks share, and :class:`RerunSink` (rerun in this process);
@@ -29,14 +31,19 @@ from teleop.shared.runtime.telemetry.layout import (
     LIVE_SERIES,
     SIDES,
     TIMELINE,
+    Lengths,
     Scenario,
+    chain_points,
     default_blueprint,
+    joint_count,
+    link_lengths,
     recording_id_for,
     scenario_blueprint,
     scene_bounds,
     scene_origin,
     series_paths,
     side_layout,
+    side_lengths,
 )
 from teleop.shared.runtime.telemetry.sinks import RerunSink
 from teleop.shared.runtime.telemetry.viewer import (
@@ -74,15 +81,19 @@ __all__ = [
     "SIDES",
     "SPAWN_SERVER_MEMORY_LIMIT",
     "TIMELINE",
+    "Lengths",
     "ProcessSink",
     "RerunSink",
     "Scenario",
     "SideEncoder",
     "ViewerKind",
     "ViewerSpec",
+    "chain_points",
     "default_blueprint",
     "disable_analytics",
     "has_display",
+    "joint_count",
+    "link_lengths",
     "make_sink",
     "parse_viewer",
     "recording_id_for",
@@ -93,5 +104,6 @@ __all__ = [
     "scene_origin",
     "series_paths",
     "side_layout",
+    "side_lengths",
     "viewer_hints",
 ]

@@ -28,7 +28,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import ArmParams, forward_kinematics
 from teleop.shared.runtime.telemetry.layout import (
     COLORS,
     DEFAULT_REMOTE_ORIGIN,
@@ -36,8 +35,12 @@ from teleop.shared.runtime.telemetry.layout import (
     TIMELINE,
     VECTOR_COLUMNS,
     block_arrays,
+    chain_points,
+    check_lengths,
     check_side,
     flatten_stats,
+    joint_count,
+    reach,
     series_color,
     series_paths,
     stats_key,
@@ -101,7 +104,8 @@ class SideEncoder:
     """Turns one station's rows into rerun columns (the layout of :mod:`.layout`).
 
     Pure apart from ``_last_frame`` (the draw decimation state), so the live sinks and a
-    recording of a trace draw the same thing.
+    recording of a trace draw the same thing. ``lengths``: the arm's n link lengths (m, base
+    to tip, :func:`.layout.link_lengths`); the schema's joint columns must be n wide.
     """
 
     def __init__(
@@ -109,7 +113,7 @@ class SideEncoder:
         side: str,
         schema: Schema,
         *,
-        arm: ArmParams,
+        lengths: Sequence[float],
         wall_x: float | None,
         origin: tuple[float, float] | None = None,
         draw_hz: float = 30.0,
@@ -121,7 +125,13 @@ class SideEncoder:
             raise ValueError(f"draw_hz must be finite and > 0, got {draw_hz}")
         self.side = side
         self.schema = schema
-        self.arm = arm
+        self.lengths = check_lengths(lengths)
+        self.joints = joint_count(schema)
+        if self.joints != len(self.lengths):
+            raise ValueError(
+                f"the {side} schema has {self.joints} joints but its arm {len(self.lengths)} links "
+                f"(lengths {list(self.lengths)} m)"
+            )
         self.wall_x = wall_x
         self.origin = origin if origin is not None else ((0.0, 0.0) if side == "local" else DEFAULT_REMOTE_ORIGIN)
         self.draw_hz = draw_hz
@@ -169,7 +179,7 @@ class SideEncoder:
         if self.side == "remote":
             if self.wall_x is not None:
                 x = ox + self.wall_x
-                top = oy - self.arm.reach - 0.1
+                top = oy - reach(self.lengths) - 0.1
                 rec.log(
                     f"{pre}/wall",
                     r.LineStrips2D([[(x, oy + 0.3), (x, top)]], colors=[(*COLORS["wall"], 160)], radii=[0.02]),
@@ -210,13 +220,8 @@ class SideEncoder:
         return np.nonzero(slot != prev)[0]
 
     def _arm_xy(self, q: np.ndarray) -> np.ndarray:
-        """Scene points (N, 3, 2) base, elbow, tip of joint angles q (N, 2), via forward_kinematics."""
-        ox, oy = self.origin
-        out = np.empty((len(q), 3, 2))
-        for i, (a, b) in enumerate(q):
-            (x1, y1), (x2, y2) = forward_kinematics(self.arm, (float(a), float(b)))
-            out[i] = ((ox, oy), (ox + x1, oy - y1), (ox + x2, oy - y2))
-        return out
+        """Scene points (N, n + 1, 2) base, joints 2 ... n, tip of joint angles q (N, n)."""
+        return chain_points(self.lengths, q, self.origin)
 
     def scene_columns(self, arrays: Mapping[str, np.ndarray]) -> list[Columns]:
         """The 2-D scene of the rows picked by :meth:`frames` (none when no frame is due).
@@ -237,7 +242,11 @@ class SideEncoder:
         ones = good.astype(np.int32)
         out = [
             Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones)),
-            Columns(f"{pre}/joints", index, r.Points2D.columns(positions=arm.reshape(-1, 2)).partition(3 * ones)),
+            Columns(
+                f"{pre}/joints",
+                index,
+                r.Points2D.columns(positions=arm.reshape(-1, 2)).partition((self.joints + 1) * ones),
+            ),
         ]
         if self.ghost_col in arrays:
             g = np.asarray(arrays[self.ghost_col][idx], dtype=np.float64)
@@ -248,7 +257,7 @@ class SideEncoder:
         if self.side == "remote" and "f_contact" in arrays:
             f = np.asarray(arrays["f_contact"][idx], dtype=np.float64)
             touch = good & np.isfinite(f).all(axis=1) & ((f[:, 0] != 0.0) | (f[:, 1] != 0.0))
-            where = self._arm_xy(q[touch])[:, 2, :] if touch.any() else np.zeros((0, 2))
+            where = self._arm_xy(q[touch])[:, -1, :] if touch.any() else np.zeros((0, 2))
             if self.wall_x is not None:
                 where[:, 0] = self.origin[0] + self.wall_x
             vectors = f[touch] * np.array([self.force_scale, -self.force_scale])

@@ -14,13 +14,13 @@ One recording per session
 
 Entity layout (``S`` is ``local`` or ``remote``)
     Row columns of the station's schema become scalar series, one per joint (or per
-    component), logged every tick: a live sink plots :data:`LIVE_SERIES` (q, e, tau, tau_h,
+    component; a per-joint column of width n gives ``j1 ... jn``), logged every tick: a live sink plots :data:`LIVE_SERIES` (q, e, tau, tau_h,
     tau_e, f_contact, setpoint, delay, mode, alpha), a recording of a trace
     (``teleop.tools.recording.record_trace``) every column. The side suffix of the column
     (``_l`` / ``_r``) is dropped from the path; the series keeps the paper's name (``q_l``,
     ``q_r``...) as its legend label:
 
-    * ``/S/q/j1``, ``/S/q/j2``: joint angles q (rad); ``/S/dq/j*`` velocities (rad/s)
+    * ``/S/q/j1`` ... ``/S/q/jn``: joint angles q (rad); ``/S/dq/j*`` velocities (rad/s)
     * ``/S/e/j*``: coordination errors e = q_peer(t - T) - q (rad)
     * ``/S/tau/j*``: the law's torque tau_l / tau_r (N m); ``/local/tau_h/j*`` the operator's,
       ``/remote/tau_e/j*`` the environment's (N m)
@@ -35,13 +35,20 @@ Entity layout (``S`` is ``local`` or ``remote``)
 
     The 2-D scene (decimated to ``draw_hz``) lives under ``/S/scene``:
 
-    * ``/S/scene/arm`` (LineStrips2D base-elbow-tip), ``/S/scene/joints`` (Points2D),
+    * ``/S/scene/arm`` (LineStrips2D base, joint 2 ... joint n, tip: n links),
+      ``/S/scene/joints`` (Points2D, n + 1 points),
       ``/S/scene/base`` (static base marker with the station's label)
     * ``/local/scene/setpoint``: the operator's set-point drawn as a translucent ghost arm
     * ``/remote/scene/target``: the master's delayed joint angles (q_l_seen) drawn with the
       remote's link lengths, a ghost of what the remote is tracking
     * ``/remote/scene/wall`` (static line), ``/remote/scene/contact`` (Points2D) and
       ``/remote/scene/force`` (Arrows2D, ``force_scale`` m per N), empty out of contact.
+
+Arms of n joints
+    Everything here and in :mod:`.encoder` is written for a planar chain of n links: the
+    drawing reads the link lengths (a sequence of n floats, :func:`link_lengths`, the one
+    place that reads them off an arm) and the number of joints from the schema's column
+    widths (:func:`joint_count`); the blueprint has one row of panels per joint.
 
 Scene placement
     The two arms are drawn side by side in one 2-D scene: the local (master) base at the
@@ -53,14 +60,14 @@ Scene placement
 
 from __future__ import annotations
 
+import math
 import re
 import uuid
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import ArmParams
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
@@ -75,7 +82,7 @@ _NAMESPACE = uuid.UUID("5b0f1c1e-7a35-4c1e-9d55-0e1e0b7e1e0a")  # fixed: session
 
 class _SideLike(Protocol):
     @property
-    def arm(self) -> ArmParams: ...
+    def arm(self) -> Any: ...  # an ArmParams: only :func:`link_lengths` reads it
 
 
 class _WallLike(Protocol):
@@ -93,6 +100,70 @@ class Scenario(Protocol):
     def remote(self) -> _SideLike: ...
     @property
     def wall(self) -> _WallLike | None: ...
+
+
+Lengths = tuple[float, ...]
+"""Link lengths of one arm, base to tip (m): n floats for n joints."""
+
+
+def link_lengths(arm: Any) -> Lengths:
+    """The link lengths of an arm (m, base to tip), n floats: the one place the drawing reads an arm.
+
+    An arm with a ``lengths`` sequence (the n-link chain) gives it; today's two-link
+    ``ArmParams`` gives ``(l1, l2)``. Raises ValueError unless every length is finite and > 0.
+    """
+    raw = getattr(arm, "lengths", None)
+    lengths = tuple(float(v) for v in raw) if raw is not None else (float(arm.l1), float(arm.l2))
+    return check_lengths(lengths)
+
+
+def side_lengths(scenario: Scenario, side: str) -> Lengths:
+    """The link lengths of ``side``'s arm in a scenario (:func:`link_lengths`)."""
+    check_side(side)
+    return link_lengths((scenario.local if side == "local" else scenario.remote).arm)
+
+
+def check_lengths(lengths: Sequence[float]) -> Lengths:
+    """``lengths`` as a tuple; ValueError unless there is at least one and each is finite and > 0."""
+    out = tuple(float(v) for v in lengths)
+    if not out or not all(math.isfinite(v) and v > 0.0 for v in out):
+        raise ValueError(f"link lengths must be one or more finite values > 0 m, got {list(lengths)}")
+    return out
+
+
+def reach(lengths: Sequence[float]) -> float:
+    """How far the tip can be from the base (m): the sum of the link lengths."""
+    return float(sum(lengths))
+
+
+def chain_points(lengths: Sequence[float], q: np.ndarray, origin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Scene points (N, n + 1, 2) of a planar chain: base, each joint after it, tip, for joint
+    angles ``q`` (N, n) rad (relative: link k points along q_1 + ... + q_k from +x, y up).
+    Scene units: ``(x, -y)`` of the base frame plus ``origin`` (rerun's 2-D view points y down)."""
+    q = np.asarray(q, dtype=np.float64)
+    lengths = np.asarray(lengths, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != len(lengths):
+        raise ValueError(f"joint angles must be (N, {len(lengths)}) for {len(lengths)} links, got {q.shape}")
+    angle = np.cumsum(q, axis=1)
+    out = np.empty((len(q), len(lengths) + 1, 2))
+    out[:, 0] = origin
+    out[:, 1:, 0] = origin[0] + np.cumsum(lengths * np.cos(angle), axis=1)
+    out[:, 1:, 1] = origin[1] - np.cumsum(lengths * np.sin(angle), axis=1)
+    return out
+
+
+JOINT_COLUMNS = ("q_l", "q_r")
+"""Per-joint columns whose width is the number of joints of a station's schema."""
+
+
+def joint_count(schema: Schema) -> int:
+    """The number of joints of a station's rows: the width of its ``q_l`` / ``q_r`` column.
+
+    Raises ValueError when the schema has neither."""
+    for name, width in schema:
+        if name in JOINT_COLUMNS:
+            return int(width)
+    raise ValueError(f"schema has no joint-angle column ({' or '.join(JOINT_COLUMNS)}): {[n for n, _ in schema]}")
 
 
 # Colours (RGB): the paper's figures use one colour per station.
@@ -122,34 +193,38 @@ def recording_id_for(session: str) -> str:
     return str(uuid.uuid5(_NAMESPACE, session))
 
 
-def scene_origin(side: str, local_arm: ArmParams, remote_arm: ArmParams) -> tuple[float, float]:
-    """Where ``side``'s base sits in the shared 2-D scene (m): local at 0, remote to its right."""
+def scene_origin(side: str, local_lengths: Sequence[float], remote_lengths: Sequence[float]) -> tuple[float, float]:
+    """Where ``side``'s base sits in the shared 2-D scene (m): local at 0, remote to its right
+    (``lengths``: each arm's link lengths, :func:`link_lengths`)."""
     check_side(side)
     if side == "local":
         return (0.0, 0.0)
-    return (round(local_arm.reach + remote_arm.reach + 0.2, 6), 0.0)
+    return (round(reach(local_lengths) + reach(remote_lengths) + 0.2, 6), 0.0)
 
 
 def scene_bounds(
-    local_arm: ArmParams, remote_arm: ArmParams, remote_origin: tuple[float, float] | None = None
+    local_lengths: Sequence[float],
+    remote_lengths: Sequence[float],
+    remote_origin: tuple[float, float] | None = None,
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     """Visible x and y ranges of the scene (scene units: y down) holding both arms' workspaces."""
-    ox = (remote_origin or scene_origin("remote", local_arm, remote_arm))[0]
-    reach = max(local_arm.reach, remote_arm.reach)
-    return (-local_arm.reach - 0.1, ox + remote_arm.reach + 0.1), (-reach - 0.15, 0.35)
+    ox = (remote_origin or scene_origin("remote", local_lengths, remote_lengths))[0]
+    local_reach, remote_reach = reach(local_lengths), reach(remote_lengths)
+    top = max(local_reach, remote_reach)
+    return (-local_reach - 0.1, ox + remote_reach + 0.1), (-top - 0.15, 0.35)
 
 
 def side_layout(side: str, scenario: Scenario) -> dict[str, Any]:
-    """How ``side`` of a scenario is drawn: its ``arm``, ``wall_x`` (remote only, m in its base
-    frame, or None), ``origin`` in the scene and the scene's ``bounds`` (keyword arguments of
-    the sinks and of :class:`.encoder.SideEncoder`, ``bounds`` aside)."""
+    """How ``side`` of a scenario is drawn: its link ``lengths``, ``wall_x`` (remote only, m in
+    its base frame, or None), ``origin`` in the scene and the scene's ``bounds`` (keyword
+    arguments of the sinks and of :class:`.encoder.SideEncoder`, ``bounds`` aside)."""
     check_side(side)
-    params = scenario.local if side == "local" else scenario.remote
+    local, remote = side_lengths(scenario, "local"), side_lengths(scenario, "remote")
     return {
-        "arm": params.arm,
+        "lengths": local if side == "local" else remote,
         "wall_x": scenario.wall.x if scenario.wall is not None and side == "remote" else None,
-        "origin": scene_origin(side, scenario.local.arm, scenario.remote.arm),
-        "bounds": scene_bounds(scenario.local.arm, scenario.remote.arm),
+        "origin": scene_origin(side, local, remote),
+        "bounds": scene_bounds(local, remote),
     }
 
 
@@ -242,20 +317,24 @@ def flatten_stats(d: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
 def default_blueprint(
     *,
     bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    joints: int = 2,
 ) -> rrb.Blueprint:
     """The viewer layout, after the paper's figures.
 
     Top: the 2-D scene (master left, remote and wall right), delays and contact force, and
     tabs of coupling mode, tick lateness and link counters. Bottom: the paper's figures as a
-    2 x 3 grid, columns joint angles / coordination errors / torques, rows joint 1 / joint 2,
-    the local and remote series together in each panel.
+    ``joints`` x 3 grid, columns joint angles / coordination errors / torques, one row per
+    joint (:func:`joint_count` of the station's schema), the local and remote series together
+    in each panel.
     """
     import rerun.blueprint as rrb
 
+    if joints < 1:
+        raise ValueError(f"joints must be >= 1, got {joints}")
     if bounds is None:
         from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM
 
-        bounds = scene_bounds(LOCAL_ARM, REMOTE_ARM, DEFAULT_REMOTE_ORIGIN)
+        bounds = scene_bounds(link_lengths(LOCAL_ARM), link_lengths(REMOTE_ARM), DEFAULT_REMOTE_ORIGIN)
     (x0, x1), (y0, y1) = bounds
     scene = rrb.Spatial2DView(
         name="scene: master (left), remote and wall (right)",
@@ -272,7 +351,9 @@ def default_blueprint(
         ("coordination error {j} (rad)", ["/local/e/j{j}", "/remote/e/j{j}"]),
         ("torque {j} (N m)", ["/local/tau/j{j}", "/local/tau_h/j{j}", "/remote/tau/j{j}", "/remote/tau_e/j{j}"]),
     )
-    grid = [ts(title.format(j=j), [p.format(j=j) for p in parts]) for j in (1, 2) for title, parts in figures]
+    grid = [
+        ts(title.format(j=j), [p.format(j=j) for p in parts]) for j in range(1, joints + 1) for title, parts in figures
+    ]
     top = rrb.Horizontal(
         scene,
         rrb.Vertical(
@@ -290,13 +371,15 @@ def default_blueprint(
         column_shares=[3, 1.4, 1.2],
     )
     return rrb.Blueprint(
-        rrb.Vertical(top, rrb.Grid(*grid, grid_columns=3), row_shares=[1, 1.5]),
+        rrb.Vertical(top, rrb.Grid(*grid, grid_columns=3), row_shares=[1, 0.75 * joints]),
         rrb.TimePanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
     )
 
 
-def scenario_blueprint(scenario: Scenario) -> rrb.Blueprint:
-    """:func:`default_blueprint` with the scene bounds of a scenario's arms."""
-    return default_blueprint(bounds=scene_bounds(scenario.local.arm, scenario.remote.arm))
+def scenario_blueprint(scenario: Scenario, joints: int | None = None) -> rrb.Blueprint:
+    """:func:`default_blueprint` with the scene bounds of a scenario's arms and ``joints`` rows
+    of per-joint panels (default: as many as the local arm has links)."""
+    local, remote = side_lengths(scenario, "local"), side_lengths(scenario, "remote")
+    return default_blueprint(bounds=scene_bounds(local, remote), joints=joints or len(local))

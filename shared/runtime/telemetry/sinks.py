@@ -35,7 +35,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
-from teleop.shared.model.arm import ArmParams
 from teleop.shared.runtime.telemetry.encoder import SideEncoder, rerun_module, send
 from teleop.shared.runtime.telemetry.layout import (
     APPLICATION_ID,
@@ -44,6 +43,7 @@ from teleop.shared.runtime.telemetry.layout import (
     block_arrays,
     check_side,
     default_blueprint,
+    joint_count,
     recording_id_for,
     side_layout,
 )
@@ -229,14 +229,16 @@ class RerunSink(BufferedSink):
         schema: the station's row schema (``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA``); ``t`` first.
         viewer: where the data goes (:func:`parse_viewer`); ``save`` without a path writes
             ``out_dir/<side>.rrd``.
-        arm: the station's arm (link lengths for the drawing).
+        lengths: the station's arm's link lengths (m, base to tip: n of them for the n
+            joints of ``schema``; :func:`.layout.link_lengths` of an arm).
         wall_x: the wall's x in the remote base frame (m), or None.
         flush_interval: seconds between sends (20-50 ms keeps the viewer live).
         draw_hz: scene frames per second of station time.
         origin: the base position in the scene (m); default local (0, 0), remote (2.6, 0).
         out_dir: directory for ``save`` without a path and for the no-display fallback.
         bounds: the scene's visible (x, y) ranges for the blueprint (:func:`scene_bounds`).
-        blueprint: the layout to send (default :func:`default_blueprint` with ``bounds``);
+        blueprint: the layout to send (default :func:`default_blueprint` with ``bounds`` and
+            a row of panels per joint of ``schema``);
             both stations must send the same one.
         max_buffer: rows kept when the flusher falls behind (older ones are dropped).
         series: the row columns plotted (default :data:`LIVE_SERIES`; None: every column).
@@ -252,7 +254,7 @@ class RerunSink(BufferedSink):
         schema: Schema,
         *,
         viewer: ViewerSpec,
-        arm: ArmParams,
+        lengths: Sequence[float],
         wall_x: float | None,
         flush_interval: float = 0.03,
         draw_hz: float = 30.0,
@@ -266,14 +268,22 @@ class RerunSink(BufferedSink):
         warn: Callable[[str], None] | None = None,
     ) -> None:
         super().__init__(side, session, schema, flush_interval=flush_interval, max_buffer=max_buffer, warn=warn)
-        self._encoder = SideEncoder(side, schema, arm=arm, wall_x=wall_x, origin=origin, draw_hz=draw_hz, series=series)
+        self._encoder = SideEncoder(
+            side, schema, lengths=lengths, wall_x=wall_x, origin=origin, draw_hz=draw_hz, series=series
+        )
         self.viewer = viewer.resolve(side=side, out_dir=out_dir, warn=self._warn)
         self.rec: rr.RecordingStream | None = None
         if self.viewer.kind == "none":
             return
         disable_analytics()
         rec = rerun_module().RecordingStream(APPLICATION_ID, recording_id=self.recording_id, send_properties=True)
-        self.viewer = _attach(rec, self.viewer, blueprint or default_blueprint(bounds=bounds), side, self._warn)
+        self.viewer = _attach(
+            rec,
+            self.viewer,
+            blueprint or default_blueprint(bounds=bounds, joints=joint_count(schema)),
+            side,
+            self._warn,
+        )
         if self.viewer.kind == "none":
             return
         rec.send_recording_name(session)

@@ -6,7 +6,7 @@ SCHED_IDLE) that runs a :class:`.sinks.RerunSink` without a thread of its own. I
 the worker's memory and the save files within budget (rotation, below).
 
 The pipe protocol (stdin of the worker)
-    One JSON header line (:func:`worker_header`: side, session, schema, viewer, arm, wall,
+    One JSON header line (:func:`worker_header`: side, session, schema, viewer, link lengths, wall,
     origin, bounds, draw_hz, series), then frames of ``<cI`` (kind, payload length) and the
     payload: ``R`` rows (N x row width little-endian float64), ``S`` stats (JSON
     ``[[t, {flat key: number}], ...]``). End of file ends the recording (the worker flushes,
@@ -28,13 +28,13 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
-from teleop.shared.model.arm import ArmParams
+from teleop.shared.runtime.telemetry.encoder import SideEncoder
 from teleop.shared.runtime.telemetry.layout import LIVE_SERIES, Scenario, flatten_stats
 from teleop.shared.runtime.telemetry.sinks import BufferedSink, RerunSink, discard, scenario_kwargs
 from teleop.shared.runtime.telemetry.viewer import ViewerSpec, disable_analytics, parse_viewer
@@ -54,7 +54,6 @@ WORKER_MODULE = "teleop.shared.runtime.telemetry"
 # --------------------------------------------------------------------------------------------
 # the pipe protocol
 
-_ARM_FIELDS = ("m1", "m2", "I1", "I2", "l1", "l2", "lc1", "lc2", "gravity")
 FRAME = struct.Struct("<cI")  # kind, payload length
 ROWS, STATS = b"R", b"S"
 
@@ -65,7 +64,7 @@ def worker_header(
     session: str,
     schema: Schema,
     viewer: ViewerSpec,
-    arm: ArmParams,
+    lengths: Sequence[float],
     wall_x: float | None,
     origin: tuple[float, float] | None,
     bounds: tuple[tuple[float, float], tuple[float, float]] | None,
@@ -78,7 +77,7 @@ def worker_header(
         "session": session,
         "schema": [[name, width] for name, width in schema],
         "viewer": str(viewer),
-        "arm": {k: getattr(arm, k) for k in _ARM_FIELDS},
+        "lengths": [float(v) for v in lengths],
         "wall_x": wall_x,
         "origin": list(origin) if origin is not None else None,
         "bounds": [list(bounds[0]), list(bounds[1])] if bounds is not None else None,
@@ -96,7 +95,7 @@ def sink_from_header(h: Mapping[str, Any]) -> RerunSink:
         h["session"],
         schema,
         viewer=parse_viewer(h["viewer"]),
-        arm=ArmParams(**h["arm"]),
+        lengths=[float(v) for v in h["lengths"]],
         wall_x=h["wall_x"],
         draw_hz=h["draw_hz"],
         origin=tuple(h["origin"]) if h["origin"] is not None else None,
@@ -163,7 +162,7 @@ class ProcessSink(BufferedSink):
         schema: Schema,
         *,
         viewer: ViewerSpec,
-        arm: ArmParams,
+        lengths: Sequence[float],
         wall_x: float | None,
         flush_interval: float = 0.03,
         draw_hz: float = 30.0,
@@ -200,8 +199,9 @@ class ProcessSink(BufferedSink):
             return
         if not (draw_hz > 0.0 and math.isfinite(draw_hz)):  # fail here, not in the worker
             raise ValueError(f"draw_hz must be finite and > 0, got {draw_hz}")
+        SideEncoder(side, schema, lengths=lengths, wall_x=wall_x)  # a bad arm or schema fails here too
         disable_analytics()
-        self._header = worker_header(side=side, session=session, schema=schema, viewer=self.viewer, arm=arm,
+        self._header = worker_header(side=side, session=session, schema=schema, viewer=self.viewer, lengths=lengths,
                                      wall_x=wall_x, origin=origin, bounds=bounds, draw_hz=draw_hz,
                                      series=series)  # fmt: skip
         try:
