@@ -5,8 +5,10 @@
 directories from a station that was killed), and writes the figures beside it;
 :func:`plot_run` does the same as a function (``teleop-demo`` calls it at its end).
 
-The figures: ``joints.png`` (q1, q2 of master and remote arm), ``errors.png`` (e1, e2 of both
-stations, grey where a station holds and the coupling is off), ``torques.png`` (control, operator and environment torques), ``delays.png`` (the
+The figures: ``joints.png`` (q1 ... qn of master and remote arm), ``errors.png`` (e1 ... en of
+both stations, grey where a station holds and the coupling is off), ``torques.png`` (control,
+operator and environment torques): one row per joint, as many as the trace's per-joint
+columns are wide (``q_l`` is (N, n)); ``delays.png`` (the
 emulated delay of the peer sample each station uses) and ``contact.png`` (contact force on the
 remote end effector). A figure with nothing to show is left out (``delays.png`` under Law 1,
 whose channel has no delay; ``contact.png`` when the arm never touched the wall), and so is a
@@ -43,7 +45,7 @@ CLIP_BEYOND_SPANS = 1.0
 
 @dataclass(frozen=True)
 class Series:
-    """One plotted quantity: trace key, legend label, values ((N,) or (N, 2) for per-joint)."""
+    """One plotted quantity: trace key, legend label, values ((N,), or (N, n) for per-joint)."""
 
     key: str
     label: str
@@ -183,6 +185,11 @@ JOINT_FIGURES = (
 )  # fmt: skip
 
 
+def joint_figure_height(joints: int) -> float:
+    """Height (inches) of a per-joint figure of ``joints`` rows: 5.5 for two, ~2.2 a row more."""
+    return 1.1 + 2.2 * joints
+
+
 def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[tuple[str, Figure]]:
     """The figures of a merged trace as (file name, open figure); the caller saves and closes them."""
     t = time_axis(trace)
@@ -193,9 +200,11 @@ def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[t
         series = [s for s in series if s.values.ndim == 2]
         if not series:
             continue
-        fig, axes = _figure(2, 5.5)
+        joints = max(s.values.shape[1] for s in series)
+        fig, axes = _figure(joints, joint_figure_height(joints))
         for j, ax in enumerate(axes):
-            named = [(f"{s.key}{j + 1}", s.values[:, j], f"C{i}", s.label) for i, s in enumerate(series)]
+            named = [(f"{s.key}{j + 1}", s.values[:, j], f"C{i}", s.label) for i, s in enumerate(series)
+                     if j < s.values.shape[1]]  # fmt: skip
             _panel(ax, t, named, f"{symbol}{j + 1} ({unit})", unit)
         if name == "errors.png":
             _shade_holds(axes, t, trace)

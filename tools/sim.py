@@ -197,16 +197,32 @@ COMPARE_ROWS: tuple[tuple[str, Any], ...] = (
     ("free-space damping felt (N m s/rad)", lambda q: q.get("free_space_damping_Nms_per_rad")),
     ("contact position error, mean (rad)", lambda q: (q.get("contact_position_error") or {}).get("mean_rad")),
     ("contact time above 1 N (s)", lambda q: q.get("contact_time_s")),
-    ("force tracking RMS joint 1 (N m)", lambda q: ((q.get("force_tracking") or {}).get("rms_Nm") or [None])[0]),
-    ("force tracking RMS joint 2 (N m)", lambda q: ((q.get("force_tracking") or {}).get("rms_Nm") or [None, None])[1]),
-    ("pulse felt, peak joint 1 (N m)", lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None])[0]),
+    ("force tracking RMS joint {j} (N m)", lambda q, j: _joint((q.get("force_tracking") or {}).get("rms_Nm"), j)),
     (
-        "pulse felt, peak joint 2 (N m)",
-        lambda q: ((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm") or [None, None])[1],
+        "pulse felt, peak joint {j} (N m)",
+        lambda q, j: _joint((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm"), j),
     ),
     ("set-point error end of contact phase (rad)", lambda q: _phase_error(q, 0)),
     ("set-point error end of release phase (rad)", lambda q: _phase_error(q, 1)),
 )
+"""Rows of :func:`compare_table`: (label, figure of a run's quality); a label with ``{j}`` is a
+per-joint figure, one row per joint (``get(q, j)``, j from 0)."""
+
+
+def _joint(values: Any, j: int) -> float | None:
+    return values[j] if values is not None and j < len(values) else None
+
+
+def compare_rows(joints: int) -> list[tuple[str, Any]]:
+    """:data:`COMPARE_ROWS` with the per-joint ones repeated for joints 1 ... ``joints``."""
+    out: list[tuple[str, Any]] = []
+    for label, get in COMPARE_ROWS:
+        if "{j}" not in label:
+            out.append((label, get))
+            continue
+        for j in range(joints):
+            out.append((label.format(j=j + 1), lambda q, get=get, j=j: get(q, j)))
+    return out
 
 
 def _phase_error(q: Mapping[str, Any], k: int) -> float | None:
@@ -215,10 +231,12 @@ def _phase_error(q: Mapping[str, Any], k: int) -> float | None:
 
 
 def compare_table(rows: Mapping[str, Any]) -> str:
-    """The quality figures of several runs side by side (one metric a row)."""
+    """The quality figures of several runs side by side (one metric a row, a per-joint one a row
+    per joint of the run with the most)."""
     names = list(rows)
+    joints = max((int(rows[n]["quality"].get("joints", 2)) for n in names), default=2)
     lines = [f"{'':44}" + "".join(f"{n:>14}" for n in names)]
-    for label, get in COMPARE_ROWS:
+    for label, get in compare_rows(joints):
         cells = []
         for n in names:
             v = get(rows[n]["quality"])

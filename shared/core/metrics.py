@@ -7,7 +7,9 @@ where it needs one, the parsed scenario; none reads a file or a clock. ``teleop-
 
 Trace columns used (rad, rad/s, N m, N, s): ``t`` (or ``t_scenario`` for a daemon's trace),
 ``q_l, q_r, dq_l, dq_r, e_l, e_r, tau_l, tau_r, tau_h, tau_e, f_contact, setpoint,
-delay_l, mode_l, mode_r, alpha_l, alpha_r``. Definitions are in docs/PAPER.md.
+delay_l, mode_l, mode_r, alpha_l, alpha_r``. The per-joint ones are (N, n) for n joints and
+every per-joint figure is a list of n values (joint 1 first); ``f_contact`` is a world-frame
+force (N, 2) whatever n is. Definitions are in docs/PAPER.md.
 """
 
 from __future__ import annotations
@@ -70,7 +72,8 @@ def chatter(trace: Mapping[str, np.ndarray], window: tuple[float, float] = SETTL
     for key in ("tau_l", "tau_r"):
         if key not in trace:
             continue
-        rms = [float(np.sqrt(np.mean(high_frequency(trace[key][mask, j], n) ** 2))) for j in range(2)]
+        tau = np.asarray(trace[key])
+        rms = [float(np.sqrt(np.mean(high_frequency(tau[mask, j], n) ** 2))) for j in range(tau.shape[1])]
         out[f"{key}_Nm"] = rms
         worst = max(worst, *rms)
     out["max_Nm"] = worst
@@ -172,7 +175,8 @@ def force_tracking(trace: Mapping[str, np.ndarray], window: tuple[float, float] 
     if not mask.any():
         return None
     err = trace["tau_h"][mask] - reflected(trace, "tau_e", t)[mask]
-    return {"rms_Nm": [float(np.sqrt(np.mean(err[:, j] ** 2))) for j in range(2)], "rows": int(mask.sum())}
+    rms = [float(np.sqrt(np.mean(err[:, j] ** 2))) for j in range(err.shape[1])]  # per column: the same sums as 1-D
+    return {"rms_Nm": rms, "rows": int(mask.sum())}
 
 
 def pulse_felt(trace: Mapping[str, np.ndarray], pulses: list[tuple[float, float]]) -> list[dict[str, Any]]:
@@ -190,7 +194,7 @@ def pulse_felt(trace: Mapping[str, np.ndarray], pulses: list[tuple[float, float]
             continue
         base = trace["tau_h"][before].mean(axis=0)
         dev = np.abs(trace["tau_h"][during] - base).max(axis=0)
-        out.append({"window_s": [start, stop], "peak_change_Nm": [float(dev[0]), float(dev[1])]})
+        out.append({"window_s": [start, stop], "peak_change_Nm": [float(v) for v in dev]})
     return out
 
 
@@ -308,7 +312,8 @@ def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
 
 
 def quality(trace: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
-    """Every figure of a run: chatter, transparency, settling, convergence (JSON-ready)."""
+    """Every figure of a run: chatter, transparency, settling, convergence (JSON-ready); ``joints``
+    is n, the length of every per-joint list in it."""
     t = scenario_time(trace)
     end_free = free_motion_end(scenario)
     settled = (t >= SETTLED[0]) & (t < min(SETTLED[1], end_free))
@@ -318,6 +323,7 @@ def quality(trace: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
     force = np.hypot(f[:, 0], f[:, 1]) if f is not None else np.zeros(len(t))
     pulses = [(p.start, p.stop) for side, p in scenario.disturbance.pulses if side == "remote"]
     return {
+        "joints": int(np.asarray(trace["q_l"]).shape[1]),
         "chatter": chatter(trace, (SETTLED[0], min(SETTLED[1], end_free))),
         "settled_max_abs_e_rad": float(err[settled].max()) if settled.any() else None,
         "converge_below_1e-2_s": convergence_time(t, err, stop=end_free),
