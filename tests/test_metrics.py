@@ -11,9 +11,11 @@ from teleop.shared.core.metrics import (
     contact_position_error,
     force_tracking,
     free_space_damping,
+    max_error,
     merge_views,
     pulse_felt,
     quality,
+    quality_of_views,
     setpoint_errors,
     verdict,
 )
@@ -24,14 +26,14 @@ from teleop.tools.sim import compare_table, main, simulate
 DT = 0.001
 
 
-def synthetic(n: int = 10_000) -> dict[str, np.ndarray]:
-    """A quiet coupled trace: both arms at rest together, nothing in contact."""
+def synthetic(n: int = 10_000, joints: int = 2) -> dict[str, np.ndarray]:
+    """A quiet coupled trace: both arms (of ``joints`` joints) at rest together, nothing in contact."""
     t = np.arange(n) * DT
-    z = np.zeros((n, 2))
+    z = np.zeros((n, joints))
     return {
         "t": t, "q_l": z + 1.0, "q_r": z + 1.0, "dq_l": z.copy(), "dq_r": z.copy(), "e_l": z.copy(), "e_r": z.copy(),
-        "tau_l": z.copy(), "tau_r": z.copy(), "tau_h": z.copy(), "tau_e": z.copy(), "f_contact": z.copy(),
-        "setpoint": np.full((n, 2), np.nan), "delay_l": np.zeros(n), "mode_l": np.full(n, float(CouplingMode.COUPLED)),
+        "tau_l": z.copy(), "tau_r": z.copy(), "tau_h": z.copy(), "tau_e": z.copy(),
+        "f_contact": np.zeros((n, 2)), "setpoint": np.full((n, joints), np.nan), "delay_l": np.zeros(n), "mode_l": np.full(n, float(CouplingMode.COUPLED)),
         "mode_r": np.full(n, float(CouplingMode.COUPLED)), "alpha_l": np.ones(n), "alpha_r": np.ones(n),
     }  # fmt: skip
 
@@ -253,3 +255,42 @@ def test_merge_views_keeps_the_local_scenario_time():
     m = merge_views(local, remote)
     np.testing.assert_array_equal(m["t_scenario"], local["t_scenario"])
     np.testing.assert_allclose(m["q_r"][1], [0.5, 0.5])
+
+
+@pytest.mark.parametrize("joints", [3, 6])
+def test_per_joint_figures_have_a_value_per_joint(joints):
+    """Every per-joint figure of an n-joint trace is n long and each value is its own column's."""
+    tr = synthetic(30_000, joints)
+    t = tr["t"]
+    j = np.arange(joints)
+    buzz = np.where(np.arange(len(t)) % 2 == 0, 1.0, -1.0)[:, None]
+    tr["tau_l"] = buzz * (j + 1.0)  # chatter 12/11 (j + 1) N m on joint j
+    tr["tau_e"] = np.where(t[:, None] >= 12.0, 10.0 * (j + 1.0), 0.0)
+    tr["f_contact"][:, 0] = np.where(t >= 12.0, -30.0, 0.0)
+    tr["tau_h"] = tr["tau_e"] + 0.5 * (j + 1.0)  # a force error of 0.5 (j + 1) N m, no delay
+    tr["tau_h"][(t >= 17.5) & (t < 20.5), -1] += 4.0  # the pulse is felt on the last joint only
+    tr["setpoint"] = np.where(t[:, None] >= 10.0, 0.1 * j, np.nan) + tr["q_l"]
+    tr["e_l"][:, -1] = np.where(t >= 2.0, 0.0, 0.2)
+    q = quality(tr, load_scenario("paper-law2"))
+    assert q["joints"] == joints
+    assert (
+        q["chatter"]["tau_l_Nm"] == pytest.approx(12 / 11 * (j + 1.0), rel=1e-3)
+        and len(q["chatter"]["tau_r_Nm"]) == joints
+    )
+    assert force_tracking(tr, (12.0, 17.0))["rms_Nm"] == pytest.approx(0.5 * (j + 1.0), rel=1e-9)
+    assert q["force_tracking"]["rms_Nm"][:-1] == pytest.approx(0.5 * (j[:-1] + 1.0), rel=1e-9)  # the pulse: last joint
+    (pulse,) = pulse_felt(tr, [(17.0, 20.0)])
+    assert pulse["peak_change_Nm"] == pytest.approx([0.0] * (joints - 1) + [4.0])
+    errs = setpoint_errors(tr, [10.0])
+    assert errs[0]["error_rad"] == pytest.approx(0.1 * j) and len(errs[0]["tau_h_Nm"]) == joints
+    assert max_error(tr)[0] == pytest.approx(0.2) and q["converge_below_1e-2_s"] == pytest.approx(2.0)
+    table = compare_table({"chain": {"quality": q}})
+    assert f"force tracking RMS joint {joints} (N m)" in table and f"joint {joints + 1} " not in table
+    assert f"pulse felt, peak joint {joints} (N m)" in table
+    json.dumps(q)  # JSON-ready, as meta.json / summary.json need
+
+    local = {k: v for k, v in tr.items() if not k.endswith("_r") and k not in ("tau_e", "f_contact")}
+    remote = {k: v[::2] for k, v in tr.items() if k == "t" or k.endswith("_r") or k in ("tau_e", "f_contact")}
+    judged = quality_of_views(local, remote, load_scenario("paper-law2"))  # teleop-demo's verdict on two daemons
+    assert judged["joints"] == joints and len(judged["force_tracking"]["rms_Nm"]) == joints
+    assert judged["verdict"].startswith("verdict: ")

@@ -173,3 +173,36 @@ def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path
     assert command[-1] == str(out / "recording.rrd")
     version = subprocess.run([*command[:-1], "--version"], cwd=root, capture_output=True, text=True, timeout=60)
     assert version.returncode == 0 and "rerun" in version.stdout, opener
+
+
+@pytest.mark.parametrize("n", [3, 6])
+def test_a_trace_of_n_joints_has_a_row_per_joint_in_every_per_joint_figure(n, tmp_path):
+    """A synthetic n-joint trace (q_l, ..., tau_e (N, n); f_contact (N, 2)): joints, errors and
+    torques have n rows, q1 ... qn; the written PNG is as tall as its rows need."""
+    from PIL import Image
+    from teleop.tools.plot import DPI, joint_figure_height, plot_trace
+
+    t = np.arange(0.0, 4.0, 1e-3)
+    k = np.arange(1, n + 1)
+    wave = np.sin(2 * np.pi * 0.25 * k * t[:, None])
+    trace = {"t": t, "f_contact": np.where(t[:, None] > 2.0, [[-15.0, 3.0]], 0.0), "delay_l": np.full(len(t), 0.2),
+             "mode_l": np.full(len(t), 2.0), "mode_r": np.full(len(t), 2.0)}  # fmt: skip
+    for i, key in enumerate(("q_l", "q_r", "e_l", "e_r", "tau_l", "tau_r", "tau_h", "tau_e")):
+        trace[key] = (0.5 + 0.1 * i) * wave + 0.01 * i
+    figs = dict(build_figures(trace, title="chain"))
+    try:
+        assert set(figs) == {"joints.png", "errors.png", "torques.png", "delays.png", "contact.png"}
+        assert [ax.get_ylabel() for ax in figs["joints.png"].axes] == [f"q{j} (rad)" for j in k]
+        assert [ax.get_ylabel() for ax in figs["errors.png"].axes] == [f"e{j} (rad)" for j in k]
+        assert len(figs["torques.png"].axes) == n
+        for j, ax in enumerate(figs["torques.png"].axes):  # each row plots its own joint of each series
+            lines = {line.get_label(): line.get_ydata() for line in ax.get_lines()}
+            np.testing.assert_array_equal(lines["tau_e environment (wall) on the remote"], trace["tau_e"][:, j])
+        assert len(figs["contact.png"].axes) == 1
+    finally:
+        for fig in figs.values():
+            plt.close(fig)
+    files = plot_trace(trace, tmp_path, title="chain")
+    joints = next(f for f in files if f.name == "joints.png")
+    with Image.open(joints) as im:
+        assert im.size[1] == pytest.approx(joint_figure_height(n) * DPI, abs=2)

@@ -5,6 +5,7 @@ Tests that start a telemetry worker or a rerun server are marked ``multiprocess`
 run at most a one-shot ``rerun`` CLI command (``rrd verify``, ``rrd merge``, ``--version``)."""
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -359,3 +360,206 @@ def test_the_printed_rerun_command_runs_as_printed(where, tmp_path, monkeypatch)
     hints = viewer_hints("out/demo/recording.rrd")
     assert hints[0] == f"open it with: {rerun_command('out/demo/recording.rrd')}"
     assert f"{rerun_command('--serve-web', 'out/demo/recording.rrd')}," in hints[1]
+
+
+# -- arms of n joints -------------------------------------------------------------------------
+#
+# Synthetic traces of 3- and 6-joint arms (every per-joint column n wide, f_contact a world-frame
+# 2-vector), drawn through the real sinks and the real record path, read back from the .rrd.
+
+
+@dataclass(frozen=True)
+class ChainArm:
+    lengths: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class ChainSide:
+    arm: ChainArm
+
+
+@dataclass(frozen=True)
+class ChainWall:
+    x: float
+
+
+@dataclass(frozen=True)
+class ChainScenario:
+    """What the drawing reads of a scenario, for an n-link chain (the shape the n-joint model exposes)."""
+
+    local: ChainSide
+    remote: ChainSide
+    wall: ChainWall | None
+
+
+def chain_scenario(n: int) -> ChainScenario:
+    local = tuple(round(0.5 - 0.05 * k, 3) for k in range(n))
+    remote = tuple(round(0.6 - 0.05 * k, 3) for k in range(n))
+    return ChainScenario(ChainSide(ChainArm(local)), ChainSide(ChainArm(remote)), ChainWall(x=0.7))
+
+
+def widen(schema, n):
+    """A station's schema with every per-joint column n wide (f_contact stays a 2-vector)."""
+    return tuple((name, n if width == 2 and name != "f_contact" else width) for name, width in schema)
+
+
+def chain_rows(schema, n, steps, dt=1e-3, contact_from=0.5):
+    """Rows of ``schema``: joint k swings at its own frequency; contact (f_contact != 0) from ``contact_from`` s."""
+    t = np.arange(steps) * dt
+    cols = []
+    for name, width in schema:
+        if name == "t":
+            cols.append(t[:, None])
+        elif name == "f_contact":
+            f = np.where(t[:, None] >= contact_from, [[-20.0, 5.0]], 0.0)
+            cols.append(f)
+        elif width == n:
+            k = np.arange(1, n + 1)
+            cols.append(0.3 * np.sin(2 * np.pi * 0.5 * k * t[:, None] + 0.1 * k) + 0.05 * len(cols))
+        else:
+            cols.append(np.full((steps, 1), 2.0))
+    return np.hstack(cols)
+
+
+def test_chain_points_are_the_models_forward_kinematics():
+    from teleop.shared.model.arm import forward_kinematics
+    from teleop.shared.runtime.telemetry import chain_points
+
+    arm = load_scenario("paper-law2").remote.arm
+    assert link_lengths(arm) == (arm.l1, arm.l2)
+    q = np.random.default_rng(5).uniform(-3, 3, size=(50, 2))
+    pts = chain_points(link_lengths(arm), q, (2.6, 0.0))
+    for row, p in zip(q, pts, strict=True):
+        (x1, y1), (x2, y2) = forward_kinematics(arm, tuple(row))
+        np.testing.assert_allclose(p, [(2.6, 0.0), (2.6 + x1, -y1), (2.6 + x2, -y2)], atol=1e-12)
+    straight = chain_points((0.5, 0.4, 0.3), np.array([[0.0, 0.0, 0.0], [np.pi / 2, 0.0, -np.pi / 2]]))
+    np.testing.assert_allclose(straight[0], [(0, 0), (0.5, 0), (0.9, 0), (1.2, 0)], atol=1e-12)
+    np.testing.assert_allclose(straight[1], [(0, 0), (0, -0.5), (0, -0.9), (0.3, -0.9)], atol=1e-12)
+    assert link_lengths(ChainArm((0.1, 0.2, 0.3))) == (0.1, 0.2, 0.3)
+    with pytest.raises(ValueError, match="link lengths"):
+        link_lengths(ChainArm((0.1, -0.2)))
+
+
+@pytest.mark.parametrize("n", [3, 6])
+def test_blueprint_has_a_row_of_panels_per_joint(n):
+    grid = default_blueprint(joints=n).root_container.contents[1]
+    names = [view.name for view in grid.contents]
+    assert len(names) == 3 * n
+    assert names[-3:] == [f"joint angle {n} (rad)", f"coordination error {n} (rad)", f"torque {n} (N m)"]
+    from teleop.shared.runtime.telemetry import joint_count
+
+    assert joint_count(widen(LOCAL_SCHEMA, n)) == n == joint_count(widen(REMOTE_SCHEMA, n))
+
+
+@pytest.mark.parametrize("n", [3, 6])
+def test_live_sinks_draw_an_arm_of_n_joints(n, tmp_path):
+    """RerunSink (rr.save to a file) of both stations of an n-joint run: one series per joint, the
+    scene's arm a strip of n links at 30 Hz, its joints n + 1 points, the contact at the tip."""
+    from teleop.shared.runtime.telemetry import chain_points, side_layout
+    from teleop.tools.recording import entity_values
+
+    sc = chain_scenario(n)
+    steps = 1000
+    paths = []
+    for side, base in (("local", LOCAL_SCHEMA), ("remote", REMOTE_SCHEMA)):
+        schema = widen(base, n)
+        sink = RerunSink.for_scenario(side, f"chain{n}", sc, schema=schema, viewer=parse_viewer(f"save={tmp_path}"),
+                                      series=None, background=False)  # fmt: skip
+        rows = chain_rows(schema, n, steps)
+        for row in rows:
+            sink.append(tuple(row))
+        sink.close()
+        assert sink.rows_sent == steps
+        paths.append(sink.path)
+    merged = merge_recordings(paths, tmp_path / "recording.rrd")
+    verify_recording(merged)
+    entities = summarize_recording(merged)["entities"]
+    for side in ("local", "remote"):
+        for series in ("q", "dq", "e", "tau", "s", "w", "q_peer"):
+            assert [entities[f"/{side}/{series}/j{j}"].rows for j in range(1, n + 1)] == [steps] * n, series
+            assert f"/{side}/{series}/j{n + 1}" not in entities
+        assert entities[f"/{side}/scene/arm"].rows == 30  # 30 Hz of 1 s
+    assert entities["/local/setpoint/j1"].rows == entities[f"/local/tau_h/j{n}"].rows == steps
+    assert entities["/remote/f_contact/x"].rows == steps and "/remote/f_contact/j1" not in entities
+
+    layout = side_layout("remote", sc)
+    schema = widen(REMOTE_SCHEMA, n)
+    q = chain_rows(schema, n, steps)[:, 1 : 1 + n]
+    frames = entity_values(merged, "/remote/scene/arm", "LineStrips2D:strips")
+    assert len(frames) == 30
+    for t, strips in frames:
+        (strip,) = strips
+        assert len(strip) == n + 1  # base, n - 1 inner joints, tip: n links
+        want = chain_points(layout["lengths"], q[int(round(t * 1000))][None, :], layout["origin"])[0]
+        np.testing.assert_allclose(strip, want, atol=1e-5)  # float32 in the recording
+    joints = entity_values(merged, "/remote/scene/joints", "Points2D:positions")
+    assert {len(p) for _, p in joints} == {n + 1}
+    contact = entity_values(merged, "/remote/scene/contact", "Points2D:positions")
+    touching = [(t, p) for t, p in contact if p]
+    assert len(touching) == 15 and all(t >= 0.5 for t, _ in touching)  # contact from 0.5 s
+    for t, ((x, y),) in touching:
+        tip = chain_points(layout["lengths"], q[int(round(t * 1000))][None, :], layout["origin"])[0, -1]
+        assert x == pytest.approx(layout["origin"][0] + 0.7) and y == pytest.approx(tip[1], abs=1e-5)
+
+
+def test_record_trace_of_a_3_joint_trace_and_a_mismatched_arm(tmp_path):
+    """The offline record path takes the joints from the trace's column widths (q_l is (N, 3))."""
+    n, steps = 3, 600
+    sc = chain_scenario(n)
+    views = []
+    for base in SCHEMAS:
+        schema = widen(base, n)
+        rows = chain_rows(schema, n, steps)
+        col, view = 0, {}
+        for name, width in schema:
+            view[name] = rows[:, col] if width == 1 else rows[:, col : col + width]
+            col += width
+        views.append(view)
+    merged = {**views[1], **views[0]}  # one merged trace, as teleop-sim writes it
+    path = record_trace(merged, tmp_path / "chain.rrd", session="chain3", scenario=sc, schemas=SCHEMAS)
+    verify_recording(path)
+    summary = summarize_recording(path)
+    assert summary["blueprints"] >= 1
+    entities = summary["entities"]
+    for side in ("local", "remote"):
+        assert [entities[f"/{side}/q/j{j}"].rows for j in (1, 2, 3)] == [steps] * 3
+        assert entities[f"/{side}/scene/arm"].rows == 18  # 30 Hz of 0.6 s
+    assert entities["/remote/q/j3"].t_last == pytest.approx((steps - 1) * 1e-3, abs=1e-6)
+    with pytest.raises(ValueError, match="3 joints but its arm 2 links"):
+        record_trace(merged, tmp_path / "bad.rrd", session="bad", scenario=load_scenario("paper-law2"), schemas=SCHEMAS)
+    assert not (tmp_path / "bad.rrd").exists()  # refused before anything was written
+
+    np.savez(tmp_path / "trace.npz", **merged)
+    from teleop.tools.replay import main
+
+    assert main([str(tmp_path), "--scenario", "paper-law2"]) == 2  # one line: the trace does not fit the scenario
+
+
+def test_replay_refuses_a_bad_draw_rate(sim_trace, tmp_path, capsys):
+    np.savez(tmp_path / "trace.npz", **sim_trace)
+    from teleop.tools.replay import main
+
+    assert main([str(tmp_path), "--draw-hz", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--draw-hz" in err[0]
+
+
+@pytest.mark.multiprocess
+def test_worker_process_draws_a_6_joint_arm(tmp_path):
+    """ProcessSink: the worker gets the link lengths in its header and draws 6 links."""
+    from teleop.tools.recording import entity_values
+
+    n, steps = 6, 500
+    schema = widen(LOCAL_SCHEMA, n)
+    sink = ProcessSink.for_scenario("local", "chain6", chain_scenario(n), schema=schema,
+                                    viewer=parse_viewer(f"save={tmp_path}"))  # fmt: skip
+    for row in chain_rows(schema, n, steps):
+        sink.append(tuple(row))
+    sink.close()
+    entities = summarize_recording(sink.path)["entities"]
+    assert [entities[f"/local/q/j{j}"].rows for j in range(1, n + 1)] == [steps] * n
+    assert "/local/dq/j1" not in entities  # a live sink plots LIVE_SERIES only
+    assert {len(strips[0]) for _, strips in entity_values(sink.path, "/local/scene/arm", "LineStrips2D:strips")} == {7}
+    with pytest.raises(ValueError, match="6 joints but its arm 2 links"):
+        ProcessSink.for_scenario("local", "bad", load_scenario("paper-law2"), schema=schema,
+                                 viewer=parse_viewer(f"save={tmp_path}/bad"))  # fmt: skip

@@ -1,5 +1,5 @@
 """Recordings after the fact: a saved trace as a rerun recording, merging the stations' files,
-checking and summarising a recording.
+checking, summarising and reading back a recording.
 
 ``teleop-replay`` (:mod:`teleop.tools.replay`) writes a trace's recording with
 :func:`record_trace`, ``teleop-demo`` (:mod:`teleop.tools.demo`) joins the daemons'
@@ -246,3 +246,24 @@ def summarize_recording(path: str | os.PathLike[str]) -> dict[str, Any]:
         "blueprints": len(reader.blueprints()),
         "entities": {k: EntitySummary(int(v[0]), v[1], v[2]) for k, v in sorted(entities.items())},
     }
+
+
+def entity_values(path: str | os.PathLike[str], entity: str, component: str) -> list[tuple[float, Any]]:
+    """The temporal values of one component of one entity in an ``.rrd``, in time order:
+    ``[(station_time s, value as a Python list), ...]``, e.g. ``entity_values(p, "/local/scene/arm",
+    "LineStrips2D:strips")`` gives each frame's strips (a list of strips of [x, y] points)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    out: list[tuple[float, Any]] = []
+    for store in reader.recordings():
+        for chunk in reader.stream(store=store):
+            if chunk.is_static or chunk.entity_path != entity or TIMELINE not in chunk.timeline_names:
+                continue
+            batch = chunk.to_record_batch()
+            if component not in batch.schema.names:
+                continue
+            times = batch.column(batch.schema.get_field_index(TIMELINE)).cast("int64").to_numpy() * 1e-9
+            values = batch.column(batch.schema.get_field_index(component)).to_pylist()
+            out.extend(zip((float(t) for t in times), values, strict=True))
+    return sorted(out, key=lambda tv: tv[0])
