@@ -25,13 +25,13 @@ def status_cmd(*argv: str) -> list[str]:
 
 
 @pytest.mark.multiprocess
-def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> None:
+def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free_port: Any) -> None:
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
     teleop-status connected to A's remote and to the router finds all four stations."""
     from teleop.tools.demo import build_parser as demo_parser
     from teleop.tools.demo import loopback_placement, start_pair, start_router, stop_process
 
-    port_a, port_router, duration = 17951, 17953, 7.0
+    port_a, port_router, duration = free_port(), free_port(), 10.0
 
     def args(session: str, out: Path) -> Any:
         return demo_parser().parse_args(["--duration", str(duration), "--viewer", "none", "--out", str(out),
@@ -46,14 +46,23 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> N
         )
         procs = [a[0], a[1], b[0], b[1]]
         time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
-        listed = subprocess.run(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
-                                           "--json", "--wait", "2.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
-        table = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
-                                          "--count", "2", "--every", "0.5", "--session", "pairB"),
-                               capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        # The two queries that need the stations alive run side by side, well inside the pairs'
+        # run (started 2 s in, each takes ~2.5 s plus its start-up; run one after the other on a
+        # loaded machine they could outlast the pairs, and a station shows "gone"); the query that
+        # finds nothing needs no station and runs after.
+        listed_p = subprocess.Popen(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
+                                             "--json", "--wait", "2.5"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
+        table_p = subprocess.Popen(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
+                                            "--count", "2", "--every", "0.5", "--session", "pairB"),
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
+        listed = subprocess.CompletedProcess(listed_p.args, 0, *listed_p.communicate(timeout=60))
+        listed.returncode = listed_p.returncode
+        table = subprocess.CompletedProcess(table_p.args, 0, *table_p.communicate(timeout=60))
+        table.returncode = table_p.returncode
+        alive_until = time.perf_counter()
+        codes = [stop_process(p, a[2] + duration + 15) for p in procs]
         nothing = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--session",
                                             "nosuch", "--wait", "1.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
-        codes = [stop_process(p, a[2] + duration + 15) for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
@@ -61,6 +70,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> N
         router.terminate()
         router.wait(timeout=10)
     assert codes == [0, 0, 0, 0]
+    assert alive_until < a[2] + duration, "the status queries outlasted the pairs: the test proves nothing"
     assert listed.returncode == 0, listed.stderr
     rows = json.loads(listed.stdout)["stations"]
     found = {(r["session"], r["side"]): r for r in rows}
@@ -78,6 +88,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path) -> N
     assert nothing.returncode == 1 and "no station found" in nothing.stderr and "(session nosuch)" in nothing.stderr
 
 
+@pytest.mark.multiprocess
 def test_teleop_status_flags_are_checked() -> None:
     proc = subprocess.run(status_cmd("--wait", "-1"), capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2 and proc.stderr.strip() == "teleop-status: --wait must be > 0, got -1"
@@ -101,7 +112,7 @@ def poll_until(listener: Listener, pubs: list[tuple[Any, bytes]], seconds: float
         time.sleep(0.05)
 
 
-def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_path: Path) -> None:
+def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_path: Path, free_port: Any) -> None:
     """Real Zenoh sessions with mutual TLS: the router (teleop-certs --router config), the two
     stations in client mode (their --tls-dir rules), teleop-status with its certificate.
     Forgeries: the local's certificate putting the remote's status, an intruder (right CA,
@@ -110,7 +121,7 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     session = "lab5"
     assert certs_main([str(d), "--router", "--session", session]) == 0
     make_cert(d, "teleop-intruder")
-    ep = "tls/127.0.0.1:17957"
+    ep = f"tls/127.0.0.1:{free_port()}"
     router = Transport(
         TransportConfig(mode="router", config_file=str(d / "router.json"), listen=(ep,), session=session)
     )
@@ -165,14 +176,14 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     assert listener.board.rejected == {}  # the forgeries never arrived: the router dropped them
 
 
-def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_path: Path) -> None:
+def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_path: Path, free_port: Any) -> None:
     """A remote station listening with its station rules; teleop-status (its certificate,
     its own rules) connects; an intruder connected to the remote puts a forged remote
     status: teleop-status shows only the genuine one."""
     d = tmp_path / "certs"
     session = "lab6"
     assert certs_main([str(d), session, "--extra", "teleop-intruder"]) == 0
-    ep = "tls/127.0.0.1:17959"
+    ep = f"tls/127.0.0.1:{free_port()}"
     tls = {"root_ca": str(d / "ca.pem"), "enable_mtls": True, "session": session}
 
     def files(name: str) -> dict[str, str]:

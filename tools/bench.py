@@ -37,15 +37,17 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.histogram import percentiles
+from teleop.shared.histogram import percentile
+from teleop.shared.runtime.cli import command_parser
 from teleop.shared.side import SIDES
 from teleop.tools.machine import machine
 from teleop.tools.tables import fmt_number, markdown_table
 
-ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
 SOAK_HEADING = "## Soak"
 LONG_HEADING = "## Long runs and notes"  # kept across `make bench` like the Soak section (written by hand)
 SIM_GOAL = 50.0  # the goal for teleop-sim's real-time factor
@@ -61,7 +63,7 @@ def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[st
     meds, p99s = [], []
     for r in runs:
         meds.append(statistics.median(r))
-        p99s.append(percentiles(r, ("p99",))["p99"])
+        p99s.append(percentile(r, "p99"))
     return {
         "median": statistics.median(meds),
         "p99": statistics.median(p99s),
@@ -91,7 +93,7 @@ def time_calls(fn: Callable[[], Any], *, calls: int, runs: int, overhead_ns: flo
     clock = time.perf_counter_ns
     out = []
     for _ in range(runs):
-        d = []
+        d: list[int] = []
         append = d.append
         for _ in range(calls):
             t0 = clock()
@@ -122,10 +124,7 @@ def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
         ("paper-pdd", "PDdLaw (PD+d)"),
     ):
         law = load_scenario(scenario).make_law("local")
-        step = law.step
-        out[label] = time_calls(
-            lambda step=step: step(q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns
-        )
+        out[label] = time_calls(partial(law.step, q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns)
     return out
 
 
@@ -240,7 +239,7 @@ def bench_sim(runs: int) -> dict[str, Any]:
         for i in range(runs):
             t0 = time.perf_counter()
             proc = subprocess.run([*cmd, "--scenario", "paper-law2", "--no-plots", "--out", f"{tmp}/{i}"],
-                                  capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+                                  capture_output=True, text=True)  # fmt: skip
             walls.append(time.perf_counter() - t0)
             if proc.returncode != 0:
                 return {"error": f"teleop-sim failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
@@ -280,11 +279,9 @@ def bench_control_quality() -> dict[str, Any]:
 
 
 def bench_telemetry(seconds: float) -> dict[str, Any]:
-    if not (ROOT / "tools" / "bench_telemetry.py").exists():
-        return {"skipped": "tools/bench_telemetry.py does not exist yet (another helper is writing it)"}
     cmd = [sys.executable, "-m", "teleop.tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     except subprocess.TimeoutExpired:
         return {"error": "teleop.tools.bench_telemetry timed out (120 s)"}
     if proc.returncode != 0:
@@ -342,7 +339,7 @@ def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> di
         start_at = time.perf_counter() + 2.5
         probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                                   "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],
-                                 cwd=ROOT, stdout=subprocess.DEVNULL)  # fmt: skip
+                                 stdout=subprocess.DEVNULL)  # fmt: skip
         code, summary = run_demo(args)
         try:
             probe.wait(timeout=duration + 30)
@@ -671,7 +668,15 @@ def soak_section_from_report(path: Path) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m teleop.tools.bench", description=__doc__.splitlines()[0])
+    p = command_parser(
+        "python -m teleop.tools.bench",
+        "The project's micro and macro benchmarks in one command (make bench), written to a markdown file: "
+        "medians and tails, ratios side by side in one run, an idle probe beside the timings.",
+        [
+            "python -m teleop.tools.bench --out docs/BENCHMARKS.md",
+            "python -m teleop.tools.bench --quick --out out/bench.md",
+        ],
+    )
     p.add_argument("--out", default="docs/BENCHMARKS.md", help="markdown file to write (default docs/BENCHMARKS.md)")
     p.add_argument("--quick", action="store_true", help="fewer and shorter runs (a smoke test, ~1 min)")
     p.add_argument(
@@ -681,13 +686,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write the Soak section from this teleop-soak report.json (default: keep the file's section)",
     )
     p.add_argument("--port", type=int, default=17480, help="first TCP port for the transport and demo runs")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write every figure as JSON (default: none)")
     p.add_argument(
         "--only",
         default=None,
         metavar="STAGE",
         choices=("realtime",),
-        help="run only this stage (realtime) and print its rows; --out is then not written",
+        help="run only this stage (realtime) and print its rows; --out is then not written (default: every stage)",
     )
     return p
 

@@ -29,13 +29,16 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
-from pathlib import Path
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+from teleop.shared.runtime.cli import command_parser
+
+if TYPE_CHECKING:  # imported where used: Zenoh reads ZENOH_RUNTIME when it is first imported
+    from teleop.shared.runtime.transport import Transport
 
 from teleop.shared.histogram import percentiles
 
-ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("udp", "zenoh", "zenoh-lowlat")
 PING_KEY = "bench/transport/ping"
 PONG_KEY = "bench/transport/pong"
@@ -90,7 +93,7 @@ def echo_udp(port: int) -> None:
         sock.sendto(data, addr)
 
 
-def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None):
+def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None) -> Transport:
     from teleop.shared.runtime.transport import Transport, TransportConfig
 
     tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
@@ -136,6 +139,7 @@ def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, war
         if 0 <= seq < n and recv_ns[seq] == 0:
             recv_ns[seq] = now
 
+    send: Callable[[bytes], object]
     if variant == "udp":
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
@@ -220,7 +224,6 @@ def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
         env["TELEOP_BENCH_TX_QUEUE"] = str(tx_queue)
     return subprocess.Popen(
         [sys.executable, "-m", "teleop.tools.bench_transport", *args],
-        cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
         text=True,
@@ -313,7 +316,12 @@ def print_table(summary: dict, *, seconds: float, rate: float, size: int, rounds
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleop-bench-transport", description=__doc__.split("\n")[0])
+    p = command_parser(
+        "teleop-bench-transport",
+        "Loopback round trip, raw UDP vs Zenoh, paced like the control tick: a fresh pair of processes per "
+        "variant, an idle probe per round, medians and tails side by side.",
+        ["teleop-bench-transport --seconds 5 --rounds 2", "teleop-bench-transport --variants udp,zenoh-peer --json"],
+    )
     p.add_argument("--seconds", type=float, default=5.0, help="measured time per variant [s]")
     p.add_argument("--rate", type=float, default=1000.0, help="ping rate [Hz]")
     p.add_argument("--size", type=int, default=96, help="payload size [bytes] (>= 16)")

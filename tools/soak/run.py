@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.config import ConfigError
-from teleop.shared.runtime.cli import check_number, prepare_run_dir, run_command, wants_debug
+from teleop.shared.runtime.cli import check_number, command_parser, prepare_run_dir, run_command, wants_debug
 from teleop.shared.side import SIDES
 from teleop.tools.demo import (
     PairWatch,
@@ -283,21 +283,23 @@ def run_soak(args: argparse.Namespace) -> int:
         ran = 0.0 if start_at is None else max(0.0, (stopped_at or time.perf_counter()) - start_at)
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
+    failed = None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason}
+    commit, loadavg_end = git_commit(), [round(x, 2) for x in os.getloadavg()]
     run = {
         "args": {k: v for k, v in vars(args).items() if not k.startswith("probe")},
         "exit_codes": codes,
-        "failed": None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason},
+        "failed": failed,
         "decimation": decimation,
         "interrupted": interrupted,
         "started": started,
         "wall_s": wall,
-        "commit": git_commit(),
-        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+        "commit": commit,
+        "loadavg_end": loadavg_end,
     }
     (out / "run.json").write_text(json.dumps(run, indent=2))
     report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall, commit=run["commit"], loadavg_end=run["loadavg_end"],
-                      failed=run["failed"])  # fmt: skip
+                      started=started, wall_s=wall, commit=commit, loadavg_end=loadavg_end,
+                      failed=failed)  # fmt: skip
     return finish(args, out, report, interrupted)
 
 
@@ -511,11 +513,13 @@ EXIT_STATUS = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="teleop-soak", epilog=EXIT_STATUS,
-        description="Both daemons for a long run under a network profile, beside an idle probe; writes "
-                    "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
-    )  # fmt: skip
+    p = command_parser(
+        "teleop-soak",
+        "Both daemons for a long run under a network profile, beside an idle probe; writes "
+        "report.md / report.json, plots and traces into --out, and judges them against thresholds.",
+        ["teleop-soak --duration 600 --profile jitter-loss --out out/soak", "teleop-soak --report-from out/soak"],
+        epilog=EXIT_STATUS,
+    )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument(
         "--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)"
