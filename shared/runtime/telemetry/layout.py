@@ -141,14 +141,14 @@ def chain_points(lengths: Sequence[float], q: np.ndarray, origin: tuple[float, f
     angles ``q`` (N, n) rad (relative: link k points along q_1 + ... + q_k from +x, y up).
     Scene units: ``(x, -y)`` of the base frame plus ``origin`` (rerun's 2-D view points y down)."""
     q = np.asarray(q, dtype=np.float64)
-    lengths = np.asarray(lengths, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != len(lengths):
-        raise ValueError(f"joint angles must be (N, {len(lengths)}) for {len(lengths)} links, got {q.shape}")
+    links = np.asarray(lengths, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != len(links):
+        raise ValueError(f"joint angles must be (N, {len(links)}) for {len(links)} links, got {q.shape}")
     angle = np.cumsum(q, axis=1)
-    out = np.empty((len(q), len(lengths) + 1, 2))
+    out = np.empty((len(q), len(links) + 1, 2))
     out[:, 0] = origin
-    out[:, 1:, 0] = origin[0] + np.cumsum(lengths * np.cos(angle), axis=1)
-    out[:, 1:, 1] = origin[1] - np.cumsum(lengths * np.sin(angle), axis=1)
+    out[:, 1:, 0] = origin[0] + np.cumsum(links * np.cos(angle), axis=1)
+    out[:, 1:, 1] = origin[1] - np.cumsum(links * np.sin(angle), axis=1)
     return out
 
 
