@@ -68,9 +68,11 @@ def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path, monkeypatch
     try:
         sink = ProcessSink.for_scenario("local", "budget-mem", sc, schema=LOCAL_SCHEMA,
                                         viewer=parse_viewer(f"save={tmp_path}"), worker_mb=1.0)  # fmt: skip
+        # Until two replacements were seen, not for a fixed time: each new worker's start-up
+        # (importing rerun, ~1-3 s on a loaded VM) is what paces the rotations.
         start = time.perf_counter()
         k = 0
-        while time.perf_counter() - start < 4.0:
+        while sink.stats()["rotations"] < 2 and time.perf_counter() - start < 40.0:
             k += 1
             sink.append((k * 1e-3, *([0.2] * 21)))
             time.sleep(0.001)
