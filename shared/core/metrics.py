@@ -376,3 +376,143 @@ def quality_of_views(
     q = quality(trace, scenario)
     q["verdict"] = verdict(q)[1]
     return q
+
+
+VERDICTS = ("converged", "oscillating", "unsettled", "saturated", "held", "diverged")
+"""What :func:`classify` can say of a run, from the best to the worst (categorical order of the maps).
+
+* ``converged``: max_j |q_l - q_r| stays below ``CONVERGED_RAD`` over the judged window;
+* ``oscillating``: the swap mode: the gap stays well above the coordination error e
+  (``OSCILLATING_GAP_OVER_E``) and is periodic (autocorrelation peak ``PERIODIC_MIN``), bounded;
+* ``unsettled``: bounded, neither converged nor periodic (e.g. still converging at the window's end);
+* ``saturated``: a torque sat at its limit for more than ``SATURATED_SHARE`` of the window;
+* ``held``: the coupling fell to its safe hold (a hold entered, or coupled less than ``COUPLED_SHARE_MIN``);
+* ``diverged``: a value not finite, or the gap above ``DIVERGED_RAD`` and growing.
+"""
+DIVERGED_RAD = 1.0
+"""A gap above this (rad) that is still growing over the window counts as divergence."""
+OSCILLATING_GAP_OVER_E = 3.0
+"""The swap mode: the window's gap max_j |q_l - q_r| at least this many times its max |e|."""
+PERIODIC_MIN = 0.5
+"""Least normalised autocorrelation peak (at a lag in [PERIOD_MIN_S, window / 2]) that counts as periodic."""
+PERIOD_MIN_S = 0.2
+"""Shortest period (s) looked for in the gap (below it: chatter, not the swap mode)."""
+SATURATED_SHARE = 0.05
+"""A torque at its limit (within 0.1 %) on more than this share of the window's rows: saturated."""
+
+
+def judged_window(trace: Mapping[str, np.ndarray], scenario: Any) -> tuple[float, float]:
+    """The window :func:`classify` judges (s): the second half of free motion (of the run, if shorter).
+
+    Free motion ends at the first set-point (:func:`free_motion_end`); for the paper's scenarios
+    that is 5-10 s, the ``SETTLED`` window.
+    """
+    t = scenario_time(trace)
+    end = min(free_motion_end(scenario), float(t[-1]) + _dt(t) if len(t) else 0.0)
+    return (end / 2.0, end)
+
+
+def periodicity(x: np.ndarray, dt: float, *, min_lag_s: float = PERIOD_MIN_S) -> tuple[float, float | None]:
+    """(highest local peak of the normalised autocorrelation, its lag in s) of ``x`` minus its linear
+    trend, lags in [min_lag_s, len(x) dt / 2]; (0, None) when ``x`` is constant, too short or has no
+    such peak. 1 is perfectly periodic."""
+    n = len(x)
+    lo, hi = max(1, int(round(min_lag_s / dt))) if dt > 0 else 1, n // 2
+    if n < 8 or hi <= lo:
+        return 0.0, None
+    k = np.arange(n)
+    y = x - np.polyval(np.polyfit(k, x, 1), k)
+    energy = float(y @ y)
+    if energy <= 1e-18 * n:
+        return 0.0, None
+    size = 1 << int(np.ceil(np.log2(2 * n)))
+    spec = np.fft.rfft(y, size)
+    acf = np.fft.irfft(spec * np.conj(spec), size)[:n] / energy
+    acf = acf * n / (n - k)  # unbiased: lag l averages n - l products
+    inner = acf[lo:hi]
+    peaks = np.nonzero((inner[1:-1] > inner[:-2]) & (inner[1:-1] >= inner[2:]))[0] + 1  # local maxima only
+    if not len(peaks):
+        return 0.0, None
+    lag = lo + int(peaks[np.argmax(inner[peaks])])
+    return float(acf[lag]), float(lag * dt)
+
+
+def decay_rate(t: np.ndarray, gap: np.ndarray, *, start: float, stop: float, block_s: float = 0.5) -> float | None:
+    """Exponential decay rate of the gap's envelope over [start, stop) (1/s; > 0 decays, < 0 grows).
+
+    The envelope is the maximum over blocks of ``block_s``; the rate is minus the slope of a
+    least-squares line through its logarithm. None with fewer than 3 blocks or a zero gap.
+    """
+    mask = (t >= start) & (t < stop) & np.isfinite(gap)
+    if not mask.any():
+        return None
+    tt, g = t[mask], gap[mask]
+    edges = np.arange(tt[0], tt[-1] + 1e-12, block_s)
+    idx = np.searchsorted(tt, edges)
+    peaks = [(tt[a], float(g[a:b].max())) for a, b in zip(idx[:-1], idx[1:], strict=True) if b > a]
+    peaks = [(x, y) for x, y in peaks if y > 0.0]
+    if len(peaks) < 3:
+        return None
+    x, y = np.array(peaks).T
+    return float(-np.polyfit(x, np.log(y), 1)[0])
+
+
+def classify(
+    trace: Mapping[str, np.ndarray], scenario: Any, window: tuple[float, float] | None = None
+) -> dict[str, Any]:
+    """The verdict of a run (one of ``VERDICTS``) with the figures it rests on (JSON-ready).
+
+    Judged over ``window`` (s; default :func:`judged_window`): ``gap`` = max_j |q_l - q_r|,
+    ``e`` = max over joints and sides of |e_l|, |e_r| (rad). Checked in this order: diverged,
+    held, saturated, converged, oscillating, else unsettled. Figures: the window's max and RMS
+    of the gap and of e, the gap's periodicity and period, its decay rate from engagement
+    (:func:`engage_time`) to the window's end, the share of rows at a torque limit, the peak
+    torques over the whole run (N m).
+    """
+    t = scenario_time(trace)
+    lo, hi = judged_window(trace, scenario) if window is None else window
+    mask = (t >= lo) & (t < hi)
+    gap_all = np.abs(trace["q_l"] - trace["q_r"]).max(axis=1)
+    e_all = max_error(trace)
+    gap, e = gap_all[mask], e_all[mask]
+    finite = bool(all(np.isfinite(trace[k]).all() for k in ("q_l", "q_r", "dq_l", "dq_r", "tau_l", "tau_r")))
+    limits = {"tau_l": np.asarray(scenario.local.torque_limit), "tau_r": np.asarray(scenario.remote.torque_limit)}
+    at_limit = np.zeros(int(mask.sum()), dtype=bool)
+    for key, limit in limits.items():
+        at_limit |= (np.abs(trace[key][mask]) >= 0.999 * limit).any(axis=1)
+    modes = mode_figures(trace)
+    held = (
+        modes.get("holds_l", 0) + modes.get("holds_r", 0) > 0
+        or min(modes.get("coupled_share_l", 0.0), modes.get("coupled_share_r", 0.0)) < COUPLED_SHARE_MIN
+    )
+    strength, period = periodicity(gap, _dt(t)) if finite and len(gap) else (0.0, None)
+    t0 = engage_time(trace)
+    figures: dict[str, Any] = {
+        "window_s": [lo, hi],
+        "max_gap_rad": float(gap.max()) if len(gap) else None,
+        "rms_gap_rad": float(np.sqrt(np.mean(gap**2))) if len(gap) else None,
+        "max_e_rad": float(e.max()) if len(e) else None,
+        "rms_e_rad": float(np.sqrt(np.mean(e**2))) if len(e) else None,
+        "gap_periodicity": strength,
+        "gap_period_s": period,
+        "gap_decay_rate_per_s": decay_rate(t, gap_all, start=t0, stop=hi) if t0 is not None and finite else None,
+        "saturated_share": float(at_limit.mean()) if len(at_limit) else 0.0,
+        "peak_tau_l_Nm": float(np.abs(trace["tau_l"]).max()) if len(t) else None,
+        "peak_tau_r_Nm": float(np.abs(trace["tau_r"]).max()) if len(t) else None,
+    }
+    half = len(gap) // 2
+    if not finite or not len(gap):
+        verdict_name = "diverged" if not finite else "unsettled"
+    elif gap.max() > DIVERGED_RAD and gap[half:].max() >= gap[:half].max():
+        verdict_name = "diverged"
+    elif held:
+        verdict_name = "held"
+    elif figures["saturated_share"] > SATURATED_SHARE:
+        verdict_name = "saturated"
+    elif gap.max() < CONVERGED_RAD:
+        verdict_name = "converged"
+    elif gap.max() >= OSCILLATING_GAP_OVER_E * e.max() and strength >= PERIODIC_MIN:
+        verdict_name = "oscillating"
+    else:
+        verdict_name = "unsettled"
+    return {"verdict": verdict_name, **figures}

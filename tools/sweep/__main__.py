@@ -1,0 +1,5 @@
+"""``python -m teleop.tools.sweep``: the same as ``teleop-sweep``."""
+
+from teleop.tools.sweep import main
+
+raise SystemExit(main())
