@@ -102,8 +102,7 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
         g = grids[law] if k is None else grids[law][:, :, k]
         m = margins[law] if k is None else margins[law][:, :, k]
         if metric == "verdict":
-            cmap = ListedColormap([VERDICT_COLOURS[v] for v in VERDICTS])
-            cmap.set_bad("white")
+            cmap = ListedColormap([VERDICT_COLOURS[v] for v in VERDICTS]).with_extremes(bad="white")
             data = np.ma.masked_less(g.T.astype(float), 0)
             ax.pcolormesh(xe, ye, data, cmap=cmap, norm=BoundaryNorm(np.arange(len(VERDICTS) + 1) - 0.5, len(VERDICTS)))
         else:

@@ -103,7 +103,10 @@ def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | Non
     for axis in axes:
         for p in axis.paths:
             if not any(law_path(p, law) is not None for law in laws):
-                raise UsageError(f"--vary {p}: none of the laws {', '.join(laws)} has this gain")
+                from teleop.shared.core.scenario import law_gains
+
+                known = "; ".join(f"{law}: {', '.join(law_gains(law))}" for law in laws)
+                raise UsageError(f"--vary {p}: no gain {p.split('.')[2]!r} in the law(s) run (gains of {known})")
             for law in laws:
                 q = law_path(p, law)
                 if q is not None:
