@@ -145,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
         "status": "running",
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    if args.resume:  # keep what the earlier part(s) of this sweep took
+        old = json.loads((out / "meta.json").read_text())
+        meta["earlier_timings"] = [*old.get("earlier_timings", []), *([old["timings"]] if "timings" in old else [])]
     write_meta(out, meta)
     status, code = "done", 0
     try:

@@ -82,7 +82,7 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm, Normalize
     from matplotlib.patches import Patch
 
     ax_x, ax_y = sweep.axes[0], sweep.axes[1]
@@ -106,7 +106,9 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
             data = np.ma.masked_less(g.T.astype(float), 0)
             ax.pcolormesh(xe, ye, data, cmap=cmap, norm=BoundaryNorm(np.arange(len(VERDICTS) + 1) - 0.5, len(VERDICTS)))
         else:
-            mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(g.T), cmap="viridis", vmin=vmin, vmax=vmax)
+            log = bool(vmin and vmin > 0 and vmax and vmax / vmin > 100)  # errors span decades: a log scale
+            norm = LogNorm(vmin, vmax) if log else Normalize(vmin, vmax)
+            mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(g.T), cmap="viridis", norm=norm)
         if law == "law2" and np.isfinite(m).any() and len(ax_x.values) > 1 and len(ax_y.values) > 1:
             xs, ys = np.meshgrid(ax_x.values, ax_y.values, indexing="ij")
             if np.nanmin(m) < 0 < np.nanmax(m):
@@ -127,8 +129,8 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
         fig.legend(handles=[Patch(color=VERDICT_COLOURS[v], label=v) for v in VERDICTS], loc="center right", fontsize=8)
     elif mesh is not None:
         fig.colorbar(mesh, ax=list(axs[0]), label=metric)
-    fig.suptitle(f"{metric}: {sweep.scenario_path.stem}, {sweep.duration:g} s (star: the scenario's point; "
-                 f"dashed: (44)-(45) boundary, hatched: they hold)", fontsize=9)  # fmt: skip
+    fig.suptitle(f"{metric}: {sweep.scenario_path.stem}, {sweep.duration:g} s \nstar: the scenario's point; "
+                 f"dashed: the (44)-(45) boundary, hatched: they hold", fontsize=9, y=1.06)  # fmt: skip
     fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)
     return path
@@ -167,7 +169,10 @@ def draw_lines(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metrics: Seq
 
 def _short(label: str) -> str:
     parts = label.split("+")
-    return parts[0] + (f" (+{len(parts) - 1} moving with it)" if len(parts) > 1 else "")
+    if len(parts) == 1:
+        return label
+    tails = {p.split(".")[-1] for p in parts}
+    return f"{parts[0].split('.')[-1]} of {len(parts)} paths" if len(tails) == 1 else f"{parts[0]} (+{len(parts) - 1})"
 
 
 def drawn_metrics(sweep: Sweep, rows: Mapping[str, Mapping[str, str]]) -> list[str]:
@@ -246,7 +251,9 @@ def write_report(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], out: Path,
     else:
         figs.append(("lines", draw_lines(sweep, rows, ["verdict", *metrics], out / "lines.png")))
     written += [p for _, p in figs]
-    t = meta.get("timings", {})
+    t = dict(meta.get("timings", {}))
+    if not t.get("runs") and meta.get("earlier_timings"):  # a --resume with nothing left: the last part that ran
+        t = dict(meta["earlier_timings"][-1])
     md = [f"# Sweep of {sweep.scenario_path.stem}", "",
           f"{len(rows)} run(s) of {sweep.duration:g} s; laws {', '.join(sweep.laws)}; seeds {', '.join(map(str, sweep.seeds))}; "
           f"runner {meta.get('runner', {}).get('name')}; code {meta.get('version')}; wall {t.get('wall_s', 0):.1f} s"
