@@ -83,6 +83,12 @@ def test_classify_held(paper: object) -> None:
     assert classify(synthetic(0.3 * np.exp(-T), hold_at=700), paper)["verdict"] == "held"
 
 
+def test_classify_never_coupled_is_not_held(paper: object) -> None:
+    trace = synthetic(0.3 * np.exp(-0.1 * T))
+    trace["mode_l"][:] = trace["mode_r"][:] = int(CouplingMode.WAITING)  # a delay longer than the run
+    assert classify(trace, paper)["verdict"] == "unsettled"
+
+
 def test_classify_diverged(paper: object) -> None:
     assert classify(synthetic(0.01 * np.exp(T)), paper)["verdict"] == "diverged"
     nan = synthetic(0.3 * np.exp(-T))

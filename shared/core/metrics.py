@@ -386,7 +386,8 @@ VERDICTS = ("converged", "oscillating", "unsettled", "saturated", "held", "diver
   (``OSCILLATING_GAP_OVER_E``) and is periodic (autocorrelation peak ``PERIODIC_MIN``), bounded;
 * ``unsettled``: bounded, neither converged nor periodic (e.g. still converging at the window's end);
 * ``saturated``: a torque sat at its limit for more than ``SATURATED_SHARE`` of the window;
-* ``held``: the coupling fell to its safe hold (a hold entered, or coupled less than ``COUPLED_SHARE_MIN``);
+* ``held``: the coupling fell to its safe hold (a hold entered, or coupled less than ``COUPLED_SHARE_MIN``
+  once it had coupled; a run that ends before coupling is ``unsettled``);
 * ``diverged``: a value not finite, or the gap above ``DIVERGED_RAD`` and growing.
 """
 DIVERGED_RAD = 1.0
@@ -481,9 +482,9 @@ def classify(
     for key, limit in limits.items():
         at_limit |= (np.abs(trace[key][mask]) >= 0.999 * limit).any(axis=1)
     modes = mode_figures(trace)
-    held = (
-        modes.get("holds_l", 0) + modes.get("holds_r", 0) > 0
-        or min(modes.get("coupled_share_l", 0.0), modes.get("coupled_share_r", 0.0)) < COUPLED_SHARE_MIN
+    engaged = all(modes.get(f"coupled_from_s_{s}") is not None for s in ("l", "r"))  # not yet: no hold, just early
+    held = modes.get("holds_l", 0) + modes.get("holds_r", 0) > 0 or (
+        engaged and min(modes.get("coupled_share_l", 0.0), modes.get("coupled_share_r", 0.0)) < COUPLED_SHARE_MIN
     )
     strength, period = periodicity(gap, _dt(t)) if finite and len(gap) else (0.0, None)
     t0 = engage_time(trace)
