@@ -94,6 +94,9 @@ def test_help_is_plain_text_with_defaults_and_an_example(command: str) -> None:
             continue
         if in_required_group(parser, action) or action.option_strings[0] in TRANSPORT_FLAGS_WITHOUT_DEFAULT:
             continue
+        if action.required:  # nothing to default to: the help says so
+            assert "(required)" in blocks[action.option_strings[0]], f"{command} {action.option_strings[0]}"
+            continue
         entry = blocks[action.option_strings[0]]
         assert "default" in entry.lower(), f"{command} {action.option_strings[0]}: no default shown: {entry!r}"
 

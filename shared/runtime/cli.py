@@ -53,6 +53,8 @@ class HelpFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
+        if action.required and action.option_strings:
+            return f"{text} (required)".lstrip()
         if (
             not no_default_to_show(action)
             and "default" not in text.lower()
@@ -83,16 +85,17 @@ def version_line(prog: str) -> str:
 
 
 def command_parser(prog: str, summary: str, example: str | Sequence[str], *, epilog: str | None = None,
+                   parser_class: type[argparse.ArgumentParser] = argparse.ArgumentParser,
                    **kwargs: Any) -> argparse.ArgumentParser:  # fmt: skip
     """The parser of a command: ``summary`` (plain text) above the options, each default shown,
     ``epilog`` (exit status, notes) and then ``example`` (one command line or several) at the end,
     and ``--version``.
 
-    ``kwargs`` go to :class:`argparse.ArgumentParser` (e.g. ``add_help``).
+    ``kwargs`` go to ``parser_class`` (an :class:`argparse.ArgumentParser`; e.g. ``add_help``).
     """
     examples = [example] if isinstance(example, str) else list(example)
     tail = ("Example:" if len(examples) == 1 else "Examples:") + "\n\n" + "\n".join(f"  {e}" for e in examples)
-    parser = argparse.ArgumentParser(prog=prog, description=summary, formatter_class=HelpFormatter,
+    parser = parser_class(prog=prog, description=summary, formatter_class=HelpFormatter,
                                      epilog=f"{epilog}\n\n{tail}" if epilog else tail, **kwargs)  # fmt: skip
     parser.add_argument("--version", action="version", version=version_line(prog), help="print the version and exit")
     return parser

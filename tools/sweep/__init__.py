@@ -31,6 +31,7 @@ from teleop.shared.runtime.cli import (
     EXIT_INTERRUPTED,
     UsageError,
     check_number,
+    command_parser,
     fail_line,
     prepare_run_dir,
     run_command,
@@ -61,7 +62,18 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=__doc__.splitlines()[0])
+    p = command_parser(
+        PROG,
+        "Stability, convergence and transparency maps of a scenario over a grid of its numeric fields "
+        "(run through the simulator on every core); writes results.csv, meta.json, heat maps and report.md.",
+        [
+            "teleop-sweep --scenario paper-law2 --vary gains.law2.lam=1:48:8 --vary "
+            "'channel.local_to_remote.delay.offset,channel.remote_to_local.delay.offset=0.05:2:8' --log "
+            "--duration 20 --out out/sweep",
+            "teleop-sweep --scenario paper-law2 --vary gains.law2.lam=1:24:4 --compare law1,law2,pdd --out out/cmp",
+        ],
+        parser_class=_Parser,
+    )
     p.add_argument("--scenario", required=True, help="scenario name (scenarios/NAME.toml) or path")
     p.add_argument("--vary", action="append", required=True, metavar="PATH[,PATH...]=START:STOP:N",
                    help="one axis (repeat for up to 3): dotted paths moving together and their range")  # fmt: skip
@@ -71,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=1, help="channel seeds per point (scenario.seed, +1, ...)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="run only the points not yet in DIR/results.csv")
-    p.add_argument("--compare", default=None, help="laws side by side, e.g. law1,law2,pdd")
+    p.add_argument("--compare", default=None, help="laws side by side, e.g. law1,law2,pdd (default: the scenario's law alone)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures and report.md")
     p.add_argument("--debug", action="store_true", help="tracebacks on errors")
     return p

@@ -73,7 +73,7 @@ def _walk(doc: Any, path: str) -> tuple[Any, str | int]:
             raise UsageError(f"--vary {path}: no field {step!r} in {where} (it has: {known})")
         if depth == len(steps) - 1:
             return node, step
-        node = node[step]  # type: ignore[index]
+        node = node[step]
     raise UsageError(f"--vary: empty path {path!r}")
 
 
@@ -111,7 +111,7 @@ def normalise(doc: Mapping[str, Any], *, base_dir: str | None = None) -> dict[st
         for name in DIRECTIONS:
             table = channel.get(name)
             delay = table.get("delay") if isinstance(table, dict) else None
-            if isinstance(delay, dict) and str(delay.get("kind", "")).startswith("paper_"):
+            if isinstance(table, dict) and isinstance(delay, dict) and str(delay.get("kind", "")).startswith("paper_"):
                 profile = delay_from_config(delay, f"channel.{name}.delay", base_dir=base_dir)
                 assert isinstance(profile, SinusoidDelay)
                 table["delay"] = profile.describe()
