@@ -48,7 +48,7 @@ from teleop.tools.soak.report import (
     soak_section,
     stale_fraction,
 )
-from teleop.tools.soak.run import main
+from teleop.tools.soak.run import build_parser, main
 from teleop.tools.soak.thresholds import (
     Thresholds,
     configured_loss,
@@ -62,6 +62,7 @@ from teleop.tools.soak.thresholds import (
 
 __all__ = [
     "Thresholds",
+    "build_parser",
     "build_report",
     "configured_loss",
     "coordination_error",

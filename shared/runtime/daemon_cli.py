@@ -1,0 +1,360 @@
+"""The station daemon's command line and settings: :class:`StationSettings`, the parser of
+``teleop-local`` / ``teleop-remote``, and how the scenario's ``[station]`` table,
+``--station-config`` and the flags combine (each overrides the last, every value checked, a
+flag's error naming the flag). ``--rearm`` (:func:`rearm_running`) signals running daemons.
+
+No threads: all of it runs on the main thread before the daemon starts
+(:func:`teleop.shared.runtime.daemon.main_for`); the settings it makes are frozen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import time
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import psutil
+from teleop.shared.config import ConfigError, check_keys, field_spec, get_table, load
+from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
+from teleop.shared.core.operator_input import OperatorInputParams
+from teleop.shared.core.scenario import Scenario
+from teleop.shared.runtime import realtime
+from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, writable_dir
+from teleop.shared.runtime.realtime import RealtimeSettings
+from teleop.shared.runtime.security import add_security_args
+from teleop.shared.runtime.transport import add_transport_args
+
+
+def _realtime(raw: Any, path: str, current: RealtimeSettings) -> RealtimeSettings:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(path, f"expected a table, got {type(raw).__name__}")
+    return RealtimeSettings.from_config(raw, path, current)
+
+
+@dataclass(frozen=True, slots=True)
+class StationSettings:
+    """Run-time settings of one daemon (``[station]`` of the scenario or ``--station-config``;
+    :func:`teleop.shared.config.describe` prints them). The ``coupling`` and ``safety``
+    sub-tables are the station's own (:data:`STATION_SUBTABLES`)."""
+
+    rate_hz: float = field_spec(1000.0, unit="Hz", ge=10.0, le=10000.0, help="tick rate; the plant step is 1 / rate_hz")
+    spin_us: float = field_spec(100.0, unit="us", ge=0.0, le=10000.0, help="busy-wait before each deadline")
+    duration: float = field_spec(0.0, unit="s", ge=0.0, help="stop after this much station time; 0 runs until "
+        "signalled")  # fmt: skip
+    out: str = field_spec("", help="directory for <side>.npz, its chunks and <side>.summary.json (empty: none)")
+    trace_decimation: int = field_spec(1, ge=1, help="keep every n-th tick in the trace (1: all)")
+    chunk_s: float = field_spec(1.0, unit="s", ge=0.05, help="seconds of trace per chunk file")
+    clock_offset: float = field_spec(0.0, unit="s", ge=-60.0, le=60.0, help="added to this station's clock: an "
+        "injectable skew for tests")  # fmt: skip
+    clock_sync_hz: float = field_spec(20.0, unit="Hz", ge=0.1, le=1000.0, help="ping rate of the clock-offset exchange")
+    inbox_capacity: int = field_spec(256, unit="messages", ge=1, help="bounded receive queue; the oldest are "
+        "dropped beyond it")  # fmt: skip
+    viewer: str = field_spec("none", help="rerun viewer: none, save[=PATH], spawn, connect=URL")
+    switch_interval_us: float = field_spec(200.0, unit="us", ge=10.0, help="the interpreter's GIL switch interval, "
+        "small so the tick thread gets the GIL soon after waking")  # fmt: skip
+    max_disk_mb: float = field_spec(2048.0, unit="MiB", ge=1.0, le=1e7, help="disk budget of the trace chunks, and "
+        "separately of the saved recording segments; beyond it the oldest are deleted")  # fmt: skip
+    status_every: float = field_spec(0.0, unit="s", ge=0.0, le=3600.0, help="print a status line this often (0: "
+        "every second on a terminal, never otherwise)")  # fmt: skip
+    realtime: RealtimeSettings = field_spec(RealtimeSettings(), parse=_realtime, help="[station.realtime]: "
+        "SCHED_FIFO priority, CPU affinity, memory locking (nothing by default)")  # fmt: skip
+    operator: OperatorInputParams = field_spec(OperatorInputParams(), help="[station.operator]: where the local "
+        "station's operator comes from (the scenario's script by default)")  # fmt: skip
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str, base: StationSettings | None = None) -> StationSettings:
+        """Parse a ``[station]`` table over ``base`` (defaults when None)."""
+        return load(cls, table, where, base=base, extra=STATION_SUBTABLES)
+
+
+#: Flags that set a :class:`StationSettings` field: (flag, field).
+SETTINGS_FLAGS = (
+    ("--rate", "rate_hz"),
+    ("--duration", "duration"),
+    ("--out", "out"),
+    ("--clock-offset", "clock_offset"),
+    ("--viewer", "viewer"),
+    ("--trace-decimation", "trace_decimation"),
+    ("--max-disk", "max_disk_mb"),
+)
+
+
+def build_parser(side: str) -> argparse.ArgumentParser:
+    peer = "remote" if side == "local" else "local"
+    listen = "--listen tcp/0.0.0.0:7447" if side == "remote" else "--connect tcp/10.0.0.2:7447"
+    parser = command_parser(
+        f"teleop-{side}",
+        f"The {side} station daemon: runs its station at a fixed rate over Zenoh, coupled to teleop-{peer}. "
+        "Flags left out take the scenario's [station] table (and --station-config's), else the defaults shown.",
+        [
+            f"teleop-{side} --scenario paper-law2 --duration 20 --out out/{side} --key-file lab1.key {listen}",
+            f"teleop-{side} --rearm",
+        ],
+        epilog="Exit status: 0 clean stop, 1 a failure while running, 2 bad configuration or a "
+        "start-up error (one line on stderr; --debug adds the traceback).",
+    )
+    parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
+    parser.add_argument(
+        "--station-config",
+        default=None,
+        metavar="FILE",
+        help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml; "
+        "default: the scenario's alone)",
+    )
+    parser.add_argument(
+        "--rate", type=float, default=None, help="tick rate, 10-10000 Hz (default: the scenario's [station], else 1000)"
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S > 0 seconds of station time (default: until signalled)",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="directory for the trace and summary (created; must be writable; default: none written)",
+    )
+    parser.add_argument(
+        "--start-at",
+        type=float,
+        default=None,
+        metavar="T",
+        help="agreed start on the monotonic clock (s), set by teleop-demo (default: 0.5 s after start-up)",
+    )
+    parser.add_argument(
+        "--clock-offset",
+        type=float,
+        default=None,
+        metavar="S",
+        help="add S seconds to this station's clock (tests; default 0)",
+    )
+    parser.add_argument(
+        "--viewer",
+        default=None,
+        help="rerun viewer: none | save[=PATH] | spawn | connect=URL (default: the scenario's [station], else none)",
+    )
+    parser.add_argument(
+        "--trace-decimation",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep every N-th tick in the trace (N >= 1; default 1)",
+    )
+    parser.add_argument(
+        "--max-disk",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    parser.add_argument("--rearm", action="store_true",
+                        help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "
+                        "after a safety reflex latched them (sends SIGUSR1), then exit")  # fmt: skip
+    add_live_args(parser, side)
+    add_transport_args(parser)
+    add_security_args(parser)
+    return parser
+
+
+STATION_SUBTABLES = ("coupling", "safety")
+
+
+def station_config_doc(path: str | None) -> Mapping[str, Any]:
+    """The ``[station]`` table of a ``--station-config`` file (empty without one)."""
+    if not path:
+        return {}
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError("", f"{path}: {exc}") from exc
+    check_keys(doc, {"station"}, "")
+    return get_table(doc, "station", "")
+
+
+def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scenario:
+    """The scenario with a ``--station-config``'s ``[station.coupling]`` / ``[station.safety]``
+    applied over its own, key by key, and checked (an unknown key is refused)."""
+    from dataclasses import replace
+
+    from teleop.shared.core.coupling import CouplingParams
+    from teleop.shared.core.safety import SafetyParams
+
+    merged = dict(scenario.station)
+    for name in STATION_SUBTABLES:
+        if name in station:
+            merged[name] = dict(get_table(scenario.station, name, "station")) | dict(
+                get_table(station, name, "station")
+            )
+    CouplingParams.from_config(get_table(merged, "coupling", "station"), "station.coupling")
+    SafetyParams.from_config(get_table(merged, "safety", "station"), "station.safety")
+    return replace(scenario, station=merged)
+
+
+def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
+    """Real-time scheduling, status lines and (local side) the operator's source."""
+    g = parser.add_argument_group("real-time scheduling and live status")
+    g.add_argument(
+        "--rt-priority",
+        default=None,
+        metavar="N",
+        help="run the tick thread SCHED_FIFO at priority N (1-99), the receiver at N-1 "
+        "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority (default: normal scheduling)",
+    )
+    g.add_argument(
+        "--cpu",
+        default=None,
+        metavar="LIST",
+        help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus (default: any CPU)",
+    )
+    g.add_argument(
+        "--lock-memory",
+        action="store_true",
+        default=None,
+        help="mlockall after start-up (needs root or CAP_IPC_LOCK) [station.realtime] lock_memory",
+    )
+    g.add_argument(
+        "--status-every",
+        default=None,
+        metavar="S",
+        help="print a status line every S seconds (default: every second on a terminal, else only mode changes)",
+    )
+    if side == "local":
+        g.add_argument(
+            "--operator",
+            default=None,
+            metavar="SOURCE",
+            help="scripted (the scenario's set-points) or zenoh (set-points on "
+            "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source "
+            "(default scripted)",
+        )
+
+
+def _int_flag(value: str, flag: str) -> int:
+    try:
+        return int(value)
+    except ValueError:
+        raise UsageError(f"{flag} must be an integer, got {value!r}") from None
+
+
+def _float_flag(value: str, flag: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise UsageError(f"{flag} must be a number, got {value!r}") from None
+
+
+def live_settings_from_args(args: argparse.Namespace, settings: StationSettings) -> StationSettings:
+    """``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every``, ``--operator`` over ``settings``."""
+    from dataclasses import replace
+
+    from teleop.shared.runtime.cli import check_number
+
+    rt = settings.realtime
+    if getattr(args, "rt_priority", None) is not None:
+        n = _int_flag(args.rt_priority, "--rt-priority")
+        lo, hi = realtime.PRIORITY_RANGE
+        if not lo <= n <= hi:
+            raise UsageError(f"--rt-priority must be {lo}-{hi} (a SCHED_FIFO priority), got {n}")
+        rt = replace(rt, priority=n)
+    if getattr(args, "cpu", None) is not None:
+        try:
+            rt = replace(rt, cpus=realtime.parse_cpu_list(args.cpu, "--cpu"))
+        except ConfigError as exc:
+            raise UsageError(f"--cpu {args.cpu}: {exc.reason}") from exc
+    if getattr(args, "lock_memory", None):
+        rt = replace(rt, lock_memory=True)
+    settings = replace(settings, realtime=rt)
+    if getattr(args, "status_every", None) is not None:
+        every = _float_flag(args.status_every, "--status-every")
+        check_number(every, "--status-every", low=0.0, low_open=True, high=3600.0)
+        settings = replace(settings, status_every=every)
+    source = getattr(args, "operator", None)
+    if source is not None:
+        if source not in OPERATOR_SOURCES:
+            raise UsageError(f"--operator must be one of {', '.join(OPERATOR_SOURCES)}, got {source!r}")
+        settings = replace(settings, operator=replace(settings.operator, source=source))
+    return settings
+
+
+def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
+    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last).
+
+    Every value is validated (a flag's error names the flag); ``--out`` must be writable.
+    """
+    settings = StationSettings.from_config(scenario.station, "station")
+    if args.station_config:
+        settings = StationSettings.from_config(station_config_doc(args.station_config), "station", settings)
+    for flag, name in SETTINGS_FLAGS:
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is None:
+            continue
+        if name == "duration" and value <= 0:
+            raise UsageError(f"--duration must be > 0 s, got {value:g} (leave it out to run until signalled)")
+        try:
+            settings = StationSettings.from_config({name: value}, "", settings)
+        except ConfigError as exc:
+            raise UsageError(f"{flag} {exc.reason}") from exc
+    settings = live_settings_from_args(args, settings)
+    if settings.out:
+        writable_dir(settings.out, "--out")
+    kind, _, target = settings.viewer.partition("=")
+    if kind.strip() == "save" and target.strip():
+        path = Path(target.strip())
+        writable_dir(path.parent if path.suffix == ".rrd" else path, "--viewer save")
+    return settings
+
+
+def check_start_at(start_at: float, duration: float, *, lead_max: float = 60.0) -> None:
+    """``--start-at`` (monotonic s) must be finite, at most ``lead_max`` ahead, and leave a run."""
+    now = time.perf_counter()
+    if not math.isfinite(start_at):
+        raise UsageError(f"--start-at must be a finite time on the monotonic clock, got {start_at}")
+    if start_at > now + lead_max:
+        raise UsageError(f"--start-at {start_at:.3f} is {start_at - now:.0f} s ahead (at most {lead_max:g} s; "
+                         "it is on the monotonic clock, time.perf_counter(), not wall-clock time)")  # fmt: skip
+    if duration and start_at + duration <= now:
+        raise UsageError(
+            f"--start-at {start_at:.3f} with --duration {duration:g} ended {now - start_at - duration:.1f} s ago"
+        )
+
+
+def rearm_running(side: str, session: str | None) -> int:
+    """SIGUSR1 to every running ``teleop-<side>`` daemon of this host (of ``session``, if given)."""
+    me = os.getpid()
+    found = []
+    for proc in psutil.process_iter(["pid", "cmdline"]):
+        cmd = proc.info.get("cmdline") or []
+        if proc.info["pid"] == me or "--rearm" in cmd:
+            continue
+        is_side = f"{side}_station" in cmd or any(Path(c).name == f"teleop-{side}" for c in cmd[:2])
+        if not is_side or (session is not None and not _has_session(cmd, session)):
+            continue
+        try:
+            proc.send_signal(signal.SIGUSR1)
+            found.append(proc.info["pid"])
+        except psutil.Error:
+            continue
+    if not found:
+        raise UsageError(
+            f"no running teleop-{side} daemon" + (f" of session {session}" if session else "") + " on this host"
+        )
+    print(f"teleop-{side}: re-arm sent to pid {', '.join(map(str, found))}", flush=True)
+    return EXIT_OK
+
+
+def _has_session(cmd: list[str], session: str) -> bool:
+    return (
+        any(a == "--session" and b == session for a, b in zip(cmd, cmd[1:], strict=False))
+        or f"--session={session}" in cmd
+    )

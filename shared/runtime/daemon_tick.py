@@ -1,0 +1,218 @@
+"""The tick thread's side of a station daemon: the work of one tick and what it hands over.
+
+:class:`TickWork` is a part of :class:`teleop.shared.runtime.daemon.StationDaemon` (a mixin: its
+methods run on the **tick thread** only, called by :class:`~teleop.shared.runtime.pacing.TickerThread`
+once per period). Per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
+station's only door: it returns a :class:`~teleop.shared.core.station.StepResult`), times the samples
+the record says were accepted as new, publishes the record's outbox, keeps the row.
+
+Thread ownership: the tick thread owns the station (and through it the coupling, link, law,
+plant), the :class:`~teleop.shared.runtime.pacing.TickStats`, the latency histograms, the rows of
+the trace chunk being filled, the raw latencies kept before the first clock estimate, and what it
+last saw of the coupling mode and the operator's state. It hands over, and never touches again:
+full chunks on ``_chunks`` (a queue), :class:`~teleop.shared.runtime.status.ModeChange` events on
+``_mode_events`` (a queue), a :class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in
+``_feedback`` (immutable, one reference assignment each). It reads only two things the supervisor
+writes: ``_offset`` (one immutable float) and the ``_commands`` and ``_snapshot_wanted`` signals.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from teleop.shared.core.coupling import CouplingMode
+from teleop.shared.core.operator_input import ExternalOperator
+from teleop.shared.histogram import Histogram
+from teleop.shared.protocol.wire import Authenticator, encode_state, make_state
+from teleop.shared.runtime.daemon_cli import StationSettings
+from teleop.shared.runtime.pacing import TickSnapshot, TickStats
+from teleop.shared.runtime.station_transport import StationTransport
+from teleop.shared.runtime.status import ModeChange, mode_reason
+
+
+def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict[str, Any]:
+    """The station's link counters plus what the receiver thread refused before the station
+    saw it: ``rejected`` (by reason: length, version, mac, ...), ``stale_epoch``, and
+    ``unpaired`` (authentic states of an epoch the handshake did not adopt)."""
+    by_reason = dict(link.get("rejected_by_reason", {}))
+    for reason, n in net.get("rejected_by_reason", {}).items():
+        by_reason[reason] = by_reason.get(reason, 0) + n
+    out = dict(link)
+    out["rejected"] = link.get("rejected", 0) + sum(net.get("rejected_by_reason", {}).values())
+    out["rejected_by_reason"] = by_reason
+    out["stale_epoch"] = link.get("stale_epoch", 0) + net.get("stale_epoch", 0)
+    out["unpaired"] = net.get("unpaired", 0)
+    out["inbox_overflow"] = net.get("inbox_overflow", 0)
+    out["receiver_throttled_s"] = net.get("throttled_s", 0.0)  # a flood beyond the receivers' budget
+    return out
+
+
+@dataclass(frozen=True)
+class LiveSnapshot:
+    """What the tick thread publishes for the supervisor: copies, never written again.
+
+    Attributes:
+        t: station time of the snapshot (s).
+        ticks: the tick statistics (:class:`~teleop.shared.runtime.pacing.TickSnapshot`).
+        link: the link counters (a fresh dict, see :meth:`teleop.shared.protocol.link.LinkReceiver.stats`).
+        mode: the coupling mode's name.
+        latency: a copy of the transport latency histogram (us), None if not taken.
+        error_rad: max |e| of the tick's coordination error (rad), NaN if unknown.
+        holds: holds so far.
+        peer_epoch: the peer session's epoch, None before its first sample.
+        operator_state: the external operator's state (``live``, ``holding``, ...), or None.
+    """
+
+    t: float
+    ticks: TickSnapshot
+    link: Mapping[str, Any]
+    mode: str
+    latency: Histogram | None = None
+    error_rad: float = math.nan
+    holds: int = 0
+    peer_epoch: int | None = None
+    operator_state: str | None = None
+
+    def as_stats(self) -> dict[str, float]:
+        """The flat numeric figures telemetry plots."""
+        return {
+            "lateness_p99_us": float(self.ticks.summary()["lateness_us"]["p99"] or 0.0),
+            "missed_ticks": float(self.ticks.missed_ticks),
+            "received": float(self.link["received"]),
+            "lost": float(self.link["lost"]),
+            "rejected": float(self.link["rejected"]),
+            "reordered": float(self.link["reordered"]),
+        }
+
+
+class TickWork:
+    """The tick-thread methods of :class:`~teleop.shared.runtime.daemon.StationDaemon` (which
+    makes every attribute below in its ``__init__``; see the module doc for who owns what)."""
+
+    # the daemon's, read-only here
+    side: str
+    settings: StationSettings
+    station: Any
+    auth: Authenticator
+    telemetry: Any
+    operator: ExternalOperator | None
+    net: StationTransport | None
+    _err_index: int | None
+    _chunk_rows: int
+    # the tick thread's
+    tick_stats: TickStats
+    latency: Histogram
+    added: Histogram
+    delay_error: Histogram
+    _rows: list[tuple[float, ...]]
+    _raw_latency: list[float]
+    _mode_seen: CouplingMode | None
+    _operator_seen: str | None
+    # hand-over points (see the module doc)
+    _chunks: queue.SimpleQueue[list[tuple[float, ...]]]
+    _mode_events: queue.SimpleQueue[ModeChange]
+    _commands: queue.SimpleQueue[str]
+    _snapshot_wanted: threading.Event
+    _snapshot: LiveSnapshot | None
+    _feedback: tuple[tuple[float, ...], str] | None
+    _offset: float | None
+
+    def clock(self) -> float:
+        raise NotImplementedError  # the daemon's station time
+
+    def _on_tick(self, k: int, deadline: float) -> None:
+        """The work of one tick (the ticker calls it each period): drain, step the station, publish, trace."""
+        t = deadline  # the ticker runs on station time already
+        net = self.net
+        assert net is not None
+        arrived = net.drain()
+        rearm = False
+        while not self._commands.empty():
+            rearm = self._commands.get_nowait() == "rearm" or rearm
+        if self.operator is None:
+            record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm)
+        else:
+            record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm,
+                                       operator_inbox=net.drain_operator())  # fmt: skip
+        offset = self._offset
+        if offset is not None and self._raw_latency:
+            self._promote_raw_latency(offset)
+        for index, t_release in record.accepted:  # only samples the link took as new are timed
+            lat = arrived[index][0] - t_release
+            if offset is None:
+                if len(self._raw_latency) < 100_000:
+                    self._raw_latency.append(lat)
+            else:
+                self.latency.add((lat + offset) * 1e6)
+                self.added.add((t - (t_release - offset)) * 1e6)
+        if record.outbox:
+            # Stamp the release when the sample really goes to the network (after this tick's
+            # step), so one-way latency is the network's and the emulated delay error includes
+            # what the sender's own tick adds.
+            publish, auth = net.publish, self.auth
+            now = self.clock()
+            for m, d in zip(record.outbox, record.configured_delays, strict=True):
+                released = max(now, m.t_sample)
+                publish(
+                    encode_state(
+                        make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold), auth
+                    )
+                )
+                self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
+        if k % self.settings.trace_decimation == 0:
+            rows = self._rows
+            rows.append(record.row)
+            if self.telemetry is not None:
+                self.telemetry.append(record.row)
+            if len(rows) >= self._chunk_rows:
+                self._chunks.put(rows)
+                self._rows = []
+        coupling = self.station.coupling
+        if coupling.mode != self._mode_seen:
+            self._mode_changed(t, coupling)
+        if self.operator is not None:
+            self._feedback = (record.row, self.operator.state)
+            if self.operator.state != self._operator_seen:
+                self._operator_changed(t)
+        if self._snapshot_wanted.is_set():
+            self._snapshot_wanted.clear()
+            link = merge_link_counters(coupling.link.stats(), net.counters())  # rx ints: read, never written here
+            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link, coupling.mode.label,
+                                          self.latency.copy(), self._error_of(record.row), coupling.holds,
+                                          coupling.link.epoch, None if self.operator is None else self.operator.state)  # fmt: skip
+
+    def _mode_changed(self, t: float, coupling: Any) -> None:
+        """Tick thread: push the coupling's new mode on the event queue."""
+        old = None if self._mode_seen is None else self._mode_seen.label
+        new = coupling.mode.label
+        self._mode_seen = coupling.mode
+        reason = mode_reason(old, new, coupling.last_hold_reason)
+        latch = getattr(coupling, "latch", None)
+        if new == "holding" and latch is not None and latch.latched:
+            reason += f" (latched: re-arm with teleop-{self.side} --rearm)"
+        self._mode_events.put(ModeChange(t, old, new, reason, coupling.link.epoch))
+
+    def _operator_changed(self, t: float) -> None:
+        """Tick thread: push the external operator input's new state on the event queue."""
+        op = self.operator
+        assert op is not None
+        old, self._operator_seen = self._operator_seen, op.state
+        why = {"missing": "no set-point received yet: no operator torque",
+               "live": "set-points arriving: the spring tracks them",
+               "holding": f"no set-point for {op.params.stale_after:g} s: holding the last one",
+               "released": f"no set-point for {op.params.release_after:g} s: spring released"}[op.state]  # fmt: skip
+        self._mode_events.put(ModeChange(t, old, f"operator:{op.state}", why, None))
+
+    def _error_of(self, row: tuple[float, ...]) -> float:
+        i = self._err_index
+        return math.nan if i is None else max(abs(row[i]), abs(row[i + 1]))
+
+    def _promote_raw_latency(self, offset: float) -> None:
+        for lat in self._raw_latency:
+            self.latency.add((lat + offset) * 1e6)
+        self._raw_latency = []
