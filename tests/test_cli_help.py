@@ -26,10 +26,6 @@ SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scrip
 #: Tools run as ``python -m teleop.tools.NAME`` (no console script): the module's names.
 MODULE_TOOLS = ("bench", "bench_flood", "bench_telemetry", "bench_viewer", "bench_worker_memory", "bench_world",
                 "screenshot")  # fmt: skip
-#: Flags whose help lives in shared/runtime/transport.py, which is being split into a package:
-#: they get their "(default: ...)" words there after the merge (none of them has a value to show).
-TRANSPORT_FLAGS_WITHOUT_DEFAULT = {"--connect", "--listen", "--config", "--session", "--lease-ms", "--tls-root-ca",
-                                   "--tls-cert", "--tls-key"}  # fmt: skip
 REST = re.compile(r"``|:(mod|func|class|meth|data|attr):|::\s*$", re.M)
 
 
@@ -92,7 +88,7 @@ def test_help_is_plain_text_with_defaults_and_an_example(command: str) -> None:
     for action in parser._actions:
         if not action.option_strings or action.nargs == 0 or action.help == argparse.SUPPRESS:
             continue
-        if in_required_group(parser, action) or action.option_strings[0] in TRANSPORT_FLAGS_WITHOUT_DEFAULT:
+        if in_required_group(parser, action):
             continue
         entry = blocks[action.option_strings[0]]
         assert "default" in entry.lower(), f"{command} {action.option_strings[0]}: no default shown: {entry!r}"

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from teleop.shared.config import ConfigError
@@ -37,19 +36,6 @@ from teleop.shared.runtime.transport import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-_PORTS = itertools.count(17447 + (os.getpid() % 200) * 10)
-
-
-def free_port() -> int:
-    """An unusual loopback TCP port that is free right now."""
-    for port in _PORTS:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
 
 
 def wait_until(pred: Callable[[], bool], timeout: float = 2.0, step: float = 0.002) -> bool:
@@ -62,7 +48,7 @@ def wait_until(pred: Callable[[], bool], timeout: float = 2.0, step: float = 0.0
 
 
 @pytest.fixture
-def zenoh_pair() -> Iterator[tuple[Transport, Transport]]:
+def zenoh_pair(free_port: Any) -> Iterator[tuple[Transport, Transport]]:
     """(remote listening, local connected) peers on a fresh loopback port."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     remote = Transport(default_for_side("remote", listen=(ep,), session="t"))
@@ -240,7 +226,7 @@ def test_config_file_is_the_base(tmp_path: Path) -> None:
 # --- real Zenoh on loopback ---------------------------------------------------------------------
 
 
-def test_two_sessions_exchange_200_in_order() -> None:
+def test_two_sessions_exchange_200_in_order(free_port: Any) -> None:
     # The default 16-batch REAL_TIME queue (zenoh's is 2) rides out vCPU stalls of several ms:
     # with express=True and DROP, a stalled transmit thread otherwise drops the newest puts.
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -287,7 +273,7 @@ def test_liveliness_alive_then_gone(zenoh_pair: tuple[Transport, Transport]) -> 
     assert wait_until(lambda: not watch.alive, 1.0)
 
 
-def test_closed_transport() -> None:
+def test_closed_transport(free_port: Any) -> None:
     t = Transport(TransportConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)))
     t.open()
     pub = t.publisher(state_key("default", "local"))
@@ -339,7 +325,7 @@ def _exchange(a: TransportLike, b: TransportLike) -> dict[str, object]:
         b.close()
 
 
-def test_memory_transport_matches_zenoh() -> None:
+def test_memory_transport_matches_zenoh(free_port: Any) -> None:
     port = free_port()
     zen = _exchange(
         Transport(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), session="m")),
@@ -409,7 +395,7 @@ def test_low_latency_runtime_merges_threads(low: bool) -> None:
 
 
 @pytest.mark.multiprocess
-def test_router_relays_between_clients() -> None:
+def test_router_relays_between_clients(free_port: Any) -> None:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen(
@@ -454,7 +440,7 @@ def test_router_relays_between_clients() -> None:
 
 
 @pytest.mark.multiprocess
-def test_bench_transport_smoke(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_transport_smoke(capsys: pytest.CaptureFixture[str], free_port: Any) -> None:
     from teleop.tools import bench_transport
 
     argv = ["--seconds", "0.2", "--warmup", "0.1", "--probe-seconds", "0.1"]

@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
             "teleop-router --config out/pki/router.json   # teleop-certs --router",
         ],
     )
-    add_transport_args(parser)
+    add_transport_args(parser, listen=DEFAULT_ROUTER_ENDPOINT)
     return parser
 
 

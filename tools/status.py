@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
         "station's status from its own certificate only (default: no TLS)",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    add_transport_args(p)
+    add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
     return p
 
 

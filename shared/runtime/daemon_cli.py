@@ -29,7 +29,7 @@ from teleop.shared.runtime import realtime
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, writable_dir
 from teleop.shared.runtime.realtime import RealtimeSettings
 from teleop.shared.runtime.security import add_security_args
-from teleop.shared.runtime.transport import add_transport_args
+from teleop.shared.runtime.transport import DEFAULT_ENDPOINT, add_transport_args
 
 
 def _realtime(raw: Any, path: str, current: RealtimeSettings) -> RealtimeSettings:
@@ -162,7 +162,12 @@ def build_parser(side: str) -> argparse.ArgumentParser:
                         help=f"re-arm the running teleop-{side} daemons on this host (of --session, if given) "
                         "after a safety reflex latched them (sends SIGUSR1), then exit")  # fmt: skip
     add_live_args(parser, side)
-    add_transport_args(parser)
+    add_transport_args(
+        parser,
+        connect=DEFAULT_ENDPOINT if side == "local" else "none",
+        listen=DEFAULT_ENDPOINT if side == "remote" else "none",
+        tls="none, or --tls-dir's",
+    )
     add_security_args(parser)
     return parser
 

@@ -193,8 +193,11 @@ def build_zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     return config
 
 
-def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the zenoh-python example style flags (all default to None = "not given")."""
+def add_transport_args(
+    parser: argparse.ArgumentParser, *, connect: str = "none", listen: str = "none", tls: str = "none"
+) -> argparse.ArgumentParser:
+    """Add the zenoh-python example style flags (all default to None = "not given"); ``connect``,
+    ``listen`` and ``tls`` say in the help what the command does without them."""
     g = parser.add_argument_group("transport (Zenoh)")
     g.add_argument("--mode", "-m", choices=MODES, default=None, help="zenoh mode (default peer)")
     g.add_argument(
@@ -203,7 +206,7 @@ def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        help=f"endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default: {connect})",
     )
     g.add_argument(
         "--listen",
@@ -211,10 +214,16 @@ def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+        help=f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default: {listen})",
     )
-    g.add_argument("--config", "-c", default=None, metavar="FILE", help="zenoh JSON5 config file")
-    g.add_argument("--session", default=None, metavar="NAME", help="key prefix teleop/NAME/...")
+    g.add_argument(
+        "--config",
+        "-c",
+        default=None,
+        metavar="FILE",
+        help="zenoh JSON5 config file; without --connect/--listen its endpoints replace the defaults (default: none)",
+    )
+    g.add_argument("--session", default=None, metavar="NAME", help="key prefix teleop/NAME/... (default: default)")
     g.add_argument(
         "--multicast-scouting",
         dest="multicast_scouting",
@@ -235,7 +244,7 @@ def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
         default=None,
         help="merge zenoh's runtime threads into one (ZENOH_RUNTIME)",
     )
-    g.add_argument("--lease-ms", type=int, default=None, help="link lease [ms] (zenoh: 10000)")
+    g.add_argument("--lease-ms", type=int, default=None, help="link lease [ms] (default: zenoh's, 10000)")
     g.add_argument(
         "--tx-queue",
         dest="tx_queue_real_time",
@@ -243,9 +252,9 @@ def add_transport_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
         default=None,
         help="REAL_TIME transmit queue [batches, 1-16] (default 16; zenoh's own: 2)",
     )
-    g.add_argument("--tls-root-ca", default=None, metavar="PEM", help="CA certificate")
-    g.add_argument("--tls-cert", default=None, metavar="PEM", help="this process's certificate")
-    g.add_argument("--tls-key", default=None, metavar="PEM", help="this process's private key")
+    g.add_argument("--tls-root-ca", default=None, metavar="PEM", help=f"CA certificate (default: {tls})")
+    g.add_argument("--tls-cert", default=None, metavar="PEM", help=f"this process's certificate (default: {tls})")
+    g.add_argument("--tls-key", default=None, metavar="PEM", help=f"this process's private key (default: {tls})")
     g.add_argument(
         "--tls-mtls",
         dest="enable_mtls",
