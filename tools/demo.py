@@ -167,21 +167,14 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
 
 def check_live_args(args: argparse.Namespace) -> None:
     """One-line :class:`UsageError` for a bad ``--rt-priority``, ``--cpu``, ``--status-every`` or
-    ``--operator`` (before anything starts)."""
+    ``--operator`` (before anything starts): the daemons' own checks, ``--cpu`` as LIST or LOCAL:REMOTE."""
     from teleop.shared.config import ConfigError
-    from teleop.shared.runtime.realtime import PRIORITY_RANGE, parse_cpu_list
+    from teleop.shared.runtime.daemon_cli import StationSettings, live_settings_from_args
+    from teleop.shared.runtime.realtime import parse_cpu_list
 
-    prio = getattr(args, "rt_priority", None)
-    if prio is not None:
-        try:
-            n = int(prio)
-        except ValueError:
-            raise UsageError(f"--rt-priority must be an integer, got {prio!r}") from None
-        if not PRIORITY_RANGE[0] <= n <= PRIORITY_RANGE[1]:
-            raise UsageError(
-                f"--rt-priority must be {PRIORITY_RANGE[0]}-{PRIORITY_RANGE[1]} (a SCHED_FIFO priority), got {n}"
-            )
-        args.rt_priority = n
+    checked = live_settings_from_args(argparse.Namespace(**{**vars(args), "cpu": None}), StationSettings())
+    if getattr(args, "rt_priority", None) is not None:
+        args.rt_priority = checked.realtime.priority
     spec = getattr(args, "cpu", None)
     if spec is not None:
         parts = str(spec).split(":")
@@ -192,16 +185,6 @@ def check_live_args(args: argparse.Namespace) -> None:
                 parse_cpu_list(part, "--cpu")
             except ConfigError as exc:
                 raise UsageError(f"--cpu {spec}: {exc.reason}") from exc
-    every = getattr(args, "status_every", None)
-    if every is not None:
-        try:
-            value = float(every)
-        except ValueError:
-            raise UsageError(f"--status-every must be a number, got {every!r}") from None
-        check_number(value, "--status-every", low=0.0, low_open=True, high=3600.0)
-    operator = getattr(args, "operator", None)
-    if operator is not None and operator not in ("scripted", "zenoh"):
-        raise UsageError(f"--operator must be one of scripted, zenoh, got {operator!r}")
 
 
 def station_progress(out: Path) -> dict[str, dict[str, Any]]:

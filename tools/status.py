@@ -37,8 +37,9 @@ from teleop.shared.runtime.cli import (
     EXIT_FAILED,
     EXIT_OK,
     UsageError,
-    check_number,
     command_parser,
+    float_flag,
+    int_flag,
     run_command,
     wants_debug,
 )
@@ -95,17 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _number(text: str, flag: str, *, low: float, high: float) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UsageError(f"{flag} must be a number, got {text!r}") from None
-    return float(check_number(value, flag, low=low, low_open=True, high=high))
-
-
-def config_from_args(args: argparse.Namespace) -> TransportConfig:
-    """Peer mode connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback
-    port (so gossip brings the other stations); client mode connects only."""
+def watcher_config(args: argparse.Namespace) -> TransportConfig:
+    """The transport of a process that is no station (this one, ``teleop-operator``): peer mode
+    connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback port (so gossip
+    brings the other stations); client mode connects only."""
     if args.session is not None:
         validate_session(args.session, field_name="--session")
     base = TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
@@ -113,6 +107,12 @@ def config_from_args(args: argparse.Namespace) -> TransportConfig:
     if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
         proto = cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp"
         cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
+    return cfg
+
+
+def config_from_args(args: argparse.Namespace) -> TransportConfig:
+    """:func:`watcher_config`, with ``--tls-dir``: the monitor's certificate and access rules."""
+    cfg = watcher_config(args)
     if args.tls_dir:
         if not args.session:
             raise UsageError("--tls-dir needs --session NAME (the access rules name each session's keys exactly)")
@@ -171,16 +171,12 @@ def show(rows: list[dict[str, Any]], board: StatusBoard, *, as_json: bool, clear
 
 
 def run(args: argparse.Namespace) -> int:
-    wait = _number(args.wait, "--wait", low=0.0, high=600.0)
-    every = _number(args.every, "--every", low=0.0, high=3600.0)
-    stale = _number(args.stale, "--stale", low=0.0, high=3600.0)
+    wait = float_flag(args.wait, "--wait", low=0.0, low_open=True, high=600.0)
+    every = float_flag(args.every, "--every", low=0.0, low_open=True, high=3600.0)
+    stale = float_flag(args.stale, "--stale", low=0.0, low_open=True, high=3600.0)
     count = None
     if args.count is not None:
-        try:
-            count = int(args.count)
-        except ValueError:
-            raise UsageError(f"--count must be an integer, got {args.count!r}") from None
-        check_number(count, "--count", low=1)
+        count = int_flag(args.count, "--count", low=1)
     cfg = config_from_args(args)
     transport = Transport(cfg)
     try:

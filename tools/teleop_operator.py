@@ -53,15 +53,13 @@ from typing import Any
 from teleop.shared.config import ConfigError
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
 from teleop.shared.model.arm import ArmParams, Vec2, forward_kinematics
-from teleop.shared.runtime.cli import EXIT_OK, UsageError, check_number, command_parser, run_command, wants_debug
+from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
     Transport,
     TransportConfig,
     add_transport_args,
     operator_key,
-    transport_config_from_args,
-    validate_session,
 )
 
 PROG = "teleop-operator"
@@ -519,23 +517,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _num(text: str, flag: str, low: float, high: float) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UsageError(f"{flag} must be a number, got {text!r}") from None
-    return float(check_number(value, flag, low=low, low_open=True, high=high))
-
-
 def config_from_args(args: argparse.Namespace) -> TransportConfig:
-    if args.session is not None:
-        validate_session(args.session, field_name="--session")
-    cfg = transport_config_from_args(
-        args, None, base=TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
-    )
-    if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
-        proto = cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp"
-        cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
+    """:func:`teleop.tools.status.watcher_config`, with ``--tls-dir``: the pair's operator certificate."""
+    from teleop.tools.status import watcher_config
+
+    cfg = watcher_config(args)
     if args.tls_dir:
         from teleop.shared.runtime.security import pair_common_name
 
@@ -556,14 +542,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("give one of --keyboard, --replay FILE or --device PATH")
     if args.frame not in ("remote", "local"):
         raise UsageError(f"--frame must be remote or local, got {args.frame!r}")
-    rate = _num(args.rate, "--rate", 0.0, 1000.0)
-    step = _num(args.step, "--step", 0.0, 0.5)
-    speed = _num(args.speed, "--speed", 0.0, 10.0)
-    try:
-        deadzone = float(args.deadzone)
-    except ValueError:
-        raise UsageError(f"--deadzone must be a number, got {args.deadzone!r}") from None
-    check_number(deadzone, "--deadzone", low=0.0, high=0.9)
+    rate = float_flag(args.rate, "--rate", low=0.0, low_open=True, high=1000.0)
+    step = float_flag(args.step, "--step", low=0.0, low_open=True, high=0.5)
+    speed = float_flag(args.speed, "--speed", low=0.0, low_open=True, high=10.0)
+    deadzone = float_flag(args.deadzone, "--deadzone", low=0.0, high=0.9)
     try:
         lo_s, hi_s = args.axis_range.split(":")
         fallback = (int(lo_s), int(hi_s))

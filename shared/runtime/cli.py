@@ -155,6 +155,25 @@ def check_number(value: float | int, flag: str, *, low: float | None = None, hig
     return value
 
 
+def float_flag(text: Any, flag: str, *, low: float | None = None, high: float | None = None,
+               low_open: bool = False) -> float:  # fmt: skip
+    """A flag's text as a number within the bounds of :func:`check_number`, else :class:`UsageError`."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{flag} must be a number, got {text!r}") from None
+    return float(check_number(value, flag, low=low, high=high, low_open=low_open))
+
+
+def int_flag(text: Any, flag: str, *, low: int | None = None, high: int | None = None) -> int:
+    """A flag's text as an integer within [low, high], else :class:`UsageError`."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{flag} must be an integer, got {text!r}") from None
+    return int(check_number(value, flag, low=low, high=high))
+
+
 def writable_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:
     """Create ``path`` (and parents) and check a file can be written there, else :class:`UsageError`."""
     p = Path(path)

@@ -26,7 +26,7 @@ from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
 from teleop.shared.core.operator_input import OperatorInputParams
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.runtime import realtime
-from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, writable_dir
+from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, int_flag, writable_dir
 from teleop.shared.runtime.realtime import RealtimeSettings
 from teleop.shared.runtime.security import add_security_args
 from teleop.shared.runtime.transport import DEFAULT_ENDPOINT, add_transport_args
@@ -245,29 +245,13 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
         )
 
 
-def _int_flag(value: str, flag: str) -> int:
-    try:
-        return int(value)
-    except ValueError:
-        raise UsageError(f"{flag} must be an integer, got {value!r}") from None
-
-
-def _float_flag(value: str, flag: str) -> float:
-    try:
-        return float(value)
-    except ValueError:
-        raise UsageError(f"{flag} must be a number, got {value!r}") from None
-
-
 def live_settings_from_args(args: argparse.Namespace, settings: StationSettings) -> StationSettings:
     """``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every``, ``--operator`` over ``settings``."""
     from dataclasses import replace
 
-    from teleop.shared.runtime.cli import check_number
-
     rt = settings.realtime
     if getattr(args, "rt_priority", None) is not None:
-        n = _int_flag(args.rt_priority, "--rt-priority")
+        n = int_flag(args.rt_priority, "--rt-priority")
         lo, hi = realtime.PRIORITY_RANGE
         if not lo <= n <= hi:
             raise UsageError(f"--rt-priority must be {lo}-{hi} (a SCHED_FIFO priority), got {n}")
@@ -281,8 +265,7 @@ def live_settings_from_args(args: argparse.Namespace, settings: StationSettings)
         rt = replace(rt, lock_memory=True)
     settings = replace(settings, realtime=rt)
     if getattr(args, "status_every", None) is not None:
-        every = _float_flag(args.status_every, "--status-every")
-        check_number(every, "--status-every", low=0.0, low_open=True, high=3600.0)
+        every = float_flag(args.status_every, "--status-every", low=0.0, low_open=True, high=3600.0)
         settings = replace(settings, status_every=every)
     source = getattr(args, "operator", None)
     if source is not None:
