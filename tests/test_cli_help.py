@@ -121,7 +121,7 @@ def test_console_script_and_module_reach_the_same_parsers() -> None:
 
 def test_demo_says_where_the_daemons_ran() -> None:
     """The closing line names the placement the run used, not "loopback" whatever it was."""
-    from teleop.tools.demo import Placement, loopback_placement, placement_words
+    from teleop.tools.pair import Placement, loopback_placement, placement_words
 
     assert placement_words(loopback_placement(7447), hosts="one", router=False) == (
         "both daemons on this host, the remote listening on tcp/127.0.0.1:7447"

@@ -335,7 +335,7 @@ def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> di
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                           "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
-        # teleop.tools.demo.start_pair agrees a start 2.5 s from its call: probe exactly that window
+        # teleop.tools.pair.start_pair agrees a start 2.5 s from its call: probe exactly that window
         start_at = time.perf_counter() + 2.5
         probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                                   "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],

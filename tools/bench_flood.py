@@ -41,7 +41,7 @@ from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import STATE, insecure, state_size
 from teleop.shared.runtime.cli import command_parser
 from teleop.tools.demo import build_parser as demo_parser
-from teleop.tools.demo import start_pair, stop_process
+from teleop.tools.pair import start_pair, stop_process
 
 KINDS = ("garbage", "forged", "version1", "replay", "ping-forged", "ping-replay")
 FROM, TO = 1.5, 5.0

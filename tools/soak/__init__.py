@@ -9,7 +9,7 @@ Usage::
 What it does:
 
 1. Starts ``teleop-remote`` and ``teleop-local`` with the profile's scenario
-   (``scenarios/soak-NAME.toml``) through :func:`teleop.tools.demo.start_pair`: on loopback
+   (``scenarios/soak-NAME.toml``) through :func:`teleop.tools.pair.start_pair`: on loopback
    (``--hosts one``), or each in its own network namespace joined by a veth bridge
    (``--hosts two``, root only; :mod:`teleop.tools.netns`, removed on exit, Ctrl-C included).
 2. Runs an idle sleep-spin probe (:class:`teleop.shared.runtime.pacing.ProbeThread`) in a process of its own

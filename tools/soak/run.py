@@ -22,12 +22,12 @@ import numpy as np
 from teleop.shared.config import ConfigError
 from teleop.shared.runtime.cli import check_number, command_parser, prepare_run_dir, run_command, wants_debug
 from teleop.shared.side import SIDES
-from teleop.tools.demo import (
+from teleop.tools.demo import collect_summary, format_table
+from teleop.tools.machine import machine_description
+from teleop.tools.pair import (
     PairWatch,
     add_live_args,
     check_live_args,
-    collect_summary,
-    format_table,
     placement_for,
     progress_line,
     resolve_network,
@@ -35,7 +35,6 @@ from teleop.tools.demo import (
     station_progress,
     stop_process,
 )
-from teleop.tools.machine import machine_description
 from teleop.tools.soak.plots import plot_all
 from teleop.tools.soak.report import MB, _f, _tick_capacity, build_report, report_markdown
 from teleop.tools.soak.thresholds import (

@@ -1,0 +1,425 @@
+"""Starting and watching a pair of station daemons as processes: ``teleop-demo``'s and ``teleop-soak``'s.
+
+Where each daemon runs (:class:`Placement`: loopback, two network namespaces, through a router),
+its command line (:func:`daemon_command`, the live flags of :func:`add_live_args`), the pair
+key of a run, :func:`start_pair` with an agreed start, the fail-fast :class:`PairWatch`, a
+clean :func:`stop_process`, free ports and session names (:func:`resolve_network`), and the
+progress read back from the daemons' logs. No threads: the caller's loop polls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from teleop.shared.runtime.cli import UsageError, check_number
+from teleop.shared.side import SIDES
+
+DEFAULT_PORT = 7447
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where each daemon runs and how it reaches the other (one host, two namespaces, a router)."""
+
+    prefix: dict[str, list[str]] = field(default_factory=lambda: {"local": [], "remote": []})
+    net: dict[str, list[str]] = field(default_factory=dict)
+
+
+def loopback_placement(port: int, router: str | None = None) -> Placement:
+    """Both daemons on this host: the remote listens on loopback, or both join a router."""
+    if router:
+        client = ["--mode", "client", "--connect", router]
+        return Placement(net={"local": client, "remote": client})
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return Placement(net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
+
+
+def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
+    """Where the daemons of a run were and how they met, from the placement it used: e.g.
+    ``both daemons on this host, the remote listening on tcp/127.0.0.1:7447``."""
+    net = placement.net.get("remote", [])
+    endpoint = next(
+        (value for flag, value in zip(net, net[1:], strict=False) if flag in ("--listen", "--connect")), "?"
+    )
+    where = "both daemons on this host" if hosts == "one" else "the daemons in two network namespaces joined by veth"
+    how = f"through a teleop-router at {endpoint}" if router else f"the remote listening on {endpoint}"
+    return f"{where}, {how}"
+
+
+def daemon_command(
+    side: str, args: argparse.Namespace, start_at: float, extra: list[str], placement: Placement
+) -> list[str]:
+    viewer = args.viewer
+    if viewer == "save" or viewer.startswith("save"):
+        viewer = f"save={Path(args.out) / f'{side}.rrd'}"
+    return [
+        *placement.prefix[side],
+        sys.executable, "-m", f"teleop.{side}_station",  # the package's name: works from any directory
+        "--scenario", args.scenario,
+        "--duration", str(args.duration),
+        "--out", str(args.out),
+        "--session", args.session,
+        "--start-at", repr(start_at),
+        "--viewer", viewer,
+        *placement.net[side],
+        *live_flags(args, side),
+        *extra,
+    ]  # fmt: skip
+
+
+KEY_FILE = "pair.key"
+
+
+def run_key(out: Path) -> Path:
+    """A fresh pair key for this run, ``out/pair.key`` (mode 0600): never reused, never on a command line."""
+    from teleop.shared.runtime.keys import write_key_file
+
+    return write_key_file(out / KEY_FILE, force=True)
+
+
+def live_flags(args: argparse.Namespace, side: str) -> list[str]:
+    """The real-time, status and operator flags of ``args`` for one daemon (``--realtime``:
+    SCHED_FIFO :data:`~teleop.shared.runtime.realtime.DEFAULT_PRIORITY`, memory locked, the two ticks on the
+    first two available CPUs, local first). Fields absent from ``args`` add nothing."""
+    from teleop.shared.runtime.realtime import DEFAULT_PRIORITY, available_cpus
+
+    out: list[str] = []
+    rt = bool(getattr(args, "realtime", False))
+    priority = getattr(args, "rt_priority", None) or (DEFAULT_PRIORITY if rt else None)
+    if priority:
+        out += ["--rt-priority", str(priority)]
+    spec = getattr(args, "cpu", None)
+    if spec:
+        parts = str(spec).split(":")
+        cpu = parts[0] if side == "local" or len(parts) == 1 else parts[1]
+        out += ["--cpu", cpu]
+    elif rt:
+        cpus = sorted(available_cpus())
+        if len(cpus) >= 2:
+            out += ["--cpu", str(cpus[0] if side == "local" else cpus[1])]
+    if getattr(args, "lock_memory", False) or rt:
+        out += ["--lock-memory"]
+    every = getattr(args, "status_every", None)
+    if every:
+        out += ["--status-every", f"{float(every):g}"]
+    operator = getattr(args, "operator", None)
+    if operator and side == "local":
+        out += ["--operator", operator]
+    return out
+
+
+def check_live_args(args: argparse.Namespace) -> None:
+    """One-line :class:`UsageError` for a bad ``--rt-priority``, ``--cpu``, ``--status-every`` or
+    ``--operator`` (before anything starts): the daemons' own checks, ``--cpu`` as LIST or LOCAL:REMOTE."""
+    from teleop.shared.config import ConfigError
+    from teleop.shared.runtime.daemon_cli import StationSettings, live_settings_from_args
+    from teleop.shared.runtime.realtime import parse_cpu_list
+
+    checked = live_settings_from_args(argparse.Namespace(**{**vars(args), "cpu": None}), StationSettings())
+    if getattr(args, "rt_priority", None) is not None:
+        args.rt_priority = checked.realtime.priority
+    spec = getattr(args, "cpu", None)
+    if spec is not None:
+        parts = str(spec).split(":")
+        if len(parts) > 2:
+            raise UsageError(f"--cpu {spec}: give LIST for both daemons or LOCAL:REMOTE, e.g. 0:1")
+        for part in parts:
+            try:
+                parse_cpu_list(part, "--cpu")
+            except ConfigError as exc:
+                raise UsageError(f"--cpu {spec}: {exc.reason}") from exc
+
+
+def station_progress(out: Path) -> dict[str, dict[str, Any]]:
+    """Each daemon's latest status line (parsed) and mode line from its log in ``out``."""
+    from teleop.shared.runtime.status import parse_mode_change_line, parse_status_line
+
+    found: dict[str, dict[str, Any]] = {}
+    for side in SIDES:
+        try:
+            with open(out / f"{side}.log", "rb") as fh:
+                fh.seek(0, 2)
+                fh.seek(max(0, fh.tell() - 8192))
+                tail = fh.read().decode(errors="replace").splitlines()
+        except OSError:
+            continue
+        for line in reversed(tail):
+            status = parse_status_line(line)
+            if status is not None:
+                found[side] = status
+                break
+            mode = parse_mode_change_line(line)
+            if mode is not None:
+                found[side] = {"mode": mode["new"], "t": mode["t"]}
+                break
+    return found
+
+
+def progress_line(label: str, elapsed: float, total: float, stations: dict[str, dict[str, Any]]) -> str:
+    """``demo [########....] 7/20 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ...``."""
+    frac = min(1.0, max(0.0, elapsed / total)) if total > 0 else 1.0
+    bar = "#" * int(frac * 20) + "." * (20 - int(frac * 20))
+    parts = [f"{label} [{bar}] {max(0.0, elapsed):4.0f}/{total:g} s"]
+    for side in SIDES:
+        st = stations.get(side)
+        if st is None:
+            parts.append(f"{side} starting")
+            continue
+        rate, late, err = st.get("rate_hz"), st.get("lateness_p99_us"), st.get("error_rad")
+        parts.append(f"{side} {st.get('mode', '?')}" + (f" {rate:.0f} Hz" if rate is not None else "")
+                     + (f" late {late:.0f} us" if late is not None else "") + (f" |e| {err:.4f}" if err is not None else ""))  # fmt: skip
+    return " | ".join(parts)
+
+
+def start_pair(
+    args: argparse.Namespace,
+    *,
+    extra_local: list[str] | None = None,
+    extra_remote: list[str] | None = None,
+    lead_time: float = 2.5,
+    placement: Placement | None = None,
+) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
+    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic).
+
+    Both get ``--key-file`` with a fresh key of this run (:func:`run_key`) unless the extra
+    arguments already say ``--key-file`` or ``--insecure``.
+    """
+    placement = placement or loopback_placement(args.port)
+    start_at = time.perf_counter() + lead_time
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    given = [
+        *(extra_local or []),
+        *(extra_remote or []),
+        *placement.net.get("local", []),
+        *placement.net.get("remote", []),
+    ]
+    if "--key-file" not in given and "--insecure" not in given:
+        key = ["--key-file", str(run_key(out).resolve())]
+        extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
+    env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
+    logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
+    procs = {}
+    for side, extra in (("remote", extra_remote), ("local", extra_local)):
+        cmd = daemon_command(side, args, start_at, extra or [], placement)
+        procs[side] = subprocess.Popen(cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
+    return procs["local"], procs["remote"], start_at
+
+
+def stop_process(proc: subprocess.Popen[bytes], deadline: float) -> int:
+    """Wait until ``deadline`` (monotonic), then SIGTERM, then SIGKILL; returns the exit code."""
+    try:
+        return proc.wait(timeout=max(0.0, deadline - time.perf_counter()))
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=10.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
+    """``--realtime``, ``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every`` and (``operator``)
+    ``--operator`` (teleop-demo, teleop-soak)."""
+    g = p.add_argument_group("real-time scheduling, status and operator (passed to both daemons)")
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="tick threads SCHED_FIFO 80, memory locked, the two ticks on different CPUs when there are two",
+    )
+    g.add_argument(
+        "--rt-priority",
+        default=None,
+        metavar="N",
+        help="tick threads SCHED_FIFO at N (1-99), receivers at N-1 (default: normal scheduling, 80 with --realtime)",
+    )
+    g.add_argument(
+        "--cpu",
+        default=None,
+        metavar="LIST[:LIST]",
+        help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1) (default: any CPU; two CPUs with --realtime)",
+    )
+    g.add_argument("--lock-memory", action="store_true", default=False, help="mlockall in both daemons after start-up")
+    g.add_argument(
+        "--status-every", default="1", metavar="S", help="status line period in the daemons' logs (s, default 1)"
+    )
+    if operator:
+        g.add_argument(
+            "--operator",
+            default=None,
+            metavar="SOURCE",
+            help="the local station's operator: scripted (default) or zenoh (teleop-operator --session NAME ...)",
+        )
+
+
+@contextmanager
+def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
+    """The placement of ``--hosts`` / ``--router``; starts and stops a router and namespaces as needed."""
+    router_proc = None
+    lab = None
+    try:
+        if args.hosts == "two":
+            from teleop.tools.netns import NetnsLab
+
+            hosts = ["remote", "local"] + (["router"] if args.router else [])
+            lab = NetnsLab(f"tl{args.port % 100000}"[:8], hosts).__enter__()
+            prefix = {str(side): lab.exec_prefix(side) for side in SIDES}
+            if args.router:
+                endpoint = f"tcp/{lab.address('router')}:{args.port}"
+                router_proc = start_router(endpoint, lab.exec_prefix("router"))
+                client = ["--mode", "client", "--connect", endpoint]
+                yield Placement(prefix=prefix, net={"local": client, "remote": client})
+            else:
+                endpoint = f"tcp/{lab.address('remote')}:{args.port}"
+                yield Placement(prefix=prefix, net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
+        elif args.router:
+            endpoint = f"tcp/127.0.0.1:{args.port + 1}"
+            router_proc = start_router(endpoint, [])
+            yield loopback_placement(args.port, router=endpoint)
+        else:
+            yield loopback_placement(args.port)
+    finally:
+        if router_proc is not None:
+            router_proc.send_signal(signal.SIGTERM)
+            try:
+                router_proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                router_proc.kill()
+        if lab is not None:
+            lab.cleanup()
+
+
+def start_router(endpoint: str, prefix: list[str]) -> subprocess.Popen[bytes]:
+    """``teleop-router --listen ENDPOINT`` (inside a namespace when ``prefix`` says so); waits until it listens."""
+    proc = subprocess.Popen([*prefix, sys.executable, "-m", "teleop.tools.router", "--listen", endpoint],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    assert proc.stdout is not None
+    deadline = time.perf_counter() + 15.0
+    for line in proc.stdout:
+        if b"listening" in line or time.perf_counter() > deadline:
+            break
+    return proc
+
+
+def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a listener could bind ``host:port`` now (SO_REUSEADDR, as Zenoh's listener)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    """A TCP port the kernel says is free on loopback now (and the next one too, for a router)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = int(sock.getsockname()[1])
+        if port < 65535 and port_is_free(port + 1):
+            return port
+    raise UsageError("no free TCP port on loopback")
+
+
+def resolve_network(
+    args: argparse.Namespace, say: Any = None, *, default_port: int = DEFAULT_PORT, prog: str = "teleop-demo"
+) -> None:
+    """Fill in ``args.session`` (a fresh name per run) and ``args.port`` (free, or refused).
+
+    An explicit ``--port`` that is taken is refused; the default one, when taken, is replaced
+    by a free port (said through ``say``). Namespaced runs (``--hosts two``) keep the port:
+    their listeners live in their own network namespaces.
+    """
+    if not getattr(args, "session", None):
+        args.session = f"{prog.removeprefix('teleop-')}-{secrets.token_hex(4)}"
+    explicit = getattr(args, "port", None) is not None
+    port = args.port if explicit else default_port
+    check_number(port, "--port", low=1, high=65534)
+    if args.hosts == "one":
+        needed = [port + 1] if args.router else [port]
+        if not all(port_is_free(p) for p in needed):
+            if explicit:
+                raise UsageError(f"--port {port}: address already in use on 127.0.0.1 (is another teleop-demo or "
+                                 "teleop-remote running? pick another --port, or leave it out to get a free one)")  # fmt: skip
+            port = free_port()
+            if say is not None:
+                say(
+                    f"{prog}: port {default_port} is in use (another teleop daemon?); using {port + 1 if args.router else port}"
+                )
+    args.port = port
+
+
+def last_error_line(log: Path) -> str:
+    """The last line of a daemon's log that says something (not its JSON result line)."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    from teleop.shared.runtime.status import is_status_line
+
+    for line in reversed(lines):
+        text = line.strip()
+        if text and not text.startswith("{") and not is_status_line(text):
+            return text
+    return ""
+
+
+class PairWatch:
+    """Watches the daemons of a run and fails fast: one that ends early stops the others.
+
+    ``procs``: the processes by name; ``expected_end``: when they should stop by themselves
+    (monotonic s). Call :meth:`check` while waiting; :meth:`finish` at the end.
+    """
+
+    def __init__(self, procs: dict[str, subprocess.Popen[bytes]], expected_end: float, logs: dict[str, Path]) -> None:
+        self.procs = procs
+        self.expected_end = expected_end
+        self.logs = logs
+        self.failed: str | None = None
+        self.reason = ""
+
+    def check(self) -> bool:
+        """True while every daemon is running; on the first early or failed exit, stop the rest."""
+        if self.failed is not None:
+            return False
+        for name, proc in self.procs.items():
+            code = proc.poll()
+            if code is None:
+                continue
+            early = time.perf_counter() < self.expected_end - 1.0
+            if code != 0 or early:
+                self.failed = name
+                line = last_error_line(self.logs[name]) if name in self.logs else ""
+                what = f"exited with {code}" if code != 0 else "stopped early"
+                self.reason = f"the {name} daemon {what}" + (f": {line}" if line else "")
+                for other, p in self.procs.items():
+                    if other != name and p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                return False
+        return any(p.poll() is None for p in self.procs.values())
+
+    def wait(self, deadline: float, poll_s: float = 0.1) -> None:
+        """Wait until every daemon exited, one failed, or ``deadline`` (monotonic s) passed."""
+        while time.perf_counter() < deadline and self.check():
+            time.sleep(poll_s)
+
+    def finish(self, deadline: float) -> dict[str, int]:
+        """Stop what still runs (SIGTERM after ``deadline``, then SIGKILL); the exit codes."""
+        if self.failed is not None:
+            deadline = min(deadline, time.perf_counter())
+        return {name: stop_process(p, deadline) for name, p in self.procs.items()}
