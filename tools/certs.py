@@ -40,6 +40,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from teleop.shared.runtime.cli import command_parser, run_command, wants_debug, writable_dir
 
@@ -63,6 +64,19 @@ def _write(path: Path, data: bytes, *, private: bool = False) -> None:
     os.replace(tmp, path)
 
 
+def _write_pair(directory: Path, stem: str, cert: Any, key: Any) -> tuple[Path, Path]:
+    """``STEM.pem`` (the certificate) and ``STEM.key`` (the private key, mode 0600) in ``directory``."""
+    from cryptography.hazmat.primitives import serialization
+
+    directory.mkdir(parents=True, exist_ok=True)
+    cert_path, key_path = directory / f"{stem}.pem", directory / f"{stem}.key"
+    _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
+    no_password = serialization.NoEncryption()
+    _write(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, no_password),
+           private=True)  # fmt: skip
+    return cert_path, key_path
+
+
 def _san_entries(names: Sequence[str]) -> list:
     from cryptography import x509
 
@@ -79,7 +93,7 @@ def make_ca(directory: Path, *, common_name: str = "teleop development CA", days
     """Create ``ca.pem`` / ``ca.key`` in ``directory``; returns their paths."""
     _require_cryptography()
     from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
@@ -105,15 +119,7 @@ def make_ca(directory: Path, *, common_name: str = "teleop development CA", days
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .sign(key, hashes.SHA256())
     )  # fmt: skip
-    directory.mkdir(parents=True, exist_ok=True)
-    cert_path, key_path = directory / "ca.pem", directory / "ca.key"
-    _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
-    _write(
-        key_path,
-        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
-        private=True,
-    )
-    return cert_path, key_path
+    return _write_pair(directory, "ca", cert, key)
 
 
 def make_cert(
@@ -166,15 +172,7 @@ def make_cert(
         )
         .sign(ca_key, hashes.SHA256())  # type: ignore[arg-type]
     )  # fmt: skip
-    directory.mkdir(parents=True, exist_ok=True)
-    cert_path, key_path = directory / f"{common_name}.pem", directory / f"{common_name}.key"
-    _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
-    _write(
-        key_path,
-        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
-        private=True,
-    )
-    return cert_path, key_path
+    return _write_pair(directory, common_name, cert, key)
 
 
 def common_name_of(cert_path: str | os.PathLike[str]) -> str:

@@ -28,6 +28,8 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -110,6 +112,24 @@ def watcher_config(args: argparse.Namespace) -> TransportConfig:
     return cfg
 
 
+@contextmanager
+def watching(cfg: TransportConfig) -> Iterator[tuple[Transport, threading.Event]]:
+    """The opened transport of ``cfg`` and an event SIGINT / SIGTERM set; both undone on the way out."""
+    transport = Transport(cfg)
+    try:
+        transport.open()
+    except Exception as exc:  # zenoh.ZError: a bad endpoint, a port in use
+        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield transport, stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        transport.close()
+
+
 def config_from_args(args: argparse.Namespace) -> TransportConfig:
     """:func:`watcher_config`, with ``--tls-dir``: the monitor's certificate and access rules."""
     cfg = watcher_config(args)
@@ -178,14 +198,7 @@ def run(args: argparse.Namespace) -> int:
     if args.count is not None:
         count = int_flag(args.count, "--count", low=1)
     cfg = config_from_args(args)
-    transport = Transport(cfg)
-    try:
-        transport.open()
-    except Exception as exc:  # zenoh.ZError: a bad endpoint, a port in use
-        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with watching(cfg) as (transport, stop):
         listener = Listener(transport, args.session)
         deadline = time.monotonic() + wait
         while not stop.is_set() and time.monotonic() < deadline:
@@ -212,10 +225,6 @@ def run(args: argparse.Namespace) -> int:
             stop.wait(every)
             rows = listener.rows(args.session, stale)
         return EXIT_OK
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-        transport.close()
 
 
 def main(argv: list[str] | None = None) -> int:

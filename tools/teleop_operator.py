@@ -40,12 +40,11 @@ import json
 import math
 import os
 import select
-import signal
 import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -561,17 +560,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach"
         )
+    from teleop.tools.status import watching
+
     cfg = config_from_args(args)
-    transport = Transport(cfg)
-    try:
-        transport.open()
-    except Exception as exc:
-        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
-    stop = threading.Event()
-    handlers: dict[signal.Signals, Callable[..., Any] | int | None] = {}
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        handlers[signum] = signal.signal(signum, lambda *_: stop.set())
-    try:
+    with watching(cfg) as (transport, stop):
         link = OperatorLink(transport, cfg.session, args.frame)
         print(f"{PROG}: publishing on {operator_key(cfg.session, 'setpoint')} at {rate:g} Hz", flush=True)
         if args.keyboard:
@@ -579,10 +571,6 @@ def run(args: argparse.Namespace) -> int:
         if args.replay:
             return run_replay(link, points, rate, args.loop, stop)
         return run_device(link, args.device, side.arm, side.q0, rate, speed, deadzone, fallback, stop)
-    finally:
-        for signum, h in handlers.items():
-            signal.signal(signum, h)
-        transport.close()
 
 
 def main(argv: list[str] | None = None) -> int:
