@@ -65,18 +65,14 @@ SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor
 
 def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[str, Any]:
     """Median and p99 of each run, then the median over runs; the spread of the runs' p99."""
-    meds, p99s = [], []
-    for r in runs:
-        meds.append(statistics.median(r))
-        p99s.append(percentile(r, "p99"))
-    return {
-        "median": statistics.median(meds),
-        "p99": statistics.median(p99s),
-        "p99_range": [min(p99s), max(p99s)],
-        "runs": len(runs),
-        "samples_per_run": len(runs[0]) if runs else 0,
-        "unit": unit,
-    }
+    return _over_runs([statistics.median(r) for r in runs], [percentile(r, "p99") for r in runs],
+                      len(runs[0]) if runs else 0, unit)  # fmt: skip
+
+
+def _over_runs(medians: Sequence[float], p99s: Sequence[float], samples_per_run: int, unit: str) -> dict[str, Any]:
+    """The median over runs of each run's median and p99, and the spread of the runs' p99."""
+    return {"median": statistics.median(medians), "p99": statistics.median(p99s), "p99_range": [min(p99s), max(p99s)],
+            "runs": len(p99s), "samples_per_run": samples_per_run, "unit": unit}  # fmt: skip
 
 
 def _timer_overhead_ns(calls: int = 20000) -> float:
@@ -186,18 +182,8 @@ def bench_world(steps: int, runs: int) -> dict[str, Any]:
     for _ in range(runs):
         for case, median, p99, _contacts in bench(substeps, steps, 1e-3):
             per_case.setdefault(case, []).append((median, p99))
-    out = {}
-    for case, vals in per_case.items():
-        p99s = [v[1] for v in vals]
-        out[f"ArmWorld.step, {case} ({substeps} substeps)"] = {
-            "median": statistics.median(v[0] for v in vals),
-            "p99": statistics.median(p99s),
-            "p99_range": [min(p99s), max(p99s)],
-            "runs": runs,
-            "samples_per_run": steps,
-            "unit": "us",
-        }
-    return out
+    return {f"ArmWorld.step, {case} ({substeps} substeps)": _over_runs([v[0] for v in vals], [v[1] for v in vals], steps, "us")
+            for case, vals in per_case.items()}  # fmt: skip
 
 
 def bench_wire(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
@@ -207,20 +193,13 @@ def bench_wire(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
     msg = StateMsg(0, 0x1234_5678_9ABC_DEF0, 123456, 12.345, 12.845, (1.0, 1.2), (0.1, -0.2))
     data = encode_state(msg, auth)
     forged = data[:-16] + bytes(16)
-    return {
-        "wire encode_state (MAC)": time_calls(
-            lambda: encode_state(msg, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
-        ),
-        "wire decode (MAC, validating)": time_calls(
-            lambda: decode(data, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
-        ),
-        "wire screen, forged (MAC refused)": time_calls(
-            lambda: screen(forged, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
-        ),
-        "wire screen, garbage (length refused)": time_calls(
-            lambda: screen(b"x" * 40, auth), calls=calls, runs=runs, overhead_ns=overhead_ns
-        ),
+    cases: dict[str, Callable[[], Any]] = {
+        "wire encode_state (MAC)": lambda: encode_state(msg, auth),
+        "wire decode (MAC, validating)": lambda: decode(data, auth),
+        "wire screen, forged (MAC refused)": lambda: screen(forged, auth),
+        "wire screen, garbage (length refused)": lambda: screen(b"x" * 40, auth),
     }
+    return {name: time_calls(fn, calls=calls, runs=runs, overhead_ns=overhead_ns) for name, fn in cases.items()}
 
 
 # ------------------------------------------------------------------------------------------
