@@ -1,3 +1,5 @@
+# Over 600 lines on purpose: numba compiles and caches per module, and the jitted functions call each
+# other and share the packed layouts (G_*, P_*); splitting them would spell the layouts twice.
 """The compiled kernel: chain dynamics, the control laws and one integrator step on packed float64 arrays.
 
 One implementation of the maths of :mod:`teleop.shared.model.chain` (dynamics) and

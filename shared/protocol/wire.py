@@ -1,3 +1,5 @@
+# Over 600 lines on purpose: one wire format, its layout table, checks, encoders and decoders side by
+# side, so a field is changed in one place (the Authenticator could move out, ~60 lines).
 """The wire message (version 2): a fixed little-endian ``struct`` layout with a MAC trailer.
 
 Layout (all little-endian, no padding)::
