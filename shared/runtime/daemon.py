@@ -7,10 +7,8 @@ supervisor: lifecycle, trace, summary, :func:`main_for`), :mod:`~teleop.shared.r
 :mod:`~teleop.shared.runtime.daemon_cli` (the command line and :class:`StationSettings`).
 Threads (who owns what: :class:`StationDaemon`, :mod:`teleop.shared.runtime.station_transport`):
 
-* **tick thread** (:mod:`teleop.shared.runtime.pacing`, :mod:`teleop.shared.runtime.daemon_tick`):
-  absolute deadlines on the monotonic clock, sleep then spin; per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
-  station's only door: it returns a :class:`~teleop.shared.core.station.StepResult`), times the samples
-  the record says were accepted as new, publishes the record's outbox, keeps the row.
+* **tick thread** (:mod:`teleop.shared.runtime.pacing`): absolute deadlines on the monotonic
+  clock, sleep then spin; the work of each tick: :mod:`teleop.shared.runtime.daemon_tick`.
 * **receiver thread**: blocks on the subscriber, stamps each sample's arrival time, refuses
   what fails the length, version or MAC check before building anything, lets through only
   states of the adopted peer epoch and hands ``(t_arrival, StateMsg)`` to a bounded deque
@@ -19,13 +17,11 @@ Threads (who owns what: :class:`StationDaemon`, :mod:`teleop.shared.runtime.stat
   (the peer's epoch is adopted only when it proves the pair key, and only if it runs what
   this station runs: :mod:`teleop.shared.protocol.handshake`) and the NTP-style ping-pong
   (:mod:`teleop.shared.protocol.clock`), so one-way figures can be corrected across hosts.
-* **asyncio main loop** (here and :mod:`teleop.shared.runtime.daemon_live`): the lifecycle (start-up, supervision, shutdown, in the manner of
-  uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks handed over by
-  the tick and written every ``chunk_s``, telemetry stats from the tick's snapshots; the
-  live status (:mod:`teleop.shared.runtime.status`): one line per coupling mode change (events the tick
-  pushes on a queue), a status line on a terminal or every ``--status-every`` seconds, the
-  status record on ``teleop/<session>/<side>/status`` once a second, the operator's
-  feedback; the real-time settings (:mod:`teleop.shared.runtime.realtime`), applied once the tick started.
+* **asyncio main loop** (the supervisor, here): the lifecycle (start-up, supervision, shutdown,
+  in the manner of uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks
+  handed over by the tick and written every ``chunk_s``, telemetry stats from the tick's
+  snapshots, the live status (:mod:`teleop.shared.runtime.daemon_live`), the real-time settings
+  (:mod:`teleop.shared.runtime.realtime`), applied once the tick started.
 * **operator receiver thread** (local station with ``--operator zenoh``): stamps the
   external set-points' arrivals; the tick hands them to the station's ``step``.
 
@@ -88,19 +84,8 @@ from teleop.shared.runtime.status import Console, ModeChange, NullConsole
 from teleop.shared.runtime.transport import Transport, TransportLike
 
 #: What callers import from here (the daemon's parts live in daemon_cli, daemon_tick, daemon_live).
-__all__ = [
-    "STATION_SUBTABLES",
-    "LiveSnapshot",
-    "StationDaemon",
-    "StationSettings",
-    "build_parser",
-    "check_start_at",
-    "main_for",
-    "merge_link_counters",
-    "settings_from_args",
-    "station_config_doc",
-    "with_station_config",
-]
+__all__ = ["STATION_SUBTABLES", "LiveSnapshot", "StationDaemon", "StationSettings", "build_parser", "check_start_at",
+           "main_for", "merge_link_counters", "settings_from_args", "station_config_doc", "with_station_config"]  # fmt: skip
 
 
 class StationDaemon(TickWork, LiveStatus):
