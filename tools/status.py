@@ -28,6 +28,8 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -37,8 +39,9 @@ from teleop.shared.runtime.cli import (
     EXIT_FAILED,
     EXIT_OK,
     UsageError,
-    check_number,
     command_parser,
+    float_flag,
+    int_flag,
     run_command,
     wants_debug,
 )
@@ -91,21 +94,14 @@ def build_parser() -> argparse.ArgumentParser:
         "station's status from its own certificate only (default: no TLS)",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    add_transport_args(p)
+    add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
     return p
 
 
-def _number(text: str, flag: str, *, low: float, high: float) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UsageError(f"{flag} must be a number, got {text!r}") from None
-    return float(check_number(value, flag, low=low, low_open=True, high=high))
-
-
-def config_from_args(args: argparse.Namespace) -> TransportConfig:
-    """Peer mode connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback
-    port (so gossip brings the other stations); client mode connects only."""
+def watcher_config(args: argparse.Namespace) -> TransportConfig:
+    """The transport of a process that is no station (this one, ``teleop-operator``): peer mode
+    connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback port (so gossip
+    brings the other stations); client mode connects only."""
     if args.session is not None:
         validate_session(args.session, field_name="--session")
     base = TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
@@ -113,6 +109,30 @@ def config_from_args(args: argparse.Namespace) -> TransportConfig:
     if cfg.mode == "peer" and args.listen is None and not cfg.config_file:
         proto = cfg.connect[0].split("/", 1)[0] if cfg.connect else "tcp"
         cfg = replace(cfg, listen=(f"{proto}/127.0.0.1:0",))
+    return cfg
+
+
+@contextmanager
+def watching(cfg: TransportConfig) -> Iterator[tuple[Transport, threading.Event]]:
+    """The opened transport of ``cfg`` and an event SIGINT / SIGTERM set; both undone on the way out."""
+    transport = Transport(cfg)
+    try:
+        transport.open()
+    except Exception as exc:  # zenoh.ZError: a bad endpoint, a port in use
+        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield transport, stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        transport.close()
+
+
+def config_from_args(args: argparse.Namespace) -> TransportConfig:
+    """:func:`watcher_config`, with ``--tls-dir``: the monitor's certificate and access rules."""
+    cfg = watcher_config(args)
     if args.tls_dir:
         if not args.session:
             raise UsageError("--tls-dir needs --session NAME (the access rules name each session's keys exactly)")
@@ -171,25 +191,14 @@ def show(rows: list[dict[str, Any]], board: StatusBoard, *, as_json: bool, clear
 
 
 def run(args: argparse.Namespace) -> int:
-    wait = _number(args.wait, "--wait", low=0.0, high=600.0)
-    every = _number(args.every, "--every", low=0.0, high=3600.0)
-    stale = _number(args.stale, "--stale", low=0.0, high=3600.0)
+    wait = float_flag(args.wait, "--wait", low=0.0, low_open=True, high=600.0)
+    every = float_flag(args.every, "--every", low=0.0, low_open=True, high=3600.0)
+    stale = float_flag(args.stale, "--stale", low=0.0, low_open=True, high=3600.0)
     count = None
     if args.count is not None:
-        try:
-            count = int(args.count)
-        except ValueError:
-            raise UsageError(f"--count must be an integer, got {args.count!r}") from None
-        check_number(count, "--count", low=1)
+        count = int_flag(args.count, "--count", low=1)
     cfg = config_from_args(args)
-    transport = Transport(cfg)
-    try:
-        transport.open()
-    except Exception as exc:  # zenoh.ZError: a bad endpoint, a port in use
-        raise UsageError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}") from exc
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with watching(cfg) as (transport, stop):
         listener = Listener(transport, args.session)
         deadline = time.monotonic() + wait
         while not stop.is_set() and time.monotonic() < deadline:
@@ -216,10 +225,6 @@ def run(args: argparse.Namespace) -> int:
             stop.wait(every)
             rows = listener.rows(args.session, stale)
         return EXIT_OK
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-        transport.close()
 
 
 def main(argv: list[str] | None = None) -> int:
