@@ -83,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=1, help="channel seeds per point (scenario.seed, +1, ...)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="run only the points not yet in DIR/results.csv")
-    p.add_argument("--compare", default=None, help="laws side by side, e.g. law1,law2,pdd (default: the scenario's law alone)")
+    p.add_argument(
+        "--compare", default=None, help="laws side by side, e.g. law1,law2,pdd (default: the scenario's law alone)"
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the figures and report.md")
     p.add_argument("--debug", action="store_true", help="tracebacks on errors")
     return p
