@@ -31,7 +31,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     from teleop.tools.demo import build_parser as demo_parser
     from teleop.tools.demo import loopback_placement, start_pair, start_router, stop_process
 
-    port_a, port_router, duration = free_port(), free_port(), 10.0
+    port_a, port_router, duration = free_port(), free_port(), 12.0
 
     def args(session: str, out: Path) -> Any:
         return demo_parser().parse_args(["--duration", str(duration), "--viewer", "none", "--out", str(out),
@@ -46,19 +46,15 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
         )
         procs = [a[0], a[1], b[0], b[1]]
         time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
-        # The two queries that need the stations alive run side by side, well inside the pairs'
-        # run (started 2 s in, each takes ~2.5 s plus its start-up; run one after the other on a
-        # loaded machine they could outlast the pairs, and a station shows "gone"); the query that
-        # finds nothing needs no station and runs after.
-        listed_p = subprocess.Popen(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
-                                             "--json", "--wait", "2.5"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
-        table_p = subprocess.Popen(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
-                                            "--count", "2", "--every", "0.5", "--session", "pairB"),
-                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
-        listed = subprocess.CompletedProcess(listed_p.args, 0, *listed_p.communicate(timeout=60))
-        listed.returncode = listed_p.returncode
-        table = subprocess.CompletedProcess(table_p.args, 0, *table_p.communicate(timeout=60))
-        table.returncode = table_p.returncode
+        # The two queries that need the stations alive run inside the pairs' run (12 s: they
+        # start 2 s in and take ~2.5 s and ~1 s plus their start-ups, a few s on a loaded VM; a
+        # shorter run could end first and a station shows "gone"); the query that finds nothing
+        # needs no station and runs after.
+        listed = subprocess.run(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
+                                           "--json", "--wait", "2.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        table = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
+                                          "--count", "2", "--every", "0.5", "--session", "pairB"),
+                               capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
         alive_until = time.perf_counter()
         codes = [stop_process(p, a[2] + duration + 15) for p in procs]
         nothing = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--session",
@@ -72,6 +68,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     assert codes == [0, 0, 0, 0]
     assert alive_until < a[2] + duration, "the status queries outlasted the pairs: the test proves nothing"
     assert listed.returncode == 0, listed.stderr
+    assert listed.stdout.count("\n") == 1, listed.stdout  # one JSON document, nothing else on stdout
     rows = json.loads(listed.stdout)["stations"]
     found = {(r["session"], r["side"]): r for r in rows}
     assert set(found) == {("pairA", "local"), ("pairA", "remote"), ("pairB", "local"), ("pairB", "remote")}, rows
