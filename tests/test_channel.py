@@ -13,20 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from teleop.shared.config import ConfigError
-from teleop.shared.protocol.channel import (
-    BernoulliLoss,
-    ConstantDelay,
-    DelayLine,
-    GilbertElliottLoss,
-    JitterDelay,
-    NoLoss,
-    Released,
-    SinusoidDelay,
-    TraceDelay,
-    channel_from_config,
-    paper_T_l,
-    paper_T_r,
-)
+from teleop.shared.protocol.channel import DelayLine, Released, channel_from_config
+from teleop.shared.protocol.delay import ConstantDelay, JitterDelay, SinusoidDelay, TraceDelay, paper_T_l, paper_T_r
+from teleop.shared.protocol.loss import BernoulliLoss, GilbertElliottLoss, NoLoss
 
 RNG = random.Random(0)
 

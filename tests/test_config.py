@@ -25,7 +25,8 @@ from teleop.shared.core.scenario import (
     WallParams,
     parse_scenario,
 )
-from teleop.shared.protocol.channel import BernoulliLoss, ConstantDelay, GilbertElliottLoss, JitterDelay
+from teleop.shared.protocol.delay import ConstantDelay, JitterDelay
+from teleop.shared.protocol.loss import BernoulliLoss, GilbertElliottLoss
 from teleop.shared.runtime.daemon import StationSettings
 from teleop.shared.runtime.transport import TransportConfig
 from teleop.tools.soak import Thresholds

@@ -18,7 +18,8 @@ from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import HOLD_CODES, HOLD_NAMES, CouplingMode, CouplingParams, PeerCoupling
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.model.laws import hold_torque
-from teleop.shared.protocol.channel import ConstantDelay, DelayLine
+from teleop.shared.protocol.channel import DelayLine
+from teleop.shared.protocol.delay import ConstantDelay
 from teleop.shared.protocol.wire import LOCAL, REMOTE, StateMsg, encode_state
 
 DT = 0.001

@@ -38,7 +38,9 @@ import numpy as np
 import pytest
 from teleop.shared.core.coupling import CouplingMode, CouplingParams, PeerCoupling
 from teleop.shared.core.trace import load_trace
-from teleop.shared.protocol.channel import BernoulliLoss, ConstantDelay, DelayLine, JitterDelay
+from teleop.shared.protocol.channel import DelayLine
+from teleop.shared.protocol.delay import ConstantDelay, JitterDelay
+from teleop.shared.protocol.loss import BernoulliLoss
 from teleop.shared.protocol.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
 from teleop.tools.demo import build_parser, daemon_command, loopback_placement, start_pair, stop_process
 

@@ -23,7 +23,8 @@ import pytest
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import CouplingParams, PeerCoupling
 from teleop.shared.core.trace import load_trace
-from teleop.shared.protocol.channel import ConstantDelay, DelayLine
+from teleop.shared.protocol.channel import DelayLine
+from teleop.shared.protocol.delay import ConstantDelay
 from teleop.shared.protocol.wire import LOCAL, StateMsg, decode, encode_state, new_epoch
 from teleop.shared.runtime.daemon import build_parser as daemon_parser
 from teleop.shared.runtime.security import (

@@ -10,7 +10,7 @@ from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scena
 from teleop.shared.core.stability import delay_bounds, law2_conditions, lemma3_bound, stability_report
 from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM, REMOTE_THETA_NOMINAL
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw
-from teleop.shared.protocol.channel import ConstantDelay, JitterDelay, SinusoidDelay, paper_T_l, paper_T_r
+from teleop.shared.protocol.delay import ConstantDelay, JitterDelay, SinusoidDelay, paper_T_l, paper_T_r
 from teleop.tools.sim import simulate
 
 

@@ -82,7 +82,8 @@ from typing import Any
 from teleop.shared.config import check, field_spec, get_table, load
 from teleop.shared.core.safety import MAX_JOINT_SPEED, ReflexLatch, SafetyParams, position_violation
 from teleop.shared.model.arm import Vec2
-from teleop.shared.protocol.channel import ConstantDelay, DelayLine, channel_from_config
+from teleop.shared.protocol.channel import DelayLine, channel_from_config
+from teleop.shared.protocol.delay import ConstantDelay
 from teleop.shared.protocol.link import LinkReceiver, StreamDerivative
 from teleop.shared.protocol.wire import DecodeError, StateMsg, decode, make_state
 from teleop.shared.side import Side

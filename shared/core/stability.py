@@ -25,7 +25,8 @@ from typing import Any
 
 from teleop.shared.model.arm import ArmParams, Theta, Vec2, mass_matrix
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw, regularised_power
-from teleop.shared.protocol.channel import ConstantDelay, DelayProfile, SinusoidDelay, channel_from_config
+from teleop.shared.protocol.channel import channel_from_config
+from teleop.shared.protocol.delay import ConstantDelay, DelayProfile, SinusoidDelay
 
 UPSILON = 0.5
 """Lemma 3's free constant 0 < upsilon < 1 (**choice**): it trades the time bound (1 / upsilon)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from teleop.shared.core.scenario import DIRECTIONS, LAW_CLASSES, SCENARIO_GIVEN
-from teleop.shared.protocol.channel import SinusoidDelay, delay_from_config
+from teleop.shared.protocol.delay import SinusoidDelay, delay_from_config
 from teleop.shared.runtime.cli import UsageError
 
 MAX_AXES = 3
