@@ -20,9 +20,9 @@ from collections.abc import Sequence
 from teleop.shared.core.coupling import CouplingParams
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import OperatorParams
-from teleop.shared.core.station import MAX_CATCH_UP, Station, StepResult, blend, coupled_torque, finite2
+from teleop.shared.core.station import MAX_CATCH_UP, Station, StepResult, finite
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import Vec2
+from teleop.shared.model.chain import JointVec
 from teleop.shared.model.laws import LawOutput, saturate
 from teleop.shared.protocol.wire import StateMsg
 
@@ -30,31 +30,39 @@ __all__ = [
     "LOCAL_SCHEMA",
     "MAX_CATCH_UP",
     "LocalStation",
-    "blend",
-    "coupled_torque",
-    "finite2",
+    "finite",
+    "local_schema",
     "operator_torque",
     "spring_torque",
 ]
 
-LOCAL_SCHEMA: Schema = (
-    ("t", 1),
-    ("q_l", 2),
-    ("dq_l", 2),
-    ("e_l", 2),
-    ("tau_l", 2),
-    ("tau_h", 2),
-    ("w_l", 2),
-    ("s_l", 2),
-    ("q_r_seen", 2),
-    ("delay_l", 1),
-    ("mode_l", 1),
-    ("alpha_l", 1),
-    ("setpoint", 2),
-)
+
+def local_schema(n: int) -> Schema:
+    """The local trace row for an arm of n joints: joint-vector columns are n wide (names fixed)."""
+    return (
+        ("t", 1),
+        ("q_l", n),
+        ("dq_l", n),
+        ("e_l", n),
+        ("tau_l", n),
+        ("tau_h", n),
+        ("w_l", n),
+        ("s_l", n),
+        ("q_r_seen", n),
+        ("delay_l", 1),
+        ("mode_l", 1),
+        ("alpha_l", 1),
+        ("setpoint", n),
+    )
 
 
-def operator_torque(op: OperatorParams, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
+LOCAL_SCHEMA: Schema = local_schema(2)
+"""The local schema of the paper's 2-DoF arms (:func:`local_schema` for others)."""
+
+
+def operator_torque(
+    op: OperatorParams, t: float, q: JointVec, dq: JointVec, s: JointVec
+) -> tuple[JointVec, JointVec | None]:
     """The simulated human's torque tau_h (N m) and the set-point in force (rad, or None).
 
     tau_h = sat(K (q_set - q) - B q' + alpha_h - k_h s_l): a spring-damper toward the
@@ -62,17 +70,16 @@ def operator_torque(op: OperatorParams, t: float, q: Vec2, dq: Vec2, s: Vec2) ->
     """
     target = op.script(t)
     if target is None:
-        return (0.0, 0.0), None
+        return (0.0,) * len(q), None
     return spring_torque(op, target, q, dq, s), target
 
 
-def spring_torque(op: OperatorParams, target: Vec2, q: Vec2, dq: Vec2, s: Vec2) -> Vec2:
+def spring_torque(op: OperatorParams, target: JointVec, q: JointVec, dq: JointVec, s: JointVec) -> JointVec:
     """The operator's spring-damper toward ``target`` (rad): sat(K (target - q) - B q' + alpha_h - k_h s_l) (N m)."""
-    k, b = op.stiffness, op.damping
-    tau = (
-        k * (target[0] - q[0]) - b * dq[0] + op.alpha[0] - op.k_h * s[0],
-        k * (target[1] - q[1]) - b * dq[1] + op.alpha[1] - op.k_h * s[1],
-    )
+    k, b, k_h = op.stiffness, op.damping, op.k_h
+    tau = tuple([
+        k * (x - qi) - b * v + a - k_h * si for x, qi, v, a, si in zip(target, q, dq, op.alpha, s, strict=True)
+    ])  # fmt: skip
     return saturate(tau, op.torque_limit)
 
 
@@ -81,6 +88,7 @@ class LocalStation(Station):
 
     side_name = "local"
     schema = LOCAL_SCHEMA
+    schema_for = staticmethod(local_schema)
     operator_input: ExternalOperator | None = None
 
     @property
@@ -100,22 +108,18 @@ class LocalStation(Station):
             self.operator_input.receive(operator_inbox, self.plant.q)
         return super().step(t, inbox, peer_alive=peer_alive, rearm=rearm)
 
-    def _extra(self, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
+    def _extra(self, t: float, q: JointVec, dq: JointVec, s: JointVec) -> tuple[JointVec, JointVec | None]:
         """The operator's torque tau_h on the master."""
         external = self.operator_input
         if external is None:
             return operator_torque(self.scenario.operator, t, q, dq, s)
         target = external.target(t)
         if target is None:  # released: a hand off the handle
-            return (0.0, 0.0), None
+            return self._zero, None
         return spring_torque(self.scenario.operator, target, q, dq, s), target
 
-    def _row(self, t: float, q: Vec2, dq: Vec2, e: Vec2, tau: Vec2, out: LawOutput, extra: Vec2,
-             target: Vec2 | None, w: Vec2, alpha: float) -> tuple[float, ...]:  # fmt: skip
+    def _row(self, t: float, q: JointVec, dq: JointVec, e: JointVec, tau: JointVec, out: LawOutput, extra: JointVec,
+             target: JointVec | None, w: JointVec, alpha: float) -> tuple[float, ...]:  # fmt: skip
         c = self.coupling
-        setpoint = target if target is not None else (math.nan, math.nan)
-        return (
-            t, q[0], q[1], dq[0], dq[1], e[0], e[1], tau[0], tau[1], extra[0], extra[1], w[0], w[1],
-            out.s[0], out.s[1], c.peer_q[0], c.peer_q[1], c.peer_delay, float(c.mode), alpha,
-            setpoint[0], setpoint[1],
-        )  # fmt: skip
+        setpoint = target if target is not None else (math.nan,) * self.dof
+        return (t, *q, *dq, *e, *tau, *extra, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha, *setpoint)

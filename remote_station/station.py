@@ -13,26 +13,34 @@ from __future__ import annotations
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import ModelPlant, Plant, Station
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import Vec2
+from teleop.shared.model.chain import JointVec
 from teleop.shared.model.laws import LawOutput
 
-__all__ = ["REMOTE_SCHEMA", "ModelPlant", "RemoteStation", "make_plant"]
+__all__ = ["REMOTE_SCHEMA", "ModelPlant", "RemoteStation", "make_plant", "remote_schema"]
 
-REMOTE_SCHEMA: Schema = (
-    ("t", 1),
-    ("q_r", 2),
-    ("dq_r", 2),
-    ("e_r", 2),
-    ("tau_r", 2),
-    ("tau_e", 2),
-    ("f_contact", 2),
-    ("w_r", 2),
-    ("s_r", 2),
-    ("q_l_seen", 2),
-    ("delay_r", 1),
-    ("mode_r", 1),
-    ("alpha_r", 1),
-)
+
+def remote_schema(n: int) -> Schema:
+    """The remote trace row for an arm of n joints: joint-vector columns are n wide, ``f_contact``
+    (the wall's force, world frame) 2 wide (names fixed)."""
+    return (
+        ("t", 1),
+        ("q_r", n),
+        ("dq_r", n),
+        ("e_r", n),
+        ("tau_r", n),
+        ("tau_e", n),
+        ("f_contact", 2),
+        ("w_r", n),
+        ("s_r", n),
+        ("q_l_seen", n),
+        ("delay_r", 1),
+        ("mode_r", 1),
+        ("alpha_r", 1),
+    )
+
+
+REMOTE_SCHEMA: Schema = remote_schema(2)
+"""The remote schema of the paper's 2-DoF arms (:func:`remote_schema` for others)."""
 
 
 def make_plant(scenario: Scenario) -> Plant:
@@ -50,15 +58,13 @@ class RemoteStation(Station):
 
     side_name = "remote"
     schema = REMOTE_SCHEMA
+    schema_for = staticmethod(remote_schema)
 
     def _make_plant(self) -> Plant:
         return make_plant(self.scenario)
 
-    def _row(self, t: float, q: Vec2, dq: Vec2, e: Vec2, tau: Vec2, out: LawOutput, extra: Vec2,
-             target: Vec2 | None, w: Vec2, alpha: float) -> tuple[float, ...]:  # fmt: skip
+    def _row(self, t: float, q: JointVec, dq: JointVec, e: JointVec, tau: JointVec, out: LawOutput, extra: JointVec,
+             target: JointVec | None, w: JointVec, alpha: float) -> tuple[float, ...]:  # fmt: skip
         c, plant = self.coupling, self.plant
         f, tau_e = plant.contact_force, plant.tau_e
-        return (
-            t, q[0], q[1], dq[0], dq[1], e[0], e[1], tau[0], tau[1], tau_e[0], tau_e[1], f[0], f[1],
-            w[0], w[1], out.s[0], out.s[1], c.peer_q[0], c.peer_q[1], c.peer_delay, float(c.mode), alpha,
-        )  # fmt: skip
+        return (t, *q, *dq, *e, *tau, *tau_e, *f, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha)

@@ -1,17 +1,17 @@
 """The remote arm as a pymunk rigid-body world, with a wall for its end effector to meet.
 
-The arm is the same two-link planar arm as :mod:`teleop.shared.model.arm` (Euler-Lagrange model), built from
-two pymunk bodies and two pivot joints, so the remote side is simulated by an independent
-physics engine rather than by the model its controller believes. Conventions are those of
-:mod:`teleop.shared.model.arm`:
+The arm is the same n-link planar chain as :mod:`teleop.shared.model.chain` (Euler-Lagrange model),
+built from n pymunk bodies and n pivot joints (:func:`build_chain`), so the remote side is simulated
+by an independent physics engine rather than by the model its controller believes. Conventions are
+those of :mod:`teleop.shared.model.chain`:
 
 * Vertical plane, base frame = pymunk world frame: x horizontal, y up, base at the origin,
   gravity ``(0, -arm.gravity)`` (m/s^2).
-* ``q1`` is the angle of link 1 from the horizontal, ``q2`` the angle of link 2 relative to
-  link 1 (rad). The pymunk body angles are ``q1`` and ``q1 + q2``; both are continuous (never
-  wrapped), so ``q`` read back here is continuous too.
-* Joint torques ``tau`` (N m) act between adjacent bodies: ``tau1`` on link 1 against the
-  fixed base, ``tau2`` on link 2 against link 1 (so link 1 receives ``tau1 - tau2``).
+* ``q_1`` is the angle of link 1 from the horizontal, ``q_i`` the angle of link i relative to
+  link i-1 (rad). The pymunk body angles are ``phi_i = q_1 + ... + q_i``; all are continuous
+  (never wrapped), so ``q`` read back here is continuous too.
+* Joint torques ``tau`` (N m) act between adjacent bodies: ``tau_i`` on link i against link i-1
+  (the fixed base for i = 1), so link i receives ``tau_i - tau_{i+1}``.
 * Plant (docs/PAPER.md, eq. 1): ``M q'' + C q' + g = tau_r - tau_e`` with
   ``tau_e = -J(q)^T F``, where ``F`` is the force of the wall ON the end effector (N, world
   frame). :attr:`ArmWorld.tau_e` is that torque.
@@ -21,7 +21,7 @@ normal to x: its face is at ``x = wall.x`` and faces
 -x; the wall occupies ``x >= wall.x`` for ``y_min <= y <= y_max``. It is modelled as a static box
 (a solid slab ``_WALL_DEPTH`` deep behind the face) rather than a bare segment, so a fast end
 effector can never tunnel through it and be pushed out on the far side. The end effector is a
-circle of radius ``ee_radius`` centred on the tip of link 2; it is the only collision shape of
+circle of radius ``ee_radius`` centred on the tip of link n; it is the only collision shape of
 the arm (the links carry no shapes, so they cannot collide with each other or with the wall).
 
 Solver settings (the defaults of :class:`WorldParams`, chosen with the cross-validation and
@@ -70,9 +70,10 @@ from typing import Any
 import pymunk
 from teleop.shared.config import check, field_spec
 from teleop.shared.core.scenario import WallParams
-from teleop.shared.model.arm import ArmParams, Vec2, jacobian
+from teleop.shared.model.arm import Vec2
+from teleop.shared.model.chain import ChainModel, JointVec
 
-__all__ = ["ArmWorld", "WallParams", "WorldParams"]
+__all__ = ["ArmWorld", "WallParams", "WorldParams", "build_chain"]
 
 _EE_COLLISION_TYPE = 1
 _WALL_COLLISION_TYPE = 2
@@ -100,14 +101,55 @@ class WorldParams:
         check(self)
 
 
+def build_chain(
+    space: pymunk.Space, arm: ChainModel, q0: JointVec, dq0: JointVec, *, joint_error_rate: float,
+    joint_max_bias: float = math.inf,
+) -> tuple[list[pymunk.Body], list[pymunk.PivotJoint]]:  # fmt: skip
+    """Add the n links of ``arm`` at (q0, dq0) to ``space``: n bodies joined by n pivot joints (the
+    first to the static base), no shapes. Returns (bodies, joints), base to tip.
+
+    Link i has mass m_i and moment I_i about its centre at lc_i along the link; body i's angle is
+    phi_i = q_1 + ... + q_i and its velocity is that of the chain moving at dq0. Each joint removes
+    its position error at ``joint_error_rate`` (1/s; pymunk ``error_bias = exp(-rate)``).
+    """
+    bodies: list[pymunk.Body] = []
+    joints: list[pymunk.PivotJoint] = []
+    parent, parent_anchor = space.static_body, (0.0, 0.0)
+    jx = jy = 0.0  # position of joint i (m)
+    jvx = jvy = 0.0  # its velocity (m/s)
+    phi = w = 0.0
+    for i in range(arm.n):
+        phi += float(q0[i])
+        w += float(dq0[i])
+        c, s = math.cos(phi), math.sin(phi)
+        lc, length = arm.com[i], arm.length[i]
+        body = pymunk.Body(arm.mass[i], arm.inertia[i])
+        body.position = (jx + lc * c, jy + lc * s)
+        body.angle = phi
+        body.velocity = (jvx - w * lc * s, jvy + w * lc * c)
+        body.angular_velocity = w
+        pivot = pymunk.PivotJoint(parent, body, parent_anchor, (-lc, 0.0))
+        pivot.error_bias = math.exp(-joint_error_rate)
+        pivot.max_bias = joint_max_bias
+        pivot.collide_bodies = False
+        space.add(body, pivot)
+        bodies.append(body)
+        joints.append(pivot)
+        jx, jy = jx + length * c, jy + length * s
+        jvx, jvy = jvx - w * length * s, jvy + w * length * c
+        parent, parent_anchor = body, (length - lc, 0.0)
+    return bodies, joints
+
+
 class ArmWorld:
-    """A pymunk world holding the two-link arm and (optionally) the wall.
+    """A pymunk world holding the n-link arm and (optionally) the wall.
 
     Args:
         arm: physical parameters; masses and moments are given to pymunk as they are (link i:
             mass ``m_i``, moment ``I_i`` about its centre of mass at ``lc_i`` along the link).
-        q0: initial joint positions (rad), shape (2,).
-        dq0: initial joint velocities (rad/s), shape (2,).
+            Joint friction, if the model has any, is not simulated here.
+        q0: initial joint positions (rad), shape (n,).
+        dq0: initial joint velocities (rad/s), shape (n,); zero when omitted.
         params: world settings (keyword-only).
 
     After each :meth:`step`, :attr:`contact_force` is the force of the wall on the end
@@ -122,11 +164,11 @@ class ArmWorld:
         "arm",
         "params",
         "space",
-        "link1",
-        "link2",
+        "links",
         "ee_shape",
         "wall_shape",
         "time",
+        "n",
         "_tip",
         "_imp_x",
         "_imp_y",
@@ -135,22 +177,28 @@ class ArmWorld:
         "_in_contact",
         "_substeps",
         "_bodies",
+        "_pairs",
+        "_lengths",
     )
 
     def __init__(
         self,
-        arm: ArmParams,
-        q0: Vec2,
-        dq0: Vec2 = (0.0, 0.0),
+        arm: ChainModel,
+        q0: JointVec,
+        dq0: JointVec | None = None,
         *,
         params: WorldParams | None = None,
     ) -> None:
         if params is None:
             params = WorldParams()
+        n = arm.n
+        if dq0 is None:
+            dq0 = (0.0,) * n
         for name, vec in (("q0", q0), ("dq0", dq0)):
-            if len(vec) != 2 or not all(math.isfinite(v) for v in vec):
-                raise ValueError(f"ArmWorld: {name} must be two finite numbers, got {vec!r}")
+            if len(vec) != n or not all(math.isfinite(v) for v in vec):
+                raise ValueError(f"ArmWorld: {name} must be {n} finite numbers (one per link), got {vec!r}")
         self.arm = arm
+        self.n = n
         self.params = params
         self.time = 0.0  # s, simulated time since construction
 
@@ -161,42 +209,24 @@ class ArmWorld:
         space.collision_bias = math.exp(-params.collision_error_rate)
         self.space = space
 
-        q1, q2 = float(q0[0]), float(q0[1])
-        w1, w2 = float(dq0[0]), float(dq0[0]) + float(dq0[1])
-        a2 = q1 + q2
-        c1, s1, c2, s2 = math.cos(q1), math.sin(q1), math.cos(a2), math.sin(a2)
+        bodies, _ = build_chain(
+            space, arm, q0, dq0, joint_error_rate=params.joint_error_rate, joint_max_bias=params.joint_max_bias
+        )
+        self.links = tuple(bodies)
+        self._bodies = self.links
+        # (body, the next body or None): link i receives tau_i - tau_{i+1}
+        self._pairs = tuple(zip(bodies, [*bodies[1:], None], strict=True))
+        self._lengths = arm.length
 
-        link1 = pymunk.Body(arm.m1, arm.I1)
-        link1.position = (arm.lc1 * c1, arm.lc1 * s1)
-        link1.angle = q1
-        link1.velocity = (-w1 * arm.lc1 * s1, w1 * arm.lc1 * c1)
-        link1.angular_velocity = w1
-
-        elbow = (arm.l1 * c1, arm.l1 * s1)
-        elbow_v = (-w1 * arm.l1 * s1, w1 * arm.l1 * c1)
-        link2 = pymunk.Body(arm.m2, arm.I2)
-        link2.position = (elbow[0] + arm.lc2 * c2, elbow[1] + arm.lc2 * s2)
-        link2.angle = a2
-        link2.velocity = (elbow_v[0] - w2 * arm.lc2 * s2, elbow_v[1] + w2 * arm.lc2 * c2)
-        link2.angular_velocity = w2
-        self.link1, self.link2 = link1, link2
-        self._bodies = (link1, link2)
-
-        base_joint = pymunk.PivotJoint(space.static_body, link1, (0.0, 0.0), (-arm.lc1, 0.0))
-        elbow_joint = pymunk.PivotJoint(link1, link2, (arm.l1 - arm.lc1, 0.0), (-arm.lc2, 0.0))
-        for joint in (base_joint, elbow_joint):
-            joint.error_bias = math.exp(-params.joint_error_rate)
-            joint.max_bias = params.joint_max_bias
-            joint.collide_bodies = False
-
-        self._tip = arm.l2 - arm.lc2  # end effector along link 2 from its centre of mass (m)
-        ee = pymunk.Circle(link2, params.ee_radius, (self._tip, 0.0))
+        tip_link = bodies[-1]
+        self._tip = arm.length[-1] - arm.com[-1]  # end effector along link n from its centre of mass (m)
+        ee = pymunk.Circle(tip_link, params.ee_radius, (self._tip, 0.0))
         ee.friction = 1.0  # pymunk multiplies coefficients: the wall's values are effective
         ee.elasticity = 1.0
         ee.collision_type = _EE_COLLISION_TYPE
         ee.filter = pymunk.ShapeFilter(group=_ARM_GROUP)
         self.ee_shape = ee
-        space.add(link1, link2, base_joint, elbow_joint, ee)
+        space.add(ee)
 
         self.wall_shape: pymunk.Poly | None = None
         wall = params.wall
@@ -218,6 +248,16 @@ class ArmWorld:
         self._force: Vec2 = (0.0, 0.0)
         self._in_contact = False
 
+    @property
+    def link1(self) -> pymunk.Body:
+        """The first link's body (next to the base)."""
+        return self.links[0]
+
+    @property
+    def link2(self) -> pymunk.Body:
+        """The second link's body (the last one of the paper's 2-link arm)."""
+        return self.links[1]
+
     # -- simulation -----------------------------------------------------------------------
 
     def _on_post_solve(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
@@ -228,27 +268,27 @@ class ArmWorld:
         self._imp_y += impulse.y
         self._touched = True
 
-    def step(self, tau: Vec2, dt: float) -> None:
+    def step(self, tau: JointVec, dt: float) -> None:
         """Advance the world by ``dt`` seconds in ``params.substeps`` equal pymunk steps.
 
         Args:
-            tau: joint torques (N m), shape (2,), held constant over the step.
+            tau: joint torques (N m), shape (n,), held constant over the step.
             dt: step length (s), finite and > 0.
         """
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"ArmWorld.step: dt must be finite and > 0, got {dt}")
-        tau1, tau2 = float(tau[0]), float(tau[1])
-        t1 = tau1 - tau2
+        torques = [float(v) for v in tau]
+        body_torque = [a - b for a, b in zip(torques, [*torques[1:], 0.0], strict=True)]
+        pairs = tuple(zip(self._bodies, body_torque, strict=True))
         h = dt / self._substeps
-        link1, link2 = self._bodies
         space = self.space
         self._imp_x = 0.0
         self._imp_y = 0.0
         self._touched = False
         for _ in range(self._substeps):
             # pymunk clears body forces and torques after every step: reapply them.
-            link1.torque = t1
-            link2.torque = tau2
+            for body, torque in pairs:
+                body.torque = torque
             space.step(h)
         self.time += dt
         if self._touched:
@@ -280,21 +320,31 @@ class ArmWorld:
     # -- read-back ------------------------------------------------------------------------
 
     @property
-    def q(self) -> Vec2:
-        """Joint positions (rad): (angle of link 1, angle of link 2 - angle of link 1)."""
-        a1 = self.link1.angle
-        return (a1, self.link2.angle - a1)
+    def q(self) -> JointVec:
+        """Joint positions (rad): the angle of link 1, then each link's angle relative to the previous one."""
+        prev = 0.0
+        out = []
+        for body in self._bodies:
+            a = body.angle
+            out.append(a - prev)
+            prev = a
+        return tuple(out)
 
     @property
-    def dq(self) -> Vec2:
+    def dq(self) -> JointVec:
         """Joint velocities (rad/s)."""
-        w1 = self.link1.angular_velocity
-        return (w1, self.link2.angular_velocity - w1)
+        prev = 0.0
+        out = []
+        for body in self._bodies:
+            w = body.angular_velocity
+            out.append(w - prev)
+            prev = w
+        return tuple(out)
 
     @property
     def ee_position(self) -> Vec2:
-        """Centre of the end-effector circle (m, world frame), from pymunk's link-2 pose."""
-        body = self.link2
+        """Centre of the end-effector circle (m, world frame), from pymunk's pose of link n."""
+        body = self._bodies[-1]
         p = body.position
         a = body.angle
         tip = self._tip
@@ -331,7 +381,7 @@ class ArmWorld:
         return self._contact_geometry()[1]
 
     @property
-    def tau_e(self) -> Vec2:
+    def tau_e(self) -> JointVec:
         """Torque the arm exerts on the environment (N m): ``tau_e = -J(q)^T F`` (eq. 1).
 
         ``J`` is the Jacobian of the end-effector point (the circle's centre) and ``F`` is
@@ -342,6 +392,12 @@ class ArmWorld:
         """
         fx, fy = self._force
         if fx == 0.0 and fy == 0.0:
-            return (0.0, 0.0)
-        (j11, j12), (j21, j22) = jacobian(self.arm, self.q)
-        return (-(j11 * fx + j21 * fy), -(j12 * fx + j22 * fy))
+            return (0.0,) * self.n
+        # J[:, k] = sum_{i >= k} l_i (-sin phi_i, cos phi_i), phi_i the body angles; tau_e = -J^T F
+        out = [0.0] * self.n
+        acc = 0.0
+        for k in range(self.n - 1, -1, -1):
+            a = self._bodies[k].angle
+            acc += self._lengths[k] * (-math.sin(a) * fx + math.cos(a) * fy)
+            out[k] = -acc
+        return tuple(out)

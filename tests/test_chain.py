@@ -1,4 +1,5 @@
-"""Tests for shared/model/chain.py: the n-link chain checked by identities, against arm.py and against pymunk.
+"""Tests for shared/model/chain.py: the n-link chain checked by identities, against the paper's closed-form
+2-DoF equations (tests/reference_2dof.py) and against pymunk.
 
 Random chains and states come from seeded generators (``_chain``, ``_state``): every run sees
 the same numbers. The pymunk chain (n bodies, n pivot joints, gravity, no shapes) is built here
@@ -12,7 +13,9 @@ import math
 import numpy as np
 import pymunk
 import pytest
-from teleop.shared.model import arm, chain
+import reference_2dof as arm
+from teleop.remote_station.world import build_chain
+from teleop.shared.model import chain
 from teleop.shared.model.chain import ChainModel
 
 NS = [1, 2, 3, 4, 5, 6]
@@ -78,14 +81,14 @@ def test_bad_parameters_are_refused_naming_the_field(kwargs: dict, field: str) -
         ChainModel(**(base | kwargs))
 
 
-# -- the 2-DoF arm of arm.py, exactly ------------------------------------------------------
+# -- the paper's 2-DoF arm in closed form, exactly ------------------------------------------------------
 
 PRESETS = [arm.LOCAL_ARM, arm.REMOTE_ARM, arm.ArmParams(1.3, 0.7, 0.2, 0.05, 0.7, 0.5, 0.21, 0.4, gravity=9.81)]
 
 
 @pytest.mark.parametrize("p", PRESETS, ids=["paper_local", "paper_remote", "off-centre"])
 def test_two_link_chain_is_arm_py(p: arm.ArmParams) -> None:
-    model = ChainModel.from_arm_params(p)
+    model = arm.chain_model(p)
     np.testing.assert_allclose(model.theta, p.theta, rtol=1e-15, atol=0)
     th = model.theta
     for q, dq, xi, dxi in _state(2, 0, count=20):
@@ -118,7 +121,7 @@ def test_two_link_chain_is_arm_py(p: arm.ArmParams) -> None:
 
 
 def test_paper_nominal_theta_maps_by_identity() -> None:
-    """The printed nominal vectors (not physically consistent) give arm.py's Y Theta through the chain's regressor."""
+    """The printed nominal vectors (not physically consistent) give the closed form's Y Theta through the chain's regressor."""
     for theta5 in (arm.LOCAL_THETA_NOMINAL, arm.REMOTE_THETA_NOMINAL):
         th = chain.theta_from_paper(theta5)
         np.testing.assert_array_equal(th, theta5)
@@ -292,39 +295,15 @@ ITERATIONS = 10
 
 
 class PymunkChain:
-    """n pymunk bodies joined by n pivot joints (the first to the static base), gravity, no shapes.
-
-    Link i has mass m_i and moment I_i about its centre at lc_i along the link; body i's angle is
-    phi_i = q_1 + ... + q_i. Joint torque tau_i acts on link i and, reversed, on link i-1.
-    """
+    """The remote world's chain (remote_station/world.py build_chain: n bodies, n pivot joints), gravity,
+    no shapes. Joint torque tau_i acts on link i and, reversed, on link i-1."""
 
     def __init__(self, model: ChainModel, q0: np.ndarray, dq0: np.ndarray) -> None:
         space = pymunk.Space()
         space.gravity = (0.0, -model.gravity)
         space.iterations = ITERATIONS
         self.space = space
-        phi, w = np.cumsum(q0), np.cumsum(dq0)
-        joint = np.zeros(2)  # position of joint i (m)
-        joint_v = np.zeros(2)  # its velocity (m/s)
-        parent, parent_anchor = space.static_body, (0.0, 0.0)
-        bodies = []
-        for i in range(model.n):
-            c, s = math.cos(phi[i]), math.sin(phi[i])
-            lc, l = model.com[i], model.length[i]
-            body = pymunk.Body(model.mass[i], model.inertia[i])
-            body.position = (joint[0] + lc * c, joint[1] + lc * s)
-            body.angle = phi[i]
-            body.velocity = (joint_v[0] - w[i] * lc * s, joint_v[1] + w[i] * lc * c)
-            body.angular_velocity = w[i]
-            pivot = pymunk.PivotJoint(parent, body, parent_anchor, (-lc, 0.0))
-            pivot.error_bias = math.exp(-JOINT_ERROR_RATE)
-            pivot.collide_bodies = False
-            space.add(body, pivot)
-            bodies.append(body)
-            joint = joint + l * np.array([c, s])
-            joint_v = joint_v + w[i] * l * np.array([-s, c])
-            parent, parent_anchor = body, (l - lc, 0.0)
-        self.bodies = bodies
+        self.bodies, _ = build_chain(space, model, tuple(q0), tuple(dq0), joint_error_rate=JOINT_ERROR_RATE)
 
     def step(self, tau: np.ndarray, dt: float) -> None:
         body_torque = np.asarray(tau, dtype=np.float64) - np.append(np.asarray(tau)[1:], 0.0)

@@ -3,14 +3,13 @@
 import math
 
 import pytest
-from teleop.shared.model.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL, coriolis_matrix, gravity_torque, mass_matrix
+from teleop.shared.model.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL
+from teleop.shared.model.chain import coriolis_matrix, gravity_torque, mass_matrix
 from teleop.shared.model.laws import (
     DelayedFiniteTimeLaw,
     FiniteTimeLaw,
     PDdLaw,
     regularised_power,
-    robust_disturbance,
-    robust_theta,
     saturate,
     signed_power,
     smooth_signed_power,
@@ -49,22 +48,31 @@ def test_smooth_signed_power_continuous_bounded_slope_and_close_to_psi():
 
 
 def test_robust_terms_bounded_by_their_gains():
-    big = robust_theta((3.0, -4.0, 0.0, 0.0, 0.0), 0.6, 0.1)
-    assert math.sqrt(sum(v * v for v in big)) == pytest.approx(0.6)
-    small = robust_theta((0.03, -0.04, 0.0, 0.0, 0.0), 0.6, 0.1)
-    assert small[0] == pytest.approx(-0.6 / 0.1 * 0.03)
-    assert math.hypot(*robust_disturbance((3.0, 4.0), 2.0, 0.05)) == pytest.approx(2.0)
+    """delta w of eq. 19 is d s / |s| outside its layer, (d / eps) s inside; delta Theta of eq. 18 moves
+    the model torque by at most gamma |Y| (here: Law 1 with and without each term)."""
+    th = tuple(REMOTE_ARM.theta)
+    q, e, de, w0 = (0.5, 0.5), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0)
+    bare = FiniteTimeLaw(th, gamma=0.0, d=0.0)
+    with_d = FiniteTimeLaw(th, gamma=0.0, d=2.0, eps=0.05)
+    for dq in ((3.0, 4.0), (0.003, 0.004)):
+        dw = [a - b for a, b in zip(bare.step(q, dq, e, de, w0).tau, with_d.step(q, dq, e, de, w0).tau, strict=True)]
+        s = math.hypot(*dq)
+        assert math.hypot(*dw) == pytest.approx(2.0 if s > 0.05 else 2.0 / 0.05 * s, rel=1e-9)
+    with_gamma = FiniteTimeLaw(th, gamma=0.6, theta_threshold=0.1, d=0.0)
+    far = [a - b for a, b in zip(bare.step(q, (3.0, 4.0), e, de, w0).tau, with_gamma.step(q, (3.0, 4.0), e, de, w0).tau,
+                                 strict=True)]  # fmt: skip
+    assert 0.0 < math.hypot(*far) <= 0.6 * 20.0  # |delta Theta| = gamma, |Y| < 20 here (g ~ 9.8 per entry)
 
 
 @pytest.mark.parametrize("s0", [0.0, 0.2])
 def test_law2_reduces_to_closed_loop_identity_with_exact_model(s0):
     """With Theta0 = Theta and no robust term, tau = M lam e' + C lam e + g - k_t s + k_d e' - k_s psi(s)^beta
     (s0 = 0: the paper's term; s0 > 0: the smoothed one)."""
-    th = REMOTE_ARM.theta
+    th = tuple(REMOTE_ARM.theta)
     law = DelayedFiniteTimeLaw(th, gamma=0.0, s0=s0)
     q, dq, e, de = (0.8, 0.4), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2)
     out = law.step(q, dq, e, de, (0.0, 0.0))
-    m, c, g = mass_matrix(th, q), coriolis_matrix(th, q, dq), gravity_torque(th, q)
+    m, c, g = mass_matrix(th, q), coriolis_matrix(th, q, dq), gravity_torque(th, q)  # numpy (chain.py)
     lam = law.lam
     s = (dq[0] - lam * e[0], dq[1] - lam * e[1])
     for i in range(2):
@@ -81,20 +89,20 @@ def test_law2_reduces_to_closed_loop_identity_with_exact_model(s0):
 
 
 def test_law1_sliding_variable_and_disturbance_estimate():
-    th = REMOTE_ARM.theta
+    th = tuple(REMOTE_ARM.theta)
     law = FiniteTimeLaw(th, gamma=0.0, d=0.0)
     w0 = (0.3, -0.1)
     base = law.step((0.5, 0.5), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
     shifted = law.step((0.5, 0.5), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), w0)
     # at rest with e = 0: s = 0, so tau = g(q) - w0 exactly
-    assert base.tau == pytest.approx(gravity_torque(th, (0.5, 0.5)))
+    assert base.tau == pytest.approx(tuple(gravity_torque(th, (0.5, 0.5))))
     assert shifted.tau == pytest.approx((base.tau[0] - w0[0], base.tau[1] - w0[1]))
 
 
 def test_pdd_is_gravity_compensated_coupling():
     law = PDdLaw(REMOTE_THETA_NOMINAL, k_p=40.0, b=20.0)
     q = (1.0, 0.2)
-    g = gravity_torque(REMOTE_THETA_NOMINAL, q)
+    g = gravity_torque(REMOTE_THETA_NOMINAL, q)  # numpy (chain.py)
     out = law.step(q, (0.1, 0.0), (0.01, -0.02), (0.0, 0.0), (0.0, 0.0))
     assert out.tau == pytest.approx((40 * 0.01 - 20 * 0.1 + g[0], 40 * -0.02 + g[1]))
 

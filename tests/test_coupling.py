@@ -12,7 +12,6 @@ import math
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from teleop.local_station.station import coupled_torque
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import HOLD_CODES, HOLD_NAMES, CouplingMode, CouplingParams, PeerCoupling
@@ -173,10 +172,14 @@ def test_fault_holds_latched_and_counts() -> None:
 def test_params_from_config() -> None:
     p = CouplingParams.from_config({"velocity_limit": [3.0, 4.0], "startup_tolerance": 0.2}, "station.coupling")
     assert p.velocity_limit == (3.0, 4.0) and p.startup_tolerance == 0.2
-    assert CouplingParams.from_config({"velocity_limit": 5}, "c").velocity_limit == (5.0, 5.0)
-    assert CouplingParams.from_config({}, "c").velocity_limit == (10.0, 10.0)
+    assert CouplingParams.from_config({"velocity_limit": 5}, "c").velocity_limit == (5.0,)  # one for every joint
+    assert CouplingParams.from_config({}, "c").velocity_limit == (10.0,)
+    assert CouplingParams.from_config({}, "c").for_joints(3).velocity_limit == (10.0, 10.0, 10.0)
+    assert p.for_joints(2) is p
+    with pytest.raises(ConfigError, match="velocity_limit: expected 3 numbers"):
+        p.for_joints(3)
     assert CouplingParams.from_config({}, "c").startup_tolerance == 0.35
-    for bad in ({"velocity_limit": [0.0, 1.0]}, {"velocity_limit": [1.0]}, {"startup_tolerance": -1.0},
+    for bad in ({"velocity_limit": [0.0, 1.0]}, {"velocity_limit": []}, {"startup_tolerance": -1.0},
                 {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}, {"velocity_limit": "none"},
                 {"velocity_limit": 1e9}, {"link_timeout": 100.0}, {"link_timeout": 0.0},
                 {"startup_tolerance": "none"}):  # fmt: skip
@@ -380,9 +383,9 @@ def test_non_finite_law_input_is_a_fault_and_the_hold_is_used(scenario, bad: str
         c.peer_q = (math.inf, 1.0)
     elif bad == "de":
         c.peer_dq = (0.0, -math.inf)
-    tau, out, e, alpha = coupled_torque(c, st_.law, st_.side, q, dq, 1.0, w0)
+    tau, out, e, alpha = st_.applied_torque(q, dq, 1.0, w0)
     hold = hold_torque(st_.side.theta0, q, dq, damping=c.params.hold_damping, gravity=st_.side.arm.gravity)
-    assert tau == hold and alpha == 0.0 and e == (0.0, 0.0)
+    assert tau == pytest.approx(hold, rel=1e-14) and alpha == 0.0 and e == (0.0, 0.0) and out.s == dq
     assert c.faults == 1 and c.mode == CouplingMode.HOLDING and c.hold_reasons["fault"] == 1
 
 

@@ -1,4 +1,5 @@
-"""Tests for shared/model/kernel.py: the compiled kernel against laws.py + arm.py (2 joints) and chain.py (n joints).
+"""Tests for shared/model/kernel.py: the compiled kernel against the paper's closed-form 2-DoF equations
+(tests/reference_2dof.py, the tuple code the kernel replaced) and chain.py (n joints).
 
 States come from seeded generators; each law is checked in its boundary layers (|e| < e0,
 |s| < s0, |Y^T s| < beta_i, |s| < eps) as well as outside them. The plain-Python fallback and the
@@ -15,21 +16,28 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import reference_2dof as ref
 from teleop.shared.model import arm, chain, kernel, laws
 from teleop.shared.model.chain import ChainModel
 
 TOL = 1e-12
 
-PAPER_LAWS = {
-    "law1": laws.FiniteTimeLaw(theta0=arm.LOCAL_THETA_NOMINAL),
-    "law1 limited": laws.FiniteTimeLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(6.0, 3.0)),
-    "law1 paper term (s0 = 0)": laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL, s0=0.0, rho=0.7, sigma=0.6),
-    "law2": laws.DelayedFiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL),
-    "law2 limited": laws.DelayedFiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL, torque_limit=(8.0, 2.0)),
-    "law2 paper term (s0 = 0)": laws.DelayedFiniteTimeLaw(theta0=arm.LOCAL_THETA_NOMINAL, s0=0.0),
-    "pdd": laws.PDdLaw(theta0=arm.REMOTE_THETA_NOMINAL),
-    "pdd limited": laws.PDdLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(5.0, 5.0)),
-}
+_LAW_ARGS = {
+    "law1": ("FiniteTimeLaw", {"theta0": arm.LOCAL_THETA_NOMINAL}),
+    "law1 limited": ("FiniteTimeLaw", {"theta0": arm.LOCAL_THETA_NOMINAL, "torque_limit": (6.0, 3.0)}),
+    "law1 paper term (s0 = 0)": (
+        "FiniteTimeLaw", {"theta0": arm.REMOTE_THETA_NOMINAL, "s0": 0.0, "rho": 0.7, "sigma": 0.6},
+    ),
+    "law2": ("DelayedFiniteTimeLaw", {"theta0": arm.REMOTE_THETA_NOMINAL}),
+    "law2 limited": ("DelayedFiniteTimeLaw", {"theta0": arm.REMOTE_THETA_NOMINAL, "torque_limit": (8.0, 2.0)}),
+    "law2 paper term (s0 = 0)": ("DelayedFiniteTimeLaw", {"theta0": arm.LOCAL_THETA_NOMINAL, "s0": 0.0}),
+    "pdd": ("PDdLaw", {"theta0": arm.REMOTE_THETA_NOMINAL}),
+    "pdd limited": ("PDdLaw", {"theta0": arm.LOCAL_THETA_NOMINAL, "torque_limit": (5.0, 5.0)}),
+}  # fmt: skip
+PAPER_LAWS = {name: getattr(laws, cls)(**kwargs) for name, (cls, kwargs) in _LAW_ARGS.items()}
+"""The product's laws (the kernel's gains)."""
+REFERENCE_LAWS = {name: getattr(ref, cls)(**kwargs) for name, (cls, kwargs) in _LAW_ARGS.items()}
+"""The same laws in the closed-form tuple code."""
 
 
 def _states(n: int, seed: int, count: int = 40) -> np.ndarray:
@@ -51,13 +59,13 @@ def _kernel_law(gains: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndar
     return out[:n], out[n : 2 * n], bool(out[2 * n])
 
 
-# -- 2 joints: the tuple path of laws.py and arm.py ---------------------------------------
+# -- 2 joints: the closed-form tuple code of the paper's equations --------------------------
 
 
 @pytest.mark.parametrize("name", list(PAPER_LAWS))
-def test_kernel_law_equals_laws_py_for_two_joints(name: str) -> None:
-    law = PAPER_LAWS[name]
-    gains = kernel.pack_law(law)
+def test_kernel_law_equals_the_closed_form_for_two_joints(name: str) -> None:
+    law = REFERENCE_LAWS[name]
+    gains = laws.law_gains(PAPER_LAWS[name])
     saturated_seen = False
     for row in _states(2, seed=len(name)):
         q, dq, e, de, w0 = (tuple(map(float, v)) for v in row)
@@ -71,32 +79,32 @@ def test_kernel_law_equals_laws_py_for_two_joints(name: str) -> None:
 
 
 def test_kernel_hold_equals_hold_torque() -> None:
-    gains = kernel.pack_hold(arm.REMOTE_THETA_NOMINAL, damping=3.0, gravity=9.8)
+    gains = laws.HoldLaw(arm.REMOTE_THETA_NOMINAL, damping=3.0, gravity=9.8).packed.gains
     for row in _states(2, seed=5, count=10):
         q, dq = tuple(map(float, row[0])), tuple(map(float, row[1]))
         tau, s, saturated = _kernel_law(gains, row)
         np.testing.assert_allclose(
-            tau, laws.hold_torque(arm.REMOTE_THETA_NOMINAL, q, dq, damping=3.0), rtol=TOL, atol=TOL
+            tau, ref.hold_torque(arm.REMOTE_THETA_NOMINAL, q, dq, damping=3.0), rtol=TOL, atol=TOL
         )
         assert not s.any() and not saturated
 
 
-@pytest.mark.parametrize("p", [arm.LOCAL_ARM, arm.REMOTE_ARM])
-def test_kernel_step_equals_arm_integrate_for_two_joints(p: arm.ArmParams) -> None:
-    plant = kernel.pack_plant(ChainModel.from_arm_params(p))
+@pytest.mark.parametrize("p", [ref.LOCAL_ARM, ref.REMOTE_ARM])
+def test_kernel_step_equals_the_closed_form_integrate_for_two_joints(p: ref.ArmParams) -> None:
+    plant = kernel.pack_plant(ref.chain_model(p))
     for row in _states(2, seed=11, count=20):
         q, dq, tau = (tuple(map(float, v)) for v in (row[0], row[1], 10.0 * row[2]))
         x = kernel.pack_state(q, dq)
         kernel.plant_step(plant, x, np.array(tau), 1e-3)
-        q_ref, dq_ref = arm.integrate(p, q, dq, tau, 1e-3)
+        q_ref, dq_ref = ref.integrate(p, q, dq, tau, 1e-3)
         np.testing.assert_allclose(x[:2], q_ref, rtol=TOL, atol=TOL)
         np.testing.assert_allclose(x[2:4], dq_ref, rtol=TOL, atol=TOL)
 
 
 def test_kernel_tick_is_law_then_step_with_the_extra_torque() -> None:
-    law = PAPER_LAWS["law2"]
-    plant = kernel.pack_plant(ChainModel.from_arm_params(arm.REMOTE_ARM))
-    gains = kernel.pack_law(law)
+    law = REFERENCE_LAWS["law2"]
+    plant = kernel.pack_plant(ref.chain_model(ref.REMOTE_ARM))
+    gains = laws.law_gains(PAPER_LAWS["law2"])
     out = np.zeros(5)
     for row in _states(2, seed=3, count=10):
         q, dq, e, de, w0 = (tuple(map(float, v)) for v in row)
@@ -104,7 +112,7 @@ def test_kernel_tick_is_law_then_step_with_the_extra_torque() -> None:
         x = kernel.pack_state(q, dq, e, de, w0, extra)
         kernel.tick(plant, gains, x, 1e-3, out)
         tau = law.step(q, dq, e, de, w0).tau
-        q_ref, dq_ref = arm.integrate(arm.REMOTE_ARM, q, dq, (tau[0] + extra[0], tau[1] + extra[1]), 1e-3)
+        q_ref, dq_ref = ref.integrate(ref.REMOTE_ARM, q, dq, (tau[0] + extra[0], tau[1] + extra[1]), 1e-3)
         np.testing.assert_allclose(out[:2], tau, rtol=TOL, atol=TOL)
         np.testing.assert_allclose(x[:4], q_ref + dq_ref, rtol=TOL, atol=TOL)
         np.testing.assert_array_equal(x[4:], [*e, *de, *w0, *extra])  # only q and dq change
@@ -116,9 +124,9 @@ TRAJECTORY_TOL = 1e-9  # rad over 3 s of a closed loop (measured <= 1.1e-16: rou
 @pytest.mark.parametrize("name", ["law1", "law2", "pdd"])
 def test_closed_loop_trajectory_follows_the_tuple_path(name: str) -> None:
     """Law + plant for 3000 ticks toward a fixed target; the kernel stays within TRAJECTORY_TOL of the tuple code."""
-    law = PAPER_LAWS[name]
-    p = arm.REMOTE_ARM
-    plant, gains = kernel.pack_plant(ChainModel.from_arm_params(p)), kernel.pack_law(law)
+    law = REFERENCE_LAWS[name]
+    p = ref.REMOTE_ARM
+    plant, gains = kernel.pack_plant(ref.chain_model(p)), laws.law_gains(PAPER_LAWS[name])
     target = (0.6, 0.9)
     q, dq = (1.0, 1.2), (0.0, 0.0)
     x = kernel.pack_state(q, dq)
@@ -128,7 +136,7 @@ def test_closed_loop_trajectory_follows_the_tuple_path(name: str) -> None:
         e = (target[0] - q[0], target[1] - q[1])
         de = (-dq[0], -dq[1])
         tau = law.step(q, dq, e, de, (0.0, 0.0)).tau
-        q, dq = arm.integrate(p, q, dq, tau, 1e-3)
+        q, dq = ref.integrate(p, q, dq, tau, 1e-3)
         x[4:6] = (target[0] - x[0], target[1] - x[1])
         x[6:8] = -x[2:4]
         kernel.tick(plant, gains, x, 1e-3, out)
@@ -206,7 +214,7 @@ def test_kernel_law_equals_the_numpy_chain_law(n: int, kind: str) -> None:
         law = laws.DelayedFiniteTimeLaw(theta0=theta0, torque_limit=limit)  # type: ignore[arg-type]
     else:
         law = laws.PDdLaw(theta0=theta0, torque_limit=limit)  # type: ignore[arg-type]
-    gains = kernel.pack_law(law) if kind != "hold" else kernel.pack_hold(theta0, damping=2.0, gravity=model.gravity)
+    gains = laws.law_gains(law) if kind != "hold" else laws.HoldLaw(theta0, 2.0, model.gravity).packed.gains
     th0 = np.array(theta0)
     for row in _states(n, seed=40 + n):
         q, dq, e = row[0], row[1], row[2]
@@ -232,7 +240,7 @@ def test_packed_layouts() -> None:
     assert plant[kernel.P_N] == 3 and plant[kernel.P_GRAVITY] == model.gravity
     np.testing.assert_array_equal(plant[kernel.P_THETA : kernel.P_THETA + 9], model.theta)
     np.testing.assert_array_equal(plant[-3:], model.friction)
-    gains = kernel.pack_law(laws.DelayedFiniteTimeLaw(theta0=tuple(model.theta)))  # type: ignore[arg-type]
+    gains = laws.law_gains(laws.DelayedFiniteTimeLaw(theta0=tuple(model.theta)))
     assert gains[kernel.G_KIND] == kernel.LAW2 and gains[kernel.G_N] == 3 and gains[kernel.G_HAS_LIMIT] == 0.0
     np.testing.assert_array_equal(gains[kernel.G_HEAD + 3 :], model.theta)
     x = kernel.pack_state((1.0, 2.0), (3.0, 4.0), tau_extra=(5.0, 6.0))
@@ -241,13 +249,13 @@ def test_packed_layouts() -> None:
 
 def test_packing_refuses_what_does_not_fit() -> None:
     with pytest.raises(ValueError, match="Theta0 has 4 entries"):
-        kernel.pack_law(laws.PDdLaw(theta0=(1.0, 2.0, 3.0, 4.0)))  # type: ignore[arg-type]
+        laws.PDdLaw(theta0=(1.0, 2.0, 3.0, 4.0))
     with pytest.raises(ValueError, match="torque_limit must have 2 entries"):
-        kernel.pack_law(laws.PDdLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(1.0, 2.0, 3.0)))  # type: ignore[arg-type]
+        laws.PDdLaw(theta0=arm.LOCAL_THETA_NOMINAL, torque_limit=(1.0, 2.0, 3.0))
     with pytest.raises(ValueError, match="every part must have 2 entries"):
         kernel.pack_state((1.0, 2.0), (3.0,))
     with pytest.raises(TypeError, match="no kernel form"):
-        kernel.pack_law(object())  # type: ignore[arg-type]
+        laws.law_gains(object())  # type: ignore[arg-type]
 
 
 # -- the plain-Python fallback and the cold compile ------------------------------------------
@@ -258,9 +266,9 @@ from teleop.shared.model import arm, kernel, laws
 from teleop.shared.model.chain import ChainModel
 out = np.zeros(5)
 x = kernel.pack_state((1.0, 1.2), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2), (0.3, 0.1))
-plant = kernel.pack_plant(ChainModel.from_arm_params(arm.REMOTE_ARM))
+plant = kernel.pack_plant(arm.REMOTE_ARM)
 for _ in range(50):
-    kernel.tick(plant, kernel.pack_law(laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL)), x, 1e-3, out)
+    kernel.tick(plant, laws.law_gains(laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL)), x, 1e-3, out)
 print(kernel.COMPILED, *(repr(float(v)) for v in np.concatenate((x, out))))
 """
 
@@ -277,9 +285,9 @@ def test_plain_python_fallback_gives_the_compiled_numbers() -> None:
     assert flag == "False" and "compiling" not in plain.stderr
     here = np.zeros(5)
     x = kernel.pack_state((1.0, 1.2), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2), (0.3, 0.1))
-    plant = kernel.pack_plant(ChainModel.from_arm_params(arm.REMOTE_ARM))
+    plant = kernel.pack_plant(arm.REMOTE_ARM)
     for _ in range(50):
-        kernel.tick(plant, kernel.pack_law(laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL)), x, 1e-3, here)
+        kernel.tick(plant, laws.law_gains(laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL)), x, 1e-3, here)
     np.testing.assert_allclose([float(v) for v in values], np.concatenate((x, here)), rtol=1e-13, atol=1e-13)
 
 

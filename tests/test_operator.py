@@ -86,7 +86,7 @@ def test_setpoints_are_checked_and_refused_with_a_reason() -> None:
     assert sp.x == (0.4, 0.6) and sp.frame == "local"
     for payload, reason in ((b"x" * 2000, "size"), (b"\xff", "json"), (b"[1, 2]", "object"), (b'{"t": 1, "q": [0, 0], "z": 1}', "field"),
                             (b'{"q": [0, 0]}', "t"), (b'{"t": NaN, "q": [0, 0]}', "t"), (b'{"t": 1}', "target"),
-                            (b'{"t": 1, "q": [0, 0], "x": [0, 0]}', "target"), (b'{"t": 1, "q": [0]}', "q"),
+                            (b'{"t": 1, "q": [0, 0], "x": [0, 0]}', "target"), (b'{"t": 1, "q": []}', "q"),
                             (b'{"t": 1, "q": [0, "a"]}', "q"), (b'{"t": 1, "q": [0, 9]}', "q"), (b'{"t": 1, "x": [0, Infinity]}', "x"),
                             (b'{"t": 1, "x": [0, 0], "frame": "moon"}', "frame"), (b'{"t": true, "q": [0, 0]}', "t")):  # fmt: skip
         with pytest.raises(SetpointError) as info:
@@ -119,6 +119,20 @@ def test_staleness_holds_the_last_setpoint_then_releases() -> None:
     assert op.transitions == {"missing": 0, "live": 2, "holding": 1, "released": 1}
     with pytest.raises(ConfigError, match="release_after: must be > stale_after"):
         OperatorInputParams.from_config({"stale_after": 1.0, "release_after": 0.5}, "station.operator")
+
+
+def test_a_joint_setpoint_of_the_wrong_length_for_the_arm_is_refused() -> None:
+    """The payload may carry any number of joints; the operator takes only the local arm's n."""
+    from teleop.shared.model.chain import ChainModel
+
+    arm3 = ChainModel.uniform_links(length=(0.3, 0.2, 0.1), mass=(0.3, 0.2, 0.1), inertia=(0.01, 0.01, 0.01))
+    op = ExternalOperator(OperatorInputParams("zenoh"), {"local": arm3, "remote": arm3})
+    assert op.receive([(1.0, encode_setpoint(1.0, q=(0.5, 1.0)))], (0.0, 0.0, 0.0)) == 0
+    assert op.rejected_by_reason == {"q": 1}
+    assert op.receive([(1.0, encode_setpoint(2.0, q=(0.5, 1.0, -0.2)))], (0.0, 0.0, 0.0)) == 1
+    assert op.target(1.0) == (0.5, 1.0, -0.2)
+    assert op.receive([(1.1, encode_setpoint(3.0, x=(0.3, 0.1)))], (0.0, 0.0, 0.0)) == 0  # no unique IK for 3 links
+    assert op.rejected_by_reason == {"q": 1, "unreachable": 1}
     with pytest.raises(ConfigError, match="must be one of scripted, zenoh"):
         OperatorInputParams.from_config({"source": "mouse"}, "station.operator")
 

@@ -32,7 +32,9 @@ DT = 0.001
 def test_defaults_are_finite_and_documented() -> None:
     p = SafetyParams.from_config({}, "station.safety")
     assert p == SafetyParams()
-    assert p.q_min == (-math.pi, -math.pi) and p.q_max == (math.pi, math.pi)
+    assert p.q_min == (-math.pi,) and p.q_max == (math.pi,)  # one number: every joint
+    sized = p.for_joints(3)
+    assert sized.q_min == (-math.pi,) * 3 and sized.q_max == (math.pi,) * 3
     assert all(math.isfinite(x) for x in (p.soft_margin, p.torque_rate, p.coordination_error, p.backoff_s))
     assert p.recovery == "latch"
 
@@ -47,13 +49,20 @@ def test_defaults_are_finite_and_documented() -> None:
         ({"coordination_error": "big"}, "station.safety.coordination_error"),
         ({"coordination_err": 1.0}, "station.safety.coordination_err"),
         ({"backoff_factor": 0.5}, "station.safety.backoff_factor"),
-        ({"q_min": [0.0]}, "station.safety.q_min"),
+        ({"q_min": [0.0, 0.0, 0.0], "q_max": [1.0, 1.0]}, "station.safety.q_max"),
     ],
 )
 def test_nonsense_safety_values_are_refused_naming_the_field(table: dict, field: str) -> None:
     with pytest.raises(ConfigError) as info:
         SafetyParams.from_config(table, "station.safety")
     assert info.value.field == field
+
+
+def test_limits_of_the_wrong_length_for_the_arm_are_refused_naming_the_field() -> None:
+    p = SafetyParams.from_config({"q_min": [-1.0, -1.0, -1.0], "q_max": [1.0, 1.0, 1.0]}, "station.safety")
+    assert p.for_joints(3) is p
+    with pytest.raises(ConfigError, match="q_min: expected 2 numbers"):
+        p.for_joints(2)
 
 
 def test_torque_limit_must_carry_gravity() -> None:

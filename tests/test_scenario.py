@@ -26,8 +26,8 @@ def test_shipped_scenarios_load(name):
 def test_paper_law2_values():
     sc = load_scenario("paper-law2")
     assert sc.law == "law2" and sc.local.q0 == (1.1, 0.9) and sc.remote.q0 == (1.0, 1.2)
-    assert sc.disturbance.on("remote", 18.0)[0] == pytest.approx(60.0 + sc.disturbance.w(18.0))
-    assert sc.disturbance.on("local", 18.0)[0] == pytest.approx(sc.disturbance.w(18.0))
+    assert sc.disturbance.on("remote", 18.0, 2)[0] == pytest.approx(60.0 + sc.disturbance.w(18.0))
+    assert sc.disturbance.on("local", 18.0, 2)[0] == pytest.approx(sc.disturbance.w(18.0))
     assert sc.operator.script(5.0) is None and sc.operator.script(12.0) == (0.0, 1.0)
 
 

@@ -53,7 +53,7 @@ def test_the_example_loads_through_station_config_and_holds_the_defaults(side):
     settings, scenario = parse(side, "paper-law2", "--station-config", str(EXAMPLE))
     assert settings == StationSettings()
     coupling = coupling_from_scenario(scenario, side, epoch=1, dt=1e-3)
-    assert coupling.params == CouplingParams()
+    assert coupling.params == CouplingParams().for_joints(2)
     assert SafetyParams.from_config(scenario.station["safety"], "station.safety") == SafetyParams()
 
 

@@ -1,4 +1,7 @@
-"""Tests for remote_station/world.py: the pymunk arm against the Euler-Lagrange arm, and contact."""
+"""Tests for remote_station/world.py: the pymunk arm against the Euler-Lagrange arm, and contact.
+
+The 2-DoF checks use the paper's closed-form equations (tests/reference_2dof.py) as the model;
+the n-link chain (n = 3) is checked against shared/model/chain.py."""
 
 from __future__ import annotations
 
@@ -6,14 +9,13 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import pytest
-from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
-from teleop.shared.config import ConfigError
-from teleop.shared.core.scenario import SCENARIO_DIR, parse_scenario
-from teleop.shared.model.arm import (
+from reference_2dof import (
     REMOTE_ARM,
     ArmParams,
     Vec2,
+    chain_model,
     energy,
     forward_kinematics,
     gravity_torque,
@@ -21,8 +23,15 @@ from teleop.shared.model.arm import (
     jacobian,
     joint_torque_from_force,
 )
+from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
+from teleop.shared.config import ConfigError
+from teleop.shared.core.scenario import SCENARIO_DIR, parse_scenario
+from teleop.shared.model import arm as presets
+from teleop.shared.model import chain
+from teleop.shared.model.chain import ChainModel
 
-ARM = REMOTE_ARM
+ARM = REMOTE_ARM  # the closed-form model's parameters (m1, l2, ...)
+MODEL = presets.REMOTE_ARM  # the same arm as the chain the world is built from
 DT = 1e-3  # s, the stations' control period
 WALL_X = 0.25  # m, the scenarios' wall (docs/PAPER.md)
 
@@ -77,7 +86,7 @@ def _joint_gaps(world: ArmWorld) -> tuple[float, float]:
 
 def test_initial_state_reads_back_in_model_convention() -> None:
     q0, dq0 = (4.0, -2.5), (1.5, -0.7)  # q1 beyond pi: read back unwrapped
-    world = ArmWorld(ARM, q0, dq0, params=WorldParams())
+    world = ArmWorld(MODEL, q0, dq0, params=WorldParams())
     assert world.q == pytest.approx(q0, abs=1e-12)
     assert world.dq == pytest.approx(dq0, abs=1e-12)
     _, ee = forward_kinematics(ARM, q0)
@@ -91,7 +100,7 @@ def test_initial_state_reads_back_in_model_convention() -> None:
 
 
 def test_angles_are_not_wrapped_over_full_turns() -> None:
-    world = ArmWorld(ARM, (0.0, 0.0), (0.0, 0.0), params=WorldParams(wall=None))
+    world = ArmWorld(MODEL, (0.0, 0.0), (0.0, 0.0), params=WorldParams(wall=None))
     for _ in range(1500):  # spin link 1 with a large torque: several turns
         world.step((60.0, 0.0), DT)
     q1, _ = world.q
@@ -119,7 +128,7 @@ def test_pymunk_arm_follows_euler_lagrange_arm(start: tuple[Vec2, Vec2], name: s
     q0, dq0 = start
     policy = POLICIES[name]
     steps = 500  # 0.5 s at 1 kHz
-    world = ArmWorld(ARM, q0, dq0, params=WorldParams(wall=wall))
+    world = ArmWorld(MODEL, q0, dq0, params=WorldParams(wall=wall))
     ref = _reference(q0, dq0, policy, steps)
     sim = []
     for _ in range(steps):
@@ -134,7 +143,7 @@ def test_pymunk_arm_follows_euler_lagrange_arm(start: tuple[Vec2, Vec2], name: s
 
 
 def test_free_swing_conserves_energy_and_keeps_joints_together() -> None:
-    world = ArmWorld(ARM, (1.0, 1.2), (3.0, -4.0), params=WorldParams())
+    world = ArmWorld(MODEL, (1.0, 1.2), (3.0, -4.0), params=WorldParams())
     e0 = energy(ARM, world.q, world.dq)
     worst_e = worst_gap = 0.0
     for _ in range(2000):  # 2 s, fast swings through q2 = 0
@@ -151,7 +160,7 @@ def test_more_substeps_track_the_model_more_closely() -> None:
     ref = _reference(q0, dq0, policy, 500)
     errors = []
     for n in (1, 2, 4):
-        sim = _simulate(ArmWorld(ARM, q0, dq0, params=WorldParams(substeps=n)), policy, 500)
+        sim = _simulate(ArmWorld(MODEL, q0, dq0, params=WorldParams(substeps=n)), policy, 500)
         errors.append(max(abs(a[0] - b[0]) + abs(a[1] - b[1]) for a, b in zip(ref, sim, strict=True)))
     assert errors[0] > errors[1] > errors[2]
 
@@ -167,7 +176,7 @@ def _pressed_world(
     _, ee = forward_kinematics(ARM, q0)
     params = WorldParams(substeps=substeps, wall=WallParams(x=WALL_X, friction=friction))
     assert ee[0] + params.ee_radius < WALL_X  # starts clear of the wall
-    world = ArmWorld(ARM, q0, params=params)
+    world = ArmWorld(MODEL, q0, params=params)
     policy = _push(force, damping=3.0)
     tau: Vec2 = (0.0, 0.0)
     worst_pen = 0.0
@@ -206,7 +215,7 @@ def test_static_contact_balances_the_applied_torque(force: Vec2) -> None:
 
 def test_contact_starts_and_ends_with_the_push() -> None:
     wall = WallParams(x=WALL_X)
-    world = ArmWorld(ARM, (0.9, 1.2), params=WorldParams(wall=wall))
+    world = ArmWorld(MODEL, (0.9, 1.2), params=WorldParams(wall=wall))
     touched_at = None
     for k in range(1000):
         world.step(_push((20.0, 0.0), 3.0)(world.q, world.dq), DT)
@@ -234,7 +243,7 @@ def test_friction_too_small_lets_the_end_effector_slide() -> None:
 
 def test_same_inputs_give_identical_trajectories() -> None:
     def run() -> list[tuple[Vec2, Vec2, Vec2]]:
-        world = ArmWorld(ARM, (0.9, 1.2), (0.5, -0.2), params=WorldParams(wall=WallParams(x=WALL_X)))
+        world = ArmWorld(MODEL, (0.9, 1.2), (0.5, -0.2), params=WorldParams(wall=WallParams(x=WALL_X)))
         out = []
         for k in range(800):
             force = (60.0, 5.0 * math.sin(0.02 * k))
@@ -269,17 +278,17 @@ def test_defaults_and_validation() -> None:
     for bad_wall in ({"friction": -0.1}, {"elasticity": 1.5}, {"y_min": 1.0, "y_max": 1.0}, {"x": math.nan}):
         with pytest.raises(ValueError):
             WallParams(**{"x": 0.25, **bad_wall})  # type: ignore[arg-type]
-    world = ArmWorld(ARM, (1.0, 1.2), params=p)
+    world = ArmWorld(MODEL, (1.0, 1.2), params=p)
     for dt in (0.0, -1e-3, math.nan, math.inf):
         with pytest.raises(ValueError):
             world.step((0.0, 0.0), dt)
     with pytest.raises(ValueError):
-        ArmWorld(ARM, (math.nan, 0.0), params=p)
+        ArmWorld(MODEL, (math.nan, 0.0), params=p)
 
 
 def test_gravity_comes_from_the_arm_parameters() -> None:
     arm = ArmParams.uniform_links(m=(1.8, 1.6), inertia=(0.35, 0.33), length=(0.8, 0.6), gravity=0.0)
-    world = ArmWorld(arm, (1.0, 1.2), params=WorldParams())
+    world = ArmWorld(chain_model(arm), (1.0, 1.2), params=WorldParams())
     for _ in range(200):
         world.step((0.0, 0.0), DT)
     assert world.q == pytest.approx((1.0, 1.2), abs=1e-9)
@@ -298,7 +307,7 @@ def test_the_scenario_wall_is_the_world_wall() -> None:
     sc = parse_scenario(_paper_doc(wall={"x": 0.3, "friction": 0.5, "y_max": 1.0}))
     assert sc.wall == WallParams(x=0.3, friction=0.5, y_max=1.0)
     assert parse_scenario(_paper_doc(wall={"x": 0.1})).wall == WallParams(x=0.1)
-    world = ArmWorld(ARM, (1.0, 1.2), params=WorldParams(wall=sc.wall))
+    world = ArmWorld(MODEL, (1.0, 1.2), params=WorldParams(wall=sc.wall))
     assert world.params.wall is sc.wall and world.wall_shape is not None
     assert WorldParams(joint_max_bias=math.inf).joint_max_bias == math.inf
 
@@ -328,3 +337,57 @@ def test_wall_config_errors_name_the_field(wall: Any, field: str, reason: str) -
     with pytest.raises(ConfigError) as info:
         parse_scenario(_paper_doc(wall=wall))
     assert info.value.field == field and reason in info.value.reason
+
+
+# -- n links: the world's chain against chain.py ------------------------------------------------
+
+CHAIN3 = ChainModel.uniform_links(length=(0.6, 0.45, 0.3), mass=(1.6, 1.1, 0.6), inertia=(0.2, 0.125, 0.05))
+OMNI3 = ChainModel.uniform_links(length=(0.135, 0.135, 0.06), mass=(0.045, 0.04, 0.02), inertia=(8e-5, 7e-5, 1e-5))
+"""A desktop device's size (scenarios/paper-3dof-*.toml): its fast swings need more substeps for 10 mrad
+(2 substeps: 28 mrad over 0.5 s of free fall, 4: 14, 8: 7; first order in the step, as pymunk is)."""
+
+
+@pytest.mark.parametrize("torque", ["gravity only", "constant"])
+def test_three_link_world_follows_the_chain_model(torque: str) -> None:
+    """0.5 s at 1 kHz of the world's 3-link chain (no wall) against chain.py by RK4: within 10 mrad,
+    the bound of the 2-DoF cross-validation above."""
+    n = 3
+    tau = np.zeros(n) if torque == "gravity only" else np.array([0.02, -0.01, 0.004])
+    for q0, dq0 in (((1.0, 0.3, 0.3), (0.0, 0.0, 0.0)), ((0.4, -1.1, 0.8), (0.5, -0.7, 1.0))):
+        world = ArmWorld(CHAIN3, q0, dq0, params=WorldParams())
+        assert world.q == pytest.approx(q0, abs=1e-12) and world.dq == pytest.approx(dq0, abs=1e-12)
+        q, dq = np.array(q0), np.array(dq0)
+        worst = 0.0
+        for _ in range(500):
+            for _ in range(4):
+                q, dq = chain.integrate_rk4(CHAIN3, q, dq, tau, DT / 4)
+            world.step(tuple(tau), DT)
+            worst = max(worst, float(np.abs(np.array(world.q) - q).max()))
+        assert worst < 0.01, f"{torque}, from {q0}: max |q_pymunk - q_model| = {worst:.4f} rad"
+
+
+def test_three_link_end_effector_meets_the_wall_and_tau_e_is_minus_jt_f() -> None:
+    """The desktop-sized 3-link arm pushed into a wall: contact, a force pushing back along -x, tau_e = -J^T F."""
+    q0 = (0.9, -0.9, -0.4)
+    tip = chain.end_effector(OMNI3, np.array(q0))
+    wall = WallParams(x=float(tip[0]) + 0.03)
+    world = ArmWorld(OMNI3, q0, params=WorldParams(wall=wall))
+    push = np.array([0.5, 0.0])  # N toward the wall
+    touched = 0
+    for _ in range(1500):
+        q = np.array(world.q)
+        tau = chain.gravity_torque(OMNI3.theta, q, OMNI3.gravity) + chain.joint_torque_from_force(OMNI3, q, push)
+        tau -= 0.01 * np.array(world.dq)
+        world.step(tuple(tau), DT)
+        touched += world.in_contact
+    assert touched > 500 and world.in_contact
+    fx, _ = world.contact_force
+    assert fx < -0.3  # the wall holds the push
+    expected = -chain.joint_torque_from_force(OMNI3, np.array(world.q), np.array(world.contact_force))
+    np.testing.assert_allclose(world.tau_e, expected, rtol=1e-9, atol=1e-12)
+    assert world.ee_position[0] == pytest.approx(wall.x - world.params.ee_radius, abs=2e-3)
+
+
+def test_the_world_refuses_a_joint_vector_of_the_wrong_length() -> None:
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        ArmWorld(CHAIN3, (0.1, 0.2))

@@ -25,7 +25,8 @@ from collections.abc import Callable, Sequence
 
 from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
 from teleop.shared.histogram import percentiles
-from teleop.shared.model.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
+from teleop.shared.model.arm import REMOTE_ARM, Vec2
+from teleop.shared.model.chain import gravity_torque, joint_torque_from_force
 
 TARGET_US = 15.0
 

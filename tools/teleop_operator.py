@@ -52,7 +52,8 @@ from typing import Any
 
 from teleop.shared.config import ConfigError
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
-from teleop.shared.model.arm import ArmParams, Vec2, forward_kinematics
+from teleop.shared.model.arm import Vec2, forward_kinematics
+from teleop.shared.model.chain import ChainModel as ArmParams
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, check_number, run_command, wants_debug
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
@@ -106,7 +107,8 @@ def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
 def clamp_to_reach(arm: ArmParams, x: Vec2, margin: float = 0.02) -> Vec2:
     """``x`` moved radially into the arm's workspace annulus [|l1 - l2| + margin, l1 + l2 - margin] (m)."""
     r = math.hypot(x[0], x[1])
-    lo, hi = abs(arm.l1 - arm.l2) + margin, arm.l1 + arm.l2 - margin
+    l1, l2 = arm.length[0], arm.length[1]
+    lo, hi = abs(l1 - l2) + margin, l1 + l2 - margin
     if r < 1e-9:
         return (lo, 0.0)
     k = min(max(r, lo), hi) / r

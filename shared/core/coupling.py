@@ -74,18 +74,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntEnum
+from operator import gt, sub
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.config import check, field_spec, get_table, load
-from teleop.shared.core.safety import MAX_JOINT_SPEED, ReflexLatch, SafetyParams, position_violation
-from teleop.shared.model.arm import Vec2
+from teleop.shared.config import ConfigError, check, field_spec, get_table, join, load
+from teleop.shared.core.safety import MAX_JOINT_SPEED, ReflexLatch, SafetyParams, fit_joints, position_violation
+from teleop.shared.model.chain import JointVec
 from teleop.shared.protocol.channel import ConstantDelay, DelayLine, channel_from_config
 from teleop.shared.protocol.link import LinkReceiver, StreamDerivative
 from teleop.shared.protocol.wire import DecodeError, StateMsg, decode, make_state
 from teleop.shared.side import Side
+
+
+def _implausible(jump: float, limit: float, dt: float) -> bool:
+    """A position jump (rad) no joint within its speed limit (rad/s) makes in dt (s)."""
+    return not jump <= PLAUSIBLE_SPEED_FACTOR * limit * dt + PLAUSIBLE_MARGIN_RAD
 
 
 class CouplingMode(IntEnum):
@@ -140,9 +146,9 @@ class CouplingParams:
     derivative_tau: float = field_spec(0.0, unit="s", ge=0.0, help="first-order low-pass of that estimate, 0 for none")
     peer_velocity: str = field_spec("estimated", choices=("estimated", "sent"), help="from received positions "
         "(the paper's setting) or the velocity carried in the message")  # fmt: skip
-    velocity_limit: Vec2 = field_spec((10.0, 10.0), unit="rad/s", gt=0.0, le=MAX_JOINT_SPEED, broadcast=True,
+    velocity_limit: JointVec = field_spec((10.0,), unit="rad/s", gt=0.0, le=MAX_JOINT_SPEED, broadcast=True,
         help="per-joint speed limit on this arm and on the peer velocity the law uses (a latching reflex); "
-        "about 4x the fastest joint of the paper scenarios; one number for both joints")  # fmt: skip
+        "about 4x the fastest joint of the paper scenarios; one number for every joint, or one per joint")  # fmt: skip
     startup_tolerance: float = field_spec(0.35, unit="rad", gt=0.0, le=math.pi, help="ramp-slowing threshold on "
         "max |e_i|: the paper's start ramps at the normal rate, a pair 1.2 rad apart over ~1 s")  # fmt: skip
     max_ramp_stretch: float = field_spec(10.0, ge=1.0, help="the slowest ramp is this many times ramp_time")
@@ -156,11 +162,18 @@ class CouplingParams:
 
     def __post_init__(self) -> None:
         check(self)
+        if not self.velocity_limit:
+            raise ConfigError("velocity_limit", "expected one number, or one per joint; got none")
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
         """Parse a ``[station.coupling]`` table; every field optional (defaults above)."""
         return load(cls, table, where)
+
+    def for_joints(self, n: int) -> CouplingParams:
+        """These settings for an arm of n joints (a one-number ``velocity_limit`` applies to every joint)."""
+        limit = fit_joints(self.velocity_limit, n, "velocity_limit")
+        return self if limit == self.velocity_limit else replace(self, velocity_limit=limit)
 
 
 class PeerCoupling:
@@ -174,10 +187,15 @@ class PeerCoupling:
         dt: the tick period (s); messages are released at the nearest tick.
         safety: the reflexes' limits and recovery (:mod:`teleop.shared.core.safety`; defaults when None).
         history: the peer's initial (q, dq) for ``start = "history"`` (ignored otherwise).
+        dof: the number of joints n of both arms: every state received must carry n (else it is
+            counted as ``rejected_by_reason["dof"]`` and dropped); ``params`` and ``safety`` are sized to it.
     """
 
     def __init__(self, side: str, params: CouplingParams, egress: DelayLine, *, epoch: int, dt: float,
-                 safety: SafetyParams | None = None, history: tuple[Vec2, Vec2] | None = None) -> None:  # fmt: skip
+                 safety: SafetyParams | None = None, history: tuple[JointVec, JointVec] | None = None,
+                 dof: int = 2) -> None:  # fmt: skip
+        params = params.for_joints(dof)
+        self.dof = dof
         self.side = side
         self.side_code = Side(side).code
         self.peer_code = 1 - self.side_code
@@ -185,7 +203,7 @@ class PeerCoupling:
         self.egress = egress
         self.epoch = epoch
         self.dt = dt
-        self.safety = safety if safety is not None else SafetyParams()
+        self.safety = (safety if safety is not None else SafetyParams()).for_joints(dof)
         self.latch = ReflexLatch(self.safety)
         self.link = LinkReceiver()
         self.derivative = StreamDerivative(params.derivative_window, params.derivative_tau)
@@ -194,8 +212,8 @@ class PeerCoupling:
         self.alpha = 0.0
         self._fresh_since: float | None = None
         self._sessions_seen = 0
-        self.peer_q: Vec2 = (0.0, 0.0)
-        self.peer_dq: Vec2 = (0.0, 0.0)
+        self.peer_q: JointVec = (0.0,) * dof
+        self.peer_dq: JointVec = (0.0,) * dof
         self.peer_delay = math.nan  # emulated delay (t_release - t_sample) of the sample in use
         self.implausible = 0  # samples refused: a position jump no arm within velocity_limit makes
         self.last_implausible: dict[str, Any] | None = None
@@ -223,7 +241,7 @@ class PeerCoupling:
             self.mode, self.alpha = CouplingMode.COUPLED, 1.0
 
     def admit(self, item: bytes | StateMsg) -> StateMsg | None:
-        """A payload decoded (if bytes) and checked: a state, of the peer's side, two joints.
+        """A payload decoded (if bytes) and checked: a state, of the peer's side, ``dof`` joints.
 
         What fails is counted in the link's ``rejected`` (by reason) and dropped: None.
         """
@@ -239,7 +257,7 @@ class PeerCoupling:
                 self.link.reject("kind")
                 return None
             msg = decoded
-        if msg.side != self.peer_code or len(msg.q) != 2:
+        if msg.side != self.peer_code or len(msg.q) != self.dof:
             self.link.reject("side" if msg.side != self.peer_code else "dof")
             return None
         return msg
@@ -269,15 +287,15 @@ class PeerCoupling:
                     if self.rate is not None:
                         self.rate.reset()
                 if self.params.peer_velocity == "sent":
-                    self.peer_dq = (msg.dq[0], msg.dq[1])
+                    self.peer_dq = tuple(msg.dq)
                 else:
                     dq = self.derivative.update(msg.t_sample, msg.q)
                     if self.rate is not None:  # d/dt = d/dt_s * dt_s/dt = d/dt_s * (1 - T')
                         f = self.rate.update(t, (msg.t_sample,))[0]
                         f = f if f > 0.0 else 1.0  # 0 until two arrival times differ (1 - T' > 0 always)
-                        dq = (dq[0] * f, dq[1] * f)
-                    self.peer_dq = (dq[0], dq[1])
-                self.peer_q = (msg.q[0], msg.q[1])
+                        dq = [v * f for v in dq]
+                    self.peer_dq = tuple(dq)
+                self.peer_q = tuple(msg.q)
                 self.peer_delay = msg.t_release - msg.t_sample
                 self.peer_mode = getattr(msg, "mode", None)
                 self.peer_hold_code = getattr(msg, "hold", 0)
@@ -304,13 +322,14 @@ class PeerCoupling:
         if not self._refusing:
             dt = min(msg.t_sample - newest.t_sample, t - self.link.newest_recv_time + PLAUSIBLE_SLACK_S)
             dt = dt if dt > 0.0 else 0.0
-            q, q0 = msg.q, newest.q
-            d0, d1 = abs(q[0] - q0[0]), abs(q[1] - q0[1])
-            if (d0 <= PLAUSIBLE_SPEED_FACTOR * limit[0] * dt + PLAUSIBLE_MARGIN_RAD
-                    and d1 <= PLAUSIBLE_SPEED_FACTOR * limit[1] * dt + PLAUSIBLE_MARGIN_RAD):  # fmt: skip
+            jump = [abs(a - b) for a, b in zip(msg.q, newest.q, strict=True)]
+            if all(
+                d <= PLAUSIBLE_SPEED_FACTOR * lim * dt + PLAUSIBLE_MARGIN_RAD
+                for d, lim in zip(jump, limit, strict=True)
+            ):
                 return True
             self._refusing = True
-            self.last_implausible = {"t": t, "seq": msg.seq, "jump_rad": [d0, d1], "dt_s": dt}
+            self.last_implausible = {"t": t, "seq": msg.seq, "jump_rad": jump, "dt_s": dt}
         self.implausible += 1
         return False
 
@@ -342,37 +361,39 @@ class PeerCoupling:
         self._fresh_since = None
         self._history = False
 
-    def _velocity_ok(self, dq: Vec2 | None) -> bool:
+    def _velocity_ok(self, dq: JointVec | None) -> bool:
         """Own (``dq``) and peer speeds within ``velocity_limit``; counts a trip on its rising edge."""
         limit = self.params.velocity_limit
         pdq = self.peer_dq
-        over = abs(pdq[0]) > limit[0] or abs(pdq[1]) > limit[1]
+        over = any(map(gt, map(abs, pdq), limit))
         if dq is not None:
-            over = over or abs(dq[0]) > limit[0] or abs(dq[1]) > limit[1]
+            over = over or any(map(gt, map(abs, dq), limit))
         if over and not self._over_speed:
             self.velocity_trips += 1
             self.last_velocity_trip = {"own": list(dq) if dq is not None else None, "peer": list(pdq)}
         self._over_speed = over
         return not over
 
-    def _coordination_ok(self, q: Vec2 | None) -> bool:
+    def _coordination_ok(self, q: JointVec | None) -> bool:
         """While coupled, ``max_i |q_peer,i - q_i|`` within the safety layer's bound."""
         if q is None or self.mode != CouplingMode.COUPLED:
             return True
-        err = max(abs(self.peer_q[0] - q[0]), abs(self.peer_q[1] - q[1]))
+        err = max(map(abs, map(sub, self.peer_q, q)))
         return not err > self.safety.coordination_error
 
-    def _ramp_rate(self, q: Vec2 | None) -> float:
+    def _ramp_rate(self, q: JointVec | None) -> float:
         """Ramp speed factor in [1 / max_ramp_stretch, 1] from the coordination error."""
         tol = self.params.startup_tolerance
         if tol is None or q is None:
             return 1.0
-        err = max(abs(self.peer_q[0] - q[0]), abs(self.peer_q[1] - q[1]))
+        err = max(map(abs, map(sub, self.peer_q, q)))
         if not err > tol:  # also when err is NaN: the fault path handles non-finite values
             return 1.0
         return max(1.0 / self.params.max_ramp_stretch, tol / err)
 
-    def update(self, t: float, q: Vec2 | None = None, dq: Vec2 | None = None, *, peer_alive: bool = True) -> float:
+    def update(
+        self, t: float, q: JointVec | None = None, dq: JointVec | None = None, *, peer_alive: bool = True
+    ) -> float:
         """Advance the state machine to time t (s); returns the law's blend weight in [0, 1].
 
         ``q`` / ``dq``: this station's joint positions (rad) and velocities (rad/s) at t,
@@ -423,7 +444,7 @@ class PeerCoupling:
                 self.alpha = ramp * ramp * (3.0 - 2.0 * ramp)
         return self.alpha
 
-    def _blocking(self, t: float, q: Vec2 | None, dq: Vec2 | None, peer_alive: bool) -> str:
+    def _blocking(self, t: float, q: JointVec | None, dq: JointVec | None, peer_alive: bool) -> str:
         """What of this station's own keeps it from coupling now ("" when nothing): a latched
         reflex, a limit broken now (which trips), a dead peer, a stale link."""
         p = self.params
@@ -454,7 +475,7 @@ class PeerCoupling:
             return "velocity"
         if not self._coordination_ok(q):
             assert q is not None
-            self._reflex(t, "coordination", e=[self.peer_q[0] - q[0], self.peer_q[1] - q[1]],
+            self._reflex(t, "coordination", e=[a - b for a, b in zip(self.peer_q, q, strict=True)],
                          limit=self.safety.coordination_error)  # fmt: skip
             return "coordination"
         return ""
@@ -475,7 +496,7 @@ class PeerCoupling:
             return 0
         return HOLD_CODES.get(self.blocking, 0)
 
-    def send(self, t: float, q: Vec2, dq: Vec2) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:
+    def send(self, t: float, q: JointVec, dq: JointVec) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:
         """Push this tick's own state (sampled at t) into the egress line; return what leaves now.
 
         Messages leave at the tick nearest their scheduled release (half a period early at
@@ -523,8 +544,7 @@ def effective_limits(scenario: Any) -> dict[str, Any]:
     """Every limit in force for a scenario (defaults filled in), for ``meta.json`` and summaries."""
     from dataclasses import asdict
 
-    params = CouplingParams.from_config(get_table(scenario.station, "coupling", "station"), "station.coupling")
-    safety = SafetyParams.from_config(get_table(scenario.station, "safety", "station"), "station.safety")
+    params, safety = _station_limits(scenario)
     return {
         "torque_limit_Nm": {"local": list(scenario.local.torque_limit), "remote": list(scenario.remote.torque_limit)},
         "velocity_limit_rad_s": list(params.velocity_limit),
@@ -548,7 +568,23 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
         egress = channel_from_config(scenario.channel[name], f"channel.{name}", seed=seed, base_dir=base_dir)
     else:
         egress = DelayLine(ConstantDelay(0.0), seed=seed)
+    params, safety = _station_limits(scenario)
+    peer_side = scenario.remote if side == "local" else scenario.local
+    return PeerCoupling(side, params, egress, epoch=epoch, dt=dt, safety=safety, history=(peer_side.q0, peer_side.dq0),
+                        dof=scenario.dof)  # fmt: skip
+
+
+def _station_limits(scenario: Any) -> tuple[CouplingParams, SafetyParams]:
+    """``[station.coupling]`` and ``[station.safety]`` of a scenario, sized to its arms' n joints."""
+    n = scenario.dof
     params = CouplingParams.from_config(get_table(scenario.station, "coupling", "station"), "station.coupling")
     safety = SafetyParams.from_config(get_table(scenario.station, "safety", "station"), "station.safety")
-    peer_side = scenario.remote if side == "local" else scenario.local
-    return PeerCoupling(side, params, egress, epoch=epoch, dt=dt, safety=safety, history=(peer_side.q0, peer_side.dq0))
+    try:
+        params = params.for_joints(n)
+    except ConfigError as exc:
+        raise ConfigError(join("station.coupling", exc.field), exc.reason) from None
+    try:
+        safety = safety.for_joints(n)
+    except ConfigError as exc:
+        raise ConfigError(join("station.safety", exc.field), exc.reason) from None
+    return params, safety

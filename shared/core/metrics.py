@@ -190,7 +190,7 @@ def pulse_felt(trace: Mapping[str, np.ndarray], pulses: list[tuple[float, float]
             continue
         base = trace["tau_h"][before].mean(axis=0)
         dev = np.abs(trace["tau_h"][during] - base).max(axis=0)
-        out.append({"window_s": [start, stop], "peak_change_Nm": [float(dev[0]), float(dev[1])]})
+        out.append({"window_s": [start, stop], "peak_change_Nm": [float(v) for v in dev]})
     return out
 
 
@@ -277,7 +277,7 @@ def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CON
     row = {k: tuple(float(v) for v in trace[k][i]) for k in ("q_l", "q_r", "dq_l", "dq_r")}
     bound = lemma3_bound(
         law, (scenario.local.arm, scenario.remote.arm), (row["q_l"], row["q_r"]), (row["dq_l"], row["dq_r"])
-    )  # type: ignore[arg-type]
+    )
     done = convergence_time(t, max_error(trace), start=t0, stop=free_motion_end(scenario), tol=tol)
     measured = None if done is None else done - t0
     return {

@@ -42,7 +42,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from teleop.shared.config import ConfigError, check, field_spec, load
-from teleop.shared.model.arm import ArmParams, Vec2
+from teleop.shared.model.arm import Vec2
+from teleop.shared.model.chain import ChainModel, JointVec
 
 MAX_SETPOINT_BYTES = 1024
 SOURCES = ("scripted", "zenoh")
@@ -80,7 +81,7 @@ class Setpoint:
     """A decoded set-point: sender time ``t`` (s) and either joints ``q`` (rad) or a target ``x`` (m)."""
 
     t: float
-    q: Vec2 | None
+    q: JointVec | None
     x: Vec2 | None
     frame: str = "remote"
     seq: int | None = None
@@ -94,15 +95,26 @@ class SetpointError(ValueError):
         self.reason = reason
 
 
-def _pair(value: Any, name: str) -> Vec2:
-    if not isinstance(value, list) or len(value) != 2:
-        raise SetpointError(name, f"{name} must be a list of 2 numbers")
+MAX_JOINTS = 32
+"""The longest joint set-point a payload may carry (the station checks it against its arm's n)."""
+
+
+def _numbers(value: Any, name: str, length: int | None) -> tuple[float, ...]:
+    """A list of finite numbers: ``length`` of them, or 1..MAX_JOINTS when None."""
+    if not isinstance(value, list) or (len(value) != length if length else not 1 <= len(value) <= MAX_JOINTS):
+        want = f"{length}" if length else f"1 to {MAX_JOINTS}"
+        raise SetpointError(name, f"{name} must be a list of {want} numbers")
     out = []
     for v in value:
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise SetpointError(name, f"{name} must hold finite numbers, got {v!r}")
         out.append(float(v))
-    return (out[0], out[1])
+    return tuple(out)
+
+
+def _pair(value: Any, name: str) -> Vec2:
+    x, y = _numbers(value, name, 2)
+    return (x, y)
 
 
 def parse_setpoint(payload: bytes) -> Setpoint:
@@ -130,21 +142,21 @@ def parse_setpoint(payload: bytes) -> Setpoint:
     if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
         raise SetpointError("field", f"seq must be an integer, got {seq!r}")
     if "q" in doc:
-        q = _pair(doc["q"], "q")
-        if abs(q[0]) > Q_LIMIT or abs(q[1]) > Q_LIMIT:
+        q = _numbers(doc["q"], "q", None)
+        if any(abs(v) > Q_LIMIT for v in q):
             raise SetpointError("q", f"|q| must be <= 2 pi, got {list(q)}")
         return Setpoint(float(t), q, None, frame, seq)
     return Setpoint(float(t), None, _pair(doc["x"], "x"), frame, seq)
 
 
-def encode_setpoint(t: float, *, q: Vec2 | None = None, x: Vec2 | None = None, frame: str | None = None,
+def encode_setpoint(t: float, *, q: JointVec | None = None, x: Vec2 | None = None, frame: str | None = None,
                     seq: int | None = None) -> bytes:  # fmt: skip
     """The JSON payload of a set-point (exactly one of ``q`` or ``x``)."""
     if (q is None) == (x is None):
         raise ValueError("give exactly one of q or x")
     doc: dict[str, Any] = {"t": t}
     if q is not None:
-        doc["q"] = [float(q[0]), float(q[1])]
+        doc["q"] = [float(v) for v in q]
     else:
         assert x is not None
         doc["x"] = [float(x[0]), float(x[1])]
@@ -159,15 +171,18 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def inverse_kinematics(arm: ArmParams, x: Vec2, near: Vec2) -> Vec2 | None:
-    """Joint angles (rad) putting the end effector at ``x`` (m), the elbow solution nearer
-    ``near``; None when ``x`` is out of reach (or too close to the base)."""
-    l1, l2 = arm.l1, arm.l2
+def inverse_kinematics(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
+    """Joint angles (rad) putting the end effector of a 2-link arm at ``x`` (m), the elbow solution
+    nearer ``near``; None when ``x`` is out of reach (or too close to the base), or the arm has
+    another number of links than two (a redundant chain has no unique solution: send ``q``)."""
+    if arm.n != 2:
+        return None
+    l1, l2 = arm.length
     r2 = x[0] * x[0] + x[1] * x[1]
     c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
     if not -1.0 <= c2 <= 1.0:
         return None
-    best: Vec2 | None = None
+    best: JointVec | None = None
     best_d = math.inf
     for sign in (1.0, -1.0):
         q2 = sign * math.acos(c2)
@@ -188,13 +203,15 @@ class ExternalOperator:
 
     Args:
         params: staleness settings.
-        arms: ``{"remote": ArmParams, "local": ArmParams}`` for end-effector targets.
+        arms: ``{"remote": ChainModel, "local": ChainModel}`` for end-effector targets; a joint
+            set-point must have as many entries as the local arm has joints.
     """
 
-    def __init__(self, params: OperatorInputParams, arms: Mapping[str, ArmParams]) -> None:
+    def __init__(self, params: OperatorInputParams, arms: Mapping[str, ChainModel]) -> None:
         self.params = params
         self.arms = dict(arms)
-        self.setpoint: Vec2 | None = None
+        self.dof = self.arms["local"].n if "local" in self.arms else None
+        self.setpoint: JointVec | None = None
         self.last_arrival: float | None = None
         self.last_sender_t: float | None = None
         self.received = 0
@@ -209,7 +226,7 @@ class ExternalOperator:
         self.rejected += 1
         self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
 
-    def receive(self, items: Iterable[tuple[float, bytes]], q_now: Vec2) -> int:
+    def receive(self, items: Iterable[tuple[float, bytes]], q_now: JointVec) -> int:
         """Book what arrived: ``(t_arrival, payload)`` pairs, oldest first; ``q_now``: the
         master's joints (rad), to choose the elbow solution. Returns the number accepted."""
         taken = 0
@@ -224,6 +241,9 @@ class ExternalOperator:
                 self.out_of_order += 1
                 continue
             if sp.q is not None:
+                if self.dof is not None and len(sp.q) != self.dof:
+                    self._reject("q")
+                    continue
                 q = sp.q
             else:
                 assert sp.x is not None
@@ -239,7 +259,7 @@ class ExternalOperator:
             taken += 1
         return taken
 
-    def target(self, t: float) -> Vec2 | None:
+    def target(self, t: float) -> JointVec | None:
         """The set-point the spring pulls toward at time t (s), or None (released)."""
         last = self.last_arrival
         if last is None:

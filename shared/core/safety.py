@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from teleop.shared.config import ConfigError, check, field_spec, join, load
-from teleop.shared.model.arm import ArmParams, Vec2, gravity_torque
+from teleop.shared.model.chain import ChainModel, JointVec, theta_parts
 
 REFLEXES = ("position", "velocity", "coordination", "fault")
 RECOVERY = ("latch", "auto")
@@ -46,9 +46,10 @@ class SafetyParams:
     """Limits and recovery of one station (``[station.safety]``; every field has a default;
     :func:`teleop.shared.config.describe` prints them)."""
 
-    q_min: Vec2 = field_spec((-math.pi, -math.pi), unit="rad", broadcast=True, help="hard joint limits (a planar "
-        "revolute joint of a cabled arm does not turn over); beyond them: trip")  # fmt: skip
-    q_max: Vec2 = field_spec((math.pi, math.pi), unit="rad", broadcast=True, help="see q_min")
+    q_min: JointVec = field_spec((-math.pi,), unit="rad", broadcast=True, help="hard joint limits (a planar "
+        "revolute joint of a cabled arm does not turn over); beyond them: trip; one number for every joint or "
+        "one per joint")  # fmt: skip
+    q_max: JointVec = field_spec((math.pi,), unit="rad", broadcast=True, help="see q_min")
     soft_margin: float = field_spec(0.2, unit="rad", ge=0.0, help="width of the soft zone inside each hard limit")
     soft_stiffness: float = field_spec(200.0, unit="N m/rad", ge=0.0, help="the soft zone's spring against going "
         "further out")  # fmt: skip
@@ -67,11 +68,24 @@ class SafetyParams:
 
     def __post_init__(self) -> None:
         check(self)
-        for i in range(2):
-            if not self.q_min[i] < self.q_max[i]:
-                raise ConfigError("q_max", f"joint {i + 1}: q_max must be above q_min ({self.q_min[i]:g})")
-        if any(2.0 * self.soft_margin >= self.q_max[i] - self.q_min[i] for i in range(2)):
+        for name in ("q_min", "q_max"):
+            if not getattr(self, name):
+                raise ConfigError(name, "expected one number, or one per joint; got none")
+        if len(self.q_min) != len(self.q_max) and 1 not in (len(self.q_min), len(self.q_max)):
+            raise ConfigError("q_max", f"has {len(self.q_max)} entries, q_min {len(self.q_min)}")
+        n = max(len(self.q_min), len(self.q_max))
+        lo, hi = fit_joints(self.q_min, n, "q_min"), fit_joints(self.q_max, n, "q_max")
+        for i in range(n):
+            if not lo[i] < hi[i]:
+                raise ConfigError("q_max", f"joint {i + 1}: q_max must be above q_min ({lo[i]:g})")
+        if any(2.0 * self.soft_margin >= hi[i] - lo[i] for i in range(n)):
             raise ConfigError("soft_margin", "leaves no room between the soft limits")
+
+    def for_joints(self, n: int) -> SafetyParams:
+        """These limits for an arm of n joints: a one-number limit applies to every joint; any
+        other length than n is a :class:`ConfigError` naming the field."""
+        lo, hi = fit_joints(self.q_min, n, "q_min"), fit_joints(self.q_max, n, "q_max")
+        return self if (lo, hi) == (self.q_min, self.q_max) else replace(self, q_min=lo, q_max=hi)
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str) -> SafetyParams:
@@ -79,63 +93,76 @@ class SafetyParams:
         return load(cls, table, where)
 
 
-def max_gravity_torque(arm: ArmParams, steps: int = 72) -> Vec2:
-    """The largest |g_i(q)| over every joint configuration (N m), from a grid of ``steps``^2."""
-    worst = [0.0, 0.0]
-    for i in range(steps):
-        for j in range(steps):
-            q = (2 * math.pi * i / steps, 2 * math.pi * j / steps)
-            g = gravity_torque(arm.theta, q, arm.gravity)
-            worst[0] = max(worst[0], abs(g[0]))
-            worst[1] = max(worst[1], abs(g[1]))
-    return (worst[0], worst[1])
+def fit_joints(value: JointVec, n: int, name: str) -> JointVec:
+    """``value`` as a vector of n joints: one number applies to every joint; another length than n
+    is a :class:`ConfigError` naming ``name``."""
+    if len(value) == n:
+        return value
+    if len(value) == 1:
+        return value * n
+    raise ConfigError(name, f"expected {n} numbers (one per joint of the {n}-joint arm) or one, got {len(value)}")
 
 
-def check_torque_limit(limit: Vec2, arm: ArmParams, where: str, *, margin: float = 1.2) -> None:
+def max_gravity_torque(arm: ChainModel) -> JointVec:
+    """The largest |g_i(q)| over every joint configuration (N m): ``gravity * (a_i + ... + a_n)``.
+
+    g_i = gravity * sum_{k >= i} a_k cos(phi_k) with every first moment a_k > 0, so the bound is
+    reached with all links horizontal and pointing the same way (q = 0).
+    """
+    _, _, a = theta_parts(arm.theta, arm.n)
+    out, acc = [0.0] * arm.n, 0.0
+    for k in range(arm.n - 1, -1, -1):
+        acc += arm.gravity * float(a[k])
+        out[k] = acc
+    return tuple(out)
+
+
+def check_torque_limit(limit: JointVec, arm: ChainModel, where: str, *, margin: float = 1.2) -> None:
     """Refuse a torque limit the hold could not carry gravity with (``margin`` x the worst |g|)."""
     g = max_gravity_torque(arm)
-    for i in range(2):
+    for i in range(arm.n):
         if limit[i] < margin * g[i]:
             raise ConfigError(
                 join(where, "torque_limit"),
                 f"joint {i + 1}: {limit[i]:g} N m cannot hold the arm against gravity "
-                f"(up to {g[i]:.1f} N m; need >= {margin * g[i]:.1f})",
+                f"(up to {g[i]:.3g} N m; need >= {margin * g[i]:.3g})",
             )
 
 
-def position_violation(q: Vec2, p: SafetyParams) -> tuple[int, float, float] | None:
-    """(joint index, position, the limit it passed) for the first joint beyond a hard limit."""
-    for i in range(2):
-        if q[i] < p.q_min[i]:
-            return i, q[i], p.q_min[i]
-        if q[i] > p.q_max[i]:
-            return i, q[i], p.q_max[i]
+def position_violation(q: JointVec, p: SafetyParams) -> tuple[int, float, float] | None:
+    """(joint index, position, the limit it passed) for the first joint beyond a hard limit
+    (``p`` sized for the arm, :meth:`SafetyParams.for_joints`)."""
+    for i, (v, lo, hi) in enumerate(zip(q, p.q_min, p.q_max, strict=True)):
+        if v < lo:
+            return i, v, lo
+        if v > hi:
+            return i, v, hi
     return None
 
 
-def soft_limit_torque(q: Vec2, dq: Vec2, p: SafetyParams) -> Vec2 | None:
+def soft_limit_torque(q: JointVec, dq: JointVec, p: SafetyParams) -> JointVec | None:
     """The soft zone's push back (N m), or None inside the soft limits (the usual case)."""
-    out = [0.0, 0.0]
-    inside = True
-    for i in range(2):
-        low, high = p.q_min[i] + p.soft_margin, p.q_max[i] - p.soft_margin
-        if q[i] < low:
-            inside = False
-            out[i] = p.soft_stiffness * (low - q[i]) - p.soft_damping * min(dq[i], 0.0)
-        elif q[i] > high:
-            inside = False
-            out[i] = -p.soft_stiffness * (q[i] - high) - p.soft_damping * max(dq[i], 0.0)
-    return None if inside else (out[0], out[1])
+    margin = p.soft_margin
+    out: list[float] | None = None
+    for i, (v, lo, hi) in enumerate(zip(q, p.q_min, p.q_max, strict=True)):
+        low, high = lo + margin, hi - margin
+        if v < low:
+            out = out or [0.0] * len(q)
+            out[i] = p.soft_stiffness * (low - v) - p.soft_damping * min(dq[i], 0.0)
+        elif v > high:
+            out = out or [0.0] * len(q)
+            out[i] = -p.soft_stiffness * (v - high) - p.soft_damping * max(dq[i], 0.0)
+    return None if out is None else tuple(out)
 
 
-def rate_limit(tau: Vec2, previous: Vec2 | None, max_step: float) -> Vec2:
+def rate_limit(tau: JointVec, previous: JointVec | None, max_step: float) -> JointVec:
     """``tau`` moved at most ``max_step`` (N m) per joint from ``previous`` (returned as is when within)."""
     if previous is None:
         return tau
-    d0, d1 = tau[0] - previous[0], tau[1] - previous[1]
-    if -max_step <= d0 <= max_step and -max_step <= d1 <= max_step:
+    d = [a - b for a, b in zip(tau, previous, strict=True)]
+    if all(-max_step <= v <= max_step for v in d):
         return tau
-    return (previous[0] + max(-max_step, min(max_step, d0)), previous[1] + max(-max_step, min(max_step, d1)))
+    return tuple([b + max(-max_step, min(max_step, v)) for b, v in zip(previous, d, strict=True)])
 
 
 @dataclass(frozen=True, slots=True)

@@ -10,22 +10,23 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
 from teleop.shared.config import ConfigError, Spec, check, check_keys, convert, field_spec, join, load
-from teleop.shared.core.safety import check_torque_limit
-from teleop.shared.model.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS, ArmParams, Theta, Vec2
+from teleop.shared.core.safety import check_torque_limit, fit_joints
+from teleop.shared.model.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS, Theta
+from teleop.shared.model.chain import GRAVITY, ChainModel, JointVec, n_params
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, Law, PDdLaw
 from teleop.shared.model.signals import Pulse, SetpointScript, Sinusoids
 from teleop.shared.side import SIDES
 
 SCENARIO_DIR = Path(str(files("teleop").joinpath("scenarios")))
 """The shipped scenario files (package data of ``teleop``; the repository's ``scenarios/`` in a checkout)."""
-DEFAULT_TORQUE_LIMIT = (200.0, 200.0)
-"""N m per joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
+DEFAULT_TORQUE_LIMIT = 200.0
+"""N m on every joint when a side omits ``torque_limit`` (the paper scenarios' choice); a limit the
 hold could not carry gravity with is refused (:func:`teleop.shared.core.safety.check_torque_limit`)."""
 LAW_CLASSES: dict[str, type] = {"law1": FiniteTimeLaw, "law2": DelayedFiniteTimeLaw, "pdd": PDdLaw}
 LAWS = tuple(LAW_CLASSES)
@@ -50,11 +51,11 @@ class _Setpoint:
     """One ``[[operator.setpoints]]``: the set-point q holds from t on."""
 
     t: float = field_spec(unit="s", ge=0.0, help="from when")
-    q: Vec2 = field_spec(unit="rad", help="joint set-point")
+    q: JointVec = field_spec(unit="rad", help="joint set-point, one per joint of the local arm")
 
 
-def _setpoints(raw: Any, path: str, current: Any) -> tuple[tuple[float, Vec2], ...]:
-    points: list[tuple[float, Vec2]] = []
+def _setpoints(raw: Any, path: str, current: Any) -> tuple[tuple[float, JointVec], ...]:
+    points: list[tuple[float, JointVec]] = []
     for where, table in _tables(raw, path, "operator.setpoints"):
         point = load(_Setpoint, table, where)
         if points and point.t <= points[-1][0]:
@@ -72,11 +73,12 @@ class OperatorParams:
 
     stiffness: float = field_spec(50.0, unit="N m/rad", ge=0.0, help="K (paper 50)")
     damping: float = field_spec(2.0, unit="N m s/rad", ge=0.0, help="B (paper 2)")
-    alpha: Vec2 = field_spec((0.0, 0.0), unit="N m", help="bounded non-passive torque alpha_h of eq. 3")
+    alpha: JointVec = field_spec((0.0,), unit="N m", broadcast=True, help="bounded non-passive torque alpha_h of "
+        "eq. 3 (one number for every joint, or one per joint)")  # fmt: skip
     k_h: float = field_spec(0.0, unit="N m s/rad", ge=0.0, help="the -k_h s_l term of eq. 3")
-    torque_limit: Vec2 = field_spec((100.0, 100.0), unit="N m", ge=1e-6, help="bound on |tau_h| per joint: "
-        "a human is not infinitely strong")  # fmt: skip
-    setpoints: tuple[tuple[float, Vec2], ...] = field_spec((), parse=_setpoints, help="[[operator.setpoints]] "
+    torque_limit: JointVec = field_spec((100.0,), unit="N m", ge=1e-6, broadcast=True, help="bound on |tau_h| per "
+        "joint: a human is not infinitely strong (one number for every joint, or one per joint)")  # fmt: skip
+    setpoints: tuple[tuple[float, JointVec], ...] = field_spec((), parse=_setpoints, help="[[operator.setpoints]] "
         "t (s), q (rad): the script")  # fmt: skip
     repeat_period: float = field_spec(0.0, unit="s", ge=0.0, help="repeat the script with this period (0: once; "
         "more than its span)")  # fmt: skip
@@ -90,6 +92,16 @@ class OperatorParams:
             raise ConfigError("repeat_period", "must exceed the script's span (last t - first t)")
         object.__setattr__(self, "script", SetpointScript(points, repeat))
 
+    def for_joints(self, n: int) -> OperatorParams:
+        """This operator on an arm of n joints: one-number vectors apply to every joint; a vector or
+        set-point of another length is a :class:`ConfigError` naming the field."""
+        for k, (_, q) in enumerate(self.setpoints):
+            if len(q) != n:
+                raise ConfigError(f"setpoints[{k}].q", f"expected {n} numbers (one per joint), got {len(q)}")
+        alpha, limit = fit_joints(self.alpha, n, "alpha"), fit_joints(self.torque_limit, n, "torque_limit")
+        return self if (alpha, limit) == (self.alpha, self.torque_limit) else replace(self, alpha=alpha,
+                                                                                   torque_limit=limit)  # fmt: skip
+
 
 @dataclass(frozen=True, slots=True)
 class _Pulse:
@@ -98,7 +110,7 @@ class _Pulse:
     side: str = field_spec(choices=SIDES, help="which arm")
     start: float = field_spec(unit="s", ge=0.0, help="from")
     stop: float = field_spec(unit="s", help="until (>= start)")
-    torque: Vec2 = field_spec(unit="N m", help="per joint")
+    torque: JointVec = field_spec(unit="N m", help="per joint of that arm")
 
     def __post_init__(self) -> None:
         check(self)
@@ -125,20 +137,26 @@ class DisturbanceParams:
     pulses: tuple[tuple[str, Pulse], ...] = field_spec((), parse=_pulses, help="[[disturbance.pulses]] side, "
         "start, stop (s), torque (N m)")  # fmt: skip
 
-    def on(self, side: str, t: float) -> Vec2:
-        """Disturbance torque on ``side`` at time t (N m)."""
+    def on(self, side: str, t: float, n: int) -> JointVec:
+        """Disturbance torque on the n joints of ``side`` at time t (N m)."""
         base = self.w(t) if side in self.sides else 0.0
-        w = (base, base)
+        w = (base,) * n
         for pulse_side, pulse in self.pulses:
             if pulse_side == side:
-                p = pulse(t)
-                w = (w[0] + p[0], w[1] + p[1])
+                w = tuple([a + b for a, b in zip(w, pulse(t), strict=True)])
         return w
 
-    def nominal(self, side: str, t: float) -> Vec2:
-        """Nominal w_i0(t) (N m) the controller of ``side`` believes."""
-        v = self.w0(t) if side in self.sides else 0.0
-        return (v, v)
+    def nominal(self, side: str, t: float, n: int) -> JointVec:
+        """Nominal w_i0(t) (N m) the controller of ``side`` believes, on its n joints."""
+        return ((self.w0(t) if side in self.sides else 0.0),) * n
+
+    def check_joints(self, dofs: Mapping[str, int]) -> None:
+        """Every pulse's torque has one entry per joint of its side's arm (``dofs``: side -> n)."""
+        for k, (side, pulse) in enumerate(self.pulses):
+            n = dofs[side]
+            if len(pulse.torque) != n:
+                raise ConfigError(f"pulses[{k}].torque", f"expected {n} numbers (one per joint of the {side} arm), "
+                                  f"got {len(pulse.torque)}")  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,25 +176,72 @@ class WallParams:
 
 
 @dataclass(frozen=True, slots=True)
-class _ArmTable:
-    """An arm given by its parameters instead of a preset (``[<side>.arm]``)."""
+class _Link:
+    """One link of an inline arm (``links = [{length =, mass =, com =, inertia =}, ...]``, base to tip)."""
 
-    m: Vec2 = field_spec(unit="kg", ge=1e-6, help="link masses")
-    inertia: Vec2 = field_spec(unit="kg m^2", ge=1e-9, help="link inertias about their centres of mass")
-    length: Vec2 = field_spec(unit="m", ge=1e-3, help="link lengths")
-    com: Vec2 | None = field_spec(None, unit="m", ge=0.0, help="joint to centre of mass (default: mid-link)")
-    gravity: float = field_spec(9.8, unit="m/s^2", ge=0.0, help="gravitational acceleration")
+    length: float = field_spec(unit="m", ge=1e-3, help="link length")
+    mass: float = field_spec(unit="kg", ge=1e-6, help="link mass")
+    inertia: float = field_spec(unit="kg m^2", ge=1e-9, help="inertia about the centre of mass")
+    com: float | None = field_spec(None, unit="m", ge=0.0, help="joint to centre of mass (default: mid-link)")
+    friction: float = field_spec(0.0, unit="N m s/rad", ge=0.0, help="viscous friction of the joint")
 
     def __post_init__(self) -> None:
         check(self)
-        for i in range(2):
+        if self.com is not None and self.com > self.length:
+            raise ConfigError("com", "centre of mass beyond the link's end")
+
+
+def _links(raw: Any, path: str, current: Any) -> tuple[_Link, ...]:
+    links = tuple(load(_Link, table, where) for where, table in _tables(raw, path, "links"))
+    if not links:
+        raise ConfigError(path, "an arm needs at least one link")
+    return links
+
+
+@dataclass(frozen=True, slots=True)
+class _ArmTable:
+    """An arm given by its parameters instead of a preset (``[<side>.arm]``): a list of links, or the
+    per-link vectors m, inertia, length (and com), one entry per link."""
+
+    links: tuple[_Link, ...] = field_spec((), parse=_links, help="[{length, mass, inertia, com, friction}, ...] "
+        "base to tip")  # fmt: skip
+    m: JointVec = field_spec((), unit="kg", ge=1e-6, help="link masses (instead of links)")
+    inertia: JointVec = field_spec((), unit="kg m^2", ge=1e-9, help="link inertias about their centres of mass")
+    length: JointVec = field_spec((), unit="m", ge=1e-3, help="link lengths")
+    com: JointVec | None = field_spec(None, unit="m", ge=0.0, help="joint to centre of mass (default: mid-link)")
+    gravity: float = field_spec(GRAVITY, unit="m/s^2", ge=0.0, help="gravitational acceleration")
+
+    def __post_init__(self) -> None:
+        check(self)
+        if self.links:
+            for name in ("m", "inertia", "length", "com"):
+                if getattr(self, name):
+                    raise ConfigError(name, "give the arm as links or as vectors, not both")
+            return
+        if not self.length:
+            raise ConfigError("links", "missing field (or give the vectors m, inertia, length)")
+        n = len(self.length)
+        for name in ("m", "inertia", "com"):
+            value = getattr(self, name)
+            if value is not None and len(value) != n:
+                raise ConfigError(name, f"expected {n} numbers (one per link, as length), got {len(value)}")
+        for i in range(n):
             if self.com is not None and self.com[i] > self.length[i]:
                 raise ConfigError(f"com[{i}]", "centre of mass beyond the link's end")
 
-    def arm(self) -> ArmParams:
-        m, inertia, length = self.m, self.inertia, self.length
-        com = self.com if self.com is not None else (length[0] / 2, length[1] / 2)
-        return ArmParams(m[0], m[1], inertia[0], inertia[1], length[0], length[1], com[0], com[1], self.gravity)
+    def arm(self) -> ChainModel:
+        if self.links:
+            lengths = tuple(link.length for link in self.links)
+            return ChainModel(
+                length=lengths,
+                mass=tuple(link.mass for link in self.links),
+                com=tuple(link.length / 2 if link.com is None else link.com for link in self.links),
+                inertia=tuple(link.inertia for link in self.links),
+                friction=tuple(link.friction for link in self.links),
+                gravity=self.gravity,
+            )
+        com = self.com if self.com is not None else tuple(v / 2 for v in self.length)
+        return ChainModel(length=self.length, mass=self.m, com=com, inertia=self.inertia, gravity=self.gravity)
 
 
 def _preset(presets: Mapping[str, Any], raw: str, path: str) -> Any:
@@ -185,45 +250,74 @@ def _preset(presets: Mapping[str, Any], raw: str, path: str) -> Any:
     return presets[raw]
 
 
-def _arm(raw: Any, path: str, current: Any) -> ArmParams:
+def _arm(raw: Any, path: str, current: Any) -> ChainModel:
     if isinstance(raw, str):
         return _preset(ARM_PRESETS, raw, path)
     return load(_ArmTable, _table(raw, path), path).arm()
 
 
+THETA_MODEL = "model"
+"""``theta0 = "model"``: the controller believes the arm's true Theta (a perfectly known model)."""
+
+
 def _theta(raw: Any, path: str, current: Any) -> Theta:
+    """A preset's name, ``"model"`` (resolved by :class:`SideParams`: the empty tuple) or the numbers."""
+    if raw == THETA_MODEL:
+        return ()
     if isinstance(raw, str):
         return _preset(THETA_NOMINAL_PRESETS, raw, path)
-    v = convert(_THETA, tuple, raw, path)
-    return (v[0], v[1], v[2], v[3], v[4])
+    return tuple(convert(_THETA, tuple, raw, path))
 
 
-_THETA = Spec(length=5)
+_THETA = Spec()
 
 
 @dataclass(frozen=True, slots=True)
 class SideParams:
     """One arm (``[local]`` / ``[remote]``): its true physical parameters, the controller's
-    Theta0, initial state, limits. ``arm`` and ``theta0`` default to the side's paper preset."""
+    Theta0, initial state, limits. ``arm`` defaults to the side's paper preset, ``theta0`` to the
+    preset of the same name when the arm is a named preset that has one, else ``"model"``.
+    Every joint vector has one entry per link of the arm (n); a wrong length names the field."""
 
-    arm: ArmParams = field_spec(parse=_arm, help="a preset (paper_local, paper_remote, ...) or a table m, "
-        "inertia, length, com, gravity")  # fmt: skip
-    theta0: Theta = field_spec(parse=_theta, help="the controller's nominal Theta0: a preset or 5 numbers")
-    q0: Vec2 = field_spec(unit="rad", help="initial joint positions")
-    dq0: Vec2 = field_spec((0.0, 0.0), unit="rad/s", help="initial joint velocities")
-    torque_limit: Vec2 = field_spec(DEFAULT_TORQUE_LIMIT, unit="N m", ge=1e-6, help="per joint; must carry gravity")
+    arm: ChainModel = field_spec(parse=_arm, help="a preset (paper_local, paper_remote, ...) or a table: links = "
+        "[{length, mass, inertia, com, friction}, ...], or the vectors m, inertia, length, com; gravity")  # fmt: skip
+    theta0: Theta = field_spec(parse=_theta, help="the controller's nominal Theta0: a preset, \"model\" (the arm's "
+        "own) or n (n + 3) / 2 numbers (K1, b12, ..., Kn, a1, ..., an; the paper's T1..T5 for n = 2)")  # fmt: skip
+    q0: JointVec = field_spec(unit="rad", help="initial joint positions, one per joint")
+    dq0: JointVec = field_spec((0.0,), unit="rad/s", broadcast=True, help="initial joint velocities (one number "
+        "for every joint, or one per joint)")  # fmt: skip
+    torque_limit: JointVec = field_spec((DEFAULT_TORQUE_LIMIT,), unit="N m", ge=1e-6, broadcast=True, help="per "
+        "joint (one number for every joint, or one per joint); must carry gravity")  # fmt: skip
     physics: str = field_spec("pymunk", choices=("pymunk", "model"), help="remote side: the pymunk world with "
         "the wall, or the Euler-Lagrange model (no wall)")  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)
+        n = self.arm.n
+        if len(self.q0) != n:
+            raise ConfigError("q0", f"expected {n} numbers (one per joint of the {n}-link arm), got {len(self.q0)}")
+        object.__setattr__(self, "dq0", fit_joints(self.dq0, n, "dq0"))
+        object.__setattr__(self, "torque_limit", fit_joints(self.torque_limit, n, "torque_limit"))
+        if self.theta0 == ():
+            object.__setattr__(self, "theta0", tuple(float(v) for v in self.arm.theta))
+        if len(self.theta0) != n_params(n):
+            raise ConfigError("theta0", f"expected {n_params(n)} numbers for the {n}-link arm (n (n + 3) / 2), "
+                              f"got {len(self.theta0)}")  # fmt: skip
         check_torque_limit(self.torque_limit, self.arm, "")
+
+    @property
+    def dof(self) -> int:
+        """Number of joints n of this side's arm."""
+        return self.arm.n
 
 
 def _side(side: str) -> Any:
     def parse(raw: Any, path: str, current: Any) -> SideParams:
+        table = _table(raw, path)
         preset = f"paper_{side}"
-        return load(SideParams, {"arm": preset, "theta0": preset, **_table(raw, path)}, path)
+        arm = table.get("arm", preset)
+        theta = arm if isinstance(arm, str) and arm in THETA_NOMINAL_PRESETS else THETA_MODEL
+        return load(SideParams, {"arm": preset, "theta0": theta, **table}, path)
 
     return parse
 
@@ -276,8 +370,33 @@ class Scenario:
         check(self)
         if not self.name:
             object.__setattr__(self, "name", Path(self.path).stem)
+        n_local, n_remote = self.local.dof, self.remote.dof
+        if n_local != n_remote:
+            raise ConfigError("remote.arm", f"has {n_remote} joints, the local arm {n_local}: both arms of a "
+                              "bilateral pair need the same number of joints")  # fmt: skip
+        try:
+            object.__setattr__(self, "operator", self.operator.for_joints(n_local))
+        except ConfigError as exc:
+            raise ConfigError(join("operator", exc.field), exc.reason) from None
+        try:
+            self.disturbance.check_joints({"local": n_local, "remote": n_remote})
+        except ConfigError as exc:
+            raise ConfigError(join("disturbance", exc.field), exc.reason) from None
         for side in SIDES:  # build once so bad gains fail at load time, naming the field
             self.make_law(side)
+
+    @property
+    def dof(self) -> int:
+        """Number of joints n of both arms (checked equal at load)."""
+        return self.local.dof
+
+    def side(self, side: str) -> SideParams:
+        """``local`` or ``remote``."""
+        return self.local if side == "local" else self.remote
+
+    def arm(self, side: str) -> ChainModel:
+        """The arm of ``side`` (``.lengths`` for drawing it, ``.n`` its joints)."""
+        return self.side(side).arm
 
     @property
     def remote_physics(self) -> str:
@@ -300,7 +419,7 @@ _GAIN = Spec(ge=0.0)
 
 def law_gains(name: str) -> tuple[str, ...]:
     """The gains of law ``name`` a scenario may set: its dataclass fields (the law's defaults apply)."""
-    return tuple(f.name for f in fields(LAW_CLASSES[name]) if f.name not in SCENARIO_GIVEN)
+    return tuple(f.name for f in fields(LAW_CLASSES[name]) if f.init and f.name not in SCENARIO_GIVEN)
 
 
 def build_law(name: str, gains: Mapping[str, Any], side: SideParams) -> Law:

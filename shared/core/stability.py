@@ -23,7 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.model.arm import ArmParams, Theta, Vec2, mass_matrix
+import numpy as np
+from teleop.shared.model.arm import Theta
+from teleop.shared.model.chain import ChainModel, JointVec, mass_matrix, n_params
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw, regularised_power
 from teleop.shared.protocol.channel import ConstantDelay, DelayProfile, SinusoidDelay, channel_from_config
 
@@ -126,13 +128,29 @@ def pdd_condition(law: PDdLaw, local: DelayBounds, remote: DelayBounds) -> dict[
     return {"lhs": lhs, "rhs": rhs, "holds": lhs > rhs}
 
 
+def _joints_of(theta: Theta) -> int:
+    n = 1
+    while n_params(n) < len(theta):
+        n += 1
+    if n_params(n) != len(theta):
+        raise ValueError(f"Theta has {len(theta)} entries: not n (n + 3) / 2 for any n")
+    return n
+
+
 def max_inertia_eigenvalue(theta: Theta, samples: int = 721) -> float:
-    """lambda_max of M(q) over all configurations (kg m^2): M depends on q2 only, sampled over a turn."""
-    best = 0.0
-    for k in range(samples):
-        (a, b), (_, d) = mass_matrix(theta, (0.0, 2.0 * math.pi * k / (samples - 1)))
-        best = max(best, 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b))
-    return best
+    """lambda_max of M(q) over all configurations (kg m^2). M depends on q_2..q_n only: for two
+    joints q_2 is sampled over a turn (``samples`` points); for more, ``samples`` x (n - 1) seeded
+    random configurations and the stretched-out one (q = 0, where the inertia peaks for a chain)."""
+    th = np.asarray(theta, dtype=np.float64)
+    n = _joints_of(theta)
+    if n == 1:
+        return float(th[0])
+    if n == 2:
+        configs = [np.array([0.0, 2.0 * math.pi * k / (samples - 1)]) for k in range(samples)]
+    else:
+        rng = np.random.default_rng(0)
+        configs = [np.zeros(n)] + [rng.uniform(-math.pi, math.pi, n) for _ in range(samples * (n - 1))]
+    return max(float(np.linalg.eigvalsh(mass_matrix(th, q))[-1]) for q in configs)
 
 
 def lemma3_time(v0: float, mu: float, exponent: float, upsilon: float = UPSILON) -> float:
@@ -142,9 +160,9 @@ def lemma3_time(v0: float, mu: float, exponent: float, upsilon: float = UPSILON)
 
 def lemma3_bound(
     law: FiniteTimeLaw,
-    arms: tuple[ArmParams, ArmParams],
-    q: tuple[Vec2, Vec2],
-    dq: tuple[Vec2, Vec2],
+    arms: tuple[ChainModel, ChainModel],
+    q: tuple[JointVec, JointVec],
+    dq: tuple[JointVec, JointVec],
     *,
     upsilon: float = UPSILON,
 ) -> dict[str, Any]:
@@ -167,14 +185,13 @@ def lemma3_bound(
     assumes it does not grow while s converges: the measurement checks that).
     """
     (q_l, q_r), (dq_l, dq_r) = q, dq
-    e_l = (q_r[0] - q_l[0], q_r[1] - q_l[1])
-    e_r = (-e_l[0], -e_l[1])
+    e_l = [b - a for a, b in zip(q_l, q_r, strict=True)]
+    e_r = [-v for v in e_l]
     v_s = 0.0
     for arm, qi, dqi, ei in ((arms[0], q_l, dq_l, e_l), (arms[1], q_r, dq_r, e_r)):
-        phi = [regularised_power(ei[j], 0.0, law.sigma, law.e0)[0] for j in range(2)]
-        s = (dqi[0] - law.lam * phi[0], dqi[1] - law.lam * phi[1])
-        (m11, m12), (_, m22) = mass_matrix(arm.theta, qi)
-        v_s += 0.5 * (m11 * s[0] * s[0] + 2.0 * m12 * s[0] * s[1] + m22 * s[1] * s[1])
+        phi = [regularised_power(v, 0.0, law.sigma, law.e0)[0] for v in ei]
+        s = np.array([v - law.lam * p for v, p in zip(dqi, phi, strict=True)])
+        v_s += 0.5 * float(s @ mass_matrix(arm.theta, np.asarray(qi, dtype=np.float64)) @ s)
     lam_bar = max(max_inertia_eigenvalue(arms[0].theta), max_inertia_eigenvalue(arms[1].theta))
     rho_p = 0.5 * (1.0 + law.rho)
     c = 2.0 ** (0.5 * (law.rho - 1.0)) if law.s0 > 0.0 else 1.0
@@ -182,7 +199,7 @@ def lemma3_bound(
     t_s = lemma3_time(v_s, mu_s, rho_p, upsilon) if v_s > 0.0 else 0.0
     sig_p = 0.5 * (1.0 + law.sigma)
     mu_e = 2.0**sig_p * law.lam
-    v_e = 0.5 * (e_l[0] ** 2 + e_l[1] ** 2)  # the same on both sides when delay-free
+    v_e = 0.5 * sum(v * v for v in e_l)  # the same on both sides when delay-free
     t_e = lemma3_time(v_e, mu_e, sig_p, upsilon) if v_e > 0.0 else 0.0
     return {
         "finite_time_bound_s": t_s + t_e,

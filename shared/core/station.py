@@ -19,16 +19,16 @@ import math
 from collections.abc import Sequence
 from typing import Any, ClassVar, NamedTuple, Protocol
 
+import numpy as np
 from teleop.shared.core.coupling import PeerCoupling, coupling_from_scenario
-from teleop.shared.core.safety import rate_limit, soft_limit_torque
 from teleop.shared.core.scenario import Scenario, SideParams
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import ArmParams, Vec2, integrate
-from teleop.shared.model.laws import Law, LawOutput, hold_torque, saturate
+from teleop.shared.model import kernel
+from teleop.shared.model.chain import ChainModel, JointVec
+from teleop.shared.model.laws import HoldLaw, LawOutput, law_gains, saturate
 from teleop.shared.protocol.wire import StateMsg
 
 MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
-ZERO: Vec2 = (0.0, 0.0)
 
 
 class StepResult(NamedTuple):
@@ -50,92 +50,78 @@ class StepResult(NamedTuple):
     accepted: tuple[tuple[int, float], ...]
 
 
-def blend(alpha: float, law: Vec2, hold: Vec2) -> Vec2:
-    """alpha * law + (1 - alpha) * hold, per joint (N m)."""
-    if alpha >= 1.0:
-        return law
-    return (alpha * law[0] + (1.0 - alpha) * hold[0], alpha * law[1] + (1.0 - alpha) * hold[1])
-
-
-def finite2(v: Vec2) -> bool:
-    return math.isfinite(v[0]) and math.isfinite(v[1])
-
-
-def coupled_torque(
-    c: PeerCoupling, law: Law, side: SideParams, q: Vec2, dq: Vec2, alpha: float, w0: Vec2
-) -> tuple[Vec2, LawOutput, Vec2, float]:
-    """This tick's joint torque (N m) from the law blended with the safe hold by ``alpha``.
-
-    Returns ``(tau, law output, e, alpha)``: ``tau`` saturated at the side's torque limit;
-    ``e = q_peer - q`` (rad, zero when the law is not used). A non-finite law input (e, de,
-    nominal disturbance w0) or output counts a fault (:meth:`PeerCoupling.fault`, which drops
-    to hold) and the tick uses the hold torque, with ``alpha`` returned as 0.
-    """
-    e: Vec2 = ZERO
-    if alpha > 0.0:
-        e = (c.peer_q[0] - q[0], c.peer_q[1] - q[1])
-        de = (c.peer_dq[0] - dq[0], c.peer_dq[1] - dq[1])
-        if finite2(e) and finite2(de) and finite2(w0):
-            hold = (
-                ZERO
-                if alpha >= 1.0
-                else hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
-            )
-            out = law.step(q, dq, e, de, w0)
-            tau = saturate(blend(alpha, out.tau, hold), side.torque_limit)
-            if finite2(tau):
-                return tau, out, e, alpha
-        c.fault()  # never feed a non-finite value on: hold
-        e = ZERO
-    hold = hold_torque(side.theta0, q, dq, damping=c.params.hold_damping, gravity=side.arm.gravity)
-    if not finite2(hold):  # the own state itself is not finite
-        if alpha <= 0.0:
-            c.fault()
-        hold = ZERO
-    return saturate(hold, side.torque_limit), LawOutput(hold, dq, False), e, 0.0
+def finite(v: JointVec) -> bool:
+    """Every entry finite (a finite sum says so at once; an overflowing one is looked at entry by entry)."""
+    total = sum(v)
+    return total - total == 0.0 or all(map(math.isfinite, v))
 
 
 class Plant(Protocol):
     """An arm's physics: joint state, one step under a net joint torque, contact."""
 
     @property
-    def q(self) -> Vec2: ...
+    def q(self) -> JointVec: ...
     @property
-    def dq(self) -> Vec2: ...
+    def dq(self) -> JointVec: ...
     @property
-    def contact_force(self) -> Vec2: ...
+    def contact_force(self) -> tuple[float, float]: ...
     @property
-    def tau_e(self) -> Vec2: ...
+    def tau_e(self) -> JointVec: ...
 
-    def step(self, tau: Vec2, dt: float) -> None: ...
+    def step(self, tau: JointVec, dt: float) -> None: ...
 
 
 def plant_failed(plant: Plant) -> bool:
     """The last step left a non-finite state, or a model plant had to stop a blown-up step."""
-    return getattr(plant, "diverged", False) or not (finite2(plant.q) and finite2(plant.dq))
+    return getattr(plant, "diverged", False) or not (finite(plant.q) and finite(plant.dq))
 
 
 class ModelPlant:
-    """The Euler-Lagrange model integrated by semi-implicit Euler; no environment (tau_e = 0).
+    """The Euler-Lagrange chain model integrated by semi-implicit Euler (the kernel's ``plant_step``,
+    packed once here); no environment (tau_e = 0).
 
     A step whose result is not finite (the model blew up) keeps the last good position, stops
     the arm (zero velocity) and sets ``diverged`` for the station to count as a fault.
     """
 
-    def __init__(self, arm: ArmParams, q0: Vec2, dq0: Vec2) -> None:
+    def __init__(self, arm: ChainModel, q0: JointVec, dq0: JointVec) -> None:
+        n = arm.n
+        if len(q0) != n or len(dq0) != n:
+            raise ValueError(f"ModelPlant: q0 and dq0 must have {n} entries, got {len(q0)} and {len(dq0)}")
         self.arm = arm
-        self.q, self.dq = q0, dq0
-        self.contact_force: Vec2 = ZERO
-        self.tau_e: Vec2 = ZERO
+        self.n = n
+        self.contact_force: tuple[float, float] = (0.0, 0.0)
+        self.tau_e: JointVec = (0.0,) * n
         self.diverged = False
+        self._plant = kernel.pack_plant(arm)
+        self._x = np.zeros(6 * n)  # [q, dq, ...]: the state lives here between steps
+        self._x[: 2 * n] = (*q0, *dq0)
+        self._tau = np.zeros(n)
+        self.q: JointVec = tuple(self._x[:n].tolist())
+        self.dq: JointVec = tuple(self._x[n : 2 * n].tolist())
 
-    def step(self, tau: Vec2, dt: float) -> None:
-        q, dq = integrate(self.arm, self.q, self.dq, tau, dt)
-        self.diverged = not (finite2(q) and finite2(dq))
-        if self.diverged:
-            self.dq = ZERO
+    def step(self, tau: JointVec, dt: float) -> None:
+        n, x = self.n, self._x
+        self._tau[:] = tau
+        kernel.plant_step(self._plant, x, self._tau, dt)
+        v = x[: 2 * n].tolist()
+        q, dq = tuple(v[:n]), tuple(v[n:])
+        self.diverged = not (finite(q) and finite(dq))
+        if self.diverged:  # keep the last good position, stop the arm
+            self.dq = (0.0,) * n
+            x[:n] = self.q
+            x[n : 2 * n] = 0.0
         else:
             self.q, self.dq = q, dq
+
+
+def _net(tau: JointVec, extra: JointVec, w: JointVec) -> JointVec:
+    """tau + extra + w per joint (N m), summed left to right."""
+    return tuple(map(_sum3, tau, extra, w))
+
+
+def _sum3(a: float, b: float, c: float) -> float:
+    return a + b + c
 
 
 class Station:
@@ -148,23 +134,44 @@ class Station:
     """
 
     side_name: ClassVar[str]
-    schema: ClassVar[Schema]
+    schema: Schema
+    """The trace row's layout for this station's arm (:meth:`schema_for`); set per instance."""
+
+    @classmethod
+    def schema_for(cls, dof: int) -> Schema:
+        """The trace row's layout for an arm of ``dof`` joints (subclasses say it)."""
+        raise NotImplementedError
 
     def __init__(self, scenario: Scenario, coupling: PeerCoupling, *, dt: float) -> None:
         self.scenario = scenario
         self.side: SideParams = scenario.local if self.side_name == "local" else scenario.remote
+        self.dof = self.side.dof
+        self.schema = self.schema_for(self.dof)
+        if coupling.dof != self.dof:
+            raise ValueError(
+                f"{self.side_name} station: the coupling expects {coupling.dof} joints, the arm has {self.dof}"
+            )
         self.law = scenario.make_law(self.side_name)
         self.coupling = coupling
         self.dt = dt
         self.plant: Plant = self._make_plant()
         self.t_last: float | None = None
         side = self.side
+        n = self.dof
+        self.hold_law = HoldLaw(side.theta0, coupling.params.hold_damping, side.arm.gravity)
+        self._zero: JointVec = (0.0,) * n
+        safety = coupling.safety
+        # the kernel's arrays (kernel.coupled), packed once: the law's and the hold's gains, the limits
+        self._gains = law_gains(self.law)
+        self._hold = self.hold_law.packed.gains
+        self._safety = kernel.pack_safety(
+            safety.q_min, safety.q_max, side.torque_limit, soft_margin=safety.soft_margin,
+            soft_stiffness=safety.soft_stiffness, soft_damping=safety.soft_damping, max_step=safety.torque_rate * dt,
+        )  # fmt: skip
+        self._x = np.zeros(6 * n)  # [q, dq, peer_q, peer_dq, w0, the last applied torque]
+        self._out = np.zeros(3 * n + 3)
         # the last applied torque, for the rate limit: before the first step, the hold at q0
-        self._tau_prev: Vec2 | None = saturate(
-            hold_torque(side.theta0, side.q0, side.dq0, damping=coupling.params.hold_damping, gravity=side.arm.gravity),
-            side.torque_limit,
-        )
-        self._max_step = coupling.safety.torque_rate * dt  # N m per step
+        self._x[5 * n :] = saturate(self.hold_law.torque(side.q0, side.dq0), side.torque_limit)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, *, epoch: int, dt: float | None = None) -> Any:
@@ -173,11 +180,11 @@ class Station:
         return cls(scenario, coupling_from_scenario(scenario, cls.side_name, epoch=epoch, dt=step), dt=step)
 
     @property
-    def q(self) -> Vec2:
+    def q(self) -> JointVec:
         return self.plant.q
 
     @property
-    def dq(self) -> Vec2:
+    def dq(self) -> JointVec:
         return self.plant.dq
 
     # hooks ------------------------------------------------------------------------------------
@@ -185,32 +192,49 @@ class Station:
         side = self.side
         return ModelPlant(side.arm, side.q0, side.dq0)
 
-    def _extra(self, t: float, q: Vec2, dq: Vec2, s: Vec2) -> tuple[Vec2, Vec2 | None]:
+    def _extra(self, t: float, q: JointVec, dq: JointVec, s: JointVec) -> tuple[JointVec, JointVec | None]:
         """A side's own torque on its arm (N m) and the set-point behind it (rad or None)."""
-        return ZERO, None
+        return self._zero, None
 
-    def _row(self, t: float, q: Vec2, dq: Vec2, e: Vec2, tau: Vec2, out: LawOutput, extra: Vec2,
-             target: Vec2 | None, w: Vec2, alpha: float) -> tuple[float, ...]:  # fmt: skip
+    def _row(self, t: float, q: JointVec, dq: JointVec, e: JointVec, tau: JointVec, out: LawOutput, extra: JointVec,
+             target: JointVec | None, w: JointVec, alpha: float) -> tuple[float, ...]:  # fmt: skip
         raise NotImplementedError
 
     # the tick ---------------------------------------------------------------------------------
+    def applied_torque(
+        self, q: JointVec, dq: JointVec, alpha: float, w0: JointVec
+    ) -> tuple[JointVec, LawOutput, JointVec, float]:
+        """This tick's applied joint torque (N m): the law blended with the safe hold by ``alpha``,
+        saturated at the side's limit, plus the soft joint limits' push, rate-limited from the last
+        applied torque (which it becomes) and saturated again. One kernel call (:func:`kernel.coupled`).
+
+        Returns ``(tau, law output, e, alpha)``; ``e = q_peer - q`` (rad, zero when the law is not
+        used). A non-finite law input (e, de, nominal disturbance w0) or output counts a fault
+        (:meth:`PeerCoupling.fault`, which drops to hold) and the tick uses the hold torque, with
+        ``alpha`` returned as 0 (the output's ``s`` is then q').
+        """
+        c, n, x, out = self.coupling, self.dof, self._x, self._out
+        x[: 5 * n] = (*q, *dq, *c.peer_q, *c.peer_dq, *w0)
+        kernel.coupled(self._gains, self._hold, self._safety, x, alpha, out)
+        v = out.tolist()
+        if v[3 * n + 2]:
+            c.fault()  # never feed a non-finite value on: hold
+        tau = tuple(v[:n])
+        return tau, LawOutput(tau, tuple(v[n : 2 * n]), v[3 * n] != 0.0), tuple(v[2 * n : 3 * n]), v[3 * n + 1]
+
     def _forces(
-        self, t: float, q: Vec2, dq: Vec2, alpha: float
-    ) -> tuple[Vec2, LawOutput, Vec2, float, Vec2, Vec2 | None, Vec2]:
+        self, t: float, q: JointVec, dq: JointVec, alpha: float
+    ) -> tuple[JointVec, LawOutput, JointVec, float, JointVec, JointVec | None, JointVec]:
         """The torques of one step at time t: ``(tau, law output, e, alpha, extra, set-point, w)``."""
         c, sc, side = self.coupling, self.scenario, self.side_name
-        tau, out, e, alpha = coupled_torque(c, self.law, self.side, q, dq, alpha, sc.disturbance.nominal(side, t))
-        soft = soft_limit_torque(q, dq, c.safety)  # None inside the soft limits (the usual case)
-        if soft is not None:
-            tau = (tau[0] + soft[0], tau[1] + soft[1])
-        tau = saturate(rate_limit(tau, self._tau_prev, self._max_step), self.side.torque_limit)
-        self._tau_prev = tau
+        n = self.dof
+        tau, out, e, alpha = self.applied_torque(q, dq, alpha, sc.disturbance.nominal(side, t, n))
         extra, target = self._extra(t, q, dq, out.s)
-        w = sc.disturbance.on(side, t)
-        if not (finite2(extra) and finite2(w)):  # operator model or disturbance: count, leave it out
+        w = sc.disturbance.on(side, t, n)
+        if not (finite(extra) and finite(w)):  # operator model or disturbance: count, leave it out
             c.fault()
-            extra = extra if finite2(extra) else ZERO
-            w = w if finite2(w) else ZERO
+            extra = extra if finite(extra) else self._zero
+            w = w if finite(w) else self._zero
         return tau, out, e, alpha, extra, target, w
 
     def _catch_up(self, t_last: float, n: int, *, stalled: bool) -> None:
@@ -227,7 +251,7 @@ class Station:
         alpha = 0.0 if stalled else self.coupling.alpha
         for j in range(1, n + 1):
             tau, _, _, alpha, extra, _, w = self._forces(t_last + j * self.dt, plant.q, plant.dq, alpha)
-            plant.step((tau[0] + extra[0] + w[0], tau[1] + extra[1] + w[1]), self.dt)
+            plant.step(_net(tau, extra, w), self.dt)
             if plant_failed(plant):
                 self.coupling.fault()
                 break
@@ -260,7 +284,7 @@ class Station:
         q, dq = plant.q, plant.dq
         alpha = c.update(t, q, dq, peer_alive=peer_alive)
         tau, out, e, alpha, extra, target, w = self._forces(t, q, dq, alpha)
-        plant.step((tau[0] + extra[0] + w[0], tau[1] + extra[1] + w[1]), self.dt)
+        plant.step(_net(tau, extra, w), self.dt)
         if plant_failed(plant):  # the plant blew up: hold
             c.fault()
         row = self._row(t, q, dq, e, tau, out, extra, target, w, alpha)

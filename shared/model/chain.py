@@ -1,8 +1,8 @@
-"""A planar serial chain of n links (the arm of :mod:`teleop.shared.model.arm` for any number of joints).
+"""A planar serial chain of n links: the arm model of both stations (the paper's 2-DoF arms are n = 2).
 
 Pinocchio's split: a frozen :class:`ChainModel` says what the chain is (link lengths, masses,
 centres of mass, inertias, joint friction, gravity); the functions below are pure maths on
-numpy float64 arrays and hold no state. Conventions are those of :mod:`teleop.shared.model.arm`:
+numpy float64 arrays and hold no state (the tick runs the same maths compiled, :mod:`teleop.shared.model.kernel`):
 
 * Vertical plane, x horizontal, y up, base at the origin, gravity ``-gravity`` along y.
 * ``q_1`` is the angle of link 1 from the horizontal, ``q_i`` (i > 1) the angle of link i
@@ -33,7 +33,7 @@ a controller's nominal Theta need not be physically consistent, as the paper's a
 For n = 2 this is exactly the paper's ``[T1, T2, T3, T4, T5]`` of section 3.1 (``T1 = J1 + J2``,
 ``T2 = m2 l1 lc2 = b_12``, ``T3 = J2``, ``T4 = a_1``, ``T5 = a_2``): the linear map from the
 paper's vector to this one is the identity (:func:`theta_from_paper`), and :func:`regressor`
-equals :func:`teleop.shared.model.arm.regressor` column by column.
+equals the paper's closed-form 2 x 5 regressor column by column (tests/reference_2dof.py).
 
 **Regressor**: ``Y(q, q', xi, xi') Theta = M(q) xi' + C(q, q') xi + g(q)``, ``Y = S^T R`` where
 R (the regressor in absolute angles, rows = links) has at most two non-zeros per column.
@@ -45,10 +45,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from teleop.shared.model.arm import GRAVITY, ArmParams
+
+GRAVITY = 9.8  # m/s^2, the paper's value
 
 __all__ = [
+    "GRAVITY",
     "ChainModel",
+    "JointVec",
     "absolute",
     "coriolis_matrix",
     "end_effector",
@@ -67,6 +70,11 @@ __all__ = [
     "theta_layout",
     "theta_parts",
 ]
+
+
+JointVec = tuple[float, ...]
+"""A joint vector (rad, rad/s or N m), one float per joint: plain tuples on the station's tick
+(cheaper than small numpy arrays there; the kernel gets them packed into float64 arrays)."""
 
 
 def n_params(n: int) -> int:
@@ -180,6 +188,11 @@ class ChainModel:
         return len(self.length)
 
     @property
+    def lengths(self) -> tuple[float, ...]:
+        """Link lengths l_i (m), base to tip: what a drawing of the arm needs."""
+        return self.length
+
+    @property
     def reach(self) -> float:
         """Largest distance of the end effector from the base (m)."""
         return float(sum(self.length))
@@ -197,11 +210,6 @@ class ChainModel:
         """Chain whose centres of mass sit at mid-link (the paper's assumption, lc = l / 2)."""
         com = tuple(l / 2.0 for l in length)
         return cls(length=length, mass=mass, com=com, inertia=inertia, friction=friction, gravity=gravity)
-
-    @classmethod
-    def from_arm_params(cls, p: ArmParams) -> ChainModel:
-        """The 2-link chain of an :class:`~teleop.shared.model.arm.ArmParams` (no friction)."""
-        return cls(length=(p.l1, p.l2), mass=(p.m1, p.m2), com=(p.lc1, p.lc2), inertia=(p.I1, p.I2), gravity=p.gravity)
 
 
 def _theta_from_physical(
@@ -322,7 +330,7 @@ def forward_dynamics(model: ChainModel, q: np.ndarray, dq: np.ndarray, tau: np.n
 def integrate(
     model: ChainModel, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, dt: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One semi-implicit (symplectic) Euler step of length dt (s), velocity first (as ``arm.integrate``)."""
+    """One semi-implicit (symplectic) Euler step of length dt (s), velocity first (as the kernel's ``plant_step``)."""
     v = np.asarray(dq, dtype=np.float64) + dt * forward_dynamics(model, q, dq, tau)
     return np.asarray(q, dtype=np.float64) + dt * v, v
 

@@ -11,7 +11,7 @@ Calls from Python pay for unboxing each argument, so everything travels in a few
 
 * ``plant`` (:func:`pack_plant`): ``[n, gravity, Theta (p), friction (n)]``, the truth a model
   plant integrates (p = n (n + 3) / 2, Theta in the layout of :mod:`~teleop.shared.model.chain`).
-* ``gains`` (:func:`pack_law`, :func:`pack_hold`): the law's kind, n, gravity, its gains, a
+* ``gains`` (:func:`pack_gains`; the laws of :mod:`teleop.shared.model.laws` pack theirs): the law's kind, n, gravity, its gains, a
   torque-limit flag, the limits (n) and the nominal Theta0 (p).
 * ``x`` (:func:`pack_state`), length 6 n: ``[q, dq, e, de, w0, tau_extra]``: own joint positions
   (rad) and velocities (rad/s), coordination error and its derivative (rad, rad/s), the nominal
@@ -23,8 +23,10 @@ Entry points (each writes into its array arguments and returns nothing):
 
 * :func:`law_torque` (gains, x, out): the law's torque and sliding variable.
 * :func:`plant_step` (plant, x, tau, dt): one semi-implicit Euler step of the chain (velocity
-  first, as ``arm.integrate``), updating q and dq in ``x``.
+  first), updating q and dq in ``x``.
 * :func:`tick` (plant, gains, x, dt, out): law, then the plant step with ``tau + tau_extra``.
+* :func:`coupled` (gains, hold, safety, x, alpha, out): a station's applied torque of one tick (the
+  law blended with the hold, the faults, the soft limits, the rate limit, the saturation).
 
 Dynamics: in absolute link angles ``phi = S q`` the chain is ``D(phi) phi'' + h(phi, phi') =
 S^-T (tau - F q')`` (``M = S^T D S``); D (n x n, ``D_ii = J_i``, ``D_ij = b_ij cos(phi_i - phi_j)``)
@@ -53,7 +55,6 @@ from typing import Any, TextIO
 
 import numpy as np
 from teleop.shared.model.chain import ChainModel, n_params
-from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw
 
 __all__ = [
     "COMPILED",
@@ -63,9 +64,10 @@ __all__ = [
     "LAW2",
     "PDD",
     "law_torque",
-    "pack_hold",
-    "pack_law",
+    "coupled",
+    "pack_gains",
     "pack_plant",
+    "pack_safety",
     "pack_state",
     "plant_step",
     "tick",
@@ -463,6 +465,131 @@ def tick(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np
     _plant_step(plant, x, tau, dt, ws[n:])
 
 
+S_MARGIN = 0  # safety (pack_safety): soft-zone width inside each hard limit (rad)
+S_K_SOFT = 1  # the soft zone's stiffness (N m/rad)
+S_D_SOFT = 2  # its damping on outward speed (N m s/rad)
+S_MAX_STEP = 3  # largest change of the applied torque per tick (N m)
+S_HEAD = 4  # then q_min (n), q_max (n), the side's torque limit (n)
+
+
+@_jit
+def _finite(v: np.ndarray, a: int, b: int) -> bool:
+    for i in range(a, b):
+        if not math.isfinite(v[i]):
+            return False
+    return True
+
+
+@_jit
+def coupled(
+    gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, x: np.ndarray, alpha: float, out: np.ndarray
+) -> None:
+    """A station's applied torque of one tick (teleop.shared.core.station.Station._forces, its torque part).
+
+    ``x`` (6 n): ``[q, dq, peer_q, peer_dq, w0, tau_prev]``; ``tau_prev`` (the last applied torque)
+    is replaced by this tick's. ``out`` (3 n + 3): ``[tau (n), s (n), e (n), saturated, alpha, fault]``.
+
+    The law's torque (``gains``) blended by ``alpha`` with the hold's (``hold``), saturated at the
+    side's limit; a non-finite law input (e = peer_q - q, de = peer_dq - dq, w0) or output sets
+    ``fault`` (1.0) and uses the hold, with alpha returned 0, e zero and s = q' (the hold's); a
+    non-finite hold zeroes the torque (a fault only when alpha <= 0). Then the soft joint limits'
+    push (``safety``), the rate limit from ``tau_prev`` and the side's limit again.
+    """
+    n = int(gains[G_N])
+    lim0 = S_HEAD + 2 * n
+    ws = np.empty(6 * n + 2 * n + 1 + _law_ws(n))
+    xl = ws[: 6 * n]  # the law's x: [q, dq, e, de, w0, 0]
+    lo = ws[6 * n : 8 * n + 1]  # the law's out
+    scratch = ws[8 * n + 1 :]
+    tau = out[:n]
+    s = out[n : 2 * n]
+    e = out[2 * n : 3 * n]
+    fault = 0.0
+    done = False
+    for i in range(n):
+        xl[i] = x[i]
+        xl[n + i] = x[n + i]
+        xl[4 * n + i] = x[4 * n + i]
+        xl[5 * n + i] = 0.0
+        e[i] = 0.0
+    if alpha > 0.0:
+        for i in range(n):
+            xl[2 * n + i] = x[2 * n + i] - x[i]
+            xl[3 * n + i] = x[3 * n + i] - x[n + i]
+        if _finite(xl, 2 * n, 5 * n):
+            _law_torque(gains, xl, lo, scratch)
+            if alpha >= 1.0:
+                for i in range(n):
+                    tau[i] = lo[i]
+            else:
+                _law_torque(hold, xl, out, scratch)  # the hold's torque into out[:n] (its s is overwritten below)
+                beta = 1.0 - alpha
+                for i in range(n):
+                    tau[i] = alpha * lo[i] + beta * tau[i]
+            ok = True
+            for i in range(n):
+                lim = safety[lim0 + i]
+                v = tau[i] if tau[i] < lim else lim
+                v = v if v > -lim else -lim
+                tau[i] = v
+                if not math.isfinite(v):
+                    ok = False
+            if ok:
+                for i in range(n):
+                    s[i] = lo[n + i]
+                    e[i] = xl[2 * n + i]
+                out[3 * n] = lo[2 * n]
+                out[3 * n + 1] = alpha
+                done = True
+        if not done:
+            fault = 1.0
+    if not done:
+        _law_torque(hold, xl, out, scratch)  # tau = the hold (its limit-free torque), s = 0
+        if not _finite(out, 0, n):
+            if alpha <= 0.0:
+                fault = 1.0
+            for i in range(n):
+                tau[i] = 0.0
+        for i in range(n):
+            lim = safety[lim0 + i]
+            v = tau[i] if tau[i] < lim else lim
+            tau[i] = v if v > -lim else -lim
+            s[i] = x[n + i]
+        out[3 * n] = 0.0
+        out[3 * n + 1] = 0.0
+    out[3 * n + 2] = fault
+    # the soft zone inside the hard limits, then the rate limit and the side's limit
+    margin = safety[S_MARGIN]
+    for i in range(n):
+        q = x[i]
+        low = safety[S_HEAD + i] + margin
+        high = safety[S_HEAD + n + i] - margin
+        if q < low:
+            dq = x[n + i]
+            tau[i] += safety[S_K_SOFT] * (low - q) - safety[S_D_SOFT] * (dq if dq < 0.0 else 0.0)
+        elif q > high:
+            dq = x[n + i]
+            tau[i] += -safety[S_K_SOFT] * (q - high) - safety[S_D_SOFT] * (dq if dq > 0.0 else 0.0)
+    max_step = safety[S_MAX_STEP]
+    within = True
+    for i in range(n):
+        d = tau[i] - x[5 * n + i]
+        if not (-max_step <= d <= max_step):
+            within = False
+    if not within:
+        for i in range(n):
+            d = tau[i] - x[5 * n + i]
+            d = d if d < max_step else max_step
+            d = d if d > -max_step else -max_step
+            tau[i] = x[5 * n + i] + d
+    for i in range(n):
+        lim = safety[lim0 + i]
+        v = tau[i] if tau[i] < lim else lim
+        v = v if v > -lim else -lim
+        tau[i] = v
+        x[5 * n + i] = v
+
+
 @_jit
 def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
     """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
@@ -484,9 +611,15 @@ def pack_plant(model: ChainModel) -> np.ndarray:
     return np.concatenate(([float(model.n), model.gravity], model.theta, model.friction)).astype(np.float64)
 
 
-def _gains(
+def pack_gains(
     kind: int, theta0: Sequence[float], gravity: float, torque_limit: Sequence[float] | None, **values: float
 ) -> np.ndarray:
+    """The gains array of a law of ``kind`` (:data:`LAW1` ... :data:`HOLD`): n from the length of Theta0.
+
+    ``values`` by name: lam, k_t, k_s, k_d, sigma, s_exp (rho or beta), gamma, threshold, d, eps,
+    e0, s0, k_p, b, damping (the ones a kind does not read stay 0).
+    """
+    warm()
     th = np.asarray(theta0, dtype=np.float64)
     n = _n_from_p(th.shape[0])
     head = np.zeros(G_HEAD + n)
@@ -508,29 +641,17 @@ def _gains(
     return np.concatenate((head, th))
 
 
-def pack_law(law: FiniteTimeLaw | DelayedFiniteTimeLaw | PDdLaw) -> np.ndarray:
-    """The gains array of a laws.py law; n comes from the length of its Theta0 (5 for the paper's arms)."""
-    warm()
-    if isinstance(law, FiniteTimeLaw):
-        return _gains(
-            LAW1, law.theta0, law.gravity, law.torque_limit, lam=law.lam, k_t=law.k_t, k_s=law.k_s,
-            sigma=law.sigma, s_exp=law.rho, gamma=law.gamma, threshold=law.theta_threshold, d=law.d,
-            eps=law.eps, e0=law.e0, s0=law.s0,
-        )  # fmt: skip
-    if isinstance(law, DelayedFiniteTimeLaw):
-        return _gains(
-            LAW2, law.theta0, law.gravity, law.torque_limit, lam=law.lam, k_t=law.k_t, k_s=law.k_s,
-            k_d=law.k_d, s_exp=law.beta, gamma=law.gamma, threshold=law.theta_threshold, s0=law.s0,
-        )  # fmt: skip
-    if isinstance(law, PDdLaw):
-        return _gains(PDD, law.theta0, law.gravity, law.torque_limit, k_p=law.k_p, b=law.b)
-    raise TypeError(f"pack_law: no kernel form for {type(law).__name__}")
-
-
-def pack_hold(theta0: Sequence[float], *, damping: float, gravity: float) -> np.ndarray:
-    """The gains array of laws.hold_torque: nominal gravity compensation plus damping (N m s/rad)."""
-    warm()
-    return _gains(HOLD, theta0, gravity, None, damping=damping)
+def pack_safety(
+    q_min: Sequence[float], q_max: Sequence[float], torque_limit: Sequence[float], *, soft_margin: float,
+    soft_stiffness: float, soft_damping: float, max_step: float,
+) -> np.ndarray:  # fmt: skip
+    """The ``safety`` array of :func:`coupled`: the soft zone, the rate limit (N m per tick), the
+    hard joint limits (rad, n each) and the side's torque limit (N m, n)."""
+    n = len(torque_limit)
+    if len(q_min) != n or len(q_max) != n:
+        raise ValueError(f"pack_safety: q_min, q_max and torque_limit must have {n} entries")
+    head = [soft_margin, soft_stiffness, soft_damping, max_step]
+    return np.array([*head, *q_min, *q_max, *torque_limit], dtype=np.float64)
 
 
 def pack_state(
@@ -555,7 +676,7 @@ def pack_state(
 
 # -- warming the cache ---------------------------------------------------------------------
 
-_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "_probe")
+_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "_probe")
 _warm_lock = threading.Lock()
 _warmed = False
 
@@ -593,17 +714,23 @@ def warm(stream: TextIO | None = None) -> float:
         start = time.perf_counter()
         theta = (1.0, 0.1, 0.5, 1.0, 0.5)  # a 2-joint chain: the compiled code serves every n
         plant = np.array([2.0, 9.8, *theta, 0.0, 0.0])
-        law1 = FiniteTimeLaw(theta0=theta)
-        gains = _gains(
-            LAW1, theta, 9.8, (50.0, 50.0), lam=law1.lam, k_t=law1.k_t, k_s=law1.k_s, sigma=law1.sigma,
-            s_exp=law1.rho, gamma=law1.gamma, threshold=law1.theta_threshold, d=law1.d, eps=law1.eps,
-            e0=law1.e0, s0=law1.s0,
+        gains = np.zeros(G_HEAD + 2 + len(theta))  # Law 1 with Law 1's defaults (laws.FiniteTimeLaw)
+        gains[[G_KIND, G_N, G_GRAVITY, G_LAM, G_KT, G_KS, G_SIGMA, G_S_EXP, G_GAMMA, G_THRESHOLD]] = (
+            LAW1, 2, 9.8, 2.0, 20.0, 40.0, 0.5, 0.5, 0.6, 0.1,
         )  # fmt: skip
+        gains[[G_D, G_EPS, G_E0, G_S0, G_HAS_LIMIT, G_HEAD, G_HEAD + 1]] = (2.0, 0.05, 1e-3, 0.2, 1.0, 50.0, 50.0)
+        gains[G_HEAD + 2 :] = theta
         x = pack_state((1.0, 0.5), (0.1, 0.0), (0.1, -0.1), (0.0, 0.1))
         out = np.zeros(5)
         law_torque(gains, x, out)
         tick(plant, gains, x, 1e-3, out)
         plant_step(plant, x, out[:2].copy(), 1e-3)
+        hold = np.zeros(G_HEAD + 2 + len(theta))
+        hold[[G_KIND, G_N, G_GRAVITY, G_DAMPING]] = (HOLD, 2, 9.8, 5.0)
+        hold[G_HEAD + 2 :] = theta
+        safety = pack_safety((-3.0, -3.0), (3.0, 3.0), (50.0, 50.0), soft_margin=0.2, soft_stiffness=200.0,
+                             soft_damping=20.0, max_step=60.0)  # fmt: skip
+        coupled(gains, hold, safety, x, 0.5, np.zeros(9))
         _probe(plant, gains, x, 1e-3, out)
         if timer is not None:
             timer.cancel()
@@ -623,8 +750,8 @@ def _looped(func: Callable[..., None], args: tuple[Any, ...], calls: int) -> Cal
 
 
 def _bench(repeats: int) -> None:
-    """Per-call cost of law + dynamics step, kernel vs the tuple path of laws.py + arm.py (same run)."""
-    from teleop.shared.model.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL, integrate
+    """Per-call cost of law + dynamics step (:func:`tick`) for n = 2, 3, 6, beside an empty call."""
+    from teleop.shared.model.arm import REMOTE_ARM
 
     def best_of(func: Callable[[], None], calls: int) -> float:
         times = []
@@ -635,20 +762,11 @@ def _bench(repeats: int) -> None:
         times.sort()
         return times[len(times) // 2] * 1e6  # median (us)
 
-    law = DelayedFiniteTimeLaw(theta0=REMOTE_THETA_NOMINAL)
     calls = 2000
-    q, dq, e, de = (1.0, 1.2), (0.1, -0.2), (0.05, -0.03), (0.2, 0.1)
-
-    def tuple_path() -> None:
-        qq, vv = q, dq
-        for _ in range(calls):
-            tau = law.step(qq, vv, e, de, (0.0, 0.0)).tau
-            qq, vv = integrate(REMOTE_ARM, qq, vv, tau, 1e-3)
-
-    rows = [("tuple path (laws.py + arm.py), n = 2", best_of(tuple_path, calls))]
+    rows = []
     for n in (2, 3, 6):
         model = (
-            ChainModel.from_arm_params(REMOTE_ARM)
+            REMOTE_ARM
             if n == 2
             else ChainModel.uniform_links(
                 length=tuple(np.linspace(0.8, 0.3, n)),
@@ -657,7 +775,8 @@ def _bench(repeats: int) -> None:
             )
         )
         plant = pack_plant(model)
-        gains = pack_law(DelayedFiniteTimeLaw(theta0=tuple(model.theta)))
+        gains = pack_gains(LAW2, tuple(model.theta), model.gravity, None, lam=3.0, k_t=15.0, k_s=45.0, k_d=5.0,
+                           s_exp=0.5, gamma=0.6, threshold=0.1, s0=0.2)  # fmt: skip
         x = pack_state(np.full(n, 0.5), np.full(n, 0.1), np.full(n, 0.05), np.full(n, 0.1))
         out = np.zeros(2 * n + 1)
 

@@ -1,108 +1,59 @@
-"""The paper's control laws as pure functions with frozen gains (Dao, Nguyen, Liu 2021).
+"""The paper's control laws as frozen gains, evaluated by the compiled kernel (Dao, Nguyen, Liu 2021).
 
-Every law maps the arm's own state and the coordination error to a joint torque:
+Every law maps the arm's own state and the coordination error to a joint torque (n joints;
+joint vectors are tuples of n floats, :data:`~teleop.shared.model.chain.JointVec`):
 
-* ``q, dq``: own joint positions (rad) and velocities (rad/s), shape (2,).
-* ``e``: coordination error ``q_peer(t - T(t)) - q`` (rad), shape (2,), where ``q_peer`` is
+* ``q, dq``: own joint positions (rad) and velocities (rad/s), shape (n,).
+* ``e``: coordination error ``q_peer(t - T(t)) - q`` (rad), shape (n,), where ``q_peer`` is
   the newest sample received from the other side (``e_l``, ``e_r`` of docs/PAPER.md).
 * ``de``: its time derivative (rad/s): the receiver's estimate of d/dt of the delayed
   peer position minus ``dq`` (see :class:`teleop.shared.protocol.link.StreamDerivative` for the estimate).
 
-The laws hold no state: the robust terms of eq. 18-19 are algebraic in ``s`` and ``Y``.
-All vectors are plain float tuples (fast for two joints, see ``docs/FACTS.md``).
+The laws hold no state: the robust terms of eq. 18-19 are algebraic in ``s`` and ``Y``. The maths
+is the kernel's (:mod:`teleop.shared.model.kernel`, one implementation, numba-compiled): each law
+packs its gains once at construction and a :meth:`step` is one kernel call. The scalar helpers
+below (:func:`signed_power`, :func:`smooth_signed_power`, :func:`regularised_power`) are the
+kernel's, exported for the stability analysis and the tests.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
-from teleop.shared.model.arm import (
-    GRAVITY,
-    Theta,
-    Vec2,
-    gravity_torque,
-    regressor,
-    regressor_times,
-    regressor_transpose_times,
-)
+import numpy as np
+from teleop.shared.model import kernel
+from teleop.shared.model.chain import GRAVITY, JointVec
+
+Theta = tuple[float, ...]
+
+signed_power = kernel._signed_power
+"""psi(x)^a = |x|^a sign(x) for one component."""
+
+smooth_signed_power = kernel._smooth_signed_power
+"""psi(x)^a regularised inside a boundary layer of width ``x0``: x (x^2 + x0^2)^((a - 1) / 2).
+
+**Choice** (the paper's k_s psi(s)^beta has an infinite slope at s = 0, and stepped at a
+fixed rate it makes the torque chatter at half the tick rate): smooth everywhere, odd,
+monotone, equal to psi(x)^a up to a factor (1 + x0^2 / x^2)^((a - 1) / 2) -> 1 for
+|x| >> x0, and linear with the bounded slope x0^(a - 1) (its largest) at x = 0.
+``x0 = 0`` gives the paper's psi(x)^a exactly. ``x0`` is ``s0`` in the gains (rad/s).
+"""
+
+regularised_power = kernel._regularised_power
+"""phi = psi(x)^a and its time derivative, continued linearly for |x| < x0: (phi, dphi).
+
+The paper's phi' = a |x|^(a-1) x' is unbounded at x = 0 (a < 1). **Choice**: inside
+|x| < x0 we use the chord phi = x0^(a-1) x, which is continuous with psi(x)^a at
+|x| = x0 and has the bounded slope x0^(a-1). ``x0`` is ``e0`` in the gains (rad).
+"""
 
 
-def signed_power(x: float, a: float) -> float:
-    """psi(x)^a = |x|^a sign(x) for one component."""
-    if x > 0.0:
-        return x**a
-    if x < 0.0:
-        return -((-x) ** a)
-    return 0.0
-
-
-def smooth_signed_power(x: float, a: float, x0: float) -> float:
-    """psi(x)^a regularised inside a boundary layer of width ``x0``: x (x^2 + x0^2)^((a - 1) / 2).
-
-    **Choice** (the paper's k_s psi(s)^beta has an infinite slope at s = 0, and stepped at a
-    fixed rate it makes the torque chatter at half the tick rate): smooth everywhere, odd,
-    monotone, equal to psi(x)^a up to a factor (1 + x0^2 / x^2)^((a - 1) / 2) -> 1 for
-    |x| >> x0, and linear with the bounded slope x0^(a - 1) (its largest) at x = 0.
-    ``x0 = 0`` gives the paper's psi(x)^a exactly. ``x0`` is ``s0`` in the gains (rad/s).
-    """
-    if x0 <= 0.0:
-        return signed_power(x, a)
-    return x * (x * x + x0 * x0) ** (0.5 * (a - 1.0))
-
-
-def regularised_power(x: float, dx: float, a: float, x0: float) -> tuple[float, float]:
-    """phi = psi(x)^a and its time derivative, continued linearly for |x| < x0.
-
-    The paper's phi' = a |x|^(a-1) x' is unbounded at x = 0 (a < 1). **Choice**: inside
-    |x| < x0 we use the chord phi = x0^(a-1) x, which is continuous with psi(x)^a at
-    |x| = x0 and has the bounded slope x0^(a-1). ``x0`` is ``e0`` in the gains (rad).
-
-    Returns:
-        (phi, dphi) for one component.
-    """
-    ax = abs(x)
-    if ax < x0:
-        slope = x0 ** (a - 1.0)
-        return slope * x, slope * dx
-    return math.copysign(ax**a, x), a * ax ** (a - 1.0) * dx
-
-
-def robust_theta(y_t_s: Theta, gamma: float, threshold: float) -> Theta:
-    """delta Theta of eq. 18: -gamma Y^T s / |Y^T s| outside the boundary layer, linear inside.
-
-    Args:
-        y_t_s: Y^T s, shape (5,).
-        gamma: bound on |Theta - Theta0| (same units as Theta).
-        threshold: boundary-layer width beta_i of eq. 18.
-    """
-    norm = math.sqrt(sum(v * v for v in y_t_s))
-    scale = gamma / norm if norm > threshold else gamma / threshold
-    return (
-        -scale * y_t_s[0],
-        -scale * y_t_s[1],
-        -scale * y_t_s[2],
-        -scale * y_t_s[3],
-        -scale * y_t_s[4],
-    )
-
-
-def robust_disturbance(s: Vec2, d: float, eps: float) -> Vec2:
-    """delta w of eq. 19: d s / |s| outside the boundary layer |s| <= eps, (d / eps) s inside."""
-    norm = math.hypot(s[0], s[1])
-    scale = d / norm if norm > eps else d / eps
-    return (scale * s[0], scale * s[1])
-
-
-def saturate(tau: Vec2, limit: Vec2 | None) -> Vec2:
+def saturate(tau: JointVec, limit: JointVec | None) -> JointVec:
     """Clip each joint torque to [-limit_i, limit_i] (N m); ``None`` means no limit."""
     if limit is None:
         return tau
-    return (
-        max(-limit[0], min(limit[0], tau[0])),
-        max(-limit[1], min(limit[1], tau[1])),
-    )
+    return tuple([max(-lim, min(lim, v)) for v, lim in zip(tau, limit, strict=True)])
 
 
 class LawOutput(NamedTuple):
@@ -114,8 +65,8 @@ class LawOutput(NamedTuple):
         saturated: True when the torque limit clipped any joint.
     """
 
-    tau: Vec2
-    s: Vec2
+    tau: JointVec
+    s: JointVec
     saturated: bool
 
 
@@ -125,33 +76,32 @@ class Law(Protocol):
     @property
     def name(self) -> str: ...
 
-    def step(self, q: Vec2, dq: Vec2, e: Vec2, de: Vec2, w0: Vec2) -> LawOutput:
+    def step(self, q: JointVec, dq: JointVec, e: JointVec, de: JointVec, w0: JointVec) -> LawOutput:
         """One evaluation; ``w0`` is the nominal disturbance w_i0(t) (N m)."""
         ...
 
 
-def _finish(tau: Vec2, s: Vec2, limit: Vec2 | None) -> LawOutput:
-    clipped = saturate(tau, limit)
-    return LawOutput(clipped, s, clipped != tau)
+class _Kernel:
+    """A law's packed gains and its scratch arrays (owned by the thread that steps the law)."""
+
+    __slots__ = ("gains", "n", "out", "x")
+
+    def __init__(self, gains: np.ndarray) -> None:
+        self.gains = gains
+        self.n = n = int(gains[kernel.G_N])
+        self.x = np.zeros(6 * n)
+        self.out = np.zeros(2 * n + 1)
+
+    def step(self, q: JointVec, dq: JointVec, e: JointVec, de: JointVec, w0: JointVec) -> LawOutput:
+        n, x, out = self.n, self.x, self.out
+        x[: 5 * n] = (*q, *dq, *e, *de, *w0)
+        kernel.law_torque(self.gains, x, out)
+        v = out.tolist()
+        return LawOutput(tuple(v[:n]), tuple(v[n : 2 * n]), v[2 * n] != 0.0)
 
 
-def sliding_model_term(
-    q: Vec2, dq: Vec2, xi: Vec2, dxi: Vec2, theta0: Theta, gamma: float, threshold: float, gravity: float
-) -> tuple[Vec2, Vec2]:
-    """What both finite-time laws share: s = q' - xi and Y(q, q', xi, xi') Theta_hat.
-
-    Theta_hat = Theta0 + delta Theta (eq. 18, from Y^T s). ``xi`` is the reference velocity:
-    lambda phi(e) for Law 1, lambda e for Law 2 (rad/s), ``dxi`` its derivative (rad/s^2).
-
-    Returns:
-        (s in rad/s, the model torque Y Theta_hat in N m).
-    """
-    s = (dq[0] - xi[0], dq[1] - xi[1])
-    y = regressor(q, dq, xi, dxi, gravity)
-    dth = robust_theta(regressor_transpose_times(y, s), gamma, threshold)
-    th = theta0
-    theta_hat = (th[0] + dth[0], th[1] + dth[1], th[2] + dth[2], th[3] + dth[3], th[4] + dth[4])
-    return s, regressor_times(y, theta_hat)
+def _limit(torque_limit: JointVec | None) -> tuple[float, ...] | None:
+    return None if torque_limit is None else tuple(torque_limit)
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,25 +140,23 @@ class FiniteTimeLaw:
     eps: float = 0.05
     e0: float = 1e-3
     s0: float = 0.2
-    torque_limit: Vec2 | None = None
+    torque_limit: JointVec | None = None
     gravity: float = GRAVITY
     name: str = "law1"
 
-    def step(self, q: Vec2, dq: Vec2, e: Vec2, de: Vec2, w0: Vec2) -> LawOutput:
-        """Torque of eq. 16 with the robust terms of eqs. 18-19 (N m)."""
-        phi1, dphi1 = regularised_power(e[0], de[0], self.sigma, self.e0)
-        phi2, dphi2 = regularised_power(e[1], de[1], self.sigma, self.e0)
-        lam = self.lam
-        s, model = sliding_model_term(
-            q, dq, (lam * phi1, lam * phi2), (lam * dphi1, lam * dphi2), self.theta0, self.gamma,
-            self.theta_threshold, self.gravity,
+    packed: _Kernel = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        gains = kernel.pack_gains(
+            kernel.LAW1, self.theta0, self.gravity, _limit(self.torque_limit), lam=self.lam, k_t=self.k_t,
+            k_s=self.k_s, sigma=self.sigma, s_exp=self.rho, gamma=self.gamma, threshold=self.theta_threshold,
+            d=self.d, eps=self.eps, e0=self.e0, s0=self.s0,
         )  # fmt: skip
-        dw = robust_disturbance(s, self.d, self.eps)
-        tau = (
-            model[0] - self.k_t * s[0] - self.k_s * smooth_signed_power(s[0], self.rho, self.s0) - w0[0] - dw[0],
-            model[1] - self.k_t * s[1] - self.k_s * smooth_signed_power(s[1], self.rho, self.s0) - w0[1] - dw[1],
-        )
-        return _finish(tau, s, self.torque_limit)
+        object.__setattr__(self, "packed", _Kernel(gains))
+
+    def step(self, q: JointVec, dq: JointVec, e: JointVec, de: JointVec, w0: JointVec) -> LawOutput:
+        """Torque of eq. 16 with the robust terms of eqs. 18-19 (N m)."""
+        return self.packed.step(q, dq, e, de, w0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -241,22 +189,22 @@ class DelayedFiniteTimeLaw:
     gamma: float = 0.6
     theta_threshold: float = 0.1
     s0: float = 0.2
-    torque_limit: Vec2 | None = None
+    torque_limit: JointVec | None = None
     gravity: float = GRAVITY
     name: str = "law2"
 
-    def step(self, q: Vec2, dq: Vec2, e: Vec2, de: Vec2, w0: Vec2) -> LawOutput:
-        """Torque of eq. 41 (N m); ``w0`` is unused (Law 2 has no disturbance estimate)."""
-        lam = self.lam
-        s, model = sliding_model_term(
-            q, dq, (lam * e[0], lam * e[1]), (lam * de[0], lam * de[1]), self.theta0, self.gamma,
-            self.theta_threshold, self.gravity,
+    packed: _Kernel = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        gains = kernel.pack_gains(
+            kernel.LAW2, self.theta0, self.gravity, _limit(self.torque_limit), lam=self.lam, k_t=self.k_t,
+            k_s=self.k_s, k_d=self.k_d, s_exp=self.beta, gamma=self.gamma, threshold=self.theta_threshold, s0=self.s0,
         )  # fmt: skip
-        tau = (
-            model[0] - self.k_t * s[0] + self.k_d * de[0] - self.k_s * smooth_signed_power(s[0], self.beta, self.s0),
-            model[1] - self.k_t * s[1] + self.k_d * de[1] - self.k_s * smooth_signed_power(s[1], self.beta, self.s0),
-        )
-        return _finish(tau, s, self.torque_limit)
+        object.__setattr__(self, "packed", _Kernel(gains))
+
+    def step(self, q: JointVec, dq: JointVec, e: JointVec, de: JointVec, w0: JointVec) -> LawOutput:
+        """Torque of eq. 41 (N m); ``w0`` is unused (Law 2 has no disturbance estimate)."""
+        return self.packed.step(q, dq, e, de, w0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -278,18 +226,60 @@ class PDdLaw:
     theta0: Theta
     k_p: float = 40.0
     b: float = 20.0
-    torque_limit: Vec2 | None = None
+    torque_limit: JointVec | None = None
     gravity: float = GRAVITY
     name: str = "pdd"
 
-    def step(self, q: Vec2, dq: Vec2, e: Vec2, de: Vec2, w0: Vec2) -> LawOutput:
+    packed: _Kernel = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        gains = kernel.pack_gains(
+            kernel.PDD, self.theta0, self.gravity, _limit(self.torque_limit), k_p=self.k_p, b=self.b
+        )
+        object.__setattr__(self, "packed", _Kernel(gains))
+
+    def step(self, q: JointVec, dq: JointVec, e: JointVec, de: JointVec, w0: JointVec) -> LawOutput:
         """Torque k_p e - b q' + g_hat(q) (N m); ``de`` and ``w0`` are unused."""
-        g1, g2 = gravity_torque(self.theta0, q, self.gravity)
-        tau = (self.k_p * e[0] - self.b * dq[0] + g1, self.k_p * e[1] - self.b * dq[1] + g2)
-        return _finish(tau, dq, self.torque_limit)
+        return self.packed.step(q, dq, e, de, w0)
 
 
-def hold_torque(theta0: Theta, q: Vec2, dq: Vec2, *, damping: float, gravity: float = GRAVITY) -> Vec2:
-    """Safe hold: nominal gravity compensation plus damping, no coupling (N m)."""
-    g1, g2 = gravity_torque(theta0, q, gravity)
-    return (g1 - damping * dq[0], g2 - damping * dq[1])
+@dataclass(frozen=True, slots=True)
+class HoldLaw:
+    """Safe hold: nominal gravity compensation plus damping, no coupling: g_hat(q) - damping q' (N m).
+
+    Attributes:
+        theta0: nominal parameters (only the first moments a_i are used, for gravity).
+        damping: N m s/rad.
+        gravity: m/s^2.
+    """
+
+    theta0: Theta
+    damping: float
+    gravity: float = GRAVITY
+    packed: _Kernel = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        gains = kernel.pack_gains(kernel.HOLD, self.theta0, self.gravity, None, damping=self.damping)
+        object.__setattr__(self, "packed", _Kernel(gains))
+
+    def torque(self, q: JointVec, dq: JointVec) -> JointVec:
+        """The hold torque at (q, dq) (N m)."""
+        k = self.packed
+        n, x, out = k.n, k.x, k.out
+        x[: 2 * n] = (*q, *dq)
+        kernel.law_torque(k.gains, x, out)
+        return tuple(out[:n].tolist())
+
+
+def law_gains(law: Law) -> np.ndarray:
+    """The kernel's gains array of a law of this module (packed at its construction)."""
+    packed = getattr(law, "packed", None)
+    if not isinstance(packed, _Kernel):
+        raise TypeError(f"{type(law).__name__} has no kernel form (laws of teleop.shared.model.laws have)")
+    return packed.gains
+
+
+def hold_torque(theta0: Theta, q: JointVec, dq: JointVec, *, damping: float, gravity: float = GRAVITY) -> JointVec:
+    """Safe hold: nominal gravity compensation plus damping, no coupling (N m); builds a :class:`HoldLaw`
+    each call (stations keep one)."""
+    return HoldLaw(theta0, damping, gravity).torque(q, dq)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from teleop.shared.config import ConfigError, check_keys, get_float, get_vector, join
-from teleop.shared.model.arm import Vec2
+from teleop.shared.model.chain import JointVec
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,14 +52,14 @@ class Sinusoids:
 
 @dataclass(frozen=True, slots=True)
 class Pulse:
-    """A constant joint torque ``torque`` (N m) applied for start <= t < stop (s)."""
+    """A constant joint torque ``torque`` (N m, one per joint) applied for start <= t < stop (s)."""
 
     start: float
     stop: float
-    torque: Vec2
+    torque: JointVec
 
-    def __call__(self, t: float) -> Vec2:
-        return self.torque if self.start <= t < self.stop else (0.0, 0.0)
+    def __call__(self, t: float) -> JointVec:
+        return self.torque if self.start <= t < self.stop else (0.0,) * len(self.torque)
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,10 +70,10 @@ class SetpointScript:
     script repeats: t is folded into [first_t, first_t + repeat_period).
     """
 
-    points: tuple[tuple[float, Vec2], ...]
+    points: tuple[tuple[float, JointVec], ...]
     repeat_period: float = 0.0
 
-    def __call__(self, t: float) -> Vec2 | None:
+    def __call__(self, t: float) -> JointVec | None:
         points = self.points
         if not points or t < points[0][0]:
             return None

@@ -73,7 +73,7 @@ def agreement_for(scenario: Any, *, rate_hz: float, time_origin: float | None) -
         scenario=_digest(scenario.name.encode()),
         scenario_hash=_digest(content),
         law=_digest(law.encode()),
-        dof=len(scenario.local.q0),
+        dof=scenario.dof,
         rate_hz=float(rate_hz),
         time_origin=None if time_origin is None else float(time_origin),
     )
@@ -81,7 +81,7 @@ def agreement_for(scenario: Any, *, rate_hz: float, time_origin: float | None) -
 
 def describe_agreement(scenario: Any, *, rate_hz: float, time_origin: float | None) -> dict[str, Any]:
     """Readable values behind :func:`agreement_for` (for logs and summaries)."""
-    return {"scenario": scenario.name, "law": scenario.law, "dof": len(scenario.local.q0), "rate": float(rate_hz),
+    return {"scenario": scenario.name, "law": scenario.law, "dof": scenario.dof, "rate": float(rate_hz),
             "time_origin": time_origin}  # fmt: skip
 
 

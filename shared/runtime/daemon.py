@@ -260,7 +260,7 @@ class StationDaemon:
         self.said: set[str] = set()  # failure lines already printed while running
         self._mismatch_said: tuple[str, ...] = ()
         self.station = station_cls.from_scenario(scenario, epoch=self.epoch, dt=self.period)
-        self.schema = station_cls.schema
+        self.schema = self.station.schema  # its columns are n wide (n = the scenario's joints)
         self.telemetry = telemetry
         self.stop_event = threading.Event()
         self._stop_lock = threading.Lock()
@@ -621,7 +621,7 @@ class StationDaemon:
         rt = self.realtime_report
         tick = (rt or {}).get("tick") or {}
         rec = status_record(figures, side=self.side, session=self.session, epoch=self.epoch,
-                            scenario=self.scenario.name, dof=2, uptime_s=time.perf_counter() - self._wall_start,
+                            scenario=self.scenario.name, dof=self.scenario.dof, uptime_s=time.perf_counter() - self._wall_start,
                             extra={"operator": self.settings.operator.source if self.side == "local" else None,
                                    "operator_state": snap.operator_state,
                                    "peer_epoch": None if snap.peer_epoch is None else f"{snap.peer_epoch:016x}",
@@ -1150,7 +1150,9 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             from teleop.shared.runtime.telemetry import make_sink
 
             try:
-                daemon.telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
+                daemon.telemetry = make_sink(
+                    side, config.session, scenario, settings, schema=station_cls.schema_for(scenario.dof)
+                )
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         summary = asyncio.run(daemon.run())

@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import ArmParams, forward_kinematics
+from teleop.shared.model.arm import forward_kinematics
+from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.telemetry.layout import (
     COLORS,
     DEFAULT_REMOTE_ORIGIN,
@@ -109,7 +110,7 @@ class SideEncoder:
         side: str,
         schema: Schema,
         *,
-        arm: ArmParams,
+        arm: ChainModel,
         wall_x: float | None,
         origin: tuple[float, float] | None = None,
         draw_hz: float = 30.0,

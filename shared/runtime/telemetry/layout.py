@@ -60,7 +60,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from teleop.shared.core.trace import Schema
-from teleop.shared.model.arm import ArmParams
+from teleop.shared.model.chain import ChainModel
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
@@ -75,7 +75,7 @@ _NAMESPACE = uuid.UUID("5b0f1c1e-7a35-4c1e-9d55-0e1e0b7e1e0a")  # fixed: session
 
 class _SideLike(Protocol):
     @property
-    def arm(self) -> ArmParams: ...
+    def arm(self) -> ChainModel: ...
 
 
 class _WallLike(Protocol):
@@ -122,7 +122,7 @@ def recording_id_for(session: str) -> str:
     return str(uuid.uuid5(_NAMESPACE, session))
 
 
-def scene_origin(side: str, local_arm: ArmParams, remote_arm: ArmParams) -> tuple[float, float]:
+def scene_origin(side: str, local_arm: ChainModel, remote_arm: ChainModel) -> tuple[float, float]:
     """Where ``side``'s base sits in the shared 2-D scene (m): local at 0, remote to its right."""
     check_side(side)
     if side == "local":
@@ -131,7 +131,7 @@ def scene_origin(side: str, local_arm: ArmParams, remote_arm: ArmParams) -> tupl
 
 
 def scene_bounds(
-    local_arm: ArmParams, remote_arm: ArmParams, remote_origin: tuple[float, float] | None = None
+    local_arm: ChainModel, remote_arm: ChainModel, remote_origin: tuple[float, float] | None = None
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     """Visible x and y ranges of the scene (scene units: y down) holding both arms' workspaces."""
     ox = (remote_origin or scene_origin("remote", local_arm, remote_arm))[0]

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
-from teleop.shared.model.arm import ArmParams
+from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.telemetry.encoder import SideEncoder, rerun_module, send
 from teleop.shared.runtime.telemetry.layout import (
     APPLICATION_ID,
@@ -252,7 +252,7 @@ class RerunSink(BufferedSink):
         schema: Schema,
         *,
         viewer: ViewerSpec,
-        arm: ArmParams,
+        arm: ChainModel,
         wall_x: float | None,
         flush_interval: float = 0.03,
         draw_hz: float = 30.0,

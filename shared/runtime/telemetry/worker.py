@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
-from teleop.shared.model.arm import ArmParams
+from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.telemetry.layout import LIVE_SERIES, Scenario, flatten_stats
 from teleop.shared.runtime.telemetry.sinks import BufferedSink, RerunSink, discard, scenario_kwargs
 from teleop.shared.runtime.telemetry.viewer import ViewerSpec, disable_analytics, parse_viewer
@@ -54,7 +54,7 @@ WORKER_MODULE = "teleop.shared.runtime.telemetry"
 # --------------------------------------------------------------------------------------------
 # the pipe protocol
 
-_ARM_FIELDS = ("m1", "m2", "I1", "I2", "l1", "l2", "lc1", "lc2", "gravity")
+_ARM_FIELDS = ("length", "mass", "com", "inertia", "friction", "gravity")
 FRAME = struct.Struct("<cI")  # kind, payload length
 ROWS, STATS = b"R", b"S"
 
@@ -65,7 +65,7 @@ def worker_header(
     session: str,
     schema: Schema,
     viewer: ViewerSpec,
-    arm: ArmParams,
+    arm: ChainModel,
     wall_x: float | None,
     origin: tuple[float, float] | None,
     bounds: tuple[tuple[float, float], tuple[float, float]] | None,
@@ -96,7 +96,7 @@ def sink_from_header(h: Mapping[str, Any]) -> RerunSink:
         h["session"],
         schema,
         viewer=parse_viewer(h["viewer"]),
-        arm=ArmParams(**h["arm"]),
+        arm=ChainModel(**h["arm"]),
         wall_x=h["wall_x"],
         draw_hz=h["draw_hz"],
         origin=tuple(h["origin"]) if h["origin"] is not None else None,
@@ -163,7 +163,7 @@ class ProcessSink(BufferedSink):
         schema: Schema,
         *,
         viewer: ViewerSpec,
-        arm: ArmParams,
+        arm: ChainModel,
         wall_x: float | None,
         flush_interval: float = 0.03,
         draw_hz: float = 30.0,
