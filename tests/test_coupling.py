@@ -442,3 +442,55 @@ def test_a_starved_station_stays_stable(scenario) -> None:  # noqa: ANN001
         speeds.append(max(abs(station.dq[0]), abs(station.dq[1])))
     assert c.velocity_trips == 0 and c.holds == 0 and c.mode == CouplingMode.COUPLED
     assert max(speeds) < 1.0
+
+
+def test_a_state_of_the_wrong_dof_is_counted_and_refused_never_run(scenario) -> None:  # noqa: ANN001
+    """A 3-joint state sent to a 2-joint station, as wire bytes through Station.step: counted as
+    rejected_by_reason["dof"], never booked (the peer sample and the coupling stay as they were)."""
+    st_ = remote_station(scenario)
+    c = st_.coupling
+    seq = couple(st_)
+    peer_q, received_before = c.peer_q, c.link.stats()["received"]
+    t = (seq - 1) * DT
+    wrong = encode_state(StateMsg(LOCAL, 5, seq, t, t, (0.3, 0.2, 0.1), (0.0, 0.0, 0.0)))
+    result = st_.step(t, [wrong])
+    stats = c.link.stats()
+    assert stats["rejected_by_reason"].get("dof") == 1 and stats["rejected"] == 1
+    assert result.accepted == () and c.peer_q == peer_q and stats["received"] == received_before
+    assert c.mode == CouplingMode.COUPLED  # refused, not a fault
+    q_next = (peer_q[0] + 1e-4, peer_q[1])  # the right dof, a plausible step: taken
+    right = encode_state(StateMsg(LOCAL, 5, seq + 1, t + DT, t + DT, q_next, (0.0, 0.0)))
+    assert st_.step(t + DT, [right]).accepted == ((0, t + DT),) and c.peer_q == q_next
+
+
+def test_the_transport_receiver_refuses_a_state_of_the_wrong_dof() -> None:
+    """The daemons' receiver thread (StampedInbox, the real receive path) counts a state whose dof is
+    not the scenario's as rejected["dof"] and never queues it for the tick."""
+    import time
+
+    from teleop.shared.protocol.handshake import SessionView
+    from teleop.shared.protocol.wire import Authenticator
+    from teleop.shared.runtime.station_transport import StampedInbox
+    from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, state_key
+
+    auth = Authenticator(bytes(range(32)), "dof-test")
+    hub = MemoryHub()
+    sender, receiver = MemoryTransport(hub), MemoryTransport(hub)
+    sender.open()
+    receiver.open()
+    key = state_key("dof-test", "local")
+    inbox = StampedInbox(receiver.subscriber(key, capacity=16), time.perf_counter, 16, auth=auth, peer_code=LOCAL,
+                         session=lambda: SessionView(5, frozenset()), dof=2)  # fmt: skip
+    pub = sender.publisher(key)
+    try:
+        pub.put(encode_state(StateMsg(LOCAL, 5, 1, 1.0, 1.0, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0)), auth))
+        pub.put(encode_state(StateMsg(LOCAL, 5, 2, 1.0, 1.0, (0.1, 0.2), (0.0, 0.0)), auth))
+        t0 = time.perf_counter()
+        while inbox.received < 2 and time.perf_counter() - t0 < 5.0:
+            time.sleep(0.005)
+        assert inbox.rejected["dof"] == 1
+        assert [m.seq for _, m in inbox.drain()] == [2]
+    finally:
+        inbox.close()
+        sender.close()
+        receiver.close()

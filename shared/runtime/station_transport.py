@@ -188,7 +188,8 @@ class StampedInbox(_Receiver):
     """A receiver thread blocking on a subscriber; the tick drains ``(t_arrival, StateMsg)``.
 
     Each payload is screened (:func:`teleop.shared.protocol.wire.screen`: length, header bytes, MAC) before
-    anything is built, then decoded; only a state of the peer's side and of the epoch the
+    anything is built, then decoded; only a state of the peer's side, with the scenario's number
+    of joints (``dof``: any other is counted as ``rejected["dof"]``, never run) and of the epoch the
     handshake adopted (``session()``) is queued. The rest is counted by reason
     (``rejected``), or as ``unpaired`` (an authentic state of an epoch not adopted: before the
     handshake, or forged by a key holder) or ``stale_epoch`` (a replaced epoch).
@@ -200,10 +201,11 @@ class StampedInbox(_Receiver):
 
     def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
                  auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
-                 budget_hz: float = STATE_BUDGET_HZ) -> None:  # fmt: skip
+                 budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None) -> None:  # fmt: skip
         self._init_receiver(subscriber, clock, capacity, budget_hz)
         self._auth = auth
         self._peer_code = peer_code
+        self._dof = dof
         self._session = session
         self.unpaired = 0
         self.stale_epoch = 0
@@ -213,6 +215,7 @@ class StampedInbox(_Receiver):
     def _run(self) -> None:
         recv, clock, queue, auth = self._sub.recv, self._clock, self._queue, self._auth
         rejected, peer, session, spend = self.rejected, self._peer_code, self._session, self.budget.spend
+        dof = self._dof
         cap = queue.maxlen or 0
         while True:
             try:
@@ -231,6 +234,9 @@ class StampedInbox(_Receiver):
                 continue
             if msg.side != peer:
                 rejected["side"] += 1
+                continue
+            if dof is not None and len(msg.q) != dof:
+                rejected["dof"] += 1
                 continue
             view = session()
             if msg.epoch != view.peer_epoch:
@@ -463,7 +469,8 @@ class StationTransport:
             )  # fmt: skip
             self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), 4 * self.inbox_capacity),
                                        self.clock, self.inbox_capacity, auth=self.auth,
-                                       peer_code=Side(self.peer).code, session=self._clock_sync.session)  # fmt: skip
+                                       peer_code=Side(self.peer).code, session=self._clock_sync.session,
+                                       dof=self.agreement.dof)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
