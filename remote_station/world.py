@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import sub
 from typing import Any
 
 import pymunk
@@ -177,8 +178,8 @@ class ArmWorld:
         "_in_contact",
         "_substeps",
         "_bodies",
-        "_pairs",
         "_lengths",
+        "_state",
     )
 
     def __init__(
@@ -214,9 +215,8 @@ class ArmWorld:
         )
         self.links = tuple(bodies)
         self._bodies = self.links
-        # (body, the next body or None): link i receives tau_i - tau_{i+1}
-        self._pairs = tuple(zip(bodies, [*bodies[1:], None], strict=True))
         self._lengths = arm.length
+        self._state: tuple[JointVec, JointVec] | None = None  # (q, dq) of the current pose, read on demand
 
         tip_link = bodies[-1]
         self._tip = arm.length[-1] - arm.com[-1]  # end effector along link n from its centre of mass (m)
@@ -278,13 +278,14 @@ class ArmWorld:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"ArmWorld.step: dt must be finite and > 0, got {dt}")
         torques = [float(v) for v in tau]
-        body_torque = [a - b for a, b in zip(torques, [*torques[1:], 0.0], strict=True)]
-        pairs = tuple(zip(self._bodies, body_torque, strict=True))
+        torques.append(0.0)
+        pairs = tuple(zip(self._bodies, map(sub, torques, torques[1:]), strict=True))  # link i: tau_i - tau_{i+1}
         h = dt / self._substeps
         space = self.space
         self._imp_x = 0.0
         self._imp_y = 0.0
         self._touched = False
+        self._state = None
         for _ in range(self._substeps):
             # pymunk clears body forces and torques after every step: reapply them.
             for body, torque in pairs:
@@ -319,27 +320,24 @@ class ArmWorld:
 
     # -- read-back ------------------------------------------------------------------------
 
+    def _joint_state(self) -> tuple[JointVec, JointVec]:
+        """(q, dq) from the bodies' absolute angles and rates, read once per step (pymunk reads cost)."""
+        state = self._state
+        if state is None:
+            angles = [0.0, *(b.angle for b in self._bodies)]
+            rates = [0.0, *(b.angular_velocity for b in self._bodies)]
+            state = self._state = (tuple(map(sub, angles[1:], angles)), tuple(map(sub, rates[1:], rates)))
+        return state
+
     @property
     def q(self) -> JointVec:
         """Joint positions (rad): the angle of link 1, then each link's angle relative to the previous one."""
-        prev = 0.0
-        out = []
-        for body in self._bodies:
-            a = body.angle
-            out.append(a - prev)
-            prev = a
-        return tuple(out)
+        return self._joint_state()[0]
 
     @property
     def dq(self) -> JointVec:
         """Joint velocities (rad/s)."""
-        prev = 0.0
-        out = []
-        for body in self._bodies:
-            w = body.angular_velocity
-            out.append(w - prev)
-            prev = w
-        return tuple(out)
+        return self._joint_state()[1]
 
     @property
     def ee_position(self) -> Vec2:

@@ -204,6 +204,10 @@ class PeerCoupling:
         self.epoch = epoch
         self.dt = dt
         self.safety = (safety if safety is not None else SafetyParams()).for_joints(dof)
+        # quick tests before the per-joint ones (the usual case is well inside every limit):
+        # every q_i within [max q_min, min q_max] is within its own limits; every |v_i| <= min limit
+        self._q_inner = (max(self.safety.q_min), min(self.safety.q_max))
+        self._v_inner = min(params.velocity_limit)
         self.latch = ReflexLatch(self.safety)
         self.link = LinkReceiver()
         self.derivative = StreamDerivative(params.derivative_window, params.derivative_tau)
@@ -365,9 +369,10 @@ class PeerCoupling:
         """Own (``dq``) and peer speeds within ``velocity_limit``; counts a trip on its rising edge."""
         limit = self.params.velocity_limit
         pdq = self.peer_dq
-        over = any(map(gt, map(abs, pdq), limit))
-        if dq is not None:
-            over = over or any(map(gt, map(abs, dq), limit))
+        v = self._v_inner
+        over = not (-v <= min(pdq) and max(pdq) <= v) and any(map(gt, map(abs, pdq), limit))
+        if dq is not None and not over:
+            over = not (-v <= min(dq) and max(dq) <= v) and any(map(gt, map(abs, dq), limit))
         if over and not self._over_speed:
             self.velocity_trips += 1
             self.last_velocity_trip = {"own": list(dq) if dq is not None else None, "peer": list(pdq)}
@@ -452,7 +457,7 @@ class PeerCoupling:
         if latch.latched and not latch.auto_rearm_due(t):  # a reflex holds until re-armed
             self._enter_hold(self._latched_cause)
             return self._latched_cause
-        if q is not None:
+        if q is not None and not (self._q_inner[0] <= min(q) and max(q) <= self._q_inner[1]):
             bad = position_violation(q, self.safety)
             if bad is not None:
                 self._reflex(t, "position", joint=bad[0] + 1, q=bad[1], limit=bad[2])

@@ -12,6 +12,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from importlib.resources import files
+from operator import add
 from pathlib import Path
 from typing import Any
 
@@ -142,8 +143,8 @@ class DisturbanceParams:
         base = self.w(t) if side in self.sides else 0.0
         w = (base,) * n
         for pulse_side, pulse in self.pulses:
-            if pulse_side == side:
-                w = tuple([a + b for a, b in zip(w, pulse(t), strict=True)])
+            if pulse_side == side and pulse.start <= t < pulse.stop:  # (outside its window a pulse adds 0)
+                w = tuple(map(add, w, pulse.torque))
         return w
 
     def nominal(self, side: str, t: float, n: int) -> JointVec:
