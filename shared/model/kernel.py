@@ -777,7 +777,7 @@ def _bench(repeats: int) -> None:
         plant = pack_plant(model)
         gains = pack_gains(LAW2, tuple(model.theta), model.gravity, None, lam=3.0, k_t=15.0, k_s=45.0, k_d=5.0,
                            s_exp=0.5, gamma=0.6, threshold=0.1, s0=0.2)  # fmt: skip
-        x = pack_state(np.full(n, 0.5), np.full(n, 0.1), np.full(n, 0.05), np.full(n, 0.1))
+        x = pack_state([0.5] * n, [0.1] * n, [0.05] * n, [0.1] * n)
         out = np.zeros(2 * n + 1)
 
         args = (plant, gains, x, 1e-3, out)
