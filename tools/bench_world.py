@@ -23,9 +23,11 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 
+import numpy as np
 from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
 from teleop.shared.histogram import percentile
-from teleop.shared.model.arm import REMOTE_ARM, Vec2, gravity_torque, joint_torque_from_force
+from teleop.shared.model.arm import REMOTE_ARM, Vec2
+from teleop.shared.model.chain import gravity_torque, joint_torque_from_force
 from teleop.shared.runtime.cli import command_parser
 
 TARGET_US = 15.0
@@ -54,8 +56,8 @@ def _free_policy(world: ArmWorld) -> Vec2:
 def _push_policy(world: ArmWorld) -> Vec2:
     arm = world.arm
     q, dq = world.q, world.dq
-    g = gravity_torque(arm.theta, q, arm.gravity)
-    push = joint_torque_from_force(arm, q, (20.0, 0.0))
+    g = gravity_torque(arm.theta, np.asarray(q), arm.gravity)
+    push = joint_torque_from_force(arm, np.asarray(q), np.array([20.0, 0.0]))
     return (g[0] + push[0] - 3.0 * dq[0], g[1] + push[1] - 3.0 * dq[1])
 
 

@@ -51,7 +51,8 @@ from typing import Any
 
 from teleop.shared.config import ConfigError
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
-from teleop.shared.model.arm import ArmParams, Vec2, forward_kinematics
+from teleop.shared.model.arm import Vec2, forward_kinematics
+from teleop.shared.model.chain import ChainModel as ArmParams
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
@@ -103,7 +104,8 @@ def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
 def clamp_to_reach(arm: ArmParams, x: Vec2, margin: float = 0.02) -> Vec2:
     """``x`` moved radially into the arm's workspace annulus [|l1 - l2| + margin, l1 + l2 - margin] (m)."""
     r = math.hypot(x[0], x[1])
-    lo, hi = abs(arm.l1 - arm.l2) + margin, arm.l1 + arm.l2 - margin
+    l1, l2 = arm.length[0], arm.length[1]
+    lo, hi = abs(l1 - l2) + margin, l1 + l2 - margin
     if r < 1e-9:
         return (lo, 0.0)
     k = min(max(r, lo), hi) / r
@@ -359,7 +361,9 @@ def paced(rate: float, stop: threading.Event) -> Iterator[float]:
             t0, k = time.monotonic(), 0
 
 
-def start_target(link: OperatorLink, arm: ArmParams, fallback_q: Vec2, wait_s: float, stop: threading.Event) -> Vec2:
+def start_target(
+    link: OperatorLink, arm: ArmParams, fallback_q: tuple[float, ...], wait_s: float, stop: threading.Event
+) -> Vec2:
     """Where the master is (first feedback), else the scenario's start pose, as an end-effector target (m)."""
     end = time.monotonic() + wait_s
     while time.monotonic() < end and not stop.is_set():
@@ -371,7 +375,9 @@ def start_target(link: OperatorLink, arm: ArmParams, fallback_q: Vec2, wait_s: f
     return forward_kinematics(arm, fallback_q)[1]
 
 
-def run_keyboard(link: OperatorLink, arm: ArmParams, q0: Vec2, rate: float, step: float, stop: threading.Event) -> int:
+def run_keyboard(
+    link: OperatorLink, arm: ArmParams, q0: tuple[float, ...], rate: float, step: float, stop: threading.Event
+) -> int:
     import termios
     import tty as tty_mod
 
@@ -426,7 +432,7 @@ def run_replay(link: OperatorLink, points: list[TrackPoint], rate: float, loop: 
     return EXIT_OK
 
 
-def run_device(link: OperatorLink, path: str, arm: ArmParams, q0: Vec2, rate: float, speed: float, deadzone: float,
+def run_device(link: OperatorLink, path: str, arm: ArmParams, q0: tuple[float, ...], rate: float, speed: float, deadzone: float,
                fallback: tuple[int, int], stop: threading.Event) -> int:  # fmt: skip
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)

@@ -155,7 +155,7 @@ class StationDaemon(TickWork, LiveStatus):
         self.said: set[str] = set()  # failure lines already printed while running
         self._mismatch_said: tuple[str, ...] = ()
         self.station = station_cls.from_scenario(scenario, epoch=self.epoch, dt=self.period)
-        self.schema = station_cls.schema
+        self.schema = self.station.schema  # its columns are n wide (n = the scenario's joints)
         self.telemetry = telemetry
         self.stop_event = threading.Event()
         self._stop_lock = threading.Lock()
@@ -556,7 +556,9 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             from teleop.shared.runtime.telemetry import make_sink
 
             try:
-                daemon.telemetry = make_sink(side, config.session, scenario, settings, schema=station_cls.schema)
+                daemon.telemetry = make_sink(
+                    side, config.session, scenario, settings, schema=station_cls.schema_for(scenario.dof)
+                )
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         summary = asyncio.run(daemon.run())

@@ -182,7 +182,7 @@ class LiveStatus:
         rt = self.realtime_report
         tick = (rt or {}).get("tick") or {}
         rec = status_record(figures, side=self.side, session=self.session, epoch=self.epoch,
-                            scenario=self.scenario.name, dof=2, uptime_s=time.perf_counter() - self._wall_start,
+                            scenario=self.scenario.name, dof=self.scenario.dof, uptime_s=time.perf_counter() - self._wall_start,
                             extra={"operator": self.settings.operator.source if self.side == "local" else None,
                                    "operator_state": snap.operator_state,
                                    "peer_epoch": None if snap.peer_epoch is None else f"{snap.peer_epoch:016x}",
