@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
+	$(PY) -m teleop.shared.model.kernel  # compile the numba kernel into its cache once (~6 s), not in the first run
 	touch $(STAMP)
 
 demo: $(STAMP)
