@@ -486,11 +486,14 @@ def test_the_transport_receiver_refuses_a_state_of_the_wrong_dof() -> None:
     try:
         pub.put(encode_state(StateMsg(LOCAL, 5, 1, 1.0, 1.0, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0)), auth))
         pub.put(encode_state(StateMsg(LOCAL, 5, 2, 1.0, 1.0, (0.1, 0.2), (0.0, 0.0)), auth))
+        # wait for what the receiver lets through, not for its arrival count (it counts an arrival
+        # before screening and queueing it)
+        taken: list[int] = []
         t0 = time.perf_counter()
-        while inbox.received < 2 and time.perf_counter() - t0 < 5.0:
+        while not taken and time.perf_counter() - t0 < 5.0:
+            taken += [m.seq for _, m in inbox.drain()]
             time.sleep(0.005)
-        assert inbox.rejected["dof"] == 1
-        assert [m.seq for _, m in inbox.drain()] == [2]
+        assert taken == [2] and inbox.rejected["dof"] == 1
     finally:
         inbox.close()
         sender.close()

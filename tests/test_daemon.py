@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -255,3 +256,21 @@ def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port):
     assert code == 0 and summary["scenario"] == "paper-law1"
     assert not (first / "local.chunks").exists()
     assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law1"
+
+
+def test_demo_saves_the_merged_recording_where_save_says(
+    tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``save=FILE.rrd`` is that file, ``save=DIR`` is ``DIR/recording.rrd``, none is
+    ``OUT/recording.rrd``; a place that cannot be written stops the run before it starts."""
+    from teleop.tools.demo import main, recording_target
+
+    out = tmp_path / "out"
+    assert recording_target(None, out) == out / "recording.rrd"
+    assert recording_target(tmp_path / "r.rrd", out) == tmp_path / "r.rrd"
+    assert recording_target(tmp_path / "dir", out) == tmp_path / "dir" / "recording.rrd"
+    assert main(["--duration", "2", "--viewer", "save=/proc/nope", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "teleop-demo: --viewer save /proc/nope: cannot write there (No such file or directory); pick a writable directory"
+    ]

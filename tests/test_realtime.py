@@ -183,7 +183,8 @@ def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path
 
     assert procs[1].returncode == 0, err_n
     assert "Traceback" not in err_n
-    warnings = err_n.splitlines()
+    # nobody cannot write the checkout's numba cache: its first run compiles into its own and says so
+    warnings = [line for line in err_n.splitlines() if not line.startswith("compiling the numba kernel")]
     assert len(warnings) == 2, warnings
     assert "cannot run the tick thread at SCHED_FIFO 80: Operation not permitted" in warnings[0]
     assert "RLIMIT_RTPRIO >= 80 (now 0" in warnings[0]

@@ -75,3 +75,14 @@ def test_cli_bad_scenario_exit_code(tmp_path, capsys):
     bad.write_text('[scenario]\nlaw = "law2"\nduration = 1.0\n')
     assert main(["--scenario", str(bad), "--out", str(tmp_path)]) == 2
     assert "local: missing table" in capsys.readouterr().err
+
+
+def test_a_misspelt_station_field_is_refused_as_the_daemons_refuse_it(tmp_path, capsys):
+    """``[station]`` is checked by the simulator too: a typo is one line and exit 2, not ignored."""
+    from teleop.shared.core.scenario import SCENARIO_DIR
+
+    scenario = tmp_path / "typo.toml"
+    scenario.write_text((SCENARIO_DIR / "paper-law1.toml").read_text() + "\n[station]\nrate_hzz = 1000\n")
+    assert main(["--scenario", str(scenario), "--duration", "0.1", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop-sim: bad scenario: station.rate_hzz: unknown field"), err

@@ -426,7 +426,7 @@ def test_chain_points_are_the_models_forward_kinematics():
     from teleop.shared.runtime.telemetry import chain_points
 
     arm = load_scenario("paper-law2").remote.arm
-    assert link_lengths(arm) == (arm.l1, arm.l2)
+    assert link_lengths(arm) == tuple(arm.lengths) == (0.8, 0.6)
     q = np.random.default_rng(5).uniform(-3, 3, size=(50, 2))
     pts = chain_points(link_lengths(arm), q, (2.6, 0.0))
     for row, p in zip(q, pts, strict=True):

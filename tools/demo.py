@@ -46,6 +46,7 @@ from teleop.shared.runtime.cli import (
     prepare_run_dir,
     run_command,
     wants_debug,
+    writable_dir,
 )
 from teleop.shared.side import SIDES
 from teleop.tools.pair import (
@@ -178,6 +179,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def recording_target(path: Path | None, out: Path) -> Path:
+    """The merged recording of ``--viewer save[=PATH]``: PATH if it names an ``.rrd`` file,
+    ``PATH/recording.rrd`` for a directory, ``OUT/recording.rrd`` without PATH."""
+    if path is None:
+        return out / "recording.rrd"
+    return path if path.suffix == ".rrd" else path / "recording.rrd"
+
+
 def run_demo(
     args: argparse.Namespace,
     *,
@@ -201,9 +210,13 @@ def run_demo(
     from teleop.shared.runtime.telemetry import parse_viewer
 
     try:
-        parse_viewer(args.viewer)
+        viewer = parse_viewer(args.viewer)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    recording = None
+    if viewer.kind == "save":  # where the merged recording goes: checked before anything runs
+        recording = recording_target(viewer.path, Path(args.out))
+        writable_dir(recording.parent, "--viewer save")
     scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
     if args.duration is None:
         args.duration = scenario.duration
@@ -262,7 +275,7 @@ def run_demo(
         if parts:
             from teleop.tools.recording import merge_recordings
 
-            target = Path(args.viewer.split("=", 1)[1]) if "=" in args.viewer else out / "recording.rrd"
+            target = recording or out / "recording.rrd"
             merge_recordings(parts, target)
             summary["recording"] = str(target)
             for part in parts:

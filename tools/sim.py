@@ -43,8 +43,12 @@ def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict
     """Run the scenario; returns (merged trace arrays, real-time factor of the stepping).
 
     The local epoch is 1 and the remote 2 (fixed, so a run is a pure function of the
-    scenario and its seed).
+    scenario and its seed). The scenario's ``[station]`` table is checked as the daemons check
+    it (a misspelt field is a ``ConfigError`` here too, not silently ignored).
     """
+    from teleop.shared.runtime.daemon_cli import StationSettings
+
+    StationSettings.from_config(scenario.station, "station")
     dt = scenario.dt
     local = LocalStation.from_scenario(scenario, epoch=1)
     remote = RemoteStation.from_scenario(scenario, epoch=2)
@@ -167,7 +171,7 @@ def stability_lines(st: Mapping[str, Any]) -> list[str]:
                 if r["holds"]
                 else (f"VIOLATED ({r['ratio']:.1f}x)" if r["ratio"] is not None else "VIOLATED (kappa <= 0)")
             )
-            lines.append(f"(44)-(45) {side}: kappa = k_t - k_d T_dil/2 = {r['kappa']:.2f} vs lambda k_t T_bar = {r['bound']:.2f} "
+            lines.append(f"(44)-(45) {side}: kappa = k_t - k_d T_dil/2 = {r['kappa']:.3g} vs lambda k_t T_bar = {r['bound']:.3g} "
                          f"(T_dil {r['T_dil']:.3g}, T_bar {r['T_bar']:.3g} s): {verdict_text}")  # fmt: skip
         if not c["holds"]:
             lines.append(
@@ -288,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.duration is not None:
-            check_number(args.duration, "--duration", low=0.0, low_open=True)
+            check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
         writable_dir(args.out)
     except UsageError as exc:
         fail_line("teleop-sim", str(exc))
@@ -298,10 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         scenario = load_scenario(args.scenario)
+        trace, factor = simulate(scenario, duration=args.duration)  # checks [station] before it steps
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
-    trace, factor = simulate(scenario, duration=args.duration)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "trace.npz", **trace)  # type: ignore[arg-type]

@@ -52,7 +52,7 @@ from typing import Any
 from teleop.shared.config import ConfigError
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
 from teleop.shared.model.arm import Vec2, forward_kinematics
-from teleop.shared.model.chain import ChainModel as ArmParams
+from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport import (
     DEFAULT_ENDPOINT,
@@ -101,7 +101,7 @@ def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
     return keys, b""
 
 
-def clamp_to_reach(arm: ArmParams, x: Vec2, margin: float = 0.02) -> Vec2:
+def clamp_to_reach(arm: ChainModel, x: Vec2, margin: float = 0.02) -> Vec2:
     """``x`` moved radially into the arm's workspace annulus [|l1 - l2| + margin, l1 + l2 - margin] (m)."""
     r = math.hypot(x[0], x[1])
     l1, l2 = arm.length[0], arm.length[1]
@@ -123,7 +123,7 @@ class KeyboardState:
     quit: bool = False
 
 
-def apply_key(state: KeyboardState, key: str, arm: ArmParams) -> KeyboardState:
+def apply_key(state: KeyboardState, key: str, arm: ChainModel) -> KeyboardState:
     """One key press: arrows move the target by ``step`` (kept within reach), ``faster`` /
     ``slower`` double / halve the step (1 mm to 0.2 m), ``reset`` returns to the start,
     ``pause`` toggles publishing, ``quit`` ends."""
@@ -362,7 +362,7 @@ def paced(rate: float, stop: threading.Event) -> Iterator[float]:
 
 
 def start_target(
-    link: OperatorLink, arm: ArmParams, fallback_q: tuple[float, ...], wait_s: float, stop: threading.Event
+    link: OperatorLink, arm: ChainModel, fallback_q: tuple[float, ...], wait_s: float, stop: threading.Event
 ) -> Vec2:
     """Where the master is (first feedback), else the scenario's start pose, as an end-effector target (m)."""
     end = time.monotonic() + wait_s
@@ -376,7 +376,7 @@ def start_target(
 
 
 def run_keyboard(
-    link: OperatorLink, arm: ArmParams, q0: tuple[float, ...], rate: float, step: float, stop: threading.Event
+    link: OperatorLink, arm: ChainModel, q0: tuple[float, ...], rate: float, step: float, stop: threading.Event
 ) -> int:
     import termios
     import tty as tty_mod
@@ -432,7 +432,7 @@ def run_replay(link: OperatorLink, points: list[TrackPoint], rate: float, loop: 
     return EXIT_OK
 
 
-def run_device(link: OperatorLink, path: str, arm: ArmParams, q0: tuple[float, ...], rate: float, speed: float, deadzone: float,
+def run_device(link: OperatorLink, path: str, arm: ChainModel, q0: tuple[float, ...], rate: float, speed: float, deadzone: float,
                fallback: tuple[int, int], stop: threading.Event) -> int:  # fmt: skip
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
@@ -561,6 +561,11 @@ def run(args: argparse.Namespace) -> int:
     points = load_track(args.replay) if args.replay else []
     scenario = load_scenario(args.scenario)
     side = scenario.remote if args.frame == "remote" else scenario.local
+    if side.arm.n != 2 and (args.keyboard or args.device or any(p.x is not None for p in points)):
+        raise UsageError(
+            f"end-effector targets need a two-joint arm (the {args.scenario} scenario's has {side.arm.n}); "
+            "replay joint set-points (a track of q) instead"
+        )
     if points and any(p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None for p in points):
         bad = next(p for p in points if p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None)
         raise UsageError(

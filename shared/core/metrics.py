@@ -351,7 +351,7 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
     if e is not None and not e <= SETTLED_E_MAX_RAD:
         problems.append(f"settled |e| above {SETTLED_E_MAX_RAD} rad")
     force = q.get("contact_force_N") or {}
-    contact = f"contact {q.get('contact_time_s', 0.0):.1f} s" + (
+    contact = f"contact {q.get('contact_time_s', 0.0):.3g} s" + (
         f" (median {force['median']:.0f} N, peak {force['peak']:.0f} N)" if force else ""
     )
     e_text = f"{e:.2g} rad" if e is not None else "-"

@@ -345,7 +345,8 @@ class Scenario:
     """A parsed scenario file (:func:`parse_scenario`; each field's key in the TOML below).
 
     ``gains``, ``channel`` and ``station`` keep their TOML tables: the laws, the channel of each
-    direction and the station settings are built from them (and checked here, at load).
+    direction and the station settings are built from them (the laws and the channels checked here, at load;
+    ``station`` by the daemons and the simulator, which read it with the runtime's settings).
     """
 
     path: str = field(metadata={"config": False})

@@ -201,13 +201,13 @@ class LiveStatus:
             return
         row, state = feedback
 
-        def pair(name: str) -> list[float] | None:
-            i = at[name]
-            a, b = row[i], row[i + 1]
-            return [a, b] if math.isfinite(a) and math.isfinite(b) else None
+        def joints(name: str) -> list[float] | None:
+            """The n joint values of column ``name``, None unless all are finite."""
+            values = row[at[name] : at[name] + self.scenario.dof]
+            return list(values) if all(math.isfinite(v) for v in values) else None
 
-        doc = {"t": row[0], "mode": CouplingMode(int(row[at["mode_l"]])).label, "q": pair("q_l"),
-               "tau": pair("tau_l"), "tau_h": pair("tau_h"), "setpoint": pair("setpoint"), "operator": state}  # fmt: skip
+        doc = {"t": row[0], "mode": CouplingMode(int(row[at["mode_l"]])).label, "q": joints("q_l"),
+               "tau": joints("tau_l"), "tau_h": joints("tau_h"), "setpoint": joints("setpoint"), "operator": state}  # fmt: skip
         try:
             net.publish_feedback(json.dumps(doc, separators=(",", ":")).encode())
         except TransportClosedError:

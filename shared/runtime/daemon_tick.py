@@ -27,6 +27,7 @@ from typing import Any
 
 from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.operator_input import ExternalOperator
+from teleop.shared.core.scenario import Scenario
 from teleop.shared.histogram import Histogram
 from teleop.shared.protocol.wire import Authenticator, encode_state, make_state
 from teleop.shared.runtime.daemon_cli import StationSettings
@@ -97,6 +98,7 @@ class TickWork:
     # the daemon's, read-only here
     side: str
     settings: StationSettings
+    scenario: Scenario
     station: Any
     auth: Authenticator
     telemetry: Any
@@ -209,8 +211,9 @@ class TickWork:
         self._mode_events.put(ModeChange(t, old, f"operator:{op.state}", why, None))
 
     def _error_of(self, row: tuple[float, ...]) -> float:
+        """max_j |e_j| of the row's coordination error (rad; all n joints), NaN without one."""
         i = self._err_index
-        return math.nan if i is None else max(abs(row[i]), abs(row[i + 1]))
+        return math.nan if i is None else max(abs(v) for v in row[i : i + self.scenario.dof])
 
     def _promote_raw_latency(self, offset: float) -> None:
         for lat in self._raw_latency:

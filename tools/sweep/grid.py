@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
-from teleop.shared.core.scenario import DIRECTIONS, LAW_CLASSES, SCENARIO_GIVEN
+from teleop.shared.core.scenario import DIRECTIONS, LAW_CLASSES, law_gains
 from teleop.shared.protocol.delay import SinusoidDelay, delay_from_config
 from teleop.shared.runtime.cli import UsageError
 
@@ -121,7 +121,7 @@ def normalise(doc: Mapping[str, Any], *, base_dir: str | None = None) -> dict[st
             table = gains.setdefault(law, {})
             if isinstance(table, dict):
                 for f in fields(cls):
-                    if f.name not in SCENARIO_GIVEN and f.name not in table:
+                    if f.name in law_gains(law) and f.name not in table:
                         table[f.name] = f.default
     return out
 

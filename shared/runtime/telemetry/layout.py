@@ -82,7 +82,7 @@ _NAMESPACE = uuid.UUID("5b0f1c1e-7a35-4c1e-9d55-0e1e0b7e1e0a")  # fixed: session
 
 class _SideLike(Protocol):
     @property
-    def arm(self) -> Any: ...  # an ArmParams: only :func:`link_lengths` reads it
+    def arm(self) -> Any: ...  # a ChainModel: only :func:`link_lengths` reads it
 
 
 class _WallLike(Protocol):
@@ -107,14 +107,10 @@ Lengths = tuple[float, ...]
 
 
 def link_lengths(arm: Any) -> Lengths:
-    """The link lengths of an arm (m, base to tip), n floats: the one place the drawing reads an arm.
-
-    An arm with a ``lengths`` sequence (the n-link chain) gives it; today's two-link
-    ``ArmParams`` gives ``(l1, l2)``. Raises ValueError unless every length is finite and > 0.
-    """
-    raw = getattr(arm, "lengths", None)
-    lengths = tuple(float(v) for v in raw) if raw is not None else (float(arm.l1), float(arm.l2))
-    return check_lengths(lengths)
+    """The link lengths of an arm (m, base to tip), n floats: the one place the drawing reads an arm
+    (a :class:`~teleop.shared.model.chain.ChainModel`, or anything with its ``lengths``).
+    Raises ValueError unless every length is finite and > 0."""
+    return check_lengths(tuple(float(v) for v in arm.lengths))
 
 
 def side_lengths(scenario: Scenario, side: str) -> Lengths:
