@@ -214,7 +214,7 @@ def run_demo(
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     recording = None
-    if viewer.kind == "save":  # where the merged recording goes: checked before anything runs
+    if viewer.kind == "save" and viewer.path is not None:  # checked before anything runs (--out is, below)
         recording = recording_target(viewer.path, Path(args.out))
         writable_dir(recording.parent, "--viewer save")
     scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
