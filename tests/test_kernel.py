@@ -314,3 +314,15 @@ def test_main_refuses_unknown_arguments(capsys: pytest.CaptureFixture[str]) -> N
     assert "usage:" in capsys.readouterr().err
     assert kernel.main([]) == 0
     assert math.isfinite(float(capsys.readouterr().out.split("warm ")[1].split(" s")[0]))
+
+
+def test_a_clamp_keeps_a_nan_visible_to_the_finiteness_checks() -> None:
+    """NaN compares false: written as ``v if v < lim else lim`` it would become +lim and pass the
+    station's non-finite check (fault and hold) as a full positive torque."""
+    import math
+
+    from teleop.shared.model import kernel
+
+    assert math.isnan(kernel._clamp(math.nan, 2.0))
+    assert kernel._clamp(math.inf, 2.0) == 2.0 and kernel._clamp(-math.inf, 2.0) == -2.0
+    assert [kernel._clamp(v, 2.0) for v in (-3.0, -2.0, 0.5, 2.0, 3.0)] == [-2.0, -2.0, 0.5, 2.0, 2.0]

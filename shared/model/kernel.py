@@ -429,9 +429,8 @@ def _law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray, ws: np.ndarra
     if gains[G_HAS_LIMIT] != 0.0:
         for i in range(n):
             lim = gains[G_HEAD + i]
-            v = tau[i] if tau[i] < lim else lim  # max(-lim, min(lim, tau)) as Python evaluates it
-            v = v if v > -lim else -lim
-            if v != tau[i]:
+            v = _clamp(tau[i], lim)
+            if v != tau[i] and v == v:
                 saturated = 1.0
             out[i] = v
     else:
@@ -472,6 +471,16 @@ S_K_SOFT = 1  # the soft zone's stiffness (N m/rad)
 S_D_SOFT = 2  # its damping on outward speed (N m s/rad)
 S_MAX_STEP = 3  # largest change of the applied torque per tick (N m)
 S_HEAD = 4  # then q_min (n), q_max (n), the side's torque limit (n)
+
+
+@_jit
+def _clamp(v: float, lim: float) -> float:
+    """v limited to [-lim, lim] (the value of max(-lim, min(lim, v))); a NaN stays NaN, so the
+    finiteness checks after a clamp still see it (a NaN compared false would become +lim)."""
+    if v != v:
+        return v
+    v = v if v < lim else lim
+    return v if v > -lim else -lim
 
 
 @_jit
@@ -530,12 +539,9 @@ def coupled(
                     tau[i] = alpha * lo[i] + beta * tau[i]
             ok = True
             for i in range(n):
-                lim = safety[lim0 + i]
-                v = tau[i] if tau[i] < lim else lim
-                v = v if v > -lim else -lim
-                tau[i] = v
-                if not math.isfinite(v):
+                if not math.isfinite(tau[i]):  # before the clamp, which would make a NaN the limit
                     ok = False
+                tau[i] = _clamp(tau[i], safety[lim0 + i])
             if ok:
                 for i in range(n):
                     s[i] = lo[n + i]
