@@ -4,7 +4,8 @@
 law on e_r = q_l(t - T_l) - q_r, and advances the remote arm under
 M q'' + C q' + g = tau_r - tau_e + w_r (eq. 1). By default the arm lives in a pymunk
 world with a wall (:mod:`teleop.remote_station.world`), where tau_e comes from real contact;
-``remote_physics = "model"`` integrates the Euler-Lagrange model instead (no wall).
+``remote_physics = "model"`` integrates the Euler-Lagrange model instead (no wall), and
+``"fast-wall"`` the model against the same wall with a compiled penalty contact (for speed).
 The tick itself is :class:`teleop.shared.core.station.Station`'s.
 """
 
@@ -44,10 +45,16 @@ REMOTE_SCHEMA: Schema = remote_schema(2)
 
 
 def make_plant(scenario: Scenario) -> Plant:
-    """The plant named by ``scenario.remote_physics`` (``"pymunk"`` or ``"model"``)."""
+    """The plant named by ``scenario.remote_physics``: ``"pymunk"`` (the world with the wall),
+    ``"model"`` (the chain model, no wall) or ``"fast-wall"`` (the chain model against the same wall,
+    compiled penalty contact: :mod:`teleop.shared.model.contact`)."""
     side = scenario.remote
     if scenario.remote_physics == "model":
         return ModelPlant(side.arm, side.q0, side.dq0)
+    if scenario.remote_physics == "fast-wall":
+        from teleop.shared.model.contact import WallPlant  # its ee_radius default is the world's (a test says so)
+
+        return WallPlant(side.arm, side.q0, side.dq0, wall=scenario.wall)
     from teleop.remote_station.world import ArmWorld, WorldParams
 
     return ArmWorld(side.arm, side.q0, side.dq0, params=WorldParams(wall=scenario.wall))

@@ -289,8 +289,9 @@ class SideParams:
         "for every joint, or one per joint)")  # fmt: skip
     torque_limit: JointVec = field_spec((DEFAULT_TORQUE_LIMIT,), unit="N m", ge=1e-6, broadcast=True, help="per "
         "joint (one number for every joint, or one per joint); must carry gravity")  # fmt: skip
-    physics: str = field_spec("pymunk", choices=("pymunk", "model"), help="remote side: the pymunk world with "
-        "the wall, or the Euler-Lagrange model (no wall)")  # fmt: skip
+    physics: str = field_spec("pymunk", choices=("pymunk", "model", "fast-wall"), help="remote side: the pymunk "
+        "world with the wall, the Euler-Lagrange model (no wall), or the model against a compiled penalty wall "
+        "(fast-wall: the same wall, for speed)")  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)
@@ -402,7 +403,7 @@ class Scenario:
 
     @property
     def remote_physics(self) -> str:
-        """``"pymunk"`` (the world with the wall) or ``"model"``."""
+        """``"pymunk"`` (the world with the wall), ``"model"`` (no wall) or ``"fast-wall"`` (model + compiled wall)."""
         return self.remote.physics
 
     def make_law(self, side: str) -> Law:

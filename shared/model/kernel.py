@@ -29,6 +29,8 @@ Entry points (each writes into its array arguments and returns nothing):
 * :func:`tick` (plant, gains, x, dt, out): law, then the plant step with ``tau + tau_extra``.
 * :func:`coupled` (gains, hold, safety, x, alpha, out): a station's applied torque of one tick (the
   law blended with the hold, the faults, the soft limits, the rate limit, the saturation).
+* :func:`wall_step` (plant, wall, x, tau, dt, contact): one step of the chain with its end-effector
+  circle against a wall (penalty contact, Coulomb friction; :mod:`teleop.shared.model.contact`).
 
 Dynamics: in absolute link angles ``phi = S q`` the chain is ``D(phi) phi'' + h(phi, phi') =
 S^-T (tau - F q')`` (``M = S^T D S``); D (n x n, ``D_ii = J_i``, ``D_ij = b_ij cos(phi_i - phi_j)``)
@@ -70,9 +72,11 @@ __all__ = [
     "pack_gains",
     "pack_plant",
     "pack_safety",
+    "pack_wall",
     "pack_state",
     "plant_step",
     "tick",
+    "wall_step",
     "warm",
 ]
 
@@ -597,6 +601,146 @@ def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: 
     """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
 
 
+# -- the compiled wall (fast-wall) ------------------------------------------------------------
+# Here rather than in a module of its own: numba's cache checks only the file a function is
+# defined in, so a contact module calling _forward_dynamics would keep stale code when this changes.
+
+W_X0 = 0  # wall (pack_wall): the face x (m); the wall occupies x >= W_X0 within [y_min, y_max]
+W_Y_MIN = 1  # m
+W_Y_MAX = 2  # m
+W_DEPTH = 3  # m, depth of the slab behind the face
+W_RADIUS = 4  # end-effector circle radius (m)
+W_MU = 5  # Coulomb friction coefficient
+W_K = 6  # normal penalty stiffness (N/m)
+W_C = 7  # normal penalty damping (N s/m)
+W_KT = 8  # tangential (stick) stiffness (N/m)
+W_CT = 9  # tangential damping (N s/m)
+W_SUBSTEPS = 10  # integration substeps per call
+W_ENABLED = 11  # 1.0: there is a wall
+W_HEAD = 12  # then the link lengths (n)
+
+C_FX, C_FY = 0, 1  # contact (out of wall_step): force of the wall on the end effector averaged over the step (N)
+C_IN_CONTACT = 2  # 1.0: the circle overlapped the wall in some substep
+C_PEN = 3  # overlap at the end of the step (m)
+C_ANCHOR_X, C_ANCHOR_Y = 4, 5  # stick anchor (m, world frame), carried between calls
+C_ANCHORED = 6  # 1.0: the anchor is set (the contact persists)
+C_HEAD = 7  # then tau_e (n) = -J^T F averaged over the step (N m)
+
+
+@_jit
+def _wall_force(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, c: np.ndarray, tau_c: np.ndarray) -> float:
+    """Penalty force of the wall on the end-effector circle at (q, dq): F into ``c[C_FX:C_FY+1]``,
+    J^T F into ``tau_c`` (N m); updates the stick anchor in ``c``; returns the overlap (m, 0 if none).
+
+    Normal: ``max(0, k d + c_n d')`` along the outward normal (d the overlap). Tangential: a
+    stick spring ``k_t`` (plus damping ``c_t``) from the anchor set where the contact began,
+    capped at ``mu F_n``; beyond the cap the anchor slides with the end effector (Coulomb slip).
+    """
+    l0 = W_HEAD
+    ex = ey = vx = vy = 0.0
+    phi = w = 0.0
+    for i in range(n):
+        phi += q[i]
+        w += dq[i]
+        cs, sn = math.cos(phi), math.sin(phi)
+        ex += wall[l0 + i] * cs
+        ey += wall[l0 + i] * sn
+        vx -= w * wall[l0 + i] * sn
+        vy += w * wall[l0 + i] * cs
+    r = wall[W_RADIUS]
+    x0 = wall[W_X0]
+    py = min(max(ey, wall[W_Y_MIN]), wall[W_Y_MAX])
+    if ex >= x0 and py == ey:  # centre inside the slab: the face is the nearest exit
+        nx, ny = -1.0, 0.0
+        pen = r + (ex - x0)
+    else:
+        px = min(max(ex, x0), x0 + wall[W_DEPTH])
+        dx, dy = ex - px, ey - py
+        dist = math.sqrt(dx * dx + dy * dy)
+        pen = r - dist
+        if dist > 0.0:
+            nx, ny = dx / dist, dy / dist
+        else:
+            nx, ny = -1.0, 0.0
+    fx = fy = 0.0
+    if wall[W_ENABLED] != 0.0 and pen > 0.0:
+        vn = vx * nx + vy * ny  # < 0: moving into the wall
+        fn = wall[W_K] * pen - wall[W_C] * vn
+        if fn < 0.0:
+            fn = 0.0
+        tx, ty = -ny, nx
+        if c[C_ANCHORED] == 0.0:
+            c[C_ANCHOR_X] = ex
+            c[C_ANCHOR_Y] = ey
+            c[C_ANCHORED] = 1.0
+        slip = (ex - c[C_ANCHOR_X]) * tx + (ey - c[C_ANCHOR_Y]) * ty
+        vt = vx * tx + vy * ty
+        ft = -wall[W_KT] * slip - wall[W_CT] * vt
+        cap = wall[W_MU] * fn
+        if abs(ft) > cap:  # slip: the anchor follows so that the spring alone carries the cap
+            ft = cap if ft > 0.0 else -cap
+            back = -ft / wall[W_KT] if wall[W_KT] > 0.0 else 0.0
+            c[C_ANCHOR_X] = ex - back * tx
+            c[C_ANCHOR_Y] = ey - back * ty
+        fx = fn * nx + ft * tx
+        fy = fn * ny + ft * ty
+    else:
+        c[C_ANCHORED] = 0.0
+        pen = 0.0
+    c[C_FX] = fx
+    c[C_FY] = fy
+    acc = 0.0  # J[:, k] = sum_{i >= k} l_i (-sin phi_i, cos phi_i); tau_c = J^T F
+    for k in range(n - 1, -1, -1):
+        a = 0.0
+        for i in range(k + 1):
+            a += q[i]
+        acc += wall[l0 + k] * (-math.sin(a) * fx + math.cos(a) * fy)
+        tau_c[k] = acc
+    return pen
+
+
+@_jit
+def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray) -> None:
+    """One step of dt (s) of the chain against the wall, in ``wall[W_SUBSTEPS]`` semi-implicit Euler
+    substeps, each under ``tau + J^T F`` with F the penalty force at its start (:func:`_wall_force`).
+
+    Updates q, dq in ``x``; writes the step's mean force, contact flag, final overlap and mean
+    tau_e = -J^T F into ``c`` (layout ``C_*``, length ``C_HEAD + n``, zeros to start), which also carries the
+    stick anchor from one call to the next.
+    """
+    n = int(plant[P_N])
+    m = int(wall[W_SUBSTEPS])
+    h = dt / m
+    ws = np.empty(3 * n + n * n + 4 * n)
+    tau_c = ws[:n]
+    tau_net = ws[n : 2 * n]
+    ddq = ws[2 * n : 3 * n]
+    scratch = ws[3 * n :]
+    sfx = sfy = 0.0
+    touched = 0.0
+    for k in range(n):
+        c[C_HEAD + k] = 0.0
+    pen = 0.0
+    for _ in range(m):
+        pen = _wall_force(wall, n, x[:n], x[n : 2 * n], c, tau_c)
+        if pen > 0.0:
+            touched = 1.0
+        sfx += c[C_FX]
+        sfy += c[C_FY]
+        for k in range(n):
+            tau_net[k] = tau[k] + tau_c[k]
+            c[C_HEAD + k] -= tau_c[k] / m
+        _forward_dynamics(plant, x[:n], x[n : 2 * n], tau_net, ddq, scratch)
+        for i in range(n):
+            v = x[n + i] + h * ddq[i]
+            x[n + i] = v
+            x[i] = x[i] + h * v
+    c[C_FX] = sfx / m
+    c[C_FY] = sfy / m
+    c[C_IN_CONTACT] = touched
+    c[C_PEN] = pen  # at the start of the last substep
+
+
 # -- packing (Python) ----------------------------------------------------------------------
 
 
@@ -643,6 +787,19 @@ def pack_gains(
     return np.concatenate((head, th))
 
 
+def pack_wall(
+    lengths: Sequence[float], *, x: float, y_min: float, y_max: float, depth: float, radius: float, mu: float,
+    stiffness: float, damping: float, tangential_stiffness: float, tangential_damping: float, substeps: int,
+    enabled: bool = True,
+) -> np.ndarray:  # fmt: skip
+    """The ``wall`` array of :func:`wall_step` (layout ``W_*``, then the n link lengths in m)."""
+    if substeps < 1:
+        raise ValueError(f"pack_wall: substeps must be >= 1, got {substeps}")
+    head = [x, y_min, y_max, depth, radius, mu, stiffness, damping, tangential_stiffness, tangential_damping,
+            float(substeps), 1.0 if enabled else 0.0]  # fmt: skip
+    return np.array([*head, *lengths], dtype=np.float64)
+
+
 def pack_safety(
     q_min: Sequence[float], q_max: Sequence[float], torque_limit: Sequence[float], *, soft_margin: float,
     soft_stiffness: float, soft_damping: float, max_step: float,
@@ -678,7 +835,7 @@ def pack_state(
 
 # -- warming the cache ---------------------------------------------------------------------
 
-_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "_probe")
+_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "wall_step", "_probe")
 _warm_lock = threading.Lock()
 _warmed = False
 
@@ -733,6 +890,10 @@ def warm(stream: TextIO | None = None) -> float:
         safety = pack_safety((-3.0, -3.0), (3.0, 3.0), (50.0, 50.0), soft_margin=0.2, soft_stiffness=200.0,
                              soft_damping=20.0, max_step=60.0)  # fmt: skip
         coupled(gains, hold, safety, x, 0.5, np.zeros(9))
+        wall = pack_wall((0.8, 0.6), x=0.25, y_min=-2.0, y_max=2.0, depth=10.0, radius=0.02, mu=0.3,
+                         stiffness=1e5, damping=300.0, tangential_stiffness=1e5, tangential_damping=300.0,
+                         substeps=2)  # fmt: skip
+        wall_step(plant, wall, x, out[:2].copy(), 1e-3, np.zeros(C_HEAD + 2))
         _probe(plant, gains, x, 1e-3, out)
         if timer is not None:
             timer.cancel()
