@@ -7,25 +7,31 @@ The same geometry as the pymunk world (:mod:`teleop.remote_station.world`): a ci
 keeps the plant's Python face (``q``, ``dq``, ``contact_force``, ``tau_e``, ``step``), as
 :class:`teleop.shared.core.station.ModelPlant` does for free space.
 
-Contact model, per substep of ``dt / substeps``: overlap ``d`` and outward normal ``n`` from the
-nearest point of the slab; normal force ``max(0, k d - c v_n)``; tangential force from a stick
-spring ``k_t`` (damping ``c_t``) anchored where the contact began, capped at ``mu F_n`` (the anchor
-slides beyond the cap: Coulomb slip); ``tau = tau_cmd + J^T F``, then one semi-implicit Euler step
-of the chain (velocity first, as the model plant). ``contact_force`` and ``tau_e = -J^T F`` are
-the means over the step's substeps, like the world's (the impulse over the step / dt).
+Contact model, per substep of ``dt / substeps`` (:func:`~teleop.shared.model.kernel.wall_step`):
+overlap ``d`` and outward normal ``n`` from the nearest point of the slab; a penalty written as the
+natural frequency ``omega`` and damping ratio ``zeta`` of the contact mode (as MuJoCo's solref or
+Box2D's soft contact): ``F_n = max(0, m_n (omega^2 d - 2 zeta omega v_n))`` with ``m_n`` the end
+effector's effective mass along the normal at the current pose (``1 / (n^T J M^-1 J^T n)``);
+tangentially a stick spring of the same frequency toward the anchor set where the contact began,
+capped at ``mu F_n`` (the anchor slides beyond the cap: Coulomb slip); ``tau = tau_cmd + J^T F``,
+then one semi-implicit Euler step of the chain (velocity first, as the model plant).
+``contact_force`` and ``tau_e = -J^T F`` are the means over the step's substeps, like the world's
+(its impulse over the step / dt).
 
 Defaults (:class:`ContactParams`), chosen with ``tests/test_fast_wall.py`` (cross-validation on
 the paper scenarios against pymunk):
 
-* ``stiffness = 2e5`` N/m: 0.1-0.2 mm of overlap at the paper scenarios' 15-35 N, the same order as
-  pymunk's resting overlap (its ``collision_slop``, 0.2 mm), so the contact pose is the same to
-  ~1e-4 rad; the normal mode (end-effector effective mass ~0.3-1 kg) is ~450-800 rad/s, 0.1-0.2 rad
-  per 0.25 ms substep, well inside semi-implicit Euler's bound of 2.
-* ``damping = 600`` N s/m: about critical for 0.5 kg (2 sqrt(k m) = 630), so an impact does not
-  bounce (the world's wall has elasticity 0 in every scenario) and c h / m ~ 0.3 per substep.
-* ``tangential_stiffness = 2e5`` N/m, ``tangential_damping = 600`` N s/m: sticking creeps by
-  F_t / k_t < 0.1 mm, as pymunk's friction constraint holds the point to its slop.
-* ``substeps = 4`` (0.25 ms): the kernel step costs ~1 us each, so four stay far under pymunk's 2.
+* ``omega = 1000`` rad/s: the resting overlap is ``F / (m_n omega^2)``: 0.06 mm for the paper
+  2-DoF arm's ~30 N on ~0.5 kg, and about the same for the 3-DoF stylus's ~2 N on a few grams,
+  below pymunk's resting overlap (its ``collision_slop``, 0.2 mm), so the contact pose agrees to
+  ~1e-4 rad. A fixed stiffness cannot serve both: 2e5 N/m with critical damping for 0.5 kg was
+  right on the 2-DoF arm and diverged at once on the 3-DoF one (damping 600 N s/m on ~5 g is
+  c h / m ~ 30 per substep).
+* ``damping_ratio = 1``: critical, no bounce (the world's wall has elasticity 0 in every
+  scenario); ``2 zeta omega h = 0.5`` per substep.
+* ``substeps = 4`` (0.25 ms): ``omega h = 0.25``, far inside semi-implicit Euler's bound of 2; a
+  substep in contact is three forward-dynamics solves (the free one, the unit normal and unit
+  tangential responses), ~1 us compiled.
 
 Elasticity (restitution) is not modelled: the penalty damping stands for elasticity 0.
 """
@@ -49,10 +55,9 @@ WALL_DEPTH = 10.0  # m, depth of the slab behind the face (the pymunk world's _W
 class ContactParams:
     """The penalty contact's settings (see the module docstring for why these defaults)."""
 
-    stiffness: float = field_spec(2e5, unit="N/m", gt=0.0, help="normal penalty stiffness")
-    damping: float = field_spec(600.0, unit="N s/m", ge=0.0, help="normal penalty damping (on approach speed)")
-    tangential_stiffness: float = field_spec(2e5, unit="N/m", gt=0.0, help="stick spring from the contact anchor")
-    tangential_damping: float = field_spec(600.0, unit="N s/m", ge=0.0, help="damping of tangential speed")
+    omega: float = field_spec(1000.0, unit="rad/s", gt=0.0, help="natural frequency of the contact mode "
+        "(stiffness m_eff omega^2)")  # fmt: skip
+    damping_ratio: float = field_spec(1.0, ge=0.0, help="damping ratio of the contact mode (1: critical)")
     substeps: int = field_spec(4, ge=1, help="semi-implicit Euler substeps per plant step")
     ee_radius: float = field_spec(0.02, unit="m", gt=0.0, help="end-effector circle radius (the world's default)")
 
@@ -92,10 +97,8 @@ class WallPlant:
             depth=WALL_DEPTH,
             radius=params.ee_radius,
             mu=float(getattr(wall, "friction", 0.0)),
-            stiffness=params.stiffness,
-            damping=params.damping,
-            tangential_stiffness=params.tangential_stiffness,
-            tangential_damping=params.tangential_damping,
+            omega=params.omega,
+            zeta=params.damping_ratio,
             substeps=params.substeps,
             enabled=wall is not None,
         )

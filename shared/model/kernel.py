@@ -611,30 +611,27 @@ W_Y_MAX = 2  # m
 W_DEPTH = 3  # m, depth of the slab behind the face
 W_RADIUS = 4  # end-effector circle radius (m)
 W_MU = 5  # Coulomb friction coefficient
-W_K = 6  # normal penalty stiffness (N/m)
-W_C = 7  # normal penalty damping (N s/m)
-W_KT = 8  # tangential (stick) stiffness (N/m)
-W_CT = 9  # tangential damping (N s/m)
-W_SUBSTEPS = 10  # integration substeps per call
-W_ENABLED = 11  # 1.0: there is a wall
-W_HEAD = 12  # then the link lengths (n)
+W_OMEGA = 6  # contact natural frequency (rad/s): stiffness = m_eff omega^2
+W_ZETA = 7  # contact damping ratio: damping = 2 zeta m_eff omega
+W_SUBSTEPS = 8  # integration substeps per call
+W_ENABLED = 9  # 1.0: there is a wall
+W_HEAD = 10  # then the link lengths (n)
 
 C_FX, C_FY = 0, 1  # contact (out of wall_step): force of the wall on the end effector averaged over the step (N)
 C_IN_CONTACT = 2  # 1.0: the circle overlapped the wall in some substep
-C_PEN = 3  # overlap at the end of the step (m)
+C_PEN = 3  # overlap at the start of the last substep (m)
 C_ANCHOR_X, C_ANCHOR_Y = 4, 5  # stick anchor (m, world frame), carried between calls
 C_ANCHORED = 6  # 1.0: the anchor is set (the contact persists)
 C_HEAD = 7  # then tau_e (n) = -J^T F averaged over the step (N m)
 
 
 @_jit
-def _wall_force(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, c: np.ndarray, tau_c: np.ndarray) -> float:
-    """Penalty force of the wall on the end-effector circle at (q, dq): F into ``c[C_FX:C_FY+1]``,
-    J^T F into ``tau_c`` (N m); updates the stick anchor in ``c``; returns the overlap (m, 0 if none).
+def _wall_geometry(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, g: np.ndarray) -> float:
+    """Overlap (m, <= 0: apart) of the end-effector circle with the wall slab at (q, dq).
 
-    Normal: ``max(0, k d + c_n d')`` along the outward normal (d the overlap). Tangential: a
-    stick spring ``k_t`` (plus damping ``c_t``) from the anchor set where the contact began,
-    capped at ``mu F_n``; beyond the cap the anchor slides with the end effector (Coulomb slip).
+    Writes ``g = [ex, ey, vx, vy, nx, ny, J^T n (n), J^T t (n)]``: the circle's centre (m) and
+    velocity (m/s), the outward unit normal of the wall at the nearest point, and the joint
+    torques of a unit force along the normal and along the tangent ``t = (-n_y, n_x)``.
     """
     l0 = W_HEAD
     ex = ey = vx = vy = 0.0
@@ -658,87 +655,106 @@ def _wall_force(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, c: np.n
         dx, dy = ex - px, ey - py
         dist = math.sqrt(dx * dx + dy * dy)
         pen = r - dist
-        if dist > 0.0:
-            nx, ny = dx / dist, dy / dist
-        else:
-            nx, ny = -1.0, 0.0
-    fx = fy = 0.0
-    if wall[W_ENABLED] != 0.0 and pen > 0.0:
-        vn = vx * nx + vy * ny  # < 0: moving into the wall
-        fn = wall[W_K] * pen - wall[W_C] * vn
-        if fn < 0.0:
-            fn = 0.0
-        tx, ty = -ny, nx
-        if c[C_ANCHORED] == 0.0:
-            c[C_ANCHOR_X] = ex
-            c[C_ANCHOR_Y] = ey
-            c[C_ANCHORED] = 1.0
-        slip = (ex - c[C_ANCHOR_X]) * tx + (ey - c[C_ANCHOR_Y]) * ty
-        vt = vx * tx + vy * ty
-        ft = -wall[W_KT] * slip - wall[W_CT] * vt
-        cap = wall[W_MU] * fn
-        if abs(ft) > cap:  # slip: the anchor follows so that the spring alone carries the cap
-            ft = cap if ft > 0.0 else -cap
-            back = -ft / wall[W_KT] if wall[W_KT] > 0.0 else 0.0
-            c[C_ANCHOR_X] = ex - back * tx
-            c[C_ANCHOR_Y] = ey - back * ty
-        fx = fn * nx + ft * tx
-        fy = fn * ny + ft * ty
-    else:
-        c[C_ANCHORED] = 0.0
-        pen = 0.0
-    c[C_FX] = fx
-    c[C_FY] = fy
-    acc = 0.0  # J[:, k] = sum_{i >= k} l_i (-sin phi_i, cos phi_i); tau_c = J^T F
+        nx, ny = (dx / dist, dy / dist) if dist > 0.0 else (-1.0, 0.0)
+    g[0], g[1], g[2], g[3], g[4], g[5] = ex, ey, vx, vy, nx, ny
+    tx, ty = -ny, nx
+    acc_n = acc_t = 0.0  # J[:, k] = sum_{i >= k} l_i (-sin phi_i, cos phi_i)
     for k in range(n - 1, -1, -1):
-        a = 0.0
-        for i in range(k + 1):
-            a += q[i]
-        acc += wall[l0 + k] * (-math.sin(a) * fx + math.cos(a) * fy)
-        tau_c[k] = acc
+        jx, jy = -wall[l0 + k] * math.sin(phi), wall[l0 + k] * math.cos(phi)
+        acc_n += jx * nx + jy * ny
+        acc_t += jx * tx + jy * ty
+        g[6 + k] = acc_n
+        g[6 + n + k] = acc_t
+        phi -= q[k]
     return pen
 
 
 @_jit
 def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray) -> None:
     """One step of dt (s) of the chain against the wall, in ``wall[W_SUBSTEPS]`` semi-implicit Euler
-    substeps, each under ``tau + J^T F`` with F the penalty force at its start (:func:`_wall_force`).
+    substeps, each under ``tau + J^T F`` with F the contact force at the substep's start.
 
-    Updates q, dq in ``x``; writes the step's mean force, contact flag, final overlap and mean
-    tau_e = -J^T F into ``c`` (layout ``C_*``, length ``C_HEAD + n``, zeros to start), which also carries the
-    stick anchor from one call to the next.
+    Contact (a penalty written as a natural frequency and damping ratio of the contact mode, as
+    MuJoCo's solref or Box2D's soft contact): with ``a_n = M^-1 J^T n`` the joint acceleration of
+    a unit normal force, ``m_n = 1 / (J^T n . a_n)`` is the end effector's effective mass along the
+    normal; ``F_n = max(0, m_n (omega^2 d - 2 zeta omega v_n))`` for the overlap d and normal speed
+    v_n (> 0: leaving). Tangentially a stick spring of the same frequency (mass m_t along t) pulls
+    toward the anchor set where the contact began, capped at ``mu F_n``; beyond the cap the anchor
+    slides (Coulomb slip). The stiffness so follows the arm (a 2 kg arm and a 50 g stylus get the
+    same stable, critically damped contact at the same substep).
+
+    Updates q, dq in ``x``; writes the step's mean force, contact flag, last overlap and mean
+    tau_e = -J^T F into ``c`` (layout ``C_*``, length ``C_HEAD + n``, zeros to start), which also
+    carries the stick anchor from one call to the next.
     """
     n = int(plant[P_N])
     m = int(wall[W_SUBSTEPS])
     h = dt / m
-    ws = np.empty(3 * n + n * n + 4 * n)
-    tau_c = ws[:n]
-    tau_net = ws[n : 2 * n]
-    ddq = ws[2 * n : 3 * n]
-    scratch = ws[3 * n :]
+    omega, zeta, mu = wall[W_OMEGA], wall[W_ZETA], wall[W_MU]
+    ws = np.empty(6 + 2 * n + 4 * n + n * n + 4 * n)
+    g = ws[: 6 + 2 * n]
+    ddq = ws[6 + 2 * n : 6 + 3 * n]
+    a_n = ws[6 + 3 * n : 6 + 4 * n]
+    a_t = ws[6 + 4 * n : 6 + 5 * n]
+    tau_u = ws[6 + 5 * n : 6 + 6 * n]
+    scratch = ws[6 + 6 * n :]
+    q, dq = x[:n], x[n : 2 * n]
     sfx = sfy = 0.0
     touched = 0.0
     for k in range(n):
         c[C_HEAD + k] = 0.0
     pen = 0.0
     for _ in range(m):
-        pen = _wall_force(wall, n, x[:n], x[n : 2 * n], c, tau_c)
-        if pen > 0.0:
+        _forward_dynamics(plant, q, dq, tau, ddq, scratch)
+        pen = _wall_geometry(wall, n, q, dq, g)
+        fx = fy = 0.0
+        if wall[W_ENABLED] != 0.0 and pen > 0.0:
             touched = 1.0
-        sfx += c[C_FX]
-        sfy += c[C_FY]
-        for k in range(n):
-            tau_net[k] = tau[k] + tau_c[k]
-            c[C_HEAD + k] -= tau_c[k] / m
-        _forward_dynamics(plant, x[:n], x[n : 2 * n], tau_net, ddq, scratch)
+            ex, ey, vx, vy, nx, ny = g[0], g[1], g[2], g[3], g[4], g[5]
+            tx, ty = -ny, nx
+            for k in range(n):  # the response to a unit normal force, then to a unit tangential one
+                tau_u[k] = tau[k] + g[6 + k]
+            _forward_dynamics(plant, q, dq, tau_u, a_n, scratch)
+            for k in range(n):
+                tau_u[k] = tau[k] + g[6 + n + k]
+            _forward_dynamics(plant, q, dq, tau_u, a_t, scratch)
+            inv_n = inv_t = 0.0
+            for k in range(n):
+                a_n[k] -= ddq[k]
+                a_t[k] -= ddq[k]
+                inv_n += g[6 + k] * a_n[k]
+                inv_t += g[6 + n + k] * a_t[k]
+            m_n, m_t = 1.0 / inv_n, 1.0 / inv_t
+            fn = m_n * (omega * omega * pen - 2.0 * zeta * omega * (vx * nx + vy * ny))
+            if fn < 0.0:
+                fn = 0.0
+            if c[C_ANCHORED] == 0.0:
+                c[C_ANCHOR_X], c[C_ANCHOR_Y], c[C_ANCHORED] = ex, ey, 1.0
+            slip = (ex - c[C_ANCHOR_X]) * tx + (ey - c[C_ANCHOR_Y]) * ty
+            k_t = m_t * omega * omega
+            ft = -k_t * slip - 2.0 * zeta * omega * m_t * (vx * tx + vy * ty)
+            cap = mu * fn
+            if abs(ft) > cap:  # slip: the anchor follows so that the spring alone carries the cap
+                ft = cap if ft > 0.0 else -cap
+                back = -ft / k_t
+                c[C_ANCHOR_X], c[C_ANCHOR_Y] = ex - back * tx, ey - back * ty
+            for k in range(n):
+                ddq[k] += fn * a_n[k] + ft * a_t[k]
+                c[C_HEAD + k] -= (fn * g[6 + k] + ft * g[6 + n + k]) / m
+            fx, fy = fn * nx + ft * tx, fn * ny + ft * ty
+        else:
+            c[C_ANCHORED] = 0.0
+            pen = 0.0
+        sfx += fx
+        sfy += fy
         for i in range(n):
-            v = x[n + i] + h * ddq[i]
-            x[n + i] = v
-            x[i] = x[i] + h * v
+            v = dq[i] + h * ddq[i]
+            dq[i] = v
+            q[i] = q[i] + h * v
     c[C_FX] = sfx / m
     c[C_FY] = sfy / m
     c[C_IN_CONTACT] = touched
-    c[C_PEN] = pen  # at the start of the last substep
+    c[C_PEN] = pen
 
 
 # -- packing (Python) ----------------------------------------------------------------------
@@ -789,14 +805,12 @@ def pack_gains(
 
 def pack_wall(
     lengths: Sequence[float], *, x: float, y_min: float, y_max: float, depth: float, radius: float, mu: float,
-    stiffness: float, damping: float, tangential_stiffness: float, tangential_damping: float, substeps: int,
-    enabled: bool = True,
+    omega: float, zeta: float, substeps: int, enabled: bool = True,
 ) -> np.ndarray:  # fmt: skip
     """The ``wall`` array of :func:`wall_step` (layout ``W_*``, then the n link lengths in m)."""
     if substeps < 1:
         raise ValueError(f"pack_wall: substeps must be >= 1, got {substeps}")
-    head = [x, y_min, y_max, depth, radius, mu, stiffness, damping, tangential_stiffness, tangential_damping,
-            float(substeps), 1.0 if enabled else 0.0]  # fmt: skip
+    head = [x, y_min, y_max, depth, radius, mu, omega, zeta, float(substeps), 1.0 if enabled else 0.0]
     return np.array([*head, *lengths], dtype=np.float64)
 
 
@@ -891,8 +905,7 @@ def warm(stream: TextIO | None = None) -> float:
                              soft_damping=20.0, max_step=60.0)  # fmt: skip
         coupled(gains, hold, safety, x, 0.5, np.zeros(9))
         wall = pack_wall((0.8, 0.6), x=0.25, y_min=-2.0, y_max=2.0, depth=10.0, radius=0.02, mu=0.3,
-                         stiffness=1e5, damping=300.0, tangential_stiffness=1e5, tangential_damping=300.0,
-                         substeps=2)  # fmt: skip
+                         omega=1000.0, zeta=1.0, substeps=2)  # fmt: skip
         wall_step(plant, wall, x, out[:2].copy(), 1e-3, np.zeros(C_HEAD + 2))
         _probe(plant, gains, x, 1e-3, out)
         if timer is not None:
