@@ -11,7 +11,7 @@ run's median and p99; the spread of the runs' p99 is shown beside it):
   (as ``teleop-sim`` drives them), the pymunk world step (:mod:`teleop.tools.bench_world`), the wire
   codec (``teleop.shared.protocol.wire`` encode / decode with validation);
 * macro: ``teleop-sim --scenario paper-law2 --no-plots`` as a subprocess (real-time factor
-  including process start), telemetry overhead (:mod:`teleop.tools.bench_telemetry`, when present),
+  including process start; each run also times a copy with ``physics = "fast-wall"``), telemetry overhead (:mod:`teleop.tools.bench_telemetry`, when present),
   Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`teleop.tools.bench_transport`,
   all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
   process (daemon lateness and missed ticks relative to the probe, transport latency);
@@ -212,34 +212,58 @@ def _script(name: str) -> list[str] | None:
     return [str(exe)] if exe.exists() else None
 
 
-def bench_sim(runs: int) -> dict[str, Any]:
-    """teleop-sim paper-law2 --no-plots as a subprocess: wall time including interpreter start and imports."""
-    from teleop.shared.core.scenario import load_scenario
-
-    duration = load_scenario("paper-law2").duration
-    cmd = _script("teleop-sim") or [sys.executable, "-m", "teleop.tools.sim"]
-    walls, inproc = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(runs):
-            t0 = time.perf_counter()
-            proc = subprocess.run([*cmd, "--scenario", "paper-law2", "--no-plots", "--out", f"{tmp}/{i}"],
-                                  capture_output=True, text=True)  # fmt: skip
-            walls.append(time.perf_counter() - t0)
-            if proc.returncode != 0:
-                return {"error": f"teleop-sim failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
-            m = re.search(r"real-time factor\s+([0-9.]+)x", proc.stdout)
-            if m:
-                inproc.append(float(m.group(1)))
+def _sim_figures(walls: list[float], inproc: list[float], duration: float) -> dict[str, Any]:
     factors = sorted(duration / w for w in walls)
     return {
-        "command": " ".join(Path(cmd[0]).name if j == 0 else c for j, c in enumerate(cmd))
-        + " --scenario paper-law2 --no-plots",
-        "scenario_s": duration,
         "wall_s": walls,
         "rtf_median": statistics.median(factors),
         "rtf_worst": factors[0],
         "rtf_best": factors[-1],
         "rtf_stepping_only_median": statistics.median(inproc) if inproc else None,
+    }
+
+
+def bench_sim(runs: int) -> dict[str, Any]:
+    """teleop-sim paper-law2 --no-plots as a subprocess: wall time including interpreter start and imports.
+
+    Each run times the scenario as it is (the pymunk world) and then a copy with ``[remote] physics
+    = "fast-wall"`` (the compiled wall), so the two figures come from the same minutes of the
+    machine; the copy's figures are under ``"fast_wall"``.
+    """
+    from teleop.shared.core.scenario import load_scenario, resolve_scenario_path
+
+    duration = load_scenario("paper-law2").duration
+    cmd = _script("teleop-sim") or [sys.executable, "-m", "teleop.tools.sim"]
+    text = resolve_scenario_path("paper-law2").read_text()
+    if 'physics = "pymunk"' not in text:
+        return {"error": 'scenarios/paper-law2.toml has no physics = "pymunk" line to switch to "fast-wall"'}
+    timed: dict[str, tuple[list[float], list[float]]] = {"pymunk": ([], []), "fast-wall": ([], [])}
+    with tempfile.TemporaryDirectory() as tmp:
+        fast = Path(tmp) / "paper-law2-fast-wall.toml"
+        fast.write_text(text.replace('physics = "pymunk"', 'physics = "fast-wall"', 1))
+        for i in range(runs):
+            for physics, scenario in (("pymunk", "paper-law2"), ("fast-wall", str(fast))):
+                out = f"{tmp}/{physics}-{i}"
+                t0 = time.perf_counter()
+                proc = subprocess.run([*cmd, "--scenario", scenario, "--no-plots", "--out", out],
+                                      capture_output=True, text=True)  # fmt: skip
+                wall = time.perf_counter() - t0
+                if proc.returncode != 0:
+                    return {"error": f"teleop-sim ({physics}) failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+                ran = json.loads((Path(out) / "meta.json").read_text()).get("remote_physics")
+                if ran != physics:
+                    return {"error": f"teleop-sim ran {ran!r}, not {physics!r}"}
+                walls, inproc = timed[physics]
+                walls.append(wall)
+                m = re.search(r"real-time factor\s+([0-9.]+)x", proc.stdout)
+                if m:
+                    inproc.append(float(m.group(1)))
+    return {
+        "command": " ".join(Path(cmd[0]).name if j == 0 else c for j, c in enumerate(cmd))
+        + " --scenario paper-law2 --no-plots",
+        "scenario_s": duration,
+        **_sim_figures(*timed["pymunk"], duration),
+        "fast_wall": _sim_figures(*timed["fast-wall"], duration),
         "goal": SIM_GOAL,
         "runs": runs,
     }

@@ -77,6 +77,17 @@ def macro_table(results: dict[str, Any]) -> str:
                 f"{fmt_number(sim['rtf_stepping_only_median'], 0)}x; wall {', '.join(f'{w:.2f}' for w in sim['wall_s'])} s",
             ]
         )
+        fw = sim.get("fast_wall")
+        if fw:
+            rows.append(
+                [
+                    '  the same with physics = "fast-wall" (compiled wall; same runs, interleaved)',
+                    f"{fw['rtf_median']:.1f}x",
+                    f"{fw['rtf_worst']:.1f}x (worst of {sim['runs']})",
+                    f"stepping alone {fmt_number(fw['rtf_stepping_only_median'], 0)}x; "
+                    f"wall {', '.join(f'{w:.2f}' for w in fw['wall_s'])} s",
+                ]
+            )
     cq = results.get("control") or {}
     if "error" in cq:
         rows.append(["control quality of the paper laws", "-", "-", cq["error"]])
