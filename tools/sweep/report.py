@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.metrics import VERDICTS
+from teleop.tools.sweep.grid import law_path
 from teleop.tools.sweep.run import Sweep, rerun_command
 from teleop.tools.sweep.runner import METRICS
 
@@ -212,6 +213,17 @@ def reading(sweep: Sweep, rows: Mapping[str, Mapping[str, str]]) -> list[str]:
         counts = {v: int((verdicts == i).sum()) for i, v in enumerate(VERDICTS) if (verdicts == i).any()}
         lines.append(f"**{law}**: {int(done.sum())} points: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + ".")
         conv = verdicts == VERDICTS.index("converged")
+        fixed = [a.label for a in sweep.axes if all(law_path(p, law) is None for p in a.paths)]
+        if fixed:
+            lines.append(f"- {', '.join(fixed)}: not a gain of {law}, so its runs repeat along that axis.")
+        if law == "pdd":
+            h = grid_values(sweep, rows, law, "pdd_holds").ravel() == 1.0
+            lines.append(f"- PD+d's delay condition (4 b^2 > (T_l^2 + T_r^2) k_p^2) holds at {int(h.sum())} of "
+                         f"{int(done.sum())} points; {int((h & conv).sum())} of those converged.")  # fmt: skip
+            continue
+        if law == "law1":
+            lines.append("- Law 1 is the paper's design without delay: no delay condition to draw.")
+            continue
         h = holds == 1.0
         lines.append(f"- conditions (44)-(45) hold at {int(h.sum())} of {int(done.sum())} points; "
                      f"{int((h & conv).sum())} of those converged"

@@ -184,7 +184,7 @@ class Runner:
 SIMULATOR = Runner(
     "processes",
     "the normal simulator (teleop.tools.sim.simulate) in a process pool; a compiled batched runner "
-    "will come with the n-joint kernel",
+    "will come with a compiled whole-scenario simulator",
     simulate_point,
 )
 
