@@ -306,15 +306,24 @@ def test_peers_that_disagree_or_hold_another_key_never_couple(
         assert {"scenario", "scenario_hash"} <= set(s["agreement"]["mismatch"])
     for s in (rate_l, rate_r):
         assert s["agreement"]["ok"] is False and s["agreement"]["mismatch"] == ["rate"], s["agreement"]
-    for s in summaries[:4]:
-        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and s["link"]["unpaired"] > 100, s[
-            "link"
-        ]
+    for s, peer in zip(
+        summaries[:4], (law_r, law_l, rate_r, rate_l), strict=True
+    ):  # authentic, of an epoch never adopted
+        assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0, s["link"]
+        assert 50 <= s["link"]["unpaired"] <= peer["egress"]["released"], (s["link"], peer["egress"])
         assert not s["auth"]["peer_adopted"] and s["exit_code"] == 1
         assert any("disagrees on" in f and "refusing to couple" in f for f in s["failures"]), s["failures"]
-    for s in (key_l, key_r):  # another pair's key: nothing verifies, nothing is adopted, both wait
+    for s, peer in ((key_l, key_r), (key_r, key_l)):  # another pair's key: nothing verifies, nothing is adopted
         assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
-        assert s["link"]["rejected_by_reason"]["mac"] > 200 and s["agreement"]["ok"] is None
+        assert s["agreement"]["ok"] is None
+        # every state the peer's egress released and this station heard was refused by its MAC, and
+        # nothing else was: the count is the peer's output (it runs slower when six daemons share
+        # one GIL on two cores), never a rate
+        mac = s["link"]["rejected_by_reason"].get("mac", 0)
+        assert s["link"]["rejected_by_reason"] == {"mac": mac} and 50 <= mac <= peer["egress"]["released"], (
+            s["link"],
+            peer["egress"],
+        )
     err = capsys.readouterr().err.splitlines()
     lines = [line for line in err if "disagrees on" in line]
     assert len(lines) == 4, err  # one line on each station's stderr
