@@ -83,6 +83,12 @@ def test_classify_held(paper: object) -> None:
     assert classify(synthetic(0.3 * np.exp(-T), hold_at=700), paper)["verdict"] == "held"
 
 
+def test_classify_a_hold_after_the_window_is_not_the_verdicts(paper: object) -> None:
+    t = np.arange(2000) * 0.01  # 0-20 s; judged 5-10 s; a hold at 15 s (say, a pulse in contact)
+    c = classify(synthetic(0.3 * np.exp(-t), hold_at=1500), paper)
+    assert c["verdict"] == "converged" and c["window_s"] == [5.0, 10.0]
+
+
 def test_classify_never_coupled_is_not_held(paper: object) -> None:
     trace = synthetic(0.3 * np.exp(-0.1 * T))
     trace["mode_l"][:] = trace["mode_r"][:] = int(CouplingMode.WAITING)  # a delay longer than the run

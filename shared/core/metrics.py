@@ -471,7 +471,7 @@ def classify(
 
     Judged over ``window`` (s; default :func:`judged_window`): ``gap`` = max_j |q_l - q_r|,
     ``e`` = max over joints and sides of |e_l|, |e_r| (rad). Checked in this order: diverged,
-    held, saturated, converged, oscillating, else unsettled. Figures: the window's max and RMS
+    held (a hold entered before the window's end, or too little time coupled up to it), saturated, converged, oscillating, else unsettled. Figures: the window's max and RMS
     of the gap and of e, the gap's periodicity and period, its decay rate from engagement
     (:func:`engage_time`) to the window's end, the share of rows at a torque limit, the peak
     torques over the whole run (N m).
@@ -487,7 +487,9 @@ def classify(
     at_limit = np.zeros(int(mask.sum()), dtype=bool)
     for key, limit in limits.items():
         at_limit |= (np.abs(trace[key][mask]) >= 0.999 * limit).any(axis=1)
-    modes = mode_figures(trace)
+    # a hold counts when it began before the window's end (it shaped what the window shows); later
+    # ones (a disturbance pulse in contact) are the run's ``holds``, not this verdict's
+    modes = mode_figures({k: v[t < hi] for k, v in trace.items() if k in ("t", "t_scenario", "mode_l", "mode_r")})
     engaged = all(modes.get(f"coupled_from_s_{s}") is not None for s in ("l", "r"))  # not yet: no hold, just early
     held = modes.get("holds_l", 0) + modes.get("holds_r", 0) > 0 or (
         engaged and min(modes.get("coupled_share_l", 0.0), modes.get("coupled_share_r", 0.0)) < COUPLED_SHARE_MIN
