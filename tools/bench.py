@@ -339,12 +339,13 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
 def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> dict[str, Any]:
     """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
     from teleop.tools.demo import build_parser, run_demo
+    from teleop.tools.pair import LEAD_TIME_S
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                           "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
-        # teleop.tools.pair.start_pair agrees a start 2.5 s from its call: probe exactly that window
-        start_at = time.perf_counter() + 2.5
+        # teleop.tools.pair.start_pair agrees a start LEAD_TIME_S from its call: probe exactly that window
+        start_at = time.perf_counter() + LEAD_TIME_S
         probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
                                   "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],
                                  stdout=subprocess.DEVNULL)  # fmt: skip

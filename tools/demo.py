@@ -90,6 +90,7 @@ SUMMARY_KEYS = (
     "added_latency_us",
     "emulated_delay_error_us",
     "clock_offset_us",
+    "late_start_s",
 )
 
 
@@ -110,6 +111,7 @@ def collect_summary(out: Path) -> dict[str, Any]:
 def format_table(summary: dict[str, Any]) -> str:
     rows = [
         ("ticks", lambda s: fmt_number(s["ticks"])),
+        ("started late (s)", lambda s: fmt_number(s["late_start_s"], 2)),
         ("rate (Hz)", lambda s: fmt_number(s["rate_hz"], 1)),
         ("missed ticks", lambda s: fmt_number(s["missed_ticks"])),
         ("lateness p50 / p99 / max (us)", lambda s: " / ".join(fmt_number(s["lateness_us"][k], 0) for k in ("p50", "p99", "max"))),

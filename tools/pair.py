@@ -27,6 +27,10 @@ from teleop.shared.runtime.cli import UsageError, check_number
 from teleop.shared.side import SIDES
 
 DEFAULT_PORT = 7447
+#: s from starting the daemons to their agreed first tick. A daemon's start-up (imports of numpy,
+#: numba, zenoh, pymunk; the kernel's cache; the session) takes ~1.2 s on an idle 2-core VM and
+#: was measured at 3.5 s with the machine loaded to ~4.5; one that is late says so and begins later.
+LEAD_TIME_S = 4.0
 
 
 @dataclass(frozen=True)
@@ -188,16 +192,17 @@ def start_pair(
     *,
     extra_local: list[str] | None = None,
     extra_remote: list[str] | None = None,
-    lead_time: float = 2.5,
+    lead_time: float | None = None,
     placement: Placement | None = None,
 ) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
-    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic).
+    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic;
+    default :data:`LEAD_TIME_S`).
 
     Both get ``--key-file`` with a fresh key of this run (:func:`run_key`) unless the extra
     arguments already say ``--key-file`` or ``--insecure``.
     """
     placement = placement or loopback_placement(args.port)
-    start_at = time.perf_counter() + lead_time
+    start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     given = [

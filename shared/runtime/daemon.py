@@ -184,6 +184,7 @@ class StationDaemon(TickWork, LiveStatus):
         self._net_final: tuple[tuple[float, float] | None, dict[str, Any]] = (None, {})
         self._session_final: dict[str, Any] = {}
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
+        self.late_start_s = 0.0  # how long after the agreed start the tick began (s); set at start-up
         self.proc = psutil.Process()
         self._init_live(console)
 
@@ -281,6 +282,10 @@ class StationDaemon(TickWork, LiveStatus):
         phase = 0.5 * self.period if self.side == "remote" else 0.0
         now = self.clock()  # negative until the agreed origin: tick 0 is due at t = phase
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
+        self.late_start_s = max(0.0, now)
+        if now > 0.0:  # the start-up took longer than the lead: station time begins later, said once
+            self.console.warning(f"{self.prog}: warning: ready {now:.2f} s after the agreed start (--start-at): "
+                                 f"station time begins at {now:.2f} s, not 0; give the pair a longer lead")  # fmt: skip
         # The tick stops on the grid at the duration, at the same station time as the peer:
         # neither side then ticks on after the other has gone (a spurious peer_dead hold).
         thread = TickerThread(ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", daemon=True,
@@ -511,6 +516,7 @@ class StationDaemon(TickWork, LiveStatus):
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
+            "late_start_s": self.late_start_s,  # ready this long after the agreed start (s; 0: on time)
             "epoch": self.epoch,
             "session": self.session,
             "scenario": self.scenario.name,

@@ -40,7 +40,6 @@ from teleop.tools.soak.thresholds import (
 )
 
 DEFAULT_SOAK_PORT = 7650
-LEAD_TIME_S = 3.0  # s between starting the processes and the agreed first tick
 GRACE_S = 20.0  # s a daemon may overrun its duration before it is signalled
 
 
@@ -216,9 +215,7 @@ def run_soak(args: argparse.Namespace) -> int:
     stopped_at = None
     try:
         with placement_for(demo_args) as placement:
-            local, remote, start_at = start_pair(
-                demo_args, extra_local=extra, extra_remote=extra, lead_time=LEAD_TIME_S, placement=placement
-            )
+            local, remote, start_at = start_pair(demo_args, extra_local=extra, extra_remote=extra, placement=placement)
             probe_proc = subprocess.Popen(
                 [sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(args.duration),
                  "--probe-start-at", repr(start_at), "--probe-out", str(out / "probe")],
