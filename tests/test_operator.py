@@ -25,6 +25,7 @@ from teleop.shared.core.operator_input import (
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
+from teleop.shared.model.chain import end_effector
 from teleop.shared.runtime.status import Console
 from teleop.shared.runtime.transport import operator_key
 
@@ -102,6 +103,23 @@ def test_inverse_kinematics_reaches_the_target_on_the_nearer_elbow() -> None:
     assert inverse_kinematics(REMOTE_ARM, (0.1, 0.0), near=(0.0, 0.0)) is None  # inside 0.8 - 0.6 m
 
 
+@pytest.mark.parametrize("name", ["paper-3dof-law2", "chain-6dof-law2"])
+def test_inverse_kinematics_of_a_redundant_chain_continues_the_pose(name: str) -> None:
+    """n != 2: the damped least-squares walk reaches the target from the current pose, a small
+    target step moves the joints a little (no jump to another branch), and out of reach is None."""
+    side = load_scenario(name).remote
+    arm, q0 = side.arm, np.asarray(side.q0)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        x = end_effector(arm, q0 + rng.normal(0.0, 0.3, arm.n))
+        q = inverse_kinematics(arm, (x[0], x[1]), near=tuple(q0))
+        assert q is not None and np.linalg.norm(end_effector(arm, np.asarray(q)) - x) <= 1e-6
+    tip = end_effector(arm, q0)
+    step = inverse_kinematics(arm, (tip[0] + 0.005, tip[1]), near=tuple(q0))  # a keyboard step, 5 mm
+    assert step is not None and np.abs(np.asarray(step) - q0).max() < 0.05
+    assert inverse_kinematics(arm, (arm.reach + 0.01, 0.0), near=tuple(q0)) is None
+
+
 def test_staleness_holds_the_last_setpoint_then_releases() -> None:
     op = ExternalOperator(OperatorInputParams("zenoh", stale_after=0.2, release_after=1.0), {"remote": REMOTE_ARM})
     assert op.target(0.0) is None and op.state == "missing"
@@ -128,7 +146,10 @@ def test_a_joint_setpoint_of_the_wrong_length_for_the_arm_is_refused() -> None:
     assert op.rejected_by_reason == {"q": 1}
     assert op.receive([(1.0, encode_setpoint(2.0, q=(0.5, 1.0, -0.2)))], (0.0, 0.0, 0.0)) == 1
     assert op.target(1.0) == (0.5, 1.0, -0.2)
-    assert op.receive([(1.1, encode_setpoint(3.0, x=(0.3, 0.1)))], (0.0, 0.0, 0.0)) == 0  # no unique IK for 3 links
+    assert op.receive([(1.1, encode_setpoint(3.0, x=(0.3, 0.1)))], (0.0, 0.0, 0.0)) == 1  # the walk from the pose
+    q = op.target(1.1)
+    assert q is not None and np.allclose(end_effector(arm3, np.asarray(q)), (0.3, 0.1), atol=1e-6)
+    assert op.receive([(1.2, encode_setpoint(4.0, x=(0.7, 0.0)))], (0.0, 0.0, 0.0)) == 0  # beyond 0.6 m
     assert op.rejected_by_reason == {"q": 1, "unreachable": 1}
     with pytest.raises(ConfigError, match="must be one of scripted, zenoh"):
         OperatorInputParams.from_config({"source": "mouse"}, "station.operator")

@@ -561,11 +561,6 @@ def run(args: argparse.Namespace) -> int:
     points = load_track(args.replay) if args.replay else []
     scenario = load_scenario(args.scenario)
     side = scenario.remote if args.frame == "remote" else scenario.local
-    if side.arm.n != 2 and (args.keyboard or args.device or any(p.x is not None for p in points)):
-        raise UsageError(
-            f"end-effector targets need a two-joint arm (the {args.scenario} scenario's has {side.arm.n}); "
-            "replay joint set-points (a track of q) instead"
-        )
     if points and any(p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None for p in points):
         bad = next(p for p in points if p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None)
         raise UsageError(

@@ -13,11 +13,13 @@ most :data:`MAX_SETPOINT_BYTES`), so a device driver in any language is a few li
 
 * ``t``: the sender's timestamp (s, any clock that increases: ``time.time()`` will do); a
   set-point not newer than the last one taken is counted (``out_of_order``) and dropped.
-* exactly one of ``q`` (two joint angles, rad, |q_i| <= 2 pi) or ``x`` (the end-effector
-  position, m); ``x`` is in the **remote** arm's base frame by default (where the wall is;
-  the stations' joints follow each other, so the remote arm's inverse kinematics gives the
-  joint set-point), or the master's with ``"frame": "local"``. A target out of reach is
-  refused. Of the two elbow solutions the one nearer the master's joints is taken.
+* exactly one of ``q`` (one angle per joint of the master, rad, |q_i| <= 2 pi) or ``x`` (the
+  end-effector position, m); ``x`` is in the **remote** arm's base frame by default (where the
+  wall is; the stations' joints follow each other, so the remote arm's inverse kinematics gives
+  the joint set-point), or the master's with ``"frame": "local"``. A target out of reach is
+  refused. Two links: of the two elbow solutions the one nearer the master's joints is taken;
+  any other number: the solution a damped least-squares walk from the current set-point reaches
+  (:func:`inverse_kinematics`).
 * optional ``seq`` (int), ignored beyond being checked.
 
 Anything else is refused with a reason (``size``, ``json``, ``object``, ``field``, ``t``,
@@ -171,12 +173,54 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+IK_ITERATIONS = 60  # damped least-squares steps from the current pose (n != 2)
+IK_TOLERANCE_M = 1e-6  # m: how near the tip must come for a target to count as reached
+IK_DAMPING = 1e-3  # mu as a share of the reach: keeps a step bounded near a singular pose
+
+
 def inverse_kinematics(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
-    """Joint angles (rad) putting the end effector of a 2-link arm at ``x`` (m), the elbow solution
-    nearer ``near``; None when ``x`` is out of reach (or too close to the base), or the arm has
-    another number of links than two (a redundant chain has no unique solution: send ``q``)."""
-    if arm.n != 2:
+    """Joint angles (rad) putting the end effector at ``x`` (m), or None when ``x`` is out of reach.
+
+    Two links: the closed form, the elbow solution nearer ``near``. Any other number: a redundant
+    (or, for one link, over-determined) chain has no unique solution, so this walks from ``near``
+    by damped least squares (``dq = J^T (J J^T + mu^2 I)^-1 (x - fk(q))``, at most
+    :data:`IK_ITERATIONS` steps) to the solution that continues the current pose; a target it
+    cannot reach within :data:`IK_TOLERANCE_M` (beyond the reach, too near the base, off a single
+    link's circle) is None. Plain floats: a set-point is solved on the tick thread in ~0.1 ms.
+    """
+    if arm.n == 2:
+        return _two_link(arm, x, near)
+    lengths = arm.length
+    if math.hypot(x[0], x[1]) > sum(lengths) + IK_TOLERANCE_M:
         return None
+    q = [float(v) for v in near]
+    mu2 = (IK_DAMPING * sum(lengths)) ** 2
+    for _ in range(IK_ITERATIONS):
+        phi = 0.0
+        cx, cy = [0.0] * arm.n, [0.0] * arm.n  # each link's x and y extent
+        for i, (qi, li) in enumerate(zip(q, lengths, strict=True)):
+            phi += qi
+            cx[i], cy[i] = li * math.cos(phi), li * math.sin(phi)
+        rx, ry = x[0] - sum(cx), x[1] - sum(cy)
+        if math.hypot(rx, ry) <= 0.1 * IK_TOLERANCE_M:
+            break
+        jx = [-sum(cy[j:]) for j in range(arm.n)]  # d(tip x)/dq_j
+        jy = [sum(cx[j:]) for j in range(arm.n)]  # d(tip y)/dq_j
+        a = sum(v * v for v in jx) + mu2
+        b = sum(u * v for u, v in zip(jx, jy, strict=True))
+        d = sum(v * v for v in jy) + mu2
+        det = a * d - b * b
+        wx, wy = (d * rx - b * ry) / det, (a * ry - b * rx) / det
+        q = [qi + ux * wx + uy * wy for qi, ux, uy in zip(q, jx, jy, strict=True)]
+    phi, tx, ty = 0.0, 0.0, 0.0
+    for qi, li in zip(q, lengths, strict=True):
+        phi += qi
+        tx, ty = tx + li * math.cos(phi), ty + li * math.sin(phi)
+    return tuple(q) if math.hypot(x[0] - tx, x[1] - ty) <= IK_TOLERANCE_M else None
+
+
+def _two_link(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
+    """The closed-form inverse of a 2-link arm: the elbow solution nearer ``near``; None out of reach."""
     l1, l2 = arm.length
     r2 = x[0] * x[0] + x[1] * x[1]
     c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
