@@ -31,7 +31,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
@@ -98,6 +98,8 @@ class BufferedSink:
     ``flush_interval`` and hands the rows to :meth:`_send`.
     """
 
+    viewer: ViewerSpec  # where the rows go, resolved by each sink's __init__
+
     def __init__(
         self,
         side: str,
@@ -133,6 +135,28 @@ class BufferedSink:
         self.flushes = 0
         self.flush_s_total = 0.0  # time the flusher spent per flush, summed (s)
         self.flush_s_max = 0.0
+
+    @classmethod
+    def for_scenario(
+        cls,
+        side: str,
+        session: str,
+        scenario: Scenario,
+        *,
+        schema: Schema,
+        viewer: ViewerSpec,
+        out_dir: str | os.PathLike[str] | None = None,
+        **kwargs: Any,
+    ) -> Self:
+        """The sink of one station of a scenario (``schema``: the station's row schema)."""
+        layout = side_layout(side, scenario)
+        make: Callable[..., Self] = cls  # each sink's __init__ takes viewer and out_dir; this one does not
+        return make(side, session, schema=schema, viewer=viewer, out_dir=out_dir, **layout, **kwargs)
+
+    @property
+    def path(self) -> Path | None:
+        """The ``.rrd`` file written (``save``: by this process or by the worker), else None."""
+        return self.viewer.path if self.viewer.kind == "save" else None
 
     def _start(self, background: bool = True) -> None:
         self._open = True
@@ -291,26 +315,6 @@ class RerunSink(BufferedSink):
         self.rec = rec
         self._start(background)
 
-    @classmethod
-    def for_scenario(
-        cls,
-        side: str,
-        session: str,
-        scenario: Scenario,
-        *,
-        schema: Schema,
-        viewer: ViewerSpec,
-        out_dir: str | os.PathLike[str] | None = None,
-        **kwargs: Any,
-    ) -> RerunSink:
-        """The sink of one station of a scenario (``schema``: the station's row schema)."""
-        return cls(side, session, viewer=viewer, out_dir=out_dir, **scenario_kwargs(side, scenario, schema), **kwargs)
-
-    @property
-    def path(self) -> Path | None:
-        """The ``.rrd`` file written (``save``), else None."""
-        return self.viewer.path if self.viewer.kind == "save" else None
-
     def _send(self, rows: list[tuple[float, ...]], stats: list[tuple[float, Mapping[str, Any]]]) -> None:
         self.send_block(np.asarray(rows, dtype=np.float64) if rows else None, stats)
 
@@ -332,8 +336,3 @@ class RerunSink(BufferedSink):
         if rec is not None:
             rec.flush(timeout_sec=10.0)
             rec.disconnect()
-
-
-def scenario_kwargs(side: str, scenario: Scenario, schema: Schema) -> dict[str, Any]:
-    """The keyword arguments of a sink of ``side`` of a scenario (``for_scenario``)."""
-    return {"schema": schema, **side_layout(side, scenario)}

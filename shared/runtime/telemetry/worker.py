@@ -36,7 +36,7 @@ import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
 from teleop.shared.runtime.telemetry.encoder import SideEncoder
 from teleop.shared.runtime.telemetry.layout import LIVE_SERIES, Scenario, flatten_stats
-from teleop.shared.runtime.telemetry.sinks import BufferedSink, RerunSink, discard, scenario_kwargs
+from teleop.shared.runtime.telemetry.sinks import BufferedSink, RerunSink, discard
 from teleop.shared.runtime.telemetry.viewer import ViewerSpec, disable_analytics, parse_viewer
 
 DEFAULT_SEGMENT_MB = 256.0
@@ -298,26 +298,6 @@ class ProcessSink(BufferedSink):
         if t - self._t_pump >= self.flush_interval or t < self._t_pump:
             self._t_pump = t
             self.flush()
-
-    @classmethod
-    def for_scenario(
-        cls,
-        side: str,
-        session: str,
-        scenario: Scenario,
-        *,
-        schema: Schema,
-        viewer: ViewerSpec,
-        out_dir: str | os.PathLike[str] | None = None,
-        **kwargs: Any,
-    ) -> ProcessSink:
-        """The sink of one station of a scenario (``schema``: the station's row schema)."""
-        return cls(side, session, viewer=viewer, out_dir=out_dir, **scenario_kwargs(side, scenario, schema), **kwargs)
-
-    @property
-    def path(self) -> Path | None:
-        """The ``.rrd`` file the worker writes (``save``), else None."""
-        return self.viewer.path if self.viewer.kind == "save" else None
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
