@@ -20,21 +20,11 @@ from collections.abc import Sequence
 from teleop.shared.core.coupling import CouplingParams
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import OperatorParams
-from teleop.shared.core.station import MAX_CATCH_UP, Station, StepResult, finite
+from teleop.shared.core.station import Station, StepResult
 from teleop.shared.core.trace import Schema
 from teleop.shared.model.chain import JointVec
 from teleop.shared.model.laws import LawOutput, saturate
 from teleop.shared.protocol.wire import StateMsg
-
-__all__ = [
-    "LOCAL_SCHEMA",
-    "MAX_CATCH_UP",
-    "LocalStation",
-    "finite",
-    "local_schema",
-    "operator_torque",
-    "spring_torque",
-]
 
 
 def local_schema(n: int) -> Schema:

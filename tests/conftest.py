@@ -19,8 +19,9 @@ from typing import Any
 import pytest
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.protocol.wire import Authenticator
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport
+from teleop.shared.runtime.daemon import StationDaemon
+from teleop.shared.runtime.daemon_cli import StationSettings
+from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
 # -- ports ----------------------------------------------------------------------------------
 

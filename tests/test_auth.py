@@ -49,7 +49,8 @@ from teleop.shared.protocol.wire import (
     state_size,
 )
 from teleop.shared.runtime.daemon import StationDaemon
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, clock_key, state_key
+from teleop.shared.runtime.transport.interface import clock_key, state_key
+from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 from teleop.shared.side import SIDES
 
 SESSION = "auth"
@@ -365,8 +366,10 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path, fre
     """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
     run, plain TCP on loopback: no TLS, no access rules) and the hostile peer as a third Zenoh
     peer on the remote's endpoint, for 1.5 s of coupled motion."""
-    from teleop.shared.runtime.transport import Transport, TransportConfig
-    from teleop.tools.demo import build_parser, start_pair, stop_process
+    from teleop.shared.runtime.transport.settings import TransportConfig
+    from teleop.shared.runtime.transport.zenoh_transport import Transport
+    from teleop.tools.demo import build_parser
+    from teleop.tools.pair import start_pair, stop_process
 
     port, run_s, attack_from, attack_to = free_port(), 4.5, 1.5, 3.0
     session = f"hostile{port}"

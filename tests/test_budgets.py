@@ -12,7 +12,9 @@ import pytest
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import ChunkedTraceWriter, load_trace
-from teleop.shared.runtime.telemetry import ProcessSink, parse_viewer, worker
+from teleop.shared.runtime.telemetry import worker
+from teleop.shared.runtime.telemetry.viewer import parse_viewer
+from teleop.shared.runtime.telemetry.worker import ProcessSink
 from teleop.tools.recording import summarize_recording
 
 

@@ -97,7 +97,7 @@ def test_a_daemon_without_a_usable_key_is_refused_with_one_line(argv: list[str],
 def test_every_unusable_key_is_named(argv: list[str], needle: str, key_files: dict[str, Path]) -> None:
     """The same refusals in-process (the command line turns a KeyFileError into one line, exit 2)."""
     from teleop.shared.runtime.cli import UsageError
-    from teleop.shared.runtime.daemon import build_parser
+    from teleop.shared.runtime.daemon_cli import build_parser
     from teleop.shared.runtime.keys import KeyFileError, auth_from_args
 
     args = build_parser("remote").parse_args([a.format(**{k: str(v) for k, v in key_files.items()}) for a in argv])

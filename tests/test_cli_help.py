@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from teleop import __version__
 from teleop.shared.runtime.cli import HelpFormatter
-from teleop.shared.runtime.daemon import build_parser as daemon_parser
+from teleop.shared.runtime.daemon_cli import build_parser as daemon_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]

@@ -27,9 +27,9 @@ from teleop.shared.core.scenario import (
 )
 from teleop.shared.protocol.delay import ConstantDelay, JitterDelay
 from teleop.shared.protocol.loss import BernoulliLoss, GilbertElliottLoss
-from teleop.shared.runtime.daemon import StationSettings
-from teleop.shared.runtime.transport import TransportConfig
-from teleop.tools.soak import Thresholds
+from teleop.shared.runtime.daemon_cli import StationSettings
+from teleop.shared.runtime.transport.settings import TransportConfig
+from teleop.tools.soak.thresholds import Thresholds
 
 
 @dataclass(frozen=True, slots=True)

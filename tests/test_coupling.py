@@ -472,7 +472,8 @@ def test_the_transport_receiver_refuses_a_state_of_the_wrong_dof() -> None:
     from teleop.shared.protocol.handshake import SessionView
     from teleop.shared.protocol.wire import Authenticator
     from teleop.shared.runtime.station_transport import StampedInbox
-    from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, state_key
+    from teleop.shared.runtime.transport.interface import state_key
+    from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
     auth = Authenticator(bytes(range(32)), "dof-test")
     hub = MemoryHub()

@@ -219,7 +219,7 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
 def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     """A stray teleop-remote holds the default port on the default session: the demo moves to
     a free port and a session of its own, says so, and the stray never hears from it."""
-    from teleop.tools.demo import DEFAULT_PORT, port_is_free
+    from teleop.tools.pair import DEFAULT_PORT, port_is_free
 
     if not port_is_free(DEFAULT_PORT):
         pytest.skip(f"port {DEFAULT_PORT} is busy on this machine")

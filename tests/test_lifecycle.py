@@ -19,8 +19,10 @@ from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import Authenticator
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport, state_key
+from teleop.shared.runtime.daemon import StationDaemon
+from teleop.shared.runtime.daemon_cli import StationSettings
+from teleop.shared.runtime.transport.interface import state_key
+from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
 SESSION = "mem"
 AUTH = Authenticator(bytes(range(32)), SESSION)

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from teleop.shared.runtime.cli import UsageError
 from teleop.shared.runtime.realtime import DEFAULT_PRIORITY, available_cpus
-from teleop.tools.demo import build_parser, check_live_args, live_flags, progress_line, station_progress
+from teleop.tools.demo import build_parser
+from teleop.tools.pair import check_live_args, live_flags, progress_line, station_progress
 
 
 def demo(*argv: str):

@@ -26,7 +26,7 @@ from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
 from teleop.shared.runtime.status import Console
-from teleop.shared.runtime.transport import operator_key
+from teleop.shared.runtime.transport.interface import operator_key
 
 WALL_SCENARIO = """
 [scenario]

@@ -18,7 +18,9 @@ import pytest
 from teleop.shared.core.operator_input import parse_setpoint
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
 from teleop.shared.runtime.cli import UsageError
-from teleop.shared.runtime.transport import Transport, TransportConfig, operator_key
+from teleop.shared.runtime.transport.interface import operator_key
+from teleop.shared.runtime.transport.settings import TransportConfig
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.tools.teleop_operator import (
     ABS_X,
     ABS_Y,

@@ -23,10 +23,11 @@ from teleop.shared.core.scenario import load_scenario
 from teleop.shared.protocol.wire import Authenticator
 from teleop.shared.runtime import realtime
 from teleop.shared.runtime.cli import UsageError
-from teleop.shared.runtime.daemon import StationDaemon, StationSettings, build_parser, settings_from_args
+from teleop.shared.runtime.daemon import StationDaemon
+from teleop.shared.runtime.daemon_cli import StationSettings, build_parser, settings_from_args
 from teleop.shared.runtime.realtime import RealtimeSettings, format_cpus, parse_cpu_list
 from teleop.shared.runtime.status import Console
-from teleop.shared.runtime.transport import MemoryHub, MemoryTransport
+from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
 ROOT = Path(__file__).resolve().parents[1]
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0

@@ -42,7 +42,8 @@ from teleop.shared.protocol.channel import DelayLine
 from teleop.shared.protocol.delay import ConstantDelay, JitterDelay
 from teleop.shared.protocol.loss import BernoulliLoss
 from teleop.shared.protocol.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
-from teleop.tools.demo import build_parser, daemon_command, loopback_placement, start_pair, stop_process
+from teleop.tools.demo import build_parser
+from teleop.tools.pair import daemon_command, loopback_placement, start_pair, stop_process
 
 DT = 0.001
 LINK_TIMEOUT = 0.05  # s, CouplingParams default
@@ -337,7 +338,9 @@ class Flooder:
 
     def __init__(self, endpoint: str, listen: str, session: str, seed: int = 3) -> None:
         import zenoh
-        from teleop.shared.runtime.transport import Transport, TransportConfig, state_key
+        from teleop.shared.runtime.transport.interface import state_key
+        from teleop.shared.runtime.transport.settings import TransportConfig
+        from teleop.shared.runtime.transport.zenoh_transport import Transport
 
         self.keys = {side: state_key(session, side) for side in ("local", "remote")}
         # it also listens: peers learn its locator by gossip and connect to it too

@@ -10,7 +10,8 @@ from mdtables import source_cells, table_problems, tables
 from teleop.shared.core.scenario import load_scenario
 from teleop.tools.bench import render
 from teleop.tools.demo import format_table
-from teleop.tools.soak import Thresholds, build_report, report_markdown, soak_section
+from teleop.tools.soak.report import build_report, report_markdown, soak_section
+from teleop.tools.soak.thresholds import Thresholds
 from teleop.tools.tables import markdown_escape, markdown_table, text_table
 
 ROOT = Path(__file__).resolve().parents[1]

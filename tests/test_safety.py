@@ -24,7 +24,7 @@ from teleop.shared.core.safety import (
 from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scenario
 from teleop.shared.model.arm import ARM_PRESETS
 from teleop.shared.protocol.wire import LOCAL, StateMsg
-from teleop.shared.runtime.daemon import with_station_config
+from teleop.shared.runtime.daemon_cli import with_station_config
 
 DT = 0.001
 

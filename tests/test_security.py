@@ -26,21 +26,16 @@ from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.channel import DelayLine
 from teleop.shared.protocol.delay import ConstantDelay
 from teleop.shared.protocol.wire import LOCAL, StateMsg, decode, encode_state, new_epoch
-from teleop.shared.runtime.daemon import build_parser as daemon_parser
+from teleop.shared.runtime.daemon_cli import build_parser as daemon_parser
 from teleop.shared.runtime.security import (
     pair_common_name,
     router_access_control,
     station_access_control,
     transport_from_args,
 )
-from teleop.shared.runtime.transport import (
-    Transport,
-    TransportConfig,
-    build_zenoh_config,
-    clock_key,
-    liveliness_key,
-    state_key,
-)
+from teleop.shared.runtime.transport.interface import clock_key, liveliness_key, state_key
+from teleop.shared.runtime.transport.settings import TransportConfig, build_zenoh_config
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.tools.certs import common_name_of, make_dev_pki
 from teleop.tools.certs import main as certs_main
 
@@ -386,7 +381,8 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path, free_port
 def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
     pki: dict[str, Path], tmp_path: Path, free_port: Any
 ) -> None:
-    from teleop.tools.demo import Placement, build_parser, start_pair, stop_process
+    from teleop.tools.demo import build_parser
+    from teleop.tools.pair import Placement, start_pair, stop_process
 
     port, duration = free_port(), 5.0
     ep = f"tls/127.0.0.1:{port}"
@@ -493,8 +489,9 @@ def _netns_reason() -> str | None:
 def test_two_hosts_over_mtls_with_access_control(tmp_path: Path, free_port: Any) -> None:
     """docs/SECURITY.md's two-host commands, in two namespaces: certificates with the remote
     host's address as a name, the remote listening on tls/ADDR, the local verifying it."""
-    from teleop.tools.demo import Placement, build_parser, start_pair, stop_process
+    from teleop.tools.demo import build_parser
     from teleop.tools.netns import NetnsLab
+    from teleop.tools.pair import Placement, start_pair, stop_process
 
     port, duration = free_port(), 4.0
     with NetnsLab("tlsec", ["remote", "local"], net=79) as lab:

@@ -11,15 +11,14 @@ import pytest
 from mdtables import table_problems, tables
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
-from teleop.tools.soak import (
+from teleop.tools.soak.judging import evaluate
+from teleop.tools.soak.report import build_report, sampled_growth
+from teleop.tools.soak.thresholds import (
     Thresholds,
-    build_report,
     configured_loss,
-    evaluate,
     known_profiles,
     load_thresholds,
     profile_path,
-    sampled_growth,
     thresholds_from_doc,
 )
 
@@ -191,7 +190,7 @@ def test_default_thresholds_and_an_override_file(tmp_path):
 
 
 def test_help_shows_what_is_required_and_every_default(capsys):
-    from teleop.tools.soak import main
+    from teleop.tools.soak.run import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--help"])
@@ -336,7 +335,7 @@ def test_a_soak_report_can_be_rebuilt_with_other_thresholds(short_soak, tmp_path
 
 
 def test_loss_estimate_spread_grows_with_bursts():
-    from teleop.tools.soak import loss_estimate_sd, loss_models
+    from teleop.tools.soak.thresholds import loss_estimate_sd, loss_models
 
     bern = loss_models(profile_path("jitter-loss"))["local_to_remote"]
     assert loss_estimate_sd(bern, 20000) == pytest.approx((0.05 * 0.95 / 20000) ** 0.5)

@@ -18,7 +18,7 @@ from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import CouplingParams, coupling_from_scenario
 from teleop.shared.core.safety import SafetyParams
 from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario
-from teleop.shared.runtime.daemon import (
+from teleop.shared.runtime.daemon_cli import (
     StationSettings,
     build_parser,
     settings_from_args,

@@ -25,7 +25,7 @@ from teleop.shared.runtime.status import (
     status_line,
     status_table,
 )
-from teleop.shared.runtime.transport import status_key
+from teleop.shared.runtime.transport.interface import status_key
 
 SESSION = "live"
 

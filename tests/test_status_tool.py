@@ -12,7 +12,9 @@ from typing import Any
 import pytest
 from teleop.shared.runtime.security import station_access_control, transport_from_args
 from teleop.shared.runtime.status import STATUS_FIELDS, encode_status
-from teleop.shared.runtime.transport import Transport, TransportConfig, liveliness_key, status_key
+from teleop.shared.runtime.transport.interface import liveliness_key, status_key
+from teleop.shared.runtime.transport.settings import TransportConfig
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.tools.certs import main as certs_main
 from teleop.tools.certs import make_cert
 from teleop.tools.status import Listener, build_parser, config_from_args
@@ -29,7 +31,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
     teleop-status connected to A's remote and to the router finds all four stations."""
     from teleop.tools.demo import build_parser as demo_parser
-    from teleop.tools.demo import loopback_placement, start_pair, start_router, stop_process
+    from teleop.tools.pair import loopback_placement, start_pair, start_router, stop_process
 
     port_a, port_router, duration = free_port(), free_port(), 12.0
 
@@ -127,7 +129,7 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     try:
 
         def station(side: str) -> Transport:
-            from teleop.shared.runtime.daemon import build_parser as daemon_parser
+            from teleop.shared.runtime.daemon_cli import build_parser as daemon_parser
 
             a = daemon_parser(side).parse_args(
                 ["--mode", "client", "--connect", ep, "--tls-dir", str(d), "--session", session]

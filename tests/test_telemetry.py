@@ -13,17 +13,10 @@ import pytest
 from teleop.local_station.station import LOCAL_SCHEMA, LocalStation
 from teleop.remote_station.station import REMOTE_SCHEMA, RemoteStation
 from teleop.shared.core.scenario import load_scenario
-from teleop.shared.runtime.telemetry import (
-    DEFAULT_CONNECT_URL,
-    ProcessSink,
-    RerunSink,
-    ViewerSpec,
-    default_blueprint,
-    link_lengths,
-    parse_viewer,
-    recording_id_for,
-    series_paths,
-)
+from teleop.shared.runtime.telemetry.layout import default_blueprint, link_lengths, recording_id_for, series_paths
+from teleop.shared.runtime.telemetry.sinks import RerunSink
+from teleop.shared.runtime.telemetry.viewer import DEFAULT_CONNECT_URL, ViewerSpec, parse_viewer
+from teleop.shared.runtime.telemetry.worker import ProcessSink
 from teleop.tools.recording import merge_recordings, record_trace, split_trace, summarize_recording, verify_recording
 
 SCHEMAS = (LOCAL_SCHEMA, REMOTE_SCHEMA)
@@ -267,7 +260,7 @@ def test_connect_streams_both_stations_into_one_recording(tmp_path):
     import time
     import warnings
 
-    from teleop.shared.runtime.telemetry import rerun_executable
+    from teleop.shared.runtime.telemetry.viewer import rerun_executable
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -349,7 +342,7 @@ def test_the_printed_rerun_command_runs_as_printed(where, tmp_path, monkeypatch)
     import shlex
     import subprocess
 
-    from teleop.shared.runtime.telemetry import rerun_command, viewer_hints
+    from teleop.shared.runtime.telemetry.viewer import rerun_command, viewer_hints
 
     cwd = Path(__file__).resolve().parents[1] if where == "project" else tmp_path
     monkeypatch.chdir(cwd)
@@ -423,7 +416,7 @@ def chain_rows(schema, n, steps, dt=1e-3, contact_from=0.5):
 
 def test_chain_points_are_the_models_forward_kinematics():
     from teleop.shared.model.arm import forward_kinematics
-    from teleop.shared.runtime.telemetry import chain_points
+    from teleop.shared.runtime.telemetry.layout import chain_points
 
     arm = load_scenario("paper-law2").remote.arm
     assert link_lengths(arm) == tuple(arm.lengths) == (0.8, 0.6)
@@ -446,7 +439,7 @@ def test_blueprint_has_a_row_of_panels_per_joint(n):
     names = [view.name for view in grid.contents]
     assert len(names) == 3 * n
     assert names[-3:] == [f"joint angle {n} (rad)", f"coordination error {n} (rad)", f"torque {n} (N m)"]
-    from teleop.shared.runtime.telemetry import joint_count
+    from teleop.shared.runtime.telemetry.layout import joint_count
 
     assert joint_count(widen(LOCAL_SCHEMA, n)) == n == joint_count(widen(REMOTE_SCHEMA, n))
 
@@ -455,7 +448,7 @@ def test_blueprint_has_a_row_of_panels_per_joint(n):
 def test_live_sinks_draw_an_arm_of_n_joints(n, tmp_path):
     """RerunSink (rr.save to a file) of both stations of an n-joint run: one series per joint, the
     scene's arm a strip of n links at 30 Hz, its joints n + 1 points, the contact at the tip."""
-    from teleop.shared.runtime.telemetry import chain_points, side_layout
+    from teleop.shared.runtime.telemetry.layout import chain_points, side_layout
     from teleop.tools.recording import entity_values
 
     sc = chain_scenario(n)

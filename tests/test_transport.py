@@ -14,26 +14,26 @@ from typing import Any
 
 import pytest
 from teleop.shared.config import ConfigError
-from teleop.shared.runtime.transport import (
-    LOW_LATENCY_RUNTIME,
+from teleop.shared.runtime.transport.interface import (
     Inbox,
     LivelinessWatch,
-    MemoryTransport,
     Publisher,
-    Transport,
-    TransportConfig,
     TransportLike,
-    add_transport_args,
-    build_zenoh_config,
     clock_key,
-    default_for_side,
-    key_matches,
     liveliness_key,
     state_key,
-    transport_config_from_args,
-    validate_endpoint,
     validate_session,
 )
+from teleop.shared.runtime.transport.memory import MemoryTransport, key_matches
+from teleop.shared.runtime.transport.settings import (
+    TransportConfig,
+    add_transport_args,
+    build_zenoh_config,
+    default_for_side,
+    transport_config_from_args,
+    validate_endpoint,
+)
+from teleop.shared.runtime.transport.zenoh_transport import LOW_LATENCY_RUNTIME, Transport
 
 ROOT = Path(__file__).resolve().parents[1]
 

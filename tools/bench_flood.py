@@ -85,7 +85,9 @@ def missed_in_window(trace: dict[str, np.ndarray], t0: float, t1: float, dt: flo
 
 def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: Path, seed: int = 5) -> dict[str, Any]:
     """Both daemons, the probe and (unless ``kind`` is None) the flood; the remote's figures."""
-    from teleop.shared.runtime.transport import Transport, TransportConfig, clock_key, state_key
+    from teleop.shared.runtime.transport.interface import clock_key, state_key
+    from teleop.shared.runtime.transport.settings import TransportConfig
+    from teleop.shared.runtime.transport.zenoh_transport import Transport
 
     session = f"flood{port}"
     run_dir = out / f"{kind or 'none'}-{int(rate)}"

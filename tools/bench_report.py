@@ -273,7 +273,7 @@ def existing_soak_section(path: Path) -> str | None:
 
 
 def soak_section_from_report(path: Path) -> str:
-    from teleop.tools.soak import soak_section
+    from teleop.tools.soak.report import soak_section
 
     report = json.loads(path.read_text())
     return soak_section(report)

@@ -39,7 +39,9 @@ from teleop.shared.core.scenario import load_scenario
 from teleop.shared.histogram import percentile
 from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.pacing import Ticker
-from teleop.shared.runtime.telemetry import ProcessSink, RerunSink, parse_viewer
+from teleop.shared.runtime.telemetry.sinks import RerunSink
+from teleop.shared.runtime.telemetry.viewer import parse_viewer
+from teleop.shared.runtime.telemetry.worker import ProcessSink
 
 MODES = ("off", "thread", "process", "inline")
 

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 from teleop.shared.runtime.cli import command_parser
 
 if TYPE_CHECKING:  # imported where used: Zenoh reads ZENOH_RUNTIME when it is first imported
-    from teleop.shared.runtime.transport import Transport
+    from teleop.shared.runtime.transport.zenoh_transport import Transport
 
 from teleop.shared.histogram import percentiles
 
@@ -94,7 +94,8 @@ def echo_udp(port: int) -> None:
 
 
 def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None) -> Transport:
-    from teleop.shared.runtime.transport import Transport, TransportConfig
+    from teleop.shared.runtime.transport.settings import TransportConfig
+    from teleop.shared.runtime.transport.zenoh_transport import Transport
 
     tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
     cfg = TransportConfig(

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import psutil
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
+from teleop.shared.runtime.telemetry.viewer import disable_analytics, rerun_executable
 from teleop.shared.side import SIDES
 from teleop.tools.demo import build_parser as demo_parser
 from teleop.tools.demo import run_demo

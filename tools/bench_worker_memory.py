@@ -21,12 +21,12 @@ import psutil
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.telemetry import (
+from teleop.shared.runtime.telemetry.viewer import parse_viewer
+from teleop.shared.runtime.telemetry.worker import (
     DEFAULT_MAX_DISK_MB,
     DEFAULT_SEGMENT_MB,
     DEFAULT_WORKER_MB,
     ProcessSink,
-    parse_viewer,
 )
 
 

@@ -282,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace) -> int:
     from teleop.shared.config import ConfigError
     from teleop.shared.runtime.cli import UsageError
-    from teleop.shared.runtime.transport import validate_session
+    from teleop.shared.runtime.transport.interface import validate_session
 
     writable_dir(args.dir, "DIR")
     for name in args.extra:

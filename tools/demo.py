@@ -53,30 +53,17 @@ from teleop.tools.pair import (
     DEFAULT_PORT,
     KEY_FILE,
     PairWatch,
-    Placement,
     add_live_args,
     check_live_args,
-    daemon_command,
     last_error_line,
-    live_flags,
-    loopback_placement,
     placement_for,
     placement_words,
-    port_is_free,
     progress_line,
     resolve_network,
     start_pair,
-    start_router,
     station_progress,
-    stop_process,
 )
 from teleop.tools.tables import file_listing, fmt_number, text_table
-
-#: The pair's parts are in :mod:`teleop.tools.pair`; these names are still imported from here.
-__all__ = ["DEFAULT_PORT", "Placement", "build_parser", "check_live_args", "daemon_command", "format_table",
-           "live_flags", "loopback_placement", "main", "port_is_free", "progress_line", "run_demo", "start_pair",
-           "start_router", "station_progress", "stop_process"]  # fmt: skip
-
 
 SUMMARY_KEYS = (
     "ticks",
@@ -207,7 +194,7 @@ def run_demo(
         check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
     check_live_args(args)
     from teleop.shared.core.scenario import load_scenario
-    from teleop.shared.runtime.telemetry import parse_viewer
+    from teleop.shared.runtime.telemetry.viewer import parse_viewer
 
     try:
         viewer = parse_viewer(args.viewer)
@@ -362,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
         print(summary["control"]["verdict"])
         if "recording" in summary:
-            from teleop.shared.runtime.telemetry import viewer_hints
+            from teleop.shared.runtime.telemetry.viewer import viewer_hints
 
             print("\n".join(viewer_hints(summary["recording"])))
         if code:

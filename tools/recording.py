@@ -23,23 +23,24 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.trace import Schema, flat_width
-from teleop.shared.runtime.telemetry import (
+from teleop.shared.runtime.telemetry.encoder import SideEncoder, send
+from teleop.shared.runtime.telemetry.layout import (
     APPLICATION_ID,
-    DEFAULT_CONNECT_URL,
-    SPAWN_SERVER_MEMORY_LIMIT,
     TIMELINE,
     Scenario,
-    SideEncoder,
-    ViewerSpec,
-    disable_analytics,
-    has_display,
     joint_count,
     recording_id_for,
-    rerun_executable,
     scenario_blueprint,
     side_layout,
 )
-from teleop.shared.runtime.telemetry.encoder import send
+from teleop.shared.runtime.telemetry.viewer import (
+    DEFAULT_CONNECT_URL,
+    SPAWN_SERVER_MEMORY_LIMIT,
+    ViewerSpec,
+    disable_analytics,
+    has_display,
+    rerun_executable,
+)
 
 TraceLike = Mapping[str, np.ndarray] | tuple[Mapping[str, np.ndarray], Mapping[str, np.ndarray]]
 

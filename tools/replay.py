@@ -31,7 +31,8 @@ from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_run
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.telemetry import disable_analytics, parse_viewer, recording_id_for, viewer_hints
+from teleop.shared.runtime.telemetry.layout import recording_id_for
+from teleop.shared.runtime.telemetry.viewer import disable_analytics, parse_viewer, viewer_hints
 from teleop.tools.recording import record_trace, summarize_recording
 
 DEFAULT_SCENARIO = "paper-law2"

@@ -21,14 +21,13 @@ from types import FrameType
 
 from teleop.shared.config import ConfigError
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.transport import (
-    Transport,
+from teleop.shared.runtime.transport.settings import (
     TransportConfig,
     add_transport_args,
     build_zenoh_config,
-    configured_endpoints,
     transport_config_from_args,
 )
+from teleop.shared.runtime.transport.zenoh_transport import Transport, configured_endpoints
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7448"
 

@@ -46,7 +46,7 @@ from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
+from teleop.shared.runtime.telemetry.viewer import disable_analytics, rerun_executable
 from teleop.tools.recording import record_trace
 
 MAX_BYTES = 600_000

@@ -46,16 +46,14 @@ from teleop.shared.runtime.cli import (
     wants_debug,
 )
 from teleop.shared.runtime.status import StatusBoard, status_table
-from teleop.shared.runtime.transport import (
+from teleop.shared.runtime.transport.interface import liveliness_key, status_key, validate_session
+from teleop.shared.runtime.transport.settings import (
     DEFAULT_ENDPOINT,
-    Transport,
     TransportConfig,
     add_transport_args,
-    liveliness_key,
-    status_key,
     transport_config_from_args,
-    validate_session,
 )
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.shared.side import SIDES
 
 PROG = "teleop-status"

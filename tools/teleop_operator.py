@@ -54,13 +54,9 @@ from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematic
 from teleop.shared.model.arm import Vec2, forward_kinematics
 from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
-from teleop.shared.runtime.transport import (
-    DEFAULT_ENDPOINT,
-    Transport,
-    TransportConfig,
-    add_transport_args,
-    operator_key,
-)
+from teleop.shared.runtime.transport.interface import operator_key
+from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, TransportConfig, add_transport_args
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 
 PROG = "teleop-operator"
 

@@ -65,7 +65,6 @@ from teleop.shared.protocol.wire import AGREEMENT_FIELDS, Authenticator, new_epo
 from teleop.shared.runtime import realtime
 from teleop.shared.runtime.cli import EXIT_FAILED, EXIT_OK, UsageError, fail_line, run_command, wants_debug
 from teleop.shared.runtime.daemon_cli import (
-    STATION_SUBTABLES,
     StationSettings,
     build_parser,
     check_start_at,
@@ -81,11 +80,8 @@ from teleop.shared.runtime.pacing import Ticker, TickerThread, TickStats
 from teleop.shared.runtime.security import transport_from_args
 from teleop.shared.runtime.station_transport import StationTransport
 from teleop.shared.runtime.status import Console, ModeChange, NullConsole
-from teleop.shared.runtime.transport import Transport, TransportLike
-
-#: What callers import from here (the daemon's parts live in daemon_cli, daemon_tick, daemon_live).
-__all__ = ["STATION_SUBTABLES", "LiveSnapshot", "StationDaemon", "StationSettings", "build_parser", "check_start_at",
-           "main_for", "merge_link_counters", "settings_from_args", "station_config_doc", "with_station_config"]  # fmt: skip
+from teleop.shared.runtime.transport.interface import TransportLike
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 
 
 class StationDaemon(TickWork, LiveStatus):
@@ -543,7 +539,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         if args.start_at is not None:
             check_start_at(args.start_at, settings.duration)
         if settings.viewer != "none":
-            from teleop.shared.runtime.telemetry import parse_viewer
+            from teleop.shared.runtime.telemetry.viewer import parse_viewer
 
             try:
                 parse_viewer(settings.viewer)  # a bad --viewer is named before the key is looked at
@@ -553,7 +549,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
                                start_at=args.start_at, console=Console(), auth=auth)  # fmt: skip
         if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
-            from teleop.shared.runtime.telemetry import make_sink
+            from teleop.shared.runtime.telemetry.worker import make_sink
 
             try:
                 daemon.telemetry = make_sink(

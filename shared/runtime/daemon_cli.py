@@ -29,7 +29,7 @@ from teleop.shared.runtime import realtime
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, int_flag, writable_dir
 from teleop.shared.runtime.realtime import RealtimeSettings
 from teleop.shared.runtime.security import add_security_args
-from teleop.shared.runtime.transport import DEFAULT_ENDPOINT, add_transport_args
+from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, add_transport_args
 
 
 def _realtime(raw: Any, path: str, current: RealtimeSettings) -> RealtimeSettings:

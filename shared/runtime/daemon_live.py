@@ -42,7 +42,7 @@ from teleop.shared.runtime.status import (
     status_line,
     status_record,
 )
-from teleop.shared.runtime.transport import TransportClosedError
+from teleop.shared.runtime.transport.interface import TransportClosedError
 
 _HOST = socket.gethostname()
 

@@ -53,7 +53,7 @@ from __future__ import annotations
 from typing import Any
 
 from teleop.shared.runtime.keys import add_key_args
-from teleop.shared.runtime.transport import liveliness_key, operator_key, status_key, validate_session
+from teleop.shared.runtime.transport.interface import liveliness_key, operator_key, status_key, validate_session
 from teleop.shared.side import SIDES
 
 MONITOR_COMMON_NAME = "teleop-status"
@@ -244,7 +244,7 @@ def transport_from_args(args: Any, side: str) -> Any:
     """
     from dataclasses import replace
 
-    from teleop.shared.runtime.transport import default_for_side, transport_config_from_args
+    from teleop.shared.runtime.transport.settings import default_for_side, transport_config_from_args
 
     session = getattr(args, "session", None) or default_for_side(side).session
     base = default_for_side(side)

@@ -66,7 +66,7 @@ from teleop.shared.protocol.wire import (
     encode_hello,
     screen,
 )
-from teleop.shared.runtime.transport import (
+from teleop.shared.runtime.transport.interface import (
     Publisher,
     Subscriber,
     TransportClosedError,
