@@ -339,21 +339,16 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
 def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> dict[str, Any]:
     """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
     from teleop.tools.demo import build_parser, run_demo
+    from teleop.tools.soak.run import probe_result, start_probe
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                           "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
         # teleop.tools.pair.start_pair agrees a start 2.5 s from its call: probe exactly that window
         start_at = time.perf_counter() + 2.5
-        probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
-                                  "--probe-start-at", repr(start_at), "--probe-out", f"{tmp}/probe"],
-                                 stdout=subprocess.DEVNULL)  # fmt: skip
+        probe = start_probe(duration, start_at, Path(tmp) / "probe", stderr=None)
         code, summary = run_demo(args)
-        try:
-            probe.wait(timeout=duration + 30)
-        except subprocess.TimeoutExpired:
-            probe.kill()
-        probe_summary = json.loads(Path(f"{tmp}/probe.json").read_text()) if Path(f"{tmp}/probe.json").exists() else {}
+        probe_summary = probe_result(probe, Path(tmp) / "probe", duration + 30)
     out: dict[str, Any] = {"exit_code": code, "duration_s": duration, "probe": probe_summary, "stations": {}}
     for side in SIDES:
         s = summary.get(side) or {}

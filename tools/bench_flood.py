@@ -28,8 +28,6 @@ import argparse
 import json
 import random
 import struct
-import subprocess
-import sys
 import tempfile
 import time
 import zlib
@@ -42,6 +40,7 @@ from teleop.shared.protocol.wire import STATE, insecure, state_size
 from teleop.shared.runtime.cli import command_parser
 from teleop.tools.demo import build_parser as demo_parser
 from teleop.tools.pair import start_pair, stop_process
+from teleop.tools.soak.run import probe_result, start_probe
 
 KINDS = ("garbage", "forged", "version1", "replay", "ping-forged", "ping-replay")
 FROM, TO = 1.5, 5.0
@@ -94,9 +93,7 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
     args = demo_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
                                      "--out", str(run_dir), "--port", str(port), "--session", session])  # fmt: skip
     local, remote, start_at = start_pair(args)
-    probe = subprocess.Popen([sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(duration),
-                              "--probe-start-at", repr(start_at), "--probe-out", str(run_dir / "probe")],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    probe = start_probe(duration, start_at, run_dir / "probe")
     sent = 0
     flood_s = 0.0
     flooder = None
@@ -140,13 +137,9 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
         for p in (local, remote):
             if p.poll() is None:
                 p.kill()
-        try:
-            probe.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            probe.kill()
+        probe_s = probe_result(probe, run_dir / "probe", 30)
     s = json.loads((run_dir / "remote.summary.json").read_text())
     trace = load_trace(run_dir / "remote.npz")
-    probe_s = json.loads((run_dir / "probe.json").read_text()) if (run_dir / "probe.json").exists() else {}
     link, clock = s["link"], s["auth"]["clock"]
     refused = link["rejected"] + sum(clock.get("rejected_by_reason", {}).values()) + clock.get("replayed", 0)
     refused += link["duplicates"] + link["reordered"]  # (too_old is a part of reordered)

@@ -52,16 +52,9 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
     remote = RemoteStation.from_scenario(sc, epoch=2)
     sink: RerunSink | ProcessSink | None = None
     if mode != "off":
-        spec = parse_viewer(viewer)
-        if mode == "thread":
-            sink = RerunSink.for_scenario(
-                "local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir
-            )
-        else:
-            inline = mode == "inline"
-            sink = ProcessSink.for_scenario(
-                "local", "bench-telemetry", sc, schema=LocalStation.schema, viewer=spec, out_dir=out_dir, inline=inline
-            )
+        kind, extra = (RerunSink, {}) if mode == "thread" else (ProcessSink, {"inline": mode == "inline"})
+        sink = kind.for_scenario("local", "bench-telemetry", sc, schema=LocalStation.schema,
+                                 viewer=parse_viewer(viewer), out_dir=out_dir, **extra)  # fmt: skip
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
     worker_cpu0 = _worker_cpu_s(sink)
     n = int(seconds * 1000)
@@ -188,9 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         print("median over the runs of each mode:")
         for mode in MODES:
             runs = [res for m, res in rows if m == mode]
-            cost = np.median([[r["cost"][0], r["cost"][1]] for r in runs], axis=0)
-            late = np.median([[r["late"][0], r["late"][1]] for r in runs], axis=0)
-            app = np.median([[r["append"][0], r["append"][1]] for r in runs], axis=0)
+            cost, late, app = (np.median([r[key][:2] for r in runs], axis=0) for key in ("cost", "late", "append"))
             missed = np.median([r["missed"] for r in runs])
             extra = f", append p50 {app[0]:.2f} / p99 {app[1]:.2f} us" if mode != "off" else ""
             if mode == "thread":

@@ -354,14 +354,21 @@ def _bad_time(t: float) -> str | None:
     return None
 
 
+def _sender_problem(side: int, epoch: int, seq: int = 0) -> tuple[str, str] | None:
+    """(reason, message) if a message's side, epoch or sequence number is invalid, else None."""
+    if side not in SIDES:
+        return "side", f"side {side!r} not in {{0, 1}}"
+    if not 0 < epoch <= U64_MAX:
+        return "epoch", f"epoch {epoch!r} not a nonzero u64"
+    if not 0 <= seq <= U64_MAX:
+        return "seq", f"seq {seq!r} not a u64"
+    return None
+
+
 def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
     """(reason, message) if ``msg`` cannot be encoded or is invalid, else None."""
-    if msg.side not in SIDES:
-        return "side", f"side {msg.side!r} not in {{0, 1}}"
-    if not 0 < msg.epoch <= U64_MAX:
-        return "epoch", f"epoch {msg.epoch!r} not a nonzero u64"
-    if not 0 <= msg.seq <= U64_MAX:
-        return "seq", f"seq {msg.seq!r} not a u64"
+    if problem := _sender_problem(msg.side, msg.epoch, msg.seq):
+        return problem
     dof = len(msg.q)
     if not MIN_DOF <= dof <= MAX_DOF:
         return "dof", f"dof {dof} not in [{MIN_DOF}, {MAX_DOF}]"
@@ -389,12 +396,8 @@ def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
 def _clock_problem(msg: ClockMsg) -> tuple[str, str] | None:
     if msg.kind not in (PING, PONG):
         return "kind", f"clock kind {msg.kind!r} not PING (2) or PONG (3)"
-    if msg.side not in SIDES:
-        return "side", f"side {msg.side!r} not in {{0, 1}}"
-    if not 0 < msg.epoch <= U64_MAX:
-        return "epoch", f"epoch {msg.epoch!r} not a nonzero u64"
-    if not 0 <= msg.seq <= U64_MAX:
-        return "seq", f"seq {msg.seq!r} not a u64"
+    if problem := _sender_problem(msg.side, msg.epoch, msg.seq):
+        return problem
     for name, t in (("t0", msg.t0), ("t1", msg.t1), ("t2", msg.t2)):
         r = _bad_time(t)
         if r:
@@ -417,10 +420,8 @@ def _agreement_problem(a: Agreement) -> tuple[str, str] | None:
 
 
 def _hello_problem(msg: HelloMsg) -> tuple[str, str] | None:
-    if msg.side not in SIDES:
-        return "side", f"side {msg.side!r} not in {{0, 1}}"
-    if not 0 < msg.epoch <= U64_MAX:
-        return "epoch", f"epoch {msg.epoch!r} not a nonzero u64"
+    if problem := _sender_problem(msg.side, msg.epoch):
+        return problem
     if not (0 <= msg.seq <= U64_MAX and 0 <= msg.echo_epoch <= U64_MAX):
         return "seq", "seq / echo_epoch not a u64"
     for name in ("nonce", "echo_nonce"):

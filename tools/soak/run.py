@@ -86,6 +86,26 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
     return 0
 
 
+def start_probe(
+    seconds: float, start_at: float, out: Path, *, stderr: Any = subprocess.DEVNULL
+) -> subprocess.Popen[bytes]:
+    """The idle probe process (:func:`probe_worker`) over ``seconds`` from ``start_at`` (perf_counter s),
+    beside a run: it writes ``out``.json (its :meth:`TickStats.summary`) and ``out``.npz."""
+    cmd = [sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(seconds),
+           "--probe-start-at", repr(start_at), "--probe-out", str(out)]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr)
+
+
+def probe_result(proc: subprocess.Popen[bytes], out: Path, timeout: float) -> dict[str, Any]:
+    """Wait for a :func:`start_probe` process (killed after ``timeout`` s); its summary, {} if it wrote none."""
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    path = out.with_suffix(".json")
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 class Progress:
     """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
     every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
@@ -219,11 +239,7 @@ def run_soak(args: argparse.Namespace) -> int:
             local, remote, start_at = start_pair(
                 demo_args, extra_local=extra, extra_remote=extra, lead_time=LEAD_TIME_S, placement=placement
             )
-            probe_proc = subprocess.Popen(
-                [sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(args.duration),
-                 "--probe-start-at", repr(start_at), "--probe-out", str(out / "probe")],
-                stdout=subprocess.DEVNULL, stderr=open(out / "probe.log", "wb"),
-            )  # fmt: skip
+            probe_proc = start_probe(args.duration, start_at, out / "probe", stderr=open(out / "probe.log", "wb"))
             procs = {}
             popens = {"local": local, "remote": remote, "probe": probe_proc}
             for name, p in popens.items():
