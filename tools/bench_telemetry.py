@@ -7,11 +7,11 @@ outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`teleop.sh
 and times, per tick, ``local.step`` plus ``sink.append(step.row)``. Modes:
 
 * ``off``: no sink;
-* ``thread``: :class:`teleop.shared.runtime.telemetry.RerunSink`, rerun in this process, its flusher
+* ``thread``: :class:`teleop.shared.runtime.telemetry.sinks.RerunSink`, rerun in this process, its flusher
   thread sending every 30 ms (to a temporary ``.rrd`` by default);
-* ``process``: :class:`teleop.shared.runtime.telemetry.ProcessSink` with ``inline=False``: a flusher
+* ``process``: :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` with ``inline=False``: a flusher
   thread only packs the rows and writes them to a worker process that runs rerun;
-* ``inline``: :class:`teleop.shared.runtime.telemetry.ProcessSink` (default, what ``make_sink`` gives the
+* ``inline``: :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` (default, what ``make_sink`` gives the
   daemons): no thread; ``append`` packs and writes (non-blocking) once per flush interval.
 
 Columns: the timed step (p50/p99/max), the tick's wake-up lateness, the ``append`` call

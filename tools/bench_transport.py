@@ -6,7 +6,7 @@ sends one message every tick (default 1 kHz, sleep until ~100 us before the dead
 spin) and a receiver thread, blocked in the transport's receive call, stamps each echo::
 
     udp           raw UDP datagrams, blocking recv
-    zenoh         teleop.shared.runtime.transport.Transport, peer over tcp/127.0.0.1, default runtime
+    zenoh         teleop.shared.runtime.transport.zenoh_transport.Transport, peer over tcp/127.0.0.1, default runtime
     zenoh-lowlat  the same with the merged runtime (ZENOH_RUNTIME=LOW_LATENCY_RUNTIME)
 
 Variants run back to back within one invocation (``--rounds`` repeats the cycle, so the

@@ -1,6 +1,6 @@
 """``python -m teleop.tools.bench_worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
 
-Feeds a :class:`teleop.shared.runtime.telemetry.ProcessSink` (``--viewer save``, the daemons' default sink)
+Feeds a :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` (``--viewer save``, the daemons' default sink)
 with one station's rows at 1 kHz for ``--seconds`` and samples, every 10 s, the worker's
 resident memory (its current process: workers are replaced when they pass their memory or
 segment budget) and the disk its segments take. Prints one JSON document: the samples, the

@@ -28,7 +28,7 @@ own process group and terminated with it: the venv's ``rerun`` is a Python wrapp
 the real binary.
 
 ``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
-``rerun analytics disable``, is what :func:`teleop.shared.runtime.telemetry.disable_analytics` runs).
+``rerun analytics disable``, is what :func:`teleop.shared.runtime.telemetry.viewer.disable_analytics` runs).
 """
 
 from __future__ import annotations

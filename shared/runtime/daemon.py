@@ -92,7 +92,7 @@ class StationDaemon(TickWork, LiveStatus):
             over by the side's ``__main__``; the daemon builds it with its own epoch and period.
         scenario: the parsed scenario.
         settings: run-time settings (validated).
-        transport: an unopened :class:`~teleop.shared.runtime.transport.TransportLike` (Zenoh, or the
+        transport: an unopened :class:`~teleop.shared.runtime.transport.interface.TransportLike` (Zenoh, or the
             in-memory hub of the tests); the daemon opens and closes it.
         session: the session name (the second chunk of every key).
         start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.

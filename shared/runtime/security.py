@@ -102,7 +102,7 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
             operator's traffic too, so it gets their rules (the router checks who sends).
 
     Returns:
-        A JSON-ready dict for :attr:`teleop.shared.runtime.transport.TransportConfig.access_control`.
+        A JSON-ready dict for :attr:`teleop.shared.runtime.transport.settings.TransportConfig.access_control`.
     """
     if side not in SIDES:
         raise ValueError(f"side must be local or remote, got {side!r}")
@@ -204,7 +204,7 @@ def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[
 
 
 def security_from_args(args: Any, side: str, cfg: Any) -> Any:
-    """Add the access rules the flags ask for to a built :class:`~teleop.shared.runtime.transport.TransportConfig`.
+    """Add the access rules the flags ask for to a built :class:`~teleop.shared.runtime.transport.settings.TransportConfig`.
 
     Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
     ``--no-access-control``). The subject is ``--peer-cn``, by default the other station's
@@ -237,7 +237,7 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
 
 def transport_from_args(args: Any, side: str) -> Any:
-    """A daemon's :class:`~teleop.shared.runtime.transport.TransportConfig` from its flags, security included.
+    """A daemon's :class:`~teleop.shared.runtime.transport.settings.TransportConfig` from its flags, security included.
 
     ``--tls-dir`` fills in the TLS files first, so explicit ``--tls-*`` flags override them;
     then the access rules (:func:`security_from_args`).

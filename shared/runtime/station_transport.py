@@ -1,7 +1,7 @@
 """The network side of one station daemon, behind one object: :class:`StationTransport`.
 
 It carries everything a station daemon exchanges with its peer, over any
-:class:`teleop.shared.runtime.transport.TransportLike` (Zenoh, or the in-memory hub of the tests), every
+:class:`teleop.shared.runtime.transport.interface.TransportLike` (Zenoh, or the in-memory hub of the tests), every
 message tagged and checked under the pair's :class:`~teleop.shared.protocol.wire.Authenticator`:
 
 * the peer's states, screened (length, header, MAC: no object built for what fails),
@@ -413,7 +413,7 @@ class StationTransport:
     """The peer link of one station daemon over an injected transport (see the module doc).
 
     Args:
-        transport: a closed :class:`~teleop.shared.runtime.transport.TransportLike`; :meth:`open` opens it
+        transport: a closed :class:`~teleop.shared.runtime.transport.interface.TransportLike`; :meth:`open` opens it
             and :meth:`close` closes it.
         session: the experiment's session name (the second chunk of every key).
         side: ``"local"`` or ``"remote"``: this station.
