@@ -6,7 +6,7 @@ sends one message every tick (default 1 kHz, sleep until ~100 us before the dead
 spin) and a receiver thread, blocked in the transport's receive call, stamps each echo::
 
     udp           raw UDP datagrams, blocking recv
-    zenoh         teleop.shared.runtime.transport.Transport, peer over tcp/127.0.0.1, default runtime
+    zenoh         teleop.shared.runtime.transport.zenoh_transport.Transport, peer over tcp/127.0.0.1, default runtime
     zenoh-lowlat  the same with the merged runtime (ZENOH_RUNTIME=LOW_LATENCY_RUNTIME)
 
 Variants run back to back within one invocation (``--rounds`` repeats the cycle, so the
@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 from teleop.shared.runtime.cli import command_parser
 
 if TYPE_CHECKING:  # imported where used: Zenoh reads ZENOH_RUNTIME when it is first imported
-    from teleop.shared.runtime.transport import Transport
+    from teleop.shared.runtime.transport.zenoh_transport import Transport
 
 from teleop.shared.histogram import percentiles
 
@@ -94,7 +94,8 @@ def echo_udp(port: int) -> None:
 
 
 def _zenoh_transport(variant: str, *, listen: str | None = None, connect: str | None = None) -> Transport:
-    from teleop.shared.runtime.transport import Transport, TransportConfig
+    from teleop.shared.runtime.transport.settings import TransportConfig
+    from teleop.shared.runtime.transport.zenoh_transport import Transport
 
     tx_queue = os.environ.get("TELEOP_BENCH_TX_QUEUE")
     cfg = TransportConfig(

@@ -1,6 +1,6 @@
 """``python -m teleop.tools.bench_worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
 
-Feeds a :class:`teleop.shared.runtime.telemetry.ProcessSink` (``--viewer save``, the daemons' default sink)
+Feeds a :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` (``--viewer save``, the daemons' default sink)
 with one station's rows at 1 kHz for ``--seconds`` and samples, every 10 s, the worker's
 resident memory (its current process: workers are replaced when they pass their memory or
 segment budget) and the disk its segments take. Prints one JSON document: the samples, the
@@ -21,12 +21,12 @@ import psutil
 from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.telemetry import (
+from teleop.shared.runtime.telemetry.viewer import parse_viewer
+from teleop.shared.runtime.telemetry.worker import (
     DEFAULT_MAX_DISK_MB,
     DEFAULT_SEGMENT_MB,
     DEFAULT_WORKER_MB,
     ProcessSink,
-    parse_viewer,
 )
 
 

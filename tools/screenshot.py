@@ -28,7 +28,7 @@ own process group and terminated with it: the venv's ``rerun`` is a Python wrapp
 the real binary.
 
 ``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
-``rerun analytics disable``, is what :func:`teleop.shared.runtime.telemetry.disable_analytics` runs).
+``rerun analytics disable``, is what :func:`teleop.shared.runtime.telemetry.viewer.disable_analytics` runs).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from teleop.local_station.station import LOCAL_SCHEMA
 from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.runtime.cli import command_parser
-from teleop.shared.runtime.telemetry import disable_analytics, rerun_executable
+from teleop.shared.runtime.telemetry.viewer import disable_analytics, rerun_executable
 from teleop.tools.recording import record_trace
 
 MAX_BYTES = 600_000

@@ -53,7 +53,7 @@ from __future__ import annotations
 from typing import Any
 
 from teleop.shared.runtime.keys import add_key_args
-from teleop.shared.runtime.transport import liveliness_key, operator_key, status_key, validate_session
+from teleop.shared.runtime.transport.interface import liveliness_key, operator_key, status_key, validate_session
 from teleop.shared.side import SIDES
 
 MONITOR_COMMON_NAME = "teleop-status"
@@ -102,7 +102,7 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
             operator's traffic too, so it gets their rules (the router checks who sends).
 
     Returns:
-        A JSON-ready dict for :attr:`teleop.shared.runtime.transport.TransportConfig.access_control`.
+        A JSON-ready dict for :attr:`teleop.shared.runtime.transport.settings.TransportConfig.access_control`.
     """
     if side not in SIDES:
         raise ValueError(f"side must be local or remote, got {side!r}")
@@ -204,7 +204,7 @@ def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[
 
 
 def security_from_args(args: Any, side: str, cfg: Any) -> Any:
-    """Add the access rules the flags ask for to a built :class:`~teleop.shared.runtime.transport.TransportConfig`.
+    """Add the access rules the flags ask for to a built :class:`~teleop.shared.runtime.transport.settings.TransportConfig`.
 
     Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
     ``--no-access-control``). The subject is ``--peer-cn``, by default the other station's
@@ -237,14 +237,14 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
 
 def transport_from_args(args: Any, side: str) -> Any:
-    """A daemon's :class:`~teleop.shared.runtime.transport.TransportConfig` from its flags, security included.
+    """A daemon's :class:`~teleop.shared.runtime.transport.settings.TransportConfig` from its flags, security included.
 
     ``--tls-dir`` fills in the TLS files first, so explicit ``--tls-*`` flags override them;
     then the access rules (:func:`security_from_args`).
     """
     from dataclasses import replace
 
-    from teleop.shared.runtime.transport import default_for_side, transport_config_from_args
+    from teleop.shared.runtime.transport.settings import default_for_side, transport_config_from_args
 
     session = getattr(args, "session", None) or default_for_side(side).session
     base = default_for_side(side)
