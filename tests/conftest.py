@@ -5,6 +5,8 @@
   collide on a hard-coded number.
 * ``memory_stations``: two (or more) whole station daemons in this process over one in-memory
   hub with an agreed start, run together to the end: the pair many tests drive.
+* ``paper_trace``: the full teleop-sim trace of a shipped scenario, computed once a session
+  (a 35 s paper run costs 3-6 s here; test_contact, test_metrics and test_fast_wall read the same three).
 """
 
 from __future__ import annotations
@@ -62,6 +64,31 @@ def free_port() -> FreePorts:
     """``free_port()``: a free TCP port on 127.0.0.1 (and the next one free too);
     ``free_port(n)``: the first of ``n`` consecutive free ports."""
     return FreePorts()
+
+
+# -- simulator runs shared by several files ---------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def paper_trace() -> Callable[[str], dict[str, Any]]:
+    """``paper_trace(name)``: ``simulate(load_scenario(name))[0]`` (the scenario's whole duration),
+    run once per session per name. Its arrays are read-only: a test that wants to change one copies it.
+    (The simulator is causal and seeded: the first ``n`` rows of a run are those of a shorter run of
+    ``n`` steps, so a test of a prefix may slice this one.)"""
+    from teleop.tools.sim import simulate
+
+    cache: dict[str, dict[str, Any]] = {}
+
+    def get(name: str) -> dict[str, Any]:
+        if name not in cache:
+            trace, _ = simulate(load_scenario(name))
+            for value in trace.values():
+                if hasattr(value, "setflags"):
+                    value.setflags(write=False)
+            cache[name] = trace
+        return cache[name]
+
+    return get
 
 
 # -- two whole daemons in one process ------------------------------------------------------

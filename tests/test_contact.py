@@ -45,31 +45,26 @@ def _drop_wall(doc: dict) -> None:
 
 
 class _Runs:
-    """Lazily computed, cached traces: ``runs.wall(name)`` and ``runs.free(name)``."""
+    """Lazily computed, cached traces: ``runs.wall(name)`` (the session's shared full run,
+    conftest's ``paper_trace``) and ``runs.free(name)``."""
 
-    def __init__(self) -> None:
-        self._cache: dict[tuple[str, str], Trace] = {}
-
-    def _get(self, name: str, kind: str) -> Trace:
-        key = (name, kind)
-        if key not in self._cache:
-            if kind == "wall":
-                trace, _ = simulate(_scenario(name))
-            else:  # same scenario without the wall, up to the end of the contact phase
-                trace, _ = simulate(_scenario(name, _drop_wall), duration=CONTACT[1])
-            self._cache[key] = trace
-        return self._cache[key]
+    def __init__(self, paper_trace: Callable[[str], Trace]) -> None:
+        self._paper_trace = paper_trace
+        self._free: dict[str, Trace] = {}
 
     def wall(self, name: str) -> Trace:
-        return self._get(name, "wall")
+        return self._paper_trace(name)
 
     def free(self, name: str) -> Trace:
-        return self._get(name, "free")
+        """The same scenario without the wall, up to the end of the contact phase."""
+        if name not in self._free:
+            self._free[name], _ = simulate(_scenario(name, _drop_wall), duration=CONTACT[1])
+        return self._free[name]
 
 
 @pytest.fixture(scope="module")
-def runs() -> _Runs:
-    return _Runs()
+def runs(paper_trace: Callable[[str], Trace]) -> _Runs:
+    return _Runs(paper_trace)
 
 
 def _force(trace: Trace) -> np.ndarray:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,11 +37,16 @@ def _with_physics(scenario: Scenario, physics: str) -> Scenario:
 
 
 @pytest.fixture(scope="module", params=PAPER)
-def pair(request: pytest.FixtureRequest) -> tuple[str, dict, dict]:
+def pair(request: pytest.FixtureRequest, paper_trace: Any) -> tuple[str, dict, dict]:
     sc = load_scenario(request.param)
     assert sc.remote_physics == "pymunk" and sc.wall is not None
-    ref, _ = simulate(sc, duration=CONTACT[1])
     fast, _ = simulate(_with_physics(sc, "fast-wall"), duration=CONTACT[1])
+    # the reference: the session's full pymunk run (conftest's paper_trace) up to the same end,
+    # the very rows a run of CONTACT[1] s gives (the simulator is causal and seeded)
+    n = len(fast["t"])
+    ref = {k: v[:n] if isinstance(v, np.ndarray) and v.shape[:1] == (len(paper_trace(request.param)["t"]),) else v
+           for k, v in paper_trace(request.param).items()}  # fmt: skip
+    assert np.array_equal(ref["t"], fast["t"])
     return request.param, ref, fast
 
 

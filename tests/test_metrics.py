@@ -168,11 +168,9 @@ def test_static_contact_force_and_position_error_through_the_coupling_spring():
 
 
 @pytest.fixture(scope="module")
-def paper_runs():
-    return {
-        name: (load_scenario(name), simulate(load_scenario(name))[0])
-        for name in ("paper-law1", "paper-law2", "paper-pdd")
-    }
+def paper_runs(paper_trace):
+    """The three paper runs (the session's shared traces: conftest's ``paper_trace``)."""
+    return {name: (load_scenario(name), paper_trace(name)) for name in ("paper-law1", "paper-law2", "paper-pdd")}
 
 
 def test_chatter_on_the_paper_scenarios(paper_runs):

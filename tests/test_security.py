@@ -439,7 +439,7 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
 @pytest.mark.multiprocess
 @pytest.mark.fuzz
 def test_atheris_fuzz_target_runs_clean(tmp_path: Path, request: pytest.FixtureRequest) -> None:
-    """~10 s of libFuzzer on ``tests/fuzz_wire.py``, seeded with genuine messages (``make test-fuzz``:
+    """~30 s of libFuzzer on ``tests/fuzz_wire.py``, seeded with genuine messages (``make test-fuzz``:
     skipped unless the fuzz marker is selected, like the long hypothesis run)."""
     import subprocess
     import sys
@@ -470,7 +470,7 @@ def test_atheris_fuzz_target_runs_clean(tmp_path: Path, request: pytest.FixtureR
         (corpus / f"seed{i}").write_bytes(raw)
     target = Path(__file__).with_name("fuzz_wire.py")
     proc = subprocess.run(
-        [sys.executable, str(target), str(corpus), "-max_total_time=10", "-timeout=5", "-rss_limit_mb=1024"],
+        [sys.executable, str(target), str(corpus), "-max_total_time=30", "-timeout=5", "-rss_limit_mb=1024"],
         capture_output=True, text=True, timeout=120, cwd=tmp_path,
     )  # fmt: skip
     tail = proc.stderr[-3000:]

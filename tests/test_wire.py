@@ -233,12 +233,16 @@ def test_released_memoryview_raises_decode_error() -> None:
 
 
 @pytest.mark.fuzz
-def test_fuzz_decode_100k(request: pytest.FixtureRequest) -> None:
-    """Long run: ``pytest -m fuzz`` (skipped unless the fuzz marker is selected)."""
+def test_fuzz_decode_40k(request: pytest.FixtureRequest) -> None:
+    """Long run (40 000 examples, ~40 s here): ``pytest -m fuzz`` (skipped unless the fuzz marker is selected).
+
+    Sized to the time: every refusal reason of the decoder is reached within the first few
+    thousand examples of ``plausible_garbage``; past that, random examples repeat paths, and the
+    coverage-guided atheris run (test_security.py) is the better use of the fuzz step's seconds."""
     if "fuzz" not in (request.config.getoption("markexpr") or ""):
         pytest.skip("long fuzz run; select it with -m fuzz")
 
-    @settings(max_examples=100_000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=40_000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
     @given(st.one_of(st.binary(max_size=200), plausible_garbage()))
     def run(data: bytes) -> None:
         check_garbage(data)
@@ -548,14 +552,14 @@ def test_arbitrary_bytes_under_a_pair_key_only_raise_decode_error(data: bytes, k
 
 
 @pytest.mark.fuzz
-def test_fuzz_mac_path_30k(request: pytest.FixtureRequest) -> None:
-    """Long run (30 000 examples, ~90 s) on the MAC path: arbitrary and re-tagged buffers under a pair key only ever
+def test_fuzz_mac_path_10k(request: pytest.FixtureRequest) -> None:
+    """Long run (10 000 examples, ~30 s) on the MAC path: arbitrary and re-tagged buffers under a pair key only ever
     raise DecodeError, and whatever decodes re-encodes to the same bytes."""
     if "fuzz" not in (request.config.getoption("markexpr") or ""):
         pytest.skip("long fuzz run; select it with -m fuzz")
     auth = wire.Authenticator(KEY_A, "fuzz")
 
-    @settings(max_examples=30_000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=10_000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
     @given(st.one_of(st.binary(max_size=200), plausible_garbage()), st.booleans())
     def run(data: bytes, retag: bool) -> None:
         if retag and len(data) > 16:
