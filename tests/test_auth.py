@@ -56,6 +56,10 @@ SESSION = "auth"
 KEY = bytes(range(7, 39))
 AUTH = Authenticator(KEY, SESSION)
 ATTACK_FROM, ATTACK_TO, RUN = 1.2, 3.0, 4.2
+ROUNDS = 150  # the in-process attack: this many rounds, spread over [ATTACK_FROM, ATTACK_TO) (a count, not a rate)
+# what a round puts on a station's state key that is refused on its MAC: forged states (wrong key),
+# a tampered genuine one (a changed body), random bytes behind the right header and length
+MAC_STATE_KINDS = ("fresh_epoch", "wild_50", "seq_jump", "max_seq", "tampered", "right_length_garbage")
 
 
 def daemon(stations: Any, station_cls: Any, out: Path, *, duration: float, scenario: str = "paper-law2",
@@ -82,6 +86,8 @@ class Hostile:
         self.guess = Authenticator(bytes(32), session)  # a wrong key
         self.rng = random.Random(seed)
         self.sent: dict[str, int] = {}
+        self.sent_to: dict[tuple[str, str], int] = {}  # (kind, station it was sent to): count
+        self.rounds = 0
         self.mine: set[bytes] = set()
         self.forged_q: set[tuple[float, float]] = set()
 
@@ -102,6 +108,7 @@ class Hostile:
         self.mine.add(payload)
         self.pubs[(side, "clock" if kind.startswith(("hello", "ping", "pong", "clock")) else "state")].put(payload)
         self.sent[kind] = self.sent.get(kind, 0) + 1
+        self.sent_to[(kind, to)] = self.sent_to.get((kind, to), 0) + 1
 
     def forged_state(
         self, side: int, epoch: int, seq: int, t: float, q: tuple[float, float], auth: Authenticator
@@ -111,6 +118,7 @@ class Hostile:
 
     def round(self, t: float) -> None:
         """One of everything, to both stations."""
+        self.rounds += 1
         rng = self.rng
         self.capture()
         for to in SIDES:
@@ -220,12 +228,19 @@ def attacked(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> 
     stop = threading.Event()
     errors: list[str] = []
 
+    ended: list[float] = []
+
     def attack() -> None:
+        """ROUNDS rounds on a grid over the attack window: a starved thread runs late rounds at
+        once (and may end after ATTACK_TO: the checks use the time it really ended), never fewer."""
         try:
-            time.sleep(max(0.0, start_at + ATTACK_FROM - time.perf_counter()))
-            while time.perf_counter() < start_at + ATTACK_TO and not stop.is_set():
+            for k in range(ROUNDS):
+                when = start_at + ATTACK_FROM + k * (ATTACK_TO - ATTACK_FROM) / ROUNDS
+                time.sleep(max(0.0, when - time.perf_counter()))
+                if stop.is_set():
+                    break
                 hostile.round(time.perf_counter() - start_at)
-                time.sleep(0.004)
+            ended.append(time.perf_counter() - start_at)
         except Exception as exc:  # noqa: BLE001 - reported by the test
             errors.append(repr(exc))
 
@@ -237,30 +252,55 @@ def attacked(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> 
         stop.set()
         th.join(timeout=5.0)
         hostile.close()
-    return {"out": out, "local": s_local, "remote": s_remote, "hostile": hostile, "errors": errors}
+    return {"out": out, "local": s_local, "remote": s_remote, "hostile": hostile, "errors": errors,
+            "attack_to": ended[0] if ended else RUN}  # fmt: skip
 
 
 def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[str, Any]) -> None:
+    """Counts, not rates: the attack is ROUNDS rounds whatever CPU it got, and each station
+    refused on its MAC exactly the forged and tampered states sent to it (the hub delivers in
+    order and loses nothing below its capacity; the attack ends over a second before the run)."""
     hostile = attacked["hostile"]
-    assert attacked["errors"] == []
-    assert min(hostile.sent.values()) >= 100 and len(hostile.sent) == 20, hostile.sent  # (both stations)
+    assert attacked["errors"] == [] and hostile.rounds == ROUNDS
+    assert len(hostile.sent) == 20, hostile.sent
+    for kind in (
+        "fresh_epoch",
+        "wild_50",
+        "version1",
+        "garbage",
+        "clock_garbage",
+        "right_length_garbage",
+        "ping_forged",
+    ):
+        assert hostile.sent[kind] == 2 * ROUNDS, (kind, hostile.sent)  # sent unconditionally, to both stations
     for side in SIDES:
         s = attacked[side]
         by_reason, hs, clock = s["link"]["rejected_by_reason"], s["auth"]["handshake"], s["auth"]["clock"]
-        n = 50  # each kind, each station, at the least (~80 rounds a second on this VM)
-        assert by_reason["mac"] >= 5 * n and by_reason["version"] >= n and by_reason["side"] >= n, by_reason
-        assert by_reason.get("length", 0) + by_reason.get("magic", 0) >= n, by_reason
-        assert s["link"]["duplicates"] + s["link"]["reordered"] >= n  # replays: booked, not used
-        assert hs["replayed"] + hs["stale"] >= n and hs["side"] >= n, hs  # replayed and reflected HELLOs
-        assert clock["unmatched"] >= n and clock["side"] >= n and clock["replayed"] >= n, clock
-        assert clock["rejected_by_reason"]["mac"] >= 3 * n, clock  # forged HELLOs, PONGs, PINGs
+        forged = sum(hostile.sent_to.get((kind, side), 0) for kind in MAC_STATE_KINDS)
+        assert by_reason["mac"] == forged, (by_reason, forged)
+        assert by_reason["version"] == hostile.sent_to[("version1", side)], by_reason
+        assert by_reason.get("length", 0) + by_reason.get("magic", 0) == hostile.sent_to[("garbage", side)], by_reason
+
+        def to_me(*kinds: str) -> int:
+            return sum(hostile.sent_to.get((kind, side), 0) for kind in kinds)  # noqa: B023 - used at once
+
+        assert by_reason["side"] == to_me("reflected_state"), by_reason  # its own states, reflected
+        assert s["link"]["duplicates"] + s["link"]["reordered"] == to_me("replay_state"), s["link"]  # booked, not used
+        assert hs["replayed"] + hs["stale"] == to_me("hello_replay") and hs["side"] == to_me("hello_reflected"), hs
+        assert clock["unmatched"] == to_me("pong_replay") and clock["replayed"] == to_me("ping_replay"), clock
+        assert clock["side"] == to_me("ping_reflected", "pong_reflected"), clock
+        clock_refused = clock["rejected_by_reason"]
+        assert clock_refused["mac"] == to_me("hello_forged", "pong_forged", "ping_forged"), clock
+        assert clock_refused.get("length", 0) + clock_refused.get("magic", 0) == to_me("clock_garbage"), clock
+        n = ROUNDS // 3  # each conditional kind (it needs a captured message: there from the first round on)
+        assert min(to_me(kind) for kind in ("replay_state", "hello_replay", "pong_replay", "ping_replay")) >= n
 
 
 def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacked: dict[str, Any]) -> None:
     """Every sample in use is a genuine state of the peer, never an older one; one session;
     coupled within a second of the attack's end (here: throughout, bar a hold that only a
     stall of this loaded VM explains)."""
-    assert_never_fooled(attacked["out"], attacked, attacked["hostile"], ATTACK_TO)
+    assert_never_fooled(attacked["out"], attacked, attacked["hostile"], attacked["attack_to"])
     for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
         trace = load_trace(attacked["out"] / f"{side}.npz")
         assert np.mean(trace[mode][trace["t_scenario"] >= 1.2] == CouplingMode.COUPLED) >= 0.8, side
