@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from teleop.shared.runtime.cli import RUN_MARKER, UsageError, prepare_run_dir
@@ -208,11 +209,11 @@ def test_plot_out_unwritable(tmp_path: Path) -> None:
 
 
 @pytest.mark.multiprocess
-def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path) -> None:
+def test_demo_refuses_a_foreign_non_empty_out_directory(tmp_path: Path, free_port: Any) -> None:
+    """(On a free port: on the default one, a daemon of another checkout adds its own line.)"""
     (tmp_path / "thesis.tex").write_text("mine")
-    line = one_line_error(
-        run("teleop.tools.demo", "--out", str(tmp_path), "--duration", "1"), 2, "teleop-demo", "not empty"
-    )
+    argv = ("--out", str(tmp_path), "--duration", "1", "--port", str(free_port()))
+    line = one_line_error(run("teleop.tools.demo", *argv), 2, "teleop-demo", "not empty")
     assert "--force" in line
     assert (tmp_path / "thesis.tex").read_text() == "mine"
 
