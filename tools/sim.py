@@ -13,21 +13,22 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import effective_limits
+from teleop.shared.core.kernel_engine import ENGINES, kernel_engine_supports, run_kernel_engine
 from teleop.shared.core.metrics import convergence_time, quality, settling, verdict
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
-from teleop.shared.core.trace import TraceRecorder, merge_views
+from teleop.shared.core.trace import TraceRecorder, flat_width, merge_views, rows_to_arrays
 from teleop.shared.runtime.cli import UsageError, check_number, command_parser, fail_line, writable_dir
 from teleop.shared.side import SIDES
 
-__all__ = ["phase_summary", "simulate", "main"]
+__all__ = ["choose_engine", "phase_summary", "simulate", "simulate_kernel", "main"]
 
 PACKAGE_VERSION = "0.1.0"
 # Phases of the paper's scenario (s): free motion, contact set-point, after contact.
@@ -39,16 +40,42 @@ PHASES = (
 )
 
 
-def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict[str, np.ndarray], float]:
+def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str]:
+    """(engine, why) for ``--engine requested``: ``"kernel"`` or ``"stations"``.
+
+    ``auto`` is the kernel engine when it supports the scenario, else the stations; ``kernel`` on a
+    scenario it does not support is a ``ValueError`` with the reason.
+    """
+    if requested not in ENGINES:
+        raise ValueError(f"unknown engine {requested!r} (known: {', '.join(ENGINES)})")
+    if requested == "stations":
+        return "stations", "asked for (--engine stations)"
+    why = kernel_engine_supports(scenario)
+    if why is None:
+        return "kernel", "asked for (--engine kernel)" if requested == "kernel" else "the kernel engine supports it"
+    if requested == "kernel":
+        raise ValueError(f"--engine kernel cannot run {scenario.name}: {why}")
+    return "stations", f"the kernel engine cannot run it: {why}"
+
+
+def simulate(
+    scenario: Scenario, *, duration: float | None = None, engine: str = "stations"
+) -> tuple[dict[str, np.ndarray], float]:
     """Run the scenario; returns (merged trace arrays, real-time factor of the stepping).
 
-    The local epoch is 1 and the remote 2 (fixed, so a run is a pure function of the
-    scenario and its seed). The scenario's ``[station]`` table is checked as the daemons check
-    it (a misspelt field is a ``ConfigError`` here too, not silently ignored).
+    ``engine``: ``"stations"`` (the two sans-I/O stations stepped in Python), ``"kernel"`` (the
+    whole run in one compiled call, :mod:`teleop.shared.core.kernel_engine`; the same trace up to
+    rounding) or ``"auto"`` (:func:`choose_engine`). The local epoch is 1 and the remote 2 (fixed,
+    so a run is a pure function of the scenario and its seed). The scenario's ``[station]`` table
+    is checked as the daemons check it (a misspelt field is a ``ConfigError`` here too, not silently
+    ignored).
     """
     from teleop.shared.runtime.daemon_cli import StationSettings
 
     StationSettings.from_config(scenario.station, "station")
+    if choose_engine(scenario, engine)[0] == "kernel":
+        trace, factor, _ = simulate_kernel(scenario, duration=duration)
+        return trace, factor
     dt = scenario.dt
     local = LocalStation.from_scenario(scenario, epoch=1)
     remote = RemoteStation.from_scenario(scenario, epoch=2)
@@ -68,6 +95,27 @@ def simulate(scenario: Scenario, *, duration: float | None = None) -> tuple[dict
     trace = merge_views(rec_l.arrays(), rec_r.arrays())
     factor = steps * dt / elapsed if elapsed > 0 else float("inf")
     return trace, factor
+
+
+def simulate_kernel(
+    scenario: Scenario, *, duration: float | None = None
+) -> tuple[dict[str, np.ndarray], float, dict[str, Any]]:
+    """The kernel engine's run as :func:`simulate`'s (trace, factor), plus its counters per side.
+
+    The rows are split by the stations' own schemas, so the trace has the stations' keys and shapes.
+    """
+    run = run_kernel_engine(scenario, duration=duration)
+    n = scenario.dof
+    schemas = (LocalStation.schema_for(n), RemoteStation.schema_for(n))
+    for schema, rows in zip(schemas, (run.rows_local, run.rows_remote), strict=True):
+        assert flat_width(schema) == rows.shape[1], "the kernel engine's row layout differs from the station's"
+    blocks = (run.rows_local, run.rows_remote)  # (steps, width) arrays: rows_to_arrays takes them as they are
+    trace = merge_views(
+        *(rows_to_arrays(sch, cast(Sequence[Sequence[float]], b)) for sch, b in zip(schemas, blocks, strict=True))
+    )
+    steps = run.rows_local.shape[0]
+    factor = steps * scenario.dt / run.elapsed_s if run.elapsed_s > 0 else float("inf")
+    return trace, factor, run.counters
 
 
 def phase_summary(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
@@ -283,6 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument(
+        "--engine", default="auto", choices=ENGINES, help="stations: the two stations stepped in Python; kernel: the "
+        "whole run in one compiled call (the same trace up to rounding; not with pymunk physics); auto (default): "
+        "the kernel when it supports the scenario",
+    )  # fmt: skip
+    parser.add_argument(
         "--compare", action="store_true", help="run the three paper scenarios and compare them (writes compare.json)"
     )
     return parser
@@ -302,7 +355,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         scenario = load_scenario(args.scenario)
-        trace, factor = simulate(scenario, duration=args.duration)  # checks [station] before it steps
+        engine, why = choose_engine(scenario, args.engine)
+    except ConfigError as exc:
+        print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # --engine kernel on a scenario it cannot run
+        fail_line("teleop-sim", str(exc))
+        return 2
+    try:
+        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
@@ -320,6 +381,7 @@ def main(argv: list[str] | None = None) -> int:
         "version": PACKAGE_VERSION,
         "remote_physics": scenario.remote_physics,
         "realtime_factor": factor,
+        "engine": {"name": engine, "why": why},
         "safety": effective_limits(scenario),
         "summary": summary,
     }
@@ -331,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
 
         figures = plot_trace(trace, out, title=f"{scenario.name} ({scenario.law})")
     print_summary(scenario.name, summary, factor)
+    print(f"  engine: {engine} ({why})")
     for line in stability_lines(meta["stability"]) + quality_lines(summary["quality"]):
         print(f"  {line}")
     print(f"  {verdict(summary['quality'])[1]}")
