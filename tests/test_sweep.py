@@ -191,14 +191,22 @@ def test_grid_end_to_end_on_two_processes(tmp_path: Path) -> None:
     assert (out / "results.parquet").exists()
 
 
-def test_rerun_through_teleop_sim_gives_the_same_metrics(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("physics", "runner", "engine"),
+    [([], "processes", "auto"), (["--physics", "fast-wall"], "kernel", "stations")],
+    ids=["pymunk-stations-runner", "fast-wall-kernel-runner-vs-stations-engine"],
+)
+def test_rerun_through_teleop_sim_gives_the_same_metrics(tmp_path: Path, physics: list[str], runner: str,
+                                                         engine: str) -> None:  # fmt: skip
+    """Points re-run by teleop-sim (with the kernel runner: through the stations engine) give the rows."""
     out = tmp_path / "s"
-    assert sweep_cli.main([*GRID, "--duration", "2", "--jobs", "1", "--out", str(out), "--no-plots"]) == 0
+    assert sweep_cli.main([*GRID, *physics, "--duration", "2", "--jobs", "1", "--out", str(out), "--no-plots"]) == 0
+    assert json.loads((out / "meta.json").read_text())["runner"]["name"] == runner
     rows = {r["id"]: r for r in read_csv(out / "results.csv")}
     for pid in ("law2-0000-s1", "law2-0003-s1"):
         rerun = tmp_path / pid
         assert sim.main(["--scenario", str(out / "points" / f"{pid}.toml"), "--duration", "2", "--out", str(rerun),
-                         "--no-plots"]) == 0  # fmt: skip
+                         "--no-plots", "--engine", engine]) == 0  # fmt: skip
         q = json.loads((rerun / "meta.json").read_text())
         quality, stability = q["summary"]["quality"], q["stability"]
         assert float(rows[pid]["law2_margin_local"]) == pytest.approx(stability["law2_conditions"]["local"]["margin"])
@@ -209,6 +217,49 @@ def test_rerun_through_teleop_sim_gives_the_same_metrics(tmp_path: Path) -> None
         assert rows[pid]["verdict"] == c["verdict"]
         assert float(rows[pid]["max_gap_rad"]) == pytest.approx(c["max_gap_rad"], rel=1e-12)
         assert float(rows[pid]["peak_tau_r_Nm"]) == pytest.approx(c["peak_tau_r_Nm"], rel=1e-12)
+
+
+def test_kernel_runner_rows_are_the_stations_rows(tmp_path: Path) -> None:
+    """--physics fast-wall: the kernel runner's rows equal the stations engine's on the same points,
+    metric for metric (the engines' traces are bit-identical); meta.json and report.md say which physics."""
+    out = tmp_path / "s"
+    assert sweep_cli.main([*GRID, "--physics", "fast-wall", "--duration", "1.5", "--jobs", "1", "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["runner"]["name"] == "kernel" and meta["definition"]["physics"] == "fast-wall"
+    assert meta["physics"]["remote_physics"] == "fast-wall" and "test_fast_wall" in meta["physics"]["note"]
+    assert "Remote physics: `fast-wall` (`--physics`" in (out / "report.md").read_text()
+    rows = {r["id"]: r for r in read_csv(out / "results.csv")}
+    for pid in sorted(rows):
+        doc = tomllib.loads((out / "points" / f"{pid}.toml").read_text())
+        assert doc["remote"]["physics"] == "fast-wall"
+        task = runner_mod.PointTask(pid, doc, str(SCENARIO_DIR / "paper-law2.toml"), 1.5)
+        stations = runner_mod.simulate_point(task)
+        kernel = runner_mod.kernel_point(task)
+        stations.pop("elapsed_s"), kernel.pop("elapsed_s")
+        assert stations == kernel
+        assert {k: v for k, v in rows[pid].items() if k in kernel} == {
+            k: "" if v is None else repr(v) if isinstance(v, float) else str(v) for k, v in kernel.items()
+        }
+
+
+def test_a_pymunk_sweep_falls_back_to_the_stations_with_the_reason_and_an_estimate() -> None:
+    runner = runner_mod.choose_runner(load_scenario("paper-law2"), runs=400, jobs=2, duration=35.0)
+    assert runner.name == "processes" and runner.point is runner_mod.simulate_point
+    assert "pymunk" in runner.why and "--physics fast-wall" in runner.why and "min for 400 run(s)" in runner.why
+    assert runner_mod.choose_runner(parse_scenario({**_doc("paper-law2"), "remote": {
+        **_doc("paper-law2")["remote"], "physics": "model"}})) is runner_mod.KERNEL  # fmt: skip
+
+
+def _doc(name: str) -> dict:
+    return tomllib.loads((SCENARIO_DIR / f"{name}.toml").read_text())
+
+
+@pytest.mark.multiprocess
+def test_the_batched_kernel_runner_on_two_processes_gives_the_in_process_csv(tmp_path: Path) -> None:
+    args = [*GRID, "--physics", "fast-wall", "--duration", "1", "--seeds", "2", "--no-plots"]
+    assert sweep_cli.main([*args, "--jobs", "2", "--out", str(tmp_path / "a")]) == 0
+    assert sweep_cli.main([*args, "--jobs", "1", "--out", str(tmp_path / "b")]) == 0
+    assert (tmp_path / "a" / "results.csv").read_bytes() == (tmp_path / "b" / "results.csv").read_bytes()
 
 
 def test_same_seeds_same_csv(tmp_path: Path) -> None:
@@ -231,7 +282,7 @@ def test_interrupt_keeps_finished_rows_and_resume_runs_only_the_rest(tmp_path: P
         return runner_mod.simulate_point(task)
 
     monkeypatch.setattr(
-        sweep_cli, "choose_runner", lambda s: runner_mod.Runner("test", "interrupts", interrupted_after_two)
+        sweep_cli, "choose_runner", lambda s, **kw: runner_mod.Runner("test", "interrupts", interrupted_after_two)
     )
     assert sweep_cli.main(args) == 130
     assert "--resume" in capsys.readouterr().err
@@ -244,7 +295,7 @@ def test_interrupt_keeps_finished_rows_and_resume_runs_only_the_rest(tmp_path: P
         resumed.append(task.id)
         return runner_mod.simulate_point(task)
 
-    monkeypatch.setattr(sweep_cli, "choose_runner", lambda s: runner_mod.Runner("test", "counts", counting))
+    monkeypatch.setattr(sweep_cli, "choose_runner", lambda s, **kw: runner_mod.Runner("test", "counts", counting))
     assert sweep_cli.main([*args, "--resume"]) == 0
     assert not set(resumed) & set(ran) and len(resumed) == 2
     assert len(read_csv(out / "results.csv")) == 4
@@ -270,6 +321,7 @@ def test_interrupt_keeps_finished_rows_and_resume_runs_only_the_rest(tmp_path: P
         (["--vary", "scenario.law=1:2:2"], "not a number"),
         (["--vary", "gains.law2.lam=1:2:2", "--resume"], "holds no sweep"),
         (["--vary", "gains.law2.lam=1:2:2", "--jobs", "two"], "invalid int"),
+        (["--vary", "gains.law2.lam=1:2:2", "--physics", "pymunk"], "invalid choice"),
     ],
 )
 def test_flag_errors_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str],

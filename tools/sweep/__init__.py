@@ -40,9 +40,11 @@ from teleop.shared.runtime.cli import (
 )
 from teleop.tools.sweep.grid import MAX_AXES, parse_vary
 from teleop.tools.sweep.run import (
+    PHYSICS_OVERRIDES,
     Sweep,
     execute,
     load_sweep,
+    physics_note,
     read_results,
     tasks_of,
     write_meta,
@@ -81,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="seconds per run (default: the scenario's)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="processes (default: the cores)")
     p.add_argument("--seeds", type=int, default=1, help="channel seeds per point (scenario.seed, +1, ...)")
+    p.add_argument("--physics", default=None, choices=PHYSICS_OVERRIDES, help="override [remote] physics for the "
+                   "whole sweep: fast-wall (the compiled wall standing in for pymunk, cross-validated in "
+                   "tests/test_fast_wall.py) or model (no wall); either runs in the kernel engine")  # fmt: skip
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="run only the points not yet in DIR/results.csv")
     p.add_argument(
@@ -143,10 +148,10 @@ def run(args: argparse.Namespace) -> int:
     if len(set(labels)) != len(labels):
         raise UsageError("--vary: a path on two axes")
     sweep, scenario = load_sweep(args.scenario, axes, laws=_laws(args.compare), seeds=args.seeds,
-                                 duration=args.duration)  # fmt: skip
+                                 duration=args.duration, physics=args.physics)  # fmt: skip
     tasks = tasks_of(sweep)
     out = _prepare_out(args.out, sweep, args.resume)
-    runner = choose_runner(scenario)
+    runner = choose_runner(scenario, runs=len(tasks), jobs=args.jobs, duration=sweep.duration)
     done = read_results(out / "results.csv", sweep.columns) if args.resume else {}
     done = {k: v for k, v in done.items() if k in {t.id for t in tasks}}
     write_point_files(tasks, out)
@@ -155,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
         "scenario": scenario.name,
         "version": __version__,
         "runner": {"name": runner.name, "why": runner.why, "jobs": args.jobs},
+        "physics": physics_note(scenario.remote_physics, args.physics),
         "argv": args.argv,
         "status": "running",
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -273,6 +273,10 @@ def write_report(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], out: Path,
           "Axes:", ""]  # fmt: skip
     for a in sweep.axes:
         md.append(f"- `{a.label}`: {', '.join(f'{v:.4g}' for v in a.values)}" + (" (geometric)" if a.log else ""))
+    phys = meta.get("physics")
+    if phys:
+        how = " (`--physics`, for every point)" if phys.get("override") else ""
+        md += ["", f"Remote physics: `{phys['remote_physics']}`{how}: {phys['note']}."]
     md += ["", "## Reading", "", *reading(sweep, rows), "",
            "The verdict is judged over the second half of free motion (columns window_start_s, window_stop_s); "
            "definitions in docs/SWEEP.md.", "", "## Figures", ""]  # fmt: skip

@@ -30,6 +30,19 @@ from teleop.tools.sweep.runner import METRICS, PointTask, Runner
 from teleop.tools.sweep.toml_out import dumps
 
 FIXED = ("id", "law", "seed")
+PHYSICS_OVERRIDES = ("fast-wall", "model")
+"""``teleop-sweep --physics``: the remote physics the kernel engine runs, for the whole sweep."""
+
+
+def physics_note(physics: str, override: str | None) -> dict[str, Any]:
+    """The remote physics of a sweep for meta.json and report.md: what ran, whether ``--physics`` set it, a note."""
+    note = {
+        "pymunk": "the pymunk world (the stations engine)",
+        "fast-wall": "the compiled fast wall, standing in for pymunk (cross-validated against it in "
+        "tests/test_fast_wall.py: contact onset, mean force, positions over the contact phase)",
+        "model": "the chain model without a wall (no contact)",
+    }[physics]
+    return {"remote_physics": physics, "override": override, "note": note}
 
 
 @dataclass(frozen=True)
@@ -43,6 +56,7 @@ class Sweep:
     laws: tuple[str, ...]
     seeds: tuple[int, ...]
     duration: float
+    physics: str | None = None  # --physics: [remote] physics overridden for every point
 
     @property
     def columns(self) -> list[str]:
@@ -59,6 +73,7 @@ class Sweep:
             "seeds": list(self.seeds),
             "duration_s": self.duration,
             "columns": self.columns,
+            **({"physics": self.physics} if self.physics is not None else {}),
         }
 
     def operating_point(self, law: str) -> list[float | None]:
@@ -82,10 +97,11 @@ class Sweep:
 
 
 def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | None, seeds: int,
-               duration: float | None) -> tuple[Sweep, Scenario]:  # fmt: skip
+               duration: float | None, physics: str | None = None) -> tuple[Sweep, Scenario]:  # fmt: skip
     """The sweep over ``scenario`` (a name or path) and the parsed base scenario.
 
-    Every path must name a number in the normalised document (UsageError otherwise).
+    Every path must name a number in the normalised document (UsageError otherwise). ``physics``
+    (one of :data:`PHYSICS_OVERRIDES`) replaces the scenario's ``[remote] physics`` in every point.
     """
     path = resolve_scenario_path(scenario)
     if not path.exists():
@@ -97,6 +113,12 @@ def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | Non
         raw = tomllib.loads(text.decode())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError("", f"{path}: not valid TOML: {exc}") from exc
+    if physics is not None:
+        if physics not in PHYSICS_OVERRIDES:
+            raise UsageError(f"--physics: {physics!r} is not one of {', '.join(PHYSICS_OVERRIDES)}")
+        remote = raw.get("remote")
+        if isinstance(remote, dict):
+            remote["physics"] = physics
     base_scenario = parse_scenario(raw, path=str(path))
     base = normalise(raw, base_dir=str(path.parent))
     laws = tuple(laws) if laws else (base_scenario.law,)
@@ -122,6 +144,7 @@ def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | Non
         laws=laws,
         seeds=tuple(first_seed + k for k in range(seeds)),
         duration=float(duration if duration is not None else base_scenario.duration),
+        physics=physics,
     )
     return sweep, base_scenario
 

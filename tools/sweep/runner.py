@@ -1,12 +1,19 @@
 """How a sweep's points are run: the ``Runner`` seam (a point -> its metrics row).
 
 A :class:`PointTask` is everything one run needs (the point's scenario document, its duration);
-:func:`simulate_point` runs it through the normal simulator (:func:`teleop.tools.sim.simulate`)
-and computes the row with the project's one implementation of the metrics
-(:mod:`teleop.shared.core.metrics`, :mod:`teleop.shared.core.stability`). A :class:`Runner`
-names such a function and maps it over the tasks; :data:`SIMULATOR` runs it in a process pool
-(``spawn``: each worker imports the project once). A compiled batched runner (the n-joint
-kernel) would be another :class:`Runner` with its own ``results``.
+a point function runs it and computes the row with the project's one implementation of the
+metrics (:func:`metrics_row`: :mod:`teleop.shared.core.metrics`, :mod:`teleop.shared.core.stability`).
+Two runners (:func:`choose_runner` picks one):
+
+* :data:`KERNEL`: :func:`kernel_point`, the kernel engine (:func:`teleop.tools.sim.simulate_kernel`:
+  the whole run in one compiled call, the stations' trace), in batches of :data:`KERNEL_BATCH`
+  points per worker call, the points grouped by channel so a worker computes each channel's
+  schedule once (a sweep over gains reuses it);
+* :data:`SIMULATOR`: :func:`simulate_point`, the stations engine, one point per call: the fallback
+  for what the kernel engine does not run (the pymunk world), with the reason and an estimate.
+
+Both map over a process pool (``spawn``: each worker imports the project once and loads the
+compiled code from numba's cache).
 
 Threads: none. Processes: the pool's workers ignore SIGINT (the parent handles Ctrl-C and
 terminates them), so an interrupt never leaves a half-written row.
@@ -14,6 +21,7 @@ terminates them), so an interrupt never leaves a half-written row.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import signal
 import time
@@ -22,11 +30,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from teleop.shared.core.kernel_engine import kernel_engine_supports
 from teleop.shared.core.metrics import VERDICTS, classify, convergence_time, quality, settling
 from teleop.shared.core.scenario import Scenario, parse_scenario
 from teleop.shared.core.stability import stability_report
 
-__all__ = ["METRICS", "PointTask", "Runner", "SIMULATOR", "choose_runner", "metrics_row", "simulate_point"]
+__all__ = [
+    "KERNEL", "METRICS", "PointTask", "Runner", "SIMULATOR", "choose_runner", "kernel_point", "metrics_row",
+    "simulate_point",
+]  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,12 +143,25 @@ def metrics_row(trace: Mapping[str, np.ndarray], scenario: Scenario) -> dict[str
 
 
 def simulate_point(task: PointTask) -> dict[str, Any]:
-    """Run ``task`` through the normal simulator; its metrics row plus ``elapsed_s`` (wall time)."""
+    """Run ``task`` through the stations engine; its metrics row plus ``elapsed_s`` (wall time)."""
     from teleop.tools.sim import simulate
 
     start = time.perf_counter()
     scenario = parse_scenario(task.doc, path=task.path)
-    trace, _ = simulate(scenario, duration=task.duration)
+    trace, _ = simulate(scenario, duration=task.duration, engine="stations")
+    row = metrics_row(trace, scenario)
+    row["elapsed_s"] = time.perf_counter() - start
+    return row
+
+
+def kernel_point(task: PointTask) -> dict[str, Any]:
+    """Run ``task`` through the kernel engine (the stations' trace, one compiled call); its metrics
+    row plus ``elapsed_s``."""
+    from teleop.tools.sim import simulate
+
+    start = time.perf_counter()
+    scenario = parse_scenario(task.doc, path=task.path)
+    trace, _ = simulate(scenario, duration=task.duration, engine="kernel")
     row = metrics_row(trace, scenario)
     row["elapsed_s"] = time.perf_counter() - start
     return row
@@ -146,22 +171,31 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _call(args: tuple[Callable[[PointTask], dict[str, Any]], PointTask]) -> tuple[str, dict[str, Any]]:
-    point, task = args
-    return task.id, point(task)
+def _call(args: tuple[Callable[[PointTask], dict[str, Any]], list[PointTask]]) -> list[tuple[str, dict[str, Any]]]:
+    point, tasks = args
+    return [(task.id, point(task)) for task in tasks]
+
+
+def _channel_key(task: PointTask) -> str:
+    """What a point's channel schedule depends on (points that share it run in one batch)."""
+    doc = task.doc
+    return json.dumps([doc.get("channel"), doc.get("scenario", {}).get("seed"), doc.get("scenario", {}).get("dt"),
+                       task.duration], sort_keys=True, default=str)  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Runner:
-    """A way to run points: ``point`` (a module-level function task -> row, so it pickles),
-    its name and why it was chosen (printed at the start of a sweep)."""
+    """A way to run points: ``point`` (a module-level function task -> row, so it pickles), its
+    name, why it was chosen (printed at the start of a sweep) and how many points a worker runs
+    per call (``batch``; > 1 groups the points by channel first)."""
 
     name: str
     why: str
     point: Callable[[PointTask], dict[str, Any]]
+    batch: int = 1
 
     def results(self, tasks: Sequence[PointTask], jobs: int) -> Iterator[tuple[PointTask, dict[str, Any]]]:
-        """(task, row) as each finishes, over ``jobs`` processes (in this process for ``jobs == 1``).
+        """(task, row) as each batch finishes, over ``jobs`` processes (in this process for ``jobs == 1``).
 
         Closing the iterator (an interrupt) terminates the workers: what is running is lost.
         """
@@ -170,28 +204,48 @@ class Runner:
             for task in tasks:
                 yield task, self.point(task)
             return
+        ordered = sorted(tasks, key=_channel_key) if self.batch > 1 else list(tasks)
+        size = max(1, min(self.batch, -(-len(ordered) // (2 * jobs))))  # at least two batches per worker
+        batches = [ordered[i : i + size] for i in range(0, len(ordered), size)]
         ctx = multiprocessing.get_context("spawn")
-        pool = ctx.Pool(min(jobs, len(tasks)) or 1, initializer=_ignore_sigint)
+        pool = ctx.Pool(min(jobs, len(batches)) or 1, initializer=_ignore_sigint)
         try:
-            for key, row in pool.imap_unordered(_call, [(self.point, t) for t in tasks]):
-                yield by_id[key], row
+            for done in pool.imap_unordered(_call, [(self.point, b) for b in batches]):
+                for key, row in done:
+                    yield by_id[key], row
             pool.close()
         finally:
             pool.terminate()
             pool.join()
 
 
-SIMULATOR = Runner(
-    "processes",
-    "the normal simulator (teleop.tools.sim.simulate) in a process pool; a compiled batched runner "
-    "will come with a compiled whole-scenario simulator",
-    simulate_point,
+KERNEL_BATCH = 10
+"""Points per worker call of the kernel runner (a 35 s point takes ~0.2 s: the batch keeps the
+pool's overhead and the progress bar's granularity both small)."""
+STATIONS_REALTIME_FACTOR = 6.0
+"""The stations engine's speed on the project's 2-core VM with pymunk in the loop (x real time,
+measured; docs/BENCHMARKS.md): the fallback's estimate."""
+
+KERNEL = Runner(
+    "kernel",
+    "the kernel engine (the whole run in one compiled call, the stations' trace), batches of points per process",
+    kernel_point,
+    KERNEL_BATCH,
 )
+SIMULATOR = Runner("processes", "the stations engine (teleop.tools.sim.simulate) in a process pool", simulate_point)
 
 
-def choose_runner(scenario: Scenario) -> Runner:
-    """The runner for ``scenario``: today always :data:`SIMULATOR` (the reason says why)."""
-    if scenario.remote_physics == "pymunk":
-        return Runner(SIMULATOR.name, SIMULATOR.why + "; this scenario needs pymunk physics (the wall) in any case",
-                      SIMULATOR.point)  # fmt: skip
-    return SIMULATOR
+def choose_runner(
+    scenario: Scenario, *, runs: int | None = None, jobs: int = 1, duration: float | None = None
+) -> Runner:
+    """:data:`KERNEL` when the kernel engine runs ``scenario``, else :data:`SIMULATOR` with the reason
+    and (given ``runs``) an estimate of the time it will take."""
+    why = kernel_engine_supports(scenario)
+    if why is None:
+        return KERNEL
+    seconds = (duration if duration is not None else scenario.duration) / STATIONS_REALTIME_FACTOR
+    estimate = f"~{seconds:.1f} s a run" + (
+        f", ~{seconds * runs / max(1, jobs) / 60:.1f} min for {runs} run(s) on {jobs} job(s)" if runs else ""
+    )
+    return Runner(SIMULATOR.name, f"{SIMULATOR.why}: the kernel engine cannot run this scenario ({why}; "
+                  f"teleop-sweep --physics fast-wall can); {estimate}", SIMULATOR.point)  # fmt: skip
