@@ -418,6 +418,139 @@ def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
     return out
 
 
+# -- engines and sweeps (the kernel engine, teleop-sweep's kernel runner) ------------------------
+
+SWEEP_HEADING = "## Engines and sweeps"
+SWEEP_GOAL = "20x20 grid of paper-law2 (35 s each) < 60 s on 2 cores including compilation; teleop-sim >= 50x"
+DELAY_AXIS = "channel.local_to_remote.delay.offset,channel.remote_to_local.delay.offset"
+
+
+def _scenario_copy(name: str, physics: str) -> Any:
+    import tomllib
+
+    from teleop.shared.core.scenario import parse_scenario, resolve_scenario_path
+
+    path = resolve_scenario_path(name)
+    doc = tomllib.loads(path.read_text())
+    doc["remote"]["physics"] = physics
+    return parse_scenario(doc, path=str(path))
+
+
+def bench_engines(runs: int) -> dict[str, Any]:
+    """paper-law2 with the fast wall, 35 s, in this process: the stations engine and the kernel
+    engine alternating, ``runs`` times each (real-time factor of the stepping, as teleop-sim prints it)."""
+    from teleop.shared.model import kernel
+    from teleop.tools.sim import simulate
+
+    sc = _scenario_copy("paper-law2", "fast-wall")
+    kernel.warm_engine()
+    factors: dict[str, list[float]] = {"stations": [], "kernel": []}
+    for _ in range(runs):
+        for engine in factors:
+            factors[engine].append(simulate(sc, engine=engine)[1])
+    out: dict[str, Any] = {e: {"rtf_median": statistics.median(f), "rtf_each": f} for e, f in factors.items()}
+    out["ratio"] = out["kernel"]["rtf_median"] / out["stations"]["rtf_median"]
+    out["scenario_s"] = sc.duration
+    return out
+
+
+def _sweep_cli(args: list[str]) -> dict[str, Any]:
+    """One ``teleop-sweep`` as a subprocess: wall time including interpreter start, imports, the
+    numba cache load (or compile) and the report; the sweep's own timings from meta.json."""
+    cmd = _script("teleop-sweep") or [sys.executable, "-m", "teleop.tools.sweep"]
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        proc = subprocess.run([*cmd, *args, "--out", f"{tmp}/s"], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            return {"error": f"teleop-sweep failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+        meta = json.loads((Path(tmp) / "s" / "meta.json").read_text())
+    t = meta.get("timings", {})
+    runs = t.get("runs") or 0
+    return {"argv": args, "wall_s": wall, "runs": runs, "points_per_s": runs / wall if wall > 0 else None,
+            "run_wall_s": t.get("wall_s"), "point_median_s": t.get("point_median_s"),
+            "runner": meta.get("runner", {}).get("name")}  # fmt: skip
+
+
+def bench_sweep(grid: int, scaling_points: int, jobs: int = 2) -> dict[str, Any]:
+    """teleop-sweep paper-law2 --physics fast-wall over a ``grid`` x ``grid`` (lambda, delay offset)
+    map of 35 s runs on ``jobs`` processes, beside an idle probe; then the n-joint scaling: a
+    ``scaling_points``-point lambda line of 20 s runs of paper-law2 (n = 2), paper-3dof-law2 (3),
+    chain-6dof-law2 (6)."""
+    import os
+
+    from teleop.shared.runtime.pacing import idle_probe
+
+    probe = idle_probe(2.0)
+    load = os.getloadavg()
+    out: dict[str, Any] = {"probe": probe, "loadavg_1min": load[0], "jobs": jobs, "grid": grid}
+    out["map"] = _sweep_cli(["--scenario", "paper-law2", "--physics", "fast-wall", "--vary",
+                             f"gains.law2.lam=1:48:{grid}", "--vary", f"{DELAY_AXIS}=0.1:4:{grid}", "--log",
+                             "--jobs", str(jobs)])  # fmt: skip
+    scaling = {}
+    for name, n in (("paper-law2", 2), ("paper-3dof-law2", 3), ("chain-6dof-law2", 6)):
+        r = _sweep_cli(["--scenario", name, "--physics", "fast-wall", "--vary", f"gains.law2.lam=1:20:{scaling_points}",
+                        "--duration", "20", "--jobs", str(jobs), "--no-plots"])  # fmt: skip
+        r["n"] = n
+        if r.get("point_median_s"):
+            r["us_per_tick"] = r["point_median_s"] / 20_000 * 1e6
+        scaling[name] = r
+    out["scaling"] = scaling
+    return out
+
+
+def _f(v: Any, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
+    """The section's markdown: the engines side by side, the map's wall time, the n scaling."""
+    lines = [SWEEP_HEADING, "", f"Goal: {SWEEP_GOAL}.", ""]
+    rows: list[list[Any]] = []
+    if "error" in engines:
+        rows.append(["engines", "-", "-", engines["error"]])
+    else:
+        for e in ("stations", "kernel"):
+            each = ", ".join(f"{v:.0f}" for v in engines[e]["rtf_each"])
+            rows.append([f"teleop-sim paper-law2 fast-wall 35 s, {e} engine", f"{engines[e]['rtf_median']:.0f}x",
+                         "-", f"real-time factor of the run, median of {each}"])  # fmt: skip
+        rows.append(["  kernel / stations", f"{engines['ratio']:.1f}x", "-", "same minutes of the machine"])
+    if "error" in sweep:
+        rows.append(["sweep", "-", "-", sweep["error"]])
+    else:
+        probe = sweep["probe"]
+        lat = (probe.get("lateness_us") or {}).get("p99")
+        rows.append(["idle probe before the sweeps", _f(lat, ".0f") + " us p99", str(probe.get("missed_ticks")),
+                     f"lateness, missed ticks; load average {sweep['loadavg_1min']:.2f}"])  # fmt: skip
+        m = sweep["map"]
+        g = sweep["grid"]
+        if "error" in m:
+            rows.append([f"teleop-sweep {g}x{g}", "-", "-", m["error"]])
+        else:
+            rows.append([f"teleop-sweep paper-law2 --physics fast-wall {g}x{g} (35 s each), {sweep['jobs']} jobs",
+                         f"{m['wall_s']:.1f} s", f"{m['points_per_s']:.2f} points/s",
+                         f"runner {m['runner']}; whole command (start, cache load, runs, figures); runs alone "
+                         f"{_f(m['run_wall_s'], '.1f')} s, {_f(m['point_median_s'], '.3f')} s a point"])  # fmt: skip
+        for name, r in sweep["scaling"].items():
+            if "error" in r:
+                rows.append([f"  n scaling {name}", "-", "-", r["error"]])
+                continue
+            rows.append([f"  n = {r['n']}: {name}, {r['runs']} x 20 s", f"{r['points_per_s']:.2f} points/s",
+                         f"{_f(r.get('us_per_tick'), '.1f')} us/tick", f"a point {_f(r['point_median_s'], '.3f')} s "
+                         "(both stations, metrics included)"])  # fmt: skip
+    lines.append(markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl"))
+    lines += ["", "The full map: `python -m teleop.tools.bench --only sweep --sweep-grid 20` (the default grid is "
+              "smaller, to keep `make bench` short).", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def run_sweep_section(quick: bool, grid: int | None) -> str:
+    """Both stages of the section and its markdown."""
+    engines = bench_engines(1 if quick else 3)
+    sweep = bench_sweep(grid or (4 if quick else 8), 4 if quick else 8)
+    return sweep_markdown(engines, sweep)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = command_parser(
         "python -m teleop.tools.bench",
@@ -442,9 +575,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--only",
         default=None,
         metavar="STAGE",
-        choices=("realtime",),
-        help="run only this stage (realtime) and print its rows; --out is then not written (default: every stage)",
+        choices=("realtime", "sweep"),
+        help="run only this stage (realtime, sweep) and print its rows; --out is then not written (default: every "
+        "stage)",
     )
+    p.add_argument("--sweep-grid", type=int, default=None, metavar="N", help="the sweep section's map is N x N "
+                   "(default 8, 4 with --quick; 20 is the issue's figure)")  # fmt: skip
     return p
 
 
@@ -480,6 +616,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2, default=str))
         return 0
+    if args.only == "sweep":
+        stage("engines and sweeps")
+        print(run_sweep_section(quick, args.sweep_grid))
+        return 0
     stage("idle probe")
     results["probe_before"] = idle_probe(2.0 if quick else 5.0)
     _quiet_gc()
@@ -506,6 +646,11 @@ def main(argv: list[str] | None = None) -> int:
     results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
     stage("real-time scheduling (normal vs --realtime)")
     results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
+    stage("engines and sweeps")
+    try:
+        sweep_text = run_sweep_section(quick, args.sweep_grid)
+    except Exception as exc:  # noqa: BLE001 - reported, not fatal to the other sections
+        sweep_text = f"{SWEEP_HEADING}\n\nfailed: {exc!r}\n"
     elapsed = time.perf_counter() - t_start
     text = render(
         results,
@@ -515,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         soak_section=soak,
         long_section=existing_section(out_path, LONG_HEADING),
     )
+    text = text.rstrip("\n") + "\n\n" + sweep_text
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(text)
     if args.json:

@@ -167,8 +167,17 @@ def kernel_point(task: PointTask) -> dict[str, Any]:
     return row
 
 
-def _ignore_sigint() -> None:
+def _start_worker(prepare: Callable[[], object] | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if prepare is not None:
+        prepare()
+
+
+def _warm_kernel() -> None:
+    """Load the kernel engine (numba's cache, or a compile) before a worker's first point is timed."""
+    from teleop.shared.model import kernel
+
+    kernel.warm_engine()
 
 
 def _call(args: tuple[Callable[[PointTask], dict[str, Any]], list[PointTask]]) -> list[tuple[str, dict[str, Any]]]:
@@ -193,6 +202,7 @@ class Runner:
     why: str
     point: Callable[[PointTask], dict[str, Any]]
     batch: int = 1
+    prepare: Callable[[], object] | None = None  # run once per worker (and in-process) before the first point
 
     def results(self, tasks: Sequence[PointTask], jobs: int) -> Iterator[tuple[PointTask, dict[str, Any]]]:
         """(task, row) as each batch finishes, over ``jobs`` processes (in this process for ``jobs == 1``).
@@ -201,6 +211,8 @@ class Runner:
         """
         by_id = {t.id: t for t in tasks}
         if jobs == 1:
+            if self.prepare is not None:
+                self.prepare()
             for task in tasks:
                 yield task, self.point(task)
             return
@@ -208,7 +220,7 @@ class Runner:
         size = max(1, min(self.batch, -(-len(ordered) // (2 * jobs))))  # at least two batches per worker
         batches = [ordered[i : i + size] for i in range(0, len(ordered), size)]
         ctx = multiprocessing.get_context("spawn")
-        pool = ctx.Pool(min(jobs, len(batches)) or 1, initializer=_ignore_sigint)
+        pool = ctx.Pool(min(jobs, len(batches)) or 1, initializer=_start_worker, initargs=(self.prepare,))
         try:
             for done in pool.imap_unordered(_call, [(self.point, b) for b in batches]):
                 for key, row in done:
@@ -231,6 +243,7 @@ KERNEL = Runner(
     "the kernel engine (the whole run in one compiled call, the stations' trace), batches of points per process",
     kernel_point,
     KERNEL_BATCH,
+    _warm_kernel,
 )
 SIMULATOR = Runner("processes", "the stations engine (teleop.tools.sim.simulate) in a process pool", simulate_point)
 
