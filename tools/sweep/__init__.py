@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=1, help="channel seeds per point (scenario.seed, +1, ...)")
     p.add_argument("--physics", default=None, choices=PHYSICS_OVERRIDES, help="override [remote] physics for the "
                    "whole sweep: fast-wall (the compiled wall standing in for pymunk, cross-validated in "
-                   "tests/test_fast_wall.py) or model (no wall); either runs in the kernel engine")  # fmt: skip
+                   "tests/test_fast_wall.py) or model (no wall); either runs in the kernel engine (default: the scenario's own)")  # fmt: skip
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="run only the points not yet in DIR/results.csv")
     p.add_argument(
