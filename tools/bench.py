@@ -48,6 +48,7 @@ from teleop.tools.bench_report import (
     LONG_HEADING,
     existing_section,
     existing_soak_section,
+    joints_rows,
     realtime_rows,
     render,
     soak_section_from_report,
@@ -129,13 +130,17 @@ def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
     return out
 
 
-def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    """LocalStation.step and RemoteStation.step of paper-law2 in lockstep (as teleop.tools.sim), timed apart."""
+#: The station-step and daemon figures per number of joints: (label, scenario, its remote physics).
+JOINT_SCENARIOS = (("n = 2", "paper-law2"), ("n = 3", "paper-3dof-law2"), ("n = 6", "chain-6dof-law2"))
+
+
+def bench_stations(steps: int, runs: int, overhead_ns: float, scenario: str = "paper-law2") -> dict[str, Any]:
+    """LocalStation.step and RemoteStation.step of ``scenario`` in lockstep (as teleop.tools.sim), timed apart."""
     from teleop.local_station.station import LocalStation
     from teleop.remote_station.station import RemoteStation
     from teleop.shared.core.scenario import load_scenario
 
-    sc = load_scenario("paper-law2")
+    sc = load_scenario(scenario)
     local = LocalStation.from_scenario(sc, epoch=1)
     remote = RemoteStation.from_scenario(sc, epoch=2)
     dt = sc.dt
@@ -166,11 +171,21 @@ def bench_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
             k += 1
         runs_l.append(dl)
         runs_r.append(dr)
-    span = f"t = {warm * dt:g}-{k * dt:g} s of paper-law2 (wall contact from ~11 s)"
+    span = f"t = {warm * dt:g}-{k * dt:g} s of {scenario}"
+    n = sc.local.arm.n
+    suffix = "" if scenario == "paper-law2" else f", {scenario} (n = {n})"
     return {
-        "LocalStation.step": summarise_runs(runs_l) | {"note": span},
-        "RemoteStation.step (pymunk)": summarise_runs(runs_r) | {"note": span},
+        f"LocalStation.step{suffix}": summarise_runs(runs_l) | {"note": span},
+        f"RemoteStation.step ({sc.remote_physics}){suffix}": summarise_runs(runs_r) | {"note": span},
     }
+
+
+def bench_joint_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
+    """:func:`bench_stations` for the 3- and 6-joint scenarios (n = 2 is the main row)."""
+    out: dict[str, Any] = {}
+    for _, scenario in JOINT_SCENARIOS[1:]:
+        out |= bench_stations(steps, runs, overhead_ns, scenario)
+    return out
 
 
 def bench_world(steps: int, runs: int) -> dict[str, Any]:
@@ -336,14 +351,16 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
     return summary
 
 
-def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> dict[str, Any]:
-    """teleop-demo (both daemons, loopback, --viewer none) beside an idle probe process."""
+def bench_demo(
+    duration: float, port: int, extra_argv: Sequence[str] = (), scenario: str = "paper-law2"
+) -> dict[str, Any]:
+    """teleop-demo of ``scenario`` (both daemons, loopback, --viewer none) beside an idle probe process."""
     from teleop.tools.demo import build_parser, run_demo
     from teleop.tools.pair import LEAD_TIME_S
     from teleop.tools.soak.run import probe_result, start_probe
 
     with tempfile.TemporaryDirectory() as tmp:
-        args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
+        args = build_parser().parse_args(["--scenario", scenario, "--duration", str(duration), "--viewer", "none",
                                           "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
         # teleop.tools.pair.start_pair agrees a start LEAD_TIME_S from its call: probe exactly that window
         start_at = time.perf_counter() + LEAD_TIME_S
@@ -371,6 +388,17 @@ def bench_demo(duration: float, port: int, extra_argv: Sequence[str] = ()) -> di
     out["lateness_p99_ratio_to_probe"] = None if not p99 or worst is None else worst / p99
     out["missed_ticks"] = max((v["missed_ticks"] or 0 for v in ok), default=None)
     out["probe_missed_ticks"] = probe_summary.get("missed_ticks")
+    return out
+
+
+def bench_joints(duration: float, port: int) -> dict[str, Any]:
+    """:func:`bench_demo` for n = 2, 3, 6 one after the other, each beside its own idle probe."""
+    out: dict[str, Any] = {}
+    for i, (label, scenario) in enumerate(JOINT_SCENARIOS):
+        try:
+            out[label] = bench_demo(duration, port + 2 * i, scenario=scenario) | {"scenario": scenario}
+        except Exception as exc:  # noqa: BLE001
+            out[label] = {"error": f"{scenario}: {exc!r}", "scenario": scenario}
     return out
 
 
@@ -571,8 +599,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--only",
         default=None,
         metavar="STAGE",
-        choices=("realtime", "sweep"),
-        help="run only this stage (realtime, sweep) and print its rows; --out is then not written (default: every "
+        choices=("realtime", "sweep", "joints"),
+        help="run only this stage (realtime, sweep, joints) and print its rows; --out is then not written (default: every "
         "stage)",
     )
     p.add_argument("--sweep-grid", type=int, default=None, metavar="N", help="the sweep section's map is N x N "
@@ -612,6 +640,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2, default=str))
         return 0
+    if args.only == "joints":
+        stage("daemons per number of joints")
+        results["joints"] = guarded(bench_joints, 5.0 if quick else 10.0, args.port + 30)
+        print(markdown_table(["benchmark", "median", "tail", "note"], joints_rows(results["joints"]), align="lrrl"))
+        return 0
     if args.only == "sweep":
         stage("engines and sweeps")
         print(run_sweep_section(quick, args.sweep_grid))
@@ -625,6 +658,7 @@ def main(argv: list[str] | None = None) -> int:
     results["laws"] = bench_laws(5000 if quick else 20000, runs, overhead)
     stage("stations")
     results["stations"] = bench_stations(2000 if quick else 4000, runs, overhead)
+    results["stations"] |= bench_joint_stations(1000 if quick else 2000, runs, overhead)
     stage("world")
     results["world"] = bench_world(5000 if quick else 10000, runs)
     stage("wire")
@@ -640,6 +674,8 @@ def main(argv: list[str] | None = None) -> int:
     results["transport"] = guarded(bench_transport, 2.0 if quick else 4.0, args.port)
     stage("demo")
     results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
+    stage("daemons per number of joints")
+    results["joints"] = guarded(bench_joints, 5.0 if quick else 10.0, args.port + 30)
     stage("real-time scheduling (normal vs --realtime)")
     results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
     stage("engines and sweeps")

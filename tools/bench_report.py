@@ -42,6 +42,31 @@ def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def joints_rows(joints: dict[str, Any]) -> list[list[str]]:
+    """The daemons at 1 kHz for n = 2, 3, 6 (tools.bench.bench_joints): tick lateness p99 against the
+    idle probe over the same window (goal: within 1.5x), missed ticks, the step cost."""
+    rows: list[list[str]] = []
+    for label, r in joints.items():
+        name = f"daemons, {label} ({r.get('scenario')})"
+        if "error" in r:
+            rows.append([name, "-", "-", str(r["error"])])
+            continue
+        pl = (r.get("probe") or {}).get("lateness_us") or {}
+        costs = [(s.get("step_cost_us") or {}).get("p50") for s in (r.get("stations") or {}).values()]
+        cost = " / ".join(fmt_number(c, 0) for c in costs)
+        rows.append(
+            [
+                f"{name}: tick lateness p99 / probe p99",
+                f"{fmt_number(r.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us",
+                f"ratio {fmt_number(r.get('lateness_p99_ratio_to_probe'), 2)} (goal <= 1.5)",
+                f"{r['duration_s']:g} s; missed {fmt_number(r.get('missed_ticks'))} vs probe "
+                f"{fmt_number(r.get('probe_missed_ticks'))}; step cost p50 local / remote {cost} us"
+                + (f"; exit {r['exit_code']}" if r.get("exit_code") else ""),
+            ]
+        )
+    return rows
+
+
 def micro_table(results: dict[str, Any]) -> str:
     rows: list[list[str]] = []
     for group in ("laws", "stations", "world", "wire"):
@@ -174,6 +199,7 @@ def macro_table(results: dict[str, Any]) -> str:
                 )
         if demo.get("exit_code"):
             rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
+    rows += joints_rows(results.get("joints") or {})
     rows += realtime_rows(results.get("realtime") or {})
     return markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl")
 
