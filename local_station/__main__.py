@@ -1,7 +1,11 @@
 """``python -m local_station``: the local station daemon, same as ``teleop-local``."""
 
-from teleop.local_station.station import LocalStation
-from teleop.shared.runtime.daemon import main_for
+from teleop.shared.runtime.early_signals import stop_at_once
+
+stop_at_once("teleop-local")  # first: a SIGTERM during the imports below is a clean stop (exit 0), not -15
+
+from teleop.local_station.station import LocalStation  # noqa: E402
+from teleop.shared.runtime.daemon import main_for  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

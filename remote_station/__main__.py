@@ -1,7 +1,11 @@
 """``python -m remote_station``: the remote station daemon, same as ``teleop-remote``."""
 
-from teleop.remote_station.station import RemoteStation
-from teleop.shared.runtime.daemon import main_for
+from teleop.shared.runtime.early_signals import stop_at_once
+
+stop_at_once("teleop-remote")  # first: a SIGTERM during the imports below is a clean stop (exit 0), not -15
+
+from teleop.remote_station.station import RemoteStation  # noqa: E402
+from teleop.shared.runtime.daemon import main_for  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

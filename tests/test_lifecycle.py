@@ -25,6 +25,7 @@ from teleop.shared.runtime.transport.interface import state_key
 from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
 SESSION = "mem"
+REPLAY_ROUNDS = 100  # of 16 captured states each: a count, whatever CPU the replaying thread gets
 AUTH = Authenticator(bytes(range(32)), SESSION)
 
 
@@ -52,16 +53,13 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) 
     def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
         # (~1600/s: well within what the receiver handles, so no genuine sample queues behind them)
         time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
-        kept = []
-        while time.perf_counter() < start_at + 1.5:
-            kept.append(captured.recv())
+        kept = [captured.recv() for _ in range(16)]  # the first 16 from 1 s on (however late the pair began)
         captured.close()
-        time.sleep(max(0.0, start_at + 2.0 - time.perf_counter()))
-        while time.perf_counter() < start_at + 3.0:
+        for k in range(REPLAY_ROUNDS):  # on a 10 ms grid from 2 s; a starved thread sends late rounds at once
+            time.sleep(max(0.0, start_at + 2.0 + 0.01 * k - time.perf_counter()))
             for payload in kept[:16]:
                 replayer.put(payload)
                 stats["replayed"] += 1
-            time.sleep(0.01)
 
     def hammer() -> None:  # the supervisor's view, taken far more often than it does
         while not stop.is_set():
@@ -96,13 +94,21 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
         assert s["exit_code"] == 0 and s["exit_reason"] == "duration" and s["failures"] == [], s
         assert s["coupling"]["mode"] == "coupled", s["coupling"]
         peer = memory_pair["remote" if side == "local" else "local"]
-        sent = peer["egress"]["released"]  # the peer published these (fewer when this VM stalls)
-        assert sent > 500 and s["link"]["received"] >= sent - 5 and s["link"]["rejected"] == 0, (sent, s["link"])
+        # the peer's egress line took one state per tick it ran (fewer when this VM stalls it: a
+        # count, not a rate) and released all but those still in its delay; this station heard
+        # what was released, bar the few before it had adopted the peer's epoch
+        egress = peer["egress"]
+        sent = egress["released"]
+        assert egress["pushed"] == peer["ticks"] and sent + egress["pending"] == egress["pushed"] > 0, egress
+        assert sent - 5 <= s["link"]["received"] <= sent and s["link"]["rejected"] == 0, (sent, s["link"])
         assert s["clock_offset_us"]["samples"] > 10 and abs(s["clock_offset_us"]["estimate"]) < 2000.0
         trace = load_trace(out / f"{side}.npz")
         assert len(trace["t"]) == s["ticks"] and np.all(np.diff(trace["t_scenario"]) > 0)  # every tick run
-        assert 3490 <= s["ticks"] + s["missed_ticks"] <= 3501  # the grid: 3.5 s at 1 kHz
-        assert abs(trace["t_scenario"][0]) < 0.01 and trace["t_scenario"][-1] > 3.4
+        # the grid: 1 kHz from the agreed start to 3.5 s, or from when the daemon was ready when
+        # its start-up (two daemons in one process on a loaded VM) outlasted the lead (late_start_s)
+        late = s["late_start_s"]
+        assert abs(s["ticks"] + s["missed_ticks"] - 1000.0 * (3.5 - late)) <= 10, (s["ticks"], s["missed_ticks"], late)
+        assert abs(trace["t_scenario"][0] - late) < 0.01 and trace["t_scenario"][-1] > 3.4
     local = load_trace(out / "local.npz")
     late = local["t_scenario"] > 2.0
     assert np.abs(local["e_l"][late]).max() < 0.1  # coordinated, replays or not
@@ -113,7 +119,7 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     them (duplicates, or reordered: older than the newest), never uses them, and the transport latency (booked only for samples accepted as new)
     stays at an in-process level, not the seconds a replay's old stamps would give."""
     remote, stats = memory_pair["remote"], memory_pair["stats"]
-    assert stats["replayed"] > 1000
+    assert stats["replayed"] == 16 * REPLAY_ROUNDS
     link = remote["link"]
     assert link["duplicates"] + link["reordered"] >= 0.9 * stats["replayed"], (link, stats["replayed"])
     # side by side in the same run: the attacked direction against the other one (this VM's stalls
@@ -392,3 +398,106 @@ def test_the_repository_stands_alone() -> None:
     if found.returncode not in (0, 1):
         pytest.skip("not a git checkout")
     assert found.stdout == "", found.stdout
+
+
+# -- latencies timed before the first clock estimate ------------------------------------------
+
+
+def test_latencies_timed_before_any_clock_estimate_are_said_uncorrected(tmp_path: Path, memory_stations: Any) -> None:
+    """A PING only goes out once per ``1 / clock_sync_hz`` (here 10 s, the first one before the
+    start: station time < 0 pings nothing), so in a 1 s run no estimate ever comes: every
+    sample timed stays uncorrected, and the summary says how many rather than a bare None."""
+    stations = memory_stations(session=SESSION, lead_s=1.5)
+    daemons = [stations.daemon(cls, duration=1.0, out=str(tmp_path), chunk_s=0.25, clock_sync_hz=0.1)
+               for cls in (LocalStation, RemoteStation)]  # fmt: skip
+    for s in stations.run(*daemons):
+        assert s["exit_code"] == 0 and s["clock_offset_us"]["estimate"] is None, s["clock_offset_us"]
+        assert s["transport_latency_us"]["p50"] is None
+        link = s["link"]
+        timed = link["received"] - link["duplicates"] - link["reordered"]  # accepted as new: each one timed
+        assert s["transport_latency_uncorrected"] == timed > 0, (s["transport_latency_uncorrected"], link)
+
+
+def test_an_estimate_that_comes_after_the_last_tick_still_corrects_the_latencies(
+    tmp_path: Path, memory_stations: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The clock-offset estimate becomes visible only once the run is stopping (the tick's last
+    look at the offset is behind it: what a late-started or short run on a loaded VM gives):
+    the samples the tick kept raw are counted with the final estimate, none left out."""
+    import teleop.shared.runtime.daemon as daemon_module
+    from teleop.shared.runtime.station_transport import StationTransport
+
+    stopping: dict[str, threading.Event] = {}
+
+    class LateEstimate(StationTransport):
+        def clock_estimate(self) -> tuple[float, float] | None:
+            return super().clock_estimate() if stopping[self.side].is_set() else None
+
+    monkeypatch.setattr(daemon_module, "StationTransport", LateEstimate)
+    stations = memory_stations(session=SESSION, lead_s=0.5)
+    daemons = [
+        stations.daemon(cls, duration=1.0, out=str(tmp_path), chunk_s=0.25) for cls in (LocalStation, RemoteStation)
+    ]
+    stopping.update({d.side: d.stop_event for d in daemons})
+    for d, s in zip(daemons, stations.run(*daemons), strict=True):
+        assert s["exit_code"] == 0 and s["clock_offset_us"]["estimate"] is not None, s["clock_offset_us"]
+        link = s["link"]
+        timed = link["received"] - link["duplicates"] - link["reordered"]
+        assert s["transport_latency_uncorrected"] == 0 and d.latency.count == timed > 0, (d.latency.count, link)
+        assert 0.0 < s["transport_latency_us"]["p50"] < 1e6, s["transport_latency_us"]  # one clock: offset ~0
+
+
+# -- SIGTERM while a daemon starts ------------------------------------------------------------
+
+
+def test_a_sigterm_while_the_daemon_starts_stops_it_before_its_first_tick(tmp_path: Path, memory_stations: Any) -> None:
+    """The signal came while ``main_for`` was still building (its deferring handler recorded it):
+    the daemon stops at once once its own handler is up, exit 0, ``exit_reason`` SIGTERM, a line."""
+    import os
+    import signal
+
+    from teleop.shared.runtime.early_signals import defer_stop, take_pending_stop
+
+    lines: list[str] = []
+
+    class Lines:
+        def warning(self, line: str) -> None:
+            lines.append(line)
+
+        def __getattr__(self, name: str) -> Any:
+            return lambda *args, **kwargs: None
+
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        defer_stop()
+        os.kill(os.getpid(), signal.SIGTERM)  # run on this (the main) thread before kill returns
+        stations = memory_stations(session=SESSION, lead_s=0.3)
+        local = stations.daemon(LocalStation, duration=2.0, out=str(tmp_path), chunk_s=0.25, console=Lines())
+        (s,) = stations.run(local)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+        take_pending_stop()
+    assert s["exit_code"] == 0 and s["exit_reason"] == "SIGTERM" and s["ticks"] == 0, s["exit_reason"]
+    assert lines == ["teleop-local: SIGTERM while starting: stopping before the first tick"], lines
+
+
+def test_a_sigterm_during_the_imports_is_a_clean_stop(tmp_path: Path) -> None:
+    """The entry point's first statement catches SIGTERM: sent during the heavy imports that
+    follow (here as soon as ``/proc`` shows the handler) it exits 0 with one line, not -15."""
+    import subprocess
+    import sys
+
+    from teleop.tools.pair import send_stop
+
+    proc = subprocess.Popen([sys.executable, "-m", "teleop.local_station", "--duration", "1", "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        send_stop(proc, wait_s=30.0)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = err.decode()
+    assert proc.returncode == 0, (proc.returncode, text)
+    assert ("teleop-local: stopped by SIGTERM while starting" in text
+            or "teleop-local: SIGTERM while starting: stopping before the first tick" in text), text  # fmt: skip

@@ -223,12 +223,36 @@ def start_pair(
     return procs["local"], procs["remote"], start_at
 
 
+def catches_sigterm(pid: int) -> bool | None:
+    """Whether process ``pid`` has a SIGTERM handler installed (Linux ``/proc``), None when unknown."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("SigCgt:"):
+                    return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def send_stop(proc: subprocess.Popen[bytes], wait_s: float = 2.0) -> None:
+    """SIGTERM ``proc``, once it catches SIGTERM (a daemon installs its handler first thing,
+    ``teleop.shared.runtime.early_signals``): a daemon signalled in its interpreter's first
+    ~0.2 s would otherwise die of the signal (-15) instead of stopping cleanly. Waits at most
+    ``wait_s``, then signals anyway (not Linux, or a process that never catches it)."""
+    give_up = time.perf_counter() + wait_s
+    while proc.poll() is None and catches_sigterm(proc.pid) is False and time.perf_counter() < give_up:
+        time.sleep(0.01)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+
+
 def stop_process(proc: subprocess.Popen[bytes], deadline: float) -> int:
-    """Wait until ``deadline`` (monotonic), then SIGTERM, then SIGKILL; returns the exit code."""
+    """Wait until ``deadline`` (monotonic), then SIGTERM (:func:`send_stop`), then SIGKILL; returns the exit code."""
     try:
         return proc.wait(timeout=max(0.0, deadline - time.perf_counter()))
     except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGTERM)
+        send_stop(proc)
     try:
         return proc.wait(timeout=10.0)
     except subprocess.TimeoutExpired:
@@ -414,7 +438,7 @@ class PairWatch:
                 self.reason = f"the {name} daemon {what}" + (f": {line}" if line else "")
                 for other, p in self.procs.items():
                     if other != name and p.poll() is None:
-                        p.send_signal(signal.SIGTERM)
+                        send_stop(p)
                 return False
         return any(p.poll() is None for p in self.procs.values())
 

@@ -75,6 +75,7 @@ from teleop.shared.runtime.daemon_cli import (
 )
 from teleop.shared.runtime.daemon_live import LiveSchedule, LiveStatus
 from teleop.shared.runtime.daemon_tick import LiveSnapshot, TickWork, merge_link_counters
+from teleop.shared.runtime.early_signals import defer_stop, take_pending_stop
 from teleop.shared.runtime.keys import auth_from_args
 from teleop.shared.runtime.pacing import Ticker, TickerThread, TickStats
 from teleop.shared.runtime.security import transport_from_args
@@ -259,6 +260,10 @@ class StationDaemon(TickWork, LiveStatus):
         stack.callback(signal.signal, signal.SIGUSR1, signal.SIG_IGN)  # after the handler goes: still ignored
         loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)  # an operator's explicit re-arm
         stack.callback(loop.remove_signal_handler, signal.SIGUSR1)
+        early = take_pending_stop()  # a SIGTERM while main_for was starting (early_signals.defer_stop)
+        if early is not None:
+            self.console.warning(f"{self.prog}: {early} while starting: stopping before the first tick")
+            self.request_stop(early)
         if self.telemetry is not None:
             stack.callback(self._close_quietly, self.telemetry.close, "the telemetry sink")
         if s.out:
@@ -383,6 +388,11 @@ class StationDaemon(TickWork, LiveStatus):
             self._net_final = (self.net.clock_estimate(), self.net.counters())
             self._session_final = self.net.session_status()
             self._check_agreement(self._session_final)
+        est = self._net_final[0]
+        if est is not None and self._raw_latency and not thread.is_alive():
+            # the first clock estimate came after the tick's last look at ``_offset`` (a short or
+            # late-started run): the latencies kept raw are corrected with the final estimate
+            self._promote_raw_latency(est[0])
         while not self._chunks.empty():
             self._write_rows(self._chunks.get())
         self._write_rows(self._rows)
@@ -471,6 +481,9 @@ class StationDaemon(TickWork, LiveStatus):
             "step_cost_us": ticks["step_cost_us"],
             "link": link,
             "transport_latency_us": percentiles(self.latency),
+            # samples timed but left out of transport_latency_us: no clock-offset estimate by the
+            # end of the run to correct them with (0 once any estimate came, even after the last tick)
+            "transport_latency_uncorrected": len(self._raw_latency),
             "added_latency_us": percentiles(self.added),
             "emulated_delay_error_us": percentiles(self.delay_error),
             "clock_offset_us": {
@@ -531,6 +544,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     start-up error (:mod:`teleop.shared.runtime.cli`).
     """
     prog = f"teleop-{side}"
+    defer_stop()  # a SIGTERM before run() installs its handler: recorded, the daemon stops before its first tick
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a re-arm before the handler is up must not kill the station
     debug = wants_debug(argv)
     args = build_parser(side).parse_args(argv)
@@ -564,6 +578,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         summary = asyncio.run(daemon.run())
+        defer_stop()  # run() removed its handler (SIG_DFL again): a late SIGTERM must not turn the exit into -15
         result.update(summary)
         for line in daemon.failures:
             if line not in daemon.said:  # said when it happened
