@@ -143,8 +143,12 @@ def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
     remote_sees = summary["remote"]["clock_offset_us"]
     assert abs(local_sees["estimate"] - shift * 1e6) < 1000.0, local_sees
     assert abs(remote_sees["estimate"] + shift * 1e6) < 1000.0, remote_sees
-    # offset-corrected one-way latency stays physical despite the skew
-    assert 0 < summary["local"]["transport_latency_us"]["p50"] < 5000
+    # offset-corrected one-way latency stays physical despite the skew; every sample timed is in
+    # it, also those timed before the first estimate came (a late start leaves few ticks after it)
+    for side in ("local", "remote"):
+        s = json.loads((tmp_path / f"{side}.summary.json").read_text())
+        assert s["transport_latency_uncorrected"] == 0, s["transport_latency_us"]
+        assert 0 < s["transport_latency_us"]["p50"] < 5000, s["transport_latency_us"]
 
 
 def test_router_carries_the_pair(tmp_path, free_port):
@@ -234,8 +238,16 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     assert "FAILED" in err and "remote daemon exited with -9" in err, err
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["ok"] is False and summary["failed"]["daemon"] == "remote"
-    assert summary["exit_codes"]["local"] == 0  # stopped cleanly by the demo (SIGTERM)
-    assert summary["local"]["exit_reason"] == "SIGTERM"
+    # stopped cleanly by the demo's SIGTERM (exit 0), also when it was still starting on a loaded
+    # VM: during its imports it says so in one line (no summary yet), later its summary says SIGTERM
+    assert summary["exit_codes"]["local"] == 0, summary["exit_codes"]
+    log = (tmp_path / "local.log").read_text()
+    assert (
+        summary["local"].get("exit_reason") == "SIGTERM" or "teleop-local: stopped by SIGTERM while starting" in log
+    ), (
+        summary["local"],
+        log[-2000:],
+    )
 
 
 def test_demo_never_couples_with_a_stray_daemon(tmp_path):

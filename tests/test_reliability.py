@@ -329,6 +329,7 @@ def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
 # -- flood by a third peer ------------------------------------------------------------------
 
 FLOOD_FROM, FLOOD_TO, FLOOD_RUN, FLOOD_HZ = 2.5, 6.5, 7.5, 1500.0
+FLOOD_ROUNDS = int(FLOOD_HZ * (FLOOD_TO - FLOOD_FROM))  # sent whatever CPU the flooder gets (a count)
 
 
 class Flooder:
@@ -392,16 +393,17 @@ class Flooder:
             return kind, rng.choice(other)
         return "replay", genuine
 
-    def flood(self, until: float, rate_hz: float) -> None:
-        period = 1.0 / rate_hz
-        nxt = time.perf_counter()
-        while time.perf_counter() < until:
+    def flood(self, start: float, rounds: int, rate_hz: float) -> float:
+        """``rounds`` rounds (one message to each station) on a ``rate_hz`` grid from ``start``
+        (monotonic s): a starved thread sends its late rounds at once, never fewer (a count,
+        not a rate). Returns when the last one went (monotonic s)."""
+        for k in range(rounds):
+            time.sleep(max(0.0, start + k / rate_hz - time.perf_counter()))
             for side in ("local", "remote"):
                 kind, payload = self.one(side)
                 self.pubs[side].put(payload)
                 self.sent[kind] = self.sent.get(kind, 0) + 1
-            nxt += period
-            time.sleep(max(0.0, nxt - time.perf_counter()))
+        return time.perf_counter()
 
     def close(self) -> None:
         for s in self.subs:
@@ -409,12 +411,42 @@ class Flooder:
         self.transport.close()
 
 
-def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any]) -> None:
-    """No hold for a reason hostile input could cause; holds only from stalls or timeouts."""
+def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any], peer: dict[str, Any]) -> None:
+    """No hold for a reason hostile input could cause; holds only from timing: this station's
+    stalls or timeouts, or its peer's (``peer_hold``: a peer that holds for a reason of its own
+    says so in its states and this station holds with it, docs/SAFETY.md "Both sides hold
+    together"). A peer holding only for this side says "ready" (code 0), so a ``peer_hold`` never
+    echoes back: each needs the peer to have held itself (``peer``: its summary's ``coupling``)."""
     reasons = c["hold_reasons"]
     assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
+    assert reasons["position"] == reasons["coordination"] == 0, c
     assert c["faults"] == 0 and link["new_sessions"] == 0 and link["sessions"] == 1, (c, link)
-    assert c["holds"] == reasons["stall"] + reasons["timeout"], c
+    assert c["holds"] == reasons["stall"] + reasons["timeout"] + reasons["peer_hold"], c
+    assert reasons["peer_hold"] == 0 or peer["holds"] >= 1, (c, peer)
+
+
+def not_coupled_explained(trace: dict[str, np.ndarray], mode: str, peer: dict[str, np.ndarray], holds: int,
+                          params: dict[str, float]) -> tuple[float, float]:  # fmt: skip
+    """(time not coupled after the first coupling, the time the design allows for it) in s.
+
+    Nothing but a hold leaves ``COUPLED``, and a hold ends once its cause does: a station that
+    did not run (a gap in its own rows) or a peer that did not (a gap in the peer's rows: no
+    fresh sample, ``timeout`` / ``peer_hold`` here), then ``rearm_after`` and the ramp. So the
+    rows not coupled are bounded by the stalls both traces show plus, per hold counted,
+    ``link_timeout + rearm_after + ramp_time`` and a tick of slack each way: a bound on what
+    the counted stalls explain, not a share of the run (which a loaded VM moves)."""
+    t, m = trace["t_scenario"], trace[mode]
+    first = int(np.argmax(m == CouplingMode.COUPLED))
+    dt = np.diff(t[first:], append=t[-1])
+    not_coupled = float(dt[m[first:] != CouplingMode.COUPLED].sum())
+    t0 = float(t[first])
+
+    def stalled(tt: np.ndarray) -> float:
+        gaps = np.diff(tt[tt >= t0 - 1.0])
+        return float(gaps[gaps > params["link_timeout"]].sum())
+
+    per_hold = params["link_timeout"] + params["rearm_after"] + params["ramp_time"] + 2 * DT
+    return not_coupled, stalled(t) + stalled(peer["t_scenario"]) + holds * per_hold
 
 
 def used_sample_indices(
@@ -436,7 +468,7 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path,
         flooder = Flooder(f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{port + 1}", args.session)
         sleep_until(start_at, FLOOD_FROM)
         peers = len(flooder.transport.peers())
-        flooder.flood(start_at + FLOOD_TO, FLOOD_HZ)
+        flood_end = flooder.flood(start_at + FLOOD_FROM, FLOOD_ROUNDS, FLOOD_HZ) - start_at  # station time (s)
         codes = {
             "local": stop_process(local, start_at + FLOOD_RUN + 15),
             "remote": stop_process(remote, start_at + FLOOD_RUN + 15),
@@ -448,8 +480,8 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path,
             if p.poll() is None:
                 p.kill()
     assert codes == {"local": 0, "remote": 0}
-    sent = sum(flooder.sent.values())
-    assert sent >= 0.8 * 2 * FLOOD_HZ * (FLOOD_TO - FLOOD_FROM), flooder.sent
+    assert sum(flooder.sent.values()) == 2 * FLOOD_ROUNDS, flooder.sent
+    params = {k: getattr(CouplingParams(), k) for k in ("link_timeout", "rearm_after", "ramp_time")}
     ltr, rtr = load_trace(tmp_path / "local.npz"), load_trace(tmp_path / "remote.npz")
     report: dict[str, Any] = {
         "sent": flooder.sent,
@@ -463,20 +495,23 @@ def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path,
         s = summary(tmp_path, side)
         link, c = s["link"], s["coupling"]
         t = trace["t_scenario"]
-        # coupled from the first second to the end: nothing forged was used. A hold that only a
-        # timing hiccup explains (this VM can stall the process > link_timeout) is tolerated.
-        # (each such hold costs ~0.4 s: link_timeout, rearm_after, ramp_time; none on a quiet machine)
-        assert_no_hold_but_timing(c, link)
-        assert (
-            c["holds"] <= 2 and c["mode"] == "coupled" and np.mean(trace[mode][t >= 1.0] == CouplingMode.COUPLED) >= 0.8
-        ), c
+        # nothing forged was used: no hold but one that timing explains (this VM can stall a
+        # process for longer than link_timeout; none on a quiet machine), coupled at the end, and
+        # the time not coupled no more than the stalls both traces show and the holds counted allow
+        assert_no_hold_but_timing(c, link, summary(tmp_path, "local" if side == "remote" else "remote")["coupling"])
+        assert c["mode"] == "coupled" and np.any(trace[mode] == CouplingMode.COUPLED), c
+        not_coupled, allowed = not_coupled_explained(trace, mode, peer_trace, c["holds"], params)
+        assert not_coupled <= allowed, (side, not_coupled, allowed, c)
         # every sample in use is a genuine state of the peer, and never an older one than before
+        # (from the first one used: waiting, nothing of the peer is; a late start moves that)
         idx = used_sample_indices(trace, seen, peer_trace, peer_q)
-        after = t >= 0.5
+        after = trace[mode] != CouplingMode.WAITING
         assert np.all(idx[after] >= 0), "a sample in use is not a state the peer sent"
         assert np.all(np.diff(idx[after]) >= 0), "an older (replayed or reordered) sample was used"
-        flood = (t >= FLOOD_FROM) & (t < FLOOD_TO)
-        calm = (t >= FLOOD_TO + 0.5) | ((t >= 1.0) & (t < FLOOD_FROM))
+        flood = (t >= FLOOD_FROM) & (t < flood_end)
+        coupled = trace[mode] == CouplingMode.COUPLED
+        calm = coupled & ((t >= flood_end + 0.5) | (t < FLOOD_FROM))
+        assert np.any(calm) and np.any(flood), (side, flood_end, float(t[0]))
         e_flood, e_calm = float(np.abs(trace[e][flood]).max()), float(np.abs(trace[e][calm]).max())
         report[side] = {"rejected": link["rejected"], "by_reason": link["rejected_by_reason"],
                         "duplicates": link["duplicates"], "reordered": link["reordered"], "too_old": link["too_old"],

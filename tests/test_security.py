@@ -42,13 +42,33 @@ from teleop.tools.certs import main as certs_main
 INTRUDER = "teleop-intruder"
 
 
-def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any]) -> None:
+FORGED = 2000  # the intruder's forged states: a count, whatever CPU its thread gets
+
+
+def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any], peer: dict[str, Any]) -> None:
     """No hold for a reason hostile input could cause; holds only from stalls or timeouts
-    (this VM can stall a process for longer than ``link_timeout``)."""
+    (this VM can stall a process for longer than ``link_timeout``), this station's or its
+    peer's (``peer_hold``: the pair holds together, docs/SAFETY.md; a peer holding only for
+    this side says "ready", so each needs the peer to have held itself: ``peer``, its coupling)."""
     reasons = c["hold_reasons"]
     assert reasons["new_session"] == reasons["velocity"] == reasons["fault"] == reasons["peer_dead"] == 0, c
     assert c["faults"] == 0 and link["new_sessions"] == 0 and link["sessions"] == 1, (c, link)
-    assert c["holds"] == reasons["stall"] + reasons["timeout"], c
+    assert c["holds"] == reasons["stall"] + reasons["timeout"] + reasons["peer_hold"], c
+    assert reasons["peer_hold"] == 0 or peer["holds"] >= 1, (c, peer)
+
+
+def peer_summary(out: Path, side: str) -> dict[str, Any]:
+    return json.loads((out / f"{'remote' if side == 'local' else 'local'}.summary.json").read_text())
+
+
+def assert_carried(out: Path, side: str) -> None:
+    """The link carried the peer's stream: what this station received against what the peer's
+    egress released (both shrink together when this VM starves the pair; a rate would not).
+    Nothing is heard that was not sent, and over loopback most of it arrives: the rest is what
+    was released before the handshake adopted the peer's epoch and what was in flight at the end."""
+    s = json.loads((out / f"{side}.summary.json").read_text())
+    released, received = peer_summary(out, side)["egress"]["released"], s["link"]["received"]
+    assert released // 2 <= received <= released, (received, released, s["link"])
 
 
 PAIRS = ("lab", "default", "mtls")
@@ -398,12 +418,11 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
         intruder = Transport(tls_config(pki["ours"], INTRUDER, ep, listen=False, session=args.session, acl=None))
         intruder.open()
         pub = intruder.publisher(state_key(args.session, "local"))
-        stop = start_at + duration - 1.0
-        while time.perf_counter() < stop:  # valid messages, CRC and all, each a "new session"
+        for k in range(FORGED):  # valid messages, CRC and all, each a "new session"; late ones go at once
+            time.sleep(max(0.0, start_at + k * (duration - 1.0) / FORGED - time.perf_counter()))
             forged += 1
             t = time.perf_counter() - start_at
             pub.put(encode_state(StateMsg(LOCAL, new_epoch(), 1, max(t, 0.0), max(t, 0.0), (0.0, 0.0), (0.0, 0.0))))
-            time.sleep(0.002)
         intruder_peers = len(intruder.peers())
         codes = {
             "local": stop_process(local, start_at + duration + 15),
@@ -416,13 +435,13 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
             if p.poll() is None:
                 p.kill()
     assert codes == {"local": 0, "remote": 0}, (tmp_path / "remote.log").read_text()[-2000:]
-    assert forged > 500 and intruder_peers >= 1  # it was connected and sending
+    assert forged == FORGED and intruder_peers >= 1  # it was connected and sent them all
     for side in ("local", "remote"):
         s = json.loads((tmp_path / f"{side}.summary.json").read_text())
         link, c = s["link"], s["coupling"]
         assert link["sessions"] == 1 and link["new_sessions"] == 0 and link["rejected"] == 0, link
-        assert link["received"] > 0.8 * 1000 * (duration - 1.0)
-        assert_no_hold_but_timing(c, link)
+        assert_carried(tmp_path, side)
+        assert_no_hold_but_timing(c, link, peer_summary(tmp_path, side)["coupling"])
         assert c["mode"] == "coupled", c
         assert s["clock_offset_us"]["samples"] > 0  # the clock keys pass the rules too
     remote_trace = load_trace(tmp_path / "remote.npz")
@@ -516,7 +535,8 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path, free_port: Any)
     assert codes == {"local": 0, "remote": 0}, (tmp_path / "local.log").read_text()[-2000:]
     for side in ("local", "remote"):
         s = json.loads((tmp_path / f"{side}.summary.json").read_text())
-        assert s["link"]["received"] > 2000 and s["coupling"]["mode"] == "coupled", s["link"]
+        assert s["coupling"]["mode"] == "coupled", s["coupling"]
+        assert_carried(tmp_path, side)
 
 
 # -- through a router: the router enforces the pair's rules ----------------------------------
