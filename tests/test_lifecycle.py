@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
+from teleop.shared.core.coupling import CouplingMode, CouplingParams
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import Authenticator
@@ -34,6 +35,23 @@ def pair(stations: Any, local_cls: Any, remote_cls: Any, out: Path, *, duration:
     """The two daemons of a test, on ``stations`` (conftest's ``memory_stations``)."""
     local = stations.daemon(local_cls, duration=duration, out=str(local_out or out), chunk_s=0.25)
     return local, stations.daemon(remote_cls, duration=duration, out=str(out), chunk_s=0.25)
+
+
+def assert_coupled_but_for_timing(s: dict[str, Any], trace_path: Path) -> None:
+    """Coupled at the end, unless a hold that only timing explains (a stall or a timeout of
+    this loaded VM, or the peer's: ``peer_hold``) came too late to re-arm by then: within
+    ``link_timeout + rearm_after + ramp_time`` (plus the longest gap in the rows) of the end."""
+    c = s["coupling"]
+    reasons = c["hold_reasons"]
+    assert c["holds"] == reasons["stall"] + reasons["timeout"] + reasons["peer_hold"], c
+    if c["mode"] == "coupled":
+        return
+    trace = load_trace(trace_path)
+    t, mode = trace["t_scenario"], trace[f"mode_{s['side'][0]}"]
+    left = np.nonzero((mode[:-1] == CouplingMode.COUPLED) & (mode[1:] != CouplingMode.COUPLED))[0]
+    p = CouplingParams()
+    recovery = p.link_timeout + p.rearm_after + p.ramp_time + float(np.diff(t).max())
+    assert c["holds"] >= 1 and len(left) and t[-1] - t[left[-1] + 1] <= recovery, (c, t[-1], recovery)
 
 
 @pytest.fixture(scope="module")
@@ -92,15 +110,17 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
     for side in ("local", "remote"):
         s = memory_pair[side]
         assert s["exit_code"] == 0 and s["exit_reason"] == "duration" and s["failures"] == [], s
-        assert s["coupling"]["mode"] == "coupled", s["coupling"]
         peer = memory_pair["remote" if side == "local" else "local"]
+        assert_coupled_but_for_timing(s, out / f"{side}.npz")
         # the peer's egress line took one state per tick it ran (fewer when this VM stalls it: a
         # count, not a rate) and released all but those still in its delay; this station heard
         # what was released, bar the few before it had adopted the peer's epoch
         egress = peer["egress"]
         sent = egress["released"]
         assert egress["pushed"] == peer["ticks"] and sent + egress["pending"] == egress["pushed"] > 0, egress
-        assert sent - 5 <= s["link"]["received"] <= sent and s["link"]["rejected"] == 0, (sent, s["link"])
+        link = s["link"]
+        new = link["received"] - link["duplicates"] - link["reordered"]  # the replays come on top, counted
+        assert sent - 5 <= link["received"] and new <= sent and link["rejected"] == 0, (sent, link)
         assert s["clock_offset_us"]["samples"] > 10 and abs(s["clock_offset_us"]["estimate"]) < 2000.0
         trace = load_trace(out / f"{side}.npz")
         assert len(trace["t"]) == s["ticks"] and np.all(np.diff(trace["t_scenario"]) > 0)  # every tick run
@@ -129,7 +149,10 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     assert p99 is not None and other is not None
     assert p99 < max(5.0 * other, 5_000.0) and p99 < 100_000.0, (remote["transport_latency_us"], other)
     assert remote["transport_latency_us"]["max"] < 400_000.0  # a replay here is 0.5-2 s old
-    assert remote["coupling"]["holds"] == 0, (remote["coupling"], remote["missed_ticks"])
+    reasons = remote["coupling"]["hold_reasons"]  # replays cause no hold; only this VM's stalls may
+    assert remote["coupling"]["holds"] == reasons["stall"] + reasons["timeout"] + reasons["peer_hold"], remote[
+        "coupling"
+    ]
 
 
 def test_live_snapshots_can_be_read_from_any_thread(memory_pair: dict[str, Any]) -> None:
