@@ -356,17 +356,18 @@ def bench_demo(
 ) -> dict[str, Any]:
     """teleop-demo of ``scenario`` (both daemons, loopback, --viewer none) beside an idle probe process."""
     from teleop.tools.demo import build_parser, run_demo
-    from teleop.tools.pair import LEAD_TIME_S
     from teleop.tools.soak.run import probe_result, start_probe
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", scenario, "--duration", str(duration), "--viewer", "none",
                                           "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
-        # teleop.tools.pair.start_pair agrees a start LEAD_TIME_S from its call: probe exactly that window
-        start_at = time.perf_counter() + LEAD_TIME_S
-        probe = start_probe(duration, start_at, Path(tmp) / "probe", stderr=None)
-        code, summary = run_demo(args)
-        probe_summary = probe_result(probe, Path(tmp) / "probe", duration + 30)
+        probes: list[subprocess.Popen[bytes]] = []  # the probe covers the daemons' agreed window
+
+        def probe_from(start_at: float) -> None:
+            probes.append(start_probe(duration, start_at, Path(tmp) / "probe", stderr=None))
+
+        code, summary = run_demo(args, on_start=probe_from)
+        probe_summary = probe_result(probes[0], Path(tmp) / "probe", duration + 30) if probes else {}
     out: dict[str, Any] = {"exit_code": code, "duration_s": duration, "probe": probe_summary, "stations": {}}
     for side in SIDES:
         s = summary.get(side) or {}

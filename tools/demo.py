@@ -183,8 +183,12 @@ def run_demo(
     extra_remote: list[str] | None = None,
     say: Any = None,
     progress: Any = None,
+    on_start: Any = None,
 ) -> tuple[int, dict[str, Any]]:
     """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed.
+
+    ``on_start``: called with the agreed start (monotonic s) once both daemons are ready (None:
+    nothing), e.g. to start an idle probe over the same window.
 
     ``progress``: called with a progress line (:func:`progress_line`) about every second while
     the daemons run (None: no progress).
@@ -216,6 +220,8 @@ def run_demo(
         local, remote, start_at = start_pair(
             args, extra_local=extra_local, extra_remote=extra_remote, placement=placement
         )
+        if on_start is not None:
+            on_start(start_at)
         watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
                           {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
         deadline = start_at + args.duration + 15.0

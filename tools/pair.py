@@ -27,10 +27,13 @@ from teleop.shared.runtime.cli import UsageError, check_number
 from teleop.shared.side import SIDES
 
 DEFAULT_PORT = 7447
-#: s from starting the daemons to their agreed first tick. A daemon's start-up (imports of numpy,
-#: numba, zenoh, pymunk; the kernel's cache; the session) takes ~1.2 s on an idle 2-core VM and
-#: was measured at 3.5 s with the machine loaded to ~4.5; one that is late says so and begins later.
-LEAD_TIME_S = 4.0
+#: s from both daemons saying ready (``--start-at-file``) to their agreed first tick: what is left
+#: of a start-up after the ready line (the station daemon, the telemetry worker's process, the
+#: session) takes ~0.1-0.3 s idle and ~1 s on a loaded VM. Ready itself (imports of numpy, numba,
+#: zenoh, pymunk; the kernel's cache) takes ~1.2 s idle and was measured at 3-9 s loaded: the
+#: start is agreed once both are ready, so that no longer costs a late start.
+LEAD_TIME_S = 1.5
+START_FILE = "pair-start"  # in --out: the agreed start; PATH.<side>.ready beside it while starting
 
 
 @dataclass(frozen=True)
@@ -63,8 +66,12 @@ def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
 
 
 def daemon_command(
-    side: str, args: argparse.Namespace, start_at: float, extra: list[str], placement: Placement
+    side: str, args: argparse.Namespace, start: Path | float, extra: list[str], placement: Placement
 ) -> list[str]:
+    """One daemon's command line. ``start``: the pair's start file (``--start-at-file``: say ready,
+    wait for the agreed start) or an agreed start already known (``--start-at``, monotonic s:
+    a daemon restarted into a running pair keeps its time origin)."""
+    when = ["--start-at-file", str(start)] if isinstance(start, Path) else ["--start-at", repr(start)]
     viewer = args.viewer
     if viewer == "save" or viewer.startswith("save"):
         viewer = f"save={Path(args.out) / f'{side}.rrd'}"
@@ -75,7 +82,7 @@ def daemon_command(
         "--duration", str(args.duration),
         "--out", str(args.out),
         "--session", args.session,
-        "--start-at", repr(start_at),
+        *when,
         "--viewer", viewer,
         *placement.net[side],
         *live_flags(args, side),
@@ -195,16 +202,23 @@ def start_pair(
     lead_time: float | None = None,
     placement: Placement | None = None,
 ) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
-    """Start remote then local; both begin ticking ``lead_time`` seconds from now (monotonic;
-    default :data:`LEAD_TIME_S`).
+    """Start remote then local, wait until both are ready, agree their first tick ``lead_time``
+    seconds on (monotonic; default :data:`LEAD_TIME_S`) and return (local, remote, the start).
 
+    Each daemon gets ``--start-at-file out/pair-start``: started up, it says ready beside it and
+    waits for the start this writes there. A daemon that exits before it is ready ends the wait
+    (the start is written anyway: the caller's watch sees the exit and stops the other).
     Both get ``--key-file`` with a fresh key of this run (:func:`run_key`) unless the extra
     arguments already say ``--key-file`` or ``--insecure``.
     """
+    from teleop.shared.runtime.daemon_cli import START_FILE_TIMEOUT_S, ready_path, write_start_file
+
     placement = placement or loopback_placement(args.port)
-    start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    start_file = (out / START_FILE).resolve()
+    for stale in (start_file, *(ready_path(start_file, side) for side in SIDES)):
+        stale.unlink(missing_ok=True)
     given = [
         *(extra_local or []),
         *(extra_remote or []),
@@ -218,8 +232,16 @@ def start_pair(
     logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
     procs = {}
     for side, extra in (("remote", extra_remote), ("local", extra_local)):
-        cmd = daemon_command(side, args, start_at, extra or [], placement)
+        cmd = daemon_command(side, args, start_file, extra or [], placement)
         procs[side] = subprocess.Popen(cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
+    ready = [ready_path(start_file, side) for side in SIDES]
+    give_up = time.perf_counter() + START_FILE_TIMEOUT_S
+    while not all(r.exists() for r in ready) and time.perf_counter() < give_up:
+        if any(p.poll() is not None for p in procs.values()):
+            break
+        time.sleep(0.01)
+    start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
+    write_start_file(start_file, start_at)
     return procs["local"], procs["remote"], start_at
 
 

@@ -202,6 +202,7 @@ RUN_FILES = (
     "*.log",
     "report.*",
     "probe.*",
+    "pair-start*",
     "run.json",
     "resources.csv",
     "trace.npz",

@@ -71,11 +71,12 @@ from teleop.shared.runtime.daemon_cli import (
     rearm_running,
     settings_from_args,
     station_config_doc,
+    wait_for_start,
     with_station_config,
 )
 from teleop.shared.runtime.daemon_live import LiveSchedule, LiveStatus
 from teleop.shared.runtime.daemon_tick import LiveSnapshot, TickWork, merge_link_counters
-from teleop.shared.runtime.early_signals import defer_stop, take_pending_stop
+from teleop.shared.runtime.early_signals import defer_stop, stop_pending, take_pending_stop
 from teleop.shared.runtime.keys import auth_from_args
 from teleop.shared.runtime.pacing import Ticker, TickerThread, TickStats
 from teleop.shared.runtime.security import transport_from_args
@@ -556,6 +557,8 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
         scenario = with_station_config(load_scenario(args.scenario), station_config_doc(args.station_config))
         settings = settings_from_args(args, scenario)
         config = transport_from_args(args, side)
+        if args.start_at is not None and args.start_at_file is not None:
+            raise UsageError("give --start-at or --start-at-file, not both")
         if args.start_at is not None:
             check_start_at(args.start_at, settings.duration)
         if settings.viewer != "none":
@@ -566,8 +569,15 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             except ValueError as exc:
                 raise UsageError(str(exc)) from exc
         auth = auth_from_args(args, config.session, prog=prog)
+        start_at = args.start_at
+        if args.start_at_file is not None:  # started up: say so, and wait for the pair's agreed start
+            start_at = wait_for_start(Path(args.start_at_file), side, stop_pending=stop_pending)
+            if start_at is None:
+                print(f"{prog}: stopped by SIGTERM while waiting for the agreed start", file=sys.stderr, flush=True)
+                return EXIT_OK
+            check_start_at(start_at, settings.duration)
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
-                               start_at=args.start_at, console=Console(), auth=auth)  # fmt: skip
+                               start_at=start_at, console=Console(), auth=auth)  # fmt: skip
         if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
             from teleop.shared.runtime.telemetry.worker import make_sink
 

@@ -15,7 +15,7 @@ import os
 import signal
 import time
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,6 +86,9 @@ SETTINGS_FLAGS = (
 )
 
 
+START_FILE_TIMEOUT_S = 120.0  # s a daemon waits in --start-at-file for the pair's agreed start
+
+
 def build_parser(side: str) -> argparse.ArgumentParser:
     peer = "remote" if side == "local" else "local"
     listen = "--listen tcp/0.0.0.0:7447" if side == "remote" else "--connect tcp/10.0.0.2:7447"
@@ -130,6 +133,14 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         default=None,
         metavar="T",
         help="agreed start on the monotonic clock (s), set by teleop-demo (default: 0.5 s after start-up)",
+    )
+    parser.add_argument(
+        "--start-at-file",
+        default=None,
+        metavar="PATH",
+        help="say ready in PATH.<side>.ready once started up, then wait (at most "
+        f"{START_FILE_TIMEOUT_S:g} s) for the agreed start that teleop-demo / teleop-soak write into PATH "
+        "when both daemons are ready (default: --start-at)",
     )
     parser.add_argument(
         "--clock-offset",
@@ -301,6 +312,49 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
         path = Path(target.strip())
         writable_dir(path.parent if path.suffix == ".rrd" else path, "--viewer save")
     return settings
+
+
+def ready_path(start_file: Path, side: str) -> Path:
+    """Where ``side`` says it is ready (``PATH.<side>.ready``) for a ``--start-at-file PATH``."""
+    return start_file.with_name(f"{start_file.name}.{side}.ready")
+
+
+def write_start_file(start_file: Path, start_at: float) -> None:
+    """The pair's side: the agreed start (monotonic s) into ``start_file``, atomically (a daemon
+    polling it reads either nothing or the whole number)."""
+    tmp = start_file.with_name(start_file.name + ".tmp")
+    tmp.write_text(repr(start_at))
+    os.replace(tmp, start_file)
+
+
+def wait_for_start(start_file: Path, side: str, *, timeout: float = START_FILE_TIMEOUT_S,
+                   stop_pending: Callable[[], bool] = lambda: False) -> float | None:  # fmt: skip
+    """The daemon's side of ``--start-at-file``: say ready, wait for the agreed start and return it
+    (monotonic s); None when a stop (SIGTERM) came first. A start-up as slow as a loaded VM makes it
+    (3-9 s measured) then costs nothing: the start is agreed after both daemons are ready.
+
+    Raises:
+        UsageError: the file's folder cannot be written, the number is not one, or no start came
+            within ``timeout`` s (the pair that started this daemon is gone).
+    """
+    try:
+        ready_path(start_file, side).write_text(f"{os.getpid()}\n")
+    except OSError as exc:
+        raise UsageError(f"--start-at-file {start_file}: cannot say ready there ({exc.strerror or exc})") from None
+    deadline = time.perf_counter() + timeout
+    while not start_file.exists():
+        if stop_pending():
+            return None
+        if time.perf_counter() > deadline:
+            raise UsageError(f"--start-at-file {start_file}: no agreed start after {timeout:g} s (is the pair "
+                             "that started this daemon gone?)")  # fmt: skip
+        time.sleep(0.01)
+    text = start_file.read_text().strip()
+    ready_path(start_file, side).unlink(missing_ok=True)  # read: the pair may tidy up
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"--start-at-file {start_file}: expected a time in seconds, got {text[:40]!r}") from None
 
 
 def check_start_at(start_at: float, duration: float, *, lead_max: float = 60.0) -> None:

@@ -47,6 +47,11 @@ def defer_stop() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+def stop_pending() -> bool:
+    """Whether a signal was recorded since :func:`defer_stop` (kept for :func:`take_pending_stop`)."""
+    return bool(_pending)
+
+
 def take_pending_stop() -> str | None:
     """The signal recorded since :func:`defer_stop` (its name), or None; forgets it."""
     if not _pending:
