@@ -32,7 +32,9 @@ can and says so at the end), 2 bad configuration or a start-up error, one line e
 
 Station time ``t`` (s) is the scenario's time: ``clock() - t_origin`` where ``clock`` is
 ``time.perf_counter`` (CLOCK_MONOTONIC, shared by processes on one host) plus an injectable
-offset, and ``t_origin`` is the agreed start (``--start-at``, or this process's start).
+offset, and ``t_origin`` is the agreed start (``--start-at``, or ``--start-at-file``'s once both
+daemons are ready; one passed before the tick could start is said once, ``late_start_s``), or
+without one this process's own (0.5 s after it is built, later if its start-up took longer).
 Traces store absolute station time (``t_origin + t``) in ``t``, scenario time in ``t_scenario``.
 """
 
@@ -145,6 +147,7 @@ class StationDaemon(TickWork, LiveStatus):
         self.session = session
         self.offset = settings.clock_offset
         self.t_origin = time.perf_counter() + 0.5 if start_at is None else start_at
+        self.own_origin = start_at is None  # this process's own choice: nobody else keeps it
         self.period = 1.0 / settings.rate_hz
         self.epoch = new_epoch()
         self.auth = auth
@@ -283,6 +286,9 @@ class StationDaemon(TickWork, LiveStatus):
         # ~0.3 ms later and is used at the peer's next tick, half a period on, not a whole one.
         phase = 0.5 * self.period if self.side == "remote" else 0.0
         now = self.clock()  # negative until the agreed origin: tick 0 is due at t = phase
+        if now > 0.0 and self.own_origin:  # a start-up slower than the 0.5 s this process gave itself
+            self.t_origin += now + 0.01  # its own origin moves: tick 0 is 10 ms from now, not late
+            now = self.clock()
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
         self.late_start_s = max(0.0, now)
         if now > 0.0:  # the start-up took longer than the lead: station time begins later, said once
