@@ -118,6 +118,16 @@ def test_inverse_kinematics_of_a_redundant_chain_continues_the_pose(name: str) -
     step = inverse_kinematics(arm, (tip[0] + 0.005, tip[1]), near=tuple(q0))  # a keyboard step, 5 mm
     assert step is not None and np.abs(np.asarray(step) - q0).max() < 0.05
     assert inverse_kinematics(arm, (arm.reach + 0.01, 0.0), near=tuple(q0)) is None
+    # targets across the whole workspace from far-off poses, the straight arm included: reached,
+    # and never a set-point wound by turns (each joint within 2 pi, the q check's own bound)
+    for _ in range(40):
+        near = rng.uniform(-2.0, 2.0, arm.n)
+        x = end_effector(arm, rng.uniform(-3.0, 3.0, arm.n))
+        q = inverse_kinematics(arm, (x[0], x[1]), near=tuple(near))
+        assert q is not None and np.linalg.norm(end_effector(arm, np.asarray(q)) - x) <= 1e-6
+        assert np.abs(q).max() <= 2.0 * np.pi
+    straight = inverse_kinematics(arm, (0.5 * arm.reach, 0.0), near=(0.0,) * arm.n)  # singular at the start
+    assert straight is not None and abs(end_effector(arm, np.asarray(straight))[0] - 0.5 * arm.reach) <= 1e-6
 
 
 def test_staleness_holds_the_last_setpoint_then_releases() -> None:

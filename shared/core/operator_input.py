@@ -173,9 +173,11 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-IK_ITERATIONS = 60  # damped least-squares steps from the current pose (n != 2)
+IK_ITERATIONS = 100  # damped least-squares steps from the current pose (n != 2)
 IK_TOLERANCE_M = 1e-6  # m: how near the tip must come for a target to count as reached
 IK_DAMPING = 1e-3  # mu as a share of the reach: keeps a step bounded near a singular pose
+IK_MAX_STEP_RAD = 0.3  # the largest joint change of one step: a far target is walked to, not jumped at
+IK_BEND_RAD = 0.3  # a retry from a bent pose when the walk from the current one stalls (a straight arm)
 
 
 def inverse_kinematics(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
@@ -183,40 +185,63 @@ def inverse_kinematics(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | N
 
     Two links: the closed form, the elbow solution nearer ``near``. Any other number: a redundant
     (or, for one link, over-determined) chain has no unique solution, so this walks from ``near``
-    by damped least squares (``dq = J^T (J J^T + mu^2 I)^-1 (x - fk(q))``, at most
-    :data:`IK_ITERATIONS` steps) to the solution that continues the current pose; a target it
+    by damped least squares (``dq = J^T (J J^T + mu^2 I)^-1 (x - fk(q))``, each step at most
+    :data:`IK_MAX_STEP_RAD` per joint, at most :data:`IK_ITERATIONS` steps; once more from a
+    slightly bent pose when a straight arm stalls it) to a solution that continues the current
+    pose; each joint is then the representative nearest ``near`` (no 2 pi turns). A target it
     cannot reach within :data:`IK_TOLERANCE_M` (beyond the reach, too near the base, off a single
-    link's circle) is None. Plain floats: a set-point is solved on the tick thread in ~0.1 ms.
+    link's circle), or a solution outside |q_i| <= 2 pi, is None. Plain floats: a set-point is
+    solved on the tick thread in ~0.1 ms.
     """
     if arm.n == 2:
         return _two_link(arm, x, near)
-    lengths = arm.length
-    if math.hypot(x[0], x[1]) > sum(lengths) + IK_TOLERANCE_M:
+    if math.hypot(x[0], x[1]) > arm.reach + IK_TOLERANCE_M:
         return None
-    q = [float(v) for v in near]
+    bent = [float(v) + (IK_BEND_RAD if 0 < i < arm.n - 1 or arm.n == 1 else 0.0) for i, v in enumerate(near)]
+    for start in ([float(v) for v in near], bent):
+        q = _walk(arm.length, x, start)
+        if q is not None:
+            q = [n0 + _wrap(qi - n0) for qi, n0 in zip(q, near, strict=True)]
+            return tuple(q) if all(abs(v) <= Q_LIMIT for v in q) else None
+    return None
+
+
+def _tip(lengths: tuple[float, ...], q: list[float]) -> tuple[list[float], list[float]]:
+    """Each link's x and y extent (m) at joint angles ``q``: the tip is their sum."""
+    phi, cx, cy = 0.0, [], []
+    for qi, li in zip(q, lengths, strict=True):
+        phi += qi
+        cx.append(li * math.cos(phi))
+        cy.append(li * math.sin(phi))
+    return cx, cy
+
+
+def _walk(lengths: tuple[float, ...], x: Vec2, q: list[float]) -> list[float] | None:
+    """Damped least squares from ``q`` toward the tip at ``x``; the angles, or None if it stalls."""
+    n = len(lengths)
     mu2 = (IK_DAMPING * sum(lengths)) ** 2
+    best, since = math.inf, 0
     for _ in range(IK_ITERATIONS):
-        phi = 0.0
-        cx, cy = [0.0] * arm.n, [0.0] * arm.n  # each link's x and y extent
-        for i, (qi, li) in enumerate(zip(q, lengths, strict=True)):
-            phi += qi
-            cx[i], cy[i] = li * math.cos(phi), li * math.sin(phi)
+        cx, cy = _tip(lengths, q)
         rx, ry = x[0] - sum(cx), x[1] - sum(cy)
-        if math.hypot(rx, ry) <= 0.1 * IK_TOLERANCE_M:
+        r = math.hypot(rx, ry)
+        if r <= 0.1 * IK_TOLERANCE_M:
+            return q
+        best, since = (r, 0) if r < 0.99 * best else (best, since + 1)
+        if since >= 10:  # no progress in ten steps: stalled (a singular pose, or out of reach)
             break
-        jx = [-sum(cy[j:]) for j in range(arm.n)]  # d(tip x)/dq_j
-        jy = [sum(cx[j:]) for j in range(arm.n)]  # d(tip y)/dq_j
+        jx = [-sum(cy[j:]) for j in range(n)]  # d(tip x)/dq_j
+        jy = [sum(cx[j:]) for j in range(n)]  # d(tip y)/dq_j
         a = sum(v * v for v in jx) + mu2
         b = sum(u * v for u, v in zip(jx, jy, strict=True))
         d = sum(v * v for v in jy) + mu2
         det = a * d - b * b
         wx, wy = (d * rx - b * ry) / det, (a * ry - b * rx) / det
-        q = [qi + ux * wx + uy * wy for qi, ux, uy in zip(q, jx, jy, strict=True)]
-    phi, tx, ty = 0.0, 0.0, 0.0
-    for qi, li in zip(q, lengths, strict=True):
-        phi += qi
-        tx, ty = tx + li * math.cos(phi), ty + li * math.sin(phi)
-    return tuple(q) if math.hypot(x[0] - tx, x[1] - ty) <= IK_TOLERANCE_M else None
+        step = [ux * wx + uy * wy for ux, uy in zip(jx, jy, strict=True)]
+        scale = min(1.0, IK_MAX_STEP_RAD / max(max(abs(v) for v in step), 1e-300))
+        q = [qi + scale * v for qi, v in zip(q, step, strict=True)]
+    cx, cy = _tip(lengths, q)
+    return q if math.hypot(x[0] - sum(cx), x[1] - sum(cy)) <= IK_TOLERANCE_M else None
 
 
 def _two_link(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
