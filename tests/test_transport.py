@@ -358,7 +358,8 @@ def test_memory_transport_interface() -> None:
 
 _THREADS_SCRIPT = """
 import os, subprocess, sys
-from teleop.shared.runtime.transport import Transport, TransportConfig
+from teleop.shared.runtime.transport.settings import TransportConfig
+from teleop.shared.runtime.transport.zenoh_transport import Transport
 t = Transport(TransportConfig(low_latency_runtime=sys.argv[1] == "1"))
 t.open()
 names = subprocess.run(["ps", "-T", "-p", str(os.getpid()), "-o", "comm="],
