@@ -24,14 +24,29 @@ demo: $(STAMP)
 sim: $(STAMP)
 	$(VENV)/bin/teleop-sim --scenario $(SCENARIO) --out out/sim
 
+# make test runs in two phases: every test not marked `serial` on TEST_JOBS pytest-xdist workers,
+# then the `serial` ones (daemons at 1 kHz, timings, rates) alone. Both phases always run; the
+# target fails if either did. TEST_MARKS narrows both (test-fast: no processes of the project).
+TEST_JOBS ?= 2
+TEST_MARKS ?=
+FAST_MARKS := not multiprocess and not soak and not netns and not fuzz
+define two_phase_pytest
+	@status=0; \
+	echo "== parallel phase: pytest -n $(TEST_JOBS) -m \"not serial$(if $(1), and $(1))\""; \
+	$(PY) -m pytest -q -n $(TEST_JOBS) -m "not serial$(if $(1), and $(1))" || status=1; \
+	echo "== serial phase: pytest -p no:xdist -m \"serial$(if $(1), and $(1))\""; \
+	$(PY) -m pytest -q -p no:xdist -m "serial$(if $(1), and $(1))" || status=1; \
+	exit $$status
+endef
+
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(call two_phase_pytest,$(TEST_MARKS))
 
 test-fuzz: $(STAMP)
 	$(PY) -m pytest -q -m fuzz
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not multiprocess and not soak and not netns and not fuzz"
+	$(call two_phase_pytest,$(FAST_MARKS))
 
 # lint, format and types; mypy reads the package through .venv/mypy/teleop, a link to this folder
 # (the root is the package teleop: pyproject.toml's [tool.mypy] says why)

@@ -2,16 +2,22 @@
 
 * ``free_port``: TCP ports on 127.0.0.1 that the kernel says are free now, never the same one
   twice in a session, so tests of two checkouts (or two helpers) running at once do not
-  collide on a hard-coded number.
+  collide on a hard-coded number; under pytest-xdist each worker takes ports from blocks of its
+  own, so two workers never get the same port either.
 * ``memory_stations``: two (or more) whole station daemons in this process over one in-memory
   hub with an agreed start, run together to the end: the pair many tests drive.
 * ``paper_trace``: the full teleop-sim trace of a shipped scenario, computed once a session
-  (a 35 s paper run costs 3-6 s here; test_contact, test_metrics and test_fast_wall read the same three).
+  (a 35 s paper run costs 3-6 s here; test_contact, test_metrics and test_fast_wall read the same three);
+  under pytest-xdist once per worker that asks for it.
+
+``make test`` runs the suite in two phases: ``pytest -n 2 -m "not serial"`` (two workers), then
+``pytest -p no:xdist -m serial`` (the tests that run daemons at 1 kHz or time something, alone).
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import time
 from collections.abc import Callable, Coroutine, Iterator
@@ -39,20 +45,38 @@ def _bindable(port: int) -> bool:
     return True
 
 
+PORT_BLOCK = 64  # ports; under pytest-xdist worker i takes only blocks b with b % workers == i
+
+
+def _xdist_worker() -> tuple[int, int]:
+    """(this worker's index, the number of workers); (0, 1) outside pytest-xdist."""
+    name, count = os.environ.get("PYTEST_XDIST_WORKER", ""), os.environ.get("PYTEST_XDIST_WORKER_COUNT", "")
+    if name.startswith("gw") and name[2:].isdigit() and count.isdigit() and int(count) > 0:
+        return int(name[2:]), int(count)
+    return 0, 1
+
+
 class FreePorts:
     """Hands out ports the kernel picked (bind port 0), each with its ``span - 1`` successors free
-    too (a demo's router listens on PORT+1, a flooder on PORT+1), none handed out twice."""
+    too (a demo's router listens on PORT+1, a flooder on PORT+1), none handed out twice. Under
+    pytest-xdist each worker keeps to its own blocks of :data:`PORT_BLOCK` ports (the kernel may
+    give two processes the same free port one after the other; the blocks make that harmless)."""
 
     def __init__(self) -> None:
         self.given: set[int] = set()
+        self.worker, self.workers = _xdist_worker()
+
+    def _mine(self, port: int, span: int) -> bool:
+        block = port // PORT_BLOCK
+        return block % self.workers == self.worker and (port + span - 1) // PORT_BLOCK == block
 
     def __call__(self, span: int = 2) -> int:
-        for _ in range(200):
+        for _ in range(200 * self.workers):
             with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
                 sock.bind(("127.0.0.1", 0))
                 port = int(sock.getsockname()[1])
             block = range(port, port + span)
-            if port + span > 65535 or any(p in self.given for p in block):
+            if port + span > 65535 or not self._mine(port, span) or any(p in self.given for p in block):
                 continue
             if all(_bindable(p) for p in block[1:]):
                 self.given.update(block)

@@ -257,6 +257,7 @@ def attacked(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> 
             "attack_to": ended[0] if ended else RUN}  # fmt: skip
 
 
+@pytest.mark.serial
 def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[str, Any]) -> None:
     """Counts, not rates: the attack is ROUNDS rounds whatever CPU it got, and each station
     refused on its MAC exactly the forged and tampered states sent to it (the hub delivers in
@@ -297,6 +298,7 @@ def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[st
         assert min(to_me(kind) for kind in ("replay_state", "hello_replay", "pong_replay", "ping_replay")) >= n
 
 
+@pytest.mark.serial
 def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacked: dict[str, Any]) -> None:
     """Every sample in use is a genuine state of the peer, never an older one; one session;
     coupled within a second of the attack's end (here: throughout, bar a hold that only a
@@ -307,6 +309,7 @@ def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacke
         assert np.mean(trace[mode][trace["t_scenario"] >= 1.2] == CouplingMode.COUPLED) >= 0.8, side
 
 
+@pytest.mark.serial
 def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
     """Forged PONGs 5 s off never reached the offset estimate; replays were never timed."""
     for side in SIDES:
@@ -322,6 +325,7 @@ def test_the_latency_books_are_untouched(attacked: dict[str, Any]) -> None:
 # -- the pair agreement -------------------------------------------------------------------------
 
 
+@pytest.mark.serial
 def test_peers_that_disagree_or_hold_another_key_never_couple(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], memory_stations: Any
 ) -> None:
@@ -373,12 +377,14 @@ def test_peers_that_disagree_or_hold_another_key_never_couple(
                for line in lines) == 1, lines  # fmt: skip
 
 
+@pytest.mark.serial
 def test_matching_peers_agree_and_couple(attacked: dict[str, Any]) -> None:
     for side in SIDES:
         a = attacked[side]["agreement"]
         assert a["ok"] is True and a["mismatch"] == [] and a["ours"]["law"] == "law2" and a["ours"]["rate"] == 1000.0
 
 
+@pytest.mark.serial
 def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path, memory_stations: Any) -> None:
     """The local stops at 1.2 s; a new local process (new epoch, same key) starts at 1.6 s:
     the remote holds, adopts the new epoch by the redone handshake (the old one is stale
@@ -401,6 +407,7 @@ def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path, 
     assert s_second["auth"]["handshake"]["adopted"] == 1
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path, free_port: Any) -> None:
     """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
@@ -457,6 +464,7 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path, fre
         "offset_us": s["clock_offset_us"]["estimate"]} for side, s in summaries.items()}}))  # fmt: skip
 
 
+@pytest.mark.serial
 def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -> None:
     """1000 forged states pushed at once into a receiver allowed 2000 a second: all screened
     (refused on the MAC) and never faster than the budget; the thread sleeps the rest out."""

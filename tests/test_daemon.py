@@ -60,6 +60,7 @@ def rms_error(trace: dict, key: str, start: float, stop: float) -> float:
     return float(np.sqrt((trace[key][mask] ** 2).mean()))
 
 
+@pytest.mark.serial
 def test_demo_law2_coordinates_in_real_time(law2_demo):
     """|e| < 0.1 rad over [5, 10) s, and the real-time run stays close to teleop-sim.
 
@@ -78,6 +79,7 @@ def test_demo_law2_coordinates_in_real_time(law2_demo):
         assert real <= max(10.0 * ideal, ideal + 0.01), (key, real, ideal)
 
 
+@pytest.mark.serial
 def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
     """The default demo path: both daemons' telemetry workers save, the demo merges them."""
     from teleop.tools.recording import summarize_recording
@@ -91,6 +93,7 @@ def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
         assert sum(1 for k in info["entities"] if k.startswith(f"/{side}/")) >= 5
 
 
+@pytest.mark.serial
 def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
     out, _, summary = law2_demo
     on_disk = json.loads((out / "summary.json").read_text())
@@ -119,6 +122,7 @@ def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
         assert trace["t"][0] > 0 and np.all(np.diff(trace["t"]) > 0)
 
 
+@pytest.mark.serial
 def test_demo_summary_says_whether_control_worked(law2_demo):
     """The verdict and quality figures come from the two traces (teleop.shared.core.metrics, as in teleop-sim)."""
     out, _, summary = law2_demo
@@ -135,6 +139,7 @@ def test_demo_summary_says_whether_control_worked(law2_demo):
     )
 
 
+@pytest.mark.serial
 def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
     shift = 0.2375  # s, added to the remote station's clock
     code, summary = run_demo(demo_args(tmp_path, free_port(), 3.0), extra_remote=["--clock-offset", str(shift)])
@@ -147,6 +152,7 @@ def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
     assert 0 < summary["local"]["transport_latency_us"]["p50"] < 5000
 
 
+@pytest.mark.serial
 def test_router_carries_the_pair(tmp_path, free_port):
     args = demo_args(tmp_path, free_port(), 4.0)
     args.router = True
@@ -165,6 +171,7 @@ def test_bad_config_exits_2_naming_the_field(tmp_path):
     assert "station.rate_hz" in proc.stderr
 
 
+@pytest.mark.serial
 @pytest.mark.netns
 @pytest.mark.skipif(netns_unavailable_reason() is not None, reason=str(netns_unavailable_reason()))
 @pytest.mark.parametrize("router", [False, True], ids=["veth", "router-in-third-namespace"])
@@ -187,6 +194,7 @@ def test_two_hosts_in_network_namespaces(tmp_path, router, free_port):
 # -- fail fast, never mix runs, never couple with a stray -------------------------------------
 
 
+@pytest.mark.serial
 def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path, free_port):
     """The local refuses its flags at start-up: the demo stops the remote at once, exits 1
     within seconds (not after the 20 s run), names the daemon and its error line, and its
@@ -203,6 +211,7 @@ def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path, free_port):
     assert on_disk["ok"] is False and on_disk["exit_codes"]["local"] == 2
 
 
+@pytest.mark.serial
 def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     """SIGKILL the demo's remote daemon mid-run: the demo stops the local at once and exits 1."""
     import signal
@@ -238,6 +247,7 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     assert summary["local"]["exit_reason"] == "SIGTERM"
 
 
+@pytest.mark.serial
 def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     """A stray teleop-remote holds the default port on the default session: the demo moves to
     a free port and a session of its own, says so, and the stray never hears from it."""
@@ -267,6 +277,7 @@ def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     assert stray_summary["link"]["received"] == 0, stray_summary["link"]
 
 
+@pytest.mark.serial
 def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port):
     """A second run in the same folder starts from an empty one: nothing of the first is left."""
     first, port = tmp_path / "run", free_port()

@@ -7,10 +7,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.trace import load_trace
+
+pytestmark = pytest.mark.serial  # two daemons at 1 kHz in this process
 
 TRIP_AT, REARM_AT, DURATION = 1.5, 2.6, 5.0
 

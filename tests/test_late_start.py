@@ -9,10 +9,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.core.trace import load_trace
 from teleop.shared.runtime.status import Console
+
+pytestmark = pytest.mark.serial  # two daemons at 1 kHz in this process
 
 LATE_S = 0.6  # the agreed start lies this far in the past when the daemons are made
 

@@ -89,6 +89,7 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) 
     return {"out": out, "local": s_local, "remote": s_remote, "daemons": (local, remote), "stats": stats}
 
 
+@pytest.mark.serial
 def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any]) -> None:
     out = memory_pair["out"]
     for side in ("local", "remote"):
@@ -108,6 +109,7 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
     assert np.abs(local["e_l"][late]).max() < 0.1  # coordinated, replays or not
 
 
+@pytest.mark.serial
 def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[str, Any]) -> None:
     """The replayer sent thousands of captured genuine messages seconds old: the link counts
     them (duplicates, or reordered: older than the newest), never uses them, and the transport latency (booked only for samples accepted as new)
@@ -126,12 +128,14 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     assert remote["coupling"]["holds"] == 0, (remote["coupling"], remote["missed_ticks"])
 
 
+@pytest.mark.serial
 def test_live_snapshots_can_be_read_from_any_thread(memory_pair: dict[str, Any]) -> None:
     """Another thread read both daemons' snapshots ~thousands of times while the ticks ran."""
     stats = memory_pair["stats"]
     assert stats["errors"] == [] and stats["snapshots"] > 100
 
 
+@pytest.mark.serial
 def test_snapshots_are_copies(memory_pair: dict[str, Any]) -> None:
     local, _ = memory_pair["daemons"]
     snap = local.live_snapshot()
@@ -150,6 +154,7 @@ class ExplodingLocal(LocalStation):
         return super().step(t, inbox, **kwargs)
 
 
+@pytest.mark.serial
 def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     stations = memory_stations(session=SESSION)
     local, remote = pair(stations, ExplodingLocal, RemoteStation, tmp_path, duration=1.5)
@@ -290,6 +295,7 @@ def test_import_layers_and_no_cycles() -> None:
             visit(node)
 
 
+@pytest.mark.serial
 def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     """The local's transport closes under it mid-run: its tick cannot publish, it stops, exit 1."""
     stations = memory_stations(session=SESSION)
@@ -325,6 +331,7 @@ def full_disk(tmp_path: Path) -> Any:
         subprocess.run(["umount", "-l", str(mount)], capture_output=True)
 
 
+@pytest.mark.serial
 def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: Path, memory_stations: Any) -> None:
     """The local's trace goes to a full disk: writes fail and are counted, the pair stays
     coupled to the end, the local exits 1 naming the cause; the remote's trace is whole."""
@@ -354,6 +361,7 @@ def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     assert '"exit_reason": "duration"' in proc.stdout
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_rearm_reaches_the_running_daemon(tmp_path: Path) -> None:
     """``teleop-local --rearm --session S`` finds the running daemon and signals it (SIGUSR1):

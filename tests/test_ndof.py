@@ -135,6 +135,7 @@ def test_an_inline_arm_is_a_chain_of_its_links() -> None:
     assert six.dof == 6 and RemoteStation.from_scenario(six, epoch=2).plant.q == pytest.approx(six.remote.q0, abs=1e-15)
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_teleop_demo_runs_the_three_joint_pair(tmp_path: Path) -> None:
     """Both daemons as processes at 1 kHz over Zenoh on loopback, 6 s of paper-3dof-law2."""

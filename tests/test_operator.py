@@ -210,6 +210,7 @@ def wall_pair(stations: Any, tmp_path: Path, publish: Any, *, duration: float) -
     }
 
 
+@pytest.mark.serial
 def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(
     tmp_path: Path, memory_stations: Any
 ) -> None:

@@ -125,6 +125,7 @@ def operator_cmd(port: int, session: str, *argv: str) -> list[str]:
             "--session", session, *argv]  # fmt: skip
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_replay_publishes_the_track_then_stops(tmp_path: Path, free_port: Any) -> None:
     port, session = free_port(), "replay"
@@ -149,6 +150,7 @@ def test_replay_publishes_the_track_then_stops(tmp_path: Path, free_port: Any) -
     )
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
 def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_path: Path, free_port: Any) -> None:
@@ -222,6 +224,7 @@ def device_run(
     return got, subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_an_evdev_stream_pushes_the_target(tmp_path: Path, free_port: Any) -> None:
     """The --device path fed input_event structs through a FIFO (no ioctl there: --axis-range applies)."""
@@ -253,6 +256,7 @@ UI_DEV_CREATE, UI_DEV_DESTROY = 0x5501, 0x5502
 UI_SET_EVBIT, UI_SET_ABSBIT, UI_SET_KEYBIT = 0x40045564, 0x40045567, 0x40045565
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 @pytest.mark.skipif(not os.path.exists("/dev/uinput"), reason="no /dev/uinput (kernel without CONFIG_INPUT_UINPUT)")
 def test_a_virtual_uinput_joystick_drives_the_target(free_port) -> None:  # pragma: no cover - needs uinput

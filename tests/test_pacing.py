@@ -177,6 +177,7 @@ def test_thread_reports_step_error() -> None:
     assert "boom" in th.traceback and not hooked
 
 
+@pytest.mark.serial
 def test_real_thread_short_run() -> None:
     stop = threading.Event()
     stats = TickStats(capacity=2000)
@@ -198,6 +199,7 @@ def test_real_thread_short_run() -> None:
     assert 0.0 <= s["lateness_us"]["p50"] < 1000.0
 
 
+@pytest.mark.serial
 def test_idle_probe_and_probe_thread() -> None:
     r = idle_probe(0.3, 0.001)
     assert 280 <= r["ticks"] + r["missed_ticks"] <= 301

@@ -147,6 +147,7 @@ def test_one_loader_reads_a_sim_trace_and_a_daemon_pair_with_chunks(law1_run, tm
         load_run(tmp_path)
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 @pytest.mark.timeout(120)
 def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path, free_port):

@@ -220,6 +220,7 @@ def killed_run(tmp_path_factory: pytest.TempPathFactory, free_port: Any) -> dict
     return {"out": out, "t_kill": t_kill, "codes": codes}
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
     out, t_kill = killed_run["out"], killed_run["t_kill"]
@@ -257,6 +258,7 @@ def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
                       "hold_reason": c["last_hold_reason"], "restart_first_tick_after_kill_s": t_first - t_kill}))  # fmt: skip
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_chunked_trace_of_the_killed_station_loads_minus_its_last_chunk(killed_run: dict[str, Any]) -> None:
     out, t_kill = killed_run["out"], killed_run["t_kill"]
@@ -282,6 +284,7 @@ def test_chunked_trace_of_the_killed_station_loads_minus_its_last_chunk(killed_r
 FREEZE_AT, FREEZE_S, FREEZE_RUN = 3.0, 3.0, 8.0
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
     """The remote station is frozen (SIGSTOP) for 3 s during coupled motion, then resumed."""
@@ -425,6 +428,7 @@ def used_sample_indices(
     return np.array([index.get(row.tobytes(), -1) for row in np.ascontiguousarray(receiver[seen])])
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path, free_port: Any) -> None:
     port = free_port()

@@ -268,6 +268,7 @@ def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, 
             t.close()
 
 
+@pytest.mark.serial
 def test_only_the_paired_station_can_deliver(pki: dict[str, Path], free_port: Any) -> None:
     r = run_matrix(pki, free_port(), with_acl=True)
     assert r["delivered"] == {"genuine": 100, "other_ca": 0, "no_cert": 0, "wrong_cn": 0}, r
@@ -279,6 +280,7 @@ def test_only_the_paired_station_can_deliver(pki: dict[str, Path], free_port: An
     assert r["leaked"]["genuine"] == 100
 
 
+@pytest.mark.serial
 def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path], free_port: Any) -> None:
     """The control experiment: mTLS alone authenticates the CA, not the station."""
     r = run_matrix(pki, free_port(), with_acl=False)
@@ -290,6 +292,7 @@ def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path]
 # -- two pairs signed by one CA ----------------------------------------------------------------
 
 
+@pytest.mark.serial
 def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path, free_port: Any) -> None:
     """Pairs lab1 and lab2 from one ``teleop-certs`` CA: each remote listens with its pair's
     rules; each pair's genuine local connects to its own remote, and the other pair's local
@@ -377,6 +380,7 @@ def test_two_pairs_from_one_ca_cannot_reach_each_other(tmp_path: Path, free_port
 # -- both daemons, authenticated, with an intruder forging new sessions -----------------------
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
     pki: dict[str, Path], tmp_path: Path, free_port: Any
@@ -483,6 +487,7 @@ def _netns_reason() -> str | None:
     return netns_unavailable_reason()
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 @pytest.mark.netns
 @pytest.mark.skipif(_netns_reason() is not None, reason=str(_netns_reason()))
@@ -522,6 +527,7 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path, free_port: Any)
 # -- through a router: the router enforces the pair's rules ----------------------------------
 
 
+@pytest.mark.serial
 def test_router_with_access_rules_forwards_only_the_pair(tmp_path: Path, free_port: Any) -> None:
     """``teleop-certs --router`` config on a router; stations in client mode with ``--tls-dir``
     (their own rules then name the router); an intruder with a right-CA certificate."""

@@ -115,6 +115,7 @@ def pair_then_remote_stops(memory_stations: Any) -> dict[str, Any]:
     }
 
 
+@pytest.mark.serial
 def test_each_mode_change_is_one_line_with_reason_and_peer_epoch(pair_then_remote_stops: dict[str, Any]) -> None:
     local, s_local, text = pair_then_remote_stops["local"]
     remote, s_remote, _ = pair_then_remote_stops["remote"]
@@ -136,6 +137,7 @@ def test_each_mode_change_is_one_line_with_reason_and_peer_epoch(pair_then_remot
     assert any(p["latency_p50_us"] is not None and p["error_rad"] is not None for p in coupled)
 
 
+@pytest.mark.serial
 def test_both_stations_publish_a_status_record_every_second(pair_then_remote_stops: dict[str, Any]) -> None:
     local, s_local, _ = pair_then_remote_stops["local"]
     remote, _, _ = pair_then_remote_stops["remote"]

@@ -26,6 +26,7 @@ def status_cmd(*argv: str) -> list[str]:
     return [sys.executable, "-m", "teleop.tools.status", *argv]
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free_port: Any) -> None:
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
@@ -111,6 +112,7 @@ def poll_until(listener: Listener, pubs: list[tuple[Any, bytes]], seconds: float
         time.sleep(0.05)
 
 
+@pytest.mark.serial
 def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_path: Path, free_port: Any) -> None:
     """Real Zenoh sessions with mutual TLS: the router (teleop-certs --router config), the two
     stations in client mode (their --tls-dir rules), teleop-status with its certificate.
@@ -175,6 +177,7 @@ def test_over_mtls_through_a_router_each_status_key_is_its_stations_alone(tmp_pa
     assert listener.board.rejected == {}  # the forgeries never arrived: the router dropped them
 
 
+@pytest.mark.serial
 def test_over_mtls_peer_to_peer_the_monitor_reads_the_stations_own_status(tmp_path: Path, free_port: Any) -> None:
     """A remote station listening with its station rules; teleop-status (its certificate,
     its own rules) connects; an intruder connected to the remote puts a forged remote

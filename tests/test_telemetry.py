@@ -153,6 +153,7 @@ def live_run(tmp_path_factory):
     }
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_each_station_writes_its_own_file(live_run):
     out = live_run["out"]
@@ -164,6 +165,7 @@ def test_each_station_writes_its_own_file(live_run):
         assert summarize_recording(path)["recordings"] == [("teleop", recording_id_for("test-live"))]
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_merged_recording_holds_both_stations_over_the_run(live_run):
     verify_recording(live_run["merged"])
@@ -250,6 +252,7 @@ def test_a_dead_worker_never_reaches_the_tick(tmp_path):
     assert any("worker" in m for m in said), said
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_connect_streams_both_stations_into_one_recording(tmp_path):
     """--viewer connect=HOST:PORT, with `rerun --port P --save FILE` standing in for a viewer."""
@@ -305,6 +308,7 @@ def test_connect_streams_both_stations_into_one_recording(tmp_path):
     assert summary["entities"]["/local/q/j1"].rows == 500 == summary["entities"]["/remote/q/j1"].rows
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_inline_process_sink_and_its_backlog_limit(tmp_path):
     """ProcessSink(inline=True): no thread, append writes (non-blocking) once per flush interval;

@@ -226,6 +226,7 @@ def test_config_file_is_the_base(tmp_path: Path) -> None:
 # --- real Zenoh on loopback ---------------------------------------------------------------------
 
 
+@pytest.mark.serial
 def test_two_sessions_exchange_200_in_order(free_port: Any) -> None:
     # The default 16-batch REAL_TIME queue (zenoh's is 2) rides out vCPU stalls of several ms:
     # with express=True and DROP, a stalled transmit thread otherwise drops the newest puts.
@@ -248,6 +249,7 @@ def _exchange_200(remote: Transport, local: Transport) -> None:
     assert inbox.drain() == []
 
 
+@pytest.mark.serial
 def test_ring_inbox_keeps_newest(zenoh_pair: tuple[Transport, Transport]) -> None:
     remote, local = zenoh_pair
     inbox = remote.subscribe(state_key("t", "remote"), capacity=8)
@@ -261,6 +263,7 @@ def test_ring_inbox_keeps_newest(zenoh_pair: tuple[Transport, Transport]) -> Non
     assert inbox.drain() == [bytes([i]) for i in range(42, 50)]
 
 
+@pytest.mark.serial
 def test_liveliness_alive_then_gone(zenoh_pair: tuple[Transport, Transport]) -> None:
     remote, local = zenoh_pair
     key = liveliness_key("t", "remote")
@@ -273,6 +276,7 @@ def test_liveliness_alive_then_gone(zenoh_pair: tuple[Transport, Transport]) -> 
     assert wait_until(lambda: not watch.alive, 1.0)
 
 
+@pytest.mark.serial
 def test_closed_transport(free_port: Any) -> None:
     t = Transport(TransportConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)))
     t.open()
@@ -325,6 +329,7 @@ def _exchange(a: TransportLike, b: TransportLike) -> dict[str, object]:
         b.close()
 
 
+@pytest.mark.serial
 def test_memory_transport_matches_zenoh(free_port: Any) -> None:
     port = free_port()
     zen = _exchange(
@@ -395,6 +400,7 @@ def test_low_latency_runtime_merges_threads(low: bool) -> None:
 # --- router -------------------------------------------------------------------------------------
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_router_relays_between_clients(free_port: Any) -> None:
     port = free_port()
@@ -440,6 +446,7 @@ def test_router_relays_between_clients(free_port: Any) -> None:
             proc.wait()
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_bench_transport_smoke(capsys: pytest.CaptureFixture[str], free_port: Any) -> None:
     from teleop.tools import bench_transport
