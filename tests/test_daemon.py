@@ -140,26 +140,22 @@ def test_demo_summary_says_whether_control_worked(law2_demo):
 
 
 @pytest.mark.serial
-def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
+def test_router_carries_a_pair_and_measures_a_shifted_clock(tmp_path, free_port):
+    """One demo through a teleop-router with 0.2375 s added to the remote station's clock: the
+    router carries both streams, each side measures the other's offset, and the offset-corrected
+    one-way latency stays physical despite the skew (one run: each costs the pair's 4 s lead)."""
     shift = 0.2375  # s, added to the remote station's clock
-    code, summary = run_demo(demo_args(tmp_path, free_port(), 3.0), extra_remote=["--clock-offset", str(shift)])
+    args = demo_args(tmp_path, free_port(), 3.0)
+    args.router = True
+    code, summary = run_demo(args, extra_remote=["--clock-offset", str(shift)])
     assert code == 0, summary
+    for side in ("local", "remote"):
+        assert_carried(tmp_path, side)
     local_sees = summary["local"]["clock_offset_us"]
     remote_sees = summary["remote"]["clock_offset_us"]
     assert abs(local_sees["estimate"] - shift * 1e6) < 1000.0, local_sees
     assert abs(remote_sees["estimate"] + shift * 1e6) < 1000.0, remote_sees
-    # offset-corrected one-way latency stays physical despite the skew
     assert 0 < summary["local"]["transport_latency_us"]["p50"] < 5000
-
-
-@pytest.mark.serial
-def test_router_carries_the_pair(tmp_path, free_port):
-    args = demo_args(tmp_path, free_port(), 4.0)
-    args.router = True
-    code, summary = run_demo(args)
-    assert code == 0, summary
-    for side in ("local", "remote"):
-        assert_carried(tmp_path, side)
 
 
 def test_bad_config_exits_2_naming_the_field(tmp_path):
