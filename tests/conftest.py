@@ -9,6 +9,8 @@
 * ``paper_trace``: the full teleop-sim trace of a shipped scenario, computed once a session
   (a 35 s paper run costs 3-6 s here; test_contact, test_metrics and test_fast_wall read the same three);
   under pytest-xdist once per worker that asks for it.
+* ``law2_demo_run``: one ``teleop-demo`` of paper-law2 (10.5 s, the viewer saving) a session,
+  read by test_daemon and test_plot (both serial).
 
 ``make test`` runs the suite in two phases: ``pytest -n 2 -m "not serial"`` (two workers), then
 ``pytest -p no:xdist -m serial`` (the tests that run daemons at 1 kHz or time something, alone).
@@ -17,11 +19,15 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Coroutine, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -114,6 +120,34 @@ def paper_trace() -> Callable[[str], dict[str, Any]]:
         return cache[name]
 
     return get
+
+
+# -- the Law 2 demo shared by test_daemon and test_plot --------------------------------------
+
+
+@dataclass(frozen=True)
+class DemoRun:
+    """One ``teleop-demo`` process: its folder, the finished process (stdout, stderr, exit code)
+    and the ``summary.json`` it wrote ({} when it wrote none)."""
+
+    out: Path
+    proc: subprocess.CompletedProcess[str]
+    summary: dict[str, Any]
+
+
+@pytest.fixture(scope="session")
+def law2_demo_run(tmp_path_factory: pytest.TempPathFactory, free_port: FreePorts) -> DemoRun:
+    """``teleop-demo --duration 10.5 --viewer save`` as ``make demo`` runs it (a process, the
+    viewer saving), once a session: test_daemon's checks read [5, 10) s of its traces, test_plot
+    reads what it printed and left. Each demo costs the pair's 4 s lead, so they share this one."""
+    out = tmp_path_factory.mktemp("demo-law2") / "demo"
+    root = Path(__file__).resolve().parents[1]
+    port = free_port()
+    proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--scenario", "paper-law2", "--duration", "10.5",
+                           "--viewer", "save", "--out", str(out), "--port", str(port), "--session", f"test{port}"],
+                          cwd=root, capture_output=True, text=True, timeout=150)  # fmt: skip
+    path = out / "summary.json"
+    return DemoRun(out, proc, json.loads(path.read_text()) if path.exists() else {})
 
 
 # -- two whole daemons in one process ------------------------------------------------------

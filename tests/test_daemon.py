@@ -34,11 +34,10 @@ def max_error(trace: dict, key: str, start: float, stop: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def law2_demo(tmp_path_factory, free_port):
-    out = tmp_path_factory.mktemp("demo-law2")
-    # 10.5 s: the checks read [5, 10) s
-    code, summary = run_demo(demo_args(out, free_port(), 10.5, viewer="save"))  # as `make demo`: the viewer saving
-    return out, code, summary
+def law2_demo(law2_demo_run):
+    """The session's 10.5 s teleop-demo process (conftest; the checks read [5, 10) s): folder, exit code, summary."""
+    run = law2_demo_run
+    return run.out, run.proc.returncode, run.summary
 
 
 def assert_carried(out: pathlib.Path, side: str) -> None:
@@ -274,11 +273,15 @@ def test_demo_never_couples_with_a_stray_daemon(tmp_path):
 
 
 @pytest.mark.serial
-def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port):
-    """A second run in the same folder starts from an empty one: nothing of the first is left."""
+def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port, law2_demo_run):
+    """A second run in the same folder starts from an empty one: nothing of the first is left.
+    The first run is a copy of the session's Law 2 demo folder (a whole run's files, its marker too)."""
+    import shutil
+
     first, port = tmp_path / "run", free_port()
-    code, _ = run_demo(demo_args(first, port, 1.5))
-    assert code == 0
+    assert law2_demo_run.proc.returncode == 0, law2_demo_run.proc.stderr
+    shutil.copytree(law2_demo_run.out, first)
+    assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law2"
     (first / "local.chunks").mkdir(exist_ok=True)
     (first / "local.chunks" / "999999.npz").write_bytes(b"left over")
     code, summary = run_demo(demo_args(first, port, 1.5, scenario="paper-law1"))

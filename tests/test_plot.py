@@ -8,7 +8,6 @@ One short teleop-sim run (paper-law1, 12 s: through the impact on the wall at ~1
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -150,18 +149,15 @@ def test_one_loader_reads_a_sim_trace_and_a_daemon_pair_with_chunks(law1_run, tm
 @pytest.mark.serial
 @pytest.mark.multiprocess
 @pytest.mark.timeout(120)
-def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(tmp_path, free_port):
-    """teleop-demo as a user runs it: the PNGs beside the traces, every file it wrote named in
-    what it prints, and the viewer commands it prints runnable as printed."""
+def test_demo_leaves_the_figures_beside_its_traces_and_names_every_file(law2_demo_run):
+    """teleop-demo as a user runs it (the session's Law 2 demo process, conftest): the PNGs beside
+    the traces, every file it wrote named in what it prints, and the viewer commands it prints
+    runnable as printed."""
     import shlex
     import subprocess
-    import sys
 
-    out = tmp_path / "demo"
+    out, proc = law2_demo_run.out, law2_demo_run.proc
     root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--duration", "3", "--viewer", "save", "--out", str(out),
-                           "--port", str(free_port()), "--session", f"testplot{os.getpid()}"],
-                          cwd=root, capture_output=True, text=True, timeout=110)  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr
     wrote = next(line for line in proc.stdout.splitlines() if line.startswith("wrote "))
     written = set(wrote.split(": ", 1)[1].split(", "))
