@@ -34,11 +34,10 @@ def max_error(trace: dict, key: str, start: float, stop: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def law2_demo(tmp_path_factory, free_port):
-    out = tmp_path_factory.mktemp("demo-law2")
-    # 10.5 s: the checks read [5, 10) s
-    code, summary = run_demo(demo_args(out, free_port(), 10.5, viewer="save"))  # as `make demo`: the viewer saving
-    return out, code, summary
+def law2_demo(law2_demo_run):
+    """The session's 10.5 s teleop-demo process (conftest; the checks read [5, 10) s): folder, exit code, summary."""
+    run = law2_demo_run
+    return run.out, run.proc.returncode, run.summary
 
 
 def assert_carried(out: pathlib.Path, side: str) -> None:
@@ -60,6 +59,7 @@ def rms_error(trace: dict, key: str, start: float, stop: float) -> float:
     return float(np.sqrt((trace[key][mask] ** 2).mean()))
 
 
+@pytest.mark.serial
 def test_demo_law2_coordinates_in_real_time(law2_demo):
     """|e| < 0.1 rad over [5, 10) s, and the real-time run stays close to teleop-sim.
 
@@ -78,6 +78,7 @@ def test_demo_law2_coordinates_in_real_time(law2_demo):
         assert real <= max(10.0 * ideal, ideal + 0.01), (key, real, ideal)
 
 
+@pytest.mark.serial
 def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
     """The default demo path: both daemons' telemetry workers save, the demo merges them."""
     from teleop.tools.recording import summarize_recording
@@ -91,6 +92,7 @@ def test_demo_with_the_viewer_saving_writes_one_recording(law2_demo):
         assert sum(1 for k in info["entities"] if k.startswith(f"/{side}/")) >= 5
 
 
+@pytest.mark.serial
 def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
     out, _, summary = law2_demo
     on_disk = json.loads((out / "summary.json").read_text())
@@ -119,6 +121,7 @@ def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
         assert trace["t"][0] > 0 and np.all(np.diff(trace["t"]) > 0)
 
 
+@pytest.mark.serial
 def test_demo_summary_says_whether_control_worked(law2_demo):
     """The verdict and quality figures come from the two traces (teleop.shared.core.metrics, as in teleop-sim)."""
     out, _, summary = law2_demo
@@ -135,10 +138,18 @@ def test_demo_summary_says_whether_control_worked(law2_demo):
     )
 
 
-def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
+@pytest.mark.serial
+def test_router_carries_a_pair_and_measures_a_shifted_clock(tmp_path, free_port):
+    """One demo through a teleop-router with 0.2375 s added to the remote station's clock: the
+    router carries both streams, each side measures the other's offset, and the offset-corrected
+    one-way latency stays physical despite the skew (one run: each costs a daemon start-up)."""
     shift = 0.2375  # s, added to the remote station's clock
-    code, summary = run_demo(demo_args(tmp_path, free_port(), 3.0), extra_remote=["--clock-offset", str(shift)])
+    args = demo_args(tmp_path, free_port(), 3.0)
+    args.router = True
+    code, summary = run_demo(args, extra_remote=["--clock-offset", str(shift)])
     assert code == 0, summary
+    for side in ("local", "remote"):
+        assert_carried(tmp_path, side)
     local_sees = summary["local"]["clock_offset_us"]
     remote_sees = summary["remote"]["clock_offset_us"]
     assert abs(local_sees["estimate"] - shift * 1e6) < 1000.0, local_sees
@@ -151,15 +162,6 @@ def test_clock_offset_of_a_shifted_station_is_measured(tmp_path, free_port):
         assert 0 < s["transport_latency_us"]["p50"] < 5000, s["transport_latency_us"]
 
 
-def test_router_carries_the_pair(tmp_path, free_port):
-    args = demo_args(tmp_path, free_port(), 4.0)
-    args.router = True
-    code, summary = run_demo(args)
-    assert code == 0, summary
-    for side in ("local", "remote"):
-        assert_carried(tmp_path, side)
-
-
 def test_bad_config_exits_2_naming_the_field(tmp_path):
     cfg = tmp_path / "station.toml"
     cfg.write_text("[station]\nrate_hz = -5\n")
@@ -169,6 +171,7 @@ def test_bad_config_exits_2_naming_the_field(tmp_path):
     assert "station.rate_hz" in proc.stderr
 
 
+@pytest.mark.serial
 @pytest.mark.netns
 @pytest.mark.skipif(netns_unavailable_reason() is not None, reason=str(netns_unavailable_reason()))
 @pytest.mark.parametrize("router", [False, True], ids=["veth", "router-in-third-namespace"])
@@ -191,6 +194,7 @@ def test_two_hosts_in_network_namespaces(tmp_path, router, free_port):
 # -- fail fast, never mix runs, never couple with a stray -------------------------------------
 
 
+@pytest.mark.serial
 def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path, free_port):
     """The local refuses its flags at start-up: the demo stops the remote at once, exits 1
     within seconds (not after the 20 s run), names the daemon and its error line, and its
@@ -207,6 +211,7 @@ def test_demo_fails_fast_when_a_daemon_cannot_start(tmp_path, free_port):
     assert on_disk["ok"] is False and on_disk["exit_codes"]["local"] == 2
 
 
+@pytest.mark.serial
 def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     """SIGKILL the demo's remote daemon mid-run: the demo stops the local at once and exits 1."""
     import signal
@@ -239,17 +244,17 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["ok"] is False and summary["failed"]["daemon"] == "remote"
     # stopped cleanly by the demo's SIGTERM (exit 0), also when it was still starting on a loaded
-    # VM: during its imports it says so in one line (no summary yet), later its summary says SIGTERM
+    # VM: during its imports or its wait for the agreed start it says so in one line (no summary
+    # yet), later its summary says SIGTERM
     assert summary["exit_codes"]["local"] == 0, summary["exit_codes"]
     log = (tmp_path / "local.log").read_text()
-    assert (
-        summary["local"].get("exit_reason") == "SIGTERM" or "teleop-local: stopped by SIGTERM while starting" in log
-    ), (
+    assert summary["local"].get("exit_reason") == "SIGTERM" or "teleop-local: stopped by SIGTERM while" in log, (
         summary["local"],
         log[-2000:],
     )
 
 
+@pytest.mark.serial
 def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     """A stray teleop-remote holds the default port on the default session: the demo moves to
     a free port and a session of its own, says so, and the stray never hears from it."""
@@ -279,11 +284,16 @@ def test_demo_never_couples_with_a_stray_daemon(tmp_path):
     assert stray_summary["link"]["received"] == 0, stray_summary["link"]
 
 
-def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port):
-    """A second run in the same folder starts from an empty one: nothing of the first is left."""
+@pytest.mark.serial
+def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port, law2_demo_run):
+    """A second run in the same folder starts from an empty one: nothing of the first is left.
+    The first run is a copy of the session's Law 2 demo folder (a whole run's files, its marker too)."""
+    import shutil
+
     first, port = tmp_path / "run", free_port()
-    code, _ = run_demo(demo_args(first, port, 1.5))
-    assert code == 0
+    assert law2_demo_run.proc.returncode == 0, law2_demo_run.proc.stderr
+    shutil.copytree(law2_demo_run.out, first)
+    assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law2"
     (first / "local.chunks").mkdir(exist_ok=True)
     (first / "local.chunks" / "999999.npz").write_bytes(b"left over")
     code, summary = run_demo(demo_args(first, port, 1.5, scenario="paper-law1"))

@@ -21,6 +21,8 @@ from teleop.shared.runtime.cli import UsageError
 from teleop.shared.runtime.daemon_cli import ready_path, wait_for_start, write_start_file
 from teleop.shared.runtime.status import Console
 
+pytestmark = pytest.mark.serial  # two daemons at 1 kHz in this process
+
 LATE_S = 0.6  # the agreed start lies this far in the past when the daemons are made
 
 

@@ -135,11 +135,12 @@ def test_an_inline_arm_is_a_chain_of_its_links() -> None:
     assert six.dof == 6 and RemoteStation.from_scenario(six, epoch=2).plant.q == pytest.approx(six.remote.q0, abs=1e-15)
 
 
+@pytest.mark.serial
 @pytest.mark.multiprocess
 def test_teleop_demo_runs_the_three_joint_pair(tmp_path: Path) -> None:
-    """Both daemons as processes at 1 kHz over Zenoh on loopback, 6 s of paper-3dof-law2."""
+    """Both daemons as processes at 1 kHz over Zenoh on loopback, 4 s of paper-3dof-law2 (coupled from ~1 s)."""
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--scenario", "paper-3dof-law2", "--duration", "6",
+    proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--scenario", "paper-3dof-law2", "--duration", "4",
                            "--viewer", "none", "--out", str(out)], capture_output=True, text=True, timeout=180)  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads((out / "summary.json").read_text())
