@@ -139,7 +139,7 @@ class DemoRun:
 def law2_demo_run(tmp_path_factory: pytest.TempPathFactory, free_port: FreePorts) -> DemoRun:
     """``teleop-demo --duration 10.5 --viewer save`` as ``make demo`` runs it (a process, the
     viewer saving), once a session: test_daemon's checks read [5, 10) s of its traces, test_plot
-    reads what it printed and left. Each demo costs the pair's 4 s lead, so they share this one."""
+    reads what it printed and left. Each demo costs two daemon start-ups, so they share this one."""
     out = tmp_path_factory.mktemp("demo-law2") / "demo"
     root = Path(__file__).resolve().parents[1]
     port = free_port()
