@@ -236,10 +236,17 @@ def start_pair(
         procs[side] = subprocess.Popen(cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
     ready = [ready_path(start_file, side) for side in SIDES]
     give_up = time.perf_counter() + START_FILE_TIMEOUT_S
-    while not all(r.exists() for r in ready) and time.perf_counter() < give_up:
-        if any(p.poll() is not None for p in procs.values()):
-            break
-        time.sleep(0.01)
+    try:
+        while not all(r.exists() for r in ready) and time.perf_counter() < give_up:
+            if any(p.poll() is not None for p in procs.values()):
+                break
+            time.sleep(0.01)
+    except BaseException:  # Ctrl-C or SIGTERM of the caller while they start: never leave them waiting
+        for proc in procs.values():
+            send_stop(proc)
+        for proc in procs.values():
+            stop_process(proc, time.perf_counter())
+        raise
     start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
     write_start_file(start_file, start_at)
     return procs["local"], procs["remote"], start_at

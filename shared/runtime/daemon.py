@@ -292,7 +292,7 @@ class StationDaemon(TickWork, LiveStatus):
         ticker.start(phase if now < 0.0 else math.ceil(now / self.period) * self.period + phase)
         self.late_start_s = max(0.0, now)
         if now > 0.0:  # the start-up took longer than the lead: station time begins later, said once
-            self.console.warning(f"{self.prog}: warning: ready {now:.2f} s after the agreed start (--start-at): "
+            self.console.warning(f"{self.prog}: warning: ready {now:.2f} s after the agreed start: "
                                  f"station time begins at {now:.2f} s, not 0; give the pair a longer lead")  # fmt: skip
         # The tick stops on the grid at the duration, at the same station time as the peer:
         # neither side then ticks on after the other has gone (a spurious peer_dead hold).
@@ -581,7 +581,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             if start_at is None:
                 print(f"{prog}: stopped by SIGTERM while waiting for the agreed start", file=sys.stderr, flush=True)
                 return EXIT_OK
-            check_start_at(start_at, settings.duration)
+            check_start_at(start_at, settings.duration, flag=f"the start in --start-at-file {args.start_at_file}")
         daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
                                start_at=start_at, console=Console(), auth=auth)  # fmt: skip
         if settings.viewer != "none":  # last: nothing after it can fail before run() owns it

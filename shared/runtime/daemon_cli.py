@@ -331,43 +331,52 @@ def wait_for_start(start_file: Path, side: str, *, timeout: float = START_FILE_T
                    stop_pending: Callable[[], bool] = lambda: False) -> float | None:  # fmt: skip
     """The daemon's side of ``--start-at-file``: say ready, wait for the agreed start and return it
     (monotonic s); None when a stop (SIGTERM) came first. A start-up as slow as a loaded VM makes it
-    (3-9 s measured) then costs nothing: the start is agreed after both daemons are ready.
+    (3-9 s measured) then costs nothing: the start is agreed after both daemons are ready. The
+    ready file is gone again when this returns or raises.
 
     Raises:
-        UsageError: the file's folder cannot be written, the number is not one, or no start came
-            within ``timeout`` s (the pair that started this daemon is gone).
+        UsageError: the file's folder cannot be written, the file cannot be read or holds no
+            number, or no start came within ``timeout`` s (the pair that started this daemon is gone).
     """
+    flag = f"--start-at-file {start_file}"
+    ready = ready_path(start_file, side)
     try:
-        ready_path(start_file, side).write_text(f"{os.getpid()}\n")
+        ready.write_text(f"{os.getpid()}\n")
     except OSError as exc:
-        raise UsageError(f"--start-at-file {start_file}: cannot say ready there ({exc.strerror or exc})") from None
-    deadline = time.perf_counter() + timeout
-    while not start_file.exists():
-        if stop_pending():
-            return None
-        if time.perf_counter() > deadline:
-            raise UsageError(f"--start-at-file {start_file}: no agreed start after {timeout:g} s (is the pair "
-                             "that started this daemon gone?)")  # fmt: skip
-        time.sleep(0.01)
-    text = start_file.read_text().strip()
-    ready_path(start_file, side).unlink(missing_ok=True)  # read: the pair may tidy up
+        raise UsageError(f"{flag}: cannot say ready there ({exc.strerror or exc})") from None
     try:
-        return float(text)
-    except ValueError:
-        raise UsageError(f"--start-at-file {start_file}: expected a time in seconds, got {text[:40]!r}") from None
+        deadline = time.perf_counter() + timeout
+        while not start_file.exists():
+            if stop_pending():
+                return None
+            if time.perf_counter() > deadline:
+                raise UsageError(f"{flag}: no agreed start after {timeout:g} s (is the pair that started this "
+                                 "daemon gone?)")  # fmt: skip
+            time.sleep(0.01)
+        try:
+            text = start_file.read_text().strip()
+        except OSError as exc:
+            raise UsageError(f"{flag}: cannot read the agreed start ({exc.strerror or exc})") from None
+        try:
+            return float(text)
+        except ValueError:
+            raise UsageError(f"{flag}: expected a time in seconds, got {text[:40]!r}") from None
+    finally:
+        ready.unlink(missing_ok=True)  # read (or given up): the pair may tidy up
 
 
-def check_start_at(start_at: float, duration: float, *, lead_max: float = 60.0) -> None:
-    """``--start-at`` (monotonic s) must be finite, at most ``lead_max`` ahead, and leave a run."""
+def check_start_at(start_at: float, duration: float, *, lead_max: float = 60.0, flag: str = "--start-at") -> None:
+    """``--start-at`` (monotonic s; or the start read through ``flag``) must be finite, at most
+    ``lead_max`` ahead, and leave a run."""
     now = time.perf_counter()
     if not math.isfinite(start_at):
-        raise UsageError(f"--start-at must be a finite time on the monotonic clock, got {start_at}")
+        raise UsageError(f"{flag} must be a finite time on the monotonic clock, got {start_at}")
     if start_at > now + lead_max:
-        raise UsageError(f"--start-at {start_at:.3f} is {start_at - now:.0f} s ahead (at most {lead_max:g} s; "
+        raise UsageError(f"{flag} {start_at:.6g} is {start_at - now:.3g} s ahead (at most {lead_max:g} s; "
                          "it is on the monotonic clock, time.perf_counter(), not wall-clock time)")  # fmt: skip
     if duration and start_at + duration <= now:
         raise UsageError(
-            f"--start-at {start_at:.3f} with --duration {duration:g} ended {now - start_at - duration:.1f} s ago"
+            f"{flag} {start_at:.3f} with --duration {duration:g} ended {now - start_at - duration:.1f} s ago"
         )
 
 
