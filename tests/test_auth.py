@@ -233,12 +233,14 @@ def attacked(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> 
     ended: list[float] = []
 
     def attack() -> None:
-        """ROUNDS rounds on a grid over the attack window: a starved thread runs late rounds at
-        once (and may end after ATTACK_TO: the checks use the time it really ended), never fewer."""
+        """ROUNDS rounds on a grid over the attack window: a starved thread catches up on late
+        rounds 2 ms apart (never a burst beyond what the receivers' budget, 10 000 a second, and the subscriber's
+        1024 slots absorb, so nothing sent is dropped uncounted), and may end after ATTACK_TO:
+        the checks use the time it really ended. Never fewer rounds."""
         try:
             for k in range(ROUNDS):
                 when = start_at + ATTACK_FROM + k * (ATTACK_TO - ATTACK_FROM) / ROUNDS
-                time.sleep(max(0.0, when - time.perf_counter()))
+                time.sleep(max(0.002, when - time.perf_counter()))
                 if stop.is_set():
                     break
                 hostile.round(time.perf_counter() - start_at)
