@@ -26,7 +26,7 @@ import pytest
 from teleop.shared.core.kernel_engine import _line_schedule, _profile_schedule, kernel_engine_supports
 from teleop.shared.core.scenario import Scenario, parse_scenario, resolve_scenario_path
 from teleop.shared.protocol.channel import DelayLine
-from teleop.shared.protocol.delay import SinusoidDelay
+from teleop.shared.protocol.delay import ConstantDelay, SinusoidDelay
 from teleop.tools.sim import main, simulate, simulate_kernel
 from teleop.tools.sweep.runner import metrics_row
 
@@ -126,10 +126,20 @@ def test_rough_channels_holds_and_reflexes_give_the_stations_trace(station: dict
     assert any(holding), "the scenario was meant to reach a hold"
 
 
-def test_the_profile_schedule_is_the_delay_lines() -> None:
-    """The direct path (a deterministic profile) gives what feeding the DelayLine itself gives."""
-    profile = SinusoidDelay(0.0101, ((0.01, 40.0, 0.3),))  # clamps at 0 at times, ties at the tick edges
-    steps, dt = 3000, 1e-3
+@pytest.mark.parametrize(
+    "profile",
+    [
+        SinusoidDelay(0.0101, ((0.01, 40.0, 0.3),)),  # clamps at 0 at times, ties at the tick edges
+        SinusoidDelay.paper_T_l(),  # two terms, 35 s of the paper's scenario
+        ConstantDelay(0.0125),  # half a tick: every release on a tick edge
+        ConstantDelay(0.0),
+    ],
+    ids=["clamped", "paper", "constant-tie", "zero"],
+)
+def test_the_profile_schedule_is_the_delay_lines(profile: ConstantDelay | SinusoidDelay) -> None:
+    """The direct path (a deterministic profile, all ticks at once in numpy) gives what feeding the
+    DelayLine itself gives."""
+    steps, dt = (35000 if profile == SinusoidDelay.paper_T_l() else 3000), 1e-3
     direct = _profile_schedule(profile, steps, dt)
     fed = _line_schedule(DelayLine(profile, seed=3), steps, dt)
     assert np.array_equal(direct, fed) and len(direct) > 0.9 * steps
@@ -184,3 +194,28 @@ def test_cli_auto_takes_the_kernel_and_says_so(tmp_path: Path, capsys: pytest.Ca
     meta = json.loads((tmp_path / "o" / "meta.json").read_text())
     assert meta["engine"] == {"name": "kernel", "why": "the kernel engine supports it"}
     assert "engine: kernel" in capsys.readouterr().out
+
+
+def test_a_singular_arm_inside_the_wall_is_a_diverged_plant_not_an_exception() -> None:
+    """Stretched straight into the wall (q = 0: J^T n = 0, an infinite effective mass along the
+    normal) the contact solve is singular: compiled code raised ZeroDivisionError here; now the
+    step's state is non-finite, the plant reports ``diverged`` and both engines run on (the
+    station counts faults and holds), with the same trace."""
+    from teleop.shared.core.scenario import WallParams
+    from teleop.shared.model import kernel as kern
+    from teleop.shared.model.arm import REMOTE_ARM
+    from teleop.shared.model.contact import WallPlant
+
+    plant = WallPlant(REMOTE_ARM, (0.0, 0.0), (0.0, 0.0), wall=WallParams(x=1.0, friction=0.3))
+    plant.step((0.0, 0.0), 1e-3)
+    assert plant.diverged and plant.q == (0.0, 0.0) and plant.dq == (0.0, 0.0)
+    x, c = kern.pack_state((0.0, 0.0), (0.0, 0.0)), np.zeros(kern.C_HEAD + 2)
+    kern.wall_step(kern.pack_plant(REMOTE_ARM), plant._wall, x, np.zeros(2), 1e-3, c)
+    assert not np.isfinite(np.concatenate((x[:4], c[: kern.C_HEAD]))).all()
+
+    sc = scenario("paper-law2", "fast-wall", **{"remote.q0": [0.0, 0.0], "wall.x": 1.0})
+    stations, _ = simulate(sc, duration=0.3, engine="stations")
+    compiled, _, counters = simulate_kernel(sc, duration=0.3)
+    assert_same(stations, compiled)
+    assert counters["remote"]["faults"] > 0
+    assert np.isfinite(compiled["q_r"]).all()

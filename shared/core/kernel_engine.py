@@ -78,10 +78,22 @@ def _release_ticks(release: np.ndarray, sent: np.ndarray, steps: int, dt: float)
     return np.maximum(np.searchsorted(threshold, release, side="left"), sent)
 
 
+def _profile_delays(profile: ConstantDelay | SinusoidDelay, t: np.ndarray) -> np.ndarray:
+    """``profile.delay`` at every send time of ``t`` (s), the same operations in the same order."""
+    if isinstance(profile, ConstantDelay):
+        return np.full(t.shape, float(profile.seconds))
+    d = np.full(t.shape, float(profile.offset))
+    for a, w, p in profile.terms:
+        d += a * np.sin(w * t + p)
+    return np.where(d > 0.0, d, 0.0)
+
+
 def _profile_schedule(profile: ConstantDelay | SinusoidDelay, steps: int, dt: float) -> np.ndarray:
-    """:func:`channel_schedule` of a lossless line of a deterministic profile: the profile directly."""
+    """:func:`channel_schedule` of a lossless line of a deterministic profile: the profile directly,
+    over all ticks at once."""
     sent = np.arange(steps, dtype=np.int64)
-    release = np.array([k * dt + profile.delay(k * dt, None) for k in range(steps)])  # type: ignore[arg-type]
+    t = sent * dt  # k * dt, as PeerCoupling.send's t
+    release = t + _profile_delays(profile, t)
     order = np.argsort(release, kind="stable")  # ties in push order, as the heap's counter breaks them
     return _pairs(release[order], sent[order], steps, dt)
 

@@ -143,6 +143,7 @@ class Station:
         raise NotImplementedError
 
     def __init__(self, scenario: Scenario, coupling: PeerCoupling, *, dt: float) -> None:
+        kernel.warm()  # every entry point loaded (or compiled) now: no tick loads code
         self.scenario = scenario
         self.side: SideParams = scenario.local if self.side_name == "local" else scenario.remote
         self.dof = self.side.dof

@@ -40,7 +40,10 @@ most two non-zeros per column, and ``Y^T s = R^T (S s)``.
 
 The first use in a process compiles (about :data:`COLD_COMPILE_S` s) or loads the compiled code
 from numba's cache (``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``); :func:`warm` does
-that up front and says so on stderr when the cache is cold. The ``pack_*`` functions call it.
+that up front for the stations' entry points (a station calls it, so no tick loads code) and
+says so on stderr when the cache is cold; :func:`warm_engine` does it for :func:`run_scenario`
+alone. ``pack_plant`` and ``pack_gains`` call :func:`warm` only when the cache is cold (a first
+run compiles up front, with its notice); with a warm cache each function loads on first use.
 
 Threads: the kernel functions touch nothing but their array arguments (the caller's thread owns
 those); :func:`warm` runs once under a lock, and its only helper thread (a timer, used when the
@@ -281,72 +284,106 @@ def _gravity_torque(theta: np.ndarray, t0: int, gravity: float, n: int, q: np.nd
 
 
 @_jit
+def _div(a: float, b: float) -> float:
+    """a / b, with IEEE's answer for b = 0 (inf or NaN) where compiled code would raise."""
+    if b == 0.0:
+        return math.copysign(math.inf, a) * math.copysign(1.0, b) if a != 0.0 and a == a else math.nan
+    return a / b
+
+
+FD_WS_EXTRA = 6
+"""The forward dynamics' scratch is ``n^2 + FD_WS_EXTRA n`` floats (:func:`_fd_prepare`)."""
+
+
+@_jit
+def _fd_prepare(plant: np.ndarray, q: np.ndarray, dq: np.ndarray, ws: np.ndarray) -> None:
+    """What the forward dynamics at (q, dq) needs whatever the torque: into ``ws`` (n^2 + 6 n floats),
+    ``[cos phi (n), sin phi (n), w (n), bias (n), rhs (n), L (n x n)]`` with ``phi = S q`` and
+    ``w = S q'`` the absolute link angles and rates, ``bias = g + h`` in absolute angles and L the
+    Cholesky factor of D(phi). One cosine and one sine per link: ``cos(phi_i - phi_j)`` and
+    ``sin(phi_i - phi_j)`` follow by the difference formulas. :func:`_fd_solve` then costs no trig.
+    """
+    n = int(plant[P_N])
+    gravity = plant[P_GRAVITY]
+    a0 = P_THETA + n * (n + 1) // 2
+    d0 = 5 * n  # L, row-major n x n
+    acc_phi = acc_w = 0.0
+    for i in range(n):
+        acc_phi += q[i]
+        acc_w += dq[i]
+        ws[i] = math.cos(acc_phi)
+        ws[n + i] = math.sin(acc_phi)
+        ws[2 * n + i] = acc_w
+        ws[3 * n + i] = gravity * plant[a0 + i] * ws[i]
+    col = P_THETA
+    for i in range(n):
+        k_next = plant[col + n - i] if i + 1 < n else 0.0  # K_{i+1} starts the next row
+        ws[d0 + i * n + i] = plant[col] - k_next  # J_i = K_i - K_{i+1}
+        col += 1
+        for j in range(i + 1, n):
+            b = plant[col]
+            c = ws[i] * ws[j] + ws[n + i] * ws[n + j]  # cos(phi_i - phi_j)
+            sd = ws[n + i] * ws[j] - ws[i] * ws[n + j]  # sin(phi_i - phi_j)
+            ws[d0 + i * n + j] = b * c
+            ws[d0 + j * n + i] = b * c
+            ws[3 * n + i] += b * sd * ws[2 * n + j] * ws[2 * n + j]  # h_i = sum_j b_ij sin(phi_i - phi_j) w_j^2
+            ws[3 * n + j] -= b * sd * ws[2 * n + i] * ws[2 * n + i]
+            col += 1
+    for j in range(n):  # Cholesky D = L L^T, L in the lower triangle of d
+        acc = ws[d0 + j * n + j]
+        for k in range(j):
+            acc -= ws[d0 + j * n + k] * ws[d0 + j * n + k]
+        ljj = math.sqrt(acc) if acc >= 0.0 else math.nan  # NaN: not positive definite, as plain Python's
+        ws[d0 + j * n + j] = ljj
+        for i in range(j + 1, n):
+            acc = ws[d0 + i * n + j]
+            for k in range(j):
+                acc -= ws[d0 + i * n + k] * ws[d0 + j * n + k]
+            ws[d0 + i * n + j] = _div(acc, ljj)
+
+
+@_jit
+def _fd_solve(plant: np.ndarray, dq: np.ndarray, tau: np.ndarray, ddq: np.ndarray, ws: np.ndarray) -> None:
+    """q'' = M^-1 (tau - C q' - g - F q') into ``ddq`` (rad/s^2) from :func:`_fd_prepare`'s ``ws``:
+    D phi'' = S^-T (tau - F q') - bias, by the two triangular solves, then q'' = S^-1 phi''.
+
+    A singular D (an arm whose links cannot be told apart, a zero pivot) gives non-finite q''
+    (inf or NaN, never an exception: the caller's finiteness checks see a diverged plant).
+    """
+    n = int(plant[P_N])
+    f0 = P_THETA + n * (n + 3) // 2
+    d0 = 5 * n
+    for i in range(n):  # S^-T (tau - F q'), minus gravity and h in absolute angles
+        y = tau[i] - plant[f0 + i] * dq[i]
+        if i + 1 < n:
+            y -= tau[i + 1] - plant[f0 + i + 1] * dq[i + 1]
+        ws[4 * n + i] = y - ws[3 * n + i]
+    for i in range(n):  # L z = rhs
+        acc = ws[4 * n + i]
+        for k in range(i):
+            acc -= ws[d0 + i * n + k] * ws[4 * n + k]
+        ws[4 * n + i] = _div(acc, ws[d0 + i * n + i])
+    for i in range(n - 1, -1, -1):  # L^T phi'' = z
+        acc = ws[4 * n + i]
+        for k in range(i + 1, n):
+            acc -= ws[d0 + k * n + i] * ws[4 * n + k]
+        ws[4 * n + i] = _div(acc, ws[d0 + i * n + i])
+    prev = 0.0
+    for i in range(n):  # q'' = S^-1 phi''
+        ddq[i] = ws[4 * n + i] - prev
+        prev = ws[4 * n + i]
+
+
+@_jit
 def _forward_dynamics(
     plant: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, ddq: np.ndarray, ws: np.ndarray
 ) -> None:
     """q'' = M^-1 (tau - C q' - g - F q') into ``ddq`` (rad/s^2), via D phi'' = S^-T (tau - F q') - h.
 
-    ``ws``: scratch of at least n^2 + 3 n floats.
+    ``ws``: scratch of at least n^2 + 6 n floats (:data:`FD_WS_EXTRA`).
     """
-    n = int(plant[P_N])
-    gravity = plant[P_GRAVITY]
-    p = n * (n + 3) // 2
-    f0 = P_THETA + p
-    phi = ws[:n]
-    w = ws[n : 2 * n]
-    rhs = ws[2 * n : 3 * n]
-    d = ws[3 * n : 3 * n + n * n].reshape((n, n))
-    acc_phi = acc_w = 0.0
-    for i in range(n):
-        acc_phi += q[i]
-        acc_w += dq[i]
-        phi[i] = acc_phi
-        w[i] = acc_w
-    for i in range(n):  # S^-T (tau - F q'), minus gravity in absolute angles
-        y = tau[i] - plant[f0 + i] * dq[i]
-        if i + 1 < n:
-            y -= tau[i + 1] - plant[f0 + i + 1] * dq[i + 1]
-        rhs[i] = y - gravity * plant[P_THETA + n * (n + 1) // 2 + i] * math.cos(phi[i])
-    col = P_THETA
-    for i in range(n):
-        k_next = plant[col + n - i] if i + 1 < n else 0.0  # K_{i+1} starts the next row
-        d[i, i] = plant[col] - k_next  # J_i = K_i - K_{i+1}
-        col += 1
-        for j in range(i + 1, n):
-            b = plant[col]
-            delta = phi[i] - phi[j]
-            c = math.cos(delta)
-            sn = math.sin(delta)
-            d[i, j] = b * c
-            d[j, i] = b * c
-            rhs[i] -= b * sn * w[j] * w[j]  # h_i = sum_j b_ij sin(phi_i - phi_j) w_j^2
-            rhs[j] += b * sn * w[i] * w[i]
-            col += 1
-    for j in range(n):  # Cholesky D = L L^T, L in the lower triangle of d
-        acc = d[j, j]
-        for k in range(j):
-            acc -= d[j, k] * d[j, k]
-        ljj = math.sqrt(acc)
-        d[j, j] = ljj
-        for i in range(j + 1, n):
-            acc = d[i, j]
-            for k in range(j):
-                acc -= d[i, k] * d[j, k]
-            d[i, j] = acc / ljj
-    for i in range(n):  # L z = rhs
-        acc = rhs[i]
-        for k in range(i):
-            acc -= d[i, k] * rhs[k]
-        rhs[i] = acc / d[i, i]
-    for i in range(n - 1, -1, -1):  # L^T phi'' = z
-        acc = rhs[i]
-        for k in range(i + 1, n):
-            acc -= d[k, i] * rhs[k]
-        rhs[i] = acc / d[i, i]
-    prev = 0.0
-    for i in range(n):  # q'' = S^-1 phi''
-        ddq[i] = rhs[i] - prev
-        prev = rhs[i]
+    _fd_prepare(plant, q, dq, ws)
+    _fd_solve(plant, dq, tau, ddq, ws)
 
 
 @_jit
@@ -364,7 +401,7 @@ def _plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, ws
 def plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float) -> None:
     """One semi-implicit Euler step of dt (s) under joint torque ``tau`` (N m, (n,)); updates q, dq in ``x``."""
     n = int(plant[P_N])
-    _plant_step(plant, x, tau, dt, np.empty(n * n + 4 * n))
+    _plant_step(plant, x, tau, dt, np.empty(n * n + (FD_WS_EXTRA + 1) * n))
 
 
 # -- the laws ------------------------------------------------------------------------------
@@ -464,7 +501,7 @@ def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
 def tick(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
     """The law (into ``out``), then one plant step of dt (s) under its torque plus ``tau_extra``."""
     n = int(plant[P_N])
-    ws = np.empty(n + max(_law_ws(n), n * n + 4 * n))  # one allocation: the scratch of every stage
+    ws = np.empty(n + max(_law_ws(n), n * n + (FD_WS_EXTRA + 1) * n))  # one allocation: the scratch of every stage
     _law_torque(gains, x, out, ws[n:])
     tau = ws[:n]
     for i in range(n):
@@ -498,9 +535,24 @@ def _finite(v: np.ndarray, a: int, b: int) -> bool:
 
 
 @_jit
+def _coupled_ws(n: int) -> int:
+    """The length of :func:`_coupled`'s scratch."""
+    return 8 * n + 1 + _law_ws(n)
+
+
+@_jit
 def coupled(
     gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, x: np.ndarray, alpha: float, out: np.ndarray
 ) -> None:
+    """A station's applied torque of one tick: :func:`_coupled` with its own scratch."""
+    _coupled(gains, hold, safety, x, alpha, out, np.empty(_coupled_ws(int(gains[G_N]))))
+
+
+@_jit
+def _coupled(
+    gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, x: np.ndarray, alpha: float, out: np.ndarray,
+    ws: np.ndarray,
+) -> None:  # fmt: skip
     """A station's applied torque of one tick (teleop.shared.core.station.Station._forces, its torque part).
 
     ``x`` (6 n): ``[q, dq, peer_q, peer_dq, w0, tau_prev]``; ``tau_prev`` (the last applied torque)
@@ -510,11 +562,11 @@ def coupled(
     side's limit; a non-finite law input (e = peer_q - q, de = peer_dq - dq, w0) or output sets
     ``fault`` (1.0) and uses the hold, with alpha returned 0, e zero and s = q' (the hold's); a
     non-finite hold zeroes the torque (a fault only when alpha <= 0). Then the soft joint limits'
-    push (``safety``), the rate limit from ``tau_prev`` and the side's limit again.
+    push (``safety``), the rate limit from ``tau_prev`` and the side's limit again. ``ws``: scratch
+    of :func:`_coupled_ws` floats.
     """
     n = int(gains[G_N])
     lim0 = S_HEAD + 2 * n
-    ws = np.empty(6 * n + 2 * n + 1 + _law_ws(n))
     xl = ws[: 6 * n]  # the law's x: [q, dq, e, de, w0, 0]
     lo = ws[6 * n : 8 * n + 1]  # the law's out
     scratch = ws[8 * n + 1 :]
@@ -634,8 +686,9 @@ C_HEAD = 7  # then tau_e (n) = -J^T F averaged over the step (N m)
 
 
 @_jit
-def _wall_geometry(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, g: np.ndarray) -> float:
-    """Overlap (m, <= 0: apart) of the end-effector circle with the wall slab at (q, dq).
+def _wall_geometry(wall: np.ndarray, n: int, fd: np.ndarray, g: np.ndarray) -> float:
+    """Overlap (m, <= 0: apart) of the end-effector circle with the wall slab, at the state whose
+    :func:`_fd_prepare` is ``fd`` (its cos phi, sin phi and w: no trig here).
 
     Writes ``g = [ex, ey, vx, vy, nx, ny, J^T n (n), J^T t (n)]``: the circle's centre (m) and
     velocity (m/s), the outward unit normal of the wall at the nearest point, and the joint
@@ -643,15 +696,11 @@ def _wall_geometry(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, g: n
     """
     l0 = W_HEAD
     ex = ey = vx = vy = 0.0
-    phi = w = 0.0
     for i in range(n):
-        phi += q[i]
-        w += dq[i]
-        cs, sn = math.cos(phi), math.sin(phi)
-        ex += wall[l0 + i] * cs
-        ey += wall[l0 + i] * sn
-        vx -= w * wall[l0 + i] * sn
-        vy += w * wall[l0 + i] * cs
+        ex += wall[l0 + i] * fd[i]
+        ey += wall[l0 + i] * fd[n + i]
+        vx -= fd[2 * n + i] * wall[l0 + i] * fd[n + i]
+        vy += fd[2 * n + i] * wall[l0 + i] * fd[i]
     r = wall[W_RADIUS]
     x0 = wall[W_X0]
     py = min(max(ey, wall[W_Y_MIN]), wall[W_Y_MAX])
@@ -668,17 +717,30 @@ def _wall_geometry(wall: np.ndarray, n: int, q: np.ndarray, dq: np.ndarray, g: n
     tx, ty = -ny, nx
     acc_n = acc_t = 0.0  # J[:, k] = sum_{i >= k} l_i (-sin phi_i, cos phi_i)
     for k in range(n - 1, -1, -1):
-        jx, jy = -wall[l0 + k] * math.sin(phi), wall[l0 + k] * math.cos(phi)
+        jx, jy = -wall[l0 + k] * fd[n + k], wall[l0 + k] * fd[k]
         acc_n += jx * nx + jy * ny
         acc_t += jx * tx + jy * ty
         g[6 + k] = acc_n
         g[6 + n + k] = acc_t
-        phi -= q[k]
     return pen
 
 
 @_jit
+def _wall_ws(n: int) -> int:
+    """The length of :func:`_wall_step`'s scratch."""
+    return 6 + 6 * n + n * n + FD_WS_EXTRA * n
+
+
+@_jit
 def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray) -> None:
+    """One step of dt (s) of the chain against the wall: :func:`_wall_step` with its own scratch."""
+    _wall_step(plant, wall, x, tau, dt, c, np.empty(_wall_ws(int(plant[P_N]))))
+
+
+@_jit
+def _wall_step(
+    plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray, ws: np.ndarray
+) -> None:
     """One step of dt (s) of the chain against the wall, in ``wall[W_SUBSTEPS]`` semi-implicit Euler
     substeps, each under ``tau + J^T F`` with F the contact force at the substep's start.
 
@@ -693,13 +755,18 @@ def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarra
 
     Updates q, dq in ``x``; writes the step's mean force, contact flag, last overlap and mean
     tau_e = -J^T F into ``c`` (layout ``C_*``, length ``C_HEAD + n``, zeros to start), which also
-    carries the stick anchor from one call to the next.
+    carries the stick anchor from one call to the next. ``ws``: scratch of :func:`_wall_ws` floats.
+
+    Each substep evaluates the dynamics' trig once (:func:`_fd_prepare`): the free acceleration
+    and, in contact, the responses to the unit forces are three solves of the same factor. An arm
+    that cannot push along the normal (J^T n = 0: stretched straight at the wall) has an infinite
+    effective mass: the force and so the state become non-finite (a diverged plant), never an
+    exception.
     """
     n = int(plant[P_N])
     m = int(wall[W_SUBSTEPS])
     h = dt / m
     omega, zeta, mu = wall[W_OMEGA], wall[W_ZETA], wall[W_MU]
-    ws = np.empty(6 + 2 * n + 4 * n + n * n + 4 * n)
     g = ws[: 6 + 2 * n]
     ddq = ws[6 + 2 * n : 6 + 3 * n]
     a_n = ws[6 + 3 * n : 6 + 4 * n]
@@ -713,8 +780,9 @@ def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarra
         c[C_HEAD + k] = 0.0
     pen = 0.0
     for _ in range(m):
-        _forward_dynamics(plant, q, dq, tau, ddq, scratch)
-        pen = _wall_geometry(wall, n, q, dq, g)
+        _fd_prepare(plant, q, dq, scratch)
+        _fd_solve(plant, dq, tau, ddq, scratch)
+        pen = _wall_geometry(wall, n, scratch, g)
         fx = fy = 0.0
         if wall[W_ENABLED] != 0.0 and pen > 0.0:
             touched = 1.0
@@ -722,17 +790,17 @@ def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarra
             tx, ty = -ny, nx
             for k in range(n):  # the response to a unit normal force, then to a unit tangential one
                 tau_u[k] = tau[k] + g[6 + k]
-            _forward_dynamics(plant, q, dq, tau_u, a_n, scratch)
+            _fd_solve(plant, dq, tau_u, a_n, scratch)
             for k in range(n):
                 tau_u[k] = tau[k] + g[6 + n + k]
-            _forward_dynamics(plant, q, dq, tau_u, a_t, scratch)
+            _fd_solve(plant, dq, tau_u, a_t, scratch)
             inv_n = inv_t = 0.0
             for k in range(n):
                 a_n[k] -= ddq[k]
                 a_t[k] -= ddq[k]
                 inv_n += g[6 + k] * a_n[k]
                 inv_t += g[6 + n + k] * a_t[k]
-            m_n, m_t = 1.0 / inv_n, 1.0 / inv_t
+            m_n, m_t = _div(1.0, inv_n), _div(1.0, inv_t)
             fn = m_n * (omega * omega * pen - 2.0 * zeta * omega * (vx * nx + vy * ny))
             if fn < 0.0:
                 fn = 0.0
@@ -744,7 +812,7 @@ def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarra
             cap = mu * fn
             if abs(ft) > cap:  # slip: the anchor follows so that the spring alone carries the cap
                 ft = cap if ft > 0.0 else -cap
-                back = -ft / k_t
+                back = _div(-ft, k_t)
                 c[C_ANCHOR_X], c[C_ANCHOR_Y] = ex - back * tx, ey - back * ty
             for k in range(n):
                 ddq[k] += fn * a_n[k] + ft * a_t[k]
@@ -1157,7 +1225,7 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
         xc[2 * n + i] = st[h + i]
         xc[3 * n + i] = st[h + n + i]
         xc[4 * n + i] = w0
-    coupled(gains, hold, safety, xc, alpha, cout)
+    _coupled(gains, hold, safety, xc, alpha, cout, scratch)
     if cout[3 * n + 2] != 0.0:
         _fault(st)
     has_target = False
@@ -1205,7 +1273,7 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
     for i in range(n):
         net[i] = cout[i] + extra[i] + w[i]
     if cp[E_WALL] != 0.0:  # WallPlant.step
-        wall_step(plant, wall, xp, net, dt, c)
+        _wall_step(plant, wall, xp, net, dt, c, scratch)
         if not (_finite(xp, 0, 2 * n) and _finite(c, 0, C_HEAD)):
             for i in range(n):
                 xp[i] = q[i]
@@ -1279,7 +1347,8 @@ def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, h
     xc = np.zeros((2, 6 * n))
     cout = np.zeros((2, 3 * n + 3))
     c = np.zeros((2, C_HEAD + n))
-    ws = np.zeros((2, 1 + 6 * n + n * n + 4 * n))
+    width = max(_wall_ws(n), _coupled_ws(n), n * n + (FD_WS_EXTRA + 1) * n)  # one tick's stages share it
+    ws = np.zeros((2, 1 + 6 * n + width))
     hold_hist = np.zeros((2, steps))
     v0 = E_HEAD
     for s in range(2):
@@ -1323,7 +1392,7 @@ def _n_from_p(p: int) -> int:
 
 def pack_plant(model: ChainModel) -> np.ndarray:
     """``[n, gravity, Theta (p), friction (n)]`` of a chain, float64 (the model plant's truth)."""
-    warm()
+    _compile_if_cold()
     return np.concatenate(([float(model.n), model.gravity], model.theta, model.friction)).astype(np.float64)
 
 
@@ -1335,7 +1404,7 @@ def pack_gains(
     ``values`` by name: lam, k_t, k_s, k_d, sigma, s_exp (rho or beta), gamma, threshold, d, eps,
     e0, s0, k_p, b, damping (the ones a kind does not read stay 0).
     """
-    warm()
+    _compile_if_cold()
     th = np.asarray(theta0, dtype=np.float64)
     n = _n_from_p(th.shape[0])
     head = np.zeros(G_HEAD + n)
@@ -1406,6 +1475,7 @@ def pack_state(
 _ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "wall_step", "_probe")
 _warm_lock = threading.Lock()
 _warmed = False
+_checked = False
 
 
 def _cache_is_cold(names: Sequence[str] = _ENTRY_POINTS) -> bool | None:
@@ -1414,6 +1484,19 @@ def _cache_is_cold(names: Sequence[str] = _ENTRY_POINTS) -> bool | None:
         return any(not globals()[name]._cache._cache_file._load_index() for name in names)
     except Exception:  # noqa: BLE001 - private numba API: any failure means "unknown"
         return None
+
+
+def _compile_if_cold() -> None:
+    """:func:`warm` when numba's cache lacks an entry point (a first run compiles up front, with its
+    notice); with a warm cache nothing: each function loads on its first call, so a process that
+    uses one (the kernel engine) does not load them all. What must not load mid-tick (a station)
+    calls :func:`warm` itself."""
+    global _checked
+    if _checked or _warmed or not COMPILED:
+        return
+    _checked = True
+    if _cache_is_cold() is not False:
+        warm()
 
 
 def warm(stream: TextIO | None = None) -> float:
@@ -1477,10 +1560,10 @@ def warm_engine(stream: TextIO | None = None) -> float:
     """Compile :func:`run_scenario` (or load it from numba's cache) once per process; seconds taken.
 
     As :func:`warm`: a cold cache first writes ``compiling the numba kernel engine (first run, ~N s)...``
-    to ``stream`` (stderr by default). Runs a two-tick scenario of two 2-joint arms.
+    to ``stream`` (stderr by default). Runs a two-tick scenario of two 2-joint arms. Loads nothing
+    else: the engine calls no other entry point (numba links the callees into its code).
     """
     global _engine_warmed
-    warm(stream)
     if _engine_warmed or not COMPILED:
         return 0.0
     with _warm_lock:
