@@ -1199,22 +1199,21 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
              op: np.ndarray, arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray,
              rows: np.ndarray, hold_hist: np.ndarray, xp: np.ndarray, xc: np.ndarray, cout: np.ndarray,
              c: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray,
-             ws: np.ndarray) -> int:  # fmt: skip
+             one: np.ndarray, q: np.ndarray, dq: np.ndarray, extra: np.ndarray, w: np.ndarray, net: np.ndarray,
+             target: np.ndarray, scratch: np.ndarray) -> int:  # fmt: skip
     """Station.step of one side at tick k (t = k dt) without catch-up (the simulator never misses
-    a tick); writes the trace row ``rows[k]`` and the hold code sent; returns the arrivals cursor."""
-    one = ws[:1]
-    q = ws[1 : 1 + n]  # the state sampled (plant.q, plant.dq before the step)
-    dq = ws[1 + n : 1 + 2 * n]
-    extra = ws[1 + 2 * n : 1 + 3 * n]
-    w = ws[1 + 3 * n : 1 + 4 * n]
-    net = ws[1 + 4 * n : 1 + 5 * n]
-    target = ws[1 + 5 * n : 1 + 6 * n]
-    scratch = ws[1 + 6 * n :]
+    a tick); writes the trace row ``rows[k]`` and the hold code sent; returns the arrivals cursor.
+
+    ``one`` (1), ``q``, ``dq`` (the state sampled: plant.q, plant.dq before the step), ``extra``,
+    ``w``, ``net``, ``target`` (n each) and ``scratch`` are the side's work arrays (views made once
+    by :func:`run_scenario`: a view made here would cost its reference counting every tick).
+    """
     while cur < arr.shape[0] and arr[cur, 1] < k:  # what the peer released at tick k - 1
         _receive(st, cp, n, t, dt, arr[cur, 0], arr[cur, 1], peer_rows, peer_hold, dts, dqs, rts, rvs, one)
         cur += 1
-    for i in range(2 * n):
-        ws[1 + i] = xp[i]
+    for i in range(n):
+        q[i] = xp[i]
+        dq[i] = xp[n + i]
     alpha = _update(st, cp, n, t, q, dq)
     on_side = dist[D_ON_LOCAL + side] != 0.0
     w0 = _sinusoids(dist, int(dist[D_W0]), t) if on_side else 0.0
@@ -1288,34 +1287,33 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
                 xp[i] = q[i]
                 xp[n + i] = 0.0
             _fault(st)
-    row = rows[k]
-    row[0] = t
+    rows[k, 0] = t
     for i in range(n):
-        row[1 + i] = q[i]
-        row[1 + n + i] = dq[i]
-        row[1 + 2 * n + i] = cout[2 * n + i]  # e
-        row[1 + 3 * n + i] = cout[i]  # tau
+        rows[k, 1 + i] = q[i]
+        rows[k, 1 + n + i] = dq[i]
+        rows[k, 1 + 2 * n + i] = cout[2 * n + i]  # e
+        rows[k, 1 + 3 * n + i] = cout[i]  # tau
     if side == 0:  # local_schema: ... tau_h, w_l, s_l, q_r_seen, delay, mode, alpha, setpoint
         for i in range(n):
-            row[1 + 4 * n + i] = extra[i]
-            row[1 + 5 * n + i] = w[i]
-            row[1 + 6 * n + i] = cout[n + i]
-            row[1 + 7 * n + i] = st[h + i]
-            row[4 + 8 * n + i] = target[i] if has_target else math.nan
+            rows[k, 1 + 4 * n + i] = extra[i]
+            rows[k, 1 + 5 * n + i] = w[i]
+            rows[k, 1 + 6 * n + i] = cout[n + i]
+            rows[k, 1 + 7 * n + i] = st[h + i]
+            rows[k, 4 + 8 * n + i] = target[i] if has_target else math.nan
         j = 1 + 8 * n
     else:  # remote_schema: ... tau_e, f_contact, w_r, s_r, q_l_seen, delay, mode, alpha
         wall_on = cp[E_WALL] != 0.0
         for i in range(n):
-            row[1 + 4 * n + i] = c[C_HEAD + i] if wall_on else 0.0
-            row[3 + 5 * n + i] = w[i]
-            row[3 + 6 * n + i] = cout[n + i]
-            row[3 + 7 * n + i] = st[h + i]
-        row[1 + 5 * n] = c[C_FX] if wall_on else 0.0
-        row[2 + 5 * n] = c[C_FY] if wall_on else 0.0
+            rows[k, 1 + 4 * n + i] = c[C_HEAD + i] if wall_on else 0.0
+            rows[k, 3 + 5 * n + i] = w[i]
+            rows[k, 3 + 6 * n + i] = cout[n + i]
+            rows[k, 3 + 7 * n + i] = st[h + i]
+        rows[k, 1 + 5 * n] = c[C_FX] if wall_on else 0.0
+        rows[k, 2 + 5 * n] = c[C_FY] if wall_on else 0.0
         j = 3 + 8 * n
-    row[j] = st[V_PEER_DELAY]
-    row[j + 1] = st[V_MODE]
-    row[j + 2] = cout[3 * n + 1]
+    rows[k, j] = st[V_PEER_DELAY]
+    rows[k, j + 1] = st[V_MODE]
+    rows[k, j + 2] = cout[3 * n + 1]
     hold_hist[k] = st[V_BLOCKING] if st[V_MODE] == HOLDING else 0.0  # PeerCoupling.hold_code
     return cur
 
@@ -1370,14 +1368,29 @@ def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, h
                 st[V_HEAD + n + i] = cp[v0 + 4 * n + i]
     cur_l = 0
     cur_r = 0
+    # each side's rows and work arrays as views made once: a view made in the loop (or in _station)
+    # costs its reference counting every tick
+    st_l, cp_l, g_l, ho_l = states[0], couplings[0], gains[0], holds[0]
+    sa_l, pl_l, hh_l = safeties[0], plants[0], hold_hist[0]
+    st_r, cp_r, g_r, ho_r = states[1], couplings[1], gains[1], holds[1]
+    sa_r, pl_r, hh_r = safeties[1], plants[1], hold_hist[1]
+    xp_l, xc_l, co_l, c_l, dt_l, dq_l, rt_l, rv_l = xp[0], xc[0], cout[0], c[0], dts[0], dqs[0], rts[0], rvs[0]
+    xp_r, xc_r, co_r, c_r, dt_r, dq_r, rt_r, rv_r = xp[1], xc[1], cout[1], c[1], dts[1], dqs[1], rts[1], rvs[1]
+    one_l, one_r = ws[0, :1], ws[1, :1]
+    q_l, q_r, v_l, v_r = ws[0, 1 : 1 + n], ws[1, 1 : 1 + n], ws[0, 1 + n : 1 + 2 * n], ws[1, 1 + n : 1 + 2 * n]
+    ex_l, ex_r = ws[0, 1 + 2 * n : 1 + 3 * n], ws[1, 1 + 2 * n : 1 + 3 * n]
+    w_l, w_r = ws[0, 1 + 3 * n : 1 + 4 * n], ws[1, 1 + 3 * n : 1 + 4 * n]
+    net_l, net_r = ws[0, 1 + 4 * n : 1 + 5 * n], ws[1, 1 + 4 * n : 1 + 5 * n]
+    ta_l, ta_r = ws[0, 1 + 5 * n : 1 + 6 * n], ws[1, 1 + 5 * n : 1 + 6 * n]
+    sc_l, sc_r = ws[0, 1 + 6 * n :], ws[1, 1 + 6 * n :]
     for k in range(steps):
         t = k * dt
-        cur_l = _station(k, t, dt, n, 0, states[0], couplings[0], gains[0], holds[0], safeties[0], plants[0], wall,
-                         dist, op, to_local, cur_l, rows_r, hold_hist[1], rows_l, hold_hist[0], xp[0], xc[0],
-                         cout[0], c[0], dts[0], dqs[0], rts[0], rvs[0], ws[0])  # fmt: skip
-        cur_r = _station(k, t, dt, n, 1, states[1], couplings[1], gains[1], holds[1], safeties[1], plants[1], wall,
-                         dist, op, to_remote, cur_r, rows_l, hold_hist[0], rows_r, hold_hist[1], xp[1], xc[1],
-                         cout[1], c[1], dts[1], dqs[1], rts[1], rvs[1], ws[1])  # fmt: skip
+        cur_l = _station(k, t, dt, n, 0, st_l, cp_l, g_l, ho_l, sa_l, pl_l, wall, dist, op, to_local, cur_l, rows_r,
+                         hh_r, rows_l, hh_l, xp_l, xc_l, co_l, c_l, dt_l, dq_l, rt_l, rv_l, one_l, q_l, v_l, ex_l,
+                         w_l, net_l, ta_l, sc_l)  # fmt: skip
+        cur_r = _station(k, t, dt, n, 1, st_r, cp_r, g_r, ho_r, sa_r, pl_r, wall, dist, op, to_remote, cur_r, rows_l,
+                         hh_l, rows_r, hh_r, xp_r, xc_r, co_r, c_r, dt_r, dq_r, rt_r, rv_r, one_r, q_r, v_r, ex_r,
+                         w_r, net_r, ta_r, sc_r)  # fmt: skip
 
 
 # -- packing (Python) ----------------------------------------------------------------------
