@@ -70,9 +70,10 @@ def simulate(
     is checked as the daemons check it (a misspelt field is a ``ConfigError`` here too, not silently
     ignored).
     """
-    from teleop.shared.runtime.daemon_cli import StationSettings
+    if scenario.station:  # an empty table is the defaults: no need to import the daemons' settings (~70 ms)
+        from teleop.shared.runtime.daemon_cli import StationSettings
 
-    StationSettings.from_config(scenario.station, "station")
+        StationSettings.from_config(scenario.station, "station")
     if choose_engine(scenario, engine)[0] == "kernel":
         trace, factor, _ = simulate_kernel(scenario, duration=duration)
         return trace, factor
