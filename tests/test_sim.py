@@ -86,3 +86,12 @@ def test_a_misspelt_station_field_is_refused_as_the_daemons_refuse_it(tmp_path, 
     assert main(["--scenario", str(scenario), "--duration", "0.1", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("teleop-sim: bad scenario: station.rate_hzz: unknown field"), err
+
+
+def test_a_run_shorter_than_a_tick_or_too_big_for_memory_is_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["--scenario", "paper-law2", "--duration", "0.0004", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == "teleop-sim: --duration 0.0004 is shorter than one tick (dt = 0.001 s)"
+    assert main(["--scenario", "paper-law2", "--duration", "604800", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop-sim: --duration 604800: the trace would need ")
+    assert not (tmp_path / "trace.npz").exists()

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from teleop.shared.histogram import percentile
-from teleop.shared.runtime.cli import command_parser
+from teleop.shared.runtime.cli import UsageError, command_parser, fail_line, int_flag
 from teleop.shared.side import SIDES
 from teleop.tools.bench_report import (
     LONG_HEADING,
@@ -604,13 +604,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="run only this stage (realtime, sweep, joints) and print its rows; --out is then not written (default: every "
         "stage)",
     )
-    p.add_argument("--sweep-grid", type=int, default=None, metavar="N", help="the sweep section's map is N x N "
+    p.add_argument("--sweep-grid", default=None, metavar="N", help="the sweep section's map is N x N, 1-100 "
                    "(default 8, 4 with --quick; 20 is the issue's figure)")  # fmt: skip
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.sweep_grid is not None:
+        try:
+            args.sweep_grid = int_flag(args.sweep_grid, "--sweep-grid", low=1, high=100)
+        except UsageError as exc:
+            fail_line("python -m teleop.tools.bench", str(exc))
+            return 2
     argv_used = sys.argv[1:] if argv is None else argv
     command = "python -m teleop.tools.bench " + " ".join(argv_used)
     t_start = time.perf_counter()

@@ -333,13 +333,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument(
         "--engine", default="auto", choices=ENGINES, help="stations: the two stations stepped in Python; kernel: the "
-        "whole run in one compiled call (the same trace up to rounding; not with pymunk physics); auto (default): "
+        "whole run in one compiled call (the same trace, bit for bit; not with pymunk physics); auto (default): "
         "the kernel when it supports the scenario",
     )  # fmt: skip
     parser.add_argument(
         "--compare", action="store_true", help="run the three paper scenarios and compare them (writes compare.json)"
     )
     return parser
+
+
+def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
+    """A run of at least one tick whose trace (both stations' rows, float64, held in memory by
+    either engine) fits in half the memory available now; else a UsageError naming --duration."""
+    import psutil
+
+    seconds = scenario.duration if duration is None else duration
+    if seconds < scenario.dt:
+        raise UsageError(f"--duration {seconds:g} is shorter than one tick (dt = {scenario.dt:g} s)")
+    from teleop.local_station.station import LocalStation
+    from teleop.remote_station.station import RemoteStation
+
+    n = scenario.dof
+    width = len(LocalStation.schema_for(n)) + len(RemoteStation.schema_for(n))
+    need = int(round(seconds / scenario.dt)) * width * 8
+    free = psutil.virtual_memory().available
+    if need > free // 2:
+        raise UsageError(f"--duration {seconds:g}: the trace would need {need / 2**30:.1f} GiB of memory "
+                         f"({free / 2**30:.1f} GiB available); run it shorter (the daemons stream theirs to disk)")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -357,10 +377,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(args.scenario)
         engine, why = choose_engine(scenario, args.engine)
+        check_trace_fits(scenario, args.duration)
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # --engine kernel on a scenario it cannot run
+    except (ValueError, UsageError) as exc:  # --engine kernel on a scenario it cannot run; a run too long or short
         fail_line("teleop-sim", str(exc))
         return 2
     try:

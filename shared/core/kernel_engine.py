@@ -20,9 +20,9 @@ The channel is not re-implemented: each direction's egress :class:`~teleop.share
 (the scenario's own, seeded as the stations seed it) is fed one message per tick in the same
 order, so every draw (jitter, loss, Gilbert-Elliott, duplicates, trace files) is the stations'
 draw; its schedule, ``(sender tick, release tick)`` per copy in release order, is all the kernel
-replays (:func:`channel_schedule`). The result is the same trace as the stations engine's up to
-floating-point rounding (the finite-time laws' ``|s|^beta`` amplifies it: ~1e-8 rad over 35 s,
-``tests/test_kernel_engine.py``), with the same keys and shapes.
+replays (:func:`channel_schedule`). The result is the stations engine's trace bit for bit (every
+glue operation is the same IEEE operation in the same order around the same compiled functions;
+``tests/test_kernel_engine.py`` asserts equality), with the same keys and shapes.
 
 What the engine does not run it refuses (:func:`kernel_engine_supports` says why): the pymunk
 world (it cannot be called from compiled code). The numba cache of the engine lives with the

@@ -1564,7 +1564,7 @@ def warm(stream: TextIO | None = None) -> float:
         return time.perf_counter() - start
 
 
-ENGINE_COLD_COMPILE_S = 25.0
+ENGINE_COLD_COMPILE_S = 40.0  # s: 29-68 s measured on this 2-core VM under load
 """A cold compile of :func:`run_scenario` (the kernel engine), measured on the project's 2-core VM (s, rounded up)."""
 _engine_warmed = False
 
@@ -1583,7 +1583,7 @@ def warm_engine(stream: TextIO | None = None) -> float:
         if _engine_warmed:
             return 0.0
         stream = sys.stderr if stream is None else stream
-        notice = f"compiling the numba kernel engine (first run, ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
+        notice = f"compiling the numba kernel engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
         cold = _cache_is_cold(("run_scenario",))
         timer = None
         if cold:

@@ -119,7 +119,7 @@ def _prepare_out(out: str, sweep: Sweep, resume: bool) -> Path:
         except (OSError, json.JSONDecodeError) as exc:
             raise UsageError(f"--resume: cannot read {meta_path}: {exc}") from exc
         if old != sweep.definition():
-            raise UsageError(f"--resume: {out} holds a different sweep (scenario, axes, laws, seeds or duration "
+            raise UsageError(f"--resume: {out} holds a different sweep (scenario, axes, laws, seeds, duration or physics "
                              f"differ); use another --out or drop --resume")  # fmt: skip
         return writable_dir(path)
     p = prepare_run_dir(path)
