@@ -62,6 +62,7 @@ from teleop.tools.pair import (
     resolve_network,
     start_pair,
     station_progress,
+    tidy_start,
 )
 from teleop.tools.tables import file_listing, fmt_number, text_table
 
@@ -242,6 +243,7 @@ def run_demo(
             codes = watch.finish(time.perf_counter() + 5)
             watch.failed, watch.reason = watch.failed or "demo", watch.reason or "interrupted"
     (out / KEY_FILE).unlink(missing_ok=True)  # the run's key is of no use after it: not left behind
+    tidy_start(out)
     summary = collect_summary(out)
     summary["exit_codes"] = {side: codes[side] for side in SIDES}
     summary["scenario"] = scenario.name

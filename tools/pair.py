@@ -252,6 +252,16 @@ def start_pair(
     return procs["local"], procs["remote"], start_at
 
 
+def tidy_start(out: Path) -> None:
+    """After the daemons exited: the pair's start file and any ready file left (a daemon that died
+    before it read the start) are of no use any more, not left behind."""
+    from teleop.shared.runtime.daemon_cli import ready_path
+
+    start_file = out / START_FILE
+    for path in (start_file, *(ready_path(start_file, side) for side in SIDES)):
+        path.unlink(missing_ok=True)
+
+
 def catches_sigterm(pid: int) -> bool | None:
     """Whether process ``pid`` has a SIGTERM handler installed (Linux ``/proc``), None when unknown."""
     try:

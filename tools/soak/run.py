@@ -29,6 +29,7 @@ from teleop.tools.pair import (
     start_pair,
     station_progress,
     stop_process,
+    tidy_start,
 )
 from teleop.tools.soak.finish import assemble, finish, report_from
 from teleop.tools.soak.report import MB, _tick_capacity
@@ -271,6 +272,7 @@ def run_soak(args: argparse.Namespace) -> int:
             stopped_at = time.perf_counter()
             end = stopped_at + (10.0 if interrupted else 0.0)
             codes = {"local": stop_process(local, end), "remote": stop_process(remote, end)}
+            tidy_start(out)
             if watch.failed is not None:  # fail fast: one daemon ended early, the other was stopped
                 print(f"teleop-soak: FAILED: {watch.reason} (see {out}/{watch.failed}.log)", file=sys.stderr)
                 if probe_proc.poll() is None:
