@@ -1512,6 +1512,21 @@ def _compile_if_cold() -> None:
         warm()
 
 
+def _announce_cold(notice: str, cold: bool | None, stream: TextIO | None) -> threading.Timer | None:
+    """Say ``notice`` on ``stream`` (stderr by default) now when the cache is cold, or after 0.5 s
+    when its state cannot be read (a started timer: cancel it once warm); nothing when it is warm."""
+    stream = sys.stderr if stream is None else stream
+    if cold:
+        print(notice, file=stream, flush=True)
+        return None
+    if cold is None:  # cannot tell: say so only if it takes long
+        timer = threading.Timer(0.5, lambda: print(notice, file=stream, flush=True))
+        timer.daemon = True
+        timer.start()
+        return timer
+    return None
+
+
 def warm(stream: TextIO | None = None) -> float:
     """Compile the entry points (or load them from numba's cache) once per process; seconds taken.
 
@@ -1524,16 +1539,8 @@ def warm(stream: TextIO | None = None) -> float:
     with _warm_lock:
         if _warmed:
             return 0.0
-        stream = sys.stderr if stream is None else stream
         notice = f"compiling the numba kernel (first run, ~{COLD_COMPILE_S:.0f} s)..."
-        cold = _cache_is_cold()
-        timer = None
-        if cold:
-            print(notice, file=stream, flush=True)
-        elif cold is None:  # cannot tell: say so only if it takes long
-            timer = threading.Timer(0.5, lambda: print(notice, file=stream, flush=True))
-            timer.daemon = True
-            timer.start()
+        timer = _announce_cold(notice, _cache_is_cold(), stream)
         start = time.perf_counter()
         theta = (1.0, 0.1, 0.5, 1.0, 0.5)  # a 2-joint chain: the compiled code serves every n
         plant = np.array([2.0, 9.8, *theta, 0.0, 0.0])
@@ -1582,16 +1589,8 @@ def warm_engine(stream: TextIO | None = None) -> float:
     with _warm_lock:
         if _engine_warmed:
             return 0.0
-        stream = sys.stderr if stream is None else stream
         notice = f"compiling the numba kernel engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
-        cold = _cache_is_cold(("run_scenario",))
-        timer = None
-        if cold:
-            print(notice, file=stream, flush=True)
-        elif cold is None:
-            timer = threading.Timer(0.5, lambda: print(notice, file=stream, flush=True))
-            timer.daemon = True
-            timer.start()
+        timer = _announce_cold(notice, _cache_is_cold(("run_scenario",)), stream)
         start = time.perf_counter()
         n, theta = 2, (1.0, 0.1, 0.5, 1.0, 0.5)
         plant = np.array([2.0, 9.8, *theta, 0.0, 0.0])

@@ -142,29 +142,27 @@ def metrics_row(trace: Mapping[str, np.ndarray], scenario: Scenario) -> dict[str
     return row
 
 
-def simulate_point(task: PointTask) -> dict[str, Any]:
-    """Run ``task`` through the stations engine; its metrics row plus ``elapsed_s`` (wall time)."""
+def _run_point(task: PointTask, engine: str) -> dict[str, Any]:
+    """Run ``task`` through ``engine`` of :func:`teleop.tools.sim.simulate`; its metrics row plus
+    ``elapsed_s`` (wall time)."""
     from teleop.tools.sim import simulate
 
     start = time.perf_counter()
     scenario = parse_scenario(task.doc, path=task.path)
-    trace, _ = simulate(scenario, duration=task.duration, engine="stations")
+    trace, _ = simulate(scenario, duration=task.duration, engine=engine)
     row = metrics_row(trace, scenario)
     row["elapsed_s"] = time.perf_counter() - start
     return row
+
+
+def simulate_point(task: PointTask) -> dict[str, Any]:
+    """Run ``task`` through the stations engine (see :func:`_run_point`)."""
+    return _run_point(task, "stations")
 
 
 def kernel_point(task: PointTask) -> dict[str, Any]:
-    """Run ``task`` through the kernel engine (the stations' trace, one compiled call); its metrics
-    row plus ``elapsed_s``."""
-    from teleop.tools.sim import simulate
-
-    start = time.perf_counter()
-    scenario = parse_scenario(task.doc, path=task.path)
-    trace, _ = simulate(scenario, duration=task.duration, engine="kernel")
-    row = metrics_row(trace, scenario)
-    row["elapsed_s"] = time.perf_counter() - start
-    return row
+    """Run ``task`` through the kernel engine (the stations' trace, one compiled call; see :func:`_run_point`)."""
+    return _run_point(task, "kernel")
 
 
 def _start_worker(prepare: Callable[[], object] | None) -> None:
