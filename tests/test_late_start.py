@@ -90,3 +90,10 @@ def test_start_at_and_start_at_file_together_is_one_line_and_exit_2(tmp_path: Pa
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().splitlines() == ["teleop-local: give --start-at or --start-at-file, not both"]
+
+
+def test_the_early_stop_code_is_the_clean_exit() -> None:
+    from teleop.shared.runtime.cli import EXIT_OK
+    from teleop.shared.runtime.early_signals import STOPPED_CLEANLY
+
+    assert STOPPED_CLEANLY == EXIT_OK  # a SIGTERM while starting is a clean stop, as one after it

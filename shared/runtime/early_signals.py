@@ -25,6 +25,7 @@ import signal
 from types import FrameType
 
 _pending: list[str] = []  # signal names recorded by the deferring handler (main thread)
+STOPPED_CLEANLY = 0  # teleop.shared.runtime.cli.EXIT_OK (not imported: this runs before the package's imports)
 
 
 def stop_at_once(prog: str) -> None:
@@ -33,7 +34,7 @@ def stop_at_once(prog: str) -> None:
     def handler(signum: int, frame: FrameType | None) -> None:
         line = f"{prog}: stopped by {signal.Signals(signum).name} while starting (before anything was opened)\n"
         os.write(2, line.encode())
-        os._exit(0)  # EXIT_OK: nothing to close (no session, no file, no thread yet)
+        os._exit(STOPPED_CLEANLY)  # a stop asked for, not a failure; nothing to close (no session, file, thread)
 
     signal.signal(signal.SIGTERM, handler)
 
