@@ -475,7 +475,9 @@ def test_an_estimate_that_comes_after_the_last_tick_still_corrects_the_latencies
         link = s["link"]
         timed = link["received"] - link["duplicates"] - link["reordered"]
         assert s["transport_latency_uncorrected"] == 0 and d.latency.count == timed > 0, (d.latency.count, link)
-        assert 0.0 < s["transport_latency_us"]["p50"] < 1e6, s["transport_latency_us"]  # one clock: offset ~0
+        # the in-memory hub hands over in microseconds and the estimate's error is larger: a corrected
+        # latency may come out negative, which the unsigned histogram counts as 0; never a replay's > 1 s
+        assert 0.0 <= s["transport_latency_us"]["p50"] < 1e6, s["transport_latency_us"]
 
 
 # -- SIGTERM while a daemon starts ------------------------------------------------------------
