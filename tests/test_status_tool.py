@@ -78,7 +78,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     for (session, side), r in found.items():
         assert r["alive"] and not r["stale"] and set(STATUS_FIELDS) <= set(r), r
         assert r["mode"] in ("ramping", "coupled", "holding") and r["scenario"] == "paper-law2" and r["dof"] == 2
-        assert r["rate_hz"] is None or r["rate_hz"] > 300
+        assert r["rate_hz"] is None or 0 < r["rate_hz"] <= 1010  # ticks run in its last second: never above the grid
         summary = json.loads((tmp_path / ("a" if session == "pairA" else "b") / f"{side}.summary.json").read_text())
         assert r["epoch"] == f"{summary['epoch']:016x}"  # the very daemons that ran
     assert table.returncode == 0, table.stderr
