@@ -5,7 +5,8 @@
 One implementation of the maths of :mod:`teleop.shared.model.chain` (dynamics) and
 :mod:`teleop.shared.model.laws` (Law 1, Law 2, PD+d, the hold) for n joints, written in the
 subset of Python that numba compiles (scalars, loops, ``math``, flat float64 arrays). With numba
-installed every function is ``numba.njit(cache=True)``; without it (or with
+installed every function is compiled (``numba.njit(cache=True)``; the inner ones without
+reference counting, :func:`_jit`); without it (or with
 ``TELEOP_NO_NUMBA=1``) the same source runs as plain Python, slower but the same numbers.
 
 Calls from Python pay for unboxing each argument, so everything travels in a few flat arrays
@@ -105,7 +106,22 @@ COLD_COMPILE_S = 6.0
 
 
 def _jit(func: Callable[..., Any]) -> Callable[..., Any]:
-    """``numba.njit(cache=True)`` when numba imports, the function itself otherwise."""
+    """The kernel's inner functions: ``numba.njit(cache=True, _nrt=False)`` when numba imports, the
+    function itself otherwise.
+
+    Without numba's reference counting: every array these functions see is an argument or a view
+    of one, owned by the caller for the whole call, and none of them allocates. Measured on
+    ``run_scenario`` (paper-law2, 35 s; perf): the atomic increments and decrements of views and
+    array arguments took 42 % of the run, and the run took 0.33 s with them, 0.19 s without
+    (the same trace, bit for bit). The entry points that allocate use :func:`_jit_entry`.
+    """
+    if _numba is None:
+        return func
+    return _numba.njit(cache=True, _nrt=False)(func)
+
+
+def _jit_entry(func: Callable[..., Any]) -> Callable[..., Any]:
+    """The entry points called from Python, which allocate their scratch: ``numba.njit(cache=True)``."""
     if _numba is None:
         return func
     return _numba.njit(cache=True)(func)
@@ -397,7 +413,7 @@ def _plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, ws
         x[i] = x[i] + dt * v
 
 
-@_jit
+@_jit_entry
 def plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float) -> None:
     """One semi-implicit Euler step of dt (s) under joint torque ``tau`` (N m, (n,)); updates q, dq in ``x``."""
     n = int(plant[P_N])
@@ -487,7 +503,7 @@ def _law_ws(n: int) -> int:
     return 9 * n + 3 * (n * (n + 3) // 2)
 
 
-@_jit
+@_jit_entry
 def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into ``out[2n]``.
 
@@ -497,7 +513,7 @@ def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     _law_torque(gains, x, out, np.empty(_law_ws(int(gains[G_N]))))
 
 
-@_jit
+@_jit_entry
 def tick(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
     """The law (into ``out``), then one plant step of dt (s) under its torque plus ``tau_extra``."""
     n = int(plant[P_N])
@@ -540,7 +556,7 @@ def _coupled_ws(n: int) -> int:
     return 8 * n + 1 + _law_ws(n)
 
 
-@_jit
+@_jit_entry
 def coupled(
     gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, x: np.ndarray, alpha: float, out: np.ndarray
 ) -> None:
@@ -656,7 +672,7 @@ def _coupled(
         x[5 * n + i] = v
 
 
-@_jit
+@_jit_entry
 def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
     """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
 
@@ -731,7 +747,7 @@ def _wall_ws(n: int) -> int:
     return 6 + 6 * n + n * n + FD_WS_EXTRA * n
 
 
-@_jit
+@_jit_entry
 def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray) -> None:
     """One step of dt (s) of the chain against the wall: :func:`_wall_step` with its own scratch."""
     _wall_step(plant, wall, x, tau, dt, c, np.empty(_wall_ws(int(plant[P_N]))))
@@ -1206,7 +1222,7 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
 
     ``one`` (1), ``q``, ``dq`` (the state sampled: plant.q, plant.dq before the step), ``extra``,
     ``w``, ``net``, ``target`` (n each) and ``scratch`` are the side's work arrays (views made once
-    by :func:`run_scenario`: a view made here would cost its reference counting every tick).
+    by :func:`_run_ticks`, outside its loop).
     """
     while cur < arr.shape[0] and arr[cur, 1] < k:  # what the peer released at tick k - 1
         _receive(st, cp, n, t, dt, arr[cur, 0], arr[cur, 1], peer_rows, peer_hold, dts, dqs, rts, rvs, one)
@@ -1318,7 +1334,7 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
     return cur
 
 
-@_jit
+@_jit_entry
 def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, holds: np.ndarray,
                  safeties: np.ndarray, couplings: np.ndarray, wall: np.ndarray, dist: np.ndarray, op: np.ndarray,
                  to_local: np.ndarray, to_remote: np.ndarray, rows_l: np.ndarray, rows_r: np.ndarray,
@@ -1366,10 +1382,21 @@ def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, h
             for i in range(n):
                 st[V_HEAD + i] = cp[v0 + 3 * n + i]
                 st[V_HEAD + n + i] = cp[v0 + 4 * n + i]
+    _run_ticks(steps, dt, n, plants, gains, holds, safeties, couplings, wall, dist, op, to_local, to_remote, rows_l,
+               rows_r, states, hold_hist, xp, xc, cout, c, dts, dqs, rts, rvs, ws)  # fmt: skip
+
+
+@_jit
+def _run_ticks(steps: int, dt: float, n: int, plants: np.ndarray, gains: np.ndarray, holds: np.ndarray,
+               safeties: np.ndarray, couplings: np.ndarray, wall: np.ndarray, dist: np.ndarray, op: np.ndarray,
+               to_local: np.ndarray, to_remote: np.ndarray, rows_l: np.ndarray, rows_r: np.ndarray,
+               states: np.ndarray, hold_hist: np.ndarray, xp: np.ndarray, xc: np.ndarray, cout: np.ndarray,
+               c: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray,
+               ws: np.ndarray) -> None:  # fmt: skip
+    """run_scenario's loop over the ticks, on the arrays it allocated (no reference counting here)."""
     cur_l = 0
     cur_r = 0
-    # each side's rows and work arrays as views made once: a view made in the loop (or in _station)
-    # costs its reference counting every tick
+    # each side's rows and work arrays as views made once, outside the loop
     st_l, cp_l, g_l, ho_l = states[0], couplings[0], gains[0], holds[0]
     sa_l, pl_l, hh_l = safeties[0], plants[0], hold_hist[0]
     st_r, cp_r, g_r, ho_r = states[1], couplings[1], gains[1], holds[1]
