@@ -53,13 +53,15 @@ cache state cannot be read) does nothing but print the notice.
 
 from __future__ import annotations
 
+import hashlib
+import importlib
 import math
 import os
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, TextIO
+from typing import Any, TextIO, cast
 
 import numpy as np
 from teleop.shared.model.chain import ChainModel, n_params
@@ -87,8 +89,35 @@ __all__ = [
 ]
 
 
+AOT_MODULE = "teleop.shared.model._kernel_compiled"
+"""The ahead-of-time build of the entry points (``python -m teleop.shared.model.kernel --aot``;
+``make`` builds it): an extension module beside this file, used when its source tag matches."""
+
+
+def _source_tag() -> int:
+    """This file's SHA-256 as a 60-bit integer: the AOT build stores it, and is used only when it matches."""
+    with open(__file__, "rb") as f:
+        return int(hashlib.sha256(f.read()).hexdigest()[:15], 16)
+
+
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "") not in ("", "0")
+
+
+def _load_aot() -> Any:
+    """The AOT module when it exists, is allowed (``TELEOP_NO_NUMBA``, ``TELEOP_NO_AOT`` unset) and
+    was built from this very source; None otherwise (then numba's JIT, or plain Python)."""
+    if _flag("TELEOP_NO_NUMBA") or _flag("TELEOP_NO_AOT"):
+        return None
+    try:
+        module = importlib.import_module(AOT_MODULE)
+    except ImportError:
+        return None
+    return module if module.source_tag() == _source_tag() else None
+
+
 def _load_numba() -> Any:
-    if os.environ.get("TELEOP_NO_NUMBA", "") not in ("", "0"):
+    if _flag("TELEOP_NO_NUMBA") or _aot is not None:
         return None
     try:
         import numba
@@ -97,9 +126,13 @@ def _load_numba() -> Any:
     return numba
 
 
+_aot = _load_aot()
 _numba = _load_numba()
-COMPILED: bool = _numba is not None
-"""True when the kernel is compiled by numba, False when it runs as plain Python."""
+COMPILED: bool = _numba is not None or _aot is not None
+"""True when the kernel is compiled (numba's JIT, or its AOT build), False when it runs as plain Python."""
+MODE: str = "aot" if _aot is not None else "jit" if _numba is not None else "python"
+"""How the entry points run: ``"aot"`` (the build beside this file, no numba import, no compile),
+``"jit"`` (numba, its cache in ``__pycache__``) or ``"python"``."""
 
 COLD_COMPILE_S = 6.0
 """A cold compile of the entry points, measured on the project's 2-core VM (s, rounded up)."""
@@ -120,11 +153,26 @@ def _jit(func: Callable[..., Any]) -> Callable[..., Any]:
     return _numba.njit(cache=True, _nrt=False)(func)
 
 
-def _jit_entry(func: Callable[..., Any]) -> Callable[..., Any]:
-    """The entry points called from Python, which allocate their scratch: ``numba.njit(cache=True)``."""
-    if _numba is None:
-        return func
-    return _numba.njit(cache=True)(func)
+_AOT_EXPORTS: dict[str, tuple[str, Callable[..., Any]]] = {}
+"""Each entry point's numba signature and Python source, for the AOT build (:func:`build_aot`)."""
+
+
+def _jit_entry(signature: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """The entry points called from Python, which allocate their scratch: ``numba.njit(cache=True)``
+    (JIT), the AOT build's function of the same name (AOT), the function itself (plain Python).
+    ``signature`` (numba's, e.g. ``"void(f8[:], f8)"``) is what the AOT build exports: there the
+    arguments must have exactly those types (float64 arrays of those dimensions, floats, ints).
+    """
+
+    def decorate(func: Callable[..., Any]) -> Callable[..., Any]:
+        _AOT_EXPORTS[func.__name__] = (signature, func)
+        if _aot is not None:
+            return cast(Callable[..., Any], getattr(_aot, func.__name__))
+        if _numba is None:
+            return func
+        return cast(Callable[..., Any], _numba.njit(cache=True)(func))
+
+    return decorate
 
 
 # -- layouts -------------------------------------------------------------------------------
@@ -413,7 +461,7 @@ def _plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, ws
         x[i] = x[i] + dt * v
 
 
-@_jit_entry
+@_jit_entry("void(f8[:], f8[:], f8[:], f8)")
 def plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float) -> None:
     """One semi-implicit Euler step of dt (s) under joint torque ``tau`` (N m, (n,)); updates q, dq in ``x``."""
     n = int(plant[P_N])
@@ -503,7 +551,7 @@ def _law_ws(n: int) -> int:
     return 9 * n + 3 * (n * (n + 3) // 2)
 
 
-@_jit_entry
+@_jit_entry("void(f8[:], f8[:], f8[:])")
 def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into ``out[2n]``.
 
@@ -513,7 +561,7 @@ def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     _law_torque(gains, x, out, np.empty(_law_ws(int(gains[G_N]))))
 
 
-@_jit_entry
+@_jit_entry("void(f8[:], f8[:], f8[:], f8, f8[:])")
 def tick(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
     """The law (into ``out``), then one plant step of dt (s) under its torque plus ``tau_extra``."""
     n = int(plant[P_N])
@@ -556,7 +604,7 @@ def _coupled_ws(n: int) -> int:
     return 8 * n + 1 + _law_ws(n)
 
 
-@_jit_entry
+@_jit_entry("void(f8[:], f8[:], f8[:], f8[:], f8, f8[:])")
 def coupled(
     gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, x: np.ndarray, alpha: float, out: np.ndarray
 ) -> None:
@@ -672,7 +720,7 @@ def _coupled(
         x[5 * n + i] = v
 
 
-@_jit_entry
+@_jit_entry("void(f8[:], f8[:], f8[:], f8, f8[:])")
 def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
     """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
 
@@ -747,7 +795,7 @@ def _wall_ws(n: int) -> int:
     return 6 + 6 * n + n * n + FD_WS_EXTRA * n
 
 
-@_jit_entry
+@_jit_entry("void(f8[:], f8[:], f8[:], f8[:], f8, f8[:])")
 def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray) -> None:
     """One step of dt (s) of the chain against the wall: :func:`_wall_step` with its own scratch."""
     _wall_step(plant, wall, x, tau, dt, c, np.empty(_wall_ws(int(plant[P_N]))))
@@ -1334,7 +1382,10 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
     return cur
 
 
-@_jit_entry
+@_jit_entry(
+    "void(i8, f8, f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:], f8[:], f8[:], i8[:, :], i8[:, :],"
+    " f8[:, :], f8[:, :], f8[:, :])"
+)
 def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, holds: np.ndarray,
                  safeties: np.ndarray, couplings: np.ndarray, wall: np.ndarray, dist: np.ndarray, op: np.ndarray,
                  to_local: np.ndarray, to_remote: np.ndarray, rows_l: np.ndarray, rows_r: np.ndarray,
@@ -1532,7 +1583,7 @@ def _compile_if_cold() -> None:
     uses one (the kernel engine) does not load them all. What must not load mid-tick (a station)
     calls :func:`warm` itself."""
     global _checked
-    if _checked or _warmed or not COMPILED:
+    if _checked or _warmed or MODE != "jit":
         return
     _checked = True
     if _cache_is_cold() is not False:
@@ -1561,7 +1612,7 @@ def warm(stream: TextIO | None = None) -> float:
     ``compiling the numba kernel (first run, ~N s)...``. Without numba this returns 0 at once.
     """
     global _warmed
-    if _warmed or not COMPILED:
+    if _warmed or MODE != "jit":
         return 0.0
     with _warm_lock:
         if _warmed:
@@ -1611,7 +1662,7 @@ def warm_engine(stream: TextIO | None = None) -> float:
     else: the engine calls no other entry point (numba links the callees into its code).
     """
     global _engine_warmed
-    if _engine_warmed or not COMPILED:
+    if _engine_warmed or MODE != "jit":
         return 0.0
     with _warm_lock:
         if _engine_warmed:
@@ -1662,6 +1713,47 @@ def warm_engine(stream: TextIO | None = None) -> float:
 # -- measurement ---------------------------------------------------------------------------
 
 
+def build_aot(stream: TextIO | None = None) -> str:
+    """Compile every entry point ahead of time (numba.pycc, for this machine's CPU) into
+    :data:`AOT_MODULE` beside this file, tagged with this source's hash; the path written.
+
+    A process that then imports the kernel loads that module instead of numba (no import of numba,
+    no cache to load: ~0.4 ms instead of ~1 s) while this file is unchanged. Needs numba and a C
+    compiler, and a process whose kernel is the JIT (no up-to-date build, or ``TELEOP_NO_AOT=1``).
+    Takes ~1-2 min.
+    """
+    if MODE != "jit":
+        raise RuntimeError(
+            f"build_aot needs numba's JIT in this process (the kernel runs {MODE!r}; set TELEOP_NO_AOT=1)"
+        )
+    import tempfile
+
+    from numba.pycc import CC
+
+    stream = sys.stderr if stream is None else stream
+    print("compiling the kernel ahead of time (~1-2 min)...", file=stream, flush=True)
+    name = AOT_MODULE.rsplit(".", 1)[1]
+    here = os.path.dirname(os.path.abspath(__file__))
+    tag = _source_tag()
+
+    def source_tag() -> int:
+        return tag
+
+    with tempfile.TemporaryDirectory(dir=here) as tmp:
+        cc = CC(name)
+        cc.output_dir = tmp
+        cc.target_cpu = "host"
+        cc.verbose = False
+        cc.export("source_tag", "i8()")(source_tag)
+        for entry, (signature, func) in _AOT_EXPORTS.items():
+            cc.export(entry, signature)(func)
+        cc.compile()
+        (built,) = (f for f in os.listdir(tmp) if f.startswith(name + ".") and f.endswith((".so", ".pyd")))
+        target = os.path.join(here, built)
+        os.replace(os.path.join(tmp, built), target)  # atomic: a concurrent import sees the old build or the new
+    return target
+
+
 def _looped(func: Callable[..., None], args: tuple[Any, ...], calls: int) -> Callable[[], None]:
     def run() -> None:
         for _ in range(calls):
@@ -1710,14 +1802,30 @@ def _bench(repeats: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m teleop.shared.model.kernel [--bench]``: warm the cache (and measure the tick)."""
+    """``python -m teleop.shared.model.kernel [--aot] [--bench]``: warm numba's cache, or build the
+    AOT module (``--aot``; falls back to warming the cache when it cannot be built), then measure
+    the tick (``--bench``)."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if args not in ([], ["--bench"]):
-        print("usage: python -m teleop.shared.model.kernel [--bench]", file=sys.stderr)
+    if not set(args) <= {"--aot", "--bench"} or len(set(args)) != len(args):
+        print("usage: python -m teleop.shared.model.kernel [--aot] [--bench]", file=sys.stderr)
         return 2
+    if "--aot" in args:
+        args.remove("--aot")
+        if MODE == "aot":
+            print("kernel: the AOT build is up to date")
+        elif MODE == "jit":  # no build, or one from another source: build it in this (JIT) process
+            try:
+                print(f"kernel: built {build_aot()}")
+                if not args:
+                    return 0  # the next process loads the build: this one's JIT cache is not needed
+            except Exception as exc:  # noqa: BLE001 - no C compiler, no numba.pycc: the JIT cache still serves
+                print(f"kernel: no AOT build ({type(exc).__name__}: {exc}); warming numba's cache instead",
+                      file=sys.stderr)  # fmt: skip
+        else:
+            print("kernel: plain Python (numba absent or TELEOP_NO_NUMBA set): nothing to build", file=sys.stderr)
     seconds = warm()
     engine = warm_engine()
-    print(f"kernel: {'numba' if COMPILED else 'plain Python'}, warm {seconds:.3f} s, engine {engine:.3f} s")
+    print(f"kernel: {MODE}, warm {seconds:.3f} s, engine {engine:.3f} s")
     if args:
         _bench(repeats=15)
     return 0
