@@ -4,6 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+KERNEL := $(VENV)/.kernel-built
 DURATION ?= 35   # s: the whole paper scenario (contact from 10 s, release from the wall at 25 s)
 SCENARIO ?= paper-law2
 OUT ?= out/demo
@@ -15,13 +16,18 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
-	$(PY) -m teleop.shared.model.kernel  # compile the numba kernel into its cache once (~6 s), not in the first run
 	touch $(STAMP)
 
-demo: $(STAMP)
+# The kernel compiled ahead of time beside its source (~2 min; rebuilt when kernel.py changes): no
+# process then imports numba or compiles. Where it cannot be built, this warms numba's cache instead.
+$(KERNEL): $(STAMP) shared/model/kernel.py
+	$(PY) -m teleop.shared.model.kernel --aot
+	touch $(KERNEL)
+
+demo: $(KERNEL)
 	$(VENV)/bin/teleop-demo --scenario $(SCENARIO) --duration $(DURATION) --out $(OUT) --viewer save
 
-sim: $(STAMP)
+sim: $(KERNEL)
 	$(VENV)/bin/teleop-sim --scenario $(SCENARIO) --out out/sim
 
 # make test runs in two phases: every test not marked `serial` on TEST_JOBS pytest-xdist workers,
@@ -39,13 +45,13 @@ define two_phase_pytest
 	exit $$status
 endef
 
-test: $(STAMP)
+test: $(KERNEL)
 	$(call two_phase_pytest,$(TEST_MARKS))
 
-test-fuzz: $(STAMP)
+test-fuzz: $(KERNEL)
 	$(PY) -m pytest -q -m fuzz
 
-test-fast: $(STAMP)
+test-fast: $(KERNEL)
 	$(call two_phase_pytest,$(FAST_MARKS))
 
 # lint, format and types; mypy reads the package through .venv/mypy/teleop, a link to this folder
@@ -56,10 +62,10 @@ check: $(STAMP)
 	mkdir -p $(VENV)/mypy && ln -sfn ../.. $(VENV)/mypy/teleop
 	$(VENV)/bin/mypy
 
-bench: $(STAMP)
+bench: $(KERNEL)
 	$(PY) -m teleop.tools.bench --out docs/BENCHMARKS.md
 
-soak: $(STAMP)
+soak: $(KERNEL)
 	$(VENV)/bin/teleop-soak --duration $(DURATION) --profile jitter-loss --out out/soak
 
 clean:

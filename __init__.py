@@ -5,9 +5,19 @@ and ``teleop.tools`` (``pyproject.toml`` maps the package ``teleop`` onto the re
 site-packages gains one top-level name and nothing generic like ``shared`` or ``tools``.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
-try:
-    __version__ = version("teleop")
-except PackageNotFoundError:  # a checkout without an install
-    __version__ = "0+unknown"
+
+def __getattr__(name: str) -> Any:
+    """``__version__`` on first use: importlib.metadata costs ~50 ms at start-up, and only ``--version``
+    and the reports need it."""
+    if name != "__version__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("teleop")
+    except PackageNotFoundError:  # a checkout without an install
+        value = "0+unknown"
+    globals()["__version__"] = value
+    return value

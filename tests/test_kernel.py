@@ -294,7 +294,7 @@ def test_plain_python_fallback_gives_the_compiled_numbers() -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(not kernel.COMPILED, reason="numba is not installed")
 def test_a_cold_compile_says_so_and_a_warm_cache_is_silent(tmp_path: Path) -> None:
-    cache = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    cache = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache"), "TELEOP_NO_AOT": "1"}  # the JIT, its cache empty
     cold = _run(cache)
     assert cold.returncode == 0, cold.stderr
     assert cold.stderr.startswith("compiling the numba kernel (first run, ~")
@@ -326,3 +326,42 @@ def test_a_clamp_keeps_a_nan_visible_to_the_finiteness_checks() -> None:
     assert math.isnan(kernel._clamp(math.nan, 2.0))
     assert kernel._clamp(math.inf, 2.0) == 2.0 and kernel._clamp(-math.inf, 2.0) == -2.0
     assert [kernel._clamp(v, 2.0) for v in (-3.0, -2.0, 0.5, 2.0, 3.0)] == [-2.0, -2.0, 0.5, 2.0, 2.0]
+
+
+# -- the ahead-of-time build -----------------------------------------------------------------
+
+
+def test_an_aot_build_from_another_source_is_ignored(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A build whose tag is not this source's hash (kernel.py edited since) is never loaded; the
+    environment switches keep it out too."""
+    import types
+
+    stale = types.SimpleNamespace(source_tag=lambda: kernel._source_tag() ^ 1)
+    fresh = types.SimpleNamespace(source_tag=kernel._source_tag)
+    for module, expected in ((stale, None), (fresh, fresh)):
+        monkeypatch.setattr(kernel.importlib, "import_module", lambda name, m=module: m)
+        assert kernel._load_aot() is expected
+        for flag in ("TELEOP_NO_AOT", "TELEOP_NO_NUMBA"):
+            monkeypatch.setenv(flag, "1")
+            assert kernel._load_aot() is None
+            monkeypatch.delenv(flag)
+    assert kernel._source_tag() == kernel._source_tag() < 2**60
+
+
+def test_every_entry_point_is_exported_with_its_signature() -> None:
+    entry_points = {"law_torque", "plant_step", "tick", "coupled", "wall_step", "run_scenario"}
+    assert entry_points <= set(kernel._AOT_EXPORTS) <= set(kernel.__all__) | {"_probe"}
+    for name, (signature, func) in kernel._AOT_EXPORTS.items():
+        assert signature.startswith("void(") and func.__name__ == name
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(kernel.MODE != "aot", reason="no up-to-date AOT build (python -m teleop.shared.model.kernel --aot)")
+def test_the_aot_build_gives_the_jit_numbers_without_importing_numba() -> None:
+    aot = _run({})
+    jit = _run({"TELEOP_NO_AOT": "1"})
+    assert aot.returncode == 0 and jit.returncode == 0, aot.stderr + jit.stderr
+    assert aot.stdout == jit.stdout and aot.stdout.startswith("True ")
+    probe = "import sys; from teleop.shared.model import kernel; print(kernel.MODE, 'numba' in sys.modules)"
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert run.stdout.split() == ["aot", "False"], run.stderr

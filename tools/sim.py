@@ -342,11 +342,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _available_memory() -> int:
+    """Bytes of memory available now: Linux's MemAvailable, else psutil's (~30 ms to import)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import psutil
+
+    return int(psutil.virtual_memory().available)
+
+
 def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
     """A run of at least one tick whose trace (both stations' rows, float64, held in memory by
     either engine) fits in half the memory available now; else a UsageError naming --duration."""
-    import psutil
-
     seconds = scenario.duration if duration is None else duration
     if seconds < scenario.dt:
         raise UsageError(f"--duration {seconds:g} is shorter than one tick (dt = {scenario.dt:g} s)")
@@ -356,7 +368,7 @@ def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
     n = scenario.dof
     width = len(LocalStation.schema_for(n)) + len(RemoteStation.schema_for(n))
     need = int(round(seconds / scenario.dt)) * width * 8
-    free = psutil.virtual_memory().available
+    free = _available_memory()
     if need > free // 2:
         raise UsageError(f"--duration {seconds:g}: the trace would need {need / 2**30:.1f} GiB of memory "
                          f"({free / 2**30:.1f} GiB available); run it shorter (the daemons stream theirs to disk)")  # fmt: skip

@@ -14,6 +14,7 @@ force (N, 2) whatever n is. Definitions are in docs/PAPER.md.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -43,7 +44,16 @@ def scenario_time(trace: Mapping[str, np.ndarray]) -> np.ndarray:
 
 
 def _dt(t: np.ndarray) -> float:
-    return float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    """The median step of ``t`` (s), as ``np.median(np.diff(t))`` computes it (whose first call imports
+    numpy.ma, ~15 ms of a teleop-sim run)."""
+    if len(t) < 2:
+        return 0.0
+    d = np.diff(t)
+    m = len(d) // 2
+    if len(d) % 2:
+        return float(np.partition(d, m)[m]) if not np.isnan(d).any() else math.nan
+    part = np.partition(d, (m - 1, m))
+    return float((part[m - 1] + part[m]) / 2.0) if not np.isnan(d).any() else math.nan
 
 
 def high_frequency(x: np.ndarray, n: int) -> np.ndarray:

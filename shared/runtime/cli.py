@@ -97,8 +97,21 @@ def command_parser(prog: str, summary: str, example: str | Sequence[str], *, epi
     tail = ("Example:" if len(examples) == 1 else "Examples:") + "\n\n" + "\n".join(f"  {e}" for e in examples)
     parser = parser_class(prog=prog, description=summary, formatter_class=HelpFormatter,
                                      epilog=f"{epilog}\n\n{tail}" if epilog else tail, **kwargs)  # fmt: skip
-    parser.add_argument("--version", action="version", version=version_line(prog), help="print the version and exit")
+    parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     return parser
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: prints :func:`version_line` and exits 0, reading the version only then
+    (importlib.metadata costs ~50 ms, which every other run of a command would pay)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:  # fmt: skip
+        print(version_line(parser.prog))
+        parser.exit()
 
 
 class UsageError(Exception):
