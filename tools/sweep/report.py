@@ -77,6 +77,19 @@ def _panels(sweep: Sweep) -> list[tuple[str, int | None]]:
     return [(law, k) for law in sweep.laws for k in third]
 
 
+def _scale(ax: Any, which: str, log: bool) -> None:
+    """A linear axis, or a log one ticked at 1, 2, 5 x 10^k with plain labels ("0.2", "5") and no minor
+    ticks (matplotlib's default log ticks typeset each label, minor ones too, as mathtext: slow to lay out)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
+
+    getattr(ax, f"set_{which}scale")("log" if log else "linear")
+    axis = getattr(ax, f"{which}axis")
+    if log:
+        axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+        axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+        axis.set_minor_locator(NullLocator())
+
+
 def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, path: Path) -> Path:
     """One figure of ``metric`` over the first two axes, a panel per law (and third-axis value)."""
     import matplotlib
@@ -120,8 +133,8 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
         op = sweep.operating_point(law)
         if op[0] is not None and op[1] is not None:
             ax.plot([op[0]], [op[1]], marker="*", ms=16, mec="black", mfc="white", ls="none")
-        ax.set_xscale("log" if ax_x.log else "linear")
-        ax.set_yscale("log" if ax_y.log else "linear")
+        _scale(ax, "x", ax_x.log)
+        _scale(ax, "y", ax_y.log)
         ax.set_xlabel(_short(ax_x.label))
         ax.set_ylabel(_short(ax_y.label))
         third = "" if k is None else f", {_short(sweep.axes[2].label)} = {sweep.axes[2].values[k]:.3g}"
@@ -155,7 +168,7 @@ def draw_lines(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metrics: Seq
         op = sweep.operating_point(sweep.laws[0])[0]
         if op is not None:
             ax.axvline(op, color="k", ls=":", lw=1)
-        ax.set_xscale("log" if axis.log else "linear")
+        _scale(ax, "x", axis.log)
         ax.set_title(metric, fontsize=9)
         ax.tick_params(labelsize=7)
     for ax in axs.ravel()[n:]:

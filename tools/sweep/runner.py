@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import signal
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -218,6 +219,9 @@ class Runner:
         size = max(1, min(self.batch, -(-len(ordered) // (2 * jobs))))  # at least two batches per worker
         batches = [ordered[i : i + size] for i in range(0, len(ordered), size)]
         ctx = multiprocessing.get_context("spawn")
+        # one BLAS thread per worker: OpenBLAS's idle threads spin after a call (~6 % of a core each,
+        # perf), taken from the other worker; the workers inherit this environment
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         pool = ctx.Pool(min(jobs, len(batches)) or 1, initializer=_start_worker, initargs=(self.prepare,))
         try:
             for done in pool.imap_unordered(_call, [(self.point, b) for b in batches]):
