@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 from teleop.shared.runtime.cli import UsageError
@@ -73,3 +74,46 @@ def test_progress_is_read_from_the_daemons_status_lines(tmp_path: Path) -> None:
     assert line == ("teleop-demo [#######.............]    7/20 s | local coupled 1000 Hz late 95 us |e| 0.0041 "
                     "| remote ramping")  # fmt: skip
     assert "local starting" in progress_line("teleop-demo", 0.0, 20.0, {})
+
+
+@pytest.mark.multiprocess
+@pytest.mark.serial
+@pytest.mark.parametrize("when", ["starting", "running"])
+def test_a_sigterm_to_teleop_demo_stops_both_daemons(tmp_path: Path, free_port: Any, when: str) -> None:
+    """SIGTERM to the orchestrator, while its daemons start or while they run: it stops them (no
+    daemon left waiting for a start, or running on), says so and exits non-zero, at once."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    out = tmp_path / "demo"
+    cmd = [sys.executable, "-m", "teleop.tools.demo", "--duration", "60", "--viewer", "none", "--port",
+           str(free_port()), "--out", str(out)]  # fmt: skip
+    demo = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ | {"PYTHONUNBUFFERED": "1"})  # fmt: skip
+    me = psutil.Process(demo.pid)
+    give_up = time.monotonic() + 60.0
+    daemons: list[psutil.Process] = []
+    while time.monotonic() < give_up and demo.poll() is None:
+        daemons = me.children()
+        if len(daemons) == 2 and (when == "starting" or (out / "pair-start").exists()):  # written once both are ready
+            break
+        time.sleep(0.005)
+    assert len(daemons) == 2, "the demo never started its two daemons"
+    if when == "running":
+        time.sleep(3.0)  # past the agreed start (1.5 s after both were ready): the stations tick
+    demo.send_signal(signal.SIGTERM)
+    stdout, stderr = demo.communicate(timeout=30)
+    gone, alive = psutil.wait_procs(daemons, timeout=10)
+    logs = {p.name: p.read_text(errors="replace")[-600:] for p in out.glob("*.log")}
+    assert not alive, f"daemons left behind: {alive}; {logs}"
+    assert demo.returncode != 0, (stdout, stderr)
+    assert "interrupted" in stdout + stderr, (stdout, stderr)
+    if when == "running":  # what ran is kept: both stations' summaries and the pair's
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["failed"]["reason"] == "interrupted" and set(summary["exit_codes"]) == {"local", "remote"}

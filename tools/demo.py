@@ -45,6 +45,7 @@ from teleop.shared.runtime.cli import (
     command_parser,
     prepare_run_dir,
     run_command,
+    stop_on_sigterm,
     wants_debug,
     writable_dir,
 )
@@ -336,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
+        stop_on_sigterm()
         tty = sys.stdout.isatty()
         shown = {"last": 0.0}
 

@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -231,12 +232,12 @@ def start_pair(
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
     procs = {}
-    for side, extra in (("remote", extra_remote), ("local", extra_local)):
-        cmd = daemon_command(side, args, start_file, extra or [], placement)
-        procs[side] = subprocess.Popen(cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
     ready = [ready_path(start_file, side) for side in SIDES]
     give_up = time.perf_counter() + START_FILE_TIMEOUT_S
     try:
+        for side, extra in (("remote", extra_remote), ("local", extra_local)):
+            cmd = daemon_command(side, args, start_file, extra or [], placement)
+            _spawn(procs, side, cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
         while not all(r.exists() for r in ready) and time.perf_counter() < give_up:
             if any(p.poll() is not None for p in procs.values()):
                 break
@@ -250,6 +251,29 @@ def start_pair(
     start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
     write_start_file(start_file, start_at)
     return procs["local"], procs["remote"], start_at
+
+
+def _spawn(procs: dict[str, subprocess.Popen[bytes]], name: str, cmd: list[str], **kwargs: Any) -> None:
+    """``procs[name] = subprocess.Popen(cmd, **kwargs)``, with SIGINT and SIGTERM held until it is stored.
+
+    A signal raised inside Popen (after the fork, while it waits for the exec) would leave a started
+    daemon with no Popen object: never stopped, it would wait for its start for minutes. Held, the
+    signal is raised again once the process is in ``procs``, where the caller's clean-up finds it.
+    """
+    if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
+        procs[name] = subprocess.Popen(cmd, **kwargs)
+        return
+    held: list[int] = []
+    kept = {
+        sig: signal.signal(sig, lambda signum, frame: held.append(signum)) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        procs[name] = subprocess.Popen(cmd, **kwargs)
+    finally:
+        for sig, handler in kept.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        for sig in held:
+            signal.raise_signal(sig)
 
 
 def tidy_start(out: Path) -> None:

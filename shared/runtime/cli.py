@@ -21,6 +21,7 @@ import fnmatch
 import math
 import os
 import shutil
+import signal
 import sys
 import textwrap
 import traceback
@@ -152,6 +153,17 @@ def run_command(prog: str, body: Callable[[], int], *, debug: bool = False) -> i
             traceback.print_exc()
     fail_line(prog, message)
     return code
+
+
+def stop_on_sigterm() -> None:
+    """From now on SIGTERM raises ``KeyboardInterrupt`` in the main thread (call it there): an
+    orchestrator (``teleop-demo``, ``teleop-soak``) then stops its daemons and writes its summary as
+    on Ctrl-C, instead of dying and leaving them waiting for a start that never comes."""
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
 
 
 def wants_debug(argv: list[str] | None) -> bool:
