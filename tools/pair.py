@@ -231,7 +231,7 @@ def start_pair(
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
-    procs = {}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
     ready = [ready_path(start_file, side) for side in SIDES]
     give_up = time.perf_counter() + START_FILE_TIMEOUT_S
     try:
@@ -272,8 +272,8 @@ def _spawn(procs: dict[str, subprocess.Popen[bytes]], name: str, cmd: list[str],
     finally:
         for sig, handler in kept.items():
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        for sig in held:
-            signal.raise_signal(sig)
+        for signum in held:
+            signal.raise_signal(signum)
 
 
 def tidy_start(out: Path) -> None:
