@@ -564,15 +564,15 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
                          f"{_f(r.get('us_per_tick'), '.1f')} us/tick", f"a point {_f(r['point_median_s'], '.3f')} s "
                          "(both stations, metrics included)"])  # fmt: skip
     lines.append(markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl"))
-    lines += ["", "The full map: `python -m teleop.tools.bench --only sweep --sweep-grid 20` (the default grid is "
-              "smaller, to keep `make bench` short).", ""]  # fmt: skip
+    lines += ["", "This section alone: `python -m teleop.tools.bench --only sweep [--sweep-grid N]` (the map is "
+              "20 x 20 by default, the issue's figure).", ""]  # fmt: skip
     return "\n".join(lines)
 
 
 def run_sweep_section(quick: bool, grid: int | None) -> str:
     """Both stages of the section and its markdown."""
     engines = bench_engines(1 if quick else 3)
-    sweep = bench_sweep(grid or (4 if quick else 8), 4 if quick else 8)
+    sweep = bench_sweep(grid or (4 if quick else 20), 4 if quick else 8)
     return sweep_markdown(engines, sweep)
 
 
@@ -605,7 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
         "stage)",
     )
     p.add_argument("--sweep-grid", default=None, metavar="N", help="the sweep section's map is N x N, 1-100 "
-                   "(default 8, 4 with --quick; 20 is the issue's figure)")  # fmt: skip
+                   "(default 20, the issue's figure; 4 with --quick)")  # fmt: skip
     return p
 
 
