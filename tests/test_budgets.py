@@ -73,12 +73,21 @@ def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path, monkeypatch
                                         viewer=parse_viewer(f"save={tmp_path}"), worker_mb=1.0)  # fmt: skip
         # Until two replacements were seen, not for a fixed time: each new worker's start-up
         # (importing rerun, ~1-3 s on a loaded VM) is what paces the rotations.
+        # Then until rows reached the newest worker too: a worker closed before any row came has
+        # only the static scene in its segment (stopping at the second rotation lost that race).
         start = time.perf_counter()
         k = 0
-        while sink.stats()["rotations"] < 2 and time.perf_counter() - start < 40.0:
+        newest: tuple[int, int] | None = None  # (rotations, rows_sent) when the newest worker was first seen
+        while time.perf_counter() - start < 40.0:
             k += 1
             sink.append((k * 1e-3, *([0.2] * 21)))
             time.sleep(0.001)
+            st = sink.stats()
+            if st["rotations"] >= 2:
+                if newest is None or newest[0] != st["rotations"]:
+                    newest = (st["rotations"], st["rows_sent"])
+                elif st["rows_sent"] > newest[1]:
+                    break
     finally:
         sink.close()
     stats = sink.stats()
