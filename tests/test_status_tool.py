@@ -34,7 +34,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     from teleop.tools.demo import build_parser as demo_parser
     from teleop.tools.pair import loopback_placement, start_pair, start_router, stop_process
 
-    port_a, port_router, duration = free_port(), free_port(), 12.0
+    port_a, port_router, duration = free_port(), free_port(), 120.0  # stopped once the queries are done
 
     def args(session: str, out: Path) -> Any:
         return demo_parser().parse_args(["--duration", str(duration), "--viewer", "none", "--out", str(out),
@@ -49,17 +49,17 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
         )
         procs = [a[0], a[1], b[0], b[1]]
         time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
-        # The two queries that need the stations alive run inside the pairs' run (12 s: they
-        # start 2 s in and take ~2.5 s and ~1 s plus their start-ups, a few s on a loaded VM; a
-        # shorter run could end first and a station shows "gone"); the query that finds nothing
-        # needs no station and runs after.
+        # The two queries that need the stations alive run inside the pairs' run (they start 2 s
+        # in and take ~2.5 s and ~1 s plus their start-ups: 12.3 s in all once on a loaded VM, past
+        # a 12 s run); the pairs are then stopped (SIGTERM: a clean stop), and the query that
+        # finds nothing needs no station and runs after.
         listed = subprocess.run(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
                                            "--json", "--wait", "2.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
         table = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
                                           "--count", "2", "--every", "0.5", "--session", "pairB"),
                                capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
         alive_until = time.perf_counter()
-        codes = [stop_process(p, a[2] + duration + 15) for p in procs]
+        codes = [stop_process(p, time.perf_counter()) for p in procs]
         nothing = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--session",
                                             "nosuch", "--wait", "1.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
     finally:
