@@ -17,10 +17,16 @@ from typing import Any, cast
 
 import numpy as np
 from teleop.local_station.station import LocalStation
-from teleop.remote_station.station import RemoteStation
+from teleop.remote_station.station import RemoteStation, make_plant
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import effective_limits
-from teleop.shared.core.kernel_engine import ENGINES, kernel_engine_supports, run_kernel_engine
+from teleop.shared.core.kernel_engine import (
+    ENGINES,
+    hybrid_engine_supports,
+    kernel_engine_supports,
+    run_hybrid_engine,
+    run_kernel_engine,
+)
 from teleop.shared.core.metrics import convergence_time, quality, settling, verdict
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
@@ -41,20 +47,27 @@ PHASES = (
 
 
 def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str]:
-    """(engine, why) for ``--engine requested``: ``"kernel"`` or ``"stations"``.
+    """(engine, why) for ``--engine requested``: ``"kernel"``, ``"hybrid"`` or ``"stations"``.
 
-    ``auto`` is the kernel engine when it supports the scenario, else the stations; ``kernel`` on a
-    scenario it does not support is a ``ValueError`` with the reason.
+    ``auto`` is the kernel engine when it supports the scenario, else the hybrid engine (a pymunk
+    scenario), else the stations; ``kernel`` or ``hybrid`` on a scenario it does not support is a
+    ``ValueError`` with the reason.
     """
     if requested not in ENGINES:
         raise ValueError(f"unknown engine {requested!r} (known: {', '.join(ENGINES)})")
     if requested == "stations":
         return "stations", "asked for (--engine stations)"
     why = kernel_engine_supports(scenario)
-    if why is None:
+    if why is None and requested != "hybrid":
         return "kernel", "asked for (--engine kernel)" if requested == "kernel" else "the kernel engine supports it"
     if requested == "kernel":
         raise ValueError(f"--engine kernel cannot run {scenario.name}: {why}")
+    why_hybrid = hybrid_engine_supports(scenario)
+    if why_hybrid is None:
+        return "hybrid", "asked for (--engine hybrid)" if requested == "hybrid" else (
+            "the hybrid engine supports it (the kernel engine cannot: pymunk physics)")  # fmt: skip
+    if requested == "hybrid":
+        raise ValueError(f"--engine hybrid cannot run {scenario.name}: {why_hybrid}")
     return "stations", f"the kernel engine cannot run it: {why}"
 
 
@@ -64,8 +77,9 @@ def simulate(
     """Run the scenario; returns (merged trace arrays, real-time factor of the stepping).
 
     ``engine``: ``"stations"`` (the two sans-I/O stations stepped in Python), ``"kernel"`` (the
-    whole run in one compiled call, :mod:`teleop.shared.core.kernel_engine`; the same trace up to
-    rounding) or ``"auto"`` (:func:`choose_engine`). The local epoch is 1 and the remote 2 (fixed,
+    whole run in one compiled call, :mod:`teleop.shared.core.kernel_engine`), ``"hybrid"`` (a
+    compiled call a tick around the pymunk world stepped in Python) or ``"auto"``
+    (:func:`choose_engine`); the compiled engines give the stations' trace bit for bit. The local epoch is 1 and the remote 2 (fixed,
     so a run is a pure function of the scenario and its seed). The scenario's ``[station]`` table
     is checked as the daemons check it (a misspelt field is a ``ConfigError`` here too, not silently
     ignored).
@@ -74,7 +88,7 @@ def simulate(
         from teleop.shared.runtime.daemon_cli import StationSettings
 
         StationSettings.from_config(scenario.station, "station")
-    if choose_engine(scenario, engine)[0] == "kernel":
+    if choose_engine(scenario, engine)[0] != "stations":
         trace, factor, _ = simulate_kernel(scenario, duration=duration)
         return trace, factor
     dt = scenario.dt
@@ -101,11 +115,16 @@ def simulate(
 def simulate_kernel(
     scenario: Scenario, *, duration: float | None = None
 ) -> tuple[dict[str, np.ndarray], float, dict[str, Any]]:
-    """The kernel engine's run as :func:`simulate`'s (trace, factor), plus its counters per side.
+    """The compiled engine's run as :func:`simulate`'s (trace, factor), plus its counters per side:
+    the kernel engine's, or with pymunk physics the hybrid engine's (around the remote station's own
+    world, :func:`~teleop.remote_station.station.make_plant`).
 
     The rows are split by the stations' own schemas, so the trace has the stations' keys and shapes.
     """
-    run = run_kernel_engine(scenario, duration=duration)
+    if scenario.remote_physics == "pymunk":
+        run = run_hybrid_engine(scenario, make_plant(scenario), duration=duration)
+    else:
+        run = run_kernel_engine(scenario, duration=duration)
     n = scenario.dof
     schemas = (LocalStation.schema_for(n), RemoteStation.schema_for(n))
     for schema, rows in zip(schemas, (run.rows_local, run.rows_remote), strict=True):
@@ -333,8 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument(
         "--engine", default="auto", choices=ENGINES, help="stations: the two stations stepped in Python; kernel: the "
-        "whole run in one compiled call (the same trace, bit for bit; not with pymunk physics); auto (default): "
-        "the kernel when it supports the scenario",
+        "whole run in one compiled call (not with pymunk physics); hybrid: the stations compiled, one call a tick, "
+        "the pymunk world stepped in Python between (pymunk physics only); both give the stations' trace bit for "
+        "bit; auto (default): kernel, else hybrid, else stations",
     )  # fmt: skip
     parser.add_argument(
         "--compare", action="store_true", help="run the three paper scenarios and compare them (writes compare.json)"
@@ -393,7 +413,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
-    except (ValueError, UsageError) as exc:  # --engine kernel on a scenario it cannot run; a run too long or short
+    except (
+        ValueError,
+        UsageError,
+    ) as exc:  # --engine kernel/hybrid on a scenario it cannot run; a run too long or short
         fail_line("teleop-sim", str(exc))
         return 2
     try:

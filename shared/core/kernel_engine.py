@@ -28,6 +28,14 @@ What the engine does not run it refuses (:func:`kernel_engine_supports` says why
 world (it cannot be called from compiled code). The numba cache of the engine lives with the
 rest of the kernel in ``kernel.py`` (numba's cache is per file: a jitted function in another
 file would keep stale code when the kernel changes).
+
+The hybrid engine (:func:`run_hybrid_engine`, ``teleop-sim --engine hybrid``) runs the pymunk
+scenarios: the same packed arrays and the same compiled station code, one call of
+:func:`teleop.shared.model.kernel.hybrid_tick` a tick (the remote's end of the last tick, the
+local's whole tick, the remote's tick up to its plant step), and between the calls the remote
+plant (the caller's :class:`~teleop.remote_station.world.ArmWorld`) stepped in Python under the
+net torque the kernel left, its state, contact force and tau_e written back, read as the remote
+station reads them. Its trace too is the stations engine's bit for bit.
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from teleop.shared.core.coupling import coupling_from_scenario
 from teleop.shared.core.scenario import Scenario
+from teleop.shared.core.station import Plant
 from teleop.shared.model import kernel
 from teleop.shared.model.laws import HoldLaw, law_gains, saturate
 from teleop.shared.protocol.channel import DelayLine
@@ -48,11 +57,19 @@ from teleop.shared.protocol.delay import ConstantDelay, SinusoidDelay
 from teleop.shared.protocol.loss import NoLoss
 from teleop.shared.side import SIDES
 
-__all__ = ["ENGINES", "EngineRun", "channel_schedule", "kernel_engine_supports", "run_kernel_engine"]
+__all__ = [
+    "ENGINES",
+    "EngineRun",
+    "channel_schedule",
+    "hybrid_engine_supports",
+    "kernel_engine_supports",
+    "run_hybrid_engine",
+    "run_kernel_engine",
+]
 
-ENGINES = ("stations", "kernel", "auto")
-"""``teleop-sim --engine``: the Python stations, this module's compiled engine, or the kernel when it
-supports the scenario."""
+ENGINES = ("stations", "kernel", "hybrid", "auto")
+"""``teleop-sim --engine``: the Python stations, this module's compiled engine, the compiled stations
+around a pymunk world stepped in Python, or the fastest of those that runs the scenario."""
 
 _SCHEDULES: OrderedDict[str, tuple[np.ndarray, ...]] = OrderedDict()
 _SCHEDULES_KEPT = 32  # a sweep over gains reuses each channel; 35 s at 1 kHz is ~0.6 MB a direction
@@ -62,7 +79,20 @@ def kernel_engine_supports(scenario: Scenario) -> str | None:
     """None when the kernel engine runs ``scenario`` as the stations would, else why not (one line)."""
     if scenario.remote_physics == "pymunk":
         return ('the remote physics is "pymunk" (the pymunk world cannot run in compiled code; '
-                '[remote] physics = "fast-wall" or "model" can)')  # fmt: skip
+                'the hybrid engine steps it between compiled ticks, and [remote] physics = "fast-wall" or "model" '
+                'run whole in the kernel)')  # fmt: skip
+    return _laws_supported(scenario)
+
+
+def hybrid_engine_supports(scenario: Scenario) -> str | None:
+    """None when the hybrid engine runs ``scenario`` as the stations would, else why not (one line)."""
+    if scenario.remote_physics != "pymunk":
+        return (f'the remote physics is "{scenario.remote_physics}", not "pymunk" (the kernel engine runs it '
+                "whole, faster)")  # fmt: skip
+    return _laws_supported(scenario)
+
+
+def _laws_supported(scenario: Scenario) -> str | None:
     for side in SIDES:
         law = scenario.make_law(side)
         try:
@@ -179,6 +209,10 @@ def _operator(scenario: Scenario) -> np.ndarray:
     return np.array([*head, *op.alpha, *op.torque_limit, *points], dtype=np.float64)
 
 
+_PLANT_KIND = {"model": kernel.PLANT_MODEL, "fast-wall": kernel.PLANT_WALL, "pymunk": kernel.PLANT_EXTERNAL}
+"""The remote plant's kind in the coupling row (``E_WALL``) by ``[remote] physics``."""
+
+
 def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
     """One station's arrays as :class:`~teleop.shared.core.station.Station` packs them."""
     params = scenario.side(side)
@@ -197,7 +231,7 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
         1.0 if rate is not None else 0.0, rate._span if rate is not None else 0.0, safety.coordination_error,
         1.0 if safety.recovery == "auto" else 0.0, safety.backoff_s, safety.backoff_factor, safety.max_auto_rearms,
         float(derivative.max_samples if rate is None else max(derivative.max_samples, rate.max_samples)),
-        1.0 if side == "remote" and scenario.remote_physics == "fast-wall" else 0.0,
+        _PLANT_KIND[scenario.remote_physics] if side == "remote" else kernel.PLANT_MODEL,
         (4.0 if side == "local" else 2.0) + 8 * n,
     ]  # fmt: skip
     cp[kernel.E_HEAD :] = [*cpar.velocity_limit, *safety.q_min, *safety.q_max, *peer.q0, *peer.dq0, *tau_prev,
@@ -266,6 +300,62 @@ def run_kernel_engine(scenario: Scenario, *, duration: float | None = None) -> E
         steps, dt, *(_stack([s[key] for s in sides]) for key in ("plant", "gains", "hold", "safety", "coupling")),
         _wall(scenario), _disturbance(scenario), _operator(scenario), to_local, to_remote, rows_l, rows_r, states,
     )  # fmt: skip
+    counters = {
+        str(side): {name: int(states[i, kernel.V_FAULTS + j]) for j, name in enumerate(kernel.ENGINE_STATS)}
+        for i, side in enumerate(SIDES)
+    }
+    return EngineRun(rows_l, rows_r, counters, time.perf_counter() - start)
+
+
+def run_hybrid_engine(scenario: Scenario, plant: Plant, *, duration: float | None = None) -> EngineRun:
+    """Run ``scenario`` in the hybrid engine, ``plant`` its remote arm (the caller's
+    :class:`~teleop.remote_station.world.ArmWorld` at the scenario's q0, dq0, as the remote station
+    makes it); a result laid out as :func:`run_kernel_engine`'s.
+
+    Each tick is one :func:`kernel.hybrid_tick` call and one ``plant.step`` under the net torque it
+    left (a list of floats, as the station passes its tuple), then ``plant.q``, ``plant.dq``,
+    ``plant.contact_force`` and ``plant.tau_e`` written back (the values the remote station reads
+    for its next sample and its row). A non-finite plant state is counted as a fault, as
+    ``station.plant_failed`` counts it; a plant that resets itself on divergence (``diverged``: the
+    model plants, which the kernel engine runs whole) is refused. ``elapsed_s`` as
+    :func:`run_kernel_engine`'s. Raises ``ValueError`` with :func:`hybrid_engine_supports`'s reason
+    when the engine cannot run the scenario.
+    """
+    why = hybrid_engine_supports(scenario)
+    if why is not None:
+        raise ValueError(f"the hybrid engine cannot run {scenario.name}: {why}")
+    if hasattr(plant, "diverged"):
+        raise ValueError(f"the hybrid engine steps a plant that keeps its own state, not {type(plant).__name__}")
+    kernel.warm_hybrid()
+    start = time.perf_counter()
+    dt, n = scenario.dt, scenario.dof
+    steps = int(round((duration if duration is not None else scenario.duration) / dt))
+    to_local, to_remote = _schedules(scenario, steps)
+    sides = [_side_arrays(scenario, s) for s in SIDES]
+    keys = ("plant", "gains", "hold", "safety", "coupling")
+    params = _stack([s[key] for key in keys for s in sides] + [_wall(scenario), _disturbance(scenario),
+                                                                _operator(scenario)])  # fmt: skip
+    assert params.shape[0] == kernel.H_ROWS
+    sched = np.zeros((2 + len(to_local) + len(to_remote), 2), dtype=np.int64)
+    sched[1] = (len(to_local), len(to_remote))
+    sched[2 : 2 + len(to_local)] = to_local
+    sched[2 + len(to_local) :] = to_remote
+    rows_l = np.zeros((steps, 9 * n + 4))
+    rows_r = np.zeros((steps, 8 * n + 6))
+    states = np.zeros((2, kernel.V_HEAD + 3 * n + 1))
+    hold_hist = np.zeros((2, steps))
+    work = np.zeros((2, kernel.hybrid_work_width(n)))
+    cap = max(int(s["coupling"][kernel.E_MAX_SAMPLES]) + 2 for s in sides)
+    rings = np.zeros((2, cap, n + 3))
+    io = np.zeros(4 * n + 2)
+    io[: 2 * n] = (*plant.q, *plant.dq)
+    head, net = io[: 3 * n + 2], io[3 * n + 2 :]  # views: what the plant writes, what it is driven by
+    tick, step = kernel.hybrid_tick, plant.step
+    for k in range(steps):
+        tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
+        step(net.tolist(), dt)
+        head[:] = (*plant.q, *plant.dq, *plant.contact_force, *plant.tau_e)
+    tick(steps, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
     counters = {
         str(side): {name: int(states[i, kernel.V_FAULTS + j]) for j, name in enumerate(kernel.ENGINE_STATS)}
         for i, side in enumerate(SIDES)

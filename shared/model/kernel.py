@@ -86,6 +86,8 @@ __all__ = [
     "run_scenario",
     "warm",
     "warm_engine",
+    "warm_hybrid",
+    "hybrid_tick",
 ]
 
 
@@ -1257,20 +1259,23 @@ O_K, O_B, O_K_H, O_REPEAT, O_POINTS, O_HEAD = 0, 1, 2, 3, 4, 5
 alpha (n), torque_limit (n) and each set-point (t, q (n))."""
 
 
-@_jit
-def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, gains: np.ndarray,
-             hold: np.ndarray, safety: np.ndarray, plant: np.ndarray, wall: np.ndarray, dist: np.ndarray,
-             op: np.ndarray, arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray,
-             rows: np.ndarray, hold_hist: np.ndarray, xp: np.ndarray, xc: np.ndarray, cout: np.ndarray,
-             c: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray,
-             one: np.ndarray, q: np.ndarray, dq: np.ndarray, extra: np.ndarray, w: np.ndarray, net: np.ndarray,
-             target: np.ndarray, scratch: np.ndarray) -> int:  # fmt: skip
-    """Station.step of one side at tick k (t = k dt) without catch-up (the simulator never misses
-    a tick); writes the trace row ``rows[k]`` and the hold code sent; returns the arrivals cursor.
+PLANT_MODEL, PLANT_WALL, PLANT_EXTERNAL = 0.0, 1.0, 2.0
+"""``couplings[side, E_WALL]``: the side's plant is the free chain (:func:`_plant_step`), the chain
+against the wall (:func:`_wall_step`), or stepped outside the kernel (the pymunk world, between
+:func:`hybrid_tick` calls)."""
 
-    ``one`` (1), ``q``, ``dq`` (the state sampled: plant.q, plant.dq before the step), ``extra``,
-    ``w``, ``net``, ``target`` (n each) and ``scratch`` are the side's work arrays (views made once
-    by :func:`_run_ticks`, outside its loop).
+
+@_jit
+def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp: np.ndarray,
+                    gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, dist: np.ndarray, op: np.ndarray,
+                    arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray, xp: np.ndarray,
+                    xc: np.ndarray, cout: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray,
+                    rvs: np.ndarray, one: np.ndarray, q: np.ndarray, dq: np.ndarray, extra: np.ndarray,
+                    w: np.ndarray, net: np.ndarray, target: np.ndarray, scratch: np.ndarray) -> int:  # fmt: skip
+    """Station.step of one side at tick k (t = k dt) up to the plant step: the arrivals received, the
+    plant's state ``xp`` sampled into ``q``, ``dq``, the coupling updated, the applied torque
+    (``cout``), the operator's torque (``extra``), the disturbance ``w`` and the set-point
+    (``target``, NaN without one); the net torque on the plant into ``net``. Returns the arrivals cursor.
     """
     while cur < arr.shape[0] and arr[cur, 1] < k:  # what the peer released at tick k - 1
         _receive(st, cp, n, t, dt, arr[cur, 0], arr[cur, 1], peer_rows, peer_hold, dts, dqs, rts, rvs, one)
@@ -1291,7 +1296,6 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
     _coupled(gains, hold, safety, xc, alpha, cout, scratch)
     if cout[3 * n + 2] != 0.0:
         _fault(st)
-    has_target = False
     for i in range(n):
         extra[i] = 0.0
         target[i] = math.nan
@@ -1308,7 +1312,6 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
                     cur_p = m
                 else:
                     break
-            has_target = True
             for i in range(n):
                 target[i] = op[p0 + cur_p * (n + 1) + 1 + i]
                 v = (op[O_K] * (target[i] - q[i]) - op[O_B] * dq[i] + op[O_HEAD + i]) - op[O_K_H] * cout[n + i]
@@ -1335,7 +1338,15 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
                 w[i] = 0.0
     for i in range(n):
         net[i] = cout[i] + extra[i] + w[i]
-    if cp[E_WALL] != 0.0:  # WallPlant.step
+    return cur
+
+
+@_jit
+def _station_plant(dt: float, n: int, st: np.ndarray, cp: np.ndarray, plant: np.ndarray, wall: np.ndarray,
+                   xp: np.ndarray, c: np.ndarray, q: np.ndarray, net: np.ndarray, scratch: np.ndarray) -> None:  # fmt: skip
+    """The plant step of a compiled plant under ``net`` (WallPlant.step or ModelPlant.step): a
+    non-finite result keeps the sampled position ``q``, stops the arm and counts a fault."""
+    if cp[E_WALL] == PLANT_WALL:  # WallPlant.step
         _wall_step(plant, wall, xp, net, dt, c, scratch)
         if not (_finite(xp, 0, 2 * n) and _finite(c, 0, C_HEAD)):
             for i in range(n):
@@ -1351,6 +1362,15 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
                 xp[i] = q[i]
                 xp[n + i] = 0.0
             _fault(st)
+
+
+@_jit
+def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, rows: np.ndarray,
+                 hold_hist: np.ndarray, q: np.ndarray, dq: np.ndarray, cout: np.ndarray, c: np.ndarray,
+                 extra: np.ndarray, w: np.ndarray, target: np.ndarray) -> None:  # fmt: skip
+    """The end of Station.step after the plant step: the trace row ``rows[k]`` (the remote's contact
+    from ``c``) and the hold code sent at tick k into ``hold_hist[k]``."""
+    h = V_HEAD
     rows[k, 0] = t
     for i in range(n):
         rows[k, 1 + i] = q[i]
@@ -1363,7 +1383,7 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
             rows[k, 1 + 5 * n + i] = w[i]
             rows[k, 1 + 6 * n + i] = cout[n + i]
             rows[k, 1 + 7 * n + i] = st[h + i]
-            rows[k, 4 + 8 * n + i] = target[i] if has_target else math.nan
+            rows[k, 4 + 8 * n + i] = target[i]  # NaN without a set-point
         j = 1 + 8 * n
     else:  # remote_schema: ... tau_e, f_contact, w_r, s_r, q_l_seen, delay, mode, alpha
         wall_on = cp[E_WALL] != 0.0
@@ -1379,7 +1399,58 @@ def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp:
     rows[k, j + 1] = st[V_MODE]
     rows[k, j + 2] = cout[3 * n + 1]
     hold_hist[k] = st[V_BLOCKING] if st[V_MODE] == HOLDING else 0.0  # PeerCoupling.hold_code
+
+
+@_jit
+def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, gains: np.ndarray,
+             hold: np.ndarray, safety: np.ndarray, plant: np.ndarray, wall: np.ndarray, dist: np.ndarray,
+             op: np.ndarray, arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray,
+             rows: np.ndarray, hold_hist: np.ndarray, xp: np.ndarray, xc: np.ndarray, cout: np.ndarray,
+             c: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray,
+             one: np.ndarray, q: np.ndarray, dq: np.ndarray, extra: np.ndarray, w: np.ndarray, net: np.ndarray,
+             target: np.ndarray, scratch: np.ndarray) -> int:  # fmt: skip
+    """Station.step of one side at tick k (t = k dt) without catch-up (the simulator never misses
+    a tick), its plant compiled: :func:`_station_sample`, :func:`_station_plant`, :func:`_station_row`.
+    Returns the arrivals cursor.
+
+    ``one`` (1), ``q``, ``dq`` (the state sampled: plant.q, plant.dq before the step), ``extra``,
+    ``w``, ``net``, ``target`` (n each) and ``scratch`` are the side's work arrays (views made once
+    by :func:`_run_ticks`, outside its loop).
+    """
+    cur = _station_sample(k, t, dt, n, side, st, cp, gains, hold, safety, dist, op, arr, cur, peer_rows, peer_hold,
+                          xp, xc, cout, dts, dqs, rts, rvs, one, q, dq, extra, w, net, target, scratch)  # fmt: skip
+    _station_plant(dt, n, st, cp, plant, wall, xp, c, q, net, scratch)
+    _station_row(k, t, n, side, st, cp, rows, hold_hist, q, dq, cout, c, extra, w, target)
     return cur
+
+
+@_jit
+def _ws_width(n: int) -> int:
+    """The length of a side's ``ws`` row in :func:`_run_ticks`: ``[one, q, dq, extra, w, net, target]``
+    (1 + 6 n), then the scratch that one tick's stages share."""
+    return 1 + 6 * n + max(_wall_ws(n), _coupled_ws(n), n * n + (FD_WS_EXTRA + 1) * n)
+
+
+@_jit
+def _start_side(n: int, cp: np.ndarray, st: np.ndarray, xp: np.ndarray, xc: np.ndarray) -> None:
+    """A side's state before its first tick: the station's (coupling waiting, or coupled on Theorem
+    2's initial history), its plant at (q0, dq0) in ``xp``, the last applied torque (the hold at q0) in ``xc``."""
+    v0 = E_HEAD
+    for i in range(st.shape[0]):
+        st[i] = 0.0
+    st[V_FRESH] = st[V_TPREV] = st[V_PEER_DELAY] = math.nan
+    st[V_PEER_MODE] = st[V_TOP] = -1.0
+    for i in range(n):
+        xc[5 * n + i] = cp[v0 + 5 * n + i]  # the last applied torque: the hold at q0
+        xp[i] = cp[v0 + 6 * n + i]
+        xp[n + i] = cp[v0 + 7 * n + i]
+    if cp[E_HISTORY] != 0.0:  # Theorem 2's initial history: coupled from t = 0
+        st[V_HISTORY] = 1.0
+        st[V_MODE] = COUPLED
+        st[V_ALPHA] = 1.0
+        for i in range(n):
+            st[V_HEAD + i] = cp[v0 + 3 * n + i]
+            st[V_HEAD + n + i] = cp[v0 + 4 * n + i]
 
 
 @_jit_entry(
@@ -1412,27 +1483,10 @@ def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, h
     xc = np.zeros((2, 6 * n))
     cout = np.zeros((2, 3 * n + 3))
     c = np.zeros((2, C_HEAD + n))
-    width = max(_wall_ws(n), _coupled_ws(n), n * n + (FD_WS_EXTRA + 1) * n)  # one tick's stages share it
-    ws = np.zeros((2, 1 + 6 * n + width))
+    ws = np.zeros((2, _ws_width(n)))
     hold_hist = np.zeros((2, steps))
-    v0 = E_HEAD
     for s in range(2):
-        cp = couplings[s]
-        st = states[s]
-        st[:] = 0.0
-        st[V_FRESH] = st[V_TPREV] = st[V_PEER_DELAY] = math.nan
-        st[V_PEER_MODE] = st[V_TOP] = -1.0
-        for i in range(n):
-            xc[s, 5 * n + i] = cp[v0 + 5 * n + i]  # the last applied torque: the hold at q0
-            xp[s, i] = cp[v0 + 6 * n + i]
-            xp[s, n + i] = cp[v0 + 7 * n + i]
-        if cp[E_HISTORY] != 0.0:  # Theorem 2's initial history: coupled from t = 0
-            st[V_HISTORY] = 1.0
-            st[V_MODE] = COUPLED
-            st[V_ALPHA] = 1.0
-            for i in range(n):
-                st[V_HEAD + i] = cp[v0 + 3 * n + i]
-                st[V_HEAD + n + i] = cp[v0 + 4 * n + i]
+        _start_side(n, couplings[s], states[s], xp[s], xc[s])
     _run_ticks(steps, dt, n, plants, gains, holds, safeties, couplings, wall, dist, op, to_local, to_remote, rows_l,
                rows_r, states, hold_hist, xp, xc, cout, c, dts, dqs, rts, rvs, ws)  # fmt: skip
 
@@ -1469,6 +1523,97 @@ def _run_ticks(steps: int, dt: float, n: int, plants: np.ndarray, gains: np.ndar
         cur_r = _station(k, t, dt, n, 1, st_r, cp_r, g_r, ho_r, sa_r, pl_r, wall, dist, op, to_remote, cur_r, rows_l,
                          hh_l, rows_r, hh_r, xp_r, xc_r, co_r, c_r, dt_r, dq_r, rt_r, rv_r, one_r, q_r, v_r, ex_r,
                          w_r, net_r, ta_r, sc_r)  # fmt: skip
+
+
+# -- one tick at a time, the remote plant stepped outside (the simulator's hybrid engine) --------
+
+H_PLANT, H_GAINS, H_HOLD, H_SAFETY, H_COUPLING = 0, 2, 4, 6, 8  # hybrid_tick's params: two rows each (local, remote)
+H_WALL, H_DIST, H_OP, H_ROWS = 10, 11, 12, 13  # then one row each; H_ROWS rows in all (zero-padded)
+
+
+@_jit
+def _work_width(n: int) -> int:
+    """The length of a side's row of :func:`hybrid_tick`'s ``work``: ``[xp (6 n), xc (6 n), cout
+    (3 n + 3), c (C_HEAD + n), ws (:func:`_ws_width`)]``, the arrays :func:`run_scenario` allocates."""
+    return 15 * n + 3 + C_HEAD + n + _ws_width(n)
+
+
+def hybrid_work_width(n: int) -> int:
+    """The width of :func:`hybrid_tick`'s ``work`` for n joints (:func:`_work_width`, from Python)."""
+    return int(_work_width(n))
+
+
+@_jit_entry(
+    "void(i8, i8, f8, f8[:, :], i8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:, :, :], f8[:])"
+)
+def hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.ndarray, rows_l: np.ndarray,
+                rows_r: np.ndarray, states: np.ndarray, hold_hist: np.ndarray, work: np.ndarray, rings: np.ndarray,
+                io: np.ndarray) -> None:  # fmt: skip
+    """Tick k of :func:`run_scenario`'s run with the remote plant stepped by the caller between calls.
+
+    Called for k = 0 ... ``steps``: the remote's end of tick k - 1 (k > 0; its plant's state and
+    contact after the step, which the caller wrote into ``io``), then the local station's whole
+    tick k and the remote's tick k up to its plant step (k < steps), whose net torque it leaves in
+    ``io``. The caller then steps its plant under that torque for dt (s) and writes the result.
+
+    ``params`` (:data:`H_ROWS`, width): two rows each of plants, gains, holds, safeties, couplings
+    (local, remote; the remote's ``E_WALL`` is :data:`PLANT_EXTERNAL`), then the wall, the
+    disturbances and the operator, as :func:`run_scenario` takes them. ``sched`` (2 + M_l + M_r, 2)
+    int64: row 0 the arrival cursors (local, remote; start at 0), row 1 (M_l, M_r), then
+    ``to_local`` and ``to_remote``. ``rows_l``, ``rows_r``, ``states`` as :func:`run_scenario`'s;
+    ``hold_hist`` (2, steps), ``work`` (2, :func:`_work_width`) and ``rings`` (2, cap, n + 3: the
+    velocity and rate estimators' rings, ``[t, t_rate, rate, q (n)]``) zeros to start, kept
+    between calls. ``io`` (4 n + 2): ``[q, dq, f_contact (2), tau_e, net (n)]``: the remote
+    plant's state, the wall's force on it (N, world frame) and tau_e (N m) after the step
+    (before the first call: its initial state, zero contact); the net torque (N m) written back.
+    """
+    _hybrid_tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
+
+
+@_jit
+def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.ndarray, rows_l: np.ndarray,
+                 rows_r: np.ndarray, states: np.ndarray, hold_hist: np.ndarray, work: np.ndarray, rings: np.ndarray,
+                 io: np.ndarray) -> None:  # fmt: skip
+    """:func:`hybrid_tick` on its arguments (no reference counting here)."""
+    n = int(params[H_PLANT, P_N])
+    m_l, m_r = sched[1, 0], sched[1, 1]
+    to_local, to_remote = sched[2 : 2 + m_l], sched[2 + m_l : 2 + m_l + m_r]
+    wall, dist, op = params[H_WALL], params[H_DIST], params[H_OP]
+    a, b, cc, d = 6 * n, 12 * n, 15 * n + 3, 16 * n + 3 + C_HEAD  # work: xp, xc, cout, c, ws
+    xp_l, xc_l, co_l, c_l, ws_l = work[0, :a], work[0, a:b], work[0, b:cc], work[0, cc:d], work[0, d:]
+    xp_r, xc_r, co_r, c_r, ws_r = work[1, :a], work[1, a:b], work[1, b:cc], work[1, cc:d], work[1, d:]
+    st_l, st_r, hh_l, hh_r = states[0], states[1], hold_hist[0], hold_hist[1]
+    cp_l, cp_r = params[H_COUPLING], params[H_COUPLING + 1]
+    q_r, v_r, ex_r = ws_r[1 : 1 + n], ws_r[1 + n : 1 + 2 * n], ws_r[1 + 2 * n : 1 + 3 * n]
+    w_r, net_r, ta_r = ws_r[1 + 3 * n : 1 + 4 * n], ws_r[1 + 4 * n : 1 + 5 * n], ws_r[1 + 5 * n : 1 + 6 * n]
+    if k == 0:
+        _start_side(n, cp_l, st_l, xp_l, xc_l)
+        _start_side(n, cp_r, st_r, xp_r, xc_r)
+    for i in range(2 * n):  # the remote plant as the caller left it
+        xp_r[i] = io[i]
+    c_r[C_FX] = io[2 * n]
+    c_r[C_FY] = io[2 * n + 1]
+    for i in range(n):
+        c_r[C_HEAD + i] = io[2 * n + 2 + i]
+    if k > 0:  # the end of the remote's tick k - 1
+        if not _finite(xp_r, 0, 2 * n):  # station.plant_failed: counted (the plant keeps its own state)
+            _fault(st_r)
+        _station_row(k - 1, (k - 1) * dt, n, 1, st_r, cp_r, rows_r, hh_r, q_r, v_r, co_r, c_r, ex_r, w_r, ta_r)
+    if k >= steps:
+        return
+    t = k * dt
+    sched[0, 0] = _station(k, t, dt, n, 0, st_l, cp_l, params[H_GAINS], params[H_HOLD], params[H_SAFETY],
+                           params[H_PLANT], wall, dist, op, to_local, sched[0, 0], rows_r, hh_r, rows_l, hh_l, xp_l,
+                           xc_l, co_l, c_l, rings[0, :, 0], rings[0, :, 3:], rings[0, :, 1], rings[0, :, 2:3],
+                           ws_l[:1], ws_l[1 : 1 + n], ws_l[1 + n : 1 + 2 * n], ws_l[1 + 2 * n : 1 + 3 * n],
+                           ws_l[1 + 3 * n : 1 + 4 * n], ws_l[1 + 4 * n : 1 + 5 * n], ws_l[1 + 5 * n : 1 + 6 * n],
+                           ws_l[1 + 6 * n :])  # fmt: skip
+    sched[0, 1] = _station_sample(k, t, dt, n, 1, st_r, cp_r, params[H_GAINS + 1], params[H_HOLD + 1],
+                                  params[H_SAFETY + 1], dist, op, to_remote, sched[0, 1], rows_l, hh_l, xp_r, xc_r,
+                                  co_r, rings[1, :, 0], rings[1, :, 3:], rings[1, :, 1], rings[1, :, 2:3], ws_r[:1],
+                                  q_r, v_r, ex_r, w_r, net_r, ta_r, ws_r[1 + 6 * n :])  # fmt: skip
+    for i in range(n):
+        io[3 * n + 2 + i] = net_r[i]
 
 
 # -- packing (Python) ----------------------------------------------------------------------
@@ -1707,6 +1852,36 @@ def warm_engine(stream: TextIO | None = None) -> float:
         if timer is not None:
             timer.cancel()
         _engine_warmed = True
+        return time.perf_counter() - start
+
+
+_hybrid_warmed = False
+
+
+def warm_hybrid(stream: TextIO | None = None) -> float:
+    """Compile :func:`hybrid_tick` (or load it from numba's cache) once per process; seconds taken.
+
+    As :func:`warm_engine`, with ``compiling the numba hybrid engine (first run, up to ~N s)...``;
+    a call of tick 0 of a run of no ticks, on arrays of the right types (n = 2).
+    """
+    global _hybrid_warmed
+    if _hybrid_warmed or MODE != "jit":
+        return 0.0
+    with _warm_lock:
+        if _hybrid_warmed:
+            return 0.0
+        notice = f"compiling the numba hybrid engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
+        timer = _announce_cold(notice, _cache_is_cold(("hybrid_tick",)), stream)
+        start = time.perf_counter()
+        n = 2
+        params = np.zeros((H_ROWS, E_HEAD + 8 * n))
+        params[H_PLANT : H_PLANT + 2, P_N] = n
+        hybrid_tick(0, 0, 1e-3, params, np.zeros((2, 2), dtype=np.int64), np.zeros((1, 9 * n + 4)),
+                    np.zeros((1, 8 * n + 6)), np.zeros((2, V_HEAD + 3 * n + 1)), np.zeros((2, 1)),
+                    np.zeros((2, hybrid_work_width(n))), np.zeros((2, 4, n + 3)), np.zeros(4 * n + 2))  # fmt: skip
+        if timer is not None:
+            timer.cancel()
+        _hybrid_warmed = True
         return time.perf_counter() - start
 
 
