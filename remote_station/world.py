@@ -64,6 +64,7 @@ no randomness).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from operator import sub
 from typing import Any
@@ -298,6 +299,65 @@ class ArmWorld:
         else:
             self._force = (0.0, 0.0)
             self._in_contact = False
+
+    def body_state(self) -> tuple[float, ...]:
+        """The bodies' absolute angles phi_i (rad) and angular rates (rad/s), base to tip: ``(*phi, *omega)``
+        (:attr:`q` and :attr:`dq` are their differences, ``phi_i - phi_{i-1}`` with ``phi_0 = 0``)."""
+        return (*(b.angle for b in self._bodies), *(b.angular_velocity for b in self._bodies))
+
+    def body_stepper(self, dt: float) -> Callable[[Sequence[float]], tuple[float, ...]]:
+        """A function doing :meth:`step` of dt (s) from the torque on each body (N m, ``tau_i -
+        tau_{i+1}``, ``tau_{n+1} = 0``: what :meth:`step` applies for joint torques tau), returning
+        ``(*body_state(), *contact_force, *tau_e)`` after it: for a caller that does those
+        differences itself, stepping at a fixed dt at a high rate (the simulator's hybrid engine,
+        :func:`teleop.shared.core.kernel_engine.run_hybrid_engine`).
+
+        The same pymunk steps on the same values in the same order as :meth:`step`, so the same
+        state bit for bit (``tests/test_hybrid_engine.py`` checks it, in contact too), and the
+        world is left as :meth:`step` leaves it; but through pymunk's C functions directly
+        (``pymunk._chipmunk.lib``): its Python properties and ``Space.step`` cost ~0.3-1 us a call
+        each, most of a step here (measured: 7.5 us a step and read-back instead of 12.4). The
+        first step goes through ``Space.step`` (pymunk checks the bodies at a space's first step),
+        and so does every step of a threaded space.
+        """
+        if not (dt > 0.0 and math.isfinite(dt)):
+            raise ValueError(f"ArmWorld.body_stepper: dt must be finite and > 0, got {dt}")
+        from pymunk._chipmunk import lib
+
+        set_torque, space_step = lib.cpBodySetTorque, lib.cpSpaceStep
+        get_angle, get_rate = lib.cpBodyGetAngle, lib.cpBodyGetAngularVelocity
+        handles = tuple(b._body for b in self._bodies)
+        space, c_space = self.space, self.space._space
+        h = dt / self._substeps
+        substeps = range(self._substeps)
+        checked = [False]
+
+        def step(torques: Sequence[float]) -> tuple[float, ...]:
+            self._imp_x = 0.0
+            self._imp_y = 0.0
+            self._touched = False
+            self._state = None
+            if checked[0]:
+                for _ in substeps:
+                    for body, torque in zip(handles, torques, strict=True):
+                        set_torque(body, torque)
+                    space_step(c_space, h)
+            else:
+                for _ in substeps:
+                    for body, torque in zip(handles, torques, strict=True):
+                        set_torque(body, torque)
+                    space.step(h)
+                checked[0] = not space.threaded
+            self.time += dt
+            if self._touched:
+                force = self._force = (self._imp_x / dt, self._imp_y / dt)
+                self._in_contact = True
+            else:
+                force = self._force = (0.0, 0.0)
+                self._in_contact = False
+            return (*map(get_angle, handles), *map(get_rate, handles), *force, *self.tau_e)
+
+        return step
 
     def _contact_geometry(self) -> tuple[Vec2, float]:
         """Nearest point of the wall to the end-effector centre, and the circle's overlap (m).

@@ -34,22 +34,23 @@ scenarios: the same packed arrays and the same compiled station code, one call o
 :func:`teleop.shared.model.kernel.hybrid_tick` a tick (the remote's end of the last tick, the
 local's whole tick, the remote's tick up to its plant step), and between the calls the remote
 plant (the caller's :class:`~teleop.remote_station.world.ArmWorld`) stepped in Python under the
-net torque the kernel left, its state, contact force and tau_e written back, read as the remote
-station reads them. Its trace too is the stations engine's bit for bit.
+link torques the kernel left, its bodies' angles and rates, contact force and tau_e written
+back, read as the remote station reads them. Its trace too is the stations engine's bit for bit.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import struct
 import time
 from collections import OrderedDict
-from typing import Any, NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from teleop.shared.core.coupling import coupling_from_scenario
 from teleop.shared.core.scenario import Scenario
-from teleop.shared.core.station import Plant
 from teleop.shared.model import kernel
 from teleop.shared.model.laws import HoldLaw, law_gains, saturate
 from teleop.shared.protocol.channel import DelayLine
@@ -59,6 +60,7 @@ from teleop.shared.side import SIDES
 
 __all__ = [
     "ENGINES",
+    "BodyPlant",
     "EngineRun",
     "channel_schedule",
     "hybrid_engine_supports",
@@ -307,25 +309,30 @@ def run_kernel_engine(scenario: Scenario, *, duration: float | None = None) -> E
     return EngineRun(rows_l, rows_r, counters, time.perf_counter() - start)
 
 
-def run_hybrid_engine(scenario: Scenario, plant: Plant, *, duration: float | None = None) -> EngineRun:
+class BodyPlant(Protocol):
+    """What the hybrid engine steps: :class:`~teleop.remote_station.world.ArmWorld`'s
+    ``body_state`` and ``body_stepper`` (the bodies' absolute angles and rates; a step from the
+    torque on each body)."""
+
+    def body_state(self) -> tuple[float, ...]: ...
+    def body_stepper(self, dt: float) -> Callable[[Sequence[float]], tuple[float, ...]]: ...
+
+
+def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float | None = None) -> EngineRun:
     """Run ``scenario`` in the hybrid engine, ``plant`` its remote arm (the caller's
     :class:`~teleop.remote_station.world.ArmWorld` at the scenario's q0, dq0, as the remote station
     makes it); a result laid out as :func:`run_kernel_engine`'s.
 
-    Each tick is one :func:`kernel.hybrid_tick` call and one ``plant.step`` under the net torque it
-    left (a list of floats, as the station passes its tuple), then ``plant.q``, ``plant.dq``,
-    ``plant.contact_force`` and ``plant.tau_e`` written back (the values the remote station reads
-    for its next sample and its row). A non-finite plant state is counted as a fault, as
-    ``station.plant_failed`` counts it; a plant that resets itself on divergence (``diverged``: the
-    model plants, which the kernel engine runs whole) is refused. ``elapsed_s`` as
-    :func:`run_kernel_engine`'s. Raises ``ValueError`` with :func:`hybrid_engine_supports`'s reason
-    when the engine cannot run the scenario.
+    Each tick is one :func:`kernel.hybrid_tick` call and one step of ``plant.body_stepper(dt)``
+    under the link torques it left; what that returns (the bodies' angles and rates, the contact
+    force, tau_e) is written back for the next call, which reads q and dq from it as the remote
+    station reads ``ArmWorld.q`` and ``dq``. A non-finite plant state is counted as a fault, as
+    ``station.plant_failed`` counts it. ``elapsed_s`` as :func:`run_kernel_engine`'s. Raises
+    ``ValueError`` with :func:`hybrid_engine_supports`'s reason when the engine cannot run the scenario.
     """
     why = hybrid_engine_supports(scenario)
     if why is not None:
         raise ValueError(f"the hybrid engine cannot run {scenario.name}: {why}")
-    if hasattr(plant, "diverged"):
-        raise ValueError(f"the hybrid engine steps a plant that keeps its own state, not {type(plant).__name__}")
     kernel.warm_hybrid()
     start = time.perf_counter()
     dt, n = scenario.dt, scenario.dof
@@ -348,13 +355,13 @@ def run_hybrid_engine(scenario: Scenario, plant: Plant, *, duration: float | Non
     cap = max(int(s["coupling"][kernel.E_MAX_SAMPLES]) + 2 for s in sides)
     rings = np.zeros((2, cap, n + 3))
     io = np.zeros(4 * n + 2)
-    io[: 2 * n] = (*plant.q, *plant.dq)
-    head, net = io[: 3 * n + 2], io[3 * n + 2 :]  # views: what the plant writes, what it is driven by
-    tick, step = kernel.hybrid_tick, plant.step
+    io[: 2 * n] = plant.body_state()
+    tick, advance = kernel.hybrid_tick, plant.body_stepper(dt)
+    write, read = struct.Struct(f"{3 * n + 2}d").pack_into, struct.Struct(f"{n}d").unpack_from  # ~0.3 us each
+    net_at = (3 * n + 2) * io.itemsize
     for k in range(steps):
         tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
-        step(net.tolist(), dt)
-        head[:] = (*plant.q, *plant.dq, *plant.contact_force, *plant.tau_e)
+        write(io, 0, *advance(read(io, net_at)))
     tick(steps, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
     counters = {
         str(side): {name: int(states[i, kernel.V_FAULTS + j]) for j, name in enumerate(kernel.ENGINE_STATS)}

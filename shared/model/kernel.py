@@ -1563,9 +1563,12 @@ def hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nda
     ``to_local`` and ``to_remote``. ``rows_l``, ``rows_r``, ``states`` as :func:`run_scenario`'s;
     ``hold_hist`` (2, steps), ``work`` (2, :func:`_work_width`) and ``rings`` (2, cap, n + 3: the
     velocity and rate estimators' rings, ``[t, t_rate, rate, q (n)]``) zeros to start, kept
-    between calls. ``io`` (4 n + 2): ``[q, dq, f_contact (2), tau_e, net (n)]``: the remote
-    plant's state, the wall's force on it (N, world frame) and tau_e (N m) after the step
-    (before the first call: its initial state, zero contact); the net torque (N m) written back.
+    between calls. ``io`` (4 n + 2): ``[phi, omega, f_contact (2), tau_e, link torques (n)]``:
+    the remote plant's absolute link angles (rad) and rates (rad/s, ``phi = S q``: the pymunk
+    bodies'), differenced here into q and dq as ``ArmWorld.q`` does, the wall's force on it (N,
+    world frame) and tau_e (N m), after the step (before the first call: its initial state, zero
+    contact); written back, the torque on each link (N m), ``net_i - net_{i+1}`` as
+    ``ArmWorld.step`` applies the net joint torque.
     """
     _hybrid_tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
 
@@ -1589,8 +1592,11 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
     if k == 0:
         _start_side(n, cp_l, st_l, xp_l, xc_l)
         _start_side(n, cp_r, st_r, xp_r, xc_r)
-    for i in range(2 * n):  # the remote plant as the caller left it
-        xp_r[i] = io[i]
+    prev_a = prev_w = 0.0
+    for i in range(n):  # the remote plant as the caller left it; q, dq as ArmWorld reads them: phi_i - phi_{i-1}
+        xp_r[i] = io[i] - prev_a
+        xp_r[n + i] = io[n + i] - prev_w
+        prev_a, prev_w = io[i], io[n + i]
     c_r[C_FX] = io[2 * n]
     c_r[C_FY] = io[2 * n + 1]
     for i in range(n):
@@ -1612,8 +1618,8 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
                                   params[H_SAFETY + 1], dist, op, to_remote, sched[0, 1], rows_l, hh_l, xp_r, xc_r,
                                   co_r, rings[1, :, 0], rings[1, :, 3:], rings[1, :, 1], rings[1, :, 2:3], ws_r[:1],
                                   q_r, v_r, ex_r, w_r, net_r, ta_r, ws_r[1 + 6 * n :])  # fmt: skip
-    for i in range(n):
-        io[3 * n + 2 + i] = net_r[i]
+    for i in range(n):  # the torque on each body, as ArmWorld.step applies the joint torques: tau_i - tau_{i+1}
+        io[3 * n + 2 + i] = net_r[i] - (net_r[i + 1] if i + 1 < n else 0.0)
 
 
 # -- packing (Python) ----------------------------------------------------------------------
