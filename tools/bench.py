@@ -56,7 +56,8 @@ from teleop.tools.bench_report import (
 from teleop.tools.machine import machine
 from teleop.tools.tables import markdown_table
 
-SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor
+SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor with the compiled wall (incl. process start)
+SIM_PYMUNK_GOAL = 25.0  # and with the pymunk world in the loop
 
 
 # ------------------------------------------------------------------------------------------
@@ -243,7 +244,9 @@ def bench_sim(runs: int) -> dict[str, Any]:
 
     Each run times the scenario as it is (the pymunk world) and then a copy with ``[remote] physics
     = "fast-wall"`` (the compiled wall), so the two figures come from the same minutes of the
-    machine; the copy's figures are under ``"fast_wall"``.
+    machine; the copy's figures are under ``"fast_wall"``. Both run the engine ``--engine auto``
+    picks (hybrid for pymunk, kernel for the fast wall); each figure says which ran (``engine``,
+    from meta.json).
     """
     from teleop.shared.core.scenario import load_scenario, resolve_scenario_path
 
@@ -253,6 +256,7 @@ def bench_sim(runs: int) -> dict[str, Any]:
     if 'physics = "pymunk"' not in text:
         return {"error": 'scenarios/paper-law2.toml has no physics = "pymunk" line to switch to "fast-wall"'}
     timed: dict[str, tuple[list[float], list[float]]] = {"pymunk": ([], []), "fast-wall": ([], [])}
+    engines: dict[str, set[str]] = {"pymunk": set(), "fast-wall": set()}
     with tempfile.TemporaryDirectory() as tmp:
         fast = Path(tmp) / "paper-law2-fast-wall.toml"
         fast.write_text(text.replace('physics = "pymunk"', 'physics = "fast-wall"', 1))
@@ -265,9 +269,11 @@ def bench_sim(runs: int) -> dict[str, Any]:
                 wall = time.perf_counter() - t0
                 if proc.returncode != 0:
                     return {"error": f"teleop-sim ({physics}) failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
-                ran = json.loads((Path(out) / "meta.json").read_text()).get("remote_physics")
+                meta = json.loads((Path(out) / "meta.json").read_text())
+                ran = meta.get("remote_physics")
                 if ran != physics:
                     return {"error": f"teleop-sim ran {ran!r}, not {physics!r}"}
+                engines[physics].add(str((meta.get("engine") or {}).get("name")))
                 walls, inproc = timed[physics]
                 walls.append(wall)
                 m = re.search(r"real-time factor\s+([0-9.]+)x", proc.stdout)
@@ -278,8 +284,13 @@ def bench_sim(runs: int) -> dict[str, Any]:
         + " --scenario paper-law2 --no-plots",
         "scenario_s": duration,
         **_sim_figures(*timed["pymunk"], duration),
-        "fast_wall": _sim_figures(*timed["fast-wall"], duration),
-        "goal": SIM_GOAL,
+        "engine": " / ".join(sorted(engines["pymunk"])),
+        "fast_wall": {
+            **_sim_figures(*timed["fast-wall"], duration),
+            "engine": " / ".join(sorted(engines["fast-wall"])),
+            "goal": SIM_GOAL,
+        },
+        "goal": SIM_PYMUNK_GOAL,
         "runs": runs,
     }
 

@@ -93,9 +93,10 @@ def macro_table(results: dict[str, Any]) -> str:
         rows.append(["teleop-sim paper-law2, real-time factor", "-", "-", sim["error"]])
     elif sim:
         verdict = "meets" if sim["rtf_median"] >= sim["goal"] else "below"
+        engine = f", {sim['engine']} engine" if sim.get("engine") else ""
         rows.append(
             [
-                "teleop-sim paper-law2 (35 s), real-time factor incl. process start",
+                f"teleop-sim paper-law2 (35 s, pymunk{engine}), real-time factor incl. process start",
                 f"{sim['rtf_median']:.1f}x",
                 f"{sim['rtf_worst']:.1f}x (worst of {sim['runs']})",
                 f"{verdict} the goal of >= {sim['goal']:g}x; stepping alone (in-process) "
@@ -104,12 +105,15 @@ def macro_table(results: dict[str, Any]) -> str:
         )
         fw = sim.get("fast_wall")
         if fw:
+            fw_engine = f", {fw['engine']} engine" if fw.get("engine") else ""
+            fw_goal = (f"{'meets' if fw['rtf_median'] >= fw['goal'] else 'below'} the goal of >= {fw['goal']:g}x; "
+                       if fw.get("goal") else "")  # fmt: skip
             rows.append(
                 [
-                    '  the same with physics = "fast-wall" (compiled wall; same runs, interleaved)',
+                    f'  the same with physics = "fast-wall" (compiled wall{fw_engine}; same runs, interleaved)',
                     f"{fw['rtf_median']:.1f}x",
                     f"{fw['rtf_worst']:.1f}x (worst of {sim['runs']})",
-                    f"stepping alone {fmt_number(fw['rtf_stepping_only_median'], 0)}x; "
+                    f"{fw_goal}stepping alone {fmt_number(fw['rtf_stepping_only_median'], 0)}x; "
                     f"wall {', '.join(f'{w:.2f}' for w in fw['wall_s'])} s",
                 ]
             )

@@ -1578,6 +1578,8 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
                  rows_r: np.ndarray, states: np.ndarray, hold_hist: np.ndarray, work: np.ndarray, rings: np.ndarray,
                  io: np.ndarray) -> None:  # fmt: skip
     """:func:`hybrid_tick` on its arguments (no reference counting here)."""
+    if k < 0 or k > steps:  # no tick of the run: nothing to do (and no row outside the arrays)
+        return
     n = int(params[H_PLANT, P_N])
     m_l, m_r = sched[1, 0], sched[1, 1]
     to_local, to_remote = sched[2 : 2 + m_l], sched[2 + m_l : 2 + m_l + m_r]
