@@ -330,6 +330,7 @@ class ArmWorld:
         space, c_space = self.space, self.space._space
         h = dt / self._substeps
         substeps = range(self._substeps)
+        zeros = (0.0,) * self.n
         checked = [False]
 
         def step(torques: Sequence[float]) -> tuple[float, ...]:
@@ -337,14 +338,16 @@ class ArmWorld:
             self._imp_y = 0.0
             self._touched = False
             self._state = None
+            if len(torques) != len(handles):
+                raise ValueError(f"ArmWorld.body_stepper: {len(handles)} torques needed, got {len(torques)}")
             if checked[0]:
                 for _ in substeps:
-                    for body, torque in zip(handles, torques, strict=True):
+                    for body, torque in zip(handles, torques, strict=False):  # checked above (strict costs ~1 us)
                         set_torque(body, torque)
                     space_step(c_space, h)
             else:
                 for _ in substeps:
-                    for body, torque in zip(handles, torques, strict=True):
+                    for body, torque in zip(handles, torques, strict=False):
                         set_torque(body, torque)
                     space.step(h)
                 checked[0] = not space.threaded
@@ -352,10 +355,12 @@ class ArmWorld:
             if self._touched:
                 force = self._force = (self._imp_x / dt, self._imp_y / dt)
                 self._in_contact = True
+                tau_e = self.tau_e
             else:
                 force = self._force = (0.0, 0.0)
                 self._in_contact = False
-            return (*map(get_angle, handles), *map(get_rate, handles), *force, *self.tau_e)
+                tau_e = zeros  # what tau_e is for a zero force
+            return (*map(get_angle, handles), *map(get_rate, handles), *force, *tau_e)
 
         return step
 
