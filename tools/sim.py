@@ -122,7 +122,11 @@ def simulate_kernel(
     The rows are split by the stations' own schemas, so the trace has the stations' keys and shapes.
     """
     if scenario.remote_physics == "pymunk":
-        run = run_hybrid_engine(scenario, make_plant(scenario), duration=duration)
+        from teleop.remote_station.world import ArmWorld
+
+        world = make_plant(scenario)  # the remote station's own world
+        assert isinstance(world, ArmWorld)
+        run = run_hybrid_engine(scenario, world, duration=duration)
     else:
         run = run_kernel_engine(scenario, duration=duration)
     n = scenario.dof

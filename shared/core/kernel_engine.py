@@ -358,10 +358,10 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     io[: 2 * n] = plant.body_state()
     tick, advance = kernel.hybrid_tick, plant.body_stepper(dt)
     write, read = struct.Struct(f"{3 * n + 2}d").pack_into, struct.Struct(f"{n}d").unpack_from  # ~0.3 us each
-    net_at = (3 * n + 2) * io.itemsize
+    buf, net_at = io.data, (3 * n + 2) * io.itemsize  # the memoryview of io
     for k in range(steps):
         tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
-        write(io, 0, *advance(read(io, net_at)))
+        write(buf, 0, *advance(read(buf, net_at)))
     tick(steps, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
     counters = {
         str(side): {name: int(states[i, kernel.V_FAULTS + j]) for j, name in enumerate(kernel.ENGINE_STATS)}
