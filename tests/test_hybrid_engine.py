@@ -156,3 +156,19 @@ def test_two_hybrid_runs_are_equal_and_match_simulate() -> None:
     a, _ = simulate(sc, duration=1.0, engine="auto")
     b, _, _ = simulate_kernel(sc, duration=1.0)
     assert_same(a, b)
+
+
+@pytest.mark.slow
+def test_paper_law2_whole_run_and_its_sweep_metrics() -> None:
+    """The full 35 s with pymunk (free motion, contact, the 60 N m pulse, release): same trace, same
+    counters, same metrics row (~10 s: the stations engine's run)."""
+    from teleop.shared.core.scenario import load_scenario
+    from teleop.tools.sweep.runner import metrics_row
+
+    sc = load_scenario("paper-law2")
+    stations, counters = stations_run(sc, sc.duration)
+    hybrid, _, hybrid_counters = simulate_kernel(sc)
+    assert_same(stations, hybrid)
+    assert hybrid_counters == counters
+    assert contact_seconds(hybrid, sc.dt) > 5.0
+    assert metrics_row(stations, sc) == metrics_row(hybrid, sc)
