@@ -79,8 +79,8 @@ def simulate(
     ``engine``: ``"stations"`` (the two sans-I/O stations stepped in Python), ``"kernel"`` (the
     whole run in one compiled call, :mod:`teleop.shared.core.kernel_engine`), ``"hybrid"`` (a
     compiled call a tick around the pymunk world stepped in Python) or ``"auto"``
-    (:func:`choose_engine`); the compiled engines give the stations' trace bit for bit. The local epoch is 1 and the remote 2 (fixed,
-    so a run is a pure function of the scenario and its seed). The scenario's ``[station]`` table
+    (:func:`choose_engine`); the compiled engines give the stations' trace bit for bit. The local
+    epoch is 1 and the remote 2 (fixed, so a run is a pure function of the scenario and its seed). The scenario's ``[station]`` table
     is checked as the daemons check it (a misspelt field is a ``ConfigError`` here too, not silently
     ignored).
     """
@@ -417,10 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
-    except (
-        ValueError,
-        UsageError,
-    ) as exc:  # --engine kernel/hybrid on a scenario it cannot run; a run too long or short
+    except (ValueError, UsageError) as exc:  # --engine kernel or hybrid where it cannot run; a run too long or short
         fail_line("teleop-sim", str(exc))
         return 2
     try:

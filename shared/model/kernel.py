@@ -1270,13 +1270,22 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
                     gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, dist: np.ndarray, op: np.ndarray,
                     arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray, xp: np.ndarray,
                     xc: np.ndarray, cout: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray,
-                    rvs: np.ndarray, one: np.ndarray, q: np.ndarray, dq: np.ndarray, extra: np.ndarray,
-                    w: np.ndarray, net: np.ndarray, target: np.ndarray, scratch: np.ndarray) -> int:  # fmt: skip
-    """Station.step of one side at tick k (t = k dt) up to the plant step: the arrivals received, the
-    plant's state ``xp`` sampled into ``q``, ``dq``, the coupling updated, the applied torque
-    (``cout``), the operator's torque (``extra``), the disturbance ``w`` and the set-point
-    (``target``, NaN without one); the net torque on the plant into ``net``. Returns the arrivals cursor.
+                    rvs: np.ndarray, ws: np.ndarray) -> int:  # fmt: skip
+    """Station.step of one side at tick k (t = k dt, no catch-up: the simulator never misses a tick)
+    up to the plant step: the arrivals received, the plant's state ``xp`` sampled into ``q``, ``dq``,
+    the coupling updated, the applied torque (``cout``), the operator's torque (``extra``), the
+    disturbance ``w`` and the set-point (``target``, NaN without one); the net torque on the plant
+    into ``net``. Returns the arrivals cursor.
+
+    ``ws`` is the side's work row (:func:`_ws_width`): ``[one, q, dq, extra, w, net, target]`` (1,
+    then n each), then the scratch of one tick's stages. The parts of a tick (this,
+    :func:`_station_plant`, :func:`_station_row`) take the row, not its slices: every array argument
+    of a compiled call is a struct of 7 fields, and passing the slices apart cost the kernel engine
+    ~8 % (paper-law2 fast-wall 35 s, side by side).
     """
+    one, q, dq, extra = ws[:1], ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
+    w, net, target = ws[1 + 3 * n : 1 + 4 * n], ws[1 + 4 * n : 1 + 5 * n], ws[1 + 5 * n : 1 + 6 * n]
+    scratch = ws[1 + 6 * n :]
     while cur < arr.shape[0] and arr[cur, 1] < k:  # what the peer released at tick k - 1
         _receive(st, cp, n, t, dt, arr[cur, 0], arr[cur, 1], peer_rows, peer_hold, dts, dqs, rts, rvs, one)
         cur += 1
@@ -1343,9 +1352,11 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
 
 @_jit
 def _station_plant(dt: float, n: int, st: np.ndarray, cp: np.ndarray, plant: np.ndarray, wall: np.ndarray,
-                   xp: np.ndarray, c: np.ndarray, q: np.ndarray, net: np.ndarray, scratch: np.ndarray) -> None:  # fmt: skip
+                   xp: np.ndarray, c: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
     """The plant step of a compiled plant under ``net`` (WallPlant.step or ModelPlant.step): a
-    non-finite result keeps the sampled position ``q``, stops the arm and counts a fault."""
+    non-finite result keeps the sampled position ``q``, stops the arm and counts a fault.
+    ``ws``: :func:`_station_sample`'s."""
+    q, net, scratch = ws[1 : 1 + n], ws[1 + 4 * n : 1 + 5 * n], ws[1 + 6 * n :]
     if cp[E_WALL] == PLANT_WALL:  # WallPlant.step
         _wall_step(plant, wall, xp, net, dt, c, scratch)
         if not (_finite(xp, 0, 2 * n) and _finite(c, 0, C_HEAD)):
@@ -1366,11 +1377,12 @@ def _station_plant(dt: float, n: int, st: np.ndarray, cp: np.ndarray, plant: np.
 
 @_jit
 def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, rows: np.ndarray,
-                 hold_hist: np.ndarray, q: np.ndarray, dq: np.ndarray, cout: np.ndarray, c: np.ndarray,
-                 extra: np.ndarray, w: np.ndarray, target: np.ndarray) -> None:  # fmt: skip
+                 hold_hist: np.ndarray, cout: np.ndarray, c: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
     """The end of Station.step after the plant step: the trace row ``rows[k]`` (the remote's contact
-    from ``c``) and the hold code sent at tick k into ``hold_hist[k]``."""
+    from ``c``) and the hold code sent at tick k into ``hold_hist[k]``. ``ws``: :func:`_station_sample`'s."""
     h = V_HEAD
+    q, dq, extra = ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
+    w, target = ws[1 + 3 * n : 1 + 4 * n], ws[1 + 5 * n : 1 + 6 * n]
     rows[k, 0] = t
     for i in range(n):
         rows[k, 1 + i] = q[i]
@@ -1399,29 +1411,6 @@ def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.nda
     rows[k, j + 1] = st[V_MODE]
     rows[k, j + 2] = cout[3 * n + 1]
     hold_hist[k] = st[V_BLOCKING] if st[V_MODE] == HOLDING else 0.0  # PeerCoupling.hold_code
-
-
-@_jit
-def _station(k: int, t: float, dt: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, gains: np.ndarray,
-             hold: np.ndarray, safety: np.ndarray, plant: np.ndarray, wall: np.ndarray, dist: np.ndarray,
-             op: np.ndarray, arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray,
-             rows: np.ndarray, hold_hist: np.ndarray, xp: np.ndarray, xc: np.ndarray, cout: np.ndarray,
-             c: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray,
-             one: np.ndarray, q: np.ndarray, dq: np.ndarray, extra: np.ndarray, w: np.ndarray, net: np.ndarray,
-             target: np.ndarray, scratch: np.ndarray) -> int:  # fmt: skip
-    """Station.step of one side at tick k (t = k dt) without catch-up (the simulator never misses
-    a tick), its plant compiled: :func:`_station_sample`, :func:`_station_plant`, :func:`_station_row`.
-    Returns the arrivals cursor.
-
-    ``one`` (1), ``q``, ``dq`` (the state sampled: plant.q, plant.dq before the step), ``extra``,
-    ``w``, ``net``, ``target`` (n each) and ``scratch`` are the side's work arrays (views made once
-    by :func:`_run_ticks`, outside its loop).
-    """
-    cur = _station_sample(k, t, dt, n, side, st, cp, gains, hold, safety, dist, op, arr, cur, peer_rows, peer_hold,
-                          xp, xc, cout, dts, dqs, rts, rvs, one, q, dq, extra, w, net, target, scratch)  # fmt: skip
-    _station_plant(dt, n, st, cp, plant, wall, xp, c, q, net, scratch)
-    _station_row(k, t, n, side, st, cp, rows, hold_hist, q, dq, cout, c, extra, w, target)
-    return cur
 
 
 @_jit
@@ -1508,21 +1497,17 @@ def _run_ticks(steps: int, dt: float, n: int, plants: np.ndarray, gains: np.ndar
     sa_r, pl_r, hh_r = safeties[1], plants[1], hold_hist[1]
     xp_l, xc_l, co_l, c_l, dt_l, dq_l, rt_l, rv_l = xp[0], xc[0], cout[0], c[0], dts[0], dqs[0], rts[0], rvs[0]
     xp_r, xc_r, co_r, c_r, dt_r, dq_r, rt_r, rv_r = xp[1], xc[1], cout[1], c[1], dts[1], dqs[1], rts[1], rvs[1]
-    one_l, one_r = ws[0, :1], ws[1, :1]
-    q_l, q_r, v_l, v_r = ws[0, 1 : 1 + n], ws[1, 1 : 1 + n], ws[0, 1 + n : 1 + 2 * n], ws[1, 1 + n : 1 + 2 * n]
-    ex_l, ex_r = ws[0, 1 + 2 * n : 1 + 3 * n], ws[1, 1 + 2 * n : 1 + 3 * n]
-    w_l, w_r = ws[0, 1 + 3 * n : 1 + 4 * n], ws[1, 1 + 3 * n : 1 + 4 * n]
-    net_l, net_r = ws[0, 1 + 4 * n : 1 + 5 * n], ws[1, 1 + 4 * n : 1 + 5 * n]
-    ta_l, ta_r = ws[0, 1 + 5 * n : 1 + 6 * n], ws[1, 1 + 5 * n : 1 + 6 * n]
-    sc_l, sc_r = ws[0, 1 + 6 * n :], ws[1, 1 + 6 * n :]
+    ws_l, ws_r = ws[0], ws[1]
     for k in range(steps):
         t = k * dt
-        cur_l = _station(k, t, dt, n, 0, st_l, cp_l, g_l, ho_l, sa_l, pl_l, wall, dist, op, to_local, cur_l, rows_r,
-                         hh_r, rows_l, hh_l, xp_l, xc_l, co_l, c_l, dt_l, dq_l, rt_l, rv_l, one_l, q_l, v_l, ex_l,
-                         w_l, net_l, ta_l, sc_l)  # fmt: skip
-        cur_r = _station(k, t, dt, n, 1, st_r, cp_r, g_r, ho_r, sa_r, pl_r, wall, dist, op, to_remote, cur_r, rows_l,
-                         hh_l, rows_r, hh_r, xp_r, xc_r, co_r, c_r, dt_r, dq_r, rt_r, rv_r, one_r, q_r, v_r, ex_r,
-                         w_r, net_r, ta_r, sc_r)  # fmt: skip
+        cur_l = _station_sample(k, t, dt, n, 0, st_l, cp_l, g_l, ho_l, sa_l, dist, op, to_local, cur_l, rows_r, hh_r,
+                                xp_l, xc_l, co_l, dt_l, dq_l, rt_l, rv_l, ws_l)  # fmt: skip
+        _station_plant(dt, n, st_l, cp_l, pl_l, wall, xp_l, c_l, ws_l)
+        _station_row(k, t, n, 0, st_l, cp_l, rows_l, hh_l, co_l, c_l, ws_l)
+        cur_r = _station_sample(k, t, dt, n, 1, st_r, cp_r, g_r, ho_r, sa_r, dist, op, to_remote, cur_r, rows_l, hh_l,
+                                xp_r, xc_r, co_r, dt_r, dq_r, rt_r, rv_r, ws_r)  # fmt: skip
+        _station_plant(dt, n, st_r, cp_r, pl_r, wall, xp_r, c_r, ws_r)
+        _station_row(k, t, n, 1, st_r, cp_r, rows_r, hh_r, co_r, c_r, ws_r)
 
 
 # -- one tick at a time, the remote plant stepped outside (the simulator's hybrid engine) --------
@@ -1589,8 +1574,9 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
     xp_r, xc_r, co_r, c_r, ws_r = work[1, :a], work[1, a:b], work[1, b:cc], work[1, cc:d], work[1, d:]
     st_l, st_r, hh_l, hh_r = states[0], states[1], hold_hist[0], hold_hist[1]
     cp_l, cp_r = params[H_COUPLING], params[H_COUPLING + 1]
-    q_r, v_r, ex_r = ws_r[1 : 1 + n], ws_r[1 + n : 1 + 2 * n], ws_r[1 + 2 * n : 1 + 3 * n]
-    w_r, net_r, ta_r = ws_r[1 + 3 * n : 1 + 4 * n], ws_r[1 + 4 * n : 1 + 5 * n], ws_r[1 + 5 * n : 1 + 6 * n]
+    net_r = ws_r[1 + 4 * n : 1 + 5 * n]
+    dts_l, dqs_l, rts_l, rvs_l = rings[0, :, 0], rings[0, :, 3:], rings[0, :, 1], rings[0, :, 2:3]
+    dts_r, dqs_r, rts_r, rvs_r = rings[1, :, 0], rings[1, :, 3:], rings[1, :, 1], rings[1, :, 2:3]
     if k == 0:
         _start_side(n, cp_l, st_l, xp_l, xc_l)
         _start_side(n, cp_r, st_r, xp_r, xc_r)
@@ -1606,20 +1592,18 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
     if k > 0:  # the end of the remote's tick k - 1
         if not _finite(xp_r, 0, 2 * n):  # station.plant_failed: counted (the plant keeps its own state)
             _fault(st_r)
-        _station_row(k - 1, (k - 1) * dt, n, 1, st_r, cp_r, rows_r, hh_r, q_r, v_r, co_r, c_r, ex_r, w_r, ta_r)
+        _station_row(k - 1, (k - 1) * dt, n, 1, st_r, cp_r, rows_r, hh_r, co_r, c_r, ws_r)
     if k >= steps:
         return
     t = k * dt
-    sched[0, 0] = _station(k, t, dt, n, 0, st_l, cp_l, params[H_GAINS], params[H_HOLD], params[H_SAFETY],
-                           params[H_PLANT], wall, dist, op, to_local, sched[0, 0], rows_r, hh_r, rows_l, hh_l, xp_l,
-                           xc_l, co_l, c_l, rings[0, :, 0], rings[0, :, 3:], rings[0, :, 1], rings[0, :, 2:3],
-                           ws_l[:1], ws_l[1 : 1 + n], ws_l[1 + n : 1 + 2 * n], ws_l[1 + 2 * n : 1 + 3 * n],
-                           ws_l[1 + 3 * n : 1 + 4 * n], ws_l[1 + 4 * n : 1 + 5 * n], ws_l[1 + 5 * n : 1 + 6 * n],
-                           ws_l[1 + 6 * n :])  # fmt: skip
+    sched[0, 0] = _station_sample(k, t, dt, n, 0, st_l, cp_l, params[H_GAINS], params[H_HOLD], params[H_SAFETY],
+                                  dist, op, to_local, sched[0, 0], rows_r, hh_r, xp_l, xc_l, co_l, dts_l, dqs_l, rts_l,
+                                  rvs_l, ws_l)  # fmt: skip
+    _station_plant(dt, n, st_l, cp_l, params[H_PLANT], wall, xp_l, c_l, ws_l)
+    _station_row(k, t, n, 0, st_l, cp_l, rows_l, hh_l, co_l, c_l, ws_l)
     sched[0, 1] = _station_sample(k, t, dt, n, 1, st_r, cp_r, params[H_GAINS + 1], params[H_HOLD + 1],
                                   params[H_SAFETY + 1], dist, op, to_remote, sched[0, 1], rows_l, hh_l, xp_r, xc_r,
-                                  co_r, rings[1, :, 0], rings[1, :, 3:], rings[1, :, 1], rings[1, :, 2:3], ws_r[:1],
-                                  q_r, v_r, ex_r, w_r, net_r, ta_r, ws_r[1 + 6 * n :])  # fmt: skip
+                                  co_r, dts_r, dqs_r, rts_r, rvs_r, ws_r)  # fmt: skip
     for i in range(n):  # the torque on each body, as ArmWorld.step applies the joint torques: tau_i - tau_{i+1}
         io[3 * n + 2 + i] = net_r[i] - (net_r[i + 1] if i + 1 < n else 0.0)
 
