@@ -238,3 +238,23 @@ def test_prepare_run_dir_clears_only_what_a_run_made(tmp_path: Path) -> None:
     for unsafe in (Path.home(), Path("/"), Path.cwd()):
         with pytest.raises(UsageError, match="refusing"):
             prepare_run_dir(unsafe, force=True)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("command", [["teleop.tools.sim", "--scenario", "paper-pdd", "--duration", "0.2", "--no-plots"],
+                                     ["teleop.tools.sweep", "--scenario", "paper-pdd", "--vary", "gains.pdd.k_p=20:40:2",
+                                      "--duration", "0.2", "--jobs", "1", "--no-plots"]])  # fmt: skip
+def test_a_reader_that_went_away_is_no_failure(tmp_path: Path, command: list[str]) -> None:
+    """``teleop-sim ... | head``: stdout's reader is gone before the first line; the run still
+    writes its files and ends 0, with no traceback."""
+    import os
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write to stdout now fails (EPIPE)
+    try:
+        proc = subprocess.run([sys.executable, "-m", *command, "--out", str(tmp_path / "out")], stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, timeout=120)  # fmt: skip
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert (tmp_path / "out" / ("trace.npz" if command[0].endswith("sim") else "results.csv")).exists()

@@ -31,7 +31,7 @@ from teleop.shared.core.metrics import convergence_time, quality, settling, verd
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
 from teleop.shared.core.trace import TraceRecorder, flat_width, merge_views, rows_to_arrays
-from teleop.shared.runtime.cli import UsageError, check_number, command_parser, fail_line, writable_dir
+from teleop.shared.runtime.cli import UsageError, check_number, closed_stdout, command_parser, fail_line, writable_dir
 from teleop.shared.side import SIDES
 
 __all__ = ["choose_engine", "phase_summary", "simulate", "simulate_kernel", "main"]
@@ -399,6 +399,13 @@ def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:  # teleop-sim ... | head: the run is done, its files written
+        return closed_stdout()
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.duration is not None:

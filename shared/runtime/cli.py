@@ -17,6 +17,7 @@ default and ends with an example, and ``--version``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fnmatch
 import math
 import os
@@ -138,6 +139,8 @@ def run_command(prog: str, body: Callable[[], int], *, debug: bool = False) -> i
     except KeyboardInterrupt:
         fail_line(prog, "interrupted")
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return closed_stdout()
     except Exception as exc:
         if isinstance(exc, ConfigError):
             message, code = f"bad configuration: {exc}", EXIT_USAGE
@@ -153,6 +156,16 @@ def run_command(prog: str, body: Callable[[], int], *, debug: bool = False) -> i
             traceback.print_exc()
     fail_line(prog, message)
     return code
+
+
+def closed_stdout() -> int:
+    """What a command does when the reader of its stdout went away (``teleop-sim ... | head``): no
+    traceback, nothing more written there (stdout goes to /dev/null, also for the interpreter's last
+    flush), exit 0: the run itself is done and its files are written."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(devnull, sys.stdout.fileno())
+    return EXIT_OK
 
 
 def stop_on_sigterm() -> None:
