@@ -9,8 +9,9 @@ Two runners (:func:`choose_runner` picks one):
   the whole run in one compiled call, the stations' trace), in batches of :data:`KERNEL_BATCH`
   points per worker call, the points grouped by channel so a worker computes each channel's
   schedule once (a sweep over gains reuses it);
-* :data:`SIMULATOR`: :func:`simulate_point`, the stations engine, one point per call: the fallback
-  for what the kernel engine does not run (the pymunk world), with the reason and an estimate.
+* :data:`SIMULATOR`: :func:`simulate_point`, the simulator's own choice of engine (``auto``: the
+  hybrid engine for the pymunk world, else the stations), one point per call: the fallback for what
+  the kernel engine does not run, with the reason and an estimate.
 
 Both map over a process pool (``spawn``: each worker imports the project once and loads the
 compiled code from numba's cache).
@@ -157,8 +158,9 @@ def _run_point(task: PointTask, engine: str) -> dict[str, Any]:
 
 
 def simulate_point(task: PointTask) -> dict[str, Any]:
-    """Run ``task`` through the stations engine (see :func:`_run_point`)."""
-    return _run_point(task, "stations")
+    """Run ``task`` through teleop-sim's ``auto`` engine: the hybrid one for the pymunk world, the
+    stations' trace bit for bit (see :func:`_run_point`)."""
+    return _run_point(task, "auto")
 
 
 def kernel_point(task: PointTask) -> dict[str, Any]:
@@ -236,9 +238,10 @@ class Runner:
 KERNEL_BATCH = 10
 """Points per worker call of the kernel runner (a 35 s point takes ~0.2 s: the batch keeps the
 pool's overhead and the progress bar's granularity both small)."""
-STATIONS_REALTIME_FACTOR = 6.0
-"""The stations engine's speed on the project's 2-core VM with pymunk in the loop (x real time,
-measured; docs/BENCHMARKS.md): the fallback's estimate."""
+HYBRID_REALTIME_FACTOR = 40.0
+"""The hybrid engine's speed on the project's 2-core VM, pymunk in the loop, without the process
+start (x real time: its stepping measured 56-58x, rounded down for two busy cores): the fallback's
+estimate."""
 
 KERNEL = Runner(
     "kernel",
@@ -247,7 +250,8 @@ KERNEL = Runner(
     KERNEL_BATCH,
     _warm_kernel,
 )
-SIMULATOR = Runner("processes", "the stations engine (teleop.tools.sim.simulate) in a process pool", simulate_point)
+SIMULATOR = Runner("processes", "teleop-sim's engine for the scenario (the hybrid engine: pymunk stepped around "
+                   "compiled ticks) in a process pool", simulate_point)  # fmt: skip
 
 
 def choose_runner(
@@ -258,7 +262,7 @@ def choose_runner(
     why = kernel_engine_supports(scenario)
     if why is None:
         return KERNEL
-    seconds = (duration if duration is not None else scenario.duration) / STATIONS_REALTIME_FACTOR
+    seconds = (duration if duration is not None else scenario.duration) / HYBRID_REALTIME_FACTOR
     estimate = f"~{seconds:.1f} s a run" + (
         f", ~{seconds * runs / max(1, jobs) / 60:.1f} min for {runs} run(s) on {jobs} job(s)" if runs else ""
     )
