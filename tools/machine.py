@@ -5,10 +5,11 @@ from __future__ import annotations
 import importlib.metadata
 import os
 import platform
+import sys
 from pathlib import Path
 from typing import Any
 
-PACKAGES = ("eclipse-zenoh", "numpy", "pymunk", "rerun-sdk", "matplotlib", "psutil")
+PACKAGES = ("eclipse-zenoh", "numpy", "numba", "pymunk", "rerun-sdk", "matplotlib", "psutil")
 
 
 def machine() -> dict[str, Any]:
@@ -33,10 +34,20 @@ def machine() -> dict[str, Any]:
         "kernel": f"{platform.system()} {platform.release()}",
         "packages": versions,
         "loadavg": [round(x, 2) for x in os.getloadavg()],
+        "bytecode_cache": not sys.flags.dont_write_bytecode,  # off under PYTHONDONTWRITEBYTECODE: ~0.15 s a start
+        "kernel_mode": _kernel_mode(),
     }
+
+
+def _kernel_mode() -> str:
+    from teleop.shared.model import kernel
+
+    return kernel.MODE
 
 
 def machine_description() -> str:
     """One line: ``CPU, N CPUs, Python X, kernel``."""
     m = machine()
-    return f"{m['cpu']}, {m['cores']} CPUs, Python {m['python']}, {m['kernel']}"
+    cache = "on" if m["bytecode_cache"] else "off"
+    return (f"{m['cpu']}, {m['cores']} CPUs, Python {m['python']}, {m['kernel']}; kernel {m['kernel_mode']}, "
+            f"bytecode cache {cache}")  # fmt: skip
