@@ -9,7 +9,9 @@ DURATION ?= 35   # s: the whole paper scenario (contact from 10 s, release from 
 SCENARIO ?= paper-law2
 OUT ?= out/demo
 
-.PHONY: demo sim test test-fast test-fuzz check bench soak clean
+.PHONY: all demo sim test test-fast test-fuzz check bench soak clean
+
+all: $(KERNEL)  # plain `make`: the venv, the install and the kernel's AOT build
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,7 +20,7 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
-# The kernel compiled ahead of time beside its source (~2 min; rebuilt when kernel.py changes): no
+# The kernel compiled ahead of time beside its source (~1.5-2.5 min; rebuilt when kernel.py changes): no
 # process then imports numba or compiles. Where it cannot be built, this warms numba's cache instead.
 $(KERNEL): $(STAMP) shared/model/kernel.py
 	$(PY) -m teleop.shared.model.kernel --aot

@@ -2,7 +2,7 @@
 stations engine, on the pymunk scenarios.
 
 ``kernel.hybrid_tick`` runs the stations' code of :func:`kernel.run_scenario` (the same compiled
-functions: the remote's tick is split at its plant step), and ``ArmWorld.fixed_stepper`` makes the
+functions: the remote's tick is split at its plant step), and ``ArmWorld.body_stepper`` makes the
 same pymunk calls on the same values as ``ArmWorld.step`` and reads the state back with the same
 operations as the remote station; so the traces are equal bit for bit, in contact too, and so are
 the coupling's counters. The scenarios' set-points are moved earlier so that a run of a few seconds

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -365,3 +366,55 @@ def test_the_aot_build_gives_the_jit_numbers_without_importing_numba() -> None:
     probe = "import sys; from teleop.shared.model import kernel; print(kernel.MODE, 'numba' in sys.modules)"
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert run.stdout.split() == ["aot", "False"], run.stderr
+
+
+def _checking(name: str, signature: str, func: Any, calls: dict[str, int]) -> Any:
+    """``func`` behind a check of its arguments against its AOT signature (the build checks none)."""
+    import re
+
+    kinds = re.findall(r"[fi]8(?:\[[:, ]*\])?", signature[signature.index("(") :])
+
+    def checked(*args: Any) -> Any:
+        assert len(args) == len(kinds), (name, len(args), signature)
+        for i, (arg, kind) in enumerate(zip(args, kinds, strict=True)):
+            dtype = np.float64 if kind.startswith("f8") else np.int64
+            ndim = kind.count(":")
+            if ndim == 0:
+                ok = isinstance(arg, int | float | np.integer | np.floating) and not isinstance(arg, bool)
+                ok = ok and (kind == "f8" or isinstance(arg, int | np.integer))
+                assert ok, (name, i, type(arg), kind)
+            else:
+                assert isinstance(arg, np.ndarray) and arg.dtype == dtype and arg.ndim == ndim, (name, i, kind, arg)
+        calls[name] = calls.get(name, 0) + 1
+        return func(*args)
+
+    return checked
+
+
+def test_every_caller_passes_what_the_aot_build_was_compiled_for(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stations (model, fast-wall and pymunk plants), the laws, the kernel and hybrid engines
+    call the entry points only with the types of their signatures: under the AOT build another
+    type is not refused but misread (wrong numbers or a crash)."""
+    import tomllib
+
+    from teleop.shared.core.scenario import parse_scenario, resolve_scenario_path
+    from teleop.tools.sim import simulate
+
+    def scenario(name: str, physics: str) -> Any:
+        path = resolve_scenario_path(name)
+        doc = tomllib.loads(path.read_text())
+        doc["remote"]["physics"] = physics
+        return parse_scenario(doc, path=str(path))
+
+    calls: dict[str, int] = {}
+    for name, (signature, _) in kernel._AOT_EXPORTS.items():
+        monkeypatch.setattr(kernel, name, _checking(name, signature, getattr(kernel, name), calls))
+    for name, physics, engines in (("paper-law2", "pymunk", ("stations", "hybrid")),
+                                   ("paper-3dof-law2", "fast-wall", ("stations", "kernel")),
+                                   ("paper-law1", "model", ("stations", "kernel"))):  # fmt: skip
+        for engine in engines:
+            simulate(scenario(name, physics), duration=0.3, engine=engine)
+    laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL).step(
+        (1.0, 0.5), (0.1, 0.0), (0.1, -0.1), (0.0, 0.1), (0.0, 0.0)
+    )
+    assert {"coupled", "law_torque", "plant_step", "run_scenario", "hybrid_tick"} <= set(calls), calls

@@ -78,10 +78,11 @@ def test_progress_is_read_from_the_daemons_status_lines(tmp_path: Path) -> None:
 
 @pytest.mark.multiprocess
 @pytest.mark.serial
-@pytest.mark.parametrize("when", ["starting", "running"])
+@pytest.mark.parametrize("when", ["starting", "starting, twice", "running"])
 def test_a_sigterm_to_teleop_demo_stops_both_daemons(tmp_path: Path, free_port: Any, when: str) -> None:
     """SIGTERM to the orchestrator, while its daemons start or while they run: it stops them (no
     daemon left waiting for a start, or running on), says so and exits non-zero, at once."""
+    import contextlib
     import json
     import os
     import signal
@@ -101,13 +102,17 @@ def test_a_sigterm_to_teleop_demo_stops_both_daemons(tmp_path: Path, free_port: 
     daemons: list[psutil.Process] = []
     while time.monotonic() < give_up and demo.poll() is None:
         daemons = me.children()
-        if len(daemons) == 2 and (when == "starting" or (out / "pair-start").exists()):  # written once both are ready
+        if len(daemons) == 2 and (when != "running" or (out / "pair-start").exists()):  # written once both are ready
             break
         time.sleep(0.005)
     assert len(daemons) == 2, "the demo never started its two daemons"
     if when == "running":
         time.sleep(3.0)  # past the agreed start (1.5 s after both were ready): the stations tick
     demo.send_signal(signal.SIGTERM)
+    if when == "starting, twice":  # a supervisor insisting, or Ctrl-C pressed twice: while it stops them
+        time.sleep(0.03)
+        with contextlib.suppress(ProcessLookupError):
+            demo.send_signal(signal.SIGTERM)
     stdout, stderr = demo.communicate(timeout=30)
     gone, alive = psutil.wait_procs(daemons, timeout=10)
     logs = {p.name: p.read_text(errors="replace")[-600:] for p in out.glob("*.log")}

@@ -44,10 +44,11 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     procs = []
     try:
         a = start_pair(args("pairA", tmp_path / "a"), placement=loopback_placement(port_a))
+        procs = [a[0], a[1]]  # each pair's processes kept at once: a failing second start must not leave the first
         b = start_pair(
             args("pairB", tmp_path / "b"), placement=loopback_placement(0, router=f"tcp/127.0.0.1:{port_router}")
         )
-        procs = [a[0], a[1], b[0], b[1]]
+        procs += [b[0], b[1]]
         time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
         # The two queries that need the stations alive run inside the pairs' run (they start 2 s
         # in and take ~2.5 s and ~1 s plus their start-ups: 12.3 s in all once on a loaded VM, past

@@ -56,6 +56,7 @@ from teleop.tools.pair import (
     PairWatch,
     add_live_args,
     check_live_args,
+    held_signals,
     last_error_line,
     placement_for,
     placement_words,
@@ -222,12 +223,12 @@ def run_demo(
         local, remote, start_at = start_pair(
             args, extra_local=extra_local, extra_remote=extra_remote, placement=placement
         )
-        if on_start is not None:
-            on_start(start_at)
         watch = PairWatch({"remote": remote, "local": local}, start_at + args.duration,
                           {side: out / f"{side}.log" for side in SIDES})  # fmt: skip
         deadline = start_at + args.duration + 15.0
         try:
+            if on_start is not None:
+                on_start(start_at)
             if progress is not None:
                 while time.perf_counter() < deadline and watch.check():
                     progress(
@@ -239,9 +240,10 @@ def run_demo(
             watch.wait(deadline)
             codes = watch.finish(deadline)
         except KeyboardInterrupt:
-            for proc in (local, remote):
-                proc.send_signal(signal.SIGINT)
-            codes = watch.finish(time.perf_counter() + 5)
+            with held_signals():  # a second Ctrl-C or SIGTERM must not cut the stopping short
+                for proc in (local, remote):
+                    proc.send_signal(signal.SIGINT)
+                codes = watch.finish(time.perf_counter() + 5)
             watch.failed, watch.reason = watch.failed or "demo", watch.reason or "interrupted"
     (out / KEY_FILE).unlink(missing_ok=True)  # the run's key is of no use after it: not left behind
     tidy_start(out)

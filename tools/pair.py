@@ -10,6 +10,7 @@ progress read back from the daemons' logs. No threads: the caller's loop polls.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import secrets
 import signal
@@ -18,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -237,43 +238,50 @@ def start_pair(
     try:
         for side, extra in (("remote", extra_remote), ("local", extra_local)):
             cmd = daemon_command(side, args, start_file, extra or [], placement)
-            _spawn(procs, side, cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
+            with held_signals():
+                procs[side] = subprocess.Popen(cmd, stdout=logs[side], stderr=subprocess.STDOUT, env=env)
         while not all(r.exists() for r in ready) and time.perf_counter() < give_up:
             if any(p.poll() is not None for p in procs.values()):
                 break
             time.sleep(0.01)
     except BaseException:  # Ctrl-C or SIGTERM of the caller while they start: never leave them waiting
-        for proc in procs.values():
-            send_stop(proc)
-        for proc in procs.values():
-            stop_process(proc, time.perf_counter())
+        stop_pair(procs.values(), time.perf_counter())
         raise
     start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
     write_start_file(start_file, start_at)
     return procs["local"], procs["remote"], start_at
 
 
-def _spawn(procs: dict[str, subprocess.Popen[bytes]], name: str, cmd: list[str], **kwargs: Any) -> None:
-    """``procs[name] = subprocess.Popen(cmd, **kwargs)``, with SIGINT and SIGTERM held until it is stored.
-
-    A signal raised inside Popen (after the fork, while it waits for the exec) would leave a started
-    daemon with no Popen object: never stopped, it would wait for its start for minutes. Held, the
-    signal is raised again once the process is in ``procs``, where the caller's clean-up finds it.
-    """
+@contextlib.contextmanager
+def held_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM held for the block, then raised again once (in the main thread; elsewhere
+    nothing is held). Around what must not be cut short: a spawn (a signal inside Popen, after the
+    fork, would leave a started daemon with no Popen object to stop it) and the stopping of the
+    daemons (a second Ctrl-C or SIGTERM would leave the rest of them running)."""
     if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
-        procs[name] = subprocess.Popen(cmd, **kwargs)
+        yield
         return
     held: list[int] = []
     kept = {
         sig: signal.signal(sig, lambda signum, frame: held.append(signum)) for sig in (signal.SIGINT, signal.SIGTERM)
     }
     try:
-        procs[name] = subprocess.Popen(cmd, **kwargs)
+        yield
     finally:
         for sig, handler in kept.items():
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        for signum in held:
-            signal.raise_signal(signum)
+        if held:
+            signal.raise_signal(held[0])
+
+
+def stop_pair(procs: Iterable[subprocess.Popen[bytes]], deadline: float) -> list[int]:
+    """SIGTERM each of ``procs`` (:func:`send_stop`) and wait for them until ``deadline``
+    (then SIGKILL), with signals held: the exit codes, in order."""
+    procs = list(procs)
+    with held_signals():
+        for proc in procs:
+            send_stop(proc)
+        return [stop_process(proc, deadline) for proc in procs]
 
 
 def tidy_start(out: Path) -> None:

@@ -31,6 +31,7 @@ from teleop.shared.core.metrics import convergence_time, quality, settling, verd
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
 from teleop.shared.core.trace import TraceRecorder, flat_width, merge_views, rows_to_arrays
+from teleop.shared.model import kernel
 from teleop.shared.runtime.cli import UsageError, check_number, closed_stdout, command_parser, fail_line, writable_dir
 from teleop.shared.side import SIDES
 
@@ -50,7 +51,8 @@ def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str
     """(engine, why) for ``--engine requested``: ``"kernel"``, ``"hybrid"`` or ``"stations"``.
 
     ``auto`` is the kernel engine when it supports the scenario, else the hybrid engine (a pymunk
-    scenario), else the stations; ``kernel`` or ``hybrid`` on a scenario it does not support is a
+    scenario; not when the kernel runs as plain Python, where it is slower than the stations), else
+    the stations; ``kernel`` or ``hybrid`` on a scenario it does not support is a
     ``ValueError`` with the reason.
     """
     if requested not in ENGINES:
@@ -63,6 +65,8 @@ def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str
     if requested == "kernel":
         raise ValueError(f"--engine kernel cannot run {scenario.name}: {why}")
     why_hybrid = hybrid_engine_supports(scenario)
+    if why_hybrid is None and requested == "auto" and kernel.MODE == "python":
+        return "stations", "the kernel runs as plain Python (no numba): the hybrid engine would be slower"
     if why_hybrid is None:
         return "hybrid", "asked for (--engine hybrid)" if requested == "hybrid" else (
             "the hybrid engine supports it (the kernel engine cannot: pymunk physics)")  # fmt: skip

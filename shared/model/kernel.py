@@ -97,9 +97,25 @@ AOT_MODULE = "teleop.shared.model._kernel_compiled"
 
 
 def _source_tag() -> int:
-    """This file's SHA-256 as a 60-bit integer: the AOT build stores it, and is used only when it matches."""
+    """What an AOT build must match, as a 60-bit integer: the SHA-256 of this file, numpy's version
+    (the arrays' layout the build reads) and this machine's CPU (model and flags: the build is
+    compiled for it, and another CPU could lack an instruction it uses)."""
+    digest = hashlib.sha256()
     with open(__file__, "rb") as f:
-        return int(hashlib.sha256(f.read()).hexdigest()[:15], 16)
+        digest.update(f.read())
+    digest.update(f"numpy {np.__version__}".encode())
+    try:
+        with open("/proc/cpuinfo", "rb") as f:
+            cpu = [ln for ln in f.read().splitlines() if ln.startswith((b"model name", b"flags"))][:2]
+    except OSError:
+        cpu = []
+    import platform
+
+    digest.update(b"\n".join(cpu) + platform.machine().encode())
+    return int(digest.hexdigest()[:15], 16)
+
+
+_SOURCE_TAG = _source_tag()  # once, at import: a build made later tags the code this process compiled
 
 
 def _flag(name: str) -> bool:
@@ -113,9 +129,9 @@ def _load_aot() -> Any:
         return None
     try:
         module = importlib.import_module(AOT_MODULE)
-    except ImportError:
+        return module if module.source_tag() == _SOURCE_TAG else None
+    except Exception:  # noqa: BLE001 - no build, a broken one, a stranger of that name: the JIT serves
         return None
-    return module if module.source_tag() == _source_tag() else None
 
 
 def _load_numba() -> Any:
@@ -162,8 +178,11 @@ _AOT_EXPORTS: dict[str, tuple[str, Callable[..., Any]]] = {}
 def _jit_entry(signature: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """The entry points called from Python, which allocate their scratch: ``numba.njit(cache=True)``
     (JIT), the AOT build's function of the same name (AOT), the function itself (plain Python).
-    ``signature`` (numba's, e.g. ``"void(f8[:], f8)"``) is what the AOT build exports: there the
-    arguments must have exactly those types (float64 arrays of those dimensions, floats, ints).
+    ``signature`` (numba's, e.g. ``"void(f8[:], f8)"``) is what the AOT build exports. Its functions
+    do not check their arguments: an array of another dtype or dimension, or a list, gives wrong
+    numbers or a crash (the JIT would compile for it, or raise TypeError). Callers pass float64 /
+    int64 numpy arrays of the declared dimensions (the ``pack_*`` functions build them), and
+    ``tests/test_kernel.py`` runs the callers through a checker of these signatures.
     """
 
     def decorate(func: Callable[..., Any]) -> Callable[..., Any]:
@@ -1887,7 +1906,7 @@ def build_aot(stream: TextIO | None = None) -> str:
     A process that then imports the kernel loads that module instead of numba (no import of numba,
     no cache to load: ~0.4 ms instead of ~1 s) while this file is unchanged. Needs numba and a C
     compiler, and a process whose kernel is the JIT (no up-to-date build, or ``TELEOP_NO_AOT=1``).
-    Takes ~1-2 min.
+    Takes ~1.5-2.5 min.
     """
     if MODE != "jit":
         raise RuntimeError(
@@ -1898,10 +1917,10 @@ def build_aot(stream: TextIO | None = None) -> str:
     from numba.pycc import CC
 
     stream = sys.stderr if stream is None else stream
-    print("compiling the kernel ahead of time (~1-2 min)...", file=stream, flush=True)
+    print("compiling the kernel ahead of time (~1.5-2.5 min)...", file=stream, flush=True)
     name = AOT_MODULE.rsplit(".", 1)[1]
     here = os.path.dirname(os.path.abspath(__file__))
-    tag = _source_tag()
+    tag = _SOURCE_TAG
 
     def source_tag() -> int:
         return tag

@@ -170,8 +170,8 @@ def closed_stdout() -> int:
 
 def stop_on_sigterm() -> None:
     """From now on SIGTERM raises ``KeyboardInterrupt`` in the main thread (call it there): an
-    orchestrator (``teleop-demo``, ``teleop-soak``) then stops its daemons and writes its summary as
-    on Ctrl-C, instead of dying and leaving them waiting for a start that never comes."""
+    orchestrator (``teleop-demo``; ``teleop-soak`` has its own) then stops its daemons and writes its
+    summary as on Ctrl-C, instead of dying and leaving them waiting for a start that never comes."""
 
     def interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt

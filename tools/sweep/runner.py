@@ -223,8 +223,13 @@ class Runner:
         ctx = multiprocessing.get_context("spawn")
         # one BLAS thread per worker: OpenBLAS's idle threads spin after a call (~6 % of a core each,
         # perf), taken from the other worker; the workers inherit this environment
+        before = os.environ.get("OPENBLAS_NUM_THREADS")
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-        pool = ctx.Pool(min(jobs, len(batches)) or 1, initializer=_start_worker, initargs=(self.prepare,))
+        try:
+            pool = ctx.Pool(min(jobs, len(batches)) or 1, initializer=_start_worker, initargs=(self.prepare,))
+        finally:  # the workers have it; this process's later children do not
+            if before is None:
+                del os.environ["OPENBLAS_NUM_THREADS"]
         try:
             for done in pool.imap_unordered(_call, [(self.point, b) for b in batches]):
                 for key, row in done:
