@@ -4,12 +4,12 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-KERNEL := $(VENV)/.kernel-built
+KERNEL := kernel
 DURATION ?= 35   # s: the whole paper scenario (contact from 10 s, release from the wall at 25 s)
 SCENARIO ?= paper-law2
 OUT ?= out/demo
 
-.PHONY: all demo sim test test-fast test-fuzz check bench soak clean
+.PHONY: all kernel demo sim test test-fast test-fuzz check bench soak clean
 
 all: $(KERNEL)  # plain `make`: the venv, the install and the kernel's AOT build
 
@@ -20,11 +20,12 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
-# The kernel compiled ahead of time beside its source (~1.5-2.5 min; rebuilt when kernel.py changes): no
-# process then imports numba or compiles. Where it cannot be built, this warms numba's cache instead.
-$(KERNEL): $(STAMP) shared/model/kernel.py
+# The kernel compiled ahead of time beside its source (~1.5-2.5 min; rebuilt when the build's recorded
+# hash of kernel.py, numpy and the CPU no longer matches, ~0.3 s to check): no process then imports
+# numba or compiles. Where it cannot be built, this warms numba's cache instead.
+$(KERNEL): $(STAMP)
 	$(PY) -m teleop.shared.model.kernel --aot
-	touch $(KERNEL)
+
 
 demo: $(KERNEL)
 	$(VENV)/bin/teleop-demo --scenario $(SCENARIO) --duration $(DURATION) --out $(OUT) --viewer save

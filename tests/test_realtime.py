@@ -95,9 +95,13 @@ def test_live_flags_set_the_settings() -> None:
 
 
 def run_alone(settings: StationSettings, console: Console) -> tuple[StationDaemon, dict[str, Any]]:
-    """One local daemon on a memory hub with no peer (it waits), for ``settings.duration``."""
+    """One local daemon on a memory hub with no peer (it waits), for ``settings.duration``.
+
+    Its start 1 s on: start-up (the kernel from numba's cache when there is no AOT build, the
+    transport, the threads) took more than the 0.2 s once given, on a loaded VM, and the daemon
+    then rightly warns that it started late."""
     daemon = StationDaemon(LocalStation, load_scenario("paper-law2"), settings, MemoryTransport(MemoryHub()),
-                           session="rt", start_at=time.perf_counter() + 0.2, console=console,
+                           session="rt", start_at=time.perf_counter() + 1.0, console=console,
                            auth=Authenticator(bytes(range(32)), "rt"))  # fmt: skip
     return daemon, asyncio.run(daemon.run())
 

@@ -1999,6 +1999,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.remove("--aot")
         if MODE == "aot":
             print("kernel: the AOT build is up to date")
+            if not args:
+                return 0
         elif MODE == "jit":  # no build, or one from another source: build it in this (JIT) process
             try:
                 print(f"kernel: built {build_aot()}")
