@@ -47,6 +47,7 @@ from teleop.tools.pair import daemon_command, loopback_placement, start_pair, st
 
 DT = 0.001
 LINK_TIMEOUT = 0.05  # s, CouplingParams default
+GRID_EPS = 1e-9  # s: times on the 1 ms grid differ from whole ticks by rounding (52 ticks read 0.052000000000000046)
 TORQUE_LIMIT = 80.0  # N m, per joint, in MOTION below
 VELOCITY_LIMIT = 10.0  # rad/s, CouplingParams default
 MAX_SPEED_REMOTE = 2.0  # rad/s in plant time: the stated position-jump bound of the remote arm (2 mrad a tick)
@@ -230,7 +231,7 @@ def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
     t_first = float(local2["t_scenario"][0])  # the restarted peer's first tick
     last, t_hold, latency = hold_latency(remote, "q_l_seen", "mode_r", before=t_first - 0.1)
     assert last <= t_kill + 0.005
-    assert latency <= LINK_TIMEOUT + 2 * DT, latency
+    assert latency <= LINK_TIMEOUT + 2 * DT + GRID_EPS, latency
     # no torque beyond the limits, ever; nothing from the peer while it is gone
     assert np.abs(remote["tau_r"]).max() <= TORQUE_LIMIT + 1e-9
     t = remote["t_scenario"]
@@ -312,7 +313,7 @@ def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
     assert np.diff(rt)[gap] >= FREEZE_S - 0.1
     t_resume = float(rt[gap + 1])  # the frozen peer's first tick after SIGCONT
     last, t_hold, latency = hold_latency(ltr, "q_r_seen", "mode_l", before=t_resume - 0.1)
-    assert last <= t_stop + 0.005 and latency <= LINK_TIMEOUT + 2 * DT, latency
+    assert last <= t_stop + 0.005 and latency <= LINK_TIMEOUT + 2 * DT + GRID_EPS, latency
     assert np.abs(ltr["tau_l"]).max() <= TORQUE_LIMIT + 1e-9 and np.abs(rtr["tau_r"]).max() <= TORQUE_LIMIT + 1e-9
     # the resumed station knows it stalled: it holds at once, does not use its backlog
     assert rtr["mode_r"][gap + 1] == CouplingMode.HOLDING
