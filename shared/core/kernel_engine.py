@@ -279,6 +279,16 @@ class EngineRun(NamedTuple):
     elapsed_s: float
 
 
+def _packed(
+    scenario: Scenario, duration: float | None
+) -> tuple[int, np.ndarray, np.ndarray, list[dict[str, np.ndarray]]]:
+    """What both engines start from: the number of ticks, each direction's channel schedule and
+    each side's packed arrays (:func:`_side_arrays`, local then remote)."""
+    steps = int(round((duration if duration is not None else scenario.duration) / scenario.dt))
+    to_local, to_remote = _schedules(scenario, steps)
+    return steps, to_local, to_remote, [_side_arrays(scenario, s) for s in SIDES]
+
+
 def run_kernel_engine(scenario: Scenario, *, duration: float | None = None) -> EngineRun:
     """Run ``scenario`` in the kernel engine (the caller splits the rows by the stations' schemas).
 
@@ -292,9 +302,7 @@ def run_kernel_engine(scenario: Scenario, *, duration: float | None = None) -> E
     kernel.warm_engine()
     start = time.perf_counter()
     dt, n = scenario.dt, scenario.dof
-    steps = int(round((duration if duration is not None else scenario.duration) / dt))
-    to_local, to_remote = _schedules(scenario, steps)
-    sides = [_side_arrays(scenario, s) for s in SIDES]
+    steps, to_local, to_remote, sides = _packed(scenario, duration)
     rows_l = np.zeros((steps, 9 * n + 4))
     rows_r = np.zeros((steps, 8 * n + 6))
     states = np.zeros((2, kernel.V_HEAD + 3 * n + 1))
@@ -336,9 +344,7 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     kernel.warm_hybrid()
     start = time.perf_counter()
     dt, n = scenario.dt, scenario.dof
-    steps = int(round((duration if duration is not None else scenario.duration) / dt))
-    to_local, to_remote = _schedules(scenario, steps)
-    sides = [_side_arrays(scenario, s) for s in SIDES]
+    steps, to_local, to_remote, sides = _packed(scenario, duration)
     keys = ("plant", "gains", "hold", "safety", "coupling")
     params = _stack([s[key] for key in keys for s in sides] + [_wall(scenario), _disturbance(scenario),
                                                                 _operator(scenario)])  # fmt: skip
