@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
@@ -18,11 +19,11 @@ from teleop.shared.core.safety import (
     check_torque_limit,
     max_gravity_torque,
     position_violation,
-    rate_limit,
-    soft_limit_torque,
 )
 from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scenario
-from teleop.shared.model.arm import ARM_PRESETS
+from teleop.shared.model import kernel
+from teleop.shared.model.arm import ARM_PRESETS, THETA_NOMINAL_PRESETS
+from teleop.shared.model.laws import HoldLaw
 from teleop.shared.protocol.wire import LOCAL, StateMsg
 from teleop.shared.runtime.daemon_cli import with_station_config
 
@@ -115,23 +116,37 @@ def test_dangerous_coupling_settings_are_refused(coupling: dict, field: str, why
     assert info.value.field == field and why in info.value.reason
 
 
+def applied(p: SafetyParams, q: tuple[float, float], dq: tuple[float, float], *, tau_prev: tuple[float, float] = (0.0, 0.0),
+            max_step: float = 1e9) -> tuple[float, ...]:  # fmt: skip
+    """The kernel's applied torque (``kernel.coupled``, the stations' torque path) in hold (alpha 0)
+    under a zero hold law (no gravity, no damping): the soft zone's push, rate-limited from
+    ``tau_prev`` by ``max_step`` (N m), with no saturation in reach."""
+    hold = HoldLaw(THETA_NOMINAL_PRESETS["paper_local"], 0.0, 0.0).packed.gains
+    safety = kernel.pack_safety(p.q_min, p.q_max, (1e6, 1e6), soft_margin=p.soft_margin,
+                                soft_stiffness=p.soft_stiffness, soft_damping=p.soft_damping, max_step=max_step)  # fmt: skip
+    x = np.zeros(12)
+    x[:4], x[10:] = (*q, *dq), tau_prev
+    out = np.zeros(9)
+    kernel.coupled(hold, hold, safety, x, 0.0, out)
+    return tuple(out[:2].tolist())
+
+
 def test_position_limits_hard_and_soft() -> None:
     p = SafetyParams(q_min=(-1.0, -2.0), q_max=(1.0, 2.0), soft_margin=0.2, soft_stiffness=100.0, soft_damping=10.0)
-    assert position_violation((0.0, 0.0), p) is None and soft_limit_torque((0.0, 0.0), (5.0, 5.0), p) is None
+    assert position_violation((0.0, 0.0), p) is None and applied(p, (0.0, 0.0), (5.0, 5.0)) == (0.0, 0.0)
     assert position_violation((1.01, 0.0), p) == (0, 1.01, 1.0)
     assert position_violation((0.0, -2.5), p) == (1, -2.5, -2.0)
-    tau = soft_limit_torque((0.9, -1.9), (1.0, -1.0), p)  # 0.1 rad into both soft zones, moving outward
-    assert tau is not None
+    tau = applied(p, (0.9, -1.9), (1.0, -1.0))  # 0.1 rad into both soft zones, moving outward
     assert tau[0] == pytest.approx(-100.0 * 0.1 - 10.0 * 1.0) and tau[1] == pytest.approx(100.0 * 0.1 + 10.0 * 1.0)
-    back = soft_limit_torque((0.9, 0.0), (-1.0, 0.0), p)  # moving back inside: spring only, no damping
+    back = applied(p, (0.9, 0.0), (-1.0, 0.0))  # moving back inside: spring only, no damping
     assert back == (pytest.approx(-10.0), 0.0)
 
 
 def test_torque_rate_limit_bounds_every_step() -> None:
-    assert rate_limit((5.0, -5.0), None, 1.0) == (5.0, -5.0)
-    same = (1.0, 2.0)
-    assert rate_limit(same, (0.5, 2.5), 1.0) is same  # within: returned as is (bit-identical traces)
-    assert rate_limit((100.0, -100.0), (0.0, 0.0), 2.0) == (2.0, -2.0)
+    p = SafetyParams(q_min=(-1.0, -2.0), q_max=(1.0, 2.0), soft_margin=0.2, soft_stiffness=100.0, soft_damping=10.0)
+    push = applied(p, (0.9, -1.9), (1.0, -1.0))  # (-20, 20) N m
+    assert applied(p, (0.9, -1.9), (1.0, -1.0), tau_prev=(-19.5, 19.5), max_step=1.0) == push  # within: as is
+    assert applied(p, (0.9, -1.9), (1.0, -1.0), max_step=2.0) == (-2.0, 2.0)
 
 
 def test_latch_holds_until_explicit_rearm() -> None:

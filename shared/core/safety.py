@@ -1,27 +1,10 @@
-"""The safety layer under every law: limits, reflexes that latch, a hold that is safe.
+"""The safety layer under every law: limits, reflexes that latch, a hold that is safe (docs/SAFETY.md).
 
-Pure and I/O-free; :class:`teleop.shared.core.coupling.PeerCoupling` and :class:`teleop.shared.core.station.Station`
-use it. The model is a robot arm's reflexes (Franka-style, ros2_control joint limits,
-IEC 60204-1 stop category 2): a limit that is broken drops the station to its safe hold, and
-it **stays** there until an explicit re-arm, or, where the scenario allows automatic recovery,
-until a back-off that grows with each trip (a bounded number of times). What trips:
-
-* ``position``: a joint beyond its hard limit ``[q_min, q_max]`` (rad);
-* ``velocity``: this arm's or the peer's joint speed beyond ``velocity_limit`` (rad/s);
-* ``coordination``: ``max_i |q_peer,i - q_i|`` beyond ``coordination_error`` while coupled (rad);
-* ``fault``: a non-finite value anywhere in a step.
-
-What is limited without tripping, on every torque the station applies (law, blend or hold):
-
-* ``torque_limit`` (N m, per joint, from the scenario's side): saturation;
-* ``torque_rate`` (N m/s): the change from one step to the next, so no hold, re-arm or
-  impact makes the torque jump;
-* soft position limits, ``soft_margin`` inside the hard ones: a spring-damper pushes back on a
-  joint that enters the margin, so the hard limit is reached only when something pushes hard.
-
-The hold is nominal gravity compensation plus damping (:func:`teleop.shared.model.laws.hold_torque`),
-through the same torque and rate limits. Every trip is recorded with its cause and values.
-``docs/SAFETY.md`` says how to re-arm.
+Pure and I/O-free; :class:`teleop.shared.core.coupling.PeerCoupling` trips the reflexes
+(``position``, ``velocity``, ``coordination``, ``fault``: :data:`REFLEXES`) into a
+:class:`ReflexLatch`, which holds until an explicit re-arm or, with ``recovery = "auto"``, a back-off
+that grows with each trip. The torque limits that never trip (saturation, ``torque_rate``, the soft
+zone ``soft_margin`` inside the hard limits) are applied in the kernel (``kernel.coupled``).
 """
 
 from __future__ import annotations
@@ -138,31 +121,6 @@ def position_violation(q: JointVec, p: SafetyParams) -> tuple[int, float, float]
         if v > hi:
             return i, v, hi
     return None
-
-
-def soft_limit_torque(q: JointVec, dq: JointVec, p: SafetyParams) -> JointVec | None:
-    """The soft zone's push back (N m), or None inside the soft limits (the usual case)."""
-    margin = p.soft_margin
-    out: list[float] | None = None
-    for i, (v, lo, hi) in enumerate(zip(q, p.q_min, p.q_max, strict=True)):
-        low, high = lo + margin, hi - margin
-        if v < low:
-            out = out or [0.0] * len(q)
-            out[i] = p.soft_stiffness * (low - v) - p.soft_damping * min(dq[i], 0.0)
-        elif v > high:
-            out = out or [0.0] * len(q)
-            out[i] = -p.soft_stiffness * (v - high) - p.soft_damping * max(dq[i], 0.0)
-    return None if out is None else tuple(out)
-
-
-def rate_limit(tau: JointVec, previous: JointVec | None, max_step: float) -> JointVec:
-    """``tau`` moved at most ``max_step`` (N m) per joint from ``previous`` (returned as is when within)."""
-    if previous is None:
-        return tau
-    d = [a - b for a, b in zip(tau, previous, strict=True)]
-    if all(-max_step <= v <= max_step for v in d):
-        return tau
-    return tuple([b + max(-max_step, min(max_step, v)) for b, v in zip(previous, d, strict=True)])
 
 
 @dataclass(frozen=True, slots=True)
