@@ -23,7 +23,7 @@ from reference_2dof import (
     jacobian,
     joint_torque_from_force,
 )
-from teleop.remote_station.world import ArmWorld, WallParams, WorldParams
+from teleop.remote_station.world import _WALL_DEPTH, ArmWorld, WallParams, WorldParams
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import SCENARIO_DIR, parse_scenario
 from teleop.shared.model import arm as presets
@@ -62,6 +62,21 @@ def _simulate(world: ArmWorld, policy: Policy, steps: int) -> list[Vec2]:
     return out
 
 
+def contact_geometry(world: ArmWorld) -> tuple[Vec2 | None, float]:
+    """The point of the wall nearest the end-effector centre (m, world frame) and the circle's overlap
+    with the wall (m, >= 0) at the end of the last step; (None, 0) when not in contact."""
+    wall = world.params.wall
+    if not world.in_contact or wall is None:
+        return None, 0.0
+    cx, cy = world.ee_position
+    r, x0 = world.params.ee_radius, wall.x
+    py = min(max(cy, wall.y_min), wall.y_max)
+    if cx >= x0 and py == cy:  # centre inside the slab: the face is the nearest exit
+        return (x0, cy), r + (cx - x0)
+    px = min(max(cx, x0), x0 + _WALL_DEPTH)
+    return (px, py), max(0.0, r - math.hypot(cx - px, cy - py))
+
+
 def _push(force: Vec2, damping: float) -> Policy:
     """Gravity compensation + J^T force at the end effector + joint damping (N m)."""
 
@@ -75,7 +90,7 @@ def _push(force: Vec2, damping: float) -> Policy:
 
 def _joint_gaps(world: ArmWorld) -> tuple[float, float]:
     """Distance (m) between the two anchors of the base joint and of the elbow joint."""
-    b1, b2 = world.link1, world.link2
+    b1, b2 = world.links
     base = b1.local_to_world((-ARM.lc1, 0.0)).length
     elbow = b1.local_to_world((ARM.l1 - ARM.lc1, 0.0)) - b2.local_to_world((-ARM.lc2, 0.0))
     return base, elbow.length
@@ -93,9 +108,9 @@ def test_initial_state_reads_back_in_model_convention() -> None:
     assert world.ee_position == pytest.approx(ee, abs=1e-12)
     # centre-of-mass velocities consistent with dq0: the tip moves with J(q) dq
     (j11, j12), (j21, j22) = jacobian(ARM, q0)
-    tip_v = world.link2.velocity_at_local_point((ARM.l2 - ARM.lc2, 0.0))
+    tip_v = world.links[1].velocity_at_local_point((ARM.l2 - ARM.lc2, 0.0))
     assert (tip_v.x, tip_v.y) == pytest.approx((j11 * dq0[0] + j12 * dq0[1], j21 * dq0[0] + j22 * dq0[1]), abs=1e-12)
-    assert world.link1.mass == ARM.m1 and world.link2.moment == ARM.I2
+    assert world.links[0].mass == ARM.m1 and world.links[1].moment == ARM.I2
     assert world.contact_force == (0.0, 0.0) and not world.in_contact
 
 
@@ -136,8 +151,7 @@ def test_pymunk_arm_follows_euler_lagrange_arm(start: tuple[Vec2, Vec2], name: s
         sim.append(world.q)
         assert world.contact_force == (0.0, 0.0)  # exactly zero in free motion
         assert world.tau_e == (0.0, 0.0)
-        assert not world.in_contact and world.contact_point is None
-        assert world.penetration == 0.0
+        assert not world.in_contact and contact_geometry(world) == (None, 0.0)
     worst = max(max(abs(a[0] - b[0]), abs(a[1] - b[1])) for a, b in zip(ref, sim, strict=True))
     assert worst < 0.01, f"{name} from {q0}: max |q_pymunk - q_model| = {worst:.4f} rad"
 
@@ -183,7 +197,7 @@ def _pressed_world(
     for _ in range(round(seconds / DT)):
         tau = policy(world.q, world.dq)
         world.step(tau, DT)
-        worst_pen = max(worst_pen, world.penetration)
+        worst_pen = max(worst_pen, contact_geometry(world)[1])
     return world, tau, worst_pen
 
 
@@ -192,7 +206,7 @@ def test_static_contact_balances_the_applied_torque(force: Vec2) -> None:
     world, tau, worst_pen = _pressed_world(force)
     assert world.in_contact
     assert max(abs(v) for v in world.dq) < 1e-6  # settled
-    assert 0.0 <= world.penetration < 5e-3 and worst_pen < 5e-3
+    assert 0.0 <= contact_geometry(world)[1] < 5e-3 and worst_pen < 5e-3
     # At rest M q'' + C q' = 0, so eq. 1 gives tau_e = tau - g(q). (With a tangential push the
     # friction acts on the rim of the end-effector circle; its moment, left out of
     # tau_e = -J^T F, makes the (20, 3) N case agree to ~0.3 % rather than to rounding.)
@@ -208,7 +222,7 @@ def test_static_contact_balances_the_applied_torque(force: Vec2) -> None:
     assert te == pytest.approx(tuple(-v for v in joint_torque_from_force(ARM, world.q, world.contact_force)))
     # geometry: end effector resting on the face, contact point on the face
     assert world.ee_position[0] == pytest.approx(WALL_X - world.params.ee_radius, abs=5e-3)
-    point = world.contact_point
+    point = contact_geometry(world)[0]
     assert point is not None
     assert point == pytest.approx((WALL_X, world.ee_position[1]), abs=1e-9)
 
@@ -229,7 +243,7 @@ def test_contact_starts_and_ends_with_the_push() -> None:
         world.step(_push((-20.0, 0.0), 3.0)(world.q, world.dq), DT)
     assert not world.in_contact
     assert world.contact_force == (0.0, 0.0) and world.tau_e == (0.0, 0.0)
-    assert world.contact_point is None and world.penetration == 0.0
+    assert contact_geometry(world) == (None, 0.0)
     assert world.ee_position[0] < WALL_X - world.params.ee_radius
 
 
