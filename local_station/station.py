@@ -1,15 +1,9 @@
-"""The local (master) station as a sans-I/O object: simulated haptic arm, operator, law.
+"""The local (master) station, sans-I/O: the master arm (Euler-Lagrange model), the operator, the law.
 
-``LocalStation.step(t, inbox) -> outbox`` advances the master arm one tick: it books
-the remote states that arrived, runs the control law on the coordination error
-e_l = q_r(t - T_r) - q_l, adds the simulated operator's torque and the disturbance, and
-integrates the Euler-Lagrange model (eq. 1: M q'' + C q' + g = tau_l + tau_h + w_l).
-No clock, no sockets: the daemon and the offline simulator drive it the same way. The tick
-itself is :class:`teleop.shared.core.station.Station`'s.
-
-The operator is the scenario's scripted model by default; :meth:`LocalStation.use_external_operator`
-puts an :class:`~teleop.shared.core.operator_input.ExternalOperator` in its place, whose set-points come
-in as an input of :meth:`LocalStation.step` (``operator_inbox``), not from a socket.
+On :class:`teleop.shared.core.station.Station`'s tick: the law on e_l = q_r(t - T_r) - q_l plus the
+operator's torque tau_h and the disturbance, under M q'' + C q' + g = tau_l + tau_h + w_l (eq. 1).
+The operator is the scenario's script, or an :class:`~teleop.shared.core.operator_input.ExternalOperator`
+(:meth:`LocalStation.use_external_operator`) fed through ``step``'s ``operator_inbox``.
 """
 
 from __future__ import annotations
@@ -17,7 +11,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from teleop.shared.core.coupling import CouplingParams
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import OperatorParams
 from teleop.shared.core.station import Station, StepResult
@@ -29,39 +22,12 @@ from teleop.shared.protocol.wire import StateMsg
 
 def local_schema(n: int) -> Schema:
     """The local trace row for an arm of n joints: joint-vector columns are n wide (names fixed)."""
-    return (
-        ("t", 1),
-        ("q_l", n),
-        ("dq_l", n),
-        ("e_l", n),
-        ("tau_l", n),
-        ("tau_h", n),
-        ("w_l", n),
-        ("s_l", n),
-        ("q_r_seen", n),
-        ("delay_l", 1),
-        ("mode_l", 1),
-        ("alpha_l", 1),
-        ("setpoint", n),
-    )
+    joints = ("q_l", "dq_l", "e_l", "tau_l", "tau_h", "w_l", "s_l", "q_r_seen")
+    return (("t", 1), *((name, n) for name in joints), ("delay_l", 1), ("mode_l", 1), ("alpha_l", 1), ("setpoint", n))
 
 
 LOCAL_SCHEMA: Schema = local_schema(2)
 """The local schema of the paper's 2-DoF arms (:func:`local_schema` for others)."""
-
-
-def operator_torque(
-    op: OperatorParams, t: float, q: JointVec, dq: JointVec, s: JointVec
-) -> tuple[JointVec, JointVec | None]:
-    """The simulated human's torque tau_h (N m) and the set-point in force (rad, or None).
-
-    tau_h = sat(K (q_set - q) - B q' + alpha_h - k_h s_l): a spring-damper toward the
-    scripted set-point (passive), with the non-passive terms of eq. 3 when configured.
-    """
-    target = op.script(t)
-    if target is None:
-        return (0.0,) * len(q), None
-    return spring_torque(op, target, q, dq, s), target
 
 
 def spring_torque(op: OperatorParams, target: JointVec, q: JointVec, dq: JointVec, s: JointVec) -> JointVec:
@@ -85,10 +51,6 @@ class LocalStation(Station):
 
     operator_input: ExternalOperator | None = None
 
-    @property
-    def params(self) -> CouplingParams:
-        return self.coupling.params
-
     def use_external_operator(self, operator: ExternalOperator) -> None:
         """Take the operator's set-points from ``operator`` instead of the scenario's script
         (its spring, damping and torque limit stay the scenario's ``[operator]``)."""
@@ -103,14 +65,12 @@ class LocalStation(Station):
         return super().step(t, inbox, peer_alive=peer_alive, rearm=rearm)
 
     def _extra(self, t: float, q: JointVec, dq: JointVec, s: JointVec) -> tuple[JointVec, JointVec | None]:
-        """The operator's torque tau_h on the master."""
-        external = self.operator_input
-        if external is None:
-            return operator_torque(self.scenario.operator, t, q, dq, s)
-        target = external.target(t)
-        if target is None:  # released: a hand off the handle
+        """The operator's torque tau_h on the master (N m) and its set-point (rad; None: released, no torque)."""
+        op, external = self.scenario.operator, self.operator_input
+        target = op.script(t) if external is None else external.target(t)
+        if target is None:
             return self._zero, None
-        return spring_torque(self.scenario.operator, target, q, dq, s), target
+        return spring_torque(op, target, q, dq, s), target
 
     def _row(self, t: float, q: JointVec, dq: JointVec, e: JointVec, tau: JointVec, out: LawOutput, extra: JointVec,
              target: JointVec | None, w: JointVec, alpha: float) -> tuple[float, ...]:  # fmt: skip

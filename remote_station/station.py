@@ -1,12 +1,9 @@
-"""The remote station as a sans-I/O object: remote arm (pymunk world or model) and its law.
+"""The remote station, sans-I/O: the remote arm and its law, on :class:`teleop.shared.core.station.Station`'s tick.
 
-``RemoteStation.step(t, inbox) -> outbox`` books the local states that arrived, runs the
-law on e_r = q_l(t - T_l) - q_r, and advances the remote arm under
-M q'' + C q' + g = tau_r - tau_e + w_r (eq. 1). By default the arm lives in a pymunk
-world with a wall (:mod:`teleop.remote_station.world`), where tau_e comes from real contact;
-``remote_physics = "model"`` integrates the Euler-Lagrange model instead (no wall), and
-``"fast-wall"`` the model against the same wall with a compiled penalty contact (for speed).
-The tick itself is :class:`teleop.shared.core.station.Station`'s.
+The law runs on e_r = q_l(t - T_l) - q_r, the arm under M q'' + C q' + g = tau_r - tau_e + w_r (eq. 1):
+a pymunk world with the wall (:mod:`teleop.remote_station.world`, tau_e from real contact), the
+Euler-Lagrange model (``physics = "model"``, no wall) or the model against a compiled penalty wall
+(``"fast-wall"``).
 """
 
 from __future__ import annotations
@@ -17,27 +14,13 @@ from teleop.shared.core.trace import Schema
 from teleop.shared.model.chain import JointVec
 from teleop.shared.model.laws import LawOutput
 
-__all__ = ["REMOTE_SCHEMA", "ModelPlant", "RemoteStation", "make_plant", "remote_schema"]
-
 
 def remote_schema(n: int) -> Schema:
     """The remote trace row for an arm of n joints: joint-vector columns are n wide, ``f_contact``
     (the wall's force, world frame) 2 wide (names fixed)."""
-    return (
-        ("t", 1),
-        ("q_r", n),
-        ("dq_r", n),
-        ("e_r", n),
-        ("tau_r", n),
-        ("tau_e", n),
-        ("f_contact", 2),
-        ("w_r", n),
-        ("s_r", n),
-        ("q_l_seen", n),
-        ("delay_r", 1),
-        ("mode_r", 1),
-        ("alpha_r", 1),
-    )
+    head = tuple((name, n) for name in ("q_r", "dq_r", "e_r", "tau_r", "tau_e"))
+    tail = tuple((name, n) for name in ("w_r", "s_r", "q_l_seen"))
+    return (("t", 1), *head, ("f_contact", 2), *tail, ("delay_r", 1), ("mode_r", 1), ("alpha_r", 1))
 
 
 REMOTE_SCHEMA: Schema = remote_schema(2)

@@ -34,7 +34,7 @@ def run(request: pytest.FixtureRequest) -> tuple[Any, dict[str, np.ndarray]]:
 def test_the_scenario_has_n_joints_everywhere(run: tuple[Any, dict[str, np.ndarray]]) -> None:
     scenario, trace = run
     n = N_JOINTS[scenario.name]
-    assert scenario.dof == n and scenario.arm("remote").n == n and len(scenario.arm("local").lengths) == n
+    assert scenario.dof == n and scenario.remote.arm.n == n and len(scenario.local.arm.lengths) == n
     assert agreement_for(scenario, rate_hz=1000.0, time_origin=None).dof == n
     for key in ("q_l", "dq_l", "e_l", "tau_l", "tau_h", "s_l", "q_r_seen", "setpoint", "q_r", "tau_r", "tau_e"):
         assert trace[key].shape == (len(trace["t"]), n), key
@@ -126,11 +126,11 @@ def test_station_limits_of_the_wrong_length_name_the_field() -> None:
 
 def test_an_inline_arm_is_a_chain_of_its_links() -> None:
     scenario = load_scenario("paper-3dof-law2")
-    arm = scenario.arm("local")
+    arm = scenario.local.arm
     assert arm.lengths == (0.135, 0.135, 0.1) and arm.mass == (0.05, 0.04, 0.04) and arm.com == (0.0675, 0.0675, 0.05)
     doc = _doc()
     doc["local"]["arm"] = {"length": [0.135, 0.135, 0.1], "m": [0.05, 0.04, 0.04], "inertia": [8e-5, 6e-5, 5e-5]}
-    assert parse_scenario(doc).arm("local") == arm  # the vector form, mid-link centres of mass
+    assert parse_scenario(doc).local.arm == arm  # the vector form, mid-link centres of mass
     six = load_scenario("chain-6dof-law2")
     assert six.dof == 6 and RemoteStation.from_scenario(six, epoch=2).plant.q == pytest.approx(six.remote.q0, abs=1e-15)
 

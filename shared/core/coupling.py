@@ -4,77 +4,24 @@ Sans-I/O. Per tick a station calls :meth:`PeerCoupling.receive` with what arrive
 :meth:`PeerCoupling.update` to advance the state machine, and :meth:`PeerCoupling.send`
 with its own state; ``send`` returns the messages the egress delay line releases now.
 
-Coupling modes (the trace stores the integer code):
-
-* ``WAITING`` (0): no valid sample from the peer yet: safe hold.
-* ``RAMPING`` (1): fresh samples for ``rearm_after``; the law's torque is blended in over
-  ``ramp_time`` (blend weight ``alpha`` from 0 to 1) so nothing jumps.
-* ``COUPLED`` (2): the law runs at full weight.
-* ``HOLDING`` (3): safe hold (gravity compensation plus damping, nothing from the peer)
-  until samples have been fresh again, and every check below has passed, for
-  ``rearm_after``; then ``RAMPING`` again.
-
-What drops the coupling to ``HOLDING`` (each counted in ``hold_reasons`` when it ends a
-``RAMPING`` / ``COUPLED`` phase, and in its own counter whenever it happens):
-
-* ``timeout``: no fresh valid sample for ``link_timeout`` (the watchdog, first signal);
-* ``peer_dead``: the daemon saw the peer's liveliness token vanish (``peer_alive=False`` passed
-  to :meth:`PeerCoupling.update`; the second signal, immediate on a killed peer, useless on a
-  frozen one);
-* ``new_session``: a message with an unseen epoch (the peer restarted): re-arm from scratch;
-* ``stall``: this station itself did not run for longer than ``link_timeout`` (it was frozen
-  or starved): what is in the inbox after such a gap may be old, so re-arm;
-* ``velocity``: own or peer joint speed above ``velocity_limit`` (``velocity_trips``);
-* ``position``: a joint of this arm beyond its hard limit (:mod:`teleop.shared.core.safety`);
-* ``coordination``: ``max_i |q_peer,i - q_i|`` beyond the safety layer's bound while coupled;
-* ``fault``: a non-finite value anywhere in a step (``faults``), see :meth:`PeerCoupling.fault`;
-* ``peer_hold``: the peer's samples say it holds for a reason of its own (both sides hold
-  together: every state message carries the sender's mode and hold code, :attr:`hold_code`).
-  A holding station whose own conditions are met says "ready" (code 0); a station re-arms
-  only when the peer is not holding or is ready, so a pair that held together re-arms together.
-
-The last four are **reflexes** (:class:`teleop.shared.core.safety.ReflexLatch`): they latch. The station
-stays held until :meth:`PeerCoupling.rearm` (an operator's decision: SIGUSR1 to the daemon,
-``teleop-<side> --rearm``), or, with ``recovery = "auto"``, after a back-off that doubles with
-each trip, a bounded number of times. The others are communication holds: they re-arm by
-themselves once samples are fresh again for ``rearm_after``.
-
-Plausibility (a second line behind the wire's authentication: a buggy or compromised peer
-holds the pair key too). While the law runs (``RAMPING`` / ``COUPLED``), a sample whose
-position moved further from the newest accepted one than ``PLAUSIBLE_SPEED_FACTOR *
-velocity_limit * dt + PLAUSIBLE_MARGIN_RAD`` allows (``dt``: the sender-time step, capped by
-the receiver's own elapsed time plus ``PLAUSIBLE_SLACK_S``) is refused and counted
-(``implausible``), and so is every later sample of that stream until the coupling holds: a
-stream that jumped once is not believed again on its own word, so when it persists the
-watchdog holds (``timeout``). In hold nothing of the peer is applied, samples are taken
-again (the velocity estimate restarts: no slope across the refused gap), and the coupling
-re-arms over ``rearm_after`` and the ramp as after any hold: never a lock-out, never a jump.
-
-Start-up / re-arm guard (``startup_tolerance``, optional): while the coordination error
-``max_i |q_peer,i - q_i|`` exceeds the tolerance, the ramp advances more slowly, at
-``tolerance / |e|`` of its normal rate (never below ``1 / max_ramp_stretch``), so a pair
-that starts or resumes far apart blends the law in over a longer time and the law's pull
-toward the peer grows gently. **Choice**: slowing rather than refusing to ramp, because in
-hold nothing brings the arms together, so "wait until |e| < tolerance" could wait forever.
-
-Start (``start``): ``"ramp"`` (the default) waits for the first sample and ramps in as above;
-``"history"`` is Theorem 2's initial history x(phi) = eta(phi): the law runs at full weight
-from t = 0 (``COUPLED``) on the peer's initial state (the scenario's q0, dq0) as the delayed
-peer sample, until the first real one arrives; if none has arrived by ``history_horizon`` the
-watchdog holds as usual.
-
-Peer velocity over receiver time (``derivative_time = "receiver"``): the slope of the received
-positions is taken over the peer's sample times, d/dt_s q(t_s); the law wants d/dt of
-q(t - T(t)), which is that times 1 - T'(t) = dt_s/dt. With this option the slope is multiplied
-by dt_s/dt, the least-squares slope of the samples' sender times against their arrival times
-over ``rate_window`` (a :class:`StreamDerivative` of t_sample over receiver time).
+Modes (:class:`CouplingMode`): ``WAITING`` for a first sample, ``RAMPING`` (the law blended in
+over ``ramp_time``, slower while ``max_i |q_peer,i - q_i|`` exceeds ``startup_tolerance``: in hold
+nothing brings the arms together, so the ramp is slowed rather than refused), ``COUPLED``,
+``HOLDING``. The hold reasons (:data:`HOLD_REASONS`): the communication holds ``timeout``,
+``peer_dead``, ``new_session``, ``stall`` and ``peer_hold`` re-arm by themselves after
+``rearm_after`` of fresh samples; the reflexes ``velocity``, ``position``, ``coordination`` and
+``fault`` latch (:class:`teleop.shared.core.safety.ReflexLatch`) until :meth:`PeerCoupling.rearm`
+or the automatic back-off. docs/SAFETY.md tells the whole model (both sides hold together through
+the hold code each state carries), docs/SECURITY.md the plausibility guard (a position jump no
+arm within ``velocity_limit`` makes refuses the stream until the coupling holds), docs/PAPER.md
+``start = "history"`` (Theorem 2's initial history) and ``derivative_time = "receiver"``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from enum import IntEnum
 from operator import gt, sub
 from pathlib import Path
@@ -88,11 +35,6 @@ from teleop.shared.protocol.delay import ConstantDelay
 from teleop.shared.protocol.link import LinkReceiver, StreamDerivative
 from teleop.shared.protocol.wire import DecodeError, StateMsg, decode, make_state
 from teleop.shared.side import Side
-
-
-def _implausible(jump: float, limit: float, dt: float) -> bool:
-    """A position jump (rad) no joint within its speed limit (rad/s) makes in dt (s)."""
-    return not jump <= PLAUSIBLE_SPEED_FACTOR * limit * dt + PLAUSIBLE_MARGIN_RAD
 
 
 class CouplingMode(IntEnum):
@@ -178,18 +120,12 @@ class CouplingParams:
 
 
 class PeerCoupling:
-    """Receive side (validation, bookkeeping, velocity estimate), state machine, egress.
+    """Receive side (validation, bookkeeping, velocity estimate), state machine, egress of one station.
 
-    Args:
-        side: ``"local"`` or ``"remote"`` (this station).
-        params: watchdog and estimator settings.
-        egress: the delay line of this station's outgoing direction.
-        epoch: this process's random epoch (see :func:`teleop.shared.protocol.wire.new_epoch`).
-        dt: the tick period (s); messages are released at the nearest tick.
-        safety: the reflexes' limits and recovery (:mod:`teleop.shared.core.safety`; defaults when None).
-        history: the peer's initial (q, dq) for ``start = "history"`` (ignored otherwise).
-        dof: the number of joints n of both arms: every state received must carry n (else it is
-            counted as ``rejected_by_reason["dof"]`` and dropped); ``params`` and ``safety`` are sized to it.
+    ``side``: this station's; ``egress``: the delay line of its outgoing direction; ``epoch``: this
+    process's random epoch (:func:`teleop.shared.protocol.wire.new_epoch`); ``dt``: the tick period (s);
+    ``safety``: defaults when None; ``history``: the peer's initial (q, dq) for ``start = "history"``;
+    ``dof``: the joints n of both arms (a state of another n is rejected as ``"dof"``).
     """
 
     def __init__(self, side: str, params: CouplingParams, egress: DelayLine, *, epoch: int, dt: float,
@@ -246,39 +182,26 @@ class PeerCoupling:
             self.mode, self.alpha = CouplingMode.COUPLED, 1.0
 
     def admit(self, item: bytes | StateMsg) -> StateMsg | None:
-        """A payload decoded (if bytes) and checked: a state, of the peer's side, ``dof`` joints.
-
-        What fails is counted in the link's ``rejected`` (by reason) and dropped: None.
-        """
-        if isinstance(item, StateMsg):
-            msg = item
-        else:
-            try:
-                decoded = decode(item)
-            except DecodeError as exc:
-                self.link.reject(exc.reason)
-                return None
-            if not isinstance(decoded, StateMsg):
-                self.link.reject("kind")
-                return None
-            msg = decoded
+        """A payload decoded (if bytes) and checked: a state, of the peer's side, ``dof`` joints; else
+        counted in the link's ``rejected`` (by reason) and None."""
+        try:
+            msg = item if isinstance(item, StateMsg) else decode(item)
+        except DecodeError as exc:
+            self.link.reject(exc.reason)
+            return None
+        if not isinstance(msg, StateMsg):
+            self.link.reject("kind")
+            return None
         if msg.side != self.peer_code or len(msg.q) != self.dof:
             self.link.reject("side" if msg.side != self.peer_code else "dof")
             return None
         return msg
 
     def receive(self, t: float, inbox: Iterable[bytes | StateMsg]) -> list[tuple[int, float]]:
-        """Validate and book what arrived at time t (s).
-
-        ``inbox`` holds wire payloads (bytes, from a transport) or already-decoded
-        :class:`StateMsg` (the offline simulator's in-memory channel). A payload that fails
-        to decode, or that is not a state of the peer's side, is counted and dropped; so is a
-        replay, duplicate or stale sample (the link counts it).
-
-        Returns:
-            ``(index in inbox, t_release)`` of each message the link accepted as newest, in
-            order: only these may be timed.
-        """
+        """Validate and book what arrived at time t (s): wire payloads or decoded states (the offline
+        simulator's). What fails to decode, is not the peer's state, is a replay, duplicate or stale, is
+        counted and dropped. Returns ``(index in inbox, t_release)`` of each message the link accepted
+        as newest, in order: only these may be timed."""
         link = self.link
         accepted: list[tuple[int, float]] = []
         for index, item in enumerate(inbox):
@@ -288,9 +211,7 @@ class PeerCoupling:
             if link.offer(msg, t):
                 accepted.append((index, msg.t_release))
                 if link.session_changed:  # a new peer session: no velocity estimate across it
-                    self.derivative.reset()
-                    if self.rate is not None:
-                        self.rate.reset()
+                    self._reset_estimate()
                 if self.params.peer_velocity == "sent":
                     self.peer_dq = tuple(msg.dq)
                 else:
@@ -306,20 +227,23 @@ class PeerCoupling:
                 self.peer_hold_code = getattr(msg, "hold", 0)
         return accepted
 
-    def _plausible(self, msg: StateMsg, t: float) -> bool:
-        """Whether ``msg`` could follow the newest sample of its session (see the module doc).
+    def _reset_estimate(self) -> None:
+        self.derivative.reset()
+        if self.rate is not None:
+            self.rate.reset()
 
-        Judged only while the law runs and only for a sample that would become the newest;
-        the first one of a session, and anything the link refuses anyway, pass through to be
-        booked there.
+    def _plausible(self, msg: StateMsg, t: float) -> bool:
+        """Whether ``msg`` could follow the newest sample of its session: while the law runs, a position
+        further from it than ``PLAUSIBLE_SPEED_FACTOR * velocity_limit * dt + PLAUSIBLE_MARGIN_RAD``
+        (dt: the sender-time step, capped by the receiver's elapsed time plus ``PLAUSIBLE_SLACK_S``) is
+        refused and counted, and so is the rest of that stream until the coupling holds. The first
+        sample of a session, and what the link refuses anyway, pass through to be booked there.
         """
         limit = self.params.velocity_limit
         if self.mode != CouplingMode.RAMPING and self.mode != CouplingMode.COUPLED:
             if self._refusing:  # the stream is taken again after a hold: no slope across the refused gap
                 self._refusing = False
-                self.derivative.reset()
-                if self.rate is not None:
-                    self.rate.reset()
+                self._reset_estimate()
             return True
         newest = self.link.newest
         if newest is None or msg.epoch != newest.epoch or msg.seq <= newest.seq:
@@ -350,10 +274,8 @@ class PeerCoupling:
         self._enter_hold(cause)
 
     def rearm(self) -> bool:
-        """Explicit re-arm after a reflex (an operator's decision); True if a latch was released.
-
-        The coupling then re-arms as after any hold: fresh samples for ``rearm_after``, the ramp.
-        """
+        """Explicit re-arm after a reflex (an operator's decision); True if a latch was released. The
+        coupling then re-arms as after any hold: fresh samples for ``rearm_after``, the ramp."""
         return self.latch.rearm()
 
     def _enter_hold(self, reason: str) -> None:
@@ -503,15 +425,9 @@ class PeerCoupling:
         return HOLD_CODES.get(self.blocking, 0)
 
     def send(self, t: float, q: JointVec, dq: JointVec) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:
-        """Push this tick's own state (sampled at t) into the egress line; return what leaves now.
-
-        Messages leave at the tick nearest their scheduled release (half a period early at
-        most), stamped with ``t_release = t``: emulated delays are quantised to the tick.
-
-        Returns:
-            ``(messages, configured delays)``: the released states and, for each, the delay
-            (s) the channel model drew for it.
-        """
+        """Push this tick's own state (sampled at t) into the egress line; return ``(released states, the
+        delay (s) the channel drew for each)``. A message leaves at the tick nearest its release (half a
+        period early at most), stamped ``t_release = t``: emulated delays are quantised to the tick."""
         self.seq += 1
         self.egress.push(t, (self.seq, t, q, dq, int(self.mode), self.hold_code))  # both as when sampled
         released = self.egress.pop_ready(t + 0.5 * self.dt)
@@ -548,8 +464,6 @@ class PeerCoupling:
 
 def effective_limits(scenario: Any) -> dict[str, Any]:
     """Every limit in force for a scenario (defaults filled in), for ``meta.json`` and summaries."""
-    from dataclasses import asdict
-
     params, safety = _station_limits(scenario)
     return {
         "torque_limit_Nm": {"local": list(scenario.local.torque_limit), "remote": list(scenario.remote.torque_limit)},
@@ -582,15 +496,11 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
 
 def _station_limits(scenario: Any) -> tuple[CouplingParams, SafetyParams]:
     """``[station.coupling]`` and ``[station.safety]`` of a scenario, sized to its arms' n joints."""
-    n = scenario.dof
-    params = CouplingParams.from_config(get_table(scenario.station, "coupling", "station"), "station.coupling")
-    safety = SafetyParams.from_config(get_table(scenario.station, "safety", "station"), "station.safety")
+    tables = {name: get_table(scenario.station, name, "station") for name in ("coupling", "safety")}
+    params = CouplingParams.from_config(tables["coupling"], "station.coupling")
+    safety = SafetyParams.from_config(tables["safety"], "station.safety")
     try:
-        params = params.for_joints(n)
+        return params.for_joints(scenario.dof), safety.for_joints(scenario.dof)
     except ConfigError as exc:
-        raise ConfigError(join("station.coupling", exc.field), exc.reason) from None
-    try:
-        safety = safety.for_joints(n)
-    except ConfigError as exc:
-        raise ConfigError(join("station.safety", exc.field), exc.reason) from None
-    return params, safety
+        where = "station.coupling" if exc.field == "velocity_limit" else "station.safety"
+        raise ConfigError(join(where, exc.field), exc.reason) from None

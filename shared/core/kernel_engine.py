@@ -1,41 +1,16 @@
-"""The kernel engine: a whole two-station scenario in one compiled call (``teleop-sim --engine kernel``).
+"""The kernel and hybrid engines of ``teleop-sim --engine`` (docs/ARCHITECTURE.md): a scenario packed once.
 
-The stations engine (:func:`teleop.tools.sim.simulate`) steps :class:`~teleop.local_station.station.LocalStation`
-and :class:`~teleop.remote_station.station.RemoteStation` in Python, each calling the kernel once a
-tick. This module packs a :class:`~teleop.shared.core.scenario.Scenario` into flat arrays and runs
-every tick of both stations inside :func:`teleop.shared.model.kernel.run_scenario`, which mirrors
-the stations line for line with the kernel's own maths (``coupled``, ``_law_torque``,
-``_plant_step`` / ``wall_step``: no second copy of the laws or the dynamics):
-
-* the link (:class:`~teleop.shared.protocol.link.LinkReceiver`: the newest by sequence number,
-  the jump guard) and the peer-velocity estimate (:class:`~teleop.shared.protocol.link.StreamDerivative`,
-  its low-pass and the ``derivative_time = "receiver"`` rate), the plausibility guard;
-* the coupling state machine (:class:`~teleop.shared.core.coupling.PeerCoupling`: waiting, ramp,
-  coupled, hold on timeout, stall, velocity, position, coordination, fault, the peer's hold; the
-  reflex latch with automatic recovery; Theorem 2's initial history);
-* the operator (:func:`~teleop.local_station.station.spring_torque` on the script), the
-  disturbances (w, w0, pulses), the remote physics ``"model"`` or ``"fast-wall"``.
-
+:func:`run_kernel_engine` packs a :class:`~teleop.shared.core.scenario.Scenario` into flat arrays and
+runs every tick of both stations in one :func:`teleop.shared.model.kernel.run_scenario` call, which
+mirrors the stations (link, peer-velocity estimate, plausibility, the coupling state machine and
+its reflexes, operator, disturbances, the ``"model"`` or ``"fast-wall"`` physics) with the kernel's
+own maths. :func:`run_hybrid_engine` runs the pymunk scenarios: one :func:`kernel.hybrid_tick` call a
+tick, the caller's :class:`~teleop.remote_station.world.ArmWorld` stepped in Python between them.
 The channel is not re-implemented: each direction's egress :class:`~teleop.shared.protocol.channel.DelayLine`
-(the scenario's own, seeded as the stations seed it) is fed one message per tick in the same
-order, so every draw (jitter, loss, Gilbert-Elliott, duplicates, trace files) is the stations'
-draw; its schedule, ``(sender tick, release tick)`` per copy in release order, is all the kernel
-replays (:func:`channel_schedule`). The result is the stations engine's trace bit for bit (every
-glue operation is the same IEEE operation in the same order around the same compiled functions;
-``tests/test_kernel_engine.py`` asserts equality), with the same keys and shapes.
-
-What the engine does not run it refuses (:func:`kernel_engine_supports` says why): the pymunk
-world (it cannot be called from compiled code). The numba cache of the engine lives with the
-rest of the kernel in ``kernel.py`` (numba's cache is per file: a jitted function in another
-file would keep stale code when the kernel changes).
-
-The hybrid engine (:func:`run_hybrid_engine`, ``teleop-sim --engine hybrid``) runs the pymunk
-scenarios: the same packed arrays and the same compiled station code, one call of
-:func:`teleop.shared.model.kernel.hybrid_tick` a tick (the remote's end of the last tick, the
-local's whole tick, the remote's tick up to its plant step), and between the calls the remote
-plant (the caller's :class:`~teleop.remote_station.world.ArmWorld`) stepped in Python under the
-link torques the kernel left, its bodies' angles and rates, contact force and tau_e written
-back, read as the remote station reads them. Its trace too is the stations engine's bit for bit.
+(seeded as the stations seed it) is fed one message a tick, and only its schedule is replayed
+(:func:`channel_schedule`). Both traces equal the stations engine's bit for bit
+(``tests/test_kernel_engine.py``, ``tests/test_hybrid_engine.py``). The compiled code lives in
+``kernel.py`` (numba's cache is per file).
 """
 
 from __future__ import annotations
@@ -51,23 +26,13 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 from teleop.shared.core.coupling import coupling_from_scenario
 from teleop.shared.core.scenario import Scenario
+from teleop.shared.core.station import pack_torque_path
 from teleop.shared.model import kernel
-from teleop.shared.model.laws import HoldLaw, law_gains, saturate
+from teleop.shared.model.laws import law_gains
 from teleop.shared.protocol.channel import DelayLine
 from teleop.shared.protocol.delay import ConstantDelay, SinusoidDelay
 from teleop.shared.protocol.loss import NoLoss
 from teleop.shared.side import SIDES
-
-__all__ = [
-    "ENGINES",
-    "BodyPlant",
-    "EngineRun",
-    "channel_schedule",
-    "hybrid_engine_supports",
-    "kernel_engine_supports",
-    "run_hybrid_engine",
-    "run_kernel_engine",
-]
 
 ENGINES = ("stations", "kernel", "hybrid", "auto")
 """``teleop-sim --engine``: the Python stations, this module's compiled engine, the compiled stations
@@ -104,12 +69,6 @@ def _laws_supported(scenario: Scenario) -> str | None:
     return None
 
 
-def _release_ticks(release: np.ndarray, sent: np.ndarray, steps: int, dt: float) -> np.ndarray:
-    """The tick each copy leaves at: PeerCoupling.send pops ``release <= t + dt / 2`` at t = j dt."""
-    threshold = np.arange(steps, dtype=np.int64) * dt + 0.5 * dt
-    return np.maximum(np.searchsorted(threshold, release, side="left"), sent)
-
-
 def _profile_delays(profile: ConstantDelay | SinusoidDelay, t: np.ndarray) -> np.ndarray:
     """``profile.delay`` at every send time of ``t`` (s), the same operations in the same order."""
     if isinstance(profile, ConstantDelay):
@@ -141,19 +100,20 @@ def _line_schedule(line: DelayLine, steps: int, dt: float) -> np.ndarray:
 
 
 def _pairs(release: np.ndarray, sent: np.ndarray, steps: int, dt: float) -> np.ndarray:
-    ticks = _release_ticks(release, sent, steps, dt)
+    """``(sender tick, release tick)`` of each copy leaving before the last tick: PeerCoupling.send pops
+    ``release <= t + dt / 2`` at t = j dt."""
+    threshold = np.arange(steps, dtype=np.int64) * dt + 0.5 * dt
+    ticks = np.maximum(np.searchsorted(threshold, release, side="left"), sent)
     keep = ticks < steps
     return np.ascontiguousarray(np.stack((sent[keep], ticks[keep]), axis=1), dtype=np.int64)
 
 
 def channel_schedule(line: DelayLine, steps: int, dt: float) -> np.ndarray:
-    """What ``line`` releases when one message is pushed at each tick ``k dt`` (k < steps), as
-    PeerCoupling.send pushes and pops it: ``(sender tick, release tick)`` int64 (M, 2) in release
-    order (ties: push order); copies released after the last tick are left out.
-
-    A lossless line of a deterministic profile (constant or sinusoid, no duplicates, no FIFO hold)
-    is evaluated by the profile directly; any other line is fed itself (pushes in the stations'
-    order, so its random draws are theirs). Consumes ``line``.
+    """What ``line`` releases when one message is pushed at each tick ``k dt`` (k < steps) and popped as
+    PeerCoupling.send pops it: ``(sender tick, release tick)`` int64 (M, 2) in release order (ties: push
+    order), without copies released after the last tick. A lossless line of a constant or sinusoid
+    profile (no duplicates, no FIFO hold) is evaluated by the profile; any other is fed itself, in the
+    stations' order, so its random draws are theirs. Consumes ``line``.
     """
     profile = line.profile
     if (
@@ -221,9 +181,8 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
     dt, n = scenario.dt, scenario.dof
     coupling = coupling_from_scenario(scenario, side, epoch=1, dt=dt)
     cpar, safety = coupling.params, coupling.safety
-    hold_law = HoldLaw(params.theta0, cpar.hold_damping, params.arm.gravity)
+    hold_law, safety_arr, tau_prev = pack_torque_path(coupling, params, dt)
     peer = scenario.side("remote" if side == "local" else "local")
-    tau_prev = saturate(hold_law.torque(params.q0, params.dq0), params.torque_limit)
     derivative, rate = coupling.derivative, coupling.rate
     cp = np.zeros(kernel.E_HEAD + 8 * n)
     cp[: kernel.E_HEAD] = [
@@ -238,10 +197,6 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
     ]  # fmt: skip
     cp[kernel.E_HEAD :] = [*cpar.velocity_limit, *safety.q_min, *safety.q_max, *peer.q0, *peer.dq0, *tau_prev,
                            *params.q0, *params.dq0]  # fmt: skip
-    safety_arr = kernel.pack_safety(
-        safety.q_min, safety.q_max, params.torque_limit, soft_margin=safety.soft_margin,
-        soft_stiffness=safety.soft_stiffness, soft_damping=safety.soft_damping, max_step=safety.torque_rate * dt,
-    )  # fmt: skip
     return {
         "plant": kernel.pack_plant(params.arm),
         "gains": law_gains(scenario.make_law(side)),
@@ -279,64 +234,69 @@ class EngineRun(NamedTuple):
     elapsed_s: float
 
 
-def _packed(
-    scenario: Scenario, duration: float | None
-) -> tuple[int, np.ndarray, np.ndarray, list[dict[str, np.ndarray]]]:
-    """What both engines start from: the number of ticks, each direction's channel schedule and
-    each side's packed arrays (:func:`_side_arrays`, local then remote)."""
-    steps = int(round((duration if duration is not None else scenario.duration) / scenario.dt))
+class _Packed(NamedTuple):
+    """What both engines start from: the number of ticks, each direction's channel schedule, each
+    side's packed arrays (:func:`_side_arrays`, local then remote) and the arrays the run fills."""
+
+    steps: int
+    to_local: np.ndarray
+    to_remote: np.ndarray
+    sides: list[dict[str, np.ndarray]]
+    rows_l: np.ndarray
+    rows_r: np.ndarray
+    states: np.ndarray
+
+
+def _packed(scenario: Scenario, duration: float | None) -> _Packed:
+    steps, n = int(round((duration if duration is not None else scenario.duration) / scenario.dt)), scenario.dof
     to_local, to_remote = _schedules(scenario, steps)
-    return steps, to_local, to_remote, [_side_arrays(scenario, s) for s in SIDES]
+    rows_l, rows_r = np.zeros((steps, 9 * n + 4)), np.zeros((steps, 8 * n + 6))
+    sides = [_side_arrays(scenario, s) for s in SIDES]
+    return _Packed(steps, to_local, to_remote, sides, rows_l, rows_r, np.zeros((2, kernel.V_HEAD + 3 * n + 1)))
+
+
+def _finish(p: _Packed, start: float) -> EngineRun:
+    """The run's result: the rows, each side's counters from the final states, the seconds since ``start``."""
+    stats = tuple(enumerate(kernel.ENGINE_STATS))
+    counters = {
+        str(side): {name: int(p.states[i, kernel.V_FAULTS + j]) for j, name in stats} for i, side in enumerate(SIDES)
+    }
+    return EngineRun(p.rows_l, p.rows_r, counters, time.perf_counter() - start)
 
 
 def run_kernel_engine(scenario: Scenario, *, duration: float | None = None) -> EngineRun:
-    """Run ``scenario`` in the kernel engine (the caller splits the rows by the stations' schemas).
-
-    ``elapsed_s`` counts everything after the compiled code is loaded: packing, the channel
-    schedules and the run. Raises ``ValueError`` with :func:`kernel_engine_supports`'s reason
-    when the engine cannot run the scenario.
+    """Run ``scenario`` in the kernel engine (the caller splits the rows by the stations' schemas);
+    ``elapsed_s`` counts packing, the channel schedules and the run, not loading the compiled code.
+    Raises ``ValueError`` with :func:`kernel_engine_supports`'s reason when it cannot run the scenario.
     """
     why = kernel_engine_supports(scenario)
     if why is not None:
         raise ValueError(f"the kernel engine cannot run {scenario.name}: {why}")
     kernel.warm_engine()
     start = time.perf_counter()
-    dt, n = scenario.dt, scenario.dof
-    steps, to_local, to_remote, sides = _packed(scenario, duration)
-    rows_l = np.zeros((steps, 9 * n + 4))
-    rows_r = np.zeros((steps, 8 * n + 6))
-    states = np.zeros((2, kernel.V_HEAD + 3 * n + 1))
+    p = _packed(scenario, duration)
+    packed = (_stack([s[key] for s in p.sides]) for key in ("plant", "gains", "hold", "safety", "coupling"))
     kernel.run_scenario(
-        steps, dt, *(_stack([s[key] for s in sides]) for key in ("plant", "gains", "hold", "safety", "coupling")),
-        _wall(scenario), _disturbance(scenario), _operator(scenario), to_local, to_remote, rows_l, rows_r, states,
+        p.steps, scenario.dt, *packed, _wall(scenario), _disturbance(scenario), _operator(scenario), p.to_local,
+        p.to_remote, p.rows_l, p.rows_r, p.states,
     )  # fmt: skip
-    counters = {
-        str(side): {name: int(states[i, kernel.V_FAULTS + j]) for j, name in enumerate(kernel.ENGINE_STATS)}
-        for i, side in enumerate(SIDES)
-    }
-    return EngineRun(rows_l, rows_r, counters, time.perf_counter() - start)
+    return _finish(p, start)
 
 
 class BodyPlant(Protocol):
-    """What the hybrid engine steps: :class:`~teleop.remote_station.world.ArmWorld`'s
-    ``body_state`` and ``body_stepper`` (the bodies' absolute angles and rates; a step from the
-    torque on each body)."""
+    """What the hybrid engine steps: :class:`~teleop.remote_station.world.ArmWorld`'s ``body_state`` and
+    ``body_stepper``."""
 
     def body_state(self) -> tuple[float, ...]: ...
     def body_stepper(self, dt: float) -> Callable[[Sequence[float]], tuple[float, ...]]: ...
 
 
 def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float | None = None) -> EngineRun:
-    """Run ``scenario`` in the hybrid engine, ``plant`` its remote arm (the caller's
-    :class:`~teleop.remote_station.world.ArmWorld` at the scenario's q0, dq0, as the remote station
-    makes it); a result laid out as :func:`run_kernel_engine`'s.
-
-    Each tick is one :func:`kernel.hybrid_tick` call and one step of ``plant.body_stepper(dt)``
-    under the link torques it left; what that returns (the bodies' angles and rates, the contact
-    force, tau_e) is written back for the next call, which reads q and dq from it as the remote
-    station reads ``ArmWorld.q`` and ``dq``. A non-finite plant state is counted as a fault, as
-    ``station.plant_failed`` counts it. ``elapsed_s`` as :func:`run_kernel_engine`'s. Raises
-    ``ValueError`` with :func:`hybrid_engine_supports`'s reason when the engine cannot run the scenario.
+    """Run ``scenario`` in the hybrid engine, ``plant`` its remote arm (an
+    :class:`~teleop.remote_station.world.ArmWorld` at the scenario's q0, dq0); a result as
+    :func:`run_kernel_engine`'s. Each tick is one :func:`kernel.hybrid_tick` call and one step of
+    ``plant.body_stepper(dt)`` under the link torques it left, whose result (angles, rates, contact force,
+    tau_e) is written back for the next call. Raises ``ValueError`` with :func:`hybrid_engine_supports`'s reason.
     """
     why = hybrid_engine_supports(scenario)
     if why is not None:
@@ -344,7 +304,8 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     kernel.warm_hybrid()
     start = time.perf_counter()
     dt, n = scenario.dt, scenario.dof
-    steps, to_local, to_remote, sides = _packed(scenario, duration)
+    p = _packed(scenario, duration)
+    steps, to_local, to_remote, sides, rows_l, rows_r, states = p
     keys = ("plant", "gains", "hold", "safety", "coupling")
     params = _stack([s[key] for key in keys for s in sides] + [_wall(scenario), _disturbance(scenario),
                                                                 _operator(scenario)])  # fmt: skip
@@ -353,9 +314,6 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     sched[1] = (len(to_local), len(to_remote))
     sched[2 : 2 + len(to_local)] = to_local
     sched[2 + len(to_local) :] = to_remote
-    rows_l = np.zeros((steps, 9 * n + 4))
-    rows_r = np.zeros((steps, 8 * n + 6))
-    states = np.zeros((2, kernel.V_HEAD + 3 * n + 1))
     hold_hist = np.zeros((2, steps))
     work = np.zeros((2, kernel.hybrid_work_width(n)))
     cap = max(int(s["coupling"][kernel.E_MAX_SAMPLES]) + 2 for s in sides)
@@ -369,8 +327,4 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
         tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
         write(buf, 0, *advance(read(buf, net_at)))
     tick(steps, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
-    counters = {
-        str(side): {name: int(states[i, kernel.V_FAULTS + j]) for j, name in enumerate(kernel.ENGINE_STATS)}
-        for i, side in enumerate(SIDES)
-    }
-    return EngineRun(rows_l, rows_r, counters, time.perf_counter() - start)
+    return _finish(p, start)

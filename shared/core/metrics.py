@@ -1,15 +1,9 @@
 """How well a run worked, from its trace: chatter, transparency, settling, a verdict. Pure.
 
-Every function takes the merged trace of a run (column arrays, one row per tick, as
-``teleop-sim`` writes it or :func:`merge_views` builds from the two daemons' traces) and,
-where it needs one, the parsed scenario; none reads a file or a clock. ``teleop-sim`` and
-``teleop-demo`` call the same functions, so a figure means the same in both.
-
-Trace columns used (rad, rad/s, N m, N, s): ``t`` (or ``t_scenario`` for a daemon's trace),
-``q_l, q_r, dq_l, dq_r, e_l, e_r, tau_l, tau_r, tau_h, tau_e, f_contact, setpoint,
-delay_l, mode_l, mode_r, alpha_l, alpha_r``. The per-joint ones are (N, n) for n joints and
-every per-joint figure is a list of n values (joint 1 first); ``f_contact`` is a world-frame
-force (N, 2) whatever n is. Definitions are in docs/PAPER.md.
+Every function takes the merged trace of a run (column arrays, one row per tick, as ``teleop-sim``
+writes it or :func:`merge_views` builds from the two daemons' traces) and, where it needs one, the
+parsed scenario. Per-joint columns are (N, n) and every per-joint figure a list of n values;
+``f_contact`` is a world-frame force (N, 2). Definitions are in docs/PAPER.md.
 """
 
 from __future__ import annotations
@@ -98,12 +92,6 @@ def contact(trace: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.asarray(np.hypot(f[:, 0], f[:, 1]) > CONTACT_N)
 
 
-def _dilate(mask: np.ndarray, n: int) -> np.ndarray:
-    if n <= 0 or not mask.any():
-        return mask
-    return np.convolve(mask.astype(float), np.ones(2 * n + 1), mode="same") > 0.5
-
-
 def operator_active(trace: Mapping[str, np.ndarray]) -> np.ndarray:
     """Rows where the operator holds a set-point (bool)."""
     sp = trace.get("setpoint")
@@ -113,15 +101,11 @@ def operator_active(trace: Mapping[str, np.ndarray]) -> np.ndarray:
 
 
 def free_space_damping(trace: Mapping[str, np.ndarray]) -> float | None:
-    """Apparent damping the operator feels in free space (N m s/rad).
+    """Apparent damping the operator feels in free space (N m s/rad), or None without such motion.
 
-    The operator's work per squared master speed, sum(tau_h . dq_l) / sum(|dq_l|^2), over the
-    free-space motion after the last contact: the rows where the operator acts, from
-    CONTACT_GUARD_S after the last contact (all of them if there was none). Over a motion from
-    rest to rest with gravity compensated, inertia and springs give back what they take, so
-    this is exactly the viscous part (b_l + b_r for a PD+d pair with damping b on each side
-    that moves as one); a master that the operator's push barely moves reads as very viscous.
-    None when there is no such motion.
+    sum(tau_h . dq_l) / sum(|dq_l|^2) over the rows where the operator acts, from CONTACT_GUARD_S
+    after the last contact: over a motion from rest to rest with gravity compensated, inertia and
+    springs give back what they take, so this is the viscous part (b_l + b_r for a PD+d pair).
     """
     t = scenario_time(trace)
     mask = operator_active(trace)
@@ -170,13 +154,8 @@ def reflected(trace: Mapping[str, np.ndarray], key: str, t: np.ndarray) -> np.nd
 
 
 def force_tracking(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None = None) -> dict[str, Any] | None:
-    """How well the operator's torque matches the reflected contact torque, per joint (N m).
-
-    RMS of tau_h(t) - tau_e(t - T_r(t)) over the rows where the remote sample the local side
-    uses (sent at t - T_r) was in contact: perfect force feedback gives 0. In static contact
-    with an exact model and no disturbance, both arms' balances give tau_h = tau_e. ``window``
-    (s) restricts it to part of the run (None: all such rows, impacts included).
-    """
+    """RMS of tau_h(t) - tau_e(t - T_r(t)) per joint (N m) over the rows where the remote sample the
+    local side uses was in contact (perfect force feedback: 0), within ``window`` (s; None: all)."""
     t = scenario_time(trace)
     if "tau_e" not in trace or "f_contact" not in trace:
         return None
@@ -272,12 +251,10 @@ def engage_time(trace: Mapping[str, np.ndarray]) -> float | None:
 
 
 def settling(trace: Mapping[str, np.ndarray], scenario: Any, *, tol: float = CONVERGED_RAD) -> dict[str, Any] | None:
-    """Law 1: Lemma 3's bound from the state at engagement beside the measured settling.
-
-    Measured: from when the law engages (:func:`engage_time`) until max |e| stays below
-    ``tol`` (rad) to the end of free motion. ``bound_holds``: measured <= bound. The bound is
-    a theorem for a law at full weight from t0: with the default ramp the law is blended in
-    over ``ramp_time`` after engaging; with ``start = "history"`` it runs at full weight from 0.
+    """Law 1: Lemma 3's bound from the state at engagement (:func:`engage_time`) beside the measured
+    settling (until max |e| stays below ``tol`` rad to the end of free motion); ``bound_holds``:
+    measured <= bound. The bound is a theorem for a law at full weight from t0 (``start = "history"``),
+    not for the default ramp.
     """
     from teleop.shared.core.stability import lemma3_bound
     from teleop.shared.model.laws import FiniteTimeLaw
@@ -395,17 +372,8 @@ def quality_of_views(
 
 
 VERDICTS = ("converged", "oscillating", "unsettled", "saturated", "held", "diverged")
-"""What :func:`classify` can say of a run, from the best to the worst (categorical order of the maps).
-
-* ``converged``: max_j |q_l - q_r| stays below ``CONVERGED_RAD`` over the judged window;
-* ``oscillating``: the swap mode: the gap stays well above the coordination error e
-  (``OSCILLATING_GAP_OVER_E``) and is periodic (autocorrelation peak ``PERIODIC_MIN``), bounded;
-* ``unsettled``: bounded, neither converged nor periodic (e.g. still converging at the window's end);
-* ``saturated``: a torque sat at its limit for more than ``SATURATED_SHARE`` of the window;
-* ``held``: the coupling fell to its safe hold (a hold entered, or coupled less than ``COUPLED_SHARE_MIN``
-  once it had coupled; a run that ends before coupling is ``unsettled``);
-* ``diverged``: a value not finite, or the gap above ``DIVERGED_RAD`` and growing.
-"""
+"""What :func:`classify` can say of a run, from the best to the worst (categorical order of the maps);
+docs/SWEEP.md ("Verdict") defines each."""
 DIVERGED_RAD = 1.0
 """A gap above this (rad) that is still growing over the window counts as divergence."""
 OSCILLATING_GAP_OVER_E = 3.0
@@ -477,14 +445,11 @@ def decay_rate(t: np.ndarray, gap: np.ndarray, *, start: float, stop: float, blo
 def classify(
     trace: Mapping[str, np.ndarray], scenario: Any, window: tuple[float, float] | None = None
 ) -> dict[str, Any]:
-    """The verdict of a run (one of ``VERDICTS``) with the figures it rests on (JSON-ready).
-
-    Judged over ``window`` (s; default :func:`judged_window`): ``gap`` = max_j |q_l - q_r|,
-    ``e`` = max over joints and sides of |e_l|, |e_r| (rad). Checked in this order: diverged,
-    held (a hold entered before the window's end, or too little time coupled up to it), saturated, converged, oscillating, else unsettled. Figures: the window's max and RMS
-    of the gap and of e, the gap's periodicity and period, its decay rate from engagement
-    (:func:`engage_time`) to the window's end, the share of rows at a torque limit, the peak
-    torques over the whole run (N m).
+    """The verdict of a run (one of ``VERDICTS``, checked in the order diverged, held, saturated,
+    converged, oscillating, else unsettled) over ``window`` (s; default :func:`judged_window`), with the
+    figures it rests on (JSON-ready): the window's max and RMS of ``gap`` = max_j |q_l - q_r| and of e
+    (rad), the gap's periodicity, period and decay rate from engagement, the share of rows at a torque
+    limit, the run's peak torques (N m). A hold counts when it began before the window's end.
     """
     t = scenario_time(trace)
     lo, hi = judged_window(trace, scenario) if window is None else window

@@ -4,35 +4,14 @@ Sans-I/O, like the stations: the daemon's operator receiver thread stamps arriva
 thread hands them to :meth:`ExternalOperator.receive` through the local station's ``step``,
 and the station's operator spring pulls toward :meth:`ExternalOperator.target`.
 
-The message (:func:`encode_setpoint` / :func:`parse_setpoint`) is one JSON object (UTF-8, at
-most :data:`MAX_SETPOINT_BYTES`), so a device driver in any language is a few lines::
-
-    {"t": 1718000000.125, "q": [0.2, 1.0]}            joint set-point (rad)
-    {"t": 1718000000.125, "x": [0.35, 0.60]}          end-effector target (m)
-    {"t": ..., "x": [0.35, 0.60], "frame": "local"}   ... of the master arm instead
-
-* ``t``: the sender's timestamp (s, any clock that increases: ``time.time()`` will do); a
-  set-point not newer than the last one taken is counted (``out_of_order``) and dropped.
-* exactly one of ``q`` (one angle per joint of the master, rad, |q_i| <= 2 pi) or ``x`` (the
-  end-effector position, m); ``x`` is in the **remote** arm's base frame by default (where the
-  wall is; the stations' joints follow each other, so the remote arm's inverse kinematics gives
-  the joint set-point), or the master's with ``"frame": "local"``. A target out of reach is
-  refused. Two links: of the two elbow solutions the one nearer the master's joints is taken;
-  any other number: the solution a damped least-squares walk from the current set-point reaches
-  (:func:`inverse_kinematics`).
-* optional ``seq`` (int), ignored beyond being checked.
-
-Anything else is refused with a reason (``size``, ``json``, ``object``, ``field``, ``t``,
-``target``, ``q``, ``x``, ``frame``, ``unreachable``), counted in ``rejected_by_reason`` and
-dropped, never used.
-
-Staleness (:class:`OperatorInputParams`), judged on the local station's clock from the
-arrival stamps (so it needs no common clock with the sender):
-
-* ``live``: the last set-point arrived less than ``stale_after`` ago: the spring tracks it;
-* ``holding``: no new set-point for ``stale_after``: the spring holds the last one;
-* ``released``: nothing for ``release_after`` (or never anything: ``missing``): the spring
-  lets go (no operator torque), as a hand taken off the handle.
+A set-point (:func:`parse_setpoint`, README "An operator from outside") is one JSON object of at
+most :data:`MAX_SETPOINT_BYTES`: ``t`` (the sender's increasing clock, s; not newer than the last
+one taken: ``out_of_order``), exactly one of ``q`` (rad, one per master joint, |q_i| <= 2 pi) or
+``x`` (the end effector, m, in the remote arm's base frame, or the master's with ``"frame":
+"local"``; solved by :func:`inverse_kinematics`), an optional integer ``seq``. Anything else is
+refused with one of :data:`REJECT_REASONS`, counted and dropped. Staleness on the station's clock
+(:class:`OperatorInputParams`): ``live``, ``holding`` the last set-point after ``stale_after``,
+``released`` (no operator torque) after ``release_after``, ``missing`` before any.
 """
 
 from __future__ import annotations
@@ -114,11 +93,6 @@ def _numbers(value: Any, name: str, length: int | None) -> tuple[float, ...]:
     return tuple(out)
 
 
-def _pair(value: Any, name: str) -> Vec2:
-    x, y = _numbers(value, name, 2)
-    return (x, y)
-
-
 def parse_setpoint(payload: bytes) -> Setpoint:
     """Decode and check one set-point message; raises :class:`SetpointError` with the reason."""
     if len(payload) > MAX_SETPOINT_BYTES:
@@ -148,7 +122,8 @@ def parse_setpoint(payload: bytes) -> Setpoint:
         if any(abs(v) > Q_LIMIT for v in q):
             raise SetpointError("q", f"|q| must be <= 2 pi, got {list(q)}")
         return Setpoint(float(t), q, None, frame, seq)
-    return Setpoint(float(t), None, _pair(doc["x"], "x"), frame, seq)
+    x, y = _numbers(doc["x"], "x", 2)
+    return Setpoint(float(t), None, (x, y), frame, seq)
 
 
 def encode_setpoint(t: float, *, q: JointVec | None = None, x: Vec2 | None = None, frame: str | None = None,
@@ -183,15 +158,11 @@ IK_BEND_RAD = 0.3  # a retry from a bent pose when the walk from the current one
 def inverse_kinematics(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
     """Joint angles (rad) putting the end effector at ``x`` (m), or None when ``x`` is out of reach.
 
-    Two links: the closed form, the elbow solution nearer ``near``. Any other number: a redundant
-    (or, for one link, over-determined) chain has no unique solution, so this walks from ``near``
-    by damped least squares (``dq = J^T (J J^T + mu^2 I)^-1 (x - fk(q))``, each step at most
-    :data:`IK_MAX_STEP_RAD` per joint, at most :data:`IK_ITERATIONS` steps; once more from a
-    slightly bent pose when a straight arm stalls it) to a solution that continues the current
-    pose; each joint is then the representative nearest ``near`` (no 2 pi turns). A target it
-    cannot reach within :data:`IK_TOLERANCE_M` (beyond the reach, too near the base, off a single
-    link's circle), or a solution outside |q_i| <= 2 pi, is None. Plain floats: a set-point is
-    solved on the tick thread in ~0.1 ms.
+    Two links: the closed form, the elbow solution nearer ``near``. Any other number: damped least
+    squares walked from ``near`` (``dq = J^T (J J^T + mu^2 I)^-1 (x - fk(q))``, at most
+    :data:`IK_MAX_STEP_RAD` per joint a step, :data:`IK_ITERATIONS` steps; once more from a bent
+    pose when a straight arm stalls), each joint then the representative nearest ``near``. None
+    beyond :data:`IK_TOLERANCE_M` or outside |q_i| <= 2 pi. Plain floats (~0.1 ms on the tick).
     """
     if arm.n == 2:
         return _two_link(arm, x, near)
@@ -330,18 +301,11 @@ class ExternalOperator:
 
     def target(self, t: float) -> JointVec | None:
         """The set-point the spring pulls toward at time t (s), or None (released)."""
-        last = self.last_arrival
+        last, p = self.last_arrival, self.params
         if last is None:
             state = "missing"
         else:
-            age = t - last
-            state = (
-                "live"
-                if age < self.params.stale_after
-                else "holding"
-                if age < self.params.release_after
-                else "released"
-            )
+            state = "live" if t - last < p.stale_after else "holding" if t - last < p.release_after else "released"
         if state != self.state:
             self.state = state
             self.transitions[state] += 1

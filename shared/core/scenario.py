@@ -93,15 +93,14 @@ class OperatorParams:
             raise ConfigError("repeat_period", "must exceed the script's span (last t - first t)")
         object.__setattr__(self, "script", SetpointScript(points, repeat))
 
-    def for_joints(self, n: int) -> OperatorParams:
-        """This operator on an arm of n joints: one-number vectors apply to every joint; a vector or
-        set-point of another length is a :class:`ConfigError` naming the field."""
+    def for_joints(self, n: int, where: str) -> OperatorParams:
+        """This operator (the table at ``where``) on an arm of n joints: one-number vectors apply to
+        every joint; a vector or set-point of another length is a :class:`ConfigError` naming the field."""
         for k, (_, q) in enumerate(self.setpoints):
             if len(q) != n:
-                raise ConfigError(f"setpoints[{k}].q", f"expected {n} numbers (one per joint), got {len(q)}")
-        alpha, limit = fit_joints(self.alpha, n, "alpha"), fit_joints(self.torque_limit, n, "torque_limit")
-        return self if (alpha, limit) == (self.alpha, self.torque_limit) else replace(self, alpha=alpha,
-                                                                                   torque_limit=limit)  # fmt: skip
+                raise ConfigError(f"{where}.setpoints[{k}].q", f"expected {n} numbers (one per joint), got {len(q)}")
+        alpha = fit_joints(self.alpha, n, f"{where}.alpha")
+        return replace(self, alpha=alpha, torque_limit=fit_joints(self.torque_limit, n, f"{where}.torque_limit"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,13 +150,13 @@ class DisturbanceParams:
         """Nominal w_i0(t) (N m) the controller of ``side`` believes, on its n joints."""
         return ((self.w0(t) if side in self.sides else 0.0),) * n
 
-    def check_joints(self, dofs: Mapping[str, int]) -> None:
+    def check_joints(self, dofs: Mapping[str, int], where: str) -> None:
         """Every pulse's torque has one entry per joint of its side's arm (``dofs``: side -> n)."""
         for k, (side, pulse) in enumerate(self.pulses):
             n = dofs[side]
             if len(pulse.torque) != n:
-                raise ConfigError(f"pulses[{k}].torque", f"expected {n} numbers (one per joint of the {side} arm), "
-                                  f"got {len(pulse.torque)}")  # fmt: skip
+                raise ConfigError(f"{where}.pulses[{k}].torque", f"expected {n} numbers (one per joint of the "
+                                  f"{side} arm), got {len(pulse.torque)}")  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -377,14 +376,8 @@ class Scenario:
         if n_local != n_remote:
             raise ConfigError("remote.arm", f"has {n_remote} joints, the local arm {n_local}: both arms of a "
                               "bilateral pair need the same number of joints")  # fmt: skip
-        try:
-            object.__setattr__(self, "operator", self.operator.for_joints(n_local))
-        except ConfigError as exc:
-            raise ConfigError(join("operator", exc.field), exc.reason) from None
-        try:
-            self.disturbance.check_joints({"local": n_local, "remote": n_remote})
-        except ConfigError as exc:
-            raise ConfigError(join("disturbance", exc.field), exc.reason) from None
+        object.__setattr__(self, "operator", self.operator.for_joints(n_local, "operator"))
+        self.disturbance.check_joints({"local": n_local, "remote": n_remote}, "disturbance")
         for side in SIDES:  # build once so bad gains fail at load time, naming the field
             self.make_law(side)
 
@@ -397,10 +390,6 @@ class Scenario:
         """``local`` or ``remote``."""
         return self.local if side == "local" else self.remote
 
-    def arm(self, side: str) -> ChainModel:
-        """The arm of ``side`` (``.lengths`` for drawing it, ``.n`` its joints)."""
-        return self.side(side).arm
-
     @property
     def remote_physics(self) -> str:
         """``"pymunk"`` (the world with the wall), ``"model"`` (no wall) or ``"fast-wall"`` (model + compiled wall)."""
@@ -408,7 +397,7 @@ class Scenario:
 
     def make_law(self, side: str) -> Law:
         """The control law of ``side`` with this scenario's gains (validated at load)."""
-        return build_law(self.law, self.gains, self.local if side == "local" else self.remote)
+        return build_law(self.law, self.gains, self.side(side))
 
 
 SCENARIO_GIVEN = ("theta0", "torque_limit", "gravity", "name")

@@ -1,18 +1,9 @@
-"""What the paper's theorems promise for a scenario: Law 2's conditions (44)-(45), Law 1's
-finite-time bound (Lemma 3 applied to eqs. 29-38), PD+d's delay condition. Pure functions.
+"""What the paper's theorems promise for a scenario (docs/PAPER.md, "Stability conditions"). Pure.
 
-* :func:`delay_bounds`: the bound ``T_bar_i`` of a delay profile and ``T_dil``, the bound on
-  its **negative rate** (the paper assumes ``-T_dil <= T_i'(t) < 1``), analytically for the
-  constant and sinusoidal profiles, sampled otherwise.
-* :func:`law2_conditions`: ``kappa_i = k_t - k_d T_dil / 2 > lambda k_t T_bar`` per side
-  (eqs. 44-45), with ``T_bar = T_bar_l + T_bar_r`` the round-trip bound.
-* :func:`lemma3_bound`: Lemma 3's settling-time bound for Law 1 from a state and the gains.
-* :func:`stability_report`: all of it for a parsed scenario (the ``stability`` section of
-  ``meta.json``; the measured settling is added by :func:`teleop.shared.core.metrics.settling`).
-
-Side indexing follows the paper: ``T_l`` is the delay of what the local side sends
-(``channel.local_to_remote``), and condition (44) for the local side uses its ``T_dil``.
-See docs/PAPER.md for the readings.
+:func:`delay_bounds` (T_bar_i and T_dil, the bound on the delay's **negative rate**: the paper
+assumes ``-T_dil <= T_i'(t) < 1``), :func:`law2_conditions` (eqs. 44-45), :func:`pdd_condition`,
+:func:`lemma3_bound` (Law 1's finite-time bound) and :func:`stability_report`, the ``stability``
+section of ``meta.json``. ``T_l`` is the delay of what the local side sends (``channel.local_to_remote``).
 """
 
 from __future__ import annotations
@@ -76,14 +67,9 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def delay_bounds(profile: DelayProfile, *, duration: float, dt: float, seed: int = 0) -> DelayBounds:
-    """Bounds of ``profile`` over [0, duration] (analytic for constant and sinusoid profiles).
-
-    A sinusoid ``offset + sum a_k sin(w_k t + p_k)`` has the bound ``offset + sum |a_k|`` and
-    the rate bound ``sum |a_k w_k|`` (attained when the phases line up; for the paper's
-    T_l = 0.5 + 0.02 sin 3t + 0.03 sin 4t that is 0.18, its sampled worst case 0.166). Other
-    profiles (jitter, recorded traces) are sampled every ``dt`` (over at most ``SAMPLED_SPAN_S``)
-    with a seeded generator: the
-    rate of a jitter redrawn per message is of order spread / dt, far beyond T' < 1.
+    """Bounds of ``profile`` over [0, duration]: analytic for a constant and for a sinusoid (bound
+    ``offset + sum |a_k|``, rate ``sum |a_k w_k|``), else sampled every ``dt`` (over at most
+    ``SAMPLED_SPAN_S``) with a seeded generator (a jitter redrawn per message has a rate ~ spread / dt).
     """
     if isinstance(profile, ConstantDelay):
         return DelayBounds(profile.seconds, 0.0, 0.0, "analytic")
@@ -167,23 +153,13 @@ def lemma3_bound(
     *,
     upsilon: float = UPSILON,
 ) -> dict[str, Any]:
-    """Law 1's settling-time bound from the state (q_l, q_r), (dq_l, dq_r) at which it engages.
+    """Law 1's settling-time bound (s) from the state (q_l, q_r), (dq_l, dq_r) at which it engages.
 
-    Two stages, as in the proof of Theorem 1 (delay-free, tau_h = tau_e = 0):
-
-    1. Sliding variables (eq. 29 with V = sum s_i^T M_i s_i / 2): sum |s_j|^(1+rho) >=
-       (s^T s)^rho' (Lemma 4, rho' = (1 + rho) / 2) and s^T s >= 2 V / lambda_bar (Lemma 5,
-       lambda_bar the largest eigenvalue of either M over all q) give
-       V' <= -k_ts c (2 / lambda_bar)^rho' V^rho' + Omega, k_ts = min(k_t, k_s); c = 2^((rho-1)/2)
-       with the smoothing of :func:`teleop.shared.model.laws.smooth_signed_power` (valid outside
-       |s| < s0), else 1. Lemma 3 bounds the time T_s.
-    2. Coordination errors (eqs. 34-38 with Lemma 3, not the printed eq. 38, which has
-       (1 - upsilon) in place of upsilon and lacks the (1 - sigma) / 2 factor): V_i = e_i^T e_i / 2,
-       V_i' <= -2^((sigma+1)/2) lambda V_i^((sigma+1)/2) + ..., so
-       T_e = V_i(t0)^((1-sigma)/2) / (2^((sigma+1)/2) lambda upsilon (1 - sigma) / 2), the larger side.
-
-    The bound is T_s + T_e (the proof's sequence; stage 2 starts from the error at t0, which
-    assumes it does not grow while s converges: the measurement checks that).
+    The proof of Theorem 1 in two stages (delay-free, tau_h = tau_e = 0), each bounded by Lemma 3:
+    the sliding variables (eq. 29, V = sum s_i^T M_i s_i / 2, with Lemmas 4 and 5; ``c =
+    2^((rho-1)/2)`` with the smoothing of :func:`teleop.shared.model.laws.smooth_signed_power`), then
+    the coordination errors (eqs. 34-38, V_i = e_i^T e_i / 2; the printed eq. 38 has (1 - upsilon)
+    for upsilon and lacks the (1 - sigma) / 2 factor). The bound is T_s + T_e (docs/PAPER.md).
     """
     (q_l, q_r), (dq_l, dq_r) = q, dq
     e_l = [b - a for a, b in zip(q_l, q_r, strict=True)]
@@ -216,12 +192,9 @@ def lemma3_bound(
 
 
 def stability_report(scenario: Any) -> dict[str, Any]:
-    """The ``stability`` section of a scenario (delays, the law's conditions); JSON-ready.
-
-    Law 1's finite-time bound needs the state at which the law engages, so it is added by
-    the simulator (:func:`teleop.shared.core.metrics.settling`); here only the delay figures, (44)-(45)
-    for Law 2 (with the scenario's Law 2 gains, or the paper's when it has none) and PD+d's
-    condition for PD+d.
+    """The ``stability`` section of a scenario (JSON-ready): the delay figures, (44)-(45) with the
+    scenario's Law 2 gains (the paper's when it runs another law), PD+d's condition for PD+d. Law 1's
+    bound needs the state at engagement: the simulator adds it (:func:`teleop.shared.core.metrics.settling`).
     """
     bounds = {}
     base_dir = str(Path(scenario.path).parent)

@@ -1,16 +1,9 @@
 """What both sans-I/O stations share: the step skeleton, the coupled torque, the model plant.
 
-A station owns a plant (its arm's physics), a law and a :class:`PeerCoupling`. Per tick,
-:meth:`Station.step` books what arrived, brings the plant to time ``t`` after missed ticks,
-advances the coupling state machine, computes the torques (law blended with the safe hold,
-plus the side's own extra torque: the operator on the local side), steps the plant and
-returns one immutable :class:`StepResult`: what the egress line releases (with the delay
-drawn for each), the trace row, and which received samples were accepted as new. That
-record is the station's only door: a daemon or simulator reads nothing else of it while it
-runs (the counters, :meth:`PeerCoupling.stats`, belong to whoever calls ``step``).
-Subclasses say what differs:
-their side, plant, extra torque and trace row (:mod:`teleop.local_station.station`,
-:mod:`teleop.remote_station.station`).
+A station owns a plant, a law and a :class:`PeerCoupling`; :meth:`Station.step` runs one tick and
+returns one immutable :class:`StepResult`, the station's only door (docs/ARCHITECTURE.md). The
+subclasses (:mod:`teleop.local_station.station`, :mod:`teleop.remote_station.station`) say what
+differs: their side, plant, extra torque and trace row.
 """
 
 from __future__ import annotations
@@ -32,17 +25,10 @@ MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kH
 
 
 class StepResult(NamedTuple):
-    """What one :meth:`Station.step` did, for the caller to act on (immutable; a named tuple
-    because one is built every tick and costs a third of a frozen dataclass).
-
-    Attributes:
-        outbox: the states to publish now (released by the egress delay line).
-        configured_delays: for each of ``outbox``, the emulated delay the channel drew (s).
-        row: this tick's trace row, laid out by the station's ``schema``.
-        accepted: ``(index into the inbox, t_release)`` of each received sample the link
-            accepted as new (a replay, duplicate, stale or rejected message is not here: it
-            was counted, and must not be timed).
-    """
+    """What one :meth:`Station.step` did (a named tuple: one is built every tick, a third of a frozen
+    dataclass's cost): the states to publish now, the emulated delay (s) drawn for each, this
+    tick's trace row (the station's ``schema``), and ``(index into the inbox, t_release)`` of each
+    received sample the link accepted as new (nothing else may be timed)."""
 
     outbox: tuple[StateMsg, ...]
     configured_delays: tuple[float, ...]
@@ -124,6 +110,18 @@ def _sum3(a: float, b: float, c: float) -> float:
     return a + b + c
 
 
+def pack_torque_path(coupling: PeerCoupling, side: SideParams, dt: float) -> tuple[HoldLaw, np.ndarray, JointVec]:
+    """A station's hold law, its limits packed for :func:`kernel.coupled` (the rate limit per step of
+    ``dt`` s) and the applied torque before the first step (N m: the saturated hold at q0)."""
+    safety = coupling.safety
+    hold = HoldLaw(side.theta0, coupling.params.hold_damping, side.arm.gravity)
+    packed = kernel.pack_safety(
+        safety.q_min, safety.q_max, side.torque_limit, soft_margin=safety.soft_margin,
+        soft_stiffness=safety.soft_stiffness, soft_damping=safety.soft_damping, max_step=safety.torque_rate * dt,
+    )  # fmt: skip
+    return hold, packed, saturate(hold.torque(side.q0, side.dq0), side.torque_limit)
+
+
 class Station:
     """The tick of one station; subclasses set ``side_name``, ``schema`` and the hooks.
 
@@ -145,7 +143,7 @@ class Station:
     def __init__(self, scenario: Scenario, coupling: PeerCoupling, *, dt: float) -> None:
         kernel.warm()  # every entry point loaded (or compiled) now: no tick loads code
         self.scenario = scenario
-        self.side: SideParams = scenario.local if self.side_name == "local" else scenario.remote
+        self.side: SideParams = scenario.side(self.side_name)
         self.dof = self.side.dof
         self.schema = self.schema_for(self.dof)
         if coupling.dof != self.dof:
@@ -157,22 +155,15 @@ class Station:
         self.dt = dt
         self.plant: Plant = self._make_plant()
         self.t_last: float | None = None
-        side = self.side
         n = self.dof
-        self.hold_law = HoldLaw(side.theta0, coupling.params.hold_damping, side.arm.gravity)
         self._zero: JointVec = (0.0,) * n
-        safety = coupling.safety
         # the kernel's arrays (kernel.coupled), packed once: the law's and the hold's gains, the limits
+        self.hold_law, self._safety, tau0 = pack_torque_path(coupling, self.side, dt)
         self._gains = law_gains(self.law)
         self._hold = self.hold_law.packed.gains
-        self._safety = kernel.pack_safety(
-            safety.q_min, safety.q_max, side.torque_limit, soft_margin=safety.soft_margin,
-            soft_stiffness=safety.soft_stiffness, soft_damping=safety.soft_damping, max_step=safety.torque_rate * dt,
-        )  # fmt: skip
         self._x = np.zeros(6 * n)  # [q, dq, peer_q, peer_dq, w0, the last applied torque]
+        self._x[5 * n :] = tau0
         self._out = np.zeros(3 * n + 3)
-        # the last applied torque, for the rate limit: before the first step, the hold at q0
-        self._x[5 * n :] = saturate(self.hold_law.torque(side.q0, side.dq0), side.torque_limit)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, *, epoch: int, dt: float | None = None) -> Any:
@@ -205,15 +196,9 @@ class Station:
     def applied_torque(
         self, q: JointVec, dq: JointVec, alpha: float, w0: JointVec
     ) -> tuple[JointVec, LawOutput, JointVec, float]:
-        """This tick's applied joint torque (N m): the law blended with the safe hold by ``alpha``,
-        saturated at the side's limit, plus the soft joint limits' push, rate-limited from the last
-        applied torque (which it becomes) and saturated again. One kernel call (:func:`kernel.coupled`).
-
-        Returns ``(tau, law output, e, alpha)``; ``e = q_peer - q`` (rad, zero when the law is not
-        used). A non-finite law input (e, de, nominal disturbance w0) or output counts a fault
-        (:meth:`PeerCoupling.fault`, which drops to hold) and the tick uses the hold torque, with
-        ``alpha`` returned as 0 (the output's ``s`` is then q').
-        """
+        """This tick's applied torque (N m), one :func:`kernel.coupled` call: the law blended with the hold
+        by ``alpha``, soft limits, rate limit, saturation. Returns ``(tau, law output, e = q_peer - q
+        (rad), alpha)``; a non-finite law input or output is a fault (hold; alpha 0, ``s`` = q')."""
         c, n, x, out = self.coupling, self.dof, self._x, self._out
         x[: 5 * n] = (*q, *dq, *c.peer_q, *c.peer_dq, *w0)
         kernel.coupled(self._gains, self._hold, self._safety, x, alpha, out)
@@ -241,12 +226,9 @@ class Station:
     def _catch_up(self, t_last: float, n: int, *, stalled: bool) -> None:
         """Integrate the ``n`` plant steps of missed ticks, before this tick samples the arm.
 
-        The arm's own servo loop is taken to have kept running: each missed tick's torque is
-        evaluated at its own time and state, with the coupling frozen as it was (same blend
-        weight, the last peer sample), as a station whose controller runs on its own real-time
-        hardware would do while the network side is late. (Holding one torque over a gap of
-        tens of milliseconds makes the stiff finite-time laws diverge.) After a gap longer than
-        ``link_timeout`` (this station stalled) the missed steps use the safe hold instead.
+        The arm's own servo loop kept running (holding one torque over tens of ms makes the stiff
+        finite-time laws diverge): each missed tick's torque at its own time and state, the coupling
+        frozen (same alpha, the last peer sample); after a gap beyond ``link_timeout``, the safe hold.
         """
         plant = self.plant
         alpha = 0.0 if stalled else self.coupling.alpha
@@ -259,17 +241,11 @@ class Station:
 
     def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True,
              rearm: bool = False) -> StepResult:  # fmt: skip
-        """One tick at time t (s).
+        """One tick at station time t (s) on what arrived since the last (wire bytes or decoded states).
 
-        Args:
-            t: station time (s).
-            inbox: what arrived since the last tick: wire payloads (bytes) or decoded states.
-            peer_alive: False once the peer's liveliness token has vanished (hold at once).
-            rearm: an operator's explicit re-arm after a reflex (:meth:`PeerCoupling.rearm`).
-
-        After missed ticks (``t`` more than one period after the last call) the arm is first
-        brought to time ``t`` (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps in all), so the
-        state sampled, traced and sent at ``t`` is the arm's state at ``t``.
+        ``peer_alive``: False once the peer's liveliness token vanished; ``rearm``: an operator's
+        re-arm (:meth:`PeerCoupling.rearm`). After missed ticks the arm is first brought to time t
+        (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps), so what is traced and sent is q(t).
         """
         c = self.coupling
         if rearm:

@@ -1,15 +1,9 @@
-"""Traces: one row per tick, column groups of fixed width, written in chunks.
+"""Traces: one row per tick, column groups of fixed width (a :data:`Schema`), written in chunks.
 
-A station describes its row with a :data:`Schema` (column name, width). The recorder
-appends plain tuples (cheap on the tick) and turns them into numpy arrays on demand.
-
-On disk a trace is either one ``.npz`` (``name.npz``), or, while a daemon runs (and for very
-long runs, after it), a chunk
-directory ``name.chunks/`` of ``000000.npz, 000001.npz, ...``, each written to a temporary
-file and renamed, so a station killed mid-run leaves every finished chunk readable.
-:func:`load_trace` reads both and skips an unreadable last chunk. :func:`load_run` reads what a
-run left in its directory: the simulator's merged ``trace.npz``, or the two daemons' traces
-(``local.npz`` + ``remote.npz``, or their chunk directories), which :func:`merge_views` joins.
+On disk a trace is one ``name.npz``, or, while a daemon runs (and after it, for very long runs), a
+chunk directory ``name.chunks/`` of ``000000.npz, ...``, each written to a temporary file and renamed,
+so a station killed mid-run leaves every finished chunk readable. :func:`load_run` reads what a run
+left: the simulator's ``trace.npz``, or the two daemons' traces, which :func:`merge_views` joins.
 """
 
 from __future__ import annotations
@@ -82,8 +76,7 @@ class ChunkedTraceWriter:
 
     def __init__(self, base: str | os.PathLike[str], schema: Schema, meta: dict[str, Any] | None = None,
                  *, max_mb: float | None = None) -> None:  # fmt: skip
-        """``max_mb``: disk budget of the chunks (MiB); beyond it the oldest chunks are deleted
-        (counted in ``dropped_chunks``), None for no budget."""
+        """``max_mb``: disk budget of the chunks (MiB; None: none), beyond which the oldest are deleted."""
         self.base = Path(base)
         self.max_mb = max_mb
         self._sizes: list[tuple[Path, int, int]] = []  # chunk, rows, bytes (oldest first)
@@ -119,12 +112,8 @@ class ChunkedTraceWriter:
                 self.rows -= rows
 
     def finalise(self, extra: dict[str, np.ndarray] | None = None, *, max_rows: int = 1_000_000) -> Path:
-        """Join the chunks into ``<base>.npz`` (atomic) and remove the chunk directory.
-
-        Joining holds the whole trace in memory, so a trace of more than ``max_rows`` rows
-        (over 16 minutes at 1 kHz undecimated) stays as its chunk directory, which
-        :func:`load_trace` reads the same way. Returns the path that holds the trace.
-        """
+        """Join the chunks into ``<base>.npz`` (atomic), remove the chunk directory and return the path;
+        a trace of more than ``max_rows`` rows (joining holds it in memory) stays as its chunk directory."""
         if self.rows > max_rows:
             return self.dir
         arrays = load_chunks(self.dir)
@@ -162,12 +151,9 @@ def load_trace(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
 
 def load_run(path: str | os.PathLike[str]) -> Trace | tuple[Trace, Trace]:
-    """The traces of a run: the merged trace of ``teleop-sim`` (``DIR/trace.npz``, or a trace file
-    given as such), else the ``(local, remote)`` pair the daemons of ``teleop-demo`` / ``teleop-soak``
-    left in ``DIR`` (``<side>.npz``, or ``<side>.chunks`` of a station that was killed).
-
-    Raises FileNotFoundError (nothing to read) or ValueError (an empty daemon trace).
-    """
+    """The traces of a run: ``teleop-sim``'s merged trace (``DIR/trace.npz``, or a trace file), else the
+    ``(local, remote)`` pair the daemons left in ``DIR`` (``<side>.npz`` or ``<side>.chunks``). Raises
+    FileNotFoundError (nothing to read) or ValueError (an empty daemon trace)."""
     p = Path(path)
     if p.is_file():
         return load_trace(p)
