@@ -57,13 +57,9 @@ def build_chain(
     space: pymunk.Space, arm: ChainModel, q0: JointVec, dq0: JointVec, *, joint_error_rate: float,
     joint_max_bias: float = math.inf,
 ) -> tuple[list[pymunk.Body], list[pymunk.PivotJoint]]:  # fmt: skip
-    """Add the n links of ``arm`` at (q0, dq0) to ``space``: n bodies joined by n pivot joints (the
-    first to the static base), no shapes. Returns (bodies, joints), base to tip.
-
-    Link i has mass m_i and moment I_i about its centre at lc_i along the link; body i's angle is
-    phi_i = q_1 + ... + q_i and its velocity is that of the chain moving at dq0. Each joint removes
-    its position error at ``joint_error_rate`` (1/s; pymunk ``error_bias = exp(-rate)``).
-    """
+    """Add the n links of ``arm`` at (q0, dq0) to ``space``: n bodies (mass m_i, moment I_i about the
+    centre at lc_i; angle phi_i = q_1 + ... + q_i), n pivot joints (the first to the static base, error
+    removed at ``joint_error_rate``, 1/s), no shapes. Returns (bodies, joints), base to tip."""
     bodies: list[pymunk.Body] = []
     joints: list[pymunk.PivotJoint] = []
     parent, parent_anchor = space.static_body, (0.0, 0.0)
@@ -105,10 +101,8 @@ class ArmWorld:
         "params",
         "space",
         "links",
-        "wall_shape",
         "time",
         "n",
-        "_tip",
         "_imp_x",
         "_imp_y",
         "_touched",
@@ -148,15 +142,14 @@ class ArmWorld:
         self._state: tuple[JointVec, JointVec] | None = None  # (q, dq) of the current pose, read on demand
 
         tip_link = bodies[-1]
-        self._tip = arm.length[-1] - arm.com[-1]  # end effector along link n from its centre of mass (m)
-        ee = pymunk.Circle(tip_link, params.ee_radius, (self._tip, 0.0))
+        tip = arm.length[-1] - arm.com[-1]  # end effector along link n from its centre of mass (m)
+        ee = pymunk.Circle(tip_link, params.ee_radius, (tip, 0.0))
         ee.friction = 1.0  # pymunk multiplies coefficients: the wall's values are effective
         ee.elasticity = 1.0
         ee.collision_type = _EE_COLLISION_TYPE
         ee.filter = pymunk.ShapeFilter(group=_ARM_GROUP)
         space.add(ee)
 
-        self.wall_shape: pymunk.Poly | None = None
         wall = params.wall
         if wall is not None:
             x0, x1 = wall.x, wall.x + _WALL_DEPTH
@@ -166,7 +159,6 @@ class ArmWorld:
             shape.elasticity = wall.elasticity
             shape.collision_type = _WALL_COLLISION_TYPE
             space.add(shape)
-            self.wall_shape = shape
             space.on_collision(_EE_COLLISION_TYPE, _WALL_COLLISION_TYPE, post_solve=self._on_post_solve)
 
         self._substeps = params.substeps
@@ -278,13 +270,6 @@ class ArmWorld:
     def dq(self) -> JointVec:
         """Joint velocities (rad/s)."""
         return self._joint_state()[1]
-
-    @property
-    def ee_position(self) -> Vec2:
-        """Centre of the end-effector circle (m, world frame), from pymunk's pose of link n."""
-        body, tip = self.links[-1], self._tip
-        p, a = body.position, body.angle
-        return (p.x + tip * math.cos(a), p.y + tip * math.sin(a))
 
     @property
     def contact_force(self) -> Vec2:

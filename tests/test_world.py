@@ -62,13 +62,20 @@ def _simulate(world: ArmWorld, policy: Policy, steps: int) -> list[Vec2]:
     return out
 
 
+def ee_position(world: ArmWorld) -> Vec2:
+    """Centre of the end-effector circle (m, world frame), from pymunk's pose of the last link."""
+    body, tip = world.links[-1], world.arm.length[-1] - world.arm.com[-1]
+    p, a = body.position, body.angle
+    return (p.x + tip * math.cos(a), p.y + tip * math.sin(a))
+
+
 def contact_geometry(world: ArmWorld) -> tuple[Vec2 | None, float]:
     """The point of the wall nearest the end-effector centre (m, world frame) and the circle's overlap
     with the wall (m, >= 0) at the end of the last step; (None, 0) when not in contact."""
     wall = world.params.wall
     if not world.in_contact or wall is None:
         return None, 0.0
-    cx, cy = world.ee_position
+    cx, cy = ee_position(world)
     r, x0 = world.params.ee_radius, wall.x
     py = min(max(cy, wall.y_min), wall.y_max)
     if cx >= x0 and py == cy:  # centre inside the slab: the face is the nearest exit
@@ -105,7 +112,7 @@ def test_initial_state_reads_back_in_model_convention() -> None:
     assert world.q == pytest.approx(q0, abs=1e-12)
     assert world.dq == pytest.approx(dq0, abs=1e-12)
     _, ee = forward_kinematics(ARM, q0)
-    assert world.ee_position == pytest.approx(ee, abs=1e-12)
+    assert ee_position(world) == pytest.approx(ee, abs=1e-12)
     # centre-of-mass velocities consistent with dq0: the tip moves with J(q) dq
     (j11, j12), (j21, j22) = jacobian(ARM, q0)
     tip_v = world.links[1].velocity_at_local_point((ARM.l2 - ARM.lc2, 0.0))
@@ -221,10 +228,10 @@ def test_static_contact_balances_the_applied_torque(force: Vec2) -> None:
     assert (fx, fy) == pytest.approx((-force[0], -force[1]), rel=0.05, abs=0.05)
     assert te == pytest.approx(tuple(-v for v in joint_torque_from_force(ARM, world.q, world.contact_force)))
     # geometry: end effector resting on the face, contact point on the face
-    assert world.ee_position[0] == pytest.approx(WALL_X - world.params.ee_radius, abs=5e-3)
+    assert ee_position(world)[0] == pytest.approx(WALL_X - world.params.ee_radius, abs=5e-3)
     point = contact_geometry(world)[0]
     assert point is not None
-    assert point == pytest.approx((WALL_X, world.ee_position[1]), abs=1e-9)
+    assert point == pytest.approx((WALL_X, ee_position(world)[1]), abs=1e-9)
 
 
 def test_contact_starts_and_ends_with_the_push() -> None:
@@ -244,7 +251,7 @@ def test_contact_starts_and_ends_with_the_push() -> None:
     assert not world.in_contact
     assert world.contact_force == (0.0, 0.0) and world.tau_e == (0.0, 0.0)
     assert contact_geometry(world) == (None, 0.0)
-    assert world.ee_position[0] < WALL_X - world.params.ee_radius
+    assert ee_position(world)[0] < WALL_X - world.params.ee_radius
 
 
 def test_friction_too_small_lets_the_end_effector_slide() -> None:
@@ -252,7 +259,7 @@ def test_friction_too_small_lets_the_end_effector_slide() -> None:
     slid, _, _ = _pressed_world((20.0, 8.0), friction=0.2, seconds=1.0)
     assert max(abs(v) for v in stuck.dq) < 1e-6
     assert abs(slid.contact_force[1]) == pytest.approx(0.2 * abs(slid.contact_force[0]), rel=0.05)
-    assert slid.ee_position[1] > stuck.ee_position[1] + 0.01  # moved up along the wall
+    assert ee_position(slid)[1] > ee_position(stuck)[1] + 0.01  # moved up along the wall
 
 
 def test_same_inputs_give_identical_trajectories() -> None:
@@ -322,7 +329,7 @@ def test_the_scenario_wall_is_the_world_wall() -> None:
     assert sc.wall == WallParams(x=0.3, friction=0.5, y_max=1.0)
     assert parse_scenario(_paper_doc(wall={"x": 0.1})).wall == WallParams(x=0.1)
     world = ArmWorld(MODEL, (1.0, 1.2), params=WorldParams(wall=sc.wall))
-    assert world.params.wall is sc.wall and world.wall_shape is not None
+    assert world.params.wall is sc.wall and len(world.space.shapes) == 2  # the end effector and the wall
     assert WorldParams(joint_max_bias=math.inf).joint_max_bias == math.inf
 
 
@@ -399,7 +406,7 @@ def test_three_link_end_effector_meets_the_wall_and_tau_e_is_minus_jt_f() -> Non
     assert fx < -0.3  # the wall holds the push
     expected = -chain.joint_torque_from_force(OMNI3, np.array(world.q), np.array(world.contact_force))
     np.testing.assert_allclose(world.tau_e, expected, rtol=1e-9, atol=1e-12)
-    assert world.ee_position[0] == pytest.approx(wall.x - world.params.ee_radius, abs=2e-3)
+    assert ee_position(world)[0] == pytest.approx(wall.x - world.params.ee_radius, abs=2e-3)
 
 
 def test_the_world_refuses_a_joint_vector_of_the_wrong_length() -> None:

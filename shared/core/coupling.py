@@ -322,12 +322,9 @@ class PeerCoupling:
     def update(
         self, t: float, q: JointVec | None = None, dq: JointVec | None = None, *, peer_alive: bool = True
     ) -> float:
-        """Advance the state machine to time t (s); returns the law's blend weight in [0, 1].
-
-        ``q`` / ``dq``: this station's joint positions (rad) and velocities (rad/s) at t,
-        for the velocity limit and the start-up tolerance (both skipped when None).
-        ``peer_alive``: False when the peer's liveliness token vanished (hold at once).
-        """
+        """Advance the state machine to time t (s); returns the law's blend weight in [0, 1]. ``q`` /
+        ``dq``: this arm's joints (rad, rad/s) for the limits and the start-up tolerance (skipped when
+        None); ``peer_alive``: False when the peer's liveliness token vanished (hold at once)."""
         link = self.link
         p = self.params
         t_prev, self._t_prev = self._t_prev, t
@@ -409,11 +406,8 @@ class PeerCoupling:
         return ""
 
     def peer_holds(self) -> bool:
-        """The peer's last sample says it is holding for a reason of its own (not only ready).
-
-        A peer that sends no mode (the offline simulator's decoded messages before it, an
-        older sender) never counts as holding.
-        """
+        """The peer's last sample says it holds for a reason of its own (not only ready); a peer that
+        sends no mode never counts as holding."""
         return self.peer_mode == CouplingMode.HOLDING and self.peer_hold_code != 0
 
     @property
@@ -475,11 +469,8 @@ def effective_limits(scenario: Any) -> dict[str, Any]:
 
 
 def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -> PeerCoupling:
-    """The coupling of ``side`` for a parsed :class:`teleop.shared.core.scenario.Scenario`.
-
-    The egress line is the scenario's ``[channel.<side>_to_<peer>]`` (no delay, no loss when
-    absent), seeded from the scenario seed and the side so both directions differ.
-    """
+    """The coupling of ``side`` for a parsed :class:`teleop.shared.core.scenario.Scenario`; its egress
+    line the scenario's ``[channel.<side>_to_<peer>]`` (none: no delay, no loss), seeded by seed and side."""
     peer = "remote" if side == "local" else "local"
     name = f"{side}_to_{peer}"
     seed = 2 * scenario.seed + Side(side).code

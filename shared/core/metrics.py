@@ -44,10 +44,12 @@ def _dt(t: np.ndarray) -> float:
         return 0.0
     d = np.diff(t)
     m = len(d) // 2
+    if np.isnan(d).any():
+        return math.nan
     if len(d) % 2:
-        return float(np.partition(d, m)[m]) if not np.isnan(d).any() else math.nan
+        return float(np.partition(d, m)[m])
     part = np.partition(d, (m - 1, m))
-    return float((part[m - 1] + part[m]) / 2.0) if not np.isnan(d).any() else math.nan
+    return float((part[m - 1] + part[m]) / 2.0)
 
 
 def high_frequency(x: np.ndarray, n: int) -> np.ndarray:
@@ -60,11 +62,8 @@ def high_frequency(x: np.ndarray, n: int) -> np.ndarray:
 
 def chatter(trace: Mapping[str, np.ndarray], window: tuple[float, float] = SETTLED, *,
             smooth_s: float = SMOOTH_WINDOW_S) -> dict[str, Any] | None:  # fmt: skip
-    """RMS of the high-frequency torque content per joint (N m) over ``window`` (s).
-
-    High-frequency content: torque minus its centred moving average over ``smooth_s``
-    (an odd number of ticks, 11 at 1 kHz). None when the window holds too few rows.
-    """
+    """RMS per joint (N m) over ``window`` (s) of the torque minus its centred moving average over
+    ``smooth_s`` (an odd number of ticks, 11 at 1 kHz); None when the window holds too few rows."""
     t = scenario_time(trace)
     mask = (t >= window[0]) & (t < window[1])
     n = int(round(smooth_s / _dt(t))) + 1 if len(t) > 1 else 0
@@ -127,10 +126,8 @@ def _within(trace: Mapping[str, np.ndarray], window: tuple[float, float] | None)
 def contact_position_error(
     trace: Mapping[str, np.ndarray], window: tuple[float, float] | None = None
 ) -> dict[str, float] | None:
-    """Master-to-remote position gap in contact, max over joints of |q_l - q_r| (rad): mean and max.
-
-    ``window`` (s) restricts it to part of the run (None: all contact rows).
-    """
+    """Master-to-remote position gap in contact, max over joints of |q_l - q_r| (rad): mean and max,
+    over ``window`` (s; None: all contact rows)."""
     mask = contact(trace) & _within(trace, window)
     if not mask.any():
         return None
@@ -169,11 +166,8 @@ def force_tracking(trace: Mapping[str, np.ndarray], window: tuple[float, float] 
 
 
 def pulse_felt(trace: Mapping[str, np.ndarray], pulses: list[tuple[float, float]]) -> list[dict[str, Any]]:
-    """Torque the operator feels from each disturbance pulse on the remote arm, per joint (N m).
-
-    Largest |tau_h - its mean over the second before the pulse| from the pulse's start to
-    1 s after its end (the reflection arrives a delay late).
-    """
+    """Torque the operator feels from each disturbance pulse on the remote arm, per joint (N m): the
+    largest |tau_h - its mean over the second before| from the pulse's start to 1 s after its end."""
     t = scenario_time(trace)
     out = []
     for start, stop in pulses:
@@ -188,10 +182,8 @@ def pulse_felt(trace: Mapping[str, np.ndarray], pulses: list[tuple[float, float]
 
 
 def setpoint_errors(trace: Mapping[str, np.ndarray], times: list[float]) -> list[dict[str, Any]]:
-    """Where the operator got: |q_set - q_l| and tau_h at the end of each set-point phase.
-
-    ``times``: the scripted set-point times (s); phase k ends at the next one or the trace's end.
-    """
+    """|q_set - q_l| and tau_h at the end of each set-point phase; ``times``: the scripted set-point
+    times (s), phase k ending at the next one or the trace's end."""
     t = scenario_time(trace)
     sp = trace.get("setpoint")
     out: list[dict[str, Any]] = []
@@ -357,11 +349,8 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
 def quality_of_views(
     local: Mapping[str, np.ndarray], remote: Mapping[str, np.ndarray], scenario: Any
 ) -> dict[str, Any]:
-    """:func:`quality` of a real-time run from the two daemons' own traces, with its ``verdict`` line.
-
-    The remote view is resampled onto the local ticks (:func:`merge_views`) and the rows are
-    put on scenario time. Raises ValueError when either trace is empty.
-    """
+    """:func:`quality`, with its ``verdict`` line, of a real-time run from the two daemons' traces (the
+    remote view resampled onto the local ticks, on scenario time); ValueError when either is empty."""
     if not len(local.get("t", ())) or not len(remote.get("t", ())):
         raise ValueError("a station's trace is empty")
     trace = merge_views(local, remote)
@@ -387,11 +376,8 @@ SATURATED_SHARE = 0.05
 
 
 def judged_window(trace: Mapping[str, np.ndarray], scenario: Any) -> tuple[float, float]:
-    """The window :func:`classify` judges (s): the second half of free motion (of the run, if shorter).
-
-    Free motion ends at the first set-point (:func:`free_motion_end`); for the paper's scenarios
-    that is 5-10 s, the ``SETTLED`` window.
-    """
+    """The window :func:`classify` judges (s): the second half of free motion (of the run, if shorter;
+    :func:`free_motion_end`): 5-10 s, the ``SETTLED`` window, for the paper's scenarios."""
     t = scenario_time(trace)
     end = min(free_motion_end(scenario), float(t[-1]) + _dt(t) if len(t) else 0.0)
     return (end / 2.0, end)
@@ -423,11 +409,8 @@ def periodicity(x: np.ndarray, dt: float, *, min_lag_s: float = PERIOD_MIN_S) ->
 
 
 def decay_rate(t: np.ndarray, gap: np.ndarray, *, start: float, stop: float, block_s: float = 0.5) -> float | None:
-    """Exponential decay rate of the gap's envelope over [start, stop) (1/s; > 0 decays, < 0 grows).
-
-    The envelope is the maximum over blocks of ``block_s``; the rate is minus the slope of a
-    least-squares line through its logarithm. None with fewer than 3 blocks or a zero gap.
-    """
+    """Exponential decay rate (1/s; > 0 decays) over [start, stop) of the gap's envelope, its maximum
+    over blocks of ``block_s``: minus the least-squares slope of its log. None below 3 blocks."""
     mask = (t >= start) & (t < stop) & np.isfinite(gap)
     if not mask.any():
         return None

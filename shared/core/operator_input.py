@@ -131,17 +131,9 @@ def encode_setpoint(t: float, *, q: JointVec | None = None, x: Vec2 | None = Non
     """The JSON payload of a set-point (exactly one of ``q`` or ``x``)."""
     if (q is None) == (x is None):
         raise ValueError("give exactly one of q or x")
-    doc: dict[str, Any] = {"t": t}
-    if q is not None:
-        doc["q"] = [float(v) for v in q]
-    else:
-        assert x is not None
-        doc["x"] = [float(x[0]), float(x[1])]
-    if frame is not None:
-        doc["frame"] = frame
-    if seq is not None:
-        doc["seq"] = seq
-    return json.dumps(doc, separators=(",", ":")).encode()
+    key, vec = ("q", q) if q is not None else ("x", x)
+    doc = {"t": t, key: [float(v) for v in vec or ()], "frame": frame, "seq": seq}
+    return json.dumps({k: v for k, v in doc.items() if v is not None}, separators=(",", ":")).encode()
 
 
 def _wrap(a: float) -> float:
@@ -238,13 +230,9 @@ def _two_link(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
 class ExternalOperator:
     """The set-point an outside operator asks for, with its staleness (sans-I/O; see the module doc).
 
-    Owned by whoever calls the station's ``step`` (the daemon's tick thread). Times are the
-    station's clock (s): arrival stamps and tick times.
-
-    Args:
-        params: staleness settings.
-        arms: ``{"remote": ChainModel, "local": ChainModel}`` for end-effector targets; a joint
-            set-point must have as many entries as the local arm has joints.
+    Owned by whoever calls the station's ``step`` (the daemon's tick thread); times on the station's
+    clock (s). ``arms``: ``{"remote": ChainModel, "local": ChainModel}`` for end-effector targets (a
+    joint set-point has one entry per joint of the local arm).
     """
 
     def __init__(self, params: OperatorInputParams, arms: Mapping[str, ChainModel]) -> None:

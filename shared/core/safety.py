@@ -87,11 +87,8 @@ def fit_joints(value: JointVec, n: int, name: str) -> JointVec:
 
 
 def max_gravity_torque(arm: ChainModel) -> JointVec:
-    """The largest |g_i(q)| over every joint configuration (N m): ``gravity * (a_i + ... + a_n)``.
-
-    g_i = gravity * sum_{k >= i} a_k cos(phi_k) with every first moment a_k > 0, so the bound is
-    reached with all links horizontal and pointing the same way (q = 0).
-    """
+    """The largest |g_i(q)| over every configuration (N m): ``gravity * (a_i + ... + a_n)``, reached at
+    q = 0 (g_i = gravity * sum_{k >= i} a_k cos(phi_k), every first moment a_k > 0)."""
     _, _, a = theta_parts(arm.theta, arm.n)
     out, acc = [0.0] * arm.n, 0.0
     for k in range(arm.n - 1, -1, -1):
@@ -137,11 +134,8 @@ class Trip:
 
 @dataclass
 class ReflexLatch:
-    """The latch of a station's reflexes (owned by its coupling; mutable, one thread).
-
-    ``trip`` latches; ``latched`` stays True until :meth:`rearm` (explicit), or, with
-    ``recovery = "auto"``, until :meth:`auto_rearm_due` says the back-off has passed.
-    """
+    """The latch of a station's reflexes (owned by its coupling; mutable, one thread): ``trip`` latches
+    until :meth:`rearm`, or, with ``recovery = "auto"``, until :meth:`auto_rearm_due`."""
 
     params: SafetyParams
     trips: list[Trip] = field(default_factory=list)

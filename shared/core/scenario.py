@@ -342,12 +342,9 @@ def _any_table(raw: Any, path: str, current: Any) -> Mapping[str, Any]:
 
 @dataclass(frozen=True, slots=True)
 class Scenario:
-    """A parsed scenario file (:func:`parse_scenario`; each field's key in the TOML below).
-
-    ``gains``, ``channel`` and ``station`` keep their TOML tables: the laws, the channel of each
-    direction and the station settings are built from them (the laws and the channels checked here, at load;
-    ``station`` by the daemons and the simulator, which read it with the runtime's settings).
-    """
+    """A parsed scenario file (:func:`parse_scenario`; each field's key in the TOML below). ``gains``,
+    ``channel`` and ``station`` keep their TOML tables: the laws and channels are built (and checked
+    at load) from them, the station settings by the daemons and the simulator."""
 
     path: str = field(metadata={"config": False})
     duration: float = field_spec(key="scenario.duration", unit="s", gt=0.0, help="how long the run lasts")

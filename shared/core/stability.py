@@ -32,14 +32,9 @@ SAMPLED_SPAN_S = 600.0
 
 @dataclass(frozen=True, slots=True)
 class DelayBounds:
-    """What the theorems need of one delay profile (s, and s/s for the rates).
-
-    Attributes:
-        bound: T_bar_i, an upper bound of the delay (s).
-        t_dil: T_dil, an upper bound of the delay's negative rate, -T_i' <= T_dil (s/s).
-        max_rate: an upper bound of T_i' (the paper needs T_i' < 1: no overtaking).
-        method: ``"analytic"`` (exact bounds of the formula) or ``"sampled"`` (over the run).
-    """
+    """What the theorems need of one delay profile: ``bound`` T_bar_i (s), ``t_dil`` T_dil >= -T_i' and
+    ``max_rate`` >= T_i' (s/s; the paper needs T_i' < 1: no overtaking), ``method`` ``"analytic"`` or
+    ``"sampled"``."""
 
     bound: float
     t_dil: float
@@ -48,22 +43,15 @@ class DelayBounds:
 
     @property
     def t_dil_receiver(self) -> float:
-        """T_dil of the delay as the receiver sees it (s/s).
-
-        The channel applies a profile d at send time; the delay seen at receive time t,
-        T(t) = d(t_s) with t = t_s + d(t_s), has the rate T' = d' / (1 + d'), so its negative
-        rate is bounded by t_dil / (1 - t_dil) (0.22 and 0.25 for the paper's formulas).
-        """
+        """T_dil of the delay as the receiver sees it (s/s): the channel applies d at send time, so
+        T(t) = d(t_s) with t = t_s + d(t_s) has T' = d' / (1 + d'), bounded by t_dil / (1 - t_dil)."""
         return self.t_dil / (1.0 - self.t_dil) if self.t_dil < 1.0 else math.inf
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready (an unbounded figure is None)."""
-        return {"T_bar_s": self.bound, "T_dil": self.t_dil, "T_dil_receiver_time": _finite_or_none(self.t_dil_receiver),
+        receiver = self.t_dil_receiver if math.isfinite(self.t_dil_receiver) else None
+        return {"T_bar_s": self.bound, "T_dil": self.t_dil, "T_dil_receiver_time": receiver,
                 "max_rate": self.max_rate, "method": self.method}  # fmt: skip
-
-
-def _finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None
 
 
 def delay_bounds(profile: DelayProfile, *, duration: float, dt: float, seed: int = 0) -> DelayBounds:
@@ -84,12 +72,9 @@ def delay_bounds(profile: DelayProfile, *, duration: float, dt: float, seed: int
 
 
 def law2_conditions(law: DelayedFiniteTimeLaw, local: DelayBounds, remote: DelayBounds) -> dict[str, Any]:
-    """Conditions (44)-(45) of Theorem 2, per side: kappa_i = k_t - k_d T_dil,i / 2 > lambda k_t T_bar.
-
-    ``local`` are the bounds of T_l (what the local side sends), ``remote`` of T_r. ``margin``
-    is kappa - bound (N m s/rad, > 0 when the condition holds), ``ratio`` bound / kappa (how many
-    times too small kappa is when > 1). The conditions are sufficient, not necessary.
-    """
+    """Conditions (44)-(45) of Theorem 2, per side: kappa_i = k_t - k_d T_dil,i / 2 > lambda k_t T_bar
+    (``local``: the bounds of T_l, ``remote`` of T_r), with ``margin`` kappa - bound (N m s/rad) and
+    ``ratio`` bound / kappa. Sufficient, not necessary."""
     t_bar = local.bound + remote.bound
     bound = law.lam * law.k_t * t_bar
     out: dict[str, Any] = {}

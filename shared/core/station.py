@@ -63,12 +63,8 @@ def plant_failed(plant: Plant) -> bool:
 
 
 class ModelPlant:
-    """The Euler-Lagrange chain model integrated by semi-implicit Euler (the kernel's ``plant_step``,
-    packed once here); no environment (tau_e = 0).
-
-    A step whose result is not finite (the model blew up) keeps the last good position, stops
-    the arm (zero velocity) and sets ``diverged`` for the station to count as a fault.
-    """
+    """The chain model by semi-implicit Euler (the kernel's ``plant_step``), no environment (tau_e = 0).
+    A step that is not finite keeps the last good position, stops the arm and sets ``diverged`` (a fault)."""
 
     def __init__(self, arm: ChainModel, q0: JointVec, dq0: JointVec) -> None:
         n = arm.n
@@ -103,11 +99,7 @@ class ModelPlant:
 
 def _net(tau: JointVec, extra: JointVec, w: JointVec) -> JointVec:
     """tau + extra + w per joint (N m), summed left to right."""
-    return tuple(map(_sum3, tau, extra, w))
-
-
-def _sum3(a: float, b: float, c: float) -> float:
-    return a + b + c
+    return tuple([a + b + c for a, b, c in zip(tau, extra, w, strict=True)])
 
 
 def pack_torque_path(coupling: PeerCoupling, side: SideParams, dt: float) -> tuple[HoldLaw, np.ndarray, JointVec]:
@@ -123,13 +115,8 @@ def pack_torque_path(coupling: PeerCoupling, side: SideParams, dt: float) -> tup
 
 
 class Station:
-    """The tick of one station; subclasses set ``side_name``, ``schema`` and the hooks.
-
-    Args:
-        scenario: the parsed scenario.
-        coupling: receive/egress/state machine of this side.
-        dt: tick period and plant step (s).
-    """
+    """The tick of one station (``dt``: tick period and plant step, s); subclasses set ``side_name``,
+    ``schema_for`` and the hooks."""
 
     side_name: ClassVar[str]
     schema: Schema

@@ -69,10 +69,8 @@ def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 class ChunkedTraceWriter:
-    """Writes a trace as numbered chunk files under ``<base>.chunks/``; finalise to ``<base>.npz``.
-
-    Not thread-safe by itself: one writer thread (or the main loop) calls ``write_arrays``.
-    """
+    """Writes a trace as numbered chunk files under ``<base>.chunks/``; finalise to ``<base>.npz``. Not
+    thread-safe by itself: one writer thread (or the main loop) calls ``write_arrays``."""
 
     def __init__(self, base: str | os.PathLike[str], schema: Schema, meta: dict[str, Any] | None = None,
                  *, max_mb: float | None = None) -> None:  # fmt: skip
