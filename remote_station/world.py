@@ -109,7 +109,6 @@ class ArmWorld:
         "_force",
         "_in_contact",
         "_substeps",
-        "_lengths",
         "_state",
     )
 
@@ -138,7 +137,6 @@ class ArmWorld:
             space, arm, q0, dq0, joint_error_rate=params.joint_error_rate, joint_max_bias=params.joint_max_bias
         )
         self.links = tuple(bodies)
-        self._lengths = arm.length
         self._state: tuple[JointVec, JointVec] | None = None  # (q, dq) of the current pose, read on demand
 
         tip_link = bodies[-1]
@@ -295,6 +293,6 @@ class ArmWorld:
         acc = 0.0
         for k in range(self.n - 1, -1, -1):
             a = self.links[k].angle
-            acc += self._lengths[k] * (-math.sin(a) * fx + math.cos(a) * fy)
+            acc += self.arm.length[k] * (-math.sin(a) * fx + math.cos(a) * fy)
             out[k] = -acc
         return tuple(out)

@@ -230,18 +230,15 @@ class _ArmTable:
                 raise ConfigError(f"com[{i}]", "centre of mass beyond the link's end")
 
     def arm(self) -> ChainModel:
-        if self.links:
-            lengths = tuple(link.length for link in self.links)
-            return ChainModel(
-                length=lengths,
-                mass=tuple(link.mass for link in self.links),
-                com=tuple(link.length / 2 if link.com is None else link.com for link in self.links),
-                inertia=tuple(link.inertia for link in self.links),
-                friction=tuple(link.friction for link in self.links),
-                gravity=self.gravity,
-            )
-        com = self.com if self.com is not None else tuple(v / 2 for v in self.length)
-        return ChainModel(length=self.length, mass=self.m, com=com, inertia=self.inertia, gravity=self.gravity)
+        links = self.links
+        if not links:
+            com = self.com if self.com is not None else tuple(v / 2 for v in self.length)
+            return ChainModel(length=self.length, mass=self.m, com=com, inertia=self.inertia, gravity=self.gravity)
+        columns = {
+            name: tuple(getattr(link, name) for link in links) for name in ("length", "mass", "inertia", "friction")
+        }
+        com = tuple(link.length / 2 if link.com is None else link.com for link in links)
+        return ChainModel(**columns, com=com, gravity=self.gravity)
 
 
 def _preset(presets: Mapping[str, Any], raw: str, path: str) -> Any:

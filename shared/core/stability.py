@@ -15,8 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from teleop.shared.model.arm import Theta
-from teleop.shared.model.chain import ChainModel, JointVec, mass_matrix, n_params
+from teleop.shared.model.chain import ChainModel, JointVec, mass_matrix
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw, PDdLaw, regularised_power
 from teleop.shared.protocol.channel import channel_from_config
 from teleop.shared.protocol.delay import ConstantDelay, DelayProfile, SinusoidDelay
@@ -100,21 +99,11 @@ def pdd_condition(law: PDdLaw, local: DelayBounds, remote: DelayBounds) -> dict[
     return {"lhs": lhs, "rhs": rhs, "holds": lhs > rhs}
 
 
-def _joints_of(theta: Theta | np.ndarray) -> int:
-    n = 1
-    while n_params(n) < len(theta):
-        n += 1
-    if n_params(n) != len(theta):
-        raise ValueError(f"Theta has {len(theta)} entries: not n (n + 3) / 2 for any n")
-    return n
-
-
-def max_inertia_eigenvalue(theta: Theta | np.ndarray, samples: int = 721) -> float:
-    """lambda_max of M(q) over all configurations (kg m^2). M depends on q_2..q_n only: for two
+def max_inertia_eigenvalue(arm: ChainModel, samples: int = 721) -> float:
+    """lambda_max of the arm's M(q) over all configurations (kg m^2). M depends on q_2..q_n only: for two
     joints q_2 is sampled over a turn (``samples`` points); for more, ``samples`` x (n - 1) seeded
     random configurations and the stretched-out one (q = 0, where the inertia peaks for a chain)."""
-    th = np.asarray(theta, dtype=np.float64)
-    n = _joints_of(theta)
+    th, n = np.asarray(arm.theta, dtype=np.float64), arm.n
     if n == 1:
         return float(th[0])
     if n == 2:
@@ -154,7 +143,7 @@ def lemma3_bound(
         phi = [regularised_power(v, 0.0, law.sigma, law.e0)[0] for v in ei]
         s = np.array([v - law.lam * p for v, p in zip(dqi, phi, strict=True)])
         v_s += 0.5 * float(s @ mass_matrix(arm.theta, np.asarray(qi, dtype=np.float64)) @ s)
-    lam_bar = max(max_inertia_eigenvalue(arms[0].theta), max_inertia_eigenvalue(arms[1].theta))
+    lam_bar = max(max_inertia_eigenvalue(arms[0]), max_inertia_eigenvalue(arms[1]))
     rho_p = 0.5 * (1.0 + law.rho)
     c = 2.0 ** (0.5 * (law.rho - 1.0)) if law.s0 > 0.0 else 1.0
     mu_s = min(law.k_t, law.k_s * c) * (2.0 / lam_bar) ** rho_p

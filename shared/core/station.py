@@ -238,10 +238,9 @@ class Station:
         if rearm:
             c.rearm()
         accepted = c.receive(t, inbox)
-        steps = 1 if self.t_last is None else max(1, min(MAX_CATCH_UP, round((t - self.t_last) / self.dt)))
-        if steps > 1:  # missed ticks: bring the arm to time t first, so what we sample and send is q(t)
-            t_last = self.t_last
-            assert t_last is not None
+        t_last = self.t_last
+        steps = 1 if t_last is None else max(1, min(MAX_CATCH_UP, round((t - t_last) / self.dt)))
+        if t_last is not None and steps > 1:  # missed ticks: bring the arm to time t first, to sample q(t)
             self._catch_up(t - steps * self.dt, steps - 1, stalled=t - t_last > c.params.link_timeout)
         self.t_last = t
         plant = self.plant
