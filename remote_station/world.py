@@ -181,8 +181,7 @@ class ArmWorld:
         joint torques ``tau`` (N m), shape (n,), held over the step."""
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"ArmWorld.step: dt must be finite and > 0, got {dt}")
-        torques = [float(v) for v in tau]
-        torques.append(0.0)
+        torques = [*map(float, tau), 0.0]
         pairs = tuple(zip(self.links, map(sub, torques, torques[1:]), strict=True))  # link i: tau_i - tau_{i+1}
         h = dt / self._substeps
         space = self.space

@@ -378,7 +378,7 @@ def test_non_finite_law_input_is_a_fault_and_the_hold_is_used(scenario, bad: str
     st_ = remote_station(scenario)
     c = st_.coupling
     couple(st_)
-    q, dq = st_.q, st_.dq
+    q, dq = st_.plant.q, st_.plant.dq
     w0 = (math.nan, 0.0) if bad == "w0" else (0.0, 0.0)
     if bad == "e":
         c.peer_q = (math.inf, 1.0)
@@ -440,7 +440,7 @@ def test_a_starved_station_stays_stable(scenario) -> None:  # noqa: ANN001
     for i in range(1, 80):  # 2.4 s at ~33 Hz
         t = t0 + i * 0.030
         station.step(t, [msg(k + i, t, (1.0 + 0.1 * math.sin(t), 1.2))])
-        speeds.append(max(abs(station.dq[0]), abs(station.dq[1])))
+        speeds.append(max(abs(station.plant.dq[0]), abs(station.plant.dq[1])))
     assert c.velocity_trips == 0 and c.holds == 0 and c.mode == CouplingMode.COUPLED
     assert max(speeds) < 1.0
 

@@ -337,8 +337,7 @@ class PeerCoupling:
             self._enter_hold("new_session")
         # on the initial history until the first sample (or the horizon): no watchdog yet
         self._history = self._history and link.newest is None and t <= p.history_horizon
-        blocking = self._blocking(t, q, dq, peer_alive)
-        self.blocking = blocking
+        self.blocking = blocking = self._blocking(t, q, dq, peer_alive)
         if blocking:
             return 0.0
         if self._history:
@@ -414,9 +413,7 @@ class PeerCoupling:
     def hold_code(self) -> int:
         """What this station tells its peer about its hold (:data:`HOLD_CODES`): 0 when it is not
         holding, or holds only for the peer or for the re-arm wait (ready); else its reason."""
-        if self.mode != CouplingMode.HOLDING:
-            return 0
-        return HOLD_CODES.get(self.blocking, 0)
+        return HOLD_CODES.get(self.blocking, 0) if self.mode == CouplingMode.HOLDING else 0
 
     def send(self, t: float, q: JointVec, dq: JointVec) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:
         """Push this tick's own state (sampled at t) into the egress line; return ``(released states, the

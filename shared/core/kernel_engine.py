@@ -38,7 +38,7 @@ ENGINES = ("stations", "kernel", "hybrid", "auto")
 """``teleop-sim --engine``: the Python stations, this module's compiled engine, the compiled stations
 around a pymunk world stepped in Python, or the fastest of those that runs the scenario."""
 
-_SCHEDULES: OrderedDict[str, tuple[np.ndarray, ...]] = OrderedDict()
+_SCHEDULES: OrderedDict[str, np.ndarray] = OrderedDict()
 _SCHEDULES_KEPT = 32  # a sweep over gains reuses each channel; 35 s at 1 kHz is ~0.6 MB a direction
 
 
@@ -131,18 +131,17 @@ def _schedules(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndarray]:
     out = []
     for sender in ("remote", "local"):
         line = coupling_from_scenario(scenario, sender, epoch=1, dt=scenario.dt).egress
-        desc = line.describe()
-        key = json.dumps([desc, steps, scenario.dt], sort_keys=True, default=str)
+        key = json.dumps([line.describe(), steps, scenario.dt], sort_keys=True, default=str)
         cached = _SCHEDULES.get(key) if "trace" not in key else None
         if cached is None:
-            cached = (channel_schedule(line, steps, scenario.dt),)
+            cached = channel_schedule(line, steps, scenario.dt)
             if "trace" not in key:
                 _SCHEDULES[key] = cached
                 while len(_SCHEDULES) > _SCHEDULES_KEPT:
                     _SCHEDULES.popitem(last=False)
         else:
             _SCHEDULES.move_to_end(key)
-        out.append(cached[0])
+        out.append(cached)
     return out[0], out[1]
 
 

@@ -158,14 +158,6 @@ class Station:
         step = scenario.dt if dt is None else dt
         return cls(scenario, coupling_from_scenario(scenario, cls.side_name, epoch=epoch, dt=step), dt=step)
 
-    @property
-    def q(self) -> JointVec:
-        return self.plant.q
-
-    @property
-    def dq(self) -> JointVec:
-        return self.plant.dq
-
     # hooks ------------------------------------------------------------------------------------
     def _make_plant(self) -> Plant:
         side = self.side
