@@ -48,21 +48,7 @@ def report_from(directory: Path, thresholds: str | None) -> int:
             resources = [
                 {k: float(v) if v not in ("", None) else math.nan for k, v in row.items()} for row in csv.DictReader(fh)
             ]
-    report = assemble(
-        args,
-        th,
-        conf,
-        directory,
-        run["exit_codes"],
-        resources,
-        decimation=run["decimation"],
-        interrupted=run["interrupted"],
-        started=run["started"],
-        wall_s=run["wall_s"],
-        commit=run.get("commit"),
-        loadavg_end=run.get("loadavg_end"),
-        failed=run.get("failed"),
-    )
+    report = assemble(args, th, conf, directory, run, resources)
     return finish(args, directory, report, run["interrupted"], rebuilt=True)
 
 
@@ -105,19 +91,10 @@ def assemble(
     th: Thresholds,
     conf: Mapping[str, float],
     out: Path,
-    codes: Mapping[str, int],
+    run: Mapping[str, Any],
     resources: list[dict[str, float]],
-    *,
-    decimation: int,
-    interrupted: bool,
-    started: float,
-    wall_s: float,
-    commit: str | None = None,
-    loadavg_end: list[float] | None = None,
-    failed: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Read what the run left in ``out``, build, plot and write the report (``failed``: the
-    daemon the run's watch saw end early, and why)."""
+    """Read what the run left in ``out``, build, plot and write the report (``run``: what run.json holds)."""
     from teleop.shared.core.trace import load_trace
 
     summaries: dict[str, Any] = {}
@@ -140,19 +117,19 @@ def assemble(
     command = "teleop-soak " + shlex.join(getattr(args, "argv", None) or [])
     meta = {
         "command": command,
-        "date": _dt.datetime.fromtimestamp(started, _dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        "date": _dt.datetime.fromtimestamp(run["started"], _dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
         "machine": machine_description(),
-        "commit": commit,
-        "loadavg_end": loadavg_end,
+        "commit": run.get("commit"),
+        "loadavg_end": run.get("loadavg_end"),
         "hosts": args.hosts,
         "port": args.port,
         "session": args.session,
-        "trace_decimation": decimation,
-        "wall_s": wall_s,
-        "interrupted": interrupted,
+        "trace_decimation": run["decimation"],
+        "wall_s": run["wall_s"],
+        "interrupted": run["interrupted"],
         "requested_duration_s": getattr(args, "requested_duration", args.duration),
         "scenario": str(profile_path(args.profile)),
-        "failed": dict(failed) if failed else None,
+        "failed": dict(run["failed"]) if run.get("failed") else None,
         "realtime": {k: getattr(args, k, None) for k in ("realtime", "rt_priority", "cpu", "lock_memory")},
     }
     try:
@@ -167,7 +144,7 @@ def assemble(
         probe=probe,
         configured=conf,
         th=th,
-        exit_codes=codes,
+        exit_codes=run["exit_codes"],
         meta=meta,
         resources=resources,
         models=models,
@@ -185,7 +162,7 @@ def assemble(
         "when the ring is empty or full at the ends of the span (else off by up to 2 MiB per array). Cross-check: "
         "the growth net of the idle probe's own growth (it holds the same ring). The raw figures are beside them.",
     ]
-    if interrupted:
+    if run["interrupted"]:
         notes.append(
             f"The run was interrupted after {args.duration:g} s of the {meta['requested_duration_s']:g} s asked "
             "for: figures cover only what ran."

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.coupling import CouplingMode
+from teleop.shared.runtime.pacing import DEFAULT_CAPACITY
 from teleop.shared.side import SIDES
 from teleop.tools.soak.judging import evaluate
 from teleop.tools.soak.thresholds import DIRECTIONS, Thresholds, loss_estimate_sd
@@ -18,11 +19,6 @@ from teleop.tools.tables import markdown_table
 #: Bytes the daemon's TickStats commits per tick until its rings are full (two float64 rings).
 TICK_RING_BYTES = 16
 MB = 2**20
-
-
-def _worse(values: Sequence[float | None]) -> float | None:
-    vals = [v for v in values if v is not None]
-    return max(vals) if vals else None
 
 
 def _missed_fraction(s: Mapping[str, Any]) -> float | None:
@@ -44,14 +40,11 @@ def _receiver_loss(link: Mapping[str, Any]) -> float | None:
 def coordination_error(
     traces: Mapping[str, Mapping[str, np.ndarray]], warmup_s: float, settle_s: float = 2.0
 ) -> dict[str, Any]:
-    """RMS and max of |e_l| (local trace) and |e_r| (remote trace) after ``warmup_s``.
+    """RMS and max (rad) of |e_l| (local trace) and |e_r| (remote trace) after ``warmup_s``.
 
-    RMS is over every joint and kept row; max over joints and rows. ``max_settled`` is the max
-    over rows at least ``settle_s`` after either station last was not coupled (holding after a
-    link timeout, e.g. when a vCPU stall froze the peer, or ramping back): while one side holds,
-    the operator keeps moving the master alone, and the error that piles up then is the hold's,
-    not the coupled law's. ``holds`` counts entries into HOLDING after
-    the warm-up; ``coupled_fraction`` is the share of kept rows in COUPLED.
+    ``max_settled``: the max over rows at least ``settle_s`` after either station last was not
+    coupled (while one side holds, the error that piles up is the hold's, not the law's);
+    ``holds``: entries into HOLDING after the warm-up; ``coupled_fraction``: share of kept rows in COUPLED.
     """
     out: dict[str, Any] = {"warmup_s": warmup_s, "settle_s": settle_s, "stations": {}}
     squares: list[np.ndarray] = []
@@ -125,13 +118,12 @@ def build_report(
     resources: Sequence[Mapping[str, float]] = (),
     models: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Every figure of ``report.json`` (see the module docstring), then the verdict of :func:`evaluate`.
+    """Every figure of ``report.json``, then the verdict of :func:`evaluate`.
 
-    ``summaries``: the daemons' ``<side>.summary.json`` contents (a dict with ``error`` when one
-    is missing); ``traces``: ``load_trace`` of ``<side>.npz``; ``probe``: the probe process's
-    :meth:`TickStats.summary`; ``configured``: :func:`configured_loss`; ``resources``: the soak's
-    per-second samples (``t`` since the agreed start, ``<name>_rss_mb``, ``<name>_cpu``);
-    ``models``: :func:`loss_models` (for the statistical spread of the measured loss).
+    ``summaries``: the daemons' ``<side>.summary.json`` (a dict with ``error`` when one is
+    missing); ``traces``: their ``<side>.npz``; ``probe``: the probe's :meth:`TickStats.summary`;
+    ``resources``: the per-second samples (``t``, ``<name>_rss_mb``, ``<name>_cpu``); ``models``:
+    :func:`loss_models` (for the spread of the measured loss).
     """
     stations: dict[str, Any] = {}
     for side in SIDES:
@@ -141,7 +133,7 @@ def build_report(
             continue
         mem = s.get("memory_mb") or {}
         ticks = s.get("ticks") or 0
-        ring_mb = min(ticks + (s.get("missed_ticks") or 0), _tick_capacity()) * TICK_RING_BYTES / MB
+        ring_mb = min(ticks + (s.get("missed_ticks") or 0), DEFAULT_CAPACITY) * TICK_RING_BYTES / MB
         growth = None if mem.get("rss_end") is None else mem["rss_end"] - mem["rss_start"]
         link = s.get("link") or {}
         stations[side] = {
@@ -179,42 +171,44 @@ def build_report(
         )
     ok = [stations[side] for side in SIDES if "error" not in stations[side]]
 
-    def worse(path: tuple[str, ...]) -> float | None:
+    def worse(*path: str) -> float | None:
+        """The largest of the stations' figures at ``path`` (None if no station has it)."""
         vals = []
         for st in ok:
             v: Any = st
             for k in path:
                 v = (v or {}).get(k)
-            vals.append(v)
-        return _worse(vals)
+            if v is not None:
+                vals.append(v)
+        return max(vals) if vals else None
+
+    def egress(side: str) -> Mapping[str, Any]:
+        return {} if "error" in stations[side] else stations[side].get("egress") or {}
 
     pct = ("p50", "p99", "p999", "max")
-    measured_egress = {}
-    measured_receiver = {}
-    for direction, (sender, receiver) in DIRECTIONS.items():
-        eg = (stations[sender].get("egress") or {}) if "error" not in stations[sender] else {}
-        measured_egress[direction] = eg.get("loss_rate")
-        measured_receiver[direction] = (
-            stations[receiver].get("receiver_loss") if "error" not in stations[receiver] else None
-        )
+    measured_egress = {d: egress(snd).get("loss_rate") for d, (snd, _) in DIRECTIONS.items()}
+    measured_receiver = {d: stations[rcv].get("receiver_loss") for d, (_, rcv) in DIRECTIONS.items()}
+    estimate_sd = (
+        {
+            d: loss_estimate_sd(models.get(d) or {"kind": "none"}, egress(snd).get("pushed"))
+            for d, (snd, _) in DIRECTIONS.items()
+        }
+        if models
+        else {}
+    )
     probe_fig = None
     if probe:
-        probe_fig = {
-            "lateness_us": probe.get("lateness_us"),
-            "ticks": probe.get("ticks"),
-            "missed_ticks": probe.get("missed_ticks"),
-            "missed_fraction": _missed_fraction(probe),
-            "samples": probe.get("samples"),
-        }
+        probe_fig = {k: probe.get(k) for k in ("lateness_us", "ticks", "missed_ticks", "missed_fraction", "samples")}
+        probe_fig["missed_fraction"] = _missed_fraction(probe)
     report: dict[str, Any] = {
         "profile": profile,
         "duration_s": duration_s,
         "combine": "top-level timing figures are the worse of the two stations (maximum per figure)",
-        "lateness_us": {k: worse(("lateness_us", k)) for k in pct},
-        "missed_ticks": worse(("missed_ticks",)),
-        "missed_fraction": worse(("missed_fraction",)),
-        "transport_latency_us": {k: worse(("transport_latency_us", k)) for k in pct},
-        "added_latency_us": {k: worse(("added_latency_us", k)) for k in ("p50", "p99")},
+        "lateness_us": {k: worse("lateness_us", k) for k in pct},
+        "missed_ticks": worse("missed_ticks"),
+        "missed_fraction": worse("missed_fraction"),
+        "transport_latency_us": {k: worse("transport_latency_us", k) for k in pct},
+        "added_latency_us": {k: worse("added_latency_us", k) for k in ("p50", "p99")},
         "loss": {
             "configured": dict(configured),
             "measured": {
@@ -223,29 +217,19 @@ def build_report(
                 "meaning": "egress: the sender's delay line's drop fraction; receiver: lost / (received - duplicates + lost)",
             },
             "model": dict(models or {}),
-            "estimate_sd": {
-                d: loss_estimate_sd(
-                    (models or {}).get(d) or {"kind": "none"},
-                    ((stations[snd].get("egress") or {}).get("pushed") if "error" not in stations[snd] else None),
-                )
-                for d, (snd, _) in DIRECTIONS.items()
-            }
-            if models
-            else {},
+            "estimate_sd": estimate_sd,
         },
-        "reordered": sum((st["link"].get("reordered") or 0) for st in ok),
-        "duplicates": sum((st["link"].get("duplicates") or 0) for st in ok),
-        "rejected": sum((st["link"].get("rejected") or 0) for st in ok),
+        **{k: sum((st["link"].get(k) or 0) for st in ok) for k in ("reordered", "duplicates", "rejected")},
         "coordination_error_rad": coordination_error(traces, th.warmup_s),
         "memory": {
-            "rss_start_mb": worse(("memory", "rss_start_mb")),
-            "rss_end_mb": worse(("memory", "rss_end_mb")),
-            "rss_growth_mb": worse(("memory", "rss_growth_mb")),
-            "rss_growth_net_mb": worse(("memory", "rss_growth_net_mb")),
-            "rss_growth_after_warmup_mb": worse(("memory", "rss_growth_after_warmup_mb")),
-            "rss_growth_after_warmup_net_mb": worse(("memory", "rss_growth_after_warmup_net_mb")),
-            "rss_growth_after_warmup_net_of_probe_mb": worse(("memory", "rss_growth_after_warmup_net_of_probe_mb")),
-            "rss_slope_mb_per_h": worse(("memory", "rss_slope_mb_per_h")),
+            "rss_start_mb": worse("memory", "rss_start_mb"),
+            "rss_end_mb": worse("memory", "rss_end_mb"),
+            "rss_growth_mb": worse("memory", "rss_growth_mb"),
+            "rss_growth_net_mb": worse("memory", "rss_growth_net_mb"),
+            "rss_growth_after_warmup_mb": worse("memory", "rss_growth_after_warmup_mb"),
+            "rss_growth_after_warmup_net_mb": worse("memory", "rss_growth_after_warmup_net_mb"),
+            "rss_growth_after_warmup_net_of_probe_mb": worse("memory", "rss_growth_after_warmup_net_of_probe_mb"),
+            "rss_slope_mb_per_h": worse("memory", "rss_slope_mb_per_h"),
             "warmup_s": th.rss_warmup_s,
             "meaning": "worst station; start/end from the daemons' summaries, after_warmup from the soak's per-second "
             "samples between warmup_s and the end of the duration; net = minus the pages the "
@@ -261,25 +245,19 @@ def build_report(
         report["meta"] = dict(meta)
     verdict = evaluate(report, th)
     report["thresholds"] = asdict(th) | {"coordination_bound_rad": th.coordination_bound(profile)}
-    report["checks"] = verdict["checks"]
-    report["failures"] = verdict["failures"]
-    report["passed"] = verdict["passed"]
-    report["machine_quiet"] = verdict["machine_quiet"]
+    report.update({k: verdict[k] for k in ("checks", "failures", "passed", "machine_quiet")})
     return report
 
 
 def sampled_growth(
     resources: Sequence[Mapping[str, float]], side: str, *, warmup_s: float, end_s: float, rate_hz: float
 ) -> dict[str, float | None]:
-    """RSS growth of ``side`` from its first sample at or after ``warmup_s`` to its last before ``end_s``.
+    """RSS growth of ``side`` (MiB) from its first sample at or after ``warmup_s`` to its last before ``end_s``.
 
-    Also the least-squares slope over that span (MiB/h) and the growth net of the tick-statistics
-    ring pages committed in it, modelled as 16 B a tick (the daemon ticks at ``rate_hz``) up to the
-    ring's 600 000 ticks. numpy asks for transparent huge pages on large arrays, so the ring really
-    grows in 2 MiB steps: over a span that ends before the ring is full the model is off by up to
-    a huge page per array. As a cross-check, ``rss_growth_after_warmup_net_of_probe_mb`` subtracts
-    the idle probe's own growth over the same span instead (it holds the same ring, filled at the
-    same rate, but its steps fall at other times: the arrays' alignment differs).
+    Also the least-squares slope (MiB/h), the growth net of the tick-statistics ring pages
+    committed meanwhile (16 B a tick at ``rate_hz`` up to the ring's capacity; numpy's huge pages
+    make that exact only for an empty or full ring), and, as a cross-check, the growth net of the
+    idle probe's own (it holds the same ring).
     """
     key = f"{side}_rss_mb"
     pts = [
@@ -290,7 +268,7 @@ def sampled_growth(
     t = np.array([p[0] for p in pts])
     rss = np.array([p[1] for p in pts])
     growth = float(rss[-1] - rss[0])
-    cap = _tick_capacity()
+    cap = DEFAULT_CAPACITY
     ring = (min(t[-1] * rate_hz, cap) - min(t[0] * rate_hz, cap)) * TICK_RING_BYTES / MB
     probe = {
         r["t"]: r["probe_rss_mb"]
@@ -307,45 +285,6 @@ def sampled_growth(
         "rss_slope_mb_per_h": slope,
         "rss_after_warmup_span_s": float(t[-1] - t[0]),
     }
-
-
-def _tick_capacity() -> int:
-    from teleop.shared.runtime.pacing import DEFAULT_CAPACITY
-
-    return DEFAULT_CAPACITY
-
-
-def _windows(t: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
-    """Start indices of consecutive ``width``-second windows of sorted times, and their centres."""
-    if len(t) == 0:
-        return np.zeros(0, dtype=int), np.zeros(0)
-    edges = np.arange(t[0], t[-1] + width, width)
-    starts = np.unique(np.searchsorted(t, edges[:-1]))
-    starts = starts[starts < len(t)]
-    return starts, t[starts] + 0.5 * width
-
-
-def stale_fraction(trace: Mapping[str, np.ndarray], seen_key: str, width: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Per window, the share of trace rows whose peer sample in use did not change since the previous row.
-
-    At trace decimation 1 that is the share of ticks without a new (newest-by-sequence) peer
-    sample: it rises with loss bursts and stalls. At decimation N a row counts as stale only
-    when no new sample came within N ticks.
-    """
-    t = trace["t_scenario"] if "t_scenario" in trace else trace["t"]
-    seen = np.asarray(trace[seen_key])
-    if len(t) < 2:
-        return np.zeros(0), np.zeros(0)
-    same = np.all(seen[1:] == seen[:-1], axis=1).astype(float)
-    starts, centres = _windows(t[1:], width)
-    return centres, np.add.reduceat(same, starts) / np.diff(np.append(starts, len(same)))
-
-
-def _windowed(t: np.ndarray, values: np.ndarray, width: float, fn: Any) -> tuple[np.ndarray, np.ndarray]:
-    starts, centres = _windows(t, width)
-    if len(starts) == 0:
-        return centres, np.zeros(0)
-    return centres, fn.reduceat(values, starts)
 
 
 def _f(v: Any, digits: int = 0, unit: str = "") -> str:

@@ -32,7 +32,7 @@ from teleop.tools.pair import (
     tidy_start,
 )
 from teleop.tools.soak.finish import assemble, finish, report_from
-from teleop.tools.soak.report import MB, _tick_capacity
+from teleop.tools.soak.report import MB
 from teleop.tools.soak.thresholds import (
     configured_loss,
     known_profiles,
@@ -59,14 +59,14 @@ def git_commit() -> str | None:
 
 def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
     """Child process: wait for ``start_at`` (monotonic), probe for ``seconds``, write probe.json / probe.npz."""
-    from teleop.shared.runtime.pacing import ProbeThread
+    from teleop.shared.runtime.pacing import DEFAULT_CAPACITY, ProbeThread
 
     if start_at is not None:
         delay = start_at - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
     # the daemons' TickStats ring (600 000 ticks): the same RSS growth as the daemons' rings
-    probe = ProbeThread(capacity=_tick_capacity())
+    probe = ProbeThread(capacity=DEFAULT_CAPACITY)
     stop = {"now": False}
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -106,6 +106,12 @@ def probe_result(proc: subprocess.Popen[bytes], out: Path, timeout: float) -> di
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def _resources_text(sample: Mapping[str, float]) -> list[str]:
+    """``local 55 MiB 31%`` for each process sampled."""
+    names = [n for n in ("local", "remote", "probe") if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]
+    return [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in names]
+
+
 class Progress:
     """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
     every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
@@ -125,8 +131,7 @@ class Progress:
         """``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
         stations = station_progress(self.out) if self.out is not None else {}
         line = progress_line("teleop-soak", elapsed, self.total, stations)
-        rss = [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in ("local", "remote", "probe")
-               if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]  # fmt: skip
+        rss = _resources_text(sample)
         return line + (" | " + ", ".join(rss) if rss else "")
 
     def update(self, elapsed: float, sample: Mapping[str, float]) -> None:
@@ -138,13 +143,8 @@ class Progress:
         frac = min(1.0, max(0.0, elapsed / self.total)) if self.total > 0 else 1.0
         width = 28
         bar = "#" * int(frac * width) + "." * (width - int(frac * width))
-        parts = []
-        for name in ("local", "remote", "probe"):
-            rss = sample.get(f"{name}_rss_mb")
-            if rss is not None and math.isfinite(rss):
-                parts.append(f"{name} {rss:.0f} MiB {sample.get(f'{name}_cpu', 0):.0f}%")
         when = f"{max(0.0, elapsed):6.0f}/{self.total:g} s" if elapsed <= self.total else "stopping"
-        line = f"\r{self.label} [{bar}] {when}  " + "  ".join(parts)
+        line = f"\r{self.label} [{bar}] {when}  " + "  ".join(_resources_text(sample))
         sys.stdout.write(line[:160].ljust(100))
         sys.stdout.flush()
         self._shown = True
@@ -202,21 +202,8 @@ def run_soak(args: argparse.Namespace) -> int:
             print(f"teleop-soak: --hosts two unavailable: {reason}", file=sys.stderr)
             return 2
     decimation = args.trace_decimation or (1 if args.duration <= 120 else 10)
-    demo_args = argparse.Namespace(
-        scenario=str(path),
-        duration=args.duration,
-        out=args.out,
-        session=args.session,
-        viewer="none",
-        port=args.port,
-        hosts=args.hosts,
-        router=False,
-        realtime=args.realtime,
-        rt_priority=args.rt_priority,
-        cpu=args.cpu,
-        lock_memory=args.lock_memory,
-        status_every=args.status_every,
-    )
+    # the pair's arguments: the soak's own (duration, out, network, real-time), the profile's scenario, no viewer
+    demo_args = argparse.Namespace(**{**vars(args), "scenario": str(path), "viewer": "none", "router": False})
     resolve_network(
         demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak"
     )
@@ -290,7 +277,6 @@ def run_soak(args: argparse.Namespace) -> int:
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
     failed = None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason}
-    commit, loadavg_end = git_commit(), [round(x, 2) for x in os.getloadavg()]
     run = {
         "args": {k: v for k, v in vars(args).items() if not k.startswith("probe")},
         "exit_codes": codes,
@@ -299,13 +285,11 @@ def run_soak(args: argparse.Namespace) -> int:
         "interrupted": interrupted,
         "started": started,
         "wall_s": wall,
-        "commit": commit,
-        "loadavg_end": loadavg_end,
+        "commit": git_commit(),
+        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
     }
     (out / "run.json").write_text(json.dumps(run, indent=2))
-    report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall, commit=commit, loadavg_end=loadavg_end,
-                      failed=failed)  # fmt: skip
+    report = assemble(args, th, conf, out, run, resources)
     return finish(args, out, report, interrupted)
 
 

@@ -1,19 +1,10 @@
 """``teleop-sweep``: stability, convergence and transparency maps of a scenario over a grid.
 
-Usage::
-
-    teleop-sweep --scenario NAME --vary 'PATH[,PATH...]=START:STOP:N' [--vary ...] [--log]
-                 [--duration S] [--jobs J] [--seeds K] --out DIR [--resume] [--compare law1,law2,pdd]
-
 Each ``--vary`` is one axis (one to three) over dotted paths of the scenario's TOML document
-(:mod:`teleop.tools.sweep.grid`); paths joined by commas move together. Every point is re-parsed
-by the scenario loader and run by a :class:`teleop.tools.sweep.runner.Runner` (today the normal
-simulator in a process pool); its row is the metrics ``teleop-sim`` reports and a verdict
-(:func:`teleop.shared.core.metrics.classify`). Writes into DIR: results.csv (and
-results.parquet with pyarrow), meta.json, points/<id>.toml (re-run any point with the
-``teleop-sim`` command report.md prints), map-<metric>.png or lines.png, report.md.
-Ctrl-C keeps the finished rows (exit 130); ``--resume`` runs only the missing ones.
-Exit codes: 0 done, 2 usage or configuration error (nothing run), 130 interrupted.
+(:mod:`.grid`); every point is re-parsed by the scenario loader and run by a :mod:`.runner`
+(:mod:`.run`: tasks, results.csv, resume; :mod:`.report`: maps and report.md). docs/SWEEP.md
+has the outputs and the metrics. Exit codes: 0 done, 2 usage or configuration error (nothing
+run), 130 interrupted (the finished rows are kept; ``--resume`` runs the rest).
 """
 
 from __future__ import annotations
@@ -53,7 +44,6 @@ from teleop.tools.sweep.run import (
 )
 from teleop.tools.sweep.runner import choose_runner
 
-__all__ = ["main", "build_parser"]
 PROG = "teleop-sweep"
 SWEEP_FILES = ("results.csv", "results.csv.tmp", "results.parquet", "meta.json.tmp")
 

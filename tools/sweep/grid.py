@@ -1,13 +1,9 @@
-"""The grid of a sweep: axes over dotted paths of a scenario document, and each point's document.
+"""The grid of a sweep: axes over dotted paths of a scenario document (``gains.law2.lam``,
+``local.q0[1]``, ``operator.setpoints[0].t``), and each point's document.
 
-A path names a value in the scenario's TOML document: ``gains.law2.lam``, ``operator.stiffness``,
-``wall.x``, an array element ``local.q0[1]``, ``operator.setpoints[0].t``. Before paths are
-read, the document is normalised so every numeric field a sweep may want exists: named delay
-presets (``{ kind = "paper_T_l" }``) are written in their numeric form (``kind = "sinusoid"``,
-``offset``, ``terms``: the same profile, from the preset itself) and each law's
-``[gains.<law>]`` table is filled with the law's defaults. A point's document is the
-normalised one with the axis values written in; it is re-parsed by the normal scenario loader,
-so a bad value fails with the loader's error naming the field. Pure: no files, no clocks.
+The document is first normalised so every numeric field a sweep may want exists (delay presets
+in numeric form, every law's gains table filled with its defaults); a point's document is
+re-parsed by the scenario loader, so a bad value fails naming the field. Pure: no files, no clocks.
 """
 
 from __future__ import annotations
@@ -38,11 +34,10 @@ class Axis:
 
     @property
     def label(self) -> str:
-        """The axis's column name in results.csv: its paths joined by ``+``."""
+        """The axis's column in results.csv."""
         return "+".join(self.paths)
 
     def spec(self) -> dict[str, Any]:
-        """JSON-ready definition (meta.json)."""
         return {"paths": list(self.paths), "values": list(self.values), "log": self.log}
 
 
@@ -90,21 +85,24 @@ def get_value(doc: Mapping[str, Any], path: str) -> Any:
     return node[key]
 
 
+def get_number(doc: Mapping[str, Any], path: str, *, shown: str | None = None) -> float:
+    """The number at ``path`` (UsageError naming ``shown`` or ``path`` when it is not one)."""
+    value = get_value(doc, path)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise UsageError(f"--vary {shown or path}: the scenario's value there is not a number ({value!r})")
+    return float(value)
+
+
 def set_value(doc: Any, path: str, value: float) -> None:
     """Write ``value`` at ``path`` in place; the path must name an existing number."""
+    get_number(doc, path)
     node, key = _walk(doc, path)
-    old = node[key]
-    if isinstance(old, bool) or not isinstance(old, int | float):
-        raise UsageError(f"--vary {path}: the scenario's value there is not a number ({old!r})")
     node[key] = float(value)
 
 
 def normalise(doc: Mapping[str, Any], *, base_dir: str | None = None) -> dict[str, Any]:
-    """A copy of ``doc`` with delay presets in numeric form and every law's gains table filled.
-
-    The presets' numeric form comes from the preset profile (``describe()``), so the parsed
-    scenario is the same; the filled gains are the laws' own defaults.
-    """
+    """A copy of ``doc`` with delay presets in numeric form (the preset's own ``describe()``: the
+    same parsed scenario) and every law's gains table filled with the law's defaults."""
     out = copy.deepcopy(dict(doc))
     channel = out.get("channel")
     if isinstance(channel, dict):
@@ -127,8 +125,7 @@ def normalise(doc: Mapping[str, Any], *, base_dir: str | None = None) -> dict[st
 
 
 def law_path(path: str, law: str) -> str | None:
-    """``path`` for ``law``: ``gains.<any>.X`` becomes ``gains.<law>.X`` (None if ``law`` has no gain
-    X); other paths are unchanged. So one axis means the same gain under each compared law."""
+    """``path`` for ``law``: ``gains.<any>.X`` becomes ``gains.<law>.X`` (None if ``law`` has no gain X)."""
     steps = path.split(".")
     if len(steps) < 3 or steps[0] != "gains" or steps[1] not in LAW_CLASSES:
         return path

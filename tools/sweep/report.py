@@ -1,11 +1,6 @@
-"""``teleop-sweep``'s outputs from results.csv: heat maps, line plots, report.md, results.parquet.
-
-Several seeds of a point are combined: numbers by their mean, the verdict by the worst
-(:data:`teleop.shared.core.metrics.VERDICTS` order), booleans by "all". Two axes draw one map
-per metric (x: the first axis, y: the second); three axes draw one panel per value of the
-third; one axis draws line plots. ``--compare`` puts the laws side by side in each figure.
-On every map: the boundary of conditions (44)-(45) (where min(margin_local, margin_remote)
-crosses 0, hatched where they hold) and the scenario's own operating point (a star).
+"""``teleop-sweep``'s outputs from results.csv: heat maps (two or three axes), line plots (one
+axis), report.md, results.parquet. Seeds of a point are combined: numbers by their mean, the
+verdict by the worst, booleans by "all" (docs/SWEEP.md).
 """
 
 from __future__ import annotations
@@ -256,13 +251,12 @@ def reading(sweep: Sweep, rows: Mapping[str, Mapping[str, str]]) -> list[str]:
     return lines
 
 
-def interesting_points(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], k: int = 4) -> list[str]:
-    """A few ids worth re-running: the operating point's nearest, and one of each verdict."""
+def interesting_points(rows: Mapping[str, Mapping[str, str]]) -> list[str]:
+    """A few ids worth re-running: the first of each verdict."""
     seen: dict[str, str] = {}
     for pid in sorted(rows):
-        v = rows[pid]["verdict"]
-        seen.setdefault(v, pid)
-    return list(seen.values())[: k + 2]
+        seen.setdefault(rows[pid]["verdict"], pid)
+    return list(seen.values())[:6]
 
 
 def write_report(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], out: Path, meta: Mapping[str, Any]) -> list[Path]:
@@ -296,10 +290,7 @@ def write_report(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], out: Path,
     for name, p in figs:
         md += [f"### {name}", "", f"![{name}]({p.name})", ""]
     md += ["## Re-run a point", "", "Each point's scenario is in `points/<id>.toml`; for example:", "", "```"]
-    md += [
-        rerun_command(pid, out, sweep.duration) + f"   # {rows[pid]['verdict']}"
-        for pid in interesting_points(sweep, rows)
-    ]
+    md += [rerun_command(pid, out, sweep.duration) + f"   # {rows[pid]['verdict']}" for pid in interesting_points(rows)]
     md += ["```", ""]
     (out / "report.md").write_text("\n".join(md))
     written.append(out / "report.md")

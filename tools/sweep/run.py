@@ -1,11 +1,5 @@
-"""``teleop-sweep``'s run: the tasks of a grid, the results file, progress, resume, interrupt.
-
-results.csv has one row per (law, point, seed): ``id, law, seed``, one column per axis
-(its paths joined by ``+``), then :data:`teleop.tools.sweep.runner.METRICS`. Rows are appended
-as points finish (so an interrupt keeps every finished point) and the file is rewritten sorted
-by id at the end (so the same definition gives the same file). meta.json holds the sweep's
-definition; ``--resume`` refuses a folder whose definition differs.
-"""
+"""``teleop-sweep``'s run: the tasks of a grid, results.csv (rows appended as points finish, the
+file rewritten sorted by id at the end), meta.json (the definition ``--resume`` compares), progress."""
 
 from __future__ import annotations
 
@@ -25,13 +19,12 @@ from typing import Any, TextIO
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import Scenario, parse_scenario, resolve_scenario_path
 from teleop.shared.runtime.cli import UsageError
-from teleop.tools.sweep.grid import Axis, get_value, law_path, normalise, point_doc
+from teleop.tools.sweep.grid import Axis, get_number, get_value, law_path, normalise, point_doc
 from teleop.tools.sweep.runner import METRICS, PointTask, Runner
 from teleop.tools.sweep.toml_out import dumps
 
 FIXED = ("id", "law", "seed")
-PHYSICS_OVERRIDES = ("fast-wall", "model")
-"""``teleop-sweep --physics``: the remote physics the kernel engine runs, for the whole sweep."""
+PHYSICS_OVERRIDES = ("fast-wall", "model")  # --physics: the remote physics the kernel engine runs
 
 
 def physics_note(physics: str, override: str | None) -> dict[str, Any]:
@@ -98,11 +91,8 @@ class Sweep:
 
 def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | None, seeds: int,
                duration: float | None, physics: str | None = None) -> tuple[Sweep, Scenario]:  # fmt: skip
-    """The sweep over ``scenario`` (a name or path) and the parsed base scenario.
-
-    Every path must name a number in the normalised document (UsageError otherwise). ``physics``
-    (one of :data:`PHYSICS_OVERRIDES`) replaces the scenario's ``[remote] physics`` in every point.
-    """
+    """The sweep over ``scenario`` (a name or path) and the parsed base scenario; every path must
+    name a number in the normalised document. ``physics`` replaces ``[remote] physics`` everywhere."""
     path = resolve_scenario_path(scenario)
     if not path.exists():
         from teleop.shared.core.scenario import load_scenario
@@ -113,12 +103,8 @@ def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | Non
         raw = tomllib.loads(text.decode())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError("", f"{path}: not valid TOML: {exc}") from exc
-    if physics is not None:
-        if physics not in PHYSICS_OVERRIDES:
-            raise UsageError(f"--physics: {physics!r} is not one of {', '.join(PHYSICS_OVERRIDES)}")
-        remote = raw.get("remote")
-        if isinstance(remote, dict):
-            remote["physics"] = physics
+    if physics is not None and isinstance(raw.get("remote"), dict):
+        raw["remote"]["physics"] = physics
     base_scenario = parse_scenario(raw, path=str(path))
     base = normalise(raw, base_dir=str(path.parent))
     laws = tuple(laws) if laws else (base_scenario.law,)
@@ -129,12 +115,9 @@ def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | Non
 
                 known = "; ".join(f"{law}: {', '.join(law_gains(law))}" for law in laws)
                 raise UsageError(f"--vary {p}: no gain {p.split('.')[2]!r} in the law(s) run (gains of {known})")
-            for law in laws:
-                q = law_path(p, law)
+            for q in (law_path(p, law) for law in laws):
                 if q is not None:
-                    v = get_value(base, q)
-                    if isinstance(v, bool) or not isinstance(v, int | float):
-                        raise UsageError(f"--vary {p}: the scenario's value there is not a number ({v!r})")
+                    get_number(base, q, shown=p)
     first_seed = base_scenario.seed
     sweep = Sweep(
         scenario_path=path,
@@ -150,10 +133,7 @@ def load_sweep(scenario: str, axes: Sequence[Axis], *, laws: Sequence[str] | Non
 
 
 def tasks_of(sweep: Sweep) -> list[PointTask]:
-    """Every run's task, each point's document checked by the scenario loader first.
-
-    A value the loader refuses is a UsageError naming the point and the loader's field.
-    """
+    """Every run's task, each point's document checked by the scenario loader (UsageError naming the point)."""
     tasks = []
     for pid, law, seed, values in sweep.points():
         doc = point_doc(sweep.base, sweep.axes, values, law=law, seed=seed)
@@ -248,11 +228,8 @@ class Progress:
 
 def execute(sweep: Sweep, tasks: Sequence[PointTask], runner: Runner, jobs: int, out: Path,
             done_rows: dict[str, dict[str, str]]) -> dict[str, Any]:  # fmt: skip
-    """Run the tasks not in ``done_rows`` (updated in place), appending each row to results.csv.
-
-    Prints the runner and, after the first point(s), the estimated time. Returns the timings
-    (JSON-ready). KeyboardInterrupt propagates after the finished rows are on disk.
-    """
+    """Run the tasks not in ``done_rows`` (updated in place), appending each row to results.csv; the
+    timings (JSON-ready). KeyboardInterrupt propagates after the finished rows are on disk."""
     todo = [t for t in tasks if t.id not in done_rows]
     values = {pid: (law, seed, vals) for pid, law, seed, vals in sweep.points()}
     columns = sweep.columns

@@ -1,23 +1,10 @@
-"""How a sweep's points are run: the ``Runner`` seam (a point -> its metrics row).
+"""How a sweep's points are run: the ``Runner`` seam (a :class:`PointTask` -> its metrics row).
 
-A :class:`PointTask` is everything one run needs (the point's scenario document, its duration);
-a point function runs it and computes the row with the project's one implementation of the
-metrics (:func:`metrics_row`: :mod:`teleop.shared.core.metrics`, :mod:`teleop.shared.core.stability`).
-Two runners (:func:`choose_runner` picks one):
-
-* :data:`KERNEL`: :func:`kernel_point`, the kernel engine (:func:`teleop.tools.sim.simulate_kernel`:
-  the whole run in one compiled call, the stations' trace), in batches of :data:`KERNEL_BATCH`
-  points per worker call, the points grouped by channel so a worker computes each channel's
-  schedule once (a sweep over gains reuses it);
-* :data:`SIMULATOR`: :func:`simulate_point`, the simulator's own choice of engine (``auto``: the
-  hybrid engine for the pymunk world, else the stations), one point per call: the fallback for what
-  the kernel engine does not run, with the reason and an estimate.
-
-Both map over a process pool (``spawn``: each worker imports the project once and loads the
-compiled code from numba's cache).
-
-Threads: none. Processes: the pool's workers ignore SIGINT (the parent handles Ctrl-C and
-terminates them), so an interrupt never leaves a half-written row.
+:data:`KERNEL` runs points in the kernel engine, in batches grouped by channel (a worker
+computes each channel's schedule once); :data:`SIMULATOR`, the fallback for what the kernel
+engine cannot run, uses teleop-sim's own engine choice, one point per call. Both map over a
+``spawn`` process pool. Threads: none; the pool's workers ignore SIGINT (the parent handles
+Ctrl-C and terminates them), so an interrupt never leaves a half-written row.
 """
 
 from __future__ import annotations
@@ -37,16 +24,10 @@ from teleop.shared.core.metrics import VERDICTS, classify, convergence_time, qua
 from teleop.shared.core.scenario import Scenario, parse_scenario
 from teleop.shared.core.stability import stability_report
 
-__all__ = [
-    "KERNEL", "METRICS", "PointTask", "Runner", "SIMULATOR", "choose_runner", "kernel_point", "metrics_row",
-    "simulate_point",
-]  # fmt: skip
-
 
 @dataclass(frozen=True, slots=True)
 class PointTask:
-    """One run of a sweep: ``id`` (``law-index-sSEED``), the point's scenario document, its path
-    (relative trace files resolve against its folder), the duration (s)."""
+    """One run: ``id`` (``law-index-sSEED``), the point's scenario document, its path, the duration (s)."""
 
     id: str
     doc: Mapping[str, Any]
@@ -145,8 +126,7 @@ def metrics_row(trace: Mapping[str, np.ndarray], scenario: Scenario) -> dict[str
 
 
 def _run_point(task: PointTask, engine: str) -> dict[str, Any]:
-    """Run ``task`` through ``engine`` of :func:`teleop.tools.sim.simulate`; its metrics row plus
-    ``elapsed_s`` (wall time)."""
+    """Run ``task`` through ``engine`` of :func:`teleop.tools.sim.simulate`: its metrics row and ``elapsed_s``."""
     from teleop.tools.sim import simulate
 
     start = time.perf_counter()
@@ -158,13 +138,12 @@ def _run_point(task: PointTask, engine: str) -> dict[str, Any]:
 
 
 def simulate_point(task: PointTask) -> dict[str, Any]:
-    """Run ``task`` through teleop-sim's ``auto`` engine: the hybrid one for the pymunk world, the
-    stations' trace bit for bit (see :func:`_run_point`)."""
+    """Run ``task`` through teleop-sim's ``auto`` engine (:func:`_run_point`)."""
     return _run_point(task, "auto")
 
 
 def kernel_point(task: PointTask) -> dict[str, Any]:
-    """Run ``task`` through the kernel engine (the stations' trace, one compiled call; see :func:`_run_point`)."""
+    """Run ``task`` through the kernel engine (:func:`_run_point`)."""
     return _run_point(task, "kernel")
 
 
@@ -195,9 +174,8 @@ def _channel_key(task: PointTask) -> str:
 
 @dataclass(frozen=True)
 class Runner:
-    """A way to run points: ``point`` (a module-level function task -> row, so it pickles), its
-    name, why it was chosen (printed at the start of a sweep) and how many points a worker runs
-    per call (``batch``; > 1 groups the points by channel first)."""
+    """A way to run points: ``point`` (a module-level function, so it pickles), a name, why it was
+    chosen (printed at the start) and the points a worker runs per call (``batch`` > 1: by channel)."""
 
     name: str
     why: str
@@ -206,10 +184,8 @@ class Runner:
     prepare: Callable[[], object] | None = None  # run once per worker (and in-process) before the first point
 
     def results(self, tasks: Sequence[PointTask], jobs: int) -> Iterator[tuple[PointTask, dict[str, Any]]]:
-        """(task, row) as each batch finishes, over ``jobs`` processes (in this process for ``jobs == 1``).
-
-        Closing the iterator (an interrupt) terminates the workers: what is running is lost.
-        """
+        """(task, row) as each batch finishes, over ``jobs`` processes (in this one for ``jobs == 1``);
+        closing the iterator (an interrupt) terminates the workers."""
         by_id = {t.id: t for t in tasks}
         if jobs == 1:
             if self.prepare is not None:
@@ -240,13 +216,8 @@ class Runner:
             pool.join()
 
 
-KERNEL_BATCH = 10
-"""Points per worker call of the kernel runner (a 35 s point takes ~0.2 s: the batch keeps the
-pool's overhead and the progress bar's granularity both small)."""
-HYBRID_REALTIME_FACTOR = 40.0
-"""The hybrid engine's speed on the project's 2-core VM, pymunk in the loop, without the process
-start (x real time: its stepping measured 56-58x, rounded down for two busy cores): the fallback's
-estimate."""
+KERNEL_BATCH = 10  # points per worker call (a 35 s point takes ~0.2 s)
+HYBRID_REALTIME_FACTOR = 40.0  # x real time of the hybrid engine on the 2-core VM (measured 56-58x, rounded down)
 
 KERNEL = Runner(
     "kernel",
