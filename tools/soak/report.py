@@ -309,43 +309,48 @@ def figures_table(report: Mapping[str, Any]) -> str:
         except (KeyError, TypeError, AttributeError):
             return "-"
 
-    def pcts(d: Mapping[str, Any] | None, keys: Sequence[str] = ("p50", "p99", "p999", "max")) -> str:
-        return " / ".join(_f((d or {}).get(k)) for k in keys)
+    def joined(d: Mapping[str, Any] | None, keys: Sequence[str], digits: int = 0) -> str:
+        return " / ".join(_f((d or {}).get(k), digits) for k in keys)
+
+    def missed(d: Mapping[str, Any]) -> str:
+        return f"{d.get('missed_ticks')} ({_f((d.get('missed_fraction') or 0) * 100, 4)}%)"
 
     mem = report.get("memory") or {}
     coord = report.get("coordination_error_rad") or {}
+    pct, p50_99 = ("p50", "p99", "p999", "max"), ("p50", "p99")
+    link = ("received", "lost", "duplicates", "reordered", "rejected")
+    rss = ("rss_start_mb", "rss_end_mb", "rss_growth_mb", "rss_growth_net_mb")
+    after = ("rss_growth_after_warmup_mb", "rss_growth_after_warmup_net_mb")
     rows = [
         ("ticks", lambda s: _f(s["ticks"]), "", _f(probe.get("ticks"))),
         (
             "missed ticks (fraction)",
             lambda s: f"{s['missed_ticks']} ({s['missed_fraction']:.4%})",
-            f"{report.get('missed_ticks')} ({_f((report.get('missed_fraction') or 0) * 100, 4)}%)",
-            f"{probe.get('missed_ticks')} ({_f((probe.get('missed_fraction') or 0) * 100, 4)}%)",
+            missed(report),
+            missed(probe),
         ),
         (
             "tick lateness p50 / p99 / p99.9 / max (us)",
-            lambda s: pcts(s["lateness_us"]),
-            pcts(report.get("lateness_us")),
-            pcts(probe.get("lateness_us")),
+            lambda s: joined(s["lateness_us"], pct),
+            joined(report.get("lateness_us"), pct),
+            joined(probe.get("lateness_us"), pct),
         ),
-        ("step cost p50 / p99 (us)", lambda s: pcts(s["step_cost_us"], ("p50", "p99")), "", ""),
+        ("step cost p50 / p99 (us)", lambda s: joined(s["step_cost_us"], p50_99), "", ""),
         (
             "transport latency p50 / p99 / p99.9 / max (us), received",
-            lambda s: pcts(s["transport_latency_us"]),
-            pcts(report.get("transport_latency_us")),
+            lambda s: joined(s["transport_latency_us"], pct),
+            joined(report.get("transport_latency_us"), pct),
             "",
         ),
         (
             "added latency p50 / p99 (us)",
-            lambda s: pcts(s["added_latency_us"], ("p50", "p99")),
-            pcts(report.get("added_latency_us"), ("p50", "p99")),
+            lambda s: joined(s["added_latency_us"], p50_99),
+            joined(report.get("added_latency_us"), p50_99),
             "",
         ),
         (
             "received / lost / dup / reordered / rejected",
-            lambda s: " / ".join(
-                str(s["link"].get(k)) for k in ("received", "lost", "duplicates", "reordered", "rejected")
-            ),
+            lambda s: " / ".join(str(s["link"].get(k)) for k in link),
             f"- / - / {report.get('duplicates')} / {report.get('reordered')} / {report.get('rejected')}",
             "",
         ),
@@ -354,27 +359,22 @@ def figures_table(report: Mapping[str, Any]) -> str:
         (
             "coordination error rms / max / max settled (rad), holds",
             lambda s: "",
-            f"{_f(coord.get('rms'), 4)} / {_f(coord.get('max'), 4)} / {_f(coord.get('max_settled'), 4)}, "
-            f"{coord.get('holds')}",
+            f"{joined(coord, ('rms', 'max', 'max_settled'), 4)}, {coord.get('holds')}",
             "",
         ),
         (
             "RSS start / end / growth / net (MiB)",
-            lambda s: " / ".join(
-                _f(s["memory"][k], 1) for k in ("rss_start_mb", "rss_end_mb", "rss_growth_mb", "rss_growth_net_mb")
-            ),
-            f"- / - / {_f(mem.get('rss_growth_mb'), 1)} / {_f(mem.get('rss_growth_net_mb'), 1)}",
+            lambda s: " / ".join(_f(s["memory"][k], 1) for k in rss),
+            f"- / - / {joined(mem, rss[2:], 1)}",
             "",
         ),
         (
             f"RSS growth after {_f(mem.get('warmup_s'), 0)} s: raw / net (MiB), slope (MiB/h)",
             lambda s: (
-                f"{_f(s['memory']['rss_growth_after_warmup_mb'], 2)} / {_f(s['memory']['rss_growth_after_warmup_net_mb'], 2)}"
-                f" (net of probe {_f(s['memory'].get('rss_growth_after_warmup_net_of_probe_mb'), 2)})"
-                f", {_f(s['memory']['rss_slope_mb_per_h'], 1)}"
+                f"{' / '.join(_f(s['memory'][k], 2) for k in after)} (net of probe "
+                f"{_f(s['memory'].get('rss_growth_after_warmup_net_of_probe_mb'), 2)}), {_f(s['memory']['rss_slope_mb_per_h'], 1)}"
             ),
-            f"{_f(mem.get('rss_growth_after_warmup_mb'), 2)} / {_f(mem.get('rss_growth_after_warmup_net_mb'), 2)}, "
-            f"{_f(mem.get('rss_slope_mb_per_h'), 1)}",
+            f"{joined(mem, after, 2)}, {_f(mem.get('rss_slope_mb_per_h'), 1)}",
             "",
         ),
         ("CPU (% of one core)", lambda s: _f(s["cpu_percent"], 0), "", ""),
