@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.config import ConfigError
+from teleop.shared.runtime.cli import UsageError
 from teleop.shared.side import SIDES
 from teleop.tools.demo import collect_summary, format_table
 from teleop.tools.machine import machine_description
@@ -32,16 +33,11 @@ def report_from(directory: Path, thresholds: str | None) -> int:
     try:
         run = json.loads((directory / "run.json").read_text())
     except (OSError, ValueError) as exc:
-        print(f"teleop-soak: {directory}: no run.json ({exc})", file=sys.stderr)
-        return 2
+        raise UsageError(f"{directory}: no run.json ({exc})") from None
     args = argparse.Namespace(**run["args"])
     args.out = str(directory)
-    try:
-        th = load_thresholds(thresholds if thresholds is not None else args.thresholds)
-        conf = configured_loss(profile_path(args.profile))
-    except ConfigError as exc:
-        print(f"teleop-soak: bad configuration: {exc}", file=sys.stderr)
-        return 2
+    th = load_thresholds(thresholds if thresholds is not None else args.thresholds)
+    conf = configured_loss(profile_path(args.profile))
     resources: list[dict[str, float]] = []
     if (directory / "resources.csv").exists():
         with open(directory / "resources.csv", newline="") as fh:

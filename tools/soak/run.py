@@ -16,8 +16,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from teleop.shared.config import ConfigError
-from teleop.shared.runtime.cli import check_number, command_parser, prepare_run_dir, run_command, wants_debug
+from teleop.shared.runtime.cli import (
+    UsageError,
+    check_number,
+    command_parser,
+    prepare_run_dir,
+    run_command,
+    wants_debug,
+)
 from teleop.shared.side import SIDES
 from teleop.tools.pair import (
     PairWatch,
@@ -183,24 +189,17 @@ def run_soak(args: argparse.Namespace) -> int:
     profile = args.profile
     path = profile_path(profile)
     if not path.exists():
-        print(f"teleop-soak: unknown profile {profile!r} (known: {', '.join(known_profiles())})", file=sys.stderr)
-        return 2
-    try:
-        th = load_thresholds(args.thresholds)
-        conf = configured_loss(path)
-    except ConfigError as exc:
-        print(f"teleop-soak: bad configuration: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"unknown profile {profile!r} (known: {', '.join(known_profiles())})")
+    th = load_thresholds(args.thresholds)
+    conf = configured_loss(path)
     if args.hosts == "two":
         from teleop.tools.netns import netns_unavailable_reason
 
         if hasattr(os, "geteuid") and os.geteuid() != 0:
-            print("teleop-soak: --hosts two needs root (it creates network namespaces with ip netns)", file=sys.stderr)
-            return 2
+            raise UsageError("--hosts two needs root (it creates network namespaces with ip netns)")
         reason = netns_unavailable_reason()
         if reason:
-            print(f"teleop-soak: --hosts two unavailable: {reason}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--hosts two unavailable: {reason}")
     decimation = args.trace_decimation or (1 if args.duration <= 120 else 10)
     # the pair's arguments: the soak's own (duration, out, network, real-time), the profile's scenario, no viewer
     demo_args = argparse.Namespace(**{**vars(args), "scenario": str(path), "viewer": "none", "router": False})
@@ -308,10 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXIT_STATUS,
     )
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)"
-    )
-    what.add_argument("--report-from", default=None, metavar="DIR",
+    what.add_argument("--duration", type=float, metavar="S", help="run a soak of S seconds of station time (> 0)")
+    what.add_argument("--report-from", metavar="DIR",
                       help="instead of running, rebuild the report of a finished soak in DIR (its run.json) with "
                            "the current thresholds")  # fmt: skip
     p.add_argument("--profile", default="jitter-loss", metavar="NAME",
@@ -329,27 +326,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
     p.add_argument(
         "--thresholds",
-        default=None,
         metavar="FILE",
         help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)",
     )
     p.add_argument(
         "--port",
         type=int,
-        default=None,
         metavar="P",
         help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)",
     )
-    p.add_argument(
-        "--session",
-        default=None,
-        metavar="NAME",
-        help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)",
-    )
+    p.add_argument("--session", metavar="NAME", help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
     p.add_argument(
         "--trace-decimation",
         type=int,
-        default=None,
         metavar="N",
         help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)",
     )
@@ -379,13 +368,12 @@ def main(argv: list[str] | None = None) -> int:
     if "--probe-worker" in raw:
         probe = probe_parser().parse_args(raw)
         return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out))
-    parser = build_parser()
-    args = parser.parse_args(raw)
-    if args.report_from:
-        return report_from(Path(args.report_from), args.thresholds)
+    args = build_parser().parse_args(raw)
     args.argv = raw
 
     def body() -> int:
+        if args.report_from:
+            return report_from(Path(args.report_from), args.thresholds)
         check_number(args.duration, "--duration", low=0.0, low_open=True)
         if args.trace_decimation is not None:
             check_number(args.trace_decimation, "--trace-decimation", low=1)
