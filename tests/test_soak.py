@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from mdtables import table_problems, tables
-from teleop.shared.config import ConfigError
+from teleop.shared.config import ConfigError, load
 from teleop.shared.core.scenario import load_scenario
 from teleop.tools.soak.judging import evaluate
 from teleop.tools.soak.report import build_report, sampled_growth
@@ -19,7 +19,6 @@ from teleop.tools.soak.thresholds import (
     known_profiles,
     load_thresholds,
     profile_path,
-    thresholds_from_doc,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,7 +185,7 @@ def test_default_thresholds_and_an_override_file(tmp_path):
     assert th2.loss_abs_error == 0.02 and th2.coordination_bound("heavy") == 0.9
     assert th2.coordination_bound("ideal") == th.coordination_bound("ideal") and th2.lateness_p99_ratio == 1.5
     with pytest.raises(ConfigError, match="lateness"):
-        thresholds_from_doc({"lateness": {"p99_ratio": 2.0}})
+        load(Thresholds, {"lateness": {"p99_ratio": 2.0}}, "")
 
 
 def test_help_shows_what_is_required_and_every_default(capsys):

@@ -117,9 +117,7 @@ def assemble(
         "machine": machine_description(),
         "commit": run.get("commit"),
         "loadavg_end": run.get("loadavg_end"),
-        "hosts": args.hosts,
-        "port": args.port,
-        "session": args.session,
+        **{k: getattr(args, k) for k in ("hosts", "port", "session")},
         "trace_decimation": run["decimation"],
         "wall_s": run["wall_s"],
         "interrupted": run["interrupted"],
@@ -191,8 +189,7 @@ def assemble(
 
 
 def _series_max(rows: Sequence[Mapping[str, float]], key: str) -> float | None:
-    vals = [r[key] for r in rows if key in r and math.isfinite(r[key])]
-    return max(vals) if vals else None
+    return max((r[key] for r in rows if key in r and math.isfinite(r[key])), default=None)
 
 
 def _json_default(obj: Any) -> Any:

@@ -72,11 +72,6 @@ class Thresholds:
         return float(self.coordination_max_rad.get(profile, self.coordination_default_rad))
 
 
-def thresholds_from_doc(doc: Mapping[str, Any], base: Thresholds | None = None) -> Thresholds:
-    """Parse a thresholds document (the TOML as a dict) over ``base``; errors name the field."""
-    return load(Thresholds, doc, "", base=base)
-
-
 def load_thresholds(path: str | os.PathLike[str] | None = None) -> Thresholds:
     """The defaults file, then ``path`` over it (each key optional)."""
     th = Thresholds()
@@ -85,7 +80,7 @@ def load_thresholds(path: str | os.PathLike[str] | None = None) -> Thresholds:
             doc = tomllib.loads(Path(p).read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError("", f"{p}: {exc}") from exc
-        th = thresholds_from_doc(doc, th)
+        th = load(Thresholds, doc, "", base=th)
     return th
 
 
