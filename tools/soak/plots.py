@@ -9,11 +9,8 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.coupling import CouplingMode
+from teleop.shared.core.metrics import scenario_time
 from teleop.shared.side import Side
-
-
-def _t(trace: Mapping[str, np.ndarray]) -> np.ndarray:
-    return trace["t_scenario"] if "t_scenario" in trace else trace["t"]
 
 
 def _windows(t: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -31,7 +28,7 @@ def stale_fraction(trace: Mapping[str, np.ndarray], seen_key: str, width: float 
 
     At trace decimation N a row counts as stale only when no new sample came within N ticks.
     """
-    t = _t(trace)
+    t = scenario_time(trace)
     seen = np.asarray(trace[seen_key])
     if len(t) < 2:
         return np.zeros(0), np.zeros(0)
@@ -149,8 +146,8 @@ def plot_all(
                 axes[0].axhline(measured, color=color, ls="--", lw=1, label=label)
         if delay in tr and len(tr[delay]) > 1:
             d = np.nan_to_num(np.asarray(tr[delay]) * 1e3, nan=0.0)
-            x, lo = _windowed(_t(tr), d, np.minimum)
-            _, hi = _windowed(_t(tr), d, np.maximum)
+            x, lo = _windowed(scenario_time(tr), d, np.minimum)
+            _, hi = _windowed(scenario_time(tr), d, np.maximum)
             label = f"{direction}: emulated delay in use (min-max per s)"
             axes[1].fill_between(x, lo, hi, color=color, alpha=0.4, label=label)
     _finish_axes(axes[0], None, "fraction per 1 s")
@@ -169,11 +166,11 @@ def plot_all(
     for (side, color), key, mode_key in zip(colours, ("e_l", "e_r"), ("mode_l", "mode_r"), strict=True):
         tr = traces.get(side) or {}
         if key in tr and len(tr[key]) > 1:
-            x, y = _windowed(_t(tr), np.max(np.abs(np.asarray(tr[key])), axis=1), np.maximum)
+            x, y = _windowed(scenario_time(tr), np.max(np.abs(np.asarray(tr[key])), axis=1), np.maximum)
             ax.plot(x, y, color=color, lw=0.8, label=f"max |{key}| per 1 s")
             if tr.get(mode_key) is not None:
                 holding = (np.asarray(tr[mode_key]) == CouplingMode.HOLDING).astype(float)
-                hold_t, hold_on = _windowed(_t(tr), holding, np.maximum)
+                hold_t, hold_on = _windowed(scenario_time(tr), holding, np.maximum)
                 if hold_on.any():
                     label = f"{side} holding in this second (timeout, stall, velocity...)"
                     ax.plot(

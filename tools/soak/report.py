@@ -48,9 +48,6 @@ def coordination_error(
     """
     out: dict[str, Any] = {"warmup_s": warmup_s, "settle_s": settle_s, "stations": {}}
     squares: list[np.ndarray] = []
-    maxima = []
-    settled_maxima = []
-    holds_total = 0
     off_times = []  # scenario times at which a station was not coupled (both stations share the origin)
     for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
         tr = traces.get(side) or {}
@@ -81,9 +78,6 @@ def coordination_error(
             coupled = float(np.mean(~not_coupled[keep]))
             holding = m == CouplingMode.HOLDING
             holds = int(np.sum(holding[1:] & ~holding[:-1] & keep[1:]))
-            holds_total += holds
-            if mx_settled is not None:
-                settled_maxima.append(mx_settled)
         out["stations"][side] = {
             "rms": rms,
             "max": mx,
@@ -93,14 +87,11 @@ def coordination_error(
             "rows": int(e.shape[0]),
         }
         squares.append((e**2).ravel())
-        maxima.append(mx)
-    if squares:
-        out["rms"] = float(np.sqrt(np.mean(np.concatenate(squares))))
-        out["max"] = max(maxima)
-    else:
-        out["rms"] = out["max"] = None
-    out["max_settled"] = max(settled_maxima) if settled_maxima else None
-    out["holds"] = holds_total
+    stations = out["stations"].values()
+    out["rms"] = float(np.sqrt(np.mean(np.concatenate(squares)))) if squares else None
+    out["max"] = max((s["max"] for s in stations), default=None)
+    out["max_settled"] = max((s["max_settled"] for s in stations if s["max_settled"] is not None), default=None)
+    out["holds"] = sum(s["holds"] or 0 for s in stations)
     return out
 
 

@@ -39,12 +39,7 @@ from teleop.tools.pair import (
 )
 from teleop.tools.soak.finish import assemble, finish, report_from
 from teleop.tools.soak.report import MB
-from teleop.tools.soak.thresholds import (
-    configured_loss,
-    known_profiles,
-    load_thresholds,
-    profile_path,
-)
+from teleop.tools.soak.thresholds import configured_loss, known_profiles, load_thresholds, profile_path
 
 DEFAULT_SOAK_PORT = 7650
 GRACE_S = 20.0  # s a daemon may overrun its duration before it is signalled
