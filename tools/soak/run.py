@@ -172,12 +172,8 @@ def _sample(procs: Mapping[str, Any], popens: Mapping[str, subprocess.Popen[byte
     return row
 
 
-class _Terminated(Exception):
-    pass
-
-
-def _raise_terminated(signum: int, frame: Any) -> None:
-    raise _Terminated()
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM: stop and report as on Ctrl-C
 
 
 def run_soak(args: argparse.Namespace) -> int:
@@ -206,7 +202,7 @@ def run_soak(args: argparse.Namespace) -> int:
     extra = ["--trace-decimation", str(decimation)]
     import psutil
 
-    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    old_term = signal.signal(signal.SIGTERM, _interrupt)
     interrupted = False
     resources: list[dict[str, float]] = []
     codes: dict[str, int] = {}
@@ -243,7 +239,7 @@ def run_soak(args: argparse.Namespace) -> int:
                             row = _sample(procs, popens, now - start_at)
                             resources.append(row)
                             progress.update(now - start_at, row)
-            except (KeyboardInterrupt, _Terminated):
+            except KeyboardInterrupt:
                 interrupted = True
                 for p in (local, remote, probe_proc):
                     if p.poll() is None:
@@ -261,7 +257,7 @@ def run_soak(args: argparse.Namespace) -> int:
             probe_code = stop_process(probe_proc, time.perf_counter() + (5.0 if interrupted else 30.0))
             if probe_code != 0:
                 print(f"teleop-soak: probe process exited with {probe_code} (see {out}/probe.log)", file=sys.stderr)
-    except (KeyboardInterrupt, _Terminated):
+    except KeyboardInterrupt:
         interrupted = True
     finally:
         signal.signal(signal.SIGTERM, old_term)

@@ -186,13 +186,8 @@ def _short(label: str) -> str:
 
 def drawn_metrics(sweep: Sweep, rows: Mapping[str, Mapping[str, str]]) -> list[str]:
     """The metrics worth a figure: some value on the grid."""
-    out = []
-    for m in METRICS:
-        if m in NOT_DRAWN:
-            continue
-        if any(np.isfinite(grid_values(sweep, rows, law, m)).any() for law in sweep.laws):
-            out.append(m)
-    return out
+    drawn = [m for m in METRICS if m not in NOT_DRAWN]
+    return [m for m in drawn if any(np.isfinite(grid_values(sweep, rows, law, m)).any() for law in sweep.laws)]
 
 
 def write_parquet(csv_path: Path) -> Path | None:
