@@ -150,9 +150,7 @@ def build_report(
                 "tick_ring_mb": ring_mb,
                 "rss_growth_net_mb": None if growth is None else growth - ring_mb,
             },
-            "cpu_percent": s.get("cpu_percent"),
-            "clock_offset_us": s.get("clock_offset_us"),
-            "realtime": s.get("realtime"),
+            **{k: s.get(k) for k in ("cpu_percent", "clock_offset_us", "realtime")},
         }
         rate = float((s.get("settings") or {}).get("rate_hz") or 1000.0)  # nominal tick rate
         ticked_s = (ticks + (s.get("missed_ticks") or 0)) / rate  # deadlines passed
