@@ -66,12 +66,6 @@ def _edges(values: Sequence[float], log: bool) -> np.ndarray:
     return np.exp(e) if log else e
 
 
-def _panels(sweep: Sweep) -> list[tuple[str, int | None]]:
-    """(law, index along the third axis or None) of each panel."""
-    third = range(len(sweep.axes[2].values)) if len(sweep.axes) == 3 else [None]
-    return [(law, k) for law in sweep.laws for k in third]
-
-
 def _scale(ax: Any, which: str, log: bool) -> None:
     """A linear axis, or a log one ticked at 1, 2, 5 x 10^k with plain labels ("0.2", "5") and no minor
     ticks (matplotlib's default log ticks typeset each label, minor ones too, as mathtext: slow to lay out)."""
@@ -95,7 +89,8 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
     from matplotlib.patches import Patch
 
     ax_x, ax_y = sweep.axes[0], sweep.axes[1]
-    panels = _panels(sweep)
+    layers: Sequence[int | None] = range(len(sweep.axes[2].values)) if len(sweep.axes) == 3 else [None]
+    panels = [(law, k) for law in sweep.laws for k in layers]  # (law, index along the third axis or None)
     cols = len(panels)
     fig, axs = plt.subplots(1, cols, figsize=(4.6 * cols + 1.2, 4.2), squeeze=False)
     xe, ye = _edges(ax_x.values, ax_x.log), _edges(ax_y.values, ax_y.log)
