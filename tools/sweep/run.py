@@ -208,11 +208,10 @@ class Progress:
 
     def __init__(self, total: int, stream: TextIO = sys.stderr) -> None:
         self.total, self.stream, self.start = total, stream, time.perf_counter()
-        self.done, self.tty = 0, stream.isatty()
+        self.tty = stream.isatty()
         self._last_decile = -1
 
     def update(self, done: int) -> None:
-        self.done = done
         elapsed = time.perf_counter() - self.start
         left = elapsed / done * (self.total - done) if done else math.inf
         frac = done / self.total if self.total else 1.0
