@@ -16,8 +16,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from teleop.shared.config import ConfigError
-from teleop.shared.runtime.cli import check_number, command_parser, prepare_run_dir, run_command, wants_debug
+from teleop.shared.runtime.cli import (
+    UsageError,
+    check_number,
+    command_parser,
+    prepare_run_dir,
+    run_command,
+    wants_debug,
+)
 from teleop.shared.side import SIDES
 from teleop.tools.pair import (
     PairWatch,
@@ -32,13 +38,8 @@ from teleop.tools.pair import (
     tidy_start,
 )
 from teleop.tools.soak.finish import assemble, finish, report_from
-from teleop.tools.soak.report import MB, _tick_capacity
-from teleop.tools.soak.thresholds import (
-    configured_loss,
-    known_profiles,
-    load_thresholds,
-    profile_path,
-)
+from teleop.tools.soak.report import MB
+from teleop.tools.soak.thresholds import configured_loss, known_profiles, load_thresholds, profile_path
 
 DEFAULT_SOAK_PORT = 7650
 GRACE_S = 20.0  # s a daemon may overrun its duration before it is signalled
@@ -59,14 +60,14 @@ def git_commit() -> str | None:
 
 def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
     """Child process: wait for ``start_at`` (monotonic), probe for ``seconds``, write probe.json / probe.npz."""
-    from teleop.shared.runtime.pacing import ProbeThread
+    from teleop.shared.runtime.pacing import DEFAULT_CAPACITY, ProbeThread
 
     if start_at is not None:
         delay = start_at - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
     # the daemons' TickStats ring (600 000 ticks): the same RSS growth as the daemons' rings
-    probe = ProbeThread(capacity=_tick_capacity())
+    probe = ProbeThread(capacity=DEFAULT_CAPACITY)
     stop = {"now": False}
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -106,6 +107,12 @@ def probe_result(proc: subprocess.Popen[bytes], out: Path, timeout: float) -> di
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def _resources_text(sample: Mapping[str, float]) -> list[str]:
+    """``local 55 MiB 31%`` for each process sampled."""
+    names = [n for n in ("local", "remote", "probe") if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]
+    return [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in names]
+
+
 class Progress:
     """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
     every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
@@ -125,8 +132,7 @@ class Progress:
         """``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
         stations = station_progress(self.out) if self.out is not None else {}
         line = progress_line("teleop-soak", elapsed, self.total, stations)
-        rss = [f"{n} {sample[f'{n}_rss_mb']:.0f} MiB {sample.get(f'{n}_cpu', 0):.0f}%" for n in ("local", "remote", "probe")
-               if math.isfinite(sample.get(f"{n}_rss_mb", math.nan))]  # fmt: skip
+        rss = _resources_text(sample)
         return line + (" | " + ", ".join(rss) if rss else "")
 
     def update(self, elapsed: float, sample: Mapping[str, float]) -> None:
@@ -138,13 +144,8 @@ class Progress:
         frac = min(1.0, max(0.0, elapsed / self.total)) if self.total > 0 else 1.0
         width = 28
         bar = "#" * int(frac * width) + "." * (width - int(frac * width))
-        parts = []
-        for name in ("local", "remote", "probe"):
-            rss = sample.get(f"{name}_rss_mb")
-            if rss is not None and math.isfinite(rss):
-                parts.append(f"{name} {rss:.0f} MiB {sample.get(f'{name}_cpu', 0):.0f}%")
         when = f"{max(0.0, elapsed):6.0f}/{self.total:g} s" if elapsed <= self.total else "stopping"
-        line = f"\r{self.label} [{bar}] {when}  " + "  ".join(parts)
+        line = f"\r{self.label} [{bar}] {when}  " + "  ".join(_resources_text(sample))
         sys.stdout.write(line[:160].ljust(100))
         sys.stdout.flush()
         self._shown = True
@@ -171,52 +172,28 @@ def _sample(procs: Mapping[str, Any], popens: Mapping[str, subprocess.Popen[byte
     return row
 
 
-class _Terminated(Exception):
-    pass
-
-
-def _raise_terminated(signum: int, frame: Any) -> None:
-    raise _Terminated()
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM: stop and report as on Ctrl-C
 
 
 def run_soak(args: argparse.Namespace) -> int:
     profile = args.profile
     path = profile_path(profile)
     if not path.exists():
-        print(f"teleop-soak: unknown profile {profile!r} (known: {', '.join(known_profiles())})", file=sys.stderr)
-        return 2
-    try:
-        th = load_thresholds(args.thresholds)
-        conf = configured_loss(path)
-    except ConfigError as exc:
-        print(f"teleop-soak: bad configuration: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"unknown profile {profile!r} (known: {', '.join(known_profiles())})")
+    th = load_thresholds(args.thresholds)
+    conf = configured_loss(path)
     if args.hosts == "two":
         from teleop.tools.netns import netns_unavailable_reason
 
         if hasattr(os, "geteuid") and os.geteuid() != 0:
-            print("teleop-soak: --hosts two needs root (it creates network namespaces with ip netns)", file=sys.stderr)
-            return 2
+            raise UsageError("--hosts two needs root (it creates network namespaces with ip netns)")
         reason = netns_unavailable_reason()
         if reason:
-            print(f"teleop-soak: --hosts two unavailable: {reason}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--hosts two unavailable: {reason}")
     decimation = args.trace_decimation or (1 if args.duration <= 120 else 10)
-    demo_args = argparse.Namespace(
-        scenario=str(path),
-        duration=args.duration,
-        out=args.out,
-        session=args.session,
-        viewer="none",
-        port=args.port,
-        hosts=args.hosts,
-        router=False,
-        realtime=args.realtime,
-        rt_priority=args.rt_priority,
-        cpu=args.cpu,
-        lock_memory=args.lock_memory,
-        status_every=args.status_every,
-    )
+    # the pair's arguments: the soak's own (duration, out, network, real-time), the profile's scenario, no viewer
+    demo_args = argparse.Namespace(**{**vars(args), "scenario": str(path), "viewer": "none", "router": False})
     resolve_network(
         demo_args, lambda line: print(line, file=sys.stderr), default_port=DEFAULT_SOAK_PORT, prog="teleop-soak"
     )
@@ -225,7 +202,7 @@ def run_soak(args: argparse.Namespace) -> int:
     extra = ["--trace-decimation", str(decimation)]
     import psutil
 
-    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    old_term = signal.signal(signal.SIGTERM, _interrupt)
     interrupted = False
     resources: list[dict[str, float]] = []
     codes: dict[str, int] = {}
@@ -262,7 +239,7 @@ def run_soak(args: argparse.Namespace) -> int:
                             row = _sample(procs, popens, now - start_at)
                             resources.append(row)
                             progress.update(now - start_at, row)
-            except (KeyboardInterrupt, _Terminated):
+            except KeyboardInterrupt:
                 interrupted = True
                 for p in (local, remote, probe_proc):
                     if p.poll() is None:
@@ -280,7 +257,7 @@ def run_soak(args: argparse.Namespace) -> int:
             probe_code = stop_process(probe_proc, time.perf_counter() + (5.0 if interrupted else 30.0))
             if probe_code != 0:
                 print(f"teleop-soak: probe process exited with {probe_code} (see {out}/probe.log)", file=sys.stderr)
-    except (KeyboardInterrupt, _Terminated):
+    except KeyboardInterrupt:
         interrupted = True
     finally:
         signal.signal(signal.SIGTERM, old_term)
@@ -290,7 +267,6 @@ def run_soak(args: argparse.Namespace) -> int:
         args.requested_duration = args.duration
         args.duration = round(min(args.duration, ran), 3)
     failed = None if watch is None or watch.failed is None else {"daemon": watch.failed, "reason": watch.reason}
-    commit, loadavg_end = git_commit(), [round(x, 2) for x in os.getloadavg()]
     run = {
         "args": {k: v for k, v in vars(args).items() if not k.startswith("probe")},
         "exit_codes": codes,
@@ -299,13 +275,11 @@ def run_soak(args: argparse.Namespace) -> int:
         "interrupted": interrupted,
         "started": started,
         "wall_s": wall,
-        "commit": commit,
-        "loadavg_end": loadavg_end,
+        "commit": git_commit(),
+        "loadavg_end": [round(x, 2) for x in os.getloadavg()],
     }
     (out / "run.json").write_text(json.dumps(run, indent=2))
-    report = assemble(args, th, conf, out, codes, resources, decimation=decimation, interrupted=interrupted,
-                      started=started, wall_s=wall, commit=commit, loadavg_end=loadavg_end,
-                      failed=failed)  # fmt: skip
+    report = assemble(args, th, conf, out, run, resources)
     return finish(args, out, report, interrupted)
 
 
@@ -324,10 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXIT_STATUS,
     )
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="run a soak of S seconds of station time (> 0)"
-    )
-    what.add_argument("--report-from", default=None, metavar="DIR",
+    what.add_argument("--duration", type=float, metavar="S", help="run a soak of S seconds of station time (> 0)")
+    what.add_argument("--report-from", metavar="DIR",
                       help="instead of running, rebuild the report of a finished soak in DIR (its run.json) with "
                            "the current thresholds")  # fmt: skip
     p.add_argument("--profile", default="jitter-loss", metavar="NAME",
@@ -345,27 +317,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
     p.add_argument(
         "--thresholds",
-        default=None,
         metavar="FILE",
         help="TOML file whose keys override scenarios/soak-thresholds.toml (default: that file alone)",
     )
     p.add_argument(
         "--port",
         type=int,
-        default=None,
         metavar="P",
         help=f"TCP port the remote listens on (default {DEFAULT_SOAK_PORT}, or a free one when taken)",
     )
-    p.add_argument(
-        "--session",
-        default=None,
-        metavar="NAME",
-        help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)",
-    )
+    p.add_argument("--session", metavar="NAME", help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
     p.add_argument(
         "--trace-decimation",
         type=int,
-        default=None,
         metavar="N",
         help="keep every N-th tick in the traces (default 1 up to 120 s, else 10)",
     )
@@ -395,13 +359,12 @@ def main(argv: list[str] | None = None) -> int:
     if "--probe-worker" in raw:
         probe = probe_parser().parse_args(raw)
         return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out))
-    parser = build_parser()
-    args = parser.parse_args(raw)
-    if args.report_from:
-        return report_from(Path(args.report_from), args.thresholds)
+    args = build_parser().parse_args(raw)
     args.argv = raw
 
     def body() -> int:
+        if args.report_from:
+            return report_from(Path(args.report_from), args.thresholds)
         check_number(args.duration, "--duration", low=0.0, low_open=True)
         if args.trace_decimation is not None:
             check_number(args.trace_decimation, "--trace-decimation", low=1)

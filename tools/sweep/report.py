@@ -1,11 +1,6 @@
-"""``teleop-sweep``'s outputs from results.csv: heat maps, line plots, report.md, results.parquet.
-
-Several seeds of a point are combined: numbers by their mean, the verdict by the worst
-(:data:`teleop.shared.core.metrics.VERDICTS` order), booleans by "all". Two axes draw one map
-per metric (x: the first axis, y: the second); three axes draw one panel per value of the
-third; one axis draws line plots. ``--compare`` puts the laws side by side in each figure.
-On every map: the boundary of conditions (44)-(45) (where min(margin_local, margin_remote)
-crosses 0, hatched where they hold) and the scenario's own operating point (a star).
+"""``teleop-sweep``'s outputs from results.csv: heat maps (two or three axes), line plots (one
+axis), report.md, results.parquet. Seeds of a point are combined: numbers by their mean, the
+verdict by the worst, booleans by "all" (docs/SWEEP.md).
 """
 
 from __future__ import annotations
@@ -71,12 +66,6 @@ def _edges(values: Sequence[float], log: bool) -> np.ndarray:
     return np.exp(e) if log else e
 
 
-def _panels(sweep: Sweep) -> list[tuple[str, int | None]]:
-    """(law, index along the third axis or None) of each panel."""
-    third = range(len(sweep.axes[2].values)) if len(sweep.axes) == 3 else [None]
-    return [(law, k) for law in sweep.laws for k in third]
-
-
 def _scale(ax: Any, which: str, log: bool) -> None:
     """A linear axis, or a log one ticked at 1, 2, 5 x 10^k with plain labels ("0.2", "5") and no minor
     ticks (matplotlib's default log ticks typeset each label, minor ones too, as mathtext: slow to lay out)."""
@@ -100,7 +89,8 @@ def draw_map(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], metric: str, p
     from matplotlib.patches import Patch
 
     ax_x, ax_y = sweep.axes[0], sweep.axes[1]
-    panels = _panels(sweep)
+    layers: Sequence[int | None] = range(len(sweep.axes[2].values)) if len(sweep.axes) == 3 else [None]
+    panels = [(law, k) for law in sweep.laws for k in layers]  # (law, index along the third axis or None)
     cols = len(panels)
     fig, axs = plt.subplots(1, cols, figsize=(4.6 * cols + 1.2, 4.2), squeeze=False)
     xe, ye = _edges(ax_x.values, ax_x.log), _edges(ax_y.values, ax_y.log)
@@ -191,13 +181,8 @@ def _short(label: str) -> str:
 
 def drawn_metrics(sweep: Sweep, rows: Mapping[str, Mapping[str, str]]) -> list[str]:
     """The metrics worth a figure: some value on the grid."""
-    out = []
-    for m in METRICS:
-        if m in NOT_DRAWN:
-            continue
-        if any(np.isfinite(grid_values(sweep, rows, law, m)).any() for law in sweep.laws):
-            out.append(m)
-    return out
+    drawn = [m for m in METRICS if m not in NOT_DRAWN]
+    return [m for m in drawn if any(np.isfinite(grid_values(sweep, rows, law, m)).any() for law in sweep.laws)]
 
 
 def write_parquet(csv_path: Path) -> Path | None:
@@ -256,13 +241,12 @@ def reading(sweep: Sweep, rows: Mapping[str, Mapping[str, str]]) -> list[str]:
     return lines
 
 
-def interesting_points(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], k: int = 4) -> list[str]:
-    """A few ids worth re-running: the operating point's nearest, and one of each verdict."""
+def interesting_points(rows: Mapping[str, Mapping[str, str]]) -> list[str]:
+    """A few ids worth re-running: the first of each verdict."""
     seen: dict[str, str] = {}
     for pid in sorted(rows):
-        v = rows[pid]["verdict"]
-        seen.setdefault(v, pid)
-    return list(seen.values())[: k + 2]
+        seen.setdefault(rows[pid]["verdict"], pid)
+    return list(seen.values())[:6]
 
 
 def write_report(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], out: Path, meta: Mapping[str, Any]) -> list[Path]:
@@ -296,10 +280,7 @@ def write_report(sweep: Sweep, rows: Mapping[str, Mapping[str, str]], out: Path,
     for name, p in figs:
         md += [f"### {name}", "", f"![{name}]({p.name})", ""]
     md += ["## Re-run a point", "", "Each point's scenario is in `points/<id>.toml`; for example:", "", "```"]
-    md += [
-        rerun_command(pid, out, sweep.duration) + f"   # {rows[pid]['verdict']}"
-        for pid in interesting_points(sweep, rows)
-    ]
+    md += [rerun_command(pid, out, sweep.duration) + f"   # {rows[pid]['verdict']}" for pid in interesting_points(rows)]
     md += ["```", ""]
     (out / "report.md").write_text("\n".join(md))
     written.append(out / "report.md")
