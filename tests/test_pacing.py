@@ -47,7 +47,6 @@ def test_no_drift_over_10000_ticks() -> None:
         assert 0.0 <= wake - deadline <= 2e-6  # spun to the deadline, one clock read late
         clock.t += rng.uniform(0.0, 0.0008)  # the step's cost
     assert ticker.missed_ticks == 0
-    assert ticker.deadline(10_000) == pytest.approx(t_start + 10.0, abs=1e-9)
     # It slept (almost) every tick, to spin_s before the deadline.
     assert len(clock.sleeps) > 9000
 
@@ -55,8 +54,7 @@ def test_no_drift_over_10000_ticks() -> None:
 def test_lazy_start_and_first_tick_immediate() -> None:
     clock = FakeClock(t=1.0)
     ticker = Ticker(0.01, clock=clock, sleep=clock.sleep)
-    with pytest.raises(RuntimeError):
-        ticker.deadline(0)
+    assert ticker.t_start is None
     k, deadline, wake = ticker.wait_next()
     assert k == 0 and deadline == ticker.t_start and wake >= deadline
     assert clock.sleeps == []
@@ -110,7 +108,7 @@ def test_tick_stats_summary_and_ring() -> None:
     assert s["ticks"] == 0 and s["rate_hz"] is None and s["lateness_us"]["p50"] is None
     for i in range(250):  # wraps the ring twice and a half
         stats.record(lateness_s=i * 1e-6, step_cost_s=2e-6, t_wake=10.0 + i * 0.001)
-    stats.add_missed(4)
+    stats.missed_ticks += 4
     s = stats.summary()
     assert s["ticks"] == 250 and s["missed_ticks"] == 4 and s["samples"] == 100
     assert s["rate_hz"] == pytest.approx(1000.0)
@@ -124,8 +122,6 @@ def test_tick_stats_summary_and_ring() -> None:
     late, cost = stats.recent()
     assert late.tolist() == pytest.approx([i * 1e-6 for i in range(150, 250)])
     json.dumps(s)
-    stats.reset()
-    assert stats.summary()["ticks"] == 0
     with pytest.raises(ValueError):
         TickStats(0)
 

@@ -1,28 +1,15 @@
 """The fixed-rate ticker (absolute deadlines, sleep then spin) and its statistics.
 
-* :class:`Ticker` paces a loop on the grid ``t_k = t_start + k * period_s``: each deadline is
-  computed from ``k``, never by adding periods, so there is no drift. It sleeps until
-  ``spin_s`` before the deadline (``time.sleep`` overshoots by ~0.1 ms) and busy-spins the
-  rest (sub-microsecond p50 on an idle machine).
-* :class:`TickStats` records per-tick lateness and step cost: percentiles over the whole run
-  from fixed-memory histograms (:mod:`teleop.shared.histogram`, ~2 % bins), and the most recent
-  ticks, exactly, in a preallocated ring (for CDF plots).
-* :func:`run_ticker_thread` runs a ``step(k, t)`` callback on a dedicated thread.
-* :func:`idle_probe` / :class:`ProbeThread` / ``python -m teleop.shared.runtime.pacing --probe SECONDS``:
-  the same loop with nothing to do. This VM's vCPUs stall (p99 lateness from 0.2 ms to
-  40 ms within an hour), so every timing measurement should be judged against a probe run
-  at the same time.
+:class:`Ticker` paces a loop on the grid ``t_k = t_start + k * period_s`` (computed from ``k``: no
+drift); it sleeps until ``spin_s`` before each deadline and busy-spins the rest. A tick that wakes a
+period or more late skips the deadlines passed meanwhile (counted in ``missed_ticks``) and runs the
+latest at once: no catch-up burst, ``t = t_start + k * period_s`` always, lateness below one period.
+:class:`TickStats` keeps whole-run lateness and step-cost histograms and the recent ticks in a ring.
+:func:`idle_probe` / :class:`ProbeThread` / ``python -m teleop.shared.runtime.pacing --probe SECONDS``
+run the same loop with nothing to do: this VM's vCPUs stall, so judge timings beside a probe.
 
-Missed ticks: if a tick wakes a full period or more after its deadline (a stall, or a step
-that took longer than a period), the deadlines that have passed in the meantime are skipped
-and counted in ``missed_ticks``; the loop runs the latest passed deadline at once and goes
-on along the same grid. So no burst of catch-up steps follows a stall, ``k`` and ``t``
-always agree (``t = t_start + k * period_s``), a tick's lateness is always below one period,
-and ``ticks + missed_ticks`` is the number of deadlines that have passed.
-
-Thread note: the GIL is handed over every ``sys.getswitchinterval()`` (5 ms by default), so
-a ticker thread waking while another thread runs Python code can wait that long; see the
-``switch_interval_s`` argument of :func:`run_ticker_thread`.
+Thread note: the GIL is handed over every ``sys.getswitchinterval()`` (5 ms by default), so a waking
+ticker thread can wait that long (``switch_interval_s`` of :func:`run_ticker_thread`).
 """
 
 from __future__ import annotations
@@ -40,30 +27,21 @@ import numpy as np
 from teleop.shared.histogram import Histogram, percentiles
 
 DEFAULT_CAPACITY = 600_000
-"""Ticks kept in the rings of :meth:`TickStats.recent` (for CDF plots): 10 minutes at 1 kHz (2 x 4.8 MB of
-float64). Percentiles do not come from the rings: they cover the whole run, from histograms."""
+"""Ticks kept in the rings of :meth:`TickStats.recent`: 10 minutes at 1 kHz (2 x 4.8 MB of float64)."""
 
 
 class TickStats:
-    """Per-tick lateness and step cost, and missed-tick counts.
+    """Per-tick lateness and step cost: whole-run histograms (us, ~2 % bins), counters, and the
+    last ``capacity`` ticks exactly in two preallocated float64 rings (:meth:`recent`).
 
-    Samples go into two preallocated float64 rings of ``capacity`` entries (the most recent
-    ``capacity`` ticks are kept for :meth:`recent`); percentiles come from whole-run
-    histograms; counters cover every tick.
-
-    Thread ownership: the thread that calls :meth:`record` (the tick thread) owns this object.
-    Another thread never reads it while that thread runs: the owner hands out
-    :meth:`snapshot` (an immutable copy) and anyone may summarise that. :meth:`summary` is for
-    the owner, or for anyone after the owner has ended.
+    Thread ownership: the thread that calls :meth:`record` (the tick thread) owns this object; it
+    hands out :meth:`snapshot` (an immutable copy) to others. :meth:`summary` is for the owner, or
+    for anyone after the owner has ended.
     """
 
     __slots__ = ("capacity", "_late", "_cost", "_n", "missed_ticks", "_t_first", "_t_last", "_late_h", "_cost_h")
 
     def __init__(self, capacity: int = DEFAULT_CAPACITY) -> None:
-        """
-        Args:
-            capacity: ticks kept in the rings for :meth:`recent` (>= 1); percentiles cover every tick.
-        """
         if capacity < 1:
             raise ValueError("capacity must be >= 1")
         self.capacity = capacity
@@ -81,21 +59,8 @@ class TickStats:
         """Ticks recorded (steps run)."""
         return self._n
 
-    def reset(self) -> None:
-        """Forget all samples and counters."""
-        self._n = 0
-        self.missed_ticks = 0
-        self._late_h = Histogram()
-        self._cost_h = Histogram()
-
     def record(self, lateness_s: float, step_cost_s: float, t_wake: float) -> None:
-        """Record one tick.
-
-        Args:
-            lateness_s: wake time minus deadline [s] (>= 0 with a real clock).
-            step_cost_s: time spent in the step [s].
-            t_wake: wake time [s, ticker clock], for the rate.
-        """
+        """Record one tick: wake time minus deadline [s], time in the step [s], wake time [s]."""
         n = self._n
         i = n % self.capacity
         self._late[i] = lateness_s
@@ -106,10 +71,6 @@ class TickStats:
             self._t_first = t_wake
         self._t_last = t_wake
         self._n = n + 1
-
-    def add_missed(self, n: int) -> None:
-        """Count ``n`` skipped deadlines."""
-        self.missed_ticks += n
 
     def snapshot(self) -> TickSnapshot:
         """An immutable copy of the counters and histograms (owner thread only; ~5 us)."""
@@ -124,18 +85,9 @@ class TickStats:
         )
 
     def summary(self) -> dict[str, Any]:
-        """Statistics so far, JSON-serialisable (owner thread, or after it ended).
-
-        Returns:
-            ``ticks``, ``missed_ticks``, ``elapsed_s`` (first to last tick),
-            ``rate_hz`` (``(ticks - 1) / elapsed_s``: ticks actually run per second),
-            ``samples`` (ticks in the ring, see :meth:`recent`), ``lateness_us`` {p50, p99,
-            p999, max}, ``step_cost_us`` {p50, p99, max}: percentiles over every tick of the
-            run (histogram bins, ~2 %; the max is exact). Statistics are None before any tick.
-        """
-        return _summary(
-            self._n, self.missed_ticks, self._t_first, self._t_last, self.capacity, self._late_h, self._cost_h
-        )
+        """Statistics so far, JSON-serialisable (owner thread, or after it ended): see
+        :meth:`TickSnapshot.summary`."""
+        return self.snapshot().summary()
 
     def recent(self) -> tuple[np.ndarray, np.ndarray]:
         """The last ``capacity`` ticks' lateness and step cost (s), oldest first (copies)."""
@@ -146,27 +98,9 @@ class TickStats:
         return np.roll(self._late, -i).copy(), np.roll(self._cost, -i).copy()
 
 
-def _summary(
-    n: int, missed: int, t_first: float, t_last: float, capacity: int, late: Histogram, cost: Histogram
-) -> dict[str, Any]:
-    elapsed = t_last - t_first if n else 0.0
-    return {
-        "ticks": n,
-        "missed_ticks": missed,
-        "elapsed_s": elapsed,
-        "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
-        "samples": min(n, capacity),
-        "lateness_us": percentiles(late),
-        "step_cost_us": percentiles(cost, ("p50", "p99")),
-    }
-
-
 @dataclass(frozen=True)
 class TickSnapshot:
-    """:class:`TickStats` at one instant, owned by nobody: safe to read from any thread.
-
-    The histograms are private copies; nothing here changes after construction.
-    """
+    """:class:`TickStats` at one instant (private histogram copies): safe to read from any thread."""
 
     ticks: int
     missed_ticks: int
@@ -177,23 +111,30 @@ class TickSnapshot:
     step_cost_hist: Histogram
 
     def summary(self) -> dict[str, Any]:
-        """The same figures as :meth:`TickStats.summary`, at the snapshot's instant."""
-        return _summary(
-            self.ticks,
-            self.missed_ticks,
-            self.t_first,
-            self.t_last,
-            self.capacity,
-            self.lateness_hist,
-            self.step_cost_hist,
-        )
+        """``ticks``, ``missed_ticks``, ``elapsed_s`` (first to last tick), ``rate_hz`` (``(ticks - 1)
+        / elapsed_s``), ``samples`` (ticks in the ring), ``lateness_us`` {p50, p99, p999, max} and
+        ``step_cost_us`` {p50, p99, max} over the whole run (~2 % bins, exact max); None before a tick."""
+        n = self.ticks
+        elapsed = self.t_last - self.t_first if n else 0.0
+        return {
+            "ticks": n,
+            "missed_ticks": self.missed_ticks,
+            "elapsed_s": elapsed,
+            "rate_hz": (n - 1) / elapsed if n >= 2 and elapsed > 0.0 else None,
+            "samples": min(n, self.capacity),
+            "lateness_us": percentiles(self.lateness_hist),
+            "step_cost_us": percentiles(self.step_cost_hist, ("p50", "p99")),
+        }
 
 
 class Ticker:
     """Absolute-deadline pacing: tick ``k`` is due at ``t_start + k * period_s``.
 
-    The clock and sleep function are injectable (a fake clock makes tests deterministic).
-    Not thread-safe: one ticker per loop.
+    Args:
+        period_s: tick period [s], > 0.
+        spin_s: busy-wait this long before each deadline instead of sleeping [s], >= 0.
+        clock: monotonic clock [s] (``time.perf_counter``); sleep: relative sleep [s]. Both
+            injectable (a fake clock makes tests deterministic). Not thread-safe: one per loop.
     """
 
     __slots__ = ("period_s", "spin_s", "clock", "sleep", "t_start", "k", "missed_ticks")
@@ -206,14 +147,6 @@ class Ticker:
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
-        """
-        Args:
-            period_s: tick period [s], > 0.
-            spin_s: busy-wait this long before each deadline instead of sleeping [s], >= 0.
-            clock: monotonic clock in seconds (``time.perf_counter``: CLOCK_MONOTONIC on
-                Linux, ns resolution).
-            sleep: relative sleep in seconds (``time.sleep``).
-        """
         if not period_s > 0.0 or not spin_s >= 0.0:
             raise ValueError(f"need period_s > 0 and spin_s >= 0, got {period_s}, {spin_s}")
         self.period_s = float(period_s)
@@ -230,18 +163,11 @@ class Ticker:
         self.k = -1
         self.missed_ticks = 0
 
-    def deadline(self, k: int) -> float:
-        """Deadline of tick ``k`` [s, ticker clock]."""
-        if self.t_start is None:
-            raise RuntimeError("ticker not started")
-        return self.t_start + k * self.period_s
-
     def wait_next(self) -> tuple[int, float, float]:
         """Wait for the next deadline (starting the grid now if not started).
 
         Returns:
-            ``(k, deadline, wake_time)``: the tick number, its deadline and the time the wait
-            ended [s]; ``0 <= wake_time - deadline < period_s`` (missed deadlines skipped).
+            ``(k, deadline, wake_time)`` [s]; ``0 <= wake_time - deadline < period_s``.
         """
         if self.t_start is None:
             self.start()
@@ -270,15 +196,12 @@ class Ticker:
 
 
 class TickerThread(threading.Thread):
-    """The thread started by :func:`run_ticker_thread`.
+    """A thread calling ``step(k, t)`` at every tick of ``ticker`` until ``stop`` is set.
 
-    Attributes:
-        ticker: its :class:`Ticker` (read ``t_start`` to map ``k`` to time).
-        error: the exception that ended the loop (the step raised), or None; ``stop`` is
-            then set. It is kept, not re-raised (no traceback on stderr): whoever joins the
-            thread reports it (``traceback`` holds the formatted traceback).
-        until: the loop ends before the first deadline at or after this time (ticker clock),
-            or None; ``reached_until`` says whether it ended so.
+    ``t`` is the tick's deadline (evenly spaced), not the wake time; lateness and step cost go to
+    ``stats``. ``until``: the loop ends before the first deadline at or after it (ticker clock),
+    then ``reached_until`` is True. ``error``: the exception the step raised (``stop`` is then
+    set), kept with its formatted ``traceback`` for whoever joins the thread, not re-raised.
     """
 
     def __init__(self, ticker: Ticker, step: Callable[[int, float], None],
@@ -312,10 +235,8 @@ def _tick_loop(
     stats: TickStats,
     until: float | None = None,
 ) -> bool:
-    """Tick until ``stop`` is set (checked after each wait) or a deadline reaches ``until``.
-
-    Returns True when it ended at ``until`` (that deadline is neither stepped nor recorded).
-    """
+    """Tick until ``stop`` is set (checked after each wait); True when a deadline reached ``until``
+    (that deadline is neither stepped nor recorded)."""
     clock = ticker.clock
     record = stats.record
     is_set = stop.is_set
@@ -328,8 +249,7 @@ def _tick_loop(
             return True
         step(k, deadline)
         record(wake - deadline, clock() - wake, wake)
-        if ticker.missed_ticks != missed:
-            stats.add_missed(ticker.missed_ticks - missed)
+        stats.missed_ticks += ticker.missed_ticks - missed
     return False
 
 
@@ -346,27 +266,10 @@ def run_ticker_thread(
     daemon: bool = True,
     switch_interval_s: float | None = None,
 ) -> TickerThread:
-    """Start a thread calling ``step(k, t)`` at every tick until ``stop`` is set.
+    """Start a :class:`TickerThread` on a new grid (tick 0 at once); ``join()`` it after setting ``stop``.
 
-    ``t`` is the tick's deadline on the grid (``t_start + k * period_s`` [s, ``clock``]), not
-    the wake time, so a step sees evenly spaced times; lateness (wake - deadline) and step
-    cost (wake to step end) go to ``stats``, skipped deadlines to ``stats.missed_ticks``.
-    The grid starts when the thread starts (tick 0 at once).
-
-    Args:
-        period_s: tick period [s].
-        step: the work of one tick; should take well under ``period_s``.
-        stop: set it to end the loop (within about one period); set by the thread itself if
-            ``step`` raises (see :class:`TickerThread`).
-        stats: where lateness and step cost are recorded.
-        spin_s: busy-wait before each deadline [s].
-        clock, sleep: injectable time source [s] and relative sleep [s].
-        name, daemon: thread name and daemon flag.
-        switch_interval_s: if given, ``sys.setswitchinterval(switch_interval_s)`` (process
-            wide!) so the tick thread gets the GIL sooner after waking (e.g. 0.0002).
-
-    Returns:
-        The started :class:`TickerThread`; ``join()`` it after setting ``stop``.
+    ``switch_interval_s``: if given, ``sys.setswitchinterval`` (process wide!) so the tick thread
+    gets the GIL sooner after waking (e.g. 0.0002).
     """
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
@@ -380,37 +283,26 @@ def _nothing(k: int, t: float) -> None:
     return None
 
 
-def _probe_capacity(duration_s: float | None, period_s: float) -> int:
-    if duration_s is None:
-        return DEFAULT_CAPACITY
-    return max(1, min(DEFAULT_CAPACITY, int(duration_s / period_s) + 16))
-
-
 def idle_probe(duration_s: float, period_s: float = 0.001, *, spin_s: float = 0.0001) -> dict[str, Any]:
-    """Run a bare sleep-spin tick loop (nothing to do) in this thread for ``duration_s``.
+    """Run a bare sleep-spin tick loop (nothing to do) in this thread for ``duration_s`` [s].
 
-    Returns:
-        :meth:`TickStats.summary` plus ``duration_s``, ``period_s``, ``spin_s``: the
-        machine's own lateness and missed ticks, the baseline for any timing result.
+    Returns :meth:`TickStats.summary` plus ``duration_s``, ``period_s``, ``spin_s``: the machine's
+    own lateness and missed ticks, the baseline for any timing result.
     """
     if not duration_s >= 0.0:
         raise ValueError("duration_s must be >= 0")
-    stats = TickStats(_probe_capacity(duration_s, period_s))
+    stats = TickStats(max(1, min(DEFAULT_CAPACITY, int(duration_s / period_s) + 16)))
     ticker = Ticker(period_s, spin_s=spin_s)
     ticker.start()
     assert ticker.t_start is not None
     _tick_loop(ticker, _nothing, threading.Event(), stats, until=ticker.t_start + duration_s)
-    out = stats.summary()
-    out.update(duration_s=duration_s, period_s=period_s, spin_s=spin_s)
-    return out
+    return stats.summary() | {"duration_s": duration_s, "period_s": period_s, "spin_s": spin_s}
 
 
 class ProbeThread:
-    """An idle probe on its own thread, to run beside something else.
-
-    In the same process it competes for the GIL and so measures what any thread of that
-    process gets; to measure the machine alone run ``python -m teleop.shared.runtime.pacing --probe S`` in
-    another process. Use as a context manager or ``start()`` / ``stop()``.
+    """An idle probe on its own thread, beside something else (a context manager, or ``start()`` /
+    ``stop()``). In one process it competes for the GIL, so it measures what any thread of that
+    process gets; for the machine alone run ``python -m teleop.shared.runtime.pacing --probe S``.
     """
 
     def __init__(
@@ -448,9 +340,7 @@ class ProbeThread:
         """The summary, after :meth:`stop` (the probe thread owns its stats while it runs)."""
         if self._thread is not None and self._thread.is_alive():
             raise RuntimeError("the probe is running: call stop() first")
-        out = self.stats.summary()
-        out.update(period_s=self.period_s, spin_s=self.spin_s)
-        return out
+        return self.stats.summary() | {"period_s": self.period_s, "spin_s": self.spin_s}
 
     def __enter__(self) -> ProbeThread:
         return self.start()
