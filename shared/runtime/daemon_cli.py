@@ -1,10 +1,8 @@
 """The station daemon's command line and settings: :class:`StationSettings`, the parser of
-``teleop-local`` / ``teleop-remote``, and how the scenario's ``[station]`` table,
-``--station-config`` and the flags combine (each overrides the last, every value checked, a
-flag's error naming the flag). ``--rearm`` (:func:`rearm_running`) signals running daemons.
+``teleop-local`` / ``teleop-remote``, the scenario's ``[station]``, ``--station-config`` and the
+flags combined (each overrides the last; a flag's error names the flag), ``--rearm``.
 
-No threads: all of it runs on the main thread before the daemon starts
-(:func:`teleop.shared.runtime.daemon.main_for`); the settings it makes are frozen.
+No threads: it all runs on the main thread before the daemon starts; the settings are frozen.
 """
 
 from __future__ import annotations
@@ -16,26 +14,22 @@ import signal
 import time
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import psutil
 from teleop.shared.config import ConfigError, check_keys, field_spec, get_table, load
+from teleop.shared.core.coupling import CouplingParams
 from teleop.shared.core.operator_input import SOURCES as OPERATOR_SOURCES
 from teleop.shared.core.operator_input import OperatorInputParams
+from teleop.shared.core.safety import SafetyParams
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.runtime import realtime
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, int_flag, writable_dir
 from teleop.shared.runtime.realtime import RealtimeSettings
 from teleop.shared.runtime.security import add_security_args
 from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, add_transport_args
-
-
-def _realtime(raw: Any, path: str, current: RealtimeSettings) -> RealtimeSettings:
-    if not isinstance(raw, Mapping):
-        raise ConfigError(path, f"expected a table, got {type(raw).__name__}")
-    return RealtimeSettings.from_config(raw, path, current)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,7 +57,7 @@ class StationSettings:
         "separately of the saved recording segments; beyond it the oldest are deleted")  # fmt: skip
     status_every: float = field_spec(0.0, unit="s", ge=0.0, le=3600.0, help="print a status line this often (0: "
         "every second on a terminal, never otherwise)")  # fmt: skip
-    realtime: RealtimeSettings = field_spec(RealtimeSettings(), parse=_realtime, help="[station.realtime]: "
+    realtime: RealtimeSettings = field_spec(RealtimeSettings(), help="[station.realtime]: "
         "SCHED_FIFO priority, CPU affinity, memory locking (nothing by default)")  # fmt: skip
     operator: OperatorInputParams = field_spec(OperatorInputParams(), help="[station.operator]: where the local "
         "station's operator comes from (the scenario's script by default)")  # fmt: skip
@@ -106,65 +100,50 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument(
         "--station-config",
-        default=None,
         metavar="FILE",
         help="TOML file with a [station] table over the scenario's (every field: scenarios/station-example.toml; "
         "default: the scenario's alone)",
     )
     parser.add_argument(
-        "--rate", type=float, default=None, help="tick rate, 10-10000 Hz (default: the scenario's [station], else 1000)"
+        "--rate", type=float, help="tick rate, 10-10000 Hz (default: the scenario's [station], else 1000)"
     )
     parser.add_argument(
         "--duration",
         type=float,
-        default=None,
         metavar="S",
         help="stop after S > 0 seconds of station time (default: until signalled)",
     )
     parser.add_argument(
         "--out",
-        default=None,
         metavar="DIR",
         help="directory for the trace and summary (created; must be writable; default: none written)",
     )
     parser.add_argument(
         "--start-at",
         type=float,
-        default=None,
         metavar="T",
         help="agreed start on the monotonic clock (s), set by teleop-demo (default: 0.5 s after start-up)",
     )
     parser.add_argument(
         "--start-at-file",
-        default=None,
         metavar="PATH",
         help="say ready in PATH.<side>.ready once started up, then wait (at most "
         f"{START_FILE_TIMEOUT_S:g} s) for the agreed start that teleop-demo / teleop-soak write into PATH "
         "when both daemons are ready (default: --start-at)",
     )
     parser.add_argument(
-        "--clock-offset",
-        type=float,
-        default=None,
-        metavar="S",
-        help="add S seconds to this station's clock (tests; default 0)",
+        "--clock-offset", type=float, metavar="S", help="add S seconds to this station's clock (tests; default 0)"
     )
     parser.add_argument(
         "--viewer",
-        default=None,
         help="rerun viewer: none | save[=PATH] | spawn | connect=URL (default: the scenario's [station], else none)",
     )
     parser.add_argument(
-        "--trace-decimation",
-        type=int,
-        default=None,
-        metavar="N",
-        help="keep every N-th tick in the trace (N >= 1; default 1)",
+        "--trace-decimation", type=int, metavar="N", help="keep every N-th tick in the trace (N >= 1; default 1)"
     )
     parser.add_argument(
         "--max-disk",
         type=float,
-        default=None,
         metavar="MB",
         help="disk budget of the trace, and of the saved recording (MiB each; oldest dropped first; default 2048)",
     )
@@ -201,11 +180,6 @@ def station_config_doc(path: str | None) -> Mapping[str, Any]:
 def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scenario:
     """The scenario with a ``--station-config``'s ``[station.coupling]`` / ``[station.safety]``
     applied over its own, key by key, and checked (an unknown key is refused)."""
-    from dataclasses import replace
-
-    from teleop.shared.core.coupling import CouplingParams
-    from teleop.shared.core.safety import SafetyParams
-
     merged = dict(scenario.station)
     for name in STATION_SUBTABLES:
         if name in station:
@@ -222,14 +196,12 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
     g = parser.add_argument_group("real-time scheduling and live status")
     g.add_argument(
         "--rt-priority",
-        default=None,
         metavar="N",
         help="run the tick thread SCHED_FIFO at priority N (1-99), the receiver at N-1 "
         "(needs root or CAP_SYS_NICE; a warning otherwise) [station.realtime] priority (default: normal scheduling)",
     )
     g.add_argument(
         "--cpu",
-        default=None,
         metavar="LIST",
         help="pin the tick thread to these CPUs, e.g. 1 or 0,2-3 [station.realtime] cpus (default: any CPU)",
     )
@@ -241,14 +213,12 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
     )
     g.add_argument(
         "--status-every",
-        default=None,
         metavar="S",
         help="print a status line every S seconds (default: every second on a terminal, else only mode changes)",
     )
     if side == "local":
         g.add_argument(
             "--operator",
-            default=None,
             metavar="SOURCE",
             help="scripted (the scenario's set-points) or zenoh (set-points on "
             "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source "
@@ -258,8 +228,6 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
 
 def live_settings_from_args(args: argparse.Namespace, settings: StationSettings) -> StationSettings:
     """``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every``, ``--operator`` over ``settings``."""
-    from dataclasses import replace
-
     rt = settings.realtime
     if getattr(args, "rt_priority", None) is not None:
         n = int_flag(args.rt_priority, "--rt-priority")

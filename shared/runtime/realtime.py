@@ -1,28 +1,15 @@
 """Real-time scheduling of a station daemon: opt-in, applied where allowed, always reported.
 
-What a daemon can ask for (``[station.realtime]`` of a scenario or ``--station-config``, or the
-flags ``--rt-priority N``, ``--cpu LIST``, ``--lock-memory``):
+``[station.realtime]`` (or ``--rt-priority N``, ``--cpu LIST``, ``--lock-memory``): ``priority``
+(1-99; 0, the default, leaves scheduling alone) runs the tick thread under ``SCHED_FIFO`` and the
+receiver thread one below it; ``cpus`` pins the tick thread alone (e.g. ``[0]`` or ``"0,2-3"``);
+``lock_memory`` calls ``mlockall(MCL_CURRENT | MCL_FUTURE)`` once start-up is done (RSS grows once).
+Where the system refuses (no root, ``CAP_SYS_NICE`` / ``CAP_IPC_LOCK``, ``RLIMIT_RTPRIO``, another
+OS) each request gives one warning line and the run goes on; what took effect is read back from
+the kernel (:func:`thread_scheduling`) for the summary.
 
-* ``priority`` (1-99): the tick thread runs under ``SCHED_FIFO`` at this priority, the
-  receiver thread (which stamps arrivals) one below it; every other thread keeps the normal
-  policy, and the telemetry worker process stays ``SCHED_IDLE`` (:mod:`teleop.shared.runtime.telemetry`).
-  0 (the default) leaves scheduling alone.
-* ``cpus``: the CPUs the tick thread may run on (its affinity), e.g. ``[0]`` or ``"0,2-3"``;
-  empty: any. The rest of the process is not pinned (Zenoh's and the receiver's threads
-  then use the other cores while the tick spins).
-* ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` once start-up is done (the
-  transport open, the threads started), so no page of the process is paged out or faults
-  in lazily during the run. Thread stacks and arenas mapped so far become resident: RSS
-  grows once at start-up.
-
-Where the system does not allow it (not root, no ``CAP_SYS_NICE`` / ``CAP_IPC_LOCK``, a zero
-``RLIMIT_RTPRIO``, another OS), each request that fails gives one warning line and the run
-goes on without it: real-time settings are never a reason not to start. What actually took
-effect is read back from the kernel (:func:`thread_scheduling`) for the summary.
-
-Thread note: these functions are called by the daemon's lifecycle thread (the asyncio main
-loop) with the native id of the thread to change; Linux applies ``sched_setscheduler`` and
-``sched_setaffinity`` per thread when given a thread id.
+Thread note: called by the daemon's lifecycle thread (the asyncio main loop) with the native id of
+the thread to change (Linux applies ``sched_setscheduler`` / ``sched_setaffinity`` per thread).
 """
 
 from __future__ import annotations
@@ -35,7 +22,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from teleop.shared.config import ConfigError, check_keys, get_int, join
+from teleop.shared.config import ConfigError, field_spec, join, load
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 CAP_SYS_NICE, CAP_IPC_LOCK = 23, 14
@@ -58,28 +45,20 @@ def available_cpus() -> frozenset[int]:
 
 def format_cpus(cpus: Iterable[int]) -> str:
     """``[0, 1, 2, 5]`` -> ``"0-2,5"``."""
-    out: list[str] = []
-    run: list[int] = []
+    runs: list[list[int]] = []
     for c in sorted(set(cpus)):
-        if run and c == run[-1] + 1:
-            run.append(c)
-            continue
-        if run:
-            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
-        run = [c]
-    if run:
-        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
-    return ",".join(out)
+        if runs and c == runs[-1][-1] + 1:
+            runs[-1].append(c)
+        else:
+            runs.append([c])
+    return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
 
 
 def parse_cpu_list(
     text: str | Iterable[int], where: str, *, available: frozenset[int] | None = None
 ) -> tuple[int, ...]:
-    """A CPU list (``"0"``, ``"0,2-3"``, or a list of ints) checked against the CPUs available.
-
-    Raises :class:`ConfigError` naming ``where`` and the reason (not a number, a reversed
-    range, a CPU that this process cannot use).
-    """
+    """A CPU list (``"0"``, ``"0,2-3"``, or a list of ints) checked against the CPUs available;
+    :class:`ConfigError` naming ``where`` and the reason otherwise."""
     cpus: set[int] = set()
     if isinstance(text, str):
         if not text.strip():
@@ -111,19 +90,24 @@ def parse_cpu_list(
     return tuple(sorted(cpus))
 
 
+def _cpus(raw: Any, path: str, current: tuple[int, ...]) -> tuple[int, ...]:
+    """``cpus`` of ``[station.realtime]``: a list, one number or ``"0,2-3"``; ``[]``: any CPU."""
+    if isinstance(raw, int) and not isinstance(raw, bool):
+        raw = [raw]
+    if not isinstance(raw, str | list | tuple):
+        raise ConfigError(path, f'expected a list of CPU numbers or a string like "0,2-3", got {raw!r}')
+    return () if isinstance(raw, list | tuple) and not raw else parse_cpu_list(raw, path)
+
+
 @dataclass(frozen=True, slots=True)
 class RealtimeSettings:
-    """What the daemon asks of the scheduler (see the module doc).
+    """What the daemon asks of the scheduler (``[station.realtime]``, see the module doc)."""
 
-    Attributes:
-        priority: SCHED_FIFO priority of the tick thread (1-99); 0 = normal scheduling.
-        cpus: the tick thread's CPU affinity; () = any CPU.
-        lock_memory: mlockall(MCL_CURRENT | MCL_FUTURE) after start-up.
-    """
-
-    priority: int = 0
-    cpus: tuple[int, ...] = ()
-    lock_memory: bool = False
+    priority: int = field_spec(
+        0, ge=0, le=PRIORITY_RANGE[1], help="SCHED_FIFO priority of the tick thread (1-99); 0: normal scheduling"
+    )
+    cpus: tuple[int, ...] = field_spec((), parse=_cpus, help='the tick thread\'s CPUs, e.g. [0] or "0,2-3"; []: any')
+    lock_memory: bool = field_spec(False, help="mlockall(MCL_CURRENT | MCL_FUTURE) after start-up")
 
     @property
     def requested(self) -> bool:
@@ -133,47 +117,30 @@ class RealtimeSettings:
     def from_config(
         cls, table: Mapping[str, Any], where: str, base: RealtimeSettings | None = None
     ) -> RealtimeSettings:
-        """Parse a ``[station.realtime]`` table over ``base``: ``priority`` (0 or 1-99),
-        ``cpus`` (a list or ``"0,2-3"``; ``[]``: any CPU), ``lock_memory`` (bool)."""
-        b = base or cls()
-        check_keys(table, {"priority", "cpus", "lock_memory"}, where)
-        priority = b.priority
-        if "priority" in table:
-            priority = get_int(table, "priority", where, min_value=0, max_value=PRIORITY_RANGE[1])
-        cpus = b.cpus
-        if "cpus" in table:
-            raw = table["cpus"]
-            if isinstance(raw, int) and not isinstance(raw, bool):
-                raw = [raw]
-            if not isinstance(raw, str | list | tuple):
-                raise ConfigError(
-                    join(where, "cpus"), f'expected a list of CPU numbers or a string like "0,2-3", got {raw!r}'
-                )
-            cpus = (
-                () if isinstance(raw, list | tuple) and not raw else parse_cpu_list(raw, join(where, "cpus"))
-            )  # []: any
-        lock = b.lock_memory
-        if "lock_memory" in table:
-            lock = table["lock_memory"]
-            if not isinstance(lock, bool):
-                raise ConfigError(join(where, "lock_memory"), f"expected true or false, got {lock!r}")
-        return cls(priority=priority, cpus=cpus, lock_memory=lock)
+        """Parse a ``[station.realtime]`` table over ``base`` (defaults when None)."""
+        return load(cls, table, where, base=base)
 
 
-# ------------------------------------------------------------------------------------------
-# Applying and reading back (the daemon's lifecycle thread)
-# ------------------------------------------------------------------------------------------
+# Applying and reading back (the daemon's lifecycle thread) --------------------------------
+
+
+def _proc_status(field: str) -> str | None:
+    """The first value of ``field`` (e.g. ``CapEff``) in /proc/self/status, None if unknown."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith(field + ":"):
+                return line.split()[1]
+    except OSError:
+        pass
+    return None
 
 
 def _capable(cap: int) -> bool:
     """Whether this process holds capability ``cap`` (its effective set in /proc/self/status)."""
     try:
-        for line in open("/proc/self/status"):
-            if line.startswith("CapEff:"):
-                return bool(int(line.split()[1], 16) >> cap & 1)
-    except (OSError, ValueError):
-        pass
-    return hasattr(os, "geteuid") and os.geteuid() == 0
+        return bool(int(_proc_status("CapEff") or "", 16) >> cap & 1)
+    except ValueError:
+        return hasattr(os, "geteuid") and os.geteuid() == 0
 
 
 def _rtprio_hint(priority: int) -> str:
@@ -209,13 +176,9 @@ def set_affinity(tid: int, cpus: tuple[int, ...], name: str) -> str | None:
     return None
 
 
-def _libc() -> Any:
-    return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-
-
 def _mlockall(flags: int) -> int:
     """``mlockall(flags)``: 0, or the errno of the failure."""
-    libc = _libc()
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
     if libc.mlockall(ctypes.c_int(flags)) != 0:
         return ctypes.get_errno() or 1
     return 0
@@ -224,9 +187,8 @@ def _mlockall(flags: int) -> int:
 def lock_memory() -> str | None:
     """``mlockall(MCL_CURRENT | MCL_FUTURE)``; a warning line when not allowed, else None.
 
-    Without ``CAP_IPC_LOCK`` the kernel bounds locked memory by ``RLIMIT_MEMLOCK``; locking
-    future pages under a finite bound would make later allocations fail, so the call is
-    then not made at all (unless the limit is unlimited).
+    Without ``CAP_IPC_LOCK`` under a finite ``RLIMIT_MEMLOCK`` it is not tried: locking future
+    pages under a bound would make later allocations fail.
     """
     soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
     if not _capable(CAP_IPC_LOCK) and soft != resource.RLIM_INFINITY:
@@ -242,17 +204,10 @@ def lock_memory() -> str | None:
 
 
 def locked_kib() -> int | None:
-    """Locked memory of this process (``VmLck`` in /proc/self/status, KiB), None if unknown.
-
-    Not zero by itself proves nothing: libraries lock a page or two of their own (key material).
-    """
-    try:
-        for line in open("/proc/self/status"):
-            if line.startswith("VmLck:"):
-                return int(line.split()[1])
-    except (OSError, ValueError):
-        pass
-    return None
+    """Locked memory of this process (``VmLck``, KiB), None if unknown (libraries lock a page or two
+    of their own: not zero proves nothing)."""
+    value = _proc_status("VmLck")
+    return int(value) if value is not None and value.isdigit() else None
 
 
 def thread_scheduling(tid: int) -> dict[str, Any]:
@@ -272,35 +227,29 @@ def thread_scheduling(tid: int) -> dict[str, Any]:
 
 
 def apply(settings: RealtimeSettings, *, tick_tid: int | None, receiver_tids: Iterable[int]) -> dict[str, Any]:
-    """Apply ``settings`` to the tick thread and the receiver thread(s), then lock memory.
-
-    Returns the report for the summary: ``requested``, ``tick`` and ``receiver`` (as read back
-    from the kernel), ``memory_locked`` and ``warnings`` (one line each; empty when all took).
-    """
+    """Apply ``settings`` to the tick and receiver thread(s), then lock memory; the summary's report:
+    ``requested``, ``tick`` and ``receiver`` (read back), ``memory_locked``, ``locked_kib``, ``warnings``."""
     warnings: list[str] = []
     receivers = list(receiver_tids)
     if settings.priority and tick_tid is not None:
         if (w := set_fifo(tick_tid, settings.priority, "tick")) is not None:
             warnings.append(w)
-        elif receivers:
+        else:
             for tid in receivers:
                 if (w := set_fifo(tid, max(PRIORITY_RANGE[0], settings.priority - 1), "receiver")) is not None:
                     warnings.append(w)
                     break
     if settings.cpus and tick_tid is not None and (w := set_affinity(tick_tid, settings.cpus, "tick")) is not None:
         warnings.append(w)
-    locked = False
-    if settings.lock_memory:
-        w = lock_memory()
-        locked = w is None
-        if w is not None:
-            warnings.append(w)
+    lock_warning = lock_memory() if settings.lock_memory else None
+    if lock_warning is not None:
+        warnings.append(lock_warning)
     return {
         "requested": {"priority": settings.priority, "cpus": format_cpus(settings.cpus) or None,
                       "lock_memory": settings.lock_memory},
         "tick": thread_scheduling(tick_tid) if tick_tid is not None else None,
         "receiver": thread_scheduling(receivers[0]) if receivers else None,
-        "memory_locked": locked,
+        "memory_locked": settings.lock_memory and lock_warning is None,
         "locked_kib": locked_kib(),
         "warnings": warnings,
     }  # fmt: skip
