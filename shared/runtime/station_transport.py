@@ -1,42 +1,27 @@
 """The network side of one station daemon, behind one object: :class:`StationTransport`.
 
-It carries everything a station daemon exchanges with its peer, over any
-:class:`teleop.shared.runtime.transport.interface.TransportLike` (Zenoh, or the in-memory hub of the tests), every
-message tagged and checked under the pair's :class:`~teleop.shared.protocol.wire.Authenticator`:
-
-* the peer's states, screened (length, header, MAC: no object built for what fails),
-  decoded, let through only for the epoch the handshake adopted, and stamped on arrival by a
-  receiver thread (:class:`StampedInbox`);
-* this station's own states (:meth:`StationTransport.publish`);
-* on the clock key, outside the delay emulation (:class:`SessionLink`): the session handshake
-  (HELLO, :class:`teleop.shared.protocol.handshake.Handshake`: who the peer is, and whether it runs what we
-  run) and the NTP-style clock exchange tied to its questions (:class:`~teleop.shared.protocol.handshake.ClockExchange`);
-* liveliness: this station's token, and whether the peer's token vanished;
-* this station's status record (:meth:`StationTransport.publish_status`, once a second) and,
-  on a local station driven from outside, the operator's set-points (a raw stamped inbox,
-  :class:`RawInbox`, :meth:`~StationTransport.drain_operator`; that key is the operator
-  certificate's under the access rules) and the feedback sent back to the operator.
+Over any :class:`~teleop.shared.runtime.transport.interface.TransportLike` (Zenoh, or the tests'
+in-memory hub), every message tagged and checked under the pair's
+:class:`~teleop.shared.protocol.wire.Authenticator`: the peer's states (screened before anything is
+built, let through only for the epoch the handshake adopted, stamped on arrival:
+:class:`StampedInbox`), this station's own states, the session handshake and clock exchange on the
+clock key (:class:`SessionLink`), liveliness, the status record, and on a local station driven from
+outside the operator's set-points (:class:`RawInbox`) and its feedback. See docs/SECURITY.md.
 
 Threads and who owns what:
 
-* the **caller of** :meth:`StationTransport.drain`, :meth:`~StationTransport.publish` and
-  :meth:`~StationTransport.peer_alive` (the daemon's tick thread) owns the publisher, the
-  liveliness watch and the "seen the peer's token" flag;
-* the **receiver thread** (``rx:...``) owns the state subscriber; it hands ``(t_arrival,
-  StateMsg)`` to a bounded deque (appends and pops are atomic), and its counters are ints
-  (in a dict whose keys are all there from the start) only it writes;
-* the **clock threads** (``clock-tx``: beacons and pings; ``clock-rx``: HELLO, PING, PONG)
-  own the clock publisher and subscriber; the handshake, the clock exchange and the offset
-  estimator are used under one lock; the handshake publishes what it established as one
-  immutable :class:`~teleop.shared.protocol.handshake.SessionView`, which the receiver thread reads;
-* the **operator receiver thread** (``rx:.../operator/setpoint``, only with
-  ``operator=True``) owns that subscriber, as the receiver thread owns the state's; the tick
-  thread drains it (:meth:`~StationTransport.drain_operator`);
-* the **supervisor** (the asyncio main loop) owns the status and feedback publishers
-  (:meth:`~StationTransport.publish_status`, :meth:`~StationTransport.publish_feedback`);
-* :meth:`~StationTransport.open` and :meth:`~StationTransport.close` belong to the thread
-  that runs the daemon's lifecycle (the asyncio main loop), before the tick starts and after
-  it has ended.
+* the tick thread (caller of :meth:`~StationTransport.drain`, :meth:`~StationTransport.publish`,
+  :meth:`~StationTransport.peer_alive`, :meth:`~StationTransport.drain_operator`) owns the state
+  publisher, the liveliness watch and the "seen the peer's token" flag;
+* each receiver thread (``rx:<key>``: the peer's states; the operator's set-points) owns its
+  subscriber and its counters (ints only it writes) and hands ``(t_arrival, item)`` to a bounded
+  deque (appends and pops are atomic) the tick drains;
+* the clock threads (``clock-tx``, ``clock-rx``) own the clock publisher and subscriber; the
+  handshake, clock exchange and offset estimator are used under one lock; the handshake publishes
+  an immutable :class:`~teleop.shared.protocol.handshake.SessionView` the state receiver reads;
+* the supervisor (the asyncio main loop) owns the status and feedback publishers, and runs
+  :meth:`~StationTransport.open` / :meth:`~StationTransport.close` before the tick starts and
+  after it has ended.
 """
 
 from __future__ import annotations
@@ -88,13 +73,9 @@ CLOCK_BUDGET_HZ = 2_000.0
 
 
 class RxBudget:
-    """Caps the messages a receiver thread handles: ``rate_hz``, counted per 1 ms slot.
-
-    A flood costs the process at most that many screenings a second (~1-5 us each: a few
-    per cent of a core, and so a bounded share of the tick's GIL time); beyond it the thread
-    sleeps out the slot and the transport's bounded buffer drops the oldest messages, genuine
-    ones included (loss the link counts), never ticks. ``throttled_s``: time spent so.
-    """
+    """Caps the messages a receiver thread handles at ``rate_hz``, counted per 1 ms slot: beyond it
+    the thread sleeps out the slot (``throttled_s`` in all) and the transport's bounded buffer drops
+    the oldest, so a flood costs samples, never ticks (docs/SECURITY.md)."""
 
     __slots__ = ("per_slot", "slot_s", "_start", "_count", "throttled_s")
 
@@ -120,10 +101,8 @@ class RxBudget:
 
 
 class StartupError(RuntimeError):
-    """The daemon could not start (a port in use, a certificate that does not load, ...).
-
-    ``str(exc)`` is one line naming the cause and the fix.
-    """
+    """The daemon could not start (a port in use, a certificate that does not load, ...): one line,
+    the cause and the fix."""
 
 
 def screen_and_decode(payload: bytes, auth: Authenticator, rejected: dict[str, int]) -> Any:
@@ -140,37 +119,57 @@ def screen_and_decode(payload: bytes, auth: Authenticator, rejected: dict[str, i
         return None
 
 
-class _Receiver:
-    """What both receiver threads share: a bounded deque the tick drains, the counters the
-    thread alone writes, the budget, and a close that is not taken for a loss.
-
-    Subclasses set up their own fields, then call :meth:`_start`, and implement ``_run``.
+class RawInbox:
+    """A receiver thread blocking on ``subscriber``: each payload is stamped on arrival and booked
+    against the budget (:class:`RxBudget`); what :meth:`_accept` lets through goes as ``(t_arrival,
+    item)`` to a bounded deque (``capacity``: the oldest go, counted in ``overflow``) the tick drains.
+    Here ``item`` is the payload as received (the operator's set-points, not wire messages). An end
+    of the subscription is a loss (``lost``) unless :meth:`close` ended it.
     """
 
-    _queue: collections.deque[Any]
-
-    def _init_receiver(
-        self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, budget_hz: float
+    def __init__(
+        self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, budget_hz: float = STATE_BUDGET_HZ
     ) -> None:
-        self._queue = collections.deque(maxlen=capacity)
+        self._queue: collections.deque[tuple[float, Any]] = collections.deque(maxlen=capacity)
         self._sub = subscriber
         self._clock = clock
         self.received = 0
         self.overflow = 0
         self.budget = RxBudget(budget_hz)
-        self.closing = False  # set by close(): an end of the subscription after it is not a loss
-        self.lost = False  # the subscription ended while nobody was closing it
+        self.closing = False
+        self.lost = False
         self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
+        self._thread.start()
+
+    def _accept(self, payload: bytes) -> Any:
+        """What to queue for ``payload`` (receiver thread), None to drop it."""
+        return payload
 
     def _run(self) -> None:
-        raise NotImplementedError
+        recv, clock, queue, spend, accept = self._sub.recv, self._clock, self._queue, self.budget.spend, self._accept
+        cap = queue.maxlen or 0
+        while True:
+            try:
+                payload = recv()
+            except TransportClosedError:
+                self.lost = not self.closing
+                return
+            t = clock()
+            self.received += 1
+            spend()
+            item = accept(payload)
+            if item is None:
+                continue
+            if len(queue) >= cap:
+                self.overflow += 1
+            queue.append((t, item))
 
     @property
     def native_id(self) -> int | None:
         """The receiver thread's kernel thread id (for its scheduling policy)."""
         return self._thread.native_id
 
-    def drain(self) -> list[Any]:
+    def drain(self) -> list[tuple[float, Any]]:
         """Everything let through since the last drain, oldest first (tick thread)."""
         queue = self._queue
         out = []
@@ -184,25 +183,16 @@ class _Receiver:
         self._thread.join(timeout=1.0)
 
 
-class StampedInbox(_Receiver):
-    """A receiver thread blocking on a subscriber; the tick drains ``(t_arrival, StateMsg)``.
-
-    Each payload is screened (:func:`teleop.shared.protocol.wire.screen`: length, header bytes, MAC) before
-    anything is built, then decoded; only a state of the peer's side, with the scenario's number
-    of joints (``dof``: any other is counted as ``rejected["dof"]``, never run) and of the epoch the
-    handshake adopted (``session()``) is queued. The rest is counted by reason
-    (``rejected``), or as ``unpaired`` (an authentic state of an epoch not adopted: before the
-    handshake, or forged by a key holder) or ``stale_epoch`` (a replaced epoch).
-
-    The deque is bounded (``capacity``): when the tick falls behind, the oldest samples go,
-    and are counted in ``overflow``. At most ``budget_hz`` messages a second are handled
-    (:class:`RxBudget`).
+class StampedInbox(RawInbox):
+    """The peer's states: each payload screened (length, header bytes, MAC: nothing built before),
+    decoded, and queued only if a state of the peer's side, of the scenario's ``dof`` and of the
+    epoch the handshake adopted (``session()``). The rest is counted: by reason in ``rejected``,
+    ``unpaired`` (an authentic state of an epoch not adopted) or ``stale_epoch`` (a replaced epoch).
     """
 
     def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
                  auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
                  budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None) -> None:  # fmt: skip
-        self._init_receiver(subscriber, clock, capacity, budget_hz)
         self._auth = auth
         self._peer_code = peer_code
         self._dof = dof
@@ -210,79 +200,36 @@ class StampedInbox(_Receiver):
         self.unpaired = 0
         self.stale_epoch = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
-        self._thread.start()
+        super().__init__(subscriber, clock, capacity, budget_hz)
 
-    def _run(self) -> None:
-        recv, clock, queue, auth = self._sub.recv, self._clock, self._queue, self._auth
-        rejected, peer, session, spend = self.rejected, self._peer_code, self._session, self.budget.spend
-        dof = self._dof
-        cap = queue.maxlen or 0
-        while True:
-            try:
-                payload = recv()
-            except TransportClosedError:
-                self.lost = not self.closing
-                return
-            t = clock()
-            self.received += 1
-            spend()
-            msg = screen_and_decode(payload, auth, rejected)
-            if msg is None:
-                continue
-            if type(msg) is not StateMsg:
-                rejected["kind"] += 1
-                continue
-            if msg.side != peer:
-                rejected["side"] += 1
-                continue
-            if dof is not None and len(msg.q) != dof:
-                rejected["dof"] += 1
-                continue
-            view = session()
-            if msg.epoch != view.peer_epoch:
-                if msg.epoch in view.stale:
-                    self.stale_epoch += 1
-                else:
-                    self.unpaired += 1
-                continue
-            if len(queue) >= cap:
-                self.overflow += 1
-            queue.append((t, msg))
-
-
-class RawInbox(_Receiver):
-    """A receiver thread handing ``(t_arrival, bytes)`` as received to a bounded deque (the
-    operator's set-points, not wire messages: their key is the operator certificate's)."""
-
-    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int) -> None:
-        self._init_receiver(subscriber, clock, capacity, STATE_BUDGET_HZ)
-        self._thread.start()
-
-    def _run(self) -> None:
-        recv, clock, queue, spend = self._sub.recv, self._clock, self._queue, self.budget.spend
-        cap = queue.maxlen or 0
-        while True:
-            try:
-                payload = recv()
-            except TransportClosedError:
-                self.lost = not self.closing
-                return
-            t = clock()
-            spend()
-            if len(queue) >= cap:
-                self.overflow += 1
-            queue.append((t, payload))
-            self.received += 1
+    def _accept(self, payload: bytes) -> StateMsg | None:
+        msg = screen_and_decode(payload, self._auth, self.rejected)
+        if msg is None:
+            return None
+        if type(msg) is not StateMsg:
+            reason = "kind"
+        elif msg.side != self._peer_code:
+            reason = "side"
+        elif self._dof is not None and len(msg.q) != self._dof:
+            reason = "dof"
+        else:
+            view = self._session()
+            if msg.epoch == view.peer_epoch:
+                return msg
+            if msg.epoch in view.stale:
+                self.stale_epoch += 1
+            else:
+                self.unpaired += 1
+            return None
+        self.rejected[reason] += 1
+        return None
 
 
 class SessionLink:
-    """The handshake and the clock exchange with the peer, on the clock keys (two threads).
-
-    ``clock-tx`` sends a HELLO beacon and (once the peer is adopted) a PING every period;
-    ``clock-rx`` screens what arrives (length, header, MAC), answers HELLOs and PINGs within
-    their budgets, and adds each PONG that matches a PING of ours to the offset estimator
-    (``peer_clock - own_clock``, s).
-    """
+    """The handshake and the clock exchange with the peer, on the clock keys: ``clock-tx`` sends a
+    HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` screens what
+    arrives, answers HELLOs and PINGs, and adds each PONG matching a PING of ours to the offset
+    estimator (``peer_clock - own_clock``, s)."""
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
@@ -296,7 +243,6 @@ class SessionLink:
         self.estimator = OffsetEstimator(window=64, keep=8)
         self._lock = threading.Lock()  # handshake, exchange, estimator
         self.samples = 0
-        self.received = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.budget = RxBudget(CLOCK_BUDGET_HZ)
         self.lost = False  # the exchange's subscription ended while nobody was closing it
@@ -337,7 +283,6 @@ class SessionLink:
                 self.lost = not self._stop.is_set()
                 return
             t_arrival = self.clock()
-            self.received += 1
             spend()
             msg = screen_and_decode(payload, auth, rejected)
             if msg is None:
@@ -413,18 +358,13 @@ class StationTransport:
     """The peer link of one station daemon over an injected transport (see the module doc).
 
     Args:
-        transport: a closed :class:`~teleop.shared.runtime.transport.interface.TransportLike`; :meth:`open` opens it
-            and :meth:`close` closes it.
-        session: the experiment's session name (the second chunk of every key).
-        side: ``"local"`` or ``"remote"``: this station.
-        clock: station time (s), used for arrival stamps and clock messages.
-        epoch: this process's epoch (clock messages carry it).
-        clock_sync_hz: ping and HELLO beacon rate of the clock key (Hz).
-        inbox_capacity: bounded receive queue (messages).
-        auth: the pair's authenticator (every message out is tagged, every one in checked).
-        agreement: what this station runs (the handshake refuses a peer that differs).
-        operator: also subscribe to the external operator's set-points (a local station
-            with ``--operator zenoh``) and declare the feedback publisher.
+        transport: an unopened transport; :meth:`open` opens it and :meth:`close` closes it.
+        session: the session name (the second chunk of every key); side: this station's.
+        clock: station time (s), for arrival stamps and clock messages; epoch: this process's.
+        clock_sync_hz: ping and HELLO beacon rate (Hz); inbox_capacity: bounded receive queue.
+        auth: the pair's authenticator; agreement: what this station runs (the handshake
+            refuses a peer that differs).
+        operator: also take the external operator's set-points and send its feedback.
     """
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
@@ -494,11 +434,8 @@ class StationTransport:
         self._publisher.put(payload)
 
     def peer_alive(self) -> bool:
-        """False once the peer's liveliness token was seen and then vanished.
-
-        Before the first sighting the watchdog on message arrival decides alone (a network or
-        access rule that hides tokens must not keep the stations from coupling).
-        """
+        """False once the peer's liveliness token was seen and then vanished (before that the
+        watchdog decides alone: a network that hides tokens must not keep the stations apart)."""
         alive = bool(self._watch is not None and self._watch.alive)
         self._peer_seen = self._peer_seen or alive
         return alive or not self._peer_seen
@@ -539,18 +476,13 @@ class StationTransport:
         """Receiver and clock-key counters (ints written by their own threads; copies)."""
         inbox, cs = self._inbox, self._clock_sync
         return {
-            "received": inbox.received if inbox else 0,
             "inbox_overflow": inbox.overflow if inbox else 0,
             "unpaired": inbox.unpaired if inbox else 0,
             "stale_epoch": inbox.stale_epoch if inbox else 0,
             "rejected_by_reason": {k: v for k, v in inbox.rejected.items() if v} if inbox else {},
             "clock_samples": cs.samples if cs else 0,
-            "clock_received": cs.received if cs else 0,
-            "clock_rejected": sum(cs.rejected.values()) if cs else 0,
             "clock_rejected_by_reason": {k: v for k, v in cs.rejected.items() if v} if cs else {},
             "throttled_s": (inbox.budget.throttled_s if inbox else 0.0) + (cs.budget.throttled_s if cs else 0.0),
-            "operator_received": self._operator_inbox.received if self._operator_inbox else 0,
-            "operator_overflow": self._operator_inbox.overflow if self._operator_inbox else 0,
         }
 
     def session_status(self) -> dict[str, Any]:
