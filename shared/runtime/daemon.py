@@ -1,41 +1,17 @@
 """The station daemon: a sans-I/O station under a real clock, over an injected transport.
 
-Both ``teleop-local`` and ``teleop-remote`` are this runner, handed their station class by
-their ``__main__`` (nothing in ``shared/`` imports a station). Its parts: this module (the
-supervisor: lifecycle, trace, summary, :func:`main_for`), :mod:`~teleop.shared.runtime.daemon_tick`
-(the tick thread's work), :mod:`~teleop.shared.runtime.daemon_live` (the live status),
-:mod:`~teleop.shared.runtime.daemon_cli` (the command line and :class:`StationSettings`).
-Threads (who owns what: :class:`StationDaemon`, :mod:`teleop.shared.runtime.station_transport`):
+Both ``teleop-local`` and ``teleop-remote`` are this runner, handed their station class by their
+``__main__``. Its parts: this module (the supervisor: lifecycle, trace, summary, :func:`main_for`),
+:mod:`~teleop.shared.runtime.daemon_tick` (the tick thread's work), :mod:`~teleop.shared.runtime.daemon_live`
+(the live status), :mod:`~teleop.shared.runtime.daemon_cli` (the command line, :class:`StationSettings`).
+Threads and who owns what: :class:`StationDaemon`, docs/ARCHITECTURE.md; everything is opened in
+one ``ExitStack`` and closed in reverse on every path. Exit codes (:mod:`teleop.shared.runtime.cli`):
+0 clean stop, 1 a failure while running (said at the end), 2 bad configuration or start-up error.
 
-* **tick thread** (:mod:`teleop.shared.runtime.pacing`): absolute deadlines on the monotonic
-  clock, sleep then spin; the work of each tick: :mod:`teleop.shared.runtime.daemon_tick`.
-* **receiver thread**: blocks on the subscriber, stamps each sample's arrival time, refuses
-  what fails the length, version or MAC check before building anything, lets through only
-  states of the adopted peer epoch and hands ``(t_arrival, StateMsg)`` to a bounded deque
-  the tick drains.
-* **clock threads**: on the clock key, outside the delay emulation: the session handshake
-  (the peer's epoch is adopted only when it proves the pair key, and only if it runs what
-  this station runs: :mod:`teleop.shared.protocol.handshake`) and the NTP-style ping-pong
-  (:mod:`teleop.shared.protocol.clock`), so one-way figures can be corrected across hosts.
-* **asyncio main loop** (the supervisor, here): the lifecycle (start-up, supervision, shutdown,
-  in the manner of uvicorn's server), signals (SIGINT/SIGTERM -> graceful stop), trace chunks
-  handed over by the tick and written every ``chunk_s``, telemetry stats from the tick's
-  snapshots, the live status (:mod:`teleop.shared.runtime.daemon_live`), the real-time settings
-  (:mod:`teleop.shared.runtime.realtime`), applied once the tick started.
-* **operator receiver thread** (local station with ``--operator zenoh``): stamps the
-  external set-points' arrivals; the tick hands them to the station's ``step``.
-
-Lifecycle: everything is opened inside one ``ExitStack`` and closed in reverse on every path.
-Exit codes (:mod:`teleop.shared.runtime.cli`): 0 clean stop, 1 a failure while running (the tick thread
-died, the transport was lost, a trace write failed: the run goes on controlling where it
-can and says so at the end), 2 bad configuration or a start-up error, one line each.
-
-Station time ``t`` (s) is the scenario's time: ``clock() - t_origin`` where ``clock`` is
-``time.perf_counter`` (CLOCK_MONOTONIC, shared by processes on one host) plus an injectable
-offset, and ``t_origin`` is the agreed start (``--start-at``, or ``--start-at-file``'s once both
-daemons are ready; one passed before the tick could start is said once, ``late_start_s``), or
-without one this process's own (0.5 s after it is built, later if its start-up took longer).
-Traces store absolute station time (``t_origin + t``) in ``t``, scenario time in ``t_scenario``.
+Station time ``t`` (s) is ``time.perf_counter() + offset - t_origin``: ``t_origin`` is the agreed
+start (``--start-at``, or ``--start-at-file``'s once both daemons are ready; one passed before the
+tick could start is said once, ``late_start_s``), or this process's own (0.5 s after it is built,
+later if its start-up took longer). Traces store ``t_origin + t`` in ``t``, ``t`` in ``t_scenario``.
 """
 
 from __future__ import annotations
@@ -43,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
+import itertools
 import json
 import math
 import os
@@ -92,37 +69,27 @@ class StationDaemon(TickWork, LiveStatus):
     """One station process: the station under a real clock, its transport, trace and telemetry.
 
     Args:
-        station_cls: the side's station class (``LocalStation`` / ``RemoteStation``), handed
-            over by the side's ``__main__``; the daemon builds it with its own epoch and period.
-        scenario: the parsed scenario.
-        settings: run-time settings (validated).
-        transport: an unopened :class:`~teleop.shared.runtime.transport.interface.TransportLike` (Zenoh, or the
-            in-memory hub of the tests); the daemon opens and closes it.
+        station_cls: the side's station class (``LocalStation`` / ``RemoteStation``); the daemon
+            builds it with its own epoch and period.
+        scenario, settings: the parsed scenario and the validated run-time settings.
+        transport: an unopened transport (Zenoh, or the tests' in-memory hub); opened and closed here.
         session: the session name (the second chunk of every key).
         start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
         telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
-        auth: the pair's :class:`~teleop.shared.protocol.wire.Authenticator` (``teleop.shared.runtime.keys``); the public
-            one of :func:`teleop.shared.protocol.wire.insecure` only when the operator said ``--insecure``.
-        console: where the live lines go (:class:`~teleop.shared.runtime.status.Console`); None: nowhere
-            (they are still kept in ``console.lines``).
+        console: where the live lines go; None: nowhere (still kept in ``console.lines``).
+        auth: the pair's authenticator (:mod:`teleop.shared.runtime.keys`).
 
-    Thread ownership (nothing else is shared; see also :mod:`teleop.shared.runtime.station_transport`):
+    Thread ownership (nothing else is shared):
 
-    * **tick thread** (the methods of :class:`~teleop.shared.runtime.daemon_tick.TickWork`): the station (and through it the coupling, link, law, plant), the
-      :class:`~teleop.shared.runtime.pacing.TickStats`, the latency histograms, the rows of the trace chunk
-      being filled, the raw latencies kept before the first clock estimate. It hands full
-      chunks to ``_chunks`` (a queue) and, when the supervisor asks (``_snapshot_wanted``),
-      publishes a :class:`LiveSnapshot` by one reference assignment. It pushes a
-      :class:`~teleop.shared.runtime.status.ModeChange` on ``_mode_events`` (a queue) when the coupling
-      changes mode (or the external operator's input its state), and, with an external
-      operator, leaves each tick's ``(row, input state)`` (an immutable tuple) in ``_feedback``
-      by one reference assignment, for the supervisor to send back to the operator.
-    * **asyncio main loop** (the supervisor: the methods here and those of
-      :class:`~teleop.shared.runtime.daemon_live.LiveStatus`): the lifecycle, the trace writer, the summary,
-      ``failures``; it publishes the clock offset for the tick as one immutable float
-      (``_offset``, None before the first estimate). It reads the tick thread's objects only
-      after that thread has ended. It owns the console, ``mode_changes``, the status and
-      feedback publishing and ``realtime_report``.
+    * **tick thread** (:class:`~teleop.shared.runtime.daemon_tick.TickWork`): the station, the tick
+      statistics and latency histograms, the trace rows being filled; it hands over full chunks
+      (``_chunks``), mode changes (``_mode_events``), a :class:`LiveSnapshot` when asked
+      (``_snapshot_wanted``) and the operator's ``_feedback`` (immutable, one reference each).
+    * **asyncio main loop** (the supervisor: the methods here and
+      :class:`~teleop.shared.runtime.daemon_live.LiveStatus`): the lifecycle, trace writer, summary,
+      ``failures``, console, status and feedback publishing, ``realtime_report``; it publishes the
+      clock offset for the tick as one immutable float (``_offset``) and reads the tick thread's
+      objects only after that thread has ended.
     * ``exit_reason`` is set once, by whoever stops the run first, under ``_stop_lock``.
     """
 
@@ -187,11 +154,7 @@ class StationDaemon(TickWork, LiveStatus):
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.late_start_s = 0.0  # how long after the agreed start the tick began (s); set at start-up
         self.proc = psutil.Process()
-        self._init_live(console)
-
-    def _init_live(self, console: Console | None) -> None:
-        """The live-status, real-time and external-operator parts (see the class doc for owners)."""
-        s = self.settings
+        # the live status, real time and the external operator (owners: see the class doc)
         self.prog = f"teleop-{self.side}"
         self.console = console if console is not None else NullConsole()
         self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
@@ -202,23 +165,17 @@ class StationDaemon(TickWork, LiveStatus):
         self.status_published = 0
         self.realtime_report: dict[str, Any] | None = None
         self._wall_start = time.perf_counter()
-        names = [name for name, _ in self.schema]
-        offsets = {}
-        i = 0
-        for name, width in self.schema:
-            offsets[name] = i
-            i += width
-        self._row_at = offsets
-        err = f"e_{self.side[0]}"
-        self._err_index = offsets[err] if err in names else None
+        starts = itertools.accumulate((width for _, width in self.schema), initial=0)
+        self._row_at = {name: i for (name, _), i in zip(self.schema, starts, strict=False)}
+        self._err_index = self._row_at.get(f"e_{self.side[0]}")
         self.operator: ExternalOperator | None = None
-        if s.operator.source == "zenoh":
+        if settings.operator.source == "zenoh":
             if not hasattr(self.station, "use_external_operator"):
                 raise ConfigError(
                     "station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one"
                 )
-            sc = self.scenario
-            self.operator = ExternalOperator(s.operator, {"remote": sc.remote.arm, "local": sc.local.arm})
+            arms = {"remote": scenario.remote.arm, "local": scenario.local.arm}
+            self.operator = ExternalOperator(settings.operator, arms)
             self.station.use_external_operator(self.operator)
 
     # time ---------------------------------------------------------------------------------
@@ -298,8 +255,7 @@ class StationDaemon(TickWork, LiveStatus):
         # neither side then ticks on after the other has gone (a spurious peer_dead hold).
         thread = TickerThread(ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", daemon=True,
                               until=s.duration or None)  # fmt: skip
-        rss = self.proc.memory_info().rss / 2**20
-        self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
+        self._reset_rss()
         thread.start()
         stack.callback(self._stop_ticker, thread)
         stack.callback(self.console.close)
@@ -324,8 +280,7 @@ class StationDaemon(TickWork, LiveStatus):
                                 receiver_tids=net.receiver_thread_ids() if net is not None else [])  # fmt: skip
         self.realtime_report = report
         if report["memory_locked"]:  # every mapped page is resident now: the run's RSS starts here
-            rss = self.proc.memory_info().rss / 2**20
-            self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
+            self._reset_rss()
         for line in report["warnings"]:
             self.console.warning(f"{self.prog}: warning: {line}")
         self.console.event(f"{self.prog}: realtime {realtime.describe(report)}")
@@ -443,6 +398,10 @@ class StationDaemon(TickWork, LiveStatus):
     def _telemetry_stats(self) -> dict[str, Any] | None:
         stats = getattr(self.telemetry, "stats", None)
         return stats() if callable(stats) else None
+
+    def _reset_rss(self) -> None:
+        rss = self.proc.memory_info().rss / 2**20
+        self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
 
     def _sample_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20

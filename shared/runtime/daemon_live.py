@@ -1,18 +1,16 @@
 """The supervisor's live status of a station daemon: events, status lines and records, feedback.
 
-:class:`LiveStatus` is a part of :class:`teleop.shared.runtime.daemon.StationDaemon` (a mixin: its
-methods run on the **asyncio main loop**, the supervisor, every loop turn and at shutdown; the
-formatting itself is :mod:`teleop.shared.runtime.status`): one line per coupling mode change (the
-events the tick pushes on a queue), a status line on a terminal or every ``--status-every``
-seconds, the status record on ``teleop/<session>/<side>/status`` once a second, the operator's
-feedback (20 Hz), and one line when the peer runs something else.
+:class:`LiveStatus` is a part (a mixin) of :class:`teleop.shared.runtime.daemon.StationDaemon` whose
+methods run on the **asyncio main loop** (the supervisor), every loop turn and at shutdown: one line
+per coupling mode change, a status line (on a terminal, or every ``--status-every`` s), the status
+record on ``teleop/<session>/<side>/status`` once a second, the operator's feedback (20 Hz), and
+one line when the peer runs something else. The formatting is :mod:`teleop.shared.runtime.status`.
 
 Thread ownership: the supervisor owns the console, ``mode_changes``, ``status_published``,
-``failures`` / ``said`` and the :class:`LiveSchedule`. From the tick thread it reads only what
-that thread handed over: the :class:`~teleop.shared.runtime.daemon_tick.LiveSnapshot` in
-``_snapshot`` and the ``(row, input state)`` in ``_feedback`` (immutable, replaced by one
-reference assignment), and the events it takes off ``_mode_events`` (a queue); it asks for a
-fresh snapshot through ``_snapshot_wanted`` (an event).
+``failures`` / ``said`` and the :class:`LiveSchedule`. Of the tick thread's it reads only what that
+thread handed over: ``_snapshot`` and ``_feedback`` (immutable, replaced by one reference
+assignment) and the events on ``_mode_events`` (a queue); it asks for a fresh snapshot through
+``_snapshot_wanted`` (an event).
 """
 
 from __future__ import annotations
@@ -48,46 +46,30 @@ _HOST = socket.gethostname()
 
 
 class LiveSchedule:
-    """When the supervisor next publishes the status record (every second), prints a status
-    line (every ``line_every`` s, 0: never) and sends the operator feedback (20 Hz)."""
+    """When the supervisor next publishes the status ``record`` (every second), prints a status
+    ``line`` (every ``line_every`` s, 0: never) and sends the operator ``feedback`` (20 Hz)."""
 
-    RECORD_S = 1.0
-    FEEDBACK_S = 0.05
     LEAD_S = 0.06  # ask the tick for a snapshot this long before it is due (the loop turns every 50 ms)
 
     def __init__(self, now: float, line_every: float, *, feedback: bool) -> None:
-        self.next_record = now + self.RECORD_S
-        self.line_every = line_every
-        self.next_line = now + line_every if line_every > 0 else math.inf
-        self.next_feedback = now if feedback else math.inf
+        self.period = {"record": 1.0, "line": line_every, "feedback": 0.05}
+        self.next_at = {
+            "record": now + 1.0,
+            "line": now + line_every if line_every > 0 else math.inf,
+            "feedback": now if feedback else math.inf,
+        }
         self.prev_record: LiveSnapshot | None = None
         self.prev_line: LiveSnapshot | None = None
 
     def snapshot_soon(self, now: float) -> bool:
-        return now >= min(self.next_record, self.next_line) - self.LEAD_S
+        return now >= min(self.next_at["record"], self.next_at["line"]) - self.LEAD_S
 
-    @staticmethod
-    def _advance(due: float, period: float, now: float) -> float:
-        """The next due time after one at ``due``: a period on, or a period from now when late by more."""
-        nxt = due + period
-        return nxt if nxt > now else now + period
-
-    def record_due(self, now: float) -> bool:
-        if now < self.next_record:
+    def due(self, what: str, now: float) -> bool:
+        """Whether ``what`` is due; if so its next time moves a period on (from now when late by more)."""
+        due, period = self.next_at[what], self.period[what]
+        if now < due:
             return False
-        self.next_record = self._advance(self.next_record, self.RECORD_S, now)
-        return True
-
-    def line_due(self, now: float) -> bool:
-        if now < self.next_line:
-            return False
-        self.next_line = self._advance(self.next_line, self.line_every, now)
-        return True
-
-    def feedback_due(self, now: float) -> bool:
-        if now < self.next_feedback:
-            return False
-        self.next_feedback = self._advance(self.next_feedback, self.FEEDBACK_S, now)
+        self.next_at[what] = due + period if due + period > now else now + period
         return True
 
 
@@ -162,17 +144,17 @@ class LiveStatus:
             self._snapshot_wanted.set()  # fresh by the time it is due
         snap = self._snapshot
         fresh = snap is not None and self.clock() - snap.t < 2.0 * LiveSchedule.LEAD_S
-        if fresh and snap is not live.prev_record and live.record_due(now):
+        if fresh and snap is not live.prev_record and live.due("record", now):
             assert snap is not None
             figures = status_figures(live.prev_record, snap)
             live.prev_record = snap
             self._publish_status(figures, snap)
-        if fresh and snap is not live.prev_line and live.line_due(now):
+        if fresh and snap is not live.prev_line and live.due("line", now):
             assert snap is not None
             figures = status_figures(live.prev_line, snap)
             live.prev_line = snap
             self.console.status(status_line(self.prog, figures))
-        if live.feedback_due(now):
+        if live.due("feedback", now):
             self._publish_feedback()
 
     def _publish_status(self, figures: Mapping[str, Any], snap: LiveSnapshot) -> None:

@@ -1,19 +1,18 @@
 """The tick thread's side of a station daemon: the work of one tick and what it hands over.
 
-:class:`TickWork` is a part of :class:`teleop.shared.runtime.daemon.StationDaemon` (a mixin: its
-methods run on the **tick thread** only, called by :class:`~teleop.shared.runtime.pacing.TickerThread`
-once per period). Per tick it drains the arrival-stamped inbox, calls ``station.step`` (the
-station's only door: it returns a :class:`~teleop.shared.core.station.StepResult`), times the samples
-the record says were accepted as new, publishes the record's outbox, keeps the row.
+:class:`TickWork` is a part (a mixin) of :class:`teleop.shared.runtime.daemon.StationDaemon` whose
+methods run on the **tick thread** only, once per period: drain the arrival-stamped inbox, call
+``station.step`` (the station's one door, a :class:`~teleop.shared.core.station.StepResult`), time the
+samples it accepted as new, publish its outbox, keep the row.
 
-Thread ownership: the tick thread owns the station (and through it the coupling, link, law,
-plant), the :class:`~teleop.shared.runtime.pacing.TickStats`, the latency histograms, the rows of
-the trace chunk being filled, the raw latencies kept before the first clock estimate, and what it
-last saw of the coupling mode and the operator's state. It hands over, and never touches again:
-full chunks on ``_chunks`` (a queue), :class:`~teleop.shared.runtime.status.ModeChange` events on
-``_mode_events`` (a queue), a :class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in
-``_feedback`` (immutable, one reference assignment each). It reads only two things the supervisor
-writes: ``_offset`` (one immutable float) and the ``_commands`` and ``_snapshot_wanted`` signals.
+Thread ownership: the tick thread owns the station (and its coupling, link, law, plant), the
+:class:`~teleop.shared.runtime.pacing.TickStats`, the latency histograms, the trace rows being filled,
+the raw latencies kept before the first clock estimate, and what it last saw of the coupling mode and
+the operator's state. It hands over, never to touch again: full chunks on ``_chunks`` and
+:class:`~teleop.shared.runtime.status.ModeChange` events on ``_mode_events`` (queues), a
+:class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in ``_feedback`` (immutable, one
+reference assignment each). It reads from the supervisor only ``_offset`` (one immutable float) and
+the ``_commands`` and ``_snapshot_wanted`` signals.
 """
 
 from __future__ import annotations
@@ -37,9 +36,8 @@ from teleop.shared.runtime.status import ModeChange, mode_reason
 
 
 def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict[str, Any]:
-    """The station's link counters plus what the receiver thread refused before the station
-    saw it: ``rejected`` (by reason: length, version, mac, ...), ``stale_epoch``, and
-    ``unpaired`` (authentic states of an epoch the handshake did not adopt)."""
+    """The station's link counters plus what the receiver thread refused before the station saw it
+    (``rejected`` by reason, ``stale_epoch``, ``unpaired``, ``inbox_overflow``, the throttled time)."""
     by_reason = dict(link.get("rejected_by_reason", {}))
     for reason, n in net.get("rejected_by_reason", {}).items():
         by_reason[reason] = by_reason.get(reason, 0) + n
@@ -55,19 +53,9 @@ def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict
 
 @dataclass(frozen=True)
 class LiveSnapshot:
-    """What the tick thread publishes for the supervisor: copies, never written again.
-
-    Attributes:
-        t: station time of the snapshot (s).
-        ticks: the tick statistics (:class:`~teleop.shared.runtime.pacing.TickSnapshot`).
-        link: the link counters (a fresh dict, see :meth:`teleop.shared.protocol.link.LinkReceiver.stats`).
-        mode: the coupling mode's name.
-        latency: a copy of the transport latency histogram (us), None if not taken.
-        error_rad: max |e| of the tick's coordination error (rad), NaN if unknown.
-        holds: holds so far.
-        peer_epoch: the peer session's epoch, None before its first sample.
-        operator_state: the external operator's state (``live``, ``holding``, ...), or None.
-    """
+    """What the tick thread publishes for the supervisor at station time ``t`` (s): copies (the tick
+    statistics, the link counters, the transport latency histogram in us), the mode's name, max |e|
+    (rad, NaN if unknown), holds so far, the peer's epoch and the external operator's state (or None)."""
 
     t: float
     ticks: TickSnapshot
