@@ -79,13 +79,6 @@ def no_default_to_show(action: argparse.Action) -> bool:
     )
 
 
-def version_line(prog: str) -> str:
-    """``PROG VERSION``, e.g. ``teleop-sim 0.1.0`` (``python -m`` left out of a module's name)."""
-    from teleop import __version__
-
-    return f"{prog.removeprefix('python -m ')} {__version__}"
-
-
 def command_parser(prog: str, summary: str, example: str | Sequence[str], *, epilog: str | None = None,
                    parser_class: type[argparse.ArgumentParser] = argparse.ArgumentParser,
                    **kwargs: Any) -> argparse.ArgumentParser:  # fmt: skip
@@ -104,15 +97,17 @@ def command_parser(prog: str, summary: str, example: str | Sequence[str], *, epi
 
 
 class _VersionAction(argparse.Action):
-    """``--version``: prints :func:`version_line` and exits 0, reading the version only then
-    (importlib.metadata costs ~50 ms, which every other run of a command would pay)."""
+    """``--version``: prints ``PROG VERSION`` (``python -m`` left out) and exits 0, reading the version
+    only then (importlib.metadata costs ~50 ms, which every other run of a command would pay)."""
 
     def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, help: str | None = None) -> None:
         super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
 
     def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
                  option_string: str | None = None) -> None:  # fmt: skip
-        print(version_line(parser.prog))
+        from teleop import __version__
+
+        print(f"{parser.prog.removeprefix('python -m ')} {__version__}")
         parser.exit()
 
 
@@ -126,12 +121,8 @@ def fail_line(prog: str, message: str) -> None:
 
 
 def run_command(prog: str, body: Callable[[], int], *, debug: bool = False) -> int:
-    """Run a command's body and turn what it raises into one line and an exit code.
-
-    ``ConfigError`` -> "bad configuration", :class:`UsageError` and start-up errors -> their
-    line (both 2); ``OSError`` -> its text (2); ``KeyboardInterrupt`` -> 130; anything else
-    is a failure of the run (1) with a hint to use ``--debug``.
-    """
+    """Run a command's body, turning what it raises into one line and an exit code: a config,
+    usage, start-up or OS error 2, ``KeyboardInterrupt`` 130, anything else 1 (a hint to ``--debug``)."""
     from teleop.shared.runtime.station_transport import StartupError
 
     try:

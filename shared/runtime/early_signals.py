@@ -1,21 +1,13 @@
 """SIGTERM while a station daemon is still starting: a clean stop, never death by the signal.
 
-The orchestrators (``teleop-demo``, ``teleop-soak``: :mod:`teleop.tools.pair`) stop a daemon with
-SIGTERM when its peer died, and that daemon may still be starting: importing numpy, numba,
-zenoh (1-2 s of a loaded VM), reading its configuration, opening its session. Until the
-daemon's asyncio handler is up, Python's default action would kill it (exit -15, no line).
-Two stages close that window, each a handler run on the main thread:
-
-* :func:`stop_at_once`, the entry points' first statement (before the heavy imports): nothing
-  is open yet, so the handler says one line on stderr and exits 0 (a signal is a clean stop,
-  :data:`teleop.shared.runtime.cli.EXIT_OK`) at once.
-* :func:`defer_stop`, from :func:`teleop.shared.runtime.daemon.main_for` on (things are built
-  that must be closed): the handler only records the signal; the daemon takes it with
-  :func:`take_pending_stop` once its own handler is installed and stops before its first tick
-  (its summary says ``exit_reason`` SIGTERM).
-
-What is left: the interpreter's own start and the package's ``__init__`` (tens of ms) before
-:func:`stop_at_once` runs. Only the standard library is imported here: it runs first.
+The orchestrators (:mod:`teleop.tools.pair`) stop a daemon with SIGTERM when its peer died, and it
+may still be importing numpy, numba, zenoh (1-2 s on a loaded VM) or opening its session, before its
+asyncio handler is up. Two handlers, run on the main thread, close that window:
+:func:`stop_at_once`, the entry points' first statement (nothing is open yet: one line on stderr,
+exit 0 at once), then :func:`defer_stop` from :func:`teleop.shared.runtime.daemon.main_for` on
+(things to close exist): the signal is only recorded, and the daemon takes it with
+:func:`take_pending_stop` once its own handler is installed and stops before its first tick.
+Only the standard library is imported here: it runs first.
 """
 
 from __future__ import annotations

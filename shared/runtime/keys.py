@@ -87,7 +87,6 @@ def add_key_args(group: Any) -> None:
     """``--key-file`` and ``--insecure`` on a daemon's parser (an argparse group)."""
     group.add_argument(
         "--key-file",
-        default=None,
         metavar="FILE",
         help="the pair's key (mode 0600; teleop-keys or teleop-certs writes one, teleop-demo one per run); "
         "every message is authenticated with it. Default with --tls-dir: DIR/teleop-SESSION.pairkey",
@@ -97,11 +96,8 @@ def add_key_args(group: Any) -> None:
 
 
 def auth_from_args(args: Any, session: str, *, prog: str) -> Authenticator:
-    """The daemon's authenticator from ``--key-file`` / ``--tls-dir`` / ``--insecure``.
-
-    Raises :class:`KeyFileError` (exit 2) for a bad key file, for both flags at once, and for
-    neither a key nor ``--insecure``; prints one warning line for ``--insecure``.
-    """
+    """The daemon's authenticator from ``--key-file`` / ``--tls-dir`` / ``--insecure``: :class:`KeyFileError`
+    (exit 2) for a bad key file, both flags or neither; one warning line for ``--insecure``."""
     key_file = getattr(args, "key_file", None)
     if key_file is not None and getattr(args, "insecure", False):
         raise KeyFileError("--key-file and --insecure exclude each other")

@@ -1,57 +1,25 @@
 """Zenoh access control for a station pair: only the pair's certificates, only the pair's keys.
 
-Certificates name a **pair**, not a role: ``teleop-certs DIR PAIR`` issues
-``teleop-PAIR-local`` and ``teleop-PAIR-remote`` (:func:`pair_common_name`), and the pair
-runs under session ``PAIR`` (its keys are ``teleop/PAIR/...``). :func:`station_access_control`
-builds the ``access_control`` section of a station's Zenoh configuration (eclipse-zenoh 1.10
-schema: ``enabled``, ``default_permission``, ``rules``, ``subjects``, ``policies``). With
-``default_permission = "deny"`` every message that no rule allows is dropped, in both
-directions; the one subject is the paired station's certificate, and the rules give it only
-its own side of its own pair (state, clock, liveliness, and any status key a daemon adds):
-
-=========  ======================================  =========================================
-flow       what the peer (certificate CN = peer)   keys
-=========  ======================================  =========================================
-ingress    ``put``, ``liveliness_token``           ``teleop/PAIR/{peer}/**``
-ingress    ``declare_subscriber``,                 ``teleop/PAIR/{own}/**``
-           ``declare_liveliness_subscriber``,
-           ``liveliness_query``
-egress     ``put``, ``liveliness_token``           ``teleop/PAIR/{own}/**``
-egress     ``declare_subscriber``,                 ``teleop/PAIR/{peer}/**``
-           ``declare_liveliness_subscriber``,
-           ``liveliness_query``
-=========  ======================================  =========================================
-
-So a station of another pair signed by the same CA (``teleop-OTHER-local``) is a subject of
-no rule: it can neither put on nor subscribe to this pair's keys (tests/test_security.py
-shows it with two pairs from one CA).
-
-Beside the pair, a station's status record (``{own}/status``, :mod:`teleop.shared.runtime.status`) may go
-to a monitor (``teleop-status``, certificate CN ``teleop-status``, lab-wide: it may subscribe
-to that key and watch the station's liveliness, nothing else), and a local station's
-external operator (CN ``teleop-PAIR-operator``: the pair's, like its stations) may put on
-``teleop/PAIR/operator/setpoint`` and hear ``.../operator/feedback``. Only the station's own
-certificate publishes its status key: the monitor may put nothing, and through a router the
-router's rules (:func:`router_access_control`) take ``{side}/**`` from ``{side}``'s
-certificate only.
-
-The subject is the peer's certificate common name (``cert_common_names``), which Zenoh
-only knows on a TLS link with mutual authentication (``enable_mtls``): with plain TCP no
-subject matches and everything is denied. Egress ``declare_subscriber`` is needed in peer
-mode: a publisher only sends to peers whose subscriptions it has heard of. Zenoh ids are not
-authenticated and are never used as identities here. Independently of all this, every
-message carries a MAC under the pair key (:mod:`teleop.shared.protocol.wire`, :mod:`teleop.shared.runtime.keys`).
-
-A certificate from another CA, or none, is refused at the TLS handshake (``open()`` still
-succeeds in peer mode: the session simply has no peer). A certificate from the right CA
-with another common name connects, but no rule names it, so its puts are dropped on
-ingress and nothing is sent to it.
+Certificates name a **pair**, not a role: ``teleop-certs DIR PAIR`` issues ``teleop-PAIR-local``,
+``teleop-PAIR-remote`` and ``teleop-PAIR-operator`` (:func:`pair_common_name`), and the pair runs
+under session ``PAIR`` (keys ``teleop/PAIR/...``). :func:`station_access_control` builds a station's
+``access_control`` section (eclipse-zenoh 1.10 schema) with ``default_permission = "deny"``: the
+paired station's certificate (the one subject; Zenoh knows it only over mutual TLS) may put and
+declare tokens on its own side's keys ``teleop/PAIR/{peer}/**`` and listen on ours, in both flows;
+the lab-wide monitor (``teleop-status``) may only read the station's status key and watch its
+token; the pair's operator may only put set-points for its local station and hear the feedback.
+A station of another pair from the same CA is a subject of no rule: denied everything. Through a
+router, :func:`router_access_control` enforces the same per station. Independently, every message
+carries a MAC under the pair key (:mod:`teleop.shared.protocol.wire`). See docs/SECURITY.md.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
+from teleop.shared.config import ConfigError
 from teleop.shared.runtime.keys import add_key_args
 from teleop.shared.runtime.transport.interface import liveliness_key, operator_key, status_key, validate_session
 from teleop.shared.side import SIDES
@@ -81,28 +49,41 @@ def _rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict
 
 _PUBLISH = ["put", "liveliness_token"]
 _LISTEN = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+_WATCH = ["declare_liveliness_subscriber", "liveliness_query"]
+
+
+def _ids(rules: list[dict[str, Any]]) -> list[str]:
+    return [r["id"] for r in rules]
+
+
+def _section(rules: list[dict[str, Any]], grants: list[tuple[str, str, str, list[str]]]) -> dict[str, Any]:
+    """An ``access_control`` section: deny by default, ``rules``, and per grant ``(subject id,
+    certificate CN, policy id, rule ids)`` a subject and its policy."""
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": who, "cert_common_names": [cn]} for who, cn, _, _ in grants],
+        "policies": [{"id": policy, "rules": ids, "subjects": [who]} for who, _, policy, ids in grants],
+    }
 
 
 def station_access_control(side: str, session: str, peer_common_name: str | None = None, *,
                            monitor_common_name: str | None = MONITOR_COMMON_NAME,
                            operator_common_name: str | None = "",
                            relay: bool = False) -> dict[str, Any]:  # fmt: skip
-    """The ``access_control`` section of ``side``'s Zenoh config for pair ``session``.
+    """The ``access_control`` section of ``side``'s Zenoh config for pair ``session`` (JSON-ready,
+    for :attr:`teleop.shared.runtime.transport.settings.TransportConfig.access_control`).
 
     Args:
         side: ``"local"`` or ``"remote"`` (this station).
         session: the pair's name (the second key chunk).
-        peer_common_name: the paired station's certificate CN (default
-            :func:`pair_common_name` of the other side).
-        monitor_common_name: the CN of a ``teleop-status`` that may read this station's status
-            (None: none).
+        peer_common_name: the paired station's certificate CN (default :func:`pair_common_name`).
+        monitor_common_name: the CN of a ``teleop-status`` that may read the status (None: none).
         operator_common_name: the CN of an external operator that may drive a local station
             (default ``teleop-PAIR-operator``; None: none; the remote has no operator).
         relay: the peer subject is a router (client mode): it relays the monitor's and the
             operator's traffic too, so it gets their rules (the router checks who sends).
-
-    Returns:
-        A JSON-ready dict for :attr:`teleop.shared.runtime.transport.settings.TransportConfig.access_control`.
     """
     if side not in SIDES:
         raise ValueError(f"side must be local or remote, got {side!r}")
@@ -111,17 +92,16 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
     if operator_common_name == "":
         operator_common_name = pair_common_name(session, "operator")
     own, theirs = [pair_keys(session, side)], [pair_keys(session, peer)]
-    rules = [
+    pair_rules = [
         _rule("peer-publishes-in", "ingress", _PUBLISH, theirs),
         _rule("peer-listens-in", "ingress", _LISTEN, own),
         _rule("own-publishes-out", "egress", _PUBLISH, own),
         _rule("own-listens-out", "egress", _LISTEN, theirs),
     ]
-    pair = [r["id"] for r in rules]
     own_status, own_alive = [status_key(session, side)], [liveliness_key(session, side)]
     status_rules = [  # exact keys: the monitor reads the status and watches the token, nothing else
         _rule("status-interest-in", "ingress", ["declare_subscriber"], own_status),
-        _rule("status-watch-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], own_alive),
+        _rule("status-watch-in", "ingress", _WATCH, own_alive),
         _rule("own-status-out", "egress", ["put"], own_status),
         _rule("own-token-to-monitor", "egress", ["liveliness_token"], own_alive),
     ]
@@ -132,18 +112,13 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
         _rule("feedback-interest-in", "ingress", ["declare_subscriber"], feedback),
         _rule("own-feedback-out", "egress", ["put"], feedback),
     ] if side == "local" else []  # fmt: skip
-    rules += status_rules + operator_rules
-    subjects = [{"id": "paired-station", "cert_common_names": [cn]}]
-    policies = [{"id": "pair", "rules": pair, "subjects": ["paired-station"]}]
-    if relay:  # a router in between: it relays the status and the operator (it checks who sends what)
-        policies[0]["rules"] = pair + [r["id"] for r in status_rules + operator_rules]
+    relayed = _ids(status_rules + operator_rules) if relay else []  # a router relays the monitor and the operator
+    grants = [("paired-station", cn, "pair", _ids(pair_rules) + relayed)]
     if monitor_common_name:
-        subjects.append({"id": "status-monitor", "cert_common_names": [monitor_common_name]})
-        policies.append({"id": "monitor", "rules": [r["id"] for r in status_rules], "subjects": ["status-monitor"]})
+        grants.append(("status-monitor", monitor_common_name, "monitor", _ids(status_rules)))
     if operator_rules and operator_common_name:
-        subjects.append({"id": "operator", "cert_common_names": [operator_common_name]})
-        policies.append({"id": "operator", "rules": [r["id"] for r in operator_rules], "subjects": ["operator"]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+        grants.append(("operator", operator_common_name, "operator", _ids(operator_rules)))
+    return _section(pair_rules + status_rules + operator_rules, grants)
 
 
 # --------------------------------------------------------------------------------------------
@@ -153,12 +128,10 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
 
 def add_security_args(parser: Any) -> Any:
     """Add ``--key-file``, ``--insecure``, ``--tls-dir``, ``--peer-cn`` and ``--[no-]access-control``."""
-    k = parser.add_argument_group("authentication of every message (pair key)")
-    add_key_args(k)
+    add_key_args(parser.add_argument_group("authentication of every message (pair key)"))
     g = parser.add_argument_group("mutual TLS and access control")
     g.add_argument(
         "--tls-dir",
-        default=None,
         metavar="DIR",
         help="teleop-certs directory: ca.pem and teleop-<session>-<side>.pem/.key, mutual TLS, access "
         "control allowing only the paired station on the pair's keys (use tls/ endpoints), and the pair key "
@@ -166,7 +139,6 @@ def add_security_args(parser: Any) -> Any:
     )
     g.add_argument(
         "--peer-cn",
-        default=None,
         metavar="NAME",
         help="certificate common name of the paired station (default teleop-<session>-<peer>); implies --access-control",
     )
@@ -183,10 +155,6 @@ def add_security_args(parser: Any) -> Any:
 
 def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[str, Any]:
     """The TLS fields ``--tls-dir`` implies (CA, this pair's certificate and key for ``side``, mutual TLS)."""
-    from pathlib import Path
-
-    from teleop.shared.config import ConfigError
-
     tls_dir = getattr(args, "tls_dir", None)
     if tls_dir is None:
         return {}
@@ -208,15 +176,10 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
     Access control is on with ``--access-control``, ``--peer-cn`` or ``--tls-dir`` (unless
     ``--no-access-control``). The subject is ``--peer-cn``, by default the other station's
-    ``teleop-certs`` name for this pair (``teleop-SESSION-PEER``), or ``teleop-router`` in client mode (the router then enforces which
-    station may publish what: :func:`router_access_control`). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints: on
-    another link no certificate names the peer, so every message would be denied; both are
-    refused with :class:`~teleop.shared.config.ConfigError`.
+    ``teleop-certs`` name for this pair, or ``teleop-router`` in client mode (the router then enforces
+    which station may publish what). It needs mutual TLS and ``tls/`` (or ``quic/``) endpoints (on
+    another link no certificate names the peer: everything would be denied), else :class:`ConfigError`.
     """
-    from dataclasses import replace
-
-    from teleop.shared.config import ConfigError
-
     peer = "remote" if side == "local" else "local"
     acl = getattr(args, "access_control", None)
     peer_cn = getattr(args, "peer_cn", None)
@@ -237,13 +200,8 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
 
 def transport_from_args(args: Any, side: str) -> Any:
-    """A daemon's :class:`~teleop.shared.runtime.transport.settings.TransportConfig` from its flags, security included.
-
-    ``--tls-dir`` fills in the TLS files first, so explicit ``--tls-*`` flags override them;
-    then the access rules (:func:`security_from_args`).
-    """
-    from dataclasses import replace
-
+    """A daemon's :class:`~teleop.shared.runtime.transport.settings.TransportConfig` from its flags:
+    ``--tls-dir``'s files first (explicit ``--tls-*`` flags override them), then the access rules."""
     from teleop.shared.runtime.transport.settings import default_for_side, transport_config_from_args
 
     session = getattr(args, "session", None) or default_for_side(side).session
@@ -262,26 +220,21 @@ def router_access_control(
 ) -> dict[str, Any]:
     """The ``access_control`` section of a router between the stations of ``pairs`` (client mode).
 
-    Each station's certificate (``teleop-PAIR-SIDE``) may put only on its own side's keys of
-    its own pair and declare its own liveliness token there, and subscribe only to the other
-    side's; the router forwards only those (egress rules per destination station). The pair's
-    operator (``teleop-PAIR-operator``) may put set-points for that pair's local station and
-    hear its feedback; the monitor (``teleop-status``) may subscribe to every status key and
-    watch every token. Anyone else, a station of another pair included, is denied everything.
+    Each station's certificate (``teleop-PAIR-SIDE``) may put only on its own side's keys of its own
+    pair and subscribe only to the other side's (the router forwards only those); the pair's operator
+    may put set-points for its local station and hear the feedback; the monitor may subscribe to
+    every status key and watch every token. Anyone else is denied everything.
     """
-    names = [pairs] if isinstance(pairs, str) else list(pairs)
     rules: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
+    grants: list[tuple[str, str, str, list[str]]] = []
 
     def grant(who: str, cn: str, mine: list[dict[str, Any]]) -> None:
         rules.extend(mine)
-        subjects.append({"id": who, "cert_common_names": [cn]})
-        policies.append({"id": f"{who}-policy", "rules": [r["id"] for r in mine], "subjects": [who]})
+        grants.append((who, cn, f"{who}-policy", _ids(mine)))
 
     statuses: list[str] = []
     tokens: list[str] = []
-    for pair in names:
+    for pair in [pairs] if isinstance(pairs, str) else list(pairs):
         setpoint, feedback = [operator_key(pair, "setpoint")], [operator_key(pair, "feedback")]
         for side in SIDES:
             peer = "remote" if side == "local" else "local"
@@ -311,27 +264,22 @@ def router_access_control(
         ])  # fmt: skip
     grant("monitor", monitor_cn, [
         _rule("monitor-interest-in", "ingress", ["declare_subscriber"], statuses),
-        _rule("monitor-watches-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
+        _rule("monitor-watches-in", "ingress", _WATCH, tokens),
         _rule("monitor-status-out", "egress", ["put"], statuses),
         _rule("monitor-tokens-out", "egress", ["liveliness_token"], tokens),
     ])  # fmt: skip
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+    return _section(rules, grants)
 
 
 def monitor_access_control(session: str, *, relay: bool = False,
                            station_cns: dict[str, str] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The ``access_control`` section of ``teleop-status`` over mutual TLS.
-
-    It takes ``{side}/status`` only from ``{side}``'s certificate of pair ``session``
-    (``teleop-SESSION-SIDE``) and their liveliness tokens; with ``relay`` (client mode) from
-    the router's certificate, which enforces the same itself (:func:`router_access_control`).
-    """
+    """The ``access_control`` section of ``teleop-status`` over mutual TLS: ``{side}/status`` and the
+    liveliness tokens only from ``{side}``'s certificate of pair ``session``, or with ``relay``
+    (client mode) from the router's, which enforces the same itself (:func:`router_access_control`)."""
     rules: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
+    grants: list[tuple[str, str, str, list[str]]] = []
     stations = station_cns or {side: pair_common_name(session, side) for side in SIDES}
-    names = {"router": ROUTER_COMMON_NAME} if relay else stations
-    for who, cn in names.items():
+    for who, cn in ({"router": ROUTER_COMMON_NAME} if relay else stations).items():
         sides = SIDES if who == "router" else (who,)
         statuses = [status_key(session, side) for side in sides]
         tokens = [liveliness_key(session, side) for side in sides]
@@ -339,19 +287,16 @@ def monitor_access_control(session: str, *, relay: bool = False,
             _rule(f"{who}-status-in", "ingress", ["put"], statuses),
             _rule(f"{who}-token-in", "ingress", ["liveliness_token"], tokens),
             _rule(f"{who}-interest-out", "egress", ["declare_subscriber"], statuses),
-            _rule(f"{who}-watch-out", "egress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
+            _rule(f"{who}-watch-out", "egress", _WATCH, tokens),
         ]
         rules += mine
-        subjects.append({"id": who, "cert_common_names": [cn]})
-        policies.append({"id": f"{who}-policy", "rules": [r["id"] for r in mine], "subjects": [who]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+        grants.append((who, cn, f"{who}-policy", _ids(mine)))
+    return _section(rules, grants)
 
 
 def router_config(directory: str, pairs: str | list[str] | tuple[str, ...]) -> dict[str, Any]:
     """A zenoh JSON config for ``teleop-router --config``: mutual TLS with the ``teleop-certs``
     files in ``directory`` and :func:`router_access_control` for ``pairs``."""
-    from pathlib import Path
-
     d = Path(directory).resolve()
     cert, key = str(d / f"{ROUTER_COMMON_NAME}.pem"), str(d / f"{ROUTER_COMMON_NAME}.key")
     return {

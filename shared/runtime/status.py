@@ -1,19 +1,11 @@
 """Live status of a station daemon: mode-change lines, status lines, the status record.
 
-Pure formatting and bookkeeping (no threads, no sockets), used by the daemon's supervisor,
-``teleop-demo`` / ``teleop-soak`` (which read their daemons' logs) and ``teleop-status``:
-
-* :class:`ModeChange`: what the tick thread pushes on a queue when the coupling changes
-  mode; :func:`mode_change_line` is the one line the daemon prints for it.
-* :func:`status_figures`: the figures of the last interval from two consecutive
-  :class:`~teleop.shared.runtime.daemon.LiveSnapshot` (rate, lateness p99, transport p50/p99, loss, |e|);
-  :func:`status_line` prints them compactly, :func:`parse_status_line` reads one back.
-* :func:`status_record` / :func:`encode_status` / :func:`decode_status`: the small JSON
-  record each daemon publishes once a second on ``teleop/<session>/<side>/status``; a record
-  that does not decode or lacks a field is refused with the reason (:class:`StatusError`).
-* :class:`StatusBoard`: what ``teleop-status`` knows: records by station, liveliness, ages.
-* :class:`Console`: where a daemon's lines go (events on stdout, warnings on stderr, and on
-  a terminal one status line redrawn in place).
+Pure formatting and bookkeeping (no threads, no sockets) for the daemon's supervisor, ``teleop-demo``
+/ ``teleop-soak`` (which read their daemons' logs) and ``teleop-status``: :class:`ModeChange` and
+its line; the interval figures of two live snapshots (:func:`status_figures`), their line and its
+parser; the JSON record each daemon publishes once a second on ``teleop/<session>/<side>/status``
+(refused with the reason, :class:`StatusError`, when it does not decode); :class:`StatusBoard`
+(what ``teleop-status`` knows); :class:`Console` (where a daemon's lines go).
 """
 
 from __future__ import annotations
@@ -434,6 +426,3 @@ class _Null:
 
     def flush(self) -> None:
         return None
-
-    def isatty(self) -> bool:
-        return False
