@@ -237,7 +237,6 @@ RUN_FILES = (
     "trace.npz",
     "meta.json",
     "compare.json",
-    "pair.key",
     "*.key",
 )
 

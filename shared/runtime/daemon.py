@@ -208,10 +208,7 @@ class StationDaemon(TickWork, LiveStatus):
         return EXIT_OK if clean and not self.failures else EXIT_FAILED
 
     def _startup(self, stack: contextlib.ExitStack) -> TickerThread:
-        """Open everything (each registered on ``stack``, closed in reverse) and start the tick.
-
-        Raises :class:`StartupError` (or ``OSError``) when something cannot be opened.
-        """
+        """Open everything (each registered on ``stack``, closed in reverse) and start the tick."""
         s = self.settings
         sys.setswitchinterval(s.switch_interval_us * 1e-6)
         loop = asyncio.get_running_loop()
@@ -366,11 +363,8 @@ class StationDaemon(TickWork, LiveStatus):
                 self.failures.append(f"cannot finish the trace {self.writer.base}: {exc.strerror or exc}")
 
     async def run(self) -> dict[str, Any]:
-        """Start, supervise, stop; returns the summary (``exit_code`` inside).
-
-        Raises :class:`StartupError` or ``OSError`` when it cannot start (nothing is left
-        open). Runtime failures do not raise: they are in ``failures`` and the exit code.
-        """
+        """Start, supervise, stop; the summary (``exit_code`` inside). Raises :class:`StartupError`
+        or ``OSError`` when it cannot start (nothing left open); runtime failures go to ``failures``."""
         cpu_start = self.proc.cpu_times()
         wall_start = time.perf_counter()
         with contextlib.ExitStack() as stack:
@@ -394,10 +388,6 @@ class StationDaemon(TickWork, LiveStatus):
                 self.failures.append(f"cannot write {path}: {exc.strerror or exc}")
                 summary = summary | {"exit_code": self.exit_code, "failures": list(self.failures)}
         return summary
-
-    def _telemetry_stats(self) -> dict[str, Any] | None:
-        stats = getattr(self.telemetry, "stats", None)
-        return stats() if callable(stats) else None
 
     def _reset_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20
@@ -487,7 +477,7 @@ class StationDaemon(TickWork, LiveStatus):
                 "dropped_rows": self.writer.dropped_rows,
                 "budget_mb": self.writer.max_mb,
             },
-            "telemetry": self._telemetry_stats(),
+            "telemetry": self.telemetry.stats() if callable(getattr(self.telemetry, "stats", None)) else None,
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
             "t_origin": self.t_origin,
@@ -504,11 +494,7 @@ class StationDaemon(TickWork, LiveStatus):
 
 
 def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
-    """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class).
-
-    Exit 0 on a clean stop, 1 on a failure while running, 2 on a bad configuration or a
-    start-up error (:mod:`teleop.shared.runtime.cli`).
-    """
+    """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class)."""
     prog = f"teleop-{side}"
     defer_stop()  # a SIGTERM before run() installs its handler: recorded, the daemon stops before its first tick
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a re-arm before the handler is up must not kill the station

@@ -255,10 +255,8 @@ def live_settings_from_args(args: argparse.Namespace, settings: StationSettings)
 
 
 def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationSettings:
-    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last).
-
-    Every value is validated (a flag's error names the flag); ``--out`` must be writable.
-    """
+    """Scenario ``[station]``, then ``--station-config``, then flags (each overrides the last), every
+    value checked (a flag's error names the flag); ``--out`` must be writable."""
     settings = StationSettings.from_config(scenario.station, "station")
     if args.station_config:
         settings = StationSettings.from_config(station_config_doc(args.station_config), "station", settings)
@@ -288,8 +286,7 @@ def ready_path(start_file: Path, side: str) -> Path:
 
 
 def write_start_file(start_file: Path, start_at: float) -> None:
-    """The pair's side: the agreed start (monotonic s) into ``start_file``, atomically (a daemon
-    polling it reads either nothing or the whole number)."""
+    """The pair's side: the agreed start (monotonic s) into ``start_file``, atomically."""
     tmp = start_file.with_name(start_file.name + ".tmp")
     tmp.write_text(repr(start_at))
     os.replace(tmp, start_file)
@@ -298,14 +295,9 @@ def write_start_file(start_file: Path, start_at: float) -> None:
 def wait_for_start(start_file: Path, side: str, *, timeout: float = START_FILE_TIMEOUT_S,
                    stop_pending: Callable[[], bool] = lambda: False) -> float | None:  # fmt: skip
     """The daemon's side of ``--start-at-file``: say ready, wait for the agreed start and return it
-    (monotonic s); None when a stop (SIGTERM) came first. A start-up as slow as a loaded VM makes it
-    (3-9 s measured) then costs nothing: the start is agreed after both daemons are ready. The
-    ready file is gone again when this returns or raises.
-
-    Raises:
-        UsageError: the file's folder cannot be written, the file cannot be read or holds no
-            number, or no start came within ``timeout`` s (the pair that started this daemon is gone).
-    """
+    (monotonic s), None when a stop (SIGTERM) came first; the ready file is gone again afterwards.
+    :class:`UsageError` when the folder cannot be written, the file read or parsed, or no start came
+    within ``timeout`` s (the pair that started this daemon is gone)."""
     flag = f"--start-at-file {start_file}"
     ready = ready_path(start_file, side)
     try:

@@ -58,8 +58,7 @@ class LiveSchedule:
             "line": now + line_every if line_every > 0 else math.inf,
             "feedback": now if feedback else math.inf,
         }
-        self.prev_record: LiveSnapshot | None = None
-        self.prev_line: LiveSnapshot | None = None
+        self.prev: dict[str, LiveSnapshot | None] = {"record": None, "line": None}
 
     def snapshot_soon(self, now: float) -> bool:
         return now >= min(self.next_at["record"], self.next_at["line"]) - self.LEAD_S
@@ -71,6 +70,14 @@ class LiveSchedule:
             return False
         self.next_at[what] = due + period if due + period > now else now + period
         return True
+
+    def figures(self, what: str, snap: LiveSnapshot, now: float) -> dict[str, Any] | None:
+        """The figures since the last ``what`` (record, line) when it is due and ``snap`` is new to it."""
+        if snap is self.prev[what] or not self.due(what, now):
+            return None
+        figures = status_figures(self.prev[what], snap)
+        self.prev[what] = snap
+        return figures
 
 
 class LiveStatus:
@@ -143,17 +150,11 @@ class LiveStatus:
         if live.snapshot_soon(now):
             self._snapshot_wanted.set()  # fresh by the time it is due
         snap = self._snapshot
-        fresh = snap is not None and self.clock() - snap.t < 2.0 * LiveSchedule.LEAD_S
-        if fresh and snap is not live.prev_record and live.due("record", now):
-            assert snap is not None
-            figures = status_figures(live.prev_record, snap)
-            live.prev_record = snap
-            self._publish_status(figures, snap)
-        if fresh and snap is not live.prev_line and live.due("line", now):
-            assert snap is not None
-            figures = status_figures(live.prev_line, snap)
-            live.prev_line = snap
-            self.console.status(status_line(self.prog, figures))
+        if snap is not None and self.clock() - snap.t < 2.0 * LiveSchedule.LEAD_S:  # fresh
+            if (figures := live.figures("record", snap, now)) is not None:
+                self._publish_status(figures, snap)
+            if (figures := live.figures("line", snap, now)) is not None:
+                self.console.status(status_line(self.prog, figures))
         if live.due("feedback", now):
             self._publish_feedback()
 
@@ -161,8 +162,7 @@ class LiveStatus:
         net = self.net
         if net is None:
             return
-        rt = self.realtime_report
-        tick = (rt or {}).get("tick") or {}
+        tick = (self.realtime_report or {}).get("tick") or {}
         rec = status_record(figures, side=self.side, session=self.session, epoch=self.epoch,
                             scenario=self.scenario.name, dof=self.scenario.dof, uptime_s=time.perf_counter() - self._wall_start,
                             extra={"operator": self.settings.operator.source if self.side == "local" else None,

@@ -9,14 +9,13 @@ latest at once: no catch-up burst, ``t = t_start + k * period_s`` always, latene
 run the same loop with nothing to do: this VM's vCPUs stall, so judge timings beside a probe.
 
 Thread note: the GIL is handed over every ``sys.getswitchinterval()`` (5 ms by default), so a waking
-ticker thread can wait that long (``switch_interval_s`` of :func:`run_ticker_thread`).
+ticker thread can wait that long (the daemon sets 200 us).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -263,18 +262,10 @@ def run_ticker_thread(
     clock: Callable[[], float] = time.perf_counter,
     sleep: Callable[[float], None] = time.sleep,
     name: str = "ticker",
-    daemon: bool = True,
-    switch_interval_s: float | None = None,
 ) -> TickerThread:
-    """Start a :class:`TickerThread` on a new grid (tick 0 at once); ``join()`` it after setting ``stop``.
-
-    ``switch_interval_s``: if given, ``sys.setswitchinterval`` (process wide!) so the tick thread
-    gets the GIL sooner after waking (e.g. 0.0002).
-    """
-    if switch_interval_s is not None:
-        sys.setswitchinterval(switch_interval_s)
+    """Start a daemon :class:`TickerThread` on a new grid (tick 0 at once); ``join()`` it after setting ``stop``."""
     ticker = Ticker(period_s, spin_s=spin_s, clock=clock, sleep=sleep)
-    thread = TickerThread(ticker, step, stop, stats, name=name, daemon=daemon)
+    thread = TickerThread(ticker, step, stop, stats, name=name, daemon=True)
     thread.start()
     return thread
 
@@ -305,19 +296,11 @@ class ProbeThread:
     process gets; for the machine alone run ``python -m teleop.shared.runtime.pacing --probe S``.
     """
 
-    def __init__(
-        self,
-        period_s: float = 0.001,
-        *,
-        spin_s: float = 0.0001,
-        capacity: int = DEFAULT_CAPACITY,
-        name: str = "idle-probe",
-    ) -> None:
+    def __init__(self, period_s: float = 0.001, *, spin_s: float = 0.0001, capacity: int = DEFAULT_CAPACITY) -> None:
         self.period_s = period_s
         self.spin_s = spin_s
         self.stats = TickStats(capacity)
         self._stop = threading.Event()
-        self._name = name
         self._thread: TickerThread | None = None
 
     def start(self) -> ProbeThread:
@@ -325,7 +308,7 @@ class ProbeThread:
         if self._thread is not None:
             raise RuntimeError("probe already started")
         self._thread = run_ticker_thread(
-            self.period_s, _nothing, self._stop, self.stats, spin_s=self.spin_s, name=self._name
+            self.period_s, _nothing, self._stop, self.stats, spin_s=self.spin_s, name="idle-probe"
         )
         return self
 

@@ -121,9 +121,7 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
     return _section(pair_rules + status_rules + operator_rules, grants)
 
 
-# --------------------------------------------------------------------------------------------
-# Daemon flags: --tls-dir, --peer-cn, --access-control, --key-file, --insecure
-# --------------------------------------------------------------------------------------------
+# Daemon flags: --tls-dir, --peer-cn, --access-control, --key-file, --insecure --------------------
 
 
 def add_security_args(parser: Any) -> Any:
@@ -151,24 +149,6 @@ def add_security_args(parser: Any) -> Any:
     )
     g.add_argument("--no-access-control", dest="access_control", action="store_false", help="no access rules")
     return parser
-
-
-def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[str, Any]:
-    """The TLS fields ``--tls-dir`` implies (CA, this pair's certificate and key for ``side``, mutual TLS)."""
-    tls_dir = getattr(args, "tls_dir", None)
-    if tls_dir is None:
-        return {}
-    d = Path(tls_dir)
-    own = pair_common_name(session, side)
-    for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
-        if not (d / name).is_file():
-            raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {session})")
-    return {
-        "root_ca": str(d / "ca.pem"),
-        "cert": str(d / f"{own}.pem"),
-        "key": str(d / f"{own}.key"),
-        "enable_mtls": True,
-    }
 
 
 def security_from_args(args: Any, side: str, cfg: Any) -> Any:
@@ -201,13 +181,20 @@ def security_from_args(args: Any, side: str, cfg: Any) -> Any:
 
 def transport_from_args(args: Any, side: str) -> Any:
     """A daemon's :class:`~teleop.shared.runtime.transport.settings.TransportConfig` from its flags:
-    ``--tls-dir``'s files first (explicit ``--tls-*`` flags override them), then the access rules."""
+    the TLS files ``--tls-dir`` implies first (explicit ``--tls-*`` flags override them), then the
+    access rules (:func:`security_from_args`)."""
     from teleop.shared.runtime.transport.settings import default_for_side, transport_config_from_args
 
-    session = getattr(args, "session", None) or default_for_side(side).session
     base = default_for_side(side)
-    files = tls_files_from_args(args, side, session)
-    base = replace(base, **files) if files else base
+    if getattr(args, "tls_dir", None) is not None:  # CA, this pair's certificate and key for side, mutual TLS
+        d, session = Path(args.tls_dir), getattr(args, "session", None) or base.session
+        own = pair_common_name(session, side)
+        for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
+            if not (d / name).is_file():
+                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {session})")
+        base = replace(
+            base, root_ca=str(d / "ca.pem"), cert=str(d / f"{own}.pem"), key=str(d / f"{own}.key"), enable_mtls=True
+        )
     return security_from_args(args, side, transport_config_from_args(args, side, base=base))
 
 

@@ -103,9 +103,7 @@ def parse_mode_change_line(line: str) -> dict[str, Any] | None:
             "peer": d["peer"], "peer_epoch": None if d["epoch"] == "-" else int(d["epoch"], 16)}  # fmt: skip
 
 
-# ------------------------------------------------------------------------------------------
-# Interval figures and the status line
-# ------------------------------------------------------------------------------------------
+# Interval figures and the status line ------------------------------------------------------------
 
 
 def status_figures(prev: Any, snap: Any) -> dict[str, Any]:
@@ -192,9 +190,7 @@ def is_status_line(line: str) -> bool:
     return bool(re.match(r"^teleop-\w+: (mode|status|realtime) ", text))
 
 
-# ------------------------------------------------------------------------------------------
-# The status record (teleop/<session>/<side>/status)
-# ------------------------------------------------------------------------------------------
+# The status record (teleop/<session>/<side>/status) ----------------------------------------------
 
 
 class StatusError(ValueError):
@@ -207,29 +203,21 @@ class StatusError(ValueError):
 
 def status_record(figures: Mapping[str, Any], *, side: str, session: str, epoch: int, scenario: str, dof: int,
                   uptime_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The JSON-ready record a daemon publishes once a second (every :data:`STATUS_FIELDS`)."""
-    rec = {
+    """The JSON-ready record a daemon publishes once a second: every :data:`STATUS_FIELDS` in that
+    order (the interval's from ``figures``), then ``extra``."""
+    own = {
         "v": STATUS_VERSION,
         "side": side,
         "session": session,
         "epoch": epoch_text(epoch),
-        "mode": figures["mode"],
         "t": round(float(figures["t"]), 3),
         "uptime_s": round(uptime_s, 3),
-        "rate_hz": figures.get("rate_hz"),
-        "lateness_p99_us": figures.get("lateness_p99_us"),
-        "missed_ticks": figures.get("missed_ticks"),
-        "latency_p50_us": figures.get("latency_p50_us"),
-        "latency_p99_us": figures.get("latency_p99_us"),
-        "loss": figures.get("loss"),
         "holds": figures.get("holds", 0),
-        "error_rad": figures.get("error_rad"),
         "scenario": scenario,
         "dof": dof,
     }
-    if extra:
-        rec.update({k: v for k, v in extra.items() if k not in rec})
-    return rec
+    rec = {k: own[k] if k in own else figures.get(k) for k in STATUS_FIELDS}
+    return rec | {k: v for k, v in (extra or {}).items() if k not in rec}
 
 
 def encode_status(record: Mapping[str, Any]) -> bytes:
@@ -349,9 +337,7 @@ def status_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-# ------------------------------------------------------------------------------------------
-# Console
-# ------------------------------------------------------------------------------------------
+# Console -----------------------------------------------------------------------------------------
 
 
 class Writer(Protocol):
