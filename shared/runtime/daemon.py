@@ -76,7 +76,7 @@ class StationDaemon(TickWork, LiveStatus):
         session: the session name (the second chunk of every key).
         start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
         telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
-        console: where the live lines go; None: nowhere (still kept in ``console.lines``).
+        console: where the live lines go; None: nowhere.
         auth: the pair's authenticator (:mod:`teleop.shared.runtime.keys`).
 
     Thread ownership (nothing else is shared):
@@ -250,8 +250,9 @@ class StationDaemon(TickWork, LiveStatus):
                                  f"station time begins at {now:.2f} s, not 0; give the pair a longer lead")  # fmt: skip
         # The tick stops on the grid at the duration, at the same station time as the peer:
         # neither side then ticks on after the other has gone (a spurious peer_dead hold).
-        thread = TickerThread(ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", daemon=True,
-                              until=s.duration or None)  # fmt: skip
+        thread = TickerThread(
+            ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", until=s.duration or None
+        )
         self._reset_rss()
         thread.start()
         stack.callback(self._stop_ticker, thread)

@@ -127,14 +127,9 @@ class TickSnapshot:
 
 
 class Ticker:
-    """Absolute-deadline pacing: tick ``k`` is due at ``t_start + k * period_s``.
-
-    Args:
-        period_s: tick period [s], > 0.
-        spin_s: busy-wait this long before each deadline instead of sleeping [s], >= 0.
-        clock: monotonic clock [s] (``time.perf_counter``); sleep: relative sleep [s]. Both
-            injectable (a fake clock makes tests deterministic). Not thread-safe: one per loop.
-    """
+    """Absolute-deadline pacing: tick ``k`` is due at ``t_start + k * period_s`` [s, > 0], busy-waiting
+    the last ``spin_s`` [s, >= 0] before each. ``clock`` (monotonic, s) and ``sleep`` are injectable
+    (a fake clock makes tests deterministic). Not thread-safe: one per loop."""
 
     __slots__ = ("period_s", "spin_s", "clock", "sleep", "t_start", "k", "missed_ticks")
 
@@ -163,11 +158,8 @@ class Ticker:
         self.missed_ticks = 0
 
     def wait_next(self) -> tuple[int, float, float]:
-        """Wait for the next deadline (starting the grid now if not started).
-
-        Returns:
-            ``(k, deadline, wake_time)`` [s]; ``0 <= wake_time - deadline < period_s``.
-        """
+        """Wait for the next deadline (starting the grid now if not started): ``(k, deadline,
+        wake_time)`` [s], ``0 <= wake_time - deadline < period_s``."""
         if self.t_start is None:
             self.start()
         t_start = self.t_start
@@ -195,7 +187,7 @@ class Ticker:
 
 
 class TickerThread(threading.Thread):
-    """A thread calling ``step(k, t)`` at every tick of ``ticker`` until ``stop`` is set.
+    """A daemon thread calling ``step(k, t)`` at every tick of ``ticker`` until ``stop`` is set.
 
     ``t`` is the tick's deadline (evenly spaced), not the wake time; lateness and step cost go to
     ``stats``. ``until``: the loop ends before the first deadline at or after it (ticker clock),
@@ -204,9 +196,8 @@ class TickerThread(threading.Thread):
     """
 
     def __init__(self, ticker: Ticker, step: Callable[[int, float], None],
-                 stop: threading.Event, stats: TickStats, *, name: str, daemon: bool,
-                 until: float | None = None) -> None:  # fmt: skip
-        super().__init__(name=name, daemon=daemon)
+                 stop: threading.Event, stats: TickStats, *, name: str, until: float | None = None) -> None:  # fmt: skip
+        super().__init__(name=name, daemon=True)
         self.ticker = ticker
         self.until = until
         self.reached_until = False
@@ -265,7 +256,7 @@ def run_ticker_thread(
 ) -> TickerThread:
     """Start a daemon :class:`TickerThread` on a new grid (tick 0 at once); ``join()`` it after setting ``stop``."""
     ticker = Ticker(period_s, spin_s=spin_s, clock=clock, sleep=sleep)
-    thread = TickerThread(ticker, step, stop, stats, name=name, daemon=True)
+    thread = TickerThread(ticker, step, stop, stats, name=name)
     thread.start()
     return thread
 
@@ -275,11 +266,8 @@ def _nothing(k: int, t: float) -> None:
 
 
 def idle_probe(duration_s: float, period_s: float = 0.001, *, spin_s: float = 0.0001) -> dict[str, Any]:
-    """Run a bare sleep-spin tick loop (nothing to do) in this thread for ``duration_s`` [s].
-
-    Returns :meth:`TickStats.summary` plus ``duration_s``, ``period_s``, ``spin_s``: the machine's
-    own lateness and missed ticks, the baseline for any timing result.
-    """
+    """A bare sleep-spin tick loop (nothing to do) in this thread for ``duration_s`` [s]: its
+    :meth:`TickStats.summary` (the machine's own lateness) plus ``duration_s``, ``period_s``, ``spin_s``."""
     if not duration_s >= 0.0:
         raise ValueError("duration_s must be >= 0")
     stats = TickStats(max(1, min(DEFAULT_CAPACITY, int(duration_s / period_s) + 16)))

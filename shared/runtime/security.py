@@ -72,18 +72,12 @@ def station_access_control(side: str, session: str, peer_common_name: str | None
                            monitor_common_name: str | None = MONITOR_COMMON_NAME,
                            operator_common_name: str | None = "",
                            relay: bool = False) -> dict[str, Any]:  # fmt: skip
-    """The ``access_control`` section of ``side``'s Zenoh config for pair ``session`` (JSON-ready,
-    for :attr:`teleop.shared.runtime.transport.settings.TransportConfig.access_control`).
+    """The ``access_control`` section of ``side``'s Zenoh config for pair ``session`` (JSON-ready).
 
-    Args:
-        side: ``"local"`` or ``"remote"`` (this station).
-        session: the pair's name (the second key chunk).
-        peer_common_name: the paired station's certificate CN (default :func:`pair_common_name`).
-        monitor_common_name: the CN of a ``teleop-status`` that may read the status (None: none).
-        operator_common_name: the CN of an external operator that may drive a local station
-            (default ``teleop-PAIR-operator``; None: none; the remote has no operator).
-        relay: the peer subject is a router (client mode): it relays the monitor's and the
-            operator's traffic too, so it gets their rules (the router checks who sends).
+    The subjects: the paired station (``peer_common_name``, default :func:`pair_common_name`), a
+    monitor and (local side) an operator (their CNs; None: none; ``""``: ``teleop-PAIR-operator``).
+    ``relay``: the peer is a router (client mode) and relays the monitor's and the operator's
+    traffic too, so it gets their rules (the router checks who sends).
     """
     if side not in SIDES:
         raise ValueError(f"side must be local or remote, got {side!r}")

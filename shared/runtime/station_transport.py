@@ -32,7 +32,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from teleop.shared.config import ConfigError
 from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
 from teleop.shared.protocol.handshake import ClockExchange, Handshake, SessionView
 from teleop.shared.protocol.wire import (
@@ -62,7 +61,7 @@ from teleop.shared.runtime.transport.interface import (
     state_key,
     status_key,
 )
-from teleop.shared.side import SIDES, Side
+from teleop.shared.side import Side
 
 REJECT_REASONS = tuple(dict.fromkeys((*SCREEN_REASONS, *VALUE_REASONS)))
 
@@ -172,10 +171,7 @@ class RawInbox:
     def drain(self) -> list[tuple[float, Any]]:
         """Everything let through since the last drain, oldest first (tick thread)."""
         queue = self._queue
-        out = []
-        while queue:
-            out.append(queue.popleft())
-        return out
+        return [queue.popleft() for _ in range(len(queue))]  # appends meanwhile wait for the next drain
 
     def close(self) -> None:
         self.closing = True
@@ -233,13 +229,12 @@ class SessionLink:
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
-        self.side_code = Side(side).code
-        self.epoch = epoch
+        code = Side(side).code
         self.clock = clock
         self.period = 1.0 / rate_hz
         self.auth = auth
-        self.handshake = Handshake(self.side_code, epoch, agreement)
-        self.exchange = ClockExchange(self.side_code, epoch, answer_rate_hz=max(100.0, 5.0 * rate_hz))
+        self.handshake = Handshake(code, epoch, agreement)
+        self.exchange = ClockExchange(code, epoch, answer_rate_hz=max(100.0, 5.0 * rate_hz))
         self.estimator = OffsetEstimator(window=64, keep=8)
         self._lock = threading.Lock()  # handshake, exchange, estimator
         self.samples = 0
@@ -355,27 +350,18 @@ def explain_open_error(exc: BaseException, transport: TransportLike, side: str) 
 
 
 class StationTransport:
-    """The peer link of one station daemon over an injected transport (see the module doc).
-
-    Args:
-        transport: an unopened transport; :meth:`open` opens it and :meth:`close` closes it.
-        session: the session name (the second chunk of every key); side: this station's.
-        clock: station time (s), for arrival stamps and clock messages; epoch: this process's.
-        clock_sync_hz: ping and HELLO beacon rate (Hz); inbox_capacity: bounded receive queue.
-        auth: the pair's authenticator; agreement: what this station runs (the handshake
-            refuses a peer that differs).
-        operator: also take the external operator's set-points and send its feedback.
-    """
+    """The peer link of one station daemon over an unopened transport (:meth:`open` opens it,
+    :meth:`close` closes it): ``clock`` is station time (s), ``clock_sync_hz`` the ping and HELLO
+    rate (Hz), ``agreement`` what this station runs (the handshake refuses a peer that differs);
+    ``operator``: also take the external operator's set-points and send its feedback."""
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
                  agreement: Agreement, operator: bool = False) -> None:  # fmt: skip
-        if side not in SIDES:
-            raise ConfigError("side", f"must be local or remote, got {side!r}")
         self.transport = transport
         self.session = session
         self.side = side
-        self.peer = "remote" if side == "local" else "local"
+        self.peer = Side(side).peer
         self.clock = clock
         self.epoch = epoch
         self.clock_sync_hz = clock_sync_hz

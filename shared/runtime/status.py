@@ -33,16 +33,9 @@ STATUS_FIELDS: tuple[str, ...] = (
 
 @dataclass(frozen=True, slots=True)
 class ModeChange:
-    """The coupling changed mode at station time ``t`` (s).
-
-    Attributes:
-        t: station time of the tick that saw the change (s).
-        old: the previous mode's name, None for the first tick.
-        new: the mode now (``waiting``, ``ramping``, ``coupled``, ``holding``).
-        reason: why (``fresh samples``, ``ramp done``, or the hold reason: ``timeout``,
-            ``peer_dead``, ``new_session``, ``stall``, ``velocity``, ``fault``).
-        peer_epoch: the epoch of the peer session in use, None before the first sample.
-    """
+    """The coupling changed mode from ``old`` (None for the first tick) to ``new`` at the tick of
+    station time ``t`` (s), for ``reason`` (:func:`mode_reason`), with the peer's ``peer_epoch``
+    in use (None before its first sample)."""
 
     t: float
     old: str | None
@@ -107,13 +100,10 @@ def parse_mode_change_line(line: str) -> dict[str, Any] | None:
 
 
 def status_figures(prev: Any, snap: Any) -> dict[str, Any]:
-    """The figures of the interval between two live snapshots (``prev`` may be None: the whole run).
-
-    Returns ``mode``, ``t`` (s), ``rate_hz`` (ticks run per second of station time),
-    ``missed_ticks`` (in the interval), ``lateness_p99_us``, ``latency_p50_us`` /
-    ``latency_p99_us`` (transport, arrival - release), ``loss`` (lost / (distinct received
-    + lost) in the interval), ``error_rad`` (max |e| now), ``holds`` (whole run).
-    """
+    """The figures of the interval between two live snapshots (``prev`` None: the whole run):
+    ``mode``, ``t`` (s), ``rate_hz`` (ticks per second of station time), ``missed_ticks``,
+    ``lateness_p99_us``, ``latency_p50_us`` / ``latency_p99_us`` (transport), ``loss`` (lost /
+    (distinct received + lost)), ``error_rad`` (max |e| now), ``holds`` (whole run)."""
     ticks, late = snap.ticks.ticks, snap.ticks.lateness_hist
     missed = snap.ticks.missed_ticks
     lat = getattr(snap, "latency", None)
@@ -256,12 +246,9 @@ def status_key_parts(key: str) -> tuple[str, str] | None:
 
 @dataclass
 class StatusBoard:
-    """What ``teleop-status`` has seen: the newest record per station, and which are alive.
-
-    Owned by one thread (the caller). ``offer`` books a payload received at ``t`` (s, any
-    monotonic clock); ``set_alive`` the liveliness keys seen now; :meth:`rows` the table.
-    A record whose key and content disagree (a station publishing for another) is refused.
-    """
+    """What ``teleop-status`` has seen (one thread owns it): the newest record per station, booked
+    by ``offer`` at ``t`` (s, any monotonic clock) unless its key and content disagree, and the
+    liveliness keys seen now (``set_alive``)."""
 
     records: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
     received_at: dict[tuple[str, str], float] = field(default_factory=dict)
@@ -288,11 +275,8 @@ class StatusBoard:
         self.alive = {p for p in (status_key_parts(k) for k in keys) if p is not None}
 
     def rows(self, now: float, *, session: str | None = None, stale_s: float = 3.0) -> list[dict[str, Any]]:
-        """One row per station (alive, or with a record), sorted by session and side.
-
-        Each row is the record (or only ``session`` / ``side``), plus ``alive`` (its liveliness
-        token is declared), ``age_s`` (since its last record, None if none) and ``stale``.
-        """
+        """One row per station (alive, or with a record), sorted: the record (or only ``session`` /
+        ``side``) plus ``alive``, ``age_s`` (since its last record, None if none) and ``stale``."""
         out = []
         for where in sorted(set(self.records) | self.alive):
             if session is not None and where[0] != session:
@@ -347,23 +331,14 @@ class Writer(Protocol):
 
 
 class Console:
-    """Where a daemon's lines go (one thread writes: the supervisor).
-
-    ``event`` (mode changes, start-up notes) and ``status`` lines go to ``out``; warnings to
-    ``err``. On a terminal (``tty``) the status line is redrawn in place and events are
-    printed above it; otherwise each status line is a line of its own.
-    """
+    """Where a daemon's lines go (one thread writes: the supervisor): events and status lines to
+    ``out``, warnings to ``err``; on a terminal (``tty``) the status line is redrawn in place."""
 
     def __init__(self, out: Writer | None = None, err: Writer | None = None, *, tty: bool | None = None) -> None:
         self.out: Writer = out if out is not None else sys.stdout
         self.err: Writer = err if err is not None else sys.stderr
         self.tty = bool(tty if tty is not None else getattr(self.out, "isatty", lambda: False)())
         self._status_shown = False
-        self.lines: list[str] = []  # everything said, for tests and summaries (bounded)
-
-    def _keep(self, line: str) -> None:
-        if len(self.lines) < 10_000:
-            self.lines.append(line)
 
     def _clear(self) -> None:
         if self._status_shown:
@@ -371,20 +346,17 @@ class Console:
             self._status_shown = False
 
     def event(self, line: str) -> None:
-        self._keep(line)
         self._clear()
         self.out.write(line + "\n")
         self.out.flush()
 
     def warning(self, line: str) -> None:
-        self._keep(line)
         self._clear()
         self.out.flush()
         self.err.write(line + "\n")
         self.err.flush()
 
     def status(self, line: str) -> None:
-        self._keep(line)
         if self.tty:
             self.out.write("\r\x1b[K" + line)
             self._status_shown = True
@@ -400,7 +372,7 @@ class Console:
 
 
 class NullConsole(Console):
-    """Says nothing (keeps the lines): the daemon's default when embedded, e.g. in tests."""
+    """Says nothing: the daemon's default when embedded, e.g. in tests."""
 
     def __init__(self) -> None:
         super().__init__(out=_Null(), err=_Null(), tty=False)
