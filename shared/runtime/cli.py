@@ -1,17 +1,10 @@
 """What every command line of the project shares: one-line errors, exit codes, output folders.
 
-Exit codes (every ``teleop-*`` command):
-
-* 0: it did what was asked;
-* 1: it started and then failed (a daemon's tick thread died, a trace could not be written,
-  a station of the demo stopped early, a soak threshold broke);
-* 2: bad configuration or usage, or an operational error at start-up (a port in use, an
-  output folder that cannot be written): nothing was started;
-* 130: interrupted before it could finish.
-
+Exit codes (every ``teleop-*`` command): 0 done; 1 started and then failed (a daemon's tick thread
+died, a trace could not be written, a soak threshold broke); 2 bad configuration or usage, or an
+error at start-up (a port in use, an unwritable folder): nothing was started; 130 interrupted.
 Errors are one line on stderr, ``PROG: what is wrong (what to do)``; ``--debug`` adds the
-traceback. Every parser comes from :func:`command_parser`: plain-text help that shows each
-default and ends with an example, and ``--version``.
+traceback. Every parser comes from :func:`command_parser` (plain-text help, defaults, an example).
 """
 
 from __future__ import annotations
@@ -82,12 +75,9 @@ def no_default_to_show(action: argparse.Action) -> bool:
 def command_parser(prog: str, summary: str, example: str | Sequence[str], *, epilog: str | None = None,
                    parser_class: type[argparse.ArgumentParser] = argparse.ArgumentParser,
                    **kwargs: Any) -> argparse.ArgumentParser:  # fmt: skip
-    """The parser of a command: ``summary`` (plain text) above the options, each default shown,
-    ``epilog`` (exit status, notes) and then ``example`` (one command line or several) at the end,
-    and ``--version``.
-
-    ``kwargs`` go to ``parser_class`` (an :class:`argparse.ArgumentParser`; e.g. ``add_help``).
-    """
+    """The parser of a command: ``summary`` above the options (each default shown), ``epilog`` and
+    ``example`` (one command line or several) at the end, and ``--version``; ``kwargs`` go to
+    ``parser_class``."""
     examples = [example] if isinstance(example, str) else list(example)
     tail = ("Example:" if len(examples) == 1 else "Examples:") + "\n\n" + "\n".join(f"  {e}" for e in examples)
     parser = parser_class(prog=prog, description=summary, formatter_class=HelpFormatter,
@@ -242,13 +232,10 @@ RUN_FILES = (
 
 
 def prepare_run_dir(path: str | os.PathLike[str], *, force: bool = False, flag: str = "--out") -> Path:
-    """An output folder for a new run, holding nothing of an earlier one.
-
-    A missing or empty folder is created. In a folder an earlier run prepared (it holds
-    :data:`RUN_MARKER`), or any folder with ``force``, what a run writes (:data:`RUN_FILES`) is
-    deleted and everything else left alone; any other non-empty folder is refused. The root,
-    the home folder, the working directory and its parents are never prepared.
-    """
+    """An output folder for a new run, holding nothing of an earlier one: created if missing; in a
+    folder an earlier run prepared (:data:`RUN_MARKER`), or any with ``force``, what a run writes
+    (:data:`RUN_FILES`) is deleted, nothing else; any other non-empty folder, the root, the home
+    folder and the working directory or its parents are refused."""
     p = Path(path)
     resolved = p.resolve()
     cwd = Path.cwd().resolve()

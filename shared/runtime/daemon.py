@@ -68,16 +68,11 @@ from teleop.shared.runtime.transport.zenoh_transport import Transport
 class StationDaemon(TickWork, LiveStatus):
     """One station process: the station under a real clock, its transport, trace and telemetry.
 
-    Args:
-        station_cls: the side's station class (``LocalStation`` / ``RemoteStation``); the daemon
-            builds it with its own epoch and period.
-        scenario, settings: the parsed scenario and the validated run-time settings.
-        transport: an unopened transport (Zenoh, or the tests' in-memory hub); opened and closed here.
-        session: the session name (the second chunk of every key).
-        start_at: agreed start on the monotonic clock (s); None: this process's start + 0.5 s.
-        telemetry: a sink with ``append(row)``, ``append_stats(t, stats)``, ``close()``, or None.
-        console: where the live lines go; None: nowhere.
-        auth: the pair's authenticator (:mod:`teleop.shared.runtime.keys`).
+    ``station_cls`` (``LocalStation`` / ``RemoteStation``) is built here with the daemon's epoch and
+    period; ``transport`` is unopened (Zenoh, or the tests' in-memory hub), opened and closed here;
+    ``start_at`` is the agreed start on the monotonic clock (s; None: 0.5 s from now); ``telemetry``
+    a sink (``append(row)``, ``append_stats(t, stats)``, ``close()``) or None; ``console`` where the
+    live lines go (None: nowhere); ``auth`` the pair's authenticator (:mod:`teleop.shared.runtime.keys`).
 
     Thread ownership (nothing else is shared):
 

@@ -1,16 +1,13 @@
 """The supervisor's live status of a station daemon: events, status lines and records, feedback.
 
 :class:`LiveStatus` is a part (a mixin) of :class:`teleop.shared.runtime.daemon.StationDaemon` whose
-methods run on the **asyncio main loop** (the supervisor), every loop turn and at shutdown: one line
-per coupling mode change, a status line (on a terminal, or every ``--status-every`` s), the status
-record on ``teleop/<session>/<side>/status`` once a second, the operator's feedback (20 Hz), and
-one line when the peer runs something else. The formatting is :mod:`teleop.shared.runtime.status`.
+methods run on the **asyncio main loop** (the supervisor): mode-change lines, status lines, the
+status record once a second, the operator's feedback (20 Hz), one line when the peer disagrees.
 
 Thread ownership: the supervisor owns the console, ``mode_changes``, ``status_published``,
-``failures`` / ``said`` and the :class:`LiveSchedule`. Of the tick thread's it reads only what that
-thread handed over: ``_snapshot`` and ``_feedback`` (immutable, replaced by one reference
-assignment) and the events on ``_mode_events`` (a queue); it asks for a fresh snapshot through
-``_snapshot_wanted`` (an event).
+``failures`` / ``said`` and the :class:`LiveSchedule`; of the tick thread's it reads only what was
+handed over (``_snapshot``, ``_feedback``: immutable; ``_mode_events``: a queue) and asks for a
+fresh snapshot through ``_snapshot_wanted``.
 """
 
 from __future__ import annotations

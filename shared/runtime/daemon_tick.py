@@ -1,18 +1,15 @@
 """The tick thread's side of a station daemon: the work of one tick and what it hands over.
 
 :class:`TickWork` is a part (a mixin) of :class:`teleop.shared.runtime.daemon.StationDaemon` whose
-methods run on the **tick thread** only, once per period: drain the arrival-stamped inbox, call
-``station.step`` (the station's one door, a :class:`~teleop.shared.core.station.StepResult`), time the
-samples it accepted as new, publish its outbox, keep the row.
+methods run on the **tick thread** only, once per period: drain the inbox, call ``station.step``
+(the station's one door), time the samples it accepted as new, publish its outbox, keep the row.
 
-Thread ownership: the tick thread owns the station (and its coupling, link, law, plant), the
-:class:`~teleop.shared.runtime.pacing.TickStats`, the latency histograms, the trace rows being filled,
-the raw latencies kept before the first clock estimate, and what it last saw of the coupling mode and
-the operator's state. It hands over, never to touch again: full chunks on ``_chunks`` and
-:class:`~teleop.shared.runtime.status.ModeChange` events on ``_mode_events`` (queues), a
+Thread ownership: the tick thread owns the station, the tick statistics, the latency histograms,
+the trace rows being filled and what it last saw of the mode and the operator. It hands over,
+never to touch again, full chunks on ``_chunks`` and mode changes on ``_mode_events`` (queues), a
 :class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in ``_feedback`` (immutable, one
-reference assignment each). It reads from the supervisor only ``_offset`` (one immutable float) and
-the ``_commands`` and ``_snapshot_wanted`` signals.
+reference each); of the supervisor's it reads ``_offset`` (a float), ``_commands`` and
+``_snapshot_wanted``.
 """
 
 from __future__ import annotations

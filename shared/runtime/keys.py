@@ -1,12 +1,10 @@
 """Pair keys: the secret both stations of a pair share, read from a file only its owner can read.
 
-A key file holds one line, 64 hexadecimal digits (32 random bytes), written with mode 0600
-by ``teleop-keys FILE``, ``teleop-certs DIR PAIR`` (``DIR/teleop-PAIR.pairkey``, beside the
-certificates) or, per run, ``teleop-demo``. A daemon reads it with ``--key-file FILE`` (never
-the key itself on a command line, where ``ps`` shows it); ``--tls-dir DIR`` implies
-``DIR/teleop-SESSION.pairkey`` when that file exists. A file that others can read or write,
-that is not a regular file or that another user owns is refused (exit 2, one line). Without
-a key a daemon runs only with an explicit ``--insecure``, and says so on stderr.
+A key file holds one line of 64 hexadecimal digits (32 random bytes), mode 0600, written by
+``teleop-keys FILE``, ``teleop-certs DIR PAIR`` (``DIR/teleop-PAIR.pairkey``) or, per run,
+``teleop-demo``. A daemon reads it with ``--key-file FILE`` (never the key on a command line, where
+``ps`` shows it; ``--tls-dir DIR`` implies ``DIR/teleop-SESSION.pairkey`` when it exists), or runs
+unauthenticated only with an explicit ``--insecure``. See docs/SECURITY.md.
 """
 
 from __future__ import annotations

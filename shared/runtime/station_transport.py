@@ -1,27 +1,20 @@
 """The network side of one station daemon, behind one object: :class:`StationTransport`.
 
-Over any :class:`~teleop.shared.runtime.transport.interface.TransportLike` (Zenoh, or the tests'
-in-memory hub), every message tagged and checked under the pair's
-:class:`~teleop.shared.protocol.wire.Authenticator`: the peer's states (screened before anything is
-built, let through only for the epoch the handshake adopted, stamped on arrival:
-:class:`StampedInbox`), this station's own states, the session handshake and clock exchange on the
-clock key (:class:`SessionLink`), liveliness, the status record, and on a local station driven from
-outside the operator's set-points (:class:`RawInbox`) and its feedback. See docs/SECURITY.md.
+Over any transport (Zenoh, or the tests' in-memory hub), every message tagged and checked under the
+pair's :class:`~teleop.shared.protocol.wire.Authenticator`: the peer's states (screened before
+anything is built, only of the epoch the handshake adopted, stamped on arrival: :class:`StampedInbox`),
+this station's states, the handshake and clock exchange (:class:`SessionLink`), liveliness, the
+status record, and on a local station driven from outside the operator's set-points (:class:`RawInbox`)
+and feedback. See docs/SECURITY.md.
 
-Threads and who owns what:
-
-* the tick thread (caller of :meth:`~StationTransport.drain`, :meth:`~StationTransport.publish`,
-  :meth:`~StationTransport.peer_alive`, :meth:`~StationTransport.drain_operator`) owns the state
-  publisher, the liveliness watch and the "seen the peer's token" flag;
-* each receiver thread (``rx:<key>``: the peer's states; the operator's set-points) owns its
-  subscriber and its counters (ints only it writes) and hands ``(t_arrival, item)`` to a bounded
-  deque (appends and pops are atomic) the tick drains;
-* the clock threads (``clock-tx``, ``clock-rx``) own the clock publisher and subscriber; the
-  handshake, clock exchange and offset estimator are used under one lock; the handshake publishes
-  an immutable :class:`~teleop.shared.protocol.handshake.SessionView` the state receiver reads;
-* the supervisor (the asyncio main loop) owns the status and feedback publishers, and runs
-  :meth:`~StationTransport.open` / :meth:`~StationTransport.close` before the tick starts and
-  after it has ended.
+Threads and who owns what: the **tick thread** (caller of ``drain``, ``publish``, ``peer_alive``,
+``drain_operator``) owns the state publisher, the liveliness watch and the "seen the peer's token"
+flag; each **receiver thread** (``rx:<key>``) owns its subscriber and its counters (ints only it
+writes) and hands ``(t_arrival, item)`` to a bounded deque the tick drains; the **clock threads**
+(``clock-tx``, ``clock-rx``) own the clock publisher and subscriber, and use the handshake, clock
+exchange and offset estimator under one lock (the handshake publishes an immutable
+:class:`~teleop.shared.protocol.handshake.SessionView` the state receiver reads); the **supervisor**
+owns the status and feedback publishers and runs ``open`` / ``close`` before and after the tick.
 """
 
 from __future__ import annotations
