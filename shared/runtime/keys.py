@@ -1,12 +1,10 @@
 """Pair keys: the secret both stations of a pair share, read from a file only its owner can read.
 
-A key file holds one line, 64 hexadecimal digits (32 random bytes), written with mode 0600
-by ``teleop-keys FILE``, ``teleop-certs DIR PAIR`` (``DIR/teleop-PAIR.pairkey``, beside the
-certificates) or, per run, ``teleop-demo``. A daemon reads it with ``--key-file FILE`` (never
-the key itself on a command line, where ``ps`` shows it); ``--tls-dir DIR`` implies
-``DIR/teleop-SESSION.pairkey`` when that file exists. A file that others can read or write,
-that is not a regular file or that another user owns is refused (exit 2, one line). Without
-a key a daemon runs only with an explicit ``--insecure``, and says so on stderr.
+A key file holds one line of 64 hexadecimal digits (32 random bytes), mode 0600, written by
+``teleop-keys FILE``, ``teleop-certs DIR PAIR`` (``DIR/teleop-PAIR.pairkey``) or, per run,
+``teleop-demo``. A daemon reads it with ``--key-file FILE`` (never the key on a command line, where
+``ps`` shows it; ``--tls-dir DIR`` implies ``DIR/teleop-SESSION.pairkey`` when it exists), or runs
+unauthenticated only with an explicit ``--insecure``. See docs/SECURITY.md.
 """
 
 from __future__ import annotations
@@ -87,7 +85,6 @@ def add_key_args(group: Any) -> None:
     """``--key-file`` and ``--insecure`` on a daemon's parser (an argparse group)."""
     group.add_argument(
         "--key-file",
-        default=None,
         metavar="FILE",
         help="the pair's key (mode 0600; teleop-keys or teleop-certs writes one, teleop-demo one per run); "
         "every message is authenticated with it. Default with --tls-dir: DIR/teleop-SESSION.pairkey",
@@ -97,11 +94,8 @@ def add_key_args(group: Any) -> None:
 
 
 def auth_from_args(args: Any, session: str, *, prog: str) -> Authenticator:
-    """The daemon's authenticator from ``--key-file`` / ``--tls-dir`` / ``--insecure``.
-
-    Raises :class:`KeyFileError` (exit 2) for a bad key file, for both flags at once, and for
-    neither a key nor ``--insecure``; prints one warning line for ``--insecure``.
-    """
+    """The daemon's authenticator from ``--key-file`` / ``--tls-dir`` / ``--insecure``: :class:`KeyFileError`
+    (exit 2) for a bad key file, both flags or neither; one warning line for ``--insecure``."""
     key_file = getattr(args, "key_file", None)
     if key_file is not None and getattr(args, "insecure", False):
         raise KeyFileError("--key-file and --insecure exclude each other")

@@ -1,19 +1,11 @@
 """Live status of a station daemon: mode-change lines, status lines, the status record.
 
-Pure formatting and bookkeeping (no threads, no sockets), used by the daemon's supervisor,
-``teleop-demo`` / ``teleop-soak`` (which read their daemons' logs) and ``teleop-status``:
-
-* :class:`ModeChange`: what the tick thread pushes on a queue when the coupling changes
-  mode; :func:`mode_change_line` is the one line the daemon prints for it.
-* :func:`status_figures`: the figures of the last interval from two consecutive
-  :class:`~teleop.shared.runtime.daemon.LiveSnapshot` (rate, lateness p99, transport p50/p99, loss, |e|);
-  :func:`status_line` prints them compactly, :func:`parse_status_line` reads one back.
-* :func:`status_record` / :func:`encode_status` / :func:`decode_status`: the small JSON
-  record each daemon publishes once a second on ``teleop/<session>/<side>/status``; a record
-  that does not decode or lacks a field is refused with the reason (:class:`StatusError`).
-* :class:`StatusBoard`: what ``teleop-status`` knows: records by station, liveliness, ages.
-* :class:`Console`: where a daemon's lines go (events on stdout, warnings on stderr, and on
-  a terminal one status line redrawn in place).
+Pure formatting and bookkeeping (no threads, no sockets) for the daemon's supervisor, ``teleop-demo``
+/ ``teleop-soak`` (which read their daemons' logs) and ``teleop-status``: :class:`ModeChange` and
+its line; the interval figures of two live snapshots (:func:`status_figures`), their line and its
+parser; the JSON record each daemon publishes once a second on ``teleop/<session>/<side>/status``
+(refused with the reason, :class:`StatusError`, when it does not decode); :class:`StatusBoard`
+(what ``teleop-status`` knows); :class:`Console` (where a daemon's lines go).
 """
 
 from __future__ import annotations
@@ -41,16 +33,9 @@ STATUS_FIELDS: tuple[str, ...] = (
 
 @dataclass(frozen=True, slots=True)
 class ModeChange:
-    """The coupling changed mode at station time ``t`` (s).
-
-    Attributes:
-        t: station time of the tick that saw the change (s).
-        old: the previous mode's name, None for the first tick.
-        new: the mode now (``waiting``, ``ramping``, ``coupled``, ``holding``).
-        reason: why (``fresh samples``, ``ramp done``, or the hold reason: ``timeout``,
-            ``peer_dead``, ``new_session``, ``stall``, ``velocity``, ``fault``).
-        peer_epoch: the epoch of the peer session in use, None before the first sample.
-    """
+    """The coupling changed mode from ``old`` (None for the first tick) to ``new`` at the tick of
+    station time ``t`` (s), for ``reason`` (:func:`mode_reason`), with the peer's ``peer_epoch``
+    in use (None before its first sample)."""
 
     t: float
     old: str | None
@@ -111,19 +96,14 @@ def parse_mode_change_line(line: str) -> dict[str, Any] | None:
             "peer": d["peer"], "peer_epoch": None if d["epoch"] == "-" else int(d["epoch"], 16)}  # fmt: skip
 
 
-# ------------------------------------------------------------------------------------------
-# Interval figures and the status line
-# ------------------------------------------------------------------------------------------
+# Interval figures and the status line ------------------------------------------------------------
 
 
 def status_figures(prev: Any, snap: Any) -> dict[str, Any]:
-    """The figures of the interval between two live snapshots (``prev`` may be None: the whole run).
-
-    Returns ``mode``, ``t`` (s), ``rate_hz`` (ticks run per second of station time),
-    ``missed_ticks`` (in the interval), ``lateness_p99_us``, ``latency_p50_us`` /
-    ``latency_p99_us`` (transport, arrival - release), ``loss`` (lost / (distinct received
-    + lost) in the interval), ``error_rad`` (max |e| now), ``holds`` (whole run).
-    """
+    """The figures of the interval between two live snapshots (``prev`` None: the whole run):
+    ``mode``, ``t`` (s), ``rate_hz`` (ticks per second of station time), ``missed_ticks``,
+    ``lateness_p99_us``, ``latency_p50_us`` / ``latency_p99_us`` (transport), ``loss`` (lost /
+    (distinct received + lost)), ``error_rad`` (max |e| now), ``holds`` (whole run)."""
     ticks, late = snap.ticks.ticks, snap.ticks.lateness_hist
     missed = snap.ticks.missed_ticks
     lat = getattr(snap, "latency", None)
@@ -200,9 +180,7 @@ def is_status_line(line: str) -> bool:
     return bool(re.match(r"^teleop-\w+: (mode|status|realtime) ", text))
 
 
-# ------------------------------------------------------------------------------------------
-# The status record (teleop/<session>/<side>/status)
-# ------------------------------------------------------------------------------------------
+# The status record (teleop/<session>/<side>/status) ----------------------------------------------
 
 
 class StatusError(ValueError):
@@ -215,29 +193,21 @@ class StatusError(ValueError):
 
 def status_record(figures: Mapping[str, Any], *, side: str, session: str, epoch: int, scenario: str, dof: int,
                   uptime_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The JSON-ready record a daemon publishes once a second (every :data:`STATUS_FIELDS`)."""
-    rec = {
+    """The JSON-ready record a daemon publishes once a second: every :data:`STATUS_FIELDS` in that
+    order (the interval's from ``figures``), then ``extra``."""
+    own = {
         "v": STATUS_VERSION,
         "side": side,
         "session": session,
         "epoch": epoch_text(epoch),
-        "mode": figures["mode"],
         "t": round(float(figures["t"]), 3),
         "uptime_s": round(uptime_s, 3),
-        "rate_hz": figures.get("rate_hz"),
-        "lateness_p99_us": figures.get("lateness_p99_us"),
-        "missed_ticks": figures.get("missed_ticks"),
-        "latency_p50_us": figures.get("latency_p50_us"),
-        "latency_p99_us": figures.get("latency_p99_us"),
-        "loss": figures.get("loss"),
         "holds": figures.get("holds", 0),
-        "error_rad": figures.get("error_rad"),
         "scenario": scenario,
         "dof": dof,
     }
-    if extra:
-        rec.update({k: v for k, v in extra.items() if k not in rec})
-    return rec
+    rec = {k: own[k] if k in own else figures.get(k) for k in STATUS_FIELDS}
+    return rec | {k: v for k, v in (extra or {}).items() if k not in rec}
 
 
 def encode_status(record: Mapping[str, Any]) -> bytes:
@@ -276,12 +246,9 @@ def status_key_parts(key: str) -> tuple[str, str] | None:
 
 @dataclass
 class StatusBoard:
-    """What ``teleop-status`` has seen: the newest record per station, and which are alive.
-
-    Owned by one thread (the caller). ``offer`` books a payload received at ``t`` (s, any
-    monotonic clock); ``set_alive`` the liveliness keys seen now; :meth:`rows` the table.
-    A record whose key and content disagree (a station publishing for another) is refused.
-    """
+    """What ``teleop-status`` has seen (one thread owns it): the newest record per station, booked
+    by ``offer`` at ``t`` (s, any monotonic clock) unless its key and content disagree, and the
+    liveliness keys seen now (``set_alive``)."""
 
     records: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
     received_at: dict[tuple[str, str], float] = field(default_factory=dict)
@@ -308,11 +275,8 @@ class StatusBoard:
         self.alive = {p for p in (status_key_parts(k) for k in keys) if p is not None}
 
     def rows(self, now: float, *, session: str | None = None, stale_s: float = 3.0) -> list[dict[str, Any]]:
-        """One row per station (alive, or with a record), sorted by session and side.
-
-        Each row is the record (or only ``session`` / ``side``), plus ``alive`` (its liveliness
-        token is declared), ``age_s`` (since its last record, None if none) and ``stale``.
-        """
+        """One row per station (alive, or with a record), sorted: the record (or only ``session`` /
+        ``side``) plus ``alive``, ``age_s`` (since its last record, None if none) and ``stale``."""
         out = []
         for where in sorted(set(self.records) | self.alive):
             if session is not None and where[0] != session:
@@ -357,9 +321,7 @@ def status_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-# ------------------------------------------------------------------------------------------
-# Console
-# ------------------------------------------------------------------------------------------
+# Console -----------------------------------------------------------------------------------------
 
 
 class Writer(Protocol):
@@ -369,23 +331,14 @@ class Writer(Protocol):
 
 
 class Console:
-    """Where a daemon's lines go (one thread writes: the supervisor).
-
-    ``event`` (mode changes, start-up notes) and ``status`` lines go to ``out``; warnings to
-    ``err``. On a terminal (``tty``) the status line is redrawn in place and events are
-    printed above it; otherwise each status line is a line of its own.
-    """
+    """Where a daemon's lines go (one thread writes: the supervisor): events and status lines to
+    ``out``, warnings to ``err``; on a terminal (``tty``) the status line is redrawn in place."""
 
     def __init__(self, out: Writer | None = None, err: Writer | None = None, *, tty: bool | None = None) -> None:
         self.out: Writer = out if out is not None else sys.stdout
         self.err: Writer = err if err is not None else sys.stderr
         self.tty = bool(tty if tty is not None else getattr(self.out, "isatty", lambda: False)())
         self._status_shown = False
-        self.lines: list[str] = []  # everything said, for tests and summaries (bounded)
-
-    def _keep(self, line: str) -> None:
-        if len(self.lines) < 10_000:
-            self.lines.append(line)
 
     def _clear(self) -> None:
         if self._status_shown:
@@ -393,20 +346,17 @@ class Console:
             self._status_shown = False
 
     def event(self, line: str) -> None:
-        self._keep(line)
         self._clear()
         self.out.write(line + "\n")
         self.out.flush()
 
     def warning(self, line: str) -> None:
-        self._keep(line)
         self._clear()
         self.out.flush()
         self.err.write(line + "\n")
         self.err.flush()
 
     def status(self, line: str) -> None:
-        self._keep(line)
         if self.tty:
             self.out.write("\r\x1b[K" + line)
             self._status_shown = True
@@ -422,7 +372,7 @@ class Console:
 
 
 class NullConsole(Console):
-    """Says nothing (keeps the lines): the daemon's default when embedded, e.g. in tests."""
+    """Says nothing: the daemon's default when embedded, e.g. in tests."""
 
     def __init__(self) -> None:
         super().__init__(out=_Null(), err=_Null(), tty=False)
@@ -434,6 +384,3 @@ class _Null:
 
     def flush(self) -> None:
         return None
-
-    def isatty(self) -> bool:
-        return False
