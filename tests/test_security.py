@@ -36,10 +36,20 @@ from teleop.shared.runtime.security import (
 from teleop.shared.runtime.transport.interface import clock_key, liveliness_key, state_key
 from teleop.shared.runtime.transport.settings import TransportConfig, build_zenoh_config
 from teleop.shared.runtime.transport.zenoh_transport import Transport
-from teleop.tools.certs import common_name_of, make_dev_pki
 from teleop.tools.certs import main as certs_main
+from teleop.tools.certs import make_dev_pki
 
 INTRUDER = "teleop-intruder"
+
+
+def common_name_of(cert_path: Path) -> str:
+    """The subject common name of a PEM certificate."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    attrs = x509.load_pem_x509_certificate(cert_path.read_bytes()).subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    assert attrs, f"{cert_path}: certificate has no common name"
+    return str(attrs[0].value)
 
 
 FORGED = 2000  # the intruder's forged states: a count, whatever CPU its thread gets

@@ -4,22 +4,70 @@ two stations' files into one recording, recordings of traces, and reading them b
 Tests that start a telemetry worker or a rerun server are marked ``multiprocess``; the others
 run at most a one-shot ``rerun`` CLI command (``rrd verify``, ``rrd merge``, ``--version``)."""
 
+import os
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from teleop.local_station.station import LOCAL_SCHEMA, LocalStation
 from teleop.remote_station.station import REMOTE_SCHEMA, RemoteStation
 from teleop.shared.core.scenario import load_scenario
-from teleop.shared.runtime.telemetry.layout import default_blueprint, link_lengths, recording_id_for, series_paths
+from teleop.shared.runtime.telemetry.layout import (
+    TIMELINE,
+    default_blueprint,
+    link_lengths,
+    recording_id_for,
+    series_paths,
+)
 from teleop.shared.runtime.telemetry.sinks import RerunSink
-from teleop.shared.runtime.telemetry.viewer import DEFAULT_CONNECT_URL, ViewerSpec, parse_viewer
+from teleop.shared.runtime.telemetry.viewer import (
+    DEFAULT_CONNECT_URL,
+    ViewerSpec,
+    disable_analytics,
+    parse_viewer,
+    rerun_executable,
+)
 from teleop.shared.runtime.telemetry.worker import ProcessSink
-from teleop.tools.recording import merge_recordings, record_trace, split_trace, summarize_recording, verify_recording
+from teleop.tools.recording import merge_recordings, record_trace, split_trace, summarize_recording
 
 SCHEMAS = (LOCAL_SCHEMA, REMOTE_SCHEMA)
+
+
+def verify_recording(path: str | os.PathLike[str]) -> None:
+    """``rerun rrd verify``: raises RuntimeError when the file cannot be loaded."""
+    disable_analytics()
+    cli = rerun_executable()
+    if cli is None:
+        raise FileNotFoundError("the `rerun` executable (from rerun-sdk) is not installed")
+    proc = subprocess.run([cli, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise RuntimeError(f"rerun rrd verify {path} failed: {proc.stderr.strip()[-2000:]}")
+
+
+def entity_values(path: str | os.PathLike[str], entity: str, component: str) -> list[tuple[float, Any]]:
+    """The temporal values of one component of one entity in an ``.rrd``, in time order:
+    ``[(station_time s, value as a Python list), ...]``, e.g. ``entity_values(p, "/local/scene/arm",
+    "LineStrips2D:strips")`` gives each frame's strips (a list of strips of [x, y] points)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    out: list[tuple[float, Any]] = []
+    for store in reader.recordings():
+        for chunk in reader.stream(store=store):
+            if chunk.is_static or chunk.entity_path != entity or TIMELINE not in chunk.timeline_names:
+                continue
+            batch = chunk.to_record_batch()
+            if component not in batch.schema.names:
+                continue
+            times = batch.column(batch.schema.get_field_index(TIMELINE)).cast("int64").to_numpy() * 1e-9
+            values = batch.column(batch.schema.get_field_index(component)).to_pylist()
+            out.extend(zip((float(t) for t in times), values, strict=True))
+    return sorted(out, key=lambda tv: tv[0])
+
 
 FLUSH = 0.03
 
@@ -453,7 +501,6 @@ def test_live_sinks_draw_an_arm_of_n_joints(n, tmp_path):
     """RerunSink (rr.save to a file) of both stations of an n-joint run: one series per joint, the
     scene's arm a strip of n links at 30 Hz, its joints n + 1 points, the contact at the tip."""
     from teleop.shared.runtime.telemetry.layout import chain_points, side_layout
-    from teleop.tools.recording import entity_values
 
     sc = chain_scenario(n)
     steps = 1000
@@ -544,7 +591,6 @@ def test_replay_refuses_a_bad_draw_rate(sim_trace, tmp_path, capsys):
 @pytest.mark.multiprocess
 def test_worker_process_draws_a_6_joint_arm(tmp_path):
     """ProcessSink: the worker gets the link lengths in its header and draws 6 links."""
-    from teleop.tools.recording import entity_values
 
     n, steps = 6, 500
     schema = widen(LOCAL_SCHEMA, n)

@@ -1,34 +1,14 @@
-"""``teleop-certs DIR [PAIR ...]``: a development CA, the pair's certificates and a key per pair.
+"""``teleop-certs DIR [PAIR ...]``: a development CA, each pair's certificates and a key per pair.
 
-Certificates name a pair, not a role: pair ``lab1`` is the two stations run with
-``--session lab1``. Writes, in DIR::
-
-    ca.pem, ca.key                     the CA (self-signed, ECDSA P-256)
-    teleop-PAIR-local.pem/.key         certificate (CN teleop-PAIR-local) and its key
-    teleop-PAIR-remote.pem/.key        certificate (CN teleop-PAIR-remote) and its key
-    teleop-PAIR-operator.pem/.key      for ``teleop-operator --session PAIR`` (drives that pair's local)
-    teleop-PAIR.pairkey                the pair's message key (mode 0600, teleop.shared.runtime.keys)
-    teleop-status.pem/.key             for ``teleop-status`` (reads every station's status)
-    NAME.pem, NAME.key                 one more per ``--extra NAME`` (tests: a right-CA,
-                                       wrong-name peer)
-    teleop-router.pem/.key, router.json  with ``--router``: a router's certificate and its
-                                       zenoh config (mTLS, access rules for every PAIR)
-
-PAIR defaults to ``default`` (the daemons' default session); ``--session NAME`` is the old
-spelling of one PAIR. Each station certificate carries the common name the peer's
-access-control rules name, which bind it to its own side of its own pair's keys
-(``teleop/PAIR/local/**`` for ``teleop-PAIR-local`` only; see :mod:`teleop.shared.runtime.security`),
-``serverAuth`` and ``clientAuth`` usages (a Zenoh peer both
-listens and connects with the same certificate) and subject alternative names:
-``localhost``, ``127.0.0.1``, ``::1`` and whatever ``--san`` adds (the remote host's name
-or address when the local connects to ``tls/HOST:PORT`` with name verification on).
-
-The CA key stays in DIR: keep it off the stations in a real deployment (copy only
-``ca.pem``, the station's own certificate and key, and the pair key). ``--ca-from DIR2``
-signs with an existing CA instead of making a new one (another pair of the same lab).
-Keys are written with mode 0600.
-
-This is for development and tests: real deployments should use their own PKI.
+Certificates name a pair, not a role (pair ``lab1``: the two stations run with ``--session lab1``).
+In DIR: ``ca.pem``/``.key`` (self-signed, ECDSA P-256; keep the CA key off the stations),
+``teleop-PAIR-local``, ``-remote`` and ``-operator`` ``.pem``/``.key`` (the common names the access
+rules of :mod:`teleop.shared.runtime.security` bind to their own side of their own pair),
+``teleop-PAIR.pairkey`` (:mod:`teleop.shared.runtime.keys`), ``teleop-status.pem``/``.key``, one
+``NAME.pem``/``.key`` per ``--extra NAME``, and with ``--router`` ``teleop-router.pem``/``.key`` and
+``router.json``. Every certificate has ``serverAuth`` and ``clientAuth`` (a Zenoh peer listens and
+connects with one certificate) and the SANs ``localhost``, ``127.0.0.1``, ``::1`` plus ``--san``'s.
+Keys are mode 0600. For development and tests: real deployments use their own PKI.
 """
 
 from __future__ import annotations
@@ -37,23 +17,15 @@ import argparse
 import datetime as dt
 import ipaddress
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.runtime.cli import command_parser, run_command, wants_debug, writable_dir
+from teleop.shared.runtime.cli import UsageError, command_parser, run_command, wants_debug, writable_dir
 
 DEFAULT_PAIR = "default"
 CLIENT_NAMES = ("teleop-status",)
 DEFAULT_SANS = ("localhost", "127.0.0.1", "::1")
-
-
-def _require_cryptography() -> None:
-    try:
-        import cryptography  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - the dependency is declared
-        raise SystemExit("teleop-certs needs the 'cryptography' package (pip install cryptography)") from exc
 
 
 def _write(path: Path, data: bytes, *, private: bool = False) -> None:
@@ -118,7 +90,6 @@ def _builder(subject: Any, issuer: Any, key: Any, days: int, *, ca: bool) -> Any
 
 def make_ca(directory: Path, *, common_name: str = "teleop development CA", days: int = 3650) -> tuple[Path, Path]:
     """Create ``ca.pem`` / ``ca.key`` in ``directory``; returns their paths."""
-    _require_cryptography()
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -142,7 +113,6 @@ def make_cert(
 
     ``ca_dir`` defaults to ``directory`` (``ca.pem`` and ``ca.key`` must exist there).
     """
-    _require_cryptography()
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -163,19 +133,6 @@ def make_cert(
         .sign(ca_key, hashes.SHA256())
     )
     return _write_pair(directory, common_name, cert, key)
-
-
-def common_name_of(cert_path: str | os.PathLike[str]) -> str:
-    """The subject common name of a PEM certificate."""
-    _require_cryptography()
-    from cryptography import x509
-    from cryptography.x509.oid import NameOID
-
-    cert = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
-    attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
-    if not attrs:
-        raise ValueError(f"{cert_path}: certificate has no common name")
-    return str(attrs[0].value)
 
 
 def make_dev_pki(
@@ -261,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="one PAIR, the older spelling (router access rules and certificates; default: the PAIR arguments)",
     )
-    return p  # fmt: skip
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -271,14 +228,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from teleop.shared.config import ConfigError
-    from teleop.shared.runtime.cli import UsageError
     from teleop.shared.runtime.transport.interface import validate_session
 
     writable_dir(args.dir, "DIR")
     for name in args.extra:
         if not name or "/" in name or name in ("ca",):
-            print(f"teleop-certs: bad --extra name {name!r}", file=sys.stderr)
-            return 2
+            raise UsageError(f"bad --extra name {name!r}")
     pairs = list(dict.fromkeys([*args.pairs, *([args.session] if args.session else [])])) or [DEFAULT_PAIR]
     for pair in pairs:
         try:

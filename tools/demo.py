@@ -1,29 +1,12 @@
 """``teleop-demo``: both daemons as real processes on this host, over Zenoh (loopback, or two network namespaces).
 
-Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start
-time, watches both, stops them cleanly (SIGTERM if they overrun), and leaves in DIR:
-``local.npz``, ``remote.npz`` (each station's own view, absolute station time in ``t``),
-``summary.json``, the daemons' summaries and logs, the paper-style figures of :mod:`teleop.tools.plot`
-(``joints.png``, ``errors.png``, ``torques.png``, ``delays.png``, ``contact.png``) and, with
-``--viewer save``, ``recording.rrd`` (merged from both stations' recordings).
-
-While it runs it shows a progress line for both stations (their mode, rate, lateness and
-|e|, read from the status lines the daemons write to their logs every ``--status-every``
-seconds) before its verdict. ``--rt-priority N``, ``--cpu LIST`` (``L:R`` for
-different CPUs), ``--lock-memory`` and ``--operator`` are passed to the daemons
-(:mod:`teleop.shared.runtime.realtime`); ``--realtime`` turns on the defaults: both tick threads SCHED_FIFO
-80, memory locked, and the two daemons' ticks on different CPUs when there are two.
-
-Every run has a pair key of its own (``DIR/pair.key``, mode 0600, made fresh at the start,
-handed to both daemons by path with ``--key-file`` and deleted when they have stopped): their
-messages are authenticated, and a daemon of another run, or anyone else on the network,
-cannot take part.
-
-It fails fast and never mixes runs: when one daemon exits early (or with an error) the other
-is stopped at once and the demo exits 1 naming the daemon and its last error line; the
-output folder is emptied first (only one an earlier run made, or with ``--force``); each run
-has a session name of its own, and moves off the default port when it is taken, so it never
-couples with a stray daemon. Placing, starting and watching the pair: :mod:`teleop.tools.pair`.
+Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start and a
+fresh pair key and session per run, shows their progress (from the status lines in their logs),
+stops them cleanly and leaves in DIR each station's trace, ``summary.json``, the daemons' logs,
+the figures of :mod:`teleop.tools.plot` and, with ``--viewer save``, ``recording.rrd`` merged from
+both stations'. It fails fast: a daemon that exits early stops the other, exit 1 naming it. The
+live flags (``--realtime``, ``--cpu``, ``--operator``...) go to both daemons; placing, starting and
+watching them: :mod:`teleop.tools.pair`.
 """
 
 from __future__ import annotations
@@ -53,6 +36,7 @@ from teleop.shared.side import SIDES
 from teleop.tools.pair import (
     DEFAULT_PORT,
     KEY_FILE,
+    Display,
     PairWatch,
     add_live_args,
     check_live_args,
@@ -172,8 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def recording_target(path: Path | None, out: Path) -> Path:
-    """The merged recording of ``--viewer save[=PATH]``: PATH if it names an ``.rrd`` file,
-    ``PATH/recording.rrd`` for a directory, ``OUT/recording.rrd`` without PATH."""
+    """Where ``--viewer save[=PATH]`` merges to: PATH (an ``.rrd``), PATH/recording.rrd, or OUT's."""
     if path is None:
         return out / "recording.rrd"
     return path if path.suffix == ".rrd" else path / "recording.rrd"
@@ -188,16 +171,9 @@ def run_demo(
     progress: Any = None,
     on_start: Any = None,
 ) -> tuple[int, dict[str, Any]]:
-    """Run the pair; returns (exit code, summary). Exit code 1 when a daemon failed.
-
-    ``on_start``: called with the agreed start (monotonic s) once both daemons are ready (None:
-    nothing), e.g. to start an idle probe over the same window.
-
-    ``progress``: called with a progress line (:func:`progress_line`) about every second while
-    the daemons run (None: no progress).
-
-    Raises :class:`~teleop.shared.runtime.cli.UsageError` (or ``ConfigError``) before anything starts when
-    an argument is wrong.
+    """Run the pair; returns (exit code, summary), 1 when a daemon failed. ``on_start(start)``: called
+    once both are ready (agreed start, monotonic s); ``progress(line)``: about every second while they
+    run. A wrong argument raises ``UsageError`` (or ``ConfigError``) before anything starts.
     """
     if args.duration is not None:
         check_number(args.duration, "--duration", low=0.0, low_open=True, high=7 * 24 * 3600)
@@ -308,7 +284,7 @@ def judge_control(out: Path, scenario: Any) -> dict[str, Any]:
 
 
 def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
-    """The files of a run that exist, for the closing line (only what is really there)."""
+    """The files of a run that exist, for the closing line."""
     names = [
         "summary.json",
         *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd")),
@@ -324,8 +300,8 @@ def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
 
 
 def demo_figures(out: Path) -> list[str]:
-    """The paper-style PNGs of the run in ``out`` (teleop.tools.plot.plot_run); their names, [] (and a
-    line on stderr) when the traces cannot be read."""
+    """The names of the PNGs :func:`teleop.tools.plot.plot_run` made of ``out``; [] (and a line on
+    stderr) when the traces cannot be read."""
     from teleop.tools.plot import plot_run
 
     try:
@@ -340,20 +316,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         stop_on_sigterm()
-        tty = sys.stdout.isatty()
-        shown = {"last": 0.0}
-
-        def show(line: str) -> None:  # in place on a terminal, a line every 5 s otherwise
-            if tty:
-                sys.stdout.write("\r\x1b[K" + line[:220])
-                sys.stdout.flush()
-            elif time.perf_counter() - shown["last"] >= 5.0:
-                shown["last"] = time.perf_counter()
-                print(line, flush=True)
-
-        code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True), progress=show)
-        if tty:
-            sys.stdout.write("\n")
+        display = Display(sys.stdout.isatty(), every=5.0, width=220)
+        code, summary = run_demo(args, say=lambda line: print(line, file=sys.stderr, flush=True), progress=display.show)
+        display.close()
         print(
             f"teleop-demo: {summary['scenario']} for {args.duration:g} s, {summary['network']}, session {args.session}"
         )

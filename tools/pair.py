@@ -1,10 +1,9 @@
-"""Starting and watching a pair of station daemons as processes: ``teleop-demo``'s and ``teleop-soak``'s.
+"""Starting and watching a pair of station daemons as processes (``teleop-demo``, ``teleop-soak``).
 
-Where each daemon runs (:class:`Placement`: loopback, two network namespaces, through a router),
-its command line (:func:`daemon_command`, the live flags of :func:`add_live_args`), the pair
-key of a run, :func:`start_pair` with an agreed start, the fail-fast :class:`PairWatch`, a
-clean :func:`stop_process`, free ports and session names (:func:`resolve_network`), and the
-progress read back from the daemons' logs. No threads: the caller's loop polls.
+Where each daemon runs (:class:`Placement`), its command line (:func:`daemon_command`), a fresh pair
+key per run, :func:`start_pair` with an agreed start, the fail-fast :class:`PairWatch`, a clean
+:func:`stop_process`, free ports (:func:`resolve_network`) and the progress read back from the
+daemons' logs. No threads: the caller's loop polls.
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +28,8 @@ from teleop.shared.runtime.cli import UsageError, check_number
 from teleop.shared.side import SIDES
 
 DEFAULT_PORT = 7447
-#: s from both daemons saying ready (``--start-at-file``) to their agreed first tick: what is left
-#: of a start-up after the ready line (the station daemon, the telemetry worker's process, the
-#: session) takes ~0.1-0.3 s idle and ~1 s on a loaded VM. Ready itself (imports of numpy, numba,
-#: zenoh, pymunk; the kernel's cache) takes ~1.2 s idle and was measured at 3-9 s loaded: the
-#: start is agreed once both are ready, so that no longer costs a late start.
+#: s from both daemons saying ready to their agreed first tick: the rest of a start-up after the
+#: ready line takes ~0.1-0.3 s idle, ~1 s on a loaded VM (ready itself, 1.2-9 s, is waited for).
 LEAD_TIME_S = 1.5
 START_FILE = "pair-start"  # in --out: the agreed start; PATH.<side>.ready beside it while starting
 
@@ -46,13 +42,20 @@ class Placement:
     net: dict[str, list[str]] = field(default_factory=dict)
 
 
+def meeting(endpoint: str, *, router: bool, prefix: dict[str, list[str]] | None = None) -> Placement:
+    """Both daemons as clients of a router at ``endpoint``, else the remote listening there."""
+    client = ["--mode", "client", "--connect", endpoint]
+    net = (
+        {"local": client, "remote": client}
+        if router
+        else {"local": ["--connect", endpoint], "remote": ["--listen", endpoint]}
+    )
+    return Placement(prefix=prefix or {"local": [], "remote": []}, net=net)
+
+
 def loopback_placement(port: int, router: str | None = None) -> Placement:
     """Both daemons on this host: the remote listens on loopback, or both join a router."""
-    if router:
-        client = ["--mode", "client", "--connect", router]
-        return Placement(net={"local": client, "remote": client})
-    endpoint = f"tcp/127.0.0.1:{port}"
-    return Placement(net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
+    return meeting(router or f"tcp/127.0.0.1:{port}", router=bool(router))
 
 
 def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
@@ -74,9 +77,7 @@ def daemon_command(
     wait for the agreed start) or an agreed start already known (``--start-at``, monotonic s:
     a daemon restarted into a running pair keeps its time origin)."""
     when = ["--start-at-file", str(start)] if isinstance(start, Path) else ["--start-at", repr(start)]
-    viewer = args.viewer
-    if viewer == "save" or viewer.startswith("save"):
-        viewer = f"save={Path(args.out) / f'{side}.rrd'}"
+    viewer = f"save={Path(args.out) / f'{side}.rrd'}" if args.viewer.startswith("save") else args.viewer
     return [
         *placement.prefix[side],
         sys.executable, "-m", f"teleop.{side}_station",  # the package's name: works from any directory
@@ -196,6 +197,31 @@ def progress_line(label: str, elapsed: float, total: float, stations: dict[str, 
     return " | ".join(parts)
 
 
+class Display:
+    """One progress line: redrawn in place on a terminal (``width`` characters at most), printed every
+    ``every`` s otherwise."""
+
+    def __init__(self, tty: bool, every: float = 1.0, width: int = 200) -> None:
+        self.tty = tty
+        self.every = every
+        self.width = width
+        self._next = 0.0
+
+    def show(self, line: str, *, force: bool = False) -> None:
+        now = time.monotonic()
+        if self.tty:
+            sys.stdout.write("\r\x1b[K" + line[: self.width])
+            sys.stdout.flush()
+        elif force or now >= self._next:
+            self._next = now + self.every
+            print(line, flush=True)
+
+    def close(self) -> None:
+        if self.tty:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+
+
 def start_pair(
     args: argparse.Namespace,
     *,
@@ -204,13 +230,9 @@ def start_pair(
     lead_time: float | None = None,
     placement: Placement | None = None,
 ) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
-    """Start remote then local, wait until both are ready, agree their first tick ``lead_time``
-    seconds on (monotonic; default :data:`LEAD_TIME_S`) and return (local, remote, the start).
-
-    Each daemon gets ``--start-at-file out/pair-start``: started up, it says ready beside it and
-    waits for the start this writes there. A daemon that exits before it is ready ends the wait
-    (the start is written anyway: the caller's watch sees the exit and stops the other).
-    Both get ``--key-file`` with a fresh key of this run (:func:`run_key`) unless the extra
+    """Start remote then local (``--start-at-file out/pair-start``), wait until both are ready (or one
+    exited), write their first tick ``lead_time`` s on (default :data:`LEAD_TIME_S`); returns (local,
+    remote, the start, monotonic s). Both get a fresh ``--key-file`` (:func:`run_key`) unless the
     arguments already say ``--key-file`` or ``--insecure``.
     """
     from teleop.shared.runtime.daemon_cli import START_FILE_TIMEOUT_S, ready_path, write_start_file
@@ -219,8 +241,7 @@ def start_pair(
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start_file = (out / START_FILE).resolve()
-    for stale in (start_file, *(ready_path(start_file, side) for side in SIDES)):
-        stale.unlink(missing_ok=True)
+    tidy_start(out)
     given = [
         *(extra_local or []),
         *(extra_remote or []),
@@ -245,7 +266,11 @@ def start_pair(
                 break
             time.sleep(0.01)
     except BaseException:  # Ctrl-C or SIGTERM of the caller while they start: never leave them waiting
-        stop_pair(procs.values(), time.perf_counter())
+        with held_signals():
+            for proc in procs.values():
+                send_stop(proc)
+            for proc in procs.values():
+                stop_process(proc, time.perf_counter())
         raise
     start_at = time.perf_counter() + (LEAD_TIME_S if lead_time is None else lead_time)
     write_start_file(start_file, start_at)
@@ -254,10 +279,8 @@ def start_pair(
 
 @contextlib.contextmanager
 def held_signals() -> Iterator[None]:
-    """SIGINT and SIGTERM held for the block, then raised again once (in the main thread; elsewhere
-    nothing is held). Around what must not be cut short: a spawn (a signal inside Popen, after the
-    fork, would leave a started daemon with no Popen object to stop it) and the stopping of the
-    daemons (a second Ctrl-C or SIGTERM would leave the rest of them running)."""
+    """SIGINT and SIGTERM held for the block (main thread only), then raised again once: around a spawn
+    (no started daemon without its Popen) and the stopping of the daemons (none left running)."""
     if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
         yield
         return
@@ -274,19 +297,8 @@ def held_signals() -> Iterator[None]:
             signal.raise_signal(held[0])
 
 
-def stop_pair(procs: Iterable[subprocess.Popen[bytes]], deadline: float) -> list[int]:
-    """SIGTERM each of ``procs`` (:func:`send_stop`) and wait for them until ``deadline``
-    (then SIGKILL), with signals held: the exit codes, in order."""
-    procs = list(procs)
-    with held_signals():
-        for proc in procs:
-            send_stop(proc)
-        return [stop_process(proc, deadline) for proc in procs]
-
-
 def tidy_start(out: Path) -> None:
-    """After the daemons exited: the pair's start file and any ready file left (a daemon that died
-    before it read the start) are of no use any more, not left behind."""
+    """Remove the pair's start file and any ready file left beside it."""
     from teleop.shared.runtime.daemon_cli import ready_path
 
     start_file = out / START_FILE
@@ -307,10 +319,8 @@ def catches_sigterm(pid: int) -> bool | None:
 
 
 def send_stop(proc: subprocess.Popen[bytes], wait_s: float = 2.0) -> None:
-    """SIGTERM ``proc``, once it catches SIGTERM (a daemon installs its handler first thing,
-    ``teleop.shared.runtime.early_signals``): a daemon signalled in its interpreter's first
-    ~0.2 s would otherwise die of the signal (-15) instead of stopping cleanly. Waits at most
-    ``wait_s``, then signals anyway (not Linux, or a process that never catches it)."""
+    """SIGTERM ``proc`` once it catches SIGTERM (``teleop.shared.runtime.early_signals``; earlier it
+    would die of it, -15), waiting at most ``wait_s`` for that."""
     give_up = time.perf_counter() + wait_s
     while proc.poll() is None and catches_sigterm(proc.pid) is False and time.perf_counter() < give_up:
         time.sleep(0.01)
@@ -370,6 +380,7 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
     """The placement of ``--hosts`` / ``--router``; starts and stops a router and namespaces as needed."""
     router_proc = None
     lab = None
+    prefix = None
     try:
         if args.hosts == "two":
             from teleop.tools.netns import NetnsLab
@@ -377,20 +388,12 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
             hosts = ["remote", "local"] + (["router"] if args.router else [])
             lab = NetnsLab(f"tl{args.port % 100000}"[:8], hosts).__enter__()
             prefix = {str(side): lab.exec_prefix(side) for side in SIDES}
-            if args.router:
-                endpoint = f"tcp/{lab.address('router')}:{args.port}"
-                router_proc = start_router(endpoint, lab.exec_prefix("router"))
-                client = ["--mode", "client", "--connect", endpoint]
-                yield Placement(prefix=prefix, net={"local": client, "remote": client})
-            else:
-                endpoint = f"tcp/{lab.address('remote')}:{args.port}"
-                yield Placement(prefix=prefix, net={"local": ["--connect", endpoint], "remote": ["--listen", endpoint]})
-        elif args.router:
-            endpoint = f"tcp/127.0.0.1:{args.port + 1}"
-            router_proc = start_router(endpoint, [])
-            yield loopback_placement(args.port, router=endpoint)
+            endpoint = f"tcp/{lab.address('router' if args.router else 'remote')}:{args.port}"
         else:
-            yield loopback_placement(args.port)
+            endpoint = f"tcp/127.0.0.1:{args.port + 1 if args.router else args.port}"
+        if args.router:
+            router_proc = start_router(endpoint, lab.exec_prefix("router") if lab is not None else [])
+        yield meeting(endpoint, router=bool(args.router), prefix=prefix)
     finally:
         if router_proc is not None:
             router_proc.send_signal(signal.SIGTERM)

@@ -1,13 +1,7 @@
-"""Recordings after the fact: a saved trace as a rerun recording, merging the stations' files,
-checking, summarising and reading back a recording.
-
-``teleop-replay`` (:mod:`teleop.tools.replay`) writes a trace's recording with
-:func:`record_trace`, ``teleop-demo`` (:mod:`teleop.tools.demo`) joins the daemons'
-``local.rrd`` + ``remote.rrd`` (and their later segments) into ``recording.rrd`` with
-:func:`merge_recordings`; the tests read recordings back with :func:`summarize_recording`.
-The layout and the encoding are the live sinks' own (:mod:`teleop.shared.runtime.telemetry`),
-so a replay looks like the live run; everything goes through rerun's public API (the
-columnar ``send_columns``, ``rerun.chunk.RrdReader``, the ``rerun rrd merge`` / ``verify`` CLI).
+"""Recordings after the fact: a saved trace as a rerun recording (:func:`record_trace`, for
+``teleop-replay``), the stations' files merged into one (:func:`merge_recordings`, for ``teleop-demo``)
+and read back (:func:`summarize_recording`). The layout and encoding are the live sinks' own
+(:mod:`teleop.shared.runtime.telemetry`), through rerun's public API only.
 """
 
 from __future__ import annotations
@@ -48,11 +42,8 @@ TraceLike = Mapping[str, np.ndarray] | tuple[Mapping[str, np.ndarray], Mapping[s
 def split_trace(
     trace: TraceLike, schemas: tuple[Schema, Schema]
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """The (local, remote) station views of a merged trace (``teleop.tools.sim.simulate``), or the
-    pair itself (``local.npz``, ``remote.npz`` of a demo), keyed by each station's schema
-    (``schemas``: the local and remote row schemas).
-    A daemon's trace has ``t_scenario`` (station time from the agreed start, what its live
-    sink logged) beside ``t`` (its monotonic clock); ``t_scenario`` is used when present."""
+    """The (local, remote) views of a merged trace, or of a (local, remote) pair, keyed by each
+    station's schema; a daemon's ``t_scenario`` (time from the agreed start) replaces its ``t``."""
     local_schema, remote_schema = schemas
     if isinstance(trace, tuple):
         local, remote = trace
@@ -63,16 +54,15 @@ def split_trace(
         if "t" not in view:
             raise ValueError("trace has no 't' column")
         arrays = {name: np.asarray(view[name]) for name, _ in schema if name in view}
-        if "t_scenario" in view:  # a daemon's trace: t is its monotonic clock, t_scenario the live sinks' time
+        if "t_scenario" in view:
             arrays["t"] = np.asarray(view["t_scenario"])
         views.append(arrays)
     return views[0], views[1]
 
 
 def fit_schema(schema: Schema, arrays: Mapping[str, np.ndarray]) -> Schema:
-    """``schema`` with each column's width read off ``arrays`` (a 2-D array (N, w): w, else 1),
-    so a trace of an n-joint run (``q_l`` (N, n), ...) is recorded with n joints whatever widths
-    ``schema`` was written with; columns absent from ``arrays`` keep their width."""
+    """``schema`` with each column's width read off ``arrays`` ((N, w): w, else 1), so an n-joint
+    trace is recorded with n joints; columns absent from ``arrays`` keep their width."""
     out = []
     for name, width in schema:
         if name in arrays:
@@ -105,27 +95,13 @@ def record_trace(
     draw_hz: float = 30.0,
     chunk_rows: int = 5000,
 ) -> Path:
-    """Write a trace as a rerun recording (the same entity layout as the live sinks).
+    """Write a trace as a rerun recording at ``path`` (the live sinks' entity layout); returns ``path``.
 
-    Args:
-        trace: the merged arrays of ``teleop.tools.sim.simulate`` (t, q_l, q_r, e_l, ..., f_contact,
-            delay_l, delay_r...), or a (local, remote) pair of station traces keyed by
-            ``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA`` (each with its own ``t``).
-        path: the ``.rrd`` file to write (parents created).
-        session: session name (recording id, :func:`recording_id_for`).
-        scenario: for the arms, the wall and the scene layout.
-        schemas: the (local, remote) stations' row schemas: the column names and their order;
-            the widths are the trace's own (:func:`fit_schema`), so an n-joint trace draws n
-            joints, which must match the number of links of the scenario's arms.
-        viewer: also stream to a viewer (``spawn`` or ``connect``); ``save``/``none``/None: file only.
-        draw_hz: scene frames per second.
-        chunk_rows: rows per ``send_columns`` call.
-
-    Returns:
-        The path written.
-
-    Raises:
-        ValueError: the trace's joints do not match the scenario's arms (before anything is written).
+    ``trace``: merged arrays (:func:`teleop.tools.sim.simulate`) or a (local, remote) pair of station
+    traces; ``schemas``: the (local, remote) row schemas, widths read off the trace (:func:`fit_schema`);
+    ``session`` fixes the recording id; ``viewer``: also stream to a ``spawn`` / ``connect`` viewer;
+    ``draw_hz``: scene frames per second; ``chunk_rows``: rows per ``send_columns`` call. ValueError
+    (before anything is written) when the trace's joints do not match the scenario's arms.
     """
     import rerun as r
 
@@ -170,14 +146,9 @@ def record_trace(
 
 
 def merge_recordings(paths: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str]) -> Path:
-    """Join ``.rrd`` files (e.g. ``local.rrd`` + ``remote.rrd`` of one session) into ``out``
-    with ``rerun rrd merge``; chunks of the same recording id end up in one recording.
-    Written to a temporary file and renamed. Missing inputs are skipped (at least one needed).
-
-    Raises:
-        FileNotFoundError: no input exists, or no ``rerun`` executable.
-        RuntimeError: the merge failed (its stderr in the message).
-    """
+    """Join ``.rrd`` files into ``out`` (via a temporary file) with ``rerun rrd merge``: one recording
+    per recording id; missing inputs skipped. FileNotFoundError: no input or no ``rerun``
+    executable; RuntimeError: the merge failed (its stderr in the message)."""
     disable_analytics()
     inputs = [str(p) for p in paths if Path(p).is_file()]
     if not inputs:
@@ -199,17 +170,6 @@ def merge_recordings(paths: Sequence[str | os.PathLike[str]], out: str | os.Path
         raise RuntimeError(f"rerun rrd merge failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
     os.replace(tmp, dst)
     return dst
-
-
-def verify_recording(path: str | os.PathLike[str]) -> None:
-    """``rerun rrd verify``: raises RuntimeError when the file cannot be loaded."""
-    disable_analytics()
-    cli = rerun_executable()
-    if cli is None:
-        raise FileNotFoundError("the `rerun` executable (from rerun-sdk) is not installed")
-    proc = subprocess.run([cli, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
-    if proc.returncode != 0:
-        raise RuntimeError(f"rerun rrd verify {path} failed: {proc.stderr.strip()[-2000:]}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -247,24 +207,3 @@ def summarize_recording(path: str | os.PathLike[str]) -> dict[str, Any]:
         "blueprints": len(reader.blueprints()),
         "entities": {k: EntitySummary(int(v[0]), v[1], v[2]) for k, v in sorted(entities.items())},
     }
-
-
-def entity_values(path: str | os.PathLike[str], entity: str, component: str) -> list[tuple[float, Any]]:
-    """The temporal values of one component of one entity in an ``.rrd``, in time order:
-    ``[(station_time s, value as a Python list), ...]``, e.g. ``entity_values(p, "/local/scene/arm",
-    "LineStrips2D:strips")`` gives each frame's strips (a list of strips of [x, y] points)."""
-    from rerun.chunk import RrdReader
-
-    reader = RrdReader(str(path))
-    out: list[tuple[float, Any]] = []
-    for store in reader.recordings():
-        for chunk in reader.stream(store=store):
-            if chunk.is_static or chunk.entity_path != entity or TIMELINE not in chunk.timeline_names:
-                continue
-            batch = chunk.to_record_batch()
-            if component not in batch.schema.names:
-                continue
-            times = batch.column(batch.schema.get_field_index(TIMELINE)).cast("int64").to_numpy() * 1e-9
-            values = batch.column(batch.schema.get_field_index(component)).to_pylist()
-            out.extend(zip((float(t) for t in times), values, strict=True))
-    return sorted(out, key=lambda tv: tv[0])

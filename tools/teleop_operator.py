@@ -1,35 +1,15 @@
 """``teleop-operator``: drive the local station from outside (``teleop-local --operator zenoh``).
 
-It publishes set-points on ``teleop/<session>/operator/setpoint`` (the JSON of
-:mod:`teleop.shared.core.operator_input`) at ``--rate`` and shows what comes back on
-``.../operator/feedback`` (the torque the coupling puts on the master, i.e. what the
-operator's hand would feel, the coupling mode, the input's state). Three sources::
-
-    teleop-operator --keyboard                  # arrow keys move the end-effector target
-    teleop-operator --replay track.csv          # a recorded set-point track (CSV or JSON lines)
-    teleop-operator --device /dev/input/event5  # an evdev joystick / gamepad (left stick)
-
-Keyboard: the arrows move the target by ``--step`` metres (in the remote arm's base frame,
-where the wall is), ``+`` / ``-`` change the step, ``r`` goes back to the start, space
-pauses publishing (the station holds the last set-point, then releases the spring), ``q``
-quits. The target starts where the master is (from the first feedback), else at the
-scenario's start pose.
-
-Replay files: CSV with a header ``t,q1,q2`` (joint set-points, rad) or ``t,x,y`` (targets,
-m), ``t`` in seconds from the start; or JSON lines ``{"t": 0.5, "q": [..]}`` /
-``{"t": 0.5, "x": [..]}``. Between rows the last one is repeated at ``--rate`` (so a few
-waypoints make a track); after the last row it stops (``--loop`` starts over).
-
-Device: absolute axes ``ABS_X`` / ``ABS_Y`` set the target's velocity (``--speed`` m/s at
-full deflection, ``--deadzone``); the axis range is read from the device (``EVIOCGABS``),
-or ``--axis-range MIN:MAX``.
-
-Networking as ``teleop-status``: peer mode connects to ``--connect`` (default the remote's
-tcp/127.0.0.1:7447) and listens on an ephemeral loopback port so the local station, hearing
-of it by gossip, connects to it; ``--mode client --connect ROUTER`` through a router;
-``--tls-dir DIR`` for mutual TLS with the pair's ``teleop-SESSION-operator`` certificate.
-
-Exit status: 0 done (``q``, end of the track, Ctrl-C), 2 bad usage, a bad file or device.
+Publishes set-points (the JSON of :mod:`teleop.shared.core.operator_input`) on
+``teleop/<session>/operator/setpoint`` at ``--rate`` and shows ``.../operator/feedback`` (the torque
+the operator's hand would feel, the coupling mode, the input's state). Sources: ``--keyboard``
+(arrows move the end-effector target by ``--step`` m in the ``--frame`` arm's base frame, ``+``/``-``
+the step, ``r`` back to the start, space pauses, ``q`` quits; the target starts where the master
+is, else at the scenario's start pose), ``--replay FILE`` (:func:`load_track`; each row repeated at
+``--rate`` until the next, ``--loop`` starts over) or ``--device PATH`` (an evdev stick's
+``ABS_X``/``ABS_Y`` set the target's velocity, ``--speed`` m/s at full deflection). Networking as
+``teleop-status`` (:func:`teleop.tools.status.watcher_config`); ``--tls-dir`` for mutual TLS as the
+pair's ``teleop-SESSION-operator``. Exit status: 0 done, 2 bad usage, a bad file or device.
 """
 
 from __future__ import annotations
@@ -49,7 +29,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.config import ConfigError
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
 from teleop.shared.model.arm import Vec2, forward_kinematics
 from teleop.shared.model.chain import ChainModel
@@ -57,12 +36,11 @@ from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float
 from teleop.shared.runtime.transport.interface import operator_key
 from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, TransportConfig, add_transport_args
 from teleop.shared.runtime.transport.zenoh_transport import Transport
+from teleop.tools.pair import Display
 
 PROG = "teleop-operator"
 
-# ------------------------------------------------------------------------------------------
-# Keyboard: keys to set-points (pure)
-# ------------------------------------------------------------------------------------------
+# -- Keyboard: keys to set-points (pure) --
 
 KEYS = {b"\x1b[A": "up", b"\x1b[B": "down", b"\x1b[C": "right", b"\x1b[D": "left",
         b"\x1bOA": "up", b"\x1bOB": "down", b"\x1bOC": "right", b"\x1bOD": "left",
@@ -154,9 +132,7 @@ def feedback_line(target: Vec2 | None, fb: dict[str, Any] | None, *, note: str =
     return " | ".join(parts)
 
 
-# ------------------------------------------------------------------------------------------
-# Replay files (pure parsing)
-# ------------------------------------------------------------------------------------------
+# -- Replay files (pure parsing) --
 
 
 @dataclass(frozen=True)
@@ -167,7 +143,8 @@ class TrackPoint:
 
 
 def load_track(path: str | os.PathLike[str]) -> list[TrackPoint]:
-    """A set-point track from CSV (``t,q1,q2`` or ``t,x,y``) or JSON lines; :class:`UsageError` names the line."""
+    """A set-point track: CSV with a header ``t,q1,q2`` (rad) or ``t,x,y`` (m), or JSON lines
+    ``{"t": 0.5, "q": [..]}`` / ``"x"``; ``t`` in s from the start. :class:`UsageError` names the line."""
     p = Path(path)
     try:
         text = p.read_text()
@@ -226,22 +203,17 @@ def track_at(points: Sequence[TrackPoint], t: float) -> TrackPoint | None:
     return current
 
 
-# ------------------------------------------------------------------------------------------
-# evdev (Linux input events), no dependency
-# ------------------------------------------------------------------------------------------
+# -- evdev (Linux input events), no dependency --
 
-EV_KEY, EV_ABS = 0x01, 0x03
+EV_ABS = 0x03
 ABS_X, ABS_Y = 0x00, 0x01
 EVENT = struct.Struct("llHHi")  # struct input_event on 64-bit Linux: timeval, type, code, value
 ABSINFO = struct.Struct("iiiiii")  # value, minimum, maximum, fuzz, flat, resolution
 
 
-def _ioc(direction: int, kind: str, nr: int, size: int) -> int:
-    return (direction << 30) | (size << 16) | (ord(kind) << 8) | nr
-
-
 def eviocgabs(axis: int) -> int:
-    return _ioc(2, "E", 0x40 + axis, ABSINFO.size)
+    """The ``EVIOCGABS(axis)`` ioctl request: _IOR('E', 0x40 + axis, struct input_absinfo)."""
+    return (2 << 30) | (ABSINFO.size << 16) | (ord("E") << 8) | (0x40 + axis)
 
 
 def axis_ranges(fd: int, fallback: tuple[int, int]) -> dict[int, tuple[int, int]]:
@@ -288,22 +260,18 @@ def read_events(fd: int, pending: bytes) -> tuple[list[tuple[int, int, int]], by
     return events, data[n * EVENT.size :]
 
 
-# ------------------------------------------------------------------------------------------
-# The session: publisher, feedback, pacing
-# ------------------------------------------------------------------------------------------
+# -- The session: publisher, feedback, pacing --
 
 
 class OperatorLink:
     """The Zenoh side: the set-point publisher and the feedback subscriber (one thread uses it)."""
 
     def __init__(self, transport: Transport, session: str, frame: str) -> None:
-        self.transport = transport
         self.frame = frame
         self.pub = transport.publisher(operator_key(session, "setpoint"), priority="interactive_high")
         self.feedback_inbox = transport.subscribe(operator_key(session, "feedback"), capacity=64)
         self.feedback: dict[str, Any] | None = None
-        self.seq = 0
-        self.sent = 0
+        self.seq = 0  # set-points sent
 
     def poll_feedback(self) -> dict[str, Any] | None:
         for payload in self.feedback_inbox.drain():
@@ -316,30 +284,6 @@ class OperatorLink:
     def send(self, *, q: Vec2 | None = None, x: Vec2 | None = None) -> None:
         self.seq += 1
         self.pub.put(encode_setpoint(time.time(), q=q, x=x, frame=self.frame if x is not None else None, seq=self.seq))
-        self.sent += 1
-
-
-class Display:
-    """One line, redrawn in place on a terminal, every ``every`` s otherwise."""
-
-    def __init__(self, tty: bool, every: float = 1.0) -> None:
-        self.tty = tty
-        self.every = every
-        self._next = 0.0
-
-    def show(self, line: str, *, force: bool = False) -> None:
-        now = time.monotonic()
-        if self.tty:
-            sys.stdout.write("\r\x1b[K" + line[:200])
-            sys.stdout.flush()
-        elif force or now >= self._next:
-            self._next = now + self.every
-            print(line, flush=True)
-
-    def close(self) -> None:
-        if self.tty:
-            sys.stdout.write("\n")
-            sys.stdout.flush()
 
 
 def paced(rate: float, stop: threading.Event) -> Iterator[float]:
@@ -424,7 +368,7 @@ def run_replay(link: OperatorLink, points: list[TrackPoint], rate: float, loop: 
             display.show(feedback_line(shown, link.poll_feedback(), note=f"replay {t:6.2f}/{end:g} s"))
     finally:
         display.close()
-    print(f"{PROG}: replay done, {link.sent} set-points sent", flush=True)
+    print(f"{PROG}: replay done, {link.seq} set-points sent", flush=True)
     return EXIT_OK
 
 
@@ -458,9 +402,7 @@ def run_device(link: OperatorLink, path: str, arm: ChainModel, q0: tuple[float, 
     return EXIT_OK
 
 
-# ------------------------------------------------------------------------------------------
-# Command line
-# ------------------------------------------------------------------------------------------
+# -- Command line --
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -520,20 +462,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TransportConfig:
     """:func:`teleop.tools.status.watcher_config`, with ``--tls-dir``: the pair's operator certificate."""
+    from teleop.shared.runtime.security import tls_files_from_args
     from teleop.tools.status import watcher_config
 
     cfg = watcher_config(args)
-    if args.tls_dir:
-        from teleop.shared.runtime.security import pair_common_name
-
-        d = Path(args.tls_dir)
-        cn = pair_common_name(cfg.session, "operator")  # the pair's operator: it drives this pair's local only
-        for name in ("ca.pem", f"{cn}.pem", f"{cn}.key"):
-            if not (d / name).is_file():
-                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {cfg.session})")
-        cfg = replace(cfg, root_ca=str(d / "ca.pem"), cert=str(d / f"{cn}.pem"), key=str(d / f"{cn}.key"),
-                      enable_mtls=True)  # fmt: skip
-    return cfg
+    return replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
 
 
 def run(args: argparse.Namespace) -> int:
