@@ -1,11 +1,5 @@
-"""``teleop-keys FILE``: a fresh pair key, for the two stations of one pair.
-
-Writes 32 random bytes as one line of hexadecimal digits with mode 0600. Copy the file to
-both hosts (owner-only there too) and start each daemon with ``--key-file FILE``; every
-message between them is then authenticated (shared/protocol/wire.py, docs/SECURITY.md).
-``teleop-certs DIR PAIR`` writes one beside the certificates, and ``teleop-demo`` makes a
-new one for every run.
-"""
+"""``teleop-keys FILE``: a fresh pair key (32 random bytes as hex, mode 0600) for the two stations of
+one pair, each started with ``--key-file FILE`` (docs/SECURITY.md)."""
 
 from __future__ import annotations
 

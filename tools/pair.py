@@ -59,8 +59,7 @@ def loopback_placement(port: int, router: str | None = None) -> Placement:
 
 
 def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
-    """Where the daemons of a run were and how they met, from the placement it used: e.g.
-    ``both daemons on this host, the remote listening on tcp/127.0.0.1:7447``."""
+    """Where the daemons were and how they met, e.g. ``both daemons on this host, the remote listening on ...``."""
     net = placement.net.get("remote", [])
     endpoint = next(
         (value for flag, value in zip(net, net[1:], strict=False) if flag in ("--listen", "--connect")), "?"
@@ -73,9 +72,8 @@ def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
 def daemon_command(
     side: str, args: argparse.Namespace, start: Path | float, extra: list[str], placement: Placement
 ) -> list[str]:
-    """One daemon's command line. ``start``: the pair's start file (``--start-at-file``: say ready,
-    wait for the agreed start) or an agreed start already known (``--start-at``, monotonic s:
-    a daemon restarted into a running pair keeps its time origin)."""
+    """One daemon's command line; ``start``: the pair's start file, or an agreed start already known
+    (monotonic s: a daemon restarted into a running pair keeps its time origin)."""
     when = ["--start-at-file", str(start)] if isinstance(start, Path) else ["--start-at", repr(start)]
     viewer = f"save={Path(args.out) / f'{side}.rrd'}" if args.viewer.startswith("save") else args.viewer
     return [
@@ -93,14 +91,7 @@ def daemon_command(
     ]  # fmt: skip
 
 
-KEY_FILE = "pair.key"
-
-
-def run_key(out: Path) -> Path:
-    """A fresh pair key for this run, ``out/pair.key`` (mode 0600): never reused, never on a command line."""
-    from teleop.shared.runtime.keys import write_key_file
-
-    return write_key_file(out / KEY_FILE, force=True)
+KEY_FILE = "pair.key"  # a fresh key per run in --out (mode 0600), never on a command line
 
 
 def live_flags(args: argparse.Namespace, side: str) -> list[str]:
@@ -232,10 +223,11 @@ def start_pair(
 ) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], float]:
     """Start remote then local (``--start-at-file out/pair-start``), wait until both are ready (or one
     exited), write their first tick ``lead_time`` s on (default :data:`LEAD_TIME_S`); returns (local,
-    remote, the start, monotonic s). Both get a fresh ``--key-file`` (:func:`run_key`) unless the
+    remote, the start, monotonic s). Both get a fresh ``--key-file`` (:data:`KEY_FILE`) unless the
     arguments already say ``--key-file`` or ``--insecure``.
     """
     from teleop.shared.runtime.daemon_cli import START_FILE_TIMEOUT_S, ready_path, write_start_file
+    from teleop.shared.runtime.keys import write_key_file
 
     placement = placement or loopback_placement(args.port)
     out = Path(args.out)
@@ -249,7 +241,7 @@ def start_pair(
         *placement.net.get("remote", []),
     ]
     if "--key-file" not in given and "--insecure" not in given:
-        key = ["--key-file", str(run_key(out).resolve())]
+        key = ["--key-file", str(write_key_file(out / KEY_FILE, force=True).resolve())]
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
@@ -396,11 +388,7 @@ def placement_for(args: argparse.Namespace) -> Iterator[Placement]:
         yield meeting(endpoint, router=bool(args.router), prefix=prefix)
     finally:
         if router_proc is not None:
-            router_proc.send_signal(signal.SIGTERM)
-            try:
-                router_proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                router_proc.kill()
+            stop_process(router_proc, time.perf_counter())
         if lab is not None:
             lab.cleanup()
 
@@ -442,12 +430,8 @@ def free_port() -> int:
 def resolve_network(
     args: argparse.Namespace, say: Any = None, *, default_port: int = DEFAULT_PORT, prog: str = "teleop-demo"
 ) -> None:
-    """Fill in ``args.session`` (a fresh name per run) and ``args.port`` (free, or refused).
-
-    An explicit ``--port`` that is taken is refused; the default one, when taken, is replaced
-    by a free port (said through ``say``). Namespaced runs (``--hosts two``) keep the port:
-    their listeners live in their own network namespaces.
-    """
+    """Fill in ``args.session`` (a fresh name per run) and ``args.port``: a taken ``--port`` is refused,
+    a taken default replaced by a free one (said through ``say``); ``--hosts two`` keeps it."""
     if not getattr(args, "session", None):
         args.session = f"{prog.removeprefix('teleop-')}-{secrets.token_hex(4)}"
     explicit = getattr(args, "port", None) is not None

@@ -1,22 +1,10 @@
 """Paper-style PNG figures from a trace: joint angles, coordination errors, torques, delays, contact.
 
-``teleop-plot TRACE_OR_DIR`` accepts a ``trace.npz`` of ``teleop-sim``, or a directory of
-``teleop-demo`` / ``teleop-soak`` holding ``local.npz`` and ``remote.npz`` (or their chunk
-directories from a station that was killed), and writes the figures beside it;
-:func:`plot_run` does the same as a function (``teleop-demo`` calls it at its end).
-
-The figures: ``joints.png`` (q1 ... qn of master and remote arm), ``errors.png`` (e1 ... en of
-both stations, grey where a station holds and the coupling is off), ``torques.png`` (control,
-operator and environment torques): one row per joint, as many as the trace's per-joint
-columns are wide (``q_l`` is (N, n)); ``delays.png`` (the
-emulated delay of the peer sample each station uses) and ``contact.png`` (contact force on the
-remote end effector). A figure with nothing to show is left out (``delays.png`` under Law 1,
-whose channel has no delay; ``contact.png`` when the arm never touched the wall), and so is a
-series that is zero throughout. Legends sit outside the axes, below them. A panel where a
-few samples (an impact on the wall) reach far beyond the rest is clipped to the bulk of the
-data, and the farthest clipped sample of each series is marked at the edge with its value and time. Titles carry the
-scenario's name and law, from the run's ``meta.json`` / ``summary.json`` / ``report.json``.
-Time is the scenario's time (s), so 10 s is the contact set-point in every run.
+``teleop-plot TRACE_OR_DIR`` reads a ``teleop-sim`` ``trace.npz`` or a daemon run's directory
+(``local.npz`` + ``remote.npz``, or their chunk directories) and writes beside it ``joints.png``,
+``errors.png`` (grey where a station holds), ``torques.png`` (a row per joint each), ``delays.png``
+and ``contact.png``; a figure or series with nothing to show is left out. A few far-out samples
+(an impact) are clipped, the farthest marked at the edge with its value. Time is scenario time (s).
 """
 
 from __future__ import annotations
@@ -33,16 +21,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from teleop.shared.core.trace import (
-    load_merged,  # noqa: E402
-)
-from teleop.shared.runtime.cli import (  # noqa: E402
-    UsageError,
-    command_parser,  # noqa: E402
-    run_command,
-    wants_debug,
-    writable_dir,
-)
+from teleop.shared.core.trace import load_merged  # noqa: E402
+from teleop.shared.runtime.cli import UsageError, command_parser, run_command, wants_debug, writable_dir  # noqa: E402
 
 DPI = 110
 #: Quantiles of a panel's samples that bound its axis when clipping (the bulk of the data).
@@ -78,12 +58,8 @@ def has_signal(values: np.ndarray | None) -> bool:
 
 
 def bulk_limits(columns: Sequence[np.ndarray]) -> tuple[float, float] | None:
-    """y-limits that leave out a few far-out samples, or None when the full range reads well.
-
-    The bulk is the ``BULK_QUANTILES`` range of all samples of the panel; a sample further than
-    ``CLIP_BEYOND_SPANS`` bulk spans beyond it is far out. With far-out samples the limits hold
-    every other sample, padded by 5 % of their range; without, None (matplotlib's own limits).
-    """
+    """y-limits holding every sample but those more than ``CLIP_BEYOND_SPANS`` bulk spans beyond the
+    ``BULK_QUANTILES`` bulk (padded by 5 %), or None when there is none such (matplotlib's limits)."""
     finite = [c[np.isfinite(c)] for c in columns]
     values = np.concatenate(finite) if finite else np.zeros(0)
     if len(values) < 10:
@@ -239,11 +215,8 @@ def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[t
 
 
 def plot_trace(trace: Mapping[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
-    """Write the figures of :func:`build_figures` into ``out``; returns their paths.
-
-    Figures left out this time are also removed from ``out``, so no stale PNG of an earlier run
-    sits beside the new ones.
-    """
+    """Write the figures of :func:`build_figures` into ``out`` and remove those left out (no stale
+    PNG of an earlier run); returns their paths."""
     out.mkdir(parents=True, exist_ok=True)
     files = []
     for name, fig in build_figures(trace, title=title):

@@ -1,19 +1,11 @@
-"""``teleop-replay``: turn saved traces into a rerun recording after the fact.
+"""``teleop-replay DIR``: saved traces as a rerun recording after the fact.
 
-``teleop-replay DIR [--out FILE.rrd] [--viewer save|spawn[=LIMIT]|connect[=URL]|none]``
-
-``DIR`` is a ``teleop-sim`` output (``trace.npz``, the merged trace) or a ``teleop-demo`` /
-``teleop-soak`` run directory (``local.npz`` + ``remote.npz``, or their chunk directories
-from a station that was killed); a ``trace.npz`` file works too. The recording has the live
-sinks' entity layout (:mod:`teleop.shared.runtime.telemetry.layout`, written by
-:func:`teleop.tools.recording.record_trace`) and is written to ``DIR/replay.rrd`` by
-default (not ``recording.rrd``, which a demo's live telemetry may have written). With
-``--viewer spawn`` or ``connect=URL`` it is also streamed to a viewer.
-
-The scenario (arm geometry, wall) comes from ``--scenario``, else from the run's
-``meta.json`` (teleop-sim), ``summary.json`` (teleop-demo) or ``report.json`` (teleop-soak),
-else ``paper-law2``. The number of joints is the trace's own (the width of ``q_l`` / ``q_r``);
-a scenario whose arms have another number of links is refused with one line (exit 2).
+``DIR``: a ``teleop-sim`` output (``trace.npz``) or a ``teleop-demo`` / ``teleop-soak`` run directory
+(``local.npz`` + ``remote.npz``, or their chunk directories); a ``trace.npz`` works too. Written with
+the live sinks' layout (:func:`teleop.tools.recording.record_trace`) to ``DIR/replay.rrd`` by default
+(not a demo's ``recording.rrd``), also streamed with ``--viewer spawn`` / ``connect=URL``. The
+scenario: ``--scenario``, else the run's ``meta.json`` / ``summary.json`` / ``report.json``, else
+``paper-law2``; one whose arms have another number of links than the trace is refused (exit 2).
 """
 
 from __future__ import annotations

@@ -1,34 +1,18 @@
 """Make ``docs/screenshot.png``: the rerun viewer showing a recording of the paper-law2 scenario.
 
 ``python -m teleop.tools.screenshot [--out docs/screenshot.png] [--time 14] [--size 1600x1000] [--reuse]``
+simulates the scenario (:func:`teleop.tools.sim.simulate`), records it with the live sinks' layout
+(:func:`teleop.tools.recording.record_trace`), opens it in the native viewer run headless on a
+software Vulkan device (once: ``apt-get install -y mesa-vulkan-drivers``; without lavapipe the
+viewer fails with "Failed to get render context")::
 
-What it does (the same by hand, on a machine without a display or GPU):
+    CI=1 WGPU_BACKEND=vulkan rerun --headless --window-size 1600x1000 --port 9877 \\
+        --memory-limit 25% --hide-welcome-screen
 
-1. Once: ``apt-get install -y mesa-vulkan-drivers`` (lavapipe, a software Vulkan device; the
-   viewer's wgpu finds only llvmpipe-GL without it and the headless viewer fails with
-   "Failed to get render context").
-2. ``teleop-sim --scenario paper-law2 --no-plots --out out/screenshot`` (here:
-   ``teleop.tools.sim.simulate`` in-process), then
-   ``teleop.tools.recording.record_trace(trace, "out/screenshot/paper-law2.rrd", session="paper-law2-sim",
-   scenario=...)``: the 35 s run with the live sinks' entity layout and blueprint.
-3. The native viewer, headless (no window), rendering in software::
-
-       CI=1 WGPU_BACKEND=vulkan rerun --headless --window-size 1600x1000 --port 9877 \\
-           --memory-limit 25% --hide-welcome-screen
-
-4. Through its control API (``rerun.experimental.ViewerClient("rerun+http://127.0.0.1:9877/proxy")``):
-   ``open(rrd)``, ``set_time("station_time", duration=14.0, play_state="paused")`` (the
-   remote arm pressing on the wall), ``save_screenshot(png)``; then the viewer is terminated
-   (``ViewerClient.quit()`` did not return here).
-5. The PNG is checked not to be blank, and palette-quantised if it is over 600 KB.
-
-(Chromium on ``rerun --web-viewer`` or the windowed viewer under Xvfb would do as well; the
-headless native viewer needs neither a browser nor an X server.) The viewer is started in its
-own process group and terminated with it: the venv's ``rerun`` is a Python wrapper around
-the real binary.
-
-``CI=1`` in the viewer's environment is one of rerun's two analytics switches (the other,
-``rerun analytics disable``, is what :func:`teleop.shared.runtime.telemetry.viewer.disable_analytics` runs).
+and through its control API (``rerun.experimental.ViewerClient``) pauses at ``--time`` s of
+``station_time`` and saves the PNG, checked not blank and palette-quantised over 600 KB. The
+viewer runs in its own process group (the venv's ``rerun`` wraps the real binary) and is
+terminated with it; ``CI=1`` is one of rerun's analytics switches.
 """
 
 from __future__ import annotations

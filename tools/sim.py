@@ -35,8 +35,6 @@ from teleop.shared.model import kernel
 from teleop.shared.runtime.cli import UsageError, check_number, closed_stdout, command_parser, fail_line, writable_dir
 from teleop.shared.side import SIDES
 
-__all__ = ["choose_engine", "phase_summary", "simulate", "simulate_kernel", "main"]
-
 PACKAGE_VERSION = "0.1.0"
 # Phases of the paper's scenario (s): free motion, contact set-point, after contact.
 PHASES = (
@@ -48,13 +46,9 @@ PHASES = (
 
 
 def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str]:
-    """(engine, why) for ``--engine requested``: ``"kernel"``, ``"hybrid"`` or ``"stations"``.
-
-    ``auto`` is the kernel engine when it supports the scenario, else the hybrid engine (a pymunk
-    scenario; not when the kernel runs as plain Python, where it is slower than the stations), else
-    the stations; ``kernel`` or ``hybrid`` on a scenario it does not support is a
-    ``ValueError`` with the reason.
-    """
+    """(engine, why) for ``--engine requested``: ``auto`` is the kernel engine where it can run, else the
+    hybrid one (not when the kernel is plain Python: slower), else the stations; ``kernel`` or
+    ``hybrid`` where it cannot run is a ``ValueError`` with the reason."""
     if requested not in ENGINES:
         raise ValueError(f"unknown engine {requested!r} (known: {', '.join(ENGINES)})")
     if requested == "stations":
@@ -80,13 +74,10 @@ def simulate(
 ) -> tuple[dict[str, np.ndarray], float]:
     """Run the scenario; returns (merged trace arrays, real-time factor of the stepping).
 
-    ``engine``: ``"stations"`` (the two sans-I/O stations stepped in Python), ``"kernel"`` (the
-    whole run in one compiled call, :mod:`teleop.shared.core.kernel_engine`), ``"hybrid"`` (a
-    compiled call a tick around the pymunk world stepped in Python) or ``"auto"``
-    (:func:`choose_engine`); the compiled engines give the stations' trace bit for bit. The local
-    epoch is 1 and the remote 2 (fixed, so a run is a pure function of the scenario and its seed). The scenario's ``[station]`` table
-    is checked as the daemons check it (a misspelt field is a ``ConfigError`` here too, not silently
-    ignored).
+    ``engine``: ``stations`` (the sans-I/O stations stepped in Python), ``kernel``, ``hybrid``
+    (:mod:`teleop.shared.core.kernel_engine`, bit for bit the same trace) or ``auto``
+    (:func:`choose_engine`). Epochs are fixed (local 1, remote 2): a run is a pure function of the
+    scenario. Its ``[station]`` table is checked as the daemons check it (``ConfigError``).
     """
     if scenario.station:  # an empty table is the defaults: no need to import the daemons' settings (~70 ms)
         from teleop.shared.runtime.daemon_cli import StationSettings
@@ -119,12 +110,9 @@ def simulate(
 def simulate_kernel(
     scenario: Scenario, *, duration: float | None = None
 ) -> tuple[dict[str, np.ndarray], float, dict[str, Any]]:
-    """The compiled engine's run as :func:`simulate`'s (trace, factor), plus its counters per side:
-    the kernel engine's, or with pymunk physics the hybrid engine's (around the remote station's own
-    world, :func:`~teleop.remote_station.station.make_plant`).
-
-    The rows are split by the stations' own schemas, so the trace has the stations' keys and shapes.
-    """
+    """The compiled engine's run (the hybrid one, around the remote station's own world, with pymunk
+    physics) as :func:`simulate`'s (trace, factor), plus its counters per side; the rows are split by
+    the stations' own schemas."""
     if scenario.remote_physics == "pymunk":
         from teleop.remote_station.world import ArmWorld
 
@@ -385,14 +373,11 @@ def _available_memory() -> int:
 
 
 def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
-    """A run of at least one tick whose trace (both stations' rows, float64, held in memory by
-    either engine) fits in half the memory available now; else a UsageError naming --duration."""
+    """UsageError naming --duration unless the run is a tick or more and its trace (float64 rows of
+    both stations, held in memory) fits in half the memory available now."""
     seconds = scenario.duration if duration is None else duration
     if seconds < scenario.dt:
         raise UsageError(f"--duration {seconds:g} is shorter than one tick (dt = {scenario.dt:g} s)")
-    from teleop.local_station.station import LocalStation
-    from teleop.remote_station.station import RemoteStation
-
     n = scenario.dof
     width = len(LocalStation.schema_for(n)) + len(RemoteStation.schema_for(n))
     need = int(round(seconds / scenario.dt)) * width * 8

@@ -1,23 +1,11 @@
 """``teleop-status``: every station on a Zenoh network, found by liveliness, with its status.
 
-Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and
-publishes a small JSON status record on ``teleop/<session>/<side>/status`` once a second
-(:mod:`teleop.shared.runtime.status`). This command joins the network, watches the tokens and the records
-for ``--wait`` seconds and prints one row per station::
-
-    teleop-status                                   # stations reachable from tcp/127.0.0.1:7447
-    teleop-status --connect tcp/10.0.0.2:7447 --session lab1
-    teleop-status --mode client --connect tcp/ROUTER:7447 --watch
-    teleop-status --json                            # for scripts
-    teleop-status --connect tls/10.0.0.2:7447 --tls-dir certs/ --session lab1   # mutual TLS
-
-In peer mode it connects to the given endpoints and also listens on an ephemeral port of the
-same protocol on loopback (``--listen`` to choose), so the stations it hears of by gossip
-(a local station connected to the remote it reached) connect to it in turn. Through a router
-(``--mode client``) it sees every station the router carries.
-
-Exit status: 0 stations were found (or ``--watch`` ended), 1 none was found within
-``--wait``, 2 bad usage or the session could not be opened.
+Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and publishes
+a JSON status record on ``.../status`` once a second (:mod:`teleop.shared.runtime.status`); this
+joins the network, watches both for ``--wait`` s and prints a row per station. In peer mode it also
+listens on an ephemeral loopback port, so stations it hears of by gossip connect to it; through a
+router (``--mode client``) it sees every station the router carries. Exit status: 0 stations
+found (or ``--watch`` ended), 1 none within ``--wait``, 2 bad usage or no session.
 """
 
 from __future__ import annotations

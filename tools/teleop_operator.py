@@ -50,10 +50,7 @@ MOVES = {"up": (0.0, 1.0), "down": (0.0, -1.0), "right": (1.0, 0.0), "left": (-1
 
 
 def decode_keys(buf: bytes) -> tuple[list[str], bytes]:
-    """The keys in ``buf`` (terminal bytes) and what is left of an incomplete escape sequence.
-
-    Unknown bytes and sequences are skipped.
-    """
+    """The keys in ``buf`` (terminal bytes, unknown ones skipped) and an incomplete escape sequence left."""
     keys: list[str] = []
     i = 0
     while i < len(buf):
@@ -145,9 +142,8 @@ class TrackPoint:
 def load_track(path: str | os.PathLike[str]) -> list[TrackPoint]:
     """A set-point track: CSV with a header ``t,q1,q2`` (rad) or ``t,x,y`` (m), or JSON lines
     ``{"t": 0.5, "q": [..]}`` / ``"x"``; ``t`` in s from the start. :class:`UsageError` names the line."""
-    p = Path(path)
     try:
-        text = p.read_text()
+        text = Path(path).read_text()
     except OSError as exc:
         raise UsageError(f"--replay {path}: {exc.strerror or exc}") from exc
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
@@ -364,8 +360,7 @@ def run_replay(link: OperatorLink, points: list[TrackPoint], rate: float, loop: 
             if p is None:
                 continue
             link.send(q=p.q, x=p.x)
-            shown = p.x if p.x is not None else None
-            display.show(feedback_line(shown, link.poll_feedback(), note=f"replay {t:6.2f}/{end:g} s"))
+            display.show(feedback_line(p.x, link.poll_feedback(), note=f"replay {t:6.2f}/{end:g} s"))
     finally:
         display.close()
     print(f"{PROG}: replay done, {link.seq} set-points sent", flush=True)
@@ -490,8 +485,8 @@ def run(args: argparse.Namespace) -> int:
     points = load_track(args.replay) if args.replay else []
     scenario = load_scenario(args.scenario)
     side = scenario.remote if args.frame == "remote" else scenario.local
-    if points and any(p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None for p in points):
-        bad = next(p for p in points if p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None)
+    bad = next((p for p in points if p.x is not None and inverse_kinematics(side.arm, p.x, side.q0) is None), None)
+    if bad is not None:
         raise UsageError(
             f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach"
         )
