@@ -290,25 +290,10 @@ def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
         *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd")),
     ]
     found = [n for n in names if (out / n).exists()]
-    if "recording" in summary and Path(summary["recording"]).exists():
-        found.append(
-            str(Path(summary["recording"]).relative_to(out))
-            if Path(summary["recording"]).is_relative_to(out)
-            else summary["recording"]
-        )
+    rec = Path(summary.get("recording", ""))
+    if "recording" in summary and rec.exists():
+        found.append(str(rec.relative_to(out)) if rec.is_relative_to(out) else summary["recording"])
     return found
-
-
-def demo_figures(out: Path) -> list[str]:
-    """The names of the PNGs :func:`teleop.tools.plot.plot_run` made of ``out``; [] (and a line on
-    stderr) when the traces cannot be read."""
-    from teleop.tools.plot import plot_run
-
-    try:
-        return [f.name for f in plot_run(out)]
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"teleop-demo: no figures: cannot read the traces in {out} ({exc})", file=sys.stderr)
-        return []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -324,7 +309,13 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(format_table(summary))
         out = Path(args.out)
-        figures = demo_figures(out)
+        from teleop.tools.plot import plot_run
+
+        try:
+            figures = [f.name for f in plot_run(out)]
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"teleop-demo: no figures: cannot read the traces in {out} ({exc})", file=sys.stderr)
+            figures = []
         print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
         print(summary["control"]["verdict"])
         if "recording" in summary:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -29,15 +28,6 @@ DPI = 110
 BULK_QUANTILES = (0.005, 0.995)
 #: Clip when a sample lies further than this many bulk spans beyond the bulk.
 CLIP_BEYOND_SPANS = 1.0
-
-
-@dataclass(frozen=True)
-class Series:
-    """One plotted quantity: trace key, legend label, values ((N,), or (N, n) for per-joint)."""
-
-    key: str
-    label: str
-    values: np.ndarray
 
 
 def time_axis(trace: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -169,6 +159,12 @@ JOINT_FIGURES = (
 )  # fmt: skip
 
 
+DELAY_LABELS = {
+    "delay_l": "delay_l: remote sample used by the local station",
+    "delay_r": "delay_r: local sample used by the remote station",
+}
+
+
 def joint_figure_height(joints: int) -> float:
     """Height (inches) of a per-joint figure of ``joints`` rows: 5.5 for two, ~2.2 a row more."""
     return 1.1 + 2.2 * joints
@@ -180,37 +176,36 @@ def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[t
     prefix = f"{title}: " if title else ""
     out: list[tuple[str, Figure]] = []
     for name, what, symbol, unit, keys in JOINT_FIGURES:
-        series = [Series(k, label, np.asarray(trace[k])) for k, label in keys if k in trace and has_signal(trace[k])]
-        series = [s for s in series if s.values.ndim == 2]
+        series = [(k, label, np.asarray(trace[k])) for k, label in keys if k in trace and has_signal(trace[k])]
+        series = [(k, label, v) for k, label, v in series if v.ndim == 2]  # (N, n): a column per joint
         if not series:
             continue
-        joints = max(s.values.shape[1] for s in series)
+        joints = max(v.shape[1] for _, _, v in series)
         fig, axes = _figure(joints, joint_figure_height(joints))
         for j, ax in enumerate(axes):
-            named = [(f"{s.key}{j + 1}", s.values[:, j], f"C{i}", s.label) for i, s in enumerate(series)
-                     if j < s.values.shape[1]]  # fmt: skip
+            named = [
+                (f"{k}{j + 1}", v[:, j], f"C{i}", label) for i, (k, label, v) in enumerate(series) if j < v.shape[1]
+            ]
             _panel(ax, t, named, f"{symbol}{j + 1} ({unit})", unit)
         if name == "errors.png":
             _shade_holds(axes, t, trace)
         _finish(fig, axes, prefix + what)
         out.append((name, fig))
-    delays = [Series(k, label, np.asarray(trace[k])) for k, label in (
-        ("delay_l", "delay_l: remote sample used by the local station"),
-        ("delay_r", "delay_r: local sample used by the remote station"),
-    ) if k in trace and has_signal(trace[k])]  # fmt: skip
+    # one-panel figures: (file, what it shows, y label, unit, [(name and legend label, values)])
+    singles: list[tuple[str, str, str, str, list[tuple[str, np.ndarray]]]] = []
+    delays = [(k, np.asarray(trace[k])) for k in ("delay_l", "delay_r") if k in trace and has_signal(trace[k])]
     if delays:
-        fig, axes = _figure(1, 3.5)
-        _panel(
-            axes[0], t, [(s.key, s.values, f"C{i}", s.label) for i, s in enumerate(delays)], "emulated delay (s)", "s"
-        )
-        _finish(fig, axes, prefix + "delay of the peer sample in use")
-        out.append(("delays.png", fig))
+        singles.append(("delays.png", "delay of the peer sample in use", "emulated delay (s)", "s", delays))
     if "f_contact" in trace and has_signal(trace["f_contact"]):
         f = np.asarray(trace["f_contact"])
+        what = "contact force on the remote end effector (world frame)"
+        singles.append(("contact.png", what, "contact force (N)", "N", [("F_x", f[:, 0]), ("F_y", f[:, 1])]))
+    for name, what, ylabel, unit, columns in singles:
         fig, axes = _figure(1, 3.5)
-        _panel(axes[0], t, [("F_x", f[:, 0], "C0", "F_x"), ("F_y", f[:, 1], "C1", "F_y")], "contact force (N)", "N")
-        _finish(fig, axes, prefix + "contact force on the remote end effector (world frame)")
-        out.append(("contact.png", fig))
+        named = [(k, v, f"C{i}", DELAY_LABELS.get(k, k)) for i, (k, v) in enumerate(columns)]
+        _panel(axes[0], t, named, ylabel, unit)
+        _finish(fig, axes, prefix + what)
+        out.append((name, fig))
     return out
 
 

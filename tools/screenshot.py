@@ -36,16 +36,6 @@ from teleop.tools.recording import record_trace
 MAX_BYTES = 600_000
 
 
-def make_recording(path: Path, scenario_name: str) -> Path:
-    from teleop.tools.sim import simulate
-
-    scenario = load_scenario(scenario_name)
-    trace, _ = simulate(scenario)
-    return record_trace(
-        trace, path, session=f"{scenario_name}-sim", scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA)
-    )
-
-
 def capture(rrd: Path, png: Path, *, at: float, size: str, port: int, settle: float) -> None:
     """Open ``rrd`` in a headless viewer, pause at ``at`` s of station time, save ``png``."""
     from rerun.experimental import ViewerClient
@@ -125,7 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     disable_analytics()
     made_rrd = not (args.reuse and args.rrd.exists())
     if made_rrd:
-        make_recording(args.rrd, args.scenario)
+        from teleop.tools.sim import simulate
+
+        scenario = load_scenario(args.scenario)
+        trace, _ = simulate(scenario)
+        record_trace(
+            trace, args.rrd, session=f"{args.scenario}-sim", scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA)
+        )
     capture(args.rrd, args.out, at=args.time, size=args.size, port=args.port, settle=args.settle)
     check_and_shrink(args.out)
     made = f"wrote {args.rrd}, " if made_rrd else ""

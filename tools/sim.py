@@ -121,14 +121,12 @@ def simulate_kernel(
         run = run_hybrid_engine(scenario, world, duration=duration)
     else:
         run = run_kernel_engine(scenario, duration=duration)
-    n = scenario.dof
-    schemas = (LocalStation.schema_for(n), RemoteStation.schema_for(n))
-    for schema, rows in zip(schemas, (run.rows_local, run.rows_remote), strict=True):
+    views = []
+    for station, rows in ((LocalStation, run.rows_local), (RemoteStation, run.rows_remote)):
+        schema = station.schema_for(scenario.dof)
         assert flat_width(schema) == rows.shape[1], "the kernel engine's row layout differs from the station's"
-    blocks = (run.rows_local, run.rows_remote)  # (steps, width) arrays: rows_to_arrays takes them as they are
-    trace = merge_views(
-        *(rows_to_arrays(sch, cast(Sequence[Sequence[float]], b)) for sch, b in zip(schemas, blocks, strict=True))
-    )
+        views.append(rows_to_arrays(schema, cast(Sequence[Sequence[float]], rows)))  # (steps, width) as it is
+    trace = merge_views(*views)
     steps = run.rows_local.shape[0]
     factor = steps * scenario.dt / run.elapsed_s if run.elapsed_s > 0 else float("inf")
     return trace, factor, run.counters
@@ -151,8 +149,7 @@ def phase_summary(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
             }
     converge = convergence_time(t, gap, stop=10.0)
     contact = trace.get("f_contact")
-    contact_s = 0.0
-    peak = 0.0
+    contact_s = peak = 0.0
     if contact is not None and len(t) > 1:
         mag = np.hypot(contact[:, 0], contact[:, 1])
         contact_s = float((mag > 1.0).sum() * (t[1] - t[0]))
@@ -410,16 +407,12 @@ def _main(argv: list[str] | None) -> int:
         scenario = load_scenario(args.scenario)
         engine, why = choose_engine(scenario, args.engine)
         check_trace_fits(scenario, args.duration)
+        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
     except (ValueError, UsageError) as exc:  # --engine kernel or hybrid where it cannot run; a run too long or short
         fail_line("teleop-sim", str(exc))
-        return 2
-    try:
-        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
-    except ConfigError as exc:
-        print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
