@@ -72,16 +72,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
     )
     p.add_argument("--stale", default="3", metavar="S", help="a record older than this is marked stale (s, default 3)")
-    p.add_argument(
-        "--tls-dir",
-        default=None,
-        metavar="DIR",
-        help="teleop-certs directory: mutual TLS with teleop-status.pem and access rules that take each "
-        "station's status from its own certificate only (default: no TLS)",
+    add_watcher_args(
+        p,
+        "mutual TLS with teleop-status.pem and access rules that take each station's status from its own certificate only",
     )
+    return p
+
+
+def add_watcher_args(p: argparse.ArgumentParser, tls: str) -> None:
+    """``--tls-dir`` (``tls``: what it does), ``--debug`` and the transport flags of a process that is no station."""
+    p.add_argument("--tls-dir", default=None, metavar="DIR", help=f"teleop-certs directory: {tls} (default: no TLS)")
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
-    return p
 
 
 def watcher_config(args: argparse.Namespace) -> TransportConfig:

@@ -34,9 +34,10 @@ from teleop.shared.model.arm import Vec2, forward_kinematics
 from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport.interface import operator_key
-from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, TransportConfig, add_transport_args
+from teleop.shared.runtime.transport.settings import TransportConfig
 from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.tools.pair import Display
+from teleop.tools.status import add_watcher_args, watcher_config, watching
 
 PROG = "teleop-operator"
 
@@ -444,21 +445,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="device: axis range when the device does not say (default -32768:32767)",
     )
     p.add_argument("--loop", action="store_true", help="replay: start over at the end")
-    p.add_argument(
-        "--tls-dir",
-        default=None,
-        metavar="DIR",
-        help="teleop-certs directory: mutual TLS as teleop-SESSION-operator (default: no TLS)",
-    )
-    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
+    add_watcher_args(p, "mutual TLS as teleop-SESSION-operator")
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> TransportConfig:
     """:func:`teleop.tools.status.watcher_config`, with ``--tls-dir``: the pair's operator certificate."""
     from teleop.shared.runtime.security import tls_files_from_args
-    from teleop.tools.status import watcher_config
 
     cfg = watcher_config(args)
     return replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
@@ -490,8 +483,6 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach"
         )
-    from teleop.tools.status import watching
-
     cfg = config_from_args(args)
     with watching(cfg) as (transport, stop):
         link = OperatorLink(transport, cfg.session, args.frame)
