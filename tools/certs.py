@@ -19,7 +19,7 @@ import ipaddress
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from teleop.shared.runtime.cli import UsageError, command_parser, run_command, wants_debug, writable_dir
 
@@ -61,14 +61,26 @@ def _san_entries(names: Sequence[str]) -> list:
     return out
 
 
-def _builder(subject: Any, issuer: Any, key: Any, days: int, *, ca: bool) -> Any:
-    """A certificate builder for ``key``, valid from 5 minutes ago for ``days``, with the basic
-    constraints and key usage of a CA (``ca``: it signs certificates) or of an end entity, and
-    its subject key identifier."""
+def _issue(
+    directory: Path, stem: str, common_name: str, days: int, *, ca_dir: Path | None = None, sans: Sequence[str] = ()
+) -> tuple[Path, Path]:
+    """``STEM.pem`` / ``.key`` in ``directory``: a fresh ECDSA P-256 key and its certificate for
+    ``common_name``, valid from 5 minutes ago for ``days``; a self-signed CA without ``ca_dir``, else an
+    end entity (server and client auth, ``sans``) signed by the CA (``ca.pem``, ``ca.key``) in ``ca_dir``."""
     from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    ca = ca_dir is None
+    issuer, signer = subject, cast(Any, key)
+    if ca_dir is not None:
+        ca_cert = x509.load_pem_x509_certificate((ca_dir / "ca.pem").read_bytes())
+        issuer, signer = ca_cert.subject, serialization.load_pem_private_key((ca_dir / "ca.key").read_bytes(), None)
     now = dt.datetime.now(dt.UTC)
-    return (
+    builder = (
         x509.CertificateBuilder()
         .subject_name(subject)
         .issuer_name(issuer)
@@ -86,19 +98,20 @@ def _builder(subject: Any, issuer: Any, key: Any, days: int, *, ca: bool) -> Any
         )
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
     )  # fmt: skip
+    if ca_dir is not None:
+        usage = x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH])
+        issuer_id = x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_cert.public_key())  # type: ignore[arg-type]
+        builder = (
+            builder.add_extension(usage, critical=False)
+            .add_extension(x509.SubjectAlternativeName(_san_entries([*sans])), critical=False)
+            .add_extension(issuer_id, critical=False)
+        )
+    return _write_pair(directory, stem, builder.sign(signer, hashes.SHA256()), key)
 
 
 def make_ca(directory: Path, *, common_name: str = "teleop development CA", days: int = 3650) -> tuple[Path, Path]:
     """Create ``ca.pem`` / ``ca.key`` in ``directory``; returns their paths."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
-    cert = _builder(name, name, key, days, ca=True).sign(key, hashes.SHA256())
-    return _write_pair(directory, "ca", cert, key)
+    return _issue(directory, "ca", common_name, days)
 
 
 def make_cert(
@@ -109,30 +122,9 @@ def make_cert(
     sans: Sequence[str] = DEFAULT_SANS,
     days: int = 825,
 ) -> tuple[Path, Path]:
-    """Create ``<common_name>.pem`` / ``.key`` in ``directory`` signed by the CA of ``ca_dir``.
-
-    ``ca_dir`` defaults to ``directory`` (``ca.pem`` and ``ca.key`` must exist there).
-    """
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    src = directory if ca_dir is None else ca_dir
-    ca_cert = x509.load_pem_x509_certificate((src / "ca.pem").read_bytes())
-    ca_key = serialization.load_pem_private_key((src / "ca.key").read_bytes(), password=None)
-    key = ec.generate_private_key(ec.SECP256R1())
-    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
-    usage = x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH])
-    issuer_id = x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_cert.public_key())  # type: ignore[arg-type]
-    cert = (
-        _builder(subject, ca_cert.subject, key, days, ca=False)
-        .add_extension(usage, critical=False)
-        .add_extension(x509.SubjectAlternativeName(_san_entries([*sans])), critical=False)
-        .add_extension(issuer_id, critical=False)
-        .sign(ca_key, hashes.SHA256())
-    )
-    return _write_pair(directory, common_name, cert, key)
+    """Create ``<common_name>.pem`` / ``.key`` in ``directory``, signed by the CA (``ca.pem``, ``ca.key``) in
+    ``ca_dir`` (default: ``directory``)."""
+    return _issue(directory, common_name, common_name, days, ca_dir=directory if ca_dir is None else ca_dir, sans=sans)
 
 
 def make_dev_pki(
@@ -143,11 +135,8 @@ def make_dev_pki(
     sans: Sequence[str] = (),
     ca_from: str | os.PathLike[str] | None = None,
 ) -> dict[str, tuple[Path, Path]]:
-    """The whole development set: CA (new, or ``ca_from``'s), both stations of each pair,
-    each pair's key (``teleop-PAIR.pairkey``), and ``extra`` names.
-
-    Returns ``{name: (cert, key)}`` including ``"ca"``, and ``{"teleop-PAIR": (key file, key file)}``.
-    """
+    """The whole development set: CA (new, or ``ca_from``'s), each pair's certificates and key, ``extra``
+    names; returns ``{name: (cert, key)}`` with ``"ca"`` and ``{"teleop-PAIR": (key file, key file)}``."""
     from teleop.shared.runtime.keys import pair_key_name, write_key_file
     from teleop.shared.runtime.security import pair_common_name
 

@@ -224,8 +224,7 @@ def start_pair(
     """Start remote then local (``--start-at-file out/pair-start``), wait until both are ready (or one
     exited), write their first tick ``lead_time`` s on (default :data:`LEAD_TIME_S`); returns (local,
     remote, the start, monotonic s). Both get a fresh ``--key-file`` (:data:`KEY_FILE`) unless the
-    arguments already say ``--key-file`` or ``--insecure``.
-    """
+    arguments already say ``--key-file`` or ``--insecure``."""
     from teleop.shared.runtime.daemon_cli import START_FILE_TIMEOUT_S, ready_path, write_start_file
     from teleop.shared.runtime.keys import write_key_file
 
@@ -467,11 +466,8 @@ def last_error_line(log: Path) -> str:
 
 
 class PairWatch:
-    """Watches the daemons of a run and fails fast: one that ends early stops the others.
-
-    ``procs``: the processes by name; ``expected_end``: when they should stop by themselves
-    (monotonic s). Call :meth:`check` while waiting; :meth:`finish` at the end.
-    """
+    """Watches the daemons of a run (``procs`` by name, due to end at ``expected_end``, monotonic s) and
+    fails fast: one that ends early stops the others. :meth:`check` while waiting, :meth:`finish` at the end."""
 
     def __init__(self, procs: dict[str, subprocess.Popen[bytes]], expected_end: float, logs: dict[str, Path]) -> None:
         self.procs = procs

@@ -72,13 +72,10 @@ def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str
 def simulate(
     scenario: Scenario, *, duration: float | None = None, engine: str = "stations"
 ) -> tuple[dict[str, np.ndarray], float]:
-    """Run the scenario; returns (merged trace arrays, real-time factor of the stepping).
-
-    ``engine``: ``stations`` (the sans-I/O stations stepped in Python), ``kernel``, ``hybrid``
-    (:mod:`teleop.shared.core.kernel_engine`, bit for bit the same trace) or ``auto``
-    (:func:`choose_engine`). Epochs are fixed (local 1, remote 2): a run is a pure function of the
-    scenario. Its ``[station]`` table is checked as the daemons check it (``ConfigError``).
-    """
+    """Run the scenario; returns (merged trace arrays, real-time factor of the stepping). ``engine``:
+    ``stations`` (stepped in Python), ``kernel``, ``hybrid`` (:mod:`teleop.shared.core.kernel_engine`,
+    the same trace bit for bit) or ``auto`` (:func:`choose_engine`). Epochs are fixed (local 1, remote
+    2); the ``[station]`` table is checked as the daemons check it (``ConfigError``)."""
     if scenario.station:  # an empty table is the defaults: no need to import the daemons' settings (~70 ms)
         from teleop.shared.runtime.daemon_cli import StationSettings
 

@@ -87,9 +87,8 @@ def add_watcher_args(p: argparse.ArgumentParser, tls: str) -> None:
 
 
 def watcher_config(args: argparse.Namespace) -> TransportConfig:
-    """The transport of a process that is no station (this one, ``teleop-operator``): peer mode
-    connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback port (so gossip
-    brings the other stations); client mode connects only."""
+    """The transport of a process that is no station: peer mode connecting to :data:`DEFAULT_ENDPOINT` and
+    listening on an ephemeral loopback port (gossip brings the stations); client mode connects only."""
     if args.session is not None:
         validate_session(args.session, field_name="--session")
     base = TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
