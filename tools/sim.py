@@ -252,44 +252,38 @@ def stability_lines(st: Mapping[str, Any]) -> list[str]:
 
 
 COMPARE = ("paper-law1", "paper-law2", "paper-pdd")
-COMPARE_ROWS: tuple[tuple[str, Any], ...] = (
-    ("time to converge, max|e| < 1e-2 (s)", lambda q: q.get("converge_below_1e-2_s")),
-    ("settled max|e|, 5-10 s (rad)", lambda q: q.get("settled_max_abs_e_rad")),
-    ("chatter, worst joint RMS (N m)", lambda q: (q.get("chatter") or {}).get("max_Nm")),
-    ("free-space damping felt (N m s/rad)", lambda q: q.get("free_space_damping_Nms_per_rad")),
-    ("contact position error, mean (rad)", lambda q: (q.get("contact_position_error") or {}).get("mean_rad")),
-    ("contact time above 1 N (s)", lambda q: q.get("contact_time_s")),
-    ("force tracking RMS joint {j} (N m)", lambda q, j: _joint((q.get("force_tracking") or {}).get("rms_Nm"), j)),
-    (
-        "pulse felt, peak joint {j} (N m)",
-        lambda q, j: _joint((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm"), j),
-    ),
-    ("set-point error end of contact phase (rad)", lambda q: _phase_error(q, 0)),
-    ("set-point error end of release phase (rad)", lambda q: _phase_error(q, 1)),
-)
-"""Rows of :func:`compare_table`: (label, figure of a run's quality); a label with ``{j}`` is a
-per-joint figure, one row per joint (``get(q, j)``, j from 0)."""
 
 
-def _joint(values: Any, j: int) -> float | None:
+def _at(values: Any, j: int) -> float | None:
     return values[j] if values is not None and j < len(values) else None
 
 
 def compare_rows(joints: int) -> list[tuple[str, Any]]:
-    """:data:`COMPARE_ROWS` with the per-joint ones repeated for joints 1 ... ``joints``."""
-    out: list[tuple[str, Any]] = []
-    for label, get in COMPARE_ROWS:
-        if "{j}" not in label:
-            out.append((label, get))
-            continue
-        for j in range(joints):
-            out.append((label.format(j=j + 1), lambda q, get=get, j=j: get(q, j)))
-    return out
+    """The rows of :func:`compare_table`: (label, figure of a run's quality), a per-joint figure a row
+    for each of joints 1 ... ``joints``."""
 
+    def ft(q: Mapping[str, Any], j: int) -> float | None:
+        return _at((q.get("force_tracking") or {}).get("rms_Nm"), j)
 
-def _phase_error(q: Mapping[str, Any], k: int) -> float | None:
-    sps = q.get("setpoint_errors") or []
-    return max(sps[k]["error_rad"]) if len(sps) > k else None
+    def pulse(q: Mapping[str, Any], j: int) -> float | None:
+        return _at((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm"), j)
+
+    def phase(q: Mapping[str, Any], k: int) -> float | None:
+        sps = q.get("setpoint_errors") or []
+        return max(sps[k]["error_rad"]) if len(sps) > k else None
+
+    return [
+        ("time to converge, max|e| < 1e-2 (s)", lambda q: q.get("converge_below_1e-2_s")),
+        ("settled max|e|, 5-10 s (rad)", lambda q: q.get("settled_max_abs_e_rad")),
+        ("chatter, worst joint RMS (N m)", lambda q: (q.get("chatter") or {}).get("max_Nm")),
+        ("free-space damping felt (N m s/rad)", lambda q: q.get("free_space_damping_Nms_per_rad")),
+        ("contact position error, mean (rad)", lambda q: (q.get("contact_position_error") or {}).get("mean_rad")),
+        ("contact time above 1 N (s)", lambda q: q.get("contact_time_s")),
+        *((f"force tracking RMS joint {j + 1} (N m)", lambda q, j=j: ft(q, j)) for j in range(joints)),
+        *((f"pulse felt, peak joint {j + 1} (N m)", lambda q, j=j: pulse(q, j)) for j in range(joints)),
+        ("set-point error end of contact phase (rad)", lambda q: phase(q, 0)),
+        ("set-point error end of release phase (rad)", lambda q: phase(q, 1)),
+    ]
 
 
 def compare_table(rows: Mapping[str, Any]) -> str:
