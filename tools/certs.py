@@ -193,7 +193,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--ca-from",
-        default=None,
         metavar="DIR",
         help="sign with the CA in DIR (ca.pem, ca.key) instead of creating a new one (default: a new CA)",
     )
@@ -204,7 +203,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--session",
-        default=None,
         help="one PAIR, the older spelling (router access rules and certificates; default: the PAIR arguments)",
     )
     return p

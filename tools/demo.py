@@ -122,13 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--scenario", default="paper-law2", help="scenario name or path (default paper-law2)")
     p.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        help="seconds of station time (default: the scenario's, 35 s for the paper's)",
+        "--duration", type=float, help="seconds of station time (default: the scenario's, 35 s for the paper's)"
     )
     p.add_argument("--viewer", default="save", help="spawn | save[=PATH] | connect=URL | none (default save)")
-    p.add_argument("--session", default=None, help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
+    p.add_argument("--session", help="Zenoh key prefix teleop/NAME/... (default: a fresh name per run)")
     p.add_argument(
         "--out", default="out/demo", help="output directory, emptied first if an earlier run made it (default out/demo)"
     )
@@ -136,7 +133,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--port",
         type=int,
-        default=None,
         help=f"TCP port the remote (or the router, on PORT+1) listens on (default {DEFAULT_PORT}, or a free one when taken)",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")

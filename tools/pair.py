@@ -343,24 +343,21 @@ def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
     )
     g.add_argument(
         "--rt-priority",
-        default=None,
         metavar="N",
         help="tick threads SCHED_FIFO at N (1-99), receivers at N-1 (default: normal scheduling, 80 with --realtime)",
     )
     g.add_argument(
         "--cpu",
-        default=None,
         metavar="LIST[:LIST]",
         help="tick CPUs: one list for both, or LOCAL:REMOTE (e.g. 0:1) (default: any CPU; two CPUs with --realtime)",
     )
-    g.add_argument("--lock-memory", action="store_true", default=False, help="mlockall in both daemons after start-up")
+    g.add_argument("--lock-memory", action="store_true", help="mlockall in both daemons after start-up")
     g.add_argument(
         "--status-every", default="1", metavar="S", help="status line period in the daemons' logs (s, default 1)"
     )
     if operator:
         g.add_argument(
             "--operator",
-            default=None,
             metavar="SOURCE",
             help="the local station's operator: scripted (default) or zenoh (teleop-operator --session NAME ...)",
         )

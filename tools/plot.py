@@ -256,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
         ["teleop-plot out/sim/trace.npz", "teleop-plot out/demo --out out/figures"],
     )
     parser.add_argument("trace", type=Path, help="trace.npz, or a directory of local.npz + remote.npz")
-    parser.add_argument("--out", type=Path, default=None, help="output directory (default: beside the trace)")
+    parser.add_argument("--out", type=Path, help="output directory (default: beside the trace)")
     return parser
 
 

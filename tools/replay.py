@@ -62,14 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "trace", type=Path, help="a run directory (trace.npz, or local.npz + remote.npz) or a trace.npz"
     )
-    parser.add_argument("--out", type=Path, default=None, help="the .rrd to write (default DIR/replay.rrd)")
+    parser.add_argument("--out", type=Path, help="the .rrd to write (default DIR/replay.rrd)")
     parser.add_argument(
         "--viewer", default="save", help="save (file only, default) | spawn[=MEMORY_LIMIT] | connect[=URL] | none"
     )
-    parser.add_argument("--scenario", default=None, help="scenario name or path (default: from meta/summary.json)")
-    parser.add_argument(
-        "--session", default=None, help="session name, which fixes the recording id (default: DIR name)"
-    )
+    parser.add_argument("--scenario", help="scenario name or path (default: from meta/summary.json)")
+    parser.add_argument("--session", help="session name, which fixes the recording id (default: DIR name)")
     parser.add_argument("--draw-hz", type=float, default=30.0, help="scene frames per second of trace time")
     return parser
 

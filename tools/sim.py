@@ -330,9 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument("--out", default="out/sim", help="output directory")
-    parser.add_argument(
-        "--duration", type=float, default=None, help="override the scenario's duration (s; default: the scenario's)"
-    )
+    parser.add_argument("--duration", type=float, help="override the scenario's duration (s; default: the scenario's)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument(
         "--engine", default="auto", choices=ENGINES, help="stations: the two stations stepped in Python; kernel: the "

@@ -65,9 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", default="2.5", metavar="S", help="listen this long before printing (s, default 2.5)")
     p.add_argument("--watch", action="store_true", help="refresh the table every --every seconds until Ctrl-C")
     p.add_argument("--every", default="1", metavar="S", help="refresh period with --watch (s, default 1)")
-    p.add_argument(
-        "--count", default=None, metavar="N", help="with --watch: stop after N tables (default: until Ctrl-C)"
-    )
+    p.add_argument("--count", metavar="N", help="with --watch: stop after N tables (default: until Ctrl-C)")
     p.add_argument(
         "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
     )
@@ -81,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def add_watcher_args(p: argparse.ArgumentParser, tls: str) -> None:
     """``--tls-dir`` (``tls``: what it does), ``--debug`` and the transport flags of a process that is no station."""
-    p.add_argument("--tls-dir", default=None, metavar="DIR", help=f"teleop-certs directory: {tls} (default: no TLS)")
+    p.add_argument("--tls-dir", metavar="DIR", help=f"teleop-certs directory: {tls} (default: no TLS)")
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
 

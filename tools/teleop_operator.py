@@ -418,14 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keyboard", action="store_true", help="arrow keys move the end-effector target")
     src.add_argument(
-        "--replay",
-        default=None,
-        metavar="FILE",
-        help="publish a recorded set-point track (CSV or JSON lines; default: none)",
+        "--replay", metavar="FILE", help="publish a recorded set-point track (CSV or JSON lines; default: none)"
     )
-    src.add_argument(
-        "--device", default=None, metavar="PATH", help="an evdev joystick, e.g. /dev/input/event5 (default: none)"
-    )
+    src.add_argument("--device", metavar="PATH", help="an evdev joystick, e.g. /dev/input/event5 (default: none)")
     p.add_argument("--scenario", default="paper-law2", help="for the arms' lengths and start pose (default paper-law2)")
     p.add_argument(
         "--frame", default="remote", help="end-effector targets in the remote (default) or local arm's base frame"
