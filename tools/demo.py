@@ -203,11 +203,8 @@ def run_demo(
                 on_start(start_at)
             if progress is not None:
                 while time.perf_counter() < deadline and watch.check():
-                    progress(
-                        progress_line(
-                            "teleop-demo", time.perf_counter() - start_at, args.duration, station_progress(out)
-                        )
-                    )
+                    elapsed = time.perf_counter() - start_at
+                    progress(progress_line("teleop-demo", elapsed, args.duration, station_progress(out)))
                     watch.wait(min(deadline, time.perf_counter() + 1.0))
             watch.wait(deadline)
             codes = watch.finish(deadline)

@@ -45,10 +45,7 @@ def split_trace(
     """The (local, remote) views of a merged trace, or of a (local, remote) pair, keyed by each
     station's schema; a daemon's ``t_scenario`` (time from the agreed start) replaces its ``t``."""
     local_schema, remote_schema = schemas
-    if isinstance(trace, tuple):
-        local, remote = trace
-    else:
-        local = remote = trace
+    local, remote = trace if isinstance(trace, tuple) else (trace, trace)
     views = []
     for view, schema in ((local, local_schema), (remote, remote_schema)):
         if "t" not in view:
@@ -159,12 +156,8 @@ def merge_recordings(paths: Sequence[str | os.PathLike[str]], out: str | os.Path
     dst = Path(out)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(dst.name + ".tmp")
-    proc = subprocess.run(
-        [cli, "rrd", "merge", "--continue-on-error", "-o", str(tmp), *inputs],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    cmd = [cli, "rrd", "merge", "--continue-on-error", "-o", str(tmp), *inputs]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     if proc.returncode != 0 or not tmp.exists():
         tmp.unlink(missing_ok=True)
         raise RuntimeError(f"rerun rrd merge failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")

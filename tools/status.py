@@ -179,9 +179,7 @@ def run(args: argparse.Namespace) -> int:
     wait = float_flag(args.wait, "--wait", low=0.0, low_open=True, high=600.0)
     every = float_flag(args.every, "--every", low=0.0, low_open=True, high=3600.0)
     stale = float_flag(args.stale, "--stale", low=0.0, low_open=True, high=3600.0)
-    count = None
-    if args.count is not None:
-        count = int_flag(args.count, "--count", low=1)
+    count = None if args.count is None else int_flag(args.count, "--count", low=1)
     cfg = config_from_args(args)
     with watching(cfg) as (transport, stop):
         listener = Listener(transport, args.session)
