@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from teleop.local_station.station import LOCAL_SCHEMA
+from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.core.trace import Schema, flat_width
 from teleop.shared.runtime.telemetry.encoder import SideEncoder, send
 from teleop.shared.runtime.telemetry.layout import (
@@ -87,7 +89,7 @@ def record_trace(
     *,
     session: str,
     scenario: Scenario,
-    schemas: tuple[Schema, Schema],
+    schemas: tuple[Schema, Schema] = (LOCAL_SCHEMA, REMOTE_SCHEMA),
     viewer: ViewerSpec | None = None,
     draw_hz: float = 30.0,
     chunk_rows: int = 5000,
@@ -95,7 +97,7 @@ def record_trace(
     """Write a trace as a rerun recording at ``path`` (the live sinks' entity layout); returns ``path``.
 
     ``trace``: merged arrays (:func:`teleop.tools.sim.simulate`) or a (local, remote) pair of station
-    traces; ``schemas``: the (local, remote) row schemas, widths read off the trace (:func:`fit_schema`);
+    traces; ``schemas``: the (local, remote) stations' row schemas, widths read off the trace (:func:`fit_schema`);
     ``session`` fixes the recording id; ``viewer``: also stream to a ``spawn`` / ``connect`` viewer;
     ``draw_hz``: scene frames per second; ``chunk_rows``: rows per ``send_columns`` call. ValueError
     (before anything is written) when the trace's joints do not match the scenario's arms.

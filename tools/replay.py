@@ -17,8 +17,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from teleop.local_station.station import LOCAL_SCHEMA
-from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_run
@@ -98,15 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or directory / "replay.rrd"
     session = args.session or directory.resolve().name
     try:
-        record_trace(
-            trace,
-            out,
-            session=session,
-            scenario=scenario,
-            schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA),
-            viewer=viewer,
-            draw_hz=args.draw_hz,
-        )
+        record_trace(trace, out, session=session, scenario=scenario, viewer=viewer, draw_hz=args.draw_hz)
     except ValueError as exc:  # e.g. a 3-joint trace with a 2-link scenario
         print(f"teleop-replay: {args.trace} does not fit scenario {scenario.name} (from {source}): {exc}",
               file=sys.stderr)  # fmt: skip

@@ -26,8 +26,6 @@ import sys
 import time
 from pathlib import Path
 
-from teleop.local_station.station import LOCAL_SCHEMA
-from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.telemetry.viewer import disable_analytics, rerun_executable
@@ -119,9 +117,7 @@ def main(argv: list[str] | None = None) -> int:
 
         scenario = load_scenario(args.scenario)
         trace, _ = simulate(scenario)
-        record_trace(
-            trace, args.rrd, session=f"{args.scenario}-sim", scenario=scenario, schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA)
-        )
+        record_trace(trace, args.rrd, session=f"{args.scenario}-sim", scenario=scenario)
     capture(args.rrd, args.out, at=args.time, size=args.size, port=args.port, settle=args.settle)
     check_and_shrink(args.out)
     made = f"wrote {args.rrd}, " if made_rrd else ""
