@@ -225,13 +225,9 @@ def run_demo(
     summary["hosts"] = args.hosts
     summary["router"] = bool(args.router)
     summary["network"] = network
-    ok = (
-        watch.failed is None
-        and all(code == 0 for code in codes.values())
-        and all("error" not in summary[s] for s in SIDES)
-    )
-    if not ok and watch.failed is None:
-        bad = next(s for s in SIDES if codes[s] != 0 or "error" in summary[s])
+    bad = next((s for s in SIDES if codes[s] != 0 or "error" in summary[s]), None)
+    ok = watch.failed is None and bad is None
+    if watch.failed is None and bad is not None:
         line = last_error_line(out / f"{bad}.log")
         watch.failed, watch.reason = bad, f"the {bad} daemon exited with {codes[bad]}" + (f": {line}" if line else "")
     summary["ok"] = ok

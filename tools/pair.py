@@ -161,12 +161,10 @@ def station_progress(out: Path) -> dict[str, dict[str, Any]]:
         except OSError:
             continue
         for line in reversed(tail):
-            status = parse_status_line(line)
-            if status is not None:
+            if (status := parse_status_line(line)) is not None:
                 found[side] = status
                 break
-            mode = parse_mode_change_line(line)
-            if mode is not None:
+            if (mode := parse_mode_change_line(line)) is not None:
                 found[side] = {"mode": mode["new"], "t": mode["t"]}
                 break
     return found
@@ -233,12 +231,7 @@ def start_pair(
     out.mkdir(parents=True, exist_ok=True)
     start_file = (out / START_FILE).resolve()
     tidy_start(out)
-    given = [
-        *(extra_local or []),
-        *(extra_remote or []),
-        *placement.net.get("local", []),
-        *placement.net.get("remote", []),
-    ]
+    given = [*(extra_local or []), *(extra_remote or []), *(flag for net in placement.net.values() for flag in net)]
     if "--key-file" not in given and "--insecure" not in given:
         key = ["--key-file", str(write_key_file(out / KEY_FILE, force=True).resolve())]
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
