@@ -101,12 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop-replay: {args.trace} does not fit scenario {scenario.name} (from {source}): {exc}",
               file=sys.stderr)  # fmt: skip
         return 2
-    summary = summarize_recording(out)
-    entities = summary["entities"]
+    entities = summarize_recording(out)["entities"]
     local = sum(1 for k in entities if k.startswith("/local/"))
     remote = sum(1 for k in entities if k.startswith("/remote/"))
-    times = [e.t_last for e in entities.values()]
-    span = max(times) if times else 0.0
+    span = max((e.t_last for e in entities.values()), default=0.0)
     print(
         f"teleop-replay: wrote {out} (scenario {scenario.name} from {source}, session {session!r}, "
         f"recording id {recording_id_for(session)}): {local} local + {remote} remote entities, "
