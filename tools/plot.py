@@ -1,29 +1,16 @@
 """Paper-style PNG figures from a trace: joint angles, coordination errors, torques, delays, contact.
 
-``teleop-plot TRACE_OR_DIR`` accepts a ``trace.npz`` of ``teleop-sim``, or a directory of
-``teleop-demo`` / ``teleop-soak`` holding ``local.npz`` and ``remote.npz`` (or their chunk
-directories from a station that was killed), and writes the figures beside it;
-:func:`plot_run` does the same as a function (``teleop-demo`` calls it at its end).
-
-The figures: ``joints.png`` (q1 ... qn of master and remote arm), ``errors.png`` (e1 ... en of
-both stations, grey where a station holds and the coupling is off), ``torques.png`` (control,
-operator and environment torques): one row per joint, as many as the trace's per-joint
-columns are wide (``q_l`` is (N, n)); ``delays.png`` (the
-emulated delay of the peer sample each station uses) and ``contact.png`` (contact force on the
-remote end effector). A figure with nothing to show is left out (``delays.png`` under Law 1,
-whose channel has no delay; ``contact.png`` when the arm never touched the wall), and so is a
-series that is zero throughout. Legends sit outside the axes, below them. A panel where a
-few samples (an impact on the wall) reach far beyond the rest is clipped to the bulk of the
-data, and the farthest clipped sample of each series is marked at the edge with its value and time. Titles carry the
-scenario's name and law, from the run's ``meta.json`` / ``summary.json`` / ``report.json``.
-Time is the scenario's time (s), so 10 s is the contact set-point in every run.
+``teleop-plot TRACE_OR_DIR`` reads a ``teleop-sim`` ``trace.npz`` or a daemon run's directory
+(``local.npz`` + ``remote.npz``, or their chunk directories) and writes beside it ``joints.png``,
+``errors.png`` (grey where a station holds), ``torques.png`` (a row per joint each), ``delays.png``
+and ``contact.png``; a figure or series with nothing to show is left out. A few far-out samples
+(an impact) are clipped, the farthest marked at the edge with its value. Time is scenario time (s).
 """
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -33,31 +20,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from teleop.shared.core.trace import (
-    load_merged,  # noqa: E402
-)
-from teleop.shared.runtime.cli import (  # noqa: E402
-    UsageError,
-    command_parser,  # noqa: E402
-    run_command,
-    wants_debug,
-    writable_dir,
-)
+from teleop.shared.core.trace import load_merged  # noqa: E402
+from teleop.shared.runtime.cli import UsageError, command_parser, run_command, wants_debug, writable_dir  # noqa: E402
 
 DPI = 110
 #: Quantiles of a panel's samples that bound its axis when clipping (the bulk of the data).
 BULK_QUANTILES = (0.005, 0.995)
 #: Clip when a sample lies further than this many bulk spans beyond the bulk.
 CLIP_BEYOND_SPANS = 1.0
-
-
-@dataclass(frozen=True)
-class Series:
-    """One plotted quantity: trace key, legend label, values ((N,), or (N, n) for per-joint)."""
-
-    key: str
-    label: str
-    values: np.ndarray
 
 
 def time_axis(trace: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -78,12 +48,8 @@ def has_signal(values: np.ndarray | None) -> bool:
 
 
 def bulk_limits(columns: Sequence[np.ndarray]) -> tuple[float, float] | None:
-    """y-limits that leave out a few far-out samples, or None when the full range reads well.
-
-    The bulk is the ``BULK_QUANTILES`` range of all samples of the panel; a sample further than
-    ``CLIP_BEYOND_SPANS`` bulk spans beyond it is far out. With far-out samples the limits hold
-    every other sample, padded by 5 % of their range; without, None (matplotlib's own limits).
-    """
+    """y-limits holding every sample but those more than ``CLIP_BEYOND_SPANS`` bulk spans beyond the
+    ``BULK_QUANTILES`` bulk (padded by 5 %), or None when there is none such (matplotlib's limits)."""
     finite = [c[np.isfinite(c)] for c in columns]
     values = np.concatenate(finite) if finite else np.zeros(0)
     if len(values) < 10:
@@ -193,6 +159,12 @@ JOINT_FIGURES = (
 )  # fmt: skip
 
 
+DELAY_LABELS = {
+    "delay_l": "delay_l: remote sample used by the local station",
+    "delay_r": "delay_r: local sample used by the remote station",
+}
+
+
 def joint_figure_height(joints: int) -> float:
     """Height (inches) of a per-joint figure of ``joints`` rows: 5.5 for two, ~2.2 a row more."""
     return 1.1 + 2.2 * joints
@@ -204,46 +176,42 @@ def build_figures(trace: Mapping[str, np.ndarray], *, title: str = "") -> list[t
     prefix = f"{title}: " if title else ""
     out: list[tuple[str, Figure]] = []
     for name, what, symbol, unit, keys in JOINT_FIGURES:
-        series = [Series(k, label, np.asarray(trace[k])) for k, label in keys if k in trace and has_signal(trace[k])]
-        series = [s for s in series if s.values.ndim == 2]
+        series = [(k, label, np.asarray(trace[k])) for k, label in keys if k in trace and has_signal(trace[k])]
+        series = [(k, label, v) for k, label, v in series if v.ndim == 2]  # (N, n): a column per joint
         if not series:
             continue
-        joints = max(s.values.shape[1] for s in series)
+        joints = max(v.shape[1] for _, _, v in series)
         fig, axes = _figure(joints, joint_figure_height(joints))
         for j, ax in enumerate(axes):
-            named = [(f"{s.key}{j + 1}", s.values[:, j], f"C{i}", s.label) for i, s in enumerate(series)
-                     if j < s.values.shape[1]]  # fmt: skip
+            named = [
+                (f"{k}{j + 1}", v[:, j], f"C{i}", label) for i, (k, label, v) in enumerate(series) if j < v.shape[1]
+            ]
             _panel(ax, t, named, f"{symbol}{j + 1} ({unit})", unit)
         if name == "errors.png":
             _shade_holds(axes, t, trace)
         _finish(fig, axes, prefix + what)
         out.append((name, fig))
-    delays = [Series(k, label, np.asarray(trace[k])) for k, label in (
-        ("delay_l", "delay_l: remote sample used by the local station"),
-        ("delay_r", "delay_r: local sample used by the remote station"),
-    ) if k in trace and has_signal(trace[k])]  # fmt: skip
+    # one-panel figures: (file, what it shows, y label, unit, [(name and legend label, values)])
+    singles: list[tuple[str, str, str, str, list[tuple[str, np.ndarray]]]] = []
+    delays = [(k, np.asarray(trace[k])) for k in ("delay_l", "delay_r") if k in trace and has_signal(trace[k])]
     if delays:
-        fig, axes = _figure(1, 3.5)
-        _panel(
-            axes[0], t, [(s.key, s.values, f"C{i}", s.label) for i, s in enumerate(delays)], "emulated delay (s)", "s"
-        )
-        _finish(fig, axes, prefix + "delay of the peer sample in use")
-        out.append(("delays.png", fig))
+        singles.append(("delays.png", "delay of the peer sample in use", "emulated delay (s)", "s", delays))
     if "f_contact" in trace and has_signal(trace["f_contact"]):
         f = np.asarray(trace["f_contact"])
+        what = "contact force on the remote end effector (world frame)"
+        singles.append(("contact.png", what, "contact force (N)", "N", [("F_x", f[:, 0]), ("F_y", f[:, 1])]))
+    for name, what, ylabel, unit, columns in singles:
         fig, axes = _figure(1, 3.5)
-        _panel(axes[0], t, [("F_x", f[:, 0], "C0", "F_x"), ("F_y", f[:, 1], "C1", "F_y")], "contact force (N)", "N")
-        _finish(fig, axes, prefix + "contact force on the remote end effector (world frame)")
-        out.append(("contact.png", fig))
+        named = [(k, v, f"C{i}", DELAY_LABELS.get(k, k)) for i, (k, v) in enumerate(columns)]
+        _panel(axes[0], t, named, ylabel, unit)
+        _finish(fig, axes, prefix + what)
+        out.append((name, fig))
     return out
 
 
 def plot_trace(trace: Mapping[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
-    """Write the figures of :func:`build_figures` into ``out``; returns their paths.
-
-    Figures left out this time are also removed from ``out``, so no stale PNG of an earlier run
-    sits beside the new ones.
-    """
+    """Write the figures of :func:`build_figures` into ``out`` and remove those left out (no stale
+    PNG of an earlier run); returns their paths."""
     out.mkdir(parents=True, exist_ok=True)
     files = []
     for name, fig in build_figures(trace, title=title):
@@ -288,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
         ["teleop-plot out/sim/trace.npz", "teleop-plot out/demo --out out/figures"],
     )
     parser.add_argument("trace", type=Path, help="trace.npz, or a directory of local.npz + remote.npz")
-    parser.add_argument("--out", type=Path, default=None, help="output directory (default: beside the trace)")
+    parser.add_argument("--out", type=Path, help="output directory (default: beside the trace)")
     return parser
 
 

@@ -1,19 +1,11 @@
-"""``teleop-replay``: turn saved traces into a rerun recording after the fact.
+"""``teleop-replay DIR``: saved traces as a rerun recording after the fact.
 
-``teleop-replay DIR [--out FILE.rrd] [--viewer save|spawn[=LIMIT]|connect[=URL]|none]``
-
-``DIR`` is a ``teleop-sim`` output (``trace.npz``, the merged trace) or a ``teleop-demo`` /
-``teleop-soak`` run directory (``local.npz`` + ``remote.npz``, or their chunk directories
-from a station that was killed); a ``trace.npz`` file works too. The recording has the live
-sinks' entity layout (:mod:`teleop.shared.runtime.telemetry.layout`, written by
-:func:`teleop.tools.recording.record_trace`) and is written to ``DIR/replay.rrd`` by
-default (not ``recording.rrd``, which a demo's live telemetry may have written). With
-``--viewer spawn`` or ``connect=URL`` it is also streamed to a viewer.
-
-The scenario (arm geometry, wall) comes from ``--scenario``, else from the run's
-``meta.json`` (teleop-sim), ``summary.json`` (teleop-demo) or ``report.json`` (teleop-soak),
-else ``paper-law2``. The number of joints is the trace's own (the width of ``q_l`` / ``q_r``);
-a scenario whose arms have another number of links is refused with one line (exit 2).
+``DIR``: a ``teleop-sim`` output (``trace.npz``) or a ``teleop-demo`` / ``teleop-soak`` run directory
+(``local.npz`` + ``remote.npz``, or their chunk directories); a ``trace.npz`` works too. Written with
+the live sinks' layout (:func:`teleop.tools.recording.record_trace`) to ``DIR/replay.rrd`` by default
+(not a demo's ``recording.rrd``), also streamed with ``--viewer spawn`` / ``connect=URL``. The
+scenario: ``--scenario``, else the run's ``meta.json`` / ``summary.json`` / ``report.json``, else
+``paper-law2``; one whose arms have another number of links than the trace is refused (exit 2).
 """
 
 from __future__ import annotations
@@ -25,8 +17,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from teleop.local_station.station import LOCAL_SCHEMA
-from teleop.remote_station.station import REMOTE_SCHEMA
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_run
@@ -70,14 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "trace", type=Path, help="a run directory (trace.npz, or local.npz + remote.npz) or a trace.npz"
     )
-    parser.add_argument("--out", type=Path, default=None, help="the .rrd to write (default DIR/replay.rrd)")
+    parser.add_argument("--out", type=Path, help="the .rrd to write (default DIR/replay.rrd)")
     parser.add_argument(
         "--viewer", default="save", help="save (file only, default) | spawn[=MEMORY_LIMIT] | connect[=URL] | none"
     )
-    parser.add_argument("--scenario", default=None, help="scenario name or path (default: from meta/summary.json)")
-    parser.add_argument(
-        "--session", default=None, help="session name, which fixes the recording id (default: DIR name)"
-    )
+    parser.add_argument("--scenario", help="scenario name or path (default: from meta/summary.json)")
+    parser.add_argument("--session", help="session name, which fixes the recording id (default: DIR name)")
     parser.add_argument("--draw-hz", type=float, default=30.0, help="scene frames per second of trace time")
     return parser
 
@@ -108,25 +96,15 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or directory / "replay.rrd"
     session = args.session or directory.resolve().name
     try:
-        record_trace(
-            trace,
-            out,
-            session=session,
-            scenario=scenario,
-            schemas=(LOCAL_SCHEMA, REMOTE_SCHEMA),
-            viewer=viewer,
-            draw_hz=args.draw_hz,
-        )
+        record_trace(trace, out, session=session, scenario=scenario, viewer=viewer, draw_hz=args.draw_hz)
     except ValueError as exc:  # e.g. a 3-joint trace with a 2-link scenario
         print(f"teleop-replay: {args.trace} does not fit scenario {scenario.name} (from {source}): {exc}",
               file=sys.stderr)  # fmt: skip
         return 2
-    summary = summarize_recording(out)
-    entities = summary["entities"]
+    entities = summarize_recording(out)["entities"]
     local = sum(1 for k in entities if k.startswith("/local/"))
     remote = sum(1 for k in entities if k.startswith("/remote/"))
-    times = [e.t_last for e in entities.values()]
-    span = max(times) if times else 0.0
+    span = max((e.t_last for e in entities.values()), default=0.0)
     print(
         f"teleop-replay: wrote {out} (scenario {scenario.name} from {source}, session {session!r}, "
         f"recording id {recording_id_for(session)}): {local} local + {remote} remote entities, "

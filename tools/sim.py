@@ -35,8 +35,6 @@ from teleop.shared.model import kernel
 from teleop.shared.runtime.cli import UsageError, check_number, closed_stdout, command_parser, fail_line, writable_dir
 from teleop.shared.side import SIDES
 
-__all__ = ["choose_engine", "phase_summary", "simulate", "simulate_kernel", "main"]
-
 PACKAGE_VERSION = "0.1.0"
 # Phases of the paper's scenario (s): free motion, contact set-point, after contact.
 PHASES = (
@@ -48,13 +46,9 @@ PHASES = (
 
 
 def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str]:
-    """(engine, why) for ``--engine requested``: ``"kernel"``, ``"hybrid"`` or ``"stations"``.
-
-    ``auto`` is the kernel engine when it supports the scenario, else the hybrid engine (a pymunk
-    scenario; not when the kernel runs as plain Python, where it is slower than the stations), else
-    the stations; ``kernel`` or ``hybrid`` on a scenario it does not support is a
-    ``ValueError`` with the reason.
-    """
+    """(engine, why) for ``--engine requested``: ``auto`` is the kernel engine where it can run, else the
+    hybrid one (not when the kernel is plain Python: slower), else the stations; ``kernel`` or
+    ``hybrid`` where it cannot run is a ``ValueError`` with the reason."""
     if requested not in ENGINES:
         raise ValueError(f"unknown engine {requested!r} (known: {', '.join(ENGINES)})")
     if requested == "stations":
@@ -78,16 +72,10 @@ def choose_engine(scenario: Scenario, requested: str = "auto") -> tuple[str, str
 def simulate(
     scenario: Scenario, *, duration: float | None = None, engine: str = "stations"
 ) -> tuple[dict[str, np.ndarray], float]:
-    """Run the scenario; returns (merged trace arrays, real-time factor of the stepping).
-
-    ``engine``: ``"stations"`` (the two sans-I/O stations stepped in Python), ``"kernel"`` (the
-    whole run in one compiled call, :mod:`teleop.shared.core.kernel_engine`), ``"hybrid"`` (a
-    compiled call a tick around the pymunk world stepped in Python) or ``"auto"``
-    (:func:`choose_engine`); the compiled engines give the stations' trace bit for bit. The local
-    epoch is 1 and the remote 2 (fixed, so a run is a pure function of the scenario and its seed). The scenario's ``[station]`` table
-    is checked as the daemons check it (a misspelt field is a ``ConfigError`` here too, not silently
-    ignored).
-    """
+    """Run the scenario; returns (merged trace arrays, real-time factor of the stepping). ``engine``:
+    ``stations`` (stepped in Python), ``kernel``, ``hybrid`` (:mod:`teleop.shared.core.kernel_engine`,
+    the same trace bit for bit) or ``auto`` (:func:`choose_engine`). Epochs are fixed (local 1, remote
+    2); the ``[station]`` table is checked as the daemons check it (``ConfigError``)."""
     if scenario.station:  # an empty table is the defaults: no need to import the daemons' settings (~70 ms)
         from teleop.shared.runtime.daemon_cli import StationSettings
 
@@ -119,12 +107,9 @@ def simulate(
 def simulate_kernel(
     scenario: Scenario, *, duration: float | None = None
 ) -> tuple[dict[str, np.ndarray], float, dict[str, Any]]:
-    """The compiled engine's run as :func:`simulate`'s (trace, factor), plus its counters per side:
-    the kernel engine's, or with pymunk physics the hybrid engine's (around the remote station's own
-    world, :func:`~teleop.remote_station.station.make_plant`).
-
-    The rows are split by the stations' own schemas, so the trace has the stations' keys and shapes.
-    """
+    """The compiled engine's run (the hybrid one, around the remote station's own world, with pymunk
+    physics) as :func:`simulate`'s (trace, factor), plus its counters per side; the rows are split by
+    the stations' own schemas."""
     if scenario.remote_physics == "pymunk":
         from teleop.remote_station.world import ArmWorld
 
@@ -133,14 +118,12 @@ def simulate_kernel(
         run = run_hybrid_engine(scenario, world, duration=duration)
     else:
         run = run_kernel_engine(scenario, duration=duration)
-    n = scenario.dof
-    schemas = (LocalStation.schema_for(n), RemoteStation.schema_for(n))
-    for schema, rows in zip(schemas, (run.rows_local, run.rows_remote), strict=True):
+    views = []
+    for station, rows in ((LocalStation, run.rows_local), (RemoteStation, run.rows_remote)):
+        schema = station.schema_for(scenario.dof)
         assert flat_width(schema) == rows.shape[1], "the kernel engine's row layout differs from the station's"
-    blocks = (run.rows_local, run.rows_remote)  # (steps, width) arrays: rows_to_arrays takes them as they are
-    trace = merge_views(
-        *(rows_to_arrays(sch, cast(Sequence[Sequence[float]], b)) for sch, b in zip(schemas, blocks, strict=True))
-    )
+        views.append(rows_to_arrays(schema, cast(Sequence[Sequence[float]], rows)))  # (steps, width) as it is
+    trace = merge_views(*views)
     steps = run.rows_local.shape[0]
     factor = steps * scenario.dt / run.elapsed_s if run.elapsed_s > 0 else float("inf")
     return trace, factor, run.counters
@@ -163,8 +146,7 @@ def phase_summary(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
             }
     converge = convergence_time(t, gap, stop=10.0)
     contact = trace.get("f_contact")
-    contact_s = 0.0
-    peak = 0.0
+    contact_s = peak = 0.0
     if contact is not None and len(t) > 1:
         mag = np.hypot(contact[:, 0], contact[:, 1])
         contact_s = float((mag > 1.0).sum() * (t[1] - t[0]))
@@ -270,44 +252,38 @@ def stability_lines(st: Mapping[str, Any]) -> list[str]:
 
 
 COMPARE = ("paper-law1", "paper-law2", "paper-pdd")
-COMPARE_ROWS: tuple[tuple[str, Any], ...] = (
-    ("time to converge, max|e| < 1e-2 (s)", lambda q: q.get("converge_below_1e-2_s")),
-    ("settled max|e|, 5-10 s (rad)", lambda q: q.get("settled_max_abs_e_rad")),
-    ("chatter, worst joint RMS (N m)", lambda q: (q.get("chatter") or {}).get("max_Nm")),
-    ("free-space damping felt (N m s/rad)", lambda q: q.get("free_space_damping_Nms_per_rad")),
-    ("contact position error, mean (rad)", lambda q: (q.get("contact_position_error") or {}).get("mean_rad")),
-    ("contact time above 1 N (s)", lambda q: q.get("contact_time_s")),
-    ("force tracking RMS joint {j} (N m)", lambda q, j: _joint((q.get("force_tracking") or {}).get("rms_Nm"), j)),
-    (
-        "pulse felt, peak joint {j} (N m)",
-        lambda q, j: _joint((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm"), j),
-    ),
-    ("set-point error end of contact phase (rad)", lambda q: _phase_error(q, 0)),
-    ("set-point error end of release phase (rad)", lambda q: _phase_error(q, 1)),
-)
-"""Rows of :func:`compare_table`: (label, figure of a run's quality); a label with ``{j}`` is a
-per-joint figure, one row per joint (``get(q, j)``, j from 0)."""
 
 
-def _joint(values: Any, j: int) -> float | None:
+def _at(values: Any, j: int) -> float | None:
     return values[j] if values is not None and j < len(values) else None
 
 
 def compare_rows(joints: int) -> list[tuple[str, Any]]:
-    """:data:`COMPARE_ROWS` with the per-joint ones repeated for joints 1 ... ``joints``."""
-    out: list[tuple[str, Any]] = []
-    for label, get in COMPARE_ROWS:
-        if "{j}" not in label:
-            out.append((label, get))
-            continue
-        for j in range(joints):
-            out.append((label.format(j=j + 1), lambda q, get=get, j=j: get(q, j)))
-    return out
+    """The rows of :func:`compare_table`: (label, figure of a run's quality), a per-joint figure a row
+    for each of joints 1 ... ``joints``."""
 
+    def ft(q: Mapping[str, Any], j: int) -> float | None:
+        return _at((q.get("force_tracking") or {}).get("rms_Nm"), j)
 
-def _phase_error(q: Mapping[str, Any], k: int) -> float | None:
-    sps = q.get("setpoint_errors") or []
-    return max(sps[k]["error_rad"]) if len(sps) > k else None
+    def pulse(q: Mapping[str, Any], j: int) -> float | None:
+        return _at((q.get("pulse_felt") or [{}])[0].get("peak_change_Nm"), j)
+
+    def phase(q: Mapping[str, Any], k: int) -> float | None:
+        sps = q.get("setpoint_errors") or []
+        return max(sps[k]["error_rad"]) if len(sps) > k else None
+
+    return [
+        ("time to converge, max|e| < 1e-2 (s)", lambda q: q.get("converge_below_1e-2_s")),
+        ("settled max|e|, 5-10 s (rad)", lambda q: q.get("settled_max_abs_e_rad")),
+        ("chatter, worst joint RMS (N m)", lambda q: (q.get("chatter") or {}).get("max_Nm")),
+        ("free-space damping felt (N m s/rad)", lambda q: q.get("free_space_damping_Nms_per_rad")),
+        ("contact position error, mean (rad)", lambda q: (q.get("contact_position_error") or {}).get("mean_rad")),
+        ("contact time above 1 N (s)", lambda q: q.get("contact_time_s")),
+        *((f"force tracking RMS joint {j + 1} (N m)", lambda q, j=j: ft(q, j)) for j in range(joints)),
+        *((f"pulse felt, peak joint {j + 1} (N m)", lambda q, j=j: pulse(q, j)) for j in range(joints)),
+        ("set-point error end of contact phase (rad)", lambda q: phase(q, 0)),
+        ("set-point error end of release phase (rad)", lambda q: phase(q, 1)),
+    ]
 
 
 def compare_table(rows: Mapping[str, Any]) -> str:
@@ -354,9 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--scenario", default="paper-law2", help="scenario name (scenarios/NAME.toml) or path")
     parser.add_argument("--out", default="out/sim", help="output directory")
-    parser.add_argument(
-        "--duration", type=float, default=None, help="override the scenario's duration (s; default: the scenario's)"
-    )
+    parser.add_argument("--duration", type=float, help="override the scenario's duration (s; default: the scenario's)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument(
         "--engine", default="auto", choices=ENGINES, help="stations: the two stations stepped in Python; kernel: the "
@@ -385,14 +359,11 @@ def _available_memory() -> int:
 
 
 def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
-    """A run of at least one tick whose trace (both stations' rows, float64, held in memory by
-    either engine) fits in half the memory available now; else a UsageError naming --duration."""
+    """UsageError naming --duration unless the run is a tick or more and its trace (float64 rows of
+    both stations, held in memory) fits in half the memory available now."""
     seconds = scenario.duration if duration is None else duration
     if seconds < scenario.dt:
         raise UsageError(f"--duration {seconds:g} is shorter than one tick (dt = {scenario.dt:g} s)")
-    from teleop.local_station.station import LocalStation
-    from teleop.remote_station.station import RemoteStation
-
     n = scenario.dof
     width = len(LocalStation.schema_for(n)) + len(RemoteStation.schema_for(n))
     need = int(round(seconds / scenario.dt)) * width * 8
@@ -425,16 +396,12 @@ def _main(argv: list[str] | None) -> int:
         scenario = load_scenario(args.scenario)
         engine, why = choose_engine(scenario, args.engine)
         check_trace_fits(scenario, args.duration)
+        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
     except (ValueError, UsageError) as exc:  # --engine kernel or hybrid where it cannot run; a run too long or short
         fail_line("teleop-sim", str(exc))
-        return 2
-    try:
-        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
-    except ConfigError as exc:
-        print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,23 +1,11 @@
 """``teleop-status``: every station on a Zenoh network, found by liveliness, with its status.
 
-Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and
-publishes a small JSON status record on ``teleop/<session>/<side>/status`` once a second
-(:mod:`teleop.shared.runtime.status`). This command joins the network, watches the tokens and the records
-for ``--wait`` seconds and prints one row per station::
-
-    teleop-status                                   # stations reachable from tcp/127.0.0.1:7447
-    teleop-status --connect tcp/10.0.0.2:7447 --session lab1
-    teleop-status --mode client --connect tcp/ROUTER:7447 --watch
-    teleop-status --json                            # for scripts
-    teleop-status --connect tls/10.0.0.2:7447 --tls-dir certs/ --session lab1   # mutual TLS
-
-In peer mode it connects to the given endpoints and also listens on an ephemeral port of the
-same protocol on loopback (``--listen`` to choose), so the stations it hears of by gossip
-(a local station connected to the remote it reached) connect to it in turn. Through a router
-(``--mode client``) it sees every station the router carries.
-
-Exit status: 0 stations were found (or ``--watch`` ended), 1 none was found within
-``--wait``, 2 bad usage or the session could not be opened.
+Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and publishes
+a JSON status record on ``.../status`` once a second (:mod:`teleop.shared.runtime.status`); this
+joins the network, watches both for ``--wait`` s and prints a row per station. In peer mode it also
+listens on an ephemeral loopback port, so stations it hears of by gossip connect to it; through a
+router (``--mode client``) it sees every station the router carries. Exit status: 0 stations
+found (or ``--watch`` ended), 1 none within ``--wait``, 2 bad usage or no session.
 """
 
 from __future__ import annotations
@@ -77,29 +65,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", default="2.5", metavar="S", help="listen this long before printing (s, default 2.5)")
     p.add_argument("--watch", action="store_true", help="refresh the table every --every seconds until Ctrl-C")
     p.add_argument("--every", default="1", metavar="S", help="refresh period with --watch (s, default 1)")
-    p.add_argument(
-        "--count", default=None, metavar="N", help="with --watch: stop after N tables (default: until Ctrl-C)"
-    )
+    p.add_argument("--count", metavar="N", help="with --watch: stop after N tables (default: until Ctrl-C)")
     p.add_argument(
         "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
     )
     p.add_argument("--stale", default="3", metavar="S", help="a record older than this is marked stale (s, default 3)")
-    p.add_argument(
-        "--tls-dir",
-        default=None,
-        metavar="DIR",
-        help="teleop-certs directory: mutual TLS with teleop-status.pem and access rules that take each "
-        "station's status from its own certificate only (default: no TLS)",
+    add_watcher_args(
+        p,
+        "mutual TLS with teleop-status.pem and access rules that take each station's status from its own certificate only",
     )
-    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
-    add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
     return p
 
 
+def add_watcher_args(p: argparse.ArgumentParser, tls: str) -> None:
+    """``--tls-dir`` (``tls``: what it does), ``--debug`` and the transport flags of a process that is no station."""
+    p.add_argument("--tls-dir", metavar="DIR", help=f"teleop-certs directory: {tls} (default: no TLS)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
+    add_transport_args(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0 in peer mode", tls="none, or --tls-dir's")
+
+
 def watcher_config(args: argparse.Namespace) -> TransportConfig:
-    """The transport of a process that is no station (this one, ``teleop-operator``): peer mode
-    connecting to :data:`DEFAULT_ENDPOINT` and listening on an ephemeral loopback port (so gossip
-    brings the other stations); client mode connects only."""
+    """The transport of a process that is no station: peer mode connecting to :data:`DEFAULT_ENDPOINT` and
+    listening on an ephemeral loopback port (gossip brings the stations); client mode connects only."""
     if args.session is not None:
         validate_session(args.session, field_name="--session")
     base = TransportConfig(connect=(DEFAULT_ENDPOINT,), session=args.session or "default")
@@ -192,9 +179,7 @@ def run(args: argparse.Namespace) -> int:
     wait = float_flag(args.wait, "--wait", low=0.0, low_open=True, high=600.0)
     every = float_flag(args.every, "--every", low=0.0, low_open=True, high=3600.0)
     stale = float_flag(args.stale, "--stale", low=0.0, low_open=True, high=3600.0)
-    count = None
-    if args.count is not None:
-        count = int_flag(args.count, "--count", low=1)
+    count = None if args.count is None else int_flag(args.count, "--count", low=1)
     cfg = config_from_args(args)
     with watching(cfg) as (transport, stop):
         listener = Listener(transport, args.session)
