@@ -1,27 +1,12 @@
 """``make bench``: the project's micro and macro benchmarks in one command, written to a markdown file.
 
-Usage::
-
     python -m teleop.tools.bench [--out docs/BENCHMARKS.md] [--quick] [--soak-report out/soak-600/report.json]
 
-Each figure is a median and a tail (p99) from repeated runs (the median over the runs of each
-run's median and p99; the spread of the runs' p99 is shown beside it):
-
-* micro: the three laws' ``step`` (``teleop.shared.model.laws``), the two stations' ``step`` in lockstep
-  (as ``teleop-sim`` drives them), the pymunk world step (:mod:`teleop.tools.bench_world`), the wire
-  codec (``teleop.shared.protocol.wire`` encode / decode with validation);
-* macro: ``teleop-sim --scenario paper-law2 --no-plots`` as a subprocess (real-time factor
-  including process start; each run also times a copy with ``physics = "fast-wall"``), telemetry overhead (:mod:`teleop.tools.bench_telemetry`, when present),
-  Zenoh against raw UDP round trips paced at 1 kHz on loopback (:mod:`teleop.tools.bench_transport`,
-  all variants in the same run), and a 10 s ``teleop-demo --viewer none`` beside an idle probe
-  process (daemon lateness and missed ticks relative to the probe, transport latency);
-* real-time scheduling: the same demo at normal priority and with ``--realtime`` (SCHED_FIFO
-  ticks on different CPUs, memory locked), alternating, each beside its own idle probe, in
-  the same run (``--only realtime`` runs this stage alone and prints its rows).
-
-The vCPUs of this kind of VM stall now and then (docs/FACTS.md), so timing tails are only
-meaningful beside the idle probe figures printed with them. The ``## Soak`` section of the
-output file is kept as it is (it is written from a soak report with ``--soak-report``).
+Micro (per call: the laws, the stations in lockstep, the pymunk world, the wire codec) and macro
+(teleop-sim, control quality, telemetry, transport, the daemons beside an idle probe, per number of
+joints, normal vs --realtime, engines and sweeps) figures: medians and tails over repeated runs, each
+beside an idle probe (the VM's vCPUs stall, docs/FACTS.md). The ``## Soak`` and ``## Long runs and
+notes`` sections of the output file are kept (the first is rewritten from ``--soak-report``).
 """
 
 from __future__ import annotations
@@ -46,23 +31,19 @@ from teleop.shared.runtime.cli import UsageError, command_parser, fail_line, int
 from teleop.shared.side import SIDES
 from teleop.tools.bench_report import (
     LONG_HEADING,
+    SOAK_HEADING,
     existing_section,
-    existing_soak_section,
     joints_rows,
+    note_table,
     realtime_rows,
     render,
     soak_section_from_report,
 )
 from teleop.tools.machine import machine
-from teleop.tools.tables import markdown_table
+from teleop.tools.tables import fmt_number
 
 SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor with the compiled wall (incl. process start)
 SIM_PYMUNK_GOAL = 25.0  # and with the pymunk world in the loop
-
-
-# ------------------------------------------------------------------------------------------
-# Timing helpers
-# ------------------------------------------------------------------------------------------
 
 
 def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[str, Any]:
@@ -77,43 +58,24 @@ def _over_runs(medians: Sequence[float], p99s: Sequence[float], samples_per_run:
             "runs": len(p99s), "samples_per_run": samples_per_run, "unit": unit}  # fmt: skip
 
 
-def _timer_overhead_ns(calls: int = 20000) -> float:
+def _call_ns(fn: Callable[[], Any], calls: int) -> list[int]:
+    """``calls`` calls of ``fn``, each timed on its own (perf_counter_ns, ns)."""
     clock = time.perf_counter_ns
-
-    def nothing() -> None:
-        return None
-
-    d = []
+    d: list[int] = []
+    append = d.append
     for _ in range(calls):
         t0 = clock()
-        nothing()
-        d.append(clock() - t0)
-    return float(statistics.median(d))
+        fn()
+        append(clock() - t0)
+    return d
 
 
 def time_calls(fn: Callable[[], Any], *, calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    """Each call timed on its own (perf_counter_ns), minus the timer-and-call overhead; us."""
-    clock = time.perf_counter_ns
-    out = []
-    for _ in range(runs):
-        d: list[int] = []
-        append = d.append
-        for _ in range(calls):
-            t0 = clock()
-            fn()
-            append(clock() - t0)
-        out.append([max(0.0, (x - overhead_ns) / 1e3) for x in d])
-    return summarise_runs(out)
+    """Each call timed on its own, minus the timer-and-call overhead; us."""
+    return summarise_runs([[max(0.0, (x - overhead_ns) / 1e3) for x in _call_ns(fn, calls)] for _ in range(runs)])
 
 
-def _quiet_gc() -> None:
-    gc.collect()
-    gc.freeze()
-
-
-# ------------------------------------------------------------------------------------------
-# Micro benchmarks
-# ------------------------------------------------------------------------------------------
+# -- micro benchmarks -----------------------------------------------------------------------------
 
 
 def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
@@ -131,7 +93,7 @@ def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
     return out
 
 
-#: The station-step and daemon figures per number of joints: (label, scenario, its remote physics).
+#: The station-step and daemon figures per number of joints: (label, scenario).
 JOINT_SCENARIOS = (("n = 2", "paper-law2"), ("n = 3", "paper-3dof-law2"), ("n = 6", "chain-6dof-law2"))
 
 
@@ -148,45 +110,26 @@ def bench_stations(steps: int, runs: int, overhead_ns: float, scenario: str = "p
     clock = time.perf_counter_ns
     to_local: Any = ()
     to_remote: Any = ()
-    k = 0
     warm = int(round(1.0 / dt))  # past the start-up hold (the paper's 0.5 s delay), untimed
-    for _ in range(warm):
+    runs_l: list[list[float]] = [[] for _ in range(runs)]
+    runs_r: list[list[float]] = [[] for _ in range(runs)]
+    for k in range(warm + runs * steps):
         t = k * dt
+        t0 = clock()
         out_l = local.step(t, to_local).outbox
+        t1 = clock()
         to_local = remote.step(t, to_remote).outbox
+        t2 = clock()
         to_remote = out_l
-        k += 1
-    runs_l, runs_r = [], []
-    for _ in range(runs):
-        dl, dr = [], []
-        for _ in range(steps):
-            t = k * dt
-            t0 = clock()
-            out_l = local.step(t, to_local).outbox
-            t1 = clock()
-            to_local = remote.step(t, to_remote).outbox
-            t2 = clock()
-            to_remote = out_l
-            dl.append(max(0.0, (t1 - t0 - overhead_ns) / 1e3))
-            dr.append(max(0.0, (t2 - t1 - overhead_ns) / 1e3))
-            k += 1
-        runs_l.append(dl)
-        runs_r.append(dr)
-    span = f"t = {warm * dt:g}-{k * dt:g} s of {scenario}"
-    n = sc.local.arm.n
-    suffix = "" if scenario == "paper-law2" else f", {scenario} (n = {n})"
+        if k >= warm:
+            runs_l[(k - warm) // steps].append(max(0.0, (t1 - t0 - overhead_ns) / 1e3))
+            runs_r[(k - warm) // steps].append(max(0.0, (t2 - t1 - overhead_ns) / 1e3))
+    span = f"t = {warm * dt:g}-{(warm + runs * steps) * dt:g} s of {scenario}"
+    suffix = "" if scenario == "paper-law2" else f", {scenario} (n = {sc.local.arm.n})"
     return {
         f"LocalStation.step{suffix}": summarise_runs(runs_l) | {"note": span},
         f"RemoteStation.step ({sc.remote_physics}){suffix}": summarise_runs(runs_r) | {"note": span},
     }
-
-
-def bench_joint_stations(steps: int, runs: int, overhead_ns: float) -> dict[str, Any]:
-    """:func:`bench_stations` for the 3- and 6-joint scenarios (n = 2 is the main row)."""
-    out: dict[str, Any] = {}
-    for _, scenario in JOINT_SCENARIOS[1:]:
-        out |= bench_stations(steps, runs, overhead_ns, scenario)
-    return out
 
 
 def bench_world(steps: int, runs: int) -> dict[str, Any]:
@@ -218,17 +161,27 @@ def bench_wire(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
     return {name: time_calls(fn, calls=calls, runs=runs, overhead_ns=overhead_ns) for name, fn in cases.items()}
 
 
-# ------------------------------------------------------------------------------------------
-# Macro benchmarks
-# ------------------------------------------------------------------------------------------
+# -- macro benchmarks -----------------------------------------------------------------------------
 
 
-def _script(name: str) -> list[str] | None:
+def _tool(name: str, module: str) -> list[str]:
+    """The console script ``name`` beside this interpreter, else ``python -m module``."""
     exe = Path(sys.executable).with_name(name)
-    return [str(exe)] if exe.exists() else None
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", module]
 
 
-def _sim_figures(walls: list[float], inproc: list[float], duration: float) -> dict[str, Any]:
+def _timed_run(cmd: list[str], timeout: float | None = None) -> tuple[subprocess.CompletedProcess[str], float]:
+    """``cmd`` as a subprocess, its output captured: (the completed process, wall time s)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    return proc, time.perf_counter() - t0
+
+
+def _failed(what: str, proc: subprocess.CompletedProcess[str]) -> dict[str, str]:
+    return {"error": f"{what} failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+
+
+def _sim_figures(walls: list[float], inproc: list[float], engines: set[str], duration: float) -> dict[str, Any]:
     factors = sorted(duration / w for w in walls)
     return {
         "wall_s": walls,
@@ -236,60 +189,45 @@ def _sim_figures(walls: list[float], inproc: list[float], duration: float) -> di
         "rtf_worst": factors[0],
         "rtf_best": factors[-1],
         "rtf_stepping_only_median": statistics.median(inproc) if inproc else None,
+        "engine": " / ".join(sorted(engines)),
     }
 
 
 def bench_sim(runs: int) -> dict[str, Any]:
-    """teleop-sim paper-law2 --no-plots as a subprocess: wall time including interpreter start and imports.
-
-    Each run times the scenario as it is (the pymunk world) and then a copy with ``[remote] physics
-    = "fast-wall"`` (the compiled wall), so the two figures come from the same minutes of the
-    machine; the copy's figures are under ``"fast_wall"``. Both run the engine ``--engine auto``
-    picks (hybrid for pymunk, kernel for the fast wall); each figure says which ran (``engine``,
-    from meta.json).
-    """
+    """teleop-sim paper-law2 --no-plots as subprocesses (wall time incl. interpreter start), the pymunk
+    world and a ``physics = "fast-wall"`` copy (``"fast_wall"``) interleaved, each with --engine auto."""
     from teleop.shared.core.scenario import load_scenario, resolve_scenario_path
 
     duration = load_scenario("paper-law2").duration
-    cmd = _script("teleop-sim") or [sys.executable, "-m", "teleop.tools.sim"]
+    cmd = _tool("teleop-sim", "teleop.tools.sim")
     text = resolve_scenario_path("paper-law2").read_text()
     if 'physics = "pymunk"' not in text:
         return {"error": 'scenarios/paper-law2.toml has no physics = "pymunk" line to switch to "fast-wall"'}
-    timed: dict[str, tuple[list[float], list[float]]] = {"pymunk": ([], []), "fast-wall": ([], [])}
-    engines: dict[str, set[str]] = {"pymunk": set(), "fast-wall": set()}
+    timed: dict[str, tuple[list[float], list[float], set[str]]] = {p: ([], [], set()) for p in ("pymunk", "fast-wall")}
     with tempfile.TemporaryDirectory() as tmp:
         fast = Path(tmp) / "paper-law2-fast-wall.toml"
         fast.write_text(text.replace('physics = "pymunk"', 'physics = "fast-wall"', 1))
         for i in range(runs):
             for physics, scenario in (("pymunk", "paper-law2"), ("fast-wall", str(fast))):
                 out = f"{tmp}/{physics}-{i}"
-                t0 = time.perf_counter()
-                proc = subprocess.run([*cmd, "--scenario", scenario, "--no-plots", "--out", out],
-                                      capture_output=True, text=True)  # fmt: skip
-                wall = time.perf_counter() - t0
+                proc, wall = _timed_run([*cmd, "--scenario", scenario, "--no-plots", "--out", out])
                 if proc.returncode != 0:
-                    return {"error": f"teleop-sim ({physics}) failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+                    return _failed(f"teleop-sim ({physics})", proc)
                 meta = json.loads((Path(out) / "meta.json").read_text())
                 ran = meta.get("remote_physics")
                 if ran != physics:
                     return {"error": f"teleop-sim ran {ran!r}, not {physics!r}"}
-                engines[physics].add(str((meta.get("engine") or {}).get("name")))
-                walls, inproc = timed[physics]
+                walls, inproc, engines = timed[physics]
+                engines.add(str((meta.get("engine") or {}).get("name")))
                 walls.append(wall)
                 m = re.search(r"real-time factor\s+([0-9.]+)x", proc.stdout)
                 if m:
                     inproc.append(float(m.group(1)))
     return {
-        "command": " ".join(Path(cmd[0]).name if j == 0 else c for j, c in enumerate(cmd))
-        + " --scenario paper-law2 --no-plots",
+        "command": " ".join([Path(cmd[0]).name, *cmd[1:]]) + " --scenario paper-law2 --no-plots",
         "scenario_s": duration,
         **_sim_figures(*timed["pymunk"], duration),
-        "engine": " / ".join(sorted(engines["pymunk"])),
-        "fast_wall": {
-            **_sim_figures(*timed["fast-wall"], duration),
-            "engine": " / ".join(sorted(engines["fast-wall"])),
-            "goal": SIM_GOAL,
-        },
+        "fast_wall": _sim_figures(*timed["fast-wall"], duration) | {"goal": SIM_GOAL},
         "goal": SIM_PYMUNK_GOAL,
         "runs": runs,
     }
@@ -315,11 +253,11 @@ def bench_control_quality() -> dict[str, Any]:
 def bench_telemetry(seconds: float) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "teleop.tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        proc, _ = _timed_run(cmd, timeout=120)
     except subprocess.TimeoutExpired:
         return {"error": "teleop.tools.bench_telemetry timed out (120 s)"}
     if proc.returncode != 0:
-        return {"error": f"teleop.tools.bench_telemetry failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+        return _failed("teleop.tools.bench_telemetry", proc)
     # rows "<mode> step_p50 p99 max late_p50 p99 max ..." (modes: off and one or more sink kinds)
     rows: dict[str, list[list[float]]] = {}
     for line in proc.stdout.splitlines():
@@ -342,24 +280,19 @@ def bench_telemetry(seconds: float) -> dict[str, Any]:
 
 
 def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
-    from teleop.tools.bench_transport import VARIANTS, idle_probe, run_variant, summarise
+    from teleop.tools.bench_transport import VARIANTS, measure
 
-    results: dict[str, list[dict[str, Any]]] = {v: [] for v in VARIANTS}
-    probes = [idle_probe(1.0, 1000.0)]
-    for i, variant in enumerate(VARIANTS):
-        try:
-            results[variant].append(
-                run_variant(variant, seconds=seconds, rate=1000.0, size=96, port_base=port_base + i)
-            )
-        except Exception as exc:  # noqa: BLE001 - a failed variant is reported, not fatal
-            results.pop(variant)
-            probes.append({"error": f"{variant}: {exc}"})
-    summary = summarise(results, [p for p in probes if "error" not in p])
-    summary["errors"] = [p["error"] for p in probes if "error" in p]
+    errors: list[str] = []
+    summary = measure(VARIANTS, 1, 1.0, errors, False, seconds=seconds, rate=1000.0, size=96, port_base=port_base)
+    summary["errors"] = errors
     summary["seconds"] = seconds
     for v in summary["variants"].values():
         v.pop("pacing_late_us", None)
     return summary
+
+
+#: What :func:`bench_demo` keeps of each daemon's summary.
+STATION_FIGURES = ("lateness_us", "missed_ticks", "ticks", "transport_latency_us", "step_cost_us")
 
 
 def bench_demo(
@@ -382,17 +315,10 @@ def bench_demo(
     out: dict[str, Any] = {"exit_code": code, "duration_s": duration, "probe": probe_summary, "stations": {}}
     for side in SIDES:
         s = summary.get(side) or {}
-        if "error" in s:
-            out["stations"][side] = {"error": s["error"]}
-            continue
-        out["stations"][side] = {
-            "lateness_us": s.get("lateness_us"),
-            "missed_ticks": s.get("missed_ticks"),
-            "ticks": s.get("ticks"),
-            "transport_latency_us": s.get("transport_latency_us"),
-            "step_cost_us": s.get("step_cost_us"),
-            "holds": (s.get("coupling") or {}).get("holds"),
-        }
+        holds = {"holds": (s.get("coupling") or {}).get("holds")}
+        out["stations"][side] = (
+            {"error": s["error"]} if "error" in s else {k: s.get(k) for k in STATION_FIGURES} | holds
+        )
     ok = [v for v in out["stations"].values() if "error" not in v]
     p99 = (probe_summary.get("lateness_us") or {}).get("p99")
     worst = max((v["lateness_us"]["p99"] for v in ok if v.get("lateness_us", {}).get("p99") is not None), default=None)
@@ -414,10 +340,15 @@ def bench_joints(duration: float, port: int) -> dict[str, Any]:
     return out
 
 
+def _median(values: list[Any]) -> Any:
+    """The median of the values that are not None; None without any."""
+    vals = [v for v in values if v is not None]
+    return statistics.median(vals) if vals else None
+
+
 def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
-    """The demo at normal priority and with ``--realtime``, alternating (``rounds`` of each),
-    each beside an idle probe process over its own window: per mode, the median over the
-    runs of the worse station's lateness p99 and missed ticks, and of the probe's."""
+    """The demo at normal priority and with ``--realtime``, alternating (``rounds`` of each), each beside
+    its own idle probe: per mode, the median over runs of the worse station's figures and the probe's."""
     from teleop.shared.runtime.realtime import DEFAULT_PRIORITY
 
     modes = {"normal": (), "realtime": ("--realtime",)}
@@ -427,28 +358,26 @@ def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
         for i, mode in enumerate(order):
             runs[mode].append(bench_demo(duration, port + 2 * (2 * r + i), modes[mode]))
     out: dict[str, Any] = {"duration_s": duration, "rounds": rounds, "priority": DEFAULT_PRIORITY, "modes": {}}
+
+    def worst(x: dict[str, Any], figure: Callable[[dict[str, Any]], Any]) -> Any:
+        return max(figure(st) for st in x["stations"].values())
+
     for mode, results in runs.items():
         ok = [x for x in results if not x.get("exit_code") and x.get("lateness_p99_us") is not None]
-
-        def med(values: list[float | None]) -> float | None:
-            vals = [v for v in values if v is not None]
-            return statistics.median(vals) if vals else None
-
-        ticks = med([max(st.get("ticks") or 0 for st in x["stations"].values()) for x in ok])
-        ticks = None if ticks is None else int(ticks)
+        ticks = _median([worst(x, lambda st: st.get("ticks") or 0) for x in ok])
         out["modes"][mode] = {
             "runs": len(results), "ok": len(ok),
-            "lateness_p99_us": med([x["lateness_p99_us"] for x in ok]),
+            "lateness_p99_us": _median([x["lateness_p99_us"] for x in ok]),
             "lateness_p99_each_us": [round(x["lateness_p99_us"]) for x in ok],
-            "missed_ticks": med([x["missed_ticks"] for x in ok]),
+            "missed_ticks": _median([x["missed_ticks"] for x in ok]),
             "missed_each": [x["missed_ticks"] for x in ok],
-            "probe_lateness_p99_us": med([((x.get("probe") or {}).get("lateness_us") or {}).get("p99") for x in ok]),
-            "probe_missed_ticks": med([x.get("probe_missed_ticks") for x in ok]),
+            "probe_lateness_p99_us": _median([((x.get("probe") or {}).get("lateness_us") or {}).get("p99") for x in ok]),
+            "probe_missed_ticks": _median([x.get("probe_missed_ticks") for x in ok]),
             "probe_missed_each": [x.get("probe_missed_ticks") for x in ok],
-            "holds": med([max((st.get("holds") or 0) for st in x["stations"].values()) for x in ok]),
-            "transport_p99_us": med([max(((st.get("transport_latency_us") or {}).get("p99") or 0.0)
-                                         for st in x["stations"].values()) for x in ok]),
-            "ticks": ticks,
+            "holds": _median([worst(x, lambda st: st.get("holds") or 0) for x in ok]),
+            "transport_p99_us": _median([worst(x, lambda st: (st.get("transport_latency_us") or {}).get("p99") or 0.0)
+                                         for x in ok]),
+            "ticks": None if ticks is None else int(ticks),
             "errors": [x.get("error") or f"exit {x.get('exit_code')}" for x in results if x not in ok],
         }  # fmt: skip
     return out
@@ -461,24 +390,19 @@ SWEEP_GOAL = "20x20 grid of paper-law2 (35 s each) < 60 s on 2 cores including c
 DELAY_AXIS = "channel.local_to_remote.delay.offset,channel.remote_to_local.delay.offset"
 
 
-def _scenario_copy(name: str, physics: str) -> Any:
+def bench_engines(runs: int) -> dict[str, Any]:
+    """paper-law2 with the fast wall, 35 s, in this process: the stations and the kernel engine
+    alternating, ``runs`` times each (real-time factor of the stepping, as teleop-sim prints it)."""
     import tomllib
 
     from teleop.shared.core.scenario import parse_scenario, resolve_scenario_path
-
-    path = resolve_scenario_path(name)
-    doc = tomllib.loads(path.read_text())
-    doc["remote"]["physics"] = physics
-    return parse_scenario(doc, path=str(path))
-
-
-def bench_engines(runs: int) -> dict[str, Any]:
-    """paper-law2 with the fast wall, 35 s, in this process: the stations engine and the kernel
-    engine alternating, ``runs`` times each (real-time factor of the stepping, as teleop-sim prints it)."""
     from teleop.shared.model import kernel
     from teleop.tools.sim import simulate
 
-    sc = _scenario_copy("paper-law2", "fast-wall")
+    path = resolve_scenario_path("paper-law2")
+    doc = tomllib.loads(path.read_text())
+    doc["remote"]["physics"] = "fast-wall"
+    sc = parse_scenario(doc, path=str(path))
     kernel.warm_engine()
     factors: dict[str, list[float]] = {"stations": [], "kernel": []}
     for _ in range(runs):
@@ -493,13 +417,10 @@ def bench_engines(runs: int) -> dict[str, Any]:
 def _sweep_cli(args: list[str]) -> dict[str, Any]:
     """One ``teleop-sweep`` as a subprocess: wall time including interpreter start, imports, the
     numba cache load (or compile) and the report; the sweep's own timings from meta.json."""
-    cmd = _script("teleop-sweep") or [sys.executable, "-m", "teleop.tools.sweep"]
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        proc = subprocess.run([*cmd, *args, "--out", f"{tmp}/s"], capture_output=True, text=True)
-        wall = time.perf_counter() - t0
+        proc, wall = _timed_run([*_tool("teleop-sweep", "teleop.tools.sweep"), *args, "--out", f"{tmp}/s"])
         if proc.returncode != 0:
-            return {"error": f"teleop-sweep failed ({proc.returncode}): {proc.stderr.strip()[-300:]}"}
+            return _failed("teleop-sweep", proc)
         meta = json.loads((Path(tmp) / "s" / "meta.json").read_text())
     t = meta.get("timings", {})
     runs = t.get("runs") or 0
@@ -511,8 +432,7 @@ def _sweep_cli(args: list[str]) -> dict[str, Any]:
 def bench_sweep(grid: int, scaling_points: int, jobs: int = 2) -> dict[str, Any]:
     """teleop-sweep paper-law2 --physics fast-wall over a ``grid`` x ``grid`` (lambda, delay offset)
     map of 35 s runs on ``jobs`` processes, beside an idle probe; then the n-joint scaling: a
-    ``scaling_points``-point lambda line of 20 s runs of paper-law2 (n = 2), paper-3dof-law2 (3),
-    chain-6dof-law2 (6)."""
+    ``scaling_points``-point lambda line of 20 s runs for n = 2, 3, 6."""
     import os
 
     from teleop.shared.runtime.pacing import idle_probe
@@ -535,13 +455,8 @@ def bench_sweep(grid: int, scaling_points: int, jobs: int = 2) -> dict[str, Any]
     return out
 
 
-def _f(v: Any, fmt: str) -> str:
-    return "-" if v is None else format(v, fmt)
-
-
 def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
     """The section's markdown: the engines side by side, the map's wall time, the n scaling."""
-    lines = [SWEEP_HEADING, "", f"Goal: {SWEEP_GOAL}.", ""]
     rows: list[list[Any]] = []
     if "error" in engines:
         rows.append(["engines", "-", "-", engines["error"]])
@@ -556,7 +471,7 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
     else:
         probe = sweep["probe"]
         lat = (probe.get("lateness_us") or {}).get("p99")
-        rows.append(["idle probe before the sweeps", _f(lat, ".0f") + " us p99", str(probe.get("missed_ticks")),
+        rows.append(["idle probe before the sweeps", fmt_number(lat, 0) + " us p99", str(probe.get("missed_ticks")),
                      f"lateness, missed ticks; load average {sweep['loadavg_1min']:.2f}"])  # fmt: skip
         m = sweep["map"]
         g = sweep["grid"]
@@ -566,18 +481,17 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
             rows.append([f"teleop-sweep paper-law2 --physics fast-wall {g}x{g} (35 s each), {sweep['jobs']} jobs",
                          f"{m['wall_s']:.1f} s", f"{m['points_per_s']:.2f} points/s",
                          f"runner {m['runner']}; whole command (start, cache load, runs, figures); runs alone "
-                         f"{_f(m['run_wall_s'], '.1f')} s, {_f(m['point_median_s'], '.3f')} s a point"])  # fmt: skip
+                         f"{fmt_number(m['run_wall_s'])} s, {fmt_number(m['point_median_s'], 3)} s a point"])  # fmt: skip
         for name, r in sweep["scaling"].items():
             if "error" in r:
                 rows.append([f"  n scaling {name}", "-", "-", r["error"]])
                 continue
             rows.append([f"  n = {r['n']}: {name}, {r['runs']} x 20 s", f"{r['points_per_s']:.2f} points/s",
-                         f"{_f(r.get('us_per_tick'), '.1f')} us/tick", f"a point {_f(r['point_median_s'], '.3f')} s "
+                         f"{fmt_number(r.get('us_per_tick'))} us/tick", f"a point {fmt_number(r['point_median_s'], 3)} s "
                          "(both stations, metrics included)"])  # fmt: skip
-    lines.append(markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl"))
-    lines += ["", "This section alone: `python -m teleop.tools.bench --only sweep [--sweep-grid N]` (the map is "
-              "20 x 20 by default, the issue's figure).", ""]  # fmt: skip
-    return "\n".join(lines)
+    return "\n".join([SWEEP_HEADING, "", f"Goal: {SWEEP_GOAL}.", "", note_table(rows), "", "This section alone: "
+                      "`python -m teleop.tools.bench --only sweep [--sweep-grid N]` (the map is 20 x 20 by default, "
+                      "the issue's figure).", ""])  # fmt: skip
 
 
 def run_sweep_section(quick: bool, grid: int | None) -> str:
@@ -628,40 +542,47 @@ def main(argv: list[str] | None = None) -> int:
         except UsageError as exc:
             fail_line("python -m teleop.tools.bench", str(exc))
             return 2
-    argv_used = sys.argv[1:] if argv is None else argv
-    command = "python -m teleop.tools.bench " + " ".join(argv_used)
+    command = "python -m teleop.tools.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     t_start = time.perf_counter()
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     quick = args.quick
     runs = 3 if quick else 5
+    demo_s = 5.0 if quick else 10.0
     out_path = Path(args.out)
-    soak = soak_section_from_report(Path(args.soak_report)) if args.soak_report else existing_soak_section(out_path)
+    soak = (
+        soak_section_from_report(Path(args.soak_report))
+        if args.soak_report
+        else existing_section(out_path, SOAK_HEADING)
+    )
 
     from teleop.shared.runtime.pacing import idle_probe
 
     def stage(name: str) -> None:
         print(f"[{time.perf_counter() - t_start:5.0f} s] {name} ...", file=sys.stderr, flush=True)
 
-    def guarded(fn: Callable[..., dict[str, Any]], *a: Any) -> dict[str, Any]:
-        """A failing benchmark is reported in the table, not fatal to the others."""
+    results: dict[str, Any] = {"machine": machine()}
+
+    def guarded(key: str, name: str, fn: Callable[..., dict[str, Any]], *a: Any) -> None:
+        """A stage whose failure is reported in the table, not fatal to the others."""
+        stage(name)
         try:
-            return fn(*a)
+            results[key] = fn(*a)
         except Exception as exc:  # noqa: BLE001
             print(f"  {fn.__name__} failed: {exc!r}", file=sys.stderr)
-            return {"error": f"{fn.__name__} failed: {exc!r}"}
+            results[key] = {"error": f"{fn.__name__} failed: {exc!r}"}
 
-    results: dict[str, Any] = {"machine": machine()}
-    if args.only == "realtime":
-        stage("real-time scheduling (normal vs --realtime)")
-        results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
-        print(markdown_table(["benchmark", "median", "tail", "note"], realtime_rows(results["realtime"]), align="lrrl"))
+    def write_json() -> None:
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2, default=str))
-        return 0
-    if args.only == "joints":
-        stage("daemons per number of joints")
-        results["joints"] = guarded(bench_joints, 5.0 if quick else 10.0, args.port + 30)
-        print(markdown_table(["benchmark", "median", "tail", "note"], joints_rows(results["joints"]), align="lrrl"))
+
+    realtime = ("realtime", "real-time scheduling (normal vs --realtime)", bench_realtime, demo_s, args.port + 20,
+                1 if quick else 2)  # fmt: skip
+    joints = ("joints", "daemons per number of joints", bench_joints, demo_s, args.port + 30)
+    if args.only in ("realtime", "joints"):
+        guarded(*(realtime if args.only == "realtime" else joints))
+        rows = (realtime_rows if args.only == "realtime" else joints_rows)(results[args.only])
+        print(note_table(rows))
+        write_json()
         return 0
     if args.only == "sweep":
         stage("engines and sweeps")
@@ -669,52 +590,40 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     stage("idle probe")
     results["probe_before"] = idle_probe(2.0 if quick else 5.0)
-    _quiet_gc()
-    overhead = _timer_overhead_ns()
+    gc.collect()
+    gc.freeze()
+    overhead = float(statistics.median(_call_ns(lambda: None, 20000)))
     results["overhead_ns"] = overhead
     stage("laws")
     results["laws"] = bench_laws(5000 if quick else 20000, runs, overhead)
     stage("stations")
     results["stations"] = bench_stations(2000 if quick else 4000, runs, overhead)
-    results["stations"] |= bench_joint_stations(1000 if quick else 2000, runs, overhead)
+    for _, scenario in JOINT_SCENARIOS[1:]:
+        results["stations"] |= bench_stations(1000 if quick else 2000, runs, overhead, scenario)
     stage("world")
     results["world"] = bench_world(5000 if quick else 10000, runs)
     stage("wire")
     results["wire"] = bench_wire(5000 if quick else 20000, runs, overhead)
     gc.unfreeze()
-    stage("teleop-sim")
-    results["sim"] = guarded(bench_sim, 2 if quick else 3)
-    stage("control quality")
-    results["control"] = guarded(bench_control_quality)
-    stage("telemetry")
-    results["telemetry"] = guarded(bench_telemetry, 2.0 if quick else 3.0)
-    stage("transport")
-    results["transport"] = guarded(bench_transport, 2.0 if quick else 4.0, args.port)
-    stage("demo")
-    results["demo"] = guarded(bench_demo, 5.0 if quick else 10.0, args.port + 10)
-    stage("daemons per number of joints")
-    results["joints"] = guarded(bench_joints, 5.0 if quick else 10.0, args.port + 30)
-    stage("real-time scheduling (normal vs --realtime)")
-    results["realtime"] = guarded(bench_realtime, 5.0 if quick else 10.0, args.port + 20, 1 if quick else 2)
+    guarded("sim", "teleop-sim", bench_sim, 2 if quick else 3)
+    guarded("control", "control quality", bench_control_quality)
+    guarded("telemetry", "telemetry", bench_telemetry, 2.0 if quick else 3.0)
+    guarded("transport", "transport", bench_transport, 2.0 if quick else 4.0, args.port)
+    guarded("demo", "demo", bench_demo, demo_s, args.port + 10)
+    guarded(*joints)
+    guarded(*realtime)
     stage("engines and sweeps")
     try:
         sweep_text = run_sweep_section(quick, args.sweep_grid)
     except Exception as exc:  # noqa: BLE001 - reported, not fatal to the other sections
         sweep_text = f"{SWEEP_HEADING}\n\nfailed: {exc!r}\n"
     elapsed = time.perf_counter() - t_start
-    text = render(
-        results,
-        command=command,
-        date=date,
-        elapsed_s=elapsed,
-        soak_section=soak,
-        long_section=existing_section(out_path, LONG_HEADING),
-    )
+    long_section = existing_section(out_path, LONG_HEADING)
+    text = render(results, command=command, date=date, elapsed_s=elapsed, soak_section=soak, long_section=long_section)
     text = text.rstrip("\n") + "\n\n" + sweep_text
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(text)
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2, default=str))
+    write_json()
     print(text)
     print(f"wrote {out_path}" + (f" and {args.json}" if args.json else "") + f" ({elapsed:.0f} s)", file=sys.stderr)
     return 0

@@ -1,21 +1,10 @@
 """``teleop-bench-transport``: loopback round trip, raw UDP vs Zenoh, paced like the control tick.
 
-For each variant a pair of fresh processes is started (Zenoh reads ``ZENOH_RUNTIME`` once per
-process, so the runtime variants cannot share one): an echo server and a pinger. The pinger
-sends one message every tick (default 1 kHz, sleep until ~100 us before the deadline, then
-spin) and a receiver thread, blocked in the transport's receive call, stamps each echo::
-
-    udp           raw UDP datagrams, blocking recv
-    zenoh         teleop.shared.runtime.transport.zenoh_transport.Transport, peer over tcp/127.0.0.1, default runtime
-    zenoh-lowlat  the same with the merged runtime (ZENOH_RUNTIME=LOW_LATENCY_RUNTIME)
-
-Variants run back to back within one invocation (``--rounds`` repeats the cycle, so the
-figures interleave over time), beside an idle pacing probe run by this process before each
-round: on a VM whose vCPUs stall, compare the probe's p99 with the round trips' p99.
-
-Usage::
-
-    python -m teleop.tools.bench_transport [--seconds 5] [--rate 1000] [--rounds 1] [--json]
+Per variant a fresh pair of processes (Zenoh reads ``ZENOH_RUNTIME`` once per process): an echo
+server and a pinger that sends one message a tick (sleep, then spin the last ~100 us) while a
+receiver thread stamps each echo. Variants: ``udp`` (raw datagrams), ``zenoh`` (the project's
+Transport, peer over tcp/127.0.0.1, default runtime), ``zenoh-lowlat`` (ZENOH_RUNTIME merged).
+They run back to back (``--rounds`` repeats the cycle), each round after an idle pacing probe.
 """
 
 from __future__ import annotations
@@ -46,11 +35,6 @@ _HEADER = struct.Struct("<QQ")  # sequence, send time [ns, perf_counter_ns]
 SPIN_S = 100e-6
 
 
-# --------------------------------------------------------------------------------------------
-# Pacing and statistics
-# --------------------------------------------------------------------------------------------
-
-
 def wait_until(deadline: float) -> float:
     """Sleep until ~100 us before ``deadline`` (perf_counter s), spin the rest; return lateness."""
     remaining = deadline - time.perf_counter() - SPIN_S
@@ -69,19 +53,13 @@ def percentiles_us(samples: Sequence[int] | Sequence[float], scale: float = 1e-3
 
 
 def idle_probe(seconds: float, rate: float) -> dict:
-    """The shared idle probe (:func:`teleop.shared.runtime.pacing.idle_probe`) at ``rate``: its
-    wake-up lateness p50 / p99 / p99.9 / max [us] and ``missed_ticks``."""
+    """The shared idle probe at ``rate``: its lateness p50 / p99 / p99.9 / max [us] and ``missed_ticks``."""
     from teleop.shared.runtime.pacing import idle_probe as probe
 
     s = probe(seconds, 1.0 / rate, spin_s=SPIN_S)
     return {k: None if v is None else round(v, 1) for k, v in s["lateness_us"].items()} | {
         "missed_ticks": s["missed_ticks"]
     }
-
-
-# --------------------------------------------------------------------------------------------
-# Echo servers (child processes)
-# --------------------------------------------------------------------------------------------
 
 
 def echo_udp(port: int) -> None:
@@ -119,11 +97,6 @@ def echo_zenoh(variant: str, port: int) -> None:
     while True:
         sample = sub.recv()  # blocks with the GIL released
         pub.put(sample.payload.to_bytes())
-
-
-# --------------------------------------------------------------------------------------------
-# Pinger (child process)
-# --------------------------------------------------------------------------------------------
 
 
 def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, warmup: float) -> dict:
@@ -203,11 +176,6 @@ def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, war
     }
 
 
-# --------------------------------------------------------------------------------------------
-# Orchestration
-# --------------------------------------------------------------------------------------------
-
-
 def _free_tcp_port(start: int) -> int:
     for port in range(start, start + 200):
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -224,21 +192,12 @@ def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
     if tx_queue is not None:
         env["TELEOP_BENCH_TX_QUEUE"] = str(tx_queue)
     return subprocess.Popen(
-        [sys.executable, "-m", "teleop.tools.bench_transport", *args],
-        env=env,
-        stdout=subprocess.PIPE,
-        text=True,
+        [sys.executable, "-m", "teleop.tools.bench_transport", *args], env=env, stdout=subprocess.PIPE, text=True
     )
 
 
 def run_variant(
-    variant: str,
-    *,
-    seconds: float,
-    rate: float,
-    size: int,
-    port_base: int,
-    tx_queue: int | None = None,
+    variant: str, *, seconds: float, rate: float, size: int, port_base: int, tx_queue: int | None = None
 ) -> dict:
     port = 0 if variant == "udp" else _free_tcp_port(port_base)
     echo = _child(["--role", "echo", "--variant", variant, "--port", str(port)], tx_queue)
@@ -248,13 +207,8 @@ def run_variant(
         if not line or line[0] != "ready":
             raise RuntimeError(f"{variant} echo server did not start")
         port = int(line[1])
-        pinger = _child(
-            [
-                "--role", "ping", "--variant", variant, "--port", str(port),
-                "--seconds", str(seconds), "--rate", str(rate), "--size", str(size),
-            ],
-            tx_queue,
-        )  # fmt: skip
+        pinger = _child(["--role", "ping", "--variant", variant, "--port", str(port), "--seconds", str(seconds),
+                         "--rate", str(rate), "--size", str(size)], tx_queue)  # fmt: skip
         out, _ = pinger.communicate(timeout=seconds + 30)
         if pinger.returncode != 0:
             raise RuntimeError(f"{variant} pinger failed (exit {pinger.returncode})")
@@ -266,6 +220,31 @@ def run_variant(
         except subprocess.TimeoutExpired:
             echo.kill()
             echo.wait()
+
+
+def measure(
+    variants: Sequence[str], rounds: int, probe_s: float, errors: list[str] | None, log: bool, **run: Any
+) -> dict:
+    """``rounds`` of an idle probe then each variant (:func:`run_variant` with ``run``): their :func:`summarise`.
+    A variant that fails is raised, or, with an ``errors`` list, noted there and dropped."""
+    results: dict[str, list[dict]] = {v: [] for v in variants}
+    probes = []
+    port_base = run.pop("port_base")
+    for r in range(rounds):
+        probes.append(idle_probe(probe_s, run["rate"]))
+        for i, variant in enumerate(variants):
+            if variant not in results:
+                continue
+            if log:
+                print(f"round {r + 1}: {variant} ...", file=sys.stderr, flush=True)
+            try:
+                results[variant].append(run_variant(variant, port_base=port_base + i, **run))
+            except Exception as exc:
+                if errors is None:
+                    raise
+                results.pop(variant)
+                errors.append(f"{variant}: {exc}")
+    return summarise(results, probes)
 
 
 def summarise(results: dict[str, list[dict]], probes: list[dict]) -> dict:
@@ -290,6 +269,15 @@ def summarise(results: dict[str, list[dict]], probes: list[dict]) -> dict:
     return summary
 
 
+#: The console table's columns and their widths; the first is left-aligned, the others right.
+_HEADS = ("variant", "n", "lost", "p50", "p99", "p99.9", "max", "1-way p50", "1-way p99", "pace p99")
+_WIDTHS = (13, 6, 5, 8, 8, 8, 8, 9, 9, 8)
+
+
+def _line(cells: Sequence[Any]) -> str:
+    return " ".join(format(c, f"{'>' if i else '<'}{w}") for i, (c, w) in enumerate(zip(cells, _WIDTHS, strict=True)))
+
+
 def print_table(summary: dict, *, seconds: float, rate: float, size: int, rounds: int) -> None:
     load = summary.get("params", {}).get("loadavg_before")
     print(f"loopback round trip, {rate:g} Hz, {size} B, {seconds:g} s x {rounds} round(s)")
@@ -297,20 +285,13 @@ def print_table(summary: dict, *, seconds: float, rate: float, size: int, rounds
         print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     for i, p in enumerate(summary["idle_probe_late_us"]):
         print(f"idle probe before round {i + 1}: late p50 {p['p50']} p99 {p['p99']} max {p['max']} us")
-    head = (
-        f"{'variant':<13} {'n':>6} {'lost':>5} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}"
-        f" {'1-way p50':>9} {'1-way p99':>9} {'pace p99':>8}"
-    )
-    print(head)
+    print(head := _line(_HEADS))
     print("-" * len(head))
     for variant, v in summary["variants"].items():
         r = {k: ("-" if x is None else x) for k, x in v["rtt_us"].items()}
         o = {k: ("-" if x is None else x) for k, x in v["one_way_us"].items()}
         pace = max((p["p99"] or 0.0) for p in v["pacing_late_us"])
-        print(
-            f"{variant:<13} {r['n']:>6} {v['lost']:>5} {r['p50']:>8} {r['p99']:>8} {r['p999']:>8}"
-            f" {r['max']:>8} {o['p50']:>9} {o['p99']:>9} {pace:>8}"
-        )
+        print(_line([variant, r["n"], v["lost"], r["p50"], r["p99"], r["p999"], r["max"], o["p50"], o["p99"], pace]))
     print("(round trip and one-way = RTT/2 in us; 'pace p99' = pinger's own wake-up lateness)")
     for variant, q in summary["ratio_to_udp"].items():
         print(f"{variant}/udp: p50 x{q['p50']}  p99 x{q['p99']}  p99.9 x{q['p999']}  max x{q['max']}")
@@ -351,14 +332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             pass
         return 0
     if args.role == "ping":
-        res = ping(
-            args.variant,
-            args.port,
-            seconds=args.seconds,
-            rate=args.rate,
-            size=args.size,
-            warmup=args.warmup,
-        )
+        res = ping(args.variant, args.port, seconds=args.seconds, rate=args.rate, size=args.size, warmup=args.warmup)
         print(json.dumps(res), flush=True)
         return 0
 
@@ -367,34 +341,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown or args.size < _HEADER.size or args.rate <= 0 or args.seconds <= 0:
         print(f"bad arguments (unknown variants {unknown}?)", file=sys.stderr)
         return 2
-    results: dict[str, list[dict]] = {v: [] for v in variants}
     load_before = [round(x, 2) for x in os.getloadavg()]
-    probes = []
-    for r in range(args.rounds):
-        probes.append(idle_probe(args.probe_seconds, args.rate))
-        for i, variant in enumerate(variants):
-            if not args.json:
-                print(f"round {r + 1}: {variant} ...", file=sys.stderr, flush=True)
-            results[variant].append(
-                run_variant(
-                    variant,
-                    seconds=args.seconds,
-                    rate=args.rate,
-                    size=args.size,
-                    port_base=args.port_base + i,
-                    tx_queue=args.tx_queue,
-                )
-            )
-    summary = summarise(results, probes)
-    summary["params"] = {
-        "seconds": args.seconds,
-        "rate": args.rate,
-        "size": args.size,
-        "rounds": args.rounds,
-        "cpus": os.cpu_count(),
-        "tx_queue": args.tx_queue,
-        "loadavg_before": load_before,
-    }
+    run = {k: getattr(args, k) for k in ("seconds", "rate", "size", "port_base", "tx_queue")}
+    summary = measure(variants, args.rounds, args.probe_seconds, None, not args.json, **run)
+    params = {k: getattr(args, k) for k in ("seconds", "rate", "size", "rounds")}
+    summary["params"] = params | {"cpus": os.cpu_count(), "tx_queue": args.tx_queue, "loadavg_before": load_before}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
