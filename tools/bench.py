@@ -44,6 +44,9 @@ from teleop.tools.tables import fmt_number
 
 SIM_GOAL = 50.0  # the issue's goal for teleop-sim's real-time factor with the compiled wall (incl. process start)
 SIM_PYMUNK_GOAL = 25.0  # and with the pymunk world in the loop
+PAPER_LAWS = ("paper-law1", "paper-law2", "paper-pdd")
+#: The station-step, daemon and sweep figures per number of joints: (n, scenario).
+JOINT_SCENARIOS = ((2, "paper-law2"), (3, "paper-3dof-law2"), (6, "chain-6dof-law2"))
 
 
 def summarise_runs(runs: Sequence[Sequence[float]], unit: str = "us") -> dict[str, Any]:
@@ -83,18 +86,11 @@ def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
 
     q, dq, e, de, w0 = (1.0, 1.2), (0.1, -0.2), (0.05, -0.03), (0.01, 0.02), (0.2, 0.2)
     out = {}
-    for scenario, label in (
-        ("paper-law1", "FiniteTimeLaw (law 1)"),
-        ("paper-law2", "DelayedFiniteTimeLaw (law 2)"),
-        ("paper-pdd", "PDdLaw (PD+d)"),
-    ):
+    labels = ("FiniteTimeLaw (law 1)", "DelayedFiniteTimeLaw (law 2)", "PDdLaw (PD+d)")
+    for scenario, label in zip(PAPER_LAWS, labels, strict=True):
         law = load_scenario(scenario).make_law("local")
         out[label] = time_calls(partial(law.step, q, dq, e, de, w0), calls=calls, runs=runs, overhead_ns=overhead_ns)
     return out
-
-
-#: The station-step and daemon figures per number of joints: (label, scenario).
-JOINT_SCENARIOS = (("n = 2", "paper-law2"), ("n = 3", "paper-3dof-law2"), ("n = 6", "chain-6dof-law2"))
 
 
 def bench_stations(steps: int, runs: int, overhead_ns: float, scenario: str = "paper-law2") -> dict[str, Any]:
@@ -240,7 +236,7 @@ def bench_control_quality() -> dict[str, Any]:
     from teleop.tools.sim import simulate
 
     out = {}
-    for name in ("paper-law1", "paper-law2", "paper-pdd"):
+    for name in PAPER_LAWS:
         sc = load_scenario(name)
         q = quality(simulate(sc, duration=10.0)[0], sc)
         out[name] = {
@@ -332,11 +328,11 @@ def bench_demo(
 def bench_joints(duration: float, port: int) -> dict[str, Any]:
     """:func:`bench_demo` for n = 2, 3, 6 one after the other, each beside its own idle probe."""
     out: dict[str, Any] = {}
-    for i, (label, scenario) in enumerate(JOINT_SCENARIOS):
+    for i, (n, scenario) in enumerate(JOINT_SCENARIOS):
         try:
-            out[label] = bench_demo(duration, port + 2 * i, scenario=scenario) | {"scenario": scenario}
+            out[f"n = {n}"] = bench_demo(duration, port + 2 * i, scenario=scenario) | {"scenario": scenario}
         except Exception as exc:  # noqa: BLE001
-            out[label] = {"error": f"{scenario}: {exc!r}", "scenario": scenario}
+            out[f"n = {n}"] = {"error": f"{scenario}: {exc!r}", "scenario": scenario}
     return out
 
 
@@ -444,7 +440,7 @@ def bench_sweep(grid: int, scaling_points: int, jobs: int = 2) -> dict[str, Any]
                              f"gains.law2.lam=1:48:{grid}", "--vary", f"{DELAY_AXIS}=0.1:4:{grid}", "--log",
                              "--jobs", str(jobs)])  # fmt: skip
     scaling = {}
-    for name, n in (("paper-law2", 2), ("paper-3dof-law2", 3), ("chain-6dof-law2", 6)):
+    for n, name in JOINT_SCENARIOS:
         r = _sweep_cli(["--scenario", name, "--physics", "fast-wall", "--vary", f"gains.law2.lam=1:20:{scaling_points}",
                         "--duration", "20", "--jobs", str(jobs), "--no-plots"])  # fmt: skip
         r["n"] = n
@@ -549,11 +545,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = 3 if quick else 5
     demo_s = 5.0 if quick else 10.0
     out_path = Path(args.out)
-    soak = (
-        soak_section_from_report(Path(args.soak_report))
-        if args.soak_report
-        else existing_section(out_path, SOAK_HEADING)
-    )
+    report = Path(args.soak_report) if args.soak_report else None
+    soak = soak_section_from_report(report) if report else existing_section(out_path, SOAK_HEADING)
 
     from teleop.shared.runtime.pacing import idle_probe
 

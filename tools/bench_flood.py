@@ -1,23 +1,13 @@
 """``python -m teleop.tools.bench_flood``: what a flood of refused messages costs a station daemon.
 
-Both daemons run as processes (``teleop-demo``'s start, a fresh pair key, loopback TCP); this
-process is a third Zenoh peer on the remote's endpoint that, during ``[FROM, TO)`` s of the
-run, sends one kind of message at a target rate to the key the remote listens on:
-
-* ``garbage``: random bytes (0-120 of them): refused on length or magic;
-* ``forged``: right header and length, random body, tagged with the public key (all a
-  forger without the pair key can do): refused on the MAC;
-* ``version1``: a well-formed version-1 state with its CRC: refused on the version;
-* ``replay``: genuine states captured a second earlier (valid MAC): decoded, booked by the
-  link as too old or duplicates, never used;
-* ``ping-forged``: PINGs tagged with the public key on the clock key: refused on the MAC;
-* ``ping-replay``: genuine PINGs captured earlier (valid MAC): replayed, never answered.
-
-Per run it reads the remote's summary and trace: deadlines missed inside the flood window,
-tick lateness, what the receiver refused (per second of flood), the genuine samples received,
-inbox overflows, holds; an idle sleep-spin probe process runs over the same window
-(``teleop.tools.soak --probe-worker``) so each figure can be read beside what the machine did
-anyway, and a run without flood comes first. Prints a Markdown table and writes JSON.
+Both daemons run as processes (loopback, a fresh pair key); during ``[FROM, TO)`` s a third Zenoh
+peer sends one kind of message at a target rate to the key the remote listens on: ``garbage``
+(random bytes), ``forged`` (right header and length, tagged with the public key: refused on the
+MAC), ``version1`` (a version-1 state with its CRC), ``replay`` (genuine states captured a second
+earlier: booked as too old or duplicates), ``ping-forged`` and ``ping-replay`` (the same for PINGs on
+the clock key). Per run, from the remote's summary and trace: missed deadlines in the flood window,
+lateness, refusals per second, genuine samples, overflows, holds, beside an idle probe process over
+the same window; a run without flood comes first. Prints a Markdown table and writes JSON.
 
     python -m teleop.tools.bench_flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
 """

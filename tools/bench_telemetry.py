@@ -2,25 +2,12 @@
 
 ``python -m teleop.tools.bench_telemetry [--seconds 5] [--repeat 2] [--viewer save] [--switch-interval-us 200]``
 
-Each run drives the local station of ``paper-law2`` (fed by the remote station, stepped
-outside the timed region) on a 1 kHz absolute-deadline ticker (:class:`teleop.shared.runtime.pacing.Ticker`)
-and times, per tick, ``local.step`` plus ``sink.append(step.row)``. Modes:
-
-* ``off``: no sink;
-* ``thread``: :class:`teleop.shared.runtime.telemetry.sinks.RerunSink`, rerun in this process, its flusher
-  thread sending every 30 ms (to a temporary ``.rrd`` by default);
-* ``process``: :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` with ``inline=False``: a flusher
-  thread only packs the rows and writes them to a worker process that runs rerun;
-* ``inline``: :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` (default, what ``make_sink`` gives the
-  daemons): no thread; ``append`` packs and writes (non-blocking) once per flush interval.
-
-Columns: the timed step (p50/p99/max), the tick's wake-up lateness, the ``append`` call
-alone (timed by itself, so the ~0.1 us of two ``perf_counter`` calls is included), missed
-ticks, the flusher's time per flush (wall time, GIL hand-overs included; in ``thread`` mode this
-is the encoding and sending itself, what a worker does per block) and, for the two worker modes,
-the worker's CPU time over the timed run as a percentage of one core (user + system). The modes
-alternate so that a vCPU stall or another process's load does not hit one mode only; judge
-the figures against the ``off`` rows of the same run.
+Each run drives paper-law2's local station (its remote peer stepped untimed) on a 1 kHz Ticker and
+times ``local.step`` + ``sink.append(step.row)``. Modes: ``off`` (no sink); ``thread`` (RerunSink,
+rerun in this process); ``process`` (ProcessSink, ``inline=False``: a flusher thread feeds the
+worker); ``inline`` (ProcessSink, the daemons' default: ``append`` packs and writes once a flush
+interval). Columns: the step, the tick's lateness, ``append`` alone, missed ticks, the flusher's time
+a flush, the worker's CPU (% of a core). The modes alternate: compare with the same run's ``off`` rows.
 """
 
 from __future__ import annotations
@@ -58,9 +45,7 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
     worker_cpu0 = _worker_cpu_s(sink)
     n = int(seconds * 1000)
-    cost = np.empty(n)
-    late = np.empty(n)
-    app = np.empty(n)
+    cost, late, app = np.zeros((3, n))  # s: the timed step, the tick's lateness, the append alone
     ticker = Ticker(0.001)
     clock = time.perf_counter
     to_local: Any = ()
@@ -74,8 +59,6 @@ def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[s
             t1 = clock()
             sink.append(step.row)
             app[i] = clock() - t1
-        else:
-            app[i] = 0.0
         cost[i] = clock() - t0
         late[i] = wake - deadline
         to_local = remote.step(t, to_remote).outbox  # untimed: the peer

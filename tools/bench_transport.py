@@ -114,21 +114,12 @@ def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, war
             recv_ns[seq] = now
 
     send: Callable[[bytes], object]
+    recv: Callable[[], bytes]
     if variant == "udp":
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
         sock.connect(("127.0.0.1", port))
-
-        def rx_udp() -> None:
-            try:
-                while True:
-                    record(sock.recv(65535))
-            except OSError:
-                return
-
-        send = sock.send
-        rx = threading.Thread(target=rx_udp, daemon=True)
-        closer = sock.close
+        send, recv, closer = sock.send, lambda: sock.recv(65535), sock.close
     else:
         import zenoh
 
@@ -141,18 +132,16 @@ def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, war
             time.sleep(0.001)
         if not pub.matching:
             raise RuntimeError("echo server never matched")
+        send, recv, closer = pub.put, lambda: sub.recv().payload.to_bytes(), t.close
 
-        def rx_zenoh() -> None:
-            try:
-                while True:
-                    record(sub.recv().payload.to_bytes())
-            except Exception:  # zenoh.ZError once the session closes
-                return
+    def rx() -> None:
+        try:
+            while True:
+                record(recv())
+        except Exception:  # OSError or zenoh.ZError once the socket or session closes
+            return
 
-        send = pub.put
-        rx = threading.Thread(target=rx_zenoh, daemon=True)
-        closer = t.close
-    rx.start()
+    threading.Thread(target=rx, daemon=True).start()
 
     late: list[float] = []
     t0 = time.perf_counter() + 0.01

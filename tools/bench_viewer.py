@@ -1,10 +1,8 @@
 """Viewer memory over a long run: both daemons stream live into one headless rerun viewer.
 
-``python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB`` starts the native viewer
-headless (software rendering, as in :mod:`teleop.tools.screenshot`) with a memory limit, runs
-``teleop-demo --viewer connect=...`` for the duration, samples the viewer's RSS (its whole
-process group) every few seconds, and prints the figures as JSON: the viewer's memory must
-level off at its limit instead of growing with the run.
+``python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB``: the native viewer headless
+(software rendering) with a memory limit, ``teleop-demo --viewer connect=...`` for the duration, the
+viewer's RSS (its process group) sampled; JSON out. The memory must level off at the limit.
 """
 
 from __future__ import annotations

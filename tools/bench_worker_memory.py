@@ -1,10 +1,8 @@
 """``python -m teleop.tools.bench_worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
 
-Feeds a :class:`teleop.shared.runtime.telemetry.worker.ProcessSink` (``--viewer save``, the daemons' default sink)
-with one station's rows at 1 kHz for ``--seconds`` and samples, every 10 s, the worker's
-resident memory (its current process: workers are replaced when they pass their memory or
-segment budget) and the disk its segments take. Prints one JSON document: the samples, the
-least-squares slopes (MiB/min) after the first minute, rotations and dropped segments.
+Feeds a ProcessSink (``--viewer save``, the daemons' default) one station's rows at 1 kHz and samples,
+every 10 s, the current worker's RSS and the segments' disk use. Prints JSON: the samples, the slopes
+(MiB/min, least squares after the first minute), rotations and dropped segments.
 """
 
 from __future__ import annotations

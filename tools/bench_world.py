@@ -1,18 +1,10 @@
 """Cost of one :meth:`teleop.remote_station.world.ArmWorld.step` (all its substeps), free and in contact.
 
-Usage::
-
     python -m teleop.tools.bench_world [--steps 20000] [--dt 0.001] [--substeps 1 2 4]
 
-For each substep count it times ``steps`` control steps of ``dt`` with ``time.perf_counter_ns``
-in two situations and prints the median and the 99th percentile per step (us):
-
-* free: no wall, the arm swings under gravity with a small damping torque;
-* contact: the end effector is held against a wall at x = 0.25 m by a 20 N push plus gravity
-  compensation (the contact exists in every substep, so the post-solve callback runs each time).
-
-The target is <= 15 us per 1 ms world step. Run on a quiet machine; the vCPUs of a small VM stall
-now and then, which shows in p99 (see docs/FACTS.md).
+Median and p99 per step (us) per substep count: ``free`` (no wall, swinging under gravity, a little
+damping) and ``contact`` (held against a wall at x = 0.25 m by a 20 N push plus gravity compensation,
+so the post-solve callback runs every substep). Target: <= 15 us a 1 ms step; p99 shows the VM's stalls.
 """
 
 from __future__ import annotations

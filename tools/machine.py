@@ -13,6 +13,9 @@ PACKAGES = ("eclipse-zenoh", "numpy", "numba", "pymunk", "rerun-sdk", "matplotli
 
 
 def machine() -> dict[str, Any]:
+    """The figures of this machine: ``cpu``, ``cores``, ``python``, ``kernel``, ``packages`` (versions) and more."""
+    from teleop.shared.model import kernel
+
     model = platform.processor() or "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -35,14 +38,8 @@ def machine() -> dict[str, Any]:
         "packages": versions,
         "loadavg": [round(x, 2) for x in os.getloadavg()],
         "bytecode_cache": not sys.flags.dont_write_bytecode,  # off under PYTHONDONTWRITEBYTECODE: ~0.15 s a start
-        "kernel_mode": _kernel_mode(),
+        "kernel_mode": kernel.MODE,
     }
-
-
-def _kernel_mode() -> str:
-    from teleop.shared.model import kernel
-
-    return kernel.MODE
 
 
 def machine_description() -> str:

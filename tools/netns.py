@@ -1,9 +1,8 @@
 """Hosts on one machine for two-host runs: network namespaces joined by veth pairs and a bridge.
 
-``with NetnsLab("tl1", ["remote", "local"]) as lab:`` creates one namespace per host
-(``tl1-remote`` ...), each with an ``eth0`` at ``10.<net>.0.<i+1>/24`` plugged into a bridge
-in the root namespace, and removes everything on exit (also after errors). Needs root and
-``ip`` (iproute2). Traffic stays inside the namespaces the lab created.
+``with NetnsLab("tl1", ["remote", "local"]) as lab:`` makes a namespace ``tl1-<host>`` per host, its
+``eth0`` at ``10.<net>.0.<i+1>/24`` on a bridge in the root namespace, and removes it all on exit.
+Needs root and iproute2.
 """
 
 from __future__ import annotations
@@ -36,13 +35,8 @@ def netns_unavailable_reason() -> str | None:
 
 
 class NetnsLab:
-    """Namespaces ``<prefix>-<host>`` on a private /24, joined by a bridge.
-
-    Args:
-        prefix: short unique name (<= 8 characters), also names the bridge and veths.
-        hosts: host names, in address order (first gets .1).
-        net: the second octet of the 10.net.0.0/24 subnet.
-    """
+    """Namespaces ``<prefix>-<host>`` (``hosts`` in address order, the first .1) on 10.``net``.0.0/24,
+    joined by a bridge; ``prefix`` (<= 8 characters) also names the bridge and the veths."""
 
     def __init__(self, prefix: str, hosts: list[str], *, net: int = 77) -> None:
         if len(prefix) > 8:
@@ -51,7 +45,6 @@ class NetnsLab:
         self.hosts = list(hosts)
         self.net = net
         self.bridge = f"{prefix}br"
-        self._made: list[str] = []
 
     def namespace(self, host: str) -> str:
         return f"{self.prefix}-{host}"
@@ -71,7 +64,6 @@ class NetnsLab:
             for i, host in enumerate(self.hosts):
                 ns = self.namespace(host)
                 _ip("netns", "add", ns)
-                self._made.append(ns)
                 veth = f"{self.prefix}v{i}"
                 _ip("link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", ns)
                 _ip("link", "set", veth, "master", self.bridge, "up")
@@ -87,7 +79,6 @@ class NetnsLab:
         for host in self.hosts:
             _ip("netns", "del", self.namespace(host), check=False)
         _ip("link", "del", self.bridge, check=False)
-        self._made.clear()
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None

@@ -1,13 +1,6 @@
-"""``teleop-router``: a Zenoh router run from zenoh-python (no separate zenohd needed).
+"""``teleop-router``: a Zenoh router run from zenoh-python (no separate zenohd needed); see its --help.
 
-Both daemons can then run in client mode and connect to it::
-
-    teleop-router --listen tcp/127.0.0.1:7448
-    teleop-local  --mode client --connect tcp/127.0.0.1:7448
-    teleop-remote --mode client --connect tcp/127.0.0.1:7448
-
-It prints its Zenoh id and endpoints, then a line ``ready`` (for scripts and tests), runs
-until SIGINT or SIGTERM, closes the session and exits with code 0.
+Prints its Zenoh id and endpoints, then ``ready``; runs until SIGINT or SIGTERM, then exits 0.
 """
 
 from __future__ import annotations
@@ -53,9 +46,7 @@ def router_config(args: argparse.Namespace) -> TransportConfig:
     if args.mode not in (None, "router"):
         raise ConfigError("transport.mode", "teleop-router always runs in router mode")
     listen = () if args.config else (DEFAULT_ROUTER_ENDPOINT,)
-    base = TransportConfig(mode="router", listen=listen)
-    cfg = transport_config_from_args(args, None, base=base)
-    return cfg
+    return transport_config_from_args(args, None, base=TransportConfig(mode="router", listen=listen))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -80,12 +71,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"teleop-router: cannot start: {exc}", file=sys.stderr)
         return 1
     try:
-        print(f"zid {transport.zid}", flush=True)
-        for ep in endpoints:
-            print(f"listening {ep}", flush=True)
-        for ep in cfg.connect:
-            print(f"connecting {ep}", flush=True)
-        print("ready", flush=True)
+        lines = [f"zid {transport.zid}", *(f"listening {ep}" for ep in endpoints)]
+        print("\n".join([*lines, *(f"connecting {ep}" for ep in cfg.connect), "ready"]), flush=True)
         while not stop.wait(0.5):
             pass
     finally:

@@ -1,15 +1,12 @@
 """Tables for the console and for Markdown: one formatter for teleop-demo, teleop-soak and teleop.tools.bench.
 
-:func:`fmt_number` formats one cell; :func:`text_table` lines columns up for a terminal (each
-column as wide as its widest cell, so long cells never run into the next column);
-:func:`markdown_table` writes a GitHub-flavoured table with the same padding (it reads aligned
-in a terminal too) and every cell escaped (``|`` -> ``\\|``, newlines -> spaces), so a cell
-such as ``max |e| 0.13 rad`` renders as one cell.
+Columns are as wide as their widest cell; Markdown cells are escaped (``|`` -> ``\\|``, newlines ->
+spaces), so ``max |e| 0.13 rad`` stays one cell.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,23 +20,21 @@ def fmt_number(value: Any, digits: int = 1) -> str:
     return str(value)
 
 
-def _cells(header: Sequence[Any], rows: Iterable[Sequence[Any]]) -> tuple[list[str], list[list[str]]]:
-    head = [str(h) for h in header]
+def _cells(
+    header: Sequence[Any], rows: Iterable[Sequence[Any]], align: str, cell: Callable[[Any], str] = str
+) -> tuple[list[str], list[list[str]], str]:
+    """Header and rows as text (None as ``-``), and one ``l`` / ``r`` per column (default: first left, the rest right)."""
+    head = [cell(h) for h in header]
     body = []
     for row in rows:
-        cells = ["-" if c is None else str(c) for c in row]
+        cells = [cell("-" if c is None else c) for c in row]
         if len(cells) != len(head):
             raise ValueError(f"a row has {len(cells)} cells, the header {len(head)}: {cells!r}")
         body.append(cells)
-    return head, body
-
-
-def _aligns(align: str, n: int) -> str:
-    """One of ``l`` / ``r`` per column; the default is the first column left, the others right."""
-    align = align or "l" + "r" * (n - 1)
-    if len(align) != n or set(align) - {"l", "r"}:
-        raise ValueError(f"align must be {n} of 'l'/'r', got {align!r}")
-    return align
+    align = align or "l" + "r" * (len(head) - 1)
+    if len(align) != len(head) or set(align) - {"l", "r"}:
+        raise ValueError(f"align must be {len(head)} of 'l'/'r', got {align!r}")
+    return head, body, align
 
 
 def _pad(cell: str, width: int, how: str) -> str:
@@ -49,13 +44,8 @@ def _pad(cell: str, width: int, how: str) -> str:
 def text_table(
     header: Sequence[Any], rows: Iterable[Sequence[Any]], *, align: str = "", indent: str = "", gap: int = 2
 ) -> str:
-    """Aligned plain-text columns, ``gap`` spaces apart, each line starting with ``indent``.
-
-    ``align``: one ``l`` or ``r`` per column (default: first left, the rest right). Trailing
-    spaces are stripped.
-    """
-    head, body = _cells(header, rows)
-    how = _aligns(align, len(head))
+    """Aligned plain-text columns, ``gap`` spaces apart, each line after ``indent``, trailing spaces stripped."""
+    head, body, how = _cells(header, rows, align)
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
     sep = " " * gap
     return "\n".join(
@@ -65,20 +55,13 @@ def text_table(
 
 
 def markdown_escape(cell: Any) -> str:
-    """A Markdown table cell: every ``|`` escaped (GFM splits cells on each unescaped pipe, even
-    inside code spans), newlines as spaces."""
+    """A Markdown table cell: every ``|`` escaped (GFM splits on each, even in code spans), newlines as spaces."""
     return str(cell).replace("\r", " ").replace("\n", " ").replace("|", "\\|")
 
 
 def markdown_table(header: Sequence[Any], rows: Iterable[Sequence[Any]], *, align: str = "") -> str:
-    """A GFM table, cells escaped (:func:`markdown_escape`) and padded to their column's width.
-
-    ``align`` as in :func:`text_table`, written into the delimiter row (``---`` / ``--:``).
-    """
-    head, body = _cells(header, rows)
-    head = [markdown_escape(c) for c in head]
-    body = [[markdown_escape(c) for c in r] for r in body]
-    how = _aligns(align, len(head))
+    """A GFM table, cells escaped and padded to their column's width; ``align`` as in :func:`text_table`."""
+    head, body, how = _cells(header, rows, align, markdown_escape)
     widths = [max(3, *(len(r[i]) for r in [head, *body])) for i in range(len(head))]
     delim = ["-" * w if a == "l" else "-" * (w - 1) + ":" for w, a in zip(widths, how, strict=True)]
 
@@ -89,8 +72,7 @@ def markdown_table(header: Sequence[Any], rows: Iterable[Sequence[Any]], *, alig
 
 
 def file_listing(directory: str | Path, names: Iterable[str]) -> str:
-    """``DIR/: a, b, c``: the files (or directories) of ``names`` that exist in ``directory``, in
-    that order, for the line a command prints about what it wrote."""
+    """``DIR/: a, b, c``: those of ``names`` that exist in ``directory``, in order (for a "wrote" line)."""
     d = Path(directory)
     present = [n for n in dict.fromkeys(names) if (d / n).exists()]
     return f"{d}/: " + (", ".join(present) if present else "(nothing)")
