@@ -117,10 +117,7 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
                 if pause > 0:
                     time.sleep(pause)
         flood_s = time.perf_counter() - begin
-        codes = {
-            "local": stop_process(local, start_at + duration + 15),
-            "remote": stop_process(remote, start_at + duration + 15),
-        }
+        codes = {side: stop_process(p, start_at + duration + 15) for side, p in (("local", local), ("remote", remote))}
     finally:
         if flooder is not None:
             flooder.close()

@@ -10,6 +10,7 @@ They run back to back (``--rounds`` repeats the cycle), each round after an idle
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -165,17 +166,6 @@ def ping(variant: str, port: int, *, seconds: float, rate: float, size: int, war
     }
 
 
-def _free_tcp_port(start: int) -> int:
-    for port in range(start, start + 200):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError(f"no free TCP port from {start}")
-
-
 def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     if tx_queue is not None:
@@ -188,7 +178,11 @@ def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
 def run_variant(
     variant: str, *, seconds: float, rate: float, size: int, port_base: int, tx_queue: int | None = None
 ) -> dict:
-    port = 0 if variant == "udp" else _free_tcp_port(port_base)
+    from teleop.tools.pair import port_is_free
+
+    port = 0 if variant == "udp" else next((p for p in range(port_base, port_base + 200) if port_is_free(p)), -1)
+    if port < 0:
+        raise RuntimeError(f"no free TCP port from {port_base}")
     echo = _child(["--role", "echo", "--variant", variant, "--port", str(port)], tx_queue)
     try:
         assert echo.stdout is not None
@@ -315,10 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.role == "echo":
-        try:
+        with contextlib.suppress(KeyboardInterrupt):
             echo_udp(args.port) if args.variant == "udp" else echo_zenoh(args.variant, args.port)
-        except KeyboardInterrupt:
-            pass
         return 0
     if args.role == "ping":
         res = ping(args.variant, args.port, seconds=args.seconds, rate=args.rate, size=args.size, warmup=args.warmup)

@@ -8,6 +8,7 @@ viewer's RSS (its process group) sampled; JSON out. The memory must level off at
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -34,10 +35,8 @@ def group_rss_mb(pid: int) -> float:
         return float("nan")
     total = 0
     for p in procs:
-        try:
+        with contextlib.suppress(psutil.NoSuchProcess):
             total += p.memory_info().rss
-        except psutil.NoSuchProcess:
-            pass
     return total / 2**20
 
 

@@ -8,6 +8,7 @@ every 10 s, the current worker's RSS and the segments' disk use. Prints JSON: th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import tempfile
 import time
@@ -46,11 +47,8 @@ def run(seconds: float, out: Path, *, segment_mb: float, worker_mb: float, max_d
             if now >= next_sample:
                 next_sample += 10.0
                 rss = None
-                if sink.proc is not None:
-                    try:
-                        rss = psutil.Process(sink.proc.pid).memory_info().rss / 2**20
-                    except psutil.Error:
-                        pass
+                with contextlib.suppress(psutil.Error):
+                    rss = psutil.Process(sink.proc.pid).memory_info().rss / 2**20 if sink.proc else None
                 disk = sum(p.stat().st_size for p in out.glob("local*.rrd")) / 2**20
                 samples.append({"t_s": round(now - start, 1), "worker_rss_mb": rss, "disk_mb": round(disk, 2)})
             time.sleep(max(0.0, start + k * 1e-3 - time.perf_counter()))
