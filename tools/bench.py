@@ -37,7 +37,6 @@ from teleop.tools.bench_report import (
     note_table,
     realtime_rows,
     render,
-    soak_section_from_report,
 )
 from teleop.tools.machine import machine
 from teleop.tools.tables import fmt_number
@@ -545,8 +544,13 @@ def main(argv: list[str] | None = None) -> int:
     runs = 3 if quick else 5
     demo_s = 5.0 if quick else 10.0
     out_path = Path(args.out)
-    report = Path(args.soak_report) if args.soak_report else None
-    soak = soak_section_from_report(report) if report else existing_section(out_path, SOAK_HEADING)
+    soak: str | None
+    if args.soak_report:
+        from teleop.tools.soak.report import soak_section
+
+        soak = soak_section(json.loads(Path(args.soak_report).read_text()))
+    else:
+        soak = existing_section(out_path, SOAK_HEADING)
 
     from teleop.shared.runtime.pacing import idle_probe
 

@@ -106,12 +106,10 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
         if pool and rate > 0:
             batch = max(1, int(rate / 1000))  # one batch a millisecond
             nxt = begin
-            i = 0
             while time.perf_counter() < start_at + TO:
                 for _ in range(batch):
-                    pub.put(pool[i % len(pool)])
-                    i += 1
-                sent += batch
+                    pub.put(pool[sent % len(pool)])
+                    sent += 1
                 nxt += batch / rate
                 pause = nxt - time.perf_counter()
                 if pause > 0:
@@ -192,14 +190,11 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rates = [float(r) for r in args.rates.split(",") if r]
     plan: list[tuple[str | None, float]] = [(None, 0.0)]
-    for kind in args.kinds.split(","):
-        for rate in rates if kind in ("garbage", "forged") else rates[-1:]:
-            plan.append((kind, rate))
+    plan += [(k, r) for k in args.kinds.split(",") for r in (rates if k in ("garbage", "forged") else rates[-1:])]
     rows = []
     for i, (kind, rate) in enumerate(plan):
-        row = one_run(kind, rate, duration=args.duration, port=args.port + 4 * i, out=out)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        rows.append(one_run(kind, rate, duration=args.duration, port=args.port + 4 * i, out=out))
+        print(json.dumps(rows[-1]), flush=True)
     (out / "flood.json").write_text(json.dumps(rows, indent=2))
     print(table(rows))
     return 0

@@ -3,7 +3,6 @@ sections (``## Soak`` from a soak report, ``## Long runs and notes`` by hand). R
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -264,9 +263,3 @@ def existing_section(path: Path, heading: str) -> str | None:
     body = text[i + len(heading) + 2 :]
     j = body.find("\n## ")
     return body[:j] if j >= 0 else body
-
-
-def soak_section_from_report(path: Path) -> str:
-    from teleop.tools.soak.report import soak_section
-
-    return soak_section(json.loads(path.read_text()))
