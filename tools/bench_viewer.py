@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         code, summary = run_demo(demo)
     finally:
         stop.set()
-        os.killpg(viewer.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):  # the group is gone when the viewer failed to start
+            os.killpg(viewer.pid, signal.SIGKILL)
         viewer.wait()
     rss = [m for _, m in samples]
     half = [m for t, m in samples if t >= args.duration / 2]
