@@ -279,27 +279,23 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
 
     errors: list[str] = []
     summary = measure(VARIANTS, 1, 1.0, errors, False, seconds=seconds, rate=1000.0, size=96, port_base=port_base)
-    summary["errors"] = errors
-    summary["seconds"] = seconds
     for v in summary["variants"].values():
         v.pop("pacing_late_us", None)
-    return summary
+    return summary | {"errors": errors, "seconds": seconds}
 
 
 #: What :func:`bench_demo` keeps of each daemon's summary.
 STATION_FIGURES = ("lateness_us", "missed_ticks", "ticks", "transport_latency_us", "step_cost_us")
 
 
-def bench_demo(
-    duration: float, port: int, extra_argv: Sequence[str] = (), scenario: str = "paper-law2"
-) -> dict[str, Any]:
+def bench_demo(duration: float, port: int, extra: Sequence[str] = (), scenario: str = "paper-law2") -> dict[str, Any]:
     """teleop-demo of ``scenario`` (both daemons, loopback, --viewer none) beside an idle probe process."""
     from teleop.tools.demo import build_parser, run_demo
     from teleop.tools.soak.run import probe_result, start_probe
 
     with tempfile.TemporaryDirectory() as tmp:
         args = build_parser().parse_args(["--scenario", scenario, "--duration", str(duration), "--viewer", "none",
-                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra_argv])  # fmt: skip
+                                          "--out", tmp, "--port", str(port), "--session", f"bench{port}", *extra])  # fmt: skip
         probes: list[subprocess.Popen[bytes]] = []  # the probe covers the daemons' agreed window
 
         def probe_from(start_at: float) -> None:
