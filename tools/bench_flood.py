@@ -1,23 +1,13 @@
 """``python -m teleop.tools.bench_flood``: what a flood of refused messages costs a station daemon.
 
-Both daemons run as processes (``teleop-demo``'s start, a fresh pair key, loopback TCP); this
-process is a third Zenoh peer on the remote's endpoint that, during ``[FROM, TO)`` s of the
-run, sends one kind of message at a target rate to the key the remote listens on:
-
-* ``garbage``: random bytes (0-120 of them): refused on length or magic;
-* ``forged``: right header and length, random body, tagged with the public key (all a
-  forger without the pair key can do): refused on the MAC;
-* ``version1``: a well-formed version-1 state with its CRC: refused on the version;
-* ``replay``: genuine states captured a second earlier (valid MAC): decoded, booked by the
-  link as too old or duplicates, never used;
-* ``ping-forged``: PINGs tagged with the public key on the clock key: refused on the MAC;
-* ``ping-replay``: genuine PINGs captured earlier (valid MAC): replayed, never answered.
-
-Per run it reads the remote's summary and trace: deadlines missed inside the flood window,
-tick lateness, what the receiver refused (per second of flood), the genuine samples received,
-inbox overflows, holds; an idle sleep-spin probe process runs over the same window
-(``teleop.tools.soak --probe-worker``) so each figure can be read beside what the machine did
-anyway, and a run without flood comes first. Prints a Markdown table and writes JSON.
+Both daemons run as processes (loopback, a fresh pair key); during ``[FROM, TO)`` s a third Zenoh
+peer sends one kind of message at a target rate to the key the remote listens on: ``garbage``
+(random bytes), ``forged`` (right header and length, tagged with the public key: refused on the
+MAC), ``version1`` (a version-1 state with its CRC), ``replay`` (genuine states captured a second
+earlier: booked as too old or duplicates), ``ping-forged`` and ``ping-replay`` (the same for PINGs on
+the clock key). Per run, from the remote's summary and trace: missed deadlines in the flood window,
+lateness, refusals per second, genuine samples, overflows, holds, beside an idle probe process over
+the same window; a run without flood comes first. Prints a Markdown table and writes JSON.
 
     python -m teleop.tools.bench_flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
 """
@@ -116,21 +106,16 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
         if pool and rate > 0:
             batch = max(1, int(rate / 1000))  # one batch a millisecond
             nxt = begin
-            i = 0
             while time.perf_counter() < start_at + TO:
                 for _ in range(batch):
-                    pub.put(pool[i % len(pool)])
-                    i += 1
-                sent += batch
+                    pub.put(pool[sent % len(pool)])
+                    sent += 1
                 nxt += batch / rate
                 pause = nxt - time.perf_counter()
                 if pause > 0:
                     time.sleep(pause)
         flood_s = time.perf_counter() - begin
-        codes = {
-            "local": stop_process(local, start_at + duration + 15),
-            "remote": stop_process(remote, start_at + duration + 15),
-        }
+        codes = {side: stop_process(p, start_at + duration + 15) for side, p in (("local", local), ("remote", remote))}
     finally:
         if flooder is not None:
             flooder.close()
@@ -205,14 +190,11 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rates = [float(r) for r in args.rates.split(",") if r]
     plan: list[tuple[str | None, float]] = [(None, 0.0)]
-    for kind in args.kinds.split(","):
-        for rate in rates if kind in ("garbage", "forged") else rates[-1:]:
-            plan.append((kind, rate))
+    plan += [(k, r) for k in args.kinds.split(",") for r in (rates if k in ("garbage", "forged") else rates[-1:])]
     rows = []
     for i, (kind, rate) in enumerate(plan):
-        row = one_run(kind, rate, duration=args.duration, port=args.port + 4 * i, out=out)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        rows.append(one_run(kind, rate, duration=args.duration, port=args.port + 4 * i, out=out))
+        print(json.dumps(rows[-1]), flush=True)
     (out / "flood.json").write_text(json.dumps(rows, indent=2))
     print(table(rows))
     return 0

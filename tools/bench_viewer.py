@@ -1,15 +1,14 @@
 """Viewer memory over a long run: both daemons stream live into one headless rerun viewer.
 
-``python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB`` starts the native viewer
-headless (software rendering, as in :mod:`teleop.tools.screenshot`) with a memory limit, runs
-``teleop-demo --viewer connect=...`` for the duration, samples the viewer's RSS (its whole
-process group) every few seconds, and prints the figures as JSON: the viewer's memory must
-level off at its limit instead of growing with the run.
+``python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB``: the native viewer headless
+(software rendering) with a memory limit, ``teleop-demo --viewer connect=...`` for the duration, the
+viewer's RSS (its process group) sampled; JSON out. The memory must level off at the limit.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -36,10 +35,8 @@ def group_rss_mb(pid: int) -> float:
         return float("nan")
     total = 0
     for p in procs:
-        try:
+        with contextlib.suppress(psutil.NoSuchProcess):
             total += p.memory_info().rss
-        except psutil.NoSuchProcess:
-            pass
     return total / 2**20
 
 
@@ -104,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         code, summary = run_demo(demo)
     finally:
         stop.set()
-        os.killpg(viewer.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):  # the group is gone when the viewer failed to start
+            os.killpg(viewer.pid, signal.SIGKILL)
         viewer.wait()
     rss = [m for _, m in samples]
     half = [m for t, m in samples if t >= args.duration / 2]
