@@ -1,5 +1,12 @@
-"""The one interface the daemons use, :class:`TransportLike`, with the handles it hands out and
-the key expressions both implementations share.
+"""The one interface the daemons use, :class:`TransportLike`, the handles it hands out, and the
+key expressions (one session name per experiment)::
+
+    teleop/{session}/{side}/state    joint state, published by ``side`` (1 kHz)
+    teleop/{session}/{side}/clock    handshake and clock ping-pong messages sent by ``side``
+    teleop/{session}/{side}/alive    liveliness token of ``side``'s daemon
+    teleop/{session}/{side}/status   ``side``'s status record, once a second (JSON, shared/runtime/status.py)
+    teleop/{session}/operator/setpoint   an external operator's set-points (JSON, shared/core/operator_input.py)
+    teleop/{session}/operator/feedback   what the local station sends back to it (felt torque, mode)
 
 ``put`` never blocks (a message is dropped under congestion); an :class:`Inbox` is polled
 (``drain``), a :class:`Subscriber` blocks a receiver thread of its own (``recv``); liveliness is
@@ -8,7 +15,7 @@ polled (no callbacks).
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, Self, TypeVar, runtime_checkable
 
 from teleop.shared.config import ConfigError
 from teleop.shared.side import SIDES
@@ -21,18 +28,12 @@ class TransportClosedError(RuntimeError):
     """A put or declaration was attempted on a transport that is not open."""
 
 
-# --------------------------------------------------------------------------------------------
-# Key expressions
-# --------------------------------------------------------------------------------------------
-
 _FORBIDDEN_CHUNK_CHARS = frozenset("/*$?#")
 
 
 def validate_session(session: str, *, field_name: str = "transport.session") -> str:
-    """Return ``session`` if it is a usable single key chunk, else raise :class:`ConfigError`.
-
-    Refused: empty, leading/trailing whitespace, or any of ``/ * $ ? #``.
-    """
+    """``session`` if it is one usable key chunk (not empty, no surrounding whitespace, none of
+    ``/ * $ ? #``), else :class:`ConfigError`."""
     if not isinstance(session, str) or not session:
         raise ConfigError(field_name, "session name must be a non-empty string")
     bad = sorted(set(session) & _FORBIDDEN_CHUNK_CHARS)
@@ -49,40 +50,33 @@ def _check_side(side: str) -> str:
     return side
 
 
+def _side_key(session: str, side: str, leaf: str) -> str:
+    return f"teleop/{validate_session(session)}/{_check_side(side)}/{leaf}"
+
+
 def state_key(session: str, side: str) -> str:
-    """Key on which ``side`` ("local" | "remote") publishes its joint state."""
-    return f"teleop/{validate_session(session)}/{_check_side(side)}/state"
+    return _side_key(session, side, "state")
 
 
 def clock_key(session: str, side: str) -> str:
-    """Key on which ``side`` publishes its clock pings and pongs (NTP-style ping-pong)."""
-    return f"teleop/{validate_session(session)}/{_check_side(side)}/clock"
+    return _side_key(session, side, "clock")
 
 
 def liveliness_key(session: str, side: str) -> str:
-    """Key of the liveliness token declared by ``side``'s daemon."""
-    return f"teleop/{validate_session(session)}/{_check_side(side)}/alive"
+    return _side_key(session, side, "alive")
 
 
 def status_key(session: str, side: str) -> str:
-    """Key on which ``side``'s daemon publishes its status record once a second."""
-    return f"teleop/{validate_session(session)}/{_check_side(side)}/status"
+    return _side_key(session, side, "status")
 
 
 OPERATOR_CHANNELS = ("setpoint", "feedback")
 
 
 def operator_key(session: str, channel: str = "setpoint") -> str:
-    """``teleop/{session}/operator/setpoint`` (an external operator's set-points, read by the
-    local station) or ``.../operator/feedback`` (what the local station sends back)."""
     if channel not in OPERATOR_CHANNELS:
         raise ConfigError("operator", f"channel must be one of {', '.join(OPERATOR_CHANNELS)}, got {channel!r}")
     return f"teleop/{validate_session(session)}/operator/{channel}"
-
-
-# --------------------------------------------------------------------------------------------
-# The interface
-# --------------------------------------------------------------------------------------------
 
 
 @runtime_checkable
@@ -98,41 +92,38 @@ class Publisher(Protocol):
 
 @runtime_checkable
 class Inbox(Protocol):
-    """Bounded buffer of received payloads; the oldest are dropped when it is full."""
+    """Bounded buffer of received payloads (the oldest dropped when full); ``drain``: all of them
+    since the last drain, oldest first (empty after close)."""
 
     key: str
     capacity: int
 
-    def drain(self) -> list[bytes]:
-        """All payloads received since the last drain, oldest first (empty after close)."""
-        ...
+    def drain(self) -> list[bytes]: ...
 
     def close(self) -> None: ...
 
 
 @runtime_checkable
 class Subscriber(Protocol):
-    """A blocking subscription, for a receiver thread of its own."""
+    """A blocking subscription, for a receiver thread of its own: ``recv`` blocks for the next
+    payload and raises :class:`TransportClosedError` once closed."""
 
     key: str
 
-    def recv(self) -> bytes:
-        """The next payload; blocks. Raises :class:`TransportClosedError` once closed."""
-        ...
+    def recv(self) -> bytes: ...
 
     def close(self) -> None: ...
 
 
 @runtime_checkable
 class LivelinessWatch(Protocol):
-    """Tracks the liveliness tokens matching a key expression (polled, no callbacks)."""
+    """Tracks the liveliness tokens matching a key expression (polled, no callbacks); ``alive``
+    while at least one is declared somewhere."""
 
     key: str
 
     @property
-    def alive(self) -> bool:
-        """True while at least one matching token is declared somewhere."""
-        ...
+    def alive(self) -> bool: ...
 
     @property
     def alive_keys(self) -> frozenset[str]: ...
@@ -179,3 +170,36 @@ def _check_priority(priority: str) -> None:
 def _check_capacity(capacity: int) -> None:
     if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
         raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
+
+
+H = TypeVar("H")
+
+
+class TransportBase:
+    """What both transports share: the handles they handed out, closed with them (newest
+    first), and the context manager."""
+
+    def __init__(self) -> None:
+        self._owned: list[Any] = []
+
+    def open(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def _own(self, handle: H) -> H:
+        self._owned.append(handle)
+        return handle
+
+    def _close_owned(self) -> None:
+        for obj in reversed(self._owned):
+            obj.close()
+        self._owned.clear()
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()

@@ -1,9 +1,9 @@
-"""The in-memory implementation of :class:`~teleop.shared.runtime.transport.interface.TransportLike`.
+"""The in-memory :class:`~teleop.shared.runtime.transport.interface.TransportLike`.
 
-:class:`MemoryTransport` does in one process what the Zenoh :class:`Transport` does over the
-network, through a shared :class:`MemoryHub`: for the tests that run whole daemons without
-sockets. Delivery is synchronous, on ``put``, in order; no delay or loss is emulated here (the
-stations' channels do that: shared/protocol/channel.py).
+:class:`MemoryTransport` does in one process, through a shared :class:`MemoryHub`, what the Zenoh
+:class:`Transport` does over the network: for the tests that run whole daemons without sockets.
+Delivery is synchronous, on ``put``, in order; queues drop their oldest payloads beyond
+``capacity``; no delay or loss is emulated (the stations' channels do that: shared/protocol/channel.py).
 """
 
 from __future__ import annotations
@@ -11,9 +11,13 @@ from __future__ import annotations
 import itertools
 import threading
 from collections import deque
-from typing import Any
 
-from teleop.shared.runtime.transport.interface import TransportClosedError, _check_capacity, _check_priority
+from teleop.shared.runtime.transport.interface import (
+    TransportBase,
+    TransportClosedError,
+    _check_capacity,
+    _check_priority,
+)
 
 
 def _chunk_match(pattern: list[str], key: list[str]) -> bool:
@@ -37,7 +41,7 @@ class MemoryHub:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._inboxes: list[_MemoryInbox | _MemorySubscriber] = []
+        self._inboxes: list[_MemoryQueue] = []
         self._tokens: dict[str, int] = {}
         self._members: dict[str, MemoryTransport] = {}
         self._ids = itertools.count(1)
@@ -71,37 +75,9 @@ class _MemoryPublisher:
         self._closed = True
 
 
-class _MemoryInbox:
-    __slots__ = ("key", "capacity", "_buf", "_hub", "_closed")
-
-    def __init__(self, key: str, capacity: int, hub: MemoryHub) -> None:
-        self.key = key
-        self.capacity = capacity
-        self._buf: deque[bytes] = deque(maxlen=capacity)  # drops the oldest, like RingChannel
-        self._hub = hub
-        self._closed = False
-
-    def _push(self, payload: bytes) -> None:
-        self._buf.append(payload)
-
-    def drain(self) -> list[bytes]:
-        out: list[bytes] = []
-        buf = self._buf
-        while buf:
-            out.append(buf.popleft())
-        return out
-
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            with self._hub._lock:
-                if self in self._hub._inboxes:
-                    self._hub._inboxes.remove(self)
-            self._buf.clear()
-
-
-class _MemorySubscriber:
-    """A bounded in-memory queue with a blocking ``recv`` (the oldest payload drops when full)."""
+class _MemoryQueue:
+    """A bounded queue of received payloads (the oldest drops when full), both an ``Inbox``
+    (``drain``) and a ``Subscriber`` (blocking ``recv``); registered with the hub until closed."""
 
     def __init__(self, key: str, capacity: int, hub: MemoryHub) -> None:
         self.key = key
@@ -110,11 +86,17 @@ class _MemorySubscriber:
         self._cond = threading.Condition()
         self._hub = hub
         self._closed = False
+        with hub._lock:
+            hub._inboxes.append(self)
 
     def _push(self, payload: bytes) -> None:
         with self._cond:
             self._buf.append(payload)
             self._cond.notify()
+
+    def drain(self) -> list[bytes]:
+        buf = self._buf  # deque pops are atomic: no lock against _push
+        return [buf.popleft() for _ in range(len(buf))]
 
     def recv(self) -> bytes:
         with self._cond:
@@ -150,8 +132,7 @@ class _MemoryToken:
             with self._hub._lock:
                 self._hub._tokens[self.key] -= 1
 
-    def close(self) -> None:
-        self.undeclare()
+    close = undeclare
 
 
 class _MemoryLivelinessWatch:
@@ -172,29 +153,21 @@ class _MemoryLivelinessWatch:
         self._closed = True
 
 
-class MemoryTransport:
-    """In-process stand-in for :class:`Transport`: same methods, delivery on ``put``.
-
-    Two stations share one :class:`MemoryHub` (``MemoryTransport.pair()``). Delivery is
-    synchronous and in order; inboxes drop their oldest payloads beyond ``capacity``. Delay
-    and loss are not emulated here (shared/protocol/channel.py does that).
-    """
+class MemoryTransport(TransportBase):
+    """In-process stand-in for :class:`Transport`: same methods, delivery on ``put``; two stations
+    share one :class:`MemoryHub` (``MemoryTransport.pair()``)."""
 
     def __init__(self, hub: MemoryHub | None = None, *, name: str | None = None) -> None:
+        super().__init__()
         self._hub = hub if hub is not None else MemoryHub()
         self.zid = name if name is not None else f"mem{next(self._hub._ids)}"
         self._open = False
-        self._owned: list[Any] = []
 
     @classmethod
     def pair(cls) -> tuple[MemoryTransport, MemoryTransport]:
         """Two transports (local, remote) on a fresh hub, not yet opened."""
         hub = MemoryHub()
         return cls(hub, name="local"), cls(hub, name="remote")
-
-    @property
-    def hub(self) -> MemoryHub:
-        return self._hub
 
     def open(self) -> None:
         if not self._open:
@@ -205,18 +178,9 @@ class MemoryTransport:
     def close(self) -> None:
         if self._open:
             self._open = False
-            for obj in reversed(self._owned):
-                obj.close()
-            self._owned.clear()
+            self._close_owned()
             with self._hub._lock:
                 self._hub._members.pop(self.zid, None)
-
-    def __enter__(self) -> MemoryTransport:
-        self.open()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     @property
     def is_open(self) -> bool:
@@ -229,45 +193,25 @@ class MemoryTransport:
     def publisher(self, key: str, *, priority: str = "real_time", express: bool = True) -> _MemoryPublisher:
         _check_priority(priority)
         self._require_open()
-        pub = _MemoryPublisher(key, self)
-        self._owned.append(pub)
-        return pub
+        return self._own(_MemoryPublisher(key, self))
 
-    def subscribe(self, key: str, capacity: int = 256) -> _MemoryInbox:
+    def subscribe(self, key: str, capacity: int = 256) -> _MemoryQueue:
         _check_capacity(capacity)
         self._require_open()
-        inbox = _MemoryInbox(key, capacity, self._hub)
-        with self._hub._lock:
-            self._hub._inboxes.append(inbox)
-        self._owned.append(inbox)
-        return inbox
+        return self._own(_MemoryQueue(key, capacity, self._hub))
 
-    def subscriber(self, key: str, capacity: int = 256) -> _MemorySubscriber:
-        _check_capacity(capacity)
-        self._require_open()
-        sub = _MemorySubscriber(key, capacity, self._hub)
-        with self._hub._lock:
-            self._hub._inboxes.append(sub)
-        self._owned.append(sub)
-        return sub
+    subscriber = subscribe
 
     def declare_token(self, key: str) -> _MemoryToken:
         self._require_open()
-        token = _MemoryToken(key, self._hub)
-        self._owned.append(token)
-        return token
+        return self._own(_MemoryToken(key, self._hub))
 
     def watch_liveliness(self, key: str, *, capacity: int = 256) -> _MemoryLivelinessWatch:
         self._require_open()
-        watch = _MemoryLivelinessWatch(key, self._hub)
-        self._owned.append(watch)
-        return watch
+        return self._own(_MemoryLivelinessWatch(key, self._hub))
 
     def peers(self) -> list[str]:
         if not self._open:
             return []
         with self._hub._lock:
             return [z for z in self._hub._members if z != self.zid]
-
-    def routers(self) -> list[str]:
-        return []

@@ -1,20 +1,21 @@
-"""The Zenoh implementation of :class:`~teleop.shared.runtime.transport.interface.TransportLike`.
+"""The Zenoh :class:`~teleop.shared.runtime.transport.interface.TransportLike`: :class:`Transport`.
 
-:class:`Transport` wraps a ``zenoh.Session`` (eclipse-zenoh 1.10): publishers that never block
-(``CongestionControl.DROP``, ``Priority.REAL_TIME``, ``express=True``); ``subscribe`` fills a
-``zenoh.handlers.RingChannel`` that its reader polls with ``try_recv``, ``subscriber`` a
-``FifoChannel`` whose ``recv`` blocks a receiver thread with the GIL released (no Python callback
-runs on arrival); liveliness tokens and watches.
+It wraps a ``zenoh.Session`` (eclipse-zenoh 1.10): publishers that never block
+(``CongestionControl.DROP``, ``Priority.REAL_TIME``, ``express=True``); subscriptions into a
+``RingChannel`` polled with ``try_recv`` or a ``FifoChannel`` whose ``recv`` blocks a receiver
+thread with the GIL released (no Python callback runs on arrival); liveliness tokens and watches.
 
-Runtime threads: setting ``low_latency_runtime=True`` exports :data:`LOW_LATENCY_RUNTIME` as
-``ZENOH_RUNTIME`` before this process opens its first session. Zenoh reads that variable once,
-when its runtime starts, which is at the first ``zenoh.open`` (not at ``import zenoh``);
-afterwards it has no effect (see :func:`apply_low_latency_runtime`). An explicitly exported
-``ZENOH_RUNTIME`` is never overwritten. Measured effect: ``tools/bench_transport.py``.
+``low_latency_runtime=True`` exports :data:`LOW_LATENCY_RUNTIME` as ``ZENOH_RUNTIME``, which Zenoh
+reads once, at the process's first ``zenoh.open``; an exported ``ZENOH_RUNTIME`` is never
+overwritten. Measured effect: ``tools/bench_transport.py``.
+
+Closing a handle swallows any error: zenoh's ``ZError``, or "Already borrowed" while another thread
+uses it (a receiver blocked in ``recv`` holds its handler; closing the session ends that ``recv``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -24,6 +25,7 @@ from typing import Any
 import zenoh
 from teleop.shared.runtime.transport.interface import (
     PRIORITIES,
+    TransportBase,
     TransportClosedError,
     _check_capacity,
     _check_priority,
@@ -39,56 +41,41 @@ LOW_LATENCY_RUNTIME = (
 _PRIORITIES: dict[str, zenoh.Priority] = {name: getattr(zenoh.Priority, name.upper()) for name in PRIORITIES}
 
 
-_LOG_LOCK = threading.Lock()
-_LOG_INITIALISED = False
 _RUNTIME_LOCK = threading.Lock()
+_LOG_INITIALISED = False
 _RUNTIME_STARTED = False  # set when this module opens the process's first zenoh session
 
 
-def _init_log() -> None:
-    """``zenoh.init_log_from_env_or("error")``, once per process (RUST_LOG overrides)."""
-    global _LOG_INITIALISED
-    with _LOG_LOCK:
-        if not _LOG_INITIALISED:
-            zenoh.init_log_from_env_or("error")
-            _LOG_INITIALISED = True
-
-
-def apply_low_latency_runtime() -> bool:
-    """Export :data:`LOW_LATENCY_RUNTIME` as ``ZENOH_RUNTIME`` if it can still take effect.
-
-    Returns True when the merged runtime will be (or already is) in use: the variable was
-    exported before the first session of this process was opened through this module. Returns
-    False (and warns) when a session was already opened with another runtime, or when the
-    user exported a different ``ZENOH_RUNTIME`` (which is left untouched).
-    """
+def apply_low_latency_runtime() -> None:
+    """Export :data:`LOW_LATENCY_RUNTIME` as ``ZENOH_RUNTIME`` if it can still take effect (else warn)."""
     with _RUNTIME_LOCK:
         current = os.environ.get("ZENOH_RUNTIME")
         if current == LOW_LATENCY_RUNTIME:
-            return True
+            return
         if current is not None:
             warnings.warn(
                 "ZENOH_RUNTIME is already set by the environment; low_latency_runtime ignored",
                 RuntimeWarning,
                 stacklevel=2,
             )
-            return False
-        if _RUNTIME_STARTED:
+        elif _RUNTIME_STARTED:
             warnings.warn(
                 "the zenoh runtime already started in this process; low_latency_runtime "
                 "only takes effect before the first session is opened",
                 RuntimeWarning,
                 stacklevel=2,
             )
-            return False
-        os.environ["ZENOH_RUNTIME"] = LOW_LATENCY_RUNTIME
-        return True
+        else:
+            os.environ["ZENOH_RUNTIME"] = LOW_LATENCY_RUNTIME
 
 
 def _open_session(config: zenoh.Config) -> zenoh.Session:
-    global _RUNTIME_STARTED
-    _init_log()
+    """``zenoh.open``; the process's first call starts zenoh's log at "error" (RUST_LOG overrides)."""
+    global _LOG_INITIALISED, _RUNTIME_STARTED
     with _RUNTIME_LOCK:
+        if not _LOG_INITIALISED:
+            zenoh.init_log_from_env_or("error")
+            _LOG_INITIALISED = True
         session = zenoh.open(config)
         _RUNTIME_STARTED = True
     return session
@@ -118,13 +105,14 @@ class _ZenohPublisher:
             return False
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(Exception):
             self._pub.undeclare()
-        except Exception:  # zenoh.ZError, or "Already borrowed" from a put in another thread
-            pass
 
 
-class _ZenohInbox:
+class _ZenohQueue:
+    """A subscription into a Zenoh channel: ``drain`` polls it with ``try_recv`` (~0.1 us when
+    empty), ``recv`` blocks with the GIL released. DELETE samples are skipped."""
+
     __slots__ = ("key", "capacity", "_sub", "_closed")
 
     def __init__(self, key: str, capacity: int, sub: Any) -> None:
@@ -134,7 +122,6 @@ class _ZenohInbox:
         self._closed = False
 
     def drain(self) -> list[bytes]:
-        """``try_recv`` until empty (~0.1 us when empty). DELETE samples are skipped."""
         out: list[bytes] = []
         if self._closed:
             return out
@@ -147,25 +134,6 @@ class _ZenohInbox:
         except zenoh.ZError:  # the session was closed under us: nothing more will arrive
             self._closed = True
         return out
-
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            try:
-                self._sub.undeclare()
-            except Exception:  # ZError, or "Already borrowed" from another thread
-                pass
-
-
-class _ZenohSubscriber:
-    """A FIFO subscriber whose ``recv`` blocks (with the GIL released) until a sample comes."""
-
-    __slots__ = ("key", "_sub", "_closed")
-
-    def __init__(self, key: str, sub: Any) -> None:
-        self.key = key
-        self._sub = sub
-        self._closed = False
 
     def recv(self) -> bytes:
         put = zenoh.SampleKind.PUT
@@ -180,10 +148,8 @@ class _ZenohSubscriber:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            try:
+            with contextlib.suppress(Exception):
                 self._sub.undeclare()
-            except Exception:  # a receiver blocked in recv() holds the handler ("Already borrowed"):
-                pass  # closing the session ends that recv; the process leaves with os._exit
 
 
 class _ZenohToken:
@@ -194,13 +160,10 @@ class _ZenohToken:
         self._token = token
 
     def undeclare(self) -> None:
-        try:
+        with contextlib.suppress(Exception):
             self._token.undeclare()
-        except Exception:  # zenoh.ZError, or "Already borrowed" while another thread uses it
-            pass
 
-    def close(self) -> None:
-        self.undeclare()
+    close = undeclare
 
 
 class _ZenohLivelinessWatch:
@@ -242,59 +205,34 @@ class _ZenohLivelinessWatch:
         if not self._closed:
             self._closed = True
             self._alive.clear()
-            try:
+            with contextlib.suppress(Exception):
                 self._sub.undeclare()
-            except Exception:  # ZError, or "Already borrowed" from another thread
-                pass
 
 
-class Transport:
-    """A Zenoh session for one daemon. Not thread-safe for declarations; ``put``/``drain`` are.
-
-    Usage::
-
-        t = Transport(default_for_side("local", session="run1"))
-        t.open()
-        pub = t.publisher(state_key("run1", "local"))
-        inbox = t.subscribe(state_key("run1", "remote"))
-        ...  # each tick: for b in inbox.drain(): ...; pub.put(encoded)
-        t.close()
-    """
+class Transport(TransportBase):
+    """A Zenoh session for one daemon. Not thread-safe for declarations; ``put``/``drain`` are."""
 
     def __init__(self, config: TransportConfig | None = None) -> None:
+        super().__init__()
         self.config = config if config is not None else TransportConfig()
         build_zenoh_config(self.config)  # validate early; rebuilt at each open()
         self._session: zenoh.Session | None = None
-        self._owned: list[Any] = []
-        self.low_latency_runtime_applied = False
 
-    # lifecycle ------------------------------------------------------------------------------
     def open(self) -> None:
         """Open the session (idempotent). In peer mode this succeeds even if nobody listens."""
         if self._session is not None:
             return
         if self.config.low_latency_runtime:
-            self.low_latency_runtime_applied = apply_low_latency_runtime()
+            apply_low_latency_runtime()
         self._session = _open_session(build_zenoh_config(self.config))
 
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent)."""
         session, self._session = self._session, None
-        for obj in reversed(self._owned):
-            obj.close()
-        self._owned.clear()
+        self._close_owned()
         if session is not None:
-            try:
+            with contextlib.suppress(Exception):
                 session.close()
-            except Exception:  # ZError, or "Already borrowed" from another thread
-                pass
-
-    def __enter__(self) -> Transport:
-        self.open()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     @property
     def is_open(self) -> bool:
@@ -307,51 +245,37 @@ class Transport:
             raise TransportClosedError("transport is not open")
         return self._session
 
-    # data -----------------------------------------------------------------------------------
     def publisher(self, key: str, *, priority: str = "real_time", express: bool = True) -> _ZenohPublisher:
         """A non-blocking publisher: ``CongestionControl.DROP``, ``priority``, ``express``."""
         _check_priority(priority)
+        drop = zenoh.CongestionControl.DROP
         pub = self.session.declare_publisher(
-            key,
-            congestion_control=zenoh.CongestionControl.DROP,
-            priority=_PRIORITIES[priority],
-            express=express,
+            key, congestion_control=drop, priority=_PRIORITIES[priority], express=express
         )
-        wrapped = _ZenohPublisher(key, pub)
-        self._owned.append(wrapped)
-        return wrapped
+        return self._own(_ZenohPublisher(key, pub))
 
-    def subscribe(self, key: str, capacity: int = 256) -> _ZenohInbox:
-        """Subscribe into a ``RingChannel(capacity)``: no Python code runs on arrival."""
-        _check_capacity(capacity)
-        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        inbox = _ZenohInbox(key, capacity, sub)
-        self._owned.append(inbox)
-        return inbox
+    def subscribe(self, key: str, capacity: int = 256) -> _ZenohQueue:
+        """Subscribe into a ``RingChannel(capacity)``, polled by ``drain``."""
+        return self._queue(key, capacity, zenoh.handlers.RingChannel)
 
-    def subscriber(self, key: str, capacity: int = 256) -> _ZenohSubscriber:
+    def subscriber(self, key: str, capacity: int = 256) -> _ZenohQueue:
         """Subscribe into a ``FifoChannel(capacity)`` read by a blocking ``recv`` (a receiver thread)."""
-        _check_capacity(capacity)
-        sub = _ZenohSubscriber(key, self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)))
-        self._owned.append(sub)
-        return sub
+        return self._queue(key, capacity, zenoh.handlers.FifoChannel)
 
-    # liveliness -----------------------------------------------------------------------------
+    def _queue(self, key: str, capacity: int, handler: Any) -> _ZenohQueue:
+        _check_capacity(capacity)
+        return self._own(_ZenohQueue(key, capacity, self.session.declare_subscriber(key, handler(capacity))))
+
     def declare_token(self, key: str) -> _ZenohToken:
         """Declare a liveliness token; it vanishes when undeclared or when the session dies."""
-        token = _ZenohToken(key, self.session.liveliness().declare_token(key))
-        self._owned.append(token)
-        return token
+        return self._own(_ZenohToken(key, self.session.liveliness().declare_token(key)))
 
     def watch_liveliness(self, key: str, *, capacity: int = 256) -> _ZenohLivelinessWatch:
         """Watch tokens matching ``key`` (existing ones included: ``history=True``)."""
         _check_capacity(capacity)
         sub = self.session.liveliness().declare_subscriber(key, zenoh.handlers.RingChannel(capacity), history=True)
-        watch = _ZenohLivelinessWatch(key, sub)
-        self._owned.append(watch)
-        return watch
+        return self._own(_ZenohLivelinessWatch(key, sub))
 
-    # introspection --------------------------------------------------------------------------
     @property
     def zid(self) -> str:
         return str(self.session.zid())
