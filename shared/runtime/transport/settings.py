@@ -27,14 +27,9 @@ _HOSTPORT_RE = re.compile(r"^(?P<host>\[[0-9A-Fa-f:.%a-zA-Z0-9]+\]|[^:\[\]/\s]+)
 
 
 def validate_endpoint(endpoint: str, *, field_name: str, listen: bool) -> str:
-    """Check a Zenoh locator ``proto/address:port[?metadata][#config]``.
-
-    ``address`` is a host name, an IPv4 address or a bracketed IPv6 address. Port 0 is only
-    accepted on listen endpoints (ephemeral port). ``unixsock-stream/PATH`` and other
-    non-IP protocols only need a non-empty address. Raises :class:`ConfigError`.
-    """
-    if not isinstance(endpoint, str):
-        raise ConfigError(field_name, f"endpoint must be a string, got {type(endpoint).__name__}")
+    """Check a Zenoh locator ``proto/address:port[?metadata][#config]`` (address: a host name, IPv4
+    or bracketed IPv6; port 0 only to listen; non-IP protocols such as ``unixsock-stream/PATH``
+    only need an address). Raises :class:`ConfigError`."""
     m = _ENDPOINT_RE.match(endpoint)
     if m is None:
         raise ConfigError(field_name, f"endpoint {endpoint!r} is not of the form proto/address:port")
@@ -55,12 +50,8 @@ def validate_endpoint(endpoint: str, *, field_name: str, listen: bool) -> str:
 
 @dataclass(frozen=True)
 class TransportConfig:
-    """How one daemon (or the router) joins the Zenoh network.
-
-    Fields that are left empty fall back to the ``config_file`` (if any), then to the
-    defaults below; explicit fields always win over the file. :func:`validate_transport_config`
-    checks it (each field against its spec, then the rules between fields).
-    """
+    """How one daemon (or the router) joins the Zenoh network. Empty fields fall back to the
+    ``config_file`` (if any), then to the defaults below; explicit fields win over the file."""
 
     mode: Mode = field_spec("peer", help='Zenoh mode: "peer" (direct link), "client" (through a router) or "router"')
     connect: tuple[str, ...] = field_spec((), help='endpoints to connect to, e.g. ("tcp/127.0.0.1:7447",)')
@@ -131,23 +122,6 @@ def validate_transport_config(cfg: TransportConfig) -> None:
             raise ConfigError("transport.access_control", f"not JSON-serialisable: {exc}") from exc
 
 
-def tls_section(cfg: TransportConfig) -> dict[str, Any]:
-    """The ``transport/link/tls`` keys implied by ``cfg`` (empty when no TLS field is set)."""
-    tls: dict[str, Any] = {}
-    if cfg.root_ca is not None:
-        tls["root_ca_certificate"] = cfg.root_ca
-    if cfg.cert is not None and cfg.key is not None:
-        tls["listen_private_key"] = cfg.key
-        tls["listen_certificate"] = cfg.cert
-        tls["connect_private_key"] = cfg.key
-        tls["connect_certificate"] = cfg.cert
-    if cfg.enable_mtls:
-        tls["enable_mtls"] = True
-    if cfg.verify_name_on_connect is not None:
-        tls["verify_name_on_connect"] = cfg.verify_name_on_connect
-    return tls
-
-
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
@@ -176,20 +150,23 @@ def build_zenoh_config(cfg: TransportConfig) -> zenoh.Config:
         {"period_init_ms": cfg.retry_period_init_ms, "period_max_ms": cfg.retry_period_max_ms},
     )
     _insert(config, "scouting/multicast/enabled", cfg.multicast_scouting)
-    if cfg.lease_ms is not None:
-        _insert(config, "transport/link/tx/lease", cfg.lease_ms)
-    if cfg.tx_queue_real_time is not None:
-        _insert(config, "transport/link/tx/queue/size/real_time", cfg.tx_queue_real_time)
-    if cfg.wait_before_drop_us is not None:
-        _insert(
-            config,
-            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
-            cfg.wait_before_drop_us,
-        )
-    for key, value in tls_section(cfg).items():
-        _insert(config, f"transport/link/tls/{key}", value)
-    if cfg.access_control is not None:
-        _insert(config, "access_control", dict(cfg.access_control))
+    tls = "transport/link/tls/"
+    optional = {  # inserted when not None (validate_transport_config: cert and key come together)
+        "transport/link/tx/lease": cfg.lease_ms,
+        "transport/link/tx/queue/size/real_time": cfg.tx_queue_real_time,
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop": cfg.wait_before_drop_us,
+        f"{tls}root_ca_certificate": cfg.root_ca,
+        f"{tls}listen_private_key": cfg.key,
+        f"{tls}listen_certificate": cfg.cert,
+        f"{tls}connect_private_key": cfg.key,
+        f"{tls}connect_certificate": cfg.cert,
+        f"{tls}enable_mtls": True if cfg.enable_mtls else None,
+        f"{tls}verify_name_on_connect": cfg.verify_name_on_connect,
+        "access_control": dict(cfg.access_control) if cfg.access_control is not None else None,
+    }
+    for key, value in optional.items():
+        if value is not None:
+            _insert(config, key, value)
     return config
 
 
@@ -199,69 +176,49 @@ def add_transport_args(
     """Add the zenoh-python example style flags (all default to None = "not given"); ``connect``,
     ``listen`` and ``tls`` say in the help what the command does without them."""
     g = parser.add_argument_group("transport (Zenoh)")
-    g.add_argument("--mode", "-m", choices=MODES, default=None, help="zenoh mode (default peer)")
-    g.add_argument(
-        "--connect",
-        "-e",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help=f"endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default: {connect})",
-    )
-    g.add_argument(
-        "--listen",
-        "-l",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help=f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default: {listen})",
-    )
-    g.add_argument(
-        "--config",
-        "-c",
-        default=None,
-        metavar="FILE",
-        help="zenoh JSON5 config file; without --connect/--listen its endpoints replace the defaults (default: none)",
-    )
-    g.add_argument("--session", default=None, metavar="NAME", help="key prefix teleop/NAME/... (default: default)")
-    g.add_argument(
-        "--multicast-scouting",
-        dest="multicast_scouting",
-        action="store_true",
-        default=None,
-        help="discover peers by UDP multicast (off by default)",
-    )
-    g.add_argument(
-        "--no-multicast-scouting",
-        dest="multicast_scouting",
-        action="store_false",
-        help="disable multicast scouting (the default)",
-    )
-    g.add_argument(
-        "--low-latency-runtime",
-        dest="low_latency_runtime",
-        action="store_true",
-        default=None,
-        help="merge zenoh's runtime threads into one (ZENOH_RUNTIME)",
-    )
-    g.add_argument("--lease-ms", type=int, default=None, help="link lease [ms] (default: zenoh's, 10000)")
-    g.add_argument(
-        "--tx-queue",
-        dest="tx_queue_real_time",
-        type=int,
-        default=None,
-        help="REAL_TIME transmit queue [batches, 1-16] (default 16; zenoh's own: 2)",
-    )
-    g.add_argument("--tls-root-ca", default=None, metavar="PEM", help=f"CA certificate (default: {tls})")
-    g.add_argument("--tls-cert", default=None, metavar="PEM", help=f"this process's certificate (default: {tls})")
-    g.add_argument("--tls-key", default=None, metavar="PEM", help=f"this process's private key (default: {tls})")
-    g.add_argument(
-        "--tls-mtls",
-        dest="enable_mtls",
-        action="store_true",
-        default=None,
-        help="mutual TLS (require client certificates)",
-    )
+    repeat = {"action": "append", "metavar": "ENDPOINT"}
+    flags: list[tuple[tuple[str, ...], dict[str, Any], str]] = [
+        (("--mode", "-m"), {"choices": MODES}, "zenoh mode (default peer)"),
+        (
+            ("--connect", "-e"),
+            repeat,
+            f"endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default: {connect})",
+        ),
+        (("--listen", "-l"), repeat, f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default: {listen})"),
+        (
+            ("--config", "-c"),
+            {"metavar": "FILE"},
+            "zenoh JSON5 config file; without --connect/--listen its endpoints replace the defaults (default: none)",
+        ),
+        (("--session",), {"metavar": "NAME"}, "key prefix teleop/NAME/... (default: default)"),
+        (
+            ("--multicast-scouting",),
+            {"dest": "multicast_scouting", "action": "store_true"},
+            "discover peers by UDP multicast (off by default)",
+        ),
+        (
+            ("--no-multicast-scouting",),
+            {"dest": "multicast_scouting", "action": "store_false"},
+            "disable multicast scouting (the default)",
+        ),
+        (
+            ("--low-latency-runtime",),
+            {"action": "store_true"},
+            "merge zenoh's runtime threads into one (ZENOH_RUNTIME)",
+        ),
+        (("--lease-ms",), {"type": int}, "link lease [ms] (default: zenoh's, 10000)"),
+        (
+            ("--tx-queue",),
+            {"dest": "tx_queue_real_time", "type": int},
+            "REAL_TIME transmit queue [batches, 1-16] (default 16; zenoh's own: 2)",
+        ),
+        (("--tls-root-ca",), {"metavar": "PEM"}, f"CA certificate (default: {tls})"),
+        (("--tls-cert",), {"metavar": "PEM"}, f"this process's certificate (default: {tls})"),
+        (("--tls-key",), {"metavar": "PEM"}, f"this process's private key (default: {tls})"),
+        (("--tls-mtls",), {"dest": "enable_mtls", "action": "store_true"}, "mutual TLS (require client certificates)"),
+    ]
+    for names, kwargs, text in flags:
+        g.add_argument(*names, **({"default": None} | kwargs), help=text)
     return parser
 
 
@@ -282,26 +239,12 @@ def transport_config_from_args(
         changes["config_file"] = config_file
         changes["connect"] = ()
         changes["listen"] = ()
-    simple = {
-        "mode": "mode",
-        "session": "session",
-        "multicast_scouting": "multicast_scouting",
-        "low_latency_runtime": "low_latency_runtime",
-        "lease_ms": "lease_ms",
-        "tx_queue_real_time": "tx_queue_real_time",
-        "tls_root_ca": "root_ca",
-        "tls_cert": "cert",
-        "tls_key": "key",
-        "enable_mtls": "enable_mtls",
-    }
-    for arg_name, field_name in simple.items():
-        value = getattr(args, arg_name, None)
-        if value is not None:
-            changes[field_name] = value
-    for name in ("connect", "listen"):
+    renamed = {"tls_root_ca": "root_ca", "tls_cert": "cert", "tls_key": "key"}
+    plain = ("mode", "session", "multicast_scouting", "low_latency_runtime", "lease_ms", "tx_queue_real_time")
+    for name in (*plain, *renamed, "enable_mtls", "connect", "listen"):
         value = getattr(args, name, None)
         if value is not None:
-            changes[name] = tuple(value)
+            changes[renamed.get(name, name)] = tuple(value) if name in ("connect", "listen") else value
     if changes.get("mode", base.mode) == "client" and getattr(args, "listen", None) is None:
         changes["listen"] = ()  # a client reaches the others through its router: no default listener
     cfg = replace(base, **changes)
