@@ -1,22 +1,9 @@
 """One station's rows as rerun columns, through rerun's public columnar API only.
 
-:class:`SideEncoder` turns a block of rows (N, row width) into :class:`Columns`: an entity
-path, its ``station_time`` index (``rr.TimeColumn``) and its component columns, built with the
-documented ``rr.ComponentColumn`` / archetype ``.columns(...).partition(lengths)`` helpers;
-:func:`send` hands each to ``rr.send_columns``. No Arrow schema or ``rerun:*`` metadata is
-written here, so nothing depends on rerun's private chunk layout (checked against
-rerun-sdk 0.41.0: ``rr.send_columns``, ``rr.TimeColumn``, ``rr.ComponentColumn``,
-``rr.Scalars.descriptor_scalars``, ``rr.components.ScalarBatch``, ``LineStrips2D`` /
-``Points2D`` / ``Arrows2D.columns``; the same names a newer release must still have before the
-``<0.42`` pin is lifted).
-
-Cost (in the telemetry worker, under SCHED_IDLE; ``tools/bench_telemetry.py`` measures it):
-one ``send_columns`` per series a flush, ~40-50 us each (the scalar columns skip the
-archetype's ``.columns()`` argument checks, ~2x that), the scene at ``draw_hz`` a few more.
-A non-finite value is not logged: that row of the series is an empty batch.
-
-rerun itself is imported only when a method that needs it runs (the station's process
-imports this package for the sinks' tick side and never loads rerun).
+:class:`SideEncoder` turns a block of rows (N, row width) into :class:`Columns` (an entity path,
+its ``station_time`` index, its component columns); :func:`send` hands each to
+``rr.send_columns``. Which rerun names it relies on, and what it costs: docs/TELEMETRY.md.
+rerun is imported only when a method that needs it runs (a station's process never does).
 """
 
 from __future__ import annotations

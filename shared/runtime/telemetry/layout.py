@@ -1,61 +1,9 @@
 """What goes where in a recording: ids, entity paths, colours, the 2-D scene's geometry, the blueprint.
 
 Pure and rerun-free except :func:`default_blueprint` (which imports ``rerun.blueprint`` when
-called): the encoder (:mod:`.encoder`), the sinks and ``tools/recording.py`` all read the
-layout from here, so a live run and a recording of a trace look the same.
-
-One recording per session
-    Both stations log into the same rerun recording: application id ``"teleop"`` and a
-    recording id derived from the session name (:func:`recording_id_for`), so one viewer shows
-    both stations on one timeline, ``station_time`` (a duration timeline, seconds, the ``t``
-    column of each station's row). In a two-process run with ``--viewer save`` each process
-    writes its own file (``DIR/local.rrd``, ``DIR/remote.rrd``) with that same recording id;
-    ``teleop.tools.recording.merge_recordings`` joins them into one ``DIR/recording.rrd``.
-
-Entity layout (``S`` is ``local`` or ``remote``)
-    Row columns of the station's schema become scalar series, one per joint (or per
-    component; a per-joint column of width n gives ``j1 ... jn``), logged every tick: a live sink plots :data:`LIVE_SERIES` (q, e, tau, tau_h,
-    tau_e, f_contact, setpoint, delay, mode, alpha), a recording of a trace
-    (``teleop.tools.recording.record_trace``) every column. The side suffix of the column
-    (``_l`` / ``_r``) is dropped from the path; the series keeps the paper's name (``q_l``,
-    ``q_r``...) as its legend label:
-
-    * ``/S/q/j1`` ... ``/S/q/jn``: joint angles q (rad); ``/S/dq/j*`` velocities (rad/s)
-    * ``/S/e/j*``: coordination errors e = q_peer(t - T) - q (rad)
-    * ``/S/tau/j*``: the law's torque tau_l / tau_r (N m); ``/local/tau_h/j*`` the operator's,
-      ``/remote/tau_e/j*`` the environment's (N m)
-    * ``/remote/f_contact/x``, ``/y``: wall force on the end effector (N, world frame)
-    * ``/S/delay``: emulated delay of the peer sample in use (s); ``/S/mode`` coupling mode code
-      (0 waiting, 1 ramping, 2 coupled, 3 holding); ``/S/alpha`` the law's blend weight
-    * ``/S/w/j*`` disturbance (N m), ``/S/s/j*`` sliding variable, ``/S/q_peer/j*`` the peer's
-      delayed joint angles in use (rad), ``/local/setpoint/j*`` the operator's set-point (rad)
-    * ``/S/stats/...``: whatever a sink's ``append_stats`` was given, nested keys joined
-      by ``/``; flat keys go under ``timing/`` (names with late, miss, cost, jitter, overrun,
-      tick, cpu) or ``link/`` (the rest: link counters).
-
-    The 2-D scene (decimated to ``draw_hz``) lives under ``/S/scene``:
-
-    * ``/S/scene/arm`` (LineStrips2D base, joint 2 ... joint n, tip: n links),
-      ``/S/scene/joints`` (Points2D, n + 1 points),
-      ``/S/scene/base`` (static base marker with the station's label)
-    * ``/local/scene/setpoint``: the operator's set-point drawn as a translucent ghost arm
-    * ``/remote/scene/target``: the master's delayed joint angles (q_l_seen) drawn with the
-      remote's link lengths, a ghost of what the remote is tracking
-    * ``/remote/scene/wall`` (static line), ``/remote/scene/contact`` (Points2D) and
-      ``/remote/scene/force`` (Arrows2D, ``force_scale`` m per N), empty out of contact.
-
-Arms of n joints
-    Everything here and in :mod:`.encoder` is written for a planar chain of n links: the
-    drawing reads the link lengths (a sequence of n floats, :func:`link_lengths`, the one
-    place that reads them off an arm) and the number of joints from the schema's column
-    widths (:func:`joint_count`); the blueprint has one row of panels per joint.
-
-Scene placement
-    The two arms are drawn side by side in one 2-D scene: the local (master) base at the
-    origin, the remote base at ``(local reach + remote reach + 0.2 m, 0)`` (2.6 m for the
-    paper's arms; :func:`scene_origin`), so neither arm nor the wall ever overlaps the other
-    arm, and each is drawn with its own link lengths. The scene stores ``(x, -y)`` of the arm's
-    base frame (x right, y up) plus the base offset, because rerun's 2-D view points y down.
+called): the encoder, the sinks and ``tools/recording.py`` all read the layout from here, so a live
+run and a recording of a trace look the same. The layout itself (one recording per session, the
+entity paths and their units, the scene's placement of n-link arms): docs/TELEMETRY.md.
 """
 
 from __future__ import annotations

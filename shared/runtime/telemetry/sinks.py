@@ -1,9 +1,4 @@
-"""The live sinks' shared machinery and the in-process sink.
-
-:class:`BufferedSink` is what both sinks share: the tick-side buffers, the flusher thread and
-the close protocol. :class:`RerunSink` encodes and sends in this process
-(:class:`.encoder.SideEncoder`, ``rr.send_columns``); ``ProcessSink`` (:mod:`.worker`) does
-the same in a worker process, which the daemons use.
+"""The live sinks' shared machinery (:class:`BufferedSink`) and the in-process sink (:class:`RerunSink`).
 
 Threads
     The tick thread owns nothing here but the call to ``append`` (the row deque's own
@@ -11,15 +6,8 @@ Threads
     owns the rerun recording stream and the counters (``rows_sent``, ``flushes``, ...);
     ``close`` (any thread) joins the flusher first and then flushes under the same lock.
 
-Cost on the tick
-    A flusher thread takes the buffered rows every ``flush_interval``. :class:`RerunSink`
-    encodes them in this process, one ``rr.send_columns`` per series (``time.sleep(0)``
-    between native calls hands the GIL to a waking tick thread). Even so, ~1 ms of Python or
-    rerun work on another thread delays a waking tick thread by about that much (measured:
-    tick lateness p99 ~390 us against ~180 us without telemetry), so the daemons use
-    ``ProcessSink`` (``make_sink``): rerun in a worker process under SCHED_IDLE (lateness
-    p99 about as without telemetry); neither rerun nor pyarrow is imported in the station's
-    process. ``tools/bench_telemetry.py`` measures all three.
+What :class:`RerunSink` costs a tick thread of the same process (why the daemons use the
+worker's ``ProcessSink``): docs/TELEMETRY.md.
 """
 
 from __future__ import annotations
@@ -91,12 +79,8 @@ def discard(row: tuple[float, ...]) -> None:
 
 
 class BufferedSink:
-    """What both sinks share: the tick-side buffers, the flusher thread, the close protocol.
-
-    ``append`` is bound to the row deque's own ``append`` (~0.05-0.1 us, no lock: deque
-    appends and pops are atomic); the flusher thread drains the deque every
-    ``flush_interval`` and hands the rows to :meth:`_send`.
-    """
+    """What both sinks share: the tick-side buffers (``append`` is the row deque's own, no lock),
+    the flusher thread (every ``flush_interval`` it hands the rows to :meth:`_send`), the close."""
 
     viewer: ViewerSpec  # where the rows go, resolved by each sink's __init__
 
@@ -238,36 +222,26 @@ class BufferedSink:
 class RerunSink(BufferedSink):
     """Streams one station's rows to rerun from a background thread of this process.
 
-    The tick thread calls :meth:`append` with the station's row tuple (a deque append) and,
-    at any rate, :meth:`append_stats`; every ``flush_interval`` a background thread sends
-    the buffered rows (the scalar series every tick, the scene at ``draw_hz``) into its own
-    ``rr.RecordingStream`` with ``rr.send_columns``, yielding the GIL between calls.
-    :meth:`close` flushes everything and stops the thread (idempotent). For a real-time
-    daemon prefer ``ProcessSink`` (the same, in a worker process): rerun's encoding holds
-    this process's GIL for milliseconds a flush, which a waking tick thread then waits for
-    (see ``tools/bench_telemetry.py``).
+    The tick calls :meth:`append` (a deque append) and :meth:`append_stats`; every
+    ``flush_interval`` (s) the flusher sends the buffered rows (the scalar series every row, the
+    scene at ``draw_hz`` frames per second of station time) into its own ``rr.RecordingStream``.
+    For a real-time daemon prefer ``ProcessSink`` (docs/TELEMETRY.md says why).
 
     Args:
-        side: ``"local"`` or ``"remote"``; the entity tree root.
-        session: session name; the recording id is derived from it (same in both processes).
-        schema: the station's row schema (``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA``); ``t`` first.
-        viewer: where the data goes (:func:`parse_viewer`); ``save`` without a path writes
-            ``out_dir/<side>.rrd``.
-        lengths: the station's arm's link lengths (m, base to tip: n of them for the n
-            joints of ``schema``; :func:`.layout.link_lengths` of an arm).
-        wall_x: the wall's x in the remote base frame (m), or None.
-        flush_interval: seconds between sends (20-50 ms keeps the viewer live).
-        draw_hz: scene frames per second of station time.
-        origin: the base position in the scene (m); default local (0, 0), remote (2.6, 0).
-        out_dir: directory for ``save`` without a path and for the no-display fallback.
-        bounds: the scene's visible (x, y) ranges for the blueprint (:func:`scene_bounds`).
-        blueprint: the layout to send (default :func:`default_blueprint` with ``bounds`` and
-            a row of panels per joint of ``schema``);
-            both stations must send the same one.
-        max_buffer: rows kept when the flusher falls behind (older ones are dropped).
+        side, session: the entity tree root (``"local"`` / ``"remote"``); the session names the
+            recording (the same id in both processes).
+        schema: the station's row schema (``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA``), ``t`` first.
+        viewer: where the data goes (:func:`parse_viewer`); ``save`` without a path and the
+            no-display fallback write into ``out_dir``.
+        lengths, wall_x, origin: the arm's n link lengths (m, one per joint of ``schema``), the
+            wall's x in the remote base frame (m, or None), the base in the scene (m; default
+            local (0, 0), remote (2.6, 0)); :func:`.layout.side_layout` gives all three.
+        bounds, blueprint: the scene's (x, y) ranges, for the default blueprint (both stations
+            must send the same one).
+        max_buffer: rows kept when the flusher falls behind (the oldest are dropped).
         series: the row columns plotted (default :data:`LIVE_SERIES`; None: every column).
         background: start the flusher thread (False: the caller calls :meth:`flush` or
-            :meth:`send_block`, as the worker of ``ProcessSink`` does).
+            :meth:`send_block`, as the worker does).
         warn: where messages go (default stderr).
     """
 

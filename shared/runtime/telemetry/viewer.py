@@ -1,15 +1,6 @@
-"""Where a recording goes: the ``--viewer`` option, the rerun executable, rerun's usage analytics.
-
-No rerun import here (the station's process parses ``--viewer`` too); the rerun CLI is run as a
-subprocess only by :func:`disable_analytics`.
-
-Analytics
-    rerun's viewer reports anonymous usage unless its config says otherwise. There is no
-    opt-out environment variable in rerun-sdk 0.41 (``FORCE_RERUN_ANALYTICS`` only forces it
-    on; it is also off whenever ``CI`` is set). :func:`disable_analytics` runs
-    ``rerun analytics disable`` once (it writes ``analytics_enabled: false`` to
-    ``~/.config/rerun/analytics.json``) unless that file already says so; every entry point of
-    the telemetry calls it, and ``TELEOP_RERUN_ANALYTICS=keep`` leaves the user's choice alone.
+"""Where a recording goes: the ``--viewer`` option, the rerun executable, rerun's usage analytics
+(:func:`disable_analytics`, why: docs/TELEMETRY.md). No rerun import here (the station's process
+parses ``--viewer`` too); the rerun CLI runs as a subprocess only in :func:`disable_analytics`.
 """
 
 from __future__ import annotations

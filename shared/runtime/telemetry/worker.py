@@ -2,15 +2,8 @@
 
 :class:`ProcessSink` keeps rerun out of the station's process: its flusher packs the rows and
 writes them to a worker (``python -m teleop.shared.runtime.telemetry --worker``, under
-SCHED_IDLE) that runs a :class:`.sinks.RerunSink` without a thread of its own. It also keeps
-the worker's memory and the save files within budget (rotation, below).
-
-The pipe protocol (stdin of the worker)
-    One JSON header line (:func:`worker_header`: side, session, schema, viewer, link lengths, wall,
-    origin, bounds, draw_hz, series), then frames of ``<cI`` (kind, payload length) and the
-    payload: ``R`` rows (N x row width little-endian float64), ``S`` stats (JSON
-    ``[[t, {flat key: number}], ...]``). End of file ends the recording (the worker flushes,
-    writes the file footer and exits 0).
+SCHED_IDLE) that runs a thread-less :class:`.sinks.RerunSink`; it also keeps the worker's memory
+and the save files within budget (rotation). The pipe protocol and the costs: docs/TELEMETRY.md.
 
 Threads
     The tick thread calls ``append`` (a deque append, or in ``inline`` mode the pack-and-write
@@ -51,64 +44,26 @@ ROTATION_CHECK_S = 2.0
 WORKER_MODULE = "teleop.shared.runtime.telemetry"
 """``python -m WORKER_MODULE --worker`` starts a worker (its ``__main__``)."""
 
-# --------------------------------------------------------------------------------------------
-# the pipe protocol
-
 FRAME = struct.Struct("<cI")  # kind, payload length
 ROWS, STATS = b"R", b"S"
 
 
-def worker_header(
-    *,
-    side: str,
-    session: str,
-    schema: Schema,
-    viewer: ViewerSpec,
-    lengths: Sequence[float],
-    wall_x: float | None,
-    origin: tuple[float, float] | None,
-    bounds: tuple[tuple[float, float], tuple[float, float]] | None,
-    draw_hz: float,
-    series: Collection[str] | None,
-) -> dict[str, Any]:
-    """The header line of a worker (JSON-ready): what its :class:`.sinks.RerunSink` is made of."""
-    return {
-        "side": side,
-        "session": session,
-        "schema": [[name, width] for name, width in schema],
-        "viewer": str(viewer),
-        "lengths": [float(v) for v in lengths],
-        "wall_x": wall_x,
-        "origin": list(origin) if origin is not None else None,
-        "bounds": [list(bounds[0]), list(bounds[1])] if bounds is not None else None,
-        "draw_hz": draw_hz,
-        "series": sorted(series) if series is not None else None,
-    }
-
-
 def sink_from_header(h: Mapping[str, Any]) -> RerunSink:
-    """The worker's end of :func:`worker_header`: a thread-less :class:`.sinks.RerunSink`."""
-    schema: Schema = tuple((str(name), int(width)) for name, width in h["schema"])
-    bounds = h["bounds"]
+    """The worker's thread-less :class:`.sinks.RerunSink` from its header line (``ProcessSink._header``)."""
+    origin, bounds, series = h["origin"], h["bounds"], h["series"]
     return RerunSink(
         h["side"],
         h["session"],
-        schema,
+        tuple((str(name), int(width)) for name, width in h["schema"]),
         viewer=parse_viewer(h["viewer"]),
         lengths=[float(v) for v in h["lengths"]],
         wall_x=h["wall_x"],
         draw_hz=h["draw_hz"],
-        origin=tuple(h["origin"]) if h["origin"] is not None else None,
+        origin=tuple(origin) if origin is not None else None,
         bounds=((bounds[0][0], bounds[0][1]), (bounds[1][0], bounds[1][1])) if bounds is not None else None,
-        series=frozenset(h["series"]) if h["series"] is not None else None,
+        series=frozenset(series) if series is not None else None,
         background=False,
     )
-
-
-def pack_stats(stats: list[tuple[float, Mapping[str, Any]]]) -> bytes:
-    """An ``S`` frame of stats samples (their numeric leaves, flattened)."""
-    payload = json.dumps([[t, flatten_stats(d)] for t, d in stats]).encode()
-    return FRAME.pack(STATS, len(payload)) + payload
 
 
 def _read_exact(stream: Any, n: int) -> bytes:
@@ -127,32 +82,18 @@ def read_frame(stream: Any) -> tuple[bytes, bytes]:
     return kind, _read_exact(stream, length)
 
 
-# --------------------------------------------------------------------------------------------
-# the station's end
-
-
 class ProcessSink(BufferedSink):
     """:class:`RerunSink` in a worker process, so rerun never runs in the station's process.
 
-    The worker (``python -m teleop.shared.runtime.telemetry --worker``) runs a :class:`RerunSink`
-    without its own thread and sends each block of rows as it arrives on its stdin; it ignores SIGINT
-    and finishes the recording when its stdin closes (:meth:`close`, or this process dying).
-
-    The tick's side is the same as :class:`RerunSink` (``append`` is the deque's append,
-    ~20 ns); the flusher thread only packs the rows (``struct``, ~7 us for 30 rows) and
-    writes them to the worker's stdin (the write releases the GIL). The worker runs under
-    SCHED_IDLE, so waking it never preempts the tick. Measured on this 2-vCPU VM at 1 kHz
-    (``tools/bench_telemetry.py``): tick lateness p99 about as without telemetry (~190 us
-    against ~180 us) and ~390 us with :class:`RerunSink` in the station's process; the
-    worker itself takes ~15% of a core.
-
-    ``inline=True``: no thread at all; ``append`` queues the row and, once
-    ``flush_interval`` of station time (the row's ``t``) has passed, packs the queued rows
-    and writes them without blocking (a stalled worker fills a backlog of at most
-    ``max_backlog`` bytes, beyond which rows are dropped and counted in ``dropped_rows``).
-    Lateness is about the same, but one tick per flush interval pays ~70-100 us, so it is
-    not the default. Other arguments as :class:`RerunSink`, plus ``python`` (the
-    interpreter of the worker).
+    The tick's side is the same (``append`` is the deque's append); the flusher thread only packs
+    the rows and writes them to the worker's stdin. The worker ignores SIGINT and finishes the
+    recording when its stdin closes (:meth:`close`, or this process dying). ``inline=True``: no
+    thread at all; ``append`` queues the row and, once ``flush_interval`` of station time has
+    passed, packs the queued rows and writes them without blocking (beyond ``max_backlog``
+    bytes rows are dropped, counted in ``dropped_rows``). ``segment_mb``, ``worker_mb`` and
+    ``max_disk_mb`` (MiB) bound a save file, the worker's memory and all segments on disk
+    (:meth:`_maybe_rotate`). Other arguments as :class:`RerunSink`, plus ``python`` (the
+    worker's interpreter). Costs of both modes: docs/TELEMETRY.md.
     """
 
     def __init__(
@@ -197,13 +138,19 @@ class ProcessSink(BufferedSink):
         self._t_pump = -math.inf
         if self.viewer.kind == "none":
             return
-        if not (draw_hz > 0.0 and math.isfinite(draw_hz)):  # fail here, not in the worker
-            raise ValueError(f"draw_hz must be finite and > 0, got {draw_hz}")
-        SideEncoder(side, schema, lengths=lengths, wall_x=wall_x)  # a bad arm or schema fails here too
+        SideEncoder(side, schema, lengths=lengths, wall_x=wall_x, draw_hz=draw_hz)  # fail here, not in the worker
         disable_analytics()
-        self._header = worker_header(side=side, session=session, schema=schema, viewer=self.viewer, lengths=lengths,
-                                     wall_x=wall_x, origin=origin, bounds=bounds, draw_hz=draw_hz,
-                                     series=series)  # fmt: skip
+        self._header = {  # JSON: what the worker's RerunSink is made of (the viewer is added by _spawn)
+            "side": side,
+            "session": session,
+            "schema": schema,
+            "lengths": [float(v) for v in lengths],
+            "wall_x": wall_x,
+            "origin": origin,
+            "bounds": bounds,
+            "draw_hz": draw_hz,
+            "series": sorted(series) if series is not None else None,
+        }
         try:
             self._spawn(self.viewer)
         except OSError as exc:
@@ -310,8 +257,9 @@ class ProcessSink(BufferedSink):
             pack = self._row_struct.pack  # 7 us for 30 rows (array('d', chain(...)) takes 22)
             payload = b"".join([pack(*r) for r in rows])
             parts += [FRAME.pack(ROWS, len(payload)), payload]
-        if stats:
-            parts.append(pack_stats(stats))
+        if stats:  # their numeric leaves, flattened
+            payload = json.dumps([[t, flatten_stats(d)] for t, d in stats]).encode()
+            parts += [FRAME.pack(STATS, len(payload)), payload]
         try:
             if self.inline:
                 self._push(b"".join(parts), len(rows))
@@ -367,10 +315,6 @@ def _file_mb(path: Path) -> float:
         return path.stat().st_size / 2**20
     except OSError:
         return 0.0
-
-
-# --------------------------------------------------------------------------------------------
-# the worker's end
 
 
 def _lower_priority() -> None:
