@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Literal, cast
 
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_MEMORY_LIMIT = "25%"
@@ -32,29 +32,24 @@ def say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-# --------------------------------------------------------------------------------------------
-# analytics
-
-
 _analytics_done = False
+
+
+def _env_rerun() -> Path:
+    return Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
 
 
 def rerun_executable() -> str | None:
     """The ``rerun`` executable of this interpreter's environment, else the one on PATH."""
-    here = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
-    if here.exists():
-        return str(here)
-    return shutil.which("rerun")
+    here = _env_rerun()
+    return str(here) if here.exists() else shutil.which("rerun")
 
 
 def rerun_command(*args: str | os.PathLike[str]) -> str:
-    """The rerun CLI with ``args`` as a shell command that works as printed from this directory.
-
-    This environment's ``rerun`` (relative to the working directory when below it, e.g.
-    ``.venv/bin/rerun``: a venv's bin is often not on PATH), else ``rerun`` on PATH, else
-    ``python -m rerun`` with this interpreter.
-    """
-    here = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
+    """The rerun CLI with ``args`` as a shell command that works as printed from this directory:
+    this environment's ``rerun`` (relative when below the working directory, e.g. ``.venv/bin/rerun``:
+    a venv's bin is often not on PATH), else ``rerun`` on PATH, else ``python -m rerun``."""
+    here = _env_rerun()
     if here.exists():
         rel = os.path.relpath(here)
         exe = [rel if not rel.startswith("..") and os.sep in rel else str(here.absolute())]
@@ -82,11 +77,8 @@ def _analytics_config_path() -> Path:
 
 
 def disable_analytics() -> bool:
-    """Turn rerun's usage reporting off (once per process); True when it is off afterwards.
-
-    Runs ``rerun analytics disable`` unless ``~/.config/rerun/analytics.json`` already has
-    ``analytics_enabled: false``. Set ``TELEOP_RERUN_ANALYTICS=keep`` to skip this.
-    """
+    """Turn rerun's usage reporting off (once per process, unless ``TELEOP_RERUN_ANALYTICS=keep``);
+    True when it is off afterwards."""
     global _analytics_done
     if os.environ.get("TELEOP_RERUN_ANALYTICS", "").lower() == "keep":
         return False
@@ -109,25 +101,15 @@ def disable_analytics() -> bool:
     return True
 
 
-# --------------------------------------------------------------------------------------------
-# viewer option
-
-
 _MEMORY_RE = re.compile(r"^\d+(\.\d+)?\s*(%|[kKMGT]i?B|B)?$")
 
 
 @dataclass(frozen=True, slots=True)
 class ViewerSpec:
-    """Where a recording goes (the ``--viewer`` option).
-
-    Attributes:
-        kind: ``"spawn"`` (start the native viewer), ``"connect"`` (a viewer or ``rerun
-            --serve-grpc`` elsewhere), ``"save"`` (an ``.rrd`` file) or ``"none"``.
-        url: the gRPC URL for ``connect`` (``rerun+http://HOST:PORT/proxy``).
-        path: for ``save``: an ``.rrd`` file, or a directory that receives ``<side>.rrd``;
-            None lets the caller choose (:meth:`resolve` with ``out_dir``).
-        memory_limit: the spawned viewer's memory limit (``"25%"`` of RAM, ``"2GB"``...).
-    """
+    """Where a recording goes (the ``--viewer`` option): ``spawn`` the native viewer (with its
+    ``memory_limit``, ``"25%"`` of RAM, ``"2GB"``...), ``connect`` to a viewer or ``rerun
+    --serve-grpc`` at ``url``, ``save`` to ``path`` (an ``.rrd`` file, or a directory that receives
+    ``<side>.rrd``; None: :meth:`resolve` chooses), or ``none``."""
 
     kind: ViewerKind
     url: str = DEFAULT_CONNECT_URL
@@ -193,17 +175,8 @@ _VIEWER_HELP = "expected spawn[=MEMORY_LIMIT], connect[=URL], save[=PATH] or non
 
 
 def parse_viewer(text: str) -> ViewerSpec:
-    """Parse a ``--viewer`` value.
-
-    * ``spawn`` / ``spawn=25%`` / ``spawn=2GB``: the native viewer with that memory limit
-      (default 25% of RAM);
-    * ``connect`` / ``connect=rerun+http://HOST:9876/proxy`` / ``connect=HOST:PORT``;
-    * ``save`` / ``save=FILE.rrd`` / ``save=DIR`` (``DIR/<side>.rrd``);
-    * ``none`` (also ``off``).
-
-    Raises:
-        ValueError: naming the option and what was wrong.
-    """
+    """A ``--viewer`` value: ``spawn[=25%|2GB]``, ``connect[=rerun+http://HOST:9876/proxy|HOST:PORT]``,
+    ``save[=FILE.rrd|DIR]`` or ``none`` (also ``off``). ValueError names the option and the fault."""
     raw = text.strip()
     kind, sep, value = raw.partition("=")
     kind = kind.strip().lower()
@@ -214,9 +187,9 @@ def parse_viewer(text: str) -> ViewerSpec:
         if sep:
             raise ValueError(f"--viewer {raw!r}: 'none' takes no value; {_VIEWER_HELP}")
         return ViewerSpec("none")
+    if not sep and kind in ("spawn", "connect", "save"):
+        return ViewerSpec(cast(ViewerKind, kind))
     if kind == "spawn":
-        if not sep:
-            return ViewerSpec("spawn")
         if not _MEMORY_RE.match(value):
             raise ValueError(
                 f"--viewer {raw!r}: bad memory limit {value!r} for spawn (use e.g. spawn=25% or spawn=2GB)"
@@ -225,12 +198,8 @@ def parse_viewer(text: str) -> ViewerSpec:
             raise ValueError(f"--viewer {raw!r}: memory limit {value!r} must be in (0, 100]%")
         return ViewerSpec("spawn", memory_limit=value.replace(" ", ""))
     if kind == "connect":
-        if not sep:
-            return ViewerSpec("connect")
         return ViewerSpec("connect", url=_grpc_url(value, raw))
     if kind == "save":
-        if not sep:
-            return ViewerSpec("save")
         path = Path(value)
         if path.suffix not in ("", ".rrd"):
             raise ValueError(f"--viewer {raw!r}: save=PATH must be an .rrd file or a directory, got {value!r}")
