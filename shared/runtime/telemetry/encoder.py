@@ -72,28 +72,21 @@ def scalar_column(values: np.ndarray) -> Any:
     return r.ComponentColumn(r.Scalars.descriptor_scalars(), batch, lengths=finite.astype(np.int32))
 
 
-def send(rec: rr.RecordingStream, columns: Iterable[Columns], pause: Callable[[float], None] | None = None) -> int:
+def send(rec: rr.RecordingStream, columns: Iterable[Columns], pause: Callable[[float], None] | None = None) -> None:
     """``rr.send_columns`` each of ``columns`` into ``rec``; ``pause(0)`` before each (an
-    in-process sink hands the GIL to a waking tick thread between native calls). Returns
-    the number of calls. ``strict=True``: a bad column raises (the sink counts and reports
-    it) instead of rerun's default of a logged warning."""
+    in-process sink hands the GIL to a waking tick thread between native calls). ``strict=True``:
+    a bad column raises (the sink counts and reports it) instead of rerun's logged warning."""
     r = rerun_module()
-    n = 0
     for c in columns:
         if pause is not None:
             pause(0)
         r.send_columns(c.path, indexes=[c.index], columns=c.components, recording=rec, strict=True)
-        n += 1
-    return n
 
 
 class SideEncoder:
-    """Turns one station's rows into rerun columns (the layout of :mod:`.layout`).
-
-    Pure apart from ``_last_frame`` (the draw decimation state), so the live sinks and a
-    recording of a trace draw the same thing. ``lengths``: the arm's n link lengths (m, base
-    to tip, :func:`.layout.link_lengths`); the schema's joint columns must be n wide.
-    """
+    """Turns one station's rows into rerun columns (the layout of :mod:`.layout`), pure apart from
+    ``_last_frame`` (the draw decimation state), so the live sinks and a recording of a trace draw
+    the same. ``lengths``: the arm's n link lengths (m, base to tip); the joint columns are n wide."""
 
     def __init__(
         self,
@@ -128,8 +121,6 @@ class SideEncoder:
         self.q_col = "q_l" if side == "local" else "q_r"
         self.ghost_col = "setpoint" if side == "local" else "q_l_seen"
         self._last_frame: float | None = None
-
-    # -- static part ----------------------------------------------------------------------
 
     def log_static(self, rec: rr.RecordingStream) -> None:
         """Series names and colours, scene styles, the base marker and the wall (static)."""
@@ -178,11 +169,8 @@ class SideEncoder:
             rec.log(f"{pre}/contact", r.Points2D.from_fields(colors=[COLORS["force"]], radii=[0.035]), static=True)
             rec.log(f"{pre}/force", r.Arrows2D.from_fields(colors=[COLORS["force"]], radii=[0.012]), static=True)
 
-    # -- per block ------------------------------------------------------------------------
-
     def columns(self, block: np.ndarray) -> list[Columns]:
-        """Everything of a block of rows (N, row width): the scalar series every row, the
-        scene at ``draw_hz``."""
+        """Everything of a block of rows (N, row width): the scalar series every row, the scene at ``draw_hz``."""
         if len(block) == 0:
             return []
         return self.scalar_columns(block) + self.scene_columns(block_arrays(self.schema, block))
@@ -206,10 +194,6 @@ class SideEncoder:
         self._last_frame = float(slot[-1])
         return np.nonzero(slot != prev)[0]
 
-    def _arm_xy(self, q: np.ndarray) -> np.ndarray:
-        """Scene points (N, n + 1, 2) base, joints 2 ... n, tip of joint angles q (N, n)."""
-        return chain_points(self.lengths, q, self.origin)
-
     def scene_columns(self, arrays: Mapping[str, np.ndarray]) -> list[Columns]:
         """The 2-D scene of the rows picked by :meth:`frames` (none when no frame is due).
         A row without a drawing (non-finite angles, no contact) is an empty list: it clears
@@ -225,7 +209,7 @@ class SideEncoder:
         index = time_column(t[idx])
         q = np.asarray(arrays[self.q_col][idx], dtype=np.float64)
         good = np.isfinite(q).all(axis=1)
-        arm = self._arm_xy(q[good])
+        arm = chain_points(self.lengths, q[good], self.origin)
         ones = good.astype(np.int32)
         out = [
             Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones)),
@@ -239,12 +223,14 @@ class SideEncoder:
             g = np.asarray(arrays[self.ghost_col][idx], dtype=np.float64)
             ok = np.isfinite(g).all(axis=1)
             name = "setpoint" if self.side == "local" else "target"
-            strips = r.LineStrips2D.columns(strips=self._arm_xy(g[ok])).partition(ok.astype(np.int32))
+            strips = r.LineStrips2D.columns(strips=chain_points(self.lengths, g[ok], self.origin)).partition(
+                ok.astype(np.int32)
+            )
             out.append(Columns(f"{pre}/{name}", index, strips))
         if self.side == "remote" and "f_contact" in arrays:
             f = np.asarray(arrays["f_contact"][idx], dtype=np.float64)
             touch = good & np.isfinite(f).all(axis=1) & ((f[:, 0] != 0.0) | (f[:, 1] != 0.0))
-            where = self._arm_xy(q[touch])[:, -1, :] if touch.any() else np.zeros((0, 2))
+            where = chain_points(self.lengths, q[touch], self.origin)[:, -1, :] if touch.any() else np.zeros((0, 2))
             if self.wall_x is not None:
                 where[:, 0] = self.origin[0] + self.wall_x
             vectors = f[touch] * np.array([self.force_scale, -self.force_scale])

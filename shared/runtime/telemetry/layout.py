@@ -55,9 +55,8 @@ Lengths = tuple[float, ...]
 
 
 def link_lengths(arm: Any) -> Lengths:
-    """The link lengths of an arm (m, base to tip), n floats: the one place the drawing reads an arm
-    (a :class:`~teleop.shared.model.chain.ChainModel`, or anything with its ``lengths``).
-    Raises ValueError unless every length is finite and > 0."""
+    """The link lengths of an arm (m, base to tip, n floats; a ``ChainModel`` or anything with its
+    ``lengths``): the one place the drawing reads an arm. ValueError unless each is finite and > 0."""
     return check_lengths(tuple(float(v) for v in arm.lengths))
 
 
@@ -101,9 +100,7 @@ JOINT_COLUMNS = ("q_l", "q_r")
 
 
 def joint_count(schema: Schema) -> int:
-    """The number of joints of a station's rows: the width of its ``q_l`` / ``q_r`` column.
-
-    Raises ValueError when the schema has neither."""
+    """The number of joints of a station's rows: the width of its ``q_l`` / ``q_r`` column (ValueError if none)."""
     for name, width in schema:
         if name in JOINT_COLUMNS:
             return int(width)
@@ -221,9 +218,7 @@ _TIMING_RE = re.compile(r"late|miss|cost|jitter|overrun|tick|cpu")
 
 
 def stats_key(key: str) -> str:
-    """Top-level stats keys are grouped: timing-like names (late, missed, cost, jitter,
-    overrun, tick, cpu) under ``timing/``, the rest (link counters) under ``link/``; nested
-    keys keep their own first level."""
+    """A top-level stats key under ``timing/`` (timing-like names) or ``link/`` (the rest); nested keys as they are."""
     if "/" in key:
         return key
     return ("timing/" if _TIMING_RE.search(key) else "link/") + key
@@ -254,23 +249,14 @@ def flatten_stats(d: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# blueprint
-
-
 def default_blueprint(
     *,
     bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
     joints: int = 2,
 ) -> rrb.Blueprint:
-    """The viewer layout, after the paper's figures.
-
-    Top: the 2-D scene (master left, remote and wall right), delays and contact force, and
-    tabs of coupling mode, tick lateness and link counters. Bottom: the paper's figures as a
-    ``joints`` x 3 grid, columns joint angles / coordination errors / torques, one row per
-    joint (:func:`joint_count` of the station's schema), the local and remote series together
-    in each panel.
-    """
+    """The viewer layout: on top the 2-D scene, delays and contact force, tabs of coupling mode, tick
+    lateness and link counters; below, the paper's figures as a ``joints`` x 3 grid (joint angles,
+    coordination errors, torques; both stations' series in each panel)."""
     import rerun.blueprint as rrb
 
     if joints < 1:

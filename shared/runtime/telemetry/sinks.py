@@ -28,7 +28,6 @@ from teleop.shared.runtime.telemetry.layout import (
     APPLICATION_ID,
     LIVE_SERIES,
     Scenario,
-    block_arrays,
     check_side,
     default_blueprint,
     joint_count,
@@ -298,12 +297,10 @@ class RerunSink(BufferedSink):
         rec = self.rec
         if rec is None:
             return
-        enc = self._encoder
-        if block is not None and len(block):
-            send(rec, enc.scalar_columns(block), time.sleep)
-            send(rec, enc.scene_columns(block_arrays(enc.schema, block)), time.sleep)
+        if block is not None:
+            send(rec, self._encoder.columns(block), time.sleep)
         if stats:
-            send(rec, enc.stats_columns(stats), time.sleep)
+            send(rec, self._encoder.stats_columns(stats), time.sleep)
 
     def _finish(self) -> None:
         rec, self.rec = self.rec, None

@@ -181,13 +181,10 @@ class ProcessSink(BufferedSink):
             self.segments.append(viewer.path)
 
     def _maybe_rotate(self) -> None:
-        """Flusher thread, every few seconds: a worker over ``worker_mb`` of memory, or a save
-        file over ``segment_mb``, is closed and a fresh worker continues in a new segment
-        (``<side>.001.rrd``, ...); beyond ``max_disk_mb`` the oldest segments are deleted.
-
-        Rerun's SDK grows with what it has written (~30 MB/min here, see docs/BENCHMARKS.md):
-        a new process is the only reliable bound. Not in inline mode (the tick writes there).
-        """
+        """Flusher thread, every few seconds: a worker over ``worker_mb`` of memory, or a save file over
+        ``segment_mb``, is replaced by a fresh worker writing a new segment (``<side>.001.rrd``, ...);
+        beyond ``max_disk_mb`` the oldest segments go. A new process is the only reliable bound on
+        rerun's memory (docs/TELEMETRY.md). Not in inline mode (the tick writes there)."""
         now = time.perf_counter()
         if self.inline or now < self._next_check or self.proc is None:
             return
@@ -361,14 +358,9 @@ def main() -> int:
 def make_sink(
     side: str, session: str, scenario: Scenario, settings: Any, *, schema: Schema, isolate: bool = True
 ) -> RerunSink | ProcessSink | None:
-    """The daemon's sink: ``settings.viewer`` (a ``--viewer`` string) and ``settings.out`` (the
-    run directory, "" for none) of a station's settings, for rows of ``schema`` (the
-    station's, handed over by the daemon); None when telemetry is off.
-    ``isolate`` (default): a :class:`ProcessSink`, rerun in a worker process; else in-process.
-
-    Raises:
-        ValueError: a bad ``--viewer`` value (naming the option).
-    """
+    """The daemon's sink for rows of ``schema``, from ``settings.viewer`` (a ``--viewer`` string, a bad
+    one raises ValueError) and ``settings.out`` (the run directory, "" for none); None when telemetry
+    is off. ``isolate`` (default): a :class:`ProcessSink`; else a :class:`RerunSink` in-process."""
     spec = parse_viewer(str(getattr(settings, "viewer", "none") or "none"))
     if spec.kind == "none":
         return None
