@@ -87,12 +87,8 @@ class TransportConfig:
 
 def default_for_side(side: str, **overrides: Any) -> TransportConfig:
     """Default configuration: the remote listens on :data:`DEFAULT_ENDPOINT`, the local connects."""
-    _check_side(side)
-    if side == "remote":
-        base = TransportConfig(listen=(DEFAULT_ENDPOINT,))
-    else:
-        base = TransportConfig(connect=(DEFAULT_ENDPOINT,))
-    return replace(base, **overrides) if overrides else base
+    endpoint = "listen" if _check_side(side) == "remote" else "connect"
+    return TransportConfig(**{endpoint: (DEFAULT_ENDPOINT,), **overrides})
 
 
 def validate_transport_config(cfg: TransportConfig) -> None:
@@ -144,11 +140,8 @@ def build_zenoh_config(cfg: TransportConfig) -> zenoh.Config:
         _insert(config, "connect/endpoints", list(cfg.connect))
     if cfg.listen or not cfg.config_file:
         _insert(config, "listen/endpoints", list(cfg.listen))
-    _insert(
-        config,
-        "connect/retry",
-        {"period_init_ms": cfg.retry_period_init_ms, "period_max_ms": cfg.retry_period_max_ms},
-    )
+    retry = {"period_init_ms": cfg.retry_period_init_ms, "period_max_ms": cfg.retry_period_max_ms}
+    _insert(config, "connect/retry", retry)
     _insert(config, "scouting/multicast/enabled", cfg.multicast_scouting)
     tls = "transport/link/tls/"
     optional = {  # inserted when not None (validate_transport_config: cert and key come together)
@@ -225,12 +218,9 @@ def add_transport_args(
 def transport_config_from_args(
     args: argparse.Namespace, side: str | None, *, base: TransportConfig | None = None
 ) -> TransportConfig:
-    """Apply the flags of :func:`add_transport_args` over ``base`` (or the side's default).
-
-    ``side`` is "local" | "remote", or None for a process that is neither (the router).
-    ``--config`` without ``--connect``/``--listen`` clears the side's default endpoints so
-    that the file's endpoints apply.
-    """
+    """Apply the flags of :func:`add_transport_args` over ``base`` (or the default of ``side``: "local",
+    "remote", or None for neither, the router). ``--config`` without ``--connect``/``--listen`` clears
+    the default endpoints, so that the file's apply."""
     if base is None:
         base = default_for_side(side) if side is not None else TransportConfig()
     changes: dict[str, Any] = {}

@@ -193,8 +193,7 @@ class _ZenohLivelinessWatch:
 
     @property
     def alive(self) -> bool:
-        self._poll()
-        return bool(self._alive)
+        return bool(self.alive_keys)
 
     @property
     def alive_keys(self) -> frozenset[str]:
@@ -282,22 +281,16 @@ class Transport(TransportBase):
 
     def peers(self) -> list[str]:
         """Zenoh ids of the peers directly connected (``info.peers_zid()``); not identities."""
-        if self._session is None:
-            return []
-        return [str(z) for z in self._session.info.peers_zid()]
+        return [str(z) for z in self._session.info.peers_zid()] if self._session is not None else []
 
     def routers(self) -> list[str]:
         """Zenoh ids of the routers this session is connected to (``info.routers_zid()``)."""
-        if self._session is None:
-            return []
-        return [str(z) for z in self._session.info.routers_zid()]
+        return [str(z) for z in self._session.info.routers_zid()] if self._session is not None else []
 
 
 def configured_endpoints(config: zenoh.Config, which: str, mode: str) -> list[str]:
-    """The ``which`` ("listen" | "connect") endpoints of a zenoh config for ``mode``.
-
-    Zenoh accepts a plain list or a per-mode table (``{router: [...], peer: [...]}``).
-    """
+    """The ``which`` ("listen" | "connect") endpoints of a zenoh config for ``mode`` (a plain list,
+    or a per-mode table ``{router: [...], peer: [...]}``)."""
     raw = json.loads(config.get_json(f"{which}/endpoints"))
     if isinstance(raw, dict):
         raw = raw.get(mode) or []
