@@ -119,7 +119,7 @@ class SideEncoder:
         self.series = series_paths(side, schema, series)
         self._cols = np.array([col for _, _, col, _ in self.series], dtype=np.int64)
         self.q_col = "q_l" if side == "local" else "q_r"
-        self.ghost_col = "setpoint" if side == "local" else "q_l_seen"
+        self.ghost_col, self.ghost_name = ("setpoint", "setpoint") if side == "local" else ("q_l_seen", "target")
         self._last_frame: float | None = None
 
     def log_static(self, rec: rr.RecordingStream) -> None:
@@ -150,7 +150,7 @@ class SideEncoder:
         )
         ghost = (*c, 90) if self.side == "remote" else (*COLORS["setpoint"], 110)
         rec.log(
-            f"{pre}/{'setpoint' if self.side == 'local' else 'target'}",
+            f"{pre}/{self.ghost_name}",
             r.LineStrips2D.from_fields(colors=[ghost], radii=[0.012], draw_order=[10.0]),
             static=True,
         )
@@ -211,22 +211,15 @@ class SideEncoder:
         good = np.isfinite(q).all(axis=1)
         arm = chain_points(self.lengths, q[good], self.origin)
         ones = good.astype(np.int32)
-        out = [
-            Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones)),
-            Columns(
-                f"{pre}/joints",
-                index,
-                r.Points2D.columns(positions=arm.reshape(-1, 2)).partition((self.joints + 1) * ones),
-            ),
-        ]
+        joints = r.Points2D.columns(positions=arm.reshape(-1, 2)).partition((self.joints + 1) * ones)
+        out = [Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones))]
+        out.append(Columns(f"{pre}/joints", index, joints))
         if self.ghost_col in arrays:
             g = np.asarray(arrays[self.ghost_col][idx], dtype=np.float64)
             ok = np.isfinite(g).all(axis=1)
-            name = "setpoint" if self.side == "local" else "target"
-            strips = r.LineStrips2D.columns(strips=chain_points(self.lengths, g[ok], self.origin)).partition(
-                ok.astype(np.int32)
-            )
-            out.append(Columns(f"{pre}/{name}", index, strips))
+            ghost = chain_points(self.lengths, g[ok], self.origin)
+            strips = r.LineStrips2D.columns(strips=ghost).partition(ok.astype(np.int32))
+            out.append(Columns(f"{pre}/{self.ghost_name}", index, strips))
         if self.side == "remote" and "f_contact" in arrays:
             f = np.asarray(arrays["f_contact"][idx], dtype=np.float64)
             touch = good & np.isfinite(f).all(axis=1) & ((f[:, 0] != 0.0) | (f[:, 1] != 0.0))

@@ -159,7 +159,6 @@ def side_layout(side: str, scenario: Scenario) -> dict[str, Any]:
     """How ``side`` of a scenario is drawn: its link ``lengths``, ``wall_x`` (remote only, m in
     its base frame, or None), ``origin`` in the scene and the scene's ``bounds`` (keyword
     arguments of the sinks and of :class:`.encoder.SideEncoder`, ``bounds`` aside)."""
-    check_side(side)
     local, remote = side_lengths(scenario, "local"), side_lengths(scenario, "remote")
     return {
         "lengths": local if side == "local" else remote,

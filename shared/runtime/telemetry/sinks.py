@@ -47,31 +47,6 @@ if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
 
-def _attach(
-    rec: rr.RecordingStream, spec: ViewerSpec, blueprint: rrb.Blueprint, side: str, warn: Callable[[str], None]
-) -> ViewerSpec:
-    """Connect ``rec`` to the viewer of ``spec`` (already resolved); returns what was done."""
-    if spec.kind == "save":
-        assert spec.path is not None
-        spec.path.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(spec.path, default_blueprint=blueprint)
-    elif spec.kind == "connect":
-        rec.connect_grpc(spec.url, default_blueprint=blueprint)
-    elif spec.kind == "spawn":
-        try:
-            rerun_module().spawn(
-                memory_limit=spec.memory_limit,
-                server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT,
-                executable_path=rerun_executable(),
-                default_blueprint=blueprint,
-                recording=rec,
-            )
-        except Exception as exc:  # no rerun executable, viewer failed to start
-            warn(f"teleop: --viewer spawn failed for the {side} station ({exc}); telemetry is off")
-            return ViewerSpec("none")
-    return spec
-
-
 def discard(row: tuple[float, ...]) -> None:
     """The ``append`` of a closed or disabled sink."""
     return None
@@ -274,19 +249,36 @@ class RerunSink(BufferedSink):
             return
         disable_analytics()
         rec = rerun_module().RecordingStream(APPLICATION_ID, recording_id=self.recording_id, send_properties=True)
-        self.viewer = _attach(
-            rec,
-            self.viewer,
-            blueprint or default_blueprint(bounds=bounds, joints=joint_count(schema)),
-            side,
-            self._warn,
-        )
+        self.viewer = self._attach(rec, blueprint or default_blueprint(bounds=bounds, joints=joint_count(schema)))
         if self.viewer.kind == "none":
             return
         rec.send_recording_name(session)
         self._encoder.log_static(rec)
         self.rec = rec
         self._start(background)
+
+    def _attach(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> ViewerSpec:
+        """Connect ``rec`` to the (resolved) viewer; returns what was done."""
+        spec = self.viewer
+        if spec.kind == "save":
+            assert spec.path is not None
+            spec.path.parent.mkdir(parents=True, exist_ok=True)
+            rec.save(spec.path, default_blueprint=blueprint)
+        elif spec.kind == "connect":
+            rec.connect_grpc(spec.url, default_blueprint=blueprint)
+        elif spec.kind == "spawn":
+            try:
+                rerun_module().spawn(
+                    memory_limit=spec.memory_limit,
+                    server_memory_limit=SPAWN_SERVER_MEMORY_LIMIT,
+                    executable_path=rerun_executable(),
+                    default_blueprint=blueprint,
+                    recording=rec,
+                )
+            except Exception as exc:  # no rerun executable, viewer failed to start
+                self._warn(f"teleop: --viewer spawn failed for the {self.side} station ({exc}); telemetry is off")
+                return ViewerSpec("none")
+        return spec
 
     def _send(self, rows: list[tuple[float, ...]], stats: list[tuple[float, Mapping[str, Any]]]) -> None:
         self.send_block(np.asarray(rows, dtype=np.float64) if rows else None, stats)

@@ -32,17 +32,11 @@ from teleop.shared.runtime.telemetry.layout import LIVE_SERIES, Scenario, flatte
 from teleop.shared.runtime.telemetry.sinks import BufferedSink, RerunSink, discard
 from teleop.shared.runtime.telemetry.viewer import ViewerSpec, disable_analytics, parse_viewer
 
-DEFAULT_SEGMENT_MB = 256.0
-"""A save file is closed and a new segment begun beyond this size (MiB)."""
-DEFAULT_WORKER_MB = 400.0
-"""A telemetry worker whose memory passes this (MiB) is replaced by a fresh one."""
-DEFAULT_MAX_DISK_MB = 1024.0
-"""Save files of one station beyond this (MiB, all segments) lose their oldest segments."""
-ROTATION_CHECK_S = 2.0
-"""How often (s) the flusher looks at the worker's memory and the open segment's size."""
-
-WORKER_MODULE = "teleop.shared.runtime.telemetry"
-"""``python -m WORKER_MODULE --worker`` starts a worker (its ``__main__``)."""
+DEFAULT_SEGMENT_MB = 256.0  # MiB: a save file beyond this is closed and a new segment begun
+DEFAULT_WORKER_MB = 400.0  # MiB: a worker whose memory passes this is replaced by a fresh one
+DEFAULT_MAX_DISK_MB = 1024.0  # MiB: one station's save files (all segments) beyond this lose the oldest
+ROTATION_CHECK_S = 2.0  # s: how often the flusher looks at the worker's memory and the segment's size
+WORKER_MODULE = "teleop.shared.runtime.telemetry"  # python -m WORKER_MODULE --worker: a worker (__main__)
 
 FRAME = struct.Struct("<cI")  # kind, payload length
 ROWS, STATS = b"R", b"S"
