@@ -196,26 +196,21 @@ class BufferedSink:
 class RerunSink(BufferedSink):
     """Streams one station's rows to rerun from a background thread of this process.
 
-    The tick calls :meth:`append` (a deque append) and :meth:`append_stats`; every
-    ``flush_interval`` (s) the flusher sends the buffered rows (the scalar series every row, the
-    scene at ``draw_hz`` frames per second of station time) into its own ``rr.RecordingStream``.
-    For a real-time daemon prefer ``ProcessSink`` (docs/TELEMETRY.md says why).
+    The tick calls :meth:`append` and :meth:`append_stats`; every ``flush_interval`` (s) the flusher
+    sends the buffered rows (the series every row, the scene at ``draw_hz`` frames per second of
+    station time) into its own ``rr.RecordingStream``. A real-time daemon uses ``ProcessSink``.
 
     Args:
-        side, session: the entity tree root (``"local"`` / ``"remote"``); the session names the
-            recording (the same id in both processes).
-        schema: the station's row schema (``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA``), ``t`` first.
-        viewer: where the data goes (:func:`parse_viewer`); ``save`` without a path and the
-            no-display fallback write into ``out_dir``.
-        lengths, wall_x, origin: the arm's n link lengths (m, one per joint of ``schema``), the
-            wall's x in the remote base frame (m, or None), the base in the scene (m; default
-            local (0, 0), remote (2.6, 0)); :func:`.layout.side_layout` gives all three.
-        bounds, blueprint: the scene's (x, y) ranges, for the default blueprint (both stations
-            must send the same one).
+        side, session: the entity tree root; the session names the recording (one id in both processes).
+        schema: the station's rows (``LOCAL_SCHEMA`` / ``REMOTE_SCHEMA``), ``t`` first.
+        viewer, out_dir: where the data goes; ``save`` without a path and the no-display fallback
+            write into ``out_dir``.
+        lengths, wall_x, origin: the arm's n link lengths, the wall's x in the remote base frame or
+            None, the base in the scene (m; :func:`.layout.side_layout` gives all three).
+        bounds, blueprint: the scene's (x, y) ranges for the default blueprint; both stations send the same.
         max_buffer: rows kept when the flusher falls behind (the oldest are dropped).
         series: the row columns plotted (default :data:`LIVE_SERIES`; None: every column).
-        background: start the flusher thread (False: the caller calls :meth:`flush` or
-            :meth:`send_block`, as the worker does).
+        background: start the flusher (False: the caller calls :meth:`flush` or :meth:`send_block`).
         warn: where messages go (default stderr).
     """
 

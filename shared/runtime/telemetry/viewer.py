@@ -147,18 +147,15 @@ class ViewerSpec:
         if self.kind == "save":
             return replace(self, path=self.save_path(side, out_dir))
         if self.kind == "spawn" and not has_display(env):
+            why = "teleop: --viewer spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
             if out_dir is not None:
                 path = Path(out_dir) / f"{side}.rrd"
                 tell(
-                    f"teleop: --viewer spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
-                    f"saving the {side} recording to {path} instead (open it with `{rerun_command(path)}`, "
+                    f"{why}saving the {side} recording to {path} instead (open it with `{rerun_command(path)}`, "
                     f"or use --viewer connect=URL with a viewer elsewhere)"
                 )
                 return ViewerSpec("save", path=path)
-            tell(
-                "teleop: --viewer spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
-                f"the {side} station's telemetry is off (use --viewer save=DIR or --viewer connect=URL)"
-            )
+            tell(f"{why}the {side} station's telemetry is off (use --viewer save=DIR or --viewer connect=URL)")
             return ViewerSpec("none")
         return self
 

@@ -50,23 +50,16 @@ def apply_low_latency_runtime() -> None:
     """Export :data:`LOW_LATENCY_RUNTIME` as ``ZENOH_RUNTIME`` if it can still take effect (else warn)."""
     with _RUNTIME_LOCK:
         current = os.environ.get("ZENOH_RUNTIME")
-        if current == LOW_LATENCY_RUNTIME:
-            return
-        if current is not None:
-            warnings.warn(
-                "ZENOH_RUNTIME is already set by the environment; low_latency_runtime ignored",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        elif _RUNTIME_STARTED:
-            warnings.warn(
-                "the zenoh runtime already started in this process; low_latency_runtime "
-                "only takes effect before the first session is opened",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        else:
+        if current is None and not _RUNTIME_STARTED:
             os.environ["ZENOH_RUNTIME"] = LOW_LATENCY_RUNTIME
+        elif current != LOW_LATENCY_RUNTIME:
+            why = (
+                "ZENOH_RUNTIME is already set by the environment; low_latency_runtime ignored"
+                if current is not None
+                else "the zenoh runtime already started in this process; low_latency_runtime "
+                "only takes effect before the first session is opened"
+            )
+            warnings.warn(why, RuntimeWarning, stacklevel=2)
 
 
 def _open_session(config: zenoh.Config) -> zenoh.Session:
