@@ -137,35 +137,21 @@ class SideEncoder:
         rec.log(f"{pre}/arm", r.LineStrips2D.from_fields(colors=[c], radii=[0.015], draw_order=[20.0]), static=True)
         rec.log(f"{pre}/joints", r.Points2D.from_fields(colors=[c], radii=[0.03], draw_order=[30.0]), static=True)
         label = "local (master)" if self.side == "local" else "remote"
-        rec.log(
-            f"{pre}/base",
-            r.LineStrips2D(
-                [[(ox - 0.15, oy), (ox + 0.15, oy)]],
-                colors=[COLORS["wall"]],
-                radii=[0.01],
-                labels=[label],
-                show_labels=True,
-            ),
-            static=True,
-        )
+        base = [[(ox - 0.15, oy), (ox + 0.15, oy)]]
+        marker = r.LineStrips2D(base, colors=[COLORS["wall"]], radii=[0.01], labels=[label], show_labels=True)
+        rec.log(f"{pre}/base", marker, static=True)
         ghost = (*c, 90) if self.side == "remote" else (*COLORS["setpoint"], 110)
-        rec.log(
-            f"{pre}/{self.ghost_name}",
-            r.LineStrips2D.from_fields(colors=[ghost], radii=[0.012], draw_order=[10.0]),
-            static=True,
-        )
+        ghost_style = r.LineStrips2D.from_fields(colors=[ghost], radii=[0.012], draw_order=[10.0])
+        rec.log(f"{pre}/{self.ghost_name}", ghost_style, static=True)
         if self.side == "remote":
             if self.wall_x is not None:
                 x = ox + self.wall_x
                 top = oy - reach(self.lengths) - 0.1
-                rec.log(
-                    f"{pre}/wall",
-                    r.LineStrips2D([[(x, oy + 0.3), (x, top)]], colors=[(*COLORS["wall"], 160)], radii=[0.02]),
-                    r.Points2D(
-                        [(x, top)], radii=[0.001], labels=["wall (collides with the end effector)"], show_labels=True
-                    ),
-                    static=True,
+                wall = r.LineStrips2D([[(x, oy + 0.3), (x, top)]], colors=[(*COLORS["wall"], 160)], radii=[0.02])
+                note = r.Points2D(
+                    [(x, top)], radii=[0.001], labels=["wall (collides with the end effector)"], show_labels=True
                 )
+                rec.log(f"{pre}/wall", wall, note, static=True)
             rec.log(f"{pre}/contact", r.Points2D.from_fields(colors=[COLORS["force"]], radii=[0.035]), static=True)
             rec.log(f"{pre}/force", r.Arrows2D.from_fields(colors=[COLORS["force"]], radii=[0.012]), static=True)
 

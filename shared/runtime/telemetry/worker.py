@@ -314,17 +314,18 @@ def _lower_priority() -> None:
     ~0.1-0.5 ms for the CPU), else the lowest nice level."""
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined, unused-ignore]
-        return
     except (AttributeError, OSError):
-        pass
-    with contextlib.suppress(AttributeError, OSError):
-        os.nice(19)
+        with contextlib.suppress(AttributeError, OSError):
+            os.nice(19)
 
 
 def main() -> int:
-    """The :class:`ProcessSink` worker: a header line, then frames on stdin, until EOF."""
+    """The :class:`ProcessSink` worker (``--worker``): a header line, then frames on stdin, until EOF."""
     import signal
 
+    if sys.argv[1:] != ["--worker"]:
+        print(f"usage: python -m {WORKER_MODULE} --worker  (the ProcessSink worker; reads stdin)", file=sys.stderr)
+        return 2
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes us
     _lower_priority()
     stream = sys.stdin.buffer

@@ -52,11 +52,6 @@ class MemoryHub:
         for ib in targets:
             ib._push(payload)
 
-    def _alive_keys(self, pattern: str) -> frozenset[str]:
-        with self._lock:
-            alive = [k for k, n in self._tokens.items() if n > 0 and key_matches(pattern, k)]
-        return frozenset(alive)
-
 
 class _MemoryPublisher:
     __slots__ = ("key", "_owner", "_closed")
@@ -147,7 +142,10 @@ class _MemoryLivelinessWatch:
 
     @property
     def alive_keys(self) -> frozenset[str]:
-        return frozenset() if self._closed else self._hub._alive_keys(self.key)
+        if self._closed:
+            return frozenset()
+        with self._hub._lock:
+            return frozenset(k for k, n in self._hub._tokens.items() if n > 0 and key_matches(self.key, k))
 
     def close(self) -> None:
         self._closed = True
