@@ -1,22 +1,9 @@
 """One station's rows as rerun columns, through rerun's public columnar API only.
 
-:class:`SideEncoder` turns a block of rows (N, row width) into :class:`Columns`: an entity
-path, its ``station_time`` index (``rr.TimeColumn``) and its component columns, built with the
-documented ``rr.ComponentColumn`` / archetype ``.columns(...).partition(lengths)`` helpers;
-:func:`send` hands each to ``rr.send_columns``. No Arrow schema or ``rerun:*`` metadata is
-written here, so nothing depends on rerun's private chunk layout (checked against
-rerun-sdk 0.41.0: ``rr.send_columns``, ``rr.TimeColumn``, ``rr.ComponentColumn``,
-``rr.Scalars.descriptor_scalars``, ``rr.components.ScalarBatch``, ``LineStrips2D`` /
-``Points2D`` / ``Arrows2D.columns``; the same names a newer release must still have before the
-``<0.42`` pin is lifted).
-
-Cost (in the telemetry worker, under SCHED_IDLE; ``tools/bench_telemetry.py`` measures it):
-one ``send_columns`` per series a flush, ~40-50 us each (the scalar columns skip the
-archetype's ``.columns()`` argument checks, ~2x that), the scene at ``draw_hz`` a few more.
-A non-finite value is not logged: that row of the series is an empty batch.
-
-rerun itself is imported only when a method that needs it runs (the station's process
-imports this package for the sinks' tick side and never loads rerun).
+:class:`SideEncoder` turns a block of rows (N, row width) into :class:`Columns` (an entity path,
+its ``station_time`` index, its component columns); :func:`send` hands each to
+``rr.send_columns``. Which rerun names it relies on, and what it costs: docs/TELEMETRY.md.
+rerun is imported only when a method that needs it runs (a station's process never does).
 """
 
 from __future__ import annotations
@@ -85,28 +72,21 @@ def scalar_column(values: np.ndarray) -> Any:
     return r.ComponentColumn(r.Scalars.descriptor_scalars(), batch, lengths=finite.astype(np.int32))
 
 
-def send(rec: rr.RecordingStream, columns: Iterable[Columns], pause: Callable[[float], None] | None = None) -> int:
+def send(rec: rr.RecordingStream, columns: Iterable[Columns], pause: Callable[[float], None] | None = None) -> None:
     """``rr.send_columns`` each of ``columns`` into ``rec``; ``pause(0)`` before each (an
-    in-process sink hands the GIL to a waking tick thread between native calls). Returns
-    the number of calls. ``strict=True``: a bad column raises (the sink counts and reports
-    it) instead of rerun's default of a logged warning."""
+    in-process sink hands the GIL to a waking tick thread between native calls). ``strict=True``:
+    a bad column raises (the sink counts and reports it) instead of rerun's logged warning."""
     r = rerun_module()
-    n = 0
     for c in columns:
         if pause is not None:
             pause(0)
         r.send_columns(c.path, indexes=[c.index], columns=c.components, recording=rec, strict=True)
-        n += 1
-    return n
 
 
 class SideEncoder:
-    """Turns one station's rows into rerun columns (the layout of :mod:`.layout`).
-
-    Pure apart from ``_last_frame`` (the draw decimation state), so the live sinks and a
-    recording of a trace draw the same thing. ``lengths``: the arm's n link lengths (m, base
-    to tip, :func:`.layout.link_lengths`); the schema's joint columns must be n wide.
-    """
+    """Turns one station's rows into rerun columns (the layout of :mod:`.layout`), pure apart from
+    ``_last_frame`` (the draw decimation state), so the live sinks and a recording of a trace draw
+    the same. ``lengths``: the arm's n link lengths (m, base to tip); the joint columns are n wide."""
 
     def __init__(
         self,
@@ -139,10 +119,8 @@ class SideEncoder:
         self.series = series_paths(side, schema, series)
         self._cols = np.array([col for _, _, col, _ in self.series], dtype=np.int64)
         self.q_col = "q_l" if side == "local" else "q_r"
-        self.ghost_col = "setpoint" if side == "local" else "q_l_seen"
+        self.ghost_col, self.ghost_name = ("setpoint", "setpoint") if side == "local" else ("q_l_seen", "target")
         self._last_frame: float | None = None
-
-    # -- static part ----------------------------------------------------------------------
 
     def log_static(self, rec: rr.RecordingStream) -> None:
         """Series names and colours, scene styles, the base marker and the wall (static)."""
@@ -159,43 +137,26 @@ class SideEncoder:
         rec.log(f"{pre}/arm", r.LineStrips2D.from_fields(colors=[c], radii=[0.015], draw_order=[20.0]), static=True)
         rec.log(f"{pre}/joints", r.Points2D.from_fields(colors=[c], radii=[0.03], draw_order=[30.0]), static=True)
         label = "local (master)" if self.side == "local" else "remote"
-        rec.log(
-            f"{pre}/base",
-            r.LineStrips2D(
-                [[(ox - 0.15, oy), (ox + 0.15, oy)]],
-                colors=[COLORS["wall"]],
-                radii=[0.01],
-                labels=[label],
-                show_labels=True,
-            ),
-            static=True,
-        )
+        base = [[(ox - 0.15, oy), (ox + 0.15, oy)]]
+        marker = r.LineStrips2D(base, colors=[COLORS["wall"]], radii=[0.01], labels=[label], show_labels=True)
+        rec.log(f"{pre}/base", marker, static=True)
         ghost = (*c, 90) if self.side == "remote" else (*COLORS["setpoint"], 110)
-        rec.log(
-            f"{pre}/{'setpoint' if self.side == 'local' else 'target'}",
-            r.LineStrips2D.from_fields(colors=[ghost], radii=[0.012], draw_order=[10.0]),
-            static=True,
-        )
+        ghost_style = r.LineStrips2D.from_fields(colors=[ghost], radii=[0.012], draw_order=[10.0])
+        rec.log(f"{pre}/{self.ghost_name}", ghost_style, static=True)
         if self.side == "remote":
             if self.wall_x is not None:
                 x = ox + self.wall_x
                 top = oy - reach(self.lengths) - 0.1
-                rec.log(
-                    f"{pre}/wall",
-                    r.LineStrips2D([[(x, oy + 0.3), (x, top)]], colors=[(*COLORS["wall"], 160)], radii=[0.02]),
-                    r.Points2D(
-                        [(x, top)], radii=[0.001], labels=["wall (collides with the end effector)"], show_labels=True
-                    ),
-                    static=True,
+                wall = r.LineStrips2D([[(x, oy + 0.3), (x, top)]], colors=[(*COLORS["wall"], 160)], radii=[0.02])
+                note = r.Points2D(
+                    [(x, top)], radii=[0.001], labels=["wall (collides with the end effector)"], show_labels=True
                 )
+                rec.log(f"{pre}/wall", wall, note, static=True)
             rec.log(f"{pre}/contact", r.Points2D.from_fields(colors=[COLORS["force"]], radii=[0.035]), static=True)
             rec.log(f"{pre}/force", r.Arrows2D.from_fields(colors=[COLORS["force"]], radii=[0.012]), static=True)
 
-    # -- per block ------------------------------------------------------------------------
-
     def columns(self, block: np.ndarray) -> list[Columns]:
-        """Everything of a block of rows (N, row width): the scalar series every row, the
-        scene at ``draw_hz``."""
+        """Everything of a block of rows (N, row width): the scalar series every row, the scene at ``draw_hz``."""
         if len(block) == 0:
             return []
         return self.scalar_columns(block) + self.scene_columns(block_arrays(self.schema, block))
@@ -219,10 +180,6 @@ class SideEncoder:
         self._last_frame = float(slot[-1])
         return np.nonzero(slot != prev)[0]
 
-    def _arm_xy(self, q: np.ndarray) -> np.ndarray:
-        """Scene points (N, n + 1, 2) base, joints 2 ... n, tip of joint angles q (N, n)."""
-        return chain_points(self.lengths, q, self.origin)
-
     def scene_columns(self, arrays: Mapping[str, np.ndarray]) -> list[Columns]:
         """The 2-D scene of the rows picked by :meth:`frames` (none when no frame is due).
         A row without a drawing (non-finite angles, no contact) is an empty list: it clears
@@ -238,26 +195,21 @@ class SideEncoder:
         index = time_column(t[idx])
         q = np.asarray(arrays[self.q_col][idx], dtype=np.float64)
         good = np.isfinite(q).all(axis=1)
-        arm = self._arm_xy(q[good])
+        arm = chain_points(self.lengths, q[good], self.origin)
         ones = good.astype(np.int32)
-        out = [
-            Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones)),
-            Columns(
-                f"{pre}/joints",
-                index,
-                r.Points2D.columns(positions=arm.reshape(-1, 2)).partition((self.joints + 1) * ones),
-            ),
-        ]
+        joints = r.Points2D.columns(positions=arm.reshape(-1, 2)).partition((self.joints + 1) * ones)
+        out = [Columns(f"{pre}/arm", index, r.LineStrips2D.columns(strips=arm).partition(ones))]
+        out.append(Columns(f"{pre}/joints", index, joints))
         if self.ghost_col in arrays:
             g = np.asarray(arrays[self.ghost_col][idx], dtype=np.float64)
             ok = np.isfinite(g).all(axis=1)
-            name = "setpoint" if self.side == "local" else "target"
-            strips = r.LineStrips2D.columns(strips=self._arm_xy(g[ok])).partition(ok.astype(np.int32))
-            out.append(Columns(f"{pre}/{name}", index, strips))
+            ghost = chain_points(self.lengths, g[ok], self.origin)
+            strips = r.LineStrips2D.columns(strips=ghost).partition(ok.astype(np.int32))
+            out.append(Columns(f"{pre}/{self.ghost_name}", index, strips))
         if self.side == "remote" and "f_contact" in arrays:
             f = np.asarray(arrays["f_contact"][idx], dtype=np.float64)
             touch = good & np.isfinite(f).all(axis=1) & ((f[:, 0] != 0.0) | (f[:, 1] != 0.0))
-            where = self._arm_xy(q[touch])[:, -1, :] if touch.any() else np.zeros((0, 2))
+            where = chain_points(self.lengths, q[touch], self.origin)[:, -1, :] if touch.any() else np.zeros((0, 2))
             if self.wall_x is not None:
                 where[:, 0] = self.origin[0] + self.wall_x
             vectors = f[touch] * np.array([self.force_scale, -self.force_scale])
