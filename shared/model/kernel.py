@@ -2,49 +2,17 @@
 # other and share the packed layouts (G_*, P_*); splitting them would spell the layouts twice.
 """The compiled kernel: chain dynamics, the control laws and one integrator step on packed float64 arrays.
 
-One implementation of the maths of :mod:`teleop.shared.model.chain` (dynamics) and
-:mod:`teleop.shared.model.laws` (Law 1, Law 2, PD+d, the hold) for n joints, written in the
-subset of Python that numba compiles (scalars, loops, ``math``, flat float64 arrays). With numba
-installed every function is compiled (``numba.njit(cache=True)``; the inner ones without
-reference counting, :func:`_jit`); without it (or with
-``TELEOP_NO_NUMBA=1``) the same source runs as plain Python, slower but the same numbers.
+The maths of :mod:`teleop.shared.model.chain` and :mod:`teleop.shared.model.laws` for n joints, in
+the subset of Python numba compiles; how it runs (AOT build, JIT, plain Python) and why is in
+docs/ARCHITECTURE.md, the dynamics in docs/PAPER.md ("n joints"). Everything travels in a few flat
+arrays (offsets ``P_*``, ``G_*``, ...; built by the ``pack_*`` functions):
 
-Calls from Python pay for unboxing each argument, so everything travels in a few flat arrays
-(the offsets are the ``P_*``, ``G_*`` constants below; build them with the ``pack_*`` functions):
-
-* ``plant`` (:func:`pack_plant`): ``[n, gravity, Theta (p), friction (n)]``, the truth a model
-  plant integrates (p = n (n + 3) / 2, Theta in the layout of :mod:`~teleop.shared.model.chain`).
-* ``gains`` (:func:`pack_gains`; the laws of :mod:`teleop.shared.model.laws` pack theirs): the law's kind, n, gravity, its gains, a
-  torque-limit flag, the limits (n) and the nominal Theta0 (p).
-* ``x`` (:func:`pack_state`), length 6 n: ``[q, dq, e, de, w0, tau_extra]``: own joint positions
-  (rad) and velocities (rad/s), coordination error and its derivative (rad, rad/s), the nominal
-  disturbance w0 (N m, Law 1 only) and the torque added to the law's before the plant step
-  (N m: the operator's and the disturbance on the local arm, minus tau_e on the remote one).
-* ``out``, length 2 n + 1: ``[tau (n), s (n), saturated]``, written by the law.
-
-Entry points (each writes into its array arguments and returns nothing):
-
-* :func:`law_torque` (gains, x, out): the law's torque and sliding variable.
-* :func:`plant_step` (plant, x, tau, dt): one semi-implicit Euler step of the chain (velocity
-  first), updating q and dq in ``x``.
-* :func:`tick` (plant, gains, x, dt, out): law, then the plant step with ``tau + tau_extra``.
-* :func:`coupled` (gains, hold, safety, x, alpha, out): a station's applied torque of one tick (the
-  law blended with the hold, the faults, the soft limits, the rate limit, the saturation).
-* :func:`wall_step` (plant, wall, x, tau, dt, contact): one step of the chain with its end-effector
-  circle against a wall (penalty contact, Coulomb friction; :mod:`teleop.shared.model.contact`).
-
-Dynamics: in absolute link angles ``phi = S q`` the chain is ``D(phi) phi'' + h(phi, phi') =
-S^-T (tau - F q')`` (``M = S^T D S``); D (n x n, ``D_ii = J_i``, ``D_ij = b_ij cos(phi_i - phi_j)``)
-is factored by one Cholesky decomposition and ``q'' = S^-1 phi''``. The laws' model term
-``Y Theta_hat`` is evaluated in O(n^2) without forming Y: the regressor in absolute angles has at
-most two non-zeros per column, and ``Y^T s = R^T (S s)``.
-
-The first use in a process compiles (about :data:`COLD_COMPILE_S` s) or loads the compiled code
-from numba's cache (``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``); :func:`warm` does
-that up front for the stations' entry points (a station calls it, so no tick loads code) and
-says so on stderr when the cache is cold; :func:`warm_engine` does it for :func:`run_scenario`
-alone. ``pack_plant`` and ``pack_gains`` call :func:`warm` only when the cache is cold (a first
-run compiles up front, with its notice); with a warm cache each function loads on first use.
+* ``plant`` (:func:`pack_plant`): ``[n, gravity, Theta (p), friction (n)]``, p = n (n + 3) / 2.
+* ``gains`` (:func:`pack_gains`): the law's kind, n, gravity, its gains, a torque-limit flag, the
+  limits (n) and the nominal Theta0 (p).
+* ``x`` (:func:`pack_state`, 6 n): ``[q, dq, e, de, w0, tau_extra]`` (rad, rad/s, rad, rad/s,
+  N m, N m: the torque added to the law's before the plant step).
+* ``out`` (2 n + 1): ``[tau (n), s (n), saturated]``, written by the law.
 
 Threads: the kernel functions touch nothing but their array arguments (the caller's thread owns
 those); :func:`warm` runs once under a lock, and its only helper thread (a timer, used when the
@@ -91,15 +59,11 @@ __all__ = [
 ]
 
 
-AOT_MODULE = "teleop.shared.model._kernel_compiled"
-"""The ahead-of-time build of the entry points (``python -m teleop.shared.model.kernel --aot``;
-``make`` builds it): an extension module beside this file, used when its source tag matches."""
+AOT_MODULE = "teleop.shared.model._kernel_compiled"  # the entry points' AOT build (``make kernel``), beside this file
 
 
 def _source_tag() -> int:
-    """What an AOT build must match, as a 60-bit integer: the SHA-256 of this file, numpy's version
-    (the arrays' layout the build reads) and this machine's CPU (model and flags: the build is
-    compiled for it, and another CPU could lack an instruction it uses)."""
+    """What an AOT build must match (60 bits): the SHA-256 of this file, numpy's version and this CPU."""
     digest = hashlib.sha256()
     with open(__file__, "rb") as f:
         digest.update(f.read())
@@ -124,7 +88,7 @@ def _flag(name: str) -> bool:
 
 def _load_aot() -> Any:
     """The AOT module when it exists, is allowed (``TELEOP_NO_NUMBA``, ``TELEOP_NO_AOT`` unset) and
-    was built from this very source; None otherwise (then numba's JIT, or plain Python)."""
+    was built from this very source; None otherwise."""
     if _flag("TELEOP_NO_NUMBA") or _flag("TELEOP_NO_AOT"):
         return None
     try:
@@ -146,43 +110,31 @@ def _load_numba() -> Any:
 
 _aot = _load_aot()
 _numba = _load_numba()
-COMPILED: bool = _numba is not None or _aot is not None
-"""True when the kernel is compiled (numba's JIT, or its AOT build), False when it runs as plain Python."""
-MODE: str = "aot" if _aot is not None else "jit" if _numba is not None else "python"
-"""How the entry points run: ``"aot"`` (the build beside this file, no numba import, no compile),
-``"jit"`` (numba, its cache in ``__pycache__``) or ``"python"``."""
+COMPILED: bool = _numba is not None or _aot is not None  # False: plain Python
+MODE: str = "aot" if _aot is not None else "jit" if _numba is not None else "python"  # docs/ARCHITECTURE.md
 
-COLD_COMPILE_S = 6.0
-"""A cold compile of the entry points, measured on the project's 2-core VM (s, rounded up)."""
+COLD_COMPILE_S = 6.0  # s: a cold compile of the entry points on the project's 2-core VM, rounded up
 
 
 def _jit(func: Callable[..., Any]) -> Callable[..., Any]:
-    """The kernel's inner functions: ``numba.njit(cache=True, _nrt=False)`` when numba imports, the
-    function itself otherwise.
+    """The inner functions: ``numba.njit(cache=True, _nrt=False)`` when numba imports, else the function.
 
-    Without numba's reference counting: every array these functions see is an argument or a view
-    of one, owned by the caller for the whole call, and none of them allocates. Measured on
-    ``run_scenario`` (paper-law2, 35 s; perf): the atomic increments and decrements of views and
-    array arguments took 42 % of the run, and the run took 0.33 s with them, 0.19 s without
-    (the same trace, bit for bit). The entry points that allocate use :func:`_jit_entry`.
+    No reference counting (none allocates; every array is the caller's): on ``run_scenario``
+    (paper-law2, 35 s) its atomic counts took 42 % of the run, 0.33 s with them, 0.19 s without.
     """
     if _numba is None:
         return func
     return _numba.njit(cache=True, _nrt=False)(func)
 
 
-_AOT_EXPORTS: dict[str, tuple[str, Callable[..., Any]]] = {}
-"""Each entry point's numba signature and Python source, for the AOT build (:func:`build_aot`)."""
+_AOT_EXPORTS: dict[str, tuple[str, Callable[..., Any]]] = {}  # name: (numba signature, Python source)
 
 
 def _jit_entry(signature: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """The entry points called from Python, which allocate their scratch: ``numba.njit(cache=True)``
-    (JIT), the AOT build's function of the same name (AOT), the function itself (plain Python).
-    ``signature`` (numba's, e.g. ``"void(f8[:], f8)"``) is what the AOT build exports. Its functions
-    do not check their arguments: an array of another dtype or dimension, or a list, gives wrong
-    numbers or a crash (the JIT would compile for it, or raise TypeError). Callers pass float64 /
-    int64 numpy arrays of the declared dimensions (the ``pack_*`` functions build them), and
-    ``tests/test_kernel.py`` runs the callers through a checker of these signatures.
+    """The entry points called from Python (they allocate their scratch): numba's JIT, the AOT build's
+    function of the same name, or the function itself. ``signature`` (numba's, e.g. ``"void(f8[:],
+    f8)"``) is what the AOT build exports; it checks no argument (another dtype or dimension gives
+    wrong numbers or a crash), so callers pass float64 / int64 arrays of the declared dimensions.
     """
 
     def decorate(func: Callable[..., Any]) -> Callable[..., Any]:
@@ -274,11 +226,8 @@ def _model_term(
     model: np.ndarray,
     ws: np.ndarray,
 ) -> None:
-    """laws.sliding_model_term for n joints: s = q' - xi and Y(q, q', xi, xi') Theta_hat into ``model``.
-
-    ``theta0[t0:t0 + p]`` is Theta0; Theta_hat = Theta0 - scale Y^T s (eq. 18). O(n^2).
-    ``ws``: scratch of at least 6 n + 3 p floats.
-    """
+    """s = q' - xi and Y(q, q', xi, xi') Theta_hat into ``model``, Theta_hat = Theta0 - scale Y^T s
+    (eq. 18, Theta0 at ``theta0[t0:]``), in O(n^2). ``ws``: scratch of 6 n + 3 p floats."""
     p = n * (n + 3) // 2
     phi = ws[:n]
     w = ws[n : 2 * n]
@@ -376,18 +325,14 @@ def _div(a: float, b: float) -> float:
     return a / b
 
 
-FD_WS_EXTRA = 6
-"""The forward dynamics' scratch is ``n^2 + FD_WS_EXTRA n`` floats (:func:`_fd_prepare`)."""
+FD_WS_EXTRA = 6  # the forward dynamics' scratch is n^2 + FD_WS_EXTRA n floats (_fd_prepare)
 
 
 @_jit
 def _fd_prepare(plant: np.ndarray, q: np.ndarray, dq: np.ndarray, ws: np.ndarray) -> None:
-    """What the forward dynamics at (q, dq) needs whatever the torque: into ``ws`` (n^2 + 6 n floats),
-    ``[cos phi (n), sin phi (n), w (n), bias (n), rhs (n), L (n x n)]`` with ``phi = S q`` and
-    ``w = S q'`` the absolute link angles and rates, ``bias = g + h`` in absolute angles and L the
-    Cholesky factor of D(phi). One cosine and one sine per link: ``cos(phi_i - phi_j)`` and
-    ``sin(phi_i - phi_j)`` follow by the difference formulas. :func:`_fd_solve` then costs no trig.
-    """
+    """The torque-free part of the forward dynamics at (q, dq) into ``ws`` (n^2 + 6 n floats): ``[cos phi,
+    sin phi, w = S q', bias = g + h (absolute angles), rhs, L (n x n, the Cholesky factor of D)]``,
+    with one cosine and one sine per link (the differences by the difference formulas)."""
     n = int(plant[P_N])
     gravity = plant[P_GRAVITY]
     a0 = P_THETA + n * (n + 1) // 2
@@ -429,12 +374,8 @@ def _fd_prepare(plant: np.ndarray, q: np.ndarray, dq: np.ndarray, ws: np.ndarray
 
 @_jit
 def _fd_solve(plant: np.ndarray, dq: np.ndarray, tau: np.ndarray, ddq: np.ndarray, ws: np.ndarray) -> None:
-    """q'' = M^-1 (tau - C q' - g - F q') into ``ddq`` (rad/s^2) from :func:`_fd_prepare`'s ``ws``:
-    D phi'' = S^-T (tau - F q') - bias, by the two triangular solves, then q'' = S^-1 phi''.
-
-    A singular D (an arm whose links cannot be told apart, a zero pivot) gives non-finite q''
-    (inf or NaN, never an exception: the caller's finiteness checks see a diverged plant).
-    """
+    """q'' = M^-1 (tau - C q' - g - F q') into ``ddq`` (rad/s^2) from :func:`_fd_prepare`'s ``ws``: D phi''
+    = S^-T (tau - F q') - bias, then q'' = S^-1 phi''. A singular D gives inf or NaN, never an exception."""
     n = int(plant[P_N])
     f0 = P_THETA + n * (n + 3) // 2
     d0 = 5 * n
@@ -460,22 +401,11 @@ def _fd_solve(plant: np.ndarray, dq: np.ndarray, tau: np.ndarray, ddq: np.ndarra
 
 
 @_jit
-def _forward_dynamics(
-    plant: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, ddq: np.ndarray, ws: np.ndarray
-) -> None:
-    """q'' = M^-1 (tau - C q' - g - F q') into ``ddq`` (rad/s^2), via D phi'' = S^-T (tau - F q') - h.
-
-    ``ws``: scratch of at least n^2 + 6 n floats (:data:`FD_WS_EXTRA`).
-    """
-    _fd_prepare(plant, q, dq, ws)
-    _fd_solve(plant, dq, tau, ddq, ws)
-
-
-@_jit
 def _plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, ws: np.ndarray) -> None:
     n = int(plant[P_N])
     ddq = ws[:n]
-    _forward_dynamics(plant, x[:n], x[n : 2 * n], tau, ddq, ws[n:])
+    _fd_prepare(plant, x[:n], x[n : 2 * n], ws[n:])
+    _fd_solve(plant, x[n : 2 * n], tau, ddq, ws[n:])
     for i in range(n):
         v = x[n + i] + dt * ddq[i]
         x[n + i] = v
@@ -494,11 +424,8 @@ def plant_step(plant: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float) -> 
 
 @_jit
 def _law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray, ws: np.ndarray) -> None:
-    """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into ``out[2n]``.
-
-    As laws.py: Law 1 (FiniteTimeLaw.step), Law 2 (DelayedFiniteTimeLaw.step), PD+d (PDdLaw.step,
-    s = q'), the hold (hold_torque, s = 0).
-    """
+    """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into
+    ``out[2n]``: Law 1, Law 2, PD+d (s = q') or the hold (s = 0), by ``gains[G_KIND]``."""
     kind = int(gains[G_KIND])
     n = int(gains[G_N])
     gravity = gains[G_GRAVITY]
@@ -574,11 +501,7 @@ def _law_ws(n: int) -> int:
 
 @_jit_entry("void(f8[:], f8[:], f8[:])")
 def law_torque(gains: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
-    """The law's torque (N m) into ``out[:n]``, s (rad/s) into ``out[n:2n]``, saturated (0/1) into ``out[2n]``.
-
-    As laws.py: Law 1 (FiniteTimeLaw.step), Law 2 (DelayedFiniteTimeLaw.step), PD+d (PDdLaw.step,
-    s = q'), the hold (hold_torque, s = 0).
-    """
+    """:func:`_law_torque` with its own scratch."""
     _law_torque(gains, x, out, np.empty(_law_ws(int(gains[G_N]))))
 
 
@@ -621,7 +544,6 @@ def _finite(v: np.ndarray, a: int, b: int) -> bool:
 
 @_jit
 def _coupled_ws(n: int) -> int:
-    """The length of :func:`_coupled`'s scratch."""
     return 8 * n + 1 + _law_ws(n)
 
 
@@ -638,17 +560,13 @@ def _coupled(
     gains: np.ndarray, hold: np.ndarray, safety: np.ndarray, x: np.ndarray, alpha: float, out: np.ndarray,
     ws: np.ndarray,
 ) -> None:  # fmt: skip
-    """A station's applied torque of one tick (teleop.shared.core.station.Station._forces, its torque part).
+    """A station's applied torque of one tick (the torque part of ``Station._forces``).
 
-    ``x`` (6 n): ``[q, dq, peer_q, peer_dq, w0, tau_prev]``; ``tau_prev`` (the last applied torque)
-    is replaced by this tick's. ``out`` (3 n + 3): ``[tau (n), s (n), e (n), saturated, alpha, fault]``.
-
-    The law's torque (``gains``) blended by ``alpha`` with the hold's (``hold``), saturated at the
-    side's limit; a non-finite law input (e = peer_q - q, de = peer_dq - dq, w0) or output sets
-    ``fault`` (1.0) and uses the hold, with alpha returned 0, e zero and s = q' (the hold's); a
-    non-finite hold zeroes the torque (a fault only when alpha <= 0). Then the soft joint limits'
-    push (``safety``), the rate limit from ``tau_prev`` and the side's limit again. ``ws``: scratch
-    of :func:`_coupled_ws` floats.
+    ``x`` (6 n): ``[q, dq, peer_q, peer_dq, w0, tau_prev]``, ``tau_prev`` replaced by this tick's
+    torque; ``out`` (3 n + 3): ``[tau (n), s (n), e (n), saturated, alpha, fault]``. The law blended
+    by ``alpha`` with the hold and saturated; a non-finite law input or output is a fault and uses
+    the hold (alpha 0, e 0, s = q'); a non-finite hold gives zero torque (a fault when alpha <= 0).
+    Then the soft joint limits, the rate limit from ``tau_prev`` and the side's limit again.
     """
     n = int(gains[G_N])
     lim0 = S_HEAD + 2 * n
@@ -746,9 +664,7 @@ def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: 
     """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
 
 
-# -- the compiled wall (fast-wall) ------------------------------------------------------------
-# Here rather than in a module of its own: numba's cache checks only the file a function is
-# defined in, so a contact module calling _forward_dynamics would keep stale code when this changes.
+# -- the compiled wall (fast-wall): here, as numba's cache checks only the file a function is in --
 
 W_X0 = 0  # wall (pack_wall): the face x (m); the wall occupies x >= W_X0 within [y_min, y_max]
 W_Y_MIN = 1  # m
@@ -772,13 +688,10 @@ C_HEAD = 7  # then tau_e (n) = -J^T F averaged over the step (N m)
 
 @_jit
 def _wall_geometry(wall: np.ndarray, n: int, fd: np.ndarray, g: np.ndarray) -> float:
-    """Overlap (m, <= 0: apart) of the end-effector circle with the wall slab, at the state whose
-    :func:`_fd_prepare` is ``fd`` (its cos phi, sin phi and w: no trig here).
-
-    Writes ``g = [ex, ey, vx, vy, nx, ny, J^T n (n), J^T t (n)]``: the circle's centre (m) and
-    velocity (m/s), the outward unit normal of the wall at the nearest point, and the joint
-    torques of a unit force along the normal and along the tangent ``t = (-n_y, n_x)``.
-    """
+    """Overlap (m, <= 0: apart) of the end-effector circle with the wall slab, at :func:`_fd_prepare`'s
+    ``fd``. Writes ``g = [ex, ey, vx, vy, nx, ny, J^T n (n), J^T t (n)]``: the centre (m), its velocity
+    (m/s), the wall's outward normal at the nearest point and the joint torques of unit forces along
+    the normal and the tangent ``t = (-n_y, n_x)``."""
     l0 = W_HEAD
     ex = ey = vx = vy = 0.0
     for i in range(n):
@@ -812,7 +725,6 @@ def _wall_geometry(wall: np.ndarray, n: int, fd: np.ndarray, g: np.ndarray) -> f
 
 @_jit
 def _wall_ws(n: int) -> int:
-    """The length of :func:`_wall_step`'s scratch."""
     return 6 + 6 * n + n * n + FD_WS_EXTRA * n
 
 
@@ -826,27 +738,13 @@ def wall_step(plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarra
 def _wall_step(
     plant: np.ndarray, wall: np.ndarray, x: np.ndarray, tau: np.ndarray, dt: float, c: np.ndarray, ws: np.ndarray
 ) -> None:
-    """One step of dt (s) of the chain against the wall, in ``wall[W_SUBSTEPS]`` semi-implicit Euler
-    substeps, each under ``tau + J^T F`` with F the contact force at the substep's start.
-
-    Contact (a penalty written as a natural frequency and damping ratio of the contact mode, as
-    MuJoCo's solref or Box2D's soft contact): with ``a_n = M^-1 J^T n`` the joint acceleration of
-    a unit normal force, ``m_n = 1 / (J^T n . a_n)`` is the end effector's effective mass along the
-    normal; ``F_n = max(0, m_n (omega^2 d - 2 zeta omega v_n))`` for the overlap d and normal speed
-    v_n (> 0: leaving). Tangentially a stick spring of the same frequency (mass m_t along t) pulls
-    toward the anchor set where the contact began, capped at ``mu F_n``; beyond the cap the anchor
-    slides (Coulomb slip). The stiffness so follows the arm (a 2 kg arm and a 50 g stylus get the
-    same stable, critically damped contact at the same substep).
+    """One step of dt (s) of the chain against the wall in ``wall[W_SUBSTEPS]`` semi-implicit Euler
+    substeps, each under ``tau + J^T F`` (the contact model: :mod:`teleop.shared.model.contact`).
 
     Updates q, dq in ``x``; writes the step's mean force, contact flag, last overlap and mean
-    tau_e = -J^T F into ``c`` (layout ``C_*``, length ``C_HEAD + n``, zeros to start), which also
-    carries the stick anchor from one call to the next. ``ws``: scratch of :func:`_wall_ws` floats.
-
-    Each substep evaluates the dynamics' trig once (:func:`_fd_prepare`): the free acceleration
-    and, in contact, the responses to the unit forces are three solves of the same factor. An arm
-    that cannot push along the normal (J^T n = 0: stretched straight at the wall) has an infinite
-    effective mass: the force and so the state become non-finite (a diverged plant), never an
-    exception.
+    tau_e = -J^T F into ``c`` (``C_*``, zeros to start; it carries the stick anchor between calls).
+    In contact the unit-force responses are two more solves of the same factor. J^T n = 0 (an arm
+    stretched at the wall) gives a non-finite state, never an exception.
     """
     n = int(plant[P_N])
     m = int(wall[W_SUBSTEPS])
@@ -918,9 +816,7 @@ def _wall_step(
     c[C_PEN] = pen
 
 
-# -- the whole scenario (the simulator's kernel engine) ----------------------------------------
-# Here rather than in a module of its own, for the reason the wall is: numba's cache checks only
-# the file a function is defined in, and these functions call coupled, wall_step and _plant_step.
+# -- the whole scenario (the simulator's kernel engine; here for the wall's reason) -------------
 # The arrays are packed by teleop.shared.core.kernel_engine, which says what each mirrors.
 
 WAITING, RAMPING, COUPLED, HOLDING = 0.0, 1.0, 2.0, 3.0  # coupling.CouplingMode
@@ -969,13 +865,8 @@ V_TOP = 16  # newest accepted seq (-1: none yet)
 V_NEWEST_TS = 17  # its t_sample
 V_NEWEST_T = 18  # its receive time
 V_NEWEST_SRC = 19  # the sender's tick of it
-V_FAULTS = 20  # counters (PeerCoupling's of the same names)
-V_HOLDS = 21
-V_VELOCITY_TRIPS = 22
-V_STALLS = 23
-V_IMPLAUSIBLE = 24
-V_RECEIVED = 25
-V_SUSPICIOUS = 26
+# the counters, PeerCoupling's of the names in ENGINE_STATS, in that order
+V_FAULTS, V_HOLDS, V_VELOCITY_TRIPS, V_STALLS, V_IMPLAUSIBLE, V_RECEIVED, V_SUSPICIOUS = range(20, 27)
 V_D_START, V_D_COUNT, V_D_FILTERED = 27, 28, 29  # the peer-velocity estimator's ring
 V_R_START, V_R_COUNT, V_R_FILTERED = 30, 31, 32  # the dt_s/dt estimator's ring
 V_REASONS = 33  # hold_reasons by code (10 slots)
@@ -1290,17 +1181,11 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
                     arr: np.ndarray, cur: int, peer_rows: np.ndarray, peer_hold: np.ndarray, xp: np.ndarray,
                     xc: np.ndarray, cout: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray,
                     rvs: np.ndarray, ws: np.ndarray) -> int:  # fmt: skip
-    """Station.step of one side at tick k (t = k dt, no catch-up: the simulator never misses a tick)
-    up to the plant step: the arrivals received, the plant's state ``xp`` sampled into ``q``, ``dq``,
-    the coupling updated, the applied torque (``cout``), the operator's torque (``extra``), the
-    disturbance ``w`` and the set-point (``target``, NaN without one); the net torque on the plant
-    into ``net``. Returns the arrivals cursor.
-
-    ``ws`` is the side's work row (:func:`_ws_width`): ``[one, q, dq, extra, w, net, target]`` (1,
-    then n each), then the scratch of one tick's stages. The parts of a tick (this,
-    :func:`_station_plant`, :func:`_station_row`) take the row, not its slices: every array argument
-    of a compiled call is a struct of 7 fields, and passing the slices apart cost the kernel engine
-    ~8 % (paper-law2 fast-wall 35 s, side by side).
+    """Station.step of one side at tick k (t = k dt) up to the plant step: the arrivals received, ``xp``
+    sampled, the coupling updated, the applied torque (``cout``), the operator's torque, the
+    disturbance, the set-point and the net torque, into the side's work row ``ws`` (:func:`_ws_width`).
+    Returns the arrivals cursor. The parts of a tick take the row, not its slices: each array
+    argument is a struct of 7 fields, and passing the slices cost the kernel engine ~8 %.
     """
     one, q, dq, extra = ws[:1], ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
     w, net, target = ws[1 + 3 * n : 1 + 4 * n], ws[1 + 4 * n : 1 + 5 * n], ws[1 + 5 * n : 1 + 6 * n]
@@ -1372,33 +1257,29 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
 @_jit
 def _station_plant(dt: float, n: int, st: np.ndarray, cp: np.ndarray, plant: np.ndarray, wall: np.ndarray,
                    xp: np.ndarray, c: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
-    """The plant step of a compiled plant under ``net`` (WallPlant.step or ModelPlant.step): a
-    non-finite result keeps the sampled position ``q``, stops the arm and counts a fault.
-    ``ws``: :func:`_station_sample`'s."""
+    """WallPlant.step or ModelPlant.step under ``net``: a non-finite result keeps the sampled
+    position, stops the arm and counts a fault. ``ws``: :func:`_station_sample`'s."""
     q, net, scratch = ws[1 : 1 + n], ws[1 + 4 * n : 1 + 5 * n], ws[1 + 6 * n :]
-    if cp[E_WALL] == PLANT_WALL:  # WallPlant.step
+    wall_on = cp[E_WALL] == PLANT_WALL
+    if wall_on:
         _wall_step(plant, wall, xp, net, dt, c, scratch)
-        if not (_finite(xp, 0, 2 * n) and _finite(c, 0, C_HEAD)):
-            for i in range(n):
-                xp[i] = q[i]
-                xp[n + i] = 0.0
+    else:
+        _plant_step(plant, xp, net, dt, scratch)
+    if not (_finite(xp, 0, 2 * n) and (not wall_on or _finite(c, 0, C_HEAD))):
+        for i in range(n):
+            xp[i] = q[i]
+            xp[n + i] = 0.0
+        if wall_on:
             for i in range(c.shape[0]):
                 c[i] = 0.0
-            _fault(st)
-    else:  # ModelPlant.step
-        _plant_step(plant, xp, net, dt, scratch)
-        if not _finite(xp, 0, 2 * n):
-            for i in range(n):
-                xp[i] = q[i]
-                xp[n + i] = 0.0
-            _fault(st)
+        _fault(st)
 
 
 @_jit
 def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, rows: np.ndarray,
                  hold_hist: np.ndarray, cout: np.ndarray, c: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
-    """The end of Station.step after the plant step: the trace row ``rows[k]`` (the remote's contact
-    from ``c``) and the hold code sent at tick k into ``hold_hist[k]``. ``ws``: :func:`_station_sample`'s."""
+    """The end of Station.step: the trace row ``rows[k]`` (the remote's contact from ``c``) and the
+    hold code sent at tick k into ``hold_hist[k]``."""
     h = V_HEAD
     q, dq, extra = ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
     w, target = ws[1 + 3 * n : 1 + 4 * n], ws[1 + 5 * n : 1 + 6 * n]
@@ -1434,15 +1315,14 @@ def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.nda
 
 @_jit
 def _ws_width(n: int) -> int:
-    """The length of a side's ``ws`` row in :func:`_run_ticks`: ``[one, q, dq, extra, w, net, target]``
-    (1 + 6 n), then the scratch that one tick's stages share."""
+    """A side's work row: ``[one, q, dq, extra, w, net, target]`` (1 + 6 n), then the stages' scratch."""
     return 1 + 6 * n + max(_wall_ws(n), _coupled_ws(n), n * n + (FD_WS_EXTRA + 1) * n)
 
 
 @_jit
 def _start_side(n: int, cp: np.ndarray, st: np.ndarray, xp: np.ndarray, xc: np.ndarray) -> None:
-    """A side's state before its first tick: the station's (coupling waiting, or coupled on Theorem
-    2's initial history), its plant at (q0, dq0) in ``xp``, the last applied torque (the hold at q0) in ``xc``."""
+    """A side's state before its first tick (waiting, or coupled on Theorem 2's initial history), its
+    plant at (q0, dq0) in ``xp`` and the last applied torque (the hold at q0) in ``xc``."""
     v0 = E_HEAD
     for i in range(st.shape[0]):
         st[i] = 0.0
@@ -1506,7 +1386,7 @@ def _run_ticks(steps: int, dt: float, n: int, plants: np.ndarray, gains: np.ndar
                states: np.ndarray, hold_hist: np.ndarray, xp: np.ndarray, xc: np.ndarray, cout: np.ndarray,
                c: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray,
                ws: np.ndarray) -> None:  # fmt: skip
-    """run_scenario's loop over the ticks, on the arrays it allocated (no reference counting here)."""
+    """run_scenario's loop over the ticks, without reference counting."""
     cur_l = 0
     cur_r = 0
     # each side's rows and work arrays as views made once, outside the loop
@@ -1537,13 +1417,12 @@ H_WALL, H_DIST, H_OP, H_ROWS = 10, 11, 12, 13  # then one row each; H_ROWS rows 
 
 @_jit
 def _work_width(n: int) -> int:
-    """The length of a side's row of :func:`hybrid_tick`'s ``work``: ``[xp (6 n), xc (6 n), cout
-    (3 n + 3), c (C_HEAD + n), ws (:func:`_ws_width`)]``, the arrays :func:`run_scenario` allocates."""
+    """A side's row of :func:`hybrid_tick`'s ``work``: ``[xp (6 n), xc (6 n), cout (3 n + 3), c, ws]``."""
     return 15 * n + 3 + C_HEAD + n + _ws_width(n)
 
 
 def hybrid_work_width(n: int) -> int:
-    """The width of :func:`hybrid_tick`'s ``work`` for n joints (:func:`_work_width`, from Python)."""
+    """:func:`_work_width` from Python."""
     return int(_work_width(n))
 
 
@@ -1553,26 +1432,17 @@ def hybrid_work_width(n: int) -> int:
 def hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.ndarray, rows_l: np.ndarray,
                 rows_r: np.ndarray, states: np.ndarray, hold_hist: np.ndarray, work: np.ndarray, rings: np.ndarray,
                 io: np.ndarray) -> None:  # fmt: skip
-    """Tick k of :func:`run_scenario`'s run with the remote plant stepped by the caller between calls.
+    """Tick k of :func:`run_scenario`'s run, the remote plant stepped by the caller between calls.
 
-    Called for k = 0 ... ``steps``: the remote's end of tick k - 1 (k > 0; its plant's state and
-    contact after the step, which the caller wrote into ``io``), then the local station's whole
-    tick k and the remote's tick k up to its plant step (k < steps), whose net torque it leaves in
-    ``io``. The caller then steps its plant under that torque for dt (s) and writes the result.
-
-    ``params`` (:data:`H_ROWS`, width): two rows each of plants, gains, holds, safeties, couplings
-    (local, remote; the remote's ``E_WALL`` is :data:`PLANT_EXTERNAL`), then the wall, the
-    disturbances and the operator, as :func:`run_scenario` takes them. ``sched`` (2 + M_l + M_r, 2)
-    int64: row 0 the arrival cursors (local, remote; start at 0), row 1 (M_l, M_r), then
-    ``to_local`` and ``to_remote``. ``rows_l``, ``rows_r``, ``states`` as :func:`run_scenario`'s;
-    ``hold_hist`` (2, steps), ``work`` (2, :func:`_work_width`) and ``rings`` (2, cap, n + 3: the
-    velocity and rate estimators' rings, ``[t, t_rate, rate, q (n)]``) zeros to start, kept
-    between calls. ``io`` (4 n + 2): ``[phi, omega, f_contact (2), tau_e, link torques (n)]``:
-    the remote plant's absolute link angles (rad) and rates (rad/s, ``phi = S q``: the pymunk
-    bodies'), differenced here into q and dq as ``ArmWorld.q`` does, the wall's force on it (N,
-    world frame) and tau_e (N m), after the step (before the first call: its initial state, zero
-    contact); written back, the torque on each link (N m), ``net_i - net_{i+1}`` as
-    ``ArmWorld.step`` applies the net joint torque.
+    For k = 0 ... ``steps``: the remote's end of tick k - 1 (k > 0, from ``io``), the local's tick k
+    and the remote's up to its plant step, whose link torques it leaves in ``io``. ``params``
+    (:data:`H_ROWS`, width): two rows each of plants, gains, holds, safeties, couplings (the
+    remote's ``E_WALL`` :data:`PLANT_EXTERNAL`), then wall, disturbances, operator. ``sched``
+    (2 + M_l + M_r, 2) int64: the arrival cursors, (M_l, M_r), ``to_local``, ``to_remote``.
+    ``hold_hist`` (2, steps), ``work`` (2, :func:`_work_width`), ``rings`` (2, cap, n + 3:
+    ``[t, t_rate, rate, q (n)]``): zeros to start, kept between calls. ``io`` (4 n + 2): in, the
+    remote's absolute link angles (rad) and rates (rad/s), the wall's force (N, world frame) and
+    tau_e (N m); out, the torque on each link (N m, ``net_i - net_{i+1}``).
     """
     _hybrid_tick(k, steps, dt, params, sched, rows_l, rows_r, states, hold_hist, work, rings, io)
 
@@ -1581,7 +1451,7 @@ def hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nda
 def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.ndarray, rows_l: np.ndarray,
                  rows_r: np.ndarray, states: np.ndarray, hold_hist: np.ndarray, work: np.ndarray, rings: np.ndarray,
                  io: np.ndarray) -> None:  # fmt: skip
-    """:func:`hybrid_tick` on its arguments (no reference counting here)."""
+    """:func:`hybrid_tick`, without reference counting."""
     if k < 0 or k > steps:  # no tick of the run: nothing to do (and no row outside the arrays)
         return
     n = int(params[H_PLANT, P_N])
@@ -1720,8 +1590,9 @@ def pack_state(
 # -- warming the cache ---------------------------------------------------------------------
 
 _ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "wall_step", "_probe")
+ENGINE_COLD_COMPILE_S = 40.0  # s: a cold compile of an engine's entry point, 29-68 s measured on the 2-core VM
 _warm_lock = threading.Lock()
-_warmed = False
+_warmed: set[str] = set()  # what warm, warm_engine and warm_hybrid did in this process
 _checked = False
 
 
@@ -1735,179 +1606,107 @@ def _cache_is_cold(names: Sequence[str] = _ENTRY_POINTS) -> bool | None:
 
 def _compile_if_cold() -> None:
     """:func:`warm` when numba's cache lacks an entry point (a first run compiles up front, with its
-    notice); with a warm cache nothing: each function loads on its first call, so a process that
-    uses one (the kernel engine) does not load them all. What must not load mid-tick (a station)
-    calls :func:`warm` itself."""
+    notice); with a warm cache nothing: each function loads on its first call (a station, which
+    must not load code mid-tick, calls :func:`warm` itself)."""
     global _checked
-    if _checked or _warmed or MODE != "jit":
+    if _checked or "kernel" in _warmed or MODE != "jit":
         return
     _checked = True
     if _cache_is_cold() is not False:
         warm()
 
 
-def _announce_cold(notice: str, cold: bool | None, stream: TextIO | None) -> threading.Timer | None:
-    """Say ``notice`` on ``stream`` (stderr by default) now when the cache is cold, or after 0.5 s
-    when its state cannot be read (a started timer: cancel it once warm); nothing when it is warm."""
-    stream = sys.stderr if stream is None else stream
-    if cold:
-        print(notice, file=stream, flush=True)
-        return None
-    if cold is None:  # cannot tell: say so only if it takes long
-        timer = threading.Timer(0.5, lambda: print(notice, file=stream, flush=True))
-        timer.daemon = True
-        timer.start()
-        return timer
-    return None
+def _warm_once(what: str, notice: str, names: Sequence[str], run: Callable[[], None], stream: TextIO | None) -> float:
+    """``run()`` (calls compiling ``names``, or loading them from numba's cache) once per process under
+    the lock; seconds taken, 0 without the JIT. First ``notice`` on ``stream`` (stderr by default) when
+    the cache is cold, or after 0.5 s when its state cannot be read."""
+    if what in _warmed or MODE != "jit":
+        return 0.0
+    with _warm_lock:
+        if what in _warmed:
+            return 0.0
+        stream = sys.stderr if stream is None else stream
+        cold = _cache_is_cold(names)
+        timer = None
+        if cold:
+            print(notice, file=stream, flush=True)
+        elif cold is None:  # cannot tell: say so only if it takes long
+            timer = threading.Timer(0.5, lambda: print(notice, file=stream, flush=True))
+            timer.daemon = True
+            timer.start()
+        start = time.perf_counter()
+        run()
+        if timer is not None:
+            timer.cancel()
+        _warmed.add(what)
+        return time.perf_counter() - start
+
+
+def _zeros(*shape: int) -> np.ndarray:
+    return np.zeros(shape)
+
+
+def _run_stations_entries() -> None:
+    """Each station entry point once, for n = 2 (the compiled code serves every n; values do not matter)."""
+    n, dt = 2, 1e-3
+    plant, gains, wall = _zeros(2 + 5 + n), _zeros(G_HEAD + n + 5), _zeros(W_HEAD + n)  # p = 5
+    plant[P_N] = gains[G_N] = n
+    wall[W_SUBSTEPS] = 1.0
+    x, out = _zeros(6 * n), _zeros(2 * n + 1)
+    law_torque(gains, x, out)
+    tick(plant, gains, x, dt, out)
+    plant_step(plant, x, _zeros(n), dt)
+    coupled(gains, gains, _zeros(S_HEAD + 3 * n), x, 0.5, _zeros(3 * n + 3))
+    wall_step(plant, wall, x, _zeros(n), dt, _zeros(C_HEAD + n))
+    _probe(plant, gains, x, dt, out)
 
 
 def warm(stream: TextIO | None = None) -> float:
-    """Compile the entry points (or load them from numba's cache) once per process; seconds taken.
-
-    When the cache is cold it first writes one line to ``stream`` (stderr by default):
-    ``compiling the numba kernel (first run, ~N s)...``. Without numba this returns 0 at once.
-    """
-    global _warmed
-    if _warmed or MODE != "jit":
-        return 0.0
-    with _warm_lock:
-        if _warmed:
-            return 0.0
-        notice = f"compiling the numba kernel (first run, ~{COLD_COMPILE_S:.0f} s)..."
-        timer = _announce_cold(notice, _cache_is_cold(), stream)
-        start = time.perf_counter()
-        theta = (1.0, 0.1, 0.5, 1.0, 0.5)  # a 2-joint chain: the compiled code serves every n
-        plant = np.array([2.0, 9.8, *theta, 0.0, 0.0])
-        gains = np.zeros(G_HEAD + 2 + len(theta))  # Law 1 with Law 1's defaults (laws.FiniteTimeLaw)
-        gains[[G_KIND, G_N, G_GRAVITY, G_LAM, G_KT, G_KS, G_SIGMA, G_S_EXP, G_GAMMA, G_THRESHOLD]] = (
-            LAW1, 2, 9.8, 2.0, 20.0, 40.0, 0.5, 0.5, 0.6, 0.1,
-        )  # fmt: skip
-        gains[[G_D, G_EPS, G_E0, G_S0, G_HAS_LIMIT, G_HEAD, G_HEAD + 1]] = (2.0, 0.05, 1e-3, 0.2, 1.0, 50.0, 50.0)
-        gains[G_HEAD + 2 :] = theta
-        x = pack_state((1.0, 0.5), (0.1, 0.0), (0.1, -0.1), (0.0, 0.1))
-        out = np.zeros(5)
-        law_torque(gains, x, out)
-        tick(plant, gains, x, 1e-3, out)
-        plant_step(plant, x, out[:2].copy(), 1e-3)
-        hold = np.zeros(G_HEAD + 2 + len(theta))
-        hold[[G_KIND, G_N, G_GRAVITY, G_DAMPING]] = (HOLD, 2, 9.8, 5.0)
-        hold[G_HEAD + 2 :] = theta
-        safety = pack_safety((-3.0, -3.0), (3.0, 3.0), (50.0, 50.0), soft_margin=0.2, soft_stiffness=200.0,
-                             soft_damping=20.0, max_step=60.0)  # fmt: skip
-        coupled(gains, hold, safety, x, 0.5, np.zeros(9))
-        wall = pack_wall((0.8, 0.6), x=0.25, y_min=-2.0, y_max=2.0, depth=10.0, radius=0.02, mu=0.3,
-                         omega=1000.0, zeta=1.0, substeps=2)  # fmt: skip
-        wall_step(plant, wall, x, out[:2].copy(), 1e-3, np.zeros(C_HEAD + 2))
-        _probe(plant, gains, x, 1e-3, out)
-        if timer is not None:
-            timer.cancel()
-        _warmed = True
-        return time.perf_counter() - start
+    """Compile the stations' entry points (or load them from numba's cache) once per process; seconds
+    taken. A cold cache first says ``compiling the numba kernel (first run, ~N s)...`` on ``stream``."""
+    notice = f"compiling the numba kernel (first run, ~{COLD_COMPILE_S:.0f} s)..."
+    return _warm_once("kernel", notice, _ENTRY_POINTS, _run_stations_entries, stream)
 
 
-ENGINE_COLD_COMPILE_S = 40.0  # s: 29-68 s measured on this 2-core VM under load
-"""A cold compile of :func:`run_scenario` (the kernel engine), measured on the project's 2-core VM (s, rounded up)."""
-_engine_warmed = False
+def _run_engine() -> None:
+    n = 2
+    plants, rows = _zeros(2, 2 + 5 + n), _zeros(2, E_HEAD + 8 * n)
+    plants[:, P_N] = n
+    none = np.zeros((1, 2), dtype=np.int64)
+    run_scenario(0, 1e-3, plants, rows, rows, rows, rows, rows[0], rows[0], rows[0], none, none,
+                 _zeros(0, 9 * n + 4), _zeros(0, 8 * n + 6), _zeros(2, V_HEAD + 3 * n + 1))  # fmt: skip
 
 
 def warm_engine(stream: TextIO | None = None) -> float:
-    """Compile :func:`run_scenario` (or load it from numba's cache) once per process; seconds taken.
-
-    As :func:`warm`: a cold cache first writes ``compiling the numba kernel engine (first run, ~N s)...``
-    to ``stream`` (stderr by default). Runs a two-tick scenario of two 2-joint arms. Loads nothing
-    else: the engine calls no other entry point (numba links the callees into its code).
-    """
-    global _engine_warmed
-    if _engine_warmed or MODE != "jit":
-        return 0.0
-    with _warm_lock:
-        if _engine_warmed:
-            return 0.0
-        notice = f"compiling the numba kernel engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
-        timer = _announce_cold(notice, _cache_is_cold(("run_scenario",)), stream)
-        start = time.perf_counter()
-        n, theta = 2, (1.0, 0.1, 0.5, 1.0, 0.5)
-        plant = np.array([2.0, 9.8, *theta, 0.0, 0.0])
-        gains = np.zeros(G_HEAD + n + len(theta))
-        gains[[G_KIND, G_N, G_GRAVITY, G_LAM, G_KT, G_KS, G_KD, G_S_EXP, G_GAMMA, G_THRESHOLD, G_S0]] = (
-            LAW2, n, 9.8, 3.0, 15.0, 45.0, 5.0, 0.5, 0.6, 0.1, 0.2,
-        )  # fmt: skip
-        gains[G_HEAD + n :] = theta
-        hold = np.zeros_like(gains)
-        hold[[G_KIND, G_N, G_GRAVITY, G_DAMPING]] = (HOLD, n, 9.8, 5.0)
-        hold[G_HEAD + n :] = theta
-        safety = pack_safety((-3.0,) * n, (3.0,) * n, (50.0,) * n, soft_margin=0.2, soft_stiffness=200.0,
-                             soft_damping=20.0, max_step=60.0)  # fmt: skip
-        cp = np.zeros(E_HEAD + 8 * n)
-        cp[[E_LINK_TIMEOUT, E_REARM_AFTER, E_RAMP_TIME, E_DERIV_SPAN, E_MAX_STRETCH, E_STARTUP_TOL]] = (
-            0.05, 0.05, 0.3, 0.005, 10.0, 0.35,
-        )  # fmt: skip
-        cp[[E_RATE_SPAN, E_COORDINATION, E_MAX_SAMPLES]] = (0.05, 1.0, 64.0)
-        cp[E_HEAD : E_HEAD + n] = 10.0
-        cp[E_HEAD + n : E_HEAD + 2 * n] = -3.0
-        cp[E_HEAD + 2 * n : E_HEAD + 3 * n] = 3.0
-        cp[E_HEAD + 6 * n : E_HEAD + 7 * n] = (2.0, 0.5)  # q0: the end effector away from the wall
-        couplings = np.stack((cp, cp))
-        couplings[0, E_MODE_COL], couplings[1, E_MODE_COL] = 4 + 8 * n, 2 + 8 * n
-        couplings[1, E_WALL] = 1.0
-        wall = pack_wall((0.8, 0.6), x=0.25, y_min=-2.0, y_max=2.0, depth=10.0, radius=0.02, mu=0.3,
-                         omega=1000.0, zeta=1.0, substeps=2)  # fmt: skip
-        dist = np.array([D_HEAD, D_HEAD + 2, D_HEAD + 4, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-        op = np.zeros(O_HEAD + 2 * n)
-        op[O_HEAD + n :] = 100.0
-        arrivals = np.array([[0, 0]], dtype=np.int64)
-        steps = 2
-        run_scenario(steps, 1e-3, np.stack((plant, plant)), np.stack((gains, gains)), np.stack((hold, hold)),
-                     np.stack((safety, safety)), couplings, wall, dist, op, arrivals, arrivals.copy(),
-                     np.zeros((steps, 9 * n + 4)), np.zeros((steps, 8 * n + 6)), np.zeros((2, V_HEAD + 3 * n + 1)))  # fmt: skip
-        if timer is not None:
-            timer.cancel()
-        _engine_warmed = True
-        return time.perf_counter() - start
+    """As :func:`warm` for :func:`run_scenario` alone (a run of no ticks), with ``compiling the numba
+    kernel engine (first run, up to ~N s)...``."""
+    notice = f"compiling the numba kernel engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
+    return _warm_once("engine", notice, ("run_scenario",), _run_engine, stream)
 
 
-_hybrid_warmed = False
+def _run_hybrid() -> None:
+    n = 2
+    params = _zeros(H_ROWS, E_HEAD + 8 * n)
+    params[H_PLANT : H_PLANT + 2, P_N] = n
+    hybrid_tick(0, 0, 1e-3, params, np.zeros((2, 2), dtype=np.int64), _zeros(1, 9 * n + 4), _zeros(1, 8 * n + 6),
+                _zeros(2, V_HEAD + 3 * n + 1), _zeros(2, 1), _zeros(2, hybrid_work_width(n)), _zeros(2, 4, n + 3),
+                _zeros(4 * n + 2))  # fmt: skip
 
 
 def warm_hybrid(stream: TextIO | None = None) -> float:
-    """Compile :func:`hybrid_tick` (or load it from numba's cache) once per process; seconds taken.
-
-    As :func:`warm_engine`, with ``compiling the numba hybrid engine (first run, up to ~N s)...``;
-    a call of tick 0 of a run of no ticks, on arrays of the right types (n = 2).
-    """
-    global _hybrid_warmed
-    if _hybrid_warmed or MODE != "jit":
-        return 0.0
-    with _warm_lock:
-        if _hybrid_warmed:
-            return 0.0
-        notice = f"compiling the numba hybrid engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
-        timer = _announce_cold(notice, _cache_is_cold(("hybrid_tick",)), stream)
-        start = time.perf_counter()
-        n = 2
-        params = np.zeros((H_ROWS, E_HEAD + 8 * n))
-        params[H_PLANT : H_PLANT + 2, P_N] = n
-        hybrid_tick(0, 0, 1e-3, params, np.zeros((2, 2), dtype=np.int64), np.zeros((1, 9 * n + 4)),
-                    np.zeros((1, 8 * n + 6)), np.zeros((2, V_HEAD + 3 * n + 1)), np.zeros((2, 1)),
-                    np.zeros((2, hybrid_work_width(n))), np.zeros((2, 4, n + 3)), np.zeros(4 * n + 2))  # fmt: skip
-        if timer is not None:
-            timer.cancel()
-        _hybrid_warmed = True
-        return time.perf_counter() - start
+    """As :func:`warm` for :func:`hybrid_tick` alone (tick 0 of a run of no ticks), with ``compiling
+    the numba hybrid engine (first run, up to ~N s)...``."""
+    notice = f"compiling the numba hybrid engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
+    return _warm_once("hybrid", notice, ("hybrid_tick",), _run_hybrid, stream)
 
 
 # -- measurement ---------------------------------------------------------------------------
 
 
 def build_aot(stream: TextIO | None = None) -> str:
-    """Compile every entry point ahead of time (numba.pycc, for this machine's CPU) into
-    :data:`AOT_MODULE` beside this file, tagged with this source's hash; the path written.
-
-    A process that then imports the kernel loads that module instead of numba (no import of numba,
-    no cache to load: ~0.4 ms instead of ~1 s) while this file is unchanged. Needs numba and a C
-    compiler, and a process whose kernel is the JIT (no up-to-date build, or ``TELEOP_NO_AOT=1``).
-    Takes ~1.5-2.5 min.
-    """
+    """Compile every entry point ahead of time (numba.pycc, for this CPU) into :data:`AOT_MODULE` beside
+    this file, tagged with :func:`_source_tag`; the path written. A process then imports it instead of
+    numba (~0.4 ms instead of ~1 s). Needs numba, a C compiler and a JIT process; ~1.5-2.5 min."""
     if MODE != "jit":
         raise RuntimeError(
             f"build_aot needs numba's JIT in this process (the kernel runs {MODE!r}; set TELEOP_NO_AOT=1)"
@@ -1940,49 +1739,31 @@ def build_aot(stream: TextIO | None = None) -> str:
     return target
 
 
-def _looped(func: Callable[..., None], args: tuple[Any, ...], calls: int) -> Callable[[], None]:
-    def run() -> None:
-        for _ in range(calls):
-            func(*args)
-
-    return run
-
-
 def _bench(repeats: int) -> None:
     """Per-call cost of law + dynamics step (:func:`tick`) for n = 2, 3, 6, beside an empty call."""
     from teleop.shared.model.arm import REMOTE_ARM
 
-    def best_of(func: Callable[[], None], calls: int) -> float:
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            func()
-            times.append((time.perf_counter() - t) / calls)
-        times.sort()
-        return times[len(times) // 2] * 1e6  # median (us)
-
     calls = 2000
     rows = []
     for n in (2, 3, 6):
-        model = (
-            REMOTE_ARM
-            if n == 2
-            else ChainModel.uniform_links(
-                length=tuple(np.linspace(0.8, 0.3, n)),
-                mass=tuple(np.linspace(1.8, 0.6, n)),
-                inertia=tuple(np.linspace(0.35, 0.05, n)),
-            )
-        )
-        plant = pack_plant(model)
+        length, mass, inertia = (tuple(np.linspace(a, b, n)) for a, b in ((0.8, 0.3), (1.8, 0.6), (0.35, 0.05)))
+        model = REMOTE_ARM if n == 2 else ChainModel.uniform_links(length=length, mass=mass, inertia=inertia)
         gains = pack_gains(LAW2, tuple(model.theta), model.gravity, None, lam=3.0, k_t=15.0, k_s=45.0, k_d=5.0,
                            s_exp=0.5, gamma=0.6, threshold=0.1, s0=0.2)  # fmt: skip
         x = pack_state([0.5] * n, [0.1] * n, [0.05] * n, [0.1] * n)
-        out = np.zeros(2 * n + 1)
-
-        args = (plant, gains, x, 1e-3, out)
+        args = (pack_plant(model), gains, x, 1e-3, np.zeros(2 * n + 1))
         label = "numba" if COMPILED else "plain Python"
-        rows.append((f"kernel tick ({label}), n = {n}", best_of(_looped(tick, args, calls), calls)))
-        rows.append((f"  empty call, same arguments, n = {n}", best_of(_looped(_probe, args, calls), calls)))
+        for name, func in (
+            (f"kernel tick ({label}), n = {n}", tick),
+            (f"  empty call, same arguments, n = {n}", _probe),
+        ):
+            times = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                for _ in range(calls):
+                    func(*args)
+                times.append((time.perf_counter() - t) / calls)
+            rows.append((name, sorted(times)[len(times) // 2] * 1e6))  # median (us)
     for name, us in rows:
         print(f"{name:45s} {us:8.2f} us/call (median of {repeats} x {calls})")
 
