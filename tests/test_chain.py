@@ -1,5 +1,6 @@
-"""Tests for shared/model/chain.py: the n-link chain checked by identities, against the paper's closed-form
-2-DoF equations (tests/reference_2dof.py) and against pymunk.
+"""Tests for shared/model/chain.py and its dense reference (tests/reference_chain.py): the n-link chain
+checked by identities, against the paper's closed-form 2-DoF equations (tests/reference_2dof.py) and
+against pymunk.
 
 Random chains and states come from seeded generators (``_chain``, ``_state``): every run sees
 the same numbers. The pymunk chain (n bodies, n pivot joints, gravity, no shapes) is built here
@@ -14,6 +15,7 @@ import numpy as np
 import pymunk
 import pytest
 import reference_2dof as arm
+import reference_chain as rc
 from teleop.remote_station.world import build_chain
 from teleop.shared.model import chain
 from teleop.shared.model.chain import ChainModel
@@ -47,10 +49,10 @@ def _state(n: int, seed: int, count: int = 4) -> np.ndarray:
 
 @pytest.mark.parametrize("n", NS)
 def test_theta_layout_has_p_entries_in_the_documented_order(n: int) -> None:
-    names = chain.theta_layout(n)
+    names = rc.theta_layout(n)
     assert len(names) == chain.n_params(n) == n * (n + 3) // 2 == len(_chain(n, 0).theta)
     assert names[0] == "K1" and names[-1] == f"a{n}"
-    assert chain.theta_layout(2) == ["K1", "b12", "K2", "a1", "a2"]  # the paper's T1..T5
+    assert rc.theta_layout(2) == ["K1", "b12", "K2", "a1", "a2"]  # the paper's T1..T5
 
 
 def test_theta_is_read_only_and_the_model_frozen() -> None:
@@ -95,26 +97,26 @@ def test_two_link_chain_is_arm_py(p: arm.ArmParams) -> None:
         tq, tdq, txi, tdxi = (tuple(v) for v in (q, dq, xi, dxi))
         np.testing.assert_allclose(chain.mass_matrix(th, q), arm.mass_matrix(p.theta, tq), rtol=0, atol=1e-14)
         np.testing.assert_allclose(
-            chain.coriolis_matrix(th, q, dq), arm.coriolis_matrix(p.theta, tq, tdq), rtol=0, atol=1e-14
+            rc.coriolis_matrix(th, q, dq), arm.coriolis_matrix(p.theta, tq, tdq), rtol=0, atol=1e-14
         )
         np.testing.assert_allclose(
             chain.gravity_torque(th, q, p.gravity), arm.gravity_torque(p.theta, tq, p.gravity), rtol=0, atol=1e-14
         )
         # the regressor column by column: the chain's Theta layout is the paper's (identity map)
         np.testing.assert_allclose(
-            chain.regressor(q, dq, xi, dxi, p.gravity),
+            rc.regressor(q, dq, xi, dxi, p.gravity),
             arm.regressor(tq, tdq, txi, tdxi, p.gravity),
             rtol=0,
             atol=1e-13,
         )
         np.testing.assert_allclose(
-            chain.forward_dynamics(model, q, dq, xi), arm.forward_dynamics(p, tq, tdq, txi), rtol=1e-13, atol=1e-13
+            rc.forward_dynamics(model, q, dq, xi), arm.forward_dynamics(p, tq, tdq, txi), rtol=1e-13, atol=1e-13
         )
-        qn, vn = chain.integrate(model, q, dq, xi, 1e-3)
+        qn, vn = rc.integrate(model, q, dq, xi, 1e-3)
         aq, av = arm.integrate(p, tq, tdq, txi, 1e-3)
         np.testing.assert_allclose(qn, aq, rtol=0, atol=1e-15)
         np.testing.assert_allclose(vn, av, rtol=0, atol=1e-15)
-        assert chain.energy(model, q, dq) == pytest.approx(arm.energy(p, tq, tdq), rel=1e-14, abs=1e-13)
+        assert rc.energy(model, q, dq) == pytest.approx(arm.energy(p, tq, tdq), rel=1e-14, abs=1e-13)
         elbow, tip = arm.forward_kinematics(p, tq)
         np.testing.assert_allclose(chain.forward_kinematics(model, q), [(0.0, 0.0), elbow, tip], rtol=0, atol=1e-15)
         np.testing.assert_allclose(chain.jacobian(model, q), arm.jacobian(p, tq), rtol=0, atol=1e-15)
@@ -123,16 +125,16 @@ def test_two_link_chain_is_arm_py(p: arm.ArmParams) -> None:
 def test_paper_nominal_theta_maps_by_identity() -> None:
     """The printed nominal vectors (not physically consistent) give the closed form's Y Theta through the chain's regressor."""
     for theta5 in (arm.LOCAL_THETA_NOMINAL, arm.REMOTE_THETA_NOMINAL):
-        th = chain.theta_from_paper(theta5)
+        th = rc.theta_from_paper(theta5)
         np.testing.assert_array_equal(th, theta5)
         for q, dq, xi, dxi in _state(2, 1, count=10):
             y = arm.regressor(tuple(q), tuple(dq), tuple(xi), tuple(dxi))
             np.testing.assert_allclose(
-                chain.regressor(q, dq, xi, dxi) @ th, arm.regressor_times(y, theta5), rtol=0, atol=1e-13
+                rc.regressor(q, dq, xi, dxi) @ th, arm.regressor_times(y, theta5), rtol=0, atol=1e-13
             )
             np.testing.assert_allclose(chain.mass_matrix(th, q), arm.mass_matrix(theta5, tuple(q)), rtol=0, atol=1e-15)
     with pytest.raises(ValueError, match=r"shape \(5,\)"):
-        chain.theta_from_paper((1.0, 2.0, 3.0))
+        rc.theta_from_paper((1.0, 2.0, 3.0))
 
 
 # -- identities for n = 1..6 ---------------------------------------------------------------
@@ -145,21 +147,21 @@ def test_regressor_reproduces_the_dynamics(n: int, seed: int) -> None:
     model = _chain(n, seed)
     arbitrary = np.random.default_rng(seed).uniform(-1.0, 2.0, chain.n_params(n))
     for q, dq, xi, dxi in _state(n, seed):
-        y = chain.regressor(q, dq, xi, dxi, model.gravity)
+        y = rc.regressor(q, dq, xi, dxi, model.gravity)
         assert y.shape == (n, chain.n_params(n))
         for th in (model.theta, arbitrary):
             lhs = (
                 chain.mass_matrix(th, q) @ dxi
-                + chain.coriolis_matrix(th, q, dq) @ xi
+                + rc.coriolis_matrix(th, q, dq) @ xi
                 + chain.gravity_torque(th, q, model.gravity)
             )
             np.testing.assert_allclose(y @ th, lhs, rtol=1e-12, atol=1e-12)
         # the dynamics' own form: xi = q', xi' = q''
         ddq = xi
         np.testing.assert_allclose(
-            chain.regressor(q, dq, dq, ddq, model.gravity) @ model.theta,
+            rc.regressor(q, dq, dq, ddq, model.gravity) @ model.theta,
             chain.mass_matrix(model.theta, q) @ ddq
-            + chain.coriolis_matrix(model.theta, q, dq) @ dq
+            + rc.coriolis_matrix(model.theta, q, dq) @ dq
             + chain.gravity_torque(model.theta, q, model.gravity),
             rtol=1e-12,
             atol=1e-12,
@@ -173,7 +175,7 @@ def test_mass_matrix_derivative_minus_twice_coriolis_is_skew(n: int, seed: int) 
     h = 1e-6
     for q, dq, _, _ in _state(n, seed):
         m_dot = (chain.mass_matrix(model.theta, q + h * dq) - chain.mass_matrix(model.theta, q - h * dq)) / (2 * h)
-        skew = m_dot - 2.0 * chain.coriolis_matrix(model.theta, q, dq)
+        skew = m_dot - 2.0 * rc.coriolis_matrix(model.theta, q, dq)
         scale = np.abs(m_dot).max() + 1.0
         assert np.abs(skew + skew.T).max() < 1e-7 * scale  # central differences: O(h^2) + rounding / h
 
@@ -219,8 +221,8 @@ def test_gravity_torque_is_the_gradient_of_the_potential(n: int) -> None:
     for q, dq, _, _ in _state(n, 3):
         grad = np.array([(potential(q + h * e) - potential(q - h * e)) / (2 * h) for e in np.eye(n)])
         np.testing.assert_allclose(chain.gravity_torque(model.theta, q, model.gravity), grad, rtol=1e-7, atol=1e-7)
-        assert chain.energy(model, q, np.zeros(n)) == pytest.approx(potential(q), rel=1e-12, abs=1e-12)
-        assert chain.energy(model, q, dq) - potential(q) == pytest.approx(
+        assert rc.energy(model, q, np.zeros(n)) == pytest.approx(potential(q), rel=1e-12, abs=1e-12)
+        assert rc.energy(model, q, dq) - potential(q) == pytest.approx(
             0.5 * dq @ chain.mass_matrix(model.theta, q) @ dq, rel=1e-12
         )
 
@@ -235,13 +237,13 @@ def test_energy_is_conserved_in_unforced_frictionless_motion(n: int) -> None:
     model = _chain(n, 0)
     q, dq = _state(n, 0, count=1)[0, :2]
     dt, steps = 1e-3, 1000
-    e0 = chain.energy(model, q, dq)
+    e0 = rc.energy(model, q, dq)
     scale = abs(e0) + 0.5 * dq @ chain.mass_matrix(model.theta, q) @ dq + model.gravity * sum(model.mass) * model.reach
     worst = 0.0
     zero = np.zeros(n)
     for _ in range(steps):
-        q, dq = chain.integrate_rk4(model, q, dq, zero, dt)
-        worst = max(worst, abs(chain.energy(model, q, dq) - e0))
+        q, dq = rc.integrate_rk4(model, q, dq, zero, dt)
+        worst = max(worst, abs(rc.energy(model, q, dq) - e0))
     assert worst < ENERGY_DRIFT * scale, f"n={n}: energy drift {worst:.3e} J of scale {scale:.3e} J"
 
 
@@ -251,10 +253,10 @@ def test_friction_only_removes_energy(n: int) -> None:
     assert all(f > 0.0 for f in model.friction)
     q, dq = _state(n, 1, count=1)[0, :2]
     zero = np.zeros(n)
-    e_prev = chain.energy(model, q, dq)
+    e_prev = rc.energy(model, q, dq)
     for _ in range(300):
-        q, dq = chain.integrate_rk4(model, q, dq, zero, 1e-3)
-        e = chain.energy(model, q, dq)
+        q, dq = rc.integrate_rk4(model, q, dq, zero, 1e-3)
+        e = rc.energy(model, q, dq)
         assert e <= e_prev + 1e-9
         e_prev = e
 
@@ -272,12 +274,9 @@ def test_jacobian_is_the_derivative_of_forward_kinematics(n: int) -> None:
         assert joints.shape == (n + 1, 2)
         np.testing.assert_array_equal(joints[0], (0.0, 0.0))
         np.testing.assert_allclose(np.linalg.norm(np.diff(joints, axis=0), axis=1), model.length, rtol=1e-14)
-        np.testing.assert_array_equal(chain.end_effector(model, q), joints[-1])
+        np.testing.assert_array_equal(rc.end_effector(model, q), joints[-1])
         fd = np.stack(
-            [
-                (chain.end_effector(model, q + h * e) - chain.end_effector(model, q - h * e)) / (2 * h)
-                for e in np.eye(n)
-            ],
+            [(rc.end_effector(model, q + h * e) - rc.end_effector(model, q - h * e)) / (2 * h) for e in np.eye(n)],
             axis=1,
         )
         jac = chain.jacobian(model, q)
@@ -346,7 +345,7 @@ def test_pymunk_chain_follows_the_model(n: int, torque: str) -> None:
         worst = 0.0
         for _ in range(500):
             for _ in range(4):  # RK4 at DT / 4, torque held over DT (as the world does)
-                q, dq = chain.integrate_rk4(model, q, dq, tau, DT / 4)
+                q, dq = rc.integrate_rk4(model, q, dq, tau, DT / 4)
             world.step(tau, DT)
             worst = max(worst, float(np.abs(world.q - q).max()))
         assert worst < 0.01, f"n={n}, {torque}, from {q0}: max |q_pymunk - q_model| = {worst:.4f} rad"

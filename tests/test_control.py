@@ -3,15 +3,16 @@
 import math
 
 import pytest
+from reference_chain import coriolis_matrix
 from teleop.shared.model.arm import REMOTE_ARM, REMOTE_THETA_NOMINAL
-from teleop.shared.model.chain import coriolis_matrix, gravity_torque, mass_matrix
+from teleop.shared.model.chain import gravity_torque, mass_matrix
+from teleop.shared.model.kernel import _signed_power as signed_power
 from teleop.shared.model.laws import (
     DelayedFiniteTimeLaw,
     FiniteTimeLaw,
     PDdLaw,
     regularised_power,
     saturate,
-    signed_power,
     smooth_signed_power,
 )
 
@@ -72,7 +73,11 @@ def test_law2_reduces_to_closed_loop_identity_with_exact_model(s0):
     law = DelayedFiniteTimeLaw(th, gamma=0.0, s0=s0)
     q, dq, e, de = (0.8, 0.4), (0.3, -0.2), (0.05, -0.02), (0.1, 0.2)
     out = law.step(q, dq, e, de, (0.0, 0.0))
-    m, c, g = mass_matrix(th, q), coriolis_matrix(th, q, dq), gravity_torque(th, q)  # numpy (chain.py)
+    m, c, g = (
+        mass_matrix(th, q),
+        coriolis_matrix(th, q, dq),
+        gravity_torque(th, q),
+    )  # numpy (chain.py, reference_chain.py)
     lam = law.lam
     s = (dq[0] - lam * e[0], dq[1] - lam * e[1])
     for i in range(2):

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import reference_chain as rc
 from teleop.remote_station.station import make_plant
 from teleop.remote_station.world import _WALL_DEPTH, WorldParams
 from teleop.shared.config import ConfigError
@@ -95,7 +96,7 @@ def test_defaults_are_the_worlds_geometry():
 def _pressed_pose(overlap: float) -> tuple[np.ndarray, float]:
     """A pose of the paper's remote arm and a wall face ``overlap`` (m) inside its end-effector circle."""
     q = np.array([0.9, 1.1])
-    tip = chain.end_effector(REMOTE_ARM, q)
+    tip = rc.end_effector(REMOTE_ARM, q)
     return q, float(tip[0] + 0.02 - overlap)
 
 
@@ -128,7 +129,7 @@ def test_pressing_at_rest_sticks_and_balances_the_torque():
     assert plant.in_contact
     assert np.abs(plant.dq).max() < 1e-6
     np.testing.assert_allclose(plant.contact_force, -push, rtol=1e-4)  # the wall carries the push, friction too
-    moved = chain.end_effector(REMOTE_ARM, np.array(plant.q)) - chain.end_effector(REMOTE_ARM, q)
+    moved = rc.end_effector(REMOTE_ARM, np.array(plant.q)) - rc.end_effector(REMOTE_ARM, q)
     assert 0.0 < moved[0] < 1e-4  # pressed in by F / (m_n omega^2), ~15 um
     assert abs(moved[1]) < 1e-5  # stuck where it met the wall: no creep along it
     assert 0.0 < plant.penetration < 1e-4

@@ -1,5 +1,6 @@
 """Tests for shared/model/kernel.py: the compiled kernel against the paper's closed-form 2-DoF equations
-(tests/reference_2dof.py, the tuple code the kernel replaced) and chain.py (n joints).
+(tests/reference_2dof.py, the tuple code the kernel replaced) and the numpy chain (n joints:
+chain.py, tests/reference_chain.py).
 
 States come from seeded generators; each law is checked in its boundary layers (|e| < e0,
 |s| < s0, |Y^T s| < beta_i, |s| < eps) as well as outside them. The plain-Python fallback and the
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import reference_2dof as ref
+import reference_chain as rc
 from teleop.shared.model import arm, chain, kernel, laws
 from teleop.shared.model.chain import ChainModel
 
@@ -146,7 +148,7 @@ def test_closed_loop_trajectory_follows_the_tuple_path(name: str) -> None:
     assert worst < TRAJECTORY_TOL, f"{name}: max |q_kernel - q_tuple| = {worst:.2e} rad"
 
 
-# -- n joints: chain.py's numpy model ------------------------------------------------------
+# -- n joints: the numpy chain model ------------------------------------------------------
 
 
 def _chain(n: int, seed: int, friction: bool = True) -> ChainModel:
@@ -164,7 +166,7 @@ def _chain(n: int, seed: int, friction: bool = True) -> ChainModel:
 
 
 def _numpy_law(law: laws.FiniteTimeLaw | laws.DelayedFiniteTimeLaw, row: np.ndarray) -> np.ndarray:
-    """The law for n joints written with chain.regressor (dense Y) and laws.py's scalar helpers."""
+    """The law for n joints written with reference_chain.regressor (dense Y) and laws.py's scalar helpers."""
     q, dq, e, de, w0 = row
     th0 = np.asarray(law.theta0)
     if isinstance(law, laws.FiniteTimeLaw):
@@ -175,7 +177,7 @@ def _numpy_law(law: laws.FiniteTimeLaw | laws.DelayedFiniteTimeLaw, row: np.ndar
     else:
         xi, dxi, exponent = law.lam * e, law.lam * de, law.beta
     s = dq - xi
-    y = chain.regressor(q, dq, xi, dxi, law.gravity)
+    y = rc.regressor(q, dq, xi, dxi, law.gravity)
     yts = y.T @ s
     norm = np.linalg.norm(yts)
     scale = law.gamma / norm if norm > law.theta_threshold else law.gamma / law.theta_threshold
@@ -197,7 +199,7 @@ def test_kernel_step_equals_the_numpy_chain(n: int) -> None:
         q, dq, tau = row[0], row[1], 5.0 * row[2]
         x = kernel.pack_state(q, dq)
         kernel.plant_step(plant, x, tau, 1e-3)
-        q_ref, dq_ref = chain.integrate(model, q, dq, tau, 1e-3)
+        q_ref, dq_ref = rc.integrate(model, q, dq, tau, 1e-3)
         np.testing.assert_allclose(x[:n], q_ref, rtol=TOL, atol=TOL)
         np.testing.assert_allclose(x[n : 2 * n], dq_ref, rtol=TOL, atol=TOL)
 

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from reference_chain import end_effector
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
@@ -25,7 +26,6 @@ from teleop.shared.core.operator_input import (
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
-from teleop.shared.model.chain import end_effector
 from teleop.shared.runtime.status import Console
 from teleop.shared.runtime.transport.interface import operator_key
 

@@ -1,7 +1,7 @@
 """Tests for remote_station/world.py: the pymunk arm against the Euler-Lagrange arm, and contact.
 
 The 2-DoF checks use the paper's closed-form equations (tests/reference_2dof.py) as the model;
-the n-link chain (n = 3) is checked against shared/model/chain.py."""
+the n-link chain (n = 3) is checked against the chain model (tests/reference_chain.py)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import reference_chain as rc
 from reference_2dof import (
     REMOTE_ARM,
     ArmParams,
@@ -339,7 +340,7 @@ def test_wall_config_errors_name_the_field(wall: Any, field: str, reason: str) -
     assert info.value.field == field and reason in info.value.reason
 
 
-# -- n links: the world's chain against chain.py ------------------------------------------------
+# -- n links: the world's chain against the chain model ------------------------------------------------
 
 CHAIN3 = ChainModel.uniform_links(length=(0.6, 0.45, 0.3), mass=(1.6, 1.1, 0.6), inertia=(0.2, 0.125, 0.05))
 OMNI3 = ChainModel.uniform_links(length=(0.135, 0.135, 0.06), mass=(0.045, 0.04, 0.02), inertia=(8e-5, 7e-5, 1e-5))
@@ -349,7 +350,7 @@ OMNI3 = ChainModel.uniform_links(length=(0.135, 0.135, 0.06), mass=(0.045, 0.04,
 
 @pytest.mark.parametrize("torque", ["gravity only", "constant"])
 def test_three_link_world_follows_the_chain_model(torque: str) -> None:
-    """0.5 s at 1 kHz of the world's 3-link chain (no wall) against chain.py by RK4: within 10 mrad,
+    """0.5 s at 1 kHz of the world's 3-link chain (no wall) against reference_chain by RK4: within 10 mrad,
     the bound of the 2-DoF cross-validation above."""
     n = 3
     tau = np.zeros(n) if torque == "gravity only" else np.array([0.02, -0.01, 0.004])
@@ -360,7 +361,7 @@ def test_three_link_world_follows_the_chain_model(torque: str) -> None:
         worst = 0.0
         for _ in range(500):
             for _ in range(4):
-                q, dq = chain.integrate_rk4(CHAIN3, q, dq, tau, DT / 4)
+                q, dq = rc.integrate_rk4(CHAIN3, q, dq, tau, DT / 4)
             world.step(tuple(tau), DT)
             worst = max(worst, float(np.abs(np.array(world.q) - q).max()))
         assert worst < 0.01, f"{torque}, from {q0}: max |q_pymunk - q_model| = {worst:.4f} rad"
@@ -369,7 +370,7 @@ def test_three_link_world_follows_the_chain_model(torque: str) -> None:
 def test_three_link_end_effector_meets_the_wall_and_tau_e_is_minus_jt_f() -> None:
     """The desktop-sized 3-link arm pushed into a wall: contact, a force pushing back along -x, tau_e = -J^T F."""
     q0 = (0.9, -0.9, -0.4)
-    tip = chain.end_effector(OMNI3, np.array(q0))
+    tip = rc.end_effector(OMNI3, np.array(q0))
     wall = WallParams(x=float(tip[0]) + 0.03)
     world = ArmWorld(OMNI3, q0, params=WorldParams(wall=wall))
     push = np.array([0.5, 0.0])  # N toward the wall

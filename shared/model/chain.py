@@ -1,42 +1,13 @@
 """A planar serial chain of n links: the arm model of both stations (the paper's 2-DoF arms are n = 2).
 
-Pinocchio's split: a frozen :class:`ChainModel` says what the chain is (link lengths, masses,
-centres of mass, inertias, joint friction, gravity); the functions below are pure maths on
-numpy float64 arrays and hold no state (the tick runs the same maths compiled, :mod:`teleop.shared.model.kernel`):
-
-* Vertical plane, x horizontal, y up, base at the origin, gravity ``-gravity`` along y.
-* ``q_1`` is the angle of link 1 from the horizontal, ``q_i`` (i > 1) the angle of link i
-  relative to link i-1 (rad). The absolute link angles are ``phi = S q`` with ``S`` the
-  lower-triangular matrix of ones (``phi_i = q_1 + ... + q_i``); joint rates map the same way.
-* Model: ``M(q) q'' + C(q, q') q' + g(q) + F q' = tau`` (``F = diag(friction)``, viscous joint
-  friction, not part of Theta: the laws' disturbance terms see it as a disturbance).
-
-Derivation (docs/PAPER.md, "n joints"). In absolute angles the kinetic energy is
-``1/2 phi'^T D(phi) phi'`` with ``D_ii = J_i`` and ``D_ij = b_ij cos(phi_i - phi_j)`` (i != j),
-
-* ``J_i = I_i + m_i lc_i^2 + l_i^2 (m_{i+1} + ... + m_n)``: link i about its proximal joint with
-  the links beyond it lumped at its tip (kg m^2);
-* ``a_i = m_i lc_i + l_i (m_{i+1} + ... + m_n)``: first moment of links i..n along link i (kg m);
-* ``b_ij = l_i a_j`` for i < j (kg m^2), ``b_ji = b_ij``;
-
-and the potential is ``gravity * sum_i a_i sin(phi_i)``. So ``M = S^T D S``, ``C = S^T C_abs S``
-with ``C_abs_ij = b_ij sin(phi_i - phi_j) phi_j'`` (zero diagonal; ``D' - 2 C_abs`` and hence
-``M' - 2 C`` are skew-symmetric) and ``g = S^T (gravity a_i cos(phi_i))_i``.
-
-**Theta** (p = n (n + 3) / 2 entries): the upper triangle of the inertia table row by row, then
-the first moments::
-
-    [K_1, b_12, ..., b_1n,  K_2, b_23, ..., b_2n,  ...,  K_n,  a_1, ..., a_n]
-
-with ``K_i = J_i + J_{i+1} + ... + J_n``. The ``b_ij`` are separate entries (not ``l_i a_j``):
-a controller's nominal Theta need not be physically consistent, as the paper's are not.
-For n = 2 this is exactly the paper's ``[T1, T2, T3, T4, T5]`` of section 3.1 (``T1 = J1 + J2``,
-``T2 = m2 l1 lc2 = b_12``, ``T3 = J2``, ``T4 = a_1``, ``T5 = a_2``): the linear map from the
-paper's vector to this one is the identity (:func:`theta_from_paper`), and :func:`regressor`
-equals the paper's closed-form 2 x 5 regressor column by column (tests/reference_2dof.py).
-
-**Regressor**: ``Y(q, q', xi, xi') Theta = M(q) xi' + C(q, q') xi + g(q)``, ``Y = S^T R`` where
-R (the regressor in absolute angles, rows = links) has at most two non-zeros per column.
+A frozen :class:`ChainModel` says what the chain is; the functions below are pure numpy maths on
+float64 arrays (the tick runs the dynamics compiled, :mod:`teleop.shared.model.kernel`; the dense
+reference the tests check it against is tests/reference_chain.py). Vertical plane, x horizontal,
+y up, gravity ``-gravity`` along y; ``q_1`` from the horizontal, ``q_i`` relative to link i-1
+(rad), absolute link angles ``phi = S q`` (S lower-triangular ones). The model ``M q'' + C q' + g
++ F q' = tau``, its derivation and Theta's layout (p = n (n + 3) / 2 entries, ``[K_1, b_12, ...,
+b_1n, K_2, ..., K_n, a_1, ..., a_n]``, for n = 2 the paper's ``[T1, ..., T5]``): docs/PAPER.md,
+"n joints".
 """
 
 from __future__ import annotations
@@ -53,21 +24,12 @@ __all__ = [
     "ChainModel",
     "JointVec",
     "absolute",
-    "coriolis_matrix",
-    "end_effector",
-    "energy",
-    "forward_dynamics",
     "forward_kinematics",
     "gravity_torque",
-    "integrate",
-    "integrate_rk4",
     "jacobian",
     "joint_torque_from_force",
     "mass_matrix",
     "n_params",
-    "regressor",
-    "theta_from_paper",
-    "theta_layout",
     "theta_parts",
 ]
 
@@ -82,25 +44,11 @@ def n_params(n: int) -> int:
     return n * (n + 3) // 2
 
 
-def theta_layout(n: int) -> list[str]:
-    """Names of Theta's entries in order: ``K1, b12, ..., b1n, K2, ..., Kn, a1, ..., an``."""
-    names: list[str] = []
-    for i in range(1, n + 1):
-        names.append(f"K{i}")
-        names.extend(f"b{i}{j}" if n < 10 else f"b{i}_{j}" for j in range(i + 1, n + 1))
-    names.extend(f"a{i}" for i in range(1, n + 1))
-    return names
-
-
-def _check_n(theta: np.ndarray, n: int) -> None:
-    if theta.shape != (n_params(n),):
-        raise ValueError(f"Theta for {n} joints must have shape ({n_params(n)},), got {theta.shape}")
-
-
 def theta_parts(theta: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unpack Theta (p,) into ``J`` (n,), the symmetric ``b`` table (n, n, zero diagonal), ``a`` (n,)."""
     theta = np.asarray(theta, dtype=np.float64)
-    _check_n(theta, n)
+    if theta.shape != (n_params(n),):
+        raise ValueError(f"Theta for {n} joints must have shape ({n_params(n)},), got {theta.shape}")
     k = np.empty(n)
     b = np.zeros((n, n))
     c = 0
@@ -112,18 +60,6 @@ def theta_parts(theta: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.n
             c += 1
     j_link = k - np.append(k[1:], 0.0)  # J_i = K_i - K_{i+1}
     return j_link, b, theta[c:].copy()
-
-
-def theta_from_paper(theta5: tuple[float, float, float, float, float] | np.ndarray) -> np.ndarray:
-    """The paper's 2-DoF ``[T1, ..., T5]`` (section 3.1) as the chain's Theta for n = 2.
-
-    The map is the identity: the chain's layout ``[K1, b12, K2, a1, a2]`` is the paper's
-    ``[T1, T2, T3, T4, T5]`` entry by entry (module docstring), so a nominal vector the paper
-    prints is used unchanged.
-    """
-    out = np.array(theta5, dtype=np.float64)
-    _check_n(out, 2)
-    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,16 +89,11 @@ class ChainModel:
         if n < 1:
             raise ValueError("ChainModel needs at least one link")
         friction = self.friction if self.friction else (0.0,) * n
-        for name, values in (("mass", self.mass), ("com", self.com), ("inertia", self.inertia), ("friction", friction)):
+        raw = {"length": self.length, "mass": self.mass, "com": self.com, "inertia": self.inertia, "friction": friction}
+        for name, values in raw.items():
             if len(values) != n:
                 raise ValueError(f"ChainModel.{name} must have {n} entries (one per link), got {len(values)}")
-        fields = {
-            "length": tuple(float(v) for v in self.length),
-            "mass": tuple(float(v) for v in self.mass),
-            "com": tuple(float(v) for v in self.com),
-            "inertia": tuple(float(v) for v in self.inertia),
-            "friction": tuple(float(v) for v in friction),
-        }
+        fields = {name: tuple(float(v) for v in values) for name, values in raw.items()}
         for name in ("length", "mass", "inertia"):
             for i, v in enumerate(fields[name]):
                 if not (math.isfinite(v) and v > 0.0):
@@ -262,102 +193,11 @@ def mass_matrix(theta: np.ndarray, q: np.ndarray) -> np.ndarray:
     return 0.5 * (m + m.T)  # exactly symmetric (the products round the two triangles differently)
 
 
-def coriolis_matrix(theta: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-    """Coriolis/centrifugal matrix C(q, q') = S^T C_abs S (kg m^2 / s), shape (n, n); M' - 2C is skew."""
-    q = np.asarray(q, dtype=np.float64)
-    n = q.shape[0]
-    _, b, _ = theta_parts(theta, n)
-    c_abs = b * np.sin(_diff(absolute(q))) * absolute(dq)[None, :]
-    s = _s_matrix(n)
-    return s.T @ c_abs @ s
-
-
 def gravity_torque(theta: np.ndarray, q: np.ndarray, gravity: float = GRAVITY) -> np.ndarray:
     """Gravity torque g(q) = S^T (gravity a_i cos phi_i) (N m), shape (n,)."""
     q = np.asarray(q, dtype=np.float64)
     _, _, a = theta_parts(theta, q.shape[0])
     return _suffix(gravity * a * np.cos(absolute(q)))
-
-
-def regressor(q: np.ndarray, dq: np.ndarray, xi: np.ndarray, dxi: np.ndarray, gravity: float = GRAVITY) -> np.ndarray:
-    """Y(q, q', xi, xi') (n, p) with Y Theta = M(q) xi' + C(q, q') xi + g(q), for every Theta.
-
-    Args:
-        q, dq: joint positions (rad) and velocities (rad/s), shape (n,).
-        xi, dxi: a reference velocity (rad/s) and its derivative (rad/s^2), shape (n,).
-        gravity: m/s^2.
-
-    Built as ``S^T R`` with R the regressor in absolute angles (rows = links): column K_i has
-    ``u'_i`` in row i and ``-u'_{i-1}`` in row i-1 (K_i - K_{i+1} = J_i); column b_ij has
-    ``cos(phi_i - phi_j) u'_j + sin(phi_i - phi_j) w_j u_j`` in row i and
-    ``cos(phi_i - phi_j) u'_i - sin(phi_i - phi_j) w_i u_i`` in row j; column a_i has
-    ``gravity cos phi_i`` in row i; here ``w = S q'``, ``u = S xi``, ``u' = S xi'``.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    n = q.shape[0]
-    phi, w, u, du = absolute(q), absolute(dq), absolute(xi), absolute(dxi)
-    r = np.zeros((n, n_params(n)))
-    col = 0
-    for i in range(n):
-        r[i, col] = du[i]
-        if i > 0:
-            r[i - 1, col] = -du[i - 1]
-        col += 1
-        for j in range(i + 1, n):
-            c, s = math.cos(phi[i] - phi[j]), math.sin(phi[i] - phi[j])
-            r[i, col] = c * du[j] + s * w[j] * u[j]
-            r[j, col] = c * du[i] - s * w[i] * u[i]
-            col += 1
-    r[np.arange(n), col + np.arange(n)] = gravity * np.cos(phi)
-    return _suffix(r)
-
-
-def forward_dynamics(model: ChainModel, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """Joint accelerations q'' = M^-1 (tau - C q' - g - F q') (rad/s^2), shape (n,), for torque tau (N m)."""
-    dq = np.asarray(dq, dtype=np.float64)
-    th = model.theta
-    rhs = (
-        np.asarray(tau, dtype=np.float64)
-        - coriolis_matrix(th, q, dq) @ dq
-        - gravity_torque(th, q, model.gravity)
-        - np.asarray(model.friction) * dq
-    )
-    m = mass_matrix(th, q)
-    lower = np.linalg.cholesky(m)
-    return np.linalg.solve(lower.T, np.linalg.solve(lower, rhs))
-
-
-def integrate(
-    model: ChainModel, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, dt: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """One semi-implicit (symplectic) Euler step of length dt (s), velocity first (as the kernel's ``plant_step``)."""
-    v = np.asarray(dq, dtype=np.float64) + dt * forward_dynamics(model, q, dq, tau)
-    return np.asarray(q, dtype=np.float64) + dt * v, v
-
-
-def integrate_rk4(
-    model: ChainModel, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, dt: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """One classical Runge-Kutta step (torque held constant over the step); for reference runs."""
-    q = np.asarray(q, dtype=np.float64)
-    dq = np.asarray(dq, dtype=np.float64)
-
-    def f(qq: np.ndarray, vv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return vv, forward_dynamics(model, qq, vv, tau)
-
-    k1q, k1v = f(q, dq)
-    k2q, k2v = f(q + dt / 2 * k1q, dq + dt / 2 * k1v)
-    k3q, k3v = f(q + dt / 2 * k2q, dq + dt / 2 * k2v)
-    k4q, k4v = f(q + dt * k3q, dq + dt * k3v)
-    return q + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q), dq + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-
-
-def energy(model: ChainModel, q: np.ndarray, dq: np.ndarray) -> float:
-    """Total mechanical energy (J): 1/2 q'^T M q' + gravity sum_i a_i sin phi_i."""
-    dq = np.asarray(dq, dtype=np.float64)
-    _, _, a = theta_parts(model.theta, dq.shape[0])
-    kinetic = 0.5 * dq @ mass_matrix(model.theta, q) @ dq
-    return float(kinetic + model.gravity * a @ np.sin(absolute(q)))
 
 
 def forward_kinematics(model: ChainModel, q: np.ndarray) -> np.ndarray:
@@ -368,11 +208,6 @@ def forward_kinematics(model: ChainModel, q: np.ndarray) -> np.ndarray:
     out[1:, 0] = np.cumsum(lengths * np.cos(phi))
     out[1:, 1] = np.cumsum(lengths * np.sin(phi))
     return out
-
-
-def end_effector(model: ChainModel, q: np.ndarray) -> np.ndarray:
-    """End-effector (tip of link n) position (m), shape (2,)."""
-    return forward_kinematics(model, q)[-1]
 
 
 def jacobian(model: ChainModel, q: np.ndarray) -> np.ndarray:
