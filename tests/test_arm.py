@@ -3,15 +3,16 @@
 import numpy as np
 import pytest
 import reference_2dof as ref
-from teleop.shared.model import chain
+import reference_chain as rc
 from teleop.shared.model.arm import (
     ARM_PRESETS,
     LOCAL_ARM,
-    LOCAL_THETA_PRINTED,
     REMOTE_ARM,
-    REMOTE_THETA_PRINTED,
     forward_kinematics,
 )
+
+LOCAL_THETA_PRINTED = (0.99, 0.12, 0.28, 1.02, 0.20)  # the paper's true Theta of each arm (section 3.1)
+REMOTE_THETA_PRINTED = (2.14, 0.38, 0.47, 2.0, 0.48)
 
 
 @pytest.mark.parametrize(("arm", "printed"), [(LOCAL_ARM, LOCAL_THETA_PRINTED), (REMOTE_ARM, REMOTE_THETA_PRINTED)])
@@ -35,4 +36,4 @@ def test_forward_kinematics_gives_the_joint_points_as_tuples():
     elbow, tip = forward_kinematics(REMOTE_ARM, q)
     ref_elbow, ref_tip = ref.forward_kinematics(ref.REMOTE_ARM, q)
     np.testing.assert_allclose([*elbow, *tip], [*ref_elbow, *ref_tip], rtol=0, atol=1e-15)
-    assert tip == tuple(chain.end_effector(REMOTE_ARM, np.array(q)))
+    assert tip == tuple(rc.end_effector(REMOTE_ARM, np.array(q)))

@@ -16,7 +16,7 @@ from teleop.remote_station.station import RemoteStation
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import HOLD_CODES, HOLD_NAMES, CouplingMode, CouplingParams, PeerCoupling
 from teleop.shared.core.scenario import load_scenario
-from teleop.shared.model.laws import hold_torque
+from teleop.shared.model.laws import HoldLaw
 from teleop.shared.protocol.channel import DelayLine
 from teleop.shared.protocol.delay import ConstantDelay
 from teleop.shared.protocol.wire import LOCAL, REMOTE, StateMsg, encode_state
@@ -385,7 +385,7 @@ def test_non_finite_law_input_is_a_fault_and_the_hold_is_used(scenario, bad: str
     elif bad == "de":
         c.peer_dq = (0.0, -math.inf)
     tau, out, e, alpha = st_.applied_torque(q, dq, 1.0, w0)
-    hold = hold_torque(st_.side.theta0, q, dq, damping=c.params.hold_damping, gravity=st_.side.arm.gravity)
+    hold = HoldLaw(st_.side.theta0, c.params.hold_damping, st_.side.arm.gravity).torque(q, dq)
     assert tau == pytest.approx(hold, rel=1e-14) and alpha == 0.0 and e == (0.0, 0.0) and out.s == dq
     assert c.faults == 1 and c.mode == CouplingMode.HOLDING and c.hold_reasons["fault"] == 1
 

@@ -19,7 +19,7 @@ What is limited without tripping, on every torque the station applies (law, blen
 * soft position limits, ``soft_margin`` inside the hard ones: a spring-damper pushes back on a
   joint that enters the margin, so the hard limit is reached only when something pushes hard.
 
-The hold is nominal gravity compensation plus damping (:func:`teleop.shared.model.laws.hold_torque`),
+The hold is nominal gravity compensation plus damping (:class:`teleop.shared.model.laws.HoldLaw`),
 through the same torque and rate limits. Every trip is recorded with its cause and values.
 ``docs/SAFETY.md`` says how to re-arm.
 """

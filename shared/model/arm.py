@@ -3,32 +3,14 @@
 Every arm is a :class:`~teleop.shared.model.chain.ChainModel` (n links; the maths is in
 :mod:`teleop.shared.model.chain` and, for the tick, :mod:`teleop.shared.model.kernel`). The
 paper's two 2-DoF arms are the presets below, unchanged in value; their Theta in the chain's
-layout ``[K1, b12, K2, a1, a2]`` is the paper's ``[T1, ..., T5]`` entry by entry.
-
-Conventions: vertical plane, x horizontal, y up, base at the origin, gravity ``-gravity`` along y;
-``q_1`` is the angle of link 1 from the horizontal, ``q_i`` that of link i relative to link i-1 (rad).
+layout ``[K1, b12, K2, a1, a2]`` is the paper's ``[T1, ..., T5]`` entry by entry (the conventions: chain's).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from teleop.shared.model.chain import GRAVITY, ChainModel, JointVec
+from teleop.shared.model.chain import ChainModel, JointVec
 from teleop.shared.model.chain import forward_kinematics as _points
-
-__all__ = [
-    "ARM_PRESETS",
-    "GRAVITY",
-    "LOCAL_ARM",
-    "LOCAL_THETA_NOMINAL",
-    "LOCAL_THETA_PRINTED",
-    "REMOTE_ARM",
-    "REMOTE_THETA_NOMINAL",
-    "REMOTE_THETA_PRINTED",
-    "THETA_NOMINAL_PRESETS",
-    "JointVec",
-    "Vec2",
-    "forward_kinematics",
-]
 
 Vec2 = tuple[float, float]
 """A point or force in the plane (m or N, world frame): (x, y). Joint vectors are :data:`JointVec`."""
@@ -39,16 +21,11 @@ Theta = tuple[float, ...]
 # The paper's two arms (section 3.1) and the nominal vectors its controllers believe.
 LOCAL_ARM = ChainModel.uniform_links(mass=(1.4, 1.0), inertia=(0.22, 0.24), length=(0.6, 0.4))
 REMOTE_ARM = ChainModel.uniform_links(mass=(1.8, 1.6), inertia=(0.35, 0.33), length=(0.8, 0.6))
-LOCAL_THETA_PRINTED: Theta = (0.99, 0.12, 0.28, 1.02, 0.20)
-REMOTE_THETA_PRINTED: Theta = (2.14, 0.38, 0.47, 2.0, 0.48)
 LOCAL_THETA_NOMINAL: Theta = (0.56, 0.23, 0.19, 0.97, 0.18)
 REMOTE_THETA_NOMINAL: Theta = (1.63, 0.42, 0.44, 1.95, 0.5)
 
 ARM_PRESETS: dict[str, ChainModel] = {"paper_local": LOCAL_ARM, "paper_remote": REMOTE_ARM}
-THETA_NOMINAL_PRESETS: dict[str, Theta] = {
-    "paper_local": LOCAL_THETA_NOMINAL,
-    "paper_remote": REMOTE_THETA_NOMINAL,
-}
+THETA_NOMINAL_PRESETS: dict[str, Theta] = {"paper_local": LOCAL_THETA_NOMINAL, "paper_remote": REMOTE_THETA_NOMINAL}
 
 
 def forward_kinematics(model: ChainModel, q: JointVec) -> tuple[Vec2, ...]:

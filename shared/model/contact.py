@@ -1,39 +1,25 @@
 """The compiled wall ("fast-wall"): the remote arm as the chain model with a penalty end-effector contact.
 
-The same geometry as the pymunk world (:mod:`teleop.remote_station.world`): a circle of radius
-``ee_radius`` at the tip of link n against a slab ``x >= wall_x`` for ``y_min <= y <= y_max``,
-``depth`` deep, with Coulomb friction ``friction``. The maths is :func:`teleop.shared.model.kernel.wall_step`
-(compiled with the rest of the kernel: numba's cache is per file); this module packs its arrays and
-keeps the plant's Python face (``q``, ``dq``, ``contact_force``, ``tau_e``, ``step``), as
-:class:`teleop.shared.core.station.ModelPlant` does for free space.
+The pymunk world's geometry (:mod:`teleop.remote_station.world`): a circle of radius ``ee_radius``
+at the tip of link n against a slab ``x >= wall_x``, ``y_min <= y <= y_max``, ``depth`` deep, with
+Coulomb friction. The maths is :func:`teleop.shared.model.kernel.wall_step`; this module packs its
+arrays and keeps the plant's Python face, as :class:`teleop.shared.core.station.ModelPlant` does.
 
-Contact model, per substep of ``dt / substeps`` (:func:`~teleop.shared.model.kernel.wall_step`):
-overlap ``d`` and outward normal ``n`` from the nearest point of the slab; a penalty written as the
-natural frequency ``omega`` and damping ratio ``zeta`` of the contact mode (as MuJoCo's solref or
-Box2D's soft contact): ``F_n = max(0, m_n (omega^2 d - 2 zeta omega v_n))`` with ``m_n`` the end
-effector's effective mass along the normal at the current pose (``1 / (n^T J M^-1 J^T n)``);
-tangentially a stick spring of the same frequency toward the anchor set where the contact began,
-capped at ``mu F_n`` (the anchor slides beyond the cap: Coulomb slip); ``tau = tau_cmd + J^T F``,
-then one semi-implicit Euler step of the chain (velocity first, as the model plant).
-``contact_force`` and ``tau_e = -J^T F`` are the means over the step's substeps, like the world's
-(its impulse over the step / dt).
+Per substep of ``dt / substeps``: overlap ``d`` and outward normal ``n`` from the slab's nearest
+point; a penalty written as the natural frequency ``omega`` and damping ratio ``zeta`` of the
+contact mode (as MuJoCo's solref): ``F_n = max(0, m_n (omega^2 d - 2 zeta omega v_n))``, ``m_n = 1 /
+(n^T J M^-1 J^T n)`` the effective mass along the normal at the current pose (so a 2 kg arm and a
+50 g stylus get the same contact); tangentially a stick spring of the same frequency toward the
+anchor set where the contact began, capped at ``mu F_n`` (beyond it the anchor slides: Coulomb
+slip); then a semi-implicit Euler step under ``tau_cmd + J^T F``. ``contact_force`` and ``tau_e =
+-J^T F`` are the means over the substeps, like the world's. No restitution (elasticity 0).
 
-Defaults (:class:`ContactParams`), chosen with ``tests/test_fast_wall.py`` (cross-validation on
-the paper scenarios against pymunk):
-
-* ``omega = 1000`` rad/s: the resting overlap is ``F / (m_n omega^2)``: 0.06 mm for the paper
-  2-DoF arm's ~30 N on ~0.5 kg, and about the same for the 3-DoF stylus's ~2 N on a few grams,
-  below pymunk's resting overlap (its ``collision_slop``, 0.2 mm), so the contact pose agrees to
-  ~1e-4 rad. A fixed stiffness cannot serve both: 2e5 N/m with critical damping for 0.5 kg was
-  right on the 2-DoF arm and diverged at once on the 3-DoF one (damping 600 N s/m on ~5 g is
-  c h / m ~ 30 per substep).
-* ``damping_ratio = 1``: critical, no bounce (the world's wall has elasticity 0 in every
-  scenario); ``2 zeta omega h = 0.5`` per substep.
-* ``substeps = 4`` (0.25 ms): ``omega h = 0.25``, far inside semi-implicit Euler's bound of 2; a
-  substep in contact is three forward-dynamics solves (the free one, the unit normal and unit
-  tangential responses), ~1 us compiled.
-
-Elasticity (restitution) is not modelled: the penalty damping stands for elasticity 0.
+Defaults (:class:`ContactParams`, cross-validated against pymunk in ``tests/test_fast_wall.py``):
+``omega = 1000`` rad/s gives a resting overlap ``F / (m_n omega^2)`` of 0.06 mm for the 2-DoF arm's
+~30 N on ~0.5 kg and about the same for the 3-DoF stylus's ~2 N on a few grams, below pymunk's
+0.2 mm ``collision_slop`` (the poses agree to ~1e-4 rad; a fixed stiffness cannot serve both:
+2e5 N/m critically damped for 0.5 kg diverged on the stylus); ``damping_ratio = 1``, critical;
+``substeps = 4`` (0.25 ms): ``omega h = 0.25``, far inside semi-implicit Euler's bound of 2.
 """
 
 from __future__ import annotations

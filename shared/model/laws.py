@@ -1,19 +1,10 @@
 """The paper's control laws as frozen gains, evaluated by the compiled kernel (Dao, Nguyen, Liu 2021).
 
-Every law maps the arm's own state and the coordination error to a joint torque (n joints;
-joint vectors are tuples of n floats, :data:`~teleop.shared.model.chain.JointVec`):
-
-* ``q, dq``: own joint positions (rad) and velocities (rad/s), shape (n,).
-* ``e``: coordination error ``q_peer(t - T(t)) - q`` (rad), shape (n,), where ``q_peer`` is
-  the newest sample received from the other side (``e_l``, ``e_r`` of docs/PAPER.md).
-* ``de``: its time derivative (rad/s): the receiver's estimate of d/dt of the delayed
-  peer position minus ``dq`` (see :class:`teleop.shared.protocol.link.StreamDerivative` for the estimate).
-
-The laws hold no state: the robust terms of eq. 18-19 are algebraic in ``s`` and ``Y``. The maths
-is the kernel's (:mod:`teleop.shared.model.kernel`, one implementation, numba-compiled): each law
-packs its gains once at construction and a :meth:`step` is one kernel call. The scalar helpers
-below (:func:`signed_power`, :func:`smooth_signed_power`, :func:`regularised_power`) are the
-kernel's, exported for the stability analysis and the tests.
+Every law maps the own joint state ``q, dq`` (rad, rad/s, shape (n,)), the coordination error
+``e = q_peer(t - T(t)) - q`` (rad) and its derivative ``de`` (rad/s, the receiver's estimate:
+:class:`teleop.shared.protocol.link.StreamDerivative`) to a joint torque (N m). The laws hold no
+state (the robust terms of eqs. 18-19 are algebraic); each packs its gains once and a :meth:`step`
+is one call of :mod:`teleop.shared.model.kernel`. The equations and the choices: docs/PAPER.md.
 """
 
 from __future__ import annotations
@@ -27,26 +18,13 @@ from teleop.shared.model.chain import GRAVITY, JointVec
 
 Theta = tuple[float, ...]
 
-signed_power = kernel._signed_power
-"""psi(x)^a = |x|^a sign(x) for one component."""
-
 smooth_signed_power = kernel._smooth_signed_power
-"""psi(x)^a regularised inside a boundary layer of width ``x0``: x (x^2 + x0^2)^((a - 1) / 2).
-
-**Choice** (the paper's k_s psi(s)^beta has an infinite slope at s = 0, and stepped at a
-fixed rate it makes the torque chatter at half the tick rate): smooth everywhere, odd,
-monotone, equal to psi(x)^a up to a factor (1 + x0^2 / x^2)^((a - 1) / 2) -> 1 for
-|x| >> x0, and linear with the bounded slope x0^(a - 1) (its largest) at x = 0.
-``x0 = 0`` gives the paper's psi(x)^a exactly. ``x0`` is ``s0`` in the gains (rad/s).
-"""
+"""psi(x)^a smoothed inside |x| < x0: x (x^2 + x0^2)^((a - 1) / 2); x0 = 0 is the paper's term
+(``s0`` of the gains, rad/s; docs/PAPER.md, "Smooth torques")."""
 
 regularised_power = kernel._regularised_power
-"""phi = psi(x)^a and its time derivative, continued linearly for |x| < x0: (phi, dphi).
-
-The paper's phi' = a |x|^(a-1) x' is unbounded at x = 0 (a < 1). **Choice**: inside
-|x| < x0 we use the chord phi = x0^(a-1) x, which is continuous with psi(x)^a at
-|x| = x0 and has the bounded slope x0^(a-1). ``x0`` is ``e0`` in the gains (rad).
-"""
+"""(phi, dphi): phi = psi(x)^a and its time derivative, continued linearly (the chord x0^(a-1) x)
+inside |x| < x0 (``e0`` of the gains, rad; docs/PAPER.md, "Choices the paper leaves open")."""
 
 
 def saturate(tau: JointVec, limit: JointVec | None) -> JointVec:
@@ -100,10 +78,6 @@ class _Kernel:
         return LawOutput(tuple(v[:n]), tuple(v[n : 2 * n]), v[2 * n] != 0.0)
 
 
-def _limit(torque_limit: JointVec | None) -> tuple[float, ...] | None:
-    return None if torque_limit is None else tuple(torque_limit)
-
-
 @dataclass(frozen=True, slots=True)
 class FiniteTimeLaw:
     """Law 1: finite-time, delay-free (eqs. 11, 16-19).
@@ -148,7 +122,7 @@ class FiniteTimeLaw:
 
     def __post_init__(self) -> None:
         gains = kernel.pack_gains(
-            kernel.LAW1, self.theta0, self.gravity, _limit(self.torque_limit), lam=self.lam, k_t=self.k_t,
+            kernel.LAW1, self.theta0, self.gravity, self.torque_limit, lam=self.lam, k_t=self.k_t,
             k_s=self.k_s, sigma=self.sigma, s_exp=self.rho, gamma=self.gamma, threshold=self.theta_threshold,
             d=self.d, eps=self.eps, e0=self.e0, s0=self.s0,
         )  # fmt: skip
@@ -197,7 +171,7 @@ class DelayedFiniteTimeLaw:
 
     def __post_init__(self) -> None:
         gains = kernel.pack_gains(
-            kernel.LAW2, self.theta0, self.gravity, _limit(self.torque_limit), lam=self.lam, k_t=self.k_t,
+            kernel.LAW2, self.theta0, self.gravity, self.torque_limit, lam=self.lam, k_t=self.k_t,
             k_s=self.k_s, k_d=self.k_d, s_exp=self.beta, gamma=self.gamma, threshold=self.theta_threshold, s0=self.s0,
         )  # fmt: skip
         object.__setattr__(self, "packed", _Kernel(gains))
@@ -233,9 +207,7 @@ class PDdLaw:
     packed: _Kernel = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        gains = kernel.pack_gains(
-            kernel.PDD, self.theta0, self.gravity, _limit(self.torque_limit), k_p=self.k_p, b=self.b
-        )
+        gains = kernel.pack_gains(kernel.PDD, self.theta0, self.gravity, self.torque_limit, k_p=self.k_p, b=self.b)
         object.__setattr__(self, "packed", _Kernel(gains))
 
     def step(self, q: JointVec, dq: JointVec, e: JointVec, de: JointVec, w0: JointVec) -> LawOutput:
@@ -277,9 +249,3 @@ def law_gains(law: Law) -> np.ndarray:
     if not isinstance(packed, _Kernel):
         raise TypeError(f"{type(law).__name__} has no kernel form (laws of teleop.shared.model.laws have)")
     return packed.gains
-
-
-def hold_torque(theta0: Theta, q: JointVec, dq: JointVec, *, damping: float, gravity: float = GRAVITY) -> JointVec:
-    """Safe hold: nominal gravity compensation plus damping, no coupling (N m); builds a :class:`HoldLaw`
-    each call (stations keep one)."""
-    return HoldLaw(theta0, damping, gravity).torque(q, dq)
