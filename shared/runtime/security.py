@@ -145,6 +145,22 @@ def add_security_args(parser: Any) -> Any:
     return parser
 
 
+def tls_files_from_args(args: Any, side: str, session: str = "default") -> dict[str, Any]:
+    """The TLS fields ``--tls-dir`` implies (CA, this pair's certificate and key for ``side``, mutual TLS)."""
+    if getattr(args, "tls_dir", None) is None:
+        return {}
+    d, own = Path(args.tls_dir), pair_common_name(session, side)
+    for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
+        if not (d / name).is_file():
+            raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {session})")
+    return {
+        "root_ca": str(d / "ca.pem"),
+        "cert": str(d / f"{own}.pem"),
+        "key": str(d / f"{own}.key"),
+        "enable_mtls": True,
+    }
+
+
 def security_from_args(args: Any, side: str, cfg: Any) -> Any:
     """Add the access rules the flags ask for to a built :class:`~teleop.shared.runtime.transport.settings.TransportConfig`.
 
@@ -180,15 +196,7 @@ def transport_from_args(args: Any, side: str) -> Any:
     from teleop.shared.runtime.transport.settings import default_for_side, transport_config_from_args
 
     base = default_for_side(side)
-    if getattr(args, "tls_dir", None) is not None:  # CA, this pair's certificate and key for side, mutual TLS
-        d, session = Path(args.tls_dir), getattr(args, "session", None) or base.session
-        own = pair_common_name(session, side)
-        for name in ("ca.pem", f"{own}.pem", f"{own}.key"):
-            if not (d / name).is_file():
-                raise ConfigError("tls_dir", f"{d / name} not found (make it with: teleop-certs {d} {session})")
-        base = replace(
-            base, root_ca=str(d / "ca.pem"), cert=str(d / f"{own}.pem"), key=str(d / f"{own}.key"), enable_mtls=True
-        )
+    base = replace(base, **tls_files_from_args(args, side, getattr(args, "session", None) or base.session))
     return security_from_args(args, side, transport_config_from_args(args, side, base=base))
 
 
