@@ -24,7 +24,6 @@ from teleop.shared.protocol.wire import (
     StateMsg,
     decode,
     decode_screened,
-    decode_state,
     encode_clock,
     encode_state,
     new_epoch,
@@ -78,7 +77,6 @@ def test_state_round_trip_every_dof(dof: int) -> None:
     out = decode(raw)
     assert out == msg
     assert isinstance(out, StateMsg) and out.dof == dof
-    assert decode_state(raw) == msg
     assert decode(bytearray(raw)) == msg
     assert decode(memoryview(raw)) == msg
 
@@ -102,9 +100,6 @@ def test_clock_round_trip(kind: int) -> None:
     assert len(raw) == CLOCK_SIZE == 64
     assert raw[7] == 0  # dof byte is 0 for clock messages
     assert decode(raw) == msg
-    with pytest.raises(DecodeError) as info:
-        decode_state(raw)
-    assert info.value.reason == "kind"
 
 
 def test_decoded_message_is_frozen() -> None:
@@ -161,8 +156,8 @@ clock_msgs = st.builds(
 @settings(max_examples=300, deadline=None)
 @given(state_msgs())
 def test_state_round_trip_property(msg: StateMsg) -> None:
-    out = decode_state(encode_state(msg))
-    assert out == msg
+    out = decode(encode_state(msg))
+    assert isinstance(out, StateMsg) and out == msg
     # -0.0 == 0.0, so compare bit patterns too: the float bits survive exactly.
     assert struct.pack(f"<{2 * msg.dof}d", *out.q, *out.dq) == struct.pack(f"<{2 * msg.dof}d", *msg.q, *msg.dq)
 
@@ -479,8 +474,6 @@ def test_hello_round_trip(origin: float | None) -> None:
     raw = wire.encode_hello(msg, auth)
     assert len(raw) == HELLO_SIZE == 121 and raw[5] == HELLO and raw[7] == 2
     assert decode(raw, auth) == msg
-    with pytest.raises(DecodeError):
-        decode_state(raw, auth)
 
 
 def test_agreement_names_every_field_that_differs() -> None:

@@ -35,21 +35,12 @@ Layout (all little-endian, no padding)::
     97     8     origin     f64 agreed time origin [s] (0.0 when flag bit 1 is clear)
     last   16    mac        keyed BLAKE2b-128 over every byte before it (:class:`Authenticator`)
 
-Times are on the sender's monotonic clock (e.g. ``time.monotonic()``), not wall-clock time:
-they must lie in ``[0, MAX_TIME_S]`` (1e9 s, ~31 years of uptime), which the Unix epoch does
-not.
-
-**Authentication.** The MAC key is derived from the pair's 32-byte key and the session name
-(:class:`Authenticator`), so only a holder of the pair key can make a message the peer
-accepts, and a message of one session does not verify in another. Without a key (the
-daemons' explicit ``--insecure``) the same layout is tagged with a public key
-(:data:`INSECURE`): that catches corruption, as a CRC would, and nothing else.
-
-:func:`screen` checks length, magic, version, kind, side, dof and the MAC, looking only at
-the bytes (no object is built: cheap rejection of floods); :func:`decode` screens, then
-validates every value and raises only :class:`DecodeError` (a ``ValueError`` with a short
-``reason`` code) whatever it is given. The encoders apply the same checks and raise
-``ValueError`` so that whatever is encoded decodes.
+Times are on the sender's monotonic clock, in ``[0, MAX_TIME_S]`` (1e9 s, ~31 years of
+uptime; the Unix epoch is not). The MAC key is derived from the pair's key and the session name
+(:class:`Authenticator`); ``--insecure`` tags with the public :data:`INSECURE` key, which only
+catches corruption. :func:`screen` checks length, header bytes and MAC without building
+anything; :func:`decode` also validates every value and raises only :class:`DecodeError`. The
+encoders apply the same checks (``ValueError``), so whatever is encoded decodes.
 """
 
 from __future__ import annotations
@@ -60,7 +51,7 @@ import math
 import secrets
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from typing import Any, Final, NoReturn
 
 from teleop.shared.side import Side
@@ -112,12 +103,9 @@ assert len(INSECURE_KEY) == KEY_SIZE
 
 
 class Authenticator:
-    """Tags and checks messages with keyed BLAKE2b, 16-byte tags, one key per pair and session.
-
-    The MAC key is ``BLAKE2b-256(session, key=pair_key, person="teleop-mac-v2")``: the pair's
-    key never tags anything itself, and a session's messages do not verify in another.
-    Immutable after construction; :meth:`tag` / :meth:`check` may be called from any thread
-    (each call copies the keyed state, ~0.8 us for a 90-byte message).
+    """Tags and checks messages with keyed BLAKE2b (16-byte tags), one MAC key per pair and session:
+    ``BLAKE2b-256(session, key=pair_key, person="teleop-mac-v2")``. Immutable: any thread may call
+    :meth:`tag` / :meth:`check` (~0.8 us for a 90-byte message).
 
     Args:
         pair_key: the pair's secret, :data:`KEY_SIZE` (32) bytes.
@@ -173,14 +161,8 @@ def new_key() -> bytes:
 
 
 class DecodeError(ValueError):
-    """A received buffer is not a valid message.
-
-    Attributes:
-        reason: short machine-readable code, one of ``"type"``, ``"length"``, ``"magic"``,
-            ``"version"``, ``"kind"``, ``"side"``, ``"dof"``, ``"mac"``, ``"epoch"``,
-            ``"nonfinite"``, ``"magnitude"``, ``"time"``, ``"mode"``, ``"flags"``,
-            ``"rate"``; suitable as a counter key.
-    """
+    """A received buffer is not a valid message; ``reason`` (a counter key) is one of
+    :data:`SCREEN_REASONS` or :data:`VALUE_REASONS`."""
 
     def __init__(self, reason: str, message: str) -> None:
         self.reason = reason
@@ -227,12 +209,8 @@ class StateMsg:
 
 @dataclass(frozen=True, slots=True)
 class ClockMsg:
-    """A clock-synchronisation probe (NTP-style); see :mod:`teleop.shared.protocol.clock`.
-
-    The asker sends ``PING`` with its own ``epoch``, a fresh ``seq`` and ``t0`` (``t1 = t2 =
-    0``); the answerer sends ``PONG`` echoing ``epoch``, ``seq`` and ``t0`` and setting ``t1``
-    (its receive time) and ``t2`` (its send time); the asker notes ``t3`` on receipt and uses
-    the PONG only if it matches a PING it sent and has not had answered yet.
+    """A clock-synchronisation probe (NTP-style; :mod:`teleop.shared.protocol.clock`,
+    :class:`teleop.shared.protocol.handshake.ClockExchange`).
 
     Attributes:
         kind: ``PING`` (2) or ``PONG`` (3).
@@ -278,25 +256,11 @@ class Agreement:
 
     def mismatch(self, other: Agreement) -> list[str]:
         """The names (of :data:`AGREEMENT_FIELDS`) of the fields that differ, in order."""
-        out = []
-        if self.scenario != other.scenario:
-            out.append("scenario")
-        if self.scenario_hash != other.scenario_hash:
-            out.append("scenario_hash")
-        if self.law != other.law:
-            out.append("law")
-        if self.dof != other.dof:
-            out.append("dof")
-        if self.rate_hz != other.rate_hz:
-            out.append("rate")
-        if self.time_origin != other.time_origin:
-            out.append("time_origin")
-        return out
+        return [n for n, a, b in zip(AGREEMENT_FIELDS, astuple(self), astuple(other), strict=True) if a != b]
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: digests in hex, values as they are."""
-        return {"scenario": self.scenario.hex(), "scenario_hash": self.scenario_hash.hex(), "law": self.law.hex(),
-                "dof": self.dof, "rate": self.rate_hz, "time_origin": self.time_origin}  # fmt: skip
+        """JSON-ready, keyed by :data:`AGREEMENT_FIELDS`: digests in hex, values as they are."""
+        return {n: v.hex() if isinstance(v, bytes) else v for n, v in zip(AGREEMENT_FIELDS, astuple(self), strict=True)}
 
 
 @dataclass(frozen=True, slots=True)
@@ -365,6 +329,20 @@ def _sender_problem(side: int, epoch: int, seq: int = 0) -> tuple[str, str] | No
     return None
 
 
+def _times_problem(**times: float) -> tuple[str, str] | None:
+    for name, t in times.items():
+        if r := _bad_time(t):
+            return r, f"{name} {t!r} not finite in [0, {MAX_TIME_S:g}] s"
+    return None
+
+
+def _state_fine(m: StateMsg) -> bool:
+    """The fast check: every value in range (False for a NaN); ``struct`` checks the integers' widths."""
+    return (0.0 <= m.t_sample <= m.t_release <= MAX_TIME_S and len(m.dq) == len(m.q) and m.side in SIDES
+            and m.epoch > 0 and 0 <= m.mode <= MAX_MODE and 0 <= m.hold <= MAX_HOLD
+            and _bad_float(m.q, MAX_ABS_Q) is None and _bad_float(m.dq, MAX_ABS_DQ) is None)  # fmt: skip
+
+
 def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
     """(reason, message) if ``msg`` cannot be encoded or is invalid, else None."""
     if problem := _sender_problem(msg.side, msg.epoch, msg.seq):
@@ -374,35 +352,25 @@ def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
         return "dof", f"dof {dof} not in [{MIN_DOF}, {MAX_DOF}]"
     if len(msg.dq) != dof:
         return "dof", f"len(dq) {len(msg.dq)} != len(q) {dof}"
-    for name, t in (("t_sample", msg.t_sample), ("t_release", msg.t_release)):
-        r = _bad_time(t)
-        if r:
-            return r, f"{name} {t!r} not finite in [0, {MAX_TIME_S:g}] s"
+    if problem := _times_problem(t_sample=msg.t_sample, t_release=msg.t_release):
+        return problem
     if not msg.t_release >= msg.t_sample:
         return "time", f"t_release {msg.t_release!r} < t_sample {msg.t_sample!r}"
-    r = _bad_float(msg.q, MAX_ABS_Q)
-    if r:
-        return r, f"q {msg.q!r} not finite within +-{MAX_ABS_Q:g} rad"
-    r = _bad_float(msg.dq, MAX_ABS_DQ)
-    if r:
-        return r, f"dq {msg.dq!r} not finite within +-{MAX_ABS_DQ:g} rad/s"
     if not (type(msg.mode) is int and 0 <= msg.mode <= MAX_MODE):
         return "mode", f"mode {msg.mode!r} not in [0, {MAX_MODE}]"
     if not (type(msg.hold) is int and 0 <= msg.hold <= MAX_HOLD):
         return "mode", f"hold {msg.hold!r} not in [0, {MAX_HOLD}]"
+    if r := _bad_float(msg.q, MAX_ABS_Q):
+        return r, f"q {msg.q!r} not finite within +-{MAX_ABS_Q:g} rad"
+    if r := _bad_float(msg.dq, MAX_ABS_DQ):
+        return r, f"dq {msg.dq!r} not finite within +-{MAX_ABS_DQ:g} rad/s"
     return None
 
 
 def _clock_problem(msg: ClockMsg) -> tuple[str, str] | None:
     if msg.kind not in (PING, PONG):
         return "kind", f"clock kind {msg.kind!r} not PING (2) or PONG (3)"
-    if problem := _sender_problem(msg.side, msg.epoch, msg.seq):
-        return problem
-    for name, t in (("t0", msg.t0), ("t1", msg.t1), ("t2", msg.t2)):
-        r = _bad_time(t)
-        if r:
-            return r, f"{name} {t!r} not finite in [0, {MAX_TIME_S:g}] s"
-    return None
+    return _sender_problem(msg.side, msg.epoch, msg.seq) or _times_problem(t0=msg.t0, t1=msg.t1, t2=msg.t2)
 
 
 def _agreement_problem(a: Agreement) -> tuple[str, str] | None:
@@ -445,7 +413,7 @@ _CLOCK_DEC: Final = struct.Struct("<QQ3d")
 _HELLO_ENC: Final = struct.Struct("<4sBBBBQQ16sQ16sB8s8s8sdd")
 _HELLO_DEC: Final = struct.Struct("<QQ16sQ16sB8s8s8sdd")
 assert _HELLO_ENC.size + MAC_SIZE == HELLO_SIZE and _CLOCK_ENC.size + MAC_SIZE == CLOCK_SIZE
-# The first 8 bytes of every well-formed STATE message -> its dof (decoder fast path).
+# The first 8 bytes of every well-formed STATE message -> its dof (screening fast path).
 _STATE_HEAD: Final = {MAGIC + bytes((VERSION, STATE, side, n)): n for n in _STATE_LEN for side in SIDES}
 _ZERO8: Final = bytes(8)
 
@@ -459,28 +427,11 @@ def encode_state(msg: StateMsg, auth: Authenticator = INSECURE) -> bytes:
             wrong type.
     """
     try:
-        q = msg.q
-        dq = msg.dq
-        dof = len(q)
-        ts = msg.t_sample
-        tr = msg.t_release
-        # Fast path: everything in range (comparisons are False for NaN); struct checks the
-        # integer ranges.
-        if (
-            0.0 <= ts <= tr <= MAX_TIME_S
-            and len(dq) == dof
-            and msg.side in SIDES
-            and msg.epoch > 0
-            and 0 <= msg.mode <= MAX_MODE
-            and 0 <= msg.hold <= MAX_HOLD
-            and _bad_float(q, MAX_ABS_Q) is None
-            and _bad_float(dq, MAX_ABS_DQ) is None
-        ):
-            s = _STATE_ENC.get(dof)
-            if s is not None:
-                head = s.pack(MAGIC, VERSION, STATE, msg.side, dof, msg.epoch, msg.seq,
-                              ts, tr, msg.mode, msg.hold, *q, *dq)  # fmt: skip
-                return head + auth.tag(head)
+        s = _STATE_ENC.get(len(msg.q))
+        if s is not None and _state_fine(msg):
+            head = s.pack(MAGIC, VERSION, STATE, msg.side, len(msg.q), msg.epoch, msg.seq,
+                          msg.t_sample, msg.t_release, msg.mode, msg.hold, *msg.q, *msg.dq)  # fmt: skip
+            return head + auth.tag(head)
     except (TypeError, AttributeError, struct.error):
         pass
     _raise_problem(_state_problem, msg)
@@ -535,8 +486,8 @@ def _raise_problem(check: Callable[[Any], tuple[str, str] | None], msg: Any) -> 
 # -- screening: bytes only, no object ---------------------------------------------------------
 
 
-def _header_problem(data: bytes) -> tuple[str, str] | tuple[int, int, int]:
-    """``(reason, message)`` if the length or a header byte is wrong, else ``(kind, side, dof)``."""
+def _header_problem(data: bytes) -> tuple[str, str] | None:
+    """``(reason, message)`` if the length or a header byte is wrong, else None."""
     n = len(data)
     if n < HEADER_SIZE + MAC_SIZE:
         return "length", f"{n} bytes, shorter than any message"
@@ -562,7 +513,15 @@ def _header_problem(data: bytes) -> tuple[str, str] | tuple[int, int, int]:
         expected = CLOCK_SIZE
     if n != expected:
         return "length", f"{n} bytes, expected {expected} for kind {kind} dof {dof}"
-    return kind, side, dof
+    return None
+
+
+def _screen(data: bytes, auth: Authenticator) -> tuple[str, str] | None:
+    dof = _STATE_HEAD.get(data[0:8])  # a well-formed STATE header: its bytes compared in one go
+    if dof is None or len(data) != _STATE_LEN[dof]:
+        if problem := _header_problem(data):
+            return problem
+    return None if auth.check(data) else ("mac", "authentication tag mismatch (wrong pair key, forged or corrupt)")
 
 
 def screen(data: bytes, auth: Authenticator = INSECURE) -> str | None:
@@ -572,12 +531,8 @@ def screen(data: bytes, auth: Authenticator = INSECURE) -> str | None:
     of refused messages costs a slice, a dict look-up and at most one BLAKE2b (~1 us each).
     The reason is one of :data:`SCREEN_REASONS`.
     """
-    dof = _STATE_HEAD.get(data[0:8])
-    if dof is None or len(data) != _STATE_LEN[dof]:
-        head = _header_problem(data)
-        if isinstance(head[0], str):
-            return head[0]
-    return None if auth.check(data) else "mac"
+    problem = _screen(data, auth)
+    return None if problem is None else problem[0]
 
 
 # -- decoding ---------------------------------------------------------------------------------
@@ -590,26 +545,21 @@ _S_SET = tuple(StateMsg.__dict__[f].__set__ for f in StateMsg.__slots__)
 _C_SET = tuple(ClockMsg.__dict__[f].__set__ for f in ClockMsg.__slots__)
 
 
-def _make_state(side: int, epoch: int, seq: int, ts: float, tr: float,
-                q: tuple[float, ...], dq: tuple[float, ...], mode: int, hold: int) -> StateMsg:  # fmt: skip
+def make_state(side: int, epoch: int, seq: int, t_sample: float, t_release: float,
+               q: tuple[float, ...], dq: tuple[float, ...], mode: int = 0, hold: int = 0) -> StateMsg:  # fmt: skip
+    """A :class:`StateMsg` built without the dataclass ``__init__`` (~0.4 us instead of ~1.2 us),
+    for the decoder and trusted in-process producers (:func:`encode_state` still validates it)."""
     s0, s1, s2, s3, s4, s5, s6, s7, s8 = _S_SET
     m: StateMsg = _new(StateMsg)
     s0(m, side)
     s1(m, epoch)
     s2(m, seq)
-    s3(m, ts)
-    s4(m, tr)
+    s3(m, t_sample)
+    s4(m, t_release)
     s5(m, q)
     s6(m, dq)
     s7(m, mode)
     s8(m, hold)
-    return m
-
-
-def _make_clock(kind: int, side: int, epoch: int, seq: int, t0: float, t1: float, t2: float) -> ClockMsg:
-    m: ClockMsg = _new(ClockMsg)
-    for setter, value in zip(_C_SET, (kind, side, epoch, seq, t0, t1, t2), strict=True):
-        setter(m, value)
     return m
 
 
@@ -639,17 +589,8 @@ def decode(data: Any, auth: Authenticator = INSECURE) -> StateMsg | ClockMsg | H
     """
     if type(data) is not bytes:
         data = _as_bytes(data)
-    # Fast path for a well-formed STATE message: header bytes compared in one go.
-    dof = _STATE_HEAD.get(data[0:8])
-    if dof is not None and len(data) == _STATE_LEN[dof]:
-        if not auth.check(data):
-            raise DecodeError("mac", "authentication tag mismatch (wrong pair key, forged or corrupt)")
-        return _state_body(data, data[6], dof)
-    head = _header_problem(data)
-    if isinstance(head[0], str):
-        raise DecodeError(head[0], str(head[1]))
-    if not auth.check(data):
-        raise DecodeError("mac", "authentication tag mismatch (wrong pair key, forged or corrupt)")
+    if problem := _screen(data, auth):
+        raise DecodeError(*problem)
     return decode_screened(data)
 
 
@@ -661,47 +602,23 @@ def decode_screened(data: bytes) -> StateMsg | ClockMsg | HelloMsg:
     """
     kind = data[5]
     side = data[6]
-    if kind == STATE:
-        return _state_body(data, side, data[7])
+    dof = data[7]
     if kind == HELLO:
-        return _hello_body(data, side, data[7])
-    epoch, seq, t0, t1, t2 = _CLOCK_DEC.unpack_from(data, 8)
-    if epoch == 0:
-        raise DecodeError("epoch", "epoch 0")
-    for name, t in (("t0", t0), ("t1", t1), ("t2", t2)):
-        r = _bad_time(t)
-        if r:
-            raise DecodeError(r, f"{name} {t!r} not finite in [0, {MAX_TIME_S:g}] s")
-    return _make_clock(kind, side, epoch, seq, t0, t1, t2)
-
-
-def _state_body(data: bytes, side: int, dof: int) -> StateMsg:
-    vals = _STATE_DEC[dof].unpack_from(data, 8)
-    epoch = vals[0]
-    ts = vals[2]
-    tr = vals[3]
-    mode = vals[4]
-    hold = vals[5]
-    q = vals[6 : 6 + dof]
-    dq = vals[6 + dof :]
-    if epoch == 0:
-        raise DecodeError("epoch", "epoch 0")
-    if not 0.0 <= ts <= tr <= MAX_TIME_S:
-        r = _bad_time(ts) or _bad_time(tr) or "time"
-        raise DecodeError(
-            r, f"t_sample {ts!r}, t_release {tr!r}: need 0 <= t_sample <= t_release <= {MAX_TIME_S:g} s, finite"
-        )
-    if mode > MAX_MODE or hold > MAX_HOLD:
-        raise DecodeError("mode", f"mode {mode} / hold {hold} out of range")
-    for x in q:
-        if not -MAX_ABS_Q <= x <= MAX_ABS_Q:
-            r = "nonfinite" if not math.isfinite(x) else "magnitude"
-            raise DecodeError(r, f"q {q!r} not finite within +-{MAX_ABS_Q:g} rad")
-    for x in dq:
-        if not -MAX_ABS_DQ <= x <= MAX_ABS_DQ:
-            r = "nonfinite" if not math.isfinite(x) else "magnitude"
-            raise DecodeError(r, f"dq {dq!r} not finite within +-{MAX_ABS_DQ:g} rad/s")
-    return _make_state(side, epoch, vals[1], ts, tr, q, dq, mode, hold)
+        return _hello_body(data, side, dof)
+    msg: StateMsg | ClockMsg
+    if kind == STATE:
+        vals = _STATE_DEC[dof].unpack_from(data, 8)
+        msg = make_state(side, vals[0], vals[1], vals[2], vals[3], vals[6 : 6 + dof], vals[6 + dof :], vals[4], vals[5])
+        if _state_fine(msg):
+            return msg
+        problem = _state_problem(msg)
+    else:
+        msg = _new(ClockMsg)
+        for setter, value in zip(_C_SET, (kind, side, *_CLOCK_DEC.unpack_from(data, 8)), strict=True):
+            setter(msg, value)
+        if (problem := _clock_problem(msg)) is None:
+            return msg
+    raise DecodeError(*(problem or ("type", "a value out of range")))
 
 
 def _hello_body(data: bytes, side: int, dof: int) -> HelloMsg:
@@ -722,25 +639,3 @@ def _hello_body(data: bytes, side: int, dof: int) -> HelloMsg:
         raise DecodeError("flags", f"time origin {origin!r} without its flag")
     agreement = Agreement(scen, scen_hash, law, dof, rate, origin if flags & FLAG_ORIGIN else None)
     return HelloMsg(side, epoch, seq, nonce, echo_epoch, echo_nonce, bool(flags & FLAG_ADOPTED), agreement)
-
-
-def decode_state(data: Any, auth: Authenticator = INSECURE) -> StateMsg:
-    """Decode and validate a STATE message.
-
-    Raises:
-        DecodeError: as :func:`decode`, and with reason ``"kind"`` for a valid clock or HELLO message.
-    """
-    msg = decode(data, auth)
-    if type(msg) is not StateMsg:
-        raise DecodeError("kind", "expected a STATE message, got a clock or HELLO message")
-    return msg
-
-
-def make_state(side: int, epoch: int, seq: int, t_sample: float, t_release: float,
-               q: tuple[float, ...], dq: tuple[float, ...], mode: int = 0, hold: int = 0) -> StateMsg:  # fmt: skip
-    """A :class:`StateMsg` built without the dataclass ``__init__`` (~0.4 us instead of ~1.2 us).
-
-    For trusted, in-process producers (a station's egress); :func:`encode_state` still
-    validates every field before anything reaches the wire.
-    """
-    return _make_state(side, epoch, seq, t_sample, t_release, q, dq, mode, hold)
