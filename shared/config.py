@@ -1,22 +1,16 @@
 """Configuration: one declarative loader for every settings table of the project.
 
-A settings class is a frozen dataclass whose fields carry their own spec
-(:func:`field_spec`: unit, bounds, choices, vector length, help). From that one spelling
-:func:`load` derives the allowed keys, the type checks, the bounds checks and the error
-messages; :func:`check` applies the same checks to an instance built in code; :func:`describe`
-prints a reference of the fields. Every refusal is a :class:`ConfigError` that names the field
-(dotted path, e.g. ``channel.local_to_remote.loss.p``) and says why, for instance::
+A settings class is a frozen dataclass whose fields carry their own spec (:func:`field_spec`:
+unit, bounds, choices, vector length, help). From it :func:`load` derives the allowed keys, the
+type and bounds checks and the error messages; :func:`check` applies the same checks to an
+instance built in code. Every refusal is a :class:`ConfigError` naming the dotted field, e.g.
+``operator.stiffness: expected a number, got str 'fifty'``.
 
-    gains.law2.kt: unknown field (allowed: beta, gamma, ...)
-    operator.stiffness: expected a number, got str 'fifty'
-
-The field's type annotation says what it holds: ``float`` (a finite number; an integer is
-taken as a float), ``int``, ``bool``, ``str``, a ``Literal[...]`` (its values are the
-choices), ``tuple[float, float]`` / ``tuple[float, ...]`` (a list of numbers), ``tuple[str, ...]``,
-``X | None`` (None allowed), or another settings dataclass (a sub-table, loaded the same way).
-Anything else needs a ``parse`` hook. A class with a ``__post_init__`` calls :func:`check`
-there first (so hand-built instances are checked too) and then its cross-field rules;
-:func:`load` checks the others itself. Either way each value is checked once.
+The annotation says what a field holds: ``float`` (finite; an integer is taken as a float),
+``int``, ``bool``, ``str``, ``Literal[...]`` (the choices), ``tuple[float, float]`` /
+``tuple[float, ...]``, ``tuple[str, ...]``, ``X | None``, or another settings dataclass (a
+sub-table); anything else needs a ``parse`` hook. A class with a ``__post_init__`` calls
+:func:`check` there, then its cross-field rules; :func:`load` checks the others itself.
 """
 
 from __future__ import annotations
@@ -28,22 +22,6 @@ import typing
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING
 from typing import Any, TypeVar
-
-__all__ = [
-    "ConfigError",
-    "Spec",
-    "check",
-    "check_keys",
-    "convert",
-    "describe",
-    "field_spec",
-    "get_float",
-    "get_int",
-    "get_table",
-    "get_vector",
-    "join",
-    "load",
-]
 
 
 class ConfigError(ValueError):
@@ -77,7 +55,7 @@ class Spec:
     """What one field accepts (carried in ``dataclasses.field(metadata={"spec": ...})``).
 
     Attributes:
-        unit: the unit (``"s"``, ``"rad/s"``, ``""`` for none), for :func:`describe`.
+        unit: the unit (``"s"``, ``"rad/s"``, ``""`` for none).
         help: one line on what the field does.
         ge, gt, le, lt: bounds (inclusive ``ge``/``le``, exclusive ``gt``/``lt``); for a vector
             they bound every element.
@@ -103,15 +81,6 @@ class Spec:
     key: str | None = None
     parse: Callable[[Any, str, Any], Any] | None = None
     allow_inf: bool = False
-
-    def bounds_text(self) -> str:
-        """The bounds as an interval (``[0.001, 1]``, ``(0, inf)``), or ``""`` when none."""
-        lo, hi = self.ge if self.gt is None else self.gt, self.le if self.lt is None else self.lt
-        if lo is None and hi is None:
-            return ""
-        left = "(" if lo is None or self.gt is not None else "["
-        right = ")" if hi is None or self.lt is not None else "]"
-        return f"{left}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}{right}"
 
 
 def field_spec(
@@ -392,44 +361,6 @@ def load(
         return cls(**values)
     except ConfigError as exc:  # from its __post_init__: name the field from here
         raise ConfigError(join(path, exc.field) if exc.field else path, exc.reason) from None
-
-
-# ------------------------------------------------------------------------------------------
-# A reference of the fields
-# ------------------------------------------------------------------------------------------
-
-
-def _show(value: Any) -> str:
-    if value is MISSING:
-        return "(required)"
-    if dataclasses.is_dataclass(value):
-        return "(table)"
-    if isinstance(value, tuple):
-        return "[" + ", ".join(_show(v) for v in value) + "]"
-    if isinstance(value, float):
-        return f"{value:g}"
-    if isinstance(value, str):
-        return repr(value)
-    return str(value)
-
-
-def describe(cls: type, prefix: str = "") -> str:
-    """A plain-text reference of settings class ``cls``: one line per field (name, unit,
-    default, bounds or choices, help); sub-tables follow under their dotted names."""
-    rows: list[tuple[str, str, str, str, str]] = []
-    nested: list[str] = []
-    for f in _fields(cls):
-        name = join(prefix, f.key)
-        allowed = f.spec.bounds_text() or (" | ".join(f.choices) if f.choices else "")
-        if f.kind == "vector" and f.length:
-            allowed = f"{f.length} x {allowed}" if allowed else f"{f.length} numbers"
-        rows.append((name, f.spec.unit, _show(f.default), allowed, f.spec.help))
-        if f.table is not None and any("spec" in g.metadata for g in dataclasses.fields(f.table)):
-            nested.append(describe(f.table, name))
-    head = ("field", "unit", "default", "allowed", "help")
-    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:4], widths, strict=True)) + "  " + r[4] for r in [head, *rows]]
-    return "\n\n".join(["\n".join(line.rstrip() for line in lines), *nested])
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The declarative loader (teleop.shared.config): one spelling of each field gives the allowed keys,
-the type and bounds checks, the messages and the reference :func:`describe` prints."""
+the type and bounds checks and the messages."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 import pytest
 from teleop.remote_station.world import WorldParams
-from teleop.shared.config import ConfigError, check, describe, field_spec, load
+from teleop.shared.config import ConfigError, check, field_spec, load
 from teleop.shared.core.coupling import CouplingParams
 from teleop.shared.core.operator_input import OperatorInputParams
 from teleop.shared.core.safety import SafetyParams
@@ -114,8 +114,7 @@ def test_extra_keys_and_given_fields() -> None:
     assert load(StationSettings, {"coupling": {}, "rate_hz": 500}, "station", extra=("coupling",)).rate_hz == 500.0
     jitter = load(JitterDelay, {"distribution": "normal", "spread": 0.01}, "j", given={"base": ConstantDelay(0.1)})
     assert jitter.base == ConstantDelay(0.1) and jitter.spread == 0.01
-    names = {line.split()[0] for line in describe(GilbertElliottLoss).splitlines()}
-    assert "bad" not in names and "loss_bad" in names  # the chain's state is not a setting
+    # the chain's state is not a setting
     assert error(GilbertElliottLoss, {"p_good_to_bad": 0.1, "p_bad_to_good": 0.1, "bad": True}, "l").startswith(
         "l.bad: unknown field"
     )
@@ -155,19 +154,6 @@ def test_check_validates_a_hand_built_instance() -> None:
         WorldParams(collision_error_rate=math.inf)
 
 
-def test_describe_renders_name_unit_default_bounds_and_help() -> None:
-    text = describe(Example)
-    lines = text.splitlines()
-    assert lines[0].split() == ["field", "unit", "default", "allowed", "help"]
-    rows = {line.split()[0]: line for line in lines[1:] if line.strip()}
-    assert rows["rate"].split()[:4] == ["rate", "Hz", "(required)", "[10,"]
-    assert "[10, 10000]" in rows["rate"] and rows["rate"].endswith("required, bounded")
-    assert "(0, inf)" in rows["limit"] and "rad/s" in rows["limit"] and "[1, 1]" in rows["limit"]
-    assert "a | b" in rows["mode"] and "x | y" in rows["name"]
-    assert "group.value" in rows and "[0, inf)" in rows["group.value"]
-    assert "inner.gain" in rows and "1/s" in rows["inner.gain"]  # the sub-table follows under its name
-
-
 SETTINGS = [
     CouplingParams,
     SafetyParams,
@@ -189,9 +175,8 @@ SETTINGS = [
 
 @pytest.mark.parametrize("cls", SETTINGS, ids=lambda c: c.__name__)
 def test_every_settings_field_has_help(cls: type) -> None:
-    """The reference is complete: every setting says what it does (describe prints it)."""
+    """Every setting says what it does."""
     for f in dataclasses.fields(cls):
         if f.metadata.get("config", True) is False:
             continue
         assert "spec" in f.metadata and f.metadata["spec"].help, f"{cls.__name__}.{f.name} has no help"
-    assert describe(cls)
