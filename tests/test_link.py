@@ -216,11 +216,16 @@ def jittered_times(n: int, *, seed: int, t0: float = 1000.0, jitter: float = 0.3
     return [t0 + k * 1e-3 + rng.uniform(-jitter, jitter) for k in range(n)]
 
 
+def lag_s(d: StreamDerivative) -> float:
+    """The estimator's lag: newest sample time minus the window's centroid time [s]."""
+    return d._ts[-1] - sum(d._ts) / len(d._ts)
+
+
 def test_single_sample_gives_zero() -> None:
     d = StreamDerivative()
     assert d.value == ()
     assert d.update(1.0, (0.5, 0.25)) == (0.0, 0.0)
-    assert d.value == (0.0, 0.0) and d.lag_s == 0.0
+    assert d.value == (0.0, 0.0) and lag_s(d) == 0.0
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3])
@@ -245,7 +250,7 @@ def test_sine_with_jittered_sample_times() -> None:
             continue
         true = (amp * w * math.cos(w * t), amp * w * math.sin(w * t))
         worst = max(worst, *(abs(e - x) for e, x in zip(est, true, strict=True)))
-        tc = t - d.lag_s
+        tc = t - lag_s(d)
         at_centroid = (amp * w * math.cos(w * tc), amp * w * math.sin(w * tc))
         worst_centroid = max(worst_centroid, *(abs(e - x) for e, x in zip(est, at_centroid, strict=True)))
     assert worst <= 0.02 * amp * w  # within 2% of the derivative's amplitude
@@ -253,7 +258,7 @@ def test_sine_with_jittered_sample_times() -> None:
     # jittered sample times (q'' * skew, ~0.2% here).
     assert worst_centroid <= 5e-3 * amp * w
     assert worst_centroid < 0.25 * worst
-    assert 0.0015 < d.lag_s < 0.0035
+    assert 0.0015 < lag_s(d) < 0.0035
 
 
 def test_window_keeps_samples_within_window_s() -> None:
@@ -261,7 +266,7 @@ def test_window_keeps_samples_within_window_s() -> None:
     for k in range(20):
         d.update(k * 1e-3, (float(k),))
     assert len(d._ts) == 6  # t - 5 ms ... t, both ends included
-    assert d.lag_s == pytest.approx(0.0025)
+    assert lag_s(d) == pytest.approx(0.0025)
 
 
 def test_gap_falls_back_to_two_point_difference() -> None:
@@ -270,7 +275,7 @@ def test_gap_falls_back_to_two_point_difference() -> None:
     d.update(0.001, (0.001, 1.0))
     est = d.update(0.101, (0.301, 0.0))
     assert est == pytest.approx((3.0, -10.0))
-    assert d.lag_s == pytest.approx(0.05)
+    assert lag_s(d) == pytest.approx(0.05)
 
 
 def test_repeated_time_replaces_and_older_time_resets() -> None:
@@ -307,9 +312,7 @@ def test_unrolled_slope_matches_generic() -> None:
         m = rng.randint(3, 10)
         ts = deque(sorted(rng.uniform(0.0, 1e3) for _ in range(m)))
         qs = deque((rng.uniform(-100, 100), rng.uniform(-100, 100)) for _ in range(m))
-        (a2, b2), lag2 = _slope2(ts, qs)
-        (a, b), lag = _slope(ts, qs)
-        assert (a2, b2, lag2) == pytest.approx((a, b, lag), rel=1e-9, abs=1e-9)
+        assert _slope2(ts, qs) == pytest.approx(_slope(ts, qs), rel=1e-9, abs=1e-9)
 
 
 def test_derivative_bad_arguments() -> None:

@@ -37,40 +37,23 @@ locked out, a forged ``seq + 1000`` or ``2**64 - 1`` right after a genuine one i
 class LinkReceiver:
     """Newest-by-sequence selection and link statistics for one incoming stream.
 
-    Rules, per offered (already decoded and validated) message:
+    Per offered (decoded, validated) message:
 
-    * The first message establishes the current *session* (its ``epoch``).
-    * Same epoch, ``seq`` above the newest by at most the allowed jump: accepted, becomes
-      :attr:`newest`; a gap (``seq > newest + 1``) adds the gap size to ``lost``. The replay
-      window is ``(top - window, top + J]`` with ``J = max_jump + max_seq_rate * (t_recv -
-      newest_recv_time)``: a larger jump is ``suspicious``, dropped, and does not move the
-      window (so ``lost`` never takes a forged jump, and no counter can run away).
-    * Same epoch, ``seq`` equal to the newest or already seen: ``duplicates``.
-    * Same epoch, ``seq`` below the newest and not seen before: ``reordered``; never used
-      (it is older than what we have). If it fills a gap counted as lost, ``lost`` is
-      decremented, so that ``lost`` is the number of sequence numbers in
-      ``[lowest seen, newest]`` of the session that never arrived. A late message from before
-      the session's first one (within the window) extends that range downwards. Sequence
-      numbers are remembered for the last ``window`` (1024) values below the newest; a
-      message older than that is counted in ``reordered`` and ``too_old`` and leaves ``lost``
-      unchanged (it can then overstate loss by such very late arrivals).
-    * An epoch seen before but not current (a previous incarnation of the peer, up to
-      ``epoch_memory`` of them remembered): ``stale_epoch``, never used.
-    * An unseen epoch while another is current: a new session (the peer restarted). It is
-      counted in ``new_sessions``, becomes current and accepted, and the sequence
-      bookkeeping restarts from it; loss in the old session stays counted. Messages of the
-      old epoch are stale from then on. (An unknown epoch always wins *here*: the daemon lets
-      through only the epoch its peer proved under the pair key in the session handshake,
-      :mod:`teleop.shared.protocol.handshake`, so a packet alone never starts a session; the offline
-      simulator hands over its stations' own messages.)
+    * The first message, or an unseen epoch (the peer restarted: ``new_sessions``), starts a
+      *session*: it is accepted and the sequence bookkeeping restarts from it. (The daemon lets
+      through only the epoch proven in the handshake, :mod:`teleop.shared.protocol.handshake`.)
+    * Same epoch, ``seq`` in ``(top, top + J]`` with ``J = max_jump + max_seq_rate * (t_recv -
+      newest_recv_time)``: accepted as :attr:`newest`, a gap adds to ``lost``; a larger jump is
+      ``suspicious``, dropped, and moves nothing.
+    * Same epoch, ``seq`` already seen: ``duplicates``; lower and unseen: ``reordered``, never
+      used, and ``lost`` takes back the gap it fills (``lost`` counts the sequence numbers of
+      ``[lowest seen, newest]`` that never arrived); older than ``window`` below the newest:
+      also ``too_old``, ``lost`` unchanged.
+    * A previous epoch (up to ``epoch_memory`` remembered): ``stale_epoch``, never used.
 
     After each :meth:`offer`, :attr:`session_changed` says whether that message started a
-    session (the first one, or a new epoch): the caller should then re-arm whatever
-    depends on the peer's history (derivative filter, clock offset, watchdog).
-
-    Counters (:meth:`stats`) are cumulative over all sessions; ``received`` counts every
-    offered message (valid by construction), ``rejected`` the buffers that failed to decode
-    (:meth:`reject`).
+    session (re-arm what depends on the peer's history). Counters (:meth:`stats`) are
+    cumulative over sessions; ``rejected`` counts the buffers that failed to decode (:meth:`reject`).
     """
 
     __slots__ = (
@@ -261,29 +244,21 @@ class LinkReceiver:
 class StreamDerivative:
     """Derivative of the peer's position estimated from the received sample stream.
 
-    Estimator: the least-squares slope of ``q_j(t)`` over the samples whose sender time lies
-    within ``window_s`` of the newest one (both ends included), per joint. Compared to a
-    two-point difference this averages out quantisation and timing noise; it is exact for a
-    ramp; for a smooth signal it is (to second order) the derivative at the window's centroid
-    time, i.e. it lags the newest sample by :attr:`lag_s` (about ``window_s / 2``, 2.5 ms by
-    default), a delay that adds to the network's. The last two samples are always kept, so a
-    stream gap wider than the window falls back to the two-point difference across the gap;
-    a single sample gives zero.
+    The least-squares slope of ``q_j(t)`` over the samples whose sender time lies within
+    ``window_s`` of the newest (both ends included), per joint: exact for a ramp, for a smooth
+    signal the derivative at the window's centroid time (a lag of about ``window_s / 2``). The
+    last two samples are always kept (a gap falls back to the two-point difference); a single
+    sample gives zero. ``tau_s > 0`` low-passes the slope: ``y += (1 - exp(-dt / tau_s)) *
+    (slope - y)`` over sender time.
 
-    Optionally the slope is low-passed by a first-order filter with time constant ``tau_s``
-    over sender time: ``y += (1 - exp(-dt / tau_s)) * (slope - y)`` (``tau_s = 0``: off).
-
-    Times are the *sender's* ``t_sample`` [s], so this is d/dt with respect to sender time:
-    the delayed position is ``q(t - T(t))`` and its true derivative is
-    ``q'(t - T) * (1 - dT/dt)``; the ``dT/dt`` factor (delay variation) is neglected here
-    (``derivative_time = "receiver"`` in :mod:`teleop.shared.core.coupling` multiplies it back in).
-
-    Feed only accepted samples (:meth:`LinkReceiver.offer` returned True), in sender-time
-    order. A sample with the same time as the previous one replaces it; an older one, or a
-    change in the number of joints, resets the history (call :meth:`reset` on a new session).
+    Times are the sender's ``t_sample`` [s]: the ``1 - dT/dt`` factor of the delayed position's
+    derivative is neglected here (``derivative_time = "receiver"`` in
+    :mod:`teleop.shared.core.coupling` multiplies it back in). Feed accepted samples in
+    sender-time order; a repeated time replaces the previous sample, an older one or another
+    number of joints resets the history (call :meth:`reset` on a new session).
     """
 
-    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "_value", "_lag", "_span", "_filtered")
+    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "_value", "_span", "_filtered")
 
     def __init__(self, window_s: float = 0.005, tau_s: float = 0.0, *, max_samples: int = 64) -> None:
         """
@@ -304,7 +279,6 @@ class StreamDerivative:
         self._ts: deque[float] = deque()
         self._qs: deque[tuple[float, ...]] = deque()
         self._value: tuple[float, ...] = ()
-        self._lag = 0.0
         self._filtered = False  # the low-pass holds a slope estimate (not the initial zeros)
 
     def reset(self) -> None:
@@ -312,18 +286,12 @@ class StreamDerivative:
         self._ts.clear()
         self._qs.clear()
         self._value = ()
-        self._lag = 0.0
         self._filtered = False
 
     @property
     def value(self) -> tuple[float, ...]:
         """The latest estimate [rad/s per joint]; ``()`` before the first sample."""
         return self._value
-
-    @property
-    def lag_s(self) -> float:
-        """Newest sample time minus the fit's centroid time [s] (the estimator's lag)."""
-        return self._lag
 
     def update(self, t_sample: float, q: tuple[float, ...]) -> tuple[float, ...]:
         """Add the sample ``q`` [rad] taken at sender time ``t_sample`` [s].
@@ -346,7 +314,6 @@ class StreamDerivative:
         qs.append(q)
         n = len(ts)
         if n == 1:
-            self._lag = 0.0
             self._value = (0.0,) * len(q)
             return self._value
         lo = t_sample - self._span
@@ -358,9 +325,8 @@ class StreamDerivative:
             t0 = ts[0]
             inv = 1.0 / (t_sample - t0)
             raw = tuple([(b - a) * inv for a, b in zip(qs[0], q, strict=True)])
-            self._lag = 0.5 * (t_sample - t0)
         else:
-            raw, self._lag = _slope2(ts, qs) if len(q) == 2 else _slope(ts, qs)
+            raw = _slope2(ts, qs) if len(q) == 2 else _slope(ts, qs)
         if self.tau_s > 0.0:
             if self._filtered:  # else: the filter starts at the first slope estimate
                 a = 1.0 - math.exp((ts[-2] - t_sample) / self.tau_s)
@@ -370,12 +336,8 @@ class StreamDerivative:
         return raw
 
 
-def _slope(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[tuple[float, ...], float]:
-    """Least-squares slope of each joint over the samples (>= 2 distinct times).
-
-    Returns:
-        (slopes [rad/s per joint], newest time minus centroid time [s]).
-    """
+def _slope(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[float, ...]:
+    """Least-squares slope [rad/s] of each joint over the samples (>= 2 distinct times)."""
     t_new = ts[-1]
     us = [t - t_new for t in ts]  # relative to the newest: small, no cancellation
     su = sum(us)
@@ -383,10 +345,10 @@ def _slope(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[tuple[float,
     inv = 1.0 / (sum(map(_mul, us, us)) - su * mu)
     # sum((u - mu) * q) = sum(u * q) - mu * sum(q)
     cols = zip(*qs, strict=True)
-    return tuple([(sum(map(_mul, us, col)) - mu * sum(col)) * inv for col in cols]), -mu
+    return tuple([(sum(map(_mul, us, col)) - mu * sum(col)) * inv for col in cols])
 
 
-def _slope2(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[tuple[float, ...], float]:
+def _slope2(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[float, ...]:
     """:func:`_slope` unrolled for two joints (the project's arms), ~2x faster."""
     t_new = ts[-1]
     su = suu = sa = sb = sua = sub = 0.0
@@ -400,4 +362,4 @@ def _slope2(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[tuple[float
         sub += u * b
     mu = su / len(ts)
     inv = 1.0 / (suu - su * mu)
-    return ((sua - mu * sa) * inv, (sub - mu * sb) * inv), -mu
+    return ((sua - mu * sa) * inv, (sub - mu * sb) * inv)
