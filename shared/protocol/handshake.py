@@ -1,33 +1,18 @@
 """Who the peer is, proven under the pair key; what both must agree on; a clock exchange tied
 to its questions. Sans-I/O: no clock reads, no sockets, times passed in (seconds).
+docs/SECURITY.md tells the threats and the measures.
 
-**The session handshake** (:class:`Handshake`). Each station sends HELLO messages
-(:class:`teleop.shared.protocol.wire.HelloMsg`, authenticated like every message) carrying its epoch, a
-random nonce of its own, the epoch and nonce of the peer HELLO it answers, and the fields
-both must share (:class:`teleop.shared.protocol.wire.Agreement`). A station **adopts** the peer's epoch, and
-from then on accepts that epoch's states and clock probes, only when a HELLO of that epoch
+:class:`Handshake`: a station adopts the peer's epoch only when an authentic HELLO of that
+epoch echoes this station's own epoch and nonce (its sender holds the key *now*) and agrees on
+every field of the :class:`~teleop.shared.protocol.wire.Agreement` (else the differing fields are
+named in :attr:`Handshake.mismatch`). A restarted peer is adopted only by the same proof; the
+epoch it replaces is stale for good. A's beacon -> B answers, echoing A's nonce -> A adopts B
+and answers -> B adopts A. Answers are rate limited; a HELLO whose counter is not above the
+last one of its epoch is a replay, dropped unanswered.
 
-* verifies under the pair key (done before it gets here),
-* echoes this station's own epoch and nonce (so its sender held the key *now*: a replay of
-  an old HELLO echoes an old nonce, or comes from an epoch already replaced), and
-* agrees on every field of the :class:`~teleop.shared.protocol.wire.Agreement` (else it is refused and the
-  differing fields are named in :attr:`Handshake.mismatch`).
-
-A packet never starts a session by saying so. A new epoch of the peer (a restart) is adopted
-only by the same proof, i.e. the handshake redone; the epoch it replaces becomes stale for
-good (:attr:`SessionView.stale`), so neither its replays nor a resumed old process can take
-the session back. The exchange: A's beacon -> B answers, echoing A's nonce -> A adopts B and
-answers, echoing B's nonce -> B adopts A: one and a half round trips. Beacons repeat at the
-clock rate, so a lost message only delays it; answers are rate limited (per epoch and
-overall), and a HELLO whose counter is not above the last one of its epoch is a replay and
-is dropped unanswered.
-
-**The clock exchange** (:class:`ClockExchange`). A PONG is used only if it echoes this
-station's own epoch and the ``seq`` and ``t0`` of a PING it sent and has not had answered
-yet (so a forged, replayed or reflected PONG never reaches the offset estimate). PINGs are
-answered only for the adopted peer epoch, only with a ``seq`` above the last one answered,
-and at most ``answer_rate_hz`` per second (a token bucket): a flood costs its MAC checks and
-nothing more.
+:class:`ClockExchange`: a PONG is used only if it echoes this station's epoch and the ``seq``
+and ``t0`` of a PING still waiting; PINGs are answered only for the adopted peer epoch, with a
+``seq`` above the last one answered, at most ``answer_rate_hz`` per second.
 """
 
 from __future__ import annotations
@@ -39,15 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.protocol.wire import (
-    NONCE_SIZE,
-    PING,
-    PONG,
-    Agreement,
-    ClockMsg,
-    HelloMsg,
-    new_nonce,
-)
+from teleop.shared.protocol.wire import NONCE_SIZE, PING, PONG, Agreement, ClockMsg, HelloMsg, new_nonce
 
 NO_NONCE = bytes(NONCE_SIZE)
 
