@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from teleop.shared.config import ConfigError
 from teleop.shared.protocol.channel import DelayLine, Released, channel_from_config
-from teleop.shared.protocol.delay import ConstantDelay, JitterDelay, SinusoidDelay, TraceDelay, paper_T_l, paper_T_r
+from teleop.shared.protocol.delay import ConstantDelay, JitterDelay, SinusoidDelay, TraceDelay
 from teleop.shared.protocol.loss import BernoulliLoss, GilbertElliottLoss, NoLoss
 
 RNG = random.Random(0)
@@ -36,10 +36,8 @@ def test_constant_delay() -> None:
 def test_paper_profiles(t: float) -> None:
     t_l = 0.5 + 0.02 * math.sin(3 * t) + 0.03 * math.sin(4 * t)
     t_r = 0.51 + 0.1 * math.sin(2 * t)
-    assert paper_T_l().delay(t, RNG) == pytest.approx(t_l, abs=1e-15)
-    assert paper_T_r().delay(t, RNG) == pytest.approx(t_r, abs=1e-15)
-    assert SinusoidDelay.paper_T_l() == paper_T_l()
-    assert SinusoidDelay.paper_T_r() == paper_T_r()
+    assert SinusoidDelay.paper_T_l().delay(t, RNG) == pytest.approx(t_l, abs=1e-15)
+    assert SinusoidDelay.paper_T_r().delay(t, RNG) == pytest.approx(t_r, abs=1e-15)
 
 
 def test_sinusoid_general_and_clamp() -> None:
@@ -224,7 +222,6 @@ def test_release_timing_and_order() -> None:
     assert line.push(0.0, "a")
     assert line.push(0.1, "b")
     assert line.pop_ready(0.49) == []
-    assert line.next_release_time() == pytest.approx(0.5)
     out = line.pop_ready(0.5)
     assert out == [Released(0.5, 0.0, 0.5, "a")]
     assert len(line) == 1 and line.stats.pending == 1
@@ -232,7 +229,7 @@ def test_release_timing_and_order() -> None:
     assert r.message == "b" and r.release_time == pytest.approx(0.6)
     assert line.stats.released == 2 and line.stats.pending == 0
     assert line.stats.delay_max == 0.5 and line.stats.delay_mean == pytest.approx(0.5)
-    assert line.next_release_time() is None
+    assert len(line) == 0
 
 
 def _run(line: DelayLine, n: int = 5000, dt: float = 1e-3) -> list[Released]:
@@ -280,7 +277,7 @@ def test_fifo_never_reorders() -> None:
 )
 def test_fifo_property(seed: int, spread: float, dup: float, sends: list[float]) -> None:
     line = DelayLine(
-        JitterDelay(paper_T_r(), "normal", spread),
+        JitterDelay(SinusoidDelay.paper_T_r(), "normal", spread),
         BernoulliLoss(0.1),
         seed=seed,
         duplicate=dup,
@@ -327,7 +324,7 @@ def test_duplicates_counted_and_rate() -> None:
 
 def _sequence(seed: int) -> list[tuple[float, float, float, Any]]:
     line = DelayLine(
-        JitterDelay(paper_T_l(), "normal", 0.01),
+        JitterDelay(SinusoidDelay.paper_T_l(), "normal", 0.01),
         GilbertElliottLoss(0.02, 0.3),
         seed=seed,
         duplicate=0.05,
@@ -342,7 +339,7 @@ def test_determinism() -> None:
 
 
 def test_loss_pattern_independent_of_profile() -> None:
-    lines = [DelayLine(p, BernoulliLoss(0.3), seed=9) for p in (ConstantDelay(0.0), paper_T_l())]
+    lines = [DelayLine(p, BernoulliLoss(0.3), seed=9) for p in (ConstantDelay(0.0), SinusoidDelay.paper_T_l())]
     pats = [[line.push(i * 1e-3, i) for i in range(2000)] for line in lines]
     assert pats[0] == pats[1]
 
@@ -372,7 +369,7 @@ def test_config_full_example() -> None:
     }
     line = channel_from_config(table, W, seed=1)
     assert isinstance(line.profile, JitterDelay)
-    assert line.profile.base == paper_T_l()
+    assert line.profile.base == SinusoidDelay.paper_T_l()
     assert line.loss == BernoulliLoss(0.05)
     d = line.describe()
     assert d["delay"]["kind"] == "jitter" and d["loss"] == {"kind": "bernoulli", "p": 0.05}
@@ -384,8 +381,8 @@ def test_config_kinds() -> None:
         return channel_from_config({"delay": delay, **extra}, W, seed=0)
 
     assert build({"kind": "constant", "seconds": 0.02}).profile == ConstantDelay(0.02)
-    assert build({"kind": "paper_T_l"}).profile == paper_T_l()
-    assert build({"kind": "paper_T_r"}).profile == paper_T_r()
+    assert build({"kind": "paper_T_l"}).profile == SinusoidDelay.paper_T_l()
+    assert build({"kind": "paper_T_r"}).profile == SinusoidDelay.paper_T_r()
     line = build(
         {"kind": "constant", "seconds": 0.0},
         loss={"kind": "gilbert_elliott", "p_good_to_bad": 0.01, "p_bad_to_good": 0.5},

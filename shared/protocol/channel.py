@@ -1,27 +1,11 @@
-"""Emulated network channel: a sans-I/O delay line over a delay profile and a loss model.
+"""Emulated network channel: :class:`DelayLine`, a sans-I/O delay line over a delay profile
+(:mod:`teleop.shared.protocol.delay`) and a loss model (:mod:`teleop.shared.protocol.loss`).
 
-The profiles are in :mod:`teleop.shared.protocol.delay`, the loss models in
-:mod:`teleop.shared.protocol.loss`.
-
-The channel sits between the two stations (in the offline simulator) or on a daemon's
-egress path (in the real deployment). It contains no clock reads, no threads and no I/O:
-the caller passes the time in, ``push(t, message)`` when a message is sent and
-``pop_ready(t)`` on every tick to collect what has "arrived".
-
-* A **delay profile** maps the send time ``t`` (s) to a one-way delay (s), optionally
-  drawing from a ``random.Random`` (jitter). Profiles are frozen dataclasses and never
-  return a negative delay: any negative value is clamped to 0.0.
-* A **loss model** decides, per message, whether it is dropped. Models with memory
-  (Gilbert-Elliott) keep that memory as explicit mutable state.
-* A :class:`DelayLine` combines the two with a heap of pending messages, optional
-  duplication and an optional FIFO (no-reordering) constraint.
-
-Randomness is deterministic given the integer ``seed`` passed to :class:`DelayLine`.
-Loss, delay and duplication draws use three independent ``random.Random`` streams derived
-from that seed, so (for example) changing the delay profile does not change which messages
-are lost.
-
-All times are in seconds (s), angular frequencies in rad/s, phases in rad.
+It sits between the two stations in the offline simulator, and on a daemon's egress path. No
+clock reads, threads or I/O: ``push(t, message)`` when a message is sent, ``pop_ready(t)`` on
+every tick. Loss, delay and duplication draw from three ``random.Random`` streams derived from
+the integer ``seed`` (changing the delay profile does not change which messages are lost).
+Times in s.
 """
 
 from __future__ import annotations
@@ -31,16 +15,12 @@ import math
 import os
 import random
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
 from teleop.shared.config import ConfigError, Spec, check_keys, convert, get_table, join, load
 from teleop.shared.protocol.delay import DelayProfile, JitterDelay, delay_from_config
 from teleop.shared.protocol.loss import PROBABILITY, LossModel, NoLoss, loss_from_config
-
-# --------------------------------------------------------------------------------------
-# Delay line
-# --------------------------------------------------------------------------------------
 
 
 class Released(NamedTuple):
@@ -97,18 +77,7 @@ class ChannelStats:
 
     def as_dict(self) -> dict[str, Any]:
         """All counters plus ``delay_mean`` and ``loss_rate``, JSON-serialisable."""
-        return {
-            "pushed": self.pushed,
-            "dropped": self.dropped,
-            "duplicated": self.duplicated,
-            "released": self.released,
-            "reordered": self.reordered,
-            "pending": self.pending,
-            "delay_sum": self.delay_sum,
-            "delay_max": self.delay_max,
-            "delay_mean": self.delay_mean,
-            "loss_rate": self.loss_rate,
-        }
+        return asdict(self) | {"delay_mean": self.delay_mean, "loss_rate": self.loss_rate}
 
 
 class DelayLine:
@@ -233,10 +202,6 @@ class DelayLine:
         stats.pending = len(heap)
         return out
 
-    def next_release_time(self) -> float | None:
-        """Release time (s) of the earliest pending copy, or None if nothing is pending."""
-        return self._heap[0][0] if self._heap else None
-
     def describe(self) -> dict[str, Any]:
         """Profile, loss model, duplicate probability, FIFO flag and seed (for meta.json)."""
         return {
@@ -246,11 +211,6 @@ class DelayLine:
             "fifo": self.fifo,
             "seed": self.seed,
         }
-
-
-# --------------------------------------------------------------------------------------
-# Config parsing
-# --------------------------------------------------------------------------------------
 
 
 def channel_from_config(

@@ -22,20 +22,12 @@ from teleop.shared.config import ConfigError, Spec, check, check_keys, convert, 
 
 _sin = math.sin
 
-# --------------------------------------------------------------------------------------
-# Delay profiles
-# --------------------------------------------------------------------------------------
-
 
 class DelayProfile(Protocol):
-    """A one-way delay as a function of send time.
-
-    ``delay(t, rng)`` returns the delay (s, >= 0, finite) applied to a message sent at
-    time ``t`` (s). Deterministic profiles ignore ``rng``; random ones draw from it.
-    """
+    """A one-way delay as a function of send time."""
 
     def delay(self, t: float, rng: random.Random) -> float:
-        """Delay (s, >= 0) for a message sent at ``t`` (s)."""
+        """Delay (s, >= 0, finite) for a message sent at ``t`` (s); random profiles draw from ``rng``."""
         ...
 
     def describe(self) -> dict[str, Any]:
@@ -45,11 +37,7 @@ class DelayProfile(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class ConstantDelay:
-    """A fixed one-way delay.
-
-    Attributes:
-        seconds: the delay (s), >= 0.
-    """
+    """A fixed one-way delay."""
 
     seconds: float = field_spec(unit="s", ge=0.0, help="the delay")
 
@@ -57,25 +45,16 @@ class ConstantDelay:
         check(self)
 
     def delay(self, t: float, rng: random.Random) -> float:
-        """The constant delay (s); ``t`` and ``rng`` are ignored."""
         return self.seconds
 
     def describe(self) -> dict[str, Any]:
-        """``{"kind": "constant", "seconds": ...}``."""
         return {"kind": "constant", "seconds": self.seconds}
 
 
 @dataclass(frozen=True, slots=True)
 class SinusoidDelay:
-    """A delay ``offset + sum_k a_k * sin(w_k * t + p_k)``, clamped at 0.
-
-    Attributes:
-        offset: constant part (s).
-        terms: tuple of ``(amplitude_s, omega_rad_s, phase_rad)`` triples.
-
-    If the sum dips below zero the returned delay is 0.0 (a message cannot arrive before
-    it was sent); choose ``offset >= sum |a_k|`` to avoid clamping.
-    """
+    """A delay ``offset + sum_k a_k * sin(w_k * t + p_k)`` [s], clamped at 0 (a message cannot
+    arrive before it was sent; ``offset >= sum |a_k|`` avoids clamping)."""
 
     offset: float = field_spec(unit="s", ge=0.0, help="constant part")
     terms: tuple[tuple[float, float, float], ...] = field_spec((), help="[amplitude_s, omega_rad_s, phase_rad] each")
@@ -102,22 +81,11 @@ class SinusoidDelay:
         return d if d > 0.0 else 0.0
 
     def describe(self) -> dict[str, Any]:
-        """``{"kind": "sinusoid", "offset": ..., "terms": [[a, w, p], ...]}``."""
         return {
             "kind": "sinusoid",
             "offset": self.offset,
             "terms": [list(term) for term in self.terms],
         }
-
-
-def paper_T_l() -> SinusoidDelay:  # noqa: N802 (the paper's symbol)
-    """The paper's local-to-remote delay ``T_l(t) = 0.5 + 0.02 sin 3t + 0.03 sin 4t`` (s)."""
-    return SinusoidDelay.paper_T_l()
-
-
-def paper_T_r() -> SinusoidDelay:  # noqa: N802 (the paper's symbol)
-    """The paper's remote-to-local delay ``T_r(t) = 0.51 + 0.1 sin 2t`` (s)."""
-    return SinusoidDelay.paper_T_r()
 
 
 def _terms(value: Any, path: str) -> tuple[tuple[float, float, float], ...]:
@@ -142,17 +110,8 @@ JitterDistribution = Literal["uniform", "normal"]
 
 @dataclass(frozen=True, slots=True)
 class JitterDelay:
-    """A base profile plus random jitter, clamped at 0.
-
-    Attributes:
-        base: the underlying profile.
-        distribution: ``"uniform"``: add ``U(-spread, spread)``; ``"normal"``: add
-            ``N(0, spread**2)`` (``spread`` is the standard deviation).
-        spread: half-width (uniform) or standard deviation (normal) of the jitter (s), >= 0.
-
-    Clamping at 0 biases the mean upwards when the base delay is within a few ``spread``
-    of zero.
-    """
+    """A base profile plus random jitter, clamped at 0 (which biases the mean upwards when the
+    base delay is within a few ``spread`` of zero)."""
 
     base: DelayProfile = field(metadata={"config": False})
     distribution: JitterDistribution = field_spec(help="uniform: U(-spread, spread); normal: N(0, spread^2)")
@@ -171,7 +130,6 @@ class JitterDelay:
         return d if d > 0.0 else 0.0
 
     def describe(self) -> dict[str, Any]:
-        """``{"kind": "jitter", "base": {...}, "distribution": ..., "spread": ...}``."""
         return {
             "kind": "jitter",
             "base": self.base.describe(),
@@ -185,15 +143,12 @@ _SPLIT = re.compile(r"[,;\s]+")
 
 @dataclass(frozen=True, slots=True)
 class TraceDelay:
-    """A recorded delay trace, linearly interpolated in send time.
+    """A recorded delay trace, linearly interpolated in send time, held outside its range.
 
     Attributes:
-        times: send times (s), non-decreasing; a repeated time makes a step (the value
-            after the step applies from that time on).
-        delays: delays (s) at those times, finite and >= 0; same length as ``times``.
+        times: send times (s), non-decreasing; a repeated time makes a step.
+        delays: delays (s) at those times, finite and >= 0, one per time.
         source: where the trace came from (file path or ``""``), for :meth:`describe`.
-
-    Before the first time the first delay is held; after the last, the last delay.
     """
 
     times: tuple[float, ...]
@@ -208,7 +163,15 @@ class TraceDelay:
         if not times:
             raise ConfigError("times", "a trace needs at least one point")
         for i, (t, d) in enumerate(zip(times, delays, strict=True)):
-            _check_trace_point(t, d, times[i - 1] if i else None, f"[{i}]")
+            where = f"[{i}]"
+            if not math.isfinite(t):
+                raise ConfigError(where, f"time must be finite, got {t}")
+            if not math.isfinite(d):
+                raise ConfigError(where, f"delay must be finite, got {d}")
+            if d < 0.0:
+                raise ConfigError(where, f"delay must be >= 0, got {d}")
+            if i and t < times[i - 1]:
+                raise ConfigError(where, f"times must be non-decreasing, got {t} after {times[i - 1]}")
         object.__setattr__(self, "times", times)
         object.__setattr__(self, "delays", delays)
 
@@ -222,17 +185,9 @@ class TraceDelay:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> TraceDelay:
-        """Load a trace from a text or ``.npz`` file.
-
-        Text (CSV or whitespace-separated): two columns ``t_s, delay_s`` per line; ``#``
-        starts a comment; blank lines are skipped; one header line of non-numeric names
-        (e.g. ``t_s,delay_s``) is allowed before the first data row. ``.npz``: arrays
-        ``t`` and ``delay`` (1-D, same length).
-
-        Raises:
-            ConfigError: with ``field`` ``"<path>:<line>"`` (text) or
-                ``"<path>:delay[i]"`` (npz) naming the offending entry.
-        """
+        """Load a trace from a text file (CSV or whitespace-separated ``t_s, delay_s`` rows, ``#``
+        comments, one optional header line of names) or an ``.npz`` file (1-D arrays ``t`` and
+        ``delay``). A ConfigError names the entry: ``"<path>:<line>"`` or ``"<path>:[i]"``."""
         p = Path(path)
         if p.suffix.lower() == ".npz":
             return cls._from_npz(p)
@@ -316,17 +271,6 @@ def _is_name(token: str) -> bool:
     return bool(re.fullmatch(r"[A-Za-z_][A-Za-z0-9_\-\[\]()./]*", token))
 
 
-def _check_trace_point(t: float, d: float, prev_t: float | None, where: str) -> None:
-    if not math.isfinite(t):
-        raise ConfigError(where, f"time must be finite, got {t}")
-    if not math.isfinite(d):
-        raise ConfigError(where, f"delay must be finite, got {d}")
-    if d < 0.0:
-        raise ConfigError(where, f"delay must be >= 0, got {d}")
-    if prev_t is not None and t < prev_t:
-        raise ConfigError(where, f"times must be non-decreasing, got {t} after {prev_t}")
-
-
 _DELAY_KINDS: dict[str, Any] = {
     "constant": ConstantDelay,
     "sinusoid": SinusoidDelay,
@@ -345,15 +289,9 @@ def kind_of(table: Mapping[str, Any], where: str, kinds: Mapping[str, Any]) -> s
 def delay_from_config(
     table: Mapping[str, Any], where: str, *, base_dir: str | os.PathLike[str] | None = None
 ) -> DelayProfile:
-    """Parse a delay table (``kind`` = constant | sinusoid | paper_T_l | paper_T_r | trace).
-
-    Fields: ``constant``: ``seconds`` (s, >= 0). ``sinusoid``: ``offset`` (s, >= 0),
-    ``terms`` = list of ``[amplitude_s, omega_rad_s, phase_rad]``. ``trace``: ``path``
-    (relative paths resolved against ``base_dir``, else the working directory).
-
-    Raises:
-        ConfigError: naming the dotted field (``where.kind``, ``where.terms[1]``, ...).
-    """
+    """Parse a delay table (``kind`` = constant | sinusoid | paper_T_l | paper_T_r | trace; a
+    trace's relative ``path`` is resolved against ``base_dir``, else the working directory).
+    A ConfigError names the dotted field (``where.kind``, ``where.terms[1]``, ...)."""
     kind = kind_of(table, where, _DELAY_KINDS)
     if kind in ("paper_T_l", "paper_T_r"):
         check_keys(table, {"kind"}, where)
