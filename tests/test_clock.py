@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
-from teleop.shared.protocol.wire import PONG, REMOTE, ClockMsg
 
 
 def exchange(t: float, theta: float, d_fwd: float, d_back: float, proc: float) -> ClockSample:
@@ -26,13 +25,6 @@ def test_sample_formulas() -> None:
     assert s.delay == pytest.approx(0.003)
     assert s.offset == pytest.approx(0.3 + 0.0005)
     assert abs(s.offset - 0.3) <= s.delay / 2
-
-
-def test_from_pong() -> None:
-    pong = ClockMsg(PONG, REMOTE, 1, 2, t0=1.0, t1=5.0, t2=5.5)
-    s = ClockSample.from_pong(pong, t3=2.0)
-    assert s == ClockSample(1.0, 5.0, 5.5, 2.0)
-    assert s.offset == pytest.approx(3.75) and s.delay == pytest.approx(0.5)
 
 
 def test_empty_and_invalid() -> None:

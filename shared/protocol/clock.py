@@ -21,19 +21,11 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from teleop.shared.protocol.wire import ClockMsg
-
 
 @dataclass(frozen=True, slots=True)
 class ClockSample:
-    """One ping-pong exchange.
-
-    Attributes:
-        t0: client send time, client clock [s].
-        t1: server receive time, server clock [s].
-        t2: server send time, server clock [s].
-        t3: client receive time, client clock [s].
-    """
+    """One ping-pong exchange: ``t0`` / ``t3`` client send / receive times on the client clock,
+    ``t1`` / ``t2`` server receive / send times on the server clock [s]."""
 
     t0: float
     t1: float
@@ -50,31 +42,18 @@ class ClockSample:
         """Round-trip network delay [s], server processing excluded: ``(t3-t0) - (t2-t1)``."""
         return (self.t3 - self.t0) - (self.t2 - self.t1)
 
-    @classmethod
-    def from_pong(cls, pong: ClockMsg, t3: float) -> ClockSample:
-        """The sample from a received PONG (which echoes ``t0``) and its arrival time ``t3``
-        [s, client clock]."""
-        return cls(pong.t0, pong.t1, pong.t2, t3)
-
 
 DELAY_ROUNDING_S = 1e-9  # round-trip delays down to -1 ns are float rounding of a zero delay
 
 
 class OffsetEstimator:
-    """Clock offset from the best of the recent ping-pong samples.
+    """Clock offset: the median offset of the ``keep`` lowest-delay samples among the last
+    ``window`` (the median resists a low delay hiding a strong asymmetry).
 
-    Keeps the last ``window`` valid samples. The estimate is the median offset of the
-    ``keep`` samples with the lowest round-trip delay (the median resists the odd sample
-    whose low delay hides a strong asymmetry).
-
-    Uncertainty: every sample ``i`` in the window bounds the true offset to
-    ``|offset_i - theta| <= delay_i / 2``, so for the estimate ``m``
-    ``|m - theta| <= |m - offset_i| + delay_i / 2`` for every ``i``; the uncertainty is the
-    smallest of these bounds. This is a guaranteed bound (given non-negative one-way delays
-    and a constant offset over the window), never looser than ``min_delay / 2 + spread`` of
-    the kept offsets, and often much tighter. (The heuristic ``min_delay / 2 + spread / 2``
-    is not a bound: kept samples with delays 0, D, D and offsets theta, theta + D/2,
-    theta + D/2 give a median D/2 off but a heuristic of D/4.)
+    Uncertainty: each sample bounds ``|offset_i - theta| <= delay_i / 2``, so the estimate ``m``
+    is within ``min_i |m - offset_i| + delay_i / 2`` of the true offset: a guaranteed bound (for
+    non-negative one-way delays and a constant offset), unlike ``min_delay / 2 + spread / 2``
+    (delays 0, D, D with offsets theta, theta + D/2, theta + D/2 put the median D/2 off).
     """
 
     __slots__ = ("window", "keep", "_samples")

@@ -14,20 +14,12 @@ from typing import Any, Protocol
 from teleop.shared.config import Spec, check, field_spec, load
 from teleop.shared.protocol.delay import kind_of
 
-# --------------------------------------------------------------------------------------
-# Loss models
-# --------------------------------------------------------------------------------------
-
 
 class LossModel(Protocol):
-    """Decides per message whether it is lost.
-
-    ``drop(rng)`` is called once per pushed message, in push order, and may update the
-    model's state. ``expected_loss`` is the long-run loss fraction in [0, 1].
-    """
+    """Decides per message whether it is lost."""
 
     def drop(self, rng: random.Random) -> bool:
-        """True if the next message is lost."""
+        """True if the next message is lost (called once per pushed message, in push order)."""
         ...
 
     @property
@@ -53,26 +45,19 @@ class NoLoss:
     """Never drops a message (and draws nothing from ``rng``)."""
 
     def drop(self, rng: random.Random) -> bool:
-        """Always False."""
         return False
 
     @property
     def expected_loss(self) -> float:
-        """0.0."""
         return 0.0
 
     def describe(self) -> dict[str, Any]:
-        """``{"kind": "none"}``."""
         return {"kind": "none"}
 
 
 @dataclass(frozen=True, slots=True)
 class BernoulliLoss:
-    """Independent losses with probability ``p`` per message.
-
-    Attributes:
-        p: loss probability in [0, 1].
-    """
+    """Independent losses with probability ``p`` per message."""
 
     p: float = probability(help="loss probability per message")
 
@@ -80,37 +65,22 @@ class BernoulliLoss:
         check(self)
 
     def drop(self, rng: random.Random) -> bool:
-        """One draw: lost with probability ``p``."""
         return rng.random() < self.p
 
     @property
     def expected_loss(self) -> float:
-        """``p``."""
         return self.p
 
     def describe(self) -> dict[str, Any]:
-        """``{"kind": "bernoulli", "p": ...}``."""
         return {"kind": "bernoulli", "p": self.p}
 
 
 @dataclass(slots=True)
 class GilbertElliottLoss:
-    """Two-state Markov (bursty) loss.
-
-    Per message the hidden state first moves (good -> bad with probability
-    ``p_good_to_bad``, bad -> good with ``p_bad_to_good``), then the message is lost with
-    probability ``loss_good`` or ``loss_bad`` according to the new state.
-
-    Attributes:
-        p_good_to_bad: transition probability good -> bad per message, in [0, 1].
-        p_bad_to_good: transition probability bad -> good per message, in [0, 1].
-        loss_good: loss probability in the good state, in [0, 1].
-        loss_bad: loss probability in the bad state, in [0, 1].
-        bad: **mutable state**: True while the chain is in the bad state (starts good).
-
-    With ``loss_good = 0`` and ``loss_bad = 1`` (the Gilbert model) loss bursts have a
-    geometric length of mean ``1 / p_bad_to_good`` messages.
-    """
+    """Two-state Markov (bursty) loss: per message the hidden state moves first, then the
+    message is lost with the new state's probability. ``bad`` is **mutable state** (starts good).
+    With ``loss_good = 0`` and ``loss_bad = 1`` (Gilbert) bursts last ``1 / p_bad_to_good``
+    messages on average."""
 
     p_good_to_bad: float = probability(help="transition probability good -> bad per message")
     p_bad_to_good: float = probability(help="transition probability bad -> good per message")
@@ -164,12 +134,5 @@ _LOSS_KINDS: dict[str, Any] = {"none": NoLoss, "bernoulli": BernoulliLoss, "gilb
 
 
 def loss_from_config(table: Mapping[str, Any], where: str) -> LossModel:
-    """Parse a loss table (``kind`` = none | bernoulli | gilbert_elliott).
-
-    Fields: ``bernoulli``: ``p``. ``gilbert_elliott``: ``p_good_to_bad``,
-    ``p_bad_to_good``, ``loss_good`` (default 0), ``loss_bad`` (default 1). All in [0, 1].
-
-    Raises:
-        ConfigError: naming the dotted field.
-    """
+    """Parse a loss table (``kind`` = none | bernoulli | gilbert_elliott); a ConfigError names the dotted field."""
     return load(_LOSS_KINDS[kind_of(table, where, _LOSS_KINDS)], table, where, extra=("kind",))
