@@ -45,9 +45,7 @@ def join(prefix: str, name: str | int) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
-# ------------------------------------------------------------------------------------------
-# The spec of one field
-# ------------------------------------------------------------------------------------------
+# -- The spec of one field -------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -107,9 +105,7 @@ def field_spec(
     return dataclasses.field(default=default, default_factory=default_factory, compare=compare, metadata={"spec": spec})
 
 
-# ------------------------------------------------------------------------------------------
-# What a field's annotation says it holds
-# ------------------------------------------------------------------------------------------
+# -- What a field's annotation says it holds -------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -180,9 +176,7 @@ def _fields(cls: type) -> tuple[_Field, ...]:
     return _CACHE[cls]
 
 
-# ------------------------------------------------------------------------------------------
-# Checking one value
-# ------------------------------------------------------------------------------------------
+# -- Checking one value ----------------------------------------------------------------------------
 
 
 def _number(value: Any, path: str, spec: Spec) -> float:
@@ -268,9 +262,7 @@ def check(obj: Any, path: str = "") -> None:
             object.__setattr__(obj, f.name, canonical)
 
 
-# ------------------------------------------------------------------------------------------
-# Loading a table
-# ------------------------------------------------------------------------------------------
+# -- Loading a table -------------------------------------------------------------------------------
 
 
 def check_keys(table: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], where: str) -> None:
@@ -363,9 +355,7 @@ def load(
         raise ConfigError(join(path, exc.field) if exc.field else path, exc.reason) from None
 
 
-# ------------------------------------------------------------------------------------------
-# Single values (for tables not described by a class: signals, realtime)
-# ------------------------------------------------------------------------------------------
+# -- Single values (for tables not described by a class: signals, realtime) ------------------------
 
 
 def _one(table: Mapping[str, Any], name: str, where: str, default: Any, f: _Field) -> Any:

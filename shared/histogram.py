@@ -19,6 +19,7 @@ PER_DECADE = 100
 LOW, HIGH = 1e-2, 1e9
 DECADES = int(round(math.log10(HIGH / LOW)))
 NBINS = DECADES * PER_DECADE
+_LOG_LOW = math.log10(LOW)
 
 
 class Histogram:
@@ -28,7 +29,7 @@ class Histogram:
         count: values added. ``max``/``min``: exact extremes (None before any).
     """
 
-    __slots__ = ("signed", "_pos", "_neg", "_zero", "count", "max", "min", "_log_low", "_scale")
+    __slots__ = ("signed", "_pos", "_neg", "_zero", "count", "max", "min")
 
     def __init__(self, *, signed: bool = False) -> None:
         self.signed = signed
@@ -38,13 +39,11 @@ class Histogram:
         self.count = 0
         self.max: float | None = None
         self.min: float | None = None
-        self._log_low = math.log10(LOW)
-        self._scale = PER_DECADE
 
     def _index(self, magnitude: float) -> int:
         if magnitude < LOW:
             return 0
-        i = int((math.log10(magnitude) - self._log_low) * self._scale) + 1
+        i = int((math.log10(magnitude) - _LOG_LOW) * PER_DECADE) + 1
         return i if i <= NBINS else NBINS
 
     def add(self, value: float) -> None:
@@ -67,8 +66,8 @@ class Histogram:
         """Geometric centre of a bin (bin 0 holds 0 < x < LOW: reported as LOW / 2)."""
         if index == 0:
             return LOW / 2
-        lo = self._log_low + (index - 1) / self._scale
-        return 10 ** (lo + 0.5 / self._scale)
+        lo = _LOG_LOW + (index - 1) / PER_DECADE
+        return 10 ** (lo + 0.5 / PER_DECADE)
 
     def percentile(self, p: float) -> float | None:
         """The p-th percentile (0-100), clamped to the exact min/max; None when empty."""
@@ -98,7 +97,6 @@ class Histogram:
         out._pos = self._pos.copy()
         out._neg = None if self._neg is None else self._neg.copy()
         out._zero, out.count, out.max, out.min = self._zero, self.count, self.max, self.min
-        out._log_low, out._scale = self._log_low, self._scale
         return out
 
     def since(self, earlier: Histogram) -> Histogram:

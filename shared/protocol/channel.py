@@ -24,46 +24,26 @@ from teleop.shared.protocol.loss import PROBABILITY, LossModel, NoLoss, loss_fro
 
 
 class Released(NamedTuple):
-    """A message leaving the delay line.
+    """A message leaving the delay line (times in s)."""
 
-    Attributes:
-        release_time: when it arrives (s) = ``sent_time + applied_delay``.
-        sent_time: when it was pushed (s).
-        applied_delay: the delay actually applied (s); with ``fifo=True`` it may exceed
-            the profile's draw (held back behind an earlier message).
-        message: the object pushed (typically ``bytes``).
-    """
-
-    release_time: float
-    sent_time: float
-    applied_delay: float
-    message: Any
+    release_time: float  # when it arrives: sent_time + applied_delay
+    sent_time: float  # when it was pushed
+    applied_delay: float  # with fifo=True it may exceed the profile's draw (held back behind an earlier message)
+    message: Any  # the object pushed (typically bytes)
 
 
 @dataclass(slots=True)
 class ChannelStats:
-    """Running counters of a :class:`DelayLine` (mutable, updated by push/pop).
+    """Running counters of a :class:`DelayLine` (mutable, updated by push/pop)."""
 
-    Attributes:
-        pushed: messages offered to ``push`` (each call counts once).
-        dropped: of those, lost by the loss model.
-        duplicated: extra copies scheduled.
-        released: copies returned by ``pop_ready`` (duplicates included).
-        reordered: released copies whose send time is earlier than that of a copy
-            released before them.
-        pending: copies scheduled but not yet released.
-        delay_sum: sum of applied delays of released copies (s).
-        delay_max: largest applied delay of a released copy (s); 0.0 before any.
-    """
-
-    pushed: int = 0
-    dropped: int = 0
-    duplicated: int = 0
-    released: int = 0
-    reordered: int = 0
-    pending: int = 0
-    delay_sum: float = 0.0
-    delay_max: float = 0.0
+    pushed: int = 0  # messages offered to push (each call counts once)
+    dropped: int = 0  # of those, lost by the loss model
+    duplicated: int = 0  # extra copies scheduled
+    released: int = 0  # copies returned by pop_ready (duplicates included)
+    reordered: int = 0  # released copies sent before a copy released earlier
+    pending: int = 0  # copies scheduled, not yet released
+    delay_sum: float = 0.0  # applied delays of released copies [s]
+    delay_max: float = 0.0  # the largest of them [s]
 
     @property
     def delay_mean(self) -> float:
@@ -83,22 +63,15 @@ class ChannelStats:
 class DelayLine:
     """A one-way emulated link: loss, time-varying delay, duplication, optional FIFO.
 
-    Sans-I/O: ``push(t, msg)`` when a message is sent at time ``t`` (s);
-    ``pop_ready(t)`` returns everything whose release time is ``<= t``. Times must be
-    finite; they need not be monotonic across calls, but release times only make sense
-    relative to the ``t`` passed to ``pop_ready``. Both operations are O(log n) in the
-    number of pending messages.
+    ``push(t, msg)`` and ``pop_ready(t)`` are O(log n) in the pending messages; times [s] must be
+    finite, not necessarily monotonic.
 
     Args:
-        profile: the delay profile (s).
-        loss: the loss model; stateful models are advanced by this line, so do not share
-            one instance between lines.
-        seed: seeds three independent ``random.Random`` streams (loss, delay, duplicate).
-        duplicate: probability in [0, 1] that a delivered message is also delivered a
-            second time, with its own independently drawn delay (a dropped message is
-            never duplicated).
-        fifo: if True, release times are made non-decreasing in push order (a message is
-            held back behind an earlier one), so messages never reorder.
+        profile: the delay profile.
+        loss: the loss model (a stateful one is advanced by this line: do not share it).
+        seed: seeds the three ``random.Random`` streams (loss, delay, duplicate).
+        duplicate: probability that a delivered message is delivered again, with its own delay.
+        fifo: release times non-decreasing in push order (held back behind an earlier message).
     """
 
     __slots__ = (
@@ -220,28 +193,15 @@ def channel_from_config(
     seed: int,
     base_dir: str | os.PathLike[str] | None = None,
 ) -> DelayLine:
-    """Build a :class:`DelayLine` from one channel table.
-
-    ``table`` is the contents of e.g. ``[channel.local_to_remote]`` and ``where`` its
-    dotted path (used in error messages). Fields:
-
-    * ``delay`` (table, required): see :func:`delay_from_config`.
-    * ``jitter`` (table, optional): ``distribution`` = uniform | normal, ``spread`` (s, >= 0).
-    * ``loss`` (table, optional, default none): see :func:`loss_from_config`.
-    * ``duplicate`` (probability, default 0.0); ``fifo`` (bool, default false).
-
-    Each value is checked once, by the class that holds it.
-
-    Raises:
-        ConfigError: naming the dotted field (e.g. ``channel.local_to_remote.loss.p``).
-    """
+    """A :class:`DelayLine` from one channel table (e.g. ``[channel.local_to_remote]`` at dotted
+    path ``where``): ``delay`` (required), ``jitter``, ``loss`` (default none) sub-tables,
+    ``duplicate`` (default 0) and ``fifo`` (default false). A ConfigError names the dotted field."""
     check_keys(table, {"delay", "jitter", "loss", "duplicate", "fifo"}, where)
     profile = delay_from_config(
         get_table(table, "delay", where, required=True), join(where, "delay"), base_dir=base_dir
     )
     if "jitter" in table:
-        jwhere = join(where, "jitter")
-        profile = load(JitterDelay, get_table(table, "jitter", where), jwhere, given={"base": profile})
+        profile = load(JitterDelay, get_table(table, "jitter", where), join(where, "jitter"), given={"base": profile})
     loss: LossModel = NoLoss()
     if "loss" in table:
         loss = loss_from_config(get_table(table, "loss", where), join(where, "loss"))

@@ -61,12 +61,12 @@ class LinkReceiver:
         "_wmask",
         "_epoch_memory",
         "_epochs",
-        "_epoch",
+        "epoch",
         "_top",
         "_base",
         "_mask",
-        "_newest",
-        "_newest_t",
+        "newest",
+        "newest_recv_time",
         "_lost_closed",
         "_lost",
         "session_changed",
@@ -102,12 +102,12 @@ class LinkReceiver:
         self._wmask = (1 << window) - 1  # bit i set <=> seq (newest - i) was received
         self._epoch_memory = epoch_memory
         self._epochs: dict[int, None] = {}  # insertion-ordered set of epochs seen
-        self._epoch: int | None = None
+        self.epoch: int | None = None  # the current session's, None before the first message
         self._top = 0  # newest seq of the current session
         self._base = 0  # lowest seq seen in the current session
         self._mask = 0
-        self._newest: StateMsg | None = None
-        self._newest_t = math.nan
+        self.newest: StateMsg | None = None  # the newest accepted message of the current session
+        self.newest_recv_time = math.nan  # its receive time [s, receiver clock]
         self._lost_closed = 0  # loss of finished sessions
         self._lost = 0  # loss of the current session
         self.session_changed = False
@@ -132,19 +132,19 @@ class LinkReceiver:
         """
         self.received += 1
         seq = msg.seq
-        if msg.epoch == self._epoch:
+        if msg.epoch == self.epoch:
             self.session_changed = False
             top = self._top
             if seq > top:
                 d = seq - top
-                if d > self._max_jump and d > self._max_jump + self._jump_rate * (t_recv - self._newest_t):
+                if d > self._max_jump and d > self._max_jump + self._jump_rate * (t_recv - self.newest_recv_time):
                     self.suspicious += 1
                     return False
                 self._lost += d - 1
                 self._mask = ((self._mask << d) | 1) & self._wmask if d < self._window else 1
                 self._top = seq
-                self._newest = msg
-                self._newest_t = t_recv
+                self.newest = msg
+                self.newest_recv_time = t_recv
                 return True
             d = top - seq
             if d >= self._window:
@@ -171,20 +171,20 @@ class LinkReceiver:
             self.session_changed = False
             self.stale_epoch += 1
             return False
-        if self._epoch is not None:
+        if self.epoch is not None:
             self.new_sessions += 1
         self.sessions += 1
         self.session_changed = True
         self._epochs[epoch] = None
         while len(self._epochs) > self._epoch_memory + 1:  # + 1: the current one
             del self._epochs[next(iter(self._epochs))]
-        self._epoch = epoch
+        self.epoch = epoch
         self._lost_closed += self._lost
         self._lost = 0
         self._top = self._base = msg.seq
         self._mask = 1
-        self._newest = msg
-        self._newest_t = t_recv
+        self.newest = msg
+        self.newest_recv_time = t_recv
         return True
 
     def reject(self, reason: str) -> None:
@@ -193,21 +193,6 @@ class LinkReceiver:
         self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
 
     # -- output -----------------------------------------------------------------------------
-
-    @property
-    def newest(self) -> StateMsg | None:
-        """The newest accepted message of the current session, or None before the first."""
-        return self._newest
-
-    @property
-    def newest_recv_time(self) -> float:
-        """Receive time of :attr:`newest` [s, receiver clock]; NaN before the first."""
-        return self._newest_t
-
-    @property
-    def epoch(self) -> int | None:
-        """The current session's epoch, or None before the first message."""
-        return self._epoch
 
     @property
     def lost(self) -> int:
@@ -219,9 +204,9 @@ class LinkReceiver:
 
         ``math.inf`` before the first message (so a watchdog ``age(t) > limit`` trips).
         """
-        if self._newest is None:
+        if self.newest is None:
             return math.inf
-        return t - self._newest_t
+        return t - self.newest_recv_time
 
     def stats(self) -> dict[str, Any]:
         """Counters: received, lost, duplicates, reordered, too_old, suspicious, rejected,
@@ -258,7 +243,7 @@ class StreamDerivative:
     number of joints resets the history (call :meth:`reset` on a new session).
     """
 
-    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "_value", "_span", "_filtered")
+    __slots__ = ("window_s", "tau_s", "max_samples", "_ts", "_qs", "value", "_span", "_filtered")
 
     def __init__(self, window_s: float = 0.005, tau_s: float = 0.0, *, max_samples: int = 64) -> None:
         """
@@ -278,20 +263,15 @@ class StreamDerivative:
         self._span = self.window_s * (1.0 + 1e-9) + 1e-12
         self._ts: deque[float] = deque()
         self._qs: deque[tuple[float, ...]] = deque()
-        self._value: tuple[float, ...] = ()
+        self.value: tuple[float, ...] = ()  # the latest estimate [rad/s per joint], () before the first sample
         self._filtered = False  # the low-pass holds a slope estimate (not the initial zeros)
 
     def reset(self) -> None:
         """Forget the history (e.g. on a new session)."""
         self._ts.clear()
         self._qs.clear()
-        self._value = ()
+        self.value = ()
         self._filtered = False
-
-    @property
-    def value(self) -> tuple[float, ...]:
-        """The latest estimate [rad/s per joint]; ``()`` before the first sample."""
-        return self._value
 
     def update(self, t_sample: float, q: tuple[float, ...]) -> tuple[float, ...]:
         """Add the sample ``q`` [rad] taken at sender time ``t_sample`` [s].
@@ -314,8 +294,8 @@ class StreamDerivative:
         qs.append(q)
         n = len(ts)
         if n == 1:
-            self._value = (0.0,) * len(q)
-            return self._value
+            self.value = (0.0,) * len(q)
+            return self.value
         lo = t_sample - self._span
         while n > 2 and (ts[0] < lo or n > self.max_samples):
             ts.popleft()
@@ -330,9 +310,9 @@ class StreamDerivative:
         if self.tau_s > 0.0:
             if self._filtered:  # else: the filter starts at the first slope estimate
                 a = 1.0 - math.exp((ts[-2] - t_sample) / self.tau_s)
-                raw = tuple([y + a * (x - y) for x, y in zip(raw, self._value, strict=True)])
+                raw = tuple([y + a * (x - y) for x, y in zip(raw, self.value, strict=True)])
             self._filtered = True
-        self._value = raw
+        self.value = raw
         return raw
 
 

@@ -537,12 +537,10 @@ def screen(data: bytes, auth: Authenticator = INSECURE) -> str | None:
 
 # -- decoding ---------------------------------------------------------------------------------
 
-# Build decoded messages without the frozen-dataclass __init__ (which goes through
-# object.__setattr__ per field, ~1.2 us for StateMsg): set the slots through their member
-# descriptors instead (~0.4 us). The result is an ordinary, equal, frozen instance.
+# Build a StateMsg without the frozen-dataclass __init__ (object.__setattr__ per field, ~1.2 us):
+# its slots set through their member descriptors (~0.4 us) give an ordinary, equal, frozen instance.
 _new = object.__new__
 _S_SET = tuple(StateMsg.__dict__[f].__set__ for f in StateMsg.__slots__)
-_C_SET = tuple(ClockMsg.__dict__[f].__set__ for f in ClockMsg.__slots__)
 
 
 def make_state(side: int, epoch: int, seq: int, t_sample: float, t_release: float,
@@ -613,9 +611,7 @@ def decode_screened(data: bytes) -> StateMsg | ClockMsg | HelloMsg:
             return msg
         problem = _state_problem(msg)
     else:
-        msg = _new(ClockMsg)
-        for setter, value in zip(_C_SET, (kind, side, *_CLOCK_DEC.unpack_from(data, 8)), strict=True):
-            setter(msg, value)
+        msg = ClockMsg(kind, side, *_CLOCK_DEC.unpack_from(data, 8))
         if (problem := _clock_problem(msg)) is None:
             return msg
     raise DecodeError(*(problem or ("type", "a value out of range")))
