@@ -50,35 +50,22 @@ def join(prefix: str, name: str | int) -> str:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Spec:
-    """What one field accepts (carried in ``dataclasses.field(metadata={"spec": ...})``).
+    """What one field accepts (carried in ``dataclasses.field(metadata={"spec": ...})``)."""
 
-    Attributes:
-        unit: the unit (``"s"``, ``"rad/s"``, ``""`` for none).
-        help: one line on what the field does.
-        ge, gt, le, lt: bounds (inclusive ``ge``/``le``, exclusive ``gt``/``lt``); for a vector
-            they bound every element.
-        choices: the allowed strings (a ``Literal`` annotation gives them too).
-        length: a vector's length (``tuple[float, float]`` gives it too).
-        broadcast: a vector may be given as one number, used for every element.
-        key: the key in the table when it differs from the field's name; dotted for a key in
-            a sub-table (``"lateness.p99_ratio_to_probe"``).
-        parse: ``parse(raw, path, current) -> value`` for what no annotation describes;
-            ``current`` is the base's (or the default) value. The hook does its own checks.
-        allow_inf: a number may be +-inf (NaN never is).
-    """
-
-    unit: str = ""
-    help: str = ""
-    ge: float | None = None
+    unit: str = ""  # "s", "rad/s", "" for none
+    help: str = ""  # one line on what the field does
+    ge: float | None = None  # bounds: inclusive ge / le, exclusive gt / lt (for a vector, of every element)
     gt: float | None = None
     le: float | None = None
     lt: float | None = None
-    choices: tuple[str, ...] | None = None
-    length: int | None = None
-    broadcast: bool = False
-    key: str | None = None
+    choices: tuple[str, ...] | None = None  # the allowed strings (a Literal annotation gives them too)
+    length: int | None = None  # a vector's length (tuple[float, float] gives it too)
+    broadcast: bool = False  # a vector may be given as one number, used for every element
+    key: str | None = None  # the table's key when not the field's name; dotted for a sub-table's
+    # parse(raw, path, current) -> value, for what no annotation describes (current: the base's or
+    # the default value); the hook does its own checks
     parse: Callable[[Any, str, Any], Any] | None = None
-    allow_inf: bool = False
+    allow_inf: bool = False  # a number may be +-inf (NaN never is)
 
 
 def field_spec(

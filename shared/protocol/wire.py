@@ -1,5 +1,3 @@
-# Over 600 lines on purpose: one wire format, its layout table, checks, encoders and decoders side by
-# side, so a field is changed in one place (the Authenticator could move out, ~60 lines).
 """The wire message (version 2): a fixed little-endian ``struct`` layout with a MAC trailer.
 
 Layout (all little-endian, no padding)::
@@ -176,30 +174,17 @@ VALUE_REASONS: Final = ("type", "epoch", "nonfinite", "magnitude", "time", "mode
 
 @dataclass(frozen=True, slots=True)
 class StateMsg:
-    """One sample of a station's arm state.
+    """One sample of a station's arm state (the fields as in the layout above)."""
 
-    Attributes:
-        side: sender, ``LOCAL`` (0) or ``REMOTE`` (1).
-        epoch: sender process identity, random nonzero u64 (see :func:`new_epoch`).
-        seq: per-epoch sequence number, u64, increasing by one per message sent.
-        t_sample: sender's monotonic clock when ``q``/``dq`` were sampled [s].
-        t_release: sender's monotonic clock when the message was released [s],
-            ``>= t_sample`` (the difference is the emulated egress delay plus queueing).
-        q: joint positions, ``dof`` floats [rad], ``|q_i| <= 100``.
-        dq: joint velocities, ``dof`` floats [rad/s], ``|dq_i| <= 1000``.
-        mode: the sender's coupling mode when it sampled (0-3, :mod:`teleop.shared.core.coupling`).
-        hold: why the sender holds (a hold-reason code, 0: it does not hold).
-    """
-
-    side: int
-    epoch: int
-    seq: int
-    t_sample: float
-    t_release: float
-    q: tuple[float, ...]
-    dq: tuple[float, ...]
-    mode: int = 0
-    hold: int = 0
+    side: int  # the sender, LOCAL (0) or REMOTE (1)
+    epoch: int  # the sender process's identity, a random nonzero u64 (new_epoch)
+    seq: int  # per-epoch sequence number, u64, one up per message sent
+    t_sample: float  # sender's monotonic clock when q / dq were sampled [s]
+    t_release: float  # when the message was released [s], >= t_sample (emulated egress delay plus queueing)
+    q: tuple[float, ...]  # joint positions [rad], |q_i| <= 100
+    dq: tuple[float, ...]  # joint velocities [rad/s], |dq_i| <= 1000
+    mode: int = 0  # the sender's coupling mode when it sampled (0-3, teleop.shared.core.coupling)
+    hold: int = 0  # why the sender holds (a hold-reason code, 0: it does not)
 
     @property
     def dof(self) -> int:
@@ -210,25 +195,15 @@ class StateMsg:
 @dataclass(frozen=True, slots=True)
 class ClockMsg:
     """A clock-synchronisation probe (NTP-style; :mod:`teleop.shared.protocol.clock`,
-    :class:`teleop.shared.protocol.handshake.ClockExchange`).
+    :class:`teleop.shared.protocol.handshake.ClockExchange`)."""
 
-    Attributes:
-        kind: ``PING`` (2) or ``PONG`` (3).
-        side: sender, ``LOCAL`` or ``REMOTE``.
-        epoch: the *asker's* epoch (echoed by the answerer) [u64].
-        seq: the asker's probe number, echoed [u64].
-        t0: asker's send time, asker's clock [s].
-        t1: answerer's receive time, its clock [s] (0.0 in a PING).
-        t2: answerer's send time, its clock [s] (0.0 in a PING).
-    """
-
-    kind: int
-    side: int
-    epoch: int
-    seq: int
-    t0: float
-    t1: float
-    t2: float
+    kind: int  # PING (2) or PONG (3)
+    side: int  # the sender
+    epoch: int  # the *asker's* epoch, echoed by the answerer
+    seq: int  # the asker's probe number, echoed
+    t0: float  # asker's send time, asker's clock [s]
+    t1: float  # answerer's receive time, its clock [s] (0.0 in a PING)
+    t2: float  # answerer's send time, its clock [s] (0.0 in a PING)
 
 
 AGREEMENT_FIELDS: Final = ("scenario", "scenario_hash", "law", "dof", "rate", "time_origin")
@@ -236,23 +211,14 @@ AGREEMENT_FIELDS: Final = ("scenario", "scenario_hash", "law", "dof", "rate", "t
 
 @dataclass(frozen=True, slots=True)
 class Agreement:
-    """What two stations must share before they couple, field by field (see teleop.shared.protocol.handshake).
+    """What two stations must share before they couple, field by field (see teleop.shared.protocol.handshake)."""
 
-    Attributes:
-        scenario: 8-byte digest of the scenario name.
-        scenario_hash: 8-byte digest of the scenario file's content.
-        law: 8-byte digest of the law's name and gains.
-        dof: joints per arm (1-7).
-        rate_hz: tick rate [Hz].
-        time_origin: the agreed start on the monotonic clock [s] (``--start-at``), or None.
-    """
-
-    scenario: bytes
-    scenario_hash: bytes
-    law: bytes
-    dof: int
-    rate_hz: float
-    time_origin: float | None
+    scenario: bytes  # 8-byte digest of the scenario name
+    scenario_hash: bytes  # 8-byte digest of the scenario file's content
+    law: bytes  # 8-byte digest of the law's name and gains
+    dof: int  # joints per arm (1-7)
+    rate_hz: float  # tick rate [Hz]
+    time_origin: float | None  # the agreed start on the monotonic clock [s] (--start-at), or None
 
     def mismatch(self, other: Agreement) -> list[str]:
         """The names (of :data:`AGREEMENT_FIELDS`) of the fields that differ, in order."""
@@ -265,27 +231,16 @@ class Agreement:
 
 @dataclass(frozen=True, slots=True)
 class HelloMsg:
-    """One step of the session handshake (:mod:`teleop.shared.protocol.handshake`).
+    """One step of the session handshake (:mod:`teleop.shared.protocol.handshake`)."""
 
-    Attributes:
-        side: sender, ``LOCAL`` or ``REMOTE``.
-        epoch: the sender's epoch (the session it offers).
-        seq: the sender's HELLO counter (increasing; a replay carries an old one).
-        nonce: the sender's 16-byte challenge; a HELLO that echoes it proves a live key holder.
-        echo_epoch: epoch of the HELLO this one answers (0: none yet).
-        echo_nonce: that HELLO's nonce (16 bytes; zeros for none).
-        adopted: the sender has adopted ``echo_epoch`` as its peer session.
-        agreement: what the sender runs (scenario, law, dof, rate, time origin).
-    """
-
-    side: int
-    epoch: int
-    seq: int
-    nonce: bytes
-    echo_epoch: int
-    echo_nonce: bytes
-    adopted: bool
-    agreement: Agreement
+    side: int  # the sender
+    epoch: int  # the sender's epoch (the session it offers)
+    seq: int  # the sender's HELLO counter (increasing; a replay carries an old one)
+    nonce: bytes  # the sender's 16-byte challenge; a HELLO that echoes it proves a live key holder
+    echo_epoch: int  # epoch of the HELLO this one answers (0: none yet)
+    echo_nonce: bytes  # that HELLO's nonce (16 bytes; zeros for none)
+    adopted: bool  # the sender has adopted echo_epoch as its peer session
+    agreement: Agreement  # what the sender runs
 
 
 def new_epoch() -> int:
