@@ -345,54 +345,27 @@ def load(
 # -- Single values (for tables not described by a class: signals, realtime) ------------------------
 
 
-def _one(table: Mapping[str, Any], name: str, where: str, default: Any, f: _Field) -> Any:
+def _one(table: Mapping[str, Any], name: str, where: str, kind: type, spec: Spec, default: Any = None) -> Any:
     path = join(where, name)
     if name not in table:
         if default is None:
             raise ConfigError(path, "missing field")
         return default
-    return _value(f, table[name], path)
+    return convert(spec, kind, table[name], path)
 
 
-def get_float(
-    table: Mapping[str, Any],
-    name: str,
-    where: str,
-    *,
-    default: float | None = None,
-    min_value: float | None = None,
-    max_value: float | None = None,
-    min_exclusive: bool = False,
-) -> float:
-    """A finite number field, optionally bounded; ``default`` is used when absent."""
-    spec = Spec(ge=None if min_exclusive else min_value, gt=min_value if min_exclusive else None, le=max_value)
-    out = _one(table, name, where, default, _Field(name, "float", spec, False, None, None, None, MISSING))
-    return float(out)
+def get_float(table: Mapping[str, Any], name: str, where: str, *, default: float | None = None) -> float:
+    """A finite number field; ``default`` is used when absent."""
+    return float(_one(table, name, where, float, Spec(), default))
 
 
 def get_int(
-    table: Mapping[str, Any],
-    name: str,
-    where: str,
-    *,
-    default: int | None = None,
-    min_value: int | None = None,
-    max_value: int | None = None,
+    table: Mapping[str, Any], name: str, where: str, *, min_value: int | None = None, max_value: int | None = None
 ) -> int:
-    """An integer field, optionally bounded; ``default`` is used when absent."""
-    spec = Spec(ge=min_value, le=max_value)
-    return int(_one(table, name, where, default, _Field(name, "int", spec, False, None, None, None, MISSING)))
+    """A required integer field, optionally bounded."""
+    return int(_one(table, name, where, int, Spec(ge=min_value, le=max_value)))
 
 
-def get_vector(
-    table: Mapping[str, Any],
-    name: str,
-    where: str,
-    *,
-    length: int,
-    default: tuple[float, ...] | None = None,
-    min_value: float | None = None,
-) -> tuple[float, ...]:
-    """A fixed-length list of finite numbers (for example a joint vector, rad)."""
-    f = _Field(name, "vector", Spec(ge=min_value), False, None, length, None, MISSING)
-    return tuple(_one(table, name, where, default, f))
+def get_vector(table: Mapping[str, Any], name: str, where: str, *, length: int) -> tuple[float, ...]:
+    """A required list of ``length`` finite numbers (for example a joint vector, rad)."""
+    return tuple(_one(table, name, where, tuple, Spec(length=length)))
