@@ -88,15 +88,10 @@ class TokenBucket:
 
 @dataclass(frozen=True, slots=True)
 class SessionView:
-    """What the handshake has established, published as one immutable object.
+    """What the handshake has established, published as one immutable object."""
 
-    Attributes:
-        peer_epoch: the peer's adopted epoch (0: none yet); only its states are let through.
-        stale: epochs the peer had before (replaced by a redone handshake); never again.
-    """
-
-    peer_epoch: int = 0
-    stale: frozenset[int] = field(default_factory=frozenset)
+    peer_epoch: int = 0  # the peer's adopted epoch (0: none yet); only its states are let through
+    stale: frozenset[int] = field(default_factory=frozenset)  # the peer's replaced epochs: never again
 
 
 HANDSHAKE_COUNTERS = (

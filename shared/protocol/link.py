@@ -1,13 +1,7 @@
-"""Receiver bookkeeping for the peer's state stream (sans-I/O: no clock reads, no sockets).
-
-* :class:`LinkReceiver` decides which decoded :class:`~teleop.shared.protocol.wire.StateMsg` is the newest
-  usable sample and counts loss, duplicates, reordering, stale sessions and decode failures.
-* :class:`StreamDerivative` estimates the time derivative of the peer's position from the
-  received samples (the delayed-position law needs d/dt of the delayed position, and the
-  paper's stations exchange positions only).
-
-Both take times as arguments (seconds, on whichever clock the caller uses) and use plain
-floats: they run once per received message in the control tick.
+"""Receiver bookkeeping for the peer's state stream, sans-I/O, once per received message:
+:class:`LinkReceiver` picks the newest usable sample and counts loss, duplicates, reordering and
+stale sessions; :class:`StreamDerivative` estimates d/dt of the peer's position (the stations
+exchange positions only). Times are arguments [s, on the caller's clock].
 """
 
 from __future__ import annotations
