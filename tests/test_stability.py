@@ -10,7 +10,7 @@ from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario, parse_scena
 from teleop.shared.core.stability import delay_bounds, law2_conditions, lemma3_bound, stability_report
 from teleop.shared.model.arm import LOCAL_ARM, REMOTE_ARM, REMOTE_THETA_NOMINAL
 from teleop.shared.model.laws import DelayedFiniteTimeLaw, FiniteTimeLaw
-from teleop.shared.protocol.delay import ConstantDelay, JitterDelay, SinusoidDelay, paper_T_l, paper_T_r
+from teleop.shared.protocol.delay import ConstantDelay, JitterDelay, SinusoidDelay
 from teleop.tools.sim import simulate
 
 
@@ -18,7 +18,7 @@ class _Sampled:
     """A profile the analysis does not know, so it is sampled (here the paper's T_l)."""
 
     def delay(self, t: float, rng: random.Random) -> float:
-        return paper_T_l().delay(t, rng)
+        return SinusoidDelay.paper_T_l().delay(t, rng)
 
     def describe(self) -> dict:
         return {"kind": "test"}
@@ -26,10 +26,10 @@ class _Sampled:
 
 def test_delay_bounds_of_the_papers_delays_by_hand():
     # T_l = 0.5 + 0.02 sin 3t + 0.03 sin 4t: T_bar = 0.55, -T_l' <= 0.02*3 + 0.03*4 = 0.18
-    tl = delay_bounds(paper_T_l(), duration=35.0, dt=0.001)
+    tl = delay_bounds(SinusoidDelay.paper_T_l(), duration=35.0, dt=0.001)
     assert (tl.bound, tl.t_dil, tl.method) == (pytest.approx(0.55), pytest.approx(0.18), "analytic")
     # T_r = 0.51 + 0.1 sin 2t: T_bar = 0.61, -T_r' <= 0.2
-    tr = delay_bounds(paper_T_r(), duration=35.0, dt=0.001)
+    tr = delay_bounds(SinusoidDelay.paper_T_r(), duration=35.0, dt=0.001)
     assert (tr.bound, tr.t_dil) == (pytest.approx(0.61), pytest.approx(0.2))
     # as the receiver sees them (delay applied at send time): T' = d' / (1 + d')
     assert tl.t_dil_receiver == pytest.approx(0.18 / 0.82) and tr.t_dil_receiver == pytest.approx(0.25)
@@ -45,7 +45,9 @@ def test_delay_bounds_of_the_papers_delays_by_hand():
 def test_law2_conditions_for_the_papers_gains_and_delays_by_hand():
     law = DelayedFiniteTimeLaw(REMOTE_THETA_NOMINAL)  # k_t 15, k_d 5, lambda 3
     c = law2_conditions(
-        law, delay_bounds(paper_T_l(), duration=35, dt=1e-3), delay_bounds(paper_T_r(), duration=35, dt=1e-3)
+        law,
+        delay_bounds(SinusoidDelay.paper_T_l(), duration=35, dt=1e-3),
+        delay_bounds(SinusoidDelay.paper_T_r(), duration=35, dt=1e-3),
     )
     # kappa_l = 15 - 5 * 0.18 / 2 = 14.55, kappa_r = 15 - 5 * 0.2 / 2 = 14.5; lambda k_t T_bar = 3 * 15 * 1.16 = 52.2
     assert c["local"]["kappa"] == pytest.approx(14.55) and c["remote"]["kappa"] == pytest.approx(14.5)
