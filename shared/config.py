@@ -1,22 +1,16 @@
 """Configuration: one declarative loader for every settings table of the project.
 
-A settings class is a frozen dataclass whose fields carry their own spec
-(:func:`field_spec`: unit, bounds, choices, vector length, help). From that one spelling
-:func:`load` derives the allowed keys, the type checks, the bounds checks and the error
-messages; :func:`check` applies the same checks to an instance built in code; :func:`describe`
-prints a reference of the fields. Every refusal is a :class:`ConfigError` that names the field
-(dotted path, e.g. ``channel.local_to_remote.loss.p``) and says why, for instance::
+A settings class is a frozen dataclass whose fields carry their own spec (:func:`field_spec`:
+unit, bounds, choices, vector length, help). From it :func:`load` derives the allowed keys, the
+type and bounds checks and the error messages; :func:`check` applies the same checks to an
+instance built in code. Every refusal is a :class:`ConfigError` naming the dotted field, e.g.
+``operator.stiffness: expected a number, got str 'fifty'``.
 
-    gains.law2.kt: unknown field (allowed: beta, gamma, ...)
-    operator.stiffness: expected a number, got str 'fifty'
-
-The field's type annotation says what it holds: ``float`` (a finite number; an integer is
-taken as a float), ``int``, ``bool``, ``str``, a ``Literal[...]`` (its values are the
-choices), ``tuple[float, float]`` / ``tuple[float, ...]`` (a list of numbers), ``tuple[str, ...]``,
-``X | None`` (None allowed), or another settings dataclass (a sub-table, loaded the same way).
-Anything else needs a ``parse`` hook. A class with a ``__post_init__`` calls :func:`check`
-there first (so hand-built instances are checked too) and then its cross-field rules;
-:func:`load` checks the others itself. Either way each value is checked once.
+The annotation says what a field holds: ``float`` (finite; an integer is taken as a float),
+``int``, ``bool``, ``str``, ``Literal[...]`` (the choices), ``tuple[float, float]`` /
+``tuple[float, ...]``, ``tuple[str, ...]``, ``X | None``, or another settings dataclass (a
+sub-table); anything else needs a ``parse`` hook. A class with a ``__post_init__`` calls
+:func:`check` there, then its cross-field rules; :func:`load` checks the others itself.
 """
 
 from __future__ import annotations
@@ -28,22 +22,6 @@ import typing
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING
 from typing import Any, TypeVar
-
-__all__ = [
-    "ConfigError",
-    "Spec",
-    "check",
-    "check_keys",
-    "convert",
-    "describe",
-    "field_spec",
-    "get_float",
-    "get_int",
-    "get_table",
-    "get_vector",
-    "join",
-    "load",
-]
 
 
 class ConfigError(ValueError):
@@ -67,51 +45,27 @@ def join(prefix: str, name: str | int) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
-# ------------------------------------------------------------------------------------------
-# The spec of one field
-# ------------------------------------------------------------------------------------------
+# -- The spec of one field -------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Spec:
-    """What one field accepts (carried in ``dataclasses.field(metadata={"spec": ...})``).
+    """What one field accepts (carried in ``dataclasses.field(metadata={"spec": ...})``)."""
 
-    Attributes:
-        unit: the unit (``"s"``, ``"rad/s"``, ``""`` for none), for :func:`describe`.
-        help: one line on what the field does.
-        ge, gt, le, lt: bounds (inclusive ``ge``/``le``, exclusive ``gt``/``lt``); for a vector
-            they bound every element.
-        choices: the allowed strings (a ``Literal`` annotation gives them too).
-        length: a vector's length (``tuple[float, float]`` gives it too).
-        broadcast: a vector may be given as one number, used for every element.
-        key: the key in the table when it differs from the field's name; dotted for a key in
-            a sub-table (``"lateness.p99_ratio_to_probe"``).
-        parse: ``parse(raw, path, current) -> value`` for what no annotation describes;
-            ``current`` is the base's (or the default) value. The hook does its own checks.
-        allow_inf: a number may be +-inf (NaN never is).
-    """
-
-    unit: str = ""
-    help: str = ""
-    ge: float | None = None
+    unit: str = ""  # "s", "rad/s", "" for none
+    help: str = ""  # one line on what the field does
+    ge: float | None = None  # bounds: inclusive ge / le, exclusive gt / lt (for a vector, of every element)
     gt: float | None = None
     le: float | None = None
     lt: float | None = None
-    choices: tuple[str, ...] | None = None
-    length: int | None = None
-    broadcast: bool = False
-    key: str | None = None
+    choices: tuple[str, ...] | None = None  # the allowed strings (a Literal annotation gives them too)
+    length: int | None = None  # a vector's length (tuple[float, float] gives it too)
+    broadcast: bool = False  # a vector may be given as one number, used for every element
+    key: str | None = None  # the table's key when not the field's name; dotted for a sub-table's
+    # parse(raw, path, current) -> value, for what no annotation describes (current: the base's or
+    # the default value); the hook does its own checks
     parse: Callable[[Any, str, Any], Any] | None = None
-    allow_inf: bool = False
-
-    def bounds_text(self) -> str:
-        """The bounds as an interval (``[0.001, 1]``, ``(0, inf)``), or ``""`` when none."""
-        lo, hi = self.ge if self.gt is None else self.gt, self.le if self.lt is None else self.lt
-        if lo is None and hi is None:
-            return ""
-        left = "(" if lo is None or self.gt is not None else "["
-        right = ")" if hi is None or self.lt is not None else "]"
-        return f"{left}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}{right}"
+    allow_inf: bool = False  # a number may be +-inf (NaN never is)
 
 
 def field_spec(
@@ -138,9 +92,7 @@ def field_spec(
     return dataclasses.field(default=default, default_factory=default_factory, compare=compare, metadata={"spec": spec})
 
 
-# ------------------------------------------------------------------------------------------
-# What a field's annotation says it holds
-# ------------------------------------------------------------------------------------------
+# -- What a field's annotation says it holds -------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -211,9 +163,7 @@ def _fields(cls: type) -> tuple[_Field, ...]:
     return _CACHE[cls]
 
 
-# ------------------------------------------------------------------------------------------
-# Checking one value
-# ------------------------------------------------------------------------------------------
+# -- Checking one value ----------------------------------------------------------------------------
 
 
 def _number(value: Any, path: str, spec: Spec) -> float:
@@ -299,9 +249,7 @@ def check(obj: Any, path: str = "") -> None:
             object.__setattr__(obj, f.name, canonical)
 
 
-# ------------------------------------------------------------------------------------------
-# Loading a table
-# ------------------------------------------------------------------------------------------
+# -- Loading a table -------------------------------------------------------------------------------
 
 
 def check_keys(table: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], where: str) -> None:
@@ -394,97 +342,30 @@ def load(
         raise ConfigError(join(path, exc.field) if exc.field else path, exc.reason) from None
 
 
-# ------------------------------------------------------------------------------------------
-# A reference of the fields
-# ------------------------------------------------------------------------------------------
+# -- Single values (for tables not described by a class: signals, realtime) ------------------------
 
 
-def _show(value: Any) -> str:
-    if value is MISSING:
-        return "(required)"
-    if dataclasses.is_dataclass(value):
-        return "(table)"
-    if isinstance(value, tuple):
-        return "[" + ", ".join(_show(v) for v in value) + "]"
-    if isinstance(value, float):
-        return f"{value:g}"
-    if isinstance(value, str):
-        return repr(value)
-    return str(value)
-
-
-def describe(cls: type, prefix: str = "") -> str:
-    """A plain-text reference of settings class ``cls``: one line per field (name, unit,
-    default, bounds or choices, help); sub-tables follow under their dotted names."""
-    rows: list[tuple[str, str, str, str, str]] = []
-    nested: list[str] = []
-    for f in _fields(cls):
-        name = join(prefix, f.key)
-        allowed = f.spec.bounds_text() or (" | ".join(f.choices) if f.choices else "")
-        if f.kind == "vector" and f.length:
-            allowed = f"{f.length} x {allowed}" if allowed else f"{f.length} numbers"
-        rows.append((name, f.spec.unit, _show(f.default), allowed, f.spec.help))
-        if f.table is not None and any("spec" in g.metadata for g in dataclasses.fields(f.table)):
-            nested.append(describe(f.table, name))
-    head = ("field", "unit", "default", "allowed", "help")
-    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:4], widths, strict=True)) + "  " + r[4] for r in [head, *rows]]
-    return "\n\n".join(["\n".join(line.rstrip() for line in lines), *nested])
-
-
-# ------------------------------------------------------------------------------------------
-# Single values (for tables not described by a class: signals, realtime)
-# ------------------------------------------------------------------------------------------
-
-
-def _one(table: Mapping[str, Any], name: str, where: str, default: Any, f: _Field) -> Any:
+def _one(table: Mapping[str, Any], name: str, where: str, kind: type, spec: Spec, default: Any = None) -> Any:
     path = join(where, name)
     if name not in table:
         if default is None:
             raise ConfigError(path, "missing field")
         return default
-    return _value(f, table[name], path)
+    return convert(spec, kind, table[name], path)
 
 
-def get_float(
-    table: Mapping[str, Any],
-    name: str,
-    where: str,
-    *,
-    default: float | None = None,
-    min_value: float | None = None,
-    max_value: float | None = None,
-    min_exclusive: bool = False,
-) -> float:
-    """A finite number field, optionally bounded; ``default`` is used when absent."""
-    spec = Spec(ge=None if min_exclusive else min_value, gt=min_value if min_exclusive else None, le=max_value)
-    out = _one(table, name, where, default, _Field(name, "float", spec, False, None, None, None, MISSING))
-    return float(out)
+def get_float(table: Mapping[str, Any], name: str, where: str, *, default: float | None = None) -> float:
+    """A finite number field; ``default`` is used when absent."""
+    return float(_one(table, name, where, float, Spec(), default))
 
 
 def get_int(
-    table: Mapping[str, Any],
-    name: str,
-    where: str,
-    *,
-    default: int | None = None,
-    min_value: int | None = None,
-    max_value: int | None = None,
+    table: Mapping[str, Any], name: str, where: str, *, min_value: int | None = None, max_value: int | None = None
 ) -> int:
-    """An integer field, optionally bounded; ``default`` is used when absent."""
-    spec = Spec(ge=min_value, le=max_value)
-    return int(_one(table, name, where, default, _Field(name, "int", spec, False, None, None, None, MISSING)))
+    """A required integer field, optionally bounded."""
+    return int(_one(table, name, where, int, Spec(ge=min_value, le=max_value)))
 
 
-def get_vector(
-    table: Mapping[str, Any],
-    name: str,
-    where: str,
-    *,
-    length: int,
-    default: tuple[float, ...] | None = None,
-    min_value: float | None = None,
-) -> tuple[float, ...]:
-    """A fixed-length list of finite numbers (for example a joint vector, rad)."""
-    f = _Field(name, "vector", Spec(ge=min_value), False, None, length, None, MISSING)
-    return tuple(_one(table, name, where, default, f))
+def get_vector(table: Mapping[str, Any], name: str, where: str, *, length: int) -> tuple[float, ...]:
+    """A required list of ``length`` finite numbers (for example a joint vector, rad)."""
+    return tuple(_one(table, name, where, tuple, Spec(length=length)))
