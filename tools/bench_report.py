@@ -18,10 +18,15 @@ def note_table(rows: list[list[str]]) -> str:
     return markdown_table(["benchmark", "median", "tail", "note"], rows, align="lrrl")
 
 
+def failed_row(what: str, error: Any) -> list[str]:
+    """A (benchmark, median, tail, note) row of a stage that has no figures: ``error`` as its note."""
+    return [what, "-", "-", str(error)]
+
+
 def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
     """Table rows (benchmark, median, tail, note): normal vs --realtime, beside their probes."""
     if not rt or "modes" not in rt:
-        return [["real-time scheduling, normal vs --realtime", "-", "-", str(rt.get("error", "not run"))]] if rt else []
+        return [failed_row("real-time scheduling, normal vs --realtime", rt.get("error", "not run"))] if rt else []
     n, r = rt["modes"].get("normal") or {}, rt["modes"].get("realtime") or {}
     what = (f"teleop-demo {rt['duration_s']:g} s x {rt['rounds']} each, alternating; worse station, median over runs; "
             f"realtime = tick SCHED_FIFO {rt['priority']}, ticks on CPUs 0 / 1, memory locked")  # fmt: skip
@@ -40,7 +45,7 @@ def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
     ]  # fmt: skip
     for mode in ("normal", "realtime"):
         for err in (rt["modes"].get(mode) or {}).get("errors") or []:
-            rows.append([f"real-time stage, {mode} run failed", "-", "-", str(err)])
+            rows.append(failed_row(f"real-time stage, {mode} run failed", err))
     return rows
 
 
@@ -58,7 +63,7 @@ def joints_rows(joints: dict[str, Any]) -> list[list[str]]:
     for label, r in joints.items():
         name = f"daemons, {label} ({r.get('scenario')})"
         if "error" in r:
-            rows.append([name, "-", "-", str(r["error"])])
+            rows.append(failed_row(name, r["error"]))
             continue
         costs = [(s.get("step_cost_us") or {}).get("p50") for s in (r.get("stations") or {}).values()]
         lat, ratio = _lateness_cells(r)
@@ -100,7 +105,7 @@ def macro_table(results: dict[str, Any]) -> str:
     rows: list[list[str]] = []
     sim = results.get("sim") or {}
     if "error" in sim:
-        rows.append(["teleop-sim paper-law2, real-time factor", "-", "-", sim["error"]])
+        rows.append(failed_row("teleop-sim paper-law2, real-time factor", sim["error"]))
     elif sim:
         what = "teleop-sim paper-law2 (35 s, pymunk{engine}), real-time factor incl. process start"
         rows.append(_rtf_row(what, sim, sim["runs"], "stepping alone (in-process)"))
@@ -109,7 +114,7 @@ def macro_table(results: dict[str, Any]) -> str:
             rows.append(_rtf_row(what, sim["fast_wall"], sim["runs"], "stepping alone"))
     cq = results.get("control") or {}
     if "error" in cq:
-        rows.append(["control quality of the paper laws", "-", "-", cq["error"]])
+        rows.append(failed_row("control quality of the paper laws", cq["error"]))
     for name, r in cq.items() if "error" not in cq else ():
         what = f"{name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean)"
         note = "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint"
@@ -118,73 +123,52 @@ def macro_table(results: dict[str, Any]) -> str:
         )
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
-        rows.append(["telemetry overhead (rerun sink)", "-", "-", str(tel.get("skipped") or tel.get("error"))])
+        rows.append(failed_row("telemetry overhead (rerun sink)", tel.get("skipped") or tel.get("error")))
     elif "step_us" in tel:
         s, la = tel["step_us"], tel["late_us"]
         for mode in (m for m in s if m != "off"):
             note = f"tick lateness p99 {la[mode]['p99']:.0f} vs {la['off']['p99']:.0f} us; `{tel['command']}` (output below)"
-            rows.append(
-                [
-                    f"telemetry sink `{mode}`: local step + sink.append vs off (us)",
-                    f"{s[mode]['p50']:.1f} vs {s['off']['p50']:.1f}",
-                    f"{s[mode]['p99']:.1f} vs {s['off']['p99']:.1f} (p99)",
-                    note,
-                ]
-            )
+            p50, p99 = (f"{s[mode][q]:.1f} vs {s['off'][q]:.1f}" for q in ("p50", "p99"))
+            rows.append([f"telemetry sink `{mode}`: local step + sink.append vs off (us)", p50, f"{p99} (p99)", note])
     elif tel:
-        rows.append(["telemetry overhead (rerun sink)", "-", "-", "see the output below"])
+        rows.append(failed_row("telemetry overhead (rerun sink)", "see the output below"))
     tr = results.get("transport") or {}
     if "error" in tr:
-        rows.append(["loopback round trip, udp vs zenoh", "-", "-", tr["error"]])
+        rows.append(failed_row("loopback round trip, udp vs zenoh", tr["error"]))
     variants = tr.get("variants") or {}
     for name, v in variants.items():
         r = v["rtt_us"]
         ratio = (tr.get("ratio_to_udp") or {}).get(name)
         note = f"x{ratio['p50']} / x{ratio['p99']} of raw UDP (p50 / p99)" if ratio else "baseline"
+        what = f"loopback round trip at 1 kHz, {name} (us)"
         rows.append(
-            [
-                f"loopback round trip at 1 kHz, {name} (us)",
-                fmt_number(r["p50"]),
-                f"{fmt_number(r['p99'])} (p99)",
-                f"{note}; {v['sent']} sent, {v['lost']} lost",
-            ]
+            [what, fmt_number(r["p50"]), f"{fmt_number(r['p99'])} (p99)", f"{note}; {v['sent']} sent, {v['lost']} lost"]
         )
     if variants and not (variants.get("udp") or {}).get("rtt_us"):
-        rows.append(["loopback round trip, udp", "-", "-", "the UDP variant failed"])
-    for err in tr.get("errors") or []:
-        rows.append(["transport variant failed", "-", "-", str(err)])
+        rows.append(failed_row("loopback round trip, udp", "the UDP variant failed"))
+    rows += [failed_row("transport variant failed", err) for err in tr.get("errors") or []]
     demo = results.get("demo") or {}
     if "error" in demo:
-        rows.append(["teleop-demo beside an idle probe", "-", "-", demo["error"]])
+        rows.append(failed_row("teleop-demo beside an idle probe", demo["error"]))
     elif demo:
         p50 = fmt_number(((demo.get("probe") or {}).get("lateness_us") or {}).get("p50"), 1)
         note = f"worse station vs an idle probe process over the same window; probe p50 {p50} us"
-        rows.append(
-            [
-                f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99",
-                *_lateness_cells(demo),
-                note,
-            ]
-        )
+        what = f"teleop-demo {demo['duration_s']:g} s: daemon tick lateness p99 / probe p99"
+        rows.append([what, *_lateness_cells(demo), note])
+        missed = [fmt_number(demo.get("missed_ticks")), f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)"]
         rows.append(
             [
                 "teleop-demo: missed ticks, worse station vs probe",
-                fmt_number(demo.get("missed_ticks")),
-                f"{fmt_number(demo.get('probe_missed_ticks'))} (probe)",
+                *missed,
                 f"of ~{int(demo['duration_s'] * 1000)} ticks",
             ]
         )
-        for side, peer in ((s, s.peer) for s in SIDES):
+        for side in SIDES:
             tl = ((demo.get("stations") or {}).get(side) or {}).get("transport_latency_us") or {}
             if tl:
-                rows.append(
-                    [
-                        f"teleop-demo: transport latency {peer} -> {side} (us)",
-                        fmt_number(tl.get("p50"), 0),
-                        f"{fmt_number(tl.get('p99'), 0)} (p99)",
-                        "arrival - release, clock-offset corrected",
-                    ]
-                )
+                what = f"teleop-demo: transport latency {side.peer} -> {side} (us)"
+                tail = f"{fmt_number(tl.get('p99'), 0)} (p99)"
+                rows.append([what, fmt_number(tl.get("p50"), 0), tail, "arrival - release, clock-offset corrected"])
         if demo.get("exit_code"):
             rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
     rows += joints_rows(results.get("joints") or {})
