@@ -33,6 +33,7 @@ from teleop.tools.bench_report import (
     LONG_HEADING,
     SOAK_HEADING,
     existing_section,
+    failed_row,
     joints_rows,
     note_table,
     realtime_rows,
@@ -450,7 +451,7 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
     """The section's markdown: the engines side by side, the map's wall time, the n scaling."""
     rows: list[list[Any]] = []
     if "error" in engines:
-        rows.append(["engines", "-", "-", engines["error"]])
+        rows.append(failed_row("engines", engines["error"]))
     else:
         for e in ("stations", "kernel"):
             each = ", ".join(f"{v:.0f}" for v in engines[e]["rtf_each"])
@@ -458,7 +459,7 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
                          "-", f"real-time factor of the run, median of {each}"])  # fmt: skip
         rows.append(["  kernel / stations", f"{engines['ratio']:.1f}x", "-", "same minutes of the machine"])
     if "error" in sweep:
-        rows.append(["sweep", "-", "-", sweep["error"]])
+        rows.append(failed_row("sweep", sweep["error"]))
     else:
         probe = sweep["probe"]
         lat = (probe.get("lateness_us") or {}).get("p99")
@@ -467,7 +468,7 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
         m = sweep["map"]
         g = sweep["grid"]
         if "error" in m:
-            rows.append([f"teleop-sweep {g}x{g}", "-", "-", m["error"]])
+            rows.append(failed_row(f"teleop-sweep {g}x{g}", m["error"]))
         else:
             rows.append([f"teleop-sweep paper-law2 --physics fast-wall {g}x{g} (35 s each), {sweep['jobs']} jobs",
                          f"{m['wall_s']:.1f} s", f"{m['points_per_s']:.2f} points/s",
@@ -475,7 +476,7 @@ def sweep_markdown(engines: dict[str, Any], sweep: dict[str, Any]) -> str:
                          f"{fmt_number(m['run_wall_s'])} s, {fmt_number(m['point_median_s'], 3)} s a point"])  # fmt: skip
         for name, r in sweep["scaling"].items():
             if "error" in r:
-                rows.append([f"  n scaling {name}", "-", "-", r["error"]])
+                rows.append(failed_row(f"  n scaling {name}", r["error"]))
                 continue
             rows.append([f"  n = {r['n']}: {name}, {r['runs']} x 20 s", f"{r['points_per_s']:.2f} points/s",
                          f"{fmt_number(r.get('us_per_tick'))} us/tick", f"a point {fmt_number(r['point_median_s'], 3)} s "

@@ -90,11 +90,9 @@ def micro_table(results: dict[str, Any]) -> str:
 
 def _rtf_row(what: str, f: dict[str, Any], runs: int, alone: str) -> list[str]:
     """A teleop-sim real-time factor row; ``what`` has an ``{engine}`` slot."""
-    goal = (
-        f"{'meets' if f['rtf_median'] >= f['goal'] else 'below'} the goal of >= {f['goal']:g}x; "
-        if f.get("goal")
-        else ""
-    )
+    goal = ""
+    if f.get("goal"):
+        goal = f"{'meets' if f['rtf_median'] >= f['goal'] else 'below'} the goal of >= {f['goal']:g}x; "
     walls = ", ".join(f"{w:.2f}" for w in f["wall_s"])
     note = f"{goal}{alone} {fmt_number(f['rtf_stepping_only_median'], 0)}x; wall {walls} s"
     engine = f", {f['engine']} engine" if f.get("engine") else ""
@@ -118,9 +116,8 @@ def macro_table(results: dict[str, Any]) -> str:
     for name, r in cq.items() if "error" not in cq else ():
         what = f"{name}: chatter, worst joint (N m RMS of torque - its 11-sample centred mean)"
         note = "settled free motion 5-10 s, teleop-sim; goal < 0.5 N m on every joint"
-        rows.append(
-            [what, fmt_number(r["chatter_max_Nm"], 4), f"settled max |e| {r['settled_max_abs_e_rad']:.2g} rad", note]
-        )
+        settled = f"settled max |e| {r['settled_max_abs_e_rad']:.2g} rad"
+        rows.append([what, fmt_number(r["chatter_max_Nm"], 4), settled, note])
     tel = results.get("telemetry") or {}
     if "skipped" in tel or "error" in tel:
         rows.append(failed_row("telemetry overhead (rerun sink)", tel.get("skipped") or tel.get("error")))

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-from types import TracebackType
 
 
 class NetnsError(RuntimeError):
@@ -80,7 +79,5 @@ class NetnsLab:
             _ip("netns", "del", self.namespace(host), check=False)
         _ip("link", "del", self.bridge, check=False)
 
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.cleanup()
