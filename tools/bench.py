@@ -256,14 +256,8 @@ def bench_telemetry(seconds: float) -> dict[str, Any]:
         return _failed("teleop.tools.bench_telemetry", proc)
     # rows "<mode> step_p50 p99 max late_p50 p99 max ..." (modes: off and one or more sink kinds)
     rows: dict[str, list[list[float]]] = {}
-    for line in proc.stdout.splitlines():
-        parts = line.split()
-        if len(parts) >= 7 and re.fullmatch(r"[a-z][a-z_-]*", parts[0]):
-            try:
-                values = [float(x) for x in parts[1:7]]
-            except ValueError:
-                continue
-            rows.setdefault(parts[0], []).append(values)
+    for m in re.finditer(r"^([a-z][a-z_-]*)((?:[ \t]+-?\d+(?:\.\d+)?){6})(?=\s|$)", proc.stdout, re.MULTILINE):
+        rows.setdefault(m[1], []).append([float(x) for x in m[2].split()])
     out: dict[str, Any] = {"command": "python -m " + " ".join(cmd[2:]), "output": proc.stdout.strip()}
     if rows.get("off") and len(rows) > 1:
 
