@@ -431,6 +431,19 @@ def test_the_repository_stands_alone() -> None:
     assert found.stdout == "", found.stdout
 
 
+def test_a_module_over_600_lines_says_why_at_its_top() -> None:
+    """The house rule: no module of the product over ~600 lines without its reason in its first lines."""
+    root = Path(__file__).resolve().parents[1]
+    long = []
+    for path in sorted(root.glob("**/*.py")):
+        rel = path.relative_to(root)
+        if rel.parts[0] in ("tests", ".venv", "build") or len(path.read_text().splitlines()) <= 600:
+            continue
+        if not path.read_text().startswith("# Over 600 lines on purpose: "):
+            long.append(str(rel))
+    assert long == [], long
+
+
 # -- latencies timed before the first clock estimate ------------------------------------------
 
 

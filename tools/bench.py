@@ -1,3 +1,5 @@
+# Over 600 lines on purpose: one command's stages, each a short measurement beside the idle probe,
+# and the one table they fill; split, the stage list and its table would be spelled in two places.
 """``make bench``: the project's micro and macro benchmarks in one command, written to a markdown file.
 
     python -m teleop.tools.bench [--out docs/BENCHMARKS.md] [--quick] [--soak-report out/soak-600/report.json]
