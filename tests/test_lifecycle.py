@@ -193,8 +193,12 @@ def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path, m
     assert any("boom in the law" in f for f in s_local["failures"]), s_local["failures"]
     assert "RuntimeError" in local.tracebacks[0]
     assert s_remote["exit_code"] == 0  # the peer stopped at its duration, holding
-    trace = load_trace(tmp_path / "local.npz")  # what ran is on disk
-    assert 400 <= len(trace["t"]) <= 520
+    # What ran is on disk: a row for every tick, on the 1 ms grid, up to the death at 0.5 s. A stall of
+    # this VM skips deadlines (missed_ticks) and so takes rows away, never the grid or the count.
+    t = load_trace(tmp_path / "local.npz")["t"]
+    steps = np.diff(t) / 1e-3
+    assert len(t) == s_local["ticks"] and np.allclose(steps, np.round(steps), atol=1e-6) and t[-1] - t[0] <= 0.5
+    assert s_local["ticks"] + s_local["missed_ticks"] >= 490, (s_local["ticks"], s_local["missed_ticks"])
 
 
 def test_a_failed_start_leaks_nothing(tmp_path: Path) -> None:
