@@ -47,18 +47,27 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(
         row = [0.1] * 22
         start = time.perf_counter()
         k = 0
-        while time.perf_counter() - start < 8.0:
+        # Until the budget has acted (two rotations, a segment dropped) and rows came after that, not for
+        # a fixed time: the worker runs under SCHED_IDLE, so on a busy VM it writes (and rotates) slower.
+        after: int | None = None  # rows_sent when the budget had acted
+        while time.perf_counter() - start < 40.0:
             for _ in range(50):
                 k += 1
                 sink.append((k * 1e-3, *row[1:]))
             time.sleep(0.01)
+            st = sink.stats()
+            if after is None and st["rotations"] >= 2 and st["dropped_segments"] >= 1:
+                after = st["rows_sent"]
+            elif after is not None and st["rows_sent"] > after + 500:
+                break
     finally:
         sink.close()
     stats = sink.stats()
     assert stats["rotations"] >= 2 and stats["dropped_segments"] >= 1, stats
     files = sorted(tmp_path.glob("local*.rrd"))
     assert [str(p) for p in files] == sorted(stats["segments"])
-    assert sum(p.stat().st_size for p in files) <= (1.2 + 0.5 + 0.5) * 2**20  # budget + the open segment's overshoot
+    sizes = {p.name: p.stat().st_size for p in files}
+    assert sum(sizes.values()) <= (1.2 + 0.5 + 0.5) * 2**20, (sizes, stats)  # budget + the open segment's overshoot
     for p in files:
         assert summarize_recording(p)["entities"], p
 
