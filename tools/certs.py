@@ -36,35 +36,10 @@ def _write(path: Path, data: bytes, *, private: bool = False) -> None:
     os.replace(tmp, path)
 
 
-def _write_pair(directory: Path, stem: str, cert: Any, key: Any) -> tuple[Path, Path]:
-    """``STEM.pem`` (the certificate) and ``STEM.key`` (the private key, mode 0600) in ``directory``."""
-    from cryptography.hazmat.primitives import serialization
-
-    directory.mkdir(parents=True, exist_ok=True)
-    cert_path, key_path = directory / f"{stem}.pem", directory / f"{stem}.key"
-    _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
-    no_password = serialization.NoEncryption()
-    _write(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, no_password),
-           private=True)  # fmt: skip
-    return cert_path, key_path
-
-
-def _san_entries(names: Sequence[str]) -> list:
-    from cryptography import x509
-
-    out: list = []
-    for name in dict.fromkeys(names):  # de-duplicate, keep order
-        try:
-            out.append(x509.IPAddress(ipaddress.ip_address(name)))
-        except ValueError:
-            out.append(x509.DNSName(name))
-    return out
-
-
 def _issue(
     directory: Path, stem: str, common_name: str, days: int, *, ca_dir: Path | None = None, sans: Sequence[str] = ()
 ) -> tuple[Path, Path]:
-    """``STEM.pem`` / ``.key`` in ``directory``: a fresh ECDSA P-256 key and its certificate for
+    """``STEM.pem`` / ``.key`` (mode 0600) in ``directory``: a fresh ECDSA P-256 key and its certificate for
     ``common_name``, valid from 5 minutes ago for ``days``; a self-signed CA without ``ca_dir``, else an
     end entity (server and client auth, ``sans``) signed by the CA (``ca.pem``, ``ca.key``) in ``ca_dir``."""
     from cryptography import x509
@@ -72,6 +47,12 @@ def _issue(
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+    sans_entries: list = []
+    for name in dict.fromkeys(sans):  # de-duplicate, keep order
+        try:
+            sans_entries.append(x509.IPAddress(ipaddress.ip_address(name)))
+        except ValueError:
+            sans_entries.append(x509.DNSName(name))
     key = ec.generate_private_key(ec.SECP256R1())
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
     ca = ca_dir is None
@@ -103,15 +84,16 @@ def _issue(
         issuer_id = x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_cert.public_key())  # type: ignore[arg-type]
         builder = (
             builder.add_extension(usage, critical=False)
-            .add_extension(x509.SubjectAlternativeName(_san_entries([*sans])), critical=False)
+            .add_extension(x509.SubjectAlternativeName(sans_entries), critical=False)
             .add_extension(issuer_id, critical=False)
         )
-    return _write_pair(directory, stem, builder.sign(signer, hashes.SHA256()), key)
-
-
-def make_ca(directory: Path, *, common_name: str = "teleop development CA", days: int = 3650) -> tuple[Path, Path]:
-    """Create ``ca.pem`` / ``ca.key`` in ``directory``; returns their paths."""
-    return _issue(directory, "ca", common_name, days)
+    directory.mkdir(parents=True, exist_ok=True)
+    cert_path, key_path = directory / f"{stem}.pem", directory / f"{stem}.key"
+    _write(cert_path, builder.sign(signer, hashes.SHA256()).public_bytes(serialization.Encoding.PEM))
+    no_password = serialization.NoEncryption()
+    _write(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, no_password),
+           private=True)  # fmt: skip
+    return cert_path, key_path
 
 
 def make_cert(
@@ -143,7 +125,7 @@ def make_dev_pki(
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     if ca_from is None:
-        ca = make_ca(d)
+        ca = _issue(d, "ca", "teleop development CA", 3650)
         ca_dir = d
     else:
         ca_dir = Path(ca_from)

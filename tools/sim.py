@@ -293,10 +293,7 @@ def compare_table(rows: Mapping[str, Any]) -> str:
     joints = max((int(rows[n]["quality"].get("joints", 2)) for n in names), default=2)
     lines = [f"{'':44}" + "".join(f"{n:>14}" for n in names)]
     for label, get in compare_rows(joints):
-        cells = []
-        for n in names:
-            v = get(rows[n]["quality"])
-            cells.append("-" if v is None else f"{v:.4g}")
+        cells = ["-" if (v := get(rows[n]["quality"])) is None else f"{v:.4g}" for n in names]
         lines.append(f"{label:44}" + "".join(f"{c:>14}" for c in cells))
     return "\n".join(lines)
 

@@ -34,7 +34,6 @@ from teleop.shared.model.arm import Vec2, forward_kinematics
 from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport.interface import operator_key
-from teleop.shared.runtime.transport.settings import TransportConfig
 from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.tools.pair import Display
 from teleop.tools.status import add_watcher_args, watcher_config, watching
@@ -444,16 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace) -> TransportConfig:
-    """:func:`teleop.tools.status.watcher_config`, with ``--tls-dir``: the pair's operator certificate."""
-    from teleop.shared.runtime.security import tls_files_from_args
-
-    cfg = watcher_config(args)
-    return replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
-
-
 def run(args: argparse.Namespace) -> int:
     from teleop.shared.core.scenario import load_scenario
+    from teleop.shared.runtime.security import tls_files_from_args
 
     if not (args.keyboard or args.replay or args.device):
         raise UsageError("give one of --keyboard, --replay FILE or --device PATH")
@@ -478,7 +470,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach"
         )
-    cfg = config_from_args(args)
+    cfg = watcher_config(args)  # with --tls-dir: the pair's operator certificate
+    cfg = replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
     with watching(cfg) as (transport, stop):
         link = OperatorLink(transport, cfg.session, args.frame)
         print(f"{PROG}: publishing on {operator_key(cfg.session, 'setpoint')} at {rate:g} Hz", flush=True)
