@@ -124,12 +124,12 @@ def test_console_script_and_module_reach_the_same_parsers() -> None:
 
 def test_demo_says_where_the_daemons_ran() -> None:
     """The closing line names the placement the run used, not "loopback" whatever it was."""
-    from teleop.tools.pair import Placement, loopback_placement, placement_words
+    from teleop.tools.pair import Placement, meeting, placement_words
 
-    assert placement_words(loopback_placement(7447), hosts="one", router=False) == (
+    assert placement_words(meeting("tcp/127.0.0.1:7447", router=False), hosts="one", router=False) == (
         "both daemons on this host, the remote listening on tcp/127.0.0.1:7447"
     )
-    router = loopback_placement(7447, router="tcp/127.0.0.1:7448")
+    router = meeting("tcp/127.0.0.1:7448", router=True)
     assert placement_words(router, hosts="one", router=True).endswith("through a teleop-router at tcp/127.0.0.1:7448")
     two = Placement(net={"local": ["--connect", "tcp/10.9.0.2:7447"], "remote": ["--listen", "tcp/10.9.0.2:7447"]})
     words = placement_words(two, hosts="two", router=False)

@@ -43,7 +43,7 @@ from teleop.shared.protocol.delay import ConstantDelay, JitterDelay
 from teleop.shared.protocol.loss import BernoulliLoss
 from teleop.shared.protocol.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
 from teleop.tools.demo import build_parser
-from teleop.tools.pair import daemon_command, loopback_placement, start_pair, stop_process
+from teleop.tools.pair import daemon_command, meeting, start_pair, stop_process
 
 DT = 0.001
 LINK_TIMEOUT = 0.05  # s, CouplingParams default
@@ -131,7 +131,9 @@ def spawn(side: str, args: argparse.Namespace, start_at: float, key_file: Path) 
     out.mkdir(parents=True, exist_ok=True)
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     log = open(out / f"{side}.log", "wb")  # noqa: SIM115 (the child keeps it)
-    cmd = daemon_command(side, args, start_at, ["--key-file", str(key_file)], loopback_placement(args.port))
+    cmd = daemon_command(
+        side, args, start_at, ["--key-file", str(key_file)], meeting(f"tcp/127.0.0.1:{args.port}", router=False)
+    )
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 

@@ -32,7 +32,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
     teleop-status connected to A's remote and to the router finds all four stations."""
     from teleop.tools.demo import build_parser as demo_parser
-    from teleop.tools.pair import loopback_placement, start_pair, start_router, stop_process
+    from teleop.tools.pair import meeting, start_pair, start_router, stop_process
 
     port_a, port_router, duration = free_port(), free_port(), 120.0  # stopped once the queries are done
 
@@ -43,11 +43,9 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     router = start_router(f"tcp/127.0.0.1:{port_router}", [])
     procs = []
     try:
-        a = start_pair(args("pairA", tmp_path / "a"), placement=loopback_placement(port_a))
+        a = start_pair(args("pairA", tmp_path / "a"), placement=meeting(f"tcp/127.0.0.1:{port_a}", router=False))
         procs = [a[0], a[1]]  # each pair's processes kept at once: a failing second start must not leave the first
-        b = start_pair(
-            args("pairB", tmp_path / "b"), placement=loopback_placement(0, router=f"tcp/127.0.0.1:{port_router}")
-        )
+        b = start_pair(args("pairB", tmp_path / "b"), placement=meeting(f"tcp/127.0.0.1:{port_router}", router=True))
         procs += [b[0], b[1]]
         time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
         # The two queries that need the stations alive run inside the pairs' run (they start 2 s

@@ -53,11 +53,6 @@ def meeting(endpoint: str, *, router: bool, prefix: dict[str, list[str]] | None 
     return Placement(prefix=prefix or {"local": [], "remote": []}, net=net)
 
 
-def loopback_placement(port: int, router: str | None = None) -> Placement:
-    """Both daemons on this host: the remote listens on loopback, or both join a router."""
-    return meeting(router or f"tcp/127.0.0.1:{port}", router=bool(router))
-
-
 def placement_words(placement: Placement, *, hosts: str, router: bool) -> str:
     """Where the daemons were and how they met, e.g. ``both daemons on this host, the remote listening on ...``."""
     net = placement.net.get("remote", [])
@@ -226,7 +221,7 @@ def start_pair(
     from teleop.shared.runtime.daemon_cli import START_FILE_TIMEOUT_S, ready_path, write_start_file
     from teleop.shared.runtime.keys import write_key_file
 
-    placement = placement or loopback_placement(args.port)
+    placement = placement or meeting(f"tcp/127.0.0.1:{args.port}", router=False)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start_file = (out / START_FILE).resolve()
