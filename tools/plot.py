@@ -63,11 +63,6 @@ def bulk_limits(columns: Sequence[np.ndarray]) -> tuple[float, float] | None:
     return float(near.min() - pad), float(near.max() + pad)
 
 
-def _peak_value(v: float) -> str:
-    """-550, 1316, 0.0123: whole numbers from 100 up, else three significant digits."""
-    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
-
-
 def _annotate_clipped(
     ax: Axes, t: np.ndarray, named: Sequence[tuple[str, np.ndarray, str]], limits: tuple[float, float], unit: str
 ) -> None:
@@ -84,8 +79,9 @@ def _annotate_clipped(
             ax.plot([t[i]], [y_edge], "v" if edge == "bottom" else "^", color=color, ms=8, clip_on=False, zorder=5)
             offset = 12 + 14 * stacked[edge]
             stacked[edge] += 1
+            peak = f"{y[i]:.0f}" if abs(y[i]) >= 100 else f"{y[i]:.3g}"  # -550, 1316, 0.0123
             ax.annotate(
-                f"{name} peak {_peak_value(y[i])} {unit} at {t[i]:.2f} s (off scale)",
+                f"{name} peak {peak} {unit} at {t[i]:.2f} s (off scale)",
                 xy=(t[i], y_edge), xytext=(8, offset if edge == "bottom" else -offset), textcoords="offset points",
                 va="bottom" if edge == "bottom" else "top", fontsize=8, color=color,
                 bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": color, "alpha": 0.85},

@@ -207,19 +207,15 @@ EVENT = struct.Struct("llHHi")  # struct input_event on 64-bit Linux: timeval, t
 ABSINFO = struct.Struct("iiiiii")  # value, minimum, maximum, fuzz, flat, resolution
 
 
-def eviocgabs(axis: int) -> int:
-    """The ``EVIOCGABS(axis)`` ioctl request: _IOR('E', 0x40 + axis, struct input_absinfo)."""
-    return (2 << 30) | (ABSINFO.size << 16) | (ord("E") << 8) | (0x40 + axis)
-
-
 def axis_ranges(fd: int, fallback: tuple[int, int]) -> dict[int, tuple[int, int]]:
     """(min, max) of ABS_X and ABS_Y from the device, else ``fallback`` (a pipe, a file)."""
     import fcntl
 
     out = {}
     for axis in (ABS_X, ABS_Y):
+        request = (2 << 30) | (ABSINFO.size << 16) | (ord("E") << 8) | (0x40 + axis)  # EVIOCGABS(axis): _IOR('E', ...)
         try:
-            buf = fcntl.ioctl(fd, eviocgabs(axis), bytes(ABSINFO.size))
+            buf = fcntl.ioctl(fd, request, bytes(ABSINFO.size))
             _, lo, hi, *_ = ABSINFO.unpack(buf)
             out[axis] = (lo, hi) if hi > lo else fallback
         except OSError:
