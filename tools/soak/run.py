@@ -115,7 +115,8 @@ def _resources_text(sample: Mapping[str, float]) -> list[str]:
 
 class Progress:
     """A one-line progress display on a terminal; otherwise (``log_every`` > 0) one log line
-    every ``log_every`` seconds with both stations' status (read from their logs in ``out``)."""
+    every ``log_every`` seconds with both stations' status (read from their logs in ``out``):
+    ``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
 
     def __init__(
         self, total: float, label: str, enabled: bool, *, log_every: float = 0.0, out: Path | None = None
@@ -128,18 +129,14 @@ class Progress:
         self._next_log = log_every
         self._shown = False
 
-    def log_line(self, elapsed: float, sample: Mapping[str, float]) -> str:
-        """``teleop-soak [###...] 60/600 s | local coupled 1000 Hz late 95 us |e| 0.0041 | remote ... | RSS ...``."""
-        stations = station_progress(self.out) if self.out is not None else {}
-        line = progress_line("teleop-soak", elapsed, self.total, stations)
-        rss = _resources_text(sample)
-        return line + (" | " + ", ".join(rss) if rss else "")
-
     def update(self, elapsed: float, sample: Mapping[str, float]) -> None:
         if not self.enabled:
             if self.log_every > 0 and elapsed >= self._next_log:
                 self._next_log += self.log_every * max(1, math.floor((elapsed - self._next_log) / self.log_every) + 1)
-                print(self.log_line(elapsed, sample), flush=True)
+                stations = station_progress(self.out) if self.out is not None else {}
+                rss = _resources_text(sample)
+                line = progress_line("teleop-soak", elapsed, self.total, stations)
+                print(line + (" | " + ", ".join(rss) if rss else ""), flush=True)
             return
         frac = min(1.0, max(0.0, elapsed / self.total)) if self.total > 0 else 1.0
         width = 28
