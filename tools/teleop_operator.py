@@ -1,15 +1,9 @@
 """``teleop-operator``: drive the local station from outside (``teleop-local --operator zenoh``).
 
-Publishes set-points (the JSON of :mod:`teleop.shared.core.operator_input`) on
-``teleop/<session>/operator/setpoint`` at ``--rate`` and shows ``.../operator/feedback`` (the torque
-the operator's hand would feel, the coupling mode, the input's state). Sources: ``--keyboard``
-(arrows move the end-effector target by ``--step`` m in the ``--frame`` arm's base frame, ``+``/``-``
-the step, ``r`` back to the start, space pauses, ``q`` quits; the target starts where the master
-is, else at the scenario's start pose), ``--replay FILE`` (:func:`load_track`; each row repeated at
-``--rate`` until the next, ``--loop`` starts over) or ``--device PATH`` (an evdev stick's
-``ABS_X``/``ABS_Y`` set the target's velocity, ``--speed`` m/s at full deflection). Networking as
-``teleop-status`` (:func:`teleop.tools.status.watcher_config`); ``--tls-dir`` for mutual TLS as the
-pair's ``teleop-SESSION-operator``. Exit status: 0 done, 2 bad usage, a bad file or device.
+Publishes set-points (:mod:`teleop.shared.core.operator_input`) on ``teleop/<session>/operator/setpoint``
+at ``--rate`` and shows ``.../operator/feedback``; the sources and keys: ``--help``. Networking as
+``teleop-status`` (:func:`teleop.tools.status.watcher_config`); ``--tls-dir``: the pair's
+``teleop-SESSION-operator`` certificate. Exit status: 0 done, 2 bad usage, a bad file or device.
 """
 
 from __future__ import annotations
