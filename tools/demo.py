@@ -1,12 +1,8 @@
 """``teleop-demo``: both daemons as real processes on this host, over Zenoh (loopback, or two network namespaces).
 
-Starts ``teleop-remote`` (listening) and ``teleop-local`` (connecting) with an agreed start and a
-fresh pair key and session per run, shows their progress (from the status lines in their logs),
-stops them cleanly and leaves in DIR each station's trace, ``summary.json``, the daemons' logs,
-the figures of :mod:`teleop.tools.plot` and, with ``--viewer save``, ``recording.rrd`` merged from
-both stations'. It fails fast: a daemon that exits early stops the other, exit 1 naming it. The
-live flags (``--realtime``, ``--cpu``, ``--operator``...) go to both daemons; placing, starting and
-watching them: :mod:`teleop.tools.pair`.
+What it starts and leaves in DIR: ``--help``; each daemon's progress comes from the status lines in its
+log, ``recording.rrd`` (``--viewer save``) is merged from both stations'. Placing, starting and
+watching the daemons: :mod:`teleop.tools.pair`.
 """
 
 from __future__ import annotations

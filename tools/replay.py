@@ -1,11 +1,9 @@
-"""``teleop-replay DIR``: saved traces as a rerun recording after the fact.
+"""``teleop-replay DIR``: saved traces as a rerun recording after the fact (DIR as ``--help`` says).
 
-``DIR``: a ``teleop-sim`` output (``trace.npz``) or a ``teleop-demo`` / ``teleop-soak`` run directory
-(``local.npz`` + ``remote.npz``, or their chunk directories); a ``trace.npz`` works too. Written with
-the live sinks' layout (:func:`teleop.tools.recording.record_trace`) to ``DIR/replay.rrd`` by default
-(not a demo's ``recording.rrd``), also streamed with ``--viewer spawn`` / ``connect=URL``. The
-scenario: ``--scenario``, else the run's ``meta.json`` / ``summary.json`` / ``report.json``, else
-``paper-law2``; one whose arms have another number of links than the trace is refused (exit 2).
+Written with the live sinks' layout (:func:`teleop.tools.recording.record_trace`) to ``DIR/replay.rrd`` by
+default (not a demo's ``recording.rrd``). The scenario: ``--scenario``, else the run's ``meta.json`` /
+``summary.json`` / ``report.json``, else ``paper-law2``; one whose arms have another number of links
+than the trace is refused (exit 2).
 """
 
 from __future__ import annotations

@@ -1,11 +1,7 @@
 """``teleop-status``: every station on a Zenoh network, found by liveliness, with its status.
 
-Each station daemon declares a liveliness token on ``teleop/<session>/<side>/alive`` and publishes
-a JSON status record on ``.../status`` once a second (:mod:`teleop.shared.runtime.status`); this
-joins the network, watches both for ``--wait`` s and prints a row per station. In peer mode it also
-listens on an ephemeral loopback port, so stations it hears of by gossip connect to it; through a
-router (``--mode client``) it sees every station the router carries. Exit status: 0 stations
-found (or ``--watch`` ended), 1 none within ``--wait``, 2 bad usage or no session.
+Watches ``teleop/<session>/<side>/alive`` and ``.../status`` (:mod:`teleop.shared.runtime.status`) for
+``--wait`` s and prints a row per station; how it joins the network, and the exit status: ``--help``.
 """
 
 from __future__ import annotations
