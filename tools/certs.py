@@ -1,14 +1,10 @@
 """``teleop-certs DIR [PAIR ...]``: a development CA, each pair's certificates and a key per pair.
 
-Certificates name a pair, not a role (pair ``lab1``: the two stations run with ``--session lab1``).
-In DIR: ``ca.pem``/``.key`` (self-signed, ECDSA P-256; keep the CA key off the stations),
-``teleop-PAIR-local``, ``-remote`` and ``-operator`` ``.pem``/``.key`` (the common names the access
-rules of :mod:`teleop.shared.runtime.security` bind to their own side of their own pair),
-``teleop-PAIR.pairkey`` (:mod:`teleop.shared.runtime.keys`), ``teleop-status.pem``/``.key``, one
-``NAME.pem``/``.key`` per ``--extra NAME``, and with ``--router`` ``teleop-router.pem``/``.key`` and
-``router.json``. Every certificate has ``serverAuth`` and ``clientAuth`` (a Zenoh peer listens and
-connects with one certificate) and the SANs ``localhost``, ``127.0.0.1``, ``::1`` plus ``--san``'s.
-Keys are mode 0600. For development and tests: real deployments use their own PKI.
+Certificates name a pair, not a role: ``teleop-PAIR-local``, ``-remote``, ``-operator`` (and
+``teleop-status``, ``teleop-router``, ``--extra``'s) are the common names the access rules of
+:mod:`teleop.shared.runtime.security` bind to (docs/SECURITY.md). Every certificate has ``serverAuth``
+and ``clientAuth`` (a Zenoh peer listens and connects with one certificate) and the SANs ``localhost``,
+``127.0.0.1``, ``::1`` plus ``--san``'s; keys are mode 0600. For development and tests only.
 """
 
 from __future__ import annotations
