@@ -1,15 +1,9 @@
 """``teleop-operator``: drive the local station from outside (``teleop-local --operator zenoh``).
 
-Publishes set-points (the JSON of :mod:`teleop.shared.core.operator_input`) on
-``teleop/<session>/operator/setpoint`` at ``--rate`` and shows ``.../operator/feedback`` (the torque
-the operator's hand would feel, the coupling mode, the input's state). Sources: ``--keyboard``
-(arrows move the end-effector target by ``--step`` m in the ``--frame`` arm's base frame, ``+``/``-``
-the step, ``r`` back to the start, space pauses, ``q`` quits; the target starts where the master
-is, else at the scenario's start pose), ``--replay FILE`` (:func:`load_track`; each row repeated at
-``--rate`` until the next, ``--loop`` starts over) or ``--device PATH`` (an evdev stick's
-``ABS_X``/``ABS_Y`` set the target's velocity, ``--speed`` m/s at full deflection). Networking as
-``teleop-status`` (:func:`teleop.tools.status.watcher_config`); ``--tls-dir`` for mutual TLS as the
-pair's ``teleop-SESSION-operator``. Exit status: 0 done, 2 bad usage, a bad file or device.
+Publishes set-points (:mod:`teleop.shared.core.operator_input`) on ``teleop/<session>/operator/setpoint``
+at ``--rate`` and shows ``.../operator/feedback``; the sources and keys: ``--help``. Networking as
+``teleop-status`` (:func:`teleop.tools.status.watcher_config`); ``--tls-dir``: the pair's
+``teleop-SESSION-operator`` certificate. Exit status: 0 done, 2 bad usage, a bad file or device.
 """
 
 from __future__ import annotations
@@ -34,7 +28,6 @@ from teleop.shared.model.arm import Vec2, forward_kinematics
 from teleop.shared.model.chain import ChainModel
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport.interface import operator_key
-from teleop.shared.runtime.transport.settings import TransportConfig
 from teleop.shared.runtime.transport.zenoh_transport import Transport
 from teleop.tools.pair import Display
 from teleop.tools.status import add_watcher_args, watcher_config, watching
@@ -208,19 +201,15 @@ EVENT = struct.Struct("llHHi")  # struct input_event on 64-bit Linux: timeval, t
 ABSINFO = struct.Struct("iiiiii")  # value, minimum, maximum, fuzz, flat, resolution
 
 
-def eviocgabs(axis: int) -> int:
-    """The ``EVIOCGABS(axis)`` ioctl request: _IOR('E', 0x40 + axis, struct input_absinfo)."""
-    return (2 << 30) | (ABSINFO.size << 16) | (ord("E") << 8) | (0x40 + axis)
-
-
 def axis_ranges(fd: int, fallback: tuple[int, int]) -> dict[int, tuple[int, int]]:
     """(min, max) of ABS_X and ABS_Y from the device, else ``fallback`` (a pipe, a file)."""
     import fcntl
 
     out = {}
     for axis in (ABS_X, ABS_Y):
+        request = (2 << 30) | (ABSINFO.size << 16) | (ord("E") << 8) | (0x40 + axis)  # EVIOCGABS(axis): _IOR('E', ...)
         try:
-            buf = fcntl.ioctl(fd, eviocgabs(axis), bytes(ABSINFO.size))
+            buf = fcntl.ioctl(fd, request, bytes(ABSINFO.size))
             _, lo, hi, *_ = ABSINFO.unpack(buf)
             out[axis] = (lo, hi) if hi > lo else fallback
         except OSError:
@@ -444,16 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace) -> TransportConfig:
-    """:func:`teleop.tools.status.watcher_config`, with ``--tls-dir``: the pair's operator certificate."""
-    from teleop.shared.runtime.security import tls_files_from_args
-
-    cfg = watcher_config(args)
-    return replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
-
-
 def run(args: argparse.Namespace) -> int:
     from teleop.shared.core.scenario import load_scenario
+    from teleop.shared.runtime.security import tls_files_from_args
 
     if not (args.keyboard or args.replay or args.device):
         raise UsageError("give one of --keyboard, --replay FILE or --device PATH")
@@ -478,7 +460,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--replay {args.replay}: target {list(bad.x or ())} at t = {bad.t:g} s is out of the arm's reach"
         )
-    cfg = config_from_args(args)
+    cfg = watcher_config(args)  # with --tls-dir: the pair's operator certificate
+    cfg = replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
     with watching(cfg) as (transport, stop):
         link = OperatorLink(transport, cfg.session, args.frame)
         print(f"{PROG}: publishing on {operator_key(cfg.session, 'setpoint')} at {rate:g} Hz", flush=True)
