@@ -28,13 +28,13 @@ REMOTE_SCHEMA: Schema = remote_schema(2)
 
 
 def make_plant(scenario: Scenario) -> Plant:
-    """The plant named by ``scenario.remote_physics``: ``"pymunk"`` (the world with the wall),
+    """The plant named by ``scenario.remote.physics``: ``"pymunk"`` (the world with the wall),
     ``"model"`` (the chain model, no wall) or ``"fast-wall"`` (the chain model against the same wall,
     compiled penalty contact: :mod:`teleop.shared.model.contact`)."""
     side = scenario.remote
-    if scenario.remote_physics == "model":
+    if scenario.remote.physics == "model":
         return ModelPlant(side.arm, side.q0, side.dq0)
-    if scenario.remote_physics == "fast-wall":
+    if scenario.remote.physics == "fast-wall":
         from teleop.shared.model.contact import WallPlant  # its ee_radius default is the world's (a test says so)
 
         return WallPlant(side.arm, side.q0, side.dq0, wall=scenario.wall)

@@ -80,7 +80,7 @@ def _contact_mask(trace: Trace) -> np.ndarray:
 @pytest.mark.parametrize("name", PAPER)
 def test_scenario_has_wall_and_pymunk(name):
     sc = _scenario(name)
-    assert sc.remote_physics == "pymunk"
+    assert sc.remote.physics == "pymunk"
     assert sc.wall is not None and sc.wall.x == 0.25
     assert sc.operator.stiffness == 50.0 and sc.operator.damping == 2.0  # paper values
 

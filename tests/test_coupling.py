@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from teleop.remote_station.station import RemoteStation
-from teleop.shared.config import ConfigError
+from teleop.shared.config import ConfigError, load
 from teleop.shared.core.coupling import HOLD_CODES, HOLD_NAMES, CouplingMode, CouplingParams, PeerCoupling
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.model.laws import HoldLaw
@@ -171,21 +171,21 @@ def test_fault_holds_latched_and_counts() -> None:
 
 
 def test_params_from_config() -> None:
-    p = CouplingParams.from_config({"velocity_limit": [3.0, 4.0], "startup_tolerance": 0.2}, "station.coupling")
+    p = load(CouplingParams, {"velocity_limit": [3.0, 4.0], "startup_tolerance": 0.2}, "station.coupling")
     assert p.velocity_limit == (3.0, 4.0) and p.startup_tolerance == 0.2
-    assert CouplingParams.from_config({"velocity_limit": 5}, "c").velocity_limit == (5.0,)  # one for every joint
-    assert CouplingParams.from_config({}, "c").velocity_limit == (10.0,)
-    assert CouplingParams.from_config({}, "c").for_joints(3).velocity_limit == (10.0, 10.0, 10.0)
+    assert load(CouplingParams, {"velocity_limit": 5}, "c").velocity_limit == (5.0,)  # one for every joint
+    assert load(CouplingParams, {}, "c").velocity_limit == (10.0,)
+    assert load(CouplingParams, {}, "c").for_joints(3).velocity_limit == (10.0, 10.0, 10.0)
     assert p.for_joints(2) is p
     with pytest.raises(ConfigError, match="velocity_limit: expected 3 numbers"):
         p.for_joints(3)
-    assert CouplingParams.from_config({}, "c").startup_tolerance == 0.35
+    assert load(CouplingParams, {}, "c").startup_tolerance == 0.35
     for bad in ({"velocity_limit": [0.0, 1.0]}, {"velocity_limit": []}, {"startup_tolerance": -1.0},
                 {"max_ramp_stretch": 0.5}, {"velocity_limt": 1.0}, {"velocity_limit": "none"},
                 {"velocity_limit": 1e9}, {"link_timeout": 100.0}, {"link_timeout": 0.0},
                 {"startup_tolerance": "none"}):  # fmt: skip
         with pytest.raises(ConfigError):
-            CouplingParams.from_config(bad, "station.coupling")
+            load(CouplingParams, bad, "station.coupling")
 
 
 def test_history_start_couples_from_zero_on_the_peers_initial_state() -> None:
@@ -230,11 +230,11 @@ def test_receiver_time_derivative_keeps_one_minus_the_delay_rate() -> None:
         receiver.receive(t, [m])
     assert sender.peer_dq[0] == pytest.approx(v)  # d/dt_s
     assert receiver.peer_dq[0] == pytest.approx(0.8 * v)  # d/dt = d/dt_s * (1 - T')
-    assert CouplingParams.from_config({"derivative_time": "receiver", "start": "history"}, "c").start == "history"
+    assert load(CouplingParams, {"derivative_time": "receiver", "start": "history"}, "c").start == "history"
     with pytest.raises(ConfigError, match="start"):
-        CouplingParams.from_config({"start": "now"}, "station.coupling")
+        load(CouplingParams, {"start": "now"}, "station.coupling")
     with pytest.raises(ConfigError, match="derivative_time"):
-        CouplingParams.from_config({"derivative_time": "peer"}, "station.coupling")
+        load(CouplingParams, {"derivative_time": "peer"}, "station.coupling")
 
 
 # -- the station: limits, non-finite values, link hygiene ------------------------------------

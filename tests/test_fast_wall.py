@@ -40,7 +40,7 @@ def _with_physics(scenario: Scenario, physics: str) -> Scenario:
 @pytest.fixture(scope="module", params=PAPER)
 def pair(request: pytest.FixtureRequest, paper_trace: Any) -> tuple[str, dict, dict]:
     sc = load_scenario(request.param)
-    assert sc.remote_physics == "pymunk" and sc.wall is not None
+    assert sc.remote.physics == "pymunk" and sc.wall is not None
     fast, _ = simulate(_with_physics(sc, "fast-wall"), duration=CONTACT[1])
     # the reference: the session's full pymunk run (conftest's paper_trace) up to the same end,
     # the very rows a run of CONTACT[1] s gives (the simulator is causal and seeded)
@@ -162,7 +162,7 @@ def test_scenario_physics_field(tmp_path):
     assert 'physics = "pymunk"' in text
     path = tmp_path / "fast.toml"
     path.write_text(text.replace('physics = "pymunk"', 'physics = "fast-wall"', 1))
-    assert load_scenario(str(path)).remote_physics == "fast-wall"
+    assert load_scenario(str(path)).remote.physics == "fast-wall"
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace('physics = "pymunk"', 'physics = "bullet"', 1))
     with pytest.raises(ConfigError, match="physics"):

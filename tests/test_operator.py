@@ -14,7 +14,7 @@ import pytest
 from reference_chain import end_effector
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
-from teleop.shared.config import ConfigError
+from teleop.shared.config import ConfigError, load
 from teleop.shared.core.operator_input import (
     ExternalOperator,
     OperatorInputParams,
@@ -143,7 +143,7 @@ def test_staleness_holds_the_last_setpoint_then_releases() -> None:
     assert op.state == "released" and op.target(2.1) is not None and op.state == "live"
     assert op.transitions == {"missing": 0, "live": 2, "holding": 1, "released": 1}
     with pytest.raises(ConfigError, match="release_after: must be > stale_after"):
-        OperatorInputParams.from_config({"stale_after": 1.0, "release_after": 0.5}, "station.operator")
+        load(OperatorInputParams, {"stale_after": 1.0, "release_after": 0.5}, "station.operator")
 
 
 def test_a_joint_setpoint_of_the_wrong_length_for_the_arm_is_refused() -> None:
@@ -162,7 +162,7 @@ def test_a_joint_setpoint_of_the_wrong_length_for_the_arm_is_refused() -> None:
     assert op.receive([(1.2, encode_setpoint(4.0, x=(0.7, 0.0)))], (0.0, 0.0, 0.0)) == 0  # beyond 0.6 m
     assert op.rejected_by_reason == {"q": 1, "unreachable": 1}
     with pytest.raises(ConfigError, match="must be one of scripted, zenoh"):
-        OperatorInputParams.from_config({"source": "mouse"}, "station.operator")
+        load(OperatorInputParams, {"source": "mouse"}, "station.operator")
 
 
 def test_the_station_takes_setpoints_as_an_input_of_its_step(tmp_path: Path) -> None:

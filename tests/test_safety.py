@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from teleop.remote_station.station import RemoteStation
-from teleop.shared.config import ConfigError
+from teleop.shared.config import ConfigError, load
 from teleop.shared.core.coupling import CouplingMode, CouplingParams
 from teleop.shared.core.safety import (
     ReflexLatch,
@@ -31,7 +31,7 @@ DT = 0.001
 
 
 def test_defaults_are_finite_and_documented() -> None:
-    p = SafetyParams.from_config({}, "station.safety")
+    p = load(SafetyParams, {}, "station.safety")
     assert p == SafetyParams()
     assert p.q_min == (-math.pi,) and p.q_max == (math.pi,)  # one number: every joint
     sized = p.for_joints(3)
@@ -55,12 +55,12 @@ def test_defaults_are_finite_and_documented() -> None:
 )
 def test_nonsense_safety_values_are_refused_naming_the_field(table: dict, field: str) -> None:
     with pytest.raises(ConfigError) as info:
-        SafetyParams.from_config(table, "station.safety")
+        load(SafetyParams, table, "station.safety")
     assert info.value.field == field
 
 
 def test_limits_of_the_wrong_length_for_the_arm_are_refused_naming_the_field() -> None:
-    p = SafetyParams.from_config({"q_min": [-1.0, -1.0, -1.0], "q_max": [1.0, 1.0, 1.0]}, "station.safety")
+    p = load(SafetyParams, {"q_min": [-1.0, -1.0, -1.0], "q_max": [1.0, 1.0, 1.0]}, "station.safety")
     assert p.for_joints(3) is p
     with pytest.raises(ConfigError, match="q_min: expected 2 numbers"):
         p.for_joints(2)
@@ -112,7 +112,7 @@ def test_scenario_torque_limit_defaults_and_refuses_a_weak_one() -> None:
 )
 def test_dangerous_coupling_settings_are_refused(coupling: dict, field: str, why: str) -> None:
     with pytest.raises(ConfigError) as info:
-        CouplingParams.from_config(coupling, "station.coupling")
+        load(CouplingParams, coupling, "station.coupling")
     assert info.value.field == field and why in info.value.reason
 
 

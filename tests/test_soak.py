@@ -159,7 +159,7 @@ def test_sampled_growth_subtracts_the_tick_ring_pages():
 @pytest.mark.parametrize("name", PROFILES)
 def test_profiles_are_law2_pymunk_scenarios_with_a_cycling_contact_script(name):
     sc = load_scenario(str(profile_path(name)))
-    assert sc.law == "law2" and sc.remote_physics == "pymunk"
+    assert sc.law == "law2" and sc.remote.physics == "pymunk"
     assert sc.wall is not None and sc.wall.x == 0.25
     assert sc.operator.script.repeat_period == 30.0
     assert any(q == (0.0, 1.0) for _, q in sc.operator.script.points)  # the contact set-point

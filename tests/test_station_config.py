@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from teleop.shared.config import ConfigError
+from teleop.shared.config import ConfigError, load
 from teleop.shared.core.coupling import CouplingParams, coupling_from_scenario
 from teleop.shared.core.safety import SafetyParams
 from teleop.shared.core.scenario import SCENARIO_DIR, load_scenario
@@ -55,7 +55,7 @@ def test_the_example_loads_through_station_config_and_holds_the_defaults(side):
     assert settings == StationSettings()
     coupling = coupling_from_scenario(scenario, side, epoch=1, dt=1e-3)
     assert coupling.params == CouplingParams().for_joints(2)
-    assert SafetyParams.from_config(scenario.station["safety"], "station.safety") == SafetyParams()
+    assert load(SafetyParams, scenario.station["safety"], "station.safety") == SafetyParams()
 
 
 def test_station_config_coupling_reaches_the_coupling_and_flags_win(tmp_path):
@@ -72,7 +72,7 @@ def test_station_config_coupling_reaches_the_coupling_and_flags_win(tmp_path):
     assert settings.rate_hz == 500.0 and settings.duration == 3.0  # the flag over the file
     params = coupling_from_scenario(scenario, "local", epoch=1, dt=2e-3).params
     assert params.link_timeout == 0.2 and params.startup_tolerance == 0.2
-    assert SafetyParams.from_config(scenario.station["safety"], "station.safety").recovery == "auto"
+    assert load(SafetyParams, scenario.station["safety"], "station.safety").recovery == "auto"
     # only the keys a file sets go over the scenario's: soak profiles set link_timeout = 0.1
     cfg.write_text("[station.coupling]\nramp_time = 0.5\n")
     _, scenario = parse("remote", "soak-jitter-loss", "--station-config", str(cfg))

@@ -123,7 +123,7 @@ def bench_stations(steps: int, runs: int, overhead_ns: float, scenario: str = "p
     suffix = "" if scenario == "paper-law2" else f", {scenario} (n = {sc.local.arm.n})"
     return {
         f"LocalStation.step{suffix}": summarise_runs(runs_l) | {"note": span},
-        f"RemoteStation.step ({sc.remote_physics}){suffix}": summarise_runs(runs_r) | {"note": span},
+        f"RemoteStation.step ({sc.remote.physics}){suffix}": summarise_runs(runs_r) | {"note": span},
     }
 
 

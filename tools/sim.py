@@ -110,7 +110,7 @@ def simulate_kernel(
     """The compiled engine's run (the hybrid one, around the remote station's own world, with pymunk
     physics) as :func:`simulate`'s (trace, factor), plus its counters per side; the rows are split by
     the stations' own schemas."""
-    if scenario.remote_physics == "pymunk":
+    if scenario.remote.physics == "pymunk":
         from teleop.remote_station.world import ArmWorld
 
         world = make_plant(scenario)  # the remote station's own world
@@ -415,7 +415,7 @@ def _main(argv: list[str] | None) -> int:
         "dt": scenario.dt,
         "duration": float(trace["t"][-1] + scenario.dt) if len(trace["t"]) else 0.0,
         "version": PACKAGE_VERSION,
-        "remote_physics": scenario.remote_physics,
+        "remote_physics": scenario.remote.physics,
         "realtime_factor": factor,
         "engine": {"name": engine, "why": why},
         "safety": effective_limits(scenario),

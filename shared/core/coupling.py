@@ -20,7 +20,7 @@ arm within ``velocity_limit`` makes refuses the stream until the coupling holds)
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
 from enum import IntEnum
 from operator import gt, sub
@@ -107,11 +107,6 @@ class CouplingParams:
         check(self)
         if not self.velocity_limit:
             raise ConfigError("velocity_limit", "expected one number, or one per joint; got none")
-
-    @classmethod
-    def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
-        """Parse a ``[station.coupling]`` table; every field optional (defaults above)."""
-        return load(cls, table, where)
 
     def for_joints(self, n: int) -> CouplingParams:
         """These settings for an arm of n joints (a one-number ``velocity_limit`` applies to every joint)."""
@@ -485,8 +480,8 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
 def _station_limits(scenario: Any) -> tuple[CouplingParams, SafetyParams]:
     """``[station.coupling]`` and ``[station.safety]`` of a scenario, sized to its arms' n joints."""
     tables = {name: get_table(scenario.station, name, "station") for name in ("coupling", "safety")}
-    params = CouplingParams.from_config(tables["coupling"], "station.coupling")
-    safety = SafetyParams.from_config(tables["safety"], "station.safety")
+    params = load(CouplingParams, tables["coupling"], "station.coupling")
+    safety = load(SafetyParams, tables["safety"], "station.safety")
     try:
         return params.for_joints(scenario.dof), safety.for_joints(scenario.dof)
     except ConfigError as exc:

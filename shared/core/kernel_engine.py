@@ -44,7 +44,7 @@ _SCHEDULES_KEPT = 32  # a sweep over gains reuses each channel; 35 s at 1 kHz is
 
 def kernel_engine_supports(scenario: Scenario) -> str | None:
     """None when the kernel engine runs ``scenario`` as the stations would, else why not (one line)."""
-    if scenario.remote_physics == "pymunk":
+    if scenario.remote.physics == "pymunk":
         return ('the remote physics is "pymunk" (the pymunk world cannot run in compiled code; '
                 'the hybrid engine steps it between compiled ticks, and [remote] physics = "fast-wall" or "model" '
                 'run whole in the kernel)')  # fmt: skip
@@ -53,8 +53,8 @@ def kernel_engine_supports(scenario: Scenario) -> str | None:
 
 def hybrid_engine_supports(scenario: Scenario) -> str | None:
     """None when the hybrid engine runs ``scenario`` as the stations would, else why not (one line)."""
-    if scenario.remote_physics != "pymunk":
-        return (f'the remote physics is "{scenario.remote_physics}", not "pymunk" (the kernel engine runs it '
+    if scenario.remote.physics != "pymunk":
+        return (f'the remote physics is "{scenario.remote.physics}", not "pymunk" (the kernel engine runs it '
                 "whole, faster)")  # fmt: skip
     return _laws_supported(scenario)
 
@@ -191,7 +191,7 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
         1.0 if rate is not None else 0.0, rate._span if rate is not None else 0.0, safety.coordination_error,
         1.0 if safety.recovery == "auto" else 0.0, safety.backoff_s, safety.backoff_factor, safety.max_auto_rearms,
         float(derivative.max_samples if rate is None else max(derivative.max_samples, rate.max_samples)),
-        _PLANT_KIND[scenario.remote_physics] if side == "remote" else kernel.PLANT_MODEL,
+        _PLANT_KIND[scenario.remote.physics] if side == "remote" else kernel.PLANT_MODEL,
         (4.0 if side == "local" else 2.0) + 8 * n,
     ]  # fmt: skip
     cp[kernel.E_HEAD :] = [*cpar.velocity_limit, *safety.q_min, *safety.q_max, *peer.q0, *peer.dq0, *tau_prev,
@@ -207,7 +207,7 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
 
 def _wall(scenario: Scenario) -> np.ndarray:
     """The fast wall's array as :class:`~teleop.shared.model.contact.WallPlant` packs it (a dummy without one)."""
-    if scenario.remote_physics != "fast-wall":
+    if scenario.remote.physics != "fast-wall":
         return np.zeros(kernel.W_HEAD + scenario.dof)
     from teleop.shared.model.contact import WallPlant
 

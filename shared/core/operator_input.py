@@ -22,7 +22,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from teleop.shared.config import ConfigError, check, field_spec, load
+from teleop.shared.config import ConfigError, check, field_spec
 from teleop.shared.model.arm import Vec2
 from teleop.shared.model.chain import ChainModel, JointVec
 
@@ -49,12 +49,6 @@ class OperatorInputParams:
         if self.release_after <= self.stale_after:
             reason = f"must be > stale_after ({self.stale_after:g} s), got {self.release_after:g}"
             raise ConfigError("release_after", reason)
-
-    @classmethod
-    def from_config(
-        cls, table: Mapping[str, Any], where: str, base: OperatorInputParams | None = None
-    ) -> OperatorInputParams:
-        return load(cls, table, where, base=base)
 
 
 @dataclass(frozen=True, slots=True)

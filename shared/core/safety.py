@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from teleop.shared.config import ConfigError, check, field_spec, join, load
+from teleop.shared.config import ConfigError, check, field_spec, join
 from teleop.shared.model.chain import ChainModel, JointVec, theta_parts
 
 REFLEXES = ("position", "velocity", "coordination", "fault")
@@ -69,11 +69,6 @@ class SafetyParams:
         other length than n is a :class:`ConfigError` naming the field."""
         lo, hi = fit_joints(self.q_min, n, "q_min"), fit_joints(self.q_max, n, "q_max")
         return self if (lo, hi) == (self.q_min, self.q_max) else replace(self, q_min=lo, q_max=hi)
-
-    @classmethod
-    def from_config(cls, table: Mapping[str, Any], where: str) -> SafetyParams:
-        """Parse a ``[station.safety]`` table; every field optional, every value checked."""
-        return load(cls, table, where)
 
 
 def fit_joints(value: JointVec, n: int, name: str) -> JointVec:

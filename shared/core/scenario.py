@@ -384,11 +384,6 @@ class Scenario:
         """``local`` or ``remote``."""
         return self.local if side == "local" else self.remote
 
-    @property
-    def remote_physics(self) -> str:
-        """``"pymunk"`` (the world with the wall), ``"model"`` (no wall) or ``"fast-wall"`` (model + compiled wall)."""
-        return self.remote.physics
-
     def make_law(self, side: str) -> Law:
         """The control law of ``side`` with this scenario's gains (validated at load)."""
         return build_law(self.law, self.gains, self.side(side))

@@ -186,8 +186,8 @@ def with_station_config(scenario: Scenario, station: Mapping[str, Any]) -> Scena
             merged[name] = dict(get_table(scenario.station, name, "station")) | dict(
                 get_table(station, name, "station")
             )
-    CouplingParams.from_config(get_table(merged, "coupling", "station"), "station.coupling")
-    SafetyParams.from_config(get_table(merged, "safety", "station"), "station.safety")
+    load(CouplingParams, get_table(merged, "coupling", "station"), "station.coupling")
+    load(SafetyParams, get_table(merged, "safety", "station"), "station.safety")
     return replace(scenario, station=merged)
 
 

@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
         "scenario": scenario.name,
         "version": __version__,
         "runner": {"name": runner.name, "why": runner.why, "jobs": args.jobs},
-        "physics": physics_note(scenario.remote_physics, args.physics),
+        "physics": physics_note(scenario.remote.physics, args.physics),
         "argv": args.argv,
         "status": "running",
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
