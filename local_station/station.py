@@ -45,9 +45,7 @@ class LocalStation(Station):
     side_name = "local"
     schema = LOCAL_SCHEMA
 
-    @classmethod
-    def schema_for(cls, dof: int) -> Schema:
-        return local_schema(dof)
+    schema_for = staticmethod(local_schema)
 
     operator_input: ExternalOperator | None = None
 

@@ -49,9 +49,7 @@ class RemoteStation(Station):
     side_name = "remote"
     schema = REMOTE_SCHEMA
 
-    @classmethod
-    def schema_for(cls, dof: int) -> Schema:
-        return remote_schema(dof)
+    schema_for = staticmethod(remote_schema)
 
     def _make_plant(self) -> Plant:
         return make_plant(self.scenario)

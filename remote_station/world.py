@@ -1,16 +1,10 @@
 """The remote arm as a pymunk rigid-body world, with a wall for its end effector to meet.
 
-The n-link planar chain of :mod:`teleop.shared.model.chain` (its conventions: x horizontal, y up,
-base at the origin, ``q_1`` from the horizontal, ``q_i`` relative to link i-1, body angles
-``phi_i = q_1 + ... + q_i`` never wrapped), built from n pymunk bodies and pivot joints
-(:func:`build_chain`): the remote side runs on an independent physics engine, not on the model its
-controller believes. ``tau_i`` acts on link i against link i-1; the plant is
-``M q'' + C q' + g = tau_r - tau_e`` with ``tau_e = -J(q)^T F``, F the wall's force on the end effector.
-
-The wall (:class:`~teleop.shared.core.scenario.WallParams`) is a static slab ``_WALL_DEPTH`` deep
-behind its face ``x = wall.x`` (a fast end effector cannot tunnel through); the end effector, a
-circle of ``ee_radius`` on the tip, is the arm's only collision shape. Why :class:`WorldParams`'s
-solver defaults: docs/FACTS.md (pymunk). Deterministic: the same inputs give bit-identical states.
+The n-link chain of :mod:`teleop.shared.model.chain` (its conventions; body angles
+``phi_i = q_1 + ... + q_i``, never wrapped) as n pymunk bodies and pivot joints (:func:`build_chain`),
+under ``M q'' + C q' + g = tau_r - tau_e``, ``tau_e = -J(q)^T F``, F the wall's force on the end
+effector (a circle of ``ee_radius`` on the tip, the only collision shape). The wall is a static slab
+``_WALL_DEPTH`` deep behind ``x = wall.x``. Solver defaults: docs/FACTS.md (pymunk). Deterministic.
 """
 
 from __future__ import annotations
@@ -228,17 +222,15 @@ class ArmWorld:
             self._touched, self._state = False, None
             if len(torques) != len(handles):
                 raise ValueError(f"ArmWorld.body_stepper: {len(handles)} torques needed, got {len(torques)}")
-            if checked[0]:
-                for _ in substeps:
-                    for body, torque in zip(handles, torques, strict=False):  # checked above (strict costs ~1 us)
-                        set_torque(body, torque)
+            fast = checked[0]
+            for _ in substeps:
+                for body, torque in zip(handles, torques, strict=False):  # checked above (strict costs ~1 us)
+                    set_torque(body, torque)
+                if fast:
                     space_step(c_space, h)
-            else:
-                for _ in substeps:
-                    for body, torque in zip(handles, torques, strict=False):
-                        set_torque(body, torque)
+                else:
                     space.step(h)
-                checked[0] = not space.threaded
+            checked[0] = fast or not space.threaded
             self.time += dt
             self._in_contact = touched = self._touched
             force = self._force = (self._imp_x / dt, self._imp_y / dt) if touched else (0.0, 0.0)

@@ -2,19 +2,9 @@
 
 Sans-I/O. Per tick a station calls :meth:`PeerCoupling.receive` with what arrived,
 :meth:`PeerCoupling.update` to advance the state machine, and :meth:`PeerCoupling.send`
-with its own state; ``send`` returns the messages the egress delay line releases now.
-
-Modes (:class:`CouplingMode`): ``WAITING`` for a first sample, ``RAMPING`` (the law blended in
-over ``ramp_time``, slower while ``max_i |q_peer,i - q_i|`` exceeds ``startup_tolerance``: in hold
-nothing brings the arms together, so the ramp is slowed rather than refused), ``COUPLED``,
-``HOLDING``. The hold reasons (:data:`HOLD_REASONS`): the communication holds ``timeout``,
-``peer_dead``, ``new_session``, ``stall`` and ``peer_hold`` re-arm by themselves after
-``rearm_after`` of fresh samples; the reflexes ``velocity``, ``position``, ``coordination`` and
-``fault`` latch (:class:`teleop.shared.core.safety.ReflexLatch`) until :meth:`PeerCoupling.rearm`
-or the automatic back-off. docs/SAFETY.md tells the whole model (both sides hold together through
-the hold code each state carries), docs/SECURITY.md the plausibility guard (a position jump no
-arm within ``velocity_limit`` makes refuses the stream until the coupling holds), docs/PAPER.md
-``start = "history"`` (Theorem 2's initial history) and ``derivative_time = "receiver"``.
+with its own state, which returns what the egress delay line releases now. The modes
+(:class:`CouplingMode`), hold reasons (:data:`HOLD_REASONS`), reflexes and re-arm: docs/SAFETY.md;
+the plausibility guard: docs/SECURITY.md; ``start = "history"`` and ``derivative_time``: docs/PAPER.md.
 """
 
 from __future__ import annotations

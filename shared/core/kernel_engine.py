@@ -1,16 +1,11 @@
 """The kernel and hybrid engines of ``teleop-sim --engine`` (docs/ARCHITECTURE.md): a scenario packed once.
 
-:func:`run_kernel_engine` packs a :class:`~teleop.shared.core.scenario.Scenario` into flat arrays and
-runs every tick of both stations in one :func:`teleop.shared.model.kernel.run_scenario` call, which
-mirrors the stations (link, peer-velocity estimate, plausibility, the coupling state machine and
-its reflexes, operator, disturbances, the ``"model"`` or ``"fast-wall"`` physics) with the kernel's
-own maths. :func:`run_hybrid_engine` runs the pymunk scenarios: one :func:`kernel.hybrid_tick` call a
-tick, the caller's :class:`~teleop.remote_station.world.ArmWorld` stepped in Python between them.
-The channel is not re-implemented: each direction's egress :class:`~teleop.shared.protocol.channel.DelayLine`
-(seeded as the stations seed it) is fed one message a tick, and only its schedule is replayed
-(:func:`channel_schedule`). Both traces equal the stations engine's bit for bit
-(``tests/test_kernel_engine.py``, ``tests/test_hybrid_engine.py``). The compiled code lives in
-``kernel.py`` (numba's cache is per file).
+:func:`run_kernel_engine` runs every tick of both stations in one compiled
+:func:`teleop.shared.model.kernel.run_scenario` call; :func:`run_hybrid_engine` runs the pymunk
+scenarios, one :func:`kernel.hybrid_tick` a tick with the :class:`~teleop.remote_station.world.ArmWorld`
+stepped in Python between. The channel is not re-implemented: each egress
+:class:`~teleop.shared.protocol.channel.DelayLine` (seeded as the stations seed it) gives its schedule
+(:func:`channel_schedule`). Both traces equal the stations engine's bit for bit.
 """
 
 from __future__ import annotations

@@ -122,9 +122,9 @@ class Station:
     schema: Schema
     """The trace row's layout for this station's arm (:meth:`schema_for`); set per instance."""
 
-    @classmethod
-    def schema_for(cls, dof: int) -> Schema:
-        """The trace row's layout for an arm of ``dof`` joints (subclasses say it)."""
+    @staticmethod
+    def schema_for(n: int) -> Schema:
+        """The trace row's layout for an arm of n joints (subclasses say it)."""
         raise NotImplementedError
 
     def __init__(self, scenario: Scenario, coupling: PeerCoupling, *, dt: float) -> None:
