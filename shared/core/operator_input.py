@@ -2,16 +2,9 @@
 
 Sans-I/O, like the stations: the daemon's operator receiver thread stamps arrivals, the tick
 thread hands them to :meth:`ExternalOperator.receive` through the local station's ``step``,
-and the station's operator spring pulls toward :meth:`ExternalOperator.target`.
-
-A set-point (:func:`parse_setpoint`, README "An operator from outside") is one JSON object of at
-most :data:`MAX_SETPOINT_BYTES`: ``t`` (the sender's increasing clock, s; not newer than the last
-one taken: ``out_of_order``), exactly one of ``q`` (rad, one per master joint, |q_i| <= 2 pi) or
-``x`` (the end effector, m, in the remote arm's base frame, or the master's with ``"frame":
-"local"``; solved by :func:`inverse_kinematics`), an optional integer ``seq``. Anything else is
-refused with one of :data:`REJECT_REASONS`, counted and dropped. Staleness on the station's clock
-(:class:`OperatorInputParams`): ``live``, ``holding`` the last set-point after ``stale_after``,
-``released`` (no operator torque) after ``release_after``, ``missing`` before any.
+and the station's operator spring pulls toward :meth:`ExternalOperator.target`. The payload
+(:func:`parse_setpoint`) and the staleness states: README "An operator from outside"; a payload
+refused is counted by one of :data:`REJECT_REASONS` and dropped.
 """
 
 from __future__ import annotations
