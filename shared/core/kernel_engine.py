@@ -64,22 +64,19 @@ def _laws_supported(scenario: Scenario) -> str | None:
     return None
 
 
-def _profile_delays(profile: ConstantDelay | SinusoidDelay, t: np.ndarray) -> np.ndarray:
-    """``profile.delay`` at every send time of ``t`` (s), the same operations in the same order."""
-    if isinstance(profile, ConstantDelay):
-        return np.full(t.shape, float(profile.seconds))
-    d = np.full(t.shape, float(profile.offset))
-    for a, w, p in profile.terms:
-        d += a * np.sin(w * t + p)
-    return np.where(d > 0.0, d, 0.0)
-
-
 def _profile_schedule(profile: ConstantDelay | SinusoidDelay, steps: int, dt: float) -> np.ndarray:
-    """:func:`channel_schedule` of a lossless line of a deterministic profile: the profile directly,
-    over all ticks at once."""
+    """:func:`channel_schedule` of a lossless line of a deterministic profile: ``profile.delay`` at
+    every send time at once (the same operations in the same order)."""
     sent = np.arange(steps, dtype=np.int64)
     t = sent * dt  # k * dt, as PeerCoupling.send's t
-    release = t + _profile_delays(profile, t)
+    if isinstance(profile, ConstantDelay):
+        d = np.full(t.shape, float(profile.seconds))
+    else:
+        d = np.full(t.shape, float(profile.offset))
+        for a, w, p in profile.terms:
+            d += a * np.sin(w * t + p)
+        d = np.where(d > 0.0, d, 0.0)
+    release = t + d
     order = np.argsort(release, kind="stable")  # ties in push order, as the heap's counter breaks them
     return _pairs(release[order], sent[order], steps, dt)
 
@@ -304,10 +301,8 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     params = _stack([s[key] for key in keys for s in sides] + [_wall(scenario), _disturbance(scenario),
                                                                 _operator(scenario)])  # fmt: skip
     assert params.shape[0] == kernel.H_ROWS
-    sched = np.zeros((2 + len(to_local) + len(to_remote), 2), dtype=np.int64)
-    sched[1] = (len(to_local), len(to_remote))
-    sched[2 : 2 + len(to_local)] = to_local
-    sched[2 + len(to_local) :] = to_remote
+    head = np.array([(0, 0), (len(to_local), len(to_remote))], dtype=np.int64)
+    sched = np.concatenate((head, to_local, to_remote))
     hold_hist = np.zeros((2, steps))
     work = np.zeros((2, kernel.hybrid_work_width(n)))
     cap = max(int(s["coupling"][kernel.E_MAX_SAMPLES]) + 2 for s in sides)
