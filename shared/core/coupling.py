@@ -2,25 +2,15 @@
 
 Sans-I/O. Per tick a station calls :meth:`PeerCoupling.receive` with what arrived,
 :meth:`PeerCoupling.update` to advance the state machine, and :meth:`PeerCoupling.send`
-with its own state; ``send`` returns the messages the egress delay line releases now.
-
-Modes (:class:`CouplingMode`): ``WAITING`` for a first sample, ``RAMPING`` (the law blended in
-over ``ramp_time``, slower while ``max_i |q_peer,i - q_i|`` exceeds ``startup_tolerance``: in hold
-nothing brings the arms together, so the ramp is slowed rather than refused), ``COUPLED``,
-``HOLDING``. The hold reasons (:data:`HOLD_REASONS`): the communication holds ``timeout``,
-``peer_dead``, ``new_session``, ``stall`` and ``peer_hold`` re-arm by themselves after
-``rearm_after`` of fresh samples; the reflexes ``velocity``, ``position``, ``coordination`` and
-``fault`` latch (:class:`teleop.shared.core.safety.ReflexLatch`) until :meth:`PeerCoupling.rearm`
-or the automatic back-off. docs/SAFETY.md tells the whole model (both sides hold together through
-the hold code each state carries), docs/SECURITY.md the plausibility guard (a position jump no
-arm within ``velocity_limit`` makes refuses the stream until the coupling holds), docs/PAPER.md
-``start = "history"`` (Theorem 2's initial history) and ``derivative_time = "receiver"``.
+with its own state, which returns what the egress delay line releases now. The modes
+(:class:`CouplingMode`), hold reasons (:data:`HOLD_REASONS`), reflexes and re-arm: docs/SAFETY.md;
+the plausibility guard: docs/SECURITY.md; ``start = "history"`` and ``derivative_time``: docs/PAPER.md.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
 from enum import IntEnum
 from operator import gt, sub
@@ -107,11 +97,6 @@ class CouplingParams:
         check(self)
         if not self.velocity_limit:
             raise ConfigError("velocity_limit", "expected one number, or one per joint; got none")
-
-    @classmethod
-    def from_config(cls, table: Mapping[str, Any], where: str) -> CouplingParams:
-        """Parse a ``[station.coupling]`` table; every field optional (defaults above)."""
-        return load(cls, table, where)
 
     def for_joints(self, n: int) -> CouplingParams:
         """These settings for an arm of n joints (a one-number ``velocity_limit`` applies to every joint)."""
@@ -485,8 +470,8 @@ def coupling_from_scenario(scenario: Any, side: str, *, epoch: int, dt: float) -
 def _station_limits(scenario: Any) -> tuple[CouplingParams, SafetyParams]:
     """``[station.coupling]`` and ``[station.safety]`` of a scenario, sized to its arms' n joints."""
     tables = {name: get_table(scenario.station, name, "station") for name in ("coupling", "safety")}
-    params = CouplingParams.from_config(tables["coupling"], "station.coupling")
-    safety = SafetyParams.from_config(tables["safety"], "station.safety")
+    params = load(CouplingParams, tables["coupling"], "station.coupling")
+    safety = load(SafetyParams, tables["safety"], "station.safety")
     try:
         return params.for_joints(scenario.dof), safety.for_joints(scenario.dof)
     except ConfigError as exc:

@@ -1,16 +1,11 @@
 """The kernel and hybrid engines of ``teleop-sim --engine`` (docs/ARCHITECTURE.md): a scenario packed once.
 
-:func:`run_kernel_engine` packs a :class:`~teleop.shared.core.scenario.Scenario` into flat arrays and
-runs every tick of both stations in one :func:`teleop.shared.model.kernel.run_scenario` call, which
-mirrors the stations (link, peer-velocity estimate, plausibility, the coupling state machine and
-its reflexes, operator, disturbances, the ``"model"`` or ``"fast-wall"`` physics) with the kernel's
-own maths. :func:`run_hybrid_engine` runs the pymunk scenarios: one :func:`kernel.hybrid_tick` call a
-tick, the caller's :class:`~teleop.remote_station.world.ArmWorld` stepped in Python between them.
-The channel is not re-implemented: each direction's egress :class:`~teleop.shared.protocol.channel.DelayLine`
-(seeded as the stations seed it) is fed one message a tick, and only its schedule is replayed
-(:func:`channel_schedule`). Both traces equal the stations engine's bit for bit
-(``tests/test_kernel_engine.py``, ``tests/test_hybrid_engine.py``). The compiled code lives in
-``kernel.py`` (numba's cache is per file).
+:func:`run_kernel_engine` runs every tick of both stations in one compiled
+:func:`teleop.shared.model.kernel.run_scenario` call; :func:`run_hybrid_engine` runs the pymunk
+scenarios, one :func:`kernel.hybrid_tick` a tick with the :class:`~teleop.remote_station.world.ArmWorld`
+stepped in Python between. The channel is not re-implemented: each egress
+:class:`~teleop.shared.protocol.channel.DelayLine` (seeded as the stations seed it) gives its schedule
+(:func:`channel_schedule`). Both traces equal the stations engine's bit for bit.
 """
 
 from __future__ import annotations
@@ -44,7 +39,7 @@ _SCHEDULES_KEPT = 32  # a sweep over gains reuses each channel; 35 s at 1 kHz is
 
 def kernel_engine_supports(scenario: Scenario) -> str | None:
     """None when the kernel engine runs ``scenario`` as the stations would, else why not (one line)."""
-    if scenario.remote_physics == "pymunk":
+    if scenario.remote.physics == "pymunk":
         return ('the remote physics is "pymunk" (the pymunk world cannot run in compiled code; '
                 'the hybrid engine steps it between compiled ticks, and [remote] physics = "fast-wall" or "model" '
                 'run whole in the kernel)')  # fmt: skip
@@ -53,8 +48,8 @@ def kernel_engine_supports(scenario: Scenario) -> str | None:
 
 def hybrid_engine_supports(scenario: Scenario) -> str | None:
     """None when the hybrid engine runs ``scenario`` as the stations would, else why not (one line)."""
-    if scenario.remote_physics != "pymunk":
-        return (f'the remote physics is "{scenario.remote_physics}", not "pymunk" (the kernel engine runs it '
+    if scenario.remote.physics != "pymunk":
+        return (f'the remote physics is "{scenario.remote.physics}", not "pymunk" (the kernel engine runs it '
                 "whole, faster)")  # fmt: skip
     return _laws_supported(scenario)
 
@@ -69,22 +64,19 @@ def _laws_supported(scenario: Scenario) -> str | None:
     return None
 
 
-def _profile_delays(profile: ConstantDelay | SinusoidDelay, t: np.ndarray) -> np.ndarray:
-    """``profile.delay`` at every send time of ``t`` (s), the same operations in the same order."""
-    if isinstance(profile, ConstantDelay):
-        return np.full(t.shape, float(profile.seconds))
-    d = np.full(t.shape, float(profile.offset))
-    for a, w, p in profile.terms:
-        d += a * np.sin(w * t + p)
-    return np.where(d > 0.0, d, 0.0)
-
-
 def _profile_schedule(profile: ConstantDelay | SinusoidDelay, steps: int, dt: float) -> np.ndarray:
-    """:func:`channel_schedule` of a lossless line of a deterministic profile: the profile directly,
-    over all ticks at once."""
+    """:func:`channel_schedule` of a lossless line of a deterministic profile: ``profile.delay`` at
+    every send time at once (the same operations in the same order)."""
     sent = np.arange(steps, dtype=np.int64)
     t = sent * dt  # k * dt, as PeerCoupling.send's t
-    release = t + _profile_delays(profile, t)
+    if isinstance(profile, ConstantDelay):
+        d = np.full(t.shape, float(profile.seconds))
+    else:
+        d = np.full(t.shape, float(profile.offset))
+        for a, w, p in profile.terms:
+            d += a * np.sin(w * t + p)
+        d = np.where(d > 0.0, d, 0.0)
+    release = t + d
     order = np.argsort(release, kind="stable")  # ties in push order, as the heap's counter breaks them
     return _pairs(release[order], sent[order], steps, dt)
 
@@ -191,7 +183,7 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
         1.0 if rate is not None else 0.0, rate._span if rate is not None else 0.0, safety.coordination_error,
         1.0 if safety.recovery == "auto" else 0.0, safety.backoff_s, safety.backoff_factor, safety.max_auto_rearms,
         float(derivative.max_samples if rate is None else max(derivative.max_samples, rate.max_samples)),
-        _PLANT_KIND[scenario.remote_physics] if side == "remote" else kernel.PLANT_MODEL,
+        _PLANT_KIND[scenario.remote.physics] if side == "remote" else kernel.PLANT_MODEL,
         (4.0 if side == "local" else 2.0) + 8 * n,
     ]  # fmt: skip
     cp[kernel.E_HEAD :] = [*cpar.velocity_limit, *safety.q_min, *safety.q_max, *peer.q0, *peer.dq0, *tau_prev,
@@ -207,7 +199,7 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
 
 def _wall(scenario: Scenario) -> np.ndarray:
     """The fast wall's array as :class:`~teleop.shared.model.contact.WallPlant` packs it (a dummy without one)."""
-    if scenario.remote_physics != "fast-wall":
+    if scenario.remote.physics != "fast-wall":
         return np.zeros(kernel.W_HEAD + scenario.dof)
     from teleop.shared.model.contact import WallPlant
 
@@ -309,10 +301,8 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     params = _stack([s[key] for key in keys for s in sides] + [_wall(scenario), _disturbance(scenario),
                                                                 _operator(scenario)])  # fmt: skip
     assert params.shape[0] == kernel.H_ROWS
-    sched = np.zeros((2 + len(to_local) + len(to_remote), 2), dtype=np.int64)
-    sched[1] = (len(to_local), len(to_remote))
-    sched[2 : 2 + len(to_local)] = to_local
-    sched[2 + len(to_local) :] = to_remote
+    head = np.array([(0, 0), (len(to_local), len(to_remote))], dtype=np.int64)
+    sched = np.concatenate((head, to_local, to_remote))
     hold_hist = np.zeros((2, steps))
     work = np.zeros((2, kernel.hybrid_work_width(n)))
     cap = max(int(s["coupling"][kernel.E_MAX_SAMPLES]) + 2 for s in sides)
