@@ -393,12 +393,16 @@ def _main(argv: list[str] | None) -> int:
         scenario = load_scenario(args.scenario)
         engine, why = choose_engine(scenario, args.engine)
         check_trace_fits(scenario, args.duration)
-        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
     except ConfigError as exc:
         print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
     except (ValueError, UsageError) as exc:  # --engine kernel or hybrid where it cannot run; a run too long or short
         fail_line("teleop-sim", str(exc))
+        return 2
+    try:  # a ValueError while it steps is a bug, not a usage error: its traceback is kept
+        trace, factor = simulate(scenario, duration=args.duration, engine=engine)  # checks [station] before it steps
+    except ConfigError as exc:
+        print(f"teleop-sim: bad scenario: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

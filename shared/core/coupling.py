@@ -65,7 +65,7 @@ PLAUSIBLE_SLACK_S = 0.1  # dt is capped by the receiver's own elapsed time plus 
 @dataclass(frozen=True, slots=True)
 class CouplingParams:
     """Watchdog, re-arm and derivative settings of one station (``[station.coupling]``; every
-    field has a default; :func:`teleop.shared.config.describe` prints them)."""
+    field has a default)."""
 
     link_timeout: float = field_spec(0.05, unit="s", ge=0.001, le=1.0, help="hold when the newest valid sample "
         "arrived longer ago than this; 50 inter-arrival times at 1 kHz, beyond the shipped profiles' "

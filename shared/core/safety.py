@@ -26,8 +26,7 @@ scenarios moves at 2.2 rad/s); a ``velocity_limit`` above it would never trip.""
 
 @dataclass(frozen=True, slots=True)
 class SafetyParams:
-    """Limits and recovery of one station (``[station.safety]``; every field has a default;
-    :func:`teleop.shared.config.describe` prints them)."""
+    """Limits and recovery of one station (``[station.safety]``; every field has a default)."""
 
     q_min: JointVec = field_spec((-math.pi,), unit="rad", broadcast=True, help="hard joint limits (a planar "
         "revolute joint of a cabled arm does not turn over); beyond them: trip; one number for every joint or "
