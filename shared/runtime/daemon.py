@@ -1,9 +1,9 @@
 """The station daemon: a sans-I/O station under a real clock, over an injected transport.
 
 Both ``teleop-local`` and ``teleop-remote`` are this runner, handed their station class by their
-``__main__``. Its parts: this module (the supervisor: lifecycle, trace, summary, :func:`main_for`),
-:mod:`~teleop.shared.runtime.daemon_tick` (the tick thread's work), :mod:`~teleop.shared.runtime.daemon_live`
-(the live status), :mod:`~teleop.shared.runtime.daemon_cli` (the command line, :class:`StationSettings`).
+``__main__``. Its parts: this module (the supervisor: lifecycle, trace, live status, summary,
+:func:`main_for`; one module, as one thread owns all of it), :mod:`~teleop.shared.runtime.daemon_tick`
+(the tick thread's work), :mod:`~teleop.shared.runtime.daemon_cli` (the command line, :class:`StationSettings`).
 Threads and who owns what: :class:`StationDaemon`, docs/ARCHITECTURE.md; everything is opened in
 one ``ExitStack`` and closed in reverse on every path. Exit codes (:mod:`teleop.shared.runtime.cli`):
 0 clean stop, 1 a failure while running (said at the end), 2 bad configuration or start-up error.
@@ -25,9 +25,11 @@ import math
 import os
 import queue
 import signal
+import socket
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -53,19 +55,64 @@ from teleop.shared.runtime.daemon_cli import (
     wait_for_start,
     with_station_config,
 )
-from teleop.shared.runtime.daemon_live import LiveSchedule, LiveStatus
 from teleop.shared.runtime.daemon_tick import LiveSnapshot, TickWork, merge_link_counters
 from teleop.shared.runtime.early_signals import defer_stop, stop_pending, take_pending_stop
 from teleop.shared.runtime.keys import auth_from_args
 from teleop.shared.runtime.pacing import Ticker, TickerThread, TickStats
 from teleop.shared.runtime.security import transport_from_args
 from teleop.shared.runtime.station_transport import StationTransport
-from teleop.shared.runtime.status import Console, ModeChange, NullConsole
-from teleop.shared.runtime.transport.interface import TransportLike
+from teleop.shared.runtime.status import (
+    Console,
+    ModeChange,
+    NullConsole,
+    encode_status,
+    mode_change_line,
+    status_figures,
+    status_line,
+    status_record,
+)
+from teleop.shared.runtime.transport.interface import TransportClosedError, TransportLike
 from teleop.shared.runtime.transport.zenoh_transport import Transport
 
+_HOST = socket.gethostname()
 
-class StationDaemon(TickWork, LiveStatus):
+
+class LiveSchedule:
+    """When the supervisor next publishes the status ``record`` (every second), prints a status
+    ``line`` (every ``line_every`` s, 0: never) and sends the operator ``feedback`` (20 Hz)."""
+
+    LEAD_S = 0.06  # ask the tick for a snapshot this long before it is due (the loop turns every 50 ms)
+
+    def __init__(self, now: float, line_every: float, *, feedback: bool) -> None:
+        self.period = {"record": 1.0, "line": line_every, "feedback": 0.05}
+        self.next_at = {
+            "record": now + 1.0,
+            "line": now + line_every if line_every > 0 else math.inf,
+            "feedback": now if feedback else math.inf,
+        }
+        self.prev: dict[str, LiveSnapshot | None] = {"record": None, "line": None}
+
+    def snapshot_soon(self, now: float) -> bool:
+        return now >= min(self.next_at["record"], self.next_at["line"]) - self.LEAD_S
+
+    def due(self, what: str, now: float) -> bool:
+        """Whether ``what`` is due; if so its next time moves a period on (from now when late by more)."""
+        due, period = self.next_at[what], self.period[what]
+        if now < due:
+            return False
+        self.next_at[what] = due + period if due + period > now else now + period
+        return True
+
+    def figures(self, what: str, snap: LiveSnapshot, now: float) -> dict[str, Any] | None:
+        """The figures since the last ``what`` (record, line) when it is due and ``snap`` is new to it."""
+        if snap is self.prev[what] or not self.due(what, now):
+            return None
+        figures = status_figures(self.prev[what], snap)
+        self.prev[what] = snap
+        return figures
+
+
+class StationDaemon(TickWork):
     """One station process: the station under a real clock, its transport, trace and telemetry.
 
     ``station_cls`` (``LocalStation`` / ``RemoteStation``) is built here with the daemon's epoch and
@@ -80,9 +127,9 @@ class StationDaemon(TickWork, LiveStatus):
       statistics and latency histograms, the trace rows being filled; it hands over full chunks
       (``_chunks``), mode changes (``_mode_events``), a :class:`LiveSnapshot` when asked
       (``_snapshot_wanted``) and the operator's ``_feedback`` (immutable, one reference each).
-    * **asyncio main loop** (the supervisor: the methods here and
-      :class:`~teleop.shared.runtime.daemon_live.LiveStatus`): the lifecycle, trace writer, summary,
-      ``failures``, console, status and feedback publishing, ``realtime_report``; it publishes the
+    * **asyncio main loop** (the supervisor: the methods here): the lifecycle, trace writer, summary,
+      ``failures`` / ``said``, console, ``mode_changes``, status and feedback publishing (on its
+      :class:`LiveSchedule`), ``realtime_report``; it publishes the
       clock offset for the tick as one immutable float (``_offset``) and reads the tick thread's
       objects only after that thread has ended.
     * ``exit_reason`` is set once, by whoever stops the run first, under ``_stop_lock``.
@@ -384,6 +431,89 @@ class StationDaemon(TickWork, LiveStatus):
                 self.failures.append(f"cannot write {path}: {exc.strerror or exc}")
                 summary = summary | {"exit_code": self.exit_code, "failures": list(self.failures)}
         return summary
+
+    # live status (supervisor) ----------------------------------------------------------------
+    def _check_agreement(self, status: Mapping[str, Any]) -> None:
+        """Say once, on stderr and in ``failures``, when the peer runs something else (main loop)."""
+        mismatch = tuple(status.get("mismatch") or ())
+        if not mismatch or mismatch == self._mismatch_said:
+            return
+        self._mismatch_said = mismatch
+        ours = ", ".join(f"{k} {v}" for k, v in self.agreement_values.items() if k in mismatch or k == "law")
+        line = (f"the {self.peer} station disagrees on {', '.join(mismatch)}: refusing to couple "
+                f"(ours: {ours}; start both with the same scenario, --rate and --start-at)")  # fmt: skip
+        self.failures.append(line)
+        self.said.add(line)
+        fail_line(f"teleop-{self.side}", line)
+
+    @property
+    def status_every_s(self) -> float:
+        """Seconds between status lines: ``status_every``, or 1 s on a terminal, else 0 (none)."""
+        return self.settings.status_every or (1.0 if self.console.tty else 0.0)
+
+    def _say_events(self) -> None:
+        """Supervisor: print the mode changes the tick pushed (one line each), keep them."""
+        while not self._mode_events.empty():
+            ev = self._mode_events.get()
+            if len(self.mode_changes) < 1000:
+                self.mode_changes.append({"t": ev.t, "old": ev.old, "new": ev.new, "reason": ev.reason,
+                                          "peer_epoch": ev.peer_epoch})  # fmt: skip
+            if ev.new.startswith("operator:"):
+                was = f" (was {ev.old})" if ev.old else ""
+                self.console.event(f"{self.prog}: operator {ev.new.split(':', 1)[1]}{was} at {ev.t:.3f} s: {ev.reason}")
+            else:
+                self.console.event(mode_change_line(self.prog, ev, self.peer))
+
+    def _live(self, live: LiveSchedule, now: float) -> None:
+        """Supervisor, every loop turn: events, status record and line, operator feedback."""
+        self._say_events()
+        if live.snapshot_soon(now):
+            self._snapshot_wanted.set()  # fresh by the time it is due
+        snap = self._snapshot
+        if snap is not None and self.clock() - snap.t < 2.0 * LiveSchedule.LEAD_S:  # fresh
+            if (figures := live.figures("record", snap, now)) is not None:
+                self._publish_status(figures, snap)
+            if (figures := live.figures("line", snap, now)) is not None:
+                self.console.status(status_line(self.prog, figures))
+        if live.due("feedback", now):
+            self._publish_feedback()
+
+    def _publish_status(self, figures: Mapping[str, Any], snap: LiveSnapshot) -> None:
+        net = self.net
+        if net is None:
+            return
+        tick = (self.realtime_report or {}).get("tick") or {}
+        rec = status_record(figures, side=self.side, session=self.session, epoch=self.epoch,
+                            scenario=self.scenario.name, dof=self.scenario.dof, uptime_s=time.perf_counter() - self._wall_start,
+                            extra={"operator": self.settings.operator.source if self.side == "local" else None,
+                                   "operator_state": snap.operator_state,
+                                   "peer_epoch": None if snap.peer_epoch is None else f"{snap.peer_epoch:016x}",
+                                   "scheduling": f"{tick.get('policy')} {tick.get('priority')}" if tick else "default",
+                                   "pid": os.getpid(), "host": _HOST})  # fmt: skip
+        try:
+            net.publish_status(encode_status(rec))
+            self.status_published += 1
+        except (TransportClosedError, ValueError):
+            pass  # a lost transport is the tick's to report
+
+    def _publish_feedback(self) -> None:
+        """Supervisor: the operator's feedback from the tick's last row (felt torque tau_l, mode)."""
+        feedback, net, at = self._feedback, self.net, self._row_at
+        if feedback is None or net is None or "tau_l" not in at:
+            return
+        row, state = feedback
+
+        def joints(name: str) -> list[float] | None:
+            """The n joint values of column ``name``, None unless all are finite."""
+            values = row[at[name] : at[name] + self.scenario.dof]
+            return list(values) if all(math.isfinite(v) for v in values) else None
+
+        doc = {"t": row[0], "mode": CouplingMode(int(row[at["mode_l"]])).label, "q": joints("q_l"),
+               "tau": joints("tau_l"), "tau_h": joints("tau_h"), "setpoint": joints("setpoint"), "operator": state}  # fmt: skip
+        try:
+            net.publish_feedback(json.dumps(doc, separators=(",", ":")).encode())
+        except TransportClosedError:
+            pass
 
     def _reset_rss(self) -> None:
         rss = self.proc.memory_info().rss / 2**20
