@@ -5,10 +5,30 @@ from __future__ import annotations
 import json
 import random
 import threading
+import time
+from collections.abc import Callable
 
 import pytest
 from teleop.shared.runtime import pacing
-from teleop.shared.runtime.pacing import ProbeThread, Ticker, TickStats, idle_probe, run_ticker_thread
+from teleop.shared.runtime.pacing import ProbeThread, Ticker, TickerThread, TickStats, idle_probe
+
+
+def run_ticker_thread(
+    period_s: float,
+    step: Callable[[int, float], None],
+    stop: threading.Event,
+    stats: TickStats,
+    *,
+    spin_s: float = 0.0001,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+    name: str = "ticker",
+) -> TickerThread:
+    """Start a daemon :class:`TickerThread` on a new grid (tick 0 at once); ``join()`` it after setting ``stop``."""
+    ticker = Ticker(period_s, spin_s=spin_s, clock=clock, sleep=sleep)
+    thread = TickerThread(ticker, step, stop, stats, name=name)
+    thread.start()
+    return thread
 
 
 class FakeClock:

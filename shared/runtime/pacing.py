@@ -243,24 +243,6 @@ def _tick_loop(
     return False
 
 
-def run_ticker_thread(
-    period_s: float,
-    step: Callable[[int, float], None],
-    stop: threading.Event,
-    stats: TickStats,
-    *,
-    spin_s: float = 0.0001,
-    clock: Callable[[], float] = time.perf_counter,
-    sleep: Callable[[float], None] = time.sleep,
-    name: str = "ticker",
-) -> TickerThread:
-    """Start a daemon :class:`TickerThread` on a new grid (tick 0 at once); ``join()`` it after setting ``stop``."""
-    ticker = Ticker(period_s, spin_s=spin_s, clock=clock, sleep=sleep)
-    thread = TickerThread(ticker, step, stop, stats, name=name)
-    thread.start()
-    return thread
-
-
 def _nothing(k: int, t: float) -> None:
     return None
 
@@ -295,9 +277,9 @@ class ProbeThread:
         """Start probing (once)."""
         if self._thread is not None:
             raise RuntimeError("probe already started")
-        self._thread = run_ticker_thread(
-            self.period_s, _nothing, self._stop, self.stats, spin_s=self.spin_s, name="idle-probe"
-        )
+        ticker = Ticker(self.period_s, spin_s=self.spin_s)
+        self._thread = TickerThread(ticker, _nothing, self._stop, self.stats, name="idle-probe")
+        self._thread.start()
         return self
 
     def stop(self) -> dict[str, Any]:
