@@ -20,6 +20,7 @@ owns the status and feedback publishers and runs ``open`` / ``close`` before and
 from __future__ import annotations
 
 import collections
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -116,12 +117,11 @@ class RawInbox:
     against the budget (:class:`RxBudget`); what :meth:`_accept` lets through goes as ``(t_arrival,
     item)`` to a bounded deque (``capacity``: the oldest go, counted in ``overflow``) the tick drains.
     Here ``item`` is the payload as received (the operator's set-points, not wire messages). An end
-    of the subscription is a loss (``lost``) unless :meth:`close` ended it.
+    of the subscription is a loss (``lost``) unless :meth:`close` ended it. ``name``: the thread's.
     """
 
-    def __init__(
-        self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, budget_hz: float = STATE_BUDGET_HZ
-    ) -> None:
+    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int,
+                 budget_hz: float = STATE_BUDGET_HZ, *, name: str = "") -> None:  # fmt: skip
         self._queue: collections.deque[tuple[float, Any]] = collections.deque(maxlen=capacity)
         self._sub = subscriber
         self._clock = clock
@@ -130,11 +130,11 @@ class RawInbox:
         self.budget = RxBudget(budget_hz)
         self.closing = False
         self.lost = False
-        self._thread = threading.Thread(target=self._run, name=f"rx:{subscriber.key}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name or f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
-    def _accept(self, payload: bytes) -> Any:
-        """What to queue for ``payload`` (receiver thread), None to drop it."""
+    def _accept(self, payload: bytes, t: float) -> Any:
+        """What to queue for ``payload``, arrived at ``t`` (s; receiver thread), None to drop it."""
         return payload
 
     def _run(self) -> None:
@@ -149,7 +149,7 @@ class RawInbox:
             t = clock()
             self.received += 1
             spend()
-            item = accept(payload)
+            item = accept(payload, t)
             if item is None:
                 continue
             if len(queue) >= cap:
@@ -191,7 +191,7 @@ class StampedInbox(RawInbox):
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         super().__init__(subscriber, clock, capacity, budget_hz)
 
-    def _accept(self, payload: bytes) -> StateMsg | None:
+    def _accept(self, payload: bytes, t: float) -> StateMsg | None:
         msg = screen_and_decode(payload, self._auth, self.rejected)
         if msg is None:
             return None
@@ -214,11 +214,12 @@ class StampedInbox(RawInbox):
         return None
 
 
-class SessionLink:
+class SessionLink(RawInbox):
     """The handshake and the clock exchange with the peer, on the clock keys: ``clock-tx`` sends a
-    HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` screens what
-    arrives, answers HELLOs and PINGs, and adds each PONG matching a PING of ours to the offset
-    estimator (``peer_clock - own_clock``, s)."""
+    HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` (the receiver
+    thread of this :class:`RawInbox`, which queues nothing) screens what arrives, answers HELLOs and
+    PINGs, and adds each PONG matching a PING of ours to the offset estimator (``peer_clock -
+    own_clock``, s)."""
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
@@ -232,14 +233,10 @@ class SessionLink:
         self._lock = threading.Lock()  # handshake, exchange, estimator
         self.samples = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
-        self.budget = RxBudget(CLOCK_BUDGET_HZ)
-        self.lost = False  # the exchange's subscription ended while nobody was closing it
         self._pub = publisher
-        self._sub = subscriber
         self._stop = threading.Event()
-        self._rx = threading.Thread(target=self._receive, name="clock-rx", daemon=True)
+        super().__init__(subscriber, clock, 1, CLOCK_BUDGET_HZ, name="clock-rx")
         self._tx = threading.Thread(target=self._send, name="clock-tx", daemon=True)
-        self._rx.start()
         self._tx.start()
 
     def session(self) -> SessionView:
@@ -262,42 +259,33 @@ class SessionLink:
             if self._stop.wait(self.period):
                 return
 
-    def _receive(self) -> None:
-        recv, auth, rejected, spend = self._sub.recv, self.auth, self.rejected, self.budget.spend
-        while not self._stop.is_set():
-            try:
-                payload = recv()
-            except TransportClosedError:
-                self.lost = not self._stop.is_set()
-                return
-            t_arrival = self.clock()
-            spend()
-            msg = screen_and_decode(payload, auth, rejected)
-            if msg is None:
-                continue
-            reply: bytes | None = None
-            if isinstance(msg, HelloMsg):
-                with self._lock:
-                    answer = self.handshake.on_hello(msg, t_arrival)
-                reply = None if answer is None else encode_hello(answer, auth)
-            elif isinstance(msg, ClockMsg) and msg.kind == PING:
-                if t_arrival < 0.0:
-                    continue
-                with self._lock:
-                    pong = self.exchange.answer(msg, self.handshake.peer_epoch, t_arrival, self.clock())
-                reply = None if pong is None else encode_clock(pong, auth)
-            elif isinstance(msg, ClockMsg) and msg.kind == PONG:
-                with self._lock:
-                    if self.exchange.on_pong(msg):
-                        self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
-                        self.samples += 1
-            else:
-                rejected["kind"] += 1
-            if reply is not None:
-                try:
-                    self._pub.put(reply)
-                except TransportClosedError:
-                    return
+    def _accept(self, payload: bytes, t_arrival: float) -> None:
+        auth = self.auth
+        msg = screen_and_decode(payload, auth, self.rejected)
+        if msg is None:
+            return None
+        reply: bytes | None = None
+        if isinstance(msg, HelloMsg):
+            with self._lock:
+                answer = self.handshake.on_hello(msg, t_arrival)
+            reply = None if answer is None else encode_hello(answer, auth)
+        elif isinstance(msg, ClockMsg) and msg.kind == PING:
+            if t_arrival < 0.0:
+                return None
+            with self._lock:
+                pong = self.exchange.answer(msg, self.handshake.peer_epoch, t_arrival, self.clock())
+            reply = None if pong is None else encode_clock(pong, auth)
+        elif isinstance(msg, ClockMsg) and msg.kind == PONG:
+            with self._lock:
+                if self.exchange.on_pong(msg):
+                    self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
+                    self.samples += 1
+        else:
+            self.rejected["kind"] += 1
+        if reply is not None:
+            with contextlib.suppress(TransportClosedError):  # closing: the receiver ends at its next recv
+                self._pub.put(reply)
+        return None
 
     def estimate(self) -> tuple[float, float] | None:
         """(offset peer - own, uncertainty) in seconds, or None before any sample."""
@@ -320,11 +308,11 @@ class SessionLink:
             }
 
     def close(self) -> None:
+        self.closing = True
         self._stop.set()
         self._tx.join(timeout=1.0)  # the sender first: undeclaring a publisher inside its put() fails
         self._pub.close()
-        self._sub.close()
-        self._rx.join(timeout=1.0)
+        super().close()
 
 
 def explain_open_error(exc: BaseException, transport: TransportLike, side: str) -> str:
