@@ -23,7 +23,6 @@ import itertools
 import json
 import math
 import os
-import queue
 import signal
 import socket
 import sys
@@ -40,7 +39,7 @@ from teleop.shared.core.coupling import CouplingMode, effective_limits
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.trace import ChunkedTraceWriter, rows_to_arrays
-from teleop.shared.histogram import Histogram, percentiles
+from teleop.shared.histogram import percentiles
 from teleop.shared.protocol.handshake import agreement_for, describe_agreement
 from teleop.shared.protocol.wire import AGREEMENT_FIELDS, Authenticator, new_epoch
 from teleop.shared.runtime import realtime
@@ -58,12 +57,11 @@ from teleop.shared.runtime.daemon_cli import (
 from teleop.shared.runtime.daemon_tick import LiveSnapshot, TickWork, merge_link_counters
 from teleop.shared.runtime.early_signals import defer_stop, stop_pending, take_pending_stop
 from teleop.shared.runtime.keys import auth_from_args
-from teleop.shared.runtime.pacing import Ticker, TickerThread, TickStats
+from teleop.shared.runtime.pacing import Ticker, TickerThread
 from teleop.shared.runtime.security import transport_from_args
 from teleop.shared.runtime.station_transport import StationTransport
 from teleop.shared.runtime.status import (
     Console,
-    ModeChange,
     NullConsole,
     encode_status,
     mode_change_line,
@@ -172,20 +170,7 @@ class StationDaemon(TickWork):
         self.exit_reason = "running"
         self.failures: list[str] = []  # runtime failures (exit 1), one line each; main loop only
         self.tracebacks: list[str] = []
-        # tick thread's
-        self.tick_stats = TickStats()
-        self.latency = Histogram()  # transport latency, arrival - release, offset-corrected (us)
-        self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
-        self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
-        self._rows: list[tuple[float, ...]] = []
-        self._raw_latency: list[float] = []  # arrival - release (s), before the first clock estimate
-        self._chunk_rows = max(1, round(settings.chunk_s * settings.rate_hz / settings.trace_decimation))
-        # hand-over points
-        self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
-        self._snapshot_wanted = threading.Event()
-        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) -> tick thread
-        self._snapshot: LiveSnapshot | None = None
-        self._offset: float | None = None
+        TickWork.__init__(self, settings)  # the tick thread's state and the hand-over points
         # supervisor's
         self.net: StationTransport | None = None
         self.writer: ChunkedTraceWriter | None = None
@@ -199,10 +184,6 @@ class StationDaemon(TickWork):
         # the live status, real time and the external operator (owners: see the class doc)
         self.prog = f"teleop-{self.side}"
         self.console = console if console is not None else NullConsole()
-        self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
-        self._mode_seen: CouplingMode | None = None  # tick thread's
-        self._operator_seen: str | None = None  # tick thread's
-        self._feedback: tuple[tuple[float, ...], str] | None = None  # written by the tick, one reference
         self.mode_changes: list[dict[str, Any]] = []  # supervisor's
         self.status_published = 0
         self.realtime_report: dict[str, Any] | None = None

@@ -77,8 +77,9 @@ class LiveSnapshot:
 
 
 class TickWork:
-    """The tick-thread methods of :class:`~teleop.shared.runtime.daemon.StationDaemon` (which
-    makes every attribute below in its ``__init__``; see the module doc for who owns what)."""
+    """The tick-thread methods of :class:`~teleop.shared.runtime.daemon.StationDaemon`: its own
+    state and the hand-over points are made here, the daemon's (below) by the daemon; see the module
+    doc for who owns what."""
 
     # the daemon's, read-only here
     side: str
@@ -90,24 +91,26 @@ class TickWork:
     operator: ExternalOperator | None
     net: StationTransport | None
     _err_index: int | None
-    _chunk_rows: int
-    # the tick thread's
-    tick_stats: TickStats
-    latency: Histogram
-    added: Histogram
-    delay_error: Histogram
-    _rows: list[tuple[float, ...]]
-    _raw_latency: list[float]
-    _mode_seen: CouplingMode | None
-    _operator_seen: str | None
-    # hand-over points (see the module doc)
-    _chunks: queue.SimpleQueue[list[tuple[float, ...]]]
-    _mode_events: queue.SimpleQueue[ModeChange]
-    _commands: queue.SimpleQueue[str]
-    _snapshot_wanted: threading.Event
-    _snapshot: LiveSnapshot | None
-    _feedback: tuple[tuple[float, ...], str] | None
-    _offset: float | None
+
+    def __init__(self, settings: StationSettings) -> None:
+        # the tick thread's
+        self.tick_stats = TickStats()
+        self.latency = Histogram()  # transport latency, arrival - release, offset-corrected (us)
+        self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
+        self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
+        self._rows: list[tuple[float, ...]] = []
+        self._raw_latency: list[float] = []  # arrival - release (s), before the first clock estimate
+        self._chunk_rows = max(1, round(settings.chunk_s * settings.rate_hz / settings.trace_decimation))
+        self._mode_seen: CouplingMode | None = None
+        self._operator_seen: str | None = None
+        # hand-over points (see the module doc)
+        self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
+        self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
+        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) from the supervisor
+        self._snapshot_wanted = threading.Event()
+        self._snapshot: LiveSnapshot | None = None
+        self._feedback: tuple[tuple[float, ...], str] | None = None  # written by the tick, one reference
+        self._offset: float | None = None  # the supervisor's clock offset estimate (s), one float
 
     def clock(self) -> float:
         raise NotImplementedError  # the daemon's station time
