@@ -1,3 +1,4 @@
+# Over 600 lines on purpose: one thread (the asyncio supervisor) owns all of it; splitting it spells its state twice.
 """The station daemon: a sans-I/O station under a real clock, over an injected transport.
 
 Both ``teleop-local`` and ``teleop-remote`` are this runner, handed their station class by their
