@@ -63,7 +63,7 @@ from teleop.shared.runtime.security import transport_from_args
 from teleop.shared.runtime.station_transport import StationTransport
 from teleop.shared.runtime.status import (
     Console,
-    NullConsole,
+    NullWriter,
     encode_status,
     mode_change_line,
     status_figures,
@@ -184,7 +184,7 @@ class StationDaemon(TickWork):
         self.proc = psutil.Process()
         # the live status, real time and the external operator (owners: see the class doc)
         self.prog = f"teleop-{self.side}"
-        self.console = console if console is not None else NullConsole()
+        self.console = console if console is not None else Console(NullWriter(), NullWriter(), tty=False)
         self.mode_changes: list[dict[str, Any]] = []  # supervisor's
         self.status_published = 0
         self.realtime_report: dict[str, Any] | None = None

@@ -371,14 +371,9 @@ class Console:
             self._status_shown = False
 
 
-class NullConsole(Console):
-    """Says nothing: the daemon's default when embedded, e.g. in tests."""
+class NullWriter:
+    """Takes every line and keeps none: ``Console(NullWriter(), NullWriter())`` says nothing."""
 
-    def __init__(self) -> None:
-        super().__init__(out=_Null(), err=_Null(), tty=False)
-
-
-class _Null:
     def write(self, _s: str) -> int:
         return 0
 
