@@ -277,7 +277,7 @@ class StationDaemon(TickWork):
         thread = TickerThread(
             ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", until=s.duration or None
         )
-        self._reset_rss()
+        self._sample_rss(reset=True)
         thread.start()
         stack.callback(self._stop_ticker, thread)
         stack.callback(self.console.close)
@@ -302,7 +302,7 @@ class StationDaemon(TickWork):
                                 receiver_tids=net.receiver_thread_ids() if net is not None else [])  # fmt: skip
         self.realtime_report = report
         if report["memory_locked"]:  # every mapped page is resident now: the run's RSS starts here
-            self._reset_rss()
+            self._sample_rss(reset=True)
         for line in report["warnings"]:
             self.console.warning(f"{self.prog}: warning: {line}")
         self.console.event(f"{self.prog}: realtime {realtime.describe(report)}")
@@ -497,14 +497,11 @@ class StationDaemon(TickWork):
         except TransportClosedError:
             pass
 
-    def _reset_rss(self) -> None:
+    def _sample_rss(self, *, reset: bool = False) -> None:
+        """This process's RSS now (MiB) into ``rss_mb``; ``reset``: the run's figures start here."""
         rss = self.proc.memory_info().rss / 2**20
-        self.rss_mb = {"rss_start": rss, "rss_end": rss, "rss_max": rss}
-
-    def _sample_rss(self) -> None:
-        rss = self.proc.memory_info().rss / 2**20
-        self.rss_mb["rss_end"] = rss
-        self.rss_mb["rss_max"] = max(self.rss_mb["rss_max"], rss)
+        start, top = (rss, rss) if reset else (self.rss_mb["rss_start"], max(self.rss_mb["rss_max"], rss))
+        self.rss_mb = {"rss_start": start, "rss_end": rss, "rss_max": top}
 
     def _write_rows(self, rows: list[tuple[float, ...]]) -> None:
         """One trace chunk (main loop or its executor); a failed write is counted, control goes on."""
