@@ -34,9 +34,8 @@ from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, add_trans
 
 @dataclass(frozen=True, slots=True)
 class StationSettings:
-    """Run-time settings of one daemon (``[station]`` of the scenario or ``--station-config``;
-    :func:`teleop.shared.config.describe` prints them). The ``coupling`` and ``safety``
-    sub-tables are the station's own (:data:`STATION_SUBTABLES`)."""
+    """Run-time settings of one daemon (``[station]`` of the scenario or ``--station-config``).
+    The ``coupling`` and ``safety`` sub-tables are the station's own (:data:`STATION_SUBTABLES`)."""
 
     rate_hz: float = field_spec(1000.0, unit="Hz", ge=10.0, le=10000.0, help="tick rate; the plant step is 1 / rate_hz")
     spin_us: float = field_spec(100.0, unit="us", ge=0.0, le=10000.0, help="busy-wait before each deadline")
