@@ -175,6 +175,9 @@ G_B = 16  # PD+d damping (N m s/rad)
 G_DAMPING = 17  # hold damping (N m s/rad)
 G_HAS_LIMIT = 18  # 1.0: clip tau to the limits that follow
 G_HEAD = 19  # then torque limits (n), then Theta0 (p)
+_GAIN_NAMES = ("lam", "k_t", "k_s", "k_d", "sigma", "s_exp", "gamma", "threshold", "d", "eps", "e0", "s0", "k_p", "b",
+               "damping")  # fmt: skip
+"""pack_gains's names of the slots G_LAM ... G_DAMPING, in that order."""
 
 
 # -- scalar helpers (laws.py, one component) -----------------------------------------------
@@ -620,9 +623,7 @@ def _coupled(
             for i in range(n):
                 tau[i] = 0.0
         for i in range(n):
-            lim = safety[lim0 + i]
-            v = tau[i] if tau[i] < lim else lim
-            tau[i] = v if v > -lim else -lim
+            tau[i] = _clamp(tau[i], safety[lim0 + i])  # finite here: as max(-lim, min(lim, tau))
             s[i] = x[n + i]
         out[3 * n] = 0.0
         out[3 * n + 1] = 0.0
@@ -657,11 +658,6 @@ def _coupled(
         v = v if v > -lim else -lim
         tau[i] = v
         x[5 * n + i] = v
-
-
-@_jit_entry("void(f8[:], f8[:], f8[:], f8, f8[:])")
-def _probe(plant: np.ndarray, gains: np.ndarray, x: np.ndarray, dt: float, out: np.ndarray) -> None:
-    """tick's arguments, no work: the cost of a call from Python (the floor a tick cannot beat)."""
 
 
 # -- the compiled wall (fast-wall): here, as numba's cache checks only the file a function is in --
@@ -944,14 +940,10 @@ def _blocking(st: np.ndarray, cp: np.ndarray, n: int, t: float, q: np.ndarray, d
                 _enter_hold(st, R_TIMEOUT)
             st[V_FRESH] = math.nan
             return R_TIMEOUT
-    over = False  # _velocity_ok: the peer's velocity, then this arm's
+    over = False  # not _velocity_ok: the peer's velocity or this arm's
     for i in range(n):
-        if abs(st[V_HEAD + n + i]) > cp[v0 + i]:
+        if abs(st[V_HEAD + n + i]) > cp[v0 + i] or abs(dq[i]) > cp[v0 + i]:
             over = True
-    if not over:
-        for i in range(n):
-            if abs(dq[i]) > cp[v0 + i]:
-                over = True
     if over and st[V_OVER_SPEED] == 0.0:
         st[V_VELOCITY_TRIPS] += 1.0
     st[V_OVER_SPEED] = 1.0 if over else 0.0
@@ -1093,8 +1085,7 @@ def _receive(st: np.ndarray, cp: np.ndarray, n: int, t: float, dt: float, src: i
     if mode != RAMPING and mode != COUPLED:  # _plausible
         if st[V_REFUSING] != 0.0:
             st[V_REFUSING] = 0.0
-            st[V_D_START] = st[V_D_COUNT] = st[V_D_FILTERED] = 0.0
-            st[V_R_START] = st[V_R_COUNT] = st[V_R_FILTERED] = 0.0
+            st[V_D_START : V_R_FILTERED + 1] = 0.0
     elif st[V_TOP] >= 0.0 and seq > st[V_TOP]:
         if st[V_REFUSING] == 0.0:
             a = t_sample - st[V_NEWEST_TS]
@@ -1115,8 +1106,7 @@ def _receive(st: np.ndarray, cp: np.ndarray, n: int, t: float, dt: float, src: i
             return
     st[V_RECEIVED] += 1.0  # LinkReceiver.offer: the newest by seq, one session
     if st[V_TOP] < 0.0:  # the first: a session, no velocity history
-        st[V_D_START] = st[V_D_COUNT] = st[V_D_FILTERED] = 0.0
-        st[V_R_START] = st[V_R_COUNT] = st[V_R_FILTERED] = 0.0
+        st[V_D_START : V_R_FILTERED + 1] = 0.0
     elif seq > st[V_TOP]:
         jump = seq - st[V_TOP]
         if jump > 256.0 and jump > 256.0 + 10000.0 * (t - st[V_NEWEST_T]):  # MAX_SEQ_JUMP, MAX_SEQ_RATE_HZ
@@ -1415,15 +1405,9 @@ H_PLANT, H_GAINS, H_HOLD, H_SAFETY, H_COUPLING = 0, 2, 4, 6, 8  # hybrid_tick's 
 H_WALL, H_DIST, H_OP, H_ROWS = 10, 11, 12, 13  # then one row each; H_ROWS rows in all (zero-padded)
 
 
-@_jit
-def _work_width(n: int) -> int:
-    """A side's row of :func:`hybrid_tick`'s ``work``: ``[xp (6 n), xc (6 n), cout (3 n + 3), c, ws]``."""
-    return 15 * n + 3 + C_HEAD + n + _ws_width(n)
-
-
 def hybrid_work_width(n: int) -> int:
-    """:func:`_work_width` from Python."""
-    return int(_work_width(n))
+    """A side's row of :func:`hybrid_tick`'s ``work``: ``[xp (6 n), xc (6 n), cout (3 n + 3), c, ws]``."""
+    return 15 * n + 3 + C_HEAD + n + int(_ws_width(n))
 
 
 @_jit_entry(
@@ -1439,7 +1423,7 @@ def hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nda
     (:data:`H_ROWS`, width): two rows each of plants, gains, holds, safeties, couplings (the
     remote's ``E_WALL`` :data:`PLANT_EXTERNAL`), then wall, disturbances, operator. ``sched``
     (2 + M_l + M_r, 2) int64: the arrival cursors, (M_l, M_r), ``to_local``, ``to_remote``.
-    ``hold_hist`` (2, steps), ``work`` (2, :func:`_work_width`), ``rings`` (2, cap, n + 3:
+    ``hold_hist`` (2, steps), ``work`` (2, :func:`hybrid_work_width`), ``rings`` (2, cap, n + 3:
     ``[t, t_rate, rate, q (n)]``): zeros to start, kept between calls. ``io`` (4 n + 2): in, the
     remote's absolute link angles (rad) and rates (rad/s), the wall's force (N, world frame) and
     tau_e (N m); out, the torque on each link (N m, ``net_i - net_{i+1}``).
@@ -1528,13 +1512,8 @@ def pack_gains(
     head[G_KIND] = kind
     head[G_N] = n
     head[G_GRAVITY] = gravity
-    slots = {
-        "lam": G_LAM, "k_t": G_KT, "k_s": G_KS, "k_d": G_KD, "sigma": G_SIGMA, "s_exp": G_S_EXP,
-        "gamma": G_GAMMA, "threshold": G_THRESHOLD, "d": G_D, "eps": G_EPS, "e0": G_E0, "s0": G_S0,
-        "k_p": G_KP, "b": G_B, "damping": G_DAMPING,
-    }  # fmt: skip
     for name, value in values.items():
-        head[slots[name]] = value
+        head[G_LAM + _GAIN_NAMES.index(name)] = value
     if torque_limit is not None:
         if len(torque_limit) != n:
             raise ValueError(f"torque_limit must have {n} entries (one per joint), got {len(torque_limit)}")
@@ -1589,7 +1568,7 @@ def pack_state(
 
 # -- warming the cache ---------------------------------------------------------------------
 
-_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "wall_step", "_probe")
+_ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "wall_step")
 ENGINE_COLD_COMPILE_S = 40.0  # s: a cold compile of an engine's entry point, 29-68 s measured on the 2-core VM
 _warm_lock = threading.Lock()
 _warmed: set[str] = set()  # what warm, warm_engine and warm_hybrid did in this process
@@ -1658,7 +1637,6 @@ def _run_stations_entries() -> None:
     plant_step(plant, x, _zeros(n), dt)
     coupled(gains, gains, _zeros(S_HEAD + 3 * n), x, 0.5, _zeros(3 * n + 3))
     wall_step(plant, wall, x, _zeros(n), dt, _zeros(C_HEAD + n))
-    _probe(plant, gains, x, dt, out)
 
 
 def warm(stream: TextIO | None = None) -> float:
@@ -1700,7 +1678,7 @@ def warm_hybrid(stream: TextIO | None = None) -> float:
     return _warm_once("hybrid", notice, ("hybrid_tick",), _run_hybrid, stream)
 
 
-# -- measurement ---------------------------------------------------------------------------
+# -- the AOT build -------------------------------------------------------------------------
 
 
 def build_aot(stream: TextIO | None = None) -> str:
@@ -1739,54 +1717,21 @@ def build_aot(stream: TextIO | None = None) -> str:
     return target
 
 
-def _bench(repeats: int) -> None:
-    """Per-call cost of law + dynamics step (:func:`tick`) for n = 2, 3, 6, beside an empty call."""
-    from teleop.shared.model.arm import REMOTE_ARM
-
-    calls = 2000
-    rows = []
-    for n in (2, 3, 6):
-        length, mass, inertia = (tuple(np.linspace(a, b, n)) for a, b in ((0.8, 0.3), (1.8, 0.6), (0.35, 0.05)))
-        model = REMOTE_ARM if n == 2 else ChainModel.uniform_links(length=length, mass=mass, inertia=inertia)
-        gains = pack_gains(LAW2, tuple(model.theta), model.gravity, None, lam=3.0, k_t=15.0, k_s=45.0, k_d=5.0,
-                           s_exp=0.5, gamma=0.6, threshold=0.1, s0=0.2)  # fmt: skip
-        x = pack_state([0.5] * n, [0.1] * n, [0.05] * n, [0.1] * n)
-        args = (pack_plant(model), gains, x, 1e-3, np.zeros(2 * n + 1))
-        label = "numba" if COMPILED else "plain Python"
-        for name, func in (
-            (f"kernel tick ({label}), n = {n}", tick),
-            (f"  empty call, same arguments, n = {n}", _probe),
-        ):
-            times = []
-            for _ in range(repeats):
-                t = time.perf_counter()
-                for _ in range(calls):
-                    func(*args)
-                times.append((time.perf_counter() - t) / calls)
-            rows.append((name, sorted(times)[len(times) // 2] * 1e6))  # median (us)
-    for name, us in rows:
-        print(f"{name:45s} {us:8.2f} us/call (median of {repeats} x {calls})")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m teleop.shared.model.kernel [--aot] [--bench]``: warm numba's cache, or build the
-    AOT module (``--aot``; falls back to warming the cache when it cannot be built), then measure
-    the tick (``--bench``)."""
+    """``python -m teleop.shared.model.kernel [--aot]``: warm numba's cache, or build the AOT module
+    (``--aot``; falls back to warming the cache when it cannot be built)."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if not set(args) <= {"--aot", "--bench"} or len(set(args)) != len(args):
-        print("usage: python -m teleop.shared.model.kernel [--aot] [--bench]", file=sys.stderr)
+    if args not in ([], ["--aot"]):
+        print("usage: python -m teleop.shared.model.kernel [--aot]", file=sys.stderr)
         return 2
-    if "--aot" in args:
-        args.remove("--aot")
+    if args:
         if MODE == "aot":
             print("kernel: the AOT build is up to date")
-            if not args:
-                return 0
-        elif MODE == "jit":  # no build, or one from another source: build it in this (JIT) process
+            return 0
+        if MODE == "jit":  # no build, or one from another source: build it in this (JIT) process
             try:
                 print(f"kernel: built {build_aot()}")
-                if not args:
-                    return 0  # the next process loads the build: this one's JIT cache is not needed
+                return 0  # the next process loads the build: this one's JIT cache is not needed
             except Exception as exc:  # noqa: BLE001 - no C compiler, no numba.pycc: the JIT cache still serves
                 print(f"kernel: no AOT build ({type(exc).__name__}: {exc}); warming numba's cache instead",
                       file=sys.stderr)  # fmt: skip
@@ -1795,8 +1740,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     seconds = warm()
     engine = warm_engine()
     print(f"kernel: {MODE}, warm {seconds:.3f} s, engine {engine:.3f} s")
-    if args:
-        _bench(repeats=15)
     return 0
 
 
