@@ -236,11 +236,8 @@ class HoldLaw:
 
     def torque(self, q: JointVec, dq: JointVec) -> JointVec:
         """The hold torque at (q, dq) (N m)."""
-        k = self.packed
-        n, x, out = k.n, k.x, k.out
-        x[: 2 * n] = (*q, *dq)
-        kernel.law_torque(k.gains, x, out)
-        return tuple(out[:n].tolist())
+        zero = (0.0,) * self.packed.n  # the hold reads neither e, de nor w0
+        return self.packed.step(q, dq, zero, zero, zero).tau
 
 
 def law_gains(law: Law) -> np.ndarray:
