@@ -9,16 +9,35 @@ DURATION ?= 35   # s: the whole paper scenario (contact from 10 s, release from 
 SCENARIO ?= paper-law2
 OUT ?= out/demo
 
-.PHONY: all kernel demo sim test test-fast test-fuzz check bench soak clean
+# Every package comes from uv.lock (docs/DEPENDENCIES.md says why uv): uv itself is installed by pip,
+# at the version and hashes in requirements-uv.txt, into .uv/ beside the venv (never into it: `uv sync`
+# keeps the venv exactly as locked). uv never downloads an interpreter here: it uses $(PYTHON).
+UV_HOME := .uv
+UV      := $(UV_HOME)/bin/uv
+export UV_PROJECT_ENVIRONMENT := $(VENV)
+export UV_PYTHON_DOWNLOADS := never
+LOCK_STALE := uv.lock does not match pyproject.toml: run 'make lock' and commit uv.lock
+
+.PHONY: all kernel demo sim test test-fast test-fuzz test-long check check-lock check-latest lock bench soak clean
 
 all: $(KERNEL)  # plain `make`: the venv, the install and the kernel's AOT build
 
-$(STAMP): pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+$(UV): requirements-uv.txt
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check --root-user-action=ignore --no-deps --require-hashes \
+		--upgrade --target $(UV_HOME) -r requirements-uv.txt
+	touch $(UV)
+
+# The venv exactly as locked (`uv sync --locked` removes what the lock does not name), the project
+# editable in it with its test extra.
+$(STAMP): pyproject.toml uv.lock $(UV)
+	@$(UV) lock --check >/dev/null 2>&1 || { echo "error: $(LOCK_STALE)" >&2; exit 1; }
+	$(UV) sync --locked --quiet --extra test --python $(PYTHON)
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
+
+# uv.lock refreshed to the newest versions within pyproject's ranges (commit it with what it changed)
+lock: $(UV)
+	$(UV) lock --upgrade
 
 # The kernel compiled ahead of time beside its source (~1.5-2.5 min; rebuilt when the build's recorded
 # hash of kernel.py, numpy and the CPU no longer matches, ~0.3 s to check): no process then imports
@@ -57,13 +76,33 @@ test-fuzz: $(KERNEL)
 test-fast: $(KERNEL)
 	$(call two_phase_pytest,$(FAST_MARKS))
 
-# lint, format and types; mypy reads the package through .venv/mypy/teleop, a link to this folder
-# (the root is the package teleop: pyproject.toml's [tool.mypy] says why)
-check: $(STAMP)
+# lint, format and types with the locked tools; first, that the lock still matches pyproject.toml.
+# mypy reads the package through .venv/mypy/teleop, a link to this folder (the root is the package
+# teleop: pyproject.toml's [tool.mypy] says why)
+check: check-lock $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	mkdir -p $(VENV)/mypy && ln -sfn ../.. $(VENV)/mypy/teleop
 	$(VENV)/bin/mypy
+
+check-lock: $(UV)
+	@$(UV) lock --check >/dev/null 2>&1 || { echo "error: $(LOCK_STALE)" >&2; exit 1; }
+
+# The same checks with the newest releases pyproject allows (ruff and mypy included), in a scratch
+# venv (.venv-latest): drift shows here, as a report, before a lock refresh breaks CI. It prints what
+# is newer than the lock, then the checks; it fails when a check does.
+LATEST := .venv-latest
+check-latest: $(UV)
+	@echo "== newer than uv.lock (within pyproject's ranges):"
+	@$(UV) lock --upgrade --dry-run 2>&1 | grep -E '^(Update|Add|Remove)' || echo "(nothing)"
+	@rm -rf $(LATEST) && $(UV) venv --quiet --python $(PYTHON) $(LATEST)
+	@VIRTUAL_ENV=$(LATEST) $(UV) pip install --quiet --upgrade --python $(LATEST)/bin/python -e '.[test]'
+	@echo "== checks with:" && VIRTUAL_ENV=$(LATEST) $(UV) pip list --python $(LATEST)/bin/python 2>/dev/null \
+		| grep -E '^(ruff|mypy|numpy|numba|eclipse-zenoh|pymunk|rerun-sdk|pytest) '
+	$(LATEST)/bin/ruff check .
+	$(LATEST)/bin/ruff format --check .
+	mkdir -p $(VENV)/mypy && ln -sfn ../.. $(VENV)/mypy/teleop
+	$(LATEST)/bin/mypy
 
 bench: $(KERNEL)
 	$(PY) -m teleop.tools.bench --out docs/BENCHMARKS.md
@@ -72,4 +111,4 @@ soak: $(KERNEL)
 	$(VENV)/bin/teleop-soak --duration $(DURATION) --profile jitter-loss --out out/soak
 
 clean:
-	rm -rf out .pytest_cache .mypy_cache .ruff_cache
+	rm -rf out .pytest_cache .mypy_cache .ruff_cache $(LATEST)

@@ -211,7 +211,8 @@ def add_transport_args(
         (("--tls-mtls",), {"dest": "enable_mtls", "action": "store_true"}, "mutual TLS (require client certificates)"),
     ]
     for names, kwargs, text in flags:
-        g.add_argument(*names, **({"default": None} | kwargs), help=text)
+        options: dict[str, Any] = {"default": None, **kwargs}
+        g.add_argument(*names, **options, help=text)
     return parser
 
 
