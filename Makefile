@@ -61,9 +61,9 @@ FAST_MARKS := not multiprocess and not soak and not netns and not fuzz
 define two_phase_pytest
 	@status=0; \
 	echo "== parallel phase: pytest -n $(TEST_JOBS) -m \"not serial$(if $(1), and $(1))\""; \
-	$(PY) -m pytest -q -n $(TEST_JOBS) -m "not serial$(if $(1), and $(1))" || status=1; \
+	$(PY) -m pytest -q --durations=15 -n $(TEST_JOBS) -m "not serial$(if $(1), and $(1))" || status=1; \
 	echo "== serial phase: pytest -p no:xdist -m \"serial$(if $(1), and $(1))\""; \
-	$(PY) -m pytest -q -p no:xdist -m "serial$(if $(1), and $(1))" || status=1; \
+	$(PY) -m pytest -q --durations=15 -p no:xdist -m "serial$(if $(1), and $(1))" || status=1; \
 	exit $$status
 endef
 
