@@ -441,7 +441,11 @@ def test_a_module_over_600_lines_says_why_at_its_top() -> None:
     long = []
     for path in sorted(root.glob("**/*.py")):
         rel = path.relative_to(root)
-        if rel.parts[0] in ("tests", ".venv", "build") or len(path.read_text().splitlines()) <= 600:
+        if (
+            rel.parts[0] in ("tests", "build")
+            or rel.parts[0].startswith(".")
+            or len(path.read_text().splitlines()) <= 600
+        ):
             continue
         if not path.read_text().startswith("# Over 600 lines on purpose: "):
             long.append(str(rel))
