@@ -23,9 +23,10 @@ from teleop.shared.runtime.daemon_cli import build_parser as daemon_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
-#: Tools run as ``python -m teleop.tools.NAME`` (no console script): the module's names.
-MODULE_TOOLS = ("bench", "bench_flood", "bench_telemetry", "bench_viewer", "bench_worker_memory", "bench_world",
-                "screenshot")  # fmt: skip
+#: Tools run as ``python -m teleop.tools.NAME`` (no console script): NAME and the module with the parser.
+MODULE_TOOLS = {"bench": "bench.suite", "bench.flood": "bench.flood", "bench.telemetry": "bench.telemetry",
+                "bench.viewer": "bench.viewer", "bench.worker_memory": "bench.worker_memory",
+                "bench.world": "bench.world", "screenshot": "screenshot"}  # fmt: skip
 REST = re.compile(r"``|:(mod|func|class|meth|data|attr):|::\s*$", re.M)
 
 
@@ -40,7 +41,10 @@ def parser_builder(target: str) -> Callable[[], argparse.ArgumentParser]:
 
 COMMANDS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     **{name: parser_builder(target) for name, target in SCRIPTS.items()},
-    **{f"python -m teleop.tools.{m}": importlib.import_module(f"teleop.tools.{m}").build_parser for m in MODULE_TOOLS},
+    **{
+        f"python -m teleop.tools.{name}": importlib.import_module(f"teleop.tools.{module}").build_parser
+        for name, module in MODULE_TOOLS.items()
+    },
 }
 
 
@@ -66,9 +70,14 @@ def in_required_group(parser: argparse.ArgumentParser, action: argparse.Action) 
 
 
 def test_every_tool_with_a_main_has_a_parser_here() -> None:
-    """A new tool cannot dodge these checks: every tools/*.py with a main() is a command above."""
-    walked = {t.split(":")[0] for t in SCRIPTS.values()} | {f"teleop.tools.{m}" for m in MODULE_TOOLS}
-    with_main = {f"teleop.tools.{p.stem}" for p in (ROOT / "tools").glob("*.py") if "\ndef main(" in p.read_text()}
+    """A new tool cannot dodge these checks: every tools/*.py and tools/bench/*.py with a main() is a command above."""
+    walked = {t.split(":")[0] for t in SCRIPTS.values()} | {f"teleop.tools.{m}" for m in MODULE_TOOLS.values()}
+    modules = [*(ROOT / "tools").glob("*.py"), *(ROOT / "tools" / "bench").glob("*.py")]
+    with_main = {
+        "teleop." + ".".join(p.relative_to(ROOT).with_suffix("").parts)
+        for p in modules
+        if "\ndef main(" in p.read_text()
+    }
     assert with_main <= walked, with_main - walked
 
 

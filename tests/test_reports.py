@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from mdtables import source_cells, table_problems, tables
 from teleop.shared.core.scenario import load_scenario
-from teleop.tools.bench import render
+from teleop.tools.bench.report import render
 from teleop.tools.demo import format_table
 from teleop.tools.soak.report import build_report, report_markdown, soak_section
 from teleop.tools.soak.thresholds import Thresholds

@@ -449,7 +449,7 @@ def test_router_relays_between_clients(free_port: Any) -> None:
 @pytest.mark.serial
 @pytest.mark.multiprocess
 def test_bench_transport_smoke(capsys: pytest.CaptureFixture[str], free_port: Any) -> None:
-    from teleop.tools import bench_transport
+    from teleop.tools.bench import transport as bench_transport
 
     argv = ["--seconds", "0.2", "--warmup", "0.1", "--probe-seconds", "0.1"]
     argv += ["--variants", "udp,zenoh", "--port-base", str(free_port()), "--json"]

@@ -21,7 +21,7 @@ DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_MEMORY_LIMIT = "25%"
 
 #: Buffer of a spawned viewer's embedded gRPC server (rerun's default is 1 GiB; the viewer's
-#: own store is bounded by ``--viewer spawn=LIMIT``). tools/bench_viewer.py measures both.
+#: own store is bounded by ``--viewer spawn=LIMIT``). tools/bench/viewer.py measures both.
 SPAWN_SERVER_MEMORY_LIMIT = "200MB"
 
 ViewerKind = Literal["spawn", "connect", "save", "none"]

@@ -69,7 +69,7 @@ class TransportConfig:
     tx_queue_real_time: int | None = field_spec(16, unit="batches", ge=1, le=16, help="transport/link/tx/queue/"
         "size/real_time (None: zenoh's 2). With express=True every put is one batch, so a transmit stall longer "
         "than this many messages (plus wait_before_drop_us) drops the newest puts: at 1 kHz on a loaded 2-vCPU VM "
-        "zenoh's 2 lost 0.3-1.1 % of the messages, 16 lost none (bench_transport)")  # fmt: skip
+        "zenoh's 2 lost 0.3-1.1 % of the messages, 16 lost none (teleop-bench-transport)")  # fmt: skip
     wait_before_drop_us: int | None = field_spec(None, unit="us", ge=0, help=".../congestion_control/drop/"
         "wait_before_drop (None: zenoh's 1000): how long a put may wait for queue space before its message is "
         "dropped (bounds the time put takes)")  # fmt: skip

@@ -7,7 +7,7 @@ thread with the GIL released (no Python callback runs on arrival); liveliness to
 
 ``low_latency_runtime=True`` exports :data:`LOW_LATENCY_RUNTIME` as ``ZENOH_RUNTIME``, which Zenoh
 reads once, at the process's first ``zenoh.open``; an exported ``ZENOH_RUNTIME`` is never
-overwritten. Measured effect: ``tools/bench_transport.py``.
+overwritten. Measured effect: ``tools/bench/transport.py``.
 
 Closing a handle swallows any error: zenoh's ``ZError``, or "Already borrowed" while another thread
 uses it (a receiver blocked in ``recv`` holds its handler; closing the session ends that ``recv``).

@@ -1,6 +1,6 @@
 """Cost of one :meth:`teleop.remote_station.world.ArmWorld.step` (all its substeps), free and in contact.
 
-    python -m teleop.tools.bench_world [--steps 20000] [--dt 0.001] [--substeps 1 2 4]
+    python -m teleop.tools.bench.world [--steps 20000] [--dt 0.001] [--substeps 1 2 4]
 
 Median and p99 per step (us) per substep count: ``free`` (no wall, swinging under gravity, a little
 damping) and ``contact`` (held against a wall at x = 0.25 m by a 20 N push plus gravity compensation,
@@ -68,9 +68,9 @@ def bench(substeps: int, steps: int, dt: float) -> list[tuple[str, float, float,
 
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser(
-        "python -m teleop.tools.bench_world",
+        "python -m teleop.tools.bench.world",
         "Cost of one step of the remote's pymunk world (all its substeps), free and in contact.",
-        "python -m teleop.tools.bench_world --steps 20000 --substeps 1 2 4",
+        "python -m teleop.tools.bench.world --steps 20000 --substeps 1 2 4",
     )
     parser.add_argument("--steps", type=int, default=20000, help="timed steps per case")
     parser.add_argument("--dt", type=float, default=1e-3, help="world step length (s)")

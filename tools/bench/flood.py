@@ -1,4 +1,4 @@
-"""``python -m teleop.tools.bench_flood``: what a flood of refused messages costs a station daemon.
+"""``python -m teleop.tools.bench.flood``: what a flood of refused messages costs a station daemon.
 
 Both daemons run as processes (loopback, a fresh pair key); during ``[FROM, TO)`` s a third Zenoh
 peer sends one kind of message at a target rate to the key the remote listens on: ``garbage``
@@ -9,7 +9,7 @@ the clock key). Per run, from the remote's summary and trace: missed deadlines i
 lateness, refusals per second, genuine samples, overflows, holds, beside an idle probe process over
 the same window; a run without flood comes first. Prints a Markdown table and writes JSON.
 
-    python -m teleop.tools.bench_flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
+    python -m teleop.tools.bench.flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
 """
 
 from __future__ import annotations
@@ -171,10 +171,10 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = command_parser(
-        "python -m teleop.tools.bench_flood",
+        "python -m teleop.tools.bench.flood",
         "What a flood of refused messages costs a station daemon: both daemons as processes on loopback, "
         "a third process floods garbage or forged messages, and the lateness is compared with a quiet run.",
-        "python -m teleop.tools.bench_flood --duration 6 --rates 5000,20000 --out out/flood",
+        "python -m teleop.tools.bench.flood --duration 6 --rates 5000,20000 --out out/flood",
     )
     p.add_argument("--out", default=None, help="keep the runs and flood.json here (default: a temporary folder)")
     p.add_argument("--duration", type=float, default=6.0, help="seconds per run (the flood is 1.5-5 s)")

@@ -171,7 +171,7 @@ def _child(args: list[str], tx_queue: int | None = None) -> subprocess.Popen:
     if tx_queue is not None:
         env["TELEOP_BENCH_TX_QUEUE"] = str(tx_queue)
     return subprocess.Popen(
-        [sys.executable, "-m", "teleop.tools.bench_transport", *args], env=env, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-m", "teleop.tools.bench.transport", *args], env=env, stdout=subprocess.PIPE, text=True
     )
 
 

@@ -1,6 +1,6 @@
 """Viewer memory over a long run: both daemons stream live into one headless rerun viewer.
 
-``python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB``: the native viewer headless
+``python -m teleop.tools.bench.viewer --duration 600 --memory-limit 500MB``: the native viewer headless
 (software rendering) with a memory limit, ``teleop-demo --viewer connect=...`` for the duration, the
 viewer's RSS (its process group) sampled; JSON out. The memory must level off at the limit.
 """
@@ -42,10 +42,10 @@ def group_rss_mb(pid: int) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser(
-        "python -m teleop.tools.bench_viewer",
+        "python -m teleop.tools.bench.viewer",
         "Viewer memory over a long run: both daemons stream live into one headless rerun viewer, whose "
         "resident memory is sampled.",
-        "python -m teleop.tools.bench_viewer --duration 600 --memory-limit 500MB",
+        "python -m teleop.tools.bench.viewer --duration 600 --memory-limit 500MB",
     )
     parser.add_argument("--duration", type=float, default=600.0, help="seconds of live streaming (default 600)")
     parser.add_argument("--memory-limit", default="500MB", help="the viewer's --memory-limit (default 500MB)")

@@ -1,4 +1,4 @@
-"""``python -m teleop.tools.bench_worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
+"""``python -m teleop.tools.bench.worker_memory --seconds 600``: a save-mode telemetry worker over a long run.
 
 Feeds a ProcessSink (``--viewer save``, the daemons' default) one station's rows at 1 kHz and samples,
 every 10 s, the current worker's RSS and the segments' disk use. Prints JSON: the samples, the slopes
@@ -68,10 +68,10 @@ def run(seconds: float, out: Path, *, segment_mb: float, worker_mb: float, max_d
 
 def build_parser() -> argparse.ArgumentParser:
     p = command_parser(
-        "python -m teleop.tools.bench_worker_memory",
+        "python -m teleop.tools.bench.worker_memory",
         "A save-mode telemetry worker over a long run (the daemons' default sink): its memory and the "
         "recording's disk use, sampled.",
-        "python -m teleop.tools.bench_worker_memory --seconds 600",
+        "python -m teleop.tools.bench.worker_memory --seconds 600",
     )
     p.add_argument("--seconds", type=float, default=600.0, help="length of the run (s)")
     p.add_argument("--segment-mb", type=float, default=DEFAULT_SEGMENT_MB, help="recording segment size (MiB)")

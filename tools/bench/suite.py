@@ -31,7 +31,7 @@ from typing import Any
 from teleop.shared.histogram import percentile
 from teleop.shared.runtime.cli import UsageError, command_parser, fail_line, int_flag
 from teleop.shared.side import SIDES
-from teleop.tools.bench_report import (
+from teleop.tools.bench.report import (
     LONG_HEADING,
     SOAK_HEADING,
     existing_section,
@@ -132,7 +132,7 @@ def bench_stations(steps: int, runs: int, overhead_ns: float, scenario: str = "p
 
 def bench_world(steps: int, runs: int) -> dict[str, Any]:
     from teleop.remote_station.world import WorldParams
-    from teleop.tools.bench_world import bench
+    from teleop.tools.bench.world import bench
 
     substeps = WorldParams().substeps
     per_case: dict[str, list[tuple[float, float]]] = {}
@@ -249,13 +249,13 @@ def bench_control_quality() -> dict[str, Any]:
 
 
 def bench_telemetry(seconds: float) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "teleop.tools.bench_telemetry", "--seconds", str(seconds), "--repeat", "2"]
+    cmd = [sys.executable, "-m", "teleop.tools.bench.telemetry", "--seconds", str(seconds), "--repeat", "2"]
     try:
         proc, _ = _timed_run(cmd, timeout=120)
     except subprocess.TimeoutExpired:
-        return {"error": "teleop.tools.bench_telemetry timed out (120 s)"}
+        return {"error": "teleop.tools.bench.telemetry timed out (120 s)"}
     if proc.returncode != 0:
-        return _failed("teleop.tools.bench_telemetry", proc)
+        return _failed("teleop.tools.bench.telemetry", proc)
     # rows "<mode> step_p50 p99 max late_p50 p99 max ..." (modes: off and one or more sink kinds)
     rows: dict[str, list[list[float]]] = {}
     for m in re.finditer(r"^([a-z][a-z_-]*)((?:[ \t]+-?\d+(?:\.\d+)?){6})(?=\s|$)", proc.stdout, re.MULTILINE):
@@ -272,7 +272,7 @@ def bench_telemetry(seconds: float) -> dict[str, Any]:
 
 
 def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
-    from teleop.tools.bench_transport import VARIANTS, measure
+    from teleop.tools.bench.transport import VARIANTS, measure
 
     errors: list[str] = []
     summary = measure(VARIANTS, 1, 1.0, errors, False, seconds=seconds, rate=1000.0, size=96, port_base=port_base)

@@ -1,4 +1,4 @@
-"""The markdown of ``make bench`` (:mod:`teleop.tools.bench`): its tables, the machine, and the kept
+"""The markdown of ``make bench`` (:mod:`teleop.tools.bench.suite`): its tables, the machine, and the kept
 sections (``## Soak`` from a soak report, ``## Long runs and notes`` by hand). Results in, text out."""
 
 from __future__ import annotations
@@ -50,14 +50,14 @@ def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
 
 
 def _lateness_cells(r: dict[str, Any]) -> tuple[str, str]:
-    """A daemon run's (tick lateness p99 / the idle probe's p99, ratio) cells (tools.bench.bench_demo)."""
+    """A daemon run's (tick lateness p99 / the idle probe's p99, ratio) cells (tools.bench.suite.bench_demo)."""
     pl = (r.get("probe") or {}).get("lateness_us") or {}
     lat = f"{fmt_number(r.get('lateness_p99_us'), 0)} / {fmt_number(pl.get('p99'), 0)} us"
     return lat, f"ratio {fmt_number(r.get('lateness_p99_ratio_to_probe'), 2)}"
 
 
 def joints_rows(joints: dict[str, Any]) -> list[list[str]]:
-    """The daemons at 1 kHz for n = 2, 3, 6 (tools.bench.bench_joints): tick lateness p99 against the
+    """The daemons at 1 kHz for n = 2, 3, 6 (tools.bench.suite.bench_joints): tick lateness p99 against the
     idle probe over the same window (goal: within 1.5x), missed ticks, the step cost."""
     rows: list[list[str]] = []
     for label, r in joints.items():
@@ -206,7 +206,7 @@ def render(
     ]
     tel = results.get("telemetry") or {}
     if tel.get("output"):
-        blocks += ["### Telemetry overhead (teleop.tools.bench_telemetry output)", f"```\n{tel['output']}\n```"]
+        blocks += ["### Telemetry overhead (teleop.tools.bench.telemetry output)", f"```\n{tel['output']}\n```"]
     tr = results.get("transport") or {}
     if tr.get("variants"):
         cols = ("p50", "p99", "p999", "max")
@@ -215,7 +215,7 @@ def render(
             for name, v in tr["variants"].items()
         ]
         blocks += [
-            "### Transport (teleop.tools.bench_transport, same run)",
+            "### Transport (teleop.tools.bench.transport, same run)",
             f"Round trip over loopback, two processes per variant, {tr.get('seconds', 0):g} s each at 1 kHz, 96 B. "
             "zenoh = the project's Transport with the default runtime (as the daemons run it); zenoh-lowlat = with "
             "the merged runtime (ZENOH_RUNTIME).",

@@ -1,6 +1,6 @@
 """Cost of rerun telemetry on a 1 kHz tick: step cost and lateness with the sink on vs off.
 
-``python -m teleop.tools.bench_telemetry [--seconds 5] [--repeat 2] [--viewer save] [--switch-interval-us 200]``
+``python -m teleop.tools.bench.telemetry [--seconds 5] [--repeat 2] [--viewer save] [--switch-interval-us 200]``
 
 Each run drives paper-law2's local station (its remote peer stepped untimed) on a 1 kHz Ticker and
 times ``local.step`` + ``sink.append(step.row)``. Modes: ``off`` (no sink); ``thread`` (RerunSink,
@@ -117,10 +117,10 @@ def time_append(out_dir: Path) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser(
-        "python -m teleop.tools.bench_telemetry",
+        "python -m teleop.tools.bench.telemetry",
         "Cost of rerun telemetry on a 1 kHz tick: step cost and lateness with the sink on vs off, the runs "
         "alternating.",
-        "python -m teleop.tools.bench_telemetry --seconds 5 --repeat 2 --viewer save",
+        "python -m teleop.tools.bench.telemetry --seconds 5 --repeat 2 --viewer save",
     )
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per run (s)")
     parser.add_argument("--repeat", type=int, default=2, help="runs per mode, alternating")
