@@ -55,20 +55,26 @@ sim: $(KERNEL)
 # make test runs in two phases: every test not marked `serial` on TEST_JOBS pytest-xdist workers,
 # then the `serial` ones (daemons at 1 kHz, timings, rates) alone. Both phases always run; the
 # target fails if either did. TEST_MARKS narrows both (test-fast: no processes of the project).
+# Tests marked `long` (runs worth keeping that do not fit make test's 4 minutes) run in test-long.
 TEST_JOBS ?= 2
 TEST_MARKS ?=
 FAST_MARKS := not multiprocess and not soak and not netns and not fuzz
 define two_phase_pytest
 	@status=0; \
-	echo "== parallel phase: pytest -n $(TEST_JOBS) -m \"not serial$(if $(1), and $(1))\""; \
-	$(PY) -m pytest -q --durations=15 -n $(TEST_JOBS) -m "not serial$(if $(1), and $(1))" || status=1; \
-	echo "== serial phase: pytest -p no:xdist -m \"serial$(if $(1), and $(1))\""; \
-	$(PY) -m pytest -q --durations=15 -p no:xdist -m "serial$(if $(1), and $(1))" || status=1; \
+	echo "== parallel phase: pytest -n $(TEST_JOBS) -m \"not serial and not long$(if $(1), and $(1))\""; \
+	$(PY) -m pytest -q --durations=15 -n $(TEST_JOBS) -m "not serial and not long$(if $(1), and $(1))" || status=1; \
+	echo "== serial phase: pytest -p no:xdist -m \"serial and not long$(if $(1), and $(1))\""; \
+	$(PY) -m pytest -q --durations=15 -p no:xdist -m "serial and not long$(if $(1), and $(1))" || status=1; \
 	exit $$status
 endef
 
 test: $(KERNEL)
 	$(call two_phase_pytest,$(TEST_MARKS))
+
+# the long runs, alone (CI runs them after make test)
+test-long: $(KERNEL)
+	@$(PY) -m pytest -q --durations=15 -p no:xdist -m long; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "(no test is marked long)"; rc=0; fi; exit $$rc
 
 test-fuzz: $(KERNEL)
 	$(PY) -m pytest -q -m fuzz
