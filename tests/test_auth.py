@@ -290,7 +290,8 @@ def test_the_attack_ran_and_every_kind_was_refused_and_counted(attacked: dict[st
             return sum(hostile.sent_to.get((kind, side), 0) for kind in kinds)  # noqa: B023 - used at once
 
         assert by_reason["side"] == to_me("reflected_state"), by_reason  # its own states, reflected
-        assert s["link"]["duplicates"] + s["link"]["reordered"] == to_me("replay_state"), s["link"]  # booked, not used
+        old = s["link"]["age_guard"]["too_old_at_arrival"]  # replays older than max_sample_age: refused before the link
+        assert s["link"]["duplicates"] + s["link"]["reordered"] + old == to_me("replay_state"), s["link"]  # not used
         assert hs["replayed"] + hs["stale"] == to_me("hello_replay") and hs["side"] == to_me("hello_reflected"), hs
         assert clock["unmatched"] == to_me("pong_replay") and clock["replayed"] == to_me("ping_replay"), clock
         assert clock["side"] == to_me("ping_reflected", "pong_reflected"), clock
@@ -480,40 +481,3 @@ def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path, fre
         "handshake": s["auth"]["handshake"], "clock": s["auth"]["clock"], "adopted_at_s": s["auth"]["adopted_at_s"],
         "holds": s["coupling"]["holds"], "missed_ticks": s["missed_ticks"], "latency_p99_us": s["transport_latency_us"]["p99"],
         "offset_us": s["clock_offset_us"]["estimate"]} for side, s in summaries.items()}}))  # fmt: skip
-
-
-@pytest.mark.serial
-def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -> None:
-    """1000 forged states pushed at once into a receiver allowed 2000 a second: all screened
-    (refused on the MAC) and never faster than the budget; the thread sleeps the rest out."""
-    from teleop.shared.protocol.handshake import SessionView
-    from teleop.shared.runtime.station_transport import StampedInbox
-
-    hub = MemoryHub()
-    sender, receiver = MemoryTransport(hub), MemoryTransport(hub)
-    sender.open()
-    receiver.open()
-    key = state_key(SESSION, "local")
-    inbox = StampedInbox(receiver.subscriber(key, capacity=2000), time.perf_counter, 256, auth=AUTH, peer_code=LOCAL,
-                         session=lambda: SessionView(5, frozenset()), budget_hz=2000.0)  # fmt: skip
-    pub = sender.publisher(key)
-    forged = [
-        encode_state(StateMsg(LOCAL, 5, k + 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0)), insecure(SESSION))
-        for k in range(1000)
-    ]
-    genuine = encode_state(StateMsg(LOCAL, 5, 5000, 1.0, 1.0, (0.1, 0.2), (0.0, 0.0)), AUTH)
-    t0 = time.perf_counter()
-    for raw in forged:
-        pub.put(raw)
-    pub.put(genuine)
-    while inbox.received < 1001 and time.perf_counter() - t0 < 5.0:
-        time.sleep(0.005)
-    elapsed = time.perf_counter() - t0
-    try:
-        assert inbox.rejected["mac"] == 1000 and inbox.received == 1001
-        assert [m.seq for _, m in inbox.drain()] == [5000]  # the genuine one got through, once
-        assert elapsed >= 0.4 and inbox.budget.throttled_s >= 0.3, (elapsed, inbox.budget.throttled_s)
-    finally:
-        inbox.close()
-        sender.close()
-        receiver.close()

@@ -481,7 +481,7 @@ def test_the_transport_receiver_refuses_a_state_of_the_wrong_dof() -> None:
     sender.open()
     receiver.open()
     key = state_key("dof-test", "local")
-    inbox = StampedInbox(receiver.subscriber(key, capacity=16), time.perf_counter, 16, auth=auth, peer_code=LOCAL,
+    inbox = StampedInbox(receiver.subscriber(key, capacity=16), lambda: 0.0, 16, auth=auth, peer_code=LOCAL,
                          session=lambda: SessionView(5, frozenset()), dof=2)  # fmt: skip
     pub = sender.publisher(key)
     try:

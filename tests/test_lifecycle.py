@@ -71,7 +71,9 @@ def memory_pair(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) 
     def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
         # (~1600/s: well within what the receiver handles, so no genuine sample queues behind them)
         time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
-        kept = [captured.recv() for _ in range(16)]  # the first 16 from 1 s on (however late the pair began)
+        kept: list[bytes] = []  # the first 16 from 1 s on (however late the pair began)
+        while len(kept) < 16 and captured.ring.wait(5.0):
+            kept += [payload for _, payload in captured.ring.take()]
         captured.close()
         for k in range(REPLAY_ROUNDS):  # on a 10 ms grid from 2 s; a starved thread sends late rounds at once
             time.sleep(max(0.0, start_at + 2.0 + 0.01 * k - time.perf_counter()))
@@ -137,13 +139,14 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
 
 @pytest.mark.serial
 def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[str, Any]) -> None:
-    """The replayer sent thousands of captured genuine messages seconds old: the link counts
-    them (duplicates, or reordered: older than the newest), never uses them, and the transport latency (booked only for samples accepted as new)
+    """The replayer sent thousands of captured genuine messages seconds old: the age guard (or the
+    link: duplicates, or reordered: older than the newest) counts them, nothing uses them, and the transport latency (booked only for samples accepted as new)
     stays at an in-process level, not the seconds a replay's old stamps would give."""
     remote, stats = memory_pair["remote"], memory_pair["stats"]
     assert stats["replayed"] == 16 * REPLAY_ROUNDS
-    link = remote["link"]
-    assert link["duplicates"] + link["reordered"] >= 0.9 * stats["replayed"], (link, stats["replayed"])
+    link = remote["link"]  # seconds old on arrival: the age guard refuses them before the link sees them
+    refused = link["duplicates"] + link["reordered"] + link["age_guard"]["too_old_at_arrival"]
+    assert refused >= 0.9 * stats["replayed"], (link, stats["replayed"])
     # side by side in the same run: the attacked direction against the other one (this VM's stalls
     # and the shared GIL of two daemons in one process move both alike); a replay timed would read seconds
     p99 = remote["transport_latency_us"]["p99"]
@@ -218,28 +221,31 @@ def test_a_failed_start_leaks_nothing(tmp_path: Path) -> None:
     assert threading.active_count() <= before and d.tick_stats.ticks == 0
 
 
-def test_memory_subscriber_blocks_until_data_or_close() -> None:
+def test_memory_subscriber_stamps_on_arrival_drops_the_oldest_and_wakes_on_close() -> None:
+    """The in-memory subscriber has Zenoh's semantics: each payload stamped when it arrives (the
+    publisher's thread), at most ``capacity`` kept (the oldest dropped, counted), a waiting consumer
+    woken by data or by the close."""
     hub = MemoryHub()
     a, b = MemoryTransport(hub), MemoryTransport(hub)
     a.open()
     b.open()
-    sub = b.subscriber("teleop/x/local/state")
-    a.publisher("teleop/x/local/state").put(b"one")
-    assert sub.recv() == b"one"
-    got: list[Any] = []
-
-    def reader() -> None:
-        try:
-            got.append(sub.recv())
-        except Exception as exc:  # noqa: BLE001
-            got.append(type(exc).__name__)
-
-    th = threading.Thread(target=reader)
+    sub = b.subscriber("teleop/x/local/state", capacity=3)
+    pub = a.publisher("teleop/x/local/state")
+    before = time.perf_counter()
+    for k in range(5):
+        pub.put(bytes([k]))
+    after = time.perf_counter()
+    assert sub.ring.wait(0.0)
+    taken = sub.ring.take()
+    assert [p for _, p in taken] == [b"\x02", b"\x03", b"\x04"] and all(before <= t <= after for t, _ in taken)
+    assert (sub.ring.arrived, sub.ring.dropped) == (5, 2) and sub.ring.take() == []
+    woke: list[bool] = []
+    th = threading.Thread(target=lambda: woke.append(sub.ring.wait(5.0)))
     th.start()
     time.sleep(0.05)
     sub.close()
     th.join(timeout=2.0)
-    assert got == ["TransportClosedError"]
+    assert woke == [True] and sub.closed
 
 
 SHARED_LAYERS = {"config": 0, "histogram": 0, "side": 0, "model": 1, "protocol": 2, "core": 3, "runtime": 4}
@@ -451,50 +457,20 @@ def test_a_module_over_600_lines_says_why_at_its_top() -> None:
 # -- latencies timed before the first clock estimate ------------------------------------------
 
 
-def test_latencies_timed_before_any_clock_estimate_are_said_uncorrected(tmp_path: Path, memory_stations: Any) -> None:
+def test_without_a_clock_estimate_the_stations_never_couple(tmp_path: Path, memory_stations: Any) -> None:
     """A PING only goes out once per ``1 / clock_sync_hz`` (here 10 s, the first one before the
-    start: station time < 0 pings nothing), so in a 1 s run no estimate ever comes: every
-    sample timed stays uncorrected, and the summary says how many rather than a bare None."""
+    start: station time < 0 pings nothing), so in a 1 s run no estimate ever comes: the age guard
+    cannot tell a fresh state from an old one and refuses every one (``no_offset``); the stations
+    hold throughout, time nothing, and say so."""
     stations = memory_stations(session=SESSION, lead_s=1.5)
     daemons = [stations.daemon(cls, duration=1.0, out=str(tmp_path), chunk_s=0.25, clock_sync_hz=0.1)
                for cls in (LocalStation, RemoteStation)]  # fmt: skip
     for s in stations.run(*daemons):
         assert s["exit_code"] == 0 and s["clock_offset_us"]["estimate"] is None, s["clock_offset_us"]
-        assert s["transport_latency_us"]["p50"] is None
+        assert s["transport_latency_us"]["p50"] is None and s["transport_latency_uncorrected"] == 0
         link = s["link"]
-        timed = link["received"] - link["duplicates"] - link["reordered"]  # accepted as new: each one timed
-        assert s["transport_latency_uncorrected"] == timed > 0, (s["transport_latency_uncorrected"], link)
-
-
-def test_an_estimate_that_comes_after_the_last_tick_still_corrects_the_latencies(
-    tmp_path: Path, memory_stations: Any, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The clock-offset estimate becomes visible only once the run is stopping (the tick's last
-    look at the offset is behind it: what a late-started or short run on a loaded VM gives):
-    the samples the tick kept raw are counted with the final estimate, none left out."""
-    import teleop.shared.runtime.daemon as daemon_module
-    from teleop.shared.runtime.station_transport import StationTransport
-
-    stopping: dict[str, threading.Event] = {}
-
-    class LateEstimate(StationTransport):
-        def clock_estimate(self) -> tuple[float, float] | None:
-            return super().clock_estimate() if stopping[self.side].is_set() else None
-
-    monkeypatch.setattr(daemon_module, "StationTransport", LateEstimate)
-    stations = memory_stations(session=SESSION, lead_s=0.5)
-    daemons = [
-        stations.daemon(cls, duration=1.0, out=str(tmp_path), chunk_s=0.25) for cls in (LocalStation, RemoteStation)
-    ]
-    stopping.update({d.side: d.stop_event for d in daemons})
-    for d, s in zip(daemons, stations.run(*daemons), strict=True):
-        assert s["exit_code"] == 0 and s["clock_offset_us"]["estimate"] is not None, s["clock_offset_us"]
-        link = s["link"]
-        timed = link["received"] - link["duplicates"] - link["reordered"]
-        assert s["transport_latency_uncorrected"] == 0 and d.latency.count == timed > 0, (d.latency.count, link)
-        # the in-memory hub hands over in microseconds and the estimate's error is larger: a corrected
-        # latency may come out negative, which the unsigned histogram counts as 0; never a replay's > 1 s
-        assert 0.0 <= s["transport_latency_us"]["p50"] < 1e6, s["transport_latency_us"]
+        assert link["received"] == 0 and link["age_guard"]["no_offset"] > 100, link
+        assert link["age_guard"]["admitted"] == 0 and s["coupling"]["mode"] != "coupled", s["coupling"]
 
 
 # -- SIGTERM while a daemon starts ------------------------------------------------------------

@@ -47,6 +47,9 @@ class SafetyParams:
         "previous one")  # fmt: skip
     max_auto_rearms: int = field_spec(3, ge=0, le=100, help="automatic re-arms allowed before the latch holds "
         "for good")  # fmt: skip
+    max_sample_age: float = field_spec(0.1, unit="s", ge=1e-3, le=10.0, help="a peer state older than this when it "
+        "arrived (beyond the delay it was sent with; offset-corrected) is refused, too_old_at_arrival: the station "
+        "holds rather than couple on it (0.1 s: twice link_timeout)")  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)

@@ -102,3 +102,64 @@ class OffsetEstimator:
         m = offsets[mid] if n % 2 else 0.5 * (offsets[mid - 1] + offsets[mid])
         uncertainty = min(abs(m - o) + 0.5 * d for d, o in samples)
         return m, uncertainty
+
+
+class AgeGuard:
+    """Refuses peer states too old when they arrived (pure; the tick thread's).
+
+    A state's transport age at arrival, on this station's clock, is ``t_arrival + offset -
+    t_release`` (s; ``offset`` peer minus own, the :class:`OffsetEstimator`'s; ``t_release`` the
+    sender's release time, which the MAC covers). ``t_release - t_sample`` is the delay the state
+    went through before it left (the scenario's emulated delay and the sender's queueing): it is
+    not counted against the state; on a real link with no emulation ``t_release`` is ``t_sample``
+    and the whole age counts. A state whose transport age exceeds ``max_age`` (s) is refused
+    (``too_old_at_arrival``); without an offset estimate every state is refused (``no_offset``):
+    the station cannot tell a fresh sample from one a stalled receiver or a flood held back, so it
+    does not couple. ``max_admitted_s`` is the largest transport age let through (s),
+    ``max_total_s`` the largest ``t_arrival + offset - t_sample`` let through (delay included).
+    """
+
+    __slots__ = ("max_age", "admitted", "too_old_at_arrival", "no_offset", "max_admitted_s", "max_total_s",
+                 "max_refused_s")  # fmt: skip
+
+    def __init__(self, max_age: float) -> None:
+        if not (math.isfinite(max_age) and max_age > 0.0):
+            raise ValueError(f"max_age must be a positive number of seconds, got {max_age!r}")
+        self.max_age = max_age
+        self.admitted = 0
+        self.too_old_at_arrival = 0
+        self.no_offset = 0
+        self.max_admitted_s = -math.inf
+        self.max_total_s = -math.inf
+        self.max_refused_s = -math.inf
+
+    def admit(self, t_arrival: float, t_sample: float, t_release: float, offset: float | None) -> bool:
+        """Whether a state (sender times ``t_sample`` <= ``t_release``, s) that arrived at
+        ``t_arrival`` (own clock, s) is fresh enough to use; counted either way."""
+        if offset is None:
+            self.no_offset += 1
+            return False
+        age = t_arrival + offset - t_release
+        if not age <= self.max_age:  # NaN refused too
+            self.too_old_at_arrival += 1
+            if age > self.max_refused_s:
+                self.max_refused_s = age
+            return False
+        self.admitted += 1
+        if age > self.max_admitted_s:
+            self.max_admitted_s = age
+        total = t_arrival + offset - t_sample
+        if total > self.max_total_s:
+            self.max_total_s = total
+        return True
+
+    def stats(self) -> dict[str, float | int | None]:
+        """The counts and the largest ages (ms; None before any) for summaries and the live status."""
+
+        def ms(v: float) -> float | None:
+            return None if v == -math.inf else round(v * 1e3, 3)
+
+        return {"max_sample_age_s": self.max_age, "admitted": self.admitted,
+                "too_old_at_arrival": self.too_old_at_arrival, "no_offset": self.no_offset,
+                "max_admitted_age_ms": ms(self.max_admitted_s), "max_admitted_total_age_ms": ms(self.max_total_s),
+                "max_refused_age_ms": ms(self.max_refused_s)}  # fmt: skip

@@ -205,7 +205,13 @@ class StationDaemon(TickWork):
     # time ---------------------------------------------------------------------------------
     def clock(self) -> float:
         """Station time (s): monotonic clock plus injected offset, minus the agreed origin."""
-        return time.perf_counter() + self.offset - self.t_origin
+        return time.perf_counter() + self.clock_base()
+
+    def clock_base(self) -> float:
+        """Station time minus ``time.perf_counter()`` (s), one snapshot (any thread): the receivers
+        derive every time of one message from one snapshot, so the origin moving at start-up cannot
+        put them on two clocks (issue 25's race: t2 before t1, negative, a dead receiver)."""
+        return self.offset - self.t_origin
 
     # lifecycle ----------------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -251,7 +257,7 @@ class StationDaemon(TickWork):
         if s.out:
             self.writer = ChunkedTraceWriter(Path(s.out) / f"{self.side}.npz", self.schema,
                                              meta={"t_origin": self.t_origin}, max_mb=s.max_disk_mb)  # fmt: skip
-        net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
+        net = StationTransport(self.transport, session=self.session, side=self.side, base=self.clock_base,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
                                auth=self.auth, agreement=self.agreement, operator=self.operator is not None)  # fmt: skip
         stack.callback(self._close_quietly, net.close, "the transport")
@@ -342,6 +348,10 @@ class StationDaemon(TickWork):
                 self.failures.append("the transport was lost (its subscriptions closed under the station)")
                 self.request_stop("transport lost")
                 break
+            if (failure := net.failure) is not None:  # the tick holds and stops publishing already
+                self.failures.append(failure)
+                self.request_stop("receiver stopped")
+                break
             if not thread.is_alive():
                 if thread.reached_until:
                     self.request_stop("duration")
@@ -369,6 +379,9 @@ class StationDaemon(TickWork):
             if self.exit_reason in ("running", "duration"):
                 self.exit_reason = "tick thread died"
         if self.net is not None:  # the last figures of the link, before it closes
+            failure = self.net.failure
+            if failure is not None and failure not in self.failures:  # it stopped during the last turn
+                self.failures.append(failure)
             self._net_final = (self.net.clock_estimate(), self.net.counters())
             self._session_final = self.net.session_status()
             self._check_agreement(self._session_final)
@@ -469,6 +482,9 @@ class StationDaemon(TickWork):
                             scenario=self.scenario.name, dof=self.scenario.dof, uptime_s=time.perf_counter() - self._wall_start,
                             extra={"operator": self.settings.operator.source if self.side == "local" else None,
                                    "operator_state": snap.operator_state,
+                                   "age_guard": snap.link.get("age_guard"),
+                                   "dropped": {k: {n: v for n, v in r.items() if n in ("ring_dropped", "shed")}
+                                               for k, r in snap.link.get("receivers", {}).items()},
                                    "peer_epoch": None if snap.peer_epoch is None else f"{snap.peer_epoch:016x}",
                                    "scheduling": f"{tick.get('policy')} {tick.get('priority')}" if tick else "default",
                                    "pid": os.getpid(), "host": _HOST})  # fmt: skip
@@ -522,7 +538,7 @@ class StationDaemon(TickWork):
         ticks = self.tick_stats.summary()
         coupling = self.station.coupling.stats()
         est, counters = self._net_final
-        link = merge_link_counters(coupling["link"], counters)
+        link = merge_link_counters(coupling["link"], counters, self.age_guard.stats())
         session = self._session_final
         mismatch = list(session.get("mismatch") or [])
         heard = session.get("peer_agreement") is not None

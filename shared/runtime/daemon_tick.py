@@ -4,8 +4,15 @@
 methods run on the **tick thread** only, once per period: drain the inbox, call ``station.step``
 (the station's one door), time the samples it accepted as new, publish its outbox, keep the row.
 
-Thread ownership: the tick thread owns the station, the tick statistics, the latency histograms,
-the trace rows being filled and what it last saw of the mode and the operator. It hands over,
+Before the station sees them, the peer's states pass the sample-age guard
+(:class:`~teleop.shared.protocol.clock.AgeGuard`, ``[station.safety] max_sample_age``): one that
+arrived too old beyond its emulated delay, or any before the first clock-offset estimate, is refused
+and counted, so the station holds (watchdog) rather than couple on data it cannot vouch for. After a
+receiver stopped (``StationTransport.failure``) the tick takes nothing and publishes nothing: the
+station holds, the peer's watchdog holds it too, and the supervisor stops the run (exit 1).
+
+Thread ownership: the tick thread owns the station, the age guard, the tick statistics, the latency
+histograms, the trace rows being filled and what it last saw of the mode and the operator. It hands over,
 never to touch again, full chunks on ``_chunks`` and mode changes on ``_mode_events`` (queues), a
 :class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in ``_feedback`` (immutable, one
 reference each); of the supervisor's it reads ``_offset`` (a float), ``_commands`` and
@@ -25,6 +32,7 @@ from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.histogram import Histogram
+from teleop.shared.protocol.clock import AgeGuard
 from teleop.shared.protocol.wire import Authenticator, encode_state, make_state
 from teleop.shared.runtime.daemon_cli import StationSettings
 from teleop.shared.runtime.pacing import TickSnapshot, TickStats
@@ -32,9 +40,11 @@ from teleop.shared.runtime.station_transport import StationTransport
 from teleop.shared.runtime.status import ModeChange, mode_reason
 
 
-def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict[str, Any]:
-    """The station's link counters plus what the receiver thread refused before the station saw it
-    (``rejected`` by reason, ``stale_epoch``, ``unpaired``, ``inbox_overflow``, the throttled time)."""
+def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any],
+                        age_guard: Mapping[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The station's link counters plus what the receiver threads refused before the station saw it
+    (``rejected`` by reason, ``stale_epoch``, ``unpaired``, ``inbox_overflow``; per key what arrived,
+    what the raw rings dropped, what the budgets shed: ``receivers``) and the age guard's counts."""
     by_reason = dict(link.get("rejected_by_reason", {}))
     for reason, n in net.get("rejected_by_reason", {}).items():
         by_reason[reason] = by_reason.get(reason, 0) + n
@@ -44,7 +54,10 @@ def merge_link_counters(link: Mapping[str, Any], net: Mapping[str, Any]) -> dict
     out["stale_epoch"] = link.get("stale_epoch", 0) + net.get("stale_epoch", 0)
     out["unpaired"] = net.get("unpaired", 0)
     out["inbox_overflow"] = net.get("inbox_overflow", 0)
-    out["receiver_throttled_s"] = net.get("throttled_s", 0.0)  # a flood beyond the receivers' budget
+    out["receivers"] = dict(net.get("receivers", {}))  # a flood shows here: ring_dropped, shed
+    out["clock_origin_moved"] = net.get("clock_origin_moved", 0)
+    if age_guard is not None:
+        out["age_guard"] = dict(age_guard)
     return out
 
 
@@ -111,6 +124,7 @@ class TickWork:
         self._snapshot: LiveSnapshot | None = None
         self._feedback: tuple[tuple[float, ...], str] | None = None  # written by the tick, one reference
         self._offset: float | None = None  # the supervisor's clock offset estimate (s), one float
+        self.age_guard = AgeGuard(self.station.coupling.safety.max_sample_age)
 
     def clock(self) -> float:
         raise NotImplementedError  # the daemon's station time
@@ -120,7 +134,12 @@ class TickWork:
         t = deadline  # the ticker runs on station time already
         net = self.net
         assert net is not None
-        arrived = net.drain()
+        offset = self._offset
+        guard = self.age_guard
+        if net.failure is None:
+            arrived = [(ta, m) for ta, m in net.drain() if guard.admit(ta, m.t_sample, m.t_release, offset)]
+        else:  # a receiver stopped: nothing it let through (or not) can be vouched for
+            arrived = []
         rearm = False
         while not self._commands.empty():
             rearm = self._commands.get_nowait() == "rearm" or rearm
@@ -129,7 +148,6 @@ class TickWork:
         else:
             record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm,
                                        operator_inbox=net.drain_operator())  # fmt: skip
-        offset = self._offset
         if offset is not None and self._raw_latency:
             self._promote_raw_latency(offset)
         for index, t_release in record.accepted:  # only samples the link took as new are timed
@@ -140,7 +158,7 @@ class TickWork:
             else:
                 self.latency.add((lat + offset) * 1e6)
                 self.added.add((t - (t_release - offset)) * 1e6)
-        if record.outbox:
+        if record.outbox and net.failure is None:
             # Stamp the release when the sample really goes to the network (after this tick's
             # step), so one-way latency is the network's and the emulated delay error includes
             # what the sender's own tick adds.
@@ -171,7 +189,7 @@ class TickWork:
                 self._operator_changed(t)
         if self._snapshot_wanted.is_set():
             self._snapshot_wanted.clear()
-            link = merge_link_counters(coupling.link.stats(), net.counters())  # rx ints: read, never written here
+            link = merge_link_counters(coupling.link.stats(), net.counters(), guard.stats())  # rx ints: read only
             self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link, coupling.mode.label,
                                           self.latency.copy(), self._error_of(record.row), coupling.holds,
                                           coupling.link.epoch, None if self.operator is None else self.operator.state)  # fmt: skip

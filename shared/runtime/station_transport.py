@@ -7,14 +7,35 @@ this station's states, the handshake and clock exchange (:class:`SessionLink`), 
 status record, and on a local station driven from outside the operator's set-points (:class:`RawInbox`)
 and feedback. See docs/SECURITY.md.
 
+The receive path, and why a flood cannot starve it (the sizing argument): each subscription hands
+its samples, stamped on arrival, to an :class:`~teleop.shared.runtime.transport.interface.ArrivalRing`
+on the transport's own thread, which never waits (bounded, the oldest dropped and counted: the
+**raw ring**). Before its MAC is checked a message has no identity (Zenoh's ``source_info`` is the
+publisher's to set), so this stage is bounded per key only. Its receiver thread wakes on every push
+and takes the whole ring; at most :data:`STATE_BUDGET_HZ` / :data:`CLOCK_BUDGET_HZ` messages a
+second are screened (:class:`RxBudget`: a token bucket; beyond it the oldest of a batch are shed,
+counted, the newest kept; nothing ever sleeps). Authenticated states of the adopted peer epoch then
+go to a queue of their own (``inbox_capacity``, drop-oldest, ``inbox_overflow``) that only they can
+fill and that the tick drains every period. A genuine sample is therefore lost to a key-less flood
+only if ``F x stall > ring`` (``F`` the flood's rate, ``stall`` the time the receiver thread does
+not run) or ``F > budget``. With :data:`STATE_RING` = :data:`CLOCK_RING` = 1024, ``F`` = 20 000/s
+(the design flood) survives a 50 ms stall of the receiver thread, which is ``link_timeout``: a longer
+one makes the station hold anyway (watchdog), and the age guard (daemon_tick.py) refuses what a
+stall delayed. The budgets (50 000/s, ~5-10 % of a core at ~1-2 us a refusal) are 2.5 x that flood.
+
 Threads and who owns what: the **tick thread** (caller of ``drain``, ``publish``, ``peer_alive``,
 ``drain_operator``) owns the state publisher, the liveliness watch and the "seen the peer's token"
-flag; each **receiver thread** (``rx:<key>``) owns its subscriber and its counters (ints only it
+flag; **Zenoh's RX threads** (or the publisher's, on the memory hub) only push into the raw rings;
+each **receiver thread** (``rx:<key>``, ``clock-rx``) owns its budget and its counters (ints only it
 writes) and hands ``(t_arrival, item)`` to a bounded deque the tick drains; the **clock threads**
-(``clock-tx``, ``clock-rx``) own the clock publisher and subscriber, and use the handshake, clock
-exchange and offset estimator under one lock (the handshake publishes an immutable
+(``clock-tx``, ``clock-rx``) own the clock publisher, and use the handshake, clock exchange and
+offset estimator under one lock (the handshake publishes an immutable
 :class:`~teleop.shared.protocol.handshake.SessionView` the state receiver reads); the **supervisor**
 owns the status and feedback publishers and runs ``open`` / ``close`` before and after the tick.
+
+Station time is ``time.perf_counter() + base()`` (``base``: the daemon's offset minus its origin,
+one float); a receiver reads ``base`` once per batch and uses that snapshot for every time it
+derives from it, so an origin that moves meanwhile cannot put two reads of one exchange on two clocks.
 """
 
 from __future__ import annotations
@@ -59,38 +80,46 @@ from teleop.shared.side import Side
 
 REJECT_REASONS = tuple(dict.fromkeys((*SCREEN_REASONS, *VALUE_REASONS)))
 
-STATE_BUDGET_HZ = 10_000.0
-"""Most state-key messages a receiver thread handles per second (the peer sends 1000)."""
-CLOCK_BUDGET_HZ = 2_000.0
-"""Most clock-key messages (HELLO, PING, PONG) handled per second (the peer sends ~60)."""
+STATE_RING = 1024
+"""Raw arrivals kept per state subscription (20 000 msg/s for 50 ms: see the module doc)."""
+CLOCK_RING = 1024
+"""Raw arrivals kept on the clock key (the same argument)."""
+OPERATOR_RING = 256
+"""Raw set-point arrivals kept (the operator sends ~100/s)."""
+STATE_BUDGET_HZ = 50_000.0
+"""Most state-key messages a receiver thread screens per second (the peer sends 1000)."""
+CLOCK_BUDGET_HZ = 50_000.0
+"""Most clock-key messages (HELLO, PING, PONG) screened per second (the peer sends ~60)."""
+OPERATOR_BUDGET_HZ = 2_000.0
+"""Most set-point messages taken per second."""
 
 
 class RxBudget:
-    """Caps the messages a receiver thread handles at ``rate_hz``, counted per 1 ms slot: beyond it
-    the thread sleeps out the slot (``throttled_s`` in all) and the transport's bounded buffer drops
-    the oldest, so a flood costs samples, never ticks (docs/SECURITY.md)."""
+    """A token bucket of ``rate_hz`` screens a second (at most ``burst_s`` of them saved up): of a
+    batch it lets the newest through and sheds the rest (``shed``, counted). It never sleeps: a
+    flood beyond it costs samples, never the receiver's time (pure, the receiver thread's)."""
 
-    __slots__ = ("per_slot", "slot_s", "_start", "_count", "throttled_s")
+    __slots__ = ("rate_hz", "burst", "_tokens", "_t", "shed")
 
-    def __init__(self, rate_hz: float, slot_s: float = 0.001) -> None:
-        self.per_slot = max(1, round(rate_hz * slot_s))
-        self.slot_s = slot_s
-        self._start = -1e18
-        self._count = 0
-        self.throttled_s = 0.0
+    def __init__(self, rate_hz: float, burst_s: float = 0.05) -> None:
+        self.rate_hz = rate_hz
+        self.burst = max(1.0, rate_hz * burst_s)
+        self._tokens = self.burst
+        self._t: float | None = None
+        self.shed = 0
 
-    def spend(self) -> None:
-        """Book one message; sleep out the slot when it is used up."""
-        now = time.perf_counter()
-        if now - self._start >= self.slot_s:
-            self._start = now
-            self._count = 0
-        self._count += 1
-        if self._count >= self.per_slot:
-            pause = self._start + self.slot_s - now
-            if pause > 0.0:
-                self.throttled_s += pause
-                time.sleep(pause)
+    def admit(self, batch: list[Any], now: float) -> list[Any]:
+        """The newest entries of ``batch`` (oldest first) the budget allows at ``now`` (s)."""
+        if self._t is not None:
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate_hz)
+        self._t = now
+        allowed = int(self._tokens)
+        if len(batch) <= allowed:
+            self._tokens -= len(batch)
+            return batch
+        self.shed += len(batch) - allowed
+        self._tokens -= allowed
+        return batch[len(batch) - allowed :] if allowed else []
 
 
 class StartupError(RuntimeError):
@@ -113,53 +142,81 @@ def screen_and_decode(payload: bytes, auth: Authenticator, rejected: dict[str, i
 
 
 class RawInbox:
-    """A receiver thread blocking on ``subscriber``: each payload is stamped on arrival and booked
-    against the budget (:class:`RxBudget`); what :meth:`_accept` lets through goes as ``(t_arrival,
-    item)`` to a bounded deque (``capacity``: the oldest go, counted in ``overflow``) the tick drains.
-    Here ``item`` is the payload as received (the operator's set-points, not wire messages). An end
-    of the subscription is a loss (``lost``) unless :meth:`close` ended it. ``name``: the thread's.
+    """A receiver thread over ``subscriber``'s raw ring: it wakes on each arrival, takes the ring,
+    lets the newest through its budget (:class:`RxBudget`), and queues what :meth:`_accept` returns
+    as ``(t_arrival, item)`` (station time, s, stamped on arrival) in a bounded deque (``capacity``:
+    the oldest go, counted in ``overflow``) the tick drains. Here ``item`` is the payload as received
+    (the operator's set-points, not wire messages). ``base``: station time minus ``perf_counter``
+    (s). An end of the subscription is a loss (``lost``) unless :meth:`close` ended it; an
+    exception raised while handling a message stops the receiver (``failure``: one line, said by
+    the daemon; it counts in ``errors``): the station then holds and its daemon exits 1.
+    ``name``: the thread's; ``what``: how the failure line names it.
     """
 
-    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int,
-                 budget_hz: float = STATE_BUDGET_HZ, *, name: str = "") -> None:  # fmt: skip
+    def __init__(self, subscriber: Subscriber, base: Callable[[], float], capacity: int,
+                 budget_hz: float = STATE_BUDGET_HZ, *, name: str = "", what: str = "receiver") -> None:  # fmt: skip
         self._queue: collections.deque[tuple[float, Any]] = collections.deque(maxlen=capacity)
         self._sub = subscriber
-        self._clock = clock
+        self._base = base
         self.received = 0
         self.overflow = 0
+        self.errors = 0
+        self.failure: str | None = None
         self.budget = RxBudget(budget_hz)
         self.closing = False
         self.lost = False
+        self.what = what
         self._thread = threading.Thread(target=self._run, name=name or f"rx:{subscriber.key}", daemon=True)
         self._thread.start()
 
-    def _accept(self, payload: bytes, t: float) -> Any:
-        """What to queue for ``payload``, arrived at ``t`` (s; receiver thread), None to drop it."""
+    def _accept(self, payload: bytes, t: float, base: float) -> Any:
+        """What to queue for ``payload``, arrived at station time ``t`` (s; ``base`` the snapshot it
+        was derived with; receiver thread), None to drop it."""
         return payload
 
     def _run(self) -> None:
-        recv, clock, queue, spend, accept = self._sub.recv, self._clock, self._queue, self.budget.spend, self._accept
+        try:
+            self._loop()
+        except Exception as exc:  # a bug, or a clock gone wrong: never silent
+            self.errors += 1
+            self.failure = (f"the {self.what} ({self._thread.name}) stopped: {type(exc).__name__}: {exc}; "
+                            "the station holds")  # fmt: skip
+
+    def _loop(self) -> None:
+        ring, queue, admit, accept = self._sub.ring, self._queue, self.budget.admit, self._accept
+        perf = time.perf_counter
         cap = queue.maxlen or 0
         while True:
-            try:
-                payload = recv()
-            except TransportClosedError:
-                self.lost = not self.closing
-                return
-            t = clock()
-            self.received += 1
-            spend()
-            item = accept(payload, t)
-            if item is None:
+            ring.wait(0.1)
+            batch = ring.take()
+            if not batch:
+                if self.closing:
+                    return
+                if ring.closed or self._sub.closed:
+                    self.lost = True
+                    return
                 continue
-            if len(queue) >= cap:
-                self.overflow += 1
-            queue.append((t, item))
+            self.received += len(batch)
+            base = self._base()  # one snapshot for the whole batch
+            for t_perf, payload in admit(batch, perf()):
+                t = t_perf + base
+                item = accept(payload, t, base)
+                if item is None:
+                    continue
+                if len(queue) >= cap:
+                    self.overflow += 1
+                queue.append((t, item))
 
     @property
     def native_id(self) -> int | None:
         """The receiver thread's kernel thread id (for its scheduling policy)."""
         return self._thread.native_id
+
+    @property
+    def ring_counts(self) -> dict[str, int]:
+        """The raw ring's and the budget's figures: ``arrived``, ``ring_dropped``, ``shed``."""
+        ring = self._sub.ring
+        return {"arrived": ring.arrived, "ring_dropped": ring.dropped, "shed": self.budget.shed}
 
     def drain(self) -> list[tuple[float, Any]]:
         """Everything let through since the last drain, oldest first (tick thread)."""
@@ -179,7 +236,7 @@ class StampedInbox(RawInbox):
     ``unpaired`` (an authentic state of an epoch not adopted) or ``stale_epoch`` (a replaced epoch).
     """
 
-    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
+    def __init__(self, subscriber: Subscriber, base: Callable[[], float], capacity: int, *,
                  auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
                  budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None) -> None:  # fmt: skip
         self._auth = auth
@@ -188,13 +245,15 @@ class StampedInbox(RawInbox):
         self._session = session
         self.unpaired = 0
         self.stale_epoch = 0
+        self.authenticated = 0  # passed the MAC (any epoch)
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
-        super().__init__(subscriber, clock, capacity, budget_hz)
+        super().__init__(subscriber, base, capacity, budget_hz, what="state receiver")
 
-    def _accept(self, payload: bytes, t: float) -> StateMsg | None:
+    def _accept(self, payload: bytes, t: float, base: float) -> StateMsg | None:
         msg = screen_and_decode(payload, self._auth, self.rejected)
         if msg is None:
             return None
+        self.authenticated += 1
         if type(msg) is not StateMsg:
             reason = "kind"
         elif msg.side != self._peer_code:
@@ -219,23 +278,25 @@ class SessionLink(RawInbox):
     HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` (the receiver
     thread of this :class:`RawInbox`, which queues nothing) screens what arrives, answers HELLOs and
     PINGs, and adds each PONG matching a PING of ours to the offset estimator (``peer_clock -
-    own_clock``, s)."""
+    own_clock``, s). A PONG whose PING was sent under another ``base`` (the origin moved between
+    them) is not used (``origin_moved``): its times would mix two clocks."""
 
-    def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
+    def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, base: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
         code = Side(side).code
-        self.clock = clock
         self.period = 1.0 / rate_hz
         self.auth = auth
         self.handshake = Handshake(code, epoch, agreement)
         self.exchange = ClockExchange(code, epoch, answer_rate_hz=max(100.0, 5.0 * rate_hz))
         self.estimator = OffsetEstimator(window=64, keep=8)
-        self._lock = threading.Lock()  # handshake, exchange, estimator
+        self._lock = threading.Lock()  # handshake, exchange, estimator, _ping_base
+        self._ping_base: collections.OrderedDict[int, float] = collections.OrderedDict()  # seq -> base
         self.samples = 0
+        self.origin_moved = 0
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self._pub = publisher
         self._stop = threading.Event()
-        super().__init__(subscriber, clock, 1, CLOCK_BUDGET_HZ, name="clock-rx")
+        super().__init__(subscriber, base, 1, CLOCK_BUDGET_HZ, name="clock-rx", what="clock receiver")
         self._tx = threading.Thread(target=self._send, name="clock-tx", daemon=True)
         self._tx.start()
 
@@ -246,10 +307,15 @@ class SessionLink(RawInbox):
     def _send(self) -> None:
         auth = self.auth
         while True:
-            t0 = self.clock()
+            base = self._base()
+            t0 = time.perf_counter() + base
             with self._lock:
                 hello = self.handshake.beacon()
                 ping = self.exchange.ping(t0) if self.handshake.peer_epoch and t0 >= 0.0 else None
+                if ping is not None:
+                    self._ping_base[ping.seq] = base
+                    while len(self._ping_base) > self.exchange.outstanding:
+                        self._ping_base.popitem(last=False)
             try:  # the wire refuses t < 0: station time starts at the agreed origin
                 self._pub.put(encode_hello(hello, auth))
                 if ping is not None:
@@ -259,7 +325,7 @@ class SessionLink(RawInbox):
             if self._stop.wait(self.period):
                 return
 
-    def _accept(self, payload: bytes, t_arrival: float) -> None:
+    def _accept(self, payload: bytes, t_arrival: float, base: float) -> None:
         auth = self.auth
         msg = screen_and_decode(payload, auth, self.rejected)
         if msg is None:
@@ -272,18 +338,22 @@ class SessionLink(RawInbox):
         elif isinstance(msg, ClockMsg) and msg.kind == PING:
             if t_arrival < 0.0:
                 return None
+            t_answer = max(t_arrival, time.perf_counter() + base)  # the same snapshot: t2 >= t1 >= 0
             with self._lock:
-                pong = self.exchange.answer(msg, self.handshake.peer_epoch, t_arrival, self.clock())
+                pong = self.exchange.answer(msg, self.handshake.peer_epoch, t_arrival, t_answer)
             reply = None if pong is None else encode_clock(pong, auth)
         elif isinstance(msg, ClockMsg) and msg.kind == PONG:
             with self._lock:
                 if self.exchange.on_pong(msg):
-                    self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
-                    self.samples += 1
+                    if self._ping_base.pop(msg.seq, base) != base:
+                        self.origin_moved += 1
+                    else:
+                        self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
+                        self.samples += 1
         else:
             self.rejected["kind"] += 1
         if reply is not None:
-            with contextlib.suppress(TransportClosedError):  # closing: the receiver ends at its next recv
+            with contextlib.suppress(TransportClosedError):  # closing: the receiver ends at its next take
                 self._pub.put(reply)
         return None
 
@@ -332,18 +402,18 @@ def explain_open_error(exc: BaseException, transport: TransportLike, side: str) 
 
 class StationTransport:
     """The peer link of one station daemon over an unopened transport (:meth:`open` opens it,
-    :meth:`close` closes it): ``clock`` is station time (s), ``clock_sync_hz`` the ping and HELLO
-    rate (Hz), ``agreement`` what this station runs (the handshake refuses a peer that differs);
+    :meth:`close` closes it): station time is ``time.perf_counter() + base()`` (s; ``base`` one
+    float, read once per use), ``clock_sync_hz`` the ping and HELLO rate (Hz), ``agreement`` what this station runs (the handshake refuses a peer that differs);
     ``operator``: also take the external operator's set-points and send its feedback."""
 
-    def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
+    def __init__(self, transport: TransportLike, *, session: str, side: str, base: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
                  agreement: Agreement, operator: bool = False) -> None:  # fmt: skip
         self.transport = transport
         self.session = session
         self.side = side
         self.peer = Side(side).peer
-        self.clock = clock
+        self.base = base
         self.epoch = epoch
         self.clock_sync_hz = clock_sync_hz
         self.inbox_capacity = inbox_capacity
@@ -370,19 +440,20 @@ class StationTransport:
             t, name = self.transport, self.session
             self._publisher = t.publisher(state_key(name, self.side))
             self._clock_sync = SessionLink(
-                t.publisher(clock_key(name, self.side)), t.subscriber(clock_key(name, self.peer)),
-                self.side, self.clock, epoch=self.epoch, rate_hz=self.clock_sync_hz, auth=self.auth,
+                t.publisher(clock_key(name, self.side)), t.subscriber(clock_key(name, self.peer), CLOCK_RING),
+                self.side, self.base, epoch=self.epoch, rate_hz=self.clock_sync_hz, auth=self.auth,
                 agreement=self.agreement,
             )  # fmt: skip
-            self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), 4 * self.inbox_capacity),
-                                       self.clock, self.inbox_capacity, auth=self.auth,
+            self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), STATE_RING),
+                                       self.base, self.inbox_capacity, auth=self.auth,
                                        peer_code=Side(self.peer).code, session=self._clock_sync.session,
                                        dof=self.agreement.dof)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
             if self.operator:
-                self._operator_inbox = RawInbox(t.subscriber(operator_key(name, "setpoint"), 256), self.clock, 64)
+                self._operator_inbox = RawInbox(t.subscriber(operator_key(name, "setpoint"), OPERATOR_RING),
+                                                self.base, 64, OPERATOR_BUDGET_HZ, what="operator receiver")  # fmt: skip
                 self._feedback_pub = t.publisher(operator_key(name, "feedback"), priority="interactive_low")
         except Exception as exc:
             self.close()
@@ -428,12 +499,18 @@ class StationTransport:
         return [] if tid is None else [tid]
 
     # any thread -------------------------------------------------------------------------------
+    def _receivers(self) -> list[RawInbox]:
+        return [r for r in (self._inbox, self._clock_sync, self._operator_inbox) if r is not None]
+
     @property
     def lost(self) -> bool:
         """The transport ended under the station (a receive thread's subscription closed)."""
-        return bool(
-            (self._inbox is not None and self._inbox.lost) or (self._clock_sync is not None and self._clock_sync.lost)
-        )
+        return any(r.lost for r in self._receivers())
+
+    @property
+    def failure(self) -> str | None:
+        """One line for the first receiver that stopped on an exception, else None (any thread)."""
+        return next((r.failure for r in self._receivers() if r.failure is not None), None)
 
     def clock_estimate(self) -> tuple[float, float] | None:
         """(peer clock minus own clock, uncertainty) in seconds, or None before any exchange."""
@@ -441,15 +518,22 @@ class StationTransport:
 
     def counters(self) -> dict[str, Any]:
         """Receiver and clock-key counters (ints written by their own threads; copies)."""
-        inbox, cs = self._inbox, self._clock_sync
+        inbox, cs, op = self._inbox, self._clock_sync, self._operator_inbox
+        rx: dict[str, Any] = {}
+        for what, r in (("state", inbox), ("clock", cs), ("operator", op)):
+            if r is not None:
+                rx[what] = r.ring_counts | {"errors": r.errors}
+        if inbox is not None:
+            rx["state"] |= {"authenticated": inbox.authenticated, "queued_overflow": inbox.overflow}
         return {
             "inbox_overflow": inbox.overflow if inbox else 0,
             "unpaired": inbox.unpaired if inbox else 0,
             "stale_epoch": inbox.stale_epoch if inbox else 0,
             "rejected_by_reason": {k: v for k, v in inbox.rejected.items() if v} if inbox else {},
             "clock_samples": cs.samples if cs else 0,
+            "clock_origin_moved": cs.origin_moved if cs else 0,
             "clock_rejected_by_reason": {k: v for k, v in cs.rejected.items() if v} if cs else {},
-            "throttled_s": (inbox.budget.throttled_s if inbox else 0.0) + (cs.budget.throttled_s if cs else 0.0),
+            "receivers": rx,
         }
 
     def session_status(self) -> dict[str, Any]:

@@ -9,12 +9,17 @@ key expressions (one session name per experiment)::
     teleop/{session}/operator/feedback   what the local station sends back to it (felt torque, mode)
 
 ``put`` never blocks (a message is dropped under congestion); an :class:`Inbox` is polled
-(``drain``), a :class:`Subscriber` blocks a receiver thread of its own (``recv``); liveliness is
-polled (no callbacks).
+(``drain``); a :class:`Subscriber` hands each sample, stamped on arrival, to an
+:class:`ArrivalRing` that a receiver thread of its own waits on and empties; liveliness is polled.
+Nothing a transport delivers ever waits for a consumer: every queue is bounded and drops its
+oldest entries, counted.
 """
 
 from __future__ import annotations
 
+import threading
+import time
+from collections import deque
 from typing import Any, Protocol, Self, TypeVar, runtime_checkable
 
 from teleop.shared.config import ConfigError
@@ -103,14 +108,77 @@ class Inbox(Protocol):
     def close(self) -> None: ...
 
 
+class ArrivalRing:
+    """The hand-over from a transport's delivering thread (Zenoh's RX thread, or the publisher's
+    thread on the in-memory hub) to one consumer thread: bounded, drop-oldest, never blocking.
+
+    ``push`` stamps the arrival (``time.perf_counter()``, s: the stations' clock before their
+    origin is subtracted), appends ``(t_arrival, payload)`` and returns at once; beyond
+    ``capacity`` the oldest entry goes, counted in ``dropped``. ``arrived`` counts every push.
+    The consumer waits (``wait``, GIL released) and takes everything at once (``take``).
+
+    Threads: ``push`` runs on the delivering thread(s) (Zenoh may deliver one key on two RX
+    threads: a lock, held for an append, serialises them), ``wait`` / ``take`` on the consumer; the
+    lock guards the deque and both counters, nothing else is shared.
+    """
+
+    __slots__ = ("key", "capacity", "arrived", "dropped", "closed", "_buf", "_lock", "_ready")
+
+    def __init__(self, key: str, capacity: int) -> None:
+        _check_capacity(capacity)
+        self.key = key
+        self.capacity = capacity
+        self.arrived = 0
+        self.dropped = 0
+        self.closed = False
+        self._buf: deque[tuple[float, bytes]] = deque()
+        self._lock = threading.Lock()
+        self._ready = threading.Event()
+
+    def push(self, payload: bytes, t_arrival: float | None = None) -> None:
+        """Stamp and append one payload (delivering thread; ~1 us, never waits for the consumer)."""
+        with self._lock:  # stamped inside: the ring stays in arrival order across delivering threads
+            t = time.perf_counter() if t_arrival is None else t_arrival
+            buf = self._buf
+            if len(buf) >= self.capacity:
+                buf.popleft()
+                self.dropped += 1
+            buf.append((t, payload))
+            self.arrived += 1
+        if not self._ready.is_set():
+            self._ready.set()
+
+    def wait(self, timeout: float) -> bool:
+        """Block (GIL released) until something arrived, the ring closed, or ``timeout`` (s) passed."""
+        return self._ready.wait(timeout)
+
+    def take(self) -> list[tuple[float, bytes]]:
+        """Everything pushed since the last take, oldest first (consumer thread)."""
+        self._ready.clear()  # before the swap: a push after it sets it again, none is missed
+        with self._lock:
+            if not self._buf:
+                return []
+            out = list(self._buf)
+            self._buf.clear()
+        return out
+
+    def close(self) -> None:
+        """No more pushes count; a waiting consumer wakes (and sees ``closed``)."""
+        self.closed = True
+        self._ready.set()
+
+
 @runtime_checkable
 class Subscriber(Protocol):
-    """A blocking subscription, for a receiver thread of its own: ``recv`` blocks for the next
-    payload and raises :class:`TransportClosedError` once closed."""
+    """A subscription for a receiver thread of its own: every sample goes, stamped on arrival, into
+    ``ring`` (:class:`ArrivalRing`, never blocking the transport); ``closed`` once the
+    subscription ended (undeclared, or the session closed under it)."""
 
     key: str
+    ring: ArrivalRing
 
-    def recv(self) -> bytes: ...
+    @property
+    def closed(self) -> bool: ...
 
     def close(self) -> None: ...
 

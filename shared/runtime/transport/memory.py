@@ -2,8 +2,11 @@
 
 :class:`MemoryTransport` does in one process, through a shared :class:`MemoryHub`, what the Zenoh
 :class:`Transport` does over the network: for the tests that run whole daemons without sockets.
-Delivery is synchronous, on ``put``, in order; queues drop their oldest payloads beyond
-``capacity``; no delay or loss is emulated (the stations' channels do that: shared/protocol/channel.py).
+Delivery is synchronous, on ``put``, in order, on the publisher's thread (it plays Zenoh's RX
+thread); every queue drops its oldest payloads beyond ``capacity`` and a subscriber's
+:class:`~teleop.shared.runtime.transport.interface.ArrivalRing` stamps each on arrival and counts
+what it dropped, as over Zenoh; no delay or loss is emulated (the stations' channels do that:
+shared/protocol/channel.py).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import threading
 from collections import deque
 
 from teleop.shared.runtime.transport.interface import (
+    ArrivalRing,
     TransportBase,
     TransportClosedError,
     _check_capacity,
@@ -41,7 +45,7 @@ class MemoryHub:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._inboxes: list[_MemoryQueue] = []
+        self._inboxes: list[_MemoryQueue | _MemorySubscriber] = []
         self._tokens: dict[str, int] = {}
         self._members: dict[str, MemoryTransport] = {}
         self._ids = itertools.count(1)
@@ -71,44 +75,52 @@ class _MemoryPublisher:
 
 
 class _MemoryQueue:
-    """A bounded queue of received payloads (the oldest drops when full), both an ``Inbox``
-    (``drain``) and a ``Subscriber`` (blocking ``recv``); registered with the hub until closed."""
+    """An ``Inbox``: a bounded queue of received payloads (the oldest drops when full), polled by
+    ``drain``; registered with the hub until closed."""
 
     def __init__(self, key: str, capacity: int, hub: MemoryHub) -> None:
         self.key = key
         self.capacity = capacity
         self._buf: deque[bytes] = deque(maxlen=capacity)
-        self._cond = threading.Condition()
         self._hub = hub
-        self._closed = False
         with hub._lock:
             hub._inboxes.append(self)
 
     def _push(self, payload: bytes) -> None:
-        with self._cond:
-            self._buf.append(payload)
-            self._cond.notify()
+        self._buf.append(payload)  # deque appends and pops are atomic
 
     def drain(self) -> list[bytes]:
-        buf = self._buf  # deque pops are atomic: no lock against _push
+        buf = self._buf
         return [buf.popleft() for _ in range(len(buf))]
-
-    def recv(self) -> bytes:
-        with self._cond:
-            while not self._buf:
-                if self._closed:
-                    raise TransportClosedError(f"recv on {self.key}: closed")
-                self._cond.wait()
-            return self._buf.popleft()
 
     def close(self) -> None:
         with self._hub._lock:
             if self in self._hub._inboxes:
                 self._hub._inboxes.remove(self)
-        with self._cond:
-            self._closed = True
-            self._buf.clear()
-            self._cond.notify_all()
+        self._buf.clear()
+
+
+class _MemorySubscriber:
+    """A ``Subscriber``: each payload stamped and pushed into ``ring`` on the publisher's thread (the
+    :class:`ArrivalRing` Zenoh's callback uses); registered with the hub until closed."""
+
+    def __init__(self, key: str, capacity: int, hub: MemoryHub) -> None:
+        self.key = key
+        self.ring = ArrivalRing(key, capacity)
+        self._hub = hub
+        self._push = self.ring.push
+        with hub._lock:
+            hub._inboxes.append(self)
+
+    @property
+    def closed(self) -> bool:
+        return self.ring.closed
+
+    def close(self) -> None:
+        with self._hub._lock:
+            if self in self._hub._inboxes:
+                self._hub._inboxes.remove(self)
+        self.ring.close()
 
 
 class _MemoryToken:
@@ -198,7 +210,10 @@ class MemoryTransport(TransportBase):
         self._require_open()
         return self._own(_MemoryQueue(key, capacity, self._hub))
 
-    subscriber = subscribe
+    def subscriber(self, key: str, capacity: int = 256) -> _MemorySubscriber:
+        _check_capacity(capacity)
+        self._require_open()
+        return self._own(_MemorySubscriber(key, capacity, self._hub))
 
     def declare_token(self, key: str) -> _MemoryToken:
         self._require_open()

@@ -2,15 +2,18 @@
 
 It wraps a ``zenoh.Session`` (eclipse-zenoh 1.10): publishers that never block
 (``CongestionControl.DROP``, ``Priority.REAL_TIME``, ``express=True``); subscriptions into a
-``RingChannel`` polled with ``try_recv`` or a ``FifoChannel`` whose ``recv`` blocks a receiver
-thread with the GIL released (no Python callback runs on arrival); liveliness tokens and watches.
+``RingChannel`` polled with ``try_recv`` (``subscribe``), or (``subscriber``, the daemons' receive
+path) a callback run directly on Zenoh's RX thread (``Callback(..., indirect=False)``) that stamps
+the arrival and pushes into an :class:`~teleop.shared.runtime.transport.interface.ArrivalRing`
+(bounded, drop-oldest) and returns: no Zenoh thread ever waits for a consumer (a ``FifoChannel``
+would block it when full, and with it every other key of that link); liveliness tokens and watches.
 
 ``low_latency_runtime=True`` exports :data:`LOW_LATENCY_RUNTIME` as ``ZENOH_RUNTIME``, which Zenoh
 reads once, at the process's first ``zenoh.open``; an exported ``ZENOH_RUNTIME`` is never
 overwritten. Measured effect: ``tools/bench_transport.py``.
 
-Closing a handle swallows any error: zenoh's ``ZError``, or "Already borrowed" while another thread
-uses it (a receiver blocked in ``recv`` holds its handler; closing the session ends that ``recv``).
+Closing a handle swallows any error (zenoh's ``ZError``, or "Already borrowed" while another thread
+uses it).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Any
 import zenoh
 from teleop.shared.runtime.transport.interface import (
     PRIORITIES,
+    ArrivalRing,
     TransportBase,
     TransportClosedError,
     _check_capacity,
@@ -103,8 +107,8 @@ class _ZenohPublisher:
 
 
 class _ZenohQueue:
-    """A subscription into a Zenoh channel: ``drain`` polls it with ``try_recv`` (~0.1 us when
-    empty), ``recv`` blocks with the GIL released. DELETE samples are skipped."""
+    """A subscription into a Zenoh ``RingChannel``: ``drain`` polls it with ``try_recv`` (~0.1 us
+    when empty). DELETE samples are skipped."""
 
     __slots__ = ("key", "capacity", "_sub", "_closed")
 
@@ -128,21 +132,48 @@ class _ZenohQueue:
             self._closed = True
         return out
 
-    def recv(self) -> bytes:
-        put = zenoh.SampleKind.PUT
-        while True:
-            try:
-                sample = self._sub.recv()
-            except Exception as exc:  # undeclared, or the session closed: nothing more will come
-                raise TransportClosedError(f"recv on {self.key}: {exc}") from exc
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(Exception):
+                self._sub.undeclare()
+
+
+class _ZenohSubscriber:
+    """A subscription whose callback runs on Zenoh's RX thread: PUT samples are stamped and pushed
+    into ``ring`` (an :class:`ArrivalRing`: an append under a short lock, ~1-2 us with the GIL),
+    DELETEs skipped; nothing raised there reaches Zenoh. ``closed`` once undeclared or the session
+    closed (Zenoh calls ``drop`` then). Threads: the callback is Zenoh's, the rest the declarer's."""
+
+    __slots__ = ("key", "ring", "_sub", "_closed")
+
+    def __init__(self, key: str, capacity: int, session: zenoh.Session) -> None:
+        self.key = key
+        self.ring = ArrivalRing(key, capacity)
+        self._closed = False
+        push, put = self.ring.push, zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == put:
-                return sample.payload.to_bytes()
+                push(sample.payload.to_bytes())
+
+        handler = zenoh.handlers.Callback(on_sample, self._dropped, indirect=False)
+        self._sub = session.declare_subscriber(key, handler)
+
+    def _dropped(self) -> None:  # Zenoh's: the subscriber was undeclared or the session closed
+        self._closed = True
+        self.ring.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
             with contextlib.suppress(Exception):
                 self._sub.undeclare()
+            self.ring.close()
 
 
 class _ZenohToken:
@@ -250,9 +281,11 @@ class Transport(TransportBase):
         """Subscribe into a ``RingChannel(capacity)``, polled by ``drain``."""
         return self._queue(key, capacity, zenoh.handlers.RingChannel)
 
-    def subscriber(self, key: str, capacity: int = 256) -> _ZenohQueue:
-        """Subscribe into a ``FifoChannel(capacity)`` read by a blocking ``recv`` (a receiver thread)."""
-        return self._queue(key, capacity, zenoh.handlers.FifoChannel)
+    def subscriber(self, key: str, capacity: int = 256) -> _ZenohSubscriber:
+        """Subscribe with a callback on Zenoh's RX thread into an ``ArrivalRing(capacity)`` (a
+        receiver thread of the caller's waits on it)."""
+        _check_capacity(capacity)
+        return self._own(_ZenohSubscriber(key, capacity, self.session))
 
     def _queue(self, key: str, capacity: int, handler: Any) -> _ZenohQueue:
         _check_capacity(capacity)
