@@ -310,3 +310,37 @@ def test_max_sample_age_refuses_nonsense_in_one_line_naming_the_field(value: Any
     text = str(info.value)
     assert text.startswith("station.safety.max_sample_age") and "\n" not in text, text
     assert load(SafetyParams, {}, "station.safety").max_sample_age == 0.1
+
+
+@pytest.mark.serial
+def test_a_receive_loop_made_to_raise_holds_both_stations_and_exits_1_with_one_line(
+    tmp_path: Any, memory_stations: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The remote's state receiver raises on its 300th state: it stops, the remote takes and
+    publishes nothing more (holds), its daemon stops with exit 1 and one line naming the receiver,
+    and the local, hearing nothing, holds (watchdog / the token gone)."""
+    from teleop.local_station.station import LocalStation
+    from teleop.remote_station.station import RemoteStation
+
+    seen = {"n": 0}
+    accept = StampedInbox._accept
+
+    def faulty(self: StampedInbox, payload: bytes, t: float, base: float) -> Any:
+        if self._peer_code == LOCAL:  # the remote's inbox
+            seen["n"] += 1
+            if seen["n"] == 300:
+                raise ZeroDivisionError("injected")
+        return accept(self, payload, t, base)
+
+    monkeypatch.setattr(StampedInbox, "_accept", faulty)
+    stations = memory_stations(session="rxfail", lead_s=0.5)
+    local, remote = (stations.daemon(cls, duration=2.0, out=str(tmp_path), chunk_s=0.25)
+                     for cls in (LocalStation, RemoteStation))  # fmt: skip
+    s_local, s_remote = stations.run(local, remote)
+    assert s_remote["exit_code"] == 1 and s_remote["exit_reason"] == "receiver stopped", s_remote["exit_reason"]
+    assert s_remote["failures"] == [
+        "the state receiver (rx:teleop/rxfail/local/state) stopped: ZeroDivisionError: injected; the station holds"
+    ]
+    assert s_remote["link"]["receivers"]["state"]["errors"] == 1
+    assert s_local["coupling"]["mode"] == "holding" and s_local["coupling"]["holds"] >= 1, s_local["coupling"]
+    print({"local_holds": s_local["coupling"]["hold_reasons"], "remote_ticks": s_remote["ticks"]})

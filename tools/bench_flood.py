@@ -9,7 +9,14 @@ the clock key). Per run, from the remote's summary and trace: missed deadlines i
 lateness, refusals per second, genuine samples, overflows, holds, beside an idle probe process over
 the same window; a run without flood comes first. Prints a Markdown table and writes JSON.
 
+``--matrix`` (issue 25) runs instead, beside the probe, forged states on the state key and forged
+PINGs on the clock key from 1, 2 and 4 flooding Zenoh sessions (``--total`` msg/s in all, 20 000 by
+default), and reports for each: the share of the flood window both stations were coupled, the
+largest sample age the remote's age guard let through, what it refused, holds, what the raw rings
+dropped and the budgets shed, CPU, and how long after the flood the pair was coupled again.
+
     python -m teleop.tools.bench_flood --out out/bench-flood [--duration 6] [--rates 5000,20000]
+    python -m teleop.tools.bench_flood --matrix --out out/bench-flood-matrix
 """
 
 from __future__ import annotations
@@ -19,12 +26,14 @@ import json
 import random
 import struct
 import tempfile
+import threading
 import time
 import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.wire import STATE, insecure, state_size
 from teleop.shared.runtime.cli import command_parser
@@ -62,6 +71,79 @@ def payloads(
             if pool:
                 out.append(pool[rng.randrange(len(pool))])
     return out
+
+
+class Flood:
+    """``sessions`` Zenoh sessions, each its own link to ``port`` (and a thread putting its share),
+    together sending ``pool`` at ``rate`` msg/s on ``key`` during [``t_from``, ``t_to``) (monotonic
+    s): :meth:`start`, then :meth:`join` (the sessions close). ``sent``: messages put in all."""
+
+    def __init__(self, key: str, pool: list[bytes], rate: float, sessions: int, *, port: int, session: str) -> None:
+        from teleop.shared.runtime.transport.settings import TransportConfig
+        from teleop.shared.runtime.transport.zenoh_transport import Transport
+
+        self.key, self.pool, self.rate, self.sessions = key, pool, rate, sessions
+        self.transports = [Transport(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",), session=session))
+                           for _ in range(sessions)]  # fmt: skip
+        for t in self.transports:
+            t.open()
+        self.sent = [0] * sessions
+        self.flood_s = 0.0
+        self._threads: list[threading.Thread] = []
+
+    def _run(self, i: int, t_from: float, t_to: float) -> None:
+        pub = self.transports[i].publisher(self.key)
+        pool, share = self.pool, self.rate / self.sessions
+        batch = max(1, int(share / 1000))  # one batch a millisecond
+        time.sleep(max(0.0, t_from - time.perf_counter()))
+        nxt, n = time.perf_counter(), 0
+        while time.perf_counter() < t_to:
+            for _ in range(batch):
+                pub.put(pool[(n + i) % len(pool)])
+                n += 1
+            nxt += batch / share
+            pause = nxt - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
+        self.sent[i] = n
+
+    def start(self, t_from: float, t_to: float) -> Flood:
+        self.flood_s = t_to - t_from
+        self._threads = [threading.Thread(target=self._run, args=(i, t_from, t_to), daemon=True)
+                         for i in range(self.sessions)]  # fmt: skip
+        for th in self._threads:
+            th.start()
+        return self
+
+    def join(self) -> int:
+        for th in self._threads:
+            th.join()
+        for t in self.transports:
+            t.close()
+        return sum(self.sent)
+
+
+def window_figures(trace: dict[str, np.ndarray], side: str, t0: float, t1: float) -> dict[str, Any]:
+    """Of one station's trace in [``t0``, ``t1``) (scenario time, s): the share of its rows coupled,
+    and (s) how long after ``t1`` it was coupled again (0: coupled at ``t1``; None: never by the end)."""
+    t, mode = trace["t_scenario"], trace[f"mode_{side[0]}"]
+    inside = (t >= t0) & (t < t1)
+    coupled = mode == CouplingMode.COUPLED
+    share = float(coupled[inside].mean()) if inside.any() else None
+    after = np.nonzero((t >= t1) & coupled)[0]
+    first_after = (t >= t1).argmax() if (t >= t1).any() else None
+    if not len(after):
+        recouple = None
+    elif first_after is not None and coupled[first_after] and coupled[inside][-1:].all():
+        recouple = 0.0
+    else:
+        recouple = float(t[after[0]] - t1)
+    return {"coupled_share": share, "recoupled_after_s": recouple}
+
+
+def forged_pool(key_kind: str, session: str, rng: random.Random, n: int = 2000) -> list[bytes]:
+    """Forged states (``state``) or forged PINGs (``clock``): right header and length, refused on the MAC."""
+    return payloads("forged" if key_kind == "state" else "ping-forged", session, {}, rng, n)
 
 
 def missed_in_window(trace: dict[str, np.ndarray], t0: float, t1: float, dt: float) -> int:
@@ -151,6 +233,89 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
     }
 
 
+def matrix_run(key_kind: str | None, sessions: int, total: float, *, duration: float, port: int, out: Path,
+               seed: int = 5) -> dict[str, Any]:  # fmt: skip
+    """Both daemons and the probe; unless ``key_kind`` is None, a flood of ``total`` msg/s from
+    ``sessions`` sessions on the local's ``key_kind`` key ("state", "clock") to the remote during
+    [FROM, TO); the pair's figures (see the module doc)."""
+    from teleop.shared.runtime.transport.interface import clock_key, state_key
+
+    session = f"flood{port}"
+    run_dir = out / f"{key_kind or 'none'}-{sessions}"
+    args = demo_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
+                                     "--out", str(run_dir), "--port", str(port), "--session", session])  # fmt: skip
+    local, remote, start_at = start_pair(args)
+    probe = start_probe(duration, start_at, run_dir / "probe")
+    sent, flood = 0, None
+    try:
+        if key_kind is not None:
+            key = (state_key if key_kind == "state" else clock_key)(session, "local")
+            time.sleep(max(0.0, start_at - 1.0 - time.perf_counter()))
+            pool = forged_pool(key_kind, session, random.Random(seed))
+            flood = Flood(key, pool, total, sessions, port=port, session=session).start(start_at + FROM, start_at + TO)
+            sent = flood.join()
+        codes = {side: stop_process(p, start_at + duration + 15) for side, p in (("local", local), ("remote", remote))}
+    finally:
+        for p in (local, remote):
+            if p.poll() is None:
+                p.kill()
+        probe_s = probe_result(probe, run_dir / "probe", 30)
+    return pair_figures(run_dir, FROM, TO) | {"key": key_kind or "none", "sessions": sessions if key_kind else 0,
+                                               "sent_per_s": sent / (TO - FROM), "codes": codes,
+                                               "probe": {"missed_ticks": probe_s.get("missed_ticks"),
+                                                         "lateness_us": probe_s.get("lateness_us")}}  # fmt: skip
+
+
+def pair_figures(run_dir: Path, t0: float, t1: float) -> dict[str, Any]:
+    """From both summaries and traces of a run: each station's coupled share of [t0, t1) and its
+    re-coupling time, and the remote's age guard, refusals, drops, holds, reflexes and CPU."""
+    s = {side: json.loads((run_dir / f"{side}.summary.json").read_text()) for side in ("local", "remote")}
+    traces = {side: load_trace(run_dir / f"{side}.npz") for side in ("local", "remote")}
+    win = {side: window_figures(traces[side], side, t0, t1) for side in ("local", "remote")}
+    r = s["remote"]
+    link = r["link"]
+    shares = [w["coupled_share"] for w in win.values() if w["coupled_share"] is not None]
+    backs = [w["recoupled_after_s"] for w in win.values()]
+    return {
+        "coupled_share": min(shares) if len(shares) == 2 else None,
+        "recoupled_after_s": None if None in backs else max(b for b in backs if b is not None),
+        "window": win,
+        "age_guard": link.get("age_guard", {}),
+        "receivers": link.get("receivers", {}),
+        "rejected_mac": link["rejected_by_reason"].get("mac", 0)
+        + r["auth"]["clock"].get("rejected_by_reason", {}).get("mac", 0),
+        "holds": {side: {k: v for k, v in s[side]["coupling"]["hold_reasons"].items() if v} for side in s},
+        "latched": {side: s[side]["coupling"]["safety"]["latched"] for side in s},
+        "trips": {side: {k: v for k, v in s[side]["coupling"]["safety"]["trips"].items() if v} for side in s},
+        "cpu_percent": {side: s[side]["cpu_percent"] for side in s},
+        "missed_in_flood": missed_in_window(traces["remote"], t0, t1, 1e-3),
+        "exit_codes": {side: s[side]["exit_code"] for side in s},
+    }
+
+
+def matrix_table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| flood (to the remote) | sent/s | coupled share of the flood (min of both) | re-coupled after (s) | largest age used (ms) | too old / no offset | ring dropped / shed | MAC refusals | holds (local; remote) | CPU % (local / remote) | missed (remote) | probe missed / p99 (us) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|",
+    ]  # fmt: skip
+    for r in rows:
+        g, rx = r["age_guard"], r["receivers"]
+        key = r["key"] if r["key"] == "none" else "state" if r["key"] == "state" else "clock"
+        ring = rx.get(key, {}) if key != "none" else {}
+        holds = "; ".join(", ".join(f"{k} {v}" for k, v in h.items()) or "0" for h in r["holds"].values())
+        p = r["probe"]
+        p99 = (p.get("lateness_us") or {}).get("p99")
+        share = r["coupled_share"]
+        lines.append(
+            f"| {r['key']} x {r['sessions']} | {r['sent_per_s']:.0f} | {'-' if share is None else f'{100 * share:.1f} %'} | "
+            f"{r['recoupled_after_s']} | {g.get('max_admitted_age_ms')} | {g.get('too_old_at_arrival')} / {g.get('no_offset')} | "
+            f"{ring.get('ring_dropped', '-')} / {ring.get('shed', '-')} | {r['rejected_mac']} | {holds} | "
+            f"{r['cpu_percent']['local']:.0f} / {r['cpu_percent']['remote']:.0f} | {r['missed_in_flood']} | "
+            f"{p.get('missed_ticks')} / {'-' if p99 is None else f'{p99:.0f}'} |"
+        )  # fmt: skip
+    return "\n".join(lines)
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| flood (to the remote) | sent/s | refused/s | missed deadlines in the 3.5 s flood (of 3500) | lateness p99 (us) | probe missed / p99 (us) | remote CPU % | genuine received | holds |",
@@ -181,6 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rates", default="5000,20000", help="flood rates for garbage and forged (msg/s, comma-separated)")
     p.add_argument("--kinds", default=",".join(KINDS), help=f"kinds to run ({', '.join(KINDS)})")
     p.add_argument("--port", type=int, default=17861, help="TCP port the remote listens on")
+    p.add_argument("--matrix", action="store_true", help="instead: state and clock key, from --sessions flooders")
+    p.add_argument("--sessions", default="1,2,4", help="--matrix: flooding sessions per run (comma-separated)")
+    p.add_argument("--total", type=float, default=20_000.0, help="--matrix: msg/s of all flooding sessions together")
     return p
 
 
@@ -188,6 +356,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-flood-"))
     out.mkdir(parents=True, exist_ok=True)
+    if args.matrix:
+        plan_m: list[tuple[str | None, int]] = [(None, 0)]
+        plan_m += [(k, int(n)) for k in ("state", "clock") for n in args.sessions.split(",") if n]
+        rows_m = []
+        for i, (key, n) in enumerate(plan_m):
+            rows_m.append(matrix_run(key, n, args.total, duration=args.duration, port=args.port + 4 * i, out=out))
+            print(json.dumps(rows_m[-1]), flush=True)
+        (out / "flood-matrix.json").write_text(json.dumps(rows_m, indent=2))
+        print(matrix_table(rows_m))
+        return 0
     rates = [float(r) for r in args.rates.split(",") if r]
     plan: list[tuple[str | None, float]] = [(None, 0.0)]
     plan += [(k, r) for k in args.kinds.split(",") for r in (rates if k in ("garbage", "forged") else rates[-1:])]
