@@ -6,7 +6,10 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
+from subprocess import PIPE
 from typing import Any
 
 import pytest
@@ -22,6 +25,19 @@ from teleop.tools.status import Listener, build_parser, config_from_args
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@dataclass(frozen=True)
+class Done:
+    """A finished ``teleop-status`` run: its exit code and output (as ``subprocess.run`` gives them)."""
+
+    proc: subprocess.Popen[str]
+    stdout: str
+    stderr: str
+
+    @property
+    def returncode(self) -> int:
+        return int(self.proc.returncode)
+
+
 def status_cmd(*argv: str) -> list[str]:
     return [sys.executable, "-m", "teleop.tools.status", *argv]
 
@@ -32,7 +48,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
     """Pair A peer-to-peer (the remote listens), pair B through a teleop-router; one
     teleop-status connected to A's remote and to the router finds all four stations."""
     from teleop.tools.demo import build_parser as demo_parser
-    from teleop.tools.pair import meeting, start_pair, start_router, stop_process
+    from teleop.tools.pair import meeting, send_stop, start_pair, start_router, stop_process
 
     port_a, port_router, duration = free_port(), free_port(), 120.0  # stopped once the queries are done
 
@@ -41,24 +57,41 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
                                           "--port", str(port_a), "--session", session])  # fmt: skip
 
     router = start_router(f"tcp/127.0.0.1:{port_router}", [])
-    procs = []
+    placements = {"pairA": meeting(f"tcp/127.0.0.1:{port_a}", router=False),
+                  "pairB": meeting(f"tcp/127.0.0.1:{port_router}", router=True)}  # fmt: skip
+    pairs: dict[str, Any] = {}
+    procs: list[Any] = []
     try:
-        a = start_pair(args("pairA", tmp_path / "a"), placement=meeting(f"tcp/127.0.0.1:{port_a}", router=False))
-        procs = [a[0], a[1]]  # each pair's processes kept at once: a failing second start must not leave the first
-        b = start_pair(args("pairB", tmp_path / "b"), placement=meeting(f"tcp/127.0.0.1:{port_router}", router=True))
-        procs += [b[0], b[1]]
-        time.sleep(max(0.0, a[2] + 2.0 - time.perf_counter()))  # both pairs ticking for 2 s
-        # The two queries that need the stations alive run inside the pairs' run (they start 2 s
-        # in and take ~2.5 s and ~1 s plus their start-ups: 12.3 s in all once on a loaded VM, past
-        # a 12 s run); the pairs are then stopped (SIGTERM: a clean stop), and the query that
-        # finds nothing needs no station and runs after.
-        listed = subprocess.run(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
-                                           "--json", "--wait", "2.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
-        table = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
-                                          "--count", "2", "--every", "0.5", "--session", "pairB"),
-                               capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        # The two pairs start side by side (each start_pair waits for its own pair's ready lines:
+        # ~2-5 s of imports each, overlapped here); each pair's processes are kept at once, so a
+        # failing start of one never leaves the other running.
+        with ThreadPoolExecutor(2) as pool:  # waits for both starts, also when one fails
+            futures = {s: pool.submit(start_pair, args(s, tmp_path / s[-1].lower()), placement=placements[s])
+                       for s in placements}  # fmt: skip
+        for session, future in futures.items():
+            if future.exception() is None:
+                pairs[session] = future.result()
+                procs += list(pairs[session][:2])
+        for future in futures.values():
+            future.result()  # the first failed start, raised once every started process is in procs
+        a, b = pairs["pairA"], pairs["pairB"]
+        # The two queries that need the stations alive run side by side inside the pairs' run,
+        # from 1 s after the later pair's first tick (their own start-ups, ~1 s, come before they
+        # listen: they see both pairs coupled and each station's status records); the pairs are
+        # then stopped (SIGTERM: a clean stop), and the query that finds nothing needs no station
+        # and runs after.
+        time.sleep(max(0.0, max(a[2], b[2]) + 1.0 - time.perf_counter()))
+        listed_p = subprocess.Popen(status_cmd("--connect", f"tcp/127.0.0.1:{port_a}", "--connect", f"tcp/127.0.0.1:{port_router}",
+                                               "--json", "--wait", "2.5"), stdout=PIPE, stderr=PIPE, text=True, cwd=ROOT)  # fmt: skip
+        table_p = subprocess.Popen(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--watch",
+                                              "--count", "2", "--every", "0.5", "--wait", "1.5", "--session", "pairB"),
+                                   stdout=PIPE, stderr=PIPE, text=True, cwd=ROOT)  # fmt: skip
+        listed = Done(listed_p, *listed_p.communicate(timeout=60))
+        table = Done(table_p, *table_p.communicate(timeout=60))
         alive_until = time.perf_counter()
-        codes = [stop_process(p, time.perf_counter()) for p in procs]
+        for p in procs:  # SIGTERM all four at once: each then writes its trace and summary, side by side
+            send_stop(p)
+        codes = [stop_process(p, time.perf_counter() + 30.0) for p in procs]
         nothing = subprocess.run(status_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{port_router}", "--session",
                                             "nosuch", "--wait", "1.5"), capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
     finally:
@@ -68,7 +101,7 @@ def test_teleop_status_lists_two_pairs_one_through_a_router(tmp_path: Path, free
         router.terminate()
         router.wait(timeout=10)
     assert codes == [0, 0, 0, 0]
-    assert alive_until < a[2] + duration, "the status queries outlasted the pairs: the test proves nothing"
+    assert alive_until < min(a[2], b[2]) + duration, "the status queries outlasted the pairs: the test proves nothing"
     assert listed.returncode == 0, listed.stderr
     assert listed.stdout.count("\n") == 1, listed.stdout  # one JSON document, nothing else on stdout
     rows = json.loads(listed.stdout)["stations"]
