@@ -230,7 +230,8 @@ def test_unknown_profile_is_a_usage_error(tmp_path):
 # A short real soak (two daemons + probe process), through the CLI
 # ------------------------------------------------------------------------------------------
 
-SOAK_SECONDS = 12.0
+SOAK_SECONDS = 8.0  # s: past the coordination warm-up (5 s), >= 8000 samples a direction for the loss figure
+PROGRESS_EVERY = 3.0  # s: --progress-every, so that the short soak logs its progress lines too
 
 
 @pytest.fixture(scope="module")
@@ -238,7 +239,8 @@ def short_soak(tmp_path_factory):
     out = tmp_path_factory.mktemp("soak")
     proc = subprocess.run(
         [sys.executable, "-m", "teleop.tools.soak", "--duration", str(SOAK_SECONDS), "--profile", "jitter-loss",
-         "--out", str(out)],  # its own session; its default port, or a free one when that is taken
+         "--progress-every", str(PROGRESS_EVERY), "--out", str(out)],  # its own session; its default port, or a
+        # free one when that is taken
         cwd=ROOT, capture_output=True, text=True, timeout=SOAK_SECONDS + 90,
     )  # fmt: skip
     return out, proc
@@ -305,7 +307,7 @@ def test_short_soak_writes_a_complete_report(short_soak):
     assert "probe" in checks["lateness_p99"]["note"] and checks["lateness_p99"]["limit"] is not None
     assert "probe" in checks["missed_ticks"]["note"]
     assert checks["transport_latency_p99"]["status"] in ("pass", "fail", "skipped")
-    assert checks["rss_growth"]["status"] == "skipped"  # 20 s < 600 s, and the report says so
+    assert checks["rss_growth"]["status"] == "skipped"  # a short soak < 600 s, and the report says so
     # everything that is not a timing figure holds
     assert {n for n, c in checks.items() if c["status"] == "fail"} <= TIMING_CHECKS, report["failures"]
     assert report["coordination_error_rad"]["max"] < report["thresholds"]["coordination_bound_rad"]
@@ -355,7 +357,8 @@ def test_loss_estimate_spread_grows_with_bursts():
 @pytest.mark.multiprocess
 @pytest.mark.timeout(180)
 def test_the_soak_logs_progress_lines_when_stdout_is_not_a_terminal(short_soak):
-    """Every --progress-every (10 s) a line with both stations' mode and rate, read from their status lines."""
+    """Every --progress-every (10 s by default, PROGRESS_EVERY here) a line with both stations' mode and
+    rate, read from their status lines."""
     from teleop.shared.side import SIDES
 
     out, proc = short_soak
