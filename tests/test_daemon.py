@@ -7,6 +7,9 @@ import json
 import pathlib
 import subprocess
 import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -174,7 +177,12 @@ def test_bad_config_exits_2_naming_the_field(tmp_path):
 @pytest.mark.serial
 @pytest.mark.netns
 @pytest.mark.skipif(netns_unavailable_reason() is not None, reason=str(netns_unavailable_reason()))
-@pytest.mark.parametrize("router", [False, True], ids=["veth", "router-in-third-namespace"])
+@pytest.mark.parametrize(
+    "router",
+    # the router's own path is proven by test_router_carries_a_pair_..., two namespaces by veth: the
+    # two together (a third namespace, ~10 s) is kept for make test-long
+    [pytest.param(False, id="veth"), pytest.param(True, id="router-in-third-namespace", marks=pytest.mark.long)],
+)
 def test_two_hosts_in_network_namespaces(tmp_path, router, free_port):
     port = free_port()
     args = demo_args(tmp_path, port, 5.0)
@@ -218,6 +226,7 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     import time
 
     import psutil
+    from teleop.tools.pair import station_progress
 
     proc = subprocess.Popen([sys.executable, "-m", "teleop.tools.demo", "--duration", "30", "--viewer", "none",
                              "--out", str(tmp_path), "--port", str(free_port())],
@@ -231,7 +240,13 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
                 if "remote_station" in " ".join(child.cmdline()):
                     victim = child
         assert victim is not None, "the demo started no remote daemon"
-        time.sleep(4.0)  # running and coupled
+        # running and coupled: both daemons' latest status or mode line says so (polled, not a fixed sleep)
+        while time.perf_counter() < deadline:
+            modes = {side: st.get("mode") for side, st in station_progress(tmp_path).items()}
+            if modes == {"local": "coupled", "remote": "coupled"}:
+                break
+            time.sleep(0.1)
+        assert modes == {"local": "coupled", "remote": "coupled"}, modes
         victim.send_signal(signal.SIGKILL)
         t_kill = time.perf_counter()
         out, err = proc.communicate(timeout=30)
@@ -254,50 +269,77 @@ def test_demo_stops_the_other_daemon_when_one_dies(tmp_path, free_port):
     )
 
 
-@pytest.mark.serial
-def test_demo_never_couples_with_a_stray_daemon(tmp_path):
-    """A stray teleop-remote holds the default port on the default session: the demo moves to
-    a free port and a session of its own, says so, and the stray never hears from it."""
+@dataclass(frozen=True)
+class StrayRun:
+    """One ``teleop-demo`` (paper-law1, 3 s, no --port, no --session) into a folder holding a copy of
+    the session's Law 2 demo (and a stray chunk), while a stray teleop-remote holds the default port
+    on the default session (``stray`` None when that port was busy before: no stray then)."""
+
+    folder: Path
+    proc: subprocess.CompletedProcess[str]
+    summary: dict[str, Any]
+    stray: dict[str, Any] | None
+
+
+@pytest.fixture(scope="module")
+def stray_rerun(tmp_path_factory: pytest.TempPathFactory, law2_demo_run: Any) -> StrayRun:
+    """Two properties, one demo (each demo costs two daemon start-ups): the demo never couples with
+    a stray daemon, and a second run in a used folder starts from an empty one."""
+    import shutil
+    import time
+
     from teleop.tools.pair import DEFAULT_PORT, port_is_free
 
-    if not port_is_free(DEFAULT_PORT):
-        pytest.skip(f"port {DEFAULT_PORT} is busy on this machine")
-    stray = subprocess.Popen([sys.executable, "-m", "remote_station", "--duration", "25", "--session", "default", "--insecure",
-                              "--out", str(tmp_path / "stray")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
-    try:
-        import time
-
-        deadline = time.perf_counter() + 20.0
-        while port_is_free(DEFAULT_PORT) and time.perf_counter() < deadline:
-            time.sleep(0.2)
-        proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--duration", "3", "--viewer", "none",
-                               "--out", str(tmp_path / "demo")], capture_output=True, text=True, timeout=90)  # fmt: skip
-    finally:
-        stray.send_signal(15)
-        stray.wait(timeout=30)
-    assert proc.returncode == 0, proc.stderr
-    assert f"port {DEFAULT_PORT} is in use" in proc.stderr
-    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
-    assert summary["ok"] and summary["port"] != DEFAULT_PORT and summary["session"].startswith("demo-")
-    assert summary["local"]["link"]["received"] > 1000
-    stray_summary = json.loads((tmp_path / "stray" / "remote.summary.json").read_text())
-    assert stray_summary["link"]["received"] == 0, stray_summary["link"]
-
-
-@pytest.mark.serial
-def test_demo_reruns_into_its_own_folder_without_mixing(tmp_path, free_port, law2_demo_run):
-    """A second run in the same folder starts from an empty one: nothing of the first is left.
-    The first run is a copy of the session's Law 2 demo folder (a whole run's files, its marker too)."""
-    import shutil
-
-    first, port = tmp_path / "run", free_port()
+    tmp = tmp_path_factory.mktemp("stray-rerun")
+    first = tmp / "run"
     assert law2_demo_run.proc.returncode == 0, law2_demo_run.proc.stderr
     shutil.copytree(law2_demo_run.out, first)
     assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law2"
     (first / "local.chunks").mkdir(exist_ok=True)
     (first / "local.chunks" / "999999.npz").write_bytes(b"left over")
-    code, summary = run_demo(demo_args(first, port, 1.5, scenario="paper-law1"))
-    assert code == 0 and summary["scenario"] == "paper-law1"
+    stray = None
+    if port_is_free(DEFAULT_PORT):
+        stray = subprocess.Popen([sys.executable, "-m", "remote_station", "--duration", "25", "--session", "default",
+                                  "--insecure", "--out", str(tmp / "stray")], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        deadline = time.perf_counter() + 20.0
+        while stray is not None and port_is_free(DEFAULT_PORT) and time.perf_counter() < deadline:
+            time.sleep(0.2)
+        proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--scenario", "paper-law1", "--duration", "3",
+                               "--viewer", "none", "--out", str(first)], capture_output=True, text=True, timeout=90)  # fmt: skip
+    finally:
+        if stray is not None:
+            stray.send_signal(15)
+            stray.wait(timeout=30)
+    path = first / "summary.json"
+    summary = json.loads(path.read_text()) if path.exists() else {}
+    stray_summary = None if stray is None else json.loads((tmp / "stray" / "remote.summary.json").read_text())
+    return StrayRun(first, proc, summary, stray_summary)
+
+
+@pytest.mark.serial
+def test_demo_never_couples_with_a_stray_daemon(stray_rerun: StrayRun) -> None:
+    """A stray teleop-remote holds the default port on the default session: the demo moves to
+    a free port and a session of its own, says so, and the stray never hears from it."""
+    from teleop.tools.pair import DEFAULT_PORT
+
+    if stray_rerun.stray is None:
+        pytest.skip(f"port {DEFAULT_PORT} is busy on this machine")
+    proc, summary = stray_rerun.proc, stray_rerun.summary
+    assert proc.returncode == 0, proc.stderr
+    assert f"port {DEFAULT_PORT} is in use" in proc.stderr
+    assert summary["ok"] and summary["port"] != DEFAULT_PORT and summary["session"].startswith("demo-")
+    assert summary["local"]["link"]["received"] > 1000
+    assert stray_rerun.stray["link"]["received"] == 0, stray_rerun.stray["link"]
+
+
+@pytest.mark.serial
+def test_demo_reruns_into_its_own_folder_without_mixing(stray_rerun: StrayRun) -> None:
+    """A second run in the same folder starts from an empty one: nothing of the first is left.
+    The first run is a copy of the session's Law 2 demo folder (a whole run's files, its marker too)."""
+    first = stray_rerun.folder
+    assert stray_rerun.proc.returncode == 0 and stray_rerun.summary["scenario"] == "paper-law1", stray_rerun.proc.stderr
     assert not (first / "local.chunks").exists()
     assert json.loads((first / "local.summary.json").read_text())["scenario"] == "paper-law1"
 
