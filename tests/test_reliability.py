@@ -284,13 +284,15 @@ def test_chunked_trace_of_the_killed_station_loads_minus_its_last_chunk(killed_r
 
 # -- SIGSTOP / SIGCONT ----------------------------------------------------------------------
 
-FREEZE_AT, FREEZE_S, FREEZE_RUN = 3.0, 3.0, 8.0
+# frozen 1.5 s (7x the 0.2 s catch-up bound and 30x link_timeout: the stall shows as one), then 2 s
+# for the recovery (within 1 s) and the speed window after it
+FREEZE_AT, FREEZE_S, FREEZE_RUN = 3.0, 1.5, 6.5
 
 
 @pytest.mark.serial
 @pytest.mark.multiprocess
 def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
-    """The remote station is frozen (SIGSTOP) for 3 s during coupled motion, then resumed."""
+    """The remote station is frozen (SIGSTOP) for FREEZE_S during coupled motion, then resumed."""
     args = pair_args(tmp_path, free_port(), FREEZE_RUN, motion_scenario(tmp_path))
     local, remote, start_at = start_pair(args)
     try:
@@ -334,7 +336,9 @@ def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
 
 # -- flood by a third peer ------------------------------------------------------------------
 
-FLOOD_FROM, FLOOD_TO, FLOOD_RUN, FLOOD_HZ = 2.5, 6.5, 7.5, 1500.0
+# 2.5 s of flood (3750 rounds) from 2 s (the flooder has captured ~2000 genuine states by then to
+# replay), then 1 s of calm to compare the error with
+FLOOD_FROM, FLOOD_TO, FLOOD_RUN, FLOOD_HZ = 2.0, 4.5, 5.5, 1500.0
 FLOOD_ROUNDS = int(FLOOD_HZ * (FLOOD_TO - FLOOD_FROM))  # sent whatever CPU the flooder gets (a count)
 
 
