@@ -186,7 +186,7 @@ class ExplodingLocal(LocalStation):
 @pytest.mark.serial
 def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     stations = memory_stations(session=SESSION)
-    local, remote = pair(stations, ExplodingLocal, RemoteStation, tmp_path, duration=1.5)
+    local, remote = pair(stations, ExplodingLocal, RemoteStation, tmp_path, duration=1.0)
     s_local, s_remote = stations.run(local, remote)
     assert local.exit_code == 1 and s_local["exit_code"] == 1
     assert s_local["exit_reason"] == "tick thread died"
@@ -332,10 +332,10 @@ def test_import_layers_and_no_cycles() -> None:
 def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     """The local's transport closes under it mid-run: its tick cannot publish, it stops, exit 1."""
     stations = memory_stations(session=SESSION)
-    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=2.0)
+    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=1.4)
 
     async def cut() -> None:
-        await asyncio.sleep(max(0.0, stations.start_at + 1.0 - time.perf_counter()))
+        await asyncio.sleep(max(0.0, stations.start_at + 0.6 - time.perf_counter()))
         local.transport.close()
 
     s_local, s_remote, _ = stations.run(local, remote, cut())
@@ -351,12 +351,12 @@ def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path, memory_s
 
 @pytest.fixture
 def full_disk(tmp_path: Path) -> Any:
-    """A 256 KiB tmpfs (root only): a trace of a few seconds does not fit."""
+    """A 64 KiB tmpfs (root only): a trace of a third of a second (~190 bytes a tick) does not fit."""
     import subprocess
 
     mount = tmp_path / "tiny"
     mount.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True).returncode:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)], capture_output=True).returncode:
         pytest.skip("cannot mount a tmpfs here (needs root)")
     try:
         yield mount
@@ -369,7 +369,7 @@ def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: 
     """The local's trace goes to a full disk: writes fail and are counted, the pair stays
     coupled to the end, the local exits 1 naming the cause; the remote's trace is whole."""
     stations = memory_stations(session=SESSION)
-    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=3.0, local_out=full_disk)
+    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=1.5, local_out=full_disk)
     s_local, s_remote = stations.run(local, remote)
     assert local.exit_code == 1 and local.trace_write_errors >= 1
     assert any("No space left" in f for f in local.failures), local.failures
@@ -386,7 +386,7 @@ def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "local_station", "--duration", "2", "--out", str(full_disk),
+    proc = subprocess.run([sys.executable, "-m", "local_station", "--duration", "1", "--out", str(full_disk),
                            "--session", "fulldisk", "--listen", "tcp/127.0.0.1:0", "--insecure"],
                           capture_output=True, text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 1, proc.stderr
@@ -394,32 +394,53 @@ def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     assert '"exit_reason": "duration"' in proc.stdout
 
 
+def catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler installed for ``sig`` now (Linux ``/proc``: SigCgt)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return any(line.startswith("SigCgt:") and int(line.split()[1], 16) >> (sig - 1) & 1 for line in fh)
+    except OSError:
+        return False
+
+
 @pytest.mark.serial
 @pytest.mark.multiprocess
 def test_rearm_reaches_the_running_daemon(tmp_path: Path) -> None:
     """``teleop-local --rearm --session S`` finds the running daemon and signals it (SIGUSR1):
-    the daemon survives, counts the request, and exits 0; with nothing running: one line, 2."""
+    the daemon survives, counts the request, and exits 0; with nothing running: one line, 2.
+    The re-arm goes once the daemon's SIGUSR1 handler is up (``/proc``; before, the signal is
+    ignored on purpose), the daemon then stops on SIGTERM (a clean stop, exit 0): no sleeps."""
     import json
+    import signal
     import subprocess
     import sys
 
     cmd = [sys.executable, "-m", "local_station", "--session", "rearmtest", "--listen", "tcp/127.0.0.1:0", "--insecure"]
-    daemon_proc = subprocess.Popen([*cmd, "--duration", "5", "--out", str(tmp_path)],
+    daemon_proc = subprocess.Popen([*cmd, "--duration", "60", "--out", str(tmp_path)],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    nobody = subprocess.Popen([sys.executable, "-m", "local_station", "--rearm", "--session", "nobody-runs-this"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
-        time.sleep(3.0)  # started, handler installed
+        give_up = time.monotonic() + 60.0
+        while (
+            daemon_proc.poll() is None and not catches(daemon_proc.pid, signal.SIGUSR1) and time.monotonic() < give_up
+        ):
+            time.sleep(0.01)
         sent = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "rearmtest"],
                               capture_output=True, text=True, timeout=30)  # fmt: skip
+        survived = daemon_proc.poll() is None
+        daemon_proc.send_signal(signal.SIGTERM)
         out, err = daemon_proc.communicate(timeout=30)
+        none_out, none_err = nobody.communicate(timeout=30)
     finally:
-        if daemon_proc.poll() is None:
-            daemon_proc.kill()
+        for proc in (daemon_proc, nobody):
+            if proc.poll() is None:
+                proc.kill()
     assert sent.returncode == 0 and f"pid {daemon_proc.pid}" in sent.stdout, sent.stderr
-    assert daemon_proc.returncode == 0, err
-    assert json.loads((tmp_path / "local.summary.json").read_text())["rearm_requests"] == 1
-    none = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "nobody-runs-this"],
-                          capture_output=True, text=True, timeout=30)  # fmt: skip
-    assert none.returncode == 2 and "no running teleop-local" in none.stderr and "Traceback" not in none.stderr
+    assert survived and daemon_proc.returncode == 0, err
+    summary = json.loads((tmp_path / "local.summary.json").read_text())
+    assert summary["rearm_requests"] == 1 and summary["exit_reason"] == "SIGTERM", summary["exit_reason"]
+    assert nobody.returncode == 2 and "no running teleop-local" in none_err and "Traceback" not in none_err, none_err
 
 
 def test_the_repository_stands_alone() -> None:
