@@ -2,7 +2,7 @@
 agreement, with two whole daemons in one process over the in-memory hub (no sockets).
 
 The hostile peer sits on the hub from the start: it reads everything (states, HELLOs with
-their nonces, PINGs and PONGs: the format is public) and, for two seconds of coupled motion,
+their nonces, PINGs and PONGs: the format is public) and, for a second of coupled motion,
 sends all it can make without the pair key, together with every genuine message it captured:
 forged fresh-epoch states, same-epoch states with ``seq + 1000`` and ``2**64 - 1``, wild
 positions, forged HELLOs echoing the genuine nonces, forged PONGs 5 s off, reflected and
@@ -56,7 +56,7 @@ from teleop.shared.side import SIDES
 SESSION = "auth"
 KEY = bytes(range(7, 39))
 AUTH = Authenticator(KEY, SESSION)
-ATTACK_FROM, ATTACK_TO, RUN = 1.2, 3.0, 4.2
+ATTACK_FROM, ATTACK_TO, RUN = 1.0, 2.0, 3.2
 ROUNDS = 150  # the in-process attack: this many rounds, spread over [ATTACK_FROM, ATTACK_TO) (a count, not a rate)
 # what a round puts on a station's state key that is refused on its MAC: forged states (wrong key),
 # a tampered genuine one (a changed body), random bytes behind the right header and length
@@ -309,7 +309,7 @@ def test_no_forged_sample_was_ever_used_and_the_pair_is_never_locked_out(attacke
     assert_never_fooled(attacked["out"], attacked, attacked["hostile"], attacked["attack_to"])
     for side, mode in (("local", "mode_l"), ("remote", "mode_r")):
         trace = load_trace(attacked["out"] / f"{side}.npz")
-        assert np.mean(trace[mode][trace["t_scenario"] >= 1.2] == CouplingMode.COUPLED) >= 0.8, side
+        assert np.mean(trace[mode][trace["t_scenario"] >= ATTACK_FROM] == CouplingMode.COUPLED) >= 0.8, side
 
 
 @pytest.mark.serial
@@ -389,16 +389,16 @@ def test_matching_peers_agree_and_couple(attacked: dict[str, Any]) -> None:
 
 @pytest.mark.serial
 def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path, memory_stations: Any) -> None:
-    """The local stops at 1.2 s; a new local process (new epoch, same key) starts at 1.6 s:
+    """The local stops at 1.0 s; a new local process (new epoch, same key) starts at 1.4 s:
     the remote holds, adopts the new epoch by the redone handshake (the old one is stale
     from then on), and both couple again."""
     stations = memory_stations(session=SESSION, key=KEY, lead_s=0.4)
-    first = daemon(stations, LocalStation, tmp_path / "first", duration=1.2)
-    remote = daemon(stations, RemoteStation, tmp_path, duration=3.5)
-    second = daemon(stations, LocalStation, tmp_path / "second", duration=3.5)
+    first = daemon(stations, LocalStation, tmp_path / "first", duration=1.0)
+    remote = daemon(stations, RemoteStation, tmp_path, duration=3.0)
+    second = daemon(stations, LocalStation, tmp_path / "second", duration=3.0)
 
     async def later() -> Any:
-        await asyncio.sleep(max(0.0, stations.start_at + 1.6 - time.perf_counter()))
+        await asyncio.sleep(max(0.0, stations.start_at + 1.4 - time.perf_counter()))
         return await second.run()
 
     _, s_remote, s_second = stations.run(first, remote, later())
@@ -415,13 +415,13 @@ def test_a_restarted_peer_is_adopted_only_through_the_handshake(tmp_path: Path, 
 def test_daemons_over_zenoh_are_not_fooled_by_a_hostile_peer(tmp_path: Path, free_port: Any) -> None:
     """The real thing: both daemons as processes (``teleop-demo``'s start, a fresh key per
     run, plain TCP on loopback: no TLS, no access rules) and the hostile peer as a third Zenoh
-    peer on the remote's endpoint, for 1.5 s of coupled motion."""
+    peer on the remote's endpoint, for 1 s of coupled motion."""
     from teleop.shared.runtime.transport.settings import TransportConfig
     from teleop.shared.runtime.transport.zenoh_transport import Transport
     from teleop.tools.demo import build_parser
     from teleop.tools.pair import start_pair, stop_process
 
-    port, run_s, attack_from, attack_to = free_port(), 4.5, 1.5, 3.0
+    port, run_s, attack_from, attack_to = free_port(), 3.5, 1.0, 2.0
     session = f"hostile{port}"
     args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(run_s), "--viewer", "none",
                                       "--out", str(tmp_path), "--port", str(port), "--session", session])  # fmt: skip
