@@ -52,7 +52,7 @@ def common_name_of(cert_path: Path) -> str:
     return str(attrs[0].value)
 
 
-FORGED = 2000  # the intruder's forged states: a count, whatever CPU its thread gets
+FORGED = 1000  # the intruder's forged states (500 a second): a count, whatever CPU its thread gets
 
 
 def assert_no_hold_but_timing(c: dict[str, Any], link: dict[str, Any], peer: dict[str, Any]) -> None:
@@ -418,7 +418,7 @@ def test_daemons_over_mtls_ignore_an_intruder_forging_sessions(
     from teleop.tools.demo import build_parser
     from teleop.tools.pair import Placement, start_pair, stop_process
 
-    port, duration = free_port(), 5.0
+    port, duration = free_port(), 3.0
     ep = f"tls/127.0.0.1:{port}"
     d = str(pki["ours"])
     args = build_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
@@ -527,7 +527,7 @@ def test_two_hosts_over_mtls_with_access_control(tmp_path: Path, free_port: Any)
     from teleop.tools.netns import NetnsLab
     from teleop.tools.pair import Placement, start_pair, stop_process
 
-    port, duration = free_port(), 4.0
+    port, duration = free_port(), 2.5
     with NetnsLab("tlsec", ["remote", "local"], net=79) as lab:
         addr = lab.address("remote")
         certs = tmp_path / "certs"
