@@ -107,7 +107,8 @@ def test_a_sigterm_to_teleop_demo_stops_both_daemons(tmp_path: Path, free_port: 
         time.sleep(0.005)
     assert len(daemons) == 2, "the demo never started its two daemons"
     if when == "running":
-        time.sleep(3.0)  # past the agreed start (1.5 s after both were ready): the stations tick
+        start_at = float((out / "pair-start").read_text())  # the agreed start (monotonic s, this clock)
+        time.sleep(max(0.0, start_at + 0.5 - time.perf_counter()))  # past it: the stations tick
     demo.send_signal(signal.SIGTERM)
     if when == "starting, twice":  # a supervisor insisting, or Ctrl-C pressed twice: while it stops them
         time.sleep(0.03)
