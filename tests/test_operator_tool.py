@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import shutil
 import struct
 import subprocess
@@ -168,8 +169,8 @@ def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_p
 
     th = threading.Thread(target=feedback, daemon=True)
     th.start()
-    cmd = " ".join(operator_cmd(port, session, "--keyboard", "--rate", "20", "--step", "0.05"))
-    env = f"cd {ROOT} && PYTHONPATH={ROOT} "
+    cmd = shlex.join(operator_cmd(port, session, "--keyboard", "--rate", "20", "--step", "0.05"))
+    env = f"cd {shlex.quote(str(ROOT))} && PYTHONPATH={shlex.quote(str(ROOT))} "  # a checkout's path may hold spaces
     try:
         subprocess.run(["tmux", "new-session", "-d", "-s", name, "-x", "220", "-y", "10", env + cmd], check=True)
 
