@@ -15,6 +15,7 @@ import json
 import os
 import stat
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -298,9 +299,18 @@ def run_matrix(pki: dict[str, Path], port: int, *, with_acl: bool) -> dict[str, 
             t.close()
 
 
+@pytest.fixture(scope="module")
+def matrices(pki: dict[str, Path], free_port: Any) -> dict[bool, dict[str, Any]]:
+    """The matrix with the access rules and without them (the control experiment), side by side on
+    two ports at once (each mostly sleeps while declarations propagate and messages arrive): ``{with_acl: result}``."""
+    with ThreadPoolExecutor(2) as pool:
+        runs = {acl: pool.submit(run_matrix, pki, free_port(), with_acl=acl) for acl in (True, False)}
+        return {acl: run.result() for acl, run in runs.items()}
+
+
 @pytest.mark.serial
-def test_only_the_paired_station_can_deliver(pki: dict[str, Path], free_port: Any) -> None:
-    r = run_matrix(pki, free_port(), with_acl=True)
+def test_only_the_paired_station_can_deliver(matrices: dict[bool, dict[str, Any]]) -> None:
+    r = matrices[True]
     assert r["delivered"] == {"genuine": 100, "other_ca": 0, "no_cert": 0, "wrong_cn": 0}, r
     assert r["used_epoch"] == r["epochs"]["genuine"] and r["sessions_seen"] == 1
     # another CA or no certificate: refused at the handshake (open() succeeded all the same)
@@ -311,9 +321,9 @@ def test_only_the_paired_station_can_deliver(pki: dict[str, Path], free_port: An
 
 
 @pytest.mark.serial
-def test_without_access_control_the_wrong_name_gets_through(pki: dict[str, Path], free_port: Any) -> None:
+def test_without_access_control_the_wrong_name_gets_through(matrices: dict[bool, dict[str, Any]]) -> None:
     """The control experiment: mTLS alone authenticates the CA, not the station."""
-    r = run_matrix(pki, free_port(), with_acl=False)
+    r = matrices[False]
     assert r["delivered"]["genuine"] == 100 and r["delivered"]["wrong_cn"] == 100
     assert r["delivered"]["other_ca"] == r["delivered"]["no_cert"] == 0
     assert r["leaked"]["wrong_cn"] == 100
