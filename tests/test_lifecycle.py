@@ -27,6 +27,7 @@ from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
 SESSION = "mem"
 REPLAY_ROUNDS = 100  # of 16 captured states each: a count, whatever CPU the replaying thread gets
+PAIR_S, REPLAY_FROM = 3.0, 1.6  # the memory pair's run; the replays from then, 10 ms apart (to 2.6 s)
 AUTH = Authenticator(bytes(range(32)), SESSION)
 
 
@@ -56,25 +57,25 @@ def assert_coupled_but_for_timing(s: dict[str, Any], trace_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def memory_pair(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> dict[str, Any]:
-    """A 3.5 s paper-law2 pair; a third party on the hub replays captured genuine local states
-    to the remote from 2 s on, while another thread hammers both daemons' live snapshots."""
+    """A 3 s paper-law2 pair; a third party on the hub replays captured genuine local states
+    to the remote from 1.6 s on, while another thread hammers both daemons' live snapshots."""
     out = tmp_path_factory.mktemp("memory-pair")
     stations = memory_stations(session=SESSION)
     start_at = stations.start_at
-    local, remote = pair(stations, LocalStation, RemoteStation, out, duration=3.5)
+    local, remote = pair(stations, LocalStation, RemoteStation, out, duration=PAIR_S)
     spy = stations.spy("replayer")
     captured = spy.subscriber(state_key(SESSION, "local"), capacity=100_000)
     replayer = spy.publisher(state_key(SESSION, "local"))
     stats = {"replayed": 0, "snapshots": 0, "errors": []}
     stop = threading.Event()
 
-    def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
+    def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 1.6 s (0.6-1.6 s old)
         # (~1600/s: well within what the receiver handles, so no genuine sample queues behind them)
         time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
         kept = [captured.recv() for _ in range(16)]  # the first 16 from 1 s on (however late the pair began)
         captured.close()
-        for k in range(REPLAY_ROUNDS):  # on a 10 ms grid from 2 s; a starved thread sends late rounds at once
-            time.sleep(max(0.0, start_at + 2.0 + 0.01 * k - time.perf_counter()))
+        for k in range(REPLAY_ROUNDS):  # on a 10 ms grid from 1.6 s; a starved thread sends late rounds at once
+            time.sleep(max(0.0, start_at + REPLAY_FROM + 0.01 * k - time.perf_counter()))
             for payload in kept[:16]:
                 replayer.put(payload)
                 stats["replayed"] += 1
@@ -125,11 +126,15 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
         assert s["clock_offset_us"]["samples"] > 10 and abs(s["clock_offset_us"]["estimate"]) < 2000.0
         trace = load_trace(out / f"{side}.npz")
         assert len(trace["t"]) == s["ticks"] and np.all(np.diff(trace["t_scenario"]) > 0)  # every tick run
-        # the grid: 1 kHz from the agreed start to 3.5 s, or from when the daemon was ready when
+        # the grid: 1 kHz from the agreed start to the end (3 s), or from when the daemon was ready when
         # its start-up (two daemons in one process on a loaded VM) outlasted the lead (late_start_s)
         late = s["late_start_s"]
-        assert abs(s["ticks"] + s["missed_ticks"] - 1000.0 * (3.5 - late)) <= 10, (s["ticks"], s["missed_ticks"], late)
-        assert abs(trace["t_scenario"][0] - late) < 0.01 and trace["t_scenario"][-1] > 3.4
+        assert abs(s["ticks"] + s["missed_ticks"] - 1000.0 * (PAIR_S - late)) <= 10, (
+            s["ticks"],
+            s["missed_ticks"],
+            late,
+        )
+        assert abs(trace["t_scenario"][0] - late) < 0.01 and trace["t_scenario"][-1] > PAIR_S - 0.1
     local = load_trace(out / "local.npz")
     late = local["t_scenario"] > 2.0
     assert np.abs(local["e_l"][late]).max() < 0.1  # coordinated, replays or not
@@ -150,7 +155,7 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     other = memory_pair["local"]["transport_latency_us"]["p99"]
     assert p99 is not None and other is not None
     assert p99 < max(5.0 * other, 5_000.0) and p99 < 100_000.0, (remote["transport_latency_us"], other)
-    assert remote["transport_latency_us"]["max"] < 400_000.0  # a replay here is 0.5-2 s old
+    assert remote["transport_latency_us"]["max"] < 400_000.0  # a replay here is 0.6-1.6 s old
     reasons = remote["coupling"]["hold_reasons"]  # replays cause no hold; only this VM's stalls may
     assert remote["coupling"]["holds"] == reasons["stall"] + reasons["timeout"] + reasons["peer_hold"], remote[
         "coupling"
