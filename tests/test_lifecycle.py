@@ -27,6 +27,7 @@ from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
 SESSION = "mem"
 REPLAY_ROUNDS = 100  # of 16 captured states each: a count, whatever CPU the replaying thread gets
+PAIR_S, REPLAY_FROM = 3.0, 1.6  # the memory pair's run; the replays from then, 10 ms apart (to 2.6 s)
 AUTH = Authenticator(bytes(range(32)), SESSION)
 
 
@@ -56,27 +57,27 @@ def assert_coupled_but_for_timing(s: dict[str, Any], trace_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def memory_pair(tmp_path_factory: pytest.TempPathFactory, memory_stations: Any) -> dict[str, Any]:
-    """A 3.5 s paper-law2 pair; a third party on the hub replays captured genuine local states
-    to the remote from 2 s on, while another thread hammers both daemons' live snapshots."""
+    """A 3 s paper-law2 pair; a third party on the hub replays captured genuine local states
+    to the remote from 1.6 s on, while another thread hammers both daemons' live snapshots."""
     out = tmp_path_factory.mktemp("memory-pair")
     stations = memory_stations(session=SESSION)
     start_at = stations.start_at
-    local, remote = pair(stations, LocalStation, RemoteStation, out, duration=3.5)
+    local, remote = pair(stations, LocalStation, RemoteStation, out, duration=PAIR_S)
     spy = stations.spy("replayer")
     captured = spy.subscriber(state_key(SESSION, "local"), capacity=100_000)
     replayer = spy.publisher(state_key(SESSION, "local"))
     stats = {"replayed": 0, "snapshots": 0, "errors": []}
     stop = threading.Event()
 
-    def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 2 s
+    def replay() -> None:  # genuine messages, captured in [1, 1.5) s, sent again from 1.6 s (0.6-1.6 s old)
         # (~1600/s: well within what the receiver handles, so no genuine sample queues behind them)
         time.sleep(max(0.0, start_at + 1.0 - time.perf_counter()))
         kept: list[bytes] = []  # the first 16 from 1 s on (however late the pair began)
         while len(kept) < 16 and captured.ring.wait(5.0):
             kept += [payload for _, payload in captured.ring.take()]
         captured.close()
-        for k in range(REPLAY_ROUNDS):  # on a 10 ms grid from 2 s; a starved thread sends late rounds at once
-            time.sleep(max(0.0, start_at + 2.0 + 0.01 * k - time.perf_counter()))
+        for k in range(REPLAY_ROUNDS):  # on a 10 ms grid from 1.6 s; a starved thread sends late rounds at once
+            time.sleep(max(0.0, start_at + REPLAY_FROM + 0.01 * k - time.perf_counter()))
             for payload in kept[:16]:
                 replayer.put(payload)
                 stats["replayed"] += 1
@@ -127,11 +128,15 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
         assert s["clock_offset_us"]["samples"] > 10 and abs(s["clock_offset_us"]["estimate"]) < 2000.0
         trace = load_trace(out / f"{side}.npz")
         assert len(trace["t"]) == s["ticks"] and np.all(np.diff(trace["t_scenario"]) > 0)  # every tick run
-        # the grid: 1 kHz from the agreed start to 3.5 s, or from when the daemon was ready when
+        # the grid: 1 kHz from the agreed start to the end (3 s), or from when the daemon was ready when
         # its start-up (two daemons in one process on a loaded VM) outlasted the lead (late_start_s)
         late = s["late_start_s"]
-        assert abs(s["ticks"] + s["missed_ticks"] - 1000.0 * (3.5 - late)) <= 10, (s["ticks"], s["missed_ticks"], late)
-        assert abs(trace["t_scenario"][0] - late) < 0.01 and trace["t_scenario"][-1] > 3.4
+        assert abs(s["ticks"] + s["missed_ticks"] - 1000.0 * (PAIR_S - late)) <= 10, (
+            s["ticks"],
+            s["missed_ticks"],
+            late,
+        )
+        assert abs(trace["t_scenario"][0] - late) < 0.01 and trace["t_scenario"][-1] > PAIR_S - 0.1
     local = load_trace(out / "local.npz")
     late = local["t_scenario"] > 2.0
     assert np.abs(local["e_l"][late]).max() < 0.1  # coordinated, replays or not
@@ -153,7 +158,7 @@ def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[s
     other = memory_pair["local"]["transport_latency_us"]["p99"]
     assert p99 is not None and other is not None
     assert p99 < max(5.0 * other, 5_000.0) and p99 < 100_000.0, (remote["transport_latency_us"], other)
-    assert remote["transport_latency_us"]["max"] < 400_000.0  # a replay here is 0.5-2 s old
+    assert remote["transport_latency_us"]["max"] < 400_000.0  # a replay here is 0.6-1.6 s old
     reasons = remote["coupling"]["hold_reasons"]  # replays cause no hold; only this VM's stalls may
     assert remote["coupling"]["holds"] == reasons["stall"] + reasons["timeout"] + reasons["peer_hold"], remote[
         "coupling"
@@ -189,7 +194,7 @@ class ExplodingLocal(LocalStation):
 @pytest.mark.serial
 def test_a_tick_thread_that_dies_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     stations = memory_stations(session=SESSION)
-    local, remote = pair(stations, ExplodingLocal, RemoteStation, tmp_path, duration=1.5)
+    local, remote = pair(stations, ExplodingLocal, RemoteStation, tmp_path, duration=1.0)
     s_local, s_remote = stations.run(local, remote)
     assert local.exit_code == 1 and s_local["exit_code"] == 1
     assert s_local["exit_reason"] == "tick thread died"
@@ -338,10 +343,10 @@ def test_import_layers_and_no_cycles() -> None:
 def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path, memory_stations: Any) -> None:
     """The local's transport closes under it mid-run: its tick cannot publish, it stops, exit 1."""
     stations = memory_stations(session=SESSION)
-    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=2.0)
+    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=1.4)
 
     async def cut() -> None:
-        await asyncio.sleep(max(0.0, stations.start_at + 1.0 - time.perf_counter()))
+        await asyncio.sleep(max(0.0, stations.start_at + 0.6 - time.perf_counter()))
         local.transport.close()
 
     s_local, s_remote, _ = stations.run(local, remote, cut())
@@ -357,12 +362,12 @@ def test_a_lost_transport_is_a_failure_with_exit_code_1(tmp_path: Path, memory_s
 
 @pytest.fixture
 def full_disk(tmp_path: Path) -> Any:
-    """A 256 KiB tmpfs (root only): a trace of a few seconds does not fit."""
+    """A 64 KiB tmpfs (root only): a trace of a third of a second (~190 bytes a tick) does not fit."""
     import subprocess
 
     mount = tmp_path / "tiny"
     mount.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True).returncode:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)], capture_output=True).returncode:
         pytest.skip("cannot mount a tmpfs here (needs root)")
     try:
         yield mount
@@ -375,7 +380,7 @@ def test_a_full_disk_never_stops_control_and_exits_1(tmp_path: Path, full_disk: 
     """The local's trace goes to a full disk: writes fail and are counted, the pair stays
     coupled to the end, the local exits 1 naming the cause; the remote's trace is whole."""
     stations = memory_stations(session=SESSION)
-    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=3.0, local_out=full_disk)
+    local, remote = pair(stations, LocalStation, RemoteStation, tmp_path, duration=1.5, local_out=full_disk)
     s_local, s_remote = stations.run(local, remote)
     assert local.exit_code == 1 and local.trace_write_errors >= 1
     assert any("No space left" in f for f in local.failures), local.failures
@@ -392,7 +397,7 @@ def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "local_station", "--duration", "2", "--out", str(full_disk),
+    proc = subprocess.run([sys.executable, "-m", "local_station", "--duration", "1", "--out", str(full_disk),
                            "--session", "fulldisk", "--listen", "tcp/127.0.0.1:0", "--insecure"],
                           capture_output=True, text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 1, proc.stderr
@@ -400,32 +405,53 @@ def test_a_full_disk_exits_1_through_the_command_line(full_disk: Path) -> None:
     assert '"exit_reason": "duration"' in proc.stdout
 
 
+def catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler installed for ``sig`` now (Linux ``/proc``: SigCgt)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return any(line.startswith("SigCgt:") and int(line.split()[1], 16) >> (sig - 1) & 1 for line in fh)
+    except OSError:
+        return False
+
+
 @pytest.mark.serial
 @pytest.mark.multiprocess
 def test_rearm_reaches_the_running_daemon(tmp_path: Path) -> None:
     """``teleop-local --rearm --session S`` finds the running daemon and signals it (SIGUSR1):
-    the daemon survives, counts the request, and exits 0; with nothing running: one line, 2."""
+    the daemon survives, counts the request, and exits 0; with nothing running: one line, 2.
+    The re-arm goes once the daemon's SIGUSR1 handler is up (``/proc``; before, the signal is
+    ignored on purpose), the daemon then stops on SIGTERM (a clean stop, exit 0): no sleeps."""
     import json
+    import signal
     import subprocess
     import sys
 
     cmd = [sys.executable, "-m", "local_station", "--session", "rearmtest", "--listen", "tcp/127.0.0.1:0", "--insecure"]
-    daemon_proc = subprocess.Popen([*cmd, "--duration", "5", "--out", str(tmp_path)],
+    daemon_proc = subprocess.Popen([*cmd, "--duration", "60", "--out", str(tmp_path)],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    nobody = subprocess.Popen([sys.executable, "-m", "local_station", "--rearm", "--session", "nobody-runs-this"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
-        time.sleep(3.0)  # started, handler installed
+        give_up = time.monotonic() + 60.0
+        while (
+            daemon_proc.poll() is None and not catches(daemon_proc.pid, signal.SIGUSR1) and time.monotonic() < give_up
+        ):
+            time.sleep(0.01)
         sent = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "rearmtest"],
                               capture_output=True, text=True, timeout=30)  # fmt: skip
+        survived = daemon_proc.poll() is None
+        daemon_proc.send_signal(signal.SIGTERM)
         out, err = daemon_proc.communicate(timeout=30)
+        none_out, none_err = nobody.communicate(timeout=30)
     finally:
-        if daemon_proc.poll() is None:
-            daemon_proc.kill()
+        for proc in (daemon_proc, nobody):
+            if proc.poll() is None:
+                proc.kill()
     assert sent.returncode == 0 and f"pid {daemon_proc.pid}" in sent.stdout, sent.stderr
-    assert daemon_proc.returncode == 0, err
-    assert json.loads((tmp_path / "local.summary.json").read_text())["rearm_requests"] == 1
-    none = subprocess.run([sys.executable, "-m", "local_station", "--rearm", "--session", "nobody-runs-this"],
-                          capture_output=True, text=True, timeout=30)  # fmt: skip
-    assert none.returncode == 2 and "no running teleop-local" in none.stderr and "Traceback" not in none.stderr
+    assert survived and daemon_proc.returncode == 0, err
+    summary = json.loads((tmp_path / "local.summary.json").read_text())
+    assert summary["rearm_requests"] == 1 and summary["exit_reason"] == "SIGTERM", summary["exit_reason"]
+    assert nobody.returncode == 2 and "no running teleop-local" in none_err and "Traceback" not in none_err, none_err
 
 
 def test_the_repository_stands_alone() -> None:
