@@ -36,6 +36,7 @@ from teleop.shared.protocol.wire import (
     REMOTE,
     STATE,
     U64_MAX,
+    VERSION,
     Agreement,
     Authenticator,
     ClockMsg,
@@ -176,7 +177,9 @@ class Hostile:
             self.put("garbage", to, rng.randbytes(rng.randrange(0, 130)))
             self.put("clock_garbage", to, rng.randbytes(rng.randrange(0, 130)))
             self.put(
-                "right_length_garbage", to, b"TLOP" + bytes((2, STATE, code, 2)) + rng.randbytes(state_size(2) - 8)
+                "right_length_garbage",
+                to,
+                b"TLOP" + bytes((VERSION, STATE, code, 2)) + rng.randbytes(state_size(2) - 8),
             )
 
     def close(self) -> None:
@@ -356,22 +359,17 @@ def test_peers_that_disagree_or_hold_another_key_never_couple(
         assert s["agreement"]["ok"] is False and s["agreement"]["mismatch"] == ["rate"], s["agreement"]
     for s, peer in zip(
         summaries[:4], (law_r, law_l, rate_r, rate_l), strict=True
-    ):  # authentic, of an epoch never adopted
+    ):  # never adopted: no run key, so neither sends a state (v3; before, each was "unpaired" here)
         assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0, s["link"]
-        assert 50 <= s["link"]["unpaired"] <= peer["egress"]["released"], (s["link"], peer["egress"])
+        assert s["link"]["unpaired"] == 0 and peer["egress"]["released"] > 50, (s["link"], peer["egress"])
         assert not s["auth"]["peer_adopted"] and s["exit_code"] == 1
         assert any("disagrees on" in f and "refusing to couple" in f for f in s["failures"]), s["failures"]
     for s, peer in ((key_l, key_r), (key_r, key_l)):  # another pair's key: nothing verifies, nothing is adopted
         assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
         assert s["agreement"]["ok"] is None
-        # every state the peer's egress released and this station heard was refused by its MAC, and
-        # nothing else was: the count is the peer's output (it runs slower when six daemons share
-        # one GIL on two cores), never a rate
-        mac = s["link"]["rejected_by_reason"].get("mac", 0)
-        assert s["link"]["rejected_by_reason"] == {"mac": mac} and 50 <= mac <= peer["egress"]["released"], (
-            s["link"],
-            peer["egress"],
-        )
+        # every HELLO the peer sent was refused by its MAC; with no run key neither sends a state
+        mac = s["auth"]["clock"]["rejected_by_reason"].get("mac", 0)
+        assert s["link"]["rejected_by_reason"] == {} and mac >= 10, (s["link"], s["auth"]["clock"])
     err = capsys.readouterr().err.splitlines()
     lines = [line for line in err if "disagrees on" in line]
     assert len(lines) == 4, err  # one line on each station's stderr
@@ -494,8 +492,8 @@ def test_a_receiver_handles_at_most_its_budget_and_the_buffer_sheds_the_rest() -
     sender.open()
     receiver.open()
     key = state_key(SESSION, "local")
-    inbox = StampedInbox(receiver.subscriber(key, capacity=2000), time.perf_counter, 256, auth=AUTH, peer_code=LOCAL,
-                         session=lambda: SessionView(5, frozenset()), budget_hz=2000.0)  # fmt: skip
+    inbox = StampedInbox(receiver.subscriber(key, capacity=2000), time.perf_counter, 256, peer_code=LOCAL,
+                         session=lambda: SessionView(5, frozenset(), AUTH), budget_hz=2000.0)  # fmt: skip
     pub = sender.publisher(key)
     forged = [
         encode_state(StateMsg(LOCAL, 5, k + 1, 1.0, 1.0, (0.0, 0.0), (0.0, 0.0)), insecure(SESSION))

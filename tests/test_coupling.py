@@ -481,8 +481,8 @@ def test_the_transport_receiver_refuses_a_state_of_the_wrong_dof() -> None:
     sender.open()
     receiver.open()
     key = state_key("dof-test", "local")
-    inbox = StampedInbox(receiver.subscriber(key, capacity=16), time.perf_counter, 16, auth=auth, peer_code=LOCAL,
-                         session=lambda: SessionView(5, frozenset()), dof=2)  # fmt: skip
+    inbox = StampedInbox(receiver.subscriber(key, capacity=16), time.perf_counter, 16, peer_code=LOCAL,
+                         session=lambda: SessionView(5, frozenset(), auth), dof=2)  # fmt: skip
     pub = sender.publisher(key)
     try:
         pub.put(encode_state(StateMsg(LOCAL, 5, 1, 1.0, 1.0, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0)), auth))

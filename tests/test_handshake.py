@@ -144,10 +144,17 @@ def test_a_peer_that_disagrees_is_refused_by_both_and_the_field_is_named(field: 
 def test_answers_are_rate_limited_per_epoch_and_overall() -> None:
     a = Handshake(LOCAL, new_epoch(), AGREE, reply_interval_s=0.005, reply_rate_hz=100.0, reply_burst=5)
     answered = 0
-    for k in range(1000):  # a key holder sending fresh HELLOs 1000 times in 0.1 s, 10 epochs
+    for k in range(1000):  # a key holder sending fresh HELLOs 1000 times in 0.1 s, 10 epochs, none echoing us
         m = HelloMsg(REMOTE, 1000 + k % 10, k + 1, b"n" * 16, 0, bytes(16), False, AGREE)
         answered += a.on_hello(m, k * 1e-4) is not None
-    assert answered <= 5 + 100 * 0.1 + 1 and a.counters["rate_limited"] >= 1000 - answered - 10
+    assert answered == 5 and a.counters["rate_limited"] == 5  # once per epoch at most, within the burst
+    assert a.counters["unproven"] == 1000 and a.mismatch == () and a.peer_agreement is None
+    b = Handshake(LOCAL, new_epoch(), AGREE, reply_interval_s=0.005, reply_rate_hz=100.0, reply_burst=5)
+    answered = 0
+    for k in range(1000):  # proven but never "adopted": answered every 5 ms at most, within the bucket
+        m = HelloMsg(REMOTE, 1000, k + 1, b"n" * 16, b.epoch, b.nonce, False, AGREE)
+        answered += b.on_hello(m, k * 1e-4) is not None
+    assert answered <= 5 + 100 * 0.1 + 1 and b.counters["rate_limited"] == 1000 - answered
 
 
 def test_agreement_of_the_paper_scenarios() -> None:

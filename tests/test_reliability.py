@@ -41,7 +41,7 @@ from teleop.shared.core.trace import load_trace
 from teleop.shared.protocol.channel import DelayLine
 from teleop.shared.protocol.delay import ConstantDelay, JitterDelay
 from teleop.shared.protocol.loss import BernoulliLoss
-from teleop.shared.protocol.wire import LOCAL, STATE, StateMsg, decode, encode_state, insecure, state_size
+from teleop.shared.protocol.wire import LOCAL, STATE, VERSION, StateMsg, decode, encode_state, insecure, state_size
 from teleop.tools.demo import build_parser
 from teleop.tools.pair import daemon_command, meeting, start_pair, stop_process
 
@@ -385,7 +385,7 @@ class Flooder:
         if kind == "random":
             return kind, rng.randbytes(rng.randrange(0, 120))
         if kind == "crc_ok_garbage":  # right header and length, random body, tagged with the public key
-            body = b"TLOP" + bytes((2, STATE, 0 if side == "local" else 1, 2)) + rng.randbytes(state_size(2) - 24)
+            body = b"TLOP" + bytes((VERSION, STATE, 0 if side == "local" else 1, 2)) + rng.randbytes(state_size(2) - 24)
             return kind, body + self.public.tag(body)
         genuine = rng.choice(own[:-50] or own)  # at least ~50 ms old when possible
         if kind == "truncated":

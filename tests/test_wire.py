@@ -86,7 +86,7 @@ def test_layout_is_as_documented() -> None:
     raw = encode_state(msg)
     assert len(raw) == 90
     assert raw[:4] == b"TLOP"
-    assert raw[4:8] == bytes((2, STATE, REMOTE, 2))
+    assert raw[4:8] == bytes((wire.VERSION, STATE, REMOTE, 2))
     assert struct.unpack_from("<QQdd", raw, 8) == (EPOCH, msg.seq, msg.t_sample, msg.t_release)
     assert raw[40:42] == bytes((3, 2))  # mode, hold reason
     assert struct.unpack_from("<4d", raw, 42) == msg.q + msg.dq
@@ -201,7 +201,7 @@ def plausible_garbage(draw: st.DrawFn) -> bytes:
     """Buffers with a valid header (and often a valid CRC) but arbitrary contents."""
     kind = draw(st.sampled_from([STATE, PING, PONG, HELLO, 0, 5, 255]))
     dof = draw(st.integers(0, 9))
-    head = b"TLOP" + bytes((draw(st.sampled_from([2, 2, 2, 0, 1, 3])), kind, draw(st.sampled_from([0, 1, 2])), dof))
+    head = b"TLOP" + bytes((draw(st.sampled_from([3, 3, 3, 0, 2, 4])), kind, draw(st.sampled_from([0, 1, 2])), dof))
     n = draw(st.sampled_from([state_size(max(dof, 1)), CLOCK_SIZE, HELLO_SIZE, draw(st.integers(0, 200))]))
     body = head + draw(st.binary(min_size=max(0, n - 24), max_size=max(0, n - 24)))
     if draw(st.booleans()):  # a valid tag (public key): the value checks behind the MAC are fuzzed too
@@ -274,7 +274,8 @@ def test_header_reasons() -> None:
     raw = encode_state(make_state(2))
     assert reason_of(b"XXXX" + raw[4:]) == "magic"
     assert reason_of(reencode(raw[:4] + bytes((1,)) + raw[5:])) == "version"
-    assert reason_of(reencode(raw[:4] + bytes((3,)) + raw[5:])) == "version"
+    assert reason_of(reencode(raw[:4] + bytes((2,)) + raw[5:])) == "version"  # the previous release
+    assert reason_of(reencode(raw[:4] + bytes((4,)) + raw[5:])) == "version"
     assert reason_of(reencode(raw[:5] + bytes((9,)) + raw[6:])) == "kind"
     assert reason_of(reencode(raw[:6] + bytes((2,)) + raw[7:])) == "side"
     assert reason_of(reencode(raw[:7] + bytes((0,)) + raw[8:])) == "dof"
@@ -304,7 +305,7 @@ def tamper_state(msg: StateMsg, **kw: object) -> bytes:
     head = struct.pack(
         f"<4sBBBBQQddBB{2 * len(q)}d",
         b"TLOP",
-        2,
+        wire.VERSION,
         STATE,
         f["side"],
         len(q),

@@ -3,12 +3,18 @@ to its questions. Sans-I/O: no clock reads, no sockets, times passed in (seconds
 docs/SECURITY.md tells the threats and the measures.
 
 :class:`Handshake`: a station adopts the peer's epoch only when an authentic HELLO of that
-epoch echoes this station's own epoch and nonce (its sender holds the key *now*) and agrees on
-every field of the :class:`~teleop.shared.protocol.wire.Agreement` (else the differing fields are
-named in :attr:`Handshake.mismatch`). A restarted peer is adopted only by the same proof; the
-epoch it replaces is stale for good. A's beacon -> B answers, echoing A's nonce -> A adopts B
-and answers -> B adopts A. Answers are rate limited; a HELLO whose counter is not above the
-last one of its epoch is a replay, dropped unanswered.
+epoch echoes this station's own epoch and nonce (its sender holds the key *now* and heard this
+process) and agrees on every field of the :class:`~teleop.shared.protocol.wire.Agreement` (else the
+differing fields are named in :attr:`Handshake.mismatch`). Only such *proven* HELLOs count for the
+agreement and its failure: one that does not echo us (a first beacon, or a replay of another run)
+changes neither, and is answered once per epoch at most. A HELLO's counter is its sender's wall
+clock (us): one sent before this process started (``not_before_us``, its start less the clocks'
+skew) is of an earlier run, dropped unanswered (``old``). A restarted peer is adopted only by the
+same proof; the epoch it replaces is stale for good. A's beacon -> B answers, echoing A's nonce ->
+A adopts B and answers -> B adopts A. On adoption both derive the per-run key from both epochs and
+nonces (:meth:`~teleop.shared.protocol.wire.Authenticator.for_run`, :attr:`SessionView.run_auth`).
+Answers are rate limited; a HELLO whose counter is not above the last one of its epoch is a replay,
+dropped unanswered.
 
 :class:`ClockExchange`: a PONG is used only if it echoes this station's epoch and the ``seq``
 and ``t0`` of a PING still waiting; PINGs are answered only for the adopted peer epoch, with a
@@ -24,7 +30,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.protocol.wire import NONCE_SIZE, PING, PONG, Agreement, ClockMsg, HelloMsg, new_nonce
+from teleop.shared.protocol.wire import (
+    LOCAL,
+    NONCE_SIZE,
+    PING,
+    PONG,
+    Agreement,
+    Authenticator,
+    ClockMsg,
+    HelloMsg,
+    new_nonce,
+)
 
 NO_NONCE = bytes(NONCE_SIZE)
 
@@ -92,10 +108,13 @@ class SessionView:
 
     peer_epoch: int = 0  # the peer's adopted epoch (0: none yet); only its states are let through
     stale: frozenset[int] = field(default_factory=frozenset)  # the peer's replaced epochs: never again
+    run_auth: Authenticator | None = None  # this run's key (states, PING, PONG); None before adoption
 
 
 HANDSHAKE_COUNTERS = (
     "received",
+    "old",
+    "unproven",
     "adopted",
     "replaced",
     "stale",
@@ -118,19 +137,24 @@ class Handshake:
         epoch: this process's epoch.
         agreement: what this station runs.
         nonce: this process's challenge (random by default).
-        reply_interval_s: at most one answer per peer epoch in this time [s].
+        auth: the pair's session authenticator, for the per-run key (None: no ``run_auth``).
+        not_before_us: HELLOs whose counter (the sender's wall clock, us) is below this are of an
+            earlier run: dropped unanswered (0: no such check).
+        reply_interval_s: at most one answer per proven peer epoch in this time [s].
         reply_rate_hz, reply_burst: overall answer budget (token bucket).
         memory: peer epochs whose last HELLO counter is remembered.
     """
 
     def __init__(self, side_code: int, epoch: int, agreement: Agreement, *, nonce: bytes | None = None,
-                 reply_interval_s: float = 0.005, reply_rate_hz: float = 200.0, reply_burst: float = 20.0,
+                 auth: Authenticator | None = None, not_before_us: int = 0, reply_interval_s: float = 0.005, reply_rate_hz: float = 200.0, reply_burst: float = 20.0,
                  memory: int = 64) -> None:  # fmt: skip
         self.side_code = side_code
         self.peer_code = 1 - side_code
         self.epoch = epoch
         self.agreement = agreement
         self.nonce = nonce if nonce is not None else new_nonce()
+        self.auth = auth
+        self.not_before_us = not_before_us
         self.reply_interval_s = reply_interval_s
         self.memory = memory
         self.view = SessionView()
@@ -143,31 +167,36 @@ class Handshake:
         self._candidates: OrderedDict[int, tuple[int, bytes]] = OrderedDict()  # epoch -> (HELLO seq, nonce)
         self._last_reply: OrderedDict[int, float] = OrderedDict()
         self._bucket = TokenBucket(reply_rate_hz, reply_burst)
-        self._latest = 0  # the most recent agreeing candidate epoch
+        self._latest = 0  # the most recent candidate epoch (our beacons echo it until one is adopted)
 
     @property
     def peer_epoch(self) -> int:
         """The adopted peer epoch, 0 before the first proof."""
         return self.view.peer_epoch
 
-    def _hello(self, echo_epoch: int, echo_nonce: bytes) -> HelloMsg:
-        self._seq += 1
+    def _hello(self, echo_epoch: int, echo_nonce: bytes, wall_s: float) -> HelloMsg:
+        self._seq = max(self._seq + 1, int(wall_s * 1e6))  # the wall clock [us], strictly increasing
         adopted = echo_epoch != 0 and echo_epoch == self.view.peer_epoch
         return HelloMsg(
             self.side_code, self.epoch, self._seq, self.nonce, echo_epoch, echo_nonce, adopted, self.agreement
         )
 
-    def beacon(self) -> HelloMsg:
-        """The periodic HELLO: it answers the adopted peer (or the latest agreeing candidate)."""
+    def beacon(self, wall_s: float = 0.0) -> HelloMsg:
+        """The periodic HELLO sent at wall-clock ``wall_s`` [s]: it answers the adopted peer (or the
+        latest candidate)."""
         echo = self.view.peer_epoch or self._latest
         known = self._candidates.get(echo)
-        return self._hello(echo, known[1]) if known is not None else self._hello(0, NO_NONCE)
+        return self._hello(echo, known[1], wall_s) if known is not None else self._hello(0, NO_NONCE, wall_s)
 
-    def on_hello(self, msg: HelloMsg, t: float) -> HelloMsg | None:
-        """Book an authenticated HELLO received at ``t`` [s]; returns the answer to send now, if any."""
+    def on_hello(self, msg: HelloMsg, t: float, wall_s: float = 0.0) -> HelloMsg | None:
+        """Book an authenticated HELLO received at ``t`` [s] (wall clock ``wall_s`` [s], for the
+        answer's counter); returns the answer to send now, if any."""
         c = self.counters
         if msg.side != self.peer_code:
             c["side"] += 1
+            return None
+        if msg.seq < self.not_before_us:  # sent before this process existed: a recording
+            c["old"] += 1
             return None
         if msg.epoch in self.view.stale:
             c["stale"] += 1
@@ -177,6 +206,24 @@ class Handshake:
             c["replayed"] += 1
             return None
         c["received"] += 1
+        self._remember(msg)
+        if not (msg.echo_epoch == self.epoch and msg.echo_nonce == self.nonce):
+            # Not proof of anything (a first beacon, or a replay of another run): neither the agreement
+            # nor its failure; answered once per epoch, so a first beacon gets its echo.
+            c["unproven"] += 1
+            return self._answer(msg, t, wall_s) if known is None else None
+        self.peer_agreement = msg.agreement
+        self.mismatch = tuple(self.agreement.mismatch(msg.agreement))
+        if self.mismatch:  # never adopted; our beacons echo it, so the peer sees the mismatch proven too
+            c["disagree"] += 1
+            return None
+        if msg.epoch != self.view.peer_epoch:
+            self._adopt(msg, t)
+        self.peer_adopted_us = msg.adopted
+        return None if msg.adopted else self._answer(msg, t, wall_s)  # adopted: both sides are done
+
+    def _remember(self, msg: HelloMsg) -> None:
+        """Keep ``msg``'s epoch as a candidate (its counter and nonce), the adopted one never forgotten."""
         self._candidates[msg.epoch] = (msg.seq, msg.nonce)
         self._candidates.move_to_end(msg.epoch)
         while len(self._candidates) > self.memory:
@@ -185,34 +232,34 @@ class Handshake:
                 self._candidates.move_to_end(oldest)
                 continue
             del self._candidates[oldest]
-        self.peer_agreement = msg.agreement
-        self.mismatch = tuple(self.agreement.mismatch(msg.agreement))
-        if self.mismatch:  # never adopted; the peer reads ours in our beacons and refuses too
-            c["disagree"] += 1
-            return None
         self._latest = msg.epoch
-        proven = msg.echo_epoch == self.epoch and msg.echo_nonce == self.nonce
-        if proven and msg.epoch != self.view.peer_epoch:
-            old = self.view.peer_epoch
-            self.view = SessionView(msg.epoch, self.view.stale | {old} if old else self.view.stale)
-            self.adopted_at = t
-            c["adopted"] += 1
-            if old:
-                c["replaced"] += 1
-        if msg.epoch == self.view.peer_epoch:
-            self.peer_adopted_us = proven and msg.adopted
-        if proven and msg.adopted:
-            return None  # both sides have adopted each other
+
+    def _adopt(self, msg: HelloMsg, t: float) -> None:
+        """Adopt ``msg``'s epoch (proven, agreeing): the one it replaces goes stale; the run key is derived."""
+        old = self.view.peer_epoch
+        run_auth = None
+        if self.auth is not None:
+            ours, theirs = (self.epoch, self.nonce), (msg.epoch, msg.nonce)
+            local, remote = (ours, theirs) if self.side_code == LOCAL else (theirs, ours)
+            run_auth = self.auth.for_run(local, remote)
+        self.view = SessionView(msg.epoch, self.view.stale | {old} if old else self.view.stale, run_auth)
+        self.adopted_at = t
+        self.counters["adopted"] += 1
+        if old:
+            self.counters["replaced"] += 1
+
+    def _answer(self, msg: HelloMsg, t: float, wall_s: float) -> HelloMsg | None:
+        """The answer echoing ``msg``, within the budgets (per epoch, overall)."""
         last = self._last_reply.get(msg.epoch)
         if (last is not None and t - last < self.reply_interval_s) or not self._bucket.take(t):
-            c["rate_limited"] += 1
+            self.counters["rate_limited"] += 1
             return None
         self._last_reply[msg.epoch] = t
         self._last_reply.move_to_end(msg.epoch)
         while len(self._last_reply) > self.memory:
             self._last_reply.popitem(last=False)
-        c["replies"] += 1
-        return self._hello(msg.epoch, msg.nonce)
+        self.counters["replies"] += 1
+        return self._hello(msg.epoch, msg.nonce, wall_s)
 
 
 CLOCK_COUNTERS = ("pings", "matched", "unmatched", "answered", "unpaired", "replayed", "rate_limited", "side")

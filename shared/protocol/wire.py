@@ -1,15 +1,16 @@
-"""The wire message (version 2): a fixed little-endian ``struct`` layout with a MAC trailer.
+"""The wire message (version 3): a fixed little-endian ``struct`` layout with a MAC trailer.
 
 Layout (all little-endian, no padding)::
 
     offset size  field
     0      4     magic      b"TLOP"
-    4      1     version    u8, = VERSION (2); a message of another version is refused ("version")
+    4      1     version    u8, = VERSION (3); a message of another version is refused ("version")
     5      1     kind       u8, STATE=1, PING=2, PONG=3, HELLO=4
     6      1     side       u8, LOCAL=0, REMOTE=1 (the sender)
     7      1     dof        u8, 1..7 for STATE and HELLO, 0 for PING/PONG
     8      8     epoch      u64, random per sender process (new_epoch()), nonzero
-    16     8     seq        u64, per-epoch sequence number (STATE, PING: the sender's; PONG: echoed)
+    16     8     seq        u64, per-epoch sequence number (STATE, PING: the sender's; PONG: echoed;
+                            HELLO: the sender's wall clock at sending [us], strictly increasing)
     STATE (total 58 + 16 * dof bytes; 90 for two joints):
     24     8     t_sample   f64, sender clock when q/dq were sampled [s]
     32     8     t_release  f64, sender clock when the message left the sender [s]
@@ -31,11 +32,14 @@ Layout (all little-endian, no padding)::
     81     8     law        digest of the law and its gains    }  mismatch can be named)
     89     8     rate       f64 tick rate [Hz]
     97     8     origin     f64 agreed time origin [s] (0.0 when flag bit 1 is clear)
-    last   16    mac        keyed BLAKE2b-128 over every byte before it (:class:`Authenticator`)
+    last   16    mac        keyed BLAKE2b-128 over every byte before it (:class:`Authenticator`): a HELLO
+                            under the pair's session key, STATE, PING and PONG under the per-run key
+                            both stations derive once the handshake adopted each other
+                            (:meth:`Authenticator.for_run`), so nothing of an earlier run verifies
 
 Times are on the sender's monotonic clock, in ``[0, MAX_TIME_S]`` (1e9 s, ~31 years of
 uptime; the Unix epoch is not). The MAC key is derived from the pair's key and the session name
-(:class:`Authenticator`); ``--insecure`` tags with the public :data:`INSECURE` key, which only
+(:class:`Authenticator`), and per run from both stations' epochs and nonces; ``--insecure`` tags with the public :data:`INSECURE` key, which only
 catches corruption. :func:`screen` checks length, header bytes and MAC without building
 anything; :func:`decode` also validates every value and raises only :class:`DecodeError`. The
 encoders apply the same checks (``ValueError``), so whatever is encoded decodes.
@@ -55,7 +59,7 @@ from typing import Any, Final, NoReturn
 from teleop.shared.side import Side
 
 MAGIC: Final = b"TLOP"
-VERSION: Final = 2
+VERSION: Final = 3  # 3: the per-run key, HELLO seq = wall-clock us (2: one key for every run)
 
 STATE: Final = 1
 PING: Final = 2
@@ -103,25 +107,46 @@ assert len(INSECURE_KEY) == KEY_SIZE
 class Authenticator:
     """Tags and checks messages with keyed BLAKE2b (16-byte tags), one MAC key per pair and session:
     ``BLAKE2b-256(session, key=pair_key, person="teleop-mac-v2")``. Immutable: any thread may call
-    :meth:`tag` / :meth:`check` (~0.8 us for a 90-byte message).
+    :meth:`tag` / :meth:`check` (~0.8 us for a 90-byte message). :meth:`for_run` gives the per-run
+    authenticator of one handshake; :meth:`derived` the one of a key derived one way from this one.
 
     Args:
-        pair_key: the pair's secret, :data:`KEY_SIZE` (32) bytes.
+        pair_key: the pair's secret (or a key derived from it), :data:`KEY_SIZE` (32) bytes.
         session: the session (pair) name the daemons run under.
-        secure: False only for the public :data:`INSECURE_KEY` (``--insecure``).
+        secure: False only for the public :data:`INSECURE_KEY` (``--insecure``) and keys derived from it.
     """
 
-    __slots__ = ("_base", "secure", "session")
+    __slots__ = ("_base", "_key", "_mac_key", "secure", "session")
 
     def __init__(self, pair_key: bytes, session: str = "", *, secure: bool = True) -> None:
         if not isinstance(pair_key, bytes) or len(pair_key) != KEY_SIZE:
             raise ValueError(f"a pair key is {KEY_SIZE} bytes")
         if secure and pair_key == INSECURE_KEY:
             raise ValueError("the public insecure key cannot be a pair key")
-        mac_key = hashlib.blake2b(session.encode(), key=pair_key, digest_size=32, person=b"teleop-mac-v2").digest()
-        self._base = hashlib.blake2b(key=mac_key, digest_size=MAC_SIZE)
+        self._key = pair_key
+        self._mac_key = hashlib.blake2b(
+            session.encode(), key=pair_key, digest_size=32, person=b"teleop-mac-v2"
+        ).digest()
+        self._base = hashlib.blake2b(key=self._mac_key, digest_size=MAC_SIZE)
         self.secure = secure
         self.session = session
+
+    def derived(self, purpose: str) -> Authenticator:
+        """The authenticator of :func:`derive_key` (``purpose``: "operator", "status") of this key, same session."""
+        return Authenticator(derive_key(self._key, purpose), self.session, secure=self.secure)
+
+    def for_run(self, local: tuple[int, bytes], remote: tuple[int, bytes]) -> Authenticator:
+        """The per-run authenticator of one handshake: its MAC key is ``BLAKE2b-256(local epoch, nonce,
+        remote epoch, nonce; key = this session's MAC key, person "teleop-run-v3")``, the same on both
+        stations; ``local`` / ``remote``: each side's ``(epoch, nonce)``. States, PINGs and PONGs of
+        another run (another epoch or nonce on either side) fail it."""
+        run = hashlib.blake2b(_RUN_ID.pack(local[0], local[1], remote[0], remote[1]), key=self._mac_key,
+                              digest_size=32, person=b"teleop-run-v3").digest()  # fmt: skip
+        out: Authenticator = object.__new__(Authenticator)
+        out._key, out._mac_key = self._key, run
+        out._base = hashlib.blake2b(key=run, digest_size=MAC_SIZE)
+        out.secure, out.session = self.secure, self.session
+        return out
 
     def tag(self, body: bytes) -> bytes:
         """The 16-byte tag of ``body`` (every byte of a message before its tag)."""
@@ -139,6 +164,37 @@ class Authenticator:
 
     def __repr__(self) -> str:  # never the key
         return f"Authenticator(session={self.session!r}, secure={self.secure})"
+
+
+_RUN_ID: Final = struct.Struct("<Q16sQ16s")
+DERIVED_PURPOSES: Final = ("operator", "status")
+
+
+def derive_key(key: bytes, purpose: str) -> bytes:
+    """A key derived one way from ``key`` for ``purpose`` (:data:`DERIVED_PURPOSES`):
+    ``BLAKE2b-256(purpose, key=key, person="teleop-derive-v1")``. The chain is pair key -> operator
+    key -> status key: whoever holds one can derive the next, never the one before."""
+    if purpose not in DERIVED_PURPOSES:
+        raise ValueError(f"purpose {purpose!r} not in {DERIVED_PURPOSES}")
+    return hashlib.blake2b(purpose.encode(), key=key, digest_size=32, person=b"teleop-derive-v1").digest()
+
+
+def seal(payload: bytes, auth: Authenticator, key_expr: str) -> bytes:
+    """``payload`` (a JSON document: a set-point, status record, feedback) with the 16-byte tag of
+    ``key_expr`` (the Zenoh key it is put on) and the payload appended: a record cannot move keys."""
+    return payload + auth.tag(key_expr.encode() + b"\0" + payload)
+
+
+def unseal(data: bytes, auth: Authenticator | None, key_expr: str) -> bytes | None:
+    """The payload of a :func:`seal`-ed message, or None when its tag fails ``auth`` (or it is too
+    short). ``auth`` None: the payload unverified (a console given no key)."""
+    if len(data) <= MAC_SIZE:
+        return None
+    payload = data[:-MAC_SIZE]
+    if auth is None:
+        return payload
+    ok = hmac.compare_digest(auth.tag(key_expr.encode() + b"\0" + payload), data[-MAC_SIZE:])
+    return payload if ok else None
 
 
 def insecure(session: str = "") -> Authenticator:
@@ -450,7 +506,7 @@ def _header_problem(data: bytes) -> tuple[str, str] | None:
         return "magic", f"magic {bytes(data[0:4])!r} != {MAGIC!r}"
     version = data[4]
     if version != VERSION:
-        return "version", f"version {version} != {VERSION}"
+        return "version", f"version {version} != {VERSION} (a teleop of another release: run the same on both stations)"
     kind = data[5]
     side = data[6]
     dof = data[7]

@@ -144,15 +144,14 @@ class TickWork:
             # Stamp the release when the sample really goes to the network (after this tick's
             # step), so one-way latency is the network's and the emulated delay error includes
             # what the sender's own tick adds.
-            publish, auth = net.publish, self.auth
+            # Under this run's key (none before the handshake: the peer could not check it, nothing is sent).
+            publish, auth = net.publish, net.run_auth()
             now = self.clock()
             for m, d in zip(record.outbox, record.configured_delays, strict=True):
                 released = max(now, m.t_sample)
-                publish(
-                    encode_state(
-                        make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold), auth
-                    )
-                )
+                if auth is not None:
+                    state = make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold)
+                    publish(encode_state(state, auth))
                 self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
         if k % self.settings.trace_decimation == 0:
             rows = self._rows

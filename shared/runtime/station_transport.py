@@ -2,7 +2,8 @@
 
 Over any transport (Zenoh, or the tests' in-memory hub), every message tagged and checked under the
 pair's :class:`~teleop.shared.protocol.wire.Authenticator`: the peer's states (screened before
-anything is built, only of the epoch the handshake adopted, stamped on arrival: :class:`StampedInbox`),
+anything is built, under the per-run key, only of the epoch the handshake adopted, stamped on arrival:
+:class:`StampedInbox`),
 this station's states, the handshake and clock exchange (:class:`SessionLink`), liveliness, the
 status record, and on a local station driven from outside the operator's set-points (:class:`RawInbox`)
 and feedback. See docs/SECURITY.md.
@@ -29,6 +30,7 @@ from typing import Any
 from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
 from teleop.shared.protocol.handshake import ClockExchange, Handshake, SessionView
 from teleop.shared.protocol.wire import (
+    HELLO,
     PING,
     PONG,
     SCREEN_REASONS,
@@ -63,6 +65,9 @@ STATE_BUDGET_HZ = 10_000.0
 """Most state-key messages a receiver thread handles per second (the peer sends 1000)."""
 CLOCK_BUDGET_HZ = 2_000.0
 """Most clock-key messages (HELLO, PING, PONG) handled per second (the peer sends ~60)."""
+HELLO_CLOCK_SKEW_S = 2.0
+"""How far the two hosts' wall clocks may differ [s]: a HELLO sent (by its counter) more than this
+before this process started is of an earlier run, dropped unanswered (docs/SECURITY.md)."""
 
 
 class RxBudget:
@@ -173,16 +178,16 @@ class RawInbox:
 
 
 class StampedInbox(RawInbox):
-    """The peer's states: each payload screened (length, header bytes, MAC: nothing built before),
-    decoded, and queued only if a state of the peer's side, of the scenario's ``dof`` and of the
-    epoch the handshake adopted (``session()``). The rest is counted: by reason in ``rejected``,
-    ``unpaired`` (an authentic state of an epoch not adopted) or ``stale_epoch`` (a replaced epoch).
+    """The peer's states: each payload screened (length, header bytes, MAC under the run key of
+    ``session()``: nothing built before), decoded, and queued only if a state of the peer's side, of the
+    scenario's ``dof`` and of the epoch the handshake adopted. The rest is counted: by reason in
+    ``rejected`` (``mac``: forged, or of another run), ``unpaired`` (before any adoption, or an
+    authentic state of an epoch not adopted) or ``stale_epoch`` (a replaced epoch).
     """
 
     def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *,
-                 auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
+                 peer_code: int, session: Callable[[], SessionView],
                  budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None) -> None:  # fmt: skip
-        self._auth = auth
         self._peer_code = peer_code
         self._dof = dof
         self._session = session
@@ -192,7 +197,11 @@ class StampedInbox(RawInbox):
         super().__init__(subscriber, clock, capacity, budget_hz)
 
     def _accept(self, payload: bytes, t: float) -> StateMsg | None:
-        msg = screen_and_decode(payload, self._auth, self.rejected)
+        view = self._session()
+        if view.run_auth is None:  # nothing adopted: no key to check it with, nothing to use it for
+            self.unpaired += 1
+            return None
+        msg = screen_and_decode(payload, view.run_auth, self.rejected)
         if msg is None:
             return None
         if type(msg) is not StateMsg:
@@ -202,7 +211,6 @@ class StampedInbox(RawInbox):
         elif self._dof is not None and len(msg.q) != self._dof:
             reason = "dof"
         else:
-            view = self._session()
             if msg.epoch == view.peer_epoch:
                 return msg
             if msg.epoch in view.stale:
@@ -217,9 +225,9 @@ class StampedInbox(RawInbox):
 class SessionLink(RawInbox):
     """The handshake and the clock exchange with the peer, on the clock keys: ``clock-tx`` sends a
     HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` (the receiver
-    thread of this :class:`RawInbox`, which queues nothing) screens what arrives, answers HELLOs and
-    PINGs, and adds each PONG matching a PING of ours to the offset estimator (``peer_clock -
-    own_clock``, s)."""
+    thread of this :class:`RawInbox`, which queues nothing) screens what arrives (HELLOs under the
+    pair's key, PINGs and PONGs under the run key), answers HELLOs and PINGs, and adds each PONG
+    matching a PING of ours to the offset estimator (``peer_clock - own_clock``, s)."""
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, clock: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
@@ -227,7 +235,9 @@ class SessionLink(RawInbox):
         self.clock = clock
         self.period = 1.0 / rate_hz
         self.auth = auth
-        self.handshake = Handshake(code, epoch, agreement)
+        self.wall = time.time  # the wall clock (s): HELLO counters, and "older than this process"
+        self.handshake = Handshake(code, epoch, agreement, auth=auth,
+                                   not_before_us=int((self.wall() - HELLO_CLOCK_SKEW_S) * 1e6))  # fmt: skip
         self.exchange = ClockExchange(code, epoch, answer_rate_hz=max(100.0, 5.0 * rate_hz))
         self.estimator = OffsetEstimator(window=64, keep=8)
         self._lock = threading.Lock()  # handshake, exchange, estimator
@@ -248,12 +258,13 @@ class SessionLink(RawInbox):
         while True:
             t0 = self.clock()
             with self._lock:
-                hello = self.handshake.beacon()
-                ping = self.exchange.ping(t0) if self.handshake.peer_epoch and t0 >= 0.0 else None
+                hello = self.handshake.beacon(self.wall())
+                run_auth = self.handshake.view.run_auth
+                ping = self.exchange.ping(t0) if run_auth is not None and t0 >= 0.0 else None
             try:  # the wire refuses t < 0: station time starts at the agreed origin
                 self._pub.put(encode_hello(hello, auth))
-                if ping is not None:
-                    self._pub.put(encode_clock(ping, auth))
+                if ping is not None and run_auth is not None:
+                    self._pub.put(encode_clock(ping, run_auth))
             except TransportClosedError:
                 return
             if self._stop.wait(self.period):
@@ -261,13 +272,20 @@ class SessionLink(RawInbox):
 
     def _accept(self, payload: bytes, t_arrival: float) -> None:
         auth = self.auth
+        if len(payload) > 5 and payload[5] != HELLO:  # a PING or PONG: under the run key, once there is one
+            run_auth = self.handshake.view.run_auth
+            if run_auth is None:
+                with self._lock:
+                    self.exchange.counters["unpaired"] += 1
+                return None
+            auth = run_auth
         msg = screen_and_decode(payload, auth, self.rejected)
         if msg is None:
             return None
         reply: bytes | None = None
         if isinstance(msg, HelloMsg):
             with self._lock:
-                answer = self.handshake.on_hello(msg, t_arrival)
+                answer = self.handshake.on_hello(msg, t_arrival, self.wall())
             reply = None if answer is None else encode_hello(answer, auth)
         elif isinstance(msg, ClockMsg) and msg.kind == PING:
             if t_arrival < 0.0:
@@ -375,7 +393,7 @@ class StationTransport:
                 agreement=self.agreement,
             )  # fmt: skip
             self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), 4 * self.inbox_capacity),
-                                       self.clock, self.inbox_capacity, auth=self.auth,
+                                       self.clock, self.inbox_capacity,
                                        peer_code=Side(self.peer).code, session=self._clock_sync.session,
                                        dof=self.agreement.dof)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
@@ -394,6 +412,10 @@ class StationTransport:
         """The peer's states let through since the last call, with arrival times (s)."""
         assert self._inbox is not None, "open() first"
         return self._inbox.drain()
+
+    def run_auth(self) -> Authenticator | None:
+        """This run's key for the states this station sends (None before the handshake: nothing to send)."""
+        return None if self._clock_sync is None else self._clock_sync.session().run_auth
 
     def publish(self, payload: bytes) -> None:
         """Send one of this station's state messages (never blocks; dropped under congestion)."""
