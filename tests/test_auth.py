@@ -364,7 +364,7 @@ def test_peers_that_disagree_or_hold_another_key_never_couple(
         assert s["link"]["unpaired"] == 0 and peer["egress"]["released"] > 50, (s["link"], peer["egress"])
         assert not s["auth"]["peer_adopted"] and s["exit_code"] == 1
         assert any("disagrees on" in f and "refusing to couple" in f for f in s["failures"]), s["failures"]
-    for s, peer in ((key_l, key_r), (key_r, key_l)):  # another pair's key: nothing verifies, nothing is adopted
+    for s in (key_l, key_r):  # another pair's key: nothing verifies, nothing is adopted
         assert s["coupling"]["mode"] == "waiting" and s["link"]["received"] == 0 and not s["auth"]["peer_adopted"]
         assert s["agreement"]["ok"] is None
         # every HELLO the peer sent was refused by its MAC; with no run key neither sends a state
