@@ -55,11 +55,11 @@ class LocalStation(Station):
         self.operator_input = operator
 
     def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True, rearm: bool = False,
-             operator_inbox: Sequence[tuple[float, bytes]] = ()) -> StepResult:  # fmt: skip
-        """:meth:`teleop.shared.core.station.Station.step`, with the operator's set-points that arrived
-        (``(t_arrival, payload)``, station time) booked first when the operator is external."""
+             operator_inbox: Sequence[tuple[float, JointVec]] = ()) -> StepResult:  # fmt: skip
+        """:meth:`teleop.shared.core.station.Station.step`, with the operator's ready set-points that
+        arrived (``(t_arrival, q)``, station time s, rad) booked first when the operator is external."""
         if operator_inbox and self.operator_input is not None:
-            self.operator_input.receive(operator_inbox, self.plant.q)
+            self.operator_input.receive(operator_inbox)
         return super().step(t, inbox, peer_alive=peer_alive, rearm=rearm)
 
     def _extra(self, t: float, q: JointVec, dq: JointVec, s: JointVec) -> tuple[JointVec, JointVec | None]:

@@ -19,6 +19,7 @@ from teleop.shared.core.operator_input import (
     ExternalOperator,
     OperatorInputParams,
     SetpointError,
+    SetpointGate,
     encode_setpoint,
     inverse_kinematics,
     parse_setpoint,
@@ -26,6 +27,8 @@ from teleop.shared.core.operator_input import (
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
+from teleop.shared.model.chain import JointVec
+from teleop.shared.protocol.wire import Authenticator, seal
 from teleop.shared.runtime.status import Console
 from teleop.shared.runtime.transport.interface import operator_key
 
@@ -75,6 +78,26 @@ delay = { kind = "constant", seconds = 0.01 }
 [channel.remote_to_local]
 delay = { kind = "constant", seconds = 0.01 }
 """
+
+
+OP_AUTH = Authenticator(bytes(range(32)), "op").derived("operator")
+SETPOINT_KEY = operator_key("op", "setpoint")
+
+
+def sealed(payload: bytes, auth: Authenticator = OP_AUTH) -> bytes:
+    """A set-point payload as teleop-operator sends it: sealed with the operator key for its key."""
+    return seal(payload, auth, SETPOINT_KEY)
+
+
+def gated(params: OperatorInputParams, arms: Any, q0: JointVec | None = None) -> ExternalOperator:
+    """An operator with its receiving-side gate (under :data:`OP_AUTH`)."""
+    return ExternalOperator(params, SetpointGate(params, arms, auth=OP_AUTH, key_expr=SETPOINT_KEY, q0=q0))
+
+
+def feed(op: ExternalOperator, items: list[tuple[float, bytes]], wall: float) -> int:
+    """What the daemon's receiver and tick do: each payload through the gate (at wall clock ``wall``), then the ready ones."""
+    assert op.gate is not None
+    return op.receive([(t, q) for t, data in items if (q := op.gate.offer(data, t, wall)) is not None])
 
 
 def test_setpoints_are_checked_and_refused_with_a_reason() -> None:
@@ -131,15 +154,16 @@ def test_inverse_kinematics_of_a_redundant_chain_continues_the_pose(name: str) -
 
 
 def test_staleness_holds_the_last_setpoint_then_releases() -> None:
-    op = ExternalOperator(OperatorInputParams("zenoh", stale_after=0.2, release_after=1.0), {"remote": REMOTE_ARM})
+    op = gated(OperatorInputParams("zenoh", stale_after=0.2, release_after=1.0), {"remote": REMOTE_ARM}, (1.1, 0.9))
     assert op.target(0.0) is None and op.state == "missing"
-    assert op.receive([(1.0, encode_setpoint(100.0, q=(0.5, 1.0))), (1.0, b"junk"),
-                       (1.0, encode_setpoint(99.0, q=(3.0, 3.0)))], (1.1, 0.9)) == 1  # fmt: skip
-    assert op.rejected_by_reason == {"json": 1} and op.out_of_order == 1
+    assert feed(op, [(1.0, sealed(encode_setpoint(100.0, q=(0.5, 1.0)))), (1.0, sealed(b"junk")),
+                     (1.0, sealed(encode_setpoint(99.0, q=(3.0, 3.0))))], 100.0) == 1  # fmt: skip
+    stats = op.stats()
+    assert stats["rejected_by_reason"] == {"json": 1} and stats["out_of_order"] == 1
     assert op.target(1.1) == (0.5, 1.0) and op.state == "live"
     assert op.target(1.25) == (0.5, 1.0) and op.state == "holding"
     assert op.target(2.05) is None and op.state == "released"
-    op.receive([(2.1, encode_setpoint(101.0, x=(1.2, 0.3)))], (1.1, 0.9))
+    feed(op, [(2.1, sealed(encode_setpoint(101.0, x=(1.2, 0.3))))], 101.0)
     assert op.state == "released" and op.target(2.1) is not None and op.state == "live"
     assert op.transitions == {"missing": 0, "live": 2, "holding": 1, "released": 1}
     with pytest.raises(ConfigError, match="release_after: must be > stale_after"):
@@ -151,16 +175,16 @@ def test_a_joint_setpoint_of_the_wrong_length_for_the_arm_is_refused() -> None:
     from teleop.shared.model.chain import ChainModel
 
     arm3 = ChainModel.uniform_links(length=(0.3, 0.2, 0.1), mass=(0.3, 0.2, 0.1), inertia=(0.01, 0.01, 0.01))
-    op = ExternalOperator(OperatorInputParams("zenoh"), {"local": arm3, "remote": arm3})
-    assert op.receive([(1.0, encode_setpoint(1.0, q=(0.5, 1.0)))], (0.0, 0.0, 0.0)) == 0
-    assert op.rejected_by_reason == {"q": 1}
-    assert op.receive([(1.0, encode_setpoint(2.0, q=(0.5, 1.0, -0.2)))], (0.0, 0.0, 0.0)) == 1
+    op = gated(OperatorInputParams("zenoh"), {"local": arm3, "remote": arm3}, (0.0, 0.0, 0.0))
+    assert feed(op, [(1.0, sealed(encode_setpoint(1.0, q=(0.5, 1.0))))], 1.0) == 0
+    assert op.stats()["rejected_by_reason"] == {"q": 1}
+    assert feed(op, [(1.0, sealed(encode_setpoint(2.0, q=(0.5, 1.0, -0.2))))], 2.0) == 1
     assert op.target(1.0) == (0.5, 1.0, -0.2)
-    assert op.receive([(1.1, encode_setpoint(3.0, x=(0.3, 0.1)))], (0.0, 0.0, 0.0)) == 1  # the walk from the pose
+    assert feed(op, [(1.1, sealed(encode_setpoint(3.0, x=(0.3, 0.1))))], 3.0) == 1  # the walk from the last set-point
     q = op.target(1.1)
     assert q is not None and np.allclose(end_effector(arm3, np.asarray(q)), (0.3, 0.1), atol=1e-6)
-    assert op.receive([(1.2, encode_setpoint(4.0, x=(0.7, 0.0)))], (0.0, 0.0, 0.0)) == 0  # beyond 0.6 m
-    assert op.rejected_by_reason == {"q": 1, "unreachable": 1}
+    assert feed(op, [(1.2, sealed(encode_setpoint(4.0, x=(0.7, 0.0))))], 4.0) == 0  # beyond 0.6 m
+    assert op.stats()["rejected_by_reason"] == {"q": 1, "unreachable": 1}
     with pytest.raises(ConfigError, match="must be one of scripted, zenoh"):
         load(OperatorInputParams, {"source": "mouse"}, "station.operator")
 
@@ -172,14 +196,12 @@ def test_the_station_takes_setpoints_as_an_input_of_its_step(tmp_path: Path) -> 
     sc_path.write_text(WALL_SCENARIO)
     sc = load_scenario(str(sc_path))
     station = LocalStation.from_scenario(sc, epoch=5)
-    station.use_external_operator(
-        ExternalOperator(OperatorInputParams("zenoh"), {"remote": sc.remote.arm, "local": sc.local.arm})
-    )
+    station.use_external_operator(ExternalOperator(OperatorInputParams("zenoh")))
     target_q = (0.5, 1.3)
     rows = []
     for k in range(1500):
         t = k * sc.dt
-        inbox = [(t, encode_setpoint(t, q=target_q))] if k < 300 else []
+        inbox = [(t, target_q)] if k < 300 else []  # ready set-points (the receiving side's gate checked them)
         rows.append(station.step(t, [], operator_inbox=inbox).row)
     names = [n for n, w in station.schema for _ in range(w)]
     at = {name: names.index(name) for name in names}
@@ -230,20 +252,23 @@ def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(
     last set-point for 0.2 s, then releases the spring."""
     target = (0.55, 0.9)  # m, remote base frame: 0.3 m beyond the wall, within reach (|x| = 1.05 m)
 
+    stations = memory_stations(session="op")
+    auth = stations.auth.derived("operator")  # the operator key of the pair's
+
     def publish(pub: Any, start_at: float) -> None:
         time.sleep(max(0.0, start_at + 0.3 - time.perf_counter()))
         k = 0
         while time.perf_counter() < start_at + 2.3:
             k += 1
             now = time.time()
-            pub.put(encode_setpoint(now, x=target, seq=k))
+            pub.put(sealed(encode_setpoint(now, x=target, seq=k), auth))
             if k % 10 == 0:
-                pub.put(b"{not json")
-                pub.put(encode_setpoint(now - 5.0, q=(3.0, 3.0)))  # older than the last: out of order, dropped
-                pub.put(encode_setpoint(now + 1e-6, x=(3.0, 3.0)))  # out of reach: refused
+                pub.put(sealed(b"{not json", auth))
+                pub.put(sealed(encode_setpoint(now - 0.5, q=(3.0, 3.0)), auth))  # older than the last: out of order
+                pub.put(sealed(encode_setpoint(now + 1e-6, x=(3.0, 3.0)), auth))  # out of reach: refused
             time.sleep(0.02)
 
-    r = wall_pair(memory_stations(session="op"), tmp_path, publish, duration=3.6)
+    r = wall_pair(stations, tmp_path, publish, duration=3.6)
     s_local, s_remote = r["local"], r["remote"]
     assert s_local["exit_code"] == 0 and s_remote["exit_code"] == 0, (s_local["failures"], s_remote["failures"])
     op = s_local["operator"]
@@ -273,5 +298,8 @@ def test_an_external_operator_drives_the_master_into_the_wall_then_lets_go(
     # the operator heard back: the felt torque (tau_l), the mode, its own state
     import json
 
-    fb = [json.loads(p) for p in r["feedback"]]
+    from teleop.shared.protocol.wire import unseal
+
+    status_auth = auth.derived("status")  # feedback is sealed under the status key
+    fb = [json.loads(unseal(p, status_auth, operator_key("op", "feedback")) or b"") for p in r["feedback"]]
     assert len(fb) > 30 and any(f["operator"] == "live" and f["tau"] is not None and f["mode"] == "coupled" for f in fb)

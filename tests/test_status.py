@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 from teleop.local_station.station import LocalStation
 from teleop.remote_station.station import RemoteStation
+from teleop.shared.protocol.wire import Authenticator, seal
 from teleop.shared.runtime.daemon import StationDaemon
 from teleop.shared.runtime.status import (
     STATUS_FIELDS,
@@ -62,23 +63,22 @@ def test_mode_and_status_lines_read_back() -> None:
 
 
 def record(**changes: Any) -> dict[str, Any]:
-    rec = dict.fromkeys(STATUS_FIELDS) | {"v": 1, "side": "local", "session": "a", "mode": "coupled", "epoch": "00ff"}
+    rec = dict.fromkeys(STATUS_FIELDS) | {"v": 2, "side": "local", "session": "a", "mode": "coupled", "epoch": "00ff"}
     return rec | changes
 
 
 def test_status_records_are_checked_and_the_board_refuses_impostors() -> None:
     assert decode_status(encode_status(record()))["mode"] == "coupled"
     for payload, why in ((b"\xff", "not JSON"), (b"[1]", "not a JSON object"), (b"{}", "missing v"),
-                         (encode_status(record(v=2)), "version"), (encode_status(record(side="x")), "side"),
+                         (encode_status(record(v=1)), "version"), (encode_status(record(side="x")), "side"),
                          (b"{" + b" " * 5000 + b"}", "too long")):  # fmt: skip
         with pytest.raises(StatusError, match=why):
             decode_status(payload)
-    board = StatusBoard()
-    assert board.offer(status_key("a", "local"), encode_status(record()), 10.0)
-    assert not board.offer(
-        status_key("a", "remote"), encode_status(record()), 10.0
-    )  # a local's record on the remote's key
-    assert not board.offer(status_key("a", "remote"), b"garbage", 10.0)
+    board = StatusBoard()  # no status key: every record taken unverified (its seal stripped)
+    sealed = seal(encode_status(record()), Authenticator(bytes(32), "a"), status_key("a", "local"))
+    assert board.offer(status_key("a", "local"), sealed, 10.0) and not board.verified
+    assert not board.offer(status_key("a", "remote"), sealed, 10.0)  # a local's record on the remote's key
+    assert not board.offer(status_key("a", "remote"), b"garbage" + bytes(16), 10.0)
     assert board.rejected == {"record": 1, "not": 1}
     board.set_alive(["teleop/a/local/alive", "teleop/b/remote/alive"])
     rows = board.rows(11.0)
@@ -106,7 +106,7 @@ def pair_then_remote_stops(memory_stations: Any) -> dict[str, Any]:
     spy = stations.spy("status-listener")
     inbox = spy.subscribe(f"teleop/{SESSION}/*/status", capacity=1000)
     s_local, s_remote = stations.run(local, remote)
-    records = [json.loads(p) for p in inbox.drain()]
+    records = [json.loads(p[:-16]) for p in inbox.drain()]  # each sealed (its 16-byte tag last)
     spy.close()
     return {
         "local": (local, s_local, out_l.getvalue()),

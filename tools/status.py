@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
     )
     p.add_argument("--stale", default="3", metavar="S", help="a record older than this is marked stale (s, default 3)")
+    p.add_argument("--key-file", metavar="FILE", help="the pair's status key (teleop-keys FILE --derive status --from "
+                   "PAIRKEY): records that fail it are dropped and counted (default: none, records shown unverified)")  # fmt: skip
     add_watcher_args(
         p,
         "mutual TLS with teleop-status.pem and access rules that take each station's status from its own certificate only",
@@ -135,10 +137,10 @@ def config_from_args(args: argparse.Namespace) -> TransportConfig:
 class Listener:
     """The Zenoh side: a status subscriber (keys kept) and a liveliness watch, read by polling."""
 
-    def __init__(self, transport: Transport, session: str | None) -> None:
+    def __init__(self, transport: Transport, session: str | None, verify_key: bytes | None = None) -> None:
         import zenoh
 
-        self.board = StatusBoard()
+        self.board = StatusBoard(status_key=verify_key)
         self._zenoh = zenoh
         # One session: the exact keys (access rules name exact keys; a wildcard would be denied).
         if session:
@@ -164,11 +166,21 @@ class Listener:
 
 def show(rows: list[dict[str, Any]], board: StatusBoard, *, as_json: bool, clear: bool) -> None:
     if as_json:
-        print(json.dumps({"stations": rows, "rejected": dict(board.rejected)}, default=str), flush=True)
+        print(json.dumps({"stations": rows, "rejected": dict(board.rejected), "verified": board.verified}, default=str),
+              flush=True)  # fmt: skip
         return
     if clear:
         sys.stdout.write("\x1b[H\x1b[J")
     print(status_table(rows), flush=True)
+    print(verification_line(board), flush=True)
+
+
+def verification_line(board: StatusBoard) -> str:
+    """Whether the records shown were checked, and how many failed the status key."""
+    if not board.verified:
+        return "records unverified (no --key-file: anyone on the network can publish a station's status)"
+    failed = board.rejected.get("mac", 0)
+    return f"records verified with the status key; {failed} failed it (dropped)"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -177,8 +189,13 @@ def run(args: argparse.Namespace) -> int:
     stale = float_flag(args.stale, "--stale", low=0.0, low_open=True, high=3600.0)
     count = None if args.count is None else int_flag(args.count, "--count", low=1)
     cfg = config_from_args(args)
+    verify_key = None
+    if args.key_file is not None:
+        from teleop.shared.runtime.keys import read_key_file
+
+        verify_key = read_key_file(args.key_file)
     with watching(cfg) as (transport, stop):
-        listener = Listener(transport, args.session)
+        listener = Listener(transport, args.session, verify_key)
         deadline = time.monotonic() + wait
         while not stop.is_set() and time.monotonic() < deadline:
             listener.poll()

@@ -3,7 +3,9 @@
 Publishes set-points (:mod:`teleop.shared.core.operator_input`) on ``teleop/<session>/operator/setpoint``
 at ``--rate`` and shows ``.../operator/feedback``; the sources and keys: ``--help``. Networking as
 ``teleop-status`` (:func:`teleop.tools.status.watcher_config`); ``--tls-dir``: the pair's
-``teleop-SESSION-operator`` certificate. Exit status: 0 done, 2 bad usage, a bad file or device.
+``teleop-SESSION-operator`` certificate. Every set-point is sealed with the operator key
+(``--key-file``, ``teleop-keys --derive operator``); feedback that fails the status key derived
+from it is dropped and counted. Exit status: 0 done, 2 bad usage, a bad file or device.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from typing import Any
 from teleop.shared.core.operator_input import encode_setpoint, inverse_kinematics
 from teleop.shared.model.arm import Vec2, forward_kinematics
 from teleop.shared.model.chain import ChainModel
+from teleop.shared.protocol.wire import Authenticator, insecure, seal, unseal
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, run_command, wants_debug
 from teleop.shared.runtime.transport.interface import operator_key
 from teleop.shared.runtime.transport.zenoh_transport import Transport
@@ -250,26 +253,39 @@ def read_events(fd: int, pending: bytes) -> tuple[list[tuple[int, int, int]], by
 
 
 class OperatorLink:
-    """The Zenoh side: the set-point publisher and the feedback subscriber (one thread uses it)."""
+    """The Zenoh side: the set-point publisher and the feedback subscriber (one thread uses it);
+    ``auth``: the operator key's (set-points are sealed with it; feedback is checked with the status
+    key derived from it, what fails is dropped and counted in ``feedback_rejected``)."""
 
-    def __init__(self, transport: Transport, session: str, frame: str) -> None:
+    def __init__(self, transport: Transport, session: str, frame: str, auth: Authenticator) -> None:
         self.frame = frame
-        self.pub = transport.publisher(operator_key(session, "setpoint"), priority="interactive_high")
-        self.feedback_inbox = transport.subscribe(operator_key(session, "feedback"), capacity=64)
+        self.auth = auth
+        self.status_auth = auth.derived("status")
+        self.setpoint_key = operator_key(session, "setpoint")
+        self.feedback_key = operator_key(session, "feedback")
+        self.pub = transport.publisher(self.setpoint_key, priority="interactive_high")
+        self.feedback_inbox = transport.subscribe(self.feedback_key, capacity=64)
         self.feedback: dict[str, Any] | None = None
+        self.feedback_rejected = 0
         self.seq = 0  # set-points sent
 
     def poll_feedback(self) -> dict[str, Any] | None:
-        for payload in self.feedback_inbox.drain():
+        for data in self.feedback_inbox.drain():
+            payload = unseal(data, self.status_auth, self.feedback_key)
+            if payload is None:
+                self.feedback_rejected += 1
+                continue
             try:
                 self.feedback = json.loads(payload)
             except ValueError:
-                pass
+                self.feedback_rejected += 1
         return self.feedback
 
     def send(self, *, q: Vec2 | None = None, x: Vec2 | None = None) -> None:
+        """One set-point now (``t``: this host's wall clock, s; the station takes it within its clock window)."""
         self.seq += 1
-        self.pub.put(encode_setpoint(time.time(), q=q, x=x, frame=self.frame if x is not None else None, seq=self.seq))
+        payload = encode_setpoint(time.time(), q=q, x=x, frame=self.frame if x is not None else None, seq=self.seq)
+        self.pub.put(seal(payload, self.auth, self.setpoint_key))
 
 
 def paced(rate: float, stop: threading.Event) -> Iterator[float]:
@@ -429,8 +445,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="device: axis range when the device does not say (default -32768:32767)",
     )
     p.add_argument("--loop", action="store_true", help="replay: start over at the end")
+    p.add_argument("--key-file", metavar="FILE", help="the pair's operator key (mode 0600; teleop-keys FILE "
+                   "--derive operator --from PAIRKEY): every set-point carries its MAC (default: none)")  # fmt: skip
+    p.add_argument("--insecure", action="store_true", help="sign with the public key instead (a station in --insecure "
+                   "mode behind mutual TLS takes only these)")  # fmt: skip
     add_watcher_args(p, "mutual TLS as teleop-SESSION-operator")
     return p
+
+
+def operator_auth(args: argparse.Namespace, session: str) -> Authenticator:
+    """The operator key's authenticator from ``--key-file`` / ``--insecure`` (one of them, :class:`UsageError`)."""
+    from teleop.shared.runtime.keys import read_key_file
+
+    if args.key_file is not None and args.insecure:
+        raise UsageError("--key-file and --insecure exclude each other")
+    if args.key_file is not None:
+        return Authenticator(read_key_file(args.key_file), session)
+    if args.insecure:
+        print(f"{PROG}: WARNING: --insecure: set-points signed with the public key", file=sys.stderr, flush=True)
+        return insecure(session).derived("operator")
+    raise UsageError("no operator key: pass --key-file FILE (teleop-keys FILE --derive operator --from PAIRKEY), "
+                     "or --insecure for a station run with --insecure behind mutual TLS")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -462,8 +497,9 @@ def run(args: argparse.Namespace) -> int:
         )
     cfg = watcher_config(args)  # with --tls-dir: the pair's operator certificate
     cfg = replace(cfg, **tls_files_from_args(args, "operator", cfg.session))
+    auth = operator_auth(args, cfg.session)
     with watching(cfg) as (transport, stop):
-        link = OperatorLink(transport, cfg.session, args.frame)
+        link = OperatorLink(transport, cfg.session, args.frame, auth)
         print(f"{PROG}: publishing on {operator_key(cfg.session, 'setpoint')} at {rate:g} Hz", flush=True)
         if args.keyboard:
             return run_keyboard(link, side.arm, side.q0, rate, step, stop)

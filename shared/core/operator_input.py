@@ -1,10 +1,13 @@
 """An operator from outside the process: set-points on ``teleop/<session>/operator/setpoint``.
 
-Sans-I/O, like the stations: the daemon's operator receiver thread stamps arrivals, the tick
-thread hands them to :meth:`ExternalOperator.receive` through the local station's ``step``,
-and the station's operator spring pulls toward :meth:`ExternalOperator.target`. The payload
-(:func:`parse_setpoint`) and the staleness states: README "An operator from outside"; a payload
-refused is counted by one of :data:`REJECT_REASONS` and dropped.
+Sans-I/O, like the stations. The daemon's operator receiver thread stamps arrivals and hands each
+payload to :meth:`SetpointGate.offer`: its MAC (the operator key, :func:`~teleop.shared.protocol.wire.seal`),
+its JSON (:func:`parse_setpoint`), its ``t`` within ``clock_window`` of the station's wall clock,
+its order, the rate bound, its joints (inverse kinematics for an end-effector target) are checked
+there, off the tick; the tick thread hands the ready joint set-points to
+:meth:`ExternalOperator.receive` through the local station's ``step``, and the station's operator
+spring pulls toward :meth:`ExternalOperator.target`. The payload and the staleness states: README
+"An operator from outside"; a payload refused is counted by one of :data:`REJECT_REASONS` and dropped.
 """
 
 from __future__ import annotations
@@ -18,12 +21,28 @@ from typing import Any
 from teleop.shared.config import ConfigError, check, field_spec
 from teleop.shared.model.arm import Vec2
 from teleop.shared.model.chain import ChainModel, JointVec
+from teleop.shared.protocol.handshake import TokenBucket
+from teleop.shared.protocol.wire import Authenticator, unseal
 
 MAX_SETPOINT_BYTES = 1024
 SOURCES = ("scripted", "zenoh")
 FRAMES = ("remote", "local")
 STATES = ("missing", "live", "holding", "released")
-REJECT_REASONS = ("size", "json", "object", "field", "t", "target", "q", "x", "frame", "unreachable")
+REJECT_REASONS = (
+    "size",
+    "mac",
+    "json",
+    "object",
+    "field",
+    "t",
+    "t_window",
+    "rate",
+    "target",
+    "q",
+    "x",
+    "frame",
+    "unreachable",
+)
 Q_LIMIT = 2.0 * math.pi
 
 
@@ -36,6 +55,10 @@ class OperatorInputParams:
     stale_after: float = field_spec(0.2, unit="s", gt=0.0, help="no new set-point for this long: hold the last one")
     release_after: float = field_spec(1.0, unit="s", gt=0.0, help="no new set-point for this long: release the "
         "spring (> stale_after)")  # fmt: skip
+    clock_window: float = field_spec(1.0, unit="s", gt=0.0, help="a set-point's t (the operator's wall clock) must "
+        "be within this of the station's wall clock when it arrives (else refused: t_window)")  # fmt: skip
+    max_rate: float = field_spec(1000.0, unit="Hz", gt=0.0, help="most set-points taken per second (burst 50); "
+        "beyond it they are refused (rate) before any inverse kinematics")  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)
@@ -214,64 +237,109 @@ def _two_link(arm: ChainModel, x: Vec2, near: JointVec) -> JointVec | None:
     return best
 
 
-class ExternalOperator:
-    """The set-point an outside operator asks for, with its staleness (sans-I/O; see the module doc).
+class SetpointGate:
+    """The receiving side of the operator's set-points (sans-I/O; its receiver thread alone calls
+    :meth:`offer`). In order, each cheaper than the next: size, MAC (``auth``, the operator key; the
+    payload sealed for ``key_expr``), JSON, ``t`` within ``params.clock_window`` of the wall clock at
+    arrival (a far-future ``t`` never becomes the order's reference, so it cannot lock the genuine
+    operator out), order (``t`` above the last accepted), the rate bound (``params.max_rate``), the
+    joints (inverse kinematics from the last set-point, at first from ``q0``, rad). ``arms`` as for
+    :class:`ExternalOperator`. Counters: ints only this gate writes."""
 
-    Owned by whoever calls the station's ``step`` (the daemon's tick thread); times on the station's
-    clock (s). ``arms``: ``{"remote": ChainModel, "local": ChainModel}`` for end-effector targets (a
-    joint set-point has one entry per joint of the local arm).
-    """
-
-    def __init__(self, params: OperatorInputParams, arms: Mapping[str, ChainModel]) -> None:
+    def __init__(self, params: OperatorInputParams, arms: Mapping[str, ChainModel], *, auth: Authenticator,
+                 key_expr: str, q0: JointVec | None = None) -> None:  # fmt: skip
         self.params = params
         self.arms = dict(arms)
         self.dof = self.arms["local"].n if "local" in self.arms else None
-        self.setpoint: JointVec | None = None
-        self.last_arrival: float | None = None
+        self.auth = auth
+        self.key_expr = key_expr
+        self.near: JointVec | None = q0
         self.last_sender_t: float | None = None
         self.received = 0
         self.accepted = 0
         self.out_of_order = 0
         self.rejected = 0
         self.rejected_by_reason: dict[str, int] = {}
-        self.state = "missing"
-        self.transitions: dict[str, int] = dict.fromkeys(STATES, 0)
+        self._bucket = TokenBucket(params.max_rate, 50.0)
 
     def _reject(self, reason: str) -> None:
         self.rejected += 1
         self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
 
-    def receive(self, items: Iterable[tuple[float, bytes]], q_now: JointVec) -> int:
-        """Book what arrived: ``(t_arrival, payload)`` pairs, oldest first; ``q_now``: the
-        master's joints (rad), to choose the elbow solution. Returns the number accepted."""
+    def offer(self, data: bytes, t_arrival: float, wall: float) -> JointVec | None:
+        """The joint set-point (rad) of ``data``, arrived at ``t_arrival`` (station time, s) and wall
+        clock ``wall`` (s), or None (refused and counted)."""
+        self.received += 1
+        if len(data) > MAX_SETPOINT_BYTES + 16:
+            self._reject("size")
+            return None
+        payload = unseal(data, self.auth, self.key_expr)
+        if payload is None:
+            self._reject("mac")
+            return None
+        try:
+            sp = parse_setpoint(payload)
+        except SetpointError as exc:
+            self._reject(exc.reason)
+            return None
+        if not abs(sp.t - wall) <= self.params.clock_window:
+            self._reject("t_window")
+            return None
+        if self.last_sender_t is not None and sp.t <= self.last_sender_t:
+            self.out_of_order += 1
+            return None
+        if not self._bucket.take(t_arrival):
+            self._reject("rate")
+            return None
+        if sp.q is not None:
+            if self.dof is not None and len(sp.q) != self.dof:
+                self._reject("q")
+                return None
+            q = sp.q
+        else:
+            assert sp.x is not None
+            near = self.near or (0.0,) * self.arms[sp.frame].n
+            solved = inverse_kinematics(self.arms[sp.frame], sp.x, near)
+            if solved is None:
+                self._reject("unreachable")
+                return None
+            q = solved
+        self.near = q
+        self.last_sender_t = sp.t
+        self.accepted += 1
+        return q
+
+    def stats(self) -> dict[str, Any]:
+        return {"received": self.received, "accepted": self.accepted, "out_of_order": self.out_of_order,
+                "rejected": self.rejected, "rejected_by_reason": dict(self.rejected_by_reason)}  # fmt: skip
+
+
+class ExternalOperator:
+    """The set-point an outside operator asks for, with its staleness (sans-I/O; see the module doc).
+
+    Owned by whoever calls the station's ``step`` (the daemon's tick thread); times on the station's
+    clock (s). It takes ready joint set-points (:class:`SetpointGate` checked them on the receiving
+    side); ``gate``: that gate, for the counters in :meth:`stats` (None: none).
+    """
+
+    def __init__(self, params: OperatorInputParams, gate: SetpointGate | None = None) -> None:
+        self.params = params
+        self.gate = gate
+        self.setpoint: JointVec | None = None
+        self.last_arrival: float | None = None
+        self.taken = 0
+        self.state = "missing"
+        self.transitions: dict[str, int] = dict.fromkeys(STATES, 0)
+
+    def receive(self, items: Iterable[tuple[float, JointVec]]) -> int:
+        """Book the ready set-points that arrived: ``(t_arrival, q)`` pairs (s, rad), oldest first;
+        the newest is the set-point. Returns how many."""
         taken = 0
-        for t_arrival, payload in items:
-            self.received += 1
-            try:
-                sp = parse_setpoint(payload)
-            except SetpointError as exc:
-                self._reject(exc.reason)
-                continue
-            if self.last_sender_t is not None and sp.t <= self.last_sender_t:
-                self.out_of_order += 1
-                continue
-            if sp.q is not None:
-                if self.dof is not None and len(sp.q) != self.dof:
-                    self._reject("q")
-                    continue
-                q = sp.q
-            else:
-                assert sp.x is not None
-                solved = inverse_kinematics(self.arms[sp.frame], sp.x, self.setpoint or q_now)
-                if solved is None:
-                    self._reject("unreachable")
-                    continue
-                q = solved
+        for t_arrival, q in items:
             self.setpoint = q
-            self.last_sender_t = sp.t
             self.last_arrival = t_arrival
-            self.accepted += 1
             taken += 1
+        self.taken += taken
         return taken
 
     def target(self, t: float) -> JointVec | None:
@@ -287,16 +355,16 @@ class ExternalOperator:
         return self.setpoint if state in ("live", "holding") else None
 
     def stats(self) -> dict[str, Any]:
+        gate = {"received": self.taken, "accepted": self.taken, "out_of_order": 0, "rejected": 0,
+                "rejected_by_reason": {}} if self.gate is None else self.gate.stats()  # fmt: skip
         return {
             "source": self.params.source,
             "state": self.state,
-            "received": self.received,
-            "accepted": self.accepted,
-            "out_of_order": self.out_of_order,
-            "rejected": self.rejected,
-            "rejected_by_reason": dict(self.rejected_by_reason),
+            **gate,
             "transitions": dict(self.transitions),
             "setpoint": None if self.setpoint is None else list(self.setpoint),
             "stale_after_s": self.params.stale_after,
             "release_after_s": self.params.release_after,
+            "clock_window_s": self.params.clock_window,
+            "max_rate_hz": self.params.max_rate,
         }

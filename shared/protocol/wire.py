@@ -1,3 +1,4 @@
+# Over 600 lines on purpose: the layout, its MAC and the keys it is checked under are one contract; split, it is spelled twice.
 """The wire message (version 3): a fixed little-endian ``struct`` layout with a MAC trailer.
 
 Layout (all little-endian, no padding)::

@@ -37,7 +37,7 @@ from typing import Any
 import psutil
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import CouplingMode, effective_limits
-from teleop.shared.core.operator_input import ExternalOperator
+from teleop.shared.core.operator_input import ExternalOperator, SetpointGate
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.trace import ChunkedTraceWriter, rows_to_arrays
 from teleop.shared.histogram import percentiles
@@ -70,7 +70,7 @@ from teleop.shared.runtime.status import (
     status_line,
     status_record,
 )
-from teleop.shared.runtime.transport.interface import TransportClosedError, TransportLike
+from teleop.shared.runtime.transport.interface import TransportClosedError, TransportLike, operator_key
 from teleop.shared.runtime.transport.zenoh_transport import Transport
 
 _HOST = socket.gethostname()
@@ -199,7 +199,9 @@ class StationDaemon(TickWork):
                     "station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one"
                 )
             arms = {"remote": scenario.remote.arm, "local": scenario.local.arm}
-            self.operator = ExternalOperator(settings.operator, arms)
+            gate = SetpointGate(settings.operator, arms, auth=auth.derived("operator"),
+                                key_expr=operator_key(session, "setpoint"), q0=scenario.local.q0)  # fmt: skip
+            self.operator = ExternalOperator(settings.operator, gate)
             self.station.use_external_operator(self.operator)
 
     # time ---------------------------------------------------------------------------------
@@ -253,7 +255,8 @@ class StationDaemon(TickWork):
                                              meta={"t_origin": self.t_origin}, max_mb=s.max_disk_mb)  # fmt: skip
         net = StationTransport(self.transport, session=self.session, side=self.side, clock=self.clock,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
-                               auth=self.auth, agreement=self.agreement, operator=self.operator is not None)  # fmt: skip
+                               auth=self.auth, agreement=self.agreement,
+                               operator=None if self.operator is None else self.operator.gate)  # fmt: skip
         stack.callback(self._close_quietly, net.close, "the transport")
         net.open()
         self.net = net
@@ -625,6 +628,10 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             except ValueError as exc:
                 raise UsageError(str(exc)) from exc
         auth = auth_from_args(args, config.session, prog=prog)
+        if settings.operator.source == "zenoh" and not auth.secure and not config.enable_mtls:
+            raise UsageError("--operator zenoh needs the pair key (--key-file: set-points must carry the operator key's "
+                             "MAC, teleop-keys --derive operator) or mutual TLS (--tls-dir): refusing unauthenticated "
+                             "set-points")  # fmt: skip
         start_at = args.start_at
         if args.start_at_file is not None:  # started up: say so, and wait for the pair's agreed start
             start_at = wait_for_start(Path(args.start_at_file), side, stop_pending=stop_pending)

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from teleop.shared.core.operator_input import SetpointGate
 from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
 from teleop.shared.protocol.handshake import ClockExchange, Handshake, SessionView
 from teleop.shared.protocol.wire import (
@@ -45,6 +46,7 @@ from teleop.shared.protocol.wire import (
     encode_clock,
     encode_hello,
     screen,
+    seal,
 )
 from teleop.shared.runtime.transport.interface import (
     Publisher,
@@ -222,6 +224,21 @@ class StampedInbox(RawInbox):
         return None
 
 
+class OperatorInbox(RawInbox):
+    """The operator's set-points: each payload checked by ``gate`` (MAC, JSON, t window, order, rate,
+    inverse kinematics: :class:`~teleop.shared.core.operator_input.SetpointGate`) here, on the
+    receiver thread; only ready joint set-points ``(t_arrival, q)`` are queued for the tick."""
+
+    def __init__(self, subscriber: Subscriber, clock: Callable[[], float], capacity: int, *, gate: SetpointGate,
+                 wall: Callable[[], float] = time.time) -> None:  # fmt: skip
+        self.gate = gate
+        self._wall = wall
+        super().__init__(subscriber, clock, capacity, name="rx:operator")
+
+    def _accept(self, payload: bytes, t: float) -> Any:
+        return self.gate.offer(payload, t, self._wall())
+
+
 class SessionLink(RawInbox):
     """The handshake and the clock exchange with the peer, on the clock keys: ``clock-tx`` sends a
     HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` (the receiver
@@ -352,11 +369,13 @@ class StationTransport:
     """The peer link of one station daemon over an unopened transport (:meth:`open` opens it,
     :meth:`close` closes it): ``clock`` is station time (s), ``clock_sync_hz`` the ping and HELLO
     rate (Hz), ``agreement`` what this station runs (the handshake refuses a peer that differs);
-    ``operator``: also take the external operator's set-points and send its feedback."""
+    ``operator``: also take the external operator's set-points through this gate and send its
+    feedback. The status record and the feedback are sealed under the status key (pair key ->
+    operator key -> status key, :func:`~teleop.shared.protocol.wire.derive_key`)."""
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, clock: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
-                 agreement: Agreement, operator: bool = False) -> None:  # fmt: skip
+                 agreement: Agreement, operator: SetpointGate | None = None) -> None:  # fmt: skip
         self.transport = transport
         self.session = session
         self.side = side
@@ -374,8 +393,9 @@ class StationTransport:
         self._watch: Any = None
         self._peer_seen = False
         self.operator = operator
+        self.status_auth = auth.derived("operator").derived("status")
         self._status_pub: Publisher | None = None
-        self._operator_inbox: RawInbox | None = None
+        self._operator_inbox: OperatorInbox | None = None
         self._feedback_pub: Publisher | None = None
 
     def open(self) -> StationTransport:
@@ -399,8 +419,9 @@ class StationTransport:
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
-            if self.operator:
-                self._operator_inbox = RawInbox(t.subscriber(operator_key(name, "setpoint"), 256), self.clock, 64)
+            if self.operator is not None:
+                self._operator_inbox = OperatorInbox(t.subscriber(operator_key(name, "setpoint"), 256), self.clock, 64,
+                                                     gate=self.operator)  # fmt: skip
                 self._feedback_pub = t.publisher(operator_key(name, "feedback"), priority="interactive_low")
         except Exception as exc:
             self.close()
@@ -429,20 +450,20 @@ class StationTransport:
         self._peer_seen = self._peer_seen or alive
         return alive or not self._peer_seen
 
-    def drain_operator(self) -> list[tuple[float, bytes]]:
-        """The operator's set-point payloads since the last call, with arrival times (s)."""
+    def drain_operator(self) -> list[tuple[float, Any]]:
+        """The operator's ready joint set-points since the last call (rad), with arrival times (s)."""
         return [] if self._operator_inbox is None else self._operator_inbox.drain()
 
     # supervisor ---------------------------------------------------------------------------------
     def publish_status(self, payload: bytes) -> None:
         """Publish this station's status record (never blocks; dropped under congestion)."""
         if self._status_pub is not None:
-            self._status_pub.put(payload)
+            self._status_pub.put(seal(payload, self.status_auth, status_key(self.session, self.side)))
 
     def publish_feedback(self, payload: bytes) -> None:
         """Send the operator its feedback (felt torque, mode); no-op without ``operator``."""
         if self._feedback_pub is not None:
-            self._feedback_pub.put(payload)
+            self._feedback_pub.put(seal(payload, self.status_auth, operator_key(self.session, "feedback")))
 
     def receiver_thread_ids(self) -> list[int]:
         """Kernel thread ids of the state receiver thread (for its scheduling policy)."""

@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from teleop.shared.histogram import percentiles
+from teleop.shared.protocol.wire import Authenticator, unseal
 from teleop.shared.side import SIDES
 
-STATUS_VERSION = 1
+STATUS_VERSION = 2  # 2: sealed under the status key (teleop.shared.protocol.wire.seal)
 MAX_STATUS_BYTES = 4096
 
 #: Fields every status record carries (``teleop-status --json`` prints them as they came).
@@ -247,20 +248,37 @@ def status_key_parts(key: str) -> tuple[str, str] | None:
 @dataclass
 class StatusBoard:
     """What ``teleop-status`` has seen (one thread owns it): the newest record per station, booked
-    by ``offer`` at ``t`` (s, any monotonic clock) unless its key and content disagree, and the
-    liveliness keys seen now (``set_alive``)."""
+    by ``offer`` at ``t`` (s, any monotonic clock) unless its key and content disagree or, given
+    ``status_key`` (32 bytes, ``teleop-keys --derive status``), its seal fails it (dropped, counted in
+    ``rejected["mac"]``); without one every record is taken unverified. And the liveliness keys seen
+    now (``set_alive``)."""
 
     records: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
     received_at: dict[tuple[str, str], float] = field(default_factory=dict)
     alive: set[tuple[str, str]] = field(default_factory=set)
     rejected: dict[str, int] = field(default_factory=dict)
+    status_key: bytes | None = None
+    _auth: dict[str, Authenticator] = field(default_factory=dict)
+
+    @property
+    def verified(self) -> bool:
+        """Whether records are checked (a status key was given)."""
+        return self.status_key is not None
 
     def offer(self, key: str, payload: bytes, t: float) -> bool:
         where = status_key_parts(key)
         try:
             if where is None:
                 raise StatusError(f"unexpected key {key}")
-            rec = decode_status(payload)
+            auth = None
+            if self.status_key is not None:
+                auth = self._auth.get(where[0]) or self._auth.setdefault(
+                    where[0], Authenticator(self.status_key, where[0])
+                )
+            body = unseal(payload, auth, key)
+            if body is None:
+                raise StatusError("mac: the seal fails the status key (forged, or another pair's)")
+            rec = decode_status(body)
             if (rec["session"], rec["side"]) != where:
                 raise StatusError(f"record for {rec['session']}/{rec['side']} on {key}")
         except StatusError as exc:
