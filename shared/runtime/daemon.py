@@ -627,11 +627,11 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
                 parse_viewer(settings.viewer)  # a bad --viewer is named before the key is looked at
             except ValueError as exc:
                 raise UsageError(str(exc)) from exc
-        auth = auth_from_args(args, config.session, prog=prog)
-        if settings.operator.source == "zenoh" and not auth.secure and not config.enable_mtls:
+        if settings.operator.source == "zenoh" and getattr(args, "insecure", False) and not config.enable_mtls:
             raise UsageError("--operator zenoh needs the pair key (--key-file: set-points must carry the operator key's "
                              "MAC, teleop-keys --derive operator) or mutual TLS (--tls-dir): refusing unauthenticated "
                              "set-points")  # fmt: skip
+        auth = auth_from_args(args, config.session, prog=prog)
         start_at = args.start_at
         if args.start_at_file is not None:  # started up: say so, and wait for the pair's agreed start
             start_at = wait_for_start(Path(args.start_at_file), side, stop_pending=stop_pending)
