@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 from teleop.shared.core.operator_input import parse_setpoint
 from teleop.shared.model.arm import REMOTE_ARM, forward_kinematics
+from teleop.shared.protocol.wire import insecure, seal, unseal
 from teleop.shared.runtime.cli import UsageError
 from teleop.shared.runtime.transport.interface import operator_key
 from teleop.shared.runtime.transport.settings import TransportConfig
@@ -110,10 +111,12 @@ class Listener:
         self.inbox = self.t.subscribe(operator_key(session, "setpoint"), capacity=10_000)
         self.feedback = self.t.publisher(operator_key(session, "feedback"))
         self.got: list[tuple[float, Any]] = []
+        self.auth = insecure(session).derived("operator")  # the tool runs with --insecure: the public operator key
+        self.key = operator_key(session, "setpoint")
 
     def collect(self) -> list[tuple[float, Any]]:
         now = time.perf_counter()
-        self.got += [(now, parse_setpoint(p)) for p in self.inbox.drain()]
+        self.got += [(now, parse_setpoint(unseal(p, self.auth, self.key) or b"")) for p in self.inbox.drain()]
         return self.got
 
     def close(self) -> None:
@@ -122,7 +125,7 @@ class Listener:
 
 def operator_cmd(port: int, session: str, *argv: str) -> list[str]:
     return [sys.executable, "-m", "teleop.tools.teleop_operator", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-            "--session", session, *argv]  # fmt: skip
+            "--session", session, "--insecure", *argv]  # fmt: skip
 
 
 @pytest.mark.serial
@@ -162,8 +165,9 @@ def test_keyboard_in_a_terminal_moves_the_target_and_shows_the_felt_torque(tmp_p
 
     def feedback() -> None:  # what a local station sends back: its joints and the felt torque
         while not stop.is_set():
-            listener.feedback.put(json.dumps({"t": 1.0, "mode": "coupled", "q": list(q_master), "tau": [12.5, -3.25],
-                                              "operator": "live"}).encode())  # fmt: skip
+            doc = {"t": 1.0, "mode": "coupled", "q": list(q_master), "tau": [12.5, -3.25], "operator": "live"}
+            listener.feedback.put(seal(json.dumps(doc).encode(), listener.auth.derived("status"),
+                                       operator_key(session, "feedback")))  # fmt: skip
             time.sleep(0.05)
 
     th = threading.Thread(target=feedback, daemon=True)

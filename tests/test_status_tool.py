@@ -98,8 +98,12 @@ def test_teleop_status_flags_are_checked() -> None:
 
 
 def record(side: str, session: str, mode: str) -> bytes:
+    """A status record as a station publishes it: sealed (here under the public key's status key)."""
+    from teleop.shared.protocol.wire import insecure, seal
+
     rec: dict[str, Any] = dict.fromkeys(STATUS_FIELDS)
-    return encode_status(rec | {"v": 1, "side": side, "session": session, "mode": mode, "epoch": "00"})
+    payload = encode_status(rec | {"v": 2, "side": side, "session": session, "mode": mode, "epoch": "00"})
+    return seal(payload, insecure(session).derived("operator").derived("status"), status_key(session, side))
 
 
 def poll_until(listener: Listener, pubs: list[tuple[Any, bytes]], seconds: float = 1.5) -> None:

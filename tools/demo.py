@@ -210,7 +210,8 @@ def run_demo(
                     proc.send_signal(signal.SIGINT)
                 codes = watch.finish(time.perf_counter() + 5)
             watch.failed, watch.reason = watch.failed or "demo", watch.reason or "interrupted"
-    (out / KEY_FILE).unlink(missing_ok=True)  # the run's key is of no use after it: not left behind
+    for name in (KEY_FILE, "operator.key", "status.key"):  # the run's keys are of no use after it: not left behind
+        (out / name).unlink(missing_ok=True)
     tidy_start(out)
     summary = collect_summary(out)
     summary["exit_codes"] = {side: codes[side] for side in SIDES}

@@ -228,7 +228,14 @@ def start_pair(
     tidy_start(out)
     given = [*(extra_local or []), *(extra_remote or []), *(flag for net in placement.net.values() for flag in net)]
     if "--key-file" not in given and "--insecure" not in given:
-        key = ["--key-file", str(write_key_file(out / KEY_FILE, force=True).resolve())]
+        from teleop.shared.protocol.wire import derive_key
+        from teleop.shared.runtime.keys import read_key_file
+
+        pair_key = write_key_file(out / KEY_FILE, force=True).resolve()
+        operator = derive_key(read_key_file(pair_key), "operator")  # for teleop-operator and teleop-status beside it
+        write_key_file(out / "operator.key", operator, force=True)
+        write_key_file(out / "status.key", derive_key(operator, "status"), force=True)
+        key = ["--key-file", str(pair_key)]
         extra_local, extra_remote = [*(extra_local or []), *key], [*(extra_remote or []), *key]
     env = os.environ | {"RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
     logs = {str(side): open(out / f"{side}.log", "wb") for side in SIDES}
