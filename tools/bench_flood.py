@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.core.trace import load_trace
-from teleop.shared.protocol.wire import STATE, insecure, state_size
+from teleop.shared.protocol.wire import STATE, VERSION, insecure, state_size
 from teleop.shared.runtime.cli import command_parser
 from teleop.tools.demo import build_parser as demo_parser
 from teleop.tools.pair import start_pair, stop_process
@@ -46,7 +46,7 @@ def payloads(
         if kind == "garbage":
             out.append(rng.randbytes(rng.randrange(0, 121)))
         elif kind == "forged":
-            body = b"TLOP" + bytes((2, STATE, 0, 2)) + rng.randbytes(state_size(2) - 8 - 16)
+            body = b"TLOP" + bytes((VERSION, STATE, 0, 2)) + rng.randbytes(state_size(2) - 8 - 16)
             out.append(body + public.tag(body))
         elif kind == "version1":
             v1 = struct.pack("<4sBBBBQQ6d", b"TLOP", 1, STATE, 0, 2, rng.getrandbits(64) | 1, rng.getrandbits(32), 1.0, 1.0,
@@ -54,7 +54,7 @@ def payloads(
             out.append(v1 + struct.pack("<I", zlib.crc32(v1)))
         elif kind == "ping-forged":
             body = struct.pack(
-                "<4sBBBBQQ3d", b"TLOP", 2, 2, 0, 0, rng.getrandbits(64) | 1, rng.getrandbits(32), 1.0, 0.0, 0.0
+                "<4sBBBBQQ3d", b"TLOP", VERSION, 2, 0, 0, rng.getrandbits(64) | 1, rng.getrandbits(32), 1.0, 0.0, 0.0
             )
             out.append(body + public.tag(body))
         elif kind in ("replay", "ping-replay"):
