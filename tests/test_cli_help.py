@@ -24,7 +24,7 @@ from teleop.shared.runtime.daemon_cli import build_parser as daemon_parser
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
 #: Tools run as ``python -m teleop.tools.NAME`` (no console script): the module's names.
-MODULE_TOOLS = ("bench", "bench_flood", "bench_telemetry", "bench_viewer", "bench_worker_memory", "bench_world",
+MODULE_TOOLS = ("bench", "bench_flood", "bench_operator_flood", "bench_telemetry", "bench_viewer", "bench_worker_memory", "bench_world",
                 "screenshot")  # fmt: skip
 REST = re.compile(r"``|:(mod|func|class|meth|data|attr):|::\s*$", re.M)
 

@@ -83,8 +83,8 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
             "mode": s["coupling"]["mode"]}  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = command_parser("bench_operator_flood", "What a set-point flood costs the local station's tick.",
+def build_parser() -> argparse.ArgumentParser:
+    p = command_parser("teleop.tools.bench_operator_flood", "What a set-point flood costs the local station's tick.",
                        "python -m teleop.tools.bench_operator_flood --out out/bench-operator-flood")  # fmt: skip
     p.add_argument("--out", default=None, help="output directory (default: a temporary one)")
     p.add_argument("--rate", type=float, default=10_000.0, help="flood set-points per second (default 10000)")
@@ -92,6 +92,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--port", type=int, default=7640, help="the remote's port; the flooder listens on PORT+1 (default 7640)"
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args: argparse.Namespace = p.parse_args(argv)
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-operator-flood-"))
     rows = [one_run(kind, args.rate, duration=args.duration, port=args.port, out=out) for kind in (None, *KINDS)]
