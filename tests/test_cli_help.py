@@ -24,9 +24,10 @@ from teleop.shared.runtime.daemon_cli import build_parser as daemon_parser
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
 #: Tools run as ``python -m teleop.tools.NAME`` (no console script): NAME and the module with the parser.
-MODULE_TOOLS = {"bench": "bench.suite", "bench.flood": "bench.flood", "bench.telemetry": "bench.telemetry",
-                "bench.viewer": "bench.viewer", "bench.worker_memory": "bench.worker_memory",
-                "bench.world": "bench.world", "screenshot": "screenshot"}  # fmt: skip
+MODULE_TOOLS = {"bench": "bench.suite", "bench.flood": "bench.flood", "bench.operator_flood": "bench.operator_flood",
+                "bench.telemetry": "bench.telemetry", "bench.viewer": "bench.viewer",
+                "bench.worker_memory": "bench.worker_memory", "bench.world": "bench.world",
+                "screenshot": "screenshot"}  # fmt: skip
 REST = re.compile(r"``|:(mod|func|class|meth|data|attr):|::\s*$", re.M)
 
 

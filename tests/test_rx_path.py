@@ -15,7 +15,7 @@ from teleop.shared.config import ConfigError, load
 from teleop.shared.core.safety import SafetyParams
 from teleop.shared.protocol.clock import AgeGuard
 from teleop.shared.protocol.handshake import SessionView, agreement_for
-from teleop.shared.protocol.wire import PONG, Authenticator, StateMsg, decode, encode_state, insecure
+from teleop.shared.protocol.wire import HELLO, PONG, Authenticator, StateMsg, decode, encode_state, insecure
 from teleop.shared.runtime.station_transport import RxBudget, SessionLink, StampedInbox
 from teleop.shared.runtime.transport.interface import ArrivalRing, clock_key, state_key
 from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
@@ -100,8 +100,8 @@ def test_a_flood_cannot_push_the_genuine_newest_sample_out(flood: int) -> None:
     for p in forged(rng, flood):
         sub.ring.push(p)
     sub.ring.push(genuine(2))
-    inbox = StampedInbox(sub, lambda: 0.0, 256, auth=AUTH, peer_code=LOCAL,
-                         session=lambda: SessionView(5, frozenset()), dof=2)  # fmt: skip
+    inbox = StampedInbox(sub, lambda: 0.0, 256, peer_code=LOCAL,
+                         session=lambda: SessionView(5, frozenset(), AUTH), dof=2)  # fmt: skip
     try:
         assert wait_for(lambda: inbox.received >= min(flood + 2, 1024))
         assert wait_for(lambda: inbox.rejected["mac"] + inbox.authenticated >= min(flood + 2, 1024))
@@ -128,8 +128,8 @@ def test_arrival_is_stamped_when_the_sample_arrives_not_when_the_receiver_takes_
     t_put = time.perf_counter()
     sender.publisher(key).put(genuine(7))
     time.sleep(0.2)  # the receiver starts late: the sample waited 0.2 s in the ring
-    inbox = StampedInbox(sub, lambda: -t_put, 16, auth=AUTH, peer_code=LOCAL,
-                         session=lambda: SessionView(5, frozenset()))  # fmt: skip
+    inbox = StampedInbox(sub, lambda: -t_put, 16, peer_code=LOCAL,
+                         session=lambda: SessionView(5, frozenset(), AUTH))  # fmt: skip
     try:
         got: list[tuple[float, Any]] = []
         assert wait_for(lambda: bool(got.extend(inbox.drain()) or got))
@@ -153,7 +153,7 @@ def test_a_receiver_that_raises_stops_and_says_so() -> None:
     def broken() -> SessionView:
         raise RuntimeError("injected")
 
-    inbox = StampedInbox(receiver.subscriber(key, 16), lambda: 0.0, 16, auth=AUTH, peer_code=LOCAL, session=broken)
+    inbox = StampedInbox(receiver.subscriber(key, 16), lambda: 0.0, 16, peer_code=LOCAL, session=broken)
     try:
         sender.publisher(key).put(genuine(1))
         assert wait_for(lambda: inbox.failure is not None)
@@ -247,7 +247,9 @@ def test_the_origin_moving_between_two_clock_reads_kills_no_receiver() -> None:
         time.sleep(0.1)
         assert remote.failure is None and local.failure is None, remote.failure
         assert remote._thread.is_alive()
-        answered = [decode(p, AUTH) for _, p in pongs.ring.take()]
+        run_auth = remote.session().run_auth  # PINGs and PONGs go under the per-run key
+        assert run_auth is not None
+        answered = [decode(p, run_auth) for _, p in pongs.ring.take() if p[5] != HELLO]
         answered = [m for m in answered if getattr(m, "kind", None) == PONG]
         assert len(answered) == 1 and 0.0 <= answered[0].t1 <= answered[0].t2, answered
     finally:

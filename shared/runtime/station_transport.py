@@ -2,7 +2,8 @@
 
 Over any transport (Zenoh, or the tests' in-memory hub), every message tagged and checked under the
 pair's :class:`~teleop.shared.protocol.wire.Authenticator`: the peer's states (screened before
-anything is built, only of the epoch the handshake adopted, stamped on arrival: :class:`StampedInbox`),
+anything is built, under the per-run key, only of the epoch the handshake adopted, stamped on arrival:
+:class:`StampedInbox`),
 this station's states, the handshake and clock exchange (:class:`SessionLink`), liveliness, the
 status record, and on a local station driven from outside the operator's set-points (:class:`RawInbox`)
 and feedback. See docs/SECURITY.md.
@@ -47,9 +48,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from teleop.shared.core.operator_input import SetpointGate
 from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
 from teleop.shared.protocol.handshake import ClockExchange, Handshake, SessionView
 from teleop.shared.protocol.wire import (
+    HELLO,
     PING,
     PONG,
     SCREEN_REASONS,
@@ -64,6 +67,7 @@ from teleop.shared.protocol.wire import (
     encode_clock,
     encode_hello,
     screen,
+    seal,
 )
 from teleop.shared.runtime.transport.interface import (
     Publisher,
@@ -92,6 +96,9 @@ CLOCK_BUDGET_HZ = 50_000.0
 """Most clock-key messages (HELLO, PING, PONG) screened per second (the peer sends ~60)."""
 OPERATOR_BUDGET_HZ = 2_000.0
 """Most set-point messages taken per second."""
+HELLO_CLOCK_SKEW_S = 2.0
+"""How far the two hosts' wall clocks may differ [s]: a HELLO sent (by its counter) more than this
+before this process started is of an earlier run, dropped unanswered (docs/SECURITY.md)."""
 
 
 class RxBudget:
@@ -230,16 +237,16 @@ class RawInbox:
 
 
 class StampedInbox(RawInbox):
-    """The peer's states: each payload screened (length, header bytes, MAC: nothing built before),
-    decoded, and queued only if a state of the peer's side, of the scenario's ``dof`` and of the
-    epoch the handshake adopted (``session()``). The rest is counted: by reason in ``rejected``,
-    ``unpaired`` (an authentic state of an epoch not adopted) or ``stale_epoch`` (a replaced epoch).
+    """The peer's states: each payload screened (length, header bytes, MAC under the run key of
+    ``session()``: nothing built before), decoded, and queued only if a state of the peer's side, of the
+    scenario's ``dof`` and of the epoch the handshake adopted. The rest is counted: by reason in
+    ``rejected`` (``mac``: forged, or of another run), ``unpaired`` (before any adoption, or an
+    authentic state of an epoch not adopted) or ``stale_epoch`` (a replaced epoch).
     """
 
     def __init__(self, subscriber: Subscriber, base: Callable[[], float], capacity: int, *,
-                 auth: Authenticator, peer_code: int, session: Callable[[], SessionView],
+                 peer_code: int, session: Callable[[], SessionView],
                  budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None) -> None:  # fmt: skip
-        self._auth = auth
         self._peer_code = peer_code
         self._dof = dof
         self._session = session
@@ -250,7 +257,11 @@ class StampedInbox(RawInbox):
         super().__init__(subscriber, base, capacity, budget_hz, what="state receiver")
 
     def _accept(self, payload: bytes, t: float, base: float) -> StateMsg | None:
-        msg = screen_and_decode(payload, self._auth, self.rejected)
+        view = self._session()
+        if view.run_auth is None:  # nothing adopted: no key to check it with, nothing to use it for
+            self.unpaired += 1
+            return None
+        msg = screen_and_decode(payload, view.run_auth, self.rejected)
         if msg is None:
             return None
         self.authenticated += 1
@@ -261,7 +272,6 @@ class StampedInbox(RawInbox):
         elif self._dof is not None and len(msg.q) != self._dof:
             reason = "dof"
         else:
-            view = self._session()
             if msg.epoch == view.peer_epoch:
                 return msg
             if msg.epoch in view.stale:
@@ -273,20 +283,38 @@ class StampedInbox(RawInbox):
         return None
 
 
+class OperatorInbox(RawInbox):
+    """The operator's set-points: each payload checked by ``gate`` (MAC, JSON, t window, order, rate,
+    inverse kinematics: :class:`~teleop.shared.core.operator_input.SetpointGate`) here, on the
+    receiver thread; only ready joint set-points ``(t_arrival, q)`` are queued for the tick."""
+
+    def __init__(self, subscriber: Subscriber, base: Callable[[], float], capacity: int, *, gate: SetpointGate,
+                 wall: Callable[[], float] = time.time) -> None:  # fmt: skip
+        self.gate = gate
+        self._wall = wall
+        super().__init__(subscriber, base, capacity, OPERATOR_BUDGET_HZ, name="rx:operator", what="operator receiver")
+
+    def _accept(self, payload: bytes, t: float, base: float) -> Any:
+        return self.gate.offer(payload, t, self._wall())
+
+
 class SessionLink(RawInbox):
     """The handshake and the clock exchange with the peer, on the clock keys: ``clock-tx`` sends a
     HELLO beacon and (once the peer is adopted) a PING every period; ``clock-rx`` (the receiver
-    thread of this :class:`RawInbox`, which queues nothing) screens what arrives, answers HELLOs and
-    PINGs, and adds each PONG matching a PING of ours to the offset estimator (``peer_clock -
-    own_clock``, s). A PONG whose PING was sent under another ``base`` (the origin moved between
-    them) is not used (``origin_moved``): its times would mix two clocks."""
+    thread of this :class:`RawInbox`, which queues nothing) screens what arrives (HELLOs under the
+    pair's key, PINGs and PONGs under the run key), answers HELLOs and PINGs, and adds each PONG
+    matching a PING of ours to the offset estimator (``peer_clock - own_clock``, s). A PONG whose
+    PING was sent under another ``base`` (the origin moved between them) is not used
+    (``origin_moved``): its times would mix two clocks."""
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, base: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
         code = Side(side).code
         self.period = 1.0 / rate_hz
         self.auth = auth
-        self.handshake = Handshake(code, epoch, agreement)
+        self.wall = time.time  # the wall clock (s): HELLO counters, and "older than this process"
+        self.handshake = Handshake(code, epoch, agreement, auth=auth,
+                                   not_before_us=int((self.wall() - HELLO_CLOCK_SKEW_S) * 1e6))  # fmt: skip
         self.exchange = ClockExchange(code, epoch, answer_rate_hz=max(100.0, 5.0 * rate_hz))
         self.estimator = OffsetEstimator(window=64, keep=8)
         self._lock = threading.Lock()  # handshake, exchange, estimator, _ping_base
@@ -310,16 +338,17 @@ class SessionLink(RawInbox):
             base = self._base()
             t0 = time.perf_counter() + base
             with self._lock:
-                hello = self.handshake.beacon()
-                ping = self.exchange.ping(t0) if self.handshake.peer_epoch and t0 >= 0.0 else None
+                hello = self.handshake.beacon(self.wall())
+                run_auth = self.handshake.view.run_auth
+                ping = self.exchange.ping(t0) if run_auth is not None and t0 >= 0.0 else None
                 if ping is not None:
                     self._ping_base[ping.seq] = base
                     while len(self._ping_base) > self.exchange.outstanding:
                         self._ping_base.popitem(last=False)
             try:  # the wire refuses t < 0: station time starts at the agreed origin
                 self._pub.put(encode_hello(hello, auth))
-                if ping is not None:
-                    self._pub.put(encode_clock(ping, auth))
+                if ping is not None and run_auth is not None:
+                    self._pub.put(encode_clock(ping, run_auth))
             except TransportClosedError:
                 return
             if self._stop.wait(self.period):
@@ -327,13 +356,20 @@ class SessionLink(RawInbox):
 
     def _accept(self, payload: bytes, t_arrival: float, base: float) -> None:
         auth = self.auth
+        if len(payload) > 5 and payload[5] != HELLO:  # a PING or PONG: under the run key, once there is one
+            run_auth = self.handshake.view.run_auth
+            if run_auth is None:
+                with self._lock:
+                    self.exchange.counters["unpaired"] += 1
+                return None
+            auth = run_auth
         msg = screen_and_decode(payload, auth, self.rejected)
         if msg is None:
             return None
         reply: bytes | None = None
         if isinstance(msg, HelloMsg):
             with self._lock:
-                answer = self.handshake.on_hello(msg, t_arrival)
+                answer = self.handshake.on_hello(msg, t_arrival, self.wall())
             reply = None if answer is None else encode_hello(answer, auth)
         elif isinstance(msg, ClockMsg) and msg.kind == PING:
             if t_arrival < 0.0:
@@ -403,12 +439,15 @@ def explain_open_error(exc: BaseException, transport: TransportLike, side: str) 
 class StationTransport:
     """The peer link of one station daemon over an unopened transport (:meth:`open` opens it,
     :meth:`close` closes it): station time is ``time.perf_counter() + base()`` (s; ``base`` one
-    float, read once per use), ``clock_sync_hz`` the ping and HELLO rate (Hz), ``agreement`` what this station runs (the handshake refuses a peer that differs);
-    ``operator``: also take the external operator's set-points and send its feedback."""
+    float, read once per use), ``clock_sync_hz`` the ping and HELLO rate (Hz), ``agreement`` what
+    this station runs (the handshake refuses a peer that differs); ``operator``: also take the
+    external operator's set-points through this gate and send its feedback. The status record and
+    the feedback are sealed under the status key (pair key -> operator key -> status key,
+    :func:`~teleop.shared.protocol.wire.derive_key`)."""
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, base: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
-                 agreement: Agreement, operator: bool = False) -> None:  # fmt: skip
+                 agreement: Agreement, operator: SetpointGate | None = None) -> None:  # fmt: skip
         self.transport = transport
         self.session = session
         self.side = side
@@ -426,8 +465,9 @@ class StationTransport:
         self._watch: Any = None
         self._peer_seen = False
         self.operator = operator
+        self.status_auth = auth.derived("operator").derived("status")
         self._status_pub: Publisher | None = None
-        self._operator_inbox: RawInbox | None = None
+        self._operator_inbox: OperatorInbox | None = None
         self._feedback_pub: Publisher | None = None
 
     def open(self) -> StationTransport:
@@ -445,15 +485,15 @@ class StationTransport:
                 agreement=self.agreement,
             )  # fmt: skip
             self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), STATE_RING),
-                                       self.base, self.inbox_capacity, auth=self.auth,
+                                       self.base, self.inbox_capacity,
                                        peer_code=Side(self.peer).code, session=self._clock_sync.session,
                                        dof=self.agreement.dof)  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
-            if self.operator:
-                self._operator_inbox = RawInbox(t.subscriber(operator_key(name, "setpoint"), OPERATOR_RING),
-                                                self.base, 64, OPERATOR_BUDGET_HZ, what="operator receiver")  # fmt: skip
+            if self.operator is not None:
+                self._operator_inbox = OperatorInbox(t.subscriber(operator_key(name, "setpoint"), OPERATOR_RING),
+                                                     self.base, 64, gate=self.operator)  # fmt: skip
                 self._feedback_pub = t.publisher(operator_key(name, "feedback"), priority="interactive_low")
         except Exception as exc:
             self.close()
@@ -465,6 +505,10 @@ class StationTransport:
         """The peer's states let through since the last call, with arrival times (s)."""
         assert self._inbox is not None, "open() first"
         return self._inbox.drain()
+
+    def run_auth(self) -> Authenticator | None:
+        """This run's key for the states this station sends (None before the handshake: nothing to send)."""
+        return None if self._clock_sync is None else self._clock_sync.session().run_auth
 
     def publish(self, payload: bytes) -> None:
         """Send one of this station's state messages (never blocks; dropped under congestion)."""
@@ -478,20 +522,20 @@ class StationTransport:
         self._peer_seen = self._peer_seen or alive
         return alive or not self._peer_seen
 
-    def drain_operator(self) -> list[tuple[float, bytes]]:
-        """The operator's set-point payloads since the last call, with arrival times (s)."""
+    def drain_operator(self) -> list[tuple[float, Any]]:
+        """The operator's ready joint set-points since the last call (rad), with arrival times (s)."""
         return [] if self._operator_inbox is None else self._operator_inbox.drain()
 
     # supervisor ---------------------------------------------------------------------------------
     def publish_status(self, payload: bytes) -> None:
         """Publish this station's status record (never blocks; dropped under congestion)."""
         if self._status_pub is not None:
-            self._status_pub.put(payload)
+            self._status_pub.put(seal(payload, self.status_auth, status_key(self.session, self.side)))
 
     def publish_feedback(self, payload: bytes) -> None:
         """Send the operator its feedback (felt torque, mode); no-op without ``operator``."""
         if self._feedback_pub is not None:
-            self._feedback_pub.put(payload)
+            self._feedback_pub.put(seal(payload, self.status_auth, operator_key(self.session, "feedback")))
 
     def receiver_thread_ids(self) -> list[int]:
         """Kernel thread ids of the state receiver thread (for its scheduling policy)."""
