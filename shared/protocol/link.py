@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from operator import mul as _mul
 from typing import Any
 
 from teleop.shared.protocol.wire import StateMsg
@@ -311,15 +310,25 @@ class StreamDerivative:
 
 
 def _slope(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[float, ...]:
-    """Least-squares slope [rad/s] of each joint over the samples (>= 2 distinct times)."""
+    """Least-squares slope [rad/s] of each joint over the samples (>= 2 distinct times). Plain
+    left-to-right sums, as the compiled kernel adds them (the builtin ``sum`` of floats is
+    compensated from Python 3.12 on, which would part the two by up to ~1e-3 rad/s)."""
     t_new = ts[-1]
-    us = [t - t_new for t in ts]  # relative to the newest: small, no cancellation
-    su = sum(us)
-    mu = su / len(us)
-    inv = 1.0 / (sum(map(_mul, us, us)) - su * mu)
+    n = len(qs[0])
+    su = suu = 0.0
+    sq = [0.0] * n
+    suq = [0.0] * n
+    for t, q in zip(ts, qs, strict=True):
+        u = t - t_new  # relative to the newest: small, no cancellation
+        su += u
+        suu += u * u
+        for j in range(n):
+            sq[j] += q[j]
+            suq[j] += u * q[j]
+    mu = su / len(ts)
+    inv = 1.0 / (suu - su * mu)
     # sum((u - mu) * q) = sum(u * q) - mu * sum(q)
-    cols = zip(*qs, strict=True)
-    return tuple([(sum(map(_mul, us, col)) - mu * sum(col)) * inv for col in cols])
+    return tuple([(suq[j] - mu * sq[j]) * inv for j in range(n)])
 
 
 def _slope2(ts: deque[float], qs: deque[tuple[float, ...]]) -> tuple[float, ...]:
