@@ -170,6 +170,12 @@ def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path
     os.chmod(as_nobody, 0o777)
     env = os.environ | {"PYTHONPATH": str(ROOT), "HOME": "/tmp"}
     drop = ["setpriv", "--reuid", "nobody", "--regid", "nogroup", "--clear-groups", "--inh-caps=-all"]
+    probe = subprocess.run([*drop, sys.executable, "-c", "import local_station"], capture_output=True, text=True,
+                           cwd="/tmp", env=env, timeout=60)  # fmt: skip
+    if probe.returncode != 0:  # a clone (or its venv, or the interpreter) in a folder nobody cannot enter
+        why = (probe.stderr.strip().splitlines() or ["no output"])[-1]
+        shutil.rmtree(as_nobody, ignore_errors=True)
+        pytest.skip(f"nobody cannot run this checkout's {sys.executable} ({why}): clone it where other users can read")
     import pwd
 
     from teleop.shared.runtime.keys import write_key_file
