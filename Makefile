@@ -52,24 +52,31 @@ demo: $(KERNEL)
 sim: $(KERNEL)
 	$(VENV)/bin/teleop-sim --scenario $(SCENARIO) --out out/sim
 
-# make test runs in two phases: every test not marked `serial` on TEST_JOBS pytest-xdist workers,
-# then the `serial` ones (daemons at 1 kHz, timings, rates) alone. Both phases always run; the
-# target fails if either did. TEST_MARKS narrows both (test-fast: no processes of the project).
-# Tests marked `long` (runs worth keeping that do not fit make test's 4 minutes) run in test-long.
+# make test runs in three phases, each printing its 15 slowest tests: every test not marked `serial`
+# or `timing` on TEST_JOBS pytest-xdist workers; then the `serial` ones (daemons at 1 kHz) on two
+# workers, one test module each at a time (--dist loadscope: a module's shared daemon run happens
+# once, and at most two runs share the two cores); then the `timing` ones (lateness, latency tails,
+# missed ticks, real-time priorities) alone. All phases always run; the target fails if any did.
+# TEST_MARKS narrows them (test-fast: no processes of the project). Tests marked `long` (runs worth
+# keeping that do not fit make test's 4 minutes) run in test-long.
 TEST_JOBS ?= 2
 TEST_MARKS ?=
 FAST_MARKS := not multiprocess and not soak and not netns and not fuzz
-define two_phase_pytest
-	@status=0; \
-	echo "== parallel phase: pytest -n $(TEST_JOBS) -m \"not serial and not long$(if $(1), and $(1))\""; \
-	$(PY) -m pytest -q --durations=15 -n $(TEST_JOBS) -m "not serial and not long$(if $(1), and $(1))" || status=1; \
-	echo "== serial phase: pytest -p no:xdist -m \"serial and not long$(if $(1), and $(1))\""; \
-	$(PY) -m pytest -q --durations=15 -p no:xdist -m "serial and not long$(if $(1), and $(1))" || status=1; \
+PYTEST := $(PY) -m pytest -q --durations=15
+define phase
+	echo "== $(1) phase: pytest $(2) -m \"$(3)\""; $(PYTEST) $(2) -m "$(3)" || { rc=$$?; [ $$rc -eq 5 ] || status=1; }; \
+	echo "== $(1) phase: $$(( $$(date +%s) - t0 )) s since the start"
+endef
+define three_phase_pytest
+	@status=0; t0=$$(date +%s); \
+	$(call phase,parallel,-n $(TEST_JOBS),not serial and not timing and not long$(if $(1), and $(1))); \
+	$(call phase,daemon,-n 2 --dist loadscope,serial and not timing and not long$(if $(1), and $(1))); \
+	$(call phase,timing,-p no:xdist,timing and not long$(if $(1), and $(1))); \
 	exit $$status
 endef
 
 test: $(KERNEL)
-	$(call two_phase_pytest,$(TEST_MARKS))
+	$(call three_phase_pytest,$(TEST_MARKS))
 
 # the long runs, alone (CI runs them after make test)
 test-long: $(KERNEL)
@@ -80,7 +87,7 @@ test-fuzz: $(KERNEL)
 	$(PY) -m pytest -q -m fuzz
 
 test-fast: $(KERNEL)
-	$(call two_phase_pytest,$(FAST_MARKS))
+	$(call three_phase_pytest,$(FAST_MARKS))
 
 # lint, format and types with the locked tools; first, that the lock still matches pyproject.toml.
 # mypy reads the package through .venv/mypy/teleop, a link to this folder (the root is the package

@@ -32,7 +32,7 @@ def test_trace_chunks_beyond_the_budget_drop_the_oldest(tmp_path: Path) -> None:
     assert np.all(np.diff(trace["t"]) > 0)
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 @pytest.mark.multiprocess
 def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -36,13 +36,15 @@ def flooded(tmp_path_factory: pytest.TempPathFactory, free_port: Any) -> dict[st
                                      "--out", str(out), "--port", str(port), "--session", session])  # fmt: skip
     local, remote, start_at = start_pair(args)
     sent: list[int] = []
+    flooded_windows: list[tuple[float, float]] = []  # scenario time (s), as flooded
     try:
         rng = random.Random(25)
         pools = {kind: forged_pool(kind, session, rng) for kind in ("state", "clock")}
-        floods = [Flood((state_key if kind == "state" else clock_key)(session, "local"), pools[kind], TOTAL, n,
-                        port=port, session=session) for kind, n, _, _ in FLOODS]  # fmt: skip  # all connected first
-        for flood, (_, _, t0, t1) in zip(floods, FLOODS, strict=True):
+        for kind, n, t0, t1 in FLOODS:  # each flood's sessions open in the gap before its window
+            key = (state_key if kind == "state" else clock_key)(session, "local")
+            flood = Flood(key, pools[kind], TOTAL, n, port=port, session=session)
             sent.append(flood.start(start_at + t0, start_at + t1).join())
+            flooded_windows.append((flood.window[0] - start_at, flood.window[1] - start_at))  # later if it was late
         codes = {side: stop_process(p, start_at + DURATION + 20) for side, p in (("local", local), ("remote", remote))}
     finally:
         for p in (local, remote):
@@ -50,17 +52,26 @@ def flooded(tmp_path_factory: pytest.TempPathFactory, free_port: Any) -> dict[st
                 p.kill()
     summaries = {side: json.loads((out / f"{side}.summary.json").read_text()) for side in ("local", "remote")}
     traces = {side: load_trace(out / f"{side}.npz") for side in ("local", "remote")}
-    windows = [{side: window_figures(traces[side], side, t0, t1) for side in traces} for _, _, t0, t1 in FLOODS]
+    windows = [{side: window_figures(traces[side], side, t0, t1) for side in traces} for t0, t1 in flooded_windows]
     print(json.dumps({"sent": sent, "codes": codes, "windows": windows,
                       "age_guard": summaries["remote"]["link"]["age_guard"],
                       "receivers": summaries["remote"]["link"]["receivers"]}))  # fmt: skip
-    return {"out": Path(out), "sent": sent, "codes": codes, "s": summaries, "windows": windows}
+    return {
+        "out": Path(out),
+        "sent": sent,
+        "codes": codes,
+        "s": summaries,
+        "windows": windows,
+        "flooded_windows": flooded_windows,
+    }
 
 
 def test_the_floods_ran_and_both_daemons_ended_cleanly(flooded: dict[str, Any]) -> None:
     for (_, n, t0, t1), sent in zip(FLOODS, flooded["sent"], strict=True):
         print(f"flood from {n} sessions: {sent / (t1 - t0):.0f} msg/s")
         assert sent >= 0.6 * TOTAL * (t1 - t0), (n, sent)  # ~20 000/s (less only if this VM starves the flooders)
+    # a flood whose sessions opened late floods later, for as long; the run must still see it end and re-arm
+    assert all(t1 <= DURATION - 1.0 for _, t1 in flooded["flooded_windows"]), flooded["flooded_windows"]
     assert flooded["codes"] == {"local": 0, "remote": 0}
     for side, s in flooded["s"].items():
         assert s["exit_code"] == 0 and s["failures"] == [], (side, s["failures"])

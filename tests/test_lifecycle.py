@@ -142,7 +142,7 @@ def test_two_daemons_couple_over_the_memory_transport(memory_pair: dict[str, Any
     assert np.abs(local["e_l"][late]).max() < 0.1  # coordinated, replays or not
 
 
-@pytest.mark.serial
+@pytest.mark.timing  # its latency tail is compared across the two directions: alone, never beside another pair
 def test_replayed_genuine_traffic_is_counted_and_never_timed(memory_pair: dict[str, Any]) -> None:
     """The replayer sent thousands of captured genuine messages seconds old: the age guard (or the
     link: duplicates, or reordered: older than the newest) counts them, nothing uses them, and the transport latency (booked only for samples accepted as new)

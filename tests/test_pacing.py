@@ -193,7 +193,7 @@ def test_thread_reports_step_error() -> None:
     assert "boom" in th.traceback and not hooked
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 def test_real_thread_short_run() -> None:
     stop = threading.Event()
     stats = TickStats(capacity=2000)
@@ -215,7 +215,7 @@ def test_real_thread_short_run() -> None:
     assert 0.0 <= s["lateness_us"]["p50"] < 1000.0
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 def test_idle_probe_and_probe_thread() -> None:
     r = idle_probe(0.3, 0.001)
     assert 280 <= r["ticks"] + r["missed_ticks"] <= 301

@@ -106,7 +106,7 @@ def run_alone(settings: StationSettings, console: Console) -> tuple[StationDaemo
     return daemon, asyncio.run(daemon.run())
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 @pytest.mark.skipif(not IS_ROOT, reason="needs root to set SCHED_FIFO")
 def test_realtime_settings_are_applied_and_read_back() -> None:
     out, err = io.StringIO(), io.StringIO()
@@ -124,7 +124,7 @@ def test_realtime_settings_are_applied_and_read_back() -> None:
     assert summary["settings"]["realtime"]["priority"] == 70
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 def test_a_refused_syscall_is_one_warning_and_the_run_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
     """Only the syscalls fail (as without CAP_SYS_NICE / CAP_IPC_LOCK): one warning each, exit 0."""
 
@@ -159,7 +159,7 @@ def daemon_cmd(out: Path, *flags: str) -> list[str]:
             "tcp/127.0.0.1:9", *flags]  # fmt: skip
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 @pytest.mark.multiprocess
 @pytest.mark.skipif(not IS_ROOT, reason="needs root (and setpriv) to compare with and without permission")
 def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path: Path) -> None:

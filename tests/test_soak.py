@@ -246,7 +246,7 @@ def short_soak(tmp_path_factory):
     return out, proc
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 @pytest.mark.soak
 @pytest.mark.multiprocess
 @pytest.mark.timeout(180)
@@ -325,7 +325,7 @@ def test_short_soak_writes_a_complete_report(short_soak):
         assert name in proc.stdout, name
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 @pytest.mark.soak
 @pytest.mark.multiprocess
 def test_a_soak_report_can_be_rebuilt_with_other_thresholds(short_soak, tmp_path):
@@ -352,7 +352,7 @@ def test_loss_estimate_spread_grows_with_bursts():
     assert loss_estimate_sd(bern, 0) is None
 
 
-@pytest.mark.serial
+@pytest.mark.timing
 @pytest.mark.soak
 @pytest.mark.multiprocess
 @pytest.mark.timeout(180)

@@ -89,6 +89,7 @@ class Flood:
             t.open()
         self.sent = [0] * sessions
         self.flood_s = 0.0
+        self.window = (0.0, 0.0)
         self._threads: list[threading.Thread] = []
 
     def _run(self, i: int, t_from: float, t_to: float) -> None:
@@ -108,6 +109,12 @@ class Flood:
         self.sent[i] = n
 
     def start(self, t_from: float, t_to: float) -> Flood:
+        """Flood during [``t_from``, ``t_to``) (monotonic s), or, if ``t_from`` has passed (the
+        sessions took long to open), for as long from now: the window flooded is ``window``."""
+        late = time.perf_counter() - t_from
+        if late > 0.0:
+            t_from, t_to = t_from + late, t_to + late
+        self.window = (t_from, t_to)
         self.flood_s = t_to - t_from
         self._threads = [threading.Thread(target=self._run, args=(i, t_from, t_to), daemon=True)
                          for i in range(self.sessions)]  # fmt: skip
