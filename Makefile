@@ -39,7 +39,7 @@ $(STAMP): pyproject.toml uv.lock $(UV)
 lock: $(UV)
 	$(UV) lock --upgrade
 
-# The kernel compiled ahead of time beside its source (~1.5-2.5 min; rebuilt when the build's recorded
+# The kernel compiled ahead of time beside its source (~40 s on the 2-core VM; rebuilt when the build's recorded
 # hash of kernel.py, numpy and the CPU no longer matches, ~0.3 s to check): no process then imports
 # numba or compiles. Where it cannot be built, this warms numba's cache instead.
 $(KERNEL): $(STAMP)

@@ -1684,7 +1684,7 @@ def warm_hybrid(stream: TextIO | None = None) -> float:
 def build_aot(stream: TextIO | None = None) -> str:
     """Compile every entry point ahead of time (numba.pycc, for this CPU) into :data:`AOT_MODULE` beside
     this file, tagged with :func:`_source_tag`; the path written. A process then imports it instead of
-    numba (~0.4 ms instead of ~1 s). Needs numba, a C compiler and a JIT process; ~1.5-2.5 min."""
+    numba (~0.4 ms instead of ~1 s). Needs numba, a C compiler and a JIT process; ~40 s on the 2-core VM."""
     if MODE != "jit":
         raise RuntimeError(
             f"build_aot needs numba's JIT in this process (the kernel runs {MODE!r}; set TELEOP_NO_AOT=1)"
@@ -1694,7 +1694,7 @@ def build_aot(stream: TextIO | None = None) -> str:
     from numba.pycc import CC
 
     stream = sys.stderr if stream is None else stream
-    print("compiling the kernel ahead of time (~1.5-2.5 min)...", file=stream, flush=True)
+    print("compiling the kernel ahead of time (~40 s)...", file=stream, flush=True)
     name = AOT_MODULE.rsplit(".", 1)[1]
     here = os.path.dirname(os.path.abspath(__file__))
     tag = _SOURCE_TAG

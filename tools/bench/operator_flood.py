@@ -102,13 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = [one_run(kind, args.rate, duration=args.duration, port=args.port, out=out) for kind in (None, *KINDS)]
     out.mkdir(parents=True, exist_ok=True)
     (out / "operator_flood.json").write_text(json.dumps(rows, indent=2))
-    print("| flood | sent/s | step cost p50 us | p99 us | missed | genuine accepted | refused |")
-    print("|---|---|---|---|---|---|---|")
+    print("| flood | sent/s | step cost p50 us | p99 us | missed | accepted of screened | genuine sent | refused |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in sorted(r["rejected_by_reason"].items())) or "-"
         print(
             f"| {r['kind']} | {r['sent'] / (TO - FROM):.0f} | {r['step_cost_p50_us']:.1f} | {r['step_cost_p99_us']:.1f} "
-            f"| {r['missed_ticks']} | {r['accepted']} of {r['received']} | {refused} |"
+            f"| {r['missed_ticks']} | {r['accepted']} of {r['received']} | {r['genuine_sent']} | {refused} |"
         )
     return 0
 
