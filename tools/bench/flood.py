@@ -73,6 +73,15 @@ def payloads(
     return out
 
 
+def pair_beside_probe(run_dir: Path, duration: float, port: int, session: str) -> tuple[Any, Any, float, Any]:
+    """Both daemons of a paper-law2 pair on loopback (no viewer, into ``run_dir``) and an idle probe over
+    the same ``duration`` (s): (local, remote, the agreed start on the monotonic clock, the probe)."""
+    args = demo_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
+                                     "--out", str(run_dir), "--port", str(port), "--session", session])  # fmt: skip
+    local, remote, start_at = start_pair(args)
+    return local, remote, start_at, start_probe(duration, start_at, run_dir / "probe")
+
+
 class Flood:
     """``sessions`` Zenoh sessions, each its own link to ``port`` (and a thread putting its share),
     together sending ``pool`` at ``rate`` msg/s on ``key`` during [``t_from``, ``t_to``) (monotonic
@@ -169,10 +178,7 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
 
     session = f"flood{port}"
     run_dir = out / f"{kind or 'none'}-{int(rate)}"
-    args = demo_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
-                                     "--out", str(run_dir), "--port", str(port), "--session", session])  # fmt: skip
-    local, remote, start_at = start_pair(args)
-    probe = start_probe(duration, start_at, run_dir / "probe")
+    local, remote, start_at, probe = pair_beside_probe(run_dir, duration, port, session)
     sent = 0
     flood_s = 0.0
     flooder = None
@@ -249,10 +255,7 @@ def matrix_run(key_kind: str | None, sessions: int, total: float, *, duration: f
 
     session = f"flood{port}"
     run_dir = out / f"{key_kind or 'none'}-{sessions}"
-    args = demo_parser().parse_args(["--scenario", "paper-law2", "--duration", str(duration), "--viewer", "none",
-                                     "--out", str(run_dir), "--port", str(port), "--session", session])  # fmt: skip
-    local, remote, start_at = start_pair(args)
-    probe = start_probe(duration, start_at, run_dir / "probe")
+    local, remote, start_at, probe = pair_beside_probe(run_dir, duration, port, session)
     sent, flood = 0, None
     try:
         if key_kind is not None:
