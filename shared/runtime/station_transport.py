@@ -95,8 +95,7 @@ STATE_BUDGET_HZ = 50_000.0
 CLOCK_BUDGET_HZ = 50_000.0
 """Most clock-key messages (HELLO, PING, PONG) screened per second (the peer sends ~60)."""
 OPERATOR_BUDGET_HZ = 20_000.0
-"""Most set-point messages screened per second (the operator sends ~50-100; the MAC check comes first
-and costs ~1-2 us, so a 10 000/s forged flood is screened whole and never sheds a genuine one)."""
+"""Most set-point messages screened per second (the operator sends ~50-100; MAC first, ~1-2 us each)."""
 HELLO_CLOCK_SKEW_S = 2.0
 """How far the two hosts' wall clocks may differ [s]: a HELLO sent (by its counter) more than this
 before this process started is of an earlier run, dropped unanswered (docs/SECURITY.md)."""
