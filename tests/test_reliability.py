@@ -469,7 +469,6 @@ def used_sample_indices(
 
 @pytest.mark.serial
 @pytest.mark.multiprocess
-@pytest.mark.long  # ~10 s; make test keeps test_auth's hostile peer on the real pair (1.5 s of forgeries)
 def test_flood_of_garbage_and_replays_is_rejected_and_never_used(tmp_path: Path, free_port: Any) -> None:
     port = free_port()
     args = pair_args(tmp_path, port, FLOOD_RUN, motion_scenario(tmp_path))
