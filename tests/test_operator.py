@@ -109,7 +109,8 @@ def test_setpoints_are_checked_and_refused_with_a_reason() -> None:
                             (b'{"q": [0, 0]}', "t"), (b'{"t": NaN, "q": [0, 0]}', "t"), (b'{"t": 1}', "target"),
                             (b'{"t": 1, "q": [0, 0], "x": [0, 0]}', "target"), (b'{"t": 1, "q": []}', "q"),
                             (b'{"t": 1, "q": [0, "a"]}', "q"), (b'{"t": 1, "q": [0, 9]}', "q"), (b'{"t": 1, "x": [0, Infinity]}', "x"),
-                            (b'{"t": 1, "x": [0, 0], "frame": "moon"}', "frame"), (b'{"t": true, "q": [0, 0]}', "t")):  # fmt: skip
+                            (b'{"t": 1, "x": [0, 0], "frame": "moon"}', "frame"), (b'{"t": true, "q": [0, 0]}', "t"),
+                            (b'{"t": 1' + b"0" * 400 + b', "q": [0, 0]}', "t"), (b'{"t": 1, "q": [1' + b"0" * 400 + b', 0]}', "q")):  # fmt: skip
         with pytest.raises(SetpointError) as info:
             parse_setpoint(payload)
         assert info.value.reason == reason, (payload, info.value)

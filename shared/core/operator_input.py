@@ -90,6 +90,15 @@ MAX_JOINTS = 32
 """The longest joint set-point a payload may carry (the station checks it against its arm's n)."""
 
 
+def _finite(v: float) -> bool:
+    """Whether ``v`` is a finite float (an int too large for a float, e.g. 10**400 in the JSON, is not:
+    ``math.isfinite`` would raise OverflowError and stop the operator receiver)."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _numbers(value: Any, name: str, length: int | None) -> tuple[float, ...]:
     """A list of finite numbers: ``length`` of them, or 1..MAX_JOINTS when None."""
     if not isinstance(value, list) or (len(value) != length if length else not 1 <= len(value) <= MAX_JOINTS):
@@ -97,7 +106,7 @@ def _numbers(value: Any, name: str, length: int | None) -> tuple[float, ...]:
         raise SetpointError(name, f"{name} must be a list of {want} numbers")
     out = []
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not _finite(v):
             raise SetpointError(name, f"{name} must hold finite numbers, got {v!r}")
         out.append(float(v))
     return tuple(out)
@@ -117,7 +126,7 @@ def parse_setpoint(payload: bytes) -> Setpoint:
     if unknown:
         raise SetpointError("field", f"unknown field(s) {', '.join(sorted(unknown))}")
     t = doc.get("t")
-    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+    if isinstance(t, bool) or not isinstance(t, int | float) or not _finite(t):
         raise SetpointError("t", f"t must be a finite number (s), got {t!r}")
     if ("q" in doc) == ("x" in doc):
         raise SetpointError("target", "give exactly one of q (rad) or x (m)")
