@@ -180,3 +180,20 @@ def test_the_status_board_drops_and_counts_records_that_fail_the_status_key() ->
     forged = seal(encode_status(rec | {"mode": "holding"}), Authenticator(bytes(32), "lab"), key)
     assert not board.offer(key, forged, 2.0) and not board.offer(key, encode_status(rec) + bytes(16), 2.0)
     assert board.rejected == {"mac": 2} and board.records[("lab", "local")]["mode"] == "coupled" and board.verified
+
+
+def test_a_peer_whose_wall_clock_is_far_behind_is_still_adopted() -> None:
+    """Its HELLOs' counters are below this process's start less the skew allowance: its first
+    beacon is dropped as old, but its answer echoes this process's nonce, so it is of this run."""
+    a = Handshake(LOCAL, new_epoch(), AGREE, auth=AUTH, not_before_us=int((WALL0 - 2.0) * 1e6))
+    b = Handshake(REMOTE, new_epoch(), AGREE, auth=AUTH, not_before_us=int((WALL0 - 3600.0 - 2.0) * 1e6))
+    behind = WALL0 - 3600.0  # b's wall clock, an hour behind a's
+    for k in range(5):
+        reply = b.on_hello(wire(a.beacon(WALL0 + 0.01 * k)), 0.01 * k, behind + 0.01 * k)
+        while reply is not None:
+            back = a.on_hello(wire(reply), 0.01 * k, WALL0 + 0.01 * k)
+            reply = None if back is None else b.on_hello(wire(back), 0.01 * k, behind + 0.01 * k)
+        a.on_hello(wire(b.beacon(behind + 0.01 * k)), 0.01 * k, WALL0 + 0.01 * k)
+    assert a.peer_epoch == b.epoch and b.peer_epoch == a.epoch
+    assert a.view.run_auth is not None and b.view.run_auth is not None
+    assert a.view.run_auth.tag(b"x") == b.view.run_auth.tag(b"x")

@@ -9,7 +9,8 @@ differing fields are named in :attr:`Handshake.mismatch`). Only such *proven* HE
 agreement and its failure: one that does not echo us (a first beacon, or a replay of another run)
 changes neither, and is answered once per epoch at most. A HELLO's counter is its sender's wall
 clock (us): one sent before this process started (``not_before_us``, its start less the clocks'
-skew) is of an earlier run, dropped unanswered (``old``). A restarted peer is adopted only by the
+skew) that does not echo us is of an earlier run, dropped unanswered (``old``); one that echoes
+us is of this run whatever the clocks say, so a peer whose wall clock is behind is still adopted. A restarted peer is adopted only by the
 same proof; the epoch it replaces is stale for good. A's beacon -> B answers, echoing A's nonce ->
 A adopts B and answers -> B adopts A. On adoption both derive the per-run key from both epochs and
 nonces (:meth:`~teleop.shared.protocol.wire.Authenticator.for_run`, :attr:`SessionView.run_auth`).
@@ -195,7 +196,10 @@ class Handshake:
         if msg.side != self.peer_code:
             c["side"] += 1
             return None
-        if msg.seq < self.not_before_us:  # sent before this process existed: a recording
+        proven = msg.echo_epoch == self.epoch and msg.echo_nonce == self.nonce
+        if msg.seq < self.not_before_us and not proven:  # sent before this process existed: a recording
+            # (one that echoes this process's nonce cannot be: its sender's wall clock is behind ours,
+            # and dropping it would keep a genuine pair with skewed clocks apart for the skew)
             c["old"] += 1
             return None
         if msg.epoch in self.view.stale:
@@ -207,7 +211,7 @@ class Handshake:
             return None
         c["received"] += 1
         self._remember(msg)
-        if not (msg.echo_epoch == self.epoch and msg.echo_nonce == self.nonce):
+        if not proven:
             # Not proof of anything (a first beacon, or a replay of another run): neither the agreement
             # nor its failure; answered once per epoch, so a first beacon gets its echo.
             c["unproven"] += 1
