@@ -289,6 +289,43 @@ def test_a_pong_whose_ping_went_out_under_another_origin_is_not_used() -> None:
         b_t.close()
 
 
+def test_a_restarted_peer_with_another_clock_replaces_the_offset_estimate() -> None:
+    """The age guard corrects by the offset: the old peer's samples must not outlive it (a new
+    epoch, a new clock), else a restarted peer's states are aged by the old peer's offset."""
+    hub = MemoryHub()
+    a_t, b_t, c_t = MemoryTransport(hub), MemoryTransport(hub), MemoryTransport(hub)
+    for t in (a_t, b_t, c_t):
+        t.open()
+    from teleop.shared.core.scenario import load_scenario
+
+    agreement = agreement_for(load_scenario("paper-law2"), rate_hz=1000.0, time_origin=None)
+    now = time.perf_counter()
+
+    def link(transport: MemoryTransport, side: str, peer: str, base: float, epoch: int) -> SessionLink:
+        return SessionLink(transport.publisher(clock_key(SESSION, side)), transport.subscriber(clock_key(SESSION, peer), 64),
+                           side, lambda: base, epoch=epoch, rate_hz=50.0, auth=AUTH, agreement=agreement)  # fmt: skip
+
+    a = link(a_t, "local", "remote", 2.0 - now, 0x1)
+    b = link(b_t, "remote", "local", 1.0 - now, 0x2)  # 1 s behind a
+    c = None
+    try:
+        assert wait_for(lambda: a.samples >= 3)
+        est = a.estimate()
+        assert est is not None and abs(est[0] + 1.0) < 0.01
+        b.close()
+        c = link(c_t, "remote", "local", 12.0 - now, 0x3)  # the restarted remote: 10 s ahead of a
+        assert wait_for(lambda: a.session().peer_epoch == 0x3)
+        est = a.estimate()  # the old peer's samples are gone: nothing yet, or the new peer's
+        assert est is None or abs(est[0] - 10.0) < 0.01, est
+        assert wait_for(lambda: a.estimate() is not None and abs(a.estimate()[0] - 10.0) < 0.01)  # type: ignore[index]
+    finally:
+        for part in (a, b, c):
+            if part is not None:
+                part.close()
+        for t in (a_t, b_t, c_t):
+            t.close()
+
+
 # -- the sample-age guard ------------------------------------------------------------------------
 
 

@@ -344,8 +344,7 @@ class StationDaemon(TickWork):
             await asyncio.sleep(0.05)
             self._live(live, time.perf_counter())
             est = net.clock_estimate()
-            if est is not None:
-                self._offset = est[0]
+            self._offset = None if est is None else est[0]  # None again after the peer restarted
             self._check_agreement(net.session_status())
             if net.lost:
                 self.failures.append("the transport was lost (its subscriptions closed under the station)")

@@ -370,7 +370,10 @@ class SessionLink(RawInbox):
         reply: bytes | None = None
         if isinstance(msg, HelloMsg):
             with self._lock:
+                before = self.handshake.peer_epoch
                 answer = self.handshake.on_hello(msg, t_arrival, self.wall())
+                if self.handshake.peer_epoch != before:  # a new peer process, a new clock: no estimate
+                    self.estimator.reset()  # until its PONGs (the age guard refuses everything meanwhile)
             reply = None if answer is None else encode_hello(answer, auth)
         elif isinstance(msg, ClockMsg) and msg.kind == PING:
             if t_arrival < 0.0:
