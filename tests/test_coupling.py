@@ -471,7 +471,7 @@ def test_the_transport_receiver_refuses_a_state_of_the_wrong_dof() -> None:
 
     from teleop.shared.protocol.handshake import SessionView
     from teleop.shared.protocol.wire import Authenticator
-    from teleop.shared.runtime.station_transport import StampedInbox
+    from teleop.shared.runtime.receivers import StampedInbox
     from teleop.shared.runtime.transport.interface import state_key
     from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 

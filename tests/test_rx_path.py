@@ -16,7 +16,7 @@ from teleop.shared.core.safety import SafetyParams
 from teleop.shared.protocol.clock import AgeGuard
 from teleop.shared.protocol.handshake import SessionView, agreement_for
 from teleop.shared.protocol.wire import HELLO, PONG, Authenticator, StateMsg, decode, encode_state, insecure
-from teleop.shared.runtime.station_transport import RxBudget, SessionLink, StampedInbox
+from teleop.shared.runtime.receivers import RxBudget, SessionLink, StampedInbox
 from teleop.shared.runtime.transport.interface import ArrivalRing, clock_key, state_key
 from teleop.shared.runtime.transport.memory import MemoryHub, MemoryTransport
 
@@ -191,6 +191,41 @@ class JumpingBase:
             self.jumped.set()
             return value
         return self.base
+
+
+class BeaconThatRaises:
+    """A handshake whose beacon raises (a bug on the clock sender's thread, ``clock-tx``)."""
+
+    def __init__(self, handshake: Any) -> None:
+        self._hs = handshake
+
+    def beacon(self, wall: float) -> Any:
+        raise RuntimeError("injected into clock-tx")
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._hs, name)
+
+
+def test_a_clock_sender_that_raises_stops_and_says_so() -> None:
+    """``clock-tx`` dying would freeze the offset the age guard relies on: it is a failure like a
+    receiver's (one line in ``failure``, so the daemon holds and exits 1), not a silent traceback."""
+    from teleop.shared.core.scenario import load_scenario
+
+    hub = MemoryHub()
+    t = MemoryTransport(hub)
+    t.open()
+    agreement = agreement_for(load_scenario("paper-law2"), rate_hz=1000.0, time_origin=None)
+    link = SessionLink(t.publisher(clock_key(SESSION, "local")), t.subscriber(clock_key(SESSION, "remote"), 64),
+                       "local", lambda: 0.0, epoch=0x1, rate_hz=200.0, auth=AUTH, agreement=agreement)  # fmt: skip
+    try:
+        link.handshake = BeaconThatRaises(link.handshake)  # type: ignore[assignment]
+        assert wait_for(lambda: link.failure is not None)
+        assert link.failure is not None and "\n" not in link.failure
+        assert link.failure.startswith("the clock sender (clock-tx) stopped: RuntimeError: injected"), link.failure
+        assert not link._tx.is_alive()
+    finally:
+        link.close()
+        t.close()
 
 
 class MoveOriginWhileAnswering:
