@@ -157,11 +157,10 @@ def test_router_carries_a_pair_and_measures_a_shifted_clock(tmp_path, free_port)
     remote_sees = summary["remote"]["clock_offset_us"]
     assert abs(local_sees["estimate"] - shift * 1e6) < 1000.0, local_sees
     assert abs(remote_sees["estimate"] + shift * 1e6) < 1000.0, remote_sees
-    # offset-corrected one-way latency stays physical despite the skew; every sample timed is in
-    # it, also those timed before the first estimate came (a late start leaves few ticks after it)
+    # offset-corrected one-way latency stays physical despite the skew (nothing is used, or timed,
+    # before the first estimate: the age guard)
     for side in ("local", "remote"):
         s = json.loads((tmp_path / f"{side}.summary.json").read_text())
-        assert s["transport_latency_uncorrected"] == 0, s["transport_latency_us"]
         assert 0 < s["transport_latency_us"]["p50"] < 5000, s["transport_latency_us"]
 
 

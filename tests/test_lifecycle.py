@@ -497,7 +497,7 @@ def test_without_a_clock_estimate_the_stations_never_couple(tmp_path: Path, memo
                for cls in (LocalStation, RemoteStation)]  # fmt: skip
     for s in stations.run(*daemons):
         assert s["exit_code"] == 0 and s["clock_offset_us"]["estimate"] is None, s["clock_offset_us"]
-        assert s["transport_latency_us"]["p50"] is None and s["transport_latency_uncorrected"] == 0
+        assert s["transport_latency_us"]["p50"] is None
         link = s["link"]
         assert link["received"] == 0 and link["age_guard"]["no_offset"] > 100, link
         assert link["age_guard"]["admitted"] == 0 and s["coupling"]["mode"] != "coupled", s["coupling"]

@@ -372,6 +372,7 @@ def test_the_age_guard_counts_the_age_beyond_the_emulated_delay_on_the_offset_co
     assert not g.admit(10.2, 12.0, 12.0, 2.0)  # 0.2 s old on arrival: refused
     assert not g.admit(10.0, 12.0, 12.0, math.nan) and g.too_old_at_arrival == 2
     assert g.admit(9.99, 12.0, 12.0, 2.0)  # arrived "before" release: clock noise, taken
+    assert not g.admit(9.0, 12.0, 12.0, 2.0) and g.from_the_future == 1  # 1 s before: the offset is wrong
     s = g.stats()
     assert s["admitted"] == 2 and s["max_admitted_age_ms"] == pytest.approx(50.0)
     assert s["max_admitted_total_age_ms"] == pytest.approx(550.0) and s["max_refused_age_ms"] == pytest.approx(200.0)

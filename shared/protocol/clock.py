@@ -115,12 +115,14 @@ class AgeGuard:
     and the whole age counts. A state whose transport age exceeds ``max_age`` (s) is refused
     (``too_old_at_arrival``); without an offset estimate every state is refused (``no_offset``):
     the station cannot tell a fresh sample from one a stalled receiver or a flood held back, so it
-    does not couple. ``max_admitted_s`` is the largest transport age let through (s),
+    does not couple. A state that arrived more than ``max_age`` *before* its release
+    (``from_the_future``) says the offset is wrong by that much, so its age cannot be vouched for
+    either: refused. ``max_admitted_s`` is the largest transport age let through (s),
     ``max_total_s`` the largest ``t_arrival + offset - t_sample`` let through (delay included).
     """
 
-    __slots__ = ("max_age", "admitted", "too_old_at_arrival", "no_offset", "max_admitted_s", "max_total_s",
-                 "max_refused_s")  # fmt: skip
+    __slots__ = ("max_age", "admitted", "too_old_at_arrival", "from_the_future", "no_offset", "max_admitted_s",
+                 "max_total_s", "max_refused_s")  # fmt: skip
 
     def __init__(self, max_age: float) -> None:
         if not (math.isfinite(max_age) and max_age > 0.0):
@@ -128,6 +130,7 @@ class AgeGuard:
         self.max_age = max_age
         self.admitted = 0
         self.too_old_at_arrival = 0
+        self.from_the_future = 0
         self.no_offset = 0
         self.max_admitted_s = -math.inf
         self.max_total_s = -math.inf
@@ -145,6 +148,9 @@ class AgeGuard:
             if age > self.max_refused_s:
                 self.max_refused_s = age
             return False
+        if age < -self.max_age:  # an offset this wrong vouches for nothing
+            self.from_the_future += 1
+            return False
         self.admitted += 1
         if age > self.max_admitted_s:
             self.max_admitted_s = age
@@ -160,6 +166,7 @@ class AgeGuard:
             return None if v == -math.inf else round(v * 1e3, 3)
 
         return {"max_sample_age_s": self.max_age, "admitted": self.admitted,
-                "too_old_at_arrival": self.too_old_at_arrival, "no_offset": self.no_offset,
+                "too_old_at_arrival": self.too_old_at_arrival, "from_the_future": self.from_the_future,
+                "no_offset": self.no_offset,
                 "max_admitted_age_ms": ms(self.max_admitted_s), "max_admitted_total_age_ms": ms(self.max_total_s),
                 "max_refused_age_ms": ms(self.max_refused_s)}  # fmt: skip

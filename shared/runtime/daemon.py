@@ -387,11 +387,6 @@ class StationDaemon(TickWork):
             self._net_final = (self.net.clock_estimate(), self.net.counters())
             self._session_final = self.net.session_status()
             self._check_agreement(self._session_final)
-        est = self._net_final[0]
-        if est is not None and self._raw_latency and not thread.is_alive():
-            # the first clock estimate came after the tick's last look at ``_offset`` (a short or
-            # late-started run): the latencies kept raw are corrected with the final estimate
-            self._promote_raw_latency(est[0])
         while not self._chunks.empty():
             self._write_rows(self._chunks.get())
         self._write_rows(self._rows)
@@ -560,9 +555,6 @@ class StationDaemon(TickWork):
             "step_cost_us": ticks["step_cost_us"],
             "link": link,
             "transport_latency_us": percentiles(self.latency),
-            # samples timed but left out of transport_latency_us: no clock-offset estimate by the
-            # end of the run to correct them with (0 once any estimate came, even after the last tick)
-            "transport_latency_uncorrected": len(self._raw_latency),
             "added_latency_us": percentiles(self.added),
             "emulated_delay_error_us": percentiles(self.delay_error),
             "clock_offset_us": {

@@ -112,7 +112,6 @@ class TickWork:
         self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
         self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
         self._rows: list[tuple[float, ...]] = []
-        self._raw_latency: list[float] = []  # arrival - release (s), before the first clock estimate
         self._chunk_rows = max(1, round(settings.chunk_s * settings.rate_hz / settings.trace_decimation))
         self._mode_seen: CouplingMode | None = None
         self._operator_seen: str | None = None
@@ -148,15 +147,9 @@ class TickWork:
         else:
             record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm,
                                        operator_inbox=net.drain_operator())  # fmt: skip
-        if offset is not None and self._raw_latency:
-            self._promote_raw_latency(offset)
-        for index, t_release in record.accepted:  # only samples the link took as new are timed
-            lat = arrived[index][0] - t_release
-            if offset is None:
-                if len(self._raw_latency) < 100_000:
-                    self._raw_latency.append(lat)
-            else:
-                self.latency.add((lat + offset) * 1e6)
+        if offset is not None:  # else nothing was admitted (the age guard): nothing to time
+            for index, t_release in record.accepted:  # only samples the link took as new are timed
+                self.latency.add((arrived[index][0] - t_release + offset) * 1e6)
                 self.added.add((t - (t_release - offset)) * 1e6)
         if record.outbox and net.failure is None:
             # Stamp the release when the sample really goes to the network (after this tick's
@@ -220,7 +213,3 @@ class TickWork:
         i = self._err_index
         return math.nan if i is None else max(abs(v) for v in row[i : i + self.scenario.dof])
 
-    def _promote_raw_latency(self, offset: float) -> None:
-        for lat in self._raw_latency:
-            self.latency.add((lat + offset) * 1e6)
-        self._raw_latency = []
