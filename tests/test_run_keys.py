@@ -173,13 +173,21 @@ def test_the_status_board_drops_and_counts_records_that_fail_the_status_key() ->
     st = derive_key(derive_key(KEY, "operator"), "status")
     rec = dict.fromkeys(("v", "side", "session", "epoch", "mode", "t", "uptime_s", "rate_hz", "lateness_p99_us",
                          "missed_ticks", "latency_p50_us", "latency_p99_us", "loss", "holds", "error_rad",
-                         "scenario", "dof")) | {"v": 2, "side": "local", "session": "lab", "mode": "coupled"}  # fmt: skip
+                         "scenario", "dof")) | {"v": 2, "side": "local", "session": "lab", "mode": "coupled",
+                                                "epoch": "00000000000000aa", "uptime_s": 5.0}  # fmt: skip
     key = status_key("lab", "local")
     board = StatusBoard(status_key=st)
-    assert board.offer(key, seal(encode_status(rec), Authenticator(st, "lab"), key), 1.0)
-    forged = seal(encode_status(rec | {"mode": "holding"}), Authenticator(bytes(32), "lab"), key)
+    genuine = Authenticator(st, "lab")
+    assert board.offer(key, seal(encode_status(rec), genuine, key), 1.0)
+    forged = seal(encode_status(rec | {"mode": "holding", "uptime_s": 6.0}), Authenticator(bytes(32), "lab"), key)
     assert not board.offer(key, forged, 2.0) and not board.offer(key, encode_status(rec) + bytes(16), 2.0)
     assert board.rejected == {"mac": 2} and board.records[("lab", "local")]["mode"] == "coupled" and board.verified
+    # genuine records replayed: not newer in their epoch, or of an epoch the station has replaced
+    assert not board.offer(key, seal(encode_status(rec | {"mode": "holding"}), genuine, key), 3.0)
+    restarted = rec | {"epoch": "00000000000000bb", "uptime_s": 0.5, "mode": "waiting"}
+    assert board.offer(key, seal(encode_status(restarted), genuine, key), 4.0)
+    assert not board.offer(key, seal(encode_status(rec | {"uptime_s": 99.0}), genuine, key), 5.0)
+    assert board.rejected == {"mac": 2, "replayed": 2} and board.records[("lab", "local")]["mode"] == "waiting"
 
 
 def test_a_peer_whose_wall_clock_is_far_behind_is_still_adopted() -> None:

@@ -63,7 +63,8 @@ def test_mode_and_status_lines_read_back() -> None:
 
 
 def record(**changes: Any) -> dict[str, Any]:
-    rec = dict.fromkeys(STATUS_FIELDS) | {"v": 2, "side": "local", "session": "a", "mode": "coupled", "epoch": "00ff"}
+    rec = dict.fromkeys(STATUS_FIELDS) | {"v": 2, "side": "local", "session": "a", "mode": "coupled", "epoch": "00ff",
+                                          "uptime_s": 1.0}  # fmt: skip
     return rec | changes
 
 

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -130,20 +131,27 @@ def test_teleop_status_flags_are_checked() -> None:
     assert config_from_args(build_parser().parse_args(["--mode", "client", "--connect", "tcp/r:7447"])).listen == ()
 
 
-def record(side: str, session: str, mode: str) -> bytes:
-    """A status record as a station publishes it: sealed (here under the public key's status key)."""
+def record(side: str, session: str, mode: str) -> Callable[[], bytes]:
+    """A station's status record, as it publishes one a second: each call a fresh one (its
+    ``uptime_s`` grows, as a daemon's does: the board drops a record not newer than the last),
+    sealed (here under the public key's status key)."""
     from teleop.shared.protocol.wire import insecure, seal
 
-    rec: dict[str, Any] = dict.fromkeys(STATUS_FIELDS)
-    payload = encode_status(rec | {"v": 2, "side": side, "session": session, "mode": mode, "epoch": "00"})
-    return seal(payload, insecure(session).derived("operator").derived("status"), status_key(session, side))
+    def fresh() -> bytes:
+        rec: dict[str, Any] = dict.fromkeys(STATUS_FIELDS) | {"v": 2, "side": side, "session": session, "mode": mode,
+                                                              "epoch": "00", "uptime_s": time.perf_counter()}  # fmt: skip
+        return seal(
+            encode_status(rec), insecure(session).derived("operator").derived("status"), status_key(session, side)
+        )
+
+    return fresh
 
 
-def poll_until(listener: Listener, pubs: list[tuple[Any, bytes]], seconds: float = 1.5) -> None:
+def poll_until(listener: Listener, pubs: list[tuple[Any, Callable[[], bytes]]], seconds: float = 1.5) -> None:
     end = time.perf_counter() + seconds
     while time.perf_counter() < end:
         for pub, payload in pubs:
-            pub.put(payload)
+            pub.put(payload())
         listener.poll()
         time.sleep(0.05)
 

@@ -245,12 +245,18 @@ def status_key_parts(key: str) -> tuple[str, str] | None:
     return parts[1], parts[2]
 
 
+MAX_SESSIONS = 256
+"""Most sessions whose status key :class:`StatusBoard` keeps derived at once."""
+
+
 @dataclass
 class StatusBoard:
     """What ``teleop-status`` has seen (one thread owns it): the newest record per station, booked
     by ``offer`` at ``t`` (s, any monotonic clock) unless its key and content disagree or, given
     ``status_key`` (32 bytes, ``teleop-keys --derive status``), its seal fails it (dropped, counted in
-    ``rejected["mac"]``); without one every record is taken unverified. And the liveliness keys seen
+    ``rejected["mac"]``); without one every record is taken unverified. A record that is not newer
+    (``uptime_s``) than the last one taken of its station's epoch, or of an epoch that station has
+    since replaced, is a replay: dropped, counted in ``rejected["replayed"]``. And the liveliness keys seen
     now (``set_alive``)."""
 
     records: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
@@ -258,7 +264,9 @@ class StatusBoard:
     alive: set[tuple[str, str]] = field(default_factory=set)
     rejected: dict[str, int] = field(default_factory=dict)
     status_key: bytes | None = None
-    _auth: dict[str, Authenticator] = field(default_factory=dict)
+    _auth: dict[str, Authenticator] = field(default_factory=dict)  # per session, at most MAX_SESSIONS
+    _last: dict[tuple[str, str], tuple[str, float]] = field(default_factory=dict)  # (epoch, t) taken last
+    _replaced: dict[tuple[str, str], list[str]] = field(default_factory=dict)  # epochs since replaced
 
     @property
     def verified(self) -> bool:
@@ -272,6 +280,8 @@ class StatusBoard:
                 raise StatusError(f"unexpected key {key}")
             auth = None
             if self.status_key is not None:
+                if where[0] not in self._auth and len(self._auth) >= MAX_SESSIONS:
+                    self._auth.clear()  # a flood of session names costs key derivations, not memory
                 auth = self._auth.get(where[0]) or self._auth.setdefault(
                     where[0], Authenticator(self.status_key, where[0])
                 )
@@ -281,10 +291,20 @@ class StatusBoard:
             rec = decode_status(body)
             if (rec["session"], rec["side"]) != where:
                 raise StatusError(f"record for {rec['session']}/{rec['side']} on {key}")
+            epoch, t_rec = str(rec["epoch"]), rec["uptime_s"]  # s since the daemon started: always grows
+            if isinstance(t_rec, bool) or not isinstance(t_rec, int | float) or not math.isfinite(t_rec):
+                raise StatusError(f"record: uptime_s {t_rec!r} is not a number")
+            last = self._last.get(where)
+            replaced = self._replaced.setdefault(where, [])
+            if epoch in replaced or (last is not None and last[0] == epoch and not t_rec > last[1]):
+                raise StatusError("replayed: not newer than the station's last record")
         except StatusError as exc:
             reason = exc.reason.split(":")[0].split(" ")[0]
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             return False
+        if last is not None and last[0] != epoch:
+            replaced[:] = [*replaced[-63:], last[0]]
+        self._last[where] = (epoch, t_rec)
         self.records[where] = rec
         self.received_at[where] = t
         return True
