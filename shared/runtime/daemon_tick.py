@@ -212,4 +212,3 @@ class TickWork:
         """max_j |e_j| of the row's coordination error (rad; all n joints), NaN without one."""
         i = self._err_index
         return math.nan if i is None else max(abs(v) for v in row[i : i + self.scenario.dof])
-
