@@ -24,7 +24,7 @@ pytestmark = [pytest.mark.multiprocess, pytest.mark.serial]
 TOTAL = 20_000.0
 # (key, sessions, from, to): scenario time (s); 1.5 s apart, for the pair to re-arm (~0.4 s) between
 FLOODS = (("state", 2, 1.5, 3.0), ("clock", 2, 4.5, 6.0), ("state", 4, 7.5, 9.0), ("clock", 4, 10.5, 12.0))
-DURATION = 13.5
+DURATION = 14.5  # s: the last flood may start up to 1.5 s late (its sessions open under load) and still re-arm
 
 
 @pytest.fixture(scope="module")
