@@ -143,8 +143,24 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="go through a teleop-router (on PORT+1; in a third namespace with --hosts two)",
     )
+    p.add_argument(
+        "--mcap",
+        nargs="?",
+        const="",
+        metavar="FILE",
+        help="at the end, also write the traces as an MCAP file of ROS 2 messages, as teleop-export does "
+        "(default FILE: OUT/recording.mcap; docs/ROS2.md)",
+    )
     add_live_args(p)
     return p
+
+
+def mcap_target(args: argparse.Namespace) -> Path | None:
+    """Where ``--mcap [FILE]`` writes (None: not asked for)."""
+    value = getattr(args, "mcap", None)
+    if value is None:
+        return None
+    return Path(value) if value else Path(args.out) / "recording.mcap"
 
 
 def recording_target(path: Path | None, out: Path) -> Path:
@@ -181,6 +197,11 @@ def run_demo(
     if viewer.kind == "save" and viewer.path is not None:  # checked before anything runs (--out is, below)
         recording = recording_target(viewer.path, Path(args.out))
         writable_dir(recording.parent, "--viewer save")
+    mcap = mcap_target(args)
+    if mcap is not None and mcap.parent != Path(args.out):  # OUT itself is checked below
+        from teleop.tools.export import check_output
+
+        check_output(mcap)
     scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
     if args.duration is None:
         args.duration = scenario.duration
@@ -247,9 +268,28 @@ def run_demo(
         summary["control"] = judge_control(out, scenario)
     else:  # a failed run's traces are partial: no verdict that could read as success
         summary["control"] = {"verdict": f"verdict: not judged: the run failed ({watch.reason})"}
+    if mcap is not None:
+        summary["mcap"] = write_mcap(out, mcap, args.session)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     code = EXIT_INTERRUPTED if watch.failed == "demo" else EXIT_OK if ok else EXIT_FAILED
     return code, summary
+
+
+def write_mcap(out: Path, target: Path, session: str) -> dict[str, Any]:
+    """``--mcap``: the run's traces as MCAP (:func:`teleop.tools.export.export_run`); what was written, or
+    why not (a failed export does not fail the run: its traces are kept)."""
+    from teleop.tools.export import export_run, summary_line
+
+    try:
+        result = export_run(out, target, session=session)
+    except (UsageError, OSError) as exc:
+        return {"error": f"no MCAP written: {exc}"}
+    return {
+        "path": str(target),
+        "messages": result.messages,
+        "seconds": result.seconds,
+        "line": summary_line(result, "teleop-demo"),
+    }
 
 
 def _segment_index(path: Path) -> int:
@@ -276,9 +316,11 @@ def written_files(out: Path, summary: dict[str, Any]) -> list[str]:
         *(f"{side}{suffix}" for side in SIDES for suffix in (".npz", ".chunks", ".summary.json", ".log", ".rrd")),
     ]
     found = [n for n in names if (out / n).exists()]
-    rec = Path(summary.get("recording", ""))
-    if "recording" in summary and rec.exists():
-        found.append(str(rec.relative_to(out)) if rec.is_relative_to(out) else summary["recording"])
+    for key in ("recording", "mcap"):
+        value = summary.get(key)
+        path = value.get("path") if isinstance(value, dict) else value
+        if isinstance(path, str) and Path(path).exists():
+            found.append(str(Path(path).relative_to(out)) if Path(path).is_relative_to(out) else path)
     return found
 
 
@@ -304,6 +346,9 @@ def main(argv: list[str] | None = None) -> int:
             figures = []
         print(f"wrote {file_listing(out, [*written_files(out, summary), *figures])}")
         print(summary["control"]["verdict"])
+        if "mcap" in summary:
+            print(summary["mcap"].get("line") or f"teleop-demo: {summary['mcap']['error']}",
+                  file=sys.stdout if "line" in summary["mcap"] else sys.stderr)  # fmt: skip
         if "recording" in summary:
             from teleop.shared.runtime.telemetry.viewer import viewer_hints
 

@@ -217,6 +217,7 @@ RUN_FILES = (
     "remote.*",
     "summary.json",
     "recording*.rrd",
+    "recording*.mcap",
     "*.png",
     "*.log",
     "report.*",
