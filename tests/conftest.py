@@ -9,8 +9,8 @@
 * ``paper_trace``: the full teleop-sim trace of a shipped scenario, computed once a session
   (a 35 s paper run costs 3-6 s here; test_contact, test_metrics and test_fast_wall read the same three);
   under pytest-xdist once per worker that asks for it.
-* ``law2_demo_run``: one ``teleop-demo`` of paper-law2 (10.5 s, the viewer saving) a session,
-  read by test_daemon and test_plot (both serial).
+* ``law2_demo_run``: one ``teleop-demo`` of paper-law2 (10.5 s, the viewer saving, ``--mcap``) a
+  session, read by test_daemon, test_plot and test_export (all serial).
 
 ``make test`` runs the suite in two phases: ``pytest -n 2 -m "not serial"`` (two workers), then
 ``pytest -p no:xdist -m serial`` (the tests that run daemons at 1 kHz or time something, alone).
@@ -137,14 +137,15 @@ class DemoRun:
 
 @pytest.fixture(scope="session")
 def law2_demo_run(tmp_path_factory: pytest.TempPathFactory, free_port: FreePorts) -> DemoRun:
-    """``teleop-demo --duration 10.5 --viewer save`` as ``make demo`` runs it (a process, the
-    viewer saving), once a session: test_daemon's checks read [5, 10) s of its traces, test_plot
+    """``teleop-demo --duration 10.5 --viewer save --mcap`` as ``make demo`` runs it (a process, the
+    viewer saving; and the MCAP export), once a session: test_daemon's checks read [5, 10) s of its traces, test_plot
     reads what it printed and left. Each demo costs two daemon start-ups, so they share this one."""
     out = tmp_path_factory.mktemp("demo-law2") / "demo"
     root = Path(__file__).resolve().parents[1]
     port = free_port()
     proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--scenario", "paper-law2", "--duration", "10.5",
-                           "--viewer", "save", "--out", str(out), "--port", str(port), "--session", f"test{port}"],
+                           "--viewer", "save", "--out", str(out), "--port", str(port), "--session", f"test{port}",
+                           "--mcap"],
                           cwd=root, capture_output=True, text=True, timeout=150)  # fmt: skip
     path = out / "summary.json"
     return DemoRun(out, proc, json.loads(path.read_text()) if path.exists() else {})
