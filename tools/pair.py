@@ -96,6 +96,9 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
     from teleop.shared.runtime.realtime import DEFAULT_PRIORITY, available_cpus
 
     out: list[str] = []
+    rate = getattr(args, "rate", None)
+    if rate is not None:
+        out += ["--rate", f"{float(rate):g}"]
     rt = bool(getattr(args, "realtime", False))
     priority = getattr(args, "rt_priority", None) or (DEFAULT_PRIORITY if rt else None)
     if priority:
@@ -121,11 +124,14 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
 
 
 def check_live_args(args: argparse.Namespace) -> None:
-    """One-line :class:`UsageError` for a bad ``--rt-priority``, ``--cpu``, ``--status-every`` or
+    """One-line :class:`UsageError` for a bad ``--rate``, ``--rt-priority``, ``--cpu``, ``--status-every`` or
     ``--operator`` (before anything starts): the daemons' own checks, ``--cpu`` as LIST or LOCAL:REMOTE."""
     from teleop.shared.config import ConfigError
-    from teleop.shared.runtime.daemon_cli import StationSettings, live_settings_from_args
+    from teleop.shared.runtime.daemon_cli import StationSettings, live_settings_from_args, rate_flag
     from teleop.shared.runtime.realtime import parse_cpu_list
+
+    if getattr(args, "rate", None) is not None:
+        args.rate = rate_flag(args.rate)
 
     checked = live_settings_from_args(argparse.Namespace(**{**vars(args), "cpu": None}), StationSettings())
     if getattr(args, "rt_priority", None) is not None:
@@ -328,9 +334,14 @@ def stop_process(proc: subprocess.Popen[bytes], deadline: float) -> int:
 
 
 def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
-    """``--realtime``, ``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every`` and (``operator``)
-    ``--operator`` (teleop-demo, teleop-soak)."""
-    g = p.add_argument_group("real-time scheduling, status and operator (passed to both daemons)")
+    """``--rate``, ``--realtime``, ``--rt-priority``, ``--cpu``, ``--lock-memory``, ``--status-every`` and
+    (``operator``) ``--operator`` (teleop-demo, teleop-soak)."""
+    g = p.add_argument_group("tick rate, real-time scheduling, status and operator (passed to both daemons)")
+    g.add_argument(
+        "--rate",
+        metavar="HZ",
+        help="both daemons' tick rate, 10-10000 Hz, e.g. 4000 (default: the scenario's [station], else 1000)",
+    )
     g.add_argument(
         "--realtime",
         action="store_true",

@@ -8,6 +8,7 @@ Writes ``trace.npz``, ``meta.json`` and paper-style PNG figures, and prints a su
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -330,6 +331,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=float, help="override the scenario's duration (s; default: the scenario's)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument(
+        "--rate", metavar="HZ", help="tick rate, 20-10000 Hz: the scenario's dt becomes 1 / HZ, as in the daemons' "
+        "--rate (default: the scenario's dt, 1 ms in the shipped ones)",
+    )  # fmt: skip
+    parser.add_argument(
         "--engine", default="auto", choices=ENGINES, help="stations: the two stations stepped in Python; kernel: the "
         "whole run in one compiled call (not with pymunk physics); hybrid: the stations compiled, one call a tick, "
         "the pymunk world stepped in Python between (pymunk physics only); both give the stations' trace bit for "
@@ -370,6 +375,19 @@ def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
                          f"({free / 2**30:.1f} GiB available); run it shorter (the daemons stream theirs to disk)")  # fmt: skip
 
 
+def with_rate(scenario: Scenario, text: str) -> Scenario:
+    """The scenario ticking at ``--rate`` ``text`` (Hz): dt = 1 / rate, the rate checked as the daemons
+    check it (:func:`~teleop.shared.runtime.daemon_cli.rate_flag`), the dt as a scenario's is."""
+    from teleop.shared.runtime.daemon_cli import rate_flag
+
+    rate = rate_flag(text)
+    spec = next(f for f in dataclasses.fields(Scenario) if f.name == "dt").metadata["spec"]
+    if spec.le is not None and 1.0 / rate > spec.le:
+        raise UsageError(f"--rate must be >= {1.0 / spec.le:g} Hz in teleop-sim (a scenario's dt is at most "
+                         f"{spec.le:g} s), got {rate:g}")  # fmt: skip
+    return dataclasses.replace(scenario, dt=1.0 / rate)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)
@@ -391,6 +409,8 @@ def _main(argv: list[str] | None) -> int:
         return 0
     try:
         scenario = load_scenario(args.scenario)
+        if args.rate is not None:
+            scenario = with_rate(scenario, args.rate)
         engine, why = choose_engine(scenario, args.engine)
         check_trace_fits(scenario, args.duration)
     except ConfigError as exc:

@@ -79,6 +79,17 @@ SETTINGS_FLAGS = (
 )
 
 
+def rate_flag(text: Any, flag: str = "--rate") -> float:
+    """``--rate``'s text as a tick rate [Hz] within :attr:`StationSettings.rate_hz`'s bounds (10-10000),
+    else a one-line :class:`UsageError`: the daemons' check, which teleop-demo, teleop-soak and
+    teleop-sim make too (one implementation)."""
+    value = float_flag(text, flag)
+    try:
+        return StationSettings.from_config({"rate_hz": value}, "").rate_hz
+    except ConfigError as exc:
+        raise UsageError(f"{flag} {exc.reason}") from exc
+
+
 START_FILE_TIMEOUT_S = 120.0  # s a daemon waits in --start-at-file for the pair's agreed start
 
 
@@ -104,7 +115,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         "default: the scenario's alone)",
     )
     parser.add_argument(
-        "--rate", type=float, help="tick rate, 10-10000 Hz (default: the scenario's [station], else 1000)"
+        "--rate", metavar="HZ", help="tick rate, 10-10000 Hz (default: the scenario's [station], else 1000)"
     )
     parser.add_argument(
         "--duration",
@@ -263,6 +274,8 @@ def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> StationS
         value = getattr(args, flag[2:].replace("-", "_"))
         if value is None:
             continue
+        if name == "rate_hz":
+            value = rate_flag(value, flag)
         if name == "duration" and value <= 0:
             raise UsageError(f"--duration must be > 0 s, got {value:g} (leave it out to run until signalled)")
         try:

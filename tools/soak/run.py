@@ -58,8 +58,9 @@ def git_commit() -> str | None:
     return proc.stdout.strip() or None if proc.returncode == 0 else None
 
 
-def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
-    """Child process: wait for ``start_at`` (monotonic), probe for ``seconds``, write probe.json / probe.npz."""
+def probe_worker(seconds: float, start_at: float | None, out: Path, period_s: float = 0.001) -> int:
+    """Child process: wait for ``start_at`` (monotonic), probe for ``seconds`` at the daemons' period
+    ``period_s``, write probe.json / probe.npz."""
     from teleop.shared.runtime.pacing import DEFAULT_CAPACITY, ProbeThread
 
     if start_at is not None:
@@ -67,7 +68,7 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
         if delay > 0:
             time.sleep(delay)
     # the daemons' TickStats ring (600 000 ticks): the same RSS growth as the daemons' rings
-    probe = ProbeThread(capacity=DEFAULT_CAPACITY)
+    probe = ProbeThread(period_s, capacity=DEFAULT_CAPACITY)
     stop = {"now": False}
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -88,12 +89,13 @@ def probe_worker(seconds: float, start_at: float | None, out: Path) -> int:
 
 
 def start_probe(
-    seconds: float, start_at: float, out: Path, *, stderr: Any = subprocess.DEVNULL
+    seconds: float, start_at: float, out: Path, *, stderr: Any = subprocess.DEVNULL, rate_hz: float = 1000.0
 ) -> subprocess.Popen[bytes]:
     """The idle probe process (:func:`probe_worker`) over ``seconds`` from ``start_at`` (perf_counter s),
-    beside a run: it writes ``out``.json (its :meth:`TickStats.summary`) and ``out``.npz."""
+    ticking at ``rate_hz`` (the daemons' rate) beside a run: it writes ``out``.json (its
+    :meth:`TickStats.summary`) and ``out``.npz."""
     cmd = [sys.executable, "-m", "teleop.tools.soak", "--probe-worker", str(seconds),
-           "--probe-start-at", repr(start_at), "--probe-out", str(out)]  # fmt: skip
+           "--probe-start-at", repr(start_at), "--probe-out", str(out), "--probe-period", repr(1.0 / rate_hz)]  # fmt: skip
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr)
 
 
@@ -173,6 +175,16 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # SIGTERM: stop and report as on Ctrl-C
 
 
+def tick_rate(args: argparse.Namespace, scenario_path: Path) -> float:
+    """The daemons' tick rate [Hz]: ``--rate`` (checked already), else the profile's ``[station]``, else 1000."""
+    if getattr(args, "rate", None) is not None:
+        return float(args.rate)
+    from teleop.shared.core.scenario import load_scenario
+    from teleop.shared.runtime.daemon_cli import StationSettings
+
+    return StationSettings.from_config(load_scenario(str(scenario_path)).station, "station").rate_hz
+
+
 def run_soak(args: argparse.Namespace) -> int:
     profile = args.profile
     path = profile_path(profile)
@@ -211,7 +223,8 @@ def run_soak(args: argparse.Namespace) -> int:
     try:
         with placement_for(demo_args) as placement:
             local, remote, start_at = start_pair(demo_args, extra_local=extra, extra_remote=extra, placement=placement)
-            probe_proc = start_probe(args.duration, start_at, out / "probe", stderr=open(out / "probe.log", "wb"))
+            probe_proc = start_probe(args.duration, start_at, out / "probe", stderr=open(out / "probe.log", "wb"),
+                                     rate_hz=tick_rate(args, path))  # fmt: skip
             procs = {}
             popens = {"local": local, "remote": remote, "probe": probe_proc}
             for name, p in popens.items():
@@ -348,6 +361,7 @@ def probe_parser() -> argparse.ArgumentParser:
     p.add_argument("--probe-worker", type=float, required=True, metavar="S")
     p.add_argument("--probe-start-at", type=float, default=None)
     p.add_argument("--probe-out", required=True)
+    p.add_argument("--probe-period", type=float, default=0.001)
     return p
 
 
@@ -355,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     raw = list(sys.argv[1:] if argv is None else argv)
     if "--probe-worker" in raw:
         probe = probe_parser().parse_args(raw)
-        return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out))
+        return probe_worker(probe.probe_worker, probe.probe_start_at, Path(probe.probe_out), probe.probe_period)
     args = build_parser().parse_args(raw)
     args.argv = raw
 
