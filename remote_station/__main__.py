@@ -1,8 +1,9 @@
 """``python -m remote_station``: the remote station daemon, same as ``teleop-remote``."""
 
-from teleop.shared.runtime.early_signals import stop_at_once
+from teleop.shared.runtime.early_signals import lean_process, stop_at_once
 
 stop_at_once("teleop-remote")  # first: a SIGTERM during the imports below is a clean stop (exit 0), not -15
+lean_process()  # before numpy: what --lock-memory would pin and the station never uses
 
 from teleop.remote_station.station import RemoteStation  # noqa: E402
 from teleop.shared.runtime.daemon import main_for  # noqa: E402

@@ -681,6 +681,9 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
     if result:
         print(json.dumps({"side": side, "exit_reason": result["exit_reason"], "ticks": result["ticks"],
                           "exit_code": code}), flush=True)  # fmt: skip
+    if modules_out := os.environ.get("TELEOP_DEBUG_MODULES"):  # a debug hook: what this process imported
+        with contextlib.suppress(OSError):  # (tests/test_station_memory.py), written as it ends
+            Path(modules_out).write_text("\n".join(sorted(sys.modules)) + "\n")
     sys.stdout.flush()
     sys.stderr.flush()
     # Everything is written and the session closed. Leave without interpreter finalisation:

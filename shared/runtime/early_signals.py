@@ -31,6 +31,23 @@ def stop_at_once(prog: str) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+THREAD_STACK_BYTES = 1 << 20
+"""Stack of each Python thread of a station (tick, receivers, status, ...): 1 MiB instead of the
+8 MiB of ``ulimit -s``, which ``--lock-memory`` pins whole (the threads run Python, numpy and the
+compiled kernel: a few tens of KiB deep). docs/BENCHMARKS.md, "What a station holds"."""
+
+
+def lean_process() -> None:
+    """Before numpy is imported (the entry points' second statement): OpenBLAS single-threaded
+    (``OPENBLAS_NUM_THREADS=1`` unless set: its worker thread and second 32 MiB buffer held 40 MiB
+    that ``--lock-memory`` pinned; a station's matrices are a few joints wide) and the smaller
+    thread stacks of :data:`THREAD_STACK_BYTES`."""
+    import threading
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    threading.stack_size(THREAD_STACK_BYTES)
+
+
 def defer_stop() -> None:
     """From now on SIGTERM is only recorded, for :func:`take_pending_stop` (the daemon's start-up)."""
 
