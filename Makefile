@@ -17,6 +17,10 @@ UV      := $(UV_HOME)/bin/uv
 export UV_PROJECT_ENVIRONMENT := $(VENV)
 export UV_PYTHON_DOWNLOADS := never
 LOCK_STALE := uv.lock does not match pyproject.toml: run 'make lock' and commit uv.lock
+# one line either way: the lock is stale, or uv could not tell (no network, no Python, ...: its own last line)
+LOCK_CHECK = out=$$($(UV) lock --check 2>&1) || { if echo "$$out" | grep -q 'needs to be updated'; \
+	then echo "error: $(LOCK_STALE)" >&2; else echo "error: cannot check uv.lock: $$(echo "$$out" | \
+	grep -v '^$$' | grep -v '^hint' | tail -1 | sed 's/^error: //')" >&2; fi; exit 1; }
 
 .PHONY: all kernel demo sim test test-fast test-fuzz test-long check check-lock check-latest lock bench soak clean
 
@@ -30,7 +34,7 @@ $(UV): requirements-uv.txt
 # The venv exactly as locked (`uv sync --locked` removes what the lock does not name), the project
 # editable in it with its test extra.
 $(STAMP): pyproject.toml uv.lock $(UV)
-	@$(UV) lock --check >/dev/null 2>&1 || { echo "error: $(LOCK_STALE)" >&2; exit 1; }
+	@$(LOCK_CHECK)
 	$(UV) sync --locked --quiet --extra test --python $(PYTHON)
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
@@ -99,7 +103,7 @@ check: check-lock $(STAMP)
 	$(VENV)/bin/mypy
 
 check-lock: $(UV)
-	@$(UV) lock --check >/dev/null 2>&1 || { echo "error: $(LOCK_STALE)" >&2; exit 1; }
+	@$(LOCK_CHECK)
 
 # The same checks with the newest releases pyproject allows (ruff and mypy included), in a scratch
 # venv (.venv-latest): drift shows here, as a report, before a lock refresh breaks CI. It prints what

@@ -232,7 +232,7 @@ def one_run(kind: str | None, rate: float, *, duration: float, port: int, out: P
         "rejected_by_reason": link["rejected_by_reason"],
         "clock_rejected_by_reason": clock.get("rejected_by_reason", {}),
         "genuine_received": link["received"] - link["duplicates"] - link["reordered"],
-        "throttled_s": link.get("receiver_throttled_s"),
+        "shed": sum(r.get("shed", 0) for r in link.get("receivers", {}).values()),
         "inbox_overflow": link["inbox_overflow"],
         "missed_in_flood": missed_in_window(trace, FROM, TO, 1e-3),
         "deadlines_in_flood": int(round(window / 1e-3)),
