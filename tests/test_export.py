@@ -305,3 +305,27 @@ def test_demo_mcap_holds_both_stations_traces(law2_demo_run: Any) -> None:
         np.testing.assert_array_equal(np.array([m.position for _, m in arm]), trace[f"q_{s}"])
         assert [t for t, _ in arm] == np.round(trace["t_scenario"] * 1e9).astype(np.int64).tolist()
     assert json.loads((out / "summary.json").read_text())["mcap"]["messages"] == summary.statistics.message_count
+
+
+@pytest.mark.multiprocess
+@pytest.mark.serial
+@pytest.mark.timeout(120)
+def test_demo_mcap_that_fails_is_the_demos_exit_1(tmp_path: Path, free_port: Any, monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """teleop-demo --mcap whose export fails (here an OSError at the end, as for /proc/x.mcap run as
+    root, which the start-up check lets through): the run's summary.json is kept, the reason is on
+    stderr, and the exit is 1, not 0 (every failure shows in the exit code)."""
+    from teleop.tools import demo
+
+    def boom(*args: Any, **kwargs: Any) -> Any:
+        raise OSError(2, "No such file or directory", "/proc/x.mcap.tmp")
+
+    monkeypatch.setattr(export, "export_run", boom)
+    port = free_port()
+    code = demo.main(["--duration", "1", "--viewer", "none", "--out", str(tmp_path / "d"), "--port", str(port),
+                      "--session", f"test{port}", "--mcap"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1, err[-2000:]
+    assert "teleop-demo: no MCAP written: " in err and "FAILED" not in err, err[-2000:]
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert summary["ok"] is True and "error" in summary["mcap"]

@@ -272,18 +272,22 @@ def run_demo(
         summary["mcap"] = write_mcap(out, mcap, args.session)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     code = EXIT_INTERRUPTED if watch.failed == "demo" else EXIT_OK if ok else EXIT_FAILED
+    if code == EXIT_OK and "error" in summary.get("mcap", {}):
+        code = EXIT_FAILED  # --mcap asked for and not written: a failure (the traces and summary are kept)
     return code, summary
 
 
 def write_mcap(out: Path, target: Path, session: str) -> dict[str, Any]:
     """``--mcap``: the run's traces as MCAP (:func:`teleop.tools.export.export_run`); what was written, or
-    why not (a failed export does not fail the run: its traces are kept)."""
+    why not (a failed export is the demo's exit 1, after its traces and summary are kept)."""
     from teleop.tools.export import export_run, summary_line
 
     try:
         result = export_run(out, target, session=session)
     except (UsageError, OSError) as exc:
         return {"error": f"no MCAP written: {exc}"}
+    except Exception as exc:  # an export's bug must not lose the run's summary.json
+        return {"error": f"no MCAP written: {type(exc).__name__}: {exc}"}
     return {
         "path": str(target),
         "messages": result.messages,
@@ -353,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
             from teleop.shared.runtime.telemetry.viewer import viewer_hints
 
             print("\n".join(viewer_hints(summary["recording"])))
-        if code:
+        if code and "failed" in summary:  # (else only --mcap failed: its line is above)
             print(f"teleop-demo: FAILED: {summary['failed']['reason']} (see {out}/{summary['failed']['daemon']}.log)",
                   file=sys.stderr)  # fmt: skip
         return code
