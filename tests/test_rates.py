@@ -32,6 +32,16 @@ def test_rate_flag_refuses_with_one_clear_message(text, needle):
     assert needle in str(exc.value)
 
 
+def test_pair_passes_the_checked_rate_to_the_daemons_exactly():
+    """teleop-demo / teleop-soak hand both daemons the very rate they checked (and the soak's probe ticks at)."""
+    import argparse
+
+    from teleop.tools.pair import live_flags
+
+    flags = live_flags(argparse.Namespace(rate=1234.5678), "local")
+    assert float(flags[flags.index("--rate") + 1]) == 1234.5678
+
+
 def test_sim_rate_sets_dt_and_refuses_a_dt_beyond_a_scenarios():
     scenario = load_scenario("paper-law2")
     assert with_rate(scenario, "4000").dt == 0.00025

@@ -98,7 +98,7 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
     out: list[str] = []
     rate = getattr(args, "rate", None)
     if rate is not None:
-        out += ["--rate", f"{float(rate):g}"]
+        out += ["--rate", repr(float(rate))]  # exactly the rate checked (:g would round 1234.5678 to 1234.57)
     rt = bool(getattr(args, "realtime", False))
     priority = getattr(args, "rt_priority", None) or (DEFAULT_PRIORITY if rt else None)
     if priority:
