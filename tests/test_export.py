@@ -244,6 +244,9 @@ def test_bad_input_is_one_line_and_exit_2(sim_run: Path, tmp_path: Path) -> None
         ([str(sim_run), "--rate", "5000"], ["--rate must be at most the trace's tick rate (1000 Hz)"]),
         ([str(sim_run), "--every", "0"], ["--every must be >= 1"]),
         ([str(sim_run), "--every", "1.5"], ["--every must be an integer"]),
+        ([str(sim_run), "--mcap", "/proc/x.mcap"], ["--mcap /proc/x.mcap", "cannot write there"]),  # root too
+        ([str(sim_run), "--rate", "1e-9"], ["1 message(s) on a topic", "nothing to export"]),
+        ([str(sim_run), "--every", "100000"], ["1 message(s) on a topic", "nothing to export"]),
     ]
     import os
 

@@ -359,6 +359,10 @@ def export_run(directory: Path, out: Path, *, session: str | None = None, every:
     files = {"local": "local.npz", "remote": "remote.npz"} if isinstance(run, tuple) else {"local": "trace.npz", "remote": "trace.npz"}  # fmt: skip
     topics = [tp for side, view in views.items()
               for tp in station_topics(side, view, namespace, every, f"{directory}/{files[side]}")]  # fmt: skip
+    fewest = min(len(tp.payloads) for tp in topics)
+    if fewest < 2:  # a run that never ticked (all times < 0), or a rate that keeps one row: not a recording
+        raise UsageError(f"{directory}: {fewest} message(s) on a topic at every {every} tick(s); "
+                         "nothing to export (a run with rows at t >= 0, or a higher --rate / lower --every)")  # fmt: skip
     metadata = {"session": name, "namespace": namespace, "source": str(directory), "distro": DISTRO,
                 "tick_hz": f"{hz:g}", "every": str(every),
                 "time": "scenario time (s) from the epoch 1970-01-01T00:00:00Z"}  # fmt: skip
@@ -375,6 +379,12 @@ def check_output(out: Path) -> None:
         raise UsageError(f"--mcap {out}: no folder {parent} to write it in")
     if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise UsageError(f"--mcap {out}: cannot write there (permission denied)")
+    probe = parent / f".{out.name}.write-test-{os.getpid()}"  # os.access says yes to root everywhere (/proc)
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"--mcap {out}: cannot write there ({exc.strerror or exc})") from exc
 
 
 def summary_line(result: Export, prog: str = PROG) -> str:

@@ -218,6 +218,7 @@ RUN_FILES = (
     "summary.json",
     "recording*.rrd",
     "recording*.mcap",
+    "recording*.mcap.tmp",  # an export killed before its rename
     "*.png",
     "*.log",
     "report.*",
