@@ -21,9 +21,8 @@ offset estimator under one lock (the handshake publishes an immutable
 :class:`~teleop.shared.protocol.handshake.SessionView` the state receiver reads); the **supervisor**
 owns the status and feedback publishers and runs ``open`` / ``close`` before and after the tick.
 
-Station time is ``time.perf_counter() + base()`` (``base``: the daemon's offset minus its origin,
-one float); a receiver reads ``base`` once per batch and uses that snapshot for every time it
-derives from it, so an origin that moves meanwhile cannot put two reads of one exchange on two clocks.
+Station time is ``time.perf_counter() + base()`` (``base``: one float; how the receivers snapshot it:
+:mod:`teleop.shared.runtime.receivers`).
 """
 
 from __future__ import annotations
