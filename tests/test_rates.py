@@ -88,7 +88,8 @@ def test_law2_converges_at_4khz_as_at_1khz():
 
 
 @pytest.mark.multiprocess
-@pytest.mark.timing  # 4 kHz daemons take ~60 % of a core each: alone, never beside another pair
+@pytest.mark.long  # 4 kHz daemons take ~60 % of a core each, ~10 s: alone, in make test-long (CI runs it)
+@pytest.mark.timing
 def test_daemon_pair_at_4khz_couples_and_tracks(tmp_path, free_port):
     """One real ``teleop-demo --rate 4000`` of 6 s: both daemons couple, hold the 4 kHz grid and
     track (|e| < 0.1 rad over [5, 6) s, as the 1 kHz demo test asks).

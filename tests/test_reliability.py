@@ -223,7 +223,7 @@ def killed_run(tmp_path_factory: pytest.TempPathFactory, free_port: Any) -> dict
     return {"out": out, "t_kill": t_kill, "codes": codes}
 
 
-@pytest.mark.serial
+@pytest.mark.timing  # the hold comes within 2 ticks of link_timeout: a missed tick beside another pair adds one
 @pytest.mark.multiprocess
 def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
     out, t_kill = killed_run["out"], killed_run["t_kill"]
@@ -261,7 +261,7 @@ def test_sigkilled_peer_hold_then_recovery(killed_run: dict[str, Any]) -> None:
                       "hold_reason": c["last_hold_reason"], "restart_first_tick_after_kill_s": t_first - t_kill}))  # fmt: skip
 
 
-@pytest.mark.serial
+@pytest.mark.timing  # the hold comes within 2 ticks of link_timeout: a missed tick beside another pair adds one
 @pytest.mark.multiprocess
 def test_chunked_trace_of_the_killed_station_loads_minus_its_last_chunk(killed_run: dict[str, Any]) -> None:
     out, t_kill = killed_run["out"], killed_run["t_kill"]
@@ -289,7 +289,7 @@ def test_chunked_trace_of_the_killed_station_loads_minus_its_last_chunk(killed_r
 FREEZE_AT, FREEZE_S, FREEZE_RUN = 3.0, 1.5, 6.5
 
 
-@pytest.mark.serial
+@pytest.mark.timing  # the hold comes within 2 ticks of link_timeout: a missed tick beside another pair adds one
 @pytest.mark.multiprocess
 def test_frozen_peer_hold_then_recovery(tmp_path: Path, free_port: Any) -> None:
     """The remote station is frozen (SIGSTOP) for FREEZE_S during coupled motion, then resumed."""
