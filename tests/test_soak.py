@@ -247,6 +247,7 @@ def short_soak(tmp_path_factory):
 
 
 @pytest.mark.timing
+@pytest.mark.long  # a soak (a pair and a probe, ~14 s): make test-long, which CI runs
 @pytest.mark.soak
 @pytest.mark.multiprocess
 @pytest.mark.timeout(180)
@@ -326,6 +327,7 @@ def test_short_soak_writes_a_complete_report(short_soak):
 
 
 @pytest.mark.timing
+@pytest.mark.long  # a soak (a pair and a probe, ~14 s): make test-long, which CI runs
 @pytest.mark.soak
 @pytest.mark.multiprocess
 def test_a_soak_report_can_be_rebuilt_with_other_thresholds(short_soak, tmp_path):
@@ -353,6 +355,7 @@ def test_loss_estimate_spread_grows_with_bursts():
 
 
 @pytest.mark.timing
+@pytest.mark.long  # a soak (a pair and a probe, ~14 s): make test-long, which CI runs
 @pytest.mark.soak
 @pytest.mark.multiprocess
 @pytest.mark.timeout(180)
