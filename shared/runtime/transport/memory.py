@@ -50,6 +50,16 @@ class MemoryHub:
         self._members: dict[str, MemoryTransport] = {}
         self._ids = itertools.count(1)
 
+    def _join(self, inbox: _MemoryQueue | _MemorySubscriber) -> None:
+        """Deliver to ``inbox`` from now on (until :meth:`_leave`)."""
+        with self._lock:
+            self._inboxes.append(inbox)
+
+    def _leave(self, inbox: _MemoryQueue | _MemorySubscriber) -> None:
+        with self._lock:
+            if inbox in self._inboxes:
+                self._inboxes.remove(inbox)
+
     def _deliver(self, key: str, payload: bytes) -> None:
         with self._lock:
             targets = [ib for ib in self._inboxes if key_matches(ib.key, key)]
@@ -83,8 +93,7 @@ class _MemoryQueue:
         self.capacity = capacity
         self._buf: deque[bytes] = deque(maxlen=capacity)
         self._hub = hub
-        with hub._lock:
-            hub._inboxes.append(self)
+        hub._join(self)
 
     def _push(self, payload: bytes) -> None:
         self._buf.append(payload)  # deque appends and pops are atomic
@@ -94,9 +103,7 @@ class _MemoryQueue:
         return [buf.popleft() for _ in range(len(buf))]
 
     def close(self) -> None:
-        with self._hub._lock:
-            if self in self._hub._inboxes:
-                self._hub._inboxes.remove(self)
+        self._hub._leave(self)
         self._buf.clear()
 
 
@@ -109,17 +116,14 @@ class _MemorySubscriber:
         self.ring = ArrivalRing(key, capacity)
         self._hub = hub
         self._push = self.ring.push
-        with hub._lock:
-            hub._inboxes.append(self)
+        hub._join(self)
 
     @property
     def closed(self) -> bool:
         return self.ring.closed
 
     def close(self) -> None:
-        with self._hub._lock:
-            if self in self._hub._inboxes:
-                self._hub._inboxes.remove(self)
+        self._hub._leave(self)
         self.ring.close()
 
 
