@@ -44,7 +44,7 @@ lock: $(UV)
 	$(UV) lock --upgrade
 
 # The kernel compiled ahead of time beside its source (~40 s on the 2-core VM; rebuilt when the build's recorded
-# hash of kernel.py, numpy and the CPU no longer matches, ~0.3 s to check): no process then imports
+# hash of the kernel modules, numpy and the CPU no longer matches, ~0.3 s to check): no process then imports
 # numba or compiles. Where it cannot be built, this warms numba's cache instead.
 $(KERNEL): $(STAMP)
 	$(PY) -m teleop.shared.model.kernel --aot

@@ -335,18 +335,20 @@ def test_a_clamp_keeps_a_nan_visible_to_the_finiteness_checks() -> None:
 
 
 def test_an_aot_build_from_another_source_is_ignored(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A build whose tag is not this source's hash (kernel.py edited since) is never loaded; the
+    """A build whose tag is not this source's hash (a kernel module edited since) is never loaded; the
     environment switches keep it out too."""
     import types
+
+    from teleop.shared.model.kernel import _build
 
     stale = types.SimpleNamespace(source_tag=lambda: kernel._source_tag() ^ 1)
     fresh = types.SimpleNamespace(source_tag=kernel._source_tag)
     for module, expected in ((stale, None), (fresh, fresh)):
-        monkeypatch.setattr(kernel.importlib, "import_module", lambda name, m=module: m)
-        assert kernel._load_aot() is expected
+        monkeypatch.setattr(_build.importlib, "import_module", lambda name, m=module: m)
+        assert _build._load_aot() is expected
         for flag in ("TELEOP_NO_AOT", "TELEOP_NO_NUMBA"):
             monkeypatch.setenv(flag, "1")
-            assert kernel._load_aot() is None
+            assert _build._load_aot() is None
             monkeypatch.delenv(flag)
     assert kernel._source_tag() == kernel._source_tag() < 2**60
 
