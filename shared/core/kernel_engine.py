@@ -158,7 +158,7 @@ def _operator(scenario: Scenario) -> np.ndarray:
     """The ``O_*`` array: K, B, k_h, repeat_period, the set-points (t, q) after alpha and the limit."""
     op = scenario.operator
     points = [v for t, q in op.setpoints for v in (t, *q)]
-    head = [op.stiffness, op.damping, op.k_h, op.repeat_period, float(len(op.setpoints))]
+    head = [op.stiffness, op.damping, op.k_h, op.repeat_period, float(len(op.setpoints)), 0.0]
     return np.array([*head, *op.alpha, *op.torque_limit, *points], dtype=np.float64)
 
 

@@ -37,6 +37,8 @@ from teleop.shared.model.kernel.dynamics import *
 from teleop.shared.model.kernel.engine import *
 from teleop.shared.model.kernel.laws import *
 from teleop.shared.model.kernel.laws import _clamp, _regularised_power, _signed_power, _smooth_signed_power
+from teleop.shared.model.kernel.layout import *
+from teleop.shared.model.kernel.link import *
 from teleop.shared.model.kernel.packing import *
 from teleop.shared.model.kernel.station import *
 from teleop.shared.model.kernel.warming import *

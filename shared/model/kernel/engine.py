@@ -8,8 +8,8 @@ from teleop.shared.model.kernel._build import _jit, _jit_entry
 from teleop.shared.model.kernel.contact import C_FX, C_FY, C_HEAD
 from teleop.shared.model.kernel.dynamics import P_N
 from teleop.shared.model.kernel.laws import _finite
+from teleop.shared.model.kernel.layout import E_MAX_SAMPLES
 from teleop.shared.model.kernel.station import (
-    E_MAX_SAMPLES,
     _fault,
     _start_side,
     _station_plant,

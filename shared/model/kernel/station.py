@@ -11,64 +11,83 @@ from teleop.shared.model.kernel._build import _jit
 from teleop.shared.model.kernel.contact import C_FX, C_FY, C_HEAD, _wall_step, _wall_ws
 from teleop.shared.model.kernel.dynamics import FD_WS_EXTRA, _plant_step
 from teleop.shared.model.kernel.laws import _coupled, _coupled_ws, _finite
+from teleop.shared.model.kernel.layout import (
+    COUPLED,
+    D_ON_LOCAL,
+    D_PULSES,
+    D_W,
+    D_W0,
+    E_AUTO,
+    E_BACKOFF,
+    E_BACKOFF_FACTOR,
+    E_COORDINATION,
+    E_HEAD,
+    E_HISTORY,
+    E_HORIZON,
+    E_LINK_TIMEOUT,
+    E_MAX_AUTO,
+    E_MAX_STRETCH,
+    E_RAMP_TIME,
+    E_REARM_AFTER,
+    E_STARTUP_TOL,
+    E_WALL,
+    HOLDING,
+    O_B,
+    O_EXTERNAL,
+    O_HEAD,
+    O_K,
+    O_K_H,
+    O_POINTS,
+    O_REPEAT,
+    PLANT_WALL,
+    R_COORDINATION,
+    R_FAULT,
+    R_NEW_SESSION,
+    R_PEER_DEAD,
+    R_PEER_HOLD,
+    R_POSITION,
+    R_STALL,
+    R_TIMEOUT,
+    R_VELOCITY,
+    RAMPING,
+    V_ALPHA,
+    V_AUTO_REARMS,
+    V_BLOCKING,
+    V_CAUSE,
+    V_FAULTS,
+    V_FRESH,
+    V_HEAD,
+    V_HISTORY,
+    V_HOLDS,
+    V_LAST_HOLD,
+    V_LAST_TRIP_T,
+    V_LATCHED,
+    V_MODE,
+    V_NEW_SESSIONS,
+    V_NEWEST_T,
+    V_OVER_SPEED,
+    V_PEER_ALIVE,
+    V_PEER_DEATHS,
+    V_PEER_DELAY,
+    V_PEER_HOLD,
+    V_PEER_MODE,
+    V_PEER_WAS_ALIVE,
+    V_RAMP,
+    V_REASONS,
+    V_SESSIONS_SEEN,
+    V_STALLS,
+    V_TLAST,
+    V_TOP,
+    V_TPREV,
+    V_TRIPPED_AT,
+    V_TRIPS,
+    V_VELOCITY_TRIPS,
+    WAITING,
+)
+from teleop.shared.model.kernel.link import _receive
 
 # -- the station ---------------------------------------------------------------------------
 # The arrays are packed by teleop.shared.core.kernel_engine, which says what each mirrors.
-
-WAITING, RAMPING, COUPLED, HOLDING = 0.0, 1.0, 2.0, 3.0  # coupling.CouplingMode
-R_TIMEOUT, R_STALL, R_VELOCITY, R_POSITION, R_COORDINATION, R_FAULT, R_PEER_HOLD = 1, 4, 5, 6, 7, 8, 9
-"""Hold reasons as coupling.HOLD_CODES numbers them (the code a state message carries)."""
-
-E_LINK_TIMEOUT = 0  # coupling (per side, ``engine_coupling``): CouplingParams and SafetyParams, s / rad
-E_REARM_AFTER = 1
-E_RAMP_TIME = 2
-E_DERIV_SPAN = 3  # StreamDerivative's window span (s, its _span)
-E_DERIV_TAU = 4
-E_PEER_DQ_SENT = 5  # 1.0: peer_velocity = "sent"
-E_STARTUP_TOL = 6
-E_MAX_STRETCH = 7
-E_HISTORY = 8  # 1.0: start = "history" (coupled from t = 0 on the peer's initial state)
-E_HORIZON = 9
-E_RECEIVER_TIME = 10  # 1.0: derivative_time = "receiver"
-E_RATE_SPAN = 11  # the dt_s/dt estimator's window span (s)
-E_COORDINATION = 12  # SafetyParams.coordination_error (rad)
-E_AUTO = 13  # 1.0: recovery = "auto"
-E_BACKOFF = 14
-E_BACKOFF_FACTOR = 15
-E_MAX_AUTO = 16
-E_MAX_SAMPLES = 17  # StreamDerivative.max_samples
-E_WALL = 18  # 1.0: the plant is the chain against the wall (wall_step), else the free chain (plant_step)
-E_MODE_COL = 19  # column of the mode in the PEER's trace row
-E_HEAD = 20  # then velocity_limit, q_min, q_max, history q, history dq, tau_prev (the hold at q0), q0, dq0 (n each)
-
-V_MODE = 0  # the station's state (per side, in the engine)
-V_ALPHA = 1
-V_FRESH = 2  # _fresh_since (NaN: None)
-V_TPREV = 3  # _t_prev (NaN: None)
-V_RAMP = 4
-V_HISTORY = 5
-V_BLOCKING = 6  # a hold-reason code, 0: nothing blocks
-V_LATCHED = 7
-V_TRIPPED_AT = 8
-V_AUTO_REARMS = 9
-V_CAUSE = 10  # _latched_cause
-V_OVER_SPEED = 11
-V_REFUSING = 12
-V_PEER_MODE = 13  # -1: none yet
-V_PEER_HOLD = 14
-V_PEER_DELAY = 15
-V_TOP = 16  # newest accepted seq (-1: none yet)
-V_NEWEST_TS = 17  # its t_sample
-V_NEWEST_T = 18  # its receive time
-V_NEWEST_SRC = 19  # the sender's tick of it
-# the counters, PeerCoupling's of the names in ENGINE_STATS, in that order
-V_FAULTS, V_HOLDS, V_VELOCITY_TRIPS, V_STALLS, V_IMPLAUSIBLE, V_RECEIVED, V_SUSPICIOUS = range(20, 27)
-V_D_START, V_D_COUNT, V_D_FILTERED = 27, 28, 29  # the peer-velocity estimator's ring
-V_R_START, V_R_COUNT, V_R_FILTERED = 30, 31, 32  # the dt_s/dt estimator's ring
-V_REASONS = 33  # hold_reasons by code (10 slots)
-V_HEAD = 43  # then peer_q (n), peer_dq (n), the velocity estimate (n), the rate estimate (1)
-ENGINE_STATS = ("faults", "holds", "velocity_trips", "stalls", "implausible", "received", "suspicious")
-"""The counters :func:`run_scenario` leaves in its state rows, from ``V_FAULTS`` on."""
 
 
 @_jit
@@ -78,6 +97,7 @@ def _enter_hold(st: np.ndarray, reason: int) -> None:
     if mode == RAMPING or mode == COUPLED:
         st[V_HOLDS] += 1.0
         st[V_REASONS + reason] += 1.0
+        st[V_LAST_HOLD] = reason
     st[V_MODE] = HOLDING if mode != WAITING else WAITING
     st[V_ALPHA] = 0.0
     st[V_FRESH] = math.nan
@@ -90,6 +110,8 @@ def _reflex(st: np.ndarray, t: float, cause: int) -> None:
     if st[V_LATCHED] == 0.0:
         st[V_LATCHED] = 1.0
         st[V_TRIPPED_AT] = t
+        st[V_TRIPS + cause] += 1.0
+        st[V_LAST_TRIP_T] = t
     st[V_CAUSE] = cause
     _enter_hold(st, cause)
 
@@ -115,7 +137,7 @@ def _peer_error(st: np.ndarray, n: int, q: np.ndarray) -> float:
 
 @_jit
 def _blocking(st: np.ndarray, cp: np.ndarray, n: int, t: float, q: np.ndarray, dq: np.ndarray) -> int:
-    """PeerCoupling._blocking with the peer alive: the hold-reason code of what blocks, 0 for none."""
+    """PeerCoupling._blocking: the hold-reason code of what blocks, 0 for none."""
     if st[V_LATCHED] != 0.0:  # ReflexLatch.auto_rearm_due
         due = False
         if cp[E_AUTO] != 0.0 and st[V_AUTO_REARMS] < cp[E_MAX_AUTO]:
@@ -133,6 +155,13 @@ def _blocking(st: np.ndarray, cp: np.ndarray, n: int, t: float, q: np.ndarray, d
         if q[i] < cp[v0 + n + i] or q[i] > cp[v0 + 2 * n + i]:
             _reflex(st, t, R_POSITION)
             return R_POSITION
+    if st[V_PEER_ALIVE] == 0.0:  # the peer's liveliness token vanished
+        if st[V_PEER_WAS_ALIVE] != 0.0:
+            st[V_PEER_DEATHS] += 1.0
+        st[V_PEER_WAS_ALIVE] = 0.0
+        _enter_hold(st, R_PEER_DEAD)
+        return R_PEER_DEAD
+    st[V_PEER_WAS_ALIVE] = 1.0
     if st[V_HISTORY] == 0.0:
         age = math.inf if st[V_TOP] < 0.0 else t - st[V_NEWEST_T]
         if age > cp[E_LINK_TIMEOUT]:
@@ -158,12 +187,15 @@ def _blocking(st: np.ndarray, cp: np.ndarray, n: int, t: float, q: np.ndarray, d
 
 @_jit
 def _update(st: np.ndarray, cp: np.ndarray, n: int, t: float, q: np.ndarray, dq: np.ndarray) -> float:
-    """PeerCoupling.update (one session, the peer alive): the law's blend weight."""
+    """PeerCoupling.update: the law's blend weight."""
     t_prev = st[V_TPREV]
     st[V_TPREV] = t
     if t_prev == t_prev and t - t_prev > cp[E_LINK_TIMEOUT]:
         st[V_STALLS] += 1.0
         _enter_hold(st, R_STALL)
+    if st[V_NEW_SESSIONS] != st[V_SESSIONS_SEEN]:  # the peer restarted (receive reset the estimate): re-arm
+        st[V_SESSIONS_SEEN] = st[V_NEW_SESSIONS]
+        _enter_hold(st, R_NEW_SESSION)
     history = st[V_HISTORY] != 0.0 and st[V_TOP] < 0.0 and t <= cp[E_HORIZON]
     st[V_HISTORY] = 1.0 if history else 0.0
     blocking = _blocking(st, cp, n, t, q, dq)
@@ -207,141 +239,6 @@ def _update(st: np.ndarray, cp: np.ndarray, n: int, t: float, q: np.ndarray, dq:
 
 
 @_jit
-def _derivative(ts: np.ndarray, qs: np.ndarray, st: np.ndarray, v_start: int, value: np.ndarray,
-                span: float, tau: float, max_samples: int, t_sample: float, q: np.ndarray) -> None:  # fmt: skip
-    """link.StreamDerivative.update on a ring (``ts``, ``qs``; start, count, filtered at
-    ``st[v_start:v_start + 3]``): the estimate into ``value`` (one per column of ``qs``)."""
-    cap = ts.shape[0]
-    n = qs.shape[1]
-    start = int(st[v_start])
-    count = int(st[v_start + 1])
-    if count > 0:
-        last = ts[(start + count - 1) % cap]
-        if t_sample <= last:
-            if t_sample == last:
-                count -= 1
-            else:  # reset
-                start = 0
-                count = 0
-                st[v_start + 2] = 0.0
-    j = (start + count) % cap
-    ts[j] = t_sample
-    for i in range(n):
-        qs[j, i] = q[i]
-    count += 1
-    if count == 1:
-        for i in range(n):
-            value[i] = 0.0
-        st[v_start] = start
-        st[v_start + 1] = count
-        return
-    lo = t_sample - span
-    while count > 2 and (ts[start] < lo or count > max_samples):
-        start = (start + 1) % cap
-        count -= 1
-    st[v_start] = start
-    st[v_start + 1] = count
-    filtered = st[v_start + 2] != 0.0
-    a = 0.0
-    if tau > 0.0 and filtered:
-        a = 1.0 - math.exp((ts[(start + count - 2) % cap] - t_sample) / tau)
-    if count == 2:
-        inv = 1.0 / (t_sample - ts[start])
-        for i in range(n):
-            raw = (q[i] - qs[start, i]) * inv
-            value[i] = value[i] + a * (raw - value[i]) if tau > 0.0 and filtered else raw
-    else:  # link._slope: least squares over the window, sums left to right
-        su = suu = 0.0
-        for m in range(count):
-            u = ts[(start + m) % cap] - t_sample
-            su += u
-            suu += u * u
-        mu = su / count
-        inv = 1.0 / (suu - su * mu)
-        for i in range(n):
-            sa = sua = 0.0
-            for m in range(count):
-                r = (start + m) % cap
-                u = ts[r] - t_sample
-                sa += qs[r, i]
-                sua += u * qs[r, i]
-            raw = (sua - mu * sa) * inv
-            value[i] = value[i] + a * (raw - value[i]) if tau > 0.0 and filtered else raw
-    if tau > 0.0:
-        st[v_start + 2] = 1.0
-
-
-@_jit
-def _receive(st: np.ndarray, cp: np.ndarray, n: int, t: float, dt: float, src: int, pop: int,
-             peer_rows: np.ndarray, peer_hold: np.ndarray, dts: np.ndarray, dqs: np.ndarray, rts: np.ndarray,
-             rvs: np.ndarray, one: np.ndarray) -> None:  # fmt: skip
-    """PeerCoupling.receive of one state: the peer's tick ``src``, released at its tick ``pop``."""
-    seq = src + 1.0
-    t_sample = src * dt
-    t_pop = pop * dt
-    t_release = t_sample if t_sample > t_pop else t_pop  # max(t, t_sample)
-    mq = peer_rows[src, 1 : 1 + n]
-    mode = st[V_MODE]
-    if mode != RAMPING and mode != COUPLED:  # _plausible
-        if st[V_REFUSING] != 0.0:
-            st[V_REFUSING] = 0.0
-            st[V_D_START : V_R_FILTERED + 1] = 0.0
-    elif st[V_TOP] >= 0.0 and seq > st[V_TOP]:
-        if st[V_REFUSING] == 0.0:
-            a = t_sample - st[V_NEWEST_TS]
-            b = t - st[V_NEWEST_T] + 0.1  # PLAUSIBLE_SLACK_S
-            d = b if b < a else a
-            d = d if d > 0.0 else 0.0
-            ok = True
-            nsrc = int(st[V_NEWEST_SRC])
-            for i in range(n):  # PLAUSIBLE_SPEED_FACTOR, PLAUSIBLE_MARGIN_RAD
-                if not abs(mq[i] - peer_rows[nsrc, 1 + i]) <= 2.0 * cp[E_HEAD + i] * d + 0.05:
-                    ok = False
-            if not ok:
-                st[V_REFUSING] = 1.0
-                st[V_IMPLAUSIBLE] += 1.0
-                return
-        else:
-            st[V_IMPLAUSIBLE] += 1.0
-            return
-    st[V_RECEIVED] += 1.0  # LinkReceiver.offer: the newest by seq, one session
-    if st[V_TOP] < 0.0:  # the first: a session, no velocity history
-        st[V_D_START : V_R_FILTERED + 1] = 0.0
-    elif seq > st[V_TOP]:
-        jump = seq - st[V_TOP]
-        if jump > 256.0 and jump > 256.0 + 10000.0 * (t - st[V_NEWEST_T]):  # MAX_SEQ_JUMP, MAX_SEQ_RATE_HZ
-            st[V_SUSPICIOUS] += 1.0
-            return
-    else:
-        return  # a duplicate or a reordered one: never used
-    st[V_TOP] = seq
-    st[V_NEWEST_TS] = t_sample
-    st[V_NEWEST_T] = t
-    st[V_NEWEST_SRC] = src
-    h = V_HEAD
-    if cp[E_PEER_DQ_SENT] != 0.0:
-        for i in range(n):
-            st[h + n + i] = peer_rows[src, 1 + n + i]
-    else:
-        est = st[h + 2 * n : h + 3 * n]
-        _derivative(dts, dqs, st, V_D_START, est, cp[E_DERIV_SPAN], cp[E_DERIV_TAU], int(cp[E_MAX_SAMPLES]),
-                    t_sample, mq)  # fmt: skip
-        f = 1.0
-        if cp[E_RECEIVER_TIME] != 0.0:
-            one[0] = t_sample
-            rate = st[h + 3 * n : h + 3 * n + 1]
-            _derivative(rts, rvs, st, V_R_START, rate, cp[E_RATE_SPAN], 0.0, int(cp[E_MAX_SAMPLES]), t, one)
-            f = rate[0] if rate[0] > 0.0 else 1.0
-        for i in range(n):
-            st[h + n + i] = est[i] * f if cp[E_RECEIVER_TIME] != 0.0 else est[i]
-    for i in range(n):
-        st[h + i] = mq[i]
-    st[V_PEER_DELAY] = t_release - t_sample
-    st[V_PEER_MODE] = peer_rows[src, int(cp[E_MODE_COL])]
-    st[V_PEER_HOLD] = peer_hold[src]
-
-
-@_jit
 def _sinusoids(d: np.ndarray, i0: int, t: float) -> float:
     """signals.Sinusoids at t: ``d[i0]`` the offset, ``d[i0 + 1]`` the number of terms, then (a, omega, phase)."""
     value = d[i0]
@@ -349,20 +246,6 @@ def _sinusoids(d: np.ndarray, i0: int, t: float) -> float:
         j = i0 + 2 + 3 * k
         value += d[j] * math.sin(d[j + 1] * t + d[j + 2])
     return value
-
-
-D_W, D_W0, D_PULSES, D_ON_LOCAL, D_ON_REMOTE, D_HEAD = 0, 1, 2, 3, 4, 5
-"""Disturbance array (``engine_disturbance``): where w, w0 and the pulses start, whether w acts on
-each side; the pulses block is [count, then (side, start, stop, torque (n)) each]."""
-O_K, O_B, O_K_H, O_REPEAT, O_POINTS, O_HEAD = 0, 1, 2, 3, 4, 5
-"""Operator array (``engine_operator``): K, B, k_h, repeat_period, the number of set-points, then
-alpha (n), torque_limit (n) and each set-point (t, q (n))."""
-
-
-PLANT_MODEL, PLANT_WALL, PLANT_EXTERNAL = 0.0, 1.0, 2.0
-"""``couplings[side, E_WALL]``: the side's plant is the free chain (:func:`_plant_step`), the chain
-against the wall (:func:`_wall_step`), or stepped outside the kernel (the pymunk world, between
-:func:`hybrid_tick` calls)."""
 
 
 @_jit
@@ -377,12 +260,23 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
     Returns the arrivals cursor. The parts of a tick take the row, not its slices: each array
     argument is a struct of 7 fields, and passing the slices cost the kernel engine ~8 %.
     """
-    one, q, dq, extra = ws[:1], ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
+    while cur < arr.shape[0] and arr[cur, 1] < k:  # what the peer released at tick k - 1
+        _receive(st, cp, n, t, dt, arr[cur, 0], arr[cur, 1], peer_rows, peer_hold, dts, dqs, rts, rvs, ws[:1])
+        cur += 1
+    _station_forces(t, n, side, st, cp, gains, hold, safety, dist, op, xp, xc, cout, ws)
+    return cur
+
+
+@_jit
+def _station_forces(t: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, gains: np.ndarray,
+                    hold: np.ndarray, safety: np.ndarray, dist: np.ndarray, op: np.ndarray, xp: np.ndarray,
+                    xc: np.ndarray, cout: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
+    """Station.step at t after the receive, up to the plant step: ``xp`` sampled, the coupling
+    updated, the applied torque (``cout``), the operator's torque, the disturbance, the set-point and
+    the net torque, into the side's work row ``ws`` (:func:`_ws_width`)."""
+    q, dq, extra = ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
     w, net, target = ws[1 + 3 * n : 1 + 4 * n], ws[1 + 4 * n : 1 + 5 * n], ws[1 + 5 * n : 1 + 6 * n]
     scratch = ws[1 + 6 * n :]
-    while cur < arr.shape[0] and arr[cur, 1] < k:  # what the peer released at tick k - 1
-        _receive(st, cp, n, t, dt, arr[cur, 0], arr[cur, 1], peer_rows, peer_hold, dts, dqs, rts, rvs, one)
-        cur += 1
     for i in range(n):
         q[i] = xp[i]
         dq[i] = xp[n + i]
@@ -405,7 +299,15 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
     if side == 0:  # the operator (operator_torque: the script, then spring_torque)
         points = int(op[O_POINTS])
         p0 = O_HEAD + 2 * n
-        if points > 0 and not t < op[p0]:
+        if op[O_EXTERNAL] != 0.0:  # the external operator's set-point (NaN: none, no torque)
+            if op[p0] == op[p0]:
+                for i in range(n):
+                    target[i] = op[p0 + i]
+                    v = (op[O_K] * (target[i] - q[i]) - op[O_B] * dq[i] + op[O_HEAD + i]) - op[O_K_H] * cout[n + i]
+                    lim = op[O_HEAD + n + i]
+                    v = v if v < lim else lim
+                    extra[i] = v if v > -lim else -lim
+        elif points > 0 and not t < op[p0]:
             ts = t
             if op[O_REPEAT] > 0.0:
                 ts = op[p0] + (t - op[p0]) % op[O_REPEAT]
@@ -441,7 +343,6 @@ def _station_sample(k: int, t: float, dt: float, n: int, side: int, st: np.ndarr
                 w[i] = 0.0
     for i in range(n):
         net[i] = cout[i] + extra[i] + w[i]
-    return cur
 
 
 @_jit
@@ -516,8 +417,9 @@ def _start_side(n: int, cp: np.ndarray, st: np.ndarray, xp: np.ndarray, xc: np.n
     v0 = E_HEAD
     for i in range(st.shape[0]):
         st[i] = 0.0
-    st[V_FRESH] = st[V_TPREV] = st[V_PEER_DELAY] = math.nan
+    st[V_FRESH] = st[V_TPREV] = st[V_PEER_DELAY] = st[V_TLAST] = st[V_LAST_TRIP_T] = math.nan
     st[V_PEER_MODE] = st[V_TOP] = -1.0
+    st[V_PEER_ALIVE] = st[V_PEER_WAS_ALIVE] = 1.0
     for i in range(n):
         xc[5 * n + i] = cp[v0 + 5 * n + i]  # the last applied torque: the hold at q0
         xp[i] = cp[v0 + 6 * n + i]

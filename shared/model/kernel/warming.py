@@ -11,19 +11,12 @@ from collections.abc import Callable, Sequence
 from typing import TextIO
 
 import numpy as np
-from teleop.shared.model.kernel._build import (
-    _AOT_EXPORTS,
-    _SOURCE_TAG,
-    AOT_MODULE,
-    COLD_COMPILE_S,
-    MODE,
-    MODEL_DIR,
-)
+from teleop.shared.model.kernel._build import _AOT_EXPORTS, _SOURCE_TAG, AOT_MODULE, COLD_COMPILE_S, MODE, MODEL_DIR
 from teleop.shared.model.kernel.contact import C_HEAD, W_HEAD, W_SUBSTEPS, wall_step
 from teleop.shared.model.kernel.dynamics import P_N, plant_step
 from teleop.shared.model.kernel.engine import H_PLANT, H_ROWS, hybrid_tick, hybrid_work_width, run_scenario
 from teleop.shared.model.kernel.laws import G_HEAD, G_N, S_HEAD, coupled, law_torque, tick
-from teleop.shared.model.kernel.station import E_HEAD, V_HEAD
+from teleop.shared.model.kernel.layout import E_HEAD, V_HEAD
 
 # -- warming the cache ---------------------------------------------------------------------
 
