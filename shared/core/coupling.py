@@ -405,16 +405,8 @@ class PeerCoupling:
         delay (s) the channel drew for each)``. A message leaves at the tick nearest its release (half a
         period early at most), stamped ``t_release = t``: emulated delays are quantised to the tick."""
         self.seq += 1
-        self.egress.push(t, (self.seq, t, q, dq, int(self.mode), self.hold_code))  # both as when sampled
-        released = self.egress.pop_ready(t + 0.5 * self.dt)
-        if not released:
-            return (), ()
-        side, epoch = self.side_code, self.epoch
-        msgs = tuple(
-            make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s, mode, hold_s)
-            for seq, t_sample, q_s, dq_s, mode, hold_s in (r.message for r in released)
-        )
-        return msgs, tuple(r.applied_delay for r in released)
+        sample = (self.seq, t, q, dq, int(self.mode), self.hold_code)  # both as when sampled
+        return send_through(self.egress, t, self.dt, self.side_code, self.epoch, sample)
 
     def stats(self) -> dict[str, Any]:
         """Link counters, coupling mode and the egress line's own counters (JSON-ready)."""
@@ -436,6 +428,23 @@ class PeerCoupling:
             "peer_hold_reason": HOLD_NAMES.get(self.peer_hold_code, str(self.peer_hold_code)),
             "egress": self.egress.stats.as_dict(),
         }
+
+
+def send_through(egress: DelayLine, t: float, dt: float, side: int, epoch: int,
+                 sample: tuple[int, float, JointVec, JointVec, int, int]) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:  # fmt: skip
+    """Push a station's ``sample`` ``(seq, t_sample, q, dq, mode, hold)`` taken at t (s) into its egress
+    line; return ``(the states released now, the delay (s) the channel drew for each)``. A state leaves
+    at the tick (of dt s) nearest its release, half a period early at most, stamped ``t_release = t``:
+    emulated delays are quantised to the tick."""
+    egress.push(t, sample)
+    released = egress.pop_ready(t + 0.5 * dt)
+    if not released:
+        return (), ()
+    msgs = tuple(
+        make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s, mode, hold_s)
+        for seq, t_sample, q_s, dq_s, mode, hold_s in (r.message for r in released)
+    )
+    return msgs, tuple(r.applied_delay for r in released)
 
 
 def effective_limits(scenario: Any) -> dict[str, Any]:

@@ -141,7 +141,7 @@ def _sinusoids(s: Any) -> list[float]:
     return [s.offset, float(len(s.terms)), *(v for term in s.terms for v in term)]
 
 
-def _disturbance(scenario: Scenario) -> np.ndarray:
+def disturbance_array(scenario: Scenario) -> np.ndarray:
     """The ``D_*`` array of :func:`kernel.run_scenario`: w, w0, the sides w acts on, the pulses."""
     d = scenario.disturbance
     w, w0 = _sinusoids(d.w), _sinusoids(d.w0)
@@ -154,7 +154,7 @@ def _disturbance(scenario: Scenario) -> np.ndarray:
     return np.array([*blocks, *on, *w, *w0, *pulses], dtype=np.float64)
 
 
-def _operator(scenario: Scenario) -> np.ndarray:
+def operator_array(scenario: Scenario) -> np.ndarray:
     """The ``O_*`` array: K, B, k_h, repeat_period, the set-points (t, q) after alpha and the limit."""
     op = scenario.operator
     points = [v for t, q in op.setpoints for v in (t, *q)]
@@ -166,10 +166,11 @@ _PLANT_KIND = {"model": kernel.PLANT_MODEL, "fast-wall": kernel.PLANT_WALL, "pym
 """The remote plant's kind in the coupling row (``E_WALL``) by ``[remote] physics``."""
 
 
-def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
-    """One station's arrays as :class:`~teleop.shared.core.station.Station` packs them."""
+def side_arrays(scenario: Scenario, side: str, *, dt: float | None = None) -> dict[str, np.ndarray]:
+    """One station's arrays as :class:`~teleop.shared.core.station.Station` packs them, for ticks of
+    ``dt`` s (the scenario's by default): ``plant``, ``gains``, ``hold``, ``safety``, ``coupling``."""
     params = scenario.side(side)
-    dt, n = scenario.dt, scenario.dof
+    dt, n = (scenario.dt if dt is None else dt), scenario.dof
     coupling = coupling_from_scenario(scenario, side, epoch=1, dt=dt)
     cpar, safety = coupling.params, coupling.safety
     hold_law, safety_arr, tau_prev = pack_torque_path(coupling, params, dt)
@@ -197,7 +198,7 @@ def _side_arrays(scenario: Scenario, side: str) -> dict[str, np.ndarray]:
     }
 
 
-def _wall(scenario: Scenario) -> np.ndarray:
+def wall_array(scenario: Scenario) -> np.ndarray:
     """The fast wall's array as :class:`~teleop.shared.model.contact.WallPlant` packs it (a dummy without one)."""
     if scenario.remote.physics != "fast-wall":
         return np.zeros(kernel.W_HEAD + scenario.dof)
@@ -227,7 +228,7 @@ class EngineRun(NamedTuple):
 
 class _Packed(NamedTuple):
     """What both engines start from: the number of ticks, each direction's channel schedule, each
-    side's packed arrays (:func:`_side_arrays`, local then remote) and the arrays the run fills."""
+    side's packed arrays (:func:`side_arrays`, local then remote) and the arrays the run fills."""
 
     steps: int
     to_local: np.ndarray
@@ -242,7 +243,7 @@ def _packed(scenario: Scenario, duration: float | None) -> _Packed:
     steps, n = int(round((duration if duration is not None else scenario.duration) / scenario.dt)), scenario.dof
     to_local, to_remote = _schedules(scenario, steps)
     rows_l, rows_r = np.zeros((steps, 9 * n + 4)), np.zeros((steps, 8 * n + 6))
-    sides = [_side_arrays(scenario, s) for s in SIDES]
+    sides = [side_arrays(scenario, s) for s in SIDES]
     return _Packed(steps, to_local, to_remote, sides, rows_l, rows_r, np.zeros((2, kernel.V_HEAD + 3 * n + 1)))
 
 
@@ -268,7 +269,7 @@ def run_kernel_engine(scenario: Scenario, *, duration: float | None = None) -> E
     p = _packed(scenario, duration)
     packed = (_stack([s[key] for s in p.sides]) for key in ("plant", "gains", "hold", "safety", "coupling"))
     kernel.run_scenario(
-        p.steps, scenario.dt, *packed, _wall(scenario), _disturbance(scenario), _operator(scenario), p.to_local,
+        p.steps, scenario.dt, *packed, wall_array(scenario), disturbance_array(scenario), operator_array(scenario), p.to_local,
         p.to_remote, p.rows_l, p.rows_r, p.states,
     )  # fmt: skip
     return _finish(p, start)
@@ -298,8 +299,8 @@ def run_hybrid_engine(scenario: Scenario, plant: BodyPlant, *, duration: float |
     p = _packed(scenario, duration)
     steps, to_local, to_remote, sides, rows_l, rows_r, states = p
     keys = ("plant", "gains", "hold", "safety", "coupling")
-    params = _stack([s[key] for key in keys for s in sides] + [_wall(scenario), _disturbance(scenario),
-                                                                _operator(scenario)])  # fmt: skip
+    params = _stack([s[key] for key in keys for s in sides] + [wall_array(scenario), disturbance_array(scenario),
+                                                                operator_array(scenario)])  # fmt: skip
     assert params.shape[0] == kernel.H_ROWS
     head = np.array([(0, 0), (len(to_local), len(to_remote))], dtype=np.int64)
     sched = np.concatenate((head, to_local, to_remote))

@@ -21,7 +21,7 @@ from teleop.shared.model.chain import ChainModel, JointVec
 from teleop.shared.model.laws import HoldLaw, LawOutput, law_gains, saturate
 from teleop.shared.protocol.wire import StateMsg
 
-MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
+MAX_CATCH_UP = kernel.MAX_CATCH_UP  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
 
 
 class StepResult(NamedTuple):
@@ -202,38 +202,40 @@ class Station:
             w = w if finite(w) else self._zero
         return tau, out, e, alpha, extra, target, w
 
-    def _catch_up(self, t_last: float, n: int, *, stalled: bool) -> None:
-        """Integrate the ``n`` plant steps of missed ticks, before this tick samples the arm.
+    def _catch_up(self, t: float, missed: int, *, peer_alive: bool) -> None:
+        """Run the ``missed`` ticks before t, oldest first, before this tick samples the arm.
 
         The arm's own servo loop kept running (holding one torque over tens of ms makes the stiff
-        finite-time laws diverge): each missed tick's torque at its own time and state, the coupling
-        frozen (same alpha, the last peer sample); after a gap beyond ``link_timeout``, the safe hold.
+        finite-time laws diverge): each missed tick is the whole step at its own time and state, the
+        state machine, its watchdog and reflexes included, on what had arrived before the gap (so a
+        gap beyond ``link_timeout`` holds as it should), without a row or a send.
         """
-        plant = self.plant
-        alpha = 0.0 if stalled else self.coupling.alpha
-        for j in range(1, n + 1):
-            tau, _, _, alpha, extra, _, w = self._forces(t_last + j * self.dt, plant.q, plant.dq, alpha)
+        plant, c = self.plant, self.coupling
+        for j in range(missed, 0, -1):
+            tj = t - j * self.dt
+            q, dq = plant.q, plant.dq
+            alpha = c.update(tj, q, dq, peer_alive=peer_alive)
+            tau, _, _, alpha, extra, _, w = self._forces(tj, q, dq, alpha)
             plant.step(_net(tau, extra, w), self.dt)
             if plant_failed(plant):
-                self.coupling.fault()
-                break
+                c.fault()
 
     def step(self, t: float, inbox: Sequence[bytes | StateMsg], *, peer_alive: bool = True,
              rearm: bool = False) -> StepResult:  # fmt: skip
         """One tick at station time t (s) on what arrived since the last (wire bytes or decoded states).
 
         ``peer_alive``: False once the peer's liveliness token vanished; ``rearm``: an operator's
-        re-arm (:meth:`PeerCoupling.rearm`). After missed ticks the arm is first brought to time t
-        (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps), so what is traced and sent is q(t).
+        re-arm (:meth:`PeerCoupling.rearm`). After missed ticks the missed ones run first
+        (:meth:`_catch_up`, at most ``MAX_CATCH_UP`` steps in all), so what is traced and sent is q(t).
         """
         c = self.coupling
         if rearm:
             c.rearm()
-        accepted = c.receive(t, inbox)
         t_last = self.t_last
-        steps = 1 if t_last is None else max(1, min(MAX_CATCH_UP, round((t - t_last) / self.dt)))
-        if t_last is not None and steps > 1:  # missed ticks: bring the arm to time t first, to sample q(t)
-            self._catch_up(t - steps * self.dt, steps - 1, stalled=t - t_last > c.params.link_timeout)
+        steps = 1 if t_last is None else max(1, min(MAX_CATCH_UP, math.floor((t - t_last) / self.dt + 0.5)))
+        if steps > 1:  # missed ticks: bring the arm to time t first, to sample q(t)
+            self._catch_up(t, steps - 1, peer_alive=peer_alive)
+        accepted = c.receive(t, inbox)
         self.t_last = t
         plant = self.plant
         q, dq = plant.q, plant.dq

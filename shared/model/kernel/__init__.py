@@ -41,6 +41,7 @@ from teleop.shared.model.kernel.layout import *
 from teleop.shared.model.kernel.link import *
 from teleop.shared.model.kernel.packing import *
 from teleop.shared.model.kernel.station import *
+from teleop.shared.model.kernel.step import *
 from teleop.shared.model.kernel.warming import *
 from teleop.shared.model.kernel.warming import _cache_is_cold, _compile_if_cold, _warmed
 
@@ -67,4 +68,6 @@ __all__ = [
     "warm_engine",
     "warm_hybrid",
     "hybrid_tick",
+    "station_step",
+    "warm_step",
 ]

@@ -11,6 +11,7 @@ from teleop.shared.model.kernel.laws import _finite
 from teleop.shared.model.kernel.layout import E_MAX_SAMPLES
 from teleop.shared.model.kernel.station import (
     _fault,
+    _hold_code,
     _start_side,
     _station_plant,
     _station_row,
@@ -80,11 +81,13 @@ def _run_ticks(steps: int, dt: float, n: int, plants: np.ndarray, gains: np.ndar
         cur_l = _station_sample(k, t, dt, n, 0, st_l, cp_l, g_l, ho_l, sa_l, dist, op, to_local, cur_l, rows_r, hh_r,
                                 xp_l, xc_l, co_l, dt_l, dq_l, rt_l, rv_l, ws_l)  # fmt: skip
         _station_plant(dt, n, st_l, cp_l, pl_l, wall, xp_l, c_l, ws_l)
-        _station_row(k, t, n, 0, st_l, cp_l, rows_l, hh_l, co_l, c_l, ws_l)
+        _station_row(k, t, n, 0, st_l, cp_l, rows_l, co_l, c_l, ws_l)
+        hh_l[k] = _hold_code(st_l)
         cur_r = _station_sample(k, t, dt, n, 1, st_r, cp_r, g_r, ho_r, sa_r, dist, op, to_remote, cur_r, rows_l, hh_l,
                                 xp_r, xc_r, co_r, dt_r, dq_r, rt_r, rv_r, ws_r)  # fmt: skip
         _station_plant(dt, n, st_r, cp_r, pl_r, wall, xp_r, c_r, ws_r)
-        _station_row(k, t, n, 1, st_r, cp_r, rows_r, hh_r, co_r, c_r, ws_r)
+        _station_row(k, t, n, 1, st_r, cp_r, rows_r, co_r, c_r, ws_r)
+        hh_r[k] = _hold_code(st_r)
 
 
 # -- one tick at a time, the remote plant stepped outside (the simulator's hybrid engine) --------
@@ -153,7 +156,8 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
     if k > 0:  # the end of the remote's tick k - 1
         if not _finite(xp_r, 0, 2 * n):  # station.plant_failed: counted (the plant keeps its own state)
             _fault(st_r)
-        _station_row(k - 1, (k - 1) * dt, n, 1, st_r, cp_r, rows_r, hh_r, co_r, c_r, ws_r)
+        _station_row(k - 1, (k - 1) * dt, n, 1, st_r, cp_r, rows_r, co_r, c_r, ws_r)
+        hh_r[k - 1] = _hold_code(st_r)
     if k >= steps:
         return
     t = k * dt
@@ -161,7 +165,8 @@ def _hybrid_tick(k: int, steps: int, dt: float, params: np.ndarray, sched: np.nd
                                   dist, op, to_local, sched[0, 0], rows_r, hh_r, xp_l, xc_l, co_l, dts_l, dqs_l, rts_l,
                                   rvs_l, ws_l)  # fmt: skip
     _station_plant(dt, n, st_l, cp_l, params[H_PLANT], wall, xp_l, c_l, ws_l)
-    _station_row(k, t, n, 0, st_l, cp_l, rows_l, hh_l, co_l, c_l, ws_l)
+    _station_row(k, t, n, 0, st_l, cp_l, rows_l, co_l, c_l, ws_l)
+    hh_l[k] = _hold_code(st_l)
     sched[0, 1] = _station_sample(k, t, dt, n, 1, st_r, cp_r, params[H_GAINS + 1], params[H_HOLD + 1],
                                   params[H_SAFETY + 1], dist, op, to_remote, sched[0, 1], rows_l, hh_l, xp_r, xc_r,
                                   co_r, dts_r, dqs_r, rts_r, rvs_r, ws_r)  # fmt: skip

@@ -59,7 +59,7 @@ V_REASONS = 33  # hold_reasons by code (10 slots)
 V_PEER_WAS_ALIVE = 43
 V_PEER_ALIVE = 44  # in: 0.0 once the peer's liveliness token vanished (the caller sets it before a step)
 V_LAST_HOLD = 45  # the code of the last hold entered from ramping or coupled (0: none yet)
-V_SEQ = 46  # the sequence number of this station's last sent state
+V_REARM = 46  # in: 1.0 for an operator's re-arm before this step (ReflexLatch.rearm; the step clears it)
 V_TLAST = 47  # the time of the last tick (NaN: none yet), for the catch-up after missed ticks
 V_SESSIONS_SEEN = 48  # PeerCoupling._sessions_seen
 # the link (LinkReceiver of one stream; the caller numbers the peer's epochs as sessions 1, 2, ...)

@@ -368,9 +368,8 @@ def _station_plant(dt: float, n: int, st: np.ndarray, cp: np.ndarray, plant: np.
 
 @_jit
 def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.ndarray, rows: np.ndarray,
-                 hold_hist: np.ndarray, cout: np.ndarray, c: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
-    """The end of Station.step: the trace row ``rows[k]`` (the remote's contact from ``c``) and the
-    hold code sent at tick k into ``hold_hist[k]``."""
+                 cout: np.ndarray, c: np.ndarray, ws: np.ndarray) -> None:  # fmt: skip
+    """The end of Station.step: the trace row ``rows[k]`` (the remote's contact from ``c``)."""
     h = V_HEAD
     q, dq, extra = ws[1 : 1 + n], ws[1 + n : 1 + 2 * n], ws[1 + 2 * n : 1 + 3 * n]
     w, target = ws[1 + 3 * n : 1 + 4 * n], ws[1 + 5 * n : 1 + 6 * n]
@@ -401,7 +400,12 @@ def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.nda
     rows[k, j] = st[V_PEER_DELAY]
     rows[k, j + 1] = st[V_MODE]
     rows[k, j + 2] = cout[3 * n + 1]
-    hold_hist[k] = st[V_BLOCKING] if st[V_MODE] == HOLDING else 0.0  # PeerCoupling.hold_code
+
+
+@_jit
+def _hold_code(st: np.ndarray) -> float:
+    """PeerCoupling.hold_code: what this station tells its peer of its hold (0: not holding, or ready)."""
+    return st[V_BLOCKING] if st[V_MODE] == HOLDING else 0.0
 
 
 @_jit

@@ -17,13 +17,14 @@ from teleop.shared.model.kernel.dynamics import P_N, plant_step
 from teleop.shared.model.kernel.engine import H_PLANT, H_ROWS, hybrid_tick, hybrid_work_width, run_scenario
 from teleop.shared.model.kernel.laws import G_HEAD, G_N, S_HEAD, coupled, law_torque, tick
 from teleop.shared.model.kernel.layout import E_HEAD, V_HEAD
+from teleop.shared.model.kernel.step import IO_HEAD, K_PLANT, K_ROWS, PHASE_STEPS, station_step
 
 # -- warming the cache ---------------------------------------------------------------------
 
 _ENTRY_POINTS = ("law_torque", "plant_step", "tick", "coupled", "wall_step")
 ENGINE_COLD_COMPILE_S = 40.0  # s: a cold compile of an engine's entry point, 29-68 s measured on the 2-core VM
 _warm_lock = threading.Lock()
-_warmed: set[str] = set()  # what warm, warm_engine and warm_hybrid did in this process
+_warmed: set[str] = set()  # what warm, warm_engine, warm_hybrid and warm_step did in this process
 _checked = False
 
 
@@ -128,6 +129,21 @@ def warm_hybrid(stream: TextIO | None = None) -> float:
     the numba hybrid engine (first run, up to ~N s)...``."""
     notice = f"compiling the numba hybrid engine (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
     return _warm_once("hybrid", notice, ("hybrid_tick",), _run_hybrid, stream)
+
+
+def _run_step() -> None:
+    n = 2
+    params = _zeros(K_ROWS, E_HEAD + 8 * n)
+    params[K_PLANT, P_N] = n
+    station_step(0.0, 1e-3, 0, PHASE_STEPS, params, _zeros(V_HEAD + 3 * n + 1), _zeros(1), _zeros(1, n + 3),
+                 _zeros(0, 8 + 2 * n), _zeros(1, 1), 0, _zeros(IO_HEAD + 4 * n + 2))  # fmt: skip
+
+
+def warm_step(stream: TextIO | None = None) -> float:
+    """As :func:`warm` for :func:`~teleop.shared.model.kernel.step.station_step` alone (it only counts
+    steps), with ``compiling the numba station step (first run, up to ~N s)...``."""
+    notice = f"compiling the numba station step (first run, up to ~{ENGINE_COLD_COMPILE_S:.0f} s)..."
+    return _warm_once("step", notice, ("station_step",), _run_step, stream)
 
 
 # -- the AOT build -------------------------------------------------------------------------
