@@ -14,20 +14,10 @@ from collections.abc import Sequence
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import OperatorParams
 from teleop.shared.core.station import Station, StepResult
-from teleop.shared.core.trace import Schema
+from teleop.shared.core.trace import LOCAL_SCHEMA, local_schema
 from teleop.shared.model.chain import JointVec
 from teleop.shared.model.laws import LawOutput, saturate
 from teleop.shared.protocol.wire import StateMsg
-
-
-def local_schema(n: int) -> Schema:
-    """The local trace row for an arm of n joints: joint-vector columns are n wide (names fixed)."""
-    joints = ("q_l", "dq_l", "e_l", "tau_l", "tau_h", "w_l", "s_l", "q_r_seen")
-    return (("t", 1), *((name, n) for name in joints), ("delay_l", 1), ("mode_l", 1), ("alpha_l", 1), ("setpoint", n))
-
-
-LOCAL_SCHEMA: Schema = local_schema(2)
-"""The local schema of the paper's 2-DoF arms (:func:`local_schema` for others)."""
 
 
 def spring_torque(op: OperatorParams, target: JointVec, q: JointVec, dq: JointVec, s: JointVec) -> JointVec:
@@ -75,3 +65,6 @@ class LocalStation(Station):
         c = self.coupling
         setpoint = target if target is not None else (math.nan,) * self.dof
         return (t, *q, *dq, *e, *tau, *extra, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha, *setpoint)
+
+
+__all__ = ["LOCAL_SCHEMA", "LocalStation", "local_schema", "spring_torque"]

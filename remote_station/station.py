@@ -8,23 +8,12 @@ Euler-Lagrange model (``physics = "model"``, no wall) or the model against a com
 
 from __future__ import annotations
 
+from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import ModelPlant, Plant, Station
-from teleop.shared.core.trace import Schema
+from teleop.shared.core.trace import REMOTE_SCHEMA, remote_schema
 from teleop.shared.model.chain import JointVec
 from teleop.shared.model.laws import LawOutput
-
-
-def remote_schema(n: int) -> Schema:
-    """The remote trace row for an arm of n joints: joint-vector columns are n wide, ``f_contact``
-    (the wall's force, world frame) 2 wide (names fixed)."""
-    head = tuple((name, n) for name in ("q_r", "dq_r", "e_r", "tau_r", "tau_e"))
-    tail = tuple((name, n) for name in ("w_r", "s_r", "q_l_seen"))
-    return (("t", 1), *head, ("f_contact", 2), *tail, ("delay_r", 1), ("mode_r", 1), ("alpha_r", 1))
-
-
-REMOTE_SCHEMA: Schema = remote_schema(2)
-"""The remote schema of the paper's 2-DoF arms (:func:`remote_schema` for others)."""
 
 
 def make_plant(scenario: Scenario) -> Plant:
@@ -59,3 +48,13 @@ class RemoteStation(Station):
         c, plant = self.coupling, self.plant
         f, tau_e = plant.contact_force, plant.tau_e
         return (t, *q, *dq, *e, *tau, *tau_e, *f, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha)
+
+
+def compiled_station(scenario: Scenario, side: str, *, epoch: int, dt: float | None = None) -> CompiledStation:
+    """The daemons' station of ``side``: :class:`CompiledStation`, with the pymunk world it steps
+    between its compiled halves when the remote's physics is ``"pymunk"``."""
+    plant = make_plant(scenario) if side == "remote" and scenario.remote.physics == "pymunk" else None
+    return CompiledStation(scenario, side, epoch=epoch, dt=dt, plant=plant)
+
+
+__all__ = ["REMOTE_SCHEMA", "RemoteStation", "compiled_station", "make_plant", "remote_schema"]

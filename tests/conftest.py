@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from teleop.remote_station.station import compiled_station
+from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.protocol.wire import Authenticator
 from teleop.shared.runtime.daemon import StationDaemon
@@ -177,8 +179,13 @@ class MemoryStations:
         """A daemon of ``station_cls`` on the hub (named after its side); ``settings`` are
         :class:`StationSettings` fields, e.g. ``duration=3.5, out=str(tmp_path), chunk_s=0.25``."""
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        extra = {} if console is None else {"console": console}
-        return StationDaemon(station_cls, sc, StationSettings(**settings), MemoryTransport(self.hub, name=station_cls.side_name),
+        extra: dict[str, Any] = {} if console is None else {"console": console}
+        side = station_cls.side_name
+        if isinstance(station_cls, type) and issubclass(station_cls, CompiledStation):
+            extra["station_factory"] = station_cls  # a test's station (it overrides a hook)
+        elif side == "remote":
+            extra["station_factory"] = compiled_station  # with its pymunk world
+        return StationDaemon(side, sc, StationSettings(**settings), MemoryTransport(self.hub, name=side),
                              session=self.session, start_at=self.start_at, auth=auth or self.auth, **extra)  # fmt: skip
 
     def spy(self, name: str) -> MemoryTransport:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from teleop.local_station.station import LocalStation
-from teleop.remote_station.station import RemoteStation
+from teleop.remote_station.station import RemoteStation, compiled_station
 from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.protocol.wire import StateMsg, make_state
@@ -55,7 +55,10 @@ def drive(sc: Scenario, ticks: int, *, seed: int = 7, miss: float = 0.0, restart
         "local": LocalStation.from_scenario(sc, epoch=EPOCH_L),
         "remote": RemoteStation.from_scenario(sc, epoch=EPOCH_R),
     }
-    cs = {"local": CompiledStation(sc, "local", epoch=EPOCH_L), "remote": CompiledStation(sc, "remote", epoch=EPOCH_R)}
+    cs = {
+        "local": compiled_station(sc, "local", epoch=EPOCH_L),
+        "remote": compiled_station(sc, "remote", epoch=EPOCH_R),
+    }
     inbox: dict[str, list[StateMsg]] = {"local": [], "remote": []}
     seen: dict[str, list[StateMsg]] = {"local": [], "remote": []}
     modes: dict[str, set[int]] = {"local": set(), "remote": set()}
@@ -64,7 +67,7 @@ def drive(sc: Scenario, ticks: int, *, seed: int = 7, miss: float = 0.0, restart
         t = k * dt
         if restart_at is not None and k == restart_at:
             py["remote"] = RemoteStation.from_scenario(sc, epoch=EPOCH_R2)
-            cs["remote"] = CompiledStation(sc, "remote", epoch=EPOCH_R2)
+            cs["remote"] = compiled_station(sc, "remote", epoch=EPOCH_R2)
         for side, peer in (("local", "remote"), ("remote", "local")):
             if side == "local" and k > 0 and rng.random() < miss:
                 continue  # a missed tick: what arrived waits for the next one

@@ -9,7 +9,8 @@ from typing import Any
 
 import pytest
 from teleop.local_station.station import LocalStation
-from teleop.remote_station.station import RemoteStation
+from teleop.remote_station.station import make_plant
+from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.trace import load_trace
 
@@ -18,15 +19,19 @@ pytestmark = pytest.mark.serial  # two daemons at 1 kHz in this process
 TRIP_AT, REARM_AT, DURATION = 1.5, 2.6, 5.0
 
 
-class TrippingRemote(RemoteStation):
+class TrippingRemote(CompiledStation):
     """A remote whose reflex trips once at TRIP_AT (a fault: latched until re-armed)."""
 
+    side_name = "remote"
     tripped = False
+
+    def __init__(self, scenario: Any, side: str, **kwargs: Any) -> None:
+        super().__init__(scenario, side, plant=make_plant(scenario), **kwargs)  # the scenario's pymunk world
 
     def step(self, t: float, inbox: Any, **kwargs: Any) -> Any:
         if t >= TRIP_AT and not self.tripped:
             self.tripped = True
-            self.coupling.fault()
+            self.fault()
         return super().step(t, inbox, **kwargs)
 
 

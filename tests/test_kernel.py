@@ -354,10 +354,10 @@ def test_an_aot_build_from_another_source_is_ignored(monkeypatch: pytest.MonkeyP
 
 
 def test_every_entry_point_is_exported_with_its_signature() -> None:
-    entry_points = {"law_torque", "plant_step", "tick", "coupled", "wall_step", "run_scenario"}
+    entry_points = {"law_torque", "plant_step", "tick", "coupled", "wall_step", "run_scenario", "station_step"}
     assert entry_points <= set(kernel._AOT_EXPORTS) <= set(kernel.__all__) | {"_probe"}
     for name, (signature, func) in kernel._AOT_EXPORTS.items():
-        assert signature.startswith("void(") and func.__name__ == name
+        assert signature.startswith(("void(", "i8(")) and func.__name__ == name
 
 
 @pytest.mark.slow
@@ -421,4 +421,13 @@ def test_every_caller_passes_what_the_aot_build_was_compiled_for(monkeypatch: py
     laws.FiniteTimeLaw(theta0=arm.REMOTE_THETA_NOMINAL).step(
         (1.0, 0.5), (0.1, 0.0), (0.1, -0.1), (0.0, 0.1), (0.0, 0.0)
     )
-    assert {"coupled", "law_torque", "plant_step", "run_scenario", "hybrid_tick"} <= set(calls), calls
+    from teleop.local_station.station import LocalStation  # the Python reference stations (the tests' own)
+    from teleop.remote_station.station import RemoteStation
+
+    sc = scenario("paper-law1", "model")
+    local, remote = LocalStation.from_scenario(sc, epoch=1), RemoteStation.from_scenario(sc, epoch=2)
+    for k in range(3):
+        local.step(k * sc.dt, ())
+        remote.step(k * sc.dt, ())
+    expected = {"coupled", "law_torque", "plant_step", "run_scenario", "hybrid_tick", "station_step"}
+    assert expected <= set(calls), calls

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 from teleop.local_station.station import LocalStation
-from teleop.remote_station.station import RemoteStation
+from teleop.remote_station.station import RemoteStation, compiled_station
+from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.coupling import CouplingMode, CouplingParams
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.core.trace import load_trace
@@ -182,8 +183,10 @@ def test_snapshots_are_copies(memory_pair: dict[str, Any]) -> None:
     assert snap.ticks.lateness_hist.count == before  # a later tick never changes an old snapshot
 
 
-class ExplodingLocal(LocalStation):
+class ExplodingLocal(CompiledStation):
     """A local station whose step raises after 0.5 s (a bug in a law, say)."""
+
+    side_name = "local"
 
     def step(self, t: float, inbox: Any, **kwargs: Any) -> Any:
         if t > 0.5:
@@ -218,8 +221,8 @@ def test_a_failed_start_leaks_nothing(tmp_path: Path) -> None:
             raise OSError("Address already in use (os error 98)")
 
     sc = load_scenario("paper-law2")
-    d = StationDaemon(RemoteStation, sc, StationSettings(duration=1.0, out=str(tmp_path)), Broken(), session=SESSION,
-                      auth=AUTH)  # fmt: skip
+    d = StationDaemon("remote", sc, StationSettings(duration=1.0, out=str(tmp_path)), Broken(), session=SESSION,
+                      auth=AUTH, station_factory=compiled_station)  # fmt: skip
     before = threading.active_count()
     with pytest.raises(StartupError, match="cannot"):
         asyncio.run(d.run())

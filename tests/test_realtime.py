@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from teleop.local_station.station import LocalStation
 from teleop.shared.config import ConfigError
 from teleop.shared.core.scenario import load_scenario
 from teleop.shared.protocol.wire import Authenticator
@@ -100,7 +99,7 @@ def run_alone(settings: StationSettings, console: Console) -> tuple[StationDaemo
     Its start 1 s on: start-up (the kernel from numba's cache when there is no AOT build, the
     transport, the threads) took more than the 0.2 s once given, on a loaded VM, and the daemon
     then rightly warns that it started late."""
-    daemon = StationDaemon(LocalStation, load_scenario("paper-law2"), settings, MemoryTransport(MemoryHub()),
+    daemon = StationDaemon("local", load_scenario("paper-law2"), settings, MemoryTransport(MemoryHub()),
                            session="rt", start_at=time.perf_counter() + 1.0, console=console,
                            auth=Authenticator(bytes(range(32)), "rt"))  # fmt: skip
     return daemon, asyncio.run(daemon.run())

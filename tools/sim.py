@@ -17,8 +17,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
-from teleop.local_station.station import LocalStation
-from teleop.remote_station.station import RemoteStation, make_plant
+from teleop.remote_station.station import compiled_station, make_plant
 from teleop.shared.config import ConfigError
 from teleop.shared.core.coupling import effective_limits
 from teleop.shared.core.kernel_engine import (
@@ -31,7 +30,7 @@ from teleop.shared.core.kernel_engine import (
 from teleop.shared.core.metrics import convergence_time, quality, settling, verdict
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.stability import stability_report
-from teleop.shared.core.trace import TraceRecorder, flat_width, merge_views, rows_to_arrays
+from teleop.shared.core.trace import TraceRecorder, flat_width, local_schema, merge_views, remote_schema, rows_to_arrays
 from teleop.shared.model import kernel
 from teleop.shared.runtime.cli import UsageError, check_number, closed_stdout, command_parser, fail_line, writable_dir
 from teleop.shared.side import SIDES
@@ -74,7 +73,8 @@ def simulate(
     scenario: Scenario, *, duration: float | None = None, engine: str = "stations"
 ) -> tuple[dict[str, np.ndarray], float]:
     """Run the scenario; returns (merged trace arrays, real-time factor of the stepping). ``engine``:
-    ``stations`` (stepped in Python), ``kernel``, ``hybrid`` (:mod:`teleop.shared.core.kernel_engine`,
+    ``stations`` (the daemons' stations, one compiled step each a tick, the channels between them in
+    Python), ``kernel``, ``hybrid`` (:mod:`teleop.shared.core.kernel_engine`,
     the same trace bit for bit) or ``auto`` (:func:`choose_engine`). Epochs are fixed (local 1, remote
     2); the ``[station]`` table is checked as the daemons check it (``ConfigError``)."""
     if scenario.station:  # an empty table is the defaults: no need to import the daemons' settings (~70 ms)
@@ -85,8 +85,8 @@ def simulate(
         trace, factor, _ = simulate_kernel(scenario, duration=duration)
         return trace, factor
     dt = scenario.dt
-    local = LocalStation.from_scenario(scenario, epoch=1)
-    remote = RemoteStation.from_scenario(scenario, epoch=2)
+    local = compiled_station(scenario, "local", epoch=1)  # the daemons' stations, one compiled step a tick
+    remote = compiled_station(scenario, "remote", epoch=2)
     steps = int(round((duration if duration is not None else scenario.duration) / dt))
     rec_l, rec_r = TraceRecorder(local.schema), TraceRecorder(remote.schema)
     to_remote: Sequence[Any] = ()
@@ -120,8 +120,8 @@ def simulate_kernel(
     else:
         run = run_kernel_engine(scenario, duration=duration)
     views = []
-    for station, rows in ((LocalStation, run.rows_local), (RemoteStation, run.rows_remote)):
-        schema = station.schema_for(scenario.dof)
+    for schema_for, rows in ((local_schema, run.rows_local), (remote_schema, run.rows_remote)):
+        schema = schema_for(scenario.dof)
         assert flat_width(schema) == rows.shape[1], "the kernel engine's row layout differs from the station's"
         views.append(rows_to_arrays(schema, cast(Sequence[Sequence[float]], rows)))  # (steps, width) as it is
     trace = merge_views(*views)
@@ -367,7 +367,7 @@ def check_trace_fits(scenario: Scenario, duration: float | None) -> None:
     if seconds < scenario.dt:
         raise UsageError(f"--duration {seconds:g} is shorter than one tick (dt = {scenario.dt:g} s)")
     n = scenario.dof
-    width = len(LocalStation.schema_for(n)) + len(RemoteStation.schema_for(n))
+    width = len(local_schema(n)) + len(remote_schema(n))
     need = int(round(seconds / scenario.dt)) * width * 8
     free = _available_memory()
     if need > free // 2:

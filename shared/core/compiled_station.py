@@ -30,7 +30,7 @@ from teleop.shared.core.kernel_engine import disturbance_array, operator_array, 
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import StepResult
-from teleop.shared.core.trace import Schema
+from teleop.shared.core.trace import Schema, local_schema, remote_schema
 from teleop.shared.model import kernel
 from teleop.shared.model.chain import JointVec
 from teleop.shared.protocol.link import EPOCH_MEMORY
@@ -44,8 +44,9 @@ _REFLEXES = ("velocity", "position", "coordination", "fault")
 class CompiledStation:
     """One station (``side``: "local" or "remote") of ``scenario`` with ticks of ``dt`` s (the
     scenario's by default), this process's ``epoch`` in every state it sends. The remote station's
-    pymunk world, when its physics is ``"pymunk"``, is built here or passed as ``plant``
-    (:class:`~teleop.remote_station.world.ArmWorld`'s ``q``, ``dq``, ``contact_force``, ``tau_e``, ``step``)."""
+    pymunk world, when its physics is ``"pymunk"`` (and only then), is passed as ``plant``
+    (:class:`~teleop.remote_station.world.ArmWorld`'s ``q``, ``dq``, ``contact_force``, ``tau_e``, ``step``):
+    :func:`teleop.remote_station.station.compiled_station` builds it."""
 
     def __init__(self, scenario: Scenario, side: str, *, epoch: int, dt: float | None = None,
                  plant: Any = None) -> None:  # fmt: skip
@@ -60,7 +61,7 @@ class CompiledStation:
         self.peer_code = 1 - self.side_code
         coupling = coupling_from_scenario(scenario, side, epoch=epoch, dt=self.dt)
         self.params_coupling, self.safety, self.egress = coupling.params, coupling.safety, coupling.egress
-        self.schema: Schema = _schema(side, n)
+        self.schema: Schema = station_schema(side, n)
         arrays = side_arrays(scenario, side, dt=self.dt)
         rows = [arrays[k] for k in ("plant", "gains", "hold", "safety", "coupling")]
         rows += [wall_array(scenario), disturbance_array(scenario), operator_array(scenario)]
@@ -78,10 +79,9 @@ class CompiledStation:
         self._rows = np.zeros((1, sum(width for _, width in self.schema)))
         self._io = np.zeros(kernel.IO_HEAD + 4 * n + 2)
         self.plant = plant
-        if plant is None and side == "remote" and scenario.remote.physics == "pymunk":
-            from teleop.remote_station.world import ArmWorld, WorldParams
-
-            self.plant = ArmWorld(self.side.arm, self.side.q0, self.side.dq0, params=WorldParams(wall=scenario.wall))
+        if (plant is None) != (arrays["coupling"][kernel.E_WALL] != kernel.PLANT_EXTERNAL):
+            raise ValueError(f"{side} station: a pymunk world is stepped outside the kernel: pass it as plant "
+                             "(teleop.remote_station.station.compiled_station does), and only then")  # fmt: skip
         self._side = 0 if side == "local" else 1
         if self.plant is not None:
             self._plant_in()
@@ -191,6 +191,11 @@ class CompiledStation:
         at = kernel.IO_HEAD + 3 * self.dof + 2
         return tuple(self._io[at : at + self.dof].tolist())
 
+    def fault(self) -> None:
+        """A fault reported from outside the step (a driver, a test): counted, latched and held as one
+        of the step's own, from the next tick on."""
+        self._call(0.0, kernel.PHASE_FAULT, 0)
+
     # -- what the daemon reads ---------------------------------------------------------------------
     @property
     def mode(self) -> CouplingMode:
@@ -207,7 +212,7 @@ class CompiledStation:
 
     @property
     def latched(self) -> bool:
-        return self._st[kernel.V_LATCHED] != 0.0
+        return bool(self._st[kernel.V_LATCHED] != 0.0)
 
     @property
     def peer_epoch(self) -> int | None:
@@ -245,7 +250,7 @@ class CompiledStation:
             "safety": {
                 "latched": self.latched,
                 "trips": trips,
-                "last_trips": [] if last_trip != last_trip else [{"t": last_trip, "cause": cause}],
+                "last_trips": [] if last_trip != last_trip else [{"t": float(last_trip), "cause": cause}],
                 "auto_rearms": int(st[kernel.V_AUTO_REARMS]),
                 "explicit_rearms": int(st[kernel.V_EXPLICIT_REARMS]),
                 "recovery": p.recovery,
@@ -259,11 +264,6 @@ class CompiledStation:
         }
 
 
-def _schema(side: str, n: int) -> Schema:
-    if side == "local":
-        from teleop.local_station.station import local_schema
-
-        return local_schema(n)
-    from teleop.remote_station.station import remote_schema
-
-    return remote_schema(n)
+def station_schema(side: str, n: int) -> Schema:
+    """The trace row's layout of the ``side``'s station for arms of n joints."""
+    return local_schema(n) if side == "local" else remote_schema(n)

@@ -30,8 +30,9 @@ from teleop.shared.protocol.loss import NoLoss
 from teleop.shared.side import SIDES
 
 ENGINES = ("stations", "kernel", "hybrid", "auto")
-"""``teleop-sim --engine``: the Python stations, this module's compiled engine, the compiled stations
-around a pymunk world stepped in Python, or the fastest of those that runs the scenario."""
+"""``teleop-sim --engine``: the daemons' stations (one compiled step each a tick), this module's
+compiled engine, the compiled stations around a pymunk world stepped in Python, or the fastest of
+those that runs the scenario."""
 
 _SCHEDULES: OrderedDict[str, np.ndarray] = OrderedDict()
 _SCHEDULES_KEPT = 32  # a sweep over gains reuses each channel; 35 s at 1 kHz is ~0.6 MB a direction

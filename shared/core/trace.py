@@ -196,3 +196,25 @@ def load_merged(path: str | os.PathLike[str]) -> Trace:
     """:func:`load_run` as one trace (a daemon pair joined by :func:`merge_views`)."""
     run = load_run(path)
     return run if isinstance(run, dict) else merge_views(*run)
+
+
+def local_schema(n: int) -> Schema:
+    """The local trace row for an arm of n joints: joint-vector columns are n wide (names fixed)."""
+    joints = ("q_l", "dq_l", "e_l", "tau_l", "tau_h", "w_l", "s_l", "q_r_seen")
+    return (("t", 1), *((name, n) for name in joints), ("delay_l", 1), ("mode_l", 1), ("alpha_l", 1), ("setpoint", n))
+
+
+LOCAL_SCHEMA: Schema = local_schema(2)
+"""The local schema of the paper's 2-DoF arms (:func:`local_schema` for others)."""
+
+
+def remote_schema(n: int) -> Schema:
+    """The remote trace row for an arm of n joints: joint-vector columns are n wide, ``f_contact``
+    (the wall's force, world frame) 2 wide (names fixed)."""
+    head = tuple((name, n) for name in ("q_r", "dq_r", "e_r", "tau_r", "tau_e"))
+    tail = tuple((name, n) for name in ("w_r", "s_r", "q_l_seen"))
+    return (("t", 1), *head, ("f_contact", 2), *tail, ("delay_r", 1), ("mode_r", 1), ("alpha_r", 1))
+
+
+REMOTE_SCHEMA: Schema = remote_schema(2)
+"""The remote schema of the paper's 2-DoF arms (:func:`remote_schema` for others)."""

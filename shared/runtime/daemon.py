@@ -29,13 +29,14 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import psutil
 from teleop.shared.config import ConfigError
+from teleop.shared.core.compiled_station import CompiledStation, station_schema
 from teleop.shared.core.coupling import CouplingMode, effective_limits
 from teleop.shared.core.operator_input import ExternalOperator, SetpointGate
 from teleop.shared.core.scenario import Scenario, load_scenario
@@ -114,7 +115,7 @@ class LiveSchedule:
 class StationDaemon(TickWork):
     """One station process: the station under a real clock, its transport, trace and telemetry.
 
-    ``station_cls`` (``LocalStation`` / ``RemoteStation``) is built here with the daemon's epoch and
+    The ``side``'s station (``station_factory``: :class:`CompiledStation` or one like it) is built here with the daemon's epoch and
     period; ``transport`` is unopened (Zenoh, or the tests' in-memory hub), opened and closed here;
     ``start_at`` is the agreed start on the monotonic clock (s; None: 0.5 s from now); ``telemetry``
     a sink (``append(row)``, ``append_stats(t, stats)``, ``close()``) or None; ``console`` where the
@@ -136,7 +137,7 @@ class StationDaemon(TickWork):
 
     def __init__(
         self,
-        station_cls: Any,
+        side: str,
         scenario: Scenario,
         settings: StationSettings,
         transport: TransportLike,
@@ -146,8 +147,9 @@ class StationDaemon(TickWork):
         telemetry: Any = None,
         console: Console | None = None,
         auth: Authenticator,
+        station_factory: Callable[..., CompiledStation] = CompiledStation,
     ) -> None:
-        self.side: str = station_cls.side_name
+        self.side = side
         self.peer = "remote" if self.side == "local" else "local"
         self.scenario = scenario
         self.settings = settings
@@ -163,7 +165,8 @@ class StationDaemon(TickWork):
         self.agreement_values = describe_agreement(scenario, rate_hz=settings.rate_hz, time_origin=start_at)
         self.said: set[str] = set()  # failure lines already printed while running
         self._mismatch_said: tuple[str, ...] = ()
-        self.station = station_cls.from_scenario(scenario, epoch=self.epoch, dt=self.period)
+        # the station: one compiled step a tick (its state, as its arrays, the tick thread's)
+        self.station = station_factory(scenario, side, epoch=self.epoch, dt=self.period)
         self.schema = self.station.schema  # its columns are n wide (n = the scenario's joints)
         self.telemetry = telemetry
         self.stop_event = threading.Event()
@@ -194,7 +197,7 @@ class StationDaemon(TickWork):
         self._err_index = self._row_at.get(f"e_{self.side[0]}")
         self.operator: ExternalOperator | None = None
         if settings.operator.source == "zenoh":
-            if not hasattr(self.station, "use_external_operator"):
+            if self.side != "local":
                 raise ConfigError(
                     "station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one"
                 )
@@ -533,7 +536,7 @@ class StationDaemon(TickWork):
     def summary(self, *, cpu_percent: float) -> dict[str, Any]:
         """The per-station figures of ``summary.json`` (after the tick thread ended)."""
         ticks = self.tick_stats.summary()
-        coupling = self.station.coupling.stats()
+        coupling = self.station.stats()
         est, counters = self._net_final
         link = merge_link_counters(coupling["link"], counters, self.age_guard.stats())
         session = self._session_final
@@ -608,8 +611,9 @@ class StationDaemon(TickWork):
         }
 
 
-def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
-    """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over its station class)."""
+def main_for(side: str, argv: list[str] | None = None, *,
+             station_factory: Callable[..., CompiledStation] = CompiledStation) -> int:  # fmt: skip
+    """Entry point of ``teleop-<side>`` (the side's ``__main__`` hands over how its station is built)."""
     prog = f"teleop-{side}"
     defer_stop()  # a SIGTERM before run() installs its handler: recorded, the daemon stops before its first tick
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a re-arm before the handler is up must not kill the station
@@ -646,14 +650,15 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
                 print(f"{prog}: stopped by SIGTERM while waiting for the agreed start", file=sys.stderr, flush=True)
                 return EXIT_OK
             check_start_at(start_at, settings.duration, flag=f"the start in --start-at-file {args.start_at_file}")
-        daemon = StationDaemon(station_cls, scenario, settings, Transport(config), session=config.session,
+        daemon = StationDaemon(side, scenario, settings, Transport(config), session=config.session,
+                               station_factory=station_factory,
                                start_at=start_at, console=Console(), auth=auth)  # fmt: skip
         if settings.viewer != "none":  # last: nothing after it can fail before run() owns it
             from teleop.shared.runtime.telemetry.worker import make_sink
 
             try:
                 daemon.telemetry = make_sink(
-                    side, config.session, scenario, settings, schema=station_cls.schema_for(scenario.dof)
+                    side, config.session, scenario, settings, schema=station_schema(side, scenario.dof)
                 )
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc

@@ -28,6 +28,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import Scenario
@@ -98,7 +99,7 @@ class TickWork:
     side: str
     settings: StationSettings
     scenario: Scenario
-    station: Any
+    station: CompiledStation
     auth: Authenticator
     telemetry: Any
     operator: ExternalOperator | None
@@ -123,7 +124,7 @@ class TickWork:
         self._snapshot: LiveSnapshot | None = None
         self._feedback: tuple[tuple[float, ...], str] | None = None  # written by the tick, one reference
         self._offset: float | None = None  # the supervisor's clock offset estimate (s), one float
-        self.age_guard = AgeGuard(self.station.coupling.safety.max_sample_age)
+        self.age_guard = AgeGuard(self.station.safety.max_sample_age)
 
     def clock(self) -> float:
         raise NotImplementedError  # the daemon's station time
@@ -142,11 +143,9 @@ class TickWork:
         rearm = False
         while not self._commands.empty():
             rearm = self._commands.get_nowait() == "rearm" or rearm
-        if self.operator is None:
-            record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm)
-        else:
-            record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm,
-                                       operator_inbox=net.drain_operator())  # fmt: skip
+        operator_inbox = () if self.operator is None else net.drain_operator()
+        record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm,
+                                   operator_inbox=operator_inbox)  # fmt: skip
         if offset is not None:  # else nothing was admitted (the age guard): nothing to time
             for index, t_release in record.accepted:  # only samples the link took as new are timed
                 self.latency.add((arrived[index][0] - t_release + offset) * 1e6)
@@ -172,30 +171,30 @@ class TickWork:
             if len(rows) >= self._chunk_rows:
                 self._chunks.put(rows)
                 self._rows = []
-        coupling = self.station.coupling
-        if coupling.mode != self._mode_seen:
-            self._mode_changed(t, coupling)
+        station = self.station
+        mode = station.mode
+        if mode != self._mode_seen:
+            self._mode_changed(t, station)
         if self.operator is not None:
             self._feedback = (record.row, self.operator.state)
             if self.operator.state != self._operator_seen:
                 self._operator_changed(t)
         if self._snapshot_wanted.is_set():
             self._snapshot_wanted.clear()
-            link = merge_link_counters(coupling.link.stats(), net.counters(), guard.stats())  # rx ints: read only
-            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link, coupling.mode.label,
-                                          self.latency.copy(), self._error_of(record.row), coupling.holds,
-                                          coupling.link.epoch, None if self.operator is None else self.operator.state)  # fmt: skip
+            link = merge_link_counters(station.link_stats(), net.counters(), guard.stats())  # rx ints: read only
+            self._snapshot = LiveSnapshot(t, self.tick_stats.snapshot(), link, mode.label,
+                                          self.latency.copy(), self._error_of(record.row), station.holds,
+                                          station.peer_epoch, None if self.operator is None else self.operator.state)  # fmt: skip
 
-    def _mode_changed(self, t: float, coupling: Any) -> None:
-        """Tick thread: push the coupling's new mode on the event queue."""
+    def _mode_changed(self, t: float, station: CompiledStation) -> None:
+        """Tick thread: push the station's new coupling mode on the event queue."""
         old = None if self._mode_seen is None else self._mode_seen.label
-        new = coupling.mode.label
-        self._mode_seen = coupling.mode
-        reason = mode_reason(old, new, coupling.last_hold_reason)
-        latch = getattr(coupling, "latch", None)
-        if new == "holding" and latch is not None and latch.latched:
+        new = station.mode.label
+        self._mode_seen = station.mode
+        reason = mode_reason(old, new, station.last_hold_reason)
+        if new == "holding" and station.latched:
             reason += f" (latched: re-arm with teleop-{self.side} --rearm)"
-        self._mode_events.put(ModeChange(t, old, new, reason, coupling.link.epoch))
+        self._mode_events.put(ModeChange(t, old, new, reason, station.peer_epoch))
 
     def _operator_changed(self, t: float) -> None:
         """Tick thread: push the external operator input's new state on the event queue."""

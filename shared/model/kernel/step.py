@@ -61,10 +61,11 @@ I_ACCEPTED, I_SESSION, I_SEQ, I_T_SAMPLE, I_T_RELEASE, I_MODE, I_HOLD, I_HEAD = 
 """The columns of an inbox row, then q (n) and dq (n)."""
 IO_HOLD, IO_MODE, IO_STEPS, IO_ACCEPTED, IO_HEAD = range(5)
 """``io``: what the step reports, then an external plant's state in and torque out."""
-PHASE_START, PHASE_TICK, PHASE_BEGIN, PHASE_END, PHASE_CATCH_UP, PHASE_CATCH_UP_END, PHASE_STEPS = range(7)
+PHASE_START, PHASE_TICK, PHASE_BEGIN, PHASE_END, PHASE_CATCH_UP, PHASE_CATCH_UP_END, PHASE_STEPS, PHASE_FAULT = range(8)
 """What a call does: set the station up at (q0, dq0) (an external plant's from ``io``); a whole tick
 of a compiled plant; an external plant's tick up to its step, and after it; one missed tick of an
-external plant up to its step, and after it; only count the steps a tick at t must run."""
+external plant up to its step, and after it; only count the steps a tick at t must run; book a
+fault reported from outside (PeerCoupling.fault)."""
 MAX_CATCH_UP = 200  # plant steps per call when ticks were missed (0.2 s at 1 kHz)
 
 
@@ -117,6 +118,9 @@ def _station_step(t: float, dt: float, side: int, phase: int, params: np.ndarray
     external = cp[E_WALL] == PLANT_EXTERNAL
     if phase == PHASE_STEPS:
         return _steps(t, dt, st)
+    if phase == PHASE_FAULT:
+        _fault(st)
+        return 0
     if phase == PHASE_START:
         _start_side(n, cp, st, xp, xc)
         if external:
