@@ -43,6 +43,9 @@ def one_line_error(proc: subprocess.CompletedProcess[str], code: int, *needles: 
         (["--viewer", "bogus"], ["--viewer 'bogus'"]),
         (["--rt-priority", "0"], ["--rt-priority must be 1-99"]),
         (["--cpu", "99"], ["--cpu 99", "not available here"]),
+        (["--ros2", "233"], ["--ros2 must be <= 232"]),
+        (["--ros2", "0", "--ros2-rate", "0"], ["--ros2-rate must be > 0"]),
+        (["--ros2", "0"], ["--ros2-router tcp/127.0.0.1:7447 is the pair's own endpoint"]),  # the default --connect
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("--") else None,
 )

@@ -28,6 +28,7 @@ from teleop.shared.runtime.cli import (
     wants_debug,
     writable_dir,
 )
+from teleop.shared.runtime.ros2_publisher import add_ros2_args, ros2_flags, ros2_settings_from_args, router_conflict
 from teleop.shared.side import SIDES
 from teleop.tools.pair import (
     DEFAULT_PORT,
@@ -152,7 +153,34 @@ def build_parser() -> argparse.ArgumentParser:
         "(default FILE: OUT/recording.mcap; docs/ROS2.md)",
     )
     add_live_args(p)
+    add_ros2_args(p)
     return p
+
+
+def demo_ros2(args: argparse.Namespace, scenario: Any, say: Any) -> list[str]:
+    """``--ros2*`` checked for the pair (one line each), the daemons' flags for them ([] without ``--ros2``);
+    and the pair kept off the ROS router's port: a default port that is the router's becomes a free one,
+    an explicit ``--port`` that is refused."""
+    from teleop.shared.runtime.daemon_cli import StationSettings, rate_flag
+    from teleop.tools.pair import free_port
+
+    tick_hz = rate_flag(args.rate) if getattr(args, "rate", None) is not None else StationSettings.from_config(
+        scenario.station, "station").rate_hz  # fmt: skip
+    ros2 = ros2_settings_from_args(args, tick_hz, None)
+    if ros2 is None:
+        return []
+    if args.hosts != "one":
+        raise UsageError("--ros2 needs --hosts one (the namespaces' daemons cannot reach this host's ROS router)")
+    port = args.port if args.port is not None else DEFAULT_PORT
+    pair = f"tcp/127.0.0.1:{port + 1 if args.router else port}"
+    if router_conflict(ros2.router, listen=[pair], connect=[]):
+        if args.port is not None:
+            raise UsageError(f"--port {args.port}: the pair would listen on {pair}, the ROS router's endpoint "
+                             f"(--ros2-router {ros2.router}); pick another --port")  # fmt: skip
+        args.port = free_port()
+        if say is not None:
+            say(f"teleop-demo: --ros2-router {ros2.router} is the pair's default port; the pair uses {args.port}")
+    return ros2_flags(ros2)
 
 
 def mcap_target(args: argparse.Namespace) -> Path | None:
@@ -205,7 +233,10 @@ def run_demo(
     scenario = load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
     if args.duration is None:
         args.duration = scenario.duration
+    ros2 = demo_ros2(args, scenario, say)
     resolve_network(args, say)
+    if ros2:
+        extra_local, extra_remote = [*(extra_local or []), *ros2], [*(extra_remote or []), *ros2]
     out = prepare_run_dir(args.out, force=getattr(args, "force", False))
     with placement_for(args) as placement:
         network = placement_words(placement, hosts=args.hosts, router=bool(args.router))

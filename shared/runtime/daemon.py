@@ -59,6 +59,7 @@ from teleop.shared.runtime.daemon_tick import LiveSnapshot, TickWork, merge_link
 from teleop.shared.runtime.early_signals import defer_stop, stop_pending, take_pending_stop
 from teleop.shared.runtime.keys import auth_from_args
 from teleop.shared.runtime.pacing import Ticker, TickerThread
+from teleop.shared.runtime.ros2_publisher import Ros2Sink, ros2_settings_from_args, with_ros2
 from teleop.shared.runtime.security import transport_from_args
 from teleop.shared.runtime.station_transport import StationTransport
 from teleop.shared.runtime.status import (
@@ -638,6 +639,7 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
             raise UsageError("--operator zenoh needs the pair key (--key-file: set-points must carry the operator key's "
                              "MAC, teleop-keys --derive operator) or mutual TLS (--tls-dir): refusing unauthenticated "
                              "set-points")  # fmt: skip
+        ros2 = ros2_settings_from_args(args, settings.rate_hz, config)  # None without --ros2
         auth = auth_from_args(args, config.session, prog=prog)
         start_at = args.start_at
         if args.start_at_file is not None:  # started up: say so, and wait for the pair's agreed start
@@ -657,6 +659,9 @@ def main_for(side: str, station_cls: Any, argv: list[str] | None = None) -> int:
                 )
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
+        if ros2 is not None:  # its own thread and Zenoh session; closed with the telemetry
+            ros = Ros2Sink(side, config.session, station_cls.schema_for(scenario.dof), ros2)
+            daemon.telemetry = with_ros2(daemon.telemetry, ros.start())
         summary = asyncio.run(daemon.run())
         defer_stop()  # run() removed its handler (SIG_DFL again): a late SIGTERM must not turn the exit into -15
         result.update(summary)

@@ -28,6 +28,7 @@ from teleop.shared.core.scenario import Scenario
 from teleop.shared.runtime import realtime
 from teleop.shared.runtime.cli import EXIT_OK, UsageError, command_parser, float_flag, int_flag, writable_dir
 from teleop.shared.runtime.realtime import RealtimeSettings
+from teleop.shared.runtime.ros2_publisher import add_ros2_args
 from teleop.shared.runtime.security import add_security_args
 from teleop.shared.runtime.transport.settings import DEFAULT_ENDPOINT, add_transport_args
 
@@ -169,6 +170,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         tls="none, or --tls-dir's",
     )
     add_security_args(parser)
+    add_ros2_args(parser)
     return parser
 
 
