@@ -170,6 +170,9 @@ def macro_table(results: dict[str, Any]) -> str:
             rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
     rows += joints_rows(results.get("joints") or {})
     rows += realtime_rows(results.get("realtime") or {})
+    from teleop.tools.bench.ros2 import ros2_rows
+
+    rows += ros2_rows(results.get("ros2") or {})
     return note_table(rows)
 
 

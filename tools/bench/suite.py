@@ -513,8 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--only",
         default=None,
         metavar="STAGE",
-        choices=("realtime", "sweep", "joints"),
-        help="run only this stage (realtime, sweep, joints) and print its rows; --out is then not written (default: every "
+        choices=("realtime", "sweep", "joints", "ros2"),
+        help="run only this stage (realtime, sweep, joints, ros2) and print its rows; --out is then not written (default: every "
         "stage)",
     )
     p.add_argument("--sweep-grid", default=None, metavar="N", help="the sweep section's map is N x N, 1-100 "
@@ -568,9 +568,14 @@ def main(argv: list[str] | None = None) -> int:
     realtime = ("realtime", "real-time scheduling (normal vs --realtime)", bench_realtime, demo_s, args.port + 20,
                 1 if quick else 2)  # fmt: skip
     joints = ("joints", "daemons per number of joints", bench_joints, demo_s, args.port + 30)
-    if args.only in ("realtime", "joints"):
-        guarded(*(realtime if args.only == "realtime" else joints))
-        rows = (realtime_rows if args.only == "realtime" else joints_rows)(results[args.only])
+    from teleop.tools.bench.ros2 import bench_ros2, ros2_rows
+
+    ros2 = ("ros2", "daemons with --ros2 at 100 Hz vs off", bench_ros2, demo_s, args.port + 50, 1 if quick else 2)
+    if args.only in ("realtime", "joints", "ros2"):
+        chosen: tuple[Any, ...] = {"realtime": realtime, "joints": joints, "ros2": ros2}[args.only]
+        guarded(*chosen)
+        to_rows = {"realtime": realtime_rows, "joints": joints_rows, "ros2": ros2_rows}[args.only]
+        rows = to_rows(results[args.only])
         print(note_table(rows))
         write_json()
         return 0
@@ -602,6 +607,7 @@ def main(argv: list[str] | None = None) -> int:
     guarded("demo", "demo", bench_demo, demo_s, args.port + 10)
     guarded(*joints)
     guarded(*realtime)
+    guarded(*ros2)
     stage("engines and sweeps")
     try:
         sweep_text = run_sweep_section(quick, args.sweep_grid)
