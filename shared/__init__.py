@@ -2,7 +2,7 @@
 
     foundation  config.py, histogram.py, side.py
     model/      the arm, the laws, the signals
-    protocol/   wire, link, channel, clock, handshake
+    protocol/   wire, link, channel, clock, handshake; ros2/ (ROS 2 messages, rmw_zenoh's names)
     core/       coupling, safety, scenario, station, metrics, trace, ...
     runtime/    pacing, transport, daemon, telemetry, ...
 

@@ -253,7 +253,7 @@ def test_memory_subscriber_stamps_on_arrival_drops_the_oldest_and_wakes_on_close
     assert woke == [True] and sub.closed
 
 
-SHARED_LAYERS = {"config": 0, "histogram": 0, "side": 0, "model": 1, "protocol": 2, "core": 3, "runtime": 4}
+SHARED_LAYERS = {"config": 0, "histogram": 0, "side": 0, "model": 1, "protocol": 2, "ros2": 2, "core": 3, "runtime": 4}
 """shared/'s layers, lowest first: a module may import its own layer or a lower one (shared/__init__.py)."""
 
 

@@ -68,10 +68,14 @@ class _Router:
         self.session.close()
 
 
-def bench_ros2(duration: float, port: int, rounds: int) -> dict[str, Any]:
-    """``rounds`` runs of each mode, alternating (off first, then on first), each beside an idle probe."""
-    from teleop.tools.bench.suite import _median, bench_demo
+def _median(values: list[Any]) -> Any:
+    vals = [v for v in values if v is not None]
+    return statistics.median(vals) if vals else None
 
+
+def bench_ros2(duration: float, port: int, rounds: int, bench_demo: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    """``rounds`` runs of each mode, alternating (off first, then on first), each beside an idle probe;
+    ``bench_demo``: :func:`teleop.tools.bench.suite.bench_demo` (one demo beside its probe)."""
     router_port = port + 40
     modes = {"off": (), "ros2": ("--ros2", "0", "--ros2-router", f"tcp/127.0.0.1:{router_port}", "--ros2-rate", "100")}
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
@@ -114,7 +118,9 @@ def _ratio(on: Any, off: Any) -> str:
 
 def ros2_rows(r: dict[str, Any]) -> list[list[str]]:
     """Table rows (benchmark, median, tail, note) of :func:`bench_ros2`."""
-    from teleop.tools.bench.report import failed_row
+
+    def failed_row(what: str, error: Any) -> list[str]:
+        return [what, "-", "-", str(error)]
 
     if not r or "modes" not in r:
         return [failed_row("daemons with --ros2 100 Hz vs off", r.get("error", "not run"))] if r else []

@@ -570,7 +570,15 @@ def main(argv: list[str] | None = None) -> int:
     joints = ("joints", "daemons per number of joints", bench_joints, demo_s, args.port + 30)
     from teleop.tools.bench.ros2 import bench_ros2, ros2_rows
 
-    ros2 = ("ros2", "daemons with --ros2 at 100 Hz vs off", bench_ros2, demo_s, args.port + 50, 1 if quick else 2)
+    ros2 = (
+        "ros2",
+        "daemons with --ros2 at 100 Hz vs off",
+        bench_ros2,
+        demo_s,
+        args.port + 50,
+        1 if quick else 2,
+        bench_demo,
+    )
     if args.only in ("realtime", "joints", "ros2"):
         chosen: tuple[Any, ...] = {"realtime": realtime, "joints": joints, "ros2": ros2}[args.only]
         guarded(*chosen)
