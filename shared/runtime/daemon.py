@@ -665,7 +665,7 @@ def main_for(side: str, argv: list[str] | None = None, *,
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         if ros2 is not None:  # its own thread and Zenoh session; closed with the telemetry
-            ros = Ros2Sink(side, config.session, station_cls.schema_for(scenario.dof), ros2)
+            ros = Ros2Sink(side, config.session, station_schema(side, scenario.dof), ros2)
             daemon.telemetry = with_ros2(daemon.telemetry, ros.start())
         summary = asyncio.run(daemon.run())
         defer_stop()  # run() removed its handler (SIG_DFL again): a late SIGTERM must not turn the exit into -15
