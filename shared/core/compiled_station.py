@@ -76,7 +76,8 @@ class CompiledStation:
         cap = int(arrays["coupling"][kernel.E_MAX_SAMPLES]) + 2
         self._rings = np.zeros((cap, n + 3))
         self._inbox = np.zeros((INBOX_ROWS, kernel.I_HEAD + 2 * n))
-        self._rows = np.zeros((1, sum(width for _, width in self.schema)))
+        self.width = sum(width for _, width in self.schema)  # of a trace row
+        self._rows = np.zeros((1, self.width))  # the scratch row
         self._io = np.zeros(kernel.IO_HEAD + 4 * n + 2)
         self.plant = plant
         if (plant is None) != (arrays["coupling"][kernel.E_WALL] != kernel.PLANT_EXTERNAL):
@@ -103,12 +104,15 @@ class CompiledStation:
         self._op[kernel.O_POINTS] = 0.0
 
     def step(self, t: float, inbox: Sequence[StateMsg], *, peer_alive: bool = True, rearm: bool = False,
-             operator_inbox: Sequence[tuple[float, JointVec]] = ()) -> StepResult:  # fmt: skip
+             operator_inbox: Sequence[tuple[float, JointVec]] = (), rows: np.ndarray | None = None,
+             r: int = 0) -> StepResult:  # fmt: skip
         """One tick at station time t (s) on the peer's states received since the last: their
         ``t_release`` says when each left the peer. ``peer_alive``: False once the peer's liveliness
         token vanished; ``rearm``: an operator's re-arm after a reflex; ``operator_inbox``: the external
-        operator's set-points that arrived (``(t_arrival, q)``). After missed ticks the step first runs
-        each of them (the compiled step's catch-up), so what is traced and sent is q(t)."""
+        operator's set-points that arrived (``(t_arrival, q)``); ``rows``, ``r``: the trace row goes to
+        ``rows[r]`` (a float64 array of the schema's width, the caller's chunk), else to a scratch row.
+        After missed ticks the step first runs each of them (the compiled step's catch-up), so what is
+        traced and sent is q(t)."""
         st, n = self._st, self.dof
         st[kernel.V_PEER_ALIVE] = 1.0 if peer_alive else 0.0
         if rearm:
@@ -120,13 +124,15 @@ class CompiledStation:
             target = operator.target(t)
             self._op[self._target_at : self._target_at + n] = math.nan if target is None else target
         m, index = self._pack(inbox)
+        if rows is None:
+            rows, r = self._rows, 0
         if self.plant is None:
-            accepted = self._call(t, kernel.PHASE_TICK, m)
+            accepted = self._call(t, kernel.PHASE_TICK, m, rows, r)
         else:
-            accepted = self._step_external(t, m)
+            accepted = self._step_external(t, m, rows, r)
         booked = self._inbox[:m, kernel.I_ACCEPTED].tolist() if accepted else ()
         accepted_at = tuple((index[i], inbox[index[i]].t_release) for i, ok in enumerate(booked) if ok)
-        row = tuple(self._rows[0].tolist())
+        row = tuple(rows[r].tolist())
         io = self._io
         sample = (self.seq + 1, t, row[1 : 1 + n], row[1 + n : 1 + 2 * n], int(io[kernel.IO_MODE]),
                   int(io[kernel.IO_HOLD]))  # fmt: skip
@@ -134,9 +140,9 @@ class CompiledStation:
         outbox, delays = send_through(self.egress, t, self.dt, self.side_code, self.epoch, sample)
         return StepResult(outbox, delays, row, accepted_at)
 
-    def _call(self, t: float, phase: int, m: int) -> int:
-        return int(kernel.station_step(t, self.dt, self._side, phase, self._params, self._st, self._work,
-                                       self._rings, self._inbox[:m], self._rows, 0, self._io))  # fmt: skip
+    def _call(self, t: float, phase: int, m: int, rows: np.ndarray | None = None, r: int = 0) -> int:
+        return int(kernel.station_step(t, self.dt, self._side, phase, self._params, self._st, self._work, self._rings,
+                                       self._inbox[:m], self._rows if rows is None else rows, r, self._io))  # fmt: skip
 
     def _pack(self, inbox: Sequence[StateMsg]) -> tuple[int, list[int]]:
         """The states of the peer's side and this arm's joints into the inbox array (others counted as
@@ -166,7 +172,7 @@ class CompiledStation:
                 del self._sessions[next(iter(self._sessions))]
         return number
 
-    def _step_external(self, t: float, m: int) -> int:
+    def _step_external(self, t: float, m: int, rows: np.ndarray, r: int) -> int:
         """A tick with the pymunk world stepped between the compiled halves, missed ticks first."""
         plant, dt = self.plant, self.dt
         steps = self._call(t, kernel.PHASE_STEPS, 0)
@@ -180,7 +186,7 @@ class CompiledStation:
         accepted = self._call(t, kernel.PHASE_BEGIN, m)
         plant.step(self._torque(), dt)
         self._plant_in()
-        self._call(t, kernel.PHASE_END, 0)
+        self._call(t, kernel.PHASE_END, 0, rows, r)
         return accepted
 
     def _plant_in(self) -> None:

@@ -27,7 +27,7 @@ def flat_width(schema: Schema) -> int:
     return sum(width for _, width in schema)
 
 
-def rows_to_arrays(schema: Schema, rows: Sequence[Sequence[float]]) -> dict[str, np.ndarray]:
+def rows_to_arrays(schema: Schema, rows: Sequence[Sequence[float]] | np.ndarray) -> dict[str, np.ndarray]:
     """Column arrays from rows: width-1 columns become (N,), wider ones (N, width)."""
     width = flat_width(schema)
     block = np.asarray(rows, dtype=np.float64).reshape(len(rows), width)

@@ -34,6 +34,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import psutil
 from teleop.shared.config import ConfigError
 from teleop.shared.core.compiled_station import CompiledStation, station_schema
@@ -393,8 +394,8 @@ class StationDaemon(TickWork):
             self._check_agreement(self._session_final)
         while not self._chunks.empty():
             self._write_rows(self._chunks.get())
-        self._write_rows(self._rows)
-        self._rows = []
+        self._write_rows(self._rows[: self._filled])  # the tick thread has ended: its last chunk, as far as filled
+        self._filled = 0
         if self.writer is not None:
             try:
                 self.writer.finalise()
@@ -520,9 +521,9 @@ class StationDaemon(TickWork):
         start, top = (rss, rss) if reset else (self.rss_mb["rss_start"], max(self.rss_mb["rss_max"], rss))
         self.rss_mb = {"rss_start": start, "rss_end": rss, "rss_max": top}
 
-    def _write_rows(self, rows: list[tuple[float, ...]]) -> None:
+    def _write_rows(self, rows: np.ndarray) -> None:
         """One trace chunk (main loop or its executor); a failed write is counted, control goes on."""
-        if not rows or self.writer is None:
+        if not len(rows) or self.writer is None:
             return
         arrays = rows_to_arrays(self.schema, rows)
         arrays["t_scenario"] = arrays["t"].copy()

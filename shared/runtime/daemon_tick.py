@@ -12,8 +12,8 @@ receiver stopped (``StationTransport.failure``) the tick takes nothing and publi
 station holds, the peer's watchdog holds it too, and the supervisor stops the run (exit 1).
 
 Thread ownership: the tick thread owns the station, the age guard, the tick statistics, the latency
-histograms, the trace rows being filled and what it last saw of the mode and the operator. It hands over,
-never to touch again, full chunks on ``_chunks`` and mode changes on ``_mode_events`` (queues), a
+histograms, the trace chunk being filled (an array the compiled step writes each kept row into) and
+what it last saw of the mode and the operator. It hands over, never to touch again, full chunk arrays on ``_chunks`` and mode changes on ``_mode_events`` (queues), a
 :class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in ``_feedback`` (immutable, one
 reference each); of the supervisor's it reads ``_offset`` (a float), ``_commands`` and
 ``_snapshot_wanted``.
@@ -28,6 +28,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from teleop.shared.core.compiled_station import CompiledStation
 from teleop.shared.core.coupling import CouplingMode
 from teleop.shared.core.operator_input import ExternalOperator
@@ -112,12 +113,13 @@ class TickWork:
         self.latency = Histogram()  # transport latency, arrival - release, offset-corrected (us)
         self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
         self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
-        self._rows: list[tuple[float, ...]] = []
         self._chunk_rows = max(1, round(settings.chunk_s * settings.rate_hz / settings.trace_decimation))
+        self._rows = np.empty((self._chunk_rows, self.station.width))  # the chunk the step writes rows into
+        self._filled = 0  # its rows written
         self._mode_seen: CouplingMode | None = None
         self._operator_seen: str | None = None
         # hand-over points (see the module doc)
-        self._chunks: queue.SimpleQueue[list[tuple[float, ...]]] = queue.SimpleQueue()
+        self._chunks: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
         self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
         self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) from the supervisor
         self._snapshot_wanted = threading.Event()
@@ -144,8 +146,10 @@ class TickWork:
         while not self._commands.empty():
             rearm = self._commands.get_nowait() == "rearm" or rearm
         operator_inbox = () if self.operator is None else net.drain_operator()
+        keep = k % self.settings.trace_decimation == 0
         record = self.station.step(t, [msg for _, msg in arrived], peer_alive=net.peer_alive(), rearm=rearm,
-                                   operator_inbox=operator_inbox)  # fmt: skip
+                                   operator_inbox=operator_inbox, rows=self._rows if keep else None,
+                                   r=self._filled)  # fmt: skip
         if offset is not None:  # else nothing was admitted (the age guard): nothing to time
             for index, t_release in record.accepted:  # only samples the link took as new are timed
                 self.latency.add((arrived[index][0] - t_release + offset) * 1e6)
@@ -163,14 +167,14 @@ class TickWork:
                     state = make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold)
                     publish(encode_state(state, auth))
                 self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
-        if k % self.settings.trace_decimation == 0:
-            rows = self._rows
-            rows.append(record.row)
+        if keep:  # the step wrote the row into the chunk: a full chunk is handed over as it is
             if self.telemetry is not None:
                 self.telemetry.append(record.row)
-            if len(rows) >= self._chunk_rows:
-                self._chunks.put(rows)
-                self._rows = []
+            self._filled += 1
+            if self._filled == self._chunk_rows:
+                self._chunks.put(self._rows)
+                self._rows = np.empty_like(self._rows)
+                self._filled = 0
         station = self.station
         mode = station.mode
         if mode != self._mode_seen:
