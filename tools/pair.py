@@ -99,6 +99,9 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
     rate = getattr(args, "rate", None)
     if rate is not None:
         out += ["--rate", repr(float(rate))]  # exactly the rate checked (:g would round 1234.5678 to 1234.57)
+    receive = getattr(args, "receive", None)
+    if receive is not None:
+        out += ["--receive", receive]
     rt = bool(getattr(args, "realtime", False))
     priority = getattr(args, "rt_priority", None) or (DEFAULT_PRIORITY if rt else None)
     if priority:
@@ -341,6 +344,12 @@ def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
         "--rate",
         metavar="HZ",
         help="both daemons' tick rate, 10-10000 Hz, e.g. 4000 (default: the scenario's [station], else 1000)",
+    )
+    g.add_argument(
+        "--receive",
+        choices=("tick", "thread"),
+        help="who screens the peer's states in each daemon: the tick thread polling each period, or a receiver "
+        "thread (default: the scenario's [station] receive, else tick)",
     )
     g.add_argument(
         "--realtime",

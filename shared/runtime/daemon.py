@@ -267,7 +267,8 @@ class StationDaemon(TickWork):
         net = StationTransport(self.transport, session=self.session, side=self.side, base=self.clock_base,
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
                                auth=self.auth, agreement=self.agreement,
-                               operator=None if self.operator is None else self.operator.gate)  # fmt: skip
+                               operator=None if self.operator is None else self.operator.gate,
+                               receive=s.receive)  # fmt: skip
         stack.callback(self._close_quietly, net.close, "the transport")
         net.open()
         self.net = net

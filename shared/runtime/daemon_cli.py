@@ -51,6 +51,8 @@ class StationSettings:
     inbox_capacity: int = field_spec(256, unit="messages", ge=1, help="bounded receive queue; the oldest are "
         "dropped beyond it")  # fmt: skip
     viewer: str = field_spec("none", help="rerun viewer: none, save[=PATH], spawn, connect=URL")
+    receive: str = field_spec("tick", choices=("tick", "thread"), help="who screens the peer's states (MAC, "
+        "decode, epoch): the tick thread polling the raw ring each period, or a receiver thread of their own")  # fmt: skip
     switch_interval_us: float = field_spec(200.0, unit="us", ge=10.0, help="the interpreter's GIL switch interval, "
         "small so the tick thread gets the GIL soon after waking")  # fmt: skip
     max_disk_mb: float = field_spec(2048.0, unit="MiB", ge=1.0, le=1e7, help="disk budget of the trace chunks, and "
@@ -77,6 +79,7 @@ SETTINGS_FLAGS = (
     ("--viewer", "viewer"),
     ("--trace-decimation", "trace_decimation"),
     ("--max-disk", "max_disk_mb"),
+    ("--receive", "receive"),
 )
 
 
@@ -123,6 +126,12 @@ def build_parser(side: str) -> argparse.ArgumentParser:
         type=float,
         metavar="S",
         help="stop after S > 0 seconds of station time (default: until signalled)",
+    )
+    parser.add_argument(
+        "--receive",
+        choices=("tick", "thread"),
+        help="who screens the peer's states: the tick thread polling each period, or a receiver thread "
+        "(default: the scenario's [station] receive, else tick)",
     )
     parser.add_argument(
         "--out",

@@ -22,7 +22,8 @@ stall delayed. The budgets (50 000/s, ~5-10 % of a core at ~1-2 us a refusal) ar
 Threads and who owns what: **Zenoh's RX threads** (or the publisher's, on the memory hub) only push
 into the raw rings; each **receiver thread** (``rx:<key>``, ``clock-rx``) owns its budget and its
 counters (ints only it writes) and hands ``(t_arrival, item)`` to a bounded deque the tick thread
-drains; the **clock threads** (``clock-tx``, ``clock-rx``) own the clock publisher, and use the
+drains; a **polled** inbox (the peer's states with ``[station] receive = "tick"``, the default) has no
+thread: the tick thread screens its raw ring at each drain and owns its budget and counters; the **clock threads** (``clock-tx``, ``clock-rx``) own the clock publisher, and use the
 handshake, clock exchange and offset estimator under one lock (the handshake publishes an immutable
 :class:`~teleop.shared.protocol.handshake.SessionView` the state receiver reads). A receiver (or the
 clock sender) that stops on an exception leaves one line in ``failure`` (a str, written once).
@@ -142,8 +143,10 @@ class RawInbox:
     """
 
     def __init__(self, subscriber: Subscriber, base: Callable[[], float], capacity: int,
-                 budget_hz: float = STATE_BUDGET_HZ, *, name: str = "", what: str = "receiver") -> None:  # fmt: skip
+                 budget_hz: float = STATE_BUDGET_HZ, *, name: str = "", what: str = "receiver",
+                 polled: bool = False) -> None:  # fmt: skip
         self._queue: collections.deque[tuple[float, Any]] = collections.deque(maxlen=capacity)
+        self.polled = polled  # no thread: :meth:`drain` screens what the raw ring holds, on the caller's thread
         self._sub = subscriber
         self._base = base
         self.received = 0
@@ -155,7 +158,8 @@ class RawInbox:
         self.lost = False
         self.what = what
         self._thread = threading.Thread(target=self._run, name=name or f"rx:{subscriber.key}", daemon=True)
-        self._thread.start()
+        if not polled:
+            self._thread.start()
 
     def _accept(self, payload: bytes, t: float, base: float) -> Any:
         """What to queue for ``payload``, arrived at station time ``t`` (s; ``base`` the snapshot it
@@ -171,34 +175,51 @@ class RawInbox:
                             "the station holds")  # fmt: skip
 
     def _loop(self) -> None:
-        ring, queue, admit, accept = self._sub.ring, self._queue, self.budget.admit, self._accept
-        perf = time.perf_counter
-        cap = queue.maxlen or 0
+        ring = self._sub.ring
         while True:
             ring.wait(0.1)
-            batch = ring.take()
-            if not batch:
+            if not self._screen():
                 if self.closing:
                     return
                 if ring.closed or self._sub.closed:
                     self.lost = True
                     return
+
+    def _screen(self) -> bool:
+        """Screen what the raw ring holds now (the budget first) into the queue; False if it held nothing."""
+        batch = self._sub.ring.take()
+        if not batch:
+            return False
+        queue, accept = self._queue, self._accept
+        cap = queue.maxlen or 0
+        self.received += len(batch)
+        base = self._base()  # one snapshot for the whole batch
+        for t_perf, payload in self.budget.admit(batch, time.perf_counter()):
+            t = t_perf + base
+            item = accept(payload, t, base)
+            if item is None:
                 continue
-            self.received += len(batch)
-            base = self._base()  # one snapshot for the whole batch
-            for t_perf, payload in admit(batch, perf()):
-                t = t_perf + base
-                item = accept(payload, t, base)
-                if item is None:
-                    continue
-                if len(queue) >= cap:
-                    self.overflow += 1
-                queue.append((t, item))
+            if len(queue) >= cap:
+                self.overflow += 1
+            queue.append((t, item))
+        return True
+
+    def _poll(self) -> None:
+        """:meth:`_loop`'s work once, on the caller's thread (polled); a failure is kept as the thread's would be."""
+        if self.failure is not None or self.lost:
+            return
+        try:
+            if not self._screen() and (self._sub.ring.closed or self._sub.closed) and not self.closing:
+                self.lost = True
+        except Exception as exc:  # a bug, or a clock gone wrong: never silent
+            self.errors += 1
+            self.failure = (f"the {self.what} ({self._thread.name}) stopped: {type(exc).__name__}: {exc}; "
+                            "the station holds")  # fmt: skip
 
     @property
     def native_id(self) -> int | None:
-        """The receiver thread's kernel thread id (for its scheduling policy)."""
-        return self._thread.native_id
+        """The receiver thread's kernel thread id (for its scheduling policy; None when polled)."""
+        return None if self.polled else self._thread.native_id
 
     @property
     def ring_counts(self) -> dict[str, int]:
@@ -207,14 +228,17 @@ class RawInbox:
         return {"arrived": ring.arrived, "ring_dropped": ring.dropped, "shed": self.budget.shed}
 
     def drain(self) -> list[tuple[float, Any]]:
-        """Everything let through since the last drain, oldest first (tick thread)."""
+        """Everything let through since the last drain, oldest first (tick thread; polled, screened now)."""
+        if self.polled:
+            self._poll()
         queue = self._queue
         return [queue.popleft() for _ in range(len(queue))]  # appends meanwhile wait for the next drain
 
     def close(self) -> None:
         self.closing = True
         self._sub.close()
-        self._thread.join(timeout=1.0)
+        if not self.polled:
+            self._thread.join(timeout=1.0)
 
 
 class StampedInbox(RawInbox):
@@ -227,7 +251,7 @@ class StampedInbox(RawInbox):
 
     def __init__(self, subscriber: Subscriber, base: Callable[[], float], capacity: int, *,
                  peer_code: int, session: Callable[[], SessionView],
-                 budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None) -> None:  # fmt: skip
+                 budget_hz: float = STATE_BUDGET_HZ, dof: int | None = None, polled: bool = False) -> None:  # fmt: skip
         self._peer_code = peer_code
         self._dof = dof
         self._session = session
@@ -235,7 +259,7 @@ class StampedInbox(RawInbox):
         self.stale_epoch = 0
         self.authenticated = 0  # passed the MAC (any epoch)
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
-        super().__init__(subscriber, base, capacity, budget_hz, what="state receiver")
+        super().__init__(subscriber, base, capacity, budget_hz, what="state receiver", polled=polled)
 
     def _accept(self, payload: bytes, t: float, base: float) -> StateMsg | None:
         view = self._session()

@@ -89,8 +89,9 @@ class StationTransport:
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, base: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
-                 agreement: Agreement, operator: SetpointGate | None = None) -> None:  # fmt: skip
+                 agreement: Agreement, operator: SetpointGate | None = None, receive: str = "tick") -> None:  # fmt: skip
         self.transport = transport
+        self.receive = receive  # "tick": the tick screens the peer's states itself; "thread": a receiver thread does
         self.session = session
         self.side = side
         self.peer = Side(side).peer
@@ -129,7 +130,7 @@ class StationTransport:
             self._inbox = StampedInbox(t.subscriber(state_key(name, self.peer), STATE_RING),
                                        self.base, self.inbox_capacity,
                                        peer_code=Side(self.peer).code, session=self._clock_sync.session,
-                                       dof=self.agreement.dof)  # fmt: skip
+                                       dof=self.agreement.dof, polled=self.receive == "tick")  # fmt: skip
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)

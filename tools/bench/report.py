@@ -49,6 +49,35 @@ def realtime_rows(rt: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def receive_rows(rx: dict[str, Any]) -> list[list[str]]:
+    """Table rows: the peer's states screened by a receiver thread vs by the tick itself, beside probes."""
+    if not rx or "modes" not in rx:
+        return [failed_row("receive, receiver thread vs the tick", rx.get("error", "not run"))] if rx else []
+    a, b = rx["modes"].get("thread") or {}, rx["modes"].get("tick") or {}
+    what = (
+        f"teleop-demo {rx['duration_s']:g} s x {rx['rounds']} each, --receive thread / tick alternating; worse station"
+    )
+
+    def pair(key: str, digits: int = 0) -> str:
+        return f"{fmt_number(a.get(key), digits)} vs {fmt_number(b.get(key), digits)}"
+
+    rows = [
+        ["receive thread vs tick: step cost p50 (us)", pair("step_p50_us", 1), f"p99 {pair('step_p99_us')}",
+         f"{what}; the whole tick (drain, screen, step, encode, send)"],
+        ["receive thread vs tick: tick lateness p99 (us)", pair("lateness_p99_us"),
+         f"probe {pair('probe_lateness_p99_us')}", f"runs {a.get('lateness_p99_each_us')} vs {b.get('lateness_p99_each_us')}"],
+        ["receive thread vs tick: missed ticks", pair("missed_ticks"), f"probe {pair('probe_missed_ticks')}",
+         f"of ~{fmt_number(a.get('ticks'))} a run; runs {a.get('missed_each')} vs {b.get('missed_each')}"],
+        ["receive thread vs tick: transport p50 (us)", pair("transport_p50_us"), f"p99 {pair('transport_p99_us')}",
+         "arrival - release, clock-offset corrected, worse station"],
+        ["receive thread vs tick: CPU (% of a core)", pair("cpu_percent", 1), "-", "worse station, median over runs"],
+    ]  # fmt: skip
+    for mode in ("thread", "tick"):
+        for err in (rx["modes"].get(mode) or {}).get("errors") or []:
+            rows.append(failed_row(f"receive stage, {mode} run failed", err))
+    return rows
+
+
 def _lateness_cells(r: dict[str, Any]) -> tuple[str, str]:
     """A daemon run's (tick lateness p99 / the idle probe's p99, ratio) cells (tools.bench.suite.bench_demo)."""
     pl = (r.get("probe") or {}).get("lateness_us") or {}
@@ -170,6 +199,7 @@ def macro_table(results: dict[str, Any]) -> str:
             rows.append(["teleop-demo exit code", str(demo["exit_code"]), "-", "a daemon failed"])
     rows += joints_rows(results.get("joints") or {})
     rows += realtime_rows(results.get("realtime") or {})
+    rows += receive_rows(results.get("receive") or {})
     from teleop.tools.bench.ros2 import ros2_rows
 
     rows += ros2_rows(results.get("ros2") or {})

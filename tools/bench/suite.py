@@ -39,6 +39,7 @@ from teleop.tools.bench.report import (
     joints_rows,
     note_table,
     realtime_rows,
+    receive_rows,
     render,
 )
 from teleop.tools.machine import machine
@@ -282,7 +283,15 @@ def bench_transport(seconds: float, port_base: int) -> dict[str, Any]:
 
 
 #: What :func:`bench_demo` keeps of each daemon's summary.
-STATION_FIGURES = ("lateness_us", "missed_ticks", "ticks", "transport_latency_us", "step_cost_us")
+STATION_FIGURES = (
+    "lateness_us",
+    "missed_ticks",
+    "ticks",
+    "transport_latency_us",
+    "step_cost_us",
+    "cpu_percent",
+    "memory_mb",
+)
 
 
 def bench_demo(duration: float, port: int, extra: Sequence[str] = (), scenario: str = "paper-law2") -> dict[str, Any]:
@@ -334,18 +343,15 @@ def _median(values: list[Any]) -> Any:
     return statistics.median(vals) if vals else None
 
 
-def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
-    """The demo at normal priority and with ``--realtime``, alternating (``rounds`` of each), each beside
-    its own idle probe: per mode, the median over runs of the worse station's figures and the probe's."""
-    from teleop.shared.runtime.realtime import DEFAULT_PRIORITY
-
-    modes = {"normal": (), "realtime": ("--realtime",)}
+def bench_modes(modes: dict[str, Sequence[str]], duration: float, port: int, rounds: int) -> dict[str, Any]:
+    """The demo in each mode (its extra flags), alternating (``rounds`` of each), each run beside its own
+    idle probe: per mode, the median over runs of the worse station's figures and the probe's."""
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
     for r in range(rounds):
         order = list(modes) if r % 2 == 0 else list(modes)[::-1]
         for i, mode in enumerate(order):
-            runs[mode].append(bench_demo(duration, port + 2 * (2 * r + i), modes[mode]))
-    out: dict[str, Any] = {"duration_s": duration, "rounds": rounds, "priority": DEFAULT_PRIORITY, "modes": {}}
+            runs[mode].append(bench_demo(duration, port + 2 * (len(modes) * r + i), modes[mode]))
+    out: dict[str, Any] = {"duration_s": duration, "rounds": rounds, "modes": {}}
 
     def worst(x: dict[str, Any], figure: Callable[[dict[str, Any]], Any]) -> Any:
         return max(figure(st) for st in x["stations"].values())
@@ -365,10 +371,28 @@ def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
             "holds": _median([worst(x, lambda st: st.get("holds") or 0) for x in ok]),
             "transport_p99_us": _median([worst(x, lambda st: (st.get("transport_latency_us") or {}).get("p99") or 0.0)
                                          for x in ok]),
+            "transport_p50_us": _median([worst(x, lambda st: (st.get("transport_latency_us") or {}).get("p50") or 0.0)
+                                         for x in ok]),
+            "step_p50_us": _median([worst(x, lambda st: (st.get("step_cost_us") or {}).get("p50") or 0.0) for x in ok]),
+            "step_p99_us": _median([worst(x, lambda st: (st.get("step_cost_us") or {}).get("p99") or 0.0) for x in ok]),
+            "cpu_percent": _median([worst(x, lambda st: st.get("cpu_percent") or 0.0) for x in ok]),
             "ticks": None if ticks is None else int(ticks),
             "errors": [x.get("error") or f"exit {x.get('exit_code')}" for x in results if x not in ok],
         }  # fmt: skip
     return out
+
+
+def bench_realtime(duration: float, port: int, rounds: int) -> dict[str, Any]:
+    """:func:`bench_modes` at normal priority and with ``--realtime``."""
+    from teleop.shared.runtime.realtime import DEFAULT_PRIORITY
+
+    out = bench_modes({"normal": (), "realtime": ("--realtime",)}, duration, port, rounds)
+    return out | {"priority": DEFAULT_PRIORITY}
+
+
+def bench_receive(duration: float, port: int, rounds: int) -> dict[str, Any]:
+    """:func:`bench_modes` with the peer's states screened by a receiver thread and by the tick itself."""
+    return bench_modes({"thread": ("--receive", "thread"), "tick": ("--receive", "tick")}, duration, port, rounds)
 
 
 # -- engines and sweeps (the kernel engine, teleop-sweep's kernel runner) ------------------------
@@ -513,8 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--only",
         default=None,
         metavar="STAGE",
-        choices=("realtime", "sweep", "joints", "ros2"),
-        help="run only this stage (realtime, sweep, joints, ros2) and print its rows; --out is then not written (default: every "
+        choices=("realtime", "receive", "sweep", "joints", "ros2"),
+        help="run only this stage (realtime, receive, sweep, joints, ros2) and print its rows; --out is then not written (default: every "
         "stage)",
     )
     p.add_argument("--sweep-grid", default=None, metavar="N", help="the sweep section's map is N x N, 1-100 "
@@ -568,6 +592,8 @@ def main(argv: list[str] | None = None) -> int:
     realtime = ("realtime", "real-time scheduling (normal vs --realtime)", bench_realtime, demo_s, args.port + 20,
                 1 if quick else 2)  # fmt: skip
     joints = ("joints", "daemons per number of joints", bench_joints, demo_s, args.port + 30)
+    receive = ("receive", "the peer's states screened by a thread vs the tick", bench_receive, demo_s, args.port + 70,
+               1 if quick else 2)  # fmt: skip
     from teleop.tools.bench.ros2 import bench_ros2, ros2_rows
 
     ros2 = (
@@ -579,10 +605,12 @@ def main(argv: list[str] | None = None) -> int:
         1 if quick else 2,
         bench_demo,
     )
-    if args.only in ("realtime", "joints", "ros2"):
-        chosen: tuple[Any, ...] = {"realtime": realtime, "joints": joints, "ros2": ros2}[args.only]
+    if args.only in ("realtime", "receive", "joints", "ros2"):
+        chosen: tuple[Any, ...] = {"realtime": realtime, "receive": receive, "joints": joints, "ros2": ros2}[args.only]
         guarded(*chosen)
-        to_rows = {"realtime": realtime_rows, "joints": joints_rows, "ros2": ros2_rows}[args.only]
+        to_rows = {"realtime": realtime_rows, "receive": receive_rows, "joints": joints_rows, "ros2": ros2_rows}[
+            args.only
+        ]
         rows = to_rows(results[args.only])
         print(note_table(rows))
         write_json()
@@ -615,6 +643,7 @@ def main(argv: list[str] | None = None) -> int:
     guarded("demo", "demo", bench_demo, demo_s, args.port + 10)
     guarded(*joints)
     guarded(*realtime)
+    guarded(*receive)
     guarded(*ros2)
     stage("engines and sweeps")
     try:
