@@ -42,6 +42,7 @@ from collections.abc import Callable
 from typing import Any
 
 from teleop.shared.core.operator_input import SetpointGate
+from teleop.shared.histogram import Histogram, percentiles
 from teleop.shared.protocol.clock import ClockSample, OffsetEstimator
 from teleop.shared.protocol.handshake import ClockExchange, Handshake, SessionView
 from teleop.shared.protocol.wire import (
@@ -286,7 +287,8 @@ class SessionLink(RawInbox):
     pair's key, PINGs and PONGs under the run key), answers HELLOs and PINGs, and adds each PONG
     matching a PING of ours to the offset estimator (``peer_clock - own_clock``, s). A PONG whose
     PING was sent under another ``base`` (the origin moved between them) is not used
-    (``origin_moved``): its times would mix two clocks."""
+    (``origin_moved``): its times would mix two clocks. Each PONG used also books its round trip,
+    the peer's turnaround excluded, in ``rtt_us`` (a histogram, us; in ``status()["clock"]``)."""
 
     def __init__(self, publisher: Publisher, subscriber: Subscriber, side: str, base: Callable[[], float], *,
                  epoch: int, rate_hz: float, auth: Authenticator, agreement: Agreement) -> None:  # fmt: skip
@@ -302,6 +304,7 @@ class SessionLink(RawInbox):
         self._ping_base: collections.OrderedDict[int, float] = collections.OrderedDict()  # seq -> base
         self.samples = 0
         self.origin_moved = 0
+        self.rtt_us = Histogram()  # each matched PING/PONG's round trip, the peer's turnaround excluded (us)
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self._pub = publisher
         self._stop = threading.Event()
@@ -375,7 +378,9 @@ class SessionLink(RawInbox):
                     if self._ping_base.pop(msg.seq, base) != base:
                         self.origin_moved += 1
                     else:
-                        self.estimator.add(ClockSample(msg.t0, msg.t1, msg.t2, t_arrival))
+                        sample = ClockSample(msg.t0, msg.t1, msg.t2, t_arrival)
+                        if self.estimator.add(sample):
+                            self.rtt_us.add(max(sample.delay, 0.0) * 1e6)
                         self.samples += 1
         else:
             self.rejected["kind"] += 1
@@ -401,7 +406,7 @@ class SessionLink(RawInbox):
                 "mismatch": list(hs.mismatch),
                 "peer_agreement": None if hs.peer_agreement is None else hs.peer_agreement.as_dict(),
                 "handshake": dict(hs.counters),
-                "clock": dict(self.exchange.counters),
+                "clock": dict(self.exchange.counters) | {"rtt_us": percentiles(self.rtt_us) | {"n": self.rtt_us.count}},
             }
 
     def close(self) -> None:
