@@ -230,6 +230,7 @@ RUN_FILES = (
     "meta.json",
     "compare.json",
     "*.key",
+    "pairs-*",  # teleop-fleet: one folder per size
 )
 
 
