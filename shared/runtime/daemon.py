@@ -484,7 +484,7 @@ class StationDaemon(TickWork):
                                                for k, r in snap.link.get("receivers", {}).items()},
                                    "peer_epoch": None if snap.peer_epoch is None else f"{snap.peer_epoch:016x}",
                                    "scheduling": f"{tick.get('policy')} {tick.get('priority')}" if tick else "default",
-                                   "pid": os.getpid(), "host": _HOST})  # fmt: skip
+                                   "pid": os.getpid(), "host": _HOST, "via": net.via()})  # fmt: skip
         try:
             net.publish_status(encode_status(rec))
             self.status_published += 1

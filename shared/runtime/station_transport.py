@@ -179,6 +179,17 @@ class StationTransport:
         if self._feedback_pub is not None:
             self._feedback_pub.put(seal(payload, self.status_auth, operator_key(self.session, "feedback")))
 
+    def via(self) -> dict[str, list[str]]:
+        """What this station's session goes through: the Zenoh ids of the routers it is connected to now
+        (``routers``, empty when peer-to-peer or cut off) and the endpoints it connects to (``connect``)."""
+        routers = getattr(self.transport, "routers", None)
+        config = getattr(self.transport, "config", None)
+        try:
+            zids = [str(z) for z in routers()] if callable(routers) else []
+        except Exception:  # a closing session: nothing to name
+            zids = []
+        return {"routers": zids, "connect": [str(e) for e in getattr(config, "connect", ()) or ()]}
+
     def receiver_thread_ids(self) -> list[int]:
         """Kernel thread ids of the state receiver thread (for its scheduling policy)."""
         tid = None if self._inbox is None else self._inbox.native_id
