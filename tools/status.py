@@ -29,7 +29,7 @@ from teleop.shared.runtime.cli import (
     run_command,
     wants_debug,
 )
-from teleop.shared.runtime.status import StatusBoard, status_table
+from teleop.shared.runtime.status import StatusBoard, fleet_table, pair_rows, status_table
 from teleop.shared.runtime.transport.interface import liveliness_key, status_key, validate_session
 from teleop.shared.runtime.transport.settings import (
     DEFAULT_ENDPOINT,
@@ -65,6 +65,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--json", action="store_true", help="print JSON ({stations: [...], rejected: {...}}) instead of a table"
     )
+    p.add_argument("--key-dir", metavar="DIR", help="each session's status key as DIR/SESSION.status.key (teleop-fleet "
+                   "writes them in OUT/pairs-N/keys/): a record that fails its session's key, or of a session without "
+                   "one, is dropped and counted (default: none)")  # fmt: skip
+    p.add_argument("--fleet", action="store_true", help="one line per pair (session), not per station: the pairs "
+                   "in trouble first (holding or gone, missed ticks, transport p99 beyond --latency-threshold), each "
+                   "with the router its stations go through")  # fmt: skip
+    p.add_argument("--latency-threshold", default="2000", metavar="US", help="with --fleet: a transport p99 beyond "
+                   "this is trouble (us, default 2000)")  # fmt: skip
     p.add_argument("--stale", default="3", metavar="S", help="a record older than this is marked stale (s, default 3)")
     p.add_argument("--key-file", metavar="FILE", help="the pair's status key (teleop-keys FILE --derive status --from "
                    "PAIRKEY): records that fail it are dropped and counted (default: none, records shown unverified)")  # fmt: skip
@@ -137,10 +145,11 @@ def config_from_args(args: argparse.Namespace) -> TransportConfig:
 class Listener:
     """The Zenoh side: a status subscriber (keys kept) and a liveliness watch, read by polling."""
 
-    def __init__(self, transport: Transport, session: str | None, verify_key: bytes | None = None) -> None:
+    def __init__(self, transport: Transport, session: str | None, verify_key: bytes | None = None,
+                 session_keys: dict[str, bytes] | None = None) -> None:  # fmt: skip
         import zenoh
 
-        self.board = StatusBoard(status_key=verify_key)
+        self.board = StatusBoard(status_key=verify_key, session_keys=session_keys)
         self._zenoh = zenoh
         # One session: the exact keys (access rules name exact keys; a wildcard would be denied).
         if session:
@@ -164,7 +173,36 @@ class Listener:
         return self.board.rows(time.monotonic(), session=session, stale_s=stale_s)
 
 
-def show(rows: list[dict[str, Any]], board: StatusBoard, *, as_json: bool, clear: bool) -> None:
+KEY_SUFFIX = ".status.key"
+
+
+def read_key_dir(path: str) -> dict[str, bytes]:
+    """Each ``SESSION.status.key`` of ``path`` (owner-only, as every key file): {session: key}."""
+    from teleop.shared.runtime.keys import read_key_file
+
+    d = Path(path)
+    if not d.is_dir():
+        raise UsageError(f"--key-dir {path}: not a directory")
+    keys = {p.name.removesuffix(KEY_SUFFIX): read_key_file(p) for p in sorted(d.glob(f"*{KEY_SUFFIX}"))}
+    if not keys:
+        raise UsageError(f"--key-dir {path}: no SESSION{KEY_SUFFIX} file in it")
+    return keys
+
+
+def show(rows: list[dict[str, Any]], board: StatusBoard, *, as_json: bool, clear: bool,
+         fleet_threshold_us: float | None = None) -> None:  # fmt: skip
+    """Print one table (or JSON); ``fleet_threshold_us`` (not None): the fleet view, one line per pair."""
+    if fleet_threshold_us is not None:
+        pairs = pair_rows(rows, latency_threshold_us=fleet_threshold_us)
+        if as_json:
+            print(json.dumps({"pairs": pairs, "rejected": dict(board.rejected), "verified": board.verified},
+                             default=str), flush=True)  # fmt: skip
+            return
+        if clear:
+            sys.stdout.write("\x1b[H\x1b[J")
+        print(fleet_table(pairs), flush=True)
+        print(verification_line(board), flush=True)
+        return
     if as_json:
         print(json.dumps({"stations": rows, "rejected": dict(board.rejected), "verified": board.verified}, default=str),
               flush=True)  # fmt: skip
@@ -180,6 +218,10 @@ def verification_line(board: StatusBoard) -> str:
     if not board.verified:
         return "records unverified (no --key-file: anyone on the network can publish a station's status)"
     failed = board.rejected.get("mac", 0)
+    if board.session_keys is not None:
+        unknown = board.rejected.get("unknown_session", 0)
+        return (f"records verified with each session's status key; {failed} failed it, {unknown} of sessions "
+                "without a key (dropped)")  # fmt: skip
     return f"records verified with the status key; {failed} failed it (dropped)"
 
 
@@ -188,21 +230,28 @@ def run(args: argparse.Namespace) -> int:
     every = float_flag(args.every, "--every", low=0.0, low_open=True, high=3600.0)
     stale = float_flag(args.stale, "--stale", low=0.0, low_open=True, high=3600.0)
     count = None if args.count is None else int_flag(args.count, "--count", low=1)
+    threshold = float_flag(args.latency_threshold, "--latency-threshold", low=0.0, low_open=True, high=1e7)
+    fleet = threshold if args.fleet else None
     cfg = config_from_args(args)
     verify_key = None
+    session_keys = None
+    if args.key_file is not None and args.key_dir is not None:
+        raise UsageError("give --key-file (one pair's status key) or --key-dir (each session's), not both")
     if args.key_file is not None:
         from teleop.shared.runtime.keys import read_key_file
 
         verify_key = read_key_file(args.key_file)
+    if args.key_dir is not None:
+        session_keys = read_key_dir(args.key_dir)
     with watching(cfg) as (transport, stop):
-        listener = Listener(transport, args.session, verify_key)
+        listener = Listener(transport, args.session, verify_key, session_keys)
         deadline = time.monotonic() + wait
         while not stop.is_set() and time.monotonic() < deadline:
             listener.poll()
             stop.wait(0.05)
         rows = listener.rows(args.session, stale)
         if not args.watch:
-            show(rows, listener.board, as_json=args.json, clear=False)
+            show(rows, listener.board, as_json=args.json, clear=False, fleet_threshold_us=fleet)
             if not rows:
                 where = ", ".join(cfg.connect) or "the network"
                 print(f"{PROG}: no station found via {where} within {wait:g} s"
@@ -212,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
         tty = sys.stdout.isatty()
         shown = 0
         while not stop.is_set():
-            show(rows, listener.board, as_json=args.json, clear=tty)
+            show(rows, listener.board, as_json=args.json, clear=tty, fleet_threshold_us=fleet)
             shown += 1
             if count is not None and shown >= count:
                 break

@@ -254,7 +254,8 @@ class StatusBoard:
     """What ``teleop-status`` has seen (one thread owns it): the newest record per station, booked
     by ``offer`` at ``t`` (s, any monotonic clock) unless its key and content disagree or, given
     ``status_key`` (32 bytes, ``teleop-keys --derive status``), its seal fails it (dropped, counted in
-    ``rejected["mac"]``); without one every record is taken unverified. A record that is not newer
+    ``rejected["mac"]``); ``session_keys`` instead: each session's own status key (a session without one:
+    ``rejected["unknown_session"]``); without either every record is taken unverified. A record that is not newer
     (``uptime_s``) than the last one taken of its station's epoch, or of an epoch that station has
     since replaced, is a replay: dropped, counted in ``rejected["replayed"]``. And the liveliness keys seen
     now (``set_alive``)."""
@@ -264,6 +265,7 @@ class StatusBoard:
     alive: set[tuple[str, str]] = field(default_factory=set)
     rejected: dict[str, int] = field(default_factory=dict)
     status_key: bytes | None = None
+    session_keys: Mapping[str, bytes] | None = None  # per session's status key (teleop-status --key-dir)
     _auth: dict[str, Authenticator] = field(default_factory=dict)  # per session, at most MAX_SESSIONS
     _last: dict[tuple[str, str], tuple[str, float]] = field(default_factory=dict)  # (epoch, t) taken last
     _replaced: dict[tuple[str, str], list[str]] = field(default_factory=dict)  # epochs since replaced
@@ -271,7 +273,7 @@ class StatusBoard:
     @property
     def verified(self) -> bool:
         """Whether records are checked (a status key was given)."""
-        return self.status_key is not None
+        return self.status_key is not None or self.session_keys is not None
 
     def offer(self, key: str, payload: bytes, t: float) -> bool:
         where = status_key_parts(key)
@@ -279,7 +281,12 @@ class StatusBoard:
             if where is None:
                 raise StatusError(f"unexpected key {key}")
             auth = None
-            if self.status_key is not None:
+            if self.session_keys is not None:
+                own = self.session_keys.get(where[0])
+                if own is None:
+                    raise StatusError("unknown_session: no status key for this session in --key-dir")
+                auth = self._auth.get(where[0]) or self._auth.setdefault(where[0], Authenticator(own, where[0]))
+            elif self.status_key is not None:
                 if where[0] not in self._auth and len(self._auth) >= MAX_SESSIONS:
                     self._auth.clear()  # a flood of session names costs key derivations, not memory
                 auth = self._auth.get(where[0]) or self._auth.setdefault(
@@ -356,6 +363,107 @@ def status_table(rows: list[dict[str, Any]]) -> str:
     lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in table]
     if len(table) == 1:
         lines.append("(no station found)")
+    return "\n".join(lines)
+
+
+# The fleet view: one line per pair ------------------------------------------------------------------
+
+DEFAULT_LATENCY_THRESHOLD_US = 2000.0
+"""A pair whose transport p99 (either side, last interval) is beyond this is in trouble (us)."""
+
+TROUBLE_HOLDING, TROUBLE_MISSED, TROUBLE_LATENCY, TROUBLE_STARTING, TROUBLE_NONE = range(5)
+
+
+def via_text(rec: Mapping[str, Any]) -> str:
+    """The router a station goes through, from its record's ``via``: ``127.0.0.1:7448 [1a2b3c4d]`` (the
+    endpoint it connects to, the router's Zenoh id), ``no router`` when it is connected to none."""
+    via = rec.get("via") if isinstance(rec.get("via"), Mapping) else None
+    if via is None:
+        return "-"
+    endpoints = [str(e).split("/", 1)[-1] for e in via.get("connect") or []]
+    routers = [str(z)[:8] for z in via.get("routers") or []]
+    if not routers:
+        return (",".join(endpoints) + " " if endpoints else "") + "[no router]"
+    return (",".join(endpoints) + " " if endpoints else "") + "[" + ",".join(routers) + "]"
+
+
+def pair_rows(rows: Iterable[Mapping[str, Any]], *, latency_threshold_us: float = DEFAULT_LATENCY_THRESHOLD_US
+              ) -> list[dict[str, Any]]:  # fmt: skip
+    """One row per session (a pair) from :meth:`StatusBoard.rows`, the pairs in trouble first: a side
+    holding, gone or stale; then missed ticks in the last interval; then a transport p99 beyond
+    ``latency_threshold_us``; then a pair still waiting or ramping; then the rest (by session). Each
+    row: ``session``, ``modes`` (per side), ``severity`` (the order), ``trouble`` (what is wrong, per
+    side), the worst of the two sides' figures, and ``via`` (each side's router)."""
+    by_session: dict[str, dict[str, Mapping[str, Any]]] = {}
+    for r in rows:
+        by_session.setdefault(str(r["session"]), {})[str(r["side"])] = r
+    out = []
+    for session, sides in by_session.items():
+        trouble: list[str] = []
+        severity = TROUBLE_NONE
+        modes: dict[str, str] = {}
+        for side in SIDES:
+            got = sides.get(side)
+            if got is None or not got.get("alive"):
+                modes[side] = "gone"
+                trouble.append(f"{side} gone")
+                severity = min(severity, TROUBLE_HOLDING)
+                continue
+            r = got
+            mode = str(r.get("mode", "-"))
+            modes[side] = mode
+            if r.get("stale"):
+                trouble.append(f"{side} stale")
+                severity = min(severity, TROUBLE_HOLDING)
+            if mode == "holding":
+                trouble.append(f"{side} holding")
+                severity = min(severity, TROUBLE_HOLDING)
+            elif mode in ("waiting", "ramping", "-"):
+                severity = min(severity, TROUBLE_STARTING)
+            if missed := r.get("missed_ticks"):
+                trouble.append(f"{side} missed {missed}")
+                severity = min(severity, TROUBLE_MISSED)
+            p99 = r.get("latency_p99_us")
+            if p99 is not None and p99 > latency_threshold_us:
+                trouble.append(f"{side} net p99 {p99:.0f} us")
+                severity = min(severity, TROUBLE_LATENCY)
+        present = [sides[s] for s in SIDES if s in sides]
+
+        def worst(key: str, how: Any = max, present: list[Mapping[str, Any]] = present) -> Any:
+            values = [r.get(key) for r in present if r.get(key) is not None]
+            return how(values) if values else None
+
+        via = {side: via_text(sides[side]) for side in SIDES if side in sides}
+        out.append({
+            "session": session, "modes": modes, "severity": severity, "trouble": trouble,
+            "rate_hz": worst("rate_hz", min), "missed_ticks": worst("missed_ticks", sum),
+            "latency_p50_us": worst("latency_p50_us"), "latency_p99_us": worst("latency_p99_us"),
+            "loss": worst("loss"), "holds": worst("holds", sum), "via": via,
+        })  # fmt: skip
+    out.sort(key=lambda p: (p["severity"], p["session"]))
+    return out
+
+
+def fleet_table(pairs: list[dict[str, Any]]) -> str:
+    """The table ``teleop-status --fleet`` prints: one line per pair, the ones in trouble first."""
+    head = ("PAIR", "MODE", "RATE", "MISSED", "NET50", "NET99", "LOSS", "HOLDS", "VIA", "TROUBLE")
+    table = [head]
+    for p in pairs:
+        modes = p["modes"]
+        mode = modes.get("local", "-") if len(set(modes.values())) == 1 else "/".join(modes.get(s, "-") for s in SIDES)
+        vias = list(dict.fromkeys(p["via"].values()))
+        via = vias[0] if len(vias) == 1 else " | ".join(f"{s[0].upper()} {v}" for s, v in p["via"].items())
+        loss = p.get("loss")
+        table.append((
+            p["session"], mode, _cell(p.get("rate_hz"), ".0f"), _cell(p.get("missed_ticks")),
+            _cell(p.get("latency_p50_us"), ".0f"), _cell(p.get("latency_p99_us"), ".0f"),
+            "-" if loss is None else f"{100 * loss:.2f}%", _cell(p.get("holds")), via or "-",
+            "; ".join(p["trouble"]) or "ok",
+        ))  # fmt: skip
+    widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
+    lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in table]
+    if len(table) == 1:
+        lines.append("(no pair found)")
     return "\n".join(lines)
 
 
