@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router-down", default="1", metavar="S", help="seconds router a stays down (default 1)")
     p.add_argument("--churn-every", default="0", metavar="S", help="SIGKILL pair 0's remote and restart it this "
                    "often, after a no-churn run of the same size (0: no churn; default 0)")  # fmt: skip
+    p.add_argument("--isolation-check", action="store_true", help="also run an intruder: a remote station with pair "
+                   "0's key on the last pair's session (needs 2 pairs or more); the report says what each refused")  # fmt: skip
     p.add_argument("--low-latency-router", action="store_true", help="the routers on Zenoh's one-thread runtime")
     p.add_argument("--no-console", action="store_true", help="run no teleop-status console beside the fleet")
     p.add_argument("--scenario", default="paper-law2", help="every pair's scenario (default paper-law2)")
@@ -104,10 +106,13 @@ def plans_from_args(args: argparse.Namespace) -> list[Any]:
         raise UsageError(f"--churn-every must be 0 (none) or >= 2 s, got {churn:g}")
     if churn and churn > duration - 3.0:
         raise UsageError(f"--churn-every {churn:g} leaves no restart in a {duration:g} s run")
+    if args.isolation_check and max(sizes) < 2:
+        raise UsageError("--isolation-check needs 2 pairs or more (the intruder takes pair 0's key to another pair)")
     load_scenario(args.scenario)  # a bad scenario stops here, before any process starts
     base = FleetPlan(pairs=1, rate_hz=rate, routers=routers, duration_s=duration, scenario=args.scenario,
                      station_mode=args.station_mode, router_restart_at_s=restart, router_down_s=down,
-                     low_latency_router=args.low_latency_router, console=not args.no_console)  # fmt: skip
+                     low_latency_router=args.low_latency_router, console=not args.no_console,
+                     isolation_check=args.isolation_check)  # fmt: skip
     plans = [replace(base, pairs=n) for n in sizes]
     if churn:  # the churn run of each size after its no-churn run (no router restart in it: one thing at a time)
         plans = [q for plan in plans for q in (plan, replace(plan, churn_every_s=churn, router_restart_at_s=0.0))]

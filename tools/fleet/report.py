@@ -103,6 +103,47 @@ def _pick(values: Sequence[Any], how: str) -> float | None:
     return statistics.median(xs) if how == "median" else statistics.fmean(xs)
 
 
+def _refusals(summary: Mapping[str, Any]) -> dict[str, int]:
+    """A station's refused messages by reason: its peer's state key, and the clock key."""
+    link = summary.get("link") or {}
+    clock = ((summary.get("auth") or {}).get("clock") or {}).get("rejected_by_reason") or {}
+    return {"state_" + k: int(v) for k, v in (link.get("rejected_by_reason") or {}).items()} | {
+        "clock_" + k: int(v) for k, v in clock.items()
+    }
+
+
+def isolation_figures(out: Path, victim_dir: Path) -> dict[str, Any] | None:
+    """What the intruder (pair 0's key on the last pair's session) and its victims saw; ``ok``: the
+    intruder never coupled nor took a state, the victims refused it (MAC) and kept their own peer only."""
+    path = out / "intruder" / "remote.summary.json"
+    if not path.exists():
+        return None
+    intruder = json.loads(path.read_text())
+    changes = [str(c.get("new")) for c in intruder.get("mode_changes") or []]
+    victims: dict[str, dict[str, Any]] = {}
+    for side in SIDES:
+        vp = victim_dir / f"{side}.summary.json"
+        if vp.exists():
+            v = json.loads(vp.read_text())
+            link = v.get("link") or {}
+            victims[str(side)] = {"refused": _refusals(v), "sessions": link.get("sessions"),
+                             "new_sessions": link.get("new_sessions"), "holds": (v.get("coupling") or {}).get("holds")}  # fmt: skip
+    local = victims.get("local") or {}
+    mac = sum(n for k, n in (local.get("refused") or {}).items() if k.endswith("mac"))
+    figures: dict[str, Any] = {
+        "intruder": {"modes": sorted(set(changes)), "states_taken": (intruder.get("link") or {}).get("received"),
+                     "peer_adopted": (intruder.get("auth") or {}).get("peer_adopted"), "refused": _refusals(intruder)},
+        "victims": victims,
+        "victim_local_mac_refusals": mac,
+    }  # fmt: skip
+    figures["ok"] = bool(
+        "coupled" not in changes and "ramping" not in changes and not figures["intruder"]["states_taken"]
+        and not figures["intruder"]["peer_adopted"] and mac > 0 and local.get("sessions") == 1
+        and not local.get("new_sessions")
+    )  # fmt: skip
+    return figures
+
+
 def size_figures(run: Any) -> dict[str, Any]:
     """Everything one size's report says, from a :class:`~teleop.tools.fleet.run.SizeRun`."""
     from teleop.tools.fleet.run import pair_dir
@@ -172,6 +213,7 @@ def size_figures(run: Any) -> dict[str, Any]:
         },  # fmt: skip
         "routers": routers,
         "console": resource_figures(run.samples.get("console", [])),
+        "isolation": isolation_figures(run.out, pair_dir(run.out, plan.pairs - 1)),
         "fleet": fleet,
         "pairs": pairs,
     }
@@ -301,6 +343,14 @@ def render_markdown(doc: Mapping[str, Any]) -> str:
                       f"listening at {ev['ready_s']:.2f} s; every station coupled again "
                       f"{_s(s['fleet']['recoupled_after_router_restart_s'])} s later (samples flowing again after "
                       f"{_s(s['fleet']['samples_again_after_router_restart_s'])} s).", ""]  # fmt: skip
+        if iso := s.get("isolation"):
+            intr = iso["intruder"]
+            lines += [f"Isolation: an intruder (a remote with pair 0's key on pair {s['pairs_n'] - 1}'s session) took "
+                      f"{fmt_number(intr['states_taken'], 0)} state(s), adopted a peer: {intr['peer_adopted']}, its modes "
+                      f"{', '.join(intr['modes'])}; it refused {intr['refused']}. Pair {s['pairs_n'] - 1}'s local refused "
+                      f"{iso['victim_local_mac_refusals']} of its messages (MAC) and kept "
+                      f"{(iso['victims'].get('local') or {}).get('sessions')} peer session: "
+                      f"{'isolated' if iso['ok'] else '**NOT ISOLATED**'}.", ""]  # fmt: skip
         if s["churn_events"]:
             local = s["pairs"][0]["stations"].get("local") or {}
             again = [c.get("coupled_again_s") for c in local.get("churn", [])]

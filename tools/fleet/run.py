@@ -50,7 +50,8 @@ class FleetPlan:
     """What one size runs: ``pairs`` pairs at ``rate_hz`` through ``routers`` routers for ``duration_s``
     s; the stations as ``station_mode`` (client of a router, or a peer it routes); the router killed at
     ``router_restart_at_s`` (station time, 0: never) and back ``router_down_s`` later; with
-    ``churn_every_s`` > 0, pair 0's remote SIGKILLed and restarted that often (from ``churn_from_s``)."""
+    ``churn_every_s`` > 0, pair 0's remote SIGKILLed and restarted that often (from ``churn_from_s``);
+    ``isolation_check``: an intruder, a remote station with pair 0's key on the last pair's session."""
 
     pairs: int
     rate_hz: float = 1000.0
@@ -64,6 +65,7 @@ class FleetPlan:
     churn_from_s: float = 3.0
     low_latency_router: bool = False
     console: bool = True
+    isolation_check: bool = False
 
 
 @dataclass
@@ -119,21 +121,19 @@ def router_command(name: str, endpoint: str, connect: list[str], low_latency: bo
 
 
 def start_router(name: str, endpoint: str, connect: list[str], out: Path, low_latency: bool) -> Proc:
-    """One router, its output in ``out/router-NAME.log``; waits (<= 15 s) until it says ready."""
+    """One router, its output appended to ``out/router-NAME.log``; waits (<= 15 s) until it says ready."""
     log = out / f"router-{name}.log"
-    with held_signals():
-        popen = subprocess.Popen(router_command(name, endpoint, connect, low_latency), stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT)  # fmt: skip
-    assert popen.stdout is not None
-    seen: list[bytes] = []
+    start = log.stat().st_size if log.exists() else 0
+    with open(log, "ab") as fh, held_signals():
+        popen = subprocess.Popen(router_command(name, endpoint, connect, low_latency), stdout=fh,
+                                 stderr=subprocess.STDOUT, env=os.environ | {"PYTHONUNBUFFERED": "1"})  # fmt: skip
     deadline = time.perf_counter() + 15.0
-    for line in popen.stdout:
-        seen.append(line)
-        if line.strip() == b"ready" or time.perf_counter() > deadline:
-            break
-    with open(log, "ab") as fh:
-        fh.writelines(seen)
-    popen.stdout.close()  # the router prints nothing more until it stops
+    while time.perf_counter() < deadline and popen.poll() is None:
+        with open(log, "rb") as fh:
+            fh.seek(start)
+            if b"\nready" in b"\n" + fh.read():
+                break
+        time.sleep(0.02)
     return Proc(name=f"router-{name}", popen=popen, log=log)
 
 
@@ -171,11 +171,36 @@ def spawn_station(plan: FleetPlan, run: SizeRun, i: int, side: str, start: Path 
     return Proc(name=f"pair-{i}-{side}", popen=popen, log=log)
 
 
+INTRUDER = "intruder"
+
+
+def spawn_intruder(plan: FleetPlan, run: SizeRun) -> Proc:
+    """A remote station with pair 0's key on the last pair's session (``out/intruder/``): everything it
+    sends there fails the MAC, and so does everything it hears."""
+    d = run.out / INTRUDER
+    d.mkdir(parents=True, exist_ok=True)
+    net, _ = station_net(plan, "remote", run.endpoints, run.out)
+    extra = [
+        "--key-file",
+        str((pair_dir(run.out, 0) / KEY_FILE).resolve()),
+        "--trace-decimation",
+        str(TRACE_DECIMATION),
+    ]
+    cmd = daemon_command(
+        "remote", daemon_args(plan, d, run.sessions[-1]), run.start_at, extra, Placement(net={"remote": net})
+    )
+    log = d / "remote.log"
+    with open(log, "ab") as fh, held_signals():
+        popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    return Proc(name=INTRUDER, popen=popen, log=log)
+
+
 def start_console(run: SizeRun) -> Proc:
-    """``teleop-status --watch --fleet`` as a client of router a, for the whole run (its RSS is sampled)."""
+    """``teleop-status --watch --fleet --key-dir`` as a client of router a, for the whole run (its RSS is
+    sampled): it checks each pair's status records with that pair's status key (``out/keys/``)."""
     log = run.out / "console.log"
     cmd = [sys.executable, "-m", "teleop.tools.status", "--mode", "client", "--connect", run.endpoints["a"],
-           "--watch", "--fleet", "--every", "1", "--wait", "1"]  # fmt: skip
+           "--watch", "--fleet", "--every", "1", "--wait", "1", "--key-dir", str(run.out / "keys")]  # fmt: skip
     with open(log, "wb") as fh, held_signals():
         popen = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
     return Proc(name="console", popen=popen, log=log)
@@ -187,7 +212,8 @@ def station_time(run: SizeRun) -> float:
 
 def run_size(plan: FleetPlan, out: Path, say: Any = print) -> SizeRun:
     """Run ``plan`` into ``out`` (prepared, empty): returns what it saw; the daemons' summaries are in
-    ``out/pair-i/``, the probe's in ``out/probe.json``."""
+    ``out/pair-i/``, the probe's in ``out/probe.json``; ``out/run.json`` (sessions, router endpoints,
+    the agreed start) is written as the daemons are told to start."""
     from teleop.shared.protocol.wire import derive_key
     from teleop.shared.runtime.daemon_cli import ready_path, write_start_file
     from teleop.shared.runtime.keys import read_key_file, write_key_file
@@ -202,7 +228,8 @@ def run_size(plan: FleetPlan, out: Path, say: Any = print) -> SizeRun:
         d = pair_dir(out, i)
         d.mkdir(parents=True, exist_ok=True)
         key = write_key_file(d / KEY_FILE, force=True)
-        write_key_file(d / "status.key", derive_key(derive_key(read_key_file(key), "operator"), "status"), force=True)
+        status = derive_key(derive_key(read_key_file(key), "operator"), "status")
+        write_key_file(out / "keys" / f"{sessions[i]}.status.key", status, force=True)  # the console's
         run.routes.append({side: station_net(plan, side, endpoints, out)[1] for side in SIDES})
     routers: dict[str, Proc] = {}
     stations: dict[str, Proc] = {}
@@ -230,7 +257,11 @@ def run_size(plan: FleetPlan, out: Path, say: Any = print) -> SizeRun:
         run.start_at = time.perf_counter() + 1.5 + 0.1 * plan.pairs
         for i in range(plan.pairs):
             write_start_file(pair_dir(out, i) / START_FILE, run.start_at)
+        (out / "run.json").write_text(json.dumps({"sessions": sessions, "endpoints": endpoints, "routes": run.routes,
+                                                  "start_at": run.start_at}))  # fmt: skip
         probe = start_probe(plan.duration_s, run.start_at, out / "probe", rate_hz=plan.rate_hz)
+        if plan.isolation_check and plan.pairs >= 2:
+            extra[INTRUDER] = spawn_intruder(plan, run)
         say(f"teleop-fleet: {plan.pairs} pair(s) ready after {run.ready_s:.1f} s, running {plan.duration_s:g} s")
         watch_run(plan, run, routers, stations, extra)
     finally:
@@ -238,6 +269,8 @@ def run_size(plan: FleetPlan, out: Path, say: Any = print) -> SizeRun:
             end = run.start_at + plan.duration_s + GRACE_S if run.start_at else time.perf_counter()
             for name, p in stations.items():
                 run.exit_codes[name] = stop_process(p.popen, end)
+            if INTRUDER in extra:
+                run.exit_codes[INTRUDER] = stop_process(extra.pop(INTRUDER).popen, end)
             for p in [*extra.values(), *routers.values()]:
                 send_stop(p.popen, wait_s=0.5)
                 run.exit_codes[p.name] = stop_process(p.popen, time.perf_counter() + 5.0)
