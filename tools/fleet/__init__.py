@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(0: never; default: 60%% of --duration)")  # fmt: skip
     p.add_argument("--router-down", default="1", metavar="S", help="seconds router a stays down (default 1)")
     p.add_argument("--churn-every", default="0", metavar="S", help="SIGKILL pair 0's remote and restart it this "
-                   "often, after a no-churn run of the same size (0: no churn; default 0)")  # fmt: skip
+                   "often, after a run of the same size without churn (neither restarts the router; 0: no churn; default 0)")  # fmt: skip
     p.add_argument("--isolation-check", action="store_true", help="also run an intruder: a remote station with pair "
                    "0's key on the last pair's session (needs 2 pairs or more); the report says what each refused")  # fmt: skip
     p.add_argument("--low-latency-router", action="store_true", help="the routers on Zenoh's one-thread runtime")
@@ -114,8 +114,10 @@ def plans_from_args(args: argparse.Namespace) -> list[Any]:
                      low_latency_router=args.low_latency_router, console=not args.no_console,
                      isolation_check=args.isolation_check)  # fmt: skip
     plans = [replace(base, pairs=n) for n in sizes]
-    if churn:  # the churn run of each size after its no-churn run (no router restart in it: one thing at a time)
-        plans = [q for plan in plans for q in (plan, replace(plan, churn_every_s=churn, router_restart_at_s=0.0))]
+    if churn:  # each size without churn, then with it; neither restarts the router (one change at a time)
+        plans = [
+            replace(q, router_restart_at_s=0.0) for plan in plans for q in (plan, replace(plan, churn_every_s=churn))
+        ]
     return plans
 
 

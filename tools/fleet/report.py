@@ -77,6 +77,18 @@ def recouple_times(changes: Sequence[Mapping[str, Any]], t_from: float) -> dict[
             "coupled_again_s": None if coupled is None else coupled - t_from}  # fmt: skip
 
 
+def first_ticks(log: Path) -> list[float]:
+    """The station time of each life's first tick in a daemon's log (appended to by every restart): its
+    first mode line (``mode waiting`` with no earlier mode)."""
+    from teleop.shared.runtime.status import parse_mode_change_line
+
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return []
+    return [m["t"] for m in map(parse_mode_change_line, lines) if m is not None and m["old"] is None]
+
+
 def _series(samples: Sequence[Sequence[float]], k: int) -> list[float]:
     return [float(s[k]) for s in samples]
 
@@ -162,7 +174,14 @@ def size_figures(run: Any) -> dict[str, Any]:
             for ev in run.router_events:
                 st["router_restart"] = recouple_times(st["mode_changes"], ev["ready_s"])
             if i == 0 and run.churn_events and side == "local":
-                st["churn"] = [recouple_times(st["mode_changes"], ev["spawned_s"]) for ev in run.churn_events]
+                ticks = first_ticks(pair_dir(run.out, 0) / "remote.log")[1:]  # each restarted life's first tick
+                st["churn"] = [
+                    recouple_times(st["mode_changes"], ev["spawned_s"])
+                    | {"first_tick_s": ticks[k] - ev["spawned_s"] if k < len(ticks) else None,
+                       "coupled_after_first_tick_s": recouple_times(st["mode_changes"], ticks[k])["coupled_again_s"]
+                       if k < len(ticks) else None}
+                    for k, ev in enumerate(run.churn_events)
+                ]  # fmt: skip
             stations[side] = st
         pairs.append({"pair": i, "session": session, "route": run.routes[i], "stations": stations})
     every = [st for p in pairs for st in p["stations"].values() if "error" not in st]
@@ -354,8 +373,10 @@ def render_markdown(doc: Mapping[str, Any]) -> str:
         if s["churn_events"]:
             local = s["pairs"][0]["stations"].get("local") or {}
             again = [c.get("coupled_again_s") for c in local.get("churn", [])]
+            after_tick = [c.get("coupled_after_first_tick_s") for c in local.get("churn", [])]
             lines += [f"Churn: pair 0's remote SIGKILLed and restarted {len(s['churn_events'])} time(s); pair 0 coupled "
-                      f"again {', '.join(_s(a) for a in again)} s after each restart was spawned (its start-up included). "
+                      f"again {', '.join(_s(a) for a in again)} s after each restart was spawned (its start-up included), "
+                      f"{', '.join(_s(a) for a in after_tick)} s after the restarted station's first tick. "
                       f"The other pairs: missed ticks max {_pct(s['fleet']['others_missed_share_max'])}, transport p99 "
                       f"{_us(s['fleet']['others_transport_p99_us'])} us.", ""]  # fmt: skip
     if doc.get("churn_compare"):
@@ -364,7 +385,8 @@ def render_markdown(doc: Mapping[str, Any]) -> str:
             ["figure", "no churn", "churn", "bound"],
             [["other pairs' missed ticks (max)", _pct(c["missed_base"]), _pct(c["missed_churn"]), "+0.5 pp"],
              ["other pairs' transport p99 (us)", _us(c["p99_base"]), _us(c["p99_churn"]), "+1000 us"],
-             ["churned pair coupled again (s, max)", "-", _s(c["recouple_max_s"]), "2 s"],
+             ["churned pair coupled again after the restart was spawned (s, max)", "-", _s(c["recouple_max_s"]), "2 s"],
+             ["... after the restarted station's first tick (s, max)", "-", _s(c["recouple_after_first_tick_max_s"]), "2 s"],
              ["router RSS growth (MiB)", _s(c["router_rss_base"]), _s(c["router_rss_churn"]), "5 MB"],
              ["console RSS growth (MiB)", _s(c["console_rss_base"]), _s(c["console_rss_churn"]), "5 MB"]]), ""]  # fmt: skip
     if doc.get("plots"):
@@ -376,10 +398,12 @@ def churn_compare(base: Mapping[str, Any], churn: Mapping[str, Any]) -> dict[str
     """The churn run's figures against the same size without churn."""
     local = churn["pairs"][0]["stations"].get("local") or {}
     again = [c.get("coupled_again_s") for c in local.get("churn", [])]
+    after_tick = [c.get("coupled_after_first_tick_s") for c in local.get("churn", [])]
     bf, cf = base["fleet"], churn["fleet"]
     return {"missed_base": bf["others_missed_share_max"], "missed_churn": cf["others_missed_share_max"],
             "p99_base": bf["others_transport_p99_us"], "p99_churn": cf["others_transport_p99_us"],
             "recouple_max_s": _pick(again, "max") if again and None not in again else None, "recouple_s": again,
+            "recouple_after_first_tick_max_s": _pick(after_tick, "max") if after_tick and None not in after_tick else None,
             "router_rss_base": bf["router_rss_growth_mb"], "router_rss_churn": cf["router_rss_growth_mb"],
             "console_rss_base": base["console"].get("rss_growth_mb"),
             "console_rss_churn": churn["console"].get("rss_growth_mb")}  # fmt: skip
