@@ -59,9 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--force", action="store_true", help="empty --out even if it holds files no teleop run made")
     p.add_argument("--station-mode", default="client", choices=("client", "peer"), help="stations as clients of the "
-                   "router(s), or as peers that listen nowhere, so the router routes them (default client)")  # fmt: skip
+                   "router(s), or as peers that meet through them and link directly (gossip) (default client)")  # fmt: skip
     p.add_argument("--router-restart-at", metavar="S", help="SIGKILL router a at this station time and start it again "
-                   "(0: never; default: 60%% of --duration)")  # fmt: skip
+                   "(0: never; default: 60%% of --duration when that leaves 2 s after --router-down, else never)")  # fmt: skip
     p.add_argument("--router-down", default="1", metavar="S", help="seconds router a stays down (default 1)")
     p.add_argument("--churn-every", default="0", metavar="S", help="SIGKILL pair 0's remote and restart it this "
                    "often, after a run of the same size without churn (neither restarts the router; 0: no churn; default 0)")  # fmt: skip
@@ -95,9 +95,11 @@ def plans_from_args(args: argparse.Namespace) -> list[Any]:
     rate = rate_flag(args.rate)
     routers = int_flag(args.routers, "--routers", low=1, high=2)
     duration = float_flag(args.duration, "--duration", low=3.0, high=24 * 3600.0)
-    restart = (0.6 * duration if args.router_restart_at is None
-               else float_flag(args.router_restart_at, "--router-restart-at", low=0.0, high=duration))  # fmt: skip
     down = float_flag(args.router_down, "--router-down", low=0.0, high=60.0)
+    if args.router_restart_at is None:  # 60 % into the run, if that leaves 2 s to reconnect in
+        restart = 0.6 * duration if 0.6 * duration + down <= duration - 2.0 else 0.0
+    else:
+        restart = float_flag(args.router_restart_at, "--router-restart-at", low=0.0, high=duration)
     if restart and restart + down > duration - 2.0:
         raise UsageError(f"--router-restart-at {restart:g} with --router-down {down:g} leaves under 2 s of the "
                          f"{duration:g} s run to reconnect in")  # fmt: skip

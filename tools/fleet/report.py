@@ -172,7 +172,8 @@ def size_figures(run: Any) -> dict[str, Any]:
             st = station_figures(json.loads(path.read_text()), plan.duration_s)
             st["resources"] = resource_figures(run.samples.get(f"pair-{i}-{side}", []))
             for ev in run.router_events:
-                st["router_restart"] = recouple_times(st["mode_changes"], ev["ready_s"])
+                held = first_after(st["mode_changes"], "holding", ev["killed_s"]) is not None
+                st["router_restart"] = recouple_times(st["mode_changes"], ev["ready_s"]) | {"held": held}
             if i == 0 and run.churn_events and side == "local":
                 ticks = first_ticks(pair_dir(run.out, 0) / "remote.log")[1:]  # each restarted life's first tick
                 st["churn"] = [
@@ -191,7 +192,7 @@ def size_figures(run: Any) -> dict[str, Any]:
     probe = json.loads(probe_path.read_text()) if probe_path.exists() else {}
     pt, pm = probe.get("ticks") or 0, probe.get("missed_ticks") or 0
     routers = {name: resource_figures(run.samples.get(f"router-{name}", [])) for name in run.endpoints}
-    restart = [st["router_restart"] for st in every if "router_restart" in st]
+    restart = [st["router_restart"] for st in every if st.get("router_restart", {}).get("held")]
     fleet = {
         "rtt_p50_us": _pick([st["rtt_us"].get("p50") for st in every], "median"),
         "rtt_p99_us": _pick([st["rtt_us"].get("p99") for st in every], "max"),
@@ -357,9 +358,14 @@ def render_markdown(doc: Mapping[str, Any]) -> str:
         pl = s["probe"].get("lateness_us") or {}
         lines += [f"Idle probe: {s['probe']['missed_ticks']} missed of {s['probe']['ticks']} ticks "
                   f"({_pct(s['probe']['missed_share'])}), lateness p99 {_us(pl.get('p99'))} us.", ""]  # fmt: skip
+        held = [st for p in s["pairs"] for st in p["stations"].values() if (st.get("router_restart") or {}).get("held")]
         for ev in s["router_events"]:
+            if not held:
+                lines += [f"Router a SIGKILLed at {ev['killed_s']:.2f} s, started again at {ev['spawned_s']:.2f} s: no "
+                          "station held (their data does not go through it).", ""]  # fmt: skip
+                continue
             lines += [f"Router a SIGKILLed at {ev['killed_s']:.2f} s, started again at {ev['spawned_s']:.2f} s, "
-                      f"listening at {ev['ready_s']:.2f} s; every station coupled again "
+                      f"listening at {ev['ready_s']:.2f} s; {len(held)} station(s) held, each coupled again "
                       f"{_s(s['fleet']['recoupled_after_router_restart_s'])} s later (samples flowing again after "
                       f"{_s(s['fleet']['samples_again_after_router_restart_s'])} s).", ""]  # fmt: skip
         if iso := s.get("isolation"):

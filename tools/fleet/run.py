@@ -139,16 +139,13 @@ def start_router(name: str, endpoint: str, connect: list[str], out: Path, low_la
 
 def station_net(plan: FleetPlan, side: str, endpoints: dict[str, str], out: Path) -> tuple[list[str], str]:
     """The daemon's network flags and the router it goes through: a client of its router, or a peer
-    that connects to it and listens nowhere (so the router must route it: a Zenoh config file, the only
-    way to give a peer no listener)."""
+    that connects to it and listens on an ephemeral loopback port, so that Zenoh's gossip links the two
+    peers of a pair directly (a router does not route between peers of its own subsystem: a peer that
+    listens nowhere never hears its pair)."""
     router = "a" if plan.routers == 1 or side == "local" else "b"
     if plan.station_mode == "client":
         return ["--mode", "client", "--connect", endpoints[router]], router
-    conf = out / f"peer-{router}.json5"
-    if not conf.exists():
-        doc = {"mode": "peer", "connect": {"endpoints": [endpoints[router]]}, "listen": {"endpoints": []}}
-        conf.write_text(json.dumps(doc))
-    return ["--config", str(conf)], router
+    return ["--mode", "peer", "--connect", endpoints[router], "--listen", "tcp/127.0.0.1:0"], router
 
 
 def daemon_args(plan: FleetPlan, out: Path, session: str) -> argparse.Namespace:
