@@ -24,6 +24,9 @@ from teleop.tools.fleet import main, sizes_from
         (["--router-restart-at", "19", "--duration", "20"], "--router-restart-at"),
         (["--router-down", "-1"], "--router-down"),
         (["--scenario", "nope"], "not found"),
+        (["--variants", "peer,bogus"], "--variants"),
+        (["--repeat", "0"], "--repeat"),
+        (["--isolation-check", "--pairs", "1"], "--isolation-check"),
     ],
 )
 def test_bad_flags_are_one_line_and_exit_2(

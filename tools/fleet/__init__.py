@@ -67,11 +67,31 @@ def build_parser() -> argparse.ArgumentParser:
                    "often, after a run of the same size without churn (neither restarts the router; 0: no churn; default 0)")  # fmt: skip
     p.add_argument("--isolation-check", action="store_true", help="also run an intruder: a remote station with pair "
                    "0's key on the last pair's session (needs 2 pairs or more); the report says what each refused")  # fmt: skip
+    p.add_argument("--variants", metavar="LIST", help="A/B: also run each size with each of these changes, one at "
+                   f"a time, interleaved: {', '.join(VARIANTS)} (e.g. peer,mesh; default: none)")  # fmt: skip
+    p.add_argument("--repeat", default="1", metavar="K", help="run the sizes (and variants) K times, interleaved "
+                   "(default 1)")  # fmt: skip
     p.add_argument("--low-latency-router", action="store_true", help="the routers on Zenoh's one-thread runtime")
     p.add_argument("--no-console", action="store_true", help="run no teleop-status console beside the fleet")
     p.add_argument("--scenario", default="paper-law2", help="every pair's scenario (default paper-law2)")
     p.add_argument("--debug", action="store_true", help="show tracebacks with errors")
     return p
+
+
+#: ``--variants``: each one change against the run's own settings (FleetPlan field, value).
+VARIANTS: dict[str, tuple[str, Any]] = {"peer": ("station_mode", "peer"), "mesh": ("routers", 2), "one-router": ("routers", 1),
+            "low-latency": ("low_latency_router", True)}  # fmt: skip
+
+
+def variants_from(text: str | None) -> list[str]:
+    """``--variants peer,mesh`` as names of :data:`VARIANTS` (each once)."""
+    if text is None:
+        return []
+    names = [t.strip() for t in str(text).split(",")]
+    bad = [n for n in names if n not in VARIANTS]
+    if bad or not names:
+        raise UsageError(f"--variants {text}: each must be one of {', '.join(VARIANTS)}")
+    return list(dict.fromkeys(names))
 
 
 def sizes_from(text: str | None, pairs: int) -> list[int]:
@@ -115,7 +135,18 @@ def plans_from_args(args: argparse.Namespace) -> list[Any]:
                      station_mode=args.station_mode, router_restart_at_s=restart, router_down_s=down,
                      low_latency_router=args.low_latency_router, console=not args.no_console,
                      isolation_check=args.isolation_check)  # fmt: skip
-    plans = [replace(base, pairs=n) for n in sizes]
+    variants = variants_from(args.variants)
+    repeat = int_flag(args.repeat, "--repeat", low=1, high=20)
+    plans = [
+        replace(base, pairs=n, repeat=k if repeat > 1 else 0)
+        if name == "base"
+        else replace(
+            base, pairs=n, variant=name, repeat=k if repeat > 1 else 0, **{VARIANTS[name][0]: VARIANTS[name][1]}
+        )
+        for k in range(repeat)
+        for n in sizes
+        for name in ("base", *variants)
+    ]
     if churn:  # each size without churn, then with it; neither restarts the router (one change at a time)
         plans = [
             replace(q, router_restart_at_s=0.0) for plan in plans for q in (plan, replace(plan, churn_every_s=churn))
@@ -132,9 +163,10 @@ def run_fleet(args: argparse.Namespace, argv: list[str] | None) -> int:
     out = prepare_run_dir(args.out, force=args.force)
     stop_on_sigterm()
     started = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    loadavg = [round(x, 2) for x in os.getloadavg()]
     sizes = []
     for plan in plans:
-        d = out / f"pairs-{plan.pairs}" if not plan.churn_every_s else out / f"pairs-{plan.pairs}-churn"
+        d = out / plan.dir_name
         d.mkdir(parents=True, exist_ok=True)
         sizes.append(size_figures(run_size(plan, d)))
         f = sizes[-1]["fleet"]
@@ -147,7 +179,7 @@ def run_fleet(args: argparse.Namespace, argv: list[str] | None) -> int:
         "machine": machine_description(),
         "machine_figures": machine(),
         "started": started,
-        "loadavg": [round(x, 2) for x in os.getloadavg()],
+        "loadavg": loadavg,
         "sizes": sizes,
     }
     for k, s in enumerate(sizes):

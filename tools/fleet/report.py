@@ -221,6 +221,7 @@ def size_figures(run: Any) -> dict[str, Any]:
         "plan": vars(plan) | {},
         "endpoints": run.endpoints,
         "ready_s": run.ready_s,
+        "loadavg": run.loadavg,
         "failed": run.failed,
         "exit_codes": run.exit_codes,
         "router_events": run.router_events,
@@ -240,15 +241,19 @@ def size_figures(run: Any) -> dict[str, Any]:
 
 
 def added_figures(sizes: Sequence[dict[str, Any]]) -> None:
-    """Each size's ``added`` figures against the same run's one-pair size (in place; none without one)."""
-    one = next((s for s in sizes if s["pairs_n"] == 1 and not s["plan"].get("churn_every_s")), None)
-    if one is None:
-        return
-    base = one["fleet"]
-    for s in sizes:
-        f = s["fleet"]
+    """Each size's ``added`` figures against the same run's one-pair size of its variant and repeat (in place;
+    none without one)."""
 
-        def diff(key: str, f: Mapping[str, Any] = f) -> float | None:
+    def same(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+        return all(a["plan"].get(k) == b["plan"].get(k) for k in ("variant", "repeat"))
+
+    for s in sizes:
+        one = next((o for o in sizes if o["pairs_n"] == 1 and not o["plan"].get("churn_every_s") and same(o, s)), None)
+        if one is None:
+            continue
+        base, f = one["fleet"], s["fleet"]
+
+        def diff(key: str, f: Mapping[str, Any] = f, base: Mapping[str, Any] = base) -> float | None:
             a, b = f.get(key), base.get(key)
             return None if a is None or b is None else a - b
 
@@ -274,8 +279,39 @@ def _s(v: Any) -> str:
 def size_label(s: Mapping[str, Any]) -> str:
     plan = s["plan"]
     churn = f", churn every {plan['churn_every_s']:g} s" if plan.get("churn_every_s") else ""
+    ll = ", router on the low-latency runtime" if plan.get("low_latency_router") else ""
+    rep = f" (repeat {plan['repeat'] + 1})" if plan.get("repeat") else ""
     return (f"{s['pairs_n']} pair(s), {plan['routers']} router(s), stations as {plan['station_mode']}s, "
-            f"{plan['rate_hz']:g} Hz{churn}")  # fmt: skip
+            f"{plan['rate_hz']:g} Hz{ll}{churn}{rep}")  # fmt: skip
+
+
+AB_FIGURES = (("RTT p50 (us)", "rtt_p50_us", 1.0, 0), ("RTT p99 (us)", "rtt_p99_us", 1.0, 0),
+              ("transport p99 (us)", "transport_p99_us", 1.0, 0), ("missed max (%)", "missed_share_max", 100.0, 2),
+              ("router CPU (%)", "router_cpu_mean", 1.0, 0), ("re-coupled after restart (s)",
+              "recoupled_after_router_restart_s", 1.0, 2))  # fmt: skip
+
+
+def ab_table(sizes: Sequence[Mapping[str, Any]]) -> str | None:
+    """The variants side by side per size: the median over repeats of each figure (None: one variant)."""
+    cells: dict[tuple[int, str], list[Mapping[str, Any]]] = {}
+    for s in sizes:
+        if not s["plan"].get("churn_every_s"):
+            cells.setdefault((s["pairs_n"], s["plan"].get("variant", "base")), []).append(s)
+    variants = list(dict.fromkeys(v for _, v in cells))
+    if len(variants) < 2:
+        return None
+    rows = []
+    for n in sorted({n for n, _ in cells}):
+        for label, key, scale, digits in AB_FIGURES:
+            row: list[Any] = [n, label]
+            for v in variants:
+                got = [float(x["fleet"][key]) * scale for x in cells.get((n, v), []) if x["fleet"].get(key) is not None]
+                row.append("-" if not got else " / ".join(f"{g:.{digits}f}" for g in got)
+                           + (f" (median {statistics.median(got):.{digits}f})" if len(got) > 1 else ""))  # fmt: skip
+            rows.append(row)
+        rows.append([n, "probe missed (%), every run", *[" / ".join(f"{100.0 * (x['probe']['missed_share'] or 0.0):.2f}"
+                     for x in cells.get((n, v), [])) for v in variants]])  # fmt: skip
+    return markdown_table(["N", "figure", *variants], rows)
 
 
 def render_markdown(doc: Mapping[str, Any]) -> str:
@@ -286,7 +322,7 @@ def render_markdown(doc: Mapping[str, Any]) -> str:
         "",
         f"Command: `{doc['command']}`  ",
         f"Machine: {doc['machine']}  ",
-        f"Started {doc['started']}, load average {doc['loadavg']}",
+        f"Started {doc['started']}, load average (1/5/15 min) {doc['loadavg']} at the start",
         "",
         NOISE_NOTE,
         "",
@@ -322,10 +358,16 @@ def render_markdown(doc: Mapping[str, Any]) -> str:
         "station coupled. Router CPU: mean over the run (sum of the routers), % of one core.",
         "",
     ]
+    if (ab := ab_table(sizes)) is not None:
+        lines += ["## A/B: one change at a time", "",
+                  "Each variant changes one thing against `base` (the command's own settings); the sizes and variants "
+                  "ran interleaved, each figure once per repeat (in run order).", "", ab, ""]  # fmt: skip
     for s in sizes:
         lines += [f"## {size_label(s)}", ""]
         if s.get("failed"):
             lines += [f"**FAILED**: {s['failed']}", ""]
+        load = s.get("loadavg") or {}
+        lines += [f"Load average (1/5/15 min) {load.get('start')} at the start, {load.get('end')} at the end."]
         lines += [f"Daemons ready {_s(s['ready_s'])} s after the first was started; routers "
                   f"{', '.join(f'{k} at {v}' for k, v in s['endpoints'].items())}.", ""]  # fmt: skip
         head = ["pair", "side", "via", "RTT p50/p99/max (us)", "transport p50/p99 (us)", "received / lost / reord / dup",
@@ -425,7 +467,8 @@ def write_plots(sizes: Sequence[Mapping[str, Any]], out: Path) -> list[str]:
     groups: dict[str, list[Mapping[str, Any]]] = {}
     for s in sizes:
         p = s["plan"]
-        name = f"{p['routers']} router(s), {p['station_mode']}" + (", churn" if p.get("churn_every_s") else "")
+        name = (f"{p['routers']} router(s), {p['station_mode']}" + (", low-latency" if p.get("low_latency_router") else "")
+                + (", churn" if p.get("churn_every_s") else "") + (f", r{p['repeat']}" if p.get("repeat") else ""))  # fmt: skip
         groups.setdefault(name, []).append(s)
     specs = [
         ("rtt_vs_pairs.png", "clock-link RTT (us)", [("p50", "rtt_p50_us", 1.0), ("p99", "rtt_p99_us", 1.0)]),

@@ -66,6 +66,14 @@ class FleetPlan:
     low_latency_router: bool = False
     console: bool = True
     isolation_check: bool = False
+    variant: str = "base"  # the A/B variant this plan is (teleop-fleet --variants)
+    repeat: int = 0  # which repetition of the variants (teleop-fleet --repeat)
+
+    @property
+    def dir_name(self) -> str:
+        """``pairs-N[-VARIANT][-rK][-churn]``: this plan's folder in the run's output."""
+        return (f"pairs-{self.pairs}" + (f"-{self.variant}" if self.variant != "base" else "")
+                + (f"-r{self.repeat}" if self.repeat else "") + ("-churn" if self.churn_every_s else ""))  # fmt: skip
 
 
 @dataclass
@@ -106,6 +114,7 @@ class SizeRun:
     samples: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)
     exit_codes: dict[str, int] = field(default_factory=dict)
     failed: str | None = None
+    loadavg: dict[str, list[float]] = field(default_factory=dict)  # the 1/5/15-min load at the start and end
 
 
 def pair_dir(out: Path, i: int) -> Path:
@@ -221,6 +230,7 @@ def run_size(plan: FleetPlan, out: Path, say: Any = print) -> SizeRun:
     tag = secrets.token_hex(3)
     sessions = [f"fleet-{tag}-{i}" for i in range(plan.pairs)]
     run = SizeRun(plan=plan, out=out, sessions=sessions, routes=[], endpoints=endpoints)
+    run.loadavg["start"] = [round(x, 2) for x in os.getloadavg()]
     for i in range(plan.pairs):
         d = pair_dir(out, i)
         d.mkdir(parents=True, exist_ok=True)
@@ -279,6 +289,7 @@ def run_size(plan: FleetPlan, out: Path, say: Any = print) -> SizeRun:
                 path.unlink(missing_ok=True)
     for p in [*routers.values(), *stations.values(), *extra.values()]:
         run.samples.setdefault(p.name, []).extend(p.samples)
+    run.loadavg["end"] = [round(x, 2) for x in os.getloadavg()]
     return run
 
 
