@@ -97,38 +97,46 @@ def bench_laws(calls: int, runs: int, overhead_ns: float) -> dict[str, Any]:
 
 
 def bench_stations(steps: int, runs: int, overhead_ns: float, scenario: str = "paper-law2") -> dict[str, Any]:
-    """LocalStation.step and RemoteStation.step of ``scenario`` in lockstep (as teleop.tools.sim), timed apart."""
+    """One station step of ``scenario``, each side, in lockstep (as teleop-sim's stations engine): the
+    daemons' compiled station (:class:`~teleop.shared.core.compiled_station.CompiledStation`, one
+    ``kernel.station_step`` a tick) and, side by side in the same run, the Python reference stations
+    it replaced (the old path, now the tests' reference)."""
     from teleop.local_station.station import LocalStation
-    from teleop.remote_station.station import RemoteStation
+    from teleop.remote_station.station import RemoteStation, compiled_station
     from teleop.shared.core.scenario import load_scenario
 
     sc = load_scenario(scenario)
-    local = LocalStation.from_scenario(sc, epoch=1)
-    remote = RemoteStation.from_scenario(sc, epoch=2)
-    dt = sc.dt
-    clock = time.perf_counter_ns
-    to_local: Any = ()
-    to_remote: Any = ()
-    warm = int(round(1.0 / dt))  # past the start-up hold (the paper's 0.5 s delay), untimed
-    runs_l: list[list[float]] = [[] for _ in range(runs)]
-    runs_r: list[list[float]] = [[] for _ in range(runs)]
-    for k in range(warm + runs * steps):
-        t = k * dt
-        t0 = clock()
-        out_l = local.step(t, to_local).outbox
-        t1 = clock()
-        to_local = remote.step(t, to_remote).outbox
-        t2 = clock()
-        to_remote = out_l
-        if k >= warm:
-            runs_l[(k - warm) // steps].append(max(0.0, (t1 - t0 - overhead_ns) / 1e3))
-            runs_r[(k - warm) // steps].append(max(0.0, (t2 - t1 - overhead_ns) / 1e3))
-    span = f"t = {warm * dt:g}-{(warm + runs * steps) * dt:g} s of {scenario}"
     suffix = "" if scenario == "paper-law2" else f", {scenario} (n = {sc.local.arm.n})"
-    return {
-        f"LocalStation.step{suffix}": summarise_runs(runs_l) | {"note": span},
-        f"RemoteStation.step ({sc.remote.physics}){suffix}": summarise_runs(runs_r) | {"note": span},
+    out: dict[str, Any] = {}
+    pairs = {
+        "compiled": (compiled_station(sc, "local", epoch=1), compiled_station(sc, "remote", epoch=2)),
+        "python": (LocalStation.from_scenario(sc, epoch=1), RemoteStation.from_scenario(sc, epoch=2)),
     }
+    for kind, (local, remote) in pairs.items():
+        dt = sc.dt
+        clock = time.perf_counter_ns
+        to_local: Any = ()
+        to_remote: Any = ()
+        warm = int(round(1.0 / dt))  # past the start-up hold (the paper's 0.5 s delay), untimed
+        runs_l: list[list[float]] = [[] for _ in range(runs)]
+        runs_r: list[list[float]] = [[] for _ in range(runs)]
+        for k in range(warm + runs * steps):
+            t = k * dt
+            t0 = clock()
+            out_l = local.step(t, to_local).outbox
+            t1 = clock()
+            to_local = remote.step(t, to_remote).outbox
+            t2 = clock()
+            to_remote = out_l
+            if k >= warm:
+                runs_l[(k - warm) // steps].append(max(0.0, (t1 - t0 - overhead_ns) / 1e3))
+                runs_r[(k - warm) // steps].append(max(0.0, (t2 - t1 - overhead_ns) / 1e3))
+        span = f"t = {warm * dt:g}-{(warm + runs * steps) * dt:g} s of {scenario}"
+        name = "station step (compiled, the daemons')" if kind == "compiled" else "station step (Python reference)"
+        note = span if kind == "compiled" else span + "; the path the daemons ran before, side by side"
+        out[f"local {name}{suffix}"] = summarise_runs(runs_l) | {"note": note}
+        out[f"remote {name} ({sc.remote.physics}){suffix}"] = summarise_runs(runs_r) | {"note": note}
+    return out
 
 
 def bench_world(steps: int, runs: int) -> dict[str, Any]:
