@@ -122,6 +122,16 @@ def test_demo_ticks_at_1khz_and_writes_the_summary(law2_demo):
         assert abs(s["clock_offset_us"]["estimate"]) < 1000.0  # same host, same clock
         trace = load_trace(out / f"{side}.npz")
         assert trace["t"][0] > 0 and np.all(np.diff(trace["t"]) > 0)
+        # what can hold the tick up is counted: collections by thread, the tick thread's faults and preemptions
+        own = json.loads((out / f"{side}.summary.json").read_text())
+        gc_, thread = own["gc"], own["tick_thread"]
+        assert gc_["on_tick_thread"] == gc_["by_thread"].get("tick", 0) <= gc_["collections"], gc_
+        assert (
+            0.0 <= gc_["on_tick_thread_ms_max"] <= gc_["pause_ms_max"] <= gc_["pause_ms_total"]
+            or not gc_["collections"]
+        )
+        assert thread["voluntary_switches"] >= s["ticks"] // 2, thread  # it sleeps before each deadline
+        assert thread["preemptions"] >= 0 and thread["minor_faults"] >= 0 and 0.0 < thread["cpu_s"] < 60.0, thread
 
 
 @pytest.mark.serial

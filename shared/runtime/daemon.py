@@ -73,6 +73,7 @@ from teleop.shared.runtime.status import (
     status_line,
     status_record,
 )
+from teleop.shared.runtime.tick_sources import GcPauses, ThreadCounters
 from teleop.shared.runtime.transport.interface import TransportClosedError, TransportLike, operator_key
 from teleop.shared.runtime.transport.zenoh_transport import Transport
 
@@ -186,6 +187,8 @@ class StationDaemon(TickWork):
         self._session_final: dict[str, Any] = {}
         self.rss_mb = {"rss_start": math.nan, "rss_end": math.nan, "rss_max": math.nan}
         self.late_start_s = 0.0  # how long after the agreed start the tick began (s); set at start-up
+        self.gc_pauses: GcPauses | None = None  # set at start-up (tick_sources: who owns what)
+        self.tick_counters: ThreadCounters | None = None
         self.proc = psutil.Process()
         # the live status, real time and the external operator (owners: see the class doc)
         self.prog = f"teleop-{self.side}"
@@ -293,7 +296,12 @@ class StationDaemon(TickWork):
             ticker, self._on_tick, self.stop_event, self.tick_stats, name="tick", until=s.duration or None
         )
         self._sample_rss(reset=True)
+        self.gc_pauses = GcPauses(thread.name)
+        self.gc_pauses.install()
+        stack.callback(self.gc_pauses.remove)
         thread.start()
+        self.tick_counters = ThreadCounters(thread.native_id)
+        self.tick_counters.sample()
         stack.callback(self._stop_ticker, thread)
         stack.callback(self.console.close)
         if s.realtime.requested:  # after start-up: the tick runs, the transport is open
@@ -369,12 +377,16 @@ class StationDaemon(TickWork):
             if time.perf_counter() >= next_stats:
                 next_stats += s.chunk_s
                 self._sample_rss()
+                if self.tick_counters is not None:
+                    self.tick_counters.sample()
                 snap = self.live_snapshot()
                 if self.telemetry is not None and snap is not None:
                     self.telemetry.append_stats(snap.t, snap.as_stats())
 
     def _shutdown(self, thread: TickerThread) -> None:
         """After the tick thread ended: its error, the last rows, the trace file."""
+        if self.tick_counters is not None:
+            self.tick_counters.sample()  # the last reading while the thread may still be there
         self._stop_ticker(thread)
         self._say_events()
         if thread.reached_until:
@@ -601,6 +613,9 @@ class StationDaemon(TickWork):
             "telemetry": self.telemetry.stats() if callable(getattr(self.telemetry, "stats", None)) else None,
             "memory_mb": dict(self.rss_mb),
             "cpu_percent": cpu_percent,
+            # what can hold the tick up: collections (by thread) and the tick thread's faults and preemptions
+            "gc": self.gc_pauses.summary() if self.gc_pauses is not None else {},
+            "tick_thread": self.tick_counters.delta() if self.tick_counters is not None else {},
             "t_origin": self.t_origin,
             "late_start_s": self.late_start_s,  # ready this long after the agreed start (s; 0: on time)
             "epoch": self.epoch,
