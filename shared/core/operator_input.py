@@ -25,7 +25,7 @@ from teleop.shared.protocol.handshake import TokenBucket
 from teleop.shared.protocol.wire import Authenticator, unseal
 
 MAX_SETPOINT_BYTES = 1024
-SOURCES = ("scripted", "zenoh")
+SOURCES = ("scripted", "zenoh", "ros2")
 FRAMES = ("remote", "local")
 STATES = ("missing", "live", "holding", "released")
 REJECT_REASONS = (
@@ -42,6 +42,9 @@ REJECT_REASONS = (
     "x",
     "frame",
     "unreachable",
+    "cdr",
+    "attachment",
+    "names",
 )
 Q_LIMIT = 2.0 * math.pi
 
@@ -50,8 +53,9 @@ Q_LIMIT = 2.0 * math.pi
 class OperatorInputParams:
     """Where the local station's operator comes from (``[station.operator]``, ``--operator``)."""
 
-    source: str = field_spec("scripted", choices=SOURCES, help="the scenario's set-point script, or set-points "
-        "on teleop/<session>/operator/setpoint")  # fmt: skip
+    source: str = field_spec("scripted", choices=SOURCES, help="the scenario's set-point script, set-points "
+        "on teleop/<session>/operator/setpoint (zenoh), or ROS 2 JointState / PoseStamped messages on "
+        "/teleop/<session>/operator/{joint,pose}_setpoint over mutual TLS to the ROS router (ros2; docs/ROS2.md)")  # fmt: skip
     stale_after: float = field_spec(0.2, unit="s", gt=0.0, help="no new set-point for this long: hold the last one")
     release_after: float = field_spec(1.0, unit="s", gt=0.0, help="no new set-point for this long: release the "
         "spring (> stale_after)")  # fmt: skip
@@ -253,15 +257,21 @@ class SetpointGate:
     arrival (a far-future ``t`` never becomes the order's reference, so it cannot lock the genuine
     operator out), order (``t`` above the last accepted), the rate bound (``params.max_rate``), the
     joints (inverse kinematics from the last set-point, at first from ``q0``, rad). ``arms`` as for
-    :class:`ExternalOperator`. Counters: ints only this gate writes."""
+    :class:`ExternalOperator`. Counters: ints only this gate writes. A subclass takes another payload
+    by its own :meth:`decode` (ROS 2 messages: :class:`~teleop.shared.core.ros2_operator.Ros2SetpointGate`);
+    every check after it is this class's."""
 
     def __init__(self, params: OperatorInputParams, arms: Mapping[str, ChainModel], *, auth: Authenticator,
                  key_expr: str, q0: JointVec | None = None) -> None:  # fmt: skip
+        self.auth = auth
+        self.key_expr = key_expr
+        self._setup(params, arms, q0)
+
+    def _setup(self, params: OperatorInputParams, arms: Mapping[str, ChainModel], q0: JointVec | None) -> None:
+        """The checks' state and counters (every gate's, whatever its payload)."""
         self.params = params
         self.arms = dict(arms)
         self.dof = self.arms["local"].n if "local" in self.arms else None
-        self.auth = auth
-        self.key_expr = key_expr
         self.near: JointVec | None = q0
         self.last_sender_t: float | None = None
         self.received = 0
@@ -279,15 +289,8 @@ class SetpointGate:
         """The joint set-point (rad) of ``data``, arrived at ``t_arrival`` (station time, s) and wall
         clock ``wall`` (s), or None (refused and counted)."""
         self.received += 1
-        if len(data) > MAX_SETPOINT_BYTES + 16:
-            self._reject("size")
-            return None
-        payload = unseal(data, self.auth, self.key_expr)
-        if payload is None:
-            self._reject("mac")
-            return None
         try:
-            sp = parse_setpoint(payload)
+            sp = self.decode(data)
         except SetpointError as exc:
             self._reject(exc.reason)
             return None
@@ -317,6 +320,15 @@ class SetpointGate:
         self.last_sender_t = sp.t
         self.accepted += 1
         return q
+
+    def decode(self, data: bytes) -> Setpoint:
+        """The set-point in ``data``: its size, its MAC, its JSON; raises :class:`SetpointError`."""
+        if len(data) > MAX_SETPOINT_BYTES + 16:
+            raise SetpointError("size", f"{len(data)} bytes > {MAX_SETPOINT_BYTES + 16}")
+        payload = unseal(data, self.auth, self.key_expr)
+        if payload is None:
+            raise SetpointError("mac", "not sealed under the operator key for this key")
+        return parse_setpoint(payload)
 
     def stats(self) -> dict[str, Any]:
         return {"received": self.received, "accepted": self.accepted, "out_of_order": self.out_of_order,

@@ -86,6 +86,14 @@ def publisher_token(domain: int, zid: str, node_id: int, entity_id: int, namespa
             f"{mangle(topic)}/{dds_type_name(typename)}/{type_hash}/{qos_keyexpr(qos)}")  # fmt: skip
 
 
+def subscription_token(domain: int, zid: str, node_id: int, entity_id: int, namespace: str, node: str, topic: str,
+                       typename: str, type_hash: str, qos: Qos, enclave: str = "/") -> str:  # fmt: skip
+    """The liveliness token of a subscription (``MS``): a publisher's with its kind (``ros2 topic info``)."""
+    token = publisher_token(domain, zid, node_id, entity_id, namespace, node, topic, typename, type_hash, qos, enclave)
+    head = f"{ADMIN_SPACE}/{domain}/{zid}/{node_id}/{entity_id}/"
+    return f"{head}MS/{token[len(head) + 3 :]}"
+
+
 def gid_for(token: str) -> bytes:
     """A publisher's 16-byte GID from its token. rmw_zenoh hashes the token with XXH3-128; this is
     BLAKE2b-128 (no new dependency): a subscriber only carries the GID along (message info), so any
@@ -108,3 +116,26 @@ def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
     if size != GID_SIZE:
         raise ValueError(f"GID length byte {size}, expected {GID_SIZE}")
     return sequence, stamp, gid
+
+
+_NO_ATTACHMENT, _LONG_ATTACHMENT = 0, 255
+
+
+def frame_sample(kind: int, payload: bytes, attachment: bytes | None) -> bytes:
+    """A received sample as one bytes (what a subscription's ring carries to its receiver thread):
+    ``kind`` (one byte, which topic), the attachment's length (one byte: 0 none, 255 longer than
+    254, then left out), the attachment, the payload."""
+    att = attachment or b""
+    if len(att) >= _LONG_ATTACHMENT:
+        return bytes((kind & 0xFF, _LONG_ATTACHMENT)) + payload
+    return bytes((kind & 0xFF, len(att))) + att + payload
+
+
+def unframe_sample(data: bytes) -> tuple[int, bytes | None, bytes]:
+    """(kind, attachment or None, payload) of :func:`frame_sample`'s bytes; ValueError if shorter than its head."""
+    if len(data) < 2 or len(data) < 2 + (data[1] if data[1] != _LONG_ATTACHMENT else 0):
+        raise ValueError(f"a framed sample of {len(data)} bytes is shorter than its head")
+    kind, size = data[0], data[1]
+    if size == _LONG_ATTACHMENT:
+        return kind, None, data[2:]
+    return kind, (data[2 : 2 + size] if size else None), data[2 + size :]

@@ -40,6 +40,7 @@ from teleop.shared.config import ConfigError
 from teleop.shared.core.compiled_station import CompiledStation, station_schema
 from teleop.shared.core.coupling import CouplingMode, effective_limits
 from teleop.shared.core.operator_input import ExternalOperator, SetpointGate
+from teleop.shared.core.ros2_operator import Ros2SetpointGate
 from teleop.shared.core.scenario import Scenario, load_scenario
 from teleop.shared.core.trace import ChunkedTraceWriter, rows_to_arrays
 from teleop.shared.histogram import percentiles
@@ -61,7 +62,7 @@ from teleop.shared.runtime.daemon_tick import LiveSnapshot, TickWork, merge_link
 from teleop.shared.runtime.early_signals import defer_stop, stop_pending, take_pending_stop
 from teleop.shared.runtime.keys import auth_from_args
 from teleop.shared.runtime.pacing import Ticker, TickerThread
-from teleop.shared.runtime.ros2_publisher import Ros2Sink, ros2_settings_from_args, with_ros2
+from teleop.shared.runtime.ros2_publisher import OperatorFeed, Ros2Sink, ros2_settings_from_args, with_ros2
 from teleop.shared.runtime.security import transport_from_args
 from teleop.shared.runtime.station_transport import StationTransport
 from teleop.shared.runtime.status import (
@@ -198,7 +199,8 @@ class StationDaemon(TickWork):
         self._row_at = {name: i for (name, _), i in zip(self.schema, starts, strict=False)}
         self._err_index = self._row_at.get(f"e_{self.side[0]}")
         self.operator: ExternalOperator | None = None
-        if settings.operator.source == "zenoh":
+        self.operator_feed: OperatorFeed | None = None  # --operator ros2: the Ros2Sink's subscriptions fill it
+        if settings.operator.source in ("zenoh", "ros2"):
             if self.side != "local":
                 raise ConfigError(
                     "station.operator.source", f"the {self.side} station has no operator; only teleop-local takes one"
@@ -206,6 +208,9 @@ class StationDaemon(TickWork):
             arms = {"remote": scenario.remote.arm, "local": scenario.local.arm}
             gate = SetpointGate(settings.operator, arms, auth=auth.derived("operator"),
                                 key_expr=operator_key(session, "setpoint"), q0=scenario.local.q0)  # fmt: skip
+            if settings.operator.source == "ros2":  # over mutual TLS only (main_for refuses it otherwise)
+                gate = Ros2SetpointGate(settings.operator, arms, q0=scenario.local.q0)
+                self.operator_feed = OperatorFeed("ros2:operator")
             self.operator = ExternalOperator(settings.operator, gate)
             self.station.use_external_operator(self.operator)
 
@@ -268,7 +273,7 @@ class StationDaemon(TickWork):
                                epoch=self.epoch, clock_sync_hz=s.clock_sync_hz, inbox_capacity=s.inbox_capacity,
                                auth=self.auth, agreement=self.agreement,
                                operator=None if self.operator is None else self.operator.gate,
-                               receive=s.receive)  # fmt: skip
+                               operator_feed=self.operator_feed, receive=s.receive)  # fmt: skip
         stack.callback(self._close_quietly, net.close, "the transport")
         net.open()
         self.net = net
@@ -645,7 +650,11 @@ def main_for(side: str, argv: list[str] | None = None, *,
             raise UsageError("--operator zenoh needs the pair key (--key-file: set-points must carry the operator key's "
                              "MAC, teleop-keys --derive operator) or mutual TLS (--tls-dir): refusing unauthenticated "
                              "set-points")  # fmt: skip
-        ros2 = ros2_settings_from_args(args, settings.rate_hz, config)  # None without --ros2
+        ros2 = ros2_settings_from_args(args, settings.rate_hz, config, side)  # None without --ros2
+        if settings.operator.source == "ros2" and (ros2 is None or ros2.tls is None):
+            raise UsageError("--operator ros2 needs --ros2-tls-dir: ROS 2 messages carry no MAC, so set-points are taken "
+                             "only over mutual TLS to the ROS router (--ros2 DOMAIN --ros2-router tls/HOST:PORT "
+                             "--ros2-tls-dir DIR)")  # fmt: skip
         auth = auth_from_args(args, config.session, prog=prog)
         start_at = args.start_at
         if args.start_at_file is not None:  # started up: say so, and wait for the pair's agreed start
@@ -667,7 +676,8 @@ def main_for(side: str, argv: list[str] | None = None, *,
             except ValueError as exc:  # a bad --viewer value, named in the message
                 raise UsageError(str(exc)) from exc
         if ros2 is not None:  # its own thread and Zenoh session; closed with the telemetry
-            ros = Ros2Sink(side, config.session, station_schema(side, scenario.dof), ros2)
+            schema = station_schema(side, scenario.dof)
+            ros = Ros2Sink(side, config.session, schema, ros2, operator=daemon.operator_feed)
             daemon.telemetry = with_ros2(daemon.telemetry, ros.start())
         summary = asyncio.run(daemon.run())
         defer_stop()  # run() removed its handler (SIG_DFL again): a late SIGTERM must not turn the exit into -15

@@ -241,9 +241,10 @@ def add_live_args(parser: argparse.ArgumentParser, side: str) -> None:
         g.add_argument(
             "--operator",
             metavar="SOURCE",
-            help="scripted (the scenario's set-points) or zenoh (set-points on "
-            "teleop/<session>/operator/setpoint, e.g. from teleop-operator) [station.operator] source "
-            "(default scripted)",
+            help="scripted (the scenario's set-points), zenoh (set-points on "
+            "teleop/<session>/operator/setpoint, e.g. from teleop-operator) or ros2 (JointState/PoseStamped on "
+            "/teleop/<session>/operator/{joint,pose}_setpoint; needs --ros2 and --ros2-tls-dir) "
+            "[station.operator] source (default scripted)",
         )
 
 

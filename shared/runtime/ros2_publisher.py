@@ -29,12 +29,14 @@ Threads and who owns what:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import re
 import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from teleop.shared.config import ConfigError
@@ -42,6 +44,8 @@ from teleop.shared.core.trace import Schema
 from teleop.shared.histogram import Histogram, percentiles
 from teleop.shared.ros2 import rmw
 from teleop.shared.runtime.cli import UsageError, float_flag, int_flag
+from teleop.shared.runtime.receivers import OPERATOR_RING
+from teleop.shared.runtime.transport.interface import ArrivalRing
 from teleop.shared.runtime.transport.settings import TransportConfig, build_zenoh_config, validate_endpoint
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"  # rmw_zenohd's default listener, which the pair's default is too
@@ -58,6 +62,8 @@ class Ros2Settings:
     domain: int
     router: str = DEFAULT_ROUTER
     rate_hz: float = DEFAULT_RATE_HZ
+    tls_dir: str | None = None  # --ros2-tls-dir: mutual TLS to the router (what --operator ros2 needs)
+    tls: tuple[str, str, str] | None = None  # (CA, certificate, key) PEM files in tls_dir for this station
 
 
 def add_ros2_args(parser: argparse.ArgumentParser) -> None:
@@ -69,6 +75,9 @@ def add_ros2_args(parser: argparse.ArgumentParser) -> None:
                    f"client mode; must not be the pair's own endpoint (default {DEFAULT_ROUTER})")  # fmt: skip
     g.add_argument("--ros2-rate", metavar="HZ", help=f"messages a second per topic, at most the tick rate (default "
                    f"{DEFAULT_RATE_HZ:g})")  # fmt: skip
+    g.add_argument("--ros2-tls-dir", metavar="DIR", help="mutual TLS to the ROS router (a tls/ --ros2-router): "
+                   "DIR/ca.pem and this station's teleop-<session>-<side>.pem/.key (teleop-certs); needed by "
+                   "--operator ros2 (default: no TLS)")  # fmt: skip
 
 
 _HOSTPORT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+)")
@@ -106,10 +115,12 @@ def router_conflict(router: str, *, listen: Sequence[str], connect: Sequence[str
     return None
 
 
-def ros2_settings_from_args(args: argparse.Namespace, tick_hz: float, pair: TransportConfig | None) -> Ros2Settings | None:  # fmt: skip
+def ros2_settings_from_args(args: argparse.Namespace, tick_hz: float, pair: TransportConfig | None,
+                            side: str | None = None) -> Ros2Settings | None:  # fmt: skip
     """The ``--ros2*`` flags checked (one-line :class:`UsageError` each), None without ``--ros2``;
-    ``pair``: the pair's transport, whose endpoints the router must not be."""
-    given = [f for f in ("ros2_router", "ros2_rate") if getattr(args, f, None) is not None]
+    ``pair``: the pair's transport, whose endpoints the router must not be; with ``side`` too, the
+    ``--ros2-tls-dir`` files of that station are looked up."""
+    given = [f for f in ("ros2_router", "ros2_rate", "ros2_tls_dir") if getattr(args, f, None) is not None]
     if getattr(args, "ros2", None) is None:
         if given:
             raise UsageError(f"--{given[0].replace('_', '-')} needs --ros2 DOMAIN")
@@ -129,19 +140,43 @@ def ros2_settings_from_args(args: argparse.Namespace, tick_hz: float, pair: Tran
         raise UsageError(f"--ros2-router {router} is the pair's own endpoint: {why}; the ROS side needs its own "
                          "router (move the pair to another port, e.g. --listen/--connect tcp/127.0.0.1:7450, or "
                          "rmw_zenohd to another, and say it with --ros2-router)")  # fmt: skip
-    return Ros2Settings(domain, router, rate)
+    tls_dir = getattr(args, "ros2_tls_dir", None)
+    tls = None
+    if tls_dir is not None:
+        if not router.startswith(("tls/", "quic/")):
+            raise UsageError(f"--ros2-tls-dir needs a tls/ (or quic/) --ros2-router, got {router} (a tcp/ link would "
+                             "not use the certificates)")  # fmt: skip
+        tls = ros2_tls_files(tls_dir, pair.session, side) if pair is not None and side is not None else None
+    return Ros2Settings(domain, router, rate, tls_dir, tls)
+
+
+def ros2_tls_files(tls_dir: str, session: str, side: str) -> tuple[str, str, str]:
+    """(CA, certificate, key) of ``side`` in ``tls_dir`` (``teleop-certs DIR SESSION``'s names); one line if missing."""
+    from teleop.shared.runtime.security import pair_common_name
+
+    d, own = Path(tls_dir), pair_common_name(session, side)
+    files = (d / "ca.pem", d / f"{own}.pem", d / f"{own}.key")
+    for f in files:
+        if not f.is_file():
+            raise UsageError(f"--ros2-tls-dir: {f} not found (make it with: teleop-certs {d} {session})")
+    return str(files[0]), str(files[1]), str(files[2])
 
 
 def ros2_flags(settings: Ros2Settings | None) -> list[str]:
     """``settings`` as the daemons' flags (teleop-demo passes them on)."""
     if settings is None:
         return []
-    return ["--ros2", str(settings.domain), "--ros2-router", settings.router, "--ros2-rate", repr(settings.rate_hz)]
+    tls = [] if settings.tls_dir is None else ["--ros2-tls-dir", settings.tls_dir]
+    flags = ["--ros2", str(settings.domain), "--ros2-router", settings.router, "--ros2-rate", repr(settings.rate_hz)]
+    return flags + tls
 
 
 def ros_session_config(settings: Ros2Settings) -> Any:
-    """The ROS session's ``zenoh.Config``: client of ``settings.router``, no scouting, nothing of the pair's."""
-    config = build_zenoh_config(TransportConfig(mode="client", connect=(settings.router,), session="ros2"))
+    """The ROS session's ``zenoh.Config``: client of ``settings.router``, no scouting, nothing of the pair's;
+    with ``settings.tls``, mutual TLS (its CA checks the router, its certificate is this station's)."""
+    ca, cert, key = settings.tls or (None, None, None)
+    config = build_zenoh_config(TransportConfig(mode="client", connect=(settings.router,), session="ros2",
+                                                root_ca=ca, cert=cert, key=key, enable_mtls=settings.tls is not None))  # fmt: skip
     config.insert_json5("connect/timeout_ms", "1000")  # one attempt; the thread retries every RETRY_S
     return config
 
@@ -199,6 +234,30 @@ def stamp_of(t: float) -> tuple[int, int] | None:
     return sec, nsec
 
 
+# -- the operator's subscriptions --------------------------------------------------------------------
+
+
+class OperatorFeed:
+    """A :class:`~teleop.shared.runtime.transport.interface.Subscriber` the operator receiver
+    (:class:`~teleop.shared.runtime.receivers.OperatorInbox`) reads ROS 2 set-points from: the
+    :class:`Ros2Sink`'s subscriptions on the ROS session push each sample into ``ring`` (on Zenoh's
+    RX threads, framed: :func:`teleop.shared.ros2.rmw.frame_sample`). Only :meth:`close` ends it:
+    a router gone, or not there yet, is an operator gone stale, not a transport lost."""
+
+    def __init__(self, key: str, capacity: int = OPERATOR_RING) -> None:
+        self.key = key
+        self.ring = ArrivalRing(key, capacity)
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        self._closed = True
+        self.ring.close()
+
+
 # -- the sink ---------------------------------------------------------------------------------------
 
 
@@ -206,7 +265,8 @@ class Ros2Sink:
     """A station's ROS 2 publisher, as a telemetry sink (see the module doc for the threads)."""
 
     def __init__(self, side: str, session: str, schema: Schema, settings: Ros2Settings, *,
-                 warn: Callable[[str], None] | None = None) -> None:  # fmt: skip
+                 warn: Callable[[str], None] | None = None, operator: OperatorFeed | None = None) -> None:  # fmt: skip
+        from teleop.shared.core.ros2_operator import OPERATOR_TOPICS
         from teleop.shared.ros2 import messages as m
 
         self.side = side
@@ -219,6 +279,12 @@ class Ros2Sink:
         self._unknown_mode = m.string_message
         self.keys = [rmw.topic_keyexpr(settings.domain, p.name, p.typename, self._hashes[p.typename])
                      for p in self.plans]  # fmt: skip
+        self.operator = operator  # with it, the operator's set-point topics are subscribed to (--operator ros2)
+        self.operator_topics = [] if operator is None else [
+            (kind, f"{self.namespace}/{name}", typename, m.type_hash(typename)) for kind, name, typename in OPERATOR_TOPICS
+        ]  # fmt: skip
+        self.operator_keys = [rmw.topic_keyexpr(settings.domain, name, typename, h)
+                              for _, name, typename, h in self.operator_topics]  # fmt: skip
         self._warn = warn or (lambda line: print(line, file=sys.stderr, flush=True))
         self.problems: list[str] = []
         self._latest: tuple[float, ...] | None = None  # the tick's, one reference
@@ -227,6 +293,7 @@ class Ros2Sink:
         # the publisher thread's (the main thread's after close)
         self._session: Any = None
         self._publishers: list[Any] = []
+        self._subscribers: list[Any] = []
         self._tokens: list[Any] = []
         self.tokens: list[str] = []
         self.zid = ""
@@ -281,7 +348,27 @@ class Ros2Sink:
                 key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA,
                 reliability=zenoh.Reliability.BEST_EFFORT))  # fmt: skip
             self._tokens.append(session.liveliness().declare_token(token))
+        if self.operator is not None:
+            self._subscribe(session, len(self.plans) + 1)
         return True
+
+    def _subscribe(self, session: Any, first_entity: int) -> None:
+        """The operator's set-point subscriptions (and their tokens): each sample framed into the feed's ring."""
+        assert self.operator is not None
+        push = self.operator.ring.push
+        topics = zip(self.operator_topics, self.operator_keys, strict=True)
+        for i, ((kind, name, typename, h), key) in enumerate(topics):
+
+            def on_sample(sample: Any, kind: int = kind) -> None:  # Zenoh's RX thread: frame and push, never raise
+                with contextlib.suppress(Exception):
+                    att = sample.attachment
+                    push(rmw.frame_sample(kind, sample.payload.to_bytes(), None if att is None else att.to_bytes()))
+
+            self._subscribers.append(session.declare_subscriber(key, on_sample))
+            token = rmw.subscription_token(self.settings.domain, self.zid, 0, first_entity + i, self.namespace,
+                                           self.node, name, typename, h, QOS)  # fmt: skip
+            self.tokens.append(token)
+            self._tokens.append(session.liveliness().declare_token(token))
 
     def _publish(self, row: tuple[float, ...]) -> None:
         """Encode and put one row's messages (each with its attachment)."""
@@ -337,12 +424,12 @@ class Ros2Sink:
             if self._thread.is_alive():
                 self.problems.append("ros2 publisher thread did not stop within 5 s")
                 return
-        for handle in (*self._tokens, *self._publishers):
+        for handle in (*self._tokens, *self._subscribers, *self._publishers):
             try:
                 handle.undeclare()
             except Exception:
                 pass
-        self._tokens, self._publishers = [], []
+        self._tokens, self._subscribers, self._publishers = [], [], []
         if self._session is not None:
             try:
                 self._session.close()
@@ -367,6 +454,8 @@ class Ros2Sink:
             "put_errors": self.put_errors,
             "cycle_us": percentiles(self.cycle_us),
             "topics": {p.name: k for p, k in zip(self.plans, self.keys, strict=True)},
+            "subscribed": {t[1]: k for t, k in zip(self.operator_topics, self.operator_keys, strict=True)},
+            "mtls": self.settings.tls is not None,
         }
 
 

@@ -48,6 +48,7 @@ from teleop.shared.runtime.receivers import (
 )
 from teleop.shared.runtime.transport.interface import (
     Publisher,
+    Subscriber,
     TransportLike,
     clock_key,
     liveliness_key,
@@ -83,13 +84,15 @@ class StationTransport:
     :meth:`close` closes it): station time is ``time.perf_counter() + base()`` (s; ``base`` one
     float, read once per use), ``clock_sync_hz`` the ping and HELLO rate (Hz), ``agreement`` what
     this station runs (the handshake refuses a peer that differs); ``operator``: also take the
-    external operator's set-points through this gate and send its feedback. The status record and
+    external operator's set-points through this gate and send its feedback (``operator_feed``: from that
+    subscription instead of the pair's set-point key, and no feedback: ``--operator ros2``). The status record and
     the feedback are sealed under the status key (pair key -> operator key -> status key,
     :func:`~teleop.shared.protocol.wire.derive_key`)."""
 
     def __init__(self, transport: TransportLike, *, session: str, side: str, base: Callable[[], float],
                  epoch: int, clock_sync_hz: float, inbox_capacity: int, auth: Authenticator,
-                 agreement: Agreement, operator: SetpointGate | None = None, receive: str = "tick") -> None:  # fmt: skip
+                 agreement: Agreement, operator: SetpointGate | None = None, operator_feed: Subscriber | None = None,
+                 receive: str = "tick") -> None:  # fmt: skip
         self.transport = transport
         self.receive = receive  # "tick": the tick screens the peer's states itself; "thread": a receiver thread does
         self.session = session
@@ -112,6 +115,7 @@ class StationTransport:
         self._status_pub: Publisher | None = None
         self._operator_inbox: OperatorInbox | None = None
         self._feedback_pub: Publisher | None = None
+        self.operator_feed = operator_feed  # set-points from elsewhere (ROS 2): no feedback on the pair's session
 
     def open(self) -> StationTransport:
         """Open the transport and declare everything; raises :class:`StartupError`."""
@@ -134,7 +138,9 @@ class StationTransport:
             self._token = t.declare_token(liveliness_key(name, self.side))
             self._watch = t.watch_liveliness(liveliness_key(name, self.peer))
             self._status_pub = t.publisher(status_key(name, self.side), priority="data_low", express=False)
-            if self.operator is not None:
+            if self.operator is not None and self.operator_feed is not None:
+                self._operator_inbox = OperatorInbox(self.operator_feed, self.base, 64, gate=self.operator)
+            elif self.operator is not None:
                 self._operator_inbox = OperatorInbox(t.subscriber(operator_key(name, "setpoint"), OPERATOR_RING),
                                                      self.base, 64, gate=self.operator)  # fmt: skip
                 self._feedback_pub = t.publisher(operator_key(name, "feedback"), priority="interactive_low")
