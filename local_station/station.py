@@ -64,7 +64,8 @@ class LocalStation(Station):
              target: JointVec | None, w: JointVec, alpha: float) -> tuple[float, ...]:  # fmt: skip
         c = self.coupling
         setpoint = target if target is not None else (math.nan,) * self.dof
-        return (t, *q, *dq, *e, *tau, *extra, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha, *setpoint)
+        return (t, *q, *dq, *e, *tau, *extra, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha, *setpoint,
+                *(0.0,) * (5 * self.dof))  # the passivity layer's columns: this reference runs without it  # fmt: skip
 
 
 __all__ = ["LOCAL_SCHEMA", "LocalStation", "local_schema", "spring_torque"]

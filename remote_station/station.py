@@ -47,7 +47,8 @@ class RemoteStation(Station):
              target: JointVec | None, w: JointVec, alpha: float) -> tuple[float, ...]:  # fmt: skip
         c, plant = self.coupling, self.plant
         f, tau_e = plant.contact_force, plant.tau_e
-        return (t, *q, *dq, *e, *tau, *tau_e, *f, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha)
+        return (t, *q, *dq, *e, *tau, *tau_e, *f, *w, *out.s, *c.peer_q, c.peer_delay, float(c.mode), alpha,
+                *(0.0,) * (5 * self.dof))  # the passivity layer's columns: this reference runs without it  # fmt: skip
 
 
 def compiled_station(scenario: Scenario, side: str, *, epoch: int, dt: float | None = None) -> CompiledStation:

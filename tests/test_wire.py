@@ -73,7 +73,7 @@ def reason_of(data: object) -> str:
 def test_state_round_trip_every_dof(dof: int) -> None:
     msg = make_state(dof)
     raw = encode_state(msg)
-    assert len(raw) == state_size(dof) == 58 + 16 * dof
+    assert len(raw) == state_size(dof) == 58 + 24 * dof
     out = decode(raw)
     assert out == msg
     assert isinstance(out, StateMsg) and out.dof == dof
@@ -84,12 +84,13 @@ def test_state_round_trip_every_dof(dof: int) -> None:
 def test_layout_is_as_documented() -> None:
     msg = make_state(2, side=REMOTE, seq=0x1122334455667788, mode=3, hold=2)
     raw = encode_state(msg)
-    assert len(raw) == 90
+    assert len(raw) == 106
     assert raw[:4] == b"TLOP"
     assert raw[4:8] == bytes((wire.VERSION, STATE, REMOTE, 2))
     assert struct.unpack_from("<QQdd", raw, 8) == (EPOCH, msg.seq, msg.t_sample, msg.t_release)
     assert raw[40:42] == bytes((3, 2))  # mode, hold reason
     assert struct.unpack_from("<4d", raw, 42) == msg.q + msg.dq
+    assert struct.unpack_from("<2d", raw, 74) == (0.0, 0.0)  # the energy in (version 4): () goes as zeros
     assert raw[-16:] == INSECURE.tag(raw[:-16])
 
 
@@ -274,8 +275,9 @@ def test_header_reasons() -> None:
     raw = encode_state(make_state(2))
     assert reason_of(b"XXXX" + raw[4:]) == "magic"
     assert reason_of(reencode(raw[:4] + bytes((1,)) + raw[5:])) == "version"
-    assert reason_of(reencode(raw[:4] + bytes((2,)) + raw[5:])) == "version"  # the previous release
-    assert reason_of(reencode(raw[:4] + bytes((4,)) + raw[5:])) == "version"
+    assert reason_of(reencode(raw[:4] + bytes((2,)) + raw[5:])) == "version"
+    assert reason_of(reencode(raw[:4] + bytes((3,)) + raw[5:])) == "version"  # the previous release
+    assert reason_of(reencode(raw[:4] + bytes((5,)) + raw[5:])) == "version"
     assert reason_of(reencode(raw[:5] + bytes((9,)) + raw[6:])) == "kind"
     assert reason_of(reencode(raw[:6] + bytes((2,)) + raw[7:])) == "side"
     assert reason_of(reencode(raw[:7] + bytes((0,)) + raw[8:])) == "dof"
@@ -298,12 +300,13 @@ def tamper_state(msg: StateMsg, **kw: object) -> bytes:
         dq=msg.dq,
         mode=msg.mode,
         hold=msg.hold,
+        energy=msg.energy or (0.0,) * len(msg.q),
     )
     f.update(kw)
     q, dq = f["q"], f["dq"]
     assert isinstance(q, tuple) and isinstance(dq, tuple)
     head = struct.pack(
-        f"<4sBBBBQQddBB{2 * len(q)}d",
+        f"<4sBBBBQQddBB{3 * len(q)}d",
         b"TLOP",
         wire.VERSION,
         STATE,
@@ -317,6 +320,7 @@ def tamper_state(msg: StateMsg, **kw: object) -> bytes:
         f["hold"],
         *q,
         *dq,
+        *f["energy"],  # type: ignore[misc]
     )
     return head + INSECURE.tag(head)
 
@@ -336,6 +340,9 @@ BAD_STATE_FIELDS = [
     ({"epoch": 0}, "epoch"),
     ({"mode": 4}, "mode"),
     ({"hold": 16}, "mode"),
+    ({"energy": (math.nan, 0.0)}, "nonfinite"),
+    ({"energy": (-1.0, 0.0)}, "magnitude"),
+    ({"energy": (0.0, 2e12)}, "magnitude"),
 ]
 
 
@@ -572,3 +579,12 @@ def test_fuzz_mac_path_10k(request: pytest.FixtureRequest) -> None:
         assert again == data
 
     run()
+
+
+def test_the_energy_in_round_trips_and_zeros_are_none() -> None:
+    """Version 4 carries the passivity layer's energy in (one per joint); all zeros decode as ()."""
+    msg = make_state(2, energy=(1.5, 0.25))
+    assert decode(encode_state(msg)) == msg and decode(encode_state(msg)).energy == (1.5, 0.25)
+    assert decode(encode_state(make_state(2, energy=(0.0, 0.0)))).energy == ()
+    with pytest.raises(ValueError, match="dof"):
+        encode_state(make_state(2, energy=(1.0,)))

@@ -30,11 +30,11 @@ from teleop.shared.core.kernel_engine import disturbance_array, operator_array, 
 from teleop.shared.core.operator_input import ExternalOperator
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import StepResult
-from teleop.shared.core.trace import Schema, local_schema, remote_schema
+from teleop.shared.core.trace import Schema, column_of, local_schema, remote_schema
 from teleop.shared.model import kernel
 from teleop.shared.model.chain import JointVec
 from teleop.shared.protocol.link import EPOCH_MEMORY
-from teleop.shared.protocol.wire import StateMsg
+from teleop.shared.protocol.wire import MAX_ENERGY, StateMsg
 from teleop.shared.side import Side
 
 INBOX_ROWS = 64  # states one tick books at most; more in one tick are taken over several calls
@@ -71,12 +71,13 @@ class CompiledStation:
             self._params[i, : len(r)] = r
         self._op = self._params[kernel.K_OP]
         self._target_at = kernel.O_HEAD + 2 * n  # an external operator's set-point, in the operator row
-        self._st = np.zeros(kernel.V_HEAD + 3 * n + 1)
+        self._st = np.zeros(kernel.state_width(n))
         self._work = np.zeros(kernel.station_work_width(n))
         cap = int(arrays["coupling"][kernel.E_MAX_SAMPLES]) + 2
         self._rings = np.zeros((cap, n + 3))
-        self._inbox = np.zeros((INBOX_ROWS, kernel.I_HEAD + 2 * n))
+        self._inbox = np.zeros((INBOX_ROWS, kernel.I_HEAD + 3 * n))
         self._rows = np.zeros((1, sum(width for _, width in self.schema)))
+        self._energy_at = column_of(self.schema, "E_in_" + side[0]) if scenario.passivity.enabled else None
         self._io = np.zeros(kernel.IO_HEAD + 4 * n + 2)
         self.plant = plant
         if (plant is None) != (arrays["coupling"][kernel.E_WALL] != kernel.PLANT_EXTERNAL):
@@ -128,8 +129,10 @@ class CompiledStation:
         accepted_at = tuple((index[i], inbox[index[i]].t_release) for i, ok in enumerate(booked) if ok)
         row = tuple(self._rows[0].tolist())
         io = self._io
-        sample = (self.seq + 1, t, row[1 : 1 + n], row[1 + n : 1 + 2 * n], int(io[kernel.IO_MODE]),
-                  int(io[kernel.IO_HOLD]))  # fmt: skip
+        sample: tuple[Any, ...] = (self.seq + 1, t, row[1 : 1 + n], row[1 + n : 1 + 2 * n], int(io[kernel.IO_MODE]),
+                                   int(io[kernel.IO_HOLD]))  # fmt: skip
+        if self._energy_at is not None:  # the passivity layer's energy in, in every state sent
+            sample += (tuple(min(max(0.0, v), MAX_ENERGY) for v in row[self._energy_at : self._energy_at + n]),)
         self.seq += 1
         outbox, delays = send_through(self.egress, t, self.dt, self.side_code, self.epoch, sample)
         return StepResult(outbox, delays, row, accepted_at)
@@ -151,7 +154,7 @@ class CompiledStation:
             if len(index) == INBOX_ROWS:  # a burst beyond the array: the newest are booked, in order
                 break
             rows[len(index), 1:] = (self._session_of(msg.epoch), msg.seq, msg.t_sample, msg.t_release, msg.mode,
-                                    msg.hold, *msg.q, *msg.dq)  # fmt: skip
+                                    msg.hold, *msg.q, *msg.dq, *(msg.energy or (0.0,) * n))  # fmt: skip
             index.append(i)
         return len(index), index
 

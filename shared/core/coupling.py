@@ -431,18 +431,19 @@ class PeerCoupling:
 
 
 def send_through(egress: DelayLine, t: float, dt: float, side: int, epoch: int,
-                 sample: tuple[int, float, JointVec, JointVec, int, int]) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:  # fmt: skip
-    """Push a station's ``sample`` ``(seq, t_sample, q, dq, mode, hold)`` taken at t (s) into its egress
-    line; return ``(the states released now, the delay (s) the channel drew for each)``. A state leaves
-    at the tick (of dt s) nearest its release, half a period early at most, stamped ``t_release = t``:
-    emulated delays are quantised to the tick."""
+                 sample: tuple[Any, ...]) -> tuple[tuple[StateMsg, ...], tuple[float, ...]]:  # fmt: skip
+    """Push a station's ``sample`` ``(seq, t_sample, q, dq, mode, hold)`` taken at t (s), or with the
+    passivity layer's energy in as a seventh, into its egress line; return ``(the states released now,
+    the delay (s) the channel drew for each)``. A state leaves at the tick (of dt s) nearest its
+    release, half a period early at most, stamped ``t_release = t``: emulated delays are quantised to
+    the tick."""
     egress.push(t, sample)
     released = egress.pop_ready(t + 0.5 * dt)
     if not released:
         return (), ()
     msgs = tuple(
-        make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s, mode, hold_s)
-        for seq, t_sample, q_s, dq_s, mode, hold_s in (r.message for r in released)
+        make_state(side, epoch, seq, t_sample, max(t, t_sample), q_s, dq_s, mode, hold_s, *energy)
+        for seq, t_sample, q_s, dq_s, mode, hold_s, *energy in (r.message for r in released)
     )
     return msgs, tuple(r.applied_delay for r in released)
 

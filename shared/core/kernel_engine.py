@@ -22,6 +22,7 @@ import numpy as np
 from teleop.shared.core.coupling import coupling_from_scenario
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import pack_torque_path
+from teleop.shared.core.trace import column_of, flat_width, local_schema, remote_schema
 from teleop.shared.model import kernel
 from teleop.shared.model.laws import law_gains
 from teleop.shared.protocol.channel import DelayLine
@@ -177,7 +178,7 @@ def side_arrays(scenario: Scenario, side: str, *, dt: float | None = None) -> di
     hold_law, safety_arr, tau_prev = pack_torque_path(coupling, params, dt)
     peer = scenario.side("remote" if side == "local" else "local")
     derivative, rate = coupling.derivative, coupling.rate
-    cp = np.zeros(kernel.E_HEAD + 8 * n)
+    cp = np.zeros(kernel.E_HEAD + 8 * n + kernel.PS_WIDTH)
     cp[: kernel.E_HEAD] = [
         cpar.link_timeout, cpar.rearm_after, cpar.ramp_time, derivative._span, derivative.tau_s,
         1.0 if cpar.peer_velocity == "sent" else 0.0, cpar.startup_tolerance, cpar.max_ramp_stretch,
@@ -188,8 +189,13 @@ def side_arrays(scenario: Scenario, side: str, *, dt: float | None = None) -> di
         _PLANT_KIND[scenario.remote.physics] if side == "remote" else kernel.PLANT_MODEL,
         (4.0 if side == "local" else 2.0) + 8 * n,
     ]  # fmt: skip
-    cp[kernel.E_HEAD :] = [*cpar.velocity_limit, *safety.q_min, *safety.q_max, *peer.q0, *peer.dq0, *tau_prev,
-                           *params.q0, *params.dq0]  # fmt: skip
+    cp[kernel.E_HEAD : kernel.E_HEAD + 8 * n] = [*cpar.velocity_limit, *safety.q_min, *safety.q_max, *peer.q0,
+                                                 *peer.dq0, *tau_prev, *params.q0, *params.dq0]  # fmt: skip
+    pc = scenario.passivity
+    peer_schema = remote_schema(n) if side == "local" else local_schema(n)
+    cp[kernel.passivity_at(n) :] = [1.0 if pc.enabled else 0.0, pc.alpha_max, pc.velocity_floor,
+                                    1.0 if pc.per_joint else 0.0, pc.drift_compensation, dt,
+                                    column_of(peer_schema, "E_in_" + ("r" if side == "local" else "l"))]  # fmt: skip
     return {
         "plant": kernel.pack_plant(params.arm),
         "gains": law_gains(scenario.make_law(side)),
@@ -243,9 +249,9 @@ class _Packed(NamedTuple):
 def _packed(scenario: Scenario, duration: float | None) -> _Packed:
     steps, n = int(round((duration if duration is not None else scenario.duration) / scenario.dt)), scenario.dof
     to_local, to_remote = _schedules(scenario, steps)
-    rows_l, rows_r = np.zeros((steps, 9 * n + 4)), np.zeros((steps, 8 * n + 6))
+    rows_l, rows_r = np.zeros((steps, flat_width(local_schema(n)))), np.zeros((steps, flat_width(remote_schema(n))))
     sides = [side_arrays(scenario, s) for s in SIDES]
-    return _Packed(steps, to_local, to_remote, sides, rows_l, rows_r, np.zeros((2, kernel.V_HEAD + 3 * n + 1)))
+    return _Packed(steps, to_local, to_remote, sides, rows_l, rows_r, np.zeros((2, kernel.state_width(n))))
 
 
 def _finish(p: _Packed, start: float) -> EngineRun:

@@ -176,6 +176,24 @@ class WallParams:
 
 
 @dataclass(frozen=True, slots=True)
+class PassivityParams:
+    """The time-domain passivity layer around the law (``[passivity]``; docs/PASSIVITY.md): per side an
+    observer of the energy the coupling creates and a damping that dissipates it, the energy in carried
+    in every state packet."""
+
+    enabled: bool = field_spec(False, help="run the layer (off: the law alone, as before)")
+    alpha_max: float = field_spec(5000.0, unit="N m s/rad", gt=0.0, help="the largest damping the controller adds")
+    velocity_floor: float = field_spec(1e-3, unit="rad/s", gt=0.0, help="the speed below which alpha = -W / (dt "
+                                       "v_floor^2): no inf at rest")  # fmt: skip
+    per_joint: bool = field_spec(True, help="one observer per joint (false: one for the whole arm)")
+    drift_compensation: float = field_spec(0.0, unit="N m/rad", ge=0.0, help="stiffness of the spring on e added "
+                                           "while the observer has a surplus (0: off)")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+@dataclass(frozen=True, slots=True)
 class _Link:
     """One link of an inline arm (``links = [{length =, mass =, com =, inertia =}, ...]``, base to tip)."""
 
@@ -357,6 +375,7 @@ class Scenario:
     disturbance: DisturbanceParams = field_spec(DisturbanceParams(), help="w(t), w0(t), pulses")
     operator: OperatorParams = field_spec(OperatorParams(), help="the simulated human on the local arm")
     wall: WallParams | None = field_spec(None, help="the wall the remote end effector meets (none when absent)")
+    passivity: PassivityParams = field_spec(PassivityParams(), help="the energy guard around the law (TDPA)")
     channel: Mapping[str, Any] = field_spec(default_factory=dict, parse=_sub_tables(DIRECTIONS), help="[channel."
         "<direction>]: delay, jitter, loss (teleop.shared.protocol.channel)")  # fmt: skip
     station: Mapping[str, Any] = field_spec(default_factory=dict, parse=_any_table, help="[station]: the "

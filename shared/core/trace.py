@@ -198,10 +198,32 @@ def load_merged(path: str | os.PathLike[str]) -> Trace:
     return run if isinstance(run, dict) else merge_views(*run)
 
 
+def column_of(schema: Schema, name: str) -> int:
+    """The first column of ``name`` in a row of ``schema``."""
+    col = 0
+    for key, width in schema:
+        if key == name:
+            return col
+        col += width
+    raise KeyError(name)
+
+
+PASSIVITY_COLUMNS = ("W", "alpha_pc", "E_in", "E_out", "E_diss")
+"""The passivity layer's columns at the end of each station's row (``<name>_l`` / ``<name>_r``, n wide:
+per joint, or the arm's in the first with ``per_joint = false``; zeros with the layer off): the
+observer W (J), the damping it adds (N m s/rad), the energy in, out and dissipated (J)."""
+
+
+def passivity_schema(side: str, n: int) -> Schema:
+    """The passivity layer's columns of ``side``'s ("l" or "r") row."""
+    return tuple((f"{name}_{side}", n) for name in PASSIVITY_COLUMNS)
+
+
 def local_schema(n: int) -> Schema:
     """The local trace row for an arm of n joints: joint-vector columns are n wide (names fixed)."""
     joints = ("q_l", "dq_l", "e_l", "tau_l", "tau_h", "w_l", "s_l", "q_r_seen")
-    return (("t", 1), *((name, n) for name in joints), ("delay_l", 1), ("mode_l", 1), ("alpha_l", 1), ("setpoint", n))
+    return (("t", 1), *((name, n) for name in joints), ("delay_l", 1), ("mode_l", 1), ("alpha_l", 1), ("setpoint", n),
+            *passivity_schema("l", n))  # fmt: skip
 
 
 LOCAL_SCHEMA: Schema = local_schema(2)
@@ -213,7 +235,8 @@ def remote_schema(n: int) -> Schema:
     (the wall's force, world frame) 2 wide (names fixed)."""
     head = tuple((name, n) for name in ("q_r", "dq_r", "e_r", "tau_r", "tau_e"))
     tail = tuple((name, n) for name in ("w_r", "s_r", "q_l_seen"))
-    return (("t", 1), *head, ("f_contact", 2), *tail, ("delay_r", 1), ("mode_r", 1), ("alpha_r", 1))
+    return (("t", 1), *head, ("f_contact", 2), *tail, ("delay_r", 1), ("mode_r", 1), ("alpha_r", 1),
+            *passivity_schema("r", n))  # fmt: skip
 
 
 REMOTE_SCHEMA: Schema = remote_schema(2)

@@ -1,24 +1,26 @@
 # Over 600 lines on purpose: the layout, its MAC and the keys it is checked under are one contract; split, it is spelled twice.
-"""The wire message (version 3): a fixed little-endian ``struct`` layout with a MAC trailer.
+"""The wire message (version 4): a fixed little-endian ``struct`` layout with a MAC trailer.
 
 Layout (all little-endian, no padding)::
 
     offset size  field
     0      4     magic      b"TLOP"
-    4      1     version    u8, = VERSION (3); a message of another version is refused ("version")
+    4      1     version    u8, = VERSION (4); a message of another version is refused ("version")
     5      1     kind       u8, STATE=1, PING=2, PONG=3, HELLO=4
     6      1     side       u8, LOCAL=0, REMOTE=1 (the sender)
     7      1     dof        u8, 1..7 for STATE and HELLO, 0 for PING/PONG
     8      8     epoch      u64, random per sender process (new_epoch()), nonzero
     16     8     seq        u64, per-epoch sequence number (STATE, PING: the sender's; PONG: echoed;
                             HELLO: the sender's wall clock at sending [us], strictly increasing)
-    STATE (total 58 + 16 * dof bytes; 90 for two joints):
+    STATE (total 58 + 24 * dof bytes; 106 for two joints):
     24     8     t_sample   f64, sender clock when q/dq were sampled [s]
     32     8     t_release  f64, sender clock when the message left the sender [s]
     40     1     mode       u8, the sender's coupling mode (0 waiting, 1 ramping, 2 coupled, 3 holding)
     41     1     hold       u8, why the sender holds (0: it does not; codes in teleop.shared.core.coupling)
     42     8*dof q          f64 joint positions [rad]
     ..     8*dof dq         f64 joint velocities [rad/s]
+    ..     8*dof energy     f64 the sender's passivity layer's energy in per channel [J], in [0, 1e12]
+                            (docs/PASSIVITY.md; all 0: the layer off, or nothing booked yet)
     PING / PONG (total 64 bytes), NTP-style clock sync, 0.0 where not yet known:
     24     8     t0         f64, asker's send time, asker's clock [s]
     32     8     t1         f64, answerer's receive time, its clock [s]
@@ -60,7 +62,7 @@ from typing import Any, Final, NoReturn
 from teleop.shared.side import Side
 
 MAGIC: Final = b"TLOP"
-VERSION: Final = 3  # 3: the per-run key, HELLO seq = wall-clock us (2: one key for every run)
+VERSION: Final = 4  # 4: the energy in of the passivity layer in STATE (3: the per-run key; 2: one key for every run)
 
 STATE: Final = 1
 PING: Final = 2
@@ -76,6 +78,7 @@ MIN_DOF: Final = 1
 MAX_DOF: Final = 7
 MAX_ABS_Q: Final = 100.0  # rad
 MAX_ABS_DQ: Final = 1000.0  # rad/s
+MAX_ENERGY: Final = 1e12  # J
 MAX_TIME_S: Final = 1e9  # s
 MAX_MODE: Final = 3  # coupling modes 0..3 (teleop.shared.core.coupling)
 MAX_HOLD: Final = 15  # hold-reason codes 0..15 (0: none)
@@ -95,8 +98,8 @@ FLAG_ORIGIN: Final = 2
 
 
 def state_size(dof: int) -> int:
-    """Encoded size of a STATE message with ``dof`` joints [bytes]: 58 + 16 * dof."""
-    return HEADER_SIZE + 16 + 2 + 16 * dof + MAC_SIZE
+    """Encoded size of a STATE message with ``dof`` joints [bytes]: 58 + 24 * dof."""
+    return HEADER_SIZE + 16 + 2 + 24 * dof + MAC_SIZE
 
 
 # -- authentication ---------------------------------------------------------------------------
@@ -242,6 +245,7 @@ class StateMsg:
     dq: tuple[float, ...]  # joint velocities [rad/s], |dq_i| <= 1000
     mode: int = 0  # the sender's coupling mode when it sampled (0-3, teleop.shared.core.coupling)
     hold: int = 0  # why the sender holds (a hold-reason code, 0: it does not)
+    energy: tuple[float, ...] = ()  # the passivity layer's energy in per channel [J], () for all zeros
 
     @property
     def dof(self) -> int:
@@ -352,7 +356,16 @@ def _state_fine(m: StateMsg) -> bool:
     """The fast check: every value in range (False for a NaN); ``struct`` checks the integers' widths."""
     return (0.0 <= m.t_sample <= m.t_release <= MAX_TIME_S and len(m.dq) == len(m.q) and m.side in SIDES
             and m.epoch > 0 and 0 <= m.mode <= MAX_MODE and 0 <= m.hold <= MAX_HOLD
-            and _bad_float(m.q, MAX_ABS_Q) is None and _bad_float(m.dq, MAX_ABS_DQ) is None)  # fmt: skip
+            and _bad_float(m.q, MAX_ABS_Q) is None and _bad_float(m.dq, MAX_ABS_DQ) is None
+            and (not m.energy or (len(m.energy) == len(m.q) and _bad_energy(m.energy) is None)))  # fmt: skip
+
+
+def _bad_energy(values: tuple[float, ...]) -> str | None:
+    """Reason code if an energy is non-finite, negative or above MAX_ENERGY, else None."""
+    for x in values:
+        if not 0.0 <= x <= MAX_ENERGY:
+            return "nonfinite" if not math.isfinite(x) else "magnitude"
+    return None
 
 
 def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
@@ -376,6 +389,10 @@ def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
         return r, f"q {msg.q!r} not finite within +-{MAX_ABS_Q:g} rad"
     if r := _bad_float(msg.dq, MAX_ABS_DQ):
         return r, f"dq {msg.dq!r} not finite within +-{MAX_ABS_DQ:g} rad/s"
+    if msg.energy and len(msg.energy) != dof:
+        return "dof", f"len(energy) {len(msg.energy)} != len(q) {dof}"
+    if msg.energy and (r := _bad_energy(msg.energy)):
+        return r, f"energy {msg.energy!r} not finite within [0, {MAX_ENERGY:g}] J"
     return None
 
 
@@ -417,8 +434,9 @@ def _hello_problem(msg: HelloMsg) -> tuple[str, str] | None:
 
 # Precompiled layouts (everything but the MAC). Decoders unpack the part after the 8 fixed
 # header bytes (epoch, seq, ...), the first 8 bytes being read by indexing.
-_STATE_ENC: Final = {n: struct.Struct(f"<4sBBBBQQddBB{2 * n}d") for n in range(1, MAX_DOF + 1)}
-_STATE_DEC: Final = {n: struct.Struct(f"<QQddBB{2 * n}d") for n in range(1, MAX_DOF + 1)}
+_STATE_ENC: Final = {n: struct.Struct(f"<4sBBBBQQddBB{3 * n}d") for n in range(1, MAX_DOF + 1)}
+_STATE_DEC: Final = {n: struct.Struct(f"<QQddBB{3 * n}d") for n in range(1, MAX_DOF + 1)}
+_NO_ENERGY: Final = {n: (0.0,) * n for n in range(1, MAX_DOF + 1)}
 _STATE_LEN: Final = {n: state_size(n) for n in range(1, MAX_DOF + 1)}
 _CLOCK_ENC: Final = struct.Struct("<4sBBBBQQ3d")
 _CLOCK_DEC: Final = struct.Struct("<QQ3d")
@@ -431,18 +449,19 @@ _ZERO8: Final = bytes(8)
 
 
 def encode_state(msg: StateMsg, auth: Authenticator = INSECURE) -> bytes:
-    """Encode a STATE message: ``58 + 16 * dof`` bytes, tagged by ``auth``.
+    """Encode a STATE message: ``58 + 24 * dof`` bytes, tagged by ``auth`` (``energy`` () as zeros).
 
     Raises:
         ValueError: a field is out of range (side, epoch, seq, dof, non-finite or too large
-            values, times outside ``[0, 1e9]`` s, ``t_release < t_sample``, mode, hold) or of a
-            wrong type.
+            values, times outside ``[0, 1e9]`` s, ``t_release < t_sample``, mode, hold, an energy
+            not in ``[0, 1e12]`` J or not one per joint) or of a wrong type.
     """
     try:
         s = _STATE_ENC.get(len(msg.q))
         if s is not None and _state_fine(msg):
             head = s.pack(MAGIC, VERSION, STATE, msg.side, len(msg.q), msg.epoch, msg.seq,
-                          msg.t_sample, msg.t_release, msg.mode, msg.hold, *msg.q, *msg.dq)  # fmt: skip
+                          msg.t_sample, msg.t_release, msg.mode, msg.hold, *msg.q, *msg.dq,
+                          *(msg.energy or _NO_ENERGY[len(msg.q)]))  # fmt: skip
             return head + auth.tag(head)
     except (TypeError, AttributeError, struct.error):
         pass
@@ -556,10 +575,11 @@ _S_SET = tuple(StateMsg.__dict__[f].__set__ for f in StateMsg.__slots__)
 
 
 def make_state(side: int, epoch: int, seq: int, t_sample: float, t_release: float,
-               q: tuple[float, ...], dq: tuple[float, ...], mode: int = 0, hold: int = 0) -> StateMsg:  # fmt: skip
+               q: tuple[float, ...], dq: tuple[float, ...], mode: int = 0, hold: int = 0,
+               energy: tuple[float, ...] = ()) -> StateMsg:  # fmt: skip
     """A :class:`StateMsg` built without the dataclass ``__init__`` (~0.4 us instead of ~1.2 us),
     for the decoder and trusted in-process producers (:func:`encode_state` still validates it)."""
-    s0, s1, s2, s3, s4, s5, s6, s7, s8 = _S_SET
+    s0, s1, s2, s3, s4, s5, s6, s7, s8, s9 = _S_SET
     m: StateMsg = _new(StateMsg)
     s0(m, side)
     s1(m, epoch)
@@ -570,6 +590,7 @@ def make_state(side: int, epoch: int, seq: int, t_sample: float, t_release: floa
     s6(m, dq)
     s7(m, mode)
     s8(m, hold)
+    s9(m, energy)
     return m
 
 
@@ -618,7 +639,9 @@ def decode_screened(data: bytes) -> StateMsg | ClockMsg | HelloMsg:
     msg: StateMsg | ClockMsg
     if kind == STATE:
         vals = _STATE_DEC[dof].unpack_from(data, 8)
-        msg = make_state(side, vals[0], vals[1], vals[2], vals[3], vals[6 : 6 + dof], vals[6 + dof :], vals[4], vals[5])
+        energy = vals[6 + 2 * dof :]
+        msg = make_state(side, vals[0], vals[1], vals[2], vals[3], vals[6 : 6 + dof], vals[6 + dof : 6 + 2 * dof],
+                         vals[4], vals[5], energy if any(energy) else ())  # fmt: skip
         if _state_fine(msg):
             return msg
         problem = _state_problem(msg)

@@ -160,7 +160,9 @@ class TickWork:
             for m, d in zip(record.outbox, record.configured_delays, strict=True):
                 released = max(now, m.t_sample)
                 if auth is not None:
-                    state = make_state(m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold)
+                    state = make_state(
+                        m.side, m.epoch, m.seq, m.t_sample, released, m.q, m.dq, m.mode, m.hold, m.energy
+                    )
                     publish(encode_state(state, auth))
                 self.delay_error.add(((released - m.t_sample) - d) * 1e6)  # applied - configured
         if k % self.settings.trace_decimation == 0:

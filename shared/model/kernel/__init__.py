@@ -1,6 +1,6 @@
 """The compiled kernel: chain dynamics, the control laws, the wall and the station's state machine on
 packed float64 arrays, one module for each (:mod:`.dynamics`, :mod:`.laws`, :mod:`.contact`,
-:mod:`.station`; the simulator's runs in :mod:`.engine`, the ``pack_*`` functions in :mod:`.packing`,
+:mod:`.station`, the passivity layer in :mod:`.passivity`; the simulator's runs in :mod:`.engine`, the ``pack_*`` functions in :mod:`.packing`,
 warming and the AOT build in :mod:`.warming`, how it runs in :mod:`._build`). This package re-exports
 them: callers write ``kernel.NAME``.
 
@@ -40,6 +40,7 @@ from teleop.shared.model.kernel.laws import _clamp, _regularised_power, _signed_
 from teleop.shared.model.kernel.layout import *
 from teleop.shared.model.kernel.link import *
 from teleop.shared.model.kernel.packing import *
+from teleop.shared.model.kernel.passivity import *
 from teleop.shared.model.kernel.station import *
 from teleop.shared.model.kernel.step import *
 from teleop.shared.model.kernel.warming import *

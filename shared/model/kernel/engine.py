@@ -34,8 +34,8 @@ def run_scenario(steps: int, dt: float, plants: np.ndarray, gains: np.ndarray, h
     rows zero-padded to the longer side's length). ``to_local`` / ``to_remote`` (M, 2) int64:
     each state the peer's egress line releases, ``(sender tick, release tick)``, in release order
     (the DelayLine's schedule; received one tick later). Writes the trace rows ``rows_l``
-    (steps, 9 n + 4) and ``rows_r`` (steps, 8 n + 6) and each side's final state into ``states``
-    (2, V_HEAD + 3 n + 1).
+    (steps, 14 n + 4) and ``rows_r`` (steps, 13 n + 6) and each side's final state into ``states``
+    (2, ``state_width(n)``).
     """
     n = int(plants[0, P_N])
     cap = 0

@@ -50,6 +50,7 @@ from teleop.shared.model.kernel.layout import (
     V_WINDOW,
     WINDOW_WORDS,
 )
+from teleop.shared.model.kernel.passivity import PS_ON, PS_PEER_COL, _energy_received, _reset_peer_energy, passivity_at
 
 
 @_jit
@@ -193,10 +194,11 @@ def _offer(st: np.ndarray, t: float, session: float, seq: float) -> bool:
 @_jit
 def _receive_msg(st: np.ndarray, cp: np.ndarray, n: int, t: float, session: float, seq: float, t_sample: float,
                  t_release: float, mq: np.ndarray, mdq: np.ndarray, mode: float, hold: float, dts: np.ndarray,
-                 dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray, one: np.ndarray) -> bool:  # fmt: skip
+                 dqs: np.ndarray, rts: np.ndarray, rvs: np.ndarray, one: np.ndarray, energy: np.ndarray) -> bool:  # fmt: skip
     """PeerCoupling.receive of one state received at t (s): ``mq``, ``mdq`` its joints (n, rad and
-    rad/s), ``mode`` and ``hold`` its coupling mode and hold code. True when the link took it as the
-    newest (only such a sample may be timed)."""
+    rad/s), ``mode`` and ``hold`` its coupling mode and hold code, ``energy`` its passivity layer's
+    energy in (n, J; read only with the layer on). True when the link took it as the newest (only such
+    a sample may be timed)."""
     h = V_HEAD
     if st[V_MODE] != RAMPING and st[V_MODE] != COUPLED:  # _plausible
         if st[V_REFUSING] != 0.0:
@@ -219,8 +221,13 @@ def _receive_msg(st: np.ndarray, cp: np.ndarray, n: int, t: float, session: floa
         else:
             st[V_IMPLAUSIBLE] += 1.0
             return False
+    layer = cp[passivity_at(n) + PS_ON] != 0.0
+    if layer and session > st[V_SESSION] and st[V_SESSION] > 0.0:
+        _reset_peer_energy(st, n)  # a new epoch of the peer: its energies (and what it was sent) start at 0
     if not _offer(st, t, session, seq):
         return False
+    if layer:
+        _energy_received(st, n, energy)
     st[V_TOP] = seq
     st[V_NEWEST_TS] = t_sample
     st[V_NEWEST_T] = t
@@ -256,6 +263,7 @@ def _receive(st: np.ndarray, cp: np.ndarray, n: int, t: float, dt: float, src: i
     t_sample = src * dt
     t_pop = pop * dt
     t_release = t_sample if t_sample > t_pop else t_pop  # max(t, t_sample)
+    col = int(cp[passivity_at(n) + PS_PEER_COL])  # the peer's E_in in its row: what its packet carries
     _receive_msg(st, cp, n, t, 1.0, src + 1.0, t_sample, t_release, peer_rows[src, 1 : 1 + n],
                  peer_rows[src, 1 + n : 1 + 2 * n], peer_rows[src, int(cp[E_MODE_COL])], peer_hold[src], dts, dqs,
-                 rts, rvs, one)  # fmt: skip
+                 rts, rvs, one, peer_rows[src, col : col + n])  # fmt: skip

@@ -10,7 +10,7 @@ import numpy as np
 from teleop.shared.model.kernel._build import _jit
 from teleop.shared.model.kernel.contact import C_FX, C_FY, C_HEAD, _wall_step, _wall_ws
 from teleop.shared.model.kernel.dynamics import FD_WS_EXTRA, _plant_step
-from teleop.shared.model.kernel.laws import _coupled, _coupled_ws, _finite
+from teleop.shared.model.kernel.laws import _coupled, _finite
 from teleop.shared.model.kernel.layout import (
     COUPLED,
     D_ON_LOCAL,
@@ -85,6 +85,7 @@ from teleop.shared.model.kernel.layout import (
     WAITING,
 )
 from teleop.shared.model.kernel.link import _receive
+from teleop.shared.model.kernel.passivity import PS_ON, _passivity, _passivity_row, passivity_at, passivity_ws
 
 # -- the station ---------------------------------------------------------------------------
 # The arrays are packed by teleop.shared.core.kernel_engine, which says what each mirrors.
@@ -293,6 +294,8 @@ def _station_forces(t: float, n: int, side: int, st: np.ndarray, cp: np.ndarray,
     _coupled(gains, hold, safety, xc, alpha, cout, scratch)
     if cout[3 * n + 2] != 0.0:
         _fault(st)
+    if cp[passivity_at(n) + PS_ON] != 0.0:  # the passivity layer (issue 27): the observer, the damping
+        _passivity(st, cp, gains, safety, n, xc, cout, scratch)
     for i in range(n):
         extra[i] = 0.0
         target[i] = math.nan
@@ -400,6 +403,7 @@ def _station_row(k: int, t: float, n: int, side: int, st: np.ndarray, cp: np.nda
     rows[k, j] = st[V_PEER_DELAY]
     rows[k, j + 1] = st[V_MODE]
     rows[k, j + 2] = cout[3 * n + 1]
+    _passivity_row(st, n, rows, k, j + 3 + (n if side == 0 else 0))  # then W, alpha, E_in, E_out, E_diss
 
 
 @_jit
@@ -411,7 +415,7 @@ def _hold_code(st: np.ndarray) -> float:
 @_jit
 def _ws_width(n: int) -> int:
     """A side's work row: ``[one, q, dq, extra, w, net, target]`` (1 + 6 n), then the stages' scratch."""
-    return 1 + 6 * n + max(_wall_ws(n), _coupled_ws(n), n * n + (FD_WS_EXTRA + 1) * n)
+    return 1 + 6 * n + max(_wall_ws(n), passivity_ws(n), n * n + (FD_WS_EXTRA + 1) * n)
 
 
 @_jit

@@ -16,10 +16,11 @@ Arrays (float64; the caller's thread owns them all):
 
 * ``params`` (:data:`K_ROWS`, width): the plant, gains, hold, safety, coupling, wall, disturbance
   and operator rows (zero-padded), as :mod:`teleop.shared.core.kernel_engine` packs them;
-* ``st`` (:data:`~.layout.V_HEAD` + 3 n + 1): the station's state; ``work``
+* ``st`` (:func:`~.passivity.state_width`): the station's state; ``work``
   (:func:`station_work_width`): ``[xp (6 n), xc (6 n), cout (3 n + 3), c, ws]``; ``rings`` (cap, n + 3);
-* ``inbox`` (m, :data:`I_HEAD` + 2 n): one received state a row, ``[accepted (out), session, seq,
-  t_sample, t_release, mode, hold, q (n), dq (n)]``;
+* ``inbox`` (m, :data:`I_HEAD` + 3 n): one received state a row, ``[accepted (out), session, seq,
+  t_sample, t_release, mode, hold, q (n), dq (n), energy in (n)]`` (the last read with the passivity
+  layer on, :mod:`.passivity`);
 * ``rows`` (r + 1 or more, the schema's width): the trace row goes to ``rows[r]``;
 * ``io`` (:data:`IO_HEAD` + 4 n + 2): out, the hold code to send, the mode, the steps run, the
   number accepted; for an external plant, in ``[q (n), dq (n), f_contact (2), tau_e (n)]`` and out
@@ -58,7 +59,7 @@ from teleop.shared.model.kernel.station import (
 K_PLANT, K_GAINS, K_HOLD, K_SAFETY, K_COUPLING, K_WALL, K_DIST, K_OP, K_ROWS = range(9)
 """The rows of :func:`station_step`'s ``params``."""
 I_ACCEPTED, I_SESSION, I_SEQ, I_T_SAMPLE, I_T_RELEASE, I_MODE, I_HOLD, I_HEAD = range(8)
-"""The columns of an inbox row, then q (n) and dq (n)."""
+"""The columns of an inbox row, then q (n), dq (n) and the energy in (n)."""
 IO_HOLD, IO_MODE, IO_STEPS, IO_ACCEPTED, IO_HEAD = range(5)
 """``io``: what the step reports, then an external plant's state in and torque out."""
 PHASE_START, PHASE_TICK, PHASE_BEGIN, PHASE_END, PHASE_CATCH_UP, PHASE_CATCH_UP_END, PHASE_STEPS, PHASE_FAULT = range(8)
@@ -158,7 +159,7 @@ def _station_step(t: float, dt: float, side: int, phase: int, params: np.ndarray
         row = inbox[m]
         ok = _receive_msg(st, cp, n, t, row[I_SESSION], row[I_SEQ], row[I_T_SAMPLE], row[I_T_RELEASE],
                           row[I_HEAD : I_HEAD + n], row[I_HEAD + n : I_HEAD + 2 * n], row[I_MODE], row[I_HOLD], dts,
-                          dqs, rts, rvs, ws[:1])  # fmt: skip
+                          dqs, rts, rvs, ws[:1], row[I_HEAD + 2 * n : I_HEAD + 3 * n])  # fmt: skip
         row[I_ACCEPTED] = 1.0 if ok else 0.0
         accepted += 1 if ok else 0
     io[IO_ACCEPTED] = accepted

@@ -16,7 +16,8 @@ from teleop.shared.model.kernel.contact import C_HEAD, W_HEAD, W_SUBSTEPS, wall_
 from teleop.shared.model.kernel.dynamics import P_N, plant_step
 from teleop.shared.model.kernel.engine import H_PLANT, H_ROWS, hybrid_tick, hybrid_work_width, run_scenario
 from teleop.shared.model.kernel.laws import G_HEAD, G_N, S_HEAD, coupled, law_torque, tick
-from teleop.shared.model.kernel.layout import E_HEAD, V_HEAD
+from teleop.shared.model.kernel.layout import E_HEAD
+from teleop.shared.model.kernel.passivity import PS_WIDTH, state_width
 from teleop.shared.model.kernel.step import IO_HEAD, K_PLANT, K_ROWS, PHASE_STEPS, station_step
 
 # -- warming the cache ---------------------------------------------------------------------
@@ -101,11 +102,11 @@ def warm(stream: TextIO | None = None) -> float:
 
 def _run_engine() -> None:
     n = 2
-    plants, rows = _zeros(2, 2 + 5 + n), _zeros(2, E_HEAD + 8 * n)
+    plants, rows = _zeros(2, 2 + 5 + n), _zeros(2, E_HEAD + 8 * n + PS_WIDTH)
     plants[:, P_N] = n
     none = np.zeros((1, 2), dtype=np.int64)
     run_scenario(0, 1e-3, plants, rows, rows, rows, rows, rows[0], rows[0], rows[0], none, none,
-                 _zeros(0, 9 * n + 4), _zeros(0, 8 * n + 6), _zeros(2, V_HEAD + 3 * n + 1))  # fmt: skip
+                 _zeros(0, 14 * n + 4), _zeros(0, 13 * n + 6), _zeros(2, state_width(n)))  # fmt: skip
 
 
 def warm_engine(stream: TextIO | None = None) -> float:
@@ -117,10 +118,10 @@ def warm_engine(stream: TextIO | None = None) -> float:
 
 def _run_hybrid() -> None:
     n = 2
-    params = _zeros(H_ROWS, E_HEAD + 8 * n)
+    params = _zeros(H_ROWS, E_HEAD + 8 * n + PS_WIDTH)
     params[H_PLANT : H_PLANT + 2, P_N] = n
-    hybrid_tick(0, 0, 1e-3, params, np.zeros((2, 2), dtype=np.int64), _zeros(1, 9 * n + 4), _zeros(1, 8 * n + 6),
-                _zeros(2, V_HEAD + 3 * n + 1), _zeros(2, 1), _zeros(2, hybrid_work_width(n)), _zeros(2, 4, n + 3),
+    hybrid_tick(0, 0, 1e-3, params, np.zeros((2, 2), dtype=np.int64), _zeros(1, 14 * n + 4), _zeros(1, 13 * n + 6),
+                _zeros(2, state_width(n)), _zeros(2, 1), _zeros(2, hybrid_work_width(n)), _zeros(2, 4, n + 3),
                 _zeros(4 * n + 2))  # fmt: skip
 
 
@@ -133,10 +134,10 @@ def warm_hybrid(stream: TextIO | None = None) -> float:
 
 def _run_step() -> None:
     n = 2
-    params = _zeros(K_ROWS, E_HEAD + 8 * n)
+    params = _zeros(K_ROWS, E_HEAD + 8 * n + PS_WIDTH)
     params[K_PLANT, P_N] = n
-    station_step(0.0, 1e-3, 0, PHASE_STEPS, params, _zeros(V_HEAD + 3 * n + 1), _zeros(1), _zeros(1, n + 3),
-                 _zeros(0, 8 + 2 * n), _zeros(1, 1), 0, _zeros(IO_HEAD + 4 * n + 2))  # fmt: skip
+    station_step(0.0, 1e-3, 0, PHASE_STEPS, params, _zeros(state_width(n)), _zeros(1), _zeros(1, n + 3),
+                 _zeros(0, 8 + 3 * n), _zeros(1, 1), 0, _zeros(IO_HEAD + 4 * n + 2))  # fmt: skip
 
 
 def warm_step(stream: TextIO | None = None) -> float:
