@@ -247,3 +247,20 @@ def test_pdd_k_p_400_the_limited_ticks_are_few_and_small(stiff_pdd: dict[str, An
     loc, rem, _ = stiff_pdd["on"]
     for tr, s in ((loc, "l"), (rem, "r")):
         assert generated(tr, s).max() <= 0.05, (s, generated(tr, s).max())
+
+
+# -- every engine runs the same layer -------------------------------------------------------------
+
+
+def test_the_layer_is_the_same_in_the_stations_and_kernel_engines() -> None:
+    """teleop-sim's stations engine (the daemons' compiled stations, states through the emulated
+    channel as StateMsg with their energy) and the kernel engine (the energy read from the peer's row)
+    give the same trace bit for bit with the layer on."""
+    from teleop.tools.sim import simulate
+    from test_kernel_engine import assert_same
+
+    sc = scenario("paper-pdd", "model", passivity=ON, **{"gains.pdd.k_p": 400.0})
+    stations, _ = simulate(sc, duration=3.0, engine="stations")
+    kern, _ = simulate(sc, duration=3.0, engine="kernel")
+    assert stations["E_in_l"][-1].sum() > 0.0
+    assert_same(stations, kern)

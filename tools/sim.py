@@ -208,6 +208,14 @@ def quality_lines(q: Mapping[str, Any]) -> list[str]:
         f"contact position error max_j |q_l - q_r|: mean {_vec([cpe['mean_rad']] if cpe else None)}, max {_vec([cpe['max_rad']] if cpe else None)} rad",
         f"force tracking RMS (tau_h - reflected tau_e) per joint: {_vec(ft.get('rms_Nm'))} N m",
     ]
+    if "passivity_diss_over_in" in q:
+        lines.append(
+            "passivity layer: duty " + ", ".join(f"{s} {q[f'passivity_duty_{s}']:.1%}" for s in ("l", "r")
+                                               if f"passivity_duty_{s}" in q)
+            + f"; E_diss / E_in {q['passivity_diss_over_in']}; largest energy generated max(-W, 0): "
+            + ", ".join(f"{s} {q[f'passivity_generated_max_J_{s}']:.3g} J" for s in ("l", "r")
+                        if f"passivity_generated_max_J_{s}" in q)
+        )  # fmt: skip
     for p in q.get("pulse_felt") or []:
         lines.append(
             f"torque felt from the pulse at {_vec(p['window_s'], 3)} s (peak change of tau_h): {_vec(p['peak_change_Nm'])} N m"

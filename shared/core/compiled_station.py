@@ -78,6 +78,7 @@ class CompiledStation:
         self._inbox = np.zeros((INBOX_ROWS, kernel.I_HEAD + 3 * n))
         self._rows = np.zeros((1, sum(width for _, width in self.schema)))
         self._energy_at = column_of(self.schema, "E_in_" + side[0]) if scenario.passivity.enabled else None
+        self._pc = [0.0, 0.0, 0.0]  # the layer's ticks, active ticks, min W (J)
         self._io = np.zeros(kernel.IO_HEAD + 4 * n + 2)
         self.plant = plant
         if (plant is None) != (arrays["coupling"][kernel.E_WALL] != kernel.PLANT_EXTERNAL):
@@ -132,10 +133,33 @@ class CompiledStation:
         sample: tuple[Any, ...] = (self.seq + 1, t, row[1 : 1 + n], row[1 + n : 1 + 2 * n], int(io[kernel.IO_MODE]),
                                    int(io[kernel.IO_HOLD]))  # fmt: skip
         if self._energy_at is not None:  # the passivity layer's energy in, in every state sent
+            self._watch_passivity(row)
             sample += (tuple(min(max(0.0, v), MAX_ENERGY) for v in row[self._energy_at : self._energy_at + n]),)
         self.seq += 1
         outbox, delays = send_through(self.egress, t, self.dt, self.side_code, self.epoch, sample)
         return StepResult(outbox, delays, row, accepted_at)
+
+    def _watch_passivity(self, row: tuple[float, ...]) -> None:
+        """The layer's run figures from this tick's row: ticks, ticks the controller was active, min W."""
+        n, at = self.dof, self._energy_at
+        assert at is not None
+        w, alpha = row[at - 2 * n : at - n], row[at - n : at]  # W, alpha_pc, then E_in (trace.PASSIVITY_COLUMNS)
+        self._pc[0] += 1
+        self._pc[1] += any(a > 0.0 for a in alpha)
+        self._pc[2] = min(self._pc[2], sum(min(v, 0.0) for v in w))
+
+    def passivity_stats(self) -> dict[str, Any] | None:
+        """The passivity layer's figures so far (None with it off): ticks, duty, the most negative W
+        summed over the channels (J), the energy in, out, dissipated and received (J, summed)."""
+        if self._energy_at is None:
+            return None
+        n, p0 = self.dof, kernel.passivity_state(self.dof)
+        total = {name: float(self._st[p0 + k * n : p0 + (k + 1) * n].sum()) for name, k in (
+            ("E_in_J", kernel.PV_E_IN), ("E_out_J", kernel.PV_E_OUT), ("E_diss_J", kernel.PV_E_DISS),
+            ("E_peer_J", kernel.PV_E_PEER))}  # fmt: skip
+        ticks, active, w_min = self._pc
+        return {"ticks": int(ticks), "duty": active / ticks if ticks else 0.0, "W_min_J": w_min,
+                "generated_max_J": max(0.0, -w_min), **total}  # fmt: skip
 
     def _call(self, t: float, phase: int, m: int) -> int:
         return int(kernel.station_step(t, self.dt, self._side, phase, self._params, self._st, self._work,
@@ -264,6 +288,7 @@ class CompiledStation:
             "peer_mode": None if peer_mode < 0 else CouplingMode(peer_mode).label,
             "peer_hold_reason": HOLD_NAMES.get(int(st[kernel.V_PEER_HOLD]), str(int(st[kernel.V_PEER_HOLD]))),
             "egress": self.egress.stats.as_dict(),
+            **({"passivity": pc} if (pc := self.passivity_stats()) is not None else {}),
         }
 
 

@@ -290,6 +290,29 @@ def mode_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
     return out
 
 
+def passivity_figures(trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """The passivity layer's figures (docs/PASSIVITY.md), when it ran (its columns not all zero): per
+    side the controller's duty (share of ticks it added damping), the largest energy generated
+    max(-W, 0) summed over the channels (J), the final energy in, out and dissipated (J, summed), and
+    the pair's E_diss / E_in (both sides summed). Empty without the layer."""
+    out: dict[str, Any] = {}
+    sides = [s for s in ("l", "r") if f"E_in_{s}" in trace and np.asarray(trace[f"E_in_{s}"]).any()]
+    if not sides:
+        return out
+    e_in = e_diss = 0.0
+    for s in sides:
+        alpha, w = np.asarray(trace[f"alpha_pc_{s}"]), np.asarray(trace[f"W_{s}"])
+        ins, diss = np.asarray(trace[f"E_in_{s}"])[-1].sum(), np.asarray(trace[f"E_diss_{s}"])[-1].sum()
+        out[f"passivity_duty_{s}"] = float(np.mean((alpha > 0.0).any(axis=1)))
+        out[f"passivity_generated_max_J_{s}"] = float(np.clip(-w, 0.0, None).sum(axis=1).max())
+        out[f"passivity_E_in_J_{s}"] = float(ins)
+        out[f"passivity_E_out_J_{s}"] = float(np.asarray(trace[f"E_out_{s}"])[-1].sum())
+        out[f"passivity_E_diss_J_{s}"] = float(diss)
+        e_in, e_diss = e_in + ins, e_diss + diss
+    out["passivity_diss_over_in"] = float(e_diss / e_in) if e_in > 0.0 else None
+    return out
+
+
 def quality(trace: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
     """Every figure of a run: chatter, transparency, settling, convergence (JSON-ready); ``joints``
     is n, the length of every per-joint list in it."""
@@ -316,6 +339,7 @@ def quality(trace: Mapping[str, np.ndarray], scenario: Any) -> dict[str, Any]:
         "pulse_felt": pulse_felt(trace, pulses),
         "setpoint_errors": setpoint_errors(trace, [p[0] for p in scenario.operator.script.points]),
         **mode_figures(trace),
+        **passivity_figures(trace),
     }
 
 
@@ -343,6 +367,12 @@ def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
     since = f"from {max(starts):.2f} s " if len(starts) == 2 else ""
     line = (f"verdict: {head}; coupled {since}{share:.1%} of ticks, max settled |e| {e_text}, {contact}, "
             f"{holds} hold(s)")  # fmt: skip
+    if "passivity_diss_over_in" in q:  # the layer ran
+        ratio = q["passivity_diss_over_in"]
+        duty = "/".join(f"{q[f'passivity_duty_{s}']:.1%}" for s in ("l", "r") if f"passivity_duty_{s}" in q)
+        gen = max(q.get(f"passivity_generated_max_J_{s}", 0.0) for s in ("l", "r"))
+        line += (f"; passivity: duty {duty} (local/remote), E_diss/E_in {'-' if ratio is None else f'{ratio:.3g}'}, "
+                 f"largest energy generated {gen:.2g} J")  # fmt: skip
     return ok, line
 
 
