@@ -9,6 +9,7 @@ adds no measurable damping, so W is the energy the coupling generated with the l
 from __future__ import annotations
 
 import random
+import tomllib
 from typing import Any
 
 import numpy as np
@@ -264,3 +265,62 @@ def test_the_layer_is_the_same_in_the_stations_and_kernel_engines() -> None:
     kern, _ = simulate(sc, duration=3.0, engine="kernel")
     assert stations["E_in_l"][-1].sum() > 0.0
     assert_same(stations, kern)
+
+
+# -- a daemon pair ----------------------------------------------------------------------------------
+
+PAIR_CHANNEL = {"delay": {"kind": "constant", "seconds": 0.3}, "loss": {"kind": "bernoulli", "p": 0.05}}
+PAIR_TABLES = {"gains.pdd.k_p": 400.0, "scenario.duration": 8.0, "channel.local_to_remote": PAIR_CHANNEL,
+               "channel.remote_to_local": PAIR_CHANNEL}  # fmt: skip
+
+
+@pytest.mark.serial
+@pytest.mark.multiprocess
+def test_a_daemon_pair_at_300_ms_and_5_percent_loss_stays_coupled_and_passive(tmp_path: Any, free_port: Any) -> None:
+    """teleop-demo (two station daemons over Zenoh, the states on the wire with their energy in) of
+    paper-pdd with k_p 400 at 300 ms each way and 5 % loss, the layer on, 8 s: both stations coupled
+    to the end without a hold, the energy generated (max(-W, 0), on the ticks the floor or alpha_max
+    limited the controller) <= 1e-3 J on each side, and |e| at the end below the layer-off run's. The
+    layer-off run is the simulator's (kernel engine, same scenario and seed: measured final |e| 1.0 rad,
+    oscillating; the pair's own layer-off run would cost a second daemon pair)."""
+    import json
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "scenarios" / "paper-pdd.toml").read_text()
+    text = re.sub(r"(?m)^k_p = 40\.0", "k_p = 400.0", text)
+    text = re.sub(r'(?m)^physics = "pymunk"', 'physics = "model"', text)
+    text = re.sub(r"(?m)^duration = 35\.0", "duration = 8.0", text)
+    text = re.sub(r'(?m)^delay = \{ kind = "paper_T_[lr]" \}', 'delay = { kind = "constant", seconds = 0.3 }', text)
+    text = re.sub(r'(?m)^loss = \{ kind = "none" \}', 'loss = { kind = "bernoulli", p = 0.05 }', text)
+    text += "\n[passivity]\nenabled = true\n"
+    path = tmp_path / "pdd-stiff-passive.toml"
+    path.write_text(text)
+    sc = parse_scenario(tomllib.loads(text))
+    assert sc.passivity.enabled and sc.make_law("local").k_p == 400.0 and sc.remote.physics == "model"
+    out, port = tmp_path / "demo", free_port()
+    proc = subprocess.run([sys.executable, "-m", "teleop.tools.demo", "--scenario", str(path), "--duration", "8",
+                           "--viewer", "none", "--out", str(out), "--port", str(port), "--session", f"pc{port}"],
+                          cwd=root, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    from teleop.shared.core.trace import load_trace
+
+    local, remote = load_trace(out / "local.npz"), load_trace(out / "remote.npz")
+    for tr, s in ((local, "l"), (remote, "r")):
+        mode = tr[f"mode_{s}"]
+        coupled = np.nonzero(mode == 2.0)[0]
+        assert len(coupled) and (mode[coupled[0] :] == 2.0).all(), f"{s}: left coupling"
+        assert generated(tr, s).max() <= 1e-3, (s, generated(tr, s).max())
+        assert tr[f"E_in_{s}"][-1].sum() > 0.0
+    for side in ("local", "remote"):
+        summary = json.loads((out / f"{side}.summary.json").read_text())
+        pc = summary["coupling"]["passivity"]
+        assert pc["generated_max_J"] <= 1e-3 and pc["E_peer_J"] > 0.0, pc  # the peer's energy arrived by wire
+    e_end = max(np.abs(local["e_l"][-200:]).max(), np.abs(remote["e_r"][-200:]).max())
+    off = scenario("paper-pdd", "model", passivity={"enabled": False}, **PAIR_TABLES)
+    loc_off, rem_off, _ = traces(off)
+    e_off = max(np.abs(loc_off["e_l"][-200:]).max(), np.abs(rem_off["e_r"][-200:]).max())
+    assert e_end < e_off, (e_end, e_off)
