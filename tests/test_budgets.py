@@ -44,7 +44,7 @@ def test_the_telemetry_worker_rotates_segments_within_its_disk_budget(
                                     segment_mb=0.5, max_disk_mb=1.2, flush_interval=0.03)  # fmt: skip
     monkeypatch.setattr(worker, "ROTATION_CHECK_S", 0.2)
     try:
-        row = [0.1] * 22
+        row = [0.1] * sum(w for _, w in LOCAL_SCHEMA)
         start = time.perf_counter()
         k = 0
         # Until the budget has acted (two rotations, a segment dropped) and rows came after that, not for
@@ -89,7 +89,7 @@ def test_a_worker_past_its_memory_budget_is_replaced(tmp_path: Path, monkeypatch
         newest: tuple[int, int] | None = None  # (rotations, rows_sent) when the newest worker was first seen
         while time.perf_counter() - start < 40.0:
             k += 1
-            sink.append((k * 1e-3, *([0.2] * 21)))
+            sink.append((k * 1e-3, *([0.2] * (sum(w for _, w in LOCAL_SCHEMA) - 1))))
             time.sleep(0.001)
             st = sink.stats()
             if st["rotations"] >= 2:

@@ -146,7 +146,7 @@ def test_none_viewer_is_a_no_op():
     arm = load_scenario("paper-law2").local.arm
     sink = RerunSink("local", "s", LOCAL_SCHEMA, viewer=parse_viewer("none"), lengths=link_lengths(arm), wall_x=None)
     assert not sink.enabled and sink.path is None
-    sink.append((0.0,) * 22)
+    sink.append((0.0,) * sum(w for _, w in LOCAL_SCHEMA))
     sink.append_stats(0.0, {"x": 1.0})
     sink.close()
     sink.close()
@@ -292,10 +292,10 @@ def test_a_dead_worker_never_reaches_the_tick(tmp_path):
 
     time.sleep(0.2)  # the "worker" has exited
     for k in range(100):
-        sink.append((k * 1e-3,) + (0.0,) * 21)
+        sink.append((k * 1e-3,) + (0.0,) * (sum(w for _, w in LOCAL_SCHEMA) - 1))
     sink.flush()
     assert not sink.enabled
-    sink.append((0.0,) * 22)  # a no-op now
+    sink.append((0.0,) * sum(w for _, w in LOCAL_SCHEMA))  # a no-op now
     sink.close()
     assert any("worker" in m for m in said), said
 
@@ -362,7 +362,7 @@ def test_inline_process_sink_and_its_backlog_limit(tmp_path):
     """ProcessSink(inline=True): no thread, append writes (non-blocking) once per flush interval;
     beyond max_backlog bytes rows are dropped and counted, never blocking the tick."""
     sc = load_scenario("paper-law2")
-    row = (0.0,) * 22
+    row = (0.0,) * sum(w for _, w in LOCAL_SCHEMA)
     ok = ProcessSink.for_scenario(
         "local", "inline", sc, schema=LOCAL_SCHEMA, viewer=parse_viewer(f"save={tmp_path}/a"), inline=True
     )
