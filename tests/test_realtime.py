@@ -75,7 +75,7 @@ def test_station_realtime_table_is_validated() -> None:
         (["--cpu", "x"], "--cpu x: 'x' is not a CPU number"),
         (["--status-every", "0"], "--status-every must be > 0"),
         (["--status-every", "-2"], "--status-every must be > 0"),
-        (["--operator", "joystick"], "--operator must be one of scripted, zenoh, got 'joystick'"),
+        (["--operator", "joystick"], "--operator must be one of scripted, zenoh, ros2, got 'joystick'"),
     ],
 )
 def test_live_flags_are_refused_with_the_reason(argv: list[str], message: str) -> None:
@@ -109,7 +109,8 @@ def run_alone(settings: StationSettings, console: Console) -> tuple[StationDaemo
 @pytest.mark.skipif(not IS_ROOT, reason="needs root to set SCHED_FIFO")
 def test_realtime_settings_are_applied_and_read_back() -> None:
     out, err = io.StringIO(), io.StringIO()
-    settings = StationSettings(duration=0.8, realtime=RealtimeSettings(priority=70, cpus=(0,)))
+    # a receiver thread of its own (--receive thread), so that its priority is set too
+    settings = StationSettings(duration=0.8, receive="thread", realtime=RealtimeSettings(priority=70, cpus=(0,)))
     daemon, summary = run_alone(settings, Console(out, err, tty=False))
     rt = summary["realtime"]
     assert summary["exit_code"] == 0 and rt["warnings"] == [] and err.getvalue() == ""
@@ -189,7 +190,8 @@ def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path
                               stderr=subprocess.PIPE, text=True, cwd="/tmp", env=env)]  # fmt: skip
     (out_r, err_r), (out_n, err_n) = (p.communicate(timeout=90) for p in procs)
     assert procs[0].returncode == 0 and err_r == "", err_r
-    assert "teleop-local: realtime tick SCHED_FIFO 80 on CPU 0, receiver SCHED_FIFO 79, memory locked" in out_r
+    # the peer's states are screened by the tick itself (the default): no receiver thread to schedule
+    assert "teleop-local: realtime tick SCHED_FIFO 80 on CPU 0, memory locked" in out_r
     root = json.loads((as_root / "local.summary.json").read_text())["realtime"]
     assert root["tick"] == {"policy": "SCHED_FIFO", "priority": 80, "cpus": "0"} and root["memory_locked"] is True
     assert root["locked_kib"] > 50_000  # the whole process: tens of MiB, not a library's page
@@ -206,4 +208,4 @@ def test_teleop_local_applies_them_as_root_and_warns_without_permission(tmp_path
     shutil.rmtree(as_nobody, ignore_errors=True)
     assert nobody["tick"] == {"policy": "SCHED_OTHER", "priority": 0, "cpus": "0"}  # pinning needs no privilege
     assert nobody["memory_locked"] is False
-    assert "teleop-local: realtime tick SCHED_OTHER on CPU 0, receiver SCHED_OTHER, memory not locked" in out_n
+    assert "teleop-local: realtime tick SCHED_OTHER on CPU 0, memory not locked" in out_n

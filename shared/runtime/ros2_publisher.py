@@ -76,8 +76,8 @@ def add_ros2_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--ros2-rate", metavar="HZ", help=f"messages a second per topic, at most the tick rate (default "
                    f"{DEFAULT_RATE_HZ:g})")  # fmt: skip
     g.add_argument("--ros2-tls-dir", metavar="DIR", help="mutual TLS to the ROS router (a tls/ --ros2-router): "
-                   "DIR/ca.pem and this station's teleop-<session>-<side>.pem/.key (teleop-certs); needed by "
-                   "--operator ros2 (default: no TLS)")  # fmt: skip
+                   "DIR/ca.pem and this station's teleop-<session>-<side>.pem/.key (teleop-certs); the local "
+                   "station's set-points from ROS 2 need it (default: no TLS)")  # fmt: skip
 
 
 _HOSTPORT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+)")
