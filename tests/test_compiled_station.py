@@ -43,10 +43,11 @@ def _junk(rng: random.Random, seen: list[StateMsg], n: int) -> list[StateMsg]:
 
 
 def drive(sc: Scenario, ticks: int, *, seed: int = 7, miss: float = 0.0, restart_at: int | None = None,
-          dead: tuple[int, int] | None = None, rearm_at: tuple[int, ...] = ()) -> dict[str, Any]:  # fmt: skip
+          dead: tuple[int, int] | None = None, rearm_at: tuple[int, ...] = (),
+          missing: tuple[str, ...] = ("local",)) -> dict[str, Any]:  # fmt: skip
     """Run the Python pair and the compiled twins side by side for ``ticks`` ticks; assert at each tick
-    that each twin did what its Python station did. ``miss``: the chance that the local station misses
-    a tick (its next tick runs the catch-up); ``restart_at``: the tick where the remote Python station
+    that each twin did what its Python station did. ``miss``: the chance that a station of ``missing``
+    misses a tick (its next tick runs the catch-up); ``restart_at``: the tick where the remote Python station
     is replaced by a fresh one of a new epoch (and its twin too); ``dead``: ticks during which the local
     station is told the peer's liveliness token vanished; ``rearm_at``: ticks with an explicit re-arm."""
     rng = random.Random(seed)
@@ -69,7 +70,7 @@ def drive(sc: Scenario, ticks: int, *, seed: int = 7, miss: float = 0.0, restart
             py["remote"] = RemoteStation.from_scenario(sc, epoch=EPOCH_R2)
             cs["remote"] = compiled_station(sc, "remote", epoch=EPOCH_R2)
         for side, peer in (("local", "remote"), ("remote", "local")):
-            if side == "local" and k > 0 and rng.random() < miss:
+            if side in missing and k > 0 and rng.random() < miss:
                 continue  # a missed tick: what arrived waits for the next one
             box = inbox[side] + _junk(rng, seen[side], sc.dof)
             inbox[side] = []
@@ -109,7 +110,10 @@ def test_the_shipped_scenarios_step_as_the_python_stations(name: str) -> None:
 
 
 def test_the_pymunk_world_steps_between_the_compiled_halves() -> None:
-    out = drive(scenario("paper-law2", "pymunk"), 1200, miss=0.02)
+    """The remote's world between the halves, its missed ticks run by the caller (PHASE_CATCH_UP), a
+    re-arm before them."""
+    sc = scenario("paper-law2", "pymunk", station={"coupling": {"link_timeout": 0.02}})
+    out = drive(sc, 1500, miss=0.05, missing=("local", "remote"), rearm_at=(900,))
     assert 2 in out["modes"]["remote"]
 
 
@@ -136,9 +140,9 @@ def test_a_dead_peer_a_restart_and_long_gaps() -> None:
     assert out["cs"]["local"].peer_epoch == EPOCH_R2
 
 
-def test_a_burst_of_missed_ticks_beyond_the_link_timeout_holds_during_the_catch_up() -> None:
-    """The catch-up runs the watchdog: 60 ticks missed (link_timeout 0.05 s here) hold the coupling
-    before the tick that ends the gap, as the Python reference does."""
+def test_a_burst_of_missed_ticks_beyond_the_link_timeout_holds_before_the_catch_up() -> None:
+    """60 ticks missed (link_timeout 0.05 s here): the gap is booked as the station's stall and holds
+    the coupling before the missed ticks run, as the Python reference does."""
     sc = scenario("paper-law2", "fast-wall", station={"coupling": {"link_timeout": 0.05}})
     dt = sc.dt
     local, remote = CompiledStation(sc, "local", epoch=1), CompiledStation(sc, "remote", epoch=2)
@@ -156,4 +160,35 @@ def test_a_burst_of_missed_ticks_beyond_the_link_timeout_holds_during_the_catch_
         if k == 999:
             assert local.mode.label == "coupled"
             holds_before = local.holds
-    assert local.stats()["hold_reasons"]["timeout"] >= 1 and local.holds > holds_before
+    assert local.stats()["hold_reasons"]["stall"] == 1 and local.stats()["stalls"] == 1 and local.holds > holds_before
+
+
+def test_a_burst_beyond_the_inbox_array_is_booked_whole_and_a_stall_is_a_stall() -> None:
+    """80 ms without a tick on a local station (link_timeout 50 ms): the ~80 states that arrived are all
+    offered to the link, none counted as lost, as the Python reference books them; the gap is booked
+    as the station's own stall, not as the link's timeout."""
+    sc = scenario("paper-law2", "fast-wall")
+    dt = sc.dt
+    py = {"local": LocalStation.from_scenario(sc, epoch=1), "remote": RemoteStation.from_scenario(sc, epoch=2)}
+    cs = {"local": compiled_station(sc, "local", epoch=1), "remote": compiled_station(sc, "remote", epoch=2)}
+    to_local: list[StateMsg] = []
+    to_remote: list[StateMsg] = []
+    for k in range(1600):
+        r_py = py["remote"].step(k * dt, to_remote)
+        r_cs = cs["remote"].step(k * dt, to_remote)
+        assert r_cs.outbox == r_py.outbox
+        to_remote = []
+        to_local += r_py.outbox
+        if 1200 <= k < 1280:
+            continue  # the local's tick thread stalled for 80 ms
+        a, b = py["local"].step(k * dt, to_local), cs["local"].step(k * dt, to_local)
+        assert np.array_equal(a.row, b.row, equal_nan=True) and a.accepted == b.accepted, k
+        if k == 1280:
+            assert len(to_local) > 64  # beyond the inbox array's first size
+        to_local = []
+        to_remote += a.outbox
+    link_py, link_cs = py["local"].coupling.link.stats(), cs["local"].link_stats()
+    assert link_cs["lost"] == link_py["lost"] == 0 and link_cs["received"] == link_py["received"]
+    stats = cs["local"].stats()
+    assert stats["stalls"] == py["local"].coupling.stalls == 1 and stats["hold_reasons"]["stall"] == 1
+    assert stats["hold_reasons"]["timeout"] == 0

@@ -414,8 +414,38 @@ def test_a_receive_loop_made_to_raise_holds_both_stations_and_exits_1_with_one_l
     s_local, s_remote = stations.run(local, remote)
     assert s_remote["exit_code"] == 1 and s_remote["exit_reason"] == "receiver stopped", s_remote["exit_reason"]
     assert s_remote["failures"] == [
-        "the state receiver (rx:teleop/rxfail/local/state) stopped: ZeroDivisionError: injected; the station holds"
+        "the state receiver (rx:teleop/rxfail/local/state, polled by the tick thread) stopped: ZeroDivisionError: "
+        "injected; the station holds"
     ]
     assert s_remote["link"]["receivers"]["state"]["errors"] == 1
     assert s_local["coupling"]["mode"] == "holding" and s_local["coupling"]["holds"] >= 1, s_local["coupling"]
     print({"local_holds": s_local["coupling"]["hold_reasons"], "remote_ticks": s_remote["ticks"]})
+
+
+def test_a_polled_inbox_screens_on_drain_and_fails_and_loses_as_a_thread_would() -> None:
+    """``[station] receive = "tick"`` (the default): no thread; each drain screens what the raw ring
+    holds, on the caller's thread. A raising screen stops it with one line; a subscription that ends
+    under it is a loss; a genuine state passes."""
+    hub = MemoryHub()
+    sender, receiver = MemoryTransport(hub), MemoryTransport(hub)
+    sender.open()
+    receiver.open()
+    key = state_key(SESSION, "local")
+
+    def broken() -> SessionView:
+        raise RuntimeError("injected")
+
+    inbox = StampedInbox(receiver.subscriber(key, 16), lambda: 0.0, 16, peer_code=LOCAL, session=broken, polled=True)
+    try:
+        sender.publisher(key).put(genuine(1))
+        assert inbox.failure is None and inbox.native_id is None  # nothing screened before the drain
+        assert inbox.drain() == [] and inbox.errors == 1
+        assert inbox.failure == ("the state receiver (rx:teleop/rx/local/state, polled by the tick thread) stopped: "
+                                 "RuntimeError: injected; the station holds")  # fmt: skip
+    finally:
+        inbox.close()
+    lost = StampedInbox(receiver.subscriber(key, 16), lambda: 0.0, 16, peer_code=LOCAL, session=broken, polled=True)
+    lost._sub.close()  # the subscription ends under it (not by close())
+    assert lost.drain() == [] and lost.lost and lost.failure is None
+    sender.close()
+    receiver.close()

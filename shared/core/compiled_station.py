@@ -37,7 +37,8 @@ from teleop.shared.protocol.link import EPOCH_MEMORY
 from teleop.shared.protocol.wire import MAX_ENERGY, StateMsg
 from teleop.shared.side import Side
 
-INBOX_ROWS = 64  # states one tick books at most; more in one tick are taken over several calls
+INBOX_ROWS = 64  # the inbox array's first size; a burst beyond it (a long stall) doubles it, nothing is dropped
+MAX_EXACT_SEQ = 2**53  # sequence numbers the compiled link (float64) counts exactly; a larger one is refused
 _REFLEXES = ("velocity", "position", "coordination", "fault")
 
 
@@ -181,8 +182,11 @@ class CompiledStation:
                 reason = "side" if msg.side != peer else "dof"
                 self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
                 continue
-            if len(index) == INBOX_ROWS:  # a burst beyond the array: the newest are booked, in order
-                break
+            if not 0 <= msg.seq <= MAX_EXACT_SEQ:  # beyond what the compiled link counts exactly
+                self.rejected_by_reason["seq"] = self.rejected_by_reason.get("seq", 0) + 1
+                continue
+            if len(index) == len(rows):  # a burst beyond the array (a long stall): a larger one, all booked
+                rows = self._inbox = np.concatenate((rows, np.zeros_like(rows)))
             rows[len(index), 1:] = (self._session_of(msg.epoch), msg.seq, msg.t_sample, msg.t_release, msg.mode,
                                     msg.hold, *msg.q, *msg.dq, *(msg.energy or (0.0,) * n))  # fmt: skip
             index.append(i)
@@ -269,7 +273,7 @@ class CompiledStation:
         reasons = {r: int(st[kernel.V_REASONS + i + 1]) for i, r in enumerate(HOLD_REASONS)}
         trips = {r: int(st[kernel.V_TRIPS + HOLD_REASONS.index(r) + 1]) for r in _REFLEXES}
         last_trip = st[kernel.V_LAST_TRIP_T]
-        cause = HOLD_NAMES.get(int(st[kernel.V_CAUSE]), "")
+        cause = HOLD_NAMES.get(int(st[kernel.V_LAST_TRIP_CAUSE]), "")
         peer_mode = int(st[kernel.V_PEER_MODE])
         p = self.safety
         return {

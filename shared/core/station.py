@@ -233,6 +233,10 @@ class Station:
             c.rearm()
         t_last = self.t_last
         steps = 1 if t_last is None else max(1, min(MAX_CATCH_UP, math.floor((t - t_last) / self.dt + 0.5)))
+        if t_last is not None and t - t_last > c.params.link_timeout:  # the station itself did not run
+            c.stalls += 1
+            c._enter_hold("stall")
+            c._t_prev = None  # booked once: the first missed tick's update does not count it again
         if steps > 1:  # missed ticks: bring the arm to time t first, to sample q(t)
             self._catch_up(t, steps - 1, peer_alive=peer_alive)
         accepted = c.receive(t, inbox)

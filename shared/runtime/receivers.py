@@ -214,8 +214,8 @@ class RawInbox:
                 self.lost = True
         except Exception as exc:  # a bug, or a clock gone wrong: never silent
             self.errors += 1
-            self.failure = (f"the {self.what} ({self._thread.name}) stopped: {type(exc).__name__}: {exc}; "
-                            "the station holds")  # fmt: skip
+            self.failure = (f"the {self.what} ({self._thread.name}, polled by the tick thread) stopped: "
+                            f"{type(exc).__name__}: {exc}; the station holds")  # fmt: skip
 
     @property
     def native_id(self) -> int | None:

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from teleop.shared.config import ConfigError
+from teleop.shared.core.ros2_operator import MAX_CDR_BYTES
 from teleop.shared.core.trace import Schema
 from teleop.shared.histogram import Histogram, percentiles
 from teleop.shared.ros2 import rmw
@@ -247,6 +248,7 @@ class OperatorFeed:
     def __init__(self, key: str, capacity: int = OPERATOR_RING) -> None:
         self.key = key
         self.ring = ArrivalRing(key, capacity)
+        self.oversized = 0  # samples beyond the gate's size cap, dropped uncopied (only Zenoh's RX threads write it)
         self._closed = False
 
     @property
@@ -355,14 +357,20 @@ class Ros2Sink:
     def _subscribe(self, session: Any, first_entity: int) -> None:
         """The operator's set-point subscriptions (and their tokens): each sample framed into the feed's ring."""
         assert self.operator is not None
-        push = self.operator.ring.push
+        feed = self.operator
+        push = feed.ring.push
+        cap = MAX_CDR_BYTES + 2 + rmw.ATTACHMENT_SIZE  # the gate's own size cap: what is larger is never copied
         topics = zip(self.operator_topics, self.operator_keys, strict=True)
         for i, ((kind, name, typename, h), key) in enumerate(topics):
 
             def on_sample(sample: Any, kind: int = kind) -> None:  # Zenoh's RX thread: frame and push, never raise
                 with contextlib.suppress(Exception):
+                    payload = sample.payload
+                    if len(payload) > cap:
+                        feed.oversized += 1
+                        return
                     att = sample.attachment
-                    push(rmw.frame_sample(kind, sample.payload.to_bytes(), None if att is None else att.to_bytes()))
+                    push(rmw.frame_sample(kind, payload.to_bytes(), None if att is None else att.to_bytes()))
 
             self._subscribers.append(session.declare_subscriber(key, on_sample))
             token = rmw.subscription_token(self.settings.domain, self.zid, 0, first_entity + i, self.namespace,

@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from teleop.local_station.station import LocalStation
-from teleop.remote_station.station import RemoteStation
+from teleop.remote_station.station import compiled_station
 from teleop.shared.core.scenario import load_scenario
+from teleop.shared.core.trace import local_schema
 from teleop.shared.histogram import percentile
 from teleop.shared.runtime.cli import command_parser
 from teleop.shared.runtime.pacing import Ticker
@@ -35,12 +35,12 @@ MODES = ("off", "thread", "process", "inline")
 
 def run_mode(seconds: float, *, mode: str, viewer: str, out_dir: Path) -> dict[str, Any]:
     sc = load_scenario("paper-law2")
-    local = LocalStation.from_scenario(sc, epoch=1)
-    remote = RemoteStation.from_scenario(sc, epoch=2)
+    local = compiled_station(sc, "local", epoch=1)  # the daemons' stations
+    remote = compiled_station(sc, "remote", epoch=2)
     sink: RerunSink | ProcessSink | None = None
     if mode != "off":
         kind, extra = (RerunSink, {}) if mode == "thread" else (ProcessSink, {"inline": mode == "inline"})
-        sink = kind.for_scenario("local", "bench-telemetry", sc, schema=LocalStation.schema,
+        sink = kind.for_scenario("local", "bench-telemetry", sc, schema=local_schema(sc.dof),
                                  viewer=parse_viewer(viewer), out_dir=out_dir, **extra)  # fmt: skip
         time.sleep(1.5)  # let the worker import rerun first (its start-up is not the point)
     worker_cpu0 = _worker_cpu_s(sink)
@@ -104,7 +104,7 @@ def time_append(out_dir: Path) -> float:
     sc = load_scenario("paper-law2")
     viewer = parse_viewer("save")
     sink = RerunSink.for_scenario(
-        "local", "bench-append", sc, schema=LocalStation.schema, viewer=viewer, out_dir=out_dir, flush_interval=1e9
+        "local", "bench-append", sc, schema=local_schema(sc.dof), viewer=viewer, out_dir=out_dir, flush_interval=1e9
     )
     row = tuple(float(i) for i in range(22))
     n = 100_000

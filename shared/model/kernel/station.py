@@ -60,6 +60,7 @@ from teleop.shared.model.kernel.layout import (
     V_HISTORY,
     V_HOLDS,
     V_LAST_HOLD,
+    V_LAST_TRIP_CAUSE,
     V_LAST_TRIP_T,
     V_LATCHED,
     V_MODE,
@@ -85,7 +86,13 @@ from teleop.shared.model.kernel.layout import (
     WAITING,
 )
 from teleop.shared.model.kernel.link import _receive
-from teleop.shared.model.kernel.passivity import PS_ON, _passivity, _passivity_row, passivity_at, passivity_ws
+from teleop.shared.model.kernel.passivity import (
+    PS_ON,
+    _passivity,
+    _passivity_row,
+    passivity_at,
+    passivity_ws,
+)
 
 # -- the station ---------------------------------------------------------------------------
 # The arrays are packed by teleop.shared.core.kernel_engine, which says what each mirrors.
@@ -113,6 +120,7 @@ def _reflex(st: np.ndarray, t: float, cause: int) -> None:
         st[V_TRIPPED_AT] = t
         st[V_TRIPS + cause] += 1.0
         st[V_LAST_TRIP_T] = t
+        st[V_LAST_TRIP_CAUSE] = cause
     st[V_CAUSE] = cause
     _enter_hold(st, cause)
 

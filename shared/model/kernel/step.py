@@ -37,16 +37,21 @@ from teleop.shared.model.kernel.contact import C_FX, C_FY, C_HEAD
 from teleop.shared.model.kernel.dynamics import P_N
 from teleop.shared.model.kernel.laws import _finite
 from teleop.shared.model.kernel.layout import (
+    E_LINK_TIMEOUT,
     E_WALL,
     PLANT_EXTERNAL,
+    R_STALL,
     V_EXPLICIT_REARMS,
     V_LATCHED,
     V_MODE,
     V_REARM,
+    V_STALLS,
     V_TLAST,
+    V_TPREV,
 )
 from teleop.shared.model.kernel.link import _receive_msg
 from teleop.shared.model.kernel.station import (
+    _enter_hold,
     _fault,
     _hold_code,
     _start_side,
@@ -96,6 +101,23 @@ def _steps(t: float, dt: float, st: np.ndarray) -> int:
 
 
 @_jit
+def _before_the_tick(t: float, dt: float, st: np.ndarray, cp: np.ndarray) -> None:
+    """Before a tick and the missed ones before it: an operator's re-arm (ReflexLatch.rearm), and a
+    gap beyond ``link_timeout`` since the last tick booked as a stall (the station itself did not run:
+    the missed ticks then hold, and the watchdog is not blamed for what the stall delayed)."""
+    if st[V_REARM] != 0.0:
+        st[V_REARM] = 0.0
+        if st[V_LATCHED] != 0.0:
+            st[V_LATCHED] = 0.0
+            st[V_EXPLICIT_REARMS] += 1.0
+    t_last = st[V_TLAST]
+    if t_last == t_last and t - t_last > cp[E_LINK_TIMEOUT]:
+        st[V_STALLS] += 1.0
+        _enter_hold(st, R_STALL)
+        st[V_TPREV] = math.nan  # booked once: the first missed tick's update does not count it again
+
+
+@_jit
 def _external_in(n: int, xp: np.ndarray, c: np.ndarray, io: np.ndarray) -> None:
     """An external plant's state as the caller left it in ``io``."""
     for i in range(n):
@@ -117,7 +139,8 @@ def _station_step(t: float, dt: float, side: int, phase: int, params: np.ndarray
     plant, wall, dist, op = params[K_PLANT], params[K_WALL], params[K_DIST], params[K_OP]
     dts, dqs, rts, rvs = rings[:, 0], rings[:, 3:], rings[:, 1], rings[:, 2:3]
     external = cp[E_WALL] == PLANT_EXTERNAL
-    if phase == PHASE_STEPS:
+    if phase == PHASE_STEPS:  # the first call of an external plant's tick: what comes before the missed ticks
+        _before_the_tick(t, dt, st, cp)
         return _steps(t, dt, st)
     if phase == PHASE_FAULT:
         _fault(st)
@@ -141,13 +164,10 @@ def _station_step(t: float, dt: float, side: int, phase: int, params: np.ndarray
             io[IO_HOLD] = _hold_code(st)
             io[IO_MODE] = st[V_MODE]
         return 0
+    if phase == PHASE_TICK:
+        _before_the_tick(t, dt, st, cp)
     steps = _steps(t, dt, st)
     io[IO_STEPS] = steps
-    if st[V_REARM] != 0.0:  # ReflexLatch.rearm: an operator's decision, before this tick
-        st[V_REARM] = 0.0
-        if st[V_LATCHED] != 0.0:
-            st[V_LATCHED] = 0.0
-            st[V_EXPLICIT_REARMS] += 1.0
     if phase == PHASE_TICK:  # the missed ticks first, each the whole step on what had arrived before them
         for j in range(1, steps):
             _station_forces(t - (steps - j) * dt, n, side, st, cp, gains, hold, safety, dist, op, xp, xc, cout, ws)
