@@ -588,3 +588,17 @@ def test_the_energy_in_round_trips_and_zeros_are_none() -> None:
     assert decode(encode_state(make_state(2, energy=(0.0, 0.0)))).energy == ()
     with pytest.raises(ValueError, match="dof"):
         encode_state(make_state(2, energy=(1.0,)))
+
+
+def test_a_negative_zero_energy_is_refused_not_read_as_none() -> None:
+    """Found by the atheris run (make test-fuzz): an energy of -0.0 under a valid tag decoded as ()
+    and so re-encoded to other bytes. It is refused now, on both ends."""
+    import struct
+
+    good = encode_state(make_state(2, energy=(0.0, 1.0)))
+    at = len(good) - 16 - 16  # the two energies, then the tag
+    forged = good[:at] + struct.pack("<dd", -0.0, 0.0) + good[at + 16 : -16]
+    with pytest.raises(DecodeError, match="magnitude|energy"):
+        decode(forged + INSECURE.tag(forged))
+    with pytest.raises(ValueError):
+        encode_state(make_state(2, energy=(-0.0, 0.0)))

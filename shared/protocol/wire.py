@@ -361,11 +361,17 @@ def _state_fine(m: StateMsg) -> bool:
 
 
 def _bad_energy(values: tuple[float, ...]) -> str | None:
-    """Reason code if an energy is non-finite, negative or above MAX_ENERGY, else None."""
+    """Reason code if an energy is non-finite, negative (-0.0 too: it would not re-encode to its own
+    bytes, as all zeros decode to ()) or above MAX_ENERGY, else None."""
     for x in values:
-        if not 0.0 <= x <= MAX_ENERGY:
+        if not 0.0 <= x <= MAX_ENERGY or math.copysign(1.0, x) < 0.0:
             return "nonfinite" if not math.isfinite(x) else "magnitude"
     return None
+
+
+def _signed_zero(values: tuple[float, ...]) -> bool:
+    """Whether an all-zero energy holds a -0.0 (then it is kept, to be refused, not read as ())."""
+    return any(math.copysign(1.0, x) < 0.0 for x in values)
 
 
 def _state_problem(msg: StateMsg) -> tuple[str, str] | None:
@@ -641,7 +647,7 @@ def decode_screened(data: bytes) -> StateMsg | ClockMsg | HelloMsg:
         vals = _STATE_DEC[dof].unpack_from(data, 8)
         energy = vals[6 + 2 * dof :]
         msg = make_state(side, vals[0], vals[1], vals[2], vals[3], vals[6 : 6 + dof], vals[6 + dof : 6 + 2 * dof],
-                         vals[4], vals[5], energy if any(energy) else ())  # fmt: skip
+                         vals[4], vals[5], energy if any(energy) or _signed_zero(energy) else ())  # fmt: skip
         if _state_fine(msg):
             return msg
         problem = _state_problem(msg)
