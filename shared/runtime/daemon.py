@@ -378,7 +378,9 @@ class StationDaemon(TickWork):
                     self.request_stop("duration")
                 break
             while not self._chunks.empty():
-                await loop.run_in_executor(None, self._write_rows, self._chunks.get())
+                chunk = self._chunks.get()
+                await loop.run_in_executor(None, self._write_rows, chunk)
+                self._free_chunks.put(chunk)  # written (copied into arrays): the tick may fill it again
             if time.perf_counter() >= next_stats:
                 next_stats += s.chunk_s
                 self._sample_rss()

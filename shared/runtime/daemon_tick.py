@@ -13,7 +13,9 @@ station holds, the peer's watchdog holds it too, and the supervisor stops the ru
 
 Thread ownership: the tick thread owns the station, the age guard, the tick statistics, the latency
 histograms, the trace chunk being filled (an array the compiled step writes each kept row into) and
-what it last saw of the mode and the operator. It hands over, never to touch again, full chunk arrays on ``_chunks`` and mode changes on ``_mode_events`` (queues), a
+what it last saw of the mode and the operator. It hands over, never to touch again, full chunk arrays
+on ``_chunks`` (the supervisor hands each back on ``_free_chunks`` once written, and never touches it
+again) and mode changes on ``_mode_events`` (queues), a
 :class:`LiveSnapshot` in ``_snapshot`` and ``(row, input state)`` in ``_feedback`` (immutable, one
 reference each); of the supervisor's it reads ``_offset`` (a float), ``_commands`` and
 ``_snapshot_wanted``.
@@ -114,12 +116,13 @@ class TickWork:
         self.added = Histogram()  # added latency: the tick that uses a sample minus its release (us)
         self.delay_error = Histogram(signed=True)  # applied - configured emulated delay (us)
         self._chunk_rows = max(1, round(settings.chunk_s * settings.rate_hz / settings.trace_decimation))
-        self._rows = np.empty((self._chunk_rows, self.station.width))  # the chunk the step writes rows into
+        self._rows = np.zeros((self._chunk_rows, self.station.width))  # the chunk the step writes rows into
         self._filled = 0  # its rows written
         self._mode_seen: CouplingMode | None = None
         self._operator_seen: str | None = None
         # hand-over points (see the module doc)
         self._chunks: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
+        self._free_chunks: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()  # written chunks, handed back
         self._mode_events: queue.SimpleQueue[ModeChange] = queue.SimpleQueue()
         self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()  # "rearm" (SIGUSR1) from the supervisor
         self._snapshot_wanted = threading.Event()
@@ -175,7 +178,10 @@ class TickWork:
             self._filled += 1
             if self._filled == self._chunk_rows:
                 self._chunks.put(self._rows)
-                self._rows = np.empty_like(self._rows)
+                try:  # a chunk the supervisor has written and handed back: its pages are already there
+                    self._rows = self._free_chunks.get_nowait()
+                except queue.Empty:
+                    self._rows = np.zeros_like(self._rows)
                 self._filled = 0
         station = self.station
         mode = station.mode
