@@ -606,3 +606,30 @@ def test_worker_process_draws_a_6_joint_arm(tmp_path):
     with pytest.raises(ValueError, match="6 joints but its arm 2 links"):
         ProcessSink.for_scenario("local", "bad", load_scenario("paper-law2"), schema=schema,
                                  viewer=parse_viewer(f"save={tmp_path}/bad"))  # fmt: skip
+
+
+def test_a_live_sink_plots_the_passivity_layer_when_it_is_on(tmp_path):
+    """With ``[passivity] enabled`` the live view plots W, the damping and the energy dissipated of
+    each channel beside the default series; with it off, not (they would be zeros)."""
+    import dataclasses
+
+    from teleop.shared.runtime.telemetry.layout import LIVE_SERIES, PASSIVITY_SERIES, live_series
+
+    off = load_scenario("paper-pdd")
+    on = dataclasses.replace(off, passivity=dataclasses.replace(off.passivity, enabled=True))
+    assert live_series(off) == LIVE_SERIES and live_series(on) == LIVE_SERIES | PASSIVITY_SERIES
+    found = {}
+    for name, sc in (("off", off), ("on", on)):
+        sink = RerunSink.for_scenario("local", f"pc-{name}", sc, schema=LOCAL_SCHEMA,
+                                      viewer=parse_viewer(f"save={tmp_path / name}"), background=False)  # fmt: skip
+        width = sum(w for _, w in LOCAL_SCHEMA)
+        for k in range(200):
+            row = [0.0] * width
+            row[0] = k * 1e-3
+            sink.append(tuple(row))
+        sink.close()
+        found[name] = summarize_recording(sink.path)["entities"]
+    for j in (1, 2):
+        assert found["on"][f"/local/W_l/j{j}"].rows == found["on"][f"/local/alpha_pc_l/j{j}"].rows == 200
+        assert f"/local/W_l/j{j}" not in found["off"]
+    assert found["on"]["/local/q/j1"].rows == found["off"]["/local/q/j1"].rows == 200

@@ -124,6 +124,18 @@ LIVE_SERIES = frozenset(
 )
 """Row columns a live sink plots by default (each series is one ``send_columns`` call a flush,
 ~40-50 us in the worker); ``series=None`` plots every column (what a recording of a trace does)."""
+PASSIVITY_SERIES = frozenset({"W_l", "W_r", "alpha_pc_l", "alpha_pc_r", "E_diss_l", "E_diss_r"})
+"""What a live sink adds when the scenario's passivity layer is on: its observer W (J), its damping
+alpha (N m s/rad) and the energy it dissipated (J), per channel."""
+
+
+def live_series(scenario: Scenario) -> frozenset[str]:
+    """The row columns a live sink of ``scenario`` plots: :data:`LIVE_SERIES`, with the passivity
+    layer's when it is on."""
+    passivity = getattr(scenario, "passivity", None)
+    return LIVE_SERIES | PASSIVITY_SERIES if passivity is not None and passivity.enabled else LIVE_SERIES
+
+
 VECTOR_COLUMNS = {"f_contact"}  # world-frame vectors: components x, y instead of joints
 
 
@@ -291,6 +303,17 @@ def default_blueprint(
         ),
         rrb.Tabs(
             ts("coupling mode / alpha", ["/local/mode", "/remote/mode", "/local/alpha", "/remote/alpha"]),
+            ts(
+                "passivity: W (J), damping, dissipated (J)",
+                [
+                    "/local/W_l/**",
+                    "/remote/W_r/**",
+                    "/local/alpha_pc_l/**",
+                    "/remote/alpha_pc_r/**",
+                    "/local/E_diss_l/**",
+                    "/remote/E_diss_r/**",
+                ],
+            ),  # fmt: skip
             ts("tick lateness", ["/local/stats/timing/**", "/remote/stats/timing/**"]),
             ts(
                 "link counters",

@@ -31,6 +31,7 @@ from teleop.shared.runtime.telemetry.layout import (
     check_side,
     default_blueprint,
     joint_count,
+    live_series,
     recording_id_for,
     side_layout,
 )
@@ -108,6 +109,7 @@ class BufferedSink:
     ) -> Self:
         """The sink of one station of a scenario (``schema``: the station's row schema)."""
         layout = side_layout(side, scenario)
+        kwargs.setdefault("series", live_series(scenario))  # the passivity layer's too when it is on
         make: Callable[..., Self] = cls  # each sink's __init__ takes viewer and out_dir; this one does not
         return make(side, session, schema=schema, viewer=viewer, out_dir=out_dir, **layout, **kwargs)
 
