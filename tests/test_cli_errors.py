@@ -42,6 +42,7 @@ def one_line_error(proc: subprocess.CompletedProcess[str], code: int, *needles: 
         (["--scenario", "nope"], ["scenario 'nope' not found"]),
         (["--viewer", "bogus"], ["--viewer 'bogus'"]),
         (["--rt-priority", "0"], ["--rt-priority must be 1-99"]),
+        (["--receive", "bogus"], ["--receive must be one of tick, thread"]),
         (["--cpu", "99"], ["--cpu 99", "not available here"]),
         (["--ros2", "233"], ["--ros2 must be <= 232"]),
         (["--ros2", "0", "--ros2-rate", "0"], ["--ros2-rate must be > 0"]),
@@ -175,6 +176,7 @@ def test_a_port_in_use_is_named_with_the_fix(tmp_path: Path) -> None:
         (["teleop.tools.demo", "--out", "/proc/x", "--duration", "1"], ["teleop-demo", "--out /proc/x"]),
         (["teleop.tools.demo", "--scenario", "nope", "--duration", "1"], ["teleop-demo", "not found"]),
         (["teleop.tools.demo", "--viewer", "bogus", "--duration", "1"], ["teleop-demo", "--viewer 'bogus'"]),
+        (["teleop.tools.demo", "--receive", "0", "--duration", "1"], ["teleop-demo", "--receive must be one of"]),
         (
             ["teleop.tools.demo", "--cpu", "0:99", "--duration", "1"],
             ["teleop-demo", "--cpu 0:99", "not available here"],

@@ -127,14 +127,19 @@ def live_flags(args: argparse.Namespace, side: str) -> list[str]:
 
 
 def check_live_args(args: argparse.Namespace) -> None:
-    """One-line :class:`UsageError` for a bad ``--rate``, ``--rt-priority``, ``--cpu``, ``--status-every`` or
-    ``--operator`` (before anything starts): the daemons' own checks, ``--cpu`` as LIST or LOCAL:REMOTE."""
+    """One-line :class:`UsageError` for a bad ``--rate``, ``--receive``, ``--rt-priority``, ``--cpu``,
+    ``--status-every`` or ``--operator`` (before anything starts): the daemons' own checks, ``--cpu`` as LIST or LOCAL:REMOTE."""
     from teleop.shared.config import ConfigError
     from teleop.shared.runtime.daemon_cli import StationSettings, live_settings_from_args, rate_flag
     from teleop.shared.runtime.realtime import parse_cpu_list
 
     if getattr(args, "rate", None) is not None:
         args.rate = rate_flag(args.rate)
+    if getattr(args, "receive", None) is not None:
+        try:
+            StationSettings.from_config({"receive": args.receive}, "")
+        except ConfigError as exc:
+            raise UsageError(f"--receive {exc.reason}") from exc
 
     checked = live_settings_from_args(argparse.Namespace(**{**vars(args), "cpu": None}), StationSettings())
     if getattr(args, "rt_priority", None) is not None:
@@ -347,7 +352,7 @@ def add_live_args(p: argparse.ArgumentParser, *, operator: bool = True) -> None:
     )
     g.add_argument(
         "--receive",
-        choices=("tick", "thread"),
+        metavar="{tick,thread}",
         help="who screens the peer's states in each daemon: the tick thread polling each period, or a receiver "
         "thread (default: the scenario's [station] receive, else tick)",
     )

@@ -129,7 +129,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--receive",
-        choices=("tick", "thread"),
+        metavar="{tick,thread}",
         help="who screens the peer's states: the tick thread polling each period, or a receiver thread "
         "(default: the scenario's [station] receive, else tick)",
     )
