@@ -126,13 +126,9 @@ class Collector:
     keys and on the liveliness tokens: what rmw_zenohd and a ROS 2 subscriber would see."""
 
     def __init__(self, port: int) -> None:
-        import zenoh
+        from teleop.tools.bench.ros2 import router_session
 
-        config = zenoh.Config()
-        config.insert_json5("mode", '"router"')
-        config.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
-        config.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(config)
+        self.session = router_session(port)
         self.samples: dict[str, list[tuple[bytes, bytes | None, int]]] = {}
         self.tokens: list[tuple[str, str]] = []
         self._lock = threading.Lock()

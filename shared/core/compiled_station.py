@@ -28,6 +28,7 @@ from teleop.shared.core.coupling import (
 )
 from teleop.shared.core.kernel_engine import disturbance_array, operator_array, side_arrays, wall_array
 from teleop.shared.core.operator_input import ExternalOperator
+from teleop.shared.core.safety import REFLEXES
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import StepResult
 from teleop.shared.core.trace import Schema, column_of, local_schema, remote_schema
@@ -39,7 +40,6 @@ from teleop.shared.side import Side
 
 INBOX_ROWS = 64  # the inbox array's first size; a burst beyond it (a long stall) doubles it, nothing is dropped
 MAX_EXACT_SEQ = 2**53  # sequence numbers the compiled link (float64) counts exactly; a larger one is refused
-_REFLEXES = ("velocity", "position", "coordination", "fault")
 
 
 class CompiledStation:
@@ -63,7 +63,7 @@ class CompiledStation:
         coupling = coupling_from_scenario(scenario, side, epoch=epoch, dt=self.dt)
         self.params_coupling, self.safety, self.egress = coupling.params, coupling.safety, coupling.egress
         self.schema: Schema = station_schema(side, n)
-        arrays = side_arrays(scenario, side, dt=self.dt)
+        arrays = side_arrays(scenario, side, dt=self.dt, coupling=coupling)  # packed from this same coupling
         rows = [arrays[k] for k in ("plant", "gains", "hold", "safety", "coupling")]
         rows += [wall_array(scenario), disturbance_array(scenario), operator_array(scenario)]
         width = max(len(r) + (n if i == kernel.K_OP else 0) for i, r in enumerate(rows))
@@ -271,7 +271,7 @@ class CompiledStation:
         """PeerCoupling.stats: the link's counters, the mode, holds, reflexes, the egress channel's."""
         st = self._st
         reasons = {r: int(st[kernel.V_REASONS + i + 1]) for i, r in enumerate(HOLD_REASONS)}
-        trips = {r: int(st[kernel.V_TRIPS + HOLD_REASONS.index(r) + 1]) for r in _REFLEXES}
+        trips = {r: int(st[kernel.V_TRIPS + HOLD_REASONS.index(r) + 1]) for r in REFLEXES}
         last_trip = st[kernel.V_LAST_TRIP_T]
         cause = HOLD_NAMES.get(int(st[kernel.V_LAST_TRIP_CAUSE]), "")
         peer_mode = int(st[kernel.V_PEER_MODE])

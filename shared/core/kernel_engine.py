@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
-from teleop.shared.core.coupling import coupling_from_scenario
+from teleop.shared.core.coupling import PeerCoupling, coupling_from_scenario
 from teleop.shared.core.scenario import Scenario
 from teleop.shared.core.station import pack_torque_path
 from teleop.shared.core.trace import column_of, flat_width, local_schema, remote_schema
@@ -168,12 +168,15 @@ _PLANT_KIND = {"model": kernel.PLANT_MODEL, "fast-wall": kernel.PLANT_WALL, "pym
 """The remote plant's kind in the coupling row (``E_WALL``) by ``[remote] physics``."""
 
 
-def side_arrays(scenario: Scenario, side: str, *, dt: float | None = None) -> dict[str, np.ndarray]:
+def side_arrays(scenario: Scenario, side: str, *, dt: float | None = None,
+                coupling: PeerCoupling | None = None) -> dict[str, np.ndarray]:  # fmt: skip
     """One station's arrays as :class:`~teleop.shared.core.station.Station` packs them, for ticks of
-    ``dt`` s (the scenario's by default): ``plant``, ``gains``, ``hold``, ``safety``, ``coupling``."""
+    ``dt`` s (the scenario's by default): ``plant``, ``gains``, ``hold``, ``safety``, ``coupling``;
+    the coupling's parameters from ``coupling`` when given (the caller's own, for those ticks)."""
     params = scenario.side(side)
     dt, n = (scenario.dt if dt is None else dt), scenario.dof
-    coupling = coupling_from_scenario(scenario, side, epoch=1, dt=dt)
+    if coupling is None:
+        coupling = coupling_from_scenario(scenario, side, epoch=1, dt=dt)
     cpar, safety = coupling.params, coupling.safety
     hold_law, safety_arr, tau_prev = pack_torque_path(coupling, params, dt)
     peer = scenario.side("remote" if side == "local" else "local")

@@ -359,10 +359,15 @@ def status_table(rows: list[dict[str, Any]]) -> str:
             "-" if loss is None else f"{100 * loss:.2f}%", _cell(r.get("holds")), _cell(r.get("error_rad"), ".4f"),
             _cell(r.get("scenario")), _cell(r.get("dof")), _cell(r.get("uptime_s"), ".0f"), seen,
         ))  # fmt: skip
-    widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
+    return _aligned(table, "(no station found)")
+
+
+def _aligned(table: list[tuple[Any, ...]], empty: str) -> str:
+    """The rows of ``table`` (its head first) in left-aligned columns; ``empty`` under a head alone."""
+    widths = [max(len(str(row[i])) for row in table) for i in range(len(table[0]))]
     lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in table]
     if len(table) == 1:
-        lines.append("(no station found)")
+        lines.append(empty)
     return "\n".join(lines)
 
 
@@ -460,11 +465,7 @@ def fleet_table(pairs: list[dict[str, Any]]) -> str:
             "-" if loss is None else f"{100 * loss:.2f}%", _cell(p.get("holds")), via or "-",
             "; ".join(p["trouble"]) or "ok",
         ))  # fmt: skip
-    widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
-    lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in table]
-    if len(table) == 1:
-        lines.append("(no pair found)")
-    return "\n".join(lines)
+    return _aligned(table, "(no pair found)")
 
 
 # Console -----------------------------------------------------------------------------------------

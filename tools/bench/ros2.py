@@ -44,17 +44,23 @@ def encode_cost(calls: int = 20000) -> dict[str, float]:
     return {"patch_us": patch, "rosbags_us": library}
 
 
+def router_session(port: int) -> Any:
+    """A Zenoh router listening on loopback ``port``, multicast scouting off (what rmw_zenohd is to
+    the ROS side; the stations' ROS sessions connect to it as clients)."""
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", '"router"')
+    config.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
 class _Router:
     """A Zenoh router on ``port`` counting what arrives on domain 0's keys."""
 
     def __init__(self, port: int) -> None:
-        import zenoh
-
-        config = zenoh.Config()
-        config.insert_json5("mode", '"router"')
-        config.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
-        config.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(config)
+        self.session = router_session(port)
         self.received = 0
         self._lock = threading.Lock()
         self.sub = self.session.declare_subscriber("0/**", self._count)
