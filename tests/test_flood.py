@@ -110,10 +110,11 @@ def test_the_summary_says_what_was_refused_and_dropped(flooded: dict[str, Any]) 
         assert {"arrived", "ring_dropped", "shed", "errors"} <= set(counts) and counts["errors"] == 0, counts
         assert counts["arrived"] >= 0.5 * sent, (key, counts, sent)  # the flooders' own publishers drop some
     # every forged message that arrived was refused on the MAC, or dropped by the ring or the budget,
-    # counted: what is left is the genuine traffic (~1000 states, ~60 clock messages a second)
+    # counted: what is left is the genuine traffic (~1000 states, ~60 clock messages a second), and what
+    # arrived after the tick's last drain (the polled ring's pending: arrived, never screened nor used)
     s = rx["state"]
     refused = link["rejected_by_reason"].get("mac", 0) + s["ring_dropped"] + s["shed"]
-    assert refused + s["authenticated"] == s["arrived"], (link["rejected_by_reason"], s)
+    assert refused + s["authenticated"] + s["pending"] == s["arrived"], (link["rejected_by_reason"], s)
     c = rx["clock"]
     clock_refused = remote["auth"]["clock"]["rejected_by_reason"].get("mac", 0) + c["ring_dropped"] + c["shed"]
     assert 0 <= c["arrived"] - clock_refused <= 100 * DURATION, (remote["auth"]["clock"], c)

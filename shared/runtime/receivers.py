@@ -224,9 +224,10 @@ class RawInbox:
 
     @property
     def ring_counts(self) -> dict[str, int]:
-        """The raw ring's and the budget's figures: ``arrived``, ``ring_dropped``, ``shed``."""
-        ring = self._sub.ring
-        return {"arrived": ring.arrived, "ring_dropped": ring.dropped, "shed": self.budget.shed}
+        """The raw ring's and the budget's figures: ``arrived``, ``ring_dropped``, ``shed``, and
+        ``pending``: arrived, not screened yet (a polled ring's arrivals after the last tick's drain)."""
+        arrived, dropped, pending = self._sub.ring.counts()
+        return {"arrived": arrived, "ring_dropped": dropped, "shed": self.budget.shed, "pending": pending}
 
     def drain(self) -> list[tuple[float, Any]]:
         """Everything let through since the last drain, oldest first (tick thread; polled, screened now)."""

@@ -162,6 +162,12 @@ class ArrivalRing:
             self._buf.clear()
         return out
 
+    def counts(self) -> tuple[int, int, int]:
+        """``(arrived, dropped, pending)`` read together (pending: pushed, not taken yet), so that
+        ``arrived = taken + dropped + pending`` holds at the moment of reading (any thread)."""
+        with self._lock:
+            return self.arrived, self.dropped, len(self._buf)
+
     def close(self) -> None:
         """No more pushes count; a waiting consumer wakes (and sees ``closed``)."""
         self.closed = True
